@@ -1,0 +1,144 @@
+"""Interpolation filters for slice extraction (gridding), their responses and the presets.
+
+The large filter H is a separable Kaiser-Bessel window of ``width`` grid cells,
+
+    phi(t) = I0(beta * sqrt(1 - (2 t / width)^2)) / Z,   |t| <= width / 2,
+
+normalised so that its integral is 1 (``Z``), on a spectrum grid oversampled by ``sigma`` (the
+zero padding).  Its spatial response is
+
+    h(x) = phi_hat(x / N) = integral phi(t) exp(2 pi i t x / N) dt,
+
+with N the padded length of that axis; the volume is premultiplied by pm(x) = 1 / h(x) so the
+filter's roll-off cancels (the paper's figure 2).  beta follows Beatty et al. (IEEE TMI 2005),
+beta = pi * sqrt((width / sigma)^2 (sigma - 1/2)^2 - 0.8), which balances the aliased replicas
+(ghosts) against the pass-band roll-off.  The small filter is the 1x1x1 nearest-neighbour pick
+whose response is sinc(x / N).
+
+``PRESETS`` maps the quality names to (sigma, width); ``docs/filters.md`` and
+``bench/RESULTS.md`` record the table of measured error / time / bytes they were chosen from.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import scipy.special as sps
+
+#: Samples per grid cell in the kernel tables (linear interpolation between them).
+TABLE_RES = 2048
+
+
+@dataclass(frozen=True)
+class Filter:
+    sigma: float  # oversampling (zero-padding) factor
+    width: int  # kernel support in grid cells, per axis
+    beta: float
+
+    @property
+    def name(self) -> str:
+        return f"kaiser-bessel w={self.width} sigma={self.sigma:g} beta={self.beta:.3f}"
+
+
+#: quality -> (sigma, width, tail).  ``tail`` widens the 2D inverse FFT beyond the projected
+#: extent by that fraction, so the band-limited tails of content at the volume's faces do not
+#: wrap (they matter only at -60 dB).  Chosen from the measured table in docs/filters.md.
+PRESETS = {
+    "fast": (1.25, 3, 0.0),
+    "balanced": (1.25, 5, 0.0),
+    "high": (1.5, 6, 1.0),
+}
+
+
+def beatty_beta(sigma: float, width: int) -> float:
+    return float(np.pi * np.sqrt(max((width / sigma) ** 2 * (sigma - 0.5) ** 2 - 0.8, 1e-3)))
+
+
+def make_filter(quality: str) -> Filter:
+    if quality not in PRESETS:
+        raise ValueError(f"unknown quality {quality!r}; expected one of {sorted(PRESETS)}")
+    sigma, width, _tail = PRESETS[quality]
+    return Filter(sigma, width, beatty_beta(sigma, width))
+
+
+def tail_fraction(quality: str) -> float:
+    return PRESETS[quality][2] if quality in PRESETS else 0.0
+
+
+def _phi_unnormalised(t: np.ndarray, width: int, beta: float) -> np.ndarray:
+    t = np.asarray(t, dtype=np.float64)
+    r = 1.0 - (2.0 * t / width) ** 2
+    out = np.zeros_like(t)
+    m = r >= 0
+    out[m] = sps.i0(beta * np.sqrt(r[m]))
+    return out
+
+
+@lru_cache(maxsize=32)
+def _norm(width: int, beta: float) -> float:
+    # integral of the unnormalised window, by Gauss-Legendre (smooth integrand)
+    x, w = np.polynomial.legendre.leggauss(400)
+    t = x * width / 2.0
+    return float(np.sum(w * _phi_unnormalised(t, width, beta)) * width / 2.0)
+
+
+def phi(t, f: Filter) -> np.ndarray:
+    """The normalised kernel (integral 1) at offsets t in grid cells."""
+    return _phi_unnormalised(t, f.width, f.beta) / _norm(f.width, f.beta)
+
+
+def phi_hat(xi, f: Filter) -> np.ndarray:
+    """Fourier transform of phi at xi cycles per grid cell (phi_hat(0) = 1), closed form."""
+    xi = np.asarray(xi, dtype=np.float64)
+    a = (np.pi * f.width * xi) ** 2
+    b2 = f.beta**2
+    out = np.empty_like(xi)
+    pos = a < b2
+    q = np.sqrt(np.abs(b2 - a))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[pos] = np.sinh(q[pos]) / q[pos]
+        neg = ~pos
+        out[neg] = np.where(q[neg] > 1e-12, np.sin(q[neg]) / np.where(q[neg] > 1e-12, q[neg], 1.0), 1.0)
+    out *= f.width / _norm(f.width, f.beta)
+    return out
+
+
+def premultiplier(n: int, N: int, f: Filter) -> np.ndarray:
+    """1 / h(q) at the FFT coordinates q = i - n//2 of an axis of n voxels padded to N."""
+    q = np.arange(n, dtype=np.float64) - n // 2
+    return 1.0 / phi_hat(q / N, f)
+
+
+def hd_max_3d(shape, padded, f: Filter) -> float:
+    """h_d-max of eq. 16: max over the volume's box of |h2(x) - h1(x)|.
+
+    h1 is the large filter's spatial response, h2 = sinc(x / N) the 1x1x1 filter's (per axis,
+    both separable).  The maximum is taken on 65 points per axis, edges included (both are
+    smooth).
+    """
+    axes1, axes2 = [], []
+    for n, N in zip(shape, padded):
+        x = np.linspace(-(n // 2), n - 1 - n // 2, 65)
+        axes1.append(phi_hat(x / N, f))
+        axes2.append(np.sinc(x / N))
+    h1 = axes1[0][:, None, None] * axes1[1][None, :, None] * axes1[2][None, None, :]
+    h2 = axes2[0][:, None, None] * axes2[1][None, :, None] * axes2[2][None, None, :]
+    return float(np.max(np.abs(h2 - h1)))
+
+
+@lru_cache(maxsize=32)
+def tables(f: Filter) -> tuple[np.ndarray, np.ndarray]:
+    """(phi, dphi/dt) tabulated at TABLE_RES samples per cell over [-w/2, w/2] (+1 guard)."""
+    n = f.width * TABLE_RES + 2
+    t = np.arange(n, dtype=np.float64) / TABLE_RES - f.width / 2.0
+    p = phi(t, f)
+    # analytic derivative: d/dt I0(beta sqrt(1-u^2)), u = 2t/w -> -I1(.) beta u / sqrt(1-u^2) * 2/w
+    u = 2.0 * t / f.width
+    r = 1.0 - u * u
+    d = np.zeros_like(t)
+    m = r > 1e-12
+    sq = np.sqrt(r[m])
+    d[m] = -sps.i1(f.beta * sq) * f.beta * u[m] / sq * (2.0 / f.width) / _norm(f.width, f.beta)
+    p[~(r >= 0)] = 0.0
+    return p.astype(np.float32), d.astype(np.float32)

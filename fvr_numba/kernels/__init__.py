@@ -1,0 +1,1 @@
+"""Numba kernels.  Private ``@njit`` functions only; the public wrappers live one level up."""

@@ -1,0 +1,84 @@
+"""Shared input checks: one vocabulary of errors for the core, the CLI and the service.
+
+Wrong type -> ``TypeError``; wrong shape or value -> ``ValueError``.  Each message names the
+parameter and what was expected.
+"""
+from __future__ import annotations
+
+import math
+from numbers import Real
+
+import numpy as np
+
+
+def check_volume(volume) -> np.ndarray:
+    """Return ``volume`` as an ndarray after checking that it is a finite, real, 3D array."""
+    if isinstance(volume, np.ndarray):
+        arr = volume
+    else:
+        try:
+            arr = np.asarray(volume)
+        except Exception as exc:  # pragma: no cover - numpy's own message is fine
+            raise TypeError(f"volume must be array-like, got {type(volume).__name__}") from exc
+    if arr.dtype == object:
+        raise TypeError("volume has dtype object; expected a real numeric dtype (uint8 ... float64)")
+    if np.iscomplexobj(arr):
+        raise TypeError(f"volume has complex dtype {arr.dtype}; expected a real numeric dtype")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+        raise TypeError(f"volume has non-numeric dtype {arr.dtype}")
+    if arr.ndim != 3:
+        raise ValueError(f"volume must be 3D (z, y, x), got {arr.ndim}D with shape {arr.shape}")
+    if arr.size == 0:
+        raise ValueError(f"volume is empty (shape {arr.shape})")
+    if min(arr.shape) < 2:
+        raise ValueError(f"every volume dimension must be at least 2, got shape {arr.shape}")
+    if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
+        bad = "NaN" if np.isnan(arr).any() else "Inf"
+        raise ValueError(f"volume contains {bad} values; replace them before preparing")
+    return arr
+
+
+def check_real(name: str, value, *, lo=None, hi=None, lo_open=False) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (Real, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ValueError(f"{name} must be {'>' if lo_open else '>='} {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{name} must be <= {hi}, got {v}")
+    return v
+
+
+def check_size(size, default) -> tuple[int, int]:
+    if size is None:
+        return default
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        size = (int(size), int(size))
+    try:
+        my, mx = size
+    except (TypeError, ValueError):
+        raise TypeError(f"size must be an int or a (rows, columns) pair, got {size!r}") from None
+    out = []
+    for v in (my, mx):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"size entries must be integers, got {size!r}")
+        if not 1 <= int(v) <= 8192:
+            raise ValueError(f"size entries must be between 1 and 8192 pixels, got {size!r}")
+        out.append(int(v))
+    return out[0], out[1]
+
+
+def check_vector3(name: str, value, *, nonneg=False, nonzero=False) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be three finite numbers, got {value!r}") from None
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be three finite numbers, got {value!r}")
+    if nonneg and np.any(arr < 0):
+        raise ValueError(f"{name} must be non-negative, got {value!r}")
+    if nonzero and not np.any(arr != 0):
+        raise ValueError(f"{name} must not be the zero vector")
+    return arr

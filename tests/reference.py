@@ -1,0 +1,109 @@
+"""Independent oracles: the exact band-limited projection of a sampled volume.
+
+The image the renderer promises is defined in the frequency domain: the volume's DTFT
+F(s) = sum_p f[p] exp(-2 pi i s.p), p the centred voxel coordinates (x_c = i - (n-1)/2),
+zero outside the Nyquist cube |s_a| < 1/2, sampled on the slice s = sigma_u U + sigma_v W inside
+the image's own Nyquist square |sigma| < 1/(2 pixel) and inverse transformed on a grid fine enough
+that nothing wraps.  Nothing here shares code with the renderer: F is evaluated by a direct sum
+(tiny volumes) or by FINUFFT type 2 at 1e-10 (everything else).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft as sfft
+
+
+def centred_coords(n: int) -> np.ndarray:
+    return np.arange(n, dtype=np.float64) - (n - 1) / 2.0
+
+
+def dtft_direct(vol: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """F at points s (K, 3) in cycles/voxel, (x, y, z) order, by a direct separable sum."""
+    vol = np.asarray(vol, dtype=np.float64)
+    nz, ny, nx = vol.shape
+    z, y, x = centred_coords(nz), centred_coords(ny), centred_coords(nx)
+    out = np.empty(len(s), dtype=np.complex128)
+    for start in range(0, len(s), 2048):
+        ss = s[start:start + 2048]
+        ex = np.exp(-2j * np.pi * ss[:, 0:1] * x[None, :])  # (K, nx)
+        ey = np.exp(-2j * np.pi * ss[:, 1:2] * y[None, :])
+        ez = np.exp(-2j * np.pi * ss[:, 2:3] * z[None, :])
+        t = np.einsum("zyx,kx->kzy", vol, ex)
+        t = np.einsum("kzy,ky->kz", t, ey)
+        out[start:start + 2048] = np.einsum("kz,kz->k", t, ez)
+    return out
+
+
+def dtft_finufft(vol: np.ndarray, s: np.ndarray, eps: float = 1e-10) -> np.ndarray:
+    """F at points s (K, 3) by FINUFFT type 2, with the half-voxel phase of even sizes."""
+    import finufft
+
+    vol = np.ascontiguousarray(vol, dtype=np.complex128)
+    nz, ny, nx = vol.shape
+    # FINUFFT's modes are k = i - n//2 (modeord=0); our centred coordinate is k + delta.
+    delta = np.array([nx // 2 - (nx - 1) / 2, ny // 2 - (ny - 1) / 2, nz // 2 - (nz - 1) / 2])
+    two_pi = 2 * np.pi
+    # First array axis pairs with the first coordinate argument.
+    c = finufft.nufft3d2(two_pi * s[:, 2], two_pi * s[:, 1], two_pi * s[:, 0], vol, isign=-1, eps=eps)
+    return c * np.exp(-2j * np.pi * (s @ delta))
+
+
+def _odd_len(n: int) -> int:
+    n = int(n)
+    while True:
+        if n % 2 == 1 and sfft.next_fast_len(n) == n:
+            return n
+        n += 1
+
+
+def slice_grid(shape_zyx, R, size, pixel_size=1.0, L=None, spacing=(1.0, 1.0, 1.0)):
+    """Frequencies (K, 3) of the reference slice grid, plus its layout.
+
+    Returns s (Ly*Lx, 3) in cycles per voxel (x, y, z), the 1D frequency axes (cycles per unit of
+    image length) and (Ly, Lx).  L defaults to an odd FFT length of at least twice the image and
+    twice the volume's diagonal, so no content or tail wraps into the crop.
+    """
+    My, Mx = size
+    nz, ny, nx = shape_zyx
+    diag = float(np.sqrt(nx * nx + ny * ny + nz * nz))
+    if L is None:
+        Ly = _odd_len(2 * max(My, diag / pixel_size) + 8)
+        Lx = _odd_len(2 * max(Mx, diag / pixel_size) + 8)
+    else:
+        Ly, Lx = L
+    U, W = R[:, 0], R[:, 1]
+    fu = sfft.fftfreq(Lx, d=pixel_size)  # cycles per voxel length along U
+    fv = sfft.fftfreq(Ly, d=pixel_size)
+    s = fv[:, None, None] * W[None, None, :] + fu[None, :, None] * U[None, None, :]
+    return s.reshape(-1, 3), fu, fv, (Ly, Lx)
+
+
+def reference_projection(vol, R, size, pixel_size=1.0, L=None, method="auto", weights=None):
+    """Exact band-limited projection image (My, Mx), float64.
+
+    ``weights``: optional callable (s (K,3), F (K,)) -> spectrum values, to build references for
+    shading moments; defaults to F itself.
+    """
+    vol = np.asarray(vol, dtype=np.float64)
+    My, Mx = size
+    s, fu, fv, (Ly, Lx) = slice_grid(vol.shape, R, size, pixel_size, L)
+    inside = np.all(np.abs(s) < 0.5, axis=1)
+    F = np.zeros(len(s), dtype=np.complex128)
+    if method == "auto":
+        method = "direct" if vol.size * inside.sum() < 3e8 else "finufft"
+    fn = dtft_direct if method == "direct" else dtft_finufft
+    F[inside] = fn(vol, s[inside])
+    if weights is not None:
+        F = weights(s, F) * inside
+    S = F.reshape(Ly, Lx)
+    # pixel (j, i) sits at u = (i - (Mx-1)/2) * pixel: a phase, then an inverse DFT.
+    S = S * np.exp(-2j * np.pi * fu[None, :] * pixel_size * (Mx - 1) / 2.0)
+    S = S * np.exp(-2j * np.pi * fv[:, None] * pixel_size * (My - 1) / 2.0)
+    img = sfft.ifft2(S) / (pixel_size * pixel_size)
+    return img.real[:My, :Mx].copy()
+
+
+def db(img, ref) -> float:
+    img = np.asarray(img, dtype=np.float64)
+    ref = np.asarray(ref, dtype=np.float64)
+    return float(20 * np.log10(np.linalg.norm(img - ref) / np.linalg.norm(ref)))

@@ -1,0 +1,174 @@
+"""The Python API contract: shapes, conventions, persistence, bad input, concurrency."""
+import threading
+
+import numpy as np
+import pytest
+
+import fvr_numba as fvr
+from tests import phantoms
+from tests.reference import db, reference_projection
+
+
+@pytest.fixture(scope="module")
+def vol():
+    return phantoms.smooth_blobs((20, 22, 24), seed=5)
+
+
+@pytest.fixture(scope="module")
+def spec(vol):
+    return fvr.prepare(vol)
+
+
+def test_spectrum_attributes(spec, vol):
+    assert spec.shape == vol.shape
+    assert spec.nbytes == spec.data.nbytes
+    assert spec.storage == "float16" and spec.data.dtype == np.uint16
+    assert spec.nbytes / vol.size <= 4.0 + 1e-9 or spec.padded != tuple(int(1.25 * n) for n in vol.shape)
+
+
+def test_view_convention_and_from_matrix():
+    v = fvr.View(30, 15, 10)
+    R = v.matrix
+    assert np.allclose(R.T @ R, np.eye(3))
+    w = fvr.View.from_matrix(R)
+    assert np.allclose(w.matrix, R)
+    assert abs(w.azimuth - 30) < 1e-9 and abs(w.elevation - 15) < 1e-9 and abs(w.roll - 10) < 1e-9
+    # View(0,0,0): U = x, W = y, V = z
+    assert np.allclose(fvr.View().matrix, np.eye(3))
+
+
+def test_default_size_is_diagonal(spec, vol):
+    img = fvr.render(spec, fvr.View(10, 20, 30))
+    d = int(np.ceil(np.sqrt(sum(n * n for n in vol.shape))))
+    assert img.shape == (d, d) and img.dtype == np.float32
+
+
+def test_render_many_matches_render(spec):
+    views = [fvr.View(a, 10, 0) for a in (0, 45, 90)]
+    batch = fvr.render_many(spec, views, size=(30, 32))
+    assert batch.shape == (3, 30, 32)
+    for k, v in enumerate(views):
+        assert np.array_equal(batch[k], fvr.render(spec, v, size=(30, 32)))
+
+
+def test_preview_is_small_and_close(spec, vol):
+    v = fvr.View(20, 30, 40)
+    small = fvr.render(spec, v, size=(40, 40), preview=True)
+    assert small.shape == (20, 20)
+    ref = reference_projection(vol, v.matrix, (20, 20), pixel_size=2.0)
+    assert db(small, ref) <= -40
+
+
+def test_stats(spec):
+    img, st = fvr.render(spec, fvr.View(5, 5, 5), stats=True)
+    assert st["large_samples"] + st["small_samples"] > 0
+    assert st["taps"] >= st["large_samples"] * spec.filter.width ** 3
+
+
+def test_save_load_roundtrip(tmp_path, spec):
+    p = spec.save(tmp_path / "v.fvr")
+    for mmap in (True, False):
+        s2 = fvr.Spectrum.load(p, mmap=mmap)
+        assert s2.shape == spec.shape and s2.padded == spec.padded and s2.quality == spec.quality
+        v = fvr.View(33, -12, 7)
+        assert np.array_equal(fvr.render(s2, v), fvr.render(spec, v))
+
+
+def test_load_detects_corruption(tmp_path, spec):
+    p = spec.save(tmp_path / "v.fvr")
+    raw = bytearray(p.read_bytes())
+    raw[4096 + 100] ^= 0xFF  # inside the first array (data starts at the first 4 KiB boundary)
+    p.write_bytes(bytes(raw))
+    with pytest.raises(fvr.SpectrumFileError, match="checksum"):
+        fvr.Spectrum.load(p)
+    p.write_bytes(bytes(raw[: len(raw) // 2]))
+    with pytest.raises(fvr.SpectrumFileError, match="truncated"):
+        fvr.Spectrum.load(p)
+    (tmp_path / "junk").write_bytes(b"hello")
+    with pytest.raises(fvr.SpectrumFileError):
+        fvr.Spectrum.load(tmp_path / "junk")
+
+
+def test_float32_storage(vol):
+    s = fvr.prepare(vol, dtype="float32")
+    assert s.data.dtype == np.uint32 and s.nbytes == 2 * fvr.prepare(vol).nbytes
+
+
+@pytest.mark.parametrize("bad, exc, msg", [
+    (np.zeros((4, 4)), ValueError, "3D"),
+    (np.zeros((4, 4, 4, 4)), ValueError, "3D"),
+    (np.zeros((1, 4, 4)), ValueError, "at least 2"),
+    (np.zeros((0, 4, 4)), ValueError, "empty"),
+    (np.zeros((4, 4, 4), dtype=complex), TypeError, "complex"),
+    (np.zeros((4, 4, 4), dtype=object), TypeError, "object"),
+    (np.full((4, 4, 4), np.nan), ValueError, "NaN"),
+    (np.full((4, 4, 4), np.inf), ValueError, "Inf"),
+    (np.array([["a"]]), TypeError, "non-numeric"),
+])
+def test_prepare_bad_volume(bad, exc, msg):
+    with pytest.raises(exc, match=msg):
+        fvr.prepare(bad)
+
+
+@pytest.mark.parametrize("kw, exc", [
+    (dict(quality="ultra"), ValueError),
+    (dict(quality=3), TypeError),
+    (dict(dtype="float64"), ValueError),
+    (dict(background="air"), ValueError),
+    (dict(adaptive_db=float("nan")), ValueError),
+    (dict(adaptive_db=10.0), ValueError),
+    (dict(shading="yes"), TypeError),
+])
+def test_prepare_bad_options(kw, exc):
+    with pytest.raises(exc):
+        fvr.prepare(np.ones((4, 4, 4)), **kw)
+
+
+@pytest.mark.parametrize("call, exc", [
+    (lambda s: fvr.render(s, fvr.View(float("nan"), 0, 0)), ValueError),
+    (lambda s: fvr.render(s, fvr.View(0, float("inf"), 0)), ValueError),
+    (lambda s: fvr.render(s, fvr.View("a", 0, 0)), TypeError),
+    (lambda s: fvr.render(s, "front"), TypeError),
+    (lambda s: fvr.render(s, fvr.View(), size=0), ValueError),
+    (lambda s: fvr.render(s, fvr.View(), size=(10, 100000)), ValueError),
+    (lambda s: fvr.render(s, fvr.View(), size=(10.5, 3)), TypeError),
+    (lambda s: fvr.render(s, fvr.View(), pixel_size=0), ValueError),
+    (lambda s: fvr.render(s, fvr.View(), pixel_size=float("nan")), ValueError),
+    (lambda s: fvr.render(np.ones((3, 3, 3)), fvr.View()), TypeError),
+    (lambda s: fvr.View.from_matrix(np.ones((3, 3))), ValueError),
+    (lambda s: fvr.render_many(s, []), ValueError),
+])
+def test_render_bad_input(spec, call, exc):
+    with pytest.raises(exc):
+        call(spec)
+
+
+def test_failed_prepare_leaves_nothing(tmp_path):
+    with pytest.raises(ValueError):
+        fvr.prepare(np.full((4, 4, 4), np.nan))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_concurrent_renders_are_identical(spec):
+    """Kernels called from many threads at once: no crash, results bit-identical."""
+    views = [fvr.View(a, a / 3, -a) for a in np.linspace(0, 300, 8)]
+    expected = [fvr.render(spec, v) for v in views]
+    results = {}
+    errors = []
+
+    def work(k):
+        try:
+            for _ in range(3):
+                img = fvr.render(spec, views[k])
+                if not np.array_equal(img, expected[k]):
+                    errors.append(f"view {k} differs")
+            results[k] = True
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(repr(exc))
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(len(views))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(results) == len(views)
