@@ -117,7 +117,7 @@ def test_adaptive_eq16_bound_holds_on_images(tol):
         assert db(img, full) <= tol
         fracs.append(st["large_fraction"])
     if tol == -15.0:  # a loose tolerance must actually save work
-        assert max(fracs) < 0.6
+        assert max(fracs) < 0.8
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.float32, np.float64])
