@@ -8,11 +8,12 @@ from . import _jit  # noqa: F401  (configures Numba before any kernel is importe
 from .filters import PRESETS
 from .preparation import prepare
 from .rendering import Light, default_size, render, render_many
+from .spatial import render_spatial
 from .spectrum import Spectrum, SpectrumFileError
 from .view import View
 
 __all__ = [
     "prepare", "render", "render_many", "View", "Light", "Spectrum", "SpectrumFileError",
-    "PRESETS", "default_size",
+    "PRESETS", "default_size", "render_spatial",
 ]
 __version__ = "0.1.0"
