@@ -127,18 +127,37 @@ def hd_max_3d(shape, padded, f: Filter) -> float:
     return float(np.max(np.abs(h2 - h1)))
 
 
-@lru_cache(maxsize=32)
-def tables(f: Filter) -> tuple[np.ndarray, np.ndarray]:
-    """(phi, dphi/dt) tabulated at TABLE_RES samples per cell over [-w/2, w/2] (+1 guard)."""
-    n = f.width * TABLE_RES + 2
-    t = np.arange(n, dtype=np.float64) / TABLE_RES - f.width / 2.0
-    p = phi(t, f)
-    # analytic derivative: d/dt I0(beta sqrt(1-u^2)), u = 2t/w -> -I1(.) beta u / sqrt(1-u^2) * 2/w
+LANES = 8  # widest kernel supported by the vector gather
+
+
+def _dphi(t, f: Filter) -> np.ndarray:
+    """d phi / dt, analytic: d/dt I0(beta sqrt(1-u^2)) with u = 2t/w."""
+    t = np.asarray(t, dtype=np.float64)
     u = 2.0 * t / f.width
     r = 1.0 - u * u
     d = np.zeros_like(t)
     m = r > 1e-12
     sq = np.sqrt(r[m])
     d[m] = -sps.i1(f.beta * sq) * f.beta * u[m] / sq * (2.0 / f.width) / _norm(f.width, f.beta)
-    p[~(r >= 0)] = 0.0
-    return p.astype(np.float32), d.astype(np.float32)
+    return d
+
+
+@lru_cache(maxsize=32)
+def tables(f: Filter) -> tuple[np.ndarray, np.ndarray]:
+    """Weight tables by sub-cell position: T[r, t] = phi(w/2 - 1 + r/TABLE_RES - t).
+
+    For a sample at g, the taps are k = k0 + t with k0 = floor(g - w/2) + 1, and g - k0 - (w/2 -
+    1) is the fraction r/TABLE_RES in [0, 1); row r of the table holds the weights of all taps
+    (zero for t >= w), so the kernel interpolates two contiguous rows.  Returns (T, dT), float32
+    arrays of shape (TABLE_RES + 1, LANES); dT holds d phi / dt.
+    """
+    if f.width > LANES:
+        raise ValueError(f"filter width {f.width} exceeds {LANES}")
+    r = np.arange(TABLE_RES + 1, dtype=np.float64) / TABLE_RES
+    t = np.arange(LANES, dtype=np.float64)
+    off = (f.width / 2.0 - 1.0) + r[:, None] - t[None, :]
+    T = phi(off, f)
+    dT = _dphi(off, f)
+    T[:, f.width:] = 0.0
+    dT[:, f.width:] = 0.0
+    return np.ascontiguousarray(T, dtype=np.float32), np.ascontiguousarray(dT, dtype=np.float32)

@@ -1,39 +1,38 @@
-"""Brick layout of stored spectra.
+"""Storage layout of spectra: x-rows with a periodic halo.
 
-A (Nz, Ny, Nx) array (each N a multiple of ``BRICK``) is stored flat, brick after brick in
-C order, and C order inside each BRICK^3 brick.  The flat index of (iz, iy, ix) is
-``offsets_z[iz] + offsets_y[iy] + offsets_x[ix]`` (separable), which the slice kernel uses.
+A fftshifted (Nz, Ny, Nx) spectrum is stored flat in C order with each x-row extended by
+``halo`` periodic copies of its first values (row stride ``Nx + halo``), plus ``LANES`` values
+of tail padding.  A large-filter sample then reads each of its W x W rows as one contiguous run
+of W values starting anywhere in [0, Nx) without wrapping (halo = W - 1), which the vector
+gather in :mod:`fvr_numba.kernels.simd` loads in one instruction.  Flat index of (iz, iy, ix):
+``(iz * Ny + iy) * stride + ix``.
 """
 from __future__ import annotations
 
 import numpy as np
 
-BRICK = 4
+LANES = 8
 
 
-def offsets(N: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    Nz, Ny, Nx = N
-    B = BRICK
-    nbx, nby = Nx // B, Ny // B
-    b3 = B * B * B
-    iz, iy, ix = np.arange(Nz), np.arange(Ny), np.arange(Nx)
-    oz = (iz // B) * (nby * nbx * b3) + (iz % B) * B * B
-    oy = (iy // B) * (nbx * b3) + (iy % B) * B
-    ox = (ix // B) * b3 + (ix % B)
-    return oz.astype(np.int64), oy.astype(np.int64), ox.astype(np.int64)
+def halo_for(width: int) -> int:
+    return max(int(width) - 1, 0)
 
 
-def to_bricks(a: np.ndarray) -> np.ndarray:
+def stride(Nx: int, halo: int) -> int:
+    return Nx + halo
+
+
+def to_rows(a: np.ndarray, halo: int) -> np.ndarray:
     Nz, Ny, Nx = a.shape
-    B = BRICK
-    if Nz % B or Ny % B or Nx % B:
-        raise ValueError(f"brick layout needs multiples of {B}, got {a.shape}")
-    v = a.reshape(Nz // B, B, Ny // B, B, Nx // B, B).transpose(0, 2, 4, 1, 3, 5)
-    return np.ascontiguousarray(v).reshape(-1)
+    out = np.empty(Nz * Ny * (Nx + halo) + LANES, dtype=a.dtype)
+    body = out[: Nz * Ny * (Nx + halo)].reshape(Nz, Ny, Nx + halo)
+    body[:, :, :Nx] = a
+    if halo:
+        body[:, :, Nx:] = a[:, :, :halo]
+    out[Nz * Ny * (Nx + halo):] = 0
+    return out
 
 
-def from_bricks(flat: np.ndarray, N: tuple) -> np.ndarray:
+def from_rows(flat: np.ndarray, N: tuple, halo: int) -> np.ndarray:
     Nz, Ny, Nx = N
-    B = BRICK
-    v = np.asarray(flat).reshape(Nz // B, Ny // B, Nx // B, B, B, B).transpose(0, 3, 1, 4, 2, 5)
-    return np.ascontiguousarray(v).reshape(Nz, Ny, Nx)
+    return np.ascontiguousarray(np.asarray(flat)[: Nz * Ny * (Nx + halo)].reshape(Nz, Ny, Nx + halo)[:, :, :Nx])

@@ -37,7 +37,7 @@ def smooth_len(n: int, *, multiple: int = 1, odd: bool = False) -> int:
 
 
 def _padded_len(n: int, sigma: float) -> int:
-    return smooth_len(int(math.ceil(sigma * n)), multiple=layout.BRICK)
+    return smooth_len(int(math.ceil(sigma * n)), multiple=2)
 
 
 def _background(arr: np.ndarray, background) -> float:
@@ -219,13 +219,14 @@ def prepare(
         del marks_g
     info["marked_fraction"] = float(marks.mean())
     bits, scale, thr_stored = _encode(H, marks, thr, dtype)
-    bits = layout.to_bricks(bits)
+    halo = layout.halo_for(flt.width)
+    bits = layout.to_rows(bits, halo)
     info["threshold_stored"] = thr_stored
     del H
     grad, grad_scale = (None, 1.0)
     if Hg is not None:
         grad, grad_scale, _ = _encode(Hg, None, 0.0, dtype)
-        grad = layout.to_bricks(grad)
+        grad = layout.to_rows(grad, halo)
     return Spectrum(
         shape=tuple(int(n) for n in arr.shape),
         padded=padded,

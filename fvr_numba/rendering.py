@@ -227,12 +227,11 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
     out = np.empty((nch, plan.Ly, plan.Lx // 2 + 1), dtype=np.complex64)
     is16 = spec.storage == "float16"
     grad = spec.grad if spec.grad is not None else spec.data[:1]
-    otz, oty, otx = spec.offsets
     has2 = bool(np.any(plan.cgrad != 0)) and spec.grad is not None
     with parallel_section():
         counts = KS._extract(
             spec.data, grad, is16, has2, 1.0 / spec.scale, 1.0 / spec.grad_scale,
-            np.asarray(spec.padded, dtype=np.int64), otz, oty, otx,
+            np.asarray(spec.padded, dtype=np.int64), spec.row_stride,
             plan.gu, plan.gw, plan.ea, plan.eb,
             tab, dtab, float(filters.TABLE_RES), flt.width, bool(adaptive and spec.adaptive_db is not None),
             float(spec.info.get("threshold_stored", 0.0)),

@@ -34,7 +34,7 @@ class Spectrum:
 
     ``data`` is the fftshifted Hartley transform of the premultiplied, zero-padded volume, scaled
     by ``scale`` and stored as float16 (``uint16`` bits) or float32 (``uint32`` bits), flat in
-    4x4x4 bricks (:mod:`fvr_numba.layout`); the lowest mantissa bit of weak entries is the
+    x-rows with a periodic halo (:mod:`fvr_numba.layout`); the lowest mantissa bit of weak entries is the
     adaptive filter's mark.  ``grad`` is the same for |grad f|
     (``shading=True``) or ``None``.
     """
@@ -54,24 +54,23 @@ class Spectrum:
     info: dict = field(default_factory=dict)
 
     @property
-    def offsets(self):
-        """Per-axis flat-index offsets of the brick layout (z, y, x)."""
-        cached = self.__dict__.get("_offsets")
-        if cached is None:
-            from .layout import offsets
+    def halo(self) -> int:
+        from .layout import halo_for
 
-            cached = offsets(self.padded)
-            self.__dict__["_offsets"] = cached
-        return cached
+        return halo_for(self.filter.width)
+
+    @property
+    def row_stride(self) -> int:
+        return self.padded[2] + self.halo
 
     def hartley(self, which: str = "data") -> np.ndarray:
         """The stored spectrum as a float32 (Nz, Ny, Nx) fftshifted Hartley array (unscaled)."""
-        from .layout import from_bricks
+        from .layout import from_rows
 
         arr = self.data if which == "data" else self.grad
         vals = arr.view(np.float16 if self.storage == "float16" else np.float32).astype(np.float32)
         sc = self.scale if which == "data" else self.grad_scale
-        return from_bricks(vals, self.padded) / np.float32(sc)
+        return from_rows(vals, self.padded, self.halo) / np.float32(sc)
 
     @property
     def shading(self) -> bool:
