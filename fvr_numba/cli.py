@@ -1,0 +1,270 @@
+"""The ``fvr`` command: serve, render, turntable, info.
+
+    fvr serve [--host 127.0.0.1] [--port 8000] [--data-dir DIR]
+    fvr render VOLUME -o out.png [--azimuth A --elevation E --roll R --size N --depth-cue C
+                                  --ambient A --light right:red ...]
+    fvr turntable VOLUME -n 36 -o turn.gif
+    fvr info VOLUME
+
+VOLUME is a file in any format the service accepts (.npy, .npz, .nrrd, .raw with --shape,
+.nii/.nii.gz, .mrc) or ``demo`` for the built-in CT head.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _load(args):
+    from . import io as fio
+
+    if args.volume == "demo":
+        vol, meta = fio.load_demo()
+    else:
+        p = Path(args.volume)
+        if not p.is_file():
+            raise fio.VolumeError(f"no such file: {args.volume}")
+        vol, meta = fio.read_volume(p, shape=getattr(args, "shape", None), dtype=getattr(args, "dtype", "uint16"),
+                                    byteorder=getattr(args, "byteorder", "little"), array=getattr(args, "array", None),
+                                    max_voxels=getattr(args, "max_voxels", fio.DEFAULT_MAX_VOXELS))
+    if getattr(args, "spacing", None):
+        meta["spacing"] = tuple(float(v) for v in args.spacing.split(","))
+    return vol, meta
+
+
+def _prepared(args, shading: bool):
+    import fvr_numba as fvr
+    from . import io as fio
+
+    vol, meta = _load(args)
+    sp = meta["spacing"]
+    if not args.no_isotropic:
+        vol, sp = fio.resample_isotropic(vol, sp)
+    t0 = time.perf_counter()
+    spec = fvr.prepare(vol, quality=args.quality, shading=shading)
+    return spec, time.perf_counter() - t0
+
+
+def _geometry(shape, size, zoom):
+    import fvr_numba as fvr
+
+    d = fvr.default_size(shape)
+    my, mx = (size, size) if size else d
+    return (my, mx), max(d) / min(my, mx) / zoom
+
+
+def _render_kw(args):
+    from . import imaging
+
+    lights = imaging.parse_lights(args.light) if args.light else []
+    return dict(depth_cue=args.depth_cue, ambient=args.ambient, lights=lights or None, preview=False)
+
+
+def _display_kw(args):
+    return dict(window=args.window, gamma=args.gamma, invert=args.invert, mode=args.mode, k=args.k)
+
+
+def _progress(i: int, n: int, t0: float, out=sys.stderr) -> None:
+    width = 30
+    done = int(width * i / n)
+    rate = (time.perf_counter() - t0) / max(i, 1)
+    out.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} frames  {1e3 * rate:.0f} ms/frame")
+    if i == n:
+        out.write("\n")
+    out.flush()
+
+
+# ---------------------------------------------------------------------------- commands
+def cmd_serve(args) -> int:
+    import uvicorn
+
+    if args.data_dir:
+        os.environ["FVR_DATA_DIR"] = str(args.data_dir)
+    if args.no_demo:
+        os.environ["FVR_DEMO"] = "0"
+    from service.app import create_app
+
+    app = create_app()
+    print(f"fvr-numba: http://{args.host}:{args.port}  (API docs at /docs; warming up the kernels first)", flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
+    return 0
+
+
+def cmd_render(args) -> int:
+    import fvr_numba as fvr
+    from . import imaging
+
+    kw = _render_kw(args)
+    spec, tprep = _prepared(args, shading=bool(kw["lights"]))
+    size, pixel = _geometry(spec.shape, args.size, args.zoom)
+    view = fvr.View(args.azimuth, args.elevation, args.roll)
+    t0 = time.perf_counter()
+    img = fvr.render(spec, view, size, pixel_size=pixel, **kw)
+    trender = time.perf_counter() - t0
+    out = Path(args.output)
+    fmt = out.suffix.lower().lstrip(".") or "png"
+    if fmt == "jpeg":
+        fmt = "jpg"
+    if fmt == "npy":
+        np.save(out, img)
+    else:
+        data, _ = imaging.render_image(img, fmt, **_display_kw(args))
+        out.write_bytes(data)
+    print(f"{out}: {img.shape[1]}x{img.shape[0]} {'RGB' if img.ndim == 3 else 'grey'}, "
+          f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms", file=sys.stderr)
+    return 0
+
+
+def cmd_turntable(args) -> int:
+    import fvr_numba as fvr
+
+    from . import imaging
+
+    def _ry(a):
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+    if args.frames < 1 or args.frames > 3600:
+        raise ValueError(f"-n must be between 1 and 3600, got {args.frames}")
+    kw = _render_kw(args)
+    spec, tprep = _prepared(args, shading=bool(kw["lights"]))
+    size, pixel = _geometry(spec.shape, args.size, args.zoom)
+    R0 = fvr.View(args.azimuth, args.elevation, args.roll).matrix
+    frames = []
+    t0 = time.perf_counter()
+    for i in range(args.frames):
+        R = R0 @ _ry(2 * math.pi * i / args.frames)  # about the screen's vertical axis
+        frames.append(fvr.render(spec, fvr.View.from_matrix(R), size, pixel_size=pixel, **kw))
+        if not args.quiet:
+            _progress(i + 1, args.frames, t0)
+    stack = np.stack(frames)
+    win = args.window
+    if win == "auto":  # one window for the whole film, so it does not flicker
+        win = imaging.auto_window(stack)
+    px = [imaging.to_uint8(f, **dict(_display_kw(args), window=win))[0] for f in frames]
+    out = Path(args.output)
+    fmt = out.suffix.lower()
+    if fmt == ".gif":
+        out.write_bytes(imaging.gif_bytes(px, duration_ms=int(round(1000 / args.fps))))
+    else:
+        raise ValueError(f"turntable writes an animated .gif, got {out.name!r}")
+    print(f"{out}: {len(px)} frames {px[0].shape[1]}x{px[0].shape[0]}, prepare {tprep:.2f} s, "
+          f"{1e3 * (time.perf_counter() - t0) / len(px):.1f} ms/frame", file=sys.stderr)
+    return 0
+
+
+def cmd_info(args) -> int:
+    import fvr_numba as fvr
+    from . import io as fio
+
+    vol, meta = _load(args)
+    sp = meta["spacing"]
+    rvol, rsp = fio.resample_isotropic(vol, sp) if not args.no_isotropic else (vol, sp)
+    stats = {
+        "file": "demo" if args.volume == "demo" else str(Path(args.volume).name),
+        "format": meta["format"], "shape_zyx": list(vol.shape), "dtype": meta["dtype"],
+        "spacing_zyx": list(sp), "min": float(vol.min()), "max": float(vol.max()),
+        "mean": float(vol.mean(dtype=np.float64)), "voxels": int(vol.size), "bytes": int(vol.nbytes),
+        "render_shape_zyx": list(rvol.shape), "render_spacing": list(rsp),
+        "default_view_size": list(fvr.default_size(rvol.shape)),
+    }
+    if args.json:
+        print(json.dumps(stats, indent=1))
+    else:
+        for k, v in stats.items():
+            print(f"{k:>18}: {v}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- parser
+def _volume_args(p):
+    p.add_argument("volume", help="a volume file (.npy .npz .nrrd .raw .nii .nii.gz .mrc) or 'demo'")
+    p.add_argument("--shape", help=".raw: z,y,x")
+    p.add_argument("--dtype", default="uint16", help=".raw: uint8, int16, uint16, float32, ... (default uint16)")
+    p.add_argument("--byteorder", default="little", choices=["little", "big"], help=".raw byte order")
+    p.add_argument("--array", help=".npz: the member to read (default the first)")
+    p.add_argument("--spacing", help="z,y,x voxel spacing (overrides the file's)")
+    p.add_argument("--no-isotropic", action="store_true", help="do not resample anisotropic voxels to cubes")
+
+
+def _view_args(p):
+    p.add_argument("--azimuth", type=float, default=0.0, help="degrees (rotation about world y)")
+    p.add_argument("--elevation", type=float, default=0.0, help="degrees (about world x)")
+    p.add_argument("--roll", type=float, default=0.0, help="degrees (about the view axis)")
+    p.add_argument("--size", type=int, help="square image side in pixels; the volume's diagonal fits it")
+    p.add_argument("--zoom", type=float, default=1.0, help="magnification on top of the fit")
+    p.add_argument("--depth-cue", type=float, default=0.0, help="0..1: fade with distance")
+    p.add_argument("--ambient", type=float, help="ambient term (gives RGB)")
+    p.add_argument("--light", action="append", help="direction:colour, e.g. right:red or top-left:33ff33 (repeat, up to 8)")
+    p.add_argument("--window", default="auto", help="'auto' or lo,hi")
+    p.add_argument("--gamma", type=float, default=1.0)
+    p.add_argument("--invert", action="store_true")
+    p.add_argument("--mode", choices=["line", "xray"], default="line", help="xray: exp(-k P), the radiograph look")
+    p.add_argument("--k", type=float, help="x-ray attenuation (default from the window)")
+    p.add_argument("--quality", choices=["fast", "balanced", "high"], default="balanced")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="fvr", description="Frequency-domain volume rendering (Totsuka & Levoy 1993).")
+    ap.add_argument("--version", action="version", version=f"fvr-numba {_version()}")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("serve", help="start the HTTP service and the rotate page")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--data-dir", help="where prepared spectra are kept (FVR_DATA_DIR)")
+    p.add_argument("--no-demo", action="store_true", help="do not load the built-in demo volume")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("render", help="render one view to an image (.png .webp .jpg, or .npy floats)")
+    _volume_args(p)
+    p.add_argument("-o", "--output", required=True)
+    _view_args(p)
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("turntable", help="an animated GIF rotating about the screen's vertical axis")
+    _volume_args(p)
+    p.add_argument("-n", "--frames", type=int, default=36)
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--fps", type=float, default=12.0)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _view_args(p)
+    p.set_defaults(func=cmd_turntable)
+
+    p = sub.add_parser("info", help="shape, dtype, spacing and value range of a volume")
+    _volume_args(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_info)
+    return ap
+
+
+def _version() -> str:
+    try:
+        from . import __version__
+
+        return __version__
+    except Exception:  # pragma: no cover
+        return "?"
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, TypeError, OSError) as exc:
+        print(f"fvr {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

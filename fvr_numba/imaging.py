@@ -1,0 +1,239 @@
+"""From a rendered float image to 8-bit pixels and PNG / WebP / JPEG bytes.
+
+The renderer returns line integrals P (float32, (My, Mx) or (My, Mx, 3) when lit).  Display is:
+
+1. a window [lo, hi] — ``"auto"`` takes robust percentiles of the image (0.5 % and 99.8 %),
+   shared by the three channels of an RGB image so colours keep their balance;
+2. ``mode="line"``: t = (P - lo) / (hi - lo), clipped to [0, 1];
+   ``mode="xray"``: the radiograph look t = exp(-k (P - lo)), the fraction of an X-ray beam
+   that passes; ``k`` defaults to ln(1/0.03) / (hi - lo), so the window's top transmits 3 %;
+3. ``gamma``: t ** (1 / gamma) (gamma > 1 brightens mid-tones), then ``invert``: 1 - t;
+4. 8-bit, and an encoder.
+
+Encoder settings were measured on this project's 512 x 512 frames of the demo head (Pillow 13,
+one core): PNG compress_level 1 costs 3 ms grey / 9 ms RGB against 10 / 29 ms at level 6 for
+files only ~25 % larger, so full frames use level 1; JPEG (quality 85) takes 0.3-0.5 ms and
+WebP (method 0) about 3 ms, so preview frames use JPEG.
+"""
+from __future__ import annotations
+
+import io
+import math
+import re
+
+import numpy as np
+from PIL import Image
+
+#: PNG zlib level for full frames (see the module docstring for the measurements).
+PNG_COMPRESS_LEVEL = 1
+JPEG_QUALITY = 85
+WEBP_QUALITY = 80
+#: Transmission at the top of the window in x-ray mode when ``k`` is automatic.
+XRAY_FLOOR = 0.03
+AUTO_PERCENTILES = (0.5, 99.8)
+
+MEDIA_TYPES = {"png": "image/png", "webp": "image/webp", "jpg": "image/jpeg", "jpeg": "image/jpeg",
+               "gif": "image/gif"}
+MODES = ("line", "xray")
+
+
+def parse_window(window):
+    """``"auto"`` / None -> ``"auto"``; ``"lo,hi"`` or a pair -> (lo, hi) floats with lo < hi."""
+    if window is None or (isinstance(window, str) and window.strip().lower() == "auto"):
+        return "auto"
+    if isinstance(window, str):
+        parts = window.split(",")
+    else:
+        parts = list(window)
+    try:
+        lo, hi = (float(p) for p in parts)
+    except (TypeError, ValueError):
+        raise ValueError(f"window must be 'auto' or 'lo,hi' (two numbers), got {window!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+        raise ValueError(f"window must have finite lo < hi, got {window!r}")
+    return lo, hi
+
+
+def auto_window(img: np.ndarray) -> tuple[float, float]:
+    """Robust (lo, hi) of an image: its 0.5 and 99.8 percentiles (every channel together)."""
+    a = np.asarray(img)
+    if a.ndim >= 2 and a.shape[0] * a.shape[1] > 300_000:
+        a = a[::2, ::2]  # the percentiles of a 2x-subsampled image are as good, 4x cheaper
+    a = a[np.isfinite(a)] if not np.isfinite(a).all() else a.ravel()
+    if a.size == 0:
+        return 0.0, 1.0
+    lo, hi = (float(v) for v in np.percentile(a, AUTO_PERCENTILES))
+    if not hi > lo:
+        hi = lo + max(abs(lo) * 1e-6, 1e-12)
+        if hi == lo:
+            hi = lo + 1.0
+    return lo, hi
+
+
+def to_unit(img, *, window="auto", gamma: float = 1.0, invert: bool = False, mode: str = "line",
+            k: float | None = None):
+    """Float image -> display values in [0, 1] (float32) and a dict of what was used."""
+    a = np.asarray(img, dtype=np.float32)
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {a.shape}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if not (isinstance(gamma, (int, float)) and math.isfinite(gamma) and gamma > 0):
+        raise ValueError(f"gamma must be a positive number, got {gamma!r}")
+    if not np.isfinite(a).all():
+        a = np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0)
+    win = parse_window(window)
+    lo, hi = auto_window(a) if win == "auto" else win
+    info = {"window": (lo, hi), "mode": mode}
+    if mode == "line":
+        t = (a - np.float32(lo)) * np.float32(1.0 / (hi - lo))
+        np.clip(t, 0.0, 1.0, out=t)
+    else:
+        if k is None:
+            k = math.log(1.0 / XRAY_FLOOR) / (hi - lo)
+        elif not (math.isfinite(k) and k > 0):
+            raise ValueError(f"k must be a positive number, got {k!r}")
+        info["k"] = float(k)
+        t = a - np.float32(lo)
+        np.maximum(t, 0.0, out=t)
+        t *= np.float32(-k)
+        np.exp(t, out=t)
+    if gamma != 1.0:
+        np.power(t, np.float32(1.0 / gamma), out=t)
+    if invert:
+        np.subtract(np.float32(1.0), t, out=t)
+    return t, info
+
+
+def to_uint8(img, **kw):
+    """Float image -> (uint8 image, info); keywords as :func:`to_unit`."""
+    t, info = to_unit(img, **kw)
+    t *= np.float32(255.0)
+    t += np.float32(0.5)
+    return t.astype(np.uint8), info
+
+
+def encode(pixels: np.ndarray, fmt: str = "png", *, quality: int | None = None,
+           compress_level: int = PNG_COMPRESS_LEVEL) -> bytes:
+    """uint8 (H, W) grey or (H, W, 3) RGB -> encoded bytes (``png``, ``webp``, ``jpg``)."""
+    fmt = fmt.lower()
+    if fmt not in MEDIA_TYPES or fmt == "gif":
+        raise ValueError(f"format must be png, webp or jpg, got {fmt!r}")
+    px = np.ascontiguousarray(pixels, dtype=np.uint8)
+    im = Image.fromarray(px, mode="L" if px.ndim == 2 else "RGB")
+    bio = io.BytesIO()
+    if fmt == "png":
+        im.save(bio, format="PNG", compress_level=int(compress_level))
+    elif fmt == "webp":
+        im.save(bio, format="WEBP", quality=int(quality or WEBP_QUALITY), method=0)
+    else:
+        im.save(bio, format="JPEG", quality=int(quality or JPEG_QUALITY))
+    return bio.getvalue()
+
+
+def render_image(array, fmt: str = "png", *, window="auto", gamma: float = 1.0, invert: bool = False,
+                 mode: str = "line", k: float | None = None, quality: int | None = None,
+                 return_info: bool = False):
+    """The pure display function: float image -> ``(bytes, media_type)``.
+
+    With ``return_info=True`` returns ``(bytes, media_type, info)`` where ``info`` holds the
+    window used (useful to show the automatic window) and ``k`` in x-ray mode.
+    """
+    px, info = to_uint8(array, window=window, gamma=gamma, invert=invert, mode=mode, k=k)
+    data = encode(px, fmt, quality=quality)
+    media = MEDIA_TYPES[fmt.lower()]
+    if return_info:
+        return data, media, info
+    return data, media
+
+
+def gif_bytes(frames, *, duration_ms: int = 80, loop: int = 0) -> bytes:
+    """uint8 frames (grey or RGB, same shape) -> an animated GIF."""
+    ims = []
+    for f in frames:
+        f = np.ascontiguousarray(f, dtype=np.uint8)
+        if f.ndim == 2:
+            ims.append(Image.fromarray(f, mode="L"))
+        else:
+            ims.append(Image.fromarray(f, mode="RGB").quantize(colors=255, method=Image.Quantize.MEDIANCUT))
+    if not ims:
+        raise ValueError("no frames")
+    bio = io.BytesIO()
+    ims[0].save(bio, format="GIF", save_all=True, append_images=ims[1:], duration=int(duration_ms),
+                loop=int(loop), optimize=False, disposal=1)
+    return bio.getvalue()
+
+
+# ---------------------------------------------------------------------------- lights
+#: Light directions by name, in view coordinates (right, up, toward the viewer).
+DIRECTIONS = {
+    "right": (1.0, 0.0, 0.0), "left": (-1.0, 0.0, 0.0),
+    "top": (0.0, 1.0, 0.0), "up": (0.0, 1.0, 0.0), "bottom": (0.0, -1.0, 0.0), "down": (0.0, -1.0, 0.0),
+    "front": (0.0, 0.0, 1.0), "viewer": (0.0, 0.0, 1.0), "head": (0.0, 0.0, 1.0), "back": (0.0, 0.0, -1.0),
+}
+COLORS = {
+    "white": "ffffff", "red": "ff3333", "green": "33ff33", "blue": "3366ff", "yellow": "ffdd33",
+    "cyan": "33ffff", "magenta": "ff33ff", "orange": "ff9933", "grey": "999999", "gray": "999999",
+    "warm": "ffd9b3", "cool": "b3d1ff",
+}
+MAX_LIGHTS = 8
+
+
+def parse_color(text: str) -> tuple[float, float, float]:
+    """``ff3333``, ``#f33``, ``red`` (optionally ``*2`` for strength) -> linear RGB floats."""
+    t = str(text).strip().lower()
+    scale = 1.0
+    if "*" in t:
+        t, s = t.split("*", 1)
+        try:
+            scale = float(s)
+        except ValueError:
+            raise ValueError(f"malformed light strength {s!r} in {text!r}") from None
+        if not (math.isfinite(scale) and 0 <= scale <= 100):
+            raise ValueError(f"light strength must be in [0, 100], got {s!r}")
+    t = COLORS.get(t, t).lstrip("#")
+    if len(t) == 3:
+        t = "".join(c * 2 for c in t)
+    if len(t) != 6 or any(c not in "0123456789abcdef" for c in t):
+        raise ValueError(f"malformed colour {text!r}: use rrggbb hex (e.g. ff3333) or a name {sorted(COLORS)}")
+    return tuple(scale * int(t[i:i + 2], 16) / 255.0 for i in (0, 2, 4))
+
+
+def parse_direction(text: str) -> tuple[float, float, float]:
+    """``right``, ``top-left``, ``front+top`` or ``x;y;z`` (right, up, toward the viewer)."""
+    t = str(text).strip().lower()
+    if ";" in t:
+        try:
+            v = tuple(float(p) for p in t.split(";"))
+        except ValueError:
+            raise ValueError(f"malformed light direction {text!r}") from None
+        if len(v) != 3 or not all(math.isfinite(c) for c in v) or not any(v):
+            raise ValueError(f"light direction must be three finite numbers, not all zero: {text!r}")
+        return v
+    parts = [p for p in re.split(r"[-+ _]", t) if p]
+    if not parts or any(p not in DIRECTIONS for p in parts):
+        raise ValueError(f"unknown light direction {text!r}: use {sorted(DIRECTIONS)} (joined by '-') or x;y;z")
+    v = np.sum([DIRECTIONS[p] for p in parts], axis=0)
+    if not np.any(v):
+        raise ValueError(f"light direction {text!r} cancels out")
+    return tuple(float(c) for c in v)
+
+
+def parse_lights(spec) -> list:
+    """``"right:ff3333,top:33ff33"`` (or a list of such items) -> a list of :class:`fvr_numba.Light`.
+
+    Each item is ``direction[:colour]``; the colour defaults to white.  At most 8 lights.
+    """
+    from .rendering import Light
+
+    if spec is None:
+        return []
+    items = spec if isinstance(spec, (list, tuple)) else str(spec).split(",")
+    items = [i.strip() for i in items if str(i).strip()]
+    if len(items) > MAX_LIGHTS:
+        raise ValueError(f"at most {MAX_LIGHTS} lights are supported, got {len(items)}")
+    lights = []
+    for item in items:
+        d, _, c = item.partition(":")
+        lights.append(Light(direction=parse_direction(d), color=parse_color(c) if c else (1.0, 1.0, 1.0)))
+    return lights

@@ -1,0 +1,1 @@
+"""fvr-numba's HTTP service (FastAPI): ``service.app.create_app`` builds the application."""

@@ -1,0 +1,616 @@
+"""The HTTP service: upload volumes, watch them prepare, fetch rendered views, and the page.
+
+    fvr serve                       # or: uvicorn --factory service.app:create_app
+
+Endpoints (OpenAPI at ``/docs``): ``POST /api/volumes``, ``GET /api/volumes``,
+``GET|DELETE /api/volumes/{id}``, ``GET /api/volumes/{id}/view.{png,webp,jpg}``,
+``GET /api/health``; the page at ``/``.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import hmac
+import json
+import logging
+import math
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from python_multipart.multipart import MultipartParser, parse_options_header
+
+import fvr_numba as fvr
+from fvr_numba import imaging
+from fvr_numba import io as fio
+
+from .store import ID_PATTERN, Record, Settings, Store, StoreError, display_name, volume_id
+
+log = logging.getLogger("fvr.service")
+
+STATIC_DIR_CANDIDATES = (
+    Path(os.environ.get("FVR_STATIC_DIR", "")) if os.environ.get("FVR_STATIC_DIR") else None,
+    Path(__file__).resolve().parent.parent / "static",
+    Path(__file__).resolve().parent / "static",
+)
+
+PAGE_CSP = (
+    "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; script-src 'self'; "
+    "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'"
+)
+DOCS_CSP = (
+    "default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'; "
+    "script-src 'self' 'unsafe-inline'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'"
+)
+
+#: One table from the core's and readers' exception types to HTTP statuses (first match wins).
+ERROR_STATUS: tuple[tuple[type, int], ...] = (
+    (fio.UnsupportedFormatError, 415),
+    (fio.VolumeTooLargeError, 413),
+    (fio.VolumeError, 400),
+    (fvr.SpectrumFileError, 409),
+    (ValueError, 422),
+    (TypeError, 422),
+)
+
+MAX_SIDE = 2048
+
+
+def status_for(exc: BaseException) -> int:
+    for typ, code in ERROR_STATUS:
+        if isinstance(exc, typ):
+            return code
+    return 500
+
+
+def _find_static() -> Path | None:
+    for cand in STATIC_DIR_CANDIDATES:
+        if cand is not None and (cand / "index.html").is_file():
+            return cand
+    try:  # a non-editable install puts the page under <prefix>/share/fvr-numba/static
+        import sys
+
+        cand = Path(sys.prefix) / "share" / "fvr-numba" / "static"
+        if (cand / "index.html").is_file():
+            return cand
+    except Exception:
+        pass
+    return None
+
+
+# ---------------------------------------------------------------------------- middleware
+class SecurityHeaders:
+    """Pure ASGI middleware (does not buffer bodies, so uploads still stream)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        path = scope.get("path", "")
+        csp = DOCS_CSP if path.startswith(("/docs", "/redoc", "/static-offline-docs")) else PAGE_CSP
+
+        async def send_wrapper(message):
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                names = {k.lower() for k, _ in headers}
+                headers.append((b"x-content-type-options", b"nosniff"))
+                if b"content-security-policy" not in names:
+                    headers.append((b"content-security-policy", csp.encode()))
+                headers.append((b"referrer-policy", b"no-referrer"))
+                headers.append((b"x-frame-options", b"DENY"))
+                message = dict(message, headers=headers)
+            await send(message)
+
+        await self.app(scope, receive, send_wrapper)
+
+
+# ---------------------------------------------------------------------------- parameters
+Angle = Annotated[float, Query(ge=-3600.0, le=3600.0, allow_inf_nan=False, description="degrees")]
+Side = Annotated[int | None, Query(ge=8, le=MAX_SIDE, description="pixels")]
+
+
+class ViewParams:
+    """Query parameters of a view; FastAPI answers 422 for anything out of bounds."""
+
+    def __init__(
+        self,
+        azimuth: Angle = 0.0,
+        elevation: Angle = 0.0,
+        roll: Angle = 0.0,
+        size: Annotated[int | None, Query(ge=8, le=MAX_SIDE, description="square image side in pixels; the volume's diagonal fits it")] = None,
+        width: Side = None,
+        height: Side = None,
+        zoom: Annotated[float, Query(ge=0.05, le=50.0, allow_inf_nan=False, description="magnification on top of the fit")] = 1.0,
+        depth_cue: Annotated[float, Query(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0,
+        ambient: Annotated[float | None, Query(ge=0.0, le=100.0, allow_inf_nan=False, description="ambient term; gives RGB")] = None,
+        lights: Annotated[str | None, Query(max_length=512, description="e.g. right:ff3333,top:33ff33 (at most 8)")] = None,
+        preview: bool = False,
+        window: Annotated[str, Query(max_length=80, description="'auto' or 'lo,hi' in line-integral units")] = "auto",
+        gamma: Annotated[float, Query(ge=0.05, le=20.0, allow_inf_nan=False)] = 1.0,
+        invert: bool = False,
+        mode: Literal["line", "xray"] = "line",
+        k: Annotated[float | None, Query(gt=0.0, le=1e6, allow_inf_nan=False, description="x-ray attenuation; default from the window")] = None,
+        quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
+    ):
+        try:
+            self.window = imaging.parse_window(window)
+            self.lights = imaging.parse_lights(lights)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
+        self.view = fvr.View(azimuth, elevation, roll)
+        self.size, self.width, self.height, self.zoom = size, width, height, zoom
+        self.depth_cue, self.ambient, self.preview = depth_cue, ambient, preview
+        self.gamma, self.invert, self.mode, self.k, self.quality = gamma, invert, mode, k, quality
+        self.key = (
+            float(azimuth), float(elevation), float(roll), size, width, height, float(zoom),
+            float(depth_cue), ambient, tuple((l.direction, l.color) for l in self.lights), bool(preview),
+            self.window, float(gamma), bool(invert), mode, k, quality,
+        )
+
+    def geometry(self, shape):
+        """(size, pixel_size) for a volume of ``shape``: the diagonal fits the smaller side."""
+        d = fvr.default_size(shape)
+        if self.size is not None:
+            my = mx = self.size
+        elif self.width is not None or self.height is not None:
+            mx = self.width or self.height
+            my = self.height or self.width
+        else:
+            my, mx = d
+        pixel = max(d) / min(my, mx) / self.zoom
+        return (my, mx), pixel
+
+
+# ---------------------------------------------------------------------------- uploads
+class UploadTooLarge(Exception):
+    pass
+
+
+class _UploadSink:
+    """Streams one multipart field (or a raw body) to a temporary file, hashing and counting."""
+
+    def __init__(self, tmp_dir: Path, limit: int):
+        self.limit = limit
+        self.size = 0
+        self.sha = hashlib.sha256()
+        fd, name = tempfile.mkstemp(dir=tmp_dir, prefix="upload-")
+        self.path = Path(name)
+        self.fh = os.fdopen(fd, "wb")
+
+    def write(self, data) -> None:
+        self.size += len(data)
+        if self.size > self.limit:
+            raise UploadTooLarge()
+        self.sha.update(data)
+        self.fh.write(data)
+
+    def close(self) -> None:
+        if not self.fh.closed:
+            self.fh.close()
+
+    def discard(self) -> None:
+        self.close()
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+async def _receive_upload(request: Request, store: Store) -> tuple[_UploadSink, str | None]:
+    """The uploaded file, streamed to disk with the size limit enforced as bytes arrive."""
+    limit = store.settings.max_upload_bytes
+    too_large = HTTPException(413, f"upload exceeds the limit of {store.settings.max_upload_mb:g} MB (FVR_MAX_UPLOAD_MB)")
+    clen = request.headers.get("content-length")
+    if clen is not None:
+        try:
+            if int(clen) > limit + (1 << 16):  # allow for the multipart framing
+                raise too_large
+        except ValueError:
+            raise HTTPException(400, "invalid Content-Length") from None
+    ctype = request.headers.get("content-type", "")
+    mime, params = parse_options_header(ctype)
+    sink = _UploadSink(store.tmp_dir, limit)
+    try:
+        if mime == b"multipart/form-data":
+            boundary = params.get(b"boundary")
+            if not boundary or len(boundary) > 200:
+                raise HTTPException(400, "multipart upload without a valid boundary")
+            state = {"headers": {}, "field": b"", "value": b"", "name": None, "filename": None,
+                     "in_file": False, "found": False, "other": 0}
+
+            def on_part_begin():
+                state["headers"] = {}
+                state["in_file"] = False
+
+            def on_header_field(data, start, end):
+                state["field"] += data[start:end]
+
+            def on_header_value(data, start, end):
+                state["value"] += data[start:end]
+
+            def on_header_end():
+                if len(state["headers"]) < 16:
+                    state["headers"][state["field"].lower()[:64]] = state["value"][:4096]
+                state["field"] = b""
+                state["value"] = b""
+
+            def on_headers_finished():
+                disp, opts = parse_options_header(state["headers"].get(b"content-disposition", b""))
+                name = opts.get(b"name", b"").decode("latin-1")
+                if name == "file" and not state["found"]:
+                    state["in_file"] = True
+                    state["found"] = True
+                    fn = opts.get(b"filename")
+                    state["filename"] = fn.decode("utf-8", "replace") if fn is not None else None
+
+            def on_part_data(data, start, end):
+                if state["in_file"]:
+                    sink.write(data[start:end])
+                else:
+                    state["other"] += end - start
+                    if state["other"] > 1 << 16:
+                        raise HTTPException(413, "form fields other than 'file' are limited to 64 KiB")
+
+            parser = MultipartParser(boundary, {
+                "on_part_begin": on_part_begin, "on_header_field": on_header_field,
+                "on_header_value": on_header_value, "on_header_end": on_header_end,
+                "on_headers_finished": on_headers_finished, "on_part_data": on_part_data,
+            })
+            async for chunk in request.stream():
+                try:
+                    parser.write(chunk)
+                except (UploadTooLarge, HTTPException):
+                    raise
+                except Exception as exc:
+                    raise HTTPException(400, f"malformed multipart body ({exc})") from None
+            try:
+                parser.finalize()
+            except Exception as exc:
+                raise HTTPException(400, f"malformed multipart body ({exc})") from None
+            if not state["found"]:
+                raise HTTPException(422, "the multipart form needs a field named 'file' holding the volume")
+            filename = state["filename"]
+        elif mime in (b"application/octet-stream", b""):
+            async for chunk in request.stream():
+                sink.write(chunk)
+            filename = request.query_params.get("filename")
+        else:
+            raise HTTPException(415, f"send the volume as multipart/form-data (field 'file') or application/octet-stream, not {mime.decode('latin-1')[:60]!r}")
+        sink.close()
+        if sink.size == 0:
+            raise HTTPException(400, "the uploaded file is empty")
+        return sink, filename
+    except UploadTooLarge:
+        sink.discard()
+        raise too_large from None
+    except BaseException:
+        sink.discard()
+        raise
+
+
+def _check_token(request: Request) -> None:
+    token = request.app.state.store.settings.token
+    if not token:
+        return
+    auth = request.headers.get("authorization", "")
+    scheme, _, given = auth.partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
+        raise HTTPException(401, "missing or invalid bearer token (FVR_TOKEN is set)",
+                            headers={"WWW-Authenticate": "Bearer"})
+
+
+VolumeId = Annotated[str, PathParam(pattern=ID_PATTERN, description="24 hex digits")]
+
+
+def _upload_settings(fmt, quality, shading, isotropic, shape, dtype, byteorder, array, spacing):
+    s = {"format": fmt, "quality": quality, "shading": bool(shading), "isotropic": bool(isotropic),
+         "spacing": spacing}
+    if fmt == "raw":
+        s.update(shape=list(shape), dtype=str(dtype), byteorder=byteorder)
+    if fmt == "npz":
+        s["array"] = array
+    return s
+
+
+def _read_and_condition(path, filename, fmt, shape, dtype, byteorder, array, spacing, isotropic, max_voxels):
+    vol, meta = fio.read_volume(path, name=filename, fmt=fmt, shape=shape, dtype=dtype,
+                                byteorder=byteorder, array=array, max_voxels=max_voxels)
+    sp = tuple(spacing) if spacing is not None else tuple(meta["spacing"])
+    rvol, rsp = (fio.resample_isotropic(vol, sp, max_voxels=max_voxels) if isotropic else (vol, sp))
+    return vol.shape, meta, sp, rvol, rsp
+
+
+# ---------------------------------------------------------------------------- the app
+def _warm(store: Store) -> dict:
+    """Compile and exercise every kernel before the first request (Numba caches to disk)."""
+    t0 = time.perf_counter()
+    timings = {}
+    tiny = np.zeros((12, 10, 8), np.float32)
+    tiny[3:9, 2:8, 2:6] = 1.0
+    s = fvr.prepare(tiny, shading=True)
+    timings["prepare_tiny"] = time.perf_counter() - t0
+    spec = None
+    if store.demo_id:
+        try:
+            _, spec = store.spectrum(store.demo_id)
+        except StoreError:
+            spec = None
+    spec = spec or s
+    t1 = time.perf_counter()
+    lights = [fvr.Light((1, 1, 1), (1, 0.4, 0.4)), fvr.Light((-1, 0.5, 1), (0.4, 0.4, 1))]
+    for preview in (False, True):
+        img = fvr.render(spec, fvr.View(30, 20, 0), preview=preview)
+        imaging.render_image(img, "png")
+        imaging.render_image(img, "jpg", mode="xray")
+        if spec.shading:
+            rgb = fvr.render(spec, fvr.View(30, 20, 0), preview=preview, lights=lights, ambient=0.2, depth_cue=0.3)
+            imaging.render_image(rgb, "webp")
+    timings["render"] = time.perf_counter() - t1
+    timings["total"] = time.perf_counter() - t0
+    return timings
+
+
+def _ensure_demo(store: Store) -> None:
+    vol, meta = fio.load_demo()
+    settings = {"demo": True, "quality": "balanced", "shading": True, "isotropic": True}
+    sha = hashlib.sha256(fio.DEMO_PATH.read_bytes()).hexdigest()
+    vid = volume_id(sha, settings)
+    store.demo_id = vid
+    rec = store.get(vid)
+    if rec is not None and rec.status == "ready":
+        return
+    rvol, rsp = fio.resample_isotropic(vol, meta["spacing"], max_voxels=store.settings.max_voxels)
+    rec = Record(id=vid, name=meta["name"], shape=list(vol.shape), dtype=meta["dtype"], format="npz",
+                 spacing=list(meta["spacing"]), quality="balanced", shading=True,
+                 render_shape=list(rvol.shape), render_spacing=list(rsp), source="demo",
+                 created=0.0)
+    store.submit(rec, rvol, wait=True)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+    static_dir = _find_static()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = Store(settings)
+        app.state.store = store
+        app.state.render_slots = threading.BoundedSemaphore(settings.render_threads)
+        n = store.load_persisted()
+        if settings.demo:
+            await run_in_threadpool(_ensure_demo, store)
+        timings = await run_in_threadpool(_warm, store)
+        app.state.warm = timings
+        log.warning("fvr-numba service ready: %d stored volume(s), demo %s, warm-up %.1f s, data in %s",
+                    n, store.demo_id, timings["total"], store.dir)
+        yield
+        store.close()
+
+    app = FastAPI(
+        title="fvr-numba",
+        version=fvr.__version__,
+        description="Frequency-domain volume rendering (Totsuka & Levoy 1993): upload a volume, "
+                    "then fetch any view of it as an image.",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+    )
+    _install_docs(app)
+    app.add_middleware(SecurityHeaders)
+
+    # ------------------------------------------------------------------ errors
+    @app.exception_handler(StoreError)
+    async def _store_error(request, exc: StoreError):
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status)
+
+    for typ, _code in ERROR_STATUS:
+        @app.exception_handler(typ)
+        async def _mapped(request, exc):
+            return JSONResponse({"detail": str(exc)}, status_code=status_for(exc))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request, exc):
+        log.exception("unexpected error on %s", request.url.path)
+        return JSONResponse({"detail": "internal server error"}, status_code=500)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request, exc: RequestValidationError):
+        errors = []
+        for e in exc.errors():
+            loc = ".".join(str(p) for p in e.get("loc", ()) if p not in ("query", "path"))
+            errors.append(f"{loc}: {e.get('msg')}" if loc else str(e.get("msg")))
+        return JSONResponse({"detail": "; ".join(errors) or "invalid request"}, status_code=422)
+
+    def store_of(request: Request) -> Store:
+        return request.app.state.store
+
+    # ------------------------------------------------------------------ API
+    @app.get("/api/health", tags=["service"])
+    def health(request: Request):
+        store = store_of(request)
+        s = store.settings
+        return {
+            "status": "ok", "version": fvr.__version__, "demo": store.demo_id,
+            "warm_seconds": round(request.app.state.warm["total"], 3),
+            "threading_layer": fvr._jit.threading_layer(),
+            "limits": {"max_upload_mb": s.max_upload_mb, "max_voxels": s.max_voxels, "cache_mb": s.cache_mb,
+                       "max_side": MAX_SIDE, "max_lights": imaging.MAX_LIGHTS},
+            "auth": bool(s.token),
+            "cache": {"spectra": len(store.spectra), "spectra_mb": round(store.spectra.bytes / 2**20, 2),
+                      "frames": len(store.frames)},
+        }
+
+    @app.post(
+        "/api/volumes", status_code=202, tags=["volumes"],
+        openapi_extra={"requestBody": {"required": True, "content": {
+            "multipart/form-data": {"schema": {"type": "object", "required": ["file"],
+                                               "properties": {"file": {"type": "string", "format": "binary"}}}},
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        }}},
+        responses={400: {"description": "corrupt or unusable file"}, 413: {"description": "too large"},
+                   415: {"description": "unsupported format"}, 422: {"description": "invalid parameters"}},
+    )
+    async def upload(
+        request: Request,
+        quality: Literal["fast", "balanced", "high"] = "balanced",
+        shading: bool = True,
+        shape: Annotated[str | None, Query(max_length=64, description=".raw only: z,y,x")] = None,
+        dtype: Annotated[str, Query(max_length=16, description=".raw only")] = "uint16",
+        byteorder: Literal["little", "big"] = "little",
+        array: Annotated[str | None, Query(max_length=128, description=".npz: member name (default the first)")] = None,
+        format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc"] | None, Query(description="override detection by file name")] = None,
+        spacing: Annotated[str | None, Query(max_length=64, description="z,y,x voxel spacing (overrides the file's)")] = None,
+        isotropic: Annotated[bool, Query(description="resample anisotropic voxels to cubes before preparing")] = True,
+        filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
+    ):
+        """Upload a volume (multipart field ``file``); answers 202 with its record at once while
+        the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``."""
+        _check_token(request)
+        store = store_of(request)
+        # parameters first: a bad query costs no upload
+        try:
+            raw_shape = fio.parse_shape(shape) if shape is not None else None
+            if format == "raw" or raw_shape is not None:
+                fio.parse_dtype(dtype, byteorder)
+            sp = None
+            if spacing is not None:
+                sp = tuple(float(v) for v in spacing.split(","))
+                if len(sp) != 3 or not all(math.isfinite(v) and v > 0 for v in sp):
+                    raise ValueError
+        except ValueError as exc:
+            raise HTTPException(422, str(exc) or f"spacing must be three positive numbers z,y,x, got {spacing!r}") from None
+        sink, fname = await _receive_upload(request, store)
+        try:
+            with open(sink.path, "rb") as fh:
+                head = fh.read(1024)
+            fmt = format or fio.detect_format(fname, head)
+            if fmt == "raw" and raw_shape is None:
+                raise HTTPException(422, "a .raw upload needs the query shape=z,y,x (and dtype, byteorder)")
+            settings_key = _upload_settings(fmt, quality, shading, isotropic, raw_shape, dtype, byteorder, array,
+                                            list(sp) if sp else None)
+            vid = volume_id(sink.sha.hexdigest(), settings_key)
+            existing = store.get(vid)
+            if existing is not None and existing.status != "failed":
+                return JSONResponse(existing.public(), status_code=202)
+            shape0, meta, sp0, rvol, rsp = await run_in_threadpool(
+                _read_and_condition, sink.path, fname, fmt, raw_shape, dtype, byteorder, array, sp, isotropic,
+                store.settings.max_voxels)
+        finally:
+            sink.discard()
+        rec = Record(id=vid, name=display_name(fname or filename), shape=list(shape0), dtype=meta["dtype"],
+                     format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
+                     render_shape=list(rvol.shape), render_spacing=[float(v) for v in rsp])
+        rec = store.submit(rec, rvol)
+        return JSONResponse(rec.public(), status_code=202)
+
+    @app.get("/api/volumes", tags=["volumes"])
+    def list_volumes(request: Request):
+        """Every volume, oldest first."""
+        return [r.public() for r in store_of(request).list()]
+
+    @app.get("/api/volumes/{vid}", tags=["volumes"])
+    def get_volume(request: Request, vid: VolumeId):
+        """A volume's record: ``status`` (preparing | ready | failed) and ``progress`` 0..1."""
+        return store_of(request).require(vid).public()
+
+    @app.delete("/api/volumes/{vid}", status_code=204, tags=["volumes"])
+    def delete_volume(request: Request, vid: VolumeId):
+        _check_token(request)
+        store_of(request).delete(vid)
+        return Response(status_code=204)
+
+    @app.get(
+        "/api/volumes/{vid}/view.{fmt}", tags=["views"],
+        response_class=Response,
+        responses={200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {}}},
+                   304: {"description": "not modified (ETag)"}, 409: {"description": "still preparing"}},
+    )
+    def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg"],
+             p: Annotated[ViewParams, Depends()]):
+        """One rendered view: 8-bit grey, or RGB with ``lights``/``ambient``.  ``preview=true``
+        renders half the pixels per axis (the paper's low-resolution preview)."""
+        store = store_of(request)
+        rec, spec = store.spectrum(vid)
+        key = (vid, fmt) + p.key
+        etag = '"' + hashlib.sha1(repr(("v1", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
+        inm = request.headers.get("if-none-match")
+        cached = store.frames.get(key)
+        if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
+            return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
+        if cached is None:
+            size, pixel = p.geometry(spec.shape)
+            if p.lights and not spec.shading:
+                raise HTTPException(422, "lights need a volume prepared with shading=true")
+            t0 = time.perf_counter()
+            with request.app.state.render_slots:
+                img = fvr.render(spec, p.view, size, pixel_size=pixel, depth_cue=p.depth_cue,
+                                 ambient=p.ambient, lights=p.lights or None, preview=p.preview)
+                t1 = time.perf_counter()
+                data, media, info = imaging.render_image(img, fmt, window=p.window, gamma=p.gamma,
+                                                         invert=p.invert, mode=p.mode, k=p.k,
+                                                         quality=p.quality, return_info=True)
+            t2 = time.perf_counter()
+            lo, hi = info["window"]
+            headers = {
+                "ETag": etag, "Cache-Control": "private, max-age=3600",
+                "X-FVR-Window": f"{lo:.6g},{hi:.6g}",
+                "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
+                "X-FVR-Size": f"{img.shape[1]}x{img.shape[0]}",
+                "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
+            }
+            cached = (data, media, headers)
+            store.frames.put(key, cached, len(data) + 512)
+        data, media, headers = cached
+        return Response(content=data, media_type=media, headers=headers)
+
+    # ------------------------------------------------------------------ the page
+    if static_dir is not None:
+        app.mount("/static", StaticFiles(directory=static_dir), name="static")
+
+        @app.get("/", include_in_schema=False)
+        def index():
+            return FileResponse(static_dir / "index.html", media_type="text/html",
+                                headers={"Cache-Control": "no-cache"})
+    else:
+        @app.get("/", include_in_schema=False)
+        def index_missing():
+            return JSONResponse({"detail": "the page (static/) is not installed; the API is at /docs"})
+
+    return app
+
+
+def _install_docs(app: FastAPI) -> None:
+    """Swagger UI from a vendored copy (fastapi-offline's files) when present: /docs works offline."""
+    from fastapi.openapi.docs import get_swagger_ui_html
+
+    try:
+        import fastapi_offline
+
+        assets = Path(fastapi_offline.__file__).parent / "static"
+    except ImportError:
+        assets = None
+    if assets is not None and (assets / "swagger-ui-bundle.js").is_file():
+        app.mount("/static-offline-docs", StaticFiles(directory=assets), name="static-offline-docs")
+        js, css, icon = ("/static-offline-docs/swagger-ui-bundle.js", "/static-offline-docs/swagger-ui.css",
+                         "/static-offline-docs/favicon.png")
+    else:
+        js, css, icon = (None, None, None)
+
+    @app.get("/docs", include_in_schema=False)
+    def docs():
+        kw = {}
+        if js:
+            kw = dict(swagger_js_url=js, swagger_css_url=css, swagger_favicon_url=icon)
+        return get_swagger_ui_html(openapi_url=app.openapi_url, title="fvr-numba API", **kw)

@@ -1,0 +1,363 @@
+"""The volume store: records, background preparation, a memory-bounded LRU of spectra, and
+their persistence in ``FVR_DATA_DIR`` (``<id>.fvr`` spectrum + ``<id>.json`` record).
+
+Only content hashes are ever used as file names.  A record is written to disk after its
+spectrum has been saved (both atomically), so a restart finds every ready volume and memory-maps
+its spectrum on first use instead of recomputing it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import re
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import fvr_numba as fvr
+
+log = logging.getLogger("fvr.service")
+
+ID_RE = re.compile(r"^[0-9a-f]{24}$")
+ID_PATTERN = ID_RE.pattern
+
+
+def _env_float(name: str, default: float) -> float:
+    raw = os.environ.get(name)
+    if raw is None or raw.strip() == "":
+        return default
+    try:
+        v = float(raw)
+    except ValueError:
+        raise ValueError(f"environment variable {name} must be a number, got {raw!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"environment variable {name} must be positive, got {raw!r}")
+    return v
+
+
+def _default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "fvr-numba"
+
+
+@dataclass
+class Settings:
+    """Service limits; :meth:`from_env` reads the ``FVR_*`` environment variables."""
+
+    data_dir: Path = field(default_factory=_default_data_dir)
+    max_upload_mb: float = 512.0
+    max_voxels: int = 1 << 26  # 67 M voxels, e.g. 512 x 512 x 256
+    cache_mb: float = 2048.0  # prepared spectra kept in memory
+    frame_cache_mb: float = 64.0  # encoded images (ETag cache)
+    token: str | None = None
+    demo: bool = True
+    render_threads: int = max(2, os.cpu_count() or 2)
+
+    @classmethod
+    def from_env(cls, **overrides) -> "Settings":
+        s = cls(
+            data_dir=Path(os.environ["FVR_DATA_DIR"]) if os.environ.get("FVR_DATA_DIR") else _default_data_dir(),
+            max_upload_mb=_env_float("FVR_MAX_UPLOAD_MB", cls.max_upload_mb),
+            max_voxels=int(_env_float("FVR_MAX_VOXELS", cls.max_voxels)),
+            cache_mb=_env_float("FVR_CACHE_MB", cls.cache_mb),
+            frame_cache_mb=_env_float("FVR_FRAME_CACHE_MB", cls.frame_cache_mb),
+            token=os.environ.get("FVR_TOKEN") or None,
+            demo=os.environ.get("FVR_DEMO", "1").strip().lower() not in ("0", "false", "no", "off"),
+        )
+        for k, v in overrides.items():
+            if v is not None:
+                setattr(s, k, Path(v) if k == "data_dir" else v)
+        return s
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * (1 << 20))
+
+
+def volume_id(content_sha256: str, settings: dict) -> str:
+    """The id of an upload: a hash of its bytes and of every setting that shapes the spectrum."""
+    h = hashlib.sha256()
+    h.update(content_sha256.encode())
+    h.update(json.dumps(settings, sort_keys=True, separators=(",", ":")).encode())
+    h.update(f"fvr-numba/{fvr.__version__}".encode())
+    return h.hexdigest()[:24]
+
+
+def display_name(name: str | None) -> str:
+    """A file name made safe to show (never used as a path): last component, printable, short."""
+    if not name:
+        return "volume"
+    name = re.split(r"[\\/]", str(name))[-1]
+    name = "".join(ch for ch in name if ch.isprintable() and ch not in "\x00<>\"'`")
+    name = name.strip() or "volume"
+    return name[:96] + ("…" if len(name) > 96 else "")
+
+
+@dataclass
+class Record:
+    id: str
+    name: str
+    shape: list  # the file's (z, y, x)
+    dtype: str
+    format: str
+    spacing: list
+    quality: str
+    shading: bool
+    render_shape: list  # the (z, y, x) that was prepared (after isotropic resampling)
+    render_spacing: list
+    status: str = "preparing"  # preparing | ready | failed
+    progress: float = 0.1
+    stage: str = "reading"
+    error: str | None = None
+    nbytes: int = 0
+    created: float = field(default_factory=time.time)
+    source: str = "upload"
+    prepare_seconds: float | None = None
+    # not serialised
+    _t0: float = 0.0
+    _estimate: float = 1.0
+    _deleted: bool = False
+
+    def public(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
+        if self.status == "preparing" and self.stage == "transform":
+            # coarse stages: reading 0.1, transform 0.1 -> 0.85 (by the expected time), saving 0.9
+            frac = 1.0 - math.exp(-max(0.0, time.monotonic() - self._t0) / max(self._estimate, 1e-3))
+            d["progress"] = round(0.1 + 0.75 * frac, 3)
+        d["default_size"] = list(fvr.default_size(self.render_shape))
+        return d
+
+
+class LRU:
+    """A byte-bounded, thread-safe LRU dict."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self._d: OrderedDict = OrderedDict()
+        self._sizes: dict = {}
+        self.bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            if key not in self._d:
+                return None
+            self._d.move_to_end(key)
+            return self._d[key]
+
+    def put(self, key, value, nbytes: int):
+        with self._lock:
+            if key in self._d:
+                self.bytes -= self._sizes.pop(key)
+                del self._d[key]
+            self._d[key] = value
+            self._sizes[key] = int(nbytes)
+            self.bytes += int(nbytes)
+            while self.bytes > self.max_bytes and len(self._d) > 1:
+                old, _ = self._d.popitem(last=False)
+                self.bytes -= self._sizes.pop(old)
+
+    def pop(self, key):
+        with self._lock:
+            if key in self._d:
+                self.bytes -= self._sizes.pop(key)
+                return self._d.pop(key)
+        return None
+
+    def drop_where(self, pred):
+        with self._lock:
+            for key in [k for k in self._d if pred(k)]:
+                self.bytes -= self._sizes.pop(key)
+                del self._d[key]
+
+    def __len__(self):
+        return len(self._d)
+
+
+class StoreError(Exception):
+    def __init__(self, status: int, detail: str):
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class Store:
+    #: seconds per voxel and spectrum for the progress estimate; recalibrated by every prepare
+    _rate = 4e-7
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.dir = Path(settings.data_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "tmp").mkdir(exist_ok=True)
+        self.records: dict[str, Record] = {}
+        self._lock = threading.RLock()
+        self.spectra = LRU(int(settings.cache_mb * (1 << 20)))
+        self.frames = LRU(int(settings.frame_cache_mb * (1 << 20)))
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fvr-prepare")
+        self._load_locks: dict[str, threading.Lock] = {}
+        self.demo_id: str | None = None
+
+    @property
+    def tmp_dir(self) -> Path:
+        return self.dir / "tmp"
+
+    # ------------------------------------------------------------------ persistence
+    def load_persisted(self) -> int:
+        """Register every ready volume found in the data directory (spectra load lazily)."""
+        n = 0
+        for f in self.tmp_dir.glob("*"):
+            try:
+                f.unlink()
+            except OSError:
+                pass
+        for meta in sorted(self.dir.glob("*.json")):
+            vid = meta.stem
+            if not ID_RE.match(vid) or not (self.dir / f"{vid}.fvr").exists():
+                continue
+            try:
+                d = json.loads(meta.read_text())
+                rec = Record(**{k: v for k, v in d.items() if k in Record.__dataclass_fields__ and not k.startswith("_")})
+            except (OSError, ValueError, TypeError) as exc:
+                log.warning("skipping unreadable record %s: %s", meta.name, exc)
+                continue
+            if rec.id != vid or rec.status != "ready":
+                continue
+            with self._lock:
+                self.records[vid] = rec
+            n += 1
+        return n
+
+    def _persist(self, rec: Record) -> None:
+        d = {k: v for k, v in asdict(rec).items() if not k.startswith("_")}
+        _atomic_write(self.dir / f"{rec.id}.json", json.dumps(d, indent=1).encode())
+
+    # ------------------------------------------------------------------ records
+    def get(self, vid: str) -> Record | None:
+        with self._lock:
+            return self.records.get(vid)
+
+    def require(self, vid: str) -> Record:
+        rec = self.get(vid)
+        if rec is None:
+            raise StoreError(404, f"no volume with id {vid}")
+        return rec
+
+    def list(self) -> list[Record]:
+        with self._lock:
+            return sorted(self.records.values(), key=lambda r: r.created)
+
+    def delete(self, vid: str) -> None:
+        with self._lock:
+            rec = self.records.pop(vid, None)
+        if rec is None:
+            raise StoreError(404, f"no volume with id {vid}")
+        rec._deleted = True
+        self.spectra.pop(vid)
+        self.frames.drop_where(lambda k: k[0] == vid)
+        for suffix in (".json", ".fvr"):
+            try:
+                (self.dir / f"{vid}{suffix}").unlink()
+            except FileNotFoundError:
+                pass
+        if vid == self.demo_id:
+            self.demo_id = None
+
+    # ------------------------------------------------------------------ preparation
+    def submit(self, rec: Record, volume: np.ndarray, *, wait: bool = False) -> Record:
+        """Register ``rec`` and prepare ``volume`` in the background (one at a time)."""
+        with self._lock:
+            old = self.records.get(rec.id)
+            if old is not None and old.status != "failed":
+                return old
+            self.records[rec.id] = rec
+        fut = self._pool.submit(self._prepare, rec, volume)
+        if wait:
+            fut.result()
+        return rec
+
+    def _prepare(self, rec: Record, volume: np.ndarray) -> None:
+        try:
+            passes = 2 if rec.shading else 1
+            rec._estimate = max(0.05, self._rate * volume.size * passes)
+            rec._t0 = time.monotonic()
+            rec.stage = "transform"
+            rec.progress = 0.1
+            spec = fvr.prepare(volume, quality=rec.quality, shading=rec.shading, background=None)
+            dt = time.monotonic() - rec._t0
+            Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * passes)
+            del volume
+            if rec._deleted:
+                return
+            rec.stage, rec.progress = "saving", 0.9
+            spec.save(self.dir / f"{rec.id}.fvr")
+            rec.nbytes = int(spec.nbytes)
+            rec.prepare_seconds = round(dt, 3)
+            rec.status, rec.stage, rec.progress = "ready", "ready", 1.0
+            if rec._deleted:
+                self._remove_files(rec.id)
+                return
+            self._persist(rec)
+            self.spectra.put(rec.id, spec, spec.nbytes)
+            log.info("prepared %s %s in %.2f s", rec.id, rec.render_shape, dt)
+        except MemoryError:
+            self._fail(rec, "out of memory while preparing the spectrum")
+        except (ValueError, TypeError) as exc:
+            self._fail(rec, str(exc))
+        except Exception as exc:  # never let a worker die silently
+            log.exception("preparation of %s failed", rec.id)
+            self._fail(rec, f"internal error while preparing ({type(exc).__name__})")
+
+    def _fail(self, rec: Record, msg: str) -> None:
+        rec.status, rec.stage, rec.error = "failed", "failed", msg
+        self._remove_files(rec.id)
+
+    def _remove_files(self, vid: str) -> None:
+        for suffix in (".json", ".fvr"):
+            try:
+                (self.dir / f"{vid}{suffix}").unlink()
+            except FileNotFoundError:
+                pass
+
+    # ------------------------------------------------------------------ spectra
+    def spectrum(self, vid: str) -> tuple[Record, fvr.Spectrum]:
+        rec = self.require(vid)
+        if rec.status == "preparing":
+            raise StoreError(409, f"volume {vid} is still preparing (progress {rec.public()['progress']:.2f})")
+        if rec.status == "failed":
+            raise StoreError(409, f"volume {vid} failed to prepare: {rec.error}")
+        spec = self.spectra.get(vid)
+        if spec is not None:
+            return rec, spec
+        with self._lock:
+            lock = self._load_locks.setdefault(vid, threading.Lock())
+        with lock:
+            spec = self.spectra.get(vid)
+            if spec is None:
+                try:
+                    spec = fvr.Spectrum.load(self.dir / f"{vid}.fvr", mmap=True, verify=True)
+                except (fvr.SpectrumFileError, OSError) as exc:
+                    self._fail(rec, f"the stored spectrum is unreadable ({exc}); upload the volume again")
+                    raise StoreError(409, rec.error) from None
+                self.spectra.put(vid, spec, spec.nbytes)
+        return rec, spec
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
