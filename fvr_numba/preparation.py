@@ -40,7 +40,8 @@ def _padded_len(n: int, sigma: float) -> int:
     return smooth_len(int(math.ceil(sigma * n)), multiple=2)
 
 
-def _background(arr: np.ndarray, background) -> float:
+def background_value(arr: np.ndarray, background) -> float:
+    """The b of f - b: 0 for None, the median of the six faces for "edge", or the number."""
     if background is None:
         return 0.0
     if isinstance(background, str):
@@ -194,7 +195,7 @@ def prepare(
     sp = tuple(check_real("spacing", s, lo=0.0, lo_open=True) for s in np.atleast_1d(spacing))
     if len(sp) != 3:
         raise ValueError(f"spacing must be (dz, dy, dx), got {spacing!r}")
-    offset = _background(arr, background)
+    offset = background_value(arr, background)
 
     vol32 = np.ascontiguousarray(arr, dtype=np.float32)
     padded = tuple(_padded_len(n, flt.sigma) for n in arr.shape)

@@ -1,4 +1,9 @@
-"""``render``: one view of a prepared spectrum (slice extraction + inverse real FFT + crop)."""
+"""``render``: one view of a prepared spectrum (slice extraction + inverse real FFT + crop).
+
+Everything per view that is O(L) — the slice frame, phases, depth-cue and light coefficients —
+is computed here in numpy (a :class:`_Term` per slice to extract); the O(L^2) work is the
+kernel :func:`fvr_numba.kernels.slice._extract`, and the inverse transform is scipy's real FFT.
+"""
 from __future__ import annotations
 
 import math
@@ -16,6 +21,7 @@ from .validate import check_real, check_size, check_vector3
 from .view import View, as_view
 
 MAX_LIGHTS = 8
+DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
 
@@ -44,43 +50,105 @@ class Light:
         return L / np.linalg.norm(L)
 
 
+def check_lights(lights) -> list:
+    """None, one Light or a list of at most MAX_LIGHTS Lights -> list."""
+    if lights is None:
+        return []
+    if isinstance(lights, Light):
+        lights = [lights]
+    try:
+        lights = list(lights)
+    except TypeError:
+        raise TypeError(f"lights must be a list of fvr_numba.Light objects, got {lights!r}") from None
+    if len(lights) > MAX_LIGHTS:
+        raise ValueError(f"at most {MAX_LIGHTS} lights are supported, got {len(lights)}")
+    for light in lights:
+        if not isinstance(light, Light):
+            raise TypeError(f"lights must be fvr_numba.Light objects, got {light!r}")
+    return lights
+
+
+def check_ambient(ambient) -> np.ndarray | None:
+    """None, a non-negative number or an RGB triple -> None or a (3,) array."""
+    if ambient is None:
+        return None
+    if isinstance(ambient, (int, float, np.integer, np.floating)) and not isinstance(ambient, (bool, np.bool_)):
+        a = check_real("ambient", ambient, lo=0.0)
+        return np.array([a, a, a])
+    if isinstance(ambient, (bool, np.bool_, str, bytes)):
+        raise TypeError(f"ambient must be a number or an RGB triple, got {ambient!r}")
+    return check_vector3("ambient", ambient, nonneg=True)
+
+
+def check_depth_cue(depth_cue, mode) -> float:
+    c = check_real("depth_cue", depth_cue, lo=0.0, hi=1.0)
+    if mode not in DEPTH_CUE_MODES:
+        raise ValueError(f"depth_cue_mode must be one of {DEPTH_CUE_MODES}, got {mode!r}")
+    return c
+
+
+def half_diagonal(shape) -> float:
+    """R of the depth cue: half the distance between the centres of opposite corner voxels."""
+    n = np.asarray(shape, dtype=np.float64)
+    return max(0.5 * float(np.linalg.norm(n - 1.0)), 0.5)
+
+
+def sine_frequency(c: float, R: float) -> float:
+    """f0 of the sine depth cue d(t) = cos(2 pi f0 (t + R)): d(-R) = 1 and d(R) = 1 - c."""
+    return math.acos(1.0 - c) / (4.0 * math.pi * R)
+
+
+def channel_coefficients(R: np.ndarray, ambient, lights):
+    """(amb, cgrad, Lc): per output channel the ambient weight of P[f], the weight of P[|grad f|]
+    and the light vector whose moment is subtracted (sum_i color_i,ch L_i, world x, y, z):
+    I_ch = amb_ch P[f] + cgrad_ch P[|grad f|] - 1/2 P[grad f . Lc_ch].  One grey channel with
+    amb = 1 when neither is given."""
+    amb = check_ambient(ambient)
+    if lights:
+        amb = np.zeros(3) if amb is None else amb
+        Lc = np.zeros((3, 3))
+        cg = np.zeros(3)
+        for light in lights:
+            col = np.asarray(light.color)
+            Lc += col[:, None] * light.world(R)[None, :]
+            cg += 0.5 * col
+        return amb, cg, Lc
+    if amb is not None:
+        return amb, np.zeros(3), np.zeros((3, 3))
+    return np.ones(1), np.zeros(1), np.zeros((1, 3))
+
+
 def default_size(shape, pixel_size: float = 1.0) -> tuple[int, int]:
     """The volume's diagonal extent in pixels: no view of it is cut off."""
     d = int(math.ceil(math.sqrt(sum(n * n for n in shape)) / pixel_size))
     return d, d
 
 
-def _fft_len(n: int, odd: bool) -> int:
-    return smooth_len(n, odd=odd)
+@dataclass
+class _Term:
+    """One slice to extract: its offset from the origin and the per-sample coefficients."""
+
+    shift: np.ndarray  # grid cells (x, y, z)
+    ea: np.ndarray  # phase along a (includes this term's constant factor)
+    c0: float
+    c1: float
+    l0: np.ndarray  # shift . Lc per channel (the moment at the shifted position)
 
 
 @dataclass
 class _Plan:
-    """Everything per view that the kernel needs, computed once in Python (O(L) work)."""
-
     Ly: int
     Lx: int
     gu: np.ndarray
     gw: np.ndarray
-    ea: np.ndarray
     eb: np.ndarray
-    c0: float
-    c1: float
     vgrid: np.ndarray
     amb: np.ndarray
     cgrad: np.ndarray
     lu: np.ndarray
     lw: np.ndarray
     vl: np.ndarray
-
-
-def _ambient(ambient, lights) -> np.ndarray | None:
-    if ambient is None:
-        return None
-    if isinstance(ambient, (int, float, np.integer, np.floating)) and not isinstance(ambient, bool):
-        a = check_real("ambient", ambient, lo=0.0)
-        return np.array([a, a, a])
-    return check_vector3("ambient", ambient, nonneg=True)
+    terms: list
 
 
 def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights) -> _Plan:
@@ -94,8 +162,8 @@ def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode
     ext_w = float(np.sum(np.abs(W) * n_xyz)) / p
     tail = filters.tail_fraction(spec.quality)
     # the FFT covers the image and the projected extent plus room for the band-limited tails
-    Lx = _fft_len(max(Mx, math.ceil(ext_u + tail * max(Mx, ext_u)) + _TAIL_MARGIN), odd=False)
-    Ly = _fft_len(max(My, math.ceil(ext_w + tail * max(My, ext_w)) + _TAIL_MARGIN), odd=True)
+    Lx = smooth_len(max(Mx, math.ceil(ext_u + tail * max(Mx, ext_u)) + _TAIL_MARGIN))
+    Ly = smooth_len(max(My, math.ceil(ext_w + tail * max(My, ext_w)) + _TAIL_MARGIN), odd=True)
     gu = N_xyz * U / (Lx * p)
     gw = N_xyz * W / (Ly * p)
     # half-voxel offset of even sizes: centred coordinate = (index - n//2) + delta
@@ -107,53 +175,27 @@ def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode
     bfreq = np.where(np.arange(Ly) < Ly - Ly // 2, np.arange(Ly), np.arange(Ly) - Ly)
     ea = np.exp(2j * np.pi * alpha * a) / (p * p)
     eb = np.exp(2j * np.pi * beta * bfreq)
-    # depth cue d(x) = 1 - c (V.x + R)/(2R) = c0 + c1 V.x  (H' = H * D, eq. 5)
-    c = depth_cue
-    Rhalf = 0.5 * float(np.linalg.norm(n_xyz - 1.0))
-    Rhalf = max(Rhalf, 0.5)
-    c0 = 1.0 - 0.5 * c
-    c1 = -c / (2.0 * Rhalf)
-    c0_int = c0 + c1 * float(V @ delta)  # the spectrum is stored for integer coordinates
-    vgrid = N_xyz * V
-    # channels
+    amb, cgrad, Lc = channel_coefficients(R, ambient, lights)
     su = U / (Lx * p)
     sw = W / (Ly * p)
-    amb = _ambient(ambient, lights)
-    if lights:
-        amb = np.zeros(3) if amb is None else amb
-        Lc = np.zeros((3, 3))
-        cg = np.zeros(3)
-        for light in lights:
-            Lw = light.world(R)
-            col = np.asarray(light.color)
-            Lc += col[:, None] * Lw[None, :]
-            cg += 0.5 * col
-        lu, lw, vl = Lc @ su, Lc @ sw, Lc @ V
-        cgrad = cg
-    elif amb is not None:
-        cgrad = np.zeros(3)
-        lu = lw = vl = np.zeros(3)
+    lu, lw, vl = Lc @ su, Lc @ sw, Lc @ V
+    c = depth_cue
+    Rh = half_diagonal(shape)
+    terms = []
+    if depth_cue_mode == "sine" and c > 0:
+        # d(t) = cos(2 pi f0 (t + R)) = Re e^{i theta}: F{f d} = (e^{i phi} F(s - f0 V) + e^{-i phi} F(s + f0 V))/2
+        f0 = sine_frequency(c, Rh)
+        for sgn in (-1.0, 1.0):
+            shift_s = sgn * f0 * V  # cycles/voxel
+            phase = np.exp(-1j * sgn * 2 * np.pi * f0 * Rh) * np.exp(-2j * np.pi * float(shift_s @ delta))
+            terms.append(_Term(N_xyz * shift_s, ea * (0.5 * phase), 1.0, 0.0, Lc @ shift_s))
     else:
-        amb = np.ones(1)
-        cgrad = np.zeros(1)
-        lu = lw = vl = np.zeros(1)
-    return _Plan(Ly, Lx, gu, gw, ea, eb, c0_int, c1, vgrid, amb, cgrad, lu, lw, vl)
-
-
-def _check_lights(lights, spec: Spectrum):
-    if lights is None:
-        return []
-    if isinstance(lights, Light):
-        lights = [lights]
-    lights = list(lights)
-    if len(lights) > MAX_LIGHTS:
-        raise ValueError(f"at most {MAX_LIGHTS} lights are supported, got {len(lights)}")
-    for light in lights:
-        if not isinstance(light, Light):
-            raise TypeError(f"lights must be fvr_numba.Light objects, got {light!r}")
-    if lights and not spec.shading:
-        raise ValueError("lights need the |grad f| spectrum: prepare the volume with shading=True")
-    return lights
+        # d(x) = 1 - c (V.x + R)/(2R) = c0 + c1 V.x  (H' = H * D, eq. 5)
+        c0 = 1.0 - 0.5 * c
+        c1 = -c / (2.0 * Rh)
+        c0_int = c0 + c1 * float(V @ delta)  # the spectrum is stored for integer coordinates
+        terms.append(_Term(np.zeros(3), ea, c0_int, c1, np.zeros(len(amb))))
+    return _Plan(Ly, Lx, gu, gw, eb, N_xyz * V, amb, cgrad, lu, lw, vl, terms)
 
 
 def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview):
@@ -162,16 +204,22 @@ def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mod
     view = as_view(view)
     p = 1.0 if pixel_size is None else check_real("pixel_size", pixel_size, lo=0.0, lo_open=True)
     size = check_size(size, default_size(spec.shape, p))
-    cen = check_vector3("center", (*center, 0.0) if center is not None else (0, 0, 0))[:2] if center is not None else np.zeros(2)
-    c = check_real("depth_cue", depth_cue, lo=0.0, hi=1.0)
-    if depth_cue_mode not in ("linear",):
-        raise ValueError(f"depth_cue_mode must be 'linear', got {depth_cue_mode!r}")
-    lights = _check_lights(lights, spec)
-    amb = _ambient(ambient, lights)  # validates
-    del amb
+    if center is None:
+        cen = (0.0, 0.0)
+    else:
+        try:
+            cu, cw = center
+        except (TypeError, ValueError):
+            raise ValueError(f"center must be a (u, v) pair, got {center!r}") from None
+        cen = (check_real("center", cu), check_real("center", cw))
+    c = check_depth_cue(depth_cue, depth_cue_mode)
+    lights = check_lights(lights)
+    if lights and not spec.shading:
+        raise ValueError("lights need the |grad f| spectrum: prepare the volume with shading=True")
+    check_ambient(ambient)
     if preview not in (False, True):
         raise TypeError(f"preview must be True or False, got {preview!r}")
-    return view, size, p, (float(cen[0]), float(cen[1])), c, lights
+    return view, size, p, cen, c, lights
 
 
 def render(
@@ -192,12 +240,22 @@ def render(
     """Render one orthographic view as line integrals through the band-limited volume.
 
     Pixel (row j, column i) of the (My, Mx) image lies at u = (i - (Mx-1)/2) * pixel_size along
-    U and v = (j - (My-1)/2) * pixel_size along W; its value is the integral, in voxel units, of
-    the band-limited volume along u U + v W + t V.  ``size`` defaults to the volume's diagonal.
+    U and v = (j - (My-1)/2) * pixel_size along W (``center`` = (cu, cv) pans the window); its
+    value is the integral, in voxel units, of the band-limited volume along u U + v W + t V.
+    ``size`` defaults to the volume's diagonal.
 
     With ``lights`` (needs ``prepare(shading=True)``) or ``ambient`` the result is RGB
     (My, Mx, 3): I_ch = ambient_ch P[f] + sum_i color_i,ch (P[|grad f|] - P[grad f . L_i]) / 2.
-    ``depth_cue`` c in [0, 1] weights each voxel by 1 - c (V.x + R) / (2R).
+
+    ``depth_cue`` c in [0, 1] weights each voxel by d(t), t = V.x its depth from the volume's
+    centre and R = half the volume's diagonal (:func:`half_diagonal`):
+
+    * ``depth_cue_mode="linear"``: d(t) = 1 - c (t + R) / (2R), by the composite filter
+      H' = H * D (eq. 5); with lights, the reversed order plus the exact correction of eq. 14.
+    * ``"sine"``: d(t) = cos(2 pi f0 (t + R)) with f0 = arccos(1 - c) / (4 pi R) (so
+      d(-R) = 1, d(R) = 1 - c), by the paper's shifted H: the slice is extracted at +-f0 V; with a
+      real inverse FFT both impulses are needed (the one-impulse form of the paper is its
+      complex-FFT equivalent), so it costs two extractions.
 
     ``preview=True`` is the paper's low-resolution preview: only the central part of the slice
     (half the frequencies per axis) is extracted, and the image is returned *small*, at half
@@ -212,8 +270,7 @@ def render(
     if preview:
         size = ((size[0] + 1) // 2, (size[1] + 1) // 2)
         p = 2.0 * p
-    R = view.matrix
-    plan = _plan(spec, R, size, p, cen, c, depth_cue_mode, ambient, lights)
+    plan = _plan(spec, view.matrix, size, p, cen, c, depth_cue_mode, ambient, lights)
     img, st = _execute(spec, plan, size, adaptive)
     if stats:
         return img, st
@@ -224,26 +281,30 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
     nch = len(plan.amb)
     flt = spec.filter
     tab, dtab = filters.tables(flt)
-    out = np.empty((nch, plan.Ly, plan.Lx // 2 + 1), dtype=np.complex64)
     is16 = spec.storage == "float16"
-    grad = spec.grad if spec.grad is not None else spec.data[:1]
     has2 = bool(np.any(plan.cgrad != 0)) and spec.grad is not None
-    with parallel_section():
-        counts = KS._extract(
-            spec.data, grad, is16, has2, 1.0 / spec.scale, 1.0 / spec.grad_scale,
-            np.asarray(spec.padded, dtype=np.int64), spec.row_stride,
-            plan.gu, plan.gw, plan.ea, plan.eb,
-            tab, dtab, float(filters.TABLE_RES), flt.width, bool(adaptive and spec.adaptive_db is not None),
-            float(spec.info.get("threshold_stored", 0.0)),
-            plan.c0, plan.c1, plan.vgrid,
-            plan.amb.astype(np.float64), plan.cgrad.astype(np.float64),
-            np.asarray(plan.lu, np.float64), np.asarray(plan.lw, np.float64), np.asarray(plan.vl, np.float64),
-            out,
-        )
+    grad = spec.grad if has2 else spec.data[:1]
+    use_marks = bool(adaptive and spec.adaptive_db is not None)
+    thr = float(spec.info.get("threshold_stored", 0.0))
+    dims = np.asarray(spec.padded, dtype=np.int64)
+    total = None
+    c = np.zeros(3, dtype=np.int64)
+    for term in plan.terms:
+        out = np.empty((nch, plan.Ly, plan.Lx // 2 + 1), dtype=np.complex64)
+        with parallel_section():
+            counts = KS._extract(
+                spec.data, grad, is16, has2, 1.0 / spec.scale, 1.0 / spec.grad_scale, dims, spec.row_stride,
+                plan.gu, plan.gw, term.shift, term.ea, plan.eb,
+                tab, dtab, float(filters.TABLE_RES), flt.width, use_marks, thr,
+                term.c0, term.c1, plan.vgrid,
+                plan.amb, plan.cgrad, plan.lu, plan.lw, term.l0, plan.vl,
+                out,
+            )
+        c += counts.sum(axis=0)
+        total = out if total is None else total + out
     My, Mx = size
-    imgs = sfft.irfft2(out, s=(plan.Ly, plan.Lx), axes=(-2, -1), workers=_WORKERS)
+    imgs = sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(-2, -1), workers=_WORKERS)
     img = np.ascontiguousarray(imgs[:, :My, :Mx], dtype=np.float32)
-    c = counts.sum(axis=0)
     st = {
         # each half-plane sample yields the slice at s and at -s: counts are per full slice
         "large_samples": int(2 * c[0]),

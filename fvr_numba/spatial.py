@@ -13,8 +13,9 @@ import numpy as np
 
 from ._jit import parallel_section
 from .kernels import spatial as KSP
-from .rendering import MAX_LIGHTS, Light, default_size
-from .validate import check_real, check_size, check_vector3, check_volume
+from .preparation import background_value
+from .rendering import channel_coefficients, check_ambient, check_lights, default_size, half_diagonal
+from .validate import check_real, check_size, check_volume
 from .view import View, as_view
 
 #: Largest sample spacing along a ray, in voxels (two samples per voxel).
@@ -25,64 +26,18 @@ MIN_STEP = 1e-3
 _F32_DTYPES = (np.bool_, np.int8, np.uint8, np.int16, np.uint16, np.float16, np.float32)
 
 
-def _lights(lights) -> list:
-    if lights is None:
-        return []
-    if isinstance(lights, Light):
-        lights = [lights]
-    try:
-        lights = list(lights)
-    except TypeError:
-        raise TypeError(f"lights must be a list of fvr_numba.Light objects, got {lights!r}") from None
-    if len(lights) > MAX_LIGHTS:
-        raise ValueError(f"at most {MAX_LIGHTS} lights are supported, got {len(lights)}")
-    for light in lights:
-        if not isinstance(light, Light):
-            raise TypeError(f"lights must be fvr_numba.Light objects, got {light!r}")
-    return lights
-
-
-def _ambient(ambient) -> np.ndarray | None:
-    if ambient is None:
-        return None
-    if isinstance(ambient, (int, float, np.integer, np.floating)) and not isinstance(ambient, (bool, np.bool_)):
-        a = check_real("ambient", ambient, lo=0.0)
-        return np.array([a, a, a])
-    if isinstance(ambient, (bool, np.bool_, str, bytes)):
-        raise TypeError(f"ambient must be a number or an RGB triple, got {ambient!r}")
-    return check_vector3("ambient", ambient, nonneg=True)
-
-
-def _background(arr: np.ndarray, background) -> float:
-    if background is None:
-        return 0.0
-    if isinstance(background, str):
-        if background != "edge":
-            raise ValueError(f"background must be None, 'edge' or a number, got {background!r}")
-        faces = np.concatenate([
-            arr[0].ravel(), arr[-1].ravel(), arr[:, 0].ravel(), arr[:, -1].ravel(),
-            arr[:, :, 0].ravel(), arr[:, :, -1].ravel(),
-        ])
-        return float(np.median(faces.astype(np.float64)))
-    return check_real("background", background)
-
-
 def _coefficients(R, ambient, lights):
-    """(nch, 5) weights of (f, |grad f|, gx, gy, gz) per output channel, or a grey row.
+    """(nch, 5) weights of (f, |grad f|, gx, gy, gz) per output channel, and whether RGB.
 
-    I_ch = amb_ch f + sum_i col_i,ch (|grad f| - grad f . L_i) / 2, per sample.
+    I_ch = amb_ch f + cgrad_ch |grad f| - 1/2 grad f . Lc_ch per sample, with the channel
+    coefficients of the frequency renderer (:func:`fvr_numba.rendering.channel_coefficients`).
     """
-    if ambient is None and not lights:
-        return np.array([[1.0, 0.0, 0.0, 0.0, 0.0]]), False
-    amb = np.zeros(3) if ambient is None else ambient
-    coef = np.zeros((3, KSP.N_FIELDS))
+    amb, cgrad, Lc = channel_coefficients(R, ambient, lights)
+    coef = np.zeros((len(amb), KSP.N_FIELDS))
     coef[:, 0] = amb
-    for light in lights:
-        col = np.asarray(light.color, dtype=np.float64)
-        L = light.world(R)
-        coef[:, 1] += 0.5 * col
-        coef[:, 2:] -= 0.5 * col[:, None] * L[None, :]
-    return coef, True
+    coef[:, 1] = cgrad
+    coef[:, 2:] = -0.5 * Lc
+    return coef, len(amb) == 3
 
 
 def render_spatial(
@@ -147,13 +102,13 @@ def render_spatial(
     size = check_size(size, default_size(arr.shape, p))
     c = check_real("depth_cue", depth_cue, lo=0.0, hi=1.0)
     st = check_real("step", step, lo=MIN_STEP, hi=MAX_STEP)
-    lights = _lights(lights)
-    amb = _ambient(ambient)
-    offset = _background(arr, background)
+    lights = check_lights(lights)
+    check_ambient(ambient)
+    offset = background_value(arr, background)
 
     R = view.matrix
     U, W, V = (np.ascontiguousarray(R[:, k]) for k in range(3))
-    coef, rgb = _coefficients(R, amb, lights)
+    coef, rgb = _coefficients(R, ambient, lights)
     # identical channels (white lights, grey ambient) are marched once
     rows, inverse = np.unique(coef, axis=0, return_inverse=True)
     inverse = np.asarray(inverse).reshape(-1)
@@ -165,7 +120,7 @@ def render_spatial(
     field = np.zeros((nz + 2, ny + 2, nx + 2, len(rows)), dtype=np.float32)
     # depth cue d(t) = c0 + c1 t; R exactly as in the frequency renderer
     n_xyz = np.array([nx, ny, nz], dtype=np.float64)
-    Rhalf = max(0.5 * float(np.linalg.norm(n_xyz - 1.0)), 0.5)
+    Rhalf = half_diagonal(arr.shape)
     c0 = 1.0 - 0.5 * c
     c1 = -c / (2.0 * Rhalf)
     a = -float(V @ (0.5 * (n_xyz - 1.0)))  # depth of voxel (0, 0, 0)

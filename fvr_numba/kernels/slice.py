@@ -71,21 +71,22 @@ def _row_offsets(k0, W, N, c, mult, off, moff):
 @njit(**PJIT)
 def _extract(
     spec, spec2, is16, has2, scale1, scale2, dims, rs,
-    gu, gw, ea, eb,
+    gu, gw, shift, ea, eb,
     tab, dtab, res, W, adaptive, thr,
     c0, c1, vgrid,
-    amb, cgrad, lu, lw, vl,
+    amb, cgrad, lu, lw, l0, vl,
     out,
 ):
     """Fill ``out[ch, j, a]`` (complex64) with the half spectra of the output channels.
 
     Sample (a, j): frequency index b = j (j < Ly - Ly//2) or j - Ly; position in grid cells
-    g = a * gu + b * gw (x, y, z order); samples outside the Nyquist cube |g_axis| <= N_axis/2
+    g = a * gu + b * gw + shift (x, y, z order; ``shift`` moves the slice off the origin for
+    the shifted-H depth cue); samples outside the Nyquist cube |g_axis| <= N_axis/2
     are zero.  ea[a] * eb[j] is the phase that places the pixel centres (and the half-voxel
     shift of even sizes) times the global scale.
 
     Per channel: amb*Fd + cgrad*Gd - 0.5*(i 2 pi (s.Lc) Fd - c1 (V.Lc) F), with
-    Fd = c0 F + c1 (i / 2 pi) V.grad F (H' = H * D); s.Lc = a*lu + b*lw, vl = V.Lc.
+    Fd = c0 F + c1 (i / 2 pi) V.grad F (H' = H * D); s.Lc = a*lu + b*lw + l0, vl = V.Lc.
 
     Returns per-row counts: (large-filter samples, small-filter samples, taps).
     """
@@ -116,9 +117,9 @@ def _extract(
         n_small = 0
         n_taps = 0
         for a in range(Lh):
-            gx = a * gu[0] + b * gw[0]
-            gy = a * gu[1] + b * gw[1]
-            gz = a * gu[2] + b * gw[2]
+            gx = a * gu[0] + b * gw[0] + shift[0]
+            gy = a * gu[1] + b * gw[1] + shift[1]
+            gz = a * gu[2] + b * gw[2] + shift[2]
             if abs(gx) > hx or abs(gy) > hy or abs(gz) > hz:
                 for ch in range(nch):
                     out[ch, j, a] = 0.0
@@ -197,7 +198,7 @@ def _extract(
                 gdi = c0 * gi + k * g2r
             ph = ea[a] * eb[j]
             for ch in range(nch):
-                sl = a * lu[ch] + b * lw[ch]
+                sl = a * lu[ch] + b * lw[ch] + l0[ch]
                 mr = -two_pi * sl * fdi
                 mi = two_pi * sl * fdr
                 vr = amb[ch] * fdr + cgrad[ch] * gdr - 0.5 * (mr - c1 * vl[ch] * fr)
