@@ -188,10 +188,16 @@ class _Bounded:
         return bytes(out)
 
 
+_BOMB = "the compressed data hold more than the header's shape allows (a decompression bomb?)"
+
+
 def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytes:
-    data = _Bounded(fh, kind, what).read(nbytes)
+    stream = _Bounded(fh, kind, what)
+    data = stream.read(nbytes)
     if len(data) < nbytes:
         raise VolumeError(f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {len(data):,}")
+    if stream.read(1):
+        raise VolumeError(f"{what}: {_BOMB}")
     return data
 
 
@@ -507,6 +513,8 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
         if gz:
             rest = stream.read(total - len(head)) if total > len(head) else b""
             data = (head + rest)[:total]
+            if len(data) == total and len(head) <= total and stream.read(1):
+                raise VolumeError(f"{what}: {_BOMB}")
         else:
             size = os.fstat(fh.fileno()).st_size
             if size < total:

@@ -1,0 +1,430 @@
+// fvr-numba rotate page: no framework, no build step.  Talks to the JSON API of service/app.py.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const DEG = Math.PI / 180;
+
+// ------------------------------------------------------------------ rotation maths (as fvr_numba.view)
+// R = Ry(azimuth) Rx(elevation) Rz(roll); columns U (image columns), W (image rows, down), V (view).
+function rx(a) { const c = Math.cos(a), s = Math.sin(a); return [[1, 0, 0], [0, c, -s], [0, s, c]]; }
+function ry(a) { const c = Math.cos(a), s = Math.sin(a); return [[c, 0, s], [0, 1, 0], [-s, 0, c]]; }
+function rz(a) { const c = Math.cos(a), s = Math.sin(a); return [[c, -s, 0], [s, c, 0], [0, 0, 1]]; }
+function mul(A, B) {
+  const C = [[0, 0, 0], [0, 0, 0], [0, 0, 0]];
+  for (let i = 0; i < 3; i++) for (let j = 0; j < 3; j++) for (let k = 0; k < 3; k++) C[i][j] += A[i][k] * B[k][j];
+  return C;
+}
+function fromAngles(az, el, roll) { return mul(mul(ry(az * DEG), rx(el * DEG)), rz(roll * DEG)); }
+function orthonormalize(R) {  // keep drift away after many small rotations (Gram-Schmidt on columns)
+  const col = (j) => [R[0][j], R[1][j], R[2][j]];
+  const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+  const norm = (a) => { const n = Math.hypot(a[0], a[1], a[2]); return [a[0] / n, a[1] / n, a[2] / n]; };
+  const u = norm(col(0));
+  let w = col(1); const d = dot(u, w); w = norm([w[0] - d * u[0], w[1] - d * u[1], w[2] - d * u[2]]);
+  const v = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
+  return [[u[0], w[0], v[0]], [u[1], w[1], v[1]], [u[2], w[2], v[2]]];
+}
+function toAngles(R) {
+  const e = Math.asin(Math.max(-1, Math.min(1, -R[1][2])));
+  let a, r;
+  if (Math.abs(Math.cos(e)) > 1e-9) { a = Math.atan2(R[0][2], R[2][2]); r = Math.atan2(R[1][0], R[1][1]); }
+  else { a = Math.atan2(-R[2][0], R[0][0]); r = 0; }
+  return [a / DEG, e / DEG, r / DEG];
+}
+
+// ------------------------------------------------------------------ state
+const PRESETS = { front: [0, -90, 180], side: [90, 0, 90], axial: [0, 0, 0] };
+const DIRECTIONS = ["right", "left", "top", "bottom", "front", "top-right", "top-left", "bottom-right", "bottom-left", "front-top", "back"];
+const LIGHT_DEFAULTS = [
+  { on: true, dir: "top-right", color: "#ffb38a" },
+  { on: true, dir: "left", color: "#7fb2ff" },
+  { on: false, dir: "bottom", color: "#9cff9c" },
+];
+const state = {
+  vol: null, R: obliqueFront(), zoom: 1,
+  inFlight: false, pending: null, lastUrl: null, frames: 0,
+  autoWindow: null, range: null, polls: {}, token: sessionStorage.getItem("fvr-token") || "",
+  health: null,
+};
+function obliqueFront() { const [a, e, r] = PRESETS.front; return mul(fromAngles(a, e, r), ry(-30 * DEG)); }
+
+function angles() { return toAngles(state.R).map((x) => Math.round(x * 100) / 100); }
+
+// ------------------------------------------------------------------ helpers
+function toast(msg) {
+  const t = $("toast"); t.textContent = msg; t.classList.remove("hidden");
+  clearTimeout(toast.timer); toast.timer = setTimeout(() => t.classList.add("hidden"), 5000);
+}
+function authHeaders() { return state.token ? { Authorization: "Bearer " + state.token } : {}; }
+async function api(path, opts = {}) {
+  const res = await fetch(path, { ...opts, headers: { ...(opts.headers || {}), ...authHeaders() } });
+  let body = null;
+  if (res.status !== 204) { try { body = await res.json(); } catch (_) { body = null; } }
+  if (!res.ok) {
+    const detail = body && body.detail ? (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)) : res.statusText;
+    const err = new Error(detail); err.status = res.status; throw err;
+  }
+  return body;
+}
+function fmtShape(s) { return s ? s.join("×") : "?"; }
+function hexColor(c) { return c.replace("#", "").toLowerCase(); }
+
+// ------------------------------------------------------------------ view requests
+function viewParams(preview) {
+  const [az, el, roll] = angles();
+  const vp = $("viewport").getBoundingClientRect();
+  const dpr = Math.min(window.devicePixelRatio || 1, 2);
+  let side = Math.round(Math.min(vp.width, vp.height) * dpr);
+  side = Math.max(64, Math.min(1024, side - (side % 8)));
+  const q = new URLSearchParams({ azimuth: az, elevation: el, roll: roll, size: side, zoom: state.zoom.toFixed(3) });
+  if (preview) q.set("preview", "true");
+  const depth = parseFloat($("depth").value);
+  if (depth > 0) q.set("depth_cue", depth.toFixed(2));
+  const shaded = state.vol && state.vol.shading;
+  const amb = parseFloat($("ambient").value);
+  const lights = shaded ? lightSpec() : "";
+  if (lights) q.set("lights", lights);
+  if (amb > 0 || lights) q.set("ambient", amb.toFixed(2));
+  if ($("xray").checked) q.set("mode", "xray");
+  if ($("invert").checked) q.set("invert", "true");
+  const g = parseFloat($("gamma").value);
+  if (Math.abs(g - 1) > 1e-6) q.set("gamma", g.toFixed(2));
+  if (!$("win-auto").checked && state.range) {
+    const [lo, hi] = manualWindow();
+    q.set("window", `${lo.toPrecision(6)},${hi.toPrecision(6)}`);
+  }
+  return q;
+}
+function lightSpec() {
+  const out = [];
+  document.querySelectorAll(".light").forEach((row) => {
+    if (row.querySelector("input[type=checkbox]").checked)
+      out.push(row.querySelector("select").value + ":" + hexColor(row.querySelector("input[type=color]").value));
+  });
+  return out.join(",");
+}
+
+function requestFrame(preview = false) {
+  if (!state.vol || state.vol.status !== "ready") return;
+  const q = viewParams(preview);
+  const fmt = preview ? "jpg" : "png";
+  const url = `/api/volumes/${state.vol.id}/view.${fmt}?${q}`;
+  if (state.inFlight) { state.pending = { preview }; return; }  // at most one frame in flight: drop stale ones
+  state.inFlight = true;
+  const t0 = performance.now();
+  fetch(url).then(async (res) => {
+    if (!res.ok) {
+      let d = res.statusText; try { d = (await res.json()).detail; } catch (_) {}
+      throw new Error(typeof d === "string" ? d : JSON.stringify(d));
+    }
+    const win = res.headers.get("X-FVR-Window"), rng = res.headers.get("X-FVR-Range");
+    const timing = res.headers.get("Server-Timing") || "";
+    const blob = await res.blob();
+    const objUrl = URL.createObjectURL(blob);
+    const img = $("frame");
+    await new Promise((ok) => { img.onload = ok; img.onerror = ok; img.src = objUrl; });
+    if (state.lastUrl) URL.revokeObjectURL(state.lastUrl);
+    state.lastUrl = objUrl;
+    img.classList.remove("empty-img");
+    $("empty").classList.add("hidden");
+    state.frames += 1;
+    img.dataset.frames = String(state.frames);
+    img.dataset.preview = preview ? "1" : "0";
+    if (win && $("win-auto").checked) {
+      state.autoWindow = win.split(",").map(Number);
+      if (rng) state.range = rng.split(",").map(Number);
+      syncWindowSliders();
+    }
+    const ms = performance.now() - t0;
+    const srv = parseServerTiming(timing);
+    $("timing").textContent = `${preview ? "preview" : "full"} ${res.headers.get("X-FVR-Size") || ""} · ${ms.toFixed(0)} ms` +
+      (srv ? ` (render ${srv.render} + encode ${srv.encode} ms)` : "");
+  }).catch((e) => toast("view: " + e.message)).finally(() => {
+    state.inFlight = false;
+    if (state.pending) { const p = state.pending; state.pending = null; requestFrame(p.preview); }
+  });
+  updateReadout();
+}
+function parseServerTiming(h) {
+  const m = {}; h.split(",").forEach((part) => {
+    const mm = part.trim().match(/^(\w+);dur=([\d.]+)/); if (mm) m[mm[1]] = Math.round(parseFloat(mm[2]));
+  });
+  return "render" in m ? m : null;
+}
+function updateReadout() {
+  const [az, el, roll] = angles();
+  const el_ = $("angles");
+  el_.textContent = `az ${az.toFixed(1)}° · el ${el.toFixed(1)}° · roll ${roll.toFixed(1)}°`;
+  el_.dataset.azimuth = az; el_.dataset.elevation = el; el_.dataset.roll = roll;
+  $("mode-badge").textContent = $("xray").checked ? "x-ray" : (lightSpec() && state.vol && state.vol.shading ? "lit" : "line integral");
+}
+
+// ------------------------------------------------------------------ interaction
+let drag = null;
+let fullTimer = null;
+function scheduleFull(delay = 120) { clearTimeout(fullTimer); fullTimer = setTimeout(() => requestFrame(false), delay); }
+
+function setupViewport() {
+  const vp = $("viewport");
+  vp.addEventListener("pointerdown", (e) => {
+    if (!state.vol) return;
+    vp.setPointerCapture(e.pointerId);
+    drag = { x: e.clientX, y: e.clientY, id: e.pointerId, moved: false };
+    vp.classList.add("dragging"); vp.focus();
+    e.preventDefault();
+  });
+  vp.addEventListener("pointermove", (e) => {
+    if (!drag || e.pointerId !== drag.id) return;
+    const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
+    if (dx === 0 && dy === 0) return;
+    drag.x = e.clientX; drag.y = e.clientY; drag.moved = true;
+    const rect = vp.getBoundingClientRect();
+    const k = 270 / Math.max(200, Math.min(rect.width, rect.height));  // degrees per pixel
+    if (e.shiftKey) state.R = mul(state.R, rz(-dx * k * DEG));
+    else state.R = mul(mul(state.R, ry(-dx * k * DEG)), rx(dy * k * DEG));
+    state.R = orthonormalize(state.R);
+    clearTimeout(fullTimer);
+    requestFrame(true);
+  });
+  const end = (e) => {
+    if (!drag || e.pointerId !== drag.id) return;
+    const moved = drag.moved; drag = null;
+    vp.classList.remove("dragging");
+    if (moved) scheduleFull(0);
+  };
+  vp.addEventListener("pointerup", end);
+  vp.addEventListener("pointercancel", end);
+  vp.addEventListener("wheel", (e) => {
+    if (!state.vol) return;
+    e.preventDefault();
+    setZoom(state.zoom * Math.exp(-e.deltaY * 0.0015));
+    requestFrame(true); scheduleFull(180);
+  }, { passive: false });
+  vp.addEventListener("keydown", onKey);
+  document.addEventListener("keydown", (e) => { if (e.target === document.body) onKey(e); });
+}
+function onKey(e) {
+  if (!state.vol) return;
+  const step = (e.shiftKey ? 15 : 5) * DEG;
+  let R = null;
+  switch (e.key) {
+    case "ArrowLeft": R = mul(state.R, ry(step)); break;
+    case "ArrowRight": R = mul(state.R, ry(-step)); break;
+    case "ArrowUp": R = mul(state.R, rx(-step)); break;
+    case "ArrowDown": R = mul(state.R, rx(step)); break;
+    case "PageUp": R = mul(state.R, rz(step)); break;
+    case "PageDown": R = mul(state.R, rz(-step)); break;
+    default: return;
+  }
+  e.preventDefault();
+  state.R = orthonormalize(R);
+  if (e.repeat) { requestFrame(true); scheduleFull(160); } else requestFrame(false);
+}
+function setZoom(z) {
+  state.zoom = Math.max(0.5, Math.min(4, z));
+  $("zoom").value = state.zoom; $("zoom-out").textContent = state.zoom.toFixed(2) + "×";
+}
+
+// ------------------------------------------------------------------ controls
+function setupControls() {
+  const lights = $("lights");
+  LIGHT_DEFAULTS.forEach((d, i) => {
+    const row = document.createElement("div"); row.className = "light";
+    const cb = document.createElement("input"); cb.type = "checkbox"; cb.checked = d.on; cb.setAttribute("aria-label", `light ${i + 1}`);
+    const sel = document.createElement("select"); sel.setAttribute("aria-label", `light ${i + 1} direction`);
+    DIRECTIONS.forEach((n) => { const o = document.createElement("option"); o.value = n; o.textContent = n; if (n === d.dir) o.selected = true; sel.appendChild(o); });
+    const col = document.createElement("input"); col.type = "color"; col.value = d.color; col.setAttribute("aria-label", `light ${i + 1} colour`);
+    [cb, sel, col].forEach((el) => el.addEventListener("input", () => { updateReadout(); requestFrame(false); }));
+    row.append(cb, sel, col); lights.appendChild(row);
+  });
+  const live = (id, out, fmt) => {
+    $(id).addEventListener("input", () => { $(out).textContent = fmt(parseFloat($(id).value)); requestFrame(true); scheduleFull(200); });
+  };
+  live("depth", "depth-out", (v) => v.toFixed(2));
+  live("ambient", "ambient-out", (v) => (v > 0 ? v.toFixed(2) : "off"));
+  live("gamma", "gamma-out", (v) => v.toFixed(2));
+  live("level", "level-out", () => manualWindowText());
+  live("width", "width-out", () => manualWindowText());
+  $("zoom").addEventListener("input", () => { setZoom(parseFloat($("zoom").value)); requestFrame(true); scheduleFull(200); });
+  ["xray", "invert"].forEach((id) => $(id).addEventListener("change", () => { updateReadout(); requestFrame(false); }));
+  $("win-auto").addEventListener("change", () => {
+    const auto = $("win-auto").checked;
+    $("level").disabled = auto; $("width").disabled = auto;
+    if (auto) { $("level-out").textContent = "auto"; $("width-out").textContent = "auto"; }
+    else { syncWindowSliders(true); }
+    requestFrame(false);
+  });
+  const preset = (name) => () => {
+    const [a, e, r] = PRESETS[name]; state.R = fromAngles(a, e, r); requestFrame(false);
+  };
+  $("v-front").addEventListener("click", preset("front"));
+  $("v-side").addEventListener("click", preset("side"));
+  $("v-axial").addEventListener("click", preset("axial"));
+  $("v-oblique").addEventListener("click", () => { state.R = obliqueFront(); requestFrame(false); });
+  $("save").addEventListener("click", saveView);
+  $("token").value = state.token;
+  $("token").addEventListener("change", () => { state.token = $("token").value.trim(); sessionStorage.setItem("fvr-token", state.token); });
+  window.addEventListener("resize", () => scheduleFull(250));
+}
+// window/level sliders work in [0, 1000] steps across the last frame's value range
+function syncWindowSliders(fromAuto = false) {
+  if (!state.range || !state.autoWindow) return;
+  if ($("win-auto").checked || fromAuto) {
+    const [lo, hi] = state.autoWindow, [mn, mx] = state.range, span = Math.max(mx - mn, 1e-12);
+    $("level").value = Math.round(((lo + hi) / 2 - mn) / span * 1000);
+    $("width").value = Math.max(1, Math.round((hi - lo) / span * 1000));
+    if (!$("win-auto").checked) { $("level-out").textContent = manualWindowText(); $("width-out").textContent = manualWindowText(); }
+  }
+}
+function manualWindow() {
+  const [mn, mx] = state.range, span = Math.max(mx - mn, 1e-12);
+  const level = mn + parseFloat($("level").value) / 1000 * span;
+  const width = Math.max(parseFloat($("width").value) / 1000 * span, span * 1e-4);
+  return [level - width / 2, level + width / 2];
+}
+function manualWindowText() {
+  if (!state.range) return "–";
+  const [lo, hi] = manualWindow();
+  return `${lo.toPrecision(3)} … ${hi.toPrecision(3)}`;
+}
+async function saveView() {
+  if (!state.vol || state.vol.status !== "ready") return toast("no volume to save");
+  const q = viewParams(false); q.set("size", "1024");
+  try {
+    const res = await fetch(`/api/volumes/${state.vol.id}/view.png?${q}`);
+    if (!res.ok) throw new Error((await res.json()).detail);
+    const blob = await res.blob();
+    const a = $("save-link");
+    const [az, el, roll] = angles();
+    a.href = URL.createObjectURL(blob);
+    a.download = `${(state.vol.name || "volume").replace(/[^\w.-]+/g, "_")}_az${az.toFixed(0)}_el${el.toFixed(0)}_roll${roll.toFixed(0)}.png`;
+    a.click();
+    setTimeout(() => URL.revokeObjectURL(a.href), 10000);
+  } catch (e) { toast("save: " + e.message); }
+}
+
+// ------------------------------------------------------------------ volumes
+async function refreshVolumes(selectId) {
+  let vols;
+  try { vols = await api("/api/volumes"); } catch (e) { toast("volumes: " + e.message); return; }
+  const ul = $("volumes"); ul.replaceChildren();
+  vols.slice().reverse().forEach((v) => {
+    const li = document.createElement("li"); li.dataset.id = v.id;
+    if (state.vol && state.vol.id === v.id) li.classList.add("active");
+    const name = document.createElement("div"); name.className = "vname"; name.textContent = v.name; name.title = v.name;
+    const st = document.createElement("div"); st.className = "vstate " + v.status;
+    st.textContent = v.status === "preparing" ? `${Math.round(v.progress * 100)}%` : v.status;
+    const meta = document.createElement("div"); meta.className = "vmeta";
+    meta.textContent = `${fmtShape(v.shape)} ${v.dtype} · ${v.quality}${v.shading ? " · shaded" : ""}${v.source === "demo" ? " · demo" : ""}`;
+    const del = document.createElement("button"); del.className = "del"; del.type = "button"; del.textContent = "delete";
+    del.addEventListener("click", async (e) => {
+      e.stopPropagation();
+      try { await api(`/api/volumes/${v.id}`, { method: "DELETE" }); } catch (err) { if (err.status === 401) askToken(); toast("delete: " + err.message); return; }
+      if (state.vol && state.vol.id === v.id) { state.vol = null; clearView(); }
+      refreshVolumes();
+    });
+    li.append(name, st, meta, del);
+    li.addEventListener("click", () => selectVolume(v));
+    ul.appendChild(li);
+    if (v.status === "preparing") poll(v.id);
+  });
+  const pick = selectId ? vols.find((v) => v.id === selectId) : (!state.vol && vols.length ? vols[vols.length - 1] : null);
+  if (pick) selectVolume(pick);
+}
+function clearView() {
+  $("frame").classList.add("empty-img"); $("empty").classList.remove("hidden"); $("vol-title").textContent = "no volume";
+}
+function selectVolume(v) {
+  const changed = !state.vol || state.vol.id !== v.id;
+  state.vol = v;
+  document.querySelectorAll("#volumes li").forEach((li) => li.classList.toggle("active", li.dataset.id === v.id));
+  $("vol-title").textContent = `${v.name} · ${fmtShape(v.shape)} ${v.dtype}`;
+  $("lights").classList.toggle("disabled", !v.shading);
+  $("shade-note").textContent = v.shading ? "Hemispherical lights (up to 3 here, 8 in the API)." : "This volume was prepared without shading: lights are off.";
+  if (changed) { state.autoWindow = null; state.range = null; }
+  if (v.status === "ready") requestFrame(false);
+  else { clearView(); $("vol-title").textContent = `${v.name} · ${v.status}`; $("empty").textContent = v.status === "failed" ? `Failed: ${v.error}` : "Preparing…"; }
+}
+
+// ------------------------------------------------------------------ upload
+function setProgress(frac, kind, text, err = false) {
+  const bar = $("progress-bar");
+  bar.style.width = `${Math.round(Math.max(0, Math.min(1, frac)) * 100)}%`;
+  bar.className = "bar " + (kind || "");
+  const st = $("up-status"); st.textContent = text; st.classList.toggle("err", !!err);
+}
+function askToken() { $("token-row").classList.remove("hidden"); $("token").focus(); }
+function uploadFile(file) {
+  if (!file) return;
+  const q = new URLSearchParams({ quality: $("up-quality").value, shading: $("up-shading").checked });
+  if (/\.raw$/i.test(file.name)) {
+    const shape = $("raw-shape").value.trim();
+    if (!shape) { $("raw-opts").classList.remove("hidden"); setProgress(0, "", "a .raw file needs its shape z,y,x", true); $("raw-shape").focus(); return; }
+    q.set("shape", shape); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
+  }
+  const fd = new FormData(); fd.append("file", file, file.name);
+  const xhr = new XMLHttpRequest();
+  xhr.open("POST", "/api/volumes?" + q);
+  if (state.token) xhr.setRequestHeader("Authorization", "Bearer " + state.token);
+  xhr.upload.onprogress = (e) => { if (e.lengthComputable) setProgress(e.loaded / e.total, "", `Uploading ${file.name}: ${Math.round(100 * e.loaded / e.total)}%`); };
+  xhr.onerror = () => setProgress(0, "", "upload failed (connection)", true);
+  xhr.onload = () => {
+    let body = {}; try { body = JSON.parse(xhr.responseText); } catch (_) {}
+    if (xhr.status === 401) { askToken(); setProgress(0, "", "a token is needed to upload", true); return; }
+    if (xhr.status !== 202) {
+      const d = body.detail ? (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)) : xhr.statusText;
+      setProgress(0, "", `${xhr.status}: ${d}`, true); return;
+    }
+    setProgress(body.progress || 0.1, "prep", `Preparing ${body.name}…`);
+    state.vol = null;
+    refreshVolumes(body.status === "ready" ? body.id : null).then(() => poll(body.id, true));
+  };
+  setProgress(0, "", `Uploading ${file.name}…`);
+  xhr.send(fd);
+}
+function poll(id, select = false) {
+  if (state.polls[id]) { if (select) state.polls[id].select = true; return; }
+  const p = state.polls[id] = { select };
+  const tick = async () => {
+    let v;
+    try { v = await api(`/api/volumes/${id}`); } catch (e) { delete state.polls[id]; return; }
+    if (v.status === "preparing") {
+      if (p.select) setProgress(v.progress, "prep", `Preparing ${v.name}: ${Math.round(v.progress * 100)}% (${v.stage})`);
+      const li = document.querySelector(`#volumes li[data-id="${id}"] .vstate`); if (li) li.textContent = `${Math.round(v.progress * 100)}%`;
+      setTimeout(tick, 250); return;
+    }
+    delete state.polls[id];
+    if (v.status === "ready") { if (p.select) setProgress(1, "done", `Ready: ${v.name} (${fmtShape(v.render_shape)} prepared in ${v.prepare_seconds ?? "?"} s)`); }
+    else if (p.select) setProgress(0, "", `Failed: ${v.error}`, true);
+    await refreshVolumes(p.select ? id : null);
+  };
+  tick();
+}
+function setupUpload() {
+  const input = $("file"), drop = $("drop");
+  input.addEventListener("change", () => {
+    const f = input.files[0];
+    $("raw-opts").classList.toggle("hidden", !(f && /\.raw$/i.test(f.name)));
+    if (f && /\.raw$/i.test(f.name) && !$("raw-shape").value.trim()) { setProgress(0, "", "enter the raw shape z,y,x, then choose the file again", true); input.value = ""; return; }
+    uploadFile(f); input.value = "";
+  });
+  ["dragenter", "dragover"].forEach((t) => drop.addEventListener(t, (e) => { e.preventDefault(); drop.classList.add("over"); }));
+  ["dragleave", "drop"].forEach((t) => drop.addEventListener(t, (e) => { e.preventDefault(); drop.classList.remove("over"); }));
+  drop.addEventListener("drop", (e) => { const f = e.dataTransfer.files[0]; if (f) { $("raw-opts").classList.toggle("hidden", !/\.raw$/i.test(f.name)); uploadFile(f); } });
+  drop.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); input.click(); } });
+  // dropping anywhere on the page uploads too
+  document.addEventListener("dragover", (e) => e.preventDefault());
+  document.addEventListener("drop", (e) => { if (e.target.closest && e.target.closest("#drop")) return; e.preventDefault(); const f = e.dataTransfer.files[0]; if (f) uploadFile(f); });
+}
+
+// ------------------------------------------------------------------ start
+async function start() {
+  setupViewport(); setupControls(); setupUpload(); updateReadout();
+  try {
+    state.health = await api("/api/health");
+    const h = $("health"); h.textContent = `ready · ${state.health.threading_layer} · warm-up ${state.health.warm_seconds.toFixed(1)} s`; h.classList.add("ok");
+    if (state.health.auth) $("token-row").classList.remove("hidden");
+  } catch (e) { $("health").textContent = "server unreachable"; $("health").classList.add("bad"); }
+  await refreshVolumes();
+}
+document.addEventListener("DOMContentLoaded", start);

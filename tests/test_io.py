@@ -1,0 +1,333 @@
+"""Volume readers: every format round-trips, and hostile files fail cleanly before allocating."""
+import gzip
+import io as _io
+import struct
+import time
+import zipfile
+
+import numpy as np
+import pytest
+
+from fvr_numba import io as fio
+
+
+def _vol(dtype=np.int16, shape=(6, 5, 4)):
+    rng = np.random.default_rng(0)
+    return (rng.integers(0, 1000, size=shape)).astype(dtype)
+
+
+def _nrrd(path, vol, encoding="raw", endian="little", spacings="2 3 4", extra=b"", data=None):
+    types = {np.dtype("int16"): "short", np.dtype("uint8"): "uchar", np.dtype("float32"): "float",
+             np.dtype("uint16"): "ushort"}
+    nz, ny, nx = vol.shape
+    hdr = (f"NRRD0004\n# test\ntype: {types[vol.dtype]}\ndimension: 3\nsizes: {nx} {ny} {nz}\n"
+           f"endian: {endian}\nencoding: {encoding}\nspacings: {spacings}\n").encode() + extra + b"\n"
+    raw = vol.astype(vol.dtype.newbyteorder("<" if endian == "little" else ">")).tobytes()
+    if data is None:
+        data = gzip.compress(raw) if encoding == "gzip" else raw
+    path.write_bytes(hdr + data)
+    return path
+
+
+# ---------------------------------------------------------------------------- formats
+def test_npy_roundtrip(tmp_path):
+    v = _vol()
+    np.save(tmp_path / "a.npy", v)
+    out, meta = fio.read_volume(tmp_path / "a.npy")
+    assert out.dtype == v.dtype and np.array_equal(out, v)
+    assert meta["format"] == "npy" and meta["spacing"] == (1.0, 1.0, 1.0)
+
+
+def test_npy_fortran_and_big_endian(tmp_path):
+    v = np.asfortranarray(_vol(np.float32)).astype(">f4")
+    np.save(tmp_path / "f.npy", v)
+    out, _ = fio.read_volume(tmp_path / "f.npy")
+    assert out.dtype == np.float32 and out.dtype.isnative
+    assert np.array_equal(out, v.astype(np.float32))
+
+
+def test_npz_first_and_named(tmp_path):
+    a, b = _vol(), _vol(np.uint8, (3, 4, 5))
+    np.savez_compressed(tmp_path / "z.npz", first=a, second=b)
+    out, meta = fio.read_volume(tmp_path / "z.npz")
+    assert np.array_equal(out, a) and meta["array"] == "first"
+    out, meta = fio.read_volume(tmp_path / "z.npz", array="second")
+    assert np.array_equal(out, b)
+    with pytest.raises(fio.VolumeError, match="no array named"):
+        fio.read_volume(tmp_path / "z.npz", array="third")
+
+
+@pytest.mark.parametrize("encoding", ["raw", "gzip"])
+@pytest.mark.parametrize("endian", ["little", "big"])
+def test_nrrd(tmp_path, encoding, endian):
+    v = _vol()
+    _nrrd(tmp_path / "a.nrrd", v, encoding, endian)
+    out, meta = fio.read_volume(tmp_path / "a.nrrd")
+    assert np.array_equal(out, v)
+    assert meta["spacing"] == (4.0, 3.0, 2.0)  # (z, y, x) from "spacings: x y z"
+
+
+def test_nrrd_space_directions(tmp_path):
+    v = _vol(np.uint8)
+    p = tmp_path / "d.nrrd"
+    hdr = (b"NRRD0005\ntype: uint8\ndimension: 3\nsizes: 4 5 6\nencoding: raw\n"
+           b"space: left-posterior-superior\nspace directions: (0.5,0,0) (0,0.5,0) (0,0,2)\n\n")
+    p.write_bytes(hdr + v.tobytes())
+    out, meta = fio.read_volume(p)
+    assert np.array_equal(out, v) and meta["spacing"] == (2.0, 0.5, 0.5)
+
+
+def test_demo_archive_header_matches_nrrd_reader(tmp_path):
+    """The real VTK headsq header (detached data) is refused with a clear message."""
+    p = tmp_path / "quarter.nhdr"
+    p.write_bytes(b"NRRD0004\ndimension: 3\nsizes: 64 64 93\nspacings: 3.2 3.2 1.5\nendian: little\n"
+                  b"type: short\nencoding: raw\ndata file: quarter.%d 1 93 1\n\n")
+    with pytest.raises(fio.VolumeError, match="detached"):
+        fio.read_volume(p)
+
+
+@pytest.mark.parametrize("order", ["little", "big"])
+def test_raw(tmp_path, order):
+    v = _vol(np.uint16)
+    p = tmp_path / "v.raw"
+    p.write_bytes(v.astype("<u2" if order == "little" else ">u2").tobytes())
+    out, meta = fio.read_volume(p, shape="6,5,4", dtype="uint16", byteorder=order)
+    assert np.array_equal(out, v) and meta["format"] == "raw"
+
+
+def test_nifti(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    v = _vol(np.int16)
+    img = nib.Nifti1Image(v.transpose(2, 1, 0).copy(), np.diag([0.5, 0.75, 2.0, 1.0]))
+    for name in ("a.nii", "a.nii.gz"):
+        nib.save(img, tmp_path / name)
+        out, meta = fio.read_volume(tmp_path / name)
+        assert np.array_equal(out, v), name
+        assert meta["spacing"] == (2.0, 0.75, 0.5)
+    # a 4D image with one time point is a 3D volume
+    nib.save(nib.Nifti1Image(v.transpose(2, 1, 0)[..., None].copy(), np.eye(4)), tmp_path / "t.nii.gz")
+    out, _ = fio.read_volume(tmp_path / "t.nii.gz")
+    assert out.shape == v.shape
+
+
+def test_mrc(tmp_path):
+    mrcfile = pytest.importorskip("mrcfile")
+    v = _vol(np.float32)
+    with mrcfile.new(tmp_path / "a.mrc") as m:
+        m.set_data(v)
+        m.voxel_size = (1.5, 2.0, 2.5)  # x, y, z
+    out, meta = fio.read_volume(tmp_path / "a.mrc")
+    assert np.array_equal(out, v)
+    assert meta["spacing"] == (2.5, 2.0, 1.5)
+
+
+def test_detect_format_by_name_then_magic(tmp_path):
+    v = _vol()
+    np.save(tmp_path / "a.npy", v)
+    (tmp_path / "noext").write_bytes((tmp_path / "a.npy").read_bytes())
+    out, meta = fio.read_volume(tmp_path / "noext")
+    assert meta["format"] == "npy"
+    (tmp_path / "x.txt").write_bytes(b"hello world" * 10)
+    with pytest.raises(fio.UnsupportedFormatError):
+        fio.read_volume(tmp_path / "x.txt")
+    assert fio.detect_format("../../etc/passwd.nii.gz") == "nii.gz"
+
+
+# ---------------------------------------------------------------------------- hostile input
+def _npy_header(shape, descr="<i2"):
+    bio = _io.BytesIO()
+    np.lib.format.write_array_header_1_0(bio, {"descr": descr, "fortran_order": False, "shape": shape})
+    assert bio.getvalue().startswith(b"\x93NUMPY")
+    return bio.getvalue()
+
+
+def test_npy_truncated_and_huge_header_fail_before_allocating(tmp_path):
+    v = _vol()
+    np.save(tmp_path / "a.npy", v)
+    (tmp_path / "t.npy").write_bytes((tmp_path / "a.npy").read_bytes()[:150])
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "t.npy")
+    # header claims 1000^3 int16 (2 GB) over a 10-byte body: refused at once
+    (tmp_path / "h.npy").write_bytes(_npy_header((1000, 1000, 1000)) + b"0123456789")
+    t0 = time.perf_counter()
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "h.npy", max_voxels=10**10)
+    with pytest.raises(fio.VolumeTooLargeError):
+        fio.read_volume(tmp_path / "h.npy", max_voxels=10**6)
+    assert time.perf_counter() - t0 < 1.0
+    (tmp_path / "g.npy").write_bytes(b"\x93NUMPY\x01\x00garbage")
+    with pytest.raises(fio.VolumeError, match="npy"):
+        fio.read_volume(tmp_path / "g.npy")
+
+
+def test_pickles_are_never_loaded(tmp_path):
+    arr = np.empty((2, 2, 2), dtype=object)
+    np.save(tmp_path / "o.npy", arr, allow_pickle=True)
+    with pytest.raises(fio.VolumeError, match="pickle"):
+        fio.read_volume(tmp_path / "o.npy")
+    np.savez(tmp_path / "o.npz", a=arr)
+    with pytest.raises(fio.VolumeError, match="pickle"):
+        fio.read_volume(tmp_path / "o.npz")
+
+
+@pytest.mark.parametrize("arr, match", [
+    (np.zeros((4, 4)), "3D"),
+    (np.zeros((2, 3, 4, 5)), "3D"),
+    (np.zeros((0, 4, 4)), "positive"),
+    (np.zeros((1, 4, 4)), "at least 2"),
+    (np.zeros((3, 3, 3), np.complex64), "complex"),
+    (np.full((3, 3, 3), np.nan), "NaN"),
+    (np.full((3, 3, 3), np.inf, np.float32), "Inf"),
+    (np.zeros((3, 3, 3), "U2"), "numeric"),
+    (np.zeros((3, 3, 3), [("a", "<i2")]), "structured"),
+])
+def test_bad_volumes(tmp_path, arr, match):
+    np.save(tmp_path / "b.npy", arr)
+    with pytest.raises(fio.VolumeError, match=match):
+        fio.read_volume(tmp_path / "b.npy")
+
+
+def test_npz_corrupt_and_truncated(tmp_path):
+    np.savez_compressed(tmp_path / "z.npz", a=_vol(shape=(20, 20, 20)))
+    data = (tmp_path / "z.npz").read_bytes()
+    (tmp_path / "t.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(fio.VolumeError):
+        fio.read_volume(tmp_path / "t.npz")
+    bad = bytearray(data)
+    bad[200:260] = b"\xff" * 60
+    (tmp_path / "c.npz").write_bytes(bytes(bad))
+    with pytest.raises(fio.VolumeError):
+        fio.read_volume(tmp_path / "c.npz")
+    with zipfile.ZipFile(tmp_path / "e.npz", "w") as zf:
+        zf.writestr("readme.txt", "no arrays")
+    with pytest.raises(fio.VolumeError, match="no .npy"):
+        fio.read_volume(tmp_path / "e.npz")
+
+
+def test_npz_member_header_larger_than_member(tmp_path):
+    with zipfile.ZipFile(tmp_path / "h.npz", "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("a.npy", _npy_header((500, 500, 500)) + b"\0" * 100)
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "h.npz", max_voxels=10**9)
+
+
+def test_nrrd_hostile(tmp_path):
+    v = _vol()
+    p = _nrrd(tmp_path / "a.nrrd", v, "raw")
+    (tmp_path / "t.nrrd").write_bytes(p.read_bytes()[:-10])
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "t.nrrd")
+    p = _nrrd(tmp_path / "g.nrrd", v, "gzip")
+    (tmp_path / "tg.nrrd").write_bytes(p.read_bytes()[:-30])
+    with pytest.raises(fio.VolumeError):
+        fio.read_volume(tmp_path / "tg.nrrd")
+    _nrrd(tmp_path / "c.nrrd", v, "gzip", data=b"\x1f\x8b\x08\x00" + b"\xff" * 100)
+    with pytest.raises(fio.VolumeError, match="corrupt"):
+        fio.read_volume(tmp_path / "c.nrrd")
+    (tmp_path / "m.nrrd").write_bytes(b"NOTNRRD\n\n")
+    with pytest.raises(fio.VolumeError):
+        fio.read_volume(tmp_path / "m.nrrd")
+    (tmp_path / "s.nrrd").write_bytes(b"NRRD0004\ntype: short\ndimension: 3\nsizes: -4 5 6\nencoding: raw\n\n")
+    with pytest.raises(fio.VolumeError, match="positive"):
+        fio.read_volume(tmp_path / "s.nrrd")
+    (tmp_path / "d.nrrd").write_bytes(b"NRRD0004\ntype: short\ndimension: 2\nsizes: 4 5\nencoding: raw\n\n" + b"\0" * 40)
+    with pytest.raises(fio.VolumeError, match="3D"):
+        fio.read_volume(tmp_path / "d.nrrd")
+
+
+def test_nrrd_gzip_bomb_is_bounded(tmp_path):
+    """64 MiB of zeros behind a header that allows 32^3 bytes: stopped after 32 KiB."""
+    bomb = gzip.compress(b"\0" * (64 << 20), compresslevel=1)
+    v = np.zeros((32, 32, 32), np.uint8)
+    _nrrd(tmp_path / "b.nrrd", v, "gzip", data=bomb)
+    t0 = time.perf_counter()
+    with pytest.raises(fio.VolumeError, match="bomb"):
+        fio.read_volume(tmp_path / "b.nrrd")
+    assert time.perf_counter() - t0 < 0.5
+
+
+def test_nifti_hostile(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    v = _vol(np.float32, (10, 10, 10))
+    nib.save(nib.Nifti1Image(v, np.eye(4)), tmp_path / "a.nii")
+    data = (tmp_path / "a.nii").read_bytes()
+    (tmp_path / "t.nii").write_bytes(data[:1000])
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "t.nii")
+    (tmp_path / "t.nii.gz").write_bytes(gzip.compress(data[:1000]))
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "t.nii.gz")
+    (tmp_path / "h.nii").write_bytes(b"\0" * 100)
+    with pytest.raises(fio.VolumeError):
+        fio.read_volume(tmp_path / "h.nii")
+    # a bomb: a valid header for 10^3 floats followed by 64 MiB of zeros
+    (tmp_path / "b.nii.gz").write_bytes(gzip.compress(data + b"\0" * (64 << 20), compresslevel=1))
+    t0 = time.perf_counter()
+    with pytest.raises(fio.VolumeError, match="bomb"):
+        fio.read_volume(tmp_path / "b.nii.gz")
+    assert time.perf_counter() - t0 < 0.5
+    # a header claiming a huge shape
+    hdr = nib.Nifti1Header()
+    hdr.set_data_shape((2000, 2000, 2000))
+    hdr.set_data_dtype(np.float32)
+    bio = _io.BytesIO()
+    hdr.write_to(bio)
+    (tmp_path / "big.nii").write_bytes(bio.getvalue() + b"\0" * 64)
+    with pytest.raises(fio.VolumeTooLargeError):
+        fio.read_volume(tmp_path / "big.nii", max_voxels=10**6)
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "big.nii", max_voxels=10**10)
+
+
+def test_mrc_hostile(tmp_path):
+    pytest.importorskip("mrcfile")
+    head = bytearray(1024)
+    head[0:16] = struct.pack("<4i", 1000, 1000, 1000, 2)
+    head[208:212] = b"MAP "
+    head[212:214] = b"\x44\x41"
+    (tmp_path / "h.mrc").write_bytes(bytes(head) + b"\0" * 100)
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "h.mrc", max_voxels=10**10)
+    head[12:16] = struct.pack("<i", 4)  # complex
+    (tmp_path / "c.mrc").write_bytes(bytes(head))
+    with pytest.raises(fio.VolumeError, match="mode"):
+        fio.read_volume(tmp_path / "c.mrc")
+    (tmp_path / "s.mrc").write_bytes(b"\0" * 100)
+    with pytest.raises(fio.VolumeError, match="truncated"):
+        fio.read_volume(tmp_path / "s.mrc")
+
+
+def test_raw_hostile(tmp_path):
+    p = tmp_path / "v.raw"
+    p.write_bytes(b"\0" * 100)
+    with pytest.raises(fio.VolumeError, match="needs exactly"):
+        fio.read_volume(p, shape="4,4,4", dtype="uint16")
+    for bad in ("0,4,4", "-1,4,4", "4,4", "a,b,c", "4,4,4,4"):
+        with pytest.raises(fio.VolumeError):
+            fio.read_volume(p, shape=bad)
+    with pytest.raises(fio.VolumeTooLargeError):
+        fio.read_volume(p, shape="100000,100000,100000")
+    with pytest.raises(fio.VolumeError, match="dtype"):
+        fio.read_volume(p, shape="5,5,2", dtype="complex64")
+    with pytest.raises(fio.VolumeError, match="shape"):
+        fio.read_volume(p)
+
+
+# ---------------------------------------------------------------------------- geometry and demo
+def test_resample_isotropic():
+    v = np.zeros((20, 40, 40), np.float32)
+    v[5:15, 10:30, 10:30] = 1.0
+    out, sp = fio.resample_isotropic(v, (2.0, 1.0, 1.0))
+    assert out.shape == (40, 40, 40) and sp == (1.0, 1.0, 1.0)
+    assert 0.0 <= out.min() and out.max() <= 1.0
+    same, sp2 = fio.resample_isotropic(v, (1.0, 1.0, 1.0))
+    assert same is v
+    capped, sp3 = fio.resample_isotropic(v, (8.0, 1.0, 1.0), max_voxels=100_000)
+    assert capped.size <= 100_000 and sp3[0] > 1.0
+
+
+def test_demo_volume():
+    v, meta = fio.load_demo()
+    assert v.shape == (93, 64, 64) and v.dtype == np.int16
+    assert meta["spacing"] == (1.5, 3.2, 3.2)
+    assert 0 <= v.min() and v.max() == 3926
