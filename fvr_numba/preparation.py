@@ -10,7 +10,7 @@ from . import filters, layout
 from ._jit import parallel_section
 from .kernels import prep as K
 from .spectrum import Spectrum
-from .validate import check_real, check_volume
+from .validate import check_real, check_spacing, check_volume
 
 #: Default adaptive tolerance per quality (dB, relative to the volume's energy), see eq. 16.
 ADAPTIVE_DB = {"fast": -25.0, "balanced": -45.0, "high": -65.0}
@@ -169,6 +169,10 @@ def prepare(
     background : None | "edge" | number
         Treat the volume as f - b, so a constant background (CT air) projects to zero.
         "edge" takes b as the median of the six faces.  Default None: f as given.
+    spacing : (dz, dy, dx)
+        Voxel spacing (e.g. millimetres; default 1, 1, 1).  The spectrum's frequency grid is
+        scaled per axis (nothing is resampled); views, pixel sizes, depth cue and gradients are
+        then physical, and pixel values are line integrals in value x length.
     adaptive_db : "auto" | float | None
         Tolerance of the adaptive filter (eq. 16), in dB relative to the volume's energy:
         spectrum samples whose removal from the large filter keeps the bound below it are
@@ -192,9 +196,7 @@ def prepare(
         tol_db = None
     else:
         tol_db = check_real("adaptive_db", adaptive_db, hi=0.0)
-    sp = tuple(check_real("spacing", s, lo=0.0, lo_open=True) for s in np.atleast_1d(spacing))
-    if len(sp) != 3:
-        raise ValueError(f"spacing must be (dz, dy, dx), got {spacing!r}")
+    sp = check_spacing(spacing)
     offset = background_value(arr, background)
 
     vol32 = np.ascontiguousarray(arr, dtype=np.float32)

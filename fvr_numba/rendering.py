@@ -87,10 +87,11 @@ def check_depth_cue(depth_cue, mode) -> float:
     return c
 
 
-def half_diagonal(shape) -> float:
-    """R of the depth cue: half the distance between the centres of opposite corner voxels."""
+def half_diagonal(shape, spacing=(1.0, 1.0, 1.0)) -> float:
+    """R of the depth cue: half the (physical) distance between opposite corner voxel centres."""
     n = np.asarray(shape, dtype=np.float64)
-    return max(0.5 * float(np.linalg.norm(n - 1.0)), 0.5)
+    sp = np.asarray(spacing, dtype=np.float64)
+    return max(0.5 * float(np.linalg.norm((n - 1.0) * sp)), 0.5 * float(sp.min()))
 
 
 def sine_frequency(c: float, R: float) -> float:
@@ -118,9 +119,9 @@ def channel_coefficients(R: np.ndarray, ambient, lights):
     return np.ones(1), np.zeros(1), np.zeros((1, 3))
 
 
-def default_size(shape, pixel_size: float = 1.0) -> tuple[int, int]:
-    """The volume's diagonal extent in pixels: no view of it is cut off."""
-    d = int(math.ceil(math.sqrt(sum(n * n for n in shape)) / pixel_size))
+def default_size(shape, pixel_size: float = 1.0, spacing=(1.0, 1.0, 1.0)) -> tuple[int, int]:
+    """The volume's (physical) diagonal extent in pixels: no view of it is cut off."""
+    d = int(math.ceil(math.sqrt(sum((n * s) ** 2 for n, s in zip(shape, spacing))) / pixel_size))
     return d, d
 
 
@@ -153,57 +154,61 @@ class _Plan:
 
 def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights) -> _Plan:
     My, Mx = size
-    p = pixel_size
+    p = pixel_size  # physical units (mm when spacing is in mm)
     shape = spec.shape  # (nz, ny, nx)
     n_xyz = np.array([shape[2], shape[1], shape[0]], dtype=np.float64)
     N_xyz = np.array([spec.padded[2], spec.padded[1], spec.padded[0]], dtype=np.float64)
+    sp = np.array([spec.spacing[2], spec.spacing[1], spec.spacing[0]], dtype=np.float64)
     U, W, V = R[:, 0], R[:, 1], R[:, 2]
-    ext_u = float(np.sum(np.abs(U) * n_xyz)) / p
-    ext_w = float(np.sum(np.abs(W) * n_xyz)) / p
+    ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
+    ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
     tail = filters.tail_fraction(spec.quality)
     # the FFT covers the image and the projected extent plus room for the band-limited tails
     Lx = smooth_len(max(Mx, math.ceil(ext_u + tail * max(Mx, ext_u)) + _TAIL_MARGIN))
     Ly = smooth_len(max(My, math.ceil(ext_w + tail * max(My, ext_w)) + _TAIL_MARGIN), odd=True)
-    gu = N_xyz * U / (Lx * p)
-    gw = N_xyz * W / (Ly * p)
-    # half-voxel offset of even sizes: centred coordinate = (index - n//2) + delta
-    delta = np.floor(n_xyz / 2) - (n_xyz - 1) / 2
+    # a physical frequency sigma (cycles per unit length) is voxel frequency sp * sigma, grid
+    # cell N * sp * sigma; the physical transform is the DTFT times the voxel volume
+    gsc = N_xyz * sp
+    gu = gsc * U / (Lx * p)
+    gw = gsc * W / (Ly * p)
+    # half-voxel offset of even sizes: centred coordinate = (index - n//2) + delta (physical: sp*delta)
+    delta = (np.floor(n_xyz / 2) - (n_xyz - 1) / 2) * sp
     cu, cw = center
     alpha = (-(Mx - 1) / 2.0 - float(U @ delta) / p + cu / p) / Lx
     beta = (-(My - 1) / 2.0 - float(W @ delta) / p + cw / p) / Ly
     a = np.arange(Lx // 2 + 1)
     bfreq = np.where(np.arange(Ly) < Ly - Ly // 2, np.arange(Ly), np.arange(Ly) - Ly)
-    ea = np.exp(2j * np.pi * alpha * a) / (p * p)
+    ea = np.exp(2j * np.pi * alpha * a) * (float(np.prod(sp)) / (p * p))
     eb = np.exp(2j * np.pi * beta * bfreq)
     amb, cgrad, Lc = channel_coefficients(R, ambient, lights)
     su = U / (Lx * p)
     sw = W / (Ly * p)
     lu, lw, vl = Lc @ su, Lc @ sw, Lc @ V
     c = depth_cue
-    Rh = half_diagonal(shape)
+    Rh = half_diagonal(shape, spec.spacing)
     terms = []
     if depth_cue_mode == "sine" and c > 0:
         # d(t) = cos(2 pi f0 (t + R)) = Re e^{i theta}: F{f d} = (e^{i phi} F(s - f0 V) + e^{-i phi} F(s + f0 V))/2
         f0 = sine_frequency(c, Rh)
         for sgn in (-1.0, 1.0):
-            shift_s = sgn * f0 * V  # cycles/voxel
+            shift_s = sgn * f0 * V  # cycles per unit length
             phase = np.exp(-1j * sgn * 2 * np.pi * f0 * Rh) * np.exp(-2j * np.pi * float(shift_s @ delta))
-            terms.append(_Term(N_xyz * shift_s, ea * (0.5 * phase), 1.0, 0.0, Lc @ shift_s))
+            terms.append(_Term(gsc * shift_s, ea * (0.5 * phase), 1.0, 0.0, Lc @ shift_s))
     else:
         # d(x) = 1 - c (V.x + R)/(2R) = c0 + c1 V.x  (H' = H * D, eq. 5)
         c0 = 1.0 - 0.5 * c
         c1 = -c / (2.0 * Rh)
         c0_int = c0 + c1 * float(V @ delta)  # the spectrum is stored for integer coordinates
         terms.append(_Term(np.zeros(3), ea, c0_int, c1, np.zeros(len(amb))))
-    return _Plan(Ly, Lx, gu, gw, eb, N_xyz * V, amb, cgrad, lu, lw, vl, terms)
+    return _Plan(Ly, Lx, gu, gw, eb, gsc * V, amb, cgrad, lu, lw, vl, terms)
 
 
 def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview):
     if not isinstance(spec, Spectrum):
         raise TypeError(f"expected a Spectrum from fvr_numba.prepare, got {type(spec).__name__}")
     view = as_view(view)
-    p = 1.0 if pixel_size is None else check_real("pixel_size", pixel_size, lo=0.0, lo_open=True)
-    size = check_size(size, default_size(spec.shape, p))
+    p = min(spec.spacing) if pixel_size is None else check_real("pixel_size", pixel_size, lo=0.0, lo_open=True)
+    size = check_size(size, default_size(spec.shape, p, spec.spacing))
     if center is None:
         cen = (0.0, 0.0)
     else:
@@ -241,8 +246,9 @@ def render(
 
     Pixel (row j, column i) of the (My, Mx) image lies at u = (i - (Mx-1)/2) * pixel_size along
     U and v = (j - (My-1)/2) * pixel_size along W (``center`` = (cu, cv) pans the window); its
-    value is the integral, in voxel units, of the band-limited volume along u U + v W + t V.
-    ``size`` defaults to the volume's diagonal.
+    value is the integral of the band-limited volume along u U + v W + t V.  Lengths are in the
+    units of ``prepare(spacing=...)`` (voxels by default; ``pixel_size`` defaults to the
+    smallest spacing), values in value x length.  ``size`` defaults to the volume's diagonal.
 
     With ``lights`` (needs ``prepare(shading=True)``) or ``ambient`` the result is RGB
     (My, Mx, 3): I_ch = ambient_ch P[f] + sum_i color_i,ch (P[|grad f|] - P[grad f . L_i]) / 2.

@@ -15,7 +15,7 @@ from ._jit import parallel_section
 from .kernels import spatial as KSP
 from .preparation import background_value
 from .rendering import channel_coefficients, check_ambient, check_lights, default_size, half_diagonal
-from .validate import check_real, check_size, check_volume
+from .validate import check_real, check_size, check_spacing, check_volume
 from .view import View, as_view
 
 #: Largest sample spacing along a ray, in voxels (two samples per voxel).
@@ -51,6 +51,7 @@ def render_spatial(
     lights=None,
     step: float = 0.5,
     background=None,
+    spacing=(1.0, 1.0, 1.0),
 ) -> np.ndarray:
     """Render one orthographic view by ray marching through the trilinearly interpolated volume.
 
@@ -86,6 +87,10 @@ def render_spatial(
         (the zero-extended volume's support, one voxel beyond the outer voxel centres).
     background : None | "edge" | number
         Render f - b instead of f (``"edge"``: b = median of the six faces), as in ``prepare``.
+    spacing : (dz, dy, dx)
+        Voxel spacing (e.g. mm), as in ``prepare``: positions, ``pixel_size`` (default the
+        smallest spacing), ``step``, the depth cue's R and the gradients are then physical and
+        the values are line integrals in value x length.
 
     Returns
     -------
@@ -98,16 +103,19 @@ def render_spatial(
     """
     arr = check_volume(volume)
     view = as_view(view)
-    p = 1.0 if pixel_size is None else check_real("pixel_size", pixel_size, lo=0.0, lo_open=True)
-    size = check_size(size, default_size(arr.shape, p))
+    sp = check_spacing(spacing)
+    p = min(sp) if pixel_size is None else check_real("pixel_size", pixel_size, lo=0.0, lo_open=True)
+    size = check_size(size, default_size(arr.shape, p, sp))
     c = check_real("depth_cue", depth_cue, lo=0.0, hi=1.0)
-    st = check_real("step", step, lo=MIN_STEP, hi=MAX_STEP)
+    st = check_real("step", step, lo=MIN_STEP * min(sp), hi=MAX_STEP * min(sp))
     lights = check_lights(lights)
     check_ambient(ambient)
     offset = background_value(arr, background)
 
     R = view.matrix
-    U, W, V = (np.ascontiguousarray(R[:, k]) for k in range(3))
+    sp_xyz = np.array([sp[2], sp[1], sp[0]], dtype=np.float64)
+    # rays in voxel units: a physical direction X maps to X / spacing
+    U, W, V = (np.ascontiguousarray(R[:, k] / sp_xyz) for k in range(3))
     coef, rgb = _coefficients(R, ambient, lights)
     # identical channels (white lights, grey ambient) are marched once
     rows, inverse = np.unique(coef, axis=0, return_inverse=True)
@@ -120,14 +128,14 @@ def render_spatial(
     field = np.zeros((nz + 2, ny + 2, nx + 2, len(rows)), dtype=np.float32)
     # depth cue d(t) = c0 + c1 t; R exactly as in the frequency renderer
     n_xyz = np.array([nx, ny, nz], dtype=np.float64)
-    Rhalf = half_diagonal(arr.shape)
+    Rhalf = half_diagonal(arr.shape, sp)
     c0 = 1.0 - 0.5 * c
     c1 = -c / (2.0 * Rhalf)
-    a = -float(V @ (0.5 * (n_xyz - 1.0)))  # depth of voxel (0, 0, 0)
+    a = -float(R[:, 2] @ (0.5 * (n_xyz - 1.0) * sp_xyz))  # depth of voxel (0, 0, 0)
     My, Mx = size
     out = np.empty((My, Mx, len(rows)), dtype=np.float32)
     with parallel_section():
-        KSP._shaded_field(vol, float(offset), np.ascontiguousarray(rows), need_grad, field)
+        KSP._shaded_field(vol, float(offset), np.ascontiguousarray(rows), need_grad, 1.0 / sp_xyz, field)
         del vol
         KSP._march(field, float(p), U, W, V, a, float(st), float(c0), float(c1), out)
     del field

@@ -82,3 +82,14 @@ def check_vector3(name: str, value, *, nonneg=False, nonzero=False) -> np.ndarra
     if nonzero and not np.any(arr != 0):
         raise ValueError(f"{name} must not be the zero vector")
     return arr
+
+
+def check_spacing(spacing) -> tuple[float, float, float]:
+    """Voxel spacing (dz, dy, dx): three finite positive numbers."""
+    try:
+        vals = tuple(spacing)
+    except TypeError:
+        raise TypeError(f"spacing must be (dz, dy, dx), got {spacing!r}") from None
+    if len(vals) != 3:
+        raise ValueError(f"spacing must be (dz, dy, dx), got {spacing!r}")
+    return tuple(check_real("spacing", s, lo=0.0, lo_open=True) for s in vals)

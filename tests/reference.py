@@ -59,13 +59,14 @@ def _odd_len(n: int) -> int:
 def slice_grid(shape_zyx, R, size, pixel_size=1.0, L=None, spacing=(1.0, 1.0, 1.0)):
     """Frequencies (K, 3) of the reference slice grid, plus its layout.
 
-    Returns s (Ly*Lx, 3) in cycles per voxel (x, y, z), the 1D frequency axes (cycles per unit of
-    image length) and (Ly, Lx).  L defaults to an odd FFT length of at least twice the image and
-    twice the volume's diagonal, so no content or tail wraps into the crop.
+    Returns s (Ly*Lx, 3) in cycles per unit length (x, y, z), the 1D frequency axes and
+    (Ly, Lx).  L defaults to an odd FFT length of at least twice the image and twice the
+    volume's (physical) diagonal, so no content or tail wraps into the crop.
     """
     My, Mx = size
     nz, ny, nx = shape_zyx
-    diag = float(np.sqrt(nx * nx + ny * ny + nz * nz))
+    dz, dy, dx = spacing
+    diag = float(np.sqrt((nx * dx) ** 2 + (ny * dy) ** 2 + (nz * dz) ** 2))
     if L is None:
         Ly = _odd_len(2 * max(My, diag / pixel_size) + 8)
         Lx = _odd_len(2 * max(Mx, diag / pixel_size) + 8)
@@ -78,21 +79,26 @@ def slice_grid(shape_zyx, R, size, pixel_size=1.0, L=None, spacing=(1.0, 1.0, 1.
     return s.reshape(-1, 3), fu, fv, (Ly, Lx)
 
 
-def reference_projection(vol, R, size, pixel_size=1.0, L=None, method="auto", weights=None):
+def reference_projection(vol, R, size, pixel_size=1.0, L=None, method="auto", weights=None, spacing=(1.0, 1.0, 1.0)):
     """Exact band-limited projection image (My, Mx), float64.
 
-    ``weights``: optional callable (s (K,3), F (K,)) -> spectrum values, to build references for
-    shading moments; defaults to F itself.
+    With ``spacing`` (dz, dy, dx) the samples sit at physical positions spacing * x_c: the
+    physical transform at sigma is the DTFT at spacing * sigma times the voxel volume, zero
+    outside the Nyquist box |sigma_a| < 1 / (2 spacing_a); pixel_size is physical too.
+    ``weights``: optional callable (s (K,3) physical frequencies, F (K,)) -> spectrum values, to
+    build references for shading moments; defaults to F itself.
     """
     vol = np.asarray(vol, dtype=np.float64)
     My, Mx = size
-    s, fu, fv, (Ly, Lx) = slice_grid(vol.shape, R, size, pixel_size, L)
-    inside = np.all(np.abs(s) < 0.5, axis=1)
+    s, fu, fv, (Ly, Lx) = slice_grid(vol.shape, R, size, pixel_size, L, spacing)
+    sp_xyz = np.array([spacing[2], spacing[1], spacing[0]], dtype=np.float64)
+    s_vox = s * sp_xyz
+    inside = np.all(np.abs(s_vox) < 0.5, axis=1)
     F = np.zeros(len(s), dtype=np.complex128)
     if method == "auto":
         method = "direct" if vol.size * inside.sum() < 3e8 else "finufft"
     fn = dtft_direct if method == "direct" else dtft_finufft
-    F[inside] = fn(vol, s[inside])
+    F[inside] = fn(vol, s_vox[inside]) * float(np.prod(sp_xyz))
     if weights is not None:
         F = weights(s, F) * inside
     S = F.reshape(Ly, Lx)

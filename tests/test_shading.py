@@ -25,18 +25,22 @@ THREE = [
 ]
 
 
-def _depth(shape, V):
-    nz, ny, nx = shape
-    z, y, x = [np.arange(n) - (n - 1) / 2.0 for n in (nz, ny, nx)]
+def _depth(shape, V, spacing=(1.0, 1.0, 1.0)):
+    z, y, x = [(np.arange(n) - (n - 1) / 2.0) * d for n, d in zip(shape, spacing)]
     return V[0] * x[None, None, :] + V[1] * y[None, :, None] + V[2] * z[:, None, None]
 
 
-def reference_image(vol, view, size, depth_cue=0.0, mode="linear", ambient=None, lights=()):
+def reference_image(vol, view, size, depth_cue=0.0, mode="linear", ambient=None, lights=(), spacing=(1.0, 1.0, 1.0)):
     vol = np.asarray(vol, dtype=np.float64)
     R = view.matrix
     V = R[:, 2]
-    t = _depth(vol.shape, V)
-    Rh = half_diagonal(vol.shape)
+    t = _depth(vol.shape, V, spacing)
+    Rh = half_diagonal(vol.shape, spacing)
+    p = min(spacing)
+
+    def proj(a, **kw):
+        return reference_projection(a, R, size, pixel_size=p, spacing=spacing, **kw)
+
     if mode == "linear":
         d = 1.0 - depth_cue * (t + Rh) / (2 * Rh)
         grad_d = -depth_cue / (2 * Rh)  # times V
@@ -46,17 +50,17 @@ def reference_image(vol, view, size, depth_cue=0.0, mode="linear", ambient=None,
         d = np.cos(2 * np.pi * f0 * (t + Rh))
         f_grad_d = vol * (-2 * np.pi * f0 * np.sin(2 * np.pi * f0 * (t + Rh)))
     amb, cgrad, Lc = channel_coefficients(R, ambient, list(lights))
-    P_df = reference_projection(vol * d, R, size)
+    P_df = proj(vol * d)
     if not lights and ambient is None:
         return P_df
-    gmag = np.sqrt(sum(g * g for g in np.gradient(vol)))
-    P_dg = reference_projection(gmag * d, R, size) if np.any(cgrad) else 0.0
-    P_fgd = reference_projection(f_grad_d, R, size) if np.any(Lc) else 0.0
+    gmag = np.sqrt(sum(g * g for g in np.gradient(vol, *spacing)))
+    P_dg = proj(gmag * d) if np.any(cgrad) else 0.0
+    P_fgd = proj(f_grad_d) if np.any(Lc) else 0.0
     chans = []
     for ch in range(3):
         L = Lc[ch]
         if np.any(L):
-            P_mom = reference_projection(vol * d, R, size, weights=lambda s, F, L=L: 2j * np.pi * (s @ L) * F)
+            P_mom = proj(vol * d, weights=lambda s, F, L=L: 2j * np.pi * (s @ L) * F)
             P_m = P_mom - (V @ L) * P_fgd
         else:
             P_m = 0.0

@@ -24,12 +24,13 @@ N_FIELDS = 5
 
 
 @njit(**PJIT)
-def _shaded_field(vol, offset, coef, need_grad, out):
+def _shaded_field(vol, offset, coef, need_grad, inv_sp, out):
     """out[k+1, j+1, i+1, ch] = sum of coef[ch, :] * (f - offset, |grad f|, gx, gy, gz).
 
     ``out`` is (nz+2, ny+2, nx+2, nch) float32 and pre-zeroed (the padding layer stays zero).
     The gradient uses numpy.gradient's stencil (central differences inside, one-sided at the
-    faces) per voxel unit; every axis has at least two voxels.
+    faces), divided by the voxel spacing (``inv_sp`` = 1/(dx, dy, dz)): per unit of physical
+    length; every axis has at least two voxels.
     """
     nz, ny, nx = vol.shape
     nch = out.shape[3]
@@ -60,6 +61,9 @@ def _shaded_field(vol, offset, coef, need_grad, out):
                         gz = np.float64(vol[k, j, i]) - np.float64(vol[k - 1, j, i])
                     else:
                         gz = 0.5 * (np.float64(vol[k + 1, j, i]) - np.float64(vol[k - 1, j, i]))
+                    gx *= inv_sp[0]
+                    gy *= inv_sp[1]
+                    gz *= inv_sp[2]
                     gm = math.sqrt(gx * gx + gy * gy + gz * gz)
                 for ch in range(nch):
                     out[k + 1, j + 1, i + 1, ch] = np.float32(
