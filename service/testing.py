@@ -1,0 +1,85 @@
+"""A live server in a subprocess, for tests and scripts: real uvicorn on 127.0.0.1, a free port.
+
+    with LiveServer(data_dir) as srv:
+        httpx.get(srv.url + "/api/health")
+"""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    def __init__(self, data_dir, *, env: dict | None = None, demo: bool = True, startup_timeout: float = 300.0):
+        self.data_dir = Path(data_dir)
+        self.extra_env = dict(env or {})
+        self.demo = demo
+        self.startup_timeout = startup_timeout
+        self.proc: subprocess.Popen | None = None
+        self.port = None
+        self.log_path = self.data_dir.parent / f"{self.data_dir.name}-server.log"
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> "LiveServer":
+        self.port = free_port()
+        env = dict(os.environ)
+        env.update(self.extra_env)
+        env["FVR_DATA_DIR"] = str(self.data_dir)
+        env["FVR_DEMO"] = "1" if self.demo else "0"
+        cmd = [sys.executable, "-m", "fvr_numba.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+               "--log-level", "warning"]
+        self._log = open(self.log_path, "ab")
+        root = Path(__file__).resolve().parent.parent
+        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root)
+        deadline = time.monotonic() + self.startup_timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+            try:
+                with urllib.request.urlopen(self.url + "/api/health", timeout=2) as r:
+                    if r.status == 200:
+                        return self
+            except OSError:
+                time.sleep(0.2)
+        self.stop()
+        raise RuntimeError(f"server did not start within {self.startup_timeout} s:\n{self.log()}")
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-4000:]
+        except OSError:
+            return ""
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        if getattr(self, "_log", None):
+            self._log.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()

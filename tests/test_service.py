@@ -1,0 +1,473 @@
+"""The HTTP service against a live uvicorn on 127.0.0.1 (a subprocess, as users run it)."""
+import gzip
+import io
+import json
+import struct
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+import fvr_numba as fvr
+from fvr_numba import imaging
+from fvr_numba import io as fio
+from service.testing import LiveServer
+
+pytestmark = pytest.mark.timeout(600)
+
+MAX_UPLOAD_MB = 6
+MAX_VOXELS = 2_000_000
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    data = tmp_path_factory.mktemp("svc") / "data"
+    srv = LiveServer(data, env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB), "FVR_MAX_VOXELS": str(MAX_VOXELS),
+                                "FVR_CACHE_MB": "64"}).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        yield c
+
+
+def _phantom(shape=(24, 28, 20), dtype=np.float32):
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in shape], indexing="ij")
+    v = ((x / 0.7) ** 2 + (y / 0.5) ** 2 + (z / 0.6) ** 2 < 1).astype(np.float32) * 100
+    v[(np.abs(x - 0.3) < 0.15) & (np.abs(y) < 0.2)] += 50  # an off-centre rod: views differ
+    return v.astype(dtype)
+
+
+def _npy_bytes(v):
+    bio = io.BytesIO()
+    np.save(bio, v)
+    return bio.getvalue()
+
+
+def _upload(client, name, data, **params):
+    return client.post("/api/volumes", params=params, files={"file": (name, data, "application/octet-stream")})
+
+
+def _wait_ready(client, vid, timeout=120):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        r = client.get(f"/api/volumes/{vid}")
+        assert r.status_code == 200, r.text
+        rec = r.json()
+        assert 0.0 <= rec["progress"] <= 1.0
+        if rec["status"] != "preparing":
+            assert rec["status"] == "ready", rec
+            return rec
+        time.sleep(0.05)
+    raise AssertionError(f"{vid} not ready after {timeout} s")
+
+
+def _png(resp):
+    assert resp.status_code == 200, resp.text
+    return np.asarray(Image.open(io.BytesIO(resp.content)))
+
+
+def _data_files(server):
+    return sorted(p.name for p in server.data_dir.iterdir() if p.is_file())
+
+
+# ---------------------------------------------------------------------------- basics
+def test_health_page_docs_and_headers(client):
+    h = client.get("/api/health").json()
+    assert h["status"] == "ok" and h["demo"] and h["limits"]["max_voxels"] == MAX_VOXELS
+    page = client.get("/")
+    assert page.status_code == 200 and "fvr-numba" in page.text
+    csp = page.headers["content-security-policy"]
+    assert "default-src 'self'" in csp and "blob:" in csp
+    assert page.headers["x-content-type-options"] == "nosniff"
+    for asset in ("/static/app.js", "/static/style.css", "/static/favicon.svg"):
+        assert client.get(asset).status_code == 200, asset
+    docs = client.get("/docs")
+    assert docs.status_code == 200 and "swagger" in docs.text.lower()
+    assert "cdn." not in docs.text  # the page must work offline
+    spec = client.get("/openapi.json").json()
+    for path in ("/api/volumes", "/api/volumes/{vid}", "/api/volumes/{vid}/view.{fmt}"):
+        assert path in spec["paths"], path
+
+
+def test_demo_view_matches_the_core(client):
+    demo = client.get("/api/health").json()["demo"]
+    rec = client.get(f"/api/volumes/{demo}").json()
+    assert rec["status"] == "ready" and rec["source"] == "demo" and rec["shape"] == [93, 64, 64]
+    got = _png(client.get(f"/api/volumes/{demo}/view.png", params={"azimuth": 0, "elevation": 0, "roll": 0}))
+    vol, meta = fio.load_demo()
+    rvol, _ = fio.resample_isotropic(vol, meta["spacing"], max_voxels=MAX_VOXELS)
+    assert list(rvol.shape) == rec["render_shape"]
+    spec = fvr.prepare(rvol, quality="balanced", shading=True)
+    img = fvr.render(spec, fvr.View(0, 0, 0))
+    want, _ = imaging.to_uint8(img)
+    assert got.shape == want.shape == tuple(fvr.default_size(rvol.shape))
+    assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
+    # and it is what the projection-slice theorem promises: the sum along z
+    direct = rvol.astype(np.float64).sum(axis=0)
+    ny, nx = direct.shape
+    my, mx = img.shape
+    oy, ox = (my - ny) // 2, (mx - nx) // 2
+    crop = img[oy:oy + ny, ox:ox + nx]
+    assert np.corrcoef(crop.ravel(), direct.ravel())[0, 1] > 0.99
+
+
+# ---------------------------------------------------------------------------- formats
+def _format_payloads(tmp_path):
+    v = _phantom(dtype=np.int16)
+    nz, ny, nx = v.shape
+    out = {"npy": ("p.npy", _npy_bytes(v), {})}
+    bio = io.BytesIO()
+    np.savez_compressed(bio, other=np.zeros(3), vol=v)
+    out["npz"] = ("p.npz", bio.getvalue(), {"array": "vol"})
+    hdr = f"NRRD0004\ntype: short\ndimension: 3\nsizes: {nx} {ny} {nz}\nendian: little\nencoding: gzip\nspacings: 1 1 1\n\n"
+    out["nrrd"] = ("p.nrrd", hdr.encode() + gzip.compress(v.astype("<i2").tobytes()), {})
+    out["raw"] = ("p.raw", v.astype(">i2").tobytes(), {"shape": f"{nz},{ny},{nx}", "dtype": "int16", "byteorder": "big"})
+    nib = pytest.importorskip("nibabel")
+    nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), np.eye(4)), tmp_path / "p.nii.gz")
+    out["nii.gz"] = ("p.nii.gz", (tmp_path / "p.nii.gz").read_bytes(), {})
+    mrcfile = pytest.importorskip("mrcfile")
+    with mrcfile.new(tmp_path / "p.mrc") as m:
+        m.set_data(v)
+    out["mrc"] = ("p.mrc", (tmp_path / "p.mrc").read_bytes(), {})
+    return v, out
+
+
+def test_upload_every_format_and_view(client, tmp_path):
+    v, payloads = _format_payloads(tmp_path)
+    ids = {}
+    for fmt, (name, data, params) in payloads.items():
+        r = _upload(client, name, data, quality="fast", **params)
+        assert r.status_code == 202, (fmt, r.text)
+        body = r.json()
+        for key in ("id", "shape", "dtype", "status", "progress", "error"):
+            assert key in body
+        assert body["shape"] == list(v.shape), fmt
+        assert body["status"] in ("preparing", "ready")
+        ids[fmt] = body["id"]
+    images = {}
+    for fmt, vid in ids.items():
+        rec = _wait_ready(client, vid)
+        assert rec["format"] == fmt and rec["dtype"] == "int16"
+        images[fmt] = _png(client.get(f"/api/volumes/{vid}/view.png", params={"azimuth": 30, "elevation": 10}))
+    ref = images["npy"]
+    for fmt, img in images.items():  # the same voxels give the same picture whatever the container
+        assert img.shape == ref.shape and np.abs(img.astype(int) - ref.astype(int)).max() <= 1, fmt
+    listed = {r["id"] for r in client.get("/api/volumes").json()}
+    assert set(ids.values()) <= listed
+
+
+def test_same_upload_same_id_at_once(client):
+    data = _npy_bytes(_phantom())
+    a = _upload(client, "same.npy", data, quality="fast")
+    assert a.status_code == 202
+    _wait_ready(client, a.json()["id"])
+    t0 = time.perf_counter()
+    b = _upload(client, "renamed.npy", data, quality="fast")
+    assert b.status_code == 202 and b.json()["id"] == a.json()["id"] and b.json()["status"] == "ready"
+    assert time.perf_counter() - t0 < 2.0
+    c = _upload(client, "same.npy", data, quality="fast", shading="false")
+    assert c.json()["id"] != a.json()["id"]  # settings are part of the id
+    _wait_ready(client, c.json()["id"])
+    raw = client.post("/api/volumes", params={"quality": "fast", "filename": "same.npy"}, content=data,
+                      headers={"content-type": "application/octet-stream"})
+    assert raw.status_code == 202 and raw.json()["id"] == a.json()["id"]
+
+
+# ---------------------------------------------------------------------------- views
+@pytest.fixture(scope="module")
+def vid(client):
+    r = _upload(client, "phantom.npy", _npy_bytes(_phantom()), quality="fast")
+    assert r.status_code == 202
+    return _wait_ready(client, r.json()["id"])["id"]
+
+
+def test_view_formats_sizes_and_preview(client, vid):
+    url = f"/api/volumes/{vid}/view"
+    a = _png(client.get(url + ".png", params={"size": 96}))
+    assert a.shape == (96, 96) and a.dtype == np.uint8 and a.max() > 200
+    b = client.get(url + ".png", params={"width": 80, "height": 48})
+    assert _png(b).shape == (48, 80)
+    p = client.get(url + ".jpg", params={"size": 96, "preview": "true"})
+    assert p.headers["content-type"] == "image/jpeg"
+    assert Image.open(io.BytesIO(p.content)).size == (48, 48)
+    w = client.get(url + ".webp", params={"size": 64})
+    assert w.headers["content-type"] == "image/webp" and Image.open(io.BytesIO(w.content)).size == (64, 64)
+    turned = _png(client.get(url + ".png", params={"size": 96, "azimuth": 90}))
+    assert np.abs(turned.astype(int) - a.astype(int)).mean() > 3  # the view moved
+    assert "render;dur=" in b.headers["server-timing"]
+    lo, hi = map(float, b.headers["x-fvr-window"].split(","))
+    assert lo < hi
+
+
+def test_lit_xray_window_and_depth_cue(client, vid):
+    url = f"/api/volumes/{vid}/view.png"
+    lit = _png(client.get(url, params={"size": 64, "lights": "right:ff3333,top:33ff33", "ambient": 0.2}))
+    assert lit.shape == (64, 64, 3)
+    amb = _png(client.get(url, params={"size": 64, "ambient": 0.5}))
+    assert amb.shape == (64, 64, 3)
+    xr = _png(client.get(url, params={"size": 64, "mode": "xray"}))
+    assert xr[0, 0] > 200 and xr[32, 32] < xr[0, 0]  # background transmits, the object attenuates
+    inv = _png(client.get(url, params={"size": 64, "mode": "xray", "invert": "true"}))
+    assert inv[0, 0] < 50
+    win = _png(client.get(url, params={"size": 64, "window": "0,100", "gamma": 2}))
+    assert win.shape == (64, 64)
+    dc = _png(client.get(url, params={"size": 64, "depth_cue": 0.8}))
+    assert dc.shape == (64, 64)
+
+
+def test_etag_round_trip(client, vid):
+    url = f"/api/volumes/{vid}/view.png"
+    params = {"size": 64, "azimuth": 12.5}
+    a = client.get(url, params=params)
+    etag = a.headers["etag"]
+    assert a.status_code == 200 and etag.startswith('"')
+    b = client.get(url, params=params, headers={"If-None-Match": etag})
+    assert b.status_code == 304 and b.headers["etag"] == etag and not b.content
+    c = client.get(url, params=params)
+    assert c.content == a.content and c.headers["etag"] == etag
+    d = client.get(url, params={"size": 64, "azimuth": 13})
+    assert d.headers["etag"] != etag
+
+
+def test_concurrent_views_are_safe(client, vid, server):
+    results, errors = {}, []
+
+    def worker(i):
+        try:
+            with httpx.Client(base_url=server.url, timeout=60) as c:
+                r = c.get(f"/api/volumes/{vid}/view.png", params={"size": 80, "azimuth": 7 * (i % 4), "elevation": 3.3})
+                results[i] = (r.status_code, r.content)
+        except Exception as exc:  # pragma: no cover
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(12)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors and len(results) == 12
+    assert all(code == 200 for code, _ in results.values())
+    for i in range(4, 12):
+        assert results[i][1] == results[i % 4][1]
+    assert server.alive()
+
+
+# ---------------------------------------------------------------------------- errors
+def _detail(r, status):
+    assert r.status_code == status, (r.status_code, r.text)
+    body = r.json()
+    assert isinstance(body.get("detail"), str) and body["detail"], body
+    assert "Traceback" not in r.text
+    return body["detail"]
+
+
+def test_view_parameter_errors(client, vid):
+    url = f"/api/volumes/{vid}/view.png"
+    bad = [
+        {"azimuth": "nan"}, {"elevation": "inf"}, {"roll": "abc"}, {"size": 0}, {"size": 100000},
+        {"width": 5}, {"depth_cue": 2}, {"ambient": -1}, {"gamma": 0},
+        {"lights": ",".join(["right:ffffff"] * 9)}, {"lights": "right:ggg"}, {"lights": "up:12345"},
+        {"lights": "nowhere"}, {"window": "5,1"}, {"window": "x"}, {"mode": "mip"}, {"preview": "maybe"},
+        {"zoom": 0}, {"k": -1},
+    ]
+    for params in bad:
+        _detail(client.get(url, params=params), 422)
+    _detail(client.get(f"/api/volumes/{vid}/view.gif"), 422)
+
+
+def test_id_errors(client):
+    for vid in ("not-an-id", "../../etc/passwd", "ABCDEF0123456789abcdef01", "0" * 25):
+        r = client.get(f"/api/volumes/{vid}")
+        assert r.status_code in (404, 422), vid
+        assert "detail" in r.json()
+    _detail(client.get("/api/volumes/" + "0" * 24), 404)
+    _detail(client.get("/api/volumes/" + "0" * 24 + "/view.png"), 404)
+    _detail(client.delete("/api/volumes/" + "0" * 24), 404)
+
+
+def test_lights_need_shading(client):
+    r = _upload(client, "flat.npy", _npy_bytes(_phantom() + 1), quality="fast", shading="false")
+    vid = _wait_ready(client, r.json()["id"])["id"]
+    d = _detail(client.get(f"/api/volumes/{vid}/view.png", params={"lights": "right"}), 422)
+    assert "shading" in d
+    assert client.get(f"/api/volumes/{vid}/view.png", params={"ambient": 0.3}).status_code == 200
+
+
+def test_409_while_preparing(client):
+    v = (np.random.default_rng(1).random((100, 110, 120)) * 255).astype(np.uint8)  # 1.3 M voxels, 'high'
+    r = _upload(client, "slow.npy", _npy_bytes(v), quality="high", shading="true")
+    assert r.status_code == 202
+    vid = r.json()["id"]
+    assert r.json()["status"] == "preparing"
+    v1 = client.get(f"/api/volumes/{vid}/view.png")
+    assert v1.status_code == 409 and "preparing" in v1.json()["detail"]
+    seen = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120:
+        rec = client.get(f"/api/volumes/{vid}").json()
+        seen.append(rec["progress"])
+        if rec["status"] != "preparing":
+            break
+        time.sleep(0.05)
+    assert rec["status"] == "ready" and seen[-1] == 1.0
+    assert any(0.1 < p < 1.0 for p in seen), seen  # progress was reported in between
+    assert all(a <= b + 1e-9 for a, b in zip(seen, seen[1:]))  # progress only grows
+    assert client.get(f"/api/volumes/{vid}/view.png", params={"size": 32}).status_code == 200
+    assert client.delete(f"/api/volumes/{vid}").status_code == 204
+
+
+def test_upload_errors_store_nothing(client, server, tmp_path):
+    before_files = _data_files(server)
+    before_ids = {r["id"] for r in client.get("/api/volumes").json()}
+    v = _phantom()
+    good = _npy_bytes(v)
+    obj = io.BytesIO()
+    np.save(obj, np.empty((2, 2, 2), dtype=object), allow_pickle=True)
+    huge_hdr = io.BytesIO()
+    np.lib.format.write_array_header_1_0(huge_hdr, {"descr": "<f4", "fortran_order": False, "shape": (200, 200, 200)})
+    lie_hdr = io.BytesIO()
+    np.lib.format.write_array_header_1_0(lie_hdr, {"descr": "<u1", "fortran_order": False, "shape": (100, 100, 100)})
+    bomb_hdr = b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 32 32 32\nencoding: gzip\n\n"
+    nib = pytest.importorskip("nibabel")
+    nib.save(nib.Nifti1Image(v, np.eye(4)), tmp_path / "a.nii")
+    nii = (tmp_path / "a.nii").read_bytes()
+    cases = [
+        ("trunc.npy", good[: len(good) // 3], {}, 400, "truncated"),
+        ("pickle.npy", obj.getvalue(), {}, 400, "pickle"),
+        ("flat.npy", _npy_bytes(np.zeros((8, 8), np.float32)), {}, 400, "3D"),
+        ("four.npy", _npy_bytes(np.zeros((2, 3, 4, 5), np.float32)), {}, 400, "3D"),
+        ("empty.npy", _npy_bytes(np.zeros((0, 3, 3), np.float32)), {}, 400, ""),
+        ("complex.npy", _npy_bytes(np.zeros((3, 3, 3), np.complex64)), {}, 400, "complex"),
+        ("nan.npy", _npy_bytes(np.full((3, 3, 3), np.nan, np.float32)), {}, 400, "NaN"),
+        ("inf.npy", _npy_bytes(np.full((3, 3, 3), np.inf, np.float32)), {}, 400, "Inf"),
+        ("huge.npy", huge_hdr.getvalue() + b"\0" * 64, {}, 413, "voxels"),
+        ("lie.npy", lie_hdr.getvalue() + b"\0" * 64, {}, 400, "truncated"),
+        ("bad.npz", b"PK\x03\x04" + b"\0" * 100, {}, 400, ""),
+        ("bad.nrrd", b"NRRD0004\ntype: short\n", {}, 400, ""),
+        ("bomb.nrrd", bomb_hdr + gzip.compress(b"\0" * (32 << 20), compresslevel=1), {}, 400, "bomb"),
+        ("trunc.nii", nii[:600], {}, 400, "truncated"),
+        ("bomb.nii.gz", gzip.compress(nii + b"\0" * (32 << 20), compresslevel=1), {}, 400, "bomb"),
+        ("size.raw", b"\0" * 1000, {"shape": "10,10,10", "dtype": "uint16"}, 400, "exactly"),
+        ("noshape.raw", b"\0" * 1000, {}, 422, "shape"),
+        ("shape.raw", b"\0" * 1000, {"shape": "0,10,10"}, 422, "shape"),
+        ("shape2.raw", b"\0" * 1000, {"shape": "-5,10,10"}, 422, "shape"),
+        ("shape3.raw", b"\0" * 1000, {"shape": "99999,99999,99999", "dtype": "uint8"}, 413, "voxels"),
+        ("notes.txt", b"just some text, not a volume" * 10, {}, 415, "unsupported"),
+        ("empty.npy", b"", {}, 400, "empty"),
+        ("good.npy", good, {"quality": "ultra"}, 422, ""),
+        ("good.npy", good, {"spacing": "1,nan,1"}, 422, ""),
+    ]
+    for name, data, params, status, match in cases:
+        d = _detail(_upload(client, name, data, **params), status)
+        assert match.lower() in d.lower(), (name, d)
+    # wrong content type, missing field
+    _detail(client.post("/api/volumes", content=b"hello", headers={"content-type": "text/plain"}), 415)
+    _detail(client.post("/api/volumes", files={"other": ("a.npy", good)}), 422)
+    broken = client.post("/api/volumes", content=b"--x\r\nbroken", headers={"content-type": "multipart/form-data; boundary=x"})
+    _detail(broken, broken.status_code if broken.status_code in (400, 422) else 400)
+    # hostile file names are never paths: the upload is stored by content hash only
+    _detail(_upload(client, "y" * 9000 + ".npy", good), 400)  # over the multipart header limit
+    for name in ("../../../../tmp/evil.npy", "a\x00b.npy", "..\\..\\win.npy", "x" * 1000 + ".npy"):
+        r = _upload(client, name, _npy_bytes(v + len(name)), quality="fast")
+        assert r.status_code == 202, r.text
+        rec = _wait_ready(client, r.json()["id"])
+        assert "/" not in rec["name"] and "\x00" not in rec["name"] and len(rec["name"]) <= 100
+        assert client.delete(f"/api/volumes/{rec['id']}").status_code == 204
+    assert _data_files(server) == before_files
+    assert {r["id"] for r in client.get("/api/volumes").json()} == before_ids
+    assert not list((server.data_dir / "tmp").iterdir())
+    assert server.alive() and client.get("/api/health").status_code == 200
+
+
+def test_upload_limit_enforced_while_streaming(client, server):
+    limit = MAX_UPLOAD_MB << 20
+    # a declared Content-Length over the limit is refused before reading the body
+    big = b"\0" * (limit + (1 << 20))
+    _detail(_upload(client, "big.npy", big), 413)
+
+    # a chunked upload with no length, over a raw socket: the 413 arrives once the limit is
+    # passed, while we are still sending (the server does not wait for the end of the body)
+    import select
+    import socket
+
+    sock = socket.create_connection(("127.0.0.1", server.port), timeout=30)
+    sock.sendall(b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
+                 b"Content-Type: multipart/form-data; boundary=B\r\n\r\n")
+
+    def chunk(data):
+        sock.sendall(b"%x\r\n" % len(data) + data + b"\r\n")
+
+    chunk(b'--B\r\nContent-Disposition: form-data; name="file"; filename="s.npy"\r\n\r\n')
+    sent, answer = 0, b""
+    try:
+        while sent < 4 * limit:
+            chunk(b"\0" * (256 << 10))
+            sent += 256 << 10
+            if select.select([sock], [], [], 0)[0]:
+                answer = sock.recv(65536)
+                break
+        if not answer:
+            sock.settimeout(10)
+            answer = sock.recv(65536)
+    except (BrokenPipeError, ConnectionResetError):
+        answer = answer or sock.recv(65536)
+    finally:
+        sock.close()
+    assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
+    assert b"limit" in answer
+    assert sent < limit + (4 << 20), sent
+    assert not list((server.data_dir / "tmp").iterdir())
+    assert client.get("/api/health").status_code == 200
+
+
+def test_too_many_voxels_is_413(client):
+    v = np.zeros((130, 130, 130), np.uint8)  # 2.2 M voxels > FVR_MAX_VOXELS, 2.2 MB < upload limit
+    d = _detail(_upload(client, "many.npy", _npy_bytes(v)), 413)
+    assert "voxels" in d
+
+
+def test_delete(client, server):
+    r = _upload(client, "del.npy", _npy_bytes(_phantom() * 2), quality="fast")
+    vid = _wait_ready(client, r.json()["id"])["id"]
+    assert f"{vid}.fvr" in _data_files(server)
+    assert client.delete(f"/api/volumes/{vid}").status_code == 204
+    _detail(client.get(f"/api/volumes/{vid}"), 404)
+    _detail(client.get(f"/api/volumes/{vid}/view.png"), 404)
+    assert f"{vid}.fvr" not in _data_files(server) and f"{vid}.json" not in _data_files(server)
+
+
+# ---------------------------------------------------------------------------- restart (last: it replaces the server)
+def test_restart_keeps_volumes_and_token_guards_writes(server, client, vid):
+    before = {r["id"]: r for r in client.get("/api/volumes").json()}
+    ref = client.get(f"/api/volumes/{vid}/view.png", params={"size": 72, "azimuth": 40}).content
+    server.stop()
+    server.extra_env["FVR_TOKEN"] = "s3cret-token"
+    t0 = time.monotonic()
+    server.start()
+    restart = time.monotonic() - t0
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        after = {r["id"]: r for r in c.get("/api/volumes").json()}
+        assert set(after) == set(before)
+        for k, rec in after.items():
+            assert rec["status"] == "ready"
+            assert rec["prepare_seconds"] == before[k]["prepare_seconds"]  # not recomputed
+        again = c.get(f"/api/volumes/{vid}/view.png", params={"size": 72, "azimuth": 40})
+        assert again.status_code == 200 and again.content == ref
+        # the token guards POST and DELETE, not reads
+        data = _npy_bytes(_phantom() * 3)
+        _detail(_upload(c, "t.npy", data, quality="fast"), 401)
+        _detail(c.post("/api/volumes", params={"quality": "fast"}, files={"file": ("t.npy", data)},
+                       headers={"Authorization": "Bearer wrong"}), 401)
+        _detail(c.delete(f"/api/volumes/{vid}"), 401)
+        ok = c.post("/api/volumes", params={"quality": "fast"}, files={"file": ("t.npy", data)},
+                    headers={"Authorization": "Bearer s3cret-token"})
+        assert ok.status_code == 202
+        assert c.delete(f"/api/volumes/{vid}", headers={"Authorization": "Bearer s3cret-token"}).status_code == 204
+    assert restart < 120
