@@ -2,10 +2,13 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.venv/numba-cache
+HOST ?= 127.0.0.1
+PORT ?= 8000
 
-.PHONY: serve test install bench clean
+.PHONY: serve test install browser bench clean
 
 $(BIN)/python:
+	$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11+ is needed (PY=python3.11 make ...)"'
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
@@ -19,10 +22,16 @@ $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
 
 install: $(VENV)/.installed
 
-serve: $(VENV)/.installed
-	$(BIN)/fvr serve --host 127.0.0.1 --port 8000
+# The browser test drives Debian's chromium (never `playwright install`).
+browser:
+	@command -v chromium >/dev/null 2>&1 || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	  || echo "warning: could not install chromium; the browser test will be skipped (and fails under CI=true)"
 
-test: $(VENV)/.installed-test
+# Starts the service with the demo CT head prepared and the kernels compiled before it listens.
+serve: $(VENV)/.installed
+	$(BIN)/fvr serve --host $(HOST) --port $(PORT)
+
+test: $(VENV)/.installed-test browser
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.installed-test

@@ -41,30 +41,30 @@ def _load(args):
 
 def _prepared(args, shading: bool):
     import fvr_numba as fvr
-    from . import io as fio
 
     vol, meta = _load(args)
-    sp = meta["spacing"]
-    if not args.no_isotropic:
-        vol, sp = fio.resample_isotropic(vol, sp)
+    sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     t0 = time.perf_counter()
-    spec = fvr.prepare(vol, quality=args.quality, shading=shading)
+    spec = fvr.prepare(vol, quality=args.quality, shading=shading, spacing=sp)
     return spec, time.perf_counter() - t0
 
 
-def _geometry(shape, size, zoom):
+def _geometry(spec, size, zoom):
+    """The volume's physical diagonal fits the image; one pixel per smallest spacing by default."""
     import fvr_numba as fvr
 
-    d = fvr.default_size(shape)
+    p0 = min(spec.spacing)
+    d = fvr.default_size(spec.shape, p0, spec.spacing)
     my, mx = (size, size) if size else d
-    return (my, mx), max(d) / min(my, mx) / zoom
+    return (my, mx), p0 * max(d) / min(my, mx) / zoom
 
 
 def _render_kw(args):
     from . import imaging
 
     lights = imaging.parse_lights(args.light) if args.light else []
-    return dict(depth_cue=args.depth_cue, ambient=args.ambient, lights=lights or None, preview=False)
+    return dict(depth_cue=args.depth_cue, depth_cue_mode=args.depth_cue_mode, ambient=args.ambient,
+                lights=lights or None, preview=False)
 
 
 def _display_kw(args):
@@ -103,7 +103,7 @@ def cmd_render(args) -> int:
 
     kw = _render_kw(args)
     spec, tprep = _prepared(args, shading=bool(kw["lights"]))
-    size, pixel = _geometry(spec.shape, args.size, args.zoom)
+    size, pixel = _geometry(spec, args.size, args.zoom)
     view = fvr.View(args.azimuth, args.elevation, args.roll)
     t0 = time.perf_counter()
     img = fvr.render(spec, view, size, pixel_size=pixel, **kw)
@@ -135,7 +135,7 @@ def cmd_turntable(args) -> int:
         raise ValueError(f"-n must be between 1 and 3600, got {args.frames}")
     kw = _render_kw(args)
     spec, tprep = _prepared(args, shading=bool(kw["lights"]))
-    size, pixel = _geometry(spec.shape, args.size, args.zoom)
+    size, pixel = _geometry(spec, args.size, args.zoom)
     R0 = fvr.View(args.azimuth, args.elevation, args.roll).matrix
     frames = []
     t0 = time.perf_counter()
@@ -162,18 +162,15 @@ def cmd_turntable(args) -> int:
 
 def cmd_info(args) -> int:
     import fvr_numba as fvr
-    from . import io as fio
 
     vol, meta = _load(args)
-    sp = meta["spacing"]
-    rvol, rsp = fio.resample_isotropic(vol, sp) if not args.no_isotropic else (vol, sp)
+    sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     stats = {
         "file": "demo" if args.volume == "demo" else str(Path(args.volume).name),
         "format": meta["format"], "shape_zyx": list(vol.shape), "dtype": meta["dtype"],
         "spacing_zyx": list(sp), "min": float(vol.min()), "max": float(vol.max()),
         "mean": float(vol.mean(dtype=np.float64)), "voxels": int(vol.size), "bytes": int(vol.nbytes),
-        "render_shape_zyx": list(rvol.shape), "render_spacing": list(rsp),
-        "default_view_size": list(fvr.default_size(rvol.shape)),
+        "default_view_size": list(fvr.default_size(vol.shape, min(sp), sp)),
     }
     if args.json:
         print(json.dumps(stats, indent=1))
@@ -191,7 +188,7 @@ def _volume_args(p):
     p.add_argument("--byteorder", default="little", choices=["little", "big"], help=".raw byte order")
     p.add_argument("--array", help=".npz: the member to read (default the first)")
     p.add_argument("--spacing", help="z,y,x voxel spacing (overrides the file's)")
-    p.add_argument("--no-isotropic", action="store_true", help="do not resample anisotropic voxels to cubes")
+    p.add_argument("--voxel-units", action="store_true", help="ignore the file's voxel spacing (cubic voxels)")
 
 
 def _view_args(p):
@@ -201,6 +198,7 @@ def _view_args(p):
     p.add_argument("--size", type=int, help="square image side in pixels; the volume's diagonal fits it")
     p.add_argument("--zoom", type=float, default=1.0, help="magnification on top of the fit")
     p.add_argument("--depth-cue", type=float, default=0.0, help="0..1: fade with distance")
+    p.add_argument("--depth-cue-mode", choices=["linear", "sine"], default="linear")
     p.add_argument("--ambient", type=float, help="ambient term (gives RGB)")
     p.add_argument("--light", action="append", help="direction:colour, e.g. right:red or top-left:33ff33 (repeat, up to 8)")
     p.add_argument("--window", default="auto", help="'auto' or lo,hi")

@@ -646,36 +646,6 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
     return read_mrc(path, max_voxels=max_voxels)
 
 
-# ---------------------------------------------------------------------------- geometry
-def resample_isotropic(volume: np.ndarray, spacing, *, max_voxels: int = DEFAULT_MAX_VOXELS,
-                       growth: float = 4.0):
-    """Resample an anisotropic volume to cubic voxels (linear interpolation).
-
-    The renderer works in voxel units, so a CT with 1.5 mm slices and 3.2 mm pixels would look
-    stretched.  The target spacing is the finest axis's, made coarser when the result would
-    exceed ``growth`` times the input's voxels or ``max_voxels``.  Returns
-    ``(float32 volume, (s, s, s))``; an already-isotropic volume is returned as it is.
-    """
-    sp = np.asarray(spacing, dtype=np.float64)
-    if sp.shape != (3,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
-        raise VolumeError(f"spacing must be three positive numbers, got {spacing!r}")
-    if sp.max() / sp.min() < 1.01:
-        return volume, tuple(float(s) for s in sp)
-    extent = np.asarray(volume.shape, dtype=np.float64) * sp
-    target = float(sp.min())
-    budget = min(float(max_voxels), growth * float(volume.size))
-    while True:
-        new = np.maximum(2, np.round(extent / target)).astype(int)
-        if float(np.prod(new)) <= budget:
-            break
-        target *= 1.02
-    from scipy import ndimage
-
-    zoom = new / np.asarray(volume.shape, dtype=np.float64)
-    out = ndimage.zoom(np.asarray(volume, dtype=np.float32), zoom, order=1, mode="nearest", grid_mode=True)
-    return np.ascontiguousarray(out, dtype=np.float32), (target, target, target)
-
-
 # ---------------------------------------------------------------------------- demo
 DEMO_PATH = Path(__file__).resolve().parent / "data" / "headsq_quarter.npz"
 

@@ -134,6 +134,7 @@ class ViewParams:
         height: Side = None,
         zoom: Annotated[float, Query(ge=0.05, le=50.0, allow_inf_nan=False, description="magnification on top of the fit")] = 1.0,
         depth_cue: Annotated[float, Query(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0,
+        depth_cue_mode: Literal["linear", "sine"] = "linear",
         ambient: Annotated[float | None, Query(ge=0.0, le=100.0, allow_inf_nan=False, description="ambient term; gives RGB")] = None,
         lights: Annotated[str | None, Query(max_length=512, description="e.g. right:ff3333,top:33ff33 (at most 8)")] = None,
         preview: bool = False,
@@ -151,17 +152,21 @@ class ViewParams:
             raise HTTPException(422, str(exc)) from None
         self.view = fvr.View(azimuth, elevation, roll)
         self.size, self.width, self.height, self.zoom = size, width, height, zoom
-        self.depth_cue, self.ambient, self.preview = depth_cue, ambient, preview
+        self.depth_cue, self.depth_cue_mode, self.ambient, self.preview = depth_cue, depth_cue_mode, ambient, preview
         self.gamma, self.invert, self.mode, self.k, self.quality = gamma, invert, mode, k, quality
         self.key = (
             float(azimuth), float(elevation), float(roll), size, width, height, float(zoom),
-            float(depth_cue), ambient, tuple((l.direction, l.color) for l in self.lights), bool(preview),
+            float(depth_cue), depth_cue_mode, ambient, tuple((l.direction, l.color) for l in self.lights), bool(preview),
             self.window, float(gamma), bool(invert), mode, k, quality,
         )
 
-    def geometry(self, shape):
-        """(size, pixel_size) for a volume of ``shape``: the diagonal fits the smaller side."""
-        d = fvr.default_size(shape)
+    def geometry(self, shape, spacing=(1.0, 1.0, 1.0)):
+        """(size, pixel_size) for a volume: its (physical) diagonal fits the smaller side.
+
+        Without size/width/height the image is the core's default: the diagonal at one pixel
+        per smallest voxel spacing."""
+        p0 = min(spacing)
+        d = fvr.default_size(shape, p0, spacing)
         if self.size is not None:
             my = mx = self.size
         elif self.width is not None or self.height is not None:
@@ -169,7 +174,7 @@ class ViewParams:
             my = self.height or self.width
         else:
             my, mx = d
-        pixel = max(d) / min(my, mx) / self.zoom
+        pixel = p0 * max(d) / min(my, mx) / self.zoom
         return (my, mx), pixel
 
 
@@ -314,8 +319,8 @@ def _check_token(request: Request) -> None:
 VolumeId = Annotated[str, PathParam(pattern=ID_PATTERN, description="24 hex digits")]
 
 
-def _upload_settings(fmt, quality, shading, isotropic, shape, dtype, byteorder, array, spacing):
-    s = {"format": fmt, "quality": quality, "shading": bool(shading), "isotropic": bool(isotropic),
+def _upload_settings(fmt, quality, shading, physical, shape, dtype, byteorder, array, spacing):
+    s = {"format": fmt, "quality": quality, "shading": bool(shading), "physical": bool(physical),
          "spacing": spacing}
     if fmt == "raw":
         s.update(shape=list(shape), dtype=str(dtype), byteorder=byteorder)
@@ -324,12 +329,16 @@ def _upload_settings(fmt, quality, shading, isotropic, shape, dtype, byteorder, 
     return s
 
 
-def _read_and_condition(path, filename, fmt, shape, dtype, byteorder, array, spacing, isotropic, max_voxels):
+def _read(path, filename, fmt, shape, dtype, byteorder, array, spacing, physical, max_voxels):
     vol, meta = fio.read_volume(path, name=filename, fmt=fmt, shape=shape, dtype=dtype,
                                 byteorder=byteorder, array=array, max_voxels=max_voxels)
-    sp = tuple(spacing) if spacing is not None else tuple(meta["spacing"])
-    rvol, rsp = (fio.resample_isotropic(vol, sp, max_voxels=max_voxels) if isotropic else (vol, sp))
-    return vol.shape, meta, sp, rvol, rsp
+    if spacing is not None:
+        sp = tuple(spacing)
+    elif physical:
+        sp = tuple(meta["spacing"])
+    else:
+        sp = (1.0, 1.0, 1.0)
+    return vol, meta, sp
 
 
 # ---------------------------------------------------------------------------- the app
@@ -364,19 +373,17 @@ def _warm(store: Store) -> dict:
 
 def _ensure_demo(store: Store) -> None:
     vol, meta = fio.load_demo()
-    settings = {"demo": True, "quality": "balanced", "shading": True, "isotropic": True}
+    settings = {"demo": True, "quality": "balanced", "shading": True, "physical": True}
     sha = hashlib.sha256(fio.DEMO_PATH.read_bytes()).hexdigest()
     vid = volume_id(sha, settings)
     store.demo_id = vid
     rec = store.get(vid)
     if rec is not None and rec.status == "ready":
         return
-    rvol, rsp = fio.resample_isotropic(vol, meta["spacing"], max_voxels=store.settings.max_voxels)
     rec = Record(id=vid, name=meta["name"], shape=list(vol.shape), dtype=meta["dtype"], format="npz",
-                 spacing=list(meta["spacing"]), quality="balanced", shading=True,
-                 render_shape=list(rvol.shape), render_spacing=list(rsp), source="demo",
+                 spacing=list(meta["spacing"]), quality="balanced", shading=True, source="demo",
                  created=0.0)
-    store.submit(rec, rvol, wait=True)
+    store.submit(rec, vol, wait=True)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -472,7 +479,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         array: Annotated[str | None, Query(max_length=128, description=".npz: member name (default the first)")] = None,
         format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc"] | None, Query(description="override detection by file name")] = None,
         spacing: Annotated[str | None, Query(max_length=64, description="z,y,x voxel spacing (overrides the file's)")] = None,
-        isotropic: Annotated[bool, Query(description="resample anisotropic voxels to cubes before preparing")] = True,
+        physical: Annotated[bool, Query(description="render with the file's voxel spacing (false: cubic voxels)")] = True,
         filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
     ):
         """Upload a volume (multipart field ``file``); answers 202 with its record at once while
@@ -498,21 +505,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             fmt = format or fio.detect_format(fname, head)
             if fmt == "raw" and raw_shape is None:
                 raise HTTPException(422, "a .raw upload needs the query shape=z,y,x (and dtype, byteorder)")
-            settings_key = _upload_settings(fmt, quality, shading, isotropic, raw_shape, dtype, byteorder, array,
+            settings_key = _upload_settings(fmt, quality, shading, physical, raw_shape, dtype, byteorder, array,
                                             list(sp) if sp else None)
             vid = volume_id(sink.sha.hexdigest(), settings_key)
             existing = store.get(vid)
             if existing is not None and existing.status != "failed":
                 return JSONResponse(existing.public(), status_code=202)
-            shape0, meta, sp0, rvol, rsp = await run_in_threadpool(
-                _read_and_condition, sink.path, fname, fmt, raw_shape, dtype, byteorder, array, sp, isotropic,
+            vol, meta, sp0 = await run_in_threadpool(
+                _read, sink.path, fname, fmt, raw_shape, dtype, byteorder, array, sp, physical,
                 store.settings.max_voxels)
         finally:
             sink.discard()
-        rec = Record(id=vid, name=display_name(fname or filename), shape=list(shape0), dtype=meta["dtype"],
-                     format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
-                     render_shape=list(rvol.shape), render_spacing=[float(v) for v in rsp])
-        rec = store.submit(rec, rvol)
+        rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
+                     format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading))
+        rec = store.submit(rec, vol)
         return JSONResponse(rec.public(), status_code=202)
 
     @app.get("/api/volumes", tags=["volumes"])
@@ -550,12 +556,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
             return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
         if cached is None:
-            size, pixel = p.geometry(spec.shape)
+            size, pixel = p.geometry(spec.shape, spec.spacing)
             if p.lights and not spec.shading:
                 raise HTTPException(422, "lights need a volume prepared with shading=true")
             t0 = time.perf_counter()
             with request.app.state.render_slots:
                 img = fvr.render(spec, p.view, size, pixel_size=pixel, depth_cue=p.depth_cue,
+                                 depth_cue_mode=p.depth_cue_mode,
                                  ambient=p.ambient, lights=p.lights or None, preview=p.preview)
                 t1 = time.perf_counter()
                 data, media, info = imaging.render_image(img, fmt, window=p.window, gamma=p.gamma,

@@ -108,11 +108,9 @@ class Record:
     shape: list  # the file's (z, y, x)
     dtype: str
     format: str
-    spacing: list
+    spacing: list  # (dz, dy, dx) used for rendering (the file's, an override, or 1, 1, 1)
     quality: str
     shading: bool
-    render_shape: list  # the (z, y, x) that was prepared (after isotropic resampling)
-    render_spacing: list
     status: str = "preparing"  # preparing | ready | failed
     progress: float = 0.1
     stage: str = "reading"
@@ -132,7 +130,7 @@ class Record:
             # coarse stages: reading 0.1, transform 0.1 -> 0.85 (by the expected time), saving 0.9
             frac = 1.0 - math.exp(-max(0.0, time.monotonic() - self._t0) / max(self._estimate, 1e-3))
             d["progress"] = round(0.1 + 0.75 * frac, 3)
-        d["default_size"] = list(fvr.default_size(self.render_shape))
+        d["default_size"] = list(fvr.default_size(self.shape, min(self.spacing), self.spacing))
         return d
 
 
@@ -300,7 +298,7 @@ class Store:
             rec._t0 = time.monotonic()
             rec.stage = "transform"
             rec.progress = 0.1
-            spec = fvr.prepare(volume, quality=rec.quality, shading=rec.shading, background=None)
+            spec = fvr.prepare(volume, quality=rec.quality, shading=rec.shading, spacing=tuple(rec.spacing))
             dt = time.monotonic() - rec._t0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * passes)
             del volume
@@ -316,7 +314,7 @@ class Store:
                 return
             self._persist(rec)
             self.spectra.put(rec.id, spec, spec.nbytes)
-            log.info("prepared %s %s in %.2f s", rec.id, rec.render_shape, dt)
+            log.info("prepared %s %s in %.2f s", rec.id, rec.shape, dt)
         except MemoryError:
             self._fail(rec, "out of memory while preparing the spectrum")
         except (ValueError, TypeError) as exc:

@@ -36,12 +36,12 @@ function toAngles(R) {
 const PRESETS = { front: [0, -90, 180], side: [90, 0, 90], axial: [0, 0, 0] };
 const DIRECTIONS = ["right", "left", "top", "bottom", "front", "top-right", "top-left", "bottom-right", "bottom-left", "front-top", "back"];
 const LIGHT_DEFAULTS = [
-  { on: true, dir: "top-right", color: "#ffb38a" },
-  { on: true, dir: "left", color: "#7fb2ff" },
+  { on: false, dir: "top-right", color: "#ffb38a" },
+  { on: false, dir: "left", color: "#7fb2ff" },
   { on: false, dir: "bottom", color: "#9cff9c" },
 ];
 const state = {
-  vol: null, R: obliqueFront(), zoom: 1,
+  vol: null, R: obliqueFront(), zoom: 1.35,
   inFlight: false, pending: null, lastUrl: null, frames: 0,
   autoWindow: null, range: null, polls: {}, token: sessionStorage.getItem("fvr-token") || "",
   health: null,
@@ -394,7 +394,7 @@ function poll(id, select = false) {
       setTimeout(tick, 250); return;
     }
     delete state.polls[id];
-    if (v.status === "ready") { if (p.select) setProgress(1, "done", `Ready: ${v.name} (${fmtShape(v.render_shape)} prepared in ${v.prepare_seconds ?? "?"} s)`); }
+    if (v.status === "ready") { if (p.select) setProgress(1, "done", `Ready: ${v.name} (${fmtShape(v.shape)} prepared in ${v.prepare_seconds ?? "?"} s)`); }
     else if (p.select) setProgress(0, "", `Failed: ${v.error}`, true);
     await refreshVolumes(p.select ? id : null);
   };

@@ -313,19 +313,7 @@ def test_raw_hostile(tmp_path):
         fio.read_volume(p)
 
 
-# ---------------------------------------------------------------------------- geometry and demo
-def test_resample_isotropic():
-    v = np.zeros((20, 40, 40), np.float32)
-    v[5:15, 10:30, 10:30] = 1.0
-    out, sp = fio.resample_isotropic(v, (2.0, 1.0, 1.0))
-    assert out.shape == (40, 40, 40) and sp == (1.0, 1.0, 1.0)
-    assert 0.0 <= out.min() and out.max() <= 1.0
-    same, sp2 = fio.resample_isotropic(v, (1.0, 1.0, 1.0))
-    assert same is v
-    capped, sp3 = fio.resample_isotropic(v, (8.0, 1.0, 1.0), max_voxels=100_000)
-    assert capped.size <= 100_000 and sp3[0] > 1.0
-
-
+# ---------------------------------------------------------------------------- demo
 def test_demo_volume():
     v, meta = fio.load_demo()
     assert v.shape == (93, 64, 64) and v.dtype == np.int16

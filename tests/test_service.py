@@ -102,20 +102,28 @@ def test_demo_view_matches_the_core(client):
     assert rec["status"] == "ready" and rec["source"] == "demo" and rec["shape"] == [93, 64, 64]
     got = _png(client.get(f"/api/volumes/{demo}/view.png", params={"azimuth": 0, "elevation": 0, "roll": 0}))
     vol, meta = fio.load_demo()
-    rvol, _ = fio.resample_isotropic(vol, meta["spacing"], max_voxels=MAX_VOXELS)
-    assert list(rvol.shape) == rec["render_shape"]
-    spec = fvr.prepare(rvol, quality="balanced", shading=True)
+    assert rec["spacing"] == [1.5, 3.2, 3.2]
+    spec = fvr.prepare(vol, quality="balanced", shading=True, spacing=meta["spacing"])
     img = fvr.render(spec, fvr.View(0, 0, 0))
     want, _ = imaging.to_uint8(img)
-    assert got.shape == want.shape == tuple(fvr.default_size(rvol.shape))
+    assert got.shape == want.shape == tuple(rec["default_size"])
     assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
-    # and it is what the projection-slice theorem promises: the sum along z
-    direct = rvol.astype(np.float64).sum(axis=0)
-    ny, nx = direct.shape
-    my, mx = img.shape
-    oy, ox = (my - ny) // 2, (mx - nx) // 2
-    crop = img[oy:oy + ny, ox:ox + nx]
-    assert np.corrcoef(crop.ravel(), direct.ravel())[0, 1] > 0.99
+
+
+def test_voxel_units_view_is_the_sum_along_z(client):
+    """View(0,0,0) in voxel units at size (ny, nx) is volume.sum(axis=0) (projection-slice)."""
+    v = _phantom()
+    r = _upload(client, "sum.npy", _npy_bytes(v), quality="balanced", shading="false")
+    vid = _wait_ready(client, r.json()["id"])["id"]
+    nz, ny, nx = v.shape
+    direct = v.astype(np.float64).sum(axis=0)
+    lo, hi = float(direct.min()), float(direct.max())
+    got = _png(client.get(f"/api/volumes/{vid}/view.png", params={"width": nx, "height": ny,
+                                                                  "zoom": fvr.default_size(v.shape)[0] / min(ny, nx),
+                                                                  "window": f"{lo},{hi}"}))
+    want, _ = imaging.to_uint8(direct, window=(lo, hi))
+    assert got.shape == (ny, nx)
+    assert np.corrcoef(got.ravel(), want.ravel())[0, 1] > 0.98
 
 
 # ---------------------------------------------------------------------------- formats

@@ -1,0 +1,147 @@
+"""The rotate page in a real headless Chromium (Debian's), driven by Playwright for Python.
+
+It loads the page, uploads a volume through the file picker, drags, and checks that the image
+changed and the angles moved; it saves screenshots (to ``FVR_SCREENSHOT_DIR`` when set, e.g.
+``docs/``, else to the test's temporary folder).
+"""
+import io
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.testing import LiveServer
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
+
+CHROMIUM = os.environ.get("FVR_CHROMIUM", "/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+
+playwright_api = pytest.importorskip("playwright.sync_api")
+if not shutil.which(CHROMIUM) and not Path(CHROMIUM).exists():
+    if os.environ.get("CI"):
+        raise RuntimeError(f"{CHROMIUM} is missing: `make test` installs Debian's chromium")
+    pytest.skip(f"{CHROMIUM} not installed", allow_module_level=True)
+
+
+def _wait(pred, timeout=30.0, what="condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = LiveServer(tmp_path_factory.mktemp("browser") / "data").start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def page(server):
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        ctx = browser.new_context(viewport={"width": 1360, "height": 820}, device_scale_factor=1)
+        pg = ctx.new_page()
+        pg.problems = []
+        pg.on("pageerror", lambda e: pg.problems.append(f"pageerror: {e}"))
+        pg.on("console", lambda m: pg.problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+        yield pg
+        ctx.close()
+        browser.close()
+
+
+def _shot_dir(tmp_path):
+    d = os.environ.get("FVR_SCREENSHOT_DIR")
+    return Path(d) if d else tmp_path
+
+
+def _frames(pg):
+    return int(pg.locator("#frame").get_attribute("data-frames") or 0)
+
+
+def _angles(pg):
+    a = pg.locator("#angles")
+    return tuple(float(a.get_attribute(f"data-{k}") or "nan") for k in ("azimuth", "elevation", "roll"))
+
+
+def test_page_loads_demo(page, server, tmp_path):
+    page.goto(server.url + "/")
+    _wait(lambda: _frames(page) >= 1, 60, "the first frame")
+    assert "headsq" in page.locator("#vol-title").inner_text()
+    assert "ready" in page.locator("#health").inner_text()
+    _wait(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
+    time.sleep(0.3)
+    page.screenshot(path=str(_shot_dir(tmp_path) / "screenshot.png"))
+    assert not page.problems, page.problems
+
+
+def test_upload_drag_and_controls(page, server, tmp_path):
+    # a volume that is not symmetric, so every rotation changes the picture
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in (36, 40, 44)], indexing="ij")
+    v = ((x / 0.8) ** 2 + (y / 0.45) ** 2 + (z / 0.6) ** 2 < 1) * 80.0
+    v += ((np.abs(x - 0.35) < 0.12) & (np.abs(y + 0.1) < 0.12)) * 120.0
+    vol = tmp_path / "phantom.npy"
+    np.save(vol, v.astype(np.float32))
+
+    page.set_input_files("#file", str(vol))
+    _wait(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
+    assert page.locator("#progress-bar").evaluate_handle is not None
+    _wait(lambda: "phantom.npy" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
+    _wait(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
+    n0 = _frames(page)
+    time.sleep(0.3)
+    before = page.locator("#viewport").screenshot()
+    a0 = _angles(page)
+
+    box = page.locator("#viewport").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    for i in range(1, 11):
+        page.mouse.move(cx + 14 * i, cy + 5 * i)
+        time.sleep(0.03)
+    _wait(lambda: _frames(page) > n0, 30, "a preview frame while dragging")
+    page.mouse.up()
+    _wait(lambda: page.locator("#frame").get_attribute("data-preview") == "0" and _frames(page) > n0 + 1, 30,
+          "the full frame on release")
+    time.sleep(0.3)
+    after = page.locator("#viewport").screenshot()
+    a1 = _angles(page)
+    assert a1 != a0 and max(abs(p - q) for p, q in zip(a0, a1)) > 5, (a0, a1)
+    from PIL import Image
+
+    im0 = np.asarray(Image.open(io.BytesIO(before)).convert("L"), dtype=float)
+    im1 = np.asarray(Image.open(io.BytesIO(after)).convert("L"), dtype=float)
+    assert np.abs(im0 - im1).mean() > 1.0, "the image did not change"
+
+    # arrow keys turn too
+    n1 = _frames(page)
+    page.locator("#viewport").focus()
+    page.keyboard.press("ArrowLeft")
+    _wait(lambda: _frames(page) > n1, 30, "a frame after the arrow key")
+    assert _angles(page) != a1
+
+    # x-ray mode and a light change the picture and the badge
+    page.locator("#xray").check()
+    _wait(lambda: page.locator("#mode-badge").inner_text().lower() == "x-ray", 10, "x-ray badge")
+    n2 = _frames(page)
+    page.locator("#ambient").fill("0.3")
+    _wait(lambda: _frames(page) > n2, 30, "a lit frame")
+    assert "ms" in page.locator("#timing").inner_text()
+
+    # save as PNG downloads a PNG
+    with page.expect_download() as dl:
+        page.locator("#save").click()
+    path = dl.value.path()
+    assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    page.screenshot(path=str(_shot_dir(tmp_path) / "screenshot-phantom.png"))
+    assert not page.problems, page.problems

@@ -1,0 +1,83 @@
+"""The ``fvr`` command line, run as a user would (a subprocess)."""
+import io
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def fvr(*args, check=True):
+    r = subprocess.run([sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True,
+                       timeout=240)
+    if check:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+@pytest.fixture(scope="module")
+def volume(tmp_path_factory):
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in (20, 24, 28)], indexing="ij")
+    v = ((x / 0.8) ** 2 + (y / 0.5) ** 2 + (z / 0.6) ** 2 < 1).astype(np.int16) * 200
+    p = tmp_path_factory.mktemp("cli") / "ell.npy"
+    np.save(p, v)
+    return p
+
+
+def test_info(volume):
+    out = json.loads(fvr("info", volume, "--json").stdout)
+    assert out["shape_zyx"] == [20, 24, 28] and out["dtype"] == "int16" and out["max"] == 200.0
+    demo = json.loads(fvr("info", "demo", "--json").stdout)
+    assert demo["shape_zyx"] == [93, 64, 64] and demo["spacing_zyx"] == [1.5, 3.2, 3.2]
+    assert "shape_zyx" in fvr("info", volume).stdout
+
+
+def test_render_grey_and_lit(volume, tmp_path):
+    out = tmp_path / "a.png"
+    r = fvr("render", volume, "-o", out, "--azimuth", 30, "--elevation", 15, "--size", 64)
+    assert "render" in r.stderr
+    im = np.asarray(Image.open(out))
+    assert im.shape == (64, 64) and im.max() > 200
+    lit = tmp_path / "lit.png"
+    fvr("render", volume, "-o", lit, "--size", 48, "--light", "right:red", "--light", "top:33ff33",
+        "--ambient", "0.2", "--depth-cue", "0.3")
+    assert np.asarray(Image.open(lit)).shape == (48, 48, 3)
+    xr = tmp_path / "x.jpg"
+    fvr("render", volume, "-o", xr, "--size", 40, "--mode", "xray")
+    assert Image.open(xr).format == "JPEG"
+    floats = tmp_path / "f.npy"
+    fvr("render", volume, "-o", floats)
+    img = np.load(floats)
+    vol = np.load(volume).astype(np.float64)
+    assert img.dtype == np.float32 and img.sum() == pytest.approx(vol.sum(), rel=1e-3)
+
+
+def test_turntable(volume, tmp_path):
+    out = tmp_path / "turn.gif"
+    r = fvr("turntable", volume, "-n", 6, "-o", out, "--size", 40)
+    assert "6/6" in r.stderr  # the progress bar reached the end
+    im = Image.open(out)
+    assert im.format == "GIF" and im.n_frames == 6 and im.size == (40, 40)
+    frames = []
+    for i in range(im.n_frames):
+        im.seek(i)
+        frames.append(np.asarray(im.convert("L"), dtype=int))
+    assert np.abs(frames[0] - frames[1]).mean() > 0.5  # it turns
+
+
+def test_raw_and_errors(volume, tmp_path):
+    raw = tmp_path / "v.raw"
+    raw.write_bytes(np.load(volume).astype(">u2").tobytes())
+    out = json.loads(fvr("info", raw, "--shape", "20,24,28", "--dtype", "uint16", "--byteorder", "big", "--json").stdout)
+    assert out["max"] == 200.0
+    bad = fvr("info", raw, "--shape", "20,24,29", check=False)
+    assert bad.returncode == 2 and "needs exactly" in bad.stderr and "Traceback" not in bad.stderr
+    missing = fvr("render", tmp_path / "nope.npy", "-o", tmp_path / "x.png", check=False)
+    assert missing.returncode == 2 and "no such file" in missing.stderr
+    lights = fvr("render", volume, "-o", tmp_path / "x.png", "--light", "right:zzz", check=False)
+    assert lights.returncode == 2 and "colour" in lights.stderr
+    assert "--data-dir" in fvr("serve", "--help").stdout
