@@ -290,7 +290,8 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
     is16 = spec.storage == "float16"
     has2 = bool(np.any(plan.cgrad != 0)) and spec.grad is not None
     grad = spec.grad if has2 else spec.data[:1]
-    use_marks = bool(adaptive and spec.adaptive_db is not None)
+    # no marked voxel, no test: skip the nearest-voxel lookup altogether
+    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.info.get("marked_fraction", 1.0) > 0)
     thr = float(spec.info.get("threshold_stored", 0.0))
     dims = np.asarray(spec.padded, dtype=np.int64)
     total = None

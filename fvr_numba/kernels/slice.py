@@ -35,22 +35,24 @@ def _wrap(i, N):
 
 
 @njit(**JIT)
-def _weights(g, W, res, tab, wt):
-    """Weights phi(g - k) of the taps k = k0 .. k0 + W - 1 into wt[0:8] (zero past W); returns
-    (k0, row, fraction) so that derivative weights can reuse the same table position."""
+def _weights(g, W, n, res, tab, wt):
+    """Weights phi(g - k) of the taps k = k0 .. k0 + W - 1 into wt[0:n] (n >= W; zero past W);
+    returns (k0, row, fraction) so that derivative weights can reuse the table position."""
     k0 = math.floor(g - 0.5 * W) + 1
     x = (g - k0 - (0.5 * W - 1.0)) * res
     r = int(x)
     fr = np.float32(x - r)
-    for t in range(LANES):
-        wt[t] = tab[r, t] + fr * (tab[r + 1, t] - tab[r, t])
+    for t in range(n):
+        lo = tab[r, t]
+        wt[t] = lo + fr * (tab[r + 1, t] - lo)
     return k0, r, fr
 
 
 @njit(**JIT)
-def _lerp_row(tab, r, fr, wt):
-    for t in range(LANES):
-        wt[t] = tab[r, t] + fr * (tab[r + 1, t] - tab[r, t])
+def _lerp_row(tab, r, fr, n, wt):
+    for t in range(n):
+        lo = tab[r, t]
+        wt[t] = lo + fr * (tab[r + 1, t] - lo)
 
 
 @njit(**JIT)
@@ -62,10 +64,16 @@ def _reverse(src, W, dst):
 @njit(**JIT)
 def _row_offsets(k0, W, N, c, mult, off, moff):
     """Flat offsets of the rows of taps k0..k0+W-1 (and of the mirrored taps -k) on one axis."""
+    i0 = k0 + c
+    m0 = c - k0
+    if i0 >= 0 and i0 + W <= N and m0 - W + 1 >= 0 and m0 < N:  # no wrap: the common case
+        for t in range(W):
+            off[t] = (i0 + t) * mult
+            moff[t] = (m0 - t) * mult
+        return
     for t in range(W):
-        k = k0 + t
-        off[t] = _wrap(k + c, N) * mult
-        moff[t] = _wrap(c - k, N) * mult
+        off[t] = _wrap(i0 + t, N) * mult
+        moff[t] = _wrap(m0 - t, N) * mult
 
 
 @njit(**PJIT)
@@ -154,18 +162,18 @@ def _extract(
                         n_small += 1
                         n_taps += 2 if has2 else 1
             if not small:
-                kx, rx_, fx_ = _weights(gx, W, res, tab, wx8)
-                ky, ry_, fy_ = _weights(gy, W, res, tab, wy)
-                kz, rz_, fz_ = _weights(gz, W, res, tab, wz)
+                kx, rx_, fx_ = _weights(gx, W, LANES, res, tab, wx8)
+                ky, ry_, fy_ = _weights(gy, W, W, res, tab, wy)
+                kz, rz_, fz_ = _weights(gz, W, W, res, tab, wz)
                 _row_offsets(ky, W, Ny, cy, rs, ry, rym)
                 _row_offsets(kz, W, Nz, cz, zmul, rz, rzm)
                 bx = _wrap(kx + cx, Nx)
                 bxm = _wrap(cx - kx - W + 1, Nx)
                 _reverse(wx8, W, wxr8)
                 if want_d:
-                    _lerp_row(dtab, rx_, fx_, dx8)
-                    _lerp_row(dtab, ry_, fy_, dy)
-                    _lerp_row(dtab, rz_, fz_, dz)
+                    _lerp_row(dtab, rx_, fx_, LANES, dx8)
+                    _lerp_row(dtab, ry_, fy_, W, dy)
+                    _lerp_row(dtab, rz_, fz_, W, dz)
                     _reverse(dx8, W, dxr8)
                 if want_d:
                     a0, b0, a1, b1 = gather_rows_d(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
