@@ -61,7 +61,6 @@ njit = numba.njit
 prange = numba.prange
 
 _SAFE_LAYERS = {"omp", "tbb"}
-_layer_lock = threading.Lock()
 #: Held around parallel kernels when the threading layer is not thread-safe (workqueue).
 KERNEL_LOCK = threading.RLock()
 
@@ -72,10 +71,6 @@ def threading_layer() -> str:
         return numba.threading_layer()
     except ValueError:
         return "unresolved"
-
-
-def layer_is_threadsafe() -> bool:
-    return threading_layer() in _SAFE_LAYERS
 
 
 @contextlib.contextmanager

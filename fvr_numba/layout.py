@@ -18,10 +18,6 @@ def halo_for(width: int) -> int:
     return max(int(width) - 1, 0)
 
 
-def stride(Nx: int, halo: int) -> int:
-    return Nx + halo
-
-
 def to_rows(a: np.ndarray, halo: int) -> np.ndarray:
     Nz, Ny, Nx = a.shape
     out = np.empty(Nz * Ny * (Nx + halo) + LANES, dtype=a.dtype)

@@ -172,3 +172,24 @@ def test_concurrent_renders_are_identical(spec):
     for t in threads:
         t.join()
     assert not errors and len(results) == len(views)
+
+
+def test_stored_spectrum_is_the_hartley_transform_of_the_premultiplied_volume():
+    """The storage layout, scale and mark bits decode to the Hartley transform of pm(x) f(x),
+    zero-padded with voxel n//2 at index 0, fftshifted (checked against numpy's FFT)."""
+    from fvr_numba import filters
+
+    vol = phantoms.smooth_blobs((10, 12, 14), seed=8)
+    for dtype, tol in (("float32", 1e-6), ("float16", 2e-3)):
+        spec = fvr.prepare(vol, dtype=dtype)
+        N = spec.padded
+        g = np.zeros(N)
+        pm = [filters.premultiplier(n, Nn, spec.filter) for n, Nn in zip(vol.shape, N)]
+        w = pm[0][:, None, None] * pm[1][None, :, None] * pm[2][None, None, :]
+        idx = [(np.arange(n) - n // 2) % Nn for n, Nn in zip(vol.shape, N)]
+        g[np.ix_(*idx)] = vol * w
+        G = np.fft.fftshift(np.fft.fftn(g))
+        H = G.real - G.imag
+        got = spec.hartley()
+        assert got.shape == N
+        assert np.abs(got - H).max() <= tol * np.abs(H).max()
