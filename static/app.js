@@ -41,12 +41,12 @@ const LIGHT_DEFAULTS = [
   { on: false, dir: "bottom", color: "#9cff9c" },
 ];
 const state = {
-  vol: null, R: obliqueFront(), zoom: 1.35,
+  vol: null, R: obliqueFront(), zoom: 1.15,
   inFlight: false, pending: null, lastUrl: null, frames: 0,
   autoWindow: null, range: null, polls: {}, token: sessionStorage.getItem("fvr-token") || "",
   health: null,
 };
-function obliqueFront() { const [a, e, r] = PRESETS.front; return mul(fromAngles(a, e, r), ry(-30 * DEG)); }
+function obliqueFront() { const [a, e, r] = PRESETS.side; return mul(fromAngles(a, e, r), ry(35 * DEG)); }
 
 function angles() { return toAngles(state.R).map((x) => Math.round(x * 100) / 100); }
 
