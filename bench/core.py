@@ -1,0 +1,228 @@
+"""The core issue's performance checks, on a 256^3 real CT at 512 x 512, preset ``balanced``.
+
+    python -m bench.core [--quick] [--out DIR]
+
+* median ms per view over 10 random views, alternated in one loop with the bare 512^2 inverse
+  real FFT (``scipy.fft.irfft2`` of a complex64 (512, 257) array, workers=1), and their ratio
+  (targets: <= 5 ms, <= 2.5x the FFT);
+* ``preview=True`` ms (target <= 1.5 ms), alternated with the full render;
+* ``prepare`` seconds (no shading; target <= 5 s) and its peak memory (target <= 3 GB): peak RSS
+  (``resource.getrusage`` ru_maxrss) of a fresh subprocess that loads the volume and prepares it,
+  with its RSS before ``prepare`` for reference;
+* stored bytes per voxel (target <= 4), float16 vs float32 storage difference (dB), the
+  adaptive large-filter fraction, and the error against the exact reference (2 views);
+* shape cues: depth cue + ambient + three coloured lights at 512^2 (target <= 12 ms), 1 light
+  vs 3 lights time ratio (target <= 1.3), and ``render_spatial`` of the same image in the same
+  run with the speed ratio (goal >= 100x).
+
+The volume is the CThead (the paper's head, 256 x 256 x 113) zero-padded to 256^3 as in the
+paper, on the voxel grid (spacing 1).  ``--quick`` runs the same code on a 24^3 phantom.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import scipy.fft as sfft
+
+from bench import common
+import fvr_numba as fvr
+from tests.reference import db, reference_projection
+
+COMMAND = "python -m bench.core"
+
+THREE_LIGHTS = [
+    fvr.Light(direction=(1.0, 0.0, 0.0), color=(1.0, 0.15, 0.15)),  # red, right
+    fvr.Light(direction=(-0.5, 0.866, 0.0), color=(0.15, 1.0, 0.15)),  # green, upper left
+    fvr.Light(direction=(-0.5, -0.866, 0.0), color=(0.15, 0.15, 1.0)),  # blue, lower left
+]
+ONE_LIGHT = [fvr.Light(direction=(1.0, 0.0, 0.0), color=(1.0, 1.0, 1.0))]
+CUES = dict(depth_cue=0.5, ambient=0.15)
+
+_PREP_CHILD = r"""
+import json, sys, time
+import numpy as np
+from bench import common
+import fvr_numba as fvr
+quick = {quick}
+vol = common.quick_volume({qn}) if quick else common.load_cthead(pad_pow2=True)
+fvr.prepare(vol[:8, :8, :8].copy())          # load the cached kernels before measuring
+import gc; gc.collect()
+rss0 = common.rss_bytes(); peak0 = common.peak_rss_bytes()
+t = time.perf_counter()
+spec = fvr.prepare(vol, quality="balanced")
+dt = time.perf_counter() - t
+print(json.dumps(dict(seconds=dt, peak_rss=common.peak_rss_bytes(), rss_before=rss0,
+                      peak_before=peak0, volume_bytes=int(vol.nbytes), spectrum_bytes=spec.nbytes)))
+"""
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    common.add_common_args(ap)
+    ap.add_argument("--views", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=5, help="passes over the views (alternated timing)")
+    ap.add_argument("--error-views", type=int, default=2)
+    args = ap.parse_args(argv)
+    quick = args.quick
+    quiet = None if args.quick else common.wait_for_quiet()
+    mach = common.machine_now()
+    mach["quiet_wait"] = quiet
+
+    if quick:
+        vol = common.quick_volume(24)
+        name, size, nviews, rounds, nerr, nspatial = "ct_box phantom 24^3 (quick)", (48, 48), 3, 2, 1, 2
+    else:
+        vol = common.load_cthead(pad_pow2=True)
+        if vol is None:
+            raise SystemExit("CThead not found in ../shared/data")
+        name, size = "CThead 256^3 (113 slices zero-padded, voxel grid)", (512, 512)
+        nviews, rounds, nerr, nspatial = args.views, args.rounds, args.error_views, 3
+    fft_shape = (size[0], size[1] // 2 + 1)
+    views = common.random_views(nviews, seed=0)
+    res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "volume": name,
+           "shape": list(vol.shape), "size": list(size), "quality": "balanced", "views": nviews, "rounds": rounds}
+
+    # ---------------------------------------------------------------- prepare: time and memory
+    print("prepare (fresh subprocess, peak RSS) ...", flush=True)
+    child = common.run_fresh(_PREP_CHILD.format(quick=quick, qn=24))
+    prep_times = [child["seconds"]]
+    for _ in range(1 if quick else 2):
+        t = time.perf_counter()
+        spec = fvr.prepare(vol, quality="balanced")
+        prep_times.append(time.perf_counter() - t)
+    res["prepare"] = {
+        "seconds_median": float(np.median(prep_times)), "seconds_runs": prep_times,
+        "peak_rss_bytes": child["peak_rss"], "rss_before_prepare_bytes": child["rss_before"],
+        "peak_increase_bytes": child["peak_rss"] - child["rss_before"],
+        "memory_method": "resource.getrusage(RUSAGE_SELF).ru_maxrss of a fresh subprocess "
+                         "(imports, volume loaded, kernels loaded, then prepare)",
+        "volume_bytes": child["volume_bytes"],
+    }
+    res["bytes_per_voxel"] = spec.bytes_per_voxel
+    res["spectrum_bytes"] = spec.nbytes
+    res["padded"] = list(spec.padded)
+    print(json.dumps(res["prepare"]), flush=True)
+
+    # ---------------------------------------------------------------- render vs bare FFT
+    rng = np.random.default_rng(0)
+    X = (rng.standard_normal(fft_shape) + 1j * rng.standard_normal(fft_shape)).astype(np.complex64)
+    for v in views[:2]:  # warm up (compile / load the cache)
+        fvr.render(spec, v, size)
+        fvr.render(spec, v, size, preview=True)
+    sfft.irfft2(X, s=size, workers=1)
+    t_render, t_fft, t_prev, t_full2 = [], [], [], []
+    stats = []
+    for r in range(rounds):
+        for v in views:
+            t = time.perf_counter()
+            _, st = fvr.render(spec, v, size, stats=True)
+            t_render.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            sfft.irfft2(X, s=size, workers=1)
+            t_fft.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            fvr.render(spec, v, size, preview=True)
+            t_prev.append(time.perf_counter() - t)
+            if r == 0:
+                stats.append(st)
+    ms, fft_ms, prev_ms = common.med_ms(t_render), common.med_ms(t_fft), common.med_ms(t_prev)
+    res["render"] = {"ms_median": ms, "ms_p90": float(np.percentile(t_render, 90) * 1e3), "ms_all": [t * 1e3 for t in t_render],
+                     "fft_ms_median": fft_ms, "fft_shape_input": list(fft_shape), "ratio_to_fft": ms / fft_ms,
+                     "fvr_fft_shapes": sorted({tuple(s["fft_shape"]) for s in stats}),
+                     "preview_ms_median": prev_ms,
+                     "large_fraction_mean": float(np.mean([s["large_fraction"] for s in stats])),
+                     "large_fraction_min": float(np.min([s["large_fraction"] for s in stats])),
+                     "taps_mean": float(np.mean([s["taps"] for s in stats]))}
+    print(json.dumps({k: v for k, v in res["render"].items() if k != "ms_all"}), flush=True)
+
+    # ---------------------------------------------------------------- storage and accuracy
+    spec32 = fvr.prepare(vol, quality="balanced", dtype="float32")
+    d16 = [db(fvr.render(spec, v, size), fvr.render(spec32, v, size)) for v in views]
+    res["float16_vs_float32_db"] = {"max": float(np.max(d16)), "median": float(np.median(d16))}
+    res["bytes_per_voxel_float32"] = spec32.bytes_per_voxel
+    del spec32
+    print("references ...", flush=True)
+    errs = []
+    for v in views[:nerr]:
+        t = time.perf_counter()
+        ref = reference_projection(vol, v.matrix, size, method="finufft")
+        errs.append(db(fvr.render(spec, v, size), ref))
+        print(f"  view {v}: {errs[-1]:.1f} dB ({time.perf_counter() - t:.0f} s)", flush=True)
+    res["error_db_vs_reference"] = {"views": nerr, "max": float(np.max(errs)), "all": errs}
+
+    # ---------------------------------------------------------------- shape cues
+    print("shape cues ...", flush=True)
+    t = time.perf_counter()
+    spec_sh = fvr.prepare(vol, quality="balanced", shading=True)
+    res["prepare_shading_seconds"] = time.perf_counter() - t
+    del spec
+    for v in views[:2]:
+        fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
+        fvr.render(spec_sh, v, size, lights=ONE_LIGHT, **CUES)
+    t3, t1 = [], []
+    for _ in range(rounds):
+        for v in views:
+            t = time.perf_counter()
+            fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
+            t3.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            fvr.render(spec_sh, v, size, lights=ONE_LIGHT, **CUES)
+            t1.append(time.perf_counter() - t)
+    ms3, ms1 = common.med_ms(t3), common.med_ms(t1)
+    # spatial twin of the same image, alternated with the frequency domain render
+    fvr.render_spatial(vol, views[0], (8, 8), lights=THREE_LIGHTS, **CUES)  # compile
+    ts_sp, ts_fr, sp_db = [], [], []
+    for v in views[:nspatial]:
+        for _ in range(5):
+            t = time.perf_counter()
+            a = fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
+            ts_fr.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        b = fvr.render_spatial(vol, v, size, lights=THREE_LIGHTS, **CUES)
+        ts_sp.append(time.perf_counter() - t)
+        sp_db.append(db(a, b))
+    res["cues"] = {"setup": "linear depth cue 0.5, ambient 0.15, red/green/blue lights perpendicular to the view, 120 deg apart",
+                   "ms_3_lights": ms3, "ms_1_light": ms1, "ratio_3_to_1": ms3 / ms1,
+                   "spatial_ms": common.med_ms(ts_sp), "freq_ms_same_loop": common.med_ms(ts_fr),
+                   "spatial_views": nspatial, "speed_ratio_spatial_over_freq": common.med_ms(ts_sp) / common.med_ms(ts_fr),
+                   "speed_ratio_vs_3light_median": common.med_ms(ts_sp) / ms3,
+                   "freq_vs_spatial_db": sp_db, "bytes_per_voxel_shading": spec_sh.bytes_per_voxel}
+    print(json.dumps(res["cues"]), flush=True)
+
+    # ---------------------------------------------------------------- verdicts
+    p, r, c = res["prepare"], res["render"], res["cues"]
+    GB = 1e9
+    checks = [
+        (f"render ms per view (median, {nviews} views x {rounds})", r["ms_median"], "<= 5 ms", common.verdict(r["ms_median"], 5.0)),
+        (f"bare irfft2 {fft_shape} complex64, workers=1, ms (same loop)", r["fft_ms_median"], "", ""),
+        ("render / FFT", r["ratio_to_fft"], "<= 2.5x", common.verdict(r["ratio_to_fft"], 2.5)),
+        ("preview=True ms", r["preview_ms_median"], "<= 1.5 ms", common.verdict(r["preview_ms_median"], 1.5)),
+        ("prepare s (no shading)", p["seconds_median"], "<= 5 s", common.verdict(p["seconds_median"], 5.0)),
+        ("prepare peak RSS, GB (fresh process, ru_maxrss)", p["peak_rss_bytes"] / GB, "<= 3 GB",
+         common.verdict(p["peak_rss_bytes"] / GB, 3.0)),
+        ("  of which before prepare, GB", p["rss_before_prepare_bytes"] / GB, "", ""),
+        ("stored bytes per voxel (float16)", res["bytes_per_voxel"], "<= 4", common.verdict(res["bytes_per_voxel"], 4.0)),
+        ("float16 vs float32 storage, dB (worst view)", res["float16_vs_float32_db"]["max"], "", ""),
+        ("adaptive large-filter fraction (mean)", r["large_fraction_mean"], "", ""),
+        (f"error vs exact reference, dB (worst of {nerr})", res["error_db_vs_reference"]["max"], "", ""),
+        ("depth cue + ambient + 3 lights, ms", c["ms_3_lights"], "<= 12 ms", common.verdict(c["ms_3_lights"], 12.0)),
+        ("3 lights / 1 light", c["ratio_3_to_1"], "<= 1.3", common.verdict(c["ratio_3_to_1"], 1.3)),
+        (f"render_spatial same image, ms ({nspatial} views)", c["spatial_ms"], "", ""),
+        ("spatial / frequency (same loop)", c["speed_ratio_spatial_over_freq"], ">= 100x (goal)",
+         common.verdict(c["speed_ratio_spatial_over_freq"], 100.0, le=False)),
+    ]
+    res["checks"] = [dict(check=a, value=b, target=t, verdict=v) for a, b, t, v in checks]
+    common.finish(mach)
+    md = common.header_md("Core performance checks (bench.core)", res["command"], mach)
+    md += f"Volume: {name}, output {size[0]}x{size[1]}, `balanced`; padded grid {tuple(spec_sh.padded)}.\n\n"
+    md += common.md_table(res["checks"], ["check", "value", "target", "verdict"])
+    common.save_to(args.out, "core" + ("-quick" if quick else ""), res, md)
+    print(md)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,268 @@
+"""Scaling with n: prepare, memory and per-view cost of the frequency domain and the spatial twin.
+
+    python -m bench.scaling [--quick] [--out DIR] [--sizes 64,128,...]
+
+For n in {64, 128, 192, 256, 384, 512}, on two volumes: the MRI head of ../shared/data (256^3,
+real) resampled to n^3 with ``scipy.ndimage.zoom`` (order 1), and the CT-like phantom
+``tests.phantoms.ct_box`` generated at n^3:
+
+* ``prepare`` seconds (``balanced``, no shading) and its peak memory: peak RSS
+  (``resource.getrusage`` ru_maxrss) of a fresh subprocess that loads the volume from an .npy
+  file and prepares it, minus its RSS before ``prepare``;
+* stored bytes per voxel;
+* ms per view (median of 3 views x 3) at output n x n and at a fixed 512 x 512 (pixel = 1
+  voxel), for ``fvr.render`` and ``fvr.render_spatial`` (alternated per view; the spatial twin
+  only while one view is predicted to take <= 60 s);
+* fitted exponents of the log-log slopes (least squares over all n, and over n >= 192).  The
+  paper's claim: O(n^2 log n) per view in the frequency domain against O(n^3) in the spatial
+  domain; at a fixed output size the frequency domain's cost should barely move with n.
+
+Writes scaling.json, scaling.md and the log-log plot scaling.png (matplotlib, a bench-only
+dependency) into the output folder; the full run also copies the plot to bench/scaling.png.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench import common
+import fvr_numba as fvr
+
+COMMAND = "python -m bench.scaling"
+SIZES = (64, 128, 192, 256, 384, 512)
+SPATIAL_LIMIT_S = 60.0
+
+_PREP_CHILD = r"""
+import json, gc
+import numpy as np, time
+from bench import common
+import fvr_numba as fvr
+fvr.prepare(np.ones((8, 8, 8), np.float32))  # load the cached kernels first
+vol = np.load({path!r})
+gc.collect()
+rss0 = common.rss_bytes(); peak0 = common.peak_rss_bytes()
+t = time.perf_counter()
+spec = fvr.prepare(vol, quality="balanced")
+dt = time.perf_counter() - t
+print(json.dumps(dict(seconds=dt, peak_rss=common.peak_rss_bytes(), rss_before=rss0, peak_before=peak0,
+                      nbytes=spec.nbytes, padded=list(spec.padded))))
+"""
+
+
+def make_volume(kind: str, n: int, mri) -> np.ndarray:
+    if kind == "mri":
+        import scipy.ndimage as ndi
+
+        z = n / mri.shape[0]
+        v = mri if n == mri.shape[0] else ndi.zoom(mri, z, order=1)
+        return np.ascontiguousarray(v[:n, :n, :n], dtype=np.float32)
+    from tests import phantoms
+
+    return (phantoms.ct_box((n, n, n)) + 1000.0).astype(np.float32)
+
+
+def fit(ns, ys, nmin=0):
+    pts = [(n, y) for n, y in zip(ns, ys) if y is not None and n >= nmin]
+    if len(pts) < 2:
+        return None
+    x = np.log([p[0] for p in pts])
+    y = np.log([p[1] for p in pts])
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def plot(res, path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed (pip install matplotlib): no plot", flush=True)
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
+    ax = axes[0]
+    colors = {"freq_own": "tab:blue", "freq_512": "tab:cyan", "spatial_own": "tab:red", "spatial_512": "tab:orange"}
+    labels = {"freq_own": "fvr.render, n x n", "freq_512": "fvr.render, 512 x 512", "spatial_own": "render_spatial, n x n",
+              "spatial_512": "render_spatial, 512 x 512"}
+    for kind, ls, mk in (("mri", "-", "o"), ("phantom", "--", "s")):
+        rows = [r for r in res["rows"] if r["volume"] == kind]
+        if not rows:
+            continue
+        ns = [r["n"] for r in rows]
+        for key in colors:
+            ys = [r[f"ms_{key}"] for r in rows]
+            xs = [n for n, y in zip(ns, ys) if y is not None]
+            ys = [y for y in ys if y is not None]
+            if not ys:
+                continue
+            e = res["exponents"][kind].get(f"ms_{key}")
+            ax.plot(xs, ys, ls, marker=mk, color=colors[key], ms=4,
+                    label=f"{labels[key]} ({kind}): n^{e:.2f}" if e is not None else labels[key])
+    ns = np.array(sorted({r["n"] for r in res["rows"]}), dtype=float)
+    if len(ns):
+        r0 = [r for r in res["rows"] if r["volume"] == "mri" and r["ms_freq_own"]] or res["rows"]
+        y0 = r0[0]["ms_freq_own"]
+        n0 = r0[0]["n"]
+        ax.plot(ns, y0 * (ns / n0) ** 2 * np.log(ns) / np.log(n0), ":", color="grey", label="n^2 log n (from the first point)")
+        s0 = [r for r in res["rows"] if r["ms_spatial_own"]]
+        if s0:
+            ax.plot(ns, s0[0]["ms_spatial_own"] * (ns / s0[0]["n"]) ** 3, "-.", color="grey", label="n^3 (from the first point)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("n (volume n^3)")
+    ax.set_ylabel("ms per view (median)")
+    ax.set_title("Per-view cost")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax = axes[1]
+    for kind, ls, mk in (("mri", "-", "o"), ("phantom", "--", "s")):
+        rows = [r for r in res["rows"] if r["volume"] == kind]
+        if not rows:
+            continue
+        ns_k = [r["n"] for r in rows]
+        e = res["exponents"][kind]
+        ax.plot(ns_k, [r["prepare_s"] for r in rows], ls, marker=mk, color="tab:green",
+                label=f"prepare s ({kind}): n^{e['prepare_s']:.2f}" if e.get("prepare_s") is not None else "prepare s")
+        ax.plot(ns_k, [r["prepare_peak_increase_GB"] for r in rows], ls, marker=mk, color="tab:purple",
+                label=f"prepare peak memory GB ({kind}): n^{e['prepare_peak_increase_GB']:.2f}"
+                if e.get("prepare_peak_increase_GB") is not None else "peak GB")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("n (volume n^3)")
+    ax.set_title("prepare (balanced, no shading)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.suptitle(f"fvr-numba scaling ({res['machine']['cpu']}, {res['machine']['cores']} cores, commit {res['machine']['commit']})",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    common.add_common_args(ap)
+    ap.add_argument("--sizes", default=None, help="comma-separated n (default 64,128,192,256,384,512)")
+    ap.add_argument("--views", type=int, default=3)
+    args = ap.parse_args(argv)
+    quick = args.quick
+    quiet = None if quick else common.wait_for_quiet()
+    mach = common.machine_now()
+    mach["quiet_wait"] = quiet
+    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([12, 16, 24] if quick else list(SIZES))
+    fixed = (32, 32) if quick else (512, 512)
+    nviews = 1 if quick else args.views
+    views = common.random_views(nviews, seed=11)
+    mri = None if quick else common.load_mri()
+    kinds = ["phantom"] if quick or mri is None else ["mri", "phantom"]
+    rows = []
+    w = make_volume("phantom", 12, None)
+    fvr.render_spatial(w, views[0], (8, 8))  # compile / load the spatial kernels before timing
+    fvr.render(fvr.prepare(w), views[0], (8, 8))
+    tmp = Path(tempfile.mkdtemp(prefix="fvr-scaling-"))
+    try:
+        for kind in kinds:
+            spatial_ok = {"own": True, "fixed": True}
+            prev = {}
+            for n in sizes:
+                vol = make_volume(kind, n, mri)
+                f = tmp / f"{kind}{n}.npy"
+                np.save(f, vol)
+                child = common.run_fresh(_PREP_CHILD.format(path=str(f)))
+                f.unlink()
+                spec = fvr.prepare(vol, quality="balanced")
+                own = (n, n)
+                fvr.render(spec, views[0], own)
+                fvr.render(spec, views[0], fixed)
+                tf = {"own": [], "fixed": []}
+                ts = {"own": [], "fixed": []}
+                shapes = {}
+                # predict the spatial twin's time from the previous n: n^3 at n x n, n at 512^2
+                for key, expo in (("own", 3), ("fixed", 1)):
+                    if key in prev and prev[key] * (n / prev["n"]) ** expo > SPATIAL_LIMIT_S:
+                        spatial_ok[key] = False
+                for v in views:
+                    for key, size in (("own", own), ("fixed", fixed)):
+                        for _ in range(3):
+                            t = time.perf_counter()
+                            _, st = fvr.render(spec, v, size, stats=True)
+                            tf[key].append(time.perf_counter() - t)
+                        shapes[key] = st["fft_shape"]
+                        if spatial_ok[key]:
+                            t = time.perf_counter()
+                            fvr.render_spatial(vol, v, size)
+                            ts[key].append(time.perf_counter() - t)
+                            if ts[key][-1] > SPATIAL_LIMIT_S:
+                                spatial_ok[key] = False
+                row = dict(
+                    volume=kind, n=n, padded=child["padded"], prepare_s=child["seconds"],
+                    prepare_peak_rss_GB=child["peak_rss"] / 1e9, prepare_rss_before_GB=child["rss_before"] / 1e9,
+                    prepare_peak_increase_GB=(child["peak_rss"] - child["rss_before"]) / 1e9,
+                    volume_GB=vol.nbytes / 1e9, bytes_per_voxel=spec.bytes_per_voxel,
+                    ms_freq_own=common.med_ms(tf["own"]), ms_freq_512=common.med_ms(tf["fixed"]),
+                    ms_spatial_own=common.med_ms(ts["own"]) if ts["own"] else None,
+                    ms_spatial_512=common.med_ms(ts["fixed"]) if ts["fixed"] else None,
+                    fft_own=str(shapes["own"]), fft_512=str(shapes["fixed"]),
+                )
+                if ts["own"]:
+                    row["spatial_over_freq_own"] = row["ms_spatial_own"] / row["ms_freq_own"]
+                if ts["fixed"]:
+                    row["spatial_over_freq_512"] = row["ms_spatial_512"] / row["ms_freq_512"]
+                rows.append(row)
+                prev = {"n": n, "own": np.median(ts["own"]) if ts["own"] else np.inf,
+                        "fixed": np.median(ts["fixed"]) if ts["fixed"] else np.inf}
+                print({k: (round(x, 3) if isinstance(x, float) else x) for k, x in row.items()}, flush=True)
+                del spec, vol
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    exps = {}
+    keys = ["prepare_s", "prepare_peak_increase_GB", "ms_freq_own", "ms_freq_512", "ms_spatial_own", "ms_spatial_512"]
+    big_n = 192 if not quick else 16
+    for kind in kinds:
+        rs = [r for r in rows if r["volume"] == kind]
+        ns = [r["n"] for r in rs]
+        exps[kind] = {k: fit(ns, [r[k] for r in rs]) for k in keys}
+        exps[kind + f" (n>={big_n})"] = {k: fit(ns, [r[k] for r in rs], big_n) for k in keys}
+    common.finish(mach)
+    res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "sizes": sizes, "fixed_size": list(fixed),
+           "views": nviews, "rows": rows, "exponents": exps,
+           "volumes": {"mri": "MRI head 256^3 (../shared/data) resampled with scipy.ndimage.zoom(order=1)",
+                       "phantom": "tests.phantoms.ct_box(n^3) + 1000 (air 0, tissue, bone shell, noise)"}}
+    out = common.out_dir(args.out)
+    png = out / ("scaling-quick.png" if quick else "scaling.png")
+    res["plot"] = str(png) if plot(res, png) else None
+    if res["plot"] and not quick and args.out is None:
+        shutil.copy(png, common.ROOT / "bench" / "scaling.png")
+    md = common.header_md("Scaling with n (bench.scaling)", res["command"], mach)
+    md += (f"balanced, no shading; pixel = 1 voxel; ms = median over {nviews} views (x3 for the frequency domain), "
+           f"frequency and spatial alternated per view.  Peak memory: ru_maxrss of a fresh subprocess minus its RSS "
+           f"before `prepare` (the volume itself, loaded before, is not counted).\n\n")
+    md += common.md_table(rows, ["volume", "n", "prepare_s", "prepare_peak_increase_GB", "bytes_per_voxel", "ms_freq_own",
+                                 "ms_spatial_own", "spatial_over_freq_own", "ms_freq_512", "ms_spatial_512",
+                                 "spatial_over_freq_512", "fft_512"],
+                          ["volume", "n", "prepare s", "prepare peak GB", "bytes/voxel", "freq ms, n^2", "spatial ms, n^2",
+                           "spatial/freq", "freq ms, 512^2", "spatial ms, 512^2", "spatial/freq", "FFT grid at 512^2"])
+    md += "\nFitted exponents (log-log least squares; cost ~ n^e):\n\n"
+    erows = [dict(fit=k, **{kk: (None if v is None else round(v, 2)) for kk, v in e.items()}) for k, e in exps.items()]
+    md += common.md_table(erows, ["fit"] + keys, ["volume (points)", "prepare s", "prepare peak", "freq n^2", "freq 512^2",
+                                                  "spatial n^2", "spatial 512^2"])
+    md += ("\nReference slopes: n^2 log n has a local exponent 2 + 1/ln n (2.19 at n = 200); n^3 is 3; a constant is 0.  "
+           "At fixed 512^2 the FFT grid stays 512-ish only while the projected extent (the diagonal, 1.73 n) fits in "
+           "512 pixels; beyond n ~ 290 it grows with the diagonal so the tails do not wrap.\n")
+    if res["plot"]:
+        shown = "bench/scaling.png" if (not quick and args.out is None) else str(png)
+        md += f"\nPlot: `{shown}`.\n"
+    common.save_to(args.out, "scaling" + ("-quick" if quick else ""), res, md)
+    print(md)
+    return res
+
+
+if __name__ == "__main__":
+    main()

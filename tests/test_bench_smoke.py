@@ -1,0 +1,93 @@
+"""Smoke tests of the benchmark suite: each benchmark's ``--quick`` mode (tiny synthetic
+volumes) runs end to end and writes its JSON and Markdown with the expected keys and sane
+values.  The full benchmarks never run here (``python -m bench.<name>``, see bench/README.md)."""
+import json
+
+import numpy as np
+import pytest
+
+from bench import common, core, peers, scaling, table1
+
+
+def _load(out, name):
+    p = out / f"{name}-quick.json"
+    assert p.exists(), f"{p} not written"
+    assert (out / f"{name}-quick.md").read_text().startswith("## ")
+    return json.loads(p.read_text())
+
+
+def _finite(x):
+    return x is not None and np.isfinite(x)
+
+
+def test_common_helpers():
+    v = np.ones((3, 5, 9), np.float32)
+    c = common.pad_cube_pow2(v)
+    assert c.shape == (16, 16, 16) and c.sum() == v.sum()
+    ts = common.alternate({"a": lambda: None, "b": lambda: None}, 3)
+    assert len(ts["a"]) == len(ts["b"]) == 3
+    assert common.verdict(1.0, 2.0) == "met" and common.verdict(3.0, 2.0) == "MISSED"
+    assert common.verdict(3.0, 2.0, le=False) == "met"
+    assert common.peak_rss_bytes() > 0 and common.rss_bytes() > 0
+
+
+def test_core_quick(tmp_path):
+    core.main(["--quick", "--out", str(tmp_path)])
+    r = _load(tmp_path, "core")
+    for k in ("machine", "command", "prepare", "render", "bytes_per_voxel", "float16_vs_float32_db",
+              "error_db_vs_reference", "cues", "checks"):
+        assert k in r
+    assert r["machine"]["commit"] and r["command"].endswith("--quick")
+    assert r["render"]["ms_median"] > 0 and r["render"]["fft_ms_median"] > 0
+    assert r["prepare"]["peak_rss_bytes"] >= r["prepare"]["rss_before_prepare_bytes"] > 0
+    assert 0 < r["render"]["large_fraction_mean"] <= 1
+    # the renderer is accurate on the smoke volume too: the numbers are real, not placeholders
+    assert r["error_db_vs_reference"]["max"] < -30
+    assert r["float16_vs_float32_db"]["max"] < -40
+    assert {c["verdict"] for c in r["checks"]} <= {"met", "MISSED", ""}
+
+
+def test_peers_quick(tmp_path):
+    peers.main(["--quick", "--out", str(tmp_path)])
+    r = _load(tmp_path, "peers")
+    names = {row["method"] for row in r["rows"]}
+    assert {"fvr-numba fast", "fvr-numba balanced", "fvr-numba high", "fvr.render_spatial",
+            "scipy affine_transform (order 1) + sum"} <= names
+    for row in r["rows"]:
+        assert row["ms"] > 0 and row["held_MB"] > 0
+        assert row["err_db"] is None or _finite(row["err_db"])
+    by = {row["method"]: row for row in r["rows"]}
+    # the geometry of the naive route and of the exact FINUFFT slice match ours
+    assert r["scipy_axis_view_vs_sum_db"] < -60
+    fin = [row for name, row in by.items() if name.startswith("FINUFFT") and "1e-10" in name]
+    if fin:
+        assert fin[0]["err_db"] < -100
+    assert by["fvr-numba balanced"]["err_db"] < -35
+    assert len(r["targets"]) == 4
+
+
+def test_table1_quick(tmp_path):
+    table1.main(["--quick", "--out", str(tmp_path)])
+    r = _load(tmp_path, "table1")
+    assert len(r["rows"]) == 4  # phantom own size and 2^k cube, x fast and balanced
+    assert {row["version"] for row in r["rows"]} == {"own", "2^k cube"}
+    for row in r["rows"]:
+        for k in ("samples", "taps_non_adaptive", "taps_adaptive", "taps_ratio", "ms_freq_512", "ms_freq_own",
+                  "ms_spatial_512", "ms_spatial_own", "db_adaptive_vs_non", "db_adaptive_vs_ref"):
+            assert _finite(row[k]), k
+        assert 0 < row["taps_ratio"] <= 1
+        assert row["taps_non_adaptive"] >= row["samples"]
+        assert row["db_adaptive_vs_ref"] < -25
+    assert r["paper"][0]["data"] == "Head"
+
+
+def test_scaling_quick(tmp_path):
+    scaling.main(["--quick", "--out", str(tmp_path)])
+    r = _load(tmp_path, "scaling")
+    assert [row["n"] for row in r["rows"]] == r["sizes"]
+    for row in r["rows"]:
+        for k in ("prepare_s", "prepare_peak_increase_GB", "bytes_per_voxel", "ms_freq_own", "ms_freq_512"):
+            assert _finite(row[k]) and row[k] > 0, k
+    assert "phantom" in r["exponents"]
+    if r["plot"]:
+        assert (tmp_path / "scaling-quick.png").stat().st_size > 1000
