@@ -59,6 +59,7 @@ class Settings:
     frame_cache_mb: float = 64.0  # encoded images (ETag cache)
     token: str | None = None
     demo: bool = True
+    max_pending: int = 8  # uploads waiting for (or in) preparation; more is a 503
     render_threads: int = max(2, os.cpu_count() or 2)
 
     @classmethod
@@ -71,6 +72,7 @@ class Settings:
             frame_cache_mb=_env_float("FVR_FRAME_CACHE_MB", cls.frame_cache_mb),
             token=os.environ.get("FVR_TOKEN") or None,
             demo=os.environ.get("FVR_DEMO", "1").strip().lower() not in ("0", "false", "no", "off"),
+            max_pending=int(_env_float("FVR_MAX_PENDING", cls.max_pending)),
         )
         for k, v in overrides.items():
             if v is not None:
@@ -285,6 +287,9 @@ class Store:
             old = self.records.get(rec.id)
             if old is not None and old.status != "failed":
                 return old
+            pending = sum(1 for r in self.records.values() if r.status == "preparing")
+            if pending >= self.settings.max_pending:
+                raise StoreError(503, f"{pending} volumes are already being prepared; try again shortly")
             self.records[rec.id] = rec
         fut = self._pool.submit(self._prepare, rec, volume)
         if wait:

@@ -425,13 +425,22 @@ def test_upload_limit_enforced_while_streaming(client, server):
             sock.settimeout(10)
             answer = sock.recv(65536)
     except (BrokenPipeError, ConnectionResetError):
-        answer = answer or sock.recv(65536)
+        pass  # the server answered and closed while we were sending; read what it said
+    try:  # the body may come in a later segment: read until the server closes or 2 s pass
+        sock.settimeout(2)
+        while b"limit" not in answer:
+            more = sock.recv(65536)
+            if not more:
+                break
+            answer += more
+    except OSError:
+        pass
     finally:
         sock.close()
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
-    assert b"limit" in answer
+    assert b"limit" in answer, answer[:400]
     assert sent < limit + (4 << 20), sent
-    assert not list((server.data_dir / "tmp").iterdir())
+    assert not list((server.data_dir / "tmp").iterdir()), list((server.data_dir / "tmp").iterdir())
     assert client.get("/api/health").status_code == 200
 
 
@@ -479,3 +488,36 @@ def test_restart_keeps_volumes_and_token_guards_writes(server, client, vid):
         assert ok.status_code == 202
         assert c.delete(f"/api/volumes/{vid}", headers={"Authorization": "Bearer s3cret-token"}).status_code == 204
     assert restart < 120
+
+
+# ---------------------------------------------------------------------------- store units (no server)
+def test_lru_is_bounded_by_bytes():
+    from service.store import LRU
+
+    lru = LRU(100)
+    for k in range(5):
+        lru.put(k, str(k), 30)
+    assert len(lru) == 3 and lru.bytes == 90 and lru.get(0) is None and lru.get(4) == "4"
+    lru.get(2)  # touched: survives the next eviction
+    lru.put("big", "x", 50)
+    assert lru.get(2) == "2" and lru.get(3) is None and lru.bytes <= 100
+    lru.drop_where(lambda k: k == "big")
+    assert lru.get("big") is None
+
+
+def test_settings_from_env(monkeypatch, tmp_path):
+    from service.store import Settings, display_name, volume_id
+
+    monkeypatch.setenv("FVR_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("FVR_MAX_UPLOAD_MB", "3")
+    monkeypatch.setenv("FVR_MAX_VOXELS", "1000")
+    monkeypatch.setenv("FVR_TOKEN", "t")
+    s = Settings.from_env()
+    assert s.data_dir == tmp_path and s.max_upload_bytes == 3 << 20 and s.max_voxels == 1000 and s.token == "t"
+    monkeypatch.setenv("FVR_CACHE_MB", "lots")
+    with pytest.raises(ValueError, match="FVR_CACHE_MB"):
+        Settings.from_env()
+    assert display_name("../../x/..\\evil\x00.npy") == "evil.npy"
+    assert len(display_name("a" * 500)) <= 100
+    a = volume_id("00" * 32, {"quality": "fast"})
+    assert len(a) == 24 and a != volume_id("00" * 32, {"quality": "high"})
