@@ -94,7 +94,7 @@ def test_upload_drag_and_controls(page, server, tmp_path):
 
     page.set_input_files("#file", str(vol))
     _wait(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
-    assert page.locator("#progress-bar").evaluate_handle is not None
+    assert "100%" in (page.locator("#progress-bar").get_attribute("style") or "")
     _wait(lambda: "phantom.npy" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
     _wait(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
     n0 = _frames(page)
@@ -135,7 +135,11 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     _wait(lambda: page.locator("#mode-badge").inner_text().lower() == "x-ray", 10, "x-ray badge")
     n2 = _frames(page)
     page.locator("#ambient").fill("0.3")
-    _wait(lambda: _frames(page) > n2, 30, "a lit frame")
+    _wait(lambda: _frames(page) > n2, 30, "an ambient (RGB) frame")
+    page.locator("#xray").uncheck()
+    n3 = _frames(page)
+    page.locator(".light input[type=checkbox]").first.check()
+    _wait(lambda: page.locator("#mode-badge").inner_text().lower() == "lit" and _frames(page) > n3, 30, "a lit frame")
     assert "ms" in page.locator("#timing").inner_text()
 
     # save as PNG downloads a PNG
