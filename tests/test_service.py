@@ -521,3 +521,36 @@ def test_settings_from_env(monkeypatch, tmp_path):
     assert len(display_name("a" * 500)) <= 100
     a = volume_id("00" * 32, {"quality": "fast"})
     assert len(a) == 24 and a != volume_id("00" * 32, {"quality": "high"})
+
+
+def test_store_evicts_and_remaps_from_disk(tmp_path):
+    from service.store import Record, Settings, Store, StoreError
+
+    store = Store(Settings(data_dir=tmp_path, cache_mb=0.05, demo=False))  # room for one small spectrum
+    ids = []
+    for k in range(2):
+        v = _phantom() * (k + 1)
+        rec = Record(id=f"{k:024x}", name=f"v{k}", shape=list(v.shape), dtype="float32", format="npy",
+                     spacing=[1.0, 1.0, 1.0], quality="fast", shading=False)
+        store.submit(rec, v, wait=True)
+        assert rec.status == "ready", rec.error
+        ids.append(rec.id)
+    assert len(store.spectra) == 1 and store.spectra.get(ids[0]) is None  # the first was evicted
+    rec, spec = store.spectrum(ids[0])  # ... and comes back memory-mapped from FVR_DATA_DIR
+    assert isinstance(spec.data, np.memmap)
+    img = fvr.render(spec, fvr.View(0, 0, 0))
+    assert np.isfinite(img).all() and img.max() > 0
+    # a corrupt file on disk is reported (409), not rendered
+    store.spectra.pop(ids[1])
+    path = tmp_path / f"{ids[1]}.fvr"
+    data = bytearray(path.read_bytes())
+    data[4096 + 64:4096 + 164] = bytes(255 - b for b in data[4096 + 64:4096 + 164])  # inside the first array
+    path.write_bytes(bytes(data))
+    with pytest.raises(StoreError) as exc:
+        store.spectrum(ids[1])
+    assert exc.value.status == 409 and "unreadable" in exc.value.detail
+    # a restart finds the good one
+    again = Store(Settings(data_dir=tmp_path, demo=False))
+    assert again.load_persisted() == 1 and again.get(ids[0]).status == "ready"
+    store.close()
+    again.close()
