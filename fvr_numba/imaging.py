@@ -3,7 +3,8 @@
 The renderer returns line integrals P (float32, (My, Mx) or (My, Mx, 3) when lit).  Display is:
 
 1. a window [lo, hi] — ``"auto"`` takes robust percentiles of the image (0.5 % and 99.8 %),
-   shared by the three channels of an RGB image so colours keep their balance;
+   shared by the three channels of an RGB image so colours keep their balance (and, for RGB,
+   lo >= 0: reflected light is never negative, so band-limited undershoot stays black);
 2. ``mode="line"``: t = (P - lo) / (hi - lo), clipped to [0, 1];
    ``mode="xray"``: the radiograph look t = exp(-k (P - lo)), the fraction of an X-ray beam
    that passes; ``k`` defaults to ln(1/0.03) / (hi - lo), so the window's top transmits 3 %;
@@ -83,7 +84,12 @@ def to_unit(img, *, window="auto", gamma: float = 1.0, invert: bool = False, mod
     if not np.isfinite(a).all():
         a = np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0)
     win = parse_window(window)
-    lo, hi = auto_window(a) if win == "auto" else win
+    if win == "auto":
+        lo, hi = auto_window(a)
+        if a.ndim == 3 and hi > 0.0:
+            lo = max(lo, 0.0)  # lit light is never negative: band-limited undershoot stays black
+    else:
+        lo, hi = win
     info = {"window": (lo, hi), "mode": mode}
     if mode == "line":
         t = (a - np.float32(lo)) * np.float32(1.0 / (hi - lo))

@@ -115,7 +115,7 @@ class Record:
     shading: bool
     status: str = "preparing"  # preparing | ready | failed
     progress: float = 0.1
-    stage: str = "reading"
+    stage: str = "queued"  # queued -> transform -> saving -> ready | failed
     error: str | None = None
     nbytes: int = 0
     created: float = field(default_factory=time.time)

@@ -125,3 +125,9 @@ def test_gif():
     assert im.format == "GIF" and im.n_frames == 5 and im.size == (12, 10)
     rgb = [np.zeros((10, 12, 3), np.uint8) + i for i in range(3)]
     assert Image.open(io.BytesIO(imaging.gif_bytes(rgb))).n_frames == 3
+
+
+def test_auto_window_of_rgb_starts_at_zero():
+    a = np.stack([_ramp() - 10.0] * 3, axis=-1)  # a little undershoot, as band-limited light has
+    px, info = imaging.to_uint8(a)
+    assert info["window"][0] == 0.0 and px[0, 0, 0] == 0
