@@ -152,6 +152,7 @@ def prepare(
     background=None,
     adaptive_db="auto",
     spacing=(1.0, 1.0, 1.0),
+    progress=None,
 ) -> Spectrum:
     """Transform a volume to the frequency domain once, for rendering any number of views.
 
@@ -177,6 +178,9 @@ def prepare(
         Tolerance of the adaptive filter (eq. 16), in dB relative to the volume's energy:
         spectrum samples whose removal from the large filter keeps the bound below it are
         marked for the 1x1x1 filter.  None disables adaptive filtering.
+    progress : callable(fraction, stage) or None
+        Called with a fraction in [0, 1] and a stage name ("transform", "marks", "gradient",
+        "encode", "done") as the work proceeds (from the calling thread).
 
     Returns a :class:`Spectrum`.
     """
@@ -197,30 +201,42 @@ def prepare(
     else:
         tol_db = check_real("adaptive_db", adaptive_db, hi=0.0)
     sp = check_spacing(spacing)
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be callable or None, got {progress!r}")
     offset = background_value(arr, background)
+    steps = 4.0 if shading else 2.0
+
+    def report(done, stage):
+        if progress is not None:
+            progress(min(1.0, done / steps), stage)
 
     vol32 = np.ascontiguousarray(arr, dtype=np.float32)
     padded = tuple(_padded_len(n, flt.sigma) for n in arr.shape)
     hd = filters.hd_max_3d(arr.shape, padded, flt)
     radius = flt.width // 2  # taps of a sample lie within w//2 of its nearest voxel
     f_energy = float(np.sum((vol32.astype(np.float64) - offset) ** 2))
+    report(0.0, "transform")
     H = _transform(vol32, offset, padded, flt)
+    report(0.6, "marks")
     marks, weak_frac, marked_frac, thr = _marks(H, f_energy, tol_db, hd, radius)
     info = {"hd_max": hd, "small_filter_fraction": weak_frac, "threshold": thr}
     Hg = None
     if shading:
+        report(1.0, "gradient")
         gm = np.empty_like(vol32)
         with parallel_section():
             K._grad_magnitude(vol32, *map(float, sp), gm)
         g_energy = float(np.sum(gm.astype(np.float64) ** 2))
         Hg = _transform(gm, 0.0, padded, flt)
         del gm
+        report(2.6, "marks")
         marks_g, weak_g, _, thr_g = _marks(Hg, g_energy, tol_db, hd, radius)
         # one decision per sample serves both spectra: a voxel is marked only if weak in both
         np.minimum(marks, marks_g, out=marks)
         info["grad"] = {"small_filter_fraction": weak_g, "threshold": thr_g}
         del marks_g
     info["marked_fraction"] = float(marks.mean())
+    report(steps - 0.4, "encode")
     bits, scale, thr_stored = _encode(H, marks, thr, dtype)
     halo = layout.halo_for(flt.width)
     bits = layout.to_rows(bits, halo)
@@ -230,6 +246,7 @@ def prepare(
     if Hg is not None:
         grad, grad_scale, _ = _encode(Hg, None, 0.0, dtype)
         grad = layout.to_rows(grad, halo)
+    report(steps, "done")
     return Spectrum(
         shape=tuple(int(n) for n in arr.shape),
         padded=padded,

@@ -193,3 +193,13 @@ def test_stored_spectrum_is_the_hartley_transform_of_the_premultiplied_volume():
         got = spec.hartley()
         assert got.shape == N
         assert np.abs(got - H).max() <= tol * np.abs(H).max()
+
+
+def test_prepare_reports_progress():
+    seen = []
+    fvr.prepare(np.random.default_rng(0).random((12, 12, 12)), shading=True, progress=lambda f, s: seen.append((f, s)))
+    fr = [f for f, _ in seen]
+    assert fr == sorted(fr) and fr[0] == 0.0 and fr[-1] == 1.0 and seen[-1][1] == "done"
+    assert {"transform", "marks", "gradient", "encode"} <= {s for _, s in seen}
+    with pytest.raises(TypeError):
+        fvr.prepare(np.ones((4, 4, 4)), progress=3)
