@@ -204,10 +204,30 @@ def rss_bytes() -> int:
 
 
 def peak_rss_bytes() -> int:
-    """Peak RSS of this process so far (resource.getrusage; ru_maxrss is KiB on Linux)."""
+    """Peak RSS of this process: VmHWM of /proc/self/status (the high-water mark of this
+    process's own address space), else ``resource.getrusage`` ru_maxrss (KiB on Linux).
+
+    ru_maxrss alone is not enough in a subprocess: Linux carries the parent's high-water mark
+    over fork + exec, so a child of a big parent reports the parent's peak.  VmHWM belongs to
+    the new address space, and :func:`reset_peak_rss` can restart it."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     import resource
 
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def reset_peak_rss() -> bool:
+    """Restart VmHWM at the current RSS (Linux >= 4.0: write 5 to /proc/self/clear_refs)."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
 
 
 def run_fresh(code: str, timeout: float = 1800.0) -> dict:

@@ -7,8 +7,9 @@
   (targets: <= 5 ms, <= 2.5x the FFT);
 * ``preview=True`` ms (target <= 1.5 ms), alternated with the full render;
 * ``prepare`` seconds (no shading; target <= 5 s) and its peak memory (target <= 3 GB): peak RSS
-  (``resource.getrusage`` ru_maxrss) of a fresh subprocess that loads the volume and prepares it,
-  with its RSS before ``prepare`` for reference;
+  of a fresh subprocess that loads the volume and prepares it (VmHWM, the kernel's high-water
+  mark that ``resource.getrusage`` reports as ru_maxrss, read from /proc/self/status because
+  ru_maxrss inherits the parent's peak), with its RSS before ``prepare`` for reference;
 * stored bytes per voxel (target <= 4), float16 vs float32 storage difference (dB), the
   adaptive large-filter fraction, and the error against the exact reference (2 views);
 * shape cues: depth cue + ambient + three coloured lights at 512^2 (target <= 12 ms), 1 light
@@ -50,11 +51,14 @@ quick = {quick}
 vol = common.quick_volume({qn}) if quick else common.load_cthead(pad_pow2=True)
 fvr.prepare(vol[:8, :8, :8].copy())          # load the cached kernels before measuring
 import gc; gc.collect()
+reset = common.reset_peak_rss()
 rss0 = common.rss_bytes(); peak0 = common.peak_rss_bytes()
 t = time.perf_counter()
 spec = fvr.prepare(vol, quality="balanced")
 dt = time.perf_counter() - t
-print(json.dumps(dict(seconds=dt, peak_rss=common.peak_rss_bytes(), rss_before=rss0,
+import resource
+print(json.dumps(dict(seconds=dt, peak_rss=common.peak_rss_bytes(), rss_before=rss0, reset=reset,
+                      ru_maxrss=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
                       peak_before=peak0, volume_bytes=int(vol.nbytes), spectrum_bytes=spec.nbytes)))
 """
 
@@ -97,8 +101,10 @@ def main(argv=None):
         "seconds_median": float(np.median(prep_times)), "seconds_runs": prep_times,
         "peak_rss_bytes": child["peak_rss"], "rss_before_prepare_bytes": child["rss_before"],
         "peak_increase_bytes": child["peak_rss"] - child["rss_before"],
-        "memory_method": "resource.getrusage(RUSAGE_SELF).ru_maxrss of a fresh subprocess "
-                         "(imports, volume loaded, kernels loaded, then prepare)",
+        "memory_method": "peak RSS (VmHWM of /proc/self/status, the kernel's high-water mark that getrusage's "
+                         "ru_maxrss reports, restarted via /proc/self/clear_refs before prepare) of a fresh "
+                         "subprocess: imports, volume loaded, kernels loaded, then prepare",
+        "ru_maxrss_bytes": child["ru_maxrss"], "hwm_reset": child["reset"],
         "volume_bytes": child["volume_bytes"],
     }
     res["bytes_per_voxel"] = spec.bytes_per_voxel
@@ -201,7 +207,7 @@ def main(argv=None):
         ("render / FFT", r["ratio_to_fft"], "<= 2.5x", common.verdict(r["ratio_to_fft"], 2.5)),
         ("preview=True ms", r["preview_ms_median"], "<= 1.5 ms", common.verdict(r["preview_ms_median"], 1.5)),
         ("prepare s (no shading)", p["seconds_median"], "<= 5 s", common.verdict(p["seconds_median"], 5.0)),
-        ("prepare peak RSS, GB (fresh process, ru_maxrss)", p["peak_rss_bytes"] / GB, "<= 3 GB",
+        ("prepare peak RSS, GB (fresh process, VmHWM)", p["peak_rss_bytes"] / GB, "<= 3 GB",
          common.verdict(p["peak_rss_bytes"] / GB, 3.0)),
         ("  of which before prepare, GB", p["rss_before_prepare_bytes"] / GB, "", ""),
         ("stored bytes per voxel (float16)", res["bytes_per_voxel"], "<= 4", common.verdict(res["bytes_per_voxel"], 4.0)),

@@ -119,7 +119,7 @@ class ScipyMethod:
         self.vol = vol
         self.setup_s = 0.0
         self.held = vol.nbytes
-        self.held_what = "the float32 volume (plus a (D, 512, 512) float32 resample per view)"
+        self.held_what = "the float32 volume (plus a (D, My, Mx) float32 resample per view)"
 
     def __call__(self, view, size):
         return affine_project(self.vol, view.matrix, size)
@@ -143,10 +143,12 @@ class FinufftMethod:
         self.delta = np.array([n[2] // 2 - (n[2] - 1) / 2, n[1] // 2 - (n[1] - 1) / 2, n[0] // 2 - (n[0] - 1) / 2])
         self.shape = vol.shape
         self.single = single
-        # FINUFFT's fine grid: upsampfac 2 (default for these eps) x the modes, complex
+        # between views the plan keeps the complex volume; its upsampled fine grid (about 2^3 x
+        # the modes, complex) lives only during an execution (see the RSS growth column)
         fine = int(np.prod([sfft.next_fast_len(2 * int(k)) for k in vol.shape]))
-        self.held = self.c.nbytes + fine * np.dtype(dt).itemsize
-        self.held_what = "complex volume + the plan's 2x fine grid (estimated)"
+        self.held = self.c.nbytes
+        self.held_what = (f"the {np.dtype(dt).name} volume (the plan's fine grid, ~{fine * np.dtype(dt).itemsize / 1e6:.0f} MB, "
+                          "only during an execution)")
 
     def __call__(self, view, size):
         My, Mx = size
@@ -340,6 +342,8 @@ def main(argv=None):
     print(f"timing ({nviews} views, methods alternated) ...", flush=True)
     times = {m.name: [] for m in methods}
     for k, v in enumerate(views):
+        if not quick:
+            common.wait_for_quiet(max_wait=60)
         for m in methods:
             reps = 3 if m.name.startswith("fvr-numba") or m is torch_m else 1
             for _ in range(reps):
@@ -413,7 +417,9 @@ def main(argv=None):
         if "torch_project_3d_to_2d_full_call_ms" in res:
             md += (f"One plain `project_3d_to_2d` call (3D FFT every call) takes "
                    f"{res['torch_project_3d_to_2d_full_call_ms']:.0f} ms.\n")
-    md += f"\nscipy route geometry check: axis view vs `volume.sum(axis=0)` {res['scipy_axis_view_vs_sum_db']:.1f} dB.\n"
+    g = res["scipy_axis_view_vs_sum_db"]
+    md += ("\nscipy route geometry check: axis view vs `volume.sum(axis=0)` "
+           + ("identical" if not np.isfinite(g) else f"{g:.1f} dB") + ".\n")
     for n_ in res["notes"]:
         md += f"\nNote: {n_}\n"
     common.save_to(args.out, "peers" + ("-quick" if quick else ""), res, md)

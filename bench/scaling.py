@@ -6,13 +6,14 @@ For n in {64, 128, 192, 256, 384, 512}, on two volumes: the MRI head of ../share
 real) resampled to n^3 with ``scipy.ndimage.zoom`` (order 1), and the CT-like phantom
 ``tests.phantoms.ct_box`` generated at n^3:
 
-* ``prepare`` seconds (``balanced``, no shading) and its peak memory: peak RSS
-  (``resource.getrusage`` ru_maxrss) of a fresh subprocess that loads the volume from an .npy
-  file and prepares it, minus its RSS before ``prepare``;
+* ``prepare`` seconds (``balanced``, no shading) and its peak memory: the peak RSS (VmHWM,
+  restarted before ``prepare``; see ``common.peak_rss_bytes``) of a fresh subprocess that loads
+  the volume from an .npy file and prepares it, minus its RSS before ``prepare``;
 * stored bytes per voxel;
 * ms per view (median of 3 views x 3) at output n x n and at a fixed 512 x 512 (pixel = 1
-  voxel), for ``fvr.render`` and ``fvr.render_spatial`` (alternated per view; the spatial twin
-  only while one view is predicted to take <= 60 s);
+  voxel), and at 512 x 512 spanning the whole volume (pixel = diagonal / 512), for
+  ``fvr.render`` and ``fvr.render_spatial`` (alternated per view; the spatial twin only while
+  one view is predicted to take <= 60 s);
 * fitted exponents of the log-log slopes (least squares over all n, and over n >= 192).  The
   paper's claim: O(n^2 log n) per view in the frequency domain against O(n^3) in the spatial
   domain; at a fixed output size the frequency domain's cost should barely move with n.
@@ -45,11 +46,12 @@ import fvr_numba as fvr
 fvr.prepare(np.ones((8, 8, 8), np.float32))  # load the cached kernels first
 vol = np.load({path!r})
 gc.collect()
+reset = common.reset_peak_rss()
 rss0 = common.rss_bytes(); peak0 = common.peak_rss_bytes()
 t = time.perf_counter()
 spec = fvr.prepare(vol, quality="balanced")
 dt = time.perf_counter() - t
-print(json.dumps(dict(seconds=dt, peak_rss=common.peak_rss_bytes(), rss_before=rss0, peak_before=peak0,
+print(json.dumps(dict(seconds=dt, peak_rss=common.peak_rss_bytes(), rss_before=rss0, peak_before=peak0, reset=reset,
                       nbytes=spec.nbytes, padded=list(spec.padded))))
 """
 
@@ -84,63 +86,66 @@ def plot(res, path: Path) -> bool:
     except ImportError:
         print("matplotlib not installed (pip install matplotlib): no plot", flush=True)
         return False
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
-    ax = axes[0]
-    colors = {"freq_own": "tab:blue", "freq_512": "tab:cyan", "spatial_own": "tab:red", "spatial_512": "tab:orange"}
-    labels = {"freq_own": "fvr.render, n x n", "freq_512": "fvr.render, 512 x 512", "spatial_own": "render_spatial, n x n",
-              "spatial_512": "render_spatial, 512 x 512"}
-    for kind, ls, mk in (("mri", "-", "o"), ("phantom", "--", "s")):
-        rows = [r for r in res["rows"] if r["volume"] == kind]
-        if not rows:
-            continue
-        ns = [r["n"] for r in rows]
-        for key in colors:
-            ys = [r[f"ms_{key}"] for r in rows]
-            xs = [n for n, y in zip(ns, ys) if y is not None]
-            ys = [y for y in ys if y is not None]
-            if not ys:
-                continue
-            e = res["exponents"][kind].get(f"ms_{key}")
-            ax.plot(xs, ys, ls, marker=mk, color=colors[key], ms=4,
-                    label=f"{labels[key]} ({kind}): n^{e:.2f}" if e is not None else labels[key])
+    colors = {"freq_own": "tab:blue", "freq_512": "tab:cyan", "freq_whole": "tab:purple", "spatial_own": "tab:red",
+              "spatial_512": "tab:orange", "spatial_whole": "tab:brown"}
+    labels = {"freq_own": "fvr.render", "freq_512": "fvr.render, pixel 1", "freq_whole": "fvr.render, whole volume",
+              "spatial_own": "render_spatial", "spatial_512": "render_spatial, pixel 1",
+              "spatial_whole": "render_spatial, whole volume"}
+    styles = (("mri", "-", "o"), ("phantom", "--", "s"))
     ns = np.array(sorted({r["n"] for r in res["rows"]}), dtype=float)
-    if len(ns):
-        r0 = [r for r in res["rows"] if r["volume"] == "mri" and r["ms_freq_own"]] or res["rows"]
-        y0 = r0[0]["ms_freq_own"]
-        n0 = r0[0]["n"]
-        ax.plot(ns, y0 * (ns / n0) ** 2 * np.log(ns) / np.log(n0), ":", color="grey", label="n^2 log n (from the first point)")
-        s0 = [r for r in res["rows"] if r["ms_spatial_own"]]
-        if s0:
-            ax.plot(ns, s0[0]["ms_spatial_own"] * (ns / s0[0]["n"]) ** 3, "-.", color="grey", label="n^3 (from the first point)")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("n (volume n^3)")
-    ax.set_ylabel("ms per view (median)")
-    ax.set_title("Per-view cost")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    ax = axes[1]
-    for kind, ls, mk in (("mri", "-", "o"), ("phantom", "--", "s")):
+
+    def series(ax, keys):
+        for kind, ls, mk in styles:
+            rows = [r for r in res["rows"] if r["volume"] == kind]
+            for key in keys:
+                pts = [(r["n"], r[f"ms_{key}"]) for r in rows if r.get(f"ms_{key}") is not None]
+                if not pts:
+                    continue
+                e = res["exponents"][kind].get(f"ms_{key}")
+                ax.plot(*zip(*pts), ls, marker=mk, color=colors[key], ms=4,
+                        label=f"{labels[key]} ({kind}): n^{e:.2f}" if e is not None else f"{labels[key]} ({kind})")
+
+    def refs(ax, key_f, key_s):
+        r0 = [r for r in res["rows"] if r.get(f"ms_{key_f}")]
+        if r0 and len(ns):
+            ax.plot(ns, r0[0][f"ms_{key_f}"] * (ns / r0[0]["n"]) ** 2 * np.log(ns) / np.log(r0[0]["n"]), ":",
+                    color="grey", label="n^2 log n")
+        s0 = [r for r in res["rows"] if r.get(f"ms_{key_s}")]
+        if s0 and len(ns):
+            ax.plot(ns, s0[0][f"ms_{key_s}"] * (ns / s0[0]["n"]) ** 3, "-.", color="grey", label="n^3")
+
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.5))
+    series(axes[0], ["freq_own", "spatial_own"])
+    refs(axes[0], "freq_own", "spatial_own")
+    axes[0].set_title("ms per view, output n x n (pixel = 1 voxel)")
+    series(axes[1], ["freq_512", "freq_whole", "spatial_512", "spatial_whole"])
+    axes[1].set_title("ms per view, output 512 x 512")
+    ax = axes[2]
+    for kind, ls, mk in styles:
         rows = [r for r in res["rows"] if r["volume"] == kind]
         if not rows:
             continue
-        ns_k = [r["n"] for r in rows]
         e = res["exponents"][kind]
+        ns_k = [r["n"] for r in rows]
         ax.plot(ns_k, [r["prepare_s"] for r in rows], ls, marker=mk, color="tab:green",
                 label=f"prepare s ({kind}): n^{e['prepare_s']:.2f}" if e.get("prepare_s") is not None else "prepare s")
         ax.plot(ns_k, [r["prepare_peak_increase_GB"] for r in rows], ls, marker=mk, color="tab:purple",
                 label=f"prepare peak memory GB ({kind}): n^{e['prepare_peak_increase_GB']:.2f}"
                 if e.get("prepare_peak_increase_GB") is not None else "peak GB")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("n (volume n^3)")
+        ax.plot(ns_k, [r["bytes_per_voxel"] * r["n"] ** 3 / 1e9 for r in rows], ls, marker=mk, color="tab:olive",
+                label=f"stored spectrum GB ({kind})")
     ax.set_title("prepare (balanced, no shading)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.suptitle(f"fvr-numba scaling ({res['machine']['cpu']}, {res['machine']['cores']} cores, commit {res['machine']['commit']})",
-                 fontsize=10)
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("n (volume n^3)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("ms per view (median)")
+    fig.suptitle(f"fvr-numba scaling, exponents fitted over all n ({res['machine']['cpu']}, {res['machine']['cores']} cores, "
+                 f"commit {res['machine']['commit']})", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return True
 
@@ -168,9 +173,11 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp(prefix="fvr-scaling-"))
     try:
         for kind in kinds:
-            spatial_ok = {"own": True, "fixed": True}
+            spatial_ok = {"own": True, "fixed": True, "whole": True}
             prev = {}
             for n in sizes:
+                if not quick:
+                    common.wait_for_quiet(max_wait=120)
                 vol = make_volume(kind, n, mri)
                 f = tmp / f"{kind}{n}.npy"
                 np.save(f, vol)
@@ -178,25 +185,28 @@ def main(argv=None):
                 f.unlink()
                 spec = fvr.prepare(vol, quality="balanced")
                 own = (n, n)
-                fvr.render(spec, views[0], own)
-                fvr.render(spec, views[0], fixed)
-                tf = {"own": [], "fixed": []}
-                ts = {"own": [], "fixed": []}
+                # "whole": the fixed 512^2 image spans the volume's diagonal (pixel = diag / 512)
+                pw = float(np.linalg.norm(vol.shape)) / fixed[0]
+                cases = {"own": (own, 1.0), "fixed": (fixed, 1.0), "whole": (fixed, pw)}
+                for size, p in cases.values():
+                    fvr.render(spec, views[0], size, pixel_size=p)
+                tf = {k: [] for k in cases}
+                ts = {k: [] for k in cases}
                 shapes = {}
-                # predict the spatial twin's time from the previous n: n^3 at n x n, n at 512^2
-                for key, expo in (("own", 3), ("fixed", 1)):
-                    if key in prev and prev[key] * (n / prev["n"]) ** expo > SPATIAL_LIMIT_S:
+                # predict the spatial twin's time from the previous n (it grows at most as n^3)
+                for key in cases:
+                    if key in prev and prev[key] * (n / prev["n"]) ** 3 > SPATIAL_LIMIT_S:
                         spatial_ok[key] = False
                 for v in views:
-                    for key, size in (("own", own), ("fixed", fixed)):
+                    for key, (size, p) in cases.items():
                         for _ in range(3):
                             t = time.perf_counter()
-                            _, st = fvr.render(spec, v, size, stats=True)
+                            _, st = fvr.render(spec, v, size, pixel_size=p, stats=True)
                             tf[key].append(time.perf_counter() - t)
                         shapes[key] = st["fft_shape"]
                         if spatial_ok[key]:
                             t = time.perf_counter()
-                            fvr.render_spatial(vol, v, size)
+                            fvr.render_spatial(vol, v, size, pixel_size=p)
                             ts[key].append(time.perf_counter() - t)
                             if ts[key][-1] > SPATIAL_LIMIT_S:
                                 spatial_ok[key] = False
@@ -206,24 +216,29 @@ def main(argv=None):
                     prepare_peak_increase_GB=(child["peak_rss"] - child["rss_before"]) / 1e9,
                     volume_GB=vol.nbytes / 1e9, bytes_per_voxel=spec.bytes_per_voxel,
                     ms_freq_own=common.med_ms(tf["own"]), ms_freq_512=common.med_ms(tf["fixed"]),
+                    ms_freq_whole=common.med_ms(tf["whole"]),
                     ms_spatial_own=common.med_ms(ts["own"]) if ts["own"] else None,
                     ms_spatial_512=common.med_ms(ts["fixed"]) if ts["fixed"] else None,
-                    fft_own=str(shapes["own"]), fft_512=str(shapes["fixed"]),
+                    ms_spatial_whole=common.med_ms(ts["whole"]) if ts["whole"] else None,
+                    min_ms_freq_own=float(np.min(tf["own"]) * 1e3), min_ms_freq_512=float(np.min(tf["fixed"]) * 1e3),
+                    whole_pixel=pw, fft_own=str(shapes["own"]), fft_512=str(shapes["fixed"]), fft_whole=str(shapes["whole"]),
                 )
                 if ts["own"]:
                     row["spatial_over_freq_own"] = row["ms_spatial_own"] / row["ms_freq_own"]
                 if ts["fixed"]:
                     row["spatial_over_freq_512"] = row["ms_spatial_512"] / row["ms_freq_512"]
+                if ts["whole"]:
+                    row["spatial_over_freq_whole"] = row["ms_spatial_whole"] / row["ms_freq_whole"]
                 rows.append(row)
-                prev = {"n": n, "own": np.median(ts["own"]) if ts["own"] else np.inf,
-                        "fixed": np.median(ts["fixed"]) if ts["fixed"] else np.inf}
+                prev = {"n": n, **{k: (np.median(ts[k]) if ts[k] else np.inf) for k in cases}}
                 print({k: (round(x, 3) if isinstance(x, float) else x) for k, x in row.items()}, flush=True)
                 del spec, vol
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
     exps = {}
-    keys = ["prepare_s", "prepare_peak_increase_GB", "ms_freq_own", "ms_freq_512", "ms_spatial_own", "ms_spatial_512"]
+    keys = ["prepare_s", "prepare_peak_increase_GB", "ms_freq_own", "ms_freq_512", "ms_freq_whole", "ms_spatial_own",
+            "ms_spatial_512", "ms_spatial_whole"]
     big_n = 192 if not quick else 16
     for kind in kinds:
         rs = [r for r in rows if r["volume"] == kind]
@@ -241,18 +256,19 @@ def main(argv=None):
     if res["plot"] and not quick and args.out is None:
         shutil.copy(png, common.ROOT / "bench" / "scaling.png")
     md = common.header_md("Scaling with n (bench.scaling)", res["command"], mach)
-    md += (f"balanced, no shading; pixel = 1 voxel; ms = median over {nviews} views (x3 for the frequency domain), "
-           f"frequency and spatial alternated per view.  Peak memory: ru_maxrss of a fresh subprocess minus its RSS "
-           f"before `prepare` (the volume itself, loaded before, is not counted).\n\n")
+    md += (f"balanced, no shading; pixel = 1 voxel, except at 512^2 whole, where the 512^2 image spans the volume's diagonal (pixel = diag/512 voxels, so the image always shows the whole volume); ms = median over {nviews} views (x3 for the frequency domain), "
+           f"frequency and spatial alternated per view.  Peak memory: peak RSS (VmHWM) of a fresh subprocess minus its "
+           f"RSS before `prepare` (the volume itself, loaded before, is not counted).\n\n")
     md += common.md_table(rows, ["volume", "n", "prepare_s", "prepare_peak_increase_GB", "bytes_per_voxel", "ms_freq_own",
                                  "ms_spatial_own", "spatial_over_freq_own", "ms_freq_512", "ms_spatial_512",
-                                 "spatial_over_freq_512", "fft_512"],
+                                 "spatial_over_freq_512", "fft_512", "ms_freq_whole", "ms_spatial_whole", "spatial_over_freq_whole"],
                           ["volume", "n", "prepare s", "prepare peak GB", "bytes/voxel", "freq ms, n^2", "spatial ms, n^2",
-                           "spatial/freq", "freq ms, 512^2", "spatial ms, 512^2", "spatial/freq", "FFT grid at 512^2"])
+                           "spatial/freq", "freq ms, 512^2", "spatial ms, 512^2", "spatial/freq", "FFT grid at 512^2",
+                           "freq ms, 512^2 whole", "spatial ms, 512^2 whole", "spatial/freq"])
     md += "\nFitted exponents (log-log least squares; cost ~ n^e):\n\n"
     erows = [dict(fit=k, **{kk: (None if v is None else round(v, 2)) for kk, v in e.items()}) for k, e in exps.items()]
     md += common.md_table(erows, ["fit"] + keys, ["volume (points)", "prepare s", "prepare peak", "freq n^2", "freq 512^2",
-                                                  "spatial n^2", "spatial 512^2"])
+                                                  "freq 512^2 whole", "spatial n^2", "spatial 512^2", "spatial 512^2 whole"])
     md += ("\nReference slopes: n^2 log n has a local exponent 2 + 1/ln n (2.19 at n = 200); n^3 is 3; a constant is 0.  "
            "At fixed 512^2 the FFT grid stays 512-ish only while the projected extent (the diagonal, 1.73 n) fits in "
            "512 pixels; beyond n ~ 290 it grows with the diagonal so the tails do not wrap.\n")

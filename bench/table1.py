@@ -32,6 +32,9 @@ from tests.reference import db, reference_projection
 COMMAND = "python -m bench.table1"
 LIGHT = [fvr.Light(direction=(1.0, 0.0, 0.0), color=(1.0, 1.0, 1.0))]
 CUES = dict(depth_cue=0.5, ambient=0.15, lights=LIGHT)
+#: (label, preset, adaptive tolerance): the presets' defaults, and the paper's regime -- its 3x3x3
+#: filter with a looser tolerance (docs/filters.md: `fast` at -20 dB gives ~20 % large-filter work)
+CONFIGS = (("fast", "fast", "auto"), ("balanced", "balanced", "auto"), ("fast, adaptive -20 dB", "fast", -20.0))
 QUALITIES = ("fast", "balanced")
 
 PAPER = [  # Totsuka & Levoy 1993, Table 1
@@ -82,12 +85,16 @@ def main(argv=None):
         own = (n, n)
         label = f"{name} {'x'.join(map(str, vol.shape[::-1]))}"
         print(f"== {label} ({version}), spacing {sp}", flush=True)
+        if not quick:
+            common.wait_for_quiet(max_wait=120)
         specs = {}
-        for q in QUALITIES:
-            for ad in ("auto", None):
-                t = time.perf_counter()
-                specs[q, ad] = fvr.prepare(vol, quality=q, shading=True, adaptive_db=ad, spacing=sp)
-                print(f"  prepare {q} adaptive={ad}: {time.perf_counter() - t:.1f} s", flush=True)
+        for q, ad in [(q, None) for q in QUALITIES] + [(c[0], c[2]) for c in CONFIGS]:
+            t = time.perf_counter()
+            specs[q, ad] = fvr.prepare(vol, quality=q if ad is None else {c[0]: c[1] for c in CONFIGS}[q],
+                                       shading=True, adaptive_db=ad, spacing=sp)
+            print(f"  prepare {q} adaptive={ad}: {time.perf_counter() - t:.1f} s", flush=True)
+        preset = {c[0]: c[1] for c in CONFIGS}
+        tol = {c[0]: c[2] for c in CONFIGS}
         # warm up every path once
         for s in specs.values():
             fvr.render(s, views[0], big, **CUES)
@@ -95,20 +102,20 @@ def main(argv=None):
         fvr.render_spatial(vol, views[0], (8, 8), spacing=sp, **CUES)
 
         # ------------------------------------------------ timing: all of it per view, alternated
-        T = {k: [] for k in ["spatial_big", "spatial_own"] + [f"{q}_{w}" for q in QUALITIES for w in ("a_big", "a_own", "na_big")]}
-        st = {q: {"a": [], "na": []} for q in QUALITIES}
-        shaded_ad_vs_na = {q: [] for q in QUALITIES}
+        T = {k: [] for k in ["spatial_big", "spatial_own"] + [f"{q}_{w}" for q in preset for w in ("a_big", "a_own", "na_big")]}
+        st = {q: {"a": [], "na": []} for q in preset}
+        shaded_ad_vs_na = {q: [] for q in preset}
         for v in views:
-            for q in QUALITIES:
+            for q in preset:
                 for _ in range(3):
                     t = time.perf_counter()
-                    ia, sa = fvr.render(specs[q, "auto"], v, big, stats=True, **CUES)
+                    ia, sa = fvr.render(specs[q, tol[q]], v, big, stats=True, **CUES)
                     T[f"{q}_a_big"].append(time.perf_counter() - t)
                     t = time.perf_counter()
-                    fvr.render(specs[q, "auto"], v, own, **CUES)
+                    fvr.render(specs[q, tol[q]], v, own, **CUES)
                     T[f"{q}_a_own"].append(time.perf_counter() - t)
                     t = time.perf_counter()
-                    ina, sna = fvr.render(specs[q, None], v, big, stats=True, **CUES)
+                    ina, sna = fvr.render(specs[preset[q], None], v, big, stats=True, **CUES)
                     T[f"{q}_na_big"].append(time.perf_counter() - t)
                 st[q]["a"].append(sa)
                 st[q]["na"].append(sna)
@@ -121,25 +128,25 @@ def main(argv=None):
             T["spatial_own"].append(time.perf_counter() - t)
 
         # ------------------------------------------------ errors of the plain projection
-        err = {q: {"a_vs_na": [], "a_vs_ref": [], "na_vs_ref": []} for q in QUALITIES}
+        err = {q: {"a_vs_na": [], "a_vs_ref": [], "na_vs_ref": []} for q in preset}
         for v in views[:nerr]:
             t = time.perf_counter()
             ref = reference_projection(vol, v.matrix, big, method="direct" if quick else "finufft", spacing=sp)
             print(f"  reference {time.perf_counter() - t:.0f} s", flush=True)
-            for q in QUALITIES:
-                a = fvr.render(specs[q, "auto"], v, big)
-                na = fvr.render(specs[q, None], v, big)
+            for q in preset:
+                a = fvr.render(specs[q, tol[q]], v, big)
+                na = fvr.render(specs[preset[q], None], v, big)
                 err[q]["a_vs_na"].append(db(a, na))
                 err[q]["a_vs_ref"].append(db(a, ref))
                 err[q]["na_vs_ref"].append(db(na, ref))
 
-        for q in QUALITIES:
+        for q in preset:
             sa, sna = st[q]["a"], st[q]["na"]
             taps_a = float(np.mean([s["taps"] for s in sa]))
             taps_na = float(np.mean([s["taps"] for s in sna]))
             row = dict(
                 data=label, version=version, spacing="x".join(f"{x:g}" for x in sp[::-1]), quality=q,
-                filter=f"{specs[q, 'auto'].filter.width}^3", padded="x".join(map(str, specs[q, "auto"].padded[::-1])),
+                filter=f"{specs[q, tol[q]].filter.width}^3", padded="x".join(map(str, specs[q, tol[q]].padded[::-1])),
                 samples=float(np.mean([s["large_samples"] + s["small_samples"] for s in sna])),
                 large_samples_non_adaptive=float(np.mean([s["large_samples"] for s in sna])),
                 large_samples_adaptive=float(np.mean([s["large_samples"] for s in sa])),
@@ -154,7 +161,7 @@ def main(argv=None):
                 db_adaptive_vs_non_shaded=float(np.max(shaded_ad_vs_na[q])),
                 db_adaptive_vs_ref=float(np.max(err[q]["a_vs_ref"])),
                 db_non_adaptive_vs_ref=float(np.max(err[q]["na_vs_ref"])),
-                adaptive_db=specs[q, "auto"].adaptive_db,
+                adaptive_db=specs[q, tol[q]].adaptive_db,
             )
             row["spatial_over_freq_512"] = row["ms_spatial_512"] / row["ms_freq_512"]
             row["spatial_over_freq_own"] = row["ms_spatial_own"] / row["ms_freq_own"]
@@ -171,7 +178,8 @@ def main(argv=None):
     md += (f"{nviews} random views (seed 7); times are medians, frequency and spatial domain alternated view by view; "
            f"shaded and depth cued ({res['cues']}); samples and taps per view at {big[0]}^2 (shaded, so both spectra are "
            f"read at each tap); errors: worst of {nerr} views, plain projection unless marked shaded.  "
-           f"Adaptive tolerance: the preset's default (`fast` -25 dB, `balanced` -45 dB).\n\n")
+           f"Adaptive tolerance: the preset's default (`fast` -25 dB, `balanced` -45 dB), and `fast` at -20 dB, the paper's "
+           f"regime (its 3x3x3 filter, ~15 % of the work).\n\n")
     md += "Filtering work (per view, at 512^2):\n\n"
     md += common.md_table(rows, ["data", "version", "quality", "filter", "samples", "large_samples_adaptive", "taps_non_adaptive",
                                  "taps_adaptive", "taps_ratio"],

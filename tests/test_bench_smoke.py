@@ -69,7 +69,7 @@ def test_peers_quick(tmp_path):
 def test_table1_quick(tmp_path):
     table1.main(["--quick", "--out", str(tmp_path)])
     r = _load(tmp_path, "table1")
-    assert len(r["rows"]) == 4  # phantom own size and 2^k cube, x fast and balanced
+    assert len(r["rows"]) == 6  # phantom own size and 2^k cube, x fast, balanced, fast at -20 dB
     assert {row["version"] for row in r["rows"]} == {"own", "2^k cube"}
     for row in r["rows"]:
         for k in ("samples", "taps_non_adaptive", "taps_adaptive", "taps_ratio", "ms_freq_512", "ms_freq_own",
