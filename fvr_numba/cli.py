@@ -7,7 +7,9 @@
     fvr info VOLUME
 
 VOLUME is a file in any format the service accepts (.npy, .npz, .nrrd, .raw with --shape,
-.nii/.nii.gz, .mrc) or ``demo`` for the built-in CT head.
+.nii/.nii.gz, .mrc, a .zip of DICOM slices) or ``demo`` for the built-in CT head.  ``--spacing
+dz,dy,dx`` (mm) sets the voxel spacing, ``--pixel-size`` (mm) and ``--center cu,cv`` (mm) zoom
+and pan.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ import numpy as np
 def _load(args):
     from . import io as fio
 
+    spacing = fio.parse_spacing(args.spacing) if getattr(args, "spacing", None) else None
     if args.volume == "demo":
         vol, meta = fio.load_demo()
     else:
@@ -33,9 +36,9 @@ def _load(args):
             raise fio.VolumeError(f"no such file: {args.volume}")
         vol, meta = fio.read_volume(p, shape=getattr(args, "shape", None), dtype=getattr(args, "dtype", "uint16"),
                                     byteorder=getattr(args, "byteorder", "little"), array=getattr(args, "array", None),
-                                    max_voxels=getattr(args, "max_voxels", fio.DEFAULT_MAX_VOXELS))
-    if getattr(args, "spacing", None):
-        meta["spacing"] = tuple(float(v) for v in args.spacing.split(","))
+                                    max_voxels=getattr(args, "max_voxels", fio.DEFAULT_MAX_VOXELS), spacing=spacing)
+    if spacing is not None:
+        meta["spacing"] = spacing
     return vol, meta
 
 
@@ -49,14 +52,31 @@ def _prepared(args, shading: bool):
     return spec, time.perf_counter() - t0
 
 
-def _geometry(spec, size, zoom):
-    """The volume's physical diagonal fits the image; one pixel per smallest spacing by default."""
+def _geometry(spec, args):
+    """(size, pixel_size, center): the volume's physical diagonal fits the image (one pixel per
+    smallest spacing by default), divided by --zoom; --pixel-size (mm) overrides the fit."""
     import fvr_numba as fvr
 
     p0 = min(spec.spacing)
     d = fvr.default_size(spec.shape, p0, spec.spacing)
-    my, mx = (size, size) if size else d
-    return (my, mx), p0 * max(d) / min(my, mx) / zoom
+    my, mx = (args.size, args.size) if args.size else d
+    if args.pixel_size is not None:
+        if not (math.isfinite(args.pixel_size) and args.pixel_size > 0):
+            raise ValueError(f"--pixel-size must be a positive number of mm, got {args.pixel_size}")
+        pixel = args.pixel_size
+    else:
+        if not (math.isfinite(args.zoom) and args.zoom > 0):
+            raise ValueError(f"--zoom must be positive, got {args.zoom}")
+        pixel = p0 * max(d) / min(my, mx) / args.zoom
+    center = (0.0, 0.0)
+    if args.center:
+        try:
+            center = tuple(float(v) for v in args.center.split(","))
+        except ValueError:
+            center = ()
+        if len(center) != 2 or not all(math.isfinite(c) for c in center):
+            raise ValueError(f"--center must be two numbers cu,cv in mm, got {args.center!r}")
+    return (my, mx), pixel, center
 
 
 def _render_kw(args):
@@ -103,10 +123,10 @@ def cmd_render(args) -> int:
 
     kw = _render_kw(args)
     spec, tprep = _prepared(args, shading=bool(kw["lights"]))
-    size, pixel = _geometry(spec, args.size, args.zoom)
+    size, pixel, center = _geometry(spec, args)
     view = fvr.View(args.azimuth, args.elevation, args.roll)
     t0 = time.perf_counter()
-    img = fvr.render(spec, view, size, pixel_size=pixel, **kw)
+    img = fvr.render(spec, view, size, pixel_size=pixel, center=center, **kw)
     trender = time.perf_counter() - t0
     out = Path(args.output)
     fmt = out.suffix.lower().lstrip(".") or "png"
@@ -117,7 +137,7 @@ def cmd_render(args) -> int:
     else:
         data, _ = imaging.render_image(img, fmt, **_display_kw(args))
         out.write_bytes(data)
-    print(f"{out}: {img.shape[1]}x{img.shape[0]} {'RGB' if img.ndim == 3 else 'grey'}, "
+    print(f"{out}: {img.shape[1]}x{img.shape[0]} {'RGB' if img.ndim == 3 else 'grey'}, {pixel:.4g} mm/pixel, "
           f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms", file=sys.stderr)
     return 0
 
@@ -135,13 +155,13 @@ def cmd_turntable(args) -> int:
         raise ValueError(f"-n must be between 1 and 3600, got {args.frames}")
     kw = _render_kw(args)
     spec, tprep = _prepared(args, shading=bool(kw["lights"]))
-    size, pixel = _geometry(spec, args.size, args.zoom)
+    size, pixel, center = _geometry(spec, args)
     R0 = fvr.View(args.azimuth, args.elevation, args.roll).matrix
     frames = []
     t0 = time.perf_counter()
     for i in range(args.frames):
         R = R0 @ _ry(2 * math.pi * i / args.frames)  # about the screen's vertical axis
-        frames.append(fvr.render(spec, fvr.View.from_matrix(R), size, pixel_size=pixel, **kw))
+        frames.append(fvr.render(spec, fvr.View.from_matrix(R), size, pixel_size=pixel, center=center, **kw))
         if not args.quiet:
             _progress(i + 1, args.frames, t0)
     stack = np.stack(frames)
@@ -182,12 +202,12 @@ def cmd_info(args) -> int:
 
 # ---------------------------------------------------------------------------- parser
 def _volume_args(p):
-    p.add_argument("volume", help="a volume file (.npy .npz .nrrd .raw .nii .nii.gz .mrc) or 'demo'")
+    p.add_argument("volume", help="a volume file (.npy .npz .nrrd .raw .nii .nii.gz .mrc, a .zip of DICOM slices) or 'demo'")
     p.add_argument("--shape", help=".raw: z,y,x")
     p.add_argument("--dtype", default="uint16", help=".raw: uint8, int16, uint16, float32, ... (default uint16)")
     p.add_argument("--byteorder", default="little", choices=["little", "big"], help=".raw byte order")
     p.add_argument("--array", help=".npz: the member to read (default the first)")
-    p.add_argument("--spacing", help="z,y,x voxel spacing (overrides the file's)")
+    p.add_argument("--spacing", help="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)")
     p.add_argument("--voxel-units", action="store_true", help="ignore the file's voxel spacing (cubic voxels)")
 
 
@@ -197,6 +217,8 @@ def _view_args(p):
     p.add_argument("--roll", type=float, default=0.0, help="degrees (about the view axis)")
     p.add_argument("--size", type=int, help="square image side in pixels; the volume's diagonal fits it")
     p.add_argument("--zoom", type=float, default=1.0, help="magnification on top of the fit")
+    p.add_argument("--pixel-size", type=float, help="mm per pixel (overrides the fit and --zoom)")
+    p.add_argument("--center", help="cu,cv: pan the image window, in mm (u right, v down)")
     p.add_argument("--depth-cue", type=float, default=0.0, help="0..1: fade with distance")
     p.add_argument("--depth-cue-mode", choices=["linear", "sine"], default="linear")
     p.add_argument("--ambient", type=float, help="ambient term (gives RGB)")

@@ -1,7 +1,11 @@
-"""Volume readers: ``.npy``, ``.npz``, ``.nrrd``, ``.raw``, ``.nii``/``.nii.gz`` and ``.mrc``.
+"""Volume readers: ``.npy``, ``.npz``, ``.nrrd``, ``.raw``, ``.nii``/``.nii.gz``, ``.mrc`` and
+a DICOM series uploaded as a ``.zip`` of slices.
 
 Every reader returns ``(volume, meta)``: a 3D numpy array in memory order (z, y, x) and a dict
-with ``format``, ``spacing`` (dz, dy, dx) and ``dtype`` (the file's own dtype).
+with ``format``, ``spacing`` (dz, dy, dx) and ``dtype`` (the file's own dtype).  Spacing comes
+from the header (NRRD ``spacings``/``space directions``, NIfTI ``pixdim`` in mm, MRC voxel size,
+DICOM ``PixelSpacing`` and the slice positions); a header whose spacing is zero, negative or not
+a number is refused (:class:`VolumeError`) rather than silently replaced by 1.
 
 The readers are written for untrusted input (the HTTP service feeds them uploads):
 
@@ -33,7 +37,7 @@ import numpy as np
 #: Voxel limit when the caller gives none (the service passes FVR_MAX_VOXELS).
 DEFAULT_MAX_VOXELS = 1 << 27
 #: Formats that :func:`read_volume` knows, by the name the service and the CLI use.
-FORMATS = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc")
+FORMATS = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom")
 _CHUNK = 1 << 20
 
 
@@ -215,13 +219,34 @@ def _finish(arr: np.ndarray, what: str) -> np.ndarray:
     return arr
 
 
-def _spacing(values, what: str) -> tuple[float, float, float]:
+def parse_spacing(text) -> tuple[float, float, float]:
+    """``"2,1,1"`` (or a sequence) -> (dz, dy, dx): three finite positive numbers (mm)."""
+    if isinstance(text, (tuple, list)):
+        parts = list(text)
+    else:
+        parts = [p for p in re.split(r"[,x× ]+", str(text).strip()) if p]
+    try:
+        sp = tuple(float(p) for p in parts)
+    except (TypeError, ValueError):
+        raise VolumeError(f"spacing must be three positive numbers z,y,x (mm), got {text!r}") from None
+    if len(sp) != 3 or not all(math.isfinite(v) and 0 < v < 1e9 for v in sp):
+        raise VolumeError(f"spacing must be three positive numbers z,y,x (mm), got {text!r}")
+    return sp
+
+
+def _spacing(values, what: str, source: str = "spacing") -> tuple[float, float, float]:
+    """A header's (dz, dy, dx): refuses zero, negative or non-finite values with a clear message."""
     try:
         sp = tuple(float(v) for v in values)
     except (TypeError, ValueError):
-        return (1.0, 1.0, 1.0)
-    if len(sp) != 3 or not all(math.isfinite(s) and s > 0 for s in sp):
-        return (1.0, 1.0, 1.0)
+        raise VolumeError(f"{what}: malformed {source} {values!r}") from None
+    if len(sp) != 3:
+        raise VolumeError(f"{what}: {source} needs 3 values for a 3D volume, got {len(sp)}")
+    bad = [v for v in sp if not (math.isfinite(v) and v > 0)]
+    if bad:
+        shown = ", ".join(f"{v:g}" for v in sp)
+        raise VolumeError(f"{what}: invalid voxel spacing ({shown}) from {source}: every spacing must be a "
+                          f"positive number; override it with spacing=z,y,x if the header is wrong")
     return sp
 
 
@@ -265,6 +290,9 @@ def read_npy(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
 
 def read_npz(path, *, array: str | None = None, max_voxels: int = DEFAULT_MAX_VOXELS):
     what = ".npz"
+    with open(path, "rb") as fh:
+        if _zip_entries(fh, what) > MAX_ZIP_ENTRIES:
+            raise VolumeError(f"{what}: the archive lists more than {MAX_ZIP_ENTRIES:,} entries")
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError, ValueError) as exc:
@@ -357,8 +385,43 @@ def _nrrd_vectors(text: str):
     return out
 
 
-def read_nrrd(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
+def _nrrd_spacing(h: dict, what: str) -> tuple[float, float, float]:
+    """(dz, dy, dx) from ``space directions`` (the lengths of the axis vectors, which must be
+    perpendicular: a sheared grid, e.g. a gantry tilt, cannot be rendered without resampling) or
+    ``spacings``; (1, 1, 1) when the header has neither."""
+    if "space directions" in h:
+        try:
+            vecs = _nrrd_vectors(h["space directions"])
+        except ValueError:
+            raise VolumeError(f"{what}: malformed space directions {h['space directions'][:80]!r}") from None
+        if len(vecs) != 3 or any(v is None for v in vecs):
+            raise VolumeError(f"{what}: space directions must give a vector for each of the 3 axes, "
+                              f"got {h['space directions'][:80]!r}")
+        if len({len(v) for v in vecs}) != 1 or not all(math.isfinite(c) for v in vecs for c in v):
+            raise VolumeError(f"{what}: malformed space directions {h['space directions'][:80]!r}")
+        a = np.array(vecs, dtype=np.float64)
+        lengths = np.linalg.norm(a, axis=1)
+        sp = _spacing(lengths[::-1], what, "space directions")
+        unit = a / lengths[:, None]
+        cos = np.abs(unit @ unit.T - np.eye(len(a)))
+        if cos.max() > 1e-3:
+            angle = math.degrees(math.asin(min(1.0, float(cos.max()))))
+            raise VolumeError(f"{what}: the space directions are not perpendicular (sheared by {angle:.2f} degrees, "
+                              f"e.g. a gantry tilt); resample the volume to a rectangular grid first")
+        return sp
+    if "spacings" in h:
+        parts = h["spacings"].split()
+        try:
+            vals = [float(v) for v in parts]
+        except ValueError:
+            raise VolumeError(f"{what}: malformed spacings {h['spacings'][:80]!r}") from None
+        return _spacing(vals[::-1], what, "spacings")
+    return (1.0, 1.0, 1.0)
+
+
+def read_nrrd(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     what = ".nrrd"
+    given = spacing
     with open(path, "rb") as fh:
         h = _nrrd_header(fh, what)
         for key in ("type", "dimension", "sizes", "encoding"):
@@ -383,17 +446,7 @@ def read_nrrd(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
             raise VolumeError(f"{what}: dimension {dim} but {len(sizes)} sizes")
         shape = tuple(reversed(sizes))  # NRRD lists the fastest axis first
         nbytes = _check_shape(shape, dtype, max_voxels, what)
-        # spacing, fastest axis first
-        sp = None
-        try:
-            if "spacings" in h:
-                sp = [float(s) for s in h["spacings"].split()]
-            elif "space directions" in h:
-                vecs = _nrrd_vectors(h["space directions"])
-                sp = [math.sqrt(sum(c * c for c in v)) if v else 1.0 for v in vecs]
-        except ValueError:
-            sp = None
-        spacing = _spacing(reversed(sp), what) if sp and len(sp) == 3 else (1.0, 1.0, 1.0)
+        spacing = given if given is not None else _nrrd_spacing(h, what)
         enc = h["encoding"].lower()
         try:
             line_skip = int(h.get("line skip", h.get("lineskip", "0")))
@@ -479,6 +532,10 @@ def _nifti_header_info(head: bytes, what: str):
     else:
         raise VolumeError(f"{what}: not a NIfTI-1/2 single file (bad magic or truncated header)")
     try:
+        # nibabel's check silently turns zero/negative pixdim into 1/abs: read them unchecked first
+        raw = hcls.from_fileobj(io.BytesIO(head[:hsize]), check=False)
+        pixdim = [float(v) for v in raw["pixdim"][1:4]]
+        units = int(raw["xyzt_units"]) & 0x07
         hdr = hcls.from_fileobj(io.BytesIO(head[:hsize]), check=True)
         shape = tuple(int(n) for n in hdr.get_data_shape())
         dtype = np.dtype(hdr.get_data_dtype())
@@ -487,10 +544,23 @@ def _nifti_header_info(head: bytes, what: str):
         raise VolumeError(f"{what}: invalid NIfTI header ({exc})") from None
     while len(shape) > 3 and shape[-1] == 1:
         shape = shape[:-1]
-    return hcls, icls, vox_offset, shape, dtype
+    return hcls, icls, vox_offset, shape, dtype, (pixdim, units)
 
 
-def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
+#: NIfTI xyzt_units spatial codes -> millimetres per unit (0 = unknown: taken as mm)
+_NIFTI_MM = {0: 1.0, 1: 1000.0, 2: 1.0, 3: 1e-3}
+
+
+def _nifti_spacing(pixdim, units, what):
+    """(dz, dy, dx) in mm from pixdim[1:4] (x, y, z) and the spatial unit code."""
+    if len(pixdim) < 3:
+        raise VolumeError(f"{what}: the header lacks pixdim for 3 axes")
+    sp = _spacing(pixdim[:3][::-1], what, "pixdim")
+    k = _NIFTI_MM.get(units, 1.0)
+    return tuple(v * k for v in sp)
+
+
+def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     what = ".nii"
     with open(path, "rb") as fh:
         magic = fh.read(2)
@@ -503,7 +573,7 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
         else:
             stream = None
             head = fh.read(540)
-        _, icls, vox_offset, shape, dtype = _nifti_header_info(head, what)
+        _, icls, vox_offset, shape, dtype, (pixdim, units) = _nifti_header_info(head, what)
         if len(shape) != 3:
             raise VolumeError(f"{what}: expected a 3D volume, the header declares shape {shape}")
         nbytes = _check_shape(shape, dtype, max_voxels, what)
@@ -526,10 +596,11 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
             data = bytes(_read_into(fh, total, what))
         if len(data) < total:
             raise VolumeError(f"{what}: truncated: expected {total:,} bytes, the file holds {len(data):,}")
+    if spacing is None:
+        spacing = _nifti_spacing(pixdim, units, what)
     try:
         img = icls.from_bytes(data)
         arr = np.asanyarray(img.dataobj)
-        zooms = img.header.get_zooms()
     except Exception as exc:
         raise VolumeError(f"{what}: unreadable NIfTI data ({exc})") from None
     while arr.ndim > 3 and arr.shape[-1] == 1:
@@ -537,7 +608,6 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
     if arr.ndim != 3:
         raise VolumeError(f"{what}: expected a 3D volume, got shape {arr.shape}")
     arr = np.asarray(arr).transpose(2, 1, 0)  # nibabel gives (x, y, z)
-    spacing = _spacing(list(zooms[:3])[::-1], what)
     return _finish(arr, what), {"format": "nii.gz" if gz else "nii", "spacing": spacing, "dtype": str(dtype.newbyteorder("="))}
 
 
@@ -545,7 +615,7 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
 _MRC_MODES = {0: "i1", 1: "i2", 2: "f4", 6: "u2", 12: "f2"}
 
 
-def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
+def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     what = ".mrc"
     try:
         from mrcfile.mrcinterpreter import MrcInterpreter
@@ -578,14 +648,274 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
                 raise ValueError("no data block")
             arr = np.array(mrc.data)
             vs = mrc.voxel_size
-            spacing = _spacing([float(vs.z), float(vs.y), float(vs.x)], what)
+            vs = [float(vs.z), float(vs.y), float(vs.x)]
         except VolumeError:
             raise
         except Exception as exc:
             raise VolumeError(f"{what}: unreadable MRC file ({exc})") from None
     if arr.ndim != 3:
         raise VolumeError(f"{what}: expected a 3D volume, got shape {arr.shape}")
+    if spacing is None:
+        # the voxel size (cell / grid, in the file's unit, usually Å) is 0 when the cell is unset
+        spacing = (1.0, 1.0, 1.0) if all(v == 0 for v in vs) else _spacing(vs, what, "the voxel size")
     return _finish(arr, what), {"format": "mrc", "spacing": spacing, "dtype": str(dtype.newbyteorder("="))}
+
+
+# ---------------------------------------------------------------------------- DICOM series (.zip)
+#: Most entries a zip may list (read from its end record before the central directory is parsed).
+MAX_ZIP_ENTRIES = 20000
+#: Header bytes allowed per slice on top of its pixels when bounding a series' uncompressed size.
+_DICOM_HEADER_BYTES = 1 << 18
+_DICOM_SKIP = ("__macosx/", "dicomdir")
+#: Tolerances: relative slice/pixel spacing, direction cosines, and the sine of a tilt angle.
+DICOM_SPACING_TOL = 1e-2
+DICOM_TILT_TOL = 1e-2
+
+
+def _zip_entries(fh, what: str) -> int:
+    """The entry count from a zip's end record, before zipfile parses (and allocates) the
+    whole central directory."""
+    try:
+        end = zipfile._EndRecData(fh)  # handles zip64; private but stable since Python 2
+    except AttributeError:  # pragma: no cover - a future Python without it: zipfile still bounds
+        return 0
+    except (OSError, struct.error, ValueError):
+        end = None
+    if not end:
+        raise VolumeError(f"{what}: not a valid zip archive (no end of central directory)")
+    return int(end[zipfile._ECD_ENTRIES_TOTAL])
+
+
+def _member_label(info) -> str:
+    """A member's name made safe to show in a message (it is never used as a path)."""
+    name = re.split(r"[\\/]", info.filename.rstrip("/"))[-1]
+    name = "".join(ch for ch in name if ch.isprintable())[:60]
+    return repr(name or "?")
+
+
+def _dicom_floats(ds, keyword: str, n: int, label: str, what: str):
+    try:
+        value = ds.get(keyword)
+        if value is None or value == "":
+            return None
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+            value = [value]
+        vals = [float(v) for v in value]
+    except (TypeError, ValueError, AttributeError, KeyError):
+        raise VolumeError(f"{what}: slice {label}: malformed {keyword} {str(value)[:60]!r}") from None
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise VolumeError(f"{what}: slice {label}: {keyword} needs {n} finite numbers, got {str(value)[:60]!r}")
+    return vals
+
+
+def _dicom_slice(ds, label: str, what: str) -> dict:
+    """The geometry and pixel layout of one slice, checked; its pixels are decoded later."""
+    try:
+        rows, cols = int(ds.Rows), int(ds.Columns)
+    except (AttributeError, TypeError, ValueError):
+        raise VolumeError(f"{what}: slice {label}: missing or malformed Rows/Columns") from None
+    if rows <= 0 or cols <= 0:
+        raise VolumeError(f"{what}: slice {label}: invalid size {rows}x{cols}")
+    spp = int(ds.get("SamplesPerPixel", 1) or 1)
+    if spp != 1:
+        raise VolumeError(f"{what}: slice {label}: {spp} samples per pixel (colour); only greyscale series are volumes")
+    frames = ds.get("NumberOfFrames", 1)
+    try:
+        frames = int(frames or 1)
+    except (TypeError, ValueError):
+        frames = 1
+    if frames != 1:
+        raise VolumeError(f"{what}: slice {label}: a multi-frame image ({frames} frames); upload a series of single-frame slices")
+    ipp = _dicom_floats(ds, "ImagePositionPatient", 3, label, what)
+    iop = _dicom_floats(ds, "ImageOrientationPatient", 6, label, what)
+    ps = _dicom_floats(ds, "PixelSpacing", 2, label, what)
+    if ipp is None or iop is None:
+        raise VolumeError(f"{what}: slice {label} lacks ImagePositionPatient/ImageOrientationPatient, "
+                          f"so the slices cannot be ordered in space")
+    if ps is None:
+        raise VolumeError(f"{what}: slice {label} lacks PixelSpacing")
+    if not all(v > 0 for v in ps):
+        raise VolumeError(f"{what}: slice {label}: PixelSpacing {ps[0]:g}\\{ps[1]:g} must be positive")
+    tilt = _dicom_floats(ds, "GantryDetectorTilt", 1, label, what)
+    if tilt is not None and abs(tilt[0]) > 1e-3:
+        raise VolumeError(f"{what}: slice {label}: gantry tilt of {tilt[0]:g} degrees; a tilted series is a "
+                          f"sheared grid: resample it to a rectangular grid first")
+    slope = _dicom_floats(ds, "RescaleSlope", 1, label, what)
+    intercept = _dicom_floats(ds, "RescaleIntercept", 1, label, what)
+    slope = 1.0 if slope is None else slope[0]
+    intercept = 0.0 if intercept is None else intercept[0]
+    if slope == 0:
+        raise VolumeError(f"{what}: slice {label}: RescaleSlope is 0")
+    return {"ds": ds, "label": label, "size": (rows, cols), "ipp": np.array(ipp), "iop": np.array(iop),
+            "ps": (ps[0], ps[1]), "slope": slope, "intercept": intercept,
+            "series": str(ds.get("SeriesInstanceUID", "")), "number": ds.get("InstanceNumber")}
+
+
+def _dicom_geometry(slices: list, what: str):
+    """Sort the slices along the slice normal; returns (order, (dz, dy, dx))."""
+    sizes = sorted({s["size"] for s in slices})
+    if len(sizes) > 1:
+        shown = ", ".join(f"{r}x{c}" for r, c in sizes[:4])
+        raise VolumeError(f"{what}: slices of different sizes ({shown} rows x columns): not one volume")
+    iop = slices[0]["iop"]
+    r, c = iop[:3], iop[3:]
+    nr, nc = float(np.linalg.norm(r)), float(np.linalg.norm(c))
+    if not (abs(nr - 1) < 1e-2 and abs(nc - 1) < 1e-2):
+        raise VolumeError(f"{what}: ImageOrientationPatient {list(iop)} is not two unit vectors")
+    r, c = r / nr, c / nc
+    if abs(float(r @ c)) > 1e-3:
+        angle = 90.0 - math.degrees(math.acos(max(-1.0, min(1.0, abs(float(r @ c))))))
+        raise VolumeError(f"{what}: ImageOrientationPatient rows and columns are not perpendicular "
+                          f"(off by {angle:.2f} degrees): a sheared image grid")
+    for s in slices[1:]:
+        if np.abs(s["iop"] - iop).max() > 1e-3:
+            raise VolumeError(f"{what}: slice {s['label']} has a different ImageOrientationPatient "
+                              f"({list(s['iop'])} vs {list(iop)}): not one volume")
+    ps0 = slices[0]["ps"]
+    for s in slices[1:]:
+        if any(abs(a - b) > DICOM_SPACING_TOL * b for a, b in zip(s["ps"], ps0)):
+            raise VolumeError(f"{what}: slice {s['label']} has PixelSpacing {s['ps']} but the others {ps0}")
+    normal = np.cross(r, c)
+    pos = np.array([s["ipp"] for s in slices])
+    depth = pos @ normal
+    order = np.argsort(depth, kind="stable")
+    depth, pos = depth[order], pos[order]
+    steps = np.diff(depth)
+    if steps.min() <= 1e-4 * max(1.0, float(np.abs(depth).max())):
+        k = int(np.argmin(steps))
+        raise VolumeError(f"{what}: slices {slices[order[k]]['label']} and {slices[order[k + 1]]['label']} lie at the "
+                          f"same position ({depth[k]:.4g} mm along the slice normal): duplicates or several series")
+    dz = float(np.median(steps))
+    if np.abs(steps - dz).max() > DICOM_SPACING_TOL * dz + 1e-3:
+        raise VolumeError(f"{what}: non-uniform slice spacing (steps from {steps.min():.4g} to {steps.max():.4g} mm "
+                          f"along the slice normal; missing slices?): resample to a uniform grid first")
+    moves = np.diff(pos, axis=0)
+    lateral = np.linalg.norm(moves - np.outer(moves @ normal, normal), axis=1)
+    if lateral.max() > DICOM_TILT_TOL * dz + 1e-3:
+        angle = math.degrees(math.atan2(float(lateral.max()), dz))
+        raise VolumeError(f"{what}: the slice positions step {angle:.2f} degrees off the slice normal (a gantry "
+                          f"tilt): a sheared grid; resample it to a rectangular grid first")
+    dy, dx = ps0  # PixelSpacing is (between rows, between columns)
+    return order, _spacing((dz, dy, dx), what, "PixelSpacing and the slice positions")
+
+
+def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int | None = None, spacing=None):
+    """A DICOM series uploaded as a ``.zip`` of single-frame slices -> ``(volume, meta)``.
+
+    Slices are sorted by ImagePositionPatient projected on the slice normal (the cross product of
+    ImageOrientationPatient's row and column directions); the spacing is (the uniform step
+    between positions, PixelSpacing's row spacing, its column spacing) in mm; values are
+    ``stored * RescaleSlope + RescaleIntercept`` (Hounsfield units for CT), int16 when that is
+    exact, else float32.  Axis 2 runs along the rows' direction, axis 1 along the columns',
+    axis 0 along the normal.  Directories and members that are not DICOM images (no ``DICM``
+    preamble, ``DICOMDIR``, reports without pixels) are ignored; member names are never paths.
+
+    The archive is bounded before anything is inflated: at most :data:`MAX_ZIP_ENTRIES` entries,
+    and the members' declared sizes must add up to at most ``max_bytes`` (default: 4 bytes per
+    allowed voxel plus a header allowance per member); zipfile never inflates a member past its
+    declared size, so a zip bomb ends there.
+    """
+    what = "DICOM .zip"
+    try:
+        import pydicom
+    except ImportError:
+        raise UnsupportedFormatError("DICOM needs the optional extra: pip install 'fvr-numba[dicom]'") from None
+    import warnings
+
+    with open(path, "rb") as fh:
+        entries = _zip_entries(fh, what)
+        if entries > MAX_ZIP_ENTRIES:
+            raise VolumeError(f"{what}: the archive lists {entries:,} entries, more than {MAX_ZIP_ENTRIES:,}")
+        fh.seek(0)
+        try:
+            zf = zipfile.ZipFile(fh)
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
+            raise VolumeError(f"{what}: not a valid zip archive ({exc})") from None
+        with zf:
+            members = []
+            for info in zf.infolist():
+                low = info.filename.replace("\\", "/").lower()
+                base = low.rstrip("/").rsplit("/", 1)[-1]
+                if info.is_dir() or info.file_size == 0 or base.startswith("._") or base == "dicomdir" \
+                        or any(part + "/" in _DICOM_SKIP for part in low.split("/")[:-1]):
+                    continue
+                members.append(info)
+            if not members:
+                raise VolumeError(f"{what}: the archive holds no files (a DICOM series is a .zip of its slice files)")
+            if max_bytes is None:
+                max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES * len(members)
+            total = sum(int(i.file_size) for i in members)
+            if total > max_bytes:
+                raise VolumeTooLargeError(
+                    f"{what}: the members inflate to {total:,} bytes, more than the limit of {max_bytes:,} "
+                    f"(FVR_MAX_VOXELS; a decompression bomb?)")
+            slices, skipped = [], 0
+            for info in members:
+                label = _member_label(info)
+                if info.flag_bits & 0x1:
+                    raise VolumeError(f"{what}: member {label} is encrypted")
+                try:
+                    with zf.open(info) as mf:
+                        data = mf.read(info.file_size + 1)  # zipfile stops at the declared size
+                except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, ValueError) as exc:
+                    raise VolumeError(f"{what}: corrupt archive member {label} ({exc})") from None
+                if len(data) != info.file_size:
+                    raise VolumeError(f"{what}: member {label} holds more or fewer bytes than its header says")
+                preamble = data[128:132] == b"DICM"
+                if not preamble and not data[:2] in (b"\x08\x00", b"\x02\x00"):
+                    skipped += 1  # not DICOM: a readme, a thumbnail, ...
+                    continue
+                try:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        ds = pydicom.dcmread(io.BytesIO(data), force=not preamble)
+                except Exception as exc:  # pydicom raises many types for bad files (InvalidDicomError, ...)
+                    if not preamble:
+                        skipped += 1
+                        continue
+                    raise VolumeError(f"{what}: member {label} is not a readable DICOM file ({exc})") from None
+                if "PixelData" not in ds:
+                    skipped += 1  # DICOMDIR, structured reports, presentation states
+                    continue
+                slices.append(_dicom_slice(ds, label, what))
+    if not slices:
+        raise VolumeError(f"{what}: the archive holds no DICOM image slices ({skipped} other file(s))")
+    series = {s["series"] for s in slices}
+    if len(series) > 1:
+        raise VolumeError(f"{what}: the archive holds {len(series)} series (SeriesInstanceUID); upload one at a time")
+    if len(slices) < 2:
+        raise VolumeError(f"{what}: a volume needs at least 2 slices, the archive holds {len(slices)}")
+    rows, cols = slices[0]["size"]
+    _check_shape((len(slices), rows, cols), np.dtype("f4"), max_voxels, what)
+    order, sp = _dicom_geometry(slices, what)
+    modality = str(slices[0]["ds"].get("Modality", ""))[:16]
+    # integer rescale of (at most) 16-bit pixels stays integer (int16 when it fits: CT in HU)
+    integral = all(float(s["slope"]).is_integer() and float(s["intercept"]).is_integer()
+                   and int(s["ds"].get("BitsAllocated", 16) or 16) <= 16 for s in slices)
+    out = np.empty((len(slices), rows, cols), dtype=np.float32 if not integral else np.int32)
+    for k, i in enumerate(order):
+        s = slices[i]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                px = s["ds"].pixel_array
+        except Exception as exc:
+            ts = getattr(getattr(s["ds"], "file_meta", None), "TransferSyntaxUID", None)
+            hint = f" (transfer syntax {ts.name}; decompress the series first)" if ts is not None and ts.is_compressed else ""
+            raise VolumeError(f"{what}: slice {s['label']}: cannot decode the pixels{hint}: {exc}") from None
+        if px.shape != (rows, cols):
+            raise VolumeError(f"{what}: slice {s['label']}: pixel data of shape {px.shape}, expected {(rows, cols)}")
+        if integral:
+            out[k] = px.astype(np.int64) * int(s["slope"]) + int(s["intercept"])
+        else:
+            out[k] = px.astype(np.float64) * s["slope"] + s["intercept"]
+        s["ds"] = None  # free the slice's bytes as we go
+    if integral:
+        lo, hi = (int(out.min()), int(out.max())) if out.size else (0, 0)
+        out = out.astype(np.int16 if -32768 <= lo and hi <= 32767 else np.int32)
+    meta = {"format": "dicom", "spacing": spacing if spacing is not None else sp, "dtype": str(out.dtype),
+            "slices": len(slices), "skipped": skipped, "modality": modality}
+    return _finish(out, what), meta
 
 
 # ---------------------------------------------------------------------------- dispatch
@@ -595,9 +925,11 @@ def detect_format(name: str | None, head: bytes = b"") -> str:
     n = (name or "").lower().strip()
     for suffix, fmt in ((".nii.gz", "nii.gz"), (".npy", "npy"), (".npz", "npz"), (".nrrd", "nrrd"),
                         (".nhdr", "nrrd"), (".raw", "raw"), (".nii", "nii"), (".mrc", "mrc"),
-                        (".map", "mrc"), (".rec", "mrc")):
+                        (".map", "mrc"), (".rec", "mrc"), (".zip", "dicom")):
         if n.endswith(suffix):
             return fmt
+    if n.endswith((".dcm", ".dicom", ".ima")):
+        raise UnsupportedFormatError("a single DICOM file is one slice: upload the whole series as a .zip of its slices")
     if head.startswith(b"\x93NUMPY"):
         return "npy"
     if head.startswith(b"PK\x03\x04"):
@@ -612,38 +944,70 @@ def detect_format(name: str | None, head: bytes = b"") -> str:
         return "mrc"
     shown = name if name and len(name) <= 80 else (name[:77] + "..." if name else "(no name)")
     raise UnsupportedFormatError(
-        f"unsupported file {shown!r}: expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz or .mrc"
+        f"unsupported file {shown!r}: expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz, .mrc or a .zip of DICOM slices"
     )
+
+
+def _zip_kind(path) -> str:
+    """A zip found by its magic bytes: ``npz`` when it holds ``.npy`` members, else ``dicom``."""
+    try:
+        with open(path, "rb") as fh:
+            if _zip_entries(fh, "zip") > MAX_ZIP_ENTRIES:
+                return "dicom"  # its reader refuses it with the reason
+            fh.seek(0)
+            with zipfile.ZipFile(fh) as zf:
+                return "npz" if any(n.endswith(".npy") for n in zf.namelist()) else "dicom"
+    except (VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError):
+        return "npz"
+
+
+def sniff_format(path, name: str | None) -> str:
+    """:func:`detect_format` from the name and the file's first bytes; a zip without a telling
+    name is an ``npz`` when it holds ``.npy`` members, else a DICOM series."""
+    with open(path, "rb") as fh:
+        head = fh.read(1024)
+    fmt = detect_format(name, head)
+    if fmt == "npz" and not (name or "").lower().strip().endswith(".npz"):
+        fmt = _zip_kind(path)
+    return fmt
 
 
 def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=None,
                 dtype="uint16", byteorder: str = "little", array: str | None = None,
-                max_voxels: int = DEFAULT_MAX_VOXELS):
+                max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None, max_bytes: int | None = None):
     """Read a volume file -> ``(volume (z, y, x), meta)``.
 
     ``name`` (default: the path's name) picks the reader by suffix, or ``fmt`` names it
     (one of :data:`FORMATS`).  ``.raw`` needs ``shape`` (z, y, x), ``dtype`` and ``byteorder``;
-    ``.npz`` takes the first array or the one named ``array``.
+    ``.npz`` takes the first array or the one named ``array``; a ``.zip`` is a DICOM series.
+    ``spacing`` (dz, dy, dx) replaces the file's voxel spacing (a header whose own spacing is
+    invalid is then accepted); ``max_bytes`` bounds a DICOM archive's inflated size.
     """
     path = Path(path)
+    if spacing is not None:
+        spacing = parse_spacing(spacing)
     if fmt is None:
-        with open(path, "rb") as fh:
-            head = fh.read(1024)
-        fmt = detect_format(name if name is not None else path.name, head)
+        fmt = sniff_format(path, name if name is not None else path.name)
     if fmt not in FORMATS:
         raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {FORMATS}")
     max_voxels = int(max_voxels)
     if fmt == "npy":
-        return read_npy(path, max_voxels=max_voxels)
-    if fmt == "npz":
-        return read_npz(path, array=array, max_voxels=max_voxels)
-    if fmt == "nrrd":
-        return read_nrrd(path, max_voxels=max_voxels)
-    if fmt == "raw":
-        return read_raw(path, shape=shape, dtype=dtype, byteorder=byteorder, max_voxels=max_voxels)
-    if fmt in ("nii", "nii.gz"):
-        return read_nifti(path, max_voxels=max_voxels)
-    return read_mrc(path, max_voxels=max_voxels)
+        vol, meta = read_npy(path, max_voxels=max_voxels)
+    elif fmt == "npz":
+        vol, meta = read_npz(path, array=array, max_voxels=max_voxels)
+    elif fmt == "nrrd":
+        vol, meta = read_nrrd(path, max_voxels=max_voxels, spacing=spacing)
+    elif fmt == "raw":
+        vol, meta = read_raw(path, shape=shape, dtype=dtype, byteorder=byteorder, max_voxels=max_voxels)
+    elif fmt in ("nii", "nii.gz"):
+        vol, meta = read_nifti(path, max_voxels=max_voxels, spacing=spacing)
+    elif fmt == "mrc":
+        vol, meta = read_mrc(path, max_voxels=max_voxels, spacing=spacing)
+    else:
+        vol, meta = read_dicom_zip(path, max_voxels=max_voxels, max_bytes=max_bytes, spacing=spacing)
+    if spacing is not None:
+        meta["spacing"] = spacing
+    return vol, meta
 
 
 # ---------------------------------------------------------------------------- demo

@@ -132,7 +132,9 @@ class ViewParams:
         size: Annotated[int | None, Query(ge=8, le=MAX_SIDE, description="square image side in pixels; the volume's diagonal fits it")] = None,
         width: Side = None,
         height: Side = None,
-        zoom: Annotated[float, Query(ge=0.05, le=50.0, allow_inf_nan=False, description="magnification on top of the fit")] = 1.0,
+        zoom: Annotated[float, Query(ge=0.05, le=50.0, allow_inf_nan=False, description="magnification on top of the fit (ignored when pixel_size is given)")] = 1.0,
+        pixel_size: Annotated[float | None, Query(gt=0.0, le=1e9, allow_inf_nan=False, description="mm per output pixel (the volume's spacing units); overrides the fit and zoom; within 1/100 .. 1000 times the smallest voxel spacing")] = None,
+        center: Annotated[str | None, Query(max_length=64, description="cu,cv: pan the image window, in mm in the image plane (u right, v down); within 10 volume diagonals")] = None,
         depth_cue: Annotated[float, Query(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0,
         depth_cue_mode: Literal["linear", "sine"] = "linear",
         ambient: Annotated[float | None, Query(ge=0.0, le=100.0, allow_inf_nan=False, description="ambient term; gives RGB")] = None,
@@ -151,20 +153,26 @@ class ViewParams:
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from None
         self.view = fvr.View(azimuth, elevation, roll)
+        self.center = parse_center(center)
+        self.pixel_size = pixel_size
         self.size, self.width, self.height, self.zoom = size, width, height, zoom
         self.depth_cue, self.depth_cue_mode, self.ambient, self.preview = depth_cue, depth_cue_mode, ambient, preview
         self.gamma, self.invert, self.mode, self.k, self.quality = gamma, invert, mode, k, quality
         self.key = (
             float(azimuth), float(elevation), float(roll), size, width, height, float(zoom),
+            None if pixel_size is None else float(pixel_size), self.center,
             float(depth_cue), depth_cue_mode, ambient, tuple((l.direction, l.color) for l in self.lights), bool(preview),
             self.window, float(gamma), bool(invert), mode, k, quality,
         )
 
     def geometry(self, shape, spacing=(1.0, 1.0, 1.0)):
-        """(size, pixel_size) for a volume: its (physical) diagonal fits the smaller side.
+        """(size, pixel_size, center) for a volume.
 
-        Without size/width/height the image is the core's default: the diagonal at one pixel
-        per smallest voxel spacing."""
+        The image size is ``size`` (or ``width``/``height``), else the core's default: the
+        volume's physical diagonal at one pixel per smallest voxel spacing.  The pixel size is
+        ``pixel_size`` when given (mm per pixel, zoom is then ignored), else the fit: the
+        diagonal spans the smaller side, divided by ``zoom``.  Out-of-range values for this
+        volume raise HTTPException(422)."""
         p0 = min(spacing)
         d = fvr.default_size(shape, p0, spacing)
         if self.size is not None:
@@ -174,8 +182,32 @@ class ViewParams:
             my = self.height or self.width
         else:
             my, mx = d
-        pixel = p0 * max(d) / min(my, mx) / self.zoom
-        return (my, mx), pixel
+        if self.pixel_size is not None:
+            pixel = float(self.pixel_size)
+            if not (p0 / 100.0 <= pixel <= 1000.0 * p0):
+                raise HTTPException(422, f"pixel_size: {pixel:g} mm is out of range for this volume "
+                                         f"({p0 / 100:.4g} .. {1000 * p0:.4g} mm: 1/100 .. 1000 times its smallest spacing)")
+        else:
+            pixel = p0 * max(d) / min(my, mx) / self.zoom
+        diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(shape, spacing)))
+        if any(abs(c) > 10.0 * diag for c in self.center):
+            raise HTTPException(422, f"center: ({self.center[0]:g}, {self.center[1]:g}) mm is more than 10 volume "
+                                     f"diagonals ({10 * diag:.4g} mm) from the volume's centre")
+        return (my, mx), pixel, self.center
+
+
+def parse_center(text: str | None) -> tuple[float, float]:
+    """``"cu,cv"`` (mm) -> (cu, cv); 422 unless two finite numbers."""
+    if text is None or text.strip() == "":
+        return (0.0, 0.0)
+    parts = [p for p in text.replace(";", ",").split(",")]
+    try:
+        c = tuple(float(p) for p in parts)
+    except ValueError:
+        c = ()
+    if len(c) != 2 or not all(math.isfinite(v) for v in c):
+        raise HTTPException(422, f"center must be two finite numbers cu,cv in mm, got {text[:64]!r}")
+    return (c[0] + 0.0, c[1] + 0.0)
 
 
 # ---------------------------------------------------------------------------- uploads
@@ -330,15 +362,12 @@ def _upload_settings(fmt, quality, shading, physical, shape, dtype, byteorder, a
 
 
 def _read(path, filename, fmt, shape, dtype, byteorder, array, spacing, physical, max_voxels):
+    """The volume and the spacing to render with: the query's, else the file's (``physical``),
+    else cubic voxels.  A given spacing also lets a file whose header spacing is invalid in."""
+    override = spacing if spacing is not None else (None if physical else (1.0, 1.0, 1.0))
     vol, meta = fio.read_volume(path, name=filename, fmt=fmt, shape=shape, dtype=dtype,
-                                byteorder=byteorder, array=array, max_voxels=max_voxels)
-    if spacing is not None:
-        sp = tuple(spacing)
-    elif physical:
-        sp = tuple(meta["spacing"])
-    else:
-        sp = (1.0, 1.0, 1.0)
-    return vol, meta, sp
+                                byteorder=byteorder, array=array, max_voxels=max_voxels, spacing=override)
+    return vol, meta, tuple(float(v) for v in meta["spacing"])
 
 
 # ---------------------------------------------------------------------------- the app
@@ -452,6 +481,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "status": "ok", "version": fvr.__version__, "demo": store.demo_id,
             "warm_seconds": round(request.app.state.warm["total"], 3),
             "threading_layer": fvr._jit.threading_layer(),
+            "formats": list(fio.FORMATS),
             "limits": {"max_upload_mb": s.max_upload_mb, "max_voxels": s.max_voxels, "cache_mb": s.cache_mb,
                        "max_side": MAX_SIDE, "max_lights": imaging.MAX_LIGHTS},
             "auth": bool(s.token),
@@ -477,8 +507,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         dtype: Annotated[str, Query(max_length=16, description=".raw only")] = "uint16",
         byteorder: Literal["little", "big"] = "little",
         array: Annotated[str | None, Query(max_length=128, description=".npz: member name (default the first)")] = None,
-        format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc"] | None, Query(description="override detection by file name")] = None,
-        spacing: Annotated[str | None, Query(max_length=64, description="z,y,x voxel spacing (overrides the file's)")] = None,
+        format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom"] | None, Query(description="override detection by file name (dicom: a .zip of a series' slices)")] = None,
+        spacing: Annotated[str | None, Query(max_length=64, description="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)")] = None,
         physical: Annotated[bool, Query(description="render with the file's voxel spacing (false: cubic voxels)")] = True,
         filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
     ):
@@ -491,18 +521,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raw_shape = fio.parse_shape(shape) if shape is not None else None
             if format == "raw" or raw_shape is not None:
                 fio.parse_dtype(dtype, byteorder)
-            sp = None
-            if spacing is not None:
-                sp = tuple(float(v) for v in spacing.split(","))
-                if len(sp) != 3 or not all(math.isfinite(v) and v > 0 for v in sp):
-                    raise ValueError
+            sp = fio.parse_spacing(spacing) if spacing is not None else None
         except ValueError as exc:
-            raise HTTPException(422, str(exc) or f"spacing must be three positive numbers z,y,x, got {spacing!r}") from None
+            raise HTTPException(422, str(exc)) from None
         sink, fname = await _receive_upload(request, store)
         try:
-            with open(sink.path, "rb") as fh:
-                head = fh.read(1024)
-            fmt = format or fio.detect_format(fname, head)
+            fmt = format or fio.sniff_format(sink.path, fname)
             if fmt == "raw" and raw_shape is None:
                 raise HTTPException(422, "a .raw upload needs the query shape=z,y,x (and dtype, byteorder)")
             settings_key = _upload_settings(fmt, quality, shading, physical, raw_shape, dtype, byteorder, array,
@@ -556,12 +580,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
             return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
         if cached is None:
-            size, pixel = p.geometry(spec.shape, spec.spacing)
+            size, pixel, center = p.geometry(spec.shape, spec.spacing)
             if p.lights and not spec.shading:
                 raise HTTPException(422, "lights need a volume prepared with shading=true")
             t0 = time.perf_counter()
             with request.app.state.render_slots:
-                img = fvr.render(spec, p.view, size, pixel_size=pixel, depth_cue=p.depth_cue,
+                img = fvr.render(spec, p.view, size, pixel_size=pixel, center=center, depth_cue=p.depth_cue,
                                  depth_cue_mode=p.depth_cue_mode,
                                  ambient=p.ambient, lights=p.lights or None, preview=p.preview)
                 t1 = time.perf_counter()
@@ -575,6 +599,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "X-FVR-Window": f"{lo:.6g},{hi:.6g}",
                 "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
                 "X-FVR-Size": f"{img.shape[1]}x{img.shape[0]}",
+                # the returned image's geometry (a preview has half the pixels, each twice as large)
+                "X-FVR-Pixel-Size": f"{pixel * (2.0 if p.preview else 1.0):.9g}",
+                "X-FVR-Center": f"{center[0]:.9g},{center[1]:.9g}",
+                "X-FVR-Spacing": ",".join(f"{v:.9g}" for v in spec.spacing),
                 "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
             }
             cached = (data, media, headers)

@@ -40,8 +40,10 @@ const LIGHT_DEFAULTS = [
   { on: false, dir: "left", color: "#7fb2ff" },
   { on: false, dir: "bottom", color: "#9cff9c" },
 ];
+const ZOOM_FIT = 1.15, ZOOM_MIN = 0.5, ZOOM_MAX = 8;
 const state = {
-  vol: null, R: obliqueFront(), zoom: 1.15,
+  vol: null, R: obliqueFront(), zoom: ZOOM_FIT, center: [0, 0],  // center: the image window's middle, mm (u right, v down)
+  shown: null,  // geometry of the frame on screen: {pixel (mm per image pixel), width (image pixels)}
   inFlight: false, pending: null, lastUrl: null, frames: 0,
   autoWindow: null, range: null, polls: {}, token: sessionStorage.getItem("fvr-token") || "",
   health: null,
@@ -67,16 +69,34 @@ async function api(path, opts = {}) {
   return body;
 }
 function fmtShape(s) { return s ? s.join("×") : "?"; }
+function fmtSpacing(sp) { return sp ? sp.map((v) => +Number(v).toPrecision(3)).join("×") + " mm" : "?"; }
 function hexColor(c) { return c.replace("#", "").toLowerCase(); }
+
+// ------------------------------------------------------------------ geometry (mm)
+function imageSide() {
+  const vp = $("viewport").getBoundingClientRect();
+  const dpr = Math.min(window.devicePixelRatio || 1, 2);
+  const side = Math.round(Math.min(vp.width, vp.height) * dpr);
+  return Math.max(64, Math.min(1024, side - (side % 8)));
+}
+function diagonalMm(v) {  // the volume's physical diagonal: it spans the image at zoom 1
+  const sp = v.spacing || [1, 1, 1];
+  return Math.hypot(...v.shape.map((n, i) => n * sp[i]));
+}
+function pixelSize(side = imageSide()) { return diagonalMm(state.vol) / side / state.zoom; }  // mm per image pixel
+function mmPerScreenPx() {  // mm per CSS pixel of the frame as the next request will show it
+  const w = $("frame").getBoundingClientRect().width || imageSide();
+  const side = imageSide();
+  return pixelSize(side) * side / w;
+}
+function round6(x) { return Number(x.toPrecision(6)); }
 
 // ------------------------------------------------------------------ view requests
 function viewParams(preview) {
   const [az, el, roll] = angles();
-  const vp = $("viewport").getBoundingClientRect();
-  const dpr = Math.min(window.devicePixelRatio || 1, 2);
-  let side = Math.round(Math.min(vp.width, vp.height) * dpr);
-  side = Math.max(64, Math.min(1024, side - (side % 8)));
-  const q = new URLSearchParams({ azimuth: az, elevation: el, roll: roll, size: side, zoom: state.zoom.toFixed(3) });
+  const side = imageSide();
+  const q = new URLSearchParams({ azimuth: az, elevation: el, roll: roll, size: side, pixel_size: round6(pixelSize(side)) });
+  if (state.center[0] || state.center[1]) q.set("center", `${round6(state.center[0])},${round6(state.center[1])}`);
   if (preview) q.set("preview", "true");
   const depth = parseFloat($("depth").value);
   if (depth > 0) q.set("depth_cue", depth.toFixed(2));
@@ -118,6 +138,7 @@ function requestFrame(preview = false) {
       throw new Error(typeof d === "string" ? d : JSON.stringify(d));
     }
     const win = res.headers.get("X-FVR-Window"), rng = res.headers.get("X-FVR-Range");
+    const px = parseFloat(res.headers.get("X-FVR-Pixel-Size") || "NaN");
     const timing = res.headers.get("Server-Timing") || "";
     const blob = await res.blob();
     const objUrl = URL.createObjectURL(blob);
@@ -130,6 +151,7 @@ function requestFrame(preview = false) {
     state.frames += 1;
     img.dataset.frames = String(state.frames);
     img.dataset.preview = preview ? "1" : "0";
+    if (Number.isFinite(px)) { state.shown = { pixel: px, width: img.naturalWidth }; drawScaleBar(); }
     if (win && $("win-auto").checked) {
       state.autoWindow = win.split(",").map(Number);
       if (rng) state.range = rng.split(",").map(Number);
@@ -151,55 +173,146 @@ function parseServerTiming(h) {
   });
   return "render" in m ? m : null;
 }
+// a round length (1, 2 or 5 × 10^k mm) about 110 CSS pixels long, drawn over the frame on screen
+function niceLength(mm) {
+  const k = Math.floor(Math.log10(mm)), m = mm / 10 ** k;
+  return (m < 1.5 ? 1 : m < 3.5 ? 2 : m < 7.5 ? 5 : 10) * 10 ** k;
+}
+function fmtLength(mm) {
+  if (mm >= 1000) return `${+(mm / 1000).toPrecision(3)} m`;
+  if (mm >= 1) return `${+mm.toPrecision(3)} mm`;
+  if (mm >= 1e-3) return `${+(mm * 1000).toPrecision(3)} µm`;
+  return `${+(mm * 1e6).toPrecision(3)} nm`;
+}
+function drawScaleBar() {
+  const sb = $("scalebar");
+  const w = $("frame").getBoundingClientRect().width;
+  if (!state.shown || !w || $("frame").classList.contains("empty-img")) { sb.classList.add("hidden"); return; }
+  const perCss = state.shown.pixel * state.shown.width / w;  // mm per CSS pixel of what is on screen
+  const len = niceLength(110 * perCss), barPx = len / perCss;
+  $("scalebar-bar").style.width = `${barPx.toFixed(1)}px`;
+  $("scalebar-label").textContent = fmtLength(len);
+  sb.dataset.mm = String(len); sb.dataset.px = barPx.toFixed(2); sb.dataset.mmPerPx = String(perCss);
+  sb.classList.remove("hidden");
+}
 function updateReadout() {
   const [az, el, roll] = angles();
   const el_ = $("angles");
   el_.textContent = `az ${az.toFixed(1)}° · el ${el.toFixed(1)}° · roll ${roll.toFixed(1)}°`;
   el_.dataset.azimuth = az; el_.dataset.elevation = el; el_.dataset.roll = roll;
+  const g = $("geom");
+  if (state.vol && state.vol.shape) {
+    const p = pixelSize();
+    g.textContent = `zoom ${state.zoom.toFixed(2)}× · ${p.toPrecision(3)} mm/px` +
+      (state.center[0] || state.center[1] ? ` · pan ${state.center[0].toFixed(1)}, ${state.center[1].toFixed(1)} mm` : "");
+    g.dataset.zoom = state.zoom; g.dataset.pixelSize = p; g.dataset.cu = state.center[0]; g.dataset.cv = state.center[1];
+  } else g.textContent = "";
   $("mode-badge").textContent = $("xray").checked ? "x-ray" : (lightSpec() && state.vol && state.vol.shading ? "lit" : "line integral");
 }
 
 // ------------------------------------------------------------------ interaction
+// one pointer drags to rotate (shift: roll); ctrl/⌘-drag, alt-drag or the middle button pans;
+// two pointers pinch to zoom and pan together; the wheel zooms about the cursor.
 let drag = null;
+const pointers = new Map();
 let fullTimer = null;
 function scheduleFull(delay = 120) { clearTimeout(fullTimer); fullTimer = setTimeout(() => requestFrame(false), delay); }
+function preview(delay = 180) { requestFrame(true); scheduleFull(delay); }
+
+function frameOffset(x, y) {  // CSS pixels from the frame's centre (where the window's centre is drawn)
+  const r = $("frame").getBoundingClientRect();
+  return [x - (r.left + r.width / 2), y - (r.top + r.height / 2)];
+}
+function panBy(dx, dy) {  // the picture follows the pointer
+  const k = mmPerScreenPx();
+  state.center = [state.center[0] - dx * k, state.center[1] - dy * k];
+}
+function zoomAbout(factor, x, y) {  // the point under (x, y) stays put
+  const before = state.zoom;
+  setZoom(state.zoom * factor);
+  const f = state.zoom / before;
+  if (f === 1) return false;
+  if (x !== undefined) {
+    const [ox, oy] = frameOffset(x, y);
+    const k = mmPerScreenPx() * f;  // mm per CSS pixel before the zoom
+    state.center = [state.center[0] + ox * k * (1 - 1 / f), state.center[1] + oy * k * (1 - 1 / f)];
+  }
+  return true;
+}
+function resetZoomPan() { setZoom(ZOOM_FIT); state.center = [0, 0]; }
+function pinchState() {
+  const [a, b] = [...pointers.values()];
+  return { dist: Math.max(1, Math.hypot(a.x - b.x, a.y - b.y)), x: (a.x + b.x) / 2, y: (a.y + b.y) / 2 };
+}
 
 function setupViewport() {
   const vp = $("viewport");
   vp.addEventListener("pointerdown", (e) => {
     if (!state.vol) return;
-    vp.setPointerCapture(e.pointerId);
-    drag = { x: e.clientX, y: e.clientY, id: e.pointerId, moved: false };
-    vp.classList.add("dragging"); vp.focus();
+    try { vp.setPointerCapture(e.pointerId); } catch (_) { /* a pointer that is not active (synthetic) */ }
+    pointers.set(e.pointerId, { x: e.clientX, y: e.clientY });
+    vp.focus();
     e.preventDefault();
+    if (pointers.size === 2) { drag = { mode: "pinch", ...pinchState(), moved: drag ? drag.moved : false }; }
+    else if (pointers.size === 1) {
+      const pan = e.ctrlKey || e.metaKey || e.altKey || e.button === 1;
+      drag = { mode: pan ? "pan" : "rotate", x: e.clientX, y: e.clientY, id: e.pointerId, moved: false };
+      vp.classList.add(pan ? "panning" : "dragging");
+    }
   });
   vp.addEventListener("pointermove", (e) => {
-    if (!drag || e.pointerId !== drag.id) return;
+    if (!drag || !pointers.has(e.pointerId)) return;
+    pointers.set(e.pointerId, { x: e.clientX, y: e.clientY });
+    if (drag.mode === "pinch") {
+      if (pointers.size < 2) return;
+      const now = pinchState();
+      panBy(now.x - drag.x, now.y - drag.y);
+      zoomAbout(now.dist / drag.dist, now.x, now.y);
+      Object.assign(drag, now, { moved: true });
+      clearTimeout(fullTimer);
+      requestFrame(true);
+      return;
+    }
+    if (e.pointerId !== drag.id) return;
     const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
     if (dx === 0 && dy === 0) return;
     drag.x = e.clientX; drag.y = e.clientY; drag.moved = true;
-    const rect = vp.getBoundingClientRect();
-    const k = 270 / Math.max(200, Math.min(rect.width, rect.height));  // degrees per pixel
-    if (e.shiftKey) state.R = mul(state.R, rz(-dx * k * DEG));
-    else state.R = mul(mul(state.R, ry(-dx * k * DEG)), rx(dy * k * DEG));
-    state.R = orthonormalize(state.R);
+    if (drag.mode === "pan") panBy(dx, dy);
+    else {
+      const rect = vp.getBoundingClientRect();
+      const k = 270 / Math.max(200, Math.min(rect.width, rect.height));  // degrees per pixel
+      if (e.shiftKey) state.R = mul(state.R, rz(-dx * k * DEG));
+      else state.R = mul(mul(state.R, ry(-dx * k * DEG)), rx(dy * k * DEG));
+      state.R = orthonormalize(state.R);
+    }
     clearTimeout(fullTimer);
     requestFrame(true);
   });
   const end = (e) => {
-    if (!drag || e.pointerId !== drag.id) return;
-    const moved = drag.moved; drag = null;
-    vp.classList.remove("dragging");
+    if (!pointers.has(e.pointerId)) return;
+    pointers.delete(e.pointerId);
+    if (!drag) return;
+    const moved = drag.moved;
+    if (pointers.size === 1 && drag.mode === "pinch") {  // one finger left: carry on panning with it
+      const [[id, p]] = [...pointers.entries()];
+      drag = { mode: "pan", x: p.x, y: p.y, id, moved };
+      return;
+    }
+    if (pointers.size) return;
+    drag = null;
+    vp.classList.remove("dragging", "panning");
     if (moved) scheduleFull(0);
   };
   vp.addEventListener("pointerup", end);
   vp.addEventListener("pointercancel", end);
+  vp.addEventListener("auxclick", (e) => e.preventDefault());
   vp.addEventListener("wheel", (e) => {
     if (!state.vol) return;
     e.preventDefault();
-    setZoom(state.zoom * Math.exp(-e.deltaY * 0.0015));
-    requestFrame(true); scheduleFull(180);
+    const dy = e.deltaMode === 1 ? e.deltaY * 33 : e.deltaMode === 2 ? e.deltaY * 400 : e.deltaY;
+    if (zoomAbout(Math.exp(-dy * 0.0015), e.clientX, e.clientY)) preview(180);
   }, { passive: false });
+  vp.addEventListener("dblclick", () => { if (!state.vol) return; resetZoomPan(); requestFrame(false); });
   vp.addEventListener("keydown", onKey);
   document.addEventListener("keydown", (e) => { if (e.target === document.body) onKey(e); });
 }
@@ -214,6 +327,9 @@ function onKey(e) {
     case "ArrowDown": R = mul(state.R, rx(step)); break;
     case "PageUp": R = mul(state.R, rz(step)); break;
     case "PageDown": R = mul(state.R, rz(-step)); break;
+    case "+": case "=": e.preventDefault(); zoomAbout(1.25); return preview(160);
+    case "-": case "_": e.preventDefault(); zoomAbout(0.8); return preview(160);
+    case "0": e.preventDefault(); resetZoomPan(); return requestFrame(false);
     default: return;
   }
   e.preventDefault();
@@ -221,7 +337,7 @@ function onKey(e) {
   if (e.repeat) { requestFrame(true); scheduleFull(160); } else requestFrame(false);
 }
 function setZoom(z) {
-  state.zoom = Math.max(0.5, Math.min(4, z));
+  state.zoom = Math.max(ZOOM_MIN, Math.min(ZOOM_MAX, z));
   $("zoom").value = state.zoom; $("zoom-out").textContent = state.zoom.toFixed(2) + "×";
 }
 
@@ -254,17 +370,18 @@ function setupControls() {
     else { syncWindowSliders(true); }
     requestFrame(false);
   });
-  const preset = (name) => () => {
-    const [a, e, r] = PRESETS[name]; state.R = fromAngles(a, e, r); requestFrame(false);
+  const preset = (name) => () => {  // a new orientation: the pan (in the old image plane) is reset, the zoom kept
+    const [a, e, r] = PRESETS[name]; state.R = fromAngles(a, e, r); state.center = [0, 0]; requestFrame(false);
   };
   $("v-front").addEventListener("click", preset("front"));
   $("v-side").addEventListener("click", preset("side"));
   $("v-axial").addEventListener("click", preset("axial"));
-  $("v-oblique").addEventListener("click", () => { state.R = obliqueFront(); requestFrame(false); });
+  $("v-oblique").addEventListener("click", () => { state.R = obliqueFront(); state.center = [0, 0]; requestFrame(false); });
+  $("v-fit").addEventListener("click", () => { resetZoomPan(); requestFrame(false); });
   $("save").addEventListener("click", saveView);
   $("token").value = state.token;
   $("token").addEventListener("change", () => { state.token = $("token").value.trim(); sessionStorage.setItem("fvr-token", state.token); });
-  window.addEventListener("resize", () => scheduleFull(250));
+  window.addEventListener("resize", () => { drawScaleBar(); scheduleFull(250); });
 }
 // window/level sliders work in [0, 1000] steps across the last frame's value range
 function syncWindowSliders(fromAuto = false) {
@@ -289,7 +406,9 @@ function manualWindowText() {
 }
 async function saveView() {
   if (!state.vol || state.vol.status !== "ready") return toast("no volume to save");
-  const q = viewParams(false); q.set("size", "1024");
+  const q = viewParams(false);
+  const side = parseInt(q.get("size"), 10);  // the same field of view at 1024 pixels
+  q.set("size", "1024"); q.set("pixel_size", round6(pixelSize(side) * side / 1024));
   try {
     const res = await fetch(`/api/volumes/${state.vol.id}/view.png?${q}`);
     if (!res.ok) throw new Error((await res.json()).detail);
@@ -315,7 +434,7 @@ async function refreshVolumes(selectId) {
     const st = document.createElement("div"); st.className = "vstate " + v.status;
     st.textContent = v.status === "preparing" ? `${Math.round(v.progress * 100)}%` : v.status;
     const meta = document.createElement("div"); meta.className = "vmeta";
-    meta.textContent = `${fmtShape(v.shape)} ${v.dtype} · ${v.quality}${v.shading ? " · shaded" : ""}${v.source === "demo" ? " · demo" : ""}`;
+    meta.textContent = `${fmtShape(v.shape)} ${v.dtype} · ${fmtSpacing(v.spacing)} · ${v.quality}${v.shading ? " · shaded" : ""}${v.source === "demo" ? " · demo" : ""}`;
     const del = document.createElement("button"); del.className = "del"; del.type = "button"; del.textContent = "delete";
     del.addEventListener("click", async (e) => {
       e.stopPropagation();
@@ -333,15 +452,17 @@ async function refreshVolumes(selectId) {
 }
 function clearView() {
   $("frame").classList.add("empty-img"); $("empty").classList.remove("hidden"); $("vol-title").textContent = "no volume";
+  state.shown = null; drawScaleBar();
 }
 function selectVolume(v) {
   const changed = !state.vol || state.vol.id !== v.id;
   state.vol = v;
   document.querySelectorAll("#volumes li").forEach((li) => li.classList.toggle("active", li.dataset.id === v.id));
-  $("vol-title").textContent = `${v.name} · ${fmtShape(v.shape)} ${v.dtype}`;
+  $("vol-title").textContent = `${v.name} · ${fmtShape(v.shape)} ${v.dtype}\nvoxels ${fmtSpacing(v.spacing)}`;
   $("lights").classList.toggle("disabled", !v.shading);
   $("shade-note").textContent = v.shading ? "Hemispherical lights (up to 3 here, 8 in the API)." : "This volume was prepared without shading: lights are off.";
-  if (changed) { state.autoWindow = null; state.range = null; }
+  if (changed) { state.autoWindow = null; state.range = null; state.center = [0, 0]; }
+  updateReadout();
   if (v.status === "ready") requestFrame(false);
   else { clearView(); $("vol-title").textContent = `${v.name} · ${v.status}`; $("empty").textContent = v.status === "failed" ? `Failed: ${v.error}` : "Preparing…"; }
 }
@@ -357,6 +478,12 @@ function askToken() { $("token-row").classList.remove("hidden"); $("token").focu
 function uploadFile(file) {
   if (!file) return;
   const q = new URLSearchParams({ quality: $("up-quality").value, shading: $("up-shading").checked });
+  const spacing = $("up-spacing").value.trim();
+  if (spacing) {
+    const sp = spacing.split(/[,x× ]+/).filter(Boolean).map(Number);
+    if (sp.length !== 3 || !sp.every((v) => Number.isFinite(v) && v > 0)) { setProgress(0, "", "spacing must be three positive numbers z,y,x in mm", true); $("up-spacing").focus(); return; }
+    q.set("spacing", sp.join(","));
+  }
   if (/\.raw$/i.test(file.name)) {
     const shape = $("raw-shape").value.trim();
     if (!shape) { $("raw-opts").classList.remove("hidden"); setProgress(0, "", "a .raw file needs its shape z,y,x", true); $("raw-shape").focus(); return; }

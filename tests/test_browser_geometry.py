@@ -1,0 +1,269 @@
+"""Zoom, pan and the scale bar on the page, in a real headless Chromium (Debian's) via Playwright;
+and the CThead (../shared/data, 1 x 1 x 2 mm voxels) uploaded as a .nrrd, shown from the front
+with its physical proportions.  Screenshots go to ``FVR_SCREENSHOT_DIR`` when set (``docs/``
+for the README), else to the test's temporary folder.
+"""
+import io
+import math
+import os
+import shutil
+import tarfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+from service.testing import LiveServer
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
+
+CHROMIUM = os.environ.get("FVR_CHROMIUM", "/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("FVR_SHARED_DATA", ROOT.parent / "shared" / "data"))
+CTHEAD = SHARED / "cthead_stanford_256x256x113_uint16be_slices.tar.gz"
+
+playwright_api = pytest.importorskip("playwright.sync_api")
+if not shutil.which(CHROMIUM) and not Path(CHROMIUM).exists():
+    if os.environ.get("CI"):
+        raise RuntimeError(f"{CHROMIUM} is missing: `make test` installs Debian's chromium")
+    pytest.skip(f"{CHROMIUM} not installed", allow_module_level=True)
+
+
+def _wait(pred, timeout=30.0, what="condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = LiveServer(tmp_path_factory.mktemp("browser-geo") / "data").start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def page(server):
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        ctx = browser.new_context(viewport={"width": 1360, "height": 820}, device_scale_factor=1)
+        pg = ctx.new_page()
+        pg.problems = []
+        pg.on("pageerror", lambda e: pg.problems.append(f"pageerror: {e}"))
+        pg.on("console", lambda m: pg.problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+        pg.goto(server.url + "/")
+        yield pg
+        ctx.close()
+        browser.close()
+
+
+def _shot_dir(tmp_path):
+    d = os.environ.get("FVR_SCREENSHOT_DIR")
+    return Path(d) if d else tmp_path
+
+
+def _frames(pg):
+    return int(pg.locator("#frame").get_attribute("data-frames") or 0)
+
+
+def _full_frame_after(pg, n, what):
+    _wait(lambda: _frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
+    time.sleep(0.25)
+
+
+def _geom(pg):
+    g = pg.locator("#geom")
+    return {k: float(g.get_attribute(f"data-{k}")) for k in ("zoom", "pixel-size", "cu", "cv")}
+
+
+def _scalebar(pg):
+    sb = pg.locator("#scalebar")
+    assert sb.is_visible(), "the scale bar is not shown"
+    return {"mm": float(sb.get_attribute("data-mm")), "px": float(sb.get_attribute("data-px")),
+            "mm_per_px": float(sb.get_attribute("data-mm-per-px")),
+            "label": pg.locator("#scalebar-label").inner_text(),
+            "width": pg.locator("#scalebar-bar").bounding_box()["width"]}
+
+
+def _check_scalebar(pg, diag_mm):
+    sb = _scalebar(pg)
+    k = math.floor(math.log10(sb["mm"]))
+    assert round(sb["mm"] / 10 ** k, 6) in (1, 2, 5, 10), sb  # a round length
+    assert 40 <= sb["px"] <= 260 and abs(sb["width"] - sb["px"]) <= 1.5, sb
+    assert sb["label"].replace(" ", "") in (f"{sb['mm']:g}mm", f"{sb['mm'] / 10:g}cm", f"{sb['mm'] * 1000:g}µm"), sb
+    # mm per screen pixel from the server's X-FVR-Pixel-Size is the diagonal over (zoom x frame width)
+    frame_w = pg.locator("#frame").bounding_box()["width"]
+    z = _geom(pg)["zoom"]
+    assert sb["mm_per_px"] == pytest.approx(diag_mm / (z * frame_w), rel=0.03), (sb, z, frame_w)
+    return sb
+
+
+def _viewport_png(pg):
+    return np.asarray(Image.open(io.BytesIO(pg.locator("#viewport").screenshot())).convert("L"), dtype=float)
+
+
+def _diag(rec):
+    return math.sqrt(sum((n * s) ** 2 for n, s in zip(rec["shape"], rec["spacing"])))
+
+
+def _pointer(pg, kind, pid, x, y):
+    pg.evaluate("""([kind, pid, x, y]) => document.getElementById('viewport').dispatchEvent(new PointerEvent(kind,
+        {pointerId: pid, pointerType: 'touch', isPrimary: pid === 1, clientX: x, clientY: y, bubbles: true,
+         cancelable: true, buttons: kind === 'pointerup' ? 0 : 1}))""", [kind, pid, x, y])
+
+
+def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
+    _wait(lambda: _frames(page) >= 1, 60, "the first frame")
+    _wait(lambda: "headsq" in page.locator("#vol-title").inner_text(), 30, "the demo")
+    rec = httpx.get(server.url + f"/api/volumes/{httpx.get(server.url + '/api/health').json()['demo']}").json()
+    diag = _diag(rec)
+    assert "3.2×3.2 mm" in page.locator("#vol-title").inner_text()
+    page.locator("#v-front").click()
+    _full_frame_after(page, 0, "the front view")
+    sb0 = _check_scalebar(page, diag)
+    g0 = _geom(page)
+    img0 = _viewport_png(page)
+
+    # the wheel zooms about the cursor: at the frame's centre the pan stays 0
+    box = page.locator("#frame").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    n = _frames(page)
+    page.mouse.move(cx, cy)
+    page.mouse.wheel(0, -300)
+    _full_frame_after(page, n, "a frame after the wheel")
+    g1 = _geom(page)
+    assert g1["zoom"] > 1.3 * g0["zoom"] and abs(g1["cu"]) < 1e-6 and abs(g1["cv"]) < 1e-6, (g0, g1)
+    sb1 = _check_scalebar(page, diag)
+    assert sb1["mm_per_px"] == pytest.approx(sb0["mm_per_px"] * g0["zoom"] / g1["zoom"], rel=0.02)
+    assert np.abs(_viewport_png(page) - img0).mean() > 1.0, "zooming did not change the image"
+
+    # zooming about a point off the centre keeps that point where it is: the window pans toward it
+    n = _frames(page)
+    page.mouse.move(cx + 100, cy - 60)
+    page.mouse.wheel(0, -200)
+    _full_frame_after(page, n, "a frame after the off-centre wheel")
+    g2 = _geom(page)
+    assert g2["cu"] > 0 and g2["cv"] < 0, g2
+
+    # ctrl-drag pans: the picture follows the pointer (window centre moves the other way), by mm per pixel
+    n = _frames(page)
+    before = _geom(page)
+    angles0 = page.locator("#angles").inner_text()
+    mmpp = _scalebar(page)["mm_per_px"]
+    img1 = _viewport_png(page)
+    page.keyboard.down("Control")
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    for i in range(1, 9):
+        page.mouse.move(cx + 10 * i, cy + 5 * i)
+        time.sleep(0.02)
+    page.mouse.up()
+    page.keyboard.up("Control")
+    _full_frame_after(page, n, "a frame after the pan")
+    after = _geom(page)
+    assert after["cu"] - before["cu"] == pytest.approx(-80 * mmpp, rel=0.05)
+    assert after["cv"] - before["cv"] == pytest.approx(-40 * mmpp, rel=0.05)
+    assert after["zoom"] == before["zoom"]
+    assert np.abs(_viewport_png(page) - img1).mean() > 1.0, "panning did not change the image"
+    assert page.locator("#angles").inner_text() == angles0  # a pan does not rotate
+
+    # two pointers pinch: spreading them apart zooms in
+    n = _frames(page)
+    z = _geom(page)["zoom"]
+    _pointer(page, "pointerdown", 1, cx - 40, cy)
+    _pointer(page, "pointerdown", 2, cx + 40, cy)
+    for i in range(1, 6):
+        _pointer(page, "pointermove", 1, cx - 40 - 8 * i, cy)
+        _pointer(page, "pointermove", 2, cx + 40 + 8 * i, cy)
+    _pointer(page, "pointerup", 1, cx - 80, cy)
+    _pointer(page, "pointerup", 2, cx + 80, cy)
+    _full_frame_after(page, n, "a frame after the pinch")
+    assert _geom(page)["zoom"] == pytest.approx(min(8.0, z * 2.0), rel=0.05)
+    _check_scalebar(page, diag)
+
+    # double-click fits again
+    n = _frames(page)
+    page.locator("#viewport").dblclick()
+    _full_frame_after(page, n, "a frame after the double-click")
+    g = _geom(page)
+    assert g["zoom"] == pytest.approx(1.15) and g["cu"] == 0 and g["cv"] == 0
+    assert not page.problems, page.problems
+
+
+@pytest.mark.skipif(not CTHEAD.is_file(), reason=f"{CTHEAD} not found (../shared/data)")
+def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
+    # the Stanford CThead: 113 slices of 256 x 256 big-endian uint16, slice 1 the top of the skull,
+    # 1 x 1 x 2 mm voxels; a single NRRD with its spacing in the header
+    with tarfile.open(CTHEAD) as t:
+        body = b"".join(t.extractfile(f"CThead/CThead.{i}").read() for i in range(1, 114))
+    assert len(body) == 113 * 256 * 256 * 2
+    nrrd = tmp_path / "cthead.nrrd"
+    nrrd.write_bytes(b"NRRD0004\ntype: ushort\ndimension: 3\nsizes: 256 256 113\nendian: big\nencoding: raw\n"
+                     b"spacings: 1 1 2\n\n" + body)
+
+    page.locator("#up-shading").uncheck()  # shading doubles the preparation: not needed here
+    page.set_input_files("#file", str(nrrd))
+    _wait(lambda: "Ready: cthead.nrrd" in page.locator("#up-status").inner_text(), 240, "upload and preparation")
+    _wait(lambda: "cthead.nrrd" in page.locator("#vol-title").inner_text(), 30, "the CThead to be shown")
+    assert "2×1×1 mm" in page.locator("#vol-title").inner_text()
+    vid = page.locator("#volumes li.active").get_attribute("data-id")
+    rec = httpx.get(server.url + f"/api/volumes/{vid}").json()
+    assert rec["spacing"] == [2.0, 1.0, 1.0] and rec["shape"] == [113, 256, 256]
+    diag = _diag(rec)
+
+    n = _frames(page)
+    page.locator("#v-front").click()
+    _full_frame_after(page, n, "the front view")
+    angles = page.locator("#angles")
+    az, el, roll = (float(angles.get_attribute(f"data-{k}")) for k in ("azimuth", "elevation", "roll"))
+    _check_scalebar(page, diag)
+
+    # proportions: the head is about 226 mm tall (113 slices x 2 mm) and ~150 mm wide from the front
+    r = httpx.get(server.url + f"/api/volumes/{vid}/view.png",
+                  params={"azimuth": az, "elevation": el, "roll": roll, "size": 320, "pixel_size": 1.0})
+    img = np.asarray(Image.open(io.BytesIO(r.content)), dtype=float)
+    mask = img > 0.25 * img.max()
+    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    height, width = rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1  # mm (1 mm pixels)
+    assert 200 <= height <= 232, (height, width)  # squashed (voxel units) it would be ~113
+    assert 1.2 < height / width < 1.8, (height, width)
+    # upright: the skull's top (slice 1) is at the top of the image, the neck at the bottom
+    top, bottom = mask[rows[0]:rows[0] + 20].sum(), mask[rows[-1] - 20:rows[-1]].sum()
+    assert top < bottom * 1.5  # a rounded crown above, the neck cut flat below
+
+    # zoom in a little with the wheel and pan: the picture changes, the scale bar follows
+    shot0 = _viewport_png(page)
+    sb0 = _scalebar(page)
+    box = page.locator("#frame").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    n = _frames(page)
+    page.mouse.move(cx, cy)
+    page.mouse.wheel(0, -150)
+    _full_frame_after(page, n, "a frame after the wheel")
+    sb1 = _check_scalebar(page, diag)
+    assert sb1["mm_per_px"] < 0.9 * sb0["mm_per_px"]
+    n = _frames(page)
+    page.keyboard.down("Control")
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    for i in range(1, 6):
+        page.mouse.move(cx + 6 * i, cy + 4 * i)
+        time.sleep(0.02)
+    page.mouse.up()
+    page.keyboard.up("Control")
+    _full_frame_after(page, n, "a frame after the pan")
+    g = _geom(page)
+    assert g["cu"] < 0 and g["cv"] < 0
+    assert np.abs(_viewport_png(page) - shot0).mean() > 1.0, "zoom and pan did not change the image"
+    _check_scalebar(page, diag)
+    page.screenshot(path=str(_shot_dir(tmp_path) / "screenshot_cthead.png"))
+    assert not page.problems, page.problems

@@ -1,0 +1,253 @@
+"""DICOM series uploaded as a .zip of slices: ordering, spacing, Hounsfield units, hostile archives.
+
+The series are made here with pydicom (small: 8 slices of 16 x 20), written as Explicit VR
+Little Endian files and zipped in memory.
+"""
+import io
+import zipfile
+
+import numpy as np
+import pytest
+
+from fvr_numba import io as fio
+
+pydicom = pytest.importorskip("pydicom")
+from pydicom.dataset import Dataset, FileMetaDataset  # noqa: E402
+from pydicom.uid import ExplicitVRLittleEndian, generate_uid  # noqa: E402
+
+CT_IMAGE = "1.2.840.10008.5.1.4.1.1.2"
+
+
+def _stored(k, shape=(16, 20)):
+    """Slice k's stored values: distinct per slice and per pixel, so any reordering shows."""
+    rows, cols = shape
+    y, x = np.mgrid[0:rows, 0:cols]
+    return (100 * k + 3 * y + x).astype(np.int16)
+
+
+def dicom_slice(k, *, shape=(16, 20), ipp=None, iop=(1, 0, 0, 0, 1, 0), pixel_spacing=(0.8, 0.6), dz=1.5,
+                slope=1.0, intercept=-1024.0, series=None, pixels=None, extra=None, unsigned=False):
+    """One CT slice as DICOM bytes (with the 128-byte preamble and DICM prefix)."""
+    rows, cols = shape
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = CT_IMAGE
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = CT_IMAGE
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.Modality = "CT"
+    ds.SeriesInstanceUID = series or "1.2.3.4.5"
+    ds.InstanceNumber = k + 1
+    if ipp is None:
+        n = np.cross(iop[:3], iop[3:])
+        ipp = list(np.array([-10.0, -20.0, 5.0]) + k * dz * n)
+    if ipp is not False:
+        ds.ImagePositionPatient = [f"{v:.6f}" for v in ipp]
+    if iop is not False:
+        ds.ImageOrientationPatient = [f"{v:.6f}" for v in iop]
+    if pixel_spacing is not False:
+        ds.PixelSpacing = [f"{v:g}" for v in pixel_spacing]
+    ds.SliceThickness = f"{dz:g}"
+    ds.RescaleSlope = f"{slope:g}"
+    ds.RescaleIntercept = f"{intercept:g}"
+    ds.Rows, ds.Columns = rows, cols
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit = 16, 16, 15
+    ds.PixelRepresentation = 0 if unsigned else 1
+    px = _stored(k, shape) if pixels is None else pixels
+    ds.PixelData = px.astype("<u2" if unsigned else "<i2").tobytes()
+    for key, v in (extra or {}).items():
+        setattr(ds, key, v)
+    bio = io.BytesIO()
+    try:
+        pydicom.dcmwrite(bio, ds, enforce_file_format=True)
+    except TypeError:  # pydicom 2.x
+        ds.is_little_endian, ds.is_implicit_VR = True, False
+        ds.preamble = b"\0" * 128
+        pydicom.dcmwrite(bio, ds, write_like_original=False)
+    data = bio.getvalue()
+    assert data[128:132] == b"DICM"
+    return data
+
+
+def zip_series(members, compression=zipfile.ZIP_DEFLATED):
+    bio = io.BytesIO()
+    with zipfile.ZipFile(bio, "w", compression) as zf:
+        for name, data in members:
+            if data is None:
+                zf.writestr(zipfile.ZipInfo(name), b"")  # a directory entry when name ends with /
+            else:
+                zf.writestr(name, data)
+    return bio.getvalue()
+
+
+def series(n=8, order=None, **kw):
+    order = list(range(n)) if order is None else order
+    return [(f"series/IM{k:04d}.dcm", dicom_slice(k, **kw)) for k in order]
+
+
+def read(tmp_path, data, name="series.zip", **kw):
+    p = tmp_path / "upload.bin"
+    p.write_bytes(data)
+    return fio.read_volume(p, name=name, **kw)
+
+
+# ---------------------------------------------------------------------------- good series
+def test_sorted_by_position_spacing_and_hu(tmp_path):
+    rng = np.random.default_rng(3)
+    order = list(rng.permutation(8))  # the archive's order says nothing
+    members = [("series/", None), ("series/README.txt", b"not dicom"), ("__MACOSX/series/._IM0001.dcm", b"\0" * 300)]
+    members += series(order=order)
+    vol, meta = read(tmp_path, zip_series(members))
+    assert vol.shape == (8, 16, 20) and vol.dtype == np.int16
+    assert meta["format"] == "dicom" and meta["slices"] == 8 and meta["modality"] == "CT"
+    assert meta["spacing"] == pytest.approx((1.5, 0.8, 0.6))
+    want = np.stack([_stored(k) for k in range(8)]).astype(np.int32) - 1024  # HU = stored * 1 - 1024
+    assert np.array_equal(vol, want)
+
+
+def test_descending_positions_and_an_oblique_orientation(tmp_path):
+    # a feet-first series: positions decrease with the instance number; axes rotated 30 degrees
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    iop = (c, s, 0.0, -s, c, 0.0)
+    members = series(iop=iop, dz=-2.0)
+    vol, meta = read(tmp_path, zip_series(members))
+    assert meta["spacing"] == pytest.approx((2.0, 0.8, 0.6))
+    # sorted along +normal: the last instance comes first
+    assert np.array_equal(vol[0], _stored(7).astype(np.int32) - 1024)
+    assert np.array_equal(vol[-1], _stored(0).astype(np.int32) - 1024)
+
+
+def test_fractional_rescale_gives_float32(tmp_path):
+    vol, meta = read(tmp_path, zip_series(series(slope=0.5, intercept=-10.25, unsigned=True)))
+    assert vol.dtype == np.float32 and meta["dtype"] == "float32"
+    assert np.allclose(vol[2], _stored(2) * 0.5 - 10.25)
+
+
+def test_spacing_override_and_magic_detection(tmp_path):
+    data = zip_series(series())
+    vol, meta = read(tmp_path, data, name="noext", spacing="3,2,1")
+    assert meta["format"] == "dicom" and meta["spacing"] == (3.0, 2.0, 1.0)
+    assert fio.detect_format("scan.ZIP") == "dicom"
+    with pytest.raises(fio.UnsupportedFormatError, match="as a .zip"):
+        fio.detect_format("IM0001.dcm")
+
+
+def test_render_with_dicom_spacing(tmp_path):
+    """The series renders with its physical spacing: an axis view is the sum times dz."""
+    import fvr_numba as fvr
+
+    vol, meta = read(tmp_path, zip_series(series(pixels=None)))
+    spec = fvr.prepare(vol.astype(np.float32), quality="high", spacing=meta["spacing"])
+    img = fvr.render(spec, fvr.View(0, 0, 0), size=(16, 20), pixel_size=0.8, center=(0, 0))
+    assert img.shape == (16, 20)
+    # rows are 0.8 mm apart in the image and the volume; columns 0.8 vs 0.6: compare the row sums
+    want = vol.astype(np.float64).sum(axis=0) * 1.5
+    got = img.sum(axis=1) * 0.8
+    assert np.allclose(got, want.sum(axis=1) * 0.6, rtol=2e-2)
+
+
+# ---------------------------------------------------------------------------- refused
+@pytest.mark.parametrize("members, match", [
+    (lambda: series()[:1], "at least 2 slices"),
+    (lambda: [("a.txt", b"hello"), ("b/", None)], "no DICOM image slices"),
+    (lambda: [("d/", None)], "holds no files"),
+    (lambda: series(pixel_spacing=(0.0, 0.6)), "PixelSpacing .* must be positive"),
+    (lambda: series(pixel_spacing=(-0.8, 0.6)), "must be positive"),
+    (lambda: series(pixel_spacing=False), "lacks PixelSpacing"),
+    (lambda: series(ipp=False), "lacks ImagePositionPatient"),
+    (lambda: series()[:4] + [(f"x{k}.dcm", dicom_slice(k, shape=(16, 18), pixels=_stored(k, (16, 18)))) for k in (4, 5)],
+     "different sizes"),
+    (lambda: [m for i, m in enumerate(series()) if i != 5], "non-uniform slice spacing"),
+    (lambda: series() + [("dup.dcm", dicom_slice(3))], "same position"),
+    (lambda: [(f"s{k}.dcm", dicom_slice(k, ipp=[0.0, 0.3 * k, 1.5 * k])) for k in range(8)], "gantry tilt"),
+    (lambda: series(extra={"GantryDetectorTilt": "12"}), "gantry tilt of 12"),
+    (lambda: series(iop=(1, 0, 0, 0.2, 0.98, 0)), "not perpendicular"),
+    (lambda: series()[:4] + [(f"o{k}.dcm", dicom_slice(k, iop=(0, 1, 0, 0, 0, -1))) for k in (4, 5)],
+     "different ImageOrientationPatient"),
+    (lambda: series()[:4] + [(f"s{k}.dcm", dicom_slice(k, series="9.9")) for k in (4, 5)], "2 series"),
+    (lambda: series()[:3] + [("short.dcm", dicom_slice(3, pixels=np.zeros((16, 10))))], "cannot decode the pixels"),
+    (lambda: series(extra={"RescaleSlope": "0"}), "RescaleSlope is 0"),
+])
+def test_bad_series(tmp_path, members, match):
+    with pytest.raises(ValueError, match=match) as info:
+        read(tmp_path, zip_series(members()))
+    assert isinstance(info.value, fio.VolumeError)
+
+
+def test_zip_bomb_is_refused_before_inflating(tmp_path):
+    # 8 real slices plus one member that inflates to 64 MiB of zeros (a few KiB compressed)
+    members = series() + [("filler.bin", bytes(64 << 20))]
+    data = zip_series(members)
+    assert len(data) < 1 << 20
+    with pytest.raises(fio.VolumeTooLargeError, match="inflate"):
+        read(tmp_path, data, max_voxels=100_000)
+    # the same archive within the bound reads (the filler is not DICOM and is ignored)
+    vol, meta = read(tmp_path, zip_series(series() + [("filler.bin", bytes(1000))]), max_voxels=100_000)
+    assert vol.shape == (8, 16, 20) and meta["skipped"] == 1
+
+
+def test_too_many_voxels_and_entries(tmp_path):
+    with pytest.raises(fio.VolumeTooLargeError):
+        read(tmp_path, zip_series(series()), max_voxels=8 * 16 * 20 - 1, max_bytes=1 << 24)
+    members = [(f"e{k}", b"") for k in range(fio.MAX_ZIP_ENTRIES + 1)]
+    bio = io.BytesIO()
+    with zipfile.ZipFile(bio, "w", zipfile.ZIP_STORED) as zf:
+        for name, data in members:
+            zf.writestr(name, data)
+    with pytest.raises(fio.VolumeError, match="entries"):
+        read(tmp_path, bio.getvalue())
+
+
+def test_corrupt_archives(tmp_path):
+    good = zip_series(series())
+    with pytest.raises(fio.VolumeError, match="zip"):
+        read(tmp_path, good[: len(good) // 2])
+    with pytest.raises(fio.VolumeError):
+        read(tmp_path, b"PK\x03\x04" + b"\0" * 100)
+
+
+def test_member_names_are_never_paths(tmp_path):
+    members = [(f"../../../../tmp/evil{k}.dcm", d) for k, (_, d) in enumerate(series())]
+    vol, _ = read(tmp_path, zip_series(members))
+    assert vol.shape == (8, 16, 20)
+    assert not any(p.name.startswith("evil") for p in tmp_path.parent.parent.glob("**/evil*"))
+
+
+# ---------------------------------------------------------------------------- the command line
+def test_cli_reads_a_series_and_takes_geometry_options(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    import fvr_numba as fvr
+
+    z = tmp_path / "series.zip"
+    z.write_bytes(zip_series(series()))
+
+    def cli(*args):
+        r = subprocess.run([sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True,
+                           timeout=240)
+        return r
+
+    r = cli("info", z, "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["format"] == "dicom" and info["shape_zyx"] == [8, 16, 20]
+    assert info["spacing_zyx"] == pytest.approx([1.5, 0.8, 0.6])
+    out = tmp_path / "v.npy"
+    r = cli("render", z, "-o", out, "--spacing", "2,1,1", "--elevation", "90", "--size", "24", "--pixel-size", "0.5",
+            "--center=3,-2", "--quality", "high")
+    assert r.returncode == 0, r.stderr
+    assert "0.5 mm/pixel" in r.stderr
+    vol, _ = read(tmp_path, z.read_bytes())
+    want = fvr.render(fvr.prepare(vol, quality="high", spacing=(2, 1, 1)), fvr.View(0, 90, 0), (24, 24),
+                      pixel_size=0.5, center=(3, -2))
+    assert np.allclose(np.load(out), want, rtol=1e-4, atol=1e-3 * np.abs(want).max())
+    for bad, match in ((("--spacing", "0,1,1"), "spacing"), (("--pixel-size", "-1"), "pixel-size"),
+                       (("--center", "a,b"), "center")):
+        r = cli("render", z, "-o", out, *bad)
+        assert r.returncode == 2 and match in r.stderr, r.stderr
