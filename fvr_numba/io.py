@@ -258,9 +258,17 @@ def _npy_header(fh, what: str):
             shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh, max_header_size=1 << 16)
         elif version == (2, 0):
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh, max_header_size=1 << 16)
+        elif version == (3, 0):  # a UTF-8 header; numpy keeps its reader private (moved in numpy 2)
+            fmt = np.lib.format
+            reader = getattr(fmt, "_read_array_header", None)
+            if reader is None:
+                from numpy.lib import _format_impl as fmt  # numpy >= 2
+                reader = fmt._read_array_header
+            shape, fortran, dtype = reader(fh, version, max_header_size=1 << 16)
         else:
-            shape, fortran, dtype = np.lib.format._read_array_header(fh, version, max_header_size=1 << 16)
-    except (ValueError, SyntaxError, TypeError, EOFError, KeyError, struct.error, OSError) as exc:
+            raise ValueError(f"unsupported .npy format version {version[0]}.{version[1]} (1.0, 2.0 and 3.0 are read)")
+    except (ValueError, SyntaxError, TypeError, EOFError, KeyError, struct.error, OSError, ImportError,
+            AttributeError) as exc:
         raise VolumeError(f"{what}: not a valid .npy header ({exc})") from None
     return shape, fortran, np.dtype(dtype)
 
@@ -664,8 +672,8 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
 # ---------------------------------------------------------------------------- DICOM series (.zip)
 #: Most entries a zip may list (read from its end record before the central directory is parsed).
 MAX_ZIP_ENTRIES = 20000
-#: Header bytes allowed per slice on top of its pixels when bounding a series' uncompressed size.
-_DICOM_HEADER_BYTES = 1 << 18
+#: Header bytes allowed for a whole series on top of its pixels (4 bytes a voxel) when inflating.
+_DICOM_HEADER_BYTES = 32 << 20
 _DICOM_SKIP = ("__macosx/", "dicomdir")
 #: Tolerances: relative slice/pixel spacing, direction cosines, and the sine of a tilt angle.
 DICOM_SPACING_TOL = 1e-2
@@ -810,10 +818,11 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     axis 0 along the normal.  Directories and members that are not DICOM images (no ``DICM``
     preamble, ``DICOMDIR``, reports without pixels) are ignored; member names are never paths.
 
-    The archive is bounded before anything is inflated: at most :data:`MAX_ZIP_ENTRIES` entries,
-    and the members' declared sizes must add up to at most ``max_bytes`` (default: 4 bytes per
-    allowed voxel plus a header allowance per member); zipfile never inflates a member past its
-    declared size, so a zip bomb ends there.
+    The archive is bounded before anything is inflated: at most :data:`MAX_ZIP_ENTRIES` entries;
+    of a member that is not DICOM only its first 132 bytes are ever inflated; the DICOM members'
+    declared sizes must add up to at most ``max_bytes`` (default: 4 bytes per allowed voxel plus
+    32 MiB of headers), checked before each is inflated, and zipfile never inflates a member past
+    its declared size, so a zip bomb ends there; the slices' voxels are counted as they come.
     """
     what = "DICOM .zip"
     try:
@@ -843,28 +852,33 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
             if not members:
                 raise VolumeError(f"{what}: the archive holds no files (a DICOM series is a .zip of its slice files)")
             if max_bytes is None:
-                max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES * len(members)
-            total = sum(int(i.file_size) for i in members)
-            if total > max_bytes:
-                raise VolumeTooLargeError(
-                    f"{what}: the members inflate to {total:,} bytes, more than the limit of {max_bytes:,} "
-                    f"(FVR_MAX_VOXELS; a decompression bomb?)")
-            slices, skipped = [], 0
+                max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES
+            slices, skipped, kept, voxels = [], 0, 0, 0
             for info in members:
                 label = _member_label(info)
                 if info.flag_bits & 0x1:
                     raise VolumeError(f"{what}: member {label} is encrypted")
                 try:
                     with zf.open(info) as mf:
-                        data = mf.read(info.file_size + 1)  # zipfile stops at the declared size
+                        head = mf.read(132)
+                        preamble = head[128:132] == b"DICM"
+                        if not preamble and head[:2] not in (b"\x08\x00", b"\x02\x00"):
+                            skipped += 1  # not DICOM (a readme, a thumbnail, ...): never inflated further
+                            continue
+                        # what is kept is bounded by the members' declared sizes, checked before
+                        # inflating (zipfile never yields more than a member declares)
+                        kept += int(info.file_size)
+                        if kept > max_bytes:
+                            raise VolumeTooLargeError(
+                                f"{what}: the DICOM members inflate to more than {max_bytes:,} bytes, the limit "
+                                f"for {max_voxels:,} voxels (FVR_MAX_VOXELS; a decompression bomb?)")
+                        data = head + mf.read(info.file_size + 1 - len(head))
                 except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, ValueError) as exc:
+                    if isinstance(exc, VolumeError):
+                        raise
                     raise VolumeError(f"{what}: corrupt archive member {label} ({exc})") from None
                 if len(data) != info.file_size:
                     raise VolumeError(f"{what}: member {label} holds more or fewer bytes than its header says")
-                preamble = data[128:132] == b"DICM"
-                if not preamble and not data[:2] in (b"\x08\x00", b"\x02\x00"):
-                    skipped += 1  # not DICOM: a readme, a thumbnail, ...
-                    continue
                 try:
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
@@ -874,10 +888,15 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
                         skipped += 1
                         continue
                     raise VolumeError(f"{what}: member {label} is not a readable DICOM file ({exc})") from None
+                del data
                 if "PixelData" not in ds:
                     skipped += 1  # DICOMDIR, structured reports, presentation states
                     continue
-                slices.append(_dicom_slice(ds, label, what))
+                sl = _dicom_slice(ds, label, what)
+                voxels += sl["size"][0] * sl["size"][1]
+                if voxels > max_voxels:
+                    raise VolumeTooLargeError(f"{what}: the slices hold more than the limit of {max_voxels:,} voxels")
+                slices.append(sl)
     if not slices:
         raise VolumeError(f"{what}: the archive holds no DICOM image slices ({skipped} other file(s))")
     series = {s["series"] for s in slices}

@@ -178,15 +178,19 @@ def test_bad_series(tmp_path, members, match):
     assert isinstance(info.value, fio.VolumeError)
 
 
+BOMB = b"\0" * 128 + b"DICM"  # looks like DICOM, so it would be inflated and kept
+
+
 def test_zip_bomb_is_refused_before_inflating(tmp_path):
-    # 8 real slices plus one member that inflates to 64 MiB of zeros (a few KiB compressed)
-    members = series() + [("filler.bin", bytes(64 << 20))]
-    data = zip_series(members)
+    # 8 real slices plus a DICOM-looking member that inflates to 48 MiB of zeros (~50 KiB compressed)
+    data = zip_series(series() + [("IM9999.dcm", BOMB + bytes(48 << 20))])
     assert len(data) < 1 << 20
     with pytest.raises(fio.VolumeTooLargeError, match="inflate"):
-        read(tmp_path, data, max_voxels=100_000)
-    # the same archive within the bound reads (the filler is not DICOM and is ignored)
-    vol, meta = read(tmp_path, zip_series(series() + [("filler.bin", bytes(1000))]), max_voxels=100_000)
+        read(tmp_path, data, max_voxels=100_000)  # 4 bytes a voxel + 32 MiB of headers
+    with pytest.raises(fio.VolumeTooLargeError, match="inflate"):
+        read(tmp_path, zip_series(series() + [("IM9999.dcm", BOMB + bytes(1 << 20))]), max_bytes=1 << 20)
+    # a large member that is not DICOM is skipped after its first bytes, never inflated whole
+    vol, meta = read(tmp_path, zip_series(series() + [("filler.bin", bytes(64 << 20))]), max_voxels=100_000)
     assert vol.shape == (8, 16, 20) and meta["skipped"] == 1
 
 

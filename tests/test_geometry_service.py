@@ -202,7 +202,8 @@ def test_dicom_series_upload(client):
     assert r.status_code == 400 and "gantry tilt" in r.json()["detail"]
     r = _upload(client, "one.zip", zip_series(series()[:1]), quality="fast")
     assert r.status_code == 400 and "at least 2 slices" in r.json()["detail"]
-    bomb = zip_series(series() + [("filler.bin", bytes(40 << 20))])  # ~40 KiB that inflate to 40 MiB
+    # a DICOM-looking member of ~50 KiB that inflates to 48 MiB: more than 4 bytes x 2 M voxels + 32 MiB
+    bomb = zip_series(series() + [("IM9999.dcm", b"\0" * 128 + b"DICM" + bytes(48 << 20))])
     r = _upload(client, "bomb.zip", bomb, quality="fast")
     assert r.status_code == 413 and "inflate" in r.json()["detail"], r.text
 
