@@ -1,12 +1,24 @@
 """The volume store: records, background preparation, a memory-bounded LRU of spectra, and
 their persistence in ``FVR_DATA_DIR`` (``<id>.fvr`` spectrum + ``<id>.json`` record).
 
-Only content hashes are ever used as file names.  A record is written to disk after its
-spectrum has been saved (both atomically), so a restart finds every ready volume and memory-maps
-its spectrum on first use instead of recomputing it.
+Only content hashes are ever used as file names.  Crash safety:
+
+* a record (``<id>.json``, status ``preparing``) is written when an upload is accepted, and
+  rewritten as ``ready`` only after its spectrum file has been written (temporary name, fsync,
+  rename) and read back with every checksum verified;
+* the spectrum that is served is that verified file, memory-mapped: what a client sees before
+  and after a restart is the same bytes, and spectra evicted from the LRU cost no anonymous
+  memory when they come back;
+* on start, :meth:`Store.load_persisted` deletes leftover temporary files, reports a volume
+  whose preparation was interrupted as ``failed`` (or ``ready`` when its spectrum file had
+  been completed and verifies), and checks every stored spectrum's header and size, so a
+  truncated or foreign file is reported instead of served (bit flips inside the arrays are
+  caught by the checksums when the spectrum is first mapped).
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import hashlib
 import json
 import logging
@@ -189,13 +201,54 @@ class StoreError(Exception):
         self.detail = detail
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def _atomic_write(path: Path, data: bytes, durable: bool = True) -> None:
+    """Write ``data`` to a temporary name beside ``path``, fsync (when ``durable``), rename."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            if durable:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+#: Temporary names of :func:`_atomic_write` and :meth:`fvr_numba.Spectrum.save` (``.NAME.tmp-…``).
+_TMP_RE = re.compile(r"^\.[0-9a-f]{24}\.(json|fvr)\.tmp-[0-9-]+$")
+
+try:
+    _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    _malloc_trim = _libc.malloc_trim
+    _malloc_trim.argtypes = [ctypes.c_size_t]
+except (OSError, AttributeError):  # not glibc
+    _malloc_trim = None
+
+
+def release_memory() -> None:
+    """Hand freed heap pages back to the OS (glibc keeps a preparation's freed buffers otherwise)."""
+    if _malloc_trim is not None:
+        try:
+            _malloc_trim(0)
+        except Exception:  # pragma: no cover
+            pass
+
+
+def _check_identity(spec, rec) -> None:
+    """The spectrum file belongs to ``rec``: the id it names (files from before that field have
+    none), its shape and shading; raises :class:`fvr_numba.SpectrumFileError`."""
+    named = (spec.info or {}).get("volume_id")
+    if named is not None and named != rec.id:
+        raise fvr.SpectrumFileError(f"{rec.id}.fvr holds the spectrum of another volume ({named})")
+    if list(spec.shape) != list(rec.shape) or spec.shading != bool(rec.shading):
+        raise fvr.SpectrumFileError(
+            f"{rec.id}.fvr holds shape {list(spec.shape)} shading={spec.shading}, the record says "
+            f"{list(rec.shape)} shading={bool(rec.shading)}")
+
+
+INTERRUPTED = "preparation was interrupted (the server stopped); upload the volume again"
 
 
 class Store:
@@ -213,7 +266,9 @@ class Store:
         self.frames = LRU(int(settings.frame_cache_mb * (1 << 20)))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fvr-prepare")
         self._load_locks: dict[str, threading.Lock] = {}
+        self._files = threading.Lock()  # orders record/spectrum file changes (persist vs delete)
         self.demo_id: str | None = None
+        self.startup_report: dict = {}
 
     @property
     def tmp_dir(self) -> Path:
@@ -221,33 +276,103 @@ class Store:
 
     # ------------------------------------------------------------------ persistence
     def load_persisted(self) -> int:
-        """Register every ready volume found in the data directory (spectra load lazily)."""
-        n = 0
-        for f in self.tmp_dir.glob("*"):
+        """Register the volumes found in the data directory; returns how many are ready.
+
+        Ready volumes are served again (spectra are mapped lazily, checksums verified then);
+        an interrupted preparation, a missing or structurally broken spectrum file becomes a
+        ``failed`` record with the reason; leftover temporary files and spectrum files without
+        a record are deleted.  What was done is in :attr:`startup_report`."""
+        report = {"ready": 0, "failed": 0, "recovered": 0, "removed_tmp": 0, "removed_orphans": 0, "skipped": 0}
+        for f in list(self.tmp_dir.glob("*")) + [f for f in self.dir.iterdir() if _TMP_RE.match(f.name)]:
             try:
                 f.unlink()
+                report["removed_tmp"] += 1
             except OSError:
                 pass
-        for meta in sorted(self.dir.glob("*.json")):
-            vid = meta.stem
-            if not ID_RE.match(vid) or not (self.dir / f"{vid}.fvr").exists():
-                continue
+        metas = {m.stem for m in self.dir.glob("*.json") if ID_RE.match(m.stem)}
+        for f in self.dir.glob("*.fvr"):
+            if ID_RE.match(f.stem) and f.stem not in metas:
+                try:
+                    f.unlink()
+                    report["removed_orphans"] += 1
+                except OSError:
+                    pass
+        for vid in sorted(metas):
+            meta = self.dir / f"{vid}.json"
             try:
                 d = json.loads(meta.read_text())
                 rec = Record(**{k: v for k, v in d.items() if k in Record.__dataclass_fields__ and not k.startswith("_")})
-            except (OSError, ValueError, TypeError) as exc:
+                if rec.id != vid:
+                    raise ValueError(f"record names id {rec.id!r}")
+                rec.public()  # types sane enough to be listed
+            except (OSError, ValueError, TypeError, AttributeError, KeyError) as exc:
                 log.warning("skipping unreadable record %s: %s", meta.name, exc)
+                report["skipped"] += 1
                 continue
-            if rec.id != vid or rec.status != "ready":
-                continue
+            if rec.status not in ("ready", "failed"):
+                # interrupted: ready after all if its spectrum file was completed and verifies
+                problem = self._check_spectrum_file(rec, verify=True)
+                if problem is None:
+                    rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
+                    rec.nbytes = rec.nbytes or self._spectrum_nbytes(rec.id)
+                    self._persist(rec)
+                    report["recovered"] += 1
+                else:
+                    self._mark_failed(rec, INTERRUPTED)
+            elif rec.status == "ready":
+                problem = self._check_spectrum_file(rec, verify=False)
+                if problem is not None:
+                    self._mark_failed(rec, f"the stored spectrum is unreadable ({problem}); upload the volume again")
             with self._lock:
                 self.records[vid] = rec
-            n += 1
-        return n
+            report["ready" if rec.status == "ready" else "failed"] += 1
+        self.startup_report = report
+        if report["failed"] or report["removed_tmp"] or report["skipped"] or report["removed_orphans"]:
+            log.warning("data directory %s: %s", self.dir, report)
+        return report["ready"]
 
-    def _persist(self, rec: Record) -> None:
+    def _check_spectrum_file(self, rec: Record, verify: bool) -> str | None:
+        """None when ``<id>.fvr`` is a complete spectrum of ``rec``'s shape, else the problem."""
+        path = self.dir / f"{rec.id}.fvr"
+        if not path.exists():
+            return "the spectrum file is missing"
+        try:
+            spec = fvr.Spectrum.load(path, mmap=True, verify=verify)
+        except (fvr.SpectrumFileError, OSError, ValueError, KeyError, TypeError) as exc:
+            return str(exc)
+        try:
+            _check_identity(spec, rec)
+        except fvr.SpectrumFileError as exc:
+            return str(exc)
+        return None
+
+    def _spectrum_nbytes(self, vid: str) -> int:
+        try:
+            return int(fvr.Spectrum.load(self.dir / f"{vid}.fvr", mmap=True, verify=False).nbytes)
+        except (fvr.SpectrumFileError, OSError, ValueError):
+            return 0
+
+    def _mark_failed(self, rec: Record, msg: str) -> None:
+        """``rec`` failed: the reason is kept (and persisted, so it is still reported after a
+        restart), its spectrum file is removed and nothing of it is served."""
+        rec.status, rec.stage, rec.error = "failed", "failed", msg
+        self.spectra.pop(rec.id)
+        self.frames.drop_where(lambda k: k[0] == rec.id)
+        with self._files:
+            if rec._deleted:
+                return
+            try:
+                (self.dir / f"{rec.id}.fvr").unlink()
+            except FileNotFoundError:
+                pass
+            try:
+                self._persist(rec)
+            except OSError as exc:
+                log.warning("could not record the failure of %s: %s", rec.id, exc)
+
+    def _persist(self, rec: Record, durable: bool = True) -> None:
         d = {k: v for k, v in asdict(rec).items() if not k.startswith("_")}
-        _atomic_write(self.dir / f"{rec.id}.json", json.dumps(d, indent=1).encode())
+        _atomic_write(self.dir / f"{rec.id}.json", json.dumps(d, indent=1).encode(), durable=durable)
 
     # ------------------------------------------------------------------ records
     def get(self, vid: str) -> Record | None:
@@ -272,11 +397,8 @@ class Store:
         rec._deleted = True
         self.spectra.pop(vid)
         self.frames.drop_where(lambda k: k[0] == vid)
-        for suffix in (".json", ".fvr"):
-            try:
-                (self.dir / f"{vid}{suffix}").unlink()
-            except FileNotFoundError:
-                pass
+        with self._files:
+            self._remove_files(vid)
         if vid == self.demo_id:
             self.demo_id = None
 
@@ -291,6 +413,14 @@ class Store:
             if pending >= self.settings.max_pending:
                 raise StoreError(503, f"{pending} volumes are already being prepared; try again shortly")
             self.records[rec.id] = rec
+        try:  # on disk at once: a crash before it is ready leaves a record saying so
+            with self._files:
+                if not rec._deleted:
+                    self._persist(rec, durable=False)
+        except OSError as exc:
+            with self._lock:
+                self.records.pop(rec.id, None)
+            raise StoreError(507, f"cannot write to the data directory ({exc.strerror or exc})") from None
         fut = self._pool.submit(self._prepare, rec, volume)
         if wait:
             fut.result()
@@ -310,27 +440,41 @@ class Store:
             if rec._deleted:
                 return
             rec.stage, rec.progress = "saving", 0.9
-            spec.save(self.dir / f"{rec.id}.fvr")
-            rec.nbytes = int(spec.nbytes)
+            path = self.dir / f"{rec.id}.fvr"
+            spec.info = dict(spec.info or {}, volume_id=rec.id)  # the file names its volume
+            spec.save(path)
+            nbytes = int(spec.nbytes)
+            del spec
+            # serve what is on disk, checked: the same bytes before and after a restart, and
+            # page cache rather than anonymous memory
+            spec = fvr.Spectrum.load(path, mmap=True, verify=True)
+            _check_identity(spec, rec)
+            rec.nbytes = nbytes
             rec.prepare_seconds = round(dt, 3)
-            rec.status, rec.stage, rec.progress = "ready", "ready", 1.0
-            if rec._deleted:
-                self._remove_files(rec.id)
-                return
-            self._persist(rec)
+            with self._files:
+                if rec._deleted:
+                    self._remove_files(rec.id)
+                    return
+                rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
+                self._persist(rec)
             self.spectra.put(rec.id, spec, spec.nbytes)
             log.info("prepared %s %s in %.2f s", rec.id, rec.shape, dt)
         except MemoryError:
             self._fail(rec, "out of memory while preparing the spectrum")
+        except fvr.SpectrumFileError as exc:
+            self._fail(rec, f"the spectrum did not read back intact ({exc})")
+        except OSError as exc:
+            self._fail(rec, f"cannot write the spectrum to the data directory ({exc.strerror or exc})")
         except (ValueError, TypeError) as exc:
             self._fail(rec, str(exc))
         except Exception as exc:  # never let a worker die silently
             log.exception("preparation of %s failed", rec.id)
             self._fail(rec, f"internal error while preparing ({type(exc).__name__})")
+        finally:
+            release_memory()
 
     def _fail(self, rec: Record, msg: str) -> None:
-        rec.status, rec.stage, rec.error = "failed", "failed", msg
-        self._remove_files(rec.id)
+        self._mark_failed(rec, msg)
 
     def _remove_files(self, vid: str) -> None:
         for suffix in (".json", ".fvr"):
@@ -356,8 +500,9 @@ class Store:
             if spec is None:
                 try:
                     spec = fvr.Spectrum.load(self.dir / f"{vid}.fvr", mmap=True, verify=True)
-                except (fvr.SpectrumFileError, OSError) as exc:
-                    self._fail(rec, f"the stored spectrum is unreadable ({exc}); upload the volume again")
+                    _check_identity(spec, rec)
+                except (fvr.SpectrumFileError, OSError, ValueError, KeyError) as exc:
+                    self._mark_failed(rec, f"the stored spectrum is unreadable ({exc}); upload the volume again")
                     raise StoreError(409, rec.error) from None
                 self.spectra.put(vid, spec, spec.nbytes)
         return rec, spec

@@ -1,0 +1,866 @@
+"""Reliability against a live server: hostile files in every format, memory that stays flat,
+concurrency under each Numba threading layer, SIGKILL mid-preparation and mid-write, corrupt
+files in FVR_DATA_DIR, exposure (loopback by default, headers, no client-chosen paths).
+
+What tests/test_service.py already covers (the common hostile .npy cases, query errors, the
+token, a clean restart) is not repeated here.  Every request goes to 127.0.0.1."""
+from __future__ import annotations
+
+import bz2
+import gzip
+import io
+import json
+import os
+import re
+import select
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import zipfile
+import zlib
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+from service.testing import LiveServer, free_port
+
+pytestmark = pytest.mark.timeout(300)
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_UPLOAD_MB = 8
+MAX_VOXELS = 2_000_000
+
+
+# ---------------------------------------------------------------------------- helpers
+def _phantom(shape=(20, 22, 18), seed=0, dtype=np.float32):
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in shape], indexing="ij")
+    v = ((x / 0.7) ** 2 + (y / 0.5) ** 2 + (z / 0.6) ** 2 < 1).astype(np.float32) * 100
+    v[(np.abs(x - 0.3) < 0.15) & (np.abs(y) < 0.2)] += 50 + seed  # an off-centre rod
+    v += np.random.default_rng(seed).random(shape).astype(np.float32)
+    return v.astype(dtype)
+
+
+def _npy(v) -> bytes:
+    bio = io.BytesIO()
+    np.save(bio, v)
+    return bio.getvalue()
+
+
+def _upload(c, name, data, **params):
+    return c.post("/api/volumes", params=params, files={"file": (name, data, "application/octet-stream")})
+
+
+def _wait(c, vid, timeout=120, want="ready"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        rec = c.get(f"/api/volumes/{vid}").json()
+        if rec["status"] != "preparing":
+            assert rec["status"] == want, rec
+            return rec
+        time.sleep(0.03)
+    raise AssertionError(f"{vid} still preparing after {timeout} s")
+
+
+def _ready(c, name, v, **params):
+    params.setdefault("quality", "fast")
+    r = _upload(c, name, _npy(v), **params)
+    assert r.status_code == 202, r.text
+    return _wait(c, r.json()["id"])["id"]
+
+
+def _detail(r, status=None):
+    assert 400 <= r.status_code < 500, (r.status_code, r.text[:300])
+    if status is not None:
+        assert r.status_code == status, (r.status_code, r.text[:300])
+    body = r.json()
+    assert isinstance(body.get("detail"), str) and body["detail"], body
+    assert "Traceback" not in r.text
+    return body["detail"]
+
+
+def _files(data_dir: Path):
+    return sorted(p.name for p in data_dir.rglob("*") if p.is_file())
+
+
+def _proc_status(pid: int) -> dict:
+    """VmRSS, RssAnon, RssFile, VmHWM of a process in MiB (Linux /proc)."""
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        k, _, v = line.partition(":")
+        if k in ("VmRSS", "RssAnon", "RssFile", "VmHWM"):
+            out[k] = int(v.split()[0]) / 1024
+    return out
+
+
+class RssSampler:
+    """Samples a process's resident memory every 10 ms in a thread: ``peak`` and ``peak_anon``."""
+
+    def __init__(self, pid):
+        self.pid, self.peak, self.peak_anon, self._stop = pid, 0.0, 0.0, threading.Event()
+
+    def __enter__(self):
+        self.start = _proc_status(self.pid)
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+        return self
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                s = _proc_status(self.pid)
+            except OSError:
+                return
+            self.peak = max(self.peak, s["VmRSS"])
+            self.peak_anon = max(self.peak_anon, s["RssAnon"])
+            time.sleep(0.01)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join(5)
+
+
+needs_proc = pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    data = tmp_path_factory.mktemp("rel") / "data"
+    srv = LiveServer(data, demo=False, env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB),
+                                            "FVR_MAX_VOXELS": str(MAX_VOXELS)}).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        yield c
+
+
+# ---------------------------------------------------------------------------- hostile files
+def _nrrd_header(sizes="32 32 32", typ="uchar", encoding="raw", dim=None, extra=""):
+    dim = dim if dim is not None else len(sizes.split())
+    extra = extra + "\n" if extra else ""
+    return (f"NRRD0004\ntype: {typ}\ndimension: {dim}\nsizes: {sizes}\nencoding: {encoding}\n{extra}\n").encode()
+
+
+def _gzip_zeros(nbytes: int) -> bytes:
+    c = zlib.compressobj(9, zlib.DEFLATED, 31)
+    chunk = b"\0" * (1 << 20)
+    out = [c.compress(chunk) for _ in range(nbytes >> 20)]
+    return b"".join(out) + c.flush()
+
+
+def _npy_header(descr, shape, fortran=False) -> bytes:
+    bio = io.BytesIO()
+    np.lib.format.write_array_header_1_0(bio, {"descr": descr, "fortran_order": fortran, "shape": shape})
+    return bio.getvalue()
+
+
+def _npz(members: dict, compress=zipfile.ZIP_DEFLATED) -> bytes:
+    bio = io.BytesIO()
+    with zipfile.ZipFile(bio, "w", compress) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return bio.getvalue()
+
+
+def _hostile_cases(tmp_path):
+    """(name, bytes, query, expected status, text the detail must contain) beyond test_service's."""
+    v = _phantom()
+    good = _npy(v)
+    cases = []
+    # .npy: headers that lie, hand-written hostile headers (never eval'd, never unpickled)
+    raw_hdr = b"{'descr': '<f4', 'fortran_order': False, 'shape': (-4, 8, 8), }"
+    neg = b"\x93NUMPY\x01\x00" + struct.pack("<H", 118) + raw_hdr.ljust(117) + b"\n"
+    code = b"{'descr': __import__('os').system('false'), 'fortran_order': False, 'shape': (2,2,2)}"
+    evil = b"\x93NUMPY\x01\x00" + struct.pack("<H", 118) + code.ljust(117) + b"\n"
+    cases += [
+        ("neg.npy", neg + b"\0" * 64, {}, 400, ""),
+        ("code.npy", evil + b"\0" * 64, {}, 400, "header"),
+        ("huge.npy", _npy_header("<u1", (2 ** 40, 2 ** 40, 2 ** 40)), {}, 413, "voxels"),
+        ("struct.npy", _npy(np.zeros((3, 3, 3), dtype=[("a", "<f4"), ("b", "<i2")])), {}, 400, "structured"),
+        ("void.npy", _npy(np.zeros((3, 3, 3), dtype="V4")), {}, 400, ""),
+        ("str.npy", _npy(np.full((3, 3, 3), "ab")), {}, 400, "numeric"),
+        ("thin.npy", _npy(np.zeros((1, 8, 8), np.float32)), {}, 400, "at least 2"),
+        ("fortran-trunc.npy", _npy(np.asfortranarray(v))[:-100], {}, 400, "truncated"),
+        ("garbage.npy", b"\x93NUMPY\x01\x00" + os.urandom(300), {}, 400, ""),
+    ]
+    # .npz: truncated archive, pickled member, lying member header, 2D member, wrong member name
+    npz_good = _npz({"vol.npy": good})
+    obj = io.BytesIO()
+    np.save(obj, np.empty((2, 2, 2), dtype=object), allow_pickle=True)
+    cases += [
+        ("trunc.npz", npz_good[: len(npz_good) // 2], {}, 400, "zip"),
+        ("pickle.npz", _npz({"vol.npy": obj.getvalue()}), {}, 400, "pickle"),
+        ("lie.npz", _npz({"vol.npy": _npy_header("<f4", (100, 100, 100)) + b"\0" * 100}), {}, 400, "truncated"),
+        ("flat.npz", _npz({"vol.npy": _npy(np.zeros((9, 9), np.float32))}), {}, 400, "3D"),
+        ("nan.npz", _npz({"vol.npy": _npy(np.full((3, 3, 3), np.nan, np.float32))}), {}, 400, "NaN"),
+        ("name.npz", npz_good, {"array": "../../etc/passwd"}, 400, "no array named"),
+        ("noarr.npz", _npz({"readme.txt": b"hello"}), {}, 400, "no .npy"),
+    ]
+    # .nrrd: truncated body, huge/negative/2D/4D sizes, corrupt gzip, bzip2 bomb, bad ascii
+    cases += [
+        ("trunc.nrrd", _nrrd_header() + b"\0" * 100, {}, 400, "truncated"),
+        ("huge.nrrd", _nrrd_header("99999 99999 99999") + b"\0" * 100, {}, 413, "voxels"),
+        ("neg.nrrd", _nrrd_header("-32 32 32") + b"\0" * 100, {}, 400, "shape"),
+        ("flat.nrrd", _nrrd_header("32 32") + b"\0" * 1024, {}, 400, "3D"),
+        ("four.nrrd", _nrrd_header("4 4 4 4") + b"\0" * 256, {}, 400, "3D"),
+        ("dimlie.nrrd", _nrrd_header("4 4 4", dim=2) + b"\0" * 64, {}, 400, "dimension"),
+        ("badgz.nrrd", _nrrd_header(encoding="gzip") + b"\x1f\x8b\x08\x00" + os.urandom(500), {}, 400, "corrupt"),
+        ("shortgz.nrrd", _nrrd_header(encoding="gzip") + gzip.compress(b"\0" * 1000), {}, 400, "truncated"),
+        ("bomb.bz2.nrrd", _nrrd_header(encoding="bzip2") + bz2.compress(b"\0" * (64 << 20)), {}, 400, "bomb"),
+        ("ascii.nrrd", _nrrd_header("2 2 2", encoding="ascii") + b"1 2 3 x 5 6 7 8", {}, 400, "non-numbers"),
+        ("nan.nrrd", _nrrd_header("2 2 2", typ="float", encoding="ascii") + b"1 2 3 nan 5 6 7 8", {}, 400, "NaN"),
+        ("enc.nrrd", _nrrd_header(encoding="zstd") + b"\0" * 100, {}, 400, "encoding"),
+        ("detached.nrrd", _nrrd_header(extra="data file: /etc/passwd") + b"", {}, 400, "detached"),
+        ("skip.nrrd", _nrrd_header(extra="byte skip: 999999999999") + b"\0" * 32768, {}, 400, "skip"),
+    ]
+    # .raw: wrong dtype/byte order names, a 2-number shape
+    cases += [
+        ("d.raw", b"\0" * 1000, {"shape": "10,10,10", "dtype": "complex64"}, 422, "dtype"),
+        ("o.raw", b"\0" * 1000, {"shape": "10,10,10", "dtype": "uint8", "byteorder": "middle"}, 422, ""),
+        ("s.raw", b"\0" * 1000, {"shape": "10,100"}, 422, "shape"),
+        ("x.raw", b"\0" * 1000, {"shape": "1e3,1,1"}, 422, "shape"),
+    ]
+    # a format override that does not match the bytes; unknown bytes with no name
+    cases += [
+        ("v.npy", good, {"format": "nrrd"}, 400, "NRRD"),
+        ("v.npy", good, {"format": "mrc"}, 400, ""),
+    ]
+    nib = pytest.importorskip("nibabel")
+    img = nib.Nifti1Image(v.transpose(2, 1, 0).copy(), np.eye(4))
+    nib.save(img, tmp_path / "a.nii")
+    nii = (tmp_path / "a.nii").read_bytes()
+    hdr = bytearray(nii[:352])
+    struct.pack_into("<8h", hdr, 40, 3, 30000, 30000, 30000, 1, 1, 1, 1)  # dim[]: a huge shape
+    hdr4 = bytearray(nii[:352])
+    struct.pack_into("<8h", hdr4, 40, 4, 18, 22, 20, 3, 1, 1, 1)  # 4D with 3 time points
+    nan = nib.Nifti1Image(np.full((4, 4, 4), np.nan, np.float32), np.eye(4))
+    nib.save(nan, tmp_path / "n.nii")
+    cases += [
+        ("huge.nii", bytes(hdr) + b"\0" * 1000, {}, 413, "voxels"),
+        ("four.nii", bytes(hdr4) + nii[352:], {}, 400, "3D"),
+        ("nan.nii", (tmp_path / "n.nii").read_bytes(), {}, 400, "NaN"),
+        ("badgz.nii.gz", b"\x1f\x8b\x08\x00" + os.urandom(2000), {}, 400, ""),
+        ("trunc.nii.gz", gzip.compress(nii)[:400], {}, 400, ""),
+        ("magic.nii", b"\0" * 600, {}, 400, "NIfTI"),
+    ]
+    mrcfile = pytest.importorskip("mrcfile")
+    with mrcfile.new(tmp_path / "a.mrc") as m:
+        m.set_data(v)
+    mrc = (tmp_path / "a.mrc").read_bytes()
+    mode = bytearray(mrc)
+    struct.pack_into("<i", mode, 12, 4)  # complex mode
+    cases += [
+        ("trunc.mrc", mrc[: len(mrc) // 2], {}, 400, "truncated"),
+        ("short.mrc", mrc[:500], {}, 400, "truncated"),
+        ("mode.mrc", bytes(mode), {}, 400, "mode"),
+    ]
+    return cases
+
+
+def test_hostile_files_every_format(client, server, tmp_path):
+    """Each broken or hostile file gets a 4xx with a clear detail; nothing is stored."""
+    before = _files(server.data_dir)
+    before_ids = {r["id"] for r in client.get("/api/volumes").json()}
+    failures = []
+    for name, data, params, status, match in _hostile_cases(tmp_path):
+        t0 = time.perf_counter()
+        r = _upload(client, name, data, **params)
+        dt = time.perf_counter() - t0
+        try:
+            d = _detail(r, status)
+            assert match.lower() in d.lower(), f"detail {d!r} lacks {match!r}"
+            assert dt < 10, f"took {dt:.1f} s"
+        except AssertionError as exc:
+            failures.append(f"{name} {params}: {exc}")
+    assert not failures, "\n".join(failures)
+    assert _files(server.data_dir) == before
+    assert {r["id"] for r in client.get("/api/volumes").json()} == before_ids
+    assert server.alive() and client.get("/api/health").status_code == 200
+
+
+def _raw(port: int, request: bytes) -> bytes:
+    """Send raw bytes to the server and return what it answers (until it closes or 3 s pass)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=3) as sock:
+        sock.sendall(request)
+        out = b""
+        try:
+            while True:
+                data = sock.recv(65536)
+                if not data:
+                    break
+                out += data
+                if b"\r\n\r\n" in out:
+                    break
+        except OSError:
+            pass
+    return out
+
+
+def test_npy_with_unknown_version_is_a_400(client):
+    """Random version bytes once reached a numpy-private function gone in numpy 2 (a 500)."""
+    for version in (b"\x03\x00", b"\x09\x07", b"\xff\xff"):
+        _detail(_upload(client, "v.npy", b"\x93NUMPY" + version + os.urandom(300)), 400)
+    assert client.get("/api/health").status_code == 200
+
+
+def test_hostile_transport(client, server):
+    """Malformed HTTP around a good file: bad lengths, framing, NUL and long names in the query."""
+    good = _npy(_phantom())
+    for head in (b"Content-Length: abc", b"Content-Length: -5", b"Content-Length: 99999999999999999999"):
+        answer = _raw(server.port, b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+                      + head + b"\r\n\r\n" + good[:100])
+        assert re.match(rb"HTTP/1.1 4\d\d", answer), (head, answer[:200])
+    for body in (b"--x\r\nContent-Disposition: form-data; name=\"file\"\r\n\r\nabc",  # no closing boundary
+                 b"--x\r\n\r\n\r\n--x--\r\n", b"garbage without boundary"):
+        _detail(client.post("/api/volumes", content=body, headers={"content-type": "multipart/form-data; boundary=x"}))
+    _detail(client.post("/api/volumes", content=good, headers={"content-type": "multipart/form-data"}), 400)
+    _detail(client.post("/api/volumes", content=good, headers={"content-type": "image/png"}), 415)
+    # octet-stream names from the query: a NUL, a path, a very long name; stored by hash only
+    for fname in ("a\x00b.npy", "../../../../etc/cron.d/x.npy", "C:\\Windows\\evil.npy", "n" * 500 + ".npy"):
+        r = client.post("/api/volumes", params={"filename": fname, "quality": "fast"}, content=good,
+                        headers={"content-type": "application/octet-stream"})
+        assert r.status_code in (202, 422), r.text  # 422: the 512-character query limit
+        if r.status_code == 202:
+            rec = _wait(client, r.json()["id"])
+            assert "/" not in rec["name"] and "\\" not in rec["name"] and "\x00" not in rec["name"]
+            assert len(rec["name"]) <= 100
+    names = {p.name for p in server.data_dir.iterdir()}
+    assert all(re.fullmatch(r"[0-9a-f]{24}\.(json|fvr)|tmp", n) for n in names), names
+    assert not Path("/etc/cron.d/x.npy").exists()
+    for rec in client.get("/api/volumes").json():
+        assert client.delete(f"/api/volumes/{rec['id']}").status_code == 204
+
+
+@needs_proc
+def test_memory_flat_for_oversized_uploads_and_bombs(client, server):
+    """A chunked upload of 4x the limit is refused while streaming and 256 MiB gzip bombs are
+    refused after a bounded decompression: the server's resident memory does not follow."""
+    pid = server.proc.pid
+    limit = MAX_UPLOAD_MB << 20
+    bomb = _gzip_zeros(256 << 20)  # 256 MiB of zeros in ~260 KB
+    nib = pytest.importorskip("nibabel")
+    bio = io.BytesIO()
+    nib.Nifti1Image(np.zeros((8, 8, 8), np.uint8), np.eye(4)).to_file_map(
+        {"image": nib.FileHolder(fileobj=bio), "header": nib.FileHolder(fileobj=bio)})
+    nii_bomb = gzip.compress(bio.getvalue()) + bomb  # a second gzip member: 256 MiB more
+    client.get("/api/health")
+    with RssSampler(pid) as rss:
+        sent, answer = 0, b""
+        sock = socket.create_connection(("127.0.0.1", server.port), timeout=30)
+        try:
+            sock.sendall(b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
+                         b"Content-Type: application/octet-stream\r\n\r\n")
+            block = b"\0" * (256 << 10)
+            while sent < 4 * limit and not answer:
+                sock.sendall(b"%x\r\n" % len(block) + block + b"\r\n")
+                sent += len(block)
+                if select.select([sock], [], [], 0)[0]:
+                    answer = sock.recv(65536)  # the 413, while we are still sending
+            sock.settimeout(10)
+            answer = answer or sock.recv(65536)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        finally:
+            sock.close()
+        d1 = _detail(_upload(client, "bomb.nrrd", _nrrd_header(encoding="gzip") + bomb), 400)
+        d2 = _detail(_upload(client, "bomb.nii.gz", nii_bomb), 400)
+        d3 = _detail(_upload(client, "bomb.nrrd", _nrrd_header(encoding="bzip2") + bz2.compress(b"\0" * (64 << 20))), 400)
+    assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
+    assert sent < limit + (8 << 20), sent  # the server stopped reading soon after the limit
+    for d in (d1, d2, d3):
+        assert "bomb" in d, d
+    grew = rss.peak - rss.start["VmRSS"]
+    assert grew < 40, f"resident memory grew {grew:.0f} MiB while refusing {4 * MAX_UPLOAD_MB} MiB and 2 x 256 MiB bombs"
+    assert not list((server.data_dir / "tmp").iterdir())
+
+
+# ---------------------------------------------------------------------------- exposure
+def _listening(port: int) -> list[str]:
+    """Addresses listening on TCP ``port`` (from /proc/net/tcp and tcp6; no traffic sent)."""
+    out = []
+    for name in ("tcp", "tcp6"):
+        p = Path(f"/proc/net/{name}")
+        if not p.exists():
+            continue
+        for line in p.read_text().splitlines()[1:]:
+            f = line.split()
+            local, state = f[1], f[3]
+            addr, _, hport = local.partition(":")
+            if state == "0A" and int(hport, 16) == port:
+                if len(addr) == 8:
+                    out.append(socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr)[::-1]))
+                else:
+                    b = bytes.fromhex(addr)
+                    out.append(socket.inet_ntop(socket.AF_INET6, b"".join(b[i:i + 4][::-1] for i in range(0, 16, 4))))
+    return out
+
+
+@needs_proc
+def test_listens_on_loopback_by_default(tmp_path):
+    from fvr_numba.cli import build_parser
+
+    assert build_parser().parse_args(["serve"]).host == "127.0.0.1"
+    assert build_parser().parse_args(["serve", "--host", "0.0.0.0"]).host == "0.0.0.0"  # only when asked
+    port = free_port()
+    env = dict(os.environ, FVR_DATA_DIR=str(tmp_path / "d"), FVR_DEMO="0")
+    log = open(tmp_path / "log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(port),
+                             "--log-level", "warning"], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        t0 = time.monotonic()
+        while not _listening(port):
+            assert proc.poll() is None, (tmp_path / "log").read_text()
+            assert time.monotonic() - t0 < 120
+            time.sleep(0.1)
+        assert _listening(port) == ["127.0.0.1"]
+        assert httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=30).status_code == 200
+    finally:
+        proc.terminate()
+        proc.wait(20)
+        log.close()
+
+
+def test_security_headers_and_no_client_paths(client, server):
+    vid = _ready(client, "h.npy", _phantom(seed=5))
+    responses = {
+        "page": client.get("/"),
+        "static": client.get("/static/app.js"),
+        "json": client.get("/api/volumes"),
+        "health": client.get("/api/health"),
+        "openapi": client.get("/openapi.json"),
+        "docs": client.get("/docs"),
+        "image": client.get(f"/api/volumes/{vid}/view.png", params={"size": 32}),
+        "404": client.get("/api/volumes/" + "0" * 24),
+        "422": client.get(f"/api/volumes/{vid}/view.png", params={"size": 0}),
+        "415": client.post("/api/volumes", content=b"x", headers={"content-type": "text/plain"}),
+        "405": client.put("/api/volumes"),
+        "unknown": client.get("/no/such/page"),
+    }
+    for name, r in responses.items():
+        assert r.headers.get("x-content-type-options") == "nosniff", name
+        assert r.headers.get("x-frame-options") == "DENY", name
+    csp = responses["page"].headers["content-security-policy"]
+    directives = dict((d.strip().split(" ", 1) + [""])[:2] for d in csp.split(";") if d.strip())
+    assert directives["default-src"] == "'self'"
+    assert directives["script-src"] == "'self'" and "unsafe" not in directives["script-src"]
+    assert directives["connect-src"] == "'self'" and directives["frame-ancestors"] == "'none'"
+    assert not re.search(r"https?:|\*", csp), csp  # no other origin, no wildcard
+    # no endpoint takes a server path: no such parameter, and traversal goes nowhere
+    spec = responses["openapi"].json()
+    names = {p["name"] for item in spec["paths"].values() for op in item.values() for p in op.get("parameters", [])}
+    assert not names & {"path", "file", "dir", "data_dir", "url", "src"}, names
+    secret = b"root:"
+    for url in ("/static/../service/app.py", "/static/%2e%2e/service/app.py", "/static/..%2f..%2fetc/passwd",
+                "/static//etc/passwd", "/api/volumes/..%2f..%2fetc%2fpasswd", "/static/%2e%2e%2f%2e%2e%2fetc%2fpasswd",
+                f"/api/volumes/{vid}/view.png/../../../../etc/passwd"):
+        r = client.get(url)
+        assert r.status_code in (400, 404, 405, 422), (url, r.status_code)
+        assert secret not in r.content and b"import" not in r.content, url
+    assert client.delete(f"/api/volumes/{vid}").status_code == 204
+
+
+# ---------------------------------------------------------------------------- concurrency
+def _layers():
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_threading_layers import _available_layers
+
+    return _available_layers()
+
+
+def _requests_for(vids, shaded):
+    """32 distinct view requests over 4 volumes: formats, sizes, previews, lights, x-ray."""
+    reqs = []
+    for i in range(32):
+        vid = vids[i % 4]
+        fmt = ("png", "jpg", "webp", "png")[i // 8]
+        p = {"azimuth": 11.25 * i - 170, "elevation": (i * 7) % 60 - 30, "roll": (i * 13) % 90,
+             "size": (64, 96, 80, 72)[i % 4]}
+        if i % 3 == 0:
+            p["preview"] = "true"
+        if i % 5 == 0:
+            p["mode"] = "xray"
+        if vid in shaded and i % 4 == 1:
+            p.update(lights="right:ff3333,top-left:33ff33", ambient=0.2, depth_cue=0.3)
+        reqs.append((f"/api/volumes/{vid}/view.{fmt}", p))
+    return reqs
+
+
+@pytest.mark.parametrize("layer", _layers())
+def test_32_concurrent_views_bit_identical(tmp_path, layer):
+    """32 concurrent views of 4 volumes == the same 32 made one by one, under each layer."""
+    env = {"NUMBA_THREADING_LAYER": layer, "FVR_FRAME_CACHE_MB": "0.001"}  # the frame cache keeps ~nothing
+    with LiveServer(tmp_path / "data", demo=False, env=env) as srv, \
+            httpx.Client(base_url=srv.url, timeout=120) as c:
+        vids, shaded = [], set()
+        for k in range(4):
+            vid = _ready(c, f"v{k}.npy", _phantom((16 + 2 * k, 18, 20 - k), seed=k),
+                         shading="true" if k % 2 else "false")
+            vids.append(vid)
+            if k % 2:
+                shaded.add(vid)
+        reqs = _requests_for(vids, shaded)
+        concurrent, errors = [None] * len(reqs), []
+        barrier = threading.Barrier(len(reqs))
+
+        def one(i):
+            try:
+                with httpx.Client(base_url=srv.url, timeout=120) as cc:
+                    barrier.wait(30)
+                    r = cc.get(reqs[i][0], params=reqs[i][1])
+                    concurrent[i] = (r.status_code, r.content)
+            except Exception as exc:  # pragma: no cover
+                errors.append(repr(exc))
+
+        threads = [threading.Thread(target=one, args=(i,)) for i in range(len(reqs))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        assert not errors, errors
+        sequential = []
+        for url, p in reqs:
+            r = c.get(url, params=p)
+            sequential.append((r.status_code, r.content))
+        health = c.get("/api/health").json()
+        assert srv.alive()
+    assert health["threading_layer"] == layer
+    assert all(code == 200 for code, _ in sequential), [code for code, _ in sequential]
+    diff = [i for i in range(len(reqs)) if concurrent[i] != sequential[i]]
+    assert not diff, f"{len(diff)} of 32 concurrent responses differ from the sequential ones: {diff}"
+    assert len({body for _, body in sequential}) == len(reqs)  # 32 different images, not one cached
+
+
+# ---------------------------------------------------------------------------- memory
+@needs_proc
+def test_lru_below_the_spectra_keeps_memory_bounded(tmp_path):
+    """FVR_CACHE_MB below the uploaded spectra: the LRU evicts, views come back (memory-mapped
+    from FVR_DATA_DIR, identical bytes) and resident memory stays under budget + margin."""
+    budget = 16
+    n_vol, shape = 5, (96, 100, 104)  # ~8.2 MiB of spectra each with shading: 41 MiB in all
+    env = {"FVR_CACHE_MB": str(budget), "FVR_FRAME_CACHE_MB": "0.001"}
+    with LiveServer(tmp_path / "data", demo=False, env=env) as srv, \
+            httpx.Client(base_url=srv.url, timeout=120) as c:
+        pid = srv.proc.pid
+        c.get("/api/health")
+        base = _proc_status(pid)
+        with RssSampler(pid) as rss:
+            vids = [_ready(c, f"m{k}.npy", _phantom(shape, seed=k), shading="true") for k in range(n_vol)]
+            after_prepare = _proc_status(pid)
+            nbytes = sum(c.get(f"/api/volumes/{v}").json()["nbytes"] for v in vids) / 2 ** 20
+            params = [{"size": 128, "azimuth": 17}, {"size": 96, "lights": "right:ff3333", "ambient": 0.2}]
+            first = {(v, i): c.get(f"/api/volumes/{v}/view.png", params=p).content
+                     for v in vids for i, p in enumerate(params)}
+            steady = []
+            for _round in range(2):  # every volume again, in order: each one was evicted meanwhile
+                for v in vids:
+                    for i, p in enumerate(params):
+                        r = c.get(f"/api/volumes/{v}/view.png", params=p)
+                        assert r.status_code == 200 and r.content == first[(v, i)], (v, i)
+                    cache = c.get("/api/health").json()["cache"]
+                    assert cache["spectra_mb"] <= budget, cache
+                steady.append(_proc_status(pid))
+            maps = Path(f"/proc/{pid}/maps").read_text()
+            mapped = {m for m in re.findall(r"([0-9a-f]{24})\.fvr", maps)}
+    assert nbytes > 2 * budget
+    assert len(mapped) <= budget // 8 + 1, mapped  # only what the LRU holds is mapped
+    # margins: steady state = budget + 40 MiB (frame buffers, encoders, allocator slack);
+    # while preparing, one preparation's working memory on top (~57 B per voxel with shading)
+    prep_mb = 57 * np.prod(shape) / 2 ** 20
+    for s in steady:
+        assert s["VmRSS"] - base["VmRSS"] <= budget + 40, (base, s)
+        assert s["RssAnon"] - base["RssAnon"] <= budget + 40, (base, s)
+    assert rss.peak - base["VmRSS"] <= budget + prep_mb + 40, (rss.peak, base, after_prepare)
+
+
+# ---------------------------------------------------------------------------- crashes
+def _kill(srv: LiveServer) -> None:
+    srv.proc.kill()  # SIGKILL: no cleanup of any kind
+    srv.proc.wait(20)
+    srv.stop()
+
+
+def _tmp_leftovers(data: Path):
+    return [p.name for p in data.iterdir() if ".tmp-" in p.name] + [p.name for p in (data / "tmp").iterdir()]
+
+
+def _references(c, vids, shaded):
+    ref = {}
+    for v in vids:
+        for p in ({"size": 80, "azimuth": 33, "elevation": -12},
+                  {"size": 64, "lights": "top:ffffff", "ambient": 0.1} if v in shaded else {"size": 64, "mode": "xray"}):
+            r = c.get(f"/api/volumes/{v}/view.png", params=p)
+            assert r.status_code == 200
+            ref[(v, json.dumps(p, sort_keys=True))] = r.content
+    return ref
+
+
+def _check_references(c, ref):
+    for (v, p), content in ref.items():
+        r = c.get(f"/api/volumes/{v}/view.png", params=json.loads(p))
+        assert r.status_code == 200 and r.content == content, (v, p, r.status_code)
+
+
+def _big(seed):
+    return (np.random.default_rng(seed).random((150, 150, 150)) * 100).astype(np.float32)
+
+
+def test_sigkill_mid_preparation(tmp_path):
+    data = tmp_path / "data"
+    srv = LiveServer(data, demo=False).start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            vids = [_ready(c, "a.npy", _phantom(seed=1), shading="true"), _ready(c, "b.npy", _phantom(seed=2))]
+            ref = _references(c, vids, {vids[0]})
+            big = _npy(_big(7))
+            r = _upload(c, "slow.npy", big, quality="fast", shading="true")
+            slow = r.json()["id"]
+            t0 = time.monotonic()
+            while c.get(f"/api/volumes/{slow}").json()["stage"] != "transform":
+                assert time.monotonic() - t0 < 60
+                time.sleep(0.01)
+            time.sleep(0.3)
+            assert c.get(f"/api/volumes/{slow}").json()["status"] == "preparing"
+        _kill(srv)
+        on_disk = json.loads((data / f"{slow}.json").read_text())
+        assert on_disk["status"] == "preparing" and not (data / f"{slow}.fvr").exists()
+        srv.start()
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            recs = {r["id"]: r for r in c.get("/api/volumes").json()}
+            assert recs[vids[0]]["status"] == recs[vids[1]]["status"] == "ready"
+            assert recs[slow]["status"] == "failed" and "interrupted" in recs[slow]["error"]
+            assert "interrupted" in _detail(c.get(f"/api/volumes/{slow}/view.png"), 409)
+            _check_references(c, ref)  # every ready volume served identically
+            assert not _tmp_leftovers(data)
+            # uploading it again prepares it again, under the same id
+            again = _upload(c, "slow.npy", big, quality="fast", shading="true")
+            assert again.status_code == 202 and again.json()["id"] == slow
+            _wait(c, slow)
+            assert c.get(f"/api/volumes/{slow}/view.png", params={"size": 48}).status_code == 200
+    finally:
+        srv.stop()
+
+
+def test_sigkill_mid_spectrum_write(tmp_path):
+    """SIGKILL while <id>.fvr is being written: the half-written file is a temporary name, is
+    removed on restart, and the volume is reported failed (or, had the rename happened, ready
+    and verified), never served half-written."""
+    data = tmp_path / "data"
+    srv = LiveServer(data, demo=False).start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            vids = [_ready(c, "a.npy", _phantom(seed=3), shading="true")]
+            ref = _references(c, vids, set(vids))
+            big = _npy(_big(8))
+            r = _upload(c, "w.npy", big, quality="fast", shading="true")
+            vid = r.json()["id"]
+            prefix = f".{vid}.fvr.tmp-"
+            seen, t0 = None, time.monotonic()
+            while seen is None and time.monotonic() - t0 < 120:
+                for e in os.scandir(data):
+                    if e.name.startswith(prefix):
+                        seen = e.name
+                        break
+            assert seen, "the spectrum's temporary file never appeared"
+            size = 0
+            while size < 1 << 16:  # some of it written (or, if we were slow, already renamed)
+                try:
+                    size = (data / seen).stat().st_size
+                except FileNotFoundError:
+                    size = None
+                    break
+            srv.proc.kill()
+        _kill(srv)
+        srv.start()
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            rec = c.get(f"/api/volumes/{vid}").json()
+            assert rec["status"] in ("failed", "ready"), rec
+            if rec["status"] == "failed":
+                assert "interrupted" in rec["error"] and not (data / f"{vid}.fvr").exists()
+                _detail(c.get(f"/api/volumes/{vid}/view.png"), 409)
+            else:  # the kill came after the rename: the complete file was verified on start
+                import fvr_numba as fvr
+
+                fvr.Spectrum.load(data / f"{vid}.fvr", verify=True)
+            _check_references(c, ref)
+            assert not _tmp_leftovers(data), _tmp_leftovers(data)
+            _upload(c, "w.npy", big, quality="fast", shading="true")
+            _wait(c, vid)
+            assert c.get(f"/api/volumes/{vid}/view.png", params={"size": 48}).status_code == 200
+        print(f"killed with {seen} at {size} bytes; after restart: {rec['status']}")
+    finally:
+        srv.stop()
+
+
+def test_corrupt_files_in_data_dir_are_reported_not_served(tmp_path):
+    data = tmp_path / "data"
+    srv = LiveServer(data, demo=False).start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            shape = (20, 22, 18)
+            vids = [_ready(c, f"{k}.npy", _phantom(shape, seed=10 + k)) for k in range(6)]
+            ref = _references(c, vids, set())
+        srv.stop()
+        flip, trunc, garbage, swapped, badtype, intact = vids
+        # a bit flip inside an array: only the checksum can tell
+        p = data / f"{flip}.fvr"
+        b = bytearray(p.read_bytes())
+        b[len(b) // 2] ^= 0x01
+        p.write_bytes(bytes(b))
+        # truncated spectrum; garbage record; another volume's (valid!) spectrum; a record of wrong types
+        p = data / f"{trunc}.fvr"
+        p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+        (data / f"{garbage}.json").write_bytes(b"\0\xff{not json")
+        (data / f"{swapped}.fvr").write_bytes((data / f"{intact}.fvr").read_bytes())
+        rec = json.loads((data / f"{badtype}.json").read_text())
+        rec["shape"] = "abc"
+        (data / f"{badtype}.json").write_text(json.dumps(rec))
+        # leftovers of interrupted writes and stray files
+        (data / f".{intact}.fvr.tmp-1234").write_bytes(b"FVRSPEC1half")
+        (data / f".{intact}.json.tmp-1-2").write_bytes(b"{")
+        (data / ("e" * 24 + ".fvr")).write_bytes(b"orphan")
+        (data / "notes.json").write_text("{}")
+        srv.start()
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            listing = c.get("/api/volumes")
+            assert listing.status_code == 200
+            recs = {r["id"]: r for r in listing.json()}
+            assert garbage not in recs and badtype not in recs  # unreadable records are skipped
+            _detail(c.get(f"/api/volumes/{garbage}/view.png"), 404)
+            assert recs[trunc]["status"] == "failed" and "truncated" in recs[trunc]["error"]
+            assert recs[swapped]["status"] == "failed" and "another volume" in recs[swapped]["error"]
+            for v in (trunc, swapped):
+                _detail(c.get(f"/api/volumes/{v}/view.png"), 409)
+            d = _detail(c.get(f"/api/volumes/{flip}/view.png", params={"size": 40}), 409)
+            assert "checksum" in d
+            assert c.get(f"/api/volumes/{flip}").json()["status"] == "failed"
+            _check_references(c, {k: v for k, v in ref.items() if k[0] == intact})
+            assert not _tmp_leftovers(data) and not (data / ("e" * 24 + ".fvr")).exists()
+        srv.stop()
+        srv.start()  # failures are remembered across restarts, and nothing of them is served
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            for v in (flip, trunc, swapped):
+                assert c.get(f"/api/volumes/{v}").json()["status"] == "failed"
+                _detail(c.get(f"/api/volumes/{v}/view.png"), 409)
+            _check_references(c, {k: v for k, v in ref.items() if k[0] == intact})
+            again = _upload(c, "flip.npy", _npy(_phantom(shape, seed=10)), quality="fast")
+            assert again.json()["id"] == flip
+            _wait(c, flip)
+            _check_references(c, {k: v for k, v in ref.items() if k[0] == flip})
+            assert c.delete(f"/api/volumes/{trunc}").status_code == 204
+            _detail(c.get(f"/api/volumes/{trunc}"), 404)
+    finally:
+        srv.stop()
+
+
+# ---------------------------------------------------------------------------- load
+def test_views_keep_latency_during_an_upload(tmp_path):
+    """Views of a ready volume while another is uploaded and prepared: no errors, p95 bounded."""
+    with LiveServer(tmp_path / "data", demo=False) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+        vid = _ready(c, "a.npy", _phantom((48, 48, 48), seed=4))
+        rng = np.random.default_rng(0)
+
+        def burst(seconds):
+            lat, t_end = [], time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                p = {"size": 128, "azimuth": float(rng.uniform(-180, 180)), "elevation": float(rng.uniform(-90, 90))}
+                t = time.perf_counter()
+                r = c.get(f"/api/volumes/{vid}/view.png", params=p)
+                lat.append(time.perf_counter() - t)
+                assert r.status_code == 200
+            return np.percentile(np.array(lat) * 1e3, 95), len(lat)
+
+        before, _ = burst(2.0)
+        out = {}
+
+        def upload():
+            with httpx.Client(base_url=srv.url, timeout=120) as cu:
+                r = _upload(cu, "big.npy", _npy(_big(9)), quality="fast", shading="true")
+                out["id"] = r.json()["id"]
+                out["rec"] = _wait(cu, out["id"])
+
+        t = threading.Thread(target=upload)
+        t.start()
+        time.sleep(0.2)
+        during, n = burst(2.0)
+        t.join(120)
+        assert out["rec"]["status"] == "ready"
+    print(f"view p95 before {before:.1f} ms, during upload+prepare {during:.1f} ms ({n} views)")
+    assert during <= max(6 * before, 250), (before, during)
+
+
+# ---------------------------------------------------------------------------- store units (no server)
+def _rec(k, v, shading=False):
+    from service.store import Record
+
+    return Record(id=f"{k:024x}", name=f"v{k}", shape=list(v.shape), dtype="float32", format="npy",
+                  spacing=[1.0, 1.0, 1.0], quality="fast", shading=shading)
+
+
+def test_store_recovery_paths(tmp_path):
+    """What load_persisted makes of each state a crash can leave behind."""
+    import fvr_numba as fvr
+    from service.store import INTERRUPTED, Settings, Store
+
+    store = Store(Settings(data_dir=tmp_path, demo=False))
+    v = _phantom()
+    done = _rec(1, v)
+    store.submit(done, v, wait=True)
+    assert done.status == "ready" and fvr.Spectrum.load(tmp_path / f"{done.id}.fvr").info["volume_id"] == done.id
+    # what the views are served from is the verified file, memory-mapped
+    _, spec = store.spectrum(done.id)
+    assert isinstance(spec.data, np.memmap)
+    store.close()
+    # 1. killed after the spectrum's rename but before the record said ready: recovered
+    rec = json.loads((tmp_path / f"{done.id}.json").read_text())
+    rec.update(status="preparing", stage="saving", nbytes=0)
+    (tmp_path / f"{done.id}.json").write_text(json.dumps(rec))
+    # 2. killed while preparing: a record, no spectrum
+    lost = dict(rec, id=f"{2:024x}")
+    (tmp_path / f"{lost['id']}.json").write_text(json.dumps(lost))
+    # 3. a ready record whose spectrum vanished
+    gone = dict(rec, id=f"{3:024x}", status="ready")
+    (tmp_path / f"{gone['id']}.json").write_text(json.dumps(gone))
+    # 4. leftovers: temporary files of both writers, an upload in tmp/, an orphan spectrum
+    (tmp_path / f".{done.id}.fvr.tmp-99").write_bytes(b"half")
+    (tmp_path / f".{done.id}.json.tmp-99-1").write_bytes(b"{")
+    (tmp_path / "tmp" / "upload-abc").write_bytes(b"x")
+    (tmp_path / f"{4:024x}.fvr").write_bytes(b"orphan")
+    again = Store(Settings(data_dir=tmp_path, demo=False))
+    assert again.load_persisted() == 1
+    r1, r2, r3 = again.get(done.id), again.get(lost["id"]), again.get(gone["id"])
+    assert r1.status == "ready" and r1.nbytes > 0
+    assert r2.status == "failed" and r2.error == INTERRUPTED
+    assert r3.status == "failed" and "missing" in r3.error
+    assert again.startup_report == {"ready": 1, "failed": 2, "recovered": 1, "removed_tmp": 3,
+                                    "removed_orphans": 1, "skipped": 0}
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == sorted(
+        [f"{done.id}.fvr", f"{done.id}.json", f"{lost['id']}.json", f"{gone['id']}.json"])
+    assert json.loads((tmp_path / f"{lost['id']}.json").read_text())["status"] == "failed"  # remembered
+    img = fvr.render(again.spectrum(done.id)[1], fvr.View(10, 20, 0))
+    assert np.isfinite(img).all()
+    again.close()
+
+
+def test_delete_while_preparing_leaves_no_files(tmp_path):
+    from service.store import Settings, Store
+
+    store = Store(Settings(data_dir=tmp_path, demo=False))
+    v = _big(3)[:100]
+    rec = _rec(5, v, shading=True)
+    store.submit(rec, v)
+    assert (tmp_path / f"{rec.id}.json").exists()  # on disk from the start
+    time.sleep(0.2)
+    store.delete(rec.id)
+    store._pool.submit(lambda: None).result(120)  # the preparation has finished by now
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == []
+    assert store.get(rec.id) is None
+    store.close()
