@@ -570,6 +570,10 @@ def test_lru_below_the_spectra_keeps_memory_bounded(tmp_path):
                 steady.append(_proc_status(pid))
             maps = Path(f"/proc/{pid}/maps").read_text()
             mapped = {m for m in re.findall(r"([0-9a-f]{24})\.fvr", maps)}
+    print(f"spectra {nbytes:.1f} MiB, budget {budget} MiB; RSS MiB: start {base['VmRSS']:.0f} "
+          f"(anon {base['RssAnon']:.0f}), after preparing {after_prepare['VmRSS']:.0f}, steady "
+          f"{[round(s['VmRSS']) for s in steady]} (anon {[round(s['RssAnon']) for s in steady]}), "
+          f"peak {rss.peak:.0f} (anon {rss.peak_anon:.0f}); mapped spectra {len(mapped)}")
     assert nbytes > 2 * budget
     assert len(mapped) <= budget // 8 + 1, mapped  # only what the LRU holds is mapped
     # margins: steady state = budget + 40 MiB (frame buffers, encoders, allocator slack);
