@@ -26,6 +26,7 @@ import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -64,6 +65,25 @@ ERROR_STATUS: tuple[tuple[type, int], ...] = (
 )
 
 MAX_SIDE = 2048
+
+
+
+class ErrorBody(BaseModel):
+    """Every error answer: JSON ``{"detail": "..."}`` (a sentence, never a traceback)."""
+
+    detail: str
+
+
+#: Declared on every route, so the OpenAPI description matches what the service answers.
+ERROR_RESPONSES = {
+    code: {"model": ErrorBody, "description": text}
+    for code, text in (
+        (400, "corrupt or unusable input"), (401, "missing or invalid bearer token"),
+        (404, "unknown volume"), (409, "volume still preparing, or failed"),
+        (413, "upload or volume too large"), (415, "unsupported format or content type"),
+        (422, "invalid parameters"), (503, "too many preparations pending"),
+    )
+}
 
 
 def status_for(exc: BaseException) -> int:
@@ -435,6 +455,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         store.close()
 
     app = FastAPI(
+        responses=ERROR_RESPONSES,
         title="fvr-numba",
         version=fvr.__version__,
         description="Frequency-domain volume rendering (Totsuka & Levoy 1993): upload a volume, "
@@ -496,8 +517,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                                "properties": {"file": {"type": "string", "format": "binary"}}}},
             "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
         }}},
-        responses={400: {"description": "corrupt or unusable file"}, 413: {"description": "too large"},
-                   415: {"description": "unsupported format"}, 422: {"description": "invalid parameters"}},
     )
     async def upload(
         request: Request,
