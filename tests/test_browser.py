@@ -5,8 +5,6 @@ changed and the angles moved; it saves screenshots (to ``FVR_SCREENSHOT_DIR`` wh
 ``docs/``, else to the test's temporary folder).
 """
 import io
-import os
-import shutil
 import time
 from pathlib import Path
 
@@ -14,28 +12,11 @@ import numpy as np
 import pytest
 
 from service.testing import LiveServer
+from tests.browser import open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
-CHROMIUM = os.environ.get("FVR_CHROMIUM", "/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
-
-playwright_api = pytest.importorskip("playwright.sync_api")
-if not shutil.which(CHROMIUM) and not Path(CHROMIUM).exists():
-    if os.environ.get("CI"):
-        raise RuntimeError(f"{CHROMIUM} is missing: `make test` installs Debian's chromium")
-    pytest.skip(f"{CHROMIUM} not installed", allow_module_level=True)
-
-
-def _wait(pred, timeout=30.0, what="condition"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+playwright_api = require_chromium()
 
 
 @pytest.fixture(scope="module")
@@ -47,21 +28,8 @@ def server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(server):
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = browser.new_context(viewport={"width": 1360, "height": 820}, device_scale_factor=1)
-        pg = ctx.new_page()
-        pg.problems = []
-        pg.on("pageerror", lambda e: pg.problems.append(f"pageerror: {e}"))
-        pg.on("console", lambda m: pg.problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+    with open_page(playwright_api) as pg:
         yield pg
-        ctx.close()
-        browser.close()
-
-
-def _shot_dir(tmp_path):
-    d = os.environ.get("FVR_SCREENSHOT_DIR")
-    return Path(d) if d else tmp_path
 
 
 def _frames(pg):
@@ -75,12 +43,12 @@ def _angles(pg):
 
 def test_page_loads_demo(page, server, tmp_path):
     page.goto(server.url + "/")
-    _wait(lambda: _frames(page) >= 1, 60, "the first frame")
+    wait_for(lambda: _frames(page) >= 1, 60, "the first frame")
     assert "headsq" in page.locator("#vol-title").inner_text()
     assert "ready" in page.locator("#health").inner_text()
-    _wait(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
+    wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
     time.sleep(0.3)
-    page.screenshot(path=str(_shot_dir(tmp_path) / "screenshot.png"))
+    page.screenshot(path=str(shot_dir(tmp_path) / "screenshot.png"))
     assert not page.problems, page.problems
 
 
@@ -93,10 +61,10 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     np.save(vol, v.astype(np.float32))
 
     page.set_input_files("#file", str(vol))
-    _wait(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
+    wait_for(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
     assert "100%" in (page.locator("#progress-bar").get_attribute("style") or "")
-    _wait(lambda: "phantom.npy" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
-    _wait(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
+    wait_for(lambda: "phantom.npy" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
+    wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
     n0 = _frames(page)
     time.sleep(0.3)
     before = page.locator("#viewport").screenshot()
@@ -109,9 +77,9 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     for i in range(1, 11):
         page.mouse.move(cx + 14 * i, cy + 5 * i)
         time.sleep(0.03)
-    _wait(lambda: _frames(page) > n0, 30, "a preview frame while dragging")
+    wait_for(lambda: _frames(page) > n0, 30, "a preview frame while dragging")
     page.mouse.up()
-    _wait(lambda: page.locator("#frame").get_attribute("data-preview") == "0" and _frames(page) > n0 + 1, 30,
+    wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0" and _frames(page) > n0 + 1, 30,
           "the full frame on release")
     time.sleep(0.3)
     after = page.locator("#viewport").screenshot()
@@ -127,19 +95,19 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     n1 = _frames(page)
     page.locator("#viewport").focus()
     page.keyboard.press("ArrowLeft")
-    _wait(lambda: _frames(page) > n1, 30, "a frame after the arrow key")
+    wait_for(lambda: _frames(page) > n1, 30, "a frame after the arrow key")
     assert _angles(page) != a1
 
     # x-ray mode and a light change the picture and the badge
     page.locator("#xray").check()
-    _wait(lambda: page.locator("#mode-badge").inner_text().lower() == "x-ray", 10, "x-ray badge")
+    wait_for(lambda: page.locator("#mode-badge").inner_text().lower() == "x-ray", 10, "x-ray badge")
     n2 = _frames(page)
     page.locator("#ambient").fill("0.3")
-    _wait(lambda: _frames(page) > n2, 30, "an ambient (RGB) frame")
+    wait_for(lambda: _frames(page) > n2, 30, "an ambient (RGB) frame")
     page.locator("#xray").uncheck()
     n3 = _frames(page)
     page.locator(".light input[type=checkbox]").first.check()
-    _wait(lambda: page.locator("#mode-badge").inner_text().lower() == "lit" and _frames(page) > n3, 30, "a lit frame")
+    wait_for(lambda: page.locator("#mode-badge").inner_text().lower() == "lit" and _frames(page) > n3, 30, "a lit frame")
     assert "ms" in page.locator("#timing").inner_text()
 
     # save as PNG downloads a PNG
@@ -147,5 +115,5 @@ def test_upload_drag_and_controls(page, server, tmp_path):
         page.locator("#save").click()
     path = dl.value.path()
     assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    page.screenshot(path=str(_shot_dir(tmp_path) / "screenshot-phantom.png"))
+    page.screenshot(path=str(shot_dir(tmp_path) / "screenshot-phantom.png"))
     assert not page.problems, page.problems

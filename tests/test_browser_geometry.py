@@ -6,7 +6,6 @@ for the README), else to the test's temporary folder.
 import io
 import math
 import os
-import shutil
 import tarfile
 import time
 from pathlib import Path
@@ -17,31 +16,15 @@ import pytest
 from PIL import Image
 
 from service.testing import LiveServer
+from tests.browser import open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
-CHROMIUM = os.environ.get("FVR_CHROMIUM", "/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FVR_SHARED_DATA", ROOT.parent / "shared" / "data"))
 CTHEAD = SHARED / "cthead_stanford_256x256x113_uint16be_slices.tar.gz"
 
-playwright_api = pytest.importorskip("playwright.sync_api")
-if not shutil.which(CHROMIUM) and not Path(CHROMIUM).exists():
-    if os.environ.get("CI"):
-        raise RuntimeError(f"{CHROMIUM} is missing: `make test` installs Debian's chromium")
-    pytest.skip(f"{CHROMIUM} not installed", allow_module_level=True)
-
-
-def _wait(pred, timeout=30.0, what="condition"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+playwright_api = require_chromium()
 
 
 @pytest.fixture(scope="module")
@@ -53,22 +36,8 @@ def server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(server):
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = browser.new_context(viewport={"width": 1360, "height": 820}, device_scale_factor=1)
-        pg = ctx.new_page()
-        pg.problems = []
-        pg.on("pageerror", lambda e: pg.problems.append(f"pageerror: {e}"))
-        pg.on("console", lambda m: pg.problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
-        pg.goto(server.url + "/")
+    with open_page(playwright_api, server.url + "/") as pg:
         yield pg
-        ctx.close()
-        browser.close()
-
-
-def _shot_dir(tmp_path):
-    d = os.environ.get("FVR_SCREENSHOT_DIR")
-    return Path(d) if d else tmp_path
 
 
 def _frames(pg):
@@ -76,7 +45,7 @@ def _frames(pg):
 
 
 def _full_frame_after(pg, n, what):
-    _wait(lambda: _frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
+    wait_for(lambda: _frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
     time.sleep(0.25)
 
 
@@ -122,8 +91,8 @@ def _pointer(pg, kind, pid, x, y):
 
 
 def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
-    _wait(lambda: _frames(page) >= 1, 60, "the first frame")
-    _wait(lambda: "headsq" in page.locator("#vol-title").inner_text(), 30, "the demo")
+    wait_for(lambda: _frames(page) >= 1, 60, "the first frame")
+    wait_for(lambda: "headsq" in page.locator("#vol-title").inner_text(), 30, "the demo")
     rec = httpx.get(server.url + f"/api/volumes/{httpx.get(server.url + '/api/health').json()['demo']}").json()
     diag = _diag(rec)
     assert "3.2×3.2 mm" in page.locator("#vol-title").inner_text()
@@ -212,8 +181,8 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
 
     page.locator("#up-shading").uncheck()  # shading doubles the preparation: not needed here
     page.set_input_files("#file", str(nrrd))
-    _wait(lambda: "Ready: cthead.nrrd" in page.locator("#up-status").inner_text(), 240, "upload and preparation")
-    _wait(lambda: "cthead.nrrd" in page.locator("#vol-title").inner_text(), 30, "the CThead to be shown")
+    wait_for(lambda: "Ready: cthead.nrrd" in page.locator("#up-status").inner_text(), 240, "upload and preparation")
+    wait_for(lambda: "cthead.nrrd" in page.locator("#vol-title").inner_text(), 30, "the CThead to be shown")
     assert "2×1×1 mm" in page.locator("#vol-title").inner_text()
     vid = page.locator("#volumes li.active").get_attribute("data-id")
     rec = httpx.get(server.url + f"/api/volumes/{vid}").json()
@@ -265,5 +234,5 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     assert g["cu"] < 0 and g["cv"] < 0
     assert np.abs(_viewport_png(page) - shot0).mean() > 1.0, "zoom and pan did not change the image"
     _check_scalebar(page, diag)
-    page.screenshot(path=str(_shot_dir(tmp_path) / "screenshot_cthead.png"))
+    page.screenshot(path=str(shot_dir(tmp_path) / "screenshot_cthead.png"))
     assert not page.problems, page.problems

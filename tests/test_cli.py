@@ -1,5 +1,4 @@
 """The ``fvr`` command line, run as a user would (a subprocess)."""
-import io
 import json
 import subprocess
 import sys

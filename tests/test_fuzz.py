@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from service.testing import LiveServer
+from tests.http_helpers import npy_bytes as _npy
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -30,10 +31,6 @@ SETTINGS = dict(deadline=None, database=None, derandomize=SCALE == 1,
                 suppress_health_check=list(HealthCheck))
 
 
-def _npy(v) -> bytes:
-    bio = io.BytesIO()
-    np.save(bio, v)
-    return bio.getvalue()
 
 
 def _phantom(shape=(18, 20, 16)):

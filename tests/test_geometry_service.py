@@ -2,7 +2,6 @@
 center (pan) on views, the geometry headers, DICOM series and bad headers."""
 import gzip
 import io
-import time
 
 import httpx
 import numpy as np
@@ -12,6 +11,7 @@ from PIL import Image
 import fvr_numba as fvr
 from fvr_numba import imaging
 from service.testing import LiveServer
+from tests.http_helpers import npy_bytes as _npy, upload as _upload, wait_status
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -32,27 +32,13 @@ def client(server):
         yield c
 
 
-def _npy(v):
-    bio = io.BytesIO()
-    np.save(bio, v)
-    return bio.getvalue()
 
 
-def _upload(client, name, data, **params):
-    return client.post("/api/volumes", params=params, files={"file": (name, data, "application/octet-stream")})
 
 
 def _ready(client, resp, timeout=120):
     assert resp.status_code == 202, resp.text
-    vid = resp.json()["id"]
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        rec = client.get(f"/api/volumes/{vid}").json()
-        if rec["status"] != "preparing":
-            assert rec["status"] == "ready", rec
-            return rec
-        time.sleep(0.05)
-    raise AssertionError("not ready")
+    return wait_status(client, resp.json()["id"], timeout)
 
 
 def _png(resp):

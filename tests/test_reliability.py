@@ -26,9 +26,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from PIL import Image
 
 from service.testing import LiveServer, free_port
+from tests.http_helpers import npy_bytes as _npy, upload as _upload, wait_status as _wait
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -46,25 +46,10 @@ def _phantom(shape=(20, 22, 18), seed=0, dtype=np.float32):
     return v.astype(dtype)
 
 
-def _npy(v) -> bytes:
-    bio = io.BytesIO()
-    np.save(bio, v)
-    return bio.getvalue()
 
 
-def _upload(c, name, data, **params):
-    return c.post("/api/volumes", params=params, files={"file": (name, data, "application/octet-stream")})
 
 
-def _wait(c, vid, timeout=120, want="ready"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        rec = c.get(f"/api/volumes/{vid}").json()
-        if rec["status"] != "preparing":
-            assert rec["status"] == want, rec
-            return rec
-        time.sleep(0.03)
-    raise AssertionError(f"{vid} still preparing after {timeout} s")
 
 
 def _ready(c, name, v, **params):

@@ -1,8 +1,6 @@
 """The HTTP service against a live uvicorn on 127.0.0.1 (a subprocess, as users run it)."""
 import gzip
 import io
-import json
-import struct
 import threading
 import time
 
@@ -15,6 +13,7 @@ import fvr_numba as fvr
 from fvr_numba import imaging
 from fvr_numba import io as fio
 from service.testing import LiveServer
+from tests.http_helpers import npy_bytes as _npy_bytes, upload as _upload, wait_status as _wait_ready
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -44,28 +43,10 @@ def _phantom(shape=(24, 28, 20), dtype=np.float32):
     return v.astype(dtype)
 
 
-def _npy_bytes(v):
-    bio = io.BytesIO()
-    np.save(bio, v)
-    return bio.getvalue()
 
 
-def _upload(client, name, data, **params):
-    return client.post("/api/volumes", params=params, files={"file": (name, data, "application/octet-stream")})
 
 
-def _wait_ready(client, vid, timeout=120):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        r = client.get(f"/api/volumes/{vid}")
-        assert r.status_code == 200, r.text
-        rec = r.json()
-        assert 0.0 <= rec["progress"] <= 1.0
-        if rec["status"] != "preparing":
-            assert rec["status"] == "ready", rec
-            return rec
-        time.sleep(0.05)
-    raise AssertionError(f"{vid} not ready after {timeout} s")
 
 
 def _png(resp):

@@ -5,7 +5,6 @@ The references are built from the volume's DTFT only (tests/reference.py): P[d f
 (grad f . L) d = grad(f d) . L - f (grad d . L), whose first part is the moment i 2 pi (s . L) of
 the DTFT of f d.
 """
-import math
 
 import numpy as np
 import pytest

@@ -1,0 +1,65 @@
+"""Shared set-up of the browser tests: Debian's Chromium driven by Playwright for Python.
+
+Never ``playwright install``: the browser is ``/usr/bin/chromium`` (``make test`` installs the
+Debian package when it is missing); under CI its absence is an error, elsewhere a skip.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = os.environ.get("FVR_CHROMIUM", "/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+
+
+def require_chromium():
+    """The Playwright API module, or a module-level skip (an error under CI)."""
+    api = pytest.importorskip("playwright.sync_api")
+    if not shutil.which(CHROMIUM) and not Path(CHROMIUM).exists():
+        if os.environ.get("CI"):
+            raise RuntimeError(f"{CHROMIUM} is missing: `make test` installs Debian's chromium")
+        pytest.skip(f"{CHROMIUM} not installed", allow_module_level=True)
+    return api
+
+
+def wait_for(pred, timeout=30.0, what="condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@contextlib.contextmanager
+def open_page(api, url=None):
+    """A 1360x820 page that records page errors and console errors in ``page.problems``."""
+    with api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        ctx = browser.new_context(viewport={"width": 1360, "height": 820}, device_scale_factor=1)
+        pg = ctx.new_page()
+        pg.problems = []
+        pg.on("pageerror", lambda e: pg.problems.append(f"pageerror: {e}"))
+        pg.on("console", lambda m: pg.problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+        if url:
+            pg.goto(url)
+        try:
+            yield pg
+        finally:
+            ctx.close()
+            browser.close()
+
+
+def shot_dir(tmp_path) -> Path:
+    """Where screenshots go: ``FVR_SCREENSHOT_DIR`` when set (e.g. docs/), else tmp_path."""
+    d = os.environ.get("FVR_SCREENSHOT_DIR")
+    p = Path(d) if d else tmp_path
+    p.mkdir(parents=True, exist_ok=True)
+    return p
