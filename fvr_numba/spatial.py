@@ -7,7 +7,6 @@ benchmarks (the paper's figures 9 and 10).
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

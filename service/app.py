@@ -8,11 +8,9 @@ Endpoints (OpenAPI at ``/docs``): ``POST /api/volumes``, ``GET /api/volumes``,
 """
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import hashlib
 import hmac
-import json
 import logging
 import math
 import os

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import JIT, PJIT, njit, prange
+from .._jit import PJIT, njit, prange
 from .bits import f16_to_f32
 
 
