@@ -328,3 +328,42 @@ def wait_for_quiet(max_wait: float = 600.0, threshold: float = 0.25, quiet_for: 
             return {"waited_s": round(time.time() - t, 1), "quiet": True, "busy": last}
     print(f"machine still busy ({last:.0%}) after {max_wait:.0f} s: timing anyway", flush=True)
     return {"waited_s": round(time.time() - t, 1), "quiet": False, "busy": last}
+
+
+def _ticks():
+    """(non-idle ticks of all cores, ticks of this process's threads) from /proc."""
+    f = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    v = [int(x) for x in f]
+    busy = sum(v[:8]) - v[3] - (v[4] if len(v) > 4 else 0)
+    st = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+    return busy, int(st[11]) + int(st[12])  # utime + stime
+
+
+def clean(block, tries: int = 4, max_other: float = 0.2, stats: dict | None = None):
+    """Run ``block()`` (a timed unit of at least ~0.1 s) and return its result, repeating it (up
+    to ``tries`` times) while other processes used more than ``max_other`` of the machine's
+    cores during it (from /proc/stat minus this process's own ticks).  The least disturbed
+    attempt is kept; ``stats`` (a dict) counts blocks, retries and still-disturbed blocks, so a
+    run reports how noisy it was.  Where /proc is unavailable the block runs once."""
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    ncpu = os.cpu_count() or 1
+    best = None
+    for i in range(tries):
+        try:
+            b0, s0 = _ticks()
+        except (OSError, ValueError, IndexError):
+            return block()
+        t = time.perf_counter()
+        out = block()
+        wall = time.perf_counter() - t
+        b1, s1 = _ticks()
+        other = max(0.0, ((b1 - b0) - (s1 - s0)) / max(1e-9, wall * hz * ncpu))
+        if best is None or other < best[1]:
+            best = (out, other)
+        if other <= max_other:
+            break
+    if stats is not None:
+        stats["blocks"] = stats.get("blocks", 0) + 1
+        stats["retries"] = stats.get("retries", 0) + i
+        stats["still_disturbed"] = stats.get("still_disturbed", 0) + (best[1] > max_other)
+    return best[0]

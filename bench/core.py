@@ -93,10 +93,16 @@ def main(argv=None):
     print("prepare (fresh subprocess, peak RSS) ...", flush=True)
     child = common.run_fresh(_PREP_CHILD.format(quick=quick, qn=24))
     prep_times = [child["seconds"]]
-    for _ in range(1 if quick else 2):
+    noise = {}
+
+    def prep():
         t = time.perf_counter()
-        spec = fvr.prepare(vol, quality="balanced")
-        prep_times.append(time.perf_counter() - t)
+        sp_ = fvr.prepare(vol, quality="balanced")
+        return sp_, time.perf_counter() - t
+
+    for _ in range(1 if quick else 2):
+        spec, dt = common.clean(prep, tries=1 if quick else 3, stats=noise)
+        prep_times.append(dt)
     res["prepare"] = {
         "seconds_median": float(np.median(prep_times)), "seconds_runs": prep_times,
         "peak_rss_bytes": child["peak_rss"], "rss_before_prepare_bytes": child["rss_before"],
@@ -119,21 +125,32 @@ def main(argv=None):
         fvr.render(spec, v, size)
         fvr.render(spec, v, size, preview=True)
     sfft.irfft2(X, s=size, workers=1)
-    t_render, t_fft, t_prev, t_full2 = [], [], [], []
+    t_render, t_fft, t_prev = [], [], []
     stats = []
-    for r in range(rounds):
+    tries = 1 if quick else 3
+
+    def round_():
+        a, b, c, sts = [], [], [], []
         for v in views:
             t = time.perf_counter()
             _, st = fvr.render(spec, v, size, stats=True)
-            t_render.append(time.perf_counter() - t)
+            a.append(time.perf_counter() - t)
             t = time.perf_counter()
             sfft.irfft2(X, s=size, workers=1)
-            t_fft.append(time.perf_counter() - t)
+            b.append(time.perf_counter() - t)
             t = time.perf_counter()
             fvr.render(spec, v, size, preview=True)
-            t_prev.append(time.perf_counter() - t)
-            if r == 0:
-                stats.append(st)
+            c.append(time.perf_counter() - t)
+            sts.append(st)
+        return a, b, c, sts
+
+    for r in range(rounds):
+        a, b, c, sts = common.clean(round_, tries=tries, stats=noise)
+        t_render += a
+        t_fft += b
+        t_prev += c
+        if r == 0:
+            stats = sts
     ms, fft_ms, prev_ms = common.med_ms(t_render), common.med_ms(t_fft), common.med_ms(t_prev)
     res["render"] = {"ms_median": ms, "ms_p90": float(np.percentile(t_render, 90) * 1e3), "ms_all": [t * 1e3 for t in t_render],
                      "fft_ms_median": fft_ms, "fft_shape_input": list(fft_shape), "ratio_to_fft": ms / fft_ms,
@@ -169,27 +186,41 @@ def main(argv=None):
         fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
         fvr.render(spec_sh, v, size, lights=ONE_LIGHT, **CUES)
     t3, t1 = [], []
-    for _ in range(rounds):
+
+    def cue_round():
+        a, b = [], []
         for v in views:
             t = time.perf_counter()
             fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
-            t3.append(time.perf_counter() - t)
+            a.append(time.perf_counter() - t)
             t = time.perf_counter()
             fvr.render(spec_sh, v, size, lights=ONE_LIGHT, **CUES)
-            t1.append(time.perf_counter() - t)
+            b.append(time.perf_counter() - t)
+        return a, b
+
+    for _ in range(rounds):
+        a, b = common.clean(cue_round, tries=tries, stats=noise)
+        t3 += a
+        t1 += b
     ms3, ms1 = common.med_ms(t3), common.med_ms(t1)
     # spatial twin of the same image, alternated with the frequency domain render
     fvr.render_spatial(vol, views[0], (8, 8), lights=THREE_LIGHTS, **CUES)  # compile
     ts_sp, ts_fr, sp_db = [], [], []
-    for v in views[:nspatial]:
+    def sp_block(v):
+        fr = []
         for _ in range(5):
             t = time.perf_counter()
             a = fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
-            ts_fr.append(time.perf_counter() - t)
+            fr.append(time.perf_counter() - t)
         t = time.perf_counter()
         b = fvr.render_spatial(vol, v, size, lights=THREE_LIGHTS, **CUES)
-        ts_sp.append(time.perf_counter() - t)
-        sp_db.append(db(a, b))
+        return fr, time.perf_counter() - t, db(a, b)
+
+    for v in views[:nspatial]:
+        fr, tsp, d = common.clean(lambda: sp_block(v), tries=tries, stats=noise)
+        ts_fr += fr
+        ts_sp.append(tsp)
+        sp_db.append(d)
     res["cues"] = {"setup": "linear depth cue 0.5, ambient 0.15, red/green/blue lights perpendicular to the view, 120 deg apart",
                    "ms_3_lights": ms3, "ms_1_light": ms1, "ratio_3_to_1": ms3 / ms1,
                    "spatial_ms": common.med_ms(ts_sp), "freq_ms_same_loop": common.med_ms(ts_fr),
@@ -221,9 +252,13 @@ def main(argv=None):
          common.verdict(c["speed_ratio_spatial_over_freq"], 100.0, le=False)),
     ]
     res["checks"] = [dict(check=a, value=b, target=t, verdict=v) for a, b, t, v in checks]
+    res["noise"] = noise
     common.finish(mach)
     md = common.header_md("Core performance checks (bench.core)", res["command"], mach)
-    md += f"Volume: {name}, output {size[0]}x{size[1]}, `balanced`; padded grid {tuple(spec_sh.padded)}.\n\n"
+    md += (f"Volume: {name}, output {size[0]}x{size[1]}, `balanced`; padded grid {tuple(spec_sh.padded)}.  Medians; each "
+           f"timed round is repeated (up to 3 times) while other processes use > 20 % of the cores "
+           f"({noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still "
+           f"disturbed).\n\n")
     md += common.md_table(res["checks"], ["check", "value", "target", "verdict"])
     common.save_to(args.out, "core" + ("-quick" if quick else ""), res, md)
     print(md)

@@ -341,17 +341,25 @@ def main(argv=None):
     # ---------------------------------------------------------------- timing, alternated per view
     print(f"timing ({nviews} views, methods alternated) ...", flush=True)
     times = {m.name: [] for m in methods}
+    noise = {}
+
+    def block(m, v, reps):
+        ts = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            m(v, size)
+            ts.append(time.perf_counter() - t)
+        return ts
+
     for k, v in enumerate(views):
         if not quick:
             common.wait_for_quiet(max_wait=60)
         for m in methods:
             reps = 3 if m.name.startswith("fvr-numba") or m is torch_m else 1
-            for _ in range(reps):
-                t = time.perf_counter()
-                m(v, size)
-                times[m.name].append(time.perf_counter() - t)
+            times[m.name] += common.clean(lambda: block(m, v, reps), tries=1 if quick else 3, stats=noise)
         gc.collect()
         print(f"  view {k + 1}/{nviews}", flush=True)
+    res["noise"] = noise
     if torch_m is not None:
         big = np.zeros((torch_m.N,) * 3, np.float32)
         o = vol.shape[0] // 2
@@ -403,7 +411,9 @@ def main(argv=None):
     common.finish(mach)
     md = common.header_md("Peers on the same work (bench.peers)", res["command"], mach)
     md += (f"Volume: {name}; output {size[0]}x{size[1]} (pixel = 1 voxel); {nviews} random views (seed 3), all "
-           f"methods alternated per view; error = worst of {nerr} views against the exact reference.\n\n")
+           f"methods alternated per view (a method's block repeated, up to 3 times, while other processes used > 20 % of "
+           f"the cores: {noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} "
+           f"still disturbed); error = worst of {nerr} views against the exact reference.\n\n")
     md += common.md_table(rows, ["method", "ms", "times_vs_balanced", "err_db", "held_MB", "rss_growth_MB", "held_what"],
                           ["method", "ms / view (median)", "x balanced", "error dB", "held MB", "RSS growth MB", "what is held"])
     md += "\n" + common.md_table(targets, ["target", "measured", "verdict"])

@@ -167,6 +167,7 @@ def main(argv=None):
     mri = None if quick else common.load_mri()
     kinds = ["phantom"] if quick or mri is None else ["mri", "phantom"]
     rows = []
+    noise = {}
     w = make_volume("phantom", 12, None)
     fvr.render_spatial(w, views[0], (8, 8))  # compile / load the spatial kernels before timing
     fvr.render(fvr.prepare(w), views[0], (8, 8))
@@ -197,19 +198,27 @@ def main(argv=None):
                 for key in cases:
                     if key in prev and prev[key] * (n / prev["n"]) ** 3 > SPATIAL_LIMIT_S:
                         spatial_ok[key] = False
-                for v in views:
+                def block(v):
+                    f_, s_, sh_ = {k: [] for k in cases}, {k: [] for k in cases}, {}
                     for key, (size, p) in cases.items():
                         for _ in range(3):
                             t = time.perf_counter()
                             _, st = fvr.render(spec, v, size, pixel_size=p, stats=True)
-                            tf[key].append(time.perf_counter() - t)
-                        shapes[key] = st["fft_shape"]
+                            f_[key].append(time.perf_counter() - t)
+                        sh_[key] = st["fft_shape"]
                         if spatial_ok[key]:
                             t = time.perf_counter()
                             fvr.render_spatial(vol, v, size, pixel_size=p)
-                            ts[key].append(time.perf_counter() - t)
-                            if ts[key][-1] > SPATIAL_LIMIT_S:
-                                spatial_ok[key] = False
+                            s_[key].append(time.perf_counter() - t)
+                    return f_, s_, sh_
+
+                for v in views:
+                    f_, s_, shapes = common.clean(lambda: block(v), tries=1 if quick else 3, stats=noise)
+                    for key in cases:
+                        tf[key] += f_[key]
+                        ts[key] += s_[key]
+                        if s_[key] and s_[key][-1] > SPATIAL_LIMIT_S:
+                            spatial_ok[key] = False
                 row = dict(
                     volume=kind, n=n, padded=child["padded"], prepare_s=child["seconds"],
                     prepare_peak_rss_GB=child["peak_rss"] / 1e9, prepare_rss_before_GB=child["rss_before"] / 1e9,
@@ -220,7 +229,9 @@ def main(argv=None):
                     ms_spatial_own=common.med_ms(ts["own"]) if ts["own"] else None,
                     ms_spatial_512=common.med_ms(ts["fixed"]) if ts["fixed"] else None,
                     ms_spatial_whole=common.med_ms(ts["whole"]) if ts["whole"] else None,
-                    min_ms_freq_own=float(np.min(tf["own"]) * 1e3), min_ms_freq_512=float(np.min(tf["fixed"]) * 1e3),
+                    **{f"min_ms_freq_{'512' if k == 'fixed' else k}": float(np.min(tf[k]) * 1e3) for k in cases},
+                    **{f"min_ms_spatial_{'512' if k == 'fixed' else k}": (float(np.min(ts[k]) * 1e3) if ts[k] else None)
+                       for k in cases},
                     whole_pixel=pw, fft_own=str(shapes["own"]), fft_512=str(shapes["fixed"]), fft_whole=str(shapes["whole"]),
                 )
                 if ts["own"]:
@@ -245,9 +256,12 @@ def main(argv=None):
         ns = [r["n"] for r in rs]
         exps[kind] = {k: fit(ns, [r[k] for r in rs]) for k in keys}
         exps[kind + f" (n>={big_n})"] = {k: fit(ns, [r[k] for r in rs], big_n) for k in keys}
+        # the same fits on the best of the samples (timeit's statistic): less sensitive to bursts
+        # of load from other users of the machine than the median of a few views
+        exps[kind + " (best of N)"] = {k: fit(ns, [r.get("min_" + k, r[k]) for r in rs]) for k in keys}
     common.finish(mach)
     res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "sizes": sizes, "fixed_size": list(fixed),
-           "views": nviews, "rows": rows, "exponents": exps,
+           "views": nviews, "rows": rows, "exponents": exps, "noise": noise,
            "volumes": {"mri": "MRI head 256^3 (../shared/data) resampled with scipy.ndimage.zoom(order=1)",
                        "phantom": "tests.phantoms.ct_box(n^3) + 1000 (air 0, tissue, bone shell, noise)"}}
     out = common.out_dir(args.out)
@@ -257,7 +271,9 @@ def main(argv=None):
         shutil.copy(png, common.ROOT / "bench" / "scaling.png")
     md = common.header_md("Scaling with n (bench.scaling)", res["command"], mach)
     md += (f"balanced, no shading; pixel = 1 voxel, except at 512^2 whole, where the 512^2 image spans the volume's diagonal (pixel = diag/512 voxels, so the image always shows the whole volume); ms = median over {nviews} views (x3 for the frequency domain), "
-           f"frequency and spatial alternated per view.  Peak memory: peak RSS (VmHWM) of a fresh subprocess minus its "
+           f"frequency and spatial alternated per view; "
+           f"a view's block is repeated (up to 3 times) while other processes use > 20 % of the cores "
+           f"({noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed).  Peak memory: peak RSS (VmHWM) of a fresh subprocess minus its "
            f"RSS before `prepare` (the volume itself, loaded before, is not counted).\n\n")
     md += common.md_table(rows, ["volume", "n", "prepare_s", "prepare_peak_increase_GB", "bytes_per_voxel", "ms_freq_own",
                                  "ms_spatial_own", "spatial_over_freq_own", "ms_freq_512", "ms_spatial_512",
@@ -265,7 +281,8 @@ def main(argv=None):
                           ["volume", "n", "prepare s", "prepare peak GB", "bytes/voxel", "freq ms, n^2", "spatial ms, n^2",
                            "spatial/freq", "freq ms, 512^2", "spatial ms, 512^2", "spatial/freq", "FFT grid at 512^2",
                            "freq ms, 512^2 whole", "spatial ms, 512^2 whole", "spatial/freq"])
-    md += "\nFitted exponents (log-log least squares; cost ~ n^e):\n\n"
+    md += ("\nFitted exponents (log-log least squares; cost ~ n^e; on the medians, and on the best sample per n, "
+           "which bursts of other load on this shared machine disturb less):\n\n")
     erows = [dict(fit=k, **{kk: (None if v is None else round(v, 2)) for kk, v in e.items()}) for k, e in exps.items()]
     md += common.md_table(erows, ["fit"] + keys, ["volume (points)", "prepare s", "prepare peak", "freq n^2", "freq 512^2",
                                                   "freq 512^2 whole", "spatial n^2", "spatial 512^2", "spatial 512^2 whole"])

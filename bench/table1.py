@@ -80,6 +80,7 @@ def main(argv=None):
     nerr = 1 if quick else args.error_views
     views = common.random_views(nviews, seed=7)
     rows = []
+    noise = {}
     for name, version, vol, sp in volumes(quick):
         n = max(vol.shape)
         own = (n, n)
@@ -105,27 +106,38 @@ def main(argv=None):
         T = {k: [] for k in ["spatial_big", "spatial_own"] + [f"{q}_{w}" for q in preset for w in ("a_big", "a_own", "na_big")]}
         st = {q: {"a": [], "na": []} for q in preset}
         shaded_ad_vs_na = {q: [] for q in preset}
-        for v in views:
+        def block(v):
+            T_ = {k: [] for k in T}
+            out = {}
             for q in preset:
                 for _ in range(3):
                     t = time.perf_counter()
                     ia, sa = fvr.render(specs[q, tol[q]], v, big, stats=True, **CUES)
-                    T[f"{q}_a_big"].append(time.perf_counter() - t)
+                    T_[f"{q}_a_big"].append(time.perf_counter() - t)
                     t = time.perf_counter()
                     fvr.render(specs[q, tol[q]], v, own, **CUES)
-                    T[f"{q}_a_own"].append(time.perf_counter() - t)
+                    T_[f"{q}_a_own"].append(time.perf_counter() - t)
                     t = time.perf_counter()
                     ina, sna = fvr.render(specs[preset[q], None], v, big, stats=True, **CUES)
-                    T[f"{q}_na_big"].append(time.perf_counter() - t)
-                st[q]["a"].append(sa)
-                st[q]["na"].append(sna)
-                shaded_ad_vs_na[q].append(db(ia, ina))
+                    T_[f"{q}_na_big"].append(time.perf_counter() - t)
+                out[q] = (sa, sna, db(ia, ina))
             t = time.perf_counter()
             fvr.render_spatial(vol, v, big, spacing=sp, **CUES)
-            T["spatial_big"].append(time.perf_counter() - t)
+            T_["spatial_big"].append(time.perf_counter() - t)
             t = time.perf_counter()
             fvr.render_spatial(vol, v, own, spacing=sp, **CUES)
-            T["spatial_own"].append(time.perf_counter() - t)
+            T_["spatial_own"].append(time.perf_counter() - t)
+            return T_, out
+
+        for v in views:
+            T_, out = common.clean(lambda: block(v), tries=1 if quick else 3, stats=noise)
+            for k in T:
+                T[k] += T_[k]
+            for q in preset:
+                sa, sna, d = out[q]
+                st[q]["a"].append(sa)
+                st[q]["na"].append(sna)
+                shaded_ad_vs_na[q].append(d)
 
         # ------------------------------------------------ errors of the plain projection
         err = {q: {"a_vs_na": [], "a_vs_ref": [], "na_vs_ref": []} for q in preset}
@@ -172,10 +184,12 @@ def main(argv=None):
 
     common.finish(mach)
     res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "size": list(big), "views": nviews,
-           "error_views": nerr, "cues": "1 white light from the right, ambient 0.15, linear depth cue 0.5", "rows": rows,
+           "error_views": nerr, "noise": noise, "cues": "1 white light from the right, ambient 0.15, linear depth cue 0.5", "rows": rows,
            "paper": PAPER}
     md = common.header_md("Table 1, reproduced (bench.table1)", res["command"], mach)
-    md += (f"{nviews} random views (seed 7); times are medians, frequency and spatial domain alternated view by view; "
+    md += (f"{nviews} random views (seed 7); times are medians, frequency and spatial domain alternated view by view (a view's "
+           f"block repeated, up to 3 times, while other processes used > 20 % of the cores: {noise.get('retries', 0)} retries in "
+           f"{noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed); "
            f"shaded and depth cued ({res['cues']}); samples and taps per view at {big[0]}^2 (shaded, so both spectra are "
            f"read at each tap); errors: worst of {nerr} views, plain projection unless marked shaded.  "
            f"Adaptive tolerance: the preset's default (`fast` -25 dB, `balanced` -45 dB), and `fast` at -20 dB, the paper's "
