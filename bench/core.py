@@ -125,12 +125,17 @@ def main(argv=None):
         fvr.render(spec, v, size)
         fvr.render(spec, v, size, preview=True)
     sfft.irfft2(X, s=size, workers=1)
-    t_render, t_fft, t_prev = [], [], []
+    # the inverse FFT on the renderer's own grid (it covers the projected extent plus a margin,
+    # so it can exceed 512 x 512): render minus this is the slice extraction and the rest
+    _, st0 = fvr.render(spec, views[0], size, stats=True)
+    own_grid = tuple(st0["fft_shape"])
+    X2 = (rng.standard_normal((own_grid[0], own_grid[1] // 2 + 1)) + 0j).astype(np.complex64)
+    t_render, t_fft, t_prev, t_fft2 = [], [], [], []
     stats = []
     tries = 1 if quick else 3
 
     def round_():
-        a, b, c, sts = [], [], [], []
+        a, b, c, d, sts = [], [], [], [], []
         for v in views:
             t = time.perf_counter()
             _, st = fvr.render(spec, v, size, stats=True)
@@ -141,19 +146,25 @@ def main(argv=None):
             t = time.perf_counter()
             fvr.render(spec, v, size, preview=True)
             c.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            sfft.irfft2(X2, s=own_grid, workers=1)
+            d.append(time.perf_counter() - t)
             sts.append(st)
-        return a, b, c, sts
+        return a, b, c, d, sts
 
     for r in range(rounds):
-        a, b, c, sts = common.clean(round_, tries=tries, stats=noise)
+        a, b, c, d, sts = common.clean(round_, tries=tries, stats=noise)
         t_render += a
         t_fft += b
         t_prev += c
+        t_fft2 += d
         if r == 0:
             stats = sts
     ms, fft_ms, prev_ms = common.med_ms(t_render), common.med_ms(t_fft), common.med_ms(t_prev)
     res["render"] = {"ms_median": ms, "ms_p90": float(np.percentile(t_render, 90) * 1e3), "ms_all": [t * 1e3 for t in t_render],
                      "fft_ms_median": fft_ms, "fft_shape_input": list(fft_shape), "ratio_to_fft": ms / fft_ms,
+                     "own_grid": list(own_grid), "own_grid_fft_ms_median": common.med_ms(t_fft2),
+                     "extraction_and_rest_ms": ms - common.med_ms(t_fft2),
                      "fvr_fft_shapes": sorted({tuple(s["fft_shape"]) for s in stats}),
                      "preview_ms_median": prev_ms,
                      "large_fraction_mean": float(np.mean([s["large_fraction"] for s in stats])),
@@ -236,6 +247,9 @@ def main(argv=None):
         (f"render ms per view (median, {nviews} views x {rounds})", r["ms_median"], "<= 5 ms", common.verdict(r["ms_median"], 5.0)),
         (f"bare irfft2 {fft_shape} complex64, workers=1, ms (same loop)", r["fft_ms_median"], "", ""),
         ("render / FFT", r["ratio_to_fft"], "<= 2.5x", common.verdict(r["ratio_to_fft"], 2.5)),
+        (f"  irfft2 on the renderer's own grid {tuple(own_grid)}, ms (same loop)", r["own_grid_fft_ms_median"], "", ""),
+        ("  so slice extraction and the rest, ms", r["extraction_and_rest_ms"], "", ""),
+        ("  taps per view (adaptive, large + small)", r["taps_mean"], "", ""),
         ("preview=True ms", r["preview_ms_median"], "<= 1.5 ms", common.verdict(r["preview_ms_median"], 1.5)),
         ("prepare s (no shading)", p["seconds_median"], "<= 5 s", common.verdict(p["seconds_median"], 5.0)),
         ("prepare peak RSS, GB (fresh process, VmHWM)", p["peak_rss_bytes"] / GB, "<= 3 GB",
