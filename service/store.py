@@ -137,15 +137,21 @@ class Record:
     _t0: float = 0.0
     _estimate: float = 1.0
     _deleted: bool = False
+    _done: float = 0.0  # prepare's own progress fraction (its progress callback)
 
     def public(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
-        if self.status == "preparing" and self.stage == "transform":
-            # coarse stages: reading 0.1, transform 0.1 -> 0.85 (by the expected time), saving 0.9
+        if self.status == "preparing" and self.stage in PREPARE_STAGES:
+            # reading 0.1; prepare 0.1 -> 0.9 (its own progress, smoothed by the expected time
+            # between its stages); saving 0.9
             frac = 1.0 - math.exp(-max(0.0, time.monotonic() - self._t0) / max(self._estimate, 1e-3))
-            d["progress"] = round(0.1 + 0.75 * frac, 3)
+            d["progress"] = round(0.1 + 0.8 * max(self._done, min(frac, 0.95)), 3)
         d["default_size"] = list(fvr.default_size(self.shape, min(self.spacing), self.spacing))
         return d
+
+
+#: The stages ``fvr.prepare`` reports through its progress callback.
+PREPARE_STAGES = ("transform", "marks", "gradient", "encode", "done")
 
 
 class LRU:
@@ -433,7 +439,11 @@ class Store:
             rec._t0 = time.monotonic()
             rec.stage = "transform"
             rec.progress = 0.1
-            spec = fvr.prepare(volume, quality=rec.quality, shading=rec.shading, spacing=tuple(rec.spacing))
+            def progress(frac, stage):
+                rec._done, rec.stage = frac, stage
+
+            spec = fvr.prepare(volume, quality=rec.quality, shading=rec.shading, spacing=tuple(rec.spacing),
+                               progress=progress)
             dt = time.monotonic() - rec._t0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * passes)
             del volume

@@ -613,10 +613,11 @@ def test_sigkill_mid_preparation(tmp_path):
             r = _upload(c, "slow.npy", big, quality="fast", shading="true")
             slow = r.json()["id"]
             t0 = time.monotonic()
-            while c.get(f"/api/volumes/{slow}").json()["stage"] != "transform":
+            # any stage of fvr.prepare is "in the middle of a preparation"
+            while c.get(f"/api/volumes/{slow}").json()["stage"] not in ("transform", "marks", "gradient"):
                 assert time.monotonic() - t0 < 60
                 time.sleep(0.01)
-            time.sleep(0.3)
+            time.sleep(0.1)
             assert c.get(f"/api/volumes/{slow}").json()["status"] == "preparing"
         _kill(srv)
         on_disk = json.loads((data / f"{slow}.json").read_text())
