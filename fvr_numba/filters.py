@@ -26,6 +26,8 @@ from functools import lru_cache
 import numpy as np
 import scipy.special as sps
 
+from .layout import LANES  # the widest kernel the vector gather supports
+
 #: Samples per grid cell in the kernel tables (linear interpolation between them).
 TABLE_RES = 2048
 
@@ -127,7 +129,6 @@ def hd_max_3d(shape, padded, f: Filter) -> float:
     return float(np.max(np.abs(h2 - h1)))
 
 
-LANES = 8  # widest kernel supported by the vector gather
 
 
 def _dphi(t, f: Filter) -> np.ndarray:

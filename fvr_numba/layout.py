@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Values per vector row load in the slice kernel (and so the widest filter and the tail padding).
 LANES = 8
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import scipy.fft as sfft
@@ -18,7 +19,7 @@ _STORAGE = ("float16", "float32")
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
 _F16_TARGET = 2.0**14
 _NBINS = 4096
-_WORKERS = max(1, min(4, __import__("os").cpu_count() or 1))
+_WORKERS = max(1, min(4, os.cpu_count() or 1))
 
 
 def smooth_len(n: int, *, multiple: int = 1, odd: bool = False) -> int:
@@ -89,10 +90,10 @@ def _marks(H: np.ndarray, f_energy: float, tol_db, hd: float, radius: int):
     thr}; ``thr`` is the largest level at which their energy F2 keeps eq. 16's bound,
     hd^2 * sum_{F2} |G|^2 / N^3 <= tol^2 ||f||^2, below the tolerance.
 
-    Returns (uint8 marks, fraction of voxels in F2, fraction marked, thr).
+    Returns (uint8 marks, thr).
     """
     if tol_db is None:
-        return np.zeros(H.shape, dtype=np.uint8), 0.0, 0.0, 0.0
+        return np.zeros(H.shape, dtype=np.uint8), 0.0
     N3 = float(H.size)
     budget = (10.0 ** (tol_db / 20.0)) ** 2 * f_energy * N3 / max(hd, 1e-12) ** 2
     with parallel_section():
@@ -101,7 +102,7 @@ def _marks(H: np.ndarray, f_energy: float, tol_db, hd: float, radius: int):
         L2 = _local(L, radius, False)
         emax = float(e.max())
         if emax <= 0.0:
-            return np.ones(H.shape, dtype=np.uint8), 1.0, 1.0, 0.0
+            return np.ones(H.shape, dtype=np.uint8), 0.0
         hi = math.log2(emax) + 1.0
         lo = hi - 160.0
         step = (hi - lo) / _NBINS
@@ -112,8 +113,7 @@ def _marks(H: np.ndarray, f_energy: float, tol_db, hd: float, radius: int):
         # bins are [lo + i step, lo + (i+1) step): the whole of bins 0..i lies below the upper edge
         thr = 0.0 if len(ok) == 0 else 2.0 ** (lo + ok[-1] * step)
         marks = K._below(L, thr)
-        f2 = float(np.count_nonzero(_local(marks, radius, True))) / N3
-    return marks, f2, float(marks.mean()), thr
+    return marks, thr
 
 
 #: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
@@ -218,8 +218,8 @@ def prepare(
     report(0.0, "transform")
     H = _transform(vol32, offset, padded, flt)
     report(0.6, "marks")
-    marks, weak_frac, marked_frac, thr = _marks(H, f_energy, tol_db, hd, radius)
-    info = {"hd_max": hd, "small_filter_fraction": weak_frac, "threshold": thr}
+    marks, thr = _marks(H, f_energy, tol_db, hd, radius)
+    info = {"hd_max": hd, "threshold": thr}
     Hg = None
     if shading:
         report(1.0, "gradient")
@@ -230,10 +230,10 @@ def prepare(
         Hg = _transform(gm, 0.0, padded, flt)
         del gm
         report(2.6, "marks")
-        marks_g, weak_g, _, thr_g = _marks(Hg, g_energy, tol_db, hd, radius)
+        marks_g, thr_g = _marks(Hg, g_energy, tol_db, hd, radius)
         # one decision per sample serves both spectra: a voxel is marked only if weak in both
         np.minimum(marks, marks_g, out=marks)
-        info["grad"] = {"small_filter_fraction": weak_g, "threshold": thr_g}
+        info["grad"] = {"threshold": thr_g}
         del marks_g
     info["marked_fraction"] = float(marks.mean())
     report(steps - 0.4, "encode")

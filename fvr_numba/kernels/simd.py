@@ -14,7 +14,8 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-LANES = 8
+from ..layout import LANES  # the vector width: one definition
+
 _F32 = ir.FloatType()
 _I32 = ir.IntType(32)
 _V8F = ir.VectorType(_F32, LANES)
