@@ -24,6 +24,7 @@ MAX_LIGHTS = 8
 DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
+_UNROLLED = True  # the slice kernel's unrolled interior path (tests switch it off to compare)
 
 
 @dataclass(frozen=True)
@@ -150,6 +151,24 @@ class _Plan:
     lw: np.ndarray
     vl: np.ndarray
     terms: list
+    oy: int = 0  # image pixel of the FFT grid's pixel 0 (the grid may be a window of the image)
+    ox: int = 0
+
+
+def _window(M: int, ext: float, tail: float, centre: float, odd: bool) -> tuple[int, int]:
+    """The inverse FFT's length L along one image axis and the image pixel o of its pixel 0.
+
+    The grid must hold the projected extent plus room for the band-limited tails (and, with
+    ``tail``, that fraction more), so that nothing wraps onto the volume's footprint.  When the
+    image is larger than that, only a window of L pixels around the footprint's centre (image
+    pixel ``centre``) is computed and the rest of the image is zero: the slice has L instead of
+    M samples per axis.  Otherwise the grid covers the image from its pixel 0.
+    """
+    need = math.ceil(ext + tail * max(M, ext)) + _TAIL_MARGIN
+    L = smooth_len(need, odd=odd)
+    if L >= M:
+        return smooth_len(max(M, need), odd=odd), 0
+    return L, int(round(centre - (L - 1) / 2.0))
 
 
 def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights) -> _Plan:
@@ -163,9 +182,9 @@ def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode
     ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
     ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
     tail = filters.tail_fraction(spec.quality)
-    # the FFT covers the image and the projected extent plus room for the band-limited tails
-    Lx = smooth_len(max(Mx, math.ceil(ext_u + tail * max(Mx, ext_u)) + _TAIL_MARGIN))
-    Ly = smooth_len(max(My, math.ceil(ext_w + tail * max(My, ext_w)) + _TAIL_MARGIN), odd=True)
+    cu, cw = center
+    Lx, ox = _window(Mx, ext_u, tail, (Mx - 1) / 2.0 - cu / p, odd=False)
+    Ly, oy = _window(My, ext_w, tail, (My - 1) / 2.0 - cw / p, odd=True)
     # a physical frequency sigma (cycles per unit length) is voxel frequency sp * sigma, grid
     # cell N * sp * sigma; the physical transform is the DTFT times the voxel volume
     gsc = N_xyz * sp
@@ -173,9 +192,8 @@ def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode
     gw = gsc * W / (Ly * p)
     # half-voxel offset of even sizes: centred coordinate = (index - n//2) + delta (physical: sp*delta)
     delta = (np.floor(n_xyz / 2) - (n_xyz - 1) / 2) * sp
-    cu, cw = center
-    alpha = (-(Mx - 1) / 2.0 - float(U @ delta) / p + cu / p) / Lx
-    beta = (-(My - 1) / 2.0 - float(W @ delta) / p + cw / p) / Ly
+    alpha = (ox - (Mx - 1) / 2.0 - float(U @ delta) / p + cu / p) / Lx
+    beta = (oy - (My - 1) / 2.0 - float(W @ delta) / p + cw / p) / Ly
     a = np.arange(Lx // 2 + 1)
     bfreq = np.where(np.arange(Ly) < Ly - Ly // 2, np.arange(Ly), np.arange(Ly) - Ly)
     ea = np.exp(2j * np.pi * alpha * a) * (float(np.prod(sp)) / (p * p))
@@ -200,7 +218,7 @@ def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode
         c1 = -c / (2.0 * Rh)
         c0_int = c0 + c1 * float(V @ delta)  # the spectrum is stored for integer coordinates
         terms.append(_Term(np.zeros(3), ea, c0_int, c1, np.zeros(len(amb))))
-    return _Plan(Ly, Lx, gu, gw, eb, gsc * V, amb, cgrad, lu, lw, vl, terms)
+    return _Plan(Ly, Lx, gu, gw, eb, gsc * V, amb, cgrad, lu, lw, vl, terms, oy, ox)
 
 
 def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview):
@@ -302,16 +320,15 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
             counts = KS._extract(
                 spec.data, grad, is16, has2, 1.0 / spec.scale, 1.0 / spec.grad_scale, dims, spec.row_stride,
                 plan.gu, plan.gw, term.shift, term.ea, plan.eb,
-                tab, dtab, float(filters.TABLE_RES), flt.width, use_marks, thr,
+                tab, dtab, float(filters.TABLE_RES), flt.width, use_marks, thr, _UNROLLED,
                 term.c0, term.c1, plan.vgrid,
                 plan.amb, plan.cgrad, plan.lu, plan.lw, term.l0, plan.vl,
                 out,
             )
         c += counts.sum(axis=0)
         total = out if total is None else total + out
-    My, Mx = size
     imgs = sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(-2, -1), workers=_WORKERS)
-    img = np.ascontiguousarray(imgs[:, :My, :Mx], dtype=np.float32)
+    img = _paste(imgs, size, plan.oy, plan.ox)
     st = {
         # each half-plane sample yields the slice at s and at -s: counts are per full slice
         "large_samples": int(2 * c[0]),
@@ -324,6 +341,20 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
     if nch == 1:
         return img[0], st
     return np.moveaxis(img, 0, -1).copy(), st
+
+
+def _paste(grid: np.ndarray, size, oy: int, ox: int) -> np.ndarray:
+    """The (nch, My, Mx) float32 image whose pixels (oy + j, ox + i) are grid[:, j, i] (zero
+    where the grid does not reach)."""
+    My, Mx = size
+    if oy == 0 and ox == 0 and grid.shape[1] >= My and grid.shape[2] >= Mx:
+        return np.ascontiguousarray(grid[:, :My, :Mx], dtype=np.float32)
+    img = np.zeros((grid.shape[0], My, Mx), dtype=np.float32)
+    y0, y1 = max(oy, 0), min(oy + grid.shape[1], My)
+    x0, x1 = max(ox, 0), min(ox + grid.shape[2], Mx)
+    if y1 > y0 and x1 > x0:
+        img[:, y0:y1, x0:x1] = grid[:, y0 - oy:y1 - oy, x0 - ox:x1 - ox]
+    return img
 
 
 def render_many(spec: Spectrum, views, size=None, **kw) -> np.ndarray:

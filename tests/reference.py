@@ -79,14 +79,16 @@ def slice_grid(shape_zyx, R, size, pixel_size=1.0, L=None, spacing=(1.0, 1.0, 1.
     return s.reshape(-1, 3), fu, fv, (Ly, Lx)
 
 
-def reference_projection(vol, R, size, pixel_size=1.0, L=None, method="auto", weights=None, spacing=(1.0, 1.0, 1.0)):
+def reference_projection(vol, R, size, pixel_size=1.0, L=None, method="auto", weights=None, spacing=(1.0, 1.0, 1.0),
+                         center=None):
     """Exact band-limited projection image (My, Mx), float64.
 
     With ``spacing`` (dz, dy, dx) the samples sit at physical positions spacing * x_c: the
     physical transform at sigma is the DTFT at spacing * sigma times the voxel volume, zero
     outside the Nyquist box |sigma_a| < 1 / (2 spacing_a); pixel_size is physical too.
     ``weights``: optional callable (s (K,3) physical frequencies, F (K,)) -> spectrum values, to
-    build references for shading moments; defaults to F itself.
+    build references for shading moments; defaults to F itself.  ``center`` = (cu, cv) pans
+    the image as in fvr.render: pixel (j, i) at u = (i - (Mx-1)/2) * pixel_size + cu.
     """
     vol = np.asarray(vol, dtype=np.float64)
     My, Mx = size
@@ -105,6 +107,8 @@ def reference_projection(vol, R, size, pixel_size=1.0, L=None, method="auto", we
     # pixel (j, i) sits at u = (i - (Mx-1)/2) * pixel: a phase, then an inverse DFT.
     S = S * np.exp(-2j * np.pi * fu[None, :] * pixel_size * (Mx - 1) / 2.0)
     S = S * np.exp(-2j * np.pi * fv[:, None] * pixel_size * (My - 1) / 2.0)
+    if center is not None:
+        S = S * np.exp(2j * np.pi * (fu[None, :] * center[0] + fv[:, None] * center[1]))
     img = sfft.ifft2(S) / (pixel_size * pixel_size)
     return img.real[:My, :Mx].copy()
 

@@ -153,3 +153,46 @@ def test_real_ct_headsq(quality):
         img = fvr.render(spec, v)
         ref = reference_projection(vol.astype(np.float64), v.matrix, img.shape)
         assert db(img, ref) <= BOUND[quality]
+
+
+@pytest.mark.parametrize("quality", ["fast", "balanced"])
+def test_large_image_computes_a_window(quality):
+    """An image much larger than the projected extent: the inverse FFT covers only a window
+    around the footprint (rendering._window) and the rest is zero; the whole image must still
+    match the exact reference, also panned so that the window is cut by the image's border."""
+    vol = phantoms.corner_content((20, 22, 18))
+    spec = fvr.prepare(vol, quality=quality)
+    size = (97, 90)
+    for v, center in [(OBLIQUE[0], None), (OBLIQUE[1], (17.5, -21.0)), (fvr.View(0, 0, 0), (-40.0, 33.0))]:
+        img, st = fvr.render(spec, v, size, center=center, stats=True)
+        assert img.shape == size
+        assert st["fft_shape"][0] < size[0] and st["fft_shape"][1] < size[1]
+        ref = reference_projection(vol, v.matrix, size, center=center)
+        assert db(img, ref) <= BOUND[quality]
+
+
+def test_reference_center_matches_a_crop():
+    """The oracle's own pan (used above) against a crop of a larger reference image."""
+    vol = phantoms.smooth_blobs((16, 18, 14), seed=4)
+    R = OBLIQUE[2].matrix
+    full = reference_projection(vol, R, (40, 44))
+    panned = reference_projection(vol, R, (20, 20), center=(6.0, -4.0))
+    assert db(panned, full[20 - 10 - 4:20 + 10 - 4, 22 - 10 + 6:22 + 10 + 6]) <= -100
+
+
+@pytest.mark.parametrize("W", [3, 4, 5, 6])
+@pytest.mark.parametrize("cues", [{}, {"depth_cue": 0.7, "ambient": 0.3,
+                                      "lights": [fvr.Light(direction=(0.3, 1.0, 0.5), color=(1.0, 0.5, 0.2))]}])
+def test_unrolled_interior_path_equals_generic_loops(monkeypatch, W, cues):
+    """The slice kernel's unrolled interior gathers (one body per filter width) give the
+    generic loops' result to rounding, for plain, depth-cued and shaded renders."""
+    from fvr_numba import filters, rendering
+    monkeypatch.setitem(filters.PRESETS, "_w", (1.25, W, 0.0))
+    vol = phantoms.smooth_blobs((22, 20, 24), seed=W)
+    spec = fvr.prepare(vol, quality="_w", shading=bool(cues), adaptive_db=None)
+    for v in OBLIQUE[:2]:
+        fast = fvr.render(spec, v, **cues)
+        monkeypatch.setattr(rendering, "_UNROLLED", False)
+        slow = fvr.render(spec, v, **cues)
+        monkeypatch.setattr(rendering, "_UNROLLED", True)
+        assert db(fast, slow) <= -110

@@ -152,3 +152,142 @@ def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
         return context.make_tuple(builder, signature.return_type, [A0, B0, A1, B1])
 
     return sig, codegen
+
+
+# ---------------------------------------------------------------------------------------------
+# Unrolled interior gathers (the fast path).  For a literal filter width W the W x W rows are
+# emitted as straight-line code: the rows of a sample that does not touch the grid's Nyquist
+# faces lie at p0 + tz * zmul + ty * rs (and, mirrored, q0 - tz * zmul - ty * rs), the weights
+# of all three axes come from two table rows each by one vector lerp, and every z-row has its
+# own accumulator (short dependency chains).  Measured 1.5x faster than the generic loops above
+# on a 256^3 CT at 512^2 (bench/RESULTS.md).
+
+_I64 = ir.IntType(64)
+
+
+def _i64(builder, v):
+    return builder.sext(v, _I64) if v.type.width < 64 else v
+
+
+def _vfma(builder, a, b, c):
+    fnty = ir.FunctionType(_V8F, [_V8F, _V8F, _V8F])
+    return builder.call(cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.v8f32"), [a, b, c])
+
+
+def _lerp_vec(builder, tab_p, r, f):
+    """The 8 weights tab[r] + f * (tab[r + 1] - tab[r]) of one axis (tab is (RES + 1, LANES))."""
+    base = builder.gep(tab_p, [builder.mul(r, ir.Constant(_I64, LANES))])
+    lo = builder.load(builder.bitcast(base, _V8F.as_pointer()), align=4)
+    hi = builder.load(builder.bitcast(builder.gep(base, [ir.Constant(_I64, LANES)]), _V8F.as_pointer()), align=4)
+    return _vfma(builder, _splat(builder, f), builder.fsub(hi, lo), lo)
+
+
+def _reversed(builder, v, Wn):
+    """Lanes W-1 .. 0 of v, then zeros: the x weights of the mirrored run."""
+    zero = ir.Constant(_V8F, [0.0] * LANES)
+    mask = [Wn - 1 - i if i < Wn else LANES for i in range(LANES)]
+    return builder.shuffle_vector(v, zero, ir.Constant(ir.VectorType(_I32, LANES), mask))
+
+
+def _hsum(builder, v):
+    s = builder.extract_element(v, ir.Constant(_I32, 0))
+    for lane in range(1, LANES):
+        s = builder.fadd(s, builder.extract_element(v, ir.Constant(_I32, lane)))
+    return s
+
+
+def _lane(builder, v, i):
+    return builder.extract_element(v, ir.Constant(_I32, i))
+
+
+def _fast_rows(builder, sp, Wn, is16, p0, q0, rs, zm, wy, wz, dy=None, dz=None, vy=None, vz=None):
+    """Accumulate the W x W rows around s and -s: returns (P, Pm) or, with derivative weights,
+    (P, Pm, Q, Qm) where Q weights row (tz, ty) by vz dz[tz] wy[ty] + vy wz[tz] dy[ty]."""
+    zero = ir.Constant(_V8F, [0.0] * LANES)
+    wys = [_splat(builder, _lane(builder, wy, i)) for i in range(Wn)]
+    dys = [_splat(builder, _lane(builder, dy, i)) for i in range(Wn)] if dy is not None else None
+    P = Pm = Q = Qm = zero
+    for tz in range(Wn):
+        zoff = builder.mul(zm, ir.Constant(_I64, tz))
+        pz, qz = builder.add(p0, zoff), builder.sub(q0, zoff)
+        a = am = b = bm = zero
+        for ty in range(Wn):
+            yoff = builder.mul(rs, ir.Constant(_I64, ty))
+            h = _load_row(builder, sp, builder.add(pz, yoff), is16)
+            hm = _load_row(builder, sp, builder.sub(qz, yoff), is16)
+            a = _vfma(builder, h, wys[ty], a)
+            am = _vfma(builder, hm, wys[ty], am)
+            if dys is not None:
+                b = _vfma(builder, h, dys[ty], b)
+                bm = _vfma(builder, hm, dys[ty], bm)
+        wzs = _splat(builder, _lane(builder, wz, tz))
+        P = _vfma(builder, a, wzs, P)
+        Pm = _vfma(builder, am, wzs, Pm)
+        if dys is not None:
+            # d/dz of the z weight times the y-weighted row, plus the z weight times d/dy
+            dzs = _splat(builder, builder.fmul(vz, _lane(builder, dz, tz)))
+            wvy = _splat(builder, builder.fmul(vy, _lane(builder, wz, tz)))
+            Q = _vfma(builder, b, wvy, _vfma(builder, a, dzs, Q))
+            Qm = _vfma(builder, bm, wvy, _vfma(builder, am, dzs, Qm))
+    return (P, Pm) if dys is None else (P, Pm, Q, Qm)
+
+
+def _fast_args(context, builder, signature, args):
+    t = signature.args
+    return [_array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array)
+            else (_i64(builder, args[i]) if isinstance(t[i], types.Integer) else args[i])
+            for i in range(len(args))]
+
+
+@intrinsic
+def gather_fast(typingctx, spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz):
+    """(A, B): the large-filter Hartley sums around s and -s for an interior sample, W literal.
+    (rx, fx) etc. are the table row and fraction of each axis; p0 / q0 the flat offsets of the
+    first row of taps and of the first mirrored row."""
+    if not isinstance(W, types.IntegerLiteral) or not (1 <= W.literal_value <= LANES):
+        return None
+    if not (isinstance(spec, types.Array) and spec.dtype in (types.uint16, types.uint32)) or not _is_f32_array(tab):
+        return None
+    Wn, is16 = int(W.literal_value), spec.dtype == types.uint16
+    sig = types.UniTuple(types.float32, 2)(spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
+
+    def codegen(context, builder, signature, args):
+        sp, _, p0v, q0v, rsv, zmv, tab_p, rxv, fxv, ryv, fyv, rzv, fzv = _fast_args(context, builder, signature, args)
+        wx = _lerp_vec(builder, tab_p, rxv, fxv)
+        wy = _lerp_vec(builder, tab_p, ryv, fyv)
+        wz = _lerp_vec(builder, tab_p, rzv, fzv)
+        P, Pm = _fast_rows(builder, sp, Wn, is16, p0v, q0v, rsv, zmv, wy, wz)
+        A = _hsum(builder, builder.fmul(P, wx))
+        B = _hsum(builder, builder.fmul(Pm, _reversed(builder, wx, Wn)))
+        return context.make_tuple(builder, signature.return_type, [A, B])
+
+    return sig, codegen
+
+
+@intrinsic
+def gather_fast_d(typingctx, spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
+    """As gather_fast, plus the sums with the directional derivative weights v . grad phi
+    (the depth cue's H' = H * D): returns (A0, B0, A1, B1)."""
+    if not isinstance(W, types.IntegerLiteral) or not (1 <= W.literal_value <= LANES):
+        return None
+    if not (isinstance(spec, types.Array) and spec.dtype in (types.uint16, types.uint32)):
+        return None
+    if not (_is_f32_array(tab) and _is_f32_array(dtab)) or not all(v == types.float32 for v in (vz, vy, vx)):
+        return None
+    Wn, is16 = int(W.literal_value), spec.dtype == types.uint16
+    sig = types.UniTuple(types.float32, 4)(spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+
+    def codegen(context, builder, signature, args):
+        (sp, _, p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv) = _fast_args(
+            context, builder, signature, args)
+        wx, wy, wz = (_lerp_vec(builder, tab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
+        dx, dy, dz = (_lerp_vec(builder, dtab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
+        P, Pm, Q, Qm = _fast_rows(builder, sp, Wn, is16, p0v, q0v, rsv, zmv, wy, wz, dy, dz, vyv, vzv)
+        wxr, dxr = _reversed(builder, wx, Wn), _reversed(builder, dx, Wn)
+        A0 = _hsum(builder, builder.fmul(P, wx))
+        B0 = _hsum(builder, builder.fmul(Pm, wxr))
+        A1 = builder.fadd(_hsum(builder, builder.fmul(Q, wx)), builder.fmul(vxv, _hsum(builder, builder.fmul(P, dx))))
+        B1 = builder.fadd(_hsum(builder, builder.fmul(Qm, wxr)), builder.fmul(vxv, _hsum(builder, builder.fmul(Pm, dxr))))
+        return context.make_tuple(builder, signature.return_type, [A0, B0, A1, B1])
+
+    return sig, codegen

@@ -15,7 +15,11 @@ import numpy as np
 
 from .._jit import JIT, PJIT, njit, prange
 from .bits import _f16_hw, f32_bits_to_f32
-from .simd import LANES, gather_rows, gather_rows_d
+from .simd import LANES, gather_fast, gather_fast_d, gather_rows, gather_rows_d
+
+#: filter widths with an unrolled interior path (the presets use 3, 5 and 6); the kernel's
+#: ``fast_w`` test below lists the same widths
+FAST_WIDTHS = (3, 4, 5, 6)
 
 
 @njit(**JIT)
@@ -35,13 +39,24 @@ def _wrap(i, N):
 
 
 @njit(**JIT)
+def _first_tap(g, W):
+    return int(math.floor(g - 0.5 * W)) + 1
+
+
+@njit(**JIT)
+def _tabpos(g, k0, W, res):
+    """Table row and fraction of the sub-cell position of g for the taps k0 .. k0 + W - 1."""
+    x = (g - k0 - (0.5 * W - 1.0)) * res
+    r = int(x)
+    return r, np.float32(x - r)
+
+
+@njit(**JIT)
 def _weights(g, W, n, res, tab, wt):
     """Weights phi(g - k) of the taps k = k0 .. k0 + W - 1 into wt[0:n] (n >= W; zero past W);
     returns (k0, row, fraction) so that derivative weights can reuse the table position."""
-    k0 = math.floor(g - 0.5 * W) + 1
-    x = (g - k0 - (0.5 * W - 1.0)) * res
-    r = int(x)
-    fr = np.float32(x - r)
+    k0 = _first_tap(g, W)
+    r, fr = _tabpos(g, k0, W, res)
     for t in range(n):
         lo = tab[r, t]
         wt[t] = lo + fr * (tab[r + 1, t] - lo)
@@ -76,11 +91,42 @@ def _row_offsets(k0, W, N, c, mult, off, moff):
         moff[t] = _wrap(m0 - t, N) * mult
 
 
+@njit(**JIT)
+def _inside(k0, W, c, N):
+    """Taps k0 .. k0 + W - 1 and their mirrors -k lie inside [0, N) (fftshifted) without wrap."""
+    i0 = k0 + c
+    m0 = c - k0
+    return i0 >= 0 and i0 + W <= N and m0 - W + 1 >= 0 and m0 < N
+
+
+@njit(**JIT)
+def _fast(spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz):
+    """gather_fast with the width as a literal (one unrolled body per width in FAST_WIDTHS)."""
+    if W == 5:
+        return gather_fast(spec, 5, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
+    if W == 3:
+        return gather_fast(spec, 3, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
+    if W == 6:
+        return gather_fast(spec, 6, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
+    return gather_fast(spec, 4, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
+
+
+@njit(**JIT)
+def _fast_d(spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
+    if W == 5:
+        return gather_fast_d(spec, 5, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    if W == 3:
+        return gather_fast_d(spec, 3, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    if W == 6:
+        return gather_fast_d(spec, 6, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    return gather_fast_d(spec, 4, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+
+
 @njit(**PJIT)
 def _extract(
     spec, spec2, is16, has2, scale1, scale2, dims, rs,
     gu, gw, shift, ea, eb,
-    tab, dtab, res, W, adaptive, thr,
+    tab, dtab, res, W, adaptive, thr, unrolled,
     c0, c1, vgrid,
     amb, cgrad, lu, lw, l0, vl,
     out,
@@ -96,6 +142,10 @@ def _extract(
     Per channel: amb*Fd + cgrad*Gd - 0.5*(i 2 pi (s.Lc) Fd - c1 (V.Lc) F), with
     Fd = c0 F + c1 (i / 2 pi) V.grad F (H' = H * D); s.Lc = a*lu + b*lw + l0, vl = V.Lc.
 
+    ``unrolled`` selects the unrolled interior path (:func:`gather_fast`) for the widths in
+    FAST_WIDTHS; samples whose taps touch the grid's faces always take the generic loops
+    (False forces them everywhere: the tests compare the two).
+
     Returns per-row counts: (large-filter samples, small-filter samples, taps).
     """
     nch, Ly, Lh = out.shape
@@ -107,6 +157,10 @@ def _extract(
     counts = np.zeros((Ly, 3), dtype=np.int64)
     two_pi = 2.0 * np.pi
     vx32, vy32, vz32 = np.float32(vgrid[0]), np.float32(vgrid[1]), np.float32(vgrid[2])
+    fast_w = unrolled and (W == 3 or W == 4 or W == 5 or W == 6)  # FAST_WIDTHS
+    # a plain projection: one channel, no cue, no moment, no |grad f| term
+    grey = nch == 1 and not has2 and c1 == 0.0 and lu[0] == 0.0 and lw[0] == 0.0 and l0[0] == 0.0
+    g_amb = amb[0] * 0.5 * scale1
     for j in prange(Ly):
         b = j if j < Ly - Ly // 2 else j - Ly
         rz = np.empty(W, np.int64)
@@ -162,32 +216,56 @@ def _extract(
                         n_small += 1
                         n_taps += 2 if has2 else 1
             if not small:
-                kx, rx_, fx_ = _weights(gx, W, LANES, res, tab, wx8)
-                ky, ry_, fy_ = _weights(gy, W, W, res, tab, wy)
-                kz, rz_, fz_ = _weights(gz, W, W, res, tab, wz)
-                _row_offsets(ky, W, Ny, cy, rs, ry, rym)
-                _row_offsets(kz, W, Nz, cz, zmul, rz, rzm)
-                bx = _wrap(kx + cx, Nx)
-                bxm = _wrap(cx - kx - W + 1, Nx)
-                _reverse(wx8, W, wxr8)
-                if want_d:
-                    _lerp_row(dtab, rx_, fx_, LANES, dx8)
-                    _lerp_row(dtab, ry_, fy_, W, dy)
-                    _lerp_row(dtab, rz_, fz_, W, dz)
-                    _reverse(dx8, W, dxr8)
-                if want_d:
-                    a0, b0, a1, b1 = gather_rows_d(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
-                                                   vz32, vy32, vx32, wx8, wxr8, dx8, dxr8)
-                    if has2:
-                        e0, f0, e1, f1 = gather_rows_d(spec2, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
-                                                       vz32, vy32, vx32, wx8, wxr8, dx8, dxr8)
+                kx = _first_tap(gx, W)
+                ky = _first_tap(gy, W)
+                kz = _first_tap(gz, W)
+                if fast_w and _inside(ky, W, cy, Ny) and _inside(kz, W, cz, Nz):
+                    # interior: unrolled rows at constant strides (x runs never wrap: halo)
+                    rx_, fx_ = _tabpos(gx, kx, W, res)
+                    ry_, fy_ = _tabpos(gy, ky, W, res)
+                    rz_, fz_ = _tabpos(gz, kz, W, res)
+                    p0 = (kz + cz) * zmul + (ky + cy) * rs + _wrap(kx + cx, Nx)
+                    q0 = (cz - kz) * zmul + (cy - ky) * rs + _wrap(cx - kx - W + 1, Nx)
+                    if want_d:
+                        a0, b0, a1, b1 = _fast_d(spec, W, p0, q0, rs, zmul, tab, dtab, rx_, fx_, ry_, fy_, rz_, fz_,
+                                                 vz32, vy32, vx32)
+                        if has2:
+                            e0, f0, e1, f1 = _fast_d(spec2, W, p0, q0, rs, zmul, tab, dtab, rx_, fx_, ry_, fy_,
+                                                     rz_, fz_, vz32, vy32, vx32)
+                    else:
+                        a0, b0 = _fast(spec, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
+                        if has2:
+                            e0, f0 = _fast(spec2, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
                 else:
-                    a0, b0 = gather_rows(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
-                    if has2:
-                        e0, f0 = gather_rows(spec2, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
+                    kx, rx_, fx_ = _weights(gx, W, LANES, res, tab, wx8)
+                    ky, ry_, fy_ = _weights(gy, W, W, res, tab, wy)
+                    kz, rz_, fz_ = _weights(gz, W, W, res, tab, wz)
+                    _row_offsets(ky, W, Ny, cy, rs, ry, rym)
+                    _row_offsets(kz, W, Nz, cz, zmul, rz, rzm)
+                    bx = _wrap(kx + cx, Nx)
+                    bxm = _wrap(cx - kx - W + 1, Nx)
+                    _reverse(wx8, W, wxr8)
+                    if want_d:
+                        _lerp_row(dtab, rx_, fx_, LANES, dx8)
+                        _lerp_row(dtab, ry_, fy_, W, dy)
+                        _lerp_row(dtab, rz_, fz_, W, dz)
+                        _reverse(dx8, W, dxr8)
+                    if want_d:
+                        a0, b0, a1, b1 = gather_rows_d(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
+                                                       vz32, vy32, vx32, wx8, wxr8, dx8, dxr8)
+                        if has2:
+                            e0, f0, e1, f1 = gather_rows_d(spec2, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
+                                                           vz32, vy32, vx32, wx8, wxr8, dx8, dxr8)
+                    else:
+                        a0, b0 = gather_rows(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
+                        if has2:
+                            e0, f0 = gather_rows(spec2, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
                 n_large += 1
                 n_taps += W * W * W * (2 if has2 else 1)
             # Hartley pair -> Fourier: G = (A + B)/2 - i (A - B)/2
+            if grey:
+                out[0, j, a] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (ea[a] * eb[j])
+                continue
             fr = 0.5 * (np.float64(a0) + b0) * scale1
             fi = -0.5 * (np.float64(a0) - b0) * scale1
             dr = 0.5 * (np.float64(a1) + b1) * scale1
