@@ -315,7 +315,7 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
     total = None
     c = np.zeros(3, dtype=np.int64)
     for term in plan.terms:
-        out = np.empty((nch, plan.Ly, plan.Lx // 2 + 1), dtype=np.complex64)
+        out = np.empty((plan.Ly, plan.Lx // 2 + 1, nch), dtype=np.complex64)
         with parallel_section():
             counts = KS._extract(
                 spec.data, grad, is16, has2, 1.0 / spec.scale, 1.0 / spec.grad_scale, dims, spec.row_stride,
@@ -327,7 +327,9 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
             )
         c += counts.sum(axis=0)
         total = out if total is None else total + out
-    imgs = sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(-2, -1), workers=_WORKERS)
+    # channels last all the way: pocketfft batches a trailing axis well (a leading one measured
+    # 4x slower for three channels), and the RGB image needs no transposition
+    imgs = sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(0, 1), workers=_WORKERS)
     img = _paste(imgs, size, plan.oy, plan.ox)
     st = {
         # each half-plane sample yields the slice at s and at -s: counts are per full slice
@@ -339,21 +341,21 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
         "filter": flt.name,
     }
     if nch == 1:
-        return img[0], st
-    return np.moveaxis(img, 0, -1).copy(), st
+        return img[:, :, 0], st
+    return img, st
 
 
 def _paste(grid: np.ndarray, size, oy: int, ox: int) -> np.ndarray:
-    """The (nch, My, Mx) float32 image whose pixels (oy + j, ox + i) are grid[:, j, i] (zero
+    """The (My, Mx, nch) float32 image whose pixels (oy + j, ox + i) are grid[j, i] (zero
     where the grid does not reach)."""
     My, Mx = size
-    if oy == 0 and ox == 0 and grid.shape[1] >= My and grid.shape[2] >= Mx:
-        return np.ascontiguousarray(grid[:, :My, :Mx], dtype=np.float32)
-    img = np.zeros((grid.shape[0], My, Mx), dtype=np.float32)
-    y0, y1 = max(oy, 0), min(oy + grid.shape[1], My)
-    x0, x1 = max(ox, 0), min(ox + grid.shape[2], Mx)
+    if oy == 0 and ox == 0 and grid.shape[0] >= My and grid.shape[1] >= Mx:
+        return np.ascontiguousarray(grid[:My, :Mx], dtype=np.float32)
+    img = np.zeros((My, Mx, grid.shape[2]), dtype=np.float32)
+    y0, y1 = max(oy, 0), min(oy + grid.shape[0], My)
+    x0, x1 = max(ox, 0), min(ox + grid.shape[1], Mx)
     if y1 > y0 and x1 > x0:
-        img[:, y0:y1, x0:x1] = grid[:, y0 - oy:y1 - oy, x0 - ox:x1 - ox]
+        img[y0:y1, x0:x1] = grid[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
     return img
 
 

@@ -131,7 +131,7 @@ def _extract(
     amb, cgrad, lu, lw, l0, vl,
     out,
 ):
-    """Fill ``out[ch, j, a]`` (complex64) with the half spectra of the output channels.
+    """Fill ``out[j, a, ch]`` (complex64) with the half spectra of the output channels.
 
     Sample (a, j): frequency index b = j (j < Ly - Ly//2) or j - Ly; position in grid cells
     g = a * gu + b * gw + shift (x, y, z order; ``shift`` moves the slice off the origin for
@@ -148,7 +148,7 @@ def _extract(
 
     Returns per-row counts: (large-filter samples, small-filter samples, taps).
     """
-    nch, Ly, Lh = out.shape
+    Ly, Lh, nch = out.shape
     Nz, Ny, Nx = dims[0], dims[1], dims[2]
     cz, cy, cx = Nz // 2, Ny // 2, Nx // 2
     hz, hy, hx = 0.5 * Nz, 0.5 * Ny, 0.5 * Nx
@@ -184,7 +184,7 @@ def _extract(
             gz = a * gu[2] + b * gw[2] + shift[2]
             if abs(gx) > hx or abs(gy) > hy or abs(gz) > hz:
                 for ch in range(nch):
-                    out[ch, j, a] = 0.0
+                    out[j, a, ch] = 0.0
                 continue
             small = False
             a0 = np.float32(0.0)
@@ -264,7 +264,7 @@ def _extract(
                 n_taps += W * W * W * (2 if has2 else 1)
             # Hartley pair -> Fourier: G = (A + B)/2 - i (A - B)/2
             if grey:
-                out[0, j, a] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (ea[a] * eb[j])
+                out[j, a, 0] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (ea[a] * eb[j])
                 continue
             fr = 0.5 * (np.float64(a0) + b0) * scale1
             fi = -0.5 * (np.float64(a0) - b0) * scale1
@@ -289,7 +289,7 @@ def _extract(
                 mi = two_pi * sl * fdr
                 vr = amb[ch] * fdr + cgrad[ch] * gdr - 0.5 * (mr - c1 * vl[ch] * fr)
                 vi = amb[ch] * fdi + cgrad[ch] * gdi - 0.5 * (mi - c1 * vl[ch] * fi)
-                out[ch, j, a] = complex(vr, vi) * ph
+                out[j, a, ch] = complex(vr, vi) * ph
         counts[j, 0] = n_large
         counts[j, 1] = n_small
         counts[j, 2] = n_taps
