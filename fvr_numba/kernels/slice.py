@@ -195,12 +195,32 @@ def _extract(
             f0 = np.float32(0.0)
             e1 = np.float32(0.0)
             f1 = np.float32(0.0)
+            kx = _first_tap(gx, W)
+            ky = _first_tap(gy, W)
+            kz = _first_tap(gz, W)
+            interior = fast_w and _inside(ky, W, cy, Ny) and _inside(kz, W, cz, Nz)
+            p0 = 0
+            q0 = 0
+            if interior:
+                # flat offsets of the first row of taps and of the first mirrored row; x runs
+                # never wrap (halo), y and z do not near the origin
+                p0 = (kz + cz) * zmul + (ky + cy) * rs + _wrap(kx + cx, Nx)
+                q0 = (cz - kz) * zmul + (cy - ky) * rs + _wrap(cx - kx - W + 1, Nx)
             if adaptive:
-                nxi = _wrap(int(math.floor(gx + 0.5)) + cx, Nx)
-                nyi = _wrap(int(math.floor(gy + 0.5)) + cy, Ny)
-                nzi = _wrap(int(math.floor(gz + 0.5)) + cz, Nz)
-                p = nzi * zmul + nyi * rs + nxi
-                pm = _wrap(2 * cz - nzi, Nz) * zmul + _wrap(2 * cy - nyi, Ny) * rs + _wrap(2 * cx - nxi, Nx)
+                # the nearest voxel's pair H(k), H(-k): marked iff both low bits are set and
+                # its energy is below the threshold (the marking is conservative, section 4)
+                if interior:
+                    ox = int(math.floor(gx + 0.5)) - kx
+                    oy = int(math.floor(gy + 0.5)) - ky
+                    oz = int(math.floor(gz + 0.5)) - kz
+                    p = p0 + oz * zmul + oy * rs + ox
+                    pm = q0 - oz * zmul - oy * rs + (W - 1 - ox)
+                else:
+                    nxi = _wrap(int(math.floor(gx + 0.5)) + cx, Nx)
+                    nyi = _wrap(int(math.floor(gy + 0.5)) + cy, Ny)
+                    nzi = _wrap(int(math.floor(gz + 0.5)) + cz, Nz)
+                    p = nzi * zmul + nyi * rs + nxi
+                    pm = _wrap(2 * cz - nzi, Nz) * zmul + _wrap(2 * cy - nyi, Ny) * rs + _wrap(2 * cx - nxi, Nx)
                 hb = np.uint32(spec[p])
                 hbm = np.uint32(spec[pm])
                 if (hb & hbm & np.uint32(1)) == np.uint32(1):
@@ -216,16 +236,10 @@ def _extract(
                         n_small += 1
                         n_taps += 2 if has2 else 1
             if not small:
-                kx = _first_tap(gx, W)
-                ky = _first_tap(gy, W)
-                kz = _first_tap(gz, W)
-                if fast_w and _inside(ky, W, cy, Ny) and _inside(kz, W, cz, Nz):
-                    # interior: unrolled rows at constant strides (x runs never wrap: halo)
+                if interior:
                     rx_, fx_ = _tabpos(gx, kx, W, res)
                     ry_, fy_ = _tabpos(gy, ky, W, res)
                     rz_, fz_ = _tabpos(gz, kz, W, res)
-                    p0 = (kz + cz) * zmul + (ky + cy) * rs + _wrap(kx + cx, Nx)
-                    q0 = (cz - kz) * zmul + (cy - ky) * rs + _wrap(cx - kx - W + 1, Nx)
                     if want_d:
                         a0, b0, a1, b1 = _fast_d(spec, W, p0, q0, rs, zmul, tab, dtab, rx_, fx_, ry_, fy_, rz_, fz_,
                                                  vz32, vy32, vx32)
