@@ -178,6 +178,7 @@ def _extract(
         n_large = 0
         n_small = 0
         n_taps = 0
+        ebj = eb[j]
         for a in range(Lh):
             gx = a * gu[0] + b * gw[0] + shift[0]
             gy = a * gu[1] + b * gw[1] + shift[1]
@@ -278,7 +279,7 @@ def _extract(
                 n_taps += W * W * W * (2 if has2 else 1)
             # Hartley pair -> Fourier: G = (A + B)/2 - i (A - B)/2
             if grey:
-                out[j, a, 0] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (ea[a] * eb[j])
+                out[j, a, 0] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (ea[a] * ebj)
                 continue
             fr = 0.5 * (np.float64(a0) + b0) * scale1
             fi = -0.5 * (np.float64(a0) - b0) * scale1
@@ -296,7 +297,7 @@ def _extract(
                 g2i = -0.5 * (np.float64(e1) - f1) * scale2
                 gdr = c0 * gr - k * g2i
                 gdi = c0 * gi + k * g2r
-            ph = ea[a] * eb[j]
+            ph = ea[a] * ebj
             for ch in range(nch):
                 sl = a * lu[ch] + b * lw[ch] + l0[ch]
                 mr = -two_pi * sl * fdi
