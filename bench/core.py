@@ -12,6 +12,8 @@
   ru_maxrss inherits the parent's peak), with its RSS before ``prepare`` for reference;
 * stored bytes per voxel (target <= 4), float16 vs float32 storage difference (dB), the
   adaptive large-filter fraction, and the error against the exact reference (2 views);
+* adaptive filtering in the paper's regime: `fast` (3^3) at its default tolerance, the
+  large-filter fraction (target <= 20 %) and its cost against the exact reference (<= 1 dB);
 * shape cues: depth cue + ambient + three coloured lights at 512^2 (target <= 12 ms), 1 light
   vs 3 lights time ratio (target <= 1.3), and ``render_spatial`` of the same image in the same
   run with the speed ratio (goal >= 100x).
@@ -179,13 +181,31 @@ def main(argv=None):
     res["bytes_per_voxel_float32"] = spec32.bytes_per_voxel
     del spec32
     print("references ...", flush=True)
-    errs = []
+    errs, refs = [], []
     for v in views[:nerr]:
         t = time.perf_counter()
-        ref = reference_projection(vol, v.matrix, size, method="finufft")
-        errs.append(db(fvr.render(spec, v, size), ref))
+        refs.append(reference_projection(vol, v.matrix, size, method="finufft"))
+        errs.append(db(fvr.render(spec, v, size), refs[-1]))
         print(f"  view {v}: {errs[-1]:.1f} dB ({time.perf_counter() - t:.0f} s)", flush=True)
     res["error_db_vs_reference"] = {"views": nerr, "max": float(np.max(errs)), "all": errs}
+
+    # ---------------------------------------------------------------- adaptive filtering
+    # the paper's regime: the 3^3 filter (`fast`) at its default tolerance; its cost is the
+    # error against the exact reference with and without the small filter, view by view
+    spec_f = fvr.prepare(vol, quality="fast")
+    ad = {"quality": "fast", "adaptive_db": spec_f.adaptive_db, "small_weight": spec_f.info["small_weight"],
+          "cost_db": [], "large_fraction": [], "err_db": []}
+    for v, ref in zip(views[:nerr], refs):
+        img, st = fvr.render(spec_f, v, size, stats=True)
+        full = fvr.render(spec_f, v, size, adaptive=False)
+        ad["err_db"].append(db(img, ref))
+        ad["cost_db"].append(db(img, ref) - db(full, ref))
+        ad["large_fraction"].append(st["large_fraction"])
+    for v in views:  # the fraction over all the timed views too
+        ad.setdefault("large_fraction_all_views", []).append(fvr.render(spec_f, v, size, stats=True)[1]["large_fraction"])
+    res["adaptive_fast"] = ad
+    del spec_f
+    print(json.dumps(ad), flush=True)
 
     # ---------------------------------------------------------------- shape cues
     print("shape cues ...", flush=True)
@@ -258,6 +278,11 @@ def main(argv=None):
         ("stored bytes per voxel (float16)", res["bytes_per_voxel"], "<= 4", common.verdict(res["bytes_per_voxel"], 4.0)),
         ("float16 vs float32 storage, dB (worst view)", res["float16_vs_float32_db"]["max"], "", ""),
         ("adaptive large-filter fraction (mean)", r["large_fraction_mean"], "", ""),
+        (f"adaptive, `fast` at its default {res['adaptive_fast']['adaptive_db']:g} dB: large-filter fraction (mean of {nviews} views)",
+         float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])), "<= 0.2",
+         common.verdict(float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])), 0.2)),
+        (f"  its cost against the exact reference, dB (worst of {nerr})", float(np.max(res["adaptive_fast"]["cost_db"])), "<= 1 dB",
+         common.verdict(float(np.max(res["adaptive_fast"]["cost_db"])), 1.0)),
         (f"error vs exact reference, dB (worst of {nerr})", res["error_db_vs_reference"]["max"], "", ""),
         ("depth cue + ambient + 3 lights, ms", c["ms_3_lights"], "<= 12 ms", common.verdict(c["ms_3_lights"], 12.0)),
         ("3 lights / 1 light", c["ratio_3_to_1"], "<= 1.3", common.verdict(c["ratio_3_to_1"], 1.3)),

@@ -112,12 +112,12 @@ def premultiplier(n: int, N: int, f: Filter) -> np.ndarray:
     return 1.0 / phi_hat(q / N, f)
 
 
-def hd_max_3d(shape, padded, f: Filter) -> float:
+def hd_max_3d(shape, padded, f: Filter, small_weight: float = 1.0) -> float:
     """h_d-max of eq. 16: max over the volume's box of |h2(x) - h1(x)|.
 
-    h1 is the large filter's spatial response, h2 = sinc(x / N) the 1x1x1 filter's (per axis,
-    both separable).  The maximum is taken on 65 points per axis, edges included (both are
-    smooth).
+    h1 is the large filter's spatial response, h2 = c sinc(x / N) the 1x1x1 filter's (c its
+    weight, :func:`small_weight`; per axis, both separable).  The maximum is taken on 65 points
+    per axis, edges included (both are smooth).
     """
     axes1, axes2 = [], []
     for n, N in zip(shape, padded):
@@ -125,8 +125,30 @@ def hd_max_3d(shape, padded, f: Filter) -> float:
         axes1.append(phi_hat(x / N, f))
         axes2.append(np.sinc(x / N))
     h1 = axes1[0][:, None, None] * axes1[1][None, :, None] * axes1[2][None, None, :]
-    h2 = axes2[0][:, None, None] * axes2[1][None, :, None] * axes2[2][None, None, :]
+    h2 = small_weight * axes2[0][:, None, None] * axes2[1][None, :, None] * axes2[2][None, None, :]
     return float(np.max(np.abs(h2 - h1)))
+
+
+def small_weight(density: np.ndarray, padded, f: Filter) -> float:
+    """The 1x1x1 filter's weight c (the nearest stored value times c).
+
+    The stored spectrum is that of f / h1 (premultiplied), so the nearest-voxel filter, whose
+    spatial response is sinc(x / N), returns the replaced part f2 as f2 r(x) with
+    r = sinc / h1 >= 1, growing towards the box's faces (about 2.8 per axis at ``fast``).  The
+    weight c minimising the squared error sum |f2 (c r - 1)|^2 is
+    c = sum(w r) / sum(w r^2), w the spatial energy density of f2.  ``density`` (z, y, x) stands
+    in for w: the weak, high-frequency part of a volume lives at its edges, so prepare passes
+    |grad f|^2.  Returns 1 for a zero density.
+    """
+    rs = []
+    for n, N in zip(density.shape, padded):
+        x = np.arange(n, dtype=np.float64) - n // 2
+        rs.append(np.sinc(x / N) / phi_hat(x / N, f))
+    w = np.asarray(density, dtype=np.float32)
+    rs = [r.astype(np.float32) for r in rs]
+    s1 = float(((w @ rs[2]) @ rs[1]) @ rs[0])
+    s2 = float(((w @ rs[2] ** 2) @ rs[1] ** 2) @ rs[0] ** 2)
+    return s1 / s2 if s2 > 0 else 1.0
 
 
 

@@ -14,7 +14,7 @@ from .spectrum import Spectrum
 from .validate import check_real, check_spacing, check_volume
 
 #: Default adaptive tolerance per quality (dB, relative to the volume's energy), see eq. 16.
-ADAPTIVE_DB = {"fast": -25.0, "balanced": -45.0, "high": -65.0}
+ADAPTIVE_DB = {"fast": -20.0, "balanced": -45.0, "high": -65.0}
 _STORAGE = ("float16", "float32")
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
 _F16_TARGET = 2.0**14
@@ -212,20 +212,29 @@ def prepare(
 
     vol32 = np.ascontiguousarray(arr, dtype=np.float32)
     padded = tuple(_padded_len(n, flt.sigma) for n in arr.shape)
-    hd = filters.hd_max_3d(arr.shape, padded, flt)
     radius = flt.width // 2  # taps of a sample lie within w//2 of its nearest voxel
     f_energy = float(np.sum((vol32.astype(np.float64) - offset) ** 2))
+    gm = None
+    c_small = 1.0
+    if shading or tol_db is not None:
+        # |grad f|: the shading spectrum's volume, and where the weak (high-frequency) part of
+        # the spectrum lives in space, which sets the 1x1x1 filter's weight
+        gm = np.empty_like(vol32)
+        with parallel_section():
+            K._grad_magnitude(vol32, *map(float, sp), gm)
+        if tol_db is not None:
+            c_small = filters.small_weight(np.square(gm), padded, flt)
+        if not shading:
+            gm = None
+    hd = filters.hd_max_3d(arr.shape, padded, flt, c_small)
     report(0.0, "transform")
     H = _transform(vol32, offset, padded, flt)
     report(0.6, "marks")
     marks, thr = _marks(H, f_energy, tol_db, hd, radius)
-    info = {"hd_max": hd, "threshold": thr}
+    info = {"hd_max": hd, "threshold": thr, "small_weight": c_small}
     Hg = None
     if shading:
         report(1.0, "gradient")
-        gm = np.empty_like(vol32)
-        with parallel_section():
-            K._grad_magnitude(vol32, *map(float, sp), gm)
         g_energy = float(np.sum(gm.astype(np.float64) ** 2))
         Hg = _transform(gm, 0.0, padded, flt)
         del gm

@@ -320,7 +320,8 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
             counts = KS._extract(
                 spec.data, grad, is16, has2, 1.0 / spec.scale, 1.0 / spec.grad_scale, dims, spec.row_stride,
                 plan.gu, plan.gw, term.shift, term.ea, plan.eb,
-                tab, dtab, float(filters.TABLE_RES), flt.width, use_marks, thr, _UNROLLED,
+                tab, dtab, float(filters.TABLE_RES), flt.width, use_marks, thr,
+                np.float32(spec.info.get("small_weight", 1.0)), _UNROLLED,
                 term.c0, term.c1, plan.vgrid,
                 plan.amb, plan.cgrad, plan.lu, plan.lw, term.l0, plan.vl,
                 out,

@@ -196,3 +196,35 @@ def test_unrolled_interior_path_equals_generic_loops(monkeypatch, W, cues):
         slow = fvr.render(spec, v, **cues)
         monkeypatch.setattr(rendering, "_UNROLLED", True)
         assert db(fast, slow) <= -110
+
+
+def test_small_filter_weight():
+    """c = sum(w r) / sum(w r^2), r = sinc / h1: 1 for content at the centre, < 1 when it
+    spreads towards the faces (where the premultiplier boosts the nearest-voxel value)."""
+    from fvr_numba import filters
+    f = filters.make_filter("fast")
+    centre = np.zeros((20, 21, 22))
+    centre[10, 10, 11] = 1.0  # FFT coordinate q = 0 on every axis
+    assert filters.small_weight(centre, (25, 27, 28), f) == pytest.approx(1.0)
+    c = filters.small_weight(np.ones((20, 21, 22)), (25, 27, 28), f)
+    assert 0.0 < c < 0.5
+    assert filters.small_weight(np.zeros((4, 4, 4)), (5, 5, 5), f) == 1.0
+    # the bound of eq. 16 follows the weight: h2 = c sinc
+    assert filters.hd_max_3d((20, 21, 22), (25, 27, 28), f, c) != filters.hd_max_3d((20, 21, 22), (25, 27, 28), f)
+
+
+def test_small_filter_weight_lowers_the_adaptive_error():
+    """The weighted 1x1x1 filter is closer to the large filter than the unweighted one."""
+    vol = phantoms.headsq()
+    if vol is None:
+        vol = phantoms.ct_box((40, 36, 32))
+    spec = fvr.prepare(vol, quality="fast", adaptive_db=-15.0)
+    c = spec.info["small_weight"]
+    assert 0.0 < c < 1.0
+    for v in OBLIQUE[:2]:
+        full = fvr.render(spec, v, adaptive=False)
+        weighted = fvr.render(spec, v)
+        spec.info["small_weight"] = 1.0
+        plain = fvr.render(spec, v)
+        spec.info["small_weight"] = c
+        assert db(weighted, full) < db(plain, full) - 1.0

@@ -126,7 +126,7 @@ def _fast_d(spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy
 def _extract(
     spec, spec2, is16, has2, scale1, scale2, dims, rs,
     gu, gw, shift, ea, eb,
-    tab, dtab, res, W, adaptive, thr, unrolled,
+    tab, dtab, res, W, adaptive, thr, small_w, unrolled,
     c0, c1, vgrid,
     amb, cgrad, lu, lw, l0, vl,
     out,
@@ -142,6 +142,7 @@ def _extract(
     Per channel: amb*Fd + cgrad*Gd - 0.5*(i 2 pi (s.Lc) Fd - c1 (V.Lc) F), with
     Fd = c0 F + c1 (i / 2 pi) V.grad F (H' = H * D); s.Lc = a*lu + b*lw + l0, vl = V.Lc.
 
+    ``small_w`` is the 1x1x1 filter's weight (the nearest voxel's value times small_w).
     ``unrolled`` selects the unrolled interior path (:func:`gather_fast`) for the widths in
     FAST_WIDTHS; samples whose taps touch the grid's faces always take the generic loops
     (False forces them everywhere: the tests compare the two).
@@ -229,11 +230,11 @@ def _extract(
                     vb = _decode(hbm, is16)
                     if 0.5 * (np.float64(va) * va + np.float64(vb) * vb) <= thr:
                         small = True
-                        a0 = va
-                        b0 = vb
+                        a0 = va * small_w
+                        b0 = vb * small_w
                         if has2:
-                            e0 = _decode(spec2[p], is16)
-                            f0 = _decode(spec2[pm], is16)
+                            e0 = _decode(spec2[p], is16) * small_w
+                            f0 = _decode(spec2[pm], is16) * small_w
                         n_small += 1
                         n_taps += 2 if has2 else 1
             if not small:
