@@ -291,3 +291,36 @@ def gather_fast_d(typingctx, spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, f
         return context.make_tuple(builder, signature.return_type, [A0, B0, A1, B1])
 
     return sig, codegen
+
+
+@intrinsic
+def gather_fast_d2(typingctx, spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
+    """gather_fast_d on two spectra of the same layout at once (f and |grad f| of a shaded,
+    depth-cued render), the weights computed once: returns (A0, B0, A1, B1, E0, F0, E1, F1)."""
+    if not isinstance(W, types.IntegerLiteral) or not (1 <= W.literal_value <= LANES):
+        return None
+    for sp in (spec, spec2):
+        if not (isinstance(sp, types.Array) and sp.dtype in (types.uint16, types.uint32)):
+            return None
+    if spec.dtype != spec2.dtype:
+        return None
+    if not (_is_f32_array(tab) and _is_f32_array(dtab)) or not all(v == types.float32 for v in (vz, vy, vx)):
+        return None
+    Wn, is16 = int(W.literal_value), spec.dtype == types.uint16
+    sig = types.UniTuple(types.float32, 8)(spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+
+    def codegen(context, builder, signature, args):
+        (sp1, sp2, _, p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv) = _fast_args(
+            context, builder, signature, args)
+        wx, wy, wz = (_lerp_vec(builder, tab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
+        dx, dy, dz = (_lerp_vec(builder, dtab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
+        wxr, dxr = _reversed(builder, wx, Wn), _reversed(builder, dx, Wn)
+        outs = []
+        for sp in (sp1, sp2):
+            P, Pm, Q, Qm = _fast_rows(builder, sp, Wn, is16, p0v, q0v, rsv, zmv, wy, wz, dy, dz, vyv, vzv)
+            outs += [_hsum(builder, builder.fmul(P, wx)), _hsum(builder, builder.fmul(Pm, wxr)),
+                     builder.fadd(_hsum(builder, builder.fmul(Q, wx)), builder.fmul(vxv, _hsum(builder, builder.fmul(P, dx)))),
+                     builder.fadd(_hsum(builder, builder.fmul(Qm, wxr)), builder.fmul(vxv, _hsum(builder, builder.fmul(Pm, dxr))))]
+        return context.make_tuple(builder, signature.return_type, outs)
+
+    return sig, codegen

@@ -15,7 +15,7 @@ import numpy as np
 
 from .._jit import JIT, PJIT, njit, prange
 from .bits import _f16_hw, f32_bits_to_f32
-from .simd import LANES, gather_fast, gather_fast_d, gather_rows, gather_rows_d
+from .simd import LANES, gather_fast, gather_fast_d, gather_fast_d2, gather_rows, gather_rows_d
 
 #: filter widths with an unrolled interior path (the presets use 3, 5 and 6); the kernel's
 #: ``fast_w`` test below lists the same widths
@@ -120,6 +120,17 @@ def _fast_d(spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy
     if W == 6:
         return gather_fast_d(spec, 6, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
     return gather_fast_d(spec, 4, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+
+
+@njit(**JIT)
+def _fast_d2(spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
+    if W == 5:
+        return gather_fast_d2(spec, spec2, 5, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    if W == 3:
+        return gather_fast_d2(spec, spec2, 3, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    if W == 6:
+        return gather_fast_d2(spec, spec2, 6, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    return gather_fast_d2(spec, spec2, 4, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
 
 
 @njit(**PJIT)
@@ -242,12 +253,12 @@ def _extract(
                     rx_, fx_ = _tabpos(gx, kx, W, res)
                     ry_, fy_ = _tabpos(gy, ky, W, res)
                     rz_, fz_ = _tabpos(gz, kz, W, res)
-                    if want_d:
+                    if want_d and has2:
+                        a0, b0, a1, b1, e0, f0, e1, f1 = _fast_d2(spec, spec2, W, p0, q0, rs, zmul, tab, dtab,
+                                                                  rx_, fx_, ry_, fy_, rz_, fz_, vz32, vy32, vx32)
+                    elif want_d:
                         a0, b0, a1, b1 = _fast_d(spec, W, p0, q0, rs, zmul, tab, dtab, rx_, fx_, ry_, fy_, rz_, fz_,
                                                  vz32, vy32, vx32)
-                        if has2:
-                            e0, f0, e1, f1 = _fast_d(spec2, W, p0, q0, rs, zmul, tab, dtab, rx_, fx_, ry_, fy_,
-                                                     rz_, fz_, vz32, vy32, vx32)
                     else:
                         a0, b0 = _fast(spec, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
                         if has2:
