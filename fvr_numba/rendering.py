@@ -25,6 +25,7 @@ DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
 _UNROLLED = True  # the slice kernel's unrolled interior path (tests switch it off to compare)
+_MIN_MARKED = 0.02  # fraction of marked spectrum voxels below which render skips the test
 
 
 @dataclass(frozen=True)
@@ -308,8 +309,11 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
     is16 = spec.storage == "float16"
     has2 = bool(np.any(plan.cgrad != 0)) and spec.grad is not None
     grad = spec.grad if has2 else spec.data[:1]
-    # no marked voxel, no test: skip the nearest-voxel lookup altogether
-    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.info.get("marked_fraction", 1.0) > 0)
+    # the nearest-voxel test costs about a tenth of a large-filter sample: with fewer marked
+    # voxels than _MIN_MARKED it costs more than the small filter can save, so it is skipped
+    # (the image is then the large filter's everywhere, which is no less accurate)
+    use_marks = bool(adaptive and spec.adaptive_db is not None
+                     and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
     thr = float(spec.info.get("threshold_stored", 0.0))
     dims = np.asarray(spec.padded, dtype=np.int64)
     total = None
