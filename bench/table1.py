@@ -27,14 +27,15 @@ import numpy as np
 
 from bench import common
 import fvr_numba as fvr
+from fvr_numba.preparation import ADAPTIVE_DB
 from tests.reference import db, reference_projection
 
 COMMAND = "python -m bench.table1"
 LIGHT = [fvr.Light(direction=(1.0, 0.0, 0.0), color=(1.0, 1.0, 1.0))]
 CUES = dict(depth_cue=0.5, ambient=0.15, lights=LIGHT)
-#: (label, preset, adaptive tolerance): the presets' defaults, and the paper's regime -- its 3x3x3
-#: filter with a looser tolerance (docs/filters.md: `fast` at -20 dB gives ~20 % large-filter work)
-CONFIGS = (("fast", "fast", "auto"), ("balanced", "balanced", "auto"), ("fast, adaptive -20 dB", "fast", -20.0))
+#: (label, preset, adaptive tolerance): the presets' defaults; `fast` (its 3x3x3 filter at -22 dB)
+#: is the paper's regime, `balanced` at -25 dB shows what a looser tolerance buys with a 5^3 filter
+CONFIGS = (("fast", "fast", "auto"), ("balanced", "balanced", "auto"), ("balanced, adaptive -25 dB", "balanced", -25.0))
 QUALITIES = ("fast", "balanced")
 
 PAPER = [  # Totsuka & Levoy 1993, Table 1
@@ -192,8 +193,8 @@ def main(argv=None):
            f"{noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed); "
            f"shaded and depth cued ({res['cues']}); samples and taps per view at {big[0]}^2 (shaded, so both spectra are "
            f"read at each tap); errors: worst of {nerr} views, plain projection unless marked shaded.  "
-           f"Adaptive tolerance: the preset's default (`fast` -25 dB, `balanced` -45 dB), and `fast` at -20 dB, the paper's "
-           f"regime (its 3x3x3 filter, ~15 % of the work).\n\n")
+           f"Adaptive tolerance: the preset's default (`fast` {ADAPTIVE_DB['fast']:g} dB, the paper's regime with its 3x3x3 "
+           f"filter; `balanced` {ADAPTIVE_DB['balanced']:g} dB), and `balanced` at -25 dB.\n\n")
     md += "Filtering work (per view, at 512^2):\n\n"
     md += common.md_table(rows, ["data", "version", "quality", "filter", "samples", "large_samples_adaptive", "taps_non_adaptive",
                                  "taps_adaptive", "taps_ratio"],

@@ -14,7 +14,7 @@ from .spectrum import Spectrum
 from .validate import check_real, check_spacing, check_volume
 
 #: Default adaptive tolerance per quality (dB, relative to the volume's energy), see eq. 16.
-ADAPTIVE_DB = {"fast": -20.0, "balanced": -45.0, "high": -65.0}
+ADAPTIVE_DB = {"fast": -22.0, "balanced": -45.0, "high": -65.0}
 _STORAGE = ("float16", "float32")
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
 _F16_TARGET = 2.0**14
