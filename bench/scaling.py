@@ -287,8 +287,10 @@ def main(argv=None):
     md += common.md_table(erows, ["fit"] + keys, ["volume (points)", "prepare s", "prepare peak", "freq n^2", "freq 512^2",
                                                   "freq 512^2 whole", "spatial n^2", "spatial 512^2", "spatial 512^2 whole"])
     md += ("\nReference slopes: n^2 log n has a local exponent 2 + 1/ln n (2.19 at n = 200); n^3 is 3; a constant is 0.  "
-           "At fixed 512^2 the FFT grid stays 512-ish only while the projected extent (the diagonal, 1.73 n) fits in "
-           "512 pixels; beyond n ~ 290 it grows with the diagonal so the tails do not wrap.\n")
+           "At a fixed 512^2 output and pixel = 1 voxel the FFT grid follows the volume's projected extent (plus a "
+           "margin for the tails), not the image: a window around the footprint is computed and the rest of the image "
+           "is zero, so the cost grows with n even at a fixed output; beyond n ~ 290 the extent exceeds 512 and the grid "
+           "is larger than the image.\n")
     if res["plot"]:
         shown = "bench/scaling.png" if (not quick and args.out is None) else str(png)
         md += f"\nPlot: `{shown}`.\n"
