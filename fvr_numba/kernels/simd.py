@@ -18,6 +18,7 @@ from ..layout import LANES  # the vector width: one definition
 
 _F32 = ir.FloatType()
 _I32 = ir.IntType(32)
+_I64 = ir.IntType(64)
 _V8F = ir.VectorType(_F32, LANES)
 
 
@@ -46,13 +47,20 @@ def _splat(builder, x):
     return builder.shuffle_vector(v, ir.Constant(_V8F, ir.Undefined), ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
 
 
+def _hsum(builder, v):
+    s = builder.extract_element(v, ir.Constant(_I32, 0))
+    for lane in range(1, LANES):
+        s = builder.fadd(s, builder.extract_element(v, ir.Constant(_I32, lane)))
+    return s
+
+
 def _dot(builder, acc, wptr):
     wv = builder.load(builder.bitcast(wptr, _V8F.as_pointer()), align=4)
-    prod = builder.fmul(acc, wv)
-    s = builder.extract_element(prod, ir.Constant(_I32, 0))
-    for lane in range(1, LANES):
-        s = builder.fadd(s, builder.extract_element(prod, ir.Constant(_I32, lane)))
-    return s
+    return _hsum(builder, builder.fmul(acc, wv))
+
+
+def _i64(builder, v):
+    return builder.sext(v, _I64) if v.type.width < 64 else v
 
 
 def _array_data(context, builder, ty, val):
@@ -73,8 +81,7 @@ def gather_rows(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8
         t = signature.args
         d = [_array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i] for i in range(len(args))]
         sp, Wv, rz_p, rzm_p, ry_p, rym_p, bx_v, bxm_v, wz_p, wy_p, wx_p, wxr_p = d
-        i64 = ir.IntType(64)
-        Wc = builder.sext(Wv, i64) if Wv.type.width < 64 else Wv
+        Wc = _i64(builder, Wv)
         acc = cgutils.alloca_once_value(builder, ir.Constant(_V8F, [0.0] * LANES))
         accm = cgutils.alloca_once_value(builder, ir.Constant(_V8F, [0.0] * LANES))
         with cgutils.for_range(builder, Wc) as lz:
@@ -116,8 +123,7 @@ def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
         d = [_array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i] for i in range(len(args))]
         (sp, Wv, rz_p, rzm_p, ry_p, rym_p, bx_v, bxm_v, wz_p, wy_p, dz_p, dy_p, vz_v, vy_v, vx_v,
          wx_p, wxr_p, dx_p, dxr_p) = d
-        i64 = ir.IntType(64)
-        Wc = builder.sext(Wv, i64) if Wv.type.width < 64 else Wv
+        Wc = _i64(builder, Wv)
         zero = ir.Constant(_V8F, [0.0] * LANES)
         P = cgutils.alloca_once_value(builder, zero)
         Pm = cgutils.alloca_once_value(builder, zero)
@@ -162,13 +168,6 @@ def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
 # own accumulator (short dependency chains).  Measured 1.5x faster than the generic loops above
 # on a 256^3 CT at 512^2 (bench/RESULTS.md).
 
-_I64 = ir.IntType(64)
-
-
-def _i64(builder, v):
-    return builder.sext(v, _I64) if v.type.width < 64 else v
-
-
 def _vfma(builder, a, b, c):
     fnty = ir.FunctionType(_V8F, [_V8F, _V8F, _V8F])
     return builder.call(cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.v8f32"), [a, b, c])
@@ -187,13 +186,6 @@ def _reversed(builder, v, Wn):
     zero = ir.Constant(_V8F, [0.0] * LANES)
     mask = [Wn - 1 - i if i < Wn else LANES for i in range(LANES)]
     return builder.shuffle_vector(v, zero, ir.Constant(ir.VectorType(_I32, LANES), mask))
-
-
-def _hsum(builder, v):
-    s = builder.extract_element(v, ir.Constant(_I32, 0))
-    for lane in range(1, LANES):
-        s = builder.fadd(s, builder.extract_element(v, ir.Constant(_I32, lane)))
-    return s
 
 
 def _lane(builder, v, i):
@@ -239,14 +231,24 @@ def _fast_args(context, builder, signature, args):
             for i in range(len(args))]
 
 
+def _fast_typing_ok(W, specs, tabs, floats=()):
+    """Types the unrolled gathers accept: a literal width, uint16/uint32 spectra of one dtype,
+    float32 weight tables, float32 scalars."""
+    if not isinstance(W, types.IntegerLiteral) or not (1 <= W.literal_value <= LANES):
+        return False
+    if not all(isinstance(sp, types.Array) and sp.dtype in (types.uint16, types.uint32) for sp in specs):
+        return False
+    if len({sp.dtype for sp in specs}) != 1:
+        return False
+    return all(_is_f32_array(t) for t in tabs) and all(v == types.float32 for v in floats)
+
+
 @intrinsic
 def gather_fast(typingctx, spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz):
     """(A, B): the large-filter Hartley sums around s and -s for an interior sample, W literal.
     (rx, fx) etc. are the table row and fraction of each axis; p0 / q0 the flat offsets of the
     first row of taps and of the first mirrored row."""
-    if not isinstance(W, types.IntegerLiteral) or not (1 <= W.literal_value <= LANES):
-        return None
-    if not (isinstance(spec, types.Array) and spec.dtype in (types.uint16, types.uint32)) or not _is_f32_array(tab):
+    if not _fast_typing_ok(W, (spec,), (tab,)):
         return None
     Wn, is16 = int(W.literal_value), spec.dtype == types.uint16
     sig = types.UniTuple(types.float32, 2)(spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
@@ -264,63 +266,44 @@ def gather_fast(typingctx, spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, f
     return sig, codegen
 
 
-@intrinsic
-def gather_fast_d(typingctx, spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
-    """As gather_fast, plus the sums with the directional derivative weights v . grad phi
-    (the depth cue's H' = H * D): returns (A0, B0, A1, B1)."""
-    if not isinstance(W, types.IntegerLiteral) or not (1 <= W.literal_value <= LANES):
-        return None
-    if not (isinstance(spec, types.Array) and spec.dtype in (types.uint16, types.uint32)):
-        return None
-    if not (_is_f32_array(tab) and _is_f32_array(dtab)) or not all(v == types.float32 for v in (vz, vy, vx)):
-        return None
-    Wn, is16 = int(W.literal_value), spec.dtype == types.uint16
-    sig = types.UniTuple(types.float32, 4)(spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+def _codegen_d(nspec, Wn, is16):
+    """Codegen of the depth-cued gathers over ``nspec`` spectra sharing layout and weights:
+    per spectrum (A0, B0, A1, B1), the plain sums around s and -s and those with the
+    directional derivative weights v . grad phi."""
 
     def codegen(context, builder, signature, args):
-        (sp, _, p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv) = _fast_args(
-            context, builder, signature, args)
-        wx, wy, wz = (_lerp_vec(builder, tab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
-        dx, dy, dz = (_lerp_vec(builder, dtab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
-        P, Pm, Q, Qm = _fast_rows(builder, sp, Wn, is16, p0v, q0v, rsv, zmv, wy, wz, dy, dz, vyv, vzv)
-        wxr, dxr = _reversed(builder, wx, Wn), _reversed(builder, dx, Wn)
-        A0 = _hsum(builder, builder.fmul(P, wx))
-        B0 = _hsum(builder, builder.fmul(Pm, wxr))
-        A1 = builder.fadd(_hsum(builder, builder.fmul(Q, wx)), builder.fmul(vxv, _hsum(builder, builder.fmul(P, dx))))
-        B1 = builder.fadd(_hsum(builder, builder.fmul(Qm, wxr)), builder.fmul(vxv, _hsum(builder, builder.fmul(Pm, dxr))))
-        return context.make_tuple(builder, signature.return_type, [A0, B0, A1, B1])
-
-    return sig, codegen
-
-
-@intrinsic
-def gather_fast_d2(typingctx, spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
-    """gather_fast_d on two spectra of the same layout at once (f and |grad f| of a shaded,
-    depth-cued render), the weights computed once: returns (A0, B0, A1, B1, E0, F0, E1, F1)."""
-    if not isinstance(W, types.IntegerLiteral) or not (1 <= W.literal_value <= LANES):
-        return None
-    for sp in (spec, spec2):
-        if not (isinstance(sp, types.Array) and sp.dtype in (types.uint16, types.uint32)):
-            return None
-    if spec.dtype != spec2.dtype:
-        return None
-    if not (_is_f32_array(tab) and _is_f32_array(dtab)) or not all(v == types.float32 for v in (vz, vy, vx)):
-        return None
-    Wn, is16 = int(W.literal_value), spec.dtype == types.uint16
-    sig = types.UniTuple(types.float32, 8)(spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
-
-    def codegen(context, builder, signature, args):
-        (sp1, sp2, _, p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv) = _fast_args(
-            context, builder, signature, args)
+        a = _fast_args(context, builder, signature, args)
+        sps = a[:nspec]
+        p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv = a[nspec + 1:]
         wx, wy, wz = (_lerp_vec(builder, tab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
         dx, dy, dz = (_lerp_vec(builder, dtab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
         wxr, dxr = _reversed(builder, wx, Wn), _reversed(builder, dx, Wn)
         outs = []
-        for sp in (sp1, sp2):
+        for sp in sps:
             P, Pm, Q, Qm = _fast_rows(builder, sp, Wn, is16, p0v, q0v, rsv, zmv, wy, wz, dy, dz, vyv, vzv)
             outs += [_hsum(builder, builder.fmul(P, wx)), _hsum(builder, builder.fmul(Pm, wxr)),
                      builder.fadd(_hsum(builder, builder.fmul(Q, wx)), builder.fmul(vxv, _hsum(builder, builder.fmul(P, dx)))),
                      builder.fadd(_hsum(builder, builder.fmul(Qm, wxr)), builder.fmul(vxv, _hsum(builder, builder.fmul(Pm, dxr))))]
         return context.make_tuple(builder, signature.return_type, outs)
 
-    return sig, codegen
+    return codegen
+
+
+@intrinsic
+def gather_fast_d(typingctx, spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
+    """As gather_fast, plus the sums with the directional derivative weights v . grad phi
+    (the depth cue's H' = H * D): returns (A0, B0, A1, B1)."""
+    if not _fast_typing_ok(W, (spec,), (tab, dtab), (vz, vy, vx)):
+        return None
+    sig = types.UniTuple(types.float32, 4)(spec, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    return sig, _codegen_d(1, int(W.literal_value), spec.dtype == types.uint16)
+
+
+@intrinsic
+def gather_fast_d2(typingctx, spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
+    """gather_fast_d on two spectra of the same layout at once (f and |grad f| of a shaded,
+    depth-cued render), the weights computed once: returns (A0, B0, A1, B1, E0, F0, E1, F1)."""
+    if not _fast_typing_ok(W, (spec, spec2), (tab, dtab), (vz, vy, vx)):
+        return None
+    sig = types.UniTuple(types.float32, 8)(spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    return sig, _codegen_d(2, int(W.literal_value), spec.dtype == types.uint16)

@@ -77,11 +77,19 @@ def _reverse(src, W, dst):
 
 
 @njit(**JIT)
+def _inside(k0, W, c, N):
+    """Taps k0 .. k0 + W - 1 and their mirrors -k lie inside [0, N) (fftshifted) without wrap."""
+    i0 = k0 + c
+    m0 = c - k0
+    return i0 >= 0 and i0 + W <= N and m0 - W + 1 >= 0 and m0 < N
+
+
+@njit(**JIT)
 def _row_offsets(k0, W, N, c, mult, off, moff):
     """Flat offsets of the rows of taps k0..k0+W-1 (and of the mirrored taps -k) on one axis."""
     i0 = k0 + c
     m0 = c - k0
-    if i0 >= 0 and i0 + W <= N and m0 - W + 1 >= 0 and m0 < N:  # no wrap: the common case
+    if _inside(k0, W, c, N):  # no wrap: the common case
         for t in range(W):
             off[t] = (i0 + t) * mult
             moff[t] = (m0 - t) * mult
@@ -89,14 +97,6 @@ def _row_offsets(k0, W, N, c, mult, off, moff):
     for t in range(W):
         off[t] = _wrap(i0 + t, N) * mult
         moff[t] = _wrap(m0 - t, N) * mult
-
-
-@njit(**JIT)
-def _inside(k0, W, c, N):
-    """Taps k0 .. k0 + W - 1 and their mirrors -k lie inside [0, N) (fftshifted) without wrap."""
-    i0 = k0 + c
-    m0 = c - k0
-    return i0 >= 0 and i0 + W <= N and m0 - W + 1 >= 0 and m0 < N
 
 
 @njit(**JIT)
