@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from .._jit import PJIT, njit, prange
+from .._jit import JIT, PJIT, njit, prange
 
 #: Columns of ``coef``: f, |grad f|, df/dx, df/dy, df/dz (x = axis 2, z = axis 0).
 N_FIELDS = 5
@@ -72,6 +72,19 @@ def _shaded_field(vol, offset, coef, need_grad, inv_sp, out):
                     )
 
 
+@njit(**JIT)
+def _slab(o, d, h, tmin, tmax, hit, eps):
+    """Narrow (tmin, tmax) to where o + t d lies in [0, h] on one axis; a ray parallel to
+    the axis (|d| <= eps) hits only if o is strictly inside."""
+    if abs(d) > eps:
+        t1 = -o / d
+        t2 = (h - o) / d
+        return max(tmin, min(t1, t2)), min(tmax, max(t1, t2)), hit
+    if o <= 0.0 or o >= h:
+        return tmin, tmax, False
+    return tmin, tmax, hit
+
+
 @njit(**PJIT)
 def _march(field, p, U, W, V, a, step, c0, c1, out):
     """Line integrals of the trilinearly interpolated ``field`` along the image's rays.
@@ -107,30 +120,10 @@ def _march(field, p, U, W, V, a, step, c0, c1, out):
             ox = u * Ux + v * Wx + cx
             oy = u * Uy + v * Wy + cy
             oz = u * Uz + v * Wz + cz
-            tmin = -np.inf
-            tmax = np.inf
-            hit = True
-            if abs(Vx) > eps:
-                t1 = -ox / Vx
-                t2 = (hx - ox) / Vx
-                tmin = max(tmin, min(t1, t2))
-                tmax = min(tmax, max(t1, t2))
-            elif ox <= 0.0 or ox >= hx:
-                hit = False
-            if abs(Vy) > eps:
-                t1 = -oy / Vy
-                t2 = (hy - oy) / Vy
-                tmin = max(tmin, min(t1, t2))
-                tmax = min(tmax, max(t1, t2))
-            elif oy <= 0.0 or oy >= hy:
-                hit = False
-            if abs(Vz) > eps:
-                t1 = -oz / Vz
-                t2 = (hz - oz) / Vz
-                tmin = max(tmin, min(t1, t2))
-                tmax = min(tmax, max(t1, t2))
-            elif oz <= 0.0 or oz >= hz:
-                hit = False
+            # the ray's parameter interval inside the box [0, h] on each axis (slab method)
+            tmin, tmax, hit = _slab(ox, Vx, hx, -np.inf, np.inf, True, eps)
+            tmin, tmax, hit = _slab(oy, Vy, hy, tmin, tmax, hit, eps)
+            tmin, tmax, hit = _slab(oz, Vz, hz, tmin, tmax, hit, eps)
             for ch in range(nch):
                 acc[ch] = 0.0
             if hit and tmin < tmax:
