@@ -63,3 +63,8 @@ def shot_dir(tmp_path) -> Path:
     p = Path(d) if d else tmp_path
     p.mkdir(parents=True, exist_ok=True)
     return p
+
+
+def frames(pg) -> int:
+    """How many frames the page has drawn (the #frame element's data-frames)."""
+    return int(pg.locator("#frame").get_attribute("data-frames") or 0)

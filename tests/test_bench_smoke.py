@@ -4,7 +4,6 @@ values.  The full benchmarks never run here (``python -m bench.<name>``, see ben
 import json
 
 import numpy as np
-import pytest
 
 from bench import common, core, peers, scaling, table1
 

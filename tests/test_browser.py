@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from service.testing import LiveServer
-from tests.browser import open_page, require_chromium, shot_dir, wait_for
+from tests.browser import frames, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -32,10 +32,6 @@ def page(server):
         yield pg
 
 
-def _frames(pg):
-    return int(pg.locator("#frame").get_attribute("data-frames") or 0)
-
-
 def _angles(pg):
     a = pg.locator("#angles")
     return tuple(float(a.get_attribute(f"data-{k}") or "nan") for k in ("azimuth", "elevation", "roll"))
@@ -43,7 +39,7 @@ def _angles(pg):
 
 def test_page_loads_demo(page, server, tmp_path):
     page.goto(server.url + "/")
-    wait_for(lambda: _frames(page) >= 1, 60, "the first frame")
+    wait_for(lambda: frames(page) >= 1, 60, "the first frame")
     assert "headsq" in page.locator("#vol-title").inner_text()
     assert "ready" in page.locator("#health").inner_text()
     wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
@@ -65,7 +61,7 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     assert "100%" in (page.locator("#progress-bar").get_attribute("style") or "")
     wait_for(lambda: "phantom.npy" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
     wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
-    n0 = _frames(page)
+    n0 = frames(page)
     time.sleep(0.3)
     before = page.locator("#viewport").screenshot()
     a0 = _angles(page)
@@ -77,9 +73,9 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     for i in range(1, 11):
         page.mouse.move(cx + 14 * i, cy + 5 * i)
         time.sleep(0.03)
-    wait_for(lambda: _frames(page) > n0, 30, "a preview frame while dragging")
+    wait_for(lambda: frames(page) > n0, 30, "a preview frame while dragging")
     page.mouse.up()
-    wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0" and _frames(page) > n0 + 1, 30,
+    wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0" and frames(page) > n0 + 1, 30,
           "the full frame on release")
     time.sleep(0.3)
     after = page.locator("#viewport").screenshot()
@@ -92,22 +88,22 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     assert np.abs(im0 - im1).mean() > 1.0, "the image did not change"
 
     # arrow keys turn too
-    n1 = _frames(page)
+    n1 = frames(page)
     page.locator("#viewport").focus()
     page.keyboard.press("ArrowLeft")
-    wait_for(lambda: _frames(page) > n1, 30, "a frame after the arrow key")
+    wait_for(lambda: frames(page) > n1, 30, "a frame after the arrow key")
     assert _angles(page) != a1
 
     # x-ray mode and a light change the picture and the badge
     page.locator("#xray").check()
     wait_for(lambda: page.locator("#mode-badge").inner_text().lower() == "x-ray", 10, "x-ray badge")
-    n2 = _frames(page)
+    n2 = frames(page)
     page.locator("#ambient").fill("0.3")
-    wait_for(lambda: _frames(page) > n2, 30, "an ambient (RGB) frame")
+    wait_for(lambda: frames(page) > n2, 30, "an ambient (RGB) frame")
     page.locator("#xray").uncheck()
-    n3 = _frames(page)
+    n3 = frames(page)
     page.locator(".light input[type=checkbox]").first.check()
-    wait_for(lambda: page.locator("#mode-badge").inner_text().lower() == "lit" and _frames(page) > n3, 30, "a lit frame")
+    wait_for(lambda: page.locator("#mode-badge").inner_text().lower() == "lit" and frames(page) > n3, 30, "a lit frame")
     assert "ms" in page.locator("#timing").inner_text()
 
     # save as PNG downloads a PNG

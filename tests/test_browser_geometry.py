@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 
 from service.testing import LiveServer
-from tests.browser import open_page, require_chromium, shot_dir, wait_for
+from tests.browser import frames, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -40,12 +40,20 @@ def page(server):
         yield pg
 
 
-def _frames(pg):
-    return int(pg.locator("#frame").get_attribute("data-frames") or 0)
+def _ctrl_drag(pg, x, y, dx, dy, steps):
+    """Drag with Ctrl held (the page's pan) from (x, y) by (dx, dy) per step."""
+    pg.keyboard.down("Control")
+    pg.mouse.move(x, y)
+    pg.mouse.down()
+    for i in range(1, steps + 1):
+        pg.mouse.move(x + dx * i, y + dy * i)
+        time.sleep(0.02)
+    pg.mouse.up()
+    pg.keyboard.up("Control")
 
 
 def _full_frame_after(pg, n, what):
-    wait_for(lambda: _frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
+    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
     time.sleep(0.25)
 
 
@@ -91,7 +99,7 @@ def _pointer(pg, kind, pid, x, y):
 
 
 def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
-    wait_for(lambda: _frames(page) >= 1, 60, "the first frame")
+    wait_for(lambda: frames(page) >= 1, 60, "the first frame")
     wait_for(lambda: "headsq" in page.locator("#vol-title").inner_text(), 30, "the demo")
     rec = httpx.get(server.url + f"/api/volumes/{httpx.get(server.url + '/api/health').json()['demo']}").json()
     diag = _diag(rec)
@@ -105,7 +113,7 @@ def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
     # the wheel zooms about the cursor: at the frame's centre the pan stays 0
     box = page.locator("#frame").bounding_box()
     cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-    n = _frames(page)
+    n = frames(page)
     page.mouse.move(cx, cy)
     page.mouse.wheel(0, -300)
     _full_frame_after(page, n, "a frame after the wheel")
@@ -116,7 +124,7 @@ def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
     assert np.abs(_viewport_png(page) - img0).mean() > 1.0, "zooming did not change the image"
 
     # zooming about a point off the centre keeps that point where it is: the window pans toward it
-    n = _frames(page)
+    n = frames(page)
     page.mouse.move(cx + 100, cy - 60)
     page.mouse.wheel(0, -200)
     _full_frame_after(page, n, "a frame after the off-centre wheel")
@@ -124,19 +132,12 @@ def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
     assert g2["cu"] > 0 and g2["cv"] < 0, g2
 
     # ctrl-drag pans: the picture follows the pointer (window centre moves the other way), by mm per pixel
-    n = _frames(page)
+    n = frames(page)
     before = _geom(page)
     angles0 = page.locator("#angles").inner_text()
     mmpp = _scalebar(page)["mm_per_px"]
     img1 = _viewport_png(page)
-    page.keyboard.down("Control")
-    page.mouse.move(cx, cy)
-    page.mouse.down()
-    for i in range(1, 9):
-        page.mouse.move(cx + 10 * i, cy + 5 * i)
-        time.sleep(0.02)
-    page.mouse.up()
-    page.keyboard.up("Control")
+    _ctrl_drag(page, cx, cy, 10, 5, 8)
     _full_frame_after(page, n, "a frame after the pan")
     after = _geom(page)
     assert after["cu"] - before["cu"] == pytest.approx(-80 * mmpp, rel=0.05)
@@ -146,7 +147,7 @@ def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
     assert page.locator("#angles").inner_text() == angles0  # a pan does not rotate
 
     # two pointers pinch: spreading them apart zooms in
-    n = _frames(page)
+    n = frames(page)
     z = _geom(page)["zoom"]
     _pointer(page, "pointerdown", 1, cx - 40, cy)
     _pointer(page, "pointerdown", 2, cx + 40, cy)
@@ -160,7 +161,7 @@ def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
     _check_scalebar(page, diag)
 
     # double-click fits again
-    n = _frames(page)
+    n = frames(page)
     page.locator("#viewport").dblclick()
     _full_frame_after(page, n, "a frame after the double-click")
     g = _geom(page)
@@ -189,7 +190,7 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     assert rec["spacing"] == [2.0, 1.0, 1.0] and rec["shape"] == [113, 256, 256]
     diag = _diag(rec)
 
-    n = _frames(page)
+    n = frames(page)
     page.locator("#v-front").click()
     _full_frame_after(page, n, "the front view")
     angles = page.locator("#angles")
@@ -214,21 +215,14 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     sb0 = _scalebar(page)
     box = page.locator("#frame").bounding_box()
     cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-    n = _frames(page)
+    n = frames(page)
     page.mouse.move(cx, cy)
     page.mouse.wheel(0, -150)
     _full_frame_after(page, n, "a frame after the wheel")
     sb1 = _check_scalebar(page, diag)
     assert sb1["mm_per_px"] < 0.9 * sb0["mm_per_px"]
-    n = _frames(page)
-    page.keyboard.down("Control")
-    page.mouse.move(cx, cy)
-    page.mouse.down()
-    for i in range(1, 6):
-        page.mouse.move(cx + 6 * i, cy + 4 * i)
-        time.sleep(0.02)
-    page.mouse.up()
-    page.keyboard.up("Control")
+    n = frames(page)
+    _ctrl_drag(page, cx, cy, 6, 4, 5)
     _full_frame_after(page, n, "a frame after the pan")
     g = _geom(page)
     assert g["cu"] < 0 and g["cv"] < 0

@@ -3,7 +3,6 @@ center (pan) on views, the geometry headers, DICOM series and bad headers."""
 import gzip
 import io
 
-import httpx
 import numpy as np
 import pytest
 from PIL import Image
@@ -24,12 +23,6 @@ def server(tmp_path_factory):
     srv = LiveServer(data, demo=False, env={"FVR_MAX_UPLOAD_MB": "8", "FVR_MAX_VOXELS": str(MAX_VOXELS)}).start()
     yield srv
     srv.stop()
-
-
-@pytest.fixture(scope="module")
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=60) as c:
-        yield c
 
 
 

@@ -122,12 +122,6 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture(scope="module")
-def client(server):
-    with httpx.Client(base_url=server.url, timeout=60) as c:
-        yield c
-
-
 # ---------------------------------------------------------------------------- hostile files
 def _nrrd_header(sizes="32 32 32", typ="uchar", encoding="raw", dim=None, extra=""):
     dim = dim if dim is not None else len(sizes.split())
