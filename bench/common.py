@@ -291,6 +291,15 @@ def machine_now() -> dict:
     return m
 
 
+def start(quick: bool) -> dict:
+    """A full run's start: wait for a quiet machine (not in --quick), then machine_now() with
+    what the wait saw under ``quiet_wait``."""
+    quiet = None if quick else wait_for_quiet()
+    mach = machine_now()
+    mach["quiet_wait"] = quiet
+    return mach
+
+
 def finish(mach: dict) -> dict:
     mach["load_end"] = os.getloadavg()[0]
     return mach

@@ -73,9 +73,7 @@ def main(argv=None):
     ap.add_argument("--error-views", type=int, default=2)
     args = ap.parse_args(argv)
     quick = args.quick
-    quiet = None if args.quick else common.wait_for_quiet()
-    mach = common.machine_now()
-    mach["quiet_wait"] = quiet
+    mach = common.start(args.quick)
 
     if quick:
         vol = common.quick_volume(24)
@@ -201,8 +199,9 @@ def main(argv=None):
         ad["err_db"].append(db(img, ref))
         ad["cost_db"].append(db(img, ref) - db(full, ref))
         ad["large_fraction"].append(st["large_fraction"])
-    for v in views:  # the fraction over all the timed views too
-        ad.setdefault("large_fraction_all_views", []).append(fvr.render(spec_f, v, size, stats=True)[1]["large_fraction"])
+    # the fraction over all the timed views (the error views' are already in hand)
+    ad["large_fraction_all_views"] = ad["large_fraction"] + [
+        fvr.render(spec_f, v, size, stats=True)[1]["large_fraction"] for v in views[nerr:]]
     res["adaptive_fast"] = ad
     del spec_f
     print(json.dumps(ad), flush=True)

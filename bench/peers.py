@@ -273,9 +273,7 @@ def main(argv=None):
     ap.add_argument("--no-torch", action="store_true", help="leave torch-fourier-slice out")
     args = ap.parse_args(argv)
     quick = args.quick
-    quiet = None if args.quick else common.wait_for_quiet()
-    mach = common.machine_now()
-    mach["quiet_wait"] = quiet
+    mach = common.start(args.quick)
     if quick:
         vol = common.quick_volume(24)
         name, size, nviews, nerr = "ct_box phantom 24^3 (quick)", (48, 48), 2, 1

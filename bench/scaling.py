@@ -157,9 +157,7 @@ def main(argv=None):
     ap.add_argument("--views", type=int, default=3)
     args = ap.parse_args(argv)
     quick = args.quick
-    quiet = None if quick else common.wait_for_quiet()
-    mach = common.machine_now()
-    mach["quiet_wait"] = quiet
+    mach = common.start(quick)
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([12, 16, 24] if quick else list(SIZES))
     fixed = (32, 32) if quick else (512, 512)
     nviews = 1 if quick else args.views

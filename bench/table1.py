@@ -73,9 +73,7 @@ def main(argv=None):
     ap.add_argument("--error-views", type=int, default=2)
     args = ap.parse_args(argv)
     quick = args.quick
-    quiet = None if quick else common.wait_for_quiet()
-    mach = common.machine_now()
-    mach["quiet_wait"] = quiet
+    mach = common.start(quick)
     big = (48, 48) if quick else (512, 512)
     nviews = 1 if quick else args.views
     nerr = 1 if quick else args.error_views
