@@ -143,9 +143,8 @@ def small_weight(density: np.ndarray, padded, f: Filter) -> float:
     rs = []
     for n, N in zip(density.shape, padded):
         x = np.arange(n, dtype=np.float64) - n // 2
-        rs.append(np.sinc(x / N) / phi_hat(x / N, f))
+        rs.append((np.sinc(x / N) / phi_hat(x / N, f)).astype(np.float32))
     w = np.asarray(density, dtype=np.float32)
-    rs = [r.astype(np.float32) for r in rs]
     s1 = float(((w @ rs[2]) @ rs[1]) @ rs[0])
     s2 = float(((w @ rs[2] ** 2) @ rs[1] ** 2) @ rs[0] ** 2)
     return s1 / s2 if s2 > 0 else 1.0

@@ -52,15 +52,14 @@ def _tabpos(g, k0, W, res):
 
 
 @njit(**JIT)
-def _weights(g, W, n, res, tab, wt):
+def _weights(g, k0, W, n, res, tab, wt):
     """Weights phi(g - k) of the taps k = k0 .. k0 + W - 1 into wt[0:n] (n >= W; zero past W);
-    returns (k0, row, fraction) so that derivative weights can reuse the table position."""
-    k0 = _first_tap(g, W)
+    returns (row, fraction) so that derivative weights can reuse the table position."""
     r, fr = _tabpos(g, k0, W, res)
     for t in range(n):
         lo = tab[r, t]
         wt[t] = lo + fr * (tab[r + 1, t] - lo)
-    return k0, r, fr
+    return r, fr
 
 
 @njit(**JIT)
@@ -222,16 +221,19 @@ def _extract(
             if adaptive:
                 # the nearest voxel's pair H(k), H(-k): marked iff both low bits are set and
                 # its energy is below the threshold (the marking is conservative, section 4)
+                nx_ = int(math.floor(gx + 0.5))
+                ny_ = int(math.floor(gy + 0.5))
+                nz_ = int(math.floor(gz + 0.5))
                 if interior:
-                    ox = int(math.floor(gx + 0.5)) - kx
-                    oy = int(math.floor(gy + 0.5)) - ky
-                    oz = int(math.floor(gz + 0.5)) - kz
+                    ox = nx_ - kx
+                    oy = ny_ - ky
+                    oz = nz_ - kz
                     p = p0 + oz * zmul + oy * rs + ox
                     pm = q0 - oz * zmul - oy * rs + (W - 1 - ox)
                 else:
-                    nxi = _wrap(int(math.floor(gx + 0.5)) + cx, Nx)
-                    nyi = _wrap(int(math.floor(gy + 0.5)) + cy, Ny)
-                    nzi = _wrap(int(math.floor(gz + 0.5)) + cz, Nz)
+                    nxi = _wrap(nx_ + cx, Nx)
+                    nyi = _wrap(ny_ + cy, Ny)
+                    nzi = _wrap(nz_ + cz, Nz)
                     p = nzi * zmul + nyi * rs + nxi
                     pm = _wrap(2 * cz - nzi, Nz) * zmul + _wrap(2 * cy - nyi, Ny) * rs + _wrap(2 * cx - nxi, Nx)
                 hb = np.uint32(spec[p])
@@ -264,9 +266,9 @@ def _extract(
                         if has2:
                             e0, f0 = _fast(spec2, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
                 else:
-                    kx, rx_, fx_ = _weights(gx, W, LANES, res, tab, wx8)
-                    ky, ry_, fy_ = _weights(gy, W, W, res, tab, wy)
-                    kz, rz_, fz_ = _weights(gz, W, W, res, tab, wz)
+                    rx_, fx_ = _weights(gx, kx, W, LANES, res, tab, wx8)
+                    ry_, fy_ = _weights(gy, ky, W, W, res, tab, wy)
+                    rz_, fz_ = _weights(gz, kz, W, W, res, tab, wz)
                     _row_offsets(ky, W, Ny, cy, rs, ry, rym)
                     _row_offsets(kz, W, Nz, cz, zmul, rz, rzm)
                     bx = _wrap(kx + cx, Nx)
