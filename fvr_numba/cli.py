@@ -110,7 +110,13 @@ def cmd_serve(args) -> int:
     if args.no_demo:
         os.environ["FVR_DEMO"] = "0"
     from service.app import create_app
+    from service.store import DataDirInUse, Settings, check_data_dir_free
 
+    try:  # a clear message instead of a failed start-up (the store takes the lock itself)
+        check_data_dir_free(Settings.from_env().data_dir)
+    except DataDirInUse as exc:
+        print(f"fvr serve: {exc}", file=sys.stderr)
+        return 2
     app = create_app()
     print(f"fvr-numba: http://{args.host}:{args.port}  (API docs at /docs; warming up the kernels first)", flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)

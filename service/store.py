@@ -200,6 +200,56 @@ class LRU:
         return len(self._d)
 
 
+class DataDirInUse(RuntimeError):
+    """Another live server holds the data directory's lock."""
+
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no lock (documented)
+    fcntl = None
+
+LOCK_NAME = ".lock"
+
+
+def lock_data_dir(path: Path) -> int | None:
+    """Take the data directory's exclusive lock (``flock`` on ``DIR/.lock``) for this process.
+
+    One server per data directory: a second one would delete the first's temporary files and
+    report its running preparations as interrupted.  The lock is the kernel's, so it dies with
+    its process (also on SIGKILL: no stale lock to clean up).  Returns the descriptor to pass
+    to :func:`unlock_data_dir` (None where ``fcntl`` is missing); raises :class:`DataDirInUse`
+    naming the holder's pid."""
+    if fcntl is None:
+        return None
+    fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        try:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        finally:
+            os.close(fd)
+        raise DataDirInUse(f"data directory {path} is in use by another fvr-numba server (pid {holder}); "
+                           "stop it or choose another FVR_DATA_DIR / --data-dir") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def unlock_data_dir(fd: int | None) -> None:
+    if fd is not None:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def check_data_dir_free(path: Path) -> None:
+    """Raise :class:`DataDirInUse` if a live server holds ``path`` (takes and drops the lock)."""
+    path = Path(path)
+    if path.is_dir():
+        unlock_data_dir(lock_data_dir(path))
+
+
 class StoreError(Exception):
     def __init__(self, status: int, detail: str):
         super().__init__(detail)
@@ -265,6 +315,7 @@ class Store:
         self.settings = settings
         self.dir = Path(settings.data_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._dir_lock = lock_data_dir(self.dir)  # before anything in it is touched
         (self.dir / "tmp").mkdir(exist_ok=True)
         self.records: dict[str, Record] = {}
         self._lock = threading.RLock()
@@ -519,3 +570,5 @@ class Store:
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
+        unlock_data_dir(self._dir_lock)
+        self._dir_lock = None

@@ -313,7 +313,7 @@ def test_hostile_transport(client, server):
             assert "/" not in rec["name"] and "\\" not in rec["name"] and "\x00" not in rec["name"]
             assert len(rec["name"]) <= 100
     names = {p.name for p in server.data_dir.iterdir()}
-    assert all(re.fullmatch(r"[0-9a-f]{24}\.(json|fvr)|tmp", n) for n in names), names
+    assert all(re.fullmatch(r"[0-9a-f]{24}\.(json|fvr)|tmp|\.lock", n) for n in names), names
     assert not Path("/etc/cron.d/x.npy").exists()
     for rec in client.get("/api/volumes").json():
         assert client.delete(f"/api/volumes/{rec['id']}").status_code == 204
@@ -826,11 +826,37 @@ def test_store_recovery_paths(tmp_path):
     assert r3.status == "failed" and "missing" in r3.error
     assert again.startup_report == {"ready": 1, "failed": 2, "recovered": 1, "removed_tmp": 3,
                                     "removed_orphans": 1, "skipped": 0}
-    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == sorted(
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.name != ".lock") == sorted(
         [f"{done.id}.fvr", f"{done.id}.json", f"{lost['id']}.json", f"{gone['id']}.json"])
     assert json.loads((tmp_path / f"{lost['id']}.json").read_text())["status"] == "failed"  # remembered
     img = fvr.render(again.spectrum(done.id)[1], fvr.View(10, 20, 0))
     assert np.isfinite(img).all()
+    again.close()
+
+
+def test_one_server_per_data_directory(server, tmp_path):
+    """A second server on a live server's data directory refuses to start (it would delete the
+    first's temporary files and call its preparations interrupted); the first is untouched, and
+    the lock dies with its holder (the SIGKILL tests restart on the same directory)."""
+    from service.store import DataDirInUse, Settings, Store
+
+    before = sorted(p.name for p in server.data_dir.iterdir())
+    env = dict(os.environ, FVR_DATA_DIR=str(server.data_dir), FVR_DEMO="0")
+    r = subprocess.run([sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(free_port())],
+                       env=env, capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 2, r.stderr
+    assert f"in use by another fvr-numba server (pid {server.proc.pid})" in r.stderr
+    with pytest.raises(DataDirInUse, match=str(server.proc.pid)):
+        Store(Settings(data_dir=server.data_dir, demo=False))
+    assert sorted(p.name for p in server.data_dir.iterdir()) == before
+    assert httpx.get(server.url + "/api/health", timeout=30).status_code == 200
+    # in one process: the lock is held until close(), then free again
+    first = Store(Settings(data_dir=tmp_path, demo=False))
+    with pytest.raises(DataDirInUse):
+        Store(Settings(data_dir=tmp_path, demo=False))
+    first.close()
+    again = Store(Settings(data_dir=tmp_path, demo=False))
+    assert again.load_persisted() == 0 and sum(again.startup_report.values()) == 0  # .lock is not debris
     again.close()
 
 
@@ -845,6 +871,6 @@ def test_delete_while_preparing_leaves_no_files(tmp_path):
     time.sleep(0.2)
     store.delete(rec.id)
     store._pool.submit(lambda: None).result(120)  # the preparation has finished by now
-    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == []
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.name != ".lock") == []
     assert store.get(rec.id) is None
     store.close()

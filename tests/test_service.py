@@ -525,7 +525,7 @@ def test_store_evicts_and_remaps_from_disk(tmp_path):
         store.spectrum(ids[1])
     assert exc.value.status == 409 and "unreadable" in exc.value.detail
     # a restart finds the good one
+    store.close()
     again = Store(Settings(data_dir=tmp_path, demo=False))
     assert again.load_persisted() == 1 and again.get(ids[0]).status == "ready"
-    store.close()
     again.close()
