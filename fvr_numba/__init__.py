@@ -16,4 +16,4 @@ __all__ = [
     "prepare", "render", "render_many", "View", "Light", "Spectrum", "SpectrumFileError",
     "PRESETS", "default_size", "render_spatial",
 ]
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -2,7 +2,11 @@
 a DICOM series uploaded as a ``.zip`` of slices.
 
 Every reader returns ``(volume, meta)``: a 3D numpy array in memory order (z, y, x) and a dict
-with ``format``, ``spacing`` (dz, dy, dx) and ``dtype`` (the file's own dtype).  Spacing comes
+with ``format``, ``spacing`` (dz, dy, dx) and ``dtype`` (the file's own dtype).  A header that
+states the voxel axes' directions (NIfTI sform/qform, NRRD ``space directions``, MRC
+MAPC/MAPR/MAPS) has the array reordered and flipped so its axes run along +x, +y, +z of the
+file's physical frame (:func:`_canonical`; ``meta["reoriented"]`` says what was done): a
+volume stored radiologically or sagittally is then never rendered as its mirror image.  Spacing comes
 from the header (NRRD ``spacings``/``space directions``, NIfTI ``pixdim`` in mm, MRC voxel size,
 DICOM ``PixelSpacing`` and the slice positions); a header whose spacing is zero, negative or not
 a number is refused (:class:`VolumeError`) rather than silently replaced by 1.
@@ -217,6 +221,52 @@ def _finish(arr: np.ndarray, what: str) -> np.ndarray:
     except (TypeError, ValueError) as exc:
         raise VolumeError(f"{what}: {exc}") from None
     return arr
+
+
+#: Largest |cosine| between two index axes' directions still taken as perpendicular.
+SHEAR_TOL = 1e-3
+
+
+def _canonical(arr: np.ndarray, directions, what: str, source: str):
+    """Reorder and flip the axes of ``arr`` (z, y, x memory order) so that its index axes x, y, z
+    run along +x, +y, +z of the file's physical frame (RAS for NIfTI, the NRRD space's own axes).
+
+    ``directions[:, i]`` is the physical step of index axis i (i = x, y, z; the NIfTI affine's
+    first three columns).  Each index axis goes to the physical axis it is closest to (greatest
+    component first), so a volume stored flipped or in another axis order -- radiological LAS,
+    LPS, sagittal slices -- comes out in one right-handed voxel frame and is never rendered as
+    its mirror image.  An oblique but rectangular grid keeps its (rigid) rotation; a sheared
+    grid is refused.  Returns (array, (dz, dy, dx) step lengths, label), the label saying what
+    was done ("" when nothing)."""
+    D = np.asarray(directions, dtype=np.float64)
+    lengths = np.linalg.norm(D, axis=0)
+    if not np.all(np.isfinite(D)) or np.any(lengths <= 0):
+        raise VolumeError(f"{what}: {source} has a zero or non-finite axis: {D.T.tolist()}")
+    unit = D / lengths
+    cos = np.abs(unit.T @ unit - np.eye(3))
+    if cos.max() > SHEAR_TOL:
+        angle = math.degrees(math.asin(min(1.0, float(cos.max()))))
+        raise VolumeError(f"{what}: the {source} axes are not perpendicular (sheared by {angle:.2f} degrees, "
+                          f"e.g. a gantry tilt); resample the volume to a rectangular grid first")
+    target = [-1, -1, -1]  # physical axis of each index axis
+    free = [0, 1, 2]
+    for i in sorted(range(3), key=lambda k: -np.abs(unit[:, k]).max()):
+        p = max(free, key=lambda q: abs(unit[q, i]))
+        target[i] = p
+        free.remove(p)
+    xyz = arr.transpose(2, 1, 0)  # index order x, y, z
+    perm = [target.index(p) for p in range(3)]  # index axis that lands on physical axis p
+    out = xyz.transpose(perm)
+    flips = [p for p in range(3) if unit[p, perm[p]] < 0]
+    for p in flips:
+        out = np.flip(out, axis=p)
+    steps = lengths[perm]  # along the new x, y, z
+    done = []
+    if perm != [0, 1, 2]:
+        done.append("axes " + "".join("xyz"[i] for i in perm) + " -> xyz")
+    if flips:
+        done.append("flipped " + ", ".join("xyz"[p] for p in flips))
+    return np.ascontiguousarray(out.transpose(2, 1, 0)), (steps[2], steps[1], steps[0]), "; ".join(done)
 
 
 def parse_spacing(text) -> tuple[float, float, float]:
@@ -501,7 +551,14 @@ def read_nrrd(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
         else:
             raise VolumeError(f"{what}: unsupported encoding {h['encoding']!r} (raw, gzip, bzip2, ascii)")
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape)
-    return _finish(arr, what), {"format": "nrrd", "spacing": spacing, "dtype": str(arr.dtype.newbyteorder("="))}
+    meta = {"format": "nrrd", "spacing": spacing, "dtype": str(arr.dtype.newbyteorder("=")), "reoriented": ""}
+    if "space directions" in h and len(_nrrd_vectors(h["space directions"])[0]) == 3:
+        # index axes onto the space's axes (x, y, z of e.g. left-posterior-superior)
+        vecs = np.array(_nrrd_vectors(h["space directions"]), dtype=np.float64)
+        arr, steps, meta["reoriented"] = _canonical(arr, vecs.T, what, "space directions")
+        if given is None:
+            meta["spacing"] = _spacing(steps, what, "space directions")
+    return _finish(arr, what), meta
 
 
 # ---------------------------------------------------------------------------- .raw
@@ -570,6 +627,7 @@ def _nifti_spacing(pixdim, units, what):
 
 def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     what = ".nii"
+    given = spacing
     with open(path, "rb") as fh:
         magic = fh.read(2)
         fh.seek(0)
@@ -616,7 +674,16 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     if arr.ndim != 3:
         raise VolumeError(f"{what}: expected a 3D volume, got shape {arr.shape}")
     arr = np.asarray(arr).transpose(2, 1, 0)  # nibabel gives (x, y, z)
-    return _finish(arr, what), {"format": "nii.gz" if gz else "nii", "spacing": spacing, "dtype": str(dtype.newbyteorder("="))}
+    meta = {"format": "nii.gz" if gz else "nii", "spacing": spacing, "dtype": str(dtype.newbyteorder("=")),
+            "reoriented": ""}
+    hdr = img.header
+    if int(hdr["sform_code"]) > 0 or int(hdr["qform_code"]) > 0:
+        # the voxel-to-world affine is given (sform preferred, as nibabel does): voxels in RAS
+        # order; without either code the NIfTI standard's i * pixdim frame is taken as is
+        arr, steps, meta["reoriented"] = _canonical(arr, img.affine[:3, :3], what, "affine")
+        if given is None:
+            meta["spacing"] = tuple(v * _NIFTI_MM.get(units, 1.0) for v in _spacing(steps, what, "affine"))
+    return _finish(arr, what), meta
 
 
 # ---------------------------------------------------------------------------- MRC
@@ -657,6 +724,7 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
             arr = np.array(mrc.data)
             vs = mrc.voxel_size
             vs = [float(vs.z), float(vs.y), float(vs.x)]
+            axes = (int(mrc.header.mapc), int(mrc.header.mapr), int(mrc.header.maps))
         except VolumeError:
             raise
         except Exception as exc:
@@ -666,7 +734,17 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     if spacing is None:
         # the voxel size (cell / grid, in the file's unit, usually Å) is 0 when the cell is unset
         spacing = (1.0, 1.0, 1.0) if all(v == 0 for v in vs) else _spacing(vs, what, "the voxel size")
-    return _finish(arr, what), {"format": "mrc", "spacing": spacing, "dtype": str(dtype.newbyteorder("="))}
+    meta = {"format": "mrc", "spacing": spacing, "dtype": str(dtype.newbyteorder("=")), "reoriented": ""}
+    if axes != (1, 2, 3) and axes != (0, 0, 0):  # 0, 0, 0: unset, taken as the standard order
+        if sorted(axes) != [1, 2, 3]:
+            raise VolumeError(f"{what}: MAPC/MAPR/MAPS {axes} is not an order of the axes 1, 2, 3")
+        # columns, rows and sections run along the physical axes MAPC, MAPR, MAPS; the voxel
+        # size (and so the spacing) is already given per physical axis
+        D = np.zeros((3, 3))
+        for i, a in enumerate(axes):
+            D[a - 1, i] = 1.0
+        arr, _, meta["reoriented"] = _canonical(arr, D, what, "MAPC/MAPR/MAPS")
+    return _finish(arr, what), meta
 
 
 # ---------------------------------------------------------------------------- DICOM series (.zip)

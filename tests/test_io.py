@@ -77,6 +77,94 @@ def test_nrrd_space_directions(tmp_path):
     assert np.array_equal(out, v) and meta["spacing"] == (2.0, 0.5, 0.5)
 
 
+def _chiral(shape=(7, 6, 5)):
+    """A volume with no symmetry at all (any flip or axis swap changes it)."""
+    return np.arange(np.prod(shape), dtype=np.int16).reshape(shape) ** 2 % 251
+
+
+@pytest.mark.parametrize("storage", ["ras", "flip_x", "flip_yz", "sagittal"])
+def test_nifti_orientation_never_mirrors(tmp_path, storage):
+    """The same physical object stored flipped or with another axis order (and an affine that
+    says so) reads back as the same voxels in RAS order with the same spacing, so it is never
+    rendered as its mirror image; sform or qform alone both count."""
+    nib = pytest.importorskip("nibabel")
+    v = _chiral()  # (z, y, x) in RAS
+    sp = np.array([0.5, 0.75, 2.0])  # x, y, z
+    xyz = v.transpose(2, 1, 0)
+    A = np.diag(np.r_[sp, 1.0])
+    if storage == "flip_x":  # radiological (LAS): index i runs right to left
+        xyz, A[0, 0] = xyz[::-1], -sp[0]
+    elif storage == "flip_yz":
+        xyz = xyz[:, ::-1, ::-1]
+        A[1, 1], A[2, 2] = -sp[1], -sp[2]
+    elif storage == "sagittal":  # stored as (y, z, x): index i = A, j = S, k = R
+        xyz = xyz.transpose(1, 2, 0)
+        A[:3, :3] = 0
+        A[1, 0], A[2, 1], A[0, 2] = sp[1], sp[2], sp[0]
+    for code in ("sform", "qform"):
+        img = nib.Nifti1Image(np.ascontiguousarray(xyz), None)
+        getattr(img, f"set_{code}")(A, code=1)
+        nib.save(img, tmp_path / f"{code}.nii")
+        out, meta = fio.read_volume(tmp_path / f"{code}.nii")
+        assert np.array_equal(out, v), (storage, code)
+        assert np.allclose(meta["spacing"], sp[::-1]), (storage, code, meta["spacing"])
+        assert (meta["reoriented"] == "") == (storage == "ras")
+    # without sform/qform codes the stored frame is taken as is (the NIfTI standard's method 1)
+    img = nib.Nifti1Image(np.ascontiguousarray(xyz), None)
+    img.set_sform(A, code=0)
+    img.set_qform(A, code=0)
+    nib.save(img, tmp_path / "none.nii")
+    out, meta = fio.read_volume(tmp_path / "none.nii")
+    assert np.array_equal(out, np.ascontiguousarray(xyz.transpose(2, 1, 0))) and meta["reoriented"] == ""
+
+
+def test_nifti_oblique_and_sheared(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    v = _chiral()
+    t = np.radians(10)
+    rot = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+    A = np.eye(4)
+    A[:3, :3] = rot * 2.0  # oblique, rectangular: a rigid rotation of the voxel grid, kept as is
+    nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), A), tmp_path / "o.nii")
+    out, meta = fio.read_volume(tmp_path / "o.nii")
+    assert np.array_equal(out, v) and np.allclose(meta["spacing"], (2.0, 2.0, 2.0))
+    A[:3, :3] = np.array([[1, 0.2, 0], [0, 1, 0], [0, 0, 1]])  # sheared
+    nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), A), tmp_path / "s.nii")
+    with pytest.raises(fio.VolumeError, match="not perpendicular"):
+        fio.read_volume(tmp_path / "s.nii")
+
+
+def test_nrrd_space_directions_flips_and_permutations(tmp_path):
+    """Space directions that flip or swap axes: the voxels come back along +x, +y, +z of the
+    space (never mirrored), with the spacing of the axes they land on."""
+    v = _chiral().astype(np.uint8)  # (z, y, x)
+    stored = np.ascontiguousarray(v[::-1, :, ::-1].transpose(1, 0, 2))  # axes (y, z, x), x and z reversed
+    p = tmp_path / "f.nrrd"
+    ny, nz, nx = stored.shape
+    hdr = (f"NRRD0005\ntype: uint8\ndimension: 3\nsizes: {nx} {nz} {ny}\nencoding: raw\n"
+           "space: left-posterior-superior\nspace directions: (-0.5,0,0) (0,0,-2) (0,0.75,0)\n\n").encode()
+    p.write_bytes(hdr + stored.tobytes())
+    out, meta = fio.read_volume(p)
+    assert np.array_equal(out, v) and meta["spacing"] == (2.0, 0.75, 0.5)
+    assert "flipped" in meta["reoriented"] and "->" in meta["reoriented"]
+
+
+def test_mrc_axis_order(tmp_path):
+    """MAPC/MAPR/MAPS other than 1, 2, 3: columns, rows and sections are put on x, y, z."""
+    mrcfile = pytest.importorskip("mrcfile")
+    v = _chiral().astype(np.float32)  # (z, y, x)
+    with mrcfile.new(tmp_path / "a.mrc") as m:
+        m.set_data(np.ascontiguousarray(v.transpose(2, 1, 0)))  # sections = x, rows = y, columns = z
+        m.header.mapc, m.header.mapr, m.header.maps = 3, 2, 1
+    out, meta = fio.read_volume(tmp_path / "a.mrc")
+    assert np.array_equal(out, v) and meta["reoriented"]
+    with mrcfile.new(tmp_path / "b.mrc") as m:
+        m.set_data(v)
+        m.header.mapc, m.header.mapr, m.header.maps = 1, 1, 3
+    with pytest.raises(fio.VolumeError, match="MAPC"):
+        fio.read_volume(tmp_path / "b.mrc")
+
+
 def test_demo_archive_header_matches_nrrd_reader(tmp_path):
     """The real VTK headsq header (detached data) is refused with a clear message."""
     p = tmp_path / "quarter.nhdr"
