@@ -558,7 +558,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             sink.discard()
         rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
-                     format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading))
+                     format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
+                     reoriented=str(meta.get("reoriented", "")))
         rec = store.submit(rec, vol)
         return JSONResponse(rec.public(), status_code=202)
 

@@ -458,7 +458,8 @@ function selectVolume(v) {
   const changed = !state.vol || state.vol.id !== v.id;
   state.vol = v;
   document.querySelectorAll("#volumes li").forEach((li) => li.classList.toggle("active", li.dataset.id === v.id));
-  $("vol-title").textContent = `${v.name} · ${fmtShape(v.shape)} ${v.dtype}\nvoxels ${fmtSpacing(v.spacing)}`;
+  $("vol-title").textContent = `${v.name} · ${fmtShape(v.shape)} ${v.dtype}\nvoxels ${fmtSpacing(v.spacing)}` +
+    (v.reoriented ? `\nreoriented: ${v.reoriented}` : "");
   $("lights").classList.toggle("disabled", !v.shading);
   $("shade-note").textContent = v.shading ? "Hemispherical lights (up to 3 here, 8 in the API)." : "This volume was prepared without shading: lights are off.";
   if (changed) { state.autoWindow = null; state.range = null; state.center = [0, 0]; }

@@ -146,6 +146,43 @@ def test_upload_every_format_and_view(client, tmp_path):
     assert set(ids.values()) <= listed
 
 
+def test_reoriented_files_render_the_same_picture(client, tmp_path):
+    """One chiral object stored three ways -- as is (.npy), radiologically flipped in a NIfTI
+    whose affine says so, and axis-swapped and flipped in a NRRD whose space directions say so
+    -- gives one picture: the service never shows a mirror image; the record says what the
+    reader did."""
+    nib = pytest.importorskip("nibabel")
+    v = _phantom(dtype=np.int16)
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in v.shape], indexing="ij")
+    v[(x + 0.2) ** 2 + (y + 0.3) ** 2 + (z - 0.4) ** 2 < 0.05] += 70  # no mirror symmetry left
+    xyz = v.transpose(2, 1, 0)
+    nii = nib.Nifti1Image(np.ascontiguousarray(xyz[::-1]), np.diag([-1.0, 1.0, 1.0, 1.0]))  # LAS
+    nib.save(nii, tmp_path / "las.nii")
+    stored = np.ascontiguousarray(v[::-1].transpose(1, 0, 2))  # axes (y, z, x), z reversed
+    ny, nz, nx = stored.shape
+    hdr = (f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx} {nz} {ny}\nendian: little\nencoding: raw\n"
+           "space: right-anterior-superior\nspace directions: (1,0,0) (0,0,-1) (0,1,0)\n\n").encode()
+    payloads = {"npy": ("c.npy", _npy_bytes(v)), "nii": ("las.nii", (tmp_path / "las.nii").read_bytes()),
+                "nrrd": ("c.nrrd", hdr + stored.astype("<i2").tobytes())}
+    images, recs = {}, {}
+    for fmt, (name, data) in payloads.items():
+        r = _upload(client, name, data, quality="fast")
+        assert r.status_code == 202, (fmt, r.text)
+        recs[fmt] = _wait_ready(client, r.json()["id"])
+        images[fmt] = _png(client.get(f"/api/volumes/{recs[fmt]['id']}/view.png",
+                                      params={"azimuth": 35, "elevation": 20, "roll": 10}))
+    assert recs["npy"]["reoriented"] == "" and recs["nii"]["reoriented"] == "flipped x"
+    assert "flipped" in recs["nrrd"]["reoriented"] and "->" in recs["nrrd"]["reoriented"]
+    for fmt in ("nii", "nrrd"):
+        assert recs[fmt]["shape"] == list(v.shape)
+        assert np.abs(images[fmt].astype(int) - images["npy"].astype(int)).max() <= 1, fmt
+    # ... and a mirror image would have been caught: the x-flipped voxels look different
+    r = _upload(client, "mirror.npy", _npy_bytes(np.ascontiguousarray(v[:, :, ::-1])), quality="fast")
+    mirrored = _png(client.get(f"/api/volumes/{_wait_ready(client, r.json()['id'])['id']}/view.png",
+                               params={"azimuth": 35, "elevation": 20, "roll": 10}))
+    assert np.abs(mirrored.astype(int) - images["npy"].astype(int)).max() > 20
+
+
 def test_same_upload_same_id_at_once(client):
     data = _npy_bytes(_phantom())
     a = _upload(client, "same.npy", data, quality="fast")
