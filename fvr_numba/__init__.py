@@ -7,13 +7,13 @@
 from . import _jit  # noqa: F401  (configures Numba before any kernel is imported)
 from .filters import PRESETS
 from .preparation import prepare
-from .rendering import Light, default_size, render, render_many
+from .rendering import Light, default_size, footprint_mask, render, render_many
 from .spatial import render_spatial
 from .spectrum import Spectrum, SpectrumFileError
 from .view import View
 
 __all__ = [
     "prepare", "render", "render_many", "View", "Light", "Spectrum", "SpectrumFileError",
-    "PRESETS", "default_size", "render_spatial",
+    "PRESETS", "default_size", "footprint_mask", "render_spatial",
 ]
 __version__ = "0.2.0"

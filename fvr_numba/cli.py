@@ -84,7 +84,7 @@ def _render_kw(args):
 
     lights = imaging.parse_lights(args.light) if args.light else []
     return dict(depth_cue=args.depth_cue, depth_cue_mode=args.depth_cue_mode, ambient=args.ambient,
-                lights=lights or None, preview=False)
+                lights=lights or None, preview=False, clip=args.clip)
 
 
 def _display_kw(args):
@@ -232,6 +232,7 @@ def _view_args(p):
     p.add_argument("--window", default="auto", help="'auto' or lo,hi")
     p.add_argument("--gamma", type=float, default=1.0)
     p.add_argument("--invert", action="store_true")
+    p.add_argument("--clip", action="store_true", help="zero the pixels outside the volume's outline (ringing only)")
     p.add_argument("--mode", choices=["line", "xray"], default="line", help="xray: exp(-k P), the radiograph look")
     p.add_argument("--k", type=float, help="x-ray attenuation (default from the window)")
     p.add_argument("--quality", choices=["fast", "balanced", "high"], default="balanced")

@@ -14,6 +14,7 @@ import scipy.fft as sfft
 
 from . import filters
 from ._jit import parallel_section
+from .kernels import image as KI
 from .kernels import slice as KS
 from .preparation import smooth_len
 from .spectrum import Spectrum
@@ -222,6 +223,47 @@ def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode
     return _Plan(Ly, Lx, gu, gw, eb, gsc * V, amb, cgrad, lu, lw, vl, terms, oy, ox)
 
 
+def _footprint_edges(shape, spacing, R, margin) -> np.ndarray:
+    """The projection of the volume's box onto the image plane, dilated by ``margin`` (spacing
+    units), as half-planes n_u u + n_v v <= c: rows (n_u, n_v, c) of a (K, 3) array.
+
+    The projection of a box is the zonogon sum_k [-1/2, 1/2] g_k of its three edge vectors
+    g_k = n_k s_k (U_k, W_k); its sides are parallel to the g_k, so with m the unit normal of
+    g_k it is {x : |m . x| <= sum_l |m . g_l| / 2} over k (a rectangle when one g_k vanishes)."""
+    ext = (shape[2] * spacing[2], shape[1] * spacing[1], shape[0] * spacing[0])  # x, y, z
+    g = [(ext[k] * R[k, 0], ext[k] * R[k, 1]) for k in range(3)]
+    rows = []
+    for gu, gv in g:
+        L = math.hypot(gu, gv)
+        if L < 1e-9 * max(ext):
+            continue
+        mu, mv = -gv / L, gu / L
+        c = 0.5 * sum(abs(mu * hu + mv * hv) for hu, hv in g) + margin
+        rows += [(mu, mv, c), (-mu, -mv, c)]
+    return np.array(rows, dtype=np.float64)
+
+
+def _clip_margin(spec: Spectrum, p: float) -> float:
+    """The band-limited edge of the volume is about a voxel wide: keep one voxel or one pixel,
+    whichever is larger, beyond the box's outline."""
+    return max(p, min(spec.spacing))
+
+
+def footprint_mask(spec: Spectrum, view=View(), size=None, *, pixel_size=None, center=None,
+                   preview: bool = False) -> np.ndarray:
+    """Boolean (My, Mx) image of the pixels that ``render(..., clip=True)`` keeps: those whose
+    centre lies within one voxel (or pixel, if larger) of the projection of the volume's box.
+    The same arguments as :func:`render` (a preview's mask has the preview's size)."""
+    view, size, p, cen, _, _ = _check_common(spec, view, size, pixel_size, center, 0.0, "linear", None, None, preview)
+    if preview:
+        size, p = ((size[0] + 1) // 2, (size[1] + 1) // 2), 2.0 * p
+    ones = np.ones((size[0], size[1], 1), dtype=np.float32)
+    edges = _footprint_edges(spec.shape, spec.spacing, view.matrix, _clip_margin(spec, p))
+    with parallel_section():
+        KI._clip_outside(ones, edges, p, cen[0], cen[1])
+    return ones[:, :, 0] > 0
+
+
 def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview):
     if not isinstance(spec, Spectrum):
         raise TypeError(f"expected a Spectrum from fvr_numba.prepare, got {type(spec).__name__}")
@@ -260,6 +302,7 @@ def render(
     preview: bool = False,
     adaptive: bool = True,
     stats: bool = False,
+    clip: bool = False,
 ):
     """Render one orthographic view as line integrals through the band-limited volume.
 
@@ -288,21 +331,30 @@ def render(
     field of view.
 
     ``stats=True`` returns ``(img, stats)`` with the filtering counts of the paper's Table 1.
+
+    ``clip=True`` sets the pixels farther than one voxel (or one pixel, if larger) outside the
+    projection of the volume's box to zero (:func:`footprint_mask`).  There the line integral
+    of the volume itself is zero, and what the band-limited one has is ringing from content cut
+    by the box's faces (the scan's first and last slices): a display choice, off by default so
+    that the image stays the band-limited line integral defined above.
     """
     view, size, p, cen, c, lights = _check_common(
         spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview
     )
+    if clip not in (False, True):
+        raise TypeError(f"clip must be True or False, got {clip!r}")
     if preview:
         size = ((size[0] + 1) // 2, (size[1] + 1) // 2)
         p = 2.0 * p
     plan = _plan(spec, view.matrix, size, p, cen, c, depth_cue_mode, ambient, lights)
-    img, st = _execute(spec, plan, size, adaptive)
+    edges = _footprint_edges(spec.shape, spec.spacing, view.matrix, _clip_margin(spec, p)) if clip else None
+    img, st = _execute(spec, plan, size, adaptive, edges, p, cen)
     if stats:
         return img, st
     return img
 
 
-def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
+def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None, p=1.0, center=(0.0, 0.0)):
     nch = len(plan.amb)
     flt = spec.filter
     tab, dtab = filters.tables(flt)
@@ -335,6 +387,14 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool):
     # channels last all the way: pocketfft batches a trailing axis well (a leading one measured
     # 4x slower for three channels), and the RGB image needs no transposition
     imgs = sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(0, 1), workers=_WORKERS)
+    if clip_edges is not None:
+        # on the FFT grid before pasting (the image beyond the grid is zero already): grid pixel
+        # (j, i) is image pixel (oy + j, ox + i), so the grid's own centre is shifted by that
+        My, Mx = size
+        gcu = center[0] + (plan.ox + 0.5 * (plan.Lx - 1) - 0.5 * (Mx - 1)) * p
+        gcv = center[1] + (plan.oy + 0.5 * (plan.Ly - 1) - 0.5 * (My - 1)) * p
+        with parallel_section():
+            KI._clip_outside(imgs, clip_edges, p, gcu, gcv)
     img = _paste(imgs, size, plan.oy, plan.ox)
     st = {
         # each half-plane sample yields the slice at s and at -s: counts are per full slice

@@ -161,6 +161,7 @@ class ViewParams:
         window: Annotated[str, Query(max_length=80, description="'auto' or 'lo,hi' in line-integral units")] = "auto",
         gamma: Annotated[float, Query(ge=0.05, le=20.0, allow_inf_nan=False)] = 1.0,
         invert: bool = False,
+        clip: Annotated[bool, Query(description="zero the pixels outside the volume's outline (where the band-limited image has only ringing from content cut by the volume's faces)")] = False,
         mode: Literal["line", "xray"] = "line",
         k: Annotated[float | None, Query(gt=0.0, le=1e6, allow_inf_nan=False, description="x-ray attenuation; default from the window")] = None,
         quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
@@ -176,11 +177,12 @@ class ViewParams:
         self.size, self.width, self.height, self.zoom = size, width, height, zoom
         self.depth_cue, self.depth_cue_mode, self.ambient, self.preview = depth_cue, depth_cue_mode, ambient, preview
         self.gamma, self.invert, self.mode, self.k, self.quality = gamma, invert, mode, k, quality
+        self.clip = bool(clip)
         self.key = (
             float(azimuth), float(elevation), float(roll), size, width, height, float(zoom),
             None if pixel_size is None else float(pixel_size), self.center,
             float(depth_cue), depth_cue_mode, ambient, tuple((l.direction, l.color) for l in self.lights), bool(preview),
-            self.window, float(gamma), bool(invert), mode, k, quality,
+            self.window, float(gamma), bool(invert), mode, k, quality, bool(clip),
         )
 
     def geometry(self, shape, spacing=(1.0, 1.0, 1.0)):
@@ -605,7 +607,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             with request.app.state.render_slots:
                 img = fvr.render(spec, p.view, size, pixel_size=pixel, center=center, depth_cue=p.depth_cue,
                                  depth_cue_mode=p.depth_cue_mode,
-                                 ambient=p.ambient, lights=p.lights or None, preview=p.preview)
+                                 ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip)
                 t1 = time.perf_counter()
                 data, media, info = imaging.render_image(img, fmt, window=p.window, gamma=p.gamma,
                                                          invert=p.invert, mode=p.mode, k=p.k,

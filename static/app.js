@@ -107,6 +107,7 @@ function viewParams(preview) {
   if (amb > 0 || lights) q.set("ambient", amb.toFixed(2));
   if ($("xray").checked) q.set("mode", "xray");
   if ($("invert").checked) q.set("invert", "true");
+  if ($("clip").checked) q.set("clip", "true");
   const g = parseFloat($("gamma").value);
   if (Math.abs(g - 1) > 1e-6) q.set("gamma", g.toFixed(2));
   if (!$("win-auto").checked && state.range) {
@@ -362,7 +363,7 @@ function setupControls() {
   live("level", "level-out", () => manualWindowText());
   live("width", "width-out", () => manualWindowText());
   $("zoom").addEventListener("input", () => { setZoom(parseFloat($("zoom").value)); requestFrame(true); scheduleFull(200); });
-  ["xray", "invert"].forEach((id) => $(id).addEventListener("change", () => { updateReadout(); requestFrame(false); }));
+  ["xray", "invert", "clip"].forEach((id) => $(id).addEventListener("change", () => { updateReadout(); requestFrame(false); }));
   $("win-auto").addEventListener("change", () => {
     const auto = $("win-auto").checked;
     $("level").disabled = auto; $("width").disabled = auto;

@@ -137,10 +137,41 @@ def test_prepare_bad_options(kw, exc):
     (lambda s: fvr.render(np.ones((3, 3, 3)), fvr.View()), TypeError),
     (lambda s: fvr.View.from_matrix(np.ones((3, 3))), ValueError),
     (lambda s: fvr.render_many(s, []), ValueError),
+    (lambda s: fvr.render(s, fvr.View(), clip="yes"), TypeError),
 ])
 def test_render_bad_input(spec, call, exc):
     with pytest.raises(exc):
         call(spec)
+
+
+@pytest.mark.parametrize("preview", [False, True])
+def test_clip_keeps_exactly_the_volume_footprint(preview):
+    """clip=True zeroes the pixels outside the box's projection (dilated by a voxel or a pixel)
+    and nothing else: every pixel a uniform box really covers is kept, and the kept area is the
+    projected area plus at most that margin around it."""
+    shape, spacing = (17, 22, 28), (1.0, 1.5, 0.8)
+    spec = fvr.prepare(np.ones(shape, np.float32), quality="fast", spacing=spacing, shading=True)
+    rng = np.random.default_rng(3)
+    ext = np.array([shape[2] * spacing[2], shape[1] * spacing[1], shape[0] * spacing[0]])
+    for _ in range(4):
+        view = fvr.View(*rng.uniform([-180, -90, -180], [180, 90, 180]))
+        p = float(rng.uniform(0.6, 1.6))
+        center = tuple(rng.uniform(-5, 5, 2))
+        kw = dict(size=(70, 90), pixel_size=p, center=center, preview=preview)
+        a = fvr.render(spec, view, **kw)
+        b = fvr.render(spec, view, clip=True, **kw)
+        m = fvr.footprint_mask(spec, view, **kw)
+        assert m.shape == a.shape and b.dtype == a.dtype
+        assert np.array_equal(b, np.where(m, a, 0))
+        assert m[a > 0.05 * a.max()].all()  # nothing the volume covers is cut
+        q = 2 * p if preview else p
+        g = ext[:, None] * view.matrix[:, :2]  # the box's edges projected
+        area = sum(abs(g[k, 0] * g[l, 1] - g[k, 1] * g[l, 0]) for k, l in ((0, 1), (0, 2), (1, 2)))
+        perimeter = 2 * sum(np.hypot(*g[k]) for k in range(3))
+        r = max(q, min(spacing)) + q  # the margin plus a pixel's rounding
+        assert area * 0.97 <= m.sum() * q * q <= area + perimeter * r + np.pi * r * r, (m.sum() * q * q, area)
+        rgb = fvr.render(spec, view, clip=True, ambient=0.5, lights=fvr.Light(), **kw)
+        assert rgb.ndim == 3 and not rgb[~m].any() and rgb[m].any()
 
 
 def test_failed_prepare_leaves_nothing(tmp_path):

@@ -208,6 +208,20 @@ def vid(client):
     return _wait_ready(client, r.json()["id"])["id"]
 
 
+def test_view_clip(client, vid):
+    """clip=true: the pixels outside the volume's outline are black, the others unchanged."""
+    params = {"azimuth": 40, "elevation": 25, "roll": 5, "size": 96, "window": "0,3000"}
+    plain = client.get(f"/api/volumes/{vid}/view.png", params=params)
+    clipped = client.get(f"/api/volumes/{vid}/view.png", params=dict(params, clip="true"))
+    assert clipped.headers["etag"] != plain.headers["etag"]
+    a, b = _png(plain), _png(clipped)
+    pixel = float(clipped.headers["x-fvr-pixel-size"])
+    spec = fvr.prepare(_phantom(), quality="fast")  # the same shape: the same outline
+    m = fvr.footprint_mask(spec, fvr.View(40, 25, 5), (96, 96), pixel_size=pixel)
+    assert 0.2 < m.mean() < 0.9
+    assert (b[~m] == 0).all() and np.array_equal(b[m], a[m])
+
+
 def test_view_formats_sizes_and_preview(client, vid):
     url = f"/api/volumes/{vid}/view"
     a = _png(client.get(url + ".png", params={"size": 96}))
