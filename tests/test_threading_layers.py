@@ -15,11 +15,11 @@ SCRIPT = textwrap.dedent("""
     vol = np.random.default_rng(0).random((16, 18, 20))
     spec = fvr.prepare(vol)
     views = [fvr.View(a, 10, 0) for a in range(0, 360, 45)]
-    ref = [fvr.render(spec, v) for v in views]
+    ref = [fvr.render(spec, v, clip=k % 2 == 1) for k, v in enumerate(views)]  # both parallel kernels
     bad = []
     def work(k):
         for _ in range(5):
-            if not np.array_equal(fvr.render(spec, views[k]), ref[k]):
+            if not np.array_equal(fvr.render(spec, views[k], clip=k % 2 == 1), ref[k]):
                 bad.append(k)
     ts = [threading.Thread(target=work, args=(k,)) for k in range(len(views))]
     [t.start() for t in ts]; [t.join() for t in ts]
