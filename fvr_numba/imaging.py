@@ -32,6 +32,10 @@ WEBP_QUALITY = 80
 #: Transmission at the top of the window in x-ray mode when ``k`` is automatic.
 XRAY_FLOOR = 0.03
 AUTO_PERCENTILES = (0.5, 99.8)
+#: Pixels the automatic window looks at: a larger image is subsampled on a regular grid (the
+#: percentiles of 65k pixels are as good for display, and np.percentile of a 512^2 frame took
+#: 1.2 ms, a third of the display step).
+AUTO_SAMPLES = 1 << 16
 
 MEDIA_TYPES = {"png": "image/png", "webp": "image/webp", "jpg": "image/jpeg", "jpeg": "image/jpeg",
                "gif": "image/gif"}
@@ -58,12 +62,22 @@ def parse_window(window):
 def auto_window(img: np.ndarray) -> tuple[float, float]:
     """Robust (lo, hi) of an image: its 0.5 and 99.8 percentiles (every channel together)."""
     a = np.asarray(img)
-    if a.ndim >= 2 and a.shape[0] * a.shape[1] > 300_000:
-        a = a[::2, ::2]  # the percentiles of a 2x-subsampled image are as good, 4x cheaper
+    rgb = a.ndim in (3, 4) and a.shape[-1] == 3 and (a.ndim == 4 or a.shape[0] > 3)
+    ay = a.ndim - (3 if rgb else 2)  # the image rows' axis: (H, W), (H, W, 3), (N, H, W), (N, H, W, 3)
+    if ay >= 0 and a.size > AUTO_SAMPLES * (3 if rgb else 1):
+        s = math.ceil(math.sqrt(a.size / (3 if rgb else 1) / AUTO_SAMPLES))
+        idx = [slice(None)] * a.ndim
+        idx[ay] = idx[ay + 1] = slice(None, None, s)
+        a = a[tuple(idx)]
     a = a[np.isfinite(a)] if not np.isfinite(a).all() else a.ravel()
     if a.size == 0:
         return 0.0, 1.0
-    lo, hi = (float(v) for v in np.percentile(a, AUTO_PERCENTILES))
+    # numpy's "linear" percentiles from a sorted copy: np.sort is vectorised (AVX-512 on this
+    # machine) and 4x faster than the partition np.percentile uses (0.2 vs 0.9 ms at 65k)
+    v = np.sort(a)
+    n = v.size
+    lo, hi = (float(v[int(q)]) + (q - int(q)) * (float(v[min(int(q) + 1, n - 1)]) - float(v[int(q)]))
+              for q in (pc / 100.0 * (n - 1) for pc in AUTO_PERCENTILES))
     if not hi > lo:
         hi = lo + max(abs(lo) * 1e-6, 1e-12)
         if hi == lo:

@@ -131,3 +131,19 @@ def test_auto_window_of_rgb_starts_at_zero():
     a = np.stack([_ramp() - 10.0] * 3, axis=-1)  # a little undershoot, as band-limited light has
     px, info = imaging.to_uint8(a)
     assert info["window"][0] == 0.0 and px[0, 0, 0] == 0
+
+
+@pytest.mark.parametrize("shape", [(20, 30), (300, 300), (512, 512, 3), (12, 128, 128), (4, 200, 200, 3)])
+def test_auto_window_matches_the_percentiles(shape):
+    """The automatic window is numpy's 0.5 / 99.8 percentiles: exactly for images up to
+    AUTO_SAMPLES pixels, within 2 % of the range on a regular subsample of larger ones (also
+    for RGB images and for the film stacks of ``fvr turntable``)."""
+    rng = np.random.default_rng(1)
+    a = (rng.gamma(2.0, size=shape) + np.linspace(0, 3, shape[1] if len(shape) == 2 else shape[-2])[
+        (...,) + ((None,) if len(shape) in (3, 4) and shape[-1] == 3 else ())]).astype(np.float32)
+    lo, hi = imaging.auto_window(a)
+    want = np.percentile(a, imaging.AUTO_PERCENTILES)
+    if a.size <= imaging.AUTO_SAMPLES:
+        assert np.allclose((lo, hi), want, rtol=1e-6, atol=1e-6)
+    else:
+        assert np.all(np.abs(np.array([lo, hi]) - want) <= 0.02 * (want[1] - want[0])), ((lo, hi), want)
