@@ -147,3 +147,20 @@ def test_auto_window_matches_the_percentiles(shape):
         assert np.allclose((lo, hi), want, rtol=1e-6, atol=1e-6)
     else:
         assert np.all(np.abs(np.array([lo, hi]) - want) <= 0.02 * (want[1] - want[0])), ((lo, hi), want)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (7, 5), (64, 33), (5, 9, 3), (128, 96, 3)])
+def test_png_writer_round_trips(shape):
+    """The PNG writer's bytes decode (Pillow) to the same pixels, grey and RGB, any size, and
+    are about as small as Pillow's own at the same zlib level."""
+    rng = np.random.default_rng(2)
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    smooth = (127 + 100 * np.sin(xx / 7.0) * np.cos(yy / 5.0)).astype(np.uint8)
+    px = smooth if len(shape) == 2 else np.stack([smooth, smooth[::-1], 255 - smooth], axis=2)
+    px = px ^ (rng.random(shape) < 0.01).astype(np.uint8)  # a little noise
+    data = imaging.encode(px, "png")
+    back = np.asarray(Image.open(io.BytesIO(data)))
+    assert back.dtype == np.uint8 and np.array_equal(back, px)
+    bio = io.BytesIO()
+    Image.fromarray(px).save(bio, format="PNG", compress_level=imaging.PNG_COMPRESS_LEVEL)
+    assert len(data) <= 1.1 * len(bio.getvalue()) + 64
