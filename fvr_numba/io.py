@@ -3,10 +3,13 @@ a DICOM series uploaded as a ``.zip`` of slices.
 
 Every reader returns ``(volume, meta)``: a 3D numpy array in memory order (z, y, x) and a dict
 with ``format``, ``spacing`` (dz, dy, dx) and ``dtype`` (the file's own dtype).  A header that
-states the voxel axes' directions (NIfTI sform/qform, NRRD ``space directions``, MRC
-MAPC/MAPR/MAPS) has the array reordered and flipped so its axes run along +x, +y, +z of the
-file's physical frame (:func:`_canonical`; ``meta["reoriented"]`` says what was done): a
-volume stored radiologically or sagittally is then never rendered as its mirror image.  Spacing comes
+states the voxel axes' directions (NIfTI sform/qform, NRRD ``space directions``, DICOM
+ImageOrientationPatient, MRC MAPC/MAPR/MAPS) has the array reordered and flipped so its axes
+run along +x, +y, +z of one patient frame, DICOM's LPS (x to the patient's left, y posterior,
+z superior; NIfTI's RAS and the other NRRD spaces are converted) (:func:`_canonical`;
+``meta["reoriented"]`` says what was done): a volume stored radiologically, sagittally or in
+another container is then never rendered as its mirror image, and the same scan gives the
+same views from DICOM, NIfTI or NRRD.  Spacing comes
 from the header (NRRD ``spacings``/``space directions``, NIfTI ``pixdim`` in mm, MRC voxel size,
 DICOM ``PixelSpacing`` and the slice positions); a header whose spacing is zero, negative or not
 a number is refused (:class:`VolumeError`) rather than silently replaced by 1.
@@ -229,7 +232,7 @@ SHEAR_TOL = 1e-3
 
 def _canonical(arr: np.ndarray, directions, what: str, source: str):
     """Reorder and flip the axes of ``arr`` (z, y, x memory order) so that its index axes x, y, z
-    run along +x, +y, +z of the file's physical frame (RAS for NIfTI, the NRRD space's own axes).
+    run along +x, +y, +z of the physical frame ``directions`` is given in (LPS for patients).
 
     ``directions[:, i]`` is the physical step of index axis i (i = x, y, z; the NIfTI affine's
     first three columns).  Each index axis goes to the physical axis it is closest to (greatest
@@ -267,6 +270,13 @@ def _canonical(arr: np.ndarray, directions, what: str, source: str):
     if flips:
         done.append("flipped " + ", ".join("xyz"[p] for p in flips))
     return np.ascontiguousarray(out.transpose(2, 1, 0)), (steps[2], steps[1], steps[0]), "; ".join(done)
+
+
+#: x, y, z sign of each anatomical frame relative to LPS (DICOM's patient frame, the one the
+#: readers return): NIfTI's world is RAS; NRRD names its space.
+_TO_LPS = {"RAS": (-1.0, -1.0, 1.0), "LAS": (1.0, -1.0, 1.0), "LPS": (1.0, 1.0, 1.0)}
+_NRRD_SPACES = {"right-anterior-superior": "RAS", "ras": "RAS", "left-anterior-superior": "LAS", "las": "LAS",
+                "left-posterior-superior": "LPS", "lps": "LPS"}
 
 
 def parse_spacing(text) -> tuple[float, float, float]:
@@ -553,9 +563,10 @@ def read_nrrd(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape)
     meta = {"format": "nrrd", "spacing": spacing, "dtype": str(arr.dtype.newbyteorder("=")), "reoriented": ""}
     if "space directions" in h and len(_nrrd_vectors(h["space directions"])[0]) == 3:
-        # index axes onto the space's axes (x, y, z of e.g. left-posterior-superior)
+        # index axes onto LPS for an anatomical space, else onto the space's own x, y, z
         vecs = np.array(_nrrd_vectors(h["space directions"]), dtype=np.float64)
-        arr, steps, meta["reoriented"] = _canonical(arr, vecs.T, what, "space directions")
+        frame = _NRRD_SPACES.get(h.get("space", "").strip().lower(), "LPS")
+        arr, steps, meta["reoriented"] = _canonical(arr, np.diag(_TO_LPS[frame]) @ vecs.T, what, "space directions")
         if given is None:
             meta["spacing"] = _spacing(steps, what, "space directions")
     return _finish(arr, what), meta
@@ -678,9 +689,11 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
             "reoriented": ""}
     hdr = img.header
     if int(hdr["sform_code"]) > 0 or int(hdr["qform_code"]) > 0:
-        # the voxel-to-world affine is given (sform preferred, as nibabel does): voxels in RAS
-        # order; without either code the NIfTI standard's i * pixdim frame is taken as is
-        arr, steps, meta["reoriented"] = _canonical(arr, img.affine[:3, :3], what, "affine")
+        # the voxel-to-world affine is given (sform preferred, as nibabel does; its world is
+        # RAS): voxels in LPS order; without either code the NIfTI standard's i * pixdim frame
+        # is taken as is
+        D = np.diag(_TO_LPS["RAS"]) @ img.affine[:3, :3]
+        arr, steps, meta["reoriented"] = _canonical(arr, D, what, "affine")
         if given is None:
             meta["spacing"] = tuple(v * _NIFTI_MM.get(units, 1.0) for v in _spacing(steps, what, "affine"))
     return _finish(arr, what), meta
@@ -838,7 +851,8 @@ def _dicom_slice(ds, label: str, what: str) -> dict:
 
 
 def _dicom_geometry(slices: list, what: str):
-    """Sort the slices along the slice normal; returns (order, (dz, dy, dx))."""
+    """Sort the slices along the slice normal; returns (order, (dz, dy, dx), LPS directions of
+    the index axes x, y, z as columns)."""
     sizes = sorted({s["size"] for s in slices})
     if len(sizes) > 1:
         shown = ", ".join(f"{r}x{c}" for r, c in sizes[:4])
@@ -882,7 +896,10 @@ def _dicom_geometry(slices: list, what: str):
         raise VolumeError(f"{what}: the slice positions step {angle:.2f} degrees off the slice normal (a gantry "
                           f"tilt): a sheared grid; resample it to a rectangular grid first")
     dy, dx = ps0  # PixelSpacing is (between rows, between columns)
-    return order, _spacing((dz, dy, dx), what, "PixelSpacing and the slice positions")
+    # the patient-frame (LPS) step of each index axis: x along a row, y down the columns, z
+    # along the normal (in the sorted order)
+    directions = np.column_stack([r * dx, c * dy, normal * dz])
+    return order, _spacing((dz, dy, dx), what, "PixelSpacing and the slice positions"), directions
 
 
 def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int | None = None, spacing=None):
@@ -892,8 +909,9 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     ImageOrientationPatient's row and column directions); the spacing is (the uniform step
     between positions, PixelSpacing's row spacing, its column spacing) in mm; values are
     ``stored * RescaleSlope + RescaleIntercept`` (Hounsfield units for CT), int16 when that is
-    exact, else float32.  Axis 2 runs along the rows' direction, axis 1 along the columns',
-    axis 0 along the normal.  Directories and members that are not DICOM images (no ``DICM``
+    exact, else float32.  The stacked axes (2 along the rows' direction, 1 along the columns',
+    0 along the normal) are then put onto LPS by nearest axes (an axial series stays as stored;
+    ``meta["reoriented"]``).  Directories and members that are not DICOM images (no ``DICM``
     preamble, ``DICOMDIR``, reports without pixels) are ignored; member names are never paths.
 
     The archive is bounded before anything is inflated: at most :data:`MAX_ZIP_ENTRIES` entries;
@@ -984,7 +1002,7 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
         raise VolumeError(f"{what}: a volume needs at least 2 slices, the archive holds {len(slices)}")
     rows, cols = slices[0]["size"]
     _check_shape((len(slices), rows, cols), np.dtype("f4"), max_voxels, what)
-    order, sp = _dicom_geometry(slices, what)
+    order, _, directions = _dicom_geometry(slices, what)
     modality = str(slices[0]["ds"].get("Modality", ""))[:16]
     # integer rescale of (at most) 16-bit pixels stays integer (int16 when it fits: CT in HU)
     integral = all(float(s["slope"]).is_integer() and float(s["intercept"]).is_integer()
@@ -1010,8 +1028,12 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     if integral:
         lo, hi = (int(out.min()), int(out.max())) if out.size else (0, 0)
         out = out.astype(np.int16 if -32768 <= lo and hi <= 32767 else np.int32)
-    meta = {"format": "dicom", "spacing": spacing if spacing is not None else sp, "dtype": str(out.dtype),
-            "slices": len(slices), "skipped": skipped, "modality": modality}
+    # onto LPS by nearest axes: an axial series stays as it is, sagittal and coronal ones are
+    # turned so every series of a patient gives the same views
+    out, steps, reoriented = _canonical(out, directions, what, "ImageOrientationPatient")
+    meta = {"format": "dicom", "spacing": spacing if spacing is not None else _spacing(steps, what, "PixelSpacing"),
+            "dtype": str(out.dtype), "slices": len(slices), "skipped": skipped, "modality": modality,
+            "reoriented": reoriented}
     return _finish(out, what), meta
 
 

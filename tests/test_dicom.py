@@ -121,6 +121,30 @@ def test_descending_positions_and_an_oblique_orientation(tmp_path):
     assert np.array_equal(vol[-1], _stored(0).astype(np.int32) - 1024)
 
 
+def test_sagittal_and_coronal_series_come_back_in_lps(tmp_path):
+    """One chiral object (LPS voxel order) acquired as axial, sagittal and coronal series reads
+    back as the same voxels with the same spacing: the readers put every series onto LPS."""
+    v = (np.arange(6 * 7 * 8).reshape(6, 7, 8) * 7 % 251).astype(np.int16)  # (z, y, x), LPS
+    nz, ny, nx = v.shape
+    sx, sy, sz = 0.6, 0.8, 1.5
+    # (iop, dz, pixel_spacing (rows, cols), slice k's pixels[j, i]); positions step along r x c
+    setups = {
+        "axial": ((1, 0, 0, 0, 1, 0), sz, (sy, sx), lambda k: v[k]),  # rows -> +y, cols -> +x, normal +z
+        # rows along +y (posterior), columns along -z: normal (0,1,0) x (0,0,-1) = -x
+        "sagittal": ((0, 1, 0, 0, 0, -1), sx, (sz, sy), lambda k: v[::-1, :, nx - 1 - k]),
+        # rows along +x, columns along -z: normal (1,0,0) x (0,0,-1) = +y
+        "coronal": ((1, 0, 0, 0, 0, -1), sy, (sz, sx), lambda k: v[::-1, k, :]),
+    }
+    counts = {"axial": nz, "sagittal": nx, "coronal": ny}
+    for name, (iop, dz, ps, pixels) in setups.items():
+        members = [(f"s/{k}.dcm", dicom_slice(k, shape=pixels(k).shape, iop=iop, dz=dz, pixel_spacing=ps,
+                                                pixels=pixels(k), intercept=0.0)) for k in range(counts[name])]
+        vol, meta = read(tmp_path, zip_series(members))
+        assert np.array_equal(vol, v), name
+        assert meta["spacing"] == pytest.approx((sz, sy, sx)), name
+        assert (meta["reoriented"] == "") == (name == "axial"), (name, meta["reoriented"])
+
+
 def test_fractional_rescale_gives_float32(tmp_path):
     vol, meta = read(tmp_path, zip_series(series(slope=0.5, intercept=-10.25, unsigned=True)))
     assert vol.dtype == np.float32 and meta["dtype"] == "float32"

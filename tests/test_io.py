@@ -82,25 +82,25 @@ def _chiral(shape=(7, 6, 5)):
     return np.arange(np.prod(shape), dtype=np.int16).reshape(shape) ** 2 % 251
 
 
-@pytest.mark.parametrize("storage", ["ras", "flip_x", "flip_yz", "sagittal"])
+@pytest.mark.parametrize("storage", ["lps", "ras", "flip_z", "sagittal"])
 def test_nifti_orientation_never_mirrors(tmp_path, storage):
-    """The same physical object stored flipped or with another axis order (and an affine that
-    says so) reads back as the same voxels in RAS order with the same spacing, so it is never
-    rendered as its mirror image; sform or qform alone both count."""
+    """The same physical object stored in LPS, RAS, flipped or with another axis order (and an
+    affine, in NIfTI's RAS world, that says so) reads back as the same voxels in LPS order
+    with the same spacing, so it is never rendered as its mirror image; sform or qform alone
+    both count."""
     nib = pytest.importorskip("nibabel")
-    v = _chiral()  # (z, y, x) in RAS
+    v = _chiral()  # (z, y, x) in LPS: x to the patient's left, y posterior, z superior
     sp = np.array([0.5, 0.75, 2.0])  # x, y, z
     xyz = v.transpose(2, 1, 0)
-    A = np.diag(np.r_[sp, 1.0])
-    if storage == "flip_x":  # radiological (LAS): index i runs right to left
-        xyz, A[0, 0] = xyz[::-1], -sp[0]
-    elif storage == "flip_yz":
-        xyz = xyz[:, ::-1, ::-1]
-        A[1, 1], A[2, 2] = -sp[1], -sp[2]
-    elif storage == "sagittal":  # stored as (y, z, x): index i = A, j = S, k = R
+    A = np.diag([-sp[0], -sp[1], sp[2], 1.0])  # LPS voxels in the RAS world
+    if storage == "ras":  # the usual NIfTI storage: i runs right, j anterior
+        xyz, A[0, 0], A[1, 1] = xyz[::-1, ::-1], sp[0], sp[1]
+    elif storage == "flip_z":
+        xyz, A[2, 2] = xyz[:, :, ::-1], -sp[2]
+    elif storage == "sagittal":  # stored as (y, z, x): index i = posterior, j = superior, k = left
         xyz = xyz.transpose(1, 2, 0)
         A[:3, :3] = 0
-        A[1, 0], A[2, 1], A[0, 2] = sp[1], sp[2], sp[0]
+        A[1, 0], A[2, 1], A[0, 2] = -sp[1], sp[2], -sp[0]
     for code in ("sform", "qform"):
         img = nib.Nifti1Image(np.ascontiguousarray(xyz), None)
         getattr(img, f"set_{code}")(A, code=1)
@@ -108,7 +108,7 @@ def test_nifti_orientation_never_mirrors(tmp_path, storage):
         out, meta = fio.read_volume(tmp_path / f"{code}.nii")
         assert np.array_equal(out, v), (storage, code)
         assert np.allclose(meta["spacing"], sp[::-1]), (storage, code, meta["spacing"])
-        assert (meta["reoriented"] == "") == (storage == "ras")
+        assert (meta["reoriented"] == "") == (storage == "lps")
     # without sform/qform codes the stored frame is taken as is (the NIfTI standard's method 1)
     img = nib.Nifti1Image(np.ascontiguousarray(xyz), None)
     img.set_sform(A, code=0)
@@ -124,14 +124,36 @@ def test_nifti_oblique_and_sheared(tmp_path):
     t = np.radians(10)
     rot = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
     A = np.eye(4)
-    A[:3, :3] = rot * 2.0  # oblique, rectangular: a rigid rotation of the voxel grid, kept as is
+    A[:3, :3] = np.diag([-1.0, -1.0, 1.0]) @ rot * 2.0  # LPS voxels turned 10 degrees: kept as is
     nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), A), tmp_path / "o.nii")
     out, meta = fio.read_volume(tmp_path / "o.nii")
-    assert np.array_equal(out, v) and np.allclose(meta["spacing"], (2.0, 2.0, 2.0))
+    assert np.array_equal(out, v) and np.allclose(meta["spacing"], (2.0, 2.0, 2.0)) and meta["reoriented"] == ""
     A[:3, :3] = np.array([[1, 0.2, 0], [0, 1, 0], [0, 0, 1]])  # sheared
     nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), A), tmp_path / "s.nii")
     with pytest.raises(fio.VolumeError, match="not perpendicular"):
         fio.read_volume(tmp_path / "s.nii")
+
+
+def test_one_scan_one_frame_across_containers(tmp_path):
+    """The same LPS-ordered voxels written as NIfTI (RAS world) and as NRRD in RAS and LPS
+    spaces read back identically."""
+    nib = pytest.importorskip("nibabel")
+    v = _chiral().astype(np.int16)
+    xyz = v.transpose(2, 1, 0)
+    img = nib.Nifti1Image(np.ascontiguousarray(xyz[::-1, ::-1]), np.diag([1.0, 1.0, 1.0, 1.0]))  # RAS-stored
+    nib.save(img, tmp_path / "a.nii")
+    outs = [fio.read_volume(tmp_path / "a.nii")[0]]
+    nz, ny, nx = v.shape
+    for space, data, dirs in (("left-posterior-superior", v, "(1,0,0) (0,1,0) (0,0,1)"),
+                              ("right-anterior-superior", v[:, ::-1, ::-1], "(1,0,0) (0,1,0) (0,0,1)"),
+                              ("right-anterior-superior", v, "(-1,0,0) (0,-1,0) (0,0,1)")):
+        p = tmp_path / "b.nrrd"
+        hdr = (f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx} {ny} {nz}\nendian: little\nencoding: raw\n"
+               f"space: {space}\nspace directions: {dirs}\n\n").encode()
+        p.write_bytes(hdr + np.ascontiguousarray(data).astype("<i2").tobytes())
+        outs.append(fio.read_volume(p)[0])
+    for out in outs:
+        assert np.array_equal(out, v)
 
 
 def test_nrrd_space_directions_flips_and_permutations(tmp_path):
@@ -190,8 +212,8 @@ def test_nifti(tmp_path):
     for name in ("a.nii", "a.nii.gz"):
         nib.save(img, tmp_path / name)
         out, meta = fio.read_volume(tmp_path / name)
-        assert np.array_equal(out, v), name
-        assert meta["spacing"] == (2.0, 0.75, 0.5)
+        assert np.array_equal(out, v[:, ::-1, ::-1]), name  # RAS-stored -> the readers' LPS
+        assert meta["spacing"] == (2.0, 0.75, 0.5) and meta["reoriented"] == "flipped x, y"
     # a 4D image with one time point is a 3D volume
     nib.save(nib.Nifti1Image(v.transpose(2, 1, 0)[..., None].copy(), np.eye(4)), tmp_path / "t.nii.gz")
     out, _ = fio.read_volume(tmp_path / "t.nii.gz")

@@ -113,7 +113,8 @@ def _format_payloads(tmp_path):
     out["nrrd"] = ("p.nrrd", hdr.encode() + gzip.compress(v.astype("<i2").tobytes()), {})
     out["raw"] = ("p.raw", v.astype(">i2").tobytes(), {"shape": f"{nz},{ny},{nx}", "dtype": "int16", "byteorder": "big"})
     nib = pytest.importorskip("nibabel")
-    nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), np.eye(4)), tmp_path / "p.nii.gz")
+    # voxels in the readers' LPS order: i to the left, j posterior (NIfTI's world is RAS)
+    nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), np.diag([-1.0, -1.0, 1.0, 1.0])), tmp_path / "p.nii.gz")
     out["nii.gz"] = ("p.nii.gz", (tmp_path / "p.nii.gz").read_bytes(), {})
     mrcfile = pytest.importorskip("mrcfile")
     with mrcfile.new(tmp_path / "p.mrc") as m:
@@ -147,22 +148,22 @@ def test_upload_every_format_and_view(client, tmp_path):
 
 
 def test_reoriented_files_render_the_same_picture(client, tmp_path):
-    """One chiral object stored three ways -- as is (.npy), radiologically flipped in a NIfTI
-    whose affine says so, and axis-swapped and flipped in a NRRD whose space directions say so
-    -- gives one picture: the service never shows a mirror image; the record says what the
-    reader did."""
+    """One chiral object (LPS voxel order) stored three ways -- as is (.npy), in the usual RAS
+    order of a NIfTI whose affine says so, and axis-swapped and flipped in a NRRD whose space
+    directions say so -- gives one picture: the service never shows a mirror image; the record
+    says what the reader did."""
     nib = pytest.importorskip("nibabel")
     v = _phantom(dtype=np.int16)
     z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in v.shape], indexing="ij")
     v[(x + 0.2) ** 2 + (y + 0.3) ** 2 + (z - 0.4) ** 2 < 0.05] += 70  # no mirror symmetry left
     xyz = v.transpose(2, 1, 0)
-    nii = nib.Nifti1Image(np.ascontiguousarray(xyz[::-1]), np.diag([-1.0, 1.0, 1.0, 1.0]))  # LAS
-    nib.save(nii, tmp_path / "las.nii")
+    nii = nib.Nifti1Image(np.ascontiguousarray(xyz[::-1, ::-1]), np.eye(4))  # RAS: i right, j anterior
+    nib.save(nii, tmp_path / "ras.nii")
     stored = np.ascontiguousarray(v[::-1].transpose(1, 0, 2))  # axes (y, z, x), z reversed
     ny, nz, nx = stored.shape
     hdr = (f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx} {nz} {ny}\nendian: little\nencoding: raw\n"
-           "space: right-anterior-superior\nspace directions: (1,0,0) (0,0,-1) (0,1,0)\n\n").encode()
-    payloads = {"npy": ("c.npy", _npy_bytes(v)), "nii": ("las.nii", (tmp_path / "las.nii").read_bytes()),
+           "space: left-posterior-superior\nspace directions: (1,0,0) (0,0,-1) (0,1,0)\n\n").encode()
+    payloads = {"npy": ("c.npy", _npy_bytes(v)), "nii": ("ras.nii", (tmp_path / "ras.nii").read_bytes()),
                 "nrrd": ("c.nrrd", hdr + stored.astype("<i2").tobytes())}
     images, recs = {}, {}
     for fmt, (name, data) in payloads.items():
@@ -171,7 +172,7 @@ def test_reoriented_files_render_the_same_picture(client, tmp_path):
         recs[fmt] = _wait_ready(client, r.json()["id"])
         images[fmt] = _png(client.get(f"/api/volumes/{recs[fmt]['id']}/view.png",
                                       params={"azimuth": 35, "elevation": 20, "roll": 10}))
-    assert recs["npy"]["reoriented"] == "" and recs["nii"]["reoriented"] == "flipped x"
+    assert recs["npy"]["reoriented"] == "" and recs["nii"]["reoriented"] == "flipped x, y"
     assert "flipped" in recs["nrrd"]["reoriented"] and "->" in recs["nrrd"]["reoriented"]
     for fmt in ("nii", "nrrd"):
         assert recs[fmt]["shape"] == list(v.shape)
