@@ -143,7 +143,7 @@ def _png(px: np.ndarray, level: int) -> bytes:
 
     Pillow's PNG writer picks a filter per row by trying them all, which cost more than the
     compression itself at level 1 (2.2 ms of a 512^2 grey frame, against 1.0 ms for numpy's
-    row difference plus zlib here, at the same size within 2 %)."""
+    row difference plus zlib here, for files 1.5-3.5 % larger)."""
     h, w = px.shape[:2]
     rows = px.reshape(h, -1)
     f = np.empty((h, rows.shape[1] + 1), dtype=np.uint8)

@@ -133,7 +133,7 @@ class Record:
     created: float = field(default_factory=time.time)
     source: str = "upload"
     prepare_seconds: float | None = None
-    reoriented: str = ""  # what the reader did to put the file's axes in one right-handed frame
+    reoriented: str = ""  # what the reader did to put the file's axes onto LPS (io._canonical)
     # not serialised
     _t0: float = 0.0
     _estimate: float = 1.0
