@@ -150,8 +150,6 @@ def small_weight(density: np.ndarray, padded, f: Filter) -> float:
     return s1 / s2 if s2 > 0 else 1.0
 
 
-
-
 def _dphi(t, f: Filter) -> np.ndarray:
     """d phi / dt, analytic: d/dt I0(beta sqrt(1-u^2)) with u = 2t/w."""
     t = np.asarray(t, dtype=np.float64)

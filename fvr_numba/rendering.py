@@ -243,10 +243,10 @@ def _footprint_edges(shape, spacing, R, margin) -> np.ndarray:
     return np.array(rows, dtype=np.float64)
 
 
-def _clip_margin(spec: Spectrum, p: float) -> float:
-    """The band-limited edge of the volume is about a voxel wide: keep one voxel or one pixel,
-    whichever is larger, beyond the box's outline."""
-    return max(p, min(spec.spacing))
+def _clip_edges(spec: Spectrum, view: View, p: float) -> np.ndarray:
+    """What ``clip=True`` keeps: the box's outline dilated by one voxel or one pixel, whichever
+    is larger (the band-limited edge of the volume is about a voxel wide)."""
+    return _footprint_edges(spec.shape, spec.spacing, view.matrix, max(p, min(spec.spacing)))
 
 
 def footprint_mask(spec: Spectrum, view=View(), size=None, *, pixel_size=None, center=None,
@@ -255,16 +255,14 @@ def footprint_mask(spec: Spectrum, view=View(), size=None, *, pixel_size=None, c
     centre lies within one voxel (or pixel, if larger) of the projection of the volume's box.
     The same arguments as :func:`render` (a preview's mask has the preview's size)."""
     view, size, p, cen, _, _ = _check_common(spec, view, size, pixel_size, center, 0.0, "linear", None, None, preview)
-    if preview:
-        size, p = ((size[0] + 1) // 2, (size[1] + 1) // 2), 2.0 * p
     ones = np.ones((size[0], size[1], 1), dtype=np.float32)
-    edges = _footprint_edges(spec.shape, spec.spacing, view.matrix, _clip_margin(spec, p))
     with parallel_section():
-        KI._clip_outside(ones, edges, p, cen[0], cen[1])
+        KI._clip_outside(ones, _clip_edges(spec, view, p), p, cen[0], cen[1])
     return ones[:, :, 0] > 0
 
 
 def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview):
+    """Validated arguments; size and pixel size are the returned image's (a preview's)."""
     if not isinstance(spec, Spectrum):
         raise TypeError(f"expected a Spectrum from fvr_numba.prepare, got {type(spec).__name__}")
     view = as_view(view)
@@ -285,6 +283,9 @@ def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mod
     check_ambient(ambient)
     if preview not in (False, True):
         raise TypeError(f"preview must be True or False, got {preview!r}")
+    if preview:  # the returned image: half the pixels per axis, each twice as large
+        size = ((size[0] + 1) // 2, (size[1] + 1) // 2)
+        p = 2.0 * p
     return view, size, p, cen, c, lights
 
 
@@ -343,12 +344,8 @@ def render(
     )
     if clip not in (False, True):
         raise TypeError(f"clip must be True or False, got {clip!r}")
-    if preview:
-        size = ((size[0] + 1) // 2, (size[1] + 1) // 2)
-        p = 2.0 * p
     plan = _plan(spec, view.matrix, size, p, cen, c, depth_cue_mode, ambient, lights)
-    edges = _footprint_edges(spec.shape, spec.spacing, view.matrix, _clip_margin(spec, p)) if clip else None
-    img, st = _execute(spec, plan, size, adaptive, edges, p, cen)
+    img, st = _execute(spec, plan, size, adaptive, _clip_edges(spec, view, p) if clip else None, p, cen)
     if stats:
         return img, st
     return img
