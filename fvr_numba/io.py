@@ -230,6 +230,16 @@ def _finish(arr: np.ndarray, what: str) -> np.ndarray:
 SHEAR_TOL = 1e-3
 
 
+def _check_perpendicular(unit: np.ndarray, what: str, source: str) -> None:
+    """Refuse a sheared grid: the unit axis vectors (columns of ``unit``) must be perpendicular
+    (a gantry tilt, say, cannot be rendered without resampling)."""
+    cos = np.abs(unit.T @ unit - np.eye(unit.shape[1]))
+    if cos.max() > SHEAR_TOL:
+        angle = math.degrees(math.asin(min(1.0, float(cos.max()))))
+        raise VolumeError(f"{what}: the {source} axes are not perpendicular (sheared by {angle:.2f} degrees, "
+                          f"e.g. a gantry tilt); resample the volume to a rectangular grid first")
+
+
 def _canonical(arr: np.ndarray, directions, what: str, source: str):
     """Reorder and flip the axes of ``arr`` (z, y, x memory order) so that its index axes x, y, z
     run along +x, +y, +z of the physical frame ``directions`` is given in (LPS for patients).
@@ -246,11 +256,7 @@ def _canonical(arr: np.ndarray, directions, what: str, source: str):
     if not np.all(np.isfinite(D)) or np.any(lengths <= 0):
         raise VolumeError(f"{what}: {source} has a zero or non-finite axis: {D.T.tolist()}")
     unit = D / lengths
-    cos = np.abs(unit.T @ unit - np.eye(3))
-    if cos.max() > SHEAR_TOL:
-        angle = math.degrees(math.asin(min(1.0, float(cos.max()))))
-        raise VolumeError(f"{what}: the {source} axes are not perpendicular (sheared by {angle:.2f} degrees, "
-                          f"e.g. a gantry tilt); resample the volume to a rectangular grid first")
+    _check_perpendicular(unit, what, source)
     target = [-1, -1, -1]  # physical axis of each index axis
     free = [0, 1, 2]
     for i in sorted(range(3), key=lambda k: -np.abs(unit[:, k]).max()):
@@ -470,12 +476,7 @@ def _nrrd_spacing(h: dict, what: str) -> tuple[float, float, float]:
         a = np.array(vecs, dtype=np.float64)
         lengths = np.linalg.norm(a, axis=1)
         sp = _spacing(lengths[::-1], what, "space directions")
-        unit = a / lengths[:, None]
-        cos = np.abs(unit @ unit.T - np.eye(len(a)))
-        if cos.max() > 1e-3:
-            angle = math.degrees(math.asin(min(1.0, float(cos.max()))))
-            raise VolumeError(f"{what}: the space directions are not perpendicular (sheared by {angle:.2f} degrees, "
-                              f"e.g. a gantry tilt); resample the volume to a rectangular grid first")
+        _check_perpendicular((a / lengths[:, None]).T, what, "space directions")
         return sp
     if "spacings" in h:
         parts = h["spacings"].split()
@@ -562,9 +563,10 @@ def read_nrrd(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
             raise VolumeError(f"{what}: unsupported encoding {h['encoding']!r} (raw, gzip, bzip2, ascii)")
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape)
     meta = {"format": "nrrd", "spacing": spacing, "dtype": str(arr.dtype.newbyteorder("=")), "reoriented": ""}
-    if "space directions" in h and len(_nrrd_vectors(h["space directions"])[0]) == 3:
+    vecs = _nrrd_vectors(h["space directions"]) if "space directions" in h else None  # checked above
+    if vecs is not None and len(vecs[0]) == 3:
         # index axes onto LPS for an anatomical space, else onto the space's own x, y, z
-        vecs = np.array(_nrrd_vectors(h["space directions"]), dtype=np.float64)
+        vecs = np.array(vecs, dtype=np.float64)
         frame = _NRRD_SPACES.get(h.get("space", "").strip().lower(), "LPS")
         arr, steps, meta["reoriented"] = _canonical(arr, np.diag(_TO_LPS[frame]) @ vecs.T, what, "space directions")
         if given is None:
