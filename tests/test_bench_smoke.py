@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 
-from bench import common, core, peers, scaling, table1
+from bench import common, core, floor, peers, scaling, table1
 
 
 def _load(out, name):
@@ -44,6 +44,19 @@ def test_core_quick(tmp_path):
     assert r["error_db_vs_reference"]["max"] < -30
     assert r["float16_vs_float32_db"]["max"] < -40
     assert {c["verdict"] for c in r["checks"]} <= {"met", "MISSED", ""}
+
+
+def test_floor_quick(tmp_path):
+    floor.main(["--quick", "--out", str(tmp_path)])
+    r = _load(tmp_path, "floor")
+    ms = r["ms_median"]
+    assert set(ms) == {"fft512", "render", "execute", "in_cache", "own_fft", "w3", "w4", "w3_in_cache"}
+    assert all(v > 0 for v in ms.values())
+    # the shrunk slice keeps the samples (the comparison is per sample, same code path)
+    assert r["half_plane_samples_in_cache_mean"] >= r["half_plane_samples_mean"] > 0
+    d = r["derived"]
+    assert abs(d["render_over_fft512"] - ms["render"] / ms["fft512"]) < 1e-9
+    assert _finite(d["ns_per_sample_thread"]) and _finite(d["view_if_in_cache_over_fft512"])
 
 
 def test_peers_quick(tmp_path):
