@@ -1,5 +1,6 @@
-"""Volume readers: ``.npy``, ``.npz``, ``.nrrd``, ``.raw``, ``.nii``/``.nii.gz``, ``.mrc`` and
-a DICOM series uploaded as a ``.zip`` of slices.
+"""Volume readers: ``.npy``, ``.npz``, ``.nrrd``, ``.raw``, ``.nii``/``.nii.gz``, ``.mrc``,
+a DICOM series uploaded as a ``.zip`` of slices, and slice stacks (archives of image or raw
+slices, detached NRRD headers, multi-page TIFF: :mod:`fvr_numba.stacks`).
 
 Every reader returns ``(volume, meta)``: a 3D numpy array in memory order (z, y, x) and a dict
 with ``format``, ``spacing`` (dz, dy, dx) and ``dtype`` (the file's own dtype).  A header that
@@ -44,7 +45,7 @@ import numpy as np
 #: Voxel limit when the caller gives none (the service passes FVR_MAX_VOXELS).
 DEFAULT_MAX_VOXELS = 1 << 27
 #: Formats that :func:`read_volume` knows, by the name the service and the CLI use.
-FORMATS = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom")
+FORMATS = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff")
 _CHUNK = 1 << 20
 
 
@@ -422,22 +423,31 @@ for _names, _code in (
         _NRRD_TYPES[_n] = _code
 
 
-def _nrrd_header(fh, what: str) -> dict:
+def _nrrd_header(fh, what: str, detached: bool = False) -> dict:
+    """The header's fields (keys lower-cased).  A detached header (``.nhdr``) may end at the end
+    of its file, and ``data file: LIST`` takes the lines after it as the data files' names
+    (``fields["data file list"]``)."""
     magic = fh.readline(64)
     if not re.match(rb"^NRRD000[1-5]\r?\n$", magic):
         raise VolumeError(f"{what}: not a NRRD file (bad magic line)")
     fields = {}
+    listing = None
     total = len(magic)
     while True:
         line = fh.readline(4096)
         total += len(line)
         if total > 1 << 16:
             raise VolumeError(f"{what}: header too long")
+        if not line and detached:
+            break
         if not line:
             raise VolumeError(f"{what}: truncated header (no blank line before the data)")
         text = line.decode("latin-1").rstrip("\r\n")
         if text == "":
             break
+        if listing is not None:
+            listing.append(text.strip())
+            continue
         if text.startswith("#"):
             continue
         if ":=" in text:
@@ -445,7 +455,10 @@ def _nrrd_header(fh, what: str) -> dict:
         if ": " not in text:
             raise VolumeError(f"{what}: malformed header line {text[:60]!r}")
         key, value = text.split(": ", 1)
-        fields[key.strip().lower()] = value.strip()
+        key = key.strip().lower()
+        fields[key] = value.strip()
+        if key in ("data file", "datafile") and value.split()[:1] == ["LIST"]:
+            listing = fields["data file list"] = []
     return fields
 
 
@@ -489,78 +502,90 @@ def _nrrd_spacing(h: dict, what: str) -> tuple[float, float, float]:
 
 
 def read_nrrd(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
-    what = ".nrrd"
-    given = spacing
     with open(path, "rb") as fh:
-        h = _nrrd_header(fh, what)
-        for key in ("type", "dimension", "sizes", "encoding"):
-            if key not in h:
-                raise VolumeError(f"{what}: header lacks the required field {key!r}")
-        if "data file" in h or "datafile" in h:
-            raise VolumeError(f"{what}: detached data files are not supported; send a single .nrrd")
-        t = h["type"].lower()
-        if t not in _NRRD_TYPES:
-            raise VolumeError(f"{what}: unsupported type {h['type']!r}")
-        code = _NRRD_TYPES[t]
-        endian = h.get("endian", "little").lower()
-        if endian not in ("little", "big"):
-            raise VolumeError(f"{what}: endian must be little or big, got {endian!r}")
-        dtype = np.dtype(("<" if endian == "little" else ">") + code)
+        return read_nrrd_stream(fh, ".nrrd", max_voxels=max_voxels, spacing=spacing)
+
+
+def read_nrrd_stream(fh, what: str, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None, data_files=None):
+    """A NRRD from an open binary stream.  A header naming detached data files needs
+    ``data_files(h) -> stream`` that finds them (the slice-stack reader resolves them inside an
+    uploaded archive, :mod:`fvr_numba.stacks`); without it they are refused — never opened as
+    paths."""
+    given = spacing
+    h = _nrrd_header(fh, what, detached=data_files is not None)
+    for key in ("type", "dimension", "sizes", "encoding"):
+        if key not in h:
+            raise VolumeError(f"{what}: header lacks the required field {key!r}")
+    if "data file" in h or "datafile" in h:
+        if data_files is None:
+            raise VolumeError(f"{what}: detached data files are not supported here; send a single .nrrd, "
+                              "or an archive (.zip, .tar.gz) holding the .nhdr and its data files")
+        fh = data_files(h)
+    elif data_files is not None:
+        raise VolumeError(f"{what}: a detached header must name its data files (data file: ...)")
+    t = h["type"].lower()
+    if t not in _NRRD_TYPES:
+        raise VolumeError(f"{what}: unsupported type {h['type']!r}")
+    code = _NRRD_TYPES[t]
+    endian = h.get("endian", "little").lower()
+    if endian not in ("little", "big"):
+        raise VolumeError(f"{what}: endian must be little or big, got {endian!r}")
+    dtype = np.dtype(("<" if endian == "little" else ">") + code)
+    try:
+        dim = int(h["dimension"])
+        sizes = [int(s) for s in h["sizes"].split()]
+    except ValueError:
+        raise VolumeError(f"{what}: malformed dimension/sizes") from None
+    if len(sizes) != dim:
+        raise VolumeError(f"{what}: dimension {dim} but {len(sizes)} sizes")
+    shape = tuple(reversed(sizes))  # NRRD lists the fastest axis first
+    nbytes = _check_shape(shape, dtype, max_voxels, what)
+    spacing = given if given is not None else _nrrd_spacing(h, what)
+    enc = h["encoding"].lower()
+    try:
+        line_skip = int(h.get("line skip", h.get("lineskip", "0")))
+        byte_skip = int(h.get("byte skip", h.get("byteskip", "0")))
+    except ValueError:
+        raise VolumeError(f"{what}: malformed line/byte skip") from None
+    if line_skip < 0 or byte_skip < -1 or line_skip > 1 << 16 or byte_skip > 1 << 30:
+        raise VolumeError(f"{what}: invalid line/byte skip")
+    for _ in range(line_skip):
+        fh.readline(1 << 16)
+    if enc == "raw":
+        left = _remaining(fh)
+        if byte_skip == -1:
+            if left is None or left < nbytes:
+                raise VolumeError(f"{what}: truncated")
+            fh.seek(left - nbytes, os.SEEK_CUR)
+            left = nbytes
+        elif byte_skip:
+            fh.seek(byte_skip, os.SEEK_CUR)
+            left = None if left is None else left - byte_skip
+        if left is not None and left < nbytes:
+            raise VolumeError(
+                f"{what}: truncated: header declares sizes {sizes} {dtype} ({nbytes:,} bytes) "
+                f"but only {max(left, 0):,} bytes follow"
+            )
+        buf = _read_into(fh, nbytes, what)
+    elif enc in ("gzip", "gz", "bzip2", "bz2"):
+        if byte_skip > 0:
+            fh.seek(byte_skip, os.SEEK_CUR)
+        kind = "gzip" if enc in ("gzip", "gz") else "bzip2"
+        buf = _exact_decompressed(fh, kind, nbytes, what)
+    elif enc in ("ascii", "text", "txt"):
+        limit = max(64, 32 * (nbytes // dtype.itemsize))
+        text = fh.read(limit + 1)
+        if len(text) > limit:
+            raise VolumeError(f"{what}: ascii data larger than the declared sizes allow")
         try:
-            dim = int(h["dimension"])
-            sizes = [int(s) for s in h["sizes"].split()]
+            vals = np.array(text.split(), dtype=np.float64)
         except ValueError:
-            raise VolumeError(f"{what}: malformed dimension/sizes") from None
-        if len(sizes) != dim:
-            raise VolumeError(f"{what}: dimension {dim} but {len(sizes)} sizes")
-        shape = tuple(reversed(sizes))  # NRRD lists the fastest axis first
-        nbytes = _check_shape(shape, dtype, max_voxels, what)
-        spacing = given if given is not None else _nrrd_spacing(h, what)
-        enc = h["encoding"].lower()
-        try:
-            line_skip = int(h.get("line skip", h.get("lineskip", "0")))
-            byte_skip = int(h.get("byte skip", h.get("byteskip", "0")))
-        except ValueError:
-            raise VolumeError(f"{what}: malformed line/byte skip") from None
-        if line_skip < 0 or byte_skip < -1 or line_skip > 1 << 16 or byte_skip > 1 << 30:
-            raise VolumeError(f"{what}: invalid line/byte skip")
-        for _ in range(line_skip):
-            fh.readline(1 << 16)
-        if enc == "raw":
-            left = _remaining(fh)
-            if byte_skip == -1:
-                if left is None or left < nbytes:
-                    raise VolumeError(f"{what}: truncated")
-                fh.seek(left - nbytes, os.SEEK_CUR)
-                left = nbytes
-            elif byte_skip:
-                fh.seek(byte_skip, os.SEEK_CUR)
-                left = None if left is None else left - byte_skip
-            if left is not None and left < nbytes:
-                raise VolumeError(
-                    f"{what}: truncated: header declares sizes {sizes} {dtype} ({nbytes:,} bytes) "
-                    f"but only {max(left, 0):,} bytes follow"
-                )
-            buf = _read_into(fh, nbytes, what)
-        elif enc in ("gzip", "gz", "bzip2", "bz2"):
-            if byte_skip > 0:
-                fh.seek(byte_skip, os.SEEK_CUR)
-            kind = "gzip" if enc in ("gzip", "gz") else "bzip2"
-            buf = _exact_decompressed(fh, kind, nbytes, what)
-        elif enc in ("ascii", "text", "txt"):
-            limit = max(64, 32 * (nbytes // dtype.itemsize))
-            text = fh.read(limit + 1)
-            if len(text) > limit:
-                raise VolumeError(f"{what}: ascii data larger than the declared sizes allow")
-            try:
-                vals = np.array(text.split(), dtype=np.float64)
-            except ValueError:
-                raise VolumeError(f"{what}: ascii data hold non-numbers") from None
-            if vals.size != nbytes // dtype.itemsize:
-                raise VolumeError(f"{what}: ascii data hold {vals.size} values, sizes need {nbytes // dtype.itemsize}")
-            buf = vals.astype(dtype).tobytes()
-        else:
-            raise VolumeError(f"{what}: unsupported encoding {h['encoding']!r} (raw, gzip, bzip2, ascii)")
+            raise VolumeError(f"{what}: ascii data hold non-numbers") from None
+        if vals.size != nbytes // dtype.itemsize:
+            raise VolumeError(f"{what}: ascii data hold {vals.size} values, sizes need {nbytes // dtype.itemsize}")
+        buf = vals.astype(dtype).tobytes()
+    else:
+        raise VolumeError(f"{what}: unsupported encoding {h['encoding']!r} (raw, gzip, bzip2, ascii)")
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape)
     meta = {"format": "nrrd", "spacing": spacing, "dtype": str(arr.dtype.newbyteorder("=")), "reoriented": ""}
     vecs = _nrrd_vectors(h["space directions"]) if "space directions" in h else None  # checked above
@@ -1043,14 +1068,20 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
 def detect_format(name: str | None, head: bytes = b"") -> str:
     """The format from a file name's suffix, else from the first bytes; raises
     :class:`UnsupportedFormatError`.  The name is only matched, never used as a path."""
+    from .stacks import ARCHIVE_SUFFIXES
+
     n = (name or "").lower().strip()
     for suffix, fmt in ((".nii.gz", "nii.gz"), (".npy", "npy"), (".npz", "npz"), (".nrrd", "nrrd"),
                         (".nhdr", "nrrd"), (".raw", "raw"), (".nii", "nii"), (".mrc", "mrc"),
-                        (".map", "mrc"), (".rec", "mrc"), (".zip", "dicom")):
+                        (".map", "mrc"), (".rec", "mrc"), (".zip", "dicom"), (".tif", "tiff"),
+                        (".tiff", "tiff")) + tuple((s, "stack") for s in ARCHIVE_SUFFIXES):
         if n.endswith(suffix):
             return fmt
     if n.endswith((".dcm", ".dicom", ".ima")):
         raise UnsupportedFormatError("a single DICOM file is one slice: upload the whole series as a .zip of its slices")
+    if n.endswith((".png", ".bmp", ".pgm", ".jpg", ".jpeg")) or head.startswith(b"\x89PNG"):
+        raise UnsupportedFormatError("a single image is one slice: upload the slices as a .zip or .tar.gz, "
+                                     "or as a multi-page TIFF")
     if head.startswith(b"\x93NUMPY"):
         return "npy"
     if head.startswith(b"PK\x03\x04"):
@@ -1063,33 +1094,57 @@ def detect_format(name: str | None, head: bytes = b"") -> str:
         return "nii"
     if len(head) >= 212 and head[208:212] == b"MAP ":
         return "mrc"
+    if head.startswith((b"II*\0", b"MM\0*")):
+        return "tiff"
+    if len(head) >= 262 and head[257:262] == b"ustar" or head.startswith((b"BZh", b"\xfd7zXZ\0")):
+        return "stack"
     shown = name if name and len(name) <= 80 else (name[:77] + "..." if name else "(no name)")
     raise UnsupportedFormatError(
-        f"unsupported file {shown!r}: expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz, .mrc or a .zip of DICOM slices"
+        f"unsupported file {shown!r}: expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz, .mrc, .tif, a .zip of "
+        "DICOM slices, or a .zip/.tar(.gz) of slices"
     )
 
 
 def _zip_kind(path) -> str:
-    """A zip found by its magic bytes: ``npz`` when it holds ``.npy`` members, else ``dicom``."""
+    """A zip's kind: ``npz`` when it holds ``.npy`` members, ``stack`` when it holds slices or a
+    ``.nhdr`` (:func:`fvr_numba.stacks.zip_holds_stack`), else ``dicom``."""
+    from .stacks import zip_holds_stack
+
     try:
         with open(path, "rb") as fh:
             if _zip_entries(fh, "zip") > MAX_ZIP_ENTRIES:
                 return "dicom"  # its reader refuses it with the reason
             fh.seek(0)
             with zipfile.ZipFile(fh) as zf:
-                return "npz" if any(n.endswith(".npy") for n in zf.namelist()) else "dicom"
-    except (VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError):
+                if any(n.endswith(".npy") for n in zf.namelist()):
+                    return "npz"
+        return "stack" if zip_holds_stack(path) else "dicom"
+    except (VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError, RuntimeError, NotImplementedError):
         return "npz"
 
 
+def _gzip_kind(path) -> str:
+    """A gzip stream without a telling name: ``stack`` when it holds a tar, else ``nii.gz``."""
+    try:
+        with open(path, "rb") as fh:
+            head = zlib.decompressobj(wbits=47).decompress(fh.read(1 << 16), 512)
+    except (zlib.error, OSError):
+        return "nii.gz"
+    return "stack" if head[257:262] == b"ustar" else "nii.gz"
+
+
 def sniff_format(path, name: str | None) -> str:
-    """:func:`detect_format` from the name and the file's first bytes; a zip without a telling
-    name is an ``npz`` when it holds ``.npy`` members, else a DICOM series."""
+    """:func:`detect_format` from the name and the file's first bytes; a zip whose name does
+    not say npz is sniffed (npz, slice stack or DICOM series), and so is a gzip stream whose
+    name says neither .nii.gz nor an archive (a tar inside: a slice stack)."""
     with open(path, "rb") as fh:
         head = fh.read(1024)
     fmt = detect_format(name, head)
-    if fmt == "npz" and not (name or "").lower().strip().endswith(".npz"):
+    n = (name or "").lower().strip()
+    if fmt == "npz" and not n.endswith(".npz") or fmt == "dicom" and n.endswith(".zip"):
         fmt = _zip_kind(path)
+    elif fmt == "nii.gz" and not n.endswith(".nii.gz"):
+        fmt = _gzip_kind(path)
     return fmt
 
 
@@ -1099,8 +1154,10 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
     """Read a volume file -> ``(volume (z, y, x), meta)``.
 
     ``name`` (default: the path's name) picks the reader by suffix, or ``fmt`` names it
-    (one of :data:`FORMATS`).  ``.raw`` needs ``shape`` (z, y, x), ``dtype`` and ``byteorder``;
-    ``.npz`` takes the first array or the one named ``array``; a ``.zip`` is a DICOM series.
+    (one of :data:`FORMATS`).  ``.raw`` needs ``shape`` (z, y, x), ``dtype`` and ``byteorder``
+    (so do raw slices in an archive); ``.npz`` takes the first array or the one named ``array``;
+    a ``.zip`` is a DICOM series or a slice stack, a ``.tar(.gz)`` a slice stack and a ``.tif``
+    a multi-page TIFF (:mod:`fvr_numba.stacks`).
     ``spacing`` (dz, dy, dx) replaces the file's voxel spacing (a header whose own spacing is
     invalid is then accepted); ``max_bytes`` bounds a DICOM archive's inflated size.
     """
@@ -1124,6 +1181,15 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
         vol, meta = read_nifti(path, max_voxels=max_voxels, spacing=spacing)
     elif fmt == "mrc":
         vol, meta = read_mrc(path, max_voxels=max_voxels, spacing=spacing)
+    elif fmt == "stack":
+        from .stacks import read_stack
+
+        vol, meta = read_stack(path, shape=shape, dtype=dtype, byteorder=byteorder, max_voxels=max_voxels,
+                               max_bytes=max_bytes, spacing=spacing)
+    elif fmt == "tiff":
+        from .stacks import read_tiff
+
+        vol, meta = read_tiff(path, max_voxels=max_voxels, spacing=spacing)
     else:
         vol, meta = read_dicom_zip(path, max_voxels=max_voxels, max_bytes=max_bytes, spacing=spacing)
     if spacing is not None:

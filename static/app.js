@@ -490,6 +490,9 @@ function uploadFile(file) {
     const shape = $("raw-shape").value.trim();
     if (!shape) { $("raw-opts").classList.remove("hidden"); setProgress(0, "", "a .raw file needs its shape z,y,x", true); $("raw-shape").focus(); return; }
     q.set("shape", shape); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
+  } else if (isArchive(file.name) && !$("raw-opts").classList.contains("hidden") && $("raw-shape").value.trim()) {
+    // raw slices in an archive: the layout the server asked for after a first attempt
+    q.set("shape", $("raw-shape").value.trim()); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
   }
   const fd = new FormData(); fd.append("file", file, file.name);
   const xhr = new XMLHttpRequest();
@@ -502,6 +505,11 @@ function uploadFile(file) {
     if (xhr.status === 401) { askToken(); setProgress(0, "", "a token is needed to upload", true); return; }
     if (xhr.status !== 202) {
       const d = body.detail ? (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)) : xhr.statusText;
+      if (isArchive(file.name) && /raw slices need shape/.test(d)) {
+        $("raw-opts").classList.remove("hidden"); $("raw-shape").focus();
+        setProgress(0, "", `${file.name} holds raw slices: enter their shape z,y,x (z = the number of slices), dtype and byte order, then drop it again`, true);
+        return;
+      }
       setProgress(0, "", `${xhr.status}: ${d}`, true); return;
     }
     setProgress(body.progress || 0.1, "prep", `Preparing ${body.name}…`);
@@ -529,21 +537,24 @@ function poll(id, select = false) {
   };
   tick();
 }
+function isArchive(name) { return /\.(zip|tar|tgz|tbz2?|txz|tar\.(gz|bz2|xz))$/i.test(name); }
+// the raw layout fields: shown for .raw files, kept as they are for archives (raw slices), else hidden
+function rawOptsFor(f) { if (f && !isArchive(f.name)) $("raw-opts").classList.toggle("hidden", !/\.raw$/i.test(f.name)); }
 function setupUpload() {
   const input = $("file"), drop = $("drop");
   input.addEventListener("change", () => {
     const f = input.files[0];
-    $("raw-opts").classList.toggle("hidden", !(f && /\.raw$/i.test(f.name)));
+    rawOptsFor(f);
     if (f && /\.raw$/i.test(f.name) && !$("raw-shape").value.trim()) { setProgress(0, "", "enter the raw shape z,y,x, then choose the file again", true); input.value = ""; return; }
     uploadFile(f); input.value = "";
   });
   ["dragenter", "dragover"].forEach((t) => drop.addEventListener(t, (e) => { e.preventDefault(); drop.classList.add("over"); }));
   ["dragleave", "drop"].forEach((t) => drop.addEventListener(t, (e) => { e.preventDefault(); drop.classList.remove("over"); }));
-  drop.addEventListener("drop", (e) => { const f = e.dataTransfer.files[0]; if (f) { $("raw-opts").classList.toggle("hidden", !/\.raw$/i.test(f.name)); uploadFile(f); } });
+  drop.addEventListener("drop", (e) => { const f = e.dataTransfer.files[0]; if (f) { rawOptsFor(f); uploadFile(f); } });
   drop.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); input.click(); } });
   // dropping anywhere on the page uploads too
   document.addEventListener("dragover", (e) => e.preventDefault());
-  document.addEventListener("drop", (e) => { if (e.target.closest && e.target.closest("#drop")) return; e.preventDefault(); const f = e.dataTransfer.files[0]; if (f) uploadFile(f); });
+  document.addEventListener("drop", (e) => { if (e.target.closest && e.target.closest("#drop")) return; e.preventDefault(); const f = e.dataTransfer.files[0]; if (f) { rawOptsFor(f); uploadFile(f); } });
 }
 
 // ------------------------------------------------------------------ start

@@ -113,3 +113,35 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     page.screenshot(path=str(shot_dir(tmp_path) / "screenshot-phantom.png"))
     assert not page.problems, page.problems
+
+
+def test_upload_raw_slice_archive_asks_for_its_layout(page, server, tmp_path):
+    """A .tar.gz of headerless slices (as the CThead is published): the first drop comes back
+    asking for the layout and shows the raw fields; with them filled the same file is read."""
+    import tarfile
+
+    v = (np.arange(20 * 24 * 28, dtype=np.uint16).reshape(20, 24, 28) % 997).astype(np.uint16)
+    p = tmp_path / "slices.tar.gz"
+    with tarfile.open(p, "w:gz") as tf:
+        for k in range(len(v)):
+            data = v[k].astype(">u2").tobytes()
+            ti = tarfile.TarInfo(f"scan/slice.{k + 1}")
+            ti.size = len(data)
+            tf.addfile(ti, io.BytesIO(data))
+    page.goto(server.url + "/")
+    wait_for(lambda: frames(page) >= 1, 60, "the first frame")
+    page.set_input_files("#file", str(p))
+    wait_for(lambda: "holds raw slices" in page.locator("#up-status").inner_text(), 60, "the layout question")
+    assert page.locator("#raw-opts").is_visible()
+    page.locator("aside").first.screenshot(path=str(shot_dir(tmp_path) / "screenshot_raw_slices.png"))
+    page.fill("#raw-shape", "20,24,28")
+    page.select_option("#raw-dtype", "uint16")
+    page.select_option("#raw-order", "big")
+    page.set_input_files("#file", str(p))
+    wait_for(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
+    wait_for(lambda: "slices.tar.gz" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
+    assert "20×24×28 uint16" in page.locator("#vol-title").inner_text()
+    # the first attempt's 400 is the one expected problem (the browser logs every failed request)
+    assert [m for m in page.problems if "status of 400" not in m] == [], page.problems
+    assert sum("status of 400" in m for m in page.problems) == 1, page.problems
+    page.problems.clear()

@@ -147,6 +147,50 @@ def test_upload_every_format_and_view(client, tmp_path):
     assert set(ids.values()) <= listed
 
 
+def test_upload_slice_stacks(client, tmp_path):
+    """Slice stacks as people publish them: a .tar.gz of raw big-endian slices (the service
+    asks for their layout, then reads them), a .zip of 16-bit PNGs and a multi-page TIFF all
+    give the picture of the same voxels uploaded as .npy."""
+    import tarfile
+    import zipfile
+
+    v = _phantom(dtype=np.uint16)
+    nz, ny, nx = v.shape
+    tgz = io.BytesIO()
+    with tarfile.open(fileobj=tgz, mode="w:gz") as tf:
+        for k in range(nz):
+            data = v[k].astype(">u2").tobytes()
+            ti = tarfile.TarInfo(f"ct/ct.{k + 1}")  # unpadded numbers: natural order
+            ti.size = len(data)
+            tf.addfile(ti, io.BytesIO(data))
+    r = _upload(client, "ct.tar.gz", tgz.getvalue(), quality="fast")
+    assert r.status_code == 400 and "raw slices need shape" in r.json()["detail"]
+    zbio = io.BytesIO()
+    with zipfile.ZipFile(zbio, "w") as zf:
+        for k in range(nz):
+            b = io.BytesIO()
+            Image.fromarray(v[k]).save(b, format="PNG")
+            zf.writestr(f"slices/img{k:02d}.png", b.getvalue())
+    pages = [Image.fromarray(s) for s in v]
+    tif = io.BytesIO()
+    pages[0].save(tif, format="TIFF", save_all=True, append_images=pages[1:])
+    ups = {
+        "npy": ("p.npy", _npy_bytes(v), {}),
+        "raw slices": ("ct.tar.gz", tgz.getvalue(), {"shape": f"{nz},{ny},{nx}", "dtype": "uint16", "byteorder": "big"}),
+        "png zip": ("slices.zip", zbio.getvalue(), {}),
+        "tiff": ("pages.tif", tif.getvalue(), {}),
+    }
+    images = {}
+    for what, (name, data, params) in ups.items():
+        r = _upload(client, name, data, quality="fast", **params)
+        assert r.status_code == 202, (what, r.text)
+        rec = _wait_ready(client, r.json()["id"])
+        assert rec["shape"] == [nz, ny, nx] and rec["dtype"] == "uint16", what
+        images[what] = _png(client.get(f"/api/volumes/{rec['id']}/view.png", params={"azimuth": 30, "elevation": 10}))
+    for what, img in images.items():
+        assert np.array_equal(img, images["npy"]), what
+
+
 def test_reoriented_files_render_the_same_picture(client, tmp_path):
     """One chiral object (LPS voxel order) stored three ways -- as is (.npy), in the usual RAS
     order of a NIfTI whose affine says so, and axis-swapped and flipped in a NRRD whose space

@@ -1,0 +1,393 @@
+"""Volumes stored as a stack of 2D slices: an archive (``.zip``, ``.tar``, ``.tar.gz``/``.tgz``,
+``.tar.bz2``, ``.tar.xz``) of image slices, of headerless raw slices or of a detached NRRD
+header with its data files, and multi-page TIFF files.
+
+Most classic volume datasets are published this way (the CThead as 113 raw big-endian slices,
+the GE engine as 128 PNGs, VTK's headsq as a ``.nhdr`` over 93 raw files), and so are
+microscopy and many CT exports; this module lets them be uploaded, rendered from the command
+line or read from Python as they come, without a conversion script.
+
+* **Image slices** (PNG, TIFF, BMP, PNM, JPEG through Pillow, already a dependency): 8 and
+  16-bit greyscale, 32-bit integer and float; a colour slice is accepted only when its channels
+  are equal (a grey image saved as RGB), since a volume holds one value per voxel.
+* **Raw slices** (no header): every member one slice of ``shape=z,y,x`` (z = the number of
+  slices) in ``dtype`` and ``byteorder``, as for a ``.raw`` file.
+* **A detached NRRD header** (``.nhdr``) names its data files (``data file: NAME``, the
+  ``FORMAT MIN MAX STEP`` pattern or ``LIST``); they are looked up *inside* the archive,
+  relative to the header, never on the server's disk.
+
+Slices are ordered by their names in natural order (``slice.2`` before ``slice.10``), so
+unpadded numbering works; array axis 0 is that order, axis 1 an image's rows (top first),
+axis 2 its columns.  Image and raw stacks carry no spacing: (1, 1, 1) unless given (the NRRD
+header's is read).  Members that are not slices are ignored only when they are obviously not
+data (text, JSON, XML, HTML, PDF, ``__MACOSX/``, ``._*``, ``.DS_Store``, ``Thumbs.db``);
+anything else is an error naming the member, so a stray file never becomes a slice.
+
+Bounds, as for the other readers (the service feeds uploads here): at most
+:data:`fvr_numba.io.MAX_ZIP_ENTRIES` entries; the members' declared sizes must add up to at
+most ``max_bytes`` (default 8 bytes per allowed voxel plus 32 MiB), checked before each member
+is read (zip and tar never read a member past its declared size, so an archive bomb ends
+there); each image's size is read from its header and the voxels counted before it is decoded.
+Links and devices in a tar are skipped; member names are only matched, never used as paths.
+"""
+from __future__ import annotations
+
+import io as _io
+import lzma
+import re
+import tarfile
+import zipfile
+import zlib
+
+import numpy as np
+
+from . import io as fio
+from .io import VolumeError, VolumeTooLargeError
+
+#: Suffixes read as image slices (Pillow).
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".pgm", ".pnm", ".ppm", ".jpg", ".jpeg")
+#: Archive suffixes of the stack reader (a ``.zip`` is sniffed: npz, DICOM series or stack).
+ARCHIVE_SUFFIXES = (".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tbz", ".tar.xz", ".txz")
+_IGNORED_SUFFIXES = (".txt", ".md", ".json", ".xml", ".html", ".htm", ".pdf", ".csv", ".rtf", ".ini", ".db")
+_IGNORED_NAMES = (".ds_store", "thumbs.db", "desktop.ini")
+_HEADER_BYTES = 32 << 20
+_DICOM_PROBE = 64  # members looked at for a DICM preamble when telling a zip's kind
+_WHAT = "slice stack"
+
+
+def _label(name: str) -> str:
+    base = re.split(r"[\\/]", name.rstrip("/"))[-1]
+    base = "".join(ch for ch in base if ch.isprintable())[:60]
+    return repr(base or "?")
+
+
+def _natural_key(name: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def _ignored(name: str) -> bool:
+    low = name.replace("\\", "/").lower()
+    parts = low.split("/")
+    base = parts[-1]
+    return (base.startswith("._") or base in _IGNORED_NAMES or base.endswith(_IGNORED_SUFFIXES)
+            or "__macosx" in parts[:-1])
+
+
+def _budget(max_voxels: int, max_bytes: int | None) -> int:
+    return 8 * int(max_voxels) + _HEADER_BYTES if max_bytes is None else int(max_bytes)
+
+
+def _zip_members(fh, budget: int) -> list[tuple[str, bytes]]:
+    entries = fio._zip_entries(fh, _WHAT)
+    if entries > fio.MAX_ZIP_ENTRIES:
+        raise VolumeError(f"{_WHAT}: the archive lists {entries:,} entries, more than {fio.MAX_ZIP_ENTRIES:,}")
+    fh.seek(0)
+    try:
+        zf = zipfile.ZipFile(fh)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
+        raise VolumeError(f"{_WHAT}: not a valid zip archive ({exc})") from None
+    out, used = [], 0
+    with zf:
+        for info in zf.infolist():
+            if info.is_dir() or info.file_size == 0 or _ignored(info.filename):
+                continue
+            if info.flag_bits & 0x1:
+                raise VolumeError(f"{_WHAT}: member {_label(info.filename)} is encrypted")
+            used += info.file_size
+            if used > budget:
+                raise VolumeTooLargeError(f"{_WHAT}: the members hold more than {budget:,} bytes, "
+                                          "more than the voxel limit allows")
+            try:
+                out.append((info.filename, zf.read(info)))
+            except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError, RuntimeError) as exc:
+                raise VolumeError(f"{_WHAT}: member {_label(info.filename)} is corrupt ({exc})") from None
+    return out
+
+
+def _tar_members(fh, budget: int) -> list[tuple[str, bytes]]:
+    out, used, seen = [], 0, 0
+    try:
+        with tarfile.open(fileobj=fh, mode="r:*") as tf:
+            for ti in tf:
+                seen += 1
+                if seen > fio.MAX_ZIP_ENTRIES:
+                    raise VolumeError(f"{_WHAT}: the archive holds more than {fio.MAX_ZIP_ENTRIES:,} entries")
+                if not ti.isfile() or ti.size == 0 or _ignored(ti.name):
+                    continue  # directories, links, devices
+                used += ti.size
+                if used > budget:
+                    raise VolumeTooLargeError(f"{_WHAT}: the members hold more than {budget:,} bytes, "
+                                              "more than the voxel limit allows")
+                data = tf.extractfile(ti).read()
+                if len(data) != ti.size:
+                    raise VolumeError(f"{_WHAT}: member {_label(ti.name)} is truncated")
+                out.append((ti.name, data))
+    except (tarfile.TarError, OSError, EOFError, ValueError, zlib.error, lzma.LZMAError) as exc:
+        if isinstance(exc, VolumeError):
+            raise
+        raise VolumeError(f"{_WHAT}: not a valid tar archive, or a corrupt one ({exc})"[:300]) from None
+    return out
+
+
+def archive_members(path, *, max_voxels: int = fio.DEFAULT_MAX_VOXELS, max_bytes: int | None = None):
+    """The archive's data members as (name, bytes), in archive order, bounded (module doc)."""
+    budget = _budget(max_voxels, max_bytes)
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+        fh.seek(0)
+        members = _zip_members(fh, budget) if head == b"PK\x03\x04" else _tar_members(fh, budget)
+    if not members:
+        raise VolumeError(f"{_WHAT}: the archive holds no slice files (image or raw slices, a .nhdr "
+                          "with its data files, or a DICOM series)")
+    return members
+
+
+# ---------------------------------------------------------------------------- images
+def _pixels(im, label: str) -> np.ndarray:
+    """One decoded frame as a 2D array of its own dtype (grey only)."""
+    mode = im.mode
+    if mode in ("L", "I", "F") or mode.startswith("I;16"):
+        a = np.asarray(im)
+    elif mode == "1":
+        a = np.asarray(im).astype(np.uint8)
+    elif mode in ("LA", "La"):
+        a = np.asarray(im)[..., 0]
+    elif mode in ("P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr", "LAB", "HSV"):
+        c = np.asarray(im.convert("RGB"))
+        if not (np.array_equal(c[..., 0], c[..., 1]) and np.array_equal(c[..., 0], c[..., 2])):
+            raise VolumeError(f"{_WHAT}: slice {label} is a colour image ({mode}); a volume holds one value "
+                              "per voxel: save the slices as greyscale")
+        a = c[..., 0]
+    else:
+        raise VolumeError(f"{_WHAT}: slice {label} has the unsupported image mode {mode!r}")
+    if a.ndim != 2:
+        raise VolumeError(f"{_WHAT}: slice {label} is not a 2D image")
+    if a.dtype.byteorder not in ("=", "|"):
+        a = a.astype(a.dtype.newbyteorder("="))
+    return a
+
+
+def _open_image(data: bytes, label: str):
+    from PIL import Image
+
+    try:
+        im = Image.open(_io.BytesIO(data))
+        im.size  # noqa: B018 - the header is parsed
+        return im
+    except Image.DecompressionBombError as exc:
+        raise VolumeTooLargeError(f"{_WHAT}: slice {label}: {exc}") from None
+    except Exception as exc:  # Pillow raises many kinds for a corrupt file
+        raise VolumeError(f"{_WHAT}: slice {label} is not a readable image ({type(exc).__name__})") from None
+
+
+class _Stacker:
+    """Slices of one size and dtype into a preallocated (z, y, x) volume, voxels counted
+    against the limit before each slice is decoded."""
+
+    def __init__(self, count: int, max_voxels: int):
+        self.count, self.max_voxels = count, int(max_voxels)
+        self.vol = None
+        self.k = 0
+
+    def size(self, h: int, w: int, label: str):
+        if self.vol is None:
+            if self.count * h * w > self.max_voxels:
+                raise VolumeTooLargeError(f"{_WHAT}: {self.count} slices of {h} x {w} = {self.count * h * w:,} "
+                                          f"voxels, more than the limit of {self.max_voxels:,}")
+        elif (h, w) != self.vol.shape[1:]:
+            raise VolumeError(f"{_WHAT}: slice {label} is {h} x {w}, the first is "
+                              f"{self.vol.shape[1]} x {self.vol.shape[2]}")
+
+    def add(self, a: np.ndarray, label: str):
+        if self.vol is None:
+            self.vol = np.empty((self.count,) + a.shape, a.dtype)
+        elif a.dtype != self.vol.dtype:
+            raise VolumeError(f"{_WHAT}: slice {label} is {a.dtype}, the first is {self.vol.dtype}")
+        self.vol[self.k] = a
+        self.k += 1
+
+
+def _frames(im, label: str):
+    try:
+        n = int(getattr(im, "n_frames", 1))
+    except Exception:
+        raise VolumeError(f"{_WHAT}: {label} is not a readable image") from None
+    return n
+
+
+def _decode(im, label: str) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        im.load()
+    except Image.DecompressionBombError as exc:
+        raise VolumeTooLargeError(f"{_WHAT}: slice {label}: {exc}") from None
+    except Exception as exc:
+        raise VolumeError(f"{_WHAT}: slice {label} is corrupt ({type(exc).__name__}: {exc})"[:300]) from None
+    return _pixels(im, label)
+
+
+def _image_stack(members, max_voxels: int) -> np.ndarray:
+    st = _Stacker(len(members), max_voxels)
+    for name, data in members:
+        label = _label(name)
+        im = _open_image(data, label)
+        if _frames(im, label) > 1:
+            raise VolumeError(f"{_WHAT}: slice {label} has several frames: upload a multi-page TIFF on its own")
+        st.size(im.size[1], im.size[0], label)
+        st.add(_decode(im, label), label)
+    return st.vol
+
+
+def read_tiff(path, *, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
+    """A multi-page TIFF (one page a slice) -> ``(volume, meta)``; spacing (1, 1, 1) unless given."""
+    what = "TIFF"
+    with open(path, "rb") as fh:
+        data = fh.read()
+    im = _open_image(data, repr("TIFF"))
+    if im.format != "TIFF":
+        raise VolumeError(f"{what}: not a TIFF file")
+    n = _frames(im, "the TIFF")
+    st = _Stacker(n, max_voxels)
+    w, h = im.size
+    st.size(h, w, "page 1")
+    for k in range(n):
+        label = f"page {k + 1}"
+        try:
+            im.seek(k)
+        except EOFError:
+            raise VolumeError(f"{what}: {label} is missing (truncated file)") from None
+        st.size(im.size[1], im.size[0], label)
+        st.add(_decode(im, label), label)
+    vol = fio._finish(st.vol, what)
+    return vol, {"format": "tiff", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
+                 "dtype": str(vol.dtype), "slices": n, "reoriented": ""}
+
+
+# ---------------------------------------------------------------------------- raw slices
+def _raw_stack(members, shape, dtype, byteorder, max_voxels: int) -> np.ndarray:
+    if shape is None:
+        raise VolumeError(
+            f"{_WHAT}: the archive holds {len(members)} files that are not images (e.g. {_label(members[0][0])}): "
+            "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder")
+    shape = fio.parse_shape(shape)
+    dt = fio.parse_dtype(dtype, byteorder)
+    fio._check_shape(shape, dt, max_voxels, _WHAT)
+    if shape[0] != len(members):
+        raise VolumeError(f"{_WHAT}: shape={shape[0]},{shape[1]},{shape[2]} needs {shape[0]} slices, "
+                          f"the archive holds {len(members)}")
+    need = shape[1] * shape[2] * dt.itemsize
+    vol = np.empty(shape, dt)
+    for k, (name, data) in enumerate(members):
+        if len(data) != need:
+            raise VolumeError(f"{_WHAT}: slice {_label(name)} has {len(data):,} bytes; {shape[1]} x {shape[2]} "
+                              f"{dt.name} ({byteorder}-endian) needs exactly {need:,}")
+        vol[k] = np.frombuffer(data, dt).reshape(shape[1:])
+    return vol
+
+
+# ---------------------------------------------------------------------------- detached NRRD
+_PATTERN = re.compile(r"^[^%]*%0?\d{0,2}d[^%]*$")
+
+
+def _nrrd_names(h: dict) -> list[str]:
+    spec = h.get("data file", h.get("datafile", "")).strip()
+    parts = spec.split()
+    if parts[:1] == ["LIST"]:
+        names = [n for n in h.get("data file list", []) if n]
+        if not names:
+            raise VolumeError(f"{_WHAT}: data file: LIST names no files")
+        return names
+    if len(parts) in (4, 5) and "%" in parts[0]:
+        fmt = parts[0]
+        if not _PATTERN.match(fmt):
+            raise VolumeError(f"{_WHAT}: data file pattern {fmt[:60]!r} must hold one %d")
+        try:
+            lo, hi, step = int(parts[1]), int(parts[2]), int(parts[3])
+        except ValueError:
+            raise VolumeError(f"{_WHAT}: malformed data file pattern {spec[:80]!r}") from None
+        if step == 0 or (hi - lo) * step < 0 or abs(hi - lo) // abs(step) + 1 > fio.MAX_ZIP_ENTRIES:
+            raise VolumeError(f"{_WHAT}: data file pattern {spec[:80]!r} does not give 1 to "
+                              f"{fio.MAX_ZIP_ENTRIES:,} files")
+        return [fmt % i for i in range(lo, hi + (1 if step > 0 else -1), step)]
+    if not spec:
+        raise VolumeError(f"{_WHAT}: empty data file field")
+    return [spec]
+
+
+def _detached_nrrd(members, header_name: str, max_voxels: int, spacing):
+    """The volume of a ``.nhdr`` whose data files are members of the same archive."""
+    base = header_name.replace("\\", "/").rsplit("/", 1)[0] + "/" if "/" in header_name else ""
+    by_name = {n.replace("\\", "/"): d for n, d in members}
+    found = []
+
+    def data_files(h):
+        names = _nrrd_names(h)
+        found.extend(names)
+        if len(names) > 1 and (h.get("line skip", h.get("lineskip", "0")) != "0"
+                               or h.get("byte skip", h.get("byteskip", "0")) != "0"):
+            raise VolumeError(f"{_WHAT}: line or byte skips with several data files are not supported")
+        chunks = []
+        for n in names:
+            key = n.replace("\\", "/")
+            if key.startswith("/") or ".." in key.split("/"):
+                raise VolumeError(f"{_WHAT}: data file {_label(n)} must be a name inside the archive")
+            data = by_name.get(base + key)
+            if data is None:
+                raise VolumeError(f"{_WHAT}: data file {_label(n)} named by {_label(header_name)} is not in the archive")
+            chunks.append(data)
+        return _io.BytesIO(b"".join(chunks))
+
+    vol, meta = fio.read_nrrd_stream(_io.BytesIO(by_name[header_name.replace("\\", "/")]), f"{_WHAT} (.nhdr)",
+                                     max_voxels=max_voxels, spacing=spacing, data_files=data_files)
+    return vol, meta, len(found)
+
+
+# ---------------------------------------------------------------------------- the reader
+def read_stack(path, *, shape=None, dtype="uint16", byteorder: str = "little",
+               max_voxels: int = fio.DEFAULT_MAX_VOXELS, max_bytes: int | None = None, spacing=None):
+    """An archive of slices -> ``(volume (z, y, x), meta)`` (module doc).  ``shape``,
+    ``dtype`` and ``byteorder`` are for raw slices; ``spacing`` (dz, dy, dx) replaces the
+    stack's (1, 1, 1) or the NRRD header's."""
+    members = archive_members(path, max_voxels=max_voxels, max_bytes=max_bytes)
+    headers = [n for n, _ in members if n.lower().endswith(".nhdr")]
+    if len(headers) > 1:
+        raise VolumeError(f"{_WHAT}: the archive holds {len(headers)} .nhdr headers; send one volume at a time")
+    if headers:
+        vol, meta, files = _detached_nrrd(members, headers[0], max_voxels, spacing)
+        meta.update(format="stack", kind="detached NRRD", slices=files)
+        return vol, meta
+    members = sorted(members, key=lambda m: _natural_key(m[0]))
+    images = [m for m in members if m[0].lower().endswith(IMAGE_SUFFIXES)]
+    if images and len(images) != len(members):
+        other = next(m[0] for m in members if not m[0].lower().endswith(IMAGE_SUFFIXES))
+        raise VolumeError(f"{_WHAT}: the archive mixes image slices with other files (e.g. {_label(other)})")
+    if images:
+        vol, kind = _image_stack(images, max_voxels), "image slices"
+    else:
+        vol, kind = _raw_stack(members, shape, dtype, byteorder, max_voxels), "raw slices"
+    vol = fio._finish(vol, _WHAT)
+    return vol, {"format": "stack", "kind": kind, "slices": len(members), "dtype": str(vol.dtype),
+                 "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0), "reoriented": ""}
+
+
+def zip_holds_stack(path) -> bool:
+    """Whether a ``.zip`` (not an npz) is a slice stack rather than a DICOM series: none of its
+    first :data:`_DICOM_PROBE` data members (in name order) has DICOM's ``DICM`` preamble (so a
+    series with a thumbnail or a report beside its slices stays a series)."""
+    with open(path, "rb") as fh:
+        if fio._zip_entries(fh, "zip") > fio.MAX_ZIP_ENTRIES:
+            return False  # the DICOM reader refuses it with the reason
+        fh.seek(0)
+        with zipfile.ZipFile(fh) as zf:
+            infos = [i for i in zf.infolist() if not i.is_dir() and i.file_size > 0 and not _ignored(i.filename)
+                     and i.filename.lower().rsplit("/", 1)[-1] != "dicomdir"]
+            if not infos:
+                return False  # nothing to read: the DICOM reader says so
+            for info in sorted(infos, key=lambda i: _natural_key(i.filename))[:_DICOM_PROBE]:
+                if info.flag_bits & 0x1:
+                    return False  # the DICOM reader names the encrypted member
+                with zf.open(info) as mf:
+                    if mf.read(132)[128:132] == b"DICM":
+                        return False
+            return True
