@@ -32,6 +32,8 @@ Links and devices in a tar are skipped; member names are only matched, never use
 """
 from __future__ import annotations
 
+import bz2
+import gzip
 import io as _io
 import lzma
 import re
@@ -104,10 +106,43 @@ def _zip_members(fh, budget: int) -> list[tuple[str, bytes]]:
     return out
 
 
+class _Capped:
+    """A read-only stream that refuses to give more than ``limit`` bytes: tarfile reads pax and
+    GNU long-name headers whole, whatever size they claim, so a small compressed tar could
+    otherwise make it allocate gigabytes."""
+
+    def __init__(self, f, limit: int):
+        self.f, self.left = f, int(limit)
+
+    def read(self, n=-1):
+        data = self.f.read(self.left + 1 if n is None or n < 0 else min(n, self.left + 1))
+        self.left -= len(data)
+        if self.left < 0:
+            raise VolumeTooLargeError(f"{_WHAT}: the archive unpacks to more than the voxel limit allows "
+                                      "(a decompression bomb?)")
+        return data
+
+
+def _decompressed(fh):
+    """The tar stream inside gzip, bzip2 or xz (by magic bytes), or the file itself."""
+    head = fh.read(6)
+    fh.seek(0)
+    if head.startswith(b"\x1f\x8b"):
+        return gzip.GzipFile(fileobj=fh, mode="rb")
+    if head.startswith(b"BZh"):
+        return bz2.BZ2File(fh)
+    if head.startswith(b"\xfd7zXZ\0"):
+        return lzma.LZMAFile(fh)
+    return fh
+
+
 def _tar_members(fh, budget: int) -> list[tuple[str, bytes]]:
     out, used, seen = [], 0, 0
+    # members' data within the budget, plus their 512-byte headers and a little room for pax records
+    # (a pax bomb can therefore make tarfile hold no more than an archive at the voxel limit would)
+    stream = _Capped(_decompressed(fh), budget + 1024 * fio.MAX_ZIP_ENTRIES + (1 << 20))
     try:
-        with tarfile.open(fileobj=fh, mode="r:*") as tf:
+        with tarfile.open(fileobj=stream, mode="r|") as tf:
             for ti in tf:
                 seen += 1
                 if seen > fio.MAX_ZIP_ENTRIES:

@@ -17,6 +17,7 @@ import socket
 import struct
 import subprocess
 import sys
+import tarfile
 import threading
 import time
 import zipfile
@@ -26,6 +27,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from PIL import Image
 
 from service.testing import LiveServer, free_port
 from tests.http_helpers import npy_bytes as _npy, upload as _upload, wait_status as _wait
@@ -241,6 +243,48 @@ def _hostile_cases(tmp_path):
         ("trunc.mrc", mrc[: len(mrc) // 2], {}, 400, "truncated"),
         ("short.mrc", mrc[:500], {}, 400, "truncated"),
         ("mode.mrc", bytes(mode), {}, 400, "mode"),
+    ]
+    # slice stacks: a pax-header bomb, an escaping or missing data file, colour, raw slices
+    # without their layout, corrupt and truncated archives, a stray file
+    def tar_gz(members, **kw):
+        bio = io.BytesIO()
+        with tarfile.open(fileobj=bio, mode="w:gz", **kw) as tf:
+            for name, data, pax in members:
+                ti = tarfile.TarInfo(name)
+                ti.size = len(data)
+                if pax:
+                    ti.pax_headers = pax
+                tf.addfile(ti, io.BytesIO(data))
+        return bio.getvalue()
+
+    def zip_(members):
+        bio = io.BytesIO()
+        with zipfile.ZipFile(bio, "w", zipfile.ZIP_DEFLATED) as zf:
+            for name, data in members:
+                zf.writestr(name, data)
+        return bio.getvalue()
+
+    def png(a):
+        bio = io.BytesIO()
+        Image.fromarray(a).save(bio, format="PNG")
+        return bio.getvalue()
+
+    nhdr = b"NRRD0004\ndimension: 3\nsizes: 4 4 2\ntype: uchar\nencoding: raw\ndata file: "
+    slices = [(f"s.{k}", bytes(64), None) for k in range(1, 4)]
+    colour = png(np.stack([np.arange(16, dtype=np.uint8).reshape(4, 4)] * 2 + [np.zeros((4, 4), np.uint8)], axis=2))
+    good_tgz = tar_gz(slices)
+    cases += [
+        ("pax.tar.gz", tar_gz([("s.1", b"ab", {"comment": "x" * (128 << 20)})], format=tarfile.PAX_FORMAT), {}, 413, "bomb"),
+        ("esc.zip", zip_([("v.nhdr", nhdr + b"../../etc/passwd\n")]), {}, 400, "inside the archive"),
+        ("abs.tar.gz", tar_gz([("v.nhdr", nhdr + b"/etc/passwd\n", None)]), {}, 400, "inside the archive"),
+        ("miss.zip", zip_([("v.nhdr", nhdr + b"d.raw\n")]), {}, 400, "not in the archive"),
+        ("colour.zip", zip_([("0.png", colour), ("1.png", colour)]), {}, 400, "colour"),
+        ("raw.tar.gz", good_tgz, {}, 400, "raw slices need shape"),
+        ("rawshape.tar.gz", good_tgz, {"shape": "3,8,9", "dtype": "uint8"}, 400, "needs exactly"),
+        ("trunc.tar.gz", good_tgz[: len(good_tgz) // 2], {}, 400, ""),
+        ("bad.tgz", b"\x1f\x8b\x08\x00" + os.urandom(800), {}, 400, "tar"),
+        ("stray.zip", zip_([("0.png", png(np.zeros((4, 4), np.uint8))), ("1.png", png(np.zeros((4, 4), np.uint8))),
+                            ("evil.sh", b"rm -rf /")]), {}, 400, "mixes"),
     ]
     return cases
 

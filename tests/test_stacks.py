@@ -217,6 +217,16 @@ def test_archive_bombs_stop_at_the_budget(tmp_path):
     assert p.stat().st_size < 1 << 20
     with pytest.raises(fio.VolumeTooLargeError, match="bytes"):
         stacks.read_stack(p, shape="4,2048,4096", dtype="uint16", max_bytes=1 << 20)
+    # tarfile reads a pax header whole whatever size it claims: 64 MiB of it from a small gzip
+    p = tmp_path / "pax.tar.gz"
+    with tarfile.open(p, "w:gz", format=tarfile.PAX_FORMAT) as tf:
+        ti = tarfile.TarInfo("s0")
+        ti.size = 4
+        ti.pax_headers = {"comment": "x" * (64 << 20)}
+        tf.addfile(ti, io.BytesIO(b"abcd"))
+    assert p.stat().st_size < 1 << 20
+    with pytest.raises(fio.VolumeTooLargeError, match="bomb"):
+        stacks.read_stack(p, shape="1,1,2", dtype="uint16", max_bytes=1 << 20)
     z = _zip(tmp_path / "bomb.zip", [(f"s{k}", bytes(16 << 20)) for k in range(4)])
     with pytest.raises(fio.VolumeTooLargeError, match="bytes"):
         fio.read_volume(z, shape="4,2048,4096", dtype="uint16", max_bytes=1 << 20)
