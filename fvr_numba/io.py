@@ -812,11 +812,28 @@ def _zip_entries(fh, what: str) -> int:
     return int(end[zipfile._ECD_ENTRIES_TOTAL])
 
 
+def open_zip(fh, what: str) -> zipfile.ZipFile:
+    """A zip archive opened for reading, its entry count bounded first (:data:`MAX_ZIP_ENTRIES`);
+    every failure a :class:`VolumeError`."""
+    entries = _zip_entries(fh, what)
+    if entries > MAX_ZIP_ENTRIES:
+        raise VolumeError(f"{what}: the archive lists {entries:,} entries, more than {MAX_ZIP_ENTRIES:,}")
+    fh.seek(0)
+    try:
+        return zipfile.ZipFile(fh)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
+        raise VolumeError(f"{what}: not a valid zip archive ({exc})") from None
+
+
+def name_label(name: str) -> str:
+    """An archive member's name made safe to show in a message (it is never used as a path)."""
+    base = re.split(r"[\\/]", name.rstrip("/"))[-1]
+    base = "".join(ch for ch in base if ch.isprintable())[:60]
+    return repr(base or "?")
+
+
 def _member_label(info) -> str:
-    """A member's name made safe to show in a message (it is never used as a path)."""
-    name = re.split(r"[\\/]", info.filename.rstrip("/"))[-1]
-    name = "".join(ch for ch in name if ch.isprintable())[:60]
-    return repr(name or "?")
+    return name_label(info.filename)
 
 
 def _dicom_floats(ds, keyword: str, n: int, label: str, what: str):
@@ -955,14 +972,7 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     import warnings
 
     with open(path, "rb") as fh:
-        entries = _zip_entries(fh, what)
-        if entries > MAX_ZIP_ENTRIES:
-            raise VolumeError(f"{what}: the archive lists {entries:,} entries, more than {MAX_ZIP_ENTRIES:,}")
-        fh.seek(0)
-        try:
-            zf = zipfile.ZipFile(fh)
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
-            raise VolumeError(f"{what}: not a valid zip archive ({exc})") from None
+        zf = open_zip(fh, what)
         with zf:
             members = []
             for info in zf.infolist():
@@ -1118,7 +1128,7 @@ def _zip_kind(path) -> str:
             with zipfile.ZipFile(fh) as zf:
                 if any(n.endswith(".npy") for n in zf.namelist()):
                     return "npz"
-        return "stack" if zip_holds_stack(path) else "dicom"
+                return "stack" if zip_holds_stack(zf) else "dicom"
     except (VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError, RuntimeError, NotImplementedError):
         return "npz"
 

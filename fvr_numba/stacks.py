@@ -57,10 +57,7 @@ _DICOM_PROBE = 64  # members looked at for a DICM preamble when telling a zip's 
 _WHAT = "slice stack"
 
 
-def _label(name: str) -> str:
-    base = re.split(r"[\\/]", name.rstrip("/"))[-1]
-    base = "".join(ch for ch in base if ch.isprintable())[:60]
-    return repr(base or "?")
+_label = fio.name_label
 
 
 def _natural_key(name: str):
@@ -80,14 +77,7 @@ def _budget(max_voxels: int, max_bytes: int | None) -> int:
 
 
 def _zip_members(fh, budget: int) -> list[tuple[str, bytes]]:
-    entries = fio._zip_entries(fh, _WHAT)
-    if entries > fio.MAX_ZIP_ENTRIES:
-        raise VolumeError(f"{_WHAT}: the archive lists {entries:,} entries, more than {fio.MAX_ZIP_ENTRIES:,}")
-    fh.seek(0)
-    try:
-        zf = zipfile.ZipFile(fh)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
-        raise VolumeError(f"{_WHAT}: not a valid zip archive ({exc})") from None
+    zf = fio.open_zip(fh, _WHAT)
     out, used = [], 0
     with zf:
         for info in zf.infolist():
@@ -406,23 +396,18 @@ def read_stack(path, *, shape=None, dtype="uint16", byteorder: str = "little",
                  "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0), "reoriented": ""}
 
 
-def zip_holds_stack(path) -> bool:
-    """Whether a ``.zip`` (not an npz) is a slice stack rather than a DICOM series: none of its
+def zip_holds_stack(zf: zipfile.ZipFile) -> bool:
+    """Whether an open ``.zip`` (not an npz) is a slice stack rather than a DICOM series: none of its
     first :data:`_DICOM_PROBE` data members (in name order) has DICOM's ``DICM`` preamble (so a
     series with a thumbnail or a report beside its slices stays a series)."""
-    with open(path, "rb") as fh:
-        if fio._zip_entries(fh, "zip") > fio.MAX_ZIP_ENTRIES:
-            return False  # the DICOM reader refuses it with the reason
-        fh.seek(0)
-        with zipfile.ZipFile(fh) as zf:
-            infos = [i for i in zf.infolist() if not i.is_dir() and i.file_size > 0 and not _ignored(i.filename)
-                     and i.filename.lower().rsplit("/", 1)[-1] != "dicomdir"]
-            if not infos:
-                return False  # nothing to read: the DICOM reader says so
-            for info in sorted(infos, key=lambda i: _natural_key(i.filename))[:_DICOM_PROBE]:
-                if info.flag_bits & 0x1:
-                    return False  # the DICOM reader names the encrypted member
-                with zf.open(info) as mf:
-                    if mf.read(132)[128:132] == b"DICM":
-                        return False
-            return True
+    infos = [i for i in zf.infolist() if not i.is_dir() and i.file_size > 0 and not _ignored(i.filename)
+             and i.filename.lower().rsplit("/", 1)[-1] != "dicomdir"]
+    if not infos:
+        return False  # nothing to read: the DICOM reader says so
+    for info in sorted(infos, key=lambda i: _natural_key(i.filename))[:_DICOM_PROBE]:
+        if info.flag_bits & 0x1:
+            return False  # the DICOM reader names the encrypted member
+        with zf.open(info) as mf:
+            if mf.read(132)[128:132] == b"DICM":
+                return False
+    return True
