@@ -8,7 +8,8 @@
 
 VOLUME is a file in any format the service accepts (.npy, .npz, .nrrd, .raw with --shape,
 .nii/.nii.gz, .mrc, a multi-page .tif, a .zip of DICOM slices, a .zip/.tar(.gz) of image or raw
-slices or of a .nhdr with its data files) or ``demo`` for the built-in CT head.  ``--spacing
+slices or of a .nhdr with its data files, an atlas image with --shape) or ``demo`` for the
+built-in CT head.  ``--spacing
 dz,dy,dx`` (mm) sets the voxel spacing, ``--pixel-size`` (mm) and ``--center cu,cv`` (mm) zoom
 and pan.
 """
@@ -211,7 +212,7 @@ def cmd_info(args) -> int:
 def _volume_args(p):
     p.add_argument("volume", help="a volume file (.npy .npz .nrrd .raw .nii .nii.gz .mrc .tif, a .zip of DICOM "
                                   "slices, a .zip/.tar(.gz) of slices) or 'demo'")
-    p.add_argument("--shape", help=".raw and raw slices in an archive: z,y,x")
+    p.add_argument("--shape", help=".raw, raw slices in an archive, an atlas image: z,y,x")
     p.add_argument("--dtype", default="uint16", help=".raw and raw slices: uint8, int16, uint16, float32, ... (default uint16)")
     p.add_argument("--byteorder", default="little", choices=["little", "big"], help=".raw and raw slices: byte order")
     p.add_argument("--array", help=".npz: the member to read (default the first)")

@@ -45,7 +45,7 @@ import numpy as np
 #: Voxel limit when the caller gives none (the service passes FVR_MAX_VOXELS).
 DEFAULT_MAX_VOXELS = 1 << 27
 #: Formats that :func:`read_volume` knows, by the name the service and the CLI use.
-FORMATS = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff")
+FORMATS = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas")
 _CHUNK = 1 << 20
 
 
@@ -1089,9 +1089,8 @@ def detect_format(name: str | None, head: bytes = b"") -> str:
             return fmt
     if n.endswith((".dcm", ".dicom", ".ima")):
         raise UnsupportedFormatError("a single DICOM file is one slice: upload the whole series as a .zip of its slices")
-    if n.endswith((".png", ".bmp", ".pgm", ".jpg", ".jpeg")) or head.startswith(b"\x89PNG"):
-        raise UnsupportedFormatError("a single image is one slice: upload the slices as a .zip or .tar.gz, "
-                                     "or as a multi-page TIFF")
+    if n.endswith((".png", ".bmp", ".pgm", ".pnm", ".ppm", ".jpg", ".jpeg")) or head.startswith(b"\x89PNG"):
+        return "atlas"  # a single image: its slices as tiles (it needs shape=z,y,x)
     if head.startswith(b"\x93NUMPY"):
         return "npy"
     if head.startswith(b"PK\x03\x04"):
@@ -1166,8 +1165,9 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
     ``name`` (default: the path's name) picks the reader by suffix, or ``fmt`` names it
     (one of :data:`FORMATS`).  ``.raw`` needs ``shape`` (z, y, x), ``dtype`` and ``byteorder``
     (so do raw slices in an archive); ``.npz`` takes the first array or the one named ``array``;
-    a ``.zip`` is a DICOM series or a slice stack, a ``.tar(.gz)`` a slice stack and a ``.tif``
-    a multi-page TIFF (:mod:`fvr_numba.stacks`).
+    a ``.zip`` is a DICOM series or a slice stack, a ``.tar(.gz)`` a slice stack, a ``.tif``
+    a multi-page TIFF, and a single image (or a one-page TIFF) an atlas of z tiles of y x x
+    given ``shape`` (:mod:`fvr_numba.stacks`).
     ``spacing`` (dz, dy, dx) replaces the file's voxel spacing (a header whose own spacing is
     invalid is then accepted); ``max_bytes`` bounds a DICOM archive's inflated size.
     """
@@ -1196,10 +1196,14 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
 
         vol, meta = read_stack(path, shape=shape, dtype=dtype, byteorder=byteorder, max_voxels=max_voxels,
                                max_bytes=max_bytes, spacing=spacing)
+    elif fmt == "atlas":
+        from .stacks import read_atlas
+
+        vol, meta = read_atlas(path, shape=shape, max_voxels=max_voxels, spacing=spacing)
     elif fmt == "tiff":
         from .stacks import read_tiff
 
-        vol, meta = read_tiff(path, max_voxels=max_voxels, spacing=spacing)
+        vol, meta = read_tiff(path, shape=shape, max_voxels=max_voxels, spacing=spacing)
     else:
         vol, meta = read_dicom_zip(path, max_voxels=max_voxels, max_bytes=max_bytes, spacing=spacing)
     if spacing is not None:

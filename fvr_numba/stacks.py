@@ -1,6 +1,6 @@
 """Volumes stored as a stack of 2D slices: an archive (``.zip``, ``.tar``, ``.tar.gz``/``.tgz``,
 ``.tar.bz2``, ``.tar.xz``) of image slices, of headerless raw slices or of a detached NRRD
-header with its data files, and multi-page TIFF files.
+header with its data files; multi-page TIFF files; and atlases (one image tiled with slices).
 
 Most classic volume datasets are published this way (the CThead as 113 raw big-endian slices,
 the GE engine as 128 PNGs, VTK's headsq as a ``.nhdr`` over 93 raw files), and so are
@@ -15,6 +15,8 @@ line or read from Python as they come, without a conversion script.
 * **A detached NRRD header** (``.nhdr``) names its data files (``data file: NAME``, the
   ``FORMAT MIN MAX STEP`` pattern or ``LIST``); they are looked up *inside* the archive,
   relative to the header, never on the server's disk.
+* **An atlas** (one PNG/TIFF/... holding the slices as tiles, row by row): ``shape=z,y,x``
+  gives the tiles (:func:`read_atlas`).
 
 Slices are ordered by their names in natural order (``slice.2`` before ``slice.10``), so
 unpadded numbering works; array axis 0 is that order, axis 1 an image's rows (top first),
@@ -264,8 +266,10 @@ def _image_stack(members, max_voxels: int) -> np.ndarray:
     return st.vol
 
 
-def read_tiff(path, *, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
-    """A multi-page TIFF (one page a slice) -> ``(volume, meta)``; spacing (1, 1, 1) unless given."""
+def read_tiff(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
+    """A multi-page TIFF (one page a slice) -> ``(volume, meta)``; spacing (1, 1, 1) unless given.
+    A one-page TIFF is an atlas (:func:`read_atlas`, it needs ``shape``); ``shape`` is ignored
+    for more pages (they say the layout themselves)."""
     what = "TIFF"
     with open(path, "rb") as fh:
         data = fh.read()
@@ -273,6 +277,8 @@ def read_tiff(path, *, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
     if im.format != "TIFF":
         raise VolumeError(f"{what}: not a TIFF file")
     n = _frames(im, "the TIFF")
+    if n == 1:
+        return read_atlas(path, shape=shape, max_voxels=max_voxels, spacing=spacing)
     st = _Stacker(n, max_voxels)
     w, h = im.size
     st.size(h, w, "page 1")
@@ -287,6 +293,38 @@ def read_tiff(path, *, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
     vol = fio._finish(st.vol, what)
     return vol, {"format": "tiff", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
                  "dtype": str(vol.dtype), "slices": n, "reoriented": ""}
+
+
+def read_atlas(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
+    """One 2D image holding the slices as tiles (an atlas or mosaic, as WebGL volume renderers
+    and some scanners store them) -> ``(volume, meta)``: ``shape=z,y,x`` gives the tile size
+    (y x x) and count; tile k is at tile row k // columns, column k % columns; spare tiles after
+    the z-th are ignored.  Spacing (1, 1, 1) unless given."""
+    what = "atlas"
+    with open(path, "rb") as fh:
+        data = fh.read()
+    im = _open_image(data, "the image")
+    if shape is None:
+        raise VolumeError(f"{what}: a single image is one slice; an atlas needs shape=z,y,x (z tiles of y x x, "
+                          "row by row) to be read as a volume. Slices can also come as a .zip/.tar.gz or a "
+                          "multi-page TIFF")
+    shape = fio.parse_shape(shape)
+    fio._check_shape(shape, np.dtype(np.uint8), max_voxels, what)
+    nz, ny, nx = shape
+    w, h = im.size
+    if w % nx or h % ny or (w // nx) * (h // ny) < nz:
+        raise VolumeError(f"{what}: a {w} x {h} image does not hold {nz} tiles of {ny} x {nx} "
+                          f"({w // nx} x {h // ny} whole tiles fit)")
+    if w * h > 2 * int(max_voxels):
+        raise VolumeTooLargeError(f"{what}: the {w} x {h} image is larger than the voxel limit allows")
+    if _frames(im, "the image") > 1:
+        raise VolumeError(f"{what}: the image has several frames (a multi-page TIFF is read page by page without shape)")
+    a = _decode(im, "the image")
+    cols, rows = w // nx, h // ny
+    vol = a.reshape(rows, ny, cols, nx).transpose(0, 2, 1, 3).reshape(rows * cols, ny, nx)[:nz]
+    vol = fio._finish(vol, what)
+    return vol, {"format": "atlas", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
+                 "dtype": str(vol.dtype), "slices": nz, "tiles": [rows, cols], "reoriented": ""}
 
 
 # ---------------------------------------------------------------------------- raw slices

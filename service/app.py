@@ -374,7 +374,7 @@ VolumeId = Annotated[str, PathParam(pattern=ID_PATTERN, description="24 hex digi
 def _upload_settings(fmt, quality, shading, physical, shape, dtype, byteorder, array, spacing):
     s = {"format": fmt, "quality": quality, "shading": bool(shading), "physical": bool(physical),
          "spacing": spacing}
-    if fmt == "raw" or fmt == "stack" and shape is not None:
+    if fmt == "raw" or fmt in ("stack", "tiff", "atlas") and shape is not None:
         s.update(shape=list(shape), dtype=str(dtype), byteorder=byteorder)
     if fmt == "npz":
         s["array"] = array
@@ -522,11 +522,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         request: Request,
         quality: Literal["fast", "balanced", "high"] = "balanced",
         shading: bool = True,
-        shape: Annotated[str | None, Query(max_length=64, description=".raw and raw slices in an archive: z,y,x")] = None,
+        shape: Annotated[str | None, Query(max_length=64, description=".raw, raw slices in an archive, an atlas: z,y,x")] = None,
         dtype: Annotated[str, Query(max_length=16, description=".raw and raw slices")] = "uint16",
         byteorder: Literal["little", "big"] = "little",
         array: Annotated[str | None, Query(max_length=128, description=".npz: member name (default the first)")] = None,
-        format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff"] | None, Query(description="override detection by file name (dicom: a .zip of a series' slices; stack: a .zip/.tar(.gz) of image or raw slices or of a .nhdr and its data files; tiff: multi-page)")] = None,
+        format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas"] | None, Query(description="override detection by file name (dicom: a .zip of a series' slices; stack: a .zip/.tar(.gz) of image or raw slices or of a .nhdr and its data files; tiff: multi-page; atlas: one image tiled with the slices, needs shape)")] = None,
         spacing: Annotated[str | None, Query(max_length=64, description="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)")] = None,
         physical: Annotated[bool, Query(description="render with the file's voxel spacing (false: cubic voxels)")] = True,
         filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,

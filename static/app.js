@@ -490,7 +490,7 @@ function uploadFile(file) {
     const shape = $("raw-shape").value.trim();
     if (!shape) { $("raw-opts").classList.remove("hidden"); setProgress(0, "", "a .raw file needs its shape z,y,x", true); $("raw-shape").focus(); return; }
     q.set("shape", shape); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
-  } else if (isArchive(file.name) && !$("raw-opts").classList.contains("hidden") && $("raw-shape").value.trim()) {
+  } else if (mayNeedLayout(file.name) && !$("raw-opts").classList.contains("hidden") && $("raw-shape").value.trim()) {
     // raw slices in an archive: the layout the server asked for after a first attempt
     q.set("shape", $("raw-shape").value.trim()); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
   }
@@ -505,9 +505,11 @@ function uploadFile(file) {
     if (xhr.status === 401) { askToken(); setProgress(0, "", "a token is needed to upload", true); return; }
     if (xhr.status !== 202) {
       const d = body.detail ? (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)) : xhr.statusText;
-      if (isArchive(file.name) && /raw slices need shape/.test(d)) {
+      if (mayNeedLayout(file.name) && /raw slices need shape|atlas needs shape/.test(d)) {
         $("raw-opts").classList.remove("hidden"); $("raw-shape").focus();
-        setProgress(0, "", `${file.name} holds raw slices: enter their shape z,y,x (z = the number of slices), dtype and byte order, then drop it again`, true);
+        setProgress(0, "", /atlas/.test(d)
+          ? `${file.name} is one image: to read it as an atlas of tiles, enter shape z,y,x (z tiles of y × x, row by row), then drop it again`
+          : `${file.name} holds raw slices: enter their shape z,y,x (z = the number of slices), dtype and byte order, then drop it again`, true);
         return;
       }
       setProgress(0, "", `${xhr.status}: ${d}`, true); return;
@@ -537,9 +539,10 @@ function poll(id, select = false) {
   };
   tick();
 }
-function isArchive(name) { return /\.(zip|tar|tgz|tbz2?|txz|tar\.(gz|bz2|xz))$/i.test(name); }
-// the raw layout fields: shown for .raw files, kept as they are for archives (raw slices), else hidden
-function rawOptsFor(f) { if (f && !isArchive(f.name)) $("raw-opts").classList.toggle("hidden", !/\.raw$/i.test(f.name)); }
+// archives (raw slices in them) and single images (atlases of tiles) may need the layout fields
+function mayNeedLayout(name) { return /\.(zip|tar|tgz|tbz2?|txz|tar\.(gz|bz2|xz)|png|jpe?g|bmp|p[gpn]m|tiff?)$/i.test(name); }
+// the raw layout fields: shown for .raw files, kept as they are for archives and images, else hidden
+function rawOptsFor(f) { if (f && !mayNeedLayout(f.name)) $("raw-opts").classList.toggle("hidden", !/\.raw$/i.test(f.name)); }
 function setupUpload() {
   const input = $("file"), drop = $("drop");
   input.addEventListener("change", () => {

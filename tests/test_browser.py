@@ -116,8 +116,9 @@ def test_upload_drag_and_controls(page, server, tmp_path):
 
 
 def test_upload_raw_slice_archive_asks_for_its_layout(page, server, tmp_path):
-    """A .tar.gz of headerless slices (as the CThead is published): the first drop comes back
-    asking for the layout and shows the raw fields; with them filled the same file is read."""
+    """A .tar.gz of headerless slices (as the CThead is published), then an atlas image (as the
+    teapot is): the first drop of each comes back asking for the layout and shows the raw
+    fields; with them filled the same file is read."""
     import tarfile
 
     v = (np.arange(20 * 24 * 28, dtype=np.uint16).reshape(20, 24, 28) % 997).astype(np.uint16)
@@ -141,7 +142,20 @@ def test_upload_raw_slice_archive_asks_for_its_layout(page, server, tmp_path):
     wait_for(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
     wait_for(lambda: "slices.tar.gz" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
     assert "20×24×28 uint16" in page.locator("#vol-title").inner_text()
-    # the first attempt's 400 is the one expected problem (the browser logs every failed request)
+    # the same voxels as one atlas image (4 x 5 tiles): the page asks for the tiles' shape
+    from PIL import Image
+
+    atlas = v.reshape(4, 5, 24, 28).transpose(0, 2, 1, 3).reshape(4 * 24, 5 * 28)
+    a = tmp_path / "atlas.png"
+    Image.fromarray(atlas).save(a)
+    page.fill("#raw-shape", "")
+    page.set_input_files("#file", str(a))
+    wait_for(lambda: "is one image" in page.locator("#up-status").inner_text(), 60, "the atlas question")
+    page.fill("#raw-shape", "20,24,28")
+    page.set_input_files("#file", str(a))
+    wait_for(lambda: "atlas.png · 20×24×28 uint16" in page.locator("#vol-title").inner_text(), 120,
+             "the atlas to be prepared and shown")
+    # the first attempts' 400s are the expected problems (the browser logs every failed request)
     assert [m for m in page.problems if "status of 400" not in m] == [], page.problems
-    assert sum("status of 400" in m for m in page.problems) == 1, page.problems
+    assert sum("status of 400" in m for m in page.problems) == 2, page.problems
     page.problems.clear()

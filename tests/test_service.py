@@ -148,9 +148,9 @@ def test_upload_every_format_and_view(client, tmp_path):
 
 
 def test_upload_slice_stacks(client, tmp_path):
-    """Slice stacks as people publish them: a .tar.gz of raw big-endian slices (the service
-    asks for their layout, then reads them), a .zip of 16-bit PNGs and a multi-page TIFF all
-    give the picture of the same voxels uploaded as .npy."""
+    """Slice stacks as people publish them: a .tar.gz of raw big-endian slices and an atlas
+    PNG (the service asks for their layout, then reads them), a .zip of 16-bit PNGs and a
+    multi-page TIFF all give the picture of the same voxels uploaded as .npy."""
     import tarfile
     import zipfile
 
@@ -174,8 +174,17 @@ def test_upload_slice_stacks(client, tmp_path):
     pages = [Image.fromarray(s) for s in v]
     tif = io.BytesIO()
     pages[0].save(tif, format="TIFF", save_all=True, append_images=pages[1:])
+    atlas = np.zeros((ny * 4, nx * 6), np.uint16)  # 24 tiles, row by row
+    for k in range(nz):
+        r, c = divmod(k, 6)
+        atlas[r * ny:(r + 1) * ny, c * nx:(c + 1) * nx] = v[k]
+    apng = io.BytesIO()
+    Image.fromarray(atlas).save(apng, format="PNG")
+    r = _upload(client, "atlas.png", apng.getvalue(), quality="fast")
+    assert r.status_code == 400 and "atlas needs shape" in r.json()["detail"]
     ups = {
         "npy": ("p.npy", _npy_bytes(v), {}),
+        "atlas": ("atlas.png", apng.getvalue(), {"shape": f"{nz},{ny},{nx}"}),
         "raw slices": ("ct.tar.gz", tgz.getvalue(), {"shape": f"{nz},{ny},{nx}", "dtype": "uint16", "byteorder": "big"}),
         "png zip": ("slices.zip", zbio.getvalue(), {}),
         "tiff": ("pages.tif", tif.getvalue(), {}),

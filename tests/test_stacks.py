@@ -1,5 +1,6 @@
 """Slice stacks (fvr_numba.stacks): archives of image or raw slices, detached NRRD headers,
-multi-page TIFF; the real datasets of ../shared/data as they are published; bad archives."""
+multi-page TIFF, atlases; the real datasets of ../shared/data as they are published; bad
+archives."""
 import io
 import struct
 import tarfile
@@ -95,6 +96,36 @@ def test_tiff_slices_and_multipage_tiff(tmp_path):
     got, meta = fio.read_volume(p)
     assert meta["format"] == "tiff" and meta["slices"] == 5 and np.array_equal(got, u)
     assert fio.sniff_format(p, None) == "tiff"  # by its magic bytes too
+
+
+# ---------------------------------------------------------------------------- atlases
+def test_atlas_tiles_row_by_row(tmp_path):
+    """One image of 2 x 3 tiles holding 5 slices (the sixth tile spare), as PNG and as a
+    one-page TIFF; tile k at row k // 3, column k % 3."""
+    v = _vol((5, 6, 7))
+    atlas = np.zeros((2 * 6, 3 * 7), np.uint16)
+    for k in range(5):
+        r, c = divmod(k, 3)
+        atlas[r * 6:(r + 1) * 6, c * 7:(c + 1) * 7] = v[k]
+    (tmp_path / "a.png").write_bytes(_png(atlas))
+    got, meta = fio.read_volume(tmp_path / "a.png", shape="5,6,7")
+    assert meta["format"] == "atlas" and meta["tiles"] == [2, 3] and np.array_equal(got, v)
+    Image.fromarray(atlas).save(tmp_path / "a.tif")
+    got, meta = fio.read_volume(tmp_path / "a.tif", shape="5,6,7")
+    assert meta["format"] == "atlas" and np.array_equal(got, v)
+    with pytest.raises(fio.VolumeError, match="atlas needs shape"):
+        fio.read_volume(tmp_path / "a.tif")
+    for shape in ("7,6,7", "5,5,7", "5,6,8"):
+        with pytest.raises(fio.VolumeError, match="does not hold"):
+            fio.read_volume(tmp_path / "a.png", shape=shape)
+    with pytest.raises(fio.VolumeTooLargeError):
+        fio.read_volume(tmp_path / "a.png", shape="5,6,7", max_voxels=100)
+    # a multi-page TIFF says its layout itself: a shape (say, left over on the page) is ignored
+    u = _vol((4, 6, 7))
+    frames = [Image.fromarray(s) for s in u]
+    frames[0].save(tmp_path / "m.tif", save_all=True, append_images=frames[1:])
+    got, meta = fio.read_volume(tmp_path / "m.tif", shape="9,9,9")
+    assert meta["format"] == "tiff" and np.array_equal(got, u)
 
 
 # ---------------------------------------------------------------------------- raw slices
@@ -199,9 +230,9 @@ def test_bad_stacks_are_refused_with_the_reason(tmp_path):
     (tmp_path / "t.tar.gz").write_bytes(good[: len(good) // 2])
     with pytest.raises(fio.VolumeError):
         fio.read_volume(tmp_path / "t.tar.gz")
-    # a single image is one slice
+    # a single image is one slice unless a shape says how it is tiled
     (tmp_path / "one.png").write_bytes(pngs[0][1])
-    with pytest.raises(fio.UnsupportedFormatError, match="one slice"):
+    with pytest.raises(fio.VolumeError, match="atlas needs shape"):
         fio.read_volume(tmp_path / "one.png")
 
 
@@ -255,9 +286,10 @@ def _need(name):
 
 
 def test_real_stacks_read_as_published():
-    """The classic volumes of ../shared/data read straight from their archives equal what the
-    data README's own loaders give (CThead: 113 raw big-endian slices; engine: 128 PNGs;
-    headsq: a .nhdr over 93 raw files, with its spacing)."""
+    """The classic volumes of ../shared/data read straight from their published files equal
+    what the data README's own loaders give (CThead: 113 raw big-endian slices; engine: 128
+    PNGs; teapot: a 16 x 16 atlas in one RGBA PNG; headsq: a .nhdr over 93 raw files, with its
+    spacing)."""
     p = _need("cthead_stanford_256x256x113_uint16be_slices.tar.gz")
     v, meta = fio.read_volume(p, shape="113,256,256", dtype="uint16", byteorder="big")
     with tarfile.open(p) as t:
@@ -269,6 +301,11 @@ def test_real_stacks_read_as_published():
     with tarfile.open(p) as t:
         ref = np.stack([np.array(Image.open(t.extractfile(f"Dataset-Engine/engine.{i:03d}.png"))) for i in range(128)])
     assert v.dtype == np.uint8 and np.array_equal(v, ref)
+    p = _need("teapot_256x256x178_uint8_atlas.raw.png")
+    v, meta = fio.read_volume(p, shape="178,256,256")
+    a = np.array(Image.open(p))[..., 3]
+    ref = a.reshape(16, 256, 16, 256).transpose(0, 2, 1, 3).reshape(256, 256, 256)[:178]
+    assert v.dtype == np.uint8 and meta["tiles"] == [16, 16] and np.array_equal(v, ref)
     p = _need("headsq_quarter_64x64x93_int16le_slices.tar.gz")
     v, meta = fio.read_volume(p)
     demo, dmeta = fio.load_demo()
