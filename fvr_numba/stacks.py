@@ -170,7 +170,7 @@ def archive_members(path, *, max_voxels: int = fio.DEFAULT_MAX_VOXELS, max_bytes
 
 
 # ---------------------------------------------------------------------------- images
-def _pixels(im, label: str) -> np.ndarray:
+def _pixels(im, label: str, what: str = _WHAT) -> np.ndarray:
     """One decoded frame as a 2D array of its own dtype (grey only)."""
     mode = im.mode
     if mode in ("L", "I", "F") or mode.startswith("I;16"):
@@ -182,19 +182,19 @@ def _pixels(im, label: str) -> np.ndarray:
     elif mode in ("P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr", "LAB", "HSV"):
         c = np.asarray(im.convert("RGB"))
         if not (np.array_equal(c[..., 0], c[..., 1]) and np.array_equal(c[..., 0], c[..., 2])):
-            raise VolumeError(f"{_WHAT}: slice {label} is a colour image ({mode}); a volume holds one value "
+            raise VolumeError(f"{what}: {label} is a colour image ({mode}); a volume holds one value "
                               "per voxel: save the slices as greyscale")
         a = c[..., 0]
     else:
-        raise VolumeError(f"{_WHAT}: slice {label} has the unsupported image mode {mode!r}")
+        raise VolumeError(f"{what}: {label} has the unsupported image mode {mode!r}")
     if a.ndim != 2:
-        raise VolumeError(f"{_WHAT}: slice {label} is not a 2D image")
+        raise VolumeError(f"{what}: {label} is not a 2D image")
     if a.dtype.byteorder not in ("=", "|"):
         a = a.astype(a.dtype.newbyteorder("="))
     return a
 
 
-def _open_image(data: bytes, label: str):
+def _open_image(data: bytes, label: str, what: str = _WHAT):
     from PIL import Image
 
     try:
@@ -202,65 +202,65 @@ def _open_image(data: bytes, label: str):
         im.size  # noqa: B018 - the header is parsed
         return im
     except Image.DecompressionBombError as exc:
-        raise VolumeTooLargeError(f"{_WHAT}: slice {label}: {exc}") from None
+        raise VolumeTooLargeError(f"{what}: {label}: {exc}") from None
     except Exception as exc:  # Pillow raises many kinds for a corrupt file
-        raise VolumeError(f"{_WHAT}: slice {label} is not a readable image ({type(exc).__name__})") from None
+        raise VolumeError(f"{what}: {label} is not a readable image ({type(exc).__name__})") from None
 
 
 class _Stacker:
     """Slices of one size and dtype into a preallocated (z, y, x) volume, voxels counted
     against the limit before each slice is decoded."""
 
-    def __init__(self, count: int, max_voxels: int):
-        self.count, self.max_voxels = count, int(max_voxels)
+    def __init__(self, count: int, max_voxels: int, what: str = _WHAT):
+        self.count, self.max_voxels, self.what = count, int(max_voxels), what
         self.vol = None
         self.k = 0
 
     def size(self, h: int, w: int, label: str):
         if self.vol is None:
             if self.count * h * w > self.max_voxels:
-                raise VolumeTooLargeError(f"{_WHAT}: {self.count} slices of {h} x {w} = {self.count * h * w:,} "
+                raise VolumeTooLargeError(f"{self.what}: {self.count} slices of {h} x {w} = {self.count * h * w:,} "
                                           f"voxels, more than the limit of {self.max_voxels:,}")
         elif (h, w) != self.vol.shape[1:]:
-            raise VolumeError(f"{_WHAT}: slice {label} is {h} x {w}, the first is "
+            raise VolumeError(f"{self.what}: {label} is {h} x {w}, the first is "
                               f"{self.vol.shape[1]} x {self.vol.shape[2]}")
 
     def add(self, a: np.ndarray, label: str):
         if self.vol is None:
             self.vol = np.empty((self.count,) + a.shape, a.dtype)
         elif a.dtype != self.vol.dtype:
-            raise VolumeError(f"{_WHAT}: slice {label} is {a.dtype}, the first is {self.vol.dtype}")
+            raise VolumeError(f"{self.what}: {label} is {a.dtype}, the first is {self.vol.dtype}")
         self.vol[self.k] = a
         self.k += 1
 
 
-def _frames(im, label: str):
+def _frames(im, label: str, what: str = _WHAT):
     try:
         n = int(getattr(im, "n_frames", 1))
     except Exception:
-        raise VolumeError(f"{_WHAT}: {label} is not a readable image") from None
+        raise VolumeError(f"{what}: {label} is not a readable image") from None
     return n
 
 
-def _decode(im, label: str) -> np.ndarray:
+def _decode(im, label: str, what: str = _WHAT) -> np.ndarray:
     from PIL import Image
 
     try:
         im.load()
     except Image.DecompressionBombError as exc:
-        raise VolumeTooLargeError(f"{_WHAT}: slice {label}: {exc}") from None
+        raise VolumeTooLargeError(f"{what}: {label}: {exc}") from None
     except Exception as exc:
-        raise VolumeError(f"{_WHAT}: slice {label} is corrupt ({type(exc).__name__}: {exc})"[:300]) from None
-    return _pixels(im, label)
+        raise VolumeError(f"{what}: {label} is corrupt ({type(exc).__name__}: {exc})"[:300]) from None
+    return _pixels(im, label, what)
 
 
 def _image_stack(members, max_voxels: int) -> np.ndarray:
     st = _Stacker(len(members), max_voxels)
     for name, data in members:
-        label = _label(name)
+        label = f"slice {_label(name)}"
         im = _open_image(data, label)
         if _frames(im, label) > 1:
-            raise VolumeError(f"{_WHAT}: slice {label} has several frames: upload a multi-page TIFF on its own")
+            raise VolumeError(f"{_WHAT}: {label} has several frames: upload a multi-page TIFF on its own")
         st.size(im.size[1], im.size[0], label)
         st.add(_decode(im, label), label)
     return st.vol
@@ -273,13 +273,13 @@ def read_tiff(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spa
     what = "TIFF"
     with open(path, "rb") as fh:
         data = fh.read()
-    im = _open_image(data, repr("TIFF"))
+    im = _open_image(data, "the file", what)
     if im.format != "TIFF":
         raise VolumeError(f"{what}: not a TIFF file")
-    n = _frames(im, "the TIFF")
+    n = _frames(im, "the file", what)
     if n == 1:
         return read_atlas(path, shape=shape, max_voxels=max_voxels, spacing=spacing)
-    st = _Stacker(n, max_voxels)
+    st = _Stacker(n, max_voxels, what)
     w, h = im.size
     st.size(h, w, "page 1")
     for k in range(n):
@@ -289,7 +289,7 @@ def read_tiff(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spa
         except EOFError:
             raise VolumeError(f"{what}: {label} is missing (truncated file)") from None
         st.size(im.size[1], im.size[0], label)
-        st.add(_decode(im, label), label)
+        st.add(_decode(im, label, what), label)
     vol = fio._finish(st.vol, what)
     return vol, {"format": "tiff", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
                  "dtype": str(vol.dtype), "slices": n, "reoriented": ""}
@@ -303,7 +303,7 @@ def read_atlas(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, sp
     what = "atlas"
     with open(path, "rb") as fh:
         data = fh.read()
-    im = _open_image(data, "the image")
+    im = _open_image(data, "the image", what)
     if shape is None:
         raise VolumeError(f"{what}: a single image is one slice; an atlas needs shape=z,y,x (z tiles of y x x, "
                           "row by row) to be read as a volume. Slices can also come as a .zip/.tar.gz or a "
@@ -317,9 +317,9 @@ def read_atlas(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, sp
                           f"({w // nx} x {h // ny} whole tiles fit)")
     if w * h > 2 * int(max_voxels):
         raise VolumeTooLargeError(f"{what}: the {w} x {h} image is larger than the voxel limit allows")
-    if _frames(im, "the image") > 1:
+    if _frames(im, "the image", what) > 1:
         raise VolumeError(f"{what}: the image has several frames (a multi-page TIFF is read page by page without shape)")
-    a = _decode(im, "the image")
+    a = _decode(im, "the image", what)
     cols, rows = w // nx, h // ny
     vol = a.reshape(rows, ny, cols, nx).transpose(0, 2, 1, 3).reshape(rows * cols, ny, nx)[:nz]
     vol = fio._finish(vol, what)
