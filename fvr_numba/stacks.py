@@ -38,6 +38,7 @@ import bz2
 import gzip
 import io as _io
 import lzma
+import math
 import re
 import tarfile
 import zipfile
@@ -328,11 +329,26 @@ def read_atlas(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, sp
 
 
 # ---------------------------------------------------------------------------- raw slices
+def _guess_layout(members) -> str:
+    """A hint for raw slices of equal size: square slices of 16, 8, 32 or 64-bit values."""
+    sizes = {len(d) for _, d in members}
+    if len(sizes) != 1:
+        return ""
+    size = sizes.pop()
+    for dt in ("uint16", "uint8", "float32", "float64"):
+        item = np.dtype(dt).itemsize
+        side = int(round(math.sqrt(size / item)))
+        if size % item == 0 and side * side * item == size and side >= 2:
+            return (f"; {len(members)} files of {size:,} bytes: as square {dt} slices that is, e.g., "
+                    f"shape={len(members)},{side},{side} dtype={dt}")
+    return f"; {len(members)} files of {size:,} bytes each"
+
+
 def _raw_stack(members, shape, dtype, byteorder, max_voxels: int) -> np.ndarray:
     if shape is None:
         raise VolumeError(
             f"{_WHAT}: the archive holds {len(members)} files that are not images (e.g. {_label(members[0][0])}): "
-            "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder")
+            "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder" + _guess_layout(members))
     shape = fio.parse_shape(shape)
     dt = fio.parse_dtype(dtype, byteorder)
     fio._check_shape(shape, dt, max_voxels, _WHAT)

@@ -121,7 +121,7 @@ def test_upload_raw_slice_archive_asks_for_its_layout(page, server, tmp_path):
     fields; with them filled the same file is read."""
     import tarfile
 
-    v = (np.arange(20 * 24 * 28, dtype=np.uint16).reshape(20, 24, 28) % 997).astype(np.uint16)
+    v = (np.arange(20 * 24 * 24, dtype=np.uint16).reshape(20, 24, 24) % 997).astype(np.uint16)
     p = tmp_path / "slices.tar.gz"
     with tarfile.open(p, "w:gz") as tf:
         for k in range(len(v)):
@@ -134,26 +134,27 @@ def test_upload_raw_slice_archive_asks_for_its_layout(page, server, tmp_path):
     page.set_input_files("#file", str(p))
     wait_for(lambda: "holds raw slices" in page.locator("#up-status").inner_text(), 60, "the layout question")
     assert page.locator("#raw-opts").is_visible()
+    # square slices of equal size: the server's guess is filled in; the byte order is ours
+    assert page.input_value("#raw-shape") == "20,24,24" and page.input_value("#raw-dtype") == "uint16"
+    assert "check the guessed" in page.locator("#up-status").inner_text()
     page.locator("aside").first.screenshot(path=str(shot_dir(tmp_path) / "screenshot_raw_slices.png"))
-    page.fill("#raw-shape", "20,24,28")
-    page.select_option("#raw-dtype", "uint16")
     page.select_option("#raw-order", "big")
     page.set_input_files("#file", str(p))
     wait_for(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
     wait_for(lambda: "slices.tar.gz" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")
-    assert "20×24×28 uint16" in page.locator("#vol-title").inner_text()
+    assert "20×24×24 uint16" in page.locator("#vol-title").inner_text()
     # the same voxels as one atlas image (4 x 5 tiles): the page asks for the tiles' shape
     from PIL import Image
 
-    atlas = v.reshape(4, 5, 24, 28).transpose(0, 2, 1, 3).reshape(4 * 24, 5 * 28)
+    atlas = v.reshape(4, 5, 24, 24).transpose(0, 2, 1, 3).reshape(4 * 24, 5 * 24)
     a = tmp_path / "atlas.png"
     Image.fromarray(atlas).save(a)
     page.fill("#raw-shape", "")
     page.set_input_files("#file", str(a))
     wait_for(lambda: "is one image" in page.locator("#up-status").inner_text(), 60, "the atlas question")
-    page.fill("#raw-shape", "20,24,28")
+    page.fill("#raw-shape", "20,24,24")
     page.set_input_files("#file", str(a))
-    wait_for(lambda: "atlas.png · 20×24×28 uint16" in page.locator("#vol-title").inner_text(), 120,
+    wait_for(lambda: "atlas.png · 20×24×24 uint16" in page.locator("#vol-title").inner_text(), 120,
              "the atlas to be prepared and shown")
     # the first attempts' 400s are the expected problems (the browser logs every failed request)
     assert [m for m in page.problems if "status of 400" not in m] == [], page.problems

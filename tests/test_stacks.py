@@ -141,6 +141,10 @@ def test_raw_slices_need_and_use_their_layout(tmp_path):
         fio.read_volume(p, shape=f"{nz + 1},{ny},{nx}", dtype="int16")
     with pytest.raises(fio.VolumeError, match="needs exactly"):
         fio.read_volume(p, shape=f"{nz},{ny},{nx + 1}", dtype="int16")
+    # square slices of equal size: the refusal suggests the layout (the page fills it in)
+    sq = _tar(tmp_path / "sq.tar", [(f"s{k}", bytes(2 * 16 * 16)) for k in range(5)], "w")
+    with pytest.raises(fio.VolumeError, match="shape=5,16,16 dtype=uint16"):
+        fio.read_volume(sq)
     # nameless upload: the gzip stream is sniffed as a tar, not taken for a NIfTI
     assert fio.sniff_format(p, None) == "stack" and fio.sniff_format(p, "upload.bin") == "stack"
 
