@@ -491,7 +491,7 @@ function uploadFile(file) {
     if (!shape) { $("raw-opts").classList.remove("hidden"); setProgress(0, "", "a .raw file needs its shape z,y,x", true); $("raw-shape").focus(); return; }
     q.set("shape", shape); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
   } else if (mayNeedLayout(file.name) && !$("raw-opts").classList.contains("hidden") && $("raw-shape").value.trim()) {
-    // raw slices in an archive: the layout the server asked for after a first attempt
+    // raw slices in an archive, or an atlas image: the layout the server asked for after a first attempt
     q.set("shape", $("raw-shape").value.trim()); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
   }
   const fd = new FormData(); fd.append("file", file, file.name);
