@@ -329,8 +329,28 @@ def read_atlas(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, sp
 
 
 # ---------------------------------------------------------------------------- raw slices
+def _roughness(a: np.ndarray) -> float:
+    a = a.astype(np.float64)
+    return float(np.abs(np.diff(a, axis=1)).mean() / (np.abs(a - a.mean()).mean() + 1e-30))
+
+
+def _byteorder_guess(data: bytes, dt: str, side: int) -> str:
+    """The byte order under which a slice of 16-bit values looks like an image: read in the
+    wrong order, neighbouring values are unrelated (high and low bytes swap) — or, for 8-bit
+    values stored in 16 bits, every value is a multiple of 256."""
+    vals = {o: np.frombuffer(data, np.dtype(dt).newbyteorder("<" if o == "little" else ">")).reshape(side, side)
+            for o in ("little", "big")}
+    for o, other in (("little", "big"), ("big", "little")):
+        if vals[other].any() and not np.any(vals[other] & 0xFF):
+            return f" byteorder={o}"
+    r = {o: _roughness(v) for o, v in vals.items()}
+    lo, hi = sorted(r, key=r.get)
+    return f" byteorder={lo}" if r[lo] < 0.5 * r[hi] else ""
+
+
 def _guess_layout(members) -> str:
-    """A hint for raw slices of equal size: square slices of 16, 8, 32 or 64-bit values."""
+    """A hint for raw slices of equal size: square slices of 16, 8, 32 or 64-bit values, and the
+    byte order under which the middle slice is smooth."""
     sizes = {len(d) for _, d in members}
     if len(sizes) != 1:
         return ""
@@ -339,8 +359,12 @@ def _guess_layout(members) -> str:
         item = np.dtype(dt).itemsize
         side = int(round(math.sqrt(size / item)))
         if size % item == 0 and side * side * item == size and side >= 2:
+            # the busiest of a few slices spread over the stack (an end slice may be empty)
+            probe = max((members[k][1] for k in range(0, len(members), max(1, len(members) // 9))),
+                        key=lambda d: len(d) - d.count(0))
+            order = _byteorder_guess(probe, dt, side) if dt == "uint16" else ""
             return (f"; {len(members)} files of {size:,} bytes: as square {dt} slices that is, e.g., "
-                    f"shape={len(members)},{side},{side} dtype={dt}")
+                    f"shape={len(members)},{side},{side} dtype={dt}{order}")
     return f"; {len(members)} files of {size:,} bytes each"
 
 

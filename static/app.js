@@ -509,11 +509,12 @@ function uploadFile(file) {
         $("raw-opts").classList.remove("hidden"); $("raw-shape").focus();
         // the server's guess for raw slices of equal size (square slices), to check and confirm
         // (this answer means no shape was sent, so a value in the field is not this file's)
-        const g = /shape=(\d+,\d+,\d+) dtype=(\w+)/.exec(d);
+        const g = /shape=(\d+,\d+,\d+) dtype=(\w+)/.exec(d), bo = /byteorder=(little|big)/.exec(d);
         if (g) { $("raw-shape").value = g[1]; $("raw-dtype").value = g[2]; }
+        if (bo) $("raw-order").value = bo[1];
         setProgress(0, "", /atlas/.test(d)
           ? `${file.name} is one image: to read it as an atlas of tiles, enter shape z,y,x (z tiles of y × x, row by row), then drop it again`
-          : `${file.name} holds raw slices: ${g ? "check the guessed" : "enter their"} shape z,y,x (z = the number of slices), dtype and byte order, then drop it again`, true);
+          : `${file.name} holds raw slices: ${g ? "check the guessed" : "enter their"} shape z,y,x (z = the number of slices), dtype and byte order${bo ? " (guessed too)" : ""}, then drop it again`, true);
         return;
       }
       setProgress(0, "", `${xhr.status}: ${d}`, true); return;

@@ -134,11 +134,11 @@ def test_upload_raw_slice_archive_asks_for_its_layout(page, server, tmp_path):
     page.set_input_files("#file", str(p))
     wait_for(lambda: "holds raw slices" in page.locator("#up-status").inner_text(), 60, "the layout question")
     assert page.locator("#raw-opts").is_visible()
-    # square slices of equal size: the server's guess is filled in; the byte order is ours
+    # square slices of equal size: the server's guess is filled in, byte order included
     assert page.input_value("#raw-shape") == "20,24,24" and page.input_value("#raw-dtype") == "uint16"
+    assert page.input_value("#raw-order") == "big"  # read little-endian the slices are noise
     assert "check the guessed" in page.locator("#up-status").inner_text()
     page.locator("aside").first.screenshot(path=str(shot_dir(tmp_path) / "screenshot_raw_slices.png"))
-    page.select_option("#raw-order", "big")
     page.set_input_files("#file", str(p))
     wait_for(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
     wait_for(lambda: "slices.tar.gz" in page.locator("#vol-title").inner_text(), 30, "the new volume to be shown")

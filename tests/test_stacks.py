@@ -2,6 +2,7 @@
 multi-page TIFF, atlases; the real datasets of ../shared/data as they are published; bad
 archives."""
 import io
+import re
 import struct
 import tarfile
 import zipfile
@@ -141,10 +142,19 @@ def test_raw_slices_need_and_use_their_layout(tmp_path):
         fio.read_volume(p, shape=f"{nz + 1},{ny},{nx}", dtype="int16")
     with pytest.raises(fio.VolumeError, match="needs exactly"):
         fio.read_volume(p, shape=f"{nz},{ny},{nx + 1}", dtype="int16")
-    # square slices of equal size: the refusal suggests the layout (the page fills it in)
-    sq = _tar(tmp_path / "sq.tar", [(f"s{k}", bytes(2 * 16 * 16)) for k in range(5)], "w")
-    with pytest.raises(fio.VolumeError, match="shape=5,16,16 dtype=uint16"):
-        fio.read_volume(sq)
+    # square slices of equal size: the refusal suggests the layout (the page fills it in), with
+    # the byte order under which a slice is smooth, or in which 8-bit values stored in 16 bits
+    # are not all multiples of 256
+    yy, xx = np.mgrid[0:32, 0:32]
+    smooth = (1000 + 900 * np.sin(xx / 5.0) * np.cos(yy / 7.0)).astype(np.uint16)
+    for order, data, want in (("big", smooth.astype(">u2").tobytes(), "byteorder=big"),
+                              ("little", smooth.astype("<u2").tobytes(), "byteorder=little"),
+                              ("8 in 16", (smooth // 8).astype("<u2").tobytes(), "byteorder=little"),
+                              ("empty", bytes(2 * 32 * 32), "dtype=uint16$")):
+        sq = _tar(tmp_path / "sq.tar", [(f"s{k}", data) for k in range(5)], "w")
+        with pytest.raises(fio.VolumeError, match="shape=5,32,32 dtype=uint16") as info:
+            fio.read_volume(sq)
+        assert re.search(want, str(info.value)), (order, str(info.value))
     # nameless upload: the gzip stream is sniffed as a tar, not taken for a NIfTI
     assert fio.sniff_format(p, None) == "stack" and fio.sniff_format(p, "upload.bin") == "stack"
 
