@@ -193,6 +193,14 @@ def render_image(array, fmt: str = "png", *, window="auto", gamma: float = 1.0, 
     return data, media
 
 
+def npy_bytes(array) -> bytes:
+    """A float image as the bytes of a ``.npy`` file (float32, C order): the line integrals for
+    users who measure on them rather than look at them."""
+    bio = io.BytesIO()
+    np.save(bio, np.ascontiguousarray(array, dtype=np.float32), allow_pickle=False)
+    return bio.getvalue()
+
+
 def gif_bytes(frames, *, duration_ms: int = 80, loop: int = 0) -> bytes:
     """uint8 frames (grey or RGB, same shape) -> an animated GIF."""
     ims = []

@@ -584,13 +584,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get(
         "/api/volumes/{vid}/view.{fmt}", tags=["views"],
         response_class=Response,
-        responses={200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {}}},
+        responses={200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {},
+                                     "application/octet-stream": {"description": "view.npy: float32 line integrals"}}},
                    304: {"description": "not modified (ETag)"}, 409: {"description": "still preparing"}},
     )
-    def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg"],
+    def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "npy"],
              p: Annotated[ViewParams, Depends()]):
         """One rendered view: 8-bit grey, or RGB with ``lights``/``ambient``.  ``preview=true``
-        renders half the pixels per axis (the paper's low-resolution preview)."""
+        renders half the pixels per axis (the paper's low-resolution preview).  ``view.npy``
+        returns the line integrals themselves (value x length, float32, (H, W) or (H, W, 3)) as a
+        NumPy file, for DRRs and measurements: the display parameters (window, gamma, invert,
+        mode, quality) do not apply to it."""
         store = store_of(request)
         rec, spec = store.spectrum(vid)
         key = (vid, fmt) + p.key
@@ -609,14 +613,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                  depth_cue_mode=p.depth_cue_mode,
                                  ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip)
                 t1 = time.perf_counter()
-                data, media, info = imaging.render_image(img, fmt, window=p.window, gamma=p.gamma,
-                                                         invert=p.invert, mode=p.mode, k=p.k,
-                                                         quality=p.quality, return_info=True)
+                if fmt == "npy":
+                    data, media, info = imaging.npy_bytes(img), "application/octet-stream", None
+                else:
+                    data, media, info = imaging.render_image(img, fmt, window=p.window, gamma=p.gamma,
+                                                             invert=p.invert, mode=p.mode, k=p.k,
+                                                             quality=p.quality, return_info=True)
             t2 = time.perf_counter()
-            lo, hi = info["window"]
             headers = {
                 "ETag": etag, "Cache-Control": "private, max-age=3600",
-                "X-FVR-Window": f"{lo:.6g},{hi:.6g}",
                 "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
                 "X-FVR-Size": f"{img.shape[1]}x{img.shape[0]}",
                 # the returned image's geometry (a preview has half the pixels, each twice as large)
@@ -625,6 +630,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "X-FVR-Spacing": ",".join(f"{v:.9g}" for v in spec.spacing),
                 "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
             }
+            if info is not None:
+                headers["X-FVR-Window"] = "{:.6g},{:.6g}".format(*info["window"])
+            else:
+                headers["Content-Disposition"] = f'attachment; filename="view-{vid[:8]}.npy"'
             cached = (data, media, headers)
             store.frames.put(key, cached, len(data) + 512)
         data, media, headers = cached

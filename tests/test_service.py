@@ -85,6 +85,34 @@ def test_demo_view_matches_the_core(client):
     assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
 
 
+def test_view_npy_returns_the_line_integrals(client):
+    """view.npy: the float32 line integrals the PNG is made from (value x mm), equal to the core's
+    render of the same volume; display parameters do not touch them; previews and lit views too."""
+    demo = client.get("/api/health").json()["demo"]
+    vol, meta = fio.load_demo()
+    spec = fvr.prepare(vol, quality="balanced", shading=True, spacing=meta["spacing"])
+    r = client.get(f"/api/volumes/{demo}/view.npy", params={"azimuth": 30, "elevation": 10})
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    assert r.headers["content-disposition"].startswith("attachment;") and "x-fvr-window" not in r.headers
+    got = np.load(io.BytesIO(r.content), allow_pickle=False)
+    want = fvr.render(spec, fvr.View(30, 10, 0))
+    assert got.dtype == np.float32 and got.shape == want.shape
+    assert f"{got.shape[1]}x{got.shape[0]}" == r.headers["x-fvr-size"]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * float(np.abs(want).max()))
+    # the PNG of the same view is this image windowed
+    png = _png(client.get(f"/api/volumes/{demo}/view.png", params={"azimuth": 30, "elevation": 10}))
+    assert np.abs(png.astype(int) - imaging.to_uint8(got)[0].astype(int)).max() <= 1
+    same = client.get(f"/api/volumes/{demo}/view.npy", params={"azimuth": 30, "elevation": 10, "window": "0,1",
+                                                               "gamma": 2, "invert": "true", "mode": "xray"})
+    assert same.content == r.content
+    prev = np.load(io.BytesIO(client.get(f"/api/volumes/{demo}/view.npy",
+                                         params={"azimuth": 30, "elevation": 10, "preview": "true"}).content))
+    assert prev.shape == ((want.shape[0] + 1) // 2, (want.shape[1] + 1) // 2)
+    lit = np.load(io.BytesIO(client.get(f"/api/volumes/{demo}/view.npy",
+                                        params={"azimuth": 30, "lights": "right:ff8080", "ambient": 0.2}).content))
+    assert lit.dtype == np.float32 and lit.shape == want.shape + (3,)
+
+
 def test_voxel_units_view_is_the_sum_along_z(client):
     """View(0,0,0) in voxel units at size (ny, nx) is volume.sum(axis=0) (projection-slice)."""
     v = _phantom()
