@@ -379,7 +379,8 @@ function setupControls() {
   $("v-axial").addEventListener("click", preset("axial"));
   $("v-oblique").addEventListener("click", () => { state.R = obliqueFront(); state.center = [0, 0]; requestFrame(false); });
   $("v-fit").addEventListener("click", () => { resetZoomPan(); requestFrame(false); });
-  $("save").addEventListener("click", saveView);
+  $("save").addEventListener("click", () => saveView("png"));
+  $("save-npy").addEventListener("click", () => saveView("npy"));
   $("token").value = state.token;
   $("token").addEventListener("change", () => { state.token = $("token").value.trim(); sessionStorage.setItem("fvr-token", state.token); });
   window.addEventListener("resize", () => { drawScaleBar(); scheduleFull(250); });
@@ -405,19 +406,23 @@ function manualWindowText() {
   const [lo, hi] = manualWindow();
   return `${lo.toPrecision(3)} … ${hi.toPrecision(3)}`;
 }
-async function saveView() {
+// "png": the view as shown, at 1024 pixels over the same field of view; "npy": its line
+// integrals (float32, value x mm) at the frame's own size, for measurements
+async function saveView(kind = "png") {
   if (!state.vol || state.vol.status !== "ready") return toast("no volume to save");
   const q = viewParams(false);
-  const side = parseInt(q.get("size"), 10);  // the same field of view at 1024 pixels
-  q.set("size", "1024"); q.set("pixel_size", round6(pixelSize(side) * side / 1024));
+  if (kind === "png") {
+    const side = parseInt(q.get("size"), 10);  // the same field of view at 1024 pixels
+    q.set("size", "1024"); q.set("pixel_size", round6(pixelSize(side) * side / 1024));
+  }
   try {
-    const res = await fetch(`/api/volumes/${state.vol.id}/view.png?${q}`);
+    const res = await fetch(`/api/volumes/${state.vol.id}/view.${kind}?${q}`);
     if (!res.ok) throw new Error((await res.json()).detail);
     const blob = await res.blob();
     const a = $("save-link");
     const [az, el, roll] = angles();
     a.href = URL.createObjectURL(blob);
-    a.download = `${(state.vol.name || "volume").replace(/[^\w.-]+/g, "_")}_az${az.toFixed(0)}_el${el.toFixed(0)}_roll${roll.toFixed(0)}.png`;
+    a.download = `${(state.vol.name || "volume").replace(/[^\w.-]+/g, "_")}_az${az.toFixed(0)}_el${el.toFixed(0)}_roll${roll.toFixed(0)}.${kind}`;
     a.click();
     setTimeout(() => URL.revokeObjectURL(a.href), 10000);
   } catch (e) { toast("save: " + e.message); }

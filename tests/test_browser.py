@@ -111,6 +111,12 @@ def test_upload_drag_and_controls(page, server, tmp_path):
         page.locator("#save").click()
     path = dl.value.path()
     assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # and the line integrals as a NumPy file: the lit view's RGB floats at the frame's size
+    with page.expect_download() as dl:
+        page.locator("#save-npy").click()
+    assert dl.value.suggested_filename.endswith(".npy")
+    arr = np.load(dl.value.path(), allow_pickle=False)
+    assert arr.dtype == np.float32 and arr.ndim == 3 and arr.shape[2] == 3 and np.isfinite(arr).all()
     page.screenshot(path=str(shot_dir(tmp_path) / "screenshot-phantom.png"))
     assert not page.problems, page.problems
 
