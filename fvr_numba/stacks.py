@@ -79,13 +79,16 @@ def _budget(max_voxels: int, max_bytes: int | None) -> int:
     return 8 * int(max_voxels) + _HEADER_BYTES if max_bytes is None else int(max_bytes)
 
 
+def _zip_data(info) -> bool:
+    """A zip member that can hold data: a non-empty file that is not obvious clutter."""
+    return not info.is_dir() and info.file_size > 0 and not _ignored(info.filename)
+
+
 def _zip_members(fh, budget: int) -> list[tuple[str, bytes]]:
     zf = fio.open_zip(fh, _WHAT)
     out, used = [], 0
     with zf:
-        for info in zf.infolist():
-            if info.is_dir() or info.file_size == 0 or _ignored(info.filename):
-                continue
+        for info in filter(_zip_data, zf.infolist()):
             if info.flag_bits & 0x1:
                 raise VolumeError(f"{_WHAT}: member {_label(info.filename)} is encrypted")
             used += info.file_size
@@ -272,17 +275,13 @@ def read_tiff(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spa
     A one-page TIFF is an atlas (:func:`read_atlas`, it needs ``shape``); ``shape`` is ignored
     for more pages (they say the layout themselves)."""
     what = "TIFF"
-    with open(path, "rb") as fh:
-        data = fh.read()
-    im = _open_image(data, "the file", what)
+    im = _open_file_image(path, "the file", what)
     if im.format != "TIFF":
         raise VolumeError(f"{what}: not a TIFF file")
     n = _frames(im, "the file", what)
     if n == 1:
-        return read_atlas(path, shape=shape, max_voxels=max_voxels, spacing=spacing)
+        return _atlas(im, shape, max_voxels, spacing)
     st = _Stacker(n, max_voxels, what)
-    w, h = im.size
-    st.size(h, w, "page 1")
     for k in range(n):
         label = f"page {k + 1}"
         try:
@@ -301,10 +300,17 @@ def read_atlas(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, sp
     and some scanners store them) -> ``(volume, meta)``: ``shape=z,y,x`` gives the tile size
     (y x x) and count; tile k is at tile row k // columns, column k % columns; spare tiles after
     the z-th are ignored.  Spacing (1, 1, 1) unless given."""
-    what = "atlas"
+    return _atlas(_open_file_image(path, "the image", "atlas"), shape, max_voxels, spacing)
+
+
+def _open_file_image(path, label: str, what: str):
     with open(path, "rb") as fh:
-        data = fh.read()
-    im = _open_image(data, "the image", what)
+        return _open_image(fh.read(), label, what)
+
+
+def _atlas(im, shape, max_voxels: int, spacing):
+    """The volume of an opened atlas image (:func:`read_atlas`)."""
+    what = "atlas"
     if shape is None:
         raise VolumeError(f"{what}: a single image is one slice; an atlas needs shape=z,y,x (z tiles of y x x, "
                           "row by row) to be read as a volume. Slices can also come as a .zip/.tar.gz or a "
@@ -478,8 +484,7 @@ def zip_holds_stack(zf: zipfile.ZipFile) -> bool:
     """Whether an open ``.zip`` (not an npz) is a slice stack rather than a DICOM series: none of its
     first :data:`_DICOM_PROBE` data members (in name order) has DICOM's ``DICM`` preamble (so a
     series with a thumbnail or a report beside its slices stays a series)."""
-    infos = [i for i in zf.infolist() if not i.is_dir() and i.file_size > 0 and not _ignored(i.filename)
-             and i.filename.lower().rsplit("/", 1)[-1] != "dicomdir"]
+    infos = [i for i in filter(_zip_data, zf.infolist()) if i.filename.lower().rsplit("/", 1)[-1] != "dicomdir"]
     if not infos:
         return False  # nothing to read: the DICOM reader says so
     for info in sorted(infos, key=lambda i: _natural_key(i.filename))[:_DICOM_PROBE]:
