@@ -60,6 +60,18 @@ def load_cthead(pad_pow2: bool = False) -> np.ndarray | None:
     return v
 
 
+def paper_volume(quick: bool) -> tuple[np.ndarray, str]:
+    """The volume of the core benchmarks (core, floor, peers) and its name: the CThead
+    zero-padded to 256^3 as in the paper (SystemExit when ../shared/data lacks it), or the 24^3
+    phantom of --quick."""
+    if quick:
+        return quick_volume(24), "ct_box phantom 24^3 (quick)"
+    vol = load_cthead(pad_pow2=True)
+    if vol is None:
+        raise SystemExit("CThead not found in ../shared/data")
+    return vol, "CThead 256^3 (113 slices zero-padded, voxel grid)"
+
+
 def load_engine() -> np.ndarray | None:
     f = DATA / "engine_256x256x128_uint8_png_slices.tar"
     if not f.exists():

@@ -50,7 +50,7 @@ import numpy as np
 from bench import common
 import fvr_numba as fvr
 quick = {quick}
-vol = common.quick_volume({qn}) if quick else common.load_cthead(pad_pow2=True)
+vol = common.paper_volume(quick)[0]
 fvr.prepare(vol[:8, :8, :8].copy())          # load the cached kernels before measuring
 import gc; gc.collect()
 reset = common.reset_peak_rss()
@@ -75,15 +75,11 @@ def main(argv=None):
     quick = args.quick
     mach = common.start(args.quick)
 
+    vol, name = common.paper_volume(quick)
     if quick:
-        vol = common.quick_volume(24)
-        name, size, nviews, rounds, nerr, nspatial = "ct_box phantom 24^3 (quick)", (48, 48), 3, 2, 1, 2
+        size, nviews, rounds, nerr, nspatial = (48, 48), 3, 2, 1, 2
     else:
-        vol = common.load_cthead(pad_pow2=True)
-        if vol is None:
-            raise SystemExit("CThead not found in ../shared/data")
-        name, size = "CThead 256^3 (113 slices zero-padded, voxel grid)", (512, 512)
-        nviews, rounds, nerr, nspatial = args.views, args.rounds, args.error_views, 3
+        size, nviews, rounds, nerr, nspatial = (512, 512), args.views, args.rounds, args.error_views, 3
     fft_shape = (size[0], size[1] // 2 + 1)
     views = common.random_views(nviews, seed=0)
     res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "volume": name,
@@ -91,7 +87,7 @@ def main(argv=None):
 
     # ---------------------------------------------------------------- prepare: time and memory
     print("prepare (fresh subprocess, peak RSS) ...", flush=True)
-    child = common.run_fresh(_PREP_CHILD.format(quick=quick, qn=24))
+    child = common.run_fresh(_PREP_CHILD.format(quick=quick))
     prep_times = [child["seconds"]]
     noise = {}
 

@@ -71,15 +71,8 @@ def main(argv=None):
     ap.add_argument("--views", type=int, default=10)
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args(argv)
-    if args.quick:
-        vol, size, nviews, rounds = common.quick_volume(24), (48, 48), 3, 2
-        name = "ct_box phantom 24^3 (quick)"
-    else:
-        vol = common.load_cthead(pad_pow2=True)
-        if vol is None:
-            raise SystemExit("CThead not found in ../shared/data")
-        size, nviews, rounds = (512, 512), args.views, args.rounds
-        name = "CThead 256^3 (113 slices zero-padded, voxel grid)"
+    vol, name = common.paper_volume(args.quick)
+    size, nviews, rounds = ((48, 48), 3, 2) if args.quick else ((512, 512), args.views, args.rounds)
     spec = fvr.prepare(vol, quality="balanced")
     narrow = {}
     for w in NARROW:
@@ -137,6 +130,10 @@ def main(argv=None):
     kernel = ms["execute"] - ms["own_fft"]
     kernel_c = ms["in_cache"] - ms["own_fft"]
     rest = ms["render"] - kernel  # own FFT, paste, checks, planning, Python
+
+    def view_with(arm):  # the view's time with the kernel of ``arm`` in place of its own
+        return ms["render"] - ms["execute"] + ms[arm]
+
     res = {
         "machine": mach, "command": COMMAND + (" --quick" if args.quick else ""), "volume": name,
         "size": list(size), "views": nviews, "rounds": rounds, "ms_median": ms,
@@ -149,11 +146,11 @@ def main(argv=None):
             "ns_per_sample_thread": kernel * 1e6 * threads / samples,
             "ns_per_sample_thread_in_cache": kernel_c * 1e6 * threads / samples_small,
             "rest_ms": rest,
-            "view_if_in_cache_ms": ms["render"] - ms["execute"] + ms["in_cache"],
-            "view_if_in_cache_over_fft512": (ms["render"] - ms["execute"] + ms["in_cache"]) / ms["fft512"],
+            "view_if_in_cache_ms": view_with("in_cache"),
+            "view_if_in_cache_over_fft512": view_with("in_cache") / ms["fft512"],
             "kernel_budget_at_target_ms": TARGET * ms["fft512"] - rest,
             "w3_kernel_in_cache_ms": ms["w3_in_cache"] - ms["own_fft"],
-            "w3_view_if_in_cache_over_fft512": (ms["render"] - ms["execute"] + ms["w3_in_cache"]) / ms["fft512"],
+            "w3_view_if_in_cache_over_fft512": view_with("w3_in_cache") / ms["fft512"],
         },
     }
     d = res["derived"]

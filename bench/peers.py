@@ -274,14 +274,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     quick = args.quick
     mach = common.start(args.quick)
-    if quick:
-        vol = common.quick_volume(24)
-        name, size, nviews, nerr = "ct_box phantom 24^3 (quick)", (48, 48), 2, 1
-    else:
-        vol = common.load_cthead(pad_pow2=True)
-        if vol is None:
-            raise SystemExit("CThead not found in ../shared/data")
-        name, size, nviews, nerr = "CThead 256^3 (113 slices zero-padded, voxel grid)", (512, 512), args.views, args.error_views
+    vol, name = common.paper_volume(quick)
+    size, nviews, nerr = ((48, 48), 2, 1) if quick else ((512, 512), args.views, args.error_views)
     views = common.random_views(nviews, seed=3)
     res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "volume": name,
            "shape": list(vol.shape), "size": list(size), "views": nviews, "error_views": nerr, "notes": []}
