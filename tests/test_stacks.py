@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from fvr_numba import io as fio
-from fvr_numba import stacks
+from fvr_numba.io import stacks
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RNG = np.random.default_rng(7)

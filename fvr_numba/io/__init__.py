@@ -215,7 +215,7 @@ def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytes:
 
 def _finish(arr: np.ndarray, what: str) -> np.ndarray:
     """Native byte order, C order, and the core's volume checks as VolumeError."""
-    from .validate import check_volume
+    from ..validate import check_volume
 
     if arr.dtype.byteorder not in ("=", "|"):
         arr = arr.astype(arr.dtype.newbyteorder("="))
@@ -1212,7 +1212,7 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
 
 
 # ---------------------------------------------------------------------------- demo
-DEMO_PATH = Path(__file__).resolve().parent / "data" / "headsq_quarter.npz"
+DEMO_PATH = Path(__file__).resolve().parent.parent / "data" / "headsq_quarter.npz"
 
 
 def load_demo():

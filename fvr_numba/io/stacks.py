@@ -46,8 +46,8 @@ import zlib
 
 import numpy as np
 
-from . import io as fio
-from .io import VolumeError, VolumeTooLargeError
+from .. import io as fio
+from . import VolumeError, VolumeTooLargeError
 
 #: Suffixes read as image slices (Pillow).
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".pgm", ".pnm", ".ppm", ".jpg", ".jpeg")
