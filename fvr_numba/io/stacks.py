@@ -46,13 +46,19 @@ import zlib
 
 import numpy as np
 
-from .. import io as fio
-from . import VolumeError, VolumeTooLargeError
+from ..errors import VolumeError, VolumeTooLargeError
+from ..parsing import parse_dtype, parse_shape
+from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _check_shape, _finish, name_label, open_zip
+from .nrrd import read_nrrd_stream
 
 #: Suffixes read as image slices (Pillow).
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".pgm", ".pnm", ".ppm", ".jpg", ".jpeg")
 #: Archive suffixes of the stack reader (a ``.zip`` is sniffed: npz, DICOM series or stack).
 ARCHIVE_SUFFIXES = (".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tbz", ".tar.xz", ".txz")
+#: Suffixes of a TIFF file (:func:`read_tiff`; a one-page TIFF is an atlas).
+TIFF_SUFFIXES = (".tif", ".tiff")
+#: Suffixes of a single image read as an atlas (:func:`read_atlas`).
+ATLAS_SUFFIXES = tuple(s for s in IMAGE_SUFFIXES if s not in TIFF_SUFFIXES)
 _IGNORED_SUFFIXES = (".txt", ".md", ".json", ".xml", ".html", ".htm", ".pdf", ".csv", ".rtf", ".ini", ".db")
 _IGNORED_NAMES = (".ds_store", "thumbs.db", "desktop.ini")
 _HEADER_BYTES = 32 << 20
@@ -60,7 +66,7 @@ _DICOM_PROBE = 64  # members looked at for a DICM preamble when telling a zip's 
 _WHAT = "slice stack"
 
 
-_label = fio.name_label
+_label = name_label
 
 
 def _natural_key(name: str):
@@ -85,7 +91,7 @@ def _zip_data(info) -> bool:
 
 
 def _zip_members(fh, budget: int) -> list[tuple[str, bytes]]:
-    zf = fio.open_zip(fh, _WHAT)
+    zf = open_zip(fh, _WHAT)
     out, used = [], 0
     with zf:
         for info in filter(_zip_data, zf.infolist()):
@@ -136,13 +142,13 @@ def _tar_members(fh, budget: int) -> list[tuple[str, bytes]]:
     out, used, seen = [], 0, 0
     # members' data within the budget, plus their 512-byte headers and a little room for pax records
     # (a pax bomb can therefore make tarfile hold no more than an archive at the voxel limit would)
-    stream = _Capped(_decompressed(fh), budget + 1024 * fio.MAX_ZIP_ENTRIES + (1 << 20))
+    stream = _Capped(_decompressed(fh), budget + 1024 * MAX_ZIP_ENTRIES + (1 << 20))
     try:
         with tarfile.open(fileobj=stream, mode="r|") as tf:
             for ti in tf:
                 seen += 1
-                if seen > fio.MAX_ZIP_ENTRIES:
-                    raise VolumeError(f"{_WHAT}: the archive holds more than {fio.MAX_ZIP_ENTRIES:,} entries")
+                if seen > MAX_ZIP_ENTRIES:
+                    raise VolumeError(f"{_WHAT}: the archive holds more than {MAX_ZIP_ENTRIES:,} entries")
                 if not ti.isfile() or ti.size == 0 or _ignored(ti.name):
                     continue  # directories, links, devices
                 used += ti.size
@@ -160,8 +166,31 @@ def _tar_members(fh, budget: int) -> list[tuple[str, bytes]]:
     return out
 
 
-def archive_members(path, *, max_voxels: int = fio.DEFAULT_MAX_VOXELS, max_bytes: int | None = None):
-    """The archive's data members as (name, bytes), in archive order, bounded (module doc)."""
+def archive_members(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int | None = None):
+    """The archive's data members as (name, bytes), in archive order, bounded (module doc).
+
+    Parameters
+    ----------
+    path : str or path-like
+        A zip or a tar, plain or gzip/bzip2/xz-compressed (told by its first bytes).
+    max_voxels : int
+        The voxel limit the default byte budget is derived from.
+    max_bytes : int, optional
+        The most bytes the members may hold (default 8 per allowed voxel + 32 MiB).
+
+    Returns
+    -------
+    list of (str, bytes)
+        The non-empty files that are not obvious clutter (text, ``__MACOSX/``, ...).
+
+    Raises
+    ------
+    VolumeError
+        A corrupt archive, too many entries, an encrypted or truncated member, or no data
+        members.
+    VolumeTooLargeError
+        Members over the byte budget, or an archive that unpacks to more than it allows.
+    """
     budget = _budget(max_voxels, max_bytes)
     with open(path, "rb") as fh:
         head = fh.read(4)
@@ -270,10 +299,38 @@ def _image_stack(members, max_voxels: int) -> np.ndarray:
     return st.vol
 
 
-def read_tiff(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
+def read_tiff(path, *, shape=None, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     """A multi-page TIFF (one page a slice) -> ``(volume, meta)``; spacing (1, 1, 1) unless given.
     A one-page TIFF is an atlas (:func:`read_atlas`, it needs ``shape``); ``shape`` is ignored
-    for more pages (they say the layout themselves)."""
+    for more pages (they say the layout themselves).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    shape : str or sequence, optional
+        (z, y, x) of the tiles when the TIFF has one page (an atlas).
+    max_voxels : int
+        The most voxels accepted, checked before each page is decoded.
+    spacing : tuple of float, optional
+        (dz, dy, dx); default (1, 1, 1).
+
+    Returns
+    -------
+    volume : numpy.ndarray
+        3D (z = the pages, y, x).
+    meta : dict
+        ``format`` ("tiff"), ``spacing``, ``dtype``, ``slices`` and ``reoriented`` (""); a
+        one-page TIFF gives :func:`read_atlas`'s.
+
+    Raises
+    ------
+    VolumeError
+        Not a (readable) TIFF, colour pages, pages of different sizes or dtypes, a missing page,
+        or for one page without ``shape`` the atlas's errors.
+    VolumeTooLargeError
+        More voxels than ``max_voxels`` (or an image Pillow takes for a decompression bomb).
+    """
     what = "TIFF"
     im = _open_file_image(path, "the file", what)
     if im.format != "TIFF":
@@ -290,16 +347,44 @@ def read_tiff(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spa
             raise VolumeError(f"{what}: {label} is missing (truncated file)") from None
         st.size(im.size[1], im.size[0], label)
         st.add(_decode(im, label, what), label)
-    vol = fio._finish(st.vol, what)
+    vol = _finish(st.vol, what)
     return vol, {"format": "tiff", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
                  "dtype": str(vol.dtype), "slices": n, "reoriented": ""}
 
 
-def read_atlas(path, *, shape=None, max_voxels: int = fio.DEFAULT_MAX_VOXELS, spacing=None):
+def read_atlas(path, *, shape=None, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     """One 2D image holding the slices as tiles (an atlas or mosaic, as WebGL volume renderers
     and some scanners store them) -> ``(volume, meta)``: ``shape=z,y,x`` gives the tile size
     (y x x) and count; tile k is at tile row k // columns, column k % columns; spare tiles after
-    the z-th are ignored.  Spacing (1, 1, 1) unless given."""
+    the z-th are ignored.  Spacing (1, 1, 1) unless given.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The image (PNG, TIFF, BMP, PNM, JPEG).
+    shape : str or sequence
+        (z, y, x): z tiles of y x x; required.
+    max_voxels : int
+        The most voxels accepted (and the image may hold at most twice as many pixels).
+    spacing : tuple of float, optional
+        (dz, dy, dx); default (1, 1, 1).
+
+    Returns
+    -------
+    volume : numpy.ndarray
+        3D (z, y, x).
+    meta : dict
+        ``format`` ("atlas"), ``spacing``, ``dtype``, ``slices``, ``tiles`` ([rows, columns])
+        and ``reoriented`` ("").
+
+    Raises
+    ------
+    VolumeError
+        No ``shape``, an image that does not hold z whole tiles, several frames, colour, or an
+        unreadable image.
+    VolumeTooLargeError
+        More voxels than ``max_voxels``, or an image too large for the limit.
+    """
     return _atlas(_open_file_image(path, "the image", "atlas"), shape, max_voxels, spacing)
 
 
@@ -315,8 +400,8 @@ def _atlas(im, shape, max_voxels: int, spacing):
         raise VolumeError(f"{what}: a single image is one slice; an atlas needs shape=z,y,x (z tiles of y x x, "
                           "row by row) to be read as a volume. Slices can also come as a .zip/.tar.gz or a "
                           "multi-page TIFF")
-    shape = fio.parse_shape(shape)
-    fio._check_shape(shape, np.dtype(np.uint8), max_voxels, what)
+    shape = parse_shape(shape)
+    _check_shape(shape, np.dtype(np.uint8), max_voxels, what)
     nz, ny, nx = shape
     w, h = im.size
     if w % nx or h % ny or (w // nx) * (h // ny) < nz:
@@ -329,7 +414,7 @@ def _atlas(im, shape, max_voxels: int, spacing):
     a = _decode(im, "the image", what)
     cols, rows = w // nx, h // ny
     vol = a.reshape(rows, ny, cols, nx).transpose(0, 2, 1, 3).reshape(rows * cols, ny, nx)[:nz]
-    vol = fio._finish(vol, what)
+    vol = _finish(vol, what)
     return vol, {"format": "atlas", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
                  "dtype": str(vol.dtype), "slices": nz, "tiles": [rows, cols], "reoriented": ""}
 
@@ -379,9 +464,9 @@ def _raw_stack(members, shape, dtype, byteorder, max_voxels: int) -> np.ndarray:
         raise VolumeError(
             f"{_WHAT}: the archive holds {len(members)} files that are not images (e.g. {_label(members[0][0])}): "
             "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder" + _guess_layout(members))
-    shape = fio.parse_shape(shape)
-    dt = fio.parse_dtype(dtype, byteorder)
-    fio._check_shape(shape, dt, max_voxels, _WHAT)
+    shape = parse_shape(shape)
+    dt = parse_dtype(dtype, byteorder)
+    _check_shape(shape, dt, max_voxels, _WHAT)
     if shape[0] != len(members):
         raise VolumeError(f"{_WHAT}: shape={shape[0]},{shape[1]},{shape[2]} needs {shape[0]} slices, "
                           f"the archive holds {len(members)}")
@@ -415,9 +500,9 @@ def _nrrd_names(h: dict) -> list[str]:
             lo, hi, step = int(parts[1]), int(parts[2]), int(parts[3])
         except ValueError:
             raise VolumeError(f"{_WHAT}: malformed data file pattern {spec[:80]!r}") from None
-        if step == 0 or (hi - lo) * step < 0 or abs(hi - lo) // abs(step) + 1 > fio.MAX_ZIP_ENTRIES:
+        if step == 0 or (hi - lo) * step < 0 or abs(hi - lo) // abs(step) + 1 > MAX_ZIP_ENTRIES:
             raise VolumeError(f"{_WHAT}: data file pattern {spec[:80]!r} does not give 1 to "
-                              f"{fio.MAX_ZIP_ENTRIES:,} files")
+                              f"{MAX_ZIP_ENTRIES:,} files")
         return [fmt % i for i in range(lo, hi + (1 if step > 0 else -1), step)]
     if not spec:
         raise VolumeError(f"{_WHAT}: empty data file field")
@@ -447,17 +532,55 @@ def _detached_nrrd(members, header_name: str, max_voxels: int, spacing):
             chunks.append(data)
         return _io.BytesIO(b"".join(chunks))
 
-    vol, meta = fio.read_nrrd_stream(_io.BytesIO(by_name[header_name.replace("\\", "/")]), f"{_WHAT} (.nhdr)",
-                                     max_voxels=max_voxels, spacing=spacing, data_files=data_files)
+    vol, meta = read_nrrd_stream(_io.BytesIO(by_name[header_name.replace("\\", "/")]), f"{_WHAT} (.nhdr)",
+                                 max_voxels=max_voxels, spacing=spacing, data_files=data_files)
     return vol, meta, len(found)
 
 
 # ---------------------------------------------------------------------------- the reader
 def read_stack(path, *, shape=None, dtype="uint16", byteorder: str = "little",
-               max_voxels: int = fio.DEFAULT_MAX_VOXELS, max_bytes: int | None = None, spacing=None):
+               max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int | None = None, spacing=None):
     """An archive of slices -> ``(volume (z, y, x), meta)`` (module doc).  ``shape``,
     ``dtype`` and ``byteorder`` are for raw slices; ``spacing`` (dz, dy, dx) replaces the
-    stack's (1, 1, 1) or the NRRD header's."""
+    stack's (1, 1, 1) or the NRRD header's.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A ``.zip``, ``.tar``, ``.tar.gz``/``.tgz``, ``.tar.bz2`` or ``.tar.xz`` (told by its
+        first bytes).
+    shape : str or sequence, optional
+        (z, y, x) of raw slices (z = the number of slices); needed for them.
+    dtype : str
+        The raw slices' voxel type.
+    byteorder : {"little", "big"}
+        The raw slices' byte order.
+    max_voxels : int
+        The most voxels accepted.
+    max_bytes : int, optional
+        The most bytes the members may hold (default 8 per allowed voxel + 32 MiB).
+    spacing : tuple of float, optional
+        (dz, dy, dx); default (1, 1, 1), or the detached NRRD header's.
+
+    Returns
+    -------
+    volume : numpy.ndarray
+        3D (z = the slices in natural name order, y, x).
+    meta : dict
+        ``format`` ("stack"), ``kind`` ("image slices", "raw slices" or "detached NRRD"),
+        ``slices``, ``dtype``, ``spacing`` and ``reoriented``.
+
+    Raises
+    ------
+    VolumeError
+        A corrupt or empty archive, too many entries, several ``.nhdr`` headers, image slices
+        mixed with other files, raw slices without a matching layout (the message suggests
+        one), a detached header's data file missing or outside the archive, or a slice's own
+        problems (colour, size, dtype, frames).
+    VolumeTooLargeError
+        More voxels than ``max_voxels``, members over ``max_bytes``, or an archive that
+        unpacks to more than the limit allows.
+    """
     members = archive_members(path, max_voxels=max_voxels, max_bytes=max_bytes)
     headers = [n for n, _ in members if n.lower().endswith(".nhdr")]
     if len(headers) > 1:
@@ -475,7 +598,7 @@ def read_stack(path, *, shape=None, dtype="uint16", byteorder: str = "little",
         vol, kind = _image_stack(images, max_voxels), "image slices"
     else:
         vol, kind = _raw_stack(members, shape, dtype, byteorder, max_voxels), "raw slices"
-    vol = fio._finish(vol, _WHAT)
+    vol = _finish(vol, _WHAT)
     return vol, {"format": "stack", "kind": kind, "slices": len(members), "dtype": str(vol.dtype),
                  "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0), "reoriented": ""}
 
@@ -483,7 +606,19 @@ def read_stack(path, *, shape=None, dtype="uint16", byteorder: str = "little",
 def zip_holds_stack(zf: zipfile.ZipFile) -> bool:
     """Whether an open ``.zip`` (not an npz) is a slice stack rather than a DICOM series: none of its
     first :data:`_DICOM_PROBE` data members (in name order) has DICOM's ``DICM`` preamble (so a
-    series with a thumbnail or a report beside its slices stays a series)."""
+    series with a thumbnail or a report beside its slices stays a series).
+
+    Parameters
+    ----------
+    zf : zipfile.ZipFile
+        The open archive.
+
+    Returns
+    -------
+    bool
+        False also when it holds no data members or an encrypted one (the DICOM reader then
+        says what is wrong).
+    """
     infos = [i for i in filter(_zip_data, zf.infolist()) if i.filename.lower().rsplit("/", 1)[-1] != "dicomdir"]
     if not infos:
         return False  # nothing to read: the DICOM reader says so
@@ -494,3 +629,24 @@ def zip_holds_stack(zf: zipfile.ZipFile) -> bool:
             if mf.read(132)[128:132] == b"DICM":
                 return False
     return True
+
+
+def stack_magic(head: bytes) -> bool:
+    """Whether a file's first bytes are a tar's (``ustar`` at byte 257) or a bzip2 or xz stream's
+    (a compressed tar; a gzip stream is told apart by :func:`tar_in_gzip`)."""
+    return len(head) >= 262 and head[257:262] == b"ustar" or head.startswith((b"BZh", b"\xfd7zXZ\0"))
+
+
+def tar_in_gzip(head: bytes) -> bool:
+    """Whether the first inflated bytes of a gzip stream are a tar's (a ``.tar.gz`` by another name)."""
+    return head[257:262] == b"ustar"
+
+
+def tiff_magic(head: bytes) -> bool:
+    """Whether a file's first bytes are a TIFF's (either byte order)."""
+    return head.startswith((b"II*\0", b"MM\0*"))
+
+
+def atlas_magic(head: bytes) -> bool:
+    """Whether a file's first bytes are a PNG's (a single image: an atlas of slices)."""
+    return head.startswith(b"\x89PNG")

@@ -1,0 +1,301 @@
+"""Plumbing shared by the readers (private): size and dtype checks before anything is
+allocated, bounded reads and decompression, the final volume checks, orientation onto LPS,
+header spacing checks, and zip opening with its entry limit.
+
+Every failure is a :class:`~fvr_numba.errors.VolumeError` naming the file's problem (``what``
+is the reader's label for the file, e.g. ``".nrrd"`` or ``"DICOM .zip"``).
+"""
+from __future__ import annotations
+
+import bz2
+import io
+import math
+import os
+import re
+import struct
+import zipfile
+import zlib
+
+import numpy as np
+
+from ..errors import VolumeError, VolumeTooLargeError
+from ..validate import check_volume
+
+# ---------------------------------------------------------------------------- limits, sizes, reads
+#: Voxel limit when the caller gives none (the service passes FVR_MAX_VOXELS).
+DEFAULT_MAX_VOXELS = 1 << 27
+_CHUNK = 1 << 20
+
+
+def _check_shape(shape, dtype: np.dtype, max_voxels: int, what: str) -> int:
+    """Validate a declared shape before allocating; returns the byte count it needs."""
+    shape = tuple(shape)
+    _check_dtype(dtype, what)
+    if len(shape) != 3:
+        raise VolumeError(f"{what}: expected a 3D volume, the header declares {len(shape)}D shape {shape}")
+    if any((not isinstance(n, (int, np.integer))) or n <= 0 for n in shape):
+        raise VolumeError(f"{what}: invalid shape {shape} (every size must be a positive integer)")
+    count = math.prod(int(n) for n in shape)
+    if count > max_voxels:
+        raise VolumeTooLargeError(
+            f"{what}: shape {shape} has {count:,} voxels, more than the limit of {max_voxels:,}"
+        )
+    return count * dtype.itemsize
+
+
+def _check_dtype(dtype: np.dtype, what: str) -> None:
+    if dtype.hasobject:
+        raise VolumeError(f"{what}: object arrays (pickles) are not accepted")
+    if dtype.fields is not None or dtype.subdtype is not None:
+        raise VolumeError(f"{what}: structured dtype {dtype} is not a scalar volume")
+    if dtype.kind == "c":
+        raise VolumeError(f"{what}: complex dtype {dtype} is not supported; give a real volume")
+    if dtype.kind not in "biuf":
+        raise VolumeError(f"{what}: dtype {dtype} is not numeric")
+
+
+def _read_into(fh, nbytes: int, what: str) -> bytearray:
+    """Exactly ``nbytes`` from ``fh`` (the caller has checked they may exist)."""
+    buf = bytearray(nbytes)
+    view = memoryview(buf)
+    got = 0
+    while got < nbytes:
+        n = fh.readinto(view[got:got + _CHUNK])
+        if not n:
+            raise VolumeError(f"{what}: truncated: expected {nbytes:,} bytes of voxels, found {got:,}")
+        got += n
+    return buf
+
+
+def _remaining(fh) -> int | None:
+    try:
+        pos = fh.tell()
+        end = fh.seek(0, os.SEEK_END)
+        fh.seek(pos)
+        return end - pos
+    except (OSError, AttributeError, io.UnsupportedOperation):
+        return None
+
+
+class _Bounded:
+    """Decompress a stream (gzip/zlib or bzip2, multi-member) but never produce more than the
+    caller asks for: ``read(limit)`` is the bound that defuses decompression bombs."""
+
+    def __init__(self, fh, kind: str, what: str):
+        self.fh, self.kind, self.what = fh, kind, what
+        self.pending = b""
+        self.done = False
+        self._new()
+
+    def _new(self):
+        self.d = zlib.decompressobj(wbits=47) if self.kind == "gzip" else bz2.BZ2Decompressor()
+        self.fed = False
+
+    def _input(self) -> bytes:
+        if self.pending:
+            data, self.pending = self.pending, b""
+            return data
+        return self.fh.read(_CHUNK)
+
+    def read(self, limit: int) -> bytes:
+        """Up to ``limit`` decompressed bytes (fewer only at the end of the stream)."""
+        out = bytearray()
+        try:
+            while len(out) < limit and not self.done:
+                want = limit - len(out)
+                if self.kind == "gzip":
+                    data = self.d.unconsumed_tail or self._input()
+                    if not data:
+                        self.done = True
+                        break
+                    out += self.d.decompress(data, want)
+                    self.fed = True
+                else:
+                    data = self._input() if self.d.needs_input else b""
+                    if self.d.needs_input and not data:
+                        self.done = True
+                        break
+                    out += self.d.decompress(data, max_length=want)
+                    self.fed = True
+                if self.d.eof:
+                    rest = self.d.unused_data
+                    if not rest.strip(b"\0"):
+                        rest = self.fh.read(_CHUNK)
+                        if not rest.strip(b"\0"):
+                            self.done = True  # end of the last member (zero padding allowed)
+                            break
+                    self._new()
+                    self.pending = rest
+        except (zlib.error, OSError, EOFError, ValueError) as exc:
+            raise VolumeError(f"{self.what}: corrupt compressed data ({exc})") from None
+        return bytes(out)
+
+
+_BOMB = "the compressed data hold more than the header's shape allows (a decompression bomb?)"
+
+
+def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytes:
+    stream = _Bounded(fh, kind, what)
+    data = stream.read(nbytes)
+    if len(data) < nbytes:
+        raise VolumeError(f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {len(data):,}")
+    if stream.read(1):
+        raise VolumeError(f"{what}: {_BOMB}")
+    return data
+
+
+def _finish(arr: np.ndarray, what: str) -> np.ndarray:
+    """Native byte order, C order, and the core's volume checks as VolumeError."""
+    if arr.dtype.byteorder not in ("=", "|"):
+        arr = arr.astype(arr.dtype.newbyteorder("="))
+    arr = np.ascontiguousarray(arr)
+    try:
+        check_volume(arr)
+    except (TypeError, ValueError) as exc:
+        raise VolumeError(f"{what}: {exc}") from None
+    return arr
+
+
+# ---------------------------------------------------------------------------- orientation, spacing
+#: Largest |cosine| between two index axes' directions still taken as perpendicular.
+SHEAR_TOL = 1e-3
+
+
+def _check_perpendicular(unit: np.ndarray, what: str, source: str) -> None:
+    """Refuse a sheared grid: the unit axis vectors (columns of ``unit``) must be perpendicular
+    (a gantry tilt, say, cannot be rendered without resampling)."""
+    cos = np.abs(unit.T @ unit - np.eye(unit.shape[1]))
+    if cos.max() > SHEAR_TOL:
+        angle = math.degrees(math.asin(min(1.0, float(cos.max()))))
+        raise VolumeError(f"{what}: the {source} axes are not perpendicular (sheared by {angle:.2f} degrees, "
+                          f"e.g. a gantry tilt); resample the volume to a rectangular grid first")
+
+
+def _canonical(arr: np.ndarray, directions, what: str, source: str):
+    """Reorder and flip the axes of ``arr`` (z, y, x memory order) so that its index axes x, y, z
+    run along +x, +y, +z of the physical frame ``directions`` is given in (LPS for patients).
+
+    ``directions[:, i]`` is the physical step of index axis i (i = x, y, z; the NIfTI affine's
+    first three columns).  Each index axis goes to the physical axis it is closest to (greatest
+    component first), so a volume stored flipped or in another axis order -- radiological LAS,
+    LPS, sagittal slices -- comes out in one right-handed voxel frame and is never rendered as
+    its mirror image.  An oblique but rectangular grid keeps its (rigid) rotation; a sheared
+    grid is refused.  Returns (array, (dz, dy, dx) step lengths, label), the label saying what
+    was done ("" when nothing)."""
+    D = np.asarray(directions, dtype=np.float64)
+    lengths = np.linalg.norm(D, axis=0)
+    if not np.all(np.isfinite(D)) or np.any(lengths <= 0):
+        raise VolumeError(f"{what}: {source} has a zero or non-finite axis: {D.T.tolist()}")
+    unit = D / lengths
+    _check_perpendicular(unit, what, source)
+    target = [-1, -1, -1]  # physical axis of each index axis
+    free = [0, 1, 2]
+    for i in sorted(range(3), key=lambda k: -np.abs(unit[:, k]).max()):
+        p = max(free, key=lambda q: abs(unit[q, i]))
+        target[i] = p
+        free.remove(p)
+    xyz = arr.transpose(2, 1, 0)  # index order x, y, z
+    perm = [target.index(p) for p in range(3)]  # index axis that lands on physical axis p
+    out = xyz.transpose(perm)
+    flips = [p for p in range(3) if unit[p, perm[p]] < 0]
+    for p in flips:
+        out = np.flip(out, axis=p)
+    steps = lengths[perm]  # along the new x, y, z
+    done = []
+    if perm != [0, 1, 2]:
+        done.append("axes " + "".join("xyz"[i] for i in perm) + " -> xyz")
+    if flips:
+        done.append("flipped " + ", ".join("xyz"[p] for p in flips))
+    return np.ascontiguousarray(out.transpose(2, 1, 0)), (steps[2], steps[1], steps[0]), "; ".join(done)
+
+
+#: x, y, z sign of each anatomical frame relative to LPS (DICOM's patient frame, the one the
+#: readers return): NIfTI's world is RAS; NRRD names its space.
+_TO_LPS = {"RAS": (-1.0, -1.0, 1.0), "LAS": (1.0, -1.0, 1.0), "LPS": (1.0, 1.0, 1.0)}
+
+
+def _spacing(values, what: str, source: str = "spacing") -> tuple[float, float, float]:
+    """A header's (dz, dy, dx): refuses zero, negative or non-finite values with a clear message."""
+    try:
+        sp = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise VolumeError(f"{what}: malformed {source} {values!r}") from None
+    if len(sp) != 3:
+        raise VolumeError(f"{what}: {source} needs 3 values for a 3D volume, got {len(sp)}")
+    bad = [v for v in sp if not (math.isfinite(v) and v > 0)]
+    if bad:
+        shown = ", ".join(f"{v:g}" for v in sp)
+        raise VolumeError(f"{what}: invalid voxel spacing ({shown}) from {source}: every spacing must be a "
+                          f"positive number; override it with spacing=z,y,x if the header is wrong")
+    return sp
+
+
+# ---------------------------------------------------------------------------- zip archives
+#: Most entries a zip may list (read from its end record before the central directory is parsed).
+MAX_ZIP_ENTRIES = 20000
+
+
+def _zip_entries(fh, what: str) -> int:
+    """The entry count from a zip's end record, before zipfile parses (and allocates) the
+    whole central directory."""
+    try:
+        end = zipfile._EndRecData(fh)  # handles zip64; private but stable since Python 2
+    except AttributeError:  # pragma: no cover - a future Python without it: zipfile still bounds
+        return 0
+    except (OSError, struct.error, ValueError):
+        end = None
+    if not end:
+        raise VolumeError(f"{what}: not a valid zip archive (no end of central directory)")
+    return int(end[zipfile._ECD_ENTRIES_TOTAL])
+
+
+def open_zip(fh, what: str) -> zipfile.ZipFile:
+    """A zip archive opened for reading, its entry count bounded first (:data:`MAX_ZIP_ENTRIES`);
+    every failure a :class:`VolumeError`.
+
+    Parameters
+    ----------
+    fh : binary file object
+        The archive, seekable.
+    what : str
+        The reader's label for the file, the start of every message.
+
+    Returns
+    -------
+    zipfile.ZipFile
+        The open archive (the caller closes it).
+
+    Raises
+    ------
+    VolumeError
+        No end of central directory, more than :data:`MAX_ZIP_ENTRIES` entries, or an archive
+        zipfile cannot open.
+    """
+    entries = _zip_entries(fh, what)
+    if entries > MAX_ZIP_ENTRIES:
+        raise VolumeError(f"{what}: the archive lists {entries:,} entries, more than {MAX_ZIP_ENTRIES:,}")
+    fh.seek(0)
+    try:
+        return zipfile.ZipFile(fh)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
+        raise VolumeError(f"{what}: not a valid zip archive ({exc})") from None
+
+
+def name_label(name: str) -> str:
+    """An archive member's name made safe to show in a message (it is never used as a path).
+
+    Parameters
+    ----------
+    name : str
+        The member's name as the archive gives it.
+
+    Returns
+    -------
+    str
+        The ``repr`` of its last path component, printable characters only, at most 60 of them
+        (``'?'`` when none are left).
+    """
+    base = re.split(r"[\\/]", name.rstrip("/"))[-1]
+    base = "".join(ch for ch in base if ch.isprintable())[:60]
+    return repr(base or "?")
+
