@@ -526,7 +526,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         dtype: Annotated[str, Query(max_length=16, description=".raw and raw slices")] = "uint16",
         byteorder: Literal["little", "big"] = "little",
         array: Annotated[str | None, Query(max_length=128, description=".npz: member name (default the first)")] = None,
-        format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas"] | None, Query(description="override detection by file name (dicom: a .zip of a series' slices; stack: a .zip/.tar(.gz) of image or raw slices or of a .nhdr and its data files; tiff: multi-page; atlas: one image tiled with the slices, needs shape)")] = None,
+        format: Annotated[Literal[fio.format_names()] | None, Query(description="override detection by file name (dicom: a .zip of a series' slices; stack: a .zip/.tar(.gz) of image or raw slices or of a .nhdr and its data files; tiff: multi-page; atlas: one image tiled with the slices, needs shape)")] = None,
         spacing: Annotated[str | None, Query(max_length=64, description="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)")] = None,
         physical: Annotated[bool, Query(description="render with the file's voxel spacing (false: cubic voxels)")] = True,
         filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
