@@ -1,0 +1,115 @@
+"""The format table (fvr_numba.io.formats): the names, the README's list of formats and the
+service's ``format=`` values all come from it, and a new format is one more row."""
+from __future__ import annotations
+
+import inspect
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fvr_numba import io as fio
+from fvr_numba.io import formats
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+NAMES = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas")
+
+
+def test_names_in_table_order():
+    assert fio.format_names() == NAMES
+    assert fio.FORMATS == NAMES
+
+
+def test_readme_formats_table_is_the_generated_one():
+    lines = README.read_text(encoding="utf-8").split("\n")
+    start = lines.index("## Formats")
+    while not lines[start].startswith("|"):
+        start += 1
+    end = start
+    while lines[end].startswith("|"):
+        end += 1
+    assert "\n".join(lines[start:end]) + "\n" == fio.formats_markdown(), (
+        "README.md's '## Formats' table differs from fvr_numba.io.formats_markdown(): paste its output")
+
+
+def test_rows_are_consistent():
+    suffixes = [s for row in formats.TABLE for s in row.suffixes]
+    suffixes += [s for c in formats.CONTAINERS for s in c.suffixes]
+    suffixes += [s for row in formats.TABLE if row.refuse for s in row.refuse[0]]
+    assert len(set(suffixes)) == len(suffixes)
+    assert all(s.startswith(".") and s == s.lower() for s in suffixes)
+    # no suffix ends another, so matching does not depend on the rows' order
+    assert not [(a, b) for a in suffixes for b in suffixes if a != b and b.endswith(a)]
+    names = set(NAMES)
+    for row in formats.TABLE:
+        params = inspect.signature(row.read).parameters
+        assert "max_voxels" in params and all(p in params for p in row.params), row.name
+        assert set(row.inside) <= {c.name for c in formats.CONTAINERS}, row.name
+    for c in formats.CONTAINERS:
+        assert {c.otherwise, c.unreadable, c.by_magic} | ({c.by_name} if c.suffixes else set()) <= names
+    with pytest.raises(ValueError, match="unknown reader parameters"):
+        formats.Format("x", fio.read_npy, params=("colour",))
+
+
+def test_service_format_values_are_the_table(tmp_path):
+    from service.app import create_app
+    from service.store import Settings
+
+    spec = create_app(Settings(data_dir=tmp_path / "data", demo=False)).openapi()
+    post = spec["paths"]["/api/volumes"]["post"]
+    (param,) = [p for p in post["parameters"] if p["name"] == "format"]
+    enums = [s.get("enum") for s in param["schema"].get("anyOf", [param["schema"]]) if s.get("enum")]
+    assert enums == [list(NAMES)]
+
+
+def test_unsupported_message_lists_the_table():
+    with pytest.raises(fio.UnsupportedFormatError) as info:
+        fio.detect_format("notes.txt", b"hello")
+    assert str(info.value) == ("unsupported file 'notes.txt': expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz, "
+                               ".mrc, .tif, a .zip of DICOM slices, or a .zip/.tar(.gz) of slices")
+
+
+def test_a_new_format_is_one_row(monkeypatch, tmp_path):
+    """A zarr-like row (a directory store, or a zipped one) plugs into naming, sniffing,
+    reading, the names, the message and the README table without touching anything else."""
+    calls = []
+
+    def read_store(path, *, max_voxels, spacing=None):
+        calls.append((Path(path).name, max_voxels, spacing))
+        return np.zeros((2, 3, 4), np.uint8), {"format": "zarr", "spacing": (1.0, 1.0, 1.0), "dtype": "uint8"}
+
+    def is_store(directory: Path) -> bool:
+        return (directory / ".zarray").is_file() or (directory / "zarr.json").is_file()
+
+    def in_zip(zf: zipfile.ZipFile) -> bool:
+        return any(n.rsplit("/", 1)[-1] in (".zarray", "zarr.json") for n in zf.namelist())
+
+    row = formats.Format("zarr", read_store, params=("spacing",), suffixes=(".zarr", ".zarr.zip"), store=is_store,
+                         inside={"zip": in_zip}, expect="a .zarr store", label="`.zarr`", notes="a store")
+    monkeypatch.setattr(formats, "TABLE", formats.TABLE + (row,))
+
+    assert fio.format_names() == NAMES + ("zarr",)
+    assert fio.detect_format("scan.zarr") == "zarr" and fio.detect_format("Scan.ZARR.zip") == "zarr"
+    assert fio.formats_markdown().endswith("| `.zarr` | a store |\n")
+    with pytest.raises(fio.UnsupportedFormatError, match=r"of slices, or a \.zarr store$"):
+        fio.detect_format("notes.txt")
+
+    store = tmp_path / "volume"  # a store by its contents, whatever its name
+    store.mkdir()
+    (store / ".zarray").write_text("{}")
+    assert fio.sniff_format(store, "volume") == "zarr"
+    vol, meta = fio.read_volume(store, spacing="2,1,1", max_voxels=1000.0)
+    assert vol.shape == (2, 3, 4) and meta["spacing"] == (2.0, 1.0, 1.0)
+    assert calls == [("volume", 1000, (2.0, 1.0, 1.0))]
+
+    zipped = tmp_path / "upload.zip"  # a zipped store: its metadata claims it before the stack's loose test
+    with zipfile.ZipFile(zipped, "w") as zf:
+        zf.writestr("volume/.zarray", "{}")
+        zf.writestr("volume/0.0.0", b"\1\2\3")
+    assert fio.sniff_format(zipped, "upload.zip") == "zarr"
+
+    empty = tmp_path / "empty"  # a directory no row claims fails as it always has
+    empty.mkdir()
+    with pytest.raises(IsADirectoryError):
+        fio.sniff_format(empty, "empty")

@@ -1,0 +1,137 @@
+"""fvr_numba imports no module that (directly or through others) imports it back.
+
+The graph is read from the sources (module-level and function-level imports alike), with
+Python's rules: importing ``a.b.c`` first runs the packages ``a`` and ``a.b`` (except those the
+importer is itself inside: they are already running), ``from P import name`` needs ``P`` to be
+initialised unless every name is a submodule of ``P``.  A second test imports every module
+first thing after forgetting all of fvr_numba, so an order that only works from one entry
+point fails here too.
+"""
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import fvr_numba
+
+PKG = Path(fvr_numba.__file__).resolve().parent
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for p in sorted(PKG.rglob("*.py")):
+        parts = p.relative_to(PKG.parent).with_suffix("").parts
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = p
+    return out
+
+
+def _inside(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the fvr_numba modules importing it runs (see the module doc)."""
+    mods = _modules()
+    graph = {}
+    for name, path in mods.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        named = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                named.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[:len(base) - (node.level - 1)]
+                    source = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    source = node.module
+                subs = {f"{source}.{a.name}" for a in node.names if f"{source}.{a.name}" in mods}
+                named.update(subs)
+                if len(subs) < len(node.names):
+                    named.add(source)  # a name defined by the module itself: it must have run
+        deps = set()
+        for target in named:
+            parts = target.split(".")
+            for k in range(1, len(parts) + 1):
+                step = ".".join(parts[:k])
+                # the importer's own packages are already running (not a dependency), unless named
+                if step == target or not _inside(name, step):
+                    deps.add(step)
+        graph[name] = {d for d in deps if d in mods and d != name}
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n):
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph.get(n, ())):
+            if state.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in state:
+                found = visit(m)
+                if found:
+                    return found
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state:
+            found = visit(n)
+            if found:
+                return found
+    return None
+
+
+def test_import_graph_is_acyclic():
+    graph = import_graph()
+    assert {"fvr_numba.io", "fvr_numba.io.formats", "fvr_numba.io.stacks", "fvr_numba.parsing",
+            "fvr_numba.errors", "fvr_numba.cli"} <= set(graph)
+    # the edges that matter here are seen (a function-level import included)
+    assert "fvr_numba.io.nrrd" in graph["fvr_numba.io.stacks"]
+    assert "fvr_numba.io" in graph["fvr_numba.cli"]
+    assert "fvr_numba.errors" in graph["fvr_numba.parsing"]
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_the_checker_sees_a_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) is None
+
+
+def test_error_types_and_parsers_import_no_reader():
+    graph = import_graph()
+    for leaf in ("fvr_numba.errors", "fvr_numba.parsing"):
+        reach, todo = set(), [leaf]
+        while todo:
+            for m in graph[todo.pop()] - reach:
+                reach.add(m)
+                todo.append(m)
+        assert not any(_inside(m, "fvr_numba.io") for m in reach), (leaf, sorted(reach))
+
+
+def test_every_module_imports_first():
+    """Each module imported as the first of fvr_numba (in one interpreter, forgetting fvr_numba
+    between them: numpy, numba and the like stay loaded)."""
+    names = sorted(_modules())
+    code = (
+        "import importlib, sys\n"
+        f"for name in {names!r}:\n"
+        "    for m in [m for m in sys.modules if m == 'fvr_numba' or m.startswith('fvr_numba.')]:\n"
+        "        del sys.modules[m]\n"
+        "    importlib.import_module(name)\n"
+        "print('ok', len(sys.modules))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                       cwd=PKG.parent)
+    assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr[-3000:]
