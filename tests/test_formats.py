@@ -113,3 +113,29 @@ def test_a_new_format_is_one_row(monkeypatch, tmp_path):
     empty.mkdir()
     with pytest.raises(IsADirectoryError):
         fio.sniff_format(empty, "empty")
+
+
+def test_public_functions_have_numpydoc():
+    """Every public function of the io package (and the parsers) documents its parameters, what
+    it returns and, for readers and parsers, what it raises (numpydoc sections)."""
+    import importlib
+    import pkgutil
+    import re
+
+    mods = [fio, importlib.import_module("fvr_numba.parsing")]
+    mods += [importlib.import_module(f"fvr_numba.io.{m.name}") for m in pkgutil.iter_modules(fio.__path__)
+             if not m.name.startswith("_")]
+    missing = []
+    for mod in mods:
+        for name, f in vars(mod).items():
+            if name.startswith("_") or not inspect.isfunction(f) or f.__module__ != mod.__name__:
+                continue
+            doc = inspect.getdoc(f) or ""
+            params = [p for p in inspect.signature(f).parameters]
+            need = ["Returns"] + (["Parameters"] if params else [])
+            if name.startswith(("read_", "parse_", "detect_", "sniff_", "open_", "archive_", "load_")):
+                need.append("Raises")
+            missing += [f"{mod.__name__}.{name}: {s}" for s in need if f"\n{s}\n{'-' * len(s)}\n" not in doc]
+            missing += [f"{mod.__name__}.{name}: parameter {p}" for p in params
+                        if not re.search(rf"^{re.escape(p)}( :|$)", doc, re.M)]
+    assert not missing, missing

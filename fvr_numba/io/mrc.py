@@ -12,7 +12,17 @@ from ._common import DEFAULT_MAX_VOXELS, _canonical, _check_shape, _finish, _spa
 
 
 def mrc_magic(head: bytes) -> bool:
-    """Whether a file's first bytes carry the MRC2014 ``MAP`` stamp at byte 208."""
+    """Whether a file's first bytes carry the MRC2014 ``MAP`` stamp at byte 208.
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (:func:`~fvr_numba.io.sniff_format` reads 1024).
+
+    Returns
+    -------
+    bool
+    """
     return len(head) >= 212 and head[208:212] == b"MAP "
 
 

@@ -19,7 +19,17 @@ from ._common import (_BOMB, DEFAULT_MAX_VOXELS, _TO_LPS, _Bounded, _canonical, 
 
 def nifti_magic(head: bytes) -> bool:
     """Whether a file's first bytes are an uncompressed NIfTI-1 (``n+1`` at byte 344) or NIfTI-2
-    (``n+2`` at byte 4) single file's."""
+    (``n+2`` at byte 4) single file's.
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (:func:`~fvr_numba.io.sniff_format` reads 1024).
+
+    Returns
+    -------
+    bool
+    """
     return len(head) >= 348 and head[344:348] == b"n+1\0" or head[4:12] == b"n+2\0\r\n\x1a\n"
 
 

@@ -18,12 +18,32 @@ from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _check_shape, _finish,
 
 
 def npy_magic(head: bytes) -> bool:
-    """Whether a file's first bytes are a ``.npy`` file's."""
+    """Whether a file's first bytes are a ``.npy`` file's.
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (:func:`~fvr_numba.io.sniff_format` reads 1024).
+
+    Returns
+    -------
+    bool
+    """
     return head.startswith(b"\x93NUMPY")
 
 
 def npz_in_zip(zf: zipfile.ZipFile) -> bool:
-    """Whether an open zip is an ``.npz``: it holds ``.npy`` members."""
+    """Whether an open zip is an ``.npz``: it holds ``.npy`` members.
+
+    Parameters
+    ----------
+    zf : zipfile.ZipFile
+        The open archive.
+
+    Returns
+    -------
+    bool
+    """
     return any(n.endswith(".npy") for n in zf.namelist())
 
 

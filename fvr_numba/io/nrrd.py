@@ -118,7 +118,17 @@ def _nrrd_spacing(h: dict, what: str) -> tuple[float, float, float]:
 
 
 def nrrd_magic(head: bytes) -> bool:
-    """Whether a file's first bytes are a NRRD file's (``NRRD000`` and the version)."""
+    """Whether a file's first bytes are a NRRD file's (``NRRD000`` and the version).
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (:func:`~fvr_numba.io.sniff_format` reads 1024).
+
+    Returns
+    -------
+    bool
+    """
     return head.startswith(b"NRRD000")
 
 

@@ -633,20 +633,60 @@ def zip_holds_stack(zf: zipfile.ZipFile) -> bool:
 
 def stack_magic(head: bytes) -> bool:
     """Whether a file's first bytes are a tar's (``ustar`` at byte 257) or a bzip2 or xz stream's
-    (a compressed tar; a gzip stream is told apart by :func:`tar_in_gzip`)."""
+    (a compressed tar; a gzip stream is told apart by :func:`tar_in_gzip`).
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (:func:`~fvr_numba.io.sniff_format` reads 1024).
+
+    Returns
+    -------
+    bool
+    """
     return len(head) >= 262 and head[257:262] == b"ustar" or head.startswith((b"BZh", b"\xfd7zXZ\0"))
 
 
 def tar_in_gzip(head: bytes) -> bool:
-    """Whether the first inflated bytes of a gzip stream are a tar's (a ``.tar.gz`` by another name)."""
+    """Whether the first inflated bytes of a gzip stream are a tar's (a ``.tar.gz`` by another name).
+
+    Parameters
+    ----------
+    head : bytes
+        The stream's first inflated bytes (512 are enough).
+
+    Returns
+    -------
+    bool
+    """
     return head[257:262] == b"ustar"
 
 
 def tiff_magic(head: bytes) -> bool:
-    """Whether a file's first bytes are a TIFF's (either byte order)."""
+    """Whether a file's first bytes are a TIFF's (either byte order).
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (:func:`~fvr_numba.io.sniff_format` reads 1024).
+
+    Returns
+    -------
+    bool
+    """
     return head.startswith((b"II*\0", b"MM\0*"))
 
 
 def atlas_magic(head: bytes) -> bool:
-    """Whether a file's first bytes are a PNG's (a single image: an atlas of slices)."""
+    """Whether a file's first bytes are a PNG's (a single image: an atlas of slices).
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (:func:`~fvr_numba.io.sniff_format` reads 1024).
+
+    Returns
+    -------
+    bool
+    """
     return head.startswith(b"\x89PNG")
