@@ -7,17 +7,17 @@ One module per format (:mod:`~fvr_numba.io.npy` for ``.npy``/``.npz``, :mod:`~fv
 :mod:`~fvr_numba.io.dicom`, :mod:`~fvr_numba.io.stacks` for slice archives, TIFF and atlases)
 over the shared plumbing of :mod:`~fvr_numba.io._common`; the format table in
 :mod:`~fvr_numba.io.formats` lists them and derives :func:`detect_format`,
-:func:`sniff_format` and :func:`read_volume` from its rows.  The error types are
-:mod:`fvr_numba.errors`', the layout parsers :mod:`fvr_numba.parsing`'s; this package
-re-exports all of them.
+:func:`sniff_format` and :func:`read_volume` from its rows.  The error types live in
+:mod:`fvr_numba.errors` and the layout parsers in :mod:`fvr_numba.parsing`; this package
+re-exports both.
 
 Every reader returns ``(volume, meta)``: a 3D numpy array in memory order (z, y, x) and a dict
 with ``format``, ``spacing`` (dz, dy, dx) and ``dtype`` (the file's own dtype).  A header that
 states the voxel axes' directions (NIfTI sform/qform, NRRD ``space directions``, DICOM
 ImageOrientationPatient, MRC MAPC/MAPR/MAPS) has the array reordered and flipped so its axes
 run along +x, +y, +z of one patient frame, DICOM's LPS (x to the patient's left, y posterior,
-z superior; NIfTI's RAS and the other NRRD spaces are converted) (:func:`~fvr_numba.io._common._canonical`;
-``meta["reoriented"]`` says what was done): a volume stored radiologically, sagittally or in
+z superior; NIfTI's RAS and the other NRRD spaces are converted)
+(:func:`~fvr_numba.io._common._canonical`; ``meta["reoriented"]`` says what was done): a volume stored radiologically, sagittally or in
 another container is then never rendered as its mirror image, and the same scan gives the
 same views from DICOM, NIfTI or NRRD.  Spacing comes
 from the header (NRRD ``spacings``/``space directions``, NIfTI ``pixdim`` in mm, MRC voxel size,

@@ -6,17 +6,19 @@ predicates) and one :class:`Format` row in :data:`TABLE`.
 
 How a file's format is found (:func:`sniff_format`):
 
-1. a directory is asked of the rows that read directory stores (``store``; none does yet, a
-   zarr store would);
+1. a directory goes to the first row with a ``store`` predicate whose suffix its name ends
+   with or whose predicate accepts it (no row has one yet; a zarr store would); any other
+   directory fails to open, as a directory always has;
 2. its name: the row one of whose ``suffixes`` the name ends with (no suffix in the table ends
    another, so the order does not matter); a :class:`Container`'s generic suffix (``.zip``)
    names only the container; a row's ``refuse`` suffixes are an error giving its reason (a
    single DICOM file);
 3. its first bytes: a container's magic (zip, gzip), else the rows' ``magic`` predicates, by
    ``rank`` (lowest first), then in table order;
-4. a container found by its generic suffix or its magic alone is opened (bounded) and the rows'
-   ``inside[container]`` predicates are asked, by rank: the first that claims it, else the
-   container's ``otherwise``; ``unreadable`` when it cannot be opened.
+4. a container found by its generic suffix or its magic alone is opened (bounded: a zip's entry
+   count is read from its end record first, a gzip stream gives at most 512 bytes from its first
+   64 KiB) and the rows' ``inside[container]`` predicates are asked, by rank: the first that
+   claims it, else the container's ``otherwise``; ``unreadable`` when it cannot be opened.
 
 :func:`detect_format` is steps 2 and 3 (it has no file to open): a container found there gives
 its ``by_name`` or ``by_magic`` format.
