@@ -34,7 +34,7 @@ def _load(args):
         vol, meta = fio.load_demo()
     else:
         p = Path(args.volume)
-        if not p.is_file():
+        if not (p.is_file() or p.is_dir() and fio.sniff_format(p, p.name) == "zarr"):
             raise fio.VolumeError(f"no such file: {args.volume}")
         vol, meta = fio.read_volume(p, shape=getattr(args, "shape", None), dtype=getattr(args, "dtype", "uint16"),
                                     byteorder=getattr(args, "byteorder", "little"), array=getattr(args, "array", None),

@@ -13,7 +13,7 @@ from fvr_numba import io as fio
 from fvr_numba.io import formats
 
 README = Path(__file__).resolve().parents[1] / "README.md"
-NAMES = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas")
+NAMES = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas", "zarr")
 
 
 def test_names_in_table_order():
@@ -67,47 +67,48 @@ def test_unsupported_message_lists_the_table():
     with pytest.raises(fio.UnsupportedFormatError) as info:
         fio.detect_format("notes.txt", b"hello")
     assert str(info.value) == ("unsupported file 'notes.txt': expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz, "
-                               ".mrc, .tif, a .zip of DICOM slices, or a .zip/.tar(.gz) of slices")
+                               ".mrc, .tif, a .zip of DICOM slices, a .zip/.tar(.gz) of slices, or a .zarr store")
 
 
 def test_a_new_format_is_one_row(monkeypatch, tmp_path):
-    """A zarr-like row (a directory store, or a zipped one) plugs into naming, sniffing,
+    """An N5-like row (a directory store, or a zipped one; the zarr row is a real one) plugs into naming, sniffing,
     reading, the names, the message and the README table without touching anything else."""
     calls = []
 
     def read_store(path, *, max_voxels, spacing=None):
         calls.append((Path(path).name, max_voxels, spacing))
-        return np.zeros((2, 3, 4), np.uint8), {"format": "zarr", "spacing": (1.0, 1.0, 1.0), "dtype": "uint8"}
+        return np.zeros((2, 3, 4), np.uint8), {"format": "n5", "spacing": (1.0, 1.0, 1.0), "dtype": "uint8"}
 
     def is_store(directory: Path) -> bool:
-        return (directory / ".zarray").is_file() or (directory / "zarr.json").is_file()
+        return (directory / "attributes.json").is_file() and (directory / "n5.marker").is_file()
 
     def in_zip(zf: zipfile.ZipFile) -> bool:
-        return any(n.rsplit("/", 1)[-1] in (".zarray", "zarr.json") for n in zf.namelist())
+        return any(n.rsplit("/", 1)[-1] == "n5.marker" for n in zf.namelist())
 
-    row = formats.Format("zarr", read_store, params=("spacing",), suffixes=(".zarr", ".zarr.zip"), store=is_store,
-                         inside={"zip": in_zip}, expect="a .zarr store", label="`.zarr`", notes="a store")
+    row = formats.Format("n5", read_store, params=("spacing",), suffixes=(".n5", ".n5.zip"), store=is_store,
+                         inside={"zip": in_zip}, expect="an .n5 store", label="`.n5`", notes="a store")
     monkeypatch.setattr(formats, "TABLE", formats.TABLE + (row,))
 
-    assert fio.format_names() == NAMES + ("zarr",)
-    assert fio.detect_format("scan.zarr") == "zarr" and fio.detect_format("Scan.ZARR.zip") == "zarr"
-    assert fio.formats_markdown().endswith("| `.zarr` | a store |\n")
-    with pytest.raises(fio.UnsupportedFormatError, match=r"of slices, or a \.zarr store$"):
+    assert fio.format_names() == NAMES + ("n5",)
+    assert fio.detect_format("scan.n5") == "n5" and fio.detect_format("Scan.N5.zip") == "n5"
+    assert fio.formats_markdown().endswith("| `.n5` | a store |\n")
+    with pytest.raises(fio.UnsupportedFormatError, match=r"of slices, a \.zarr store, or an \.n5 store$"):
         fio.detect_format("notes.txt")
 
     store = tmp_path / "volume"  # a store by its contents, whatever its name
     store.mkdir()
-    (store / ".zarray").write_text("{}")
-    assert fio.sniff_format(store, "volume") == "zarr"
+    (store / "attributes.json").write_text("{}")
+    (store / "n5.marker").write_text("")
+    assert fio.sniff_format(store, "volume") == "n5"
     vol, meta = fio.read_volume(store, spacing="2,1,1", max_voxels=1000.0)
     assert vol.shape == (2, 3, 4) and meta["spacing"] == (2.0, 1.0, 1.0)
     assert calls == [("volume", 1000, (2.0, 1.0, 1.0))]
 
     zipped = tmp_path / "upload.zip"  # a zipped store: its metadata claims it before the stack's loose test
     with zipfile.ZipFile(zipped, "w") as zf:
-        zf.writestr("volume/.zarray", "{}")
+        zf.writestr("volume/n5.marker", "")
         zf.writestr("volume/0.0.0", b"\1\2\3")
-    assert fio.sniff_format(zipped, "upload.zip") == "zarr"
+    assert fio.sniff_format(zipped, "upload.zip") == "n5"
 
     empty = tmp_path / "empty"  # a directory no row claims fails as it always has
     empty.mkdir()

@@ -1,10 +1,12 @@
 """Volume readers: ``.npy``, ``.npz``, ``.nrrd``, ``.raw``, ``.nii``/``.nii.gz``, ``.mrc``,
-a DICOM series uploaded as a ``.zip`` of slices, and slice stacks (archives of image or raw
-slices, detached NRRD headers, multi-page TIFF: :mod:`fvr_numba.io.stacks`).
+a DICOM series uploaded as a ``.zip`` of slices, slice stacks (archives of image or raw
+slices, detached NRRD headers, multi-page TIFF: :mod:`fvr_numba.io.stacks`), and zarr / OME-Zarr
+stores (:mod:`fvr_numba.io.zarr`).
 
 One module per format (:mod:`~fvr_numba.io.npy` for ``.npy``/``.npz``, :mod:`~fvr_numba.io.raw`,
 :mod:`~fvr_numba.io.nrrd`, :mod:`~fvr_numba.io.nifti`, :mod:`~fvr_numba.io.mrc`,
-:mod:`~fvr_numba.io.dicom`, :mod:`~fvr_numba.io.stacks` for slice archives, TIFF and atlases)
+:mod:`~fvr_numba.io.dicom`, :mod:`~fvr_numba.io.stacks` for slice archives, TIFF and atlases,
+:mod:`~fvr_numba.io.zarr`)
 over the shared plumbing of :mod:`~fvr_numba.io._common`; the format table in
 :mod:`~fvr_numba.io.formats` lists them and derives :func:`detect_format`,
 :func:`sniff_format` and :func:`read_volume` from its rows.  The error types live in
@@ -51,6 +53,7 @@ from .npy import read_npy, read_npz
 from .nrrd import read_nrrd, read_nrrd_stream
 from .raw import read_raw
 from .stacks import read_atlas, read_stack, read_tiff
+from .zarr import read_zarr
 
 __all__ = [
     "VolumeError", "UnsupportedFormatError", "VolumeTooLargeError",
@@ -58,6 +61,6 @@ __all__ = [
     "DEFAULT_MAX_VOXELS", "MAX_ZIP_ENTRIES", "SHEAR_TOL", "DICOM_SPACING_TOL", "DICOM_TILT_TOL",
     "FORMATS", "format_names", "formats_markdown", "detect_format", "sniff_format", "read_volume",
     "read_npy", "read_npz", "read_nrrd", "read_nrrd_stream", "read_raw", "read_nifti", "read_mrc",
-    "read_dicom_zip", "read_stack", "read_tiff", "read_atlas", "open_zip", "name_label",
+    "read_dicom_zip", "read_stack", "read_tiff", "read_atlas", "read_zarr", "open_zip", "name_label",
     "DEMO_PATH", "load_demo",
 ]

@@ -35,12 +35,12 @@ from pathlib import Path
 
 from ..errors import UnsupportedFormatError, VolumeError
 from ..parsing import parse_spacing
-from . import dicom, mrc, nifti, npy, nrrd, raw, stacks
+from . import dicom, mrc, nifti, npy, nrrd, raw, stacks, zarr
 from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _zip_entries
 
 #: The keywords of :func:`read_volume` a row's reader may take (besides ``max_voxels``, which
 #: every reader takes).
-PARAMS = ("shape", "dtype", "byteorder", "array", "max_bytes", "spacing")
+PARAMS = ("shape", "dtype", "byteorder", "array", "max_bytes", "spacing", "level", "lazy")
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,7 +56,8 @@ class Format:
     params : tuple of str
         The :data:`PARAMS` the reader takes, passed on by :func:`read_volume` (``shape``,
         ``dtype`` and ``byteorder`` for raw voxels, ``array`` for an npz member, ``max_bytes``
-        for an archive's inflated size, ``spacing`` to replace the header's).
+        for an archive's inflated size, ``spacing`` to replace the header's, ``level`` for a
+        multiscale image's level, ``lazy`` to read chunk by chunk).
     suffixes : tuple of str
         Lower-case name endings that select the row.
     magic : callable, optional
@@ -234,6 +235,18 @@ TABLE: tuple[Format, ...] = (
            notes=("one image holding the slices as tiles, row by row (as WebGL volume renderers store "
                   "them): give `shape=z,y,x` for z tiles of y × x (spare tiles after the z-th are "
                   "ignored); without it a 400 that says so, and the page asks")),
+    Format("zarr", zarr.read_zarr, params=("array", "spacing", "level", "lazy"), suffixes=(".zarr",),
+           store=zarr.is_zarr_dir, inside={"zip": zarr.is_zarr_zip}, expect="a .zarr store",
+           label="`.zarr` (a directory), or a zipped store (`.zip`); OME-Zarr 0.4 / 0.5",
+           notes=("zarr v2 and v3 stores via zarr-python (`pip install 'fvr-numba[zarr]'`): one 3D array, "
+                  "the one named by `array=NAME`, or an **OME-Zarr** image — `multiscales` in `.zattrs` "
+                  "(0.4) or under `ome` in `zarr.json` (0.5); its `axes` put z, y, x in numpy order "
+                  "(time and channel axes of length 1 are dropped), each level's `coordinateTransformations` "
+                  "scale and the axes' units (converted to mm) give the spacing, and the finest level that "
+                  "fits the voxel limit is read (or `level=N`). A zipped store may sit at the zip's root or "
+                  "in one folder. Read chunk by chunk (`read_volume(..., lazy=True)` feeds the streaming "
+                  "`prepare`); a chunk that fails to decode is a 400; chunks the store lacks are zarr's "
+                  "fill value, counted in `missing_chunks`")),
 )
 
 
@@ -391,7 +404,8 @@ def sniff_format(path, name: str | None) -> str:
 
 def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=None,
                 dtype="uint16", byteorder: str = "little", array: str | None = None,
-                max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None, max_bytes: int | None = None):
+                max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None, max_bytes: int | None = None,
+                level: int | None = None, lazy: bool = False):
     """Read a volume file -> ``(volume (z, y, x), meta)``.
 
     ``name`` (default: the path's name) picks the reader by suffix, or ``fmt`` names it
@@ -425,11 +439,19 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
         (dz, dy, dx) replacing the file's (:func:`~fvr_numba.parsing.parse_spacing`).
     max_bytes : int, optional
         The most bytes an archive's members may inflate to (DICOM series, slice stacks).
+    level : int, optional
+        A multiscale image's level (OME-Zarr; 0 is the finest); default the finest that fits
+        ``max_voxels``.
+    lazy : bool
+        For formats read chunk by chunk (zarr): return the array unread
+        (:class:`~fvr_numba.io.zarr.LazyVolume`, sliced on demand, for the streaming
+        :func:`~fvr_numba.prepare`) instead of a numpy array.  Other formats ignore it.
 
     Returns
     -------
     volume : numpy.ndarray
-        3D (z, y, x), native byte order, C order, finite.
+        3D (z, y, x), native byte order, C order, finite (a lazy array with ``lazy=True`` for
+        zarr: its values are checked as they are read).
     meta : dict
         ``format``, ``spacing`` (dz, dy, dx), ``dtype`` (the file's) and what the reader adds
         (``reoriented``, ``slices``, ...).
@@ -454,7 +476,7 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
         raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {format_names()}")
     max_voxels = int(max_voxels)
     given = {"shape": shape, "dtype": dtype, "byteorder": byteorder, "array": array, "max_bytes": max_bytes,
-             "spacing": spacing}
+             "spacing": spacing, "level": level, "lazy": lazy}
     vol, meta = row.read(path, max_voxels=max_voxels, **{k: given[k] for k in row.params})
     if spacing is not None:
         meta["spacing"] = spacing
