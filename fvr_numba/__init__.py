@@ -7,7 +7,8 @@
 from . import _jit  # noqa: F401  (configures Numba before any kernel is imported)
 from .filters import PRESETS
 from .preparation import prepare
-from .rendering import Light, default_size, footprint_mask, render, render_many
+from .rendering import default_size, footprint_mask, render, render_many
+from .shading import Light
 from .spatial import render_spatial
 from .spectrum import Spectrum, SpectrumFileError
 from .view import View

@@ -17,70 +17,17 @@ from ._jit import parallel_section
 from .kernels import image as KI
 from .kernels import slice as KS
 from .preparation import smooth_len
+from .shading import channel_coefficients, check_ambient, check_lights, half_diagonal
+from .shading import MAX_LIGHTS, Light  # noqa: F401  (the shading model's home is .shading; still importable here)
 from .spectrum import Spectrum
-from .validate import check_real, check_size, check_vector3
+from .validate import check_real, check_size
 from .view import View, as_view
 
-MAX_LIGHTS = 8
 DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
 _UNROLLED = True  # the slice kernel's unrolled interior path (tests switch it off to compare)
 _MIN_MARKED = 0.02  # fraction of marked spectrum voxels below which render skips the test
-
-
-@dataclass(frozen=True)
-class Light:
-    """A hemispherical light (eq. 8).
-
-    ``direction`` is in view coordinates (right, up, toward the viewer) and points toward the
-    light; ``color`` is linear RGB and carries the light's strength.
-    """
-
-    direction: tuple = (1.0, 0.0, 0.0)
-    color: tuple = (1.0, 1.0, 1.0)
-
-    def __post_init__(self):
-        d = check_vector3("Light.direction", self.direction, nonzero=True)
-        c = check_vector3("Light.color", self.color, nonneg=True)
-        object.__setattr__(self, "direction", tuple(d / np.linalg.norm(d)))
-        object.__setattr__(self, "color", tuple(c))
-
-    def world(self, R: np.ndarray) -> np.ndarray:
-        """L = r U - u W - t V (unit, world x, y, z): image rows run down, V away from the eye."""
-        r, u, t = self.direction
-        L = r * R[:, 0] - u * R[:, 1] - t * R[:, 2]
-        return L / np.linalg.norm(L)
-
-
-def check_lights(lights) -> list:
-    """None, one Light or a list of at most MAX_LIGHTS Lights -> list."""
-    if lights is None:
-        return []
-    if isinstance(lights, Light):
-        lights = [lights]
-    try:
-        lights = list(lights)
-    except TypeError:
-        raise TypeError(f"lights must be a list of fvr_numba.Light objects, got {lights!r}") from None
-    if len(lights) > MAX_LIGHTS:
-        raise ValueError(f"at most {MAX_LIGHTS} lights are supported, got {len(lights)}")
-    for light in lights:
-        if not isinstance(light, Light):
-            raise TypeError(f"lights must be fvr_numba.Light objects, got {light!r}")
-    return lights
-
-
-def check_ambient(ambient) -> np.ndarray | None:
-    """None, a non-negative number or an RGB triple -> None or a (3,) array."""
-    if ambient is None:
-        return None
-    if isinstance(ambient, (int, float, np.integer, np.floating)) and not isinstance(ambient, (bool, np.bool_)):
-        a = check_real("ambient", ambient, lo=0.0)
-        return np.array([a, a, a])
-    if isinstance(ambient, (bool, np.bool_, str, bytes)):
-        raise TypeError(f"ambient must be a number or an RGB triple, got {ambient!r}")
-    return check_vector3("ambient", ambient, nonneg=True)
 
 
 def check_depth_cue(depth_cue, mode) -> float:
@@ -90,36 +37,9 @@ def check_depth_cue(depth_cue, mode) -> float:
     return c
 
 
-def half_diagonal(shape, spacing=(1.0, 1.0, 1.0)) -> float:
-    """R of the depth cue: half the (physical) distance between opposite corner voxel centres."""
-    n = np.asarray(shape, dtype=np.float64)
-    sp = np.asarray(spacing, dtype=np.float64)
-    return max(0.5 * float(np.linalg.norm((n - 1.0) * sp)), 0.5 * float(sp.min()))
-
-
 def sine_frequency(c: float, R: float) -> float:
     """f0 of the sine depth cue d(t) = cos(2 pi f0 (t + R)): d(-R) = 1 and d(R) = 1 - c."""
     return math.acos(1.0 - c) / (4.0 * math.pi * R)
-
-
-def channel_coefficients(R: np.ndarray, ambient, lights):
-    """(amb, cgrad, Lc): per output channel the ambient weight of P[f], the weight of P[|grad f|]
-    and the light vector whose moment is subtracted (sum_i color_i,ch L_i, world x, y, z):
-    I_ch = amb_ch P[f] + cgrad_ch P[|grad f|] - 1/2 P[grad f . Lc_ch].  One grey channel with
-    amb = 1 when neither is given."""
-    amb = check_ambient(ambient)
-    if lights:
-        amb = np.zeros(3) if amb is None else amb
-        Lc = np.zeros((3, 3))
-        cg = np.zeros(3)
-        for light in lights:
-            col = np.asarray(light.color)
-            Lc += col[:, None] * light.world(R)[None, :]
-            cg += 0.5 * col
-        return amb, cg, Lc
-    if amb is not None:
-        return amb, np.zeros(3), np.zeros((3, 3))
-    return np.ones(1), np.zeros(1), np.zeros((1, 3))
 
 
 def default_size(shape, pixel_size: float = 1.0, spacing=(1.0, 1.0, 1.0)) -> tuple[int, int]:
@@ -317,7 +237,7 @@ def render(
     (My, Mx, 3): I_ch = ambient_ch P[f] + sum_i color_i,ch (P[|grad f|] - P[grad f . L_i]) / 2.
 
     ``depth_cue`` c in [0, 1] weights each voxel by d(t), t = V.x its depth from the volume's
-    centre and R = half the volume's diagonal (:func:`half_diagonal`):
+    centre and R = half the volume's diagonal (:func:`fvr_numba.shading.half_diagonal`):
 
     * ``depth_cue_mode="linear"``: d(t) = 1 - c (t + R) / (2R), by the composite filter
       H' = H * D (eq. 5); with lights, the reversed order plus the exact correction of eq. 14.

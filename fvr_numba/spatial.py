@@ -7,13 +7,13 @@ benchmarks (the paper's figures 9 and 10).
 """
 from __future__ import annotations
 
-
 import numpy as np
 
 from ._jit import parallel_section
 from .kernels import spatial as KSP
 from .preparation import background_value
-from .rendering import channel_coefficients, check_ambient, check_lights, default_size, half_diagonal
+from .rendering import default_size
+from .shading import channel_coefficients, check_ambient, check_lights, half_diagonal
 from .validate import check_real, check_size, check_spacing, check_volume
 from .view import View, as_view
 
@@ -29,7 +29,7 @@ def _coefficients(R, ambient, lights):
     """(nch, 5) weights of (f, |grad f|, gx, gy, gz) per output channel, and whether RGB.
 
     I_ch = amb_ch f + cgrad_ch |grad f| - 1/2 grad f . Lc_ch per sample, with the channel
-    coefficients of the frequency renderer (:func:`fvr_numba.rendering.channel_coefficients`).
+    coefficients of the frequency renderer (:func:`fvr_numba.shading.channel_coefficients`).
     """
     amb, cgrad, Lc = channel_coefficients(R, ambient, lights)
     coef = np.zeros((len(amb), KSP.N_FIELDS))
