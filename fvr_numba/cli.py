@@ -54,43 +54,33 @@ def _prepared(args, shading: bool):
     return spec, time.perf_counter() - t0
 
 
+#: How the command line spells the view's parameters in error messages.
+_OPTION_NAMES = {"pixel_size": "--pixel-size", "zoom": "--zoom"}
+
+
 def _geometry(spec, args):
     """(size, pixel_size, center): the volume's physical diagonal fits the image (one pixel per
     smallest spacing by default), divided by --zoom; --pixel-size (mm) overrides the fit."""
-    import fvr_numba as fvr
+    from . import parsing
 
-    p0 = min(spec.spacing)
-    d = fvr.default_size(spec.shape, p0, spec.spacing)
-    my, mx = (args.size, args.size) if args.size else d
-    if args.pixel_size is not None:
-        if not (math.isfinite(args.pixel_size) and args.pixel_size > 0):
-            raise ValueError(f"--pixel-size must be a positive number of mm, got {args.pixel_size}")
-        pixel = args.pixel_size
-    else:
-        if not (math.isfinite(args.zoom) and args.zoom > 0):
-            raise ValueError(f"--zoom must be positive, got {args.zoom}")
-        pixel = p0 * max(d) / min(my, mx) / args.zoom
-    center = (0.0, 0.0)
-    if args.center:
-        try:
-            center = tuple(float(v) for v in args.center.split(","))
-        except ValueError:
-            center = ()
-        if len(center) != 2 or not all(math.isfinite(c) for c in center):
-            raise ValueError(f"--center must be two numbers cu,cv in mm, got {args.center!r}")
-    return (my, mx), pixel, center
+    size, pixel = parsing.fit_geometry(spec.shape, spec.spacing, size=args.size, zoom=args.zoom,
+                                       pixel_size=args.pixel_size, names=_OPTION_NAMES)
+    return size, pixel, parsing.parse_center(args.center, name="--center")
 
 
 def _render_kw(args):
-    from . import imaging
+    from . import parsing
 
-    lights = imaging.parse_lights(args.light) if args.light else []
+    lights = parsing.parse_lights(args.light)
     return dict(depth_cue=args.depth_cue, depth_cue_mode=args.depth_cue_mode, ambient=args.ambient,
                 lights=lights or None, preview=False, clip=args.clip)
 
 
 def _display_kw(args):
-    return dict(window=args.window, gamma=args.gamma, invert=args.invert, mode=args.mode, k=args.k)
+    from . import parsing
+
+    return dict(window=parsing.parse_window(args.window), gamma=args.gamma, invert=args.invert, mode=args.mode,
+                k=args.k)
 
 
 def _progress(i: int, n: int, t0: float, out=sys.stderr) -> None:
@@ -130,6 +120,7 @@ def cmd_render(args) -> int:
     from . import imaging
 
     kw = _render_kw(args)
+    display = _display_kw(args)
     spec, tprep = _prepared(args, shading=bool(kw["lights"]))
     size, pixel, center = _geometry(spec, args)
     view = fvr.View(args.azimuth, args.elevation, args.roll)
@@ -143,7 +134,7 @@ def cmd_render(args) -> int:
     if fmt == "npy":
         np.save(out, img)
     else:
-        data, _ = imaging.render_image(img, fmt, **_display_kw(args))
+        data, _ = imaging.render_image(img, fmt, **display)
         out.write_bytes(data)
     print(f"{out}: {img.shape[1]}x{img.shape[0]} {'RGB' if img.ndim == 3 else 'grey'}, {pixel:.4g} mm/pixel, "
           f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms", file=sys.stderr)
@@ -162,6 +153,7 @@ def cmd_turntable(args) -> int:
     if args.frames < 1 or args.frames > 3600:
         raise ValueError(f"-n must be between 1 and 3600, got {args.frames}")
     kw = _render_kw(args)
+    display = _display_kw(args)
     spec, tprep = _prepared(args, shading=bool(kw["lights"]))
     size, pixel, center = _geometry(spec, args)
     R0 = fvr.View(args.azimuth, args.elevation, args.roll).matrix
@@ -173,10 +165,10 @@ def cmd_turntable(args) -> int:
         if not args.quiet:
             _progress(i + 1, args.frames, t0)
     stack = np.stack(frames)
-    win = args.window
+    win = display["window"]
     if win == "auto":  # one window for the whole film, so it does not flicker
         win = imaging.auto_window(stack)
-    px = [imaging.to_uint8(f, **dict(_display_kw(args), window=win))[0] for f in frames]
+    px = [imaging.to_uint8(f, **dict(display, window=win))[0] for f in frames]
     out = Path(args.output)
     fmt = out.suffix.lower()
     if fmt == ".gif":

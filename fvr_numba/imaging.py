@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import io
 import math
-import re
 import struct
 import zlib
 
 import numpy as np
 from PIL import Image
+
+# the text parsers live in .parsing (shared by the CLI and the HTTP query); their old names stay here
+from .parsing import COLORS, DIRECTIONS, parse_color, parse_direction, parse_lights, parse_window  # noqa: F401
 
 #: PNG zlib level for full frames (see the module docstring for the measurements).
 PNG_COMPRESS_LEVEL = 1
@@ -45,23 +47,6 @@ AUTO_SAMPLES = 1 << 16
 MEDIA_TYPES = {"png": "image/png", "webp": "image/webp", "jpg": "image/jpeg", "jpeg": "image/jpeg",
                "gif": "image/gif"}
 MODES = ("line", "xray")
-
-
-def parse_window(window):
-    """``"auto"`` / None -> ``"auto"``; ``"lo,hi"`` or a pair -> (lo, hi) floats with lo < hi."""
-    if window is None or (isinstance(window, str) and window.strip().lower() == "auto"):
-        return "auto"
-    if isinstance(window, str):
-        parts = window.split(",")
-    else:
-        parts = list(window)
-    try:
-        lo, hi = (float(p) for p in parts)
-    except (TypeError, ValueError):
-        raise ValueError(f"window must be 'auto' or 'lo,hi' (two numbers), got {window!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
-        raise ValueError(f"window must have finite lo < hi, got {window!r}")
-    return lo, hi
 
 
 def auto_window(img: np.ndarray) -> tuple[float, float]:
@@ -216,78 +201,3 @@ def gif_bytes(frames, *, duration_ms: int = 80, loop: int = 0) -> bytes:
     ims[0].save(bio, format="GIF", save_all=True, append_images=ims[1:], duration=int(duration_ms),
                 loop=int(loop), optimize=False, disposal=1)
     return bio.getvalue()
-
-
-# ---------------------------------------------------------------------------- lights
-#: Light directions by name, in view coordinates (right, up, toward the viewer).
-DIRECTIONS = {
-    "right": (1.0, 0.0, 0.0), "left": (-1.0, 0.0, 0.0),
-    "top": (0.0, 1.0, 0.0), "up": (0.0, 1.0, 0.0), "bottom": (0.0, -1.0, 0.0), "down": (0.0, -1.0, 0.0),
-    "front": (0.0, 0.0, 1.0), "viewer": (0.0, 0.0, 1.0), "head": (0.0, 0.0, 1.0), "back": (0.0, 0.0, -1.0),
-}
-COLORS = {
-    "white": "ffffff", "red": "ff3333", "green": "33ff33", "blue": "3366ff", "yellow": "ffdd33",
-    "cyan": "33ffff", "magenta": "ff33ff", "orange": "ff9933", "grey": "999999", "gray": "999999",
-    "warm": "ffd9b3", "cool": "b3d1ff",
-}
-MAX_LIGHTS = 8
-
-
-def parse_color(text: str) -> tuple[float, float, float]:
-    """``ff3333``, ``#f33``, ``red`` (optionally ``*2`` for strength) -> linear RGB floats."""
-    t = str(text).strip().lower()
-    scale = 1.0
-    if "*" in t:
-        t, s = t.split("*", 1)
-        try:
-            scale = float(s)
-        except ValueError:
-            raise ValueError(f"malformed light strength {s!r} in {text!r}") from None
-        if not (math.isfinite(scale) and 0 <= scale <= 100):
-            raise ValueError(f"light strength must be in [0, 100], got {s!r}")
-    t = COLORS.get(t, t).lstrip("#")
-    if len(t) == 3:
-        t = "".join(c * 2 for c in t)
-    if len(t) != 6 or any(c not in "0123456789abcdef" for c in t):
-        raise ValueError(f"malformed colour {text!r}: use rrggbb hex (e.g. ff3333) or a name {sorted(COLORS)}")
-    return tuple(scale * int(t[i:i + 2], 16) / 255.0 for i in (0, 2, 4))
-
-
-def parse_direction(text: str) -> tuple[float, float, float]:
-    """``right``, ``top-left``, ``front+top`` or ``x;y;z`` (right, up, toward the viewer)."""
-    t = str(text).strip().lower()
-    if ";" in t:
-        try:
-            v = tuple(float(p) for p in t.split(";"))
-        except ValueError:
-            raise ValueError(f"malformed light direction {text!r}") from None
-        if len(v) != 3 or not all(math.isfinite(c) for c in v) or not any(v):
-            raise ValueError(f"light direction must be three finite numbers, not all zero: {text!r}")
-        return v
-    parts = [p for p in re.split(r"[-+ _]", t) if p]
-    if not parts or any(p not in DIRECTIONS for p in parts):
-        raise ValueError(f"unknown light direction {text!r}: use {sorted(DIRECTIONS)} (joined by '-') or x;y;z")
-    v = np.sum([DIRECTIONS[p] for p in parts], axis=0)
-    if not np.any(v):
-        raise ValueError(f"light direction {text!r} cancels out")
-    return tuple(float(c) for c in v)
-
-
-def parse_lights(spec) -> list:
-    """``"right:ff3333,top:33ff33"`` (or a list of such items) -> a list of :class:`fvr_numba.Light`.
-
-    Each item is ``direction[:colour]``; the colour defaults to white.  At most 8 lights.
-    """
-    from .rendering import Light
-
-    if spec is None:
-        return []
-    items = spec if isinstance(spec, (list, tuple)) else str(spec).split(",")
-    items = [i.strip() for i in items if str(i).strip()]
-    if len(items) > MAX_LIGHTS:
-        raise ValueError(f"at most {MAX_LIGHTS} lights are supported, got {len(items)}")
-    lights = []
-    for item in items:
-        d, _, c = item.partition(":")
-        lights.append(Light(direction=parse_direction(d), color=parse_color(c) if c else (1.0, 1.0, 1.0)))
-    return lights

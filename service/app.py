@@ -30,7 +30,7 @@ from fastapi.staticfiles import StaticFiles
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 import fvr_numba as fvr
-from fvr_numba import imaging
+from fvr_numba import imaging, parsing
 from fvr_numba import io as fio
 
 from .store import ID_PATTERN, Record, Settings, Store, StoreError, display_name, volume_id
@@ -167,12 +167,15 @@ class ViewParams:
         quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
     ):
         try:
-            self.window = imaging.parse_window(window)
-            self.lights = imaging.parse_lights(lights)
+            self.window = parsing.parse_window(window)
+            self.lights = parsing.parse_lights(lights)
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from None
         self.view = fvr.View(azimuth, elevation, roll)
-        self.center = parse_center(center)
+        try:
+            self.center = parsing.parse_center(center)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
         self.pixel_size = pixel_size
         self.size, self.width, self.height, self.zoom = size, width, height, zoom
         self.depth_cue, self.depth_cue_mode, self.ambient, self.preview = depth_cue, depth_cue_mode, ambient, preview
@@ -193,41 +196,20 @@ class ViewParams:
         ``pixel_size`` when given (mm per pixel, zoom is then ignored), else the fit: the
         diagonal spans the smaller side, divided by ``zoom``.  Out-of-range values for this
         volume raise HTTPException(422)."""
+        try:
+            size, pixel = parsing.fit_geometry(shape, spacing, size=self.size, width=self.width, height=self.height,
+                                               zoom=self.zoom, pixel_size=self.pixel_size)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
         p0 = min(spacing)
-        d = fvr.default_size(shape, p0, spacing)
-        if self.size is not None:
-            my = mx = self.size
-        elif self.width is not None or self.height is not None:
-            mx = self.width or self.height
-            my = self.height or self.width
-        else:
-            my, mx = d
-        if self.pixel_size is not None:
-            pixel = float(self.pixel_size)
-            if not (p0 / 100.0 <= pixel <= 1000.0 * p0):
-                raise HTTPException(422, f"pixel_size: {pixel:g} mm is out of range for this volume "
-                                         f"({p0 / 100:.4g} .. {1000 * p0:.4g} mm: 1/100 .. 1000 times its smallest spacing)")
-        else:
-            pixel = p0 * max(d) / min(my, mx) / self.zoom
+        if self.pixel_size is not None and not (p0 / 100.0 <= pixel <= 1000.0 * p0):
+            raise HTTPException(422, f"pixel_size: {pixel:g} mm is out of range for this volume "
+                                     f"({p0 / 100:.4g} .. {1000 * p0:.4g} mm: 1/100 .. 1000 times its smallest spacing)")
         diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(shape, spacing)))
         if any(abs(c) > 10.0 * diag for c in self.center):
             raise HTTPException(422, f"center: ({self.center[0]:g}, {self.center[1]:g}) mm is more than 10 volume "
                                      f"diagonals ({10 * diag:.4g} mm) from the volume's centre")
-        return (my, mx), pixel, self.center
-
-
-def parse_center(text: str | None) -> tuple[float, float]:
-    """``"cu,cv"`` (mm) -> (cu, cv); 422 unless two finite numbers."""
-    if text is None or text.strip() == "":
-        return (0.0, 0.0)
-    parts = [p for p in text.replace(";", ",").split(",")]
-    try:
-        c = tuple(float(p) for p in parts)
-    except ValueError:
-        c = ()
-    if len(c) != 2 or not all(math.isfinite(v) for v in c):
-        raise HTTPException(422, f"center must be two finite numbers cu,cv in mm, got {text[:64]!r}")
-    return (c[0] + 0.0, c[1] + 0.0)
+        return size, pixel, self.center
 
 
 # ---------------------------------------------------------------------------- uploads
@@ -504,7 +486,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "threading_layer": fvr._jit.threading_layer(),
             "formats": list(fio.FORMATS),
             "limits": {"max_upload_mb": s.max_upload_mb, "max_voxels": s.max_voxels, "cache_mb": s.cache_mb,
-                       "max_side": MAX_SIDE, "max_lights": imaging.MAX_LIGHTS},
+                       "max_side": MAX_SIDE, "max_lights": parsing.MAX_LIGHTS},
             "auth": bool(s.token),
             "cache": {"spectra": len(store.spectra), "spectra_mb": round(store.spectra.bytes / 2**20, 2),
                       "frames": len(store.frames)},
