@@ -101,8 +101,8 @@ def cmd_serve(args) -> int:
         os.environ["FVR_DATA_DIR"] = str(args.data_dir)
     if args.no_demo:
         os.environ["FVR_DEMO"] = "0"
-    from service.app import create_app
-    from service.store import DataDirInUse, Settings, check_data_dir_free
+    from .service.app import create_app
+    from .service.store import DataDirInUse, Settings, check_data_dir_free
 
     try:  # a clear message instead of a failed start-up (the store takes the lock itself)
         check_data_dir_free(Settings.from_env().data_dir)

@@ -1,6 +1,6 @@
 """The HTTP service: upload volumes, watch them prepare, fetch rendered views, and the page.
 
-    fvr serve                       # or: uvicorn --factory service.app:create_app
+    fvr serve                       # or: uvicorn --factory fvr_numba.service.app:create_app
 
 Endpoints (OpenAPI at ``/docs``): ``POST /api/volumes``, ``GET /api/volumes``,
 ``GET|DELETE /api/volumes/{id}``, ``GET /api/volumes/{id}/view.{png,webp,jpg}``,
@@ -17,6 +17,7 @@ import os
 import tempfile
 import threading
 import time
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -37,11 +38,8 @@ from .store import ID_PATTERN, Record, Settings, Store, StoreError, display_name
 
 log = logging.getLogger("fvr.service")
 
-STATIC_DIR_CANDIDATES = (
-    Path(os.environ.get("FVR_STATIC_DIR", "")) if os.environ.get("FVR_STATIC_DIR") else None,
-    Path(__file__).resolve().parent.parent / "static",
-    Path(__file__).resolve().parent / "static",
-)
+#: The package whose data is the page (the repository's static/ folder).
+PAGE_PACKAGE = "fvr_numba.service.static"
 
 PAGE_CSP = (
     "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; script-src 'self'; "
@@ -91,19 +89,26 @@ def status_for(exc: BaseException) -> int:
     return 500
 
 
-def _find_static() -> Path | None:
-    for cand in STATIC_DIR_CANDIDATES:
-        if cand is not None and (cand / "index.html").is_file():
-            return cand
-    try:  # a non-editable install puts the page under <prefix>/share/fvr-numba/static
-        import sys
+def page_dir() -> Path | None:
+    """The folder of the installed page (package data of :data:`PAGE_PACKAGE`).
 
-        cand = Path(sys.prefix) / "share" / "fvr-numba" / "static"
-        if (cand / "index.html").is_file():
-            return cand
-    except Exception:
-        pass
-    return None
+    Returns
+    -------
+    Path | None
+        The folder holding ``index.html``, or None when the page is missing (or not on a file
+        system, e.g. in a zip: then ``/`` says so and the API still works).
+    """
+    index = resources.files(PAGE_PACKAGE).joinpath("index.html")
+    return index.parent if isinstance(index, Path) and index.is_file() else None
+
+
+class PageFiles(StaticFiles):
+    """The page's files; the package's own ``__init__.py`` and ``__pycache__/`` are not served."""
+
+    def lookup_path(self, path: str):
+        if any(part.startswith("__") for part in Path(path).parts):
+            return "", None
+        return super().lookup_path(path)
 
 
 # ---------------------------------------------------------------------------- middleware
@@ -419,7 +424,7 @@ def _ensure_demo(store: Store) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings.from_env()
-    static_dir = _find_static()
+    static_dir = page_dir()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -623,7 +628,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     # ------------------------------------------------------------------ the page
     if static_dir is not None:
-        app.mount("/static", StaticFiles(directory=static_dir), name="static")
+        app.mount("/static", PageFiles(directory=static_dir), name="static")
 
         @app.get("/", include_in_schema=False)
         def index():

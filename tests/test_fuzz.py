@@ -20,7 +20,7 @@ from hypothesis.errors import Unsatisfiable
 from hypothesis import strategies as st
 from PIL import Image
 
-from service.testing import LiveServer
+from fvr_numba.service.testing import LiveServer
 from tests.http_helpers import npy_bytes as _npy
 
 pytestmark = pytest.mark.timeout(300)

@@ -9,7 +9,7 @@ from PIL import Image
 
 import fvr_numba as fvr
 from fvr_numba import imaging
-from service.testing import LiveServer
+from fvr_numba.service.testing import LiveServer
 from tests.http_helpers import npy_bytes as _npy, upload as _upload, wait_status
 
 pytestmark = pytest.mark.timeout(300)

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service.testing import LiveServer, free_port
+from fvr_numba.service.testing import LiveServer, free_port
 from tests.http_helpers import npy_bytes as _npy, upload as _upload, wait_status as _wait
 
 pytestmark = pytest.mark.timeout(300)
@@ -827,7 +827,7 @@ def test_views_keep_latency_during_an_upload(tmp_path):
 
 # ---------------------------------------------------------------------------- store units (no server)
 def _rec(k, v, shading=False):
-    from service.store import Record
+    from fvr_numba.service.store import Record
 
     return Record(id=f"{k:024x}", name=f"v{k}", shape=list(v.shape), dtype="float32", format="npy",
                   spacing=[1.0, 1.0, 1.0], quality="fast", shading=shading)
@@ -836,7 +836,7 @@ def _rec(k, v, shading=False):
 def test_store_recovery_paths(tmp_path):
     """What load_persisted makes of each state a crash can leave behind."""
     import fvr_numba as fvr
-    from service.store import INTERRUPTED, Settings, Store
+    from fvr_numba.service.store import INTERRUPTED, Settings, Store
 
     store = Store(Settings(data_dir=tmp_path, demo=False))
     v = _phantom()
@@ -882,7 +882,7 @@ def test_one_server_per_data_directory(server, tmp_path):
     """A second server on a live server's data directory refuses to start (it would delete the
     first's temporary files and call its preparations interrupted); the first is untouched, and
     the lock dies with its holder (the SIGKILL tests restart on the same directory)."""
-    from service.store import DataDirInUse, Settings, Store
+    from fvr_numba.service.store import DataDirInUse, Settings, Store
 
     before = sorted(p.name for p in server.data_dir.iterdir())
     env = dict(os.environ, FVR_DATA_DIR=str(server.data_dir), FVR_DEMO="0")
@@ -905,7 +905,7 @@ def test_one_server_per_data_directory(server, tmp_path):
 
 
 def test_delete_while_preparing_leaves_no_files(tmp_path):
-    from service.store import Settings, Store
+    from fvr_numba.service.store import Settings, Store
 
     store = Store(Settings(data_dir=tmp_path, demo=False))
     v = _big(3)[:100]

@@ -12,7 +12,7 @@ from PIL import Image
 import fvr_numba as fvr
 from fvr_numba import imaging
 from fvr_numba import io as fio
-from service.testing import LiveServer
+from fvr_numba.service.testing import LiveServer
 from tests.http_helpers import npy_bytes as _npy_bytes, upload as _upload, wait_status as _wait_ready
 
 pytestmark = pytest.mark.timeout(600)
@@ -600,7 +600,7 @@ def test_restart_keeps_volumes_and_token_guards_writes(server, client, vid):
 
 # ---------------------------------------------------------------------------- store units (no server)
 def test_lru_is_bounded_by_bytes():
-    from service.store import LRU
+    from fvr_numba.service.store import LRU
 
     lru = LRU(100)
     for k in range(5):
@@ -614,7 +614,7 @@ def test_lru_is_bounded_by_bytes():
 
 
 def test_settings_from_env(monkeypatch, tmp_path):
-    from service.store import Settings, display_name, volume_id
+    from fvr_numba.service.store import Settings, display_name, volume_id
 
     monkeypatch.setenv("FVR_DATA_DIR", str(tmp_path))
     monkeypatch.setenv("FVR_MAX_UPLOAD_MB", "3")
@@ -632,7 +632,7 @@ def test_settings_from_env(monkeypatch, tmp_path):
 
 
 def test_store_evicts_and_remaps_from_disk(tmp_path):
-    from service.store import Record, Settings, Store, StoreError
+    from fvr_numba.service.store import Record, Settings, Store, StoreError
 
     store = Store(Settings(data_dir=tmp_path, cache_mb=0.05, demo=False))  # room for one small spectrum
     ids = []
