@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -97,19 +96,18 @@ def _progress(i: int, n: int, t0: float, out=sys.stderr) -> None:
 def cmd_serve(args) -> int:
     import uvicorn
 
-    if args.data_dir:
-        os.environ["FVR_DATA_DIR"] = str(args.data_dir)
-    if args.no_demo:
-        os.environ["FVR_DEMO"] = "0"
     from .service.app import create_app
-    from .service.store import DataDirInUse, Settings, check_data_dir_free
+    from .service.settings import Settings
+    from .service.store import DataDirInUse, check_data_dir_free
 
+    # the FVR_* environment, with the command line's options on top
+    settings = Settings.from_env(data_dir=args.data_dir or None, demo=False if args.no_demo else None)
     try:  # a clear message instead of a failed start-up (the store takes the lock itself)
-        check_data_dir_free(Settings.from_env().data_dir)
+        check_data_dir_free(settings.data_dir)
     except DataDirInUse as exc:
         print(f"fvr serve: {exc}", file=sys.stderr)
         return 2
-    app = create_app()
+    app = create_app(settings)
     print(f"fvr-numba: http://{args.host}:{args.port}  (API docs at /docs; warming up the kernels first)", flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
     return 0

@@ -36,64 +36,12 @@ import numpy as np
 
 import fvr_numba as fvr
 
+from .settings import Settings
+
 log = logging.getLogger("fvr.service")
 
 ID_RE = re.compile(r"^[0-9a-f]{24}$")
 ID_PATTERN = ID_RE.pattern
-
-
-def _env_float(name: str, default: float) -> float:
-    raw = os.environ.get(name)
-    if raw is None or raw.strip() == "":
-        return default
-    try:
-        v = float(raw)
-    except ValueError:
-        raise ValueError(f"environment variable {name} must be a number, got {raw!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"environment variable {name} must be positive, got {raw!r}")
-    return v
-
-
-def _default_data_dir() -> Path:
-    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return Path(base) / "fvr-numba"
-
-
-@dataclass
-class Settings:
-    """Service limits; :meth:`from_env` reads the ``FVR_*`` environment variables."""
-
-    data_dir: Path = field(default_factory=_default_data_dir)
-    max_upload_mb: float = 512.0
-    max_voxels: int = 1 << 26  # 67 M voxels, e.g. 512 x 512 x 256
-    cache_mb: float = 2048.0  # prepared spectra kept in memory
-    frame_cache_mb: float = 64.0  # encoded images (ETag cache)
-    token: str | None = None
-    demo: bool = True
-    max_pending: int = 8  # uploads waiting for (or in) preparation; more is a 503
-    render_threads: int = max(2, os.cpu_count() or 2)
-
-    @classmethod
-    def from_env(cls, **overrides) -> "Settings":
-        s = cls(
-            data_dir=Path(os.environ["FVR_DATA_DIR"]) if os.environ.get("FVR_DATA_DIR") else _default_data_dir(),
-            max_upload_mb=_env_float("FVR_MAX_UPLOAD_MB", cls.max_upload_mb),
-            max_voxels=int(_env_float("FVR_MAX_VOXELS", cls.max_voxels)),
-            cache_mb=_env_float("FVR_CACHE_MB", cls.cache_mb),
-            frame_cache_mb=_env_float("FVR_FRAME_CACHE_MB", cls.frame_cache_mb),
-            token=os.environ.get("FVR_TOKEN") or None,
-            demo=os.environ.get("FVR_DEMO", "1").strip().lower() not in ("0", "false", "no", "off"),
-            max_pending=int(_env_float("FVR_MAX_PENDING", cls.max_pending)),
-        )
-        for k, v in overrides.items():
-            if v is not None:
-                setattr(s, k, Path(v) if k == "data_dir" else v)
-        return s
-
-    @property
-    def max_upload_bytes(self) -> int:
-        return int(self.max_upload_mb * (1 << 20))
 
 
 def volume_id(content_sha256: str, settings: dict) -> str:
@@ -252,10 +200,28 @@ def check_data_dir_free(path: Path) -> None:
 
 
 class StoreError(Exception):
-    def __init__(self, status: int, detail: str):
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
+    """A request the store cannot serve (the message says why).  Plain exceptions: the HTTP
+    layer maps each kind to a status in one table (:data:`fvr_numba.service.errors.ERROR_STATUS`)."""
+
+
+class NotFound(StoreError):
+    """No volume has that id."""
+
+
+class NotReady(StoreError):
+    """The volume is still being prepared."""
+
+
+class Failed(StoreError):
+    """The volume's preparation failed, or its stored spectrum is unreadable."""
+
+
+class Busy(StoreError):
+    """Too many preparations are pending; try again shortly."""
+
+
+class DiskFull(StoreError):
+    """The data directory cannot be written to (full, or not writable)."""
 
 
 def _atomic_write(path: Path, data: bytes, durable: bool = True) -> None:
@@ -359,7 +325,8 @@ class Store:
             meta = self.dir / f"{vid}.json"
             try:
                 d = json.loads(meta.read_text())
-                rec = Record(**{k: v for k, v in d.items() if k in Record.__dataclass_fields__ and not k.startswith("_")})
+                fields = Record.__dataclass_fields__
+                rec = Record(**{k: v for k, v in d.items() if k in fields and not k.startswith("_")})
                 if rec.id != vid:
                     raise ValueError(f"record names id {rec.id!r}")
                 rec.public()  # types sane enough to be listed
@@ -440,7 +407,7 @@ class Store:
     def require(self, vid: str) -> Record:
         rec = self.get(vid)
         if rec is None:
-            raise StoreError(404, f"no volume with id {vid}")
+            raise NotFound(f"no volume with id {vid}")
         return rec
 
     def list(self) -> list[Record]:
@@ -451,7 +418,7 @@ class Store:
         with self._lock:
             rec = self.records.pop(vid, None)
         if rec is None:
-            raise StoreError(404, f"no volume with id {vid}")
+            raise NotFound(f"no volume with id {vid}")
         rec._deleted = True
         self.spectra.pop(vid)
         self.frames.drop_where(lambda k: k[0] == vid)
@@ -469,7 +436,7 @@ class Store:
                 return old
             pending = sum(1 for r in self.records.values() if r.status == "preparing")
             if pending >= self.settings.max_pending:
-                raise StoreError(503, f"{pending} volumes are already being prepared; try again shortly")
+                raise Busy(f"{pending} volumes are already being prepared; try again shortly")
             self.records[rec.id] = rec
         try:  # on disk at once: a crash before it is ready leaves a record saying so
             with self._files:
@@ -478,7 +445,7 @@ class Store:
         except OSError as exc:
             with self._lock:
                 self.records.pop(rec.id, None)
-            raise StoreError(507, f"cannot write to the data directory ({exc.strerror or exc})") from None
+            raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
         fut = self._pool.submit(self._prepare, rec, volume)
         if wait:
             fut.result()
@@ -549,9 +516,9 @@ class Store:
     def spectrum(self, vid: str) -> tuple[Record, fvr.Spectrum]:
         rec = self.require(vid)
         if rec.status == "preparing":
-            raise StoreError(409, f"volume {vid} is still preparing (progress {rec.public()['progress']:.2f})")
+            raise NotReady(f"volume {vid} is still preparing (progress {rec.public()['progress']:.2f})")
         if rec.status == "failed":
-            raise StoreError(409, f"volume {vid} failed to prepare: {rec.error}")
+            raise Failed(f"volume {vid} failed to prepare: {rec.error}")
         spec = self.spectra.get(vid)
         if spec is not None:
             return rec, spec
@@ -565,7 +532,7 @@ class Store:
                     _check_identity(spec, rec)
                 except (fvr.SpectrumFileError, OSError, ValueError, KeyError) as exc:
                     self._mark_failed(rec, f"the stored spectrum is unreadable ({exc}); upload the volume again")
-                    raise StoreError(409, rec.error) from None
+                    raise Failed(rec.error) from None
                 self.spectra.put(vid, spec, spec.nbytes)
         return rec, spec
 

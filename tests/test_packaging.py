@@ -16,7 +16,8 @@ except ImportError:
 else:
     sys.exit(f"a top-level 'service' package is importable: {service.__file__}")
 import fvr_numba.service
-from fvr_numba.service.app import create_app, page_dir
+from fvr_numba.service.app import create_app
+from fvr_numba.service.routers.page import page_dir
 assert callable(create_app)
 assert (page_dir() / "index.html").is_file(), page_dir()
 print("ok")

@@ -632,7 +632,8 @@ def test_settings_from_env(monkeypatch, tmp_path):
 
 
 def test_store_evicts_and_remaps_from_disk(tmp_path):
-    from fvr_numba.service.store import Record, Settings, Store, StoreError
+    from fvr_numba.service.errors import status_for
+    from fvr_numba.service.store import Failed, Record, Settings, Store
 
     store = Store(Settings(data_dir=tmp_path, cache_mb=0.05, demo=False))  # room for one small spectrum
     ids = []
@@ -654,9 +655,9 @@ def test_store_evicts_and_remaps_from_disk(tmp_path):
     data = bytearray(path.read_bytes())
     data[4096 + 64:4096 + 164] = bytes(255 - b for b in data[4096 + 64:4096 + 164])  # inside the first array
     path.write_bytes(bytes(data))
-    with pytest.raises(StoreError) as exc:
+    with pytest.raises(Failed) as exc:
         store.spectrum(ids[1])
-    assert exc.value.status == 409 and "unreadable" in exc.value.detail
+    assert status_for(exc.value) == 409 and "unreadable" in str(exc.value)
     # a restart finds the good one
     store.close()
     again = Store(Settings(data_dir=tmp_path, demo=False))

@@ -1,0 +1,81 @@
+"""The rendered views of a volume: ``GET /api/volumes/{id}/view.{png,webp,jpg,npy}``.
+
+Each answer is cached (an LRU of encoded frames) and carries an ETag; at most
+``Settings.render_threads`` renders run at once.
+"""
+from __future__ import annotations
+
+import hashlib
+import time
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.responses import Response
+
+import fvr_numba as fvr
+from fvr_numba import imaging
+
+from ..deps import get_store
+from ..params import ViewParams, VolumeId
+from ..store import Store
+
+router = APIRouter(tags=["views"])
+
+#: What a view answers besides the errors every route declares.
+VIEW_RESPONSES = {
+    200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {},
+                      "application/octet-stream": {"description": "view.npy: float32 line integrals"}}},
+    304: {"description": "not modified (ETag)"}, 409: {"description": "still preparing"},
+}
+
+
+@router.get("/api/volumes/{vid}/view.{fmt}", response_class=Response, responses=VIEW_RESPONSES)
+def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "npy"],
+         p: Annotated[ViewParams, Depends()], store: Annotated[Store, Depends(get_store)]):
+    """One rendered view: 8-bit grey, or RGB with ``lights``/``ambient``.  ``preview=true``
+    renders half the pixels per axis (the paper's low-resolution preview).  ``view.npy``
+    returns the line integrals themselves (value x length, float32, (H, W) or (H, W, 3)) as a
+    NumPy file, for DRRs and measurements: the display parameters (window, gamma, invert,
+    mode, quality) do not apply to it."""
+    rec, spec = store.spectrum(vid)
+    key = (vid, fmt) + p.key
+    etag = '"' + hashlib.sha1(repr(("v1", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
+    inm = request.headers.get("if-none-match")
+    cached = store.frames.get(key)
+    if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
+        return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
+    if cached is None:
+        size, pixel, center = p.geometry(spec.shape, spec.spacing)
+        if p.lights and not spec.shading:
+            raise HTTPException(422, "lights need a volume prepared with shading=true")
+        t0 = time.perf_counter()
+        with request.app.state.render_slots:
+            img = fvr.render(spec, p.view, size, pixel_size=pixel, center=center, depth_cue=p.depth_cue,
+                             depth_cue_mode=p.depth_cue_mode,
+                             ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip)
+            t1 = time.perf_counter()
+            if fmt == "npy":
+                data, media, info = imaging.npy_bytes(img), "application/octet-stream", None
+            else:
+                data, media, info = imaging.render_image(img, fmt, window=p.window, gamma=p.gamma,
+                                                         invert=p.invert, mode=p.mode, k=p.k,
+                                                         quality=p.quality, return_info=True)
+        t2 = time.perf_counter()
+        headers = {
+            "ETag": etag, "Cache-Control": "private, max-age=3600",
+            "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
+            "X-FVR-Size": f"{img.shape[1]}x{img.shape[0]}",
+            # the returned image's geometry (a preview has half the pixels, each twice as large)
+            "X-FVR-Pixel-Size": f"{pixel * (2.0 if p.preview else 1.0):.9g}",
+            "X-FVR-Center": f"{center[0]:.9g},{center[1]:.9g}",
+            "X-FVR-Spacing": ",".join(f"{v:.9g}" for v in spec.spacing),
+            "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
+        }
+        if info is not None:
+            headers["X-FVR-Window"] = "{:.6g},{:.6g}".format(*info["window"])
+        else:
+            headers["Content-Disposition"] = f'attachment; filename="view-{vid[:8]}.npy"'
+        cached = (data, media, headers)
+        store.frames.put(key, cached, len(data) + 512)
+    data, media, headers = cached
+    return Response(content=data, media_type=media, headers=headers)

@@ -1,0 +1,115 @@
+"""The volumes: upload (202 at once, prepared in the background), list, one record, delete.
+
+Upload and delete need the bearer token when ``FVR_TOKEN`` is set (:data:`..deps.MUTATING`).
+"""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+
+from fvr_numba import io as fio
+
+from ..deps import MUTATING, get_store
+from ..params import VolumeId
+from ..store import Record, Store, display_name, volume_id
+from ..upload import receive_upload
+
+router = APIRouter(tags=["volumes"])
+
+#: The upload's body: a multipart field ``file``, or the raw bytes.
+UPLOAD_BODY = {"requestBody": {"required": True, "content": {
+    "multipart/form-data": {"schema": {"type": "object", "required": ["file"],
+                                       "properties": {"file": {"type": "string", "format": "binary"}}}},
+    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+}}}
+
+
+@router.post("/api/volumes", status_code=202, dependencies=MUTATING, openapi_extra=UPLOAD_BODY)
+async def upload(
+    request: Request,
+    store: Annotated[Store, Depends(get_store)],
+    quality: Literal["fast", "balanced", "high"] = "balanced",
+    shading: bool = True,
+    shape: Annotated[str | None, Query(
+        max_length=64, description=".raw, raw slices in an archive, an atlas: z,y,x")] = None,
+    dtype: Annotated[str, Query(max_length=16, description=".raw and raw slices")] = "uint16",
+    byteorder: Literal["little", "big"] = "little",
+    array: Annotated[str | None, Query(max_length=128, description=".npz: member name (default the first)")] = None,
+    format: Annotated[Literal["npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas"] | None, Query(description="override detection by file name (dicom: a .zip of a series' slices; stack: a .zip/.tar(.gz) of image or raw slices or of a .nhdr and its data files; tiff: multi-page; atlas: one image tiled with the slices, needs shape)")] = None,
+    spacing: Annotated[str | None, Query(
+        max_length=64, description="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)")] = None,
+    physical: Annotated[bool, Query(
+        description="render with the file's voxel spacing (false: cubic voxels)")] = True,
+    filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
+):
+    """Upload a volume (multipart field ``file``); answers 202 with its record at once while
+    the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``."""
+    # parameters first: a bad query costs no upload
+    try:
+        raw_shape = fio.parse_shape(shape) if shape is not None else None
+        if format == "raw" or raw_shape is not None:
+            fio.parse_dtype(dtype, byteorder)
+        sp = fio.parse_spacing(spacing) if spacing is not None else None
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    sink, fname = await receive_upload(request, store.settings, store.tmp_dir)
+    try:
+        fmt = format or fio.sniff_format(sink.path, fname)
+        if fmt == "raw" and raw_shape is None:
+            raise HTTPException(422, "a .raw upload needs the query shape=z,y,x (and dtype, byteorder)")
+        settings_key = _upload_settings(fmt, quality, shading, physical, raw_shape, dtype, byteorder, array,
+                                        list(sp) if sp else None)
+        vid = volume_id(sink.sha.hexdigest(), settings_key)
+        existing = store.get(vid)
+        if existing is not None and existing.status != "failed":
+            return JSONResponse(existing.public(), status_code=202)
+        vol, meta, sp0 = await run_in_threadpool(
+            _read, sink.path, fname, fmt, raw_shape, dtype, byteorder, array, sp, physical,
+            store.settings.max_voxels)
+    finally:
+        sink.discard()
+    rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
+                 format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
+                 reoriented=str(meta.get("reoriented", "")))
+    rec = store.submit(rec, vol)
+    return JSONResponse(rec.public(), status_code=202)
+
+
+@router.get("/api/volumes")
+def list_volumes(store: Annotated[Store, Depends(get_store)]):
+    """Every volume, oldest first."""
+    return [r.public() for r in store.list()]
+
+
+@router.get("/api/volumes/{vid}")
+def get_volume(vid: VolumeId, store: Annotated[Store, Depends(get_store)]):
+    """A volume's record: ``status`` (preparing | ready | failed) and ``progress`` 0..1."""
+    return store.require(vid).public()
+
+
+@router.delete("/api/volumes/{vid}", status_code=204, dependencies=MUTATING)
+def delete_volume(vid: VolumeId, store: Annotated[Store, Depends(get_store)]):
+    store.delete(vid)
+    return Response(status_code=204)
+
+
+def _upload_settings(fmt, quality, shading, physical, shape, dtype, byteorder, array, spacing):
+    s = {"format": fmt, "quality": quality, "shading": bool(shading), "physical": bool(physical),
+         "spacing": spacing}
+    if fmt == "raw" or fmt in ("stack", "tiff", "atlas") and shape is not None:
+        s.update(shape=list(shape), dtype=str(dtype), byteorder=byteorder)
+    if fmt == "npz":
+        s["array"] = array
+    return s
+
+
+def _read(path, filename, fmt, shape, dtype, byteorder, array, spacing, physical, max_voxels):
+    """The volume and the spacing to render with: the query's, else the file's (``physical``),
+    else cubic voxels.  A given spacing also lets a file whose header spacing is invalid in."""
+    override = spacing if spacing is not None else (None if physical else (1.0, 1.0, 1.0))
+    vol, meta = fio.read_volume(path, name=filename, fmt=fmt, shape=shape, dtype=dtype,
+                                byteorder=byteorder, array=array, max_voxels=max_voxels, spacing=override)
+    return vol, meta, tuple(float(v) for v in meta["spacing"])
