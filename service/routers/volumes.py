@@ -1,6 +1,6 @@
 """The volumes: upload (202 at once, prepared in the background), list, one record, delete.
 
-Upload and delete need the bearer token when ``FVR_TOKEN`` is set (:data:`..deps.MUTATING`).
+Upload and delete need the bearer token when ``FVR_TOKEN`` is set (:data:`fvr_numba.service.deps.MUTATING`).
 """
 from __future__ import annotations
 
