@@ -53,8 +53,8 @@ def test_rows_are_consistent():
 
 
 def test_service_format_values_are_the_table(tmp_path):
-    from service.app import create_app
-    from service.store import Settings
+    from fvr_numba.service.app import create_app
+    from fvr_numba.service.settings import Settings
 
     spec = create_app(Settings(data_dir=tmp_path / "data", demo=False)).openapi()
     post = spec["paths"]["/api/volumes"]["post"]
