@@ -290,8 +290,7 @@ def md_table(rows: list[dict], cols: list[str], heads: list[str] | None = None) 
 
 def quick_volume(n: int = 24, seed: int = 2) -> np.ndarray:
     """A tiny CT-like phantom for the --quick smoke runs (air 0, tissue, bone shell)."""
-    sys.path.insert(0, str(ROOT))
-    from tests import phantoms
+    from fvr_numba.testing import phantoms
 
     return (phantoms.ct_box((n, n, n), seed=seed) + 1000.0).astype(np.float32)
 

@@ -32,7 +32,7 @@ import scipy.fft as sfft
 
 from bench import common
 import fvr_numba as fvr
-from tests.reference import db, reference_projection
+from fvr_numba.testing.reference import db, reference_projection
 
 COMMAND = "python -m bench.core"
 

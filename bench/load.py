@@ -284,7 +284,7 @@ def main(argv=None) -> int:
         args.upload = "synthetic"
     clients = [int(c) for c in args.clients.split(",") if c]
     sys.path.insert(0, str(common.ROOT))
-    from fvr_numba.service.testing import LiveServer
+    from fvr_numba.testing.live import LiveServer
 
     mach = common.machine_now()
     quiet = {"skipped": True} if args.quick else common.wait_for_quiet(max_wait=90)

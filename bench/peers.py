@@ -38,7 +38,7 @@ import scipy.fft as sfft
 
 from bench import common
 import fvr_numba as fvr
-from tests.reference import _odd_len, db, dtft_finufft, slice_grid
+from fvr_numba.testing.reference import _odd_len, db, dtft_finufft, slice_grid
 
 COMMAND = "python -m bench.peers"
 
@@ -237,7 +237,7 @@ def check_torch_convention(quick: bool):
     import torch
     import torch_fourier_slice as tfs
 
-    from tests import phantoms
+    from fvr_numba.testing import phantoms
 
     n = 32
     vol = phantoms.smooth_blobs((n, n, n), k=8, seed=5).astype(np.float32)

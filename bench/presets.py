@@ -13,7 +13,7 @@ import numpy as np
 from bench import common
 import fvr_numba as fvr
 from fvr_numba import filters
-from tests.reference import db, reference_projection
+from fvr_numba.testing.reference import db, reference_projection
 
 
 def main(argv=None):
@@ -24,7 +24,7 @@ def main(argv=None):
     name = "CThead 256^3 (113 slices zero-padded, as in the paper)"
     size = (512, 512)
     if vol is None:
-        from tests import phantoms
+        from fvr_numba.testing import phantoms
 
         vol = phantoms.ct_box((48, 48, 48)).astype(np.float32) + 1000
         name, size = "ct_box phantom 48^3", (96, 96)

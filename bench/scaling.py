@@ -63,7 +63,7 @@ def make_volume(kind: str, n: int, mri) -> np.ndarray:
         z = n / mri.shape[0]
         v = mri if n == mri.shape[0] else ndi.zoom(mri, z, order=1)
         return np.ascontiguousarray(v[:n, :n, :n], dtype=np.float32)
-    from tests import phantoms
+    from fvr_numba.testing import phantoms
 
     return (phantoms.ct_box((n, n, n)) + 1000.0).astype(np.float32)
 

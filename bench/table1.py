@@ -28,7 +28,7 @@ import numpy as np
 from bench import common
 import fvr_numba as fvr
 from fvr_numba.preparation import ADAPTIVE_DB
-from tests.reference import db, reference_projection
+from fvr_numba.testing.reference import db, reference_projection
 
 COMMAND = "python -m bench.table1"
 LIGHT = [fvr.Light(direction=(1.0, 0.0, 0.0), color=(1.0, 1.0, 1.0))]

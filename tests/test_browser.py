@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fvr_numba.service.testing import LiveServer
-from tests.browser import frames, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -20,10 +19,8 @@ playwright_api = require_chromium()
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    srv = LiveServer(tmp_path_factory.mktemp("browser") / "data").start()
-    yield srv
-    srv.stop()
+def server(live_server):
+    return live_server("browser")
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from fvr_numba.service.testing import LiveServer
-from tests.browser import frames, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -28,10 +27,8 @@ playwright_api = require_chromium()
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    srv = LiveServer(tmp_path_factory.mktemp("browser-geo") / "data").start()
-    yield srv
-    srv.stop()
+def server(live_server):
+    return live_server("browser-geo")
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
-from tests import phantoms
-from tests.reference import db, reference_projection
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.reference import db, reference_projection
 
 rng = np.random.default_rng(12345)
 OBLIQUE = [fvr.View(*a) for a in rng.uniform([-180, -90, -180], [180, 90, 180], size=(3, 3))]

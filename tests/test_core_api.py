@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
-from tests import phantoms
-from tests.reference import db, reference_projection
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.reference import db, reference_projection
 
 
 @pytest.fixture(scope="module")

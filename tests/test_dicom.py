@@ -12,82 +12,7 @@ import pytest
 from fvr_numba import io as fio
 
 pydicom = pytest.importorskip("pydicom")
-from pydicom.dataset import Dataset, FileMetaDataset  # noqa: E402
-from pydicom.uid import ExplicitVRLittleEndian, generate_uid  # noqa: E402
-
-CT_IMAGE = "1.2.840.10008.5.1.4.1.1.2"
-
-
-def _stored(k, shape=(16, 20)):
-    """Slice k's stored values: distinct per slice and per pixel, so any reordering shows."""
-    rows, cols = shape
-    y, x = np.mgrid[0:rows, 0:cols]
-    return (100 * k + 3 * y + x).astype(np.int16)
-
-
-def dicom_slice(k, *, shape=(16, 20), ipp=None, iop=(1, 0, 0, 0, 1, 0), pixel_spacing=(0.8, 0.6), dz=1.5,
-                slope=1.0, intercept=-1024.0, series=None, pixels=None, extra=None, unsigned=False):
-    """One CT slice as DICOM bytes (with the 128-byte preamble and DICM prefix)."""
-    rows, cols = shape
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = CT_IMAGE
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID = CT_IMAGE
-    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-    ds.Modality = "CT"
-    ds.SeriesInstanceUID = series or "1.2.3.4.5"
-    ds.InstanceNumber = k + 1
-    if ipp is None:
-        n = np.cross(iop[:3], iop[3:])
-        ipp = list(np.array([-10.0, -20.0, 5.0]) + k * dz * n)
-    if ipp is not False:
-        ds.ImagePositionPatient = [f"{v:.6f}" for v in ipp]
-    if iop is not False:
-        ds.ImageOrientationPatient = [f"{v:.6f}" for v in iop]
-    if pixel_spacing is not False:
-        ds.PixelSpacing = [f"{v:g}" for v in pixel_spacing]
-    ds.SliceThickness = f"{dz:g}"
-    ds.RescaleSlope = f"{slope:g}"
-    ds.RescaleIntercept = f"{intercept:g}"
-    ds.Rows, ds.Columns = rows, cols
-    ds.SamplesPerPixel = 1
-    ds.PhotometricInterpretation = "MONOCHROME2"
-    ds.BitsAllocated, ds.BitsStored, ds.HighBit = 16, 16, 15
-    ds.PixelRepresentation = 0 if unsigned else 1
-    px = _stored(k, shape) if pixels is None else pixels
-    ds.PixelData = px.astype("<u2" if unsigned else "<i2").tobytes()
-    for key, v in (extra or {}).items():
-        setattr(ds, key, v)
-    bio = io.BytesIO()
-    try:
-        pydicom.dcmwrite(bio, ds, enforce_file_format=True)
-    except TypeError:  # pydicom 2.x
-        ds.is_little_endian, ds.is_implicit_VR = True, False
-        ds.preamble = b"\0" * 128
-        pydicom.dcmwrite(bio, ds, write_like_original=False)
-    data = bio.getvalue()
-    assert data[128:132] == b"DICM"
-    return data
-
-
-def zip_series(members, compression=zipfile.ZIP_DEFLATED):
-    bio = io.BytesIO()
-    with zipfile.ZipFile(bio, "w", compression) as zf:
-        for name, data in members:
-            if data is None:
-                zf.writestr(zipfile.ZipInfo(name), b"")  # a directory entry when name ends with /
-            else:
-                zf.writestr(name, data)
-    return bio.getvalue()
-
-
-def series(n=8, order=None, **kw):
-    order = list(range(n)) if order is None else order
-    return [(f"series/IM{k:04d}.dcm", dicom_slice(k, **kw)) for k in order]
-
+from fvr_numba.testing.dicom import dicom_slice, series, stored_pixels, zip_series  # noqa: E402
 
 def read(tmp_path, data, name="series.zip", **kw):
     p = tmp_path / "upload.bin"
@@ -105,7 +30,7 @@ def test_sorted_by_position_spacing_and_hu(tmp_path):
     assert vol.shape == (8, 16, 20) and vol.dtype == np.int16
     assert meta["format"] == "dicom" and meta["slices"] == 8 and meta["modality"] == "CT"
     assert meta["spacing"] == pytest.approx((1.5, 0.8, 0.6))
-    want = np.stack([_stored(k) for k in range(8)]).astype(np.int32) - 1024  # HU = stored * 1 - 1024
+    want = np.stack([stored_pixels(k) for k in range(8)]).astype(np.int32) - 1024  # HU = stored * 1 - 1024
     assert np.array_equal(vol, want)
 
 
@@ -117,8 +42,8 @@ def test_descending_positions_and_an_oblique_orientation(tmp_path):
     vol, meta = read(tmp_path, zip_series(members))
     assert meta["spacing"] == pytest.approx((2.0, 0.8, 0.6))
     # sorted along +normal: the last instance comes first
-    assert np.array_equal(vol[0], _stored(7).astype(np.int32) - 1024)
-    assert np.array_equal(vol[-1], _stored(0).astype(np.int32) - 1024)
+    assert np.array_equal(vol[0], stored_pixels(7).astype(np.int32) - 1024)
+    assert np.array_equal(vol[-1], stored_pixels(0).astype(np.int32) - 1024)
 
 
 def test_sagittal_and_coronal_series_come_back_in_lps(tmp_path):
@@ -148,7 +73,7 @@ def test_sagittal_and_coronal_series_come_back_in_lps(tmp_path):
 def test_fractional_rescale_gives_float32(tmp_path):
     vol, meta = read(tmp_path, zip_series(series(slope=0.5, intercept=-10.25, unsigned=True)))
     assert vol.dtype == np.float32 and meta["dtype"] == "float32"
-    assert np.allclose(vol[2], _stored(2) * 0.5 - 10.25)
+    assert np.allclose(vol[2], stored_pixels(2) * 0.5 - 10.25)
 
 
 def test_spacing_override_and_magic_detection(tmp_path):
@@ -183,7 +108,7 @@ def test_render_with_dicom_spacing(tmp_path):
     (lambda: series(pixel_spacing=(-0.8, 0.6)), "must be positive"),
     (lambda: series(pixel_spacing=False), "lacks PixelSpacing"),
     (lambda: series(ipp=False), "lacks ImagePositionPatient"),
-    (lambda: series()[:4] + [(f"x{k}.dcm", dicom_slice(k, shape=(16, 18), pixels=_stored(k, (16, 18)))) for k in (4, 5)],
+    (lambda: series()[:4] + [(f"x{k}.dcm", dicom_slice(k, shape=(16, 18), pixels=stored_pixels(k, (16, 18)))) for k in (4, 5)],
      "different sizes"),
     (lambda: [m for i, m in enumerate(series()) if i != 5], "non-uniform slice spacing"),
     (lambda: series() + [("dup.dcm", dicom_slice(3))], "same position"),

@@ -20,8 +20,7 @@ from hypothesis.errors import Unsatisfiable
 from hypothesis import strategies as st
 from PIL import Image
 
-from fvr_numba.service.testing import LiveServer
-from tests.http_helpers import npy_bytes as _npy
+from fvr_numba.testing.http import npy_bytes as _npy
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -41,9 +40,8 @@ def _phantom(shape=(18, 20, 16)):
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    data = tmp_path_factory.mktemp("fuzz") / "data"
-    srv = LiveServer(data, demo=False, env={"FVR_MAX_UPLOAD_MB": "4", "FVR_MAX_VOXELS": "1000000"}).start()
+def live(live_server):
+    srv = live_server("fuzz", demo=False, env={"FVR_MAX_UPLOAD_MB": "4", "FVR_MAX_VOXELS": "1000000"})
     ids = {}
     with httpx.Client(base_url=srv.url, timeout=60) as c:
         for name, shading in (("shaded", "true"), ("flat", "false")):
@@ -57,8 +55,7 @@ def live(tmp_path_factory):
                 assert time.monotonic() - t0 < 120
                 time.sleep(0.05)
             assert c.get(f"/api/volumes/{vid}").json()["status"] == "ready"
-    yield srv, ids
-    srv.stop()
+    return srv, ids
 
 
 # ---------------------------------------------------------------------------- the view query space

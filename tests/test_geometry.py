@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
-from tests import phantoms
-from tests.reference import db, reference_projection
-from tests.test_shading import THREE
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.reference import db, reference_projection
+from fvr_numba.testing.reference import THREE
 
 rng = np.random.default_rng(4242)
 VIEWS = [fvr.View(*a) for a in rng.uniform([-180, -90, -180], [180, 90, 180], size=(2, 3))]
@@ -70,7 +70,7 @@ def test_axis_view_with_spacing_is_scaled_sum():
 
 
 def test_lights_and_depth_cue_with_spacing():
-    from tests.test_shading import reference_image
+    from fvr_numba.testing.reference import reference_image
 
     spacing = (1.5, 1.0, 1.0)
     vol = phantoms.smooth_blobs((20, 26, 24), seed=24)

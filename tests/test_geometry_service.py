@@ -9,8 +9,7 @@ from PIL import Image
 
 import fvr_numba as fvr
 from fvr_numba import imaging
-from fvr_numba.service.testing import LiveServer
-from tests.http_helpers import npy_bytes as _npy, upload as _upload, wait_status
+from fvr_numba.testing.http import npy_bytes as _npy, upload as _upload, wait_status
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -18,11 +17,8 @@ MAX_VOXELS = 2_000_000
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    data = tmp_path_factory.mktemp("geo") / "data"
-    srv = LiveServer(data, demo=False, env={"FVR_MAX_UPLOAD_MB": "8", "FVR_MAX_VOXELS": str(MAX_VOXELS)}).start()
-    yield srv
-    srv.stop()
+def server(live_server):
+    return live_server("geo", demo=False, env={"FVR_MAX_UPLOAD_MB": "8", "FVR_MAX_VOXELS": str(MAX_VOXELS)})
 
 
 
@@ -165,7 +161,7 @@ def test_nrrd_spacing_and_bad_headers(client):
 
 
 def test_dicom_series_upload(client):
-    from tests.test_dicom import dicom_slice, series, zip_series
+    from fvr_numba.testing.dicom import dicom_slice, series, zip_series
 
     rec = _ready(client, _upload(client, "ct-series.zip", zip_series(series()), quality="fast", shading="false"))
     assert rec["format"] == "dicom" and rec["shape"] == [8, 16, 20] and rec["dtype"] == "int16"

@@ -135,3 +135,23 @@ def test_every_module_imports_first():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                        cwd=PKG.parent)
     assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr[-3000:]
+
+
+def test_no_test_module_imports_another_and_bench_imports_no_test():
+    """Shared helpers live in fvr_numba.testing: tests/ and bench/ import from there, never a
+    test module (nor a `tests` package, which no longer exists)."""
+    root = Path(__file__).resolve().parents[1]
+    bad = []
+    for folder in ("tests", "bench", "docs"):
+        for path in sorted((root / folder).glob("*.py")):
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            for node in ast.walk(tree):
+                names = []
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names = [node.module]
+                bad += [f"{folder}/{path.name}: {n}" for n in names
+                        if n == "tests" or n.startswith(("tests.", "test_", "conftest"))]
+    assert not bad, bad
+    assert not (root / "tests" / "__init__.py").exists()

@@ -29,8 +29,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from fvr_numba.service.testing import LiveServer, free_port
-from tests.http_helpers import npy_bytes as _npy, upload as _upload, wait_status as _wait
+from fvr_numba.testing.live import LiveServer, free_port
+from fvr_numba.testing.http import npy_bytes as _npy, upload as _upload, wait_status as _wait
+from fvr_numba.testing.layers import available_layers
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -116,12 +117,9 @@ needs_proc = pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    data = tmp_path_factory.mktemp("rel") / "data"
-    srv = LiveServer(data, demo=False, env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB),
-                                            "FVR_MAX_VOXELS": str(MAX_VOXELS)}).start()
-    yield srv
-    srv.stop()
+def server(live_server):
+    return live_server("rel", demo=False, env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB),
+                                               "FVR_MAX_VOXELS": str(MAX_VOXELS)})
 
 
 # ---------------------------------------------------------------------------- hostile files
@@ -492,13 +490,6 @@ def test_security_headers_and_no_client_paths(client, server):
 
 
 # ---------------------------------------------------------------------------- concurrency
-def _layers():
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_threading_layers import _available_layers
-
-    return _available_layers()
-
-
 def _requests_for(vids, shaded):
     """32 distinct view requests over 4 volumes: formats, sizes, previews, lights, x-ray."""
     reqs = []
@@ -517,7 +508,7 @@ def _requests_for(vids, shaded):
     return reqs
 
 
-@pytest.mark.parametrize("layer", _layers())
+@pytest.mark.parametrize("layer", available_layers())
 def test_32_concurrent_views_bit_identical(tmp_path, layer):
     """32 concurrent views of 4 volumes == the same 32 made one by one, under each layer."""
     env = {"NUMBA_THREADING_LAYER": layer, "FVR_FRAME_CACHE_MB": "0.001"}  # the frame cache keeps ~nothing

@@ -12,8 +12,7 @@ from PIL import Image
 import fvr_numba as fvr
 from fvr_numba import imaging
 from fvr_numba import io as fio
-from fvr_numba.service.testing import LiveServer
-from tests.http_helpers import npy_bytes as _npy_bytes, upload as _upload, wait_status as _wait_ready
+from fvr_numba.testing.http import npy_bytes as _npy_bytes, upload as _upload, wait_status as _wait_ready
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -22,12 +21,9 @@ MAX_VOXELS = 2_000_000
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    data = tmp_path_factory.mktemp("svc") / "data"
-    srv = LiveServer(data, env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB), "FVR_MAX_VOXELS": str(MAX_VOXELS),
-                                "FVR_CACHE_MB": "64"}).start()
-    yield srv
-    srv.stop()
+def server(live_server):
+    return live_server("svc", env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB), "FVR_MAX_VOXELS": str(MAX_VOXELS),
+                                   "FVR_CACHE_MB": "64"})
 
 
 def _phantom(shape=(24, 28, 20), dtype=np.float32):

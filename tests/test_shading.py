@@ -10,63 +10,13 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
-from fvr_numba.rendering import channel_coefficients, half_diagonal, sine_frequency
-from tests import phantoms
-from tests.reference import db, reference_projection
+from fvr_numba.rendering import half_diagonal
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.reference import THREE, db, reference_image
 
 rng = np.random.default_rng(777)
 VIEWS = [fvr.View(*a) for a in rng.uniform([-180, -90, -180], [180, 90, 180], size=(2, 3))]
 BOUND = {"balanced": -40.0, "high": -55.0}
-THREE = [
-    fvr.Light(direction=(1, 0, 0), color=(1.0, 0.2, 0.2)),
-    fvr.Light(direction=(-0.5, 0.8, 0), color=(0.2, 1.0, 0.2)),
-    fvr.Light(direction=(-0.5, -0.8, 0.3), color=(0.2, 0.2, 1.0)),
-]
-
-
-def _depth(shape, V, spacing=(1.0, 1.0, 1.0)):
-    z, y, x = [(np.arange(n) - (n - 1) / 2.0) * d for n, d in zip(shape, spacing)]
-    return V[0] * x[None, None, :] + V[1] * y[None, :, None] + V[2] * z[:, None, None]
-
-
-def reference_image(vol, view, size, depth_cue=0.0, mode="linear", ambient=None, lights=(), spacing=(1.0, 1.0, 1.0)):
-    vol = np.asarray(vol, dtype=np.float64)
-    R = view.matrix
-    V = R[:, 2]
-    t = _depth(vol.shape, V, spacing)
-    Rh = half_diagonal(vol.shape, spacing)
-    p = min(spacing)
-
-    def proj(a, **kw):
-        return reference_projection(a, R, size, pixel_size=p, spacing=spacing, **kw)
-
-    if mode == "linear":
-        d = 1.0 - depth_cue * (t + Rh) / (2 * Rh)
-        grad_d = -depth_cue / (2 * Rh)  # times V
-        f_grad_d = vol * grad_d
-    else:
-        f0 = sine_frequency(depth_cue, Rh)
-        d = np.cos(2 * np.pi * f0 * (t + Rh))
-        f_grad_d = vol * (-2 * np.pi * f0 * np.sin(2 * np.pi * f0 * (t + Rh)))
-    amb, cgrad, Lc = channel_coefficients(R, ambient, list(lights))
-    P_df = proj(vol * d)
-    if not lights and ambient is None:
-        return P_df
-    gmag = np.sqrt(sum(g * g for g in np.gradient(vol, *spacing)))
-    P_dg = proj(gmag * d) if np.any(cgrad) else 0.0
-    P_fgd = proj(f_grad_d) if np.any(Lc) else 0.0
-    chans = []
-    for ch in range(3):
-        L = Lc[ch]
-        if np.any(L):
-            P_mom = proj(vol * d, weights=lambda s, F, L=L: 2j * np.pi * (s @ L) * F)
-            P_m = P_mom - (V @ L) * P_fgd
-        else:
-            P_m = 0.0
-        chans.append(amb[ch] * P_df + cgrad[ch] * P_dg - 0.5 * P_m)
-    return np.stack(chans, axis=-1)
-
-
 @pytest.fixture(scope="module")
 def smooth():
     vol = phantoms.smooth_blobs((26, 24, 28), seed=11)

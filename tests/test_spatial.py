@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
-from tests import phantoms
-from tests.reference import db as _ref_db
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.reference import db as _ref_db
 
 SHAPE = (24, 28, 32)
 

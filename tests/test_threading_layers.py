@@ -8,6 +8,8 @@ import textwrap
 
 import pytest
 
+from fvr_numba.testing.layers import available_layers
+
 SCRIPT = textwrap.dedent("""
     import threading, numpy as np, numba
     import fvr_numba as fvr
@@ -28,22 +30,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def _available_layers():
-    layers = ["workqueue"]
-    try:
-        from numba.np.ufunc import omppool  # noqa: F401
-        layers.append("omp")
-    except Exception:
-        pass
-    try:
-        from numba.np.ufunc import tbbpool  # noqa: F401
-        layers.append("tbb")
-    except Exception:
-        pass
-    return layers
-
-
-@pytest.mark.parametrize("layer", _available_layers())
+@pytest.mark.parametrize("layer", available_layers())
 def test_concurrent_renders_under_layer(layer):
     env = dict(os.environ, NUMBA_THREADING_LAYER=layer)
     r = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=600)

@@ -43,7 +43,7 @@ class LiveServer:
         cmd = [sys.executable, "-m", "fvr_numba.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
                "--log-level", "warning"]
         self._log = open(self.log_path, "ab")
-        root = Path(__file__).resolve().parent.parent
+        root = Path(__file__).resolve().parents[2]  # the repository (or site-packages when installed)
         self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root)
         deadline = time.monotonic() + self.startup_timeout
         while time.monotonic() < deadline:

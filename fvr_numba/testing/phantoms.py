@@ -1,12 +1,15 @@
 """Test volumes with fixed seeds: smooth phantoms, content in the corners, a CT-like box."""
 from __future__ import annotations
 
+import os
 import tarfile
 from pathlib import Path
 
 import numpy as np
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+#: The real volumes of ``../shared/data`` beside the repository (``FVR_SHARED_DATA`` overrides);
+#: tests that use them skip when they are absent.
+SHARED_DATA = Path(os.environ.get("FVR_SHARED_DATA") or Path(__file__).resolve().parents[3] / "shared" / "data")
 
 
 def _grid(shape):

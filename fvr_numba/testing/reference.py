@@ -4,13 +4,16 @@ The image the renderer promises is defined in the frequency domain: the volume's
 F(s) = sum_p f[p] exp(-2 pi i s.p), p the centred voxel coordinates (x_c = i - (n-1)/2),
 zero outside the Nyquist cube |s_a| < 1/2, sampled on the slice s = sigma_u U + sigma_v W inside
 the image's own Nyquist square |sigma| < 1/(2 pixel) and inverse transformed on a grid fine enough
-that nothing wraps.  Nothing here shares code with the renderer: F is evaluated by a direct sum
-(tiny volumes) or by FINUFFT type 2 at 1e-10 (everything else).
+that nothing wraps.  No projection here shares code with the renderer: F is evaluated by a direct
+sum (tiny volumes) or by FINUFFT type 2 at 1e-10 (everything else; ``pip install finufft``, in the
+``test`` extra).
 """
 from __future__ import annotations
 
 import numpy as np
 import scipy.fft as sfft
+
+from ..shading import Light
 
 
 def centred_coords(n: int) -> np.ndarray:
@@ -117,3 +120,63 @@ def db(img, ref) -> float:
     img = np.asarray(img, dtype=np.float64)
     ref = np.asarray(ref, dtype=np.float64)
     return float(20 * np.log10(np.linalg.norm(img - ref) / np.linalg.norm(ref)))
+
+
+# ---------------------------------------------------------------------------- shading and depth cue
+#: Three coloured lights 120 degrees apart (the paper's figure 8 set-up, view coordinates).
+THREE = [
+    Light(direction=(1, 0, 0), color=(1.0, 0.2, 0.2)),
+    Light(direction=(-0.5, 0.8, 0), color=(0.2, 1.0, 0.2)),
+    Light(direction=(-0.5, -0.8, 0.3), color=(0.2, 0.2, 1.0)),
+]
+
+
+def _depth(shape, V, spacing=(1.0, 1.0, 1.0)):
+    z, y, x = [(np.arange(n) - (n - 1) / 2.0) * d for n, d in zip(shape, spacing)]
+    return V[0] * x[None, None, :] + V[1] * y[None, :, None] + V[2] * z[:, None, None]
+
+
+def reference_image(vol, view, size, depth_cue=0.0, mode="linear", ambient=None, lights=(), spacing=(1.0, 1.0, 1.0)):
+    """The exact image of ``render`` with depth cue (linear or sine), ambient and lights: P[d f],
+    P[d |grad f|] (numpy.gradient's stencil) and the moment term P[(grad f . L) d] by the product
+    rule, each from the DTFT (:func:`reference_projection`).  Only the model's parameters come
+    from the renderer's modules (the cue's half diagonal and sine frequency, the lights' channel
+    coefficients); every projection is the DTFT's."""
+    from ..rendering import sine_frequency
+    from ..shading import channel_coefficients, half_diagonal
+
+    vol = np.asarray(vol, dtype=np.float64)
+    R = view.matrix
+    V = R[:, 2]
+    t = _depth(vol.shape, V, spacing)
+    Rh = half_diagonal(vol.shape, spacing)
+    p = min(spacing)
+
+    def proj(a, **kw):
+        return reference_projection(a, R, size, pixel_size=p, spacing=spacing, **kw)
+
+    if mode == "linear":
+        d = 1.0 - depth_cue * (t + Rh) / (2 * Rh)
+        grad_d = -depth_cue / (2 * Rh)  # times V
+        f_grad_d = vol * grad_d
+    else:
+        f0 = sine_frequency(depth_cue, Rh)
+        d = np.cos(2 * np.pi * f0 * (t + Rh))
+        f_grad_d = vol * (-2 * np.pi * f0 * np.sin(2 * np.pi * f0 * (t + Rh)))
+    amb, cgrad, Lc = channel_coefficients(R, ambient, list(lights))
+    P_df = proj(vol * d)
+    if not lights and ambient is None:
+        return P_df
+    gmag = np.sqrt(sum(g * g for g in np.gradient(vol, *spacing)))
+    P_dg = proj(gmag * d) if np.any(cgrad) else 0.0
+    P_fgd = proj(f_grad_d) if np.any(Lc) else 0.0
+    chans = []
+    for ch in range(3):
+        L = Lc[ch]
+        if np.any(L):
+            P_mom = proj(vol * d, weights=lambda s, F, L=L: 2j * np.pi * (s @ L) * F)
+            P_m = P_mom - (V @ L) * P_fgd
+        else:
+            P_m = 0.0
+        chans.append(amb[ch] * P_df + cgrad[ch] * P_dg - 0.5 * P_m)
+    return np.stack(chans, axis=-1)

@@ -1,0 +1,15 @@
+"""Test support shipped with the package (like ``numpy.testing``): what the suite in ``tests/``
+and the benchmarks in ``bench/`` share, so that no test module imports another.
+
+* :mod:`~fvr_numba.testing.phantoms` -- volumes with fixed seeds (smooth blobs, corner content,
+  a CT-like box) and the real headsq CT of ``../shared/data`` when present;
+* :mod:`~fvr_numba.testing.reference` -- the independent oracle: the exact band-limited projection
+  from the volume's DTFT (a direct sum, or FINUFFT at 1e-10), shading and depth cue included;
+* :mod:`~fvr_numba.testing.dicom` -- CT series made with pydicom and zipped, as uploaded;
+* :mod:`~fvr_numba.testing.live` -- a real ``fvr serve`` in a subprocess on a free port;
+* :mod:`~fvr_numba.testing.http` -- uploads and polling against a live server;
+* :mod:`~fvr_numba.testing.browser` -- Debian's Chromium driven by Playwright.
+
+Nothing is imported here: each module needs only what it uses (FINUFFT, pydicom, Playwright
+and pytest are test dependencies, ``pip install 'fvr-numba[test]'``).
+"""
