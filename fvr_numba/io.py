@@ -8,7 +8,8 @@ states the voxel axes' directions (NIfTI sform/qform, NRRD ``space directions``,
 ImageOrientationPatient, MRC MAPC/MAPR/MAPS) has the array reordered and flipped so its axes
 run along +x, +y, +z of one patient frame, DICOM's LPS (x to the patient's left, y posterior,
 z superior; NIfTI's RAS and the other NRRD spaces are converted) (:func:`_canonical`;
-``meta["reoriented"]`` says what was done): a volume stored radiologically, sagittally or in
+``meta["reoriented"]`` says what was done, ``meta["frame"]`` is ``"LPS"`` for them and None for
+volumes without a patient frame): a volume stored radiologically, sagittally or in
 another container is then never rendered as its mirror image, and the same scan gives the
 same views from DICOM, NIfTI or NRRD.  Spacing comes
 from the header (NRRD ``spacings``/``space directions``, NIfTI ``pixdim`` in mm, MRC voxel size,
@@ -596,6 +597,7 @@ def read_nrrd_stream(fh, what: str, *, max_voxels: int = DEFAULT_MAX_VOXELS, spa
         arr, steps, meta["reoriented"] = _canonical(arr, np.diag(_TO_LPS[frame]) @ vecs.T, what, "space directions")
         if given is None:
             meta["spacing"] = _spacing(steps, what, "space directions")
+    meta["frame"] = "LPS" if vecs is not None and h.get("space", "").strip().lower() in _NRRD_SPACES else None
     return _finish(arr, what), meta
 
 
@@ -723,6 +725,7 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
         arr, steps, meta["reoriented"] = _canonical(arr, D, what, "affine")
         if given is None:
             meta["spacing"] = tuple(v * _NIFTI_MM.get(units, 1.0) for v in _spacing(steps, what, "affine"))
+    meta["frame"] = "LPS" if int(hdr["sform_code"]) > 0 or int(hdr["qform_code"]) > 0 else None
     return _finish(arr, what), meta
 
 
@@ -784,6 +787,7 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
         for i, a in enumerate(axes):
             D[a - 1, i] = 1.0
         arr, _, meta["reoriented"] = _canonical(arr, D, what, "MAPC/MAPR/MAPS")
+    meta["frame"] = None  # the map's axes, not a patient frame
     return _finish(arr, what), meta
 
 
@@ -1071,6 +1075,7 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     meta = {"format": "dicom", "spacing": spacing if spacing is not None else _spacing(steps, what, "PixelSpacing"),
             "dtype": str(out.dtype), "slices": len(slices), "skipped": skipped, "modality": modality,
             "reoriented": reoriented}
+    meta["frame"] = "LPS"
     return _finish(out, what), meta
 
 
@@ -1208,6 +1213,7 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
         vol, meta = read_dicom_zip(path, max_voxels=max_voxels, max_bytes=max_bytes, spacing=spacing)
     if spacing is not None:
         meta["spacing"] = spacing
+    meta.setdefault("frame", None)  # npy, npz, raw, slice stacks, TIFF, atlases: no patient frame
     return vol, meta
 
 

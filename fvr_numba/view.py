@@ -101,6 +101,13 @@ class View:
     def V(self) -> np.ndarray:
         return self.matrix[:, 2]
 
+    def patient_orientation(self, anatomical: bool = True) -> tuple[str, str]:
+        """(rows, columns) directions as DICOM Patient Orientation, e.g. ("L", "P"), or in signed
+        world axes ("+x", "+y") when not ``anatomical`` (:mod:`fvr_numba.orientation`)."""
+        from .orientation import orientation
+
+        return orientation(self, anatomical)
+
 
 def as_view(view) -> View:
     if isinstance(view, View):
