@@ -3,7 +3,7 @@
     fvr serve [--host 127.0.0.1] [--port 8000] [--data-dir DIR]
     fvr render VOLUME -o out.png [--azimuth A --elevation E --roll R --size N --depth-cue C
                                   --ambient A --light right:red ...]
-    fvr turntable VOLUME -n 36 -o turn.gif
+    fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp)
     fvr info VOLUME
 
 VOLUME is a file in any format the service accepts (.npy, .npz, .nrrd, .raw with --shape,
@@ -51,7 +51,7 @@ def _prepared(args, shading: bool):
     sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     t0 = time.perf_counter()
     spec = fvr.prepare(vol, quality=args.quality, shading=shading, spacing=sp)
-    return spec, time.perf_counter() - t0
+    return spec, time.perf_counter() - t0, meta
 
 
 def _geometry(spec, args):
@@ -130,7 +130,7 @@ def cmd_render(args) -> int:
     from . import imaging
 
     kw = _render_kw(args)
-    spec, tprep = _prepared(args, shading=bool(kw["lights"]))
+    spec, tprep, meta = _prepared(args, shading=bool(kw["lights"]))
     size, pixel, center = _geometry(spec, args)
     view = fvr.View(args.azimuth, args.elevation, args.roll)
     t0 = time.perf_counter()
@@ -147,44 +147,42 @@ def cmd_render(args) -> int:
         out.write_bytes(data)
     print(f"{out}: {img.shape[1]}x{img.shape[0]} {'RGB' if img.ndim == 3 else 'grey'}, {pixel:.4g} mm/pixel, "
           f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms", file=sys.stderr)
+    if args.json:  # what the HTTP service's headers say about the same view
+        from .orientation import header_value
+
+        anatomical = meta.get("frame") == "LPS"
+        info = {"output": str(out), "size": [img.shape[1], img.shape[0]], "pixel_size": pixel, "center": list(center),
+                "view": {"azimuth": args.azimuth, "elevation": args.elevation, "roll": args.roll},
+                "frame": meta.get("frame"), "axes": header_value(view.patient_orientation(anatomical=False)),
+                "patient_orientation": header_value(view.patient_orientation()) if anatomical else None,
+                "prepare_seconds": round(tprep, 4), "render_ms": round(1e3 * trender, 2)}
+        print(json.dumps(info, indent=1))
     return 0
 
 
 def cmd_turntable(args) -> int:
     import fvr_numba as fvr
 
-    from . import imaging
-
-    def _ry(a):
-        c, s = math.cos(a), math.sin(a)
-        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    from .turntable import FORMATS, turntable
 
     if args.frames < 1 or args.frames > 3600:
         raise ValueError(f"-n must be between 1 and 3600, got {args.frames}")
-    kw = _render_kw(args)
-    spec, tprep = _prepared(args, shading=bool(kw["lights"]))
-    size, pixel, center = _geometry(spec, args)
-    R0 = fvr.View(args.azimuth, args.elevation, args.roll).matrix
-    frames = []
-    t0 = time.perf_counter()
-    for i in range(args.frames):
-        R = R0 @ _ry(2 * math.pi * i / args.frames)  # about the screen's vertical axis
-        frames.append(fvr.render(spec, fvr.View.from_matrix(R), size, pixel_size=pixel, center=center, **kw))
-        if not args.quiet:
-            _progress(i + 1, args.frames, t0)
-    stack = np.stack(frames)
-    win = args.window
-    if win == "auto":  # one window for the whole film, so it does not flicker
-        win = imaging.auto_window(stack)
-    px = [imaging.to_uint8(f, **dict(_display_kw(args), window=win))[0] for f in frames]
     out = Path(args.output)
-    fmt = out.suffix.lower()
-    if fmt == ".gif":
-        out.write_bytes(imaging.gif_bytes(px, duration_ms=int(round(1000 / args.fps))))
-    else:
-        raise ValueError(f"turntable writes an animated .gif, got {out.name!r}")
-    print(f"{out}: {len(px)} frames {px[0].shape[1]}x{px[0].shape[0]}, prepare {tprep:.2f} s, "
-          f"{1e3 * (time.perf_counter() - t0) / len(px):.1f} ms/frame", file=sys.stderr)
+    fmt = out.suffix.lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise ValueError(f"turntable writes an animated .gif or .webp, got {out.name!r}")
+    kw = _render_kw(args)
+    spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]))
+    size, pixel, center = _geometry(spec, args)
+    t0 = time.perf_counter()
+    data, _, info = turntable(spec, fvr.View(args.azimuth, args.elevation, args.roll), args.frames, size,
+                              fmt=fmt, fps=args.fps, pixel_size=pixel, center=center,
+                              progress=None if args.quiet else (lambda i, n: _progress(i, n, t0)),
+                              **_display_kw(args), **kw)
+    out.write_bytes(data)
+    w, h = info["size"]
+    print(f"{out}: {info['frames']} frames {w}x{h}, prepare {tprep:.2f} s, "
+          f"{1e3 * (time.perf_counter() - t0) / info['frames']:.1f} ms/frame", file=sys.stderr)
     return 0
 
 
@@ -199,6 +197,7 @@ def cmd_info(args) -> int:
         "spacing_zyx": list(sp), "min": float(vol.min()), "max": float(vol.max()),
         "mean": float(vol.mean(dtype=np.float64)), "voxels": int(vol.size), "bytes": int(vol.nbytes),
         "default_view_size": list(fvr.default_size(vol.shape, min(sp), sp)),
+        "frame": meta.get("frame"), "reoriented": meta.get("reoriented", ""),
     }
     if args.json:
         print(json.dumps(stats, indent=1))
@@ -257,10 +256,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render one view to an image (.png .webp .jpg, or .npy floats)")
     _volume_args(p)
     p.add_argument("-o", "--output", required=True)
+    p.add_argument("--json", action="store_true", help="print the view's geometry and orientation as JSON "
+                                                      "(patient_orientation rows\\columns, e.g. L\\P, for LPS volumes)")
     _view_args(p)
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("turntable", help="an animated GIF rotating about the screen's vertical axis")
+    p = sub.add_parser("turntable", help="an animated GIF or WebP rotating about the screen's vertical axis")
     _volume_args(p)
     p.add_argument("-n", "--frames", type=int, default=36)
     p.add_argument("-o", "--output", required=True)

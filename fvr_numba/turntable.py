@@ -1,0 +1,149 @@
+"""Turntables: a view turned about the screen's vertical axis, rendered and encoded as an
+animated GIF or WebP.  One implementation for ``fvr turntable`` and the HTTP service's
+``turntable.gif`` / ``turntable.webp``.
+
+    data, media_type, info = turntable(spec, View(30, 15, 0), n=36, size=(256, 256), fmt="gif")
+
+Frame ``i`` of ``n`` is ``R0 @ Ry(360 i / n)``: the start view turned by ``360 i / n`` degrees
+about its own W axis (the screen's vertical), so the film loops without a repeated frame.
+Every frame is rendered with :func:`fvr_numba.render_many` (in chunks, so a progress callback
+and a deadline are checked between them), and one display window is used for the whole film
+(the automatic one from all its frames together) so it does not flicker.
+"""
+from __future__ import annotations
+
+import io
+import math
+import time
+
+import numpy as np
+from PIL import Image
+
+from . import imaging
+from .rendering import render_many
+from .view import View, as_view
+
+FORMATS = {"gif": "image/gif", "webp": "image/webp"}
+#: Frames rendered per :func:`render_many` call between progress reports and deadline checks.
+CHUNK = 6
+
+
+class TurntableTimeout(ValueError):
+    """Rendering the film would take (or took) longer than the time limit."""
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def check_frames(n) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+        raise TypeError(f"n must be an integer number of frames, got {type(n).__name__}")
+    if n < 1:
+        raise ValueError(f"n must be at least 1 frame, got {n}")
+    return int(n)
+
+
+def check_fps(fps) -> float:
+    fps = float(fps)
+    if not (math.isfinite(fps) and 0.1 <= fps <= 50.0):
+        raise ValueError(f"fps must be within 0.1 .. 50 frames per second, got {fps:g}")
+    return fps
+
+
+def turntable_views(view, n: int) -> list[View]:
+    """The ``n`` views of the film: ``view`` turned by 360 i / n degrees about the screen's
+    vertical axis (its W column)."""
+    n = check_frames(n)
+    R0 = as_view(view).matrix
+    return [View.from_matrix(R0 @ _ry(2.0 * math.pi * i / n)) for i in range(n)]
+
+
+def render_turntable(spec, view, n: int, size=None, *, progress=None, deadline: float | None = None,
+                     **render_kw) -> np.ndarray:
+    """The film's float frames, (n, My, Mx) or (n, My, Mx, 3).
+
+    ``progress(done, n)`` is called after every chunk of frames.  ``deadline`` (a
+    ``time.monotonic()`` value) is checked after each chunk, and once the first chunk's time
+    is known against the time the whole film will take: :class:`TurntableTimeout` either way,
+    before any more work is done.  ``render_kw`` are :func:`fvr_numba.render`'s."""
+    views = turntable_views(view, n)
+    t0 = time.monotonic()
+    parts, done = [], 0
+    while done < len(views):
+        chunk = views[done:done + CHUNK]
+        parts.append(render_many(spec, chunk, size, **render_kw))
+        done += len(chunk)
+        if progress is not None:
+            progress(done, len(views))
+        if deadline is not None and done < len(views):
+            now = time.monotonic()
+            expected = now + (now - t0) / done * (len(views) - done)
+            if now > deadline or expected > deadline:
+                limit = deadline - t0
+                raise TurntableTimeout(
+                    f"a turntable of {len(views)} frames would take about {expected - t0:.0f} s, over the "
+                    f"limit of {limit:.0f} s: ask for fewer frames or a smaller size")
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def film_window(frames: np.ndarray, window="auto"):
+    """One (lo, hi) for every frame: ``"auto"`` takes the robust percentiles of the whole film
+    (and, for RGB, lo >= 0 as for single frames, :func:`imaging.to_unit`)."""
+    win = imaging.parse_window(window)
+    if win != "auto":
+        return win
+    lo, hi = imaging.auto_window(frames)
+    if frames.ndim == 4 and hi > 0.0:
+        lo = max(lo, 0.0)
+    return lo, hi
+
+
+def encode_film(pixels, fmt: str = "gif", *, fps: float = 12.0, quality: int | None = None, loop: int = 0) -> bytes:
+    """uint8 frames (grey or RGB, same shape) -> an animated GIF or WebP."""
+    fmt = fmt.lower()
+    if fmt not in FORMATS:
+        raise ValueError(f"a turntable is written as {' or '.join(FORMATS)}, got {fmt!r}")
+    duration = int(round(1000.0 / check_fps(fps)))
+    if fmt == "gif":
+        return imaging.gif_bytes(pixels, duration_ms=duration, loop=loop)
+    ims = [Image.fromarray(np.ascontiguousarray(p, dtype=np.uint8), mode="L" if p.ndim == 2 else "RGB") for p in pixels]
+    if not ims:
+        raise ValueError("no frames")
+    bio = io.BytesIO()
+    ims[0].save(bio, format="WEBP", save_all=True, append_images=ims[1:], duration=duration, loop=int(loop),
+                quality=int(quality or imaging.WEBP_QUALITY), method=0)
+    return bio.getvalue()
+
+
+def turntable(spec, view, n: int = 36, size=None, *, fmt: str = "gif", fps: float = 12.0, window="auto",
+              gamma: float = 1.0, invert: bool = False, mode: str = "line", k: float | None = None,
+              quality: int | None = None, progress=None, deadline: float | None = None, **render_kw):
+    """Render and encode a turntable: ``(bytes, media_type, info)``; ``info`` holds the frame
+    count, the window used (and ``k`` in x-ray mode) and the render and encode seconds.
+
+    ``render_kw`` are :func:`fvr_numba.render`'s (``pixel_size``, ``center``, ``depth_cue``,
+    ``lights``, ``clip``, ...); ``window``, ``gamma``, ``invert``, ``mode``, ``k`` as
+    :func:`fvr_numba.imaging.to_unit`; ``progress`` and ``deadline`` as
+    :func:`render_turntable`."""
+    fmt = str(fmt).lower()
+    if fmt not in FORMATS:
+        raise ValueError(f"a turntable is written as {' or '.join(FORMATS)}, got {fmt!r}")
+    check_fps(fps)
+    n = check_frames(n)
+    t0 = time.perf_counter()
+    frames = render_turntable(spec, view, n, size, progress=progress, deadline=deadline, **render_kw)
+    t1 = time.perf_counter()
+    lo_hi = film_window(frames, window)
+    px, info = [], {}
+    for f in frames:
+        p, info = imaging.to_uint8(f, window=lo_hi, gamma=gamma, invert=invert, mode=mode, k=k)
+        px.append(p)
+    data = encode_film(px, fmt, fps=fps, quality=quality)
+    t2 = time.perf_counter()
+    out = {"frames": n, "size": (int(frames.shape[2]), int(frames.shape[1])), "window": tuple(lo_hi),
+           "render_seconds": t1 - t0, "encode_seconds": t2 - t1}
+    if "k" in info:
+        out["k"] = info["k"]
+    return data, FORMATS[fmt], out
