@@ -32,8 +32,33 @@ function toAngles(R) {
   return [a / DEG, e / DEG, r / DEG];
 }
 
+// ------------------------------------------------------------------ orientation (as fvr_numba.orientation)
+// The image's row direction (left -> right, +U = R[:, 0]) and column direction (top -> bottom,
+// +W = R[:, 1]) named as DICOM's Patient Orientation does for a volume in LPS (+x Left, +y
+// Posterior, +z Head), or as signed world axes otherwise: the main component first, then the
+// others whose magnitude exceeds 0.25, largest first (ties in x, y, z order).
+const ORIENT_THRESHOLD = 0.25;
+const PATIENT_NAMES = [["R", "L"], ["A", "P"], ["F", "H"]], AXIS_NAMES = [["-x", "+x"], ["-y", "+y"], ["-z", "+z"]];
+function directionNames(v, names) {
+  const n = Math.hypot(v[0], v[1], v[2]), u = v.map((c) => c / n);
+  const q = u.map((c) => Math.round(Math.abs(c) * 1e9));
+  const order = [0, 1, 2].sort((i, j) => (q[j] - q[i]) || (i - j));
+  let out = names[order[0]][u[order[0]] > 0 ? 1 : 0];
+  for (const i of order.slice(1)) if (Math.abs(u[i]) > ORIENT_THRESHOLD) out += names[i][u[i] > 0 ? 1 : 0];
+  return out;
+}
+function orientationOf(R, anatomicalFrame) {  // [rows, columns], e.g. ["L", "P"] or ["+x", "+y"]
+  const names = anatomicalFrame ? PATIENT_NAMES : AXIS_NAMES;
+  return [directionNames([R[0][0], R[1][0], R[2][0]], names), directionNames([R[0][1], R[1][1], R[2][1]], names)];
+}
+const OPPOSITE = { L: "R", R: "L", A: "P", P: "A", H: "F", F: "H", "+": "-", "-": "+" };
+function opposite(name) { return [...name].map((c) => OPPOSITE[c] || c).join(""); }
+
 // ------------------------------------------------------------------ state
 const PRESETS = { front: [0, -90, 180], side: [90, 0, 90], axial: [0, 0, 0] };
+// for volumes in the patient frame LPS: coronal from the front (head up, the patient's left on the
+// image's right), sagittal from the patient's left (anterior on the left), axial from the feet
+const PRESETS_LPS = { front: [0, -90, 0], side: [-90, 0, 90], axial: [0, 0, 0] };
 const DIRECTIONS = ["right", "left", "top", "bottom", "front", "top-right", "top-left", "bottom-right", "bottom-left", "front-top", "back"];
 const LIGHT_DEFAULTS = [
   { on: false, dir: "top-right", color: "#ffb38a" },
@@ -42,13 +67,24 @@ const LIGHT_DEFAULTS = [
 ];
 const ZOOM_FIT = 1.15, ZOOM_MIN = 0.5, ZOOM_MAX = 8;
 const state = {
-  vol: null, R: obliqueFront(), zoom: ZOOM_FIT, center: [0, 0],  // center: the image window's middle, mm (u right, v down)
+  vol: null, R: obliqueFront(PRESETS), zoom: ZOOM_FIT, center: [0, 0],  // center: the image window's middle, mm (u right, v down)
   shown: null,  // geometry of the frame on screen: {pixel (mm per image pixel), width (image pixels)}
   inFlight: false, pending: null, lastUrl: null, frames: 0,
   autoWindow: null, range: null, polls: {}, token: sessionStorage.getItem("fvr-token") || "",
   health: null,
+  ruler: null,  // {a: [u, v], b: [u, v]} in mm in the image plane, or null
+  measuring: false,  // the Ruler tool is on: a drag measures instead of rotating
+  turned: false,  // the user has turned the view (a new volume then keeps it)
+  frameR: null,  // the rotation of the frame on screen (as the server rendered it)
+  lastMs: null,  // the last full frame's server time (render + encode), for the turntable's estimate
+  turnBusy: false,
 };
-function obliqueFront() { const [a, e, r] = PRESETS.side; return mul(fromAngles(a, e, r), ry(35 * DEG)); }
+function presets() { return anatomical() ? PRESETS_LPS : PRESETS; }
+function obliqueFront(table = presets()) { const [a, e, r] = table.side; return mul(fromAngles(a, e, r), ry(35 * DEG)); }
+// the volume is in the patient frame LPS (the reader established it: DICOM, NIfTI with an
+// affine, NRRD in an anatomical space); an older server without the record's "frame" is asked
+// through the view's X-FVR-Patient-Orientation header
+function anatomical() { return !!state.vol && state.vol.frame === "LPS"; }
 
 function angles() { return toAngles(state.R).map((x) => Math.round(x * 100) / 100); }
 
@@ -126,6 +162,7 @@ function lightSpec() {
 }
 
 function requestFrame(preview = false) {
+  drawTriad();  // turns at once, without waiting for the server
   if (!state.vol || state.vol.status !== "ready") return;
   const q = viewParams(preview);
   const fmt = preview ? "jpg" : "png";
@@ -133,6 +170,8 @@ function requestFrame(preview = false) {
   if (state.inFlight) { state.pending = { preview }; return; }  // at most one frame in flight: drop stale ones
   state.inFlight = true;
   const t0 = performance.now();
+  const vol = state.vol;
+  const sentR = fromAngles(+q.get("azimuth"), +q.get("elevation"), +q.get("roll"));  // what the server renders
   fetch(url).then(async (res) => {
     if (!res.ok) {
       let d = res.statusText; try { d = (await res.json()).detail; } catch (_) {}
@@ -141,6 +180,9 @@ function requestFrame(preview = false) {
     const win = res.headers.get("X-FVR-Window"), rng = res.headers.get("X-FVR-Range");
     const px = parseFloat(res.headers.get("X-FVR-Pixel-Size") || "NaN");
     const timing = res.headers.get("Server-Timing") || "";
+    const center = (res.headers.get("X-FVR-Center") || "0,0").split(",").map(Number);
+    const serverPO = res.headers.get("X-FVR-Patient-Orientation"), serverAxes = res.headers.get("X-FVR-Axes");
+    if (vol.frame === undefined) vol.frame = serverPO !== null ? "LPS" : null;
     const blob = await res.blob();
     const objUrl = URL.createObjectURL(blob);
     const img = $("frame");
@@ -152,7 +194,13 @@ function requestFrame(preview = false) {
     state.frames += 1;
     img.dataset.frames = String(state.frames);
     img.dataset.preview = preview ? "1" : "0";
-    if (Number.isFinite(px)) { state.shown = { pixel: px, width: img.naturalWidth }; drawScaleBar(); }
+    if (Number.isFinite(px)) {
+      state.shown = { pixel: px, width: img.naturalWidth, height: img.naturalHeight, center };
+      drawScaleBar();
+    }
+    state.frameR = sentR;
+    drawOrientation(vol.frame === "LPS" ? serverPO : serverAxes);
+    drawRuler();
     if (win && $("win-auto").checked) {
       state.autoWindow = win.split(",").map(Number);
       if (rng) state.range = rng.split(",").map(Number);
@@ -160,6 +208,7 @@ function requestFrame(preview = false) {
     }
     const ms = performance.now() - t0;
     const srv = parseServerTiming(timing);
+    if (srv && !preview) state.lastMs = srv.render + srv.encode;
     $("timing").textContent = `${preview ? "preview" : "full"} ${res.headers.get("X-FVR-Size") || ""} · ${ms.toFixed(0)} ms` +
       (srv ? ` (render ${srv.render} + encode ${srv.encode} ms)` : "");
   }).catch((e) => toast("view: " + e.message)).finally(() => {
@@ -196,6 +245,110 @@ function drawScaleBar() {
   sb.dataset.mm = String(len); sb.dataset.px = barPx.toFixed(2); sb.dataset.mmPerPx = String(perCss);
   sb.classList.remove("hidden");
 }
+// ------------------------------------------------------------------ orientation on the frame
+// the viewport's coordinates (CSS pixels from its padding box) of the frame on screen
+function frameBox() {
+  const vp = $("viewport"), r = $("frame").getBoundingClientRect(), v = vp.getBoundingClientRect();
+  return { left: r.left - v.left - vp.clientLeft, top: r.top - v.top - vp.clientTop, width: r.width, height: r.height, r };
+}
+function placeEdge(id, text, x, y) {
+  const el = $(id); el.textContent = text; el.style.left = `${x.toFixed(1)}px`; el.style.top = `${y.toFixed(1)}px`;
+  el.classList.remove("hidden");
+}
+// the letters of the frame on screen at the middle of its edges: the right edge shows the row
+// direction, the left its opposite, the bottom the column direction, the top its opposite;
+// computed here from the frame's rotation and checked against the server's header
+function drawOrientation(serverValue) {
+  const ids = ["edge-left", "edge-right", "edge-top", "edge-bottom"];
+  if (!state.frameR || !state.vol || $("frame").classList.contains("empty-img")) { ids.forEach((id) => $(id).classList.add("hidden")); return; }
+  const anat = anatomical();
+  const [rows, cols] = orientationOf(state.frameR, anat);
+  const b = frameBox(), inset = 16;
+  placeEdge("edge-left", opposite(rows), b.left + inset, b.top + b.height / 2);
+  placeEdge("edge-right", rows, b.left + b.width - inset, b.top + b.height / 2);
+  placeEdge("edge-top", opposite(cols), b.left + b.width / 2, b.top + inset);
+  placeEdge("edge-bottom", cols, b.left + b.width / 2, b.top + b.height - inset);
+  const img = $("frame"), mine = `${rows}\\${cols}`;
+  img.dataset.orientation = mine; img.dataset.frame = anat ? "LPS" : "";
+  if (serverValue !== undefined) {
+    img.dataset.serverOrientation = serverValue || "";
+    if (serverValue && serverValue !== mine) {
+      img.dataset.orientationMismatch = "1";
+      console.error(`orientation: the page computed ${mine} but the server says ${serverValue}`);
+    }
+  }
+  const words = { L: "left", R: "right", A: "anterior", P: "posterior", H: "head", F: "feet" };
+  const say = (n) => (anat ? [...n].map((c) => words[c]).join("-") : n);
+  $("orient-text").textContent = `Image right: ${say(rows)}, left: ${say(opposite(rows))}, bottom: ${say(cols)}, top: ${say(opposite(cols))}.`;
+  img.alt = `rendered view; right edge ${say(rows)}, bottom edge ${say(cols)}`;
+}
+// the volume's axes as seen from state.R: world axis k has screen components (R[k][0] right,
+// R[k][1] down) and R[k][2] away from the viewer; drawn far to near, dashed when pointing away
+function drawTriad() {
+  const svg = $("triad");
+  if (!state.vol) { svg.classList.add("hidden"); return; }
+  const anat = anatomical(), names = anat ? ["L", "P", "H"] : ["x", "y", "z"];
+  const colors = ["#ff6b6b", "#63d982", "#5aa8ff"], R = state.R, len = 30;
+  const axes = [0, 1, 2].map((k) => ({ k, x: R[k][0], y: R[k][1], z: R[k][2] })).sort((a, b) => b.z - a.z);
+  const NS = "http://www.w3.org/2000/svg";
+  svg.replaceChildren();
+  for (const a of axes) {
+    const line = document.createElementNS(NS, "line");
+    line.setAttribute("x1", "0"); line.setAttribute("y1", "0");
+    line.setAttribute("x2", (a.x * len).toFixed(2)); line.setAttribute("y2", (a.y * len).toFixed(2));
+    line.setAttribute("stroke", colors[a.k]);
+    const t = document.createElementNS(NS, "text");
+    t.setAttribute("x", (a.x * (len + 11)).toFixed(2)); t.setAttribute("y", (a.y * (len + 11)).toFixed(2));
+    t.setAttribute("fill", colors[a.k]); t.textContent = names[a.k];
+    if (a.z > 0.05) { line.classList.add("away"); t.classList.add("away"); }
+    line.dataset.axis = names[a.k]; t.dataset.axis = names[a.k];
+    svg.append(line, t);
+    svg.dataset["axis" + a.k] = `${a.x.toFixed(4)},${a.y.toFixed(4)},${a.z.toFixed(4)}`;
+  }
+  const dir = (a) => {
+    const parts = [];
+    if (Math.abs(a.x) > 0.3) parts.push(a.x > 0 ? "right" : "left");
+    if (Math.abs(a.y) > 0.3) parts.push(a.y > 0 ? "down" : "up");
+    if (Math.abs(a.z) > 0.3) parts.push(a.z > 0 ? "away" : "toward you");
+    return parts.join(" and ");
+  };
+  svg.setAttribute("aria-label", "axis triad: " + axes.slice().sort((a, b) => a.k - b.k).map((a) => `${names[a.k]} ${dir(a)}`).join(", "));
+  svg.classList.remove("hidden");
+}
+
+// ------------------------------------------------------------------ the ruler (mm in the image plane)
+// screen point -> (u, v) mm in the image plane of the frame on screen, and back
+function screenToMm(x, y) {
+  const s = state.shown, r = $("frame").getBoundingClientRect();
+  return [s.center[0] + ((x - r.left) * s.width / r.width - s.width / 2) * s.pixel,
+          s.center[1] + ((y - r.top) * s.height / r.height - s.height / 2) * s.pixel];
+}
+function mmToBox(p) {
+  const s = state.shown, b = frameBox();
+  return [b.left + ((p[0] - s.center[0]) / s.pixel + s.width / 2) * b.width / s.width,
+          b.top + ((p[1] - s.center[1]) / s.pixel + s.height / 2) * b.height / s.height];
+}
+function drawRuler() {
+  const svg = $("ruler"), label = $("ruler-label");
+  if (!state.ruler || !state.shown) { svg.classList.add("hidden"); label.classList.add("hidden"); return; }
+  const [ax, ay] = mmToBox(state.ruler.a), [bx, by] = mmToBox(state.ruler.b);
+  const ln = $("ruler-line");
+  ln.setAttribute("x1", ax); ln.setAttribute("y1", ay); ln.setAttribute("x2", bx); ln.setAttribute("y2", by);
+  $("ruler-a").setAttribute("cx", ax); $("ruler-a").setAttribute("cy", ay);
+  $("ruler-b").setAttribute("cx", bx); $("ruler-b").setAttribute("cy", by);
+  const mm = Math.hypot(state.ruler.b[0] - state.ruler.a[0], state.ruler.b[1] - state.ruler.a[1]);
+  label.textContent = fmtLength(mm);
+  label.dataset.mm = String(mm); label.dataset.px = String(mm / state.shown.pixel);  // image pixels of this frame
+  label.style.left = `${((ax + bx) / 2).toFixed(1)}px`; label.style.top = `${(Math.min(ay, by) - 2).toFixed(1)}px`;
+  svg.classList.remove("hidden"); label.classList.remove("hidden");
+}
+function clearRuler() { if (state.ruler) { state.ruler = null; drawRuler(); } }
+function setMeasuring(on) {
+  state.measuring = on;
+  $("ruler-btn").setAttribute("aria-pressed", on ? "true" : "false");
+  $("viewport").classList.toggle("measuring", on);
+}
+
 function updateReadout() {
   const [az, el, roll] = angles();
   const el_ = $("angles");
@@ -212,8 +365,9 @@ function updateReadout() {
 }
 
 // ------------------------------------------------------------------ interaction
-// one pointer drags to rotate (shift: roll); ctrl/⌘-drag, alt-drag or the middle button pans;
-// two pointers pinch to zoom and pan together; the wheel zooms about the cursor.
+// one pointer drags to rotate (shift: roll); ctrl/⌘-drag or the middle button pans; alt-drag,
+// or any drag with the Ruler on, measures; two pointers pinch to zoom and pan together; the
+// wheel zooms about the cursor.
 let drag = null;
 const pointers = new Map();
 let fullTimer = null;
@@ -256,9 +410,11 @@ function setupViewport() {
     e.preventDefault();
     if (pointers.size === 2) { drag = { mode: "pinch", ...pinchState(), moved: drag ? drag.moved : false }; }
     else if (pointers.size === 1) {
-      const pan = e.ctrlKey || e.metaKey || e.altKey || e.button === 1;
-      drag = { mode: pan ? "pan" : "rotate", x: e.clientX, y: e.clientY, id: e.pointerId, moved: false };
-      vp.classList.add(pan ? "panning" : "dragging");
+      const pan = e.ctrlKey || e.metaKey || e.button === 1;
+      const measure = !pan && (state.measuring || e.altKey) && state.shown && !$("frame").classList.contains("empty-img");
+      drag = { mode: pan ? "pan" : measure ? "ruler" : "rotate", x: e.clientX, y: e.clientY, id: e.pointerId, moved: false };
+      if (measure) { const p = screenToMm(e.clientX, e.clientY); state.ruler = { a: p, b: p.slice() }; drawRuler(); }
+      else vp.classList.add(pan ? "panning" : "dragging");
     }
   });
   vp.addEventListener("pointermove", (e) => {
@@ -278,8 +434,11 @@ function setupViewport() {
     const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
     if (dx === 0 && dy === 0) return;
     drag.x = e.clientX; drag.y = e.clientY; drag.moved = true;
+    if (drag.mode === "ruler") { state.ruler.b = screenToMm(e.clientX, e.clientY); drawRuler(); return; }
     if (drag.mode === "pan") panBy(dx, dy);
     else {
+      clearRuler();  // a measurement belongs to the image plane it was made in
+      state.turned = true;
       const rect = vp.getBoundingClientRect();
       const k = 270 / Math.max(200, Math.min(rect.width, rect.height));  // degrees per pixel
       if (e.shiftKey) state.R = mul(state.R, rz(-dx * k * DEG));
@@ -300,9 +459,10 @@ function setupViewport() {
       return;
     }
     if (pointers.size) return;
+    const mode = drag.mode;
     drag = null;
     vp.classList.remove("dragging", "panning");
-    if (moved) scheduleFull(0);
+    if (moved && mode !== "ruler") scheduleFull(0);
   };
   vp.addEventListener("pointerup", end);
   vp.addEventListener("pointercancel", end);
@@ -318,6 +478,10 @@ function setupViewport() {
   document.addEventListener("keydown", (e) => { if (e.target === document.body) onKey(e); });
 }
 function onKey(e) {
+  if (e.ctrlKey || e.metaKey || e.altKey) return;
+  if (e.key === "?") { e.preventDefault(); return openHelp(); }
+  if (e.key === "m" || e.key === "M") { e.preventDefault(); setMeasuring(!state.measuring); return; }
+  if (e.key === "Escape") { if (state.ruler || state.measuring) { e.preventDefault(); clearRuler(); setMeasuring(false); } return; }
   if (!state.vol) return;
   const step = (e.shiftKey ? 15 : 5) * DEG;
   let R = null;
@@ -335,6 +499,8 @@ function onKey(e) {
   }
   e.preventDefault();
   state.R = orthonormalize(R);
+  state.turned = true;
+  clearRuler();
   if (e.repeat) { requestFrame(true); scheduleFull(160); } else requestFrame(false);
 }
 function setZoom(z) {
@@ -372,18 +538,22 @@ function setupControls() {
     requestFrame(false);
   });
   const preset = (name) => () => {  // a new orientation: the pan (in the old image plane) is reset, the zoom kept
-    const [a, e, r] = PRESETS[name]; state.R = fromAngles(a, e, r); state.center = [0, 0]; requestFrame(false);
+    const [a, e, r] = presets()[name]; state.R = fromAngles(a, e, r); state.center = [0, 0];
+    state.turned = true; clearRuler(); requestFrame(false);
   };
   $("v-front").addEventListener("click", preset("front"));
   $("v-side").addEventListener("click", preset("side"));
   $("v-axial").addEventListener("click", preset("axial"));
-  $("v-oblique").addEventListener("click", () => { state.R = obliqueFront(); state.center = [0, 0]; requestFrame(false); });
+  $("v-oblique").addEventListener("click", () => { state.R = obliqueFront(); state.center = [0, 0]; state.turned = true; clearRuler(); requestFrame(false); });
+  $("ruler-btn").addEventListener("click", () => { setMeasuring(!state.measuring); if (!state.measuring) clearRuler(); });
+  $("turn").addEventListener("click", saveTurntable);
+  setupHelp();
   $("v-fit").addEventListener("click", () => { resetZoomPan(); requestFrame(false); });
   $("save").addEventListener("click", () => saveView("png"));
   $("save-npy").addEventListener("click", () => saveView("npy"));
   $("token").value = state.token;
   $("token").addEventListener("change", () => { state.token = $("token").value.trim(); sessionStorage.setItem("fvr-token", state.token); });
-  window.addEventListener("resize", () => { drawScaleBar(); scheduleFull(250); });
+  window.addEventListener("resize", () => { drawScaleBar(); drawOrientation(); drawRuler(); scheduleFull(250); });
 }
 // window/level sliders work in [0, 1000] steps across the last frame's value range
 function syncWindowSliders(fromAuto = false) {
@@ -428,6 +598,84 @@ async function saveView(kind = "png") {
   } catch (e) { toast("save: " + e.message); }
 }
 
+// ------------------------------------------------------------------ turntable
+// GET turntable.gif (or .webp): the view turning once about the screen's vertical axis, rendered
+// by the server; the bar estimates the rendering from the last frame's time, then follows the download
+async function saveTurntable() {
+  if (!state.vol || state.vol.status !== "ready") return toast("no volume for a turntable");
+  if (state.turnBusy) return;
+  const n = Number($("turn-n").value), fmt = $("turn-fmt").value;
+  if (!Number.isInteger(n) || n < 1 || n > 360) { turnProgress(0, "frames must be a whole number from 1 to 360", true); $("turn-n").focus(); return; }
+  const q = viewParams(false);
+  const side = parseInt(q.get("size"), 10), size = Math.min(side, 384);  // the same field of view, at most 384 pixels
+  q.set("size", String(size)); q.set("pixel_size", round6(pixelSize(side) * side / size));
+  q.set("n", String(n)); q.set("fps", "12");
+  state.turnBusy = true; $("turn").disabled = true;
+  const perFrame = (state.lastMs || 30) * (size / side) ** 2 + 3;
+  const expected = 1.5 * n * perFrame + 300, t0 = performance.now();
+  turnProgress(0, `Rendering ${n} frames…`);
+  const timer = setInterval(() => {
+    const f = 0.9 * (1 - Math.exp(-(performance.now() - t0) / expected));
+    turnProgress(f, `Rendering ${n} frames… ${Math.round(100 * f)}%`);
+  }, 100);
+  try {
+    const res = await fetch(`/api/volumes/${state.vol.id}/turntable.${fmt}?${q}`);
+    clearInterval(timer);
+    if (!res.ok) { let d = res.statusText; try { d = (await res.json()).detail; } catch (_) {} throw new Error(typeof d === "string" ? d : JSON.stringify(d)); }
+    const total = Number(res.headers.get("Content-Length")) || 0;
+    const chunks = []; let got = 0;
+    const reader = res.body.getReader();
+    for (;;) {
+      const { done, value } = await reader.read();
+      if (done) break;
+      chunks.push(value); got += value.length;
+      if (total) turnProgress(0.9 + 0.1 * got / total, `Downloading… ${Math.round(100 * got / total)}%`);
+    }
+    const blob = new Blob(chunks, { type: res.headers.get("Content-Type") || "image/gif" });
+    const a = $("save-link"), [az, el, roll] = angles();
+    a.href = URL.createObjectURL(blob);
+    a.download = `${(state.vol.name || "volume").replace(/[^\w.-]+/g, "_")}_turntable_az${az.toFixed(0)}_el${el.toFixed(0)}_roll${roll.toFixed(0)}_n${n}.${fmt}`;
+    a.click();
+    setTimeout(() => URL.revokeObjectURL(a.href), 10000);
+    turnProgress(1, `Saved: ${n} frames of ${size}×${size}, ${(blob.size / 1024).toFixed(0)} kB`);
+    $("turn-bar").classList.add("done");
+  } catch (e) {
+    clearInterval(timer);
+    turnProgress(0, "turntable: " + e.message, true);
+  } finally { state.turnBusy = false; $("turn").disabled = false; }
+}
+function turnProgress(frac, text, err = false) {
+  const f = Math.max(0, Math.min(1, frac)), bar = $("turn-bar");
+  bar.style.width = `${Math.round(100 * f)}%`; bar.className = "bar" + (f >= 1 ? " done" : "");
+  $("turn-progress").setAttribute("aria-valuenow", String(Math.round(100 * f)));
+  const st = $("turn-status"); st.textContent = text; st.classList.toggle("err", !!err);
+}
+
+// ------------------------------------------------------------------ help
+function openHelp() {
+  const h = $("help");
+  if (!h.classList.contains("hidden")) return;
+  openHelp.opener = document.activeElement;
+  h.classList.remove("hidden"); $("help-btn").setAttribute("aria-expanded", "true");
+  $("help-close").focus();
+}
+function closeHelp() {
+  const h = $("help");
+  if (h.classList.contains("hidden")) return;
+  h.classList.add("hidden"); $("help-btn").setAttribute("aria-expanded", "false");
+  const back = openHelp.opener && document.contains(openHelp.opener) ? openHelp.opener : $("help-btn");
+  back.focus();
+}
+function setupHelp() {
+  $("help-btn").addEventListener("click", () => ($("help").classList.contains("hidden") ? openHelp() : closeHelp()));
+  $("help-close").addEventListener("click", closeHelp);
+  $("help").addEventListener("click", (e) => { if (e.target === $("help")) closeHelp(); });
+  $("help").addEventListener("keydown", (e) => {
+    if (e.key === "Escape" || e.key === "?") { e.preventDefault(); e.stopPropagation(); closeHelp(); }
+    else if (e.key === "Tab") { e.preventDefault(); $("help-close").focus(); }  // the dialog's one control keeps the focus
+  });
+}
+
 // ------------------------------------------------------------------ volumes
 async function refreshVolumes(selectId) {
   let vols;
@@ -436,12 +684,15 @@ async function refreshVolumes(selectId) {
   vols.slice().reverse().forEach((v) => {
     const li = document.createElement("li"); li.dataset.id = v.id;
     if (state.vol && state.vol.id === v.id) li.classList.add("active");
-    const name = document.createElement("div"); name.className = "vname"; name.textContent = v.name; name.title = v.name;
+    const name = document.createElement("button"); name.type = "button"; name.className = "vname"; name.textContent = v.name; name.title = v.name;
+    name.setAttribute("aria-label", `show ${v.name} (${v.status})`);
+    if (state.vol && state.vol.id === v.id) name.setAttribute("aria-current", "true");
     const st = document.createElement("div"); st.className = "vstate " + v.status;
     st.textContent = v.status === "preparing" ? `${Math.round(v.progress * 100)}%` : v.status;
     const meta = document.createElement("div"); meta.className = "vmeta";
     meta.textContent = `${fmtShape(v.shape)} ${v.dtype} · ${fmtSpacing(v.spacing)} · ${v.quality}${v.shading ? " · shaded" : ""}${v.source === "demo" ? " · demo" : ""}`;
     const del = document.createElement("button"); del.className = "del"; del.type = "button"; del.textContent = "delete";
+    del.setAttribute("aria-label", `delete ${v.name}`);
     del.addEventListener("click", async (e) => {
       e.stopPropagation();
       try { await api(`/api/volumes/${v.id}`, { method: "DELETE" }); } catch (err) { if (err.status === 401) askToken(); toast("delete: " + err.message); return; }
@@ -458,17 +709,24 @@ async function refreshVolumes(selectId) {
 }
 function clearView() {
   $("frame").classList.add("empty-img"); $("empty").classList.remove("hidden"); $("vol-title").textContent = "no volume";
-  state.shown = null; drawScaleBar();
+  state.shown = null; state.frameR = null; state.ruler = null; drawScaleBar(); drawOrientation(); drawRuler(); drawTriad();
 }
 function selectVolume(v) {
   const changed = !state.vol || state.vol.id !== v.id;
   state.vol = v;
-  document.querySelectorAll("#volumes li").forEach((li) => li.classList.toggle("active", li.dataset.id === v.id));
+  document.querySelectorAll("#volumes li").forEach((li) => {
+    li.classList.toggle("active", li.dataset.id === v.id);
+    const b = li.querySelector(".vname"); if (b) { if (li.dataset.id === v.id) b.setAttribute("aria-current", "true"); else b.removeAttribute("aria-current"); }
+  });
   $("vol-title").textContent = `${v.name} · ${fmtShape(v.shape)} ${v.dtype}\nvoxels ${fmtSpacing(v.spacing)}` +
     (v.reoriented ? `\nreoriented: ${v.reoriented}` : "");
   $("lights").classList.toggle("disabled", !v.shading);
   $("shade-note").textContent = v.shading ? "Hemispherical lights (up to 3 here, 8 in the API)." : "This volume was prepared without shading: lights are off.";
-  if (changed) { state.autoWindow = null; state.range = null; state.center = [0, 0]; }
+  if (changed) {
+    state.autoWindow = null; state.range = null; state.center = [0, 0]; state.frameR = null;
+    clearRuler();
+    if (!state.turned) state.R = obliqueFront();  // the default view in this volume's frame
+  }
   updateReadout();
   if (v.status === "ready") requestFrame(false);
   else { clearView(); $("vol-title").textContent = `${v.name} · ${v.status}`; $("empty").textContent = v.status === "failed" ? `Failed: ${v.error}` : "Preparing…"; }
