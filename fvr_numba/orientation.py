@@ -60,7 +60,7 @@ def direction_names(vec, names=PATIENT_LETTERS, threshold: float = THRESHOLD) ->
     if not np.all(np.isfinite(v)) or not np.any(v):
         raise ValueError(f"direction must be finite and non-zero, got {vec!r}")
     v = v / np.linalg.norm(v)
-    order = sorted(range(3), key=lambda i: (-round(abs(v[i]), 9), i))
+    order = sorted(range(3), key=lambda i: (-round(abs(v[i]) * 1e9), i))  # as the page does it (app.js)
     out = [names[order[0]][int(v[order[0]] > 0)]]
     out += [names[i][int(v[i] > 0)] for i in order[1:] if abs(v[i]) > threshold]
     return "".join(out)
