@@ -5,7 +5,6 @@ NIfTI giving the same letters and the same picture for the same view, with the a
 the letters say it is.
 """
 import itertools
-import math
 
 import numpy as np
 import pytest
@@ -147,12 +146,6 @@ def _containers(tmp_path):
     assert np.linalg.det(A[:3, :3]) < 0
     out["nifti"] = tmp_path / "radiological.nii"
     return v, (sz, sy, sx), out
-
-
-def _bright_side(img):
-    """The image's brightest blob's offset from the centre, as (right, down) in pixels."""
-    j, i = np.unravel_index(np.argmax(img), img.shape)
-    return i - (img.shape[1] - 1) / 2, j - (img.shape[0] - 1) / 2
 
 
 def test_readers_frame(tmp_path):
