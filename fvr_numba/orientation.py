@@ -23,6 +23,7 @@ about 14 degrees, keeps one letter; a 45-degree view gets two (``LP``); the main
 always counts (it is at least 1/sqrt(3) = 0.577).  Components of equal size (to 1e-9) are
 ordered x, y, z, so the answer never depends on rounding noise.
 
+    >>> from fvr_numba import View
     >>> patient_orientation(View(0, 0, 0))      # axial, seen from the feet
     ('L', 'P')
     >>> axes_orientation(View(0, 0, 0))
@@ -31,8 +32,6 @@ ordered x, y, z, so the answer never depends on rounding noise.
 from __future__ import annotations
 
 import numpy as np
-
-from .view import View, as_view
 
 #: A component of a direction is written when its magnitude exceeds this (see the module doc).
 THRESHOLD = 0.25
@@ -45,12 +44,19 @@ LPS = "LPS"
 
 
 def _matrix(view) -> np.ndarray:
-    if isinstance(view, View):
-        return view.matrix
-    a = np.asarray(view, dtype=np.float64)
-    if a.shape == (3, 3):
-        return View.from_matrix(a).matrix
-    return as_view(view).matrix
+    """R of a :class:`~fvr_numba.View` (anything with ``.matrix``) or a 3x3 rotation matrix.
+    (This module does not import :mod:`fvr_numba.view`, whose ``View.patient_orientation``
+    calls it.)"""
+    R = getattr(view, "matrix", view)
+    try:
+        R = np.asarray(R, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"expected a fvr_numba.View or a 3x3 rotation matrix, got {view!r}") from None
+    if R.shape != (3, 3):
+        raise TypeError(f"expected a fvr_numba.View or a 3x3 rotation matrix, got shape {R.shape}")
+    if not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError("matrix is not a proper rotation (R^T R = I, det R = +1)")
+    return R
 
 
 def direction_names(vec, names=PATIENT_LETTERS, threshold: float = THRESHOLD) -> str:
@@ -69,7 +75,7 @@ def direction_names(vec, names=PATIENT_LETTERS, threshold: float = THRESHOLD) ->
 def patient_orientation(view, threshold: float = THRESHOLD) -> tuple[str, str]:
     """(row direction, column direction) of a view of a volume in LPS, as DICOM's Patient
     Orientation writes them: e.g. ``("L", "P")`` for ``View(0, 0, 0)``.  ``view``: a
-    :class:`~fvr_numba.View`, a 3x3 rotation matrix or (azimuth, elevation, roll)."""
+    :class:`~fvr_numba.View` or a 3x3 rotation matrix (columns U, W, V)."""
     R = _matrix(view)
     return direction_names(R[:, 0], PATIENT_LETTERS, threshold), direction_names(R[:, 1], PATIENT_LETTERS, threshold)
 
