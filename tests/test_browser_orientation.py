@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 
 import fvr_numba as fvr
-from service.testing import LiveServer
+from fvr_numba.service.testing import LiveServer
 from tests.browser import frames, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]

@@ -11,7 +11,7 @@ from PIL import Image
 import fvr_numba as fvr
 from fvr_numba import orientation as orient
 from fvr_numba import turntable as tt
-from service.testing import LiveServer
+from fvr_numba.service.testing import LiveServer
 from tests.http_helpers import npy_bytes, upload, wait_status
 
 pytestmark = pytest.mark.timeout(600)
