@@ -4,10 +4,10 @@
 
 Endpoints (OpenAPI at ``/docs``): ``POST /api/volumes``, ``GET /api/volumes``,
 ``GET|DELETE /api/volumes/{id}``, ``GET /api/volumes/{id}/view.{png,webp,jpg,npy}``,
-``GET /api/health``; the page at ``/``.
+``GET /api/volumes/{id}/turntable.{gif,webp}``, ``GET /api/health``; the page at ``/``.
 
 :func:`create_app` assembles the rooms: the routers (:mod:`.routers.page`, :mod:`.routers.volumes`,
-:mod:`.routers.views`), the error table (:mod:`.errors`), the security headers
+:mod:`.routers.views`, :mod:`.routers.turntable`), the error table (:mod:`.errors`), the security headers
 (:mod:`.middleware`) and, in its lifespan, the volume store (:mod:`.store`) with the demo
 prepared and every kernel compiled before the first request.
 """
@@ -29,7 +29,7 @@ from fvr_numba import io as fio
 
 from .errors import ERROR_RESPONSES, install_error_handlers
 from .middleware import SecurityHeaders
-from .routers import page, views, volumes
+from .routers import page, turntable, views, volumes
 from .settings import Settings
 from .store import Record, Store, StoreError, volume_id
 
@@ -84,7 +84,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(SecurityHeaders)
     install_error_handlers(app)
     page.mount_files(app)
-    for router in (page.router, volumes.router, views.router):
+    for router in (page.router, volumes.router, views.router, turntable.router):
         app.include_router(router)
     return app
 

@@ -43,6 +43,7 @@ class Settings:
     demo: bool = True
     max_pending: int = 8  # uploads waiting for (or in) preparation; more is a 503
     render_threads: int = max(2, os.cpu_count() or 2)
+    turntable_seconds: float = 60.0  # time limit of one turntable (FVR_TURNTABLE_SECONDS)
 
     @classmethod
     def from_env(cls, **overrides) -> "Settings":
@@ -68,6 +69,7 @@ class Settings:
             token=os.environ.get("FVR_TOKEN") or None,
             demo=os.environ.get("FVR_DEMO", "1").strip().lower() not in ("0", "false", "no", "off"),
             max_pending=int(_env_float("FVR_MAX_PENDING", cls.max_pending)),
+            turntable_seconds=_env_float("FVR_TURNTABLE_SECONDS", cls.turntable_seconds),
         )
         for k, v in overrides.items():
             if v is not None:

@@ -82,6 +82,7 @@ class Record:
     source: str = "upload"
     prepare_seconds: float | None = None
     reoriented: str = ""  # what the reader did to put the file's axes onto LPS (io._canonical)
+    frame: str | None = None  # "LPS" when the reader established the patient frame (meta["frame"])
     # not serialised
     _t0: float = 0.0
     _estimate: float = 1.0

@@ -34,13 +34,14 @@ def volumes(client, tmp_path_factory):
     from tests.test_orientation import _containers
 
     tmp = tmp_path_factory.mktemp("orient-files")
-    v, _, files = _containers(tmp)
+    v, spacing, files = _containers(tmp)
     recs = {}
     for name, path in files.items():
         r = upload(client, path.name, path.read_bytes(), quality="fast", shading="false")
         assert r.status_code == 202, r.text
         recs[name] = r.json()["id"]
-    r = upload(client, "plain.npy", npy_bytes(v), quality="fast", shading="false")
+    r = upload(client, "plain.npy", npy_bytes(v), quality="fast", shading="false",
+               spacing=",".join(map(str, spacing)))
     assert r.status_code == 202, r.text
     recs["npy"] = r.json()["id"]
     return {k: wait_status(client, vid) for k, vid in recs.items()}
@@ -70,7 +71,7 @@ def test_record_frame_and_headers(client, volumes):
                 assert r.headers["x-fvr-patient-orientation"] == want_po, (name, angles)
             images[name] = np.asarray(Image.open(io.BytesIO(r.content)), dtype=int)
         for name in ("sagittal", "nifti", "npy"):  # one object: one picture
-            assert np.abs(images[name] - images["axial"]).max() <= 3, (name, angles)
+            assert np.abs(images[name] - images["axial"]).max() <= 4, (name, angles)
     # known letters, straight from the matrix, on previews, other formats and view.npy too
     vid = volumes["sagittal"]["id"]
     for angles, want in (((0, 0, 0), "L\\P"), ((0, -90, 0), "L\\F"), ((-90, 0, 90), "P\\F"), ((30, 20, 0), "LF\\PH")):

@@ -14,12 +14,24 @@ from fastapi.responses import Response
 
 import fvr_numba as fvr
 from fvr_numba import imaging
+from fvr_numba.orientation import LPS, header_value
 
 from ..deps import get_store
 from ..params import ViewParams, VolumeId
 from ..store import Store
 
 router = APIRouter(tags=["views"])
+
+
+def orientation_headers(view, frame) -> dict:
+    """The directions of a view's rows and columns (:mod:`fvr_numba.orientation`): always
+    ``X-FVR-Axes`` (signed world axes, e.g. ``+x\\+y``), and ``X-FVR-Patient-Orientation``
+    (DICOM's letters, e.g. ``L\\P``) when the volume is in the patient frame LPS."""
+    out = {"X-FVR-Axes": header_value(view.patient_orientation(anatomical=False))}
+    if frame == LPS:
+        out["X-FVR-Patient-Orientation"] = header_value(view.patient_orientation())
+    return out
+
 
 #: What a view answers besides the errors every route declares.
 VIEW_RESPONSES = {
@@ -70,6 +82,7 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
             "X-FVR-Center": f"{center[0]:.9g},{center[1]:.9g}",
             "X-FVR-Spacing": ",".join(f"{v:.9g}" for v in spec.spacing),
             "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
+            **orientation_headers(p.view, rec.frame),
         }
         if info is not None:
             headers["X-FVR-Window"] = "{:.6g},{:.6g}".format(*info["window"])

@@ -73,7 +73,7 @@ async def upload(
         sink.discard()
     rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
                  format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
-                 reoriented=str(meta.get("reoriented", "")))
+                 reoriented=str(meta.get("reoriented", "")), frame=meta.get("frame"))
     rec = store.submit(rec, vol)
     return JSONResponse(rec.public(), status_code=202)
 
