@@ -79,7 +79,11 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     from tests.test_dicom import dicom_slice, zip_series
     from tests.test_orientation import _object
 
-    v = _object()  # LPS: a block at the patient's Left, a rod towards the Head, a bump at the back
+    from scipy.ndimage import gaussian_filter
+
+    # LPS: a block at the patient's Left, a rod towards the Head, a bump at the back (smoothed, so
+    # the band-limited picture does not ring)
+    v = np.round(gaussian_filter(np.pad(_object(), 3).astype(float), 1.0)).astype(np.int16)
     members = [(f"ct/{k}.dcm", dicom_slice(k, shape=v[k].shape, iop=(1, 0, 0, 0, 1, 0), dz=2.0, pixel_spacing=(1.0, 1.0),
                                            pixels=v[k], intercept=0.0)) for k in range(len(v))]
     p = tmp_path / "series.zip"
@@ -111,7 +115,14 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     a = np.load(io.BytesIO(r.content))
     assert a[:, 40:].sum() > 1.5 * a[:, :24].sum()  # right half brighter (the block)
     assert a[:24].sum() > 1.2 * a[40:].sum()  # top brighter (the rod)
+    # a measurement on it (the README's picture): the body's height, by the ruler
+    page.locator("#ruler-btn").click()
+    b = page.locator("#frame").bounding_box()
+    _drag(page, b["x"] + 0.42 * b["width"], b["y"] + 0.25 * b["height"], 0, 0.05 * b["height"], 10, pause=0.01)
+    assert page.locator("#ruler-label").is_visible()
     page.screenshot(path=str(shot_dir(tmp_path) / "screenshot_orientation.png"))
+    page.keyboard.press("Escape")  # clears it and ends measuring
+    assert page.locator("#ruler-btn").get_attribute("aria-pressed") == "false"
 
     # while dragging, every frame's letters are the page's own and agree with the server's header
     seen = set()
@@ -144,8 +155,9 @@ def _triad(pg):
 def test_triad_turns_with_the_view_without_the_server(page, server):
     page.goto(server.url + "/")
     wait_for(lambda: frames(page) >= 1, 60, "the first frame")
+    page.locator("#volumes li", has_text="headsq").locator(".vname").click()  # the newest is shown first
     wait_for(lambda: "headsq" in page.locator("#vol-title").inner_text(), 30, "the demo")
-    _full_frame_after(page, 0, "a full frame")
+    _full_frame_after(page, 1, "a full frame")
     # the demo has no patient frame: world axes, x y z
     assert sorted(page.locator("#triad text").all_text_contents()) == ["x", "y", "z"]
     assert _edges(page)["right"].startswith(("+", "-"))
