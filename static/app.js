@@ -408,7 +408,10 @@ function setupViewport() {
     pointers.set(e.pointerId, { x: e.clientX, y: e.clientY });
     vp.focus();
     e.preventDefault();
-    if (pointers.size === 2) { drag = { mode: "pinch", ...pinchState(), moved: drag ? drag.moved : false }; }
+    if (pointers.size === 2) {
+      if (drag && drag.mode === "ruler") clearRuler();  // a second finger: a pinch, not a measurement
+      drag = { mode: "pinch", ...pinchState(), moved: drag ? drag.moved : false };
+    }
     else if (pointers.size === 1) {
       const pan = e.ctrlKey || e.metaKey || e.button === 1;
       const measure = !pan && (state.measuring || e.altKey) && state.shown && !$("frame").classList.contains("empty-img");
@@ -462,6 +465,7 @@ function setupViewport() {
     const mode = drag.mode;
     drag = null;
     vp.classList.remove("dragging", "panning");
+    if (mode === "ruler" && !moved) clearRuler();  // a click measures nothing
     if (moved && mode !== "ruler") scheduleFull(0);
   };
   vp.addEventListener("pointerup", end);

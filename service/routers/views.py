@@ -51,7 +51,8 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
     mode, quality) do not apply to it."""
     rec, spec = store.spectrum(vid)
     key = (vid, fmt) + p.key
-    etag = '"' + hashlib.sha1(repr(("v1", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
+    # v2: views carry the orientation headers
+    etag = '"' + hashlib.sha1(repr(("v2", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
     inm = request.headers.get("if-none-match")
     cached = store.frames.get(key)
     if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
