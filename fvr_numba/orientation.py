@@ -73,16 +73,41 @@ def direction_names(vec, names=PATIENT_LETTERS, threshold: float = THRESHOLD) ->
 
 
 def patient_orientation(view, threshold: float = THRESHOLD) -> tuple[str, str]:
-    """(row direction, column direction) of a view of a volume in LPS, as DICOM's Patient
-    Orientation writes them: e.g. ``("L", "P")`` for ``View(0, 0, 0)``.  ``view``: a
-    :class:`~fvr_numba.View` or a 3x3 rotation matrix (columns U, W, V)."""
+    """The row and column directions of a view of a volume in LPS, as DICOM's Patient
+    Orientation (0020,0020) writes them.
+
+    Parameters
+    ----------
+    view : View or array_like
+        A :class:`~fvr_numba.View` or a 3x3 rotation matrix (columns U, W, V).
+    threshold : float
+        A component other than the main one is written when its magnitude exceeds this.
+
+    Returns
+    -------
+    rows, columns : str
+        E.g. ``("L", "P")`` for ``View(0, 0, 0)``, ``("LF", "PH")`` for ``View(30, 20, 0)``.
+    """
     R = _matrix(view)
     return direction_names(R[:, 0], PATIENT_LETTERS, threshold), direction_names(R[:, 1], PATIENT_LETTERS, threshold)
 
 
 def axes_orientation(view, threshold: float = THRESHOLD) -> tuple[str, str]:
-    """(row direction, column direction) in signed world axes, for volumes without a patient
-    frame: e.g. ``("+x", "+y")`` for ``View(0, 0, 0)``, ``("+x-z", "+y")`` when oblique."""
+    """The row and column directions of a view in signed world axes, for volumes without a
+    patient frame (same ordering and threshold as :func:`patient_orientation`).
+
+    Parameters
+    ----------
+    view : View or array_like
+        A :class:`~fvr_numba.View` or a 3x3 rotation matrix (columns U, W, V).
+    threshold : float
+        A component other than the main one is written when its magnitude exceeds this.
+
+    Returns
+    -------
+    rows, columns : str
+        E.g. ``("+x", "+y")`` for ``View(0, 0, 0)``, ``("+x-z", "+y")`` for ``View(30, 0, 0)``.
+    """
     R = _matrix(view)
     return direction_names(R[:, 0], AXIS_NAMES, threshold), direction_names(R[:, 1], AXIS_NAMES, threshold)
 

@@ -120,13 +120,52 @@ def encode_film(pixels, fmt: str = "gif", *, fps: float = 12.0, quality: int | N
 def turntable(spec, view, n: int = 36, size=None, *, fmt: str = "gif", fps: float = 12.0, window="auto",
               gamma: float = 1.0, invert: bool = False, mode: str = "line", k: float | None = None,
               quality: int | None = None, progress=None, deadline: float | None = None, **render_kw):
-    """Render and encode a turntable: ``(bytes, media_type, info)``; ``info`` holds the frame
-    count, the window used (and ``k`` in x-ray mode) and the render and encode seconds.
+    """Render and encode a turntable.
 
-    ``render_kw`` are :func:`fvr_numba.render`'s (``pixel_size``, ``center``, ``depth_cue``,
-    ``lights``, ``clip``, ...); ``window``, ``gamma``, ``invert``, ``mode``, ``k`` as
-    :func:`fvr_numba.imaging.to_unit`; ``progress`` and ``deadline`` as
-    :func:`render_turntable`."""
+    Parameters
+    ----------
+    spec : Spectrum
+        The prepared volume.
+    view : View or array_like
+        The first frame's view (a :class:`~fvr_numba.View`, angles or a rotation matrix).
+    n : int
+        Frames, 360/n degrees apart about the screen's vertical axis (at least 1).
+    size : int or (int, int), optional
+        Image size, as :func:`fvr_numba.render` takes it.
+    fmt : {"gif", "webp"}
+        The animation's format.
+    fps : float
+        Frames per second, 0.1 .. 50.
+    window, gamma, invert, mode, k
+        Display, as :func:`fvr_numba.imaging.to_unit`; ``window="auto"`` is one window from
+        every frame of the film.
+    quality : int, optional
+        WebP quality.
+    progress : callable, optional
+        ``progress(done, n)`` after every chunk of frames.
+    deadline : float, optional
+        A ``time.monotonic()`` time the rendering must finish by (:func:`render_turntable`).
+    **render_kw
+        :func:`fvr_numba.render`'s keywords (``pixel_size``, ``center``, ``depth_cue``,
+        ``lights``, ``ambient``, ``clip``, ``preview``, ...).
+
+    Returns
+    -------
+    data : bytes
+        The animated GIF or WebP.
+    media_type : str
+        ``image/gif`` or ``image/webp``.
+    info : dict
+        ``frames``, ``size`` (width, height), ``window`` (lo, hi), ``k`` in x-ray mode,
+        ``render_seconds`` and ``encode_seconds``.
+
+    Raises
+    ------
+    TurntableTimeout
+        The film would take longer than ``deadline`` allows (a ValueError).
+    ValueError, TypeError
+        Bad ``n``, ``fps``, ``fmt`` or render and display parameters.
+    """
     fmt = str(fmt).lower()
     if fmt not in FORMATS:
         raise ValueError(f"a turntable is written as {' or '.join(FORMATS)}, got {fmt!r}")
