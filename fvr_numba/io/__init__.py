@@ -19,7 +19,9 @@ states the voxel axes' directions (NIfTI sform/qform, NRRD ``space directions``,
 ImageOrientationPatient, MRC MAPC/MAPR/MAPS) has the array reordered and flipped so its axes
 run along +x, +y, +z of one patient frame, DICOM's LPS (x to the patient's left, y posterior,
 z superior; NIfTI's RAS and the other NRRD spaces are converted)
-(:func:`~fvr_numba.io._common._canonical`; ``meta["reoriented"]`` says what was done): a volume stored radiologically, sagittally or in
+(:func:`~fvr_numba.io._common._canonical`; ``meta["reoriented"]`` says what was done,
+``meta["frame"]`` is ``"LPS"`` for them and None for volumes without a patient frame): a
+volume stored radiologically, sagittally or in
 another container is then never rendered as its mirror image, and the same scan gives the
 same views from DICOM, NIfTI or NRRD.  Spacing comes
 from the header (NRRD ``spacings``/``space directions``, NIfTI ``pixdim`` in mm, MRC voxel size,

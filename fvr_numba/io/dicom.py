@@ -296,5 +296,6 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     meta = {"format": "dicom", "spacing": spacing if spacing is not None else _spacing(steps, what, "PixelSpacing"),
             "dtype": str(out.dtype), "slices": len(slices), "skipped": skipped, "modality": modality,
             "reoriented": reoriented}
+    meta["frame"] = "LPS"
     return _finish(out, what), meta
 

@@ -454,7 +454,7 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
         zarr: its values are checked as they are read).
     meta : dict
         ``format``, ``spacing`` (dz, dy, dx), ``dtype`` (the file's) and what the reader adds
-        (``reoriented``, ``slices``, ...).
+        (``reoriented``, ``frame``: "LPS" or None, ``slices``, ...).
 
     Raises
     ------
@@ -480,4 +480,5 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
     vol, meta = row.read(path, max_voxels=max_voxels, **{k: given[k] for k in row.params})
     if spacing is not None:
         meta["spacing"] = spacing
+    meta.setdefault("frame", None)  # npy, npz, raw, slice stacks, TIFF, atlases: no patient frame
     return vol, meta

@@ -113,5 +113,6 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
         for i, a in enumerate(axes):
             D[a - 1, i] = 1.0
         arr, _, meta["reoriented"] = _canonical(arr, D, what, "MAPC/MAPR/MAPS")
+    meta["frame"] = None  # the map's axes, not a patient frame
     return _finish(arr, what), meta
 

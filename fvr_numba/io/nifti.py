@@ -167,5 +167,6 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
         arr, steps, meta["reoriented"] = _canonical(arr, D, what, "affine")
         if given is None:
             meta["spacing"] = tuple(v * _NIFTI_MM.get(units, 1.0) for v in _spacing(steps, what, "affine"))
+    meta["frame"] = "LPS" if int(hdr["sform_code"]) > 0 or int(hdr["qform_code"]) > 0 else None
     return _finish(arr, what), meta
 

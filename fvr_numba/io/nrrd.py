@@ -284,5 +284,6 @@ def read_nrrd_stream(fh, what: str, *, max_voxels: int = DEFAULT_MAX_VOXELS, spa
         arr, steps, meta["reoriented"] = _canonical(arr, np.diag(_TO_LPS[frame]) @ vecs.T, what, "space directions")
         if given is None:
             meta["spacing"] = _spacing(steps, what, "space directions")
+    meta["frame"] = "LPS" if vecs is not None and h.get("space", "").strip().lower() in _NRRD_SPACES else None
     return _finish(arr, what), meta
 
