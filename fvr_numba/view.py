@@ -55,15 +55,20 @@ class View:
         object.__setattr__(self, "roll", _finite_angle("roll", self.roll))
 
     @classmethod
-    def from_matrix(cls, R) -> "View":
-        """A view from a 3x3 rotation matrix (columns U, W, V in world x, y, z)."""
+    def from_matrix(cls, R) -> "View | list[View]":
+        """A view from a (3, 3) rotation matrix (columns U, W, V in world x, y, z), or a list of
+        views from a stack (N, 3, 3).  Entries must be finite and R a proper rotation
+        (R^T R = I and det R = +1, within 1e-6), else ``ValueError``."""
         R = np.asarray(R, dtype=np.float64)
+        if R.ndim == 3:
+            return [cls._from_checked(r) for r in check_rotations(R)]
         if R.shape != (3, 3):
-            raise ValueError(f"rotation matrix must be 3x3, got shape {R.shape}")
-        if not np.all(np.isfinite(R)):
-            raise ValueError("rotation matrix has non-finite entries")
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise ValueError("matrix is not a proper rotation (R^T R = I, det R = +1)")
+            raise ValueError(f"rotation matrix must be 3x3 (or a stack (N, 3, 3)), got shape {R.shape}")
+        return cls._from_checked(check_rotations(R[None], name="matrix", single=True)[0])
+
+    @classmethod
+    def _from_checked(cls, R: np.ndarray) -> "View":
+        """from_matrix without the checks (R a validated float64 rotation)."""
         # Recover the angles for display: R = Ry(a) Rx(e) Rz(r).
         # R[1,2] = -sin(e); R[0,2] = sin(a)cos(e); R[2,2] = cos(a)cos(e);
         # R[1,0] = cos(e)sin(r); R[1,1] = cos(e)cos(r)
@@ -75,12 +80,41 @@ class View:
             a = math.atan2(-R[2, 0], R[0, 0])
             r = 0.0
         v = cls(math.degrees(a), math.degrees(e), math.degrees(r))
-        object.__setattr__(v, "_matrix", tuple(map(tuple, R)))
+        object.__setattr__(v, "_matrix", tuple(map(tuple, R.tolist())))
         return v
+
+    @classmethod
+    def from_angles(cls, angles) -> "View | list[View]":
+        """``View(*angles)`` for one (azimuth, elevation, roll) triple in degrees, or a list of
+        views for an (N, 3) array of them."""
+        a = np.asarray(angles, dtype=np.float64)
+        if a.ndim == 1 and a.shape == (3,):
+            return cls(*map(float, check_angles(a[None])[0]))
+        return [cls(*map(float, row)) for row in check_angles(a)]
+
+    @classmethod
+    def from_rotation(cls, rotation) -> "View | list[View]":
+        """A view from a ``scipy.spatial.transform.Rotation`` (a list of views when it holds
+        several).  The rotation takes the camera frame to the world: the image's columns run
+        along ``rotation.apply((1, 0, 0))``, its rows along ``(0, 1, 0)``, and it looks along
+        ``(0, 0, 1)`` -- i.e. ``View.from_matrix(rotation.as_matrix())``."""
+        try:
+            from scipy.spatial.transform import Rotation
+        except ImportError:  # pragma: no cover - scipy is a dependency
+            Rotation = None
+        if Rotation is None or not isinstance(rotation, Rotation):
+            raise TypeError(f"expected a scipy.spatial.transform.Rotation, got {type(rotation).__name__}")
+        return cls.from_matrix(rotation.as_matrix())
+
+    def to_rotation(self):
+        """This view as a ``scipy.spatial.transform.Rotation`` (the inverse of from_rotation)."""
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_matrix(self.matrix)
 
     @property
     def matrix(self) -> np.ndarray:
-        """R as a float64 (3, 3) array; columns U, W, V."""
+        """R as a float64 (3, 3) array; columns U, W, V (``View.from_matrix(v.matrix)`` is v)."""
         if self._matrix is not None:
             return np.array(self._matrix, dtype=np.float64)
         return (
@@ -100,6 +134,85 @@ class View:
     @property
     def V(self) -> np.ndarray:
         return self.matrix[:, 2]
+
+
+def check_rotations(R, name: str = "poses", single: bool = False) -> np.ndarray:
+    """A stack of rotation matrices as a C-contiguous float64 (N, 3, 3) array, checked at once:
+    finite, and each a proper rotation (|R^T R - I| <= 1e-6 entrywise and |det R - 1| <= 1e-6).
+    The ``ValueError`` names the first bad entry (``name[k]``; just ``name`` with ``single``)
+    and what is wrong with it."""
+    try:
+        R = np.asarray(R, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: rotation matrices must be numbers") from None
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"{name}: rotation matrices must have shape (N, 3, 3), got {R.shape}")
+    if R.shape[0] == 0:
+        raise ValueError(f"{name}: no poses (shape {R.shape})")
+    bad = ~np.isfinite(R).all(axis=(1, 2))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"{name if single else f'{name}[{k}]'}: rotation matrix has NaN or Inf entries")
+    dev = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = (dev > _ROT_TOL) | (np.abs(det - 1.0) > _ROT_TOL)
+    if bad.any():
+        k = int(np.argmax(bad))
+        what = "a reflection (det -1)" if det[k] < 0 else f"not orthonormal (|R^T R - I| = {dev[k]:.2g}, det {det[k]:.6g})"
+        raise ValueError(f"{name if single else f'{name}[{k}]'} is not a rotation matrix: {what}; need R^T R = I and det R = +1 within {_ROT_TOL:g}")
+    return np.ascontiguousarray(R)
+
+
+def check_angles(angles, name: str = "poses") -> np.ndarray:
+    """(azimuth, elevation, roll) rows in degrees as a float64 (N, 3) array: finite, N >= 1."""
+    try:
+        a = np.asarray(angles, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: angles must be numbers (azimuth, elevation, roll in degrees)") from None
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name}: angles must have shape (N, 3) (azimuth, elevation, roll in degrees), got {a.shape}")
+    if a.shape[0] == 0:
+        raise ValueError(f"{name}: no poses (shape {a.shape})")
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"{name}[{k}]: angles must be finite, got {a[k].tolist()}")
+    return a
+
+
+def angles_to_matrices(angles) -> np.ndarray:
+    """R = Ry(azimuth) Rx(elevation) Rz(roll) for (N, 3) degrees: a float64 (N, 3, 3) array
+    (vectorised; equal to ``View(*row).matrix`` up to rounding)."""
+    a = np.radians(check_angles(angles))
+    ca, sa = np.cos(a[:, 0]), np.sin(a[:, 0])
+    ce, se = np.cos(a[:, 1]), np.sin(a[:, 1])
+    cr, sr = np.cos(a[:, 2]), np.sin(a[:, 2])
+    R = np.empty((len(a), 3, 3))
+    # Ry(a) Rx(e) = [[ca, sa se, sa ce], [0, ce, -se], [-sa, ca se, ca ce]], then times Rz(r)
+    R[:, 0, 0] = ca * cr + sa * se * sr
+    R[:, 0, 1] = -ca * sr + sa * se * cr
+    R[:, 0, 2] = sa * ce
+    R[:, 1, 0] = ce * sr
+    R[:, 1, 1] = ce * cr
+    R[:, 1, 2] = -se
+    R[:, 2, 0] = -sa * cr + ca * se * sr
+    R[:, 2, 1] = sa * sr + ca * se * cr
+    R[:, 2, 2] = ca * ce
+    return R
+
+
+def matrices_to_angles(R) -> np.ndarray:
+    """The (azimuth, elevation, roll) degrees that :meth:`View.from_matrix` recovers, for a
+    checked (N, 3, 3) stack: a float64 (N, 3) array."""
+    R = check_rotations(R)
+    e = np.arcsin(np.clip(-R[:, 1, 2], -1.0, 1.0))
+    lock = np.abs(np.cos(e)) <= 1e-9
+    a = np.where(lock, np.arctan2(-R[:, 2, 0], R[:, 0, 0]), np.arctan2(R[:, 0, 2], R[:, 2, 2]))
+    r = np.where(lock, 0.0, np.arctan2(R[:, 1, 0], R[:, 1, 1]))
+    return np.degrees(np.stack([a, e, r], axis=1))
+
+
+_ROT_TOL = 1e-6
 
 
 def as_view(view) -> View:
