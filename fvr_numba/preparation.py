@@ -7,7 +7,7 @@ import os
 import numpy as np
 import scipy.fft as sfft
 
-from . import filters, layout
+from . import drr, filters, layout
 from ._jit import parallel_section
 from .kernels import prep as K
 from .spectrum import Spectrum
@@ -153,6 +153,8 @@ def prepare(
     adaptive_db="auto",
     spacing=(1.0, 1.0, 1.0),
     progress=None,
+    units=None,
+    bone=None,
 ) -> Spectrum:
     """Transform a volume to the frequency domain once, for rendering any number of views.
 
@@ -181,6 +183,10 @@ def prepare(
     progress : callable(fraction, stage) or None
         Called with a fraction in [0, 1] and a stage name ("transform", "marks", "gradient",
         "encode", "done") as the work proceeds (from the calling thread).
+    units : None | "hu"
+        "hu": the volume holds CT numbers and is prepared for DRRs (``render(drr=True)``): the
+        spectrum is that of max(HU + 1000, 0), ``bone=(threshold_hu, scale)`` optionally
+        steepening it above the threshold; see :mod:`fvr_numba.drr`.  Recorded in ``info``.
 
     Returns a :class:`Spectrum`.
     """
@@ -203,6 +209,8 @@ def prepare(
     sp = check_spacing(spacing)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be callable or None, got {progress!r}")
+    if units is not None or bone is not None:  # CT numbers -> HU + 1000 for DRRs (fvr_numba.drr)
+        arr, background = drr.prepare_volume(arr, units, bone, background)
     offset = background_value(arr, background)
     steps = 4.0 if shading else 2.0
 
@@ -232,6 +240,8 @@ def prepare(
     report(0.6, "marks")
     marks, thr = _marks(H, f_energy, tol_db, hd, radius)
     info = {"hd_max": hd, "threshold": thr, "small_weight": c_small}
+    if units is not None:
+        info.update(drr.spectrum_info(units, bone))
     Hg = None
     if shading:
         report(1.0, "gradient")

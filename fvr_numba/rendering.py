@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
 
+from . import drr as _drr
 from . import filters
 from ._jit import parallel_section
 from .kernels import image as KI
@@ -304,6 +305,8 @@ def render(
     adaptive: bool = True,
     stats: bool = False,
     clip: bool = False,
+    drr: bool = False,
+    mu_water=None,
 ):
     """Render one orthographic view as line integrals through the band-limited volume.
 
@@ -338,14 +341,23 @@ def render(
     of the volume itself is zero, and what the band-limited one has is ringing from content cut
     by the box's faces (the scan's first and last slices): a display choice, off by default so
     that the image stays the band-limited line integral defined above.
+
+    ``drr=True`` (a spectrum from ``prepare(units="hu")``) returns the physical radiograph
+    I/I0 = exp(-mu_water P / 1000) as float32 in (0, 1], P the line integral of HU + 1000 and
+    ``mu_water`` per unit length of the spacing (default :data:`fvr_numba.drr.DEFAULT_MU_WATER`,
+    water at 60 keV per mm); lights, ambient and depth cue are refused with it (see
+    :mod:`fvr_numba.drr`).
     """
     view, size, p, cen, c, lights = _check_common(
         spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview
     )
     if clip not in (False, True):
         raise TypeError(f"clip must be True or False, got {clip!r}")
+    mu = _drr.check(spec, drr, mu_water, depth_cue=c, ambient=ambient, lights=lights)
     plan = _plan(spec, view.matrix, size, p, cen, c, depth_cue_mode, ambient, lights)
     img, st = _execute(spec, plan, size, adaptive, _clip_edges(spec, view, p) if clip else None, p, cen)
+    if mu is not None:
+        img = _drr.transmission(img, mu)
     if stats:
         return img, st
     return img
@@ -421,16 +433,146 @@ def _paste(grid: np.ndarray, size, oy: int, ox: int) -> np.ndarray:
     return img
 
 
-def render_many(spec: Spectrum, views, size=None, **kw) -> np.ndarray:
-    """Render a batch of views (DRR-style) into one (N, My, Mx) or (N, My, Mx, 3) array."""
-    views = [as_view(v) for v in views]
-    if not views:
-        raise ValueError("views is empty")
+def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, progress=None, **kw):
+    """Render a batch of views into one (N, My, Mx) (or (N, My, Mx, 3)) float32 array, each
+    image bit for bit what :func:`render` returns for that view with the same options.
+
+    ``views``: a list of Views (or of what ``render`` takes as a view), or anything
+    :func:`fvr_numba.poses.as_matrices` takes -- (N, 3) angles in degrees, (N, 3, 3) rotation
+    matrices, a pose file path, a ``scipy.spatial.transform.Rotation``.  Every view and option
+    is checked before the first view is rendered.  ``**kw`` are :func:`render`'s options
+    (``drr=True, mu_water=...`` included; not ``stats``).
+
+    ``threads``: how many views are rendered at once (default: one per core, at most N).  The
+    kernels release the GIL and scipy's FFT does too, so one view's slice extraction, another's
+    inverse FFT and a third's per-view Python work overlap; each view's kernel still uses
+    Numba's threads.  On Numba's ``workqueue`` layer (not thread-safe) the kernels are
+    serialised and only the rest overlaps.
+
+    ``out``: where the images go, instead of a new array: an existing array of the right shape
+    and dtype float32 (numpy, a ``numpy.memmap``), or a zarr array (or anything with ``shape``,
+    ``dtype``, ``chunks`` and slice assignment), which is written whole chunks at a time along
+    the first axis as their views finish -- only the chunks in flight are held in memory, so N
+    may exceed it.  Returns ``out`` (or the new array).
+
+    ``progress``: ``callable(done, total)``, called from the rendering threads after each view.
+    """
+    import threading
+
+    from . import poses as _poses
+
     if kw.get("stats"):
         raise ValueError("render_many does not return stats; call render per view")
-    first = render(spec, views[0], size, **kw)
-    out = np.empty((len(views),) + first.shape, dtype=np.float32)
-    out[0] = first
-    for k, v in enumerate(views[1:], start=1):
-        out[k] = render(spec, v, size, **kw)
+    kw.pop("stats", None)
+    if isinstance(views, (np.ndarray, str)) or type(views).__name__ == "Rotation" or hasattr(views, "__fspath__"):
+        views = _poses.to_views(views)
+    else:
+        views = [as_view(v) for v in views]
+    if not views:
+        raise ValueError("views is empty")
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be callable(done, total) or None, got {progress!r}")
+    one, shape = _view_renderer(spec, views[0], size, kw)
+    n = len(views)
+    shape = (n,) + shape
+    if threads is None:
+        import os
+
+        threads = os.cpu_count() or 1
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    threads = int(min(threads, n))
+    if out is None:
+        out = np.empty(shape, dtype=np.float32)
+    if tuple(getattr(out, "shape", ())) != shape or np.dtype(getattr(out, "dtype", None)) != np.float32:
+        raise ValueError(f"out must be a float32 array of shape {shape}, got "
+                         f"{getattr(out, 'dtype', type(out).__name__)} {tuple(getattr(out, 'shape', ()))}")
+    direct = isinstance(out, np.ndarray)
+    block = n if direct else max(1, int((getattr(out, "chunks", None) or (64,))[0]))
+    lock = threading.Lock()
+    state = {"next": 0, "done": 0, "error": None}
+    pending = {}  # chunk index -> [buffer, views left] (chunked outputs only)
+
+    def store(k, img):
+        if direct:
+            out[k] = img
+            return
+        c = k // block
+        with lock:
+            if c not in pending:
+                pending[c] = [np.empty((min(block, n - c * block),) + shape[1:], np.float32), 0]
+            buf = pending[c]
+        buf[0][k - c * block] = img
+        with lock:
+            buf[1] += 1
+            full = buf[1] == len(buf[0])
+            if full:
+                del pending[c]
+        if full:
+            out[c * block:c * block + len(buf[0])] = buf[0]
+
+    def work():
+        while True:
+            with lock:
+                k = state["next"]
+                if k >= n or state["error"] is not None:
+                    return
+                state["next"] = k + 1
+            try:
+                store(k, one(views[k]))
+            except BaseException as exc:  # reported by the caller
+                with lock:
+                    state["error"] = state["error"] or exc
+                return
+            if progress is not None:
+                with lock:
+                    state["done"] += 1
+                    progress(state["done"], n)
+
+    if threads == 1:
+        work()
+    else:
+        pool = [threading.Thread(target=work, name=f"fvr-render-{i}", daemon=True) for i in range(threads)]
+        for t in pool:
+            t.start()
+        try:
+            for t in pool:
+                while t.is_alive():
+                    t.join(0.2)
+        except BaseException:
+            with lock:
+                state["error"] = state["error"] or KeyboardInterrupt()
+            for t in pool:
+                t.join()
+            raise
+    if state["error"] is not None:
+        raise state["error"]
     return out
+
+
+def _view_renderer(spec: Spectrum, view0, size, kw):
+    """One validation of ``render``'s options for a batch: returns (render_one(view) -> image,
+    the image shape), where render_one does what :func:`render` does after its checks."""
+    opts = dict(pixel_size=None, center=None, depth_cue=0.0, depth_cue_mode="linear", ambient=None,
+                lights=None, preview=False, adaptive=True, clip=False, drr=False, mu_water=None)
+    unknown = set(kw) - set(opts)
+    if unknown:
+        raise TypeError(f"unknown render options: {', '.join(sorted(unknown))}")
+    opts.update(kw)
+    _, size, p, cen, c, lights = _check_common(
+        spec, view0, size, opts["pixel_size"], opts["center"], opts["depth_cue"], opts["depth_cue_mode"],
+        opts["ambient"], opts["lights"], opts["preview"])
+    if opts["clip"] not in (False, True):
+        raise TypeError(f"clip must be True or False, got {opts['clip']!r}")
+    mu = _drr.check(spec, opts["drr"], opts["mu_water"], depth_cue=c, ambient=opts["ambient"], lights=lights)
+    ambient, mode, adaptive, clip = opts["ambient"], opts["depth_cue_mode"], opts["adaptive"], opts["clip"]
+    nch = 3 if (lights or ambient is not None) else 1
+
+    def one(view):
+        plan = _plan(spec, view.matrix, size, p, cen, c, mode, ambient, lights)
+        img, _ = _execute(spec, plan, size, adaptive, _clip_edges(spec, view, p) if clip else None, p, cen)
+        if mu is not None:
+            img = _drr.transmission(img, mu)
+        return img
+
+    return one, (size[0], size[1]) + ((3,) if nch == 3 else ())
