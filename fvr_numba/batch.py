@@ -1,0 +1,383 @@
+"""Batches of views on a Dask cluster, written to a zarr array chunk by chunk.
+
+    import fvr_numba as fvr
+    from fvr_numba import batch, poses
+    spec.save("head.fvr")
+    res = batch.render("head.fvr", poses.random_rotations(100_000, seed=0), out="views.zarr",
+                       client="tcp://scheduler:8786", chunk=64, size=256, drr=True)
+
+How it works:
+
+* The spectrum travels as a **path**, never as data: every worker process memory-maps the same
+  saved spectrum file once (a per-process cache keyed by path, mtime and size) and renders from
+  the page cache, which the processes of a node share.  The file (and the output) must be on a
+  filesystem every worker sees under the same path.
+* The poses are checked once on the client (finite, (N, 3) degrees or (N, 3, 3) proper
+  rotations; :mod:`fvr_numba.poses`) and go out in chunks of ``chunk`` views, one task per
+  chunk.  A task renders its views with :func:`fvr_numba.render_many` and writes them straight
+  into its chunk of the zarr array at ``out`` (shape (N, H, W) or (N, H, W, 3), float32, chunks
+  (chunk, H, W)); the client never receives images.
+* Completion is recorded per chunk by a marker file ``out/.fvr/done/<chunk>`` written only
+  after the chunk's data.  A re-run with the same spectrum, poses and options renders only the
+  chunks without a marker (a worker that died mid-write leaves none, so its chunk is redone);
+  Dask itself re-runs the tasks of a worker that dies (``distributed.scheduler.allowed-failures``)
+  and, with ``retries``, tasks that raise.  ``out/.fvr/poses.npy`` keeps the (N, 3, 3) poses
+  and the array's ``fvr_batch`` attribute a fingerprint of spectrum, poses and options, so a
+  re-run with anything else is refused instead of mixing images.
+* ``client``: ``None`` starts a LocalCluster of ``workers`` processes (one thread each) for the
+  call, a ``distributed.Client`` is used as it is, a string is a scheduler address
+  (``tcp://host:8786``), reached within ``timeout`` seconds or refused.
+
+Everything that can be checked is checked before any work starts and before anything is
+written: the spectrum file, the poses, the view options, an existing output's shape, chunks and
+fingerprint, and the scheduler's address.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import struct
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import poses as _poses
+from .spectrum import MAGIC, Spectrum, SpectrumFileError
+from .view import View
+
+DEFAULT_CHUNK = 64
+_MARKERS = Path(".fvr") / "done"
+_POSES = Path(".fvr") / "poses.npy"
+_ATTR = "fvr_batch"
+
+
+class BatchError(RuntimeError):
+    """Some chunks of a batch failed; the others are written and marked.  ``result`` holds the
+    :class:`BatchResult`; a re-run renders only the missing chunks."""
+
+    def __init__(self, message, result):
+        super().__init__(message)
+        self.result = result
+
+
+class SchedulerUnreachable(ConnectionError):
+    """The Dask scheduler at the given address did not answer within the timeout."""
+
+
+@dataclass
+class BatchResult:
+    path: Path
+    shape: tuple
+    chunk: int
+    chunks_total: int
+    chunks_skipped: int  # already written by an earlier run
+    chunks_rendered: int = 0
+    chunks_failed: list = field(default_factory=list)
+    views_rendered: int = 0
+    seconds: float = 0.0
+    tasks: list = field(default_factory=list)  # what each task reported (timings, worker pid)
+
+    @property
+    def views_per_second(self) -> float:
+        return self.views_rendered / self.seconds if self.seconds > 0 else float("nan")
+
+
+# ---------------------------------------------------------------------------- worker side
+_SPECTRA: dict = {}  # per worker process: (path, mtime_ns, size) -> Spectrum (memory-mapped)
+
+
+def spectrum_identity(path) -> str:
+    """A digest of a spectrum file's header (shape, parameters and the CRC-32 of every array):
+    equal for equal files, without reading the arrays."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            if fh.read(len(MAGIC)) != MAGIC:
+                raise SpectrumFileError(f"{p.name}: not a fvr-numba spectrum file")
+            (hlen,) = struct.unpack("<Q", fh.read(8))
+            if hlen > 1 << 20:
+                raise SpectrumFileError(f"{p.name}: header too large")
+            head = fh.read(hlen)
+    except (OSError, struct.error) as exc:
+        raise SpectrumFileError(f"{p.name}: unreadable spectrum file ({exc})") from None
+    return hashlib.sha256(head).hexdigest()
+
+
+def cached_spectrum(path, identity: str | None = None) -> tuple[Spectrum, bool]:
+    """(the memory-mapped spectrum at ``path``, whether this call loaded it): loaded and its
+    checksums verified once per process, again only when the file's mtime or size changes.
+    With ``identity`` the file must still be the one the batch was started with."""
+    p = str(Path(path).resolve())
+    st = os.stat(p)
+    key = (p, st.st_mtime_ns, st.st_size)
+    spec = _SPECTRA.get(key)
+    if spec is not None:
+        return spec, False
+    if identity is not None and spectrum_identity(p) != identity:
+        raise SpectrumFileError(f"{Path(p).name} changed since the batch was started")
+    spec = Spectrum.load(p, mmap=True, verify=True)
+    for k in [k for k in _SPECTRA if k[0] == p]:
+        del _SPECTRA[k]  # an older version of the same file
+    _SPECTRA[key] = spec
+    return spec, True
+
+
+def _render_chunk(task: dict) -> dict:
+    """One task: render views c0..c1 of the batch and write them into the output's chunk,
+    then the chunk's completion marker."""
+    import zarr
+
+    from .rendering import render_many
+
+    t0 = time.perf_counter()
+    hook = task.get("hook")
+    c = task["chunk"]
+    if hook is not None:
+        hook(c, "start")
+    spec, loaded = cached_spectrum(task["spectrum"], task["identity"])
+    t1 = time.perf_counter()
+    views = [View._from_checked(r) for r in task["matrices"]]
+    imgs = render_many(spec, views, task["size"], threads=task["threads"], **task["options"])
+    t2 = time.perf_counter()
+    arr = zarr.open_array(store=task["out"], mode="r+")
+    arr[task["c0"]:task["c0"] + len(views)] = imgs
+    t3 = time.perf_counter()
+    if hook is not None:
+        hook(c, "written")
+    info = {"chunk": c, "views": len(views), "load_s": t1 - t0, "render_s": t2 - t1, "write_s": t3 - t2,
+            "loaded_spectrum": loaded,
+            "pid": os.getpid(), "host": socket.gethostname()}
+    _write_marker(Path(task["out"]), c, info)
+    info["total_s"] = time.perf_counter() - t0
+    return info
+
+
+def _write_marker(out: Path, c: int, info: dict) -> None:
+    d = out / _MARKERS
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{c}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(info))
+    os.replace(tmp, d / str(c))
+
+
+def done_chunks(out) -> set:
+    """Indices of the chunks of the batch output at ``out`` whose completion marker exists."""
+    d = Path(out) / _MARKERS
+    if not d.is_dir():
+        return set()
+    return {int(f.name) for f in d.iterdir() if f.name.isdigit()}
+
+
+# ---------------------------------------------------------------------------- client side
+def _options_key(options: dict) -> str:
+    """A deterministic text of the view options (Lights and tuples by repr)."""
+    def norm(v):
+        if isinstance(v, (list, tuple)):
+            return [norm(x) for x in v]
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        if isinstance(v, (np.floating, np.integer)):
+            return v.item()
+        if isinstance(v, (str, int, float, bool)) or v is None:
+            return v
+        return repr(v)
+
+    return json.dumps({k: norm(options[k]) for k in sorted(options)}, sort_keys=True)
+
+
+def _count(name, v, lo=1) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    return int(v)
+
+
+def _existing(out: Path, shape, chunk, fingerprint):
+    """Check an existing output against this batch; returns its chunk length along axis 0."""
+    import zarr
+
+    try:
+        arr = zarr.open_array(store=str(out), mode="r")
+    except Exception as exc:  # zarr raises several kinds for "not an array here"
+        raise ValueError(f"{out} exists and is not a zarr array ({type(exc).__name__}: {exc}); "
+                         f"choose another output or remove it") from None
+    if tuple(arr.shape) != tuple(shape) or np.dtype(arr.dtype) != np.float32:
+        raise ValueError(f"{out} exists with shape {tuple(arr.shape)} {arr.dtype}; this batch needs "
+                         f"{tuple(shape)} float32: choose another output or pass overwrite=True")
+    if chunk is not None and arr.chunks[0] != chunk:
+        raise ValueError(f"{out} exists with chunks of {arr.chunks[0]} views, not {chunk}: pass chunk=None "
+                         f"(or {arr.chunks[0]}) to continue it")
+    old = (arr.attrs.get(_ATTR) or {}).get("fingerprint")
+    if old != fingerprint:
+        raise ValueError(f"{out} exists but was written for another spectrum, other poses or other view "
+                         f"options: choose another output or pass overwrite=True")
+    return int(arr.chunks[0])
+
+
+def _connect(client, workers, timeout):
+    """-> (client, things to close afterwards)."""
+    from distributed import Client, LocalCluster
+
+    if client is None:
+        import logging
+
+        n = _count("workers", workers) if workers is not None else (os.cpu_count() or 1)
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+        c = Client(cluster)
+        return c, [c, cluster]
+    if isinstance(client, str):
+        try:
+            c = Client(client, timeout=timeout)
+        except (OSError, TimeoutError) as exc:
+            raise SchedulerUnreachable(f"cannot reach the Dask scheduler at {client} within {timeout:g} s "
+                                       f"({type(exc).__name__}: {exc})") from None
+        return c, [c]
+    if isinstance(client, Client):
+        return client, []
+    raise TypeError(f"client must be None, a distributed.Client or a scheduler address, got {type(client).__name__}")
+
+
+def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, size=None, workers=None,
+           timeout: float = 10.0, retries: int = 1, progress=True, threads: int = 1, overwrite: bool = False,
+           compressors=None, _hook=None, **view_options) -> BatchResult:
+    """Render every pose of ``poses`` from the spectrum file ``spectrum_path`` on a Dask cluster
+    into the zarr array ``out``; returns a :class:`BatchResult` (counts and timings).
+
+    ``poses``: anything :func:`fvr_numba.poses.as_matrices` takes (a pose file, (N, 3) degrees,
+    (N, 3, 3) matrices, Views, a scipy Rotation).  ``size`` and ``**view_options`` are those of
+    :func:`fvr_numba.render` (``pixel_size``, ``center``, ``depth_cue``, ``ambient``, ``lights``,
+    ``preview``, ``clip``, ``drr``, ``mu_water``, ...).  ``chunk``: views per task and per zarr
+    chunk (default 64, or the existing output's).  ``threads``: :func:`render_many` threads per
+    task.  ``retries``: re-runs of a task that raised.  ``progress``: True prints a counter to
+    stderr, a callable gets (chunks done, chunks to do).  ``compressors``: zarr's (default none:
+    raw float32 chunks).  ``overwrite=True`` replaces an output of another batch.
+
+    Raises ``ValueError``/``TypeError`` for bad input, :class:`SchedulerUnreachable`, or
+    :class:`BatchError` when some chunks failed (the rest are written; run again to finish).
+    """
+    import shutil
+
+    import zarr
+
+    from .rendering import _view_renderer
+
+    t_start = time.perf_counter()
+    sp = Path(spectrum_path)
+    if not sp.is_file():
+        raise ValueError(f"no such spectrum file: {sp}")
+    sp = sp.resolve()
+    identity = spectrum_identity(sp)
+    spec = Spectrum.load(sp, mmap=True, verify=False)  # the header and geometry; no data read
+    R = _poses.as_matrices(poses)
+    if chunk is not None:
+        chunk = _count("chunk", chunk)
+    threads = _count("threads", threads)
+    retries = _count("retries", retries, lo=0)
+    if progress not in (True, False, None) and not callable(progress):
+        raise TypeError(f"progress must be True, False or callable(done, total), got {progress!r}")
+    _, img_shape = _view_renderer(spec, View._from_checked(R[0]), size, dict(view_options))
+    shape = (len(R),) + img_shape
+    out = Path(out)
+    fingerprint = hashlib.sha256(
+        b"\0".join([identity.encode(), np.ascontiguousarray(R).tobytes(), repr(shape).encode(),
+                    _options_key(dict(view_options, size=size)).encode()])).hexdigest()
+    fresh = True
+    if out.exists() and not overwrite:
+        chunk = _existing(out, shape, chunk, fingerprint)
+        fresh = False
+    chunk = chunk or DEFAULT_CHUNK
+    n_chunks = -(-len(R) // chunk)
+    done = set() if fresh else done_chunks(out) & set(range(n_chunks))
+    todo = [c for c in range(n_chunks) if c not in done]
+    result = BatchResult(path=out, shape=shape, chunk=chunk, chunks_total=n_chunks, chunks_skipped=len(done))
+    if not todo:
+        result.seconds = time.perf_counter() - t_start
+        return result
+
+    cl, closers = _connect(client, workers, timeout)
+    try:
+        if fresh:
+            if out.exists():
+                shutil.rmtree(out) if out.is_dir() else out.unlink()
+            zarr.create_array(store=str(out), shape=shape, chunks=(chunk,) + img_shape, dtype="float32",
+                              compressors=compressors, fill_value=0.0, zarr_format=3,
+                              attributes={_ATTR: {"fingerprint": fingerprint, "spectrum": str(sp), "views": len(R),
+                                                  "chunk": chunk, "options": json.loads(_options_key(
+                                                      dict(view_options, size=size)))}})
+            (out / _POSES).parent.mkdir(parents=True, exist_ok=True)
+            np.save(out / _POSES, R)
+        token = uuid.uuid4().hex[:8]
+        futures = {}
+        for c in todo:
+            c0 = c * chunk
+            task = {"chunk": c, "c0": c0, "matrices": R[c0:c0 + chunk], "spectrum": str(sp), "identity": identity,
+                    "out": str(out.resolve()), "size": size, "threads": threads, "options": dict(view_options),
+                    "hook": _hook}
+            f = cl.submit(_render_chunk, task, key=f"fvr-chunk-{token}-{c}", retries=retries, pure=False)
+            futures[f] = c
+        _gather(futures, result, progress, t_start)
+    except BaseException:
+        for f in list(locals().get("futures", {})):
+            f.cancel()
+        raise
+    finally:
+        for obj in closers:
+            try:
+                obj.close()
+            except Exception:  # pragma: no cover - closing a dead cluster
+                pass
+    result.seconds = time.perf_counter() - t_start
+    if result.chunks_failed:
+        c, err = result.chunks_failed[0]
+        raise BatchError(f"{len(result.chunks_failed)} of {len(todo)} chunks failed (first: chunk {c}: {err}); the "
+                         f"other {result.chunks_rendered} are written -- run again to render the missing ones", result)
+    return result
+
+
+def _gather(futures: dict, result: BatchResult, progress, t0: float) -> None:
+    from distributed import as_completed
+
+    total = len(futures)
+    k = 0
+    for f in as_completed(list(futures)):
+        c = futures[f]
+        k += 1
+        if f.status == "finished":
+            info = f.result()
+            result.tasks.append(info)
+            result.chunks_rendered += 1
+            result.views_rendered += info["views"]
+        else:
+            try:
+                exc = f.exception()
+            except Exception as e:  # cancelled
+                exc = e
+            result.chunks_failed.append((c, f"{type(exc).__name__}: {exc}"))
+        f.release()
+        if callable(progress):
+            progress(k, total)
+        elif progress:
+            _bar(k, total, result.views_rendered, time.perf_counter() - t0)
+
+
+def _bar(i: int, n: int, views: int, dt: float, out=sys.stderr) -> None:
+    width = 30
+    done = int(width * i / n)
+    out.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} chunks, {views} views, {views / max(dt, 1e-9):.0f} views/s")
+    if i == n:
+        out.write("\n")
+    out.flush()
+
+
+def open_views(out):
+    """The batch output at ``out`` as (zarr array of images, (N, 3, 3) poses, set of done chunks)."""
+    import zarr
+
+    out = Path(out)
+    return zarr.open_array(store=str(out), mode="r"), np.load(out / _POSES), done_chunks(out)
