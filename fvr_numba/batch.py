@@ -381,3 +381,86 @@ def open_views(out):
 
     out = Path(out)
     return zarr.open_array(store=str(out), mode="r"), np.load(out / _POSES), done_chunks(out)
+
+
+# ---------------------------------------------------------------------------- helpers of `fvr batch`
+def is_spectrum_file(path) -> bool:
+    """True when ``path`` is a saved spectrum (by its magic bytes, whatever its suffix)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
+def spectrum_for(volume_path, out, load, *, quality="balanced", shading=False, units=None, bone=None,
+                 spacing=None, log=None) -> Path:
+    """The spectrum file a batch of ``volume_path`` renders from: ``volume_path`` itself when it
+    is a spectrum, else ``<out without suffix>.fvr`` beside the output, prepared now from
+    ``load()`` -> (volume, meta) unless a spectrum of the same file (path, size, mtime) with the
+    same settings is there already (its ``info["source"]`` says so)."""
+    import fvr_numba as fvr
+
+    if volume_path != "demo" and is_spectrum_file(volume_path):
+        return Path(volume_path)
+    target = Path(out).with_suffix(".fvr")
+    if volume_path == "demo":
+        src = {"path": "demo"}
+    else:
+        st = Path(volume_path).stat()
+        src = {"path": str(Path(volume_path).resolve()), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
+    src.update(quality=quality, shading=bool(shading), units=units, bone=None if bone is None else list(bone),
+               spacing=None if spacing is None else list(spacing))
+    if target.is_file() and is_spectrum_file(target):
+        try:
+            old = Spectrum.load(target, mmap=True, verify=False).info.get("source")
+        except SpectrumFileError:
+            old = None
+        if old == src:
+            if log:
+                log(f"{target}: reusing the spectrum prepared from this volume")
+            return target
+    vol, meta = load()
+    sp = tuple(spacing) if spacing is not None else tuple(meta.get("spacing", (1.0, 1.0, 1.0)))
+    t0 = time.perf_counter()
+    spec = fvr.prepare(vol, quality=quality, shading=shading, spacing=sp, units=units, bone=bone)
+    spec.info["source"] = src
+    spec.save(target)
+    if log:
+        log(f"{target}: prepared {'x'.join(map(str, vol.shape))} in {time.perf_counter() - t0:.1f} s")
+    return target
+
+
+def export_frames(out, *, png_dir=None, gif=None, fps=12.0, display=None, max_gif_frames=3600) -> dict:
+    """Write a finished batch's views as 8-bit PNGs (``png_dir/view_000000.png``, ...) and/or an
+    animated GIF, all with one display window (the automatic window of the first chunk unless
+    ``display["window"]`` says otherwise), reading the output chunk by chunk."""
+    from . import imaging
+
+    arr = open_views(out)[0]
+    n = arr.shape[0]
+    display = dict(display or {})
+    step = max(1, int(arr.chunks[0]))
+    first = np.asarray(arr[:min(step, n)])
+    if display.get("window", "auto") == "auto":
+        display["window"] = imaging.auto_window(first)
+    written = {"png": 0, "gif": 0, "window": display["window"]}
+    if gif is not None and n > max_gif_frames:
+        raise ValueError(f"a GIF holds at most {max_gif_frames} frames, the batch has {n}")
+    frames = []
+    if png_dir is not None:
+        Path(png_dir).mkdir(parents=True, exist_ok=True)
+    digits = max(6, len(str(n - 1)))
+    for c0 in range(0, n, step):
+        block = first if c0 == 0 else np.asarray(arr[c0:c0 + step])
+        for k, img in enumerate(block):
+            px = imaging.to_uint8(img, **display)[0]
+            if png_dir is not None:
+                (Path(png_dir) / f"view_{c0 + k:0{digits}d}.png").write_bytes(imaging.encode(px, "png"))
+                written["png"] += 1
+            if gif is not None:
+                frames.append(px)
+    if gif is not None:
+        Path(gif).write_bytes(imaging.gif_bytes(frames, duration_ms=int(round(1000 / fps))))
+        written["gif"] = len(frames)
+    return written

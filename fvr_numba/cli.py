@@ -5,6 +5,7 @@
                                   --ambient A --light right:red ...]
     fvr turntable VOLUME -n 36 -o turn.gif
     fvr info VOLUME
+    fvr batch VOLUME_OR_SPECTRUM (--poses FILE | --orbit N | --random N) -o views.zarr
 
 VOLUME is a file in any format the service accepts (.npy, .npz, .nrrd, .raw with --shape,
 .nii/.nii.gz, .mrc, a multi-page .tif, a .zip of DICOM slices, a .zip/.tar(.gz) of image or raw
@@ -273,7 +274,94 @@ def build_parser() -> argparse.ArgumentParser:
     _volume_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_info)
+    _add_batch_parser(sub)
     return ap
+
+
+# ---------------------------------------------------------------------------- fvr batch
+def _add_batch_parser(sub) -> None:
+    """``fvr batch``: many views on a Dask cluster (or a local one) into a zarr array."""
+    p = sub.add_parser("batch", help="render many views (a pose file, an orbit, random rotations) into a zarr "
+                                     "array, on a Dask cluster or local worker processes")
+    p.description = ("VOLUME is a volume file, 'demo', or a spectrum file (.fvr, e.g. a service data dir's <id>.fvr); "
+                     "a volume is prepared first to <output without suffix>.fvr beside the output.")
+    _volume_args(p)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--poses", help="a pose file: .npy of (N,3) degrees or (N,3,3) matrices, or .csv azimuth,elevation,roll")
+    g.add_argument("--orbit", type=int, metavar="N", help="N views turning about --orbit-axis (from --azimuth, at --elevation)")
+    g.add_argument("--random", type=int, metavar="N", help="N rotations uniform on SO(3) (--seed)")
+    g.add_argument("--fibonacci", type=int, metavar="N", help="N view directions evenly over the sphere")
+    p.add_argument("--orbit-axis", default="y", choices=["x", "y", "z"], help="world axis of --orbit (default y)")
+    p.add_argument("--seed", type=int, default=0, help="seed of --random (default 0)")
+    p.add_argument("-o", "--output", required=True, help="the zarr array to write (e.g. views.zarr)")
+    p.add_argument("--chunk", type=int, help="views per task and per zarr chunk (default 64)")
+    p.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786); default: local worker processes")
+    p.add_argument("--workers", type=int, help="local worker processes (default: one per core)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to reach --scheduler (default 10)")
+    p.add_argument("--drr", action="store_true", help="physical DRR I/I0 from a CT in HU (prepares with units=hu)")
+    p.add_argument("--mu-water", type=float, help="DRR: water's attenuation per mm (default 0.02059, 60 keV)")
+    p.add_argument("--kev", type=float, help="DRR: mu_water of water at this energy (30..200 keV, NIST table)")
+    p.add_argument("--bone", help="DRR: threshold_hu,scale: HU above the threshold count scale times")
+    p.add_argument("--png-dir", help="also write every view as an 8-bit PNG here (one window for all)")
+    p.add_argument("--gif", help="also write the views as an animated GIF")
+    p.add_argument("--fps", type=float, default=12.0, help="GIF frames per second")
+    p.add_argument("--overwrite", action="store_true", help="replace an output written by another batch")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress counter")
+    _view_args(p)
+    p.set_defaults(func=cmd_batch)
+
+
+def cmd_batch(args) -> int:
+    from . import batch, drr, poses
+
+    if args.mu_water is not None and args.kev is not None:
+        raise ValueError("give --mu-water or --kev, not both")
+    if (args.mu_water is not None or args.kev is not None or args.bone) and not args.drr:
+        raise ValueError("--mu-water, --kev and --bone need --drr")
+    bone = None
+    if args.bone:
+        try:
+            bone = tuple(float(v) for v in args.bone.split(","))
+        except ValueError:
+            bone = ()
+        if len(bone) != 2:
+            raise ValueError(f"--bone must be threshold_hu,scale, got {args.bone!r}")
+    if args.poses:
+        R = poses.load_poses(args.poses)
+    elif args.orbit is not None:
+        R = poses.orbit(args.orbit, args.elevation, args.orbit_axis, roll=args.roll, start=args.azimuth)
+    elif args.random is not None:
+        R = poses.random_rotations(args.random, seed=args.seed)
+    else:
+        R = poses.fibonacci_sphere(args.fibonacci, roll=args.roll)
+    kw = _render_kw(args)
+    if args.drr:
+        kw.update(drr=True, mu_water=drr.mu_water_at(args.kev) if args.kev is not None else args.mu_water)
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    spacing = None
+    if args.voxel_units:
+        spacing = (1.0, 1.0, 1.0)
+    elif args.spacing:
+        from . import io as fio
+
+        spacing = fio.parse_spacing(args.spacing)
+    out = Path(args.output)
+    path = batch.spectrum_for(args.volume, out, lambda: _load(args), quality=args.quality,
+                              shading=bool(kw["lights"]), units="hu" if args.drr else None, bone=bone,
+                              spacing=spacing, log=log)
+    import fvr_numba as fvr
+
+    size, pixel, center = _geometry(fvr.Spectrum.load(path, mmap=True, verify=False), args)
+    client = args.scheduler
+    res = batch.render(path, R, out, client=client, workers=args.workers, timeout=args.timeout, chunk=args.chunk,
+                       size=size, pixel_size=pixel, center=center, progress=not args.quiet,
+                       overwrite=args.overwrite, **kw)
+    log(f"{out}: {res.shape[0]} views {res.shape[2]}x{res.shape[1]}, {res.chunks_rendered} chunks rendered, "
+        f"{res.chunks_skipped} already there, {res.seconds:.1f} s ({res.views_per_second:.0f} views/s)")
+    if args.png_dir or args.gif:
+        w = batch.export_frames(out, png_dir=args.png_dir, gif=args.gif, fps=args.fps, display=_display_kw(args))
+        log(f"wrote {w['png']} PNGs, a GIF of {w['gif']} frames (window {w['window'][0]:.4g},{w['window'][1]:.4g})")
+    return 0
 
 
 def _version() -> str:
