@@ -227,7 +227,7 @@ def _connect(client, workers, timeout):
         import logging
 
         n = _count("workers", workers) if workers is not None else (os.cpu_count() or 1)
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR)
         c = Client(cluster)
         return c, [c, cluster]

@@ -61,6 +61,8 @@ BONE_THRESHOLD_HU = 200.0
 def mu_water_at(kev) -> float:
     """mu of water per mm at ``kev`` (30..200), log-log interpolated in :data:`MU_WATER_PER_MM`."""
     e = check_real("kev", kev, lo=min(MU_WATER_PER_MM), hi=max(MU_WATER_PER_MM))
+    if e in MU_WATER_PER_MM:
+        return MU_WATER_PER_MM[e]
     ks = sorted(MU_WATER_PER_MM)
     for lo, hi in zip(ks, ks[1:]):
         if lo <= e <= hi:

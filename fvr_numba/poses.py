@@ -191,20 +191,20 @@ def _unit_axis(axis) -> np.ndarray:
 
 
 def orbit(n: int, elevation: float = 0.0, axis="y", *, roll: float = 0.0, start: float = 0.0,
-          stop: float = 360.0) -> np.ndarray:
+          turn: float = 360.0) -> np.ndarray:
     """n poses turning about a world axis in equal steps: a turntable / C-arm orbit.
 
-    With ``axis="y"`` (default) pose k is ``View(start + k (stop - start) / n, elevation, roll)``:
+    With ``axis="y"`` (default) pose k is ``View(start + k turn / n, elevation, roll)``:
     the viewing direction circles the world y axis (numpy axis 1) at ``elevation`` degrees out of
     the x-z plane; pose 0 looks down +z (``volume.sum(axis=0)`` at elevation 0), the pose a
     quarter turn later (azimuth 90) down +x (``volume.sum(axis=2)``).  For another axis
     (``"x"``, ``"z"`` or any 3-vector a) the same orbit is carried by the rotation that takes
     world y to a along the shortest arc (about y x a), so the view direction circles a.
-    ``stop`` is excluded (a full turn has no repeated frame).
+    ``turn`` is the arc covered, excluded at its end (a full turn repeats no frame).
     """
     n = _count(n)
-    el, rl, a0, a1 = (_finite(k, v) for k, v in (("elevation", elevation), ("roll", roll), ("start", start), ("stop", stop)))
-    az = a0 + (a1 - a0) * np.arange(n) / n
+    el, rl, a0, arc = (_finite(k, v) for k, v in (("elevation", elevation), ("roll", roll), ("start", start), ("turn", turn)))
+    az = a0 + arc * np.arange(n) / n
     R = angles_to_matrices(np.stack([az, np.full(n, el), np.full(n, rl)], axis=1))
     a = _unit_axis(axis)
     y = np.array([0.0, 1.0, 0.0])
