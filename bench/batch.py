@@ -1,0 +1,342 @@
+"""Batches of views: render_many in threads against the loop of render, Dask workers, and a
+throughput model checked against both.
+
+    python -m bench.batch [--quick] [--out DIR] [--no-results] [--max-wait S]
+
+1. In process, the 256^3 MRI head (``../shared/data``), preset ``balanced``, views fitted to the
+   image (the volume's diagonal spans it, as ``fvr batch`` and the service do): views/s of the
+   loop ``[render(v) for v in views]`` and of ``render_many(threads=1, 2)``, alternated round by
+   round, at 256^2 and 512^2, plain and shaded (depth cue 0.5 + ambient 0.15 + 3 lights); and where a
+   view's time goes (per-view Python plan, slice kernel, inverse FFT, the rest), from the loop.
+2. Dask (LocalCluster, worker processes, one thread each): views/s of a 256^2 batch into zarr
+   with 1 and 2 workers (with Numba's kernels on 1 thread per worker, and on the default 2),
+   against ``render_many`` in process into the same zarr layout; per-chunk overhead (the
+   workers' wall time not spent in tasks) and a no-op task's round trip.
+3. The model: a worker renders r views/s on one core and pays o seconds per chunk outside its
+   task, so k workers give k * c / (c / r + o) views/s (c views per chunk) until the output's
+   write bandwidth (bytes per view x views/s) or the scheduler's task rate binds; each node
+   reads the spectrum file once (page cache, shared by its worker processes).  Checked against
+   the 2-worker run, then applied on paper to 100 workers, 10^6 views at 256^2 of a 400^3 map
+   (its per-core rate measured here on a 400^3 volume).
+
+Writes ``bench/out/batch.json`` and ``batch.md`` and appends the table to ``bench/RESULTS.md``
+(not with ``--quick``, whose 24^3 phantom and small counts only smoke-test the code).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench import common
+import fvr_numba as fvr
+from fvr_numba import batch, poses, rendering
+from fvr_numba.preparation import _padded_len
+from fvr_numba import filters, layout
+
+COMMAND = "python -m bench.batch"
+LIGHTS = [
+    fvr.Light(direction=(1.0, 0.0, 0.0), color=(1.0, 0.15, 0.15)),
+    fvr.Light(direction=(-0.5, 0.866, 0.0), color=(0.15, 1.0, 0.15)),
+    fvr.Light(direction=(-0.5, -0.866, 0.0), color=(0.15, 0.15, 1.0)),
+]
+SHADED = dict(depth_cue=0.5, ambient=0.15, lights=LIGHTS)
+
+
+def fit_pixel(spec, size: int) -> float:
+    """The pixel size at which the volume's physical diagonal spans ``size`` pixels."""
+    p0 = min(spec.spacing)
+    return p0 * max(fvr.default_size(spec.shape, p0, spec.spacing)) / size
+
+
+# ---------------------------------------------------------------------------- 1. in process
+def in_process(spec, sizes, counts, rounds, quick):
+    rows = []
+    for size, n in zip(sizes, counts):
+        views = fvr.View.from_matrix(poses.random_rotations(n, seed=size))
+        for mode, kw in (("plain", {}), ("shaded", SHADED)):
+            kw = dict(kw, pixel_size=fit_pixel(spec, size))
+            fvr.render_many(spec, views[:4], size, threads=2, **kw)  # compiled, warm
+
+            def loop():
+                for v in views:
+                    fvr.render(spec, v, size, **kw)
+
+            fns = {"loop": loop,
+                   "threads=1": lambda: fvr.render_many(spec, views, size, threads=1, **kw),
+                   "threads=2": lambda: fvr.render_many(spec, views, size, threads=2, **kw)}
+            ts = common.alternate(fns, rounds)
+            row = {"size": size, "mode": mode, "views": n}
+            for k, t in ts.items():
+                row[k] = n / float(np.median(t))
+            row["speedup_2"] = row["threads=2"] / row["loop"]
+            row.update(breakdown(spec, views[: min(n, 32)], size, kw))
+            rows.append(row)
+            print(f"  {size}^2 {mode}: loop {row['loop']:.0f}, threads=1 {row['threads=1']:.0f}, threads=2 "
+                  f"{row['threads=2']:.0f} views/s ({row['speedup_2']:.2f}x)", flush=True)
+    return rows
+
+
+def breakdown(spec, views, size, kw):
+    """ms per view of the loop in: the per-view plan (Python/numpy), the slice kernel, the
+    inverse FFT, and the rest (checks, accumulation, paste, clip), timed by wrapping them."""
+    acc = {"plan": 0.0, "kernel": 0.0, "fft": 0.0}
+    orig_plan, orig_ks, orig_fft = rendering._plan, rendering.KS, rendering.sfft
+
+    def timed(name, fn):
+        def w(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[name] += time.perf_counter() - t
+        return w
+
+    class _KS:
+        _extract = staticmethod(timed("kernel", orig_ks._extract))
+
+    class _FFT:
+        irfft2 = staticmethod(timed("fft", orig_fft.irfft2))
+
+    rendering._plan, rendering.KS, rendering.sfft = timed("plan", orig_plan), _KS, _FFT
+    try:
+        t = time.perf_counter()
+        for v in views:
+            fvr.render(spec, v, size, **kw)
+        total = time.perf_counter() - t
+    finally:
+        rendering._plan, rendering.KS, rendering.sfft = orig_plan, orig_ks, orig_fft
+    n = len(views)
+    out = {f"ms_{k}": 1e3 * acc[k] / n for k in acc}
+    out["ms_total"] = 1e3 * total / n
+    out["ms_rest"] = out["ms_total"] - sum(out[f"ms_{k}"] for k in acc)
+    return out
+
+
+# ---------------------------------------------------------------------------- 2. Dask
+def _noop(i):
+    return i
+
+
+def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
+    from distributed import Client, LocalCluster
+
+    R = poses.random_rotations(n, seed=1)
+    pix = fit_pixel(spec, size)
+    rows = []
+    # in process, into the same zarr layout (render_many writes whole chunks as they finish)
+    import zarr
+
+    for th in (1, 2):
+        z = zarr.create_array(store=str(tmp / f"inproc{th}.zarr"), shape=(n, size, size), chunks=(chunk, size, size),
+                              dtype="float32", compressors=None, fill_value=0.0)
+        fvr.render_many(spec, R[:chunk], size, pixel_size=pix, threads=th)
+        t = time.perf_counter()
+        fvr.render_many(spec, R, size, pixel_size=pix, threads=th, out=z)
+        dt = time.perf_counter() - t
+        rows.append({"config": f"in process, render_many threads={th} -> zarr", "workers": 0, "views_per_s": n / dt,
+                     "wall_s": dt})
+        print(f"  in process threads={th}: {n / dt:.0f} views/s", flush=True)
+    for k, numba_threads in configs:
+        env = {"NUMBA_NUM_THREADS": str(numba_threads)} if numba_threads else {}
+        cluster = LocalCluster(n_workers=k, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.ERROR, env=env)
+        client = Client(cluster)
+        try:
+            # warm: every worker loads the kernels and maps the spectrum before the timed batch
+            batch.render(spec_path, R[: 2 * k * chunk], tmp / f"warm{k}{numba_threads}.zarr", client=client, chunk=chunk,
+                         size=size, pixel_size=pix, progress=False)
+            t = time.perf_counter()
+            m = 200
+            client.gather(client.map(_noop, range(m), pure=False))
+            noop_ms = 1e3 * (time.perf_counter() - t) / m
+            res = batch.render(spec_path, R, tmp / f"dask{k}{numba_threads}.zarr", client=client, chunk=chunk, size=size,
+                               pixel_size=pix, progress=False)
+        finally:
+            client.close()
+            cluster.close()
+        tasks = res.tasks
+        busy = sum(t["total_s"] for t in tasks)
+        nc = len(tasks)
+        row = {"config": f"Dask, {k} worker{'s' if k > 1 else ''} x 1 thread, Numba threads "
+                         f"{numba_threads or 'default (' + str(os.cpu_count()) + ')'}",
+               "workers": k, "numba_threads": numba_threads or os.cpu_count(), "views_per_s": res.views_per_second,
+               "wall_s": res.seconds, "chunks": nc, "task_views_per_s": sum(t["views"] for t in tasks) / busy * 1.0,
+               "render_s_per_chunk": float(np.mean([t["render_s"] for t in tasks])),
+               "write_s_per_chunk": float(np.mean([t["write_s"] for t in tasks])),
+               "load_s_per_chunk": float(np.mean([t["load_s"] for t in tasks])),
+               "overhead_s_per_chunk": max(0.0, (res.seconds * k - busy) / nc), "noop_task_ms": noop_ms,
+               "spectrum_loads": int(sum(t["loaded_spectrum"] for t in tasks))}
+        rows.append(row)
+        print(f"  {row['config']}: {row['views_per_s']:.0f} views/s, overhead {1e3 * row['overhead_s_per_chunk']:.0f} "
+              f"ms/chunk, no-op task {noop_ms:.1f} ms", flush=True)
+    return rows
+
+
+# ---------------------------------------------------------------------------- 3. model
+def per_core_rate(spec, size, n):
+    """Views/s of one core: the loop of render with Numba on one thread."""
+    import numba
+
+    views = fvr.View.from_matrix(poses.random_rotations(n, seed=3))
+    pix = fit_pixel(spec, size)
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        fvr.render(spec, views[0], size, pixel_size=pix)
+        t = time.perf_counter()
+        for v in views:
+            fvr.render(spec, v, size, pixel_size=pix)
+        return n / (time.perf_counter() - t)
+    finally:
+        numba.set_num_threads(old)
+
+
+def spectrum_bytes(n: int, quality: str = "balanced", shading: bool = False) -> int:
+    """The stored bytes of an n^3 volume's float16 spectrum (what a node reads once)."""
+    flt = filters.make_filter(quality)
+    N = _padded_len(n, flt.sigma)
+    b = (N * N * (N + layout.halo_for(flt.width)) + layout.LANES) * 2
+    return b * (2 if shading else 1)
+
+
+def model(r_core, overhead, chunk, k):
+    return k * chunk / (chunk / r_core + overhead)
+
+
+def paper(r400, overhead, chunk=64, workers=100, views=10**6, size=256, n=400, cores_per_node=4,
+          scheduler_tasks_per_s=1000.0, write_GBps=(1.0, 10.0)):
+    rate = model(r400, overhead, chunk, workers)
+    tasks = views / chunk
+    per_view = size * size * 4
+    out = {"workers": workers, "views": views, "size": size, "n": n, "chunk": chunk,
+           "per_worker_views_per_s": r400, "compute_views_per_s": rate, "compute_s": views / rate,
+           "tasks": tasks, "tasks_per_s_needed": rate / chunk, "scheduler_tasks_per_s_assumed": scheduler_tasks_per_s,
+           "spectrum_bytes": spectrum_bytes(n), "nodes": math.ceil(workers / cores_per_node),
+           "result_bytes_per_view": per_view, "result_bytes_total": per_view * views,
+           "write_GBps_needed": rate * per_view / 1e9, "write_bound": {}}
+    out["spectrum_bytes_all_nodes"] = out["spectrum_bytes"] * out["nodes"]
+    for bw in write_GBps:
+        r = min(rate, bw * 1e9 / per_view)
+        out["write_bound"][f"{bw:g} GB/s"] = {"views_per_s": r, "seconds": views / r}
+    return out
+
+
+# ---------------------------------------------------------------------------- report
+def markdown(res) -> str:
+    m = res["machine"]
+    s = common.header_md("Batches of views (bench.batch)", res["command"], m)
+    s += (f"Volume: {res['volume']}; spectrum {res['spectrum_MB']:.0f} MB (float16, `balanced`). Views fitted "
+          f"to the image (the diagonal spans it). Views/s are medians of {res['rounds']} alternated rounds.\n\n")
+    s += "**In process: `render_many` against the loop of `render`** (views/s)\n\n"
+    s += common.md_table(res["in_process"], ["size", "mode", "views", "loop", "threads=1", "threads=2", "speedup_2"],
+                         ["size", "mode", "views", "loop", "render_many threads=1", "threads=2", "threads=2 / loop"])
+    s += "\n**Where a view's time goes** (the loop, ms per view)\n\n"
+    s += common.md_table(res["in_process"], ["size", "mode", "ms_total", "ms_plan", "ms_kernel", "ms_fft", "ms_rest"],
+                         ["size", "mode", "total", "plan (numpy)", "slice kernel (2 threads)", "inverse FFT (1 thread)",
+                          "rest"])
+    s += f"\n**Dask** ({res['dask_views']} views at {res['dask_size']}^2, chunks of {res['chunk']}, zarr uncompressed)\n\n"
+    s += common.md_table(res["dask"], ["config", "views_per_s", "wall_s", "overhead_s_per_chunk", "render_s_per_chunk",
+                                       "write_s_per_chunk", "noop_task_ms", "spectrum_loads"],
+                         ["run", "views/s", "wall s", "overhead s/chunk", "render s/chunk", "write s/chunk",
+                          "no-op task ms", "spectrum maps"])
+    md = res["model"]
+    s += (f"\n**Model** k workers: k c / (c / r + o), with r = {md['r_core']:.0f} views/s per core (loop, Numba on one "
+          f"thread, in process), o = {md['overhead']:.3f} s per chunk (the 2-worker run), c = {res['chunk']}. ")
+    s += (f"Predicted for 1 worker {md['pred_1']:.0f}, measured {md['meas_1']:.0f} views/s; for 2 workers "
+          f"{md['pred_2']:.0f}, measured {md['meas_2']:.0f} ({md['meas_2'] / md['pred_2']:.0%} of the prediction; "
+          f"the 2 workers share this machine's 2 cores with the scheduler and the client).\n\n")
+    p = res["paper"]
+    s += (f"**On paper: {p['workers']} workers, {p['views']:.0e} views at {p['size']}^2 of a {p['n']}^3 map.** Measured "
+          f"per-core rate at {p['size']}^2 on a {p['n']}^3 volume: {p['per_worker_views_per_s']:.0f} views/s. Compute-bound: "
+          f"{p['compute_views_per_s']:,.0f} views/s, {p['compute_s']:.0f} s for the batch, {p['tasks']:.0f} tasks "
+          f"({p['tasks_per_s_needed']:.0f} tasks/s, well under a Dask scheduler's ~{p['scheduler_tasks_per_s_assumed']:.0f}). "
+          f"Each of the {p['nodes']} nodes ({p['workers'] // p['nodes']} workers each) reads the "
+          f"{p['spectrum_bytes'] / 1e6:.0f} MB spectrum once ({p['spectrum_bytes_all_nodes'] / 1e9:.1f} GB from shared storage "
+          f"in all). Results: {p['result_bytes_per_view'] / 1e3:.0f} kB per view, {p['result_bytes_total'] / 1e9:.0f} GB in "
+          f"all, written at {p['write_GBps_needed']:.1f} GB/s at the compute-bound rate -- so the output is the bound on "
+          f"most shared filesystems: ")
+    s += "; ".join(f"at {bw} {v['views_per_s']:,.0f} views/s, {v['seconds']:.0f} s" for bw, v in p["write_bound"].items())
+    s += ". (Write float16 or fewer pixels, or compress, to move that bound.)\n\n"
+    s += res["notes"] + "\n"
+    return s
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    common.add_common_args(ap)
+    ap.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
+    ap.add_argument("--max-wait", type=float, default=120.0, help="seconds to wait for a quiet machine first")
+    args = ap.parse_args(argv)
+    quick = args.quick
+    mach = common.machine_now()
+    mach["quiet_wait"] = None if quick else common.wait_for_quiet(max_wait=args.max_wait)
+    if quick:
+        vol, name = common.quick_volume(24), "ct_box phantom 24^3 (quick)"
+        sizes, counts, rounds = (32, 48), (8, 4), 1
+        dask_n, dask_size, chunk, configs = 24, 32, 4, [(1, 1), (2, 1)]
+    else:
+        vol = common.load_mri()
+        if vol is None:
+            raise SystemExit("mri_head_256x256x256_uint8.npz not found in ../shared/data")
+        name = "MRI head 256^3 (uint8, voxel grid)"
+        sizes, counts, rounds = (256, 512), (192, 96), 3
+        dask_n, dask_size, chunk, configs = 2048, 256, 64, [(1, 1), (1, 0), (2, 1), (2, 0)]
+    print(f"bench.batch: {name}", flush=True)
+    spec = fvr.prepare(vol, shading=True)
+    plain = fvr.prepare(vol)
+    tmp = Path(tempfile.mkdtemp(prefix="fvr-bench-batch-"))
+    try:
+        spec_path = plain.save(tmp / "vol.fvr")
+        print("1. in process", flush=True)
+        rows = in_process(spec, sizes, counts, rounds, quick)
+        print("2. Dask", flush=True)
+        drows = dask_runs(spec_path, plain, dask_n, dask_size, chunk, configs, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print("3. model", flush=True)
+    r_core = per_core_rate(plain, dask_size, 16 if quick else 128)
+    by = {(r["workers"], r.get("numba_threads")): r for r in drows if r["workers"]}
+    two = by.get((2, 1))
+    one = by.get((1, 1))
+    overhead = two["overhead_s_per_chunk"]
+    md = {"r_core": r_core, "overhead": overhead, "pred_1": model(r_core, one["overhead_s_per_chunk"], chunk, 1),
+          "meas_1": one["views_per_s"], "pred_2": model(r_core, overhead, chunk, 2), "meas_2": two["views_per_s"]}
+    if quick:
+        r400, n400 = r_core, 24
+    else:
+        from scipy import ndimage
+
+        big = ndimage.zoom(vol, 400 / 256, order=1)
+        spec400 = fvr.prepare(big)
+        del big
+        r400, n400 = per_core_rate(spec400, 256, 128), 400
+        del spec400
+    pp = paper(r400, overhead, chunk=64, n=n400)
+    notes = ("Notes: the machine has 2 cores shared with other sessions; Numba's default is one kernel thread per core, "
+             "so 'Numba threads default' workers oversubscribe (2 workers x 2 kernel threads on 2 cores). "
+             "render_many's threads keep Numba's threads: one view's kernel, another's FFT and a third's numpy plan "
+             "overlap (the kernels are `nogil` and pocketfft releases the GIL; on the `workqueue` layer the kernels "
+             "are serialised).")
+    res = {"machine": common.finish(mach), "command": COMMAND + (" --quick" if quick else ""), "volume": name,
+           "spectrum_MB": plain.nbytes / 1e6, "rounds": rounds, "in_process": rows, "dask": drows, "dask_views": dask_n,
+           "dask_size": dask_size, "chunk": chunk, "model": md, "paper": pp, "notes": notes}
+    name_out = "batch-quick" if quick else "batch"
+    text = markdown(res)
+    common.save_to(args.out, name_out, res, text)
+    if not quick and not args.no_results:
+        with open(common.ROOT / "bench" / "RESULTS.md", "a") as fh:
+            fh.write("\n" + text)
+    print(text)
+    return res
+
+
+if __name__ == "__main__":
+    main()
