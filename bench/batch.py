@@ -71,7 +71,9 @@ def in_process(spec, sizes, counts, rounds, quick):
 
             fns = {"loop": loop,
                    "threads=1": lambda: fvr.render_many(spec, views, size, threads=1, **kw),
-                   "threads=2": lambda: fvr.render_many(spec, views, size, threads=2, **kw)}
+                   "threads=2": lambda: fvr.render_many(spec, views, size, threads=2, **kw),
+                   "threads=2 k1": lambda: fvr.render_many(spec, views, size, threads=2, kernel_threads=1, **kw),
+                   "threads=3": lambda: fvr.render_many(spec, views, size, threads=3, **kw)}
             ts = common.alternate(fns, rounds)
             row = {"size": size, "mode": mode, "views": n}
             for k, t in ts.items():
@@ -80,7 +82,8 @@ def in_process(spec, sizes, counts, rounds, quick):
             row.update(breakdown(spec, views[: min(n, 32)], size, kw))
             rows.append(row)
             print(f"  {size}^2 {mode}: loop {row['loop']:.0f}, threads=1 {row['threads=1']:.0f}, threads=2 "
-                  f"{row['threads=2']:.0f} views/s ({row['speedup_2']:.2f}x)", flush=True)
+                  f"{row['threads=2']:.0f}, threads=2 kernel 1 {row['threads=2 k1']:.0f}, threads=3 "
+                  f"{row['threads=3']:.0f} views/s ({row['speedup_2']:.2f}x)", flush=True)
     return rows
 
 
@@ -134,31 +137,30 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
     # in process, into the same zarr layout (render_many writes whole chunks as they finish)
     import zarr
 
-    for th in (1, 2):
-        z = zarr.create_array(store=str(tmp / f"inproc{th}.zarr"), shape=(n, size, size), chunks=(chunk, size, size),
+    for th, kt in ((1, None), (2, None), (2, 1)):
+        z = zarr.create_array(store=str(tmp / f"inproc{th}{kt}.zarr"), shape=(n, size, size), chunks=(chunk, size, size),
                               dtype="float32", compressors=None, fill_value=0.0)
-        fvr.render_many(spec, R[:chunk], size, pixel_size=pix, threads=th)
+        fvr.render_many(spec, R[:chunk], size, pixel_size=pix, threads=th, kernel_threads=kt)
         t = time.perf_counter()
-        fvr.render_many(spec, R, size, pixel_size=pix, threads=th, out=z)
+        fvr.render_many(spec, R, size, pixel_size=pix, threads=th, kernel_threads=kt, out=z)
         dt = time.perf_counter() - t
-        rows.append({"config": f"in process, render_many threads={th} -> zarr", "workers": 0, "views_per_s": n / dt,
-                     "wall_s": dt})
-        print(f"  in process threads={th}: {n / dt:.0f} views/s", flush=True)
+        label = f"in process, render_many threads={th}" + (f", kernel_threads={kt}" if kt else "") + " -> zarr"
+        rows.append({"config": label, "workers": 0, "views_per_s": n / dt, "wall_s": dt})
+        print(f"  {label}: {n / dt:.0f} views/s", flush=True)
     for k, numba_threads in configs:
-        env = {"NUMBA_NUM_THREADS": str(numba_threads)} if numba_threads else {}
         cluster = LocalCluster(n_workers=k, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=logging.ERROR, env=env)
+                               silence_logs=logging.ERROR)
         client = Client(cluster)
         try:
             # warm: every worker loads the kernels and maps the spectrum before the timed batch
             batch.render(spec_path, R[: 2 * k * chunk], tmp / f"warm{k}{numba_threads}.zarr", client=client, chunk=chunk,
-                         size=size, pixel_size=pix, progress=False)
+                         size=size, pixel_size=pix, progress=False, kernel_threads=numba_threads)
             t = time.perf_counter()
             m = 200
             client.gather(client.map(_noop, range(m), pure=False))
             noop_ms = 1e3 * (time.perf_counter() - t) / m
             res = batch.render(spec_path, R, tmp / f"dask{k}{numba_threads}.zarr", client=client, chunk=chunk, size=size,
-                               pixel_size=pix, progress=False)
+                               pixel_size=pix, progress=False, kernel_threads=numba_threads)
         finally:
             client.close()
             cluster.close()
@@ -236,8 +238,10 @@ def markdown(res) -> str:
     s += (f"Volume: {res['volume']}; spectrum {res['spectrum_MB']:.0f} MB (float16, `balanced`). Views fitted "
           f"to the image (the diagonal spans it). Views/s are medians of {res['rounds']} alternated rounds.\n\n")
     s += "**In process: `render_many` against the loop of `render`** (views/s)\n\n"
-    s += common.md_table(res["in_process"], ["size", "mode", "views", "loop", "threads=1", "threads=2", "speedup_2"],
-                         ["size", "mode", "views", "loop", "render_many threads=1", "threads=2", "threads=2 / loop"])
+    s += common.md_table(res["in_process"], ["size", "mode", "views", "loop", "threads=1", "threads=2", "threads=2 k1",
+                                             "threads=3", "speedup_2"],
+                         ["size", "mode", "views", "loop", "render_many threads=1", "threads=2",
+                          "threads=2, kernel_threads=1", "threads=3", "threads=2 / loop"])
     s += "\n**Where a view's time goes** (the loop, ms per view)\n\n"
     s += common.md_table(res["in_process"], ["size", "mode", "ms_total", "ms_plan", "ms_kernel", "ms_fft", "ms_rest"],
                          ["size", "mode", "total", "plan (numpy)", "slice kernel (2 threads)", "inverse FFT (1 thread)",
@@ -288,7 +292,7 @@ def main(argv=None):
             raise SystemExit("mri_head_256x256x256_uint8.npz not found in ../shared/data")
         name = "MRI head 256^3 (uint8, voxel grid)"
         sizes, counts, rounds = (256, 512), (192, 96), 3
-        dask_n, dask_size, chunk, configs = 2048, 256, 64, [(1, 1), (1, 0), (2, 1), (2, 0)]
+        dask_n, dask_size, chunk, configs = 2048, 256, 64, [(1, 1), (1, None), (2, 1), (2, None)]
     print(f"bench.batch: {name}", flush=True)
     spec = fvr.prepare(vol, shading=True)
     plain = fvr.prepare(vol)

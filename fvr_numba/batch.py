@@ -143,7 +143,8 @@ def _render_chunk(task: dict) -> dict:
     spec, loaded = cached_spectrum(task["spectrum"], task["identity"])
     t1 = time.perf_counter()
     views = [View._from_checked(r) for r in task["matrices"]]
-    imgs = render_many(spec, views, task["size"], threads=task["threads"], **task["options"])
+    imgs = render_many(spec, views, task["size"], threads=task["threads"], kernel_threads=task["kernel_threads"],
+                       **task["options"])
     t2 = time.perf_counter()
     arr = zarr.open_array(store=task["out"], mode="r+")
     arr[task["c0"]:task["c0"] + len(views)] = imgs
@@ -244,7 +245,8 @@ def _connect(client, workers, timeout):
 
 
 def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, size=None, workers=None,
-           timeout: float = 10.0, retries: int = 1, progress=True, threads: int = 1, overwrite: bool = False,
+           timeout: float = 10.0, retries: int = 1, progress=True, threads: int = 1, kernel_threads=1,
+           overwrite: bool = False,
            compressors=None, _hook=None, **view_options) -> BatchResult:
     """Render every pose of ``poses`` from the spectrum file ``spectrum_path`` on a Dask cluster
     into the zarr array ``out``; returns a :class:`BatchResult` (counts and timings).
@@ -254,7 +256,8 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
     :func:`fvr_numba.render` (``pixel_size``, ``center``, ``depth_cue``, ``ambient``, ``lights``,
     ``preview``, ``clip``, ``drr``, ``mu_water``, ...).  ``chunk``: views per task and per zarr
     chunk (default 64, or the existing output's).  ``threads``: :func:`render_many` threads per
-    task.  ``retries``: re-runs of a task that raised.  ``progress``: True prints a counter to
+    task; ``kernel_threads``: Numba threads per rendering thread (default 1, right for one
+    single-threaded worker process per core; None keeps Numba's default of all cores).  ``retries``: re-runs of a task that raised.  ``progress``: True prints a counter to
     stderr, a callable gets (chunks done, chunks to do).  ``compressors``: zarr's (default none:
     raw float32 chunks).  ``overwrite=True`` replaces an output of another batch.
 
@@ -278,6 +281,8 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
     if chunk is not None:
         chunk = _count("chunk", chunk)
     threads = _count("threads", threads)
+    if kernel_threads is not None:
+        kernel_threads = _count("kernel_threads", kernel_threads)
     retries = _count("retries", retries, lo=0)
     if progress not in (True, False, None) and not callable(progress):
         raise TypeError(f"progress must be True, False or callable(done, total), got {progress!r}")
@@ -317,7 +322,8 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
         for c in todo:
             c0 = c * chunk
             task = {"chunk": c, "c0": c0, "matrices": R[c0:c0 + chunk], "spectrum": str(sp), "identity": identity,
-                    "out": str(out.resolve()), "size": size, "threads": threads, "options": dict(view_options),
+                    "out": str(out.resolve()), "size": size, "threads": threads, "kernel_threads": kernel_threads,
+                    "options": dict(view_options),
                     "hook": _hook}
             f = cl.submit(_render_chunk, task, key=f"fvr-chunk-{token}-{c}", retries=retries, pure=False)
             futures[f] = c

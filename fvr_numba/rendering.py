@@ -433,7 +433,8 @@ def _paste(grid: np.ndarray, size, oy: int, ox: int) -> np.ndarray:
     return img
 
 
-def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, progress=None, **kw):
+def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, progress=None, kernel_threads=None,
+                **kw):
     """Render a batch of views into one (N, My, Mx) (or (N, My, Mx, 3)) float32 array, each
     image bit for bit what :func:`render` returns for that view with the same options.
 
@@ -447,7 +448,8 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
     kernels release the GIL and scipy's FFT does too, so one view's slice extraction, another's
     inverse FFT and a third's per-view Python work overlap; each view's kernel still uses
     Numba's threads.  On Numba's ``workqueue`` layer (not thread-safe) the kernels are
-    serialised and only the rest overlaps.
+    serialised and only the rest overlaps.  ``kernel_threads``: Numba threads per rendering
+    thread (default: Numba's setting, all cores); 1 keeps each kernel on its thread's core.
 
     ``out``: where the images go, instead of a new array: an existing array of the right shape
     and dtype float32 (numpy, a ``numpy.memmap``), or a zarr array (or anything with ``shape``,
@@ -482,6 +484,13 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
     if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
     threads = int(min(threads, n))
+    if kernel_threads is not None:
+        import numba
+
+        if (isinstance(kernel_threads, bool) or not isinstance(kernel_threads, (int, np.integer))
+                or not 1 <= kernel_threads <= numba.config.NUMBA_NUM_THREADS):
+            raise ValueError(f"kernel_threads must be an integer from 1 to {numba.config.NUMBA_NUM_THREADS}, "
+                             f"got {kernel_threads!r}")
     if out is None:
         out = np.empty(shape, dtype=np.float32)
     if tuple(getattr(out, "shape", ())) != shape or np.dtype(getattr(out, "dtype", None)) != np.float32:
@@ -512,6 +521,8 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
             out[c * block:c * block + len(buf[0])] = buf[0]
 
     def work():
+        if kernel_threads is not None:
+            numba.set_num_threads(int(kernel_threads))  # thread-local in Numba
         while True:
             with lock:
                 k = state["next"]
@@ -530,7 +541,12 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
                     progress(state["done"], n)
 
     if threads == 1:
-        work()
+        old = numba.get_num_threads() if kernel_threads is not None else None
+        try:
+            work()
+        finally:
+            if old is not None:
+                numba.set_num_threads(old)
     else:
         pool = [threading.Thread(target=work, name=f"fvr-render-{i}", daemon=True) for i in range(threads)]
         for t in pool:

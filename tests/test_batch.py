@@ -50,6 +50,7 @@ def test_render_many_threads_bit_for_bit(spec, R, kw):
         got = fvr.render_many(spec, views, SIZE, threads=th, **kw)
         assert got.dtype == np.float32 and np.array_equal(got, ref), th
     assert np.array_equal(fvr.render_many(spec, R[:12], SIZE, **kw), ref)  # (N, 3, 3) directly
+    assert np.array_equal(fvr.render_many(spec, R[:12], SIZE, threads=2, kernel_threads=1, **kw), ref)
 
 
 def test_render_many_outputs(spec, R, tmp_path):
@@ -90,6 +91,8 @@ def test_render_many_bad_input(spec, R):
             fvr.render_many(spec, views, SIZE, out=out)
     with pytest.raises(ValueError, match="threads"):
         fvr.render_many(spec, views, SIZE, threads=0)
+    with pytest.raises(ValueError, match="kernel_threads"):
+        fvr.render_many(spec, views, SIZE, kernel_threads=10**6)
     with pytest.raises(TypeError, match="unknown render options"):
         fvr.render_many(spec, views, SIZE, colour=1)
     bad = R[:4].copy()
