@@ -50,6 +50,49 @@ LIGHTS = [
 SHADED = dict(depth_cue=0.5, ambient=0.15, lights=LIGHTS)
 
 
+def _tree_cpu() -> float:
+    """CPU seconds of this process and all its descendants (the Dask workers) so far."""
+    try:
+        import psutil
+
+        me = psutil.Process()
+        total = 0.0
+        for q in [me] + me.children(recursive=True):
+            try:
+                t = q.cpu_times()
+                total += t.user + t.system
+            except psutil.Error:
+                pass
+        return total
+    except ImportError:
+        t = os.times()
+        return t.user + t.system + t.children_user + t.children_system
+
+
+def _busy_cpu() -> float:
+    """CPU seconds all cores spent busy so far (/proc/stat)."""
+    return common._ticks()[0] / os.sysconf("SC_CLK_TCK")
+
+
+def timed(fn, tries: int = 3, max_other: float = 0.2):
+    """(seconds, share of the cores other processes used meanwhile, fn's result): ``fn`` is run
+    again (up to ``tries`` times) while that share exceeds ``max_other``; the least disturbed
+    run is kept.  "Other" excludes this process and its children (the Dask workers)."""
+    best = None
+    ncpu = os.cpu_count() or 1
+    for _ in range(tries):
+        b0, m0 = _busy_cpu(), _tree_cpu()
+        t = time.perf_counter()
+        out = fn()
+        wall = time.perf_counter() - t
+        other = max(0.0, ((_busy_cpu() - b0) - (_tree_cpu() - m0)) / max(wall * ncpu, 1e-9))
+        if best is None or other < best[1]:
+            best = (wall, other, out)
+        if other <= max_other:
+            break
+    return best
+
+
 def fit_pixel(spec, size: int) -> float:
     """The pixel size at which the volume's physical diagonal spans ``size`` pixels."""
     p0 = min(spec.spacing)
@@ -65,17 +108,24 @@ def in_process(spec, sizes, counts, rounds, quick):
             kw = dict(kw, pixel_size=fit_pixel(spec, size))
             fvr.render_many(spec, views[:4], size, threads=2, **kw)  # compiled, warm
 
-            def loop():
-                for v in views:
-                    fvr.render(spec, v, size, **kw)
+            def loop():  # the previous render_many: out[k] = render(v), one view after another
+                out = np.empty((n,) + fvr.render(spec, views[0], size, **kw).shape, np.float32)
+                for k, v in enumerate(views):
+                    out[k] = fvr.render(spec, v, size, **kw)
 
             fns = {"loop": loop,
                    "threads=1": lambda: fvr.render_many(spec, views, size, threads=1, **kw),
                    "threads=2": lambda: fvr.render_many(spec, views, size, threads=2, **kw),
                    "threads=2 k1": lambda: fvr.render_many(spec, views, size, threads=2, kernel_threads=1, **kw),
                    "threads=3": lambda: fvr.render_many(spec, views, size, threads=3, **kw)}
-            ts = common.alternate(fns, rounds)
-            row = {"size": size, "mode": mode, "views": n}
+            ts = {k: [] for k in fns}
+            others = []
+            for _ in range(rounds):
+                for k, fn in fns.items():
+                    wall, other, _ = timed(fn)
+                    ts[k].append(wall)
+                    others.append(other)
+            row = {"size": size, "mode": mode, "views": n, "other_load_max": max(others)}
             for k, t in ts.items():
                 row[k] = n / float(np.median(t))
             row["speedup_2"] = row["threads=2"] / row["loop"]
@@ -141,11 +191,9 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
         z = zarr.create_array(store=str(tmp / f"inproc{th}{kt}.zarr"), shape=(n, size, size), chunks=(chunk, size, size),
                               dtype="float32", compressors=None, fill_value=0.0)
         fvr.render_many(spec, R[:chunk], size, pixel_size=pix, threads=th, kernel_threads=kt)
-        t = time.perf_counter()
-        fvr.render_many(spec, R, size, pixel_size=pix, threads=th, kernel_threads=kt, out=z)
-        dt = time.perf_counter() - t
+        dt, other, _ = timed(lambda: fvr.render_many(spec, R, size, pixel_size=pix, threads=th, kernel_threads=kt, out=z))
         label = f"in process, render_many threads={th}" + (f", kernel_threads={kt}" if kt else "") + " -> zarr"
-        rows.append({"config": label, "workers": 0, "views_per_s": n / dt, "wall_s": dt})
+        rows.append({"config": label, "workers": 0, "views_per_s": n / dt, "wall_s": dt, "other_load": other})
         print(f"  {label}: {n / dt:.0f} views/s", flush=True)
     for k, numba_threads in configs:
         cluster = LocalCluster(n_workers=k, threads_per_worker=1, processes=True, dashboard_address=":0",
@@ -159,8 +207,10 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
             m = 200
             client.gather(client.map(_noop, range(m), pure=False))
             noop_ms = 1e3 * (time.perf_counter() - t) / m
-            res = batch.render(spec_path, R, tmp / f"dask{k}{numba_threads}.zarr", client=client, chunk=chunk, size=size,
-                               pixel_size=pix, progress=False, kernel_threads=numba_threads)
+            runs = iter(range(10))
+            _, other, res = timed(lambda: batch.render(
+                spec_path, R, tmp / f"dask{k}{numba_threads}-{next(runs)}.zarr", client=client, chunk=chunk, size=size,
+                pixel_size=pix, progress=False, kernel_threads=numba_threads))
         finally:
             client.close()
             cluster.close()
@@ -175,7 +225,7 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
                "write_s_per_chunk": float(np.mean([t["write_s"] for t in tasks])),
                "load_s_per_chunk": float(np.mean([t["load_s"] for t in tasks])),
                "overhead_s_per_chunk": max(0.0, (res.seconds * k - busy) / nc), "noop_task_ms": noop_ms,
-               "spectrum_loads": int(sum(t["loaded_spectrum"] for t in tasks))}
+               "spectrum_loads": int(sum(t["loaded_spectrum"] for t in tasks)), "other_load": other}
         rows.append(row)
         print(f"  {row['config']}: {row['views_per_s']:.0f} views/s, overhead {1e3 * row['overhead_s_per_chunk']:.0f} "
               f"ms/chunk, no-op task {noop_ms:.1f} ms", flush=True)
@@ -209,24 +259,29 @@ def spectrum_bytes(n: int, quality: str = "balanced", shading: bool = False) -> 
     return b * (2 if shading else 1)
 
 
-def model(r_core, overhead, chunk, k):
-    return k * chunk / (chunk / r_core + overhead)
+def model(r, overhead, write, chunk, k, bytes_per_view=0, write_Bps=None):
+    """Views/s of k workers: each chunk of c views costs c / r (rendering), the write (the
+    measured per-chunk ``write`` s, or the chunk's share of an aggregate write bandwidth,
+    whichever is longer) and ``overhead`` s outside the task."""
+    w = write
+    if write_Bps:
+        w = max(w, k * chunk * bytes_per_view / write_Bps)
+    return k * chunk / (chunk / r + w + overhead)
 
 
-def paper(r400, overhead, chunk=64, workers=100, views=10**6, size=256, n=400, cores_per_node=4,
+def paper(r_worker, overhead, write, chunk=64, workers=100, views=10**6, size=256, n=400, cores_per_node=4,
           scheduler_tasks_per_s=1000.0, write_GBps=(1.0, 10.0)):
-    rate = model(r400, overhead, chunk, workers)
-    tasks = views / chunk
     per_view = size * size * 4
+    rate = model(r_worker, overhead, write, chunk, workers)
     out = {"workers": workers, "views": views, "size": size, "n": n, "chunk": chunk,
-           "per_worker_views_per_s": r400, "compute_views_per_s": rate, "compute_s": views / rate,
-           "tasks": tasks, "tasks_per_s_needed": rate / chunk, "scheduler_tasks_per_s_assumed": scheduler_tasks_per_s,
+           "per_worker_views_per_s": r_worker, "compute_views_per_s": rate, "compute_s": views / rate,
+           "tasks": views / chunk, "tasks_per_s_needed": rate / chunk, "scheduler_tasks_per_s_assumed": scheduler_tasks_per_s,
            "spectrum_bytes": spectrum_bytes(n), "nodes": math.ceil(workers / cores_per_node),
            "result_bytes_per_view": per_view, "result_bytes_total": per_view * views,
            "write_GBps_needed": rate * per_view / 1e9, "write_bound": {}}
     out["spectrum_bytes_all_nodes"] = out["spectrum_bytes"] * out["nodes"]
     for bw in write_GBps:
-        r = min(rate, bw * 1e9 / per_view)
+        r = model(r_worker, overhead, write, chunk, workers, per_view, bw * 1e9)
         out["write_bound"][f"{bw:g} GB/s"] = {"views_per_s": r, "seconds": views / r}
     return out
 
@@ -239,37 +294,47 @@ def markdown(res) -> str:
           f"to the image (the diagonal spans it). Views/s are medians of {res['rounds']} alternated rounds.\n\n")
     s += "**In process: `render_many` against the loop of `render`** (views/s)\n\n"
     s += common.md_table(res["in_process"], ["size", "mode", "views", "loop", "threads=1", "threads=2", "threads=2 k1",
-                                             "threads=3", "speedup_2"],
+                                             "threads=3", "speedup_2", "other_load_max"],
                          ["size", "mode", "views", "loop", "render_many threads=1", "threads=2",
-                          "threads=2, kernel_threads=1", "threads=3", "threads=2 / loop"])
+                          "threads=2, kernel_threads=1", "threads=3", "threads=2 / loop", "others' load (max)"])
+    s += ("\n(The loop is the previous `render_many`: `out[k] = render(v)` view after view. All columns are timed "
+          "round by round in turn.)\n")
     s += "\n**Where a view's time goes** (the loop, ms per view)\n\n"
     s += common.md_table(res["in_process"], ["size", "mode", "ms_total", "ms_plan", "ms_kernel", "ms_fft", "ms_rest"],
                          ["size", "mode", "total", "plan (numpy)", "slice kernel (2 threads)", "inverse FFT (1 thread)",
                           "rest"])
     s += f"\n**Dask** ({res['dask_views']} views at {res['dask_size']}^2, chunks of {res['chunk']}, zarr uncompressed)\n\n"
     s += common.md_table(res["dask"], ["config", "views_per_s", "wall_s", "overhead_s_per_chunk", "render_s_per_chunk",
-                                       "write_s_per_chunk", "noop_task_ms", "spectrum_loads"],
+                                       "write_s_per_chunk", "noop_task_ms", "other_load"],
                          ["run", "views/s", "wall s", "overhead s/chunk", "render s/chunk", "write s/chunk",
-                          "no-op task ms", "spectrum maps"])
+                          "no-op task ms", "others' load"])
+    s += ("\n(Overhead per chunk: the workers' wall time not spent inside tasks, over the chunks. Each worker maps the "
+          "spectrum once, in the untimed warm-up batch before these. Others' load: the share of the cores other "
+          "processes used during the run; a run was repeated, up to 3 times, while it was above 20 %.)\n")
     md = res["model"]
-    s += (f"\n**Model** k workers: k c / (c / r + o), with r = {md['r_core']:.0f} views/s per core (loop, Numba on one "
-          f"thread, in process), o = {md['overhead']:.3f} s per chunk (the 2-worker run), c = {res['chunk']}. ")
-    s += (f"Predicted for 1 worker {md['pred_1']:.0f}, measured {md['meas_1']:.0f} views/s; for 2 workers "
-          f"{md['pred_2']:.0f}, measured {md['meas_2']:.0f} ({md['meas_2'] / md['pred_2']:.0%} of the prediction; "
-          f"the 2 workers share this machine's 2 cores with the scheduler and the client).\n\n")
+    s += (f"\n**Model.** k workers render k c / (c / r + w + o) views/s: c = {res['chunk']} views per chunk, r = "
+          f"{md['r_worker']:.0f} views/s the rendering rate of one worker inside its tasks (1-worker run, Numba on one "
+          f"thread; in process the same loop renders {md['r_core']:.0f} views/s on one core), w = {md['write']:.3f} s "
+          f"to write a chunk ({res['chunk'] * res['dask_size'] ** 2 * 4 / 1e6:.1f} MB uncompressed), o = {md['overhead_1']:.3f} s per chunk outside the task. "
+          f"It gives {md['pred_1']:.0f} views/s for 1 worker (measured {md['meas_1']:.0f}) and predicts "
+          f"{md['pred_2']:.0f} for 2 (measured {md['meas_2']:.0f}, {md['meas_2'] / md['pred_2']:.0%}: with 2 workers "
+          f"the scheduler, the client and the other sessions share the same 2 cores, o rose to "
+          f"{md['overhead_2']:.3f} s and a chunk's rendering to {md['render_s_2']:.3f} s).\n\n")
     p = res["paper"]
-    s += (f"**On paper: {p['workers']} workers, {p['views']:.0e} views at {p['size']}^2 of a {p['n']}^3 map.** Measured "
-          f"per-core rate at {p['size']}^2 on a {p['n']}^3 volume: {p['per_worker_views_per_s']:.0f} views/s. Compute-bound: "
+    s += (f"**On paper: {p['workers']} workers, {p['views']:.0e} views at {p['size']}^2 of a {p['n']}^3 map.** One core "
+          f"renders {md['r400_core']:.0f} views/s at {p['size']}^2 of a {p['n']}^3 volume (measured here, against "
+          f"{md['r_core']:.0f} for the volume above: the output is the same size, the spectrum rows it reads are farther apart), so a "
+          f"worker {p['per_worker_views_per_s']:.0f} views/s; with the 2-worker run's o and w: "
           f"{p['compute_views_per_s']:,.0f} views/s, {p['compute_s']:.0f} s for the batch, {p['tasks']:.0f} tasks "
           f"({p['tasks_per_s_needed']:.0f} tasks/s, {'under' if p['tasks_per_s_needed'] < p['scheduler_tasks_per_s_assumed'] else 'OVER'} "
           f"the ~{p['scheduler_tasks_per_s_assumed']:.0f} tasks/s a Dask scheduler sustains; a larger chunk divides it). "
           f"Each of the {p['nodes']} nodes ({p['workers'] // p['nodes']} workers each) reads the "
           f"{p['spectrum_bytes'] / 1e6:.0f} MB spectrum once ({p['spectrum_bytes_all_nodes'] / 1e9:.1f} GB from shared storage "
-          f"in all). Results: {p['result_bytes_per_view'] / 1e3:.0f} kB per view, {p['result_bytes_total'] / 1e9:.0f} GB in "
-          f"all, written at {p['write_GBps_needed']:.1f} GB/s at the compute-bound rate -- so the output is the bound on "
-          f"most shared filesystems: ")
+          f"in all; each node's page cache then serves its workers). Results: {p['result_bytes_per_view'] / 1e3:.0f} kB per "
+          f"view, {p['result_bytes_total'] / 1e9:.0f} GB in all, {p['write_GBps_needed']:.1f} GB/s at that rate -- more "
+          f"than most shared filesystems take, so the output's bandwidth binds: ")
     s += "; ".join(f"at {bw} {v['views_per_s']:,.0f} views/s, {v['seconds']:.0f} s" for bw, v in p["write_bound"].items())
-    s += ". (Write float16 or fewer pixels, or compress, to move that bound.)\n\n"
+    s += ". (float16 output, fewer pixels or compression move that bound.)\n\n"
     s += res["notes"] + "\n"
     return s
 
@@ -309,27 +374,36 @@ def main(argv=None):
     print("3. model", flush=True)
     r_core = per_core_rate(plain, dask_size, 16 if quick else 128)
     by = {(r["workers"], r.get("numba_threads")): r for r in drows if r["workers"]}
-    two = by.get((2, 1))
-    one = by.get((1, 1))
-    overhead = two["overhead_s_per_chunk"]
-    md = {"r_core": r_core, "overhead": overhead, "pred_1": model(r_core, one["overhead_s_per_chunk"], chunk, 1),
-          "meas_1": one["views_per_s"], "pred_2": model(r_core, overhead, chunk, 2), "meas_2": two["views_per_s"]}
+    one, two = by[(1, 1)], by[(2, 1)]
+    r_w = chunk / one["render_s_per_chunk"]  # one worker's rendering rate inside its tasks
+    md = {"r_core": r_core, "r_worker": r_w, "overhead_1": one["overhead_s_per_chunk"], "write": one["write_s_per_chunk"],
+          "pred_1": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 1), "meas_1": one["views_per_s"],
+          "pred_2": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 2), "meas_2": two["views_per_s"],
+          "overhead_2": two["overhead_s_per_chunk"], "render_s_2": two["render_s_per_chunk"]}
     if quick:
-        r400, n400 = r_core, 24
+        r400_core, n400 = r_core, 24
     else:
         from scipy import ndimage
 
         big = ndimage.zoom(vol, 400 / 256, order=1)
         spec400 = fvr.prepare(big)
         del big
-        r400, n400 = per_core_rate(spec400, 256, 128), 400
+        r400_core, n400 = per_core_rate(spec400, 256, 128), 400
         del spec400
-    pp = paper(r400, overhead, chunk=64, n=n400)
-    notes = ("Notes: the machine has 2 cores shared with other sessions; Numba's default is one kernel thread per core, "
-             "so 'Numba threads default' workers oversubscribe (2 workers x 2 kernel threads on 2 cores). "
-             "render_many's threads keep Numba's threads: one view's kernel, another's FFT and a third's numpy plan "
-             "overlap (the kernels are `nogil` and pocketfft releases the GIL; on the `workqueue` layer the kernels "
-             "are serialised).")
+    md["r400_core"] = r400_core
+    md["r400_worker"] = r_w * r400_core / r_core  # the worker rate, scaled as the per-core rate scales
+    pp = paper(md["r400_worker"], two["overhead_s_per_chunk"], two["write_s_per_chunk"], chunk=64, n=n400)
+    notes = ("Notes: the machine has 2 cores, shared with other sessions' tests and benchmarks (the 'others' load' "
+             "columns). Numba's default is one kernel thread per core, and a parallel kernel waits at its end for its "
+             "slowest thread: when another process holds a core, that is a scheduler time slice per view, so two-thread "
+             "kernels collapse under load (measured here in one loop: 484 views/s with one kernel thread, 65 with two, "
+             "on a 128^3 volume with the other core busy). That is why `batch.render` runs the kernels on one thread per "
+             "task (`kernel_threads=1`, for one single-threaded worker process per core) and why 'Numba threads "
+             "default' workers are slower here. Dask's nanny also sets OMP_NUM_THREADS=1 in its workers. "
+             "render_many's threads keep Numba's setting unless `kernel_threads` is given: one view's kernel, another's "
+             "FFT and a third's numpy plan overlap (the kernels are `nogil` and pocketfft releases the GIL; on the "
+             "`workqueue` layer the kernels are serialised). The gain is bounded by the serial share of a view: the "
+             "slice kernel is already parallel, so only the FFT, the plan and the rest overlap.")
     res = {"machine": common.finish(mach), "command": COMMAND + (" --quick" if quick else ""), "volume": name,
            "spectrum_MB": plain.nbytes / 1e6, "rounds": rounds, "in_process": rows, "dask": drows, "dask_views": dask_n,
            "dask_size": dask_size, "chunk": chunk, "model": md, "paper": pp, "notes": notes}
