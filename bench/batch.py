@@ -233,20 +233,24 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
 
 
 # ---------------------------------------------------------------------------- 3. model
-def per_core_rate(spec, size, n):
-    """Views/s of one core: the loop of render with Numba on one thread."""
+def per_core_rate(spec, size, n, kernel_threads=1):
+    """Views/s of the loop of render with Numba on ``kernel_threads`` threads (1: one core), and
+    the share of the cores other processes used meanwhile."""
     import numba
 
     views = fvr.View.from_matrix(poses.random_rotations(n, seed=3))
     pix = fit_pixel(spec, size)
     old = numba.get_num_threads()
-    numba.set_num_threads(1)
+    numba.set_num_threads(kernel_threads)
     try:
         fvr.render(spec, views[0], size, pixel_size=pix)
-        t = time.perf_counter()
-        for v in views:
-            fvr.render(spec, v, size, pixel_size=pix)
-        return n / (time.perf_counter() - t)
+
+        def loop():
+            for v in views:
+                fvr.render(spec, v, size, pixel_size=pix)
+
+        wall, other, _ = timed(loop)
+        return n / wall, other
     finally:
         numba.set_num_threads(old)
 
@@ -372,11 +376,13 @@ def main(argv=None):
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print("3. model", flush=True)
-    r_core = per_core_rate(plain, dask_size, 16 if quick else 128)
+    r_core, other1 = per_core_rate(plain, dask_size, 16 if quick else 128)
+    r_core2, other2 = per_core_rate(plain, dask_size, 16 if quick else 128, kernel_threads=2)
     by = {(r["workers"], r.get("numba_threads")): r for r in drows if r["workers"]}
     one, two = by[(1, 1)], by[(2, 1)]
     r_w = chunk / one["render_s_per_chunk"]  # one worker's rendering rate inside its tasks
-    md = {"r_core": r_core, "r_worker": r_w, "overhead_1": one["overhead_s_per_chunk"], "write": one["write_s_per_chunk"],
+    md = {"r_core": r_core, "r_core_other_load": other1, "r_2threads": r_core2, "r_2threads_other_load": other2,
+          "r_worker": r_w, "overhead_1": one["overhead_s_per_chunk"], "write": one["write_s_per_chunk"],
           "pred_1": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 1), "meas_1": one["views_per_s"],
           "pred_2": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 2), "meas_2": two["views_per_s"],
           "overhead_2": two["overhead_s_per_chunk"], "render_s_2": two["render_s_per_chunk"]}
@@ -388,7 +394,7 @@ def main(argv=None):
         big = ndimage.zoom(vol, 400 / 256, order=1)
         spec400 = fvr.prepare(big)
         del big
-        r400_core, n400 = per_core_rate(spec400, 256, 128), 400
+        r400_core, n400 = per_core_rate(spec400, 256, 128)[0], 400
         del spec400
     md["r400_core"] = r400_core
     md["r400_worker"] = r_w * r400_core / r_core  # the worker rate, scaled as the per-core rate scales
@@ -396,14 +402,15 @@ def main(argv=None):
     notes = ("Notes: the machine has 2 cores, shared with other sessions' tests and benchmarks (the 'others' load' "
              "columns). Numba's default is one kernel thread per core, and a parallel kernel waits at its end for its "
              "slowest thread: when another process holds a core, that is a scheduler time slice per view, so two-thread "
-             "kernels collapse under load (measured here in one loop: 484 views/s with one kernel thread, 65 with two, "
-             "on a 128^3 volume with the other core busy). That is why `batch.render` runs the kernels on one thread per "
+             "kernels collapse under load (in this run's loop at {sz}^2: {r1:.0f} views/s with one kernel thread, "
+             "others' load {o1:.0%}; {r2:.0f} with two, others' load {o2:.0%}). That is why `batch.render` runs the kernels on one thread per "
              "task (`kernel_threads=1`, for one single-threaded worker process per core) and why 'Numba threads "
              "default' workers are slower here. Dask's nanny also sets OMP_NUM_THREADS=1 in its workers. "
              "render_many's threads keep Numba's setting unless `kernel_threads` is given: one view's kernel, another's "
              "FFT and a third's numpy plan overlap (the kernels are `nogil` and pocketfft releases the GIL; on the "
              "`workqueue` layer the kernels are serialised). The gain is bounded by the serial share of a view: the "
-             "slice kernel is already parallel, so only the FFT, the plan and the rest overlap.")
+             "slice kernel is already parallel, so only the FFT, the plan and the rest overlap.").format(
+                 r1=r_core, o1=other1, r2=r_core2, o2=other2, sz=dask_size)
     res = {"machine": common.finish(mach), "command": COMMAND + (" --quick" if quick else ""), "volume": name,
            "spectrum_MB": plain.nbytes / 1e6, "rounds": rounds, "in_process": rows, "dask": drows, "dask_views": dask_n,
            "dask_size": dask_size, "chunk": chunk, "model": md, "paper": pp, "notes": notes}
