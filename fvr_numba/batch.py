@@ -306,6 +306,7 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
         return result
 
     cl, closers = _connect(client, workers, timeout)
+    futures = {}
     try:
         if fresh:
             if out.exists():
@@ -318,7 +319,6 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
             (out / _POSES).parent.mkdir(parents=True, exist_ok=True)
             np.save(out / _POSES, R)
         token = uuid.uuid4().hex[:8]
-        futures = {}
         for c in todo:
             c0 = c * chunk
             task = {"chunk": c, "c0": c0, "matrices": R[c0:c0 + chunk], "spectrum": str(sp), "identity": identity,
@@ -328,8 +328,8 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
             f = cl.submit(_render_chunk, task, key=f"fvr-chunk-{token}-{c}", retries=retries, pure=False)
             futures[f] = c
         _gather(futures, result, progress, t_start)
-    except BaseException:
-        for f in list(locals().get("futures", {})):
+    except BaseException:  # an interrupt: running tasks may still finish and mark their chunks
+        for f in futures:
             f.cancel()
         raise
     finally:
