@@ -327,7 +327,9 @@ def markdown(res) -> str:
     p = res["paper"]
     s += (f"**On paper: {p['workers']} workers, {p['views']:.0e} views at {p['size']}^2 of a {p['n']}^3 map.** One core "
           f"renders {md['r400_core']:.0f} views/s at {p['size']}^2 of a {p['n']}^3 volume (measured here, against "
-          f"{md['r_core']:.0f} for the volume above: the output is the same size, the spectrum rows it reads are farther apart), so a "
+          f"{md['r_core']:.0f} for the volume above: a fitted view's slice has about as many samples as the image has "
+          f"pixels, whatever n; the spectrum it gathers from is {p['spectrum_bytes'] / 1e6:.0f} MB instead of "
+          f"{res['spectrum_MB']:.0f}), so a "
           f"worker {p['per_worker_views_per_s']:.0f} views/s; with the 2-worker run's o and w: "
           f"{p['compute_views_per_s']:,.0f} views/s, {p['compute_s']:.0f} s for the batch, {p['tasks']:.0f} tasks "
           f"({p['tasks_per_s_needed']:.0f} tasks/s, {'under' if p['tasks_per_s_needed'] < p['scheduler_tasks_per_s_assumed'] else 'OVER'} "
