@@ -122,14 +122,16 @@ def in_process(spec, sizes, counts, rounds, quick):
             others = []
             for _ in range(rounds):
                 for k, fn in fns.items():
-                    wall, other, _ = timed(fn)
+                    wall, other, _ = timed(fn, tries=5)
                     ts[k].append(wall)
                     others.append(other)
-            row = {"size": size, "mode": mode, "views": n, "other_load_max": max(others)}
+            row = {"size": size, "mode": mode, "views": n, "other_load_max": max(others),
+                   "other_load_median": float(np.median(others))}
             for k, t in ts.items():
                 row[k] = n / float(np.median(t))
             row["speedup_2"] = row["threads=2"] / row["loop"]
-            row.update(breakdown(spec, views[: min(n, 32)], size, kw))
+            _, other_bd, bd = timed(lambda: breakdown(spec, views[: min(n, 32)], size, kw), tries=5)
+            row.update(bd, other_load_breakdown=other_bd)
             rows.append(row)
             print(f"  {size}^2 {mode}: loop {row['loop']:.0f}, threads=1 {row['threads=1']:.0f}, threads=2 "
                   f"{row['threads=2']:.0f}, threads=2 kernel 1 {row['threads=2 k1']:.0f}, threads=3 "
@@ -298,15 +300,17 @@ def markdown(res) -> str:
           f"to the image (the diagonal spans it). Views/s are medians of {res['rounds']} alternated rounds.\n\n")
     s += "**In process: `render_many` against the loop of `render`** (views/s)\n\n"
     s += common.md_table(res["in_process"], ["size", "mode", "views", "loop", "threads=1", "threads=2", "threads=2 k1",
-                                             "threads=3", "speedup_2", "other_load_max"],
+                                             "threads=3", "speedup_2", "other_load_median", "other_load_max"],
                          ["size", "mode", "views", "loop", "render_many threads=1", "threads=2",
-                          "threads=2, kernel_threads=1", "threads=3", "threads=2 / loop", "others' load (max)"])
+                          "threads=2, kernel_threads=1", "threads=3", "threads=2 / loop", "others' load (median)",
+                          "(max)"])
     s += ("\n(The loop is the previous `render_many`: `out[k] = render(v)` view after view. All columns are timed "
           "round by round in turn.)\n")
     s += "\n**Where a view's time goes** (the loop, ms per view)\n\n"
-    s += common.md_table(res["in_process"], ["size", "mode", "ms_total", "ms_plan", "ms_kernel", "ms_fft", "ms_rest"],
+    s += common.md_table(res["in_process"], ["size", "mode", "ms_total", "ms_plan", "ms_kernel", "ms_fft", "ms_rest",
+                                             "other_load_breakdown"],
                          ["size", "mode", "total", "plan (numpy)", "slice kernel (2 threads)", "inverse FFT (1 thread)",
-                          "rest"])
+                          "rest", "others' load"])
     s += f"\n**Dask** ({res['dask_views']} views at {res['dask_size']}^2, chunks of {res['chunk']}, zarr uncompressed)\n\n"
     s += common.md_table(res["dask"], ["config", "views_per_s", "wall_s", "overhead_s_per_chunk", "render_s_per_chunk",
                                        "write_s_per_chunk", "noop_task_ms", "other_load"],
@@ -378,6 +382,7 @@ def main(argv=None):
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print("3. model", flush=True)
+    ncpu = os.cpu_count()
     r_core, other1 = per_core_rate(plain, dask_size, 16 if quick else 128)
     r_core2, other2 = per_core_rate(plain, dask_size, 16 if quick else 128, kernel_threads=2)
     by = {(r["workers"], r.get("numba_threads")): r for r in drows if r["workers"]}
@@ -401,18 +406,22 @@ def main(argv=None):
     md["r400_core"] = r400_core
     md["r400_worker"] = r_w * r400_core / r_core  # the worker rate, scaled as the per-core rate scales
     pp = paper(md["r400_worker"], two["overhead_s_per_chunk"], two["write_s_per_chunk"], chunk=64, n=n400)
+    dd = {(r["workers"], r.get("numba_threads")): r["views_per_s"] for r in drows if r["workers"]}
     notes = ("Notes: the machine has 2 cores, shared with other sessions' tests and benchmarks (the 'others' load' "
-             "columns). Numba's default is one kernel thread per core, and a parallel kernel waits at its end for its "
-             "slowest thread: when another process holds a core, that is a scheduler time slice per view, so two-thread "
-             "kernels collapse under load (in this run's loop at {sz}^2: {r1:.0f} views/s with one kernel thread, "
-             "others' load {o1:.0%}; {r2:.0f} with two, others' load {o2:.0%}). That is why `batch.render` runs the kernels on one thread per "
-             "task (`kernel_threads=1`, for one single-threaded worker process per core) and why 'Numba threads "
-             "default' workers are slower here. Dask's nanny also sets OMP_NUM_THREADS=1 in its workers. "
-             "render_many's threads keep Numba's setting unless `kernel_threads` is given: one view's kernel, another's "
-             "FFT and a third's numpy plan overlap (the kernels are `nogil` and pocketfft releases the GIL; on the "
-             "`workqueue` layer the kernels are serialised). The gain is bounded by the serial share of a view: the "
-             "slice kernel is already parallel, so only the FFT, the plan and the rest overlap.").format(
-                 r1=r_core, o1=other1, r2=r_core2, o2=other2, sz=dask_size)
+             "columns: rows with a high share are disturbed, whatever their medians say). A parallel kernel waits at "
+             "its end for its slowest thread, so kernels on more threads than free cores lose a scheduler time slice "
+             "per view: 2 Dask workers with Numba's default 2 kernel threads each (4 threads on 2 cores) rendered "
+             "{d22:.0f} views/s against {d21:.0f} with one kernel thread each; one worker alone rendered {d12:.0f} with "
+             "2 kernel threads and {d11:.0f} with one. In this run's loop at {sz}^2: {r1:.0f} views/s with one "
+             "kernel thread (others' load {o1:.0%}), {r2:.0f} with two ({o2:.0%}). Hence `batch.render`'s "
+             "`kernel_threads=1` (one single-threaded worker process per core; Dask's nanny also sets "
+             "OMP_NUM_THREADS=1 in its workers). render_many's threads keep Numba's setting unless `kernel_threads` is "
+             "given: one view's kernel, another's FFT and a third's numpy plan overlap (the kernels are `nogil` and "
+             "pocketfft releases the GIL; on the `workqueue` layer the kernels are serialised). The gain is bounded by "
+             "the serial share of a view: the slice kernel is already parallel, so only the FFT, the plan and the rest "
+             "overlap.").format(r1=r_core, o1=other1, r2=r_core2, o2=other2, sz=dask_size, d22=dd.get((2, ncpu), float("nan")),
+                                d21=dd.get((2, 1), float("nan")), d12=dd.get((1, ncpu), float("nan")),
+                                d11=dd.get((1, 1), float("nan")))
     res = {"machine": common.finish(mach), "command": COMMAND + (" --quick" if quick else ""), "volume": name,
            "spectrum_MB": plain.nbytes / 1e6, "rounds": rounds, "in_process": rows, "dask": drows, "dask_views": dask_n,
            "dask_size": dask_size, "chunk": chunk, "model": md, "paper": pp, "notes": notes}
