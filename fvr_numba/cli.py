@@ -3,6 +3,7 @@
     fvr serve [--host 127.0.0.1] [--port 8000] [--data-dir DIR]
     fvr render VOLUME -o out.png [--azimuth A --elevation E --roll R --size N --depth-cue C
                                   --ambient A --light right:red ...]
+    fvr render CT -o drr.png --drr [--kev 80 | --mu-water 0.0184] [--bone 200,1.3]
     fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp)
     fvr info VOLUME
     fvr batch VOLUME_OR_SPECTRUM (--poses FILE | --orbit N | --random N) -o views.zarr
@@ -44,14 +45,52 @@ def _load(args):
     return vol, meta
 
 
-def _prepared(args, shading: bool):
+def _prepared(args, shading: bool, units=None, bone=None):
     import fvr_numba as fvr
 
     vol, meta = _load(args)
     sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     t0 = time.perf_counter()
-    spec = fvr.prepare(vol, quality=args.quality, shading=shading, spacing=sp)
+    spec = fvr.prepare(vol, quality=args.quality, shading=shading, spacing=sp, units=units, bone=bone)
     return spec, time.perf_counter() - t0, meta
+
+
+def _drr_options(args):
+    """(units, bone, render keywords) of --drr, --units, --mu-water, --kev and --bone.
+
+    --drr renders the physical radiograph I/I0 and implies --units hu (the volume holds CT
+    numbers); --units hu alone prepares max(HU + 1000, 0) and renders its line integrals;
+    --mu-water (per mm) or --kev (30..200, NIST water) set mu_water and need --drr; --bone
+    (threshold_hu,scale, or a scale above 200 HU) needs CT numbers."""
+    from . import drr
+
+    if args.mu_water is not None and args.kev is not None:
+        raise ValueError("give --mu-water or --kev, not both")
+    if (args.mu_water is not None or args.kev is not None) and not args.drr:
+        raise ValueError("--mu-water and --kev need --drr")
+    if args.drr and args.units == "none":
+        raise ValueError("--drr needs CT numbers: --units hu (its default)")
+    units = "hu" if args.drr or args.units == "hu" else None
+    bone = None
+    if args.bone:
+        if units is None:
+            raise ValueError("--bone maps CT numbers: it needs --drr or --units hu")
+        try:
+            bone = tuple(float(v) for v in args.bone.split(","))
+        except ValueError:
+            bone = ()
+        if len(bone) == 1:
+            bone = bone[0]
+        elif len(bone) != 2:
+            raise ValueError(f"--bone must be threshold_hu,scale (or a scale), got {args.bone!r}")
+        bone = drr.check_bone(bone)
+    kw = {}
+    if args.drr:
+        if args.mode != "line" or args.k is not None:
+            raise ValueError("--mode and --k are the line-integral display's: --drr shows I/I0 as a radiograph")
+        kw = dict(drr=True, mu_water=drr.mu_water_at(args.kev) if args.kev is not None
+                  else drr.DEFAULT_MU_WATER if args.mu_water is None else args.mu_water)
+    return units, bone, kw
 
 
 #: How the command line spells the view's parameters in error messages.
@@ -79,8 +118,8 @@ def _render_kw(args):
 def _display_kw(args):
     from . import parsing
 
-    return dict(window=parsing.parse_window(args.window), gamma=args.gamma, invert=args.invert, mode=args.mode,
-                k=args.k)
+    return dict(window=parsing.parse_window(args.window), gamma=args.gamma, invert=args.invert,
+                mode="drr" if getattr(args, "drr", False) else args.mode, k=args.k)
 
 
 def _progress(i: int, n: int, t0: float, out=sys.stderr) -> None:
@@ -119,8 +158,10 @@ def cmd_render(args) -> int:
     from . import imaging
 
     kw = _render_kw(args)
+    units, bone, drr_kw = _drr_options(args)
+    kw.update(drr_kw)
     display = _display_kw(args)
-    spec, tprep, meta = _prepared(args, shading=bool(kw["lights"]))
+    spec, tprep, meta = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone)
     size, pixel, center = _geometry(spec, args)
     view = fvr.View(args.azimuth, args.elevation, args.roll)
     t0 = time.perf_counter()
@@ -135,7 +176,8 @@ def cmd_render(args) -> int:
     else:
         data, _ = imaging.render_image(img, fmt, **display)
         out.write_bytes(data)
-    print(f"{out}: {img.shape[1]}x{img.shape[0]} {'RGB' if img.ndim == 3 else 'grey'}, {pixel:.4g} mm/pixel, "
+    what = "DRR (I/I0, mu_water {:.5g}/mm)".format(kw["mu_water"]) if args.drr else "RGB" if img.ndim == 3 else "grey"
+    print(f"{out}: {img.shape[1]}x{img.shape[0]} {what}, {pixel:.4g} mm/pixel, "
           f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms", file=sys.stderr)
     if args.json:  # what the HTTP service's headers say about the same view
         from .orientation import header_value
@@ -145,6 +187,8 @@ def cmd_render(args) -> int:
                 "view": {"azimuth": args.azimuth, "elevation": args.elevation, "roll": args.roll},
                 "frame": meta.get("frame"), "axes": header_value(view.patient_orientation(anatomical=False)),
                 "patient_orientation": header_value(view.patient_orientation()) if anatomical else None,
+                "units": units, "bone": None if bone is None else list(bone),
+                "mu_water": kw.get("mu_water"), "range": [float(img.min()), float(img.max())],
                 "prepare_seconds": round(tprep, 4), "render_ms": round(1e3 * trender, 2)}
         print(json.dumps(info, indent=1))
     return 0
@@ -162,8 +206,10 @@ def cmd_turntable(args) -> int:
     if fmt not in FORMATS:
         raise ValueError(f"turntable writes an animated .gif or .webp, got {out.name!r}")
     kw = _render_kw(args)
+    units, bone, drr_kw = _drr_options(args)
+    kw.update(drr_kw)
     display = _display_kw(args)
-    spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]))
+    spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone)
     size, pixel, center = _geometry(spec, args)
     t0 = time.perf_counter()
     data, _, info = turntable(spec, fvr.View(args.azimuth, args.elevation, args.roll), args.frames, size,
@@ -229,6 +275,20 @@ def _view_args(p):
     p.add_argument("--mode", choices=["line", "xray"], default="line", help="xray: exp(-k P), the radiograph look")
     p.add_argument("--k", type=float, help="x-ray attenuation (default from the window)")
     p.add_argument("--quality", choices=["fast", "balanced", "high"], default="balanced")
+    _drr_args(p)
+
+
+def _drr_args(p):
+    g = p.add_argument_group("physical DRRs (a CT in Hounsfield units)")
+    g.add_argument("--drr", action="store_true", help="render the transmitted fraction I/I0 = exp(-mu_water P/1000) of "
+                                                      "a CT in HU (implies --units hu); images show attenuation bright "
+                                                      "(1 - I/I0, --invert: I/I0), .npy holds I/I0")
+    g.add_argument("--units", choices=["hu", "none"], help="the volume's values: hu = CT numbers, prepared as "
+                                                         "max(HU + 1000, 0) (default: hu with --drr, else none)")
+    g.add_argument("--mu-water", type=float, help="DRR: water's attenuation per mm (default 0.02059, 60 keV)")
+    g.add_argument("--kev", type=float, help="DRR: mu_water of water at this energy (30..200 keV, NIST table)")
+    g.add_argument("--bone", help="CT numbers: threshold_hu,scale (or a scale above 200 HU): HU above the threshold "
+                                  "count scale times")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -289,10 +349,6 @@ def _add_batch_parser(sub) -> None:
     p.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786); default: local worker processes")
     p.add_argument("--workers", type=int, help="local worker processes (default: one per core)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to reach --scheduler (default 10)")
-    p.add_argument("--drr", action="store_true", help="physical DRR I/I0 from a CT in HU (prepares with units=hu)")
-    p.add_argument("--mu-water", type=float, help="DRR: water's attenuation per mm (default 0.02059, 60 keV)")
-    p.add_argument("--kev", type=float, help="DRR: mu_water of water at this energy (30..200 keV, NIST table)")
-    p.add_argument("--bone", help="DRR: threshold_hu,scale: HU above the threshold count scale times")
     p.add_argument("--png-dir", help="also write every view as an 8-bit PNG here (one window for all)")
     p.add_argument("--gif", help="also write the views as an animated GIF")
     p.add_argument("--fps", type=float, default=12.0, help="GIF frames per second")
@@ -303,20 +359,9 @@ def _add_batch_parser(sub) -> None:
 
 
 def cmd_batch(args) -> int:
-    from . import batch, drr, poses
+    from . import batch, poses
 
-    if args.mu_water is not None and args.kev is not None:
-        raise ValueError("give --mu-water or --kev, not both")
-    if (args.mu_water is not None or args.kev is not None or args.bone) and not args.drr:
-        raise ValueError("--mu-water, --kev and --bone need --drr")
-    bone = None
-    if args.bone:
-        try:
-            bone = tuple(float(v) for v in args.bone.split(","))
-        except ValueError:
-            bone = ()
-        if len(bone) != 2:
-            raise ValueError(f"--bone must be threshold_hu,scale, got {args.bone!r}")
+    units, bone, drr_kw = _drr_options(args)
     if args.poses:
         R = poses.load_poses(args.poses)
     elif args.orbit is not None:
@@ -326,8 +371,7 @@ def cmd_batch(args) -> int:
     else:
         R = poses.fibonacci_sphere(args.fibonacci, roll=args.roll)
     kw = _render_kw(args)
-    if args.drr:
-        kw.update(drr=True, mu_water=drr.mu_water_at(args.kev) if args.kev is not None else args.mu_water)
+    kw.update(drr_kw)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     spacing = None
     if args.voxel_units:
@@ -338,7 +382,7 @@ def cmd_batch(args) -> int:
         spacing = fio.parse_spacing(args.spacing)
     out = Path(args.output)
     path = batch.spectrum_for(args.volume, out, lambda: _load(args), quality=args.quality,
-                              shading=bool(kw["lights"]), units="hu" if args.drr else None, bone=bone,
+                              shading=bool(kw["lights"]), units=units, bone=bone,
                               spacing=spacing, log=log)
     import fvr_numba as fvr
 

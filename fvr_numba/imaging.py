@@ -8,6 +8,11 @@ The renderer returns line integrals P (float32, (My, Mx) or (My, Mx, 3) when lit
 2. ``mode="line"``: t = (P - lo) / (hi - lo), clipped to [0, 1];
    ``mode="xray"``: the radiograph look t = exp(-k (P - lo)), the fraction of an X-ray beam
    that passes; ``k`` defaults to ln(1/0.03) / (hi - lo), so the window's top transmits 3 %;
+   ``mode="drr"``: the image is a physical DRR's transmitted fraction I/I0 in (0, 1]
+   (``render(drr=True)``), shown as a radiograph is, attenuation bright (bone white, air
+   black): t = (hi - I) / (hi - lo), clipped; ``"auto"`` is the fixed window [0, 1]
+   (:data:`DRR_WINDOW`, I/I0 is not stretched), so by default t = 1 - I/I0 and ``invert``
+   shows I/I0 itself (air white);
 3. ``gamma``: t ** (1 / gamma) (gamma > 1 brightens mid-tones), then ``invert``: 1 - t;
 4. 8-bit, and an encoder.
 
@@ -46,7 +51,9 @@ AUTO_SAMPLES = 1 << 16
 
 MEDIA_TYPES = {"png": "image/png", "webp": "image/webp", "jpg": "image/jpeg", "jpeg": "image/jpeg",
                "gif": "image/gif"}
-MODES = ("line", "xray")
+MODES = ("line", "xray", "drr")
+#: The automatic window of ``mode="drr"``: all of I/I0 in (0, 1], not stretched.
+DRR_WINDOW = (0.0, 1.0)
 
 
 def auto_window(img: np.ndarray) -> tuple[float, float]:
@@ -88,7 +95,9 @@ def to_unit(img, *, window="auto", gamma: float = 1.0, invert: bool = False, mod
     if not np.isfinite(a).all():
         a = np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0)
     win = parse_window(window)
-    if win == "auto":
+    if win == "auto" and mode == "drr":
+        lo, hi = DRR_WINDOW
+    elif win == "auto":
         lo, hi = auto_window(a)
         if a.ndim == 3 and hi > 0.0:
             lo = max(lo, 0.0)  # lit light is never negative: band-limited undershoot stays black
@@ -97,6 +106,9 @@ def to_unit(img, *, window="auto", gamma: float = 1.0, invert: bool = False, mod
     info = {"window": (lo, hi), "mode": mode}
     if mode == "line":
         t = (a - np.float32(lo)) * np.float32(1.0 / (hi - lo))
+        np.clip(t, 0.0, 1.0, out=t)
+    elif mode == "drr":  # attenuation bright: full transmission (air) is black
+        t = (np.float32(hi) - a) * np.float32(1.0 / (hi - lo))
         np.clip(t, 0.0, 1.0, out=t)
     else:
         if k is None:

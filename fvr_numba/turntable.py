@@ -88,12 +88,15 @@ def render_turntable(spec, view, n: int, size=None, *, progress=None, deadline: 
     return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
-def film_window(frames: np.ndarray, window="auto"):
+def film_window(frames: np.ndarray, window="auto", mode: str = "line"):
     """One (lo, hi) for every frame: ``"auto"`` takes the robust percentiles of the whole film
-    (and, for RGB, lo >= 0 as for single frames, :func:`imaging.to_unit`)."""
+    (and, for RGB, lo >= 0 as for single frames, :func:`imaging.to_unit`); with ``mode="drr"``
+    it is :data:`imaging.DRR_WINDOW`, as for single frames."""
     win = imaging.parse_window(window)
     if win != "auto":
         return win
+    if mode == "drr":
+        return imaging.DRR_WINDOW
     lo, hi = imaging.auto_window(frames)
     if frames.ndim == 4 and hi > 0.0:
         lo = max(lo, 0.0)
@@ -147,7 +150,8 @@ def turntable(spec, view, n: int = 36, size=None, *, fmt: str = "gif", fps: floa
         A ``time.monotonic()`` time the rendering must finish by (:func:`render_turntable`).
     **render_kw
         :func:`fvr_numba.render`'s keywords (``pixel_size``, ``center``, ``depth_cue``,
-        ``lights``, ``ambient``, ``clip``, ``preview``, ...).
+        ``lights``, ``ambient``, ``clip``, ``preview``, ``drr``, ``mu_water``, ...); a DRR film
+        (``drr=True``) is shown with ``mode="drr"``.
 
     Returns
     -------
@@ -174,7 +178,7 @@ def turntable(spec, view, n: int = 36, size=None, *, fmt: str = "gif", fps: floa
     t0 = time.perf_counter()
     frames = render_turntable(spec, view, n, size, progress=progress, deadline=deadline, **render_kw)
     t1 = time.perf_counter()
-    lo_hi = film_window(frames, window)
+    lo_hi = film_window(frames, window, mode)
     px, info = [], {}
     for f in frames:
         p, info = imaging.to_uint8(f, window=lo_hi, gamma=gamma, invert=invert, mode=mode, k=k)

@@ -264,7 +264,7 @@ def test_cli_batch(client, ct, tmp_path, capsys):
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err and not (tmp_path / "u.zarr").exists()
     assert cli.main(["batch", str(tmp_path / "orbit.fvr"), "--orbit", "3", "-o", str(tmp_path / "m.zarr"),
                      "--mu-water", "0.02"]) == 2
-    assert "--mu-water, --kev and --bone need --drr" in capsys.readouterr().err
+    assert "--mu-water and --kev need --drr" in capsys.readouterr().err
 
 
 def test_cli_batch_local_workers(ct, tmp_path, capsys):
