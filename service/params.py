@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 from fastapi import HTTPException, Path as PathParam, Query
 
 import fvr_numba as fvr
-from fvr_numba import parsing
+from fvr_numba import drr, parsing
 
 from .store import ID_PATTERN
 
@@ -21,6 +21,41 @@ MAX_SIDE = 2048
 VolumeId = Annotated[str, PathParam(pattern=ID_PATTERN, description="24 hex digits")]
 Angle = Annotated[float, Query(ge=-3600.0, le=3600.0, allow_inf_nan=False, description="degrees")]
 Side = Annotated[int | None, Query(ge=8, le=MAX_SIDE, description="pixels")]
+#: Largest mu_water of a DRR view (per mm; water is 0.0137 .. 0.0376 / mm from 200 to 30 keV).
+MAX_MU_WATER = 10.0
+
+UNITS_DESCRIPTION = (
+    "the volume's values: hu = CT numbers (Hounsfield units), prepared as max(HU + 1000, 0) so that views "
+    "can be physical DRRs (mode=drr); auto = hu for a DICOM series (format dicom: its values are CT numbers, "
+    "RescaleSlope/Intercept applied), none for every other format; none (default): the values as they are")
+
+
+def parse_bone(bone: str | None, units: str):
+    """The upload's ``bone``: "threshold_hu,scale" or "scale" -> [threshold, scale] (floats) or
+    None; ValueError when it is malformed or ``units`` is none."""
+    if bone is None or not bone.strip():
+        return None
+    if units == "none":
+        raise ValueError("bone maps CT numbers: it needs units=hu")
+    try:
+        parts = [float(v) for v in bone.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2):
+        raise ValueError(f"bone must be threshold_hu,scale or a scale, got {bone!r}")
+    try:
+        return list(drr.check_bone(parts[0] if len(parts) == 1 else parts))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"bone: {exc}") from None
+
+
+def resolve_units(units: str, fmt: str, bone) -> str | None:
+    """The units an upload is prepared with: "hu" or None (``units=auto`` is hu for a DICOM
+    series only); 422 when ``bone`` is given and the units are not hu."""
+    resolved = "hu" if units == "hu" or (units == "auto" and fmt == "dicom") else None
+    if bone is not None and resolved is None:
+        raise HTTPException(422, f"bone maps CT numbers: it needs units=hu (units=auto is none for format {fmt})")
+    return resolved
 
 
 class ViewParams:
@@ -60,9 +95,19 @@ class ViewParams:
         clip: Annotated[bool, Query(
             description="zero the pixels outside the volume's outline (where the band-limited image has only "
                         "ringing from content cut by the volume's faces)")] = False,
-        mode: Literal["line", "xray"] = "line",
+        mode: Annotated[Literal["line", "xray", "drr"], Query(
+            description="line: line integrals; xray: their exp(-kP) look; drr: the physical radiograph I/I0 of a "
+                        "volume uploaded with units=hu, shown attenuation bright (1 - I/I0; invert: I/I0), "
+                        "view.npy returns I/I0")] = "line",
         k: Annotated[float | None, Query(
             gt=0.0, le=1e6, allow_inf_nan=False, description="x-ray attenuation; default from the window")] = None,
+        mu_water: Annotated[float | None, Query(
+            gt=0.0, le=MAX_MU_WATER, allow_inf_nan=False,
+            description="mode=drr: water's attenuation per mm (per unit of the spacing); default 0.02059 "
+                        "(60 keV)")] = None,
+        kev: Annotated[float | None, Query(
+            ge=min(drr.MU_WATER_PER_MM), le=max(drr.MU_WATER_PER_MM), allow_inf_nan=False,
+            description="mode=drr: mu_water of liquid water at this photon energy (NIST), instead of mu_water")] = None,
         quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
     ):
         try:
@@ -81,12 +126,43 @@ class ViewParams:
         self.preview = preview
         self.gamma, self.invert, self.mode, self.k, self.quality = gamma, invert, mode, k, quality
         self.clip = bool(clip)
+        self.mu_water = self._mu_water(mode, mu_water, kev, k)
         self.key = (
             float(azimuth), float(elevation), float(roll), size, width, height, float(zoom),
             None if pixel_size is None else float(pixel_size), self.center,
             float(depth_cue), depth_cue_mode, ambient, tuple((li.direction, li.color) for li in self.lights),
             bool(preview), self.window, float(gamma), bool(invert), mode, k, quality, bool(clip),
-        )
+        ) + ((self.mu_water,) if mode == "drr" else ())
+
+    @staticmethod
+    def _mu_water(mode, mu_water, kev, k):
+        """mu_water per mm of a DRR view (``kev`` through the NIST table), None for other modes."""
+        if mode != "drr":
+            if mu_water is not None or kev is not None:
+                raise HTTPException(422, "mu_water and kev apply to DRRs only: add mode=drr")
+            return None
+        if mu_water is not None and kev is not None:
+            raise HTTPException(422, "give mu_water or kev, not both")
+        if k is not None:
+            raise HTTPException(422, "k is the x-ray look's attenuation: mode=drr takes mu_water (or kev)")
+        if kev is not None:
+            return float(drr.mu_water_at(kev))
+        return float(drr.DEFAULT_MU_WATER if mu_water is None else mu_water)
+
+    def drr_kw(self, spec) -> dict:
+        """The render keywords of mode=drr ({} otherwise); 422 when lights, ambient or depth
+        cue are asked for with it, or the volume was not prepared from CT numbers."""
+        if self.mode != "drr":
+            return {}
+        refused = [name for name, on in (("lights", bool(self.lights)), ("ambient", self.ambient is not None),
+                                         ("depth_cue", bool(self.depth_cue))) if on]
+        if refused:
+            raise HTTPException(422, f"mode=drr renders physical transmission: {', '.join(refused)} cannot be used "
+                                     "with it")
+        if (spec.info or {}).get("units") != "hu":
+            raise HTTPException(422, "mode=drr needs a volume of CT numbers: this one was uploaded without units=hu "
+                                     "(upload it again with units=hu)")
+        return {"drr": True, "mu_water": self.mu_water}
 
     def geometry(self, shape, spacing=(1.0, 1.0, 1.0)):
         """(size, pixel_size, center) for a volume.

@@ -83,6 +83,8 @@ class Record:
     prepare_seconds: float | None = None
     reoriented: str = ""  # what the reader did to put the file's axes onto LPS (io._canonical)
     frame: str | None = None  # "LPS" when the reader established the patient frame (meta["frame"])
+    units: str | None = None  # "hu": CT numbers, prepared as max(HU + 1000, 0) for DRRs (fvr_numba.drr)
+    bone: list | None = None  # [threshold_hu, scale]: the bone map of units "hu"
     # not serialised
     _t0: float = 0.0
     _estimate: float = 1.0
@@ -463,7 +465,7 @@ class Store:
                 rec._done, rec.stage = frac, stage
 
             spec = fvr.prepare(volume, quality=rec.quality, shading=rec.shading, spacing=tuple(rec.spacing),
-                               progress=progress)
+                               progress=progress, units=rec.units, bone=rec.bone)
             dt = time.monotonic() - rec._t0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * passes)
             del volume

@@ -85,25 +85,14 @@ def test_water_cylinder_beer_lambert():
     edge rings at off-grid positions), so the exact water path is the chord through that
     profile (computed by quadrature; within 0.06 mm of the sharp chord for |u| <= 8 mm), and the
     cylinder ends in smooth caps well inside the box (a cut by the box's faces would ring along
-    the whole axis: the band-limited projection of a step)."""
-    from scipy.special import erfc
-
-    dx, n_xz, n_y, r, sig = 0.5, 64, 40, 12.0, 0.75  # mm; y (the axis) has 1 mm voxels
-    c = (np.arange(n_xz) - (n_xz - 1) / 2) * dx
-
-    def profile(rho):
-        return 0.5 * erfc((rho - r) / (sig * np.sqrt(2)))
-
-    disc = profile(np.hypot(c[:, None], c[None, :]))  # (z, x)
-    y = np.abs(np.arange(n_y) - (n_y - 1) / 2)
-    cap = np.where(y < 8, 1.0, np.cos(np.clip((y - 8) / 10, 0, 1) * np.pi / 2) ** 2)  # plateau |y| < 8 mm
-    hu = -1000.0 + 1000.0 * disc[:, None, :] * cap[None, :, None]
-    spec = fvr.prepare(hu, units="hu", quality="high", spacing=(dx, 1.0, dx))
+    the whole axis: the band-limited projection of a step): ``phantoms.water_cylinder``."""
+    r = 12.0
+    hu, spacing, water_path = phantoms.water_cylinder(dx=0.5, n_xz=64, n_y=40, r=r, sig=0.75)
+    spec = fvr.prepare(hu, units="hu", quality="high", spacing=spacing)
     mu = drr.mu_water_at(70)
     p = 0.5
     u = (np.arange(80) - 79 / 2) * p
-    t = np.arange(-40.0, 40.0, 0.005)
-    path = np.array([profile(np.hypot(ui, t)).sum() * 0.005 for ui in u])  # mm of water
+    path = water_path(u)  # mm of water
     chord = 2 * np.sqrt(np.maximum(r * r - u * u, 0))
     core = np.abs(u) <= 8.0
     assert np.abs(path - chord)[core].max() < 0.06
@@ -142,3 +131,20 @@ def test_drr_bad_input(ct, spec):
         fvr.prepare(ct, units="hu", background="edge")
     with pytest.raises(ValueError, match="depth_cue"):
         fvr.render_many(spec, [v, v], 16, drr=True, depth_cue=0.3)
+
+
+def test_drr_display_is_a_radiograph():
+    """mode="drr": I/I0 shown attenuation bright over the fixed window [0, 1] (not stretched):
+    8-bit round(255 (1 - I/I0)); invert shows I/I0; a window lo,hi stretches (in I/I0 units)."""
+    from fvr_numba import imaging
+
+    img = np.array([[1.0, 0.75, 0.5], [0.25, 0.3, 1e-30]], np.float32)
+    px, info = imaging.to_uint8(img, mode="drr")
+    assert info["window"] == (0.0, 1.0)
+    assert np.abs(px.astype(int) - np.round(255 * (1 - img.astype(np.float64)))).max() <= 1
+    assert list(px[0]) == [0, 64, 128]
+    assert px[0, 0] == 0 and px[1, 2] == 255  # air black, no transmission white
+    inv, _ = imaging.to_uint8(img, mode="drr", invert=True)
+    assert np.abs(inv.astype(int) - np.round(255 * img)).max() <= 1
+    st, _ = imaging.to_uint8(img, mode="drr", window=(0.25, 0.75))
+    assert list(st[0]) == [0, 0, 128] and list(st[1][:2]) == [255, 230]

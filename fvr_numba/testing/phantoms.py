@@ -75,3 +75,37 @@ def headsq():
             np.frombuffer(t.extractfile(f"headsq/quarter.{i}").read(), "<i2").reshape(64, 64)
             for i in range(1, 94)
         ]) & 0x7FFF
+
+
+def water_cylinder(dx=0.5, n_xz=64, n_y=40, r=12.0, sig=0.75):
+    """A water cylinder (0 HU, radius ``r`` mm) along world y in air (-1000 HU), for DRRs of
+    known chords.  Its surface is smoothed over ``sig`` mm (an erfc edge, nearly band-limited on
+    the ``dx`` mm grid: a sharp voxelised edge rings at off-grid positions) and it ends in smooth
+    caps inside the box (a plateau for |y| < 8 mm), so nothing is cut by the box's faces.
+
+    Returns
+    -------
+    hu : float64 (n_xz, n_y, n_xz)
+        CT numbers, z, y, x; the spacing is (dx, 1, dx) mm.
+    spacing : (dx, 1.0, dx)
+    water_path : callable
+        ``water_path(u)``: mm of water along a ray perpendicular to the axis at offset ``u`` mm
+        (the chord through the smoothed profile, by quadrature; within 0.06 mm of the sharp
+        chord 2 sqrt(r^2 - u^2) for |u| <= 8 mm).
+    """
+    from scipy.special import erfc
+
+    def profile(rho):
+        return 0.5 * erfc((rho - r) / (sig * np.sqrt(2)))
+
+    c = (np.arange(n_xz) - (n_xz - 1) / 2) * dx
+    disc = profile(np.hypot(c[:, None], c[None, :]))  # (z, x)
+    y = np.abs(np.arange(n_y) - (n_y - 1) / 2)
+    cap = np.where(y < 8, 1.0, np.cos(np.clip((y - 8) / 10, 0, 1) * np.pi / 2) ** 2)
+    hu = -1000.0 + 1000.0 * disc[:, None, :] * cap[None, :, None]
+    t = np.arange(-40.0, 40.0, 0.005)
+
+    def water_path(u):
+        return np.array([profile(np.hypot(ui, t)).sum() * 0.005 for ui in np.atleast_1d(u)])
+
+    return hu, (dx, 1.0, dx), water_path

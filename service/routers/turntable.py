@@ -56,6 +56,7 @@ def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: A
         p.size = DEFAULT_TURNTABLE_SIDE  # (p.key keeps None: it always means this default here)
     rec, spec = store.spectrum(vid)
     size, pixel, center = p.geometry(spec.shape, spec.spacing)
+    drr_kw = p.drr_kw(spec)  # mode=drr: a film of I/I0, shown as the views are
     if p.lights and not spec.shading:
         raise HTTPException(422, "lights need a volume prepared with shading=true")
     my, mx = size if not p.preview else ((size[0] + 1) // 2, (size[1] + 1) // 2)
@@ -79,7 +80,7 @@ def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: A
                     mode=p.mode, k=p.k, quality=p.quality,
                     deadline=time.monotonic() + store.settings.turntable_seconds,
                     pixel_size=pixel, center=center, depth_cue=p.depth_cue, depth_cue_mode=p.depth_cue_mode,
-                    ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip)
+                    ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip, **drr_kw)
             except TurntableTimeout as exc:
                 raise HTTPException(422, f"{exc} (FVR_TURNTABLE_SECONDS)") from None
         w, h = info["size"]
@@ -94,6 +95,8 @@ def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: A
                              f"encode;dur={1e3 * info['encode_seconds']:.1f}, total;dur={1e3 * (time.perf_counter() - t0):.1f}",
             **orientation_headers(p.view, rec.frame),  # of the first frame, the given view
         }
+        if drr_kw:
+            headers["X-FVR-Mu-Water"] = f"{drr_kw['mu_water']:.6g}"
         cached = (data, media, headers)
         store.frames.put(key, cached, len(data) + 512)
     data, media, headers = cached

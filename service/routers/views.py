@@ -36,7 +36,8 @@ def orientation_headers(view, frame) -> dict:
 #: What a view answers besides the errors every route declares.
 VIEW_RESPONSES = {
     200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {},
-                      "application/octet-stream": {"description": "view.npy: float32 line integrals"}}},
+                      "application/octet-stream": {"description": "view.npy: float32 line integrals (mode=drr: "
+                                                                  "I/I0)"}}},
     304: {"description": "not modified (ETag)"}, 409: {"description": "still preparing"},
 }
 
@@ -48,7 +49,13 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
     renders half the pixels per axis (the paper's low-resolution preview).  ``view.npy``
     returns the line integrals themselves (value x length, float32, (H, W) or (H, W, 3)) as a
     NumPy file, for DRRs and measurements: the display parameters (window, gamma, invert,
-    mode, quality) do not apply to it."""
+    mode, quality) do not apply to it.
+
+    ``mode=drr`` (a volume uploaded with ``units=hu``) renders the physical radiograph: the
+    transmitted fraction I/I0 = exp(-mu_water P / 1000) in (0, 1] for ``mu_water`` per mm (or
+    water at ``kev``), which ``view.npy`` returns as it is and the images show as a radiograph,
+    attenuation bright: 1 - I/I0 over the fixed window [0, 1] (``window=lo,hi`` in I/I0 units
+    stretches it, ``invert`` shows I/I0).  Lights, ambient and depth cue are refused with it."""
     rec, spec = store.spectrum(vid)
     key = (vid, fmt) + p.key
     # v2: views carry the orientation headers
@@ -59,13 +66,15 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
         return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
     if cached is None:
         size, pixel, center = p.geometry(spec.shape, spec.spacing)
+        drr_kw = p.drr_kw(spec)
         if p.lights and not spec.shading:
             raise HTTPException(422, "lights need a volume prepared with shading=true")
         t0 = time.perf_counter()
         with request.app.state.render_slots:
             img = fvr.render(spec, p.view, size, pixel_size=pixel, center=center, depth_cue=p.depth_cue,
                              depth_cue_mode=p.depth_cue_mode,
-                             ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip)
+                             ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip,
+                             **drr_kw)
             t1 = time.perf_counter()
             if fmt == "npy":
                 data, media, info = imaging.npy_bytes(img), "application/octet-stream", None
@@ -85,6 +94,8 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
             "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
             **orientation_headers(p.view, rec.frame),
         }
+        if drr_kw:
+            headers["X-FVR-Mu-Water"] = f"{drr_kw['mu_water']:.6g}"
         if info is not None:
             headers["X-FVR-Window"] = "{:.6g},{:.6g}".format(*info["window"])
         else:

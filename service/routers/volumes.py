@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse, Response
 from fvr_numba import io as fio
 
 from ..deps import MUTATING, get_store
-from ..params import VolumeId
+from ..params import UNITS_DESCRIPTION, VolumeId, parse_bone, resolve_units
 from ..store import Record, Store, display_name, volume_id
 from ..upload import receive_upload
 
@@ -44,6 +44,10 @@ async def upload(
     physical: Annotated[bool, Query(
         description="render with the file's voxel spacing (false: cubic voxels)")] = True,
     filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
+    units: Annotated[Literal["none", "hu", "auto"], Query(description=UNITS_DESCRIPTION)] = "none",
+    bone: Annotated[str | None, Query(
+        max_length=64, description="with units=hu: threshold_hu,scale (or a scale, threshold 200 HU): each HU "
+                                   "above the threshold counts scale times (a denser bone for DRRs)")] = None,
 ):
     """Upload a volume (multipart field ``file``); answers 202 with its record at once while
     the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``."""
@@ -53,6 +57,7 @@ async def upload(
         if format == "raw" or raw_shape is not None:
             fio.parse_dtype(dtype, byteorder)
         sp = fio.parse_spacing(spacing) if spacing is not None else None
+        bone_map = parse_bone(bone, units)
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     sink, fname = await receive_upload(request, store.settings, store.tmp_dir)
@@ -62,6 +67,8 @@ async def upload(
             raise HTTPException(422, "a .raw upload needs the query shape=z,y,x (and dtype, byteorder)")
         settings_key = _upload_settings(fmt, quality, shading, physical, raw_shape, dtype, byteorder, array,
                                         list(sp) if sp else None)
+        units_r = resolve_units(units, fmt, bone_map)  # units and bone shape the spectrum: in the id
+        settings_key.update({"units": units_r, "bone": bone_map} if units_r else {})
         vid = volume_id(sink.sha.hexdigest(), settings_key)
         existing = store.get(vid)
         if existing is not None and existing.status != "failed":
@@ -73,7 +80,7 @@ async def upload(
         sink.discard()
     rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
                  format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
-                 reoriented=str(meta.get("reoriented", "")), frame=meta.get("frame"))
+                 reoriented=str(meta.get("reoriented", "")), frame=meta.get("frame"), units=units_r, bone=bone_map)
     rec = store.submit(rec, vol)
     return JSONResponse(rec.public(), status_code=202)
 
