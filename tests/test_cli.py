@@ -80,3 +80,40 @@ def test_raw_and_errors(volume, tmp_path):
     lights = fvr("render", volume, "-o", tmp_path / "x.png", "--light", "right:zzz", check=False)
     assert lights.returncode == 2 and "colour" in lights.stderr
     assert "--data-dir" in fvr("serve", "--help").stdout
+
+
+def test_render_drr(tmp_path, capsys):
+    """fvr render --drr: I/I0 of a CT in HU (.npy as the core renders it; images 1 - I/I0, attenuation
+    bright); --kev or --mu-water, --bone; the DRR options' errors exit 2 with a sentence."""
+    import fvr_numba
+    from fvr_numba import cli, drr, imaging
+    from fvr_numba.testing import phantoms
+
+    ct = phantoms.ct_box((20, 24, 22), seed=4).astype(np.float32)
+    p = tmp_path / "ct.npy"
+    np.save(p, ct)
+    out = tmp_path / "drr.npy"
+    r = fvr("render", p, "--drr", "--kev", 80, "--bone", "300,2", "-o", out, "--size", 32, "--azimuth", 20,
+            "--spacing", "1.2,0.8,1", "--json")
+    info = json.loads(r.stdout)
+    assert "DRR" in r.stderr and info["units"] == "hu" and info["bone"] == [300.0, 2.0]
+    assert info["mu_water"] == drr.mu_water_at(80)
+    img = np.load(out)
+    spec = fvr_numba.prepare(ct, units="hu", bone=(300, 2.0), spacing=(1.2, 0.8, 1.0))
+    want = fvr_numba.render(spec, fvr_numba.View(20, 0, 0), 32, pixel_size=info["pixel_size"], drr=True, mu_water=drr.mu_water_at(80))
+    assert img.dtype == np.float32 and np.array_equal(img, want) and img.max() <= 1.0 and img.min() > 0
+    png = tmp_path / "drr.png"
+    assert cli.main(["render", str(p), "--drr", "--kev", "80", "--bone", "300,2", "-o", str(png), "--size", "32",
+                     "--azimuth", "20", "--spacing", "1.2,0.8,1"]) == 0
+    assert np.array_equal(np.asarray(Image.open(png)), imaging.to_uint8(img, mode="drr")[0])
+    for argv, needle in ((["--mu-water", "0.02"], "need --drr"), (["--drr", "--kev", "80", "--mu-water", "0.02"], "not both"),
+                         (["--drr", "--units", "none"], "--units hu"), (["--bone", "200,2"], "--bone"),
+                         (["--drr", "--ambient", "0.2"], "ambient"), (["--drr", "--mode", "xray"], "--mode"),
+                         (["--drr", "--kev", "10"], "kev"), (["--drr", "--bone", "1,2,3"], "--bone")):
+        capsys.readouterr()
+        assert cli.main(["render", str(p), "-o", str(tmp_path / "x.png"), *argv]) == 2, argv
+        assert needle in capsys.readouterr().err, argv
+    # --units hu without --drr: the line integrals of max(HU + 1000, 0)
+    assert cli.main(["render", str(p), "--units", "hu", "-o", str(tmp_path / "h.npy")]) == 0
+    h = np.load(tmp_path / "h.npy")
+    assert h.sum() == pytest.approx(drr.hu_to_h(ct).astype(np.float64).sum(), rel=2e-3)
