@@ -78,6 +78,7 @@ const state = {
   frameR: null,  // the rotation of the frame on screen (as the server rendered it)
   lastMs: null,  // the last full frame's server time (render + encode), for the turntable's estimate
   turnBusy: false,
+  drrMu: null,  // {mu, kev} of the last DRR frame: the server's X-FVR-Mu-Water (per mm) at the keV asked for
 };
 function presets() { return anatomical() ? PRESETS_LPS : PRESETS; }
 function obliqueFront(table = presets()) { const [a, e, r] = table.side; return mul(fromAngles(a, e, r), ry(35 * DEG)); }
@@ -134,14 +135,16 @@ function viewParams(preview) {
   const q = new URLSearchParams({ azimuth: az, elevation: el, roll: roll, size: side, pixel_size: round6(pixelSize(side)) });
   if (state.center[0] || state.center[1]) q.set("center", `${round6(state.center[0])},${round6(state.center[1])}`);
   if (preview) q.set("preview", "true");
+  const drr = drrOn();  // a physical radiograph: no shading, its own display
   const depth = parseFloat($("depth").value);
-  if (depth > 0) q.set("depth_cue", depth.toFixed(2));
+  if (depth > 0 && !drr) q.set("depth_cue", depth.toFixed(2));
   const shaded = state.vol && state.vol.shading;
   const amb = parseFloat($("ambient").value);
-  const lights = shaded ? lightSpec() : "";
+  const lights = shaded && !drr ? lightSpec() : "";
   if (lights) q.set("lights", lights);
-  if (amb > 0 || lights) q.set("ambient", amb.toFixed(2));
-  if ($("xray").checked) q.set("mode", "xray");
+  if ((amb > 0 && !drr) || lights) q.set("ambient", amb.toFixed(2));
+  if (drr) { q.set("mode", "drr"); q.set("kev", String(drrKev())); }
+  else if ($("xray").checked) q.set("mode", "xray");
   if ($("invert").checked) q.set("invert", "true");
   if ($("clip").checked) q.set("clip", "true");
   const g = parseFloat($("gamma").value);
@@ -151,6 +154,37 @@ function viewParams(preview) {
     q.set("window", `${lo.toPrecision(6)},${hi.toPrecision(6)}`);
   }
   return q;
+}
+// ------------------------------------------------------------------ DRR (volumes of CT numbers)
+// mode=drr: the transmitted fraction I/I0 at a beam energy (keV -> water's mu from the server's
+// NIST table, reported back in X-FVR-Mu-Water), shown attenuation bright; only for volumes
+// uploaded with units=hu (the record's "units"), without lights, ambient or depth cue
+const DRR_KEV = [30, 200];
+function drrAvailable() { return !!state.vol && state.vol.units === "hu"; }
+function drrOn() { return drrAvailable() && $("drr").checked; }
+function drrKev() {
+  const v = Number($("drr-kev").value);
+  return Number.isFinite(v) ? Math.max(DRR_KEV[0], Math.min(DRR_KEV[1], v)) : 60;
+}
+function syncDrr() {
+  const ok = drrAvailable();
+  $("drr").disabled = !ok;
+  if (!ok) $("drr").checked = false;
+  const on = drrOn();
+  $("drr-kev").disabled = !on;
+  ["xray", "depth", "ambient"].forEach((id) => { $(id).disabled = on; });
+  $("lights").classList.toggle("disabled", on || !(state.vol && state.vol.shading));
+  $("drr-note").textContent = !ok ? "DRR: for volumes uploaded with CT numbers (HU)."
+    : on ? `DRR: µ water ${state.drrMu ? `${state.drrMu.mu} /mm at ${state.drrMu.kev} keV` : "…"} · bright = attenuating · no shading.`
+    : "DRR: the physical radiograph of these CT numbers.";
+  $("save-npy").textContent = on ? "Save I/I0 (.npy)" : "Save line integrals (.npy)";
+}
+function resetWindow() {  // a new quantity on screen (I/I0 or line integrals): the window starts automatic
+  state.autoWindow = null; state.range = null;
+  if (!$("win-auto").checked) {
+    $("win-auto").checked = true; $("level").disabled = true; $("width").disabled = true;
+    $("level-out").textContent = "auto"; $("width-out").textContent = "auto";
+  }
 }
 function lightSpec() {
   const out = [];
@@ -178,6 +212,8 @@ function requestFrame(preview = false) {
       throw new Error(typeof d === "string" ? d : JSON.stringify(d));
     }
     const win = res.headers.get("X-FVR-Window"), rng = res.headers.get("X-FVR-Range");
+    const mu = res.headers.get("X-FVR-Mu-Water");
+    if (mu) { state.drrMu = { mu, kev: q.get("kev") }; syncDrr(); }
     const px = parseFloat(res.headers.get("X-FVR-Pixel-Size") || "NaN");
     const timing = res.headers.get("Server-Timing") || "";
     const center = (res.headers.get("X-FVR-Center") || "0,0").split(",").map(Number);
@@ -361,7 +397,7 @@ function updateReadout() {
       (state.center[0] || state.center[1] ? ` · pan ${state.center[0].toFixed(1)}, ${state.center[1].toFixed(1)} mm` : "");
     g.dataset.zoom = state.zoom; g.dataset.pixelSize = p; g.dataset.cu = state.center[0]; g.dataset.cv = state.center[1];
   } else g.textContent = "";
-  $("mode-badge").textContent = $("xray").checked ? "x-ray" : (lightSpec() && state.vol && state.vol.shading ? "lit" : "line integral");
+  $("mode-badge").textContent = drrOn() ? `DRR · ${drrKev()} keV` : $("xray").checked ? "x-ray" : (lightSpec() && state.vol && state.vol.shading ? "lit" : "line integral");
 }
 
 // ------------------------------------------------------------------ interaction
@@ -534,6 +570,12 @@ function setupControls() {
   live("width", "width-out", () => manualWindowText());
   $("zoom").addEventListener("input", () => { setZoom(parseFloat($("zoom").value)); requestFrame(true); scheduleFull(200); });
   ["xray", "invert", "clip"].forEach((id) => $(id).addEventListener("change", () => { updateReadout(); requestFrame(false); }));
+  $("drr").addEventListener("change", () => { resetWindow(); syncDrr(); updateReadout(); requestFrame(false); });
+  $("drr-kev").addEventListener("input", () => {
+    const v = Number($("drr-kev").value), ok = Number.isFinite(v) && v >= DRR_KEV[0] && v <= DRR_KEV[1];
+    $("drr-kev").setAttribute("aria-invalid", ok ? "false" : "true");
+    if (ok) { syncDrr(); updateReadout(); requestFrame(false); }
+  });
   $("win-auto").addEventListener("change", () => {
     const auto = $("win-auto").checked;
     $("level").disabled = auto; $("width").disabled = auto;
@@ -694,7 +736,7 @@ async function refreshVolumes(selectId) {
     const st = document.createElement("div"); st.className = "vstate " + v.status;
     st.textContent = v.status === "preparing" ? `${Math.round(v.progress * 100)}%` : v.status;
     const meta = document.createElement("div"); meta.className = "vmeta";
-    meta.textContent = `${fmtShape(v.shape)} ${v.dtype} · ${fmtSpacing(v.spacing)} · ${v.quality}${v.shading ? " · shaded" : ""}${v.source === "demo" ? " · demo" : ""}`;
+    meta.textContent = `${fmtShape(v.shape)} ${v.dtype} · ${fmtSpacing(v.spacing)} · ${v.quality}${v.shading ? " · shaded" : ""}${v.units === "hu" ? " · HU" : ""}${v.source === "demo" ? " · demo" : ""}`;
     const del = document.createElement("button"); del.className = "del"; del.type = "button"; del.textContent = "delete";
     del.setAttribute("aria-label", `delete ${v.name}`);
     del.addEventListener("click", async (e) => {
@@ -731,6 +773,9 @@ function selectVolume(v) {
     clearRuler();
     if (!state.turned) state.R = obliqueFront();  // the default view in this volume's frame
   }
+  const wasDrr = $("drr").checked;
+  syncDrr();  // a volume without CT numbers turns DRR off (and the window back to automatic)
+  if (wasDrr && !drrOn()) resetWindow();
   updateReadout();
   if (v.status === "ready") requestFrame(false);
   else { clearView(); $("vol-title").textContent = `${v.name} · ${v.status}`; $("empty").textContent = v.status === "failed" ? `Failed: ${v.error}` : "Preparing…"; }
@@ -747,6 +792,7 @@ function askToken() { $("token-row").classList.remove("hidden"); $("token").focu
 function uploadFile(file) {
   if (!file) return;
   const q = new URLSearchParams({ quality: $("up-quality").value, shading: $("up-shading").checked });
+  if ($("up-hu").checked) q.set("units", "hu");  // CT numbers: the volume can be shown as a DRR
   const spacing = $("up-spacing").value.trim();
   if (spacing) {
     const sp = spacing.split(/[,x× ]+/).filter(Boolean).map(Number);

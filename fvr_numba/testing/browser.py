@@ -68,3 +68,20 @@ def shot_dir(tmp_path) -> Path:
 def frames(pg) -> int:
     """How many frames the page has drawn (the #frame element's data-frames)."""
     return int(pg.locator("#frame").get_attribute("data-frames") or 0)
+
+
+#: The accessibility roles of controls (each must have a name).
+INTERACTIVE = {"button", "checkbox", "slider", "combobox", "textbox", "spinbutton", "link", "radio", "switch",
+               "menuitem", "tab", "listbox", "option", "searchbox", "application"}
+
+
+def unlabeled_controls(pg) -> list:
+    """(role, backend node id) of every control in Chromium's accessibility tree without a name."""
+    cdp = pg.context.new_cdp_session(pg)
+    try:
+        nodes = cdp.send("Accessibility.getFullAXTree")["nodes"]
+    finally:
+        cdp.detach()
+    return [(n["role"]["value"], n.get("backendDOMNodeId")) for n in nodes
+            if not n.get("ignored") and n.get("role", {}).get("value") in INTERACTIVE
+            and not (n.get("name", {}).get("value") or "").strip()]

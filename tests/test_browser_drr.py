@@ -1,0 +1,104 @@
+"""The page's DRR mode in headless Chromium: a CT in Hounsfield units uploaded with "CT numbers
+(HU)" checked can be shown as a physical radiograph (I/I0 at a beam energy), a volume without
+CT numbers cannot; every new control has a name."""
+import io
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, unlabeled_controls, wait_for
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
+
+playwright_api = require_chromium()
+
+
+@pytest.fixture(scope="module")
+def server(live_server):
+    return live_server("browser_drr", demo=False)
+
+
+def head_ct():
+    """A CT-like head in HU: soft tissue in a bone shell (phantoms.ct_box), an air sinus, a dense
+    rod and a water-filled ventricle, so the radiograph has something to show."""
+    shape = (48, 56, 52)
+    v = phantoms.ct_box(shape, seed=3)
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in shape], indexing="ij")
+    v[((x - 0.2) ** 2 + (y + 0.35) ** 2 + (z - 0.1) ** 2) < 0.12 ** 2] = -1000.0  # a sinus
+    v[(np.hypot(x + 0.05, y - 0.3) < 0.07) & (np.abs(z) < 0.55)] = 1500.0  # a rod of bone
+    v[((x + 0.15) / 0.2) ** 2 + (y / 0.1) ** 2 + (z / 0.25) ** 2 < 1] = 0.0  # a ventricle
+    return v.astype(np.int16)
+
+
+def _frame_grey(pg):
+    return np.asarray(Image.open(io.BytesIO(pg.locator("#frame").screenshot())).convert("L"), dtype=float)
+
+
+def _full_frame_after(pg, n, what):
+    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
+    time.sleep(0.2)
+
+
+def test_drr_mode(server, tmp_path):
+    ct = tmp_path / "head_hu.npy"
+    np.save(ct, head_ct())
+    with open_page(playwright_api, server.url + "/") as pg:
+        assert pg.locator("#drr").is_disabled()  # nothing of CT numbers yet
+        pg.locator("#up-hu").check()
+        pg.fill("#up-spacing", "1.5,1.5,1.5")  # about 8 cm of tissue: I/I0 ~ 0.2 through the middle
+        pg.set_input_files("#file", str(ct))
+        wait_for(lambda: "Ready" in pg.locator("#up-status").inner_text(), 120, "upload and preparation")
+        wait_for(lambda: "head_hu.npy" in pg.locator("#vol-title").inner_text(), 30, "the volume to be shown")
+        assert "HU" in pg.locator("#volumes li.active .vmeta").inner_text()
+        _full_frame_after(pg, 0, "a full frame")
+        assert pg.locator("#drr").is_enabled() and pg.locator("#drr-kev").is_disabled()
+        line = _frame_grey(pg)
+
+        n = frames(pg)
+        pg.locator("#drr").check()
+        _full_frame_after(pg, n, "the DRR frame")
+        assert pg.locator("#mode-badge").inner_text().lower() == "drr · 60 kev"
+        wait_for(lambda: "0.02059 /mm at 60 keV" in pg.locator("#drr-note").inner_text(), 10, "mu water")
+        assert pg.locator("#drr-kev").is_enabled()
+        for off in ("#xray", "#depth", "#ambient"):
+            assert pg.locator(off).is_disabled(), off
+        assert np.abs(_frame_grey(pg) - line).mean() > 3, "the DRR looks like the line integral"
+        n = frames(pg)
+        pg.locator("#v-front").click()
+        _full_frame_after(pg, n, "the DRR from the front")
+        d60 = _frame_grey(pg)
+        pg.screenshot(path=str(shot_dir(tmp_path) / "screenshot_drr.png"))
+        assert not unlabeled_controls(pg)
+
+        n = frames(pg)
+        pg.fill("#drr-kev", "120")
+        _full_frame_after(pg, n, "the DRR at 120 keV")
+        wait_for(lambda: "at 120 keV" in pg.locator("#drr-note").inner_text(), 10, "mu water at 120 keV")
+        assert pg.locator("#mode-badge").inner_text().lower() == "drr · 120 kev"
+        assert _frame_grey(pg).mean() < d60.mean() - 1  # less attenuation: darker (attenuation is bright)
+
+        with pg.expect_download() as dl:
+            pg.locator("#save-npy").click()
+        arr = np.load(dl.value.path(), allow_pickle=False)
+        assert arr.dtype == np.float32 and arr.ndim == 2 and 0 < arr.min() < 0.9 and arr.max() <= 1.0
+
+        n = frames(pg)
+        pg.locator("#drr").uncheck()
+        _full_frame_after(pg, n, "the line-integral frame again")
+        assert pg.locator("#mode-badge").inner_text().lower() == "line integral" and pg.locator("#xray").is_enabled()
+
+        # a volume without CT numbers: no DRR
+        plain = tmp_path / "plain.npy"
+        np.save(plain, (head_ct() + 1000).astype(np.uint16))
+        pg.locator("#up-hu").uncheck()
+        pg.locator("#drr").check() if pg.locator("#drr").is_enabled() else None
+        pg.set_input_files("#file", str(plain))
+        wait_for(lambda: "plain.npy" in pg.locator("#vol-title").inner_text()
+                 and "Ready" in pg.locator("#up-status").inner_text(), 120, "the plain volume")
+        assert pg.locator("#drr").is_disabled() and not pg.locator("#drr").is_checked()
+        assert "CT numbers" in pg.locator("#drr-note").inner_text()
+        assert pg.locator("#mode-badge").inner_text().lower() == "line integral"
+        assert not pg.problems, pg.problems
