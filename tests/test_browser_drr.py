@@ -90,11 +90,13 @@ def test_drr_mode(server, tmp_path):
         _full_frame_after(pg, n, "the line-integral frame again")
         assert pg.locator("#mode-badge").inner_text().lower() == "line integral" and pg.locator("#xray").is_enabled()
 
-        # a volume without CT numbers: no DRR
+        # a volume without CT numbers arrives while DRR is on: DRR turns off and cannot be chosen
+        n = frames(pg)
+        pg.locator("#drr").check()
+        _full_frame_after(pg, n, "the DRR again")
         plain = tmp_path / "plain.npy"
         np.save(plain, (head_ct() + 1000).astype(np.uint16))
         pg.locator("#up-hu").uncheck()
-        pg.locator("#drr").check() if pg.locator("#drr").is_enabled() else None
         pg.set_input_files("#file", str(plain))
         wait_for(lambda: "plain.npy" in pg.locator("#vol-title").inner_text()
                  and "Ready" in pg.locator("#up-status").inner_text(), 120, "the plain volume")
