@@ -3,7 +3,7 @@
     python -m bench.peers [--quick] [--out DIR] [--views 10] [--error-views 3]
 
 Per method: ms per view (median), error in dB against the exact reference
-(``tests.reference.reference_projection``, FINUFFT at 1e-10) and the bytes it holds between
+(``fvr_numba.testing.reference.reference_projection``, FINUFFT at 1e-10) and the bytes it holds between
 views.  All methods are timed in one loop, view by view and method after method (A, B, C, ...
 alternated), so every ratio to ``fvr balanced`` sees the same machine load.
 

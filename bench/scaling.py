@@ -4,7 +4,7 @@
 
 For n in {64, 128, 192, 256, 384, 512}, on two volumes: the MRI head of ../shared/data (256^3,
 real) resampled to n^3 with ``scipy.ndimage.zoom`` (order 1), and the CT-like phantom
-``tests.phantoms.ct_box`` generated at n^3:
+``fvr_numba.testing.phantoms.ct_box`` generated at n^3:
 
 * ``prepare`` seconds (``balanced``, no shading) and its peak memory: the peak RSS (VmHWM,
   restarted before ``prepare``; see ``common.peak_rss_bytes``) of a fresh subprocess that loads
@@ -261,7 +261,7 @@ def main(argv=None):
     res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "sizes": sizes, "fixed_size": list(fixed),
            "views": nviews, "rows": rows, "exponents": exps, "noise": noise,
            "volumes": {"mri": "MRI head 256^3 (../shared/data) resampled with scipy.ndimage.zoom(order=1)",
-                       "phantom": "tests.phantoms.ct_box(n^3) + 1000 (air 0, tissue, bone shell, noise)"}}
+                       "phantom": "fvr_numba.testing.phantoms.ct_box(n^3) + 1000 (air 0, tissue, bone shell, noise)"}}
     out = common.out_dir(args.out)
     png = out / ("scaling-quick.png" if quick else "scaling.png")
     res["plot"] = str(png) if plot(res, png) else None
