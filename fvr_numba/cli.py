@@ -357,10 +357,11 @@ def cmd_batch(args) -> int:
                        size=size, pixel_size=pixel, center=center, progress=not args.quiet,
                        overwrite=args.overwrite, **kw)
     log(f"{out}: {res.shape[0]} views {res.shape[2]}x{res.shape[1]}, {res.chunks_rendered} chunks rendered, "
-        f"{res.chunks_skipped} already there, {res.seconds:.1f} s ({res.views_per_second:.0f} views/s)")
+        f"{res.chunks_skipped} already there, {res.seconds:.1f} s in all")
     if args.png_dir or args.gif:
         w = batch.export_frames(out, png_dir=args.png_dir, gif=args.gif, fps=args.fps, display=_display_kw(args))
-        log(f"wrote {w['png']} PNGs, a GIF of {w['gif']} frames (window {w['window'][0]:.4g},{w['window'][1]:.4g})")
+        made = ([f"{w['png']} PNGs in {args.png_dir}"] if args.png_dir else []) + ([f"{args.gif} ({w['gif']} frames)"] if args.gif else [])
+        log(f"wrote {' and '.join(made)}, window {w['window'][0]:.4g},{w['window'][1]:.4g}")
     return 0
 
 
