@@ -1,8 +1,40 @@
-"""``prepare``: a volume's spectrum, computed once (sections 2, 4 and 5 of the paper)."""
+"""``prepare``: a volume's spectrum, computed once (sections 2, 4 and 5 of the paper), streamed.
+
+The volume, its padded transform and the encoded spectrum are never held whole at float
+precision: ``prepare`` runs five passes over slabs (z-planes) or bands (x-frequencies), with the
+intermediates in RAM when they are small and in unlinked temporary files otherwise (plain file
+I/O into slab buffers, so their pages never count in the process's RSS).  One implementation
+serves every size: a small volume is one slab and one band.
+
+====  =======================================================  =====================================
+pass  work                                                     holds (beyond the slab buffers)
+====  =======================================================  =====================================
+0     scan (float input or background="edge" only): finite,    the six faces ("edge")
+      min / max, the faces' median
+1     per input z-slab (+1 plane halo): normalise, |grad f|,   T1: the x-rfft of every plane,
+      energies and the small filter's weight sums,             nz*ny*(Nx/2+1) complex64 (x2 shading)
+      premultiply, pad x, rfft over x
+2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H and e (pair energy) for the
+      (scipy's rfftn order), Hartley repack, pair energy;      full grid, float32 each (x2 shading);
+      max |H| and max e                                        T1 freed
+3     per output z-slab (+2r halo): running max / min          the histogram, Nz x 4096 float64
+      (separable, periodic), energy per level -> threshold     (adaptive only)
+4     per output z-slab (+r halo): marks, float16 (or float32) the spectrum: 2 (4) bytes per padded
+      encoding with the mark bits, x-rows with the halo        voxel and row (x2 shading), in RAM or
+                                                               written to ``out``
+====  =======================================================  =====================================
+
+:func:`estimate` gives the bytes and seconds before anything is allocated.  Values are
+normalised by a power of two before the FFT (exact: the stored spectrum does not change), so
+every finite input whose line integrals fit in float32 is prepared right; the others are
+refused with a ValueError.
+"""
 from __future__ import annotations
 
 import math
 import os
+import time
+from pathlib import Path
 
 import numpy as np
 import scipy.fft as sfft
@@ -11,7 +43,8 @@ from . import filters, layout
 from ._jit import parallel_section
 from .kernels import prep as K
 from .spectrum import Spectrum
-from .validate import check_real, check_spacing, check_volume
+from .streaming import BlockStore, ColumnStore, SpectrumSink, VolumeSource
+from .validate import check_real, check_spacing
 
 #: Default adaptive tolerance per quality (dB, relative to the volume's energy), see eq. 16.
 ADAPTIVE_DB = {"fast": -22.0, "balanced": -45.0, "high": -65.0}
@@ -20,6 +53,13 @@ _STORAGE = ("float16", "float32")
 _F16_TARGET = 2.0**14
 _NBINS = 4096
 _WORKERS = max(1, min(4, os.cpu_count() or 1))
+#: Working-set target of one pass's slab / band buffers (bytes); ``FVR_PREP_SLAB_BYTES`` overrides.
+SLAB_BYTES = int(os.environ.get("FVR_PREP_SLAB_BYTES", 384 << 20))
+#: Intermediates up to this size stay in RAM when no ``out`` file is given (bytes).
+RAM_TEMP_BYTES = int(os.environ.get("FVR_PREP_RAM_TEMP_BYTES", 1 << 30))
+#: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
+_GUARD = 1.01
+_FLT_MAX = float(np.finfo(np.float32).max)
 
 
 def smooth_len(n: int, *, multiple: int = 1, odd: bool = False) -> int:
@@ -41,6 +81,12 @@ def _padded_len(n: int, sigma: float) -> int:
     return smooth_len(int(math.ceil(sigma * n)), multiple=2)
 
 
+def padded_shape(shape, quality: str = "balanced") -> tuple:
+    """The padded grid (Nz, Ny, Nx) that ``prepare`` uses for a volume of ``shape``."""
+    flt = filters.make_filter(quality)
+    return tuple(_padded_len(int(n), flt.sigma) for n in shape)
+
+
 def background_value(arr: np.ndarray, background) -> float:
     """The b of f - b: 0 for None, the median of the six faces for "edge", or the number."""
     if background is None:
@@ -56,91 +102,187 @@ def background_value(arr: np.ndarray, background) -> float:
     return check_real("background", background)
 
 
-def _transform(vol32: np.ndarray, offset: float, padded, flt: filters.Filter):
-    """Premultiply by 1/h, zero-pad (voxel n//2 at index 0), FFT, repack as fftshifted Hartley."""
-    nz, ny, nx = vol32.shape
-    Nz, Ny, Nx = padded
-    pz = filters.premultiplier(nz, Nz, flt)
-    py = filters.premultiplier(ny, Ny, flt)
-    px = filters.premultiplier(nx, Nx, flt)
-    buf = np.zeros(padded, dtype=np.float32)
-    with parallel_section():
-        K._embed_premultiplied(vol32, float(offset), pz, py, px, buf)
-    G = sfft.rfftn(buf, workers=_WORKERS, overwrite_x=True)
-    del buf
-    H = np.empty(padded, dtype=np.float32)
-    with parallel_section():
-        K._hartley_from_rfft(G, Nx, H)
-    return H
+def _check_background(background):
+    if background is None or (isinstance(background, str) and background == "edge"):
+        return background
+    if isinstance(background, str):
+        raise ValueError(f"background must be None, 'edge' or a number, got {background!r}")
+    return check_real("background", background)
 
 
-def _local(e: np.ndarray, radius: int, take_max: bool) -> np.ndarray:
-    out = e
-    for axis in (2, 1, 0):
-        out = K._rank_filter_axis(out, radius, axis, take_max)
-    return out
+# ----------------------------------------------------------------------------- the plan
+class _Plan:
+    """Sizes of one preparation: slabs, bands, stores, bytes per stage."""
+
+    def __init__(self, shape, quality, shading, storage, adaptive, slab_bytes, out, itemsize=2):
+        self.shape = tuple(int(n) for n in shape)
+        self.flt = filters.make_filter(quality)
+        self.padded = tuple(_padded_len(n, self.flt.sigma) for n in self.shape)
+        nz, ny, nx = self.shape
+        Nz, Ny, Nx = self.padded
+        Nh = Nx // 2 + 1
+        self.Nh = Nh
+        self.radius = self.flt.width // 2
+        self.halo = layout.halo_for(self.flt.width)
+        self.stride = Nx + self.halo
+        self.nspec = 2 if shading else 1
+        self.adaptive = adaptive
+        self.storage = storage
+        b = max(1, int(slab_bytes))
+        self.slab_bytes = b
+        # pass 1: per input plane: source + float32 x + |grad f| + the x-padded plane + its rfft
+        # (and the band copies) per spectrum
+        p1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * 2)
+        self.sz1 = max(1, min(nz, b // p1))
+        # pass 2: per x-frequency column: the T1 column, z- and y-padded copies, the FFT, H and e
+        p2 = nz * ny * 8 + Nz * ny * 8 + 2 * Nz * Ny * 8 + Nz * Ny * 4 * (4 if adaptive else 2)
+        self.bw = max(1, min(Nh, b // p2))
+        # passes 3, 4: per output plane: e rows and two rank-filter temporaries per spectrum, H,
+        # the encoded rows
+        p3 = Ny * Nx * (4 * 3 * (self.nspec if adaptive else 0) + 4 + 1) + Ny * self.stride * 4
+        self.sz3 = max(1, min(Nz, b // p3))
+        self.bands = [(a, min(Nh, a + self.bw) - a) for a in range(0, Nh, self.bw)]
+        vox = Nz * Ny * Nx
+        self.t1_bytes = self.nspec * nz * ny * Nh * 8
+        self.t2_bytes = self.nspec * vox * 4 * (2 if adaptive else 1)
+        self.temp_bytes = self.t1_bytes + self.t2_bytes
+        self.temp_on_disk = out is not None or self.temp_bytes > RAM_TEMP_BYTES
+        self.item = 2 if storage == "float16" else 4
+        self.spec_len = Nz * Ny * self.stride + layout.LANES
+        self.spec_bytes = self.nspec * self.spec_len * self.item
+        r = self.radius
+        self.work_bytes = max(
+            self.sz1 * p1 + 2 * ny * nx * (itemsize + 8),
+            self.bw * p2,
+            (self.sz3 + 4 * r) * p3,
+        )
+        self.peak_bytes = self.work_bytes + (0 if self.temp_on_disk else self.temp_bytes) + (
+            0 if out is not None else self.spec_bytes) + Nz * _NBINS * 8 * (1 if adaptive else 0)
 
 
-def _marks(H: np.ndarray, f_energy: float, tol_db, hd: float, radius: int):
-    """The conservative adaptive-filter marks (section 4).
+def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "float16",
+             adaptive: bool = True, out: bool = False, input_dtype="int16", slab_bytes: int | None = None) -> dict:
+    """Predicted cost of ``prepare`` for a volume of ``shape`` (z, y, x), before allocating.
 
-    A voxel is marked when every voxel within the large filter's half-support ``radius`` is
-    weak: marked(k) <=> L(k) = max_{|j-k|<=r} e(j) <= thr.  The samples that the small filter
-    then replaces are those in the dilation of the marked set, {j : min_{|k-j|<=r} L(k) <=
-    thr}; ``thr`` is the largest level at which their energy F2 keeps eq. 16's bound,
-    hd^2 * sum_{F2} |G|^2 / N^3 <= tol^2 ||f||^2, below the tolerance.
+    ``out`` True: the spectrum is written to a file (``prepare(..., out=path)``) instead of RAM.
+    ``dtype`` "auto" is predicted as float16 (its float32 fallback doubles ``spectrum_bytes``).
+    Returns a dict:
 
-    Returns (uint8 marks, thr).
+    * ``padded``: the padded grid; ``voxels``: the volume's voxel count;
+    * ``peak_bytes``: the process's added peak RSS (slab buffers, in-RAM intermediates and the
+      in-RAM spectrum; not the input array the caller holds, nor the ~0.2 GB of the interpreter
+      and libraries);
+    * ``prepare_bytes_per_voxel``: ``peak_bytes`` per voxel of the volume;
+    * ``spectrum_bytes`` and ``spectrum_bytes_per_voxel``: the stored spectrum (both spectra with
+      shading); ``file_bytes``: its file size (header and alignment included);
+    * ``temp_bytes`` and ``temp_on_disk``: the intermediates and where they go;
+    * ``seconds``: predicted wall time on this project's 2-core machine (a model fitted to
+      ``python -m bench.big``; other machines scale with their FFT speed);
+    * ``stages``: bytes held per pass.
     """
-    if tol_db is None:
-        return np.zeros(H.shape, dtype=np.uint8), 0.0
-    N3 = float(H.size)
-    budget = (10.0 ** (tol_db / 20.0)) ** 2 * f_energy * N3 / max(hd, 1e-12) ** 2
-    with parallel_section():
-        e = K._pair_energy(H)
-        L = _local(e, radius, True)
-        L2 = _local(L, radius, False)
-        emax = float(e.max())
-        if emax <= 0.0:
-            return np.ones(H.shape, dtype=np.uint8), 0.0
-        hi = math.log2(emax) + 1.0
-        lo = hi - 160.0
-        step = (hi - lo) / _NBINS
-        energy = K._energy_by_level(L2, e, lo, 1.0 / step, _NBINS)
-        del L2
-        cum = np.cumsum(energy)
-        ok = np.nonzero(cum <= budget)[0]
-        # bins are [lo + i step, lo + (i+1) step): the whole of bins 0..i lies below the upper edge
-        thr = 0.0 if len(ok) == 0 else 2.0 ** (lo + ok[-1] * step)
-        marks = K._below(L, thr)
-    return marks, thr
+    storage = "float16" if dtype in ("auto", "float16") else "float32"
+    if storage == "float32" and dtype != "float32":
+        raise ValueError(f"dtype must be one of {_STORAGE + ('auto',)}, got {dtype!r}")
+    itemsize = np.dtype(input_dtype).itemsize
+    plan = _Plan(shape, quality, shading, storage, adaptive, slab_bytes or SLAB_BYTES, "x" if out else None, itemsize)
+    nvox = int(np.prod(plan.shape))
+    Nvox = int(np.prod(plan.padded))
+    file_bytes = SpectrumSink._HEADER_RESERVE + plan.nspec * (-(-plan.spec_len * plan.item // 4096) * 4096)
+    # seconds: FFT work (n log n) plus memory-bound passes (bytes moved), fitted on bench.big
+    fft = Nvox * math.log2(max(Nvox, 2)) * _SEC_PER_NLOGN
+    moved = (plan.temp_bytes * 2 + plan.spec_bytes + nvox * itemsize) * (_SEC_PER_BYTE_DISK if plan.temp_on_disk else _SEC_PER_BYTE_RAM)
+    kern = Nvox * plan.nspec * (_SEC_PER_VOXEL_MARKS if adaptive else 0.0) + Nvox * plan.nspec * _SEC_PER_VOXEL
+    return {
+        "shape": list(plan.shape),
+        "padded": list(plan.padded),
+        "voxels": nvox,
+        "peak_bytes": int(plan.peak_bytes),
+        "prepare_bytes_per_voxel": plan.peak_bytes / nvox,
+        "spectrum_bytes": int(plan.spec_bytes),
+        "spectrum_bytes_per_voxel": plan.spec_bytes / nvox,
+        "file_bytes": int(file_bytes),
+        "temp_bytes": int(plan.temp_bytes),
+        "temp_on_disk": bool(plan.temp_on_disk),
+        "seconds": float(plan.nspec * fft + moved + kern),
+        "stages": {
+            "slab_buffers": int(plan.work_bytes),
+            "t1_x_rfft": int(plan.t1_bytes),
+            "t2_hartley_and_energy": int(plan.t2_bytes),
+            "histogram": int(plan.padded[0] * _NBINS * 8) if adaptive else 0,
+            "spectrum_in_ram": 0 if out else int(plan.spec_bytes),
+        },
+    }
 
 
-#: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
-_GUARD = 1.01
+# time model constants (seconds), fitted to bench.big on the project's machine (see RESULTS.md)
+_SEC_PER_NLOGN = 1.6e-10
+_SEC_PER_BYTE_RAM = 0.25e-9
+_SEC_PER_BYTE_DISK = 0.6e-9
+_SEC_PER_VOXEL_MARKS = 6e-9
+_SEC_PER_VOXEL = 3e-9
 
 
-def _encode(H: np.ndarray, marks: np.ndarray | None, thr: float, storage: str):
-    """Scale and store; returns (bits array, scale, stored threshold).
+def _available_bytes() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
-    ``marks`` None: plain round-to-nearest (the |grad f| spectrum, whose bits are never tested).
-    The stored threshold is the eq. 16 energy threshold in stored units times a guard factor.
-    """
-    hmax = float(np.max(np.abs(H)))
-    if storage == "float16":
-        scale = 2.0 ** math.floor(math.log2(_F16_TARGET / hmax)) if hmax > 0 else 1.0
-        Hs = H * np.float32(scale)
-        bits = Hs.astype(np.float16).view(np.uint16)
-        thr_s = thr * scale * scale
-        if marks is not None:
-            with parallel_section():
-                K._set_mark_bits16(bits, Hs, marks, thr_s, thr_s * _GUARD * _GUARD)
-        return bits, scale, thr_s * _GUARD * _GUARD
-    bits = np.ascontiguousarray(H).view(np.uint32).copy()
-    if marks is not None:
+
+# ----------------------------------------------------------------------------- passes
+class _Scan:
+    lo = math.inf
+    hi = -math.inf
+    faces = None
+
+
+def _scan(src: VolumeSource, want_faces: bool, planes: int) -> _Scan:
+    """Pass 0: finiteness, min and max, and the faces (for background="edge")."""
+    sc = _Scan()
+    faces = []
+    nz = src.shape[0]
+    for z0 in range(0, nz, planes):
+        z1 = min(nz, z0 + planes)
+        a = src.read(z0, z1)
+        res = np.empty((z1 - z0, 3))
         with parallel_section():
-            K._set_mark_bits32(bits, marks)
-    return bits, 1.0, thr * _GUARD * _GUARD
+            K._scan_slab(a, res)
+        if src.is_float and (res[:, 2] != 1.0).any():
+            bad = "NaN" if (res[:, 2] == 0.0).any() else "Inf"
+            raise ValueError(f"volume contains {bad} values; replace them before preparing")
+        sc.lo = min(sc.lo, float(res[:, 0].min()))
+        sc.hi = max(sc.hi, float(res[:, 1].max()))
+        if want_faces:
+            faces.extend(f.astype(np.float64) for f in src.faces(a, z0))
+        src.release(z0, z1)
+    if want_faces:
+        sc.faces = np.concatenate(faces)
+    return sc
+
+
+def _dtype_range(dt: np.dtype):
+    if dt == np.bool_:
+        return 0.0, 1.0
+    info = np.iinfo(dt)
+    return float(info.min), float(info.max)
+
+
+class _Spec1:
+    """What the passes gather for one spectrum (the volume's, or |grad f|'s)."""
+
+    def __init__(self, name):
+        self.name = name
+        self.t1 = None
+        self.hs = None
+        self.es = None
+        self.energy = 0.0
+        self.hmax = 0.0
+        self.emax = 0.0
+        self.thr = 0.0
+        self.ones = False  # a zero spectrum: every sample marked (as before)
 
 
 def prepare(
@@ -153,6 +295,8 @@ def prepare(
     adaptive_db="auto",
     spacing=(1.0, 1.0, 1.0),
     progress=None,
+    out=None,
+    _slab_bytes: int | None = None,
 ) -> Spectrum:
     """Transform a volume to the frequency domain once, for rendering any number of views.
 
@@ -160,6 +304,8 @@ def prepare(
     ----------
     volume : array (z, y, x)
         Any real dtype (bool, integers, float32, float64); at least 2 voxels per axis, finite.
+        A numpy array, an ``np.memmap`` / ``.npy`` opened with ``mmap_mode="r"``, a zarr or dask
+        array, or anything with ``.shape``, ``.dtype`` and slicing: it is read slab by slab.
     quality : "fast" | "balanced" | "high"
         The (zero padding, filter width) pair, see :data:`fvr_numba.filters.PRESETS`.
     shading : bool
@@ -179,12 +325,23 @@ def prepare(
         spectrum samples whose removal from the large filter keeps the bound below it are
         marked for the 1x1x1 filter.  None disables adaptive filtering.
     progress : callable(fraction, stage) or None
-        Called with a fraction in [0, 1] and a stage name ("transform", "marks", "gradient",
+        Called with a fraction in [0, 1] and a stage name ("transform", "gradient", "marks",
         "encode", "done") as the work proceeds (from the calling thread).
+    out : path or None
+        Write the spectrum file there (the format of :meth:`Spectrum.save`, CRCs included;
+        atomically: a temporary file beside it, renamed at the end, removed on failure) and
+        return it memory-mapped, so the spectrum need not fit in RAM.  Intermediates then go to
+        unlinked temporary files in the same folder.
+
+    Memory: see :func:`estimate` (about 1.3 GB for a 512 x 512 x 600 volume with ``out``, plus
+    the spectrum's 2 bytes per padded voxel without it).  Raises MemoryError before allocating
+    when the in-RAM spectrum or intermediates cannot fit, ValueError for volumes whose line
+    integrals float32 cannot represent.
 
     Returns a :class:`Spectrum`.
     """
-    arr = check_volume(volume)
+    t_start = time.perf_counter()
+    src = VolumeSource(volume)
     if not isinstance(quality, str):
         raise TypeError(f"quality must be a string, got {quality!r}")
     flt = filters.make_filter(quality)
@@ -192,6 +349,7 @@ def prepare(
         raise ValueError(f"dtype must be one of {_STORAGE}, got {dtype!r}")
     if not isinstance(shading, (bool, np.bool_)):
         raise TypeError(f"shading must be True or False, got {shading!r}")
+    shading = bool(shading)
     if isinstance(adaptive_db, str):
         if adaptive_db != "auto":
             raise ValueError(f"adaptive_db must be 'auto', a number of dB (< 0) or None, got {adaptive_db!r}")
@@ -203,71 +361,326 @@ def prepare(
     sp = check_spacing(spacing)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be callable or None, got {progress!r}")
-    offset = background_value(arr, background)
-    steps = 4.0 if shading else 2.0
+    bg = _check_background(background)
+    out_path = None if out is None else Path(out)
+    if out_path is not None and not out_path.parent.is_dir():
+        raise ValueError(f"out: folder {str(out_path.parent)!r} does not exist")
+    adaptive = tol_db is not None
+    plan = _Plan(src.shape, quality, shading, dtype, adaptive, _slab_bytes or SLAB_BYTES, out_path,
+                 src.dtype.itemsize)
+    _check_room(plan, out_path)
 
-    def report(done, stage):
+    def report(frac, stage):
         if progress is not None:
-            progress(min(1.0, done / steps), stage)
+            progress(min(1.0, max(0.0, frac)), stage)
 
-    vol32 = np.ascontiguousarray(arr, dtype=np.float32)
-    padded = tuple(_padded_len(n, flt.sigma) for n in arr.shape)
-    radius = flt.width // 2  # taps of a sample lie within w//2 of its nearest voxel
-    f_energy = float(np.sum((vol32.astype(np.float64) - offset) ** 2))
-    gm = None
-    c_small = 1.0
-    if shading or tol_db is not None:
-        # |grad f|: the shading spectrum's volume, and where the weak (high-frequency) part of
-        # the spectrum lives in space, which sets the 1x1x1 filter's weight
-        gm = np.empty_like(vol32)
-        with parallel_section():
-            K._grad_magnitude(vol32, *map(float, sp), gm)
-        if tol_db is not None:
-            c_small = filters.small_weight(np.square(gm), padded, flt)
-        if not shading:
-            gm = None
-    hd = filters.hd_max_3d(arr.shape, padded, flt, c_small)
     report(0.0, "transform")
-    H = _transform(vol32, offset, padded, flt)
-    report(0.6, "marks")
-    marks, thr = _marks(H, f_energy, tol_db, hd, radius)
-    info = {"hd_max": hd, "threshold": thr, "small_weight": c_small}
-    Hg = None
-    if shading:
-        report(1.0, "gradient")
-        g_energy = float(np.sum(gm.astype(np.float64) ** 2))
-        Hg = _transform(gm, 0.0, padded, flt)
-        del gm
-        report(2.6, "marks")
-        marks_g, thr_g = _marks(Hg, g_energy, tol_db, hd, radius)
-        # one decision per sample serves both spectra: a voxel is marked only if weak in both
-        np.minimum(marks, marks_g, out=marks)
-        info["grad"] = {"threshold": thr_g}
-        del marks_g
-    info["marked_fraction"] = float(marks.mean())
-    report(steps - 0.4, "encode")
-    bits, scale, thr_stored = _encode(H, marks, thr, dtype)
-    halo = layout.halo_for(flt.width)
-    bits = layout.to_rows(bits, halo)
-    info["threshold_stored"] = thr_stored
-    del H
-    grad, grad_scale = (None, 1.0)
-    if Hg is not None:
-        grad, grad_scale, _ = _encode(Hg, None, 0.0, dtype)
-        grad = layout.to_rows(grad, halo)
-    report(steps, "done")
-    return Spectrum(
-        shape=tuple(int(n) for n in arr.shape),
-        padded=padded,
-        filter=flt,
-        quality=quality,
-        storage=dtype,
-        data=bits,
-        scale=scale,
-        grad=grad,
-        grad_scale=grad_scale,
-        background=offset,
-        adaptive_db=tol_db,
-        spacing=sp,
-        info=info,
-    )
+    # ---------------------------------------------------------------- pass 0: range and background
+    nz, ny, nx = plan.shape
+    need_scan = src.is_float or bg == "edge"
+    if need_scan:
+        sc = _scan(src, bg == "edge", plan.sz1)
+        lo, hi = sc.lo, sc.hi
+        offset = float(np.median(sc.faces)) if bg == "edge" else (0.0 if bg is None else bg)
+    else:
+        lo, hi = _dtype_range(src.dtype)
+        offset = 0.0 if bg is None else bg
+    M = max(hi - offset, offset - lo, 0.0)  # max |f - b| (a bound for integer input)
+    diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(plan.shape, sp)))
+    if M * diag > 2.0**127:
+        raise ValueError(
+            f"volume values up to |f - b| = {M:.3g} give line integrals up to ~{M * diag:.3g} (value x "
+            f"length), beyond float32's range (3.4e38) in which images are computed; scale the volume down")
+    e = math.frexp(M)[1] if M > 0 else 0
+    norm = math.ldexp(1.0, -e)  # g = (f - b) * norm has max |g| in [0.5, 1)
+    off_n = offset * norm
+    # |grad g| <= 2 sqrt(3) / min(spacing): normalised too where the spacing would overflow it
+    gb = 2.0 * math.sqrt(3.0) / min(sp)
+    eg = 0 if 2.0**-60 < gb < 2.0**60 else math.frexp(gb)[1]
+    gnorm = math.ldexp(1.0, -eg)
+    # render computes in units of 2^k when the physical values are far from 1 (rendering._execute)
+    F = float(np.prod(sp)) / min(sp) ** 2
+    k_exp = 0 if (M == 0 or 2.0**-40 <= M * F <= 2.0**40) else math.frexp(M * F)[1]
+
+    Nz, Ny, Nx = plan.padded
+    Nh = plan.Nh
+    r = plan.radius
+    need_g = shading or adaptive
+    pz = filters.premultiplier(nz, Nz, flt)
+    py = filters.premultiplier(ny, Ny, flt)
+    px = filters.premultiplier(nx, Nx, flt)
+    rz, ry, rx = [np.sinc((np.arange(n, dtype=np.float64) - n // 2) / N) / filters.phi_hat((np.arange(n) - n // 2) / N, flt)
+                  for n, N in zip(plan.shape, plan.padded)]
+    tmpdir = None
+    if plan.temp_on_disk:
+        tmpdir = str(out_path.parent) if out_path is not None else None
+    specs = [_Spec1("data")] + ([_Spec1("grad")] if shading else [])
+    arrays = {s.name: (np.uint16 if dtype == "float16" else np.uint32, plan.spec_len) for s in specs}
+    sink = None
+    try:
+        tdir = tmpdir if tmpdir is not None else (_default_tmp() if plan.temp_on_disk else None)
+        for s in specs:
+            s.t1 = BlockStore(nz, ny, [w for _, w in plan.bands], np.complex64, tdir)
+        # ------------------------------------------------------------ pass 1: z-slabs, rfft over x
+        sums = np.zeros((nz, 4))
+        sz1 = plan.sz1
+        for z0 in range(0, nz, sz1):
+            z1 = min(nz, z0 + sz1)
+            r0, r1 = (max(0, z0 - 1), min(nz, z1 + 1)) if need_g else (z0, z1)
+            a = src.read(r0, r1)
+            x = np.empty(a.shape, np.float32)
+            with parallel_section():
+                K._to_f32(a, norm, x)
+            del a
+            src.release(r0, r1)
+            l0 = z0 - r0
+            m = z1 - z0
+            gm = np.empty((m, ny, nx), np.float32) if need_g else x[:0]
+            with parallel_section():
+                if need_g:
+                    K._grad_slab(x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), gnorm, gm)
+                K._slab_sums(x, l0, off_n, gm, need_g, rz[z0:z1], ry, rx, sums[z0:z1])
+            for s, vol, off, ll in ((specs[0], x, off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()):
+                buf = np.empty((m, ny, Nx), np.float32)
+                with parallel_section():
+                    K._embed_x(vol, ll, z0, off, pz, py, px, buf)
+                G1 = sfft.rfft(buf, axis=-1, workers=_WORKERS)
+                del buf
+                for j, (ka, kw) in enumerate(plan.bands):
+                    s.t1.write(j, z0, G1[:, :, ka:ka + kw])
+                del G1
+            del x, gm
+            report(0.3 * z1 / nz, "transform")
+        specs[0].energy = float(sums[:, 0].sum())
+        if shading:
+            specs[1].energy = float(sums[:, 1].sum())
+        c_small = 1.0
+        if adaptive:
+            s1, s2 = float(sums[:, 2].sum()), float(sums[:, 3].sum())
+            c_small = s1 / s2 if s2 > 0 else 1.0
+        hd = filters.hd_max_3d(plan.shape, plan.padded, flt, c_small)
+        # ------------------------------------------------------------ pass 2: bands, FFT z and y
+        ccx = Nx // 2
+        cols = []
+        for a_, w_ in plan.bands:
+            wp = max(0, min(a_ + w_, Nx - ccx) - a_)
+            hi_m, lo_m = min(a_ + w_ - 1, ccx), max(a_, 1)
+            wn = max(0, hi_m - lo_m + 1)
+            cols.append((ccx + a_, wp, ccx - hi_m, wn))
+        col_list = []
+        for ixp, wp, ixn, wn in cols:
+            if wp:
+                col_list.append((ixp, wp))
+            if wn:
+                col_list.append((ixn, wn))
+        cy, cz = ny // 2, nz // 2
+        for si, s in enumerate(specs):
+            stage = "transform" if si == 0 else "gradient"
+            report(0.3 + 0.3 * si / len(specs), stage)
+            s.hs = ColumnStore(plan.padded, col_list, np.float32, tdir)
+            if adaptive:
+                s.es = ColumnStore(plan.padded, col_list, np.float32, tdir)
+            ci = 0
+            for j, (a_, w_) in enumerate(plan.bands):
+                blk = s.t1.read(j, 0, nz)
+                zb = np.zeros((Nz, ny, w_), np.complex64)
+                zb[Nz - cz:] = blk[:cz]
+                zb[:nz - cz] = blk[cz:]
+                del blk
+                zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
+                yb = np.zeros((Nz, Ny, w_), np.complex64)
+                yb[:, Ny - cy:] = zb[:, :cy]
+                yb[:, :ny - cy] = zb[:, cy:]
+                del zb
+                G = sfft.fft(yb, axis=1, overwrite_x=True, workers=_WORKERS)
+                del yb
+                ixp, wp, ixn, wn = cols[j]
+                pos = np.empty((Nz, Ny, wp), np.float32)
+                neg = np.empty((Nz, Ny, wn), np.float32)
+                epos = np.empty((Nz, Ny, wp), np.float32) if adaptive else pos[:, :, :0]
+                eneg = np.empty((Nz, Ny, wn), np.float32) if adaptive else neg[:, :, :0]
+                ext = np.zeros((Nz, 2))
+                with parallel_section():
+                    K._hartley_band(G, a_, Nx, ccx, pos, ixn, neg, adaptive, epos, eneg, ext)
+                del G
+                s.hmax = max(s.hmax, float(ext[:, 0].max()))
+                s.emax = max(s.emax, float(ext[:, 1].max()))
+                for arr_h, arr_e, w in ((pos, epos, wp), (neg, eneg, wn)):
+                    if w:
+                        s.hs.write(ci, arr_h)
+                        if adaptive:
+                            s.es.write(ci, arr_e)
+                        ci += 1
+                del pos, neg, epos, eneg
+                report(0.3 + 0.3 * (si + (j + 1) / len(plan.bands)) / len(specs), stage)
+            s.t1.close()
+            s.t1 = None
+        # ------------------------------------------------------------ pass 3: thresholds
+        N3 = float(Nz * Ny * Nx)
+        if adaptive:
+            report(0.6, "marks")
+            for si, s in enumerate(specs):
+                budget = (10.0 ** (tol_db / 20.0)) ** 2 * s.energy * N3 / max(hd, 1e-12) ** 2
+                if s.emax <= 0.0:
+                    s.thr, s.ones = 0.0, True
+                    continue
+                hi_l = math.log2(s.emax) + 1.0
+                lo_l = hi_l - 160.0
+                step = (hi_l - lo_l) / _NBINS
+                acc = np.zeros((Nz, _NBINS))
+                for z0 in range(0, Nz, plan.sz3):
+                    z1 = min(Nz, z0 + plan.sz3)
+                    m = z1 - z0
+                    E = s.es.read_planes(range(z0 - 2 * r, z1 + 2 * r), np.empty((m + 4 * r, Ny, Nx), np.float32))
+                    L = _rank(E, r, True)
+                    L2 = _rank(L, r, False)
+                    del L
+                    with parallel_section():
+                        K._energy_by_level(L2, E, 2 * r, lo_l, 1.0 / step, _NBINS, acc, z0)
+                    del E, L2
+                    report(0.6 + 0.2 * (si + z1 / Nz) / len(specs), "marks")
+                energy = acc.sum(axis=0)
+                cum = np.cumsum(energy)
+                ok = np.nonzero(cum <= budget)[0]
+                s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
+        # ------------------------------------------------------------ pass 4: encode
+        report(0.8, "encode")
+        sink = SpectrumSink(arrays, out_path)
+        scales = []
+        for s in specs:
+            if dtype == "float16":
+                gn = gnorm if s.name == "grad" else 1.0
+                scales.append(2.0 ** math.floor(math.log2(_F16_TARGET / s.hmax)) if s.hmax > 0 else 1.0 / (norm * gn))
+            else:  # physical units where they are safe (then bit-identical to no normalisation)
+                scales.append(1.0 / (norm * (gnorm if s.name == "grad" else 1.0)) if k_exp == 0 else 1.0)
+        sd = specs[0]
+        thr_s = sd.thr * scales[0] ** 2
+        thr_stored = thr_s * _GUARD * _GUARD
+        marked = 0
+        halo = plan.halo
+        live = [s for s in specs if not s.ones]  # a zero spectrum marks everything (as before)
+        for z0 in range(0, Nz, plan.sz3):
+            z1 = min(Nz, z0 + plan.sz3)
+            m = z1 - z0
+            planes = range(z0, z1)
+            mk = None
+            E0 = None
+            if adaptive:
+                mk = np.empty((m, Ny, Nx), np.uint8)
+                if not live:
+                    mk[:] = 1
+                    cnt = m * Ny * Nx
+                else:
+                    Ls = []
+                    for s in live:
+                        Eh = s.es.read_planes(range(z0 - r, z1 + r), np.empty((m + 2 * r, Ny, Nx), np.float32))
+                        Ls.append(_rank(Eh, r, True))
+                        if s is sd:
+                            E0 = Eh
+                        del Eh
+                    Lg = Ls[-1]
+                    with parallel_section():
+                        cnt = int(K._marks_rows(Ls[0], live[0].thr, Lg, live[-1].thr, len(Ls) > 1, mk).sum())
+                    del Ls, Lg
+                marked += cnt
+                if E0 is None:
+                    E0 = sd.es.read_planes(range(z0 - r, z1 + r), np.empty((m + 2 * r, Ny, Nx), np.float32))
+            for si, s in enumerate(specs):
+                Hs = s.hs.read_planes(planes, np.empty((m, Ny, Nx), np.float32))
+                rows = np.empty((m, Ny, plan.stride), arrays[s.name][0])
+                with parallel_section():
+                    if dtype == "float16":
+                        if si == 0 and adaptive:
+                            K._encode16_rows(Hs, scales[si], E0, r, mk, True, thr_s, thr_stored, halo, rows)
+                        else:
+                            K._encode16_rows(Hs, scales[si], Hs, 0, _NOMARKS, False, 0.0, 0.0, halo, rows)
+                    else:
+                        mode = (1 if adaptive else 2) if si == 0 else 0
+                        K._encode32_rows(Hs, scales[si], mk if mk is not None else _NOMARKS, mode, halo, rows)
+                sink.write(s.name, rows)
+                del Hs, rows
+            del mk, E0
+            report(0.8 + 0.2 * z1 / Nz, "encode")
+        for s in specs:
+            sink.write(s.name, np.zeros(layout.LANES, arrays[s.name][0]))
+            for st in (s.hs, s.es):
+                if st is not None:
+                    st.close()
+        info = {"hd_max": hd, "threshold": sd.thr / norm**2, "small_weight": c_small}
+        if shading:
+            info["grad"] = {"threshold": specs[1].thr / (norm * gnorm) ** 2}
+        info["marked_fraction"] = (marked / N3) if adaptive else 0.0
+        info["threshold_stored"] = thr_stored
+        if k_exp:
+            info["exponent"] = int(k_exp)
+        info["prepare"] = {"seconds": round(time.perf_counter() - t_start, 3), "temp_on_disk": plan.temp_on_disk,
+                           "slab_bytes": plan.slab_bytes}
+        spec = Spectrum(
+            shape=plan.shape,
+            padded=plan.padded,
+            filter=flt,
+            quality=quality,
+            storage=dtype,
+            data=None,
+            scale=scales[0] * norm,
+            grad=None,
+            grad_scale=(scales[1] * norm * gnorm) if shading else 1.0,
+            background=offset,
+            adaptive_db=tol_db,
+            spacing=sp,
+            info=info,
+        )
+        arrs = sink.finish(spec._header())
+        sink = None
+        spec.data = arrs["data"]
+        spec.grad = arrs.get("grad")
+    except BaseException:
+        if sink is not None:
+            sink.abort()
+        raise
+    finally:
+        for s in specs:
+            for st in (s.t1, s.hs, s.es):
+                if st is not None:
+                    st.close()
+    report(1.0, "done")
+    return spec
+
+
+_NOMARKS = np.zeros((1, 1, 1), np.uint8)
+
+
+def _rank(E: np.ndarray, r: int, take_max: bool) -> np.ndarray:
+    """Running max / min over (2r+1)^3, periodic in y and x; z loses r planes on each side."""
+    t = np.empty_like(E)
+    out = np.empty((E.shape[0] - 2 * r,) + E.shape[1:], E.dtype)
+    with parallel_section():
+        K._rank_xy(E, r, take_max, t)
+        K._rank_z(t, r, take_max, out)
+    return out
+
+
+def _default_tmp() -> str:
+    import tempfile
+
+    return tempfile.gettempdir()
+
+
+def _check_room(plan: _Plan, out_path) -> None:
+    """MemoryError / OSError before allocating when the run cannot fit."""
+    avail = _available_bytes()
+    if avail is not None and plan.peak_bytes > avail:
+        hint = "" if out_path is not None else "; pass out=PATH to write the spectrum to a file instead"
+        raise MemoryError(
+            f"preparing a {plan.shape} volume needs about {plan.peak_bytes / 2**30:.1f} GiB of memory, "
+            f"{avail / 2**30:.1f} GiB available{hint}")
+    if plan.temp_on_disk or out_path is not None:
+        import shutil
+
+        d = out_path.parent if out_path is not None else Path(_default_tmp())
+        need = (plan.temp_bytes if plan.temp_on_disk else 0) + (plan.spec_bytes if out_path is not None else 0)
+        free = shutil.disk_usage(d).free
+        if need > free:
+            raise MemoryError(
+                f"preparing a {plan.shape} volume needs about {need / 2**30:.1f} GiB of disk in {str(d)!r}, "
+                f"{free / 2**30:.1f} GiB free")

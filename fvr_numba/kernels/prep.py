@@ -1,121 +1,328 @@
-"""Kernels of ``prepare``: premultiply-and-embed, Hartley packing, marks and float16 encoding."""
+"""Kernels of ``prepare`` (see :mod:`fvr_numba.preparation` for the passes that call them).
+
+Every kernel works on one slab (a run of z-planes), one band of x-columns, or one plane at a
+time, so the passes can stream: nothing here needs the whole padded volume.  All are private
+``@njit`` functions (options from :mod:`fvr_numba._jit`); float16 values are handled as their
+``uint16`` bits (Numba cannot compile float16 arrays): :func:`f32_to_f16_bits` rounds to
+nearest even, bit-exactly as numpy's ``astype(np.float16)``.
+"""
 from __future__ import annotations
 
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
-from .._jit import PJIT, njit, prange
-from .bits import f16_to_f32
+from .._jit import JIT, PJIT, njit, prange
+from .bits import _u32_as_f32, f16_to_f32
+
+
+@intrinsic
+def _f32_as_u32(typingctx, x):
+    """Reinterpret the bits of a float32 as a uint32 (no conversion)."""
+    if x != types.float32:
+        return None
+    sig = types.uint32(types.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return sig, codegen
+
+
+_U = np.uint32
+
+
+@njit(**JIT)
+def f32_to_f16_bits(x):
+    """float32 -> binary16 bits, round to nearest even (inf above 65520; NaN never occurs).
+
+    Normal results add the rounding bias to the float32 bits and shift; subnormal results are
+    rounded by one float32 addition of 0.5 (which puts the binary16 subnormal's bits at the
+    bottom of the sum's mantissa).  Bit-exact against numpy for every finite float32.
+    """
+    u = _f32_as_u32(np.float32(x))
+    sign = (u >> _U(16)) & _U(0x8000)
+    a = u & _U(0x7FFFFFFF)
+    if a >= _U(0x47800000):  # >= 65536: inf
+        h = _U(0x7E00) if a > _U(0x7F800000) else _U(0x7C00)
+    elif a < _U(0x38800000):  # < 2^-14: subnormal or zero
+        f = _u32_as_f32(a) + _u32_as_f32(_U(0x3F000000))
+        h = _f32_as_u32(f) - _U(0x3F000000)
+    else:
+        odd = (a >> _U(13)) & _U(1)
+        h = (a - _U(0x38000000) + _U(0xFFF) + odd) >> _U(13)
+    return np.uint16(h | sign)
 
 
 @njit(**PJIT)
-def _embed_premultiplied(vol, offset, pz, py, px, out):
-    """out[(k - n//2) mod N] = (vol[k] - offset) * pz[kz] * py[ky] * px[kx]  (out pre-zeroed).
+def _f16_bits_array(x, out):
+    """out[i] = f32_to_f16_bits(x[i]) over flat arrays (tests, and the spectrum's tail)."""
+    for i in prange(x.size):
+        out[i] = f32_to_f16_bits(x[i])
 
-    Places the voxel with index n//2 at padded index 0, so the FFT phase is that of the
-    integer coordinate q = k - n//2.
-    """
-    nz, ny, nx = vol.shape
-    Nz, Ny, Nx = out.shape
-    cz, cy, cx = nz // 2, ny // 2, nx // 2
-    for k in prange(nz):
-        oz = k - cz
-        if oz < 0:
-            oz += Nz
-        wz = pz[k]
+
+# ----------------------------------------------------------------------------- pass 1: slabs
+@njit(**PJIT)
+def _to_f32(src, norm, out):
+    """out = float32(float64(src) * norm) (norm a power of two: exact unless it under/overflows)."""
+    m, ny, nx = src.shape
+    for p in prange(m):
         for j in range(ny):
-            oy = j - cy
-            if oy < 0:
-                oy += Ny
+            for i in range(nx):
+                out[p, j, i] = np.float32(np.float64(src[p, j, i]) * norm)
+
+
+@njit(**PJIT)
+def _embed_x(x, l0, k0, offset, pz, py, px, out):
+    """out[l, j, (i - nx//2) mod Nx] = (x[l0 + l, j, i] - offset) * pz[k0 + l] * py[j] * px[i];
+    the other columns of ``out`` are zeroed.  One z-slab of the premultiplied volume, padded along
+    x only (the rfft over x follows; y and z are padded in pass 2)."""
+    m, ny, Nx = out.shape
+    nx = x.shape[2]
+    cx = nx // 2
+    for l in prange(m):
+        wz = pz[k0 + l]
+        for j in range(ny):
             wzy = wz * py[j]
             for i in range(nx):
                 ox = i - cx
                 if ox < 0:
                     ox += Nx
-                out[oz, oy, ox] = (np.float64(vol[k, j, i]) - offset) * wzy * px[i]
+                out[l, j, ox] = (np.float64(x[l0 + l, j, i]) - offset) * wzy * px[i]
+            for ox in range(nx - cx, Nx - cx):
+                out[l, j, ox] = 0.0
 
 
 @njit(**PJIT)
-def _hartley_from_rfft(G, Nx, out):
-    """Full fftshifted Hartley spectrum H(k) = Re G(k) - Im G(k) from a half (rfftn) spectrum.
-
-    ``out[kz + Nz//2, ky + Ny//2, kx + Nx//2]``; for kx < 0 the Hermitian partner G(-k) =
-    conj(G(k)) is read instead.  ``out`` is float32.
-    """
-    Nz, Ny, Nh = G.shape
-    cz, cy, cx = Nz // 2, Ny // 2, Nx // 2
-    for iz in prange(Nz):
-        kz = iz - cz
-        gz = kz % Nz
-        mz = (-kz) % Nz
-        for iy in range(Ny):
-            ky = iy - cy
-            gy = ky % Ny
-            my = (-ky) % Ny
-            for ix in range(Nx):
-                kx = ix - cx
-                if kx >= 0:
-                    g = G[gz, gy, kx]
-                    out[iz, iy, ix] = g.real - g.imag
+def _grad_slab(x, l0, k0, nz, sz, sy, sx, gnorm, out):
+    """|grad f| of planes l0 .. l0 + len(out) of ``x`` (global plane k0 + l), numpy.gradient's
+    stencil (central inside, one-sided at the volume's faces) per unit of physical length, times
+    ``gnorm``.  ``x`` holds the neighbouring planes (a one-plane halo) where they exist."""
+    m, ny, nx = out.shape
+    for q in prange(m):
+        l = l0 + q
+        k = k0 + l
+        for j in range(ny):
+            for i in range(nx):
+                if i == 0:
+                    gx = (np.float64(x[l, j, 1]) - np.float64(x[l, j, 0])) / sx
+                elif i == nx - 1:
+                    gx = (np.float64(x[l, j, i]) - np.float64(x[l, j, i - 1])) / sx
                 else:
-                    g = G[mz, my, -kx]
-                    out[iz, iy, ix] = g.real + g.imag
+                    gx = (np.float64(x[l, j, i + 1]) - np.float64(x[l, j, i - 1])) / (2.0 * sx)
+                if j == 0:
+                    gy = (np.float64(x[l, 1, i]) - np.float64(x[l, 0, i])) / sy
+                elif j == ny - 1:
+                    gy = (np.float64(x[l, j, i]) - np.float64(x[l, j - 1, i])) / sy
+                else:
+                    gy = (np.float64(x[l, j + 1, i]) - np.float64(x[l, j - 1, i])) / (2.0 * sy)
+                if k == 0:
+                    gz = (np.float64(x[l + 1, j, i]) - np.float64(x[l, j, i])) / sz
+                elif k == nz - 1:
+                    gz = (np.float64(x[l, j, i]) - np.float64(x[l - 1, j, i])) / sz
+                else:
+                    gz = (np.float64(x[l + 1, j, i]) - np.float64(x[l - 1, j, i])) / (2.0 * sz)
+                out[q, j, i] = np.sqrt(gx * gx + gy * gy + gz * gz) * gnorm
 
 
 @njit(**PJIT)
-def _pair_energy(H):
-    """e(k) = |G(k)|^2 = (H(k)^2 + H(-k)^2) / 2 for the fftshifted Hartley array (float32).
+def _slab_sums(x, l0, offset, gm, want_g, rz, ry, rx, out):
+    """Per plane q of the slab: out[q] = (sum (x - offset)^2, sum gm^2, sum gm^2 r, sum gm^2 r^2)
+    with r = rz[q] ry[j] rx[i] (float64; the energies and the small filter's weight sums)."""
+    m = out.shape[0]
+    ny, nx = x.shape[1], x.shape[2]
+    for q in prange(m):
+        fe = 0.0
+        ge = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for j in range(ny):
+            for i in range(nx):
+                d = np.float64(x[l0 + q, j, i]) - offset
+                fe += d * d
+                if want_g:
+                    g = np.float64(gm[q, j, i])
+                    w = g * g
+                    ge += w
+                    r = rz[q] * ry[j] * rx[i]
+                    s1 += w * r
+                    s2 += w * r * r
+        out[q, 0] = fe
+        out[q, 1] = ge
+        out[q, 2] = s1
+        out[q, 3] = s2
 
-    Symmetric in k, so the marks built from it are symmetric too.
+
+@njit(**PJIT)
+def _scan_slab(a, out):
+    """Per plane: (min, max, all finite) of float64(a)."""
+    m, ny, nx = a.shape
+    for q in prange(m):
+        lo = np.inf
+        hi = -np.inf
+        ok = 1.0
+        for j in range(ny):
+            for i in range(nx):
+                v = np.float64(a[q, j, i])
+                if not np.isfinite(v):
+                    ok = 0.0 if np.isnan(v) or ok == 0.0 else -1.0
+                    continue
+                if v < lo:
+                    lo = v
+                if v > hi:
+                    hi = v
+        out[q, 0] = lo
+        out[q, 1] = hi
+        out[q, 2] = ok
+
+
+# ----------------------------------------------------------------------------- pass 2: bands
+@njit(**PJIT)
+def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, epos, eneg, ext):
+    """Hartley values and pair energies of one band of x-frequencies (kx in [a, a + w)).
+
+    ``G`` (Nz, Ny, w) is the band of the 3D rfft (FFT order on z and y).  Writes the fftshifted
+    Hartley H = Re G - Im G at the columns ix = cx + kx (``pos``, kx < Nx - cx) and H = Re G(-k)
+    + Im G(-k) at ix = cx - kx (``neg``, 1 <= kx <= cx, first column ``ixn0``); with ``want_e``
+    also e(k) = (H(k)^2 + H(-k)^2) / 2 (float32), whose partner H(-k) always lies in the same band.
+    ``ext[iz]`` = (max |H|, max e) of plane iz.
     """
-    Nz, Ny, Nx = H.shape
-    cz, cy, cx = Nz // 2, Ny // 2, Nx // 2
-    out = np.empty((Nz, Ny, Nx), dtype=np.float32)
+    Nz, Ny, w = G.shape
+    wp = pos.shape[2]
+    wn = neg.shape[2]
+    cz, cy = Nz // 2, Ny // 2
+    ixp0 = cx + a
     for iz in prange(Nz):
-        mz = (2 * cz - iz) % Nz
+        gz = (iz - cz) % Nz
+        mz = (cz - iz) % Nz
+        hm = 0.0
         for iy in range(Ny):
-            my = (2 * cy - iy) % Ny
-            for ix in range(Nx):
+            gy = (iy - cy) % Ny
+            my = (cy - iy) % Ny
+            for c in range(wp):
+                g = G[gz, gy, c]
+                h = g.real - g.imag
+                pos[iz, iy, c] = h
+                if abs(np.float64(h)) > hm:
+                    hm = abs(np.float64(h))
+            for c in range(wn):
+                kx = cx - (ixn0 + c)
+                g = G[mz, my, kx - a]
+                h = g.real + g.imag
+                neg[iz, iy, c] = h
+                if abs(np.float64(h)) > hm:
+                    hm = abs(np.float64(h))
+        ext[iz, 0] = hm
+    if not want_e:
+        return
+    for iz in prange(Nz):
+        pz_ = (2 * cz - iz) % Nz
+        em = 0.0
+        for iy in range(Ny):
+            py_ = (2 * cy - iy) % Ny
+            for c in range(wp):
+                ix = ixp0 + c
                 mx = (2 * cx - ix) % Nx
-                a = np.float64(H[iz, iy, ix])
-                b = np.float64(H[mz, my, mx])
-                out[iz, iy, ix] = 0.5 * (a * a + b * b)
-    return out
+                if mx >= ixp0 and mx < ixp0 + wp:
+                    b = np.float64(pos[pz_, py_, mx - ixp0])
+                else:
+                    b = np.float64(neg[pz_, py_, mx - ixn0])
+                v = np.float64(pos[iz, iy, c])
+                e = np.float32(0.5 * (v * v + b * b))
+                epos[iz, iy, c] = e
+                if e > em:
+                    em = e
+            for c in range(wn):
+                ix = ixn0 + c
+                mx = (2 * cx - ix) % Nx
+                if mx >= ixp0 and mx < ixp0 + wp:
+                    b = np.float64(pos[pz_, py_, mx - ixp0])
+                else:
+                    b = np.float64(neg[pz_, py_, mx - ixn0])
+                v = np.float64(neg[iz, iy, c])
+                e = np.float32(0.5 * (v * v + b * b))
+                eneg[iz, iy, c] = e
+                if e > em:
+                    em = e
+        ext[iz, 1] = em
+
+
+# ----------------------------------------------------------------------------- passes 3, 4: rows
+@njit(**PJIT)
+def _rank_xy(src, r, take_max, out):
+    """Per plane: periodic running max (take_max) or min over 2r+1 values along x, then along y."""
+    m, Ny, Nx = src.shape
+    for p in prange(m):
+        tmp = np.empty((Ny, Nx), dtype=src.dtype)
+        for j in range(Ny):
+            for i in range(Nx):
+                v = src[p, j, i]
+                for d in range(1, r + 1):
+                    u = src[p, j, i - d] if i >= d else src[p, j, i - d + Nx]
+                    t = src[p, j, i + d] if i + d < Nx else src[p, j, i + d - Nx]
+                    if take_max:
+                        if u > v:
+                            v = u
+                        if t > v:
+                            v = t
+                    else:
+                        if u < v:
+                            v = u
+                        if t < v:
+                            v = t
+                tmp[j, i] = v
+        for j in range(Ny):
+            for i in range(Nx):
+                out[p, j, i] = tmp[j, i]
+            for d in range(1, r + 1):
+                jm = j - d if j >= d else j - d + Ny
+                jp = j + d if j + d < Ny else j + d - Ny
+                for i in range(Nx):
+                    u = tmp[jm, i]
+                    t = tmp[jp, i]
+                    v = out[p, j, i]
+                    if take_max:
+                        if u > v:
+                            v = u
+                        if t > v:
+                            v = t
+                    else:
+                        if u < v:
+                            v = u
+                        if t < v:
+                            v = t
+                    out[p, j, i] = v
 
 
 @njit(**PJIT)
-def _rank_filter_axis(m, r, axis, take_max):
-    """Periodic running max (take_max) or min over a window of 2r+1 along ``axis``."""
-    Nz, Ny, Nx = m.shape
-    out = np.empty_like(m)
-    for iz in prange(Nz):
-        for iy in range(Ny):
-            for ix in range(Nx):
-                v = m[iz, iy, ix]
-                for d in range(-r, r + 1):
-                    if axis == 2:
-                        u = m[iz, iy, (ix + d) % Nx]
-                    elif axis == 1:
-                        u = m[iz, (iy + d) % Ny, ix]
-                    else:
-                        u = m[(iz + d) % Nz, iy, ix]
+def _rank_z(src, r, take_max, out):
+    """out[p] = max (or min) of src[p .. p + 2r] (src carries r planes of halo on each side)."""
+    m, Ny, Nx = out.shape
+    for p in prange(m):
+        for j in range(Ny):
+            for i in range(Nx):
+                v = src[p, j, i]
+                for d in range(1, 2 * r + 1):
+                    u = src[p + d, j, i]
                     if take_max:
                         if u > v:
                             v = u
                     elif u < v:
                         v = u
-                out[iz, iy, ix] = v
-    return out
+                out[p, j, i] = v
 
 
 @njit(**PJIT)
-def _energy_by_level(level, e, lo, inv_step, nbins):
-    """Sum of e per histogram bin of log2(level) (bins of width 1/inv_step from lo)."""
-    Nz, Ny, Nx = e.shape
-    acc = np.zeros((Nz, nbins), dtype=np.float64)
-    for iz in prange(Nz):
+def _energy_by_level(level, e, e0, lo, inv_step, nbins, acc, row0):
+    """acc[row0 + p, bin(log2 level)] += e[e0 + p] per plane p (bins of width 1/inv_step from lo;
+    level <= 0 goes to bin 0).  One accumulator row per global plane: the sum over planes at the
+    end does not depend on how the planes were cut into slabs."""
+    m, Ny, Nx = level.shape
+    for p in prange(m):
         for iy in range(Ny):
             for ix in range(Nx):
-                lv = np.float64(level[iz, iy, ix])
+                lv = np.float64(level[p, iy, ix])
                 if lv <= 0.0:
                     bi = 0
                 else:
@@ -124,113 +331,88 @@ def _energy_by_level(level, e, lo, inv_step, nbins):
                         bi = 0
                     elif bi >= nbins:
                         bi = nbins - 1
-                acc[iz, bi] += np.float64(e[iz, iy, ix])
-    return acc.sum(axis=0)
+                acc[row0 + p, bi] += np.float64(e[e0 + p, iy, ix])
 
 
 @njit(**PJIT)
-def _below(level, thr):
-    """uint8 mask: 1 where level <= thr."""
-    Nz, Ny, Nx = level.shape
-    out = np.empty((Nz, Ny, Nx), dtype=np.uint8)
-    for iz in prange(Nz):
-        for iy in range(Ny):
-            for ix in range(Nx):
-                out[iz, iy, ix] = 1 if np.float64(level[iz, iy, ix]) <= thr else 0
-    return out
+def _marks_rows(L, thr, Lg, thr_g, use_g, out):
+    """uint8 marks: 1 where L <= thr (and Lg <= thr_g when use_g); returns the count per plane."""
+    m, Ny, Nx = L.shape
+    cnt = np.zeros(m, dtype=np.int64)
+    for p in prange(m):
+        c = 0
+        for j in range(Ny):
+            for i in range(Nx):
+                k = 1 if np.float64(L[p, j, i]) <= thr else 0
+                if use_g and k == 1:
+                    k = 1 if np.float64(Lg[p, j, i]) <= thr_g else 0
+                out[p, j, i] = k
+                c += k
+        cnt[p] = c
+    return cnt
 
 
 @njit(**PJIT)
-def _set_mark_bits16(h16, target, marks, thr, thr_guard):
-    """Carry the adaptive marks in the lowest mantissa bit of *weak* binary16 values.
+def _encode16_rows(H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out):
+    """float16 encoding of a slab of H (planes, Ny, Nx) into x-rows with a periodic halo.
 
-    ``h16`` holds the round-to-nearest encoding of ``target`` (float32, already scaled).  With
-    e(k) = (H(k)^2 + H(-k)^2) / 2:
-
-    * weak voxels (e <= thr): the lowest bit is made equal to the mark, taking the nearer of the
-      two neighbouring magnitudes where the parity is wrong (their total energy is bounded by
-      eq. 16, so the lost bit does not matter);
-    * strong voxels just above the threshold (thr < e <= thr_guard): the lowest bit is cleared,
-      so rounding can never make them look marked;
-    * all other voxels keep their round-to-nearest value, with full precision.
-
-    A sample is then marked iff both H(k) and H(-k) have the bit set and e <= thr_guard, which
-    the slice kernel tests on the two values it reads anyway.
+    ``out`` (planes, Ny, Nx + halo) uint16 receives round-to-nearest binary16 bits of H * scale
+    (a power of two).  With ``use_marks`` the lowest mantissa bit carries the adaptive mark
+    (``fvr_numba.prepare``): for weak samples, e * scale^2 <= thr, it is made equal to the mark
+    by taking the nearer of the two neighbouring magnitudes where the parity is wrong; strong
+    samples just above (<= thr_guard) get it cleared; the rest keep full precision.
+    ``E[e0 + p]`` is the pair energy of plane p (unscaled).
     """
-    Nz, Ny, Nx = h16.shape
-    cz, cy, cx = Nz // 2, Ny // 2, Nx // 2
-    for iz in prange(Nz):
-        mz = (2 * cz - iz) % Nz
-        for iy in range(Ny):
-            my = (2 * cy - iy) % Ny
-            for ix in range(Nx):
-                mx = (2 * cx - ix) % Nx
-                a = np.float64(target[iz, iy, ix])
-                b = np.float64(target[mz, my, mx])
-                e = 0.5 * (a * a + b * b)
-                if e <= thr:
-                    want = np.uint32(marks[iz, iy, ix])
-                elif e <= thr_guard:
-                    want = np.uint32(0)
-                else:
-                    continue
-                h = np.uint32(h16[iz, iy, ix])
-                if (h & np.uint32(1)) == want:
-                    continue
-                sign = h & np.uint32(0x8000)
-                mag = h & np.uint32(0x7FFF)
-                t = abs(a)
-                if mag == 0:
-                    cand = np.uint32(1)
-                elif mag >= np.uint32(0x7BFF):
-                    cand = mag - np.uint32(1)
-                else:
-                    up = mag + np.uint32(1)
-                    dn = mag - np.uint32(1)
-                    if abs(np.float64(f16_to_f32(up)) - t) < abs(np.float64(f16_to_f32(dn)) - t):
-                        cand = up
-                    else:
-                        cand = dn
-                h16[iz, iy, ix] = np.uint16(sign | cand)
+    m, Ny, Nx = H.shape
+    s32 = np.float32(scale)
+    s2 = scale * scale
+    for p in prange(m):
+        for j in range(Ny):
+            for i in range(Nx):
+                t32 = H[p, j, i] * s32
+                h = np.uint32(f32_to_f16_bits(t32))
+                if use_marks:
+                    e = np.float64(E[e0 + p, j, i]) * s2
+                    want = np.uint32(2)
+                    if e <= thr:
+                        want = np.uint32(marks[p, j, i])
+                    elif e <= thr_guard:
+                        want = np.uint32(0)
+                    if want != np.uint32(2) and (h & np.uint32(1)) != want:
+                        sign = h & np.uint32(0x8000)
+                        mag = h & np.uint32(0x7FFF)
+                        t = abs(np.float64(t32))
+                        if mag == 0:
+                            cand = np.uint32(1)
+                        elif mag >= np.uint32(0x7BFF):
+                            cand = mag - np.uint32(1)
+                        else:
+                            up = mag + np.uint32(1)
+                            dn = mag - np.uint32(1)
+                            if abs(np.float64(f16_to_f32(up)) - t) < abs(np.float64(f16_to_f32(dn)) - t):
+                                cand = up
+                            else:
+                                cand = dn
+                        h = sign | cand
+                out[p, j, i] = np.uint16(h)
+            for i in range(halo):
+                out[p, j, Nx + i] = out[p, j, i]
 
 
 @njit(**PJIT)
-def _set_mark_bits32(u32, marks):
-    """float32 storage: the lowest mantissa bit carries the mark (relative change < 1.2e-7)."""
-    Nz, Ny, Nx = u32.shape
-    for iz in prange(Nz):
-        for iy in range(Ny):
-            for ix in range(Nx):
-                u = u32[iz, iy, ix]
-                u32[iz, iy, ix] = (u & np.uint32(0xFFFFFFFE)) | np.uint32(marks[iz, iy, ix])
-
-
-@njit(**PJIT)
-def _grad_magnitude(vol, sz, sy, sx, out):
-    """|grad f| with numpy.gradient's stencil (central inside, one-sided at the edges), per unit
-    of physical length (``s*`` are the voxel spacings)."""
-    nz, ny, nx = vol.shape
-    for k in prange(nz):
-        for j in range(ny):
-            for i in range(nx):
-                if nx == 1:
-                    gx = 0.0
-                elif i == 0:
-                    gx = (np.float64(vol[k, j, 1]) - np.float64(vol[k, j, 0])) / sx
-                elif i == nx - 1:
-                    gx = (np.float64(vol[k, j, i]) - np.float64(vol[k, j, i - 1])) / sx
-                else:
-                    gx = (np.float64(vol[k, j, i + 1]) - np.float64(vol[k, j, i - 1])) / (2.0 * sx)
-                if j == 0:
-                    gy = (np.float64(vol[k, 1, i]) - np.float64(vol[k, 0, i])) / sy
-                elif j == ny - 1:
-                    gy = (np.float64(vol[k, j, i]) - np.float64(vol[k, j - 1, i])) / sy
-                else:
-                    gy = (np.float64(vol[k, j + 1, i]) - np.float64(vol[k, j - 1, i])) / (2.0 * sy)
-                if k == 0:
-                    gz = (np.float64(vol[1, j, i]) - np.float64(vol[0, j, i])) / sz
-                elif k == nz - 1:
-                    gz = (np.float64(vol[k, j, i]) - np.float64(vol[k - 1, j, i])) / sz
-                else:
-                    gz = (np.float64(vol[k + 1, j, i]) - np.float64(vol[k - 1, j, i])) / (2.0 * sz)
-                out[k, j, i] = np.sqrt(gx * gx + gy * gy + gz * gz)
+def _encode32_rows(H, scale, marks, mode, halo, out):
+    """float32 storage of H * scale in x-rows with a periodic halo.  ``mode`` 1: the lowest
+    mantissa bit is the mark (relative change < 1.2e-7); 2: it is cleared; 0: bits kept."""
+    m, Ny, Nx = H.shape
+    s32 = np.float32(scale)
+    for p in prange(m):
+        for j in range(Ny):
+            for i in range(Nx):
+                u = _f32_as_u32(H[p, j, i] * s32)
+                if mode != 0:
+                    u &= np.uint32(0xFFFFFFFE)
+                if mode == 1:
+                    u |= np.uint32(marks[p, j, i])
+                out[p, j, i] = u
+            for i in range(halo):
+                out[p, j, Nx + i] = out[p, j, i]

@@ -1,0 +1,346 @@
+"""The plumbing of the streaming ``prepare``: volume sources read slab by slab, intermediate
+stores (in RAM or in unlinked temporary files, read and written with plain file I/O so their
+pages never count in the process's RSS), and the spectrum sink (an array, or the spectrum file
+written in place with its CRCs and renamed into place at the end).
+
+Nothing here knows about spectra or filters; :mod:`fvr_numba.preparation` drives it.
+"""
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import struct
+import tempfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from .spectrum import _ALIGN, FORMAT_VERSION, MAGIC
+
+# ----------------------------------------------------------------------------- sources
+
+
+class VolumeSource:
+    """A (z, y, x) volume read by z-slabs: a numpy array, an ``np.memmap`` (or a ``.npy`` opened
+    with ``mmap_mode="r"``), a zarr or dask array, or anything with ``.shape``, ``.dtype`` and
+    slicing along the first axis (array-likes without them go through ``np.asarray``).
+
+    The checks and their messages are those of :func:`fvr_numba.validate.check_volume`, except
+    finiteness, which :meth:`read` callers test slab by slab.  Slabs come back as native-endian
+    numpy arrays of a dtype the kernels take (bool as uint8, float16 as float32).  The pages of a
+    memory-mapped input are released after each slab (``MADV_DONTNEED``: the file stays in the
+    page cache, outside this process's RSS).
+    """
+
+    def __init__(self, volume):
+        lazy = not isinstance(volume, np.ndarray) and all(hasattr(volume, a) for a in ("shape", "dtype", "__getitem__"))
+        if isinstance(volume, np.ndarray) or lazy:
+            arr = volume
+        else:
+            try:
+                arr = np.asarray(volume)
+            except Exception as exc:  # pragma: no cover - numpy's own message is fine
+                raise TypeError(f"volume must be array-like, got {type(volume).__name__}") from exc
+        try:
+            dt = np.dtype(arr.dtype)
+        except TypeError:
+            raise TypeError(f"volume has non-numeric dtype {arr.dtype}") from None
+        if dt == object:
+            raise TypeError("volume has dtype object; expected a real numeric dtype (uint8 ... float64)")
+        if dt.kind == "c":
+            raise TypeError(f"volume has complex dtype {dt}; expected a real numeric dtype")
+        if not (np.issubdtype(dt, np.number) or dt == np.bool_):
+            raise TypeError(f"volume has non-numeric dtype {dt}")
+        shape = tuple(int(n) for n in arr.shape)
+        if len(shape) != 3:
+            raise ValueError(f"volume must be 3D (z, y, x), got {len(shape)}D with shape {shape}")
+        if int(np.prod(shape)) == 0:
+            raise ValueError(f"volume is empty (shape {shape})")
+        if min(shape) < 2:
+            raise ValueError(f"every volume dimension must be at least 2, got shape {shape}")
+        self.arr = arr
+        self.shape = shape
+        self.dtype = dt
+        self.is_float = dt.kind == "f"
+        self._mm = _find_mmap(arr) if isinstance(arr, np.ndarray) else None
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape)) * self.dtype.itemsize
+
+    def read(self, z0: int, z1: int) -> np.ndarray:
+        a = self.arr[z0:z1]
+        a = np.asarray(a)
+        if a.dtype == np.bool_:
+            a = a.view(np.uint8)
+        elif a.dtype == np.float16:
+            a = a.astype(np.float32)
+        elif not a.dtype.isnative:
+            a = a.astype(a.dtype.newbyteorder("="))
+        return a
+
+    def release(self, z0: int, z1: int) -> None:
+        """Drop the mapped input pages of planes [z0, z1) just read (no-op for other inputs)."""
+        if self._mm is None:
+            return
+        mm, base = self._mm
+        try:
+            a = self.arr
+            start = a.__array_interface__["data"][0] - base
+            if a.flags.c_contiguous:
+                plane = a.nbytes // self.shape[0]
+                lo = max(0, start + z0 * plane)
+                hi = min(len(mm), start + z1 * plane)
+            else:
+                lo, hi = 0, len(mm)
+            lo -= lo % mmap.PAGESIZE
+            if hi > lo:
+                mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+        except (ValueError, OSError, AttributeError):  # pragma: no cover - best effort
+            self._mm = None
+
+    def faces(self, slab: np.ndarray, z0: int) -> list:
+        """The parts of the six faces that lie in the slab starting at plane z0."""
+        out = [slab[:, 0].ravel(), slab[:, -1].ravel(), slab[:, :, 0].ravel(), slab[:, :, -1].ravel()]
+        if z0 == 0:
+            out.append(slab[0].ravel())
+        if z0 + len(slab) == self.shape[0]:
+            out.append(slab[-1].ravel())
+        return out
+
+
+def _find_mmap(arr: np.ndarray):
+    """(mmap object, its base address) behind a memory-mapped array, or None."""
+    b = arr
+    for _ in range(16):
+        b = getattr(b, "base", None)
+        if b is None:
+            return None
+        if isinstance(b, mmap.mmap):
+            try:
+                base = np.frombuffer(b, dtype=np.uint8).__array_interface__["data"][0]
+            except (TypeError, ValueError):
+                return None
+            return b, base
+    return None
+
+
+# ----------------------------------------------------------------------------- stores
+
+
+def _pwrite_all(fd: int, arr: np.ndarray, offset: int) -> None:
+    mv = memoryview(np.ascontiguousarray(arr)).cast("B")
+    done = 0
+    while done < len(mv):
+        n = os.pwrite(fd, mv[done:], offset + done)
+        if n <= 0:  # pragma: no cover - disk full raises OSError instead
+            raise OSError("short write")
+        done += n
+
+
+def _pread_into(fd: int, out: np.ndarray, offset: int) -> None:
+    mv = memoryview(out).cast("B")
+    done = 0
+    while done < len(mv):
+        n = os.preadv(fd, [mv[done:]], offset + done)
+        if n <= 0:
+            raise OSError(f"short read at {offset + done}")
+        done += n
+
+
+class BlockStore:
+    """Blocks of shape (n0, n1, w_j) of one dtype, each written and read by runs along axis 0.
+
+    ``path_dir`` None keeps the blocks in RAM; otherwise one unlinked temporary file in that
+    folder holds them back to back (gone when closed or when the process dies).
+    """
+
+    def __init__(self, n0: int, n1: int, widths, dtype, path_dir=None):
+        self.n0, self.n1 = int(n0), int(n1)
+        self.widths = [int(w) for w in widths]
+        self.dtype = np.dtype(dtype)
+        self.fd = None
+        self._fh = None
+        self.blocks = None
+        row = self.n1 * self.dtype.itemsize
+        self.offsets = []
+        off = 0
+        for w in self.widths:
+            self.offsets.append(off)
+            off += self.n0 * row * w
+        self.nbytes = off
+        if path_dir is None:
+            self.blocks = [np.empty((self.n0, self.n1, w), self.dtype) for w in self.widths]
+        else:
+            self._fh = tempfile.TemporaryFile(dir=path_dir, prefix=".fvr-prep-")
+            self.fd = self._fh.fileno()
+
+    def write(self, j: int, i0: int, data: np.ndarray) -> None:
+        if self.blocks is not None:
+            self.blocks[j][i0:i0 + len(data)] = data
+            return
+        w = self.widths[j]
+        _pwrite_all(self.fd, data, self.offsets[j] + i0 * self.n1 * w * self.dtype.itemsize)
+
+    def read(self, j: int, i0: int, i1: int, out: np.ndarray | None = None) -> np.ndarray:
+        if self.blocks is not None:
+            return self.blocks[j][i0:i1]
+        w = self.widths[j]
+        if out is None:
+            out = np.empty((i1 - i0, self.n1, w), self.dtype)
+        _pread_into(self.fd, out, self.offsets[j] + i0 * self.n1 * w * self.dtype.itemsize)
+        return out
+
+    def close(self) -> None:
+        self.blocks = None
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+            self.fd = None
+
+
+def runs(indices) -> list:
+    """Consecutive runs [(start, stop), ...] of a sequence of integers."""
+    out = []
+    for i in indices:
+        if out and out[-1][1] == i:
+            out[-1][1] = i + 1
+        else:
+            out.append([i, i + 1])
+    return [tuple(r) for r in out]
+
+
+class ColumnStore:
+    """An (Nz, Ny, Nx) array kept as blocks of x-columns [ix0, ix0 + w) (one BlockStore), written
+    block by block (all planes) and read back by planes into full rows."""
+
+    def __init__(self, shape, columns, dtype, path_dir=None):
+        self.shape = tuple(int(n) for n in shape)
+        self.columns = [(int(a), int(w)) for a, w in columns]
+        self.store = BlockStore(self.shape[0], self.shape[1], [w for _, w in self.columns], dtype, path_dir)
+
+    def write(self, j: int, data: np.ndarray) -> None:
+        self.store.write(j, 0, data)
+
+    def read_planes(self, planes, out: np.ndarray) -> np.ndarray:
+        """out[q] = plane planes[q] (indices taken modulo Nz), all columns."""
+        Nz = self.shape[0]
+        idx = [int(p) % Nz for p in planes]
+        q = 0
+        for a, b in runs(idx):
+            n = b - a
+            for j, (ix0, w) in enumerate(self.columns):
+                blk = self.store.read(j, a, b)
+                out[q:q + n, :, ix0:ix0 + w] = blk
+            q += n
+        return out
+
+    def close(self) -> None:
+        self.store.close()
+
+
+# ----------------------------------------------------------------------------- spectrum sink
+
+
+class SpectrumSink:
+    """Where the encoded spectrum goes: flat arrays in RAM, or the spectrum file ``path``.
+
+    The file is written as :meth:`fvr_numba.spectrum.Spectrum.save` writes it (magic, header
+    length, JSON header padded with spaces to a reserved size, each array 4096-aligned, CRC-32 of
+    each array in the header), into ``.NAME.tmp-PID`` beside it, fsynced and renamed into place by
+    :meth:`finish`; :meth:`abort` removes it.  Arrays must be written in order (the CRCs run).
+    """
+
+    _HEADER_RESERVE = 3 * _ALIGN
+
+    def __init__(self, arrays: dict, path=None):
+        # arrays: name -> (dtype, length)
+        self.meta = {k: (np.dtype(dt), int(n)) for k, (dt, n) in arrays.items()}
+        self.path = None if path is None else Path(path)
+        self.arrays = {}
+        self.crc = {k: 0 for k in self.meta}
+        self.pos = {k: 0 for k in self.meta}
+        self.fd = None
+        self.tmp = None
+        if self.path is None:
+            for k, (dt, n) in self.meta.items():
+                self.arrays[k] = np.empty(n, dt)
+            return
+        self.start = self._HEADER_RESERVE
+        self.offsets = {}
+        off = 0
+        for k, (dt, n) in self.meta.items():
+            self.offsets[k] = off
+            off += -(-(n * dt.itemsize) // _ALIGN) * _ALIGN
+        self.total = self.start + off
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self.fd = os.open(self.tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            os.ftruncate(self.fd, self.total)
+        except OSError:
+            self.abort()
+            raise
+
+    def write(self, name: str, values: np.ndarray) -> None:
+        """Append ``values`` (flat, the array's dtype) to array ``name``."""
+        v = np.ascontiguousarray(values).reshape(-1)
+        n = v.size
+        p = self.pos[name]
+        if self.path is None:
+            self.arrays[name][p:p + n] = v
+        else:
+            self.crc[name] = zlib.crc32(memoryview(v).cast("B"), self.crc[name])
+            _pwrite_all(self.fd, v, self.start + self.offsets[name] + p * v.dtype.itemsize)
+        self.pos[name] = p + n
+
+    def finish(self, header: dict) -> dict:
+        """The arrays (in RAM, or memory-mapped read-only from the renamed file)."""
+        for k, (dt, n) in self.meta.items():
+            if self.pos[k] != n:
+                raise RuntimeError(f"spectrum array {k}: {self.pos[k]} of {n} values written")
+        if self.path is None:
+            return self.arrays
+        header = dict(header, version=FORMAT_VERSION, arrays={})
+        for k, (dt, n) in self.meta.items():
+            header["arrays"][k] = {"dtype": dt.str, "shape": [n], "offset": self.offsets[k],
+                                   "nbytes": n * dt.itemsize, "crc32": self.crc[k] & 0xFFFFFFFF}
+        hbytes = json.dumps(header).encode()
+        room = self.start - len(MAGIC) - 8
+        if len(hbytes) > room:
+            raise RuntimeError(f"spectrum header of {len(hbytes)} bytes exceeds the reserved {room}")
+        hbytes = hbytes + b" " * (room - len(hbytes))  # JSON allows trailing blanks
+        head = MAGIC + struct.pack("<Q", len(hbytes)) + hbytes
+        _pwrite_all(self.fd, np.frombuffer(head, np.uint8), 0)
+        os.fsync(self.fd)
+        os.close(self.fd)
+        self.fd = None
+        os.replace(self.tmp, self.path)
+        self.tmp = None
+        try:
+            dfd = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        except OSError:  # pragma: no cover
+            pass
+        out = {}
+        for k, (dt, n) in self.meta.items():
+            out[k] = np.memmap(self.path, dtype=dt, mode="r", offset=self.start + self.offsets[k], shape=(n,))
+        return out
+
+    def abort(self) -> None:
+        if self.fd is not None:
+            try:
+                os.close(self.fd)
+            except OSError:  # pragma: no cover
+                pass
+            self.fd = None
+        if self.tmp is not None:
+            try:
+                os.unlink(self.tmp)
+            except OSError:
+                pass
+            self.tmp = None
