@@ -451,6 +451,7 @@ def prepare(
                 del G1
             del x, gm
             report(0.3 * z1 / nz, "transform")
+        t_pass = {"pass0_1": time.perf_counter() - t_start}
         specs[0].energy = float(sums[:, 0].sum())
         if shading:
             specs[1].energy = float(sums[:, 1].sum())
@@ -515,6 +516,7 @@ def prepare(
                 report(0.3 + 0.3 * (si + (j + 1) / len(plan.bands)) / len(specs), stage)
             s.t1.close()
             s.t1 = None
+        t_pass["pass2"] = time.perf_counter() - t_start - sum(t_pass.values())
         # ------------------------------------------------------------ pass 3: thresholds
         N3 = float(Nz * Ny * Nx)
         if adaptive:
@@ -532,17 +534,15 @@ def prepare(
                     z1 = min(Nz, z0 + plan.sz3)
                     m = z1 - z0
                     E = s.es.read_planes(range(z0 - 2 * r, z1 + 2 * r), np.empty((m + 4 * r, Ny, Nx), np.float32))
-                    L = _rank(E, r, True)
-                    L2 = _rank(L, r, False)
-                    del L
                     with parallel_section():
-                        K._energy_by_level(L2, E, 2 * r, lo_l, 1.0 / step, _NBINS, acc, z0)
-                    del E, L2
+                        K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, acc, z0, _chunks(m))
+                    del E
                     report(0.6 + 0.2 * (si + z1 / Nz) / len(specs), "marks")
                 energy = acc.sum(axis=0)
                 cum = np.cumsum(energy)
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
+        t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
         # ------------------------------------------------------------ pass 4: encode
         report(0.8, "encode")
         sink = SpectrumSink(arrays, out_path)
@@ -571,17 +571,14 @@ def prepare(
                     mk[:] = 1
                     cnt = m * Ny * Nx
                 else:
-                    Ls = []
-                    for s in live:
-                        Eh = s.es.read_planes(range(z0 - r, z1 + r), np.empty((m + 2 * r, Ny, Nx), np.float32))
-                        Ls.append(_rank(Eh, r, True))
-                        if s is sd:
-                            E0 = Eh
-                        del Eh
-                    Lg = Ls[-1]
+                    Es = [s.es.read_planes(range(z0 - r, z1 + r), np.empty((m + 2 * r, Ny, Nx), np.float32))
+                          for s in live]
+                    if sd in live:
+                        E0 = Es[0]
                     with parallel_section():
-                        cnt = int(K._marks_rows(Ls[0], live[0].thr, Lg, live[-1].thr, len(Ls) > 1, mk).sum())
-                    del Ls, Lg
+                        cnt = int(K._dilate_marks(Es[0], r, live[0].thr, Es[-1], live[-1].thr, len(Es) > 1, mk,
+                                                  _chunks(m)).sum())
+                    del Es
                 marked += cnt
                 if E0 is None:
                     E0 = sd.es.read_planes(range(z0 - r, z1 + r), np.empty((m + 2 * r, Ny, Nx), np.float32))
@@ -613,8 +610,9 @@ def prepare(
         info["threshold_stored"] = thr_stored
         if k_exp:
             info["exponent"] = int(k_exp)
-        info["prepare"] = {"seconds": round(time.perf_counter() - t_start, 3), "temp_on_disk": plan.temp_on_disk,
-                           "slab_bytes": plan.slab_bytes}
+        t_pass["pass4"] = time.perf_counter() - t_start - sum(t_pass.values())
+        info["prepare"] = {"seconds": round(time.perf_counter() - t_start, 3), "temp_on_disk": bool(plan.temp_on_disk),
+                           "slab_bytes": plan.slab_bytes, "pass_seconds": {k: round(v, 3) for k, v in t_pass.items()}}
         spec = Spectrum(
             shape=plan.shape,
             padded=plan.padded,
@@ -648,6 +646,13 @@ def prepare(
 
 
 _NOMARKS = np.zeros((1, 1, 1), np.uint8)
+
+
+def _chunks(m: int) -> int:
+    """Chunks of output planes for the fused rank-filter kernels (each recomputes 2r-4r planes)."""
+    import numba
+
+    return max(1, min(m, numba.get_num_threads()))
 
 
 def _rank(E: np.ndarray, r: int, take_max: bool) -> np.ndarray:

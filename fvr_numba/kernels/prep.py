@@ -193,6 +193,24 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, epos, eneg, ext):
     wn = neg.shape[2]
     cz, cy = Nz // 2, Ny // 2
     ixp0 = cx + a
+    # partner column of each output column: (half, column) with half 0 = pos, 1 = neg
+    half_p = np.empty(wp, np.int64)
+    col_p = np.empty(wp, np.int64)
+    half_n = np.empty(wn, np.int64)
+    col_n = np.empty(wn, np.int64)
+    for c in range(wp + wn):
+        ix = ixp0 + c if c < wp else ixn0 + c - wp
+        mx = (2 * cx - ix) % Nx
+        if mx >= ixp0 and mx < ixp0 + wp:
+            hh, cc = 0, mx - ixp0
+        else:
+            hh, cc = 1, mx - ixn0
+        if c < wp:
+            half_p[c] = hh
+            col_p[c] = cc
+        else:
+            half_n[c - wp] = hh
+            col_n[c - wp] = cc
     for iz in prange(Nz):
         gz = (iz - cz) % Nz
         mz = (cz - iz) % Nz
@@ -200,19 +218,23 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, epos, eneg, ext):
         for iy in range(Ny):
             gy = (iy - cy) % Ny
             my = (cy - iy) % Ny
+            grow = G[gz, gy]
+            mrow = G[mz, my]
+            prow = pos[iz, iy]
+            nrow = neg[iz, iy]
             for c in range(wp):
-                g = G[gz, gy, c]
+                g = grow[c]
                 h = g.real - g.imag
-                pos[iz, iy, c] = h
-                if abs(np.float64(h)) > hm:
-                    hm = abs(np.float64(h))
+                prow[c] = h
+                ah = abs(np.float64(h))
+                hm = ah if ah > hm else hm
+            k0 = cx - ixn0 - a
             for c in range(wn):
-                kx = cx - (ixn0 + c)
-                g = G[mz, my, kx - a]
+                g = mrow[k0 - c]
                 h = g.real + g.imag
-                neg[iz, iy, c] = h
-                if abs(np.float64(h)) > hm:
-                    hm = abs(np.float64(h))
+                nrow[c] = h
+                ah = abs(np.float64(h))
+                hm = ah if ah > hm else hm
         ext[iz, 0] = hm
     if not want_e:
         return
@@ -221,78 +243,81 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, epos, eneg, ext):
         em = 0.0
         for iy in range(Ny):
             py_ = (2 * cy - iy) % Ny
+            prow = pos[iz, iy]
+            nrow = neg[iz, iy]
+            qp = pos[pz_, py_]
+            qn = neg[pz_, py_]
+            eprow = epos[iz, iy]
+            enrow = eneg[iz, iy]
             for c in range(wp):
-                ix = ixp0 + c
-                mx = (2 * cx - ix) % Nx
-                if mx >= ixp0 and mx < ixp0 + wp:
-                    b = np.float64(pos[pz_, py_, mx - ixp0])
-                else:
-                    b = np.float64(neg[pz_, py_, mx - ixn0])
-                v = np.float64(pos[iz, iy, c])
+                b = np.float64(qp[col_p[c]]) if half_p[c] == 0 else np.float64(qn[col_p[c]])
+                v = np.float64(prow[c])
                 e = np.float32(0.5 * (v * v + b * b))
-                epos[iz, iy, c] = e
-                if e > em:
-                    em = e
+                eprow[c] = e
+                em = e if e > em else em
             for c in range(wn):
-                ix = ixn0 + c
-                mx = (2 * cx - ix) % Nx
-                if mx >= ixp0 and mx < ixp0 + wp:
-                    b = np.float64(pos[pz_, py_, mx - ixp0])
-                else:
-                    b = np.float64(neg[pz_, py_, mx - ixn0])
-                v = np.float64(neg[iz, iy, c])
+                b = np.float64(qp[col_n[c]]) if half_n[c] == 0 else np.float64(qn[col_n[c]])
+                v = np.float64(nrow[c])
                 e = np.float32(0.5 * (v * v + b * b))
-                eneg[iz, iy, c] = e
-                if e > em:
-                    em = e
+                enrow[c] = e
+                em = e if e > em else em
         ext[iz, 1] = em
 
 
 # ----------------------------------------------------------------------------- passes 3, 4: rows
+@njit(**JIT)
+def _vmax(o, a):
+    """o = max(o, a) elementwise (1-D views: this form vectorises and runs at memory speed)."""
+    for i in range(o.size):
+        u = a[i]
+        v = o[i]
+        o[i] = u if u > v else v
+
+
+@njit(**JIT)
+def _vmin(o, a):
+    for i in range(o.size):
+        u = a[i]
+        v = o[i]
+        o[i] = u if u < v else v
+
+
+@njit(**JIT)
+def _rank_row(row, ext, r, take_max, out):
+    """out = periodic running max (or min) of ``row`` over 2r+1 values; ``ext`` scratch of
+    len(row) + 2r."""
+    n = row.shape[0]
+    ext[r:r + n] = row
+    for d in range(r):
+        ext[d] = row[(n - r + d) % n]
+        ext[r + n + d] = row[d % n]
+    out[:] = ext[0:n]
+    for d in range(1, 2 * r + 1):
+        if take_max:
+            _vmax(out, ext[d:d + n])
+        else:
+            _vmin(out, ext[d:d + n])
+
+
 @njit(**PJIT)
 def _rank_xy(src, r, take_max, out):
     """Per plane: periodic running max (take_max) or min over 2r+1 values along x, then along y."""
     m, Ny, Nx = src.shape
     for p in prange(m):
         tmp = np.empty((Ny, Nx), dtype=src.dtype)
+        ext = np.empty(Nx + 2 * r, dtype=src.dtype)
         for j in range(Ny):
-            for i in range(Nx):
-                v = src[p, j, i]
-                for d in range(1, r + 1):
-                    u = src[p, j, i - d] if i >= d else src[p, j, i - d + Nx]
-                    t = src[p, j, i + d] if i + d < Nx else src[p, j, i + d - Nx]
-                    if take_max:
-                        if u > v:
-                            v = u
-                        if t > v:
-                            v = t
-                    else:
-                        if u < v:
-                            v = u
-                        if t < v:
-                            v = t
-                tmp[j, i] = v
+            _rank_row(src[p, j], ext, r, take_max, tmp[j])
         for j in range(Ny):
-            for i in range(Nx):
-                out[p, j, i] = tmp[j, i]
+            o = out[p, j]
+            o[:] = tmp[j]
             for d in range(1, r + 1):
-                jm = j - d if j >= d else j - d + Ny
-                jp = j + d if j + d < Ny else j + d - Ny
-                for i in range(Nx):
-                    u = tmp[jm, i]
-                    t = tmp[jp, i]
-                    v = out[p, j, i]
-                    if take_max:
-                        if u > v:
-                            v = u
-                        if t > v:
-                            v = t
-                    else:
-                        if u < v:
-                            v = u
-                        if t < v:
-                            v = t
-                    out[p, j, i] = v
+                if take_max:
+                    _vmax(o, tmp[(j - d) % Ny])
+                    _vmax(o, tmp[(j + d) % Ny])
+                else:
+                    _vmin(o, tmp[(j - d) % Ny])
+                    _vmin(o, tmp[(j + d) % Ny])
 
 
 @njit(**PJIT)
@@ -301,16 +326,142 @@ def _rank_z(src, r, take_max, out):
     m, Ny, Nx = out.shape
     for p in prange(m):
         for j in range(Ny):
-            for i in range(Nx):
-                v = src[p, j, i]
-                for d in range(1, 2 * r + 1):
-                    u = src[p + d, j, i]
-                    if take_max:
-                        if u > v:
-                            v = u
-                    elif u < v:
-                        v = u
-                out[p, j, i] = v
+            o = out[p, j]
+            o[:] = src[p, j]
+            for d in range(1, 2 * r + 1):
+                if take_max:
+                    _vmax(o, src[p + d, j])
+                else:
+                    _vmin(o, src[p + d, j])
+
+
+@njit(**JIT)
+def _xy_plane(src, r, take_max, tmp, ext, out):
+    """out = periodic running max / min of plane ``src`` (Ny, Nx) over 2r+1 along x, then y."""
+    Ny, Nx = src.shape
+    for j in range(Ny):
+        _rank_row(src[j], ext, r, take_max, tmp[j])
+    for j in range(Ny):
+        o = out[j]
+        o[:] = tmp[j]
+        for d in range(1, r + 1):
+            if take_max:
+                _vmax(o, tmp[(j - d) % Ny])
+                _vmax(o, tmp[(j + d) % Ny])
+            else:
+                _vmin(o, tmp[(j - d) % Ny])
+                _vmin(o, tmp[(j + d) % Ny])
+
+
+@njit(**JIT)
+def _level_hist(level, e, lo, inv_step, nbins, acc):
+    """acc[bin(log2 level)] += e over one plane (level <= 0: bin 0)."""
+    Ny, Nx = level.shape
+    last = np.float32(-1.0)
+    bi = 0
+    for iy in range(Ny):
+        for ix in range(Nx):
+            l32 = level[iy, ix]
+            if l32 != last:  # the levels are an opening: runs of equal values are common
+                last = l32
+                lv = np.float64(l32)
+                if lv <= 0.0:
+                    bi = 0
+                else:
+                    bi = int((np.log2(lv) - lo) * inv_step)
+                    if bi < 0:
+                        bi = 0
+                    elif bi >= nbins:
+                        bi = nbins - 1
+            acc[bi] += np.float64(e[iy, ix])
+
+
+@njit(**PJIT)
+def _opening_hist(E, r, lo, inv_step, nbins, acc, row0, nchunks):
+    """Pass 3, fused: L = max over (2r+1)^3 of e, L2 = min over (2r+1)^3 of L (periodic in y, x),
+    and acc[row0 + o, bin(log2 L2)] += e for every output plane o.
+
+    ``E`` holds the planes of the output slab with 2r planes of halo on each side.  Each chunk of
+    output planes keeps two rings of 2r+1 filtered planes, so L and L2 are never stored.
+    """
+    mE, Ny, Nx = E.shape
+    m = mE - 4 * r
+    W = 2 * r + 1
+    for ch in prange(nchunks):
+        o0 = (m * ch) // nchunks
+        o1 = (m * (ch + 1)) // nchunks
+        if o1 <= o0:
+            continue
+        ringA = np.empty((W, Ny, Nx), dtype=E.dtype)
+        ringB = np.empty((W, Ny, Nx), dtype=E.dtype)
+        tmp = np.empty((Ny, Nx), dtype=E.dtype)
+        ext = np.empty(Nx + 2 * r, dtype=E.dtype)
+        Lp = np.empty((Ny, Nx), dtype=E.dtype)
+        for q in range(o0, o0 + 2 * r):
+            _xy_plane(E[q], r, True, tmp, ext, ringA[q % W])
+        for l in range(o0, o1 + 2 * r):
+            # L[l] (plane z0 - r + l) = max of xy-max(E[l .. l + 2r])
+            _xy_plane(E[l + 2 * r], r, True, tmp, ext, ringA[(l + 2 * r) % W])
+            Lp[:, :] = ringA[0]
+            for d in range(1, W):
+                for j in range(Ny):
+                    _vmax(Lp[j], ringA[d, j])
+            _xy_plane(Lp, r, False, tmp, ext, ringB[l % W])
+            if l >= o0 + 2 * r:
+                o = l - 2 * r  # L2[o] = min of xy-min(L[o .. o + 2r]); its e is E[o + 2r]
+                Lp[:, :] = ringB[0]
+                for d in range(1, W):
+                    for j in range(Ny):
+                        _vmin(Lp[j], ringB[d, j])
+                _level_hist(Lp, E[o + 2 * r], lo, inv_step, nbins, acc[row0 + o])
+
+
+@njit(**PJIT)
+def _dilate_marks(E, r, thr, E2, thr2, use2, out, nchunks):
+    """Pass 4's marks, fused: out[o] = 1 where L = max over (2r+1)^3 of e is <= thr (and the
+    same for E2 / thr2 when use2), per output plane o; ``E`` (and E2) carry r planes of halo on
+    each side.  Returns the count of marks per chunk."""
+    mE, Ny, Nx = E.shape
+    m = mE - 2 * r
+    W = 2 * r + 1
+    cnt = np.zeros(nchunks, dtype=np.int64)
+    for ch in prange(nchunks):
+        o0 = (m * ch) // nchunks
+        o1 = (m * (ch + 1)) // nchunks
+        if o1 <= o0:
+            continue
+        ringA = np.empty((W, Ny, Nx), dtype=E.dtype)
+        ringC = np.empty((W if use2 else 1, Ny, Nx), dtype=E.dtype)
+        tmp = np.empty((Ny, Nx), dtype=E.dtype)
+        ext = np.empty(Nx + 2 * r, dtype=E.dtype)
+        Lp = np.empty((Ny, Nx), dtype=E.dtype)
+        Lq = np.empty((Ny, Nx), dtype=E.dtype)
+        for q in range(o0, o0 + 2 * r):
+            _xy_plane(E[q], r, True, tmp, ext, ringA[q % W])
+            if use2:
+                _xy_plane(E2[q], r, True, tmp, ext, ringC[q % W])
+        c = 0
+        for o in range(o0, o1):
+            _xy_plane(E[o + 2 * r], r, True, tmp, ext, ringA[(o + 2 * r) % W])
+            Lp[:, :] = ringA[0]
+            for d in range(1, W):
+                for j in range(Ny):
+                    _vmax(Lp[j], ringA[d, j])
+            if use2:
+                _xy_plane(E2[o + 2 * r], r, True, tmp, ext, ringC[(o + 2 * r) % W])
+                Lq[:, :] = ringC[0]
+                for d in range(1, W):
+                    for j in range(Ny):
+                        _vmax(Lq[j], ringC[d, j])
+            for j in range(Ny):
+                for i in range(Nx):
+                    k = np.uint8(1) if np.float64(Lp[j, i]) <= thr else np.uint8(0)
+                    if use2 and k == 1:
+                        k = np.uint8(1) if np.float64(Lq[j, i]) <= thr2 else np.uint8(0)
+                    out[o, j, i] = k
+                    c += k
+        cnt[ch] = c
+    return cnt
 
 
 @njit(**PJIT)
@@ -320,17 +471,22 @@ def _energy_by_level(level, e, e0, lo, inv_step, nbins, acc, row0):
     end does not depend on how the planes were cut into slabs."""
     m, Ny, Nx = level.shape
     for p in prange(m):
+        last = np.float32(-1.0)
+        bi = 0
         for iy in range(Ny):
             for ix in range(Nx):
-                lv = np.float64(level[p, iy, ix])
-                if lv <= 0.0:
-                    bi = 0
-                else:
-                    bi = int((np.log2(lv) - lo) * inv_step)
-                    if bi < 0:
+                l32 = level[p, iy, ix]
+                if l32 != last:  # the levels are an opening: runs of equal values are common
+                    last = l32
+                    lv = np.float64(l32)
+                    if lv <= 0.0:
                         bi = 0
-                    elif bi >= nbins:
-                        bi = nbins - 1
+                    else:
+                        bi = int((np.log2(lv) - lo) * inv_step)
+                        if bi < 0:
+                            bi = 0
+                        elif bi >= nbins:
+                            bi = nbins - 1
                 acc[row0 + p, bi] += np.float64(e[e0 + p, iy, ix])
 
 
