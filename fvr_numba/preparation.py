@@ -57,6 +57,8 @@ _WORKERS = max(1, min(4, os.cpu_count() or 1))
 SLAB_BYTES = int(os.environ.get("FVR_PREP_SLAB_BYTES", 384 << 20))
 #: Intermediates up to this size stay in RAM when no ``out`` file is given (bytes).
 RAM_TEMP_BYTES = int(os.environ.get("FVR_PREP_RAM_TEMP_BYTES", 1 << 30))
+#: ... and the x-rfft intermediate (T1) up to this size, beside the in-RAM spectrum (bytes).
+T1_RAM_BYTES = int(os.environ.get("FVR_PREP_T1_RAM_BYTES", 6 << 30))
 #: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
 _GUARD = 1.01
 _FLT_MAX = float(np.finfo(np.float32).max)
@@ -135,7 +137,7 @@ class _Plan:
         p1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * 2)
         self.sz1 = max(1, min(nz, b // p1))
         # pass 2: per x-frequency column: the T1 column, z- and y-padded copies, the FFT, H and e
-        p2 = nz * ny * 8 + Nz * ny * 8 + 2 * Nz * Ny * 8 + Nz * Ny * 4 * (4 if adaptive else 2)
+        p2 = nz * ny * 8 + Nz * ny * 8 + 2 * Nz * Ny * 8 + Nz * Ny * 4 * 2
         self.bw = max(1, min(Nh, b // p2))
         # passes 3, 4: per output plane: e rows and two rank-filter temporaries per spectrum, H,
         # the encoded rows
@@ -144,20 +146,25 @@ class _Plan:
         self.bands = [(a, min(Nh, a + self.bw) - a) for a in range(0, Nh, self.bw)]
         vox = Nz * Ny * Nx
         self.t1_bytes = self.nspec * nz * ny * Nh * 8
-        self.t2_bytes = self.nspec * vox * 4 * (2 if adaptive else 1)
+        self.t2_bytes = self.nspec * vox * 4
         self.temp_bytes = self.t1_bytes + self.t2_bytes
-        self.temp_on_disk = out is not None or self.temp_bytes > RAM_TEMP_BYTES
         self.item = 2 if storage == "float16" else 4
         self.spec_len = Nz * Ny * self.stride + layout.LANES
         self.spec_bytes = self.nspec * self.spec_len * self.item
+        # T2 (H, read twice per later pass) stays in RAM for small runs; T1 (freed band by band
+        # in pass 2) whenever it fits the budget beside the in-RAM spectrum
+        spec_ram = 0 if out is not None else self.spec_bytes
+        self.t2_on_disk = self.temp_bytes + spec_ram > RAM_TEMP_BYTES
+        self.t1_on_disk = self.t1_bytes + spec_ram > T1_RAM_BYTES
+        self.temp_on_disk = self.t1_on_disk or self.t2_on_disk
         r = self.radius
         self.work_bytes = max(
             self.sz1 * p1 + 2 * ny * nx * (itemsize + 8),
             self.bw * p2,
             (self.sz3 + 4 * r) * p3,
         )
-        self.peak_bytes = self.work_bytes + (0 if self.temp_on_disk else self.temp_bytes) + (
-            0 if out is not None else self.spec_bytes) + Nz * _NBINS * 8 * (1 if adaptive else 0)
+        self.peak_bytes = self.work_bytes + (0 if self.t1_on_disk else self.t1_bytes) + (
+            0 if self.t2_on_disk else self.t2_bytes) + spec_ram + Nz * _NBINS * 8 * (1 if adaptive else 0)
 
 
 def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "float16",
@@ -277,7 +284,6 @@ class _Spec1:
         self.name = name
         self.t1 = None
         self.hs = None
-        self.es = None
         self.energy = 0.0
         self.hmax = 0.0
         self.emax = 0.0
@@ -411,16 +417,16 @@ def prepare(
     px = filters.premultiplier(nx, Nx, flt)
     rz, ry, rx = [np.sinc((np.arange(n, dtype=np.float64) - n // 2) / N) / filters.phi_hat((np.arange(n) - n // 2) / N, flt)
                   for n, N in zip(plan.shape, plan.padded)]
-    tmpdir = None
-    if plan.temp_on_disk:
-        tmpdir = str(out_path.parent) if out_path is not None else None
+    tmpdir = (str(out_path.parent) if out_path is not None else _default_tmp()) if plan.temp_on_disk else None
+    t1dir = tmpdir if plan.t1_on_disk else None
+    t2dir = tmpdir if plan.t2_on_disk else None
     specs = [_Spec1("data")] + ([_Spec1("grad")] if shading else [])
     arrays = {s.name: (np.uint16 if dtype == "float16" else np.uint32, plan.spec_len) for s in specs}
     sink = None
+    pool = _Pool()
     try:
-        tdir = tmpdir if tmpdir is not None else (_default_tmp() if plan.temp_on_disk else None)
         for s in specs:
-            s.t1 = BlockStore(nz, ny, [w for _, w in plan.bands], np.complex64, tdir)
+            s.t1 = BlockStore(nz, ny, [w for _, w in plan.bands], np.complex64, t1dir)
         # ------------------------------------------------------------ pass 1: z-slabs, rfft over x
         sums = np.zeros((nz, 4))
         sz1 = plan.sz1
@@ -428,20 +434,20 @@ def prepare(
             z1 = min(nz, z0 + sz1)
             r0, r1 = (max(0, z0 - 1), min(nz, z1 + 1)) if need_g else (z0, z1)
             a = src.read(r0, r1)
-            x = np.empty(a.shape, np.float32)
+            x = pool.get("x", a.shape, np.float32)
             with parallel_section():
                 K._to_f32(a, norm, x)
             del a
             src.release(r0, r1)
             l0 = z0 - r0
             m = z1 - z0
-            gm = np.empty((m, ny, nx), np.float32) if need_g else x[:0]
+            gm = pool.get("gm", (m, ny, nx), np.float32) if need_g else x[:0]
             with parallel_section():
                 if need_g:
                     K._grad_slab(x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), gnorm, gm)
                 K._slab_sums(x, l0, off_n, gm, need_g, rz[z0:z1], ry, rx, sums[z0:z1])
             for s, vol, off, ll in ((specs[0], x, off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()):
-                buf = np.empty((m, ny, Nx), np.float32)
+                buf = pool.get("embed", (m, ny, Nx), np.float32)
                 with parallel_section():
                     K._embed_x(vol, ll, z0, off, pz, py, px, buf)
                 G1 = sfft.rfft(buf, axis=-1, workers=_WORKERS)
@@ -452,6 +458,7 @@ def prepare(
             del x, gm
             report(0.3 * z1 / nz, "transform")
         t_pass = {"pass0_1": time.perf_counter() - t_start}
+        pool.bufs.clear()
         specs[0].energy = float(sums[:, 0].sum())
         if shading:
             specs[1].energy = float(sums[:, 1].sum())
@@ -478,45 +485,43 @@ def prepare(
         for si, s in enumerate(specs):
             stage = "transform" if si == 0 else "gradient"
             report(0.3 + 0.3 * si / len(specs), stage)
-            s.hs = ColumnStore(plan.padded, col_list, np.float32, tdir)
-            if adaptive:
-                s.es = ColumnStore(plan.padded, col_list, np.float32, tdir)
+            s.hs = ColumnStore(plan.padded, col_list, np.float32, t2dir)
             ci = 0
             for j, (a_, w_) in enumerate(plan.bands):
                 blk = s.t1.read(j, 0, nz)
-                zb = np.zeros((Nz, ny, w_), np.complex64)
+                s.t1.drop(j)
+                zb = pool.get("zb", (Nz, ny, w_), np.complex64)
+                zb[nz - cz:Nz - cz] = 0
                 zb[Nz - cz:] = blk[:cz]
                 zb[:nz - cz] = blk[cz:]
                 del blk
                 zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
-                yb = np.zeros((Nz, Ny, w_), np.complex64)
+                yb = pool.get("yb", (Nz, Ny, w_), np.complex64)
+                yb[:, ny - cy:Ny - cy] = 0
                 yb[:, Ny - cy:] = zb[:, :cy]
                 yb[:, :ny - cy] = zb[:, cy:]
                 del zb
                 G = sfft.fft(yb, axis=1, overwrite_x=True, workers=_WORKERS)
                 del yb
                 ixp, wp, ixn, wn = cols[j]
-                pos = np.empty((Nz, Ny, wp), np.float32)
-                neg = np.empty((Nz, Ny, wn), np.float32)
-                epos = np.empty((Nz, Ny, wp), np.float32) if adaptive else pos[:, :, :0]
-                eneg = np.empty((Nz, Ny, wn), np.float32) if adaptive else neg[:, :, :0]
+                pos = pool.get("pos", (Nz, Ny, wp), np.float32)
+                neg = pool.get("neg", (Nz, Ny, wn), np.float32)
                 ext = np.zeros((Nz, 2))
                 with parallel_section():
-                    K._hartley_band(G, a_, Nx, ccx, pos, ixn, neg, adaptive, epos, eneg, ext)
+                    K._hartley_band(G, a_, Nx, ccx, pos, ixn, neg, adaptive, ext)
                 del G
                 s.hmax = max(s.hmax, float(ext[:, 0].max()))
                 s.emax = max(s.emax, float(ext[:, 1].max()))
-                for arr_h, arr_e, w in ((pos, epos, wp), (neg, eneg, wn)):
+                for arr_h, w in ((pos, wp), (neg, wn)):
                     if w:
                         s.hs.write(ci, arr_h)
-                        if adaptive:
-                            s.es.write(ci, arr_e)
                         ci += 1
-                del pos, neg, epos, eneg
+                del pos, neg
                 report(0.3 + 0.3 * (si + (j + 1) / len(plan.bands)) / len(specs), stage)
             s.t1.close()
             s.t1 = None
         t_pass["pass2"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
         # ------------------------------------------------------------ pass 3: thresholds
         N3 = float(Nz * Ny * Nx)
         if adaptive:
@@ -533,7 +538,7 @@ def prepare(
                 for z0 in range(0, Nz, plan.sz3):
                     z1 = min(Nz, z0 + plan.sz3)
                     m = z1 - z0
-                    E = s.es.read_planes(range(z0 - 2 * r, z1 + 2 * r), np.empty((m + 4 * r, Ny, Nx), np.float32))
+                    E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
                     with parallel_section():
                         K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, acc, z0, _chunks(m))
                     del E
@@ -543,6 +548,7 @@ def prepare(
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
         t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
         # ------------------------------------------------------------ pass 4: encode
         report(0.8, "encode")
         sink = SpectrumSink(arrays, out_path)
@@ -566,13 +572,12 @@ def prepare(
             mk = None
             E0 = None
             if adaptive:
-                mk = np.empty((m, Ny, Nx), np.uint8)
+                mk = pool.get("mk", (m, Ny, Nx), np.uint8)
                 if not live:
                     mk[:] = 1
                     cnt = m * Ny * Nx
                 else:
-                    Es = [s.es.read_planes(range(z0 - r, z1 + r), np.empty((m + 2 * r, Ny, Nx), np.float32))
-                          for s in live]
+                    Es = [_energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)]
                     if sd in live:
                         E0 = Es[0]
                     with parallel_section():
@@ -581,10 +586,10 @@ def prepare(
                     del Es
                 marked += cnt
                 if E0 is None:
-                    E0 = sd.es.read_planes(range(z0 - r, z1 + r), np.empty((m + 2 * r, Ny, Nx), np.float32))
+                    E0 = _energy(sd.hs, range(z0 - r, z1 + r), plan.padded, pool, "E0")
             for si, s in enumerate(specs):
-                Hs = s.hs.read_planes(planes, np.empty((m, Ny, Nx), np.float32))
-                rows = np.empty((m, Ny, plan.stride), arrays[s.name][0])
+                Hs = s.hs.read_planes(planes, pool.get("H", (m, Ny, Nx), np.float32))
+                rows = pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0])
                 with parallel_section():
                     if dtype == "float16":
                         if si == 0 and adaptive:
@@ -598,11 +603,11 @@ def prepare(
                 del Hs, rows
             del mk, E0
             report(0.8 + 0.2 * z1 / Nz, "encode")
+        pool = None
         for s in specs:
             sink.write(s.name, np.zeros(layout.LANES, arrays[s.name][0]))
-            for st in (s.hs, s.es):
-                if st is not None:
-                    st.close()
+            if s.hs is not None:
+                s.hs.close()
         info = {"hd_max": hd, "threshold": sd.thr / norm**2, "small_weight": c_small}
         if shading:
             info["grad"] = {"threshold": specs[1].thr / (norm * gnorm) ** 2}
@@ -638,7 +643,7 @@ def prepare(
         raise
     finally:
         for s in specs:
-            for st in (s.t1, s.hs, s.es):
+            for st in (s.t1, s.hs):
                 if st is not None:
                     st.close()
     report(1.0, "done")
@@ -648,11 +653,41 @@ def prepare(
 _NOMARKS = np.zeros((1, 1, 1), np.uint8)
 
 
+class _Pool:
+    """Slab buffers reused from slab to slab (fresh pages cost a fault each on first touch)."""
+
+    def __init__(self):
+        self.bufs = {}
+
+    def get(self, name, shape, dtype) -> np.ndarray:
+        dt = np.dtype(dtype)
+        n = int(np.prod(shape))
+        b = self.bufs.get(name)
+        if b is None or b.dtype != dt or b.size < n:
+            b = np.empty(n, dt)
+            self.bufs[name] = b
+        return b[:n].reshape(shape)
+
+
 def _chunks(m: int) -> int:
     """Chunks of output planes for the fused rank-filter kernels (each recomputes 2r-4r planes)."""
     import numba
 
     return max(1, min(m, numba.get_num_threads()))
+
+
+def _energy(hs: ColumnStore, planes, padded, pool: _Pool, name: str) -> np.ndarray:
+    """The pair energies e = (H(k)^2 + H(-k)^2) / 2 of ``planes`` (indices modulo Nz), from H and
+    its mirrored planes (2 cz - iz), read back from the store."""
+    Nz, Ny, Nx = padded
+    planes = list(planes)
+    cz = Nz // 2
+    Ha = hs.read_planes(planes, pool.get("Ha", (len(planes), Ny, Nx), np.float32))
+    Hm = hs.read_planes([2 * cz - p for p in planes], pool.get("Hm", (len(planes), Ny, Nx), np.float32))
+    E = pool.get(name, (len(planes), Ny, Nx), np.float32)
+    with parallel_section():
+        K._pair_energy_planes(Ha, Hm, E)
+    return E
 
 
 def _rank(E: np.ndarray, r: int, take_max: bool) -> np.ndarray:

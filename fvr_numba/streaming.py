@@ -193,6 +193,11 @@ class BlockStore:
         _pread_into(self.fd, out, self.offsets[j] + i0 * self.n1 * w * self.dtype.itemsize)
         return out
 
+    def drop(self, j: int) -> None:
+        """Free block j of an in-RAM store (read for the last time)."""
+        if self.blocks is not None:
+            self.blocks[j] = None
+
     def close(self) -> None:
         self.blocks = None
         if self._fh is not None:

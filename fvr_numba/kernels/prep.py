@@ -179,7 +179,7 @@ def _scan_slab(a, out):
 
 # ----------------------------------------------------------------------------- pass 2: bands
 @njit(**PJIT)
-def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, epos, eneg, ext):
+def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
     """Hartley values and pair energies of one band of x-frequencies (kx in [a, a + w)).
 
     ``G`` (Nz, Ny, w) is the band of the 3D rfft (FFT order on z and y).  Writes the fftshifted
@@ -247,24 +247,45 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, epos, eneg, ext):
             nrow = neg[iz, iy]
             qp = pos[pz_, py_]
             qn = neg[pz_, py_]
-            eprow = epos[iz, iy]
-            enrow = eneg[iz, iy]
             for c in range(wp):
                 b = np.float64(qp[col_p[c]]) if half_p[c] == 0 else np.float64(qn[col_p[c]])
                 v = np.float64(prow[c])
                 e = np.float32(0.5 * (v * v + b * b))
-                eprow[c] = e
                 em = e if e > em else em
             for c in range(wn):
                 b = np.float64(qp[col_n[c]]) if half_n[c] == 0 else np.float64(qn[col_n[c]])
                 v = np.float64(nrow[c])
                 e = np.float32(0.5 * (v * v + b * b))
-                enrow[c] = e
                 em = e if e > em else em
         ext[iz, 1] = em
 
 
 # ----------------------------------------------------------------------------- passes 3, 4: rows
+@njit(**PJIT)
+def _pair_energy_planes(Ha, Hm, E):
+    """E[q] = (H(k)^2 + H(-k)^2) / 2 (float32) for planes q of ``Ha`` (fftshifted H), with
+    ``Hm[q]`` the mirrored plane (2 cz - iz) mod Nz: H(-k) = Hm[q, (2cy - iy) % Ny, (2cx - ix) % Nx]."""
+    m, Ny, Nx = Ha.shape
+    cy, cx = Ny // 2, Nx // 2
+    for q in prange(m):
+        for iy in range(Ny):
+            a = Ha[q, iy]
+            b = Hm[q, (2 * cy - iy) % Ny]
+            e = E[q, iy]
+            mx0 = (2 * cx) % Nx  # partner of ix = 0
+            v = np.float64(a[0])
+            w = np.float64(b[mx0])
+            e[0] = np.float32(0.5 * (v * v + w * w))
+            # ix >= 1: partner 2cx - ix, which runs down from 2cx - 1 (and wraps below 0 when 2cx = Nx)
+            for ix in range(1, Nx):
+                mx = 2 * cx - ix
+                if mx >= Nx:
+                    mx -= Nx
+                v = np.float64(a[ix])
+                w = np.float64(b[mx])
+                e[ix] = np.float32(0.5 * (v * v + w * w))
+
+
 @njit(**JIT)
 def _vmax(o, a):
     """o = max(o, a) elementwise (1-D views: this form vectorises and runs at memory speed)."""
