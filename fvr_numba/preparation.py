@@ -54,7 +54,7 @@ _F16_TARGET = 2.0**14
 _NBINS = 4096
 _WORKERS = max(1, min(4, os.cpu_count() or 1))
 #: Working-set target of one pass's slab / band buffers (bytes); ``FVR_PREP_SLAB_BYTES`` overrides.
-SLAB_BYTES = int(os.environ.get("FVR_PREP_SLAB_BYTES", 384 << 20))
+SLAB_BYTES = int(os.environ.get("FVR_PREP_SLAB_BYTES", 768 << 20))
 #: Intermediates up to this size stay in RAM when no ``out`` file is given (bytes).
 RAM_TEMP_BYTES = int(os.environ.get("FVR_PREP_RAM_TEMP_BYTES", 1 << 30))
 #: ... and the x-rfft intermediate (T1) up to this size, beside the in-RAM spectrum (bytes).
@@ -452,8 +452,7 @@ def prepare(
                     K._embed_x(vol, ll, z0, off, pz, py, px, buf)
                 G1 = sfft.rfft(buf, axis=-1, workers=_WORKERS)
                 del buf
-                for j, (ka, kw) in enumerate(plan.bands):
-                    s.t1.write(j, z0, G1[:, :, ka:ka + kw])
+                s.t1.write_all(z0, G1)
                 del G1
             del x, gm
             report(0.3 * z1 / nz, "transform")
@@ -588,8 +587,12 @@ def prepare(
                 if E0 is None:
                     E0 = _energy(sd.hs, range(z0 - r, z1 + r), plan.padded, pool, "E0")
             for si, s in enumerate(specs):
-                Hs = s.hs.read_planes(planes, pool.get("H", (m, Ny, Nx), np.float32))
-                rows = pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0])
+                Hs = s.hs.view(z0, z1)
+                if Hs is None:
+                    Hs = s.hs.read_planes(planes, pool.get("H", (m, Ny, Nx), np.float32))
+                direct = sink.slot(s.name, m * Ny * plan.stride)
+                rows = (direct.reshape(m, Ny, plan.stride) if direct is not None
+                        else pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0]))
                 with parallel_section():
                     if dtype == "float16":
                         if si == 0 and adaptive:
@@ -599,8 +602,9 @@ def prepare(
                     else:
                         mode = (1 if adaptive else 2) if si == 0 else 0
                         K._encode32_rows(Hs, scales[si], mk if mk is not None else _NOMARKS, mode, halo, rows)
-                sink.write(s.name, rows)
-                del Hs, rows
+                if direct is None:
+                    sink.write(s.name, rows)
+                del Hs, rows, direct
             del mk, E0
             report(0.8 + 0.2 * z1 / Nz, "encode")
         pool = None
@@ -678,15 +682,22 @@ def _chunks(m: int) -> int:
 
 def _energy(hs: ColumnStore, planes, padded, pool: _Pool, name: str) -> np.ndarray:
     """The pair energies e = (H(k)^2 + H(-k)^2) / 2 of ``planes`` (indices modulo Nz), from H and
-    its mirrored planes (2 cz - iz), read back from the store."""
+    its mirrored planes (2 cz - iz): read in place when the store is in RAM, else read back."""
     Nz, Ny, Nx = padded
-    planes = list(planes)
+    planes = [int(p) for p in planes]
     cz = Nz // 2
-    Ha = hs.read_planes(planes, pool.get("Ha", (len(planes), Ny, Nx), np.float32))
-    Hm = hs.read_planes([2 * cz - p for p in planes], pool.get("Hm", (len(planes), Ny, Nx), np.float32))
+    mirror = [2 * cz - p for p in planes]
     E = pool.get(name, (len(planes), Ny, Nx), np.float32)
+    if hs.arr is not None:
+        ia = np.array([p % Nz for p in planes], np.int64)
+        im = np.array([p % Nz for p in mirror], np.int64)
+        Hs = Ms = hs.arr
+    else:
+        Hs = hs.read_planes(planes, pool.get("Ha", (len(planes), Ny, Nx), np.float32))
+        Ms = hs.read_planes(mirror, pool.get("Hm", (len(planes), Ny, Nx), np.float32))
+        ia = im = np.arange(len(planes), dtype=np.int64)
     with parallel_section():
-        K._pair_energy_planes(Ha, Hm, E)
+        K._pair_energy_planes(Hs, ia, Ms, im, E)
     return E
 
 

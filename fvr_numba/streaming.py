@@ -153,17 +153,20 @@ def _pread_into(fd: int, out: np.ndarray, offset: int) -> None:
 class BlockStore:
     """Blocks of shape (n0, n1, w_j) of one dtype, each written and read by runs along axis 0.
 
-    ``path_dir`` None keeps the blocks in RAM; otherwise one unlinked temporary file in that
-    folder holds them back to back (gone when closed or when the process dies).
+    ``path_dir`` None keeps them in RAM as one (n0, n1, sum w) array (block j its columns), so a
+    write of all blocks at once is one contiguous copy and a read is a view; otherwise one
+    unlinked temporary file in that folder holds them back to back (gone when closed or when the
+    process dies).
     """
 
     def __init__(self, n0: int, n1: int, widths, dtype, path_dir=None):
         self.n0, self.n1 = int(n0), int(n1)
         self.widths = [int(w) for w in widths]
+        self.cols = np.concatenate([[0], np.cumsum(self.widths)]).astype(int).tolist()
         self.dtype = np.dtype(dtype)
         self.fd = None
         self._fh = None
-        self.blocks = None
+        self.arr = None
         row = self.n1 * self.dtype.itemsize
         self.offsets = []
         off = 0
@@ -172,21 +175,33 @@ class BlockStore:
             off += self.n0 * row * w
         self.nbytes = off
         if path_dir is None:
-            self.blocks = [np.empty((self.n0, self.n1, w), self.dtype) for w in self.widths]
+            self.arr = np.empty((self.n0, self.n1, self.cols[-1]), self.dtype)
         else:
             self._fh = tempfile.TemporaryFile(dir=path_dir, prefix=".fvr-prep-")
             self.fd = self._fh.fileno()
 
+    @property
+    def in_ram(self) -> bool:
+        return self.arr is not None
+
+    def write_all(self, i0: int, data: np.ndarray) -> None:
+        """Rows [i0, i0 + len(data)) of every block, ``data`` holding all columns in order."""
+        if self.arr is not None:
+            self.arr[i0:i0 + len(data)] = data
+            return
+        for j in range(len(self.widths)):
+            self.write(j, i0, data[:, :, self.cols[j]:self.cols[j + 1]])
+
     def write(self, j: int, i0: int, data: np.ndarray) -> None:
-        if self.blocks is not None:
-            self.blocks[j][i0:i0 + len(data)] = data
+        if self.arr is not None:
+            self.arr[i0:i0 + len(data), :, self.cols[j]:self.cols[j + 1]] = data
             return
         w = self.widths[j]
         _pwrite_all(self.fd, data, self.offsets[j] + i0 * self.n1 * w * self.dtype.itemsize)
 
     def read(self, j: int, i0: int, i1: int, out: np.ndarray | None = None) -> np.ndarray:
-        if self.blocks is not None:
-            return self.blocks[j][i0:i1]
+        if self.arr is not None:
+            return self.arr[i0:i1, :, self.cols[j]:self.cols[j + 1]]
         w = self.widths[j]
         if out is None:
             out = np.empty((i1 - i0, self.n1, w), self.dtype)
@@ -194,12 +209,10 @@ class BlockStore:
         return out
 
     def drop(self, j: int) -> None:
-        """Free block j of an in-RAM store (read for the last time)."""
-        if self.blocks is not None:
-            self.blocks[j] = None
+        """Block j was read for the last time (its file pages may go; RAM is freed at close)."""
 
     def close(self) -> None:
-        self.blocks = None
+        self.arr = None
         if self._fh is not None:
             self._fh.close()
             self._fh = None
@@ -218,16 +231,26 @@ def runs(indices) -> list:
 
 
 class ColumnStore:
-    """An (Nz, Ny, Nx) array kept as blocks of x-columns [ix0, ix0 + w) (one BlockStore), written
-    block by block (all planes) and read back by planes into full rows."""
+    """An (Nz, Ny, Nx) array written by blocks of x-columns [ix0, ix0 + w) (all planes each) and
+    read back by planes into full rows: in RAM a plain (Nz, Ny, Nx) array (planes are views),
+    on disk one block after the other in an unlinked temporary file."""
 
     def __init__(self, shape, columns, dtype, path_dir=None):
         self.shape = tuple(int(n) for n in shape)
         self.columns = [(int(a), int(w)) for a, w in columns]
-        self.store = BlockStore(self.shape[0], self.shape[1], [w for _, w in self.columns], dtype, path_dir)
+        self.arr = None
+        self.store = None
+        if path_dir is None:
+            self.arr = np.empty(self.shape, dtype)
+        else:
+            self.store = BlockStore(self.shape[0], self.shape[1], [w for _, w in self.columns], dtype, path_dir)
 
     def write(self, j: int, data: np.ndarray) -> None:
-        self.store.write(j, 0, data)
+        if self.arr is not None:
+            ix0, w = self.columns[j]
+            self.arr[:, :, ix0:ix0 + w] = data
+        else:
+            self.store.write(j, 0, data)
 
     def read_planes(self, planes, out: np.ndarray) -> np.ndarray:
         """out[q] = plane planes[q] (indices taken modulo Nz), all columns."""
@@ -236,14 +259,25 @@ class ColumnStore:
         q = 0
         for a, b in runs(idx):
             n = b - a
-            for j, (ix0, w) in enumerate(self.columns):
-                blk = self.store.read(j, a, b)
-                out[q:q + n, :, ix0:ix0 + w] = blk
+            if self.arr is not None:
+                out[q:q + n] = self.arr[a:b]
+            else:
+                for j, (ix0, w) in enumerate(self.columns):
+                    blk = self.store.read(j, a, b)
+                    out[q:q + n, :, ix0:ix0 + w] = blk
             q += n
         return out
 
+    def view(self, z0: int, z1: int):
+        """Planes [z0, z1) without a copy when in RAM and in range, else None."""
+        if self.arr is not None and 0 <= z0 <= z1 <= self.shape[0]:
+            return self.arr[z0:z1]
+        return None
+
     def close(self) -> None:
-        self.store.close()
+        self.arr = None
+        if self.store is not None:
+            self.store.close()
 
 
 # ----------------------------------------------------------------------------- spectrum sink
@@ -287,6 +321,15 @@ class SpectrumSink:
         except OSError:
             self.abort()
             raise
+
+    def slot(self, name: str, n: int):
+        """In RAM: the next ``n`` values of array ``name`` as a view to fill in place (counted
+        as written); for a file: None (use :meth:`write`)."""
+        if self.path is not None:
+            return None
+        p = self.pos[name]
+        self.pos[name] = p + n
+        return self.arrays[name][p:p + n]
 
     def write(self, name: str, values: np.ndarray) -> None:
         """Append ``values`` (flat, the array's dtype) to array ``name``."""

@@ -262,27 +262,25 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
 
 # ----------------------------------------------------------------------------- passes 3, 4: rows
 @njit(**PJIT)
-def _pair_energy_planes(Ha, Hm, E):
-    """E[q] = (H(k)^2 + H(-k)^2) / 2 (float32) for planes q of ``Ha`` (fftshifted H), with
-    ``Hm[q]`` the mirrored plane (2 cz - iz) mod Nz: H(-k) = Hm[q, (2cy - iy) % Ny, (2cx - ix) % Nx]."""
-    m, Ny, Nx = Ha.shape
+def _pair_energy_planes(Hs, ia, Ms, im, E):
+    """E[q] = (H(k)^2 + H(-k)^2) / 2 (float32) for the fftshifted H plane Hs[ia[q]], whose mirror
+    (2 cz - iz) mod Nz is Ms[im[q]]: H(-k) = Ms[im[q], (2cy - iy) % Ny, (2cx - ix) % Nx]."""
+    m = E.shape[0]
+    Ny, Nx = E.shape[1], E.shape[2]
     cy, cx = Ny // 2, Nx // 2
     for q in prange(m):
         for iy in range(Ny):
-            a = Ha[q, iy]
-            b = Hm[q, (2 * cy - iy) % Ny]
+            a = Hs[ia[q], iy]
+            b = Ms[im[q], (2 * cy - iy) % Ny]
             e = E[q, iy]
             mx0 = (2 * cx) % Nx  # partner of ix = 0
             v = np.float64(a[0])
             w = np.float64(b[mx0])
             e[0] = np.float32(0.5 * (v * v + w * w))
-            # ix >= 1: partner 2cx - ix, which runs down from 2cx - 1 (and wraps below 0 when 2cx = Nx)
+            # ix >= 1: partner 2cx - ix, in [0, Nx) for the even or odd Nx
             for ix in range(1, Nx):
-                mx = 2 * cx - ix
-                if mx >= Nx:
-                    mx -= Nx
                 v = np.float64(a[ix])
-                w = np.float64(b[mx])
+                w = np.float64(b[2 * cx - ix])
                 e[ix] = np.float32(0.5 * (v * v + w * w))
 
 
@@ -423,16 +421,16 @@ def _opening_hist(E, r, lo, inv_step, nbins, acc, row0, nchunks):
         for l in range(o0, o1 + 2 * r):
             # L[l] (plane z0 - r + l) = max of xy-max(E[l .. l + 2r])
             _xy_plane(E[l + 2 * r], r, True, tmp, ext, ringA[(l + 2 * r) % W])
-            Lp[:, :] = ringA[0]
-            for d in range(1, W):
-                for j in range(Ny):
+            for j in range(Ny):
+                Lp[j] = ringA[0, j]
+                for d in range(1, W):
                     _vmax(Lp[j], ringA[d, j])
             _xy_plane(Lp, r, False, tmp, ext, ringB[l % W])
             if l >= o0 + 2 * r:
                 o = l - 2 * r  # L2[o] = min of xy-min(L[o .. o + 2r]); its e is E[o + 2r]
-                Lp[:, :] = ringB[0]
-                for d in range(1, W):
-                    for j in range(Ny):
+                for j in range(Ny):
+                    Lp[j] = ringB[0, j]
+                    for d in range(1, W):
                         _vmin(Lp[j], ringB[d, j])
                 _level_hist(Lp, E[o + 2 * r], lo, inv_step, nbins, acc[row0 + o])
 
@@ -464,15 +462,15 @@ def _dilate_marks(E, r, thr, E2, thr2, use2, out, nchunks):
         c = 0
         for o in range(o0, o1):
             _xy_plane(E[o + 2 * r], r, True, tmp, ext, ringA[(o + 2 * r) % W])
-            Lp[:, :] = ringA[0]
-            for d in range(1, W):
-                for j in range(Ny):
+            for j in range(Ny):
+                Lp[j] = ringA[0, j]
+                for d in range(1, W):
                     _vmax(Lp[j], ringA[d, j])
             if use2:
                 _xy_plane(E2[o + 2 * r], r, True, tmp, ext, ringC[(o + 2 * r) % W])
-                Lq[:, :] = ringC[0]
-                for d in range(1, W):
-                    for j in range(Ny):
+                for j in range(Ny):
+                    Lq[j] = ringC[0, j]
+                    for d in range(1, W):
                         _vmax(Lq[j], ringC[d, j])
             for j in range(Ny):
                 for i in range(Nx):
