@@ -392,14 +392,24 @@ def prepare(
         lo, hi = _dtype_range(src.dtype)
         offset = 0.0 if bg is None else bg
     M = max(hi - offset, offset - lo, 0.0)  # max |f - b| (a bound for integer input)
-    diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(plan.shape, sp)))
-    if M * diag > 2.0**127:
+    if M * min(sp) > _FLT_MAX:
+        # a ray through the largest voxel along its shortest side already integrates beyond float32
         raise ValueError(
-            f"volume values up to |f - b| = {M:.3g} give line integrals up to ~{M * diag:.3g} (value x "
+            f"volume values up to |f - b| = {M:.3g} give line integrals of at least {M * min(sp):.3g} (value x "
             f"length), beyond float32's range (3.4e38) in which images are computed; scale the volume down")
+    diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(plan.shape, sp)))
+    if 0 < M and M * diag < 2.0**-149:
+        raise ValueError(
+            f"volume values up to |f - b| = {M:.3g} give line integrals below {M * diag:.3g}, under float32's "
+            f"smallest value (1.4e-45) in which images are computed (every pixel would be 0); scale the volume up")
     e = math.frexp(M)[1] if M > 0 else 0
     norm = math.ldexp(1.0, -e)  # g = (f - b) * norm has max |g| in [0.5, 1)
-    off_n = offset * norm
+    # f - b: after the float32 conversion (as before, exact for the dtypes float32 holds), or
+    # before it for those it does not (64-bit floats, 32/64-bit integers), so that a large b
+    # cannot swallow the variation
+    pre = (src.dtype.kind == "f" and src.dtype.itemsize > 4) or (src.dtype.kind in "iu" and src.dtype.itemsize >= 4)
+    b_sub = offset if pre else 0.0
+    off_n = (offset - b_sub) * norm
     # |grad g| <= 2 sqrt(3) / min(spacing): normalised too where the spacing would overflow it
     gb = 2.0 * math.sqrt(3.0) / min(sp)
     eg = 0 if 2.0**-60 < gb < 2.0**60 else math.frexp(gb)[1]
@@ -436,7 +446,7 @@ def prepare(
             a = src.read(r0, r1)
             x = pool.get("x", a.shape, np.float32)
             with parallel_section():
-                K._to_f32(a, norm, x)
+                K._to_f32(a, b_sub, norm, x)
             del a
             src.release(r0, r1)
             l0 = z0 - r0
@@ -612,9 +622,9 @@ def prepare(
             sink.write(s.name, np.zeros(layout.LANES, arrays[s.name][0]))
             if s.hs is not None:
                 s.hs.close()
-        info = {"hd_max": hd, "threshold": sd.thr / norm**2, "small_weight": c_small}
+        info = {"hd_max": hd, "threshold": math.ldexp(sd.thr, 2 * e), "small_weight": c_small}
         if shading:
-            info["grad"] = {"threshold": specs[1].thr / (norm * gnorm) ** 2}
+            info["grad"] = {"threshold": math.ldexp(specs[1].thr, 2 * (e + eg))}
         info["marked_fraction"] = (marked / N3) if adaptive else 0.0
         info["threshold_stored"] = thr_stored
         if k_exp:

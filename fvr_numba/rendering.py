@@ -27,6 +27,7 @@ _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (m
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
 _UNROLLED = True  # the slice kernel's unrolled interior path (tests switch it off to compare)
 _MIN_MARKED = 0.02  # fraction of marked spectrum voxels below which render skips the test
+_FLT_MAX = float(np.finfo(np.float32).max)
 
 
 @dataclass(frozen=True)
@@ -365,13 +366,17 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None,
                      and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
     thr = float(spec.info.get("threshold_stored", 0.0))
     dims = np.asarray(spec.padded, dtype=np.int64)
+    # prepare's unit (spec.info["exponent"], 0 for ordinary values): the slice is computed in
+    # units of 2^k so it cannot overflow or underflow float32, and the image rescaled exactly
+    k_unit = int(spec.info.get("exponent", 0))
     total = None
     c = np.zeros(3, dtype=np.int64)
     for term in plan.terms:
         out = np.empty((plan.Ly, plan.Lx // 2 + 1, nch), dtype=np.complex64)
         with parallel_section():
             counts = KS._extract(
-                spec.data, grad, is16, has2, 1.0 / spec.scale, 1.0 / spec.grad_scale, dims, spec.row_stride,
+                spec.data, grad, is16, has2, math.ldexp(1.0 / spec.scale, -k_unit),
+                math.ldexp(1.0 / spec.grad_scale, -k_unit), dims, spec.row_stride,
                 plan.gu, plan.gw, term.shift, term.ea, plan.eb,
                 tab, dtab, float(filters.TABLE_RES), flt.width, use_marks, thr,
                 np.float32(spec.info.get("small_weight", 1.0)), _UNROLLED,
@@ -384,6 +389,12 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None,
     # channels last all the way: pocketfft batches a trailing axis well (a leading one measured
     # 4x slower for three channels), and the RGB image needs no transposition
     imgs = sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(0, 1), workers=_WORKERS)
+    if k_unit:
+        peak = float(np.max(np.abs(imgs))) if imgs.size else 0.0
+        if math.ldexp(peak, k_unit) > _FLT_MAX:
+            raise ValueError(f"this view's line integrals reach {math.ldexp(peak, k_unit):.3g}, beyond float32 "
+                             f"(3.4e38): render a volume scaled down")
+        imgs = np.ldexp(imgs, np.int32(k_unit))
     if clip_edges is not None:
         # on the FFT grid before pasting (the image beyond the grid is zero already): grid pixel
         # (j, i) is image pixel (oy + j, ox + i), so the grid's own centre is shifted by that

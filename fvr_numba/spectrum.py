@@ -68,9 +68,10 @@ class Spectrum:
         from .layout import from_rows
 
         arr = self.data if which == "data" else self.grad
-        vals = arr.view(np.float16 if self.storage == "float16" else np.float32).astype(np.float32)
+        vals = arr.view(np.float16 if self.storage == "float16" else np.float32)
         sc = self.scale if which == "data" else self.grad_scale
-        return from_rows(vals, self.padded, self.halo) / np.float32(sc)
+        with np.errstate(over="ignore"):  # a spectrum of values near float32's limits may not fit
+            return (from_rows(vals, self.padded, self.halo).astype(np.float64) / sc).astype(np.float32)
 
     @property
     def shading(self) -> bool:

@@ -64,13 +64,14 @@ def _f16_bits_array(x, out):
 
 # ----------------------------------------------------------------------------- pass 1: slabs
 @njit(**PJIT)
-def _to_f32(src, norm, out):
-    """out = float32(float64(src) * norm) (norm a power of two: exact unless it under/overflows)."""
+def _to_f32(src, sub, norm, out):
+    """out = float32((float64(src) - sub) * norm) (norm a power of two: exact unless it
+    under/overflows)."""
     m, ny, nx = src.shape
     for p in prange(m):
         for j in range(ny):
             for i in range(nx):
-                out[p, j, i] = np.float32(np.float64(src[p, j, i]) * norm)
+                out[p, j, i] = np.float32((np.float64(src[p, j, i]) - sub) * norm)
 
 
 @njit(**PJIT)

@@ -1,0 +1,299 @@
+"""The streaming ``prepare`` (issue 14): the same spectra as the in-memory path it replaced
+(tests/legacy_prepare.py) with slabs forced down to one plane, every kind of input read slab by
+slab, ``out=`` files, failures that leave nothing behind, refusals before allocating, the cost
+model, and every finite input rendered right or refused."""
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+import fvr_numba as fvr
+from fvr_numba import preparation as P
+from fvr_numba import streaming
+from fvr_numba.kernels import prep as K
+from tests import legacy_prepare as legacy
+from tests import phantoms
+from tests.reference import db, reference_projection
+
+VIEWS = [fvr.View(30, 20, 10), fvr.View(-100, -40, 70)]
+BOUND = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
+
+
+def _same(a, b):
+    """Bit-identical spectra, else images within rounding (<= -100 dB)."""
+    if np.array_equal(a.data, b.data) and (a.grad is None) == (b.grad is None) and (
+            a.grad is None or np.array_equal(a.grad, b.grad)):
+        assert a.scale == b.scale and a.grad_scale == b.grad_scale
+        return True
+    kw = dict(lights=fvr.Light(), ambient=0.3) if a.grad is not None else {}
+    for v in VIEWS:
+        assert db(fvr.render(b, v, **kw), fvr.render(a, v, **kw)) <= -100
+    return False
+
+
+@pytest.mark.parametrize("shape", [(10, 12, 14), (11, 9, 13), (7, 16, 9)])
+@pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
+def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
+    """One-plane slabs and one-column bands: bit-identical to today's in-memory prepare for every
+    preset, shading on and off, float16 / float32 storage, background edge / number / None."""
+    for shading, dtype, bg in [(False, "float16", None), (True, "float16", "edge"), (False, "float32", -3.0),
+                               (True, "float32", None)]:
+        vol = phantoms.ct_box(shape) if bg == "edge" else phantoms.corner_content(shape) * 100
+        vol = vol.astype(np.float32)  # float64 input with b != 0 is now subtracted before float32
+        want = legacy.prepare(vol, quality=quality, shading=shading, dtype=dtype, background=bg)
+        got = fvr.prepare(vol, quality=quality, shading=shading, dtype=dtype, background=bg, _slab_bytes=1)
+        assert got.padded == want.padded and got.background == want.background
+        assert _same(want, got), (shape, quality, shading, dtype, bg)
+        assert got.info["threshold"] == pytest.approx(want.info["threshold"], rel=1e-12)
+        assert got.info["small_weight"] == pytest.approx(want.info["small_weight"], rel=1e-6)
+
+
+@pytest.mark.parametrize("adaptive_db", [None, -15.0])
+def test_adaptive_options_and_real_ct(adaptive_db):
+    vol = phantoms.headsq()
+    if vol is None:
+        vol = phantoms.ct_box((40, 36, 32))
+    want = legacy.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True)
+    got = fvr.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True, _slab_bytes=200_000)
+    assert _same(want, got)
+    assert got.info["marked_fraction"] == pytest.approx(want.info["marked_fraction"], abs=1e-9)
+
+
+def test_constant_volume_marks_as_before():
+    vol = np.full((9, 10, 11), 7.0, np.float32)
+    for shading in (False, True):
+        want = legacy.prepare(vol, shading=shading)
+        got = fvr.prepare(vol, shading=shading, _slab_bytes=1)
+        assert _same(want, got)
+        assert got.info["marked_fraction"] == want.info["marked_fraction"]
+
+
+class Lazy:
+    """A duck-typed lazy array (like zarr or dask): shape, dtype, slicing; records the reads."""
+
+    def __init__(self, arr, fail_at=None):
+        self._a = arr
+        self.shape = arr.shape
+        self.dtype = arr.dtype
+        self.reads = []
+        self.fail_at = fail_at
+
+    def __getitem__(self, key):
+        assert isinstance(key, slice), key
+        z0, z1, _ = key.indices(self.shape[0])
+        self.reads.append((z0, z1))
+        if self.fail_at is not None and len(self.reads) >= self.fail_at:
+            raise OSError("chunk store went away")
+        return self._a[key]
+
+
+def test_inputs_are_read_slab_by_slab(tmp_path):
+    vol = (phantoms.smooth_blobs((20, 18, 16), seed=2) * 1000).astype(np.int16)
+    want = fvr.prepare(vol, shading=True)
+    lazy = Lazy(vol)
+    got = fvr.prepare(lazy, shading=True, _slab_bytes=20_000)
+    assert np.array_equal(got.data, want.data) and np.array_equal(got.grad, want.grad)
+    assert max(b - a for a, b in lazy.reads) < vol.shape[0]  # never the whole volume
+    np.save(tmp_path / "v.npy", vol)
+    mm = np.load(tmp_path / "v.npy", mmap_mode="r")
+    got = fvr.prepare(mm, shading=True, _slab_bytes=20_000)
+    assert np.array_equal(got.data, want.data) and np.array_equal(got.grad, want.grad)
+    # big-endian, read-only, bool and float16 inputs take the same path
+    be = vol.astype(">i2")
+    be.flags.writeable = False
+    assert np.array_equal(fvr.prepare(be).data, fvr.prepare(vol).data)
+    b = vol > 500
+    assert np.array_equal(fvr.prepare(b).data, fvr.prepare(b.astype(np.uint8)).data)
+    h = (vol / 1000).astype(np.float16)
+    assert np.array_equal(fvr.prepare(h).data, fvr.prepare(h.astype(np.float32)).data)
+
+
+def test_optional_zarr_and_dask(tmp_path):
+    vol = phantoms.smooth_blobs((16, 14, 12), seed=3).astype(np.float32)
+    want = fvr.prepare(vol)
+    tried = 0
+    try:
+        import dask.array as da
+
+        tried += 1
+        assert np.array_equal(fvr.prepare(da.from_array(vol, chunks=(4, 14, 12)), _slab_bytes=10_000).data, want.data)
+    except ImportError:
+        pass
+    try:
+        import zarr
+
+        tried += 1
+        z = zarr.open_array(str(tmp_path / "v.zarr"), mode="w", shape=vol.shape, chunks=(4, 14, 12), dtype="f4")
+        z[:] = vol
+        assert np.array_equal(fvr.prepare(z, _slab_bytes=10_000).data, want.data)
+    except ImportError:
+        pass
+    if not tried:
+        pytest.skip("neither dask nor zarr installed (the duck-typed Lazy array stands in for them)")
+
+
+def test_out_writes_the_spectrum_file(tmp_path):
+    vol = phantoms.corner_content((18, 20, 22)) * 50
+    want = fvr.prepare(vol, shading=True)
+    p = tmp_path / "scan.fvr"
+    got = fvr.prepare(vol, shading=True, out=p, _slab_bytes=30_000)
+    assert isinstance(got.data, np.memmap) and isinstance(got.grad, np.memmap)
+    assert np.array_equal(got.data, want.data) and np.array_equal(got.grad, want.grad)
+    assert sorted(os.listdir(tmp_path)) == ["scan.fvr"]  # no temporary file left
+    back = fvr.Spectrum.load(p, verify=True)  # the CRCs check out
+    assert np.array_equal(back.data, want.data) and back.info["threshold"] == got.info["threshold"]
+    for v in VIEWS:
+        assert np.array_equal(fvr.render(back, v), fvr.render(want, v))
+    # the same bytes as Spectrum.save's file, header aside
+    q = want.save(tmp_path / "saved.fvr")
+    a, b = fvr.Spectrum.load(q, mmap=False), fvr.Spectrum.load(p, mmap=False)
+    assert np.array_equal(a.data, b.data) and np.array_equal(a.grad, b.grad)
+
+
+def test_failures_leave_nothing_behind(tmp_path):
+    vol = phantoms.smooth_blobs((16, 14, 12), seed=3).astype(np.float32)
+    out = tmp_path / "x.fvr"
+    with pytest.raises(OSError, match="went away"):
+        fvr.prepare(Lazy(vol.astype(np.int16), fail_at=5), out=out, _slab_bytes=5_000)
+    assert list(tmp_path.iterdir()) == []
+    bad = vol.copy()
+    bad[-1, 3, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        fvr.prepare(bad, out=out, _slab_bytes=5_000)
+    bad[-1, 3, 3] = np.inf
+    with pytest.raises(ValueError, match="Inf"):
+        fvr.prepare(Lazy(bad), out=out, _slab_bytes=5_000)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="does not exist"):
+        fvr.prepare(vol, out=tmp_path / "no" / "x.fvr")
+    # an error in a late pass (encode) removes the partial file too
+    orig = K._encode16_rows
+
+    def boom(*a):
+        raise RuntimeError("disk on fire")
+
+    K._encode16_rows = boom
+    try:
+        with pytest.raises(RuntimeError, match="fire"):
+            fvr.prepare(vol, out=out, _slab_bytes=5_000)
+    finally:
+        K._encode16_rows = orig
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sizes_that_cannot_fit_raise_before_allocating(monkeypatch, tmp_path):
+    monkeypatch.setattr(P, "_available_bytes", lambda: 1 << 20)
+    with pytest.raises(MemoryError, match="out=PATH"):
+        fvr.prepare(np.zeros((64, 64, 64), np.uint8))
+    # a 1024^3 lazy volume: refused from its shape alone, nothing read
+    lazy = Lazy(np.zeros((2, 2, 2), np.uint16))
+    lazy.shape = (1024, 1024, 1024)
+    with pytest.raises(MemoryError):
+        fvr.prepare(lazy)
+    assert lazy.reads == []
+    monkeypatch.setattr(P, "_available_bytes", lambda: 1 << 40)
+    import shutil
+    from collections import namedtuple
+
+    du = namedtuple("du", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: du(1 << 30, 1 << 30, 1 << 10))
+    with pytest.raises(MemoryError, match="disk"):
+        fvr.prepare(np.zeros((64, 64, 64), np.uint8), out=tmp_path / "a.fvr")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_estimate_is_consistent():
+    e = P.estimate((600, 512, 512), quality="balanced")
+    for k in ("padded", "peak_bytes", "prepare_bytes_per_voxel", "spectrum_bytes", "spectrum_bytes_per_voxel",
+              "file_bytes", "seconds", "temp_bytes", "temp_on_disk", "stages"):
+        assert k in e
+    assert e["padded"] == [750, 640, 640]
+    assert 3.8 < e["spectrum_bytes_per_voxel"] < 4.0  # float16 at balanced: <= 4 B/voxel
+    ef = P.estimate((600, 512, 512), out=True)
+    assert ef["peak_bytes"] < e["peak_bytes"] and ef["file_bytes"] >= ef["spectrum_bytes"]
+    es = P.estimate((600, 512, 512), shading=True, dtype="float32")
+    assert es["spectrum_bytes"] == pytest.approx(4 * e["spectrum_bytes"], rel=1e-3)
+    assert P.estimate((1024,) * 3, out=True)["peak_bytes"] < 8e9
+    vol = phantoms.ct_box((30, 28, 26))
+    spec = fvr.prepare(vol)
+    assert spec.nbytes == P.estimate(vol.shape)["spectrum_bytes"]
+
+
+def test_f16_rounding_is_numpys():
+    rng = np.random.default_rng(0)
+    bits = np.concatenate([rng.integers(0, 2**32, 2_000_000, dtype=np.uint64).astype(np.uint32),
+                           np.arange(0x33000000, 0x33800000, 7, dtype=np.uint32),  # around 2^-25
+                           np.arange(0x387F0000, 0x38810000, dtype=np.uint32),  # normal/subnormal edge
+                           np.arange(0x477F0000, 0x47800100, dtype=np.uint32)])  # towards inf
+    x = bits.view(np.float32)
+    x = x[np.isfinite(x)]
+    x = np.concatenate([x, -x])
+    got = np.empty(x.size, np.uint16)
+    K._f16_bits_array(x, got)
+    with np.errstate(over="ignore"):
+        want = x.astype(np.float16).view(np.uint16)
+    assert np.array_equal(got, want)
+
+
+# ----------------------------------------------------------------------------- every finite input
+MAGNITUDES = [1e-44, 1e-40, 1e-30, 1e-8, 1.0, 1e8, 1e30, 1e36, 3e37, 3e38]
+
+
+def _check_render(vol, quality, spacing=(1.0, 1.0, 1.0), **kw):
+    spec = fvr.prepare(vol, quality=quality, spacing=spacing, **kw)
+    ref_vol = np.asarray(vol, dtype=np.float64) - spec.background
+    for v in VIEWS[:1]:
+        try:
+            img = fvr.render(spec, v)
+        except ValueError as exc:
+            assert "beyond float32" in str(exc)
+            continue
+        assert np.isfinite(img).all()
+        ref = reference_projection(ref_vol, v.matrix, img.shape, pixel_size=min(spacing), spacing=spacing)
+        floor = db(ref.astype(np.float32), ref) if np.any(ref.astype(np.float32) != ref) else -300.0
+        assert db(img, ref) <= max(BOUND[quality], floor + 1.0), (vol.dtype, np.abs(vol).max(), db(img, ref), floor)
+        lit = fvr.render(spec, v, ambient=0.5, lights=fvr.Light(), depth_cue=0.3) if spec.shading else None
+        if lit is not None:
+            assert np.isfinite(lit).all()
+    return spec
+
+
+@pytest.mark.filterwarnings("error")
+@pytest.mark.parametrize("mag", MAGNITUDES)
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_every_magnitude_renders_right_or_is_refused(mag, dtype):
+    base = phantoms.smooth_blobs((14, 12, 16), seed=1)
+    vol = (base / base.max() * mag).astype(dtype)
+    for storage in ("float16", "float32"):
+        try:
+            _check_render(vol, "high", dtype=storage, shading=storage == "float16")
+        except ValueError as exc:
+            assert "beyond float32" in str(exc) and mag >= 3e37
+
+
+@pytest.mark.filterwarnings("error")
+def test_magnitudes_beyond_float32_and_integer_extremes():
+    base = phantoms.smooth_blobs((12, 10, 14), seed=2)
+    b = base / base.max()
+    # float64 beyond float32: refused (or rendered) with a clear message, never NaN
+    for mag in (1e39, 1e300):
+        with pytest.raises(ValueError, match="beyond float32"):
+            spec = fvr.prepare(b * mag)
+            fvr.render(spec, VIEWS[0])
+    with pytest.raises(ValueError, match="below"):  # far below float32: every pixel would be 0
+        fvr.prepare(b * 1e-300)
+    _check_render(b * 1e-43, "balanced")  # float64 just above: the image is what float32 holds
+    for dt in (np.int8, np.uint8, np.int16, np.uint16, np.int32, np.uint32, np.int64, np.uint64, np.bool_):
+        if dt == np.bool_:
+            vol = b > 0.3
+        else:
+            info = np.iinfo(dt)
+            vol = (info.min + b * (float(info.max) - info.min) * 0.999).astype(dt)
+        _check_render(vol, "balanced", shading=True)
+        _check_render(vol, "fast", background="edge")
+    # constant backgrounds far from the values, tiny and huge spacings
+    _check_render((b * 1e2 + 1e10), "balanced", background="edge")  # float64: b subtracted before float32
+    _check_render((b * 1e2 + 2**40).astype(np.int64), "balanced", background=2**40)
+    _check_render(b, "balanced", spacing=(1e-30, 2e-30, 1e-30))
+    _check_render(b * 1e20, "balanced", spacing=(1e12, 1e12, 2e12))
