@@ -53,6 +53,22 @@ PRESETS = {
 }
 
 
+#: The accuracy each preset promises against the exact band-limited projection (dB, worst view;
+#: tests/test_core_accuracy.py).  ``prepare(dtype="auto")`` keeps float16 storage only where its
+#: predicted rounding error stays 3 dB below it.
+BOUND_DB = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
+
+
+def rms_response(padded, f: Filter) -> float:
+    """rms over the padded grid of the large filter's spatial response h (separable); by
+    Parseval also the rms of its weights: sqrt(sum w^2) per slice sample."""
+    r = 1.0
+    for N in padded:
+        q = np.arange(int(N), dtype=np.float64) - int(N) // 2
+        r *= float(np.sqrt(np.mean(phi_hat(q / int(N), f) ** 2)))
+    return r
+
+
 def beatty_beta(sigma: float, width: int) -> float:
     return float(np.pi * np.sqrt(max((width / sigma) ** 2 * (sigma - 0.5) ** 2 - 0.8, 1e-3)))
 

@@ -48,7 +48,12 @@ from .validate import check_real, check_spacing
 
 #: Default adaptive tolerance per quality (dB, relative to the volume's energy), see eq. 16.
 ADAPTIVE_DB = {"fast": -22.0, "balanced": -45.0, "high": -65.0}
-_STORAGE = ("float16", "float32")
+_STORAGE = ("float16", "float32", "auto")
+#: float16 rounding error of an image, relative, predicted as C * 2^-11 * ||f/h|| * rms(h) / ||f||
+#: (f/h the premultiplied volume, h the large filter's response; the worst of 4 views measured
+#: 0.22-0.60 times the bare expression on corner, smooth, CT and real volumes, bench/RESULTS.md)
+_F16_C = 0.6
+_F16_MARGIN_DB = 3.0
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
 _F16_TARGET = 2.0**14
 _NBINS = 4096
@@ -167,7 +172,7 @@ class _Plan:
             0 if self.t2_on_disk else self.t2_bytes) + spec_ram + Nz * _NBINS * 8 * (1 if adaptive else 0)
 
 
-def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "float16",
+def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "auto",
              adaptive: bool = True, out: bool = False, input_dtype="int16", slab_bytes: int | None = None) -> dict:
     """Predicted cost of ``prepare`` for a volume of ``shape`` (z, y, x), before allocating.
 
@@ -287,6 +292,7 @@ class _Spec1:
         self.energy = 0.0
         self.hmax = 0.0
         self.emax = 0.0
+        self.h2 = 0.0
         self.thr = 0.0
         self.ones = False  # a zero spectrum: every sample marked (as before)
 
@@ -296,7 +302,7 @@ def prepare(
     *,
     quality: str = "balanced",
     shading: bool = False,
-    dtype: str = "float16",
+    dtype: str = "auto",
     background=None,
     adaptive_db="auto",
     spacing=(1.0, 1.0, 1.0),
@@ -316,9 +322,14 @@ def prepare(
         The (zero padding, filter width) pair, see :data:`fvr_numba.filters.PRESETS`.
     shading : bool
         Also prepare the |grad f| spectrum needed by ``lights=`` (doubles the memory).
-    dtype : "float16" | "float32"
-        Storage of the Hartley spectrum.  float16 (the paper's 16-bit format) is scaled by a
-        power of two so nothing overflows.
+    dtype : "auto" | "float16" | "float32"
+        Storage of the Hartley spectrum.  float16 (the paper's 16-bit format, 2 bytes per padded
+        voxel) is scaled by a power of two so nothing overflows; its rounding error grows with
+        content near the box's faces and corners (where the premultiplier 1/h is large).
+        "auto" (default) predicts that error before encoding (C 2^-11 ||f/h|| rms(h) / ||f||)
+        and stores float32 where it would come within 3 dB of the preset's accuracy
+        (:data:`fvr_numba.filters.BOUND_DB`); the choice and the prediction are in
+        ``spec.info["storage"]``.  An explicit "float16" or "float32" is honoured.
     background : None | "edge" | number
         Treat the volume as f - b, so a constant background (CT air) projects to zero.
         "edge" takes b as the median of the six faces.  Default None: f as given.
@@ -372,8 +383,8 @@ def prepare(
     if out_path is not None and not out_path.parent.is_dir():
         raise ValueError(f"out: folder {str(out_path.parent)!r} does not exist")
     adaptive = tol_db is not None
-    plan = _Plan(src.shape, quality, shading, dtype, adaptive, _slab_bytes or SLAB_BYTES, out_path,
-                 src.dtype.itemsize)
+    plan = _Plan(src.shape, quality, shading, "float32" if dtype == "float32" else "float16", adaptive,
+                 _slab_bytes or SLAB_BYTES, out_path, src.dtype.itemsize)
     _check_room(plan, out_path)
 
     def report(frac, stage):
@@ -431,7 +442,6 @@ def prepare(
     t1dir = tmpdir if plan.t1_on_disk else None
     t2dir = tmpdir if plan.t2_on_disk else None
     specs = [_Spec1("data")] + ([_Spec1("grad")] if shading else [])
-    arrays = {s.name: (np.uint16 if dtype == "float16" else np.uint32, plan.spec_len) for s in specs}
     sink = None
     pool = _Pool()
     try:
@@ -515,11 +525,12 @@ def prepare(
                 ixp, wp, ixn, wn = cols[j]
                 pos = pool.get("pos", (Nz, Ny, wp), np.float32)
                 neg = pool.get("neg", (Nz, Ny, wn), np.float32)
-                ext = np.zeros((Nz, 2))
+                ext = np.zeros((Nz, 3))
                 with parallel_section():
                     K._hartley_band(G, a_, Nx, ccx, pos, ixn, neg, adaptive, ext)
                 del G
                 s.hmax = max(s.hmax, float(ext[:, 0].max()))
+                s.h2 += float(ext[:, 2].sum())
                 s.emax = max(s.emax, float(ext[:, 1].max()))
                 for arr_h, w in ((pos, wp), (neg, wn)):
                     if w:
@@ -558,12 +569,27 @@ def prepare(
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
         t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
         pool.bufs.clear()
+        # ------------------------------------------------------------ storage
+        rms_h = filters.rms_response(plan.padded, flt)
+        preds = []
+        for s in specs:
+            if s.energy > 0 and s.h2 > 0:
+                preds.append(_F16_C * 2.0**-11 * math.sqrt(s.h2 / N3) * rms_h / math.sqrt(s.energy))
+        pred_db = 20.0 * math.log10(max(preds)) if preds else -math.inf
+        bound = filters.BOUND_DB.get(quality, -40.0)
+        storage = dtype
+        if dtype == "auto":
+            storage = "float16" if pred_db <= bound - _F16_MARGIN_DB else "float32"
+        if storage != plan.storage:
+            plan = _Plan(src.shape, quality, shading, storage, adaptive, plan.slab_bytes, out_path, src.dtype.itemsize)
+            _check_room(plan, out_path)
+        arrays = {s.name: (np.uint16 if storage == "float16" else np.uint32, plan.spec_len) for s in specs}
         # ------------------------------------------------------------ pass 4: encode
         report(0.8, "encode")
         sink = SpectrumSink(arrays, out_path)
         scales = []
         for s in specs:
-            if dtype == "float16":
+            if storage == "float16":
                 gn = gnorm if s.name == "grad" else 1.0
                 scales.append(2.0 ** math.floor(math.log2(_F16_TARGET / s.hmax)) if s.hmax > 0 else 1.0 / (norm * gn))
             else:  # physical units where they are safe (then bit-identical to no normalisation)
@@ -604,7 +630,7 @@ def prepare(
                 rows = (direct.reshape(m, Ny, plan.stride) if direct is not None
                         else pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0]))
                 with parallel_section():
-                    if dtype == "float16":
+                    if storage == "float16":
                         if si == 0 and adaptive:
                             K._encode16_rows(Hs, scales[si], E0, r, mk, True, thr_s, thr_stored, halo, rows)
                         else:
@@ -627,6 +653,8 @@ def prepare(
             info["grad"] = {"threshold": math.ldexp(specs[1].thr, 2 * (e + eg))}
         info["marked_fraction"] = (marked / N3) if adaptive else 0.0
         info["threshold_stored"] = thr_stored
+        info["storage"] = {"requested": dtype, "stored": storage, "bound_db": bound,
+                           "float16_predicted_db": round(pred_db, 2) if preds else None}
         if k_exp:
             info["exponent"] = int(k_exp)
         t_pass["pass4"] = time.perf_counter() - t_start - sum(t_pass.values())
@@ -637,7 +665,7 @@ def prepare(
             padded=plan.padded,
             filter=flt,
             quality=quality,
-            storage=dtype,
+            storage=storage,
             data=None,
             scale=scales[0] * norm,
             grad=None,

@@ -297,3 +297,43 @@ def test_magnitudes_beyond_float32_and_integer_extremes():
     _check_render((b * 1e2 + 2**40).astype(np.int64), "balanced", background=2**40)
     _check_render(b, "balanced", spacing=(1e-30, 2e-30, 1e-30))
     _check_render(b * 1e20, "balanced", spacing=(1e12, 1e12, 2e12))
+
+
+# ----------------------------------------------------------------------------- storage "auto"
+ACC_VIEWS = [fvr.View(*a) for a in np.random.default_rng(12345).uniform([-180, -90, -180], [180, 90, 180],
+                                                                         size=(3, 3))] + [fvr.View(0, 0, 0)]
+
+
+def _worst(vol, spec):
+    out = []
+    for v in ACC_VIEWS:
+        img = fvr.render(spec, v)
+        out.append(db(img, reference_projection(vol - spec.background, v.matrix, img.shape)))
+    return max(out)
+
+
+@pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
+@pytest.mark.parametrize("case", ["corner blobs", "corner cube", "smooth"])
+def test_auto_storage_keeps_each_presets_bound(quality, case):
+    """Content at the box's corners makes float16 rounding the dominant error (the premultiplier
+    1/h is largest there): the default dtype="auto" predicts it and stores float32 where float16
+    would break the preset's bound; the prediction is recorded and an explicit dtype honoured."""
+    vol = {"corner blobs": lambda: phantoms.corner_content((40, 36, 44), seed=7),
+           "corner cube": lambda: phantoms.corner_cube((24, 24, 24)),
+           "smooth": lambda: phantoms.smooth_blobs((28, 24, 30), seed=4)}[case]()
+    spec = fvr.prepare(vol, quality=quality)
+    st = spec.info["storage"]
+    assert st["requested"] == "auto" and st["stored"] == spec.storage and st["bound_db"] == BOUND[quality]
+    assert (spec.storage == "float16") == (st["float16_predicted_db"] <= BOUND[quality] - 3.0)
+    if quality != "fast" or case == "smooth":
+        # (fast's own filter error is -23 dB on the corner blobs, storage aside: float32 gives
+        # the same; only padding more would help)
+        assert _worst(vol, spec) <= BOUND[quality]
+    s16 = fvr.prepare(vol, quality=quality, dtype="float16")
+    assert s16.storage == "float16" and s16.info["storage"]["requested"] == "float16"
+    if case == "smooth":
+        assert spec.storage == "float16"
+    # the prediction bounds the measured float16-vs-float32 difference (it is an upper estimate)
+    s32 = fvr.prepare(vol, quality=quality, dtype="float32")
+    diff = max(db(fvr.render(s16, v), fvr.render(s32, v)) for v in ACC_VIEWS)
+    assert diff <= st["float16_predicted_db"] + 1.0

@@ -216,6 +216,7 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
         gz = (iz - cz) % Nz
         mz = (cz - iz) % Nz
         hm = 0.0
+        h2 = 0.0
         for iy in range(Ny):
             gy = (iy - cy) % Ny
             my = (cy - iy) % Ny
@@ -236,7 +237,12 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
                 nrow[c] = h
                 ah = abs(np.float64(h))
                 hm = ah if ah > hm else hm
+            for c in range(wp):
+                h2 += np.float64(prow[c]) * prow[c]
+            for c in range(wn):
+                h2 += np.float64(nrow[c]) * nrow[c]
         ext[iz, 0] = hm
+        ext[iz, 2] = h2
     if not want_e:
         return
     for iz in prange(Nz):
