@@ -60,13 +60,29 @@ _NBINS = 4096
 _WORKERS = max(1, min(4, os.cpu_count() or 1))
 #: Working-set target of one pass's slab / band buffers (bytes); ``FVR_PREP_SLAB_BYTES`` overrides.
 SLAB_BYTES = int(os.environ.get("FVR_PREP_SLAB_BYTES", 768 << 20))
-#: Intermediates up to this size stay in RAM when no ``out`` file is given (bytes).
-RAM_TEMP_BYTES = int(os.environ.get("FVR_PREP_RAM_TEMP_BYTES", 1 << 30))
+#: Intermediates (and the in-RAM spectrum) up to this size stay in RAM (bytes).
+RAM_TEMP_BYTES = int(os.environ.get("FVR_PREP_RAM_TEMP_BYTES", 2 << 30))
 #: ... and the x-rfft intermediate (T1) up to this size, beside the in-RAM spectrum (bytes).
 T1_RAM_BYTES = int(os.environ.get("FVR_PREP_T1_RAM_BYTES", 6 << 30))
 #: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
 _GUARD = 1.01
 _FLT_MAX = float(np.finfo(np.float32).max)
+_TRACE = {} if os.environ.get("FVR_PREP_TRACE") else None
+
+
+class _tick:
+    """Accumulates wall time per step name in _TRACE when FVR_PREP_TRACE is set (profiling)."""
+
+    def __init__(self, name):
+        self.name = name
+
+    def __enter__(self):
+        if _TRACE is not None:
+            self.t = time.perf_counter()
+
+    def __exit__(self, *a):
+        if _TRACE is not None:
+            _TRACE[self.name] = _TRACE.get(self.name, 0.0) + time.perf_counter() - self.t
 
 
 def smooth_len(n: int, *, multiple: int = 1, odd: bool = False) -> int:
@@ -156,11 +172,13 @@ class _Plan:
         self.item = 2 if storage == "float16" else 4
         self.spec_len = Nz * Ny * self.stride + layout.LANES
         self.spec_bytes = self.nspec * self.spec_len * self.item
-        # T2 (H, read twice per later pass) stays in RAM for small runs; T1 (freed band by band
-        # in pass 2) whenever it fits the budget beside the in-RAM spectrum
+        # T2 (H, read twice in each later pass) stays in RAM where it fits RAM_TEMP_BYTES beside
+        # the in-RAM spectrum; T1 (written once, read once) too, else up to T1_RAM_BYTES when T2
+        # is on disk anyway
         spec_ram = 0 if out is not None else self.spec_bytes
-        self.t2_on_disk = self.temp_bytes + spec_ram > RAM_TEMP_BYTES
-        self.t1_on_disk = self.t1_bytes + spec_ram > T1_RAM_BYTES
+        self.t2_on_disk = self.t2_bytes + spec_ram > RAM_TEMP_BYTES
+        ram = spec_ram + (0 if self.t2_on_disk else self.t2_bytes)
+        self.t1_on_disk = self.t1_bytes + ram > (T1_RAM_BYTES if self.t2_on_disk else RAM_TEMP_BYTES)
         self.temp_on_disk = self.t1_on_disk or self.t2_on_disk
         r = self.radius
         self.work_bytes = max(
@@ -297,6 +315,36 @@ class _Spec1:
         self.ones = False  # a zero spectrum: every sample marked (as before)
 
 
+import contextlib
+import threading
+
+_THP_LOCK = threading.Lock()
+_THP_USERS = [0, None]
+
+
+@contextlib.contextmanager
+def _no_hugepages():
+    """numpy's transparent-huge-page advice off while preparing (restored after; counted across
+    threads).  prepare allocates and first touches gigabytes of fresh buffers; on this project's
+    machine a huge-page fault that must compact memory ran the first touch at 0.5 GB/s instead of
+    2.2 GB/s with 4 KiB pages, and made prepare's time vary by 2x (bench/RESULTS.md)."""
+    setter = getattr(getattr(getattr(np, "_core", None), "multiarray", None), "_set_madvise_hugepage", None)
+    if setter is None:
+        yield
+        return
+    with _THP_LOCK:
+        if _THP_USERS[0] == 0:
+            _THP_USERS[1] = setter(False)
+        _THP_USERS[0] += 1
+    try:
+        yield
+    finally:
+        with _THP_LOCK:
+            _THP_USERS[0] -= 1
+            if _THP_USERS[0] == 0:
+                setter(bool(_THP_USERS[1]))
+
+
 def prepare(
     volume,
     *,
@@ -357,6 +405,11 @@ def prepare(
 
     Returns a :class:`Spectrum`.
     """
+    with _no_hugepages():
+        return _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes)
+
+
+def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes):
     t_start = time.perf_counter()
     src = VolumeSource(volume)
     if not isinstance(quality, str):
@@ -472,12 +525,14 @@ def prepare(
                     K._embed_x(vol, ll, z0, off, pz, py, px, buf)
                 G1 = sfft.rfft(buf, axis=-1, workers=_WORKERS)
                 del buf
-                s.t1.write_all(z0, G1)
+                if z0 == 0 and m == nz and s.t1.in_ram:
+                    s.t1.arr = G1  # one slab: the rfft's own output is T1
+                else:
+                    s.t1.write_all(z0, G1)
                 del G1
             del x, gm
             report(0.3 * z1 / nz, "transform")
         t_pass = {"pass0_1": time.perf_counter() - t_start}
-        pool.bufs.clear()
         specs[0].energy = float(sums[:, 0].sum())
         if shading:
             specs[1].energy = float(sums[:, 1].sum())
@@ -507,41 +562,49 @@ def prepare(
             s.hs = ColumnStore(plan.padded, col_list, np.float32, t2dir)
             ci = 0
             for j, (a_, w_) in enumerate(plan.bands):
-                blk = s.t1.read(j, 0, nz)
-                s.t1.drop(j)
-                zb = pool.get("zb", (Nz, ny, w_), np.complex64)
-                zb[nz - cz:Nz - cz] = 0
-                zb[Nz - cz:] = blk[:cz]
-                zb[:nz - cz] = blk[cz:]
-                del blk
-                zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
-                yb = pool.get("yb", (Nz, Ny, w_), np.complex64)
-                yb[:, ny - cy:Ny - cy] = 0
-                yb[:, Ny - cy:] = zb[:, :cy]
-                yb[:, :ny - cy] = zb[:, cy:]
-                del zb
-                G = sfft.fft(yb, axis=1, overwrite_x=True, workers=_WORKERS)
-                del yb
+                with _tick("p2 zpad"):
+                    blk = s.t1.read(j, 0, nz)
+                    s.t1.drop(j)
+                    zb = pool.get("zb", (Nz, ny, w_), np.complex64)
+                    zb[nz - cz:Nz - cz] = 0
+                    zb[Nz - cz:] = blk[:cz]
+                    zb[:nz - cz] = blk[cz:]
+                    del blk
+                with _tick("p2 fft z"):
+                    zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
+                with _tick("p2 ypad"):
+                    yb = pool.get("yb", (Nz, Ny, w_), np.complex64)
+                    yb[:, ny - cy:Ny - cy] = 0
+                    yb[:, Ny - cy:] = zb[:, :cy]
+                    yb[:, :ny - cy] = zb[:, cy:]
+                    del zb
+                with _tick("p2 fft y"):
+                    G = sfft.fft(yb, axis=1, overwrite_x=True, workers=_WORKERS)
+                    del yb
                 ixp, wp, ixn, wn = cols[j]
-                pos = pool.get("pos", (Nz, Ny, wp), np.float32)
-                neg = pool.get("neg", (Nz, Ny, wn), np.float32)
+                if s.hs.arr is not None:  # in RAM: straight into the store's columns
+                    pos, neg = s.hs.arr[:, :, ixp:ixp + wp], s.hs.arr[:, :, ixn:ixn + wn]
+                else:
+                    pos = pool.get("pos", (Nz, Ny, wp), np.float32)
+                    neg = pool.get("neg", (Nz, Ny, wn), np.float32)
                 ext = np.zeros((Nz, 3))
-                with parallel_section():
+                with parallel_section(), _tick("p2 hartley"):
                     K._hartley_band(G, a_, Nx, ccx, pos, ixn, neg, adaptive, ext)
                 del G
                 s.hmax = max(s.hmax, float(ext[:, 0].max()))
                 s.h2 += float(ext[:, 2].sum())
                 s.emax = max(s.emax, float(ext[:, 1].max()))
-                for arr_h, w in ((pos, wp), (neg, wn)):
-                    if w:
-                        s.hs.write(ci, arr_h)
-                        ci += 1
+                with _tick("p2 store"):
+                    for arr_h, w in ((pos, wp), (neg, wn)):
+                        if w:
+                            if s.hs.arr is None:
+                                s.hs.write(ci, arr_h)
+                            ci += 1
                 del pos, neg
                 report(0.3 + 0.3 * (si + (j + 1) / len(plan.bands)) / len(specs), stage)
             s.t1.close()
             s.t1 = None
         t_pass["pass2"] = time.perf_counter() - t_start - sum(t_pass.values())
-        pool.bufs.clear()
         # ------------------------------------------------------------ pass 3: thresholds
         N3 = float(Nz * Ny * Nx)
         if adaptive:
@@ -568,7 +631,6 @@ def prepare(
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
         t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
-        pool.bufs.clear()
         # ------------------------------------------------------------ storage
         rms_h = filters.rms_response(plan.padded, flt)
         preds = []
@@ -660,6 +722,8 @@ def prepare(
         t_pass["pass4"] = time.perf_counter() - t_start - sum(t_pass.values())
         info["prepare"] = {"seconds": round(time.perf_counter() - t_start, 3), "temp_on_disk": bool(plan.temp_on_disk),
                            "slab_bytes": plan.slab_bytes, "pass_seconds": {k: round(v, 3) for k, v in t_pass.items()}}
+        if _TRACE is not None:
+            info["prepare"]["trace"] = {k: round(v, 4) for k, v in _TRACE.items()}
         spec = Spectrum(
             shape=plan.shape,
             padded=plan.padded,
@@ -696,19 +760,25 @@ _NOMARKS = np.zeros((1, 1, 1), np.uint8)
 
 
 class _Pool:
-    """Slab buffers reused from slab to slab (fresh pages cost a fault each on first touch)."""
+    """Slab buffers reused from slab to slab and from pass to pass (each pass names its buffers
+    after shared slots): fresh pages cost a fault on first touch, slow on this kind of machine."""
+
+    SLOTS = {"x": 1, "zb": 1, "E0": 1, "gm": 2, "yb": 2, "Ha": 2, "embed": 3, "pos": 3, "Hm": 3,
+             "neg": 4, "E1": 4, "mk": 5, "H": 6, "rows": 7}
 
     def __init__(self):
         self.bufs = {}
 
     def get(self, name, shape, dtype) -> np.ndarray:
         dt = np.dtype(dtype)
-        n = int(np.prod(shape))
-        b = self.bufs.get(name)
-        if b is None or b.dtype != dt or b.size < n:
-            b = np.empty(n, dt)
-            self.bufs[name] = b
-        return b[:n].reshape(shape)
+        key = self.SLOTS.get(name, name)
+        n = int(np.prod(shape)) * dt.itemsize
+        b = self.bufs.get(key)
+        if b is None or b.size < n:
+            self.bufs.pop(key, None)
+            b = np.empty(max(n, 1), np.uint8)
+            self.bufs[key] = b
+        return b[:n].view(dt).reshape(shape)
 
 
 def _chunks(m: int) -> int:

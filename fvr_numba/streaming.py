@@ -174,18 +174,22 @@ class BlockStore:
             self.offsets.append(off)
             off += self.n0 * row * w
         self.nbytes = off
-        if path_dir is None:
-            self.arr = np.empty((self.n0, self.n1, self.cols[-1]), self.dtype)
-        else:
+        self._ram = path_dir is None
+        if path_dir is not None:
             self._fh = tempfile.TemporaryFile(dir=path_dir, prefix=".fvr-prep-")
             self.fd = self._fh.fileno()
 
+    def _alloc(self):
+        if self.arr is None and self._ram:
+            self.arr = np.empty((self.n0, self.n1, self.cols[-1]), self.dtype)
+
     @property
     def in_ram(self) -> bool:
-        return self.arr is not None
+        return self._ram
 
     def write_all(self, i0: int, data: np.ndarray) -> None:
         """Rows [i0, i0 + len(data)) of every block, ``data`` holding all columns in order."""
+        self._alloc()
         if self.arr is not None:
             self.arr[i0:i0 + len(data)] = data
             return
@@ -193,6 +197,7 @@ class BlockStore:
             self.write(j, i0, data[:, :, self.cols[j]:self.cols[j + 1]])
 
     def write(self, j: int, i0: int, data: np.ndarray) -> None:
+        self._alloc()
         if self.arr is not None:
             self.arr[i0:i0 + len(data), :, self.cols[j]:self.cols[j + 1]] = data
             return
