@@ -73,12 +73,14 @@ def resample_linear(vol: np.ndarray, shape, dtype, path: Path, planes: int = 16)
     # y and x first, per input plane (the input is small), then z per output slab
     vy = v[:, y0_] * (1 - wy)[None, :, None] + v[:, y1_] * wy[None, :, None]
     vyx = vy[:, :, x0_] * (1 - wx)[None, None, :] + vy[:, :, x1_] * wx[None, None, :]
-    lo, hi = (np.iinfo(dtype).min, np.iinfo(dtype).max) if np.issubdtype(np.dtype(dtype), np.integer) else (-np.inf, np.inf)
+    integer = np.issubdtype(np.dtype(dtype), np.integer)
     for s0 in range(0, shape[0], planes):
         s1 = min(shape[0], s0 + planes)
         w = wz[s0:s1][:, None, None]
         slab = vyx[z0_[s0:s1]] * (1 - w) + vyx[z1_[s0:s1]] * w
-        out[s0:s1] = np.clip(np.rint(slab), lo, hi).astype(dtype)
+        if integer:
+            slab = np.clip(np.rint(slab), np.iinfo(dtype).min, np.iinfo(dtype).max)
+        out[s0:s1] = slab.astype(dtype)
     out.flush()
     del out
     os.replace(tmp, path)
@@ -201,12 +203,15 @@ def main(argv=None):
             spath = str(out / f"big-{key}.fvr") if mode == "file" else None
             est = P.estimate(shape, quality="balanced", out=bool(spath), input_dtype=dtype)
             prep, fft = [], []
-            for _ in range(rounds):
+            # (1024^3: no in-memory rfftn, its 1280^3 grid and transform would take 17 GB)
+            with_fft = key != "1024"
+            for _ in range(rounds if with_fft else 1):
                 prep.append(common.run_fresh(_PREP.format(path=str(path), out=spath, shading=False), timeout=3600))
-                fft.append(common.run_fresh(_FFT.format(path=str(path)), timeout=3600))
-                print(key, mode, json.dumps(prep[-1]), json.dumps(fft[-1]), flush=True)
+                if with_fft:
+                    fft.append(common.run_fresh(_FFT.format(path=str(path)), timeout=3600))
+                print(key, mode, json.dumps(prep[-1]), json.dumps(fft[-1] if fft else None), flush=True)
             ps = float(np.median([p["seconds"] for p in prep]))
-            fs = float(np.median([f["seconds"] for f in fft]))
+            fs = float(np.median([f["seconds"] for f in fft])) if fft else float("nan")
             peak = max(p["peak_rss"] for p in prep)
             row = {"key": key, "shape": list(shape), "dtype": dtype, "out": "file" if spath else "RAM",
                    "padded": prep[0]["padded"], "prepare_s": ps, "prepare_runs": [p["seconds"] for p in prep],

@@ -175,9 +175,10 @@ class _Plan:
         # T2 (H, read twice in each later pass) stays in RAM where it fits RAM_TEMP_BYTES beside
         # the in-RAM spectrum; T1 (written once, read once) too, else up to T1_RAM_BYTES when T2
         # is on disk anyway
+        # (decided as if the spectrum were in RAM, so that out= only ever saves its bytes)
         spec_ram = 0 if out is not None else self.spec_bytes
-        self.t2_on_disk = self.t2_bytes + spec_ram > RAM_TEMP_BYTES
-        ram = spec_ram + (0 if self.t2_on_disk else self.t2_bytes)
+        self.t2_on_disk = self.t2_bytes + self.spec_bytes > RAM_TEMP_BYTES
+        ram = self.spec_bytes + (0 if self.t2_on_disk else self.t2_bytes)
         self.t1_on_disk = self.t1_bytes + ram > (T1_RAM_BYTES if self.t2_on_disk else RAM_TEMP_BYTES)
         self.temp_on_disk = self.t1_on_disk or self.t2_on_disk
         r = self.radius
@@ -218,10 +219,13 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
     nvox = int(np.prod(plan.shape))
     Nvox = int(np.prod(plan.padded))
     file_bytes = SpectrumSink._HEADER_RESERVE + plan.nspec * (-(-plan.spec_len * plan.item // 4096) * 4096)
-    # seconds: FFT work (n log n) plus memory-bound passes (bytes moved), fitted on bench.big
-    fft = Nvox * math.log2(max(Nvox, 2)) * _SEC_PER_NLOGN
-    moved = (plan.temp_bytes * 2 + plan.spec_bytes + nvox * itemsize) * (_SEC_PER_BYTE_DISK if plan.temp_on_disk else _SEC_PER_BYTE_RAM)
-    kern = Nvox * plan.nspec * (_SEC_PER_VOXEL_MARKS if adaptive else 0.0) + Nvox * plan.nspec * _SEC_PER_VOXEL
+    # seconds: per padded voxel and spectrum (memory-bound passes and FFTs, page-cache I/O
+    # included), plus what the temp and spectrum files write beyond what the page cache absorbs
+    written = (plan.t1_bytes if plan.t1_on_disk else 0) + (plan.t2_bytes if plan.t2_on_disk else 0) + (
+        plan.spec_bytes if out else 0)
+    fast = min(written, _CACHE_ABSORBS)
+    seconds = (plan.nspec * Nvox * _SEC_PER_VOXEL * (1.0 if adaptive else _NO_MARKS_FACTOR)
+               + fast / _WRITE_CACHED + (written - fast) / _WRITE_DISK)
     return {
         "shape": list(plan.shape),
         "padded": list(plan.padded),
@@ -233,7 +237,7 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
         "file_bytes": int(file_bytes),
         "temp_bytes": int(plan.temp_bytes),
         "temp_on_disk": bool(plan.temp_on_disk),
-        "seconds": float(plan.nspec * fft + moved + kern),
+        "seconds": float(seconds),
         "stages": {
             "slab_buffers": int(plan.work_bytes),
             "t1_x_rfft": int(plan.t1_bytes),
@@ -244,12 +248,14 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
     }
 
 
-# time model constants (seconds), fitted to bench.big on the project's machine (see RESULTS.md)
-_SEC_PER_NLOGN = 1.6e-10
-_SEC_PER_BYTE_RAM = 0.25e-9
-_SEC_PER_BYTE_DISK = 0.6e-9
-_SEC_PER_VOXEL_MARKS = 6e-9
-_SEC_PER_VOXEL = 3e-9
+# time model (fitted to python -m bench.big on this project's 2-core machine, bench/RESULTS.md:
+# 29 ns per padded voxel at 256^3 and 600 x 512 x 512 with the intermediates in RAM or in the page
+# cache; 1024^3's 18 GB of temp and spectrum writes run at disk speed beyond the first few GB)
+_SEC_PER_VOXEL = 29e-9
+_NO_MARKS_FACTOR = 0.7
+_CACHE_ABSORBS = 3e9
+_WRITE_CACHED = 1.5e9
+_WRITE_DISK = 0.18e9
 
 
 def _available_bytes() -> int | None:
@@ -533,6 +539,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
             del x, gm
             report(0.3 * z1 / nz, "transform")
         t_pass = {"pass0_1": time.perf_counter() - t_start}
+        pool.bufs.clear()  # (each pass's buffers go: retained, they added ~0.7 GB at 600 x 512 x 512)
         specs[0].energy = float(sums[:, 0].sum())
         if shading:
             specs[1].energy = float(sums[:, 1].sum())
@@ -563,13 +570,17 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
             ci = 0
             for j, (a_, w_) in enumerate(plan.bands):
                 with _tick("p2 zpad"):
-                    blk = s.t1.read(j, 0, nz)
-                    s.t1.drop(j)
                     zb = pool.get("zb", (Nz, ny, w_), np.complex64)
                     zb[nz - cz:Nz - cz] = 0
-                    zb[Nz - cz:] = blk[:cz]
-                    zb[:nz - cz] = blk[cz:]
-                    del blk
+                    if s.t1.in_ram:
+                        blk = s.t1.read(j, 0, nz)
+                        zb[Nz - cz:] = blk[:cz]
+                        zb[:nz - cz] = blk[cz:]
+                        del blk
+                    else:  # read straight into the padded buffer's two runs of planes
+                        s.t1.read(j, 0, cz, zb[Nz - cz:])
+                        s.t1.read(j, cz, nz, zb[:nz - cz])
+                    s.t1.drop(j)
                 with _tick("p2 fft z"):
                     zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
                 with _tick("p2 ypad"):
@@ -605,6 +616,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
             s.t1.close()
             s.t1 = None
         t_pass["pass2"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
         # ------------------------------------------------------------ pass 3: thresholds
         N3 = float(Nz * Ny * Nx)
         if adaptive:
@@ -631,6 +643,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
         t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
         # ------------------------------------------------------------ storage
         rms_h = filters.rms_response(plan.padded, flt)
         preds = []
@@ -807,16 +820,6 @@ def _energy(hs: ColumnStore, planes, padded, pool: _Pool, name: str) -> np.ndarr
     with parallel_section():
         K._pair_energy_planes(Hs, ia, Ms, im, E)
     return E
-
-
-def _rank(E: np.ndarray, r: int, take_max: bool) -> np.ndarray:
-    """Running max / min over (2r+1)^3, periodic in y and x; z loses r planes on each side."""
-    t = np.empty_like(E)
-    out = np.empty((E.shape[0] - 2 * r,) + E.shape[1:], E.dtype)
-    with parallel_section():
-        K._rank_xy(E, r, take_max, t)
-        K._rank_z(t, r, take_max, out)
-    return out
 
 
 def _default_tmp() -> str:

@@ -325,42 +325,6 @@ def _rank_row(row, ext, r, take_max, out):
             _vmin(out, ext[d:d + n])
 
 
-@njit(**PJIT)
-def _rank_xy(src, r, take_max, out):
-    """Per plane: periodic running max (take_max) or min over 2r+1 values along x, then along y."""
-    m, Ny, Nx = src.shape
-    for p in prange(m):
-        tmp = np.empty((Ny, Nx), dtype=src.dtype)
-        ext = np.empty(Nx + 2 * r, dtype=src.dtype)
-        for j in range(Ny):
-            _rank_row(src[p, j], ext, r, take_max, tmp[j])
-        for j in range(Ny):
-            o = out[p, j]
-            o[:] = tmp[j]
-            for d in range(1, r + 1):
-                if take_max:
-                    _vmax(o, tmp[(j - d) % Ny])
-                    _vmax(o, tmp[(j + d) % Ny])
-                else:
-                    _vmin(o, tmp[(j - d) % Ny])
-                    _vmin(o, tmp[(j + d) % Ny])
-
-
-@njit(**PJIT)
-def _rank_z(src, r, take_max, out):
-    """out[p] = max (or min) of src[p .. p + 2r] (src carries r planes of halo on each side)."""
-    m, Ny, Nx = out.shape
-    for p in prange(m):
-        for j in range(Ny):
-            o = out[p, j]
-            o[:] = src[p, j]
-            for d in range(1, 2 * r + 1):
-                if take_max:
-                    _vmax(o, src[p + d, j])
-                else:
-                    _vmin(o, src[p + d, j])
-
-
 @njit(**JIT)
 def _xy_plane(src, r, take_max, tmp, ext, out):
     """out = periodic running max / min of plane ``src`` (Ny, Nx) over 2r+1 along x, then y."""
@@ -487,50 +451,6 @@ def _dilate_marks(E, r, thr, E2, thr2, use2, out, nchunks):
                     out[o, j, i] = k
                     c += k
         cnt[ch] = c
-    return cnt
-
-
-@njit(**PJIT)
-def _energy_by_level(level, e, e0, lo, inv_step, nbins, acc, row0):
-    """acc[row0 + p, bin(log2 level)] += e[e0 + p] per plane p (bins of width 1/inv_step from lo;
-    level <= 0 goes to bin 0).  One accumulator row per global plane: the sum over planes at the
-    end does not depend on how the planes were cut into slabs."""
-    m, Ny, Nx = level.shape
-    for p in prange(m):
-        last = np.float32(-1.0)
-        bi = 0
-        for iy in range(Ny):
-            for ix in range(Nx):
-                l32 = level[p, iy, ix]
-                if l32 != last:  # the levels are an opening: runs of equal values are common
-                    last = l32
-                    lv = np.float64(l32)
-                    if lv <= 0.0:
-                        bi = 0
-                    else:
-                        bi = int((np.log2(lv) - lo) * inv_step)
-                        if bi < 0:
-                            bi = 0
-                        elif bi >= nbins:
-                            bi = nbins - 1
-                acc[row0 + p, bi] += np.float64(e[e0 + p, iy, ix])
-
-
-@njit(**PJIT)
-def _marks_rows(L, thr, Lg, thr_g, use_g, out):
-    """uint8 marks: 1 where L <= thr (and Lg <= thr_g when use_g); returns the count per plane."""
-    m, Ny, Nx = L.shape
-    cnt = np.zeros(m, dtype=np.int64)
-    for p in prange(m):
-        c = 0
-        for j in range(Ny):
-            for i in range(Nx):
-                k = 1 if np.float64(L[p, j, i]) <= thr else 0
-                if use_g and k == 1:
-                    k = 1 if np.float64(Lg[p, j, i]) <= thr_g else 0
-                out[p, j, i] = k
-                c += k
-        cnt[p] = c
     return cnt
 
 
