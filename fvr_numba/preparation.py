@@ -182,13 +182,26 @@ class _Plan:
         self.t1_on_disk = self.t1_bytes + ram > (T1_RAM_BYTES if self.t2_on_disk else RAM_TEMP_BYTES)
         self.temp_on_disk = self.t1_on_disk or self.t2_on_disk
         r = self.radius
-        self.work_bytes = max(
-            self.sz1 * p1 + 2 * ny * nx * (itemsize + 8),
-            self.bw * p2,
-            (self.sz3 + 4 * r) * p3,
-        )
-        self.peak_bytes = self.work_bytes + (0 if self.t1_on_disk else self.t1_bytes) + (
-            0 if self.t2_on_disk else self.t2_bytes) + spec_ram + Nz * _NBINS * 8 * (1 if adaptive else 0)
+        # the buffers actually held per pass (the sizing above is a conservative bound), and the
+        # peak: the largest of the passes' buffers plus the stores alive during that pass
+        a1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * (2 if self.t1_on_disk else 1))
+        a2 = Nz * ny * 8 + Nz * Ny * 8 + (Nz * Ny * 8 if self.t2_on_disk else 0)
+        a3 = Ny * Nx * (4 * (2 if self.t2_on_disk else 0) + 4 + 1)
+        a4 = a3 + (Ny * self.stride * self.item if out is not None else 0)
+        t1 = 0 if self.t1_on_disk else self.t1_bytes
+        t2 = 0 if self.t2_on_disk else self.t2_bytes
+        hist = Nz * _NBINS * 8 * (1 if adaptive else 0)
+        planes = (self.sz3 + 4 * r) * self.nspec
+        self.stage_peaks = {
+            "pass1": (self.sz1 + 2) * a1 + t1,
+            "pass2": self.bw * a2 + t1 + t2,
+            "pass3": planes * a3 + t2 + hist,
+            "pass4": planes * a4 + t2 + hist + spec_ram,
+        }
+        self.work_bytes = max((self.sz1 + 2) * a1, self.bw * a2, planes * a4)
+        # + 15 % and 64 MiB for what the model leaves out (FFT scratch, numpy temporaries, heap
+        # fragmentation): bench.big measured 7-16 % above the bare sum at 256^3 and 600x512x512
+        self.peak_bytes = int(1.15 * max(self.stage_peaks.values())) + (64 << 20)
 
 
 def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "auto",
@@ -209,7 +222,8 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
     * ``temp_bytes`` and ``temp_on_disk``: the intermediates and where they go;
     * ``seconds``: predicted wall time on this project's 2-core machine (a model fitted to
       ``python -m bench.big``; other machines scale with their FFT speed);
-    * ``stages``: bytes held per pass.
+    * ``stages``: bytes held at each pass's peak (``peak_pass1`` ... ``peak_pass4``) and the
+      sizes they are made of (slab buffers, T1, T2, histogram, in-RAM spectrum).
     """
     storage = "float16" if dtype in ("auto", "float16") else "float32"
     if storage == "float32" and dtype != "float32":
@@ -239,6 +253,7 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
         "temp_on_disk": bool(plan.temp_on_disk),
         "seconds": float(seconds),
         "stages": {
+            **{f"peak_{k}": int(v) for k, v in plan.stage_peaks.items()},
             "slab_buffers": int(plan.work_bytes),
             "t1_x_rfft": int(plan.t1_bytes),
             "t2_hartley_and_energy": int(plan.t2_bytes),
