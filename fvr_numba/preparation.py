@@ -14,16 +14,19 @@ pass  work                                                     holds (beyond the
 1     per input z-slab (+1 plane halo): normalise, |grad f|,   T1: the x-rfft of every plane,
       energies and the small filter's weight sums,             nz*ny*(Nx/2+1) complex64 (x2 shading)
       premultiply, pad x, rfft over x
-2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H and e (pair energy) for the
-      (scipy's rfftn order), Hartley repack, pair energy;      full grid, float32 each (x2 shading);
-      max |H| and max e                                        T1 freed
-3     per output z-slab (+2r halo): running max / min          the histogram, Nz x 4096 float64
-      (separable, periodic), energy per level -> threshold     (adaptive only)
+2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H for the full grid, float32
+      (scipy's rfftn order), Hartley repack; max |H|, max e    (x2 shading); T1 freed
+      (pair energy), sum H^2
+3     per output z-slab (+2r halo): e from H and its mirror    the histogram, Nz x 4096 float64
+      planes, running max then min over (2r+1)^3 (fused,       (adaptive only)
+      periodic), energy per level -> threshold
 4     per output z-slab (+r halo): marks, float16 (or float32) the spectrum: 2 (4) bytes per padded
       encoding with the mark bits, x-rows with the halo        voxel and row (x2 shading), in RAM or
                                                                written to ``out``
 ====  =======================================================  =====================================
 
+Measured (bench.big, 600 x 512 x 512 int16, balanced): 8-12 s and 2.4 GB peak RSS with the
+spectrum in RAM, 1.9 GB with ``out=``; 1024^3 uint16 with ``out=``: 154 s, 1.4 GB.
 :func:`estimate` gives the bytes and seconds before anything is allocated.  Values are
 normalised by a power of two before the FFT (exact: the stored spectrum does not change), so
 every finite input whose line integrals fit in float32 is prepared right; the others are
@@ -419,8 +422,8 @@ def prepare(
         return it memory-mapped, so the spectrum need not fit in RAM.  Intermediates then go to
         unlinked temporary files in the same folder.
 
-    Memory: see :func:`estimate` (about 1.3 GB for a 512 x 512 x 600 volume with ``out``, plus
-    the spectrum's 2 bytes per padded voxel without it).  Raises MemoryError before allocating
+    Memory: see :func:`estimate` (measured 1.9 GB peak RSS for a 512 x 512 x 600 volume with
+    ``out``, 2.4 GB without; 1.4 GB for 1024^3 with ``out``).  Raises MemoryError before allocating
     when the in-RAM spectrum or intermediates cannot fit, ValueError for volumes whose line
     integrals float32 cannot represent.
 
