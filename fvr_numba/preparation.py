@@ -651,8 +651,9 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                 for z0 in range(0, Nz, plan.sz3):
                     z1 = min(Nz, z0 + plan.sz3)
                     m = z1 - z0
-                    E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
-                    with parallel_section():
+                    with _tick("p3 energy"):
+                        E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
+                    with parallel_section(), _tick("p3 opening+hist"):
                         K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, acc, z0, _chunks(m))
                     del E
                     report(0.6 + 0.2 * (si + z1 / Nz) / len(specs), "marks")
@@ -705,10 +706,11 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                     mk[:] = 1
                     cnt = m * Ny * Nx
                 else:
-                    Es = [_energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)]
+                    with _tick("p4 energy"):
+                        Es = [_energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)]
                     if sd in live:
                         E0 = Es[0]
-                    with parallel_section():
+                    with parallel_section(), _tick("p4 marks"):
                         cnt = int(K._dilate_marks(Es[0], r, live[0].thr, Es[-1], live[-1].thr, len(Es) > 1, mk,
                                                   _chunks(m)).sum())
                     del Es
@@ -722,7 +724,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                 direct = sink.slot(s.name, m * Ny * plan.stride)
                 rows = (direct.reshape(m, Ny, plan.stride) if direct is not None
                         else pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0]))
-                with parallel_section():
+                with parallel_section(), _tick("p4 encode"):
                     if storage == "float16":
                         if si == 0 and adaptive:
                             K._encode16_rows(Hs, scales[si], E0, r, mk, True, thr_s, thr_stored, halo, rows)
