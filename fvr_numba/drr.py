@@ -116,16 +116,39 @@ def attenuation(volume, mu_water=DEFAULT_MU_WATER, bone=None) -> np.ndarray:
     return hu_to_h(volume, bone).astype(np.float64) * (mu / 1000.0)
 
 
+class CTNumbers:
+    """A volume of CT numbers seen as h (:func:`hu_to_h`), converted slab by slab as it is read
+    (``shape``, ``dtype`` float32, slicing): the streaming ``prepare`` never holds a float copy of
+    the whole volume."""
+
+    def __init__(self, volume, bone=None):
+        self._volume = volume
+        self._bone = check_bone(bone)
+        self.shape = tuple(int(n) for n in np.shape(volume))
+        self.dtype = np.dtype(np.float32)
+        self.ndim = len(self.shape)
+
+    def __getitem__(self, key):
+        return hu_to_h(np.asarray(self._volume[key]), self._bone)
+
+    def __array__(self, dtype=None, copy=None):
+        h = hu_to_h(np.asarray(self._volume), self._bone)
+        return h if dtype is None else h.astype(dtype)
+
+
 def prepare_volume(arr, units, bone, background):
     """For ``prepare``: the volume to transform and the background to subtract.  With
-    ``units="hu"`` that is h (:func:`hu_to_h`) and no background (h is already 0 in air)."""
+    ``units="hu"`` that is h (:func:`hu_to_h`, lazily: :class:`CTNumbers`) and no background
+    (h is already 0 in air)."""
     u = check_units(units)
     b = check_bone(bone)
     if u is None:
         raise ValueError("bone= maps CT numbers: it needs units='hu'")
     if background is not None:
         raise ValueError("background is fixed by units='hu' (air, -1000 HU, projects to zero): leave it None")
-    return hu_to_h(arr, b), None
+    if not hasattr(arr, "shape") or not hasattr(arr, "__getitem__"):
+        arr = np.asarray(arr)
+    return CTNumbers(arr, b), None
 
 
 def spectrum_info(units, bone) -> dict:

@@ -1,8 +1,43 @@
-"""``prepare``: a volume's spectrum, computed once (sections 2, 4 and 5 of the paper)."""
+"""``prepare``: a volume's spectrum, computed once (sections 2, 4 and 5 of the paper), streamed.
+
+The volume, its padded transform and the encoded spectrum are never held whole at float
+precision: ``prepare`` runs five passes over slabs (z-planes) or bands (x-frequencies), with the
+intermediates in RAM when they are small and in unlinked temporary files otherwise (plain file
+I/O into slab buffers, so their pages never count in the process's RSS).  One implementation
+serves every size: a small volume is one slab and one band.
+
+====  =======================================================  =====================================
+pass  work                                                     holds (beyond the slab buffers)
+====  =======================================================  =====================================
+0     scan (float input or background="edge" only): finite,    the six faces ("edge")
+      min / max, the faces' median
+1     per input z-slab (+1 plane halo): normalise, |grad f|,   T1: the x-rfft of every plane,
+      energies and the small filter's weight sums,             nz*ny*(Nx/2+1) complex64 (x2 shading)
+      premultiply, pad x, rfft over x
+2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H for the full grid, float32
+      (scipy's rfftn order), Hartley repack; max |H|, max e    (x2 shading); T1 freed
+      (pair energy), sum H^2
+3     per output z-slab (+2r halo): e from H and its mirror    the histogram, Nz x 4096 float64
+      planes, running max then min over (2r+1)^3 (fused,       (adaptive only)
+      periodic), energy per level -> threshold
+4     per output z-slab (+r halo): marks, float16 (or float32) the spectrum: 2 (4) bytes per padded
+      encoding with the mark bits, x-rows with the halo        voxel and row (x2 shading), in RAM or
+                                                               written to ``out``
+====  =======================================================  =====================================
+
+Measured (bench.big, 600 x 512 x 512 int16, balanced): 8-12 s and 2.4 GB peak RSS with the
+spectrum in RAM, 1.9 GB with ``out=``; 1024^3 uint16 with ``out=``: 154 s, 1.4 GB.
+:func:`estimate` gives the bytes and seconds before anything is allocated.  Values are
+normalised by a power of two before the FFT (exact: the stored spectrum does not change), so
+every finite input whose line integrals fit in float32 is prepared right; the others are
+refused with a ValueError.
+"""
 from __future__ import annotations
 
 import math
 import os
+import time
+from pathlib import Path
 
 import numpy as np
 import scipy.fft as sfft
@@ -11,15 +46,46 @@ from . import drr, filters, layout
 from ._jit import parallel_section
 from .kernels import prep as K
 from .spectrum import Spectrum
-from .validate import check_real, check_spacing, check_volume
+from .streaming import BlockStore, ColumnStore, SpectrumSink, VolumeSource
+from .validate import check_real, check_spacing
 
 #: Default adaptive tolerance per quality (dB, relative to the volume's energy), see eq. 16.
 ADAPTIVE_DB = {"fast": -22.0, "balanced": -45.0, "high": -65.0}
-_STORAGE = ("float16", "float32")
+_STORAGE = ("float16", "float32", "auto")
+#: float16 rounding error of an image, relative, predicted as C * 2^-11 * ||f/h|| * rms(h) / ||f||
+#: (f/h the premultiplied volume, h the large filter's response; the worst of 4 views measured
+#: 0.22-0.60 times the bare expression on corner, smooth, CT and real volumes, bench/RESULTS.md)
+_F16_C = 0.6
+_F16_MARGIN_DB = 3.0
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
 _F16_TARGET = 2.0**14
 _NBINS = 4096
 _WORKERS = max(1, min(4, os.cpu_count() or 1))
+#: Working-set target of one pass's slab / band buffers (bytes); ``FVR_PREP_SLAB_BYTES`` overrides.
+SLAB_BYTES = int(os.environ.get("FVR_PREP_SLAB_BYTES", 768 << 20))
+#: Intermediates (and the in-RAM spectrum) up to this size stay in RAM (bytes).
+RAM_TEMP_BYTES = int(os.environ.get("FVR_PREP_RAM_TEMP_BYTES", 2 << 30))
+#: ... and the x-rfft intermediate (T1) up to this size, beside the in-RAM spectrum (bytes).
+T1_RAM_BYTES = int(os.environ.get("FVR_PREP_T1_RAM_BYTES", 6 << 30))
+#: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
+_GUARD = 1.01
+_FLT_MAX = float(np.finfo(np.float32).max)
+_TRACE = {} if os.environ.get("FVR_PREP_TRACE") else None
+
+
+class _tick:
+    """Accumulates wall time per step name in _TRACE when FVR_PREP_TRACE is set (profiling)."""
+
+    def __init__(self, name):
+        self.name = name
+
+    def __enter__(self):
+        if _TRACE is not None:
+            self.t = time.perf_counter()
+
+    def __exit__(self, *a):
+        if _TRACE is not None:
+            _TRACE[self.name] = _TRACE.get(self.name, 0.0) + time.perf_counter() - self.t
 
 
 def smooth_len(n: int, *, multiple: int = 1, odd: bool = False) -> int:
@@ -41,6 +107,12 @@ def _padded_len(n: int, sigma: float) -> int:
     return smooth_len(int(math.ceil(sigma * n)), multiple=2)
 
 
+def padded_shape(shape, quality: str = "balanced") -> tuple:
+    """The padded grid (Nz, Ny, Nx) that ``prepare`` uses for a volume of ``shape``."""
+    flt = filters.make_filter(quality)
+    return tuple(_padded_len(int(n), flt.sigma) for n in shape)
+
+
 def background_value(arr: np.ndarray, background) -> float:
     """The b of f - b: 0 for None, the median of the six faces for "edge", or the number."""
     if background is None:
@@ -56,91 +128,245 @@ def background_value(arr: np.ndarray, background) -> float:
     return check_real("background", background)
 
 
-def _transform(vol32: np.ndarray, offset: float, padded, flt: filters.Filter):
-    """Premultiply by 1/h, zero-pad (voxel n//2 at index 0), FFT, repack as fftshifted Hartley."""
-    nz, ny, nx = vol32.shape
-    Nz, Ny, Nx = padded
-    pz = filters.premultiplier(nz, Nz, flt)
-    py = filters.premultiplier(ny, Ny, flt)
-    px = filters.premultiplier(nx, Nx, flt)
-    buf = np.zeros(padded, dtype=np.float32)
-    with parallel_section():
-        K._embed_premultiplied(vol32, float(offset), pz, py, px, buf)
-    G = sfft.rfftn(buf, workers=_WORKERS, overwrite_x=True)
-    del buf
-    H = np.empty(padded, dtype=np.float32)
-    with parallel_section():
-        K._hartley_from_rfft(G, Nx, H)
-    return H
+def _check_background(background):
+    if background is None or (isinstance(background, str) and background == "edge"):
+        return background
+    if isinstance(background, str):
+        raise ValueError(f"background must be None, 'edge' or a number, got {background!r}")
+    return check_real("background", background)
 
 
-def _local(e: np.ndarray, radius: int, take_max: bool) -> np.ndarray:
-    out = e
-    for axis in (2, 1, 0):
-        out = K._rank_filter_axis(out, radius, axis, take_max)
-    return out
+# ----------------------------------------------------------------------------- the plan
+class _Plan:
+    """Sizes of one preparation: slabs, bands, stores, bytes per stage."""
+
+    def __init__(self, shape, quality, shading, storage, adaptive, slab_bytes, out, itemsize=2):
+        self.shape = tuple(int(n) for n in shape)
+        self.flt = filters.make_filter(quality)
+        self.padded = tuple(_padded_len(n, self.flt.sigma) for n in self.shape)
+        nz, ny, nx = self.shape
+        Nz, Ny, Nx = self.padded
+        Nh = Nx // 2 + 1
+        self.Nh = Nh
+        self.radius = self.flt.width // 2
+        self.halo = layout.halo_for(self.flt.width)
+        self.stride = Nx + self.halo
+        self.nspec = 2 if shading else 1
+        self.adaptive = adaptive
+        self.storage = storage
+        b = max(1, int(slab_bytes))
+        self.slab_bytes = b
+        # pass 1: per input plane: source + float32 x + |grad f| + the x-padded plane + its rfft
+        # (and the band copies) per spectrum
+        p1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * 2)
+        self.sz1 = max(1, min(nz, b // p1))
+        # pass 2: per x-frequency column: the T1 column, z- and y-padded copies, the FFT, H and e
+        p2 = nz * ny * 8 + Nz * ny * 8 + 2 * Nz * Ny * 8 + Nz * Ny * 4 * 2
+        self.bw = max(1, min(Nh, b // p2))
+        # passes 3, 4: per output plane: e rows and two rank-filter temporaries per spectrum, H,
+        # the encoded rows
+        p3 = Ny * Nx * (4 * 3 * (self.nspec if adaptive else 0) + 4 + 1) + Ny * self.stride * 4
+        self.sz3 = max(1, min(Nz, b // p3))
+        self.bands = [(a, min(Nh, a + self.bw) - a) for a in range(0, Nh, self.bw)]
+        vox = Nz * Ny * Nx
+        self.t1_bytes = self.nspec * nz * ny * Nh * 8
+        self.t2_bytes = self.nspec * vox * 4
+        self.temp_bytes = self.t1_bytes + self.t2_bytes
+        self.item = 2 if storage == "float16" else 4
+        self.spec_len = Nz * Ny * self.stride + layout.LANES
+        self.spec_bytes = self.nspec * self.spec_len * self.item
+        # T2 (H, read twice in each later pass) stays in RAM where it fits RAM_TEMP_BYTES beside
+        # the in-RAM spectrum; T1 (written once, read once) too, else up to T1_RAM_BYTES when T2
+        # is on disk anyway
+        # (decided as if the spectrum were in RAM, so that out= only ever saves its bytes)
+        spec_ram = 0 if out is not None else self.spec_bytes
+        self.t2_on_disk = self.t2_bytes + self.spec_bytes > RAM_TEMP_BYTES
+        ram = self.spec_bytes + (0 if self.t2_on_disk else self.t2_bytes)
+        self.t1_on_disk = self.t1_bytes + ram > (T1_RAM_BYTES if self.t2_on_disk else RAM_TEMP_BYTES)
+        self.temp_on_disk = self.t1_on_disk or self.t2_on_disk
+        r = self.radius
+        # the buffers actually held per pass (the sizing above is a conservative bound), and the
+        # peak: the largest of the passes' buffers plus the stores alive during that pass
+        a1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * (2 if self.t1_on_disk else 1))
+        a2 = Nz * ny * 8 + Nz * Ny * 8 + (Nz * Ny * 8 if self.t2_on_disk else 0)
+        a3 = Ny * Nx * (4 * (2 if self.t2_on_disk else 0) + 4 + 1)
+        a4 = a3 + (Ny * self.stride * self.item if out is not None else 0)
+        t1 = 0 if self.t1_on_disk else self.t1_bytes
+        t2 = 0 if self.t2_on_disk else self.t2_bytes
+        hist = Nz * _NBINS * 8 * (1 if adaptive else 0)
+        planes = (self.sz3 + 4 * r) * self.nspec
+        self.stage_peaks = {
+            "pass1": (self.sz1 + 2) * a1 + t1,
+            "pass2": self.bw * a2 + t1 + t2,
+            "pass3": planes * a3 + t2 + hist,
+            "pass4": planes * a4 + t2 + hist + spec_ram,
+        }
+        self.work_bytes = max((self.sz1 + 2) * a1, self.bw * a2, planes * a4)
+        # + 15 % and 64 MiB for what the model leaves out (FFT scratch, numpy temporaries, heap
+        # fragmentation): bench.big measured 7-16 % above the bare sum at 256^3 and 600x512x512
+        self.peak_bytes = int(1.15 * max(self.stage_peaks.values())) + (64 << 20)
 
 
-def _marks(H: np.ndarray, f_energy: float, tol_db, hd: float, radius: int):
-    """The conservative adaptive-filter marks (section 4).
+def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "auto",
+             adaptive: bool = True, out: bool = False, input_dtype="int16", slab_bytes: int | None = None) -> dict:
+    """Predicted cost of ``prepare`` for a volume of ``shape`` (z, y, x), before allocating.
 
-    A voxel is marked when every voxel within the large filter's half-support ``radius`` is
-    weak: marked(k) <=> L(k) = max_{|j-k|<=r} e(j) <= thr.  The samples that the small filter
-    then replaces are those in the dilation of the marked set, {j : min_{|k-j|<=r} L(k) <=
-    thr}; ``thr`` is the largest level at which their energy F2 keeps eq. 16's bound,
-    hd^2 * sum_{F2} |G|^2 / N^3 <= tol^2 ||f||^2, below the tolerance.
+    ``out`` True: the spectrum is written to a file (``prepare(..., out=path)``) instead of RAM.
+    ``dtype`` "auto" is predicted as float16 (its float32 fallback doubles ``spectrum_bytes``).
+    Returns a dict:
 
-    Returns (uint8 marks, thr).
+    * ``padded``: the padded grid; ``voxels``: the volume's voxel count;
+    * ``peak_bytes``: the process's added peak RSS (slab buffers, in-RAM intermediates and the
+      in-RAM spectrum; not the input array the caller holds, nor the ~0.2 GB of the interpreter
+      and libraries);
+    * ``prepare_bytes_per_voxel``: ``peak_bytes`` per voxel of the volume;
+    * ``spectrum_bytes`` and ``spectrum_bytes_per_voxel``: the stored spectrum (both spectra with
+      shading); ``file_bytes``: its file size (header and alignment included);
+    * ``temp_bytes`` and ``temp_on_disk``: the intermediates and where they go;
+    * ``seconds``: predicted wall time on this project's 2-core machine (a model fitted to
+      ``python -m bench.big``; other machines scale with their FFT speed);
+    * ``stages``: bytes held at each pass's peak (``peak_pass1`` ... ``peak_pass4``) and the
+      sizes they are made of (slab buffers, T1, T2, histogram, in-RAM spectrum).
     """
-    if tol_db is None:
-        return np.zeros(H.shape, dtype=np.uint8), 0.0
-    N3 = float(H.size)
-    budget = (10.0 ** (tol_db / 20.0)) ** 2 * f_energy * N3 / max(hd, 1e-12) ** 2
-    with parallel_section():
-        e = K._pair_energy(H)
-        L = _local(e, radius, True)
-        L2 = _local(L, radius, False)
-        emax = float(e.max())
-        if emax <= 0.0:
-            return np.ones(H.shape, dtype=np.uint8), 0.0
-        hi = math.log2(emax) + 1.0
-        lo = hi - 160.0
-        step = (hi - lo) / _NBINS
-        energy = K._energy_by_level(L2, e, lo, 1.0 / step, _NBINS)
-        del L2
-        cum = np.cumsum(energy)
-        ok = np.nonzero(cum <= budget)[0]
-        # bins are [lo + i step, lo + (i+1) step): the whole of bins 0..i lies below the upper edge
-        thr = 0.0 if len(ok) == 0 else 2.0 ** (lo + ok[-1] * step)
-        marks = K._below(L, thr)
-    return marks, thr
+    storage = "float16" if dtype in ("auto", "float16") else "float32"
+    if storage == "float32" and dtype != "float32":
+        raise ValueError(f"dtype must be one of {_STORAGE + ('auto',)}, got {dtype!r}")
+    itemsize = np.dtype(input_dtype).itemsize
+    plan = _Plan(shape, quality, shading, storage, adaptive, slab_bytes or SLAB_BYTES, "x" if out else None, itemsize)
+    nvox = int(np.prod(plan.shape))
+    Nvox = int(np.prod(plan.padded))
+    file_bytes = SpectrumSink._HEADER_RESERVE + plan.nspec * (-(-plan.spec_len * plan.item // 4096) * 4096)
+    # seconds: per padded voxel and spectrum (memory-bound passes and FFTs, page-cache I/O
+    # included), plus what the temp and spectrum files write beyond what the page cache absorbs
+    written = (plan.t1_bytes if plan.t1_on_disk else 0) + (plan.t2_bytes if plan.t2_on_disk else 0) + (
+        plan.spec_bytes if out else 0)
+    fast = min(written, _CACHE_ABSORBS)
+    seconds = (plan.nspec * Nvox * _SEC_PER_VOXEL * (1.0 if adaptive else _NO_MARKS_FACTOR)
+               + fast / _WRITE_CACHED + (written - fast) / _WRITE_DISK)
+    return {
+        "shape": list(plan.shape),
+        "padded": list(plan.padded),
+        "voxels": nvox,
+        "peak_bytes": int(plan.peak_bytes),
+        "prepare_bytes_per_voxel": plan.peak_bytes / nvox,
+        "spectrum_bytes": int(plan.spec_bytes),
+        "spectrum_bytes_per_voxel": plan.spec_bytes / nvox,
+        "file_bytes": int(file_bytes),
+        "temp_bytes": int(plan.temp_bytes),
+        "temp_on_disk": bool(plan.temp_on_disk),
+        "seconds": float(seconds),
+        "stages": {
+            **{f"peak_{k}": int(v) for k, v in plan.stage_peaks.items()},
+            "slab_buffers": int(plan.work_bytes),
+            "t1_x_rfft": int(plan.t1_bytes),
+            "t2_hartley_and_energy": int(plan.t2_bytes),
+            "histogram": int(plan.padded[0] * _NBINS * 8) if adaptive else 0,
+            "spectrum_in_ram": 0 if out else int(plan.spec_bytes),
+        },
+    }
 
 
-#: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
-_GUARD = 1.01
+# time model (fitted to python -m bench.big on this project's 2-core machine, bench/RESULTS.md:
+# 29 ns per padded voxel at 256^3 and 600 x 512 x 512 with the intermediates in RAM or in the page
+# cache; 1024^3's 18 GB of temp and spectrum writes run at disk speed beyond the first few GB)
+_SEC_PER_VOXEL = 29e-9
+_NO_MARKS_FACTOR = 0.7
+_CACHE_ABSORBS = 3e9
+_WRITE_CACHED = 1.5e9
+_WRITE_DISK = 0.18e9
 
 
-def _encode(H: np.ndarray, marks: np.ndarray | None, thr: float, storage: str):
-    """Scale and store; returns (bits array, scale, stored threshold).
+def _available_bytes() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
-    ``marks`` None: plain round-to-nearest (the |grad f| spectrum, whose bits are never tested).
-    The stored threshold is the eq. 16 energy threshold in stored units times a guard factor.
-    """
-    hmax = float(np.max(np.abs(H)))
-    if storage == "float16":
-        scale = 2.0 ** math.floor(math.log2(_F16_TARGET / hmax)) if hmax > 0 else 1.0
-        Hs = H * np.float32(scale)
-        bits = Hs.astype(np.float16).view(np.uint16)
-        thr_s = thr * scale * scale
-        if marks is not None:
-            with parallel_section():
-                K._set_mark_bits16(bits, Hs, marks, thr_s, thr_s * _GUARD * _GUARD)
-        return bits, scale, thr_s * _GUARD * _GUARD
-    bits = np.ascontiguousarray(H).view(np.uint32).copy()
-    if marks is not None:
+
+# ----------------------------------------------------------------------------- passes
+class _Scan:
+    lo = math.inf
+    hi = -math.inf
+    faces = None
+
+
+def _scan(src: VolumeSource, want_faces: bool, planes: int) -> _Scan:
+    """Pass 0: finiteness, min and max, and the faces (for background="edge")."""
+    sc = _Scan()
+    faces = []
+    nz = src.shape[0]
+    for z0 in range(0, nz, planes):
+        z1 = min(nz, z0 + planes)
+        a = src.read(z0, z1)
+        res = np.empty((z1 - z0, 3))
         with parallel_section():
-            K._set_mark_bits32(bits, marks)
-    return bits, 1.0, thr * _GUARD * _GUARD
+            K._scan_slab(a, res)
+        if src.is_float and (res[:, 2] != 1.0).any():
+            bad = "NaN" if (res[:, 2] == 0.0).any() else "Inf"
+            raise ValueError(f"volume contains {bad} values; replace them before preparing")
+        sc.lo = min(sc.lo, float(res[:, 0].min()))
+        sc.hi = max(sc.hi, float(res[:, 1].max()))
+        if want_faces:
+            faces.extend(f.astype(np.float64) for f in src.faces(a, z0))
+        src.release(z0, z1)
+    if want_faces:
+        sc.faces = np.concatenate(faces)
+    return sc
+
+
+def _dtype_range(dt: np.dtype):
+    if dt == np.bool_:
+        return 0.0, 1.0
+    info = np.iinfo(dt)
+    return float(info.min), float(info.max)
+
+
+class _Spec1:
+    """What the passes gather for one spectrum (the volume's, or |grad f|'s)."""
+
+    def __init__(self, name):
+        self.name = name
+        self.t1 = None
+        self.hs = None
+        self.energy = 0.0
+        self.hmax = 0.0
+        self.emax = 0.0
+        self.h2 = 0.0
+        self.thr = 0.0
+        self.ones = False  # a zero spectrum: every sample marked (as before)
+
+
+import contextlib
+import threading
+
+_THP_LOCK = threading.Lock()
+_THP_USERS = [0, None]
+
+
+@contextlib.contextmanager
+def _no_hugepages():
+    """numpy's transparent-huge-page advice off while preparing (restored after; counted across
+    threads).  prepare allocates and first touches gigabytes of fresh buffers; on this project's
+    machine a huge-page fault that must compact memory ran the first touch at 0.5 GB/s instead of
+    2.2 GB/s with 4 KiB pages, and made prepare's time vary by 2x (bench/RESULTS.md)."""
+    setter = getattr(getattr(getattr(np, "_core", None), "multiarray", None), "_set_madvise_hugepage", None)
+    if setter is None:
+        yield
+        return
+    with _THP_LOCK:
+        if _THP_USERS[0] == 0:
+            _THP_USERS[1] = setter(False)
+        _THP_USERS[0] += 1
+    try:
+        yield
+    finally:
+        with _THP_LOCK:
+            _THP_USERS[0] -= 1
+            if _THP_USERS[0] == 0:
+                setter(bool(_THP_USERS[1]))
 
 
 def prepare(
@@ -148,13 +374,15 @@ def prepare(
     *,
     quality: str = "balanced",
     shading: bool = False,
-    dtype: str = "float16",
+    dtype: str = "auto",
     background=None,
     adaptive_db="auto",
     spacing=(1.0, 1.0, 1.0),
     progress=None,
+    out=None,
     units=None,
     bone=None,
+    _slab_bytes: int | None = None,
 ) -> Spectrum:
     """Transform a volume to the frequency domain once, for rendering any number of views.
 
@@ -162,13 +390,20 @@ def prepare(
     ----------
     volume : array (z, y, x)
         Any real dtype (bool, integers, float32, float64); at least 2 voxels per axis, finite.
+        A numpy array, an ``np.memmap`` / ``.npy`` opened with ``mmap_mode="r"``, a zarr or dask
+        array, or anything with ``.shape``, ``.dtype`` and slicing: it is read slab by slab.
     quality : "fast" | "balanced" | "high"
         The (zero padding, filter width) pair, see :data:`fvr_numba.filters.PRESETS`.
     shading : bool
         Also prepare the |grad f| spectrum needed by ``lights=`` (doubles the memory).
-    dtype : "float16" | "float32"
-        Storage of the Hartley spectrum.  float16 (the paper's 16-bit format) is scaled by a
-        power of two so nothing overflows.
+    dtype : "auto" | "float16" | "float32"
+        Storage of the Hartley spectrum.  float16 (the paper's 16-bit format, 2 bytes per padded
+        voxel) is scaled by a power of two so nothing overflows; its rounding error grows with
+        content near the box's faces and corners (where the premultiplier 1/h is large).
+        "auto" (default) predicts that error before encoding (C 2^-11 ||f/h|| rms(h) / ||f||)
+        and stores float32 where it would come within 3 dB of the preset's accuracy
+        (:data:`fvr_numba.filters.BOUND_DB`); the choice and the prediction are in
+        ``spec.info["storage"]``.  An explicit "float16" or "float32" is honoured.
     background : None | "edge" | number
         Treat the volume as f - b, so a constant background (CT air) projects to zero.
         "edge" takes b as the median of the six faces.  Default None: f as given.
@@ -181,16 +416,39 @@ def prepare(
         spectrum samples whose removal from the large filter keeps the bound below it are
         marked for the 1x1x1 filter.  None disables adaptive filtering.
     progress : callable(fraction, stage) or None
-        Called with a fraction in [0, 1] and a stage name ("transform", "marks", "gradient",
+        Called with a fraction in [0, 1] and a stage name ("transform", "gradient", "marks",
         "encode", "done") as the work proceeds (from the calling thread).
+    out : path or None
+        Write the spectrum file there (the format of :meth:`Spectrum.save`, CRCs included;
+        atomically: a temporary file beside it, renamed at the end, removed on failure) and
+        return it memory-mapped, so the spectrum need not fit in RAM.  Intermediates then go to
+        unlinked temporary files in the same folder.
     units : None | "hu"
         "hu": the volume holds CT numbers and is prepared for DRRs (``render(drr=True)``): the
         spectrum is that of max(HU + 1000, 0), ``bone=(threshold_hu, scale)`` optionally
-        steepening it above the threshold; see :mod:`fvr_numba.drr`.  Recorded in ``info``.
+        steepening it above the threshold (a pointwise map applied slab by slab as the volume
+        is read); see :mod:`fvr_numba.drr`.  Recorded in ``info``.
+    bone : None | (float, float)
+        With ``units="hu"``: each HU above the threshold counts ``scale`` times.
+
+    Memory: see :func:`estimate` (measured 1.9 GB peak RSS for a 512 x 512 x 600 volume with
+    ``out``, 2.4 GB without; 1.4 GB for 1024^3 with ``out``).  Raises MemoryError before allocating
+    when the in-RAM spectrum or intermediates cannot fit, ValueError for volumes whose line
+    integrals float32 cannot represent.
 
     Returns a :class:`Spectrum`.
     """
-    arr = check_volume(volume)
+    with _no_hugepages():
+        return _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes,
+                        units, bone)
+
+
+def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes,
+             units=None, bone=None):
+    t_start = time.perf_counter()
+    if units is not None or bone is not None:  # CT numbers -> HU + 1000 for DRRs, read lazily (fvr_numba.drr)
+        volume, background = drr.prepare_volume(volume, units, bone, background)
+    src = VolumeSource(volume)
     if not isinstance(quality, str):
         raise TypeError(f"quality must be a string, got {quality!r}")
     flt = filters.make_filter(quality)
@@ -198,6 +456,7 @@ def prepare(
         raise ValueError(f"dtype must be one of {_STORAGE}, got {dtype!r}")
     if not isinstance(shading, (bool, np.bool_)):
         raise TypeError(f"shading must be True or False, got {shading!r}")
+    shading = bool(shading)
     if isinstance(adaptive_db, str):
         if adaptive_db != "auto":
             raise ValueError(f"adaptive_db must be 'auto', a number of dB (< 0) or None, got {adaptive_db!r}")
@@ -209,75 +468,416 @@ def prepare(
     sp = check_spacing(spacing)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be callable or None, got {progress!r}")
-    if units is not None or bone is not None:  # CT numbers -> HU + 1000 for DRRs (fvr_numba.drr)
-        arr, background = drr.prepare_volume(arr, units, bone, background)
-    offset = background_value(arr, background)
-    steps = 4.0 if shading else 2.0
+    bg = _check_background(background)
+    out_path = None if out is None else Path(out)
+    if out_path is not None and not out_path.parent.is_dir():
+        raise ValueError(f"out: folder {str(out_path.parent)!r} does not exist")
+    adaptive = tol_db is not None
+    plan = _Plan(src.shape, quality, shading, "float32" if dtype == "float32" else "float16", adaptive,
+                 _slab_bytes or SLAB_BYTES, out_path, src.dtype.itemsize)
+    _check_room(plan, out_path)
 
-    def report(done, stage):
+    def report(frac, stage):
         if progress is not None:
-            progress(min(1.0, done / steps), stage)
+            progress(min(1.0, max(0.0, frac)), stage)
 
-    vol32 = np.ascontiguousarray(arr, dtype=np.float32)
-    padded = tuple(_padded_len(n, flt.sigma) for n in arr.shape)
-    radius = flt.width // 2  # taps of a sample lie within w//2 of its nearest voxel
-    f_energy = float(np.sum((vol32.astype(np.float64) - offset) ** 2))
-    gm = None
-    c_small = 1.0
-    if shading or tol_db is not None:
-        # |grad f|: the shading spectrum's volume, and where the weak (high-frequency) part of
-        # the spectrum lives in space, which sets the 1x1x1 filter's weight
-        gm = np.empty_like(vol32)
-        with parallel_section():
-            K._grad_magnitude(vol32, *map(float, sp), gm)
-        if tol_db is not None:
-            c_small = filters.small_weight(np.square(gm), padded, flt)
-        if not shading:
-            gm = None
-    hd = filters.hd_max_3d(arr.shape, padded, flt, c_small)
     report(0.0, "transform")
-    H = _transform(vol32, offset, padded, flt)
-    report(0.6, "marks")
-    marks, thr = _marks(H, f_energy, tol_db, hd, radius)
-    info = {"hd_max": hd, "threshold": thr, "small_weight": c_small}
-    if units is not None:
-        info.update(drr.spectrum_info(units, bone))
-    Hg = None
-    if shading:
-        report(1.0, "gradient")
-        g_energy = float(np.sum(gm.astype(np.float64) ** 2))
-        Hg = _transform(gm, 0.0, padded, flt)
-        del gm
-        report(2.6, "marks")
-        marks_g, thr_g = _marks(Hg, g_energy, tol_db, hd, radius)
-        # one decision per sample serves both spectra: a voxel is marked only if weak in both
-        np.minimum(marks, marks_g, out=marks)
-        info["grad"] = {"threshold": thr_g}
-        del marks_g
-    info["marked_fraction"] = float(marks.mean())
-    report(steps - 0.4, "encode")
-    bits, scale, thr_stored = _encode(H, marks, thr, dtype)
-    halo = layout.halo_for(flt.width)
-    bits = layout.to_rows(bits, halo)
-    info["threshold_stored"] = thr_stored
-    del H
-    grad, grad_scale = (None, 1.0)
-    if Hg is not None:
-        grad, grad_scale, _ = _encode(Hg, None, 0.0, dtype)
-        grad = layout.to_rows(grad, halo)
-    report(steps, "done")
-    return Spectrum(
-        shape=tuple(int(n) for n in arr.shape),
-        padded=padded,
-        filter=flt,
-        quality=quality,
-        storage=dtype,
-        data=bits,
-        scale=scale,
-        grad=grad,
-        grad_scale=grad_scale,
-        background=offset,
-        adaptive_db=tol_db,
-        spacing=sp,
-        info=info,
-    )
+    # ---------------------------------------------------------------- pass 0: range and background
+    nz, ny, nx = plan.shape
+    need_scan = src.is_float or bg == "edge"
+    if need_scan:
+        sc = _scan(src, bg == "edge", plan.sz1)
+        lo, hi = sc.lo, sc.hi
+        offset = float(np.median(sc.faces)) if bg == "edge" else (0.0 if bg is None else bg)
+    else:
+        lo, hi = _dtype_range(src.dtype)
+        offset = 0.0 if bg is None else bg
+    M = max(hi - offset, offset - lo, 0.0)  # max |f - b| (a bound for integer input)
+    if M * min(sp) > _FLT_MAX:
+        # a ray through the largest voxel along its shortest side already integrates beyond float32
+        raise ValueError(
+            f"volume values up to |f - b| = {M:.3g} give line integrals of at least {M * min(sp):.3g} (value x "
+            f"length), beyond float32's range (3.4e38) in which images are computed; scale the volume down")
+    diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(plan.shape, sp)))
+    if 0 < M and M * diag < 2.0**-149:
+        raise ValueError(
+            f"volume values up to |f - b| = {M:.3g} give line integrals below {M * diag:.3g}, under float32's "
+            f"smallest value (1.4e-45) in which images are computed (every pixel would be 0); scale the volume up")
+    e = math.frexp(M)[1] if M > 0 else 0
+    norm = math.ldexp(1.0, -e)  # g = (f - b) * norm has max |g| in [0.5, 1)
+    # f - b: after the float32 conversion (as before, exact for the dtypes float32 holds), or
+    # before it for those it does not (64-bit floats, 32/64-bit integers), so that a large b
+    # cannot swallow the variation
+    pre = (src.dtype.kind == "f" and src.dtype.itemsize > 4) or (src.dtype.kind in "iu" and src.dtype.itemsize >= 4)
+    b_sub = offset if pre else 0.0
+    off_n = (offset - b_sub) * norm
+    # |grad g| <= 2 sqrt(3) / min(spacing): normalised too where the spacing would overflow it
+    gb = 2.0 * math.sqrt(3.0) / min(sp)
+    eg = 0 if 2.0**-60 < gb < 2.0**60 else math.frexp(gb)[1]
+    gnorm = math.ldexp(1.0, -eg)
+    # render computes in units of 2^k when the physical values are far from 1 (rendering._execute)
+    F = float(np.prod(sp)) / min(sp) ** 2
+    k_exp = 0 if (M == 0 or 2.0**-40 <= M * F <= 2.0**40) else math.frexp(M * F)[1]
+
+    Nz, Ny, Nx = plan.padded
+    Nh = plan.Nh
+    r = plan.radius
+    need_g = shading or adaptive
+    pz = filters.premultiplier(nz, Nz, flt)
+    py = filters.premultiplier(ny, Ny, flt)
+    px = filters.premultiplier(nx, Nx, flt)
+    rz, ry, rx = [np.sinc((np.arange(n, dtype=np.float64) - n // 2) / N) / filters.phi_hat((np.arange(n) - n // 2) / N, flt)
+                  for n, N in zip(plan.shape, plan.padded)]
+    tmpdir = (str(out_path.parent) if out_path is not None else _default_tmp()) if plan.temp_on_disk else None
+    t1dir = tmpdir if plan.t1_on_disk else None
+    t2dir = tmpdir if plan.t2_on_disk else None
+    specs = [_Spec1("data")] + ([_Spec1("grad")] if shading else [])
+    sink = None
+    pool = _Pool()
+    try:
+        for s in specs:
+            s.t1 = BlockStore(nz, ny, [w for _, w in plan.bands], np.complex64, t1dir)
+        # ------------------------------------------------------------ pass 1: z-slabs, rfft over x
+        sums = np.zeros((nz, 4))
+        sz1 = plan.sz1
+        for z0 in range(0, nz, sz1):
+            z1 = min(nz, z0 + sz1)
+            r0, r1 = (max(0, z0 - 1), min(nz, z1 + 1)) if need_g else (z0, z1)
+            a = src.read(r0, r1)
+            x = pool.get("x", a.shape, np.float32)
+            with parallel_section():
+                K._to_f32(a, b_sub, norm, x)
+            del a
+            src.release(r0, r1)
+            l0 = z0 - r0
+            m = z1 - z0
+            gm = pool.get("gm", (m, ny, nx), np.float32) if need_g else x[:0]
+            with parallel_section():
+                if need_g:
+                    K._grad_slab(x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), gnorm, gm)
+                K._slab_sums(x, l0, off_n, gm, need_g, rz[z0:z1], ry, rx, sums[z0:z1])
+            for s, vol, off, ll in ((specs[0], x, off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()):
+                buf = pool.get("embed", (m, ny, Nx), np.float32)
+                with parallel_section():
+                    K._embed_x(vol, ll, z0, off, pz, py, px, buf)
+                G1 = sfft.rfft(buf, axis=-1, workers=_WORKERS)
+                del buf
+                if z0 == 0 and m == nz and s.t1.in_ram:
+                    s.t1.arr = G1  # one slab: the rfft's own output is T1
+                else:
+                    s.t1.write_all(z0, G1)
+                del G1
+            del x, gm
+            report(0.3 * z1 / nz, "transform")
+        t_pass = {"pass0_1": time.perf_counter() - t_start}
+        pool.bufs.clear()  # (each pass's buffers go: retained, they added ~0.7 GB at 600 x 512 x 512)
+        specs[0].energy = float(sums[:, 0].sum())
+        if shading:
+            specs[1].energy = float(sums[:, 1].sum())
+        c_small = 1.0
+        if adaptive:
+            s1, s2 = float(sums[:, 2].sum()), float(sums[:, 3].sum())
+            c_small = s1 / s2 if s2 > 0 else 1.0
+        hd = filters.hd_max_3d(plan.shape, plan.padded, flt, c_small)
+        # ------------------------------------------------------------ pass 2: bands, FFT z and y
+        ccx = Nx // 2
+        cols = []
+        for a_, w_ in plan.bands:
+            wp = max(0, min(a_ + w_, Nx - ccx) - a_)
+            hi_m, lo_m = min(a_ + w_ - 1, ccx), max(a_, 1)
+            wn = max(0, hi_m - lo_m + 1)
+            cols.append((ccx + a_, wp, ccx - hi_m, wn))
+        col_list = []
+        for ixp, wp, ixn, wn in cols:
+            if wp:
+                col_list.append((ixp, wp))
+            if wn:
+                col_list.append((ixn, wn))
+        cy, cz = ny // 2, nz // 2
+        for si, s in enumerate(specs):
+            stage = "transform" if si == 0 else "gradient"
+            report(0.3 + 0.3 * si / len(specs), stage)
+            s.hs = ColumnStore(plan.padded, col_list, np.float32, t2dir)
+            ci = 0
+            for j, (a_, w_) in enumerate(plan.bands):
+                with _tick("p2 zpad"):
+                    zb = pool.get("zb", (Nz, ny, w_), np.complex64)
+                    zb[nz - cz:Nz - cz] = 0
+                    if s.t1.in_ram:
+                        blk = s.t1.read(j, 0, nz)
+                        zb[Nz - cz:] = blk[:cz]
+                        zb[:nz - cz] = blk[cz:]
+                        del blk
+                    else:  # read straight into the padded buffer's two runs of planes
+                        s.t1.read(j, 0, cz, zb[Nz - cz:])
+                        s.t1.read(j, cz, nz, zb[:nz - cz])
+                    s.t1.drop(j)
+                with _tick("p2 fft z"):
+                    zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
+                with _tick("p2 ypad"):
+                    yb = pool.get("yb", (Nz, Ny, w_), np.complex64)
+                    yb[:, ny - cy:Ny - cy] = 0
+                    yb[:, Ny - cy:] = zb[:, :cy]
+                    yb[:, :ny - cy] = zb[:, cy:]
+                    del zb
+                with _tick("p2 fft y"):
+                    G = sfft.fft(yb, axis=1, overwrite_x=True, workers=_WORKERS)
+                    del yb
+                ixp, wp, ixn, wn = cols[j]
+                if s.hs.arr is not None:  # in RAM: straight into the store's columns
+                    pos, neg = s.hs.arr[:, :, ixp:ixp + wp], s.hs.arr[:, :, ixn:ixn + wn]
+                else:
+                    pos = pool.get("pos", (Nz, Ny, wp), np.float32)
+                    neg = pool.get("neg", (Nz, Ny, wn), np.float32)
+                ext = np.zeros((Nz, 3))
+                with parallel_section(), _tick("p2 hartley"):
+                    K._hartley_band(G, a_, Nx, ccx, pos, ixn, neg, adaptive, ext)
+                del G
+                s.hmax = max(s.hmax, float(ext[:, 0].max()))
+                s.h2 += float(ext[:, 2].sum())
+                s.emax = max(s.emax, float(ext[:, 1].max()))
+                with _tick("p2 store"):
+                    for arr_h, w in ((pos, wp), (neg, wn)):
+                        if w:
+                            if s.hs.arr is None:
+                                s.hs.write(ci, arr_h)
+                            ci += 1
+                del pos, neg
+                report(0.3 + 0.3 * (si + (j + 1) / len(plan.bands)) / len(specs), stage)
+            s.t1.close()
+            s.t1 = None
+        t_pass["pass2"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
+        # ------------------------------------------------------------ pass 3: thresholds
+        N3 = float(Nz * Ny * Nx)
+        if adaptive:
+            report(0.6, "marks")
+            for si, s in enumerate(specs):
+                budget = (10.0 ** (tol_db / 20.0)) ** 2 * s.energy * N3 / max(hd, 1e-12) ** 2
+                if s.emax <= 0.0:
+                    s.thr, s.ones = 0.0, True
+                    continue
+                hi_l = math.log2(s.emax) + 1.0
+                lo_l = hi_l - 160.0
+                step = (hi_l - lo_l) / _NBINS
+                acc = np.zeros((Nz, _NBINS))
+                for z0 in range(0, Nz, plan.sz3):
+                    z1 = min(Nz, z0 + plan.sz3)
+                    m = z1 - z0
+                    with _tick("p3 energy"):
+                        E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
+                    with parallel_section(), _tick("p3 opening+hist"):
+                        K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, acc, z0, _chunks(m))
+                    del E
+                    report(0.6 + 0.2 * (si + z1 / Nz) / len(specs), "marks")
+                energy = acc.sum(axis=0)
+                cum = np.cumsum(energy)
+                ok = np.nonzero(cum <= budget)[0]
+                s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
+        t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
+        # ------------------------------------------------------------ storage
+        rms_h = filters.rms_response(plan.padded, flt)
+        preds = []
+        for s in specs:
+            if s.energy > 0 and s.h2 > 0:
+                preds.append(_F16_C * 2.0**-11 * math.sqrt(s.h2 / N3) * rms_h / math.sqrt(s.energy))
+        pred_db = 20.0 * math.log10(max(preds)) if preds else -math.inf
+        bound = filters.BOUND_DB.get(quality, -40.0)
+        storage = dtype
+        if dtype == "auto":
+            storage = "float16" if pred_db <= bound - _F16_MARGIN_DB else "float32"
+        if storage != plan.storage:
+            plan = _Plan(src.shape, quality, shading, storage, adaptive, plan.slab_bytes, out_path, src.dtype.itemsize)
+            _check_room(plan, out_path)
+        arrays = {s.name: (np.uint16 if storage == "float16" else np.uint32, plan.spec_len) for s in specs}
+        # ------------------------------------------------------------ pass 4: encode
+        report(0.8, "encode")
+        sink = SpectrumSink(arrays, out_path)
+        scales = []
+        for s in specs:
+            if storage == "float16":
+                gn = gnorm if s.name == "grad" else 1.0
+                scales.append(2.0 ** math.floor(math.log2(_F16_TARGET / s.hmax)) if s.hmax > 0 else 1.0 / (norm * gn))
+            else:  # physical units where they are safe (then bit-identical to no normalisation)
+                scales.append(1.0 / (norm * (gnorm if s.name == "grad" else 1.0)) if k_exp == 0 else 1.0)
+        sd = specs[0]
+        thr_s = sd.thr * scales[0] ** 2
+        thr_stored = thr_s * _GUARD * _GUARD
+        marked = 0
+        halo = plan.halo
+        live = [s for s in specs if not s.ones]  # a zero spectrum marks everything (as before)
+        for z0 in range(0, Nz, plan.sz3):
+            z1 = min(Nz, z0 + plan.sz3)
+            m = z1 - z0
+            planes = range(z0, z1)
+            mk = None
+            E0 = None
+            if adaptive:
+                mk = pool.get("mk", (m, Ny, Nx), np.uint8)
+                if not live:
+                    mk[:] = 1
+                    cnt = m * Ny * Nx
+                else:
+                    with _tick("p4 energy"):
+                        Es = [_energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)]
+                    if sd in live:
+                        E0 = Es[0]
+                    with parallel_section(), _tick("p4 marks"):
+                        cnt = int(K._dilate_marks(Es[0], r, live[0].thr, Es[-1], live[-1].thr, len(Es) > 1, mk,
+                                                  _chunks(m)).sum())
+                    del Es
+                marked += cnt
+                if E0 is None:
+                    E0 = _energy(sd.hs, range(z0 - r, z1 + r), plan.padded, pool, "E0")
+            for si, s in enumerate(specs):
+                Hs = s.hs.view(z0, z1)
+                if Hs is None:
+                    Hs = s.hs.read_planes(planes, pool.get("H", (m, Ny, Nx), np.float32))
+                direct = sink.slot(s.name, m * Ny * plan.stride)
+                rows = (direct.reshape(m, Ny, plan.stride) if direct is not None
+                        else pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0]))
+                with parallel_section(), _tick("p4 encode"):
+                    if storage == "float16":
+                        if si == 0 and adaptive:
+                            K._encode16_rows(Hs, scales[si], E0, r, mk, True, thr_s, thr_stored, halo, rows)
+                        else:
+                            K._encode16_rows(Hs, scales[si], Hs, 0, _NOMARKS, False, 0.0, 0.0, halo, rows)
+                    else:
+                        mode = (1 if adaptive else 2) if si == 0 else 0
+                        K._encode32_rows(Hs, scales[si], mk if mk is not None else _NOMARKS, mode, halo, rows)
+                if direct is None:
+                    sink.write(s.name, rows)
+                del Hs, rows, direct
+            del mk, E0
+            report(0.8 + 0.2 * z1 / Nz, "encode")
+        pool = None
+        for s in specs:
+            sink.write(s.name, np.zeros(layout.LANES, arrays[s.name][0]))
+            if s.hs is not None:
+                s.hs.close()
+        info = {"hd_max": hd, "threshold": math.ldexp(sd.thr, 2 * e), "small_weight": c_small}
+        if shading:
+            info["grad"] = {"threshold": math.ldexp(specs[1].thr, 2 * (e + eg))}
+        info["marked_fraction"] = (marked / N3) if adaptive else 0.0
+        if units is not None:
+            info.update(drr.spectrum_info(units, bone))
+        info["threshold_stored"] = thr_stored
+        info["storage"] = {"requested": dtype, "stored": storage, "bound_db": bound,
+                           "float16_predicted_db": round(pred_db, 2) if preds else None}
+        if k_exp:
+            info["exponent"] = int(k_exp)
+        t_pass["pass4"] = time.perf_counter() - t_start - sum(t_pass.values())
+        info["prepare"] = {"seconds": round(time.perf_counter() - t_start, 3), "temp_on_disk": bool(plan.temp_on_disk),
+                           "slab_bytes": plan.slab_bytes, "pass_seconds": {k: round(v, 3) for k, v in t_pass.items()}}
+        if _TRACE is not None:
+            info["prepare"]["trace"] = {k: round(v, 4) for k, v in _TRACE.items()}
+        spec = Spectrum(
+            shape=plan.shape,
+            padded=plan.padded,
+            filter=flt,
+            quality=quality,
+            storage=storage,
+            data=None,
+            scale=scales[0] * norm,
+            grad=None,
+            grad_scale=(scales[1] * norm * gnorm) if shading else 1.0,
+            background=offset,
+            adaptive_db=tol_db,
+            spacing=sp,
+            info=info,
+        )
+        arrs = sink.finish(spec._header())
+        sink = None
+        spec.data = arrs["data"]
+        spec.grad = arrs.get("grad")
+    except BaseException:
+        if sink is not None:
+            sink.abort()
+        raise
+    finally:
+        for s in specs:
+            for st in (s.t1, s.hs):
+                if st is not None:
+                    st.close()
+    report(1.0, "done")
+    return spec
+
+
+_NOMARKS = np.zeros((1, 1, 1), np.uint8)
+
+
+class _Pool:
+    """Slab buffers reused from slab to slab and from pass to pass (each pass names its buffers
+    after shared slots): fresh pages cost a fault on first touch, slow on this kind of machine."""
+
+    SLOTS = {"x": 1, "zb": 1, "E0": 1, "gm": 2, "yb": 2, "Ha": 2, "embed": 3, "pos": 3, "Hm": 3,
+             "neg": 4, "E1": 4, "mk": 5, "H": 6, "rows": 7}
+
+    def __init__(self):
+        self.bufs = {}
+
+    def get(self, name, shape, dtype) -> np.ndarray:
+        dt = np.dtype(dtype)
+        key = self.SLOTS.get(name, name)
+        n = int(np.prod(shape)) * dt.itemsize
+        b = self.bufs.get(key)
+        if b is None or b.size < n:
+            self.bufs.pop(key, None)
+            b = np.empty(max(n, 1), np.uint8)
+            self.bufs[key] = b
+        return b[:n].view(dt).reshape(shape)
+
+
+def _chunks(m: int) -> int:
+    """Chunks of output planes for the fused rank-filter kernels (each recomputes 2r-4r planes)."""
+    import numba
+
+    return max(1, min(m, numba.get_num_threads()))
+
+
+def _energy(hs: ColumnStore, planes, padded, pool: _Pool, name: str) -> np.ndarray:
+    """The pair energies e = (H(k)^2 + H(-k)^2) / 2 of ``planes`` (indices modulo Nz), from H and
+    its mirrored planes (2 cz - iz): read in place when the store is in RAM, else read back."""
+    Nz, Ny, Nx = padded
+    planes = [int(p) for p in planes]
+    cz = Nz // 2
+    mirror = [2 * cz - p for p in planes]
+    E = pool.get(name, (len(planes), Ny, Nx), np.float32)
+    if hs.arr is not None:
+        ia = np.array([p % Nz for p in planes], np.int64)
+        im = np.array([p % Nz for p in mirror], np.int64)
+        Hs = Ms = hs.arr
+    else:
+        Hs = hs.read_planes(planes, pool.get("Ha", (len(planes), Ny, Nx), np.float32))
+        Ms = hs.read_planes(mirror, pool.get("Hm", (len(planes), Ny, Nx), np.float32))
+        ia = im = np.arange(len(planes), dtype=np.int64)
+    with parallel_section():
+        K._pair_energy_planes(Hs, ia, Ms, im, E)
+    return E
+
+
+def _default_tmp() -> str:
+    import tempfile
+
+    return tempfile.gettempdir()
+
+
+def _check_room(plan: _Plan, out_path) -> None:
+    """MemoryError / OSError before allocating when the run cannot fit."""
+    avail = _available_bytes()
+    if avail is not None and plan.peak_bytes > avail:
+        hint = "" if out_path is not None else "; pass out=PATH to write the spectrum to a file instead"
+        raise MemoryError(
+            f"preparing a {plan.shape} volume needs about {plan.peak_bytes / 2**30:.1f} GiB of memory, "
+            f"{avail / 2**30:.1f} GiB available{hint}")
+    if plan.temp_on_disk or out_path is not None:
+        import shutil
+
+        d = out_path.parent if out_path is not None else Path(_default_tmp())
+        need = (plan.temp_bytes if plan.temp_on_disk else 0) + (plan.spec_bytes if out_path is not None else 0)
+        free = shutil.disk_usage(d).free
+        if need > free:
+            raise MemoryError(
+                f"preparing a {plan.shape} volume needs about {need / 2**30:.1f} GiB of disk in {str(d)!r}, "
+                f"{free / 2**30:.1f} GiB free")
