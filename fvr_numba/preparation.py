@@ -436,7 +436,18 @@ def prepare(
     when the in-RAM spectrum or intermediates cannot fit, ValueError for volumes whose line
     integrals float32 cannot represent.
 
-    Returns a :class:`Spectrum`.
+    Returns
+    -------
+    Spectrum
+        The prepared spectrum (memory-mapped from ``out`` when given).
+
+    Raises
+    ------
+    TypeError, ValueError
+        A parameter of the wrong type or value (named), a volume that is not 3D, finite and real,
+        or whose line integrals float32 cannot represent.
+    MemoryError
+        The in-RAM spectrum or intermediates cannot fit (raised before allocating).
     """
     with _no_hugepages():
         return _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes,

@@ -45,7 +45,22 @@ def sine_frequency(c: float, R: float) -> float:
 
 
 def default_size(shape, pixel_size: float = 1.0, spacing=(1.0, 1.0, 1.0)) -> tuple[int, int]:
-    """The volume's (physical) diagonal extent in pixels: no view of it is cut off."""
+    """The volume's (physical) diagonal extent in pixels: no view of it is cut off.
+
+    Parameters
+    ----------
+    shape : (nz, ny, nx)
+        The volume's shape.
+    pixel_size : float
+        Length per pixel, in the units of ``spacing``.
+    spacing : (dz, dy, dx)
+        The voxel spacing.
+
+    Returns
+    -------
+    (int, int)
+        (rows, columns), both ceil(diagonal / pixel_size).
+    """
     d = int(math.ceil(math.sqrt(sum((n * s) ** 2 for n, s in zip(shape, spacing))) / pixel_size))
     return d, d
 
@@ -175,7 +190,27 @@ def footprint_mask(spec: Spectrum, view=View(), size=None, *, pixel_size=None, c
                    preview: bool = False) -> np.ndarray:
     """Boolean (My, Mx) image of the pixels that ``render(..., clip=True)`` keeps: those whose
     centre lies within one voxel (or pixel, if larger) of the projection of the volume's box.
-    The same arguments as :func:`render` (a preview's mask has the preview's size)."""
+
+    Parameters
+    ----------
+    spec : Spectrum
+        The prepared volume (its shape and spacing give the box).
+    view : View or (3, 3) rotation
+        As for :func:`render`.
+    size : int or (int, int), optional
+        As for :func:`render`.
+    pixel_size : float, optional
+        As for :func:`render`.
+    center : (float, float), optional
+        As for :func:`render`.
+    preview : bool
+        The mask of a preview: its size and pixel size.
+
+    Returns
+    -------
+    numpy.ndarray
+        bool (My, Mx): True where ``render(..., clip=True)`` keeps the pixel.
+    """
     view, size, p, cen, _, _ = _check_common(spec, view, size, pixel_size, center, 0.0, "linear", None, None, preview)
     ones = np.ones((size[0], size[1], 1), dtype=np.float32)
     with parallel_section():
@@ -268,6 +303,56 @@ def render(
     ``mu_water`` per unit length of the spacing (default :data:`fvr_numba.drr.DEFAULT_MU_WATER`,
     water at 60 keV per mm); lights, ambient and depth cue are refused with it (see
     :mod:`fvr_numba.drr`).
+
+    Parameters
+    ----------
+    spec : Spectrum
+        From :func:`fvr_numba.prepare` (or :meth:`Spectrum.load`).
+    view : View or (3, 3) rotation
+        The view's orientation (``View(azimuth, elevation, roll)`` in degrees, or R itself).
+    size : int or (int, int), optional
+        Output (rows, columns); an int is square.  Default: the volume's diagonal at
+        ``pixel_size`` (:func:`default_size`).
+    pixel_size : float, optional
+        Length per pixel (default the smallest voxel spacing).
+    center : (float, float), optional
+        (cu, cv): the image window's centre in the image plane, in length units (a pan).
+    depth_cue : float
+        c in [0, 1], the weight lost from the nearest to the farthest point (0: none).
+    depth_cue_mode : {"linear", "sine"}
+        The cue's shape (above).
+    ambient : float, optional
+        The ambient term; with it (or ``lights``) the image is RGB.
+    lights : list of Light, optional
+        Hemispherical lights (at most :data:`fvr_numba.shading.MAX_LIGHTS`); need a spectrum
+        prepared with ``shading=True``.
+    preview : bool
+        The paper's preview: half the frequencies, half the pixels per axis.
+    adaptive : bool
+        Use the adaptive filter's marks (the 1x1x1 filter for marked samples); False: the large
+        filter everywhere.
+    stats : bool
+        Also return the Table 1 counts.
+    clip : bool
+        Zero the pixels outside the box's outline (above).
+    drr : bool
+        Return the transmitted fraction I/I0 (above).
+    mu_water : float, optional
+        With ``drr``: water's attenuation per unit length.
+
+    Returns
+    -------
+    numpy.ndarray or (numpy.ndarray, dict)
+        float32 (My, Mx) line integrals, (My, Mx, 3) with lights or ambient, I/I0 with ``drr``;
+        with ``stats=True`` also a dict of the filtering counts.
+
+    Raises
+    ------
+    TypeError
+        A parameter of the wrong type (named).
+    ValueError
+        A parameter out of range (named), lights on a spectrum without shading, a DRR on one
+        not of CT numbers, or line integrals beyond float32.
     """
     view, size, p, cen, c, lights = _check_common(
         spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview
@@ -389,6 +474,35 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
     may exceed it.  Returns ``out`` (or the new array).
 
     ``progress``: ``callable(done, total)``, called from the rendering threads after each view.
+
+    Parameters
+    ----------
+    spec : Spectrum
+        From :func:`fvr_numba.prepare`.
+    views : sequence of View, (N, 3) angles, (N, 3, 3) matrices, a pose file or a Rotation
+        The views (above).
+    size : int or (int, int), optional
+        As for :func:`render`.
+    threads : int, optional
+        Views rendered at once (above).
+    out : array-like, optional
+        Where the images go (above).
+    progress : callable(done, total), optional
+        Called after each view.
+    kernel_threads : int, optional
+        Numba threads per rendering thread (above).
+    **kw
+        :func:`render`'s options.
+
+    Returns
+    -------
+    numpy.ndarray or the given ``out``
+        (N, My, Mx) or (N, My, Mx, 3) float32.
+
+    Raises
+    ------
+    ValueError
+        As :func:`render`, for the first bad view or option, before anything is rendered.
     """
     import threading
 

@@ -155,3 +155,20 @@ def test_no_test_module_imports_another_and_bench_imports_no_test():
                         if n == "tests" or n.startswith(("tests.", "test_", "conftest"))]
     assert not bad, bad
     assert not (root / "tests" / "__init__.py").exists()
+
+
+def test_public_api_has_numpydoc():
+    """Every public function of ``fvr_numba`` documents each parameter and what it returns."""
+    import inspect
+    import re
+
+    missing = []
+    for name in fvr_numba.__all__:
+        f = getattr(fvr_numba, name)
+        if not inspect.isfunction(f):
+            continue
+        doc = inspect.getdoc(f) or ""
+        missing += [f"{name}: {s}" for s in ("Parameters", "Returns") if f"\n{s}\n{'-' * len(s)}\n" not in doc]
+        missing += [f"{name}: parameter {p}" for p in inspect.signature(f).parameters
+                    if not p.startswith("_") and not re.search(rf"^\**{re.escape(p)}( :|$|,)", doc, re.M)]
+    assert not missing, missing
