@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .spectrum import _ALIGN, FORMAT_VERSION, MAGIC
+from .validate import as_array, check_volume_layout
 
 # ----------------------------------------------------------------------------- sources
 
@@ -36,30 +37,8 @@ class VolumeSource:
 
     def __init__(self, volume):
         lazy = not isinstance(volume, np.ndarray) and all(hasattr(volume, a) for a in ("shape", "dtype", "__getitem__"))
-        if isinstance(volume, np.ndarray) or lazy:
-            arr = volume
-        else:
-            try:
-                arr = np.asarray(volume)
-            except Exception as exc:  # pragma: no cover - numpy's own message is fine
-                raise TypeError(f"volume must be array-like, got {type(volume).__name__}") from exc
-        try:
-            dt = np.dtype(arr.dtype)
-        except TypeError:
-            raise TypeError(f"volume has non-numeric dtype {arr.dtype}") from None
-        if dt == object:
-            raise TypeError("volume has dtype object; expected a real numeric dtype (uint8 ... float64)")
-        if dt.kind == "c":
-            raise TypeError(f"volume has complex dtype {dt}; expected a real numeric dtype")
-        if not (np.issubdtype(dt, np.number) or dt == np.bool_):
-            raise TypeError(f"volume has non-numeric dtype {dt}")
-        shape = tuple(int(n) for n in arr.shape)
-        if len(shape) != 3:
-            raise ValueError(f"volume must be 3D (z, y, x), got {len(shape)}D with shape {shape}")
-        if int(np.prod(shape)) == 0:
-            raise ValueError(f"volume is empty (shape {shape})")
-        if min(shape) < 2:
-            raise ValueError(f"every volume dimension must be at least 2, got shape {shape}")
+        arr = volume if lazy else as_array(volume)
+        shape, dt = check_volume_layout(arr.shape, arr.dtype)
         self.arr = arr
         self.shape = shape
         self.dtype = dt

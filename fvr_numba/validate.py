@@ -11,27 +11,43 @@ from numbers import Real
 import numpy as np
 
 
+def check_volume_layout(shape, dtype) -> tuple[tuple[int, ...], np.dtype]:
+    """Check a volume's dtype (real numeric or bool) and shape (3D, at least 2 per axis) without
+    reading its values; returns (shape, dtype).  TypeError for the dtype, ValueError for the shape."""
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise TypeError(f"volume has non-numeric dtype {dtype}") from None
+    if dt == object:
+        raise TypeError("volume has dtype object; expected a real numeric dtype (uint8 ... float64)")
+    if dt.kind == "c":
+        raise TypeError(f"volume has complex dtype {dt}; expected a real numeric dtype")
+    if not (np.issubdtype(dt, np.number) or dt == np.bool_):
+        raise TypeError(f"volume has non-numeric dtype {dt}")
+    shape = tuple(int(n) for n in shape)
+    if len(shape) != 3:
+        raise ValueError(f"volume must be 3D (z, y, x), got {len(shape)}D with shape {shape}")
+    if int(np.prod(shape)) == 0:
+        raise ValueError(f"volume is empty (shape {shape})")
+    if min(shape) < 2:
+        raise ValueError(f"every volume dimension must be at least 2, got shape {shape}")
+    return shape, dt
+
+
+def as_array(volume) -> np.ndarray:
+    """``volume`` as an ndarray (TypeError naming its type when numpy cannot take it)."""
+    if isinstance(volume, np.ndarray):
+        return volume
+    try:
+        return np.asarray(volume)
+    except Exception as exc:  # pragma: no cover - numpy's own message is fine
+        raise TypeError(f"volume must be array-like, got {type(volume).__name__}") from exc
+
+
 def check_volume(volume) -> np.ndarray:
     """Return ``volume`` as an ndarray after checking that it is a finite, real, 3D array."""
-    if isinstance(volume, np.ndarray):
-        arr = volume
-    else:
-        try:
-            arr = np.asarray(volume)
-        except Exception as exc:  # pragma: no cover - numpy's own message is fine
-            raise TypeError(f"volume must be array-like, got {type(volume).__name__}") from exc
-    if arr.dtype == object:
-        raise TypeError("volume has dtype object; expected a real numeric dtype (uint8 ... float64)")
-    if np.iscomplexobj(arr):
-        raise TypeError(f"volume has complex dtype {arr.dtype}; expected a real numeric dtype")
-    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
-        raise TypeError(f"volume has non-numeric dtype {arr.dtype}")
-    if arr.ndim != 3:
-        raise ValueError(f"volume must be 3D (z, y, x), got {arr.ndim}D with shape {arr.shape}")
-    if arr.size == 0:
-        raise ValueError(f"volume is empty (shape {arr.shape})")
-    if min(arr.shape) < 2:
-        raise ValueError(f"every volume dimension must be at least 2, got shape {arr.shape}")
+    arr = as_array(volume)
+    check_volume_layout(arr.shape, arr.dtype)
     if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
         bad = "NaN" if np.isnan(arr).any() else "Inf"
         raise ValueError(f"volume contains {bad} values; replace them before preparing")
