@@ -93,7 +93,7 @@ def volume_path(key: str, quick: bool, out: Path) -> Path:
         return p
     if quick:
         sys.path.insert(0, str(common.ROOT))
-        from tests import phantoms
+        from fvr_numba.testing import phantoms
 
         src = (phantoms.ct_box((20, 22, 18), seed=3) + 1000.0)
     else:

@@ -12,9 +12,9 @@ import fvr_numba as fvr
 from fvr_numba import preparation as P
 from fvr_numba import streaming
 from fvr_numba.kernels import prep as K
-from tests import legacy_prepare as legacy
-from tests import phantoms
-from tests.reference import db, reference_projection
+from fvr_numba.testing import legacy_prepare as legacy
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.reference import db, reference_projection
 
 VIEWS = [fvr.View(30, 20, 10), fvr.View(-100, -40, 70)]
 BOUND = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
