@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
-def _env_float(name: str, default: float) -> float:
+def _env_float(name: str, default: float | None) -> float | None:
     raw = os.environ.get(name)
     if raw is None or raw.strip() == "":
         return default
@@ -32,18 +32,43 @@ def _default_data_dir() -> Path:
 
 @dataclass
 class Settings:
-    """Service limits; :meth:`from_env` reads the ``FVR_*`` environment variables."""
+    """Service limits; :meth:`from_env` reads the ``FVR_*`` environment variables.
+
+    ``memory_mb``, ``max_voxels`` and ``max_upload_mb`` left None are derived when the settings
+    are made (:mod:`fvr_numba.service.memory`): the budget from the machine's memory, the voxel
+    limit from the model of ``prepare`` and the budget, the upload limit from the voxel limit.
+    ``derived`` names the ones that were.
+    """
 
     data_dir: Path = field(default_factory=_default_data_dir)
-    max_upload_mb: float = 512.0
-    max_voxels: int = 1 << 26  # 67 M voxels, e.g. 512 x 512 x 256
-    cache_mb: float = 2048.0  # prepared spectra kept in memory
+    max_upload_mb: float | None = None  # None: derived (>= 2 GiB, memory.derived_max_upload_mb)
+    max_voxels: int | None = None  # None: derived from the budget (memory.derived_max_voxels)
+    memory_mb: float | None = None  # None: 75 % of the machine's memory (memory.default_memory_mb)
+    cache_mb: float = 2048.0  # prepared spectra kept mapped
     frame_cache_mb: float = 64.0  # encoded images (ETag cache)
     token: str | None = None
     demo: bool = True
     max_pending: int = 8  # uploads waiting for (or in) preparation; more is a 503
     render_threads: int = max(2, os.cpu_count() or 2)
     turntable_seconds: float = 60.0  # time limit of one turntable (FVR_TURNTABLE_SECONDS)
+    memory_wait_seconds: float = 600.0  # how long an upload's read may wait for room in the budget
+    derived: tuple = ()
+
+    def __post_init__(self):
+        from . import memory
+
+        derived = []
+        if self.memory_mb is None:
+            self.memory_mb = memory.default_memory_mb()
+            derived.append("memory_mb")
+        if self.max_voxels is None:
+            self.max_voxels = memory.derived_max_voxels(self.memory_bytes)
+            derived.append("max_voxels")
+        self.max_voxels = int(self.max_voxels)
+        if self.max_upload_mb is None:
+            self.max_upload_mb = memory.derived_max_upload_mb(self.max_voxels)
+            derived.append("max_upload_mb")
+        self.derived = tuple(derived)
 
     @classmethod
     def from_env(cls, **overrides) -> "Settings":
@@ -60,10 +85,12 @@ class Settings:
         Settings
             ValueError names a variable that is not a positive number.
         """
-        s = cls(
+        voxels = _env_float("FVR_MAX_VOXELS", None)
+        kw = dict(
             data_dir=Path(os.environ["FVR_DATA_DIR"]) if os.environ.get("FVR_DATA_DIR") else _default_data_dir(),
-            max_upload_mb=_env_float("FVR_MAX_UPLOAD_MB", cls.max_upload_mb),
-            max_voxels=int(_env_float("FVR_MAX_VOXELS", cls.max_voxels)),
+            max_upload_mb=_env_float("FVR_MAX_UPLOAD_MB", None),
+            max_voxels=None if voxels is None else int(voxels),
+            memory_mb=_env_float("FVR_MEMORY_MB", None),
             cache_mb=_env_float("FVR_CACHE_MB", cls.cache_mb),
             frame_cache_mb=_env_float("FVR_FRAME_CACHE_MB", cls.frame_cache_mb),
             token=os.environ.get("FVR_TOKEN") or None,
@@ -73,9 +100,25 @@ class Settings:
         )
         for k, v in overrides.items():
             if v is not None:
-                setattr(s, k, Path(v) if k == "data_dir" else v)
-        return s
+                kw[k] = Path(v) if k == "data_dir" else v
+        return cls(**kw)
 
     @property
     def max_upload_bytes(self) -> int:
         return int(self.max_upload_mb * (1 << 20))
+
+    @property
+    def memory_bytes(self) -> int:
+        return int(self.memory_mb * (1 << 20))
+
+    def source(self, name: str) -> str:
+        """Where a limit came from, for messages: ``FVR_MAX_VOXELS`` or how it was derived."""
+        from .memory import gb
+
+        env = {"max_voxels": "FVR_MAX_VOXELS", "max_upload_mb": "FVR_MAX_UPLOAD_MB", "memory_mb": "FVR_MEMORY_MB"}[name]
+        if name not in self.derived:
+            return env
+        return {"memory_mb": "75 % of this machine's memory; FVR_MEMORY_MB sets it",
+                "max_voxels": f"derived from the memory budget of {gb(self.memory_bytes)} by the preparation's "
+                              "model; FVR_MAX_VOXELS sets it",
+                "max_upload_mb": "the default; FVR_MAX_UPLOAD_MB sets it"}[name]

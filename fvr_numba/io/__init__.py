@@ -9,7 +9,8 @@ One module per format (:mod:`~fvr_numba.io.npy` for ``.npy``/``.npz``, :mod:`~fv
 :mod:`~fvr_numba.io.zarr`)
 over the shared plumbing of :mod:`~fvr_numba.io._common`; the format table in
 :mod:`~fvr_numba.io.formats` lists them and derives :func:`detect_format`,
-:func:`sniff_format` and :func:`read_volume` from its rows.  The error types live in
+:func:`sniff_format` and :func:`read_volume` from its rows; :func:`read_header` gives a file's
+shape and dtype from its header alone (:mod:`~fvr_numba.io.header`).  The error types live in
 :mod:`fvr_numba.errors` and the layout parsers in :mod:`fvr_numba.parsing`; this package
 re-exports both.
 
@@ -49,6 +50,7 @@ from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, SHEAR_TOL, name_label,
 from .demo import DEMO_PATH, load_demo
 from .dicom import DICOM_SPACING_TOL, DICOM_TILT_TOL, read_dicom_zip
 from .formats import FORMATS, detect_format, format_names, formats_markdown, read_volume, sniff_format
+from .header import HEADER_FORMATS, read_header
 from .mrc import read_mrc
 from .nifti import read_nifti
 from .npy import read_npy, read_npz
@@ -62,6 +64,7 @@ __all__ = [
     "parse_shape", "parse_dtype", "parse_spacing",
     "DEFAULT_MAX_VOXELS", "MAX_ZIP_ENTRIES", "SHEAR_TOL", "DICOM_SPACING_TOL", "DICOM_TILT_TOL",
     "FORMATS", "format_names", "formats_markdown", "detect_format", "sniff_format", "read_volume",
+    "read_header", "HEADER_FORMATS",
     "read_npy", "read_npz", "read_nrrd", "read_nrrd_stream", "read_raw", "read_nifti", "read_mrc",
     "read_dicom_zip", "read_stack", "read_tiff", "read_atlas", "read_zarr", "open_zip", "name_label",
     "DEMO_PATH", "load_demo",
