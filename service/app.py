@@ -131,4 +131,8 @@ def _ensure_demo(store: Store) -> None:
     rec = Record(id=vid, name=meta["name"], shape=list(vol.shape), dtype=meta["dtype"], format="npz",
                  spacing=list(meta["spacing"]), quality="balanced", shading=True, source="demo",
                  created=0.0)
-    store.submit(rec, vol, wait=True)
+    try:
+        store.submit(rec, vol, wait=True)
+    except StoreError as exc:  # e.g. a memory budget too small even for the demo
+        log.warning("demo volume not loaded: %s", exc)
+        store.demo_id = None

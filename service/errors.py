@@ -15,7 +15,7 @@ from pydantic import BaseModel
 import fvr_numba as fvr
 from fvr_numba import io as fio
 
-from .store import Busy, DiskFull, Failed, NotFound, NotReady
+from .store import Busy, DiskFull, Failed, InsufficientMemory, NotFound, NotReady
 
 log = logging.getLogger("fvr.service")
 
@@ -26,6 +26,7 @@ ERROR_STATUS: tuple[tuple[type, int], ...] = (
     (Failed, 409),
     (Busy, 503),
     (DiskFull, 507),
+    (InsufficientMemory, 507),
     (fio.UnsupportedFormatError, 415),
     (fio.VolumeTooLargeError, 413),
     (fio.VolumeError, 400),
@@ -49,6 +50,7 @@ ERROR_RESPONSES = {
         (404, "unknown volume"), (409, "volume still preparing, or failed"),
         (413, "upload or volume too large"), (415, "unsupported format or content type"),
         (422, "invalid parameters"), (503, "too many preparations pending"),
+        (507, "the preparation needs more memory than the budget, or more disk than is free"),
     )
 }
 

@@ -1,7 +1,25 @@
-"""The volume store: records, background preparation, a memory-bounded LRU of spectra, and
-their persistence in ``FVR_DATA_DIR`` (``<id>.fvr`` spectrum + ``<id>.json`` record).
+"""The volume store: records, background preparation within the memory budget, a bounded LRU
+of spectra, and their persistence in ``FVR_DATA_DIR`` (``<id>.fvr`` spectrum + ``<id>.json``
+record).
 
-Only content hashes are ever used as file names.  Crash safety:
+Only content hashes are ever used as file names.  Preparation:
+
+* an upload is admitted against the memory budget before it is read (:meth:`Store.admit`: its
+  header's voxels against the voxel limit, 413; the model's need against the budget and the
+  disk, 507) and while it is read its array is reserved in the ledger
+  (:class:`~fvr_numba.service.memory.MemoryLedger`);
+* :meth:`Store.submit` parks the volume as a ``.npy`` in the data directory's ``tmp/`` (so a
+  volume waiting for its turn holds no memory) and queues its preparation; preparations run one
+  at a time, each after reserving its predicted peak (it waits while reads hold the rest);
+* ``prepare(..., out=tmp/<id>.fvr)`` writes the spectrum file itself (nothing of it in RAM);
+  the file is named for its volume (``info.volume_id`` in its header), renamed to ``<id>.fvr``
+  and read back with every checksum verified before the record says ``ready``;
+* a volume with shading is prepared in two parts: the plain spectrum first (the record is
+  ``ready`` with ``parts: {"plain": true, "shading": false}``: plain views render), then the
+  spectrum with the gradient, which replaces the file atomically (``parts.shading`` true; lit
+  views answer 409 until then).  Frames cached from the plain spectrum are dropped at the swap.
+
+Crash safety:
 
 * a record (``<id>.json``, status ``preparing``) is written when an upload is accepted, and
   rewritten as ``ready`` only after its spectrum file has been written (temporary name, fsync,
@@ -9,11 +27,14 @@ Only content hashes are ever used as file names.  Crash safety:
 * the spectrum that is served is that verified file, memory-mapped: what a client sees before
   and after a restart is the same bytes, and spectra evicted from the LRU cost no anonymous
   memory when they come back;
-* on start, :meth:`Store.load_persisted` deletes leftover temporary files, reports a volume
-  whose preparation was interrupted as ``failed`` (or ``ready`` when its spectrum file had
-  been completed and verifies), and checks every stored spectrum's header and size, so a
-  truncated or foreign file is reported instead of served (bit flips inside the arrays are
-  caught by the checksums when the spectrum is first mapped).
+* on start, :meth:`Store.load_persisted` deletes leftover temporary files (``tmp/`` entirely:
+  uploads, parked volumes, spectra being written), reports a volume whose preparation was
+  interrupted as ``failed`` (or ``ready`` when its spectrum file had been completed and
+  verifies; a plain spectrum whose gradient part was interrupted stays ``ready`` with
+  ``shading_error`` saying so, and uploading the volume again prepares that part), and checks
+  every stored spectrum's header and size, so a truncated or foreign file is reported instead
+  of served (bit flips inside the arrays are caught by the checksums when the spectrum is
+  first mapped).
 """
 from __future__ import annotations
 
@@ -25,17 +46,24 @@ import logging
 import math
 import os
 import re
+import shutil
+import struct
 import threading
 import time
+import uuid
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from copy import deepcopy
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
 import fvr_numba as fvr
+from fvr_numba import io as fio
+from fvr_numba.spectrum import MAGIC
 
+from .memory import READ_COPIES, MemoryLedger, Need, Reservation, gb, volume_need
 from .settings import Settings
 
 log = logging.getLogger("fvr.service")
@@ -80,22 +108,59 @@ class Record:
     nbytes: int = 0
     created: float = field(default_factory=time.time)
     source: str = "upload"
-    prepare_seconds: float | None = None
+    prepare_seconds: float | None = None  # to the first (plain) view
     reoriented: str = ""  # what the reader did to put the file's axes onto LPS (io._canonical)
     frame: str | None = None  # "LPS" when the reader established the patient frame (meta["frame"])
+    # the spectra that are ready: "plain" (views without lights) and "shading" (with the gradient);
+    # empty in records from before the parts (then taken from the file)
+    parts: dict = field(default_factory=dict)
+    shading_progress: float | None = None  # 0..1 while the gradient part is prepared, then 1.0
+    shading_error: str | None = None  # why the gradient part is missing (the plain views still render)
+    shading_seconds: float | None = None
+    estimate: dict | None = None  # the model's prediction (memory.Need.public)
     # not serialised
     _t0: float = 0.0
     _estimate: float = 1.0
     _deleted: bool = False
     _done: float = 0.0  # prepare's own progress fraction (its progress callback)
+    _st0: float = 0.0  # ... and the same for the gradient part
+    _sestimate: float = 1.0
+    _sdone: float = 0.0
+    _position: object = None  # the store's queue position of this record (a callable)
+
+    def to_dict(self) -> dict:
+        """The serialised fields (copies)."""
+        return {f.name: deepcopy(getattr(self, f.name)) for f in fields(self) if not f.name.startswith("_")}
+
+    @property
+    def shading_pending(self) -> bool:
+        """Ready with the plain spectrum, the gradient part asked for and still to come."""
+        return (self.status == "ready" and self.shading and not self.parts.get("shading")
+                and self.shading_error is None)
+
+    @property
+    def incomplete(self) -> bool:
+        """Failed, or ready without the gradient part it asked for and none coming: uploading
+        the volume again prepares what is missing."""
+        return self.status == "failed" or (self.status == "ready" and self.shading and not self.parts.get("shading")
+                                           and self.shading_error is not None)
 
     def public(self) -> dict:
-        d = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
+        d = self.to_dict()
         if self.status == "preparing" and self.stage in PREPARE_STAGES:
             # reading 0.1; prepare 0.1 -> 0.9 (its own progress, smoothed by the expected time
             # between its stages); saving 0.9
             frac = 1.0 - math.exp(-max(0.0, time.monotonic() - self._t0) / max(self._estimate, 1e-3))
             d["progress"] = round(0.1 + 0.8 * max(self._done, min(frac, 0.95)), 3)
+        if not d["parts"]:
+            d["parts"] = {"plain": self.status == "ready", "shading": self.status == "ready" and self.shading}
+        if self.shading_pending:
+            frac = 0.0
+            if self._st0:
+                frac = 1.0 - math.exp(-max(0.0, time.monotonic() - self._st0) / max(self._sestimate, 1e-3))
+                frac = max(self._sdone, min(frac, 0.95))
+            d["shading_progress"] = round(min(frac, 0.99), 3)
+        d["queue_position"] = self._position() if callable(self._position) else None
         d["default_size"] = list(fvr.default_size(self.shape, min(self.spacing), self.spacing))
         return d
 
@@ -222,7 +287,12 @@ class Busy(StoreError):
 
 
 class DiskFull(StoreError):
-    """The data directory cannot be written to (full, or not writable)."""
+    """The data directory cannot be written to (full, or not writable), or has no room for a
+    volume's preparation."""
+
+
+class InsufficientMemory(StoreError):
+    """Preparing the volume needs more memory than the whole budget (``FVR_MEMORY_MB``)."""
 
 
 def _atomic_write(path: Path, data: bytes, durable: bool = True) -> None:
@@ -240,7 +310,8 @@ def _atomic_write(path: Path, data: bytes, durable: bool = True) -> None:
             tmp.unlink()
 
 
-#: Temporary names of :func:`_atomic_write` and :meth:`fvr_numba.Spectrum.save` (``.NAME.tmp-…``).
+#: Temporary names of :func:`_atomic_write` and :meth:`fvr_numba.Spectrum.save` (``.NAME.tmp-…``);
+#: everything in the data directory's ``tmp/`` is temporary too.
 _TMP_RE = re.compile(r"^\.[0-9a-f]{24}\.(json|fvr)\.tmp-[0-9-]+$")
 
 try:
@@ -262,17 +333,60 @@ def release_memory() -> None:
 
 def _check_identity(spec, rec) -> None:
     """The spectrum file belongs to ``rec``: the id it names (files from before that field have
-    none), its shape and shading; raises :class:`fvr_numba.SpectrumFileError`."""
+    none), its shape, and no gradient unless asked for (a record with shading may be served its
+    plain part first); raises :class:`fvr_numba.SpectrumFileError`."""
     named = (spec.info or {}).get("volume_id")
     if named is not None and named != rec.id:
         raise fvr.SpectrumFileError(f"{rec.id}.fvr holds the spectrum of another volume ({named})")
-    if list(spec.shape) != list(rec.shape) or spec.shading != bool(rec.shading):
+    if list(spec.shape) != list(rec.shape) or (spec.shading and not rec.shading):
         raise fvr.SpectrumFileError(
             f"{rec.id}.fvr holds shape {list(spec.shape)} shading={spec.shading}, the record says "
             f"{list(rec.shape)} shading={bool(rec.shading)}")
 
 
+def name_spectrum_file(path: Path, vid: str) -> None:
+    """Write ``info.volume_id`` into the header of the spectrum file ``path`` (as ``prepare(out=)``
+    wrote it: the JSON header padded with blanks to its reserved room, which the id fits; the
+    arrays and their checksums are untouched), fsynced.  A file without that room is rewritten
+    by :meth:`fvr_numba.Spectrum.save` instead."""
+    with open(path, "r+b") as fh:
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise fvr.SpectrumFileError(f"{path.name}: not a fvr-numba spectrum file")
+        (hlen,) = struct.unpack("<Q", fh.read(8))
+        if hlen > 1 << 20:
+            raise fvr.SpectrumFileError(f"{path.name}: header too large")
+        header = json.loads(fh.read(hlen).decode())
+        header["info"] = dict(header.get("info") or {}, volume_id=vid)
+        text = json.dumps(header).encode()
+        if len(text) <= hlen:
+            fh.seek(len(MAGIC) + 8)
+            fh.write(text + b" " * (hlen - len(text)))  # JSON allows trailing blanks
+            fh.flush()
+            os.fsync(fh.fileno())
+            return
+    spec = fvr.Spectrum.load(path, mmap=True, verify=False)
+    spec.info = dict(spec.info or {}, volume_id=vid)
+    spec.save(path)
+
+
+@dataclass(eq=False)
+class _Job:
+    """One preparation waiting in (or running from) the store's queue.
+
+    ``kind``: ``"full"`` one prepare with the record's shading; ``"plain"`` the spectrum without
+    the gradient, which queues a ``"shading"`` job for the full one after it.  ``source`` is the
+    parked ``.npy`` (or, for ``submit(wait=True)``, the array itself)."""
+
+    rec: "Record"
+    kind: str
+    source: object
+    need: Need
+    parked: Path | None = None
+
+
 INTERRUPTED = "preparation was interrupted (the server stopped); upload the volume again"
+INTERRUPTED_SHADING = ("the shading spectrum's preparation was interrupted (the server stopped); upload the "
+                       "volume again to add it (views without lights render)")
 
 
 class Store:
@@ -289,7 +403,10 @@ class Store:
         self._lock = threading.RLock()
         self.spectra = LRU(int(settings.cache_mb * (1 << 20)))
         self.frames = LRU(int(settings.frame_cache_mb * (1 << 20)))
+        self.memory = MemoryLedger(settings.memory_bytes)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fvr-prepare")
+        self._waiting: list[_Job] = []  # queued, in order (the one preparing is not in it)
+        self._disk: dict[_Job, int] = {}  # disk promised to queued and running jobs
         self._load_locks: dict[str, threading.Lock] = {}
         self._files = threading.Lock()  # orders record/spectrum file changes (persist vs delete)
         self.demo_id: str | None = None
@@ -326,10 +443,12 @@ class Store:
             meta = self.dir / f"{vid}.json"
             try:
                 d = json.loads(meta.read_text())
-                fields = Record.__dataclass_fields__
-                rec = Record(**{k: v for k, v in d.items() if k in fields and not k.startswith("_")})
+                names = Record.__dataclass_fields__
+                rec = Record(**{k: v for k, v in d.items() if k in names and not k.startswith("_")})
                 if rec.id != vid:
                     raise ValueError(f"record names id {rec.id!r}")
+                if not isinstance(rec.parts, dict):
+                    raise ValueError("parts is not an object")
                 rec.public()  # types sane enough to be listed
             except (OSError, ValueError, TypeError, AttributeError, KeyError) as exc:
                 log.warning("skipping unreadable record %s: %s", meta.name, exc)
@@ -337,18 +456,23 @@ class Store:
                 continue
             if rec.status not in ("ready", "failed"):
                 # interrupted: ready after all if its spectrum file was completed and verifies
-                problem = self._check_spectrum_file(rec, verify=True)
+                problem, shaded = self._check_spectrum_file(rec, verify=True)
                 if problem is None:
                     rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
                     rec.nbytes = rec.nbytes or self._spectrum_nbytes(rec.id)
+                    self._set_parts(rec, shaded)
                     self._persist(rec)
                     report["recovered"] += 1
                 else:
                     self._mark_failed(rec, INTERRUPTED)
             elif rec.status == "ready":
-                problem = self._check_spectrum_file(rec, verify=False)
+                problem, shaded = self._check_spectrum_file(rec, verify=False)
                 if problem is not None:
                     self._mark_failed(rec, f"the stored spectrum is unreadable ({problem}); upload the volume again")
+                elif rec.parts != {"plain": True, "shading": shaded} or (rec.shading and not shaded
+                                                                          and rec.shading_error is None):
+                    self._set_parts(rec, shaded)
+                    self._persist(rec)
             with self._lock:
                 self.records[vid] = rec
             report["ready" if rec.status == "ready" else "failed"] += 1
@@ -357,20 +481,31 @@ class Store:
             log.warning("data directory %s: %s", self.dir, report)
         return report["ready"]
 
-    def _check_spectrum_file(self, rec: Record, verify: bool) -> str | None:
-        """None when ``<id>.fvr`` is a complete spectrum of ``rec``'s shape, else the problem."""
+    @staticmethod
+    def _set_parts(rec: Record, shaded: bool) -> None:
+        """The parts of a ready record from its file: a plain file of a record with shading is
+        its first part, whose gradient part this server will not finish (it was stopped)."""
+        rec.parts = {"plain": True, "shading": bool(shaded)}
+        if rec.shading and not shaded and rec.shading_error is None:
+            rec.shading_error, rec.shading_progress = INTERRUPTED_SHADING, None
+        elif shaded:
+            rec.shading_error, rec.shading_progress = None, 1.0
+
+    def _check_spectrum_file(self, rec: Record, verify: bool) -> tuple[str | None, bool]:
+        """(None, has the gradient) when ``<id>.fvr`` is a complete spectrum of ``rec``, else
+        (the problem, False)."""
         path = self.dir / f"{rec.id}.fvr"
         if not path.exists():
-            return "the spectrum file is missing"
+            return "the spectrum file is missing", False
         try:
             spec = fvr.Spectrum.load(path, mmap=True, verify=verify)
         except (fvr.SpectrumFileError, OSError, ValueError, KeyError, TypeError) as exc:
-            return str(exc)
+            return str(exc), False
         try:
             _check_identity(spec, rec)
         except fvr.SpectrumFileError as exc:
-            return str(exc)
-        return None
+            return str(exc), False
+        return None, spec.shading
 
     def _spectrum_nbytes(self, vid: str) -> int:
         try:
@@ -378,12 +513,17 @@ class Store:
         except (fvr.SpectrumFileError, OSError, ValueError):
             return 0
 
+    def _drop_frames(self, vid: str) -> None:
+        """Forget the cached views and turntables of ``vid`` (their keys hold it first or second)."""
+        self.frames.drop_where(lambda k: vid in k[:2])
+
     def _mark_failed(self, rec: Record, msg: str) -> None:
         """``rec`` failed: the reason is kept (and persisted, so it is still reported after a
         restart), its spectrum file is removed and nothing of it is served."""
         rec.status, rec.stage, rec.error = "failed", "failed", msg
+        rec.parts = {"plain": False, "shading": False}
         self.spectra.pop(rec.id)
-        self.frames.drop_where(lambda k: k[0] == rec.id)
+        self._drop_frames(rec.id)
         with self._files:
             if rec._deleted:
                 return
@@ -397,8 +537,7 @@ class Store:
                 log.warning("could not record the failure of %s: %s", rec.id, exc)
 
     def _persist(self, rec: Record, durable: bool = True) -> None:
-        d = {k: v for k, v in asdict(rec).items() if not k.startswith("_")}
-        _atomic_write(self.dir / f"{rec.id}.json", json.dumps(d, indent=1).encode(), durable=durable)
+        _atomic_write(self.dir / f"{rec.id}.json", json.dumps(rec.to_dict(), indent=1).encode(), durable=durable)
 
     # ------------------------------------------------------------------ records
     def get(self, vid: str) -> Record | None:
@@ -422,86 +561,329 @@ class Store:
             raise NotFound(f"no volume with id {vid}")
         rec._deleted = True
         self.spectra.pop(vid)
-        self.frames.drop_where(lambda k: k[0] == vid)
+        self._drop_frames(vid)
         with self._files:
             self._remove_files(vid)
         if vid == self.demo_id:
             self.demo_id = None
 
+    # ------------------------------------------------------------------ admission
+    def check_voxels(self, shape, voxels: int) -> None:
+        """VolumeTooLargeError (413) for a header declaring more voxels than the limit."""
+        limit = self.settings.max_voxels
+        if voxels > limit:
+            raise fio.VolumeTooLargeError(
+                f"the file's header declares shape {list(shape)} (z, y, x): {voxels:,} voxels, more than the limit "
+                f"of {limit:,} voxels ({self.settings.source('max_voxels')})")
+
+    def check_need(self, need: Need) -> None:
+        """Refuse (before anything is allocated) a volume whose preparation cannot fit: its
+        memory over the whole budget (:class:`InsufficientMemory`, 507), or its disk over what
+        the data directory has left besides what queued preparations will take (:class:`DiskFull`,
+        507)."""
+        budget = self.memory.total
+        if need.memory_bytes > budget:
+            peaks = ", ".join(f"{name} spectrum {gb(e['peak_bytes'])}" for name, e in need.parts.items())
+            raise InsufficientMemory(
+                f"preparing this {need.describe()} volume (z, y, x; quality={need.quality}"
+                f"{', with shading' if need.shading else ''}) needs {gb(need.memory_bytes)} of memory (reading it "
+                f"{gb(need.read_bytes)}; {peaks} at the peak); the memory budget is {gb(budget)} "
+                f"({self.settings.source('memory_mb')})")
+        try:
+            free = shutil.disk_usage(self.dir).free
+        except OSError:
+            return
+        with self._lock:
+            promised = sum(self._disk.values())
+        if need.disk_bytes > free - promised:
+            raise DiskFull(
+                f"preparing this {need.describe()} volume needs {gb(need.disk_bytes)} of disk in the data directory; "
+                f"{gb(max(0, free - promised))} is free" + (f" besides the {gb(promised)} that the preparations "
+                                                            "already queued will take" if promised else ""))
+
+    def admit(self, path, *, name=None, fmt=None, shape=None, dtype="uint16", byteorder="little", array=None,
+              quality="balanced", shading=True, upload_bytes: int = 0) -> Reservation:
+        """Before an uploaded file is read: its header (:func:`fvr_numba.io.read_header`, for the
+        formats whose header tells) against the voxel limit (413) and the model's need against
+        the budget (507), then the memory its reading will hold, reserved (waiting while reads and
+        a preparation hold the rest, up to ``Settings.memory_wait_seconds``, then 503).  For
+        formats read whole to learn their size (DICOM, slice stacks, TIFF, atlases) the read is
+        reserved as :data:`~fvr_numba.service.memory.READ_COPIES` times the upload's bytes (at
+        most what the voxel limit allows) and the need is checked by :meth:`submit`.
+
+        Returns
+        -------
+        Reservation
+            Release it once the volume is submitted (or its reading failed).
+        """
+        hdr = fio.read_header(path, name=name, fmt=fmt, shape=shape, dtype=dtype, byteorder=byteorder, array=array,
+                              max_voxels=self.settings.max_voxels)
+        if hdr is not None:
+            self.check_voxels(hdr["shape"], hdr["voxels"])
+            need = volume_need(hdr["shape"], hdr["dtype"], quality=quality, shading=shading)
+            self.check_need(need)
+            nbytes = need.read_bytes
+        else:
+            nbytes = min(READ_COPIES * 8 * self.settings.max_voxels, READ_COPIES * int(upload_bytes))
+        what = f"reading {display_name(name)}"
+        token = self.memory.reserve(nbytes, what, timeout=self.settings.memory_wait_seconds)
+        if token is None:
+            raise Busy(f"reading this upload needs {gb(nbytes)} of the memory budget ({gb(self.memory.total)}), "
+                       "which other uploads and preparations hold; try again shortly")
+        return Reservation(self.memory, token, nbytes)
+
+    def _position(self, rec: Record) -> int | None:
+        with self._lock:
+            for i, job in enumerate(self._waiting):
+                if job.rec is rec:
+                    return i + 1
+        return None
+
     # ------------------------------------------------------------------ preparation
-    def submit(self, rec: Record, volume: np.ndarray, *, wait: bool = False) -> Record:
-        """Register ``rec`` and prepare ``volume`` in the background (one at a time)."""
+    def submit(self, rec: Record, volume, *, wait: bool = False) -> Record:
+        """Register ``rec`` and prepare ``volume`` in the background (one at a time).
+
+        The need of the volume (:func:`~fvr_numba.service.memory.volume_need`) is checked first
+        (:class:`InsufficientMemory` / :class:`DiskFull`, before the record exists).  Without
+        ``wait`` the volume is parked in ``tmp/`` (the caller may free it on return) and a volume
+        with shading is prepared in two parts (plain first); with ``wait`` (the demo) it is
+        prepared in one, and this returns when it is ready (or failed).  A record already
+        ready (or preparing) is returned as it is, except one whose gradient part is missing:
+        that part is prepared again from ``volume``."""
+        need = volume_need(volume.shape, volume.dtype, quality=rec.quality, shading=rec.shading, split=not wait)
         with self._lock:
             old = self.records.get(rec.id)
-            if old is not None and old.status != "failed":
+            if old is not None and not old.incomplete:
                 return old
-            pending = sum(1 for r in self.records.values() if r.status == "preparing")
-            if pending >= self.settings.max_pending:
-                raise Busy(f"{pending} volumes are already being prepared; try again shortly")
-            self.records[rec.id] = rec
-        try:  # on disk at once: a crash before it is ready leaves a record saying so
-            with self._files:
-                if not rec._deleted:
-                    self._persist(rec, durable=False)
-        except OSError as exc:
-            with self._lock:
-                self.records.pop(rec.id, None)
-            raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
-        fut = self._pool.submit(self._prepare, rec, volume)
+            self.check_need(need)
+            if old is not None and old.status == "ready":  # its gradient part again
+                target, kind = old, "shading"
+                old.shading_error, old.shading_progress, old._st0, old._sdone = None, 0.0, 0.0, 0.0
+            else:
+                pending = sum(1 for r in self.records.values() if r.status == "preparing")
+                if pending >= self.settings.max_pending:
+                    raise Busy(f"{pending} volumes are already being prepared; try again shortly")
+                target, kind = rec, ("plain" if rec.shading and not wait else "full")
+                rec.estimate = need.public()
+                rec._position = lambda r=rec: self._position(r)
+                self.records[rec.id] = rec
+        if kind != "shading":
+            try:  # on disk at once: a crash before it is ready leaves a record saying so
+                with self._files:
+                    if not rec._deleted:
+                        self._persist(rec, durable=False)
+            except OSError as exc:
+                with self._lock:
+                    self.records.pop(rec.id, None)
+                raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
+        parked = None
+        if not wait:
+            try:
+                parked = self._park(volume, target.id)
+            except OSError as exc:
+                if kind == "shading":
+                    target.shading_error = f"cannot park the volume in the data directory ({exc.strerror or exc})"
+                else:
+                    with self._lock:
+                        self.records.pop(rec.id, None)
+                    with self._files:
+                        self._remove_files(rec.id)
+                raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
+        job = _Job(target, kind, parked if parked is not None else volume, need, parked)
+        fut = self._enqueue(job)
         if wait:
             fut.result()
-        return rec
+        return target
 
-    def _prepare(self, rec: Record, volume: np.ndarray) -> None:
+    def _park(self, volume, vid: str) -> Path:
+        """The volume as ``tmp/park-<id>-<random>.npy`` (removed when its last part is prepared,
+        or failed; the whole of ``tmp/`` is cleaned at start)."""
+        path = self.tmp_dir / f"park-{vid}-{uuid.uuid4().hex[:8]}.npy"
         try:
-            passes = 2 if rec.shading else 1
+            np.save(path, np.ascontiguousarray(np.asarray(volume)))
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
+        return path
+
+    def _enqueue(self, job: _Job):
+        with self._lock:
+            self._waiting.append(job)
+            self._disk[job] = job.need.disk_bytes
+        return self._pool.submit(self._run, job)
+
+    def _run(self, job: _Job) -> None:
+        """One job of the queue: wait for its memory, prepare, hand the parked volume on to the
+        next part or remove it."""
+        rec = job.rec
+        token = None
+        handed_on = False
+        try:
+            if rec._deleted:
+                return
+            part = job.need.parts["plain" if job.kind == "plain" else "full"]
+            token = self.memory.reserve(part["peak_bytes"], f"preparing {rec.id} ({job.kind})",
+                                        cancelled=lambda: rec._deleted)
+            with self._lock:
+                if job in self._waiting:
+                    self._waiting.remove(job)
+            if token is None or rec._deleted:
+                return
+            if job.kind == "shading":
+                self._prepare_shading(job)
+            else:
+                handed_on = self._prepare(job)
+        finally:
+            self.memory.release(token)
+            with self._lock:
+                if job in self._waiting:
+                    self._waiting.remove(job)
+                self._disk.pop(job, None)
+            if job.parked is not None and not handed_on:
+                job.parked.unlink(missing_ok=True)
+            release_memory()
+
+    def _source(self, job: _Job):
+        return np.load(job.parked, mmap_mode="r") if job.parked is not None else job.source
+
+    def _prepare(self, job: _Job) -> bool:
+        """The first (or only) part; True when a gradient part was queued after it."""
+        rec = job.rec
+        shading = bool(rec.shading) if job.kind == "full" else False
+        stage = self.tmp_dir / f"{rec.id}.fvr"
+        try:
+            volume = self._source(job)
+            passes = 2 if shading else 1
             rec._estimate = max(0.05, self._rate * volume.size * passes)
             rec._t0 = time.monotonic()
             rec.stage = "transform"
             rec.progress = 0.1
-            def progress(frac, stage):
-                rec._done, rec.stage = frac, stage
 
-            spec = fvr.prepare(volume, quality=rec.quality, shading=rec.shading, spacing=tuple(rec.spacing),
-                               progress=progress)
+            def progress(frac, name):
+                rec._done, rec.stage = frac, name
+
+            spec = fvr.prepare(volume, quality=rec.quality, shading=shading, spacing=tuple(rec.spacing),
+                               progress=progress, out=stage)
             dt = time.monotonic() - rec._t0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * passes)
-            del volume
+            del spec, volume
             if rec._deleted:
-                return
+                return False
             rec.stage, rec.progress = "saving", 0.9
-            path = self.dir / f"{rec.id}.fvr"
-            spec.info = dict(spec.info or {}, volume_id=rec.id)  # the file names its volume
-            spec.save(path)
-            nbytes = int(spec.nbytes)
-            del spec
+
+            def ready(spec):
+                rec.nbytes = int(spec.nbytes)
+                rec.prepare_seconds = round(dt, 3)
+                rec.parts = {"plain": True, "shading": shading}
+                if rec.shading:
+                    rec.shading_progress = 1.0 if shading else 0.0
+                    rec.shading_seconds = round(dt, 3) if shading else None
+                rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
+
+            if not self._install(rec, stage, ready):
+                return False
+            log.info("prepared %s %s in %.2f s%s", rec.id, rec.shape, dt,
+                     " (plain; the gradient part follows)" if rec.shading and not shading else "")
+            if rec.shading and not shading:
+                self._enqueue(_Job(rec, "shading", job.source, job.need, job.parked))
+                return True
+        except BaseException as exc:
+            msg = self._failure(rec, exc)
+            if msg is None:
+                raise
+            self._mark_failed(rec, msg)
+        finally:
+            stage.unlink(missing_ok=True)
+        return False
+
+    def _prepare_shading(self, job: _Job) -> None:
+        """The gradient part after the plain one: the full spectrum replaces the plain file."""
+        rec = job.rec
+        stage = self.tmp_dir / f"{rec.id}.fvr"
+        try:
+            volume = self._source(job)
+            rec._sestimate = max(0.05, self._rate * volume.size * 2)
+            rec._st0 = time.monotonic()
+
+            def progress(frac, name):
+                rec._sdone = frac
+
+            spec = fvr.prepare(volume, quality=rec.quality, shading=True, spacing=tuple(rec.spacing),
+                               progress=progress, out=stage)
+            dt = time.monotonic() - rec._st0
+            Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * 2)
+            del spec, volume
+            if rec._deleted or rec.status != "ready":
+                return
+
+            def swapped(spec):
+                rec.nbytes = int(spec.nbytes)
+                rec.parts = {"plain": True, "shading": True}
+                rec.shading_progress, rec.shading_seconds, rec.shading_error = 1.0, round(dt, 3), None
+
+            if self._install(rec, stage, swapped):
+                log.info("prepared the gradient part of %s in %.2f s", rec.id, dt)
+        except BaseException as exc:
+            msg = self._failure(rec, exc)
+            if msg is None:
+                raise
+            log.warning("the gradient part of %s failed: %s", rec.id, msg)
+            with self._files:
+                if not rec._deleted and rec.status == "ready":
+                    rec.shading_error, rec.shading_progress = msg, None
+                    try:
+                        self._persist(rec)
+                    except OSError:
+                        pass
+        finally:
+            stage.unlink(missing_ok=True)
+
+    def _install(self, rec: Record, stage: Path, update) -> bool:
+        """Name the staged spectrum file for ``rec``, rename it to ``<id>.fvr`` (atomically
+        replacing a plain part), read it back verified, then ``update(spec)`` the record, persist
+        it and serve the new spectrum (the volume's cached frames are dropped).  False when the
+        volume was deleted meanwhile.  Loads of the spectrum wait for this (the volume's load
+        lock), so none can put the replaced file back into the LRU."""
+        name_spectrum_file(stage, rec.id)
+        final = self.dir / f"{rec.id}.fvr"
+        with self._lock:
+            lock = self._load_locks.setdefault(rec.id, threading.Lock())
+        with lock:
+            with self._files:
+                if rec._deleted:
+                    return False
+                os.replace(stage, final)
+                _fsync_dir(self.dir)
             # serve what is on disk, checked: the same bytes before and after a restart, and
             # page cache rather than anonymous memory
-            spec = fvr.Spectrum.load(path, mmap=True, verify=True)
+            spec = fvr.Spectrum.load(final, mmap=True, verify=True)
             _check_identity(spec, rec)
-            rec.nbytes = nbytes
-            rec.prepare_seconds = round(dt, 3)
             with self._files:
                 if rec._deleted:
                     self._remove_files(rec.id)
-                    return
-                rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
+                    return False
+                update(spec)
                 self._persist(rec)
             self.spectra.put(rec.id, spec, spec.nbytes)
-            log.info("prepared %s %s in %.2f s", rec.id, rec.shape, dt)
-        except MemoryError:
-            self._fail(rec, "out of memory while preparing the spectrum")
-        except fvr.SpectrumFileError as exc:
-            self._fail(rec, f"the spectrum did not read back intact ({exc})")
-        except OSError as exc:
-            self._fail(rec, f"cannot write the spectrum to the data directory ({exc.strerror or exc})")
-        except (ValueError, TypeError) as exc:
-            self._fail(rec, str(exc))
-        except Exception as exc:  # never let a worker die silently
-            log.exception("preparation of %s failed", rec.id)
-            self._fail(rec, f"internal error while preparing ({type(exc).__name__})")
-        finally:
-            release_memory()
+            self._drop_frames(rec.id)
+        return True
+
+    @staticmethod
+    def _failure(rec: Record, exc: BaseException) -> str | None:
+        """The message a failed preparation leaves in its record (None: not ours to catch)."""
+        if isinstance(exc, MemoryError):
+            return f"out of memory while preparing the spectrum ({exc})" if str(exc) else \
+                "out of memory while preparing the spectrum"
+        if isinstance(exc, fvr.SpectrumFileError):
+            return f"the spectrum did not read back intact ({exc})"
+        if isinstance(exc, OSError):
+            return f"cannot write the spectrum to the data directory ({exc.strerror or exc})"
+        if isinstance(exc, (ValueError, TypeError)):
+            return str(exc)
+        if isinstance(exc, Exception):  # never let a worker die silently
+            log.error("preparation of %s failed", rec.id, exc_info=exc)
+            return f"internal error while preparing ({type(exc).__name__})"
+        return None
 
     def _fail(self, rec: Record, msg: str) -> None:
         self._mark_failed(rec, msg)
@@ -514,12 +896,26 @@ class Store:
                 pass
 
     # ------------------------------------------------------------------ spectra
-    def spectrum(self, vid: str) -> tuple[Record, fvr.Spectrum]:
+    def spectrum(self, vid: str, *, lit: bool = False) -> tuple[Record, fvr.Spectrum]:
+        """The record and the spectrum to render ``vid`` from.
+
+        ``lit``: the view needs the gradient (lights); a volume with shading whose gradient
+        part is still being prepared answers :class:`NotReady` (409) with its progress (or
+        :class:`Failed`, 409, when that part failed), while its plain views render."""
         rec = self.require(vid)
         if rec.status == "preparing":
-            raise NotReady(f"volume {vid} is still preparing (progress {rec.public()['progress']:.2f})")
+            pos = self._position(rec)
+            raise NotReady(f"volume {vid} is still preparing (progress {rec.public()['progress']:.2f}"
+                           + (f"; number {pos} in the queue" if pos else "") + ")")
         if rec.status == "failed":
             raise Failed(f"volume {vid} failed to prepare: {rec.error}")
+        if lit and rec.shading and not rec.parts.get("shading", True):
+            if rec.shading_error is not None:
+                raise Failed(f"lit views need the shading spectrum of volume {vid}, which is missing: "
+                             f"{rec.shading_error}")
+            pct = round(100 * rec.public()["shading_progress"])
+            raise NotReady(f"the shading spectrum is still being prepared ({pct} %): lit views (lights) of "
+                           f"volume {vid} answer once it is ready; views without lights render now")
         spec = self.spectra.get(vid)
         if spec is not None:
             return rec, spec
@@ -537,7 +933,25 @@ class Store:
                 self.spectra.put(vid, spec, spec.nbytes)
         return rec, spec
 
+    def status(self) -> dict:
+        """The memory budget's holders and the queue, for ``/api/health``."""
+        with self._lock:
+            queue = [{"id": j.rec.id, "part": j.kind} for j in self._waiting]
+            disk = sum(self._disk.values())
+        return {"memory": self.memory.snapshot(), "queue": queue, "disk_promised_bytes": disk}
+
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
         unlock_data_dir(self._dir_lock)
         self._dir_lock = None
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:  # pragma: no cover
+        pass

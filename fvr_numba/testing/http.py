@@ -18,8 +18,11 @@ def upload(client, name, data, **params):
     return client.post("/api/volumes", params=params, files={"file": (name, data, "application/octet-stream")})
 
 
-def wait_status(client, vid, timeout=120, want="ready"):
-    """Poll a volume until it leaves ``preparing``; assert it reached ``want``; its record."""
+def wait_status(client, vid, timeout=120, want="ready", parts=True):
+    """Poll a volume until it leaves ``preparing``; assert it reached ``want``; its record.
+
+    ``parts`` (default): for ``want="ready"``, also wait until every part it asked for is ready
+    (a volume with shading is ready with its plain spectrum first, its gradient part after)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         r = client.get(f"/api/volumes/{vid}")
@@ -28,6 +31,8 @@ def wait_status(client, vid, timeout=120, want="ready"):
         assert 0.0 <= rec["progress"] <= 1.0
         if rec["status"] != "preparing":
             assert rec["status"] == want, rec
-            return rec
+            pending = rec["shading"] and not rec["parts"]["shading"] and rec.get("shading_error") is None
+            if not (parts and want == "ready" and pending):
+                return rec
         time.sleep(0.03)
     raise AssertionError(f"{vid} still preparing after {timeout} s")

@@ -91,17 +91,22 @@ def docs(request: Request):
 
 @router.get("/api/health", tags=["service"])
 def health(request: Request, store: Annotated[Store, Depends(get_store)]):
+    """The service's state: its limits (the memory budget, the voxel limit derived from it and
+    the upload limit, with ``derived`` naming those not set by the environment), the caches, and
+    the preparation queue with what holds the memory budget."""
     s = store.settings
     return {
         "status": "ok", "version": fvr.__version__, "demo": store.demo_id,
         "warm_seconds": round(request.app.state.warm["total"], 3),
         "threading_layer": fvr._jit.threading_layer(),
         "formats": list(fio.FORMATS),
-        "limits": {"max_upload_mb": s.max_upload_mb, "max_voxels": s.max_voxels, "cache_mb": s.cache_mb,
-                   "max_side": MAX_SIDE, "max_lights": parsing.MAX_LIGHTS},
+        "limits": {"memory_mb": s.memory_mb, "max_voxels": s.max_voxels, "max_upload_mb": s.max_upload_mb,
+                   "derived": list(s.derived), "cache_mb": s.cache_mb, "max_side": MAX_SIDE,
+                   "max_lights": parsing.MAX_LIGHTS},
         "auth": bool(s.token),
         "cache": {"spectra": len(store.spectra), "spectra_mb": round(store.spectra.bytes / 2**20, 2),
                   "frames": len(store.frames)},
+        "preparation": store.status(),
     }
 
 

@@ -54,7 +54,7 @@ def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: A
             raise HTTPException(422, f"{name}: a turntable's side is at most {MAX_TURNTABLE_SIDE} pixels, got {side}")
     if p.size is None and p.width is None and p.height is None:
         p.size = DEFAULT_TURNTABLE_SIDE  # (p.key keeps None: it always means this default here)
-    rec, spec = store.spectrum(vid)
+    rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
     size, pixel, center = p.geometry(spec.shape, spec.spacing)
     if p.lights and not spec.shading:
         raise HTTPException(422, "lights need a volume prepared with shading=true")
@@ -64,7 +64,7 @@ def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: A
         raise HTTPException(422, f"n x width x height{' x 3' if channels == 3 else ''} = {n * my * mx * channels:,} "
                                  f"pixels is over a turntable's limit of {MAX_TURNTABLE_PIXELS:,}: ask for fewer "
                                  "frames or a smaller size")
-    key = ("turntable", vid, fmt, n, float(fps)) + p.key
+    key = ("turntable", vid, fmt, n, float(fps), spec.shading) + p.key
     etag = '"' + hashlib.sha1(repr(("t1", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
     inm = request.headers.get("if-none-match")
     if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:

@@ -37,7 +37,8 @@ def orientation_headers(view, frame) -> dict:
 VIEW_RESPONSES = {
     200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {},
                       "application/octet-stream": {"description": "view.npy: float32 line integrals"}}},
-    304: {"description": "not modified (ETag)"}, 409: {"description": "still preparing"},
+    304: {"description": "not modified (ETag)"},
+    409: {"description": "still preparing (lit views: until the shading spectrum is ready)"},
 }
 
 
@@ -49,8 +50,8 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
     returns the line integrals themselves (value x length, float32, (H, W) or (H, W, 3)) as a
     NumPy file, for DRRs and measurements: the display parameters (window, gamma, invert,
     mode, quality) do not apply to it."""
-    rec, spec = store.spectrum(vid)
-    key = (vid, fmt) + p.key
+    rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
+    key = (vid, fmt, spec.shading) + p.key  # the plain spectrum's frames are not the full one's
     # v2: views carry the orientation headers
     etag = '"' + hashlib.sha1(repr(("v2", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
     inm = request.headers.get("if-none-match")

@@ -4,6 +4,7 @@ Upload and delete need the bearer token when ``FVR_TOKEN`` is set (:data:`fvr_nu
 """
 from __future__ import annotations
 
+import functools
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
@@ -46,7 +47,9 @@ async def upload(
     filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
 ):
     """Upload a volume (multipart field ``file``); answers 202 with its record at once while
-    the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``."""
+    the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``.  A volume
+    over the voxel limit is refused from its header (413), one whose preparation needs more
+    memory than the budget, or more disk than is free, before it is read (507)."""
     # parameters first: a bad query costs no upload
     try:
         raw_shape = fio.parse_shape(shape) if shape is not None else None
@@ -56,6 +59,7 @@ async def upload(
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     sink, fname = await receive_upload(request, store.settings, store.tmp_dir)
+    reading = None
     try:
         fmt = format or fio.sniff_format(sink.path, fname)
         if fmt == "raw" and raw_shape is None:
@@ -64,17 +68,30 @@ async def upload(
                                         list(sp) if sp else None)
         vid = volume_id(sink.sha.hexdigest(), settings_key)
         existing = store.get(vid)
-        if existing is not None and existing.status != "failed":
+        if existing is not None and not existing.incomplete:
             return JSONResponse(existing.public(), status_code=202)
-        vol, meta, sp0 = await run_in_threadpool(
-            _read, sink.path, fname, fmt, raw_shape, dtype, byteorder, array, sp, physical,
-            store.settings.max_voxels)
+        # before reading: the header against the limits (413, 507), the read's memory reserved
+        reading = await run_in_threadpool(functools.partial(
+            store.admit, sink.path, name=fname or filename, fmt=fmt, shape=raw_shape, dtype=dtype,
+            byteorder=byteorder, array=array, quality=quality, shading=bool(shading), upload_bytes=sink.size))
+        try:
+            vol, meta, sp0 = await run_in_threadpool(
+                _read, sink.path, fname, fmt, raw_shape, dtype, byteorder, array, sp, physical,
+                store.settings.max_voxels)
+        except fio.VolumeTooLargeError as exc:  # name where the limit comes from
+            raise fio.VolumeTooLargeError(f"{exc} ({store.settings.source('max_voxels')})") from None
+    except BaseException:
+        if reading is not None:
+            reading.release()
+        raise
     finally:
         sink.discard()
-    rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
-                 format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
-                 reoriented=str(meta.get("reoriented", "")), frame=meta.get("frame"))
-    rec = store.submit(rec, vol)
+    with reading:  # until the volume is parked for its preparation
+        rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
+                     format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
+                     reoriented=str(meta.get("reoriented", "")), frame=meta.get("frame"))
+        rec = await run_in_threadpool(store.submit, rec, vol)
+        del vol
     return JSONResponse(rec.public(), status_code=202)
 
 
