@@ -668,10 +668,36 @@ def test_sigkill_mid_preparation(tmp_path):
         srv.stop()
 
 
+def _kill_while_written(srv, data: Path, vid: str):
+    """SIGKILL the server once some of ``vid``'s spectrum file is written (prepare's temporary
+    name in ``tmp/``: ``.<id>.fvr.tmp-PID``); the name seen and its size then."""
+    prefix = f".{vid}.fvr.tmp-"
+    seen, t0 = None, time.monotonic()
+    while seen is None and time.monotonic() - t0 < 120:
+        for e in os.scandir(data / "tmp"):
+            if e.name.startswith(prefix):
+                seen = e.name
+                break
+    assert seen, "the spectrum's temporary file never appeared"
+    size = 0
+    while size < 1 << 16:  # some of it written (or, if we were slow, already renamed)
+        try:
+            size = (data / "tmp" / seen).stat().st_size
+        except FileNotFoundError:
+            size = None
+            break
+    srv.proc.kill()
+    _kill(srv)
+    return seen, size
+
+
 def test_sigkill_mid_spectrum_write(tmp_path):
-    """SIGKILL while <id>.fvr is being written: the half-written file is a temporary name, is
-    removed on restart, and the volume is reported failed (or, had the rename happened, ready
-    and verified), never served half-written."""
+    """SIGKILL while a spectrum file is being written: the half-written file is a temporary
+    name in tmp/, removed on restart, and never served.  Killed while the first (plain) part is
+    written, the volume is reported failed (or, had the rename happened, ready and verified);
+    killed while its gradient part is written, it stays ready with its plain spectrum (the same
+    views as before), lit views answer 409 naming the interruption, and uploading the volume
+    again prepares the gradient part."""
     data = tmp_path / "data"
     srv = LiveServer(data, demo=False).start()
     try:
@@ -679,25 +705,8 @@ def test_sigkill_mid_spectrum_write(tmp_path):
             vids = [_ready(c, "a.npy", _phantom(seed=3), shading="true")]
             ref = _references(c, vids, set(vids))
             big = _npy(_big(8))
-            r = _upload(c, "w.npy", big, quality="fast", shading="true")
-            vid = r.json()["id"]
-            prefix = f".{vid}.fvr.tmp-"
-            seen, t0 = None, time.monotonic()
-            while seen is None and time.monotonic() - t0 < 120:
-                for e in os.scandir(data):
-                    if e.name.startswith(prefix):
-                        seen = e.name
-                        break
-            assert seen, "the spectrum's temporary file never appeared"
-            size = 0
-            while size < 1 << 16:  # some of it written (or, if we were slow, already renamed)
-                try:
-                    size = (data / seen).stat().st_size
-                except FileNotFoundError:
-                    size = None
-                    break
-            srv.proc.kill()
-        _kill(srv)
+            vid = _upload(c, "w.npy", big, quality="fast", shading="true").json()["id"]
+        seen, size = _kill_while_written(srv, data, vid)
         srv.start()
         with httpx.Client(base_url=srv.url, timeout=120) as c:
             rec = c.get(f"/api/volumes/{vid}").json()
@@ -712,9 +721,29 @@ def test_sigkill_mid_spectrum_write(tmp_path):
             _check_references(c, ref)
             assert not _tmp_leftovers(data), _tmp_leftovers(data)
             _upload(c, "w.npy", big, quality="fast", shading="true")
-            _wait(c, vid)
-            assert c.get(f"/api/volumes/{vid}/view.png", params={"size": 48}).status_code == 200
-        print(f"killed with {seen} at {size} bytes; after restart: {rec['status']}")
+            _wait(c, vid, parts=False)
+            plain = c.get(f"/api/volumes/{vid}/view.png", params={"size": 48})
+            assert plain.status_code == 200
+        print(f"plain part: killed with {seen} at {size} bytes; after restart: {rec['status']}")
+        # now while the gradient part is written: the plain one is on disk, and served
+        seen, size = _kill_while_written(srv, data, vid)
+        srv.start()
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            rec = c.get(f"/api/volumes/{vid}").json()
+            assert rec["status"] == "ready", rec
+            after = rec["parts"]
+            if not rec["parts"]["shading"]:
+                assert "interrupted" in rec["shading_error"], rec
+                assert "interrupted" in _detail(c.get(f"/api/volumes/{vid}/view.png", params={"lights": "top"}), 409)
+                again = c.get(f"/api/volumes/{vid}/view.png", params={"size": 48})
+                assert again.status_code == 200 and again.content == plain.content
+            _check_references(c, ref)
+            assert not _tmp_leftovers(data), _tmp_leftovers(data)
+            _upload(c, "w.npy", big, quality="fast", shading="true")
+            rec = _wait(c, vid)
+            assert rec["parts"] == {"plain": True, "shading": True} and rec["shading_error"] is None
+            assert c.get(f"/api/volumes/{vid}/view.png", params={"size": 48, "lights": "top"}).status_code == 200
+        print(f"gradient part: killed with {seen} at {size} bytes; after restart: parts {after}")
     finally:
         srv.stop()
 

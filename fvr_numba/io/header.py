@@ -64,6 +64,8 @@ def read_header(path, *, name: str | None = None, fmt: str | None = None, shape=
     if len(shp) != 3 or min(shp) < 1:
         return None
     dt = np.dtype(dt)
+    if dt.fields is not None or dt.subdtype is not None or dt.kind not in "biuf":
+        return None  # the reader says what is wrong with it
     return {"format": fmt, "shape": list(shp), "dtype": str(dt.newbyteorder("=")), "voxels": int(math.prod(shp))}
 
 
