@@ -136,7 +136,7 @@ function viewParams(preview) {
   if (preview) q.set("preview", "true");
   const depth = parseFloat($("depth").value);
   if (depth > 0) q.set("depth_cue", depth.toFixed(2));
-  const shaded = state.vol && state.vol.shading;
+  const shaded = shadingReady(state.vol);
   const amb = parseFloat($("ambient").value);
   const lights = shaded ? lightSpec() : "";
   if (lights) q.set("lights", lights);
@@ -726,6 +726,7 @@ function selectVolume(v) {
     (v.reoriented ? `\nreoriented: ${v.reoriented}` : "");
   $("lights").classList.toggle("disabled", !v.shading);
   $("shade-note").textContent = v.shading ? "Hemispherical lights (up to 3 here, 8 in the API)." : "This volume was prepared without shading: lights are off.";
+  watchShading(v);
   if (changed) {
     state.autoWindow = null; state.range = null; state.center = [0, 0]; state.frameR = null;
     clearRuler();
@@ -734,6 +735,38 @@ function selectVolume(v) {
   updateReadout();
   if (v.status === "ready") requestFrame(false);
   else { clearView(); $("vol-title").textContent = `${v.name} · ${v.status}`; $("empty").textContent = v.status === "failed" ? `Failed: ${v.error}` : "Preparing…"; }
+}
+
+// ------------------------------------------------------------------ the shading part
+// A volume with shading is ready with its plain spectrum first and gets its gradient part after
+// (record.parts.shading); lit views answer 409 until then.  Meanwhile the lights are not sent and
+// say "preparing…" with the part's progress; when it arrives, the frame is requested again.
+function shadingReady(v) { return !!(v && v.shading && (!v.parts || v.parts.shading)); }
+function watchShading(v) {
+  if (!v || !v.shading || v.status !== "ready" || shadingReady(v)) return;
+  const id = v.id, note = $("shade-note");
+  const show = (r) => {
+    note.textContent = r.shading_error ? `Lights unavailable: ${r.shading_error}`
+      : `Lights: preparing… ${Math.round(100 * (r.shading_progress || 0))} % (views without lights are shown meanwhile)`;
+  };
+  $("lights").classList.add("disabled"); show(v);
+  if (state.shadingWatch === id) return;
+  state.shadingWatch = id;
+  const tick = async () => {
+    let r;
+    try { r = await api(`/api/volumes/${id}`); } catch (_) { state.shadingWatch = null; return; }
+    if (!state.vol || state.vol.id !== id) { state.shadingWatch = null; return; }
+    Object.assign(state.vol, { parts: r.parts, shading_progress: r.shading_progress, shading_error: r.shading_error });
+    if (shadingReady(r)) {
+      state.shadingWatch = null;
+      $("lights").classList.remove("disabled"); note.textContent = "Hemispherical lights (up to 3 here, 8 in the API).";
+      updateReadout(); requestFrame(false); return;
+    }
+    show(r);
+    if (r.shading_error) { state.shadingWatch = null; return; }
+    setTimeout(tick, 400);
+  };
+  setTimeout(tick, 400);
 }
 
 // ------------------------------------------------------------------ upload
