@@ -179,13 +179,15 @@ def derived_max_voxels(budget_bytes: float) -> int:
     """The largest voxel count whose need fits ``budget_bytes`` at the upload's defaults
     (:data:`REFERENCE`): the model's peak is not monotonic in the size (intermediates move from
     RAM to disk past a threshold), so this is the last size of a geometric grid (steps of
-    2^(1/8)) up to which every size fits, for cubes and for 512 x 512 slices alike."""
+    2^(1/8)) up to which every size fits, for cubes and for volumes of half as many slices as
+    rows and columns (a CT's 512 x 512 x 256) alike.  Volumes of other shapes are checked one by
+    one (:meth:`~fvr_numba.service.store.Store.check_need`): a thin slab of large slices may need
+    more than a cube of its voxel count."""
     last = 1 << 15
     for n in _grid():
         side = round(n ** (1 / 3))
-        shapes = [(side, side, side)]
-        if n >= 2 * 512 * 512:
-            shapes.append((round(n / 512 / 512), 512, 512))
+        half = round((2 * n) ** (1 / 3))
+        shapes = [(side, side, side), (max(2, half // 2), half, half)]
         ok = all(volume_need(s, REFERENCE["dtype"], quality=REFERENCE["quality"], shading=REFERENCE["shading"])
                  .memory_bytes <= budget_bytes for s in shapes)
         if not ok or n > 1 << 40:
