@@ -163,7 +163,7 @@ def test_refused_before_anything_is_stored(tmp_path, monkeypatch):
         store.close()
 
 
-@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # starlette's TestClient on httpx
+@pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
 def test_plain_views_first_then_the_gradient_part(tmp_path):
     """The plain spectrum is served first; lit views answer 409 with the gradient part's
     progress until it replaces the file; then the views' ETags change and lights render."""
