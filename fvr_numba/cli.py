@@ -4,7 +4,7 @@
     fvr render VOLUME -o out.png [--azimuth A --elevation E --roll R --size N --depth-cue C
                                   --ambient A --light right:red ...]
     fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp)
-    fvr info VOLUME
+    fvr info VOLUME [--quality Q] [--header-only] [--json]
 
 VOLUME is a file in any format the service accepts (.npy, .npz, .nrrd, .raw with --shape,
 .nii/.nii.gz, .mrc, a multi-page .tif, a .zip of DICOM slices, a .zip/.tar(.gz) of image or raw
@@ -176,9 +176,60 @@ def cmd_turntable(args) -> int:
     return 0
 
 
+def _prediction(shape, dtype, quality: str) -> dict:
+    """The model's cost of preparing a volume (:func:`fvr_numba.preparation.estimate`), plain and
+    with shading: seconds, peak memory with the spectrum in RAM (``fvr render``) and written to
+    a file (``prepare(out=)``, as the service does), the spectrum's size."""
+    from .preparation import estimate
+
+    dt = np.dtype(dtype)
+    out = {"quality": quality}
+    for name, shading in (("plain", False), ("shading", True)):
+        ram = estimate(shape, quality=quality, shading=shading, input_dtype=dt)
+        f = estimate(shape, quality=quality, shading=shading, out=True, input_dtype=dt)
+        out[name] = {"seconds": round(ram["seconds"], 4), "peak_bytes": ram["peak_bytes"],
+                     "peak_bytes_to_file": f["peak_bytes"], "spectrum_bytes": ram["spectrum_bytes"],
+                     "file_bytes": f["file_bytes"], "temp_bytes_on_disk": f["temp_bytes"] if f["temp_on_disk"] else 0}
+    return out
+
+
+def _bytes(n) -> str:
+    return f"{n / 1e9:.2f} GB" if n >= 1e9 else f"{n / 1e6:.1f} MB"
+
+
+def _prediction_lines(pred: dict) -> list[str]:
+    lines = [("prepare model", f"quality={pred['quality']}, predicted for this project's 2-core machine "
+                               "(fvr_numba.preparation.estimate, before preparing)")]
+    for name in ("plain", "shading"):
+        e = pred[name]
+        t = f"~{e['seconds']:.1f} s" if e["seconds"] >= 0.1 else "< 0.1 s"
+        lines.append((f"prepare {name}", f"{t}, peak memory {_bytes(e['peak_bytes'])} "
+                                          f"({_bytes(e['peak_bytes_to_file'])} writing the spectrum to a file, as "
+                                          f"fvr serve does), spectrum {_bytes(e['spectrum_bytes'])}"))
+    return lines
+
+
 def cmd_info(args) -> int:
     import fvr_numba as fvr
+    from . import io as fio
 
+    # the header first: the model's prediction before any voxel is read (formats whose header
+    # gives the shape; the others are read whole first)
+    header = None
+    if args.volume != "demo" and Path(args.volume).exists():
+        header = fio.read_header(args.volume, shape=args.shape, dtype=args.dtype, byteorder=args.byteorder,
+                                 array=args.array)
+    pred = _prediction(header["shape"], header["dtype"], args.quality) if header else None
+    if pred is not None and not args.json:
+        print(f"{'header':>18}: {header['format']}, shape_zyx {header['shape']}, {header['dtype']}", flush=True)
+        for k, v in _prediction_lines(pred):
+            print(f"{k:>18}: {v}", flush=True)
+    if header is not None and args.header_only:
+        stats = {"file": str(Path(args.volume).name), "format": header["format"], "shape_zyx": header["shape"],
+                 "dtype": header["dtype"], "voxels": header["voxels"], "header_only": True, "prepare": pred}
+        if args.json:
+            print(json.dumps(stats, indent=1))
+        return 0
     vol, meta = _load(args)
     sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     stats = {
@@ -189,11 +240,19 @@ def cmd_info(args) -> int:
         "default_view_size": list(fvr.default_size(vol.shape, min(sp), sp)),
         "frame": meta.get("frame"), "reoriented": meta.get("reoriented", ""),
     }
+    printed = pred is not None
+    if pred is None:
+        pred = _prediction(vol.shape, vol.dtype, args.quality)
+    stats["prepare"] = pred
     if args.json:
         print(json.dumps(stats, indent=1))
     else:
         for k, v in stats.items():
-            print(f"{k:>18}: {v}")
+            if k != "prepare":
+                print(f"{k:>18}: {v}")
+        if not printed:
+            for k, v in _prediction_lines(pred):
+                print(f"{k:>18}: {v}")
     return 0
 
 
@@ -260,9 +319,15 @@ def build_parser() -> argparse.ArgumentParser:
     _view_args(p)
     p.set_defaults(func=cmd_turntable)
 
-    p = sub.add_parser("info", help="shape, dtype, spacing and value range of a volume")
+    p = sub.add_parser("info", help="shape, dtype, spacing and value range of a volume, and the predicted cost "
+                                    "of preparing it (memory, time, spectrum size)")
     _volume_args(p)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--quality", choices=["fast", "balanced", "high"], default="balanced",
+                   help="the preset the prediction is for")
+    p.add_argument("--header-only", action="store_true",
+                   help="do not read the voxels (formats whose header gives the shape: .npy .npz .raw .nrrd "
+                        ".nii .mrc zarr); the others are read anyway")
     p.set_defaults(func=cmd_info)
     return ap
 

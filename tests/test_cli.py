@@ -33,6 +33,23 @@ def test_info(volume):
     demo = json.loads(fvr("info", "demo", "--json").stdout)
     assert demo["shape_zyx"] == [93, 64, 64] and demo["spacing_zyx"] == [1.5, 3.2, 3.2]
     assert "shape_zyx" in fvr("info", volume).stdout
+    # the model's prediction, plain and with shading, before anything is prepared
+    pred = out["prepare"]
+    assert pred["quality"] == "balanced" and 0 < pred["plain"]["peak_bytes"] < pred["shading"]["peak_bytes"]
+    assert 0 < pred["plain"]["spectrum_bytes"] < pred["shading"]["spectrum_bytes"] and pred["shading"]["seconds"] > 0
+
+
+def test_info_from_the_header_alone(volume, tmp_path):
+    """--header-only predicts from the header without reading a voxel: a body too short for its
+    header does not matter then (read, it is an error)."""
+    cut = tmp_path / "cut.npy"
+    cut.write_bytes(volume.read_bytes()[:200])
+    out = json.loads(fvr("info", cut, "--header-only", "--json", "--quality", "fast").stdout)
+    assert out["header_only"] and out["shape_zyx"] == [20, 24, 28] and "min" not in out
+    assert out["prepare"]["quality"] == "fast" and out["prepare"]["shading"]["peak_bytes_to_file"] > 0
+    r = fvr("info", cut, check=False)  # the prediction is printed first, then reading fails
+    assert "prepare shading" in r.stdout and "peak memory" in r.stdout
+    assert r.returncode == 2 and "truncated" in r.stderr
 
 
 def test_render_grey_and_lit(volume, tmp_path):
