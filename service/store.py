@@ -862,10 +862,12 @@ class Store:
                 if rec._deleted:
                     self._remove_files(rec.id)
                     return False
+                # served before the record says so: a view that sees the new parts finds the
+                # new spectrum (views of the LRU's spectrum take no lock)
+                self.spectra.put(rec.id, spec, spec.nbytes)
+                self._drop_frames(rec.id)
                 update(spec)
                 self._persist(rec)
-            self.spectra.put(rec.id, spec, spec.nbytes)
-            self._drop_frames(rec.id)
         return True
 
     @staticmethod
