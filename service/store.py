@@ -160,7 +160,8 @@ class Record:
                 frac = 1.0 - math.exp(-max(0.0, time.monotonic() - self._st0) / max(self._sestimate, 1e-3))
                 frac = max(self._sdone, min(frac, 0.95))
             d["shading_progress"] = round(min(frac, 0.99), 3)
-        d["queue_position"] = self._position() if callable(self._position) else None
+        waiting = (self.status == "preparing" and self.stage == "queued") or self.shading_pending
+        d["queue_position"] = self._position() if waiting and callable(self._position) else None
         d["default_size"] = list(fvr.default_size(self.shape, min(self.spacing), self.spacing))
         return d
 
@@ -411,6 +412,7 @@ class Store:
         self._files = threading.Lock()  # orders record/spectrum file changes (persist vs delete)
         self.demo_id: str | None = None
         self.startup_report: dict = {}
+        self._closed = False
 
     @property
     def tmp_dir(self) -> Path:
@@ -719,15 +721,15 @@ class Store:
         token = None
         handed_on = False
         try:
-            if rec._deleted:
+            if rec._deleted or (job.kind == "shading" and rec.status != "ready"):
                 return
             part = job.need.parts["plain" if job.kind == "plain" else "full"]
             token = self.memory.reserve(part["peak_bytes"], f"preparing {rec.id} ({job.kind})",
-                                        cancelled=lambda: rec._deleted)
+                                        cancelled=lambda: rec._deleted or self._closed)
             with self._lock:
                 if job in self._waiting:
                     self._waiting.remove(job)
-            if token is None or rec._deleted:
+            if token is None or rec._deleted or (job.kind == "shading" and rec.status != "ready"):
                 return
             if job.kind == "shading":
                 self._prepare_shading(job)
@@ -751,6 +753,7 @@ class Store:
         rec = job.rec
         shading = bool(rec.shading) if job.kind == "full" else False
         stage = self.tmp_dir / f"{rec.id}.fvr"
+        follows = False
         try:
             volume = self._source(job)
             passes = 2 if shading else 1
@@ -780,21 +783,22 @@ class Store:
                     rec.shading_seconds = round(dt, 3) if shading else None
                 rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
 
-            if not self._install(rec, stage, ready):
-                return False
-            log.info("prepared %s %s in %.2f s%s", rec.id, rec.shape, dt,
-                     " (plain; the gradient part follows)" if rec.shading and not shading else "")
-            if rec.shading and not shading:
+            follows = rec.shading and not shading
+            if follows:  # queued before the record says ready, so that it shows its place at once
                 self._enqueue(_Job(rec, "shading", job.source, job.need, job.parked))
-                return True
+            installed = self._install(rec, stage, ready)
+            if installed:
+                log.info("prepared %s %s in %.2f s%s", rec.id, rec.shape, dt,
+                         " (plain; the gradient part follows)" if follows else "")
+            return follows  # the next part owns the parked volume (and skips a volume gone)
         except BaseException as exc:
             msg = self._failure(rec, exc)
             if msg is None:
                 raise
             self._mark_failed(rec, msg)
+            return follows
         finally:
             stage.unlink(missing_ok=True)
-        return False
 
     def _prepare_shading(self, job: _Job) -> None:
         """The gradient part after the plain one: the full spectrum replaces the plain file."""
@@ -943,6 +947,7 @@ class Store:
         return {"memory": self.memory.snapshot(), "queue": queue, "disk_promised_bytes": disk}
 
     def close(self) -> None:
+        self._closed = True  # a job waiting for memory gives up
         self._pool.shutdown(wait=False, cancel_futures=True)
         unlock_data_dir(self._dir_lock)
         self._dir_lock = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -16,6 +17,10 @@ from .settings import Settings
 
 class UploadTooLarge(Exception):
     """More bytes than the limit arrived (answered as 413 by :func:`receive_upload`)."""
+
+
+class UploadDiskFull(Exception):
+    """The data directory could not take the upload (answered as 507 by :func:`receive_upload`)."""
 
 
 class UploadSink:
@@ -34,7 +39,10 @@ class UploadSink:
         if self.size > self.limit:
             raise UploadTooLarge()
         self.sha.update(data)
-        self.fh.write(data)
+        try:
+            self.fh.write(data)
+        except OSError as exc:
+            raise UploadDiskFull(exc.strerror or str(exc)) from None
 
     def close(self) -> None:
         if not self.fh.closed:
@@ -67,7 +75,8 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
     (UploadSink, str | None)
         The closed sink (its ``path``, ``size`` and ``sha``; the caller discards it) and the
         client's file name.  HTTPException 400 / 413 / 415 / 422 for a malformed, too large,
-        wrongly typed or empty upload (nothing is left on disk then).
+        wrongly typed or empty upload, 507 for one the data directory cannot take (nothing is
+        left on disk then).
     """
     limit = settings.max_upload_bytes
     too_large = HTTPException(413, f"upload exceeds the limit of {settings.max_upload_mb:g} MB (FVR_MAX_UPLOAD_MB)")
@@ -78,6 +87,13 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
                 raise too_large
         except ValueError:
             raise HTTPException(400, "invalid Content-Length") from None
+        try:
+            free = shutil.disk_usage(tmp_dir).free
+        except OSError:
+            free = None
+        if free is not None and int(clen) > free:
+            raise HTTPException(507, f"the upload of {int(clen):,} bytes does not fit the data directory's "
+                                     f"{free:,} free bytes")
     ctype = request.headers.get("content-type", "")
     mime, params = parse_options_header(ctype)
     sink = UploadSink(tmp_dir, limit)
@@ -130,7 +146,7 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
             async for chunk in request.stream():
                 try:
                     parser.write(chunk)
-                except (UploadTooLarge, HTTPException):
+                except (UploadTooLarge, UploadDiskFull, HTTPException):
                     raise
                 except Exception as exc:
                     raise HTTPException(400, f"malformed multipart body ({exc})") from None
@@ -155,6 +171,9 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
     except UploadTooLarge:
         sink.discard()
         raise too_large from None
+    except UploadDiskFull as exc:
+        sink.discard()
+        raise HTTPException(507, f"the data directory cannot take the upload ({exc})") from None
     except BaseException:
         sink.discard()
         raise

@@ -164,7 +164,7 @@ def test_refused_before_anything_is_stored(tmp_path, monkeypatch):
 
 
 @pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
-def test_plain_views_first_then_the_gradient_part(tmp_path):
+def test_plain_views_first_then_the_gradient_part(tmp_path, monkeypatch):
     """The plain spectrum is served first; lit views answer 409 with the gradient part's
     progress until it replaces the file; then the views' ETags change and lights render."""
     from fastapi.testclient import TestClient
@@ -205,6 +205,12 @@ def test_plain_views_first_then_the_gradient_part(tmp_path):
         assert spec.shading and spec.info["volume_id"] == vid
         assert json.loads((tmp_path / f"{vid}.json").read_text())["parts"] == {"plain": True, "shading": True}
         assert not list((tmp_path / "tmp").iterdir())
+        # an upload the data directory has no room for: 507 before a byte is stored
+        from fvr_numba.service import upload as upload_mod
+
+        monkeypatch.setattr(upload_mod.shutil, "disk_usage", lambda p: type("U", (), {"free": 1000})())
+        d = _detail(upload(c, "q.npy", npy_bytes(_phantom(seed=5))), 507)
+        assert "does not fit" in d and not list((tmp_path / "tmp").iterdir())
 
 
 # ---------------------------------------------------------------------------- a live server with a small budget
