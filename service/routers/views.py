@@ -38,7 +38,8 @@ VIEW_RESPONSES = {
     200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {},
                       "application/octet-stream": {"description": "view.npy: float32 line integrals (mode=drr: "
                                                                   "I/I0)"}}},
-    304: {"description": "not modified (ETag)"}, 409: {"description": "still preparing"},
+    304: {"description": "not modified (ETag)"},
+    409: {"description": "still preparing (lit views: until the shading spectrum is ready)"},
 }
 
 
@@ -56,8 +57,8 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
     water at ``kev``), which ``view.npy`` returns as it is and the images show as a radiograph,
     attenuation bright: 1 - I/I0 over the fixed window [0, 1] (``window=lo,hi`` in I/I0 units
     stretches it, ``invert`` shows I/I0).  Lights, ambient and depth cue are refused with it."""
-    rec, spec = store.spectrum(vid)
-    key = (vid, fmt) + p.key
+    rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
+    key = (vid, fmt, spec.shading) + p.key  # the plain spectrum's frames are not the full one's
     # v2: views carry the orientation headers
     etag = '"' + hashlib.sha1(repr(("v2", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
     inm = request.headers.get("if-none-match")
