@@ -5,7 +5,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.venv/numba-cache
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test install browser bench clean
+.PHONY: serve test install browser bench clean lint
 
 $(BIN)/python:
 	$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11+ is needed (PY=python3.11 make ...)"'
@@ -31,7 +31,13 @@ browser:
 serve: $(VENV)/.installed
 	$(BIN)/fvr serve --host $(HOST) --port $(PORT)
 
-test: $(VENV)/.installed-test browser
+# ruff's lint and format check (configured in pyproject.toml)
+lint: $(VENV)/.installed-test
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+# the lint, then the whole suite
+test: lint browser
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.installed-test

@@ -22,6 +22,7 @@ throughput model checked against both.
 Writes ``bench/out/batch.json`` and ``batch.md`` and appends the table to ``bench/RESULTS.md``
 (not with ``--quick``, whose 24^3 phantom and small counts only smoke-test the code).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,11 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import common
 import fvr_numba as fvr
-from fvr_numba import batch, poses, rendering
+from bench import common
+from fvr_numba import batch, filters, layout, poses, rendering
 from fvr_numba.preparation import _padded_len
-from fvr_numba import filters, layout
 
 COMMAND = "python -m bench.batch"
 LIGHTS = [
@@ -113,11 +113,13 @@ def in_process(spec, sizes, counts, rounds, quick):
                 for k, v in enumerate(views):
                     out[k] = fvr.render(spec, v, size, **kw)
 
-            fns = {"loop": loop,
-                   "threads=1": lambda: fvr.render_many(spec, views, size, threads=1, **kw),
-                   "threads=2": lambda: fvr.render_many(spec, views, size, threads=2, **kw),
-                   "threads=2 k1": lambda: fvr.render_many(spec, views, size, threads=2, kernel_threads=1, **kw),
-                   "threads=3": lambda: fvr.render_many(spec, views, size, threads=3, **kw)}
+            fns = {
+                "loop": loop,
+                "threads=1": lambda: fvr.render_many(spec, views, size, threads=1, **kw),
+                "threads=2": lambda: fvr.render_many(spec, views, size, threads=2, **kw),
+                "threads=2 k1": lambda: fvr.render_many(spec, views, size, threads=2, kernel_threads=1, **kw),
+                "threads=3": lambda: fvr.render_many(spec, views, size, threads=3, **kw),
+            }
             ts = {k: [] for k in fns}
             others = []
             for _ in range(rounds):
@@ -125,17 +127,25 @@ def in_process(spec, sizes, counts, rounds, quick):
                     wall, other, _ = timed(fn, tries=5)
                     ts[k].append(wall)
                     others.append(other)
-            row = {"size": size, "mode": mode, "views": n, "other_load_max": max(others),
-                   "other_load_median": float(np.median(others))}
+            row = {
+                "size": size,
+                "mode": mode,
+                "views": n,
+                "other_load_max": max(others),
+                "other_load_median": float(np.median(others)),
+            }
             for k, t in ts.items():
                 row[k] = n / float(np.median(t))
             row["speedup_2"] = row["threads=2"] / row["loop"]
             _, other_bd, bd = timed(lambda: breakdown(spec, views[: min(n, 32)], size, kw), tries=5)
             row.update(bd, other_load_breakdown=other_bd)
             rows.append(row)
-            print(f"  {size}^2 {mode}: loop {row['loop']:.0f}, threads=1 {row['threads=1']:.0f}, threads=2 "
-                  f"{row['threads=2']:.0f}, threads=2 kernel 1 {row['threads=2 k1']:.0f}, threads=3 "
-                  f"{row['threads=3']:.0f} views/s ({row['speedup_2']:.2f}x)", flush=True)
+            print(
+                f"  {size}^2 {mode}: loop {row['loop']:.0f}, threads=1 {row['threads=1']:.0f}, threads=2 "
+                f"{row['threads=2']:.0f}, threads=2 kernel 1 {row['threads=2 k1']:.0f}, threads=3 "
+                f"{row['threads=3']:.0f} views/s ({row['speedup_2']:.2f}x)",
+                flush=True,
+            )
     return rows
 
 
@@ -152,6 +162,7 @@ def breakdown(spec, views, size, kw):
                 return fn(*a, **k)
             finally:
                 acc[name] += time.perf_counter() - t
+
         return w
 
     class _KS:
@@ -190,47 +201,86 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
     import zarr
 
     for th, kt in ((1, None), (2, None), (2, 1)):
-        z = zarr.create_array(store=str(tmp / f"inproc{th}{kt}.zarr"), shape=(n, size, size), chunks=(chunk, size, size),
-                              dtype="float32", compressors=None, fill_value=0.0)
+        z = zarr.create_array(
+            store=str(tmp / f"inproc{th}{kt}.zarr"),
+            shape=(n, size, size),
+            chunks=(chunk, size, size),
+            dtype="float32",
+            compressors=None,
+            fill_value=0.0,
+        )
         fvr.render_many(spec, R[:chunk], size, pixel_size=pix, threads=th, kernel_threads=kt)
-        dt, other, _ = timed(lambda: fvr.render_many(spec, R, size, pixel_size=pix, threads=th, kernel_threads=kt, out=z))
+        dt, other, _ = timed(
+            lambda: fvr.render_many(spec, R, size, pixel_size=pix, threads=th, kernel_threads=kt, out=z)
+        )
         label = f"in process, render_many threads={th}" + (f", kernel_threads={kt}" if kt else "") + " -> zarr"
         rows.append({"config": label, "workers": 0, "views_per_s": n / dt, "wall_s": dt, "other_load": other})
         print(f"  {label}: {n / dt:.0f} views/s", flush=True)
     for k, numba_threads in configs:
-        cluster = LocalCluster(n_workers=k, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=logging.ERROR)
+        cluster = LocalCluster(
+            n_workers=k, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR
+        )
         client = Client(cluster)
         try:
             # warm: every worker loads the kernels and maps the spectrum before the timed batch
-            batch.render(spec_path, R[: 2 * k * chunk], tmp / f"warm{k}{numba_threads}.zarr", client=client, chunk=chunk,
-                         size=size, pixel_size=pix, progress=False, kernel_threads=numba_threads)
+            batch.render(
+                spec_path,
+                R[: 2 * k * chunk],
+                tmp / f"warm{k}{numba_threads}.zarr",
+                client=client,
+                chunk=chunk,
+                size=size,
+                pixel_size=pix,
+                progress=False,
+                kernel_threads=numba_threads,
+            )
             t = time.perf_counter()
             m = 200
             client.gather(client.map(_noop, range(m), pure=False))
             noop_ms = 1e3 * (time.perf_counter() - t) / m
             runs = iter(range(10))
-            _, other, res = timed(lambda: batch.render(
-                spec_path, R, tmp / f"dask{k}{numba_threads}-{next(runs)}.zarr", client=client, chunk=chunk, size=size,
-                pixel_size=pix, progress=False, kernel_threads=numba_threads))
+            _, other, res = timed(
+                lambda: batch.render(
+                    spec_path,
+                    R,
+                    tmp / f"dask{k}{numba_threads}-{next(runs)}.zarr",
+                    client=client,
+                    chunk=chunk,
+                    size=size,
+                    pixel_size=pix,
+                    progress=False,
+                    kernel_threads=numba_threads,
+                )
+            )
         finally:
             client.close()
             cluster.close()
         tasks = res.tasks
         busy = sum(t["total_s"] for t in tasks)
         nc = len(tasks)
-        row = {"config": f"Dask, {k} worker{'s' if k > 1 else ''} x 1 thread, Numba threads "
-                         f"{numba_threads or 'default (' + str(os.cpu_count()) + ')'}",
-               "workers": k, "numba_threads": numba_threads or os.cpu_count(), "views_per_s": res.views_per_second,
-               "wall_s": res.seconds, "chunks": nc, "task_views_per_s": sum(t["views"] for t in tasks) / busy * 1.0,
-               "render_s_per_chunk": float(np.mean([t["render_s"] for t in tasks])),
-               "write_s_per_chunk": float(np.mean([t["write_s"] for t in tasks])),
-               "load_s_per_chunk": float(np.mean([t["load_s"] for t in tasks])),
-               "overhead_s_per_chunk": max(0.0, (res.seconds * k - busy) / nc), "noop_task_ms": noop_ms,
-               "spectrum_loads": int(sum(t["loaded_spectrum"] for t in tasks)), "other_load": other}
+        row = {
+            "config": f"Dask, {k} worker{'s' if k > 1 else ''} x 1 thread, Numba threads "
+            f"{numba_threads or 'default (' + str(os.cpu_count()) + ')'}",
+            "workers": k,
+            "numba_threads": numba_threads or os.cpu_count(),
+            "views_per_s": res.views_per_second,
+            "wall_s": res.seconds,
+            "chunks": nc,
+            "task_views_per_s": sum(t["views"] for t in tasks) / busy * 1.0,
+            "render_s_per_chunk": float(np.mean([t["render_s"] for t in tasks])),
+            "write_s_per_chunk": float(np.mean([t["write_s"] for t in tasks])),
+            "load_s_per_chunk": float(np.mean([t["load_s"] for t in tasks])),
+            "overhead_s_per_chunk": max(0.0, (res.seconds * k - busy) / nc),
+            "noop_task_ms": noop_ms,
+            "spectrum_loads": int(sum(t["loaded_spectrum"] for t in tasks)),
+            "other_load": other,
+        }
         rows.append(row)
-        print(f"  {row['config']}: {row['views_per_s']:.0f} views/s, overhead {1e3 * row['overhead_s_per_chunk']:.0f} "
-              f"ms/chunk, no-op task {noop_ms:.1f} ms", flush=True)
+        print(
+            f"  {row['config']}: {row['views_per_s']:.0f} views/s, overhead {1e3 * row['overhead_s_per_chunk']:.0f} "
+            f"ms/chunk, no-op task {noop_ms:.1f} ms",
+            flush=True,
+        )
     return rows
 
 
@@ -275,16 +325,40 @@ def model(r, overhead, write, chunk, k, bytes_per_view=0, write_Bps=None):
     return k * chunk / (chunk / r + w + overhead)
 
 
-def paper(r_worker, overhead, write, chunk=64, workers=100, views=10**6, size=256, n=400, cores_per_node=4,
-          scheduler_tasks_per_s=1000.0, write_GBps=(1.0, 10.0)):
+def paper(
+    r_worker,
+    overhead,
+    write,
+    chunk=64,
+    workers=100,
+    views=10**6,
+    size=256,
+    n=400,
+    cores_per_node=4,
+    scheduler_tasks_per_s=1000.0,
+    write_GBps=(1.0, 10.0),
+):
     per_view = size * size * 4
     rate = model(r_worker, overhead, write, chunk, workers)
-    out = {"workers": workers, "views": views, "size": size, "n": n, "chunk": chunk,
-           "per_worker_views_per_s": r_worker, "compute_views_per_s": rate, "compute_s": views / rate,
-           "tasks": views / chunk, "tasks_per_s_needed": rate / chunk, "scheduler_tasks_per_s_assumed": scheduler_tasks_per_s,
-           "spectrum_bytes": spectrum_bytes(n), "nodes": math.ceil(workers / cores_per_node),
-           "result_bytes_per_view": per_view, "result_bytes_total": per_view * views,
-           "write_GBps_needed": rate * per_view / 1e9, "write_bound": {}}
+    out = {
+        "workers": workers,
+        "views": views,
+        "size": size,
+        "n": n,
+        "chunk": chunk,
+        "per_worker_views_per_s": r_worker,
+        "compute_views_per_s": rate,
+        "compute_s": views / rate,
+        "tasks": views / chunk,
+        "tasks_per_s_needed": rate / chunk,
+        "scheduler_tasks_per_s_assumed": scheduler_tasks_per_s,
+        "spectrum_bytes": spectrum_bytes(n),
+        "nodes": math.ceil(workers / cores_per_node),
+        "result_bytes_per_view": per_view,
+        "result_bytes_total": per_view * views,
+        "write_GBps_needed": rate * per_view / 1e9,
+        "write_bound": {},
+    }
     out["spectrum_bytes_all_nodes"] = out["spectrum_bytes"] * out["nodes"]
     for bw in write_GBps:
         r = model(r_worker, overhead, write, chunk, workers, per_view, bw * 1e9)
@@ -296,54 +370,119 @@ def paper(r_worker, overhead, write, chunk=64, workers=100, views=10**6, size=25
 def markdown(res) -> str:
     m = res["machine"]
     s = common.header_md("Batches of views (bench.batch)", res["command"], m)
-    s += (f"Volume: {res['volume']}; spectrum {res['spectrum_MB']:.0f} MB (float16, `balanced`). Views fitted "
-          f"to the image (the diagonal spans it). Views/s are medians of {res['rounds']} alternated rounds.\n\n")
+    s += (
+        f"Volume: {res['volume']}; spectrum {res['spectrum_MB']:.0f} MB (float16, `balanced`). Views fitted "
+        f"to the image (the diagonal spans it). Views/s are medians of {res['rounds']} alternated rounds.\n\n"
+    )
     s += "**In process: `render_many` against the loop of `render`** (views/s)\n\n"
-    s += common.md_table(res["in_process"], ["size", "mode", "views", "loop", "threads=1", "threads=2", "threads=2 k1",
-                                             "threads=3", "speedup_2", "other_load_median", "other_load_max"],
-                         ["size", "mode", "views", "loop", "render_many threads=1", "threads=2",
-                          "threads=2, kernel_threads=1", "threads=3", "threads=2 / loop", "others' load (median)",
-                          "(max)"])
-    s += ("\n(The loop is the previous `render_many`: `out[k] = render(v)` view after view. All columns are timed "
-          "round by round in turn.)\n")
+    s += common.md_table(
+        res["in_process"],
+        [
+            "size",
+            "mode",
+            "views",
+            "loop",
+            "threads=1",
+            "threads=2",
+            "threads=2 k1",
+            "threads=3",
+            "speedup_2",
+            "other_load_median",
+            "other_load_max",
+        ],
+        [
+            "size",
+            "mode",
+            "views",
+            "loop",
+            "render_many threads=1",
+            "threads=2",
+            "threads=2, kernel_threads=1",
+            "threads=3",
+            "threads=2 / loop",
+            "others' load (median)",
+            "(max)",
+        ],
+    )
+    s += (
+        "\n(The loop is the previous `render_many`: `out[k] = render(v)` view after view. All columns are timed "
+        "round by round in turn.)\n"
+    )
     s += "\n**Where a view's time goes** (the loop, ms per view)\n\n"
-    s += common.md_table(res["in_process"], ["size", "mode", "ms_total", "ms_plan", "ms_kernel", "ms_fft", "ms_rest",
-                                             "other_load_breakdown"],
-                         ["size", "mode", "total", "plan (numpy)", "slice kernel (2 threads)", "inverse FFT (1 thread)",
-                          "rest", "others' load"])
+    s += common.md_table(
+        res["in_process"],
+        ["size", "mode", "ms_total", "ms_plan", "ms_kernel", "ms_fft", "ms_rest", "other_load_breakdown"],
+        [
+            "size",
+            "mode",
+            "total",
+            "plan (numpy)",
+            "slice kernel (2 threads)",
+            "inverse FFT (1 thread)",
+            "rest",
+            "others' load",
+        ],
+    )
     s += f"\n**Dask** ({res['dask_views']} views at {res['dask_size']}^2, chunks of {res['chunk']}, zarr uncompressed)\n\n"
-    s += common.md_table(res["dask"], ["config", "views_per_s", "wall_s", "overhead_s_per_chunk", "render_s_per_chunk",
-                                       "write_s_per_chunk", "noop_task_ms", "other_load"],
-                         ["run", "views/s", "wall s", "overhead s/chunk", "render s/chunk", "write s/chunk",
-                          "no-op task ms", "others' load"])
-    s += ("\n(Overhead per chunk: the workers' wall time not spent inside tasks, over the chunks. Each worker maps the "
-          "spectrum once, in the untimed warm-up batch before these. Others' load: the share of the cores other "
-          "processes used during the run; a run was repeated, up to 3 times, while it was above 20 %.)\n")
+    s += common.md_table(
+        res["dask"],
+        [
+            "config",
+            "views_per_s",
+            "wall_s",
+            "overhead_s_per_chunk",
+            "render_s_per_chunk",
+            "write_s_per_chunk",
+            "noop_task_ms",
+            "other_load",
+        ],
+        [
+            "run",
+            "views/s",
+            "wall s",
+            "overhead s/chunk",
+            "render s/chunk",
+            "write s/chunk",
+            "no-op task ms",
+            "others' load",
+        ],
+    )
+    s += (
+        "\n(Overhead per chunk: the workers' wall time not spent inside tasks, over the chunks. Each worker maps the "
+        "spectrum once, in the untimed warm-up batch before these. Others' load: the share of the cores other "
+        "processes used during the run; a run was repeated, up to 3 times, while it was above 20 %.)\n"
+    )
     md = res["model"]
-    s += (f"\n**Model.** k workers render k c / (c / r + w + o) views/s: c = {res['chunk']} views per chunk, r = "
-          f"{md['r_worker']:.0f} views/s the rendering rate of one worker inside its tasks (1-worker run, Numba on one "
-          f"thread; in process the same loop renders {md['r_core']:.0f} views/s on one core), w = {md['write']:.3f} s "
-          f"to write a chunk ({res['chunk'] * res['dask_size'] ** 2 * 4 / 1e6:.1f} MB uncompressed), o = {md['overhead_1']:.3f} s per chunk outside the task. "
-          f"It gives {md['pred_1']:.0f} views/s for 1 worker (measured {md['meas_1']:.0f}) and predicts "
-          f"{md['pred_2']:.0f} for 2 (measured {md['meas_2']:.0f}, {md['meas_2'] / md['pred_2']:.0%}: with 2 workers "
-          f"the scheduler, the client and the other sessions share the same 2 cores, o rose to "
-          f"{md['overhead_2']:.3f} s and a chunk's rendering to {md['render_s_2']:.3f} s).\n\n")
+    s += (
+        f"\n**Model.** k workers render k c / (c / r + w + o) views/s: c = {res['chunk']} views per chunk, r = "
+        f"{md['r_worker']:.0f} views/s the rendering rate of one worker inside its tasks (1-worker run, Numba on one "
+        f"thread; in process the same loop renders {md['r_core']:.0f} views/s on one core), w = {md['write']:.3f} s "
+        f"to write a chunk ({res['chunk'] * res['dask_size'] ** 2 * 4 / 1e6:.1f} MB uncompressed), o = {md['overhead_1']:.3f} s per chunk outside the task. "
+        f"It gives {md['pred_1']:.0f} views/s for 1 worker (measured {md['meas_1']:.0f}) and predicts "
+        f"{md['pred_2']:.0f} for 2 (measured {md['meas_2']:.0f}, {md['meas_2'] / md['pred_2']:.0%}: with 2 workers "
+        f"the scheduler, the client and the other sessions share the same 2 cores, o rose to "
+        f"{md['overhead_2']:.3f} s and a chunk's rendering to {md['render_s_2']:.3f} s).\n\n"
+    )
     p = res["paper"]
-    s += (f"**On paper: {p['workers']} workers, {p['views']:.0e} views at {p['size']}^2 of a {p['n']}^3 map.** One core "
-          f"renders {md['r400_core']:.0f} views/s at {p['size']}^2 of a {p['n']}^3 volume (measured here, against "
-          f"{md['r_core']:.0f} for the volume above: a fitted view's slice has about as many samples as the image has "
-          f"pixels, whatever n; the spectrum it gathers from is {p['spectrum_bytes'] / 1e6:.0f} MB instead of "
-          f"{res['spectrum_MB']:.0f}), so a "
-          f"worker {p['per_worker_views_per_s']:.0f} views/s; with the 2-worker run's o and w: "
-          f"{p['compute_views_per_s']:,.0f} views/s, {p['compute_s']:.0f} s for the batch, {p['tasks']:.0f} tasks "
-          f"({p['tasks_per_s_needed']:.0f} tasks/s, {'under' if p['tasks_per_s_needed'] < p['scheduler_tasks_per_s_assumed'] else 'OVER'} "
-          f"the ~{p['scheduler_tasks_per_s_assumed']:.0f} tasks/s a Dask scheduler sustains; a larger chunk divides it). "
-          f"Each of the {p['nodes']} nodes ({p['workers'] // p['nodes']} workers each) reads the "
-          f"{p['spectrum_bytes'] / 1e6:.0f} MB spectrum once ({p['spectrum_bytes_all_nodes'] / 1e9:.1f} GB from shared storage "
-          f"in all; each node's page cache then serves its workers). Results: {p['result_bytes_per_view'] / 1e3:.0f} kB per "
-          f"view, {p['result_bytes_total'] / 1e9:.0f} GB in all, {p['write_GBps_needed']:.1f} GB/s at that rate -- more "
-          f"than most shared filesystems take, so the output's bandwidth binds: ")
-    s += "; ".join(f"at {bw} {v['views_per_s']:,.0f} views/s, {v['seconds']:.0f} s" for bw, v in p["write_bound"].items())
+    s += (
+        f"**On paper: {p['workers']} workers, {p['views']:.0e} views at {p['size']}^2 of a {p['n']}^3 map.** One core "
+        f"renders {md['r400_core']:.0f} views/s at {p['size']}^2 of a {p['n']}^3 volume (measured here, against "
+        f"{md['r_core']:.0f} for the volume above: a fitted view's slice has about as many samples as the image has "
+        f"pixels, whatever n; the spectrum it gathers from is {p['spectrum_bytes'] / 1e6:.0f} MB instead of "
+        f"{res['spectrum_MB']:.0f}), so a "
+        f"worker {p['per_worker_views_per_s']:.0f} views/s; with the 2-worker run's o and w: "
+        f"{p['compute_views_per_s']:,.0f} views/s, {p['compute_s']:.0f} s for the batch, {p['tasks']:.0f} tasks "
+        f"({p['tasks_per_s_needed']:.0f} tasks/s, {'under' if p['tasks_per_s_needed'] < p['scheduler_tasks_per_s_assumed'] else 'OVER'} "
+        f"the ~{p['scheduler_tasks_per_s_assumed']:.0f} tasks/s a Dask scheduler sustains; a larger chunk divides it). "
+        f"Each of the {p['nodes']} nodes ({p['workers'] // p['nodes']} workers each) reads the "
+        f"{p['spectrum_bytes'] / 1e6:.0f} MB spectrum once ({p['spectrum_bytes_all_nodes'] / 1e9:.1f} GB from shared storage "
+        f"in all; each node's page cache then serves its workers). Results: {p['result_bytes_per_view'] / 1e3:.0f} kB per "
+        f"view, {p['result_bytes_total'] / 1e9:.0f} GB in all, {p['write_GBps_needed']:.1f} GB/s at that rate -- more "
+        f"than most shared filesystems take, so the output's bandwidth binds: "
+    )
+    s += "; ".join(
+        f"at {bw} {v['views_per_s']:,.0f} views/s, {v['seconds']:.0f} s" for bw, v in p["write_bound"].items()
+    )
     s += ". (float16 output, fewer pixels or compression move that bound.)\n\n"
     s += res["notes"] + "\n"
     return s
@@ -388,11 +527,21 @@ def main(argv=None):
     by = {(r["workers"], r.get("numba_threads")): r for r in drows if r["workers"]}
     one, two = by[(1, 1)], by[(2, 1)]
     r_w = chunk / one["render_s_per_chunk"]  # one worker's rendering rate inside its tasks
-    md = {"r_core": r_core, "r_core_other_load": other1, "r_2threads": r_core2, "r_2threads_other_load": other2,
-          "r_worker": r_w, "overhead_1": one["overhead_s_per_chunk"], "write": one["write_s_per_chunk"],
-          "pred_1": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 1), "meas_1": one["views_per_s"],
-          "pred_2": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 2), "meas_2": two["views_per_s"],
-          "overhead_2": two["overhead_s_per_chunk"], "render_s_2": two["render_s_per_chunk"]}
+    md = {
+        "r_core": r_core,
+        "r_core_other_load": other1,
+        "r_2threads": r_core2,
+        "r_2threads_other_load": other2,
+        "r_worker": r_w,
+        "overhead_1": one["overhead_s_per_chunk"],
+        "write": one["write_s_per_chunk"],
+        "pred_1": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 1),
+        "meas_1": one["views_per_s"],
+        "pred_2": model(r_w, one["overhead_s_per_chunk"], one["write_s_per_chunk"], chunk, 2),
+        "meas_2": two["views_per_s"],
+        "overhead_2": two["overhead_s_per_chunk"],
+        "render_s_2": two["render_s_per_chunk"],
+    }
     if quick:
         r400_core, n400 = r_core, 24
     else:
@@ -407,24 +556,46 @@ def main(argv=None):
     md["r400_worker"] = r_w * r400_core / r_core  # the worker rate, scaled as the per-core rate scales
     pp = paper(md["r400_worker"], two["overhead_s_per_chunk"], two["write_s_per_chunk"], chunk=64, n=n400)
     dd = {(r["workers"], r.get("numba_threads")): r["views_per_s"] for r in drows if r["workers"]}
-    notes = ("Notes: the machine has 2 cores, shared with other sessions' tests and benchmarks (the 'others' load' "
-             "columns: rows with a high share are disturbed, whatever their medians say). A parallel kernel waits at "
-             "its end for its slowest thread, so kernels on more threads than free cores lose a scheduler time slice "
-             "per view: 2 Dask workers with Numba's default 2 kernel threads each (4 threads on 2 cores) rendered "
-             "{d22:.0f} views/s against {d21:.0f} with one kernel thread each; one worker alone rendered {d12:.0f} with "
-             "2 kernel threads and {d11:.0f} with one. In this run's loop at {sz}^2: {r1:.0f} views/s with one "
-             "kernel thread (others' load {o1:.0%}), {r2:.0f} with two ({o2:.0%}). Hence `batch.render`'s "
-             "`kernel_threads=1` (one single-threaded worker process per core; Dask's nanny also sets "
-             "OMP_NUM_THREADS=1 in its workers). render_many's threads keep Numba's setting unless `kernel_threads` is "
-             "given: one view's kernel, another's FFT and a third's numpy plan overlap (the kernels are `nogil` and "
-             "pocketfft releases the GIL; on the `workqueue` layer the kernels are serialised). The gain is bounded by "
-             "the serial share of a view: the slice kernel is already parallel, so only the FFT, the plan and the rest "
-             "overlap.").format(r1=r_core, o1=other1, r2=r_core2, o2=other2, sz=dask_size, d22=dd.get((2, ncpu), float("nan")),
-                                d21=dd.get((2, 1), float("nan")), d12=dd.get((1, ncpu), float("nan")),
-                                d11=dd.get((1, 1), float("nan")))
-    res = {"machine": common.finish(mach), "command": COMMAND + (" --quick" if quick else ""), "volume": name,
-           "spectrum_MB": plain.nbytes / 1e6, "rounds": rounds, "in_process": rows, "dask": drows, "dask_views": dask_n,
-           "dask_size": dask_size, "chunk": chunk, "model": md, "paper": pp, "notes": notes}
+    notes = (
+        "Notes: the machine has 2 cores, shared with other sessions' tests and benchmarks (the 'others' load' "
+        "columns: rows with a high share are disturbed, whatever their medians say). A parallel kernel waits at "
+        "its end for its slowest thread, so kernels on more threads than free cores lose a scheduler time slice "
+        "per view: 2 Dask workers with Numba's default 2 kernel threads each (4 threads on 2 cores) rendered "
+        "{d22:.0f} views/s against {d21:.0f} with one kernel thread each; one worker alone rendered {d12:.0f} with "
+        "2 kernel threads and {d11:.0f} with one. In this run's loop at {sz}^2: {r1:.0f} views/s with one "
+        "kernel thread (others' load {o1:.0%}), {r2:.0f} with two ({o2:.0%}). Hence `batch.render`'s "
+        "`kernel_threads=1` (one single-threaded worker process per core; Dask's nanny also sets "
+        "OMP_NUM_THREADS=1 in its workers). render_many's threads keep Numba's setting unless `kernel_threads` is "
+        "given: one view's kernel, another's FFT and a third's numpy plan overlap (the kernels are `nogil` and "
+        "pocketfft releases the GIL; on the `workqueue` layer the kernels are serialised). The gain is bounded by "
+        "the serial share of a view: the slice kernel is already parallel, so only the FFT, the plan and the rest "
+        "overlap."
+    ).format(
+        r1=r_core,
+        o1=other1,
+        r2=r_core2,
+        o2=other2,
+        sz=dask_size,
+        d22=dd.get((2, ncpu), float("nan")),
+        d21=dd.get((2, 1), float("nan")),
+        d12=dd.get((1, ncpu), float("nan")),
+        d11=dd.get((1, 1), float("nan")),
+    )
+    res = {
+        "machine": common.finish(mach),
+        "command": COMMAND + (" --quick" if quick else ""),
+        "volume": name,
+        "spectrum_MB": plain.nbytes / 1e6,
+        "rounds": rounds,
+        "in_process": rows,
+        "dask": drows,
+        "dask_views": dask_n,
+        "dask_size": dask_size,
+        "chunk": chunk,
+        "model": md,
+        "paper": pp,
+        "notes": notes,
+    }
     name_out = "batch-quick" if quick else "batch"
     text = markdown(res)
     common.save_to(args.out, name_out, res, text)

@@ -26,14 +26,13 @@ voxel (the default size), ms (median of 3 after a warm-up) and where the time go
 (``stats``: samples, taps, the inverse FFT's grid).  ``fvr_numba.preparation.estimate`` is
 printed beside every measurement.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -97,7 +96,7 @@ def volume_path(key: str, quick: bool, out: Path) -> Path:
         sys.path.insert(0, str(common.ROOT))
         from fvr_numba.testing import phantoms
 
-        src = (phantoms.ct_box((20, 22, 18), seed=3) + 1000.0)
+        src = phantoms.ct_box((20, 22, 18), seed=3) + 1000.0
     else:
         src = common.load_cthead()
         if src is None:
@@ -213,13 +212,27 @@ def main(argv=None):
             ps = float(np.median([p["seconds"] for p in prep]))
             fs = float(np.median([f["seconds"] for f in fft])) if fft else float("nan")
             peak = max(p["peak_rss"] for p in prep)
-            row = {"key": key, "shape": list(shape), "dtype": dtype, "out": "file" if spath else "RAM",
-                   "padded": prep[0]["padded"], "prepare_s": ps, "prepare_runs": [p["seconds"] for p in prep],
-                   "rfftn_s": fs, "rfftn_runs": [f["seconds"] for f in fft], "ratio": ps / fs,
-                   "peak_rss": peak, "rss_before": prep[0]["rss_before"], "passes": prep[0]["info"]["pass_seconds"],
-                   "bytes_per_voxel": prep[0]["bytes_per_voxel"], "file_bytes": prep[0]["file_bytes"],
-                   "est_peak": est["peak_bytes"], "est_s": est["seconds"], "est_file_bytes": est["file_bytes"],
-                   "est_spectrum_bpv": est["spectrum_bytes_per_voxel"]}
+            row = {
+                "key": key,
+                "shape": list(shape),
+                "dtype": dtype,
+                "out": "file" if spath else "RAM",
+                "padded": prep[0]["padded"],
+                "prepare_s": ps,
+                "prepare_runs": [p["seconds"] for p in prep],
+                "rfftn_s": fs,
+                "rfftn_runs": [f["seconds"] for f in fft],
+                "ratio": ps / fs,
+                "peak_rss": peak,
+                "rss_before": prep[0]["rss_before"],
+                "passes": prep[0]["info"]["pass_seconds"],
+                "bytes_per_voxel": prep[0]["bytes_per_voxel"],
+                "file_bytes": prep[0]["file_bytes"],
+                "est_peak": est["peak_bytes"],
+                "est_s": est["seconds"],
+                "est_file_bytes": est["file_bytes"],
+                "est_spectrum_bpv": est["spectrum_bytes_per_voxel"],
+            }
             res["rows"].append(row)
         if not args.no_views:
             big = key in ("1024",)
@@ -248,26 +261,52 @@ def main(argv=None):
 def _markdown(res) -> str:
     m = res["machine"]
     s = common.header_md("Big volumes: streaming prepare (bench.big)", res["command"], m)
-    s += ("Volumes: the CThead resampled (trilinear, slab-wise) and memory-mapped; `balanced`, no shading; "
-          "fresh processes alternated (prepare, rfftn, prepare, rfftn). Peak RSS: VmHWM of the fresh "
-          "process (interpreter and libraries ~0.2 GB included; page cache of temp/spectrum files not).\n\n")
+    s += (
+        "Volumes: the CThead resampled (trilinear, slab-wise) and memory-mapped; `balanced`, no shading; "
+        "fresh processes alternated (prepare, rfftn, prepare, rfftn). Peak RSS: VmHWM of the fresh "
+        "process (interpreter and libraries ~0.2 GB included; page cache of temp/spectrum files not).\n\n"
+    )
     rows = []
     for r in res["rows"]:
-        rows.append({"volume": "x".join(map(str, r["shape"])) + " " + r["dtype"], "spectrum": r["out"],
-                     "padded": "x".join(map(str, r["padded"])), "prepare s": r["prepare_s"], "rfftn s": r["rfftn_s"],
-                     "ratio": r["ratio"], "peak RSS GB": r["peak_rss"] / 1e9,
-                     "predicted s": r["est_s"], "predicted peak GB": (r["est_peak"] + r["rss_before"]) / 1e9,
-                     "B/voxel": r["bytes_per_voxel"]})
+        rows.append(
+            {
+                "volume": "x".join(map(str, r["shape"])) + " " + r["dtype"],
+                "spectrum": r["out"],
+                "padded": "x".join(map(str, r["padded"])),
+                "prepare s": r["prepare_s"],
+                "rfftn s": r["rfftn_s"],
+                "ratio": r["ratio"],
+                "peak RSS GB": r["peak_rss"] / 1e9,
+                "predicted s": r["est_s"],
+                "predicted peak GB": (r["est_peak"] + r["rss_before"]) / 1e9,
+                "B/voxel": r["bytes_per_voxel"],
+            }
+        )
     s += common.md_table(rows, list(rows[0].keys())) if rows else ""
-    s += "\nPer pass (seconds, first run): " + "; ".join(
-        f"{'x'.join(map(str, r['shape']))} {r['out']}: " + ", ".join(f"{k} {v:.2f}" for k, v in r["passes"].items())
-        for r in res["rows"]) + "\n"
+    s += (
+        "\nPer pass (seconds, first run): "
+        + "; ".join(
+            f"{'x'.join(map(str, r['shape']))} {r['out']}: " + ", ".join(f"{k} {v:.2f}" for k, v in r["passes"].items())
+            for r in res["rows"]
+        )
+        + "\n"
+    )
     if res["views"]:
         s += "\nViews (fvr.render, View(30, 20, 0), median of 3 after one warm-up render; first = the warm-up):\n\n"
-        vr = [{"volume": "x".join(map(str, SIZES.get(v["key"], QUICK.get(v["key"]))[0])), "size": v["size"],
-               "image": "x".join(map(str, v["shape"])), "view": v["view"], "ms": v["ms"], "first ms": v["first_ms"],
-               "FFT grid": "x".join(map(str, v["fft_shape"])), "samples": v["samples"], "taps": v["taps"]}
-              for v in res["views"]]
+        vr = [
+            {
+                "volume": "x".join(map(str, SIZES.get(v["key"], QUICK.get(v["key"]))[0])),
+                "size": v["size"],
+                "image": "x".join(map(str, v["shape"])),
+                "view": v["view"],
+                "ms": v["ms"],
+                "first ms": v["first_ms"],
+                "FFT grid": "x".join(map(str, v["fft_shape"])),
+                "samples": v["samples"],
+                "taps": v["taps"],
+            }
+            for v in res["views"]
+        ]
         s += common.md_table(vr, list(vr[0].keys()))
     return s
 

@@ -1,4 +1,5 @@
 """Shared helpers for the benchmarks: data loading, machine description, timing, output."""
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -29,13 +30,15 @@ def machine() -> dict:
     except OSError:
         pass
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip()
     except OSError:
         commit = "?"
     import numba
 
     return {
-        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "cpu": cpu,
         "cores": os.cpu_count(),
         "python": platform.python_version(),
@@ -50,12 +53,14 @@ def load_cthead(pad_pow2: bool = False) -> np.ndarray | None:
     if not f.exists():
         return None
     with tarfile.open(f) as t:
-        v = np.stack([np.frombuffer(t.extractfile(f"CThead/CThead.{i}").read(), ">u2").reshape(256, 256) for i in range(1, 114)])
+        v = np.stack(
+            [np.frombuffer(t.extractfile(f"CThead/CThead.{i}").read(), ">u2").reshape(256, 256) for i in range(1, 114)]
+        )
     v = v.astype(np.float32)
     if pad_pow2:
         out = np.zeros((256, 256, 256), np.float32)
         o = (256 - v.shape[0]) // 2
-        out[o:o + v.shape[0]] = v
+        out[o : o + v.shape[0]] = v
         return out
     return v
 
@@ -79,7 +84,9 @@ def load_engine() -> np.ndarray | None:
     from PIL import Image
 
     with tarfile.open(f) as t:
-        return np.stack([np.array(Image.open(t.extractfile(f"Dataset-Engine/engine.{i:03d}.png"))) for i in range(128)]).astype(np.float32)
+        return np.stack(
+            [np.array(Image.open(t.extractfile(f"Dataset-Engine/engine.{i:03d}.png"))) for i in range(128)]
+        ).astype(np.float32)
 
 
 def load_teapot() -> np.ndarray | None:
@@ -136,6 +143,7 @@ def table(rows: list[dict], cols: list[str]) -> str:
 
 # --------------------------------------------------------------------------------------------
 # Helpers of the benchmark suite (table1, peers, scaling, core); appended, nothing above changed.
+
 
 def add_common_args(ap) -> None:
     """--quick (tiny synthetic volumes, the smoke test) and --out (where JSON/Markdown go)."""
@@ -198,7 +206,7 @@ def pad_cube_pow2(vol: np.ndarray) -> np.ndarray:
     n = 1 << int(np.ceil(np.log2(max(vol.shape))))
     out = np.zeros((n, n, n), dtype=vol.dtype)
     o = [(n - s) // 2 for s in vol.shape]
-    out[o[0]:o[0] + vol.shape[0], o[1]:o[1] + vol.shape[1], o[2]:o[2] + vol.shape[2]] = vol
+    out[o[0] : o[0] + vol.shape[0], o[1] : o[1] + vol.shape[1], o[2] : o[2] + vol.shape[2]] = vol
     return out
 
 
@@ -262,8 +270,11 @@ def header_md(title: str, command: str, mach: dict) -> str:
         f"Machine: {mach['cpu']}, {mach['cores']} cores (shared); Python {mach['python']}, numpy "
         f"{mach['numpy']}, numba {mach['numba']}  \n"
         f"Date: {mach['date']}; commit `{mach['commit']}`"
-        + (f"; load average (1 min) at start {mach['load_start']:.2f}, at end {mach.get('load_end', float('nan')):.2f}"
-           if "load_start" in mach else "")
+        + (
+            f"; load average (1 min) at start {mach['load_start']:.2f}, at end {mach.get('load_end', float('nan')):.2f}"
+            if "load_start" in mach
+            else ""
+        )
         + "\n\n"
     )
 
@@ -368,7 +379,7 @@ def clean(block, tries: int = 4, max_other: float = 0.2, stats: dict | None = No
     hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     ncpu = os.cpu_count() or 1
     best = None
-    for i in range(tries):
+    for i in range(tries):  # noqa: B007 (i, the retries, is read after the loop)
         try:
             b0, s0 = _ticks()
         except (OSError, ValueError, IndexError):

@@ -21,6 +21,7 @@
 The volume is the CThead (the paper's head, 256 x 256 x 113) zero-padded to 256^3 as in the
 paper, on the voxel grid (spacing 1).  ``--quick`` runs the same code on a 24^3 phantom.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,8 @@ import time
 import numpy as np
 import scipy.fft as sfft
 
-from bench import common
 import fvr_numba as fvr
+from bench import common
 from fvr_numba.testing.reference import db, reference_projection
 
 COMMAND = "python -m bench.core"
@@ -82,8 +83,16 @@ def main(argv=None):
         size, nviews, rounds, nerr, nspatial = (512, 512), args.views, args.rounds, args.error_views, 3
     fft_shape = (size[0], size[1] // 2 + 1)
     views = common.random_views(nviews, seed=0)
-    res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "volume": name,
-           "shape": list(vol.shape), "size": list(size), "quality": "balanced", "views": nviews, "rounds": rounds}
+    res = {
+        "machine": mach,
+        "command": COMMAND + (" --quick" if quick else ""),
+        "volume": name,
+        "shape": list(vol.shape),
+        "size": list(size),
+        "quality": "balanced",
+        "views": nviews,
+        "rounds": rounds,
+    }
 
     # ---------------------------------------------------------------- prepare: time and memory
     print("prepare (fresh subprocess, peak RSS) ...", flush=True)
@@ -100,13 +109,16 @@ def main(argv=None):
         spec, dt = common.clean(prep, tries=1 if quick else 3, stats=noise)
         prep_times.append(dt)
     res["prepare"] = {
-        "seconds_median": float(np.median(prep_times)), "seconds_runs": prep_times,
-        "peak_rss_bytes": child["peak_rss"], "rss_before_prepare_bytes": child["rss_before"],
+        "seconds_median": float(np.median(prep_times)),
+        "seconds_runs": prep_times,
+        "peak_rss_bytes": child["peak_rss"],
+        "rss_before_prepare_bytes": child["rss_before"],
         "peak_increase_bytes": child["peak_rss"] - child["rss_before"],
         "memory_method": "peak RSS (VmHWM of /proc/self/status, the kernel's high-water mark that getrusage's "
-                         "ru_maxrss reports, restarted via /proc/self/clear_refs before prepare) of a fresh "
-                         "subprocess: imports, volume loaded, kernels loaded, then prepare",
-        "ru_maxrss_bytes": child["ru_maxrss"], "hwm_reset": child["reset"],
+        "ru_maxrss reports, restarted via /proc/self/clear_refs before prepare) of a fresh "
+        "subprocess: imports, volume loaded, kernels loaded, then prepare",
+        "ru_maxrss_bytes": child["ru_maxrss"],
+        "hwm_reset": child["reset"],
         "volume_bytes": child["volume_bytes"],
     }
     res["bytes_per_voxel"] = spec.bytes_per_voxel
@@ -157,15 +169,22 @@ def main(argv=None):
         if r == 0:
             stats = sts
     ms, fft_ms, prev_ms = common.med_ms(t_render), common.med_ms(t_fft), common.med_ms(t_prev)
-    res["render"] = {"ms_median": ms, "ms_p90": float(np.percentile(t_render, 90) * 1e3), "ms_all": [t * 1e3 for t in t_render],
-                     "fft_ms_median": fft_ms, "fft_shape_input": list(fft_shape), "ratio_to_fft": ms / fft_ms,
-                     "own_grid": list(own_grid), "own_grid_fft_ms_median": common.med_ms(t_fft2),
-                     "extraction_and_rest_ms": ms - common.med_ms(t_fft2),
-                     "fvr_fft_shapes": sorted({tuple(s["fft_shape"]) for s in stats}),
-                     "preview_ms_median": prev_ms,
-                     "large_fraction_mean": float(np.mean([s["large_fraction"] for s in stats])),
-                     "large_fraction_min": float(np.min([s["large_fraction"] for s in stats])),
-                     "taps_mean": float(np.mean([s["taps"] for s in stats]))}
+    res["render"] = {
+        "ms_median": ms,
+        "ms_p90": float(np.percentile(t_render, 90) * 1e3),
+        "ms_all": [t * 1e3 for t in t_render],
+        "fft_ms_median": fft_ms,
+        "fft_shape_input": list(fft_shape),
+        "ratio_to_fft": ms / fft_ms,
+        "own_grid": list(own_grid),
+        "own_grid_fft_ms_median": common.med_ms(t_fft2),
+        "extraction_and_rest_ms": ms - common.med_ms(t_fft2),
+        "fvr_fft_shapes": sorted({tuple(s["fft_shape"]) for s in stats}),
+        "preview_ms_median": prev_ms,
+        "large_fraction_mean": float(np.mean([s["large_fraction"] for s in stats])),
+        "large_fraction_min": float(np.min([s["large_fraction"] for s in stats])),
+        "taps_mean": float(np.mean([s["taps"] for s in stats])),
+    }
     print(json.dumps({k: v for k, v in res["render"].items() if k != "ms_all"}), flush=True)
 
     # ---------------------------------------------------------------- storage and accuracy
@@ -187,8 +206,14 @@ def main(argv=None):
     # the paper's regime: the 3^3 filter (`fast`) at its default tolerance; its cost is the
     # error against the exact reference with and without the small filter, view by view
     spec_f = fvr.prepare(vol, quality="fast")
-    ad = {"quality": "fast", "adaptive_db": spec_f.adaptive_db, "small_weight": spec_f.info["small_weight"],
-          "cost_db": [], "large_fraction": [], "err_db": []}
+    ad = {
+        "quality": "fast",
+        "adaptive_db": spec_f.adaptive_db,
+        "small_weight": spec_f.info["small_weight"],
+        "cost_db": [],
+        "large_fraction": [],
+        "err_db": [],
+    }
     for v, ref in zip(views[:nerr], refs):
         img, st = fvr.render(spec_f, v, size, stats=True)
         full = fvr.render(spec_f, v, size, adaptive=False)
@@ -197,7 +222,8 @@ def main(argv=None):
         ad["large_fraction"].append(st["large_fraction"])
     # the fraction over all the timed views (the error views' are already in hand)
     ad["large_fraction_all_views"] = ad["large_fraction"] + [
-        fvr.render(spec_f, v, size, stats=True)[1]["large_fraction"] for v in views[nerr:]]
+        fvr.render(spec_f, v, size, stats=True)[1]["large_fraction"] for v in views[nerr:]
+    ]
     res["adaptive_fast"] = ad
     del spec_f
     print(json.dumps(ad), flush=True)
@@ -207,7 +233,7 @@ def main(argv=None):
     t = time.perf_counter()
     spec_sh = fvr.prepare(vol, quality="balanced", shading=True)
     res["prepare_shading_seconds"] = time.perf_counter() - t
-    del spec
+    spec = None  # free it (the closures above are done with it)
     for v in views[:2]:
         fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
         fvr.render(spec_sh, v, size, lights=ONE_LIGHT, **CUES)
@@ -232,6 +258,7 @@ def main(argv=None):
     # spatial twin of the same image, alternated with the frequency domain render
     fvr.render_spatial(vol, views[0], (8, 8), lights=THREE_LIGHTS, **CUES)  # compile
     ts_sp, ts_fr, sp_db = [], [], []
+
     def sp_block(v):
         fr = []
         for _ in range(5):
@@ -247,19 +274,31 @@ def main(argv=None):
         ts_fr += fr
         ts_sp.append(tsp)
         sp_db.append(d)
-    res["cues"] = {"setup": "linear depth cue 0.5, ambient 0.15, red/green/blue lights perpendicular to the view, 120 deg apart",
-                   "ms_3_lights": ms3, "ms_1_light": ms1, "ratio_3_to_1": ms3 / ms1,
-                   "spatial_ms": common.med_ms(ts_sp), "freq_ms_same_loop": common.med_ms(ts_fr),
-                   "spatial_views": nspatial, "speed_ratio_spatial_over_freq": common.med_ms(ts_sp) / common.med_ms(ts_fr),
-                   "speed_ratio_vs_3light_median": common.med_ms(ts_sp) / ms3,
-                   "freq_vs_spatial_db": sp_db, "bytes_per_voxel_shading": spec_sh.bytes_per_voxel}
+    res["cues"] = {
+        "setup": "linear depth cue 0.5, ambient 0.15, red/green/blue lights perpendicular to the view, 120 deg apart",
+        "ms_3_lights": ms3,
+        "ms_1_light": ms1,
+        "ratio_3_to_1": ms3 / ms1,
+        "spatial_ms": common.med_ms(ts_sp),
+        "freq_ms_same_loop": common.med_ms(ts_fr),
+        "spatial_views": nspatial,
+        "speed_ratio_spatial_over_freq": common.med_ms(ts_sp) / common.med_ms(ts_fr),
+        "speed_ratio_vs_3light_median": common.med_ms(ts_sp) / ms3,
+        "freq_vs_spatial_db": sp_db,
+        "bytes_per_voxel_shading": spec_sh.bytes_per_voxel,
+    }
     print(json.dumps(res["cues"]), flush=True)
 
     # ---------------------------------------------------------------- verdicts
     p, r, c = res["prepare"], res["render"], res["cues"]
     GB = 1e9
     checks = [
-        (f"render ms per view (median, {nviews} views x {rounds})", r["ms_median"], "<= 5 ms", common.verdict(r["ms_median"], 5.0)),
+        (
+            f"render ms per view (median, {nviews} views x {rounds})",
+            r["ms_median"],
+            "<= 5 ms",
+            common.verdict(r["ms_median"], 5.0),
+        ),
         (f"bare irfft2 {fft_shape} complex64, workers=1, ms (same loop)", r["fft_ms_median"], "", ""),
         ("render / FFT", r["ratio_to_fft"], "<= 2.5x", common.verdict(r["ratio_to_fft"], 2.5)),
         (f"  irfft2 on the renderer's own grid {tuple(own_grid)}, ms (same loop)", r["own_grid_fft_ms_median"], "", ""),
@@ -267,32 +306,54 @@ def main(argv=None):
         ("  taps per view (adaptive, large + small)", r["taps_mean"], "", ""),
         ("preview=True ms", r["preview_ms_median"], "<= 1.5 ms", common.verdict(r["preview_ms_median"], 1.5)),
         ("prepare s (no shading)", p["seconds_median"], "<= 5 s", common.verdict(p["seconds_median"], 5.0)),
-        ("prepare peak RSS, GB (fresh process, VmHWM)", p["peak_rss_bytes"] / GB, "<= 3 GB",
-         common.verdict(p["peak_rss_bytes"] / GB, 3.0)),
+        (
+            "prepare peak RSS, GB (fresh process, VmHWM)",
+            p["peak_rss_bytes"] / GB,
+            "<= 3 GB",
+            common.verdict(p["peak_rss_bytes"] / GB, 3.0),
+        ),
         ("  of which before prepare, GB", p["rss_before_prepare_bytes"] / GB, "", ""),
-        ("stored bytes per voxel (float16)", res["bytes_per_voxel"], "<= 4", common.verdict(res["bytes_per_voxel"], 4.0)),
+        (
+            "stored bytes per voxel (float16)",
+            res["bytes_per_voxel"],
+            "<= 4",
+            common.verdict(res["bytes_per_voxel"], 4.0),
+        ),
         ("float16 vs float32 storage, dB (worst view)", res["float16_vs_float32_db"]["max"], "", ""),
         ("adaptive large-filter fraction (mean)", r["large_fraction_mean"], "", ""),
-        (f"adaptive, `fast` at its default {res['adaptive_fast']['adaptive_db']:g} dB: large-filter fraction (mean of {nviews} views)",
-         float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])), "<= 0.2",
-         common.verdict(float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])), 0.2)),
-        (f"  its cost against the exact reference, dB (worst of {nerr})", float(np.max(res["adaptive_fast"]["cost_db"])), "<= 1 dB",
-         common.verdict(float(np.max(res["adaptive_fast"]["cost_db"])), 1.0)),
+        (
+            f"adaptive, `fast` at its default {res['adaptive_fast']['adaptive_db']:g} dB: large-filter fraction (mean of {nviews} views)",
+            float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])),
+            "<= 0.2",
+            common.verdict(float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])), 0.2),
+        ),
+        (
+            f"  its cost against the exact reference, dB (worst of {nerr})",
+            float(np.max(res["adaptive_fast"]["cost_db"])),
+            "<= 1 dB",
+            common.verdict(float(np.max(res["adaptive_fast"]["cost_db"])), 1.0),
+        ),
         (f"error vs exact reference, dB (worst of {nerr})", res["error_db_vs_reference"]["max"], "", ""),
         ("depth cue + ambient + 3 lights, ms", c["ms_3_lights"], "<= 12 ms", common.verdict(c["ms_3_lights"], 12.0)),
         ("3 lights / 1 light", c["ratio_3_to_1"], "<= 1.3", common.verdict(c["ratio_3_to_1"], 1.3)),
         (f"render_spatial same image, ms ({nspatial} views)", c["spatial_ms"], "", ""),
-        ("spatial / frequency (same loop)", c["speed_ratio_spatial_over_freq"], ">= 100x (goal)",
-         common.verdict(c["speed_ratio_spatial_over_freq"], 100.0, le=False)),
+        (
+            "spatial / frequency (same loop)",
+            c["speed_ratio_spatial_over_freq"],
+            ">= 100x (goal)",
+            common.verdict(c["speed_ratio_spatial_over_freq"], 100.0, le=False),
+        ),
     ]
     res["checks"] = [dict(check=a, value=b, target=t, verdict=v) for a, b, t, v in checks]
     res["noise"] = noise
     common.finish(mach)
     md = common.header_md("Core performance checks (bench.core)", res["command"], mach)
-    md += (f"Volume: {name}, output {size[0]}x{size[1]}, `balanced`; padded grid {tuple(spec_sh.padded)}.  Medians; each "
-           f"timed round is repeated (up to 3 times) while other processes use > 20 % of the cores "
-           f"({noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still "
-           f"disturbed).\n\n")
+    md += (
+        f"Volume: {name}, output {size[0]}x{size[1]}, `balanced`; padded grid {tuple(spec_sh.padded)}.  Medians; each "
+        f"timed round is repeated (up to 3 times) while other processes use > 20 % of the cores "
+        f"({noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still "
+        f"disturbed).\n\n"
+    )
     md += common.md_table(res["checks"], ["check", "value", "target", "verdict"])
     common.save_to(args.out, "core" + ("-quick" if quick else ""), res, md)
     print(md)

@@ -24,6 +24,7 @@ From these: the kernel's time (execute - own_fft), per sample and thread; the vi
 every row were in cache (render - execute + in_cache); and what the kernel may take at 2.5x
 the FFT (2.5 fft512 - (render - kernel)).  ``--quick`` runs the same code on a 24^3 phantom.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,8 @@ import numba
 import numpy as np
 import scipy.fft as sfft
 
-from bench import common
 import fvr_numba as fvr
+from bench import common
 from fvr_numba import filters, rendering
 
 COMMAND = "python -m bench.floor"
@@ -81,7 +82,9 @@ def main(argv=None):
     views = common.random_views(nviews, seed=0)
     plans = _plans(spec, views, size)
     rng = np.random.default_rng(0)
-    X = (rng.standard_normal((size[0], size[1] // 2 + 1)) + 1j * rng.standard_normal((size[0], size[1] // 2 + 1))).astype(np.complex64)
+    X = (
+        rng.standard_normal((size[0], size[1] // 2 + 1)) + 1j * rng.standard_normal((size[0], size[1] // 2 + 1))
+    ).astype(np.complex64)
     grids = [(p.Ly, p.Lx) for p, _ in plans]
     Xo = [np.ones((Ly, Lx // 2 + 1, 1), np.complex64) for Ly, Lx in grids]
     counts = []
@@ -91,7 +94,9 @@ def main(argv=None):
             fvr.render(sp, v, size)
         _, st = rendering._execute(spec, plan, size, True)
         _, st_small = rendering._execute(spec, small, size, True)
-        counts.append((st["large_samples"] + st["small_samples"], st_small["large_samples"] + st_small["small_samples"]))
+        counts.append(
+            (st["large_samples"] + st["small_samples"], st_small["large_samples"] + st_small["small_samples"])
+        )
     mach = common.start(args.quick)
 
     arms = ["fft512", "render", "execute", "in_cache", "own_fft"] + [f"w{w}" for w in NARROW] + ["w3_in_cache"]
@@ -135,14 +140,24 @@ def main(argv=None):
         return ms["render"] - ms["execute"] + ms[arm]
 
     res = {
-        "machine": mach, "command": COMMAND + (" --quick" if args.quick else ""), "volume": name,
-        "size": list(size), "views": nviews, "rounds": rounds, "ms_median": ms,
-        "ms_all": {k: [x * 1e3 for x in t[k]] for k in arms}, "grids": grids,
-        "half_plane_samples_mean": samples, "half_plane_samples_in_cache_mean": samples_small,
-        "threads": threads, "noise": noise, "bytes_per_voxel": spec.bytes_per_voxel,
+        "machine": mach,
+        "command": COMMAND + (" --quick" if args.quick else ""),
+        "volume": name,
+        "size": list(size),
+        "views": nviews,
+        "rounds": rounds,
+        "ms_median": ms,
+        "ms_all": {k: [x * 1e3 for x in t[k]] for k in arms},
+        "grids": grids,
+        "half_plane_samples_mean": samples,
+        "half_plane_samples_in_cache_mean": samples_small,
+        "threads": threads,
+        "noise": noise,
+        "bytes_per_voxel": spec.bytes_per_voxel,
         "derived": {
             "render_over_fft512": ms["render"] / ms["fft512"],
-            "kernel_ms": kernel, "kernel_in_cache_ms": kernel_c,
+            "kernel_ms": kernel,
+            "kernel_in_cache_ms": kernel_c,
             "ns_per_sample_thread": kernel * 1e6 * threads / samples,
             "ns_per_sample_thread_in_cache": kernel_c * 1e6 * threads / samples_small,
             "rest_ms": rest,
@@ -154,35 +169,65 @@ def main(argv=None):
         },
     }
     d = res["derived"]
-    rows = [
-        {"what": f"bare {size[0]}x{size[1]} irfft2 (workers=1): the floor", "ms": ms["fft512"], "x": 1.0},
-        {"what": "render (balanced, w=5)", "ms": ms["render"], "x": d["render_over_fft512"]},
-        {"what": "  of which the slice kernel (execute - own_fft)", "ms": kernel, "x": kernel / ms["fft512"]},
-        {"what": "  of which the own-grid inverse FFT", "ms": ms["own_fft"], "x": ms["own_fft"] / ms["fft512"]},
-        {"what": "  the rest (paste, checks, plan, Python)", "ms": rest - ms["own_fft"], "x": (rest - ms["own_fft"]) / ms["fft512"]},
-        {"what": "the kernel with every row in cache (slice shrunk x0.1)", "ms": kernel_c, "x": kernel_c / ms["fft512"]},
-        {"what": "the view if every row were in cache", "ms": d["view_if_in_cache_ms"], "x": d["view_if_in_cache_over_fft512"]},
-    ] + [
-        {"what": f"render with a {w}-wide filter, same padding", "ms": ms[f"w{w}"], "x": ms[f"w{w}"] / ms["fft512"]}
-        for w in NARROW
-    ] + [
-        {"what": "the 3-wide filter's kernel with every row in cache", "ms": d["w3_kernel_in_cache_ms"],
-         "x": d["w3_kernel_in_cache_ms"] / ms["fft512"]},
-        {"what": "the view with that kernel", "ms": d["w3_view_if_in_cache_over_fft512"] * ms["fft512"],
-         "x": d["w3_view_if_in_cache_over_fft512"]},
-        {"what": f"what the kernel may take at {TARGET}x", "ms": d["kernel_budget_at_target_ms"], "x": d["kernel_budget_at_target_ms"] / ms["fft512"]},
-    ]
+    rows = (
+        [
+            {"what": f"bare {size[0]}x{size[1]} irfft2 (workers=1): the floor", "ms": ms["fft512"], "x": 1.0},
+            {"what": "render (balanced, w=5)", "ms": ms["render"], "x": d["render_over_fft512"]},
+            {"what": "  of which the slice kernel (execute - own_fft)", "ms": kernel, "x": kernel / ms["fft512"]},
+            {"what": "  of which the own-grid inverse FFT", "ms": ms["own_fft"], "x": ms["own_fft"] / ms["fft512"]},
+            {
+                "what": "  the rest (paste, checks, plan, Python)",
+                "ms": rest - ms["own_fft"],
+                "x": (rest - ms["own_fft"]) / ms["fft512"],
+            },
+            {
+                "what": "the kernel with every row in cache (slice shrunk x0.1)",
+                "ms": kernel_c,
+                "x": kernel_c / ms["fft512"],
+            },
+            {
+                "what": "the view if every row were in cache",
+                "ms": d["view_if_in_cache_ms"],
+                "x": d["view_if_in_cache_over_fft512"],
+            },
+        ]
+        + [
+            {"what": f"render with a {w}-wide filter, same padding", "ms": ms[f"w{w}"], "x": ms[f"w{w}"] / ms["fft512"]}
+            for w in NARROW
+        ]
+        + [
+            {
+                "what": "the 3-wide filter's kernel with every row in cache",
+                "ms": d["w3_kernel_in_cache_ms"],
+                "x": d["w3_kernel_in_cache_ms"] / ms["fft512"],
+            },
+            {
+                "what": "the view with that kernel",
+                "ms": d["w3_view_if_in_cache_over_fft512"] * ms["fft512"],
+                "x": d["w3_view_if_in_cache_over_fft512"],
+            },
+            {
+                "what": f"what the kernel may take at {TARGET}x",
+                "ms": d["kernel_budget_at_target_ms"],
+                "x": d["kernel_budget_at_target_ms"] / ms["fft512"],
+            },
+        ]
+    )
     md = common.header_md("Where a view's time goes (bench.floor)", res["command"], mach)
-    md += (f"{name}, {size[0]} x {size[1]}, `balanced`, {nviews} random views x {rounds} rounds, "
-           f"every arm timed in turn per view (medians). {samples:,.0f} half-plane samples per view "
-           f"({samples_small:,.0f} in the shrunk slice), {threads} threads.\n\n")
+    md += (
+        f"{name}, {size[0]} x {size[1]}, `balanced`, {nviews} random views x {rounds} rounds, "
+        f"every arm timed in turn per view (medians). {samples:,.0f} half-plane samples per view "
+        f"({samples_small:,.0f} in the shrunk slice), {threads} threads.\n\n"
+    )
     md += common.md_table(rows, ["what", "ms", "x"], ["", "ms (median)", "x the bare FFT"])
-    md += (f"\nPer sample and thread the kernel takes {d['ns_per_sample_thread']:.0f} ns in place and "
-           f"{d['ns_per_sample_thread_in_cache']:.0f} ns with every row in cache. "
-           f"The render / FFT target of {TARGET}x leaves the kernel {d['kernel_budget_at_target_ms']:.2f} ms; "
-           f"with every row in cache it takes {kernel_c:.2f} ms, so the view would still be "
-           f"{d['view_if_in_cache_over_fft512']:.2f}x the FFT, and with the 3-wide filter "
-           f"{d['w3_view_if_in_cache_over_fft512']:.2f}x.\n")
+    md += (
+        f"\nPer sample and thread the kernel takes {d['ns_per_sample_thread']:.0f} ns in place and "
+        f"{d['ns_per_sample_thread_in_cache']:.0f} ns with every row in cache. "
+        f"The render / FFT target of {TARGET}x leaves the kernel {d['kernel_budget_at_target_ms']:.2f} ms; "
+        f"with every row in cache it takes {kernel_c:.2f} ms, so the view would still be "
+        f"{d['view_if_in_cache_over_fft512']:.2f}x the FFT, and with the 3-wide filter "
+        f"{d['w3_view_if_in_cache_over_fft512']:.2f}x.\n"
+    )
     common.save_to(args.out, "floor" + ("-quick" if args.quick else ""), res, md)
     print(md)
     print(json.dumps(d))

@@ -3,6 +3,7 @@ Beatty's beta and at the best beta of a sweep (1D analysis; the 3D worst case is
 
     python -m bench.ghosts
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,8 +27,16 @@ def main():
             betas = np.linspace(0.5 * bb, 1.6 * bb, 300)
             errs = [worst(sigma, w, b) for b in betas]
             i = int(np.argmin(errs))
-            rows.append(dict(sigma=sigma, w=w, beatty_beta=bb, beatty_db=20 * np.log10(worst(sigma, w, bb)),
-                             best_beta=float(betas[i]), best_db=20 * np.log10(errs[i])))
+            rows.append(
+                dict(
+                    sigma=sigma,
+                    w=w,
+                    beatty_beta=bb,
+                    beatty_db=20 * np.log10(worst(sigma, w, bb)),
+                    best_beta=float(betas[i]),
+                    best_db=20 * np.log10(errs[i]),
+                )
+            )
     common.save("ghosts", {"rows": rows})
     print(common.table(rows, ["sigma", "w", "beatty_beta", "beatty_db", "best_beta", "best_db"]))
 

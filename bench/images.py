@@ -14,6 +14,7 @@ readers' metadata to a JSON beside it), so two runs can be compared:
 (20 log10 ||a - b|| / ||a||), and exits 1 unless every key is bit-identical (or, with
 ``--tol-db``, within that many dB).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,10 @@ from .common import DATA, OUT
 
 #: (file, read_volume keyword arguments) for the volumes of ../shared/data, as published.
 SHARED = {
-    "cthead": ("cthead_stanford_256x256x113_uint16be_slices.tar.gz",
-               {"shape": (113, 256, 256), "dtype": "uint16", "byteorder": "big", "spacing": (2.0, 1.0, 1.0)}),
+    "cthead": (
+        "cthead_stanford_256x256x113_uint16be_slices.tar.gz",
+        {"shape": (113, 256, 256), "dtype": "uint16", "byteorder": "big", "spacing": (2.0, 1.0, 1.0)},
+    ),
     "engine": ("engine_256x256x128_uint8_png_slices.tar", {}),
     "teapot": ("teapot_256x256x178_uint8_atlas.raw.png", {"shape": (178, 256, 256)}),
     "bonsai": ("bonsai_256x256x256_uint8.nrrd", {}),
@@ -54,9 +57,11 @@ def _views(fvr):
 
 
 def _render_set(fvr, imaging, key: str, spec, out: dict, size: int, full: bool) -> None:
-    lights = [fvr.Light(direction=(1, 0, 0), color=(1, 0.2, 0.2)),
-              fvr.Light(direction=(-0.5, 0.87, 0), color=(0.2, 1, 0.2)),
-              fvr.Light(direction=(-0.5, -0.87, 0), color=(0.2, 0.2, 1))]
+    lights = [
+        fvr.Light(direction=(1, 0, 0), color=(1, 0.2, 0.2)),
+        fvr.Light(direction=(-0.5, 0.87, 0), color=(0.2, 1, 0.2)),
+        fvr.Light(direction=(-0.5, -0.87, 0), color=(0.2, 0.2, 1)),
+    ]
     for i, v in enumerate(_views(fvr)):
         img = fvr.render(spec, v, size)
         out[f"{key}/v{i}"] = img
@@ -65,8 +70,9 @@ def _render_set(fvr, imaging, key: str, spec, out: dict, size: int, full: bool) 
             out[f"{key}/v{i}/cue"] = fvr.render(spec, v, size, depth_cue=0.5)
             out[f"{key}/v{i}/cue-sine"] = fvr.render(spec, v, size, depth_cue=0.4, depth_cue_mode="sine")
             out[f"{key}/v{i}/clip"] = fvr.render(spec, v, size, clip=True)
-            out[f"{key}/v{i}/zoom"] = fvr.render(spec, v, (size, size + 9), pixel_size=0.6 * min(spec.spacing),
-                                                 center=(3.0, -2.0))
+            out[f"{key}/v{i}/zoom"] = fvr.render(
+                spec, v, (size, size + 9), pixel_size=0.6 * min(spec.spacing), center=(3.0, -2.0)
+            )
             png, _ = imaging.render_image(img, "png", window="auto")
             out[f"{key}/v{i}/png"] = np.frombuffer(png, np.uint8)
             xr, _ = imaging.render_image(img, "png", mode="xray", gamma=1.4)
@@ -92,8 +98,7 @@ def collect(quick: bool = False) -> tuple[dict, dict]:
             for dtype in ("float16", "float32"):
                 for shading in (False, True):
                     for background in (None, "edge"):
-                        spec = fvr.prepare(vol, quality=quality, dtype=dtype, shading=shading,
-                                           background=background)
+                        spec = fvr.prepare(vol, quality=quality, dtype=dtype, shading=shading, background=background)
                         key = f"{name}/{quality}/{dtype}/{'shaded' if shading else 'plain'}/{background}"
                         arrays[f"{key}/data"] = np.asarray(spec.data)
                         _render_set(fvr, imaging, key, spec, arrays, 48, full=(dtype == "float16"))
@@ -104,9 +109,14 @@ def collect(quick: bool = False) -> tuple[dict, dict]:
                 print(f"skip {name}: {path} not found", file=sys.stderr)
                 continue
             vol, m = fio.read_volume(path, **kw)
-            arrays[f"{name}/volume-sha256"] = np.frombuffer(hashlib.sha256(np.ascontiguousarray(vol)).digest(), np.uint8)
-            meta[name] = {"shape": list(vol.shape), "dtype": str(vol.dtype),
-                          **{k: (list(v) if isinstance(v, tuple) else v) for k, v in m.items()}}
+            arrays[f"{name}/volume-sha256"] = np.frombuffer(
+                hashlib.sha256(np.ascontiguousarray(vol)).digest(), np.uint8
+            )
+            meta[name] = {
+                "shape": list(vol.shape),
+                "dtype": str(vol.dtype),
+                **{k: (list(v) if isinstance(v, tuple) else v) for k, v in m.items()},
+            }
             spec = fvr.prepare(vol, shading=True, spacing=m.get("spacing", (1.0, 1.0, 1.0)))
             _render_set(fvr, imaging, f"{name}/balanced", spec, arrays, 192, full=False)
             print(f"{name}: {vol.shape} {vol.dtype}", file=sys.stderr)
@@ -138,8 +148,10 @@ def compare(a_path: Path, b_path: Path, tol_db: float | None) -> int:
         print(f"reader metadata differ:\n  {ma}\n  {mb}")
         bad += 1
     n = len(set(a.files) | set(b.files))
-    print(f"{n - bad} of {n} keys identical{' or within tolerance' if tol_db is not None else ''}; metadata "
-          f"{'identical' if ma == mb else 'differ'}")
+    print(
+        f"{n - bad} of {n} keys identical{' or within tolerance' if tol_db is not None else ''}; metadata "
+        f"{'identical' if ma == mb else 'differ'}"
+    )
     return 1 if bad else 0
 
 

@@ -11,13 +11,13 @@ Every client is a thread with its own keep-alive ``http.client`` connection and 
 never answers; cache hits are measured apart.  Output: ``bench/out/load.json`` and ``load.md``
 (``load-quick.*`` with --quick).
 """
+
 from __future__ import annotations
 
 import argparse
 import http.client
 import io
 import json
-import os
 import re
 import sys
 import tempfile
@@ -77,9 +77,15 @@ def _pct(values_ms, q):
 
 def _summary(lat_s, errors, seconds):
     ms = np.asarray(lat_s) * 1e3
-    return {"requests": int(len(ms)), "errors": int(errors), "per_s": round(len(ms) / seconds, 2),
-            "p50_ms": round(_pct(ms, 50), 2), "p95_ms": round(_pct(ms, 95), 2), "p99_ms": round(_pct(ms, 99), 2),
-            "max_ms": round(float(ms.max()), 2) if len(ms) else float("nan")}
+    return {
+        "requests": int(len(ms)),
+        "errors": int(errors),
+        "per_s": round(len(ms) / seconds, 2),
+        "p50_ms": round(_pct(ms, 50), 2),
+        "p95_ms": round(_pct(ms, 95), 2),
+        "p99_ms": round(_pct(ms, 99), 2),
+        "max_ms": round(float(ms.max()), 2) if len(ms) else float("nan"),
+    }
 
 
 def _timing(headers) -> tuple[float, float]:
@@ -89,8 +95,12 @@ def _timing(headers) -> tuple[float, float]:
 
 def _view_path(vid, kind, rng):
     fmt, base = KINDS[kind]
-    q = dict(base, azimuth=f"{rng.uniform(-180, 180):.6f}", elevation=f"{rng.uniform(-90, 90):.6f}",
-             roll=f"{rng.uniform(-180, 180):.6f}")
+    q = dict(
+        base,
+        azimuth=f"{rng.uniform(-180, 180):.6f}",
+        elevation=f"{rng.uniform(-90, 90):.6f}",
+        roll=f"{rng.uniform(-180, 180):.6f}",
+    )
     return f"/api/volumes/{vid}/view.{fmt}?{urllib.parse.urlencode(q)}"
 
 
@@ -173,8 +183,12 @@ def _npy_bytes(v) -> bytes:
 def _post(port, path, data: bytes, filename: str, timeout=600) -> dict:
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout)
     try:
-        conn.request("POST", f"{path}&filename={urllib.parse.quote(filename)}", body=data,
-                     headers={"Content-Type": "application/octet-stream"})
+        conn.request(
+            "POST",
+            f"{path}&filename={urllib.parse.quote(filename)}",
+            body=data,
+            headers={"Content-Type": "application/octet-stream"},
+        )
         r = conn.getresponse()
         body = r.read()
         if r.status != 202:
@@ -253,8 +267,16 @@ def upload_while_serving(port, vid, payload, seconds_before, clients=2, seed=7):
     for t in threads:
         t.join(120)
     during = _summary(lats, errs[0], time.perf_counter() - t0)
-    return {"volume": filename, "bytes": len(data), "shape": rec["shape"], "prepare_seconds": rec["prepare_seconds"],
-            "clients": clients, "before": before, "during": during, **info}
+    return {
+        "volume": filename,
+        "bytes": len(data),
+        "shape": rec["shape"],
+        "prepare_seconds": rec["prepare_seconds"],
+        "clients": clients,
+        "before": before,
+        "during": during,
+        **info,
+    }
 
 
 # ---------------------------------------------------------------------------- main
@@ -291,15 +313,28 @@ def main(argv=None) -> int:
     env = {"FVR_MAX_UPLOAD_MB": "512"}
     if args.layer:
         env["NUMBA_THREADING_LAYER"] = args.layer
-    results = {"machine": mach, "quiet": quiet, "command": "python -m bench.load" + (" " + " ".join(argv) if argv else (" " + " ".join(sys.argv[1:]) if sys.argv[1:] else "")),
-               "goals": GOALS, "duration_s": args.duration, "runs": [], "cache_hits": [], "upload_while_serving": None}
+    results = {
+        "machine": mach,
+        "quiet": quiet,
+        "command": "python -m bench.load"
+        + (" " + " ".join(argv) if argv else (" " + " ".join(sys.argv[1:]) if sys.argv[1:] else "")),
+        "goals": GOALS,
+        "duration_s": args.duration,
+        "runs": [],
+        "cache_hits": [],
+        "upload_while_serving": None,
+    }
     with tempfile.TemporaryDirectory(prefix="fvr-load-") as tmp:
         srv = LiveServer(Path(tmp) / "data", env=env).start()
         try:
             c = Client(srv.port)
             health = json.loads(c.get("/api/health")[1])
-            results["server"] = {"threading_layer": health["threading_layer"], "warm_seconds": health["warm_seconds"],
-                                 "version": health["version"], "rss_mib_start": round(_rss_mib(srv.proc.pid), 1)}
+            results["server"] = {
+                "threading_layer": health["threading_layer"],
+                "warm_seconds": health["warm_seconds"],
+                "version": health["version"],
+                "rss_mib_start": round(_rss_mib(srv.proc.pid), 1),
+            }
             vids = {}
             for name in args.volumes.split(","):
                 if name == "demo":
@@ -319,24 +354,32 @@ def main(argv=None) -> int:
                         r = run_load(srv.port, vid, kind, n, args.duration, seed=n)
                         r.update(volume=name, shape=rec["shape"], quality=rec["quality"])
                         results["runs"].append(r)
-                        print(f"{name:8s} {kind:10s} {n:2d} clients: {r['per_s']:7.1f} views/s  p50 {r['p50_ms']:6.1f}  "
-                              f"p95 {r['p95_ms']:6.1f}  p99 {r['p99_ms']:6.1f} ms  errors {r['errors']}  "
-                              f"status p95 {r['status']['p95_ms']:.1f} ms", flush=True)
+                        print(
+                            f"{name:8s} {kind:10s} {n:2d} clients: {r['per_s']:7.1f} views/s  p50 {r['p50_ms']:6.1f}  "
+                            f"p95 {r['p95_ms']:6.1f}  p99 {r['p99_ms']:6.1f} ms  errors {r['errors']}  "
+                            f"status p95 {r['status']['p95_ms']:.1f} ms",
+                            flush=True,
+                        )
                 # frame-cache hits: the same request over and over
                 fmt, base = KINDS["png512"]
                 path = f"/api/volumes/{vid}/view.{fmt}?{urllib.parse.urlencode(dict(base, azimuth=30, elevation=15))}"
                 h = run_load(srv.port, vid, "png512", 4, min(5.0, args.duration), fixed_path=path)
                 h.update(volume=name, kind="png512 (frame-cache hit)")
                 results["cache_hits"].append(h)
-                print(f"{name:8s} cache hit   4 clients: {h['per_s']:7.1f} views/s  p50 {h['p50_ms']:.1f} ms", flush=True)
+                print(
+                    f"{name:8s} cache hit   4 clients: {h['per_s']:7.1f} views/s  p50 {h['p50_ms']:.1f} ms", flush=True
+                )
             results["server"]["rss_mib_after_views"] = round(_rss_mib(srv.proc.pid), 1)
             if args.upload and "demo" in vids:
                 payload = _volume(args.upload, args.quick)
                 if payload is not None:
                     u = upload_while_serving(srv.port, vids["demo"], payload, min(10.0, args.duration))
                     results["upload_while_serving"] = u
-                    print(f"upload {u['volume']} while serving: view p95 before {u['before']['p95_ms']:.1f} ms, "
-                          f"during {u['during']['p95_ms']:.1f} ms (prepare {u['prepare_seconds']} s)", flush=True)
+                    print(
+                        f"upload {u['volume']} while serving: view p95 before {u['before']['p95_ms']:.1f} ms, "
+                        f"during {u['during']['p95_ms']:.1f} ms (prepare {u['prepare_seconds']} s)",
+                        flush=True,
+                    )
             c.close()
             results["server"]["alive"] = srv.alive()
         finally:
@@ -363,17 +406,33 @@ def _verdicts(results) -> dict:
         one = _find(results, v, "png512", 1)
         four = _find(results, v, "png512", 4)
         four_p = _find(results, v, "preview256", 4)
-        heavy = [r for r in results["runs"] if r["volume"] == v and r["clients"] == max(x["clients"] for x in results["runs"])]
+        heavy = [
+            r
+            for r in results["runs"]
+            if r["volume"] == v and r["clients"] == max(x["clients"] for x in results["runs"])
+        ]
         d = {}
         if one:
-            d["png512_p50_ms_1_client"] = [one["p50_ms"], common.verdict(one["p50_ms"], GOALS["png512_p50_ms_1_client"])]
+            d["png512_p50_ms_1_client"] = [
+                one["p50_ms"],
+                common.verdict(one["p50_ms"], GOALS["png512_p50_ms_1_client"]),
+            ]
         if four:
-            d["views_per_s_4_clients (png512)"] = [four["per_s"], common.verdict(four["per_s"], GOALS["views_per_s_4_clients"], le=False)]
+            d["views_per_s_4_clients (png512)"] = [
+                four["per_s"],
+                common.verdict(four["per_s"], GOALS["views_per_s_4_clients"], le=False),
+            ]
         if four_p:
-            d["views_per_s_4_clients (preview256)"] = [four_p["per_s"], common.verdict(four_p["per_s"], GOALS["views_per_s_4_clients"], le=False)]
+            d["views_per_s_4_clients (preview256)"] = [
+                four_p["per_s"],
+                common.verdict(four_p["per_s"], GOALS["views_per_s_4_clients"], le=False),
+            ]
         if heavy:
             worst = max(r["status"]["p95_ms"] for r in heavy)
-            d[f"status_p95_ms_{heavy[0]['clients']}_clients"] = [worst, common.verdict(worst, GOALS["status_p95_ms_16_clients"])]
+            d[f"status_p95_ms_{heavy[0]['clients']}_clients"] = [
+                worst,
+                common.verdict(worst, GOALS["status_p95_ms_16_clients"]),
+            ]
         errors = sum(r["errors"] + r["status"]["errors"] for r in results["runs"] if r["volume"] == v)
         d["errors"] = [errors, "met" if errors == 0 else "MISSED"]
         out[v] = d
@@ -383,29 +442,49 @@ def _verdicts(results) -> dict:
 def _markdown(results) -> str:
     m = results["machine"]
     s = common.header_md("Load: a live server, 1-16 concurrent clients", results["command"], m)
-    s += (f"Server: threading layer `{results['server']['threading_layer']}`, {results['duration_s']:g} s per run, "
-          f"random angles on every request (no frame-cache hits); the status probe polls `GET /api/volumes/{{id}}` "
-          f"every 50 ms during each run.  Quiet machine before the start: {results['quiet']}.\n\n")
+    s += (
+        f"Server: threading layer `{results['server']['threading_layer']}`, {results['duration_s']:g} s per run, "
+        f"random angles on every request (no frame-cache hits); the status probe polls `GET /api/volumes/{{id}}` "
+        f"every 50 ms during each run.  Quiet machine before the start: {results['quiet']}.\n\n"
+    )
     rows = []
     for r in results["runs"]:
-        rows.append({"volume": f"{r['volume']} {tuple(r['shape'])}", "kind": r["kind"], "clients": r["clients"],
-                     "views/s": r["per_s"], "p50": r["p50_ms"], "p95": r["p95_ms"], "p99": r["p99_ms"],
-                     "render p50": r["server_render_ms_p50"], "encode p50": r["server_encode_ms_p50"],
-                     "status p50": r["status"]["p50_ms"], "status p95": r["status"]["p95_ms"],
-                     "status p99": r["status"]["p99_ms"], "errors": r["errors"] + r["status"]["errors"]})
-    s += common.md_table(rows, list(rows[0]) if rows else [],
-                         None) if rows else "(no runs)\n"
+        rows.append(
+            {
+                "volume": f"{r['volume']} {tuple(r['shape'])}",
+                "kind": r["kind"],
+                "clients": r["clients"],
+                "views/s": r["per_s"],
+                "p50": r["p50_ms"],
+                "p95": r["p95_ms"],
+                "p99": r["p99_ms"],
+                "render p50": r["server_render_ms_p50"],
+                "encode p50": r["server_encode_ms_p50"],
+                "status p50": r["status"]["p50_ms"],
+                "status p95": r["status"]["p95_ms"],
+                "status p99": r["status"]["p99_ms"],
+                "errors": r["errors"] + r["status"]["errors"],
+            }
+        )
+    s += common.md_table(rows, list(rows[0]) if rows else [], None) if rows else "(no runs)\n"
     s += "\nLatencies in ms (client side, keep-alive connections); render/encode: the server's own Server-Timing.\n\n"
     if results["cache_hits"]:
-        s += "Frame-cache hits (the same request repeated, 4 clients): " + "; ".join(
-            f"{h['volume']}: {h['per_s']:.0f} views/s, p50 {h['p50_ms']:.1f} ms" for h in results["cache_hits"]) + ".\n\n"
+        s += (
+            "Frame-cache hits (the same request repeated, 4 clients): "
+            + "; ".join(
+                f"{h['volume']}: {h['per_s']:.0f} views/s, p50 {h['p50_ms']:.1f} ms" for h in results["cache_hits"]
+            )
+            + ".\n\n"
+        )
     u = results.get("upload_while_serving")
     if u:
-        s += (f"Upload while serving: {u['clients']} clients viewing the demo (512² PNG) while `{u['volume']}` "
-              f"({u['bytes'] / 2**20:.1f} MiB, shape {tuple(u['shape'])}) is uploaded and prepared "
-              f"(upload {u['upload_s']} s, preparation {u['prepare_seconds']} s): view p95 {u['before']['p95_ms']:.1f} ms "
-              f"before, {u['during']['p95_ms']:.1f} ms during (p50 {u['before']['p50_ms']:.1f} -> {u['during']['p50_ms']:.1f} ms, "
-              f"{u['during']['errors']} errors).\n\n")
+        s += (
+            f"Upload while serving: {u['clients']} clients viewing the demo (512² PNG) while `{u['volume']}` "
+            f"({u['bytes'] / 2**20:.1f} MiB, shape {tuple(u['shape'])}) is uploaded and prepared "
+            f"(upload {u['upload_s']} s, preparation {u['prepare_seconds']} s): view p95 {u['before']['p95_ms']:.1f} ms "
+            f"before, {u['during']['p95_ms']:.1f} ms during (p50 {u['before']['p50_ms']:.1f} -> {u['during']['p50_ms']:.1f} ms, "
+            f"{u['during']['errors']} errors).\n\n"
+        )
     s += "Goals:\n\n"
     for v, d in results["verdicts"].items():
         s += f"* {v}: " + "; ".join(f"{k} = {val[0]:.4g} ({val[1]})" for k, val in d.items()) + "\n"

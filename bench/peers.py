@@ -26,6 +26,7 @@ Methods:
 
 The volume is the CThead zero-padded to 256^3 (the paper's version) on the voxel grid.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,8 @@ import time
 import numpy as np
 import scipy.fft as sfft
 
-from bench import common
 import fvr_numba as fvr
+from bench import common
 from fvr_numba.testing.reference import _odd_len, db, dtft_finufft, slice_grid
 
 COMMAND = "python -m bench.peers"
@@ -45,6 +46,7 @@ COMMAND = "python -m bench.peers"
 
 # --------------------------------------------------------------------------------------------
 # exact reference, for several pixel-grid origins from one evaluation of F
+
 
 def reference_images(vol, R, size, centers):
     """Exact band-limited projections (like ``reference_projection``) for pixel grids whose
@@ -67,6 +69,7 @@ def reference_images(vol, R, size, centers):
 
 # --------------------------------------------------------------------------------------------
 # the peers
+
 
 class FvrMethod:
     def __init__(self, vol, quality, dtype="float16"):
@@ -107,8 +110,9 @@ def affine_project(vol, R, size, step=1.0):
     M = np.stack([V[::-1] * step, W[::-1], U[::-1]], axis=1)
     c_in = (np.array(vol.shape, dtype=np.float64) - 1) / 2.0
     c_out = np.array([(D - 1) / 2.0, (My - 1) / 2.0, (Mx - 1) / 2.0])
-    out = ndi.affine_transform(vol, M, offset=c_in - M @ c_out, output_shape=(D, My, Mx), order=1,
-                               mode="constant", cval=0.0)
+    out = ndi.affine_transform(
+        vol, M, offset=c_in - M @ c_out, output_shape=(D, My, Mx), order=1, mode="constant", cval=0.0
+    )
     return out.sum(axis=0, dtype=np.float64).astype(np.float32) * step
 
 
@@ -147,8 +151,10 @@ class FinufftMethod:
         # the modes, complex) lives only during an execution (see the RSS growth column)
         fine = int(np.prod([sfft.next_fast_len(2 * int(k)) for k in vol.shape]))
         self.held = self.c.nbytes
-        self.held_what = (f"the {np.dtype(dt).name} volume (the plan's fine grid, ~{fine * np.dtype(dt).itemsize / 1e6:.0f} MB, "
-                          "only during an execution)")
+        self.held_what = (
+            f"the {np.dtype(dt).name} volume (the plan's fine grid, ~{fine * np.dtype(dt).itemsize / 1e6:.0f} MB, "
+            "only during an execution)"
+        )
 
     def __call__(self, view, size):
         My, Mx = size
@@ -186,12 +192,14 @@ class TorchMethod:
         n = vol.shape[0]
         if len(set(vol.shape)) != 1 or tuple(size) != (2 * n, 2 * n):
             raise ValueError("torch-fourier-slice wants a cube; this peer pads it 2x to the output grid")
-        self.name = f"torch-fourier-slice {tfs.__version__} (torch {torch.__version__}, {torch.get_num_threads()} threads)"
+        self.name = (
+            f"torch-fourier-slice {tfs.__version__} (torch {torch.__version__}, {torch.get_num_threads()} threads)"
+        )
         N = 2 * n
         t = time.perf_counter()
         big = torch.zeros((N, N, N), dtype=torch.float32)
         o = n // 2
-        big[o:o + n, o:o + n, o:o + n] = torch.from_numpy(np.ascontiguousarray(vol, dtype=np.float32))
+        big[o : o + n, o : o + n, o : o + n] = torch.from_numpy(np.ascontiguousarray(vol, dtype=np.float32))
         big = big / separable_sinc2_correction(big.shape)
         dft = torch.fft.rfftn(torch.fft.ifftshift(big, dim=(-3, -2, -1)), dim=(-3, -2, -1))
         del big
@@ -244,26 +252,33 @@ def check_torch_convention(quick: bool):
     vol[4:8, 20:26, 3:6] += 1.0  # an asymmetric block: any flip or transpose shows
     N = 2 * n
     big = np.zeros((N, N, N), np.float32)
-    big[n // 2:n // 2 + n, n // 2:n // 2 + n, n // 2:n // 2 + n] = vol
+    big[n // 2 : n // 2 + n, n // 2 : n // 2 + n, n // 2 : n // 2 + n] = vol
     img0 = tfs.project_3d_to_2d(torch.from_numpy(big), torch.eye(3), pad_factor=1.0).numpy()
     canvas = np.zeros((N, N))
-    canvas[n // 2:n // 2 + n, n // 2:n // 2 + n] = vol.sum(axis=0)
-    out = {"axis_view_vs_sum_db": db(img0, canvas), "axis_view_flipped_rows_db": db(img0[::-1], canvas),
-           "axis_view_flipped_cols_db": db(img0[:, ::-1], canvas), "axis_view_transposed_db": db(img0.T, canvas)}
+    canvas[n // 2 : n // 2 + n, n // 2 : n // 2 + n] = vol.sum(axis=0)
+    out = {
+        "axis_view_vs_sum_db": db(img0, canvas),
+        "axis_view_flipped_rows_db": db(img0[::-1], canvas),
+        "axis_view_flipped_cols_db": db(img0[:, ::-1], canvas),
+        "axis_view_transposed_db": db(img0.T, canvas),
+    }
     spec = fvr.prepare(vol, quality="high")
     view = fvr.View(30, 20, 10)
     ours = fvr.render(spec, view, (N, N), center=TorchMethod.center(view))
     for nm, RR in (("R", view.matrix), ("R.T", view.matrix.T)):
         im = tfs.project_3d_to_2d(torch.from_numpy(big), torch.from_numpy(RR).float(), pad_factor=1.0).numpy()
         out[f"rotated_{nm}_vs_fvr_high_db"] = db(im, ours)
-    out["match"] = bool(out["axis_view_vs_sum_db"] < min(out["axis_view_flipped_rows_db"], out["axis_view_flipped_cols_db"],
-                                                          out["axis_view_transposed_db"]) - 6
-                        and out["rotated_R_vs_fvr_high_db"] < out["rotated_R.T_vs_fvr_high_db"] - 6
-                        and out["rotated_R_vs_fvr_high_db"] < -20)
+    out["match"] = bool(
+        out["axis_view_vs_sum_db"]
+        < min(out["axis_view_flipped_rows_db"], out["axis_view_flipped_cols_db"], out["axis_view_transposed_db"]) - 6
+        and out["rotated_R_vs_fvr_high_db"] < out["rotated_R.T_vs_fvr_high_db"] - 6
+        and out["rotated_R_vs_fvr_high_db"] < -20
+    )
     return out
 
 
 # --------------------------------------------------------------------------------------------
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -277,22 +292,38 @@ def main(argv=None):
     vol, name = common.paper_volume(quick)
     size, nviews, nerr = ((48, 48), 2, 1) if quick else ((512, 512), args.views, args.error_views)
     views = common.random_views(nviews, seed=3)
-    res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "volume": name,
-           "shape": list(vol.shape), "size": list(size), "views": nviews, "error_views": nerr, "notes": []}
+    res = {
+        "machine": mach,
+        "command": COMMAND + (" --quick" if quick else ""),
+        "volume": name,
+        "shape": list(vol.shape),
+        "size": list(size),
+        "views": nviews,
+        "error_views": nerr,
+        "notes": [],
+    }
 
-    makers = [("fvr fast", lambda: FvrMethod(vol, "fast")), ("fvr balanced", lambda: FvrMethod(vol, "balanced")),
-              ("fvr high", lambda: FvrMethod(vol, "high")), ("fvr f32", lambda: FvrMethod(vol, "balanced", "float32")),
-              ("spatial", lambda: SpatialMethod(vol)), ("scipy", lambda: ScipyMethod(vol)),
-              ("finufft 1e-6", lambda: FinufftMethod(vol, 1e-6)), ("finufft 1e-10", lambda: FinufftMethod(vol, 1e-10)),
-              ("finufft single 1e-5", lambda: FinufftMethod(vol, 1e-5, single=True))]
+    makers = [
+        ("fvr fast", lambda: FvrMethod(vol, "fast")),
+        ("fvr balanced", lambda: FvrMethod(vol, "balanced")),
+        ("fvr high", lambda: FvrMethod(vol, "high")),
+        ("fvr f32", lambda: FvrMethod(vol, "balanced", "float32")),
+        ("spatial", lambda: SpatialMethod(vol)),
+        ("scipy", lambda: ScipyMethod(vol)),
+        ("finufft 1e-6", lambda: FinufftMethod(vol, 1e-6)),
+        ("finufft 1e-10", lambda: FinufftMethod(vol, 1e-10)),
+        ("finufft single 1e-5", lambda: FinufftMethod(vol, 1e-5, single=True)),
+    ]
     torch_m = None
     if not args.no_torch:
         try:
             res["torch_convention"] = check_torch_convention(quick)
             makers.append(("torch", lambda: TorchMethod(vol, size)))
         except ImportError as e:
-            msg = (f"torch-fourier-slice skipped: cannot import it ({e}); install: "
-                   "pip install torch==2.13.0 torch-fourier-slice torch-ctf")
+            msg = (
+                f"torch-fourier-slice skipped: cannot import it ({e}); install: "
+                "pip install torch==2.13.0 torch-fourier-slice torch-ctf"
+            )
             res["notes"].append(msg)
             print(msg, flush=True)
     methods = []
@@ -356,7 +387,7 @@ def main(argv=None):
         big = np.zeros((torch_m.N,) * 3, np.float32)
         o = vol.shape[0] // 2
         n = vol.shape[0]
-        big[o:o + n, o:o + n, o:o + n] = vol
+        big[o : o + n, o : o + n, o : o + n] = vol
         res["torch_project_3d_to_2d_full_call_ms"] = torch_m.full_call_ms(big, views[0], repeats=1 if quick else 2)
         del big
 
@@ -364,9 +395,20 @@ def main(argv=None):
     rows = []
     for m in methods:
         ms = common.med_ms(times[m.name])
-        rows.append(dict(method=m.name, ms=ms, ms_min=float(np.min(times[m.name]) * 1e3),
-                         times_vs_balanced=ms / base_ms, err_db=float(np.max(errs[m.name])) if errs[m.name] else None,
-                         err_all=errs[m.name], held_MB=m.held / 1e6, rss_growth_MB=m.rss_growth / 1e6, held_what=m.held_what, setup_s=m.setup_s))
+        rows.append(
+            dict(
+                method=m.name,
+                ms=ms,
+                ms_min=float(np.min(times[m.name]) * 1e3),
+                times_vs_balanced=ms / base_ms,
+                err_db=float(np.max(errs[m.name])) if errs[m.name] else None,
+                err_all=errs[m.name],
+                held_MB=m.held / 1e6,
+                rss_growth_MB=m.rss_growth / 1e6,
+                held_what=m.held_what,
+                setup_s=m.setup_s,
+            )
+        )
     res["rows"] = rows
     by = {r["method"]: r for r in rows}
 
@@ -388,40 +430,63 @@ def main(argv=None):
         conv_ok = res["torch_convention"]["match"]
         faster = br["ms"] < tr["ms"]
         eq_err = br["err_db"] <= tr["err_db"] if conv_ok else None
-        targets.append(dict(target="balanced faster than torch-fourier-slice at equal or better error",
-                            measured=f"{tr['ms'] / br['ms']:.1f}x faster; error {br['err_db']:.1f} dB vs "
-                                     + (f"{tr['err_db']:.1f} dB" if conv_ok else "n/a (conventions)"),
-                            verdict=("met" if faster and eq_err else "MISSED") if conv_ok else ("met (time only)" if faster else "MISSED")))
+        targets.append(
+            dict(
+                target="balanced faster than torch-fourier-slice at equal or better error",
+                measured=f"{tr['ms'] / br['ms']:.1f}x faster; error {br['err_db']:.1f} dB vs "
+                + (f"{tr['err_db']:.1f} dB" if conv_ok else "n/a (conventions)"),
+                verdict=("met" if faster and eq_err else "MISSED")
+                if conv_ok
+                else ("met (time only)" if faster else "MISSED"),
+            )
+        )
         if not conv_ok:
             tr["err_db"] = None
             res["notes"].append("torch-fourier-slice: conventions not matched; error reported as n/a")
     else:
-        targets.append(dict(target="balanced faster than torch-fourier-slice at equal or better error",
-                            measured="n/a (not installed)", verdict="n/a"))
+        targets.append(
+            dict(
+                target="balanced faster than torch-fourier-slice at equal or better error",
+                measured="n/a (not installed)",
+                verdict="n/a",
+            )
+        )
     res["targets"] = targets
 
     common.finish(mach)
     md = common.header_md("Peers on the same work (bench.peers)", res["command"], mach)
-    md += (f"Volume: {name}; output {size[0]}x{size[1]} (pixel = 1 voxel); {nviews} random views (seed 3), all "
-           f"methods alternated per view (a method's block repeated, up to 3 times, while other processes used > 20 % of "
-           f"the cores: {noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} "
-           f"still disturbed); error = worst of {nerr} views against the exact reference.\n\n")
-    md += common.md_table(rows, ["method", "ms", "times_vs_balanced", "err_db", "held_MB", "rss_growth_MB", "held_what"],
-                          ["method", "ms / view (median)", "x balanced", "error dB", "held MB", "RSS growth MB", "what is held"])
+    md += (
+        f"Volume: {name}; output {size[0]}x{size[1]} (pixel = 1 voxel); {nviews} random views (seed 3), all "
+        f"methods alternated per view (a method's block repeated, up to 3 times, while other processes used > 20 % of "
+        f"the cores: {noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} "
+        f"still disturbed); error = worst of {nerr} views against the exact reference.\n\n"
+    )
+    md += common.md_table(
+        rows,
+        ["method", "ms", "times_vs_balanced", "err_db", "held_MB", "rss_growth_MB", "held_what"],
+        ["method", "ms / view (median)", "x balanced", "error dB", "held MB", "RSS growth MB", "what is held"],
+    )
     md += "\n" + common.md_table(targets, ["target", "measured", "verdict"])
     if "torch_convention" in res:
         tc = res["torch_convention"]
-        md += (f"\ntorch-fourier-slice convention check (32^3 asymmetric phantom): axis view vs `volume.sum(axis=0)` "
-               f"{tc['axis_view_vs_sum_db']:.1f} dB (flipped rows {tc['axis_view_flipped_rows_db']:.1f}, flipped columns "
-               f"{tc['axis_view_flipped_cols_db']:.1f}, transposed {tc['axis_view_transposed_db']:.1f}); rotated view vs "
-               f"fvr `high` on its grid: R {tc['rotated_R_vs_fvr_high_db']:.1f} dB, R.T {tc['rotated_R.T_vs_fvr_high_db']:.1f} dB "
-               f"-> {'matched' if tc['match'] else 'NOT matched'}.  ")
+        md += (
+            f"\ntorch-fourier-slice convention check (32^3 asymmetric phantom): axis view vs `volume.sum(axis=0)` "
+            f"{tc['axis_view_vs_sum_db']:.1f} dB (flipped rows {tc['axis_view_flipped_rows_db']:.1f}, flipped columns "
+            f"{tc['axis_view_flipped_cols_db']:.1f}, transposed {tc['axis_view_transposed_db']:.1f}); rotated view vs "
+            f"fvr `high` on its grid: R {tc['rotated_R_vs_fvr_high_db']:.1f} dB, R.T {tc['rotated_R.T_vs_fvr_high_db']:.1f} dB "
+            f"-> {'matched' if tc['match'] else 'NOT matched'}.  "
+        )
         if "torch_project_3d_to_2d_full_call_ms" in res:
-            md += (f"One plain `project_3d_to_2d` call (3D FFT every call) takes "
-                   f"{res['torch_project_3d_to_2d_full_call_ms']:.0f} ms.\n")
+            md += (
+                f"One plain `project_3d_to_2d` call (3D FFT every call) takes "
+                f"{res['torch_project_3d_to_2d_full_call_ms']:.0f} ms.\n"
+            )
     g = res["scipy_axis_view_vs_sum_db"]
-    md += ("\nscipy route geometry check: axis view vs `volume.sum(axis=0)` "
-           + ("identical" if not np.isfinite(g) else f"{g:.1f} dB") + ".\n")
+    md += (
+        "\nscipy route geometry check: axis view vs `volume.sum(axis=0)` "
+        + ("identical" if not np.isfinite(g) else f"{g:.1f} dB")
+        + ".\n"
+    )
     for n_ in res["notes"]:
         md += f"\nNote: {n_}\n"
     common.save_to(args.out, "peers" + ("-quick" if quick else ""), res, md)

@@ -3,6 +3,7 @@ error against the exact reference, ms per 512^2 view and stored bytes per voxel,
 
     python -m bench.presets [--quick]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -10,8 +11,8 @@ import time
 
 import numpy as np
 
-from bench import common
 import fvr_numba as fvr
+from bench import common
 from fvr_numba import filters
 from fvr_numba.testing.reference import db, reference_projection
 
@@ -47,8 +48,16 @@ def main(argv=None):
                     errs.append(db(img, r))
                     fr.append(st["large_fraction"])
                 ms = common.median_ms(lambda: [fvr.render(spec, v, size) for v in views], 5) / len(views)
-                row = dict(sigma=sigma, w=w, tail=tail, tol=("off" if tol is None else tol), err_db=max(errs),
-                           large=float(np.mean(fr)), ms=ms, bytes_per_voxel=spec.nbytes / vol.size * (1 if vol.shape[0] != 256 else 256 / 113))
+                row = dict(
+                    sigma=sigma,
+                    w=w,
+                    tail=tail,
+                    tol=("off" if tol is None else tol),
+                    err_db=max(errs),
+                    large=float(np.mean(fr)),
+                    ms=ms,
+                    bytes_per_voxel=spec.nbytes / vol.size * (1 if vol.shape[0] != 256 else 256 / 113),
+                )
                 rows.append(row)
                 print(row, flush=True)
     del filters.PRESETS["_bench"]

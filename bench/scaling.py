@@ -21,6 +21,7 @@ real) resampled to n^3 with ``scipy.ndimage.zoom`` (order 1), and the CT-like ph
 Writes scaling.json, scaling.md and the log-log plot scaling.png (matplotlib, a bench-only
 dependency) into the output folder; the full run also copies the plot to bench/scaling.png.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import common
 import fvr_numba as fvr
+from bench import common
 
 COMMAND = "python -m bench.scaling"
 SIZES = (64, 128, 192, 256, 384, 512)
@@ -86,11 +87,22 @@ def plot(res, path: Path) -> bool:
     except ImportError:
         print("matplotlib not installed (pip install matplotlib): no plot", flush=True)
         return False
-    colors = {"freq_own": "tab:blue", "freq_512": "tab:cyan", "freq_whole": "tab:purple", "spatial_own": "tab:red",
-              "spatial_512": "tab:orange", "spatial_whole": "tab:brown"}
-    labels = {"freq_own": "fvr.render", "freq_512": "fvr.render, pixel 1", "freq_whole": "fvr.render, whole volume",
-              "spatial_own": "render_spatial", "spatial_512": "render_spatial, pixel 1",
-              "spatial_whole": "render_spatial, whole volume"}
+    colors = {
+        "freq_own": "tab:blue",
+        "freq_512": "tab:cyan",
+        "freq_whole": "tab:purple",
+        "spatial_own": "tab:red",
+        "spatial_512": "tab:orange",
+        "spatial_whole": "tab:brown",
+    }
+    labels = {
+        "freq_own": "fvr.render",
+        "freq_512": "fvr.render, pixel 1",
+        "freq_whole": "fvr.render, whole volume",
+        "spatial_own": "render_spatial",
+        "spatial_512": "render_spatial, pixel 1",
+        "spatial_whole": "render_spatial, whole volume",
+    }
     styles = (("mri", "-", "o"), ("phantom", "--", "s"))
     ns = np.array(sorted({r["n"] for r in res["rows"]}), dtype=float)
 
@@ -102,14 +114,25 @@ def plot(res, path: Path) -> bool:
                 if not pts:
                     continue
                 e = res["exponents"][kind].get(f"ms_{key}")
-                ax.plot(*zip(*pts), ls, marker=mk, color=colors[key], ms=4,
-                        label=f"{labels[key]} ({kind}): n^{e:.2f}" if e is not None else f"{labels[key]} ({kind})")
+                ax.plot(
+                    *zip(*pts),
+                    ls,
+                    marker=mk,
+                    color=colors[key],
+                    ms=4,
+                    label=f"{labels[key]} ({kind}): n^{e:.2f}" if e is not None else f"{labels[key]} ({kind})",
+                )
 
     def refs(ax, key_f, key_s):
         r0 = [r for r in res["rows"] if r.get(f"ms_{key_f}")]
         if r0 and len(ns):
-            ax.plot(ns, r0[0][f"ms_{key_f}"] * (ns / r0[0]["n"]) ** 2 * np.log(ns) / np.log(r0[0]["n"]), ":",
-                    color="grey", label="n^2 log n")
+            ax.plot(
+                ns,
+                r0[0][f"ms_{key_f}"] * (ns / r0[0]["n"]) ** 2 * np.log(ns) / np.log(r0[0]["n"]),
+                ":",
+                color="grey",
+                label="n^2 log n",
+            )
         s0 = [r for r in res["rows"] if r.get(f"ms_{key_s}")]
         if s0 and len(ns):
             ax.plot(ns, s0[0][f"ms_{key_s}"] * (ns / s0[0]["n"]) ** 3, "-.", color="grey", label="n^3")
@@ -127,13 +150,32 @@ def plot(res, path: Path) -> bool:
             continue
         e = res["exponents"][kind]
         ns_k = [r["n"] for r in rows]
-        ax.plot(ns_k, [r["prepare_s"] for r in rows], ls, marker=mk, color="tab:green",
-                label=f"prepare s ({kind}): n^{e['prepare_s']:.2f}" if e.get("prepare_s") is not None else "prepare s")
-        ax.plot(ns_k, [r["prepare_peak_increase_GB"] for r in rows], ls, marker=mk, color="tab:purple",
-                label=f"prepare peak memory GB ({kind}): n^{e['prepare_peak_increase_GB']:.2f}"
-                if e.get("prepare_peak_increase_GB") is not None else "peak GB")
-        ax.plot(ns_k, [r["bytes_per_voxel"] * r["n"] ** 3 / 1e9 for r in rows], ls, marker=mk, color="tab:olive",
-                label=f"stored spectrum GB ({kind})")
+        ax.plot(
+            ns_k,
+            [r["prepare_s"] for r in rows],
+            ls,
+            marker=mk,
+            color="tab:green",
+            label=f"prepare s ({kind}): n^{e['prepare_s']:.2f}" if e.get("prepare_s") is not None else "prepare s",
+        )
+        ax.plot(
+            ns_k,
+            [r["prepare_peak_increase_GB"] for r in rows],
+            ls,
+            marker=mk,
+            color="tab:purple",
+            label=f"prepare peak memory GB ({kind}): n^{e['prepare_peak_increase_GB']:.2f}"
+            if e.get("prepare_peak_increase_GB") is not None
+            else "peak GB",
+        )
+        ax.plot(
+            ns_k,
+            [r["bytes_per_voxel"] * r["n"] ** 3 / 1e9 for r in rows],
+            ls,
+            marker=mk,
+            color="tab:olive",
+            label=f"stored spectrum GB ({kind})",
+        )
     ax.set_title("prepare (balanced, no shading)")
     for ax in axes:
         ax.set_xscale("log")
@@ -142,8 +184,11 @@ def plot(res, path: Path) -> bool:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("ms per view (median)")
-    fig.suptitle(f"fvr-numba scaling, exponents fitted over all n ({res['machine']['cpu']}, {res['machine']['cores']} cores, "
-                 f"commit {res['machine']['commit']})", fontsize=10)
+    fig.suptitle(
+        f"fvr-numba scaling, exponents fitted over all n ({res['machine']['cpu']}, {res['machine']['cores']} cores, "
+        f"commit {res['machine']['commit']})",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -196,6 +241,7 @@ def main(argv=None):
                 for key in cases:
                     if key in prev and prev[key] * (n / prev["n"]) ** 3 > SPATIAL_LIMIT_S:
                         spatial_ok[key] = False
+
                 def block(v):
                     f_, s_, sh_ = {k: [] for k in cases}, {k: [] for k in cases}, {}
                     for key, (size, p) in cases.items():
@@ -218,19 +264,32 @@ def main(argv=None):
                         if s_[key] and s_[key][-1] > SPATIAL_LIMIT_S:
                             spatial_ok[key] = False
                 row = dict(
-                    volume=kind, n=n, padded=child["padded"], prepare_s=child["seconds"],
-                    prepare_peak_rss_GB=child["peak_rss"] / 1e9, prepare_rss_before_GB=child["rss_before"] / 1e9,
+                    volume=kind,
+                    n=n,
+                    padded=child["padded"],
+                    prepare_s=child["seconds"],
+                    prepare_peak_rss_GB=child["peak_rss"] / 1e9,
+                    prepare_rss_before_GB=child["rss_before"] / 1e9,
                     prepare_peak_increase_GB=(child["peak_rss"] - child["rss_before"]) / 1e9,
-                    volume_GB=vol.nbytes / 1e9, bytes_per_voxel=spec.bytes_per_voxel,
-                    ms_freq_own=common.med_ms(tf["own"]), ms_freq_512=common.med_ms(tf["fixed"]),
+                    volume_GB=vol.nbytes / 1e9,
+                    bytes_per_voxel=spec.bytes_per_voxel,
+                    ms_freq_own=common.med_ms(tf["own"]),
+                    ms_freq_512=common.med_ms(tf["fixed"]),
                     ms_freq_whole=common.med_ms(tf["whole"]),
                     ms_spatial_own=common.med_ms(ts["own"]) if ts["own"] else None,
                     ms_spatial_512=common.med_ms(ts["fixed"]) if ts["fixed"] else None,
                     ms_spatial_whole=common.med_ms(ts["whole"]) if ts["whole"] else None,
                     **{f"min_ms_freq_{'512' if k == 'fixed' else k}": float(np.min(tf[k]) * 1e3) for k in cases},
-                    **{f"min_ms_spatial_{'512' if k == 'fixed' else k}": (float(np.min(ts[k]) * 1e3) if ts[k] else None)
-                       for k in cases},
-                    whole_pixel=pw, fft_own=str(shapes["own"]), fft_512=str(shapes["fixed"]), fft_whole=str(shapes["whole"]),
+                    **{
+                        f"min_ms_spatial_{'512' if k == 'fixed' else k}": (
+                            float(np.min(ts[k]) * 1e3) if ts[k] else None
+                        )
+                        for k in cases
+                    },
+                    whole_pixel=pw,
+                    fft_own=str(shapes["own"]),
+                    fft_512=str(shapes["fixed"]),
+                    fft_whole=str(shapes["whole"]),
                 )
                 if ts["own"]:
                     row["spatial_over_freq_own"] = row["ms_spatial_own"] / row["ms_freq_own"]
@@ -241,13 +300,21 @@ def main(argv=None):
                 rows.append(row)
                 prev = {"n": n, **{k: (np.median(ts[k]) if ts[k] else np.inf) for k in cases}}
                 print({k: (round(x, 3) if isinstance(x, float) else x) for k, x in row.items()}, flush=True)
-                del spec, vol
+                spec = vol = None  # free them (the closures above are done with them)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
     exps = {}
-    keys = ["prepare_s", "prepare_peak_increase_GB", "ms_freq_own", "ms_freq_512", "ms_freq_whole", "ms_spatial_own",
-            "ms_spatial_512", "ms_spatial_whole"]
+    keys = [
+        "prepare_s",
+        "prepare_peak_increase_GB",
+        "ms_freq_own",
+        "ms_freq_512",
+        "ms_freq_whole",
+        "ms_spatial_own",
+        "ms_spatial_512",
+        "ms_spatial_whole",
+    ]
     big_n = 192 if not quick else 16
     for kind in kinds:
         rs = [r for r in rows if r["volume"] == kind]
@@ -258,37 +325,100 @@ def main(argv=None):
         # of load from other users of the machine than the median of a few views
         exps[kind + " (best of N)"] = {k: fit(ns, [r.get("min_" + k, r[k]) for r in rs]) for k in keys}
     common.finish(mach)
-    res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "sizes": sizes, "fixed_size": list(fixed),
-           "views": nviews, "rows": rows, "exponents": exps, "noise": noise,
-           "volumes": {"mri": "MRI head 256^3 (../shared/data) resampled with scipy.ndimage.zoom(order=1)",
-                       "phantom": "fvr_numba.testing.phantoms.ct_box(n^3) + 1000 (air 0, tissue, bone shell, noise)"}}
+    res = {
+        "machine": mach,
+        "command": COMMAND + (" --quick" if quick else ""),
+        "sizes": sizes,
+        "fixed_size": list(fixed),
+        "views": nviews,
+        "rows": rows,
+        "exponents": exps,
+        "noise": noise,
+        "volumes": {
+            "mri": "MRI head 256^3 (../shared/data) resampled with scipy.ndimage.zoom(order=1)",
+            "phantom": "fvr_numba.testing.phantoms.ct_box(n^3) + 1000 (air 0, tissue, bone shell, noise)",
+        },
+    }
     out = common.out_dir(args.out)
     png = out / ("scaling-quick.png" if quick else "scaling.png")
     res["plot"] = str(png) if plot(res, png) else None
     if res["plot"] and not quick and args.out is None:
         shutil.copy(png, common.ROOT / "bench" / "scaling.png")
     md = common.header_md("Scaling with n (bench.scaling)", res["command"], mach)
-    md += (f"balanced, no shading; pixel = 1 voxel, except at 512^2 whole, where the 512^2 image spans the volume's diagonal (pixel = diag/512 voxels, so the image always shows the whole volume); ms = median over {nviews} views (x3 for the frequency domain), "
-           f"frequency and spatial alternated per view; "
-           f"a view's block is repeated (up to 3 times) while other processes use > 20 % of the cores "
-           f"({noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed).  Peak memory: peak RSS (VmHWM) of a fresh subprocess minus its "
-           f"RSS before `prepare` (the volume itself, loaded before, is not counted).\n\n")
-    md += common.md_table(rows, ["volume", "n", "prepare_s", "prepare_peak_increase_GB", "bytes_per_voxel", "ms_freq_own",
-                                 "ms_spatial_own", "spatial_over_freq_own", "ms_freq_512", "ms_spatial_512",
-                                 "spatial_over_freq_512", "fft_512", "ms_freq_whole", "ms_spatial_whole", "spatial_over_freq_whole"],
-                          ["volume", "n", "prepare s", "prepare peak GB", "bytes/voxel", "freq ms, n^2", "spatial ms, n^2",
-                           "spatial/freq", "freq ms, 512^2", "spatial ms, 512^2", "spatial/freq", "FFT grid at 512^2",
-                           "freq ms, 512^2 whole", "spatial ms, 512^2 whole", "spatial/freq"])
-    md += ("\nFitted exponents (log-log least squares; cost ~ n^e; on the medians, and on the best sample per n, "
-           "which bursts of other load on this shared machine disturb less):\n\n")
+    md += (
+        "balanced, no shading; pixel = 1 voxel, except at 512^2 whole, where the 512^2 image spans the volume's "
+        "diagonal (pixel = diag/512 voxels, so the image always shows the whole volume); "
+        f"ms = median over {nviews} views (x3 for the frequency domain), "
+        f"frequency and spatial alternated per view; "
+        f"a view's block is repeated (up to 3 times) while other processes use > 20 % of the cores "
+        f"({noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, "
+        f"{noise.get('still_disturbed', 0)} still disturbed).  Peak memory: peak RSS (VmHWM) of a fresh subprocess minus its "
+        f"RSS before `prepare` (the volume itself, loaded before, is not counted).\n\n"
+    )
+    md += common.md_table(
+        rows,
+        [
+            "volume",
+            "n",
+            "prepare_s",
+            "prepare_peak_increase_GB",
+            "bytes_per_voxel",
+            "ms_freq_own",
+            "ms_spatial_own",
+            "spatial_over_freq_own",
+            "ms_freq_512",
+            "ms_spatial_512",
+            "spatial_over_freq_512",
+            "fft_512",
+            "ms_freq_whole",
+            "ms_spatial_whole",
+            "spatial_over_freq_whole",
+        ],
+        [
+            "volume",
+            "n",
+            "prepare s",
+            "prepare peak GB",
+            "bytes/voxel",
+            "freq ms, n^2",
+            "spatial ms, n^2",
+            "spatial/freq",
+            "freq ms, 512^2",
+            "spatial ms, 512^2",
+            "spatial/freq",
+            "FFT grid at 512^2",
+            "freq ms, 512^2 whole",
+            "spatial ms, 512^2 whole",
+            "spatial/freq",
+        ],
+    )
+    md += (
+        "\nFitted exponents (log-log least squares; cost ~ n^e; on the medians, and on the best sample per n, "
+        "which bursts of other load on this shared machine disturb less):\n\n"
+    )
     erows = [dict(fit=k, **{kk: (None if v is None else round(v, 2)) for kk, v in e.items()}) for k, e in exps.items()]
-    md += common.md_table(erows, ["fit"] + keys, ["volume (points)", "prepare s", "prepare peak", "freq n^2", "freq 512^2",
-                                                  "freq 512^2 whole", "spatial n^2", "spatial 512^2", "spatial 512^2 whole"])
-    md += ("\nReference slopes: n^2 log n has a local exponent 2 + 1/ln n (2.19 at n = 200); n^3 is 3; a constant is 0.  "
-           "At a fixed 512^2 output and pixel = 1 voxel the FFT grid follows the volume's projected extent (plus a "
-           "margin for the tails), not the image: a window around the footprint is computed and the rest of the image "
-           "is zero, so the cost grows with n even at a fixed output; beyond n ~ 290 the extent exceeds 512 and the grid "
-           "is larger than the image.\n")
+    md += common.md_table(
+        erows,
+        ["fit"] + keys,
+        [
+            "volume (points)",
+            "prepare s",
+            "prepare peak",
+            "freq n^2",
+            "freq 512^2",
+            "freq 512^2 whole",
+            "spatial n^2",
+            "spatial 512^2",
+            "spatial 512^2 whole",
+        ],
+    )
+    md += (
+        "\nReference slopes: n^2 log n has a local exponent 2 + 1/ln n (2.19 at n = 200); n^3 is 3; a constant is 0.  "
+        "At a fixed 512^2 output and pixel = 1 voxel the FFT grid follows the volume's projected extent (plus a "
+        "margin for the tails), not the image: a window around the footprint is computed and the rest of the image "
+        "is zero, so the cost grows with n even at a fixed output; beyond n ~ 290 the extent exceeds 512 and the grid "
+        "is larger than the image.\n"
+    )
     if res["plot"]:
         shown = "bench/scaling.png" if (not quick and args.out is None) else str(png)
         md += f"\nPlot: `{shown}`.\n"

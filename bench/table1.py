@@ -18,6 +18,7 @@ filters of ``fast`` (3 x 3 x 3, the paper's) and ``balanced`` (5 x 5 x 5):
 
 The paper's own numbers (IRIS Crimson, 50 MHz R4000) are printed beside it.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,8 @@ import time
 
 import numpy as np
 
-from bench import common
 import fvr_numba as fvr
+from bench import common
 from fvr_numba.preparation import ADAPTIVE_DB
 from fvr_numba.testing.reference import db, reference_projection
 
@@ -39,9 +40,33 @@ CONFIGS = (("fast", "fast", "auto"), ("balanced", "balanced", "auto"), ("balance
 QUALITIES = ("fast", "balanced")
 
 PAPER = [  # Totsuka & Levoy 1993, Table 1
-    dict(data="Head", size="128^3", ops_non_adaptive=5.92e5, ops_adaptive=1.01e5, ratio=0.171, freq_s=0.54, spatial_s=3.15),
-    dict(data="Teapot", size="256^3", ops_non_adaptive=1.81e6, ops_adaptive=2.33e5, ratio=0.129, freq_s=1.77, spatial_s=24.29),
-    dict(data="Turbine", size="256^3", ops_non_adaptive=1.85e6, ops_adaptive=3.00e5, ratio=0.162, freq_s=2.03, spatial_s=24.38),
+    dict(
+        data="Head",
+        size="128^3",
+        ops_non_adaptive=5.92e5,
+        ops_adaptive=1.01e5,
+        ratio=0.171,
+        freq_s=0.54,
+        spatial_s=3.15,
+    ),
+    dict(
+        data="Teapot",
+        size="256^3",
+        ops_non_adaptive=1.81e6,
+        ops_adaptive=2.33e5,
+        ratio=0.129,
+        freq_s=1.77,
+        spatial_s=24.29,
+    ),
+    dict(
+        data="Turbine",
+        size="256^3",
+        ops_non_adaptive=1.85e6,
+        ops_adaptive=3.00e5,
+        ratio=0.162,
+        freq_s=2.03,
+        spatial_s=24.38,
+    ),
 ]
 
 
@@ -52,8 +77,11 @@ def volumes(quick: bool):
         raw = [("phantom", v, (1.0, 1.0, 1.0))]
     else:
         raw = []
-        for name, load, sp in (("CThead", common.load_cthead, (2.0, 1.0, 1.0)), ("engine", common.load_engine, (1.0, 1.0, 1.0)),
-                               ("teapot", common.load_teapot, (1.0, 1.0, 1.0))):
+        for name, load, sp in (
+            ("CThead", common.load_cthead, (2.0, 1.0, 1.0)),
+            ("engine", common.load_engine, (1.0, 1.0, 1.0)),
+            ("teapot", common.load_teapot, (1.0, 1.0, 1.0)),
+        ):
             v = load()
             if v is None:
                 print(f"{name} not found in ../shared/data: skipped", flush=True)
@@ -90,8 +118,13 @@ def main(argv=None):
         specs = {}
         for q, ad in [(q, None) for q in QUALITIES] + [(c[0], c[2]) for c in CONFIGS]:
             t = time.perf_counter()
-            specs[q, ad] = fvr.prepare(vol, quality=q if ad is None else {c[0]: c[1] for c in CONFIGS}[q],
-                                       shading=True, adaptive_db=ad, spacing=sp)
+            specs[q, ad] = fvr.prepare(
+                vol,
+                quality=q if ad is None else {c[0]: c[1] for c in CONFIGS}[q],
+                shading=True,
+                adaptive_db=ad,
+                spacing=sp,
+            )
             print(f"  prepare {q} adaptive={ad}: {time.perf_counter() - t:.1f} s", flush=True)
         preset = {c[0]: c[1] for c in CONFIGS}
         tol = {c[0]: c[2] for c in CONFIGS}
@@ -102,9 +135,13 @@ def main(argv=None):
         fvr.render_spatial(vol, views[0], (8, 8), spacing=sp, **CUES)
 
         # ------------------------------------------------ timing: all of it per view, alternated
-        T = {k: [] for k in ["spatial_big", "spatial_own"] + [f"{q}_{w}" for q in preset for w in ("a_big", "a_own", "na_big")]}
+        T = {
+            k: []
+            for k in ["spatial_big", "spatial_own"] + [f"{q}_{w}" for q in preset for w in ("a_big", "a_own", "na_big")]
+        }
         st = {q: {"a": [], "na": []} for q in preset}
         shaded_ad_vs_na = {q: [] for q in preset}
+
         def block(v):
             T_ = {k: [] for k in T}
             out = {}
@@ -156,17 +193,25 @@ def main(argv=None):
             taps_a = float(np.mean([s["taps"] for s in sa]))
             taps_na = float(np.mean([s["taps"] for s in sna]))
             row = dict(
-                data=label, version=version, spacing="x".join(f"{x:g}" for x in sp[::-1]), quality=q,
-                filter=f"{specs[q, tol[q]].filter.width}^3", padded="x".join(map(str, specs[q, tol[q]].padded[::-1])),
+                data=label,
+                version=version,
+                spacing="x".join(f"{x:g}" for x in sp[::-1]),
+                quality=q,
+                filter=f"{specs[q, tol[q]].filter.width}^3",
+                padded="x".join(map(str, specs[q, tol[q]].padded[::-1])),
                 samples=float(np.mean([s["large_samples"] + s["small_samples"] for s in sna])),
                 large_samples_non_adaptive=float(np.mean([s["large_samples"] for s in sna])),
                 large_samples_adaptive=float(np.mean([s["large_samples"] for s in sa])),
                 large_fraction=float(np.mean([s["large_fraction"] for s in sa])),
-                taps_non_adaptive=taps_na, taps_adaptive=taps_a, taps_ratio=taps_a / taps_na,
+                taps_non_adaptive=taps_na,
+                taps_adaptive=taps_a,
+                taps_ratio=taps_a / taps_na,
                 fft_shape=str(sa[0]["fft_shape"]),
-                ms_freq_512=common.med_ms(T[f"{q}_a_big"]), ms_freq_own=common.med_ms(T[f"{q}_a_own"]),
+                ms_freq_512=common.med_ms(T[f"{q}_a_big"]),
+                ms_freq_own=common.med_ms(T[f"{q}_a_own"]),
                 ms_freq_512_non_adaptive=common.med_ms(T[f"{q}_na_big"]),
-                ms_spatial_512=common.med_ms(T["spatial_big"]), ms_spatial_own=common.med_ms(T["spatial_own"]),
+                ms_spatial_512=common.med_ms(T["spatial_big"]),
+                ms_spatial_own=common.med_ms(T["spatial_own"]),
                 own_size=f"{own[0]}^2",
                 db_adaptive_vs_non=float(np.max(err[q]["a_vs_na"])),
                 db_adaptive_vs_non_shaded=float(np.max(shaded_ad_vs_na[q])),
@@ -177,37 +222,115 @@ def main(argv=None):
             row["spatial_over_freq_512"] = row["ms_spatial_512"] / row["ms_freq_512"]
             row["spatial_over_freq_own"] = row["ms_spatial_own"] / row["ms_freq_own"]
             rows.append(row)
-            print({k: row[k] for k in ("quality", "taps_ratio", "ms_freq_512", "ms_freq_own", "ms_spatial_512",
-                                        "db_adaptive_vs_non", "db_adaptive_vs_ref")}, flush=True)
-        del specs
+            print(
+                {
+                    k: row[k]
+                    for k in (
+                        "quality",
+                        "taps_ratio",
+                        "ms_freq_512",
+                        "ms_freq_own",
+                        "ms_spatial_512",
+                        "db_adaptive_vs_non",
+                        "db_adaptive_vs_ref",
+                    )
+                },
+                flush=True,
+            )
+        specs = None  # free them (the closures above are done with them)
 
     common.finish(mach)
-    res = {"machine": mach, "command": COMMAND + (" --quick" if quick else ""), "size": list(big), "views": nviews,
-           "error_views": nerr, "noise": noise, "cues": "1 white light from the right, ambient 0.15, linear depth cue 0.5", "rows": rows,
-           "paper": PAPER}
+    res = {
+        "machine": mach,
+        "command": COMMAND + (" --quick" if quick else ""),
+        "size": list(big),
+        "views": nviews,
+        "error_views": nerr,
+        "noise": noise,
+        "cues": "1 white light from the right, ambient 0.15, linear depth cue 0.5",
+        "rows": rows,
+        "paper": PAPER,
+    }
     md = common.header_md("Table 1, reproduced (bench.table1)", res["command"], mach)
-    md += (f"{nviews} random views (seed 7); times are medians, frequency and spatial domain alternated view by view (a view's "
-           f"block repeated, up to 3 times, while other processes used > 20 % of the cores: {noise.get('retries', 0)} retries in "
-           f"{noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed); "
-           f"shaded and depth cued ({res['cues']}); samples and taps per view at {big[0]}^2 (shaded, so both spectra are "
-           f"read at each tap); errors: worst of {nerr} views, plain projection unless marked shaded.  "
-           f"Adaptive tolerance: the preset's default (`fast` {ADAPTIVE_DB['fast']:g} dB, the paper's regime with its 3x3x3 "
-           f"filter; `balanced` {ADAPTIVE_DB['balanced']:g} dB), and `balanced` at -25 dB.\n\n")
+    md += (
+        f"{nviews} random views (seed 7); times are medians, frequency and spatial domain alternated view by view (a view's "
+        f"block repeated, up to 3 times, while other processes used > 20 % of the cores: {noise.get('retries', 0)} retries in "
+        f"{noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed); "
+        f"shaded and depth cued ({res['cues']}); samples and taps per view at {big[0]}^2 (shaded, so both spectra are "
+        f"read at each tap); errors: worst of {nerr} views, plain projection unless marked shaded.  "
+        f"Adaptive tolerance: the preset's default (`fast` {ADAPTIVE_DB['fast']:g} dB, the paper's regime with its 3x3x3 "
+        f"filter; `balanced` {ADAPTIVE_DB['balanced']:g} dB), and `balanced` at -25 dB.\n\n"
+    )
     md += "Filtering work (per view, at 512^2):\n\n"
-    md += common.md_table(rows, ["data", "version", "quality", "filter", "samples", "large_samples_adaptive", "taps_non_adaptive",
-                                 "taps_adaptive", "taps_ratio"],
-                          ["data (x*y*z)", "size", "preset", "large filter", "samples", "large-filter samples, adaptive",
-                           "taps, non-adaptive", "taps, adaptive", "ratio"])
+    md += common.md_table(
+        rows,
+        [
+            "data",
+            "version",
+            "quality",
+            "filter",
+            "samples",
+            "large_samples_adaptive",
+            "taps_non_adaptive",
+            "taps_adaptive",
+            "taps_ratio",
+        ],
+        [
+            "data (x*y*z)",
+            "size",
+            "preset",
+            "large filter",
+            "samples",
+            "large-filter samples, adaptive",
+            "taps, non-adaptive",
+            "taps, adaptive",
+            "ratio",
+        ],
+    )
     md += "\nRendering time (ms per view, shaded + depth cued) and error:\n\n"
-    md += common.md_table(rows, ["data", "version", "quality", "ms_freq_512", "ms_freq_512_non_adaptive", "ms_spatial_512",
-                                 "spatial_over_freq_512", "own_size", "ms_freq_own", "ms_spatial_own", "spatial_over_freq_own",
-                                 "db_adaptive_vs_non", "db_adaptive_vs_non_shaded", "db_adaptive_vs_ref", "db_non_adaptive_vs_ref"],
-                          ["data", "size", "preset", "freq 512^2", "freq 512^2 non-adaptive", "spatial 512^2", "spatial/freq",
-                           "own size", "freq own", "spatial own", "spatial/freq", "dB adaptive vs non", "dB (shaded)",
-                           "dB adaptive vs exact", "dB non-adaptive vs exact"])
+    md += common.md_table(
+        rows,
+        [
+            "data",
+            "version",
+            "quality",
+            "ms_freq_512",
+            "ms_freq_512_non_adaptive",
+            "ms_spatial_512",
+            "spatial_over_freq_512",
+            "own_size",
+            "ms_freq_own",
+            "ms_spatial_own",
+            "spatial_over_freq_own",
+            "db_adaptive_vs_non",
+            "db_adaptive_vs_non_shaded",
+            "db_adaptive_vs_ref",
+            "db_non_adaptive_vs_ref",
+        ],
+        [
+            "data",
+            "size",
+            "preset",
+            "freq 512^2",
+            "freq 512^2 non-adaptive",
+            "spatial 512^2",
+            "spatial/freq",
+            "own size",
+            "freq own",
+            "spatial own",
+            "spatial/freq",
+            "dB adaptive vs non",
+            "dB (shaded)",
+            "dB adaptive vs exact",
+            "dB non-adaptive vs exact",
+        ],
+    )
     md += "\nThe paper (IRIS Crimson, 50 MHz R4000, 3x3x3 filter, adaptive, image at the volume's size):\n\n"
-    md += common.md_table(PAPER, ["data", "size", "ops_non_adaptive", "ops_adaptive", "ratio", "freq_s", "spatial_s"],
-                          ["data", "size", "ops non-adaptive", "ops adaptive", "ratio", "freq s", "spatial s"])
+    md += common.md_table(
+        PAPER,
+        ["data", "size", "ops_non_adaptive", "ops_adaptive", "ratio", "freq_s", "spatial_s"],
+        ["data", "size", "ops non-adaptive", "ops adaptive", "ratio", "freq s", "spatial s"],
+    )
     common.save_to(args.out, "table1" + ("-quick" if quick else ""), res, md)
     print(md)
     return res

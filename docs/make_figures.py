@@ -10,6 +10,7 @@
 
     python docs/make_figures.py
 """
+
 from __future__ import annotations
 
 import math
@@ -99,8 +100,10 @@ def fig8():
     b = fvr.render_spatial(vol, view, size, lights=lights, ambient=0.05, depth_cue=0.5)
     tb = time.perf_counter() - t
     win = shared_window(a, b)
-    row = [label(to_uint8(a, window=win)[0], f"frequency domain {ta * 1e3:.0f} ms"),
-           label(to_uint8(b, window=win)[0], f"spatial domain {tb * 1e3:.0f} ms")]
+    row = [
+        label(to_uint8(a, window=win)[0], f"frequency domain {ta * 1e3:.0f} ms"),
+        label(to_uint8(b, window=win)[0], f"spatial domain {tb * 1e3:.0f} ms"),
+    ]
     Image.fromarray(np.hstack(row)).save(ROOT / "docs" / "fig8_teapot.png")
     print("wrote docs/fig8_teapot.png")
 

@@ -8,6 +8,7 @@
   :data:`KERNEL_LOCK` when the resolved layer is not known to be thread-safe.
 * ``fastmath`` is off: the kernels are accuracy-checked at -60 dB and we want IEEE behaviour.
 """
+
 from __future__ import annotations
 
 import contextlib

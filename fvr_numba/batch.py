@@ -32,6 +32,7 @@ Everything that can be checked is checked before any work starts and before anyt
 written: the spectrum file, the poses, the view options, an existing output's shape, chunks and
 fingerprint, and the scheduler's address.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -143,17 +144,25 @@ def _render_chunk(task: dict) -> dict:
     spec, loaded = cached_spectrum(task["spectrum"], task["identity"])
     t1 = time.perf_counter()
     views = [View._from_checked(r) for r in task["matrices"]]
-    imgs = render_many(spec, views, task["size"], threads=task["threads"], kernel_threads=task["kernel_threads"],
-                       **task["options"])
+    imgs = render_many(
+        spec, views, task["size"], threads=task["threads"], kernel_threads=task["kernel_threads"], **task["options"]
+    )
     t2 = time.perf_counter()
     arr = zarr.open_array(store=task["out"], mode="r+")
-    arr[task["c0"]:task["c0"] + len(views)] = imgs
+    arr[task["c0"] : task["c0"] + len(views)] = imgs
     t3 = time.perf_counter()
     if hook is not None:
         hook(c, "written")
-    info = {"chunk": c, "views": len(views), "load_s": t1 - t0, "render_s": t2 - t1, "write_s": t3 - t2,
-            "loaded_spectrum": loaded,
-            "pid": os.getpid(), "host": socket.gethostname()}
+    info = {
+        "chunk": c,
+        "views": len(views),
+        "load_s": t1 - t0,
+        "render_s": t2 - t1,
+        "write_s": t3 - t2,
+        "loaded_spectrum": loaded,
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+    }
     _write_marker(Path(task["out"]), c, info)
     info["total_s"] = time.perf_counter() - t0
     return info
@@ -178,6 +187,7 @@ def done_chunks(out) -> set:
 # ---------------------------------------------------------------------------- client side
 def _options_key(options: dict) -> str:
     """A deterministic text of the view options (Lights and tuples by repr)."""
+
     def norm(v):
         if isinstance(v, (list, tuple)):
             return [norm(x) for x in v]
@@ -205,18 +215,25 @@ def _existing(out: Path, shape, chunk, fingerprint):
     try:
         arr = zarr.open_array(store=str(out), mode="r")
     except Exception as exc:  # zarr raises several kinds for "not an array here"
-        raise ValueError(f"{out} exists and is not a zarr array ({type(exc).__name__}: {exc}); "
-                         f"choose another output or remove it") from None
+        raise ValueError(
+            f"{out} exists and is not a zarr array ({type(exc).__name__}: {exc}); choose another output or remove it"
+        ) from None
     if tuple(arr.shape) != tuple(shape) or np.dtype(arr.dtype) != np.float32:
-        raise ValueError(f"{out} exists with shape {tuple(arr.shape)} {arr.dtype}; this batch needs "
-                         f"{tuple(shape)} float32: choose another output or pass overwrite=True")
+        raise ValueError(
+            f"{out} exists with shape {tuple(arr.shape)} {arr.dtype}; this batch needs "
+            f"{tuple(shape)} float32: choose another output or pass overwrite=True"
+        )
     if chunk is not None and arr.chunks[0] != chunk:
-        raise ValueError(f"{out} exists with chunks of {arr.chunks[0]} views, not {chunk}: pass chunk=None "
-                         f"(or {arr.chunks[0]}) to continue it")
+        raise ValueError(
+            f"{out} exists with chunks of {arr.chunks[0]} views, not {chunk}: pass chunk=None "
+            f"(or {arr.chunks[0]}) to continue it"
+        )
     old = (arr.attrs.get(_ATTR) or {}).get("fingerprint")
     if old != fingerprint:
-        raise ValueError(f"{out} exists but was written for another spectrum, other poses or other view "
-                         f"options: choose another output or pass overwrite=True")
+        raise ValueError(
+            f"{out} exists but was written for another spectrum, other poses or other view "
+            f"options: choose another output or pass overwrite=True"
+        )
     return int(arr.chunks[0])
 
 
@@ -228,26 +245,43 @@ def _connect(client, workers, timeout):
         import logging
 
         n = _count("workers", workers) if workers is not None else (os.cpu_count() or 1)
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=logging.ERROR)
+        cluster = LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR
+        )
         c = Client(cluster)
         return c, [c, cluster]
     if isinstance(client, str):
         try:
             c = Client(client, timeout=timeout)
         except (OSError, TimeoutError) as exc:
-            raise SchedulerUnreachable(f"cannot reach the Dask scheduler at {client} within {timeout:g} s "
-                                       f"({type(exc).__name__}: {exc})") from None
+            raise SchedulerUnreachable(
+                f"cannot reach the Dask scheduler at {client} within {timeout:g} s ({type(exc).__name__}: {exc})"
+            ) from None
         return c, [c]
     if isinstance(client, Client):
         return client, []
     raise TypeError(f"client must be None, a distributed.Client or a scheduler address, got {type(client).__name__}")
 
 
-def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, size=None, workers=None,
-           timeout: float = 10.0, retries: int = 1, progress=True, threads: int = 1, kernel_threads=1,
-           overwrite: bool = False,
-           compressors=None, _hook=None, **view_options) -> BatchResult:
+def render(
+    spectrum_path,
+    poses,
+    out="views.zarr",
+    *,
+    client=None,
+    chunk=None,
+    size=None,
+    workers=None,
+    timeout: float = 10.0,
+    retries: int = 1,
+    progress=True,
+    threads: int = 1,
+    kernel_threads=1,
+    overwrite: bool = False,
+    compressors=None,
+    _hook=None,
+    **view_options,
+) -> BatchResult:
     """Render every pose of ``poses`` from the spectrum file ``spectrum_path`` on a Dask cluster
     into the zarr array ``out``; returns a :class:`BatchResult` (counts and timings).
 
@@ -257,7 +291,8 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
     ``preview``, ``clip``, ``drr``, ``mu_water``, ...).  ``chunk``: views per task and per zarr
     chunk (default 64, or the existing output's).  ``threads``: :func:`render_many` threads per
     task; ``kernel_threads``: Numba threads per rendering thread (default 1, right for one
-    single-threaded worker process per core; None keeps Numba's default of all cores).  ``retries``: re-runs of a task that raised.  ``progress``: True prints a counter to
+    single-threaded worker process per core; None keeps Numba's default of all cores).
+    ``retries``: re-runs of a task that raised.  ``progress``: True prints a counter to
     stderr, a callable gets (chunks done, chunks to do).  ``compressors``: zarr's (default none:
     raw float32 chunks).  ``overwrite=True`` replaces an output of another batch.
 
@@ -290,8 +325,15 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
     shape = (len(R),) + img_shape
     out = Path(out)
     fingerprint = hashlib.sha256(
-        b"\0".join([identity.encode(), np.ascontiguousarray(R).tobytes(), repr(shape).encode(),
-                    _options_key(dict(view_options, size=size)).encode()])).hexdigest()
+        b"\0".join(
+            [
+                identity.encode(),
+                np.ascontiguousarray(R).tobytes(),
+                repr(shape).encode(),
+                _options_key(dict(view_options, size=size)).encode(),
+            ]
+        )
+    ).hexdigest()
     fresh = True
     if out.exists() and not overwrite:
         chunk = _existing(out, shape, chunk, fingerprint)
@@ -311,20 +353,42 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
         if fresh:
             if out.exists():
                 shutil.rmtree(out) if out.is_dir() else out.unlink()
-            zarr.create_array(store=str(out), shape=shape, chunks=(chunk,) + img_shape, dtype="float32",
-                              compressors=compressors, fill_value=0.0, zarr_format=3,
-                              attributes={_ATTR: {"fingerprint": fingerprint, "spectrum": str(sp), "views": len(R),
-                                                  "chunk": chunk, "options": json.loads(_options_key(
-                                                      dict(view_options, size=size)))}})
+            zarr.create_array(
+                store=str(out),
+                shape=shape,
+                chunks=(chunk,) + img_shape,
+                dtype="float32",
+                compressors=compressors,
+                fill_value=0.0,
+                zarr_format=3,
+                attributes={
+                    _ATTR: {
+                        "fingerprint": fingerprint,
+                        "spectrum": str(sp),
+                        "views": len(R),
+                        "chunk": chunk,
+                        "options": json.loads(_options_key(dict(view_options, size=size))),
+                    }
+                },
+            )
             (out / _POSES).parent.mkdir(parents=True, exist_ok=True)
             np.save(out / _POSES, R)
         token = uuid.uuid4().hex[:8]
         for c in todo:
             c0 = c * chunk
-            task = {"chunk": c, "c0": c0, "matrices": R[c0:c0 + chunk], "spectrum": str(sp), "identity": identity,
-                    "out": str(out.resolve()), "size": size, "threads": threads, "kernel_threads": kernel_threads,
-                    "options": dict(view_options),
-                    "hook": _hook}
+            task = {
+                "chunk": c,
+                "c0": c0,
+                "matrices": R[c0 : c0 + chunk],
+                "spectrum": str(sp),
+                "identity": identity,
+                "out": str(out.resolve()),
+                "size": size,
+                "threads": threads,
+                "kernel_threads": kernel_threads,
+                "options": dict(view_options),
+                "hook": _hook,
+            }
             f = cl.submit(_render_chunk, task, key=f"fvr-chunk-{token}-{c}", retries=retries, pure=False)
             futures[f] = c
         _gather(futures, result, progress, t_start)
@@ -341,8 +405,11 @@ def render(spectrum_path, poses, out="views.zarr", *, client=None, chunk=None, s
     result.seconds = time.perf_counter() - t_start
     if result.chunks_failed:
         c, err = result.chunks_failed[0]
-        raise BatchError(f"{len(result.chunks_failed)} of {len(todo)} chunks failed (first: chunk {c}: {err}); the "
-                         f"other {result.chunks_rendered} are written -- run again to render the missing ones", result)
+        raise BatchError(
+            f"{len(result.chunks_failed)} of {len(todo)} chunks failed (first: chunk {c}: {err}); the "
+            f"other {result.chunks_rendered} are written -- run again to render the missing ones",
+            result,
+        )
     return result
 
 
@@ -375,7 +442,9 @@ def _gather(futures: dict, result: BatchResult, progress, t0: float) -> None:
 def _bar(i: int, n: int, views: int, dt: float, out=sys.stderr) -> None:
     width = 30
     done = int(width * i / n)
-    out.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} chunks, {views} views, {views / max(dt, 1e-9):.0f} views/s")
+    out.write(
+        f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} chunks, {views} views, {views / max(dt, 1e-9):.0f} views/s"
+    )
     if i == n:
         out.write("\n")
     out.flush()
@@ -399,8 +468,9 @@ def is_spectrum_file(path) -> bool:
         return False
 
 
-def spectrum_for(volume_path, out, load, *, quality="balanced", shading=False, units=None, bone=None,
-                 spacing=None, log=None) -> Path:
+def spectrum_for(
+    volume_path, out, load, *, quality="balanced", shading=False, units=None, bone=None, spacing=None, log=None
+) -> Path:
     """The spectrum file a batch of ``volume_path`` renders from: ``volume_path`` itself when it
     is a spectrum, else ``<out without suffix>.fvr`` beside the output, prepared now from
     ``load()`` -> (volume, meta) unless a spectrum of the same file (path, size, mtime) with the
@@ -415,8 +485,13 @@ def spectrum_for(volume_path, out, load, *, quality="balanced", shading=False, u
     else:
         st = Path(volume_path).stat()
         src = {"path": str(Path(volume_path).resolve()), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
-    src.update(quality=quality, shading=bool(shading), units=units, bone=None if bone is None else list(bone),
-               spacing=None if spacing is None else list(spacing))
+    src.update(
+        quality=quality,
+        shading=bool(shading),
+        units=units,
+        bone=None if bone is None else list(bone),
+        spacing=None if spacing is None else list(spacing),
+    )
     if target.is_file() and is_spectrum_file(target):
         try:
             old = Spectrum.load(target, mmap=True, verify=False).info.get("source")
@@ -447,7 +522,7 @@ def export_frames(out, *, png_dir=None, gif=None, fps=12.0, display=None, max_gi
     n = arr.shape[0]
     display = dict(display or {})
     step = max(1, int(arr.chunks[0]))
-    first = np.asarray(arr[:min(step, n)])
+    first = np.asarray(arr[: min(step, n)])
     if display.get("window", "auto") == "auto":  # a DRR's (mode="drr") is all of I/I0, as for one view
         display["window"] = imaging.DRR_WINDOW if display.get("mode") == "drr" else imaging.auto_window(first)
     written = {"png": 0, "gif": 0, "window": display["window"]}
@@ -458,7 +533,7 @@ def export_frames(out, *, png_dir=None, gif=None, fps=12.0, display=None, max_gi
         Path(png_dir).mkdir(parents=True, exist_ok=True)
     digits = max(6, len(str(n - 1)))
     for c0 in range(0, n, step):
-        block = first if c0 == 0 else np.asarray(arr[c0:c0 + step])
+        block = first if c0 == 0 else np.asarray(arr[c0 : c0 + step])
         for k, img in enumerate(block):
             px = imaging.to_uint8(img, **display)[0]
             if png_dir is not None:

@@ -15,11 +15,11 @@ built-in CT head.  ``--spacing
 dz,dy,dx`` (mm) sets the voxel spacing, ``--pixel-size`` (mm) and ``--center cu,cv`` (mm) zoom
 and pan.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -37,9 +37,15 @@ def _load(args):
         p = Path(args.volume)
         if not (p.is_file() or p.is_dir() and fio.sniff_format(p, p.name) == "zarr"):
             raise fio.VolumeError(f"no such file: {args.volume}")
-        vol, meta = fio.read_volume(p, shape=getattr(args, "shape", None), dtype=getattr(args, "dtype", "uint16"),
-                                    byteorder=getattr(args, "byteorder", "little"), array=getattr(args, "array", None),
-                                    max_voxels=getattr(args, "max_voxels", fio.DEFAULT_MAX_VOXELS), spacing=spacing)
+        vol, meta = fio.read_volume(
+            p,
+            shape=getattr(args, "shape", None),
+            dtype=getattr(args, "dtype", "uint16"),
+            byteorder=getattr(args, "byteorder", "little"),
+            array=getattr(args, "array", None),
+            max_voxels=getattr(args, "max_voxels", fio.DEFAULT_MAX_VOXELS),
+            spacing=spacing,
+        )
     if spacing is not None:
         meta["spacing"] = spacing
     return vol, meta
@@ -88,8 +94,14 @@ def _drr_options(args):
     if args.drr:
         if args.mode != "line" or args.k is not None:
             raise ValueError("--mode and --k are the line-integral display's: --drr shows I/I0 as a radiograph")
-        kw = dict(drr=True, mu_water=drr.mu_water_at(args.kev) if args.kev is not None
-                  else drr.DEFAULT_MU_WATER if args.mu_water is None else args.mu_water)
+        kw = dict(
+            drr=True,
+            mu_water=drr.mu_water_at(args.kev)
+            if args.kev is not None
+            else drr.DEFAULT_MU_WATER
+            if args.mu_water is None
+            else args.mu_water,
+        )
     return units, bone, kw
 
 
@@ -102,8 +114,9 @@ def _geometry(spec, args):
     smallest spacing by default), divided by --zoom; --pixel-size (mm) overrides the fit."""
     from . import parsing
 
-    size, pixel = parsing.fit_geometry(spec.shape, spec.spacing, size=args.size, zoom=args.zoom,
-                                       pixel_size=args.pixel_size, names=_OPTION_NAMES)
+    size, pixel = parsing.fit_geometry(
+        spec.shape, spec.spacing, size=args.size, zoom=args.zoom, pixel_size=args.pixel_size, names=_OPTION_NAMES
+    )
     return size, pixel, parsing.parse_center(args.center, name="--center")
 
 
@@ -111,15 +124,26 @@ def _render_kw(args):
     from . import parsing
 
     lights = parsing.parse_lights(args.light)
-    return dict(depth_cue=args.depth_cue, depth_cue_mode=args.depth_cue_mode, ambient=args.ambient,
-                lights=lights or None, preview=False, clip=args.clip)
+    return dict(
+        depth_cue=args.depth_cue,
+        depth_cue_mode=args.depth_cue_mode,
+        ambient=args.ambient,
+        lights=lights or None,
+        preview=False,
+        clip=args.clip,
+    )
 
 
 def _display_kw(args):
     from . import parsing
 
-    return dict(window=parsing.parse_window(args.window), gamma=args.gamma, invert=args.invert,
-                mode="drr" if getattr(args, "drr", False) else args.mode, k=args.k)
+    return dict(
+        window=parsing.parse_window(args.window),
+        gamma=args.gamma,
+        invert=args.invert,
+        mode="drr" if getattr(args, "drr", False) else args.mode,
+        k=args.k,
+    )
 
 
 def _progress(i: int, n: int, t0: float, out=sys.stderr) -> None:
@@ -155,6 +179,7 @@ def cmd_serve(args) -> int:
 
 def cmd_render(args) -> int:
     import fvr_numba as fvr
+
     from . import imaging
 
     kw = _render_kw(args)
@@ -177,19 +202,31 @@ def cmd_render(args) -> int:
         data, _ = imaging.render_image(img, fmt, **display)
         out.write_bytes(data)
     what = "DRR (I/I0, mu_water {:.5g}/mm)".format(kw["mu_water"]) if args.drr else "RGB" if img.ndim == 3 else "grey"
-    print(f"{out}: {img.shape[1]}x{img.shape[0]} {what}, {pixel:.4g} mm/pixel, "
-          f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms", file=sys.stderr)
+    print(
+        f"{out}: {img.shape[1]}x{img.shape[0]} {what}, {pixel:.4g} mm/pixel, "
+        f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms",
+        file=sys.stderr,
+    )
     if args.json:  # what the HTTP service's headers say about the same view
         from .orientation import header_value
 
         anatomical = meta.get("frame") == "LPS"
-        info = {"output": str(out), "size": [img.shape[1], img.shape[0]], "pixel_size": pixel, "center": list(center),
-                "view": {"azimuth": args.azimuth, "elevation": args.elevation, "roll": args.roll},
-                "frame": meta.get("frame"), "axes": header_value(view.patient_orientation(anatomical=False)),
-                "patient_orientation": header_value(view.patient_orientation()) if anatomical else None,
-                "units": units, "bone": None if bone is None else list(bone),
-                "mu_water": kw.get("mu_water"), "range": [float(img.min()), float(img.max())],
-                "prepare_seconds": round(tprep, 4), "render_ms": round(1e3 * trender, 2)}
+        info = {
+            "output": str(out),
+            "size": [img.shape[1], img.shape[0]],
+            "pixel_size": pixel,
+            "center": list(center),
+            "view": {"azimuth": args.azimuth, "elevation": args.elevation, "roll": args.roll},
+            "frame": meta.get("frame"),
+            "axes": header_value(view.patient_orientation(anatomical=False)),
+            "patient_orientation": header_value(view.patient_orientation()) if anatomical else None,
+            "units": units,
+            "bone": None if bone is None else list(bone),
+            "mu_water": kw.get("mu_water"),
+            "range": [float(img.min()), float(img.max())],
+            "prepare_seconds": round(tprep, 4),
+            "render_ms": round(1e3 * trender, 2),
+        }
         print(json.dumps(info, indent=1))
     return 0
 
@@ -212,14 +249,26 @@ def cmd_turntable(args) -> int:
     spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone)
     size, pixel, center = _geometry(spec, args)
     t0 = time.perf_counter()
-    data, _, info = turntable(spec, fvr.View(args.azimuth, args.elevation, args.roll), args.frames, size,
-                              fmt=fmt, fps=args.fps, pixel_size=pixel, center=center,
-                              progress=None if args.quiet else (lambda i, n: _progress(i, n, t0)),
-                              **display, **kw)
+    data, _, info = turntable(
+        spec,
+        fvr.View(args.azimuth, args.elevation, args.roll),
+        args.frames,
+        size,
+        fmt=fmt,
+        fps=args.fps,
+        pixel_size=pixel,
+        center=center,
+        progress=None if args.quiet else (lambda i, n: _progress(i, n, t0)),
+        **display,
+        **kw,
+    )
     out.write_bytes(data)
     w, h = info["size"]
-    print(f"{out}: {info['frames']} frames {w}x{h}, prepare {tprep:.2f} s, "
-          f"{1e3 * (time.perf_counter() - t0) / info['frames']:.1f} ms/frame", file=sys.stderr)
+    print(
+        f"{out}: {info['frames']} frames {w}x{h}, prepare {tprep:.2f} s, "
+        f"{1e3 * (time.perf_counter() - t0) / info['frames']:.1f} ms/frame",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -234,9 +283,14 @@ def _prediction(shape, dtype, quality: str) -> dict:
     for name, shading in (("plain", False), ("shading", True)):
         ram = estimate(shape, quality=quality, shading=shading, input_dtype=dt)
         f = estimate(shape, quality=quality, shading=shading, out=True, input_dtype=dt)
-        out[name] = {"seconds": round(ram["seconds"], 4), "peak_bytes": ram["peak_bytes"],
-                     "peak_bytes_to_file": f["peak_bytes"], "spectrum_bytes": ram["spectrum_bytes"],
-                     "file_bytes": f["file_bytes"], "temp_bytes_on_disk": f["temp_bytes"] if f["temp_on_disk"] else 0}
+        out[name] = {
+            "seconds": round(ram["seconds"], 4),
+            "peak_bytes": ram["peak_bytes"],
+            "peak_bytes_to_file": f["peak_bytes"],
+            "spectrum_bytes": ram["spectrum_bytes"],
+            "file_bytes": f["file_bytes"],
+            "temp_bytes_on_disk": f["temp_bytes"] if f["temp_on_disk"] else 0,
+        }
     return out
 
 
@@ -245,35 +299,54 @@ def _bytes(n) -> str:
 
 
 def _prediction_lines(pred: dict) -> list[str]:
-    lines = [("prepare model", f"quality={pred['quality']}, predicted for this project's 2-core machine "
-                               "(fvr_numba.preparation.estimate, before preparing)")]
+    lines = [
+        (
+            "prepare model",
+            f"quality={pred['quality']}, predicted for this project's 2-core machine "
+            "(fvr_numba.preparation.estimate, before preparing)",
+        )
+    ]
     for name in ("plain", "shading"):
         e = pred[name]
         t = f"~{e['seconds']:.1f} s" if e["seconds"] >= 0.1 else "< 0.1 s"
-        lines.append((f"prepare {name}", f"{t}, peak memory {_bytes(e['peak_bytes'])} "
-                                          f"({_bytes(e['peak_bytes_to_file'])} writing the spectrum to a file, as "
-                                          f"fvr serve does), spectrum {_bytes(e['spectrum_bytes'])}"))
+        lines.append(
+            (
+                f"prepare {name}",
+                f"{t}, peak memory {_bytes(e['peak_bytes'])} "
+                f"({_bytes(e['peak_bytes_to_file'])} writing the spectrum to a file, as "
+                f"fvr serve does), spectrum {_bytes(e['spectrum_bytes'])}",
+            )
+        )
     return lines
 
 
 def cmd_info(args) -> int:
     import fvr_numba as fvr
+
     from . import io as fio
 
     # the header first: the model's prediction before any voxel is read (formats whose header
     # gives the shape; the others are read whole first)
     header = None
     if args.volume != "demo" and Path(args.volume).exists():
-        header = fio.read_header(args.volume, shape=args.shape, dtype=args.dtype, byteorder=args.byteorder,
-                                 array=args.array)
+        header = fio.read_header(
+            args.volume, shape=args.shape, dtype=args.dtype, byteorder=args.byteorder, array=args.array
+        )
     pred = _prediction(header["shape"], header["dtype"], args.quality) if header else None
     if pred is not None and not args.json:
         print(f"{'header':>18}: {header['format']}, shape_zyx {header['shape']}, {header['dtype']}", flush=True)
         for k, v in _prediction_lines(pred):
             print(f"{k:>18}: {v}", flush=True)
     if header is not None and args.header_only:
-        stats = {"file": str(Path(args.volume).name), "format": header["format"], "shape_zyx": header["shape"],
-                 "dtype": header["dtype"], "voxels": header["voxels"], "header_only": True, "prepare": pred}
+        stats = {
+            "file": str(Path(args.volume).name),
+            "format": header["format"],
+            "shape_zyx": header["shape"],
+            "dtype": header["dtype"],
+            "voxels": header["voxels"],
+            "header_only": True,
+            "prepare": pred,
+        }
         if args.json:
             print(json.dumps(stats, indent=1))
         return 0
@@ -281,11 +354,18 @@ def cmd_info(args) -> int:
     sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     stats = {
         "file": "demo" if args.volume == "demo" else str(Path(args.volume).name),
-        "format": meta["format"], "shape_zyx": list(vol.shape), "dtype": meta["dtype"],
-        "spacing_zyx": list(sp), "min": float(vol.min()), "max": float(vol.max()),
-        "mean": float(vol.mean(dtype=np.float64)), "voxels": int(vol.size), "bytes": int(vol.nbytes),
+        "format": meta["format"],
+        "shape_zyx": list(vol.shape),
+        "dtype": meta["dtype"],
+        "spacing_zyx": list(sp),
+        "min": float(vol.min()),
+        "max": float(vol.max()),
+        "mean": float(vol.mean(dtype=np.float64)),
+        "voxels": int(vol.size),
+        "bytes": int(vol.nbytes),
         "default_view_size": list(fvr.default_size(vol.shape, min(sp), sp)),
-        "frame": meta.get("frame"), "reoriented": meta.get("reoriented", ""),
+        "frame": meta.get("frame"),
+        "reoriented": meta.get("reoriented", ""),
     }
     printed = pred is not None
     if pred is None:
@@ -305,10 +385,15 @@ def cmd_info(args) -> int:
 
 # ---------------------------------------------------------------------------- parser
 def _volume_args(p):
-    p.add_argument("volume", help="a volume file (.npy .npz .nrrd .raw .nii .nii.gz .mrc .tif, a .zip of DICOM "
-                                  "slices, a .zip/.tar(.gz) of slices) or 'demo'")
+    p.add_argument(
+        "volume",
+        help="a volume file (.npy .npz .nrrd .raw .nii .nii.gz .mrc .tif, a .zip of DICOM "
+        "slices, a .zip/.tar(.gz) of slices) or 'demo'",
+    )
     p.add_argument("--shape", help=".raw, raw slices in an archive, an atlas image: z,y,x")
-    p.add_argument("--dtype", default="uint16", help=".raw and raw slices: uint8, int16, uint16, float32, ... (default uint16)")
+    p.add_argument(
+        "--dtype", default="uint16", help=".raw and raw slices: uint8, int16, uint16, float32, ... (default uint16)"
+    )
     p.add_argument("--byteorder", default="little", choices=["little", "big"], help=".raw and raw slices: byte order")
     p.add_argument("--array", help=".npz: the member to read (default the first)")
     p.add_argument("--spacing", help="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)")
@@ -326,7 +411,9 @@ def _view_args(p):
     p.add_argument("--depth-cue", type=float, default=0.0, help="0..1: fade with distance")
     p.add_argument("--depth-cue-mode", choices=["linear", "sine"], default="linear")
     p.add_argument("--ambient", type=float, help="ambient term (gives RGB)")
-    p.add_argument("--light", action="append", help="direction:colour, e.g. right:red or top-left:33ff33 (repeat, up to 8)")
+    p.add_argument(
+        "--light", action="append", help="direction:colour, e.g. right:red or top-left:33ff33 (repeat, up to 8)"
+    )
     p.add_argument("--window", default="auto", help="'auto' or lo,hi")
     p.add_argument("--gamma", type=float, default=1.0)
     p.add_argument("--invert", action="store_true")
@@ -339,15 +426,24 @@ def _view_args(p):
 
 def _drr_args(p):
     g = p.add_argument_group("physical DRRs (a CT in Hounsfield units)")
-    g.add_argument("--drr", action="store_true", help="render the transmitted fraction I/I0 = exp(-mu_water P/1000) of "
-                                                      "a CT in HU (implies --units hu); images show attenuation bright "
-                                                      "(1 - I/I0, --invert: I/I0), .npy holds I/I0")
-    g.add_argument("--units", choices=["hu", "none"], help="the volume's values: hu = CT numbers, prepared as "
-                                                         "max(HU + 1000, 0) (default: hu with --drr, else none)")
+    g.add_argument(
+        "--drr",
+        action="store_true",
+        help="render the transmitted fraction I/I0 = exp(-mu_water P/1000) of "
+        "a CT in HU (implies --units hu); images show attenuation bright "
+        "(1 - I/I0, --invert: I/I0), .npy holds I/I0",
+    )
+    g.add_argument(
+        "--units",
+        choices=["hu", "none"],
+        help="the volume's values: hu = CT numbers, prepared as max(HU + 1000, 0) (default: hu with --drr, else none)",
+    )
     g.add_argument("--mu-water", type=float, help="DRR: water's attenuation per mm (default 0.02059, 60 keV)")
     g.add_argument("--kev", type=float, help="DRR: mu_water of water at this energy (30..200 keV, NIST table)")
-    g.add_argument("--bone", help="CT numbers: threshold_hu,scale (or a scale above 200 HU): HU above the threshold "
-                                  "count scale times")
+    g.add_argument(
+        "--bone",
+        help="CT numbers: threshold_hu,scale (or a scale above 200 HU): HU above the threshold count scale times",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -366,8 +462,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render one view to an image (.png .webp .jpg, or .npy floats)")
     _volume_args(p)
     p.add_argument("-o", "--output", required=True)
-    p.add_argument("--json", action="store_true", help="print the view's geometry and orientation as JSON "
-                                                      "(patient_orientation rows\\columns, e.g. L\\P, for LPS volumes)")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the view's geometry and orientation as JSON "
+        "(patient_orientation rows\\columns, e.g. L\\P, for LPS volumes)",
+    )
     _view_args(p)
     p.set_defaults(func=cmd_render)
 
@@ -380,15 +480,22 @@ def build_parser() -> argparse.ArgumentParser:
     _view_args(p)
     p.set_defaults(func=cmd_turntable)
 
-    p = sub.add_parser("info", help="shape, dtype, spacing and value range of a volume, and the predicted cost "
-                                    "of preparing it (memory, time, spectrum size)")
+    p = sub.add_parser(
+        "info",
+        help="shape, dtype, spacing and value range of a volume, and the predicted cost "
+        "of preparing it (memory, time, spectrum size)",
+    )
     _volume_args(p)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--quality", choices=["fast", "balanced", "high"], default="balanced",
-                   help="the preset the prediction is for")
-    p.add_argument("--header-only", action="store_true",
-                   help="do not read the voxels (formats whose header gives the shape: .npy .npz .raw .nrrd "
-                        ".nii .mrc zarr); the others are read anyway")
+    p.add_argument(
+        "--quality", choices=["fast", "balanced", "high"], default="balanced", help="the preset the prediction is for"
+    )
+    p.add_argument(
+        "--header-only",
+        action="store_true",
+        help="do not read the voxels (formats whose header gives the shape: .npy .npz .raw .nrrd "
+        ".nii .mrc zarr); the others are read anyway",
+    )
     p.set_defaults(func=cmd_info)
     _add_batch_parser(sub)
     return ap
@@ -397,14 +504,23 @@ def build_parser() -> argparse.ArgumentParser:
 # ---------------------------------------------------------------------------- fvr batch
 def _add_batch_parser(sub) -> None:
     """``fvr batch``: many views on a Dask cluster (or a local one) into a zarr array."""
-    p = sub.add_parser("batch", help="render many views (a pose file, an orbit, random rotations) into a zarr "
-                                     "array, on a Dask cluster or local worker processes")
-    p.description = ("VOLUME is a volume file, 'demo', or a spectrum file (.fvr, e.g. a service data dir's <id>.fvr); "
-                     "a volume is prepared first to <output without suffix>.fvr beside the output.")
+    p = sub.add_parser(
+        "batch",
+        help="render many views (a pose file, an orbit, random rotations) into a zarr "
+        "array, on a Dask cluster or local worker processes",
+    )
+    p.description = (
+        "VOLUME is a volume file, 'demo', or a spectrum file (.fvr, e.g. a service data dir's <id>.fvr); "
+        "a volume is prepared first to <output without suffix>.fvr beside the output."
+    )
     _volume_args(p)
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--poses", help="a pose file: .npy of (N,3) degrees or (N,3,3) matrices, or .csv azimuth,elevation,roll")
-    g.add_argument("--orbit", type=int, metavar="N", help="N views turning about --orbit-axis (from --azimuth, at --elevation)")
+    g.add_argument(
+        "--poses", help="a pose file: .npy of (N,3) degrees or (N,3,3) matrices, or .csv azimuth,elevation,roll"
+    )
+    g.add_argument(
+        "--orbit", type=int, metavar="N", help="N views turning about --orbit-axis (from --azimuth, at --elevation)"
+    )
     g.add_argument("--random", type=int, metavar="N", help="N rotations uniform on SO(3) (--seed)")
     g.add_argument("--fibonacci", type=int, metavar="N", help="N view directions evenly over the sphere")
     p.add_argument("--orbit-axis", default="y", choices=["x", "y", "z"], help="world axis of --orbit (default y)")
@@ -446,21 +562,45 @@ def cmd_batch(args) -> int:
 
         spacing = fio.parse_spacing(args.spacing)
     out = Path(args.output)
-    path = batch.spectrum_for(args.volume, out, lambda: _load(args), quality=args.quality,
-                              shading=bool(kw["lights"]), units=units, bone=bone,
-                              spacing=spacing, log=log)
+    path = batch.spectrum_for(
+        args.volume,
+        out,
+        lambda: _load(args),
+        quality=args.quality,
+        shading=bool(kw["lights"]),
+        units=units,
+        bone=bone,
+        spacing=spacing,
+        log=log,
+    )
     import fvr_numba as fvr
 
     size, pixel, center = _geometry(fvr.Spectrum.load(path, mmap=True, verify=False), args)
     client = args.scheduler
-    res = batch.render(path, R, out, client=client, workers=args.workers, timeout=args.timeout, chunk=args.chunk,
-                       size=size, pixel_size=pixel, center=center, progress=not args.quiet,
-                       overwrite=args.overwrite, **kw)
-    log(f"{out}: {res.shape[0]} views {res.shape[2]}x{res.shape[1]}, {res.chunks_rendered} chunks rendered, "
-        f"{res.chunks_skipped} already there, {res.seconds:.1f} s in all")
+    res = batch.render(
+        path,
+        R,
+        out,
+        client=client,
+        workers=args.workers,
+        timeout=args.timeout,
+        chunk=args.chunk,
+        size=size,
+        pixel_size=pixel,
+        center=center,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+        **kw,
+    )
+    log(
+        f"{out}: {res.shape[0]} views {res.shape[2]}x{res.shape[1]}, {res.chunks_rendered} chunks rendered, "
+        f"{res.chunks_skipped} already there, {res.seconds:.1f} s in all"
+    )
     if args.png_dir or args.gif:
         w = batch.export_frames(out, png_dir=args.png_dir, gif=args.gif, fps=args.fps, display=_display_kw(args))
-        made = ([f"{w['png']} PNGs in {args.png_dir}"] if args.png_dir else []) + ([f"{args.gif} ({w['gif']} frames)"] if args.gif else [])
+        made = ([f"{w['png']} PNGs in {args.png_dir}"] if args.png_dir else []) + (
+            [f"{args.gif} ({w['gif']} frames)"] if args.gif else []
+        )
         log(f"wrote {' and '.join(made)}, window {w['window'][0]:.4g},{w['window'][1]:.4g}")
     return 0
 

@@ -31,6 +31,7 @@ cm^2/g times rho = 1.000 g/cm^3, divided by 10 for per mm.  The default,
 diagnostic 100-120 kVp beam; :func:`mu_water_at` interpolates the table (log-log) between
 30 and 200 keV.  A monoenergetic model: no beam hardening, scatter or detector response.
 """
+
 from __future__ import annotations
 
 import math
@@ -166,8 +167,11 @@ def check(spec, drr, mu_water, *, depth_cue=0.0, ambient=None, lights=None):
             raise ValueError("mu_water applies to DRRs only: pass drr=True")
         return None
     mu = DEFAULT_MU_WATER if mu_water is None else check_real("mu_water", mu_water, lo=0.0, lo_open=True)
-    refused = [name for name, on in (("lights", bool(lights)), ("ambient", ambient is not None),
-                                     ("depth_cue", bool(depth_cue))) if on]
+    refused = [
+        name
+        for name, on in (("lights", bool(lights)), ("ambient", ambient is not None), ("depth_cue", bool(depth_cue)))
+        if on
+    ]
     if refused:
         raise ValueError(f"drr=True renders physical transmission: {', '.join(refused)} cannot be used with it")
     if spec.info.get("units") != "hu":

@@ -6,6 +6,7 @@ use them); they live here, outside the :mod:`fvr_numba.io` package, so that
 the package runs its ``__init__``, which imports every reader, and the readers use the parsers:
 a cycle).  Every format module imports them from here.
 """
+
 from __future__ import annotations
 
 
@@ -19,4 +20,3 @@ class UnsupportedFormatError(VolumeError):
 
 class VolumeTooLargeError(VolumeError):
     """The volume has more voxels than allowed."""
-

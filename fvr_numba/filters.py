@@ -18,6 +18,7 @@ whose response is sinc(x / N).
 ``PRESETS`` maps the quality names to (sigma, width); ``docs/filters.md`` and
 ``bench/RESULTS.md`` record the table of measured error / time / bytes they were chosen from.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -194,6 +195,6 @@ def tables(f: Filter) -> tuple[np.ndarray, np.ndarray]:
     off = (f.width / 2.0 - 1.0) + r[:, None] - t[None, :]
     T = phi(off, f)
     dT = _dphi(off, f)
-    T[:, f.width:] = 0.0
-    dT[:, f.width:] = 0.0
+    T[:, f.width :] = 0.0
+    dT[:, f.width :] = 0.0
     return np.ascontiguousarray(T, dtype=np.float32), np.ascontiguousarray(dT, dtype=np.float32)

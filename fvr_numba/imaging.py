@@ -24,6 +24,7 @@ the Up filter on every row, zlib level 1), because Pillow's per-row filter searc
 as the compression: 1.0 ms grey / 3.4 ms RGB against Pillow's 2.2 / 7.1 ms on a 512^2 CT
 frame, for files 1.5-3.5 % larger (JPEG and WebP stay Pillow's).
 """
+
 from __future__ import annotations
 
 import io
@@ -49,8 +50,7 @@ AUTO_PERCENTILES = (0.5, 99.8)
 #: 1.2 ms, a third of the display step).
 AUTO_SAMPLES = 1 << 16
 
-MEDIA_TYPES = {"png": "image/png", "webp": "image/webp", "jpg": "image/jpeg", "jpeg": "image/jpeg",
-               "gif": "image/gif"}
+MEDIA_TYPES = {"png": "image/png", "webp": "image/webp", "jpg": "image/jpeg", "jpeg": "image/jpeg", "gif": "image/gif"}
 MODES = ("line", "xray", "drr")
 #: The automatic window of ``mode="drr"``: all of I/I0 in (0, 1], not stretched.
 DRR_WINDOW = (0.0, 1.0)
@@ -73,8 +73,10 @@ def auto_window(img: np.ndarray) -> tuple[float, float]:
     # machine) and 4x faster than the partition np.percentile uses (0.2 vs 0.9 ms at 65k)
     v = np.sort(a)
     n = v.size
-    lo, hi = (float(v[int(q)]) + (q - int(q)) * (float(v[min(int(q) + 1, n - 1)]) - float(v[int(q)]))
-              for q in (pc / 100.0 * (n - 1) for pc in AUTO_PERCENTILES))
+    lo, hi = (
+        float(v[int(q)]) + (q - int(q)) * (float(v[min(int(q) + 1, n - 1)]) - float(v[int(q)]))
+        for q in (pc / 100.0 * (n - 1) for pc in AUTO_PERCENTILES)
+    )
     if not hi > lo:
         hi = lo + max(abs(lo) * 1e-6, 1e-12)
         if hi == lo:
@@ -82,8 +84,9 @@ def auto_window(img: np.ndarray) -> tuple[float, float]:
     return lo, hi
 
 
-def to_unit(img, *, window="auto", gamma: float = 1.0, invert: bool = False, mode: str = "line",
-            k: float | None = None):
+def to_unit(
+    img, *, window="auto", gamma: float = 1.0, invert: bool = False, mode: str = "line", k: float | None = None
+):
     """Float image -> display values in [0, 1] (float32) and a dict of what was used."""
     a = np.asarray(img, dtype=np.float32)
     if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
@@ -152,12 +155,17 @@ def _png(px: np.ndarray, level: int) -> bytes:
         return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
 
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 0 if px.ndim == 2 else 2, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(f.tobytes(), level))
-            + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(f.tobytes(), level))
+        + chunk(b"IEND", b"")
+    )
 
 
-def encode(pixels: np.ndarray, fmt: str = "png", *, quality: int | None = None,
-           compress_level: int = PNG_COMPRESS_LEVEL) -> bytes:
+def encode(
+    pixels: np.ndarray, fmt: str = "png", *, quality: int | None = None, compress_level: int = PNG_COMPRESS_LEVEL
+) -> bytes:
     """uint8 (H, W) grey or (H, W, 3) RGB -> encoded bytes (``png``, ``webp``, ``jpg``)."""
     fmt = fmt.lower()
     if fmt not in MEDIA_TYPES or fmt == "gif":
@@ -174,9 +182,18 @@ def encode(pixels: np.ndarray, fmt: str = "png", *, quality: int | None = None,
     return bio.getvalue()
 
 
-def render_image(array, fmt: str = "png", *, window="auto", gamma: float = 1.0, invert: bool = False,
-                 mode: str = "line", k: float | None = None, quality: int | None = None,
-                 return_info: bool = False):
+def render_image(
+    array,
+    fmt: str = "png",
+    *,
+    window="auto",
+    gamma: float = 1.0,
+    invert: bool = False,
+    mode: str = "line",
+    k: float | None = None,
+    quality: int | None = None,
+    return_info: bool = False,
+):
     """The pure display function: float image -> ``(bytes, media_type)``.
 
     With ``return_info=True`` returns ``(bytes, media_type, info)`` where ``info`` holds the
@@ -210,6 +227,14 @@ def gif_bytes(frames, *, duration_ms: int = 80, loop: int = 0) -> bytes:
     if not ims:
         raise ValueError("no frames")
     bio = io.BytesIO()
-    ims[0].save(bio, format="GIF", save_all=True, append_images=ims[1:], duration=int(duration_ms),
-                loop=int(loop), optimize=False, disposal=1)
+    ims[0].save(
+        bio,
+        format="GIF",
+        save_all=True,
+        append_images=ims[1:],
+        duration=int(duration_ms),
+        loop=int(loop),
+        optimize=False,
+        disposal=1,
+    )
     return bio.getvalue()

@@ -7,6 +7,7 @@ of W values starting anywhere in [0, Nx) without wrapping (halo = W - 1), which 
 gather in :mod:`fvr_numba.kernels.simd` loads in one instruction.  Flat index of (iz, iy, ix):
 ``(iz * Ny + iy) * stride + ix``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,7 +27,7 @@ def to_rows(a: np.ndarray, halo: int) -> np.ndarray:
     body[:, :, :Nx] = a
     if halo:
         body[:, :, Nx:] = a[:, :, :halo]
-    out[Nz * Ny * (Nx + halo):] = 0
+    out[Nz * Ny * (Nx + halo) :] = 0
     return out
 
 

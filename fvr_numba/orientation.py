@@ -29,6 +29,7 @@ ordered x, y, z, so the answer never depends on rounding noise.
     >>> axes_orientation(View(0, 0, 0))
     ('+x', '+y')
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -16,6 +16,7 @@ Every parser raises ValueError naming the parameter; the HTTP layer answers it w
 for the layout's, as the readers' errors), the command line with exit status 2.  This module
 imports no reader (the readers import it) and no kernel.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,11 +62,33 @@ def parse_shape(text) -> tuple[int, int, int]:
 
 
 _RAW_DTYPES = {
-    "uint8": "u1", "int8": "i1", "uint16": "u2", "int16": "i2", "uint32": "u4", "int32": "i4",
-    "uint64": "u8", "int64": "i8", "float32": "f4", "float64": "f8", "float16": "f2",
-    "u1": "u1", "i1": "i1", "u2": "u2", "i2": "i2", "u4": "u4", "i4": "i4", "u8": "u8",
-    "i8": "i8", "f4": "f4", "f8": "f8", "f2": "f2", "uchar": "u1", "short": "i2", "ushort": "u2",
-    "float": "f4", "double": "f8",
+    "uint8": "u1",
+    "int8": "i1",
+    "uint16": "u2",
+    "int16": "i2",
+    "uint32": "u4",
+    "int32": "i4",
+    "uint64": "u8",
+    "int64": "i8",
+    "float32": "f4",
+    "float64": "f8",
+    "float16": "f2",
+    "u1": "u1",
+    "i1": "i1",
+    "u2": "u2",
+    "i2": "i2",
+    "u4": "u4",
+    "i4": "i4",
+    "u8": "u8",
+    "i8": "i8",
+    "f4": "f4",
+    "f8": "f8",
+    "f2": "f2",
+    "uchar": "u1",
+    "short": "i2",
+    "ushort": "u2",
+    "float": "f4",
+    "double": "f8",
 }
 
 
@@ -132,14 +155,30 @@ def parse_spacing(text) -> tuple[float, float, float]:
 # ---------------------------------------------------------------------------- lights
 #: Light directions by name, in view coordinates (right, up, toward the viewer).
 DIRECTIONS = {
-    "right": (1.0, 0.0, 0.0), "left": (-1.0, 0.0, 0.0),
-    "top": (0.0, 1.0, 0.0), "up": (0.0, 1.0, 0.0), "bottom": (0.0, -1.0, 0.0), "down": (0.0, -1.0, 0.0),
-    "front": (0.0, 0.0, 1.0), "viewer": (0.0, 0.0, 1.0), "head": (0.0, 0.0, 1.0), "back": (0.0, 0.0, -1.0),
+    "right": (1.0, 0.0, 0.0),
+    "left": (-1.0, 0.0, 0.0),
+    "top": (0.0, 1.0, 0.0),
+    "up": (0.0, 1.0, 0.0),
+    "bottom": (0.0, -1.0, 0.0),
+    "down": (0.0, -1.0, 0.0),
+    "front": (0.0, 0.0, 1.0),
+    "viewer": (0.0, 0.0, 1.0),
+    "head": (0.0, 0.0, 1.0),
+    "back": (0.0, 0.0, -1.0),
 }
 COLORS = {
-    "white": "ffffff", "red": "ff3333", "green": "33ff33", "blue": "3366ff", "yellow": "ffdd33",
-    "cyan": "33ffff", "magenta": "ff33ff", "orange": "ff9933", "grey": "999999", "gray": "999999",
-    "warm": "ffd9b3", "cool": "b3d1ff",
+    "white": "ffffff",
+    "red": "ff3333",
+    "green": "33ff33",
+    "blue": "3366ff",
+    "yellow": "ffdd33",
+    "cyan": "33ffff",
+    "magenta": "ff33ff",
+    "orange": "ff9933",
+    "grey": "999999",
+    "gray": "999999",
+    "warm": "ffd9b3",
+    "cool": "b3d1ff",
 }
 
 
@@ -177,7 +216,7 @@ def parse_color(text: str) -> tuple[float, float, float]:
         t = "".join(c * 2 for c in t)
     if len(t) != 6 or any(c not in "0123456789abcdef" for c in t):
         raise ValueError(f"malformed colour {text!r}: use rrggbb hex (e.g. ff3333) or a name {sorted(COLORS)}")
-    return tuple(scale * int(t[i:i + 2], 16) / 255.0 for i in (0, 2, 4))
+    return tuple(scale * int(t[i : i + 2], 16) / 255.0 for i in (0, 2, 4))
 
 
 def parse_direction(text: str) -> tuple[float, float, float]:
@@ -319,9 +358,17 @@ def parse_center(text: str | None, *, name: str = "center") -> tuple[float, floa
     return (c[0] + 0.0, c[1] + 0.0)
 
 
-def fit_geometry(shape, spacing=(1.0, 1.0, 1.0), *, size: int | None = None, width: int | None = None,
-                 height: int | None = None, zoom: float = 1.0, pixel_size: float | None = None,
-                 names: Mapping[str, str] | None = None) -> tuple[tuple[int, int], float]:
+def fit_geometry(
+    shape,
+    spacing=(1.0, 1.0, 1.0),
+    *,
+    size: int | None = None,
+    width: int | None = None,
+    height: int | None = None,
+    zoom: float = 1.0,
+    pixel_size: float | None = None,
+    names: Mapping[str, str] | None = None,
+) -> tuple[tuple[int, int], float]:
     """The image size and pixel size of a view: the volume's diagonal fits the image.
 
     Parameters
@@ -370,8 +417,9 @@ def fit_geometry(shape, spacing=(1.0, 1.0, 1.0), *, size: int | None = None, wid
         rows, cols = d
     if pixel_size is not None:
         if not (math.isfinite(pixel_size) and pixel_size > 0):
-            raise ValueError(f"{names.get('pixel_size', 'pixel_size')} must be a positive number of mm, "
-                             f"got {pixel_size}")
+            raise ValueError(
+                f"{names.get('pixel_size', 'pixel_size')} must be a positive number of mm, got {pixel_size}"
+            )
         pixel = float(pixel_size)
     else:
         if not (math.isfinite(zoom) and zoom > 0):

@@ -18,6 +18,7 @@ Everything is checked before any work: NaN or Inf, a wrong shape, an empty file,
 that is not a proper rotation (``R^T R = I`` and ``det R = +1`` within 1e-6) is a
 ``ValueError`` naming the first bad pose.
 """
+
 from __future__ import annotations
 
 import csv
@@ -59,8 +60,10 @@ def as_matrices(poses, name: str = "poses") -> np.ndarray:
     try:
         arr = np.asarray(poses, dtype=np.float64)
     except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected a pose file, (N, 3) angles, (N, 3, 3) matrices, Views or a "
-                        f"scipy Rotation, got {type(poses).__name__}") from None
+        raise TypeError(
+            f"{name}: expected a pose file, (N, 3) angles, (N, 3, 3) matrices, Views or a "
+            f"scipy Rotation, got {type(poses).__name__}"
+        ) from None
     return _from_array(arr, name)
 
 
@@ -89,8 +92,10 @@ def load_poses(path) -> np.ndarray:
         return _from_array(arr.astype(np.float64), p.name)
     if suffix == ".csv":
         return angles_to_matrices(_read_csv(p))
-    raise ValueError(f"{p.name}: a pose file is .npy ((N, 3) degrees or (N, 3, 3) matrices) or .csv "
-                     f"(header {','.join(CSV_HEADER)}), got {suffix or 'no suffix'}")
+    raise ValueError(
+        f"{p.name}: a pose file is .npy ((N, 3) degrees or (N, 3, 3) matrices) or .csv "
+        f"(header {','.join(CSV_HEADER)}), got {suffix or 'no suffix'}"
+    )
 
 
 def _read_csv(p: Path) -> np.ndarray:
@@ -107,10 +112,14 @@ def _read_csv(p: Path) -> np.ndarray:
         if header is None:
             header = tuple(c.lower() for c in cells)
             if header != CSV_HEADER:
-                raise ValueError(f"{p.name} line {lineno}: the header must be {','.join(CSV_HEADER)}, got {','.join(cells)}")
+                raise ValueError(
+                    f"{p.name} line {lineno}: the header must be {','.join(CSV_HEADER)}, got {','.join(cells)}"
+                )
             continue
         if len(cells) != 3:
-            raise ValueError(f"{p.name} line {lineno}: expected 3 numbers (azimuth,elevation,roll), got {len(cells)} fields")
+            raise ValueError(
+                f"{p.name} line {lineno}: expected 3 numbers (azimuth,elevation,roll), got {len(cells)} fields"
+            )
         try:
             vals = [float(c) for c in cells]
         except ValueError:
@@ -190,8 +199,9 @@ def _unit_axis(axis) -> np.ndarray:
     return a / np.linalg.norm(a)
 
 
-def orbit(n: int, elevation: float = 0.0, axis="y", *, roll: float = 0.0, start: float = 0.0,
-          turn: float = 360.0) -> np.ndarray:
+def orbit(
+    n: int, elevation: float = 0.0, axis="y", *, roll: float = 0.0, start: float = 0.0, turn: float = 360.0
+) -> np.ndarray:
     """n poses turning about a world axis in equal steps: a turntable / C-arm orbit.
 
     With ``axis="y"`` (default) pose k is ``View(start + k turn / n, elevation, roll)``:
@@ -203,7 +213,9 @@ def orbit(n: int, elevation: float = 0.0, axis="y", *, roll: float = 0.0, start:
     ``turn`` is the arc covered, excluded at its end (a full turn repeats no frame).
     """
     n = _count(n)
-    el, rl, a0, arc = (_finite(k, v) for k, v in (("elevation", elevation), ("roll", roll), ("start", start), ("turn", turn)))
+    el, rl, a0, arc = (
+        _finite(k, v) for k, v in (("elevation", elevation), ("roll", roll), ("start", start), ("turn", turn))
+    )
     az = a0 + arc * np.arange(n) / n
     R = angles_to_matrices(np.stack([az, np.full(n, el), np.full(n, rl)], axis=1))
     a = _unit_axis(axis)

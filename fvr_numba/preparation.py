@@ -32,10 +32,13 @@ normalised by a power of two before the FFT (exact: the stored spectrum does not
 every finite input whose line integrals fit in float32 is prepared right; the others are
 refused with a ValueError.
 """
+
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -120,10 +123,16 @@ def background_value(arr: np.ndarray, background) -> float:
     if isinstance(background, str):
         if background != "edge":
             raise ValueError(f"background must be None, 'edge' or a number, got {background!r}")
-        faces = np.concatenate([
-            arr[0].ravel(), arr[-1].ravel(), arr[:, 0].ravel(), arr[:, -1].ravel(),
-            arr[:, :, 0].ravel(), arr[:, :, -1].ravel(),
-        ])
+        faces = np.concatenate(
+            [
+                arr[0].ravel(),
+                arr[-1].ravel(),
+                arr[:, 0].ravel(),
+                arr[:, -1].ravel(),
+                arr[:, :, 0].ravel(),
+                arr[:, :, -1].ravel(),
+            ]
+        )
         return float(np.median(faces.astype(np.float64)))
     return check_real("background", background)
 
@@ -207,8 +216,17 @@ class _Plan:
         self.peak_bytes = int(1.15 * max(self.stage_peaks.values())) + (64 << 20)
 
 
-def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "auto",
-             adaptive: bool = True, out: bool = False, input_dtype="int16", slab_bytes: int | None = None) -> dict:
+def estimate(
+    shape,
+    *,
+    quality: str = "balanced",
+    shading: bool = False,
+    dtype: str = "auto",
+    adaptive: bool = True,
+    out: bool = False,
+    input_dtype="int16",
+    slab_bytes: int | None = None,
+) -> dict:
     """Predicted cost of ``prepare`` for a volume of ``shape`` (z, y, x), before allocating.
 
     ``out`` True: the spectrum is written to a file (``prepare(..., out=path)``) instead of RAM.
@@ -238,11 +256,17 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
     file_bytes = SpectrumSink._HEADER_RESERVE + plan.nspec * (-(-plan.spec_len * plan.item // 4096) * 4096)
     # seconds: per padded voxel and spectrum (memory-bound passes and FFTs, page-cache I/O
     # included), plus what the temp and spectrum files write beyond what the page cache absorbs
-    written = (plan.t1_bytes if plan.t1_on_disk else 0) + (plan.t2_bytes if plan.t2_on_disk else 0) + (
-        plan.spec_bytes if out else 0)
+    written = (
+        (plan.t1_bytes if plan.t1_on_disk else 0)
+        + (plan.t2_bytes if plan.t2_on_disk else 0)
+        + (plan.spec_bytes if out else 0)
+    )
     fast = min(written, _CACHE_ABSORBS)
-    seconds = (plan.nspec * Nvox * _SEC_PER_VOXEL * (1.0 if adaptive else _NO_MARKS_FACTOR)
-               + fast / _WRITE_CACHED + (written - fast) / _WRITE_DISK)
+    seconds = (
+        plan.nspec * Nvox * _SEC_PER_VOXEL * (1.0 if adaptive else _NO_MARKS_FACTOR)
+        + fast / _WRITE_CACHED
+        + (written - fast) / _WRITE_DISK
+    )
     return {
         "shape": list(plan.shape),
         "padded": list(plan.padded),
@@ -338,9 +362,6 @@ class _Spec1:
         self.thr = 0.0
         self.ones = False  # a zero spectrum: every sample marked (as before)
 
-
-import contextlib
-import threading
 
 _THP_LOCK = threading.Lock()
 _THP_USERS = [0, None]
@@ -450,12 +471,14 @@ def prepare(
         The in-RAM spectrum or intermediates cannot fit (raised before allocating).
     """
     with _no_hugepages():
-        return _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes,
-                        units, bone)
+        return _prepare(
+            volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes, units, bone
+        )
 
 
-def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes,
-             units=None, bone=None):
+def _prepare(
+    volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes, units=None, bone=None
+):
     t_start = time.perf_counter()
     if units is not None or bone is not None:  # CT numbers -> HU + 1000 for DRRs, read lazily (fvr_numba.drr)
         volume, background = drr.prepare_volume(volume, units, bone, background)
@@ -484,8 +507,16 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
     if out_path is not None and not out_path.parent.is_dir():
         raise ValueError(f"out: folder {str(out_path.parent)!r} does not exist")
     adaptive = tol_db is not None
-    plan = _Plan(src.shape, quality, shading, "float32" if dtype == "float32" else "float16", adaptive,
-                 _slab_bytes or SLAB_BYTES, out_path, src.dtype.itemsize)
+    plan = _Plan(
+        src.shape,
+        quality,
+        shading,
+        "float32" if dtype == "float32" else "float16",
+        adaptive,
+        _slab_bytes or SLAB_BYTES,
+        out_path,
+        src.dtype.itemsize,
+    )
     _check_room(plan, out_path)
 
     def report(frac, stage):
@@ -508,12 +539,14 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
         # a ray through the largest voxel along its shortest side already integrates beyond float32
         raise ValueError(
             f"volume values up to |f - b| = {M:.3g} give line integrals of at least {M * min(sp):.3g} (value x "
-            f"length), beyond float32's range (3.4e38) in which images are computed; scale the volume down")
+            f"length), beyond float32's range (3.4e38) in which images are computed; scale the volume down"
+        )
     diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(plan.shape, sp)))
     if 0 < M and M * diag < 2.0**-149:
         raise ValueError(
             f"volume values up to |f - b| = {M:.3g} give line integrals below {M * diag:.3g}, under float32's "
-            f"smallest value (1.4e-45) in which images are computed (every pixel would be 0); scale the volume up")
+            f"smallest value (1.4e-45) in which images are computed (every pixel would be 0); scale the volume up"
+        )
     e = math.frexp(M)[1] if M > 0 else 0
     norm = math.ldexp(1.0, -e)  # g = (f - b) * norm has max |g| in [0.5, 1)
     # f - b: after the float32 conversion (as before, exact for the dtypes float32 holds), or
@@ -531,14 +564,15 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
     k_exp = 0 if (M == 0 or 2.0**-40 <= M * F <= 2.0**40) else math.frexp(M * F)[1]
 
     Nz, Ny, Nx = plan.padded
-    Nh = plan.Nh
     r = plan.radius
     need_g = shading or adaptive
     pz = filters.premultiplier(nz, Nz, flt)
     py = filters.premultiplier(ny, Ny, flt)
     px = filters.premultiplier(nx, Nx, flt)
-    rz, ry, rx = [np.sinc((np.arange(n, dtype=np.float64) - n // 2) / N) / filters.phi_hat((np.arange(n) - n // 2) / N, flt)
-                  for n, N in zip(plan.shape, plan.padded)]
+    rz, ry, rx = [
+        np.sinc((np.arange(n, dtype=np.float64) - n // 2) / N) / filters.phi_hat((np.arange(n) - n // 2) / N, flt)
+        for n, N in zip(plan.shape, plan.padded)
+    ]
     tmpdir = (str(out_path.parent) if out_path is not None else _default_tmp()) if plan.temp_on_disk else None
     t1dir = tmpdir if plan.t1_on_disk else None
     t2dir = tmpdir if plan.t2_on_disk else None
@@ -613,30 +647,30 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
             for j, (a_, w_) in enumerate(plan.bands):
                 with _tick("p2 zpad"):
                     zb = pool.get("zb", (Nz, ny, w_), np.complex64)
-                    zb[nz - cz:Nz - cz] = 0
+                    zb[nz - cz : Nz - cz] = 0
                     if s.t1.in_ram:
                         blk = s.t1.read(j, 0, nz)
-                        zb[Nz - cz:] = blk[:cz]
-                        zb[:nz - cz] = blk[cz:]
+                        zb[Nz - cz :] = blk[:cz]
+                        zb[: nz - cz] = blk[cz:]
                         del blk
                     else:  # read straight into the padded buffer's two runs of planes
-                        s.t1.read(j, 0, cz, zb[Nz - cz:])
-                        s.t1.read(j, cz, nz, zb[:nz - cz])
+                        s.t1.read(j, 0, cz, zb[Nz - cz :])
+                        s.t1.read(j, cz, nz, zb[: nz - cz])
                     s.t1.drop(j)
                 with _tick("p2 fft z"):
                     zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
                 with _tick("p2 ypad"):
                     yb = pool.get("yb", (Nz, Ny, w_), np.complex64)
-                    yb[:, ny - cy:Ny - cy] = 0
-                    yb[:, Ny - cy:] = zb[:, :cy]
-                    yb[:, :ny - cy] = zb[:, cy:]
+                    yb[:, ny - cy : Ny - cy] = 0
+                    yb[:, Ny - cy :] = zb[:, :cy]
+                    yb[:, : ny - cy] = zb[:, cy:]
                     del zb
                 with _tick("p2 fft y"):
                     G = sfft.fft(yb, axis=1, overwrite_x=True, workers=_WORKERS)
                     del yb
                 ixp, wp, ixn, wn = cols[j]
                 if s.hs.arr is not None:  # in RAM: straight into the store's columns
-                    pos, neg = s.hs.arr[:, :, ixp:ixp + wp], s.hs.arr[:, :, ixn:ixn + wn]
+                    pos, neg = s.hs.arr[:, :, ixp : ixp + wp], s.hs.arr[:, :, ixn : ixn + wn]
                 else:
                     pos = pool.get("pos", (Nz, Ny, wp), np.float32)
                     neg = pool.get("neg", (Nz, Ny, wn), np.float32)
@@ -731,12 +765,17 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                     cnt = m * Ny * Nx
                 else:
                     with _tick("p4 energy"):
-                        Es = [_energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)]
+                        Es = [
+                            _energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)
+                        ]
                     if sd in live:
                         E0 = Es[0]
                     with parallel_section(), _tick("p4 marks"):
-                        cnt = int(K._dilate_marks(Es[0], r, live[0].thr, Es[-1], live[-1].thr, len(Es) > 1, mk,
-                                                  _chunks(m)).sum())
+                        cnt = int(
+                            K._dilate_marks(
+                                Es[0], r, live[0].thr, Es[-1], live[-1].thr, len(Es) > 1, mk, _chunks(m)
+                            ).sum()
+                        )
                     del Es
                 marked += cnt
                 if E0 is None:
@@ -746,8 +785,11 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                 if Hs is None:
                     Hs = s.hs.read_planes(planes, pool.get("H", (m, Ny, Nx), np.float32))
                 direct = sink.slot(s.name, m * Ny * plan.stride)
-                rows = (direct.reshape(m, Ny, plan.stride) if direct is not None
-                        else pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0]))
+                rows = (
+                    direct.reshape(m, Ny, plan.stride)
+                    if direct is not None
+                    else pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0])
+                )
                 with parallel_section(), _tick("p4 encode"):
                     if storage == "float16":
                         if si == 0 and adaptive:
@@ -774,13 +816,21 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
         if units is not None:
             info.update(drr.spectrum_info(units, bone))
         info["threshold_stored"] = thr_stored
-        info["storage"] = {"requested": dtype, "stored": storage, "bound_db": bound,
-                           "float16_predicted_db": round(pred_db, 2) if preds else None}
+        info["storage"] = {
+            "requested": dtype,
+            "stored": storage,
+            "bound_db": bound,
+            "float16_predicted_db": round(pred_db, 2) if preds else None,
+        }
         if k_exp:
             info["exponent"] = int(k_exp)
         t_pass["pass4"] = time.perf_counter() - t_start - sum(t_pass.values())
-        info["prepare"] = {"seconds": round(time.perf_counter() - t_start, 3), "temp_on_disk": bool(plan.temp_on_disk),
-                           "slab_bytes": plan.slab_bytes, "pass_seconds": {k: round(v, 3) for k, v in t_pass.items()}}
+        info["prepare"] = {
+            "seconds": round(time.perf_counter() - t_start, 3),
+            "temp_on_disk": bool(plan.temp_on_disk),
+            "slab_bytes": plan.slab_bytes,
+            "pass_seconds": {k: round(v, 3) for k, v in t_pass.items()},
+        }
         if _TRACE is not None:
             info["prepare"]["trace"] = {k: round(v, 4) for k, v in _TRACE.items()}
         spec = Spectrum(
@@ -822,8 +872,22 @@ class _Pool:
     """Slab buffers reused from slab to slab and from pass to pass (each pass names its buffers
     after shared slots): fresh pages cost a fault on first touch, slow on this kind of machine."""
 
-    SLOTS = {"x": 1, "zb": 1, "E0": 1, "gm": 2, "yb": 2, "Ha": 2, "embed": 3, "pos": 3, "Hm": 3,
-             "neg": 4, "E1": 4, "mk": 5, "H": 6, "rows": 7}
+    SLOTS = {
+        "x": 1,
+        "zb": 1,
+        "E0": 1,
+        "gm": 2,
+        "yb": 2,
+        "Ha": 2,
+        "embed": 3,
+        "pos": 3,
+        "Hm": 3,
+        "neg": 4,
+        "E1": 4,
+        "mk": 5,
+        "H": 6,
+        "rows": 7,
+    }
 
     def __init__(self):
         self.bufs = {}
@@ -881,7 +945,8 @@ def _check_room(plan: _Plan, out_path) -> None:
         hint = "" if out_path is not None else "; pass out=PATH to write the spectrum to a file instead"
         raise MemoryError(
             f"preparing a {plan.shape} volume needs about {plan.peak_bytes / 2**30:.1f} GiB of memory, "
-            f"{avail / 2**30:.1f} GiB available{hint}")
+            f"{avail / 2**30:.1f} GiB available{hint}"
+        )
     if plan.temp_on_disk or out_path is not None:
         import shutil
 
@@ -891,4 +956,5 @@ def _check_room(plan: _Plan, out_path) -> None:
         if need > free:
             raise MemoryError(
                 f"preparing a {plan.shape} volume needs about {need / 2**30:.1f} GiB of disk in {str(d)!r}, "
-                f"{free / 2**30:.1f} GiB free")
+                f"{free / 2**30:.1f} GiB free"
+            )

@@ -4,6 +4,7 @@ Everything per view that is O(L) — the slice frame, phases, depth-cue and ligh
 is computed here in numpy (a :class:`_Term` per slice to extract); the O(L^2) work is the
 kernel :func:`fvr_numba.kernels.slice._extract`, and the inverse transform is scipy's real FFT.
 """
+
 from __future__ import annotations
 
 import math
@@ -18,8 +19,7 @@ from ._jit import parallel_section
 from .kernels import image as KI
 from .kernels import slice as KS
 from .preparation import smooth_len
-from .shading import channel_coefficients, check_ambient, check_lights, half_diagonal
-from .shading import MAX_LIGHTS, Light  # noqa: F401  (the shading model's home is .shading; still importable here)
+from .shading import MAX_LIGHTS, Light, channel_coefficients, check_ambient, check_lights, half_diagonal  # noqa: F401  (the shading model's home is .shading; still importable here)
 from .spectrum import Spectrum
 from .validate import check_real, check_size
 from .view import View, as_view
@@ -186,8 +186,9 @@ def _clip_edges(spec: Spectrum, view: View, p: float) -> np.ndarray:
     return _footprint_edges(spec.shape, spec.spacing, view.matrix, max(p, min(spec.spacing)))
 
 
-def footprint_mask(spec: Spectrum, view=View(), size=None, *, pixel_size=None, center=None,
-                   preview: bool = False) -> np.ndarray:
+def footprint_mask(
+    spec: Spectrum, view=View(), size=None, *, pixel_size=None, center=None, preview: bool = False
+) -> np.ndarray:
     """Boolean (My, Mx) image of the pixels that ``render(..., clip=True)`` keeps: those whose
     centre lies within one voxel (or pixel, if larger) of the projection of the volume's box.
 
@@ -379,8 +380,7 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None,
     # the nearest-voxel test costs about a tenth of a large-filter sample: with fewer marked
     # voxels than _MIN_MARKED it costs more than the small filter can save, so it is skipped
     # (the image is then the large filter's everywhere, which is no less accurate)
-    use_marks = bool(adaptive and spec.adaptive_db is not None
-                     and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
+    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
     thr = float(spec.info.get("threshold_stored", 0.0))
     dims = np.asarray(spec.padded, dtype=np.int64)
     # prepare's unit (spec.info["exponent"], 0 for ordinary values): the slice is computed in
@@ -392,13 +392,36 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None,
         out = np.empty((plan.Ly, plan.Lx // 2 + 1, nch), dtype=np.complex64)
         with parallel_section():
             counts = KS._extract(
-                spec.data, grad, is16, has2, math.ldexp(1.0 / spec.scale, -k_unit),
-                math.ldexp(1.0 / spec.grad_scale, -k_unit), dims, spec.row_stride,
-                plan.gu, plan.gw, term.shift, term.ea, plan.eb,
-                tab, dtab, float(filters.TABLE_RES), flt.width, use_marks, thr,
-                np.float32(spec.info.get("small_weight", 1.0)), _UNROLLED,
-                term.c0, term.c1, plan.vgrid,
-                plan.amb, plan.cgrad, plan.lu, plan.lw, term.l0, plan.vl,
+                spec.data,
+                grad,
+                is16,
+                has2,
+                math.ldexp(1.0 / spec.scale, -k_unit),
+                math.ldexp(1.0 / spec.grad_scale, -k_unit),
+                dims,
+                spec.row_stride,
+                plan.gu,
+                plan.gw,
+                term.shift,
+                term.ea,
+                plan.eb,
+                tab,
+                dtab,
+                float(filters.TABLE_RES),
+                flt.width,
+                use_marks,
+                thr,
+                np.float32(spec.info.get("small_weight", 1.0)),
+                _UNROLLED,
+                term.c0,
+                term.c1,
+                plan.vgrid,
+                plan.amb,
+                plan.cgrad,
+                plan.lu,
+                plan.lw,
+                term.l0,
+                plan.vl,
                 out,
             )
         c += counts.sum(axis=0)
@@ -409,8 +432,10 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None,
     if k_unit:
         peak = float(np.max(np.abs(imgs))) if imgs.size else 0.0
         if math.ldexp(peak, k_unit) > _FLT_MAX:
-            raise ValueError(f"this view's line integrals reach {math.ldexp(peak, k_unit):.3g}, beyond float32 "
-                             f"(3.4e38): render a volume scaled down")
+            raise ValueError(
+                f"this view's line integrals reach {math.ldexp(peak, k_unit):.3g}, beyond float32 "
+                f"(3.4e38): render a volume scaled down"
+            )
         imgs = np.ldexp(imgs, np.int32(k_unit))
     if clip_edges is not None:
         # on the FFT grid before pasting (the image beyond the grid is zero already): grid pixel
@@ -445,12 +470,11 @@ def _paste(grid: np.ndarray, size, oy: int, ox: int) -> np.ndarray:
     y0, y1 = max(oy, 0), min(oy + grid.shape[0], My)
     x0, x1 = max(ox, 0), min(ox + grid.shape[1], Mx)
     if y1 > y0 and x1 > x0:
-        img[y0:y1, x0:x1] = grid[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
+        img[y0:y1, x0:x1] = grid[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
     return img
 
 
-def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, progress=None, kernel_threads=None,
-                **kw):
+def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, progress=None, kernel_threads=None, **kw):
     """Render a batch of views into one (N, My, Mx) (or (N, My, Mx, 3)) float32 array, each
     image bit for bit what :func:`render` returns for that view with the same options.
 
@@ -532,15 +556,21 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
     if kernel_threads is not None:
         import numba
 
-        if (isinstance(kernel_threads, bool) or not isinstance(kernel_threads, (int, np.integer))
-                or not 1 <= kernel_threads <= numba.config.NUMBA_NUM_THREADS):
-            raise ValueError(f"kernel_threads must be an integer from 1 to {numba.config.NUMBA_NUM_THREADS}, "
-                             f"got {kernel_threads!r}")
+        if (
+            isinstance(kernel_threads, bool)
+            or not isinstance(kernel_threads, (int, np.integer))
+            or not 1 <= kernel_threads <= numba.config.NUMBA_NUM_THREADS
+        ):
+            raise ValueError(
+                f"kernel_threads must be an integer from 1 to {numba.config.NUMBA_NUM_THREADS}, got {kernel_threads!r}"
+            )
     if out is None:
         out = np.empty(shape, dtype=np.float32)
     if tuple(getattr(out, "shape", ())) != shape or np.dtype(getattr(out, "dtype", None)) != np.float32:
-        raise ValueError(f"out must be a float32 array of shape {shape}, got "
-                         f"{getattr(out, 'dtype', type(out).__name__)} {tuple(getattr(out, 'shape', ()))}")
+        raise ValueError(
+            f"out must be a float32 array of shape {shape}, got "
+            f"{getattr(out, 'dtype', type(out).__name__)} {tuple(getattr(out, 'shape', ()))}"
+        )
     direct = isinstance(out, np.ndarray)
     block = n if direct else max(1, int((getattr(out, "chunks", None) or (64,))[0]))
     lock = threading.Lock()
@@ -563,7 +593,7 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
             if full:
                 del pending[c]
         if full:
-            out[c * block:c * block + len(buf[0])] = buf[0]
+            out[c * block : c * block + len(buf[0])] = buf[0]
 
     def work():
         if kernel_threads is not None:
@@ -614,15 +644,35 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
 def _view_renderer(spec: Spectrum, view0, size, kw):
     """One validation of ``render``'s options for a batch: returns (render_one(view) -> image,
     the image shape), where render_one does what :func:`render` does after its checks."""
-    opts = dict(pixel_size=None, center=None, depth_cue=0.0, depth_cue_mode="linear", ambient=None,
-                lights=None, preview=False, adaptive=True, clip=False, drr=False, mu_water=None)
+    opts = dict(
+        pixel_size=None,
+        center=None,
+        depth_cue=0.0,
+        depth_cue_mode="linear",
+        ambient=None,
+        lights=None,
+        preview=False,
+        adaptive=True,
+        clip=False,
+        drr=False,
+        mu_water=None,
+    )
     unknown = set(kw) - set(opts)
     if unknown:
         raise TypeError(f"unknown render options: {', '.join(sorted(unknown))}")
     opts.update(kw)
     _, size, p, cen, c, lights = _check_common(
-        spec, view0, size, opts["pixel_size"], opts["center"], opts["depth_cue"], opts["depth_cue_mode"],
-        opts["ambient"], opts["lights"], opts["preview"])
+        spec,
+        view0,
+        size,
+        opts["pixel_size"],
+        opts["center"],
+        opts["depth_cue"],
+        opts["depth_cue_mode"],
+        opts["ambient"],
+        opts["lights"],
+        opts["preview"],
+    )
     if opts["clip"] not in (False, True):
         raise TypeError(f"clip must be True or False, got {opts['clip']!r}")
     mu = _drr.check(spec, opts["drr"], opts["mu_water"], depth_cue=c, ambient=opts["ambient"], lights=lights)

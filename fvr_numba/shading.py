@@ -6,6 +6,7 @@ the depth cue's R.
 ray-marching twin) take the same ``lights``/``ambient`` arguments, checked here, and weigh
 their channels with the same :func:`channel_coefficients`.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

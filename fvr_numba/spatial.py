@@ -5,6 +5,7 @@ O(n^3)-per-view way: every pixel's ray is sampled through the trilinearly interp
 It serves as the oracle for shading and depth cueing and as the comparison renderer of the
 benchmarks (the paper's figures 9 and 10).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -6,6 +6,7 @@ header names (each 4096-aligned, so :meth:`Spectrum.load` can memory-map them). 
 carries a CRC-32 of every array; ``load(verify=True)`` checks them, so a truncated or corrupt
 file is reported, never rendered.
 """
+
 from __future__ import annotations
 
 import json
@@ -159,7 +160,7 @@ class Spectrum:
         return path
 
     @classmethod
-    def load(cls, path, mmap: bool = True, verify: bool = True) -> "Spectrum":
+    def load(cls, path, mmap: bool = True, verify: bool = True) -> Spectrum:
         """Read a spectrum file; ``mmap=True`` maps the arrays read-only instead of reading them."""
         path = Path(path)
         try:
@@ -188,7 +189,9 @@ class Spectrum:
             if mmap:
                 arr = np.memmap(path, dtype=dtype, mode="r", offset=start + meta["offset"], shape=shape)
             else:
-                arr = np.fromfile(path, dtype=dtype, count=int(np.prod(shape)), offset=start + meta["offset"]).reshape(shape)
+                arr = np.fromfile(path, dtype=dtype, count=int(np.prod(shape)), offset=start + meta["offset"]).reshape(
+                    shape
+                )
             if verify and zlib.crc32(memoryview(np.ascontiguousarray(arr)).cast("B")) & 0xFFFFFFFF != meta["crc32"]:
                 raise SpectrumFileError(f"{path.name}: checksum mismatch in {name} (file is corrupt)")
             arrays[name] = arr

@@ -5,6 +5,7 @@ written in place with its CRCs and renamed into place at the end).
 
 Nothing here knows about spectra or filters; :mod:`fvr_numba.preparation` drives it.
 """
+
 from __future__ import annotations
 
 import json
@@ -170,22 +171,22 @@ class BlockStore:
         """Rows [i0, i0 + len(data)) of every block, ``data`` holding all columns in order."""
         self._alloc()
         if self.arr is not None:
-            self.arr[i0:i0 + len(data)] = data
+            self.arr[i0 : i0 + len(data)] = data
             return
         for j in range(len(self.widths)):
-            self.write(j, i0, data[:, :, self.cols[j]:self.cols[j + 1]])
+            self.write(j, i0, data[:, :, self.cols[j] : self.cols[j + 1]])
 
     def write(self, j: int, i0: int, data: np.ndarray) -> None:
         self._alloc()
         if self.arr is not None:
-            self.arr[i0:i0 + len(data), :, self.cols[j]:self.cols[j + 1]] = data
+            self.arr[i0 : i0 + len(data), :, self.cols[j] : self.cols[j + 1]] = data
             return
         w = self.widths[j]
         _pwrite_all(self.fd, data, self.offsets[j] + i0 * self.n1 * w * self.dtype.itemsize)
 
     def read(self, j: int, i0: int, i1: int, out: np.ndarray | None = None) -> np.ndarray:
         if self.arr is not None:
-            return self.arr[i0:i1, :, self.cols[j]:self.cols[j + 1]]
+            return self.arr[i0:i1, :, self.cols[j] : self.cols[j + 1]]
         w = self.widths[j]
         if out is None:
             out = np.empty((i1 - i0, self.n1, w), self.dtype)
@@ -232,7 +233,7 @@ class ColumnStore:
     def write(self, j: int, data: np.ndarray) -> None:
         if self.arr is not None:
             ix0, w = self.columns[j]
-            self.arr[:, :, ix0:ix0 + w] = data
+            self.arr[:, :, ix0 : ix0 + w] = data
         else:
             self.store.write(j, 0, data)
 
@@ -244,11 +245,11 @@ class ColumnStore:
         for a, b in runs(idx):
             n = b - a
             if self.arr is not None:
-                out[q:q + n] = self.arr[a:b]
+                out[q : q + n] = self.arr[a:b]
             else:
                 for j, (ix0, w) in enumerate(self.columns):
                     blk = self.store.read(j, a, b)
-                    out[q:q + n, :, ix0:ix0 + w] = blk
+                    out[q : q + n, :, ix0 : ix0 + w] = blk
             q += n
         return out
 
@@ -313,7 +314,7 @@ class SpectrumSink:
             return None
         p = self.pos[name]
         self.pos[name] = p + n
-        return self.arrays[name][p:p + n]
+        return self.arrays[name][p : p + n]
 
     def write(self, name: str, values: np.ndarray) -> None:
         """Append ``values`` (flat, the array's dtype) to array ``name``."""
@@ -321,7 +322,7 @@ class SpectrumSink:
         n = v.size
         p = self.pos[name]
         if self.path is None:
-            self.arrays[name][p:p + n] = v
+            self.arrays[name][p : p + n] = v
         else:
             self.crc[name] = zlib.crc32(memoryview(v).cast("B"), self.crc[name])
             _pwrite_all(self.fd, v, self.start + self.offsets[name] + p * v.dtype.itemsize)
@@ -329,15 +330,20 @@ class SpectrumSink:
 
     def finish(self, header: dict) -> dict:
         """The arrays (in RAM, or memory-mapped read-only from the renamed file)."""
-        for k, (dt, n) in self.meta.items():
+        for k, (_, n) in self.meta.items():
             if self.pos[k] != n:
                 raise RuntimeError(f"spectrum array {k}: {self.pos[k]} of {n} values written")
         if self.path is None:
             return self.arrays
         header = dict(header, version=FORMAT_VERSION, arrays={})
         for k, (dt, n) in self.meta.items():
-            header["arrays"][k] = {"dtype": dt.str, "shape": [n], "offset": self.offsets[k],
-                                   "nbytes": n * dt.itemsize, "crc32": self.crc[k] & 0xFFFFFFFF}
+            header["arrays"][k] = {
+                "dtype": dt.str,
+                "shape": [n],
+                "offset": self.offsets[k],
+                "nbytes": n * dt.itemsize,
+                "crc32": self.crc[k] & 0xFFFFFFFF,
+            }
         hbytes = json.dumps(header).encode()
         room = self.start - len(MAGIC) - 8
         if len(hbytes) > room:

@@ -10,6 +10,7 @@ Every frame is rendered with :func:`fvr_numba.render_many` (in chunks, so a prog
 and a deadline are checked between them), and one display window is used for the whole film
 (the automatic one from all its frames together) so it does not flicker.
 """
+
 from __future__ import annotations
 
 import io
@@ -60,8 +61,9 @@ def turntable_views(view, n: int) -> list[View]:
     return [View.from_matrix(R0 @ _ry(2.0 * math.pi * i / n)) for i in range(n)]
 
 
-def render_turntable(spec, view, n: int, size=None, *, progress=None, deadline: float | None = None,
-                     **render_kw) -> np.ndarray:
+def render_turntable(
+    spec, view, n: int, size=None, *, progress=None, deadline: float | None = None, **render_kw
+) -> np.ndarray:
     """The film's float frames, (n, My, Mx) or (n, My, Mx, 3).
 
     ``progress(done, n)`` is called after every chunk of frames.  ``deadline`` (a
@@ -72,7 +74,7 @@ def render_turntable(spec, view, n: int, size=None, *, progress=None, deadline: 
     t0 = time.monotonic()
     parts, done = [], 0
     while done < len(views):
-        chunk = views[done:done + CHUNK]
+        chunk = views[done : done + CHUNK]
         parts.append(render_many(spec, chunk, size, **render_kw))
         done += len(chunk)
         if progress is not None:
@@ -84,7 +86,8 @@ def render_turntable(spec, view, n: int, size=None, *, progress=None, deadline: 
                 limit = deadline - t0
                 raise TurntableTimeout(
                     f"a turntable of {len(views)} frames would take about {expected - t0:.0f} s, over the "
-                    f"limit of {limit:.0f} s: ask for fewer frames or a smaller size")
+                    f"limit of {limit:.0f} s: ask for fewer frames or a smaller size"
+                )
     return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
@@ -115,14 +118,37 @@ def encode_film(pixels, fmt: str = "gif", *, fps: float = 12.0, quality: int | N
     if not ims:
         raise ValueError("no frames")
     bio = io.BytesIO()
-    ims[0].save(bio, format="WEBP", save_all=True, append_images=ims[1:], duration=duration, loop=int(loop),
-                quality=int(quality or imaging.WEBP_QUALITY), method=0)
+    ims[0].save(
+        bio,
+        format="WEBP",
+        save_all=True,
+        append_images=ims[1:],
+        duration=duration,
+        loop=int(loop),
+        quality=int(quality or imaging.WEBP_QUALITY),
+        method=0,
+    )
     return bio.getvalue()
 
 
-def turntable(spec, view, n: int = 36, size=None, *, fmt: str = "gif", fps: float = 12.0, window="auto",
-              gamma: float = 1.0, invert: bool = False, mode: str = "line", k: float | None = None,
-              quality: int | None = None, progress=None, deadline: float | None = None, **render_kw):
+def turntable(
+    spec,
+    view,
+    n: int = 36,
+    size=None,
+    *,
+    fmt: str = "gif",
+    fps: float = 12.0,
+    window="auto",
+    gamma: float = 1.0,
+    invert: bool = False,
+    mode: str = "line",
+    k: float | None = None,
+    quality: int | None = None,
+    progress=None,
+    deadline: float | None = None,
+    **render_kw,
+):
     """Render and encode a turntable.
 
     Parameters
@@ -185,8 +211,13 @@ def turntable(spec, view, n: int = 36, size=None, *, fmt: str = "gif", fps: floa
         px.append(p)
     data = encode_film(px, fmt, fps=fps, quality=quality)
     t2 = time.perf_counter()
-    out = {"frames": n, "size": (int(frames.shape[2]), int(frames.shape[1])), "window": tuple(lo_hi),
-           "render_seconds": t1 - t0, "encode_seconds": t2 - t1}
+    out = {
+        "frames": n,
+        "size": (int(frames.shape[2]), int(frames.shape[1])),
+        "window": tuple(lo_hi),
+        "render_seconds": t1 - t0,
+        "encode_seconds": t2 - t1,
+    }
     if "k" in info:
         out["k"] = info["k"]
     return data, FORMATS[fmt], out

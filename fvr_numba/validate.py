@@ -3,6 +3,7 @@
 Wrong type -> ``TypeError``; wrong shape or value -> ``ValueError``.  Each message names the
 parameter and what was expected.
 """
+
 from __future__ import annotations
 
 import math
@@ -18,7 +19,7 @@ def check_volume_layout(shape, dtype) -> tuple[tuple[int, ...], np.dtype]:
         dt = np.dtype(dtype)
     except TypeError:
         raise TypeError(f"volume has non-numeric dtype {dtype}") from None
-    if dt == object:
+    if dt == np.dtype(object):
         raise TypeError("volume has dtype object; expected a real numeric dtype (uint8 ... float64)")
     if dt.kind == "c":
         raise TypeError(f"volume has complex dtype {dt}; expected a real numeric dtype")

@@ -4,6 +4,7 @@ Columns of R: ``U = R[:, 0]`` runs along image columns (left to right), ``W = R[
 image rows (top to bottom), ``V = R[:, 2]`` is the viewing direction (away from the eye).
 Vectors are in world (x, y, z) order; world x is numpy axis 2, y axis 1, z axis 0.
 """
+
 from __future__ import annotations
 
 import math
@@ -55,7 +56,7 @@ class View:
         object.__setattr__(self, "roll", _finite_angle("roll", self.roll))
 
     @classmethod
-    def from_matrix(cls, R) -> "View | list[View]":
+    def from_matrix(cls, R) -> View | list[View]:
         """A view from a (3, 3) rotation matrix (columns U, W, V in world x, y, z), or a list of
         views from a stack (N, 3, 3).  Entries must be finite and R a proper rotation
         (R^T R = I and det R = +1, within 1e-6), else ``ValueError``."""
@@ -67,7 +68,7 @@ class View:
         return cls._from_checked(check_rotations(R[None], name="matrix", single=True)[0])
 
     @classmethod
-    def _from_checked(cls, R: np.ndarray) -> "View":
+    def _from_checked(cls, R: np.ndarray) -> View:
         """from_matrix without the checks (R a validated float64 rotation)."""
         # Recover the angles for display: R = Ry(a) Rx(e) Rz(r).
         # R[1,2] = -sin(e); R[0,2] = sin(a)cos(e); R[2,2] = cos(a)cos(e);
@@ -84,7 +85,7 @@ class View:
         return v
 
     @classmethod
-    def from_angles(cls, angles) -> "View | list[View]":
+    def from_angles(cls, angles) -> View | list[View]:
         """``View(*angles)`` for one (azimuth, elevation, roll) triple in degrees, or a list of
         views for an (N, 3) array of them."""
         a = np.asarray(angles, dtype=np.float64)
@@ -93,7 +94,7 @@ class View:
         return [cls(*map(float, row)) for row in check_angles(a)]
 
     @classmethod
-    def from_rotation(cls, rotation) -> "View | list[View]":
+    def from_rotation(cls, rotation) -> View | list[View]:
         """A view from a ``scipy.spatial.transform.Rotation`` (a list of views when it holds
         several).  The rotation takes the camera frame to the world: the image's columns run
         along ``rotation.apply((1, 0, 0))``, its rows along ``(0, 1, 0)``, and it looks along
@@ -117,11 +118,7 @@ class View:
         """R as a float64 (3, 3) array; columns U, W, V (``View.from_matrix(v.matrix)`` is v)."""
         if self._matrix is not None:
             return np.array(self._matrix, dtype=np.float64)
-        return (
-            _ry(math.radians(self.azimuth))
-            @ _rx(math.radians(self.elevation))
-            @ _rz(math.radians(self.roll))
-        )
+        return _ry(math.radians(self.azimuth)) @ _rx(math.radians(self.elevation)) @ _rz(math.radians(self.roll))
 
     @property
     def U(self) -> np.ndarray:
@@ -165,8 +162,12 @@ def check_rotations(R, name: str = "poses", single: bool = False) -> np.ndarray:
     bad = (dev > _ROT_TOL) | (np.abs(det - 1.0) > _ROT_TOL)
     if bad.any():
         k = int(np.argmax(bad))
-        what = "a reflection (det -1)" if det[k] < 0 else f"not orthonormal (|R^T R - I| = {dev[k]:.2g}, det {det[k]:.6g})"
-        raise ValueError(f"{name if single else f'{name}[{k}]'} is not a rotation matrix: {what}; need R^T R = I and det R = +1 within {_ROT_TOL:g}")
+        what = (
+            "a reflection (det -1)" if det[k] < 0 else f"not orthonormal (|R^T R - I| = {dev[k]:.2g}, det {det[k]:.6g})"
+        )
+        raise ValueError(
+            f"{name if single else f'{name}[{k}]'} is not a rotation matrix: {what}; need R^T R = I and det R = +1 within {_ROT_TOL:g}"
+        )
     return np.ascontiguousarray(R)
 
 

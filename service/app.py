@@ -11,6 +11,7 @@ Endpoints (OpenAPI at ``/docs``): ``POST /api/volumes``, ``GET /api/volumes``,
 (:mod:`.middleware`) and, in its lifespan, the volume store (:mod:`.store`) with the demo
 prepared and every kernel compiled before the first request.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -65,8 +66,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await run_in_threadpool(_ensure_demo, store)
         timings = await run_in_threadpool(_warm, store)
         app.state.warm = timings
-        log.warning("fvr-numba service ready: %d stored volume(s), demo %s, warm-up %.1f s, data in %s",
-                    n, store.demo_id, timings["total"], store.dir)
+        log.warning(
+            "fvr-numba service ready: %d stored volume(s), demo %s, warm-up %.1f s, data in %s",
+            n,
+            store.demo_id,
+            timings["total"],
+            store.dir,
+        )
         yield
         store.close()
 
@@ -75,7 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="fvr-numba",
         version=fvr.__version__,
         description="Frequency-domain volume rendering (Totsuka & Levoy 1993): upload a volume, "
-                    "then fetch any view of it as an image.",
+        "then fetch any view of it as an image.",
         lifespan=lifespan,
         docs_url=None,
         redoc_url=None,
@@ -111,8 +117,7 @@ def _warm(store: Store) -> dict:
         imaging.render_image(img, "png")
         imaging.render_image(img, "jpg", mode="xray")
         if spec.shading:
-            rgb = fvr.render(spec, fvr.View(30, 20, 0), preview=preview, lights=lights, ambient=0.2,
-                             depth_cue=0.3)
+            rgb = fvr.render(spec, fvr.View(30, 20, 0), preview=preview, lights=lights, ambient=0.2, depth_cue=0.3)
             imaging.render_image(rgb, "webp")
     timings["render"] = time.perf_counter() - t1
     timings["total"] = time.perf_counter() - t0
@@ -128,9 +133,18 @@ def _ensure_demo(store: Store) -> None:
     rec = store.get(vid)
     if rec is not None and rec.status == "ready":
         return
-    rec = Record(id=vid, name=meta["name"], shape=list(vol.shape), dtype=meta["dtype"], format="npz",
-                 spacing=list(meta["spacing"]), quality="balanced", shading=True, source="demo",
-                 created=0.0)
+    rec = Record(
+        id=vid,
+        name=meta["name"],
+        shape=list(vol.shape),
+        dtype=meta["dtype"],
+        format="npz",
+        spacing=list(meta["spacing"]),
+        quality="balanced",
+        shading=True,
+        source="demo",
+        created=0.0,
+    )
     try:
         store.submit(rec, vol, wait=True)
     except StoreError as exc:  # e.g. a memory budget too small even for the demo

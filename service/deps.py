@@ -2,6 +2,7 @@
 
 The token guards every route that changes the store (:data:`MUTATING`); reading needs none.
 """
+
 from __future__ import annotations
 
 import hmac
@@ -39,8 +40,9 @@ async def require_token(request: Request, settings: Annotated[Settings, Depends(
     auth = request.headers.get("authorization", "")
     scheme, _, given = auth.partition(" ")
     if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
-        raise HTTPException(401, "missing or invalid bearer token (FVR_TOKEN is set)",
-                            headers={"WWW-Authenticate": "Bearer"})
+        raise HTTPException(
+            401, "missing or invalid bearer token (FVR_TOKEN is set)", headers={"WWW-Authenticate": "Bearer"}
+        )
 
 
 #: The dependencies of every route that changes the store (upload, delete).

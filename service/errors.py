@@ -3,6 +3,7 @@
 The store, the readers and the core raise plain exceptions; only this table knows what status
 each one is.  Every error answer is JSON ``{"detail": "..."}`` (a sentence, never a traceback).
 """
+
 from __future__ import annotations
 
 import logging
@@ -46,10 +47,14 @@ class ErrorBody(BaseModel):
 ERROR_RESPONSES = {
     code: {"model": ErrorBody, "description": text}
     for code, text in (
-        (400, "corrupt or unusable input"), (401, "missing or invalid bearer token"),
-        (404, "unknown volume"), (409, "volume still preparing, or failed"),
-        (413, "upload or volume too large"), (415, "unsupported format or content type"),
-        (422, "invalid parameters"), (503, "too many preparations pending"),
+        (400, "corrupt or unusable input"),
+        (401, "missing or invalid bearer token"),
+        (404, "unknown volume"),
+        (409, "volume still preparing, or failed"),
+        (413, "upload or volume too large"),
+        (415, "unsupported format or content type"),
+        (422, "invalid parameters"),
+        (503, "too many preparations pending"),
         (507, "the preparation needs more memory than the budget, or more disk than is free"),
     )
 }
@@ -85,6 +90,7 @@ def install_error_handlers(app: FastAPI) -> None:
         The application to install the handlers on.
     """
     for typ, _code in ERROR_STATUS:
+
         @app.exception_handler(typ)
         async def _mapped(request, exc):
             return JSONResponse({"detail": str(exc)}, status_code=status_for(exc))

@@ -20,6 +20,7 @@
   budget: a need over the whole budget is refused (507) before anything is allocated, one over
   what is left waits for its turn.
 """
+
 from __future__ import annotations
 
 import math
@@ -125,11 +126,17 @@ class Need:
 
     def public(self) -> dict:
         """The prediction as the record shows it."""
-        out = {"memory_bytes": int(self.memory_bytes), "disk_bytes": int(self.disk_bytes),
-               "seconds": round(self.seconds, 2)}
+        out = {
+            "memory_bytes": int(self.memory_bytes),
+            "disk_bytes": int(self.disk_bytes),
+            "seconds": round(self.seconds, 2),
+        }
         for name, e in self.parts.items():
-            out[name] = {"peak_bytes": int(e["peak_bytes"]), "seconds": round(e["seconds"], 2),
-                         "spectrum_bytes": int(e["spectrum_bytes"])}
+            out[name] = {
+                "peak_bytes": int(e["peak_bytes"]),
+                "seconds": round(e["seconds"], 2),
+                "spectrum_bytes": int(e["spectrum_bytes"]),
+            }
         return out
 
 
@@ -164,8 +171,15 @@ def volume_need(shape, dtype, *, quality: str, shading: bool, split: bool = True
         parts["plain"] = estimate(shape, quality=quality, shading=False, out=True, input_dtype=idt)
     parts["full"] = estimate(shape, quality=quality, shading=bool(shading), out=True, input_dtype=idt)
     read = READ_COPIES * int(math.prod(shape)) * idt.itemsize
-    return Need(shape=shape, dtype=str(dt), quality=quality, shading=bool(shading), split=bool(split and shading),
-                read_bytes=read, parts=parts)
+    return Need(
+        shape=shape,
+        dtype=str(dt),
+        quality=quality,
+        shading=bool(shading),
+        split=bool(split and shading),
+        read_bytes=read,
+        parts=parts,
+    )
 
 
 def _grid():
@@ -188,8 +202,11 @@ def derived_max_voxels(budget_bytes: float) -> int:
         side = round(n ** (1 / 3))
         half = round((2 * n) ** (1 / 3))
         shapes = [(side, side, side), (max(2, half // 2), half, half)]
-        ok = all(volume_need(s, REFERENCE["dtype"], quality=REFERENCE["quality"], shading=REFERENCE["shading"])
-                 .memory_bytes <= budget_bytes for s in shapes)
+        ok = all(
+            volume_need(s, REFERENCE["dtype"], quality=REFERENCE["quality"], shading=REFERENCE["shading"]).memory_bytes
+            <= budget_bytes
+            for s in shapes
+        )
         if not ok or n > 1 << 40:
             return int(last)
         last = n
@@ -242,8 +259,11 @@ class MemoryLedger:
 
     def snapshot(self) -> dict:
         with self._cond:
-            return {"budget_bytes": self.total, "used_bytes": self.used,
-                    "held": [{"what": w, "bytes": n} for w, n in self._held.values()]}
+            return {
+                "budget_bytes": self.total,
+                "used_bytes": self.used,
+                "held": [{"what": w, "bytes": n} for w, n in self._held.values()],
+            }
 
 
 class Reservation:

@@ -1,6 +1,7 @@
 """Security headers on every answer: ``X-Content-Type-Options``, a Content-Security-Policy (the
 page's, or a looser one for the Swagger UI at ``/docs``), ``Referrer-Policy`` and
 ``X-Frame-Options``."""
+
 from __future__ import annotations
 
 PAGE_CSP = (

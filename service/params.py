@@ -3,12 +3,14 @@
 The text values (lights, window, centre) are parsed by :mod:`fvr_numba.parsing`, as on the
 command line; the service adds its own limits (:data:`MAX_SIDE`, the pixel-size range, the pan).
 """
+
 from __future__ import annotations
 
 import math
 from typing import Annotated, Literal
 
-from fastapi import HTTPException, Path as PathParam, Query
+from fastapi import HTTPException, Query
+from fastapi import Path as PathParam
 
 import fvr_numba as fvr
 from fvr_numba import drr, parsing
@@ -27,7 +29,8 @@ MAX_MU_WATER = 10.0
 UNITS_DESCRIPTION = (
     "the volume's values: hu = CT numbers (Hounsfield units), prepared as max(HU + 1000, 0) so that views "
     "can be physical DRRs (mode=drr); auto = hu for a DICOM series (format dicom: its values are CT numbers, "
-    "RescaleSlope/Intercept applied), none for every other format; none (default): the values as they are")
+    "RescaleSlope/Intercept applied), none for every other format; none (default): the values as they are"
+)
 
 
 def parse_bone(bone: str | None, units: str):
@@ -66,48 +69,88 @@ class ViewParams:
         azimuth: Angle = 0.0,
         elevation: Angle = 0.0,
         roll: Angle = 0.0,
-        size: Annotated[int | None, Query(
-            ge=8, le=MAX_SIDE, description="square image side in pixels; the volume's diagonal fits it")] = None,
+        size: Annotated[
+            int | None,
+            Query(ge=8, le=MAX_SIDE, description="square image side in pixels; the volume's diagonal fits it"),
+        ] = None,
         width: Side = None,
         height: Side = None,
-        zoom: Annotated[float, Query(
-            ge=0.05, le=50.0, allow_inf_nan=False,
-            description="magnification on top of the fit (ignored when pixel_size is given)")] = 1.0,
-        pixel_size: Annotated[float | None, Query(
-            gt=0.0, le=1e9, allow_inf_nan=False,
-            description="mm per output pixel (the volume's spacing units); overrides the fit and zoom; "
-                        "within 1/100 .. 1000 times the smallest voxel spacing")] = None,
-        center: Annotated[str | None, Query(
-            max_length=64,
-            description="cu,cv: pan the image window, in mm in the image plane (u right, v down); "
-                        "within 10 volume diagonals")] = None,
+        zoom: Annotated[
+            float,
+            Query(
+                ge=0.05,
+                le=50.0,
+                allow_inf_nan=False,
+                description="magnification on top of the fit (ignored when pixel_size is given)",
+            ),
+        ] = 1.0,
+        pixel_size: Annotated[
+            float | None,
+            Query(
+                gt=0.0,
+                le=1e9,
+                allow_inf_nan=False,
+                description="mm per output pixel (the volume's spacing units); overrides the fit and zoom; "
+                "within 1/100 .. 1000 times the smallest voxel spacing",
+            ),
+        ] = None,
+        center: Annotated[
+            str | None,
+            Query(
+                max_length=64,
+                description="cu,cv: pan the image window, in mm in the image plane (u right, v down); "
+                "within 10 volume diagonals",
+            ),
+        ] = None,
         depth_cue: Annotated[float, Query(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0,
         depth_cue_mode: Literal["linear", "sine"] = "linear",
-        ambient: Annotated[float | None, Query(
-            ge=0.0, le=100.0, allow_inf_nan=False, description="ambient term; gives RGB")] = None,
-        lights: Annotated[str | None, Query(
-            max_length=512, description="e.g. right:ff3333,top:33ff33 (at most 8)")] = None,
+        ambient: Annotated[
+            float | None, Query(ge=0.0, le=100.0, allow_inf_nan=False, description="ambient term; gives RGB")
+        ] = None,
+        lights: Annotated[
+            str | None, Query(max_length=512, description="e.g. right:ff3333,top:33ff33 (at most 8)")
+        ] = None,
         preview: bool = False,
-        window: Annotated[str, Query(
-            max_length=80, description="'auto' or 'lo,hi' in line-integral units")] = "auto",
+        window: Annotated[str, Query(max_length=80, description="'auto' or 'lo,hi' in line-integral units")] = "auto",
         gamma: Annotated[float, Query(ge=0.05, le=20.0, allow_inf_nan=False)] = 1.0,
         invert: bool = False,
-        clip: Annotated[bool, Query(
-            description="zero the pixels outside the volume's outline (where the band-limited image has only "
-                        "ringing from content cut by the volume's faces)")] = False,
-        mode: Annotated[Literal["line", "xray", "drr"], Query(
-            description="line: line integrals; xray: their exp(-kP) look; drr: the physical radiograph I/I0 of a "
-                        "volume uploaded with units=hu, shown attenuation bright (1 - I/I0; invert: I/I0), "
-                        "view.npy returns I/I0")] = "line",
-        k: Annotated[float | None, Query(
-            gt=0.0, le=1e6, allow_inf_nan=False, description="x-ray attenuation; default from the window")] = None,
-        mu_water: Annotated[float | None, Query(
-            gt=0.0, le=MAX_MU_WATER, allow_inf_nan=False,
-            description="mode=drr: water's attenuation per mm (per unit of the spacing); default 0.02059 "
-                        "(60 keV)")] = None,
-        kev: Annotated[float | None, Query(
-            ge=min(drr.MU_WATER_PER_MM), le=max(drr.MU_WATER_PER_MM), allow_inf_nan=False,
-            description="mode=drr: mu_water of liquid water at this photon energy (NIST), instead of mu_water")] = None,
+        clip: Annotated[
+            bool,
+            Query(
+                description="zero the pixels outside the volume's outline (where the band-limited image has only "
+                "ringing from content cut by the volume's faces)"
+            ),
+        ] = False,
+        mode: Annotated[
+            Literal["line", "xray", "drr"],
+            Query(
+                description="line: line integrals; xray: their exp(-kP) look; drr: the physical radiograph I/I0 of a "
+                "volume uploaded with units=hu, shown attenuation bright (1 - I/I0; invert: I/I0), "
+                "view.npy returns I/I0"
+            ),
+        ] = "line",
+        k: Annotated[
+            float | None,
+            Query(gt=0.0, le=1e6, allow_inf_nan=False, description="x-ray attenuation; default from the window"),
+        ] = None,
+        mu_water: Annotated[
+            float | None,
+            Query(
+                gt=0.0,
+                le=MAX_MU_WATER,
+                allow_inf_nan=False,
+                description="mode=drr: water's attenuation per mm (per unit of the spacing); default 0.02059 (60 keV)",
+            ),
+        ] = None,
+        kev: Annotated[
+            float | None,
+            Query(
+                ge=min(drr.MU_WATER_PER_MM),
+                le=max(drr.MU_WATER_PER_MM),
+                allow_inf_nan=False,
+                description="mode=drr: mu_water of liquid water at this photon energy (NIST), instead of mu_water",
+            ),
+        ] = None,
         quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
     ):
         try:
@@ -128,10 +171,27 @@ class ViewParams:
         self.clip = bool(clip)
         self.mu_water = self._mu_water(mode, mu_water, kev, k)
         self.key = (
-            float(azimuth), float(elevation), float(roll), size, width, height, float(zoom),
-            None if pixel_size is None else float(pixel_size), self.center,
-            float(depth_cue), depth_cue_mode, ambient, tuple((li.direction, li.color) for li in self.lights),
-            bool(preview), self.window, float(gamma), bool(invert), mode, k, quality, bool(clip),
+            float(azimuth),
+            float(elevation),
+            float(roll),
+            size,
+            width,
+            height,
+            float(zoom),
+            None if pixel_size is None else float(pixel_size),
+            self.center,
+            float(depth_cue),
+            depth_cue_mode,
+            ambient,
+            tuple((li.direction, li.color) for li in self.lights),
+            bool(preview),
+            self.window,
+            float(gamma),
+            bool(invert),
+            mode,
+            k,
+            quality,
+            bool(clip),
         ) + ((self.mu_water,) if mode == "drr" else ())
 
     @staticmethod
@@ -154,14 +214,25 @@ class ViewParams:
         cue are asked for with it, or the volume was not prepared from CT numbers."""
         if self.mode != "drr":
             return {}
-        refused = [name for name, on in (("lights", bool(self.lights)), ("ambient", self.ambient is not None),
-                                         ("depth_cue", bool(self.depth_cue))) if on]
+        refused = [
+            name
+            for name, on in (
+                ("lights", bool(self.lights)),
+                ("ambient", self.ambient is not None),
+                ("depth_cue", bool(self.depth_cue)),
+            )
+            if on
+        ]
         if refused:
-            raise HTTPException(422, f"mode=drr renders physical transmission: {', '.join(refused)} cannot be used "
-                                     "with it")
+            raise HTTPException(
+                422, f"mode=drr renders physical transmission: {', '.join(refused)} cannot be used with it"
+            )
         if (spec.info or {}).get("units") != "hu":
-            raise HTTPException(422, "mode=drr needs a volume of CT numbers: this one was uploaded without units=hu "
-                                     "(upload it again with units=hu)")
+            raise HTTPException(
+                422,
+                "mode=drr needs a volume of CT numbers: this one was uploaded without units=hu "
+                "(upload it again with units=hu)",
+            )
         return {"drr": True, "mu_water": self.mu_water}
 
     def geometry(self, shape, spacing=(1.0, 1.0, 1.0)):
@@ -173,17 +244,30 @@ class ViewParams:
         diagonal spans the smaller side, divided by ``zoom`` (:func:`fvr_numba.parsing.fit_geometry`).
         Out-of-range values for this volume raise HTTPException(422)."""
         try:
-            size, pixel = parsing.fit_geometry(shape, spacing, size=self.size, width=self.width,
-                                               height=self.height, zoom=self.zoom, pixel_size=self.pixel_size)
+            size, pixel = parsing.fit_geometry(
+                shape,
+                spacing,
+                size=self.size,
+                width=self.width,
+                height=self.height,
+                zoom=self.zoom,
+                pixel_size=self.pixel_size,
+            )
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from None
         p0 = min(spacing)
         if self.pixel_size is not None and not (p0 / 100.0 <= pixel <= 1000.0 * p0):
-            raise HTTPException(422, f"pixel_size: {pixel:g} mm is out of range for this volume "
-                                     f"({p0 / 100:.4g} .. {1000 * p0:.4g} mm: 1/100 .. 1000 times its "
-                                     "smallest spacing)")
+            raise HTTPException(
+                422,
+                f"pixel_size: {pixel:g} mm is out of range for this volume "
+                f"({p0 / 100:.4g} .. {1000 * p0:.4g} mm: 1/100 .. 1000 times its "
+                "smallest spacing)",
+            )
         diag = math.sqrt(sum((n * s) ** 2 for n, s in zip(shape, spacing)))
         if any(abs(c) > 10.0 * diag for c in self.center):
-            raise HTTPException(422, f"center: ({self.center[0]:g}, {self.center[1]:g}) mm is more than 10 volume "
-                                     f"diagonals ({10 * diag:.4g} mm) from the volume's centre")
+            raise HTTPException(
+                422,
+                f"center: ({self.center[0]:g}, {self.center[1]:g}) mm is more than 10 volume "
+                f"diagonals ({10 * diag:.4g} mm) from the volume's centre",
+            )
         return size, pixel, self.center

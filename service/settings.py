@@ -4,6 +4,7 @@
 environment variables and its own options, and ``create_app()`` without one (as
 ``uvicorn --factory fvr_numba.service.app:create_app`` calls it) reads the environment.
 """
+
 from __future__ import annotations
 
 import math
@@ -71,7 +72,7 @@ class Settings:
         self.derived = tuple(derived)
 
     @classmethod
-    def from_env(cls, **overrides) -> "Settings":
+    def from_env(cls, **overrides) -> Settings:
         """Settings from the ``FVR_*`` environment variables.
 
         Parameters
@@ -118,7 +119,9 @@ class Settings:
         env = {"max_voxels": "FVR_MAX_VOXELS", "max_upload_mb": "FVR_MAX_UPLOAD_MB", "memory_mb": "FVR_MEMORY_MB"}[name]
         if name not in self.derived:
             return env
-        return {"memory_mb": "75 % of this machine's memory; FVR_MEMORY_MB sets it",
-                "max_voxels": f"derived from the memory budget of {gb(self.memory_bytes)} by the preparation's "
-                              "model; FVR_MAX_VOXELS sets it",
-                "max_upload_mb": "the default; FVR_MAX_UPLOAD_MB sets it"}[name]
+        return {
+            "memory_mb": "75 % of this machine's memory; FVR_MEMORY_MB sets it",
+            "max_voxels": f"derived from the memory budget of {gb(self.memory_bytes)} by the preparation's "
+            "model; FVR_MAX_VOXELS sets it",
+            "max_upload_mb": "the default; FVR_MAX_UPLOAD_MB sets it",
+        }[name]

@@ -36,6 +36,7 @@ Crash safety:
   of served (bit flips inside the arrays are caught by the checksums when the spectrum is
   first mapped).
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -137,15 +138,15 @@ class Record:
     @property
     def shading_pending(self) -> bool:
         """Ready with the plain spectrum, the gradient part asked for and still to come."""
-        return (self.status == "ready" and self.shading and not self.parts.get("shading")
-                and self.shading_error is None)
+        return self.status == "ready" and self.shading and not self.parts.get("shading") and self.shading_error is None
 
     @property
     def incomplete(self) -> bool:
         """Failed, or ready without the gradient part it asked for and none coming: uploading
         the volume again prepares what is missing."""
-        return self.status == "failed" or (self.status == "ready" and self.shading and not self.parts.get("shading")
-                                           and self.shading_error is not None)
+        return self.status == "failed" or (
+            self.status == "ready" and self.shading and not self.parts.get("shading") and self.shading_error is not None
+        )
 
     def public(self) -> dict:
         d = self.to_dict()
@@ -248,8 +249,10 @@ def lock_data_dir(path: Path) -> int | None:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
         finally:
             os.close(fd)
-        raise DataDirInUse(f"data directory {path} is in use by another fvr-numba server (pid {holder}); "
-                           "stop it or choose another FVR_DATA_DIR / --data-dir") from None
+        raise DataDirInUse(
+            f"data directory {path} is in use by another fvr-numba server (pid {holder}); "
+            "stop it or choose another FVR_DATA_DIR / --data-dir"
+        ) from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return fd
@@ -344,7 +347,8 @@ def _check_identity(spec, rec) -> None:
     if list(spec.shape) != list(rec.shape) or (spec.shading and not rec.shading):
         raise fvr.SpectrumFileError(
             f"{rec.id}.fvr holds shape {list(spec.shape)} shading={spec.shading}, the record says "
-            f"{list(rec.shape)} shading={bool(rec.shading)}")
+            f"{list(rec.shape)} shading={bool(rec.shading)}"
+        )
 
 
 def name_spectrum_file(path: Path, vid: str) -> None:
@@ -380,7 +384,7 @@ class _Job:
     the gradient, which queues a ``"shading"`` job for the full one after it.  ``source`` is the
     parked ``.npy`` (or, for ``submit(wait=True)``, the array itself)."""
 
-    rec: "Record"
+    rec: Record
     kind: str
     source: object
     need: Need
@@ -388,8 +392,10 @@ class _Job:
 
 
 INTERRUPTED = "preparation was interrupted (the server stopped); upload the volume again"
-INTERRUPTED_SHADING = ("the shading spectrum's preparation was interrupted (the server stopped); upload the "
-                       "volume again to add it (views without lights render)")
+INTERRUPTED_SHADING = (
+    "the shading spectrum's preparation was interrupted (the server stopped); upload the "
+    "volume again to add it (views without lights render)"
+)
 
 
 class Store:
@@ -473,8 +479,9 @@ class Store:
                 problem, shaded = self._check_spectrum_file(rec, verify=False)
                 if problem is not None:
                     self._mark_failed(rec, f"the stored spectrum is unreadable ({problem}); upload the volume again")
-                elif rec.parts != {"plain": True, "shading": shaded} or (rec.shading and not shaded
-                                                                          and rec.shading_error is None):
+                elif rec.parts != {"plain": True, "shading": shaded} or (
+                    rec.shading and not shaded and rec.shading_error is None
+                ):
                     self._set_parts(rec, shaded)
                     self._persist(rec)
             with self._lock:
@@ -578,7 +585,8 @@ class Store:
         if voxels > limit:
             raise fio.VolumeTooLargeError(
                 f"the file's header declares shape {list(shape)} (z, y, x): {voxels:,} voxels, more than the limit "
-                f"of {limit:,} voxels ({self.settings.source('max_voxels')})")
+                f"of {limit:,} voxels ({self.settings.source('max_voxels')})"
+            )
 
     def check_need(self, need: Need) -> None:
         """Refuse (before anything is allocated) a volume whose preparation cannot fit: its
@@ -592,7 +600,8 @@ class Store:
                 f"preparing this {need.describe()} volume (z, y, x; quality={need.quality}"
                 f"{', with shading' if need.shading else ''}) needs {gb(need.memory_bytes)} of memory (reading it "
                 f"{gb(need.read_bytes)}; {peaks} at the peak); the memory budget is {gb(budget)} "
-                f"({self.settings.source('memory_mb')})")
+                f"({self.settings.source('memory_mb')})"
+            )
         try:
             free = shutil.disk_usage(self.dir).free
         except OSError:
@@ -602,11 +611,24 @@ class Store:
         if need.disk_bytes > free - promised:
             raise DiskFull(
                 f"preparing this {need.describe()} volume needs {gb(need.disk_bytes)} of disk in the data directory; "
-                f"{gb(max(0, free - promised))} is free" + (f" besides the {gb(promised)} that the preparations "
-                                                            "already queued will take" if promised else ""))
+                f"{gb(max(0, free - promised))} is free"
+                + (f" besides the {gb(promised)} that the preparations already queued will take" if promised else "")
+            )
 
-    def admit(self, path, *, name=None, fmt=None, shape=None, dtype="uint16", byteorder="little", array=None,
-              quality="balanced", shading=True, upload_bytes: int = 0) -> Reservation:
+    def admit(
+        self,
+        path,
+        *,
+        name=None,
+        fmt=None,
+        shape=None,
+        dtype="uint16",
+        byteorder="little",
+        array=None,
+        quality="balanced",
+        shading=True,
+        upload_bytes: int = 0,
+    ) -> Reservation:
         """Before an uploaded file is read: its header (:func:`fvr_numba.io.read_header`, for the
         formats whose header tells) against the voxel limit (413) and the model's need against
         the budget (507), then the memory its reading will hold, reserved (waiting while reads and
@@ -620,8 +642,16 @@ class Store:
         Reservation
             Release it once the volume is submitted (or its reading failed).
         """
-        hdr = fio.read_header(path, name=name, fmt=fmt, shape=shape, dtype=dtype, byteorder=byteorder, array=array,
-                              max_voxels=self.settings.max_voxels)
+        hdr = fio.read_header(
+            path,
+            name=name,
+            fmt=fmt,
+            shape=shape,
+            dtype=dtype,
+            byteorder=byteorder,
+            array=array,
+            max_voxels=self.settings.max_voxels,
+        )
         if hdr is not None:
             self.check_voxels(hdr["shape"], hdr["voxels"])
             need = volume_need(hdr["shape"], hdr["dtype"], quality=quality, shading=shading)
@@ -632,8 +662,10 @@ class Store:
         what = f"reading {display_name(name)}"
         token = self.memory.reserve(nbytes, what, timeout=self.settings.memory_wait_seconds)
         if token is None:
-            raise Busy(f"reading this upload needs {gb(nbytes)} of the memory budget ({gb(self.memory.total)}), "
-                       "which other uploads and preparations hold; try again shortly")
+            raise Busy(
+                f"reading this upload needs {gb(nbytes)} of the memory budget ({gb(self.memory.total)}), "
+                "which other uploads and preparations hold; try again shortly"
+            )
         return Reservation(self.memory, token, nbytes)
 
     def _position(self, rec: Record) -> int | None:
@@ -726,8 +758,9 @@ class Store:
             if rec._deleted or (job.kind == "shading" and rec.status != "ready"):
                 return
             part = job.need.parts["plain" if job.kind == "plain" else "full"]
-            token = self.memory.reserve(part["peak_bytes"], f"preparing {rec.id} ({job.kind})",
-                                        cancelled=lambda: rec._deleted or self._closed)
+            token = self.memory.reserve(
+                part["peak_bytes"], f"preparing {rec.id} ({job.kind})", cancelled=lambda: rec._deleted or self._closed
+            )
             with self._lock:
                 if job in self._waiting:
                     self._waiting.remove(job)
@@ -767,8 +800,16 @@ class Store:
             def progress(frac, name):
                 rec._done, rec.stage = frac, name
 
-            spec = fvr.prepare(volume, quality=rec.quality, shading=shading, spacing=tuple(rec.spacing),
-                               progress=progress, out=stage, units=rec.units, bone=rec.bone)
+            spec = fvr.prepare(
+                volume,
+                quality=rec.quality,
+                shading=shading,
+                spacing=tuple(rec.spacing),
+                progress=progress,
+                out=stage,
+                units=rec.units,
+                bone=rec.bone,
+            )
             dt = time.monotonic() - rec._t0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * passes)
             del spec, volume
@@ -790,8 +831,13 @@ class Store:
                 self._enqueue(_Job(rec, "shading", job.source, job.need, job.parked))
             installed = self._install(rec, stage, ready)
             if installed:
-                log.info("prepared %s %s in %.2f s%s", rec.id, rec.shape, dt,
-                         " (plain; the gradient part follows)" if follows else "")
+                log.info(
+                    "prepared %s %s in %.2f s%s",
+                    rec.id,
+                    rec.shape,
+                    dt,
+                    " (plain; the gradient part follows)" if follows else "",
+                )
             return follows  # the next part owns the parked volume (and skips a volume gone)
         except BaseException as exc:
             msg = self._failure(rec, exc)
@@ -814,8 +860,16 @@ class Store:
             def progress(frac, name):
                 rec._sdone = frac
 
-            spec = fvr.prepare(volume, quality=rec.quality, shading=True, spacing=tuple(rec.spacing),
-                               progress=progress, out=stage, units=rec.units, bone=rec.bone)
+            spec = fvr.prepare(
+                volume,
+                quality=rec.quality,
+                shading=True,
+                spacing=tuple(rec.spacing),
+                progress=progress,
+                out=stage,
+                units=rec.units,
+                bone=rec.bone,
+            )
             dt = time.monotonic() - rec._st0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * 2)
             del spec, volume
@@ -880,8 +934,11 @@ class Store:
     def _failure(rec: Record, exc: BaseException) -> str | None:
         """The message a failed preparation leaves in its record (None: not ours to catch)."""
         if isinstance(exc, MemoryError):
-            return f"out of memory while preparing the spectrum ({exc})" if str(exc) else \
-                "out of memory while preparing the spectrum"
+            return (
+                f"out of memory while preparing the spectrum ({exc})"
+                if str(exc)
+                else "out of memory while preparing the spectrum"
+            )
         if isinstance(exc, fvr.SpectrumFileError):
             return f"the spectrum did not read back intact ({exc})"
         if isinstance(exc, OSError):
@@ -913,17 +970,23 @@ class Store:
         rec = self.require(vid)
         if rec.status == "preparing":
             pos = self._position(rec)
-            raise NotReady(f"volume {vid} is still preparing (progress {rec.public()['progress']:.2f}"
-                           + (f"; number {pos} in the queue" if pos else "") + ")")
+            raise NotReady(
+                f"volume {vid} is still preparing (progress {rec.public()['progress']:.2f}"
+                + (f"; number {pos} in the queue" if pos else "")
+                + ")"
+            )
         if rec.status == "failed":
             raise Failed(f"volume {vid} failed to prepare: {rec.error}")
         if lit and rec.shading and not rec.parts.get("shading", True):
             if rec.shading_error is not None:
-                raise Failed(f"lit views need the shading spectrum of volume {vid}, which is missing: "
-                             f"{rec.shading_error}")
+                raise Failed(
+                    f"lit views need the shading spectrum of volume {vid}, which is missing: {rec.shading_error}"
+                )
             pct = round(100 * rec.public()["shading_progress"])
-            raise NotReady(f"the shading spectrum is still being prepared ({pct} %): lit views (lights) of "
-                           f"volume {vid} answer once it is ready; views without lights render now")
+            raise NotReady(
+                f"the shading spectrum is still being prepared ({pct} %): lit views (lights) of "
+                f"volume {vid} answer once it is ready; views without lights render now"
+            )
         spec = self.spectra.get(vid)
         if spec is not None:
             return rec, spec

@@ -1,6 +1,7 @@
 """Uploads streamed to disk: a multipart field ``file`` (or a raw body) goes to a temporary file
 in the data directory, hashed and counted as it arrives, and is refused (413) the moment it
 passes the size limit, so a large upload never sits in memory."""
+
 from __future__ import annotations
 
 import hashlib
@@ -92,8 +93,9 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
         except OSError:
             free = None
         if free is not None and int(clen) > free:
-            raise HTTPException(507, f"the upload of {int(clen):,} bytes does not fit the data directory's "
-                                     f"{free:,} free bytes")
+            raise HTTPException(
+                507, f"the upload of {int(clen):,} bytes does not fit the data directory's {free:,} free bytes"
+            )
     ctype = request.headers.get("content-type", "")
     mime, params = parse_options_header(ctype)
     sink = UploadSink(tmp_dir, limit)
@@ -102,8 +104,16 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
             boundary = params.get(b"boundary")
             if not boundary or len(boundary) > 200:
                 raise HTTPException(400, "multipart upload without a valid boundary")
-            state = {"headers": {}, "field": b"", "value": b"", "name": None, "filename": None,
-                     "in_file": False, "found": False, "other": 0}
+            state = {
+                "headers": {},
+                "field": b"",
+                "value": b"",
+                "name": None,
+                "filename": None,
+                "in_file": False,
+                "found": False,
+                "other": 0,
+            }
 
             def on_part_begin():
                 state["headers"] = {}
@@ -138,11 +148,17 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
                     if state["other"] > 1 << 16:
                         raise HTTPException(413, "form fields other than 'file' are limited to 64 KiB")
 
-            parser = MultipartParser(boundary, {
-                "on_part_begin": on_part_begin, "on_header_field": on_header_field,
-                "on_header_value": on_header_value, "on_header_end": on_header_end,
-                "on_headers_finished": on_headers_finished, "on_part_data": on_part_data,
-            })
+            parser = MultipartParser(
+                boundary,
+                {
+                    "on_part_begin": on_part_begin,
+                    "on_header_field": on_header_field,
+                    "on_header_value": on_header_value,
+                    "on_header_end": on_header_end,
+                    "on_headers_finished": on_headers_finished,
+                    "on_part_data": on_part_data,
+                },
+            )
             async for chunk in request.stream():
                 try:
                     parser.write(chunk)
@@ -162,8 +178,11 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
                 sink.write(chunk)
             filename = request.query_params.get("filename")
         else:
-            raise HTTPException(415, "send the volume as multipart/form-data (field 'file') or "
-                                     f"application/octet-stream, not {mime.decode('latin-1')[:60]!r}")
+            raise HTTPException(
+                415,
+                "send the volume as multipart/form-data (field 'file') or "
+                f"application/octet-stream, not {mime.decode('latin-1')[:60]!r}",
+            )
         sink.close()
         if sink.size == 0:
             raise HTTPException(400, "the uploaded file is empty")

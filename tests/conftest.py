@@ -1,5 +1,6 @@
 """Fixtures shared by the whole suite.  Helpers live in :mod:`fvr_numba.testing` (no test module
 imports another); the one live-server fixture factory is here."""
+
 import httpx
 import pytest
 

@@ -1,6 +1,7 @@
 """Batches: render_many in threads (bit for bit the loop of render, into numpy or zarr), and
 fvr_numba.batch on a 2-worker Dask LocalCluster: same images, a killed worker, an interrupted
 batch resumed chunk by chunk, and bad input refused before any work; the ``fvr batch`` CLI."""
+
 import functools
 import os
 import subprocess
@@ -41,8 +42,16 @@ def R():
 
 
 # ---------------------------------------------------------------------------- render_many
-@pytest.mark.parametrize("kw", [dict(), dict(drr=True, mu_water=0.03, clip=True), dict(ambient=0.2, lights=fvr.Light()),
-                                dict(preview=True, depth_cue=0.4, depth_cue_mode="sine")], ids=["plain", "drr", "lit", "preview"])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),
+        dict(drr=True, mu_water=0.03, clip=True),
+        dict(ambient=0.2, lights=fvr.Light()),
+        dict(preview=True, depth_cue=0.4, depth_cue_mode="sine"),
+    ],
+    ids=["plain", "drr", "lit", "preview"],
+)
 def test_render_many_threads_bit_for_bit(spec, R, kw):
     views = fvr.View.from_matrix(R[:12])
     ref = np.stack([fvr.render(spec, v, SIZE, **kw) for v in views])
@@ -132,8 +141,9 @@ def test_render_many_threads_on_workqueue_layer():
 def client():
     import logging
 
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                       silence_logs=logging.CRITICAL)
+    cluster = distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.CRITICAL
+    )
     c = distributed.Client(cluster)
     yield c
     c.close()
@@ -194,8 +204,12 @@ def test_dask_batch_bad_input_before_any_work(client, spec_path, R, tmp_path):
     bad[7] = np.diag([1.0, 1.0, -1.0])
     nan = R.copy()
     nan[3, 1, 1] = np.nan
-    for poses_, msg in [(bad, r"poses\[7\].*reflection"), (nan, r"poses\[3\].*NaN"), (R[:, :2], r"\(N, 3, 3\)"),
-                        (np.zeros((5, 4)), r"\(N, 3\)")]:
+    for poses_, msg in [
+        (bad, r"poses\[7\].*reflection"),
+        (nan, r"poses\[3\].*NaN"),
+        (R[:, :2], r"\(N, 3, 3\)"),
+        (np.zeros((5, 4)), r"\(N, 3\)"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             batch.render(spec_path, poses_, out, client=client, size=SIZE, progress=False)
     with pytest.raises(ValueError, match="depth_cue"):
@@ -234,16 +248,42 @@ def test_cli_batch(client, ct, tmp_path, capsys):
     np.save(tmp_path / "ct.npy", ct.astype(np.float32))
     out = tmp_path / "orbit.zarr"
     addr = client.scheduler.address
-    argv = ["batch", str(tmp_path / "ct.npy"), "--orbit", "10", "-o", str(out), "--size", "24", "--scheduler", addr,
-            "--chunk", "4", "--drr", "--kev", "80", "--png-dir", str(tmp_path / "png"), "--gif", str(tmp_path / "t.gif"),
-            "--quality", "fast"]
+    argv = [
+        "batch",
+        str(tmp_path / "ct.npy"),
+        "--orbit",
+        "10",
+        "-o",
+        str(out),
+        "--size",
+        "24",
+        "--scheduler",
+        addr,
+        "--chunk",
+        "4",
+        "--drr",
+        "--kev",
+        "80",
+        "--png-dir",
+        str(tmp_path / "png"),
+        "--gif",
+        str(tmp_path / "t.gif"),
+        "--quality",
+        "fast",
+    ]
     assert cli.main(argv) == 0
     err = capsys.readouterr().err
     assert "prepared" in err and "3 chunks rendered" in err
     spec = fvr.Spectrum.load(tmp_path / "orbit.fvr")
     assert spec.info["units"] == "hu"
-    ref = fvr.render_many(spec, poses.orbit(10), 24, drr=True, mu_water=fvr.drr.mu_water_at(80),
-                          pixel_size=min(spec.spacing) * fvr.default_size(spec.shape)[0] / 24)
+    ref = fvr.render_many(
+        spec,
+        poses.orbit(10),
+        24,
+        drr=True,
+        mu_water=fvr.drr.mu_water_at(80),
+        pixel_size=min(spec.spacing) * fvr.default_size(spec.shape)[0] / 24,
+    )
     assert np.array_equal(zarr.open_array(str(out), mode="r")[:], ref)
     assert len(list((tmp_path / "png").glob("view_*.png"))) == 10 and (tmp_path / "t.gif").read_bytes()[:3] == b"GIF"
     assert cli.main(argv) == 0  # again: nothing to do, the spectrum reused
@@ -251,19 +291,67 @@ def test_cli_batch(client, ct, tmp_path, capsys):
     assert "reusing" in err and "0 chunks rendered, 3 already there" in err
     # a spectrum as the source, poses from a CSV file
     (tmp_path / "p.csv").write_text("azimuth,elevation,roll\n0,0,0\n90,0,0\n")
-    assert cli.main(["batch", str(tmp_path / "orbit.fvr"), "--poses", str(tmp_path / "p.csv"), "-o",
-                     str(tmp_path / "two.zarr"), "--size", "16", "--scheduler", addr, "-q"]) == 0
+    assert (
+        cli.main(
+            [
+                "batch",
+                str(tmp_path / "orbit.fvr"),
+                "--poses",
+                str(tmp_path / "p.csv"),
+                "-o",
+                str(tmp_path / "two.zarr"),
+                "--size",
+                "16",
+                "--scheduler",
+                addr,
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert zarr.open_array(str(tmp_path / "two.zarr"), mode="r").shape == (2, 16, 16)
     # bad input is a clean error (exit 2), nothing written
     (tmp_path / "bad.csv").write_text("azimuth,elevation,roll\n0,nan,0\n")
-    assert cli.main(["batch", str(tmp_path / "orbit.fvr"), "--poses", str(tmp_path / "bad.csv"), "-o",
-                     str(tmp_path / "bad.zarr"), "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert (
+        cli.main(
+            [
+                "batch",
+                str(tmp_path / "orbit.fvr"),
+                "--poses",
+                str(tmp_path / "bad.csv"),
+                "-o",
+                str(tmp_path / "bad.zarr"),
+                "--scheduler",
+                "tcp://127.0.0.1:9",
+            ]
+        )
+        == 2
+    )
     assert "line 2" in capsys.readouterr().err and not (tmp_path / "bad.zarr").exists()
-    assert cli.main(["batch", str(tmp_path / "orbit.fvr"), "--random", "3", "-o", str(tmp_path / "u.zarr"),
-                     "--scheduler", "tcp://127.0.0.1:9", "--timeout", "1"]) == 2
+    assert (
+        cli.main(
+            [
+                "batch",
+                str(tmp_path / "orbit.fvr"),
+                "--random",
+                "3",
+                "-o",
+                str(tmp_path / "u.zarr"),
+                "--scheduler",
+                "tcp://127.0.0.1:9",
+                "--timeout",
+                "1",
+            ]
+        )
+        == 2
+    )
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err and not (tmp_path / "u.zarr").exists()
-    assert cli.main(["batch", str(tmp_path / "orbit.fvr"), "--orbit", "3", "-o", str(tmp_path / "m.zarr"),
-                     "--mu-water", "0.02"]) == 2
+    assert (
+        cli.main(
+            ["batch", str(tmp_path / "orbit.fvr"), "--orbit", "3", "-o", str(tmp_path / "m.zarr"), "--mu-water", "0.02"]
+        )
+        == 2
+    )
     assert "--mu-water and --kev need --drr" in capsys.readouterr().err
 
 
@@ -272,11 +360,32 @@ def test_cli_batch_local_workers(ct, tmp_path, capsys):
     from fvr_numba import cli
 
     np.save(tmp_path / "ct.npy", ct.astype(np.float32))
-    assert cli.main(["batch", str(tmp_path / "ct.npy"), "--random", "6", "-o", str(tmp_path / "v.zarr"), "--size", "16",
-                     "--workers", "2", "--chunk", "2", "--quality", "fast"]) == 0
+    assert (
+        cli.main(
+            [
+                "batch",
+                str(tmp_path / "ct.npy"),
+                "--random",
+                "6",
+                "-o",
+                str(tmp_path / "v.zarr"),
+                "--size",
+                "16",
+                "--workers",
+                "2",
+                "--chunk",
+                "2",
+                "--quality",
+                "fast",
+            ]
+        )
+        == 0
+    )
     assert "3 chunks rendered" in capsys.readouterr().err
     arr, P, done = batch.open_views(tmp_path / "v.zarr")
     spec = fvr.Spectrum.load(tmp_path / "v.fvr")
     assert done == {0, 1, 2} and np.array_equal(P, poses.random_rotations(6, seed=0))
-    ref = fvr.render_many(spec, P, 16, pixel_size=min(spec.spacing) * fvr.default_size(spec.shape, 1.0, spec.spacing)[0] / 16)
+    ref = fvr.render_many(
+        spec, P, 16, pixel_size=min(spec.spacing) * fvr.default_size(spec.shape, 1.0, spec.spacing)[0] / 16
+    )
     assert np.array_equal(arr[:], ref)

@@ -1,6 +1,7 @@
 """Smoke test of ``python -m bench.batch --quick`` (a 24^3 phantom, two tiny Dask clusters): it
 runs end to end and writes its JSON and Markdown with sane numbers.  The full benchmark never
 runs here (see bench/README.md)."""
+
 import json
 
 import numpy as np

@@ -1,5 +1,6 @@
 """Smoke test of ``python -m bench.big --quick`` (tiny CThead-like volumes, fresh processes):
 it runs end to end, writes its JSON and Markdown, and its numbers are real."""
+
 import json
 
 import numpy as np

@@ -1,6 +1,7 @@
 """Smoke tests of the benchmark suite: each benchmark's ``--quick`` mode (tiny synthetic
 volumes) runs end to end and writes its JSON and Markdown with the expected keys and sane
 values.  The full benchmarks never run here (``python -m bench.<name>``, see bench/README.md)."""
+
 import json
 
 import numpy as np
@@ -33,8 +34,17 @@ def test_common_helpers():
 def test_core_quick(tmp_path):
     core.main(["--quick", "--out", str(tmp_path)])
     r = _load(tmp_path, "core")
-    for k in ("machine", "command", "prepare", "render", "bytes_per_voxel", "float16_vs_float32_db",
-              "error_db_vs_reference", "cues", "checks"):
+    for k in (
+        "machine",
+        "command",
+        "prepare",
+        "render",
+        "bytes_per_voxel",
+        "float16_vs_float32_db",
+        "error_db_vs_reference",
+        "cues",
+        "checks",
+    ):
         assert k in r
     assert r["machine"]["commit"] and r["command"].endswith("--quick")
     assert r["render"]["ms_median"] > 0 and r["render"]["fft_ms_median"] > 0
@@ -63,8 +73,13 @@ def test_peers_quick(tmp_path):
     peers.main(["--quick", "--out", str(tmp_path)])
     r = _load(tmp_path, "peers")
     names = {row["method"] for row in r["rows"]}
-    assert {"fvr-numba fast", "fvr-numba balanced", "fvr-numba high", "fvr.render_spatial",
-            "scipy affine_transform (order 1) + sum"} <= names
+    assert {
+        "fvr-numba fast",
+        "fvr-numba balanced",
+        "fvr-numba high",
+        "fvr.render_spatial",
+        "scipy affine_transform (order 1) + sum",
+    } <= names
     for row in r["rows"]:
         assert row["ms"] > 0 and row["held_MB"] > 0
         assert row["err_db"] is None or _finite(row["err_db"])
@@ -84,8 +99,18 @@ def test_table1_quick(tmp_path):
     assert len(r["rows"]) == 6  # phantom own size and 2^k cube, x fast, balanced, fast at -20 dB
     assert {row["version"] for row in r["rows"]} == {"own", "2^k cube"}
     for row in r["rows"]:
-        for k in ("samples", "taps_non_adaptive", "taps_adaptive", "taps_ratio", "ms_freq_512", "ms_freq_own",
-                  "ms_spatial_512", "ms_spatial_own", "db_adaptive_vs_non", "db_adaptive_vs_ref"):
+        for k in (
+            "samples",
+            "taps_non_adaptive",
+            "taps_adaptive",
+            "taps_ratio",
+            "ms_freq_512",
+            "ms_freq_own",
+            "ms_spatial_512",
+            "ms_spatial_own",
+            "db_adaptive_vs_non",
+            "db_adaptive_vs_ref",
+        ):
             assert _finite(row[k]), k
         assert 0 < row["taps_ratio"] <= 1
         assert row["taps_non_adaptive"] >= row["samples"]

@@ -4,6 +4,7 @@ It loads the page, uploads a volume through the file picker, drags, and checks t
 changed and the angles moved; it saves screenshots (to ``FVR_SCREENSHOT_DIR`` when set, e.g.
 ``docs/``, else to the test's temporary folder).
 """
+
 import io
 import time
 from pathlib import Path
@@ -72,8 +73,11 @@ def test_upload_drag_and_controls(page, server, tmp_path):
         time.sleep(0.03)
     wait_for(lambda: frames(page) > n0, 30, "a preview frame while dragging")
     page.mouse.up()
-    wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0" and frames(page) > n0 + 1, 30,
-          "the full frame on release")
+    wait_for(
+        lambda: page.locator("#frame").get_attribute("data-preview") == "0" and frames(page) > n0 + 1,
+        30,
+        "the full frame on release",
+    )
     time.sleep(0.3)
     after = page.locator("#viewport").screenshot()
     a1 = _angles(page)
@@ -157,8 +161,11 @@ def test_upload_raw_slice_archive_asks_for_its_layout(page, server, tmp_path):
     wait_for(lambda: "is one image" in page.locator("#up-status").inner_text(), 60, "the atlas question")
     page.fill("#raw-shape", "20,24,24")
     page.set_input_files("#file", str(a))
-    wait_for(lambda: "atlas.png · 20×24×24 uint16" in page.locator("#vol-title").inner_text(), 120,
-             "the atlas to be prepared and shown")
+    wait_for(
+        lambda: "atlas.png · 20×24×24 uint16" in page.locator("#vol-title").inner_text(),
+        120,
+        "the atlas to be prepared and shown",
+    )
     # the first attempts' 400s are the expected problems (the browser logs every failed request)
     assert [m for m in page.problems if "status of 400" not in m] == [], page.problems
     assert sum("status of 400" in m for m in page.problems) == 2, page.problems

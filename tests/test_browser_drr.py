@@ -1,6 +1,7 @@
 """The page's DRR mode in headless Chromium: a CT in Hounsfield units uploaded with "CT numbers
 (HU)" checked can be shown as a physical radiograph (I/I0 at a beam energy), a volume without
 CT numbers cannot; every new control has a name."""
+
 import io
 import time
 
@@ -27,7 +28,7 @@ def head_ct():
     shape = (48, 56, 52)
     v = phantoms.ct_box(shape, seed=3)
     z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in shape], indexing="ij")
-    v[((x - 0.2) ** 2 + (y + 0.35) ** 2 + (z - 0.1) ** 2) < 0.12 ** 2] = -1000.0  # a sinus
+    v[((x - 0.2) ** 2 + (y + 0.35) ** 2 + (z - 0.1) ** 2) < 0.12**2] = -1000.0  # a sinus
     v[(np.hypot(x + 0.05, y - 0.3) < 0.07) & (np.abs(z) < 0.55)] = 1500.0  # a rod of bone
     v[((x + 0.15) / 0.2) ** 2 + (y / 0.1) ** 2 + (z / 0.25) ** 2 < 1] = 0.0  # a ventricle
     return v.astype(np.int16)
@@ -98,8 +99,14 @@ def test_drr_mode(server, tmp_path):
         np.save(plain, (head_ct() + 1000).astype(np.uint16))
         pg.locator("#up-hu").uncheck()
         pg.set_input_files("#file", str(plain))
-        wait_for(lambda: "plain.npy" in pg.locator("#vol-title").inner_text()
-                 and "Ready" in pg.locator("#up-status").inner_text(), 120, "the plain volume")
+        wait_for(
+            lambda: (
+                "plain.npy" in pg.locator("#vol-title").inner_text()
+                and "Ready" in pg.locator("#up-status").inner_text()
+            ),
+            120,
+            "the plain volume",
+        )
         assert pg.locator("#drr").is_disabled() and not pg.locator("#drr").is_checked()
         assert "CT numbers" in pg.locator("#drr-note").inner_text()
         assert pg.locator("#mode-badge").inner_text().lower() == "line integral"

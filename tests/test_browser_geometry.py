@@ -3,6 +3,7 @@ and the CThead (../shared/data, 1 x 1 x 2 mm voxels) uploaded as a .nrrd, shown 
 with its physical proportions.  Screenshots go to ``FVR_SCREENSHOT_DIR`` when set (``docs/``
 for the README), else to the test's temporary folder.
 """
+
 import io
 import math
 import os
@@ -62,16 +63,19 @@ def _geom(pg):
 def _scalebar(pg):
     sb = pg.locator("#scalebar")
     assert sb.is_visible(), "the scale bar is not shown"
-    return {"mm": float(sb.get_attribute("data-mm")), "px": float(sb.get_attribute("data-px")),
-            "mm_per_px": float(sb.get_attribute("data-mm-per-px")),
-            "label": pg.locator("#scalebar-label").inner_text(),
-            "width": pg.locator("#scalebar-bar").bounding_box()["width"]}
+    return {
+        "mm": float(sb.get_attribute("data-mm")),
+        "px": float(sb.get_attribute("data-px")),
+        "mm_per_px": float(sb.get_attribute("data-mm-per-px")),
+        "label": pg.locator("#scalebar-label").inner_text(),
+        "width": pg.locator("#scalebar-bar").bounding_box()["width"],
+    }
 
 
 def _check_scalebar(pg, diag_mm):
     sb = _scalebar(pg)
     k = math.floor(math.log10(sb["mm"]))
-    assert round(sb["mm"] / 10 ** k, 6) in (1, 2, 5, 10), sb  # a round length
+    assert round(sb["mm"] / 10**k, 6) in (1, 2, 5, 10), sb  # a round length
     assert 40 <= sb["px"] <= 260 and abs(sb["width"] - sb["px"]) <= 1.5, sb
     assert sb["label"].replace(" ", "") in (f"{sb['mm']:g}mm", f"{sb['mm'] / 10:g}cm", f"{sb['mm'] * 1000:g}µm"), sb
     # mm per screen pixel from the server's X-FVR-Pixel-Size is the diagonal over (zoom x frame width)
@@ -90,9 +94,12 @@ def _diag(rec):
 
 
 def _pointer(pg, kind, pid, x, y):
-    pg.evaluate("""([kind, pid, x, y]) => document.getElementById('viewport').dispatchEvent(new PointerEvent(kind,
+    pg.evaluate(
+        """([kind, pid, x, y]) => document.getElementById('viewport').dispatchEvent(new PointerEvent(kind,
         {pointerId: pid, pointerType: 'touch', isPrimary: pid === 1, clientX: x, clientY: y, bubbles: true,
-         cancelable: true, buttons: kind === 'pointerup' ? 0 : 1}))""", [kind, pid, x, y])
+         cancelable: true, buttons: kind === 'pointerup' ? 0 : 1}))""",
+        [kind, pid, x, y],
+    )
 
 
 def test_wheel_pinch_pan_and_scale_bar_on_the_demo(page, server):
@@ -174,8 +181,10 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
         body = b"".join(t.extractfile(f"CThead/CThead.{i}").read() for i in range(1, 114))
     assert len(body) == 113 * 256 * 256 * 2
     nrrd = tmp_path / "cthead.nrrd"
-    nrrd.write_bytes(b"NRRD0004\ntype: ushort\ndimension: 3\nsizes: 256 256 113\nendian: big\nencoding: raw\n"
-                     b"spacings: 1 1 2\n\n" + body)
+    nrrd.write_bytes(
+        b"NRRD0004\ntype: ushort\ndimension: 3\nsizes: 256 256 113\nendian: big\nencoding: raw\n"
+        b"spacings: 1 1 2\n\n" + body
+    )
 
     page.locator("#up-shading").uncheck()  # shading doubles the preparation: not needed here
     page.set_input_files("#file", str(nrrd))
@@ -195,8 +204,10 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     _check_scalebar(page, diag)
 
     # proportions: the head is about 226 mm tall (113 slices x 2 mm) and ~150 mm wide from the front
-    r = httpx.get(server.url + f"/api/volumes/{vid}/view.png",
-                  params={"azimuth": az, "elevation": el, "roll": roll, "size": 320, "pixel_size": 1.0})
+    r = httpx.get(
+        server.url + f"/api/volumes/{vid}/view.png",
+        params={"azimuth": az, "elevation": el, "roll": roll, "size": 320, "pixel_size": 1.0},
+    )
     img = np.asarray(Image.open(io.BytesIO(r.content)), dtype=float)
     mask = img > 0.25 * img.max()
     rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
@@ -204,7 +215,7 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     assert 200 <= height <= 232, (height, width)  # squashed (voxel units) it would be ~113
     assert 1.2 < height / width < 1.8, (height, width)
     # upright: the skull's top (slice 1) is at the top of the image, the neck at the bottom
-    top, bottom = mask[rows[0]:rows[0] + 20].sum(), mask[rows[-1] - 20:rows[-1]].sum()
+    top, bottom = mask[rows[0] : rows[0] + 20].sum(), mask[rows[-1] - 20 : rows[-1]].sum()
     assert top < bottom * 1.5  # a rounded crown above, the neck cut flat below
 
     # zoom in a little with the wheel and pan: the picture changes, the scale bar follows

@@ -5,9 +5,8 @@ server, a ruler measurement of a known distance, the turntable download, the hel
 an accessibility check of every control.  Screenshots go to ``FVR_SCREENSHOT_DIR`` when set,
 else to the test's temporary folder.
 """
+
 import io
-import json
-import math
 import time
 
 import httpx
@@ -73,16 +72,29 @@ def _centre(pg, sel="#frame"):
 # ---------------------------------------------------------------------------- letters
 def test_letters_on_a_dicom_series(page, server, tmp_path):
     pytest.importorskip("pydicom")
+    from scipy.ndimage import gaussian_filter
+
     from fvr_numba.testing.containers import chiral_object
     from fvr_numba.testing.dicom import dicom_slice, zip_series
-
-    from scipy.ndimage import gaussian_filter
 
     # LPS: a block at the patient's Left, a rod towards the Head, a bump at the back (smoothed, so
     # the band-limited picture does not ring)
     v = np.round(gaussian_filter(np.pad(chiral_object(), 3).astype(float), 1.0)).astype(np.int16)
-    members = [(f"ct/{k}.dcm", dicom_slice(k, shape=v[k].shape, iop=(1, 0, 0, 0, 1, 0), dz=2.0, pixel_spacing=(1.0, 1.0),
-                                           pixels=v[k], intercept=0.0)) for k in range(len(v))]
+    members = [
+        (
+            f"ct/{k}.dcm",
+            dicom_slice(
+                k,
+                shape=v[k].shape,
+                iop=(1, 0, 0, 0, 1, 0),
+                dz=2.0,
+                pixel_spacing=(1.0, 1.0),
+                pixels=v[k],
+                intercept=0.0,
+            ),
+        )
+        for k in range(len(v))
+    ]
     p = tmp_path / "series.zip"
     p.write_bytes(zip_series(members))
     page.locator("#up-shading").uncheck()
@@ -107,8 +119,10 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     assert _edges(page) == {"left": "R", "right": "L", "top": "H", "bottom": "F"}
     assert img.get_attribute("data-server-orientation") == "L\\F"
     # the anatomy is where the letters say: the Left block on the right, the Head rod at the top
-    r = httpx.get(server.url + f"/api/volumes/{vid}/view.npy",
-                  params=dict(zip(("azimuth", "elevation", "roll"), _angles(page)), size=64))
+    r = httpx.get(
+        server.url + f"/api/volumes/{vid}/view.npy",
+        params=dict(zip(("azimuth", "elevation", "roll"), _angles(page)), size=64),
+    )
     a = np.load(io.BytesIO(r.content))
     assert a[:, 40:].sum() > 1.5 * a[:, :24].sum()  # right half brighter (the block)
     assert a[:24].sum() > 1.2 * a[40:].sum()  # top brighter (the rod)
@@ -129,8 +143,13 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     for i in range(1, 16):
         page.mouse.move(cx + 9 * i, cy + 4 * i)
         time.sleep(0.05)
-        seen.add((img.get_attribute("data-preview"), img.get_attribute("data-orientation"),
-                  img.get_attribute("data-server-orientation")))
+        seen.add(
+            (
+                img.get_attribute("data-preview"),
+                img.get_attribute("data-orientation"),
+                img.get_attribute("data-server-orientation"),
+            )
+        )
     page.mouse.up()
     _full_frame_after(page, frames(page), "the full frame after the drag")
     assert any(s[0] == "1" for s in seen), "no preview frame while dragging"
@@ -191,7 +210,7 @@ def test_ruler_measures_a_known_distance(page, server, tmp_path):
     z, y, x = np.meshgrid(np.arange(24), np.arange(40), np.arange(80), indexing="ij")
     v = np.where((z > 3) & (z < 20) & (y > 7) & (y < 32) & (x > 7) & (x < 72), 20.0, 0.0)
     for xc in (14.5, 64.5):  # (64.5 - 14.5) * 0.8 = 40 mm apart, smooth blobs (no ringing)
-        v += 4000.0 * np.exp(-(((z - 11.5) * 2) ** 2 + ((y - 19.5) * 1.5) ** 2 + ((x - xc) * 0.8) ** 2) / (2 * 2.5 ** 2))
+        v += 4000.0 * np.exp(-(((z - 11.5) * 2) ** 2 + ((y - 19.5) * 1.5) ** 2 + ((x - xc) * 0.8) ** 2) / (2 * 2.5**2))
     v = v.astype(np.float32)
     path = tmp_path / "markers.npy"
     np.save(path, v)
@@ -285,8 +304,23 @@ def test_turntable_download(page, server):
 
 
 # ---------------------------------------------------------------------------- help and accessibility
-INTERACTIVE = {"button", "checkbox", "slider", "combobox", "textbox", "spinbutton", "link", "radio", "switch",
-               "menuitem", "tab", "listbox", "option", "searchbox", "application"}
+INTERACTIVE = {
+    "button",
+    "checkbox",
+    "slider",
+    "combobox",
+    "textbox",
+    "spinbutton",
+    "link",
+    "radio",
+    "switch",
+    "menuitem",
+    "tab",
+    "listbox",
+    "option",
+    "searchbox",
+    "application",
+}
 
 
 def test_help_overlay_and_every_control_labelled(page, server, tmp_path):
@@ -298,8 +332,24 @@ def test_help_overlay_and_every_control_labelled(page, server, tmp_path):
     page.keyboard.press("?")
     assert help_.is_visible() and page.locator("#help-btn").get_attribute("aria-expanded") == "true"
     text = help_.inner_text()
-    for needle in ("drag", "shift-drag", "ctrl/⌘-drag", "wheel", "double-click", "alt-drag", "two fingers", "pinch",
-                   "PageUp", "← →", "↑ ↓", "+ −", "m", "Esc", "?", "Tab"):
+    for needle in (
+        "drag",
+        "shift-drag",
+        "ctrl/⌘-drag",
+        "wheel",
+        "double-click",
+        "alt-drag",
+        "two fingers",
+        "pinch",
+        "PageUp",
+        "← →",
+        "↑ ↓",
+        "+ −",
+        "m",
+        "Esc",
+        "?",
+        "Tab",
+    ):
         assert needle in text, needle
     assert page.evaluate("document.activeElement.id") == "help-close"
     page.screenshot(path=str(shot_dir(tmp_path) / "screenshot_help.png"))
@@ -313,9 +363,13 @@ def test_help_overlay_and_every_control_labelled(page, server, tmp_path):
     # Chromium's accessibility tree: every control has a name
     cdp = page.context.new_cdp_session(page)
     nodes = cdp.send("Accessibility.getFullAXTree")["nodes"]
-    unlabeled = [(n["role"]["value"], n.get("backendDOMNodeId")) for n in nodes
-                 if not n.get("ignored") and n.get("role", {}).get("value") in INTERACTIVE
-                 and not (n.get("name", {}).get("value") or "").strip()]
+    unlabeled = [
+        (n["role"]["value"], n.get("backendDOMNodeId"))
+        for n in nodes
+        if not n.get("ignored")
+        and n.get("role", {}).get("value") in INTERACTIVE
+        and not (n.get("name", {}).get("value") or "").strip()
+    ]
     assert not unlabeled, unlabeled
     roles = {n["role"]["value"] for n in nodes if not n.get("ignored") and "role" in n}
     assert {"button", "slider", "checkbox", "combobox", "spinbutton", "application"} <= roles, roles
@@ -337,8 +391,10 @@ def test_help_overlay_and_every_control_labelled(page, server, tmp_path):
             reached.add(int(v))
         if len(reached) == len(ids):
             break
-    missing = page.evaluate("(ids) => ids.map((i) => document.querySelector(`[data-tabcheck='${i}']`)).map((el) => el.id || el.outerHTML.slice(0, 80))",
-                            sorted(set(ids) - reached))
+    missing = page.evaluate(
+        "(ids) => ids.map((i) => document.querySelector(`[data-tabcheck='${i}']`)).map((el) => el.id || el.outerHTML.slice(0, 80))",
+        sorted(set(ids) - reached),
+    )
     assert not missing, missing
     # the ruler toggles from the keyboard too
     page.locator("#viewport").focus()

@@ -1,4 +1,5 @@
 """The ``fvr`` command line, run as a user would (a subprocess)."""
+
 import json
 import subprocess
 import sys
@@ -11,8 +12,9 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def fvr(*args, check=True):
-    r = subprocess.run([sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True,
-                       timeout=240)
+    r = subprocess.run(
+        [sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True, timeout=240
+    )
     if check:
         assert r.returncode == 0, r.stderr
     return r
@@ -59,8 +61,22 @@ def test_render_grey_and_lit(volume, tmp_path):
     im = np.asarray(Image.open(out))
     assert im.shape == (64, 64) and im.max() > 200
     lit = tmp_path / "lit.png"
-    fvr("render", volume, "-o", lit, "--size", 48, "--light", "right:red", "--light", "top:33ff33",
-        "--ambient", "0.2", "--depth-cue", "0.3")
+    fvr(
+        "render",
+        volume,
+        "-o",
+        lit,
+        "--size",
+        48,
+        "--light",
+        "right:red",
+        "--light",
+        "top:33ff33",
+        "--ambient",
+        "0.2",
+        "--depth-cue",
+        "0.3",
+    )
     assert np.asarray(Image.open(lit)).shape == (48, 48, 3)
     xr = tmp_path / "x.jpg"
     fvr("render", volume, "-o", xr, "--size", 40, "--mode", "xray")
@@ -88,7 +104,9 @@ def test_turntable(volume, tmp_path):
 def test_raw_and_errors(volume, tmp_path):
     raw = tmp_path / "v.raw"
     raw.write_bytes(np.load(volume).astype(">u2").tobytes())
-    out = json.loads(fvr("info", raw, "--shape", "20,24,28", "--dtype", "uint16", "--byteorder", "big", "--json").stdout)
+    out = json.loads(
+        fvr("info", raw, "--shape", "20,24,28", "--dtype", "uint16", "--byteorder", "big", "--json").stdout
+    )
     assert out["max"] == 200.0
     bad = fvr("info", raw, "--shape", "20,24,29", check=False)
     assert bad.returncode == 2 and "needs exactly" in bad.stderr and "Traceback" not in bad.stderr
@@ -110,23 +128,67 @@ def test_render_drr(tmp_path, capsys):
     p = tmp_path / "ct.npy"
     np.save(p, ct)
     out = tmp_path / "drr.npy"
-    r = fvr("render", p, "--drr", "--kev", 80, "--bone", "300,2", "-o", out, "--size", 32, "--azimuth", 20,
-            "--spacing", "1.2,0.8,1", "--json")
+    r = fvr(
+        "render",
+        p,
+        "--drr",
+        "--kev",
+        80,
+        "--bone",
+        "300,2",
+        "-o",
+        out,
+        "--size",
+        32,
+        "--azimuth",
+        20,
+        "--spacing",
+        "1.2,0.8,1",
+        "--json",
+    )
     info = json.loads(r.stdout)
     assert "DRR" in r.stderr and info["units"] == "hu" and info["bone"] == [300.0, 2.0]
     assert info["mu_water"] == drr.mu_water_at(80)
     img = np.load(out)
     spec = fvr_numba.prepare(ct, units="hu", bone=(300, 2.0), spacing=(1.2, 0.8, 1.0))
-    want = fvr_numba.render(spec, fvr_numba.View(20, 0, 0), 32, pixel_size=info["pixel_size"], drr=True, mu_water=drr.mu_water_at(80))
+    want = fvr_numba.render(
+        spec, fvr_numba.View(20, 0, 0), 32, pixel_size=info["pixel_size"], drr=True, mu_water=drr.mu_water_at(80)
+    )
     assert img.dtype == np.float32 and np.array_equal(img, want) and img.max() <= 1.0 and img.min() > 0
     png = tmp_path / "drr.png"
-    assert cli.main(["render", str(p), "--drr", "--kev", "80", "--bone", "300,2", "-o", str(png), "--size", "32",
-                     "--azimuth", "20", "--spacing", "1.2,0.8,1"]) == 0
+    assert (
+        cli.main(
+            [
+                "render",
+                str(p),
+                "--drr",
+                "--kev",
+                "80",
+                "--bone",
+                "300,2",
+                "-o",
+                str(png),
+                "--size",
+                "32",
+                "--azimuth",
+                "20",
+                "--spacing",
+                "1.2,0.8,1",
+            ]
+        )
+        == 0
+    )
     assert np.array_equal(np.asarray(Image.open(png)), imaging.to_uint8(img, mode="drr")[0])
-    for argv, needle in ((["--mu-water", "0.02"], "need --drr"), (["--drr", "--kev", "80", "--mu-water", "0.02"], "not both"),
-                         (["--drr", "--units", "none"], "--units hu"), (["--bone", "200,2"], "--bone"),
-                         (["--drr", "--ambient", "0.2"], "ambient"), (["--drr", "--mode", "xray"], "--mode"),
-                         (["--drr", "--kev", "10"], "kev"), (["--drr", "--bone", "1,2,3"], "--bone")):
+    for argv, needle in (
+        (["--mu-water", "0.02"], "need --drr"),
+        (["--drr", "--kev", "80", "--mu-water", "0.02"], "not both"),
+        (["--drr", "--units", "none"], "--units hu"),
+        (["--bone", "200,2"], "--bone"),
+        (["--drr", "--ambient", "0.2"], "ambient"),
+        (["--drr", "--mode", "xray"], "--mode"),
+        (["--drr", "--kev", "10"], "kev"),
+        (["--drr", "--bone", "1,2,3"], "--bone"),
+    ):
         capsys.readouterr()
         assert cli.main(["render", str(p), "-o", str(tmp_path / "x.png"), *argv]) == 2, argv
         assert needle in capsys.readouterr().err, argv

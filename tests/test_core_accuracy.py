@@ -1,4 +1,5 @@
 """Accuracy of fvr.render against the exact band-limited projection (tests/reference.py)."""
+
 import numpy as np
 import pytest
 
@@ -58,18 +59,38 @@ def test_ct_box_with_air(quality):
 def test_background_edge_is_f_minus_b():
     vol = phantoms.ct_box((24, 26, 22))
     spec = fvr.prepare(vol, quality="balanced", background="edge")
-    assert abs(spec.background - np.median(np.concatenate([vol[0].ravel(), vol[-1].ravel(), vol[:, 0].ravel(), vol[:, -1].ravel(), vol[:, :, 0].ravel(), vol[:, :, -1].ravel()]))) < 1e-9
+    assert (
+        abs(
+            spec.background
+            - np.median(
+                np.concatenate(
+                    [
+                        vol[0].ravel(),
+                        vol[-1].ravel(),
+                        vol[:, 0].ravel(),
+                        vol[:, -1].ravel(),
+                        vol[:, :, 0].ravel(),
+                        vol[:, :, -1].ravel(),
+                    ]
+                )
+            )
+        )
+        < 1e-9
+    )
     assert _worst(vol, spec, OBLIQUE[:2]) <= BOUND["balanced"]
     spec2 = fvr.prepare(vol, quality="balanced", background=-1000)
     assert spec2.background == -1000.0
 
 
-@pytest.mark.parametrize("axis_view, axis, transform", [
-    (fvr.View(0, 0, 0), 0, lambda a: a),                 # looking down +z: rows y, cols x
-    (fvr.View(180, 0, 0), 0, lambda a: a[:, ::-1]),      # from behind: x flips
-    (fvr.View(90, 0, 0), 2, lambda a: a.T[:, ::-1]),     # looking along +x: U = -z, W = y
-    (fvr.View(0, -90, 0), 1, lambda a: a[::-1, :].copy()),  # looking along +y
-])
+@pytest.mark.parametrize(
+    "axis_view, axis, transform",
+    [
+        (fvr.View(0, 0, 0), 0, lambda a: a),  # looking down +z: rows y, cols x
+        (fvr.View(180, 0, 0), 0, lambda a: a[:, ::-1]),  # from behind: x flips
+        (fvr.View(90, 0, 0), 2, lambda a: a.T[:, ::-1]),  # looking along +x: U = -z, W = y
+        (fvr.View(0, -90, 0), 1, lambda a: a[::-1, :].copy()),  # looking along +y
+    ],
+)
 def test_axis_aligned_equals_sum(axis_view, axis, transform):
     vol = phantoms.corner_content((20, 23, 26))
     spec = fvr.prepare(vol, quality="high")
@@ -177,16 +198,19 @@ def test_reference_center_matches_a_crop():
     R = OBLIQUE[2].matrix
     full = reference_projection(vol, R, (40, 44))
     panned = reference_projection(vol, R, (20, 20), center=(6.0, -4.0))
-    assert db(panned, full[20 - 10 - 4:20 + 10 - 4, 22 - 10 + 6:22 + 10 + 6]) <= -100
+    assert db(panned, full[20 - 10 - 4 : 20 + 10 - 4, 22 - 10 + 6 : 22 + 10 + 6]) <= -100
 
 
 @pytest.mark.parametrize("W", [3, 4, 5, 6])
-@pytest.mark.parametrize("cues", [{}, {"depth_cue": 0.7, "ambient": 0.3,
-                                      "lights": [fvr.Light(direction=(0.3, 1.0, 0.5), color=(1.0, 0.5, 0.2))]}])
+@pytest.mark.parametrize(
+    "cues",
+    [{}, {"depth_cue": 0.7, "ambient": 0.3, "lights": [fvr.Light(direction=(0.3, 1.0, 0.5), color=(1.0, 0.5, 0.2))]}],
+)
 def test_unrolled_interior_path_equals_generic_loops(monkeypatch, W, cues):
     """The slice kernel's unrolled interior gathers (one body per filter width) give the
     generic loops' result to rounding, for plain, depth-cued and shaded renders."""
     from fvr_numba import filters, rendering
+
     monkeypatch.setitem(filters.PRESETS, "_w", (1.25, W, 0.0))
     vol = phantoms.smooth_blobs((22, 20, 24), seed=W)
     spec = fvr.prepare(vol, quality="_w", shading=bool(cues), adaptive_db=None)
@@ -202,6 +226,7 @@ def test_small_filter_weight():
     """c = sum(w r) / sum(w r^2), r = sinc / h1: 1 for content at the centre, < 1 when it
     spreads towards the faces (where the premultiplier boosts the nearest-voxel value)."""
     from fvr_numba import filters
+
     f = filters.make_filter("fast")
     centre = np.zeros((20, 21, 22))
     centre[10, 10, 11] = 1.0  # FFT coordinate q = 0 on every axis

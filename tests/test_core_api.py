@@ -1,4 +1,5 @@
 """The Python API contract: shapes, conventions, persistence, bad input, concurrency."""
+
 import threading
 
 import numpy as np
@@ -62,7 +63,7 @@ def test_preview_is_small_and_close(spec, vol):
 def test_stats(spec):
     img, st = fvr.render(spec, fvr.View(5, 5, 5), stats=True)
     assert st["large_samples"] + st["small_samples"] > 0
-    assert st["taps"] >= st["large_samples"] * spec.filter.width ** 3
+    assert st["taps"] >= st["large_samples"] * spec.filter.width**3
 
 
 def test_save_load_roundtrip(tmp_path, spec):
@@ -94,51 +95,60 @@ def test_float32_storage(vol):
     assert s.data.dtype == np.uint32 and s.nbytes == 2 * fvr.prepare(vol).nbytes
 
 
-@pytest.mark.parametrize("bad, exc, msg", [
-    (np.zeros((4, 4)), ValueError, "3D"),
-    (np.zeros((4, 4, 4, 4)), ValueError, "3D"),
-    (np.zeros((1, 4, 4)), ValueError, "at least 2"),
-    (np.zeros((0, 4, 4)), ValueError, "empty"),
-    (np.zeros((4, 4, 4), dtype=complex), TypeError, "complex"),
-    (np.zeros((4, 4, 4), dtype=object), TypeError, "object"),
-    (np.full((4, 4, 4), np.nan), ValueError, "NaN"),
-    (np.full((4, 4, 4), np.inf), ValueError, "Inf"),
-    (np.array([["a"]]), TypeError, "non-numeric"),
-])
+@pytest.mark.parametrize(
+    "bad, exc, msg",
+    [
+        (np.zeros((4, 4)), ValueError, "3D"),
+        (np.zeros((4, 4, 4, 4)), ValueError, "3D"),
+        (np.zeros((1, 4, 4)), ValueError, "at least 2"),
+        (np.zeros((0, 4, 4)), ValueError, "empty"),
+        (np.zeros((4, 4, 4), dtype=complex), TypeError, "complex"),
+        (np.zeros((4, 4, 4), dtype=object), TypeError, "object"),
+        (np.full((4, 4, 4), np.nan), ValueError, "NaN"),
+        (np.full((4, 4, 4), np.inf), ValueError, "Inf"),
+        (np.array([["a"]]), TypeError, "non-numeric"),
+    ],
+)
 def test_prepare_bad_volume(bad, exc, msg):
     with pytest.raises(exc, match=msg):
         fvr.prepare(bad)
 
 
-@pytest.mark.parametrize("kw, exc", [
-    (dict(quality="ultra"), ValueError),
-    (dict(quality=3), TypeError),
-    (dict(dtype="float64"), ValueError),
-    (dict(background="air"), ValueError),
-    (dict(adaptive_db=float("nan")), ValueError),
-    (dict(adaptive_db=10.0), ValueError),
-    (dict(shading="yes"), TypeError),
-])
+@pytest.mark.parametrize(
+    "kw, exc",
+    [
+        (dict(quality="ultra"), ValueError),
+        (dict(quality=3), TypeError),
+        (dict(dtype="float64"), ValueError),
+        (dict(background="air"), ValueError),
+        (dict(adaptive_db=float("nan")), ValueError),
+        (dict(adaptive_db=10.0), ValueError),
+        (dict(shading="yes"), TypeError),
+    ],
+)
 def test_prepare_bad_options(kw, exc):
     with pytest.raises(exc):
         fvr.prepare(np.ones((4, 4, 4)), **kw)
 
 
-@pytest.mark.parametrize("call, exc", [
-    (lambda s: fvr.render(s, fvr.View(float("nan"), 0, 0)), ValueError),
-    (lambda s: fvr.render(s, fvr.View(0, float("inf"), 0)), ValueError),
-    (lambda s: fvr.render(s, fvr.View("a", 0, 0)), TypeError),
-    (lambda s: fvr.render(s, "front"), TypeError),
-    (lambda s: fvr.render(s, fvr.View(), size=0), ValueError),
-    (lambda s: fvr.render(s, fvr.View(), size=(10, 100000)), ValueError),
-    (lambda s: fvr.render(s, fvr.View(), size=(10.5, 3)), TypeError),
-    (lambda s: fvr.render(s, fvr.View(), pixel_size=0), ValueError),
-    (lambda s: fvr.render(s, fvr.View(), pixel_size=float("nan")), ValueError),
-    (lambda s: fvr.render(np.ones((3, 3, 3)), fvr.View()), TypeError),
-    (lambda s: fvr.View.from_matrix(np.ones((3, 3))), ValueError),
-    (lambda s: fvr.render_many(s, []), ValueError),
-    (lambda s: fvr.render(s, fvr.View(), clip="yes"), TypeError),
-])
+@pytest.mark.parametrize(
+    "call, exc",
+    [
+        (lambda s: fvr.render(s, fvr.View(float("nan"), 0, 0)), ValueError),
+        (lambda s: fvr.render(s, fvr.View(0, float("inf"), 0)), ValueError),
+        (lambda s: fvr.render(s, fvr.View("a", 0, 0)), TypeError),
+        (lambda s: fvr.render(s, "front"), TypeError),
+        (lambda s: fvr.render(s, fvr.View(), size=0), ValueError),
+        (lambda s: fvr.render(s, fvr.View(), size=(10, 100000)), ValueError),
+        (lambda s: fvr.render(s, fvr.View(), size=(10.5, 3)), TypeError),
+        (lambda s: fvr.render(s, fvr.View(), pixel_size=0), ValueError),
+        (lambda s: fvr.render(s, fvr.View(), pixel_size=float("nan")), ValueError),
+        (lambda s: fvr.render(np.ones((3, 3, 3)), fvr.View()), TypeError),
+        (lambda s: fvr.View.from_matrix(np.ones((3, 3))), ValueError),
+        (lambda s: fvr.render_many(s, []), ValueError),
+        (lambda s: fvr.render(s, fvr.View(), clip="yes"), TypeError),
+    ],
+)
 def test_render_bad_input(spec, call, exc):
     with pytest.raises(exc):
         call(spec)

@@ -3,6 +3,7 @@
 The series are made here with pydicom (small: 8 slices of 16 x 20), written as Explicit VR
 Little Endian files and zipped in memory.
 """
+
 import io
 import zipfile
 
@@ -13,6 +14,7 @@ from fvr_numba import io as fio
 
 pydicom = pytest.importorskip("pydicom")
 from fvr_numba.testing.dicom import dicom_slice, series, stored_pixels, zip_series  # noqa: E402
+
 
 def read(tmp_path, data, name="series.zip", **kw):
     p = tmp_path / "upload.bin"
@@ -62,8 +64,15 @@ def test_sagittal_and_coronal_series_come_back_in_lps(tmp_path):
     }
     counts = {"axial": nz, "sagittal": nx, "coronal": ny}
     for name, (iop, dz, ps, pixels) in setups.items():
-        members = [(f"s/{k}.dcm", dicom_slice(k, shape=pixels(k).shape, iop=iop, dz=dz, pixel_spacing=ps,
-                                                pixels=pixels(k), intercept=0.0)) for k in range(counts[name])]
+        members = [
+            (
+                f"s/{k}.dcm",
+                dicom_slice(
+                    k, shape=pixels(k).shape, iop=iop, dz=dz, pixel_spacing=ps, pixels=pixels(k), intercept=0.0
+                ),
+            )
+            for k in range(counts[name])
+        ]
         vol, meta = read(tmp_path, zip_series(members))
         assert np.array_equal(vol, v), name
         assert meta["spacing"] == pytest.approx((sz, sy, sx)), name
@@ -100,27 +109,37 @@ def test_render_with_dicom_spacing(tmp_path):
 
 
 # ---------------------------------------------------------------------------- refused
-@pytest.mark.parametrize("members, match", [
-    (lambda: series()[:1], "at least 2 slices"),
-    (lambda: [("a.txt", b"hello"), ("b/", None)], "no DICOM image slices"),
-    (lambda: [("d/", None)], "holds no files"),
-    (lambda: series(pixel_spacing=(0.0, 0.6)), "PixelSpacing .* must be positive"),
-    (lambda: series(pixel_spacing=(-0.8, 0.6)), "must be positive"),
-    (lambda: series(pixel_spacing=False), "lacks PixelSpacing"),
-    (lambda: series(ipp=False), "lacks ImagePositionPatient"),
-    (lambda: series()[:4] + [(f"x{k}.dcm", dicom_slice(k, shape=(16, 18), pixels=stored_pixels(k, (16, 18)))) for k in (4, 5)],
-     "different sizes"),
-    (lambda: [m for i, m in enumerate(series()) if i != 5], "non-uniform slice spacing"),
-    (lambda: series() + [("dup.dcm", dicom_slice(3))], "same position"),
-    (lambda: [(f"s{k}.dcm", dicom_slice(k, ipp=[0.0, 0.3 * k, 1.5 * k])) for k in range(8)], "gantry tilt"),
-    (lambda: series(extra={"GantryDetectorTilt": "12"}), "gantry tilt of 12"),
-    (lambda: series(iop=(1, 0, 0, 0.2, 0.98, 0)), "not perpendicular"),
-    (lambda: series()[:4] + [(f"o{k}.dcm", dicom_slice(k, iop=(0, 1, 0, 0, 0, -1))) for k in (4, 5)],
-     "different ImageOrientationPatient"),
-    (lambda: series()[:4] + [(f"s{k}.dcm", dicom_slice(k, series="9.9")) for k in (4, 5)], "2 series"),
-    (lambda: series()[:3] + [("short.dcm", dicom_slice(3, pixels=np.zeros((16, 10))))], "cannot decode the pixels"),
-    (lambda: series(extra={"RescaleSlope": "0"}), "RescaleSlope is 0"),
-])
+@pytest.mark.parametrize(
+    "members, match",
+    [
+        (lambda: series()[:1], "at least 2 slices"),
+        (lambda: [("a.txt", b"hello"), ("b/", None)], "no DICOM image slices"),
+        (lambda: [("d/", None)], "holds no files"),
+        (lambda: series(pixel_spacing=(0.0, 0.6)), "PixelSpacing .* must be positive"),
+        (lambda: series(pixel_spacing=(-0.8, 0.6)), "must be positive"),
+        (lambda: series(pixel_spacing=False), "lacks PixelSpacing"),
+        (lambda: series(ipp=False), "lacks ImagePositionPatient"),
+        (
+            lambda: (
+                series()[:4]
+                + [(f"x{k}.dcm", dicom_slice(k, shape=(16, 18), pixels=stored_pixels(k, (16, 18)))) for k in (4, 5)]
+            ),
+            "different sizes",
+        ),
+        (lambda: [m for i, m in enumerate(series()) if i != 5], "non-uniform slice spacing"),
+        (lambda: series() + [("dup.dcm", dicom_slice(3))], "same position"),
+        (lambda: [(f"s{k}.dcm", dicom_slice(k, ipp=[0.0, 0.3 * k, 1.5 * k])) for k in range(8)], "gantry tilt"),
+        (lambda: series(extra={"GantryDetectorTilt": "12"}), "gantry tilt of 12"),
+        (lambda: series(iop=(1, 0, 0, 0.2, 0.98, 0)), "not perpendicular"),
+        (
+            lambda: series()[:4] + [(f"o{k}.dcm", dicom_slice(k, iop=(0, 1, 0, 0, 0, -1))) for k in (4, 5)],
+            "different ImageOrientationPatient",
+        ),
+        (lambda: series()[:4] + [(f"s{k}.dcm", dicom_slice(k, series="9.9")) for k in (4, 5)], "2 series"),
+        (lambda: series()[:3] + [("short.dcm", dicom_slice(3, pixels=np.zeros((16, 10))))], "cannot decode the pixels"),
+        (lambda: series(extra={"RescaleSlope": "0"}), "RescaleSlope is 0"),
+    ],
+)
 def test_bad_series(tmp_path, members, match):
     with pytest.raises(ValueError, match=match) as info:
         read(tmp_path, zip_series(members()))
@@ -182,8 +201,9 @@ def test_cli_reads_a_series_and_takes_geometry_options(tmp_path):
     z.write_bytes(zip_series(series()))
 
     def cli(*args):
-        r = subprocess.run([sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True,
-                           timeout=240)
+        r = subprocess.run(
+            [sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True, timeout=240
+        )
         return r
 
     r = cli("info", z, "--json")
@@ -192,15 +212,38 @@ def test_cli_reads_a_series_and_takes_geometry_options(tmp_path):
     assert info["format"] == "dicom" and info["shape_zyx"] == [8, 16, 20]
     assert info["spacing_zyx"] == pytest.approx([1.5, 0.8, 0.6])
     out = tmp_path / "v.npy"
-    r = cli("render", z, "-o", out, "--spacing", "2,1,1", "--elevation", "90", "--size", "24", "--pixel-size", "0.5",
-            "--center=3,-2", "--quality", "high")
+    r = cli(
+        "render",
+        z,
+        "-o",
+        out,
+        "--spacing",
+        "2,1,1",
+        "--elevation",
+        "90",
+        "--size",
+        "24",
+        "--pixel-size",
+        "0.5",
+        "--center=3,-2",
+        "--quality",
+        "high",
+    )
     assert r.returncode == 0, r.stderr
     assert "0.5 mm/pixel" in r.stderr
     vol, _ = read(tmp_path, z.read_bytes())
-    want = fvr.render(fvr.prepare(vol, quality="high", spacing=(2, 1, 1)), fvr.View(0, 90, 0), (24, 24),
-                      pixel_size=0.5, center=(3, -2))
+    want = fvr.render(
+        fvr.prepare(vol, quality="high", spacing=(2, 1, 1)),
+        fvr.View(0, 90, 0),
+        (24, 24),
+        pixel_size=0.5,
+        center=(3, -2),
+    )
     assert np.allclose(np.load(out), want, rtol=1e-4, atol=1e-3 * np.abs(want).max())
-    for bad, match in ((("--spacing", "0,1,1"), "spacing"), (("--pixel-size", "-1"), "pixel-size"),
-                       (("--center", "a,b"), "center")):
+    for bad, match in (
+        (("--spacing", "0,1,1"), "spacing"),
+        (("--pixel-size", "-1"), "pixel-size"),
+        (("--center", "a,b"), "center"),
+    ):
         r = cli("render", z, "-o", out, *bad)
         assert r.returncode == 2 and match in r.stderr, r.stderr

@@ -1,6 +1,7 @@
 """Physical DRRs: prepare(units="hu") stores max(HU + 1000, 0); render(drr=True) is
 exp(-mu_water P / 1000) -- checked against the exact band-limited projection of the converted
 volume and against Beer-Lambert through a water cylinder of known chords."""
+
 import numpy as np
 import pytest
 

@@ -1,5 +1,6 @@
 """Physical DRRs over HTTP against a live server: uploads of CT numbers (``units=hu``, ``bone``),
 views and turntables with ``mode=drr`` (``mu_water`` or ``kev``), their images, floats and refusals."""
+
 import io
 
 import numpy as np
@@ -30,8 +31,15 @@ def cylinder():
 @pytest.fixture(scope="module")
 def cyl_id(client, cylinder):
     hu, spacing, _ = cylinder
-    r = upload(client, "water.npy", npy_bytes(hu), units="hu", quality="high", shading="false",
-               spacing=",".join(map(str, spacing)))
+    r = upload(
+        client,
+        "water.npy",
+        npy_bytes(hu),
+        units="hu",
+        quality="high",
+        shading="false",
+        spacing=",".join(map(str, spacing)),
+    )
     assert r.status_code == 202, r.text
     rec = wait_status(client, r.json()["id"])
     assert rec["units"] == "hu" and rec["bone"] is None and rec["format"] == "npy"
@@ -87,7 +95,9 @@ def test_water_cylinder_transmission(client, cyl_id, cylinder):
     st = _png(client.get(f"/api/volumes/{cyl_id}/view.png", params={**q, "window": "0.5,1"}))
     assert np.array_equal(st, imaging.to_uint8(got, mode="drr", window=(0.5, 1.0))[0])
     for fmt in ("jpg", "webp"):
-        im = np.asarray(Image.open(io.BytesIO(client.get(f"/api/volumes/{cyl_id}/view.{fmt}", params=q).content)).convert("L"))
+        im = np.asarray(
+            Image.open(io.BytesIO(client.get(f"/api/volumes/{cyl_id}/view.{fmt}", params=q).content)).convert("L")
+        )
         assert np.abs(im.astype(int) - png.astype(int)).mean() < 3, fmt
 
 
@@ -106,9 +116,15 @@ def test_kev_cache_and_etag(client, cyl_id):
     assert line.headers["etag"] != d.headers["etag"] and "x-fvr-mu-water" not in line.headers
     P = _npy(line)
     assert np.allclose(_npy(d), np.exp(-drr.DEFAULT_MU_WATER / 1000 * np.maximum(P, 0)), rtol=1e-5, atol=0)
-    r304 = client.get(f"/api/volumes/{cyl_id}/view.png", params={**GEOM, "mode": "drr"},
-                      headers={"If-None-Match": client.get(f"/api/volumes/{cyl_id}/view.png",
-                                                           params={**GEOM, "mode": "drr"}).headers["etag"]})
+    r304 = client.get(
+        f"/api/volumes/{cyl_id}/view.png",
+        params={**GEOM, "mode": "drr"},
+        headers={
+            "If-None-Match": client.get(f"/api/volumes/{cyl_id}/view.png", params={**GEOM, "mode": "drr"}).headers[
+                "etag"
+            ]
+        },
+    )
     assert r304.status_code == 304
     # a turntable of the DRR: the same display
     t = client.get(f"/api/volumes/{cyl_id}/turntable.gif", params={"size": 32, "n": 3, "mode": "drr", "kev": 80})
@@ -151,9 +167,14 @@ def test_units_in_the_id_and_refusals(client, server, cyl_id, cylinder):
         r = client.get(view, params={"size": 32, **params})
         assert r.status_code == 422, (params, r.text)
         assert needle in str(r.json()["detail"]), (params, r.json())
-    for params, needle in (({"bone": "200,1.5"}, "units=hu"), ({"units": "hu", "bone": "dense"}, "bone"),
-                           ({"units": "hu", "bone": "-2000,1"}, "bone"), ({"units": "hu", "bone": "1,2,3"}, "bone"),
-                           ({"units": "kelvin"}, "units"), ({"units": "auto", "bone": "200,1.5"}, "format npy")):
+    for params, needle in (
+        ({"bone": "200,1.5"}, "units=hu"),
+        ({"units": "hu", "bone": "dense"}, "bone"),
+        ({"units": "hu", "bone": "-2000,1"}, "bone"),
+        ({"units": "hu", "bone": "1,2,3"}, "bone"),
+        ({"units": "kelvin"}, "units"),
+        ({"units": "auto", "bone": "200,1.5"}, "format npy"),
+    ):
         r = upload(client, "water.npy", data, **params)
         assert r.status_code == 422, (params, r.text)
         assert needle in str(r.json()["detail"]), (params, r.json())
@@ -177,8 +198,12 @@ def test_bone_map_and_dicom_auto(client, tmp_path):
     size, pixel = parsing.fit_geometry(ct.shape, (1.0, 1.0, 1.0), size=32)
     want = fvr.render(spec, fvr.View(20, 0, 0), size, pixel_size=pixel, drr=True)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
-    plain = _npy(client.get(f"/api/volumes/{wait_status(client, b.json()['id'])['id']}/view.npy",
-                            params={"azimuth": 20, "size": 32, "mode": "drr"}))
+    plain = _npy(
+        client.get(
+            f"/api/volumes/{wait_status(client, b.json()['id'])['id']}/view.npy",
+            params={"azimuth": 20, "size": 32, "mode": "drr"},
+        )
+    )
     assert (got <= plain + 1e-3).all() and got.min() < plain.min() - 0.02  # the denser bone attenuates more
 
     from fvr_numba.testing.dicom import series, zip_series

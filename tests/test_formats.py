@@ -1,5 +1,6 @@
 """The format table (fvr_numba.io.formats): the names, the README's list of formats and the
 service's ``format=`` values all come from it, and a new format is one more row."""
+
 from __future__ import annotations
 
 import inspect
@@ -30,7 +31,8 @@ def test_readme_formats_table_is_the_generated_one():
     while lines[end].startswith("|"):
         end += 1
     assert "\n".join(lines[start:end]) + "\n" == fio.formats_markdown(), (
-        "README.md's '## Formats' table differs from fvr_numba.io.formats_markdown(): paste its output")
+        "README.md's '## Formats' table differs from fvr_numba.io.formats_markdown(): paste its output"
+    )
 
 
 def test_rows_are_consistent():
@@ -66,8 +68,10 @@ def test_service_format_values_are_the_table(tmp_path):
 def test_unsupported_message_lists_the_table():
     with pytest.raises(fio.UnsupportedFormatError) as info:
         fio.detect_format("notes.txt", b"hello")
-    assert str(info.value) == ("unsupported file 'notes.txt': expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz, "
-                               ".mrc, .tif, a .zip of DICOM slices, a .zip/.tar(.gz) of slices, or a .zarr store")
+    assert str(info.value) == (
+        "unsupported file 'notes.txt': expected .npy, .npz, .nrrd, .raw, .nii, .nii.gz, "
+        ".mrc, .tif, a .zip of DICOM slices, a .zip/.tar(.gz) of slices, or a .zarr store"
+    )
 
 
 def test_a_new_format_is_one_row(monkeypatch, tmp_path):
@@ -85,8 +89,17 @@ def test_a_new_format_is_one_row(monkeypatch, tmp_path):
     def in_zip(zf: zipfile.ZipFile) -> bool:
         return any(n.rsplit("/", 1)[-1] == "n5.marker" for n in zf.namelist())
 
-    row = formats.Format("n5", read_store, params=("spacing",), suffixes=(".n5", ".n5.zip"), store=is_store,
-                         inside={"zip": in_zip}, expect="an .n5 store", label="`.n5`", notes="a store")
+    row = formats.Format(
+        "n5",
+        read_store,
+        params=("spacing",),
+        suffixes=(".n5", ".n5.zip"),
+        store=is_store,
+        inside={"zip": in_zip},
+        expect="an .n5 store",
+        label="`.n5`",
+        notes="a store",
+    )
     monkeypatch.setattr(formats, "TABLE", formats.TABLE + (row,))
 
     assert fio.format_names() == NAMES + ("n5",)
@@ -124,8 +137,11 @@ def test_public_functions_have_numpydoc():
     import re
 
     mods = [fio, importlib.import_module("fvr_numba.parsing")]
-    mods += [importlib.import_module(f"fvr_numba.io.{m.name}") for m in pkgutil.iter_modules(fio.__path__)
-             if not m.name.startswith("_")]
+    mods += [
+        importlib.import_module(f"fvr_numba.io.{m.name}")
+        for m in pkgutil.iter_modules(fio.__path__)
+        if not m.name.startswith("_")
+    ]
     missing = []
     for mod in mods:
         for name, f in vars(mod).items():
@@ -137,6 +153,9 @@ def test_public_functions_have_numpydoc():
             if name.startswith(("read_", "parse_", "detect_", "sniff_", "open_", "archive_", "load_")):
                 need.append("Raises")
             missing += [f"{mod.__name__}.{name}: {s}" for s in need if f"\n{s}\n{'-' * len(s)}\n" not in doc]
-            missing += [f"{mod.__name__}.{name}: parameter {p}" for p in params
-                        if not re.search(rf"^{re.escape(p)}( :|$)", doc, re.M)]
+            missing += [
+                f"{mod.__name__}.{name}: parameter {p}"
+                for p in params
+                if not re.search(rf"^{re.escape(p)}( :|$)", doc, re.M)
+            ]
     assert not missing, missing

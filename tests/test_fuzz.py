@@ -6,6 +6,7 @@
   answers 5xx, and the server stays up.
 * schemathesis over ``/openapi.json``: positive and negative cases for every operation, no 5xx.
 """
+
 from __future__ import annotations
 
 import io
@@ -16,8 +17,8 @@ import httpx
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
-from hypothesis.errors import Unsatisfiable
 from hypothesis import strategies as st
+from hypothesis.errors import Unsatisfiable
 from PIL import Image
 
 from fvr_numba.testing.http import npy_bytes as _npy
@@ -26,10 +27,7 @@ pytestmark = pytest.mark.timeout(300)
 
 #: FVR_FUZZ_SCALE=20 multiplies every example count (a deeper run by hand; the suite uses 1)
 SCALE = max(1, int(float(__import__("os").environ.get("FVR_FUZZ_SCALE", "1"))))
-SETTINGS = dict(deadline=None, database=None, derandomize=SCALE == 1,
-                suppress_health_check=list(HealthCheck))
-
-
+SETTINGS = dict(deadline=None, database=None, derandomize=SCALE == 1, suppress_health_check=list(HealthCheck))
 
 
 def _phantom(shape=(18, 20, 16)):
@@ -45,8 +43,11 @@ def live(live_server):
     ids = {}
     with httpx.Client(base_url=srv.url, timeout=60) as c:
         for name, shading in (("shaded", "true"), ("flat", "false")):
-            r = c.post("/api/volumes", params={"quality": "fast", "shading": shading},
-                       files={"file": (f"{name}.npy", _npy(_phantom() + (shading == "true")))})
+            r = c.post(
+                "/api/volumes",
+                params={"quality": "fast", "shading": shading},
+                files={"file": (f"{name}.npy", _npy(_phantom() + (shading == "true")))},
+            )
             assert r.status_code == 202, r.text
             ids[name] = r.json()["id"]
         for vid in ids.values():
@@ -77,48 +78,107 @@ def _param(valid, invalid, edge=None):
     return st.one_of(*opts)
 
 
-_angle = _param(_num(-3600, 3600), st.one_of(_BAD_FLOAT, _num(3600.001, 1e12), _num(-1e12, -3600.001)),
-                st.sampled_from(["3600", "-3600", "0.0", "-0", "1e-300", "359.99999999"]))
-_side = _param(st.integers(8, 160).map(str),
-               st.one_of(st.integers(-10, 7).map(str), st.integers(2049, 10 ** 7).map(str), st.just("12.5"),
-                         st.just("x"), st.just("nan")))
-_DIRS = ["right", "left", "top", "bottom", "front", "back", "top-right", "bottom-left", "front-top", "up",
-         "viewer", "head"]
+_angle = _param(
+    _num(-3600, 3600),
+    st.one_of(_BAD_FLOAT, _num(3600.001, 1e12), _num(-1e12, -3600.001)),
+    st.sampled_from(["3600", "-3600", "0.0", "-0", "1e-300", "359.99999999"]),
+)
+_side = _param(
+    st.integers(8, 160).map(str),
+    st.one_of(
+        st.integers(-10, 7).map(str), st.integers(2049, 10**7).map(str), st.just("12.5"), st.just("x"), st.just("nan")
+    ),
+)
+_DIRS = [
+    "right",
+    "left",
+    "top",
+    "bottom",
+    "front",
+    "back",
+    "top-right",
+    "bottom-left",
+    "front-top",
+    "up",
+    "viewer",
+    "head",
+]
 _COLS = ["", ":ff3333", ":3f3", ":warm", ":cool", ":ffffff*2", ":#33ff33", ":red*0.5", ":blue*0"]
-_light = st.builds(lambda d, c: d + c, st.sampled_from(_DIRS), st.sampled_from(_COLS)) | \
-    st.builds(lambda a, b, c: f"{a!r};{b!r};{c!r}", *[st.floats(-5, 5, allow_nan=False).filter(lambda x: abs(x) > 0.01)] * 3)
+_light = st.builds(lambda d, c: d + c, st.sampled_from(_DIRS), st.sampled_from(_COLS)) | st.builds(
+    lambda a, b, c: f"{a!r};{b!r};{c!r}", *[st.floats(-5, 5, allow_nan=False).filter(lambda x: abs(x) > 0.01)] * 3
+)
 _lights = _param(
     st.lists(_light, min_size=1, max_size=8).map(",".join),
-    st.one_of(st.lists(_light, min_size=9, max_size=12).map(",".join),
-              st.sampled_from(["nowhere", "right:ggg", "up:12345", "right-left", "0;0;0", "1;2", "nan;1;1",
-                               "right:ff3333*-1", "right:ff3333*nan", "top:*", ":ff0000", "inf;0;0"])),
-    st.sampled_from(["1e308;1e308;1e308", "1e-308;0;0", "right:ff3333*100", ",right,", " right : red ",
-                     "right," * 8, "5e-324;5e-324;5e-324"]),
+    st.one_of(
+        st.lists(_light, min_size=9, max_size=12).map(",".join),
+        st.sampled_from(
+            [
+                "nowhere",
+                "right:ggg",
+                "up:12345",
+                "right-left",
+                "0;0;0",
+                "1;2",
+                "nan;1;1",
+                "right:ff3333*-1",
+                "right:ff3333*nan",
+                "top:*",
+                ":ff0000",
+                "inf;0;0",
+            ]
+        ),
+    ),
+    st.sampled_from(
+        [
+            "1e308;1e308;1e308",
+            "1e-308;0;0",
+            "right:ff3333*100",
+            ",right,",
+            " right : red ",
+            "right," * 8,
+            "5e-324;5e-324;5e-324",
+        ]
+    ),
 )
-_window = _param(st.tuples(_num(-1e4, 1e4), st.floats(0.5, 1e4)).map(lambda t: f"{t[0]},{float(t[0]) + t[1]!r}")
-                 | st.just("auto") | st.just("AUTO"),
-                 st.sampled_from(["5,1", "1,1", "x", "1,2,3", "nan,1", "1,inf", ",", "auto,1"]),
-                 st.sampled_from(["-1e300,1e300", "0,1e-300", "1e-9,2e-9", " 0 , 10 "]))
+_window = _param(
+    st.tuples(_num(-1e4, 1e4), st.floats(0.5, 1e4)).map(lambda t: f"{t[0]},{float(t[0]) + t[1]!r}")
+    | st.just("auto")
+    | st.just("AUTO"),
+    st.sampled_from(["5,1", "1,1", "x", "1,2,3", "nan,1", "1,inf", ",", "auto,1"]),
+    st.sampled_from(["-1e300,1e300", "0,1e-300", "1e-9,2e-9", " 0 , 10 "]),
+)
 
-QUERY = st.fixed_dictionaries({
-    "azimuth": _angle, "elevation": _angle, "roll": _angle,
-    "size": _side, "width": _side, "height": _side,
-    "zoom": _param(_num(0.05, 50), st.one_of(st.sampled_from(["0", "0.01", "51", "-1"]), _BAD_FLOAT),
-                   st.sampled_from(["0.05", "50"])),
-    "depth_cue": _param(_num(0, 1), st.one_of(st.sampled_from(["-0.1", "1.5"]), _BAD_FLOAT)),
-    "depth_cue_mode": _param(st.sampled_from(["linear", "sine"]), st.sampled_from(["cosine", "", "LINEAR "])),
-    "ambient": _param(_num(0, 100), st.one_of(st.sampled_from(["-1", "101"]), _BAD_FLOAT), st.just("100")),
-    "lights": _lights,
-    "preview": _param(st.sampled_from(["true", "false", "1", "0", "yes", "off"]), st.sampled_from(["maybe", "2", ""])),
-    "window": _window,
-    "gamma": _param(_num(0.05, 20), st.one_of(st.sampled_from(["0", "21", "-1"]), _BAD_FLOAT)),
-    "invert": _param(st.sampled_from(["true", "false"]), st.sampled_from(["perhaps"])),
-    "mode": _param(st.sampled_from(["line", "xray"]), st.sampled_from(["mip", "XRAY", ""])),
-    "k": _param(_num(1e-3, 1e6), st.one_of(st.sampled_from(["0", "-1", "1e7"]), _BAD_FLOAT), st.just("1e6")),
-    "quality": _param(st.integers(1, 100).map(str), st.sampled_from(["0", "101", "50.5", "q"])),
-})
-FMT = st.sampled_from([(VALID, "png"), (VALID, "jpg"), (VALID, "webp"), (INVALID, "gif"), (INVALID, "jpeg"),
-                       (INVALID, "PNG")])
+QUERY = st.fixed_dictionaries(
+    {
+        "azimuth": _angle,
+        "elevation": _angle,
+        "roll": _angle,
+        "size": _side,
+        "width": _side,
+        "height": _side,
+        "zoom": _param(
+            _num(0.05, 50),
+            st.one_of(st.sampled_from(["0", "0.01", "51", "-1"]), _BAD_FLOAT),
+            st.sampled_from(["0.05", "50"]),
+        ),
+        "depth_cue": _param(_num(0, 1), st.one_of(st.sampled_from(["-0.1", "1.5"]), _BAD_FLOAT)),
+        "depth_cue_mode": _param(st.sampled_from(["linear", "sine"]), st.sampled_from(["cosine", "", "LINEAR "])),
+        "ambient": _param(_num(0, 100), st.one_of(st.sampled_from(["-1", "101"]), _BAD_FLOAT), st.just("100")),
+        "lights": _lights,
+        "preview": _param(
+            st.sampled_from(["true", "false", "1", "0", "yes", "off"]), st.sampled_from(["maybe", "2", ""])
+        ),
+        "window": _window,
+        "gamma": _param(_num(0.05, 20), st.one_of(st.sampled_from(["0", "21", "-1"]), _BAD_FLOAT)),
+        "invert": _param(st.sampled_from(["true", "false"]), st.sampled_from(["perhaps"])),
+        "mode": _param(st.sampled_from(["line", "xray"]), st.sampled_from(["mip", "XRAY", ""])),
+        "k": _param(_num(1e-3, 1e6), st.one_of(st.sampled_from(["0", "-1", "1e7"]), _BAD_FLOAT), st.just("1e6")),
+        "quality": _param(st.integers(1, 100).map(str), st.sampled_from(["0", "101", "50.5", "q"])),
+    }
+)
+FMT = st.sampled_from(
+    [(VALID, "png"), (VALID, "jpg"), (VALID, "webp"), (INVALID, "gif"), (INVALID, "jpeg"), (INVALID, "PNG")]
+)
 
 
 @settings(max_examples=60 * SCALE, **SETTINGS)
@@ -194,8 +254,9 @@ def test_openapi_fuzz_finds_no_server_error(live):
             key = (op.label, mode.value, resp.status_code)
             seen[key] = seen.get(key, 0) + 1
             if resp.status_code >= 500:
-                problems.append(f"{op.label} {mode.value}: {resp.status_code} {resp.text[:200]}\n"
-                                f"  {case.as_curl_command()}")
+                problems.append(
+                    f"{op.label} {mode.value}: {resp.status_code} {resp.text[:200]}\n  {case.as_curl_command()}"
+                )
             elif resp.status_code >= 400:
                 ctype = resp.headers.get("content-type", "")
                 ctype = ctype[0] if isinstance(ctype, list) else ctype

@@ -1,11 +1,11 @@
 """Physical geometry: anisotropic voxel spacing, zoom (pixel_size) and pan (center)."""
+
 import numpy as np
 import pytest
 
 import fvr_numba as fvr
 from fvr_numba.testing import phantoms
-from fvr_numba.testing.reference import db, reference_projection
-from fvr_numba.testing.reference import THREE
+from fvr_numba.testing.reference import THREE, db, reference_projection
 
 rng = np.random.default_rng(4242)
 VIEWS = [fvr.View(*a) for a in rng.uniform([-180, -90, -180], [180, 90, 180], size=(2, 3))]
@@ -43,7 +43,7 @@ def test_center_pans_the_window():
     full = fvr.render(spec, v, size=(60, 80))
     # shifting the window by (+10, -6) in (u, v) equals cropping the larger image
     panned = fvr.render(spec, v, size=(40, 40), center=(10.0, -6.0))
-    crop = full[30 - 20 - 6:30 + 20 - 6, 40 - 20 + 10:40 + 20 + 10]
+    crop = full[30 - 20 - 6 : 30 + 20 - 6, 40 - 20 + 10 : 40 + 20 + 10]
     assert db(panned, crop) <= -60
 
 

@@ -1,5 +1,6 @@
 """Physical geometry over HTTP (a live uvicorn): spacing from uploads, pixel_size (zoom) and
 center (pan) on views, the geometry headers, DICOM series and bad headers."""
+
 import gzip
 import io
 
@@ -9,7 +10,9 @@ from PIL import Image
 
 import fvr_numba as fvr
 from fvr_numba import imaging
-from fvr_numba.testing.http import npy_bytes as _npy, upload as _upload, wait_status
+from fvr_numba.testing.http import npy_bytes as _npy
+from fvr_numba.testing.http import upload as _upload
+from fvr_numba.testing.http import wait_status
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -19,10 +22,6 @@ MAX_VOXELS = 2_000_000
 @pytest.fixture(scope="module")
 def server(live_server):
     return live_server("geo", demo=False, env={"FVR_MAX_UPLOAD_MB": "8", "FVR_MAX_VOXELS": str(MAX_VOXELS)})
-
-
-
-
 
 
 def _ready(client, resp, timeout=120):
@@ -39,7 +38,7 @@ def _ball(shape, spacing, radius_mm=18.0):
     """A ball of the given physical radius, sampled on an anisotropic grid, plus an off-centre rod."""
     axes = [(np.arange(n) - (n - 1) / 2) * s for n, s in zip(shape, spacing)]
     z, y, x = np.meshgrid(*axes, indexing="ij")
-    v = (x ** 2 + y ** 2 + z ** 2 < radius_mm ** 2).astype(np.float32) * 100
+    v = (x**2 + y**2 + z**2 < radius_mm**2).astype(np.float32) * 100
     v[(np.abs(x - 8) < 3) & (np.abs(y + 4) < 3)] += 60
     return v
 
@@ -78,8 +77,12 @@ def test_spacing_query_and_geometry_headers(client, ball):
 def test_front_view_is_round_not_squashed(client, ball):
     """The ball, stored with half as many slices as rows, projects to a disc (not an ellipse)."""
     _, rec = ball
-    img = _png(client.get(f"/api/volumes/{rec['id']}/view.png",
-                          params={"elevation": 90, "size": 96, "pixel_size": 0.5, "window": "0,4000"}))
+    img = _png(
+        client.get(
+            f"/api/volumes/{rec['id']}/view.png",
+            params={"elevation": 90, "size": 96, "pixel_size": 0.5, "window": "0,4000"},
+        )
+    )
     mask = img > 40
     rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
     height, width = (rows[-1] - rows[0] + 1) * 0.5, (cols[-1] - cols[0] + 1) * 0.5
@@ -92,8 +95,7 @@ def test_pixel_size_matches_the_core(client, ball, zoom):
     v, rec = ball
     view = fvr.View(25, 70, 10)
     p = 1.0 / zoom
-    params = {"azimuth": 25, "elevation": 70, "roll": 10, "width": 56, "height": 48, "pixel_size": p,
-              "center": "3,-2"}
+    params = {"azimuth": 25, "elevation": 70, "roll": 10, "width": 56, "height": 48, "pixel_size": p, "center": "3,-2"}
     img = fvr.render(fvr.prepare(v, quality="high", spacing=SPACING), view, (48, 56), pixel_size=p, center=(3, -2))
     lo, hi = float(img.min()), float(img.max())
     got = _png(client.get(f"/api/volumes/{rec['id']}/view.png", params={**params, "window": f"{lo},{hi}"}))
@@ -108,7 +110,7 @@ def test_center_pans_the_window(client, ball):
     common = {"azimuth": 30, "elevation": 60, "pixel_size": 1.0, "window": "0,4000"}
     full = _png(client.get(url, params={**common, "width": 80, "height": 60}))
     panned = _png(client.get(url, params={**common, "width": 40, "height": 40, "center": "10,-6"}))
-    crop = full[30 - 20 - 6:30 + 20 - 6, 40 - 20 + 10:40 + 20 + 10]
+    crop = full[30 - 20 - 6 : 30 + 20 - 6, 40 - 20 + 10 : 40 + 20 + 10]
     assert np.abs(panned - crop).max() <= 1
     r = client.get(url, params={**common, "size": 40, "center": "10,-6"})
     assert r.headers["x-fvr-center"] == "10,-6"
@@ -118,12 +120,23 @@ def test_center_pans_the_window(client, ball):
     assert a.headers["etag"] != b.headers["etag"]
 
 
-@pytest.mark.parametrize("params", [
-    {"pixel_size": 0}, {"pixel_size": -1}, {"pixel_size": "nan"}, {"pixel_size": "inf"},
-    {"pixel_size": 1e-4}, {"pixel_size": 5000},  # outside 1/100 .. 1000 x the smallest spacing
-    {"center": "a,b"}, {"center": "1"}, {"center": "1,2,3"}, {"center": "nan,0"}, {"center": "inf,0"},
-    {"center": "1e6,0"},  # more than 10 diagonals away
-])
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"pixel_size": 0},
+        {"pixel_size": -1},
+        {"pixel_size": "nan"},
+        {"pixel_size": "inf"},
+        {"pixel_size": 1e-4},
+        {"pixel_size": 5000},  # outside 1/100 .. 1000 x the smallest spacing
+        {"center": "a,b"},
+        {"center": "1"},
+        {"center": "1,2,3"},
+        {"center": "nan,0"},
+        {"center": "inf,0"},
+        {"center": "1e6,0"},  # more than 10 diagonals away
+    ],
+)
 def test_geometry_parameter_errors(client, ball, params):
     _, rec = ball
     r = client.get(f"/api/volumes/{rec['id']}/view.png", params={"size": 32, **params})
@@ -147,9 +160,11 @@ def test_nrrd_spacing_and_bad_headers(client):
     v = _ball((20, 30, 30), (2.0, 1.0, 1.0)).astype(np.int16)
     rec = _ready(client, _upload(client, "b.nrrd", _nrrd(v, directions="(1,0,0) (0,1,0) (0,0,2)"), quality="fast"))
     assert rec["spacing"] == [2.0, 1.0, 1.0]
-    for bad, match in ((_nrrd(v, spacings="1 0 2"), "invalid voxel spacing"),
-                       (_nrrd(v, spacings="1 1 -2"), "invalid voxel spacing"),
-                       (_nrrd(v, directions="(1,0,0) (0.5,1,0) (0,0,2)"), "not perpendicular")):
+    for bad, match in (
+        (_nrrd(v, spacings="1 0 2"), "invalid voxel spacing"),
+        (_nrrd(v, spacings="1 1 -2"), "invalid voxel spacing"),
+        (_nrrd(v, directions="(1,0,0) (0.5,1,0) (0,0,2)"), "not perpendicular"),
+    ):
         r = _upload(client, "bad.nrrd", bad, quality="fast")
         assert r.status_code == 400 and match in r.json()["detail"], r.text
     # a spacing query overrides the bad header
@@ -169,8 +184,12 @@ def test_dicom_series_upload(client):
     r = client.get(f"/api/volumes/{rec['id']}/view.png", params={"elevation": 90})
     assert r.status_code == 200 and r.headers["x-fvr-spacing"] == "1.5,0.8,0.6"
     # found by its magic bytes too, with format=dicom or without a name
-    r = client.post("/api/volumes", params={"quality": "fast", "shading": "false"}, content=zip_series(series()),
-                    headers={"content-type": "application/octet-stream"})
+    r = client.post(
+        "/api/volumes",
+        params={"quality": "fast", "shading": "false"},
+        content=zip_series(series()),
+        headers={"content-type": "application/octet-stream"},
+    )
     assert r.status_code == 202 and r.json()["id"] != rec["id"]  # no file name: another settings key
     tilted = zip_series([(f"s{k}.dcm", dicom_slice(k, ipp=[0.0, 0.3 * k, 1.5 * k])) for k in range(8)])
     r = _upload(client, "tilt.zip", tilted, quality="fast")
@@ -244,9 +263,12 @@ def test_nrrd_reader_spacing_rules(tmp_path):
         hdr = f"NRRD0004\ntype: short\ndimension: 3\nsizes: {nx} {ny} {nz}\nendian: little\nencoding: raw\n"
         (tmp_path / "a.nrrd").write_bytes((hdr + (extra + "\n" if extra else "") + "\n").encode() + v.tobytes())
         assert fio.read_volume(tmp_path / "a.nrrd")[1]["spacing"] == want, extra
-    for extra, match in (("spacings: nan 1 1", "invalid voxel spacing"), ("spacings: 1 1", "3 values"),
-                         ("space directions: none (0,1,0) (0,0,1)", "a vector for each"),
-                         ("space directions: (0,0,0) (0,1,0) (0,0,1)", "invalid voxel spacing")):
+    for extra, match in (
+        ("spacings: nan 1 1", "invalid voxel spacing"),
+        ("spacings: 1 1", "3 values"),
+        ("space directions: none (0,1,0) (0,0,1)", "a vector for each"),
+        ("space directions: (0,0,0) (0,1,0) (0,0,1)", "invalid voxel spacing"),
+    ):
         hdr = f"NRRD0004\ntype: short\ndimension: 3\nsizes: 8 7 6\nendian: little\nencoding: raw\n{extra}\n\n"
         (tmp_path / "b.nrrd").write_bytes(hdr.encode() + v.tobytes())
         with pytest.raises(fio.VolumeError, match=match):

@@ -1,4 +1,5 @@
 """Display mapping (window, gamma, x-ray), encoders and the light vocabulary."""
+
 import io
 import math
 
@@ -139,8 +140,12 @@ def test_auto_window_matches_the_percentiles(shape):
     AUTO_SAMPLES pixels, within 2 % of the range on a regular subsample of larger ones (also
     for RGB images and for the film stacks of ``fvr turntable``)."""
     rng = np.random.default_rng(1)
-    a = (rng.gamma(2.0, size=shape) + np.linspace(0, 3, shape[1] if len(shape) == 2 else shape[-2])[
-        (...,) + ((None,) if len(shape) in (3, 4) and shape[-1] == 3 else ())]).astype(np.float32)
+    a = (
+        rng.gamma(2.0, size=shape)
+        + np.linspace(0, 3, shape[1] if len(shape) == 2 else shape[-2])[
+            (...,) + ((None,) if len(shape) in (3, 4) and shape[-1] == 3 else ())
+        ]
+    ).astype(np.float32)
     lo, hi = imaging.auto_window(a)
     want = np.percentile(a, imaging.AUTO_PERCENTILES)
     if a.size <= imaging.AUTO_SAMPLES:
@@ -154,7 +159,7 @@ def test_png_writer_round_trips(shape):
     """The PNG writer's bytes decode (Pillow) to the same pixels, grey and RGB, any size, and
     are about as small as Pillow's own at the same zlib level."""
     rng = np.random.default_rng(2)
-    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
     smooth = (127 + 100 * np.sin(xx / 7.0) * np.cos(yy / 5.0)).astype(np.uint8)
     px = smooth if len(shape) == 2 else np.stack([smooth, smooth[::-1], 255 - smooth], axis=2)
     px = px ^ (rng.random(shape) < 0.01).astype(np.uint8)  # a little noise

@@ -7,6 +7,7 @@ initialised unless every name is a submodule of ``P``.  A second test imports ev
 first thing after forgetting all of fvr_numba, so an order that only works from one entry
 point fails here too.
 """
+
 from __future__ import annotations
 
 import ast
@@ -46,7 +47,7 @@ def import_graph() -> dict[str, set[str]]:
             elif isinstance(node, ast.ImportFrom):
                 if node.level:
                     base = package.split(".")
-                    base = base[:len(base) - (node.level - 1)]
+                    base = base[: len(base) - (node.level - 1)]
                     source = ".".join(base + ([node.module] if node.module else []))
                 else:
                     source = node.module
@@ -75,7 +76,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
         stack.append(n)
         for m in sorted(graph.get(n, ())):
             if state.get(m) == 1:
-                return stack[stack.index(m):] + [m]
+                return stack[stack.index(m) :] + [m]
             if m not in state:
                 found = visit(m)
                 if found:
@@ -94,8 +95,14 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_import_graph_is_acyclic():
     graph = import_graph()
-    assert {"fvr_numba.io", "fvr_numba.io.formats", "fvr_numba.io.stacks", "fvr_numba.parsing",
-            "fvr_numba.errors", "fvr_numba.cli"} <= set(graph)
+    assert {
+        "fvr_numba.io",
+        "fvr_numba.io.formats",
+        "fvr_numba.io.stacks",
+        "fvr_numba.parsing",
+        "fvr_numba.errors",
+        "fvr_numba.cli",
+    } <= set(graph)
     # the edges that matter here are seen (a function-level import included)
     assert "fvr_numba.io.nrrd" in graph["fvr_numba.io.stacks"]
     assert "fvr_numba.io" in graph["fvr_numba.cli"]
@@ -132,8 +139,7 @@ def test_every_module_imports_first():
         "    importlib.import_module(name)\n"
         "print('ok', len(sys.modules))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                       cwd=PKG.parent)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=PKG.parent)
     assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr[-3000:]
 
 
@@ -151,8 +157,11 @@ def test_no_test_module_imports_another_and_bench_imports_no_test():
                     names = [a.name for a in node.names]
                 elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                     names = [node.module]
-                bad += [f"{folder}/{path.name}: {n}" for n in names
-                        if n == "tests" or n.startswith(("tests.", "test_", "conftest"))]
+                bad += [
+                    f"{folder}/{path.name}: {n}"
+                    for n in names
+                    if n == "tests" or n.startswith(("tests.", "test_", "conftest"))
+                ]
     assert not bad, bad
     assert not (root / "tests" / "__init__.py").exists()
 
@@ -169,6 +178,9 @@ def test_public_api_has_numpydoc():
             continue
         doc = inspect.getdoc(f) or ""
         missing += [f"{name}: {s}" for s in ("Parameters", "Returns") if f"\n{s}\n{'-' * len(s)}\n" not in doc]
-        missing += [f"{name}: parameter {p}" for p in inspect.signature(f).parameters
-                    if not p.startswith("_") and not re.search(rf"^\**{re.escape(p)}( :|$|,)", doc, re.M)]
+        missing += [
+            f"{name}: parameter {p}"
+            for p in inspect.signature(f).parameters
+            if not p.startswith("_") and not re.search(rf"^\**{re.escape(p)}( :|$|,)", doc, re.M)
+        ]
     assert not missing, missing

@@ -1,4 +1,5 @@
 """Volume readers: every format round-trips, and hostile files fail cleanly before allocating."""
+
 import gzip
 import io as _io
 import struct
@@ -17,11 +18,21 @@ def _vol(dtype=np.int16, shape=(6, 5, 4)):
 
 
 def _nrrd(path, vol, encoding="raw", endian="little", spacings="2 3 4", extra=b"", data=None):
-    types = {np.dtype("int16"): "short", np.dtype("uint8"): "uchar", np.dtype("float32"): "float",
-             np.dtype("uint16"): "ushort"}
+    types = {
+        np.dtype("int16"): "short",
+        np.dtype("uint8"): "uchar",
+        np.dtype("float32"): "float",
+        np.dtype("uint16"): "ushort",
+    }
     nz, ny, nx = vol.shape
-    hdr = (f"NRRD0004\n# test\ntype: {types[vol.dtype]}\ndimension: 3\nsizes: {nx} {ny} {nz}\n"
-           f"endian: {endian}\nencoding: {encoding}\nspacings: {spacings}\n").encode() + extra + b"\n"
+    hdr = (
+        (
+            f"NRRD0004\n# test\ntype: {types[vol.dtype]}\ndimension: 3\nsizes: {nx} {ny} {nz}\n"
+            f"endian: {endian}\nencoding: {encoding}\nspacings: {spacings}\n"
+        ).encode()
+        + extra
+        + b"\n"
+    )
     raw = vol.astype(vol.dtype.newbyteorder("<" if endian == "little" else ">")).tobytes()
     if data is None:
         data = gzip.compress(raw) if encoding == "gzip" else raw
@@ -70,8 +81,10 @@ def test_nrrd(tmp_path, encoding, endian):
 def test_nrrd_space_directions(tmp_path):
     v = _vol(np.uint8)
     p = tmp_path / "d.nrrd"
-    hdr = (b"NRRD0005\ntype: uint8\ndimension: 3\nsizes: 4 5 6\nencoding: raw\n"
-           b"space: left-posterior-superior\nspace directions: (0.5,0,0) (0,0.5,0) (0,0,2)\n\n")
+    hdr = (
+        b"NRRD0005\ntype: uint8\ndimension: 3\nsizes: 4 5 6\nencoding: raw\n"
+        b"space: left-posterior-superior\nspace directions: (0.5,0,0) (0,0.5,0) (0,0,2)\n\n"
+    )
     p.write_bytes(hdr + v.tobytes())
     out, meta = fio.read_volume(p)
     assert np.array_equal(out, v) and meta["spacing"] == (2.0, 0.5, 0.5)
@@ -144,12 +157,16 @@ def test_one_scan_one_frame_across_containers(tmp_path):
     nib.save(img, tmp_path / "a.nii")
     outs = [fio.read_volume(tmp_path / "a.nii")[0]]
     nz, ny, nx = v.shape
-    for space, data, dirs in (("left-posterior-superior", v, "(1,0,0) (0,1,0) (0,0,1)"),
-                              ("right-anterior-superior", v[:, ::-1, ::-1], "(1,0,0) (0,1,0) (0,0,1)"),
-                              ("right-anterior-superior", v, "(-1,0,0) (0,-1,0) (0,0,1)")):
+    for space, data, dirs in (
+        ("left-posterior-superior", v, "(1,0,0) (0,1,0) (0,0,1)"),
+        ("right-anterior-superior", v[:, ::-1, ::-1], "(1,0,0) (0,1,0) (0,0,1)"),
+        ("right-anterior-superior", v, "(-1,0,0) (0,-1,0) (0,0,1)"),
+    ):
         p = tmp_path / "b.nrrd"
-        hdr = (f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx} {ny} {nz}\nendian: little\nencoding: raw\n"
-               f"space: {space}\nspace directions: {dirs}\n\n").encode()
+        hdr = (
+            f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx} {ny} {nz}\nendian: little\nencoding: raw\n"
+            f"space: {space}\nspace directions: {dirs}\n\n"
+        ).encode()
         p.write_bytes(hdr + np.ascontiguousarray(data).astype("<i2").tobytes())
         outs.append(fio.read_volume(p)[0])
     for out in outs:
@@ -163,8 +180,10 @@ def test_nrrd_space_directions_flips_and_permutations(tmp_path):
     stored = np.ascontiguousarray(v[::-1, :, ::-1].transpose(1, 0, 2))  # axes (y, z, x), x and z reversed
     p = tmp_path / "f.nrrd"
     ny, nz, nx = stored.shape
-    hdr = (f"NRRD0005\ntype: uint8\ndimension: 3\nsizes: {nx} {nz} {ny}\nencoding: raw\n"
-           "space: left-posterior-superior\nspace directions: (-0.5,0,0) (0,0,-2) (0,0.75,0)\n\n").encode()
+    hdr = (
+        f"NRRD0005\ntype: uint8\ndimension: 3\nsizes: {nx} {nz} {ny}\nencoding: raw\n"
+        "space: left-posterior-superior\nspace directions: (-0.5,0,0) (0,0,-2) (0,0.75,0)\n\n"
+    ).encode()
     p.write_bytes(hdr + stored.tobytes())
     out, meta = fio.read_volume(p)
     assert np.array_equal(out, v) and meta["spacing"] == (2.0, 0.75, 0.5)
@@ -190,8 +209,10 @@ def test_mrc_axis_order(tmp_path):
 def test_demo_archive_header_matches_nrrd_reader(tmp_path):
     """The real VTK headsq header (detached data) is refused with a clear message."""
     p = tmp_path / "quarter.nhdr"
-    p.write_bytes(b"NRRD0004\ndimension: 3\nsizes: 64 64 93\nspacings: 3.2 3.2 1.5\nendian: little\n"
-                  b"type: short\nencoding: raw\ndata file: quarter.%d 1 93 1\n\n")
+    p.write_bytes(
+        b"NRRD0004\ndimension: 3\nsizes: 64 64 93\nspacings: 3.2 3.2 1.5\nendian: little\n"
+        b"type: short\nencoding: raw\ndata file: quarter.%d 1 93 1\n\n"
+    )
     with pytest.raises(fio.VolumeError, match="detached"):
         fio.read_volume(p)
 
@@ -280,17 +301,20 @@ def test_pickles_are_never_loaded(tmp_path):
         fio.read_volume(tmp_path / "o.npz")
 
 
-@pytest.mark.parametrize("arr, match", [
-    (np.zeros((4, 4)), "3D"),
-    (np.zeros((2, 3, 4, 5)), "3D"),
-    (np.zeros((0, 4, 4)), "positive"),
-    (np.zeros((1, 4, 4)), "at least 2"),
-    (np.zeros((3, 3, 3), np.complex64), "complex"),
-    (np.full((3, 3, 3), np.nan), "NaN"),
-    (np.full((3, 3, 3), np.inf, np.float32), "Inf"),
-    (np.zeros((3, 3, 3), "U2"), "numeric"),
-    (np.zeros((3, 3, 3), [("a", "<i2")]), "structured"),
-])
+@pytest.mark.parametrize(
+    "arr, match",
+    [
+        (np.zeros((4, 4)), "3D"),
+        (np.zeros((2, 3, 4, 5)), "3D"),
+        (np.zeros((0, 4, 4)), "positive"),
+        (np.zeros((1, 4, 4)), "at least 2"),
+        (np.zeros((3, 3, 3), np.complex64), "complex"),
+        (np.full((3, 3, 3), np.nan), "NaN"),
+        (np.full((3, 3, 3), np.inf, np.float32), "Inf"),
+        (np.zeros((3, 3, 3), "U2"), "numeric"),
+        (np.zeros((3, 3, 3), [("a", "<i2")]), "structured"),
+    ],
+)
 def test_bad_volumes(tmp_path, arr, match):
     np.save(tmp_path / "b.npy", arr)
     with pytest.raises(fio.VolumeError, match=match):
@@ -340,7 +364,9 @@ def test_nrrd_hostile(tmp_path):
     (tmp_path / "s.nrrd").write_bytes(b"NRRD0004\ntype: short\ndimension: 3\nsizes: -4 5 6\nencoding: raw\n\n")
     with pytest.raises(fio.VolumeError, match="positive"):
         fio.read_volume(tmp_path / "s.nrrd")
-    (tmp_path / "d.nrrd").write_bytes(b"NRRD0004\ntype: short\ndimension: 2\nsizes: 4 5\nencoding: raw\n\n" + b"\0" * 40)
+    (tmp_path / "d.nrrd").write_bytes(
+        b"NRRD0004\ntype: short\ndimension: 2\nsizes: 4 5\nencoding: raw\n\n" + b"\0" * 40
+    )
     with pytest.raises(fio.VolumeError, match="3D"):
         fio.read_volume(tmp_path / "d.nrrd")
 

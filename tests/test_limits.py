@@ -1,6 +1,7 @@
 """Limits from the model: the memory budget, the voxel and upload limits derived from it, the
 admission of uploads (413 from the header, 507 over the budget or the disk), the queue of
 preparations within the budget, and the plain spectrum served before the gradient part."""
+
 from __future__ import annotations
 
 import json
@@ -102,8 +103,16 @@ def test_header_is_enough(tmp_path):
 def _record(k, v, shading=False, quality="fast"):
     from fvr_numba.service.store import Record
 
-    return Record(id=f"{k:024x}", name=f"v{k}", shape=list(v.shape), dtype=str(v.dtype), format="npy",
-                  spacing=[1.0, 1.0, 1.0], quality=quality, shading=shading)
+    return Record(
+        id=f"{k:024x}",
+        name=f"v{k}",
+        shape=list(v.shape),
+        dtype=str(v.dtype),
+        format="npy",
+        spacing=[1.0, 1.0, 1.0],
+        quality=quality,
+        shading=shading,
+    )
 
 
 def _until(pred, timeout=60):
@@ -127,7 +136,9 @@ def test_preparations_wait_for_the_memory_reads_hold(tmp_path):
         time.sleep(0.3)
         pub = [r.public() for r in recs]
         assert [(p["status"], p["stage"], p["queue_position"]) for p in pub] == [
-            ("preparing", "queued", 1), ("preparing", "queued", 2)], pub
+            ("preparing", "queued", 1),
+            ("preparing", "queued", 2),
+        ], pub
         assert pub[0]["estimate"]["memory_bytes"] > 0
         parked = sorted(p.name for p in store.tmp_dir.iterdir())
         assert len(parked) == 2 and all(n.startswith("park-") and n.endswith(".npy") for n in parked)

@@ -1,5 +1,6 @@
 """Every finite input over HTTP (issue 14): volumes far from 1 render finite line integrals or
 are refused with a clear 4xx naming why; never NaN, never a 500."""
+
 from __future__ import annotations
 
 import io
@@ -42,8 +43,9 @@ def test_magnitudes_over_http(client, mag):
     assert np.isfinite(img).all() and img.max() > 0
     # the line integrals scale with the values: compare with the same voxels brought to magnitude 1
     # (from the float32 values actually stored, so that denormal inputs compare like with like)
-    ref = client.get(f"/api/volumes/{_unit_volume(client, vol, mag)}/view.npy",
-                     params={"azimuth": 30, "elevation": 15, "size": 24})
+    ref = client.get(
+        f"/api/volumes/{_unit_volume(client, vol, mag)}/view.npy", params={"azimuth": 30, "elevation": 15, "size": 24}
+    )
     unit = np.load(io.BytesIO(ref.content)).astype(np.float64)
     # float32 output cannot hold line integrals below its denormals: the floor is what float32
     # makes of the expected image itself (as the core's test of the same magnitudes does)

@@ -4,6 +4,7 @@ column directions, at axis views and oblique ones against the rotation matrix; t
 NIfTI giving the same letters and the same picture for the same view, with the anatomy where
 the letters say it is.
 """
+
 import itertools
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 import fvr_numba as fvr
 from fvr_numba import io as fio
 from fvr_numba import orientation as orient
-from fvr_numba.testing.containers import chiral_object, three_containers
+from fvr_numba.testing.containers import three_containers
 
 LETTER = {(0, 1): "L", (0, -1): "R", (1, 1): "P", (1, -1): "A", (2, 1): "H", (2, -1): "F"}
 AXIS = {(0, 1): "+x", (0, -1): "-x", (1, 1): "+y", (1, -1): "-y", (2, 1): "+z", (2, -1): "-z"}
@@ -48,8 +49,10 @@ def test_axis_views_match_the_matrix():
         for name, col in ((rows, R[:, 0]), (cols, R[:, 1])):
             i = int(np.flatnonzero(col)[0])
             assert name == LETTER[(i, int(col[i]))], (R, name)
-        assert orient.axes_orientation(R) == (AXIS[(int(np.flatnonzero(R[:, 0])[0]), int(R[:, 0].sum()))],
-                                              AXIS[(int(np.flatnonzero(R[:, 1])[0]), int(R[:, 1].sum()))])
+        assert orient.axes_orientation(R) == (
+            AXIS[(int(np.flatnonzero(R[:, 0])[0]), int(R[:, 0].sum()))],
+            AXIS[(int(np.flatnonzero(R[:, 1])[0]), int(R[:, 1].sum()))],
+        )
         # the angles round-trip through View: the same letters from the angles alone
         assert fvr.View(view.azimuth, view.elevation, view.roll).patient_orientation() == (rows, cols)
 
@@ -124,12 +127,15 @@ def test_readers_frame(tmp_path):
     np.save(tmp_path / "plain.npy", v)
     assert fio.read_volume(tmp_path / "plain.npy")[1]["frame"] is None
     nx_, ny_, nz_ = v.shape[2], v.shape[1], v.shape[0]
-    for space, frame in (("space: left-posterior-superior\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n", "LPS"),
-                         ("space: RAS\nspace directions: (-1,0,0) (0,-1,0) (0,0,1)\n", "LPS"),
-                         ("space: 3D-right-handed\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n", None),
-                         ("spacings: 1 1 1\n", None)):
-        hdr = (f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx_} {ny_} {nz_}\nendian: little\nencoding: raw\n"
-               f"{space}\n").encode()
+    for space, frame in (
+        ("space: left-posterior-superior\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n", "LPS"),
+        ("space: RAS\nspace directions: (-1,0,0) (0,-1,0) (0,0,1)\n", "LPS"),
+        ("space: 3D-right-handed\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n", None),
+        ("spacings: 1 1 1\n", None),
+    ):
+        hdr = (
+            f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx_} {ny_} {nz_}\nendian: little\nencoding: raw\n{space}\n"
+        ).encode()
         (tmp_path / "a.nrrd").write_bytes(hdr + v.astype("<i2").tobytes())
         assert fio.read_volume(tmp_path / "a.nrrd")[1]["frame"] == frame, space
     # a NIfTI without sform/qform codes has no patient frame
@@ -141,13 +147,16 @@ def test_readers_frame(tmp_path):
     assert fio.read_volume(tmp_path / "none.nii")[1]["frame"] is None
 
 
-@pytest.mark.parametrize("angles, rows, cols, where", [
-    # where: (image direction, feature) -- the feature's blob lies on that side of the image
-    ((0, -90, 0), "L", "F", [("right", "left block"), ("up", "head rod")]),  # coronal, from the front
-    ((-90, 0, 90), "P", "F", [("up", "head rod")]),  # sagittal, from the left: the block is towards us
-    ((0, 0, 0), "L", "P", [("right", "left block")]),  # axial from the feet
-    ((25, -80, 10), None, None, [("right", "left block")]),  # oblique: letters from the matrix
-])
+@pytest.mark.parametrize(
+    "angles, rows, cols, where",
+    [
+        # where: (image direction, feature) -- the feature's blob lies on that side of the image
+        ((0, -90, 0), "L", "F", [("right", "left block"), ("up", "head rod")]),  # coronal, from the front
+        ((-90, 0, 90), "P", "F", [("up", "head rod")]),  # sagittal, from the left: the block is towards us
+        ((0, 0, 0), "L", "P", [("right", "left block")]),  # axial from the feet
+        ((25, -80, 10), None, None, [("right", "left block")]),  # oblique: letters from the matrix
+    ],
+)
 def test_same_letters_same_picture_across_containers(tmp_path, angles, rows, cols, where):
     v, spacing, files = _containers(tmp_path)
     view = fvr.View(*angles)
@@ -180,7 +189,7 @@ def test_same_letters_same_picture_across_containers(tmp_path, angles, rows, col
         # and the rendered picture agrees: the feature's pixels are brighter on that side
         mask = np.zeros_like(img, dtype=bool)
         j0, i0 = int(round(w + 23.5)), int(round(u + 23.5))
-        mask[max(j0 - 2, 0):j0 + 3, max(i0 - 2, 0):i0 + 3] = True
+        mask[max(j0 - 2, 0) : j0 + 3, max(i0 - 2, 0) : i0 + 3] = True
         mirror = np.zeros_like(mask)
-        mirror[max(47 - j0 - 2, 0):47 - j0 + 3, max(47 - i0 - 2, 0):47 - i0 + 3] = True
+        mirror[max(47 - j0 - 2, 0) : 47 - j0 + 3, max(47 - i0 - 2, 0) : 47 - i0 + 3] = True
         assert img[mask].mean() > 1.3 * img[mirror].mean(), (feature, img[mask].mean(), img[mirror].mean())

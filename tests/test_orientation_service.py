@@ -2,6 +2,7 @@
 ``X-FVR-Patient-Orientation`` / ``X-FVR-Axes`` headers of every view (the same letters for an
 axial DICOM series, a sagittal one and a radiological NIfTI of one object; none for an .npy),
 and ``turntable.gif`` / ``.webp`` (frames, window, cache, bounds, time limit)."""
+
 import io
 
 import numpy as np
@@ -38,15 +39,22 @@ def volumes(client, tmp_path_factory):
         r = upload(client, path.name, path.read_bytes(), quality="fast", shading="false")
         assert r.status_code == 202, r.text
         recs[name] = r.json()["id"]
-    r = upload(client, "plain.npy", npy_bytes(v), quality="fast", shading="false",
-               spacing=",".join(map(str, spacing)))
+    r = upload(client, "plain.npy", npy_bytes(v), quality="fast", shading="false", spacing=",".join(map(str, spacing)))
     assert r.status_code == 202, r.text
     recs["npy"] = r.json()["id"]
     return {k: wait_status(client, vid) for k, vid in recs.items()}
 
 
-VIEWS = [(0, 0, 0), (0, -90, 0), (-90, 0, 90), (90, 0, 90), (30, 20, 0), (35, 25, 30), (-123.4, 56.7, 89.1),
-         (180, 45, -30)]
+VIEWS = [
+    (0, 0, 0),
+    (0, -90, 0),
+    (-90, 0, 90),
+    (90, 0, 90),
+    (30, 20, 0),
+    (35, 25, 30),
+    (-123.4, 56.7, 89.1),
+    (180, 45, -30),
+]
 
 
 def test_record_frame_and_headers(client, volumes):
@@ -74,8 +82,10 @@ def test_record_frame_and_headers(client, volumes):
     vid = volumes["sagittal"]["id"]
     for angles, want in (((0, 0, 0), "L\\P"), ((0, -90, 0), "L\\F"), ((-90, 0, 90), "P\\F"), ((30, 20, 0), "LF\\PH")):
         for fmt, extra in (("png", {}), ("jpg", {"preview": "true"}), ("webp", {}), ("npy", {})):
-            r = client.get(f"/api/volumes/{vid}/view.{fmt}",
-                           params=dict(zip(("azimuth", "elevation", "roll"), angles), size=24, **extra))
+            r = client.get(
+                f"/api/volumes/{vid}/view.{fmt}",
+                params=dict(zip(("azimuth", "elevation", "roll"), angles), size=24, **extra),
+            )
             assert r.headers["x-fvr-patient-orientation"] == want, (angles, fmt)
     # an .npy has only world axes
     r = client.get(f"/api/volumes/{volumes['npy']['id']}/view.png", params={"azimuth": 30, "elevation": 20, "size": 24})
@@ -104,16 +114,27 @@ def test_turntable_gif_and_webp(client, volumes):
     assert im.n_frames == 6 and im.size == (40, 40) and im.info["duration"] == 100
     # frame i is the view turned by 60 i degrees about the screen's vertical axis, as view.png shows it
     for i, view in enumerate(tt.turntable_views(fvr.View(10, -80, 5), 6)[:3]):
-        png = client.get(f"/api/volumes/{vid}/view.png",
-                         params={"azimuth": view.azimuth, "elevation": view.elevation, "roll": view.roll, "size": 40,
-                                 "window": "0,4000"})
+        png = client.get(
+            f"/api/volumes/{vid}/view.png",
+            params={
+                "azimuth": view.azimuth,
+                "elevation": view.elevation,
+                "roll": view.roll,
+                "size": 40,
+                "window": "0,4000",
+            },
+        )
         want = np.asarray(Image.open(io.BytesIO(png.content)), dtype=int)
         assert np.abs(frames[i] - want).max() <= 2, i
     # cached and ETagged like the frames
     again = client.get(f"/api/volumes/{vid}/turntable.gif", params=params)
     assert again.content == r.content and again.headers["etag"] == r.headers["etag"]
-    assert client.get(f"/api/volumes/{vid}/turntable.gif", params=params,
-                      headers={"If-None-Match": r.headers["etag"]}).status_code == 304
+    assert (
+        client.get(
+            f"/api/volumes/{vid}/turntable.gif", params=params, headers={"If-None-Match": r.headers["etag"]}
+        ).status_code
+        == 304
+    )
     # an automatic window is one window for the whole film; WebP is animated too
     r = client.get(f"/api/volumes/{vid}/turntable.webp", params={"n": 4, "size": 32})
     assert r.status_code == 200 and r.headers["content-type"] == "image/webp"
@@ -126,10 +147,18 @@ def test_turntable_gif_and_webp(client, volumes):
 
 def test_turntable_bad_input_and_time_limit(client, volumes):
     vid = volumes["axial"]["id"]
-    for params, needle in (({"n": 0}, "n"), ({"n": 100000}, "n"), ({"size": 0}, "size"), ({"size": 2000}, "1024"),
-                           ({"width": 1500, "height": 8}, "1024"), ({"azimuth": "nan"}, "azimuth"),
-                           ({"elevation": "inf"}, "elevation"), ({"fps": 0}, "fps"), ({"fps": "nan"}, "fps"),
-                           ({"n": 360, "size": 1024}, "pixels")):
+    for params, needle in (
+        ({"n": 0}, "n"),
+        ({"n": 100000}, "n"),
+        ({"size": 0}, "size"),
+        ({"size": 2000}, "1024"),
+        ({"width": 1500, "height": 8}, "1024"),
+        ({"azimuth": "nan"}, "azimuth"),
+        ({"elevation": "inf"}, "elevation"),
+        ({"fps": 0}, "fps"),
+        ({"fps": "nan"}, "fps"),
+        ({"n": 360, "size": 1024}, "pixels"),
+    ):
         r = client.get(f"/api/volumes/{vid}/turntable.gif", params=params)
         assert r.status_code == 422, (params, r.text)
         assert needle in r.json()["detail"], (params, r.json())

@@ -1,5 +1,6 @@
 """The installed layout: the service is ``fvr_numba.service`` (no top-level ``service`` package)
 and the page is its package data, found with importlib.resources."""
+
 import asyncio
 import os
 import subprocess
@@ -27,8 +28,9 @@ print("ok")
 def test_service_lives_in_the_project_namespace(tmp_path):
     # outside the repository, so that its service/ folder is not on sys.path
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    r = subprocess.run([sys.executable, "-c", CHECK], cwd=tmp_path, env=env, capture_output=True, text=True,
-                       timeout=240)
+    r = subprocess.run(
+        [sys.executable, "-c", CHECK], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240
+    )
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stdout + r.stderr
 
 
@@ -37,8 +39,13 @@ def test_page_is_package_data_and_only_the_page_is_served(tmp_path):
     from fvr_numba.service.store import Settings
 
     app = create_app(Settings(data_dir=tmp_path, demo=False))
-    urls = ("/", "/static/app.js", "/static/__init__.py", "/static/__pycache__/__init__.cpython-311.pyc",
-            "/static/__pycache__/")
+    urls = (
+        "/",
+        "/static/app.js",
+        "/static/__init__.py",
+        "/static/__pycache__/__init__.cpython-311.pyc",
+        "/static/__pycache__/",
+    )
 
     async def fetch():  # in process, without the lifespan (the page needs no store)
         transport = httpx.ASGITransport(app=app)

@@ -1,5 +1,6 @@
 """Poses: View constructors (matrices, angles, scipy rotations), pose files and generators, each
 checked for its convention against ``volume.sum(axis)`` at the axes; bad poses refused."""
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -78,13 +79,16 @@ def test_view_constructors_agree():
         fvr.View.from_rotation(M)
 
 
-@pytest.mark.parametrize("bad, msg", [
-    (np.full((2, 3, 3), np.nan), r"poses\[0\].*NaN"),
-    (np.stack([np.eye(3), np.diag([1.0, 1.0, -1.0])]), r"poses\[1\] is not a rotation.*reflection"),
-    (np.stack([np.eye(3), np.eye(3) + 1e-5]), r"poses\[1\] is not a rotation.*orthonormal"),
-    (np.zeros((2, 3, 2)), r"shape \(N, 3, 3\)"),
-    (np.zeros((0, 3, 3)), "no poses"),
-])
+@pytest.mark.parametrize(
+    "bad, msg",
+    [
+        (np.full((2, 3, 3), np.nan), r"poses\[0\].*NaN"),
+        (np.stack([np.eye(3), np.diag([1.0, 1.0, -1.0])]), r"poses\[1\] is not a rotation.*reflection"),
+        (np.stack([np.eye(3), np.eye(3) + 1e-5]), r"poses\[1\] is not a rotation.*orthonormal"),
+        (np.zeros((2, 3, 2)), r"shape \(N, 3, 3\)"),
+        (np.zeros((0, 3, 3)), "no poses"),
+    ],
+)
 def test_from_matrix_stack_refuses(bad, msg):
     with pytest.raises(ValueError, match=msg):
         fvr.View.from_matrix(bad)
@@ -97,11 +101,14 @@ def test_rotation_tolerance_is_1e6():
         fvr.View.from_matrix(R * (1 + 3e-6))
 
 
-@pytest.mark.parametrize("bad, msg", [
-    (np.array([[0.0, np.nan, 0.0]]), "finite"),
-    (np.zeros((3, 4)), r"shape \(N, 3\)"),
-    (np.zeros((0, 3)), "no poses"),
-])
+@pytest.mark.parametrize(
+    "bad, msg",
+    [
+        (np.array([[0.0, np.nan, 0.0]]), "finite"),
+        (np.zeros((3, 4)), r"shape \(N, 3\)"),
+        (np.zeros((0, 3)), "no poses"),
+    ],
+)
 def test_from_angles_refuses(bad, msg):
     with pytest.raises(ValueError, match=msg):
         fvr.View.from_angles(bad)
@@ -199,23 +206,26 @@ def test_random_rotations_uniform_and_used_as_given(spec, vol):
 
 
 # ---------------------------------------------------------------------------- bad pose files
-@pytest.mark.parametrize("name, content, msg", [
-    ("nan.npy", np.array([[0.0, 0.0, np.nan]]), r"nan.npy\[0\].*finite"),
-    ("shape.npy", np.zeros((4, 4)), r"shape \(N, 3\)"),
-    ("shape3.npy", np.zeros((2, 3, 2)), r"\(N, 3, 3\)"),
-    ("ndim.npy", np.zeros(3), "expected \\(N, 3\\) angles"),
-    ("refl.npy", np.diag([1.0, -1.0, 1.0])[None], "reflection"),
-    ("skew.npy", (np.eye(3) * 1.01)[None], "not orthonormal"),
-    ("empty.npy", np.zeros((0, 3)), "no poses"),
-    ("str.npy", np.array([["a", "b", "c"]]), "real numbers"),
-    ("head.csv", "az,el,roll\n1,2,3\n", "header must be azimuth,elevation,roll"),
-    ("nan.csv", "azimuth,elevation,roll\n1,2,3\n1,nan,3\n", "line 3.*finite"),
-    ("fields.csv", "azimuth,elevation,roll\n1,2\n", "line 2.*3 numbers"),
-    ("word.csv", "azimuth,elevation,roll\n1,two,3\n", "line 2.*not a number"),
-    ("none.csv", "azimuth,elevation,roll\n", "no poses"),
-    ("blank.csv", "", "empty pose file"),
-    ("p.txt", "1,2,3", ".npy .*or .csv"),
-])
+@pytest.mark.parametrize(
+    "name, content, msg",
+    [
+        ("nan.npy", np.array([[0.0, 0.0, np.nan]]), r"nan.npy\[0\].*finite"),
+        ("shape.npy", np.zeros((4, 4)), r"shape \(N, 3\)"),
+        ("shape3.npy", np.zeros((2, 3, 2)), r"\(N, 3, 3\)"),
+        ("ndim.npy", np.zeros(3), "expected \\(N, 3\\) angles"),
+        ("refl.npy", np.diag([1.0, -1.0, 1.0])[None], "reflection"),
+        ("skew.npy", (np.eye(3) * 1.01)[None], "not orthonormal"),
+        ("empty.npy", np.zeros((0, 3)), "no poses"),
+        ("str.npy", np.array([["a", "b", "c"]]), "real numbers"),
+        ("head.csv", "az,el,roll\n1,2,3\n", "header must be azimuth,elevation,roll"),
+        ("nan.csv", "azimuth,elevation,roll\n1,2,3\n1,nan,3\n", "line 3.*finite"),
+        ("fields.csv", "azimuth,elevation,roll\n1,2\n", "line 2.*3 numbers"),
+        ("word.csv", "azimuth,elevation,roll\n1,two,3\n", "line 2.*not a number"),
+        ("none.csv", "azimuth,elevation,roll\n", "no poses"),
+        ("blank.csv", "", "empty pose file"),
+        ("p.txt", "1,2,3", ".npy .*or .csv"),
+    ],
+)
 def test_bad_pose_files(tmp_path, name, content, msg):
     p = tmp_path / name
     if isinstance(content, str):

@@ -4,6 +4,7 @@ files in FVR_DATA_DIR, exposure (loopback by default, headers, no client-chosen 
 
 What tests/test_service.py already covers (the common hostile .npy cases, query errors, the
 token, a clean restart) is not repeated here.  Every request goes to 127.0.0.1."""
+
 from __future__ import annotations
 
 import bz2
@@ -29,9 +30,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from fvr_numba.testing.live import LiveServer, free_port
-from fvr_numba.testing.http import npy_bytes as _npy, upload as _upload, wait_status as _wait
+from fvr_numba.testing.http import npy_bytes as _npy
+from fvr_numba.testing.http import upload as _upload
+from fvr_numba.testing.http import wait_status as _wait
 from fvr_numba.testing.layers import available_layers
+from fvr_numba.testing.live import LiveServer, free_port
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -47,12 +50,6 @@ def _phantom(shape=(20, 22, 18), seed=0, dtype=np.float32):
     v[(np.abs(x - 0.3) < 0.15) & (np.abs(y) < 0.2)] += 50 + seed  # an off-centre rod
     v += np.random.default_rng(seed).random(shape).astype(np.float32)
     return v.astype(dtype)
-
-
-
-
-
-
 
 
 def _ready(c, name, v, **params):
@@ -118,8 +115,9 @@ needs_proc = pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="
 
 @pytest.fixture(scope="module")
 def server(live_server):
-    return live_server("rel", demo=False, env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB),
-                                               "FVR_MAX_VOXELS": str(MAX_VOXELS)})
+    return live_server(
+        "rel", demo=False, env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB), "FVR_MAX_VOXELS": str(MAX_VOXELS)}
+    )
 
 
 # ---------------------------------------------------------------------------- hostile files
@@ -163,7 +161,7 @@ def _hostile_cases(tmp_path):
     cases += [
         ("neg.npy", neg + b"\0" * 64, {}, 400, ""),
         ("code.npy", evil + b"\0" * 64, {}, 400, "header"),
-        ("huge.npy", _npy_header("<u1", (2 ** 40, 2 ** 40, 2 ** 40)), {}, 413, "voxels"),
+        ("huge.npy", _npy_header("<u1", (2**40, 2**40, 2**40)), {}, 413, "voxels"),
         ("struct.npy", _npy(np.zeros((3, 3, 3), dtype=[("a", "<f4"), ("b", "<i2")])), {}, 400, "structured"),
         ("void.npy", _npy(np.zeros((3, 3, 3), dtype="V4")), {}, 400, ""),
         ("str.npy", _npy(np.full((3, 3, 3), "ab")), {}, 400, "numeric"),
@@ -242,6 +240,7 @@ def _hostile_cases(tmp_path):
         ("short.mrc", mrc[:500], {}, 400, "truncated"),
         ("mode.mrc", bytes(mode), {}, 400, "mode"),
     ]
+
     # slice stacks: a pax-header bomb, an escaping or missing data file, colour, raw slices
     # without their layout, corrupt and truncated archives, a stray file
     def tar_gz(members, **kw):
@@ -272,7 +271,13 @@ def _hostile_cases(tmp_path):
     colour = png(np.stack([np.arange(16, dtype=np.uint8).reshape(4, 4)] * 2 + [np.zeros((4, 4), np.uint8)], axis=2))
     good_tgz = tar_gz(slices)
     cases += [
-        ("pax.tar.gz", tar_gz([("s.1", b"ab", {"comment": "x" * (128 << 20)})], format=tarfile.PAX_FORMAT), {}, 413, "bomb"),
+        (
+            "pax.tar.gz",
+            tar_gz([("s.1", b"ab", {"comment": "x" * (128 << 20)})], format=tarfile.PAX_FORMAT),
+            {},
+            413,
+            "bomb",
+        ),
         ("esc.zip", zip_([("v.nhdr", nhdr + b"../../etc/passwd\n")]), {}, 400, "inside the archive"),
         ("abs.tar.gz", tar_gz([("v.nhdr", nhdr + b"/etc/passwd\n", None)]), {}, 400, "inside the archive"),
         ("miss.zip", zip_([("v.nhdr", nhdr + b"d.raw\n")]), {}, 400, "not in the archive"),
@@ -281,8 +286,19 @@ def _hostile_cases(tmp_path):
         ("rawshape.tar.gz", good_tgz, {"shape": "3,8,9", "dtype": "uint8"}, 400, "needs exactly"),
         ("trunc.tar.gz", good_tgz[: len(good_tgz) // 2], {}, 400, ""),
         ("bad.tgz", b"\x1f\x8b\x08\x00" + os.urandom(800), {}, 400, "tar"),
-        ("stray.zip", zip_([("0.png", png(np.zeros((4, 4), np.uint8))), ("1.png", png(np.zeros((4, 4), np.uint8))),
-                            ("evil.sh", b"rm -rf /")]), {}, 400, "mixes"),
+        (
+            "stray.zip",
+            zip_(
+                [
+                    ("0.png", png(np.zeros((4, 4), np.uint8))),
+                    ("1.png", png(np.zeros((4, 4), np.uint8))),
+                    ("evil.sh", b"rm -rf /"),
+                ]
+            ),
+            {},
+            400,
+            "mixes",
+        ),
     ]
     return cases
 
@@ -337,18 +353,30 @@ def test_hostile_transport(client, server):
     """Malformed HTTP around a good file: bad lengths, framing, NUL and long names in the query."""
     good = _npy(_phantom())
     for head in (b"Content-Length: abc", b"Content-Length: -5", b"Content-Length: 99999999999999999999"):
-        answer = _raw(server.port, b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
-                      + head + b"\r\n\r\n" + good[:100])
+        answer = _raw(
+            server.port,
+            b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+            + head
+            + b"\r\n\r\n"
+            + good[:100],
+        )
         assert re.match(rb"HTTP/1.1 4\d\d", answer), (head, answer[:200])
-    for body in (b"--x\r\nContent-Disposition: form-data; name=\"file\"\r\n\r\nabc",  # no closing boundary
-                 b"--x\r\n\r\n\r\n--x--\r\n", b"garbage without boundary"):
+    for body in (
+        b'--x\r\nContent-Disposition: form-data; name="file"\r\n\r\nabc',  # no closing boundary
+        b"--x\r\n\r\n\r\n--x--\r\n",
+        b"garbage without boundary",
+    ):
         _detail(client.post("/api/volumes", content=body, headers={"content-type": "multipart/form-data; boundary=x"}))
     _detail(client.post("/api/volumes", content=good, headers={"content-type": "multipart/form-data"}), 400)
     _detail(client.post("/api/volumes", content=good, headers={"content-type": "image/png"}), 415)
     # octet-stream names from the query: a NUL, a path, a very long name; stored by hash only
     for fname in ("a\x00b.npy", "../../../../etc/cron.d/x.npy", "C:\\Windows\\evil.npy", "n" * 500 + ".npy"):
-        r = client.post("/api/volumes", params={"filename": fname, "quality": "fast"}, content=good,
-                        headers={"content-type": "application/octet-stream"})
+        r = client.post(
+            "/api/volumes",
+            params={"filename": fname, "quality": "fast"},
+            content=good,
+            headers={"content-type": "application/octet-stream"},
+        )
         assert r.status_code in (202, 422), r.text  # 422: the 512-character query limit
         if r.status_code == 202:
             rec = _wait(client, r.json()["id"])
@@ -371,15 +399,18 @@ def test_memory_flat_for_oversized_uploads_and_bombs(client, server):
     nib = pytest.importorskip("nibabel")
     bio = io.BytesIO()
     nib.Nifti1Image(np.zeros((8, 8, 8), np.uint8), np.eye(4)).to_file_map(
-        {"image": nib.FileHolder(fileobj=bio), "header": nib.FileHolder(fileobj=bio)})
+        {"image": nib.FileHolder(fileobj=bio), "header": nib.FileHolder(fileobj=bio)}
+    )
     nii_bomb = gzip.compress(bio.getvalue()) + bomb  # a second gzip member: 256 MiB more
     client.get("/api/health")
     with RssSampler(pid) as rss:
         sent, answer = 0, b""
         sock = socket.create_connection(("127.0.0.1", server.port), timeout=30)
         try:
-            sock.sendall(b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
-                         b"Content-Type: application/octet-stream\r\n\r\n")
+            sock.sendall(
+                b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
+                b"Content-Type: application/octet-stream\r\n\r\n"
+            )
             block = b"\0" * (256 << 10)
             while sent < 4 * limit and not answer:
                 sock.sendall(b"%x\r\n" % len(block) + block + b"\r\n")
@@ -394,13 +425,17 @@ def test_memory_flat_for_oversized_uploads_and_bombs(client, server):
             sock.close()
         d1 = _detail(_upload(client, "bomb.nrrd", _nrrd_header(encoding="gzip") + bomb), 400)
         d2 = _detail(_upload(client, "bomb.nii.gz", nii_bomb), 400)
-        d3 = _detail(_upload(client, "bomb.nrrd", _nrrd_header(encoding="bzip2") + bz2.compress(b"\0" * (64 << 20))), 400)
+        d3 = _detail(
+            _upload(client, "bomb.nrrd", _nrrd_header(encoding="bzip2") + bz2.compress(b"\0" * (64 << 20))), 400
+        )
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert sent < limit + (8 << 20), sent  # the server stopped reading soon after the limit
     for d in (d1, d2, d3):
         assert "bomb" in d, d
     grew = rss.peak - rss.start["VmRSS"]
-    assert grew < 40, f"resident memory grew {grew:.0f} MiB while refusing {4 * MAX_UPLOAD_MB} MiB and 2 x 256 MiB bombs"
+    assert grew < 40, (
+        f"resident memory grew {grew:.0f} MiB while refusing {4 * MAX_UPLOAD_MB} MiB and 2 x 256 MiB bombs"
+    )
     assert not list((server.data_dir / "tmp").iterdir())
 
 
@@ -421,7 +456,7 @@ def _listening(port: int) -> list[str]:
                     out.append(socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr)[::-1]))
                 else:
                     b = bytes.fromhex(addr)
-                    out.append(socket.inet_ntop(socket.AF_INET6, b"".join(b[i:i + 4][::-1] for i in range(0, 16, 4))))
+                    out.append(socket.inet_ntop(socket.AF_INET6, b"".join(b[i : i + 4][::-1] for i in range(0, 16, 4))))
     return out
 
 
@@ -434,8 +469,13 @@ def test_listens_on_loopback_by_default(tmp_path):
     port = free_port()
     env = dict(os.environ, FVR_DATA_DIR=str(tmp_path / "d"), FVR_DEMO="0")
     log = open(tmp_path / "log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(port),
-                             "--log-level", "warning"], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(port), "--log-level", "warning"],
+        cwd=ROOT,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         t0 = time.monotonic()
         while not _listening(port):
@@ -480,9 +520,15 @@ def test_security_headers_and_no_client_paths(client, server):
     names = {p["name"] for item in spec["paths"].values() for op in item.values() for p in op.get("parameters", [])}
     assert not names & {"path", "file", "dir", "data_dir", "url", "src"}, names
     secret = b"root:"
-    for url in ("/static/../service/app.py", "/static/%2e%2e/service/app.py", "/static/..%2f..%2fetc/passwd",
-                "/static//etc/passwd", "/api/volumes/..%2f..%2fetc%2fpasswd", "/static/%2e%2e%2f%2e%2e%2fetc%2fpasswd",
-                f"/api/volumes/{vid}/view.png/../../../../etc/passwd"):
+    for url in (
+        "/static/../service/app.py",
+        "/static/%2e%2e/service/app.py",
+        "/static/..%2f..%2fetc/passwd",
+        "/static//etc/passwd",
+        "/api/volumes/..%2f..%2fetc%2fpasswd",
+        "/static/%2e%2e%2f%2e%2e%2fetc%2fpasswd",
+        f"/api/volumes/{vid}/view.png/../../../../etc/passwd",
+    ):
         r = client.get(url)
         assert r.status_code in (400, 404, 405, 422), (url, r.status_code)
         assert secret not in r.content and b"import" not in r.content, url
@@ -496,8 +542,12 @@ def _requests_for(vids, shaded):
     for i in range(32):
         vid = vids[i % 4]
         fmt = ("png", "jpg", "webp", "png")[i // 8]
-        p = {"azimuth": 11.25 * i - 170, "elevation": (i * 7) % 60 - 30, "roll": (i * 13) % 90,
-             "size": (64, 96, 80, 72)[i % 4]}
+        p = {
+            "azimuth": 11.25 * i - 170,
+            "elevation": (i * 7) % 60 - 30,
+            "roll": (i * 13) % 90,
+            "size": (64, 96, 80, 72)[i % 4],
+        }
         if i % 3 == 0:
             p["preview"] = "true"
         if i % 5 == 0:
@@ -512,12 +562,12 @@ def _requests_for(vids, shaded):
 def test_32_concurrent_views_bit_identical(tmp_path, layer):
     """32 concurrent views of 4 volumes == the same 32 made one by one, under each layer."""
     env = {"NUMBA_THREADING_LAYER": layer, "FVR_FRAME_CACHE_MB": "0.001"}  # the frame cache keeps ~nothing
-    with LiveServer(tmp_path / "data", demo=False, env=env) as srv, \
-            httpx.Client(base_url=srv.url, timeout=120) as c:
+    with LiveServer(tmp_path / "data", demo=False, env=env) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         vids, shaded = [], set()
         for k in range(4):
-            vid = _ready(c, f"v{k}.npy", _phantom((16 + 2 * k, 18, 20 - k), seed=k),
-                         shading="true" if k % 2 else "false")
+            vid = _ready(
+                c, f"v{k}.npy", _phantom((16 + 2 * k, 18, 20 - k), seed=k), shading="true" if k % 2 else "false"
+            )
             vids.append(vid)
             if k % 2:
                 shaded.add(vid)
@@ -561,18 +611,20 @@ def test_lru_below_the_spectra_keeps_memory_bounded(tmp_path):
     budget = 16
     n_vol, shape = 5, (96, 100, 104)  # ~8.2 MiB of spectra each with shading: 41 MiB in all
     env = {"FVR_CACHE_MB": str(budget), "FVR_FRAME_CACHE_MB": "0.001"}
-    with LiveServer(tmp_path / "data", demo=False, env=env) as srv, \
-            httpx.Client(base_url=srv.url, timeout=120) as c:
+    with LiveServer(tmp_path / "data", demo=False, env=env) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         pid = srv.proc.pid
         c.get("/api/health")
         base = _proc_status(pid)
         with RssSampler(pid) as rss:
             vids = [_ready(c, f"m{k}.npy", _phantom(shape, seed=k), shading="true") for k in range(n_vol)]
             after_prepare = _proc_status(pid)
-            nbytes = sum(c.get(f"/api/volumes/{v}").json()["nbytes"] for v in vids) / 2 ** 20
+            nbytes = sum(c.get(f"/api/volumes/{v}").json()["nbytes"] for v in vids) / 2**20
             params = [{"size": 128, "azimuth": 17}, {"size": 96, "lights": "right:ff3333", "ambient": 0.2}]
-            first = {(v, i): c.get(f"/api/volumes/{v}/view.png", params=p).content
-                     for v in vids for i, p in enumerate(params)}
+            first = {
+                (v, i): c.get(f"/api/volumes/{v}/view.png", params=p).content
+                for v in vids
+                for i, p in enumerate(params)
+            }
             steady = []
             for _round in range(2):  # every volume again, in order: each one was evicted meanwhile
                 for v in vids:
@@ -584,15 +636,17 @@ def test_lru_below_the_spectra_keeps_memory_bounded(tmp_path):
                 steady.append(_proc_status(pid))
             maps = Path(f"/proc/{pid}/maps").read_text()
             mapped = {m for m in re.findall(r"([0-9a-f]{24})\.fvr", maps)}
-    print(f"spectra {nbytes:.1f} MiB, budget {budget} MiB; RSS MiB: start {base['VmRSS']:.0f} "
-          f"(anon {base['RssAnon']:.0f}), after preparing {after_prepare['VmRSS']:.0f}, steady "
-          f"{[round(s['VmRSS']) for s in steady]} (anon {[round(s['RssAnon']) for s in steady]}), "
-          f"peak {rss.peak:.0f} (anon {rss.peak_anon:.0f}); mapped spectra {len(mapped)}")
+    print(
+        f"spectra {nbytes:.1f} MiB, budget {budget} MiB; RSS MiB: start {base['VmRSS']:.0f} "
+        f"(anon {base['RssAnon']:.0f}), after preparing {after_prepare['VmRSS']:.0f}, steady "
+        f"{[round(s['VmRSS']) for s in steady]} (anon {[round(s['RssAnon']) for s in steady]}), "
+        f"peak {rss.peak:.0f} (anon {rss.peak_anon:.0f}); mapped spectra {len(mapped)}"
+    )
     assert nbytes > 2 * budget
     assert len(mapped) <= budget // 8 + 1, mapped  # only what the LRU holds is mapped
     # margins: steady state = budget + 40 MiB (frame buffers, encoders, allocator slack);
     # while preparing, one preparation's working memory on top (~57 B per voxel with shading)
-    prep_mb = 57 * np.prod(shape) / 2 ** 20
+    prep_mb = 57 * np.prod(shape) / 2**20
     for s in steady:
         assert s["VmRSS"] - base["VmRSS"] <= budget + 40, (base, s)
         assert s["RssAnon"] - base["RssAnon"] <= budget + 40, (base, s)
@@ -613,8 +667,10 @@ def _tmp_leftovers(data: Path):
 def _references(c, vids, shaded):
     ref = {}
     for v in vids:
-        for p in ({"size": 80, "azimuth": 33, "elevation": -12},
-                  {"size": 64, "lights": "top:ffffff", "ambient": 0.1} if v in shaded else {"size": 64, "mode": "xray"}):
+        for p in (
+            {"size": 80, "azimuth": 33, "elevation": -12},
+            {"size": 64, "lights": "top:ffffff", "ambient": 0.1} if v in shaded else {"size": 64, "mode": "xray"},
+        ):
             r = c.get(f"/api/volumes/{v}/view.png", params=p)
             assert r.status_code == 200
             ref[(v, json.dumps(p, sort_keys=True))] = r.content
@@ -849,8 +905,16 @@ def test_views_keep_latency_during_an_upload(tmp_path):
 def _rec(k, v, shading=False):
     from fvr_numba.service.store import Record
 
-    return Record(id=f"{k:024x}", name=f"v{k}", shape=list(v.shape), dtype="float32", format="npy",
-                  spacing=[1.0, 1.0, 1.0], quality="fast", shading=shading)
+    return Record(
+        id=f"{k:024x}",
+        name=f"v{k}",
+        shape=list(v.shape),
+        dtype="float32",
+        format="npy",
+        spacing=[1.0, 1.0, 1.0],
+        quality="fast",
+        shading=shading,
+    )
 
 
 def test_store_recovery_paths(tmp_path):
@@ -888,10 +952,17 @@ def test_store_recovery_paths(tmp_path):
     assert r1.status == "ready" and r1.nbytes > 0
     assert r2.status == "failed" and r2.error == INTERRUPTED
     assert r3.status == "failed" and "missing" in r3.error
-    assert again.startup_report == {"ready": 1, "failed": 2, "recovered": 1, "removed_tmp": 3,
-                                    "removed_orphans": 1, "skipped": 0}
+    assert again.startup_report == {
+        "ready": 1,
+        "failed": 2,
+        "recovered": 1,
+        "removed_tmp": 3,
+        "removed_orphans": 1,
+        "skipped": 0,
+    }
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.name != ".lock") == sorted(
-        [f"{done.id}.fvr", f"{done.id}.json", f"{lost['id']}.json", f"{gone['id']}.json"])
+        [f"{done.id}.fvr", f"{done.id}.json", f"{lost['id']}.json", f"{gone['id']}.json"]
+    )
     assert json.loads((tmp_path / f"{lost['id']}.json").read_text())["status"] == "failed"  # remembered
     img = fvr.render(again.spectrum(done.id)[1], fvr.View(10, 20, 0))
     assert np.isfinite(img).all()
@@ -906,8 +977,14 @@ def test_one_server_per_data_directory(server, tmp_path):
 
     before = sorted(p.name for p in server.data_dir.iterdir())
     env = dict(os.environ, FVR_DATA_DIR=str(server.data_dir), FVR_DEMO="0")
-    r = subprocess.run([sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(free_port())],
-                       env=env, capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    r = subprocess.run(
+        [sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(free_port())],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert r.returncode == 2, r.stderr
     assert f"in use by another fvr-numba server (pid {server.proc.pid})" in r.stderr
     with pytest.raises(DataDirInUse, match=str(server.proc.pid)):

@@ -1,4 +1,5 @@
 """The HTTP service against a live uvicorn on 127.0.0.1 (a subprocess, as users run it)."""
+
 import gzip
 import io
 import threading
@@ -12,7 +13,9 @@ from PIL import Image
 import fvr_numba as fvr
 from fvr_numba import imaging
 from fvr_numba import io as fio
-from fvr_numba.testing.http import npy_bytes as _npy_bytes, upload as _upload, wait_status as _wait_ready
+from fvr_numba.testing.http import npy_bytes as _npy_bytes
+from fvr_numba.testing.http import upload as _upload
+from fvr_numba.testing.http import wait_status as _wait_ready
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -22,8 +25,9 @@ MAX_VOXELS = 2_000_000
 
 @pytest.fixture(scope="module")
 def server(live_server):
-    return live_server("svc", env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB), "FVR_MAX_VOXELS": str(MAX_VOXELS),
-                                   "FVR_CACHE_MB": "64"})
+    return live_server(
+        "svc", env={"FVR_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB), "FVR_MAX_VOXELS": str(MAX_VOXELS), "FVR_CACHE_MB": "64"}
+    )
 
 
 def _phantom(shape=(24, 28, 20), dtype=np.float32):
@@ -31,12 +35,6 @@ def _phantom(shape=(24, 28, 20), dtype=np.float32):
     v = ((x / 0.7) ** 2 + (y / 0.5) ** 2 + (z / 0.6) ** 2 < 1).astype(np.float32) * 100
     v[(np.abs(x - 0.3) < 0.15) & (np.abs(y) < 0.2)] += 50  # an off-centre rod: views differ
     return v.astype(dtype)
-
-
-
-
-
-
 
 
 def _png(resp):
@@ -98,14 +96,26 @@ def test_view_npy_returns_the_line_integrals(client):
     # the PNG of the same view is this image windowed
     png = _png(client.get(f"/api/volumes/{demo}/view.png", params={"azimuth": 30, "elevation": 10}))
     assert np.abs(png.astype(int) - imaging.to_uint8(got)[0].astype(int)).max() <= 1
-    same = client.get(f"/api/volumes/{demo}/view.npy", params={"azimuth": 30, "elevation": 10, "window": "0,1",
-                                                               "gamma": 2, "invert": "true", "mode": "xray"})
+    same = client.get(
+        f"/api/volumes/{demo}/view.npy",
+        params={"azimuth": 30, "elevation": 10, "window": "0,1", "gamma": 2, "invert": "true", "mode": "xray"},
+    )
     assert same.content == r.content
-    prev = np.load(io.BytesIO(client.get(f"/api/volumes/{demo}/view.npy",
-                                         params={"azimuth": 30, "elevation": 10, "preview": "true"}).content))
+    prev = np.load(
+        io.BytesIO(
+            client.get(
+                f"/api/volumes/{demo}/view.npy", params={"azimuth": 30, "elevation": 10, "preview": "true"}
+            ).content
+        )
+    )
     assert prev.shape == ((want.shape[0] + 1) // 2, (want.shape[1] + 1) // 2)
-    lit = np.load(io.BytesIO(client.get(f"/api/volumes/{demo}/view.npy",
-                                        params={"azimuth": 30, "lights": "right:ff8080", "ambient": 0.2}).content))
+    lit = np.load(
+        io.BytesIO(
+            client.get(
+                f"/api/volumes/{demo}/view.npy", params={"azimuth": 30, "lights": "right:ff8080", "ambient": 0.2}
+            ).content
+        )
+    )
     assert lit.dtype == np.float32 and lit.shape == want.shape + (3,)
 
 
@@ -117,9 +127,17 @@ def test_voxel_units_view_is_the_sum_along_z(client):
     nz, ny, nx = v.shape
     direct = v.astype(np.float64).sum(axis=0)
     lo, hi = float(direct.min()), float(direct.max())
-    got = _png(client.get(f"/api/volumes/{vid}/view.png", params={"width": nx, "height": ny,
-                                                                  "zoom": fvr.default_size(v.shape)[0] / min(ny, nx),
-                                                                  "window": f"{lo},{hi}"}))
+    got = _png(
+        client.get(
+            f"/api/volumes/{vid}/view.png",
+            params={
+                "width": nx,
+                "height": ny,
+                "zoom": fvr.default_size(v.shape)[0] / min(ny, nx),
+                "window": f"{lo},{hi}",
+            },
+        )
+    )
     want, _ = imaging.to_uint8(direct, window=(lo, hi))
     assert got.shape == (ny, nx)
     assert np.corrcoef(got.ravel(), want.ravel())[0, 1] > 0.98
@@ -135,7 +153,11 @@ def _format_payloads(tmp_path):
     out["npz"] = ("p.npz", bio.getvalue(), {"array": "vol"})
     hdr = f"NRRD0004\ntype: short\ndimension: 3\nsizes: {nx} {ny} {nz}\nendian: little\nencoding: gzip\nspacings: 1 1 1\n\n"
     out["nrrd"] = ("p.nrrd", hdr.encode() + gzip.compress(v.astype("<i2").tobytes()), {})
-    out["raw"] = ("p.raw", v.astype(">i2").tobytes(), {"shape": f"{nz},{ny},{nx}", "dtype": "int16", "byteorder": "big"})
+    out["raw"] = (
+        "p.raw",
+        v.astype(">i2").tobytes(),
+        {"shape": f"{nz},{ny},{nx}", "dtype": "int16", "byteorder": "big"},
+    )
     nib = pytest.importorskip("nibabel")
     # voxels in the readers' LPS order: i to the left, j posterior (NIfTI's world is RAS)
     nib.save(nib.Nifti1Image(v.transpose(2, 1, 0).copy(), np.diag([-1.0, -1.0, 1.0, 1.0])), tmp_path / "p.nii.gz")
@@ -201,7 +223,7 @@ def test_upload_slice_stacks(client, tmp_path):
     atlas = np.zeros((ny * 4, nx * 6), np.uint16)  # 24 tiles, row by row
     for k in range(nz):
         r, c = divmod(k, 6)
-        atlas[r * ny:(r + 1) * ny, c * nx:(c + 1) * nx] = v[k]
+        atlas[r * ny : (r + 1) * ny, c * nx : (c + 1) * nx] = v[k]
     apng = io.BytesIO()
     Image.fromarray(atlas).save(apng, format="PNG")
     r = _upload(client, "atlas.png", apng.getvalue(), quality="fast")
@@ -209,7 +231,11 @@ def test_upload_slice_stacks(client, tmp_path):
     ups = {
         "npy": ("p.npy", _npy_bytes(v), {}),
         "atlas": ("atlas.png", apng.getvalue(), {"shape": f"{nz},{ny},{nx}"}),
-        "raw slices": ("ct.tar.gz", tgz.getvalue(), {"shape": f"{nz},{ny},{nx}", "dtype": "uint16", "byteorder": "big"}),
+        "raw slices": (
+            "ct.tar.gz",
+            tgz.getvalue(),
+            {"shape": f"{nz},{ny},{nx}", "dtype": "uint16", "byteorder": "big"},
+        ),
         "png zip": ("slices.zip", zbio.getvalue(), {}),
         "tiff": ("pages.tif", tif.getvalue(), {}),
     }
@@ -238,17 +264,23 @@ def test_reoriented_files_render_the_same_picture(client, tmp_path):
     nib.save(nii, tmp_path / "ras.nii")
     stored = np.ascontiguousarray(v[::-1].transpose(1, 0, 2))  # axes (y, z, x), z reversed
     ny, nz, nx = stored.shape
-    hdr = (f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx} {nz} {ny}\nendian: little\nencoding: raw\n"
-           "space: left-posterior-superior\nspace directions: (1,0,0) (0,0,-1) (0,1,0)\n\n").encode()
-    payloads = {"npy": ("c.npy", _npy_bytes(v)), "nii": ("ras.nii", (tmp_path / "ras.nii").read_bytes()),
-                "nrrd": ("c.nrrd", hdr + stored.astype("<i2").tobytes())}
+    hdr = (
+        f"NRRD0005\ntype: short\ndimension: 3\nsizes: {nx} {nz} {ny}\nendian: little\nencoding: raw\n"
+        "space: left-posterior-superior\nspace directions: (1,0,0) (0,0,-1) (0,1,0)\n\n"
+    ).encode()
+    payloads = {
+        "npy": ("c.npy", _npy_bytes(v)),
+        "nii": ("ras.nii", (tmp_path / "ras.nii").read_bytes()),
+        "nrrd": ("c.nrrd", hdr + stored.astype("<i2").tobytes()),
+    }
     images, recs = {}, {}
     for fmt, (name, data) in payloads.items():
         r = _upload(client, name, data, quality="fast")
         assert r.status_code == 202, (fmt, r.text)
         recs[fmt] = _wait_ready(client, r.json()["id"])
-        images[fmt] = _png(client.get(f"/api/volumes/{recs[fmt]['id']}/view.png",
-                                      params={"azimuth": 35, "elevation": 20, "roll": 10}))
+        images[fmt] = _png(
+            client.get(f"/api/volumes/{recs[fmt]['id']}/view.png", params={"azimuth": 35, "elevation": 20, "roll": 10})
+        )
     assert recs["npy"]["reoriented"] == "" and recs["nii"]["reoriented"] == "flipped x, y"
     assert "flipped" in recs["nrrd"]["reoriented"] and "->" in recs["nrrd"]["reoriented"]
     for fmt in ("nii", "nrrd"):
@@ -256,8 +288,12 @@ def test_reoriented_files_render_the_same_picture(client, tmp_path):
         assert np.abs(images[fmt].astype(int) - images["npy"].astype(int)).max() <= 1, fmt
     # ... and a mirror image would have been caught: the x-flipped voxels look different
     r = _upload(client, "mirror.npy", _npy_bytes(np.ascontiguousarray(v[:, :, ::-1])), quality="fast")
-    mirrored = _png(client.get(f"/api/volumes/{_wait_ready(client, r.json()['id'])['id']}/view.png",
-                               params={"azimuth": 35, "elevation": 20, "roll": 10}))
+    mirrored = _png(
+        client.get(
+            f"/api/volumes/{_wait_ready(client, r.json()['id'])['id']}/view.png",
+            params={"azimuth": 35, "elevation": 20, "roll": 10},
+        )
+    )
     assert np.abs(mirrored.astype(int) - images["npy"].astype(int)).max() > 20
 
 
@@ -273,8 +309,12 @@ def test_same_upload_same_id_at_once(client):
     c = _upload(client, "same.npy", data, quality="fast", shading="false")
     assert c.json()["id"] != a.json()["id"]  # settings are part of the id
     _wait_ready(client, c.json()["id"])
-    raw = client.post("/api/volumes", params={"quality": "fast", "filename": "same.npy"}, content=data,
-                      headers={"content-type": "application/octet-stream"})
+    raw = client.post(
+        "/api/volumes",
+        params={"quality": "fast", "filename": "same.npy"},
+        content=data,
+        headers={"content-type": "application/octet-stream"},
+    )
     assert raw.status_code == 202 and raw.json()["id"] == a.json()["id"]
 
 
@@ -383,11 +423,25 @@ def _detail(r, status):
 def test_view_parameter_errors(client, vid):
     url = f"/api/volumes/{vid}/view.png"
     bad = [
-        {"azimuth": "nan"}, {"elevation": "inf"}, {"roll": "abc"}, {"size": 0}, {"size": 100000},
-        {"width": 5}, {"depth_cue": 2}, {"ambient": -1}, {"gamma": 0},
-        {"lights": ",".join(["right:ffffff"] * 9)}, {"lights": "right:ggg"}, {"lights": "up:12345"},
-        {"lights": "nowhere"}, {"window": "5,1"}, {"window": "x"}, {"mode": "mip"}, {"preview": "maybe"},
-        {"zoom": 0}, {"k": -1},
+        {"azimuth": "nan"},
+        {"elevation": "inf"},
+        {"roll": "abc"},
+        {"size": 0},
+        {"size": 100000},
+        {"width": 5},
+        {"depth_cue": 2},
+        {"ambient": -1},
+        {"gamma": 0},
+        {"lights": ",".join(["right:ffffff"] * 9)},
+        {"lights": "right:ggg"},
+        {"lights": "up:12345"},
+        {"lights": "nowhere"},
+        {"window": "5,1"},
+        {"window": "x"},
+        {"mode": "mip"},
+        {"preview": "maybe"},
+        {"zoom": 0},
+        {"k": -1},
     ]
     for params in bad:
         _detail(client.get(url, params=params), 422)
@@ -482,7 +536,9 @@ def test_upload_errors_store_nothing(client, server, tmp_path):
     # wrong content type, missing field
     _detail(client.post("/api/volumes", content=b"hello", headers={"content-type": "text/plain"}), 415)
     _detail(client.post("/api/volumes", files={"other": ("a.npy", good)}), 422)
-    broken = client.post("/api/volumes", content=b"--x\r\nbroken", headers={"content-type": "multipart/form-data; boundary=x"})
+    broken = client.post(
+        "/api/volumes", content=b"--x\r\nbroken", headers={"content-type": "multipart/form-data; boundary=x"}
+    )
     _detail(broken, broken.status_code if broken.status_code in (400, 422) else 400)
     # hostile file names are never paths: the upload is stored by content hash only
     _detail(_upload(client, "y" * 9000 + ".npy", good), 400)  # over the multipart header limit
@@ -510,8 +566,10 @@ def test_upload_limit_enforced_while_streaming(client, server):
     import socket
 
     sock = socket.create_connection(("127.0.0.1", server.port), timeout=30)
-    sock.sendall(b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
-                 b"Content-Type: multipart/form-data; boundary=B\r\n\r\n")
+    sock.sendall(
+        b"POST /api/volumes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
+        b"Content-Type: multipart/form-data; boundary=B\r\n\r\n"
+    )
 
     def chunk(data):
         sock.sendall(b"%x\r\n" % len(data) + data + b"\r\n")
@@ -584,11 +642,22 @@ def test_restart_keeps_volumes_and_token_guards_writes(server, client, vid):
         # the token guards POST and DELETE, not reads
         data = _npy_bytes(_phantom() * 3)
         _detail(_upload(c, "t.npy", data, quality="fast"), 401)
-        _detail(c.post("/api/volumes", params={"quality": "fast"}, files={"file": ("t.npy", data)},
-                       headers={"Authorization": "Bearer wrong"}), 401)
+        _detail(
+            c.post(
+                "/api/volumes",
+                params={"quality": "fast"},
+                files={"file": ("t.npy", data)},
+                headers={"Authorization": "Bearer wrong"},
+            ),
+            401,
+        )
         _detail(c.delete(f"/api/volumes/{vid}"), 401)
-        ok = c.post("/api/volumes", params={"quality": "fast"}, files={"file": ("t.npy", data)},
-                    headers={"Authorization": "Bearer s3cret-token"})
+        ok = c.post(
+            "/api/volumes",
+            params={"quality": "fast"},
+            files={"file": ("t.npy", data)},
+            headers={"Authorization": "Bearer s3cret-token"},
+        )
         assert ok.status_code == 202
         assert c.delete(f"/api/volumes/{vid}", headers={"Authorization": "Bearer s3cret-token"}).status_code == 204
     assert restart < 120
@@ -635,8 +704,16 @@ def test_store_evicts_and_remaps_from_disk(tmp_path):
     ids = []
     for k in range(2):
         v = _phantom() * (k + 1)
-        rec = Record(id=f"{k:024x}", name=f"v{k}", shape=list(v.shape), dtype="float32", format="npy",
-                     spacing=[1.0, 1.0, 1.0], quality="fast", shading=False)
+        rec = Record(
+            id=f"{k:024x}",
+            name=f"v{k}",
+            shape=list(v.shape),
+            dtype="float32",
+            format="npy",
+            spacing=[1.0, 1.0, 1.0],
+            quality="fast",
+            shading=False,
+        )
         store.submit(rec, v, wait=True)
         assert rec.status == "ready", rec.error
         ids.append(rec.id)
@@ -649,7 +726,7 @@ def test_store_evicts_and_remaps_from_disk(tmp_path):
     store.spectra.pop(ids[1])
     path = tmp_path / f"{ids[1]}.fvr"
     data = bytearray(path.read_bytes())
-    data[4096 + 64:4096 + 164] = bytes(255 - b for b in data[4096 + 64:4096 + 164])  # inside the first array
+    data[4096 + 64 : 4096 + 164] = bytes(255 - b for b in data[4096 + 64 : 4096 + 164])  # inside the first array
     path.write_bytes(bytes(data))
     with pytest.raises(Failed) as exc:
         store.spectrum(ids[1])

@@ -1,5 +1,6 @@
 """The service's parts without a server: the one error table, the token dependency, and the
 settings ``fvr serve`` hands to ``create_app`` (never through ``os.environ``)."""
+
 import asyncio
 import os
 
@@ -13,11 +14,23 @@ from fvr_numba.service.settings import Settings
 from fvr_numba.service.store import Busy, DiskFull, Failed, NotFound, NotReady
 
 
-@pytest.mark.parametrize("exc, status", [
-    (NotFound("x"), 404), (NotReady("x"), 409), (Failed("x"), 409), (Busy("x"), 503), (DiskFull("x"), 507),
-    (fio.UnsupportedFormatError("x"), 415), (fio.VolumeTooLargeError("x"), 413), (fio.VolumeError("x"), 400),
-    (fvr.SpectrumFileError("x"), 409), (ValueError("x"), 422), (TypeError("x"), 422), (RuntimeError("x"), 500),
-])
+@pytest.mark.parametrize(
+    "exc, status",
+    [
+        (NotFound("x"), 404),
+        (NotReady("x"), 409),
+        (Failed("x"), 409),
+        (Busy("x"), 503),
+        (DiskFull("x"), 507),
+        (fio.UnsupportedFormatError("x"), 415),
+        (fio.VolumeTooLargeError("x"), 413),
+        (fio.VolumeError("x"), 400),
+        (fvr.SpectrumFileError("x"), 409),
+        (ValueError("x"), 422),
+        (TypeError("x"), 422),
+        (RuntimeError("x"), 500),
+    ],
+)
 def test_one_table_maps_errors_to_statuses(exc, status):
     assert status_for(exc) == status
 
@@ -30,8 +43,10 @@ def test_token_guards_the_mutating_routes(tmp_path):
     async def requests():  # in process, without the lifespan: the token is checked before the store is used
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
-            return [await c.post("/api/volumes", content=b"x", headers={"content-type": "application/octet-stream"}),
-                    await c.delete("/api/volumes/" + "0" * 24, headers={"Authorization": "Bearer wrong"})]
+            return [
+                await c.post("/api/volumes", content=b"x", headers={"content-type": "application/octet-stream"}),
+                await c.delete("/api/volumes/" + "0" * 24, headers={"Authorization": "Bearer wrong"}),
+            ]
 
     for r in asyncio.run(requests()):
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"

@@ -17,6 +17,8 @@ from fvr_numba.testing.reference import THREE, db, reference_image
 rng = np.random.default_rng(777)
 VIEWS = [fvr.View(*a) for a in rng.uniform([-180, -90, -180], [180, 90, 180], size=(2, 3))]
 BOUND = {"balanced": -40.0, "high": -55.0}
+
+
 @pytest.fixture(scope="module")
 def smooth():
     vol = phantoms.smooth_blobs((26, 24, 28), seed=11)
@@ -41,8 +43,15 @@ def test_against_exact_reference(smooth, quality, case):
     kw = CASES[case]
     for v in VIEWS:
         img = fvr.render(specs[quality], v, **kw)
-        ref = reference_image(vol, v, img.shape[:2], kw.get("depth_cue", 0.0), kw.get("depth_cue_mode", "linear"),
-                              kw.get("ambient"), kw.get("lights", ()))
+        ref = reference_image(
+            vol,
+            v,
+            img.shape[:2],
+            kw.get("depth_cue", 0.0),
+            kw.get("depth_cue_mode", "linear"),
+            kw.get("ambient"),
+            kw.get("lights", ()),
+        )
         assert img.shape == ref.shape
         assert db(img, ref) <= BOUND[quality], case
 
@@ -68,7 +77,7 @@ def test_depth_cue_weights_near_more_than_far():
     v = fvr.View(0, 0, 0)  # V = +z, so t = z
     imgs = {}
     for t0 in (-10.0, 10.0):
-        blob = np.exp(-((z - t0) ** 2 + y ** 2 + x ** 2) / 8)
+        blob = np.exp(-((z - t0) ** 2 + y**2 + x**2) / 8)
         spec = fvr.prepare(blob)
         cued = fvr.render(spec, v, size=(24, 24), depth_cue=0.8)
         plain = fvr.render(spec, v, size=(24, 24))
@@ -89,12 +98,18 @@ def ball():
     return fvr.prepare(vol, shading=True)
 
 
-@pytest.mark.parametrize("direction, half", [((1, 0, 0), "right"), ((-1, 0, 0), "left"), ((0, 1, 0), "top"), ((0, -1, 0), "bottom")])
+@pytest.mark.parametrize(
+    "direction, half", [((1, 0, 0), "right"), ((-1, 0, 0), "left"), ((0, 1, 0), "top"), ((0, -1, 0), "bottom")]
+)
 def test_lit_side_is_bright(ball, direction, half):
     img = fvr.render(ball, fvr.View(20, 10, 0), size=(40, 40), lights=[fvr.Light(direction, (1, 1, 1))])
     g = img[..., 0]
-    parts = {"right": (g[:, 20:].sum(), g[:, :20].sum()), "left": (g[:, :20].sum(), g[:, 20:].sum()),
-             "top": (g[:20].sum(), g[20:].sum()), "bottom": (g[20:].sum(), g[:20].sum())}
+    parts = {
+        "right": (g[:, 20:].sum(), g[:, :20].sum()),
+        "left": (g[:, :20].sum(), g[:, 20:].sum()),
+        "top": (g[:20].sum(), g[20:].sum()),
+        "bottom": (g[20:].sum(), g[:20].sum()),
+    }
     lit, dark = parts[half]
     assert lit > 1.5 * dark
 
@@ -132,23 +147,34 @@ def test_spatial_twin_agrees(ball):
     assert db(a, b) <= -30
 
 
-@pytest.mark.parametrize("kw, exc", [
-    (dict(depth_cue=-0.1), ValueError),
-    (dict(depth_cue=1.5), ValueError),
-    (dict(depth_cue=float("nan")), ValueError),
-    (dict(depth_cue_mode="cubic", depth_cue=0.5), ValueError),
-    (dict(ambient=-1), ValueError),
-    (dict(ambient="bright"), TypeError),
-    (dict(lights=[fvr.Light()] * 9), ValueError),
-    (dict(lights=["right"]), TypeError),
-])
+@pytest.mark.parametrize(
+    "kw, exc",
+    [
+        (dict(depth_cue=-0.1), ValueError),
+        (dict(depth_cue=1.5), ValueError),
+        (dict(depth_cue=float("nan")), ValueError),
+        (dict(depth_cue_mode="cubic", depth_cue=0.5), ValueError),
+        (dict(ambient=-1), ValueError),
+        (dict(ambient="bright"), TypeError),
+        (dict(lights=[fvr.Light()] * 9), ValueError),
+        (dict(lights=["right"]), TypeError),
+    ],
+)
 def test_bad_shading_input(ball, kw, exc):
     with pytest.raises(exc):
         fvr.render(ball, fvr.View(), **kw)
 
 
-@pytest.mark.parametrize("kw", [dict(direction=(0, 0, 0)), dict(color=(1, 1)), dict(color=(1, float("nan"), 0)),
-                                dict(color=(1, -1, 0)), dict(direction=(1, 2))])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(direction=(0, 0, 0)),
+        dict(color=(1, 1)),
+        dict(color=(1, float("nan"), 0)),
+        dict(color=(1, -1, 0)),
+        dict(direction=(1, 2)),
+    ],
+)
 def test_bad_light(kw):
     with pytest.raises(ValueError):
         fvr.Light(**kw)

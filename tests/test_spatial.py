@@ -1,4 +1,5 @@
 """``render_spatial``: the ray-marching twin of ``render`` (geometry, depth cue, shading, errors)."""
+
 import numpy as np
 import pytest
 
@@ -36,6 +37,7 @@ def _half_diag(shape):
 
 
 # ---------------------------------------------------------------- geometry and accuracy
+
 
 def test_axis_view_is_sum(blobs):
     img = fvr.render_spatial(blobs, fvr.View(0, 0, 0), size=SHAPE[1:])
@@ -101,6 +103,7 @@ def test_background_and_dtypes(blobs):
 
 # ---------------------------------------------------------------- depth cue
 
+
 @pytest.mark.parametrize("view", [fvr.View(0, 0, 0), fvr.View(35, -25, 10)])
 def test_depth_cue_weights_a_blob_by_its_depth(view):
     shape = (32, 32, 32)
@@ -139,6 +142,7 @@ def test_depth_cue_favours_the_nearer_blob():
 
 # ---------------------------------------------------------------- shading
 
+
 def test_shading_matches_the_formula_on_an_axis_view():
     """View(0,0,0) samples the voxel centres exactly: the spatial renderer must reproduce
     I_ch = amb_ch sum f + sum_i col_i,ch (sum |g| - sum g . L_i) / 2 from numpy.gradient."""
@@ -172,10 +176,10 @@ def test_ball_is_lit_from_the_light_side():
         return img[..., 0].astype(np.float64)
 
     right, left = lit((1, 0, 0)), lit((-1, 0, 0))
-    assert right[:, n // 2:].sum() > 2 * right[:, : n // 2].sum()
-    assert left[:, : n // 2].sum() > 2 * left[:, n // 2:].sum()
+    assert right[:, n // 2 :].sum() > 2 * right[:, : n // 2].sum()
+    assert left[:, : n // 2].sum() > 2 * left[:, n // 2 :].sum()
     up = lit((0, 1, 0))  # up = toward row 0
-    assert up[: n // 2].sum() > 2 * up[n // 2:].sum()
+    assert up[: n // 2].sum() > 2 * up[n // 2 :].sum()
     # seen through, the front and back faces share a pixel: a light toward the viewer only
     # shows with depth cueing, which favours the (lit) front face:
     # I_toward - I_away = P[d df/dt] = (c / 2R) P[f]
@@ -225,6 +229,7 @@ def test_shading_matches_frequency_renderer():
 
 
 # ---------------------------------------------------------------- bad input
+
 
 @pytest.mark.parametrize(
     "kw, exc",

@@ -1,6 +1,7 @@
 """Slice stacks (fvr_numba.stacks): archives of image or raw slices, detached NRRD headers,
 multi-page TIFF, atlases; the real datasets of ../shared/data as they are published; bad
 archives."""
+
 import io
 import re
 import struct
@@ -107,7 +108,7 @@ def test_atlas_tiles_row_by_row(tmp_path):
     atlas = np.zeros((2 * 6, 3 * 7), np.uint16)
     for k in range(5):
         r, c = divmod(k, 3)
-        atlas[r * 6:(r + 1) * 6, c * 7:(c + 1) * 7] = v[k]
+        atlas[r * 6 : (r + 1) * 6, c * 7 : (c + 1) * 7] = v[k]
     (tmp_path / "a.png").write_bytes(_png(atlas))
     got, meta = fio.read_volume(tmp_path / "a.png", shape="5,6,7")
     assert meta["format"] == "atlas" and meta["tiles"] == [2, 3] and np.array_equal(got, v)
@@ -132,7 +133,9 @@ def test_atlas_tiles_row_by_row(tmp_path):
 # ---------------------------------------------------------------------------- raw slices
 def test_raw_slices_need_and_use_their_layout(tmp_path):
     v = _vol(dtype=np.int16, hi=3000)
-    p = _tar(tmp_path / "ct.tar.gz", _shuffled([(f"CT/ct.{k + 1}", v[k].astype(">i2").tobytes()) for k in range(len(v))]))
+    p = _tar(
+        tmp_path / "ct.tar.gz", _shuffled([(f"CT/ct.{k + 1}", v[k].astype(">i2").tobytes()) for k in range(len(v))])
+    )
     with pytest.raises(fio.VolumeError, match="raw slices need shape"):
         fio.read_volume(p)
     nz, ny, nx = v.shape
@@ -147,10 +150,12 @@ def test_raw_slices_need_and_use_their_layout(tmp_path):
     # are not all multiples of 256
     yy, xx = np.mgrid[0:32, 0:32]
     smooth = (1000 + 900 * np.sin(xx / 5.0) * np.cos(yy / 7.0)).astype(np.uint16)
-    for order, data, want in (("big", smooth.astype(">u2").tobytes(), "byteorder=big"),
-                              ("little", smooth.astype("<u2").tobytes(), "byteorder=little"),
-                              ("8 in 16", (smooth // 8).astype("<u2").tobytes(), "byteorder=little"),
-                              ("empty", bytes(2 * 32 * 32), "dtype=uint16$")):
+    for order, data, want in (
+        ("big", smooth.astype(">u2").tobytes(), "byteorder=big"),
+        ("little", smooth.astype("<u2").tobytes(), "byteorder=little"),
+        ("8 in 16", (smooth // 8).astype("<u2").tobytes(), "byteorder=little"),
+        ("empty", bytes(2 * 32 * 32), "dtype=uint16$"),
+    ):
         sq = _tar(tmp_path / "sq.tar", [(f"s{k}", data) for k in range(5)], "w")
         with pytest.raises(fio.VolumeError, match="shape=5,32,32 dtype=uint16") as info:
             fio.read_volume(sq)
@@ -168,13 +173,26 @@ def test_detached_nrrd_header_with_its_data_files(tmp_path, form):
     slices = [v[k].astype("<i2").tobytes() for k in range(nz)]
     if form == "gzip":
         import gzip
+
         slices = [gzip.compress(s) for s in slices]
-    names = {"pattern": [f"q.{k + 1}" for k in range(nz)], "padded": [f"q{k:03d}.raw" for k in range(nz)],
-             "list": [f"data/part{k}" for k in range(nz)], "single": ["all.raw"], "gzip": [f"q.{k + 1}" for k in range(nz)]}[form]
-    spec = {"pattern": f"q.%d 1 {nz} 1", "padded": f"q%03d.raw 0 {nz - 1} 1", "list": "LIST",
-            "single": "all.raw", "gzip": f"q.%d 1 {nz} 1"}[form]
-    hdr = (f"NRRD0004\ndimension: 3\nsizes: {nx} {ny} {nz}\nspacings: 0.5 0.7 2.5\nendian: little\n"
-           f"type: short\nencoding: {enc}\ndata file: {spec}\n")
+    names = {
+        "pattern": [f"q.{k + 1}" for k in range(nz)],
+        "padded": [f"q{k:03d}.raw" for k in range(nz)],
+        "list": [f"data/part{k}" for k in range(nz)],
+        "single": ["all.raw"],
+        "gzip": [f"q.{k + 1}" for k in range(nz)],
+    }[form]
+    spec = {
+        "pattern": f"q.%d 1 {nz} 1",
+        "padded": f"q%03d.raw 0 {nz - 1} 1",
+        "list": "LIST",
+        "single": "all.raw",
+        "gzip": f"q.%d 1 {nz} 1",
+    }[form]
+    hdr = (
+        f"NRRD0004\ndimension: 3\nsizes: {nx} {ny} {nz}\nspacings: 0.5 0.7 2.5\nendian: little\n"
+        f"type: short\nencoding: {enc}\ndata file: {spec}\n"
+    )
     if form == "list":
         hdr += "".join(n + "\n" for n in names)
     datas = [b"".join(slices)] if form == "single" else slices
@@ -205,9 +223,9 @@ def _huge_png(w, h) -> bytes:
     """A valid 1x1 PNG whose header claims w x h (its pixels are never decoded)."""
     png = bytearray(_png(np.zeros((1, 1), np.uint8)))
     ihdr = png.index(b"IHDR")
-    png[ihdr + 4:ihdr + 12] = struct.pack(">II", w, h)
-    crc = zlib.crc32(bytes(png[ihdr:ihdr + 17]))
-    png[ihdr + 17:ihdr + 21] = struct.pack(">I", crc)
+    png[ihdr + 4 : ihdr + 12] = struct.pack(">II", w, h)
+    crc = zlib.crc32(bytes(png[ihdr : ihdr + 17]))
+    png[ihdr + 17 : ihdr + 21] = struct.pack(">I", crc)
     return bytes(png)
 
 
@@ -215,8 +233,14 @@ def test_bad_stacks_are_refused_with_the_reason(tmp_path):
     v = _vol(dtype=np.uint8, hi=255)
     pngs = [(f"{k}.png", _png(v[k])) for k in range(len(v))]
     cases = [
-        ("colour", [("0.png", _png(RNG.integers(0, 255, (5, 5, 3)).astype(np.uint8))),
-                    ("1.png", _png(RNG.integers(0, 255, (5, 5, 3)).astype(np.uint8)))], "colour"),
+        (
+            "colour",
+            [
+                ("0.png", _png(RNG.integers(0, 255, (5, 5, 3)).astype(np.uint8))),
+                ("1.png", _png(RNG.integers(0, 255, (5, 5, 3)).astype(np.uint8))),
+            ],
+            "colour",
+        ),
         ("sizes", pngs[:3] + [("9.png", _png(np.zeros((4, 4), np.uint8)))], "the first is"),
         ("dtypes", pngs[:3] + [("9.png", _png(np.zeros(v.shape[1:], np.uint16)))], "uint16"),
         ("mixed", pngs[:3] + [("notes.bin", b"abc")], "mixes image slices"),
@@ -230,8 +254,10 @@ def test_bad_stacks_are_refused_with_the_reason(tmp_path):
             fio.read_volume(_zip(tmp_path / f"{what}.zip", members))
     # too many voxels: found from the image header, before anything is decoded
     with pytest.raises(fio.VolumeTooLargeError):
-        fio.read_volume(_zip(tmp_path / "big.zip", [("0.png", _huge_png(30000, 30000)), ("1.png", _huge_png(30000, 30000))]),
-                        max_voxels=1 << 20)
+        fio.read_volume(
+            _zip(tmp_path / "big.zip", [("0.png", _huge_png(30000, 30000)), ("1.png", _huge_png(30000, 30000))]),
+            max_voxels=1 << 20,
+        )
     with pytest.raises(fio.VolumeTooLargeError, match="voxels"):
         fio.read_volume(_zip(tmp_path / "big2.zip", pngs), max_voxels=100)
     with pytest.raises(fio.VolumeError, match="no slice files"):
@@ -307,8 +333,9 @@ def test_real_stacks_read_as_published():
     p = _need("cthead_stanford_256x256x113_uint16be_slices.tar.gz")
     v, meta = fio.read_volume(p, shape="113,256,256", dtype="uint16", byteorder="big")
     with tarfile.open(p) as t:
-        ref = np.stack([np.frombuffer(t.extractfile(f"CThead/CThead.{i}").read(), ">u2").reshape(256, 256)
-                        for i in range(1, 114)])
+        ref = np.stack(
+            [np.frombuffer(t.extractfile(f"CThead/CThead.{i}").read(), ">u2").reshape(256, 256) for i in range(1, 114)]
+        )
     assert np.array_equal(v, ref) and meta["slices"] == 113
     p = _need("engine_256x256x128_uint8_png_slices.tar")
     v, _ = fio.read_volume(p)

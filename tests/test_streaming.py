@@ -2,15 +2,14 @@
 (tests/legacy_prepare.py) with slabs forced down to one plane, every kind of input read slab by
 slab, ``out=`` files, failures that leave nothing behind, refusals before allocating, the cost
 model, and every finite input rendered right or refused."""
+
 import os
-import warnings
 
 import numpy as np
 import pytest
 
 import fvr_numba as fvr
 from fvr_numba import preparation as P
-from fvr_numba import streaming
 from fvr_numba.kernels import prep as K
 from fvr_numba.testing import legacy_prepare as legacy
 from fvr_numba.testing import phantoms
@@ -22,8 +21,11 @@ BOUND = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
 
 def _same(a, b):
     """Bit-identical spectra, else images within rounding (<= -100 dB)."""
-    if np.array_equal(a.data, b.data) and (a.grad is None) == (b.grad is None) and (
-            a.grad is None or np.array_equal(a.grad, b.grad)):
+    if (
+        np.array_equal(a.data, b.data)
+        and (a.grad is None) == (b.grad is None)
+        and (a.grad is None or np.array_equal(a.grad, b.grad))
+    ):
         assert a.scale == b.scale and a.grad_scale == b.grad_scale
         return True
     kw = dict(lights=fvr.Light(), ambient=0.3) if a.grad is not None else {}
@@ -37,8 +39,12 @@ def _same(a, b):
 def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
     """One-plane slabs and one-column bands: bit-identical to today's in-memory prepare for every
     preset, shading on and off, float16 / float32 storage, background edge / number / None."""
-    for shading, dtype, bg in [(False, "float16", None), (True, "float16", "edge"), (False, "float32", -3.0),
-                               (True, "float32", None)]:
+    for shading, dtype, bg in [
+        (False, "float16", None),
+        (True, "float16", "edge"),
+        (False, "float32", -3.0),
+        (True, "float32", None),
+    ]:
         vol = phantoms.ct_box(shape) if bg == "edge" else phantoms.corner_content(shape) * 100
         vol = vol.astype(np.float32)  # float64 input with b != 0 is now subtracted before float32
         want = legacy.prepare(vol, quality=quality, shading=shading, dtype=dtype, background=bg)
@@ -205,8 +211,18 @@ def test_sizes_that_cannot_fit_raise_before_allocating(monkeypatch, tmp_path):
 
 def test_estimate_is_consistent():
     e = P.estimate((600, 512, 512), quality="balanced")
-    for k in ("padded", "peak_bytes", "prepare_bytes_per_voxel", "spectrum_bytes", "spectrum_bytes_per_voxel",
-              "file_bytes", "seconds", "temp_bytes", "temp_on_disk", "stages"):
+    for k in (
+        "padded",
+        "peak_bytes",
+        "prepare_bytes_per_voxel",
+        "spectrum_bytes",
+        "spectrum_bytes_per_voxel",
+        "file_bytes",
+        "seconds",
+        "temp_bytes",
+        "temp_on_disk",
+        "stages",
+    ):
         assert k in e
     assert e["padded"] == [750, 640, 640]
     assert 3.8 < e["spectrum_bytes_per_voxel"] < 4.0  # float16 at balanced: <= 4 B/voxel
@@ -222,10 +238,14 @@ def test_estimate_is_consistent():
 
 def test_f16_rounding_is_numpys():
     rng = np.random.default_rng(0)
-    bits = np.concatenate([rng.integers(0, 2**32, 2_000_000, dtype=np.uint64).astype(np.uint32),
-                           np.arange(0x33000000, 0x33800000, 7, dtype=np.uint32),  # around 2^-25
-                           np.arange(0x387F0000, 0x38810000, dtype=np.uint32),  # normal/subnormal edge
-                           np.arange(0x477F0000, 0x47800100, dtype=np.uint32)])  # towards inf
+    bits = np.concatenate(
+        [
+            rng.integers(0, 2**32, 2_000_000, dtype=np.uint64).astype(np.uint32),
+            np.arange(0x33000000, 0x33800000, 7, dtype=np.uint32),  # around 2^-25
+            np.arange(0x387F0000, 0x38810000, dtype=np.uint32),  # normal/subnormal edge
+            np.arange(0x477F0000, 0x47800100, dtype=np.uint32),
+        ]
+    )  # towards inf
     x = bits.view(np.float32)
     x = x[np.isfinite(x)]
     x = np.concatenate([x, -x])
@@ -300,8 +320,9 @@ def test_magnitudes_beyond_float32_and_integer_extremes():
 
 
 # ----------------------------------------------------------------------------- storage "auto"
-ACC_VIEWS = [fvr.View(*a) for a in np.random.default_rng(12345).uniform([-180, -90, -180], [180, 90, 180],
-                                                                         size=(3, 3))] + [fvr.View(0, 0, 0)]
+ACC_VIEWS = [
+    fvr.View(*a) for a in np.random.default_rng(12345).uniform([-180, -90, -180], [180, 90, 180], size=(3, 3))
+] + [fvr.View(0, 0, 0)]
 
 
 def _worst(vol, spec):
@@ -318,9 +339,11 @@ def test_auto_storage_keeps_each_presets_bound(quality, case):
     """Content at the box's corners makes float16 rounding the dominant error (the premultiplier
     1/h is largest there): the default dtype="auto" predicts it and stores float32 where float16
     would break the preset's bound; the prediction is recorded and an explicit dtype honoured."""
-    vol = {"corner blobs": lambda: phantoms.corner_content((40, 36, 44), seed=7),
-           "corner cube": lambda: phantoms.corner_cube((24, 24, 24)),
-           "smooth": lambda: phantoms.smooth_blobs((28, 24, 30), seed=4)}[case]()
+    vol = {
+        "corner blobs": lambda: phantoms.corner_content((40, 36, 44), seed=7),
+        "corner cube": lambda: phantoms.corner_cube((24, 24, 24)),
+        "smooth": lambda: phantoms.smooth_blobs((28, 24, 30), seed=4),
+    }[case]()
     spec = fvr.prepare(vol, quality=quality)
     st = spec.info["storage"]
     assert st["requested"] == "auto" and st["stored"] == spec.storage and st["bound_db"] == BOUND[quality]

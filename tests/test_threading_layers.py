@@ -1,6 +1,7 @@
 """Concurrency under every Numba threading layer this machine offers, each in a fresh process
 (the layer is chosen once per process).  Numba's workqueue layer aborts when two threads enter
 parallel code at once; fvr_numba must serialise there and must not crash anywhere."""
+
 import os
 import subprocess
 import sys

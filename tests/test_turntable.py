@@ -2,6 +2,7 @@
 service's ``turntable.gif``/``.webp`` -- the views, the frames (render_many), one window for the
 film, animated GIF and WebP, bounds and the time limit; and the command line's
 ``render --json`` orientation."""
+
 import io
 import json
 import math
@@ -44,7 +45,8 @@ def test_views_turn_about_the_screens_vertical_axis():
     for i, v in enumerate(views):
         assert np.allclose(v.W, v0.W)  # the screen's vertical stays put
         assert math.degrees(math.acos(np.clip(np.dot(v.V, v0.V), -1, 1))) == pytest.approx(
-            min(45 * i, 360 - 45 * i), abs=1e-6)
+            min(45 * i, 360 - 45 * i), abs=1e-6
+        )
     # a quarter turn brings the view direction to where the image's right was
     assert np.allclose(tt.turntable_views(v0, 4)[1].V, v0.U)
 
@@ -55,8 +57,9 @@ def test_frames_are_render_many_and_gif_webp(spec):
     assert frames.shape == (5, 32, 32)
     assert np.array_equal(frames, fvr.render_many(spec, views, (32, 32)))
     seen = []
-    data, media, info = tt.turntable(spec, fvr.View(20, 10, 0), 5, (32, 32), fmt="gif", fps=10,
-                                     progress=lambda i, n: seen.append((i, n)))
+    data, media, info = tt.turntable(
+        spec, fvr.View(20, 10, 0), 5, (32, 32), fmt="gif", fps=10, progress=lambda i, n: seen.append((i, n))
+    )
     assert media == "image/gif" and info["frames"] == 5 and info["size"] == (32, 32)
     assert seen[-1] == (5, 5) and all(n == 5 for _, n in seen)
     im, px = _frames(data)
@@ -72,15 +75,25 @@ def test_frames_are_render_many_and_gif_webp(spec):
     im, px = _frames(data)
     assert media == "image/webp" and im.format == "WEBP" and im.n_frames == 4 and im.is_animated
     # lit films are RGB
-    data, _, _ = tt.turntable(fvr.prepare(np.pad(np.ones((6, 6, 6), np.float32), 3), shading=True), fvr.View(0, 0, 0),
-                              3, (24, 24), lights=[fvr.Light((1, 1, 1), (1, .5, .5))], ambient=0.2)
+    data, _, _ = tt.turntable(
+        fvr.prepare(np.pad(np.ones((6, 6, 6), np.float32), 3), shading=True),
+        fvr.View(0, 0, 0),
+        3,
+        (24, 24),
+        lights=[fvr.Light((1, 1, 1), (1, 0.5, 0.5))],
+        ambient=0.2,
+    )
     assert Image.open(io.BytesIO(data)).n_frames == 3
 
 
 def test_bad_input_and_time_limit(spec):
-    for kw, exc, match in (({"n": 0}, ValueError, "at least 1"), ({"n": 2.5}, TypeError, "integer"),
-                           ({"fmt": "png"}, ValueError, "gif or webp"), ({"fps": 0}, ValueError, "fps"),
-                           ({"fps": float("nan")}, ValueError, "fps")):
+    for kw, exc, match in (
+        ({"n": 0}, ValueError, "at least 1"),
+        ({"n": 2.5}, TypeError, "integer"),
+        ({"fmt": "png"}, ValueError, "gif or webp"),
+        ({"fps": 0}, ValueError, "fps"),
+        ({"fps": float("nan")}, ValueError, "fps"),
+    ):
         args = dict(n=3, fmt="gif", fps=12.0) | kw
         with pytest.raises(exc, match=match):
             tt.turntable(spec, fvr.View(0, 0, 0), args.pop("n"), (16, 16), **args)
@@ -89,14 +102,21 @@ def test_bad_input_and_time_limit(spec):
     # a deadline already passed after the first chunk: refused before the rest is rendered
     calls = []
     with pytest.raises(tt.TurntableTimeout, match="fewer frames"):
-        tt.turntable(spec, fvr.View(0, 0, 0), 4 * tt.CHUNK, (16, 16), deadline=time.monotonic(),
-                     progress=lambda i, n: calls.append(i))
+        tt.turntable(
+            spec,
+            fvr.View(0, 0, 0),
+            4 * tt.CHUNK,
+            (16, 16),
+            deadline=time.monotonic(),
+            progress=lambda i, n: calls.append(i),
+        )
     assert calls == [tt.CHUNK]
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=240)
+    return subprocess.run(
+        [sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True, timeout=240
+    )
 
 
 def test_cli_turntable_webp_and_render_json(tmp_path):
@@ -112,8 +132,21 @@ def test_cli_turntable_webp_and_render_json(tmp_path):
     assert im.format == "WEBP" and im.n_frames == 4
     bad = _cli("turntable", z, "-n", 4, "-o", tmp_path / "t.png", "--size", 24)
     assert bad.returncode == 2 and ".gif or .webp" in bad.stderr
-    r = _cli("render", z, "-o", tmp_path / "v.png", "--size", 24, "--quality", "fast", "--json",
-             "--azimuth", 30, "--elevation", 20)
+    r = _cli(
+        "render",
+        z,
+        "-o",
+        tmp_path / "v.png",
+        "--size",
+        24,
+        "--quality",
+        "fast",
+        "--json",
+        "--azimuth",
+        30,
+        "--elevation",
+        20,
+    )
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["frame"] == "LPS" and info["patient_orientation"] == "LF\\PH" and info["axes"] == "+x-z\\+y+z"

@@ -1,4 +1,5 @@
 """Zarr and OME-Zarr input: plain arrays (v2, v3), OME 0.4 / 0.5 pyramids, zipped stores, bad stores."""
+
 from __future__ import annotations
 
 import json
@@ -30,16 +31,18 @@ def _pyramid(path, vol, version: str, *, axes=None, unit="micrometer", scale0=(2
     fmt = 2 if version == "0.4" else 3
     g = zarr.open_group(str(path), mode="w", zarr_format=fmt)
     axes = axes or ([{"name": "c", "type": "channel"}] if channel else []) + [
-        {"name": n, "type": "space", "unit": unit} for n in "zyx"]
+        {"name": n, "type": "space", "unit": unit} for n in "zyx"
+    ]
     datasets, levels = [], []
     lev = vol
     for i in range(3):
         data = lev[None] if channel else lev
         a = g.create_array(str(i), shape=data.shape, chunks=tuple(min(4, s) for s in data.shape), dtype=data.dtype)
         a[:] = data
-        s = [float(v * 2 ** i) for v in scale0]
-        datasets.append({"path": str(i), "coordinateTransformations": [
-            {"type": "scale", "scale": ([1.0] if channel else []) + s}]})
+        s = [float(v * 2**i) for v in scale0]
+        datasets.append(
+            {"path": str(i), "coordinateTransformations": [{"type": "scale", "scale": ([1.0] if channel else []) + s}]}
+        )
         levels.append(lev)
         lev = lev[::2, ::2, ::2]
     ms = [{"version": version, "name": "img", "axes": axes, "datasets": datasets}]
@@ -95,10 +98,18 @@ def test_ome_axis_order_and_singleton_channel(tmp_path):
     stored = np.transpose(vol, (2, 1, 0))[None]  # (c, x, y, z)
     a = g.create_array("0", shape=stored.shape, chunks=(1, 4, 4, 4), dtype=stored.dtype)
     a[:] = stored
-    g.attrs["multiscales"] = [{"version": "0.4", "axes": [
-        {"name": "c", "type": "channel"}, {"name": "x", "type": "space", "unit": "millimeter"},
-        {"name": "y", "type": "space", "unit": "millimeter"}, {"name": "z", "type": "space", "unit": "millimeter"}],
-        "datasets": [{"path": "0", "coordinateTransformations": [{"type": "scale", "scale": [1, 0.3, 0.4, 1.5]}]}]}]
+    g.attrs["multiscales"] = [
+        {
+            "version": "0.4",
+            "axes": [
+                {"name": "c", "type": "channel"},
+                {"name": "x", "type": "space", "unit": "millimeter"},
+                {"name": "y", "type": "space", "unit": "millimeter"},
+                {"name": "z", "type": "space", "unit": "millimeter"},
+            ],
+            "datasets": [{"path": "0", "coordinateTransformations": [{"type": "scale", "scale": [1, 0.3, 0.4, 1.5]}]}],
+        }
+    ]
     v, m = read_zarr(tmp_path / "xyz.zarr")
     assert v.shape == vol.shape and m["spacing"] == pytest.approx((1.5, 0.4, 0.3))
     np.testing.assert_array_equal(np.asarray(v), vol)
@@ -136,8 +147,9 @@ def test_bad_stores(tmp_path):
     with pytest.raises(VolumeError, match="unreadable zarr metadata"):
         read_zarr(p2)
     # a declared shape over the limit: refused from the metadata, before any chunk is read
-    big = zarr.create_array(store=str(tmp_path / "big.zarr"), shape=(4096, 4096, 4096), chunks=(64, 64, 64),
-                            dtype="uint16", zarr_format=3)
+    big = zarr.create_array(
+        store=str(tmp_path / "big.zarr"), shape=(4096, 4096, 4096), chunks=(64, 64, 64), dtype="uint16", zarr_format=3
+    )
     del big
     with pytest.raises(VolumeTooLargeError, match="more than the limit"):
         read_zarr(tmp_path / "big.zarr", max_voxels=1 << 27)
@@ -155,8 +167,13 @@ def test_bad_stores(tmp_path):
     g = zarr.open_group(str(tmp_path / "two.zarr"), mode="w", zarr_format=2)
     a = g.create_array("0", shape=(2, 4, 4, 4), chunks=(1, 4, 4, 4), dtype="uint8")
     a[:] = 1
-    g.attrs["multiscales"] = [{"version": "0.4", "axes": [{"name": "c", "type": "channel"}] + [
-        {"name": n, "type": "space"} for n in "zyx"], "datasets": [{"path": "0"}]}]
+    g.attrs["multiscales"] = [
+        {
+            "version": "0.4",
+            "axes": [{"name": "c", "type": "channel"}] + [{"name": n, "type": "space"} for n in "zyx"],
+            "datasets": [{"path": "0"}],
+        }
+    ]
     with pytest.raises(VolumeError, match="one channel"):
         read_zarr(tmp_path / "two.zarr")
     # a 2D array, a group of several 3D arrays, a zip without a store
@@ -189,7 +206,6 @@ def test_cli_renders_an_ome_zarr_directory(tmp_path):
     """`fvr info` and `fvr render` take a store directory (the OME scale is the spacing)."""
     import subprocess
     import sys
-
 
     vol = np.zeros((12, 16, 20), np.int16)
     vol[3:9, 4:12, 5:15] = 100

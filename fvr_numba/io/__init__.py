@@ -42,6 +42,7 @@ The readers are written for untrusted input (the HTTP service feeds them uploads
 
 File names are only ever used to pick a reader by their suffix, never as paths.
 """
+
 from __future__ import annotations
 
 from ..errors import UnsupportedFormatError, VolumeError, VolumeTooLargeError
@@ -60,12 +61,39 @@ from .stacks import read_atlas, read_stack, read_tiff
 from .zarr import read_zarr
 
 __all__ = [
-    "VolumeError", "UnsupportedFormatError", "VolumeTooLargeError",
-    "parse_shape", "parse_dtype", "parse_spacing",
-    "DEFAULT_MAX_VOXELS", "MAX_ZIP_ENTRIES", "SHEAR_TOL", "DICOM_SPACING_TOL", "DICOM_TILT_TOL",
-    "FORMATS", "format_names", "formats_markdown", "detect_format", "sniff_format", "read_volume",
-    "read_header", "HEADER_FORMATS",
-    "read_npy", "read_npz", "read_nrrd", "read_nrrd_stream", "read_raw", "read_nifti", "read_mrc",
-    "read_dicom_zip", "read_stack", "read_tiff", "read_atlas", "read_zarr", "open_zip", "name_label",
-    "DEMO_PATH", "load_demo",
+    "VolumeError",
+    "UnsupportedFormatError",
+    "VolumeTooLargeError",
+    "parse_shape",
+    "parse_dtype",
+    "parse_spacing",
+    "DEFAULT_MAX_VOXELS",
+    "MAX_ZIP_ENTRIES",
+    "SHEAR_TOL",
+    "DICOM_SPACING_TOL",
+    "DICOM_TILT_TOL",
+    "FORMATS",
+    "format_names",
+    "formats_markdown",
+    "detect_format",
+    "sniff_format",
+    "read_volume",
+    "read_header",
+    "HEADER_FORMATS",
+    "read_npy",
+    "read_npz",
+    "read_nrrd",
+    "read_nrrd_stream",
+    "read_raw",
+    "read_nifti",
+    "read_mrc",
+    "read_dicom_zip",
+    "read_stack",
+    "read_tiff",
+    "read_atlas",
+    "read_zarr",
+    "open_zip",
+    "name_label",
+    "DEMO_PATH",
+    "load_demo",
 ]

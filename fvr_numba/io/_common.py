@@ -5,6 +5,7 @@ header spacing checks, and zip opening with its entry limit.
 Every failure is a :class:`~fvr_numba.errors.VolumeError` naming the file's problem (``what``
 is the reader's label for the file, e.g. ``".nrrd"`` or ``"DICOM .zip"``).
 """
+
 from __future__ import annotations
 
 import bz2
@@ -37,9 +38,7 @@ def _check_shape(shape, dtype: np.dtype, max_voxels: int, what: str) -> int:
         raise VolumeError(f"{what}: invalid shape {shape} (every size must be a positive integer)")
     count = math.prod(int(n) for n in shape)
     if count > max_voxels:
-        raise VolumeTooLargeError(
-            f"{what}: shape {shape} has {count:,} voxels, more than the limit of {max_voxels:,}"
-        )
+        raise VolumeTooLargeError(f"{what}: shape {shape} has {count:,} voxels, more than the limit of {max_voxels:,}")
     return count * dtype.itemsize
 
 
@@ -60,7 +59,7 @@ def _read_into(fh, nbytes: int, what: str) -> bytearray:
     view = memoryview(buf)
     got = 0
     while got < nbytes:
-        n = fh.readinto(view[got:got + _CHUNK])
+        n = fh.readinto(view[got : got + _CHUNK])
         if not n:
             raise VolumeError(f"{what}: truncated: expected {nbytes:,} bytes of voxels, found {got:,}")
         got += n
@@ -138,7 +137,9 @@ def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytes:
     stream = _Bounded(fh, kind, what)
     data = stream.read(nbytes)
     if len(data) < nbytes:
-        raise VolumeError(f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {len(data):,}")
+        raise VolumeError(
+            f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {len(data):,}"
+        )
     if stream.read(1):
         raise VolumeError(f"{what}: {_BOMB}")
     return data
@@ -167,8 +168,10 @@ def _check_perpendicular(unit: np.ndarray, what: str, source: str) -> None:
     cos = np.abs(unit.T @ unit - np.eye(unit.shape[1]))
     if cos.max() > SHEAR_TOL:
         angle = math.degrees(math.asin(min(1.0, float(cos.max()))))
-        raise VolumeError(f"{what}: the {source} axes are not perpendicular (sheared by {angle:.2f} degrees, "
-                          f"e.g. a gantry tilt); resample the volume to a rectangular grid first")
+        raise VolumeError(
+            f"{what}: the {source} axes are not perpendicular (sheared by {angle:.2f} degrees, "
+            f"e.g. a gantry tilt); resample the volume to a rectangular grid first"
+        )
 
 
 def _canonical(arr: np.ndarray, directions, what: str, source: str):
@@ -225,8 +228,10 @@ def _spacing(values, what: str, source: str = "spacing") -> tuple[float, float, 
     bad = [v for v in sp if not (math.isfinite(v) and v > 0)]
     if bad:
         shown = ", ".join(f"{v:g}" for v in sp)
-        raise VolumeError(f"{what}: invalid voxel spacing ({shown}) from {source}: every spacing must be a "
-                          f"positive number; override it with spacing=z,y,x if the header is wrong")
+        raise VolumeError(
+            f"{what}: invalid voxel spacing ({shown}) from {source}: every spacing must be a "
+            f"positive number; override it with spacing=z,y,x if the header is wrong"
+        )
     return sp
 
 
@@ -298,4 +303,3 @@ def name_label(name: str) -> str:
     base = re.split(r"[\\/]", name.rstrip("/"))[-1]
     base = "".join(ch for ch in base if ch.isprintable())[:60]
     return repr(base or "?")
-

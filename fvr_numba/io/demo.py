@@ -1,4 +1,5 @@
 """The built-in demo volume (``fvr_numba/data``)."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,6 +1,7 @@
 """DICOM series uploaded as a ``.zip`` of single-frame slices, through pydicom (the ``[dicom]``
 extra): slices sorted along the slice normal, spacing from the slice positions and
 PixelSpacing, values rescaled (Hounsfield units for CT), the stacked axes put onto LPS."""
+
 from __future__ import annotations
 
 import io
@@ -61,30 +62,45 @@ def _dicom_slice(ds, label: str, what: str) -> dict:
     except (TypeError, ValueError):
         frames = 1
     if frames != 1:
-        raise VolumeError(f"{what}: slice {label}: a multi-frame image ({frames} frames); upload a series of single-frame slices")
+        raise VolumeError(
+            f"{what}: slice {label}: a multi-frame image ({frames} frames); upload a series of single-frame slices"
+        )
     ipp = _dicom_floats(ds, "ImagePositionPatient", 3, label, what)
     iop = _dicom_floats(ds, "ImageOrientationPatient", 6, label, what)
     ps = _dicom_floats(ds, "PixelSpacing", 2, label, what)
     if ipp is None or iop is None:
-        raise VolumeError(f"{what}: slice {label} lacks ImagePositionPatient/ImageOrientationPatient, "
-                          f"so the slices cannot be ordered in space")
+        raise VolumeError(
+            f"{what}: slice {label} lacks ImagePositionPatient/ImageOrientationPatient, "
+            f"so the slices cannot be ordered in space"
+        )
     if ps is None:
         raise VolumeError(f"{what}: slice {label} lacks PixelSpacing")
     if not all(v > 0 for v in ps):
         raise VolumeError(f"{what}: slice {label}: PixelSpacing {ps[0]:g}\\{ps[1]:g} must be positive")
     tilt = _dicom_floats(ds, "GantryDetectorTilt", 1, label, what)
     if tilt is not None and abs(tilt[0]) > 1e-3:
-        raise VolumeError(f"{what}: slice {label}: gantry tilt of {tilt[0]:g} degrees; a tilted series is a "
-                          f"sheared grid: resample it to a rectangular grid first")
+        raise VolumeError(
+            f"{what}: slice {label}: gantry tilt of {tilt[0]:g} degrees; a tilted series is a "
+            f"sheared grid: resample it to a rectangular grid first"
+        )
     slope = _dicom_floats(ds, "RescaleSlope", 1, label, what)
     intercept = _dicom_floats(ds, "RescaleIntercept", 1, label, what)
     slope = 1.0 if slope is None else slope[0]
     intercept = 0.0 if intercept is None else intercept[0]
     if slope == 0:
         raise VolumeError(f"{what}: slice {label}: RescaleSlope is 0")
-    return {"ds": ds, "label": label, "size": (rows, cols), "ipp": np.array(ipp), "iop": np.array(iop),
-            "ps": (ps[0], ps[1]), "slope": slope, "intercept": intercept,
-            "series": str(ds.get("SeriesInstanceUID", "")), "number": ds.get("InstanceNumber")}
+    return {
+        "ds": ds,
+        "label": label,
+        "size": (rows, cols),
+        "ipp": np.array(ipp),
+        "iop": np.array(iop),
+        "ps": (ps[0], ps[1]),
+        "slope": slope,
+        "intercept": intercept,
+        "series": str(ds.get("SeriesInstanceUID", "")),
+        "number": ds.get("InstanceNumber"),
+    }
 
 
 def _dicom_geometry(slices: list, what: str):
@@ -102,12 +118,16 @@ def _dicom_geometry(slices: list, what: str):
     r, c = r / nr, c / nc
     if abs(float(r @ c)) > 1e-3:
         angle = 90.0 - math.degrees(math.acos(max(-1.0, min(1.0, abs(float(r @ c))))))
-        raise VolumeError(f"{what}: ImageOrientationPatient rows and columns are not perpendicular "
-                          f"(off by {angle:.2f} degrees): a sheared image grid")
+        raise VolumeError(
+            f"{what}: ImageOrientationPatient rows and columns are not perpendicular "
+            f"(off by {angle:.2f} degrees): a sheared image grid"
+        )
     for s in slices[1:]:
         if np.abs(s["iop"] - iop).max() > 1e-3:
-            raise VolumeError(f"{what}: slice {s['label']} has a different ImageOrientationPatient "
-                              f"({list(s['iop'])} vs {list(iop)}): not one volume")
+            raise VolumeError(
+                f"{what}: slice {s['label']} has a different ImageOrientationPatient "
+                f"({list(s['iop'])} vs {list(iop)}): not one volume"
+            )
     ps0 = slices[0]["ps"]
     for s in slices[1:]:
         if any(abs(a - b) > DICOM_SPACING_TOL * b for a, b in zip(s["ps"], ps0)):
@@ -120,18 +140,24 @@ def _dicom_geometry(slices: list, what: str):
     steps = np.diff(depth)
     if steps.min() <= 1e-4 * max(1.0, float(np.abs(depth).max())):
         k = int(np.argmin(steps))
-        raise VolumeError(f"{what}: slices {slices[order[k]]['label']} and {slices[order[k + 1]]['label']} lie at the "
-                          f"same position ({depth[k]:.4g} mm along the slice normal): duplicates or several series")
+        raise VolumeError(
+            f"{what}: slices {slices[order[k]]['label']} and {slices[order[k + 1]]['label']} lie at the "
+            f"same position ({depth[k]:.4g} mm along the slice normal): duplicates or several series"
+        )
     dz = float(np.median(steps))
     if np.abs(steps - dz).max() > DICOM_SPACING_TOL * dz + 1e-3:
-        raise VolumeError(f"{what}: non-uniform slice spacing (steps from {steps.min():.4g} to {steps.max():.4g} mm "
-                          f"along the slice normal; missing slices?): resample to a uniform grid first")
+        raise VolumeError(
+            f"{what}: non-uniform slice spacing (steps from {steps.min():.4g} to {steps.max():.4g} mm "
+            f"along the slice normal; missing slices?): resample to a uniform grid first"
+        )
     moves = np.diff(pos, axis=0)
     lateral = np.linalg.norm(moves - np.outer(moves @ normal, normal), axis=1)
     if lateral.max() > DICOM_TILT_TOL * dz + 1e-3:
         angle = math.degrees(math.atan2(float(lateral.max()), dz))
-        raise VolumeError(f"{what}: the slice positions step {angle:.2f} degrees off the slice normal (a gantry "
-                          f"tilt): a sheared grid; resample it to a rectangular grid first")
+        raise VolumeError(
+            f"{what}: the slice positions step {angle:.2f} degrees off the slice normal (a gantry "
+            f"tilt): a sheared grid; resample it to a rectangular grid first"
+        )
     dy, dx = ps0  # PixelSpacing is (between rows, between columns)
     # the patient-frame (LPS) step of each index axis: x along a row, y down the columns, z
     # along the normal (in the sorted order)
@@ -203,8 +229,13 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
             for info in zf.infolist():
                 low = info.filename.replace("\\", "/").lower()
                 base = low.rstrip("/").rsplit("/", 1)[-1]
-                if info.is_dir() or info.file_size == 0 or base.startswith("._") or base == "dicomdir" \
-                        or any(part + "/" in _DICOM_SKIP for part in low.split("/")[:-1]):
+                if (
+                    info.is_dir()
+                    or info.file_size == 0
+                    or base.startswith("._")
+                    or base == "dicomdir"
+                    or any(part + "/" in _DICOM_SKIP for part in low.split("/")[:-1])
+                ):
                     continue
                 members.append(info)
             if not members:
@@ -229,7 +260,8 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
                         if kept > max_bytes:
                             raise VolumeTooLargeError(
                                 f"{what}: the DICOM members inflate to more than {max_bytes:,} bytes, the limit "
-                                f"for {max_voxels:,} voxels (FVR_MAX_VOXELS; a decompression bomb?)")
+                                f"for {max_voxels:,} voxels (FVR_MAX_VOXELS; a decompression bomb?)"
+                            )
                         data = head + mf.read(info.file_size + 1 - len(head))
                 except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, ValueError) as exc:
                     if isinstance(exc, VolumeError):
@@ -267,8 +299,12 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     order, _, directions = _dicom_geometry(slices, what)
     modality = str(slices[0]["ds"].get("Modality", ""))[:16]
     # integer rescale of (at most) 16-bit pixels stays integer (int16 when it fits: CT in HU)
-    integral = all(float(s["slope"]).is_integer() and float(s["intercept"]).is_integer()
-                   and int(s["ds"].get("BitsAllocated", 16) or 16) <= 16 for s in slices)
+    integral = all(
+        float(s["slope"]).is_integer()
+        and float(s["intercept"]).is_integer()
+        and int(s["ds"].get("BitsAllocated", 16) or 16) <= 16
+        for s in slices
+    )
     out = np.empty((len(slices), rows, cols), dtype=np.float32 if not integral else np.int32)
     for k, i in enumerate(order):
         s = slices[i]
@@ -278,7 +314,11 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
                 px = s["ds"].pixel_array
         except Exception as exc:
             ts = getattr(getattr(s["ds"], "file_meta", None), "TransferSyntaxUID", None)
-            hint = f" (transfer syntax {ts.name}; decompress the series first)" if ts is not None and ts.is_compressed else ""
+            hint = (
+                f" (transfer syntax {ts.name}; decompress the series first)"
+                if ts is not None and ts.is_compressed
+                else ""
+            )
             raise VolumeError(f"{what}: slice {s['label']}: cannot decode the pixels{hint}: {exc}") from None
         if px.shape != (rows, cols):
             raise VolumeError(f"{what}: slice {s['label']}: pixel data of shape {px.shape}, expected {(rows, cols)}")
@@ -293,9 +333,14 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     # onto LPS by nearest axes: an axial series stays as it is, sagittal and coronal ones are
     # turned so every series of a patient gives the same views
     out, steps, reoriented = _canonical(out, directions, what, "ImageOrientationPatient")
-    meta = {"format": "dicom", "spacing": spacing if spacing is not None else _spacing(steps, what, "PixelSpacing"),
-            "dtype": str(out.dtype), "slices": len(slices), "skipped": skipped, "modality": modality,
-            "reoriented": reoriented}
+    meta = {
+        "format": "dicom",
+        "spacing": spacing if spacing is not None else _spacing(steps, what, "PixelSpacing"),
+        "dtype": str(out.dtype),
+        "slices": len(slices),
+        "skipped": skipped,
+        "modality": modality,
+        "reoriented": reoriented,
+    }
     meta["frame"] = "LPS"
     return _finish(out, what), meta
-

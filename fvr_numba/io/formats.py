@@ -23,6 +23,7 @@ How a file's format is found (:func:`sniff_format`):
 :func:`detect_format` is steps 2 and 3 (it has no file to open): a container found there gives
 its ``by_name`` or ``by_magic`` format.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -160,93 +161,202 @@ def _look_gzip(path):
 #: The containers, by the order their magic is tried (before the rows'; they start at byte 0
 #: and so do the rows' that could be confused with them).
 CONTAINERS: tuple[Container, ...] = (
-    Container("zip", magic=lambda head: head.startswith(b"PK\x03\x04"), look=_look_zip,
-              errors=(VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError, RuntimeError,
-                      NotImplementedError),
-              otherwise="dicom", unreadable="npz", by_magic="npz", suffixes=(".zip",), by_name="dicom"),
-    Container("gzip", magic=lambda head: head.startswith(b"\x1f\x8b"), look=_look_gzip,
-              errors=(zlib.error, OSError), otherwise="nii.gz", unreadable="nii.gz", by_magic="nii.gz"),
+    Container(
+        "zip",
+        magic=lambda head: head.startswith(b"PK\x03\x04"),
+        look=_look_zip,
+        errors=(VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError, RuntimeError, NotImplementedError),
+        otherwise="dicom",
+        unreadable="npz",
+        by_magic="npz",
+        suffixes=(".zip",),
+        by_name="dicom",
+    ),
+    Container(
+        "gzip",
+        magic=lambda head: head.startswith(b"\x1f\x8b"),
+        look=_look_gzip,
+        errors=(zlib.error, OSError),
+        otherwise="nii.gz",
+        unreadable="nii.gz",
+        by_magic="nii.gz",
+    ),
 )
 
 _NIFTI_LABEL = "`.nii`, `.nii.gz`"
-_NIFTI_NOTES = ("NIfTI-1/2 single files via nibabel (`pip install 'fvr-numba[nifti]'`); a trailing "
-                "time axis of length 1 is dropped; with an sform or qform the voxels are reordered and "
-                "flipped to LPS (nearest axes, like nibabel's `as_closest_canonical` but onto DICOM's "
-                "frame; an oblique grid keeps its rotation, a sheared one is a 400) and the affine gives "
-                "the spacing, without either the stored order and `pixdim` are used")
+_NIFTI_NOTES = (
+    "NIfTI-1/2 single files via nibabel (`pip install 'fvr-numba[nifti]'`); a trailing "
+    "time axis of length 1 is dropped; with an sform or qform the voxels are reordered and "
+    "flipped to LPS (nearest axes, like nibabel's `as_closest_canonical` but onto DICOM's "
+    "frame; an oblique grid keeps its rotation, a sheared one is a 400) and the affine gives "
+    "the spacing, without either the stored order and `pixdim` are used"
+)
 
 #: The format table, in the order of :func:`format_names` (the service's ``format=`` values).
 TABLE: tuple[Format, ...] = (
-    Format("npy", npy.read_npy, suffixes=(".npy",), magic=npy.npy_magic, expect=".npy",
-           label="`.npy`",
-           notes="3D numeric; `allow_pickle` is never used, object arrays are refused from the header"),
-    Format("npz", npy.read_npz, params=("array",), suffixes=(".npz",), inside={"zip": npy.npz_in_zip},
-           expect=".npz", label="`.npz`",
-           notes="the first array, or `array=NAME`; members are size-checked before decompressing"),
-    Format("nrrd", nrrd.read_nrrd, params=("spacing",), suffixes=(".nrrd", ".nhdr"), magic=nrrd.nrrd_magic,
-           expect=".nrrd", label="`.nrrd`",
-           notes=("`raw`, `gzip`, `bzip2` or `ascii` encoding, either endianness, `spacings` or `space "
-                  "directions` (axes that run backwards or in another order are put along +x, +y, +z of "
-                  "LPS — RAS and LAS spaces are converted — or of the space's own axes when it is not "
-                  "anatomical; a sheared grid is a 400); detached headers (`.nhdr` + data file) are "
-                  "refused")),
-    Format("raw", raw.read_raw, params=("shape", "dtype", "byteorder"), suffixes=(".raw",), expect=".raw",
-           label="`.raw`",
-           notes="needs `shape=z,y,x`, `dtype` (uint8 … float64) and `byteorder`; the size must match exactly"),
-    Format("nii", nifti.read_nifti, params=("spacing",), suffixes=(".nii",), magic=nifti.nifti_magic,
-           expect=".nii", label=_NIFTI_LABEL, notes=_NIFTI_NOTES),
-    Format("nii.gz", nifti.read_nifti, params=("spacing",), suffixes=(".nii.gz",),  # gzip: the container's
-           expect=".nii.gz", label=_NIFTI_LABEL, notes=_NIFTI_NOTES),
-    Format("mrc", mrc.read_mrc, params=("spacing",), suffixes=(".mrc", ".map", ".rec"), magic=mrc.mrc_magic,
-           expect=".mrc", label="`.mrc`",
-           notes=("modes 0, 1, 2, 6, 12 via mrcfile (`pip install 'fvr-numba[mrc]'`), voxel size as "
-                  "spacing, MAPC/MAPR/MAPS axis orders applied")),
-    Format("dicom", dicom.read_dicom_zip, params=("max_bytes", "spacing"),  # .zip: the container's
-           refuse=(dicom.SINGLE_FILE_SUFFIXES, dicom.SINGLE_FILE), expect="a .zip of DICOM slices",
-           label="`.zip` (DICOM)",
-           notes=("a series of single-frame slices (`pip install 'fvr-numba[dicom]'`): sorted by "
-                  "ImagePositionPatient along the slice normal; spacing is the uniform slice step plus "
-                  "PixelSpacing; values are stored × RescaleSlope + RescaleIntercept (HU); sagittal and "
-                  "coronal series are turned onto LPS like an axial one. Non-DICOM members are ignored; "
-                  "uneven spacing, a gantry tilt, mixed sizes or series, or fewer than 2 slices give a "
-                  "400")),
-    Format("stack", stacks.read_stack, params=("shape", "dtype", "byteorder", "max_bytes", "spacing"),
-           suffixes=stacks.ARCHIVE_SUFFIXES, magic=stacks.stack_magic,
-           inside={"zip": stacks.zip_holds_stack, "gzip": stacks.tar_in_gzip}, rank=1,
-           expect="a .zip/.tar(.gz) of slices",
-           label="slice stacks: `.zip`, `.tar`, `.tar.gz`/`.tgz`, `.tar.bz2`, `.tar.xz`",
-           notes=("how most classic volumes are published (`fvr_numba/io/stacks.py`): **image slices** "
-                  "(PNG, TIFF, BMP, PNM, JPEG; grey, or colour whose channels are equal), **raw slices** "
-                  "without a header (give `shape=z,y,x`, `dtype`, `byteorder` as for `.raw`; without them "
-                  "the 400 says so and, for square slices of equal size, suggests a shape, dtype and byte "
-                  "order — the one under which a slice is smooth — which the page fills in for you to "
-                  "check), or a **detached NRRD header** (`.nhdr`) with its data files (`data file:` a "
-                  "name, a `%d` pattern or `LIST`), looked up inside the archive only. Slices are ordered "
-                  "by name in natural order (`s2` before `s10`); text, JSON, `__MACOSX/` and the like are "
-                  "ignored, any other stray file is an error naming it. A `.zip` whose members carry "
-                  "DICOM's `DICM` preamble is read as a DICOM series instead")),
-    Format("tiff", stacks.read_tiff, params=("shape", "spacing"), suffixes=stacks.TIFF_SUFFIXES,
-           magic=stacks.tiff_magic, expect=".tif", label="`.tif`, `.tiff`",
-           notes=("a multi-page TIFF, one page a slice (Pillow): 8/16-bit grey, 32-bit integer or float; "
-                  "spacing 1 unless given")),
-    Format("atlas", stacks.read_atlas, params=("shape", "spacing"), suffixes=stacks.ATLAS_SUFFIXES,
-           magic=stacks.atlas_magic, rank=-1,
-           label="atlas: `.png`, `.tif` (one page), `.jpg`, `.bmp`, `.pgm`",
-           notes=("one image holding the slices as tiles, row by row (as WebGL volume renderers store "
-                  "them): give `shape=z,y,x` for z tiles of y × x (spare tiles after the z-th are "
-                  "ignored); without it a 400 that says so, and the page asks")),
-    Format("zarr", zarr.read_zarr, params=("array", "spacing", "level", "lazy"), suffixes=(".zarr",),
-           store=zarr.is_zarr_dir, inside={"zip": zarr.is_zarr_zip}, expect="a .zarr store",
-           label="`.zarr` (a directory), or a zipped store (`.zip`); OME-Zarr 0.4 / 0.5",
-           notes=("zarr v2 and v3 stores via zarr-python (`pip install 'fvr-numba[zarr]'`): one 3D array, "
-                  "the one named by `array=NAME`, or an **OME-Zarr** image — `multiscales` in `.zattrs` "
-                  "(0.4) or under `ome` in `zarr.json` (0.5); its `axes` put z, y, x in numpy order "
-                  "(time and channel axes of length 1 are dropped), each level's `coordinateTransformations` "
-                  "scale and the axes' units (converted to mm) give the spacing, and the finest level that "
-                  "fits the voxel limit is read (or `level=N`). A zipped store may sit at the zip's root or "
-                  "in one folder. Read chunk by chunk (`read_volume(..., lazy=True)` feeds the streaming "
-                  "`prepare`); a chunk that fails to decode is a 400; chunks the store lacks are zarr's "
-                  "fill value, counted in `missing_chunks`")),
+    Format(
+        "npy",
+        npy.read_npy,
+        suffixes=(".npy",),
+        magic=npy.npy_magic,
+        expect=".npy",
+        label="`.npy`",
+        notes="3D numeric; `allow_pickle` is never used, object arrays are refused from the header",
+    ),
+    Format(
+        "npz",
+        npy.read_npz,
+        params=("array",),
+        suffixes=(".npz",),
+        inside={"zip": npy.npz_in_zip},
+        expect=".npz",
+        label="`.npz`",
+        notes="the first array, or `array=NAME`; members are size-checked before decompressing",
+    ),
+    Format(
+        "nrrd",
+        nrrd.read_nrrd,
+        params=("spacing",),
+        suffixes=(".nrrd", ".nhdr"),
+        magic=nrrd.nrrd_magic,
+        expect=".nrrd",
+        label="`.nrrd`",
+        notes=(
+            "`raw`, `gzip`, `bzip2` or `ascii` encoding, either endianness, `spacings` or `space "
+            "directions` (axes that run backwards or in another order are put along +x, +y, +z of "
+            "LPS — RAS and LAS spaces are converted — or of the space's own axes when it is not "
+            "anatomical; a sheared grid is a 400); detached headers (`.nhdr` + data file) are "
+            "refused"
+        ),
+    ),
+    Format(
+        "raw",
+        raw.read_raw,
+        params=("shape", "dtype", "byteorder"),
+        suffixes=(".raw",),
+        expect=".raw",
+        label="`.raw`",
+        notes="needs `shape=z,y,x`, `dtype` (uint8 … float64) and `byteorder`; the size must match exactly",
+    ),
+    Format(
+        "nii",
+        nifti.read_nifti,
+        params=("spacing",),
+        suffixes=(".nii",),
+        magic=nifti.nifti_magic,
+        expect=".nii",
+        label=_NIFTI_LABEL,
+        notes=_NIFTI_NOTES,
+    ),
+    Format(
+        "nii.gz",
+        nifti.read_nifti,
+        params=("spacing",),
+        suffixes=(".nii.gz",),  # gzip: the container's
+        expect=".nii.gz",
+        label=_NIFTI_LABEL,
+        notes=_NIFTI_NOTES,
+    ),
+    Format(
+        "mrc",
+        mrc.read_mrc,
+        params=("spacing",),
+        suffixes=(".mrc", ".map", ".rec"),
+        magic=mrc.mrc_magic,
+        expect=".mrc",
+        label="`.mrc`",
+        notes=(
+            "modes 0, 1, 2, 6, 12 via mrcfile (`pip install 'fvr-numba[mrc]'`), voxel size as "
+            "spacing, MAPC/MAPR/MAPS axis orders applied"
+        ),
+    ),
+    Format(
+        "dicom",
+        dicom.read_dicom_zip,
+        params=("max_bytes", "spacing"),  # .zip: the container's
+        refuse=(dicom.SINGLE_FILE_SUFFIXES, dicom.SINGLE_FILE),
+        expect="a .zip of DICOM slices",
+        label="`.zip` (DICOM)",
+        notes=(
+            "a series of single-frame slices (`pip install 'fvr-numba[dicom]'`): sorted by "
+            "ImagePositionPatient along the slice normal; spacing is the uniform slice step plus "
+            "PixelSpacing; values are stored × RescaleSlope + RescaleIntercept (HU); sagittal and "
+            "coronal series are turned onto LPS like an axial one. Non-DICOM members are ignored; "
+            "uneven spacing, a gantry tilt, mixed sizes or series, or fewer than 2 slices give a "
+            "400"
+        ),
+    ),
+    Format(
+        "stack",
+        stacks.read_stack,
+        params=("shape", "dtype", "byteorder", "max_bytes", "spacing"),
+        suffixes=stacks.ARCHIVE_SUFFIXES,
+        magic=stacks.stack_magic,
+        inside={"zip": stacks.zip_holds_stack, "gzip": stacks.tar_in_gzip},
+        rank=1,
+        expect="a .zip/.tar(.gz) of slices",
+        label="slice stacks: `.zip`, `.tar`, `.tar.gz`/`.tgz`, `.tar.bz2`, `.tar.xz`",
+        notes=(
+            "how most classic volumes are published (`fvr_numba/io/stacks.py`): **image slices** "
+            "(PNG, TIFF, BMP, PNM, JPEG; grey, or colour whose channels are equal), **raw slices** "
+            "without a header (give `shape=z,y,x`, `dtype`, `byteorder` as for `.raw`; without them "
+            "the 400 says so and, for square slices of equal size, suggests a shape, dtype and byte "
+            "order — the one under which a slice is smooth — which the page fills in for you to "
+            "check), or a **detached NRRD header** (`.nhdr`) with its data files (`data file:` a "
+            "name, a `%d` pattern or `LIST`), looked up inside the archive only. Slices are ordered "
+            "by name in natural order (`s2` before `s10`); text, JSON, `__MACOSX/` and the like are "
+            "ignored, any other stray file is an error naming it. A `.zip` whose members carry "
+            "DICOM's `DICM` preamble is read as a DICOM series instead"
+        ),
+    ),
+    Format(
+        "tiff",
+        stacks.read_tiff,
+        params=("shape", "spacing"),
+        suffixes=stacks.TIFF_SUFFIXES,
+        magic=stacks.tiff_magic,
+        expect=".tif",
+        label="`.tif`, `.tiff`",
+        notes=(
+            "a multi-page TIFF, one page a slice (Pillow): 8/16-bit grey, 32-bit integer or float; "
+            "spacing 1 unless given"
+        ),
+    ),
+    Format(
+        "atlas",
+        stacks.read_atlas,
+        params=("shape", "spacing"),
+        suffixes=stacks.ATLAS_SUFFIXES,
+        magic=stacks.atlas_magic,
+        rank=-1,
+        label="atlas: `.png`, `.tif` (one page), `.jpg`, `.bmp`, `.pgm`",
+        notes=(
+            "one image holding the slices as tiles, row by row (as WebGL volume renderers store "
+            "them): give `shape=z,y,x` for z tiles of y × x (spare tiles after the z-th are "
+            "ignored); without it a 400 that says so, and the page asks"
+        ),
+    ),
+    Format(
+        "zarr",
+        zarr.read_zarr,
+        params=("array", "spacing", "level", "lazy"),
+        suffixes=(".zarr",),
+        store=zarr.is_zarr_dir,
+        inside={"zip": zarr.is_zarr_zip},
+        expect="a .zarr store",
+        label="`.zarr` (a directory), or a zipped store (`.zip`); OME-Zarr 0.4 / 0.5",
+        notes=(
+            "zarr v2 and v3 stores via zarr-python (`pip install 'fvr-numba[zarr]'`): one 3D array, "
+            "the one named by `array=NAME`, or an **OME-Zarr** image — `multiscales` in `.zattrs` "
+            "(0.4) or under `ome` in `zarr.json` (0.5); its `axes` put z, y, x in numpy order "
+            "(time and channel axes of length 1 are dropped), each level's `coordinateTransformations` "
+            "scale and the axes' units (converted to mm) give the spacing, and the finest level that "
+            "fits the voxel limit is read (or `level=N`). A zipped store may sit at the zip's root or "
+            "in one folder. Read chunk by chunk (`read_volume(..., lazy=True)` feeds the streaming "
+            "`prepare`); a chunk that fails to decode is a 400; chunks the store lacks are zarr's "
+            "fill value, counted in `missing_chunks`"
+        ),
+    ),
 )
 
 
@@ -402,10 +512,21 @@ def sniff_format(path, name: str | None) -> str:
     return fmt
 
 
-def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=None,
-                dtype="uint16", byteorder: str = "little", array: str | None = None,
-                max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None, max_bytes: int | None = None,
-                level: int | None = None, lazy: bool = False):
+def read_volume(
+    path,
+    *,
+    name: str | None = None,
+    fmt: str | None = None,
+    shape=None,
+    dtype="uint16",
+    byteorder: str = "little",
+    array: str | None = None,
+    max_voxels: int = DEFAULT_MAX_VOXELS,
+    spacing=None,
+    max_bytes: int | None = None,
+    level: int | None = None,
+    lazy: bool = False,
+):
     """Read a volume file -> ``(volume (z, y, x), meta)``.
 
     ``name`` (default: the path's name) picks the reader by suffix, or ``fmt`` names it
@@ -475,8 +596,16 @@ def read_volume(path, *, name: str | None = None, fmt: str | None = None, shape=
     if row is None:
         raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {format_names()}")
     max_voxels = int(max_voxels)
-    given = {"shape": shape, "dtype": dtype, "byteorder": byteorder, "array": array, "max_bytes": max_bytes,
-             "spacing": spacing, "level": level, "lazy": lazy}
+    given = {
+        "shape": shape,
+        "dtype": dtype,
+        "byteorder": byteorder,
+        "array": array,
+        "max_bytes": max_bytes,
+        "spacing": spacing,
+        "level": level,
+        "lazy": lazy,
+    }
     vol, meta = row.read(path, max_voxels=max_voxels, **{k: given[k] for k in row.params})
     if spacing is not None:
         meta["spacing"] = spacing

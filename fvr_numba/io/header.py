@@ -8,6 +8,7 @@ the preparation's cost before anything is computed.  The readers make the same c
 (and more), so a header this function could not parse is simply None here and the reader's
 error later.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,17 @@ from ..parsing import parse_dtype, parse_shape
 HEADER_FORMATS = ("npy", "npz", "raw", "nrrd", "nii", "nii.gz", "mrc", "zarr")
 
 
-def read_header(path, *, name: str | None = None, fmt: str | None = None, shape=None, dtype="uint16",
-                byteorder: str = "little", array: str | None = None, max_voxels: int | None = None) -> dict | None:
+def read_header(
+    path,
+    *,
+    name: str | None = None,
+    fmt: str | None = None,
+    shape=None,
+    dtype="uint16",
+    byteorder: str = "little",
+    array: str | None = None,
+    max_voxels: int | None = None,
+) -> dict | None:
     """``{"format", "shape", "dtype", "voxels"}`` of a volume file from its header, or None.
 
     Parameters
@@ -66,10 +76,23 @@ def read_header(path, *, name: str | None = None, fmt: str | None = None, shape=
     try:
         if fmt is None:
             fmt = sniff_format(path, name if name is not None else Path(path).name)
-        got = _READERS[fmt](path, shape=shape, dtype=dtype, byteorder=byteorder, array=array,
-                            max_voxels=max_voxels) if fmt in _READERS else None
-    except (VolumeError, OSError, ValueError, TypeError, KeyError, IndexError, struct.error, zipfile.BadZipFile,
-            EOFError, ImportError):
+        got = (
+            _READERS[fmt](path, shape=shape, dtype=dtype, byteorder=byteorder, array=array, max_voxels=max_voxels)
+            if fmt in _READERS
+            else None
+        )
+    except (
+        VolumeError,
+        OSError,
+        ValueError,
+        TypeError,
+        KeyError,
+        IndexError,
+        struct.error,
+        zipfile.BadZipFile,
+        EOFError,
+        ImportError,
+    ):
         return None
     if got is None:
         return None
@@ -159,5 +182,13 @@ def _zarr(path, *, array=None, max_voxels=None, **_):
     return vol.shape, vol.dtype
 
 
-_READERS = {"npy": _npy, "npz": _npz, "raw": _raw, "nrrd": _nrrd, "nii": _nifti, "nii.gz": _nifti,
-            "mrc": _mrc, "zarr": _zarr}
+_READERS = {
+    "npy": _npy,
+    "npz": _npz,
+    "raw": _raw,
+    "nrrd": _nrrd,
+    "nii": _nifti,
+    "nii.gz": _nifti,
+    "mrc": _mrc,
+    "zarr": _zarr,
+}

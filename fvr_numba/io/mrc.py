@@ -1,5 +1,6 @@
 """MRC/CCP4 maps (``.mrc``, ``.map``, ``.rec``) through mrcfile (the ``[mrc]`` extra): modes 0,
 1, 2, 6 and 12, the voxel size as spacing, MAPC/MAPR/MAPS axis orders applied."""
+
 from __future__ import annotations
 
 import os
@@ -115,4 +116,3 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
         arr, _, meta["reoriented"] = _canonical(arr, D, what, "MAPC/MAPR/MAPS")
     meta["frame"] = None  # the map's axes, not a patient frame
     return _finish(arr, what), meta
-

@@ -5,6 +5,7 @@ bound (at most what the header's shape needs, plus one byte to detect a bomb).  
 or qform the voxels are put onto LPS (NIfTI's world is RAS) and the affine gives the spacing;
 without either, the stored order and ``pixdim`` are used.
 """
+
 from __future__ import annotations
 
 import io
@@ -13,8 +14,17 @@ import os
 import numpy as np
 
 from ..errors import UnsupportedFormatError, VolumeError
-from ._common import (_BOMB, DEFAULT_MAX_VOXELS, _TO_LPS, _Bounded, _canonical, _check_shape, _finish,
-                      _read_into, _spacing)
+from ._common import (
+    _BOMB,
+    _TO_LPS,
+    DEFAULT_MAX_VOXELS,
+    _Bounded,
+    _canonical,
+    _check_shape,
+    _finish,
+    _read_into,
+    _spacing,
+)
 
 
 def nifti_magic(head: bytes) -> bool:
@@ -156,8 +166,12 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     if arr.ndim != 3:
         raise VolumeError(f"{what}: expected a 3D volume, got shape {arr.shape}")
     arr = np.asarray(arr).transpose(2, 1, 0)  # nibabel gives (x, y, z)
-    meta = {"format": "nii.gz" if gz else "nii", "spacing": spacing, "dtype": str(dtype.newbyteorder("=")),
-            "reoriented": ""}
+    meta = {
+        "format": "nii.gz" if gz else "nii",
+        "spacing": spacing,
+        "dtype": str(dtype.newbyteorder("=")),
+        "reoriented": "",
+    }
     hdr = img.header
     if int(hdr["sform_code"]) > 0 or int(hdr["qform_code"]) > 0:
         # the voxel-to-world affine is given (sform preferred, as nibabel does; its world is
@@ -169,4 +183,3 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
             meta["spacing"] = tuple(v * _NIFTI_MM.get(units, 1.0) for v in _spacing(steps, what, "affine"))
     meta["frame"] = "LPS" if int(hdr["sform_code"]) > 0 or int(hdr["qform_code"]) > 0 else None
     return _finish(arr, what), meta
-

@@ -4,6 +4,7 @@ Pickles are never loaded: an object array is refused from the header alone, befo
 read.  An ``.npz`` member's header is checked against the member's declared size before its
 data are inflated (zipfile never yields more than a member declares).
 """
+
 from __future__ import annotations
 
 import os
@@ -59,12 +60,22 @@ def _npy_header(fh, what: str):
             reader = getattr(fmt, "_read_array_header", None)
             if reader is None:
                 from numpy.lib import _format_impl as fmt  # numpy >= 2
+
                 reader = fmt._read_array_header
             shape, fortran, dtype = reader(fh, version, max_header_size=1 << 16)
         else:
             raise ValueError(f"unsupported .npy format version {version[0]}.{version[1]} (1.0, 2.0 and 3.0 are read)")
-    except (ValueError, SyntaxError, TypeError, EOFError, KeyError, struct.error, OSError, ImportError,
-            AttributeError) as exc:
+    except (
+        ValueError,
+        SyntaxError,
+        TypeError,
+        EOFError,
+        KeyError,
+        struct.error,
+        OSError,
+        ImportError,
+        AttributeError,
+    ) as exc:
         raise VolumeError(f"{what}: not a valid .npy header ({exc})") from None
     return shape, fortran, np.dtype(dtype)
 
@@ -181,6 +192,9 @@ def read_npz(path, *, array: str | None = None, max_voxels: int = DEFAULT_MAX_VO
         except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError) as exc:
             raise VolumeError(f"{what}: corrupt archive member ({exc})") from None
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape, order="F" if fortran else "C")
-    return _finish(arr, what), {"format": "npz", "spacing": (1.0, 1.0, 1.0), "dtype": str(arr.dtype),
-                                "array": info.filename[:-4]}
-
+    return _finish(arr, what), {
+        "format": "npz",
+        "spacing": (1.0, 1.0, 1.0),
+        "dtype": str(arr.dtype),
+        "array": info.filename[:-4],
+    }

@@ -6,6 +6,7 @@ Encodings raw, gzip, bzip2 and ascii, either endianness; ``spacings`` or ``space
 a sheared grid is refused).  Compressed data are inflated with a bound: reading stops at what
 the header's sizes allow.
 """
+
 from __future__ import annotations
 
 import math
@@ -15,12 +16,28 @@ import re
 import numpy as np
 
 from ..errors import VolumeError
-from ._common import (DEFAULT_MAX_VOXELS, _TO_LPS, _canonical, _check_perpendicular, _check_shape,
-                      _exact_decompressed, _finish, _read_into, _remaining, _spacing)
+from ._common import (
+    _TO_LPS,
+    DEFAULT_MAX_VOXELS,
+    _canonical,
+    _check_perpendicular,
+    _check_shape,
+    _exact_decompressed,
+    _finish,
+    _read_into,
+    _remaining,
+    _spacing,
+)
 
 #: NRRD ``space`` names -> the anatomical frame (:data:`~fvr_numba.io._common._TO_LPS`).
-_NRRD_SPACES = {"right-anterior-superior": "RAS", "ras": "RAS", "left-anterior-superior": "LAS", "las": "LAS",
-                "left-posterior-superior": "LPS", "lps": "LPS"}
+_NRRD_SPACES = {
+    "right-anterior-superior": "RAS",
+    "ras": "RAS",
+    "left-anterior-superior": "LAS",
+    "las": "LAS",
+    "left-posterior-superior": "LPS",
+    "lps": "LPS",
+}
 
 _NRRD_TYPES = {}
 for _names, _code in (
@@ -98,8 +115,10 @@ def _nrrd_spacing(h: dict, what: str) -> tuple[float, float, float]:
         except ValueError:
             raise VolumeError(f"{what}: malformed space directions {h['space directions'][:80]!r}") from None
         if len(vecs) != 3 or any(v is None for v in vecs):
-            raise VolumeError(f"{what}: space directions must give a vector for each of the 3 axes, "
-                              f"got {h['space directions'][:80]!r}")
+            raise VolumeError(
+                f"{what}: space directions must give a vector for each of the 3 axes, "
+                f"got {h['space directions'][:80]!r}"
+            )
         if len({len(v) for v in vecs}) != 1 or not all(math.isfinite(c) for v in vecs for c in v):
             raise VolumeError(f"{what}: malformed space directions {h['space directions'][:80]!r}")
         a = np.array(vecs, dtype=np.float64)
@@ -206,8 +225,10 @@ def read_nrrd_stream(fh, what: str, *, max_voxels: int = DEFAULT_MAX_VOXELS, spa
             raise VolumeError(f"{what}: header lacks the required field {key!r}")
     if "data file" in h or "datafile" in h:
         if data_files is None:
-            raise VolumeError(f"{what}: detached data files are not supported here; send a single .nrrd, "
-                              "or an archive (.zip, .tar.gz) holding the .nhdr and its data files")
+            raise VolumeError(
+                f"{what}: detached data files are not supported here; send a single .nrrd, "
+                "or an archive (.zip, .tar.gz) holding the .nhdr and its data files"
+            )
         fh = data_files(h)
     elif data_files is not None:
         raise VolumeError(f"{what}: a detached header must name its data files (data file: ...)")
@@ -286,4 +307,3 @@ def read_nrrd_stream(fh, what: str, *, max_voxels: int = DEFAULT_MAX_VOXELS, spa
             meta["spacing"] = _spacing(steps, what, "space directions")
     meta["frame"] = "LPS" if vecs is not None and h.get("space", "").strip().lower() in _NRRD_SPACES else None
     return _finish(arr, what), meta
-

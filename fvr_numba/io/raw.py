@@ -1,5 +1,6 @@
 """Headerless ``.raw`` files: the caller gives the layout (``shape=z,y,x``, dtype, byte order)
 and the file's size must match it exactly."""
+
 from __future__ import annotations
 
 import os
@@ -58,4 +59,3 @@ def read_raw(path, *, shape, dtype="uint16", byteorder: str = "little", max_voxe
         buf = _read_into(fh, nbytes, what)
     arr = np.frombuffer(buf, dtype=dt).reshape(shape)
     return _finish(arr, what), {"format": "raw", "spacing": (1.0, 1.0, 1.0), "dtype": dt.name}
-

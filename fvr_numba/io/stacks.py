@@ -32,6 +32,7 @@ is read (zip and tar never read a member past its declared size, so an archive b
 there); each image's size is read from its header and the voxels counted before it is decoded.
 Links and devices in a tar are skipped; member names are only matched, never used as paths.
 """
+
 from __future__ import annotations
 
 import bz2
@@ -77,8 +78,9 @@ def _ignored(name: str) -> bool:
     low = name.replace("\\", "/").lower()
     parts = low.split("/")
     base = parts[-1]
-    return (base.startswith("._") or base in _IGNORED_NAMES or base.endswith(_IGNORED_SUFFIXES)
-            or "__macosx" in parts[:-1])
+    return (
+        base.startswith("._") or base in _IGNORED_NAMES or base.endswith(_IGNORED_SUFFIXES) or "__macosx" in parts[:-1]
+    )
 
 
 def _budget(max_voxels: int, max_bytes: int | None) -> int:
@@ -99,8 +101,9 @@ def _zip_members(fh, budget: int) -> list[tuple[str, bytes]]:
                 raise VolumeError(f"{_WHAT}: member {_label(info.filename)} is encrypted")
             used += info.file_size
             if used > budget:
-                raise VolumeTooLargeError(f"{_WHAT}: the members hold more than {budget:,} bytes, "
-                                          "more than the voxel limit allows")
+                raise VolumeTooLargeError(
+                    f"{_WHAT}: the members hold more than {budget:,} bytes, more than the voxel limit allows"
+                )
             try:
                 out.append((info.filename, zf.read(info)))
             except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError, RuntimeError) as exc:
@@ -120,8 +123,9 @@ class _Capped:
         data = self.f.read(self.left + 1 if n is None or n < 0 else min(n, self.left + 1))
         self.left -= len(data)
         if self.left < 0:
-            raise VolumeTooLargeError(f"{_WHAT}: the archive unpacks to more than the voxel limit allows "
-                                      "(a decompression bomb?)")
+            raise VolumeTooLargeError(
+                f"{_WHAT}: the archive unpacks to more than the voxel limit allows (a decompression bomb?)"
+            )
         return data
 
 
@@ -153,8 +157,9 @@ def _tar_members(fh, budget: int) -> list[tuple[str, bytes]]:
                     continue  # directories, links, devices
                 used += ti.size
                 if used > budget:
-                    raise VolumeTooLargeError(f"{_WHAT}: the members hold more than {budget:,} bytes, "
-                                              "more than the voxel limit allows")
+                    raise VolumeTooLargeError(
+                        f"{_WHAT}: the members hold more than {budget:,} bytes, more than the voxel limit allows"
+                    )
                 data = tf.extractfile(ti).read()
                 if len(data) != ti.size:
                     raise VolumeError(f"{_WHAT}: member {_label(ti.name)} is truncated")
@@ -197,8 +202,10 @@ def archive_members(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: in
         fh.seek(0)
         members = _zip_members(fh, budget) if head == b"PK\x03\x04" else _tar_members(fh, budget)
     if not members:
-        raise VolumeError(f"{_WHAT}: the archive holds no slice files (image or raw slices, a .nhdr "
-                          "with its data files, or a DICOM series)")
+        raise VolumeError(
+            f"{_WHAT}: the archive holds no slice files (image or raw slices, a .nhdr "
+            "with its data files, or a DICOM series)"
+        )
     return members
 
 
@@ -215,8 +222,10 @@ def _pixels(im, label: str, what: str = _WHAT) -> np.ndarray:
     elif mode in ("P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr", "LAB", "HSV"):
         c = np.asarray(im.convert("RGB"))
         if not (np.array_equal(c[..., 0], c[..., 1]) and np.array_equal(c[..., 0], c[..., 2])):
-            raise VolumeError(f"{what}: {label} is a colour image ({mode}); a volume holds one value "
-                              "per voxel: save the slices as greyscale")
+            raise VolumeError(
+                f"{what}: {label} is a colour image ({mode}); a volume holds one value "
+                "per voxel: save the slices as greyscale"
+            )
         a = c[..., 0]
     else:
         raise VolumeError(f"{what}: {label} has the unsupported image mode {mode!r}")
@@ -252,11 +261,14 @@ class _Stacker:
     def size(self, h: int, w: int, label: str):
         if self.vol is None:
             if self.count * h * w > self.max_voxels:
-                raise VolumeTooLargeError(f"{self.what}: {self.count} slices of {h} x {w} = {self.count * h * w:,} "
-                                          f"voxels, more than the limit of {self.max_voxels:,}")
+                raise VolumeTooLargeError(
+                    f"{self.what}: {self.count} slices of {h} x {w} = {self.count * h * w:,} "
+                    f"voxels, more than the limit of {self.max_voxels:,}"
+                )
         elif (h, w) != self.vol.shape[1:]:
-            raise VolumeError(f"{self.what}: {label} is {h} x {w}, the first is "
-                              f"{self.vol.shape[1]} x {self.vol.shape[2]}")
+            raise VolumeError(
+                f"{self.what}: {label} is {h} x {w}, the first is {self.vol.shape[1]} x {self.vol.shape[2]}"
+            )
 
     def add(self, a: np.ndarray, label: str):
         if self.vol is None:
@@ -348,8 +360,13 @@ def read_tiff(path, *, shape=None, max_voxels: int = DEFAULT_MAX_VOXELS, spacing
         st.size(im.size[1], im.size[0], label)
         st.add(_decode(im, label, what), label)
     vol = _finish(st.vol, what)
-    return vol, {"format": "tiff", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
-                 "dtype": str(vol.dtype), "slices": n, "reoriented": ""}
+    return vol, {
+        "format": "tiff",
+        "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
+        "dtype": str(vol.dtype),
+        "slices": n,
+        "reoriented": "",
+    }
 
 
 def read_atlas(path, *, shape=None, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
@@ -397,26 +414,37 @@ def _atlas(im, shape, max_voxels: int, spacing):
     """The volume of an opened atlas image (:func:`read_atlas`)."""
     what = "atlas"
     if shape is None:
-        raise VolumeError(f"{what}: a single image is one slice; an atlas needs shape=z,y,x (z tiles of y x x, "
-                          "row by row) to be read as a volume. Slices can also come as a .zip/.tar.gz or a "
-                          "multi-page TIFF")
+        raise VolumeError(
+            f"{what}: a single image is one slice; an atlas needs shape=z,y,x (z tiles of y x x, "
+            "row by row) to be read as a volume. Slices can also come as a .zip/.tar.gz or a "
+            "multi-page TIFF"
+        )
     shape = parse_shape(shape)
     _check_shape(shape, np.dtype(np.uint8), max_voxels, what)
     nz, ny, nx = shape
     w, h = im.size
     if w % nx or h % ny or (w // nx) * (h // ny) < nz:
-        raise VolumeError(f"{what}: a {w} x {h} image does not hold {nz} tiles of {ny} x {nx} "
-                          f"({w // nx} x {h // ny} whole tiles fit)")
+        raise VolumeError(
+            f"{what}: a {w} x {h} image does not hold {nz} tiles of {ny} x {nx} ({w // nx} x {h // ny} whole tiles fit)"
+        )
     if w * h > 2 * int(max_voxels):
         raise VolumeTooLargeError(f"{what}: the {w} x {h} image is larger than the voxel limit allows")
     if _frames(im, "the image", what) > 1:
-        raise VolumeError(f"{what}: the image has several frames (a multi-page TIFF is read page by page without shape)")
+        raise VolumeError(
+            f"{what}: the image has several frames (a multi-page TIFF is read page by page without shape)"
+        )
     a = _decode(im, "the image", what)
     cols, rows = w // nx, h // ny
     vol = a.reshape(rows, ny, cols, nx).transpose(0, 2, 1, 3).reshape(rows * cols, ny, nx)[:nz]
     vol = _finish(vol, what)
-    return vol, {"format": "atlas", "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
-                 "dtype": str(vol.dtype), "slices": nz, "tiles": [rows, cols], "reoriented": ""}
+    return vol, {
+        "format": "atlas",
+        "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
+        "dtype": str(vol.dtype),
+        "slices": nz,
+        "tiles": [rows, cols],
+        "reoriented": "",
+    }
 
 
 # ---------------------------------------------------------------------------- raw slices
@@ -429,8 +457,10 @@ def _byteorder_guess(data: bytes, dt: str, side: int) -> str:
     """The byte order under which a slice of 16-bit values looks like an image: read in the
     wrong order, neighbouring values are unrelated (high and low bytes swap) — or, for 8-bit
     values stored in 16 bits, every value is a multiple of 256."""
-    vals = {o: np.frombuffer(data, np.dtype(dt).newbyteorder("<" if o == "little" else ">")).reshape(side, side)
-            for o in ("little", "big")}
+    vals = {
+        o: np.frombuffer(data, np.dtype(dt).newbyteorder("<" if o == "little" else ">")).reshape(side, side)
+        for o in ("little", "big")
+    }
     for o, other in (("little", "big"), ("big", "little")):
         if vals[other].any() and not np.any(vals[other] & 0xFF):
             return f" byteorder={o}"
@@ -451,11 +481,15 @@ def _guess_layout(members) -> str:
         side = int(round(math.sqrt(size / item)))
         if size % item == 0 and side * side * item == size and side >= 2:
             # the busiest of a few slices spread over the stack (an end slice may be empty)
-            probe = max((members[k][1] for k in range(0, len(members), max(1, len(members) // 9))),
-                        key=lambda d: len(d) - d.count(0))
+            probe = max(
+                (members[k][1] for k in range(0, len(members), max(1, len(members) // 9))),
+                key=lambda d: len(d) - d.count(0),
+            )
             order = _byteorder_guess(probe, dt, side) if dt == "uint16" else ""
-            return (f"; {len(members)} files of {size:,} bytes: as square {dt} slices that is, e.g., "
-                    f"shape={len(members)},{side},{side} dtype={dt}{order}")
+            return (
+                f"; {len(members)} files of {size:,} bytes: as square {dt} slices that is, e.g., "
+                f"shape={len(members)},{side},{side} dtype={dt}{order}"
+            )
     return f"; {len(members)} files of {size:,} bytes each"
 
 
@@ -463,19 +497,23 @@ def _raw_stack(members, shape, dtype, byteorder, max_voxels: int) -> np.ndarray:
     if shape is None:
         raise VolumeError(
             f"{_WHAT}: the archive holds {len(members)} files that are not images (e.g. {_label(members[0][0])}): "
-            "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder" + _guess_layout(members))
+            "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder" + _guess_layout(members)
+        )
     shape = parse_shape(shape)
     dt = parse_dtype(dtype, byteorder)
     _check_shape(shape, dt, max_voxels, _WHAT)
     if shape[0] != len(members):
-        raise VolumeError(f"{_WHAT}: shape={shape[0]},{shape[1]},{shape[2]} needs {shape[0]} slices, "
-                          f"the archive holds {len(members)}")
+        raise VolumeError(
+            f"{_WHAT}: shape={shape[0]},{shape[1]},{shape[2]} needs {shape[0]} slices, the archive holds {len(members)}"
+        )
     need = shape[1] * shape[2] * dt.itemsize
     vol = np.empty(shape, dt)
     for k, (name, data) in enumerate(members):
         if len(data) != need:
-            raise VolumeError(f"{_WHAT}: slice {_label(name)} has {len(data):,} bytes; {shape[1]} x {shape[2]} "
-                              f"{dt.name} ({byteorder}-endian) needs exactly {need:,}")
+            raise VolumeError(
+                f"{_WHAT}: slice {_label(name)} has {len(data):,} bytes; {shape[1]} x {shape[2]} "
+                f"{dt.name} ({byteorder}-endian) needs exactly {need:,}"
+            )
         vol[k] = np.frombuffer(data, dt).reshape(shape[1:])
     return vol
 
@@ -501,8 +539,7 @@ def _nrrd_names(h: dict) -> list[str]:
         except ValueError:
             raise VolumeError(f"{_WHAT}: malformed data file pattern {spec[:80]!r}") from None
         if step == 0 or (hi - lo) * step < 0 or abs(hi - lo) // abs(step) + 1 > MAX_ZIP_ENTRIES:
-            raise VolumeError(f"{_WHAT}: data file pattern {spec[:80]!r} does not give 1 to "
-                              f"{MAX_ZIP_ENTRIES:,} files")
+            raise VolumeError(f"{_WHAT}: data file pattern {spec[:80]!r} does not give 1 to {MAX_ZIP_ENTRIES:,} files")
         return [fmt % i for i in range(lo, hi + (1 if step > 0 else -1), step)]
     if not spec:
         raise VolumeError(f"{_WHAT}: empty data file field")
@@ -518,8 +555,9 @@ def _detached_nrrd(members, header_name: str, max_voxels: int, spacing):
     def data_files(h):
         names = _nrrd_names(h)
         found.extend(names)
-        if len(names) > 1 and (h.get("line skip", h.get("lineskip", "0")) != "0"
-                               or h.get("byte skip", h.get("byteskip", "0")) != "0"):
+        if len(names) > 1 and (
+            h.get("line skip", h.get("lineskip", "0")) != "0" or h.get("byte skip", h.get("byteskip", "0")) != "0"
+        ):
             raise VolumeError(f"{_WHAT}: line or byte skips with several data files are not supported")
         chunks = []
         for n in names:
@@ -528,18 +566,33 @@ def _detached_nrrd(members, header_name: str, max_voxels: int, spacing):
                 raise VolumeError(f"{_WHAT}: data file {_label(n)} must be a name inside the archive")
             data = by_name.get(base + key)
             if data is None:
-                raise VolumeError(f"{_WHAT}: data file {_label(n)} named by {_label(header_name)} is not in the archive")
+                raise VolumeError(
+                    f"{_WHAT}: data file {_label(n)} named by {_label(header_name)} is not in the archive"
+                )
             chunks.append(data)
         return _io.BytesIO(b"".join(chunks))
 
-    vol, meta = read_nrrd_stream(_io.BytesIO(by_name[header_name.replace("\\", "/")]), f"{_WHAT} (.nhdr)",
-                                 max_voxels=max_voxels, spacing=spacing, data_files=data_files)
+    vol, meta = read_nrrd_stream(
+        _io.BytesIO(by_name[header_name.replace("\\", "/")]),
+        f"{_WHAT} (.nhdr)",
+        max_voxels=max_voxels,
+        spacing=spacing,
+        data_files=data_files,
+    )
     return vol, meta, len(found)
 
 
 # ---------------------------------------------------------------------------- the reader
-def read_stack(path, *, shape=None, dtype="uint16", byteorder: str = "little",
-               max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int | None = None, spacing=None):
+def read_stack(
+    path,
+    *,
+    shape=None,
+    dtype="uint16",
+    byteorder: str = "little",
+    max_voxels: int = DEFAULT_MAX_VOXELS,
+    max_bytes: int | None = None,
+    spacing=None,
+):
     """An archive of slices -> ``(volume (z, y, x), meta)`` (module doc).  ``shape``,
     ``dtype`` and ``byteorder`` are for raw slices; ``spacing`` (dz, dy, dx) replaces the
     stack's (1, 1, 1) or the NRRD header's.
@@ -599,8 +652,14 @@ def read_stack(path, *, shape=None, dtype="uint16", byteorder: str = "little",
     else:
         vol, kind = _raw_stack(members, shape, dtype, byteorder, max_voxels), "raw slices"
     vol = _finish(vol, _WHAT)
-    return vol, {"format": "stack", "kind": kind, "slices": len(members), "dtype": str(vol.dtype),
-                 "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0), "reoriented": ""}
+    return vol, {
+        "format": "stack",
+        "kind": kind,
+        "slices": len(members),
+        "dtype": str(vol.dtype),
+        "spacing": spacing if spacing is not None else (1.0, 1.0, 1.0),
+        "reoriented": "",
+    }
 
 
 def zip_holds_stack(zf: zipfile.ZipFile) -> bool:

@@ -22,9 +22,9 @@ metadata, a declared shape over the limits, OME axes that are not three spatial 
 that fails to decode (when it is read).  Chunks missing from the store are zarr's fill value
 (zarr writes no chunk that is all fill value); ``meta["missing_chunks"]`` counts them.
 """
+
 from __future__ import annotations
 
-import math
 import zipfile
 from pathlib import Path
 
@@ -38,11 +38,31 @@ ZARR_KEYS = ("zarr.json", ".zgroup", ".zarray")
 
 #: OME-NGFF space units (https://ngff.openmicroscopy.org/0.4/#axes-md) in mm.
 _UNIT_MM = {
-    "angstrom": 1e-7, "attometer": 1e-15, "centimeter": 10.0, "decimeter": 100.0, "exameter": 1e21,
-    "femtometer": 1e-12, "foot": 304.8, "gigameter": 1e12, "hectometer": 1e5, "inch": 25.4,
-    "kilometer": 1e6, "megameter": 1e9, "meter": 1e3, "micrometer": 1e-3, "mile": 1.609344e6,
-    "millimeter": 1.0, "nanometer": 1e-6, "parsec": 3.0857e19, "petameter": 1e18, "picometer": 1e-9,
-    "terameter": 1e15, "yard": 914.4, "yoctometer": 1e-21, "yottameter": 1e27, "zeptometer": 1e-18,
+    "angstrom": 1e-7,
+    "attometer": 1e-15,
+    "centimeter": 10.0,
+    "decimeter": 100.0,
+    "exameter": 1e21,
+    "femtometer": 1e-12,
+    "foot": 304.8,
+    "gigameter": 1e12,
+    "hectometer": 1e5,
+    "inch": 25.4,
+    "kilometer": 1e6,
+    "megameter": 1e9,
+    "meter": 1e3,
+    "micrometer": 1e-3,
+    "mile": 1.609344e6,
+    "millimeter": 1.0,
+    "nanometer": 1e-6,
+    "parsec": 3.0857e19,
+    "petameter": 1e18,
+    "picometer": 1e-9,
+    "terameter": 1e15,
+    "yard": 914.4,
+    "yoctometer": 1e-21,
+    "yottameter": 1e27,
+    "zeptometer": 1e-18,
     "zettameter": 1e24,
 }
 _DTYPES = "?bBhHiIlLqQefd"
@@ -52,7 +72,9 @@ def _zarr():
     try:
         import zarr
     except ImportError:  # pragma: no cover - depends on the environment
-        raise UnsupportedFormatError("reading zarr needs the optional 'zarr' package: pip install 'fvr-numba[zarr]'") from None
+        raise UnsupportedFormatError(
+            "reading zarr needs the optional 'zarr' package: pip install 'fvr-numba[zarr]'"
+        ) from None
     return zarr
 
 
@@ -262,8 +284,10 @@ def _levels(group, ms, what: str):
         order, fixed, units = _axes(m.get("axes"), arr.ndim, what)
         for a in fixed:
             if arr.shape[a] != 1:
-                raise VolumeError(f"{what}: axis {m['axes'][a]} has length {arr.shape[a]}; "
-                                  "only one time point and one channel can be rendered")
+                raise VolumeError(
+                    f"{what}: axis {m['axes'][a]} has length {arr.shape[a]}; "
+                    "only one time point and one channel can be rendered"
+                )
         scale = _scale_of(d.get("coordinateTransformations"), arr.ndim, what)
         scale = scale * _scale_of(m.get("coordinateTransformations"), arr.ndim, what)
         spacing = tuple(float(scale[o] * u) for o, u in zip(order, units))
@@ -277,8 +301,15 @@ def _check_array(arr, what: str) -> None:
         raise VolumeError(f"{what}: dtype {dt} is not a real number type")
 
 
-def read_zarr(path, *, array: str | None = None, level: int | None = None,
-              max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None, lazy: bool = True):
+def read_zarr(
+    path,
+    *,
+    array: str | None = None,
+    level: int | None = None,
+    max_voxels: int = DEFAULT_MAX_VOXELS,
+    spacing=None,
+    lazy: bool = True,
+):
     """Read a zarr array or OME-Zarr image as a (z, y, x) volume.
 
     Parameters
@@ -346,13 +377,16 @@ def read_zarr(path, *, array: str | None = None, level: int | None = None,
             raise VolumeError(f"{what}: level must be 0..{len(candidates) - 1}, got {level!r}")
         pick = int(level)
         if sizes[pick] > max_voxels:
-            raise VolumeTooLargeError(f"{what}: level {pick} has {sizes[pick]:,} voxels, more than the limit "
-                                      f"of {max_voxels:,}")
+            raise VolumeTooLargeError(
+                f"{what}: level {pick} has {sizes[pick]:,} voxels, more than the limit of {max_voxels:,}"
+            )
     else:
         fits = [i for i, s in enumerate(sizes) if s <= max_voxels]
         if not fits:
-            raise VolumeTooLargeError(f"{what}: {sizes[0]:,} voxels is more than the limit of {max_voxels:,}"
-                                      + (f" at every one of its {len(sizes)} levels" if len(sizes) > 1 else ""))
+            raise VolumeTooLargeError(
+                f"{what}: {sizes[0]:,} voxels is more than the limit of {max_voxels:,}"
+                + (f" at every one of its {len(sizes)} levels" if len(sizes) > 1 else "")
+            )
         pick = fits[0]
     name, arr, order, fixed, sp = candidates[pick]
     _check_array(arr, what)
@@ -370,12 +404,18 @@ def read_zarr(path, *, array: str | None = None, level: int | None = None,
         present = int(arr.nchunks_initialized)
     except Exception:
         expected = present = 0
-    meta.update({
-        "spacing": sp, "dtype": str(vol.dtype), "zarr_format": int(arr.metadata.zarr_format),
-        "missing_chunks": max(expected - present, 0),
-    })
+    meta.update(
+        {
+            "spacing": sp,
+            "dtype": str(vol.dtype),
+            "zarr_format": int(arr.metadata.zarr_format),
+            "missing_chunks": max(expected - present, 0),
+        }
+    )
     if "ome_version" in meta:
-        meta.update({"level": pick, "levels": [list(int(a.shape[o]) for o in order) for _, a, order, _, _ in candidates]})
+        meta.update(
+            {"level": pick, "levels": [list(int(a.shape[o]) for o in order) for _, a, order, _, _ in candidates]}
+        )
     if name:
         meta["array"] = name
     if not lazy:

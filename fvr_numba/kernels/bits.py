@@ -4,6 +4,7 @@ Numba cannot compile float16 arrays on the CPU, so spectra are stored as ``uint1
 ``uint32`` for float32 storage) and decoded here, bit-exactly.  The lowest mantissa bit of each
 stored value is the adaptive filter's *mark* (see ``fvr_numba.prepare``).
 """
+
 from __future__ import annotations
 
 from llvmlite import ir

@@ -1,4 +1,5 @@
 """Per-pixel passes over rendered images."""
+
 from __future__ import annotations
 
 import math

@@ -6,6 +6,7 @@ time, so the passes can stream: nothing here needs the whole padded volume.  All
 ``uint16`` bits (Numba cannot compile float16 arrays): :func:`f32_to_f16_bits` rounds to
 nearest even, bit-exactly as numpy's ``astype(np.float16)``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -313,16 +314,16 @@ def _rank_row(row, ext, r, take_max, out):
     """out = periodic running max (or min) of ``row`` over 2r+1 values; ``ext`` scratch of
     len(row) + 2r."""
     n = row.shape[0]
-    ext[r:r + n] = row
+    ext[r : r + n] = row
     for d in range(r):
         ext[d] = row[(n - r + d) % n]
         ext[r + n + d] = row[d % n]
     out[:] = ext[0:n]
     for d in range(1, 2 * r + 1):
         if take_max:
-            _vmax(out, ext[d:d + n])
+            _vmax(out, ext[d : d + n])
         else:
-            _vmin(out, ext[d:d + n])
+            _vmin(out, ext[d : d + n])
 
 
 @njit(**JIT)

@@ -7,6 +7,7 @@ its row weight and accumulated in vector registers; the x weights (zero beyond W
 once at the end.  Lanes past W read finite neighbouring values with weight zero.  LLVM's own
 vectorisers do not find this on their own (measured: 5x faster than the scalar loop).
 """
+
 from __future__ import annotations
 
 from llvmlite import ir
@@ -44,7 +45,9 @@ def _load_row(builder, base_ptr, index, is16):
 
 def _splat(builder, x):
     v = builder.insert_element(ir.Constant(_V8F, ir.Undefined), x, ir.Constant(_I32, 0))
-    return builder.shuffle_vector(v, ir.Constant(_V8F, ir.Undefined), ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
+    return builder.shuffle_vector(
+        v, ir.Constant(_V8F, ir.Undefined), ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES)
+    )
 
 
 def _hsum(builder, v):
@@ -79,7 +82,10 @@ def gather_rows(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8
 
     def codegen(context, builder, signature, args):
         t = signature.args
-        d = [_array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i] for i in range(len(args))]
+        d = [
+            _array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i]
+            for i in range(len(args))
+        ]
         sp, Wv, rz_p, rzm_p, ry_p, rym_p, bx_v, bxm_v, wz_p, wy_p, wx_p, wxr_p = d
         Wc = _i64(builder, Wv)
         acc = cgutils.alloca_once_value(builder, ir.Constant(_V8F, [0.0] * LANES))
@@ -116,13 +122,37 @@ def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
     if not all(v == types.float32 for v in (vz, vy, vx)):
         return None
     is16 = spec.dtype == types.uint16
-    sig = types.UniTuple(types.float32, 4)(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8)
+    sig = types.UniTuple(types.float32, 4)(
+        spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8
+    )
 
     def codegen(context, builder, signature, args):
         t = signature.args
-        d = [_array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i] for i in range(len(args))]
-        (sp, Wv, rz_p, rzm_p, ry_p, rym_p, bx_v, bxm_v, wz_p, wy_p, dz_p, dy_p, vz_v, vy_v, vx_v,
-         wx_p, wxr_p, dx_p, dxr_p) = d
+        d = [
+            _array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i]
+            for i in range(len(args))
+        ]
+        (
+            sp,
+            Wv,
+            rz_p,
+            rzm_p,
+            ry_p,
+            rym_p,
+            bx_v,
+            bxm_v,
+            wz_p,
+            wy_p,
+            dz_p,
+            dy_p,
+            vz_v,
+            vy_v,
+            vx_v,
+            wx_p,
+            wxr_p,
+            dx_p,
+            dxr_p,
+        ) = d
         Wc = _i64(builder, Wv)
         zero = ir.Constant(_V8F, [0.0] * LANES)
         P = cgutils.alloca_once_value(builder, zero)
@@ -140,8 +170,12 @@ def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
                 wyv = builder.load(builder.gep(wy_p, [ty]))
                 dyv = builder.load(builder.gep(dy_p, [ty]))
                 w1 = _splat(builder, builder.fmul(wzv, wyv))
-                w2 = _splat(builder, builder.fadd(builder.fmul(vz_v, builder.fmul(dzv, wyv)),
-                                                  builder.fmul(vy_v, builder.fmul(wzv, dyv))))
+                w2 = _splat(
+                    builder,
+                    builder.fadd(
+                        builder.fmul(vz_v, builder.fmul(dzv, wyv)), builder.fmul(vy_v, builder.fmul(wzv, dyv))
+                    ),
+                )
                 p = builder.add(z0, builder.load(builder.gep(ry_p, [ty])))
                 q = builder.add(z0m, builder.load(builder.gep(rym_p, [ty])))
                 h = _load_row(builder, sp, p, is16)
@@ -167,6 +201,7 @@ def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
 # of all three axes come from two table rows each by one vector lerp, and every z-row has its
 # own accumulator (short dependency chains).  Measured 1.5x faster than the generic loops above
 # on a 256^3 CT at 512^2 (bench/RESULTS.md).
+
 
 def _vfma(builder, a, b, c):
     fnty = ir.FunctionType(_V8F, [_V8F, _V8F, _V8F])
@@ -226,9 +261,12 @@ def _fast_rows(builder, sp, Wn, is16, p0, q0, rs, zm, wy, wz, dy=None, dz=None, 
 
 def _fast_args(context, builder, signature, args):
     t = signature.args
-    return [_array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array)
-            else (_i64(builder, args[i]) if isinstance(t[i], types.Integer) else args[i])
-            for i in range(len(args))]
+    return [
+        _array_data(context, builder, t[i], args[i])
+        if isinstance(t[i], types.Array)
+        else (_i64(builder, args[i]) if isinstance(t[i], types.Integer) else args[i])
+        for i in range(len(args))
+    ]
 
 
 def _fast_typing_ok(W, specs, tabs, floats=()):
@@ -274,16 +312,23 @@ def _codegen_d(nspec, Wn, is16):
     def codegen(context, builder, signature, args):
         a = _fast_args(context, builder, signature, args)
         sps = a[:nspec]
-        p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv = a[nspec + 1:]
+        p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv = a[nspec + 1 :]
         wx, wy, wz = (_lerp_vec(builder, tab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
         dx, dy, dz = (_lerp_vec(builder, dtab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
         wxr, dxr = _reversed(builder, wx, Wn), _reversed(builder, dx, Wn)
         outs = []
         for sp in sps:
             P, Pm, Q, Qm = _fast_rows(builder, sp, Wn, is16, p0v, q0v, rsv, zmv, wy, wz, dy, dz, vyv, vzv)
-            outs += [_hsum(builder, builder.fmul(P, wx)), _hsum(builder, builder.fmul(Pm, wxr)),
-                     builder.fadd(_hsum(builder, builder.fmul(Q, wx)), builder.fmul(vxv, _hsum(builder, builder.fmul(P, dx)))),
-                     builder.fadd(_hsum(builder, builder.fmul(Qm, wxr)), builder.fmul(vxv, _hsum(builder, builder.fmul(Pm, dxr))))]
+            outs += [
+                _hsum(builder, builder.fmul(P, wx)),
+                _hsum(builder, builder.fmul(Pm, wxr)),
+                builder.fadd(
+                    _hsum(builder, builder.fmul(Q, wx)), builder.fmul(vxv, _hsum(builder, builder.fmul(P, dx)))
+                ),
+                builder.fadd(
+                    _hsum(builder, builder.fmul(Qm, wxr)), builder.fmul(vxv, _hsum(builder, builder.fmul(Pm, dxr)))
+                ),
+            ]
         return context.make_tuple(builder, signature.return_type, outs)
 
     return codegen
@@ -305,5 +350,7 @@ def gather_fast_d2(typingctx, spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, f
     depth-cued render), the weights computed once: returns (A0, B0, A1, B1, E0, F0, E1, F1)."""
     if not _fast_typing_ok(W, (spec, spec2), (tab, dtab), (vz, vy, vx)):
         return None
-    sig = types.UniTuple(types.float32, 8)(spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
+    sig = types.UniTuple(types.float32, 8)(
+        spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx
+    )
     return sig, _codegen_d(2, int(W.literal_value), spec.dtype == types.uint16)

@@ -7,6 +7,7 @@ each large-filter sample gathers W x W rows of W values with the vector loads of
 :mod:`fvr_numba.kernels.simd`, for the taps around s and, mirrored, around -s (the Hartley
 pair H(k), H(-k) gives G(k) = (H(k) + H(-k))/2 - i (H(k) - H(-k))/2).
 """
+
 from __future__ import annotations
 
 import math
@@ -137,11 +138,36 @@ def _fast_d2(spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz
 
 @njit(**PJIT)
 def _extract(
-    spec, spec2, is16, has2, scale1, scale2, dims, rs,
-    gu, gw, shift, ea, eb,
-    tab, dtab, res, W, adaptive, thr, small_w, unrolled,
-    c0, c1, vgrid,
-    amb, cgrad, lu, lw, l0, vl,
+    spec,
+    spec2,
+    is16,
+    has2,
+    scale1,
+    scale2,
+    dims,
+    rs,
+    gu,
+    gw,
+    shift,
+    ea,
+    eb,
+    tab,
+    dtab,
+    res,
+    W,
+    adaptive,
+    thr,
+    small_w,
+    unrolled,
+    c0,
+    c1,
+    vgrid,
+    amb,
+    cgrad,
+    lu,
+    lw,
+    l0,
+    vl,
     out,
 ):
     """Fill ``out[j, a, ch]`` (complex64) with the half spectra of the output channels.
@@ -264,11 +290,29 @@ def _extract(
                             rz_, fz_ = _tabpos(gz, kz, W, res)
                             if want_d and has2:
                                 a0, b0, a1, b1, e0, f0, e1, f1 = _fast_d2(
-                                    spec, spec2, W, p0, q0, rs, zmul, tab, dtab,
-                                    rx_, fx_, ry_, fy_, rz_, fz_, vz32, vy32, vx32)
+                                    spec,
+                                    spec2,
+                                    W,
+                                    p0,
+                                    q0,
+                                    rs,
+                                    zmul,
+                                    tab,
+                                    dtab,
+                                    rx_,
+                                    fx_,
+                                    ry_,
+                                    fy_,
+                                    rz_,
+                                    fz_,
+                                    vz32,
+                                    vy32,
+                                    vx32,
+                                )
                             elif want_d:
-                                a0, b0, a1, b1 = _fast_d(spec, W, p0, q0, rs, zmul, tab, dtab,
-                                                         rx_, fx_, ry_, fy_, rz_, fz_, vz32, vy32, vx32)
+                                a0, b0, a1, b1 = _fast_d(
+                                    spec, W, p0, q0, rs, zmul, tab, dtab, rx_, fx_, ry_, fy_, rz_, fz_, vz32, vy32, vx32
+                                )
                             else:
                                 a0, b0 = _fast(spec, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
                                 if has2:
@@ -288,11 +332,49 @@ def _extract(
                                 _lerp_row(dtab, rz_, fz_, W, dz)
                                 _reverse(dx8, W, dxr8)
                             if want_d:
-                                a0, b0, a1, b1 = gather_rows_d(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
-                                                               vz32, vy32, vx32, wx8, wxr8, dx8, dxr8)
+                                a0, b0, a1, b1 = gather_rows_d(
+                                    spec,
+                                    W,
+                                    rz,
+                                    rzm,
+                                    ry,
+                                    rym,
+                                    bx,
+                                    bxm,
+                                    wz,
+                                    wy,
+                                    dz,
+                                    dy,
+                                    vz32,
+                                    vy32,
+                                    vx32,
+                                    wx8,
+                                    wxr8,
+                                    dx8,
+                                    dxr8,
+                                )
                                 if has2:
-                                    e0, f0, e1, f1 = gather_rows_d(spec2, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
-                                                                   vz32, vy32, vx32, wx8, wxr8, dx8, dxr8)
+                                    e0, f0, e1, f1 = gather_rows_d(
+                                        spec2,
+                                        W,
+                                        rz,
+                                        rzm,
+                                        ry,
+                                        rym,
+                                        bx,
+                                        bxm,
+                                        wz,
+                                        wy,
+                                        dz,
+                                        dy,
+                                        vz32,
+                                        vy32,
+                                        vx32,
+                                        wx8,
+                                        wxr8,
+                                        dx8,
+                                        dxr8,
+                                    )
                             else:
                                 a0, b0 = gather_rows(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
                                 if has2:
@@ -301,8 +383,9 @@ def _extract(
                         n_taps += W * W * W * (2 if has2 else 1)
                     # Hartley pair -> Fourier: G = (A + B)/2 - i (A - B)/2
                     if grey:
-                        out[j, a, 0] = (complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0))
-                                        * (ea[a] * ebj))
+                        out[j, a, 0] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (
+                            ea[a] * ebj
+                        )
                         continue
                     fr = 0.5 * (np.float64(a0) + b0) * scale1
                     fi = -0.5 * (np.float64(a0) - b0) * scale1

@@ -11,6 +11,7 @@ The grid is stored with one layer of zeros on every side: the trilinear interpol
 zero-extended volume (every voxel a tent of half-width one voxel) is then evaluated without any
 bounds test, for positions in the open box (0, n + 1) of padded index coordinates.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,8 +68,7 @@ def _shaded_field(vol, offset, coef, need_grad, inv_sp, out):
                     gm = math.sqrt(gx * gx + gy * gy + gz * gz)
                 for ch in range(nch):
                     out[k + 1, j + 1, i + 1, ch] = np.float32(
-                        coef[ch, 0] * f + coef[ch, 1] * gm
-                        + coef[ch, 2] * gx + coef[ch, 3] * gy + coef[ch, 4] * gz
+                        coef[ch, 0] * f + coef[ch, 1] * gm + coef[ch, 2] * gx + coef[ch, 3] * gy + coef[ch, 4] * gz
                     )
 
 

@@ -1,5 +1,6 @@
 """Fault hooks for the Dask batch tests (``fvr_numba.batch.render(_hook=...)``): module-level
 functions, so that worker processes unpickle them by reference.  Shipped with fvr_numba.testing so that workers import them like any package module."""
+
 import os
 from pathlib import Path
 

@@ -3,6 +3,7 @@
 Never ``playwright install``: the browser is ``/usr/bin/chromium`` (``make test`` installs the
 Debian package when it is missing); under CI its absence is an error, elsewhere a skip.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -14,8 +15,16 @@ from pathlib import Path
 import pytest
 
 CHROMIUM = os.environ.get("FVR_CHROMIUM", "/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
 
 
 def require_chromium():
@@ -71,8 +80,23 @@ def frames(pg) -> int:
 
 
 #: The accessibility roles of controls (each must have a name).
-INTERACTIVE = {"button", "checkbox", "slider", "combobox", "textbox", "spinbutton", "link", "radio", "switch",
-               "menuitem", "tab", "listbox", "option", "searchbox", "application"}
+INTERACTIVE = {
+    "button",
+    "checkbox",
+    "slider",
+    "combobox",
+    "textbox",
+    "spinbutton",
+    "link",
+    "radio",
+    "switch",
+    "menuitem",
+    "tab",
+    "listbox",
+    "option",
+    "searchbox",
+    "application",
+}
 
 
 def unlabeled_controls(pg) -> list:
@@ -82,6 +106,10 @@ def unlabeled_controls(pg) -> list:
         nodes = cdp.send("Accessibility.getFullAXTree")["nodes"]
     finally:
         cdp.detach()
-    return [(n["role"]["value"], n.get("backendDOMNodeId")) for n in nodes
-            if not n.get("ignored") and n.get("role", {}).get("value") in INTERACTIVE
-            and not (n.get("name", {}).get("value") or "").strip()]
+    return [
+        (n["role"]["value"], n.get("backendDOMNodeId"))
+        for n in nodes
+        if not n.get("ignored")
+        and n.get("role", {}).get("value") in INTERACTIVE
+        and not (n.get("name", {}).get("value") or "").strip()
+    ]

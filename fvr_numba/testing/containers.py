@@ -1,5 +1,6 @@
 """One chiral object stored several ways (for the orientation tests): whatever the container,
 the readers must give the same (z, y, x) volume in LPS, so the same letters and pictures."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -36,11 +37,31 @@ def three_containers(folder):
     nz, ny, nx = v.shape
     sx, sy, sz = 0.9, 1.0, 1.2
     out = {}
-    axial = [(f"a/{k}.dcm", dicom_slice(k, shape=v[k].shape, iop=(1, 0, 0, 0, 1, 0), dz=sz, pixel_spacing=(sy, sx),
-                                         pixels=v[k], intercept=0.0)) for k in range(nz)]
+    axial = [
+        (
+            f"a/{k}.dcm",
+            dicom_slice(
+                k, shape=v[k].shape, iop=(1, 0, 0, 0, 1, 0), dz=sz, pixel_spacing=(sy, sx), pixels=v[k], intercept=0.0
+            ),
+        )
+        for k in range(nz)
+    ]
     # rows along +y (posterior), columns along -z (feet): the slice normal is -x
-    sagittal = [(f"s/{k}.dcm", dicom_slice(k, shape=(nz, ny), iop=(0, 1, 0, 0, 0, -1), dz=sx, pixel_spacing=(sz, sy),
-                                           pixels=v[::-1, :, nx - 1 - k], intercept=0.0)) for k in range(nx)]
+    sagittal = [
+        (
+            f"s/{k}.dcm",
+            dicom_slice(
+                k,
+                shape=(nz, ny),
+                iop=(0, 1, 0, 0, 0, -1),
+                dz=sx,
+                pixel_spacing=(sz, sy),
+                pixels=v[::-1, :, nx - 1 - k],
+                intercept=0.0,
+            ),
+        )
+        for k in range(nx)
+    ]
     for name, members in (("axial", axial), ("sagittal", sagittal)):
         p = tmp_path / f"{name}.zip"
         p.write_bytes(zip_series(members))

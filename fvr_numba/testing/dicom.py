@@ -1,6 +1,7 @@
 """DICOM series for tests: CT slices written with pydicom (Explicit VR Little Endian, with the
 128-byte preamble) and zipped in memory, the way a series is uploaded.  Needs ``pydicom``.
 """
+
 from __future__ import annotations
 
 import io
@@ -21,8 +22,21 @@ def stored_pixels(k, shape=(16, 20)):
     return (100 * k + 3 * y + x).astype(np.int16)
 
 
-def dicom_slice(k, *, shape=(16, 20), ipp=None, iop=(1, 0, 0, 0, 1, 0), pixel_spacing=(0.8, 0.6), dz=1.5,
-                slope=1.0, intercept=-1024.0, series=None, pixels=None, extra=None, unsigned=False):
+def dicom_slice(
+    k,
+    *,
+    shape=(16, 20),
+    ipp=None,
+    iop=(1, 0, 0, 0, 1, 0),
+    pixel_spacing=(0.8, 0.6),
+    dz=1.5,
+    slope=1.0,
+    intercept=-1024.0,
+    series=None,
+    pixels=None,
+    extra=None,
+    unsigned=False,
+):
     """One CT slice as DICOM bytes (with the 128-byte preamble and DICM prefix)."""
     rows, cols = shape
     meta = FileMetaDataset()

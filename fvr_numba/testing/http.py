@@ -1,4 +1,5 @@
 """Small helpers shared by the tests that talk to a live server over HTTP."""
+
 from __future__ import annotations
 
 import io

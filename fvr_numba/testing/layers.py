@@ -1,4 +1,5 @@
 """The Numba threading layers this machine offers (each concurrency test runs under each)."""
+
 from __future__ import annotations
 
 
@@ -13,11 +14,13 @@ def available_layers() -> list[str]:
     layers = ["workqueue"]
     try:
         from numba.np.ufunc import omppool  # noqa: F401
+
         layers.append("omp")
     except Exception:
         pass
     try:
         from numba.np.ufunc import tbbpool  # noqa: F401
+
         layers.append("tbb")
     except Exception:
         pass

@@ -1,6 +1,7 @@
 """The in-memory ``prepare`` as it was before the streaming rewrite (issue 14), kept verbatim
 as an oracle: the streaming implementation must give the same spectra and images (to rounding).
 Only the imports were adapted; the kernels are private copies (compiled on first use)."""
+
 from __future__ import annotations
 
 import math
@@ -280,10 +281,16 @@ def background_value(arr: np.ndarray, background) -> float:
     if isinstance(background, str):
         if background != "edge":
             raise ValueError(f"background must be None, 'edge' or a number, got {background!r}")
-        faces = np.concatenate([
-            arr[0].ravel(), arr[-1].ravel(), arr[:, 0].ravel(), arr[:, -1].ravel(),
-            arr[:, :, 0].ravel(), arr[:, :, -1].ravel(),
-        ])
+        faces = np.concatenate(
+            [
+                arr[0].ravel(),
+                arr[-1].ravel(),
+                arr[:, 0].ravel(),
+                arr[:, -1].ravel(),
+                arr[:, :, 0].ravel(),
+                arr[:, :, -1].ravel(),
+            ]
+        )
         return float(np.median(faces.astype(np.float64)))
     return check_real("background", background)
 

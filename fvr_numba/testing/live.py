@@ -1,8 +1,9 @@
 """A live server in a subprocess, for tests and scripts: real uvicorn on 127.0.0.1, a free port.
 
-    with LiveServer(data_dir) as srv:
-        httpx.get(srv.url + "/api/health")
+with LiveServer(data_dir) as srv:
+    httpx.get(srv.url + "/api/health")
 """
+
 from __future__ import annotations
 
 import os
@@ -34,14 +35,24 @@ class LiveServer:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self) -> "LiveServer":
+    def start(self) -> LiveServer:
         self.port = free_port()
         env = dict(os.environ)
         env.update(self.extra_env)
         env["FVR_DATA_DIR"] = str(self.data_dir)
         env["FVR_DEMO"] = "1" if self.demo else "0"
-        cmd = [sys.executable, "-m", "fvr_numba.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-               "--log-level", "warning"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "fvr_numba.cli",
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--log-level",
+            "warning",
+        ]
         self._log = open(self.log_path, "ab")
         root = Path(__file__).resolve().parents[2]  # the repository (or site-packages when installed)
         self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root)

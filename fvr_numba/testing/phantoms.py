@@ -1,4 +1,5 @@
 """Test volumes with fixed seeds: smooth phantoms, content in the corners, a CT-like box."""
+
 from __future__ import annotations
 
 import os
@@ -41,7 +42,9 @@ def corner_content(shape, seed=1, s=2.0):
         for sy in (-1, 1):
             for sx in (-1, 1):
                 c = (half - rng.uniform(s, 2 * s, 3)) * np.array([sz, sy, sx])
-                v += rng.uniform(0.5, 1.0) * np.exp(-((Z - c[0]) ** 2 + (Y - c[1]) ** 2 + (X - c[2]) ** 2) / (2 * s * s))
+                v += rng.uniform(0.5, 1.0) * np.exp(
+                    -((Z - c[0]) ** 2 + (Y - c[1]) ** 2 + (X - c[2]) ** 2) / (2 * s * s)
+                )
     return v
 
 
@@ -71,10 +74,15 @@ def headsq():
     if not f.exists():
         return None
     with tarfile.open(f) as t:
-        return np.stack([
-            np.frombuffer(t.extractfile(f"headsq/quarter.{i}").read(), "<i2").reshape(64, 64)
-            for i in range(1, 94)
-        ]) & 0x7FFF
+        return (
+            np.stack(
+                [
+                    np.frombuffer(t.extractfile(f"headsq/quarter.{i}").read(), "<i2").reshape(64, 64)
+                    for i in range(1, 94)
+                ]
+            )
+            & 0x7FFF
+        )
 
 
 def water_cylinder(dx=0.5, n_xz=64, n_y=40, r=12.0, sig=0.75):

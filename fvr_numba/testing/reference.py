@@ -8,6 +8,7 @@ that nothing wraps.  No projection here shares code with the renderer: F is eval
 sum (tiny volumes) or by FINUFFT type 2 at 1e-10 (everything else; ``pip install finufft``, in the
 ``test`` extra).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,13 +28,13 @@ def dtft_direct(vol: np.ndarray, s: np.ndarray) -> np.ndarray:
     z, y, x = centred_coords(nz), centred_coords(ny), centred_coords(nx)
     out = np.empty(len(s), dtype=np.complex128)
     for start in range(0, len(s), 2048):
-        ss = s[start:start + 2048]
+        ss = s[start : start + 2048]
         ex = np.exp(-2j * np.pi * ss[:, 0:1] * x[None, :])  # (K, nx)
         ey = np.exp(-2j * np.pi * ss[:, 1:2] * y[None, :])
         ez = np.exp(-2j * np.pi * ss[:, 2:3] * z[None, :])
         t = np.einsum("zyx,kx->kzy", vol, ex)
         t = np.einsum("kzy,ky->kz", t, ey)
-        out[start:start + 2048] = np.einsum("kz,kz->k", t, ez)
+        out[start : start + 2048] = np.einsum("kz,kz->k", t, ez)
     return out
 
 
@@ -82,8 +83,9 @@ def slice_grid(shape_zyx, R, size, pixel_size=1.0, L=None, spacing=(1.0, 1.0, 1.
     return s.reshape(-1, 3), fu, fv, (Ly, Lx)
 
 
-def reference_projection(vol, R, size, pixel_size=1.0, L=None, method="auto", weights=None, spacing=(1.0, 1.0, 1.0),
-                         center=None):
+def reference_projection(
+    vol, R, size, pixel_size=1.0, L=None, method="auto", weights=None, spacing=(1.0, 1.0, 1.0), center=None
+):
     """Exact band-limited projection image (My, Mx), float64.
 
     With ``spacing`` (dz, dy, dx) the samples sit at physical positions spacing * x_c: the

@@ -4,6 +4,7 @@ The page is the package data of :data:`PAGE_PACKAGE` (the repository's ``static/
 found with :mod:`importlib.resources`; the Swagger UI is fastapi-offline's vendored copy, so
 both work without a network.
 """
+
 from __future__ import annotations
 
 import functools
@@ -84,8 +85,11 @@ def mount_files(app: FastAPI) -> None:
 def docs(request: Request):
     kw = {}
     if swagger_dir() is not None:
-        kw = dict(swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js", swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
-                  swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
+        kw = dict(
+            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png",
+        )
     return get_swagger_ui_html(openapi_url=request.app.openapi_url, title="fvr-numba API", **kw)
 
 
@@ -96,16 +100,27 @@ def health(request: Request, store: Annotated[Store, Depends(get_store)]):
     the preparation queue with what holds the memory budget."""
     s = store.settings
     return {
-        "status": "ok", "version": fvr.__version__, "demo": store.demo_id,
+        "status": "ok",
+        "version": fvr.__version__,
+        "demo": store.demo_id,
         "warm_seconds": round(request.app.state.warm["total"], 3),
         "threading_layer": fvr._jit.threading_layer(),
         "formats": list(fio.FORMATS),
-        "limits": {"memory_mb": s.memory_mb, "max_voxels": s.max_voxels, "max_upload_mb": s.max_upload_mb,
-                   "derived": list(s.derived), "cache_mb": s.cache_mb, "max_side": MAX_SIDE,
-                   "max_lights": parsing.MAX_LIGHTS},
+        "limits": {
+            "memory_mb": s.memory_mb,
+            "max_voxels": s.max_voxels,
+            "max_upload_mb": s.max_upload_mb,
+            "derived": list(s.derived),
+            "cache_mb": s.cache_mb,
+            "max_side": MAX_SIDE,
+            "max_lights": parsing.MAX_LIGHTS,
+        },
         "auth": bool(s.token),
-        "cache": {"spectra": len(store.spectra), "spectra_mb": round(store.spectra.bytes / 2**20, 2),
-                  "frames": len(store.frames)},
+        "cache": {
+            "spectra": len(store.spectra),
+            "spectra_mb": round(store.spectra.bytes / 2**20, 2),
+            "frames": len(store.frames),
+        },
         "preparation": store.status(),
     }
 

@@ -8,6 +8,7 @@ Bounded: 1 <= n <= 360, a side of at most :data:`MAX_TURNTABLE_SIDE`, at most
 rendering (checked after the first frames against the time the rest will take); cached and
 ETagged like the views.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -18,7 +19,8 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import Response
 
 import fvr_numba as fvr
-from fvr_numba.turntable import TurntableTimeout, turntable as make_turntable
+from fvr_numba.turntable import TurntableTimeout
+from fvr_numba.turntable import turntable as make_turntable
 
 from ..deps import get_store
 from ..params import ViewParams, VolumeId
@@ -35,16 +37,23 @@ MAX_TURNTABLE_PIXELS = 1 << 25
 DEFAULT_TURNTABLE_SIDE = 256
 MAX_FRAMES = 360
 
-RESPONSES = {200: {"content": {"image/gif": {}, "image/webp": {}}}, 304: {"description": "not modified (ETag)"},
-             409: {"description": "still preparing"}}
+RESPONSES = {
+    200: {"content": {"image/gif": {}, "image/webp": {}}},
+    304: {"description": "not modified (ETag)"},
+    409: {"description": "still preparing"},
+}
 
 
 @router.get("/api/volumes/{vid}/turntable.{fmt}", response_class=Response, responses=RESPONSES)
-def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: Annotated[ViewParams, Depends()],
-              store: Annotated[Store, Depends(get_store)],
-              n: Annotated[int, Query(ge=1, le=MAX_FRAMES, description="frames, 360/n degrees apart")] = 36,
-              fps: Annotated[float, Query(ge=0.1, le=50.0, allow_inf_nan=False,
-                                          description="frames per second")] = 12.0):
+def turntable(
+    request: Request,
+    vid: VolumeId,
+    fmt: Literal["gif", "webp"],
+    p: Annotated[ViewParams, Depends()],
+    store: Annotated[Store, Depends(get_store)],
+    n: Annotated[int, Query(ge=1, le=MAX_FRAMES, description="frames, 360/n degrees apart")] = 36,
+    fps: Annotated[float, Query(ge=0.1, le=50.0, allow_inf_nan=False, description="frames per second")] = 12.0,
+):
     """An animated turntable of the view: ``n`` frames turning once about the screen's vertical
     axis, one display window for the whole film (the automatic one from all its frames).  The
     view parameters are those of ``view.png``; the side is at most 1024 pixels (default 256)."""
@@ -62,9 +71,12 @@ def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: A
     my, mx = size if not p.preview else ((size[0] + 1) // 2, (size[1] + 1) // 2)
     channels = 3 if (p.lights or p.ambient is not None) else 1
     if n * my * mx * channels > MAX_TURNTABLE_PIXELS:
-        raise HTTPException(422, f"n x width x height{' x 3' if channels == 3 else ''} = {n * my * mx * channels:,} "
-                                 f"pixels is over a turntable's limit of {MAX_TURNTABLE_PIXELS:,}: ask for fewer "
-                                 "frames or a smaller size")
+        raise HTTPException(
+            422,
+            f"n x width x height{' x 3' if channels == 3 else ''} = {n * my * mx * channels:,} "
+            f"pixels is over a turntable's limit of {MAX_TURNTABLE_PIXELS:,}: ask for fewer "
+            "frames or a smaller size",
+        )
     key = ("turntable", vid, fmt, n, float(fps), spec.shading) + p.key
     etag = '"' + hashlib.sha1(repr(("t1", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
     inm = request.headers.get("if-none-match")
@@ -76,23 +88,43 @@ def turntable(request: Request, vid: VolumeId, fmt: Literal["gif", "webp"], p: A
         with request.app.state.render_slots:
             try:
                 data, media, info = make_turntable(
-                    spec, p.view, n, size, fmt=fmt, fps=fps, window=p.window, gamma=p.gamma, invert=p.invert,
-                    mode=p.mode, k=p.k, quality=p.quality,
+                    spec,
+                    p.view,
+                    n,
+                    size,
+                    fmt=fmt,
+                    fps=fps,
+                    window=p.window,
+                    gamma=p.gamma,
+                    invert=p.invert,
+                    mode=p.mode,
+                    k=p.k,
+                    quality=p.quality,
                     deadline=time.monotonic() + store.settings.turntable_seconds,
-                    pixel_size=pixel, center=center, depth_cue=p.depth_cue, depth_cue_mode=p.depth_cue_mode,
-                    ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip, **drr_kw)
+                    pixel_size=pixel,
+                    center=center,
+                    depth_cue=p.depth_cue,
+                    depth_cue_mode=p.depth_cue_mode,
+                    ambient=p.ambient,
+                    lights=p.lights or None,
+                    preview=p.preview,
+                    clip=p.clip,
+                    **drr_kw,
+                )
             except TurntableTimeout as exc:
                 raise HTTPException(422, f"{exc} (FVR_TURNTABLE_SECONDS)") from None
         w, h = info["size"]
         headers = {
-            "ETag": etag, "Cache-Control": "private, max-age=3600",
+            "ETag": etag,
+            "Cache-Control": "private, max-age=3600",
             "Content-Disposition": f'inline; filename="turntable-{vid[:8]}.{fmt}"',
-            "X-FVR-Frames": str(info["frames"]), "X-FVR-Size": f"{w}x{h}",
+            "X-FVR-Frames": str(info["frames"]),
+            "X-FVR-Size": f"{w}x{h}",
             "X-FVR-Window": "{:.6g},{:.6g}".format(*info["window"]),
             "X-FVR-Pixel-Size": f"{pixel * (2.0 if p.preview else 1.0):.9g}",
             "X-FVR-Center": f"{center[0]:.9g},{center[1]:.9g}",
             "Server-Timing": f"render;dur={1e3 * info['render_seconds']:.1f}, "
-                             f"encode;dur={1e3 * info['encode_seconds']:.1f}, total;dur={1e3 * (time.perf_counter() - t0):.1f}",
+            f"encode;dur={1e3 * info['encode_seconds']:.1f}, total;dur={1e3 * (time.perf_counter() - t0):.1f}",
             **orientation_headers(p.view, rec.frame),  # of the first frame, the given view
         }
         if drr_kw:

@@ -3,6 +3,7 @@
 Each answer is cached (an LRU of encoded frames) and carries an ETag; at most
 ``Settings.render_threads`` renders run at once.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -35,17 +36,27 @@ def orientation_headers(view, frame) -> dict:
 
 #: What a view answers besides the errors every route declares.
 VIEW_RESPONSES = {
-    200: {"content": {"image/png": {}, "image/webp": {}, "image/jpeg": {},
-                      "application/octet-stream": {"description": "view.npy: float32 line integrals (mode=drr: "
-                                                                  "I/I0)"}}},
+    200: {
+        "content": {
+            "image/png": {},
+            "image/webp": {},
+            "image/jpeg": {},
+            "application/octet-stream": {"description": "view.npy: float32 line integrals (mode=drr: I/I0)"},
+        }
+    },
     304: {"description": "not modified (ETag)"},
     409: {"description": "still preparing (lit views: until the shading spectrum is ready)"},
 }
 
 
 @router.get("/api/volumes/{vid}/view.{fmt}", response_class=Response, responses=VIEW_RESPONSES)
-def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "npy"],
-         p: Annotated[ViewParams, Depends()], store: Annotated[Store, Depends(get_store)]):
+def view(
+    request: Request,
+    vid: VolumeId,
+    fmt: Literal["png", "webp", "jpg", "npy"],
+    p: Annotated[ViewParams, Depends()],
+    store: Annotated[Store, Depends(get_store)],
+):
     """One rendered view: 8-bit grey, or RGB with ``lights``/``ambient``.  ``preview=true``
     renders half the pixels per axis (the paper's low-resolution preview).  ``view.npy``
     returns the line integrals themselves (value x length, float32, (H, W) or (H, W, 3)) as a
@@ -72,20 +83,39 @@ def view(request: Request, vid: VolumeId, fmt: Literal["png", "webp", "jpg", "np
             raise HTTPException(422, "lights need a volume prepared with shading=true")
         t0 = time.perf_counter()
         with request.app.state.render_slots:
-            img = fvr.render(spec, p.view, size, pixel_size=pixel, center=center, depth_cue=p.depth_cue,
-                             depth_cue_mode=p.depth_cue_mode,
-                             ambient=p.ambient, lights=p.lights or None, preview=p.preview, clip=p.clip,
-                             **drr_kw)
+            img = fvr.render(
+                spec,
+                p.view,
+                size,
+                pixel_size=pixel,
+                center=center,
+                depth_cue=p.depth_cue,
+                depth_cue_mode=p.depth_cue_mode,
+                ambient=p.ambient,
+                lights=p.lights or None,
+                preview=p.preview,
+                clip=p.clip,
+                **drr_kw,
+            )
             t1 = time.perf_counter()
             if fmt == "npy":
                 data, media, info = imaging.npy_bytes(img), "application/octet-stream", None
             else:
-                data, media, info = imaging.render_image(img, fmt, window=p.window, gamma=p.gamma,
-                                                         invert=p.invert, mode=p.mode, k=p.k,
-                                                         quality=p.quality, return_info=True)
+                data, media, info = imaging.render_image(
+                    img,
+                    fmt,
+                    window=p.window,
+                    gamma=p.gamma,
+                    invert=p.invert,
+                    mode=p.mode,
+                    k=p.k,
+                    quality=p.quality,
+                    return_info=True,
+                )
         t2 = time.perf_counter()
         headers = {
-            "ETag": etag, "Cache-Control": "private, max-age=3600",
+            "ETag": etag,
+            "Cache-Control": "private, max-age=3600",
             "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
             "X-FVR-Size": f"{img.shape[1]}x{img.shape[0]}",
             # the returned image's geometry (a preview has half the pixels, each twice as large)

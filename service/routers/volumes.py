@@ -2,6 +2,7 @@
 
 Upload and delete need the bearer token when ``FVR_TOKEN`` is set (:data:`fvr_numba.service.deps.MUTATING`).
 """
+
 from __future__ import annotations
 
 import functools
@@ -21,11 +22,21 @@ from ..upload import receive_upload
 router = APIRouter(tags=["volumes"])
 
 #: The upload's body: a multipart field ``file``, or the raw bytes.
-UPLOAD_BODY = {"requestBody": {"required": True, "content": {
-    "multipart/form-data": {"schema": {"type": "object", "required": ["file"],
-                                       "properties": {"file": {"type": "string", "format": "binary"}}}},
-    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
-}}}
+UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {"file": {"type": "string", "format": "binary"}},
+                }
+            },
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
 
 
 @router.post("/api/volumes", status_code=202, dependencies=MUTATING, openapi_extra=UPLOAD_BODY)
@@ -34,21 +45,37 @@ async def upload(
     store: Annotated[Store, Depends(get_store)],
     quality: Literal["fast", "balanced", "high"] = "balanced",
     shading: bool = True,
-    shape: Annotated[str | None, Query(
-        max_length=64, description=".raw, raw slices in an archive, an atlas: z,y,x")] = None,
+    shape: Annotated[
+        str | None, Query(max_length=64, description=".raw, raw slices in an archive, an atlas: z,y,x")
+    ] = None,
     dtype: Annotated[str, Query(max_length=16, description=".raw and raw slices")] = "uint16",
     byteorder: Literal["little", "big"] = "little",
     array: Annotated[str | None, Query(max_length=128, description=".npz: member name (default the first)")] = None,
-    format: Annotated[Literal[fio.format_names()] | None, Query(description="override detection by file name (dicom: a .zip of a series' slices; stack: a .zip/.tar(.gz) of image or raw slices or of a .nhdr and its data files; tiff: multi-page; atlas: one image tiled with the slices, needs shape; zarr: a zipped zarr or OME-Zarr store)")] = None,
-    spacing: Annotated[str | None, Query(
-        max_length=64, description="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)")] = None,
-    physical: Annotated[bool, Query(
-        description="render with the file's voxel spacing (false: cubic voxels)")] = True,
+    format: Annotated[
+        Literal[fio.format_names()] | None,
+        Query(
+            description=(
+                "override detection by file name (dicom: a .zip of a series' slices; stack: a .zip/.tar(.gz) of "
+                "image or raw slices or of a .nhdr and its data files; tiff: multi-page; atlas: one image tiled "
+                "with the slices, needs shape; zarr: a zipped zarr or OME-Zarr store)"
+            ),
+        ),
+    ] = None,
+    spacing: Annotated[
+        str | None,
+        Query(max_length=64, description="dz,dy,dx voxel spacing in mm (overrides the file's; .npy/.raw have none)"),
+    ] = None,
+    physical: Annotated[bool, Query(description="render with the file's voxel spacing (false: cubic voxels)")] = True,
     filename: Annotated[str | None, Query(max_length=512, description="name for octet-stream uploads")] = None,
     units: Annotated[Literal["none", "hu", "auto"], Query(description=UNITS_DESCRIPTION)] = "none",
-    bone: Annotated[str | None, Query(
-        max_length=64, description="with units=hu: threshold_hu,scale (or a scale, threshold 200 HU): each HU "
-                                   "above the threshold counts scale times (a denser bone for DRRs)")] = None,
+    bone: Annotated[
+        str | None,
+        Query(
+            max_length=64,
+            description="with units=hu: threshold_hu,scale (or a scale, threshold 200 HU): each HU "
+            "above the threshold counts scale times (a denser bone for DRRs)",
+        ),
+    ] = None,
 ):
     """Upload a volume (multipart field ``file``); answers 202 with its record at once while
     the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``.  A volume
@@ -69,8 +96,9 @@ async def upload(
         fmt = format or fio.sniff_format(sink.path, fname)
         if fmt == "raw" and raw_shape is None:
             raise HTTPException(422, "a .raw upload needs the query shape=z,y,x (and dtype, byteorder)")
-        settings_key = _upload_settings(fmt, quality, shading, physical, raw_shape, dtype, byteorder, array,
-                                        list(sp) if sp else None)
+        settings_key = _upload_settings(
+            fmt, quality, shading, physical, raw_shape, dtype, byteorder, array, list(sp) if sp else None
+        )
         units_r = resolve_units(units, fmt, bone_map)  # units and bone shape the spectrum: in the id
         settings_key.update({"units": units_r, "bone": bone_map} if units_r else {})
         vid = volume_id(sink.sha.hexdigest(), settings_key)
@@ -78,13 +106,35 @@ async def upload(
         if existing is not None and not existing.incomplete:
             return JSONResponse(existing.public(), status_code=202)
         # before reading: the header against the limits (413, 507), the read's memory reserved
-        reading = await run_in_threadpool(functools.partial(
-            store.admit, sink.path, name=fname or filename, fmt=fmt, shape=raw_shape, dtype=dtype,
-            byteorder=byteorder, array=array, quality=quality, shading=bool(shading), upload_bytes=sink.size))
+        reading = await run_in_threadpool(
+            functools.partial(
+                store.admit,
+                sink.path,
+                name=fname or filename,
+                fmt=fmt,
+                shape=raw_shape,
+                dtype=dtype,
+                byteorder=byteorder,
+                array=array,
+                quality=quality,
+                shading=bool(shading),
+                upload_bytes=sink.size,
+            )
+        )
         try:
             vol, meta, sp0 = await run_in_threadpool(
-                _read, sink.path, fname, fmt, raw_shape, dtype, byteorder, array, sp, physical,
-                store.settings.max_voxels)
+                _read,
+                sink.path,
+                fname,
+                fmt,
+                raw_shape,
+                dtype,
+                byteorder,
+                array,
+                sp,
+                physical,
+                store.settings.max_voxels,
+            )
         except fio.VolumeTooLargeError as exc:  # name where the limit comes from
             raise fio.VolumeTooLargeError(f"{exc} ({store.settings.source('max_voxels')})") from None
     except BaseException:
@@ -94,10 +144,20 @@ async def upload(
     finally:
         sink.discard()
     with reading:  # until the volume is parked for its preparation
-        rec = Record(id=vid, name=display_name(fname or filename), shape=list(vol.shape), dtype=meta["dtype"],
-                     format=fmt, spacing=[float(v) for v in sp0], quality=quality, shading=bool(shading),
-                     reoriented=str(meta.get("reoriented", "")), frame=meta.get("frame"), units=units_r,
-                     bone=bone_map)
+        rec = Record(
+            id=vid,
+            name=display_name(fname or filename),
+            shape=list(vol.shape),
+            dtype=meta["dtype"],
+            format=fmt,
+            spacing=[float(v) for v in sp0],
+            quality=quality,
+            shading=bool(shading),
+            reoriented=str(meta.get("reoriented", "")),
+            frame=meta.get("frame"),
+            units=units_r,
+            bone=bone_map,
+        )
         rec = await run_in_threadpool(store.submit, rec, vol)
         del vol
     return JSONResponse(rec.public(), status_code=202)
@@ -122,8 +182,7 @@ def delete_volume(vid: VolumeId, store: Annotated[Store, Depends(get_store)]):
 
 
 def _upload_settings(fmt, quality, shading, physical, shape, dtype, byteorder, array, spacing):
-    s = {"format": fmt, "quality": quality, "shading": bool(shading), "physical": bool(physical),
-         "spacing": spacing}
+    s = {"format": fmt, "quality": quality, "shading": bool(shading), "physical": bool(physical), "spacing": spacing}
     if fmt == "raw" or fmt in ("stack", "tiff", "atlas") and shape is not None:
         s.update(shape=list(shape), dtype=str(dtype), byteorder=byteorder)
     if fmt == "npz":
@@ -135,6 +194,15 @@ def _read(path, filename, fmt, shape, dtype, byteorder, array, spacing, physical
     """The volume and the spacing to render with: the query's, else the file's (``physical``),
     else cubic voxels.  A given spacing also lets a file whose header spacing is invalid in."""
     override = spacing if spacing is not None else (None if physical else (1.0, 1.0, 1.0))
-    vol, meta = fio.read_volume(path, name=filename, fmt=fmt, shape=shape, dtype=dtype,
-                                byteorder=byteorder, array=array, max_voxels=max_voxels, spacing=override)
+    vol, meta = fio.read_volume(
+        path,
+        name=filename,
+        fmt=fmt,
+        shape=shape,
+        dtype=dtype,
+        byteorder=byteorder,
+        array=array,
+        max_voxels=max_voxels,
+        spacing=override,
+    )
     return vol, meta, tuple(float(v) for v in meta["spacing"])
