@@ -8,10 +8,8 @@
     fvr info VOLUME [--quality Q] [--header-only] [--json]
     fvr batch VOLUME_OR_SPECTRUM (--poses FILE | --orbit N | --random N) -o views.zarr
 
-VOLUME is a file in any format the service accepts (.npy, .npz, .nrrd, .raw with --shape,
-.nii/.nii.gz, .mrc, a multi-page .tif, a .zip of DICOM slices, a .zip/.tar(.gz) of image or raw
-slices or of a .nhdr with its data files, an atlas image with --shape) or ``demo`` for the
-built-in CT head.  ``--spacing
+VOLUME is a file in any format the service accepts (``fvr render --help`` lists them, from the
+format table of :mod:`fvr_numba.io.formats`) or ``demo`` for the built-in CT head.  ``--spacing
 dz,dy,dx`` (mm) sets the voxel spacing, ``--pixel-size`` (mm) and ``--center cu,cv`` (mm) zoom
 and pan.
 """
@@ -384,11 +382,16 @@ def cmd_info(args) -> int:
 
 
 # ---------------------------------------------------------------------------- parser
+def _formats_text() -> str:
+    from .io import formats_text  # the format table's own list
+
+    return formats_text()
+
+
 def _volume_args(p):
     p.add_argument(
         "volume",
-        help="a volume file (.npy .npz .nrrd .raw .nii .nii.gz .mrc .tif, a .zip of DICOM "
-        "slices, a .zip/.tar(.gz) of slices) or 'demo'",
+        help=f"a volume file ({_formats_text()}; an atlas image with --shape) or 'demo'",
     )
     p.add_argument("--shape", help=".raw, raw slices in an archive, an atlas image: z,y,x")
     p.add_argument(

@@ -159,3 +159,12 @@ def test_public_functions_have_numpydoc():
                 if not re.search(rf"^{re.escape(p)}( :|$)", doc, re.M)
             ]
     assert not missing, missing
+
+
+def test_cli_help_lists_the_table():
+    """`fvr render --help` names the formats from the table (argparse may rewrap the line)."""
+    from fvr_numba.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    help_text = " ".join(sub.choices["render"].format_help().split())
+    assert fio.formats_text() in help_text and "a .zarr store" in help_text

@@ -50,7 +50,15 @@ from ..parsing import parse_dtype, parse_shape, parse_spacing
 from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, SHEAR_TOL, name_label, open_zip
 from .demo import DEMO_PATH, load_demo
 from .dicom import DICOM_SPACING_TOL, DICOM_TILT_TOL, read_dicom_zip
-from .formats import FORMATS, detect_format, format_names, formats_markdown, read_volume, sniff_format
+from .formats import (
+    FORMATS,
+    detect_format,
+    format_names,
+    formats_markdown,
+    formats_text,
+    read_volume,
+    sniff_format,
+)
 from .header import HEADER_FORMATS, read_header
 from .mrc import read_mrc
 from .nifti import read_nifti
@@ -75,6 +83,7 @@ __all__ = [
     "FORMATS",
     "format_names",
     "formats_markdown",
+    "formats_text",
     "detect_format",
     "sniff_format",
     "read_volume",

@@ -403,11 +403,22 @@ def _row(fmt) -> Format | None:
     return next((row for row in TABLE if row.name == fmt), None)
 
 
-def _unsupported(name: str | None) -> UnsupportedFormatError:
-    shown = name if name and len(name) <= 80 else (name[:77] + "..." if name else "(no name)")
+def formats_text() -> str:
+    """The formats in one line, as the message for an unsupported file and the CLI's help say it.
+
+    Returns
+    -------
+    str
+        The rows' ``expect`` texts, bare suffixes first, e.g. ``".npy, .npz, …, or a .zarr store"``.
+    """
     named = [row.expect for row in TABLE if row.expect]
     named = [e for e in named if e.startswith(".")] + [e for e in named if not e.startswith(".")]
-    return UnsupportedFormatError(f"unsupported file {shown!r}: expected {', '.join(named[:-1])}, or {named[-1]}")
+    return f"{', '.join(named[:-1])}, or {named[-1]}"
+
+
+def _unsupported(name: str | None) -> UnsupportedFormatError:
+    shown = name if name and len(name) <= 80 else (name[:77] + "..." if name else "(no name)")
+    return UnsupportedFormatError(f"unsupported file {shown!r}: expected {formats_text()}")
 
 
 def _detect(name: str | None, head: bytes) -> tuple[str, Container | None]:
