@@ -221,3 +221,18 @@ def test_cli_renders_an_ome_zarr_directory(tmp_path):
     img = np.load(out)
     # the line integral through the box's middle is its depth (6 slices x 2 mm) x 100
     assert img.shape == (40, 40) and img[20, 20] == pytest.approx(6 * 2.0 * 100, rel=0.02)
+
+
+def test_lazy_store_feeds_the_streaming_prepare(tmp_path):
+    """A chunked store read lazily prepares, slab by slab, the very spectrum of the array in RAM."""
+    import fvr_numba as fvr
+
+    vol = _vol((13, 12, 10)).astype(np.int16)
+    p, _ = _pyramid(tmp_path / "s.zarr", vol, "0.4")
+    lazy, meta = read_volume(p, lazy=True)
+    assert isinstance(lazy, LazyVolume)
+    streamed = fvr.prepare(lazy, spacing=meta["spacing"], _slab_bytes=32 << 10)  # a few planes at a time
+    in_ram = fvr.prepare(vol, spacing=meta["spacing"])
+    assert np.array_equal(np.asarray(streamed.data), np.asarray(in_ram.data))
+    view = fvr.View(30, 20, 0)
+    assert np.array_equal(fvr.render(streamed, view), fvr.render(in_ram, view))
