@@ -15,7 +15,15 @@ import pytest
 from PIL import Image
 
 import fvr_numba as fvr
-from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import (
+    accessibility_nodes,
+    frames,
+    open_page,
+    require_chromium,
+    shot_dir,
+    unlabeled_controls,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -304,25 +312,6 @@ def test_turntable_download(page, server):
 
 
 # ---------------------------------------------------------------------------- help and accessibility
-INTERACTIVE = {
-    "button",
-    "checkbox",
-    "slider",
-    "combobox",
-    "textbox",
-    "spinbutton",
-    "link",
-    "radio",
-    "switch",
-    "menuitem",
-    "tab",
-    "listbox",
-    "option",
-    "searchbox",
-    "application",
-}
-
-
 def test_help_overlay_and_every_control_labelled(page, server, tmp_path):
     page.goto(server.url + "/")
     wait_for(lambda: frames(page) >= 1, 60, "the first frame")
@@ -361,15 +350,8 @@ def test_help_overlay_and_every_control_labelled(page, server, tmp_path):
     assert not help_.is_visible()
 
     # Chromium's accessibility tree: every control has a name
-    cdp = page.context.new_cdp_session(page)
-    nodes = cdp.send("Accessibility.getFullAXTree")["nodes"]
-    unlabeled = [
-        (n["role"]["value"], n.get("backendDOMNodeId"))
-        for n in nodes
-        if not n.get("ignored")
-        and n.get("role", {}).get("value") in INTERACTIVE
-        and not (n.get("name", {}).get("value") or "").strip()
-    ]
+    nodes = accessibility_nodes(page)
+    unlabeled = unlabeled_controls(page, nodes)
     assert not unlabeled, unlabeled
     roles = {n["role"]["value"] for n in nodes if not n.get("ignored") and "role" in n}
     assert {"button", "slider", "checkbox", "combobox", "spinbutton", "application"} <= roles, roles

@@ -99,13 +99,19 @@ INTERACTIVE = {
 }
 
 
-def unlabeled_controls(pg) -> list:
-    """(role, backend node id) of every control in Chromium's accessibility tree without a name."""
+def accessibility_nodes(pg) -> list:
+    """Chromium's full accessibility tree of the page (the DevTools protocol's AX nodes)."""
     cdp = pg.context.new_cdp_session(pg)
     try:
-        nodes = cdp.send("Accessibility.getFullAXTree")["nodes"]
+        return cdp.send("Accessibility.getFullAXTree")["nodes"]
     finally:
         cdp.detach()
+
+
+def unlabeled_controls(pg, nodes=None) -> list:
+    """(role, backend node id) of every control in Chromium's accessibility tree without a name
+    (``nodes``: a tree already taken with :func:`accessibility_nodes`)."""
+    nodes = accessibility_nodes(pg) if nodes is None else nodes
     return [
         (n["role"]["value"], n.get("backendDOMNodeId"))
         for n in nodes
