@@ -4,7 +4,6 @@ preparations within the budget, and the plain spectrum served before the gradien
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
 
@@ -132,6 +131,7 @@ def test_preparations_wait_for_the_memory_reads_hold(tmp_path):
         assert [j["id"] for j in store.status()["queue"]] == [r.id for r in recs]
         store.memory.release(held)
         _until(lambda: all(r.status == "ready" for r in recs))
+        store._pool.submit(lambda: None).result(60)  # the queue has drained
         assert all(r.public()["queue_position"] is None for r in recs)
         assert not list(store.tmp_dir.iterdir()) and store.memory.used == 0
         for rec in recs:
@@ -204,6 +204,7 @@ def test_plain_views_first_then_the_gradient_part(tmp_path, monkeypatch):
         spec = fvr.Spectrum.load(tmp_path / f"{vid}.fvr", verify=True)
         assert spec.shading and spec.info["volume_id"] == vid
         assert json.loads((tmp_path / f"{vid}.json").read_text())["parts"] == {"plain": True, "shading": True}
+        store._pool.submit(lambda: None).result(60)  # the job has finished (and removed the parked volume)
         assert not list((tmp_path / "tmp").iterdir())
         # an upload the data directory has no room for: 507 before a byte is stored
         from fvr_numba.service import upload as upload_mod
@@ -261,5 +262,5 @@ def test_small_budget_refuses_queues_and_keeps_serving(small):
         # the volume ready before still renders, identically
         again = c.get(f"/api/volumes/{ready['id']}/view.png", params={"size": 48, "lights": "top", "ambient": 0.1})
         assert again.status_code == 200 and again.content == ref.content
-        assert math.isclose(c.get("/api/health").json()["preparation"]["memory"]["used_bytes"], 0)
-    assert not list((small.data_dir / "tmp").iterdir())
+        _until(lambda: c.get("/api/health").json()["preparation"]["memory"]["used_bytes"] == 0, 10)
+    _until(lambda: not list((small.data_dir / "tmp").iterdir()), 10)  # parked volumes removed

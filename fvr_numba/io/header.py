@@ -32,10 +32,18 @@ def read_header(path, *, name: str | None = None, fmt: str | None = None, shape=
     ----------
     path : str or path-like
         The file (or a zarr store directory).
-    name, fmt : str, optional
-        As for :func:`~fvr_numba.io.read_volume` (the name's suffix, or the format, picks the reader).
-    shape, dtype, byteorder, array : optional
-        The layout of a ``.raw`` file, the ``.npz`` member.
+    name : str, optional
+        The name whose suffix picks the format (an upload's file name); default the path's.
+    fmt : str, optional
+        The format, one of :func:`~fvr_numba.io.format_names`, instead of sniffing.
+    shape : str or sequence, optional
+        (z, y, x) of a ``.raw`` file (without it a ``.raw`` gives None).
+    dtype : str
+        The ``.raw`` voxels' type.
+    byteorder : {"little", "big"}
+        The ``.raw`` voxels' byte order.
+    array : str, optional
+        The ``.npz`` member (default the first) or the zarr group's array.
     max_voxels : int, optional
         For OME-Zarr: the level :func:`~fvr_numba.io.read_volume` would read is the finest within it.
 
@@ -46,6 +54,11 @@ def read_header(path, *, name: str | None = None, fmt: str | None = None, shape=
         LPS may permute them; the voxel count is the same), ``dtype`` the stored type in native
         byte order, ``voxels`` their count.  None for formats whose header does not tell (see
         :data:`HEADER_FORMATS`) and for headers this function cannot parse.
+
+    Raises
+    ------
+    Nothing of the file's: a header that cannot be parsed (or an unknown format) gives None, and
+    reading the file then reports what is wrong with it.
     """
     from .formats import sniff_format
 
