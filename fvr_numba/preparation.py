@@ -14,16 +14,19 @@ pass  work                                                     holds (beyond the
 1     per input z-slab (+1 plane halo): normalise, |grad f|,   T1: the x-rfft of every plane,
       energies and the small filter's weight sums,             nz*ny*(Nx/2+1) complex64 (x2 shading)
       premultiply, pad x, rfft over x
-2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H and e (pair energy) for the
-      (scipy's rfftn order), Hartley repack, pair energy;      full grid, float32 each (x2 shading);
-      max |H| and max e                                        T1 freed
-3     per output z-slab (+2r halo): running max / min          the histogram, Nz x 4096 float64
-      (separable, periodic), energy per level -> threshold     (adaptive only)
+2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H for the full grid, float32
+      (scipy's rfftn order), Hartley repack; max |H|, max e    (x2 shading); T1 freed
+      (pair energy), sum H^2
+3     per output z-slab (+2r halo): e from H and its mirror    the histogram, Nz x 4096 float64
+      planes, running max then min over (2r+1)^3 (fused,       (adaptive only)
+      periodic), energy per level -> threshold
 4     per output z-slab (+r halo): marks, float16 (or float32) the spectrum: 2 (4) bytes per padded
       encoding with the mark bits, x-rows with the halo        voxel and row (x2 shading), in RAM or
                                                                written to ``out``
 ====  =======================================================  =====================================
 
+Measured (bench.big, 600 x 512 x 512 int16, balanced): 8-12 s and 2.4 GB peak RSS with the
+spectrum in RAM, 1.9 GB with ``out=``; 1024^3 uint16 with ``out=``: 154 s, 1.4 GB.
 :func:`estimate` gives the bytes and seconds before anything is allocated.  Values are
 normalised by a power of two before the FFT (exact: the stored spectrum does not change), so
 every finite input whose line integrals fit in float32 is prepared right; the others are
@@ -175,19 +178,33 @@ class _Plan:
         # T2 (H, read twice in each later pass) stays in RAM where it fits RAM_TEMP_BYTES beside
         # the in-RAM spectrum; T1 (written once, read once) too, else up to T1_RAM_BYTES when T2
         # is on disk anyway
+        # (decided as if the spectrum were in RAM, so that out= only ever saves its bytes)
         spec_ram = 0 if out is not None else self.spec_bytes
-        self.t2_on_disk = self.t2_bytes + spec_ram > RAM_TEMP_BYTES
-        ram = spec_ram + (0 if self.t2_on_disk else self.t2_bytes)
+        self.t2_on_disk = self.t2_bytes + self.spec_bytes > RAM_TEMP_BYTES
+        ram = self.spec_bytes + (0 if self.t2_on_disk else self.t2_bytes)
         self.t1_on_disk = self.t1_bytes + ram > (T1_RAM_BYTES if self.t2_on_disk else RAM_TEMP_BYTES)
         self.temp_on_disk = self.t1_on_disk or self.t2_on_disk
         r = self.radius
-        self.work_bytes = max(
-            self.sz1 * p1 + 2 * ny * nx * (itemsize + 8),
-            self.bw * p2,
-            (self.sz3 + 4 * r) * p3,
-        )
-        self.peak_bytes = self.work_bytes + (0 if self.t1_on_disk else self.t1_bytes) + (
-            0 if self.t2_on_disk else self.t2_bytes) + spec_ram + Nz * _NBINS * 8 * (1 if adaptive else 0)
+        # the buffers actually held per pass (the sizing above is a conservative bound), and the
+        # peak: the largest of the passes' buffers plus the stores alive during that pass
+        a1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * (2 if self.t1_on_disk else 1))
+        a2 = Nz * ny * 8 + Nz * Ny * 8 + (Nz * Ny * 8 if self.t2_on_disk else 0)
+        a3 = Ny * Nx * (4 * (2 if self.t2_on_disk else 0) + 4 + 1)
+        a4 = a3 + (Ny * self.stride * self.item if out is not None else 0)
+        t1 = 0 if self.t1_on_disk else self.t1_bytes
+        t2 = 0 if self.t2_on_disk else self.t2_bytes
+        hist = Nz * _NBINS * 8 * (1 if adaptive else 0)
+        planes = (self.sz3 + 4 * r) * self.nspec
+        self.stage_peaks = {
+            "pass1": (self.sz1 + 2) * a1 + t1,
+            "pass2": self.bw * a2 + t1 + t2,
+            "pass3": planes * a3 + t2 + hist,
+            "pass4": planes * a4 + t2 + hist + spec_ram,
+        }
+        self.work_bytes = max((self.sz1 + 2) * a1, self.bw * a2, planes * a4)
+        # + 15 % and 64 MiB for what the model leaves out (FFT scratch, numpy temporaries, heap
+        # fragmentation): bench.big measured 7-16 % above the bare sum at 256^3 and 600x512x512
+        self.peak_bytes = int(1.15 * max(self.stage_peaks.values())) + (64 << 20)
 
 
 def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: str = "auto",
@@ -208,7 +225,8 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
     * ``temp_bytes`` and ``temp_on_disk``: the intermediates and where they go;
     * ``seconds``: predicted wall time on this project's 2-core machine (a model fitted to
       ``python -m bench.big``; other machines scale with their FFT speed);
-    * ``stages``: bytes held per pass.
+    * ``stages``: bytes held at each pass's peak (``peak_pass1`` ... ``peak_pass4``) and the
+      sizes they are made of (slab buffers, T1, T2, histogram, in-RAM spectrum).
     """
     storage = "float16" if dtype in ("auto", "float16") else "float32"
     if storage == "float32" and dtype != "float32":
@@ -218,10 +236,13 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
     nvox = int(np.prod(plan.shape))
     Nvox = int(np.prod(plan.padded))
     file_bytes = SpectrumSink._HEADER_RESERVE + plan.nspec * (-(-plan.spec_len * plan.item // 4096) * 4096)
-    # seconds: FFT work (n log n) plus memory-bound passes (bytes moved), fitted on bench.big
-    fft = Nvox * math.log2(max(Nvox, 2)) * _SEC_PER_NLOGN
-    moved = (plan.temp_bytes * 2 + plan.spec_bytes + nvox * itemsize) * (_SEC_PER_BYTE_DISK if plan.temp_on_disk else _SEC_PER_BYTE_RAM)
-    kern = Nvox * plan.nspec * (_SEC_PER_VOXEL_MARKS if adaptive else 0.0) + Nvox * plan.nspec * _SEC_PER_VOXEL
+    # seconds: per padded voxel and spectrum (memory-bound passes and FFTs, page-cache I/O
+    # included), plus what the temp and spectrum files write beyond what the page cache absorbs
+    written = (plan.t1_bytes if plan.t1_on_disk else 0) + (plan.t2_bytes if plan.t2_on_disk else 0) + (
+        plan.spec_bytes if out else 0)
+    fast = min(written, _CACHE_ABSORBS)
+    seconds = (plan.nspec * Nvox * _SEC_PER_VOXEL * (1.0 if adaptive else _NO_MARKS_FACTOR)
+               + fast / _WRITE_CACHED + (written - fast) / _WRITE_DISK)
     return {
         "shape": list(plan.shape),
         "padded": list(plan.padded),
@@ -233,8 +254,9 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
         "file_bytes": int(file_bytes),
         "temp_bytes": int(plan.temp_bytes),
         "temp_on_disk": bool(plan.temp_on_disk),
-        "seconds": float(plan.nspec * fft + moved + kern),
+        "seconds": float(seconds),
         "stages": {
+            **{f"peak_{k}": int(v) for k, v in plan.stage_peaks.items()},
             "slab_buffers": int(plan.work_bytes),
             "t1_x_rfft": int(plan.t1_bytes),
             "t2_hartley_and_energy": int(plan.t2_bytes),
@@ -244,12 +266,14 @@ def estimate(shape, *, quality: str = "balanced", shading: bool = False, dtype: 
     }
 
 
-# time model constants (seconds), fitted to bench.big on the project's machine (see RESULTS.md)
-_SEC_PER_NLOGN = 1.6e-10
-_SEC_PER_BYTE_RAM = 0.25e-9
-_SEC_PER_BYTE_DISK = 0.6e-9
-_SEC_PER_VOXEL_MARKS = 6e-9
-_SEC_PER_VOXEL = 3e-9
+# time model (fitted to python -m bench.big on this project's 2-core machine, bench/RESULTS.md:
+# 29 ns per padded voxel at 256^3 and 600 x 512 x 512 with the intermediates in RAM or in the page
+# cache; 1024^3's 18 GB of temp and spectrum writes run at disk speed beyond the first few GB)
+_SEC_PER_VOXEL = 29e-9
+_NO_MARKS_FACTOR = 0.7
+_CACHE_ABSORBS = 3e9
+_WRITE_CACHED = 1.5e9
+_WRITE_DISK = 0.18e9
 
 
 def _available_bytes() -> int | None:
@@ -398,8 +422,8 @@ def prepare(
         return it memory-mapped, so the spectrum need not fit in RAM.  Intermediates then go to
         unlinked temporary files in the same folder.
 
-    Memory: see :func:`estimate` (about 1.3 GB for a 512 x 512 x 600 volume with ``out``, plus
-    the spectrum's 2 bytes per padded voxel without it).  Raises MemoryError before allocating
+    Memory: see :func:`estimate` (measured 1.9 GB peak RSS for a 512 x 512 x 600 volume with
+    ``out``, 2.4 GB without; 1.4 GB for 1024^3 with ``out``).  Raises MemoryError before allocating
     when the in-RAM spectrum or intermediates cannot fit, ValueError for volumes whose line
     integrals float32 cannot represent.
 
@@ -533,6 +557,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
             del x, gm
             report(0.3 * z1 / nz, "transform")
         t_pass = {"pass0_1": time.perf_counter() - t_start}
+        pool.bufs.clear()  # (each pass's buffers go: retained, they added ~0.7 GB at 600 x 512 x 512)
         specs[0].energy = float(sums[:, 0].sum())
         if shading:
             specs[1].energy = float(sums[:, 1].sum())
@@ -563,13 +588,17 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
             ci = 0
             for j, (a_, w_) in enumerate(plan.bands):
                 with _tick("p2 zpad"):
-                    blk = s.t1.read(j, 0, nz)
-                    s.t1.drop(j)
                     zb = pool.get("zb", (Nz, ny, w_), np.complex64)
                     zb[nz - cz:Nz - cz] = 0
-                    zb[Nz - cz:] = blk[:cz]
-                    zb[:nz - cz] = blk[cz:]
-                    del blk
+                    if s.t1.in_ram:
+                        blk = s.t1.read(j, 0, nz)
+                        zb[Nz - cz:] = blk[:cz]
+                        zb[:nz - cz] = blk[cz:]
+                        del blk
+                    else:  # read straight into the padded buffer's two runs of planes
+                        s.t1.read(j, 0, cz, zb[Nz - cz:])
+                        s.t1.read(j, cz, nz, zb[:nz - cz])
+                    s.t1.drop(j)
                 with _tick("p2 fft z"):
                     zb = sfft.fft(zb, axis=0, overwrite_x=True, workers=_WORKERS)
                 with _tick("p2 ypad"):
@@ -605,6 +634,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
             s.t1.close()
             s.t1 = None
         t_pass["pass2"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
         # ------------------------------------------------------------ pass 3: thresholds
         N3 = float(Nz * Ny * Nx)
         if adaptive:
@@ -621,8 +651,9 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                 for z0 in range(0, Nz, plan.sz3):
                     z1 = min(Nz, z0 + plan.sz3)
                     m = z1 - z0
-                    E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
-                    with parallel_section():
+                    with _tick("p3 energy"):
+                        E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
+                    with parallel_section(), _tick("p3 opening+hist"):
                         K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, acc, z0, _chunks(m))
                     del E
                     report(0.6 + 0.2 * (si + z1 / Nz) / len(specs), "marks")
@@ -631,6 +662,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
         t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
+        pool.bufs.clear()
         # ------------------------------------------------------------ storage
         rms_h = filters.rms_response(plan.padded, flt)
         preds = []
@@ -674,10 +706,11 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                     mk[:] = 1
                     cnt = m * Ny * Nx
                 else:
-                    Es = [_energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)]
+                    with _tick("p4 energy"):
+                        Es = [_energy(s.hs, range(z0 - r, z1 + r), plan.padded, pool, f"E{q}") for q, s in enumerate(live)]
                     if sd in live:
                         E0 = Es[0]
-                    with parallel_section():
+                    with parallel_section(), _tick("p4 marks"):
                         cnt = int(K._dilate_marks(Es[0], r, live[0].thr, Es[-1], live[-1].thr, len(Es) > 1, mk,
                                                   _chunks(m)).sum())
                     del Es
@@ -691,7 +724,7 @@ def _prepare(volume, quality, shading, dtype, background, adaptive_db, spacing, 
                 direct = sink.slot(s.name, m * Ny * plan.stride)
                 rows = (direct.reshape(m, Ny, plan.stride) if direct is not None
                         else pool.get("rows", (m, Ny, plan.stride), arrays[s.name][0]))
-                with parallel_section():
+                with parallel_section(), _tick("p4 encode"):
                     if storage == "float16":
                         if si == 0 and adaptive:
                             K._encode16_rows(Hs, scales[si], E0, r, mk, True, thr_s, thr_stored, halo, rows)
@@ -807,16 +840,6 @@ def _energy(hs: ColumnStore, planes, padded, pool: _Pool, name: str) -> np.ndarr
     with parallel_section():
         K._pair_energy_planes(Hs, ia, Ms, im, E)
     return E
-
-
-def _rank(E: np.ndarray, r: int, take_max: bool) -> np.ndarray:
-    """Running max / min over (2r+1)^3, periodic in y and x; z loses r planes on each side."""
-    t = np.empty_like(E)
-    out = np.empty((E.shape[0] - 2 * r,) + E.shape[1:], E.dtype)
-    with parallel_section():
-        K._rank_xy(E, r, take_max, t)
-        K._rank_z(t, r, take_max, out)
-    return out
 
 
 def _default_tmp() -> str:
