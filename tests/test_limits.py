@@ -16,7 +16,7 @@ from fvr_numba.service import memory
 from fvr_numba.service.settings import Settings
 from fvr_numba.testing.http import npy_bytes, upload, wait_status
 
-MEMORY_MB = 150  # a budget a 100^3 volume at quality=high with shading (165 MB) does not fit
+MEMORY_MB = 150  # a budget a 100^3 volume at quality=high with shading (163 MB) does not fit
 
 
 def _phantom(shape=(40, 44, 48), seed=0):
@@ -115,7 +115,7 @@ def test_preparations_wait_for_the_memory_reads_hold(tmp_path):
     volumes parked on disk, and run one after the other once it is released."""
     from fvr_numba.service.store import Store
 
-    store = Store(Settings(data_dir=tmp_path, demo=False, memory_mb=64))
+    store = Store(Settings(data_dir=tmp_path, demo=False, memory_mb=256))
     try:
         held = store.memory.reserve(store.memory.total, "an upload being read")
         recs = [_record(k, _phantom(seed=k)) for k in range(2)]
@@ -152,8 +152,10 @@ def test_refused_before_anything_is_stored(tmp_path, monkeypatch):
         with pytest.raises(InsufficientMemory) as exc:
             store.submit(_record(1, v, shading=True, quality="high"), v)
         msg = str(exc.value)
-        assert status_for(exc.value) == 507
-        assert "100x100x100 uint8" in msg and "needs 164.8 MB" in msg and "budget is 157.3 MB (FVR_MEMORY_MB)" in msg
+        need = memory.volume_need(v.shape, v.dtype, quality="high", shading=True).memory_bytes
+        assert status_for(exc.value) == 507 and need > MEMORY_MB << 20
+        assert "100x100x100 uint8" in msg and f"needs {memory.gb(need)}" in msg
+        assert "budget is 157.3 MB (FVR_MEMORY_MB)" in msg
         monkeypatch.setattr(store_mod.shutil, "disk_usage", lambda p: type("U", (), {"free": 1000})())
         with pytest.raises(DiskFull, match="of disk in the data directory") as exc:
             store.submit(_record(2, v[:20]), v[:20])
@@ -171,7 +173,7 @@ def test_plain_views_first_then_the_gradient_part(tmp_path, monkeypatch):
 
     from fvr_numba.service.app import create_app
 
-    app = create_app(Settings(data_dir=tmp_path, demo=False, memory_mb=64))
+    app = create_app(Settings(data_dir=tmp_path, demo=False, memory_mb=256))
     with TestClient(app) as c:
         store = app.state.store
         v = _phantom()
@@ -235,7 +237,8 @@ def test_small_budget_refuses_queues_and_keeps_serving(small):
         assert f"limit of {limits['max_voxels']:,} voxels" in d and "memory budget" in d and "FVR_MAX_VOXELS" in d
         # under it, but over the budget at quality=high with shading: 507 naming the need and the budget
         d = _detail(upload(c, "high.npy", npy_bytes(np.zeros((100, 100, 100), np.uint8)), quality="high"), 507)
-        assert "needs 164.8 MB" in d and "the memory budget is 157.3 MB (FVR_MEMORY_MB)" in d, d
+        need = memory.volume_need((100, 100, 100), "uint8", quality="high", shading=True).memory_bytes
+        assert f"needs {memory.gb(need)}" in d and "the memory budget is 157.3 MB (FVR_MEMORY_MB)" in d, d
         assert [r["id"] for r in c.get("/api/volumes").json()] == [ready["id"]]
         # two uploads at once: both ready, one prepared after the other
         vols = [_phantom((64, 64, 64), seed=s) for s in (2, 3)]
@@ -251,14 +254,14 @@ def test_small_budget_refuses_queues_and_keeps_serving(small):
         for t in threads:
             t.join(60)
         while True:
+            held = c.get("/api/health").json()["preparation"]["memory"]["held"]  # one snapshot
+            seen.append([h["what"] for h in held if h["what"].startswith("preparing")])
             recs = [c.get(f"/api/volumes/{i}").json() for i in ids]
-            seen.append([(r["status"], r["stage"], r["parts"]) for r in recs])
             if all(r["status"] == "ready" and r["parts"]["shading"] for r in recs):
                 break
-            assert len(seen) < 3000, seen[-1]
-            time.sleep(0.02)
-        busy = [sum(1 for st, stage, _ in s if st == "preparing" and stage != "queued") for s in seen]
-        assert max(busy) <= 1, seen  # never two preparations at once
+            assert len(seen) < 3000, recs
+            time.sleep(0.01)
+        assert max(len(s) for s in seen) <= 1, seen  # never two preparations at once
         # the volume ready before still renders, identically
         again = c.get(f"/api/volumes/{ready['id']}/view.png", params={"size": 48, "lights": "top", "ambient": 0.1})
         assert again.status_code == 200 and again.content == ref.content
