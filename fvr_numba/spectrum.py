@@ -25,6 +25,19 @@ _ALIGN = 4096
 FORMAT_VERSION = 1
 
 
+def fsync_dir(path) -> None:
+    """Make a rename in the folder ``path`` durable (fsync of the directory; a no-op where the
+    system cannot open a directory)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
 class SpectrumFileError(ValueError):
     """A spectrum file is missing, truncated, corrupt or of an unknown version."""
 
@@ -149,14 +162,7 @@ class Spectrum:
         finally:
             if tmp.exists():
                 tmp.unlink()
-        try:  # make the rename durable
-            dfd = os.open(path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-        except OSError:
-            pass
+        fsync_dir(path.parent)  # make the rename durable
         return path
 
     @classmethod

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .spectrum import _ALIGN, FORMAT_VERSION, MAGIC
+from .spectrum import _ALIGN, FORMAT_VERSION, MAGIC, fsync_dir
 from .validate import as_array, check_volume_layout
 
 # ----------------------------------------------------------------------------- sources
@@ -356,14 +356,7 @@ class SpectrumSink:
         self.fd = None
         os.replace(self.tmp, self.path)
         self.tmp = None
-        try:
-            dfd = os.open(self.path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-        except OSError:  # pragma: no cover
-            pass
+        fsync_dir(self.path.parent)
         out = {}
         for k, (dt, n) in self.meta.items():
             out[k] = np.memmap(self.path, dtype=dt, mode="r", offset=self.start + self.offsets[k], shape=(n,))

@@ -62,7 +62,7 @@ import numpy as np
 
 import fvr_numba as fvr
 from fvr_numba import io as fio
-from fvr_numba.spectrum import MAGIC
+from fvr_numba.spectrum import MAGIC, fsync_dir
 
 from .memory import READ_COPIES, MemoryLedger, Need, Reservation, gb, volume_need
 from .settings import Settings
@@ -913,7 +913,7 @@ class Store:
                 if rec._deleted:
                     return False
                 os.replace(stage, final)
-                _fsync_dir(self.dir)
+                fsync_dir(self.dir)
             # serve what is on disk, checked: the same bytes before and after a restart, and
             # page cache rather than anonymous memory
             spec = fvr.Spectrum.load(final, mmap=True, verify=True)
@@ -1016,14 +1016,3 @@ class Store:
         self._pool.shutdown(wait=False, cancel_futures=True)
         unlock_data_dir(self._dir_lock)
         self._dir_lock = None
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:  # pragma: no cover
-        pass
