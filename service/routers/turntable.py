@@ -11,21 +11,19 @@ ETagged like the views.
 
 from __future__ import annotations
 
-import hashlib
 import time
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import Response
 
-import fvr_numba as fvr
 from fvr_numba.turntable import TurntableTimeout
 from fvr_numba.turntable import turntable as make_turntable
 
 from ..deps import get_store
 from ..params import ViewParams, VolumeId
 from ..store import Store
-from .views import orientation_headers
+from .views import check_lights, etag_of, not_modified, orientation_headers
 
 router = APIRouter(tags=["views"])
 
@@ -66,8 +64,7 @@ def turntable(
     rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
     size, pixel, center = p.geometry(spec.shape, spec.spacing)
     drr_kw = p.drr_kw(spec)  # mode=drr: a film of I/I0, shown as the views are
-    if p.lights and not spec.shading:
-        raise HTTPException(422, "lights need a volume prepared with shading=true")
+    check_lights(p, spec)
     my, mx = size if not p.preview else ((size[0] + 1) // 2, (size[1] + 1) // 2)
     channels = 3 if (p.lights or p.ambient is not None) else 1
     if n * my * mx * channels > MAX_TURNTABLE_PIXELS:
@@ -78,10 +75,10 @@ def turntable(
             "frames or a smaller size",
         )
     key = ("turntable", vid, fmt, n, float(fps), spec.shading) + p.key
-    etag = '"' + hashlib.sha1(repr(("t1", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
-    inm = request.headers.get("if-none-match")
-    if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
-        return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
+    etag = etag_of("t1", key)
+    unchanged = not_modified(request, etag)
+    if unchanged is not None:
+        return unchanged
     cached = store.frames.get(key)
     if cached is None:
         t0 = time.perf_counter()

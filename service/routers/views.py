@@ -24,6 +24,25 @@ from ..store import Store
 router = APIRouter(tags=["views"])
 
 
+def etag_of(salt: str, key: tuple) -> str:
+    """The ETag of a rendered response: its cache key, the version and a salt for its kind."""
+    return '"' + hashlib.sha1(repr((salt, fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
+
+
+def not_modified(request: Request, etag: str) -> Response | None:
+    """A 304 when the request's If-None-Match names ``etag``, else None."""
+    inm = request.headers.get("if-none-match")
+    if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
+        return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
+    return None
+
+
+def check_lights(p: ViewParams, spec) -> None:
+    """Lights need the gradient spectrum: 422 for a volume prepared without shading."""
+    if p.lights and not spec.shading:
+        raise HTTPException(422, "lights need a volume prepared with shading=true")
+
+
 def orientation_headers(view, frame) -> dict:
     """The directions of a view's rows and columns (:mod:`fvr_numba.orientation`): always
     ``X-FVR-Axes`` (signed world axes, e.g. ``+x\\+y``), and ``X-FVR-Patient-Orientation``
@@ -71,16 +90,15 @@ def view(
     rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
     key = (vid, fmt, spec.shading) + p.key  # the plain spectrum's frames are not the full one's
     # v2: views carry the orientation headers
-    etag = '"' + hashlib.sha1(repr(("v2", fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
-    inm = request.headers.get("if-none-match")
+    etag = etag_of("v2", key)
     cached = store.frames.get(key)
-    if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
-        return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
+    unchanged = not_modified(request, etag)
+    if unchanged is not None:
+        return unchanged
     if cached is None:
         size, pixel, center = p.geometry(spec.shape, spec.spacing)
         drr_kw = p.drr_kw(spec)
-        if p.lights and not spec.shading:
-            raise HTTPException(422, "lights need a volume prepared with shading=true")
+        check_lights(p, spec)
         t0 = time.perf_counter()
         with request.app.state.render_slots:
             img = fvr.render(
