@@ -337,6 +337,21 @@ def release_memory() -> None:
             pass
 
 
+def _prepare_record(rec, volume, *, shading: bool, out, progress):
+    """``prepare`` with the record's settings (quality, spacing, units and bone map): one call
+    for the plain part and the part with the gradient, so that they cannot drift apart."""
+    return fvr.prepare(
+        volume,
+        quality=rec.quality,
+        shading=shading,
+        spacing=tuple(rec.spacing),
+        progress=progress,
+        out=out,
+        units=rec.units,
+        bone=rec.bone,
+    )
+
+
 def _check_identity(spec, rec) -> None:
     """The spectrum file belongs to ``rec``: the id it names (files from before that field have
     none), its shape, and no gradient unless asked for (a record with shading may be served its
@@ -800,16 +815,7 @@ class Store:
             def progress(frac, name):
                 rec._done, rec.stage = frac, name
 
-            spec = fvr.prepare(
-                volume,
-                quality=rec.quality,
-                shading=shading,
-                spacing=tuple(rec.spacing),
-                progress=progress,
-                out=stage,
-                units=rec.units,
-                bone=rec.bone,
-            )
+            spec = _prepare_record(rec, volume, shading=shading, out=stage, progress=progress)
             dt = time.monotonic() - rec._t0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * passes)
             del spec, volume
@@ -860,16 +866,7 @@ class Store:
             def progress(frac, name):
                 rec._sdone = frac
 
-            spec = fvr.prepare(
-                volume,
-                quality=rec.quality,
-                shading=True,
-                spacing=tuple(rec.spacing),
-                progress=progress,
-                out=stage,
-                units=rec.units,
-                bone=rec.bone,
-            )
+            spec = _prepare_record(rec, volume, shading=True, out=stage, progress=progress)
             dt = time.monotonic() - rec._st0
             Store._rate = 0.5 * Store._rate + 0.5 * dt / (volume.size * 2)
             del spec, volume
