@@ -59,6 +59,12 @@ PRESETS = {
 #: predicted rounding error stays 3 dB below it.
 BOUND_DB = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
 
+#: The adaptive filter's marks are used by ``render`` only where more than this fraction of the
+#: spectrum is marked: the nearest-voxel test costs about a tenth of a large-filter sample, so
+#: with fewer marks it costs more than it saves.  ``prepare`` does not compute marks that would
+#: not be used (its pass 3 bounds their count).
+MIN_MARKED_FRACTION = 0.02
+
 
 def rms_response(padded, f: Filter) -> float:
     """rms over the padded grid of the large filter's spatial response h (separable); by

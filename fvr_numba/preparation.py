@@ -4,7 +4,9 @@ The volume, its padded transform and the encoded spectrum are never held whole a
 precision: ``prepare`` runs five passes over slabs (z-planes) or bands (x-frequencies), with the
 intermediates in RAM when they are small and in unlinked temporary files otherwise (plain file
 I/O into slab buffers, so their pages never count in the process's RSS).  One implementation
-serves every size: a small volume is one slab and one band.
+serves every size: a small volume is one slab and one band, and a grid whose padded volume and
+half transform fit the slab budget (``_Plan.whole``) is transformed whole, by one rfftn with the
+Hartley spectrum written over the padded volume (no T1, no band copies).
 
 ====  =======================================================  =====================================
 pass  work                                                     holds (beyond the slab buffers)
@@ -13,16 +15,19 @@ pass  work                                                     holds (beyond the
       min / max, the faces' median
 1     per input z-slab (+1 plane halo): normalise, |grad f|,   T1: the x-rfft of every plane,
       energies and the small filter's weight sums,             nz*ny*(Nx/2+1) complex64 (x2 shading)
-      premultiply, pad x, rfft over x
+      premultiply, pad x, rfft over x                          (whole: the padded volume instead)
 2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H for the full grid, float32
       (scipy's rfftn order), Hartley repack; max |H|, max e    (x2 shading); T1 freed
       (pair energy), sum H^2
-3     per output z-slab (+2r halo): e from H and its mirror    the histogram, Nz x 4096 float64
-      planes, running max then min over (2r+1)^3 (fused,       (adaptive only)
-      periodic), energy per level -> threshold
-4     per output z-slab (+r halo): marks, float16 (or float32) the spectrum: 2 (4) bytes per padded
-      encoding with the mark bits, x-rows with the halo        voxel and row (x2 shading), in RAM or
-                                                               written to ``out``
+3     per output z-slab (+2r halo) of planes 0 .. Nz/2 (e is   per thread, energy by level and
+      even): e from H and its mirror planes, running max then  count by level (4096 bins each)
+      min over (2r+1)^3 (fused, periodic), energy per level   (adaptive only)
+      of the opening -> threshold; count per level of the
+      dilation -> a bound on the number of marks
+4     per output z-slab (+r halo): marks (only where the bound the spectrum: 2 (4) bytes per padded
+      exceeds filters.MIN_MARKED_FRACTION: render ignores      voxel and row (x2 shading), in RAM or
+      fewer), float16 (or float32) encoding with the mark      written to ``out``
+      bits, x-rows with the halo
 ====  =======================================================  =====================================
 
 Measured (bench.big, 600 x 512 x 512 int16, balanced): 8-12 s and 2.4 GB peak RSS with the
@@ -193,6 +198,13 @@ class _Plan:
         ram = self.spec_bytes + (0 if self.t2_on_disk else self.t2_bytes)
         self.t1_on_disk = self.t1_bytes + ram > (T1_RAM_BYTES if self.t2_on_disk else RAM_TEMP_BYTES)
         self.temp_on_disk = self.t1_on_disk or self.t2_on_disk
+        # a grid whose padded volume (per spectrum) and half transform fit the slab budget is
+        # transformed whole: embedded in place, one rfftn, H written over the padded volume (no
+        # T1, no band copies, one buffer fewer to first-touch)
+        self.whole = not self.temp_on_disk and self.nspec * vox * 4 + Nz * Ny * Nh * 8 <= b
+        if self.whole:
+            self.bw = Nh
+            self.bands = [(0, Nh)]
         r = self.radius
         # the buffers actually held per pass (the sizing above is a conservative bound), and the
         # peak: the largest of the passes' buffers plus the stores alive during that pass
@@ -202,13 +214,14 @@ class _Plan:
         a4 = a3 + (Ny * self.stride * self.item if out is not None else 0)
         t1 = 0 if self.t1_on_disk else self.t1_bytes
         t2 = 0 if self.t2_on_disk else self.t2_bytes
-        hist = Nz * _NBINS * 8 * (1 if adaptive else 0)
         planes = (self.sz3 + 4 * r) * self.nspec
+        if self.whole:  # x and |grad f| per plane, the padded volumes; then + one half transform
+            a1, t1, a2 = ny * nx * (itemsize + 8), t2, Nz * Ny * Nh * 8
         self.stage_peaks = {
             "pass1": (self.sz1 + 2) * a1 + t1,
-            "pass2": self.bw * a2 + t1 + t2,
-            "pass3": planes * a3 + t2 + hist,
-            "pass4": planes * a4 + t2 + hist + spec_ram,
+            "pass2": (1 if self.whole else self.bw) * a2 + t1 + t2,
+            "pass3": planes * a3 + t2,
+            "pass4": planes * a4 + t2 + spec_ram,
         }
         self.work_bytes = max((self.sz1 + 2) * a1, self.bw * a2, planes * a4)
         # + 15 % and 64 MiB for what the model leaves out (FFT scratch, numpy temporaries, heap
@@ -244,7 +257,7 @@ def estimate(
     * ``seconds``: predicted wall time on this project's 2-core machine (a model fitted to
       ``python -m bench.big``; other machines scale with their FFT speed);
     * ``stages``: bytes held at each pass's peak (``peak_pass1`` ... ``peak_pass4``) and the
-      sizes they are made of (slab buffers, T1, T2, histogram, in-RAM spectrum).
+      sizes they are made of (slab buffers, T1, T2, in-RAM spectrum).
     """
     storage = "float16" if dtype in ("auto", "float16") else "float32"
     if storage == "float32" and dtype != "float32":
@@ -284,7 +297,6 @@ def estimate(
             "slab_buffers": int(plan.work_bytes),
             "t1_x_rfft": int(plan.t1_bytes),
             "t2_hartley_and_energy": int(plan.t2_bytes),
-            "histogram": int(plan.padded[0] * _NBINS * 8) if adaptive else 0,
             "spectrum_in_ram": 0 if out else int(plan.spec_bytes),
         },
     }
@@ -354,6 +366,7 @@ class _Spec1:
     def __init__(self, name):
         self.name = name
         self.t1 = None
+        self.padded = None  # the whole padded volume (plan.whole), then H in place
         self.hs = None
         self.energy = 0.0
         self.hmax = 0.0
@@ -361,6 +374,7 @@ class _Spec1:
         self.h2 = 0.0
         self.thr = 0.0
         self.ones = False  # a zero spectrum: every sample marked (as before)
+        self.mark_bound = None  # pass 3: at most this many samples can be marked
 
 
 _THP_LOCK = threading.Lock()
@@ -404,6 +418,7 @@ def prepare(
     units=None,
     bone=None,
     _slab_bytes: int | None = None,
+    _marks: str = "auto",
 ) -> Spectrum:
     """Transform a volume to the frequency domain once, for rendering any number of views.
 
@@ -472,12 +487,36 @@ def prepare(
     """
     with _no_hugepages():
         return _prepare(
-            volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes, units, bone
+            volume,
+            quality,
+            shading,
+            dtype,
+            background,
+            adaptive_db,
+            spacing,
+            progress,
+            out,
+            _slab_bytes,
+            units,
+            bone,
+            _marks,
         )
 
 
 def _prepare(
-    volume, quality, shading, dtype, background, adaptive_db, spacing, progress, out, _slab_bytes, units=None, bone=None
+    volume,
+    quality,
+    shading,
+    dtype,
+    background,
+    adaptive_db,
+    spacing,
+    progress,
+    out,
+    _slab_bytes,
+    units=None,
+    bone=None,
+    _marks="auto",
 ):
     t_start = time.perf_counter()
     if units is not None or bone is not None:  # CT numbers -> HU + 1000 for DRRs, read lazily (fvr_numba.drr)
@@ -581,7 +620,10 @@ def _prepare(
     pool = _Pool()
     try:
         for s in specs:
-            s.t1 = BlockStore(nz, ny, [w for _, w in plan.bands], np.complex64, t1dir)
+            if plan.whole:
+                s.padded = np.empty(plan.padded, np.float32)
+            else:
+                s.t1 = BlockStore(nz, ny, [w for _, w in plan.bands], np.complex64, t1dir)
         # ------------------------------------------------------------ pass 1: z-slabs, rfft over x
         sums = np.zeros((nz, 4))
         sz1 = plan.sz1
@@ -602,6 +644,10 @@ def _prepare(
                     K._grad_slab(x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), gnorm, gm)
                 K._slab_sums(x, l0, off_n, gm, need_g, rz[z0:z1], ry, rx, sums[z0:z1])
             for s, vol, off, ll in ((specs[0], x, off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()):
+                if plan.whole:
+                    with parallel_section():
+                        K._embed_xyz(vol, ll, m, z0, off, pz, py, px, s.padded)
+                    continue
                 buf = pool.get("embed", (m, ny, Nx), np.float32)
                 with parallel_section():
                     K._embed_x(vol, ll, z0, off, pz, py, px, buf)
@@ -614,6 +660,9 @@ def _prepare(
                 del G1
             del x, gm
             report(0.3 * z1 / nz, "transform")
+        if plan.whole:  # the padding planes
+            for s in specs:
+                s.padded[nz - nz // 2 : Nz - nz // 2] = 0.0
         t_pass = {"pass0_1": time.perf_counter() - t_start}
         pool.bufs.clear()  # (each pass's buffers go: retained, they added ~0.7 GB at 600 x 512 x 512)
         specs[0].energy = float(sums[:, 0].sum())
@@ -642,6 +691,31 @@ def _prepare(
         for si, s in enumerate(specs):
             stage = "transform" if si == 0 else "gradient"
             report(0.3 + 0.3 * si / len(specs), stage)
+            if plan.whole:
+                with _tick("p2 rfftn"):
+                    G = sfft.rfftn(s.padded, workers=_WORKERS, overwrite_x=True)
+                s.hs = ColumnStore(plan.padded, col_list, np.float32, arr=s.padded)  # H over the volume
+                s.padded = None
+                ixp, wp, ixn, wn = cols[0]
+                ext = np.zeros((Nz, 3))
+                with parallel_section(), _tick("p2 hartley"):
+                    K._hartley_band(
+                        G,
+                        0,
+                        Nx,
+                        ccx,
+                        s.hs.arr[:, :, ixp : ixp + wp],
+                        ixn,
+                        s.hs.arr[:, :, ixn : ixn + wn],
+                        adaptive,
+                        ext,
+                    )
+                del G
+                s.hmax = float(ext[:, 0].max())
+                s.h2 = float(ext[:, 2].sum())
+                s.emax = float(ext[:, 1].max())
+                report(0.3 + 0.3 * (si + 1) / len(specs), stage)
+                continue
             s.hs = ColumnStore(plan.padded, col_list, np.float32, t2dir)
             ci = 0
             for j, (a_, w_) in enumerate(plan.bands):
@@ -705,20 +779,30 @@ def _prepare(
                 hi_l = math.log2(s.emax) + 1.0
                 lo_l = hi_l - 160.0
                 step = (hi_l - lo_l) / _NBINS
-                acc = np.zeros((Nz, _NBINS))
-                for z0 in range(0, Nz, plan.sz3):
-                    z1 = min(Nz, z0 + plan.sz3)
+                # per chunk of planes (one per thread): energy by level of L2, count by level of L
+                acc = np.zeros((_chunks(Nz), _NBINS))
+                cnt = np.zeros((_chunks(Nz), _NBINS), np.int64)
+                # e, and so its opening, is even: e(-k) = e(k) exactly, k -> -k maps plane iz to
+                # Nz - iz (planes 0 and Nz/2 onto themselves; Nz is even) and the (2r+1)^3 windows
+                # onto windows.  Planes 0 .. Nz/2 are filtered, planes 1 .. Nz/2 - 1 count twice.
+                half = Nz // 2 + 1
+                for z0 in range(0, half, plan.sz3):
+                    z1 = min(half, z0 + plan.sz3)
                     m = z1 - z0
+                    wts = np.array([1 if z in (0, Nz // 2) else 2 for z in range(z0, z1)], np.int64)
                     with _tick("p3 energy"):
                         E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
                     with parallel_section(), _tick("p3 opening+hist"):
-                        K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, acc, z0, _chunks(m))
+                        K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, wts, acc, cnt, _chunks(m))
                     del E
-                    report(0.6 + 0.2 * (si + z1 / Nz) / len(specs), "marks")
+                    report(0.6 + 0.2 * (si + z1 / half) / len(specs), "marks")
                 energy = acc.sum(axis=0)
                 cum = np.cumsum(energy)
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
+                # at most this many samples can be marked (pass 4 marks L <= thr; bin(thr) = ok[-1])
+                # (thr 0: the samples with L = 0, in bin 0)
+                s.mark_bound = int(cnt.sum(axis=0)[: (ok[-1] if len(ok) else 0) + 1].sum())
         t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
         pool.bufs.clear()
         # ------------------------------------------------------------ storage
@@ -752,13 +836,21 @@ def _prepare(
         marked = 0
         halo = plan.halo
         live = [s for s in specs if not s.ones]  # a zero spectrum marks everything (as before)
+        # marks that render would not use (at most MIN_MARKED_FRACTION of the samples, by pass 3's
+        # bound) are not computed: the spectrum is then encoded as without adaptive filtering
+        # (with shading a sample is marked where both spectra are weak: the smaller bound holds)
+        bounds = [s.mark_bound for s in live]
+        mark_bound = min(bounds) if live and None not in bounds else None
+        marks = adaptive and not (
+            _marks != "always" and mark_bound is not None and mark_bound <= filters.MIN_MARKED_FRACTION * N3
+        )
         for z0 in range(0, Nz, plan.sz3):
             z1 = min(Nz, z0 + plan.sz3)
             m = z1 - z0
             planes = range(z0, z1)
             mk = None
             E0 = None
-            if adaptive:
+            if marks:
                 mk = pool.get("mk", (m, Ny, Nx), np.uint8)
                 if not live:
                     mk[:] = 1
@@ -792,12 +884,12 @@ def _prepare(
                 )
                 with parallel_section(), _tick("p4 encode"):
                     if storage == "float16":
-                        if si == 0 and adaptive:
+                        if si == 0 and marks:
                             K._encode16_rows(Hs, scales[si], E0, r, mk, True, thr_s, thr_stored, halo, rows)
                         else:
                             K._encode16_rows(Hs, scales[si], Hs, 0, _NOMARKS, False, 0.0, 0.0, halo, rows)
                     else:
-                        mode = (1 if adaptive else 2) if si == 0 else 0
+                        mode = (1 if marks else 2) if si == 0 else 0
                         K._encode32_rows(Hs, scales[si], mk if mk is not None else _NOMARKS, mode, halo, rows)
                 if direct is None:
                     sink.write(s.name, rows)
@@ -812,7 +904,10 @@ def _prepare(
         info = {"hd_max": hd, "threshold": math.ldexp(sd.thr, 2 * e), "small_weight": c_small}
         if shading:
             info["grad"] = {"threshold": math.ldexp(specs[1].thr, 2 * (e + eg))}
-        info["marked_fraction"] = (marked / N3) if adaptive else 0.0
+        info["marked_fraction"] = (marked / N3) if marks else 0.0
+        if adaptive:
+            bound_f = None if mark_bound is None else mark_bound / N3
+            info["marks"] = {"computed": bool(marks), "at_most": bound_f}
         if units is not None:
             info.update(drr.spectrum_info(units, bone))
         info["threshold_stored"] = thr_stored

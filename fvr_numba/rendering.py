@@ -28,7 +28,7 @@ DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
 _UNROLLED = True  # the slice kernel's unrolled interior path (tests switch it off to compare)
-_MIN_MARKED = 0.02  # fraction of marked spectrum voxels below which render skips the test
+_MIN_MARKED = filters.MIN_MARKED_FRACTION  # fraction of marked spectrum voxels below which render skips the test
 _FLT_MAX = float(np.finfo(np.float32).max)
 
 

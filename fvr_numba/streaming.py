@@ -220,12 +220,14 @@ class ColumnStore:
     read back by planes into full rows: in RAM a plain (Nz, Ny, Nx) array (planes are views),
     on disk one block after the other in an unlinked temporary file."""
 
-    def __init__(self, shape, columns, dtype, path_dir=None):
+    def __init__(self, shape, columns, dtype, path_dir=None, arr=None):
         self.shape = tuple(int(n) for n in shape)
         self.columns = [(int(a), int(w)) for a, w in columns]
         self.arr = None
         self.store = None
-        if path_dir is None:
+        if arr is not None:  # in RAM, in the caller's array
+            self.arr = arr
+        elif path_dir is None:
             self.arr = np.empty(self.shape, dtype)
         else:
             self.store = BlockStore(self.shape[0], self.shape[1], [w for _, w in self.columns], dtype, path_dir)

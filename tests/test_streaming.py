@@ -48,11 +48,54 @@ def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
         vol = phantoms.ct_box(shape) if bg == "edge" else phantoms.corner_content(shape) * 100
         vol = vol.astype(np.float32)  # float64 input with b != 0 is now subtracted before float32
         want = legacy.prepare(vol, quality=quality, shading=shading, dtype=dtype, background=bg)
-        got = fvr.prepare(vol, quality=quality, shading=shading, dtype=dtype, background=bg, _slab_bytes=1)
-        assert got.padded == want.padded and got.background == want.background
-        assert _same(want, got), (shape, quality, shading, dtype, bg)
-        assert got.info["threshold"] == pytest.approx(want.info["threshold"], rel=1e-12)
-        assert got.info["small_weight"] == pytest.approx(want.info["small_weight"], rel=1e-6)
+        # one-plane slabs and one-column bands; and the default, which transforms a small grid whole
+        for slab in (1, None):
+            got = fvr.prepare(
+                vol, quality=quality, shading=shading, dtype=dtype, background=bg, _slab_bytes=slab, _marks="always"
+            )
+            assert got.padded == want.padded and got.background == want.background
+            assert _same(want, got), (shape, quality, shading, dtype, bg, slab)
+            assert got.info["threshold"] == pytest.approx(want.info["threshold"], rel=1e-12)
+            assert got.info["small_weight"] == pytest.approx(want.info["small_weight"], rel=1e-6)
+            assert got.info["marked_fraction"] == pytest.approx(want.info["marked_fraction"], abs=1e-12)
+        assert P._Plan(shape, quality, shading, dtype, True, P.SLAB_BYTES, None).whole
+        assert not P._Plan(shape, quality, shading, dtype, True, 1, None).whole
+
+
+@pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
+@pytest.mark.parametrize("shading", [False, True])
+def test_marks_render_would_not_use_are_not_computed(quality, shading):
+    """render uses the adaptive marks only where more than filters.MIN_MARKED_FRACTION of the
+    spectrum is marked; pass 3 bounds their number, and where the bound is below it, pass 4
+    computes none (the spectrum is encoded as without adaptive filtering): the images are the
+    same to within float16 rounding, and no less accurate."""
+    vols = [phantoms.smooth_blobs((26, 24, 22), seed=5), phantoms.ct_box((21, 24, 18)) + 1000.0]
+    if phantoms.headsq() is not None:
+        vols.append(phantoms.headsq())
+    kw = dict(lights=fvr.Light(), ambient=0.3) if shading else {}
+    skipped = 0
+    for vol in vols:
+        full = fvr.prepare(vol, quality=quality, shading=shading, _marks="always")
+        auto = fvr.prepare(vol, quality=quality, shading=shading)
+        bound = auto.info["marks"]["at_most"]
+        assert full.info["marked_fraction"] <= bound + 1e-12  # a true upper bound
+        assert full.info["marks"]["at_most"] == bound
+        if bound > fvr.filters.MIN_MARKED_FRACTION:
+            assert auto.info["marks"]["computed"]
+            assert np.array_equal(auto.data, full.data)
+            continue
+        skipped += 1
+        assert not auto.info["marks"]["computed"] and auto.info["marked_fraction"] == 0.0
+        assert full.info["marked_fraction"] <= fvr.filters.MIN_MARKED_FRACTION  # render ignored them
+        # the same spectrum but for the mark bits of weak samples (lowest float16 bit)
+        assert np.abs(auto.data.view(np.int16).astype(int) - full.data.view(np.int16)).max() <= 1
+        for v in VIEWS:
+            ref = reference_projection(vol - auto.background, v.matrix, fvr.render(auto, v).shape)
+            if not shading:
+                assert db(fvr.render(auto, v), ref) <= db(fvr.render(full, v), ref) + 0.05
+            assert db(fvr.render(auto, v, **kw), fvr.render(full, v, **kw)) <= -70
+    if quality != "fast":
+        assert skipped  # balanced and high mark few samples on these volumes
 
 
 @pytest.mark.parametrize("adaptive_db", [None, -15.0])
@@ -61,7 +104,7 @@ def test_adaptive_options_and_real_ct(adaptive_db):
     if vol is None:
         vol = phantoms.ct_box((40, 36, 32))
     want = legacy.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True)
-    got = fvr.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True, _slab_bytes=200_000)
+    got = fvr.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True, _slab_bytes=200_000, _marks="always")
     assert _same(want, got)
     assert got.info["marked_fraction"] == pytest.approx(want.info["marked_fraction"], abs=1e-9)
 
@@ -70,7 +113,7 @@ def test_constant_volume_marks_as_before():
     vol = np.full((9, 10, 11), 7.0, np.float32)
     for shading in (False, True):
         want = legacy.prepare(vol, shading=shading)
-        got = fvr.prepare(vol, shading=shading, _slab_bytes=1)
+        got = fvr.prepare(vol, shading=shading, _slab_bytes=1, _marks="always")
         assert _same(want, got)
         assert got.info["marked_fraction"] == want.info["marked_fraction"]
 

@@ -97,6 +97,40 @@ def _embed_x(x, l0, k0, offset, pz, py, px, out):
 
 
 @njit(**PJIT)
+def _embed_xyz(x, l0, m, k0, offset, pz, py, px, out):
+    """The planes k0 .. k0 + m of the premultiplied volume (x[l0 .. l0 + m]), placed
+    in the whole padded grid ``out`` (Nz, Ny, Nx) with voxel n//2 at index 0 on every axis:
+    out[(k - nz//2) mod Nz, (j - ny//2) mod Ny, (i - nx//2) mod Nx] = (x - offset) pz py px, the
+    same values as :func:`_embed_x`, and the padding rows and columns of those planes zeroed (the
+    padding planes are the caller's).  ``nz`` is ``len(pz)``."""
+    Nz, Ny, Nx = out.shape
+    nz = pz.shape[0]
+    ny, nx = x.shape[1], x.shape[2]
+    cz, cy, cx = nz // 2, ny // 2, nx // 2
+    for l in prange(m):
+        k = k0 + l
+        oz = k - cz
+        if oz < 0:
+            oz += Nz
+        wz = pz[k]
+        for j in range(ny):
+            oy = j - cy
+            if oy < 0:
+                oy += Ny
+            wzy = wz * py[j]
+            row = out[oz, oy]
+            for i in range(nx):
+                ox = i - cx
+                if ox < 0:
+                    ox += Nx
+                row[ox] = (np.float64(x[l0 + l, j, i]) - offset) * wzy * px[i]
+            for ox in range(nx - cx, Nx - cx):
+                row[ox] = 0.0
+        for oy in range(ny - cy, Ny - cy):
+            out[oz, oy, :] = 0.0
+
+
+@njit(**PJIT)
 def _grad_slab(x, l0, k0, nz, sz, sy, sx, gnorm, out):
     """|grad f| of planes l0 .. l0 + len(out) of ``x`` (global plane k0 + l), numpy.gradient's
     stencil (central inside, one-sided at the volume's faces) per unit of physical length, times
@@ -345,32 +379,71 @@ def _xy_plane(src, r, take_max, tmp, ext, out):
 
 
 @njit(**JIT)
-def _level_hist(level, e, lo, inv_step, nbins, acc):
-    """acc[bin(log2 level)] += e over one plane (level <= 0: bin 0)."""
+def _level_bin(l32, lo, inv_step, nbins):
+    lv = np.float64(l32)
+    if lv <= 0.0:
+        return 0
+    b = int((np.log2(lv) - lo) * inv_step)
+    if b < 0:
+        return 0
+    return b if b < nbins else nbins - 1
+
+
+@njit(**JIT)
+def _level_hist(level, e, wt, lo, inv_step, nbins, acc):
+    """acc[bin(log2 level)] += wt * e over one plane (level <= 0: bin 0).
+
+    The levels are an opening, so runs of equal values (and bins) are long: the bin is computed
+    once per run, and a run's energies are summed in a register and added to ``acc`` when the
+    bin changes."""
     Ny, Nx = level.shape
     last = np.float32(-1.0)
     bi = 0
+    run = 0.0
     for iy in range(Ny):
+        lrow = level[iy]
+        erow = e[iy]
         for ix in range(Nx):
-            l32 = level[iy, ix]
-            if l32 != last:  # the levels are an opening: runs of equal values are common
+            l32 = lrow[ix]
+            if l32 != last:
                 last = l32
-                lv = np.float64(l32)
-                if lv <= 0.0:
-                    bi = 0
-                else:
-                    bi = int((np.log2(lv) - lo) * inv_step)
-                    if bi < 0:
-                        bi = 0
-                    elif bi >= nbins:
-                        bi = nbins - 1
-            acc[bi] += np.float64(e[iy, ix])
+                nb = _level_bin(l32, lo, inv_step, nbins)
+                if nb != bi:
+                    acc[bi] += wt * run
+                    run = 0.0
+                    bi = nb
+            run += np.float64(erow[ix])
+    acc[bi] += wt * run
+
+
+@njit(**JIT)
+def _level_count(level, wt, lo, inv_step, nbins, cnt):
+    """cnt[bin(log2 level)] += wt over one plane (the bins of :func:`_level_hist`)."""
+    Ny, Nx = level.shape
+    last = np.float32(-1.0)
+    bi = 0
+    n = 0
+    for iy in range(Ny):
+        lrow = level[iy]
+        for ix in range(Nx):
+            l32 = lrow[ix]
+            if l32 != last:
+                last = l32
+                nb = _level_bin(l32, lo, inv_step, nbins)
+                if nb != bi:
+                    cnt[bi] += wt * n
+                    n = 0
+                    bi = nb
+            n += 1
+    cnt[bi] += wt * n
 
 
 @njit(**PJIT)
-def _opening_hist(E, r, lo, inv_step, nbins, acc, row0, nchunks):
+def _opening_hist(E, r, lo, inv_step, nbins, wts, acc, cnt, nchunks):
     """Pass 3, fused: L = max over (2r+1)^3 of e, L2 = min over (2r+1)^3 of L (periodic in y, x),
-    and acc[row0 + o, bin(log2 L2)] += e for every output plane o.
+    and for every output plane o, with chunk ch's rows of ``acc`` and ``cnt`` (weights wts[o]):
+    acc[ch, bin(log2 L2)] += wts[o] e and cnt[ch, bin(log2 L)] += wts[o] (pass 4 marks the
+    samples whose L is at most the threshold: cnt bounds their number).
 
     ``E`` holds the planes of the output slab with 2r planes of halo on each side.  Each chunk of
     output planes keeps two rings of 2r+1 filtered planes, so L and L2 are never stored.
@@ -397,6 +470,8 @@ def _opening_hist(E, r, lo, inv_step, nbins, acc, row0, nchunks):
                 Lp[j] = ringA[0, j]
                 for d in range(1, W):
                     _vmax(Lp[j], ringA[d, j])
+            if l >= o0 + r and l < o1 + r:  # L of output plane l - r
+                _level_count(Lp, wts[l - r], lo, inv_step, nbins, cnt[ch])
             _xy_plane(Lp, r, False, tmp, ext, ringB[l % W])
             if l >= o0 + 2 * r:
                 o = l - 2 * r  # L2[o] = min of xy-min(L[o .. o + 2r]); its e is E[o + 2r]
@@ -404,7 +479,7 @@ def _opening_hist(E, r, lo, inv_step, nbins, acc, row0, nchunks):
                     Lp[j] = ringB[0, j]
                     for d in range(1, W):
                         _vmin(Lp[j], ringB[d, j])
-                _level_hist(Lp, E[o + 2 * r], lo, inv_step, nbins, acc[row0 + o])
+                _level_hist(Lp, E[o + 2 * r], np.float64(wts[o]), lo, inv_step, nbins, acc[ch])
 
 
 @njit(**PJIT)
