@@ -6,7 +6,8 @@
   ``parallel=True`` code at once.  We ask for ``omp`` then ``tbb`` (both thread-safe) and, since
   a machine may have neither, every public entry point that runs a parallel kernel holds
   :data:`KERNEL_LOCK` when the resolved layer is not known to be thread-safe.
-* ``fastmath`` is off: the kernels are accuracy-checked at -60 dB and we want IEEE behaviour.
+* ``fastmath`` is off: the kernels are accuracy-checked at -60 dB and we want IEEE behaviour
+  (only :data:`JIT_SUMS`, for float64 sums, allows reassociation).
 """
 
 from __future__ import annotations
@@ -57,6 +58,9 @@ if "numba" in sys.modules and getattr(_nconfig, "CACHE_DIR", "") in ("", None):
 JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 #: Options shared by every parallel kernel.
 PJIT = dict(JIT, parallel=True)
+#: Serial helpers that only sum float64 values whose order does not matter (energies, weight
+#: sums): reassociation lets LLVM vectorise the reduction (4x faster); nothing else is relaxed.
+JIT_SUMS = dict(JIT, fastmath={"reassoc"})
 
 njit = numba.njit
 prange = numba.prange

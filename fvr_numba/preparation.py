@@ -75,6 +75,8 @@ SLAB_BYTES = int(os.environ.get("FVR_PREP_SLAB_BYTES", 768 << 20))
 RAM_TEMP_BYTES = int(os.environ.get("FVR_PREP_RAM_TEMP_BYTES", 2 << 30))
 #: ... and the x-rfft intermediate (T1) up to this size, beside the in-RAM spectrum (bytes).
 T1_RAM_BYTES = int(os.environ.get("FVR_PREP_T1_RAM_BYTES", 6 << 30))
+#: Pass 1's slab buffers when the grid is transformed whole (bytes).
+_WHOLE_SLAB_BYTES = 16 << 20
 #: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
 _GUARD = 1.01
 _FLT_MAX = float(np.finfo(np.float32).max)
@@ -205,6 +207,8 @@ class _Plan:
         if self.whole:
             self.bw = Nh
             self.bands = [(0, Nh)]
+            # pass 1 then only reads slabs into reused buffers: small ones stay in cache
+            self.sz1 = max(1, min(nz, _WHOLE_SLAB_BYTES // (ny * nx * (itemsize + 8))))
         r = self.radius
         # the buffers actually held per pass (the sizing above is a conservative bound), and the
         # peak: the largest of the passes' buffers plus the stores alive during that pass
@@ -638,11 +642,27 @@ def _prepare(
             src.release(r0, r1)
             l0 = z0 - r0
             m = z1 - z0
-            gm = pool.get("gm", (m, ny, nx), np.float32) if need_g else x[:0]
+            # |grad f| is stored only for the gradient spectrum (adaptive needs only its sums)
+            gm = pool.get("gm", (m, ny, nx), np.float32) if shading else np.empty((1, 1, 1), np.float32)
             with parallel_section():
-                if need_g:
-                    K._grad_slab(x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), gnorm, gm)
-                K._slab_sums(x, l0, off_n, gm, need_g, rz[z0:z1], ry, rx, sums[z0:z1])
+                K._slab_stats(
+                    x,
+                    l0,
+                    r0,
+                    nz,
+                    float(sp[0]),
+                    float(sp[1]),
+                    float(sp[2]),
+                    gnorm,
+                    off_n,
+                    rz[z0:z1],
+                    ry,
+                    rx,
+                    need_g,
+                    shading,
+                    gm,
+                    sums[z0:z1],
+                )
             for s, vol, off, ll in ((specs[0], x, off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()):
                 if plan.whole:
                     with parallel_section():
@@ -786,6 +806,7 @@ def _prepare(
                 # Nz - iz (planes 0 and Nz/2 onto themselves; Nz is even) and the (2r+1)^3 windows
                 # onto windows.  Planes 0 .. Nz/2 are filtered, planes 1 .. Nz/2 - 1 count twice.
                 half = Nz // 2 + 1
+                tab = K._bin_table(lo_l, 1.0 / step, _NBINS)
                 for z0 in range(0, half, plan.sz3):
                     z1 = min(half, z0 + plan.sz3)
                     m = z1 - z0
@@ -793,7 +814,7 @@ def _prepare(
                     with _tick("p3 energy"):
                         E = _energy(s.hs, range(z0 - 2 * r, z1 + 2 * r), plan.padded, pool, "E0")
                     with parallel_section(), _tick("p3 opening+hist"):
-                        K._opening_hist(E, r, lo_l, 1.0 / step, _NBINS, wts, acc, cnt, _chunks(m))
+                        K._opening_hist(E, r, tab, lo_l, 1.0 / step, _NBINS, wts, acc, cnt, _chunks(m))
                     del E
                     report(0.6 + 0.2 * (si + z1 / half) / len(specs), "marks")
                 energy = acc.sum(axis=0)

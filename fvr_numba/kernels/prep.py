@@ -14,7 +14,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from .._jit import JIT, PJIT, njit, prange
+from .._jit import JIT, JIT_SUMS, PJIT, njit, prange
 from .bits import _u32_as_f32, f16_to_f32
 
 
@@ -130,60 +130,91 @@ def _embed_xyz(x, l0, m, k0, offset, pz, py, px, out):
             out[oz, oy, :] = 0.0
 
 
+@njit(**JIT_SUMS)
+def _row_energy(row, offset):
+    fe = 0.0
+    for i in range(row.shape[0]):
+        d = np.float64(row[i]) - offset
+        fe += d * d
+    return fe
+
+
+@njit(**JIT_SUMS)
+def _row_sums(row, g, offset, rzj, rx):
+    """(sum (row - offset)^2, sum g^2, sum g^2 r, sum g^2 r^2) over one row, r = rzj rx[i]."""
+    fe = 0.0
+    ge = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(row.shape[0]):
+        d = np.float64(row[i]) - offset
+        w = np.float64(g[i]) * np.float64(g[i])
+        r = rzj * rx[i]
+        fe += d * d
+        ge += w
+        s1 += w * r
+        s2 += w * r * r
+    return fe, ge, s1, s2
+
+
 @njit(**PJIT)
-def _grad_slab(x, l0, k0, nz, sz, sy, sx, gnorm, out):
-    """|grad f| of planes l0 .. l0 + len(out) of ``x`` (global plane k0 + l), numpy.gradient's
-    stencil (central inside, one-sided at the volume's faces) per unit of physical length, times
-    ``gnorm``.  ``x`` holds the neighbouring planes (a one-plane halo) where they exist."""
-    m, ny, nx = out.shape
+def _slab_stats(x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, store_g, gm, out):
+    """Pass 1 per slab, fused: |grad f| of planes l0 .. l0 + m of ``x`` (global plane k0 + l;
+    numpy.gradient's stencil, central inside and one-sided at the volume's faces, per unit of
+    physical length, times ``gnorm``; float32) into ``gm`` when ``store_g``, and per plane q
+    (m = len(out)) out[q] = (sum (x - offset)^2, sum g^2, sum g^2 r, sum g^2 r^2) with
+    r = rz[q] ry[j] rx[i] (float64; the energies and the small filter's weight sums, in any
+    order).  ``x`` holds the neighbouring planes (a one-plane halo) where they exist."""
+    m = out.shape[0]
+    ny, nx = x.shape[1], x.shape[2]
+    dx2 = 2.0 * sx
     for q in prange(m):
         l = l0 + q
         k = k0 + l
-        for j in range(ny):
-            for i in range(nx):
-                if i == 0:
-                    gx = (np.float64(x[l, j, 1]) - np.float64(x[l, j, 0])) / sx
-                elif i == nx - 1:
-                    gx = (np.float64(x[l, j, i]) - np.float64(x[l, j, i - 1])) / sx
-                else:
-                    gx = (np.float64(x[l, j, i + 1]) - np.float64(x[l, j, i - 1])) / (2.0 * sx)
-                if j == 0:
-                    gy = (np.float64(x[l, 1, i]) - np.float64(x[l, 0, i])) / sy
-                elif j == ny - 1:
-                    gy = (np.float64(x[l, j, i]) - np.float64(x[l, j - 1, i])) / sy
-                else:
-                    gy = (np.float64(x[l, j + 1, i]) - np.float64(x[l, j - 1, i])) / (2.0 * sy)
-                if k == 0:
-                    gz = (np.float64(x[l + 1, j, i]) - np.float64(x[l, j, i])) / sz
-                elif k == nz - 1:
-                    gz = (np.float64(x[l, j, i]) - np.float64(x[l - 1, j, i])) / sz
-                else:
-                    gz = (np.float64(x[l + 1, j, i]) - np.float64(x[l - 1, j, i])) / (2.0 * sz)
-                out[q, j, i] = np.sqrt(gx * gx + gy * gy + gz * gz) * gnorm
-
-
-@njit(**PJIT)
-def _slab_sums(x, l0, offset, gm, want_g, rz, ry, rx, out):
-    """Per plane q of the slab: out[q] = (sum (x - offset)^2, sum gm^2, sum gm^2 r, sum gm^2 r^2)
-    with r = rz[q] ry[j] rx[i] (float64; the energies and the small filter's weight sums)."""
-    m = out.shape[0]
-    ny, nx = x.shape[1], x.shape[2]
-    for q in prange(m):
         fe = 0.0
         ge = 0.0
         s1 = 0.0
         s2 = 0.0
+        grow = np.empty(nx, np.float32)
+        if k == 0:
+            zl, zh, dz = l, l + 1, sz
+        elif k == nz - 1:
+            zl, zh, dz = l - 1, l, sz
+        else:
+            zl, zh, dz = l - 1, l + 1, 2.0 * sz
         for j in range(ny):
-            for i in range(nx):
-                d = np.float64(x[l0 + q, j, i]) - offset
-                fe += d * d
-                if want_g:
-                    g = np.float64(gm[q, j, i])
-                    w = g * g
-                    ge += w
-                    r = rz[q] * ry[j] * rx[i]
-                    s1 += w * r
-                    s2 += w * r * r
+            row = x[l, j]
+            rzj = rz[q] * ry[j]
+            if not want_g:
+                fe += _row_energy(row, offset)
+                continue
+            if j == 0:
+                yl, yh, dy = 0, 1, sy
+            elif j == ny - 1:
+                yl, yh, dy = j - 1, j, sy
+            else:
+                yl, yh, dy = j - 1, j + 1, 2.0 * sy
+            y0, y1, z0_, z1_ = x[l, yl], x[l, yh], x[zl, j], x[zh, j]
+            o = gm[q, j] if store_g else grow
+            # the faces of x, then the inside (a branch-free loop that vectorises)
+            for i in (0, nx - 1):
+                if i == 0:
+                    gx = (np.float64(row[1]) - np.float64(row[0])) / sx
+                else:
+                    gx = (np.float64(row[i]) - np.float64(row[i - 1])) / sx
+                gy = (np.float64(y1[i]) - np.float64(y0[i])) / dy
+                gz = (np.float64(z1_[i]) - np.float64(z0_[i])) / dz
+                o[i] = np.float32(np.sqrt(gx * gx + gy * gy + gz * gz) * gnorm)
+            for i in range(1, nx - 1):
+                gx = (np.float64(row[i + 1]) - np.float64(row[i - 1])) / dx2
+                gy = (np.float64(y1[i]) - np.float64(y0[i])) / dy
+                gz = (np.float64(z1_[i]) - np.float64(z0_[i])) / dz
+                o[i] = np.float32(np.sqrt(gx * gx + gy * gy + gz * gz) * gnorm)
+            a, b, c, e = _row_sums(row, o, offset, rzj, rx)
+            fe += a
+            ge += b
+            s1 += c
+            s2 += e
         out[q, 0] = fe
         out[q, 1] = ge
         out[q, 2] = s1
@@ -390,7 +421,33 @@ def _level_bin(l32, lo, inv_step, nbins):
 
 
 @njit(**JIT)
-def _level_hist(level, e, wt, lo, inv_step, nbins, acc):
+def _bin_table(lo, inv_step, nbins):
+    """The bin of :func:`_level_bin` for every float32 whose top 17 bits (sign, exponent and 8
+    mantissa bits) are c, or -1 where those values straddle a bin edge.  The bin is monotone in
+    the value, so a cell whose lowest and highest values share a bin maps all of its values there:
+    a lookup gives the same bin as log2 for ~90 % of the samples, the rest compute it."""
+    tab = np.empty(1 << 16, np.int16)
+    for c in range(1 << 16):
+        if (c >> 8) == 0xFF:  # inf / NaN: never a level
+            tab[c] = -1
+            continue
+        b0 = _level_bin(_u32_as_f32(np.uint32(c << 15)), lo, inv_step, nbins)
+        b1 = _level_bin(_u32_as_f32(np.uint32((c << 15) | 0x7FFF)), lo, inv_step, nbins)
+        tab[c] = b0 if b0 == b1 else -1
+    return tab
+
+
+@njit(**JIT)
+def _bin_of(l32, tab, lo, inv_step, nbins):
+    c = _f32_as_u32(l32) >> np.uint32(15)
+    if c >= np.uint32(1 << 16):  # negative (never: energies are >= 0): bin 0, as _level_bin
+        return 0
+    b = np.int64(tab[c])
+    return b if b >= 0 else _level_bin(l32, lo, inv_step, nbins)
+
+
+@njit(**JIT)
+def _level_hist(level, e, wt, tab, lo, inv_step, nbins, acc):
     """acc[bin(log2 level)] += wt * e over one plane (level <= 0: bin 0).
 
     The levels are an opening, so runs of equal values (and bins) are long: the bin is computed
@@ -407,7 +464,7 @@ def _level_hist(level, e, wt, lo, inv_step, nbins, acc):
             l32 = lrow[ix]
             if l32 != last:
                 last = l32
-                nb = _level_bin(l32, lo, inv_step, nbins)
+                nb = _bin_of(l32, tab, lo, inv_step, nbins)
                 if nb != bi:
                     acc[bi] += wt * run
                     run = 0.0
@@ -417,7 +474,7 @@ def _level_hist(level, e, wt, lo, inv_step, nbins, acc):
 
 
 @njit(**JIT)
-def _level_count(level, wt, lo, inv_step, nbins, cnt):
+def _level_count(level, wt, tab, lo, inv_step, nbins, cnt):
     """cnt[bin(log2 level)] += wt over one plane (the bins of :func:`_level_hist`)."""
     Ny, Nx = level.shape
     last = np.float32(-1.0)
@@ -429,7 +486,7 @@ def _level_count(level, wt, lo, inv_step, nbins, cnt):
             l32 = lrow[ix]
             if l32 != last:
                 last = l32
-                nb = _level_bin(l32, lo, inv_step, nbins)
+                nb = _bin_of(l32, tab, lo, inv_step, nbins)
                 if nb != bi:
                     cnt[bi] += wt * n
                     n = 0
@@ -439,14 +496,15 @@ def _level_count(level, wt, lo, inv_step, nbins, cnt):
 
 
 @njit(**PJIT)
-def _opening_hist(E, r, lo, inv_step, nbins, wts, acc, cnt, nchunks):
+def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
     """Pass 3, fused: L = max over (2r+1)^3 of e, L2 = min over (2r+1)^3 of L (periodic in y, x),
     and for every output plane o, with chunk ch's rows of ``acc`` and ``cnt`` (weights wts[o]):
     acc[ch, bin(log2 L2)] += wts[o] e and cnt[ch, bin(log2 L)] += wts[o] (pass 4 marks the
     samples whose L is at most the threshold: cnt bounds their number).
 
     ``E`` holds the planes of the output slab with 2r planes of halo on each side.  Each chunk of
-    output planes keeps two rings of 2r+1 filtered planes, so L and L2 are never stored.
+    output planes keeps two rings of 2r+1 filtered planes, so L and L2 are never stored.  ``tab``
+    is :func:`_bin_table` (lo, inv_step, nbins).
     """
     mE, Ny, Nx = E.shape
     m = mE - 4 * r
@@ -471,7 +529,7 @@ def _opening_hist(E, r, lo, inv_step, nbins, wts, acc, cnt, nchunks):
                 for d in range(1, W):
                     _vmax(Lp[j], ringA[d, j])
             if l >= o0 + r and l < o1 + r:  # L of output plane l - r
-                _level_count(Lp, wts[l - r], lo, inv_step, nbins, cnt[ch])
+                _level_count(Lp, wts[l - r], tab, lo, inv_step, nbins, cnt[ch])
             _xy_plane(Lp, r, False, tmp, ext, ringB[l % W])
             if l >= o0 + 2 * r:
                 o = l - 2 * r  # L2[o] = min of xy-min(L[o .. o + 2r]); its e is E[o + 2r]
@@ -479,7 +537,7 @@ def _opening_hist(E, r, lo, inv_step, nbins, wts, acc, cnt, nchunks):
                     Lp[j] = ringB[0, j]
                     for d in range(1, W):
                         _vmin(Lp[j], ringB[d, j])
-                _level_hist(Lp, E[o + 2 * r], np.float64(wts[o]), lo, inv_step, nbins, acc[ch])
+                _level_hist(Lp, E[o + 2 * r], np.float64(wts[o]), tab, lo, inv_step, nbins, acc[ch])
 
 
 @njit(**PJIT)
