@@ -253,36 +253,30 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
     Hartley H = Re G - Im G at the columns ix = cx + kx (``pos``, kx < Nx - cx) and H = Re G(-k)
     + Im G(-k) at ix = cx - kx (``neg``, 1 <= kx <= cx, first column ``ixn0``); with ``want_e``
     also e(k) = (H(k)^2 + H(-k)^2) / 2 (float32), whose partner H(-k) always lies in the same band.
-    ``ext[iz]`` = (max |H|, max e) of plane iz.
+    ``ext[iz]`` = (max |H|, max e, sum H^2) over plane iz (max e: over the pairs of G's entries
+    of plane iz; only the maximum over all planes is meaningful).
+
+    For 0 < kx < Nx/2 both values of a pair come from the same entry of G (H(k) = Re - Im and
+    H(-k) = Re + Im of G(k)), so e is computed as H is written; the pairs of the columns kx = 0
+    and kx = Nx/2 (two entries of G each) are read back from ``pos`` / ``neg``.
     """
     Nz, Ny, w = G.shape
     wp = pos.shape[2]
     wn = neg.shape[2]
     cz, cy = Nz // 2, Ny // 2
-    ixp0 = cx + a
-    # partner column of each output column: (half, column) with half 0 = pos, 1 = neg
-    half_p = np.empty(wp, np.int64)
-    col_p = np.empty(wp, np.int64)
-    half_n = np.empty(wn, np.int64)
-    col_n = np.empty(wn, np.int64)
-    for c in range(wp + wn):
-        ix = ixp0 + c if c < wp else ixn0 + c - wp
-        mx = (2 * cx - ix) % Nx
-        if mx >= ixp0 and mx < ixp0 + wp:
-            hh, cc = 0, mx - ixp0
-        else:
-            hh, cc = 1, mx - ixn0
-        if c < wp:
-            half_p[c] = hh
-            col_p[c] = cc
-        else:
-            half_n[c - wp] = hh
-            col_n[c - wp] = cc
+    # the edge columns: pos column of kx = 0 and neg column of kx = Nx - cx (Nyquist), if here
+    c0 = 0 if a == 0 and wp > 0 else -1
+    k0 = cx - ixn0 - a
+    cn = -1
+    for c in range(wn):
+        if a + k0 - c == Nx - cx:
+            cn = c
     for iz in prange(Nz):
         gz = (iz - cz) % Nz
         mz = (cz - iz) % Nz
         hm = 0.0
         h2 = 0.0
+        em = np.float32(0.0)
         for iy in range(Ny):
             gy = (iy - cy) % Ny
             my = (cy - iy) % Ny
@@ -296,7 +290,11 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
                 prow[c] = h
                 ah = abs(np.float64(h))
                 hm = ah if ah > hm else hm
-            k0 = cx - ixn0 - a
+                if want_e and c != c0:
+                    v = np.float64(h)
+                    b = np.float64(g.real + g.imag)
+                    e = np.float32(0.5 * (v * v + b * b))
+                    em = e if e > em else em
             for c in range(wn):
                 g = mrow[k0 - c]
                 h = g.real + g.imag
@@ -308,26 +306,23 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
             for c in range(wn):
                 h2 += np.float64(nrow[c]) * nrow[c]
         ext[iz, 0] = hm
+        ext[iz, 1] = em
         ext[iz, 2] = h2
-    if not want_e:
+    if not want_e or (c0 < 0 and cn < 0):
         return
     for iz in prange(Nz):
         pz_ = (2 * cz - iz) % Nz
-        em = 0.0
+        em = np.float32(ext[iz, 1])
         for iy in range(Ny):
             py_ = (2 * cy - iy) % Ny
-            prow = pos[iz, iy]
-            nrow = neg[iz, iy]
-            qp = pos[pz_, py_]
-            qn = neg[pz_, py_]
-            for c in range(wp):
-                b = np.float64(qp[col_p[c]]) if half_p[c] == 0 else np.float64(qn[col_p[c]])
-                v = np.float64(prow[c])
+            if c0 >= 0:  # kx = 0: the partner is at ix = cx of the mirrored plane and row
+                v = np.float64(pos[iz, iy, c0])
+                b = np.float64(pos[pz_, py_, c0])
                 e = np.float32(0.5 * (v * v + b * b))
                 em = e if e > em else em
-            for c in range(wn):
-                b = np.float64(qp[col_n[c]]) if half_n[c] == 0 else np.float64(qn[col_n[c]])
-                v = np.float64(nrow[c])
+            if cn >= 0:  # kx = Nx/2 (ix = 0): the partner is at ix = 0 of the mirrored plane and row
+                v = np.float64(neg[iz, iy, cn])
+                b = np.float64(neg[pz_, py_, cn])
                 e = np.float32(0.5 * (v * v + b * b))
                 em = e if e > em else em
         ext[iz, 1] = em
