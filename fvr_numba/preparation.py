@@ -801,7 +801,7 @@ def _prepare(
                 step = (hi_l - lo_l) / _NBINS
                 # per chunk of planes (one per thread): energy by level of L2, count by level of L
                 acc = np.zeros((_chunks(Nz), _NBINS))
-                cnt = np.zeros((_chunks(Nz), _NBINS), np.int64)
+                cnt = np.zeros((_chunks(Nz), 1 << 16), np.int64)
                 # e, and so its opening, is even: e(-k) = e(k) exactly, k -> -k maps plane iz to
                 # Nz - iz (planes 0 and Nz/2 onto themselves; Nz is even) and the (2r+1)^3 windows
                 # onto windows.  Planes 0 .. Nz/2 are filtered, planes 1 .. Nz/2 - 1 count twice.
@@ -821,9 +821,9 @@ def _prepare(
                 cum = np.cumsum(energy)
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)
-                # at most this many samples can be marked (pass 4 marks L <= thr; bin(thr) = ok[-1])
-                # (thr 0: the samples with L = 0, in bin 0)
-                s.mark_bound = int(cnt.sum(axis=0)[: (ok[-1] if len(ok) else 0) + 1].sum())
+                # at most this many samples can be marked: pass 4 marks L <= thr, which lie in the
+                # float32 cells whose lowest value is <= thr
+                s.mark_bound = int(cnt.sum(axis=0)[_CELL_LOWEST <= s.thr].sum())
         t_pass["pass3"] = time.perf_counter() - t_start - sum(t_pass.values())
         pool.bufs.clear()
         # ------------------------------------------------------------ storage
@@ -982,6 +982,11 @@ def _prepare(
 
 
 _NOMARKS = np.zeros((1, 1, 1), np.uint8)
+#: The lowest value of each float32 cell of kernels.prep._cell_count (inf for inf / NaN cells).
+_CELL_BITS = np.arange(1 << 16, dtype=np.uint32) << np.uint32(15)
+_CELL_LOWEST = np.full(1 << 16, np.inf)
+_CELL_FINITE = (_CELL_BITS >> np.uint32(23)) & np.uint32(0xFF) != 0xFF
+_CELL_LOWEST[_CELL_FINITE] = _CELL_BITS[_CELL_FINITE].view(np.float32).astype(np.float64)
 
 
 class _Pool:

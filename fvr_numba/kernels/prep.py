@@ -469,33 +469,24 @@ def _level_hist(level, e, wt, tab, lo, inv_step, nbins, acc):
 
 
 @njit(**JIT)
-def _level_count(level, wt, tab, lo, inv_step, nbins, cnt):
-    """cnt[bin(log2 level)] += wt over one plane (the bins of :func:`_level_hist`)."""
+def _cell_count(level, wt, cnt):
+    """cnt[c] += wt for every value of the plane, c its float32 cell (top 17 bits: the sign, the
+    exponent and 8 mantissa bits; 2^16 cells, 1/256 octave wide)."""
     Ny, Nx = level.shape
-    last = np.float32(-1.0)
-    bi = 0
-    n = 0
     for iy in range(Ny):
         lrow = level[iy]
         for ix in range(Nx):
-            l32 = lrow[ix]
-            if l32 != last:
-                last = l32
-                nb = _bin_of(l32, tab, lo, inv_step, nbins)
-                if nb != bi:
-                    cnt[bi] += wt * n
-                    n = 0
-                    bi = nb
-            n += 1
-    cnt[bi] += wt * n
+            c = _f32_as_u32(lrow[ix]) >> np.uint32(15)
+            if c < np.uint32(1 << 16):
+                cnt[c] += wt
 
 
 @njit(**PJIT)
 def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
     """Pass 3, fused: L = max over (2r+1)^3 of e, L2 = min over (2r+1)^3 of L (periodic in y, x),
     and for every output plane o, with chunk ch's rows of ``acc`` and ``cnt`` (weights wts[o]):
-    acc[ch, bin(log2 L2)] += wts[o] e and cnt[ch, bin(log2 L)] += wts[o] (pass 4 marks the
-    samples whose L is at most the threshold: cnt bounds their number).
+    acc[ch, bin(log2 L2)] += wts[o] e and cnt[ch, cell(L)] += wts[o] (:func:`_cell_count`; pass 4
+    marks the samples whose L is at most the threshold: cnt bounds their number).
 
     ``E`` holds the planes of the output slab with 2r planes of halo on each side.  Each chunk of
     output planes keeps two rings of 2r+1 filtered planes, so L and L2 are never stored.  ``tab``
@@ -524,7 +515,7 @@ def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
                 for d in range(1, W):
                     _vmax(Lp[j], ringA[d, j])
             if l >= o0 + r and l < o1 + r:  # L of output plane l - r
-                _level_count(Lp, wts[l - r], tab, lo, inv_step, nbins, cnt[ch])
+                _cell_count(Lp, wts[l - r], cnt[ch])
             _xy_plane(Lp, r, False, tmp, ext, ringB[l % W])
             if l >= o0 + 2 * r:
                 o = l - 2 * r  # L2[o] = min of xy-min(L[o .. o + 2r]); its e is E[o + 2r]
