@@ -121,6 +121,9 @@ class Record:
     shading_error: str | None = None  # why the gradient part is missing (the plain views still render)
     shading_seconds: float | None = None
     estimate: dict | None = None  # the model's prediction (memory.Need.public)
+    # what prepare chose for this volume (from the spectrum's info): "storage" (float16 / float32
+    # and the predicted float16 error), "filter" and "marks" (computed, and the bound on them)
+    prepared: dict | None = None
     # not serialised
     _t0: float = 0.0
     _estimate: float = 1.0
@@ -350,6 +353,18 @@ def _prepare_record(rec, volume, *, shading: bool, out, progress):
         units=rec.units,
         bone=rec.bone,
     )
+
+
+def prepared_choices(spec) -> dict:
+    """The choices ``prepare`` made for a volume, for its record (None where a spectrum from
+    before them lacks one)."""
+    info = spec.info or {}
+    return {
+        "storage": deepcopy(info.get("storage")),
+        "filter": spec.filter.name,
+        "marks": deepcopy(info.get("marks")),
+        "marked_fraction": info.get("marked_fraction"),
+    }
 
 
 def _check_identity(spec, rec) -> None:
@@ -825,6 +840,7 @@ class Store:
 
             def ready(spec):
                 rec.nbytes = int(spec.nbytes)
+                rec.prepared = prepared_choices(spec)
                 rec.prepare_seconds = round(dt, 3)
                 rec.parts = {"plain": True, "shading": shading}
                 if rec.shading:
@@ -875,6 +891,7 @@ class Store:
 
             def swapped(spec):
                 rec.nbytes = int(spec.nbytes)
+                rec.prepared = prepared_choices(spec)
                 rec.parts = {"plain": True, "shading": True}
                 rec.shading_progress, rec.shading_seconds, rec.shading_error = 1.0, round(dt, 3), None
 

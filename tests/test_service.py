@@ -185,6 +185,10 @@ def test_upload_every_format_and_view(client, tmp_path):
     for fmt, vid in ids.items():
         rec = _wait_ready(client, vid)
         assert rec["format"] == fmt and rec["dtype"] == "int16"
+        # what prepare chose is in the record: the storage (with its prediction), filter and marks
+        pr = rec["prepared"]
+        assert pr["storage"]["stored"] in ("float16", "float32") and pr["storage"]["bound_db"] == -25.0, fmt
+        assert pr["filter"].startswith("kaiser-bessel w=4") and isinstance(pr["marks"]["computed"], bool), fmt
         images[fmt] = _png(client.get(f"/api/volumes/{vid}/view.png", params={"azimuth": 30, "elevation": 10}))
     ref = images["npy"]
     for fmt, img in images.items():  # the same voxels give the same picture whatever the container

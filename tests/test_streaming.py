@@ -93,7 +93,8 @@ def test_marks_render_would_not_use_are_not_computed(quality, shading):
             ref = reference_projection(vol - auto.background, v.matrix, fvr.render(auto, v).shape)
             if not shading:
                 assert db(fvr.render(auto, v), ref) <= db(fvr.render(full, v), ref) + 0.05
-            assert db(fvr.render(auto, v, **kw), fvr.render(full, v, **kw)) <= -70
+            with np.errstate(divide="ignore"):  # (-inf where the images are the same)
+                assert db(fvr.render(auto, v, **kw), fvr.render(full, v, **kw)) <= -70
     if quality != "fast":
         assert skipped  # balanced and high mark few samples on these volumes
 
@@ -391,10 +392,7 @@ def test_auto_storage_keeps_each_presets_bound(quality, case):
     st = spec.info["storage"]
     assert st["requested"] == "auto" and st["stored"] == spec.storage and st["bound_db"] == BOUND[quality]
     assert (spec.storage == "float16") == (st["float16_predicted_db"] <= BOUND[quality] - 3.0)
-    if quality != "fast" or case == "smooth":
-        # (fast's own filter error is -23 dB on the corner blobs, storage aside: float32 gives
-        # the same; only padding more would help)
-        assert _worst(vol, spec) <= BOUND[quality]
+    assert _worst(vol, spec) <= BOUND[quality]
     s16 = fvr.prepare(vol, quality=quality, dtype="float16")
     assert s16.storage == "float16" and s16.info["storage"]["requested"] == "float16"
     if case == "smooth":
