@@ -30,8 +30,9 @@ pass  work                                                     holds (beyond the
       bits, x-rows with the halo
 ====  =======================================================  =====================================
 
-Measured (bench.big, 600 x 512 x 512 int16, balanced): 8-12 s and 2.4 GB peak RSS with the
-spectrum in RAM, 1.9 GB with ``out=``; 1024^3 uint16 with ``out=``: 154 s, 1.4 GB.
+Measured (bench.big, 600 x 512 x 512 int16, balanced): 6.5-7.2 s and 2.4 GB peak RSS with the
+spectrum in RAM, 1.9 GB with ``out=``; 1024^3 uint16 with ``out=``: 119 s, 1.3 GB; 256^3 int16:
+0.5 s, 0.46 GB.
 :func:`estimate` gives the bytes and seconds before anything is allocated.  Values are
 normalised by a power of two before the FFT (exact: the stored spectrum does not change), so
 every finite input whose line integrals fit in float32 is prepared right; the others are
@@ -219,15 +220,19 @@ class _Plan:
         t1 = 0 if self.t1_on_disk else self.t1_bytes
         t2 = 0 if self.t2_on_disk else self.t2_bytes
         planes = (self.sz3 + 4 * r) * self.nspec
-        if self.whole:  # x and |grad f| per plane, the padded volumes; then + one half transform
-            a1, t1, a2 = ny * nx * (itemsize + 8), t2, Nz * Ny * Nh * 8
+        n2 = self.bw
+        if self.whole:
+            # pass 1: x and |grad f| per plane beside the padded volumes (T2's bytes: H is written
+            # over them); pass 2: one half transform beside them
+            a1, a2, n2 = ny * nx * (itemsize + 8), Nz * Ny * Nh * 8, 1
+            t1 = 0
         self.stage_peaks = {
-            "pass1": (self.sz1 + 2) * a1 + t1,
-            "pass2": (1 if self.whole else self.bw) * a2 + t1 + t2,
+            "pass1": (self.sz1 + 2) * a1 + (t2 if self.whole else t1),
+            "pass2": n2 * a2 + t1 + t2,
             "pass3": planes * a3 + t2,
             "pass4": planes * a4 + t2 + spec_ram,
         }
-        self.work_bytes = max((self.sz1 + 2) * a1, self.bw * a2, planes * a4)
+        self.work_bytes = max((self.sz1 + 2) * a1, n2 * a2, planes * a4)
         # + 15 % and 64 MiB for what the model leaves out (FFT scratch, numpy temporaries, heap
         # fragmentation): bench.big measured 7-16 % above the bare sum at 256^3 and 600x512x512
         self.peak_bytes = int(1.15 * max(self.stage_peaks.values())) + (64 << 20)
@@ -307,10 +312,11 @@ def estimate(
 
 
 # time model (fitted to python -m bench.big on this project's 2-core machine, bench/RESULTS.md:
-# 29 ns per padded voxel at 256^3 and 600 x 512 x 512 with the intermediates in RAM or in the page
-# cache; 1024^3's 18 GB of temp and spectrum writes run at disk speed beyond the first few GB)
-_SEC_PER_VOXEL = 29e-9
-_NO_MARKS_FACTOR = 0.7
+# 20 ns per padded voxel at 600 x 512 x 512 with the intermediates in RAM or in the page cache
+# (256^3: 15 ns); 1024^3's 18 GB of temp and spectrum writes run at disk speed beyond the first
+# few GB; without adaptive filtering pass 3 (~18 % of the work) is not run)
+_SEC_PER_VOXEL = 20e-9
+_NO_MARKS_FACTOR = 0.8
 _CACHE_ABSORBS = 3e9
 _WRITE_CACHED = 1.5e9
 _WRITE_DISK = 0.18e9
@@ -472,7 +478,7 @@ def prepare(
         With ``units="hu"``: each HU above the threshold counts ``scale`` times.
 
     Memory: see :func:`estimate` (measured 1.9 GB peak RSS for a 512 x 512 x 600 volume with
-    ``out``, 2.4 GB without; 1.4 GB for 1024^3 with ``out``).  Raises MemoryError before allocating
+    ``out``, 2.4 GB without; 1.3 GB for 1024^3 with ``out``).  Raises MemoryError before allocating
     when the in-RAM spectrum or intermediates cannot fit, ValueError for volumes whose line
     integrals float32 cannot represent.
 
