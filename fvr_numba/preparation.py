@@ -460,7 +460,10 @@ def prepare(
     adaptive_db : "auto" | float | None
         Tolerance of the adaptive filter (eq. 16), in dB relative to the volume's energy:
         spectrum samples whose removal from the large filter keeps the bound below it are
-        marked for the 1x1x1 filter.  None disables adaptive filtering.
+        marked for the 1x1x1 filter.  None disables adaptive filtering.  Where at most
+        :data:`fvr_numba.filters.MIN_MARKED_FRACTION` of the samples could be marked (render
+        ignores the marks then), none are computed: ``spec.info["marks"]`` says whether they
+        were and bounds their number (``marked_fraction`` is then 0).
     progress : callable(fraction, stage) or None
         Called with a fraction in [0, 1] and a stage name ("transform", "gradient", "marks",
         "encode", "done") as the work proceeds (from the calling thread).

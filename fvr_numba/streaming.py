@@ -217,8 +217,9 @@ def runs(indices) -> list:
 
 class ColumnStore:
     """An (Nz, Ny, Nx) array written by blocks of x-columns [ix0, ix0 + w) (all planes each) and
-    read back by planes into full rows: in RAM a plain (Nz, Ny, Nx) array (planes are views),
-    on disk one block after the other in an unlinked temporary file."""
+    read back by planes into full rows: in RAM a plain (Nz, Ny, Nx) array (planes are views;
+    ``arr`` the caller's, else a new one), on disk one block after the other in an unlinked
+    temporary file."""
 
     def __init__(self, shape, columns, dtype, path_dir=None, arr=None):
         self.shape = tuple(int(n) for n in shape)

@@ -111,7 +111,10 @@ def test_table1_quick(tmp_path):
             "db_adaptive_vs_non",
             "db_adaptive_vs_ref",
         ):
-            assert _finite(row[k]), k
+            # (adaptive and non-adaptive images are the same, -inf dB apart, where no marks are
+            # used: prepare computes none where render would ignore them)
+            same = k == "db_adaptive_vs_non" and row["taps_ratio"] == 1 and row[k] == -np.inf
+            assert _finite(row[k]) or same, k
         assert 0 < row["taps_ratio"] <= 1
         assert row["taps_non_adaptive"] >= row["samples"]
         assert row["db_adaptive_vs_ref"] < -25

@@ -93,8 +93,7 @@ def test_marks_render_would_not_use_are_not_computed(quality, shading):
             ref = reference_projection(vol - auto.background, v.matrix, fvr.render(auto, v).shape)
             if not shading:
                 assert db(fvr.render(auto, v), ref) <= db(fvr.render(full, v), ref) + 0.05
-            with np.errstate(divide="ignore"):  # (-inf where the images are the same)
-                assert db(fvr.render(auto, v, **kw), fvr.render(full, v, **kw)) <= -70
+            assert db(fvr.render(auto, v, **kw), fvr.render(full, v, **kw)) <= -70  # (-inf: the same)
     if quality != "fast":
         assert skipped  # balanced and high mark few samples on these volumes
 

@@ -119,9 +119,11 @@ def reference_projection(
 
 
 def db(img, ref) -> float:
+    """20 log10(||img - ref|| / ||ref||); -inf where the two are the same."""
     img = np.asarray(img, dtype=np.float64)
     ref = np.asarray(ref, dtype=np.float64)
-    return float(20 * np.log10(np.linalg.norm(img - ref) / np.linalg.norm(ref)))
+    with np.errstate(divide="ignore"):
+        return float(20 * np.log10(np.linalg.norm(img - ref) / np.linalg.norm(ref)))
 
 
 # ---------------------------------------------------------------------------- shading and depth cue
