@@ -48,7 +48,7 @@ class Filter:
 #: extent by that fraction, so the band-limited tails of content at the volume's faces do not
 #: wrap (they matter only at -60 dB).  Chosen from the measured table in docs/filters.md.
 PRESETS = {
-    "fast": (1.25, 4, 0.0),
+    "fast": (1.25, 3, 0.0),
     "balanced": (1.25, 5, 0.0),
     "high": (1.5, 6, 1.0),
 }
