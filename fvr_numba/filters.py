@@ -60,6 +60,14 @@ PRESETS = {
 BOUND_DB = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
 
 
+#: quality -> the stronger (sigma, width) ``prepare`` switches to for a volume whose predicted
+#: aliasing error (:func:`fvr_numba.aliasing.predict_db`) would break the preset's bound: the same
+#: zero padding (so the same padded grid, memory and ``estimate``), one more tap per axis (64
+#: instead of 27 per sample; render time measured the same at 128^3, bench/RESULTS.md).  Content
+#: at the box's corners is what needs it (fast: -23 dB on the corner blobs, -38 dB with width 4).
+UPGRADE = {"fast": (1.25, 4)}
+
+
 def rms_response(padded, f: Filter) -> float:
     """rms over the padded grid of the large filter's spatial response h (separable); by
     Parseval also the rms of its weights: sqrt(sum w^2) per slice sample."""
@@ -79,6 +87,29 @@ def make_filter(quality: str) -> Filter:
         raise ValueError(f"unknown quality {quality!r}; expected one of {sorted(PRESETS)}")
     sigma, width, _tail = PRESETS[quality]
     return Filter(sigma, width, beatty_beta(sigma, width))
+
+
+def upgrade_filter(quality: str) -> Filter | None:
+    """The stronger filter of :data:`UPGRADE` for ``quality`` (None: none, or the same as the
+    preset's own, e.g. when a test or benchmark has patched :data:`PRESETS`)."""
+    if quality not in UPGRADE:
+        return None
+    sigma, width = UPGRADE[quality]
+    base = make_filter(quality)
+    if (sigma, width) == (base.sigma, base.width):
+        return None
+    return Filter(sigma, width, beatty_beta(sigma, width))
+
+
+def replica_weights(n: int, N: int, f: Filter, terms: int = 200) -> np.ndarray:
+    """rho(q)^2 = sum over m != 0 (|m| <= terms) of (h(q + m N) / h(q))^2 at the FFT coordinates
+    q = i - n//2 of an axis of n voxels padded to N: the energy of the aliased replicas (ghosts)
+    of content at q relative to the content itself (h the large filter's spatial response; the
+    volume is premultiplied by 1 / h, its replicas reappear weighted by h).  Grows steeply
+    towards the faces."""
+    xi = (np.arange(n, dtype=np.float64) - n // 2) / N
+    h0 = phi_hat(xi, f)
+    return sum((phi_hat(xi + m, f) / h0) ** 2 for m in range(-terms, terms + 1) if m)
 
 
 def tail_fraction(quality: str) -> float:

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import scipy.fft as sfft
 
-from . import drr, filters, layout
+from . import aliasing, drr, filters, layout
 from ._jit import parallel_section
 from .kernels import prep as K
 from .spectrum import Spectrum
@@ -149,9 +149,9 @@ def _check_background(background):
 class _Plan:
     """Sizes of one preparation: slabs, bands, stores, bytes per stage."""
 
-    def __init__(self, shape, quality, shading, storage, adaptive, slab_bytes, out, itemsize=2):
+    def __init__(self, shape, quality, shading, storage, adaptive, slab_bytes, out, itemsize=2, flt=None):
         self.shape = tuple(int(n) for n in shape)
-        self.flt = filters.make_filter(quality)
+        self.flt = flt if flt is not None else filters.make_filter(quality)
         self.padded = tuple(_padded_len(n, self.flt.sigma) for n in self.shape)
         nz, ny, nx = self.shape
         Nz, Ny, Nx = self.padded
@@ -231,6 +231,8 @@ def estimate(
 
     ``out`` True: the spectrum is written to a file (``prepare(..., out=path)``) instead of RAM.
     ``dtype`` "auto" is predicted as float16 (its float32 fallback doubles ``spectrum_bytes``).
+    The bytes are those of the preset's filter or of its upgrade (:data:`fvr_numba.filters.UPGRADE`,
+    a wider halo), whichever is more: an upper bound whichever filter the volume gets.
     Returns a dict:
 
     * ``padded``: the padded grid; ``voxels``: the volume's voxel count;
@@ -250,7 +252,18 @@ def estimate(
     if storage == "float32" and dtype != "float32":
         raise ValueError(f"dtype must be one of {_STORAGE + ('auto',)}, got {dtype!r}")
     itemsize = np.dtype(input_dtype).itemsize
-    plan = _Plan(shape, quality, shading, storage, adaptive, slab_bytes or SLAB_BYTES, "x" if out else None, itemsize)
+    # with the filter prepare may upgrade to (filters.UPGRADE: the same padded grid, a wider halo)
+    # where that costs more: the bytes are then an upper bound whichever filter the volume gets
+    plan = max(
+        (
+            _Plan(
+                shape, quality, shading, storage, adaptive, slab_bytes or SLAB_BYTES, "x" if out else None, itemsize, f
+            )
+            for f in (filters.make_filter(quality), filters.upgrade_filter(quality))
+            if f is not None
+        ),
+        key=lambda p: (p.peak_bytes, p.spec_bytes),
+    )
     nvox = int(np.prod(plan.shape))
     Nvox = int(np.prod(plan.padded))
     file_bytes = SpectrumSink._HEADER_RESERVE + plan.nspec * (-(-plan.spec_len * plan.item // 4096) * 4096)
@@ -317,8 +330,9 @@ class _Scan:
     faces = None
 
 
-def _scan(src: VolumeSource, want_faces: bool, planes: int) -> _Scan:
-    """Pass 0: finiteness, min and max, and the faces (for background="edge")."""
+def _scan(src: VolumeSource, want_faces: bool, planes: int, prof=None) -> _Scan:
+    """Pass 0: finiteness, min and max, the faces (for background="edge") and the aliasing
+    predictor's axis profiles (``prof``, an :class:`fvr_numba.aliasing.AxisProfiles`)."""
     sc = _Scan()
     faces = []
     nz = src.shape[0]
@@ -328,6 +342,8 @@ def _scan(src: VolumeSource, want_faces: bool, planes: int) -> _Scan:
         res = np.empty((z1 - z0, 3))
         with parallel_section():
             K._scan_slab(a, res)
+        if prof is not None:
+            prof.add(a, z0)
         if src.is_float and (res[:, 2] != 1.0).any():
             bad = "NaN" if (res[:, 2] == 0.0).any() else "Inf"
             raise ValueError(f"volume contains {bad} values; replace them before preparing")
@@ -414,7 +430,12 @@ def prepare(
         A numpy array, an ``np.memmap`` / ``.npy`` opened with ``mmap_mode="r"``, a zarr or dask
         array, or anything with ``.shape``, ``.dtype`` and slicing: it is read slab by slab.
     quality : "fast" | "balanced" | "high"
-        The (zero padding, filter width) pair, see :data:`fvr_numba.filters.PRESETS`.
+        The (zero padding, filter width) pair, see :data:`fvr_numba.filters.PRESETS`.  The
+        filter's aliasing error is predicted from the volume's per-axis energy profiles before
+        the filter is fixed (:mod:`fvr_numba.aliasing`); where it would come within 1 dB (``aliasing.MARGIN_DB``) of the
+        preset's bound (content at the box's corners), ``fast`` takes the stronger filter of
+        :data:`fvr_numba.filters.UPGRADE` (the same padded grid and memory).  The prediction and
+        the filter used are in ``spec.info["filter_choice"]``.
     shading : bool
         Also prepare the |grad f| spectrum needed by ``lights=`` (doubles the memory).
     dtype : "auto" | "float16" | "float32"
@@ -527,13 +548,30 @@ def _prepare(
     # ---------------------------------------------------------------- pass 0: range and background
     nz, ny, nx = plan.shape
     need_scan = src.is_float or bg == "edge"
+    # the aliasing predictor's profiles: in pass 0 where a stronger filter may be chosen (it must
+    # be fixed before pass 1's premultiplier) or where pass 0 runs anyway, else in pass 1
+    up = filters.upgrade_filter(quality)
+    prof = None
+    if need_scan or up is not None:
+        prof = aliasing.AxisProfiles(plan.shape, None if bg == "edge" else (0.0 if bg is None else bg))
+        sc = _scan(src, bg == "edge", plan.sz1, prof)
     if need_scan:
-        sc = _scan(src, bg == "edge", plan.sz1)
         lo, hi = sc.lo, sc.hi
         offset = float(np.median(sc.faces)) if bg == "edge" else (0.0 if bg is None else bg)
     else:
         lo, hi = _dtype_range(src.dtype)
         offset = 0.0 if bg is None else bg
+    bound = filters.BOUND_DB.get(quality, -40.0)
+    alias_db = None
+    if prof is not None:
+        alias_db = aliasing.predict_db(prof.energies(offset), plan.shape, plan.padded, flt)
+        if up is not None and alias_db > bound - aliasing.MARGIN_DB:
+            plan = _Plan(
+                src.shape, quality, shading, plan.storage, adaptive, plan.slab_bytes, out_path, src.dtype.itemsize, up
+            )
+            _check_room(plan, out_path)
+    filter_choice = {"predicted_db": None, "bound_db": bound, "preset_filter": flt.name}
+    flt = plan.flt
     M = max(hi - offset, offset - lo, 0.0)  # max |f - b| (a bound for integer input)
     if M * min(sp) > _FLT_MAX:
         # a ray through the largest voxel along its shortest side already integrates beyond float32
@@ -566,6 +604,7 @@ def _prepare(
     Nz, Ny, Nx = plan.padded
     r = plan.radius
     need_g = shading or adaptive
+    prof = aliasing.AxisProfiles(plan.shape, off_n) if alias_db is None else None  # else pass 1 adds
     pz = filters.premultiplier(nz, Nz, flt)
     py = filters.premultiplier(ny, Ny, flt)
     px = filters.premultiplier(nx, Nx, flt)
@@ -597,6 +636,8 @@ def _prepare(
             l0 = z0 - r0
             m = z1 - z0
             gm = pool.get("gm", (m, ny, nx), np.float32) if need_g else x[:0]
+            if prof is not None:  # the predictor's profiles of (f - b) norm (x - off_n)
+                prof.add(x, z0, l0, m)
             with parallel_section():
                 if need_g:
                     K._grad_slab(x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), gnorm, gm)
@@ -615,6 +656,13 @@ def _prepare(
             del x, gm
             report(0.3 * z1 / nz, "transform")
         t_pass = {"pass0_1": time.perf_counter() - t_start}
+        if prof is not None:
+            alias_db = aliasing.predict_db(prof.energies(off_n), plan.shape, plan.padded, flt)
+        filter_choice.update(
+            predicted_db=round(alias_db, 2) if math.isfinite(alias_db) else None,
+            filter=flt.name,
+            upgraded=flt != filters.make_filter(quality),
+        )
         pool.bufs.clear()  # (each pass's buffers go: retained, they added ~0.7 GB at 600 x 512 x 512)
         specs[0].energy = float(sums[:, 0].sum())
         if shading:
@@ -728,7 +776,6 @@ def _prepare(
             if s.energy > 0 and s.h2 > 0:
                 preds.append(_F16_C * 2.0**-11 * math.sqrt(s.h2 / N3) * rms_h / math.sqrt(s.energy))
         pred_db = 20.0 * math.log10(max(preds)) if preds else -math.inf
-        bound = filters.BOUND_DB.get(quality, -40.0)
         storage = dtype
         if dtype == "auto":
             storage = "float16" if pred_db <= bound - _F16_MARGIN_DB else "float32"
@@ -822,6 +869,7 @@ def _prepare(
             "bound_db": bound,
             "float16_predicted_db": round(pred_db, 2) if preds else None,
         }
+        info["filter_choice"] = filter_choice
         if k_exp:
             info["exponent"] = int(k_exp)
         t_pass["pass4"] = time.perf_counter() - t_start - sum(t_pass.values())

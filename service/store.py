@@ -121,6 +121,10 @@ class Record:
     shading_error: str | None = None  # why the gradient part is missing (the plain views still render)
     shading_seconds: float | None = None
     estimate: dict | None = None  # the model's prediction (memory.Need.public)
+    # what prepare chose for this volume (from the spectrum's info): "storage" (float16 / float32
+    # and the predicted float16 error) and "filter_choice" (the filter, its predicted aliasing
+    # error, the bound, "upgraded" where the preset's own filter would break it)
+    prepared: dict | None = None
     # not serialised
     _t0: float = 0.0
     _estimate: float = 1.0
@@ -350,6 +354,13 @@ def _prepare_record(rec, volume, *, shading: bool, out, progress):
         units=rec.units,
         bone=rec.bone,
     )
+
+
+def prepared_choices(spec) -> dict:
+    """The choices ``prepare`` made for a volume, for its record: ``storage`` and
+    ``filter_choice`` of ``spec.info`` (None where a spectrum from before them lacks one)."""
+    info = spec.info or {}
+    return {"storage": deepcopy(info.get("storage")), "filter_choice": deepcopy(info.get("filter_choice"))}
 
 
 def _check_identity(spec, rec) -> None:
@@ -825,6 +836,7 @@ class Store:
 
             def ready(spec):
                 rec.nbytes = int(spec.nbytes)
+                rec.prepared = prepared_choices(spec)
                 rec.prepare_seconds = round(dt, 3)
                 rec.parts = {"plain": True, "shading": shading}
                 if rec.shading:
@@ -875,6 +887,7 @@ class Store:
 
             def swapped(spec):
                 rec.nbytes = int(spec.nbytes)
+                rec.prepared = prepared_choices(spec)
                 rec.parts = {"plain": True, "shading": True}
                 rec.shading_progress, rec.shading_seconds, rec.shading_error = 1.0, round(dt, 3), None
 

@@ -29,7 +29,7 @@ def test_smooth_phantom_oblique(quality, shape):
     assert _worst(vol, spec, OBLIQUE) <= BOUND[quality]
 
 
-@pytest.mark.parametrize("quality", ["balanced", "high"])
+@pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
 def test_corner_content(quality):
     vol = phantoms.corner_content((26, 24, 28))
     spec = fvr.prepare(vol, quality=quality)

@@ -185,12 +185,29 @@ def test_upload_every_format_and_view(client, tmp_path):
     for fmt, vid in ids.items():
         rec = _wait_ready(client, vid)
         assert rec["format"] == fmt and rec["dtype"] == "int16"
+        # what prepare chose is in the record (the storage and the filter, with their predictions)
+        fc, st = rec["prepared"]["filter_choice"], rec["prepared"]["storage"]
+        assert fc["bound_db"] == st["bound_db"] == -25.0 and isinstance(fc["upgraded"], bool), fmt
+        assert fc["filter"].startswith("kaiser-bessel") and st["stored"] in ("float16", "float32"), fmt
         images[fmt] = _png(client.get(f"/api/volumes/{vid}/view.png", params={"azimuth": 30, "elevation": 10}))
     ref = images["npy"]
     for fmt, img in images.items():  # the same voxels give the same picture whatever the container
         assert img.shape == ref.shape and np.abs(img.astype(int) - ref.astype(int)).max() <= 1, fmt
     listed = {r["id"] for r in client.get("/api/volumes").json()}
     assert set(ids.values()) <= listed
+
+
+def test_record_shows_the_filter_upgrade(client):
+    """Corner content makes fast take its stronger filter; the volume's record says so."""
+    from fvr_numba.testing import phantoms
+
+    vol = phantoms.corner_content((26, 24, 28), seed=1).astype(np.float32)
+    rec = _wait_ready(client, _upload(client, "c.npy", _npy_bytes(vol), quality="fast").json()["id"])
+    fc = rec["prepared"]["filter_choice"]
+    assert fc["upgraded"] is True and fc["predicted_db"] > fc["bound_db"] == -25.0
+    assert fc["filter"] == fvr.prepare(vol, quality="fast").filter.name
+    got = client.get(f"/api/volumes/{rec['id']}").json()
+    assert got["prepared"] == rec["prepared"]
 
 
 def test_upload_slice_stacks(client, tmp_path):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
+from fvr_numba import aliasing, filters
 from fvr_numba import preparation as P
 from fvr_numba.kernels import prep as K
 from fvr_numba.testing import legacy_prepare as legacy
@@ -34,9 +35,22 @@ def _same(a, b):
     return False
 
 
+def _legacy(got, vol, monkeypatch, **kw):
+    """legacy.prepare with the filter the streaming prepare chose: the preset's own, or the
+    stronger one of filters.UPGRADE (which legacy takes as the preset, patched)."""
+    q = kw.get("quality", "balanced")
+    if not got.info["filter_choice"]["upgraded"]:
+        return legacy.prepare(vol, **kw)
+    with monkeypatch.context() as m:
+        m.setitem(filters.PRESETS, q, (got.filter.sigma, got.filter.width, filters.PRESETS[q][2]))
+        want = legacy.prepare(vol, **kw)
+    assert want.filter == got.filter
+    return want
+
+
 @pytest.mark.parametrize("shape", [(10, 12, 14), (11, 9, 13), (7, 16, 9)])
 @pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
-def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
+def test_tiny_slabs_give_the_in_memory_spectra(shape, quality, monkeypatch):
     """One-plane slabs and one-column bands: bit-identical to today's in-memory prepare for every
     preset, shading on and off, float16 / float32 storage, background edge / number / None."""
     for shading, dtype, bg in [
@@ -47,8 +61,8 @@ def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
     ]:
         vol = phantoms.ct_box(shape) if bg == "edge" else phantoms.corner_content(shape) * 100
         vol = vol.astype(np.float32)  # float64 input with b != 0 is now subtracted before float32
-        want = legacy.prepare(vol, quality=quality, shading=shading, dtype=dtype, background=bg)
         got = fvr.prepare(vol, quality=quality, shading=shading, dtype=dtype, background=bg, _slab_bytes=1)
+        want = _legacy(got, vol, monkeypatch, quality=quality, shading=shading, dtype=dtype, background=bg)
         assert got.padded == want.padded and got.background == want.background
         assert _same(want, got), (shape, quality, shading, dtype, bg)
         assert got.info["threshold"] == pytest.approx(want.info["threshold"], rel=1e-12)
@@ -56,12 +70,12 @@ def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
 
 
 @pytest.mark.parametrize("adaptive_db", [None, -15.0])
-def test_adaptive_options_and_real_ct(adaptive_db):
+def test_adaptive_options_and_real_ct(adaptive_db, monkeypatch):
     vol = phantoms.headsq()
     if vol is None:
         vol = phantoms.ct_box((40, 36, 32))
-    want = legacy.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True)
     got = fvr.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True, _slab_bytes=200_000)
+    want = _legacy(got, vol, monkeypatch, quality="fast", adaptive_db=adaptive_db, shading=True)
     assert _same(want, got)
     assert got.info["marked_fraction"] == pytest.approx(want.info["marked_fraction"], abs=1e-9)
 
@@ -333,25 +347,29 @@ def _worst(vol, spec):
     return max(out)
 
 
+CASES = {
+    "corner blobs": lambda: phantoms.corner_content((40, 36, 44), seed=7),
+    "corner blobs30": lambda: phantoms.corner_content((30, 30, 30), seed=3, s=1.5),
+    "corner cube": lambda: phantoms.corner_cube((24, 24, 24)),
+    "smooth": lambda: phantoms.smooth_blobs((28, 24, 30), seed=4),
+    "ct box": lambda: phantoms.ct_box((30, 28, 26)),
+}
+
+
 @pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
 @pytest.mark.parametrize("case", ["corner blobs", "corner cube", "smooth"])
 def test_auto_storage_keeps_each_presets_bound(quality, case):
     """Content at the box's corners makes float16 rounding the dominant error (the premultiplier
     1/h is largest there): the default dtype="auto" predicts it and stores float32 where float16
-    would break the preset's bound; the prediction is recorded and an explicit dtype honoured."""
-    vol = {
-        "corner blobs": lambda: phantoms.corner_content((40, 36, 44), seed=7),
-        "corner cube": lambda: phantoms.corner_cube((24, 24, 24)),
-        "smooth": lambda: phantoms.smooth_blobs((28, 24, 30), seed=4),
-    }[case]()
+    would break the preset's bound; the prediction is recorded and an explicit dtype honoured.
+    The filter's own (aliasing) error there is predicted too, and fast upgrades its filter
+    (filters.UPGRADE), so every preset keeps its bound on every case."""
+    vol = CASES[case]()
     spec = fvr.prepare(vol, quality=quality)
     st = spec.info["storage"]
     assert st["requested"] == "auto" and st["stored"] == spec.storage and st["bound_db"] == BOUND[quality]
     assert (spec.storage == "float16") == (st["float16_predicted_db"] <= BOUND[quality] - 3.0)
-    if quality != "fast" or case == "smooth":
-        # (fast's own filter error is -23 dB on the corner blobs, storage aside: float32 gives
-        # the same; only padding more would help)
-        assert _worst(vol, spec) <= BOUND[quality]
+    assert _worst(vol, spec) <= BOUND[quality]
     s16 = fvr.prepare(vol, quality=quality, dtype="float16")
     assert s16.storage == "float16" and s16.info["storage"]["requested"] == "float16"
     if case == "smooth":
@@ -360,3 +378,80 @@ def test_auto_storage_keeps_each_presets_bound(quality, case):
     s32 = fvr.prepare(vol, quality=quality, dtype="float32")
     diff = max(db(fvr.render(s16, v), fvr.render(s32, v)) for v in ACC_VIEWS)
     assert diff <= st["float16_predicted_db"] + 1.0
+
+
+@pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
+def test_filter_choice_is_recorded(quality):
+    """Every preset records the predicted aliasing error, its bound and the filter it used;
+    the prediction is the same whether the profiles come from pass 0 (float input, or
+    background="edge") or pass 1 (integer input, balanced and high), for every background."""
+    vol = (phantoms.smooth_blobs((21, 18, 24), seed=5) * 1000 + 200).astype(np.int16)
+    preds = []
+    for v, bg in ((vol, None), (vol.astype(np.float32), None), (vol, "edge"), (vol, 200.0), (vol.astype(float), 200.0)):
+        spec = fvr.prepare(v, quality=quality, background=bg)
+        fc = spec.info["filter_choice"]
+        assert fc["bound_db"] == BOUND[quality] and fc["filter"] == spec.filter.name
+        assert fc["preset_filter"] == filters.make_filter(quality).name
+        assert fc["upgraded"] is False and spec.filter == filters.make_filter(quality)
+        assert isinstance(fc["predicted_db"], float) and fc["predicted_db"] < BOUND[quality]
+        preds.append(fc["predicted_db"])
+    assert preds[0] == pytest.approx(preds[1], abs=0.02)  # b = 0: the same volume
+    assert preds[3] == pytest.approx(preds[4], abs=0.02)  # b = 200 given, int16 and float64
+    assert fvr.prepare(np.zeros((6, 7, 8)), quality=quality).info["filter_choice"]["predicted_db"] is None
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [(40, 36, 44), (31, 30, 29), (17, 26, 21), (24, 24, 24)],
+)
+def test_fast_upgrades_its_filter_on_corner_content(shape, tmp_path):
+    """Content at the corners breaks fast's bound with its own filter (-23 dB): prepare predicts
+    it and takes the stronger filter of filters.UPGRADE (the same padded grid, a wider halo and
+    row stride); the spectrum renders within the bound, also after save / load, and its size is
+    what estimate() said.  Smooth content keeps the preset's filter."""
+    vol = phantoms.corner_content(shape, seed=sum(shape))
+    spec = fvr.prepare(vol, quality="fast")
+    fc = spec.info["filter_choice"]
+    assert fc["upgraded"] is True and fc["predicted_db"] > BOUND["fast"] - aliasing.MARGIN_DB
+    sigma, width = filters.UPGRADE["fast"]
+    assert (spec.filter.sigma, spec.filter.width) == (sigma, width) and fc["filter"] == spec.filter.name
+    assert spec.padded == P.padded_shape(shape, "fast")
+    assert spec.halo == width - 1 and spec.row_stride == spec.padded[2] + width - 1
+    assert spec.nbytes == P.estimate(shape, quality="fast")["spectrum_bytes"]
+    assert _worst(vol, spec) <= BOUND["fast"]
+    back = fvr.Spectrum.load(spec.save(tmp_path / "c.fvr"))
+    assert back.filter == spec.filter and back.info["filter_choice"] == fc
+    for v in ACC_VIEWS[:2]:
+        assert np.array_equal(fvr.render(back, v), fvr.render(spec, v))
+    smooth = fvr.prepare(phantoms.smooth_blobs(shape, seed=4), quality="fast")
+    assert smooth.info["filter_choice"]["upgraded"] is False and smooth.filter == filters.make_filter("fast")
+    assert smooth.nbytes <= P.estimate(shape, quality="fast")["spectrum_bytes"]
+
+
+def test_upgraded_filter_matches_legacy_with_that_filter(monkeypatch):
+    """Where the upgrade triggers, the streaming prepare (one-plane slabs, shading, edge
+    background) is bit-identical to the in-memory one run with the upgraded filter."""
+    vol = (phantoms.corner_content((24, 24, 24), seed=2) * 100).astype(np.float32)
+    for shading, dtype, bg in [(False, "float16", None), (True, "float32", "edge"), (False, "float32", 0.0)]:
+        got = fvr.prepare(vol, quality="fast", shading=shading, dtype=dtype, background=bg, _slab_bytes=1)
+        assert got.info["filter_choice"]["upgraded"]
+        want = _legacy(got, vol, monkeypatch, quality="fast", shading=shading, dtype=dtype, background=bg)
+        assert _same(want, got)
+
+
+def test_upgrade_can_be_turned_off(monkeypatch):
+    """Without an entry in filters.UPGRADE the preset's own filter is kept (and the prediction
+    still recorded); a patched preset equal to its upgrade is no upgrade."""
+    vol = phantoms.corner_content((26, 24, 28), seed=1)
+    monkeypatch.delitem(filters.UPGRADE, "fast")
+    spec = fvr.prepare(vol, quality="fast")
+    assert spec.info["filter_choice"]["upgraded"] is False and spec.info["filter_choice"]["predicted_db"] > -25
+    monkeypatch.setitem(filters.UPGRADE, "fast", (1.25, 4))
+    monkeypatch.setitem(filters.PRESETS, "fast", (1.25, 4, 0.0))
+    assert filters.upgrade_filter("fast") is None
+    assert fvr.prepare(vol, quality="fast").info["filter_choice"]["upgraded"] is False
+
+
+def test_upgrade_keeps_the_padded_grid():
+    for q, (sigma, width) in filters.UPGRADE.items():
+        assert sigma == filters.PRESETS[q][0] and width > filters.PRESETS[q][1]

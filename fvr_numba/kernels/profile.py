@@ -1,0 +1,47 @@
+"""Kernel of the aliasing predictor (:mod:`fvr_numba.aliasing`): per-index sums along each axis.
+
+Private ``@njit`` (options from :mod:`fvr_numba._jit`); called through
+:meth:`fvr_numba.aliasing.AxisProfiles.add`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._jit import PJIT, njit, prange
+
+
+@njit(**PJIT)
+def _axis_sums(a, l0, z0, shift, sz, sy, sx):
+    """Add the sums of v and v^2 (v = float64(a) - shift) of planes l0 .. l0 + m of ``a`` (global
+    planes z0 ..; m = what fits both) per index along each axis: sz[z, :], sy[y, :], sx[x, :]
+    (float64, columns sum v and sum v^2).  Parallel over planes, the y and x sums reduced after."""
+    ny, nx = a.shape[1], a.shape[2]
+    m = min(a.shape[0] - l0, sz.shape[0] - z0)
+    py = np.zeros((m, ny, 2))
+    px = np.zeros((m, nx, 2))
+    for q in prange(m):
+        t1 = 0.0
+        t2 = 0.0
+        for j in range(ny):
+            s1 = 0.0
+            s2 = 0.0
+            for i in range(nx):
+                v = np.float64(a[l0 + q, j, i]) - shift
+                s1 += v
+                s2 += v * v
+                px[q, i, 0] += v
+                px[q, i, 1] += v * v
+            py[q, j, 0] = s1
+            py[q, j, 1] = s2
+            t1 += s1
+            t2 += s2
+        sz[z0 + q, 0] += t1
+        sz[z0 + q, 1] += t2
+    for q in range(m):
+        for j in range(ny):
+            sy[j, 0] += py[q, j, 0]
+            sy[j, 1] += py[q, j, 1]
+        for i in range(nx):
+            sx[i, 0] += px[q, i, 0]
+            sx[i, 1] += px[q, i, 1]
