@@ -14,10 +14,14 @@ weights (:func:`fvr_numba.filters.replica_weights`).  The predicted image error 
     C * sqrt(that / ||f - b||^2),
 
 calibrated on corner, smooth and CT phantoms and the eight real volumes of ``../shared/data``
-(bench/RESULTS.md, "Each preset keeps its bound"): C = 1.3 covers every case whose error the
-aliasing dominates; the real volumes measure 0.8-1.3 times the bare expression (their floor is
-other error).  The profiles cost one streamed pass over the input (sum v and sum v^2 per index
-along each axis, so the background b may be fixed after it), merged with ``prepare``'s pass 0.
+(bench/RESULTS.md, "Each preset keeps its bound on every input"; ``python -m
+bench.filter_choice``): with C = 1.3 the prediction is within -0.7 ... +0.9 dB of the measured
+worst-view error wherever the aliasing dominates it (content at the corners), and up to 4.4 dB
+pessimistic on the real volumes (whose error has other parts too).  ``MARGIN_DB`` (1 dB) catches
+the small corner phantoms that measure up to 0.7 dB above their prediction, and keeps every
+real volume at full resolution (the nearest: bonsai, -26.05 dB at fast) from upgrading.  The
+profiles cost one streamed pass over the input (sum v and sum v^2 per index along each axis, so
+the background b may be fixed after it), merged with ``prepare``'s pass 0 where that runs.
 """
 
 from __future__ import annotations

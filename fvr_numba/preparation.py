@@ -9,11 +9,13 @@ serves every size: a small volume is one slab and one band.
 ====  =======================================================  =====================================
 pass  work                                                     holds (beyond the slab buffers)
 ====  =======================================================  =====================================
-0     scan (float input or background="edge" only): finite,    the six faces ("edge")
-      min / max, the faces' median
+0     scan (float input, background="edge", or a preset       the six faces ("edge"), the
+      with a filter upgrade, i.e. fast): finite, min / max,    aliasing profiles (sums per
+      the faces' median, the aliasing profiles -> the filter   index, 2 (nz+ny+nx) float64)
 1     per input z-slab (+1 plane halo): normalise, |grad f|,   T1: the x-rfft of every plane,
       energies and the small filter's weight sums,             nz*ny*(Nx/2+1) complex64 (x2 shading)
-      premultiply, pad x, rfft over x
+      premultiply, pad x, rfft over x (and the aliasing
+      profiles where pass 0 did not take them)
 2     per band of x-frequencies: pad z, FFT z, pad y, FFT y    T2: H for the full grid, float32
       (scipy's rfftn order), Hartley repack; max |H|, max e    (x2 shading); T1 freed
       (pair energy), sum H^2
