@@ -122,7 +122,9 @@ class Record:
     shading_seconds: float | None = None
     estimate: dict | None = None  # the model's prediction (memory.Need.public)
     # what prepare chose for this volume (from the spectrum's info): "storage" (float16 / float32
-    # and the predicted float16 error), "filter" and "marks" (computed, and the bound on them)
+    # and the predicted float16 error), "filter_choice" (the filter, its predicted aliasing
+    # error, the bound, "upgraded" where the preset's own filter would break it), "filter" and
+    # "marks" (computed, and the bound on their number)
     prepared: dict | None = None
     # not serialised
     _t0: float = 0.0
@@ -361,6 +363,7 @@ def prepared_choices(spec) -> dict:
     info = spec.info or {}
     return {
         "storage": deepcopy(info.get("storage")),
+        "filter_choice": deepcopy(info.get("filter_choice")),
         "filter": spec.filter.name,
         "marks": deepcopy(info.get("marks")),
         "marked_fraction": info.get("marked_fraction"),
