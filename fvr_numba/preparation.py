@@ -684,9 +684,10 @@ def _prepare(
         for z0 in range(0, nz, sz1):
             z1 = min(nz, z0 + sz1)
             r0, r1 = (max(0, z0 - 1), min(nz, z1 + 1)) if need_g else (z0, z1)
-            a = src.read(r0, r1)
+            with _tick("p1 read"):
+                a = src.read(r0, r1)
             x = pool.get("x", a.shape, np.float32)
-            with parallel_section():
+            with parallel_section(), _tick("p1 to_f32"):
                 K._to_f32(a, b_sub, norm, x)
             del a
             src.release(r0, r1)
@@ -695,8 +696,9 @@ def _prepare(
             # |grad f| is stored only for the gradient spectrum (adaptive needs only its sums)
             gm = pool.get("gm", (m, ny, nx), np.float32) if shading else np.empty((1, 1, 1), np.float32)
             if prof is not None:  # the predictor's profiles of (f - b) norm (x - off_n)
-                prof.add(x, z0, l0, m)
-            with parallel_section():
+                with _tick("p1 prof"):
+                    prof.add(x, z0, l0, m)
+            with parallel_section(), _tick("p1 stats"):
                 K._slab_stats(
                     x,
                     l0,
@@ -717,7 +719,7 @@ def _prepare(
                 )
             for s, vol, off, ll in ((specs[0], x, off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()):
                 if plan.whole:
-                    with parallel_section():
+                    with parallel_section(), _tick("p1 embed"):
                         K._embed_xyz(vol, ll, m, z0, off, pz, py, px, s.padded)
                     continue
                 buf = pool.get("embed", (m, ny, Nx), np.float32)
@@ -859,7 +861,7 @@ def _prepare(
                 lo_l = hi_l - 160.0
                 step = (hi_l - lo_l) / _NBINS
                 # per chunk of planes (one per thread): energy by level of L2, count by level of L
-                acc = np.zeros((_chunks(Nz), _NBINS))
+                acc = np.zeros((_chunks(Nz), 4, _NBINS))
                 cnt = np.zeros((_chunks(Nz), 1 << 16), np.int64)
                 # e, and so its opening, is even: e(-k) = e(k) exactly, k -> -k maps plane iz to
                 # Nz - iz (planes 0 and Nz/2 onto themselves; Nz is even) and the (2r+1)^3 windows
@@ -876,7 +878,7 @@ def _prepare(
                         K._opening_hist(E, r, tab, lo_l, 1.0 / step, _NBINS, wts, acc, cnt, _chunks(m))
                     del E
                     report(0.6 + 0.2 * (si + z1 / half) / len(specs), "marks")
-                energy = acc.sum(axis=0)
+                energy = acc.sum(axis=(0, 1))
                 cum = np.cumsum(energy)
                 ok = np.nonzero(cum <= budget)[0]
                 s.thr = 0.0 if len(ok) == 0 else 2.0 ** (lo_l + ok[-1] * step)

@@ -443,29 +443,17 @@ def _bin_of(l32, tab, lo, inv_step, nbins):
 
 @njit(**JIT)
 def _level_hist(level, e, wt, tab, lo, inv_step, nbins, acc):
-    """acc[bin(log2 level)] += wt * e over one plane (level <= 0: bin 0).
+    """acc[ix % 4, bin(log2 level)] += wt * e over one plane (level <= 0: bin 0).
 
-    The levels are an opening, so runs of equal values (and bins) are long: the bin is computed
-    once per run, and a run's energies are summed in a register and added to ``acc`` when the
-    bin changes."""
+    Four sub-histograms (by column) so consecutive samples of the same bin do not wait for each
+    other's add (18 ms of 84 at 256^3); the bin is read from ``tab`` (:func:`_bin_table`)."""
     Ny, Nx = level.shape
-    last = np.float32(-1.0)
-    bi = 0
-    run = 0.0
     for iy in range(Ny):
         lrow = level[iy]
         erow = e[iy]
         for ix in range(Nx):
-            l32 = lrow[ix]
-            if l32 != last:
-                last = l32
-                nb = _bin_of(l32, tab, lo, inv_step, nbins)
-                if nb != bi:
-                    acc[bi] += wt * run
-                    run = 0.0
-                    bi = nb
-            run += np.float64(erow[ix])
-    acc[bi] += wt * run
+            b = _bin_of(lrow[ix], tab, lo, inv_step, nbins)
+            acc[ix & 3, b] += wt * np.float64(erow[ix])
 
 
 @njit(**JIT)
@@ -484,8 +472,8 @@ def _cell_count(level, wt, cnt):
 @njit(**PJIT)
 def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
     """Pass 3, fused: L = max over (2r+1)^3 of e, L2 = min over (2r+1)^3 of L (periodic in y, x),
-    and for every output plane o, with chunk ch's rows of ``acc`` and ``cnt`` (weights wts[o]):
-    acc[ch, bin(log2 L2)] += wts[o] e and cnt[ch, cell(L)] += wts[o] (:func:`_cell_count`; pass 4
+    and for every output plane o, with chunk ch's rows of ``acc`` (ch, 4, nbins) and ``cnt``
+    (weights wts[o]): acc[ch, ix % 4, bin(log2 L2)] += wts[o] e and cnt[ch, cell(L)] += wts[o] (:func:`_cell_count`; pass 4
     marks the samples whose L is at most the threshold: cnt bounds their number).
 
     ``E`` holds the planes of the output slab with 2r planes of halo on each side.  Each chunk of

@@ -8,7 +8,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import PJIT, njit, prange
+from .._jit import JIT_SUMS, PJIT, njit, prange
+
+
+@njit(**JIT_SUMS)
+def _row_sums(row, shift, px1, px2):
+    """(sum v, sum v^2) of one row (v = float64(row) - shift), each v and v^2 also added to
+    px1 / px2 (the x profile); any order (a prediction), so it vectorises."""
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(row.shape[0]):
+        v = np.float64(row[i]) - shift
+        s1 += v
+        s2 += v * v
+        px1[i] += v
+        px2[i] += v * v
+    return s1, s2
 
 
 @njit(**PJIT)
@@ -19,19 +34,13 @@ def _axis_sums(a, l0, z0, shift, sz, sy, sx):
     ny, nx = a.shape[1], a.shape[2]
     m = min(a.shape[0] - l0, sz.shape[0] - z0)
     py = np.zeros((m, ny, 2))
-    px = np.zeros((m, nx, 2))
+    px1 = np.zeros((m, nx))
+    px2 = np.zeros((m, nx))
     for q in prange(m):
         t1 = 0.0
         t2 = 0.0
         for j in range(ny):
-            s1 = 0.0
-            s2 = 0.0
-            for i in range(nx):
-                v = np.float64(a[l0 + q, j, i]) - shift
-                s1 += v
-                s2 += v * v
-                px[q, i, 0] += v
-                px[q, i, 1] += v * v
+            s1, s2 = _row_sums(a[l0 + q, j], shift, px1[q], px2[q])
             py[q, j, 0] = s1
             py[q, j, 1] = s2
             t1 += s1
@@ -43,5 +52,5 @@ def _axis_sums(a, l0, z0, shift, sz, sy, sx):
             sy[j, 0] += py[q, j, 0]
             sy[j, 1] += py[q, j, 1]
         for i in range(nx):
-            sx[i, 0] += px[q, i, 0]
-            sx[i, 1] += px[q, i, 1]
+            sx[i, 0] += px1[q, i]
+            sx[i, 1] += px2[q, i]
