@@ -862,7 +862,7 @@ def _prepare(
                 step = (hi_l - lo_l) / _NBINS
                 # per chunk of planes (one per thread): energy by level of L2, count by level of L
                 acc = np.zeros((_chunks(Nz), 4, _NBINS))
-                cnt = np.zeros((_chunks(Nz), 1 << 16), np.int64)
+                cnt = np.zeros((_chunks(Nz), K._N_CELLS), np.int64)
                 # e, and so its opening, is even: e(-k) = e(k) exactly, k -> -k maps plane iz to
                 # Nz - iz (planes 0 and Nz/2 onto themselves; Nz is even) and the (2r+1)^3 windows
                 # onto windows.  Planes 0 .. Nz/2 are filtered, planes 1 .. Nz/2 - 1 count twice.
@@ -1044,10 +1044,7 @@ def _prepare(
 
 _NOMARKS = np.zeros((1, 1, 1), np.uint8)
 #: The lowest value of each float32 cell of kernels.prep._cell_count (inf for inf / NaN cells).
-_CELL_BITS = np.arange(1 << 16, dtype=np.uint32) << np.uint32(15)
-_CELL_LOWEST = np.full(1 << 16, np.inf)
-_CELL_FINITE = (_CELL_BITS >> np.uint32(23)) & np.uint32(0xFF) != 0xFF
-_CELL_LOWEST[_CELL_FINITE] = _CELL_BITS[_CELL_FINITE].view(np.float32).astype(np.float64)
+_CELL_LOWEST = K._cell_lowest()
 
 
 class _Pool:

@@ -405,6 +405,18 @@ def _xy_plane(src, r, take_max, tmp, ext, out):
 
 
 @njit(**JIT)
+def _ring_reduce(ring, take_max, out):
+    """out = elementwise max (or min) over the planes of ``ring`` (W, Ny, Nx)."""
+    for j in range(ring.shape[1]):
+        out[j] = ring[0, j]
+        for d in range(1, ring.shape[0]):
+            if take_max:
+                _vmax(out[j], ring[d, j])
+            else:
+                _vmin(out[j], ring[d, j])
+
+
+@njit(**JIT)
 def _level_bin(l32, lo, inv_step, nbins):
     lv = np.float64(l32)
     if lv <= 0.0:
@@ -415,27 +427,49 @@ def _level_bin(l32, lo, inv_step, nbins):
     return b if b < nbins else nbins - 1
 
 
+#: Levels are grouped in float32 cells: the top 17 bits (sign, exponent, 8 mantissa bits), 2^16
+#: cells of 1/256 octave; a nonnegative float32's cell is its bits >> _CELL_SHIFT.
+_CELL_SHIFT = 15
+_N_CELLS = 1 << 16
+
+
+def _cell_lowest() -> np.ndarray:
+    """The lowest value of every nonnegative float32 cell (float64; inf for the inf / NaN cells)."""
+    bits = np.arange(_N_CELLS, dtype=np.uint32) << np.uint32(_CELL_SHIFT)
+    out = np.full(_N_CELLS, np.inf)
+    finite = (bits >> np.uint32(23)) & np.uint32(0xFF) != 0xFF
+    out[finite] = bits[finite].view(np.float32).astype(np.float64)
+    return out
+
+
+@njit(**JIT)
+def _cell(l32):
+    """The float32 cell of ``l32`` (_N_CELLS or more for a negative value)."""
+    return _f32_as_u32(l32) >> np.uint32(_CELL_SHIFT)
+
+
 @njit(**JIT)
 def _bin_table(lo, inv_step, nbins):
     """The bin of :func:`_level_bin` for every float32 whose top 17 bits (sign, exponent and 8
     mantissa bits) are c, or -1 where those values straddle a bin edge.  The bin is monotone in
     the value, so a cell whose lowest and highest values share a bin maps all of its values there:
     a lookup gives the same bin as log2 for ~90 % of the samples, the rest compute it."""
-    tab = np.empty(1 << 16, np.int16)
-    for c in range(1 << 16):
+    tab = np.empty(_N_CELLS, np.int16)
+    last = (1 << _CELL_SHIFT) - 1  # the low bits within a cell
+    for c in range(_N_CELLS):
         if (c >> 8) == 0xFF:  # inf / NaN: never a level
             tab[c] = -1
             continue
-        b0 = _level_bin(_u32_as_f32(np.uint32(c << 15)), lo, inv_step, nbins)
-        b1 = _level_bin(_u32_as_f32(np.uint32((c << 15) | 0x7FFF)), lo, inv_step, nbins)
+        b0 = _level_bin(_u32_as_f32(np.uint32(c << _CELL_SHIFT)), lo, inv_step, nbins)
+        b1 = _level_bin(_u32_as_f32(np.uint32((c << _CELL_SHIFT) | last)), lo, inv_step, nbins)
         tab[c] = b0 if b0 == b1 else -1
     return tab
 
 
 @njit(**JIT)
 def _bin_of(l32, tab, lo, inv_step, nbins):
-    c = _f32_as_u32(l32) >> np.uint32(15)
-    if c >= np.uint32(1 << 16):  # negative (never: energies are >= 0): bin 0, as _level_bin
+    c = _cell(l32)
+    if c >= np.uint32(_N_CELLS):  # negative (never: energies are >= 0): bin 0, as _level_bin
         return 0
     b = np.int64(tab[c])
     return b if b >= 0 else _level_bin(l32, lo, inv_step, nbins)
@@ -458,14 +492,13 @@ def _level_hist(level, e, wt, tab, lo, inv_step, nbins, acc):
 
 @njit(**JIT)
 def _cell_count(level, wt, cnt):
-    """cnt[c] += wt for every value of the plane, c its float32 cell (top 17 bits: the sign, the
-    exponent and 8 mantissa bits; 2^16 cells, 1/256 octave wide)."""
+    """cnt[c] += wt for every value of the plane, c its float32 cell (:func:`_cell`)."""
     Ny, Nx = level.shape
     for iy in range(Ny):
         lrow = level[iy]
         for ix in range(Nx):
-            c = _f32_as_u32(lrow[ix]) >> np.uint32(15)
-            if c < np.uint32(1 << 16):
+            c = _cell(lrow[ix])
+            if c < np.uint32(_N_CELLS):
                 cnt[c] += wt
 
 
@@ -473,8 +506,9 @@ def _cell_count(level, wt, cnt):
 def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
     """Pass 3, fused: L = max over (2r+1)^3 of e, L2 = min over (2r+1)^3 of L (periodic in y, x),
     and for every output plane o, with chunk ch's rows of ``acc`` (ch, 4, nbins) and ``cnt``
-    (weights wts[o]): acc[ch, ix % 4, bin(log2 L2)] += wts[o] e and cnt[ch, cell(L)] += wts[o] (:func:`_cell_count`; pass 4
-    marks the samples whose L is at most the threshold: cnt bounds their number).
+    (weights wts[o]): acc[ch, ix % 4, bin(log2 L2)] += wts[o] e and cnt[ch, cell(L)] += wts[o]
+    (:func:`_cell_count`; pass 4 marks the samples whose L is at most the threshold: cnt bounds
+    their number).
 
     ``E`` holds the planes of the output slab with 2r planes of halo on each side.  Each chunk of
     output planes keeps two rings of 2r+1 filtered planes, so L and L2 are never stored.  ``tab``
@@ -498,19 +532,13 @@ def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
         for l in range(o0, o1 + 2 * r):
             # L[l] (plane z0 - r + l) = max of xy-max(E[l .. l + 2r])
             _xy_plane(E[l + 2 * r], r, True, tmp, ext, ringA[(l + 2 * r) % W])
-            for j in range(Ny):
-                Lp[j] = ringA[0, j]
-                for d in range(1, W):
-                    _vmax(Lp[j], ringA[d, j])
+            _ring_reduce(ringA, True, Lp)
             if l >= o0 + r and l < o1 + r:  # L of output plane l - r
                 _cell_count(Lp, wts[l - r], cnt[ch])
             _xy_plane(Lp, r, False, tmp, ext, ringB[l % W])
             if l >= o0 + 2 * r:
                 o = l - 2 * r  # L2[o] = min of xy-min(L[o .. o + 2r]); its e is E[o + 2r]
-                for j in range(Ny):
-                    Lp[j] = ringB[0, j]
-                    for d in range(1, W):
-                        _vmin(Lp[j], ringB[d, j])
+                _ring_reduce(ringB, False, Lp)
                 _level_hist(Lp, E[o + 2 * r], np.float64(wts[o]), tab, lo, inv_step, nbins, acc[ch])
 
 
@@ -541,16 +569,10 @@ def _dilate_marks(E, r, thr, E2, thr2, use2, out, nchunks):
         c = 0
         for o in range(o0, o1):
             _xy_plane(E[o + 2 * r], r, True, tmp, ext, ringA[(o + 2 * r) % W])
-            for j in range(Ny):
-                Lp[j] = ringA[0, j]
-                for d in range(1, W):
-                    _vmax(Lp[j], ringA[d, j])
+            _ring_reduce(ringA, True, Lp)
             if use2:
                 _xy_plane(E2[o + 2 * r], r, True, tmp, ext, ringC[(o + 2 * r) % W])
-                for j in range(Ny):
-                    Lq[j] = ringC[0, j]
-                    for d in range(1, W):
-                        _vmax(Lq[j], ringC[d, j])
+                _ring_reduce(ringC, True, Lq)
             for j in range(Ny):
                 for i in range(Nx):
                     k = np.uint8(1) if np.float64(Lp[j, i]) <= thr else np.uint8(0)
