@@ -73,6 +73,12 @@ def direction_names(vec, names=PATIENT_LETTERS, threshold: float = THRESHOLD) ->
     return "".join(out)
 
 
+def _rows_columns(view, names, threshold):
+    """The names of a view's row (U) and column (W) directions."""
+    R = _matrix(view)
+    return direction_names(R[:, 0], names, threshold), direction_names(R[:, 1], names, threshold)
+
+
 def patient_orientation(view, threshold: float = THRESHOLD) -> tuple[str, str]:
     """The row and column directions of a view of a volume in LPS, as DICOM's Patient
     Orientation (0020,0020) writes them.
@@ -89,8 +95,7 @@ def patient_orientation(view, threshold: float = THRESHOLD) -> tuple[str, str]:
     rows, columns : str
         E.g. ``("L", "P")`` for ``View(0, 0, 0)``, ``("LF", "PH")`` for ``View(30, 20, 0)``.
     """
-    R = _matrix(view)
-    return direction_names(R[:, 0], PATIENT_LETTERS, threshold), direction_names(R[:, 1], PATIENT_LETTERS, threshold)
+    return _rows_columns(view, PATIENT_LETTERS, threshold)
 
 
 def axes_orientation(view, threshold: float = THRESHOLD) -> tuple[str, str]:
@@ -109,8 +114,7 @@ def axes_orientation(view, threshold: float = THRESHOLD) -> tuple[str, str]:
     rows, columns : str
         E.g. ``("+x", "+y")`` for ``View(0, 0, 0)``, ``("+x-z", "+y")`` for ``View(30, 0, 0)``.
     """
-    R = _matrix(view)
-    return direction_names(R[:, 0], AXIS_NAMES, threshold), direction_names(R[:, 1], AXIS_NAMES, threshold)
+    return _rows_columns(view, AXIS_NAMES, threshold)
 
 
 def orientation(view, anatomical: bool = True, threshold: float = THRESHOLD) -> tuple[str, str]:
