@@ -129,7 +129,9 @@ def test_adaptive_eq16_bound_holds_on_images(tol):
     """Eq. 16 bounds the error of the adaptive scheme against the large filter alone."""
     vol = phantoms.headsq()
     if vol is None:
-        vol = phantoms.ct_box((40, 36, 32))
+        # headsq's air is ~0; with -1000 air at every face `fast` takes its stronger filter (the
+        # aliasing prediction), another adaptive regime than the 3^3 one this test is about
+        vol = phantoms.ct_box((40, 36, 32)) + 1000.0
     spec = fvr.prepare(vol, quality="fast", adaptive_db=tol)
     fracs = []
     for v in OBLIQUE[:2]:
