@@ -165,7 +165,7 @@ for size_name, size, p in (("800^2 fit", (800, 800), fit), ("1 px per voxel", d,
     for name, kw in (("plain", {{}}), ("preview", dict(preview=True)),
                      ("3 lights + depth cue", dict(lights=LIGHTS, ambient=0.15, depth_cue=0.5))):
         t = time.perf_counter()
-        img, st = fvr.render(spec, view, size, pixel_size=p, stats=True, **kw)
+        img, st = fvr.Renderer(spec, size, pixel_size=p, **kw).render_with_stats(view)
         first = time.perf_counter() - t
         ts = []
         for _ in range({reps}):

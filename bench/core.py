@@ -135,7 +135,7 @@ def main(argv=None):
     sfft.irfft2(X, s=size, workers=1)
     # the inverse FFT on the renderer's own grid (it covers the projected extent plus a margin,
     # so it can exceed 512 x 512): render minus this is the slice extraction and the rest
-    _, st0 = fvr.render(spec, views[0], size, stats=True)
+    _, st0 = fvr.Renderer(spec, size).render_with_stats(views[0])
     own_grid = tuple(st0["fft_shape"])
     X2 = (rng.standard_normal((own_grid[0], own_grid[1] // 2 + 1)) + 0j).astype(np.complex64)
     t_render, t_fft, t_prev, t_fft2 = [], [], [], []
@@ -146,7 +146,7 @@ def main(argv=None):
         a, b, c, d, sts = [], [], [], [], []
         for v in views:
             t = time.perf_counter()
-            _, st = fvr.render(spec, v, size, stats=True)
+            _, st = fvr.Renderer(spec, size).render_with_stats(v)
             a.append(time.perf_counter() - t)
             t = time.perf_counter()
             sfft.irfft2(X, s=size, workers=1)
@@ -215,14 +215,14 @@ def main(argv=None):
         "err_db": [],
     }
     for v, ref in zip(views[:nerr], refs):
-        img, st = fvr.render(spec_f, v, size, stats=True)
+        img, st = fvr.Renderer(spec_f, size).render_with_stats(v)
         full = fvr.render(spec_f, v, size, adaptive=False)
         ad["err_db"].append(db(img, ref))
         ad["cost_db"].append(db(img, ref) - db(full, ref))
         ad["large_fraction"].append(st["large_fraction"])
     # the fraction over all the timed views (the error views' are already in hand)
     ad["large_fraction_all_views"] = ad["large_fraction"] + [
-        fvr.render(spec_f, v, size, stats=True)[1]["large_fraction"] for v in views[nerr:]
+        fvr.Renderer(spec_f, size).render_with_stats(v)[1]["large_fraction"] for v in views[nerr:]
     ]
     res["adaptive_fast"] = ad
     del spec_f

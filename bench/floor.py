@@ -60,7 +60,7 @@ def _preset(name, sigma, width):
 def _plans(spec, views, size):
     out = []
     for v in views:
-        plan = rendering._plan(spec, v.matrix, size, 1.0, (0.0, 0.0), 0.0, "linear", None, None)
+        plan = fvr.Renderer(spec, size, pixel_size=1.0).plan(v)
         small = dataclasses.replace(plan, gu=plan.gu * SHRINK, gw=plan.gw * SHRINK)
         out.append((plan, small))
     return out
@@ -92,8 +92,8 @@ def main(argv=None):
         fvr.render(spec, v, size)
         for sp in narrow.values():
             fvr.render(sp, v, size)
-        _, st = rendering._execute(spec, plan, size, True)
-        _, st_small = rendering._execute(spec, small, size, True)
+        _, st = rendering._execute(spec, plan, True, None, 1.0, (0.0, 0.0))
+        _, st_small = rendering._execute(spec, small, True, None, 1.0, (0.0, 0.0))
         counts.append(
             (st["large_samples"] + st["small_samples"], st_small["large_samples"] + st_small["small_samples"])
         )
@@ -110,12 +110,12 @@ def main(argv=None):
             fns = {
                 "fft512": lambda: sfft.irfft2(X, s=size, workers=1),
                 "render": lambda: fvr.render(spec, v, size),
-                "execute": lambda: rendering._execute(spec, plan, size, True),
-                "in_cache": lambda: rendering._execute(spec, small, size, True),
+                "execute": lambda: rendering._execute(spec, plan, True, None, 1.0, (0.0, 0.0)),
+                "in_cache": lambda: rendering._execute(spec, small, True, None, 1.0, (0.0, 0.0)),
                 "own_fft": lambda: sfft.irfft2(Xo[i], s=grids[i], axes=(0, 1), workers=rendering._WORKERS),
             }
             fns.update({f"w{w}": (lambda sp=sp: fvr.render(sp, v, size)) for w, sp in narrow.items()})
-            fns["w3_in_cache"] = lambda: rendering._execute(narrow[3], small, size, True)
+            fns["w3_in_cache"] = lambda: rendering._execute(narrow[3], small, True, None, 1.0, (0.0, 0.0))
             k0 = (i + len(ts["render"])) % len(arms)  # rotate the order from view to view
             for k in arms[k0:] + arms[:k0]:
                 t0 = time.perf_counter()

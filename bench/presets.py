@@ -44,7 +44,7 @@ def main(argv=None):
                 fvr.render(spec, views[0], size)
                 errs, fr = [], []
                 for v, r in zip(views, refs):
-                    img, st = fvr.render(spec, v, size, stats=True)
+                    img, st = fvr.Renderer(spec, size).render_with_stats(v)
                     errs.append(db(img, r))
                     fr.append(st["large_fraction"])
                 ms = common.median_ms(lambda: [fvr.render(spec, v, size) for v in views], 5) / len(views)

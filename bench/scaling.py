@@ -247,7 +247,7 @@ def main(argv=None):
                     for key, (size, p) in cases.items():
                         for _ in range(3):
                             t = time.perf_counter()
-                            _, st = fvr.render(spec, v, size, pixel_size=p, stats=True)
+                            _, st = fvr.Renderer(spec, size, pixel_size=p).render_with_stats(v)
                             f_[key].append(time.perf_counter() - t)
                         sh_[key] = st["fft_shape"]
                         if spatial_ok[key]:

@@ -148,13 +148,13 @@ def main(argv=None):
             for q in preset:
                 for _ in range(3):
                     t = time.perf_counter()
-                    ia, sa = fvr.render(specs[q, tol[q]], v, big, stats=True, **CUES)
+                    ia, sa = fvr.Renderer(specs[q, tol[q]], big, **CUES).render_with_stats(v)
                     T_[f"{q}_a_big"].append(time.perf_counter() - t)
                     t = time.perf_counter()
                     fvr.render(specs[q, tol[q]], v, own, **CUES)
                     T_[f"{q}_a_own"].append(time.perf_counter() - t)
                     t = time.perf_counter()
-                    ina, sna = fvr.render(specs[preset[q], None], v, big, stats=True, **CUES)
+                    ina, sna = fvr.Renderer(specs[preset[q], None], big, **CUES).render_with_stats(v)
                     T_[f"{q}_na_big"].append(time.perf_counter() - t)
                 out[q] = (sa, sna, db(ia, ina))
             t = time.perf_counter()

@@ -134,7 +134,7 @@ def _render_chunk(task: dict) -> dict:
     then the chunk's completion marker."""
     import zarr
 
-    from .rendering import render_many
+    from .rendering import Renderer
 
     t0 = time.perf_counter()
     hook = task.get("hook")
@@ -144,8 +144,8 @@ def _render_chunk(task: dict) -> dict:
     spec, loaded = cached_spectrum(task["spectrum"], task["identity"])
     t1 = time.perf_counter()
     views = [View._from_checked(r) for r in task["matrices"]]
-    imgs = render_many(
-        spec, views, task["size"], threads=task["threads"], kernel_threads=task["kernel_threads"], **task["options"]
+    imgs = Renderer(spec, task["size"], **task["options"]).many(
+        views, threads=task["threads"], kernel_threads=task["kernel_threads"]
     )
     t2 = time.perf_counter()
     arr = zarr.open_array(store=task["out"], mode="r+")
@@ -303,7 +303,7 @@ def render(
 
     import zarr
 
-    from .rendering import _view_renderer
+    from .rendering import Renderer
 
     t_start = time.perf_counter()
     sp = Path(spectrum_path)
@@ -321,8 +321,7 @@ def render(
     retries = _count("retries", retries, lo=0)
     if progress not in (True, False, None) and not callable(progress):
         raise TypeError(f"progress must be True, False or callable(done, total), got {progress!r}")
-    _, img_shape = _view_renderer(spec, View._from_checked(R[0]), size, dict(view_options))
-    shape = (len(R),) + img_shape
+    shape = (len(R),) + Renderer(spec, size, **view_options).shape  # every option checked here
     out = Path(out)
     fingerprint = hashlib.sha256(
         b"\0".join(
@@ -356,7 +355,7 @@ def render(
             zarr.create_array(
                 store=str(out),
                 shape=shape,
-                chunks=(chunk,) + img_shape,
+                chunks=(chunk,) + shape[1:],
                 dtype="float32",
                 compressors=compressors,
                 fill_value=0.0,

@@ -68,38 +68,20 @@ def _drr_options(args):
     (threshold_hu,scale, or a scale above 200 HU) needs CT numbers."""
     from . import drr
 
-    if args.mu_water is not None and args.kev is not None:
-        raise ValueError("give --mu-water or --kev, not both")
+    names = {"mu_water": "--mu-water", "kev": "--kev", "bone": "--bone"}
     if (args.mu_water is not None or args.kev is not None) and not args.drr:
         raise ValueError("--mu-water and --kev need --drr")
     if args.drr and args.units == "none":
         raise ValueError("--drr needs CT numbers: --units hu (its default)")
     units = "hu" if args.drr or args.units == "hu" else None
-    bone = None
-    if args.bone:
-        if units is None:
-            raise ValueError("--bone maps CT numbers: it needs --drr or --units hu")
-        try:
-            bone = tuple(float(v) for v in args.bone.split(","))
-        except ValueError:
-            bone = ()
-        if len(bone) == 1:
-            bone = bone[0]
-        elif len(bone) != 2:
-            raise ValueError(f"--bone must be threshold_hu,scale (or a scale), got {args.bone!r}")
-        bone = drr.check_bone(bone)
+    if args.bone and units is None:
+        raise ValueError("--bone maps CT numbers: it needs --drr or --units hu")
+    bone = drr.parse_bone(args.bone, names)
     kw = {}
     if args.drr:
         if args.mode != "line" or args.k is not None:
             raise ValueError("--mode and --k are the line-integral display's: --drr shows I/I0 as a radiograph")
-        kw = dict(
-            drr=True,
-            mu_water=drr.mu_water_at(args.kev)
-            if args.kev is not None
-            else drr.DEFAULT_MU_WATER
-            if args.mu_water is None
-            else args.mu_water,
-        )
+        kw = dict(drr=True, mu_water=drr.resolve_mu_water(args.mu_water, args.kev, names))
     return units, bone, kw
 
 

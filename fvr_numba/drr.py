@@ -97,6 +97,73 @@ def check_bone(bone):
     return (thr, scale)
 
 
+def parse_bone(text, names=None):
+    """The text form of ``bone``: "threshold_hu,scale" or "scale" (above
+    :data:`BONE_THRESHOLD_HU`) -> a checked (threshold, scale) pair, or None for None / blank.
+
+    Parameters
+    ----------
+    text : str or None
+        What the user typed (an HTTP field, a command-line option).
+    names : mapping, optional
+        How the caller spells ``bone`` in messages (``{"bone": "--bone"}``).
+
+    Returns
+    -------
+    (float, float) or None
+
+    Raises
+    ------
+    ValueError
+        Malformed text, or a threshold / scale out of range, naming the parameter.
+    """
+    name = dict(names or {}).get("bone", "bone")
+    if text is None or not str(text).strip():
+        return None
+    try:
+        parts = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2):
+        raise ValueError(f"{name} must be threshold_hu,scale or a scale, got {text!r}")
+    try:
+        return check_bone(parts[0] if len(parts) == 1 else parts)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: {exc}") from None
+
+
+def resolve_mu_water(mu_water=None, kev=None, names=None) -> float:
+    """A DRR's mu_water per unit length: ``mu_water`` as given, water's at ``kev``
+    (:func:`mu_water_at`), or :data:`DEFAULT_MU_WATER`; one of the two at most.
+
+    Parameters
+    ----------
+    mu_water : float, optional
+        Per unit length of the spacing (per mm).
+    kev : float, optional
+        A photon energy in keV (30 .. 200) instead.
+    names : mapping, optional
+        How the caller spells the parameters in messages (``{"kev": "--kev", ...}``).
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    ValueError
+        Both given, or a value out of range.
+    """
+    nm = {"mu_water": "mu_water", "kev": "kev", **dict(names or {})}
+    if mu_water is not None and kev is not None:
+        raise ValueError(f"give {nm['mu_water']} or {nm['kev']}, not both")
+    if kev is not None:
+        return float(mu_water_at(kev))
+    if mu_water is None:
+        return float(DEFAULT_MU_WATER)
+    return check_real(nm["mu_water"], mu_water, lo=0.0, lo_open=True)
+
+
 def hu_to_h(volume, bone=None) -> np.ndarray:
     """The stored quantity h = max(HU + 1000, 0) (bone-mapped) as a new float32 array, so that
     mu = mu_water h / 1000.  With ``bone=(t, s)``: h = (t + 1000) + s (HU - t) above HU = t."""
@@ -173,9 +240,11 @@ def check(spec, drr, mu_water, *, depth_cue=0.0, ambient=None, lights=None):
         if on
     ]
     if refused:
-        raise ValueError(f"drr=True renders physical transmission: {', '.join(refused)} cannot be used with it")
+        raise ValueError(f"a DRR renders physical transmission: {', '.join(refused)} cannot be used with it")
     if spec.info.get("units") != "hu":
-        raise ValueError("drr=True needs a spectrum of CT numbers: prepare the volume with units='hu'")
+        raise ValueError(
+            "a DRR needs a volume of CT numbers: this one was prepared without units='hu' (prepare or upload it with units=hu)"
+        )
     return mu
 
 

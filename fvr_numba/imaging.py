@@ -36,6 +36,7 @@ import numpy as np
 from PIL import Image
 
 # the text parsers live in .parsing (shared by the CLI and the HTTP query); their old names stay here
+from . import _compat
 from .parsing import COLORS, DIRECTIONS, parse_color, parse_direction, parse_lights, parse_window  # noqa: F401
 
 #: PNG zlib level for full frames (see the module docstring for the measurements).
@@ -164,9 +165,18 @@ def _png(px: np.ndarray, level: int) -> bytes:
 
 
 def encode(
-    pixels: np.ndarray, fmt: str = "png", *, quality: int | None = None, compress_level: int = PNG_COMPRESS_LEVEL
+    pixels: np.ndarray,
+    fmt: str = "png",
+    *,
+    jpeg_quality: int | None = None,
+    compress_level: int = PNG_COMPRESS_LEVEL,
+    quality=_compat._MISSING,
 ) -> bytes:
-    """uint8 (H, W) grey or (H, W, 3) RGB -> encoded bytes (``png``, ``webp``, ``jpg``)."""
+    """uint8 (H, W) grey or (H, W, 3) RGB -> encoded bytes (``png``, ``webp``, ``jpg``).
+
+    ``jpeg_quality`` (1..100) is the lossy encoders' quality (JPEG and WebP; default
+    :data:`JPEG_QUALITY`, :data:`WEBP_QUALITY`); ``quality=`` is its deprecated spelling."""
+    jpeg_quality = _compat.renamed("encode", "quality", "jpeg_quality", quality, jpeg_quality)
     fmt = fmt.lower()
     if fmt not in MEDIA_TYPES or fmt == "gif":
         raise ValueError(f"format must be png, webp or jpg, got {fmt!r}")
@@ -176,9 +186,9 @@ def encode(
     im = Image.fromarray(px, mode="L" if px.ndim == 2 else "RGB")
     bio = io.BytesIO()
     if fmt == "webp":
-        im.save(bio, format="WEBP", quality=int(quality or WEBP_QUALITY), method=0)
+        im.save(bio, format="WEBP", quality=int(jpeg_quality or WEBP_QUALITY), method=0)
     else:
-        im.save(bio, format="JPEG", quality=int(quality or JPEG_QUALITY))
+        im.save(bio, format="JPEG", quality=int(jpeg_quality or JPEG_QUALITY))
     return bio.getvalue()
 
 
@@ -191,16 +201,19 @@ def render_image(
     invert: bool = False,
     mode: str = "line",
     k: float | None = None,
-    quality: int | None = None,
+    jpeg_quality: int | None = None,
     return_info: bool = False,
+    quality=_compat._MISSING,
 ):
     """The pure display function: float image -> ``(bytes, media_type)``.
 
     With ``return_info=True`` returns ``(bytes, media_type, info)`` where ``info`` holds the
     window used (useful to show the automatic window) and ``k`` in x-ray mode.
+    ``jpeg_quality``: the JPEG/WebP quality (``quality=`` is its deprecated spelling).
     """
+    jpeg_quality = _compat.renamed("render_image", "quality", "jpeg_quality", quality, jpeg_quality)
     px, info = to_uint8(array, window=window, gamma=gamma, invert=invert, mode=mode, k=k)
-    data = encode(px, fmt, quality=quality)
+    data = encode(px, fmt, jpeg_quality=jpeg_quality)
     media = MEDIA_TYPES[fmt.lower()]
     if return_info:
         return data, media, info

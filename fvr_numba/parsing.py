@@ -26,6 +26,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from .errors import VolumeError
+from .geometry import default_size
 from .shading import MAX_LIGHTS, Light
 
 
@@ -368,6 +369,7 @@ def fit_geometry(
     zoom: float = 1.0,
     pixel_size: float | None = None,
     names: Mapping[str, str] | None = None,
+    max_side: int | None = None,
 ) -> tuple[tuple[int, int], float]:
     """The image size and pixel size of a view: the volume's diagonal fits the image.
 
@@ -391,6 +393,9 @@ def fit_geometry(
         mm per pixel, overriding the fit and ``zoom``.
     names : mapping, optional
         The parameters' names in error messages, e.g. ``{"pixel_size": "--pixel-size"}``.
+    max_side : int, optional
+        The largest side of the default size (none given): the diagonal then fits ``max_side``
+        pixels (a larger pixel), as if ``size=max_side`` had been asked for.
 
     Returns
     -------
@@ -403,8 +408,6 @@ def fit_geometry(
     ValueError
         A pixel size or zoom that is not a positive finite number.
     """
-    from .rendering import default_size  # here, so that importing the parsers costs no Numba
-
     names = dict(names or {})
     p0 = min(spacing)
     d = default_size(shape, p0, spacing)
@@ -415,6 +418,8 @@ def fit_geometry(
         rows = height or width
     else:
         rows, cols = d
+        if max_side is not None:
+            rows, cols = min(rows, max_side), min(cols, max_side)
     if pixel_size is not None:
         if not (math.isfinite(pixel_size) and pixel_size > 0):
             raise ValueError(

@@ -1,35 +1,59 @@
-"""``render``: one view of a prepared spectrum (slice extraction + inverse real FFT + crop).
+"""Rendering views of a prepared spectrum: the :class:`Renderer` plan and the one-call forms.
 
-Everything per view that is O(L) — the slice frame, phases, depth-cue and light coefficients —
-is computed here in numpy (a :class:`_Term` per slice to extract); the O(L^2) work is the
-kernel :func:`fvr_numba.kernels.slice._extract`, and the inverse transform is scipy's real FFT.
+A :class:`Renderer` holds a spectrum and one set of options, validated once (FINUFFT's
+makeplan / execute); ``renderer(view)`` renders a view, ``renderer.many(views)`` a batch, and
+``renderer.cost(view)`` predicts what a view costs before anything is allocated.  ``render``
+and ``render_many`` are ``Renderer(spec, ...)(view)`` and ``Renderer(spec, ...).many(views)``.
+
+Per view (:mod:`fvr_numba.planning`): the slice frame and coefficients (O(L)), the slice
+extraction kernel :func:`fvr_numba.kernels.slice._extract` (O(L^2)), then the inverse transform
+-- scipy's real 2D FFT, or, for views magnified beyond the volume's resolution, the image's own
+pixels from the block of the slice inside the spectrum's box (:mod:`fvr_numba.chirpz`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import os
+import threading
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
 import numpy as np
 import scipy.fft as sfft
 
+from . import _compat, chirpz, filters, geometry
 from . import drr as _drr
-from . import filters
 from ._jit import parallel_section
 from .kernels import image as KI
 from .kernels import slice as KS
-from .preparation import smooth_len
-from .shading import MAX_LIGHTS, Light, channel_coefficients, check_ambient, check_lights, half_diagonal  # noqa: F401  (the shading model's home is .shading; still importable here)
+from .planning import RenderCost, ViewPlan, plan_cost, plan_view, sine_frequency  # noqa: F401
+from .shading import MAX_LIGHTS, Light, check_ambient, check_lights, half_diagonal  # noqa: F401  (importable here)
 from .spectrum import Spectrum
 from .validate import check_real, check_size
 from .view import View, as_view
 
 DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
-_TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
-_UNROLLED = True  # the slice kernel's unrolled interior path (tests switch it off to compare)
 _MIN_MARKED = filters.MIN_MARKED_FRACTION  # fraction of marked spectrum voxels below which render skips the test
 _FLT_MAX = float(np.finfo(np.float32).max)
+#: The options a Renderer (and render, render_many) takes, with their defaults.
+OPTIONS = {
+    "pixel_size": None,
+    "center": None,
+    "depth_cue": 0.0,
+    "depth_cue_mode": "linear",
+    "ambient": None,
+    "lights": None,
+    "preview": False,
+    "adaptive": True,
+    "clip": False,
+    "drr": False,
+    "mu_water": None,
+}
+
+
+class RenderCancelled(RuntimeError):
+    """A render stopped because its ``cancelled()`` callable turned true (client gone, shutdown)."""
 
 
 def check_depth_cue(depth_cue, mode) -> float:
@@ -39,153 +63,424 @@ def check_depth_cue(depth_cue, mode) -> float:
     return c
 
 
-def sine_frequency(c: float, R: float) -> float:
-    """f0 of the sine depth cue d(t) = cos(2 pi f0 (t + R)): d(-R) = 1 and d(R) = 1 - c."""
-    return math.acos(1.0 - c) / (4.0 * math.pi * R)
-
-
-def default_size(shape, pixel_size: float = 1.0, spacing=(1.0, 1.0, 1.0)) -> tuple[int, int]:
-    """The volume's (physical) diagonal extent in pixels: no view of it is cut off.
+def default_size(volume, pixel_size: float | None = None, spacing=None) -> tuple[int, int]:
+    """The image size :func:`render` uses when none is given (:func:`fvr_numba.geometry.default_size`).
 
     Parameters
     ----------
-    shape : (nz, ny, nx)
-        The volume's shape.
-    pixel_size : float
-        Length per pixel, in the units of ``spacing``.
-    spacing : (dz, dy, dx)
-        The voxel spacing.
+    volume : Spectrum or (nz, ny, nx)
+        A prepared volume (its shape and spacing), or a shape.
+    pixel_size : float, optional
+        Length per pixel; default the smallest voxel spacing, as ``render`` takes it.
+    spacing : (dz, dy, dx), optional
+        With a shape: the voxel spacing (default 1, 1, 1).
 
     Returns
     -------
     (int, int)
-        (rows, columns), both ceil(diagonal / pixel_size).
+        (rows, columns): the volume's diagonal in pixels.
     """
-    d = int(math.ceil(math.sqrt(sum((n * s) ** 2 for n, s in zip(shape, spacing))) / pixel_size))
-    return d, d
+    return geometry.default_size(volume, pixel_size, spacing)
 
 
-@dataclass
-class _Term:
-    """One slice to extract: its offset from the origin and the per-sample coefficients."""
-
-    shift: np.ndarray  # grid cells (x, y, z)
-    ea: np.ndarray  # phase along a (includes this term's constant factor)
-    c0: float
-    c1: float
-    l0: np.ndarray  # shift . Lc per channel (the moment at the shifted position)
-
-
-@dataclass
-class _Plan:
-    Ly: int
-    Lx: int
-    gu: np.ndarray
-    gw: np.ndarray
-    eb: np.ndarray
-    vgrid: np.ndarray
-    amb: np.ndarray
-    cgrad: np.ndarray
-    lu: np.ndarray
-    lw: np.ndarray
-    vl: np.ndarray
-    terms: list
-    oy: int = 0  # image pixel of the FFT grid's pixel 0 (the grid may be a window of the image)
-    ox: int = 0
+def _check_center(center) -> tuple[float, float]:
+    if center is None:
+        return (0.0, 0.0)
+    try:
+        cu, cw = center
+    except (TypeError, ValueError):
+        raise ValueError(f"center must be a (u, v) pair, got {center!r}") from None
+    return (check_real("center", cu), check_real("center", cw))
 
 
-def _window(M: int, ext: float, tail: float, centre: float, odd: bool) -> tuple[int, int]:
-    """The inverse FFT's length L along one image axis and the image pixel o of its pixel 0.
+class Renderer:
+    """A plan for rendering views of one spectrum with one set of options, checked once.
 
-    The grid must hold the projected extent plus room for the band-limited tails (and, with
-    ``tail``, that fraction more), so that nothing wraps onto the volume's footprint.  When the
-    image is larger than that, only a window of L pixels around the footprint's centre (image
-    pixel ``centre``) is computed and the rest of the image is zero: the slice has L instead of
-    M samples per axis.  Otherwise the grid covers the image from its pixel 0.
+    ``Renderer(spec, size, **options)`` validates everything that does not depend on the view;
+    ``renderer(view)`` then renders one view (exactly what :func:`render` returns with the same
+    arguments), ``renderer.many(views)`` a batch, and ``renderer.cost(view)`` predicts the
+    bytes and seconds of a view before anything is allocated.  Safe to call from several threads
+    at once.
+
+    Parameters
+    ----------
+    spec : Spectrum
+        From :func:`fvr_numba.prepare` (or :meth:`Spectrum.load`).
+    size : int or (int, int), optional
+        Output (rows, columns); an int is square.  Default: the volume's diagonal at
+        ``pixel_size`` (:func:`default_size`).
+    pixel_size : float, optional
+        Length per pixel (default the smallest voxel spacing).
+    center : (float, float), optional
+        (cu, cv): the image window's centre in the image plane, in length units (a pan).
+    depth_cue : float
+        c in [0, 1], the weight lost from the nearest to the farthest point (0: none).
+    depth_cue_mode : {"linear", "sine"}
+        The cue's shape (see :func:`render`).
+    ambient : float, optional
+        The ambient term; with it (or ``lights``) the image is RGB.
+    lights : list of Light, optional
+        Hemispherical lights (at most :data:`fvr_numba.shading.MAX_LIGHTS`); need a spectrum
+        prepared with ``shading=True``.
+    preview : bool
+        The paper's preview: half the frequencies, half the pixels per axis.
+    adaptive : bool
+        Use the adaptive filter's marks; False: the large filter everywhere.
+    clip : bool
+        Zero the pixels outside the box's outline (:func:`footprint_mask`).
+    drr : bool
+        Return the transmitted fraction I/I0 (a spectrum of CT numbers, see :mod:`fvr_numba.drr`).
+    mu_water : float, optional
+        With ``drr``: water's attenuation per unit length.
+
+    Raises
+    ------
+    TypeError
+        A parameter of the wrong type (named).
+    ValueError
+        A parameter out of range (named), lights on a spectrum without shading, a DRR on one
+        not of CT numbers.
     """
-    need = math.ceil(ext + tail * max(M, ext)) + _TAIL_MARGIN
-    L = smooth_len(need, odd=odd)
-    if L >= M:
-        return smooth_len(max(M, need), odd=odd), 0
-    return L, int(round(centre - (L - 1) / 2.0))
+
+    def __init__(self, spec: Spectrum, size=None, **options):
+        unknown = set(options) - set(OPTIONS)
+        if unknown:
+            raise TypeError(f"unknown render options: {', '.join(sorted(unknown))}")
+        o = dict(OPTIONS, **options)
+        if not isinstance(spec, Spectrum):
+            raise TypeError(f"expected a Spectrum from fvr_numba.prepare, got {type(spec).__name__}")
+        self.spec = spec
+        p = (
+            min(spec.spacing)
+            if o["pixel_size"] is None
+            else check_real("pixel_size", o["pixel_size"], lo=0.0, lo_open=True)
+        )
+        full = check_size(size, default_size(spec, p))
+        self.center = _check_center(o["center"])
+        self.depth_cue = check_depth_cue(o["depth_cue"], o["depth_cue_mode"])
+        self.depth_cue_mode = o["depth_cue_mode"]
+        self.lights = check_lights(o["lights"])
+        if self.lights and not spec.shading:
+            raise ValueError("lights need the |grad f| spectrum: prepare the volume with shading=True")
+        check_ambient(o["ambient"])
+        self.ambient = o["ambient"]
+        for name in ("preview", "clip", "adaptive"):
+            if o[name] not in (False, True):
+                raise TypeError(f"{name} must be True or False, got {o[name]!r}")
+        self.preview, self.clip, self.adaptive = bool(o["preview"]), bool(o["clip"]), bool(o["adaptive"])
+        self.mu_water = _drr.check(
+            spec, o["drr"], o["mu_water"], depth_cue=self.depth_cue, ambient=self.ambient, lights=self.lights
+        )
+        if self.preview:  # the returned image: half the pixels per axis, each twice as large
+            full = ((full[0] + 1) // 2, (full[1] + 1) // 2)
+            p = 2.0 * p
+        #: (rows, columns) of the returned image
+        self.size = full
+        #: length per pixel of the returned image (a preview's pixels are twice as large)
+        self.pixel_size = p
+        #: 3 (RGB) with lights or ambient, else 1
+        self.channels = 3 if (self.lights or self.ambient is not None) else 1
+
+    @property
+    def shape(self) -> tuple:
+        """The returned image's shape: (rows, columns) or (rows, columns, 3)."""
+        return self.size + ((3,) if self.channels == 3 else ())
+
+    def __repr__(self) -> str:
+        return f"Renderer({self.spec!r}, size={self.size}, pixel_size={self.pixel_size:.6g}, channels={self.channels})"
+
+    # ------------------------------------------------------------------ planning
+    def plan(self, view=View(), *, method: str = "auto") -> ViewPlan:
+        """The plan of ``view`` (:class:`fvr_numba.planning.ViewPlan`): its slice, grid and
+        coefficients, computed in O(L) without touching the spectrum."""
+        return plan_view(
+            self.spec,
+            as_view(view).matrix,
+            self.size,
+            self.pixel_size,
+            self.center,
+            self.depth_cue,
+            self.depth_cue_mode,
+            self.ambient,
+            self.lights,
+            method,
+        )
+
+    def cost(self, view=View()) -> RenderCost:
+        """What rendering ``view`` costs (:class:`fvr_numba.planning.RenderCost`: peak bytes,
+        seconds, grid), predicted before anything is allocated."""
+        return plan_cost(self.plan(view), self.spec, self.adaptive)
+
+    # ------------------------------------------------------------------ rendering
+    def __call__(self, view=View(), *, cancelled=None) -> np.ndarray:
+        """The image of ``view`` (float32, :attr:`shape`); ``cancelled``: a callable checked
+        between the stages of the render (:class:`RenderCancelled` when it turns true)."""
+        return self._render(as_view(view), cancelled)[0]
+
+    def render_with_stats(self, view=View()) -> tuple[np.ndarray, dict]:
+        """(image, the filtering counts of the paper's Table 1) for ``view``."""
+        return self._render(as_view(view), None)
+
+    def _render(self, view: View, cancelled=None, *, unrolled: bool = True, method: str = "auto"):
+        plan = self.plan(view, method=method)
+        _check_room(plan_cost(plan, self.spec, self.adaptive))
+        edges = _clip_edges(self.spec, view, self.pixel_size) if self.clip else None
+        img, st = _execute(self.spec, plan, self.adaptive, edges, self.pixel_size, self.center, unrolled, cancelled)
+        if self.mu_water is not None:
+            img = _drr.transmission(img, self.mu_water)
+        return img, st
+
+    def many(self, views, *, out=None, threads=None, kernel_threads=None, progress=None, cancelled=None):
+        """Render a batch of views into one (N, rows, columns[, 3]) float32 array, each image bit
+        for bit what ``renderer(view)`` returns (see :func:`render_many` for the arguments)."""
+        return _many(self, views, out, threads, kernel_threads, progress, cancelled)
 
 
-def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights) -> _Plan:
-    My, Mx = size
-    p = pixel_size  # physical units (mm when spacing is in mm)
-    shape = spec.shape  # (nz, ny, nx)
-    n_xyz = np.array([shape[2], shape[1], shape[0]], dtype=np.float64)
-    N_xyz = np.array([spec.padded[2], spec.padded[1], spec.padded[0]], dtype=np.float64)
-    sp = np.array([spec.spacing[2], spec.spacing[1], spec.spacing[0]], dtype=np.float64)
-    U, W, V = R[:, 0], R[:, 1], R[:, 2]
-    ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
-    ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
-    tail = filters.tail_fraction(spec.quality)
-    cu, cw = center
-    Lx, ox = _window(Mx, ext_u, tail, (Mx - 1) / 2.0 - cu / p, odd=False)
-    Ly, oy = _window(My, ext_w, tail, (My - 1) / 2.0 - cw / p, odd=True)
-    # a physical frequency sigma (cycles per unit length) is voxel frequency sp * sigma, grid
-    # cell N * sp * sigma; the physical transform is the DTFT times the voxel volume
-    gsc = N_xyz * sp
-    gu = gsc * U / (Lx * p)
-    gw = gsc * W / (Ly * p)
-    # half-voxel offset of even sizes: centred coordinate = (index - n//2) + delta (physical: sp*delta)
-    delta = (np.floor(n_xyz / 2) - (n_xyz - 1) / 2) * sp
-    alpha = (ox - (Mx - 1) / 2.0 - float(U @ delta) / p + cu / p) / Lx
-    beta = (oy - (My - 1) / 2.0 - float(W @ delta) / p + cw / p) / Ly
-    a = np.arange(Lx // 2 + 1)
-    bfreq = np.where(np.arange(Ly) < Ly - Ly // 2, np.arange(Ly), np.arange(Ly) - Ly)
-    ea = np.exp(2j * np.pi * alpha * a) * (float(np.prod(sp)) / (p * p))
-    eb = np.exp(2j * np.pi * beta * bfreq)
-    amb, cgrad, Lc = channel_coefficients(R, ambient, lights)
-    su = U / (Lx * p)
-    sw = W / (Ly * p)
-    lu, lw, vl = Lc @ su, Lc @ sw, Lc @ V
-    c = depth_cue
-    Rh = half_diagonal(shape, spec.spacing)
-    terms = []
-    if depth_cue_mode == "sine" and c > 0:
-        # d(t) = cos(2 pi f0 (t + R)) = Re e^{i theta}: F{f d} = (e^{i phi} F(s - f0 V) + e^{-i phi} F(s + f0 V))/2
-        f0 = sine_frequency(c, Rh)
-        for sgn in (-1.0, 1.0):
-            shift_s = sgn * f0 * V  # cycles per unit length
-            phase = np.exp(-1j * sgn * 2 * np.pi * f0 * Rh) * np.exp(-2j * np.pi * float(shift_s @ delta))
-            terms.append(_Term(gsc * shift_s, ea * (0.5 * phase), 1.0, 0.0, Lc @ shift_s))
-    else:
-        # d(x) = 1 - c (V.x + R)/(2R) = c0 + c1 V.x  (H' = H * D, eq. 5)
-        c0 = 1.0 - 0.5 * c
-        c1 = -c / (2.0 * Rh)
-        c0_int = c0 + c1 * float(V @ delta)  # the spectrum is stored for integer coordinates
-        terms.append(_Term(np.zeros(3), ea, c0_int, c1, np.zeros(len(amb))))
-    return _Plan(Ly, Lx, gu, gw, eb, gsc * V, amb, cgrad, lu, lw, vl, terms, oy, ox)
-
-
-def _footprint_edges(shape, spacing, R, margin) -> np.ndarray:
-    """The projection of the volume's box onto the image plane, dilated by ``margin`` (spacing
-    units), as half-planes n_u u + n_v v <= c: rows (n_u, n_v, c) of a (K, 3) array.
-
-    The projection of a box is the zonogon sum_k [-1/2, 1/2] g_k of its three edge vectors
-    g_k = n_k s_k (U_k, W_k); its sides are parallel to the g_k, so with m the unit normal of
-    g_k it is {x : |m . x| <= sum_l |m . g_l| / 2} over k (a rectangle when one g_k vanishes)."""
-    ext = (shape[2] * spacing[2], shape[1] * spacing[1], shape[0] * spacing[0])  # x, y, z
-    g = [(ext[k] * R[k, 0], ext[k] * R[k, 1]) for k in range(3)]
-    rows = []
-    for gu, gv in g:
-        L = math.hypot(gu, gv)
-        if L < 1e-9 * max(ext):
-            continue
-        mu, mv = -gv / L, gu / L
-        c = 0.5 * sum(abs(mu * hu + mv * hv) for hu, hv in g) + margin
-        rows += [(mu, mv, c), (-mu, -mv, c)]
-    return np.array(rows, dtype=np.float64)
+def _check_room(cost: RenderCost) -> None:
+    """MemoryError before allocating when the view's arrays cannot fit in the memory available."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+            else:
+                return
+    except OSError:
+        return
+    if cost.nbytes > avail:
+        raise MemoryError(
+            f"this view needs about {cost.nbytes / 2**30:.1f} GiB ({cost.method} grid {cost.grid[0]} x "
+            f"{cost.grid[1]}), {avail / 2**30:.1f} GiB available: ask for a smaller size"
+        )
 
 
 def _clip_edges(spec: Spectrum, view: View, p: float) -> np.ndarray:
     """What ``clip=True`` keeps: the box's outline dilated by one voxel or one pixel, whichever
     is larger (the band-limited edge of the volume is about a voxel wide)."""
-    return _footprint_edges(spec.shape, spec.spacing, view.matrix, max(p, min(spec.spacing)))
+    return geometry.footprint_edges(spec.shape, spec.spacing, view.matrix, max(p, min(spec.spacing)))
 
 
+def _extract(spec: Spectrum, plan: ViewPlan, adaptive: bool, unrolled: bool, cancelled):
+    """The slice (rows, cols, nch) complex64 of every term, summed, and the filtering counts."""
+    flt = spec.filter
+    tab, dtab = filters.tables(flt)
+    is16 = spec.storage == "float16"
+    has2 = bool(np.any(plan.cgrad != 0)) and spec.grad is not None
+    grad = spec.grad if has2 else spec.data[:1]
+    # the nearest-voxel test costs about a tenth of a large-filter sample: with fewer marked
+    # voxels than _MIN_MARKED it costs more than the small filter can save, so it is skipped
+    # (the image is then the large filter's everywhere, which is no less accurate)
+    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
+    thr = float(spec.info.get("threshold_stored", 0.0))
+    dims = np.asarray(spec.padded, dtype=np.int64)
+    # prepare's unit (spec.info["exponent"], 0 for ordinary values): the slice is computed in
+    # units of 2^k so it cannot overflow or underflow float32, and the image rescaled exactly
+    k_unit = int(spec.info.get("exponent", 0))
+    total = None
+    c = np.zeros(3, dtype=np.int64)
+    for term in plan.terms:
+        if cancelled is not None and cancelled():
+            raise RenderCancelled("the render was cancelled")
+        ea = plan.ea if term.phase == 1.0 else plan.ea * term.phase
+        out = np.empty((plan.rows, plan.cols, plan.nch), dtype=np.complex64)
+        with parallel_section():
+            counts = KS._extract(
+                spec.data,
+                grad,
+                is16,
+                has2,
+                math.ldexp(1.0 / spec.scale, -k_unit),
+                math.ldexp(1.0 / spec.grad_scale, -k_unit),
+                dims,
+                spec.row_stride,
+                plan.gu,
+                plan.gw,
+                term.shift,
+                ea,
+                plan.eb,
+                tab,
+                dtab,
+                float(filters.TABLE_RES),
+                flt.width,
+                use_marks,
+                thr,
+                np.float32(spec.info.get("small_weight", 1.0)),
+                unrolled,
+                term.c0,
+                term.c1,
+                plan.vgrid,
+                plan.amb,
+                plan.cgrad,
+                plan.lu,
+                plan.lw,
+                term.l0,
+                plan.vl,
+                out,
+            )
+        c += counts.sum(axis=0)
+        total = out if total is None else total + out
+    return total, c, k_unit
+
+
+def _invert(total: np.ndarray, plan: ViewPlan) -> np.ndarray:
+    """The grid's image from the slice: (Ly, Lx, nch) by the real 2D FFT, or, for "window",
+    the image's (My, Mx, nch) pixels from the block (grid pixels 0 .. M - 1 per axis)."""
+    if plan.method == "fft":
+        # channels last all the way: pocketfft batches a trailing axis well (a leading one measured
+        # 4x slower for three channels), and the RGB image needs no transposition
+        return sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(0, 1), workers=_WORKERS)
+    My, Mx = plan.size
+    kb = plan.rows // 2
+    # rows b = 0..kb, -kb..-1 -> -kb..kb, then the complex inverse DFT along y at rows 0..My-1
+    block = np.concatenate([total[kb + 1 :], total[: kb + 1]]).astype(np.complex128)
+    T = chirpz.window_idft(block, plan.Ly, -kb, My, axis=0)
+    # the real inverse along x: the columns a >= 1 stand for a and -a (irfft's Hermitian half)
+    T[:, 1:] *= 2.0
+    img = np.empty((My, Mx, plan.nch), np.float32)
+    rows = max(1, chirpz.BLOCK_BYTES // (16 * chirpz.fft_len(plan.cols, Mx) * plan.nch))
+    for y0 in range(0, My, rows):
+        z = chirpz.window_idft(T[y0 : y0 + rows], plan.Lx, 0, Mx, axis=1)
+        img[y0 : y0 + rows] = z.real * (1.0 / (plan.Ly * plan.Lx))
+    return img
+
+
+def _execute(spec: Spectrum, plan: ViewPlan, adaptive: bool, clip_edges, p, center, unrolled=True, cancelled=None):
+    total, c, k_unit = _extract(spec, plan, adaptive, unrolled, cancelled)
+    if cancelled is not None and cancelled():
+        raise RenderCancelled("the render was cancelled")
+    imgs = _invert(total, plan)
+    del total
+    if k_unit:
+        peak = float(np.max(np.abs(imgs))) if imgs.size else 0.0
+        if math.ldexp(peak, k_unit) > _FLT_MAX:
+            raise ValueError(
+                f"this view's line integrals reach {math.ldexp(peak, k_unit):.3g}, beyond float32 "
+                f"(3.4e38): render a volume scaled down"
+            )
+        imgs = np.ldexp(imgs, np.int32(k_unit))
+    My, Mx = plan.size
+    if clip_edges is not None:
+        # on the grid before pasting (the image beyond the grid is zero already): grid pixel
+        # (j, i) is image pixel (oy + j, ox + i), so the grid's own centre is shifted by that
+        Gy, Gx = imgs.shape[:2]
+        gcu = center[0] + (plan.ox + 0.5 * (Gx - 1) - 0.5 * (Mx - 1)) * p
+        gcv = center[1] + (plan.oy + 0.5 * (Gy - 1) - 0.5 * (My - 1)) * p
+        with parallel_section():
+            KI._clip_outside(imgs, clip_edges, p, gcu, gcv)
+    img = _paste(imgs, plan.size, plan.oy, plan.ox)
+    st = {
+        # each half-plane sample yields the slice at s and at -s: counts are per full slice
+        "large_samples": int(2 * c[0]),
+        "small_samples": int(2 * c[1]),
+        "taps": int(2 * c[2]),
+        "large_fraction": float(c[0] / max(1, c[0] + c[1])),
+        "fft_shape": (plan.Ly, plan.Lx),
+        "method": plan.method,
+        "filter": spec.filter.name,
+    }
+    if plan.nch == 1:
+        return img[:, :, 0], st
+    return img, st
+
+
+def _paste(grid: np.ndarray, size, oy: int, ox: int) -> np.ndarray:
+    """The (My, Mx, nch) float32 image whose pixels (oy + j, ox + i) are grid[j, i] (zero
+    where the grid does not reach)."""
+    My, Mx = size
+    if oy == 0 and ox == 0 and grid.shape[0] >= My and grid.shape[1] >= Mx:
+        return np.ascontiguousarray(grid[:My, :Mx], dtype=np.float32)
+    img = np.zeros((My, Mx, grid.shape[2]), dtype=np.float32)
+    y0, y1 = max(oy, 0), min(oy + grid.shape[0], My)
+    x0, x1 = max(ox, 0), min(ox + grid.shape[1], Mx)
+    if y1 > y0 and x1 > x0:
+        img[y0:y1, x0:x1] = grid[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
+    return img
+
+
+# ----------------------------------------------------------------------------- batches
+def _as_views(views) -> list[View]:
+    from . import poses as _poses
+
+    if isinstance(views, (np.ndarray, str)) or type(views).__name__ == "Rotation" or hasattr(views, "__fspath__"):
+        views = _poses.to_views(views)
+    else:
+        views = [as_view(v) for v in views]
+    if not views:
+        raise ValueError("views is empty")
+    return views
+
+
+def _check_count(name: str, v, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 or (hi is not None and v > hi):
+        rng = "a positive integer" if hi is None else f"an integer from 1 to {hi}"
+        raise ValueError(f"{name} must be {rng}, got {v!r}")
+    return int(v)
+
+
+def _many(r: Renderer, views, out, threads, kernel_threads, progress, cancelled):
+    import numba
+
+    views = _as_views(views)
+    n = len(views)
+    shape = (n,) + r.shape
+    threads = min(_check_count("threads", (os.cpu_count() or 1) if threads is None else threads), n)
+    if kernel_threads is not None:
+        kernel_threads = _check_count("kernel_threads", kernel_threads, numba.config.NUMBA_NUM_THREADS)
+    progress = _compat.progress_caller(progress, "render_many", "done_total")
+    if out is None:
+        out = np.empty(shape, dtype=np.float32)
+    if tuple(getattr(out, "shape", ())) != shape or np.dtype(getattr(out, "dtype", None)) != np.float32:
+        raise ValueError(
+            f"out must be a float32 array of shape {shape}, got "
+            f"{getattr(out, 'dtype', type(out).__name__)} {tuple(getattr(out, 'shape', ()))}"
+        )
+    # a numpy output is written view by view; a chunked one (zarr) whole chunks at a time along
+    # the first axis, so that only the chunks in flight are held in memory
+    direct = isinstance(out, np.ndarray)
+    block = n if direct else max(1, int((getattr(out, "chunks", None) or (64,))[0]))
+    lock = threading.Lock()
+    done = [0]
+
+    def one(k, buf, i):
+        buf[i] = r(views[k], cancelled=cancelled)
+        if progress is not None:
+            with lock:
+                done[0] += 1
+                progress(done[0], n, "views")
+
+    init = None if kernel_threads is None else (lambda: numba.set_num_threads(kernel_threads))  # thread-local
+    if threads == 1:
+        old = numba.get_num_threads()
+        try:
+            if init is not None:
+                init()
+            for c0 in range(0, n, block):
+                buf = out if direct else np.empty((min(block, n - c0),) + shape[1:], np.float32)
+                for k in range(c0, min(n, c0 + block)):
+                    one(k, buf, k if direct else k - c0)
+                if not direct:
+                    out[c0 : c0 + len(buf)] = buf
+        finally:
+            numba.set_num_threads(old)
+        return out
+    with ThreadPoolExecutor(threads, thread_name_prefix="fvr-render", initializer=init) as pool:
+        for c0 in range(0, n, block):
+            buf = out if direct else np.empty((min(block, n - c0),) + shape[1:], np.float32)
+            futs = [pool.submit(one, k, buf, k if direct else k - c0) for k in range(c0, min(n, c0 + block))]
+            finished, rest = wait(futs, return_when=FIRST_EXCEPTION)
+            failed = [f for f in finished if f.exception() is not None]
+            if failed:
+                for f in rest:
+                    f.cancel()
+                wait(rest)
+                raise failed[0].exception()
+            if not direct:
+                out[c0 : c0 + len(buf)] = buf
+    return out
+
+
+# ----------------------------------------------------------------------------- one-call forms
 def footprint_mask(
     spec: Spectrum, view=View(), size=None, *, pixel_size=None, center=None, preview: bool = False
 ) -> np.ndarray:
@@ -212,60 +507,19 @@ def footprint_mask(
     numpy.ndarray
         bool (My, Mx): True where ``render(..., clip=True)`` keeps the pixel.
     """
-    view, size, p, cen, _, _ = _check_common(spec, view, size, pixel_size, center, 0.0, "linear", None, None, preview)
-    ones = np.ones((size[0], size[1], 1), dtype=np.float32)
+    r = Renderer(spec, size, pixel_size=pixel_size, center=center, preview=preview)
+    view = as_view(view)
+    ones = np.ones((r.size[0], r.size[1], 1), dtype=np.float32)
     with parallel_section():
-        KI._clip_outside(ones, _clip_edges(spec, view, p), p, cen[0], cen[1])
+        KI._clip_outside(ones, _clip_edges(spec, view, r.pixel_size), r.pixel_size, r.center[0], r.center[1])
     return ones[:, :, 0] > 0
 
 
-def _check_common(spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview):
-    """Validated arguments; size and pixel size are the returned image's (a preview's)."""
-    if not isinstance(spec, Spectrum):
-        raise TypeError(f"expected a Spectrum from fvr_numba.prepare, got {type(spec).__name__}")
-    view = as_view(view)
-    p = min(spec.spacing) if pixel_size is None else check_real("pixel_size", pixel_size, lo=0.0, lo_open=True)
-    size = check_size(size, default_size(spec.shape, p, spec.spacing))
-    if center is None:
-        cen = (0.0, 0.0)
-    else:
-        try:
-            cu, cw = center
-        except (TypeError, ValueError):
-            raise ValueError(f"center must be a (u, v) pair, got {center!r}") from None
-        cen = (check_real("center", cu), check_real("center", cw))
-    c = check_depth_cue(depth_cue, depth_cue_mode)
-    lights = check_lights(lights)
-    if lights and not spec.shading:
-        raise ValueError("lights need the |grad f| spectrum: prepare the volume with shading=True")
-    check_ambient(ambient)
-    if preview not in (False, True):
-        raise TypeError(f"preview must be True or False, got {preview!r}")
-    if preview:  # the returned image: half the pixels per axis, each twice as large
-        size = ((size[0] + 1) // 2, (size[1] + 1) // 2)
-        p = 2.0 * p
-    return view, size, p, cen, c, lights
-
-
-def render(
-    spec: Spectrum,
-    view=View(),
-    size=None,
-    *,
-    pixel_size=None,
-    center=None,
-    depth_cue: float = 0.0,
-    depth_cue_mode: str = "linear",
-    ambient=None,
-    lights=None,
-    preview: bool = False,
-    adaptive: bool = True,
-    stats: bool = False,
-    clip: bool = False,
-    drr: bool = False,
-    mu_water=None,
-):
+def render(spec: Spectrum, view=View(), size=None, *, stats=False, **options):
     """Render one orthographic view as line integrals through the band-limited volume.
+
+    ``render(spec, view, size, **options)`` is ``Renderer(spec, size, **options)(view)``: build
+    a :class:`Renderer` once to render many views with the same options.
 
     Pixel (row j, column i) of the (My, Mx) image lies at u = (i - (Mx-1)/2) * pixel_size along
     U and v = (j - (My-1)/2) * pixel_size along W (``center`` = (cu, cv) pans the window); its
@@ -291,8 +545,6 @@ def render(
     the pixels per axis ((My+1)//2, (Mx+1)//2) with twice the pixel size, covering the same
     field of view.
 
-    ``stats=True`` returns ``(img, stats)`` with the filtering counts of the paper's Table 1.
-
     ``clip=True`` sets the pixels farther than one voxel (or one pixel, if larger) outside the
     projection of the volume's box to zero (:func:`footprint_mask`).  There the line integral
     of the volume itself is zero, and what the band-limited one has is ringing from content cut
@@ -305,6 +557,11 @@ def render(
     water at 60 keV per mm); lights, ambient and depth cue are refused with it (see
     :mod:`fvr_numba.drr`).
 
+    A view magnified beyond the volume's resolution costs no more than its image: only the
+    part of the slice inside the spectrum's box is extracted and only the image's pixels are
+    evaluated (:mod:`fvr_numba.planning`).  ``Renderer(...).cost(view)`` predicts the bytes
+    and seconds of a view.
+
     Parameters
     ----------
     spec : Spectrum
@@ -314,38 +571,17 @@ def render(
     size : int or (int, int), optional
         Output (rows, columns); an int is square.  Default: the volume's diagonal at
         ``pixel_size`` (:func:`default_size`).
-    pixel_size : float, optional
-        Length per pixel (default the smallest voxel spacing).
-    center : (float, float), optional
-        (cu, cv): the image window's centre in the image plane, in length units (a pan).
-    depth_cue : float
-        c in [0, 1], the weight lost from the nearest to the farthest point (0: none).
-    depth_cue_mode : {"linear", "sine"}
-        The cue's shape (above).
-    ambient : float, optional
-        The ambient term; with it (or ``lights``) the image is RGB.
-    lights : list of Light, optional
-        Hemispherical lights (at most :data:`fvr_numba.shading.MAX_LIGHTS`); need a spectrum
-        prepared with ``shading=True``.
-    preview : bool
-        The paper's preview: half the frequencies, half the pixels per axis.
-    adaptive : bool
-        Use the adaptive filter's marks (the 1x1x1 filter for marked samples); False: the large
-        filter everywhere.
     stats : bool
-        Also return the Table 1 counts.
-    clip : bool
-        Zero the pixels outside the box's outline (above).
-    drr : bool
-        Return the transmitted fraction I/I0 (above).
-    mu_water : float, optional
-        With ``drr``: water's attenuation per unit length.
+        Deprecated: use ``Renderer(spec, ...).render_with_stats(view)``.
+    **options
+        The :class:`Renderer`'s options: ``pixel_size``, ``center``, ``depth_cue``,
+        ``depth_cue_mode``, ``ambient``, ``lights``, ``preview``, ``adaptive``, ``clip``,
+        ``drr``, ``mu_water``.
 
     Returns
     -------
-    numpy.ndarray or (numpy.ndarray, dict)
-        float32 (My, Mx) line integrals, (My, Mx, 3) with lights or ambient, I/I0 with ``drr``;
-        with ``stats=True`` also a dict of the filtering counts.
+    numpy.ndarray
+        float32 (My, Mx) line integrals, (My, Mx, 3) with lights or ambient, I/I0 with ``drr``.
 
     Raises
     ------
@@ -354,169 +590,54 @@ def render(
     ValueError
         A parameter out of range (named), lights on a spectrum without shading, a DRR on one
         not of CT numbers, or line integrals beyond float32.
+    MemoryError
+        The view's arrays would not fit in the memory available (raised before allocating).
     """
-    view, size, p, cen, c, lights = _check_common(
-        spec, view, size, pixel_size, center, depth_cue, depth_cue_mode, ambient, lights, preview
-    )
-    if clip not in (False, True):
-        raise TypeError(f"clip must be True or False, got {clip!r}")
-    mu = _drr.check(spec, drr, mu_water, depth_cue=c, ambient=ambient, lights=lights)
-    plan = _plan(spec, view.matrix, size, p, cen, c, depth_cue_mode, ambient, lights)
-    img, st = _execute(spec, plan, size, adaptive, _clip_edges(spec, view, p) if clip else None, p, cen)
-    if mu is not None:
-        img = _drr.transmission(img, mu)
+    r = Renderer(spec, size, **options)
+    if stats not in (False, True):
+        raise TypeError(f"stats must be True or False, got {stats!r}")
     if stats:
-        return img, st
-    return img
+        _compat.warn_deprecated("render(stats=True) is deprecated: use Renderer(spec, ...).render_with_stats(view)")
+        return r.render_with_stats(view)
+    return r(view)
 
 
-def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None, p=1.0, center=(0.0, 0.0)):
-    nch = len(plan.amb)
-    flt = spec.filter
-    tab, dtab = filters.tables(flt)
-    is16 = spec.storage == "float16"
-    has2 = bool(np.any(plan.cgrad != 0)) and spec.grad is not None
-    grad = spec.grad if has2 else spec.data[:1]
-    # the nearest-voxel test costs about a tenth of a large-filter sample: with fewer marked
-    # voxels than _MIN_MARKED it costs more than the small filter can save, so it is skipped
-    # (the image is then the large filter's everywhere, which is no less accurate)
-    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
-    thr = float(spec.info.get("threshold_stored", 0.0))
-    dims = np.asarray(spec.padded, dtype=np.int64)
-    # prepare's unit (spec.info["exponent"], 0 for ordinary values): the slice is computed in
-    # units of 2^k so it cannot overflow or underflow float32, and the image rescaled exactly
-    k_unit = int(spec.info.get("exponent", 0))
-    total = None
-    c = np.zeros(3, dtype=np.int64)
-    for term in plan.terms:
-        out = np.empty((plan.Ly, plan.Lx // 2 + 1, nch), dtype=np.complex64)
-        with parallel_section():
-            counts = KS._extract(
-                spec.data,
-                grad,
-                is16,
-                has2,
-                math.ldexp(1.0 / spec.scale, -k_unit),
-                math.ldexp(1.0 / spec.grad_scale, -k_unit),
-                dims,
-                spec.row_stride,
-                plan.gu,
-                plan.gw,
-                term.shift,
-                term.ea,
-                plan.eb,
-                tab,
-                dtab,
-                float(filters.TABLE_RES),
-                flt.width,
-                use_marks,
-                thr,
-                np.float32(spec.info.get("small_weight", 1.0)),
-                _UNROLLED,
-                term.c0,
-                term.c1,
-                plan.vgrid,
-                plan.amb,
-                plan.cgrad,
-                plan.lu,
-                plan.lw,
-                term.l0,
-                plan.vl,
-                out,
-            )
-        c += counts.sum(axis=0)
-        total = out if total is None else total + out
-    # channels last all the way: pocketfft batches a trailing axis well (a leading one measured
-    # 4x slower for three channels), and the RGB image needs no transposition
-    imgs = sfft.irfft2(total, s=(plan.Ly, plan.Lx), axes=(0, 1), workers=_WORKERS)
-    if k_unit:
-        peak = float(np.max(np.abs(imgs))) if imgs.size else 0.0
-        if math.ldexp(peak, k_unit) > _FLT_MAX:
-            raise ValueError(
-                f"this view's line integrals reach {math.ldexp(peak, k_unit):.3g}, beyond float32 "
-                f"(3.4e38): render a volume scaled down"
-            )
-        imgs = np.ldexp(imgs, np.int32(k_unit))
-    if clip_edges is not None:
-        # on the FFT grid before pasting (the image beyond the grid is zero already): grid pixel
-        # (j, i) is image pixel (oy + j, ox + i), so the grid's own centre is shifted by that
-        My, Mx = size
-        gcu = center[0] + (plan.ox + 0.5 * (plan.Lx - 1) - 0.5 * (Mx - 1)) * p
-        gcv = center[1] + (plan.oy + 0.5 * (plan.Ly - 1) - 0.5 * (My - 1)) * p
-        with parallel_section():
-            KI._clip_outside(imgs, clip_edges, p, gcu, gcv)
-    img = _paste(imgs, size, plan.oy, plan.ox)
-    st = {
-        # each half-plane sample yields the slice at s and at -s: counts are per full slice
-        "large_samples": int(2 * c[0]),
-        "small_samples": int(2 * c[1]),
-        "taps": int(2 * c[2]),
-        "large_fraction": float(c[0] / max(1, c[0] + c[1])),
-        "fft_shape": (plan.Ly, plan.Lx),
-        "filter": flt.name,
-    }
-    if nch == 1:
-        return img[:, :, 0], st
-    return img, st
-
-
-def _paste(grid: np.ndarray, size, oy: int, ox: int) -> np.ndarray:
-    """The (My, Mx, nch) float32 image whose pixels (oy + j, ox + i) are grid[j, i] (zero
-    where the grid does not reach)."""
-    My, Mx = size
-    if oy == 0 and ox == 0 and grid.shape[0] >= My and grid.shape[1] >= Mx:
-        return np.ascontiguousarray(grid[:My, :Mx], dtype=np.float32)
-    img = np.zeros((My, Mx, grid.shape[2]), dtype=np.float32)
-    y0, y1 = max(oy, 0), min(oy + grid.shape[0], My)
-    x0, x1 = max(ox, 0), min(ox + grid.shape[1], Mx)
-    if y1 > y0 and x1 > x0:
-        img[y0:y1, x0:x1] = grid[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
-    return img
-
-
-def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, progress=None, kernel_threads=None, **kw):
+def render_many(
+    spec: Spectrum, views, size=None, *, threads=None, out=None, progress=None, kernel_threads=None, **options
+):
     """Render a batch of views into one (N, My, Mx) (or (N, My, Mx, 3)) float32 array, each
     image bit for bit what :func:`render` returns for that view with the same options.
 
-    ``views``: a list of Views (or of what ``render`` takes as a view), or anything
-    :func:`fvr_numba.poses.as_matrices` takes -- (N, 3) angles in degrees, (N, 3, 3) rotation
-    matrices, a pose file path, a ``scipy.spatial.transform.Rotation``.  Every view and option
-    is checked before the first view is rendered.  ``**kw`` are :func:`render`'s options
-    (``drr=True, mu_water=...`` included; not ``stats``).
-
-    ``threads``: how many views are rendered at once (default: one per core, at most N).  The
-    kernels release the GIL and scipy's FFT does too, so one view's slice extraction, another's
-    inverse FFT and a third's per-view Python work overlap; each view's kernel still uses
-    Numba's threads.  On Numba's ``workqueue`` layer (not thread-safe) the kernels are
-    serialised and only the rest overlaps.  ``kernel_threads``: Numba threads per rendering
-    thread (default: Numba's setting, all cores); 1 keeps each kernel on its thread's core.
-
-    ``out``: where the images go, instead of a new array: an existing array of the right shape
-    and dtype float32 (numpy, a ``numpy.memmap``), or a zarr array (or anything with ``shape``,
-    ``dtype``, ``chunks`` and slice assignment), which is written whole chunks at a time along
-    the first axis as their views finish -- only the chunks in flight are held in memory, so N
-    may exceed it.  Returns ``out`` (or the new array).
-
-    ``progress``: ``callable(done, total)``, called from the rendering threads after each view.
+    ``render_many(spec, views, size, **options)`` is ``Renderer(spec, size, **options).many(views)``.
 
     Parameters
     ----------
     spec : Spectrum
         From :func:`fvr_numba.prepare`.
     views : sequence of View, (N, 3) angles, (N, 3, 3) matrices, a pose file or a Rotation
-        The views (above).
+        A list of Views (or of what ``render`` takes as a view), or anything
+        :func:`fvr_numba.poses.as_matrices` takes.  Every view and option is checked before
+        the first view is rendered.
     size : int or (int, int), optional
         As for :func:`render`.
     threads : int, optional
-        Views rendered at once (above).
+        How many views are rendered at once (default: one per core, at most N), on a
+        ``concurrent.futures`` thread pool.  The kernels and scipy's FFT release the GIL, so one
+        view's slice extraction, another's inverse FFT and a third's per-view Python work
+        overlap; each view's kernel still uses Numba's threads.
     out : array-like, optional
-        Where the images go (above).
-    progress : callable(done, total), optional
-        Called after each view.
+        Where the images go, instead of a new array: an existing float32 array of the right
+        shape (numpy, a ``numpy.memmap``), or a zarr array (anything with ``shape``, ``dtype``,
+        ``chunks`` and slice assignment), which is written whole chunks at a time along the
+        first axis as their views finish -- only the chunks in flight are held in memory, so N
+        may exceed it.
+    progress : callable(done, total, stage), optional
+        Called from the rendering threads after each view (stage ``"views"``).
     kernel_threads : int, optional
-        Numba threads per rendering thread (above).
-    **kw
-        :func:`render`'s options.
+        Numba threads per rendering thread (default: Numba's setting, all cores); 1 keeps each
+        kernel on its thread's core.
+    **options
+        :func:`render`'s options (``drr=True, mu_water=...`` included).
 
     Returns
     -------
@@ -528,162 +649,8 @@ def render_many(spec: Spectrum, views, size=None, *, threads=None, out=None, pro
     ValueError
         As :func:`render`, for the first bad view or option, before anything is rendered.
     """
-    import threading
-
-    from . import poses as _poses
-
-    if kw.get("stats"):
-        raise ValueError("render_many does not return stats; call render per view")
-    kw.pop("stats", None)
-    if isinstance(views, (np.ndarray, str)) or type(views).__name__ == "Rotation" or hasattr(views, "__fspath__"):
-        views = _poses.to_views(views)
-    else:
-        views = [as_view(v) for v in views]
-    if not views:
-        raise ValueError("views is empty")
-    if progress is not None and not callable(progress):
-        raise TypeError(f"progress must be callable(done, total) or None, got {progress!r}")
-    one, shape = _view_renderer(spec, views[0], size, kw)
-    n = len(views)
-    shape = (n,) + shape
-    if threads is None:
-        import os
-
-        threads = os.cpu_count() or 1
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
-        raise ValueError(f"threads must be a positive integer, got {threads!r}")
-    threads = int(min(threads, n))
-    if kernel_threads is not None:
-        import numba
-
-        if (
-            isinstance(kernel_threads, bool)
-            or not isinstance(kernel_threads, (int, np.integer))
-            or not 1 <= kernel_threads <= numba.config.NUMBA_NUM_THREADS
-        ):
-            raise ValueError(
-                f"kernel_threads must be an integer from 1 to {numba.config.NUMBA_NUM_THREADS}, got {kernel_threads!r}"
-            )
-    if out is None:
-        out = np.empty(shape, dtype=np.float32)
-    if tuple(getattr(out, "shape", ())) != shape or np.dtype(getattr(out, "dtype", None)) != np.float32:
-        raise ValueError(
-            f"out must be a float32 array of shape {shape}, got "
-            f"{getattr(out, 'dtype', type(out).__name__)} {tuple(getattr(out, 'shape', ()))}"
-        )
-    direct = isinstance(out, np.ndarray)
-    block = n if direct else max(1, int((getattr(out, "chunks", None) or (64,))[0]))
-    lock = threading.Lock()
-    state = {"next": 0, "done": 0, "error": None}
-    pending = {}  # chunk index -> [buffer, views left] (chunked outputs only)
-
-    def store(k, img):
-        if direct:
-            out[k] = img
-            return
-        c = k // block
-        with lock:
-            if c not in pending:
-                pending[c] = [np.empty((min(block, n - c * block),) + shape[1:], np.float32), 0]
-            buf = pending[c]
-        buf[0][k - c * block] = img
-        with lock:
-            buf[1] += 1
-            full = buf[1] == len(buf[0])
-            if full:
-                del pending[c]
-        if full:
-            out[c * block : c * block + len(buf[0])] = buf[0]
-
-    def work():
-        if kernel_threads is not None:
-            numba.set_num_threads(int(kernel_threads))  # thread-local in Numba
-        while True:
-            with lock:
-                k = state["next"]
-                if k >= n or state["error"] is not None:
-                    return
-                state["next"] = k + 1
-            try:
-                store(k, one(views[k]))
-            except BaseException as exc:  # reported by the caller
-                with lock:
-                    state["error"] = state["error"] or exc
-                return
-            if progress is not None:
-                with lock:
-                    state["done"] += 1
-                    progress(state["done"], n)
-
-    if threads == 1:
-        old = numba.get_num_threads() if kernel_threads is not None else None
-        try:
-            work()
-        finally:
-            if old is not None:
-                numba.set_num_threads(old)
-    else:
-        pool = [threading.Thread(target=work, name=f"fvr-render-{i}", daemon=True) for i in range(threads)]
-        for t in pool:
-            t.start()
-        try:
-            for t in pool:
-                while t.is_alive():
-                    t.join(0.2)
-        except BaseException:
-            with lock:
-                state["error"] = state["error"] or KeyboardInterrupt()
-            for t in pool:
-                t.join()
-            raise
-    if state["error"] is not None:
-        raise state["error"]
-    return out
-
-
-def _view_renderer(spec: Spectrum, view0, size, kw):
-    """One validation of ``render``'s options for a batch: returns (render_one(view) -> image,
-    the image shape), where render_one does what :func:`render` does after its checks."""
-    opts = dict(
-        pixel_size=None,
-        center=None,
-        depth_cue=0.0,
-        depth_cue_mode="linear",
-        ambient=None,
-        lights=None,
-        preview=False,
-        adaptive=True,
-        clip=False,
-        drr=False,
-        mu_water=None,
+    if options.pop("stats", False):
+        raise ValueError("render_many does not return stats; use Renderer(...).render_with_stats per view")
+    return Renderer(spec, size, **options).many(
+        views, out=out, threads=threads, kernel_threads=kernel_threads, progress=progress
     )
-    unknown = set(kw) - set(opts)
-    if unknown:
-        raise TypeError(f"unknown render options: {', '.join(sorted(unknown))}")
-    opts.update(kw)
-    _, size, p, cen, c, lights = _check_common(
-        spec,
-        view0,
-        size,
-        opts["pixel_size"],
-        opts["center"],
-        opts["depth_cue"],
-        opts["depth_cue_mode"],
-        opts["ambient"],
-        opts["lights"],
-        opts["preview"],
-    )
-    if opts["clip"] not in (False, True):
-        raise TypeError(f"clip must be True or False, got {opts['clip']!r}")
-    mu = _drr.check(spec, opts["drr"], opts["mu_water"], depth_cue=c, ambient=opts["ambient"], lights=lights)
-    ambient, mode, adaptive, clip = opts["ambient"], opts["depth_cue_mode"], opts["adaptive"], opts["clip"]
-    nch = 3 if (lights or ambient is not None) else 1
-
-    def one(view):
-        plan = _plan(spec, view.matrix, size, p, cen, c, mode, ambient, lights)
-        img, _ = _execute(spec, plan, size, adaptive, _clip_edges(spec, view, p) if clip else None, p, cen)
-        if mu is not None:
-            img = _drr.transmission(img, mu)
-        return img
-
-    return one, (size[0], size[1]) + ((3,) if nch == 3 else ())

@@ -6,9 +6,11 @@ animated GIF or WebP.  One implementation for ``fvr turntable`` and the HTTP ser
 
 Frame ``i`` of ``n`` is ``R0 @ Ry(360 i / n)``: the start view turned by ``360 i / n`` degrees
 about its own W axis (the screen's vertical), so the film loops without a repeated frame.
-Every frame is rendered with :func:`fvr_numba.render_many` (in chunks, so a progress callback
-and a deadline are checked between them), and one display window is used for the whole film
-(the automatic one from all its frames together) so it does not flicker.
+Every frame is rendered by one :class:`fvr_numba.Renderer` (in chunks, so a progress callback,
+a cancellation and a deadline are checked between them; the deadline is first checked against
+the time the plan predicts for the whole film, before the first frame), and one display window
+is used for the whole film (the automatic one from all its frames together) so it does not
+flicker.
 """
 
 from __future__ import annotations
@@ -20,12 +22,12 @@ import time
 import numpy as np
 from PIL import Image
 
-from . import imaging
-from .rendering import render_many
+from . import _compat, imaging
+from .rendering import Renderer
 from .view import View, as_view
 
 FORMATS = {"gif": "image/gif", "webp": "image/webp"}
-#: Frames rendered per :func:`render_many` call between progress reports and deadline checks.
+#: Frames rendered per :meth:`Renderer.many` call between progress reports and deadline checks.
 CHUNK = 6
 
 
@@ -61,34 +63,55 @@ def turntable_views(view, n: int) -> list[View]:
     return [View.from_matrix(R0 @ _ry(2.0 * math.pi * i / n)) for i in range(n)]
 
 
+def film_cost(renderer: Renderer, views) -> tuple[int, float]:
+    """(peak bytes, seconds) the film's frames are predicted to take, from the renderer's plan of
+    each view (no spectrum is touched): the frames themselves plus the largest view's buffers,
+    and the sum of the views' times."""
+    costs = [renderer.cost(v) for v in views]
+    frames = len(views) * int(np.prod(renderer.shape)) * 4
+    return frames + max(c.nbytes for c in costs), float(sum(c.seconds for c in costs))
+
+
+def _limit(n, expected, limit):
+    return TurntableTimeout(
+        f"a turntable of {n} frames would take about {expected:.0f} s, over the limit of {limit:.0f} s: "
+        "ask for fewer frames or a smaller size"
+    )
+
+
 def render_turntable(
-    spec, view, n: int, size=None, *, progress=None, deadline: float | None = None, **render_kw
+    spec, view, n: int, size=None, *, progress=None, deadline: float | None = None, cancelled=None, **render_kw
 ) -> np.ndarray:
     """The film's float frames, (n, My, Mx) or (n, My, Mx, 3).
 
-    ``progress(done, n)`` is called after every chunk of frames.  ``deadline`` (a
-    ``time.monotonic()`` value) is checked after each chunk, and once the first chunk's time
-    is known against the time the whole film will take: :class:`TurntableTimeout` either way,
-    before any more work is done.  ``render_kw`` are :func:`fvr_numba.render`'s."""
+    ``progress(done, n, "frames")`` is called after every chunk of frames.  ``deadline`` (a
+    ``time.monotonic()`` value) is checked before the first frame against the time the plan
+    predicts for the film, after each chunk, and once the first chunk's time is known against
+    the time the whole film will take: :class:`TurntableTimeout` either way, before any more
+    work is done.  ``cancelled()`` is checked between frames (:class:`fvr_numba.rendering.RenderCancelled`).
+    ``render_kw`` are :func:`fvr_numba.render`'s."""
     views = turntable_views(view, n)
+    renderer = Renderer(spec, size, **render_kw)
+    progress = _compat.progress_caller(progress, "render_turntable", "done_total")
     t0 = time.monotonic()
-    parts, done = [], 0
+    if deadline is not None:
+        _, predicted = film_cost(renderer, views)
+        if t0 + predicted > deadline:
+            raise _limit(len(views), predicted, deadline - t0)
+    out = np.empty((len(views),) + renderer.shape, np.float32)
+    done = 0
     while done < len(views):
         chunk = views[done : done + CHUNK]
-        parts.append(render_many(spec, chunk, size, **render_kw))
+        renderer.many(chunk, out=out[done : done + len(chunk)], cancelled=cancelled)
         done += len(chunk)
         if progress is not None:
-            progress(done, len(views))
+            progress(done, len(views), "frames")
         if deadline is not None and done < len(views):
             now = time.monotonic()
             expected = now + (now - t0) / done * (len(views) - done)
             if now > deadline or expected > deadline:
-                limit = deadline - t0
-                raise TurntableTimeout(
-                    f"a turntable of {len(views)} frames would take about {expected - t0:.0f} s, over the "
-                    f"limit of {limit:.0f} s: ask for fewer frames or a smaller size"
-                )
-    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+                raise _limit(len(views), expected - t0, deadline - t0)
+    return out
 
 
 def film_window(frames: np.ndarray, window="auto", mode: str = "line"):
@@ -106,8 +129,18 @@ def film_window(frames: np.ndarray, window="auto", mode: str = "line"):
     return lo, hi
 
 
-def encode_film(pixels, fmt: str = "gif", *, fps: float = 12.0, quality: int | None = None, loop: int = 0) -> bytes:
-    """uint8 frames (grey or RGB, same shape) -> an animated GIF or WebP."""
+def encode_film(
+    pixels,
+    fmt: str = "gif",
+    *,
+    fps: float = 12.0,
+    jpeg_quality: int | None = None,
+    loop: int = 0,
+    quality=_compat._MISSING,
+) -> bytes:
+    """uint8 frames (grey or RGB, same shape) -> an animated GIF or WebP (``jpeg_quality``: the
+    WebP quality; ``quality=`` is its deprecated spelling)."""
+    jpeg_quality = _compat.renamed("encode_film", "quality", "jpeg_quality", quality, jpeg_quality)
     fmt = fmt.lower()
     if fmt not in FORMATS:
         raise ValueError(f"a turntable is written as {' or '.join(FORMATS)}, got {fmt!r}")
@@ -125,7 +158,7 @@ def encode_film(pixels, fmt: str = "gif", *, fps: float = 12.0, quality: int | N
         append_images=ims[1:],
         duration=duration,
         loop=int(loop),
-        quality=int(quality or imaging.WEBP_QUALITY),
+        quality=int(jpeg_quality or imaging.WEBP_QUALITY),
         method=0,
     )
     return bio.getvalue()
@@ -144,9 +177,11 @@ def turntable(
     invert: bool = False,
     mode: str = "line",
     k: float | None = None,
-    quality: int | None = None,
+    jpeg_quality: int | None = None,
     progress=None,
     deadline: float | None = None,
+    cancelled=None,
+    quality=_compat._MISSING,
     **render_kw,
 ):
     """Render and encode a turntable.
@@ -168,12 +203,18 @@ def turntable(
     window, gamma, invert, mode, k
         Display, as :func:`fvr_numba.imaging.to_unit`; ``window="auto"`` is one window from
         every frame of the film.
-    quality : int, optional
-        WebP quality.
+    jpeg_quality : int, optional
+        WebP quality, 1 .. 100 (``quality=`` is its deprecated spelling).
     progress : callable, optional
-        ``progress(done, n)`` after every chunk of frames.
+        ``progress(done, n, "frames")`` after every chunk of frames.
     deadline : float, optional
-        A ``time.monotonic()`` time the rendering must finish by (:func:`render_turntable`).
+        A ``time.monotonic()`` time the rendering must finish by (:func:`render_turntable`:
+        checked first against the plan's prediction, before any frame is rendered).
+    cancelled : callable, optional
+        Checked between frames; when it returns True the film stops with
+        :class:`fvr_numba.rendering.RenderCancelled`.
+    quality : int, optional
+        Deprecated spelling of ``jpeg_quality``.
     **render_kw
         :func:`fvr_numba.render`'s keywords (``pixel_size``, ``center``, ``depth_cue``,
         ``lights``, ``ambient``, ``clip``, ``preview``, ``drr``, ``mu_water``, ...); a DRR film
@@ -186,7 +227,7 @@ def turntable(
     media_type : str
         ``image/gif`` or ``image/webp``.
     info : dict
-        ``frames``, ``size`` (width, height), ``window`` (lo, hi), ``k`` in x-ray mode,
+        ``frames``, ``size`` (rows, columns), ``window`` (lo, hi), ``k`` in x-ray mode,
         ``render_seconds`` and ``encode_seconds``.
 
     Raises
@@ -196,24 +237,27 @@ def turntable(
     ValueError, TypeError
         Bad ``n``, ``fps``, ``fmt`` or render and display parameters.
     """
+    jpeg_quality = _compat.renamed("turntable", "quality", "jpeg_quality", quality, jpeg_quality)
     fmt = str(fmt).lower()
     if fmt not in FORMATS:
         raise ValueError(f"a turntable is written as {' or '.join(FORMATS)}, got {fmt!r}")
     check_fps(fps)
     n = check_frames(n)
     t0 = time.perf_counter()
-    frames = render_turntable(spec, view, n, size, progress=progress, deadline=deadline, **render_kw)
+    frames = render_turntable(
+        spec, view, n, size, progress=progress, deadline=deadline, cancelled=cancelled, **render_kw
+    )
     t1 = time.perf_counter()
     lo_hi = film_window(frames, window, mode)
     px, info = [], {}
     for f in frames:
         p, info = imaging.to_uint8(f, window=lo_hi, gamma=gamma, invert=invert, mode=mode, k=k)
         px.append(p)
-    data = encode_film(px, fmt, fps=fps, quality=quality)
+    data = encode_film(px, fmt, fps=fps, jpeg_quality=jpeg_quality)
     t2 = time.perf_counter()
     out = {
         "frames": n,
-        "size": (int(frames.shape[2]), int(frames.shape[1])),
+        "size": (int(frames.shape[1]), int(frames.shape[2])),
         "window": tuple(lo_hi),
         "render_seconds": t1 - t0,
         "encode_seconds": t2 - t1,

@@ -34,22 +34,12 @@ UNITS_DESCRIPTION = (
 
 
 def parse_bone(bone: str | None, units: str):
-    """The upload's ``bone``: "threshold_hu,scale" or "scale" -> [threshold, scale] (floats) or
-    None; ValueError when it is malformed or ``units`` is none."""
-    if bone is None or not bone.strip():
-        return None
-    if units == "none":
+    """The upload's ``bone`` (:func:`fvr_numba.drr.parse_bone`) -> [threshold, scale] or None;
+    ValueError when it is malformed or ``units`` is none."""
+    if bone is not None and bone.strip() and units == "none":
         raise ValueError("bone maps CT numbers: it needs units=hu")
-    try:
-        parts = [float(v) for v in bone.split(",")]
-    except ValueError:
-        parts = []
-    if len(parts) not in (1, 2):
-        raise ValueError(f"bone must be threshold_hu,scale or a scale, got {bone!r}")
-    try:
-        return list(drr.check_bone(parts[0] if len(parts) == 1 else parts))
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"bone: {exc}") from None
+    b = drr.parse_bone(bone)
+    return None if b is None else list(b)
 
 
 def resolve_units(units: str, fmt: str, bone) -> str | None:
@@ -151,7 +141,10 @@ class ViewParams:
                 description="mode=drr: mu_water of liquid water at this photon energy (NIST), instead of mu_water",
             ),
         ] = None,
-        quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
+        jpeg_quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
+        quality: Annotated[
+            int | None, Query(ge=1, le=100, deprecated=True, description="the old name of jpeg_quality")
+        ] = None,
     ):
         try:
             self.window = parsing.parse_window(window)
@@ -167,7 +160,10 @@ class ViewParams:
         self.size, self.width, self.height, self.zoom = size, width, height, zoom
         self.depth_cue, self.depth_cue_mode, self.ambient = depth_cue, depth_cue_mode, ambient
         self.preview = preview
-        self.gamma, self.invert, self.mode, self.k, self.quality = gamma, invert, mode, k, quality
+        if quality is not None and jpeg_quality is not None:
+            raise HTTPException(422, "give jpeg_quality only (quality is its old name)")
+        quality = jpeg_quality if jpeg_quality is not None else quality
+        self.gamma, self.invert, self.mode, self.k, self.jpeg_quality = gamma, invert, mode, k, quality
         self.clip = bool(clip)
         self.mu_water = self._mu_water(mode, mu_water, kev, k)
         self.key = (
@@ -196,50 +192,52 @@ class ViewParams:
 
     @staticmethod
     def _mu_water(mode, mu_water, kev, k):
-        """mu_water per mm of a DRR view (``kev`` through the NIST table), None for other modes."""
+        """mu_water per mm of a DRR view (:func:`fvr_numba.drr.resolve_mu_water`), None for other modes."""
         if mode != "drr":
             if mu_water is not None or kev is not None:
                 raise HTTPException(422, "mu_water and kev apply to DRRs only: add mode=drr")
             return None
-        if mu_water is not None and kev is not None:
-            raise HTTPException(422, "give mu_water or kev, not both")
         if k is not None:
             raise HTTPException(422, "k is the x-ray look's attenuation: mode=drr takes mu_water (or kev)")
-        if kev is not None:
-            return float(drr.mu_water_at(kev))
-        return float(drr.DEFAULT_MU_WATER if mu_water is None else mu_water)
+        try:
+            return drr.resolve_mu_water(mu_water, kev)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
 
-    def drr_kw(self, spec) -> dict:
-        """The render keywords of mode=drr ({} otherwise); 422 when lights, ambient or depth
-        cue are asked for with it, or the volume was not prepared from CT numbers."""
-        if self.mode != "drr":
-            return {}
-        refused = [
-            name
-            for name, on in (
-                ("lights", bool(self.lights)),
-                ("ambient", self.ambient is not None),
-                ("depth_cue", bool(self.depth_cue)),
-            )
-            if on
-        ]
-        if refused:
-            raise HTTPException(
-                422, f"mode=drr renders physical transmission: {', '.join(refused)} cannot be used with it"
-            )
-        if (spec.info or {}).get("units") != "hu":
-            raise HTTPException(
-                422,
-                "mode=drr needs a volume of CT numbers: this one was uploaded without units=hu "
-                "(upload it again with units=hu)",
-            )
-        return {"drr": True, "mu_water": self.mu_water}
+    def render_options(self, pixel_size: float, center) -> dict:
+        """The :class:`fvr_numba.Renderer` options of this view (everything but the size)."""
+        return dict(
+            pixel_size=pixel_size,
+            center=center,
+            depth_cue=self.depth_cue,
+            depth_cue_mode=self.depth_cue_mode,
+            ambient=self.ambient,
+            lights=self.lights or None,
+            preview=self.preview,
+            clip=self.clip,
+            drr=self.mode == "drr",
+            mu_water=self.mu_water,
+        )
 
-    def geometry(self, shape, spacing=(1.0, 1.0, 1.0)):
+    def renderer(self, spec, default_side: int | None = None) -> fvr.Renderer:
+        """One :class:`fvr_numba.Renderer` for this view of ``spec``: the geometry
+        (:meth:`geometry`; ``default_side`` replaces the default size) and every option checked
+        once; a 422 names what is wrong (lights without shading, a DRR of a volume that is not
+        of CT numbers, ...)."""
+        size, pixel, center = self.geometry(spec.shape, spec.spacing, default_side)
+        if self.lights and not spec.shading:
+            raise HTTPException(422, "lights need a volume prepared with shading=true")
+        try:
+            return fvr.Renderer(spec, size, **self.render_options(pixel, center))
+        except (TypeError, ValueError) as exc:
+            raise HTTPException(422, str(exc)) from None
+
+    def geometry(self, shape, spacing=(1.0, 1.0, 1.0), default_side: int | None = None):
         """(size, pixel_size, center) for a volume.
 
-        The image size is ``size`` (or ``width``/``height``), else the core's default: the
-        volume's physical diagonal at one pixel per smallest voxel spacing.  The pixel size is
+        The image size is ``size`` (or ``width``/``height``), else ``default_side`` square, else
+        the core's default: the volume's physical diagonal at one pixel per smallest voxel
+        spacing, capped at :data:`MAX_SIDE` like ``size`` (the diagonal then fits the cap).  The pixel size is
         ``pixel_size`` when given (mm per pixel, zoom is then ignored), else the fit: the
         diagonal spans the smaller side, divided by ``zoom`` (:func:`fvr_numba.parsing.fit_geometry`).
         Out-of-range values for this volume raise HTTPException(422)."""
@@ -247,11 +245,12 @@ class ViewParams:
             size, pixel = parsing.fit_geometry(
                 shape,
                 spacing,
-                size=self.size,
+                size=self.size or (default_side if self.width is None and self.height is None else None),
                 width=self.width,
                 height=self.height,
                 zoom=self.zoom,
                 pixel_size=self.pixel_size,
+                max_side=MAX_SIDE,
             )
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from None

@@ -136,7 +136,7 @@ def test_adaptive_eq16_bound_holds_on_images(tol):
     fracs = []
     for v in OBLIQUE[:2]:
         full = fvr.render(spec, v, adaptive=False)
-        img, st = fvr.render(spec, v, stats=True)
+        img, st = fvr.Renderer(spec).render_with_stats(v)
         assert db(img, full) <= tol
         fracs.append(st["large_fraction"])
     if tol == -15.0:  # a loose tolerance must actually save work
@@ -181,13 +181,13 @@ def test_real_ct_headsq(quality):
 @pytest.mark.parametrize("quality", ["fast", "balanced"])
 def test_large_image_computes_a_window(quality):
     """An image much larger than the projected extent: the inverse FFT covers only a window
-    around the footprint (rendering._window) and the rest is zero; the whole image must still
+    around the footprint (planning.grid_window) and the rest is zero; the whole image must still
     match the exact reference, also panned so that the window is cut by the image's border."""
     vol = phantoms.corner_content((20, 22, 18))
     spec = fvr.prepare(vol, quality=quality)
     size = (97, 90)
     for v, center in [(OBLIQUE[0], None), (OBLIQUE[1], (17.5, -21.0)), (fvr.View(0, 0, 0), (-40.0, 33.0))]:
-        img, st = fvr.render(spec, v, size, center=center, stats=True)
+        img, st = fvr.Renderer(spec, size, center=center).render_with_stats(v)
         assert img.shape == size
         assert st["fft_shape"][0] < size[0] and st["fft_shape"][1] < size[1]
         ref = reference_projection(vol, v.matrix, size, center=center)
@@ -211,16 +211,14 @@ def test_reference_center_matches_a_crop():
 def test_unrolled_interior_path_equals_generic_loops(monkeypatch, W, cues):
     """The slice kernel's unrolled interior gathers (one body per filter width) give the
     generic loops' result to rounding, for plain, depth-cued and shaded renders."""
-    from fvr_numba import filters, rendering
+    from fvr_numba import filters
 
     monkeypatch.setitem(filters.PRESETS, "_w", (1.25, W, 0.0))
     vol = phantoms.smooth_blobs((22, 20, 24), seed=W)
     spec = fvr.prepare(vol, quality="_w", shading=bool(cues), adaptive_db=None)
     for v in OBLIQUE[:2]:
         fast = fvr.render(spec, v, **cues)
-        monkeypatch.setattr(rendering, "_UNROLLED", False)
-        slow = fvr.render(spec, v, **cues)
-        monkeypatch.setattr(rendering, "_UNROLLED", True)
+        slow, _ = fvr.Renderer(spec, **cues)._render(v, unrolled=False)
         assert db(fast, slow) <= -110
 
 

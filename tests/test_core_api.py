@@ -61,9 +61,13 @@ def test_preview_is_small_and_close(spec, vol):
 
 
 def test_stats(spec):
-    img, st = fvr.render(spec, fvr.View(5, 5, 5), stats=True)
+    img, st = fvr.Renderer(spec).render_with_stats(fvr.View(5, 5, 5))
     assert st["large_samples"] + st["small_samples"] > 0
     assert st["taps"] >= st["large_samples"] * spec.filter.width**3
+    assert np.array_equal(img, fvr.render(spec, fvr.View(5, 5, 5)))
+    with pytest.warns(DeprecationWarning, match="render_with_stats"):
+        img2, st2 = fvr.render(spec, fvr.View(5, 5, 5), stats=True)  # the old spelling still works
+    assert np.array_equal(img2, img) and st2 == st
 
 
 def test_save_load_roundtrip(tmp_path, spec):

@@ -53,15 +53,21 @@ def test_views_turn_about_the_screens_vertical_axis():
 
 def test_frames_are_render_many_and_gif_webp(spec):
     views = tt.turntable_views(fvr.View(20, 10, 0), 5)
+    frames = tt.render_turntable(spec, fvr.View(20, 10, 0), 5, (32, 30))
+    assert frames.shape == (5, 32, 30)  # (rows, columns), as everywhere
+    assert np.array_equal(frames, fvr.render_many(spec, views, (32, 30)))
     frames = tt.render_turntable(spec, fvr.View(20, 10, 0), 5, (32, 32))
-    assert frames.shape == (5, 32, 32)
     assert np.array_equal(frames, fvr.render_many(spec, views, (32, 32)))
     seen = []
     data, media, info = tt.turntable(
-        spec, fvr.View(20, 10, 0), 5, (32, 32), fmt="gif", fps=10, progress=lambda i, n: seen.append((i, n))
+        spec, fvr.View(20, 10, 0), 5, (32, 32), fmt="gif", fps=10, progress=lambda i, n, stage: seen.append((i, n))
     )
     assert media == "image/gif" and info["frames"] == 5 and info["size"] == (32, 32)
     assert seen[-1] == (5, 5) and all(n == 5 for _, n in seen)
+    old = []
+    with pytest.warns(DeprecationWarning, match="progress"):  # the old (done, total) still works
+        tt.turntable(spec, fvr.View(20, 10, 0), 5, (8, 8), progress=lambda i, n: old.append((i, n)))
+    assert old[-1] == (5, 5)
     im, px = _frames(data)
     assert im.format == "GIF" and im.n_frames == 5 and im.info["duration"] == 100
     # one window for the film: frame i is frame i's floats through the film's window
@@ -99,7 +105,7 @@ def test_bad_input_and_time_limit(spec):
             tt.turntable(spec, fvr.View(0, 0, 0), args.pop("n"), (16, 16), **args)
     with pytest.raises(ValueError, match="finite"):
         tt.turntable(spec, fvr.View(float("nan"), 0, 0), 3, (16, 16))
-    # a deadline already passed after the first chunk: refused before the rest is rendered
+    # a deadline the plan's prediction already misses: refused before the first frame
     calls = []
     with pytest.raises(tt.TurntableTimeout, match="fewer frames"):
         tt.turntable(
@@ -108,9 +114,46 @@ def test_bad_input_and_time_limit(spec):
             4 * tt.CHUNK,
             (16, 16),
             deadline=time.monotonic(),
-            progress=lambda i, n: calls.append(i),
+            progress=lambda i, n, stage: calls.append(i),
         )
-    assert calls == [tt.CHUNK]
+    assert calls == []
+
+
+def test_time_limit_after_the_first_chunk(spec, monkeypatch):
+    """A film the plan predicts in time but whose first chunk shows it will not be: refused
+    after that chunk, before the rest is rendered."""
+    monkeypatch.setattr(tt, "film_cost", lambda renderer, views: (0, 0.0))
+
+    class Clock:  # a second per reading: the first chunk "takes" 1 s, the film 4 s
+        t = -1.0
+
+        @classmethod
+        def monotonic(cls):
+            cls.t += 1.0
+            return cls.t
+
+    monkeypatch.setattr(tt, "time", Clock)
+    calls = []
+    with pytest.raises(tt.TurntableTimeout, match="fewer frames"):
+        tt.render_turntable(
+            spec,
+            fvr.View(0, 0, 0),
+            4 * tt.CHUNK,
+            (16, 16),
+            deadline=2.5,
+            progress=lambda i, n, stage: calls.append((i, n, stage)),
+        )
+    assert calls == [(tt.CHUNK, 4 * tt.CHUNK, "frames")]
+
+
+def test_film_cost_is_the_plans(spec):
+    """The film's predicted bytes and time are those of its frames' plans."""
+    r = fvr.Renderer(spec, (16, 18))
+    views = tt.turntable_views(fvr.View(10, 20, 0), 5)
+    nbytes, seconds = tt.film_cost(r, views)
+    costs = [r.cost(v) for v in views]
+    assert seconds == pytest.approx(sum(c.seconds for c in costs)) and seconds > 0
+    assert nbytes == 5 * 16 * 18 * 4 + max(c.nbytes for c in costs)
 
 
 def _cli(*args):

@@ -10,13 +10,15 @@ import hashlib
 import time
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Request
+import numpy as np
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
 import fvr_numba as fvr
 from fvr_numba import imaging
 from fvr_numba.orientation import LPS, header_value
 
+from .. import render_jobs
 from ..deps import get_store
 from ..params import ViewParams, VolumeId
 from ..store import Store
@@ -29,18 +31,11 @@ def etag_of(salt: str, key: tuple) -> str:
     return '"' + hashlib.sha1(repr((salt, fvr.__version__) + key).encode()).hexdigest()[:32] + '"'
 
 
-def not_modified(request: Request, etag: str) -> Response | None:
-    """A 304 when the request's If-None-Match names ``etag``, else None."""
-    inm = request.headers.get("if-none-match")
+def not_modified(inm: str | None, etag: str) -> Response | None:
+    """A 304 when the request's If-None-Match header ``inm`` names ``etag``, else None."""
     if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
         return Response(status_code=304, headers={"ETag": etag, "Cache-Control": "private, max-age=3600"})
     return None
-
-
-def check_lights(p: ViewParams, spec) -> None:
-    """Lights need the gradient spectrum: 422 for a volume prepared without shading."""
-    if p.lights and not spec.shading:
-        raise HTTPException(422, "lights need a volume prepared with shading=true")
 
 
 def orientation_headers(view, frame) -> dict:
@@ -69,7 +64,7 @@ VIEW_RESPONSES = {
 
 
 @router.get("/api/volumes/{vid}/view.{fmt}", response_class=Response, responses=VIEW_RESPONSES)
-def view(
+async def view(
     request: Request,
     vid: VolumeId,
     fmt: Literal["png", "webp", "jpg", "npy"],
@@ -80,41 +75,39 @@ def view(
     renders half the pixels per axis (the paper's low-resolution preview).  ``view.npy``
     returns the line integrals themselves (value x length, float32, (H, W) or (H, W, 3)) as a
     NumPy file, for DRRs and measurements: the display parameters (window, gamma, invert,
-    mode, quality) do not apply to it.
+    mode, jpeg_quality) do not apply to it.
 
     ``mode=drr`` (a volume uploaded with ``units=hu``) renders the physical radiograph: the
     transmitted fraction I/I0 = exp(-mu_water P / 1000) in (0, 1] for ``mu_water`` per mm (or
     water at ``kev``), which ``view.npy`` returns as it is and the images show as a radiograph,
     attenuation bright: 1 - I/I0 over the fixed window [0, 1] (``window=lo,hi`` in I/I0 units
-    stretches it, ``invert`` shows I/I0).  Lights, ambient and depth cue are refused with it."""
+    stretches it, ``invert`` shows I/I0).  Lights, ambient and depth cue are refused with it.
+
+    Every view's memory is predicted from its plan and admitted against the budget before
+    anything is allocated (a 422 over the per-request limit, a 503 with ``Retry-After`` while
+    the budget is in use); a magnified view costs no more than its image.  ``X-FVR-Size`` is
+    ``rows x columns``."""
+    inm = request.headers.get("if-none-match")
+    return await render_jobs.run(request, lambda cancelled: _view(request, vid, fmt, p, store, inm, cancelled))
+
+
+def _view(request, vid, fmt, p: ViewParams, store: Store, inm, cancelled):
     rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
     key = (vid, fmt, spec.shading) + p.key  # the plain spectrum's frames are not the full one's
     # v2: views carry the orientation headers
     etag = etag_of("v2", key)
-    cached = store.frames.get(key)
-    unchanged = not_modified(request, etag)
+    unchanged = not_modified(inm, etag)
     if unchanged is not None:
         return unchanged
+    cached = store.frames.get(key)
     if cached is None:
-        size, pixel, center = p.geometry(spec.shape, spec.spacing)
-        drr_kw = p.drr_kw(spec)
-        check_lights(p, spec)
-        t0 = time.perf_counter()
-        with request.app.state.render_slots:
-            img = fvr.render(
-                spec,
-                p.view,
-                size,
-                pixel_size=pixel,
-                center=center,
-                depth_cue=p.depth_cue,
-                depth_cue_mode=p.depth_cue_mode,
-                ambient=p.ambient,
-                lights=p.lights or None,
-                preview=p.preview,
-                clip=p.clip,
-                **drr_kw,
-            )
+        renderer = p.renderer(spec)
+        cost = renderer.cost(p.view)
+        pixels = int(np.prod(renderer.shape))
+        need = cost.nbytes + pixels * (4 if fmt == "npy" else 2)  # + the encoded body
+        with render_jobs.Admission(store, need, "this view", cancelled), request.app.state.render_slots:
+            t0 = time.perf_counter()
+            img = renderer(p.view, cancelled=cancelled)
             t1 = time.perf_counter()
             if fmt == "npy":
                 data, media, info = imaging.npy_bytes(img), "application/octet-stream", None
@@ -127,7 +120,7 @@ def view(
                     invert=p.invert,
                     mode=p.mode,
                     k=p.k,
-                    quality=p.quality,
+                    jpeg_quality=p.jpeg_quality,
                     return_info=True,
                 )
         t2 = time.perf_counter()
@@ -135,16 +128,12 @@ def view(
             "ETag": etag,
             "Cache-Control": "private, max-age=3600",
             "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
-            "X-FVR-Size": f"{img.shape[1]}x{img.shape[0]}",
-            # the returned image's geometry (a preview has half the pixels, each twice as large)
-            "X-FVR-Pixel-Size": f"{pixel * (2.0 if p.preview else 1.0):.9g}",
-            "X-FVR-Center": f"{center[0]:.9g},{center[1]:.9g}",
-            "X-FVR-Spacing": ",".join(f"{v:.9g}" for v in spec.spacing),
+            **geometry_headers(renderer, img.shape),
             "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
             **orientation_headers(p.view, rec.frame),
         }
-        if drr_kw:
-            headers["X-FVR-Mu-Water"] = f"{drr_kw['mu_water']:.6g}"
+        if renderer.mu_water is not None:
+            headers["X-FVR-Mu-Water"] = f"{renderer.mu_water:.6g}"
         if info is not None:
             headers["X-FVR-Window"] = "{:.6g},{:.6g}".format(*info["window"])
         else:
@@ -153,3 +142,14 @@ def view(
         store.frames.put(key, cached, len(data) + 512)
     data, media, headers = cached
     return Response(content=data, media_type=media, headers=headers)
+
+
+def geometry_headers(renderer, shape) -> dict:
+    """The returned image's geometry: ``X-FVR-Size`` (rows x columns), ``X-FVR-Pixel-Size``
+    (a preview's pixels are twice as large), ``X-FVR-Center`` and ``X-FVR-Spacing``."""
+    return {
+        "X-FVR-Size": f"{shape[0]}x{shape[1]}",
+        "X-FVR-Pixel-Size": f"{renderer.pixel_size:.9g}",
+        "X-FVR-Center": f"{renderer.center[0]:.9g},{renderer.center[1]:.9g}",
+        "X-FVR-Spacing": ",".join(f"{v:.9g}" for v in renderer.spec.spacing),
+    }

@@ -1,0 +1,253 @@
+"""The plan of one view: which slice samples to extract, which grid to invert, and what it costs.
+
+Everything per view that is O(L) -- the slice frame, phases, depth-cue and light coefficients --
+is computed here in numpy (a :class:`Term` per slice to extract).  The image is the inverse DFT
+of the slice on a periodic grid of Ly x Lx pixels large enough that nothing wraps onto the
+volume's footprint (:func:`grid_window`); two ways to get the image's pixels from it:
+
+* ``"fft"``: the slice is extracted on the whole half grid (Ly, Lx/2 + 1) and inverted by one
+  real 2D FFT -- the default, whenever the grid is not much larger than the image;
+* ``"window"``: when the view is magnified beyond the volume's resolution the grid grows as
+  (zoom x size)^2 while the slice is zero outside the spectrum's Nyquist box: only the block
+  of samples inside it is extracted and only the image's own pixels are evaluated from it
+  (:mod:`fvr_numba.chirpz`), so the cost is bounded by the image and the volume, never by the
+  zoom.  Both give the same image (to float rounding; tested).
+
+:func:`plan_cost` predicts bytes and seconds from a plan before anything is allocated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import chirpz, filters
+from .preparation import smooth_len
+from .shading import channel_coefficients, half_diagonal
+
+_TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
+#: the "window" method is used when the FFT grid has more than this many times the image's pixels
+WINDOW_RATIO = 16
+
+
+def sine_frequency(c: float, R: float) -> float:
+    """f0 of the sine depth cue d(t) = cos(2 pi f0 (t + R)): d(-R) = 1 and d(R) = 1 - c."""
+    return math.acos(1.0 - c) / (4.0 * math.pi * R)
+
+
+@dataclass
+class Term:
+    """One slice to extract: its offset from the origin and the per-sample coefficients."""
+
+    shift: np.ndarray  # grid cells (x, y, z)
+    phase: complex  # this term's constant factor
+    c0: float
+    c1: float
+    l0: np.ndarray  # shift . Lc per channel (the moment at the shifted position)
+
+
+@dataclass
+class ViewPlan:
+    """One view's slice, grid and output (see the module docstring)."""
+
+    method: str  # "fft" | "window"
+    size: tuple  # (My, Mx) of the image
+    nch: int
+    Ly: int  # the periodic grid
+    Lx: int
+    oy: int  # image pixel of the grid's pixel 0 (the grid may be a window of the image)
+    ox: int
+    rows: int  # slice rows extracted (Ly for "fft", 2 kb + 1 for "window")
+    cols: int  # slice columns extracted (Lx // 2 + 1, or ka)
+    gu: np.ndarray
+    gw: np.ndarray
+    ea: np.ndarray  # phase per extracted column (times the global scale)
+    eb: np.ndarray  # phase per extracted row
+    vgrid: np.ndarray
+    amb: np.ndarray
+    cgrad: np.ndarray
+    lu: np.ndarray
+    lw: np.ndarray
+    vl: np.ndarray
+    terms: list = field(default_factory=list)
+
+
+def grid_window(M: int, ext: float, tail: float, centre: float, odd: bool) -> tuple[int, int]:
+    """The inverse FFT's length L along one image axis and the image pixel o of its pixel 0.
+
+    The grid must hold the projected extent plus room for the band-limited tails (and, with
+    ``tail``, that fraction more), so that nothing wraps onto the volume's footprint.  When the
+    image is larger than that, only a window of L pixels around the footprint's centre (image
+    pixel ``centre``) is computed and the rest of the image is zero: the slice has L instead of
+    M samples per axis.  Otherwise the grid covers the image from its pixel 0.
+    """
+    need = math.ceil(ext + tail * max(M, ext)) + _TAIL_MARGIN
+    L = smooth_len(need, odd=odd)
+    if L >= M:
+        return smooth_len(max(M, need), odd=odd), 0
+    return L, int(round(centre - (L - 1) / 2.0))
+
+
+def band_box(gu: np.ndarray, gw: np.ndarray, half: np.ndarray) -> tuple[float, float]:
+    """max |a| and max |b| over the slice samples (a, b) whose grid position a gu + b gw lies in
+    the box |g_k| <= half_k: the bounding box of a polygon, from its vertices."""
+    lines = [(gu[k], gw[k], half[k]) for k in range(3) if abs(gu[k]) + abs(gw[k]) > 1e-300]
+    amax = bmax = 0.0
+    for i in range(len(lines)):
+        for j in range(i + 1, len(lines)):
+            (p, q, h), (r, s, t) = lines[i], lines[j]
+            det = p * s - q * r
+            if abs(det) < 1e-12 * (abs(p * s) + abs(q * r) + 1e-300):
+                continue
+            for sh in (h, -h):
+                for st in (t, -t):
+                    a = (sh * s - q * st) / det
+                    b = (p * st - sh * r) / det
+                    if all(abs(u * a + v * b) <= w * (1 + 1e-9) + 1e-9 for u, v, w in lines):
+                        amax, bmax = max(amax, abs(a)), max(bmax, abs(b))
+    return amax, bmax
+
+
+def plan_view(spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, lights, method="auto") -> ViewPlan:
+    """The plan of one view of ``spec`` (checked arguments; R the rotation, p the pixel size)."""
+    My, Mx = size
+    shape = spec.shape  # (nz, ny, nx)
+    n_xyz = np.array([shape[2], shape[1], shape[0]], dtype=np.float64)
+    N_xyz = np.array([spec.padded[2], spec.padded[1], spec.padded[0]], dtype=np.float64)
+    sp = np.array([spec.spacing[2], spec.spacing[1], spec.spacing[0]], dtype=np.float64)
+    U, W, V = R[:, 0], R[:, 1], R[:, 2]
+    ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
+    ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
+    tail = filters.tail_fraction(spec.quality)
+    cu, cw = center
+    Lx, ox = grid_window(Mx, ext_u, tail, (Mx - 1) / 2.0 - cu / p, odd=False)
+    Ly, oy = grid_window(My, ext_w, tail, (My - 1) / 2.0 - cw / p, odd=True)
+    # a physical frequency sigma (cycles per unit length) is voxel frequency sp * sigma, grid
+    # cell N * sp * sigma; the physical transform is the DTFT times the voxel volume
+    gsc = N_xyz * sp
+    gu = gsc * U / (Lx * p)
+    gw = gsc * W / (Ly * p)
+    # half-voxel offset of even sizes: centred coordinate = (index - n//2) + delta (physical: sp*delta)
+    delta = (np.floor(n_xyz / 2) - (n_xyz - 1) / 2) * sp
+    alpha = (ox - (Mx - 1) / 2.0 - float(U @ delta) / p + cu / p) / Lx
+    beta = (oy - (My - 1) / 2.0 - float(W @ delta) / p + cw / p) / Ly
+    amb, cgrad, Lc = channel_coefficients(R, ambient, lights)
+    su = U / (Lx * p)
+    sw = W / (Ly * p)
+    lu, lw, vl = Lc @ su, Lc @ sw, Lc @ V
+    terms = _terms(shape, spec.spacing, V, delta, gsc, Lc, depth_cue, depth_cue_mode, len(amb))
+    rows, cols = Ly, Lx // 2 + 1
+    if method == "auto":
+        method = "window" if Ly * Lx > WINDOW_RATIO * My * Mx and oy == 0 and ox == 0 else "fft"
+    if method == "window":
+        # the samples inside the spectrum's box (shifted by the sine cue's offsets): a block of
+        # 2 kb + 1 rows (b = 0..kb, -kb..-1) and ka columns; the Nyquist column must stay out
+        shift = np.max(np.abs([t.shift for t in terms]), axis=0)
+        amax, bmax = band_box(gu, gw, 0.5 * N_xyz + shift)
+        kb, ka = int(math.floor(bmax)) + 1, int(math.floor(amax)) + 2
+        if oy or ox or 2 * kb + 1 >= Ly or ka >= Lx // 2:
+            method = "fft"  # the block is (nearly) the whole grid: nothing to save
+        else:
+            rows, cols = 2 * kb + 1, ka
+    if method == "window":
+        bfreq = np.concatenate([np.arange(kb + 1), np.arange(-kb, 0)])
+    else:
+        bfreq = np.where(np.arange(Ly) < Ly - Ly // 2, np.arange(Ly), np.arange(Ly) - Ly)
+    ea = np.exp(2j * np.pi * alpha * np.arange(cols)) * (float(np.prod(sp)) / (p * p))
+    eb = np.exp(2j * np.pi * beta * bfreq)
+    return ViewPlan(
+        method, (My, Mx), len(amb), Ly, Lx, oy, ox, rows, cols, gu, gw, ea, eb, gsc * V, amb, cgrad, lu, lw, vl, terms
+    )
+
+
+def _terms(shape, spacing, V, delta, gsc, Lc, c, mode, nch) -> list[Term]:
+    """The slices a depth cue needs: one (linear, or none) or two (sine: the slice at +-f0 V)."""
+    Rh = half_diagonal(shape, spacing)
+    if mode == "sine" and c > 0:
+        # d(t) = cos(2 pi f0 (t + R)) = Re e^{i theta}: F{f d} = (e^{i phi} F(s - f0 V) + e^{-i phi} F(s + f0 V))/2
+        f0 = sine_frequency(c, Rh)
+        out = []
+        for sgn in (-1.0, 1.0):
+            shift_s = sgn * f0 * V  # cycles per unit length
+            phase = np.exp(-1j * sgn * 2 * np.pi * f0 * Rh) * np.exp(-2j * np.pi * float(shift_s @ delta))
+            out.append(Term(gsc * shift_s, complex(0.5 * phase), 1.0, 0.0, Lc @ shift_s))
+        return out
+    # d(x) = 1 - c (V.x + R)/(2R) = c0 + c1 V.x  (H' = H * D, eq. 5)
+    c0 = 1.0 - 0.5 * c
+    c1 = -c / (2.0 * Rh)
+    c0_int = c0 + c1 * float(V @ delta)  # the spectrum is stored for integer coordinates
+    return [Term(np.zeros(3), 1.0 + 0j, c0_int, c1, np.zeros(nch))]
+
+
+# ----------------------------------------------------------------------------- cost
+#: The time model (seconds per unit), fitted on this project's 2-core machine by
+#: ``python -m bench.render_cost`` (bench/RESULTS.md): per extracted slice sample inside the
+#: spectrum's box, per large-filter tap, per sample outside it (a bounds test), per FFT point
+#: and log2, and a fixed cost per view.
+SEC_PER_SAMPLE = 2.0e-9
+SEC_PER_TAP = 0.35e-9
+SEC_PER_EMPTY = 0.6e-9
+SEC_PER_FFT_POINT_LOG = 0.45e-9
+SEC_PER_VIEW = 2e-4
+
+
+@dataclass(frozen=True)
+class RenderCost:
+    """What one view costs, predicted from its plan before anything is allocated.
+
+    ``nbytes`` is the peak of the arrays the render allocates (slices, FFT buffers, the image);
+    ``seconds`` the predicted wall time on this project's 2-core machine (a model fitted to
+    ``python -m bench.render_cost``; other machines scale with their speed); ``grid`` the
+    periodic image grid (rows, columns); ``slice`` the slice samples extracted (rows, columns);
+    ``method`` "fft" or "window" (:mod:`fvr_numba.planning`)."""
+
+    method: str
+    grid: tuple
+    slice: tuple
+    nbytes: int
+    seconds: float
+
+
+def plan_cost(plan: ViewPlan, spec, adaptive: bool = True) -> RenderCost:
+    """Bytes and seconds of rendering ``plan`` (see :class:`RenderCost`)."""
+    My, Mx = plan.size
+    nch, nt = plan.nch, len(plan.terms)
+    S = plan.rows * plan.cols * nch * 8  # one slice (complex64)
+    slices = S * (3 if nt > 1 else 1)  # two terms: both and their sum
+    image = My * Mx * nch * 4
+    if plan.method == "fft":
+        grid = plan.Ly * plan.Lx * nch * 4
+        peak = max(slices, 2 * S + grid) + image
+        n_fft = plan.Ly * plan.Lx
+        fft_s = SEC_PER_FFT_POINT_LOG * n_fft * math.log2(max(2, n_fft)) * nch
+    else:
+        mid = My * plan.cols * nch * 16  # the rows' transform (complex128)
+        c1 = chirpz.window_bytes(plan.rows, My, plan.cols * nch)
+        c2 = chirpz.window_bytes(plan.cols, Mx, My * nch)
+        peak = max(slices, S + 2 * S + mid + c1, mid + c2 + 2 * image) + image
+        p1, p2 = chirpz.fft_len(plan.rows, My), chirpz.fft_len(plan.cols, Mx)
+        fft_s = 3 * SEC_PER_FFT_POINT_LOG * (plan.cols * nch * p1 * math.log2(p1) + My * nch * p2 * math.log2(p2))
+    inside = _band_samples(plan, spec)
+    W = spec.filter.width
+    taps = W**3 * (2 if spec.grad is not None and np.any(plan.cgrad != 0) else 1)
+    total = plan.rows * plan.cols
+    ext_s = nt * (inside * (SEC_PER_SAMPLE + SEC_PER_TAP * taps) + (total - inside) * SEC_PER_EMPTY)
+    return RenderCost(
+        plan.method,
+        (plan.Ly, plan.Lx),
+        (plan.rows, plan.cols),
+        int(peak),
+        float(SEC_PER_VIEW + ext_s + fft_s),
+    )
+
+
+def _band_samples(plan: ViewPlan, spec) -> int:
+    """How many of the extracted samples lie inside the spectrum's box (an upper bound: the
+    band's bounding box in slice samples, at most the slice)."""
+    N = np.array([spec.padded[2], spec.padded[1], spec.padded[0]], dtype=np.float64)
+    amax, bmax = band_box(plan.gu, plan.gw, 0.5 * N)
+    a = min(plan.cols, int(amax) + 2)
+    b = min(plan.rows, 2 * int(bmax) + 3)
+    return a * b
