@@ -103,7 +103,7 @@ def fit_pixel(spec, size: int) -> float:
 def in_process(spec, sizes, counts, rounds, quick):
     rows = []
     for size, n in zip(sizes, counts):
-        views = fvr.View.from_matrix(poses.random_rotations(n, seed=size))
+        views = fvr.View.from_matrices(poses.random_rotations(n, seed=size))
         for mode, kw in (("plain", {}), ("shaded", SHADED)):
             kw = dict(kw, pixel_size=fit_pixel(spec, size))
             fvr.render_many(spec, views[:4], size, threads=2, **kw)  # compiled, warm
@@ -290,7 +290,7 @@ def per_core_rate(spec, size, n, kernel_threads=1):
     the share of the cores other processes used meanwhile."""
     import numba
 
-    views = fvr.View.from_matrix(poses.random_rotations(n, seed=3))
+    views = fvr.View.from_matrices(poses.random_rotations(n, seed=3))
     pix = fit_pixel(spec, size)
     old = numba.get_num_threads()
     numba.set_num_threads(kernel_threads)

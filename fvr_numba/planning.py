@@ -6,7 +6,7 @@ of the slice on a periodic grid of Ly x Lx pixels large enough that nothing wrap
 volume's footprint (:func:`grid_window`); two ways to get the image's pixels from it:
 
 * ``"fft"``: the slice is extracted on the whole half grid (Ly, Lx/2 + 1) and inverted by one
-  real 2D FFT -- the default, whenever the grid is not much larger than the image;
+  real 2D FFT -- the default, wherever that takes at most :data:`WINDOW_BYTES`;
 * ``"window"``: when the view is magnified beyond the volume's resolution the grid grows as
   (zoom x size)^2 while the slice is zero outside the spectrum's Nyquist box: only the block
   of samples inside it is extracted and only the image's own pixels are evaluated from it
@@ -18,6 +18,7 @@ volume's footprint (:func:`grid_window`); two ways to get the image's pixels fro
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -28,8 +29,9 @@ from .preparation import smooth_len
 from .shading import channel_coefficients, half_diagonal
 
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails
-#: the "window" method is used when the FFT grid has more than this many times the image's pixels
-WINDOW_RATIO = 16
+#: the "window" method is used where the FFT path would need more than this many bytes and the
+#: window path less than half of them (:func:`_prefer_window`)
+WINDOW_BYTES = 32 << 20
 
 
 def sine_frequency(c: float, R: float) -> float:
@@ -138,28 +140,60 @@ def plan_view(spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, ligh
     sw = W / (Ly * p)
     lu, lw, vl = Lc @ su, Lc @ sw, Lc @ V
     terms = _terms(shape, spec.spacing, V, delta, gsc, Lc, depth_cue, depth_cue_mode, len(amb))
-    rows, cols = Ly, Lx // 2 + 1
-    if method == "auto":
-        method = "window" if Ly * Lx > WINDOW_RATIO * My * Mx and oy == 0 and ox == 0 else "fft"
-    if method == "window":
-        # the samples inside the spectrum's box (shifted by the sine cue's offsets): a block of
-        # 2 kb + 1 rows (b = 0..kb, -kb..-1) and ka columns; the Nyquist column must stay out
-        shift = np.max(np.abs([t.shift for t in terms]), axis=0)
-        amax, bmax = band_box(gu, gw, 0.5 * N_xyz + shift)
-        kb, ka = int(math.floor(bmax)) + 1, int(math.floor(amax)) + 2
-        if oy or ox or 2 * kb + 1 >= Ly or ka >= Lx // 2:
-            method = "fft"  # the block is (nearly) the whole grid: nothing to save
-        else:
-            rows, cols = 2 * kb + 1, ka
-    if method == "window":
+    plan = ViewPlan(
+        "fft",
+        (My, Mx),
+        len(amb),
+        Ly,
+        Lx,
+        oy,
+        ox,
+        Ly,
+        Lx // 2 + 1,
+        gu,
+        gw,
+        None,
+        None,
+        gsc * V,
+        amb,
+        cgrad,
+        lu,
+        lw,
+        vl,
+        terms,
+    )
+    window = _window_block(plan, N_xyz) if method in ("auto", "window") else None
+    if window is not None and (method == "window" or _prefer_window(plan, window, spec)):
+        plan = window
+    if plan.method == "window":
+        kb = plan.rows // 2
         bfreq = np.concatenate([np.arange(kb + 1), np.arange(-kb, 0)])
     else:
         bfreq = np.where(np.arange(Ly) < Ly - Ly // 2, np.arange(Ly), np.arange(Ly) - Ly)
-    ea = np.exp(2j * np.pi * alpha * np.arange(cols)) * (float(np.prod(sp)) / (p * p))
-    eb = np.exp(2j * np.pi * beta * bfreq)
-    return ViewPlan(
-        method, (My, Mx), len(amb), Ly, Lx, oy, ox, rows, cols, gu, gw, ea, eb, gsc * V, amb, cgrad, lu, lw, vl, terms
-    )
+    plan.ea = np.exp(2j * np.pi * alpha * np.arange(plan.cols)) * (float(np.prod(sp)) / (p * p))
+    plan.eb = np.exp(2j * np.pi * beta * bfreq)
+    return plan
+
+
+def _window_block(plan: ViewPlan, N_xyz) -> ViewPlan | None:
+    """The "window" layout of ``plan``: the samples inside the spectrum's box (shifted by the sine
+    cue's offsets), a block of 2 kb + 1 rows (b = 0..kb, -kb..-1) and ka columns with the Nyquist
+    column out; None where the grid is a window of the image or the block is (nearly) the grid."""
+    shift = np.max(np.abs([t.shift for t in plan.terms]), axis=0)
+    amax, bmax = band_box(plan.gu, plan.gw, 0.5 * N_xyz + shift)
+    kb, ka = int(math.floor(bmax)) + 1, int(math.floor(amax)) + 2
+    if plan.oy or plan.ox or 2 * kb + 1 >= plan.Ly or ka >= plan.Lx // 2:
+        return None
+    return dataclasses.replace(plan, method="window", rows=2 * kb + 1, cols=ka)
+
+
+def _prefer_window(fft: ViewPlan, window: ViewPlan, spec) -> bool:
+    """The window path where the FFT path would hold more than :data:`WINDOW_BYTES` and the
+    window path less than half of that; the FFT path otherwise (every unmagnified view, and
+    magnified ones that are small anyway: there it is as cheap).  So no view costs more than
+    WINDOW_BYTES beyond what its image and the volume's band need, whatever the zoom."""
+    a = plan_cost(fft, spec).nbytes
+    return a > WINDOW_BYTES and plan_cost(window, spec).nbytes < 0.5 * a
 
 
 def _terms(shape, spacing, V, delta, gsc, Lc, c, mode, nch) -> list[Term]:

@@ -236,19 +236,22 @@ class Renderer:
         return _many(self, views, out, threads, kernel_threads, progress, cancelled)
 
 
-def _check_room(cost: RenderCost) -> None:
-    """MemoryError before allocating when the view's arrays cannot fit in the memory available."""
+def _available_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (None where it cannot be read)."""
     try:
         with open("/proc/meminfo") as fh:
             for line in fh:
                 if line.startswith("MemAvailable:"):
-                    avail = int(line.split()[1]) * 1024
-                    break
-            else:
-                return
-    except OSError:
-        return
-    if cost.nbytes > avail:
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _check_room(cost: RenderCost) -> None:
+    """MemoryError before allocating when the view's arrays cannot fit in the memory available."""
+    avail = _available_bytes()
+    if avail is not None and cost.nbytes > avail:
         raise MemoryError(
             f"this view needs about {cost.nbytes / 2**30:.1f} GiB ({cost.method} grid {cost.grid[0]} x "
             f"{cost.grid[1]}), {avail / 2**30:.1f} GiB available: ask for a smaller size"

@@ -8,9 +8,11 @@ Vectors are in world (x, y, z) order; world x is numpy axis 2, y axis 1, z axis 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+
+from . import _compat
 
 
 def _rx(a: float) -> np.ndarray:
@@ -37,35 +39,63 @@ def _finite_angle(name: str, value) -> float:
     return v
 
 
-@dataclass(frozen=True)
+#: Views are equal when their rotations agree to this many decimals (their hash is the same
+#: rounded matrix, so equal views hash alike).
+_EQ_DECIMALS = 12
+
+
+@dataclass(frozen=True, eq=False)
 class View:
     """An orthographic viewing direction, angles in degrees.
 
     ``View(0, 0, 0)`` looks down +z (numpy axis 0): the image is ``volume.sum(axis=0)`` with
-    rows along y and columns along x.
+    rows along y and columns along x.  Two views are equal when their rotations are (to 1e-12):
+    ``View.from_matrix(v.matrix) == v``.
     """
 
     azimuth: float = 0.0
     elevation: float = 0.0
     roll: float = 0.0
-    _matrix: tuple | None = None  # set by from_matrix; wins over the angles
+    #: the rotation given to :meth:`from_matrix` (wins over the angles); not an argument
+    _matrix: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         object.__setattr__(self, "azimuth", _finite_angle("azimuth", self.azimuth))
         object.__setattr__(self, "elevation", _finite_angle("elevation", self.elevation))
         object.__setattr__(self, "roll", _finite_angle("roll", self.roll))
 
+    def _key(self) -> tuple:
+        return tuple(np.round(self.matrix, _EQ_DECIMALS).ravel().tolist())
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, View):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
     @classmethod
-    def from_matrix(cls, R) -> View | list[View]:
-        """A view from a (3, 3) rotation matrix (columns U, W, V in world x, y, z), or a list of
-        views from a stack (N, 3, 3).  Entries must be finite and R a proper rotation
-        (R^T R = I and det R = +1, within 1e-6), else ``ValueError``."""
+    def from_matrix(cls, R) -> View:
+        """A view from a (3, 3) rotation matrix (columns U, W, V in world x, y, z).  Entries must
+        be finite and R a proper rotation (R^T R = I and det R = +1, within 1e-6), else
+        ``ValueError``.  (A stack (N, 3, 3) is :meth:`from_matrices`; passing one here is
+        deprecated.)"""
         R = np.asarray(R, dtype=np.float64)
         if R.ndim == 3:
-            return [cls._from_checked(r) for r in check_rotations(R)]
+            _compat.warn_deprecated("View.from_matrix of a stack (N, 3, 3) is deprecated: use View.from_matrices")
+            return cls.from_matrices(R)
         if R.shape != (3, 3):
-            raise ValueError(f"rotation matrix must be 3x3 (or a stack (N, 3, 3)), got shape {R.shape}")
+            raise ValueError(
+                f"rotation matrix must be 3x3 (a stack (N, 3, 3) is View.from_matrices), got shape {R.shape}"
+            )
         return cls._from_checked(check_rotations(R[None], name="matrix", single=True)[0])
+
+    @classmethod
+    def from_matrices(cls, R) -> list[View]:
+        """A list of views from a stack (N, 3, 3) of rotation matrices, checked at once
+        (:func:`check_rotations`: the ``ValueError`` names the first bad one)."""
+        return [cls._from_checked(r) for r in check_rotations(R)]
 
     @classmethod
     def _from_checked(cls, R: np.ndarray) -> View:
@@ -85,26 +115,38 @@ class View:
         return v
 
     @classmethod
-    def from_angles(cls, angles) -> View | list[View]:
-        """``View(*angles)`` for one (azimuth, elevation, roll) triple in degrees, or a list of
-        views for an (N, 3) array of them."""
+    def from_angles(cls, angles) -> View:
+        """``View(*angles)`` for one (azimuth, elevation, roll) triple in degrees.  (An (N, 3)
+        array is :meth:`from_angles_array`; passing one here is deprecated.)"""
         a = np.asarray(angles, dtype=np.float64)
         if a.ndim == 1 and a.shape == (3,):
             return cls(*map(float, check_angles(a[None])[0]))
-        return [cls(*map(float, row)) for row in check_angles(a)]
+        _compat.warn_deprecated("View.from_angles of an (N, 3) array is deprecated: use View.from_angles_array")
+        return cls.from_angles_array(a)
 
     @classmethod
-    def from_rotation(cls, rotation) -> View | list[View]:
-        """A view from a ``scipy.spatial.transform.Rotation`` (a list of views when it holds
-        several).  The rotation takes the camera frame to the world: the image's columns run
-        along ``rotation.apply((1, 0, 0))``, its rows along ``(0, 1, 0)``, and it looks along
-        ``(0, 0, 1)`` -- i.e. ``View.from_matrix(rotation.as_matrix())``."""
+    def from_angles_array(cls, angles) -> list[View]:
+        """A list of views for an (N, 3) array of (azimuth, elevation, roll) in degrees."""
+        return [cls(*map(float, row)) for row in check_angles(angles)]
+
+    @classmethod
+    def from_rotation(cls, rotation) -> View:
+        """A view from a ``scipy.spatial.transform.Rotation`` holding one rotation.  The rotation
+        takes the camera frame to the world: the image's columns run along
+        ``rotation.apply((1, 0, 0))``, its rows along ``(0, 1, 0)``, and it looks along
+        ``(0, 0, 1)`` -- i.e. ``View.from_matrix(rotation.as_matrix())``.  (One holding several
+        is ``View.from_matrices(rotation.as_matrix())``; passing one here is deprecated.)"""
         try:
             from scipy.spatial.transform import Rotation
         except ImportError:  # pragma: no cover - scipy is a dependency
             Rotation = None
         if Rotation is None or not isinstance(rotation, Rotation):
             raise TypeError(f"expected a scipy.spatial.transform.Rotation, got {type(rotation).__name__}")
+        if not rotation.single:
+            _compat.warn_deprecated(
+                "View.from_rotation of several rotations is deprecated: use View.from_matrices(rotation.as_matrix())"
+            )
+            return cls.from_matrices(rotation.as_matrix())
         return cls.from_matrix(rotation.as_matrix())
 
     def to_rotation(self):

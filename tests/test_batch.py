@@ -53,7 +53,7 @@ def R():
     ids=["plain", "drr", "lit", "preview"],
 )
 def test_render_many_threads_bit_for_bit(spec, R, kw):
-    views = fvr.View.from_matrix(R[:12])
+    views = fvr.View.from_matrices(R[:12])
     ref = np.stack([fvr.render(spec, v, SIZE, **kw) for v in views])
     for th in (1, 2, 3):
         got = fvr.render_many(spec, views, SIZE, threads=th, **kw)
@@ -63,7 +63,7 @@ def test_render_many_threads_bit_for_bit(spec, R, kw):
 
 
 def test_render_many_outputs(spec, R, tmp_path):
-    views = fvr.View.from_matrix(R)
+    views = fvr.View.from_matrices(R)
     ref = np.stack([fvr.render(spec, v, SIZE, drr=True) for v in views])
     out = np.full((len(R),) + SIZE, np.nan, np.float32)
     seen = []
@@ -94,7 +94,7 @@ def test_render_many_outputs(spec, R, tmp_path):
 
 
 def test_render_many_bad_input(spec, R):
-    views = fvr.View.from_matrix(R[:4])
+    views = fvr.View.from_matrices(R[:4])
     for out, msg in [(np.zeros((4,) + SIZE, np.float64), "float32"), (np.zeros((3,) + SIZE, np.float32), "shape")]:
         with pytest.raises(ValueError, match=msg):
             fvr.render_many(spec, views, SIZE, out=out)
@@ -126,7 +126,7 @@ def test_render_many_threads_on_workqueue_layer():
         from fvr_numba import poses
         spec = fvr.prepare(np.random.default_rng(0).random((14, 16, 18)), shading=True)
         R = poses.random_rotations(16, seed=1)
-        ref = np.stack([fvr.render(spec, v, 20, clip=True, ambient=0.1, lights=fvr.Light()) for v in fvr.View.from_matrix(R)])
+        ref = np.stack([fvr.render(spec, v, 20, clip=True, ambient=0.1, lights=fvr.Light()) for v in fvr.View.from_matrices(R)])
         got = fvr.render_many(spec, R, 20, threads=4, clip=True, ambient=0.1, lights=fvr.Light())
         print("LAYER", numba.threading_layer(), "EQUAL", bool(np.array_equal(got, ref)))
     """)

@@ -27,6 +27,19 @@ def test_spectrum_attributes(spec, vol):
     assert spec.nbytes / vol.size <= 4.0 + 1e-9 or spec.padded != tuple(int(1.25 * n) for n in vol.shape)
 
 
+def test_view_equality_is_the_rotation():
+    """Views are equal when their rotations are: a view rebuilt from its matrix equals it (and
+    hashes alike); the stored matrix is no constructor argument and not in the repr."""
+    v = fvr.View(30, 15, 10)
+    w = fvr.View.from_matrix(v.matrix)
+    assert w == v and hash(w) == hash(v) and len({v, w}) == 1
+    assert fvr.View(0, 0, 0) != fvr.View(0, 0, 1e-3)
+    assert fvr.View(360, 0, 0) == fvr.View(0, 0, 0)  # the same rotation
+    assert "_matrix" not in repr(w) and repr(fvr.View(1, 2, 3)) == "View(azimuth=1.0, elevation=2.0, roll=3.0)"
+    with pytest.raises(TypeError):
+        fvr.View(1, 2, 3, v.matrix)  # the angles would have been ignored
+
+
 def test_view_convention_and_from_matrix():
     v = fvr.View(30, 15, 10)
     R = v.matrix

@@ -56,16 +56,22 @@ def test_axis_projection_helper_matches_the_readme(vol):
 # ---------------------------------------------------------------------------- View constructors
 def test_view_constructors_agree():
     a = np.array([[30.0, 15.0, 10.0], [-120.0, 60.0, -45.0], [200.0, -80.0, 5.0]])
-    vs = fvr.View.from_angles(a)
+    vs = fvr.View.from_angles_array(a)
     assert isinstance(vs, list) and len(vs) == 3
+    with pytest.warns(DeprecationWarning, match="from_angles_array"):
+        assert fvr.View.from_angles(a) == vs  # the old spelling: an (N, 3) array -> a list
     assert fvr.View.from_angles(a[0]) == fvr.View(30, 15, 10)
     M = np.stack([v.matrix for v in vs])
     assert np.abs(fvr.view.angles_to_matrices(a) - M).max() < 1e-15
-    for v, w in zip(vs, fvr.View.from_matrix(M)):  # a stack -> a list
+    for v, w in zip(vs, fvr.View.from_matrices(M)):  # a stack -> a list
         assert np.allclose(v.matrix, w.matrix, atol=1e-15)
+    with pytest.warns(DeprecationWarning, match="from_matrices"):
+        assert fvr.View.from_matrix(M) == fvr.View.from_matrices(M)
     rot = Rotation.from_matrix(M)
-    for v, w in zip(vs, fvr.View.from_rotation(rot)):
+    for v, w in zip(vs, fvr.View.from_matrices(rot.as_matrix())):
         assert np.allclose(v.matrix, w.matrix, atol=1e-12)
+    with pytest.warns(DeprecationWarning, match="from_matrices"):
+        assert len(fvr.View.from_rotation(rot)) == 3
     one = fvr.View.from_rotation(rot[1])
     assert isinstance(one, fvr.View) and np.allclose(one.matrix, M[1], atol=1e-12)
     # the rotation takes the camera frame to the world: V = rot.apply(e_z)
@@ -91,7 +97,7 @@ def test_view_constructors_agree():
 )
 def test_from_matrix_stack_refuses(bad, msg):
     with pytest.raises(ValueError, match=msg):
-        fvr.View.from_matrix(bad)
+        fvr.View.from_matrices(bad)
 
 
 def test_rotation_tolerance_is_1e6():
@@ -111,7 +117,7 @@ def test_rotation_tolerance_is_1e6():
 )
 def test_from_angles_refuses(bad, msg):
     with pytest.raises(ValueError, match=msg):
-        fvr.View.from_angles(bad)
+        fvr.View.from_angles_array(bad)
 
 
 # ---------------------------------------------------------------------------- conventions at the axes
