@@ -22,7 +22,7 @@ import numpy as np
 import scipy.fft as sfft
 
 #: Largest FFT buffer of one block of lines (bytes, complex128).
-BLOCK_BYTES = 32 << 20
+BLOCK_BYTES = 4 << 20
 
 
 def _chirp(idx: np.ndarray, L: int, sign: float) -> np.ndarray:
@@ -84,9 +84,16 @@ def window_idft(s: np.ndarray, L: int, first: int, M: int, axis: int, workers: i
     return np.moveaxis(res.reshape(rest + (M,)), -1, axis)
 
 
+def rows_per_block(K: int, M: int, nch: int, total: int) -> int:
+    """Rows of a (rows, K, nch) array transformed at once along K so that their FFT buffers stay
+    within :data:`BLOCK_BYTES` (at least 1, at most ``total``)."""
+    return max(1, min(total, BLOCK_BYTES // (16 * fft_len(K, M) * nch)))
+
+
 def window_bytes(K: int, M: int, lines: int) -> int:
-    """Peak bytes :func:`window_idft` allocates beyond its input and output, for ``lines`` lines
-    (the FFT buffers of one block, three at most at once, and the chirps)."""
+    """Peak bytes :func:`window_idft` allocates for ``lines`` lines: its output (lines x M
+    complex128), the FFT buffers of one block (three at most at once), the input's contiguous
+    copy and the chirps."""
     P = fft_len(K, M)
     block = min(max(1, lines), max(1, BLOCK_BYTES // (16 * P)))
-    return int(3 * 16 * P * block + 16 * (3 * P + K + M))
+    return int(16 * lines * (M + K) + 3 * 16 * P * block + 16 * (3 * P + K + M))

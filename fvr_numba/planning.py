@@ -257,10 +257,7 @@ def plan_cost(plan: ViewPlan, spec, adaptive: bool = True) -> RenderCost:
         n_fft = plan.Ly * plan.Lx
         fft_s = SEC_PER_FFT_POINT_LOG * n_fft * math.log2(max(2, n_fft)) * nch
     else:
-        mid = My * plan.cols * nch * 16  # the rows' transform (complex128)
-        c1 = chirpz.window_bytes(plan.rows, My, plan.cols * nch)
-        c2 = chirpz.window_bytes(plan.cols, Mx, My * nch)
-        peak = max(slices, S + 2 * S + mid + c1, mid + c2 + 2 * image) + image
+        peak = _window_peak(plan, S, slices, image)
         p1, p2 = chirpz.fft_len(plan.rows, My), chirpz.fft_len(plan.cols, Mx)
         fft_s = 3 * SEC_PER_FFT_POINT_LOG * (plan.cols * nch * p1 * math.log2(p1) + My * nch * p2 * math.log2(p2))
     inside = _band_samples(plan, spec)
@@ -275,6 +272,19 @@ def plan_cost(plan: ViewPlan, spec, adaptive: bool = True) -> RenderCost:
         int(peak),
         float(SEC_PER_VIEW + ext_s + fft_s),
     )
+
+
+def _window_peak(plan: ViewPlan, S: int, slices: int, image: int) -> int:
+    """Peak bytes of the window path (rendering._invert): the slice S (complex64) stays, its
+    complex128 copy 2S (with the reordered S while it is made), then the rows' transform T
+    (My x cols x nch complex128) from it, then the image from T in blocks of rows."""
+    My, Mx = plan.size
+    nch = plan.nch
+    mid = My * plan.cols * nch * 16
+    stage1 = 3 * S + chirpz.window_bytes(plan.rows, My, plan.cols * nch)
+    rows2 = chirpz.rows_per_block(plan.cols, Mx, nch, My)
+    stage2 = mid + image + chirpz.window_bytes(plan.cols, Mx, rows2 * nch) + rows2 * Mx * nch * 8
+    return max(slices, 4 * S, stage1, S + stage2)
 
 
 def _band_samples(plan: ViewPlan, spec) -> int:

@@ -338,10 +338,11 @@ def _invert(total: np.ndarray, plan: ViewPlan) -> np.ndarray:
     # rows b = 0..kb, -kb..-1 -> -kb..kb, then the complex inverse DFT along y at rows 0..My-1
     block = np.concatenate([total[kb + 1 :], total[: kb + 1]]).astype(np.complex128)
     T = chirpz.window_idft(block, plan.Ly, -kb, My, axis=0)
+    del block
     # the real inverse along x: the columns a >= 1 stand for a and -a (irfft's Hermitian half)
     T[:, 1:] *= 2.0
     img = np.empty((My, Mx, plan.nch), np.float32)
-    rows = max(1, chirpz.BLOCK_BYTES // (16 * chirpz.fft_len(plan.cols, Mx) * plan.nch))
+    rows = chirpz.rows_per_block(plan.cols, Mx, plan.nch, My)
     for y0 in range(0, My, rows):
         z = chirpz.window_idft(T[y0 : y0 + rows], plan.Lx, 0, Mx, axis=1)
         img[y0 : y0 + rows] = z.real * (1.0 / (plan.Ly * plan.Lx))

@@ -53,6 +53,10 @@ class Settings:
     render_threads: int = max(2, os.cpu_count() or 2)
     turntable_seconds: float = 60.0  # time limit of one turntable (FVR_TURNTABLE_SECONDS)
     memory_wait_seconds: float = 600.0  # how long an upload's read may wait for room in the budget
+    render_mb: float | None = (
+        None  # the most one view or turntable may hold (FVR_RENDER_MB); None: render_jobs' default
+    )
+    render_wait_seconds: float = 5.0  # how long a render waits for room in the budget before its 503
     derived: tuple = ()
 
     def __post_init__(self):
@@ -98,6 +102,7 @@ class Settings:
             demo=os.environ.get("FVR_DEMO", "1").strip().lower() not in ("0", "false", "no", "off"),
             max_pending=int(_env_float("FVR_MAX_PENDING", cls.max_pending)),
             turntable_seconds=_env_float("FVR_TURNTABLE_SECONDS", cls.turntable_seconds),
+            render_mb=_env_float("FVR_RENDER_MB", None),
         )
         for k, v in overrides.items():
             if v is not None:

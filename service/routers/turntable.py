@@ -122,6 +122,7 @@ def _film(request, vid, fmt, p: ViewParams, store: Store, n: int, fps: float, in
             "X-FVR-Frames": str(info["frames"]),
             "X-FVR-Window": "{:.6g},{:.6g}".format(*info["window"]),
             **geometry_headers(renderer, info["size"]),
+            "X-FVR-Memory": str(int(need)),
             "Server-Timing": f"render;dur={1e3 * info['render_seconds']:.1f}, "
             f"encode;dur={1e3 * info['encode_seconds']:.1f}, total;dur={1e3 * (time.perf_counter() - t0):.1f}",
             **orientation_headers(p.view, rec.frame),  # of the first frame, the given view

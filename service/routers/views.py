@@ -130,6 +130,7 @@ def _view(request, vid, fmt, p: ViewParams, store: Store, inm, cancelled):
             "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
             **geometry_headers(renderer, img.shape),
             "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
+            **plan_headers(cost, need),
             **orientation_headers(p.view, rec.frame),
         }
         if renderer.mu_water is not None:
@@ -142,6 +143,15 @@ def _view(request, vid, fmt, p: ViewParams, store: Store, inm, cancelled):
         store.frames.put(key, cached, len(data) + 512)
     data, media, headers = cached
     return Response(content=data, media_type=media, headers=headers)
+
+
+def plan_headers(cost, need: int) -> dict:
+    """What the plan predicted: ``X-FVR-Plan`` (the method and the periodic grid, e.g.
+    ``window 123x65 of 76545x86016``) and ``X-FVR-Memory`` (the bytes admitted)."""
+    return {
+        "X-FVR-Plan": f"{cost.method} {cost.slice[0]}x{cost.slice[1]} of {cost.grid[0]}x{cost.grid[1]}",
+        "X-FVR-Memory": str(int(need)),
+    }
 
 
 def geometry_headers(renderer, shape) -> dict:

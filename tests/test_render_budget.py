@@ -1,0 +1,164 @@
+"""Every view and turntable has a predicted cost, admitted against the memory budget before
+anything is allocated: a magnified view costs no more than its image, a request over the
+per-request limit is a 422 naming its cost and the limit, one that does not fit beside what is
+held waits and is then a 503 with Retry-After, a film whose plan misses the time limit is
+refused before its first frame, and a render stops when its client goes away."""
+
+import threading
+
+import anyio
+import numpy as np
+import pytest
+from fastapi import HTTPException
+
+import fvr_numba as fvr
+from fvr_numba import turntable as tt
+from fvr_numba.service import render_jobs
+from fvr_numba.service.memory import MemoryLedger
+from fvr_numba.service.settings import Settings
+from fvr_numba.testing import phantoms
+from fvr_numba.testing.http import npy_bytes, upload, wait_status
+
+pytestmark = pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
+
+
+@pytest.fixture(scope="module")
+def app_client(tmp_path_factory):
+    from fastapi.testclient import TestClient
+
+    from fvr_numba.service.app import create_app
+
+    app = create_app(Settings(data_dir=tmp_path_factory.mktemp("budget"), demo=False, memory_mb=200))
+    with TestClient(app) as c:
+        vol = phantoms.smooth_blobs((20, 24, 22), seed=5)
+        r = upload(c, "blobs.npy", npy_bytes(vol), quality="fast", shading="false")
+        assert r.status_code == 202, r.text
+        vid = r.json()["id"]
+        wait_status(c, vid)
+        yield app, c, vid
+
+
+def test_a_magnified_view_costs_its_image(app_client):
+    """zoom=50 at 2048 pixels: the periodic grid would be ~10^5 pixels a side; the window path
+    holds what the image needs (a 2048^2 float image and its PNG), and answers."""
+    app, c, vid = app_client
+    r = c.get(f"/api/volumes/{vid}/view.png", params={"size": 2048, "zoom": 50})
+    assert r.status_code == 200, r.text
+    method, block, _, grid = r.headers["x-fvr-plan"].split()
+    assert method == "window" and int(grid.split("x")[0]) > 40_000
+    assert int(r.headers["x-fvr-memory"]) < 200 << 20
+    assert r.headers["x-fvr-size"] == "2048x2048"
+    assert app.state.store.memory.snapshot()["used_bytes"] == 0  # released after the answer
+
+
+def test_over_the_per_request_limit_is_a_422(app_client):
+    app, c, vid = app_client
+    limit = render_jobs.request_limit(app.state.settings)
+    assert limit == 50 << 20  # a quarter of the 200 MB budget
+    r = c.get(f"/api/volumes/{vid}/view.npy", params={"size": 2048, "ambient": 0.2})
+    assert r.status_code == 422
+    assert "over the limit of 52.4 MB per request" in r.json()["detail"] and "FVR_RENDER_MB" in r.json()["detail"]
+    r = c.get(f"/api/volumes/{vid}/turntable.gif", params={"n": 120, "size": 512})
+    assert r.status_code == 422 and "a turntable of 120 frames needs about" in r.json()["detail"]
+
+
+def test_no_room_in_the_budget_is_a_503_with_retry_after(app_client, monkeypatch):
+    app, c, vid = app_client
+    store = app.state.store
+    monkeypatch.setattr(app.state.settings, "render_wait_seconds", 0.05)
+    held = store.memory.reserve(store.memory.total - (64 << 10), "a preparation")
+    try:
+        r = c.get(f"/api/volumes/{vid}/view.png", params={"size": 256, "azimuth": 33})
+        assert r.status_code == 503 and r.headers["retry-after"] == "2"
+        assert "the budget is in use" in r.json()["detail"]
+        r = c.get(f"/api/volumes/{vid}/turntable.gif", params={"n": 4, "size": 64, "azimuth": 33})
+        assert r.status_code == 503
+    finally:
+        store.memory.release(held)
+    assert c.get(f"/api/volumes/{vid}/view.png", params={"size": 256, "azimuth": 33}).status_code == 200
+
+
+def test_a_film_its_plan_says_is_too_slow_renders_no_frame(app_client, monkeypatch):
+    app, c, vid = app_client
+    monkeypatch.setattr(app.state.settings, "turntable_seconds", 1e-6)
+    frames = []
+    orig = fvr.Renderer.many
+    monkeypatch.setattr(
+        fvr.Renderer, "many", lambda self, views, **kw: frames.append(len(views)) or orig(self, views, **kw)
+    )
+    r = c.get(f"/api/volumes/{vid}/turntable.gif", params={"n": 30, "size": 64})
+    assert r.status_code == 422 and "FVR_TURNTABLE_SECONDS" in r.json()["detail"]
+    assert frames == []
+
+
+def test_the_default_size_is_capped(tmp_path):
+    """A volume whose diagonal is thousands of smallest spacings: its default view is 2048
+    pixels a side, the diagonal fitting them (not an 8169^2 image)."""
+    from fvr_numba.service.params import MAX_SIDE, ViewParams
+
+    size, pixel, _ = ViewParams().geometry((16, 16, 16), (0.00277, 1.0, 1.0))  # the query's defaults
+    assert size == (MAX_SIDE, MAX_SIDE)
+    diag = np.sqrt(16 * 16 * (0.00277**2 + 2))
+    assert pixel == pytest.approx(diag / MAX_SIDE, rel=1e-3)  # (the diagonal in pixels is rounded up)
+    assert ViewParams(size=64).geometry((16, 16, 16), (0.00277, 1.0, 1.0))[0] == (64, 64)
+
+
+class _Request:
+    """What render_jobs.run reads of a request: is_disconnected() and app.state."""
+
+    def __init__(self, gone_after: int):
+        self.calls = 0
+        self.gone_after = gone_after
+
+        class State:
+            shutting_down = threading.Event()
+
+        class App:
+            state = State()
+
+        self.app = App()
+
+    async def is_disconnected(self):
+        self.calls += 1
+        return self.calls > self.gone_after
+
+
+def test_a_render_stops_when_its_client_goes():
+    req = _Request(gone_after=1)
+    seen = []
+
+    def work(cancelled):
+        for _ in range(200):  # a long render that checks between its stages
+            if cancelled():
+                seen.append("stopped")
+                raise fvr.rendering.RenderCancelled("gone")
+            threading.Event().wait(0.01)
+        return "finished"
+
+    resp = anyio.run(render_jobs.run, req, work)
+    assert seen == ["stopped"] and resp.status_code == 503
+    # a client that stays gets the work's answer; a shutdown cancels it too
+    assert anyio.run(render_jobs.run, _Request(gone_after=10**6), lambda cancelled: "done") == "done"
+    req = _Request(gone_after=10**6)
+    req.app.state.shutting_down.set()
+    assert anyio.run(render_jobs.run, req, lambda cancelled: cancelled()) is True
+
+
+def test_admission_unit():
+    class Store:
+        settings = Settings.__new__(Settings)
+        memory = MemoryLedger(100 << 20)
+
+    Store.settings.memory_mb, Store.settings.render_mb, Store.settings.render_wait_seconds = 100.0, None, 0.01
+    with render_jobs.Admission(Store, 10 << 20, "a view"):
+        assert Store.memory.used == 10 << 20
+    assert Store.memory.used == 0
+    with pytest.raises(HTTPException) as e:
+        render_jobs.Admission(Store, 30 << 20, "a view").__enter__()
+    assert e.value.status_code == 422
+    token = Store.memory.reserve(95 << 20, "held")
+    with pytest.raises(HTTPException) as e:
+        render_jobs.Admission(Store, 10 << 20, "a view").__enter__()
+    assert e.value.status_code == 503 and e.value.headers["Retry-After"] == "2"
+    Store.memory.release(token)
+    assert tt.CHUNK >= 1
