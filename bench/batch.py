@@ -231,7 +231,7 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
                 chunk=chunk,
                 size=size,
                 pixel_size=pix,
-                progress=False,
+                progress=None,
                 kernel_threads=numba_threads,
             )
             t = time.perf_counter()
@@ -248,7 +248,7 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
                     chunk=chunk,
                     size=size,
                     pixel_size=pix,
-                    progress=False,
+                    progress=None,
                     kernel_threads=numba_threads,
                 )
             )

@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import _compat
 from . import poses as _poses
 from .spectrum import MAGIC, Spectrum, SpectrumFileError
 from .view import View
@@ -263,10 +264,15 @@ def _connect(client, workers, timeout):
     raise TypeError(f"client must be None, a distributed.Client or a scheduler address, got {type(client).__name__}")
 
 
+def print_progress(done: int, total: int, stage: str = "chunks", *, out=None) -> None:
+    """The batch's default progress: a bar of chunks on stderr (``progress(done, total, stage)``)."""
+    _bar(done, total, out=out or sys.stderr)
+
+
 def render(
     spectrum_path,
     poses,
-    out="views.zarr",
+    path="views.zarr",
     *,
     client=None,
     chunk=None,
@@ -274,16 +280,16 @@ def render(
     workers=None,
     timeout: float = 10.0,
     retries: int = 1,
-    progress=True,
+    progress=print_progress,
     threads: int = 1,
     kernel_threads=1,
     overwrite: bool = False,
     compressors=None,
-    _hook=None,
+    out=_compat._MISSING,
     **view_options,
 ) -> BatchResult:
     """Render every pose of ``poses`` from the spectrum file ``spectrum_path`` on a Dask cluster
-    into the zarr array ``out``; returns a :class:`BatchResult` (counts and timings).
+    into the zarr array at ``path``; returns a :class:`BatchResult` (counts and timings).
 
     ``poses``: anything :func:`fvr_numba.poses.as_matrices` takes (a pose file, (N, 3) degrees,
     (N, 3, 3) matrices, Views, a scipy Rotation).  ``size`` and ``**view_options`` are those of
@@ -292,15 +298,62 @@ def render(
     chunk (default 64, or the existing output's).  ``threads``: :func:`render_many` threads per
     task; ``kernel_threads``: Numba threads per rendering thread (default 1, right for one
     single-threaded worker process per core; None keeps Numba's default of all cores).
-    ``retries``: re-runs of a task that raised.  ``progress``: True prints a counter to
-    stderr, a callable gets (chunks done, chunks to do).  ``compressors``: zarr's (default none:
-    raw float32 chunks).  ``overwrite=True`` replaces an output of another batch.
+    ``retries``: re-runs of a task that raised.  ``progress``: ``callable(done, total, stage)``
+    after each chunk (default :func:`print_progress`, a bar on stderr; None: quiet; the old
+    True / False still work, deprecated).  ``compressors``: zarr's (default none: raw float32
+    chunks).  ``overwrite=True`` replaces an output of another batch.  ``out=`` is the
+    deprecated spelling of ``path``.
 
     Raises ``ValueError``/``TypeError`` for bad input, :class:`SchedulerUnreachable`, or
     :class:`BatchError` when some chunks failed (the rest are written; run again to finish).
     """
+    path = _compat.renamed("batch.render", "out", "path", out, path, default="views.zarr")
+    if progress is True or progress is False:
+        _compat.warn_deprecated("batch.render(progress=True/False) is deprecated: pass a callable or None")
+        progress = print_progress if progress else None
+    return _render(
+        spectrum_path,
+        poses,
+        path,
+        client=client,
+        chunk=chunk,
+        size=size,
+        workers=workers,
+        timeout=timeout,
+        retries=retries,
+        progress=_compat.progress_caller(progress, "batch.render", "done_total"),
+        threads=threads,
+        kernel_threads=kernel_threads,
+        overwrite=overwrite,
+        compressors=compressors,
+        view_options=view_options,
+    )
+
+
+def _render(
+    spectrum_path,
+    poses,
+    out,
+    *,
+    client=None,
+    chunk=None,
+    size=None,
+    workers=None,
+    timeout: float = 10.0,
+    retries: int = 1,
+    progress=None,
+    threads: int = 1,
+    kernel_threads=1,
+    overwrite: bool = False,
+    compressors=None,
+    view_options=None,
+    hook=None,
+) -> BatchResult:
+    """:func:`render` with checked arguments; ``hook(chunk, stage)`` runs in the tasks (the
+    tests' fault injection, :mod:`fvr_numba.testing.batch_hooks`)."""
     import shutil
 
+    view_options = dict(view_options or {})
     import zarr
 
     from .rendering import Renderer
@@ -319,8 +372,6 @@ def render(
     if kernel_threads is not None:
         kernel_threads = _count("kernel_threads", kernel_threads)
     retries = _count("retries", retries, lo=0)
-    if progress not in (True, False, None) and not callable(progress):
-        raise TypeError(f"progress must be True, False or callable(done, total), got {progress!r}")
     shape = (len(R),) + Renderer(spec, size, **view_options).shape  # every option checked here
     out = Path(out)
     fingerprint = hashlib.sha256(
@@ -386,7 +437,7 @@ def render(
                 "threads": threads,
                 "kernel_threads": kernel_threads,
                 "options": dict(view_options),
-                "hook": _hook,
+                "hook": hook,
             }
             f = cl.submit(_render_chunk, task, key=f"fvr-chunk-{token}-{c}", retries=retries, pure=False)
             futures[f] = c
@@ -432,18 +483,14 @@ def _gather(futures: dict, result: BatchResult, progress, t0: float) -> None:
                 exc = e
             result.chunks_failed.append((c, f"{type(exc).__name__}: {exc}"))
         f.release()
-        if callable(progress):
-            progress(k, total)
-        elif progress:
-            _bar(k, total, result.views_rendered, time.perf_counter() - t0)
+        if progress is not None:
+            progress(k, total, "chunks")
 
 
-def _bar(i: int, n: int, views: int, dt: float, out=sys.stderr) -> None:
+def _bar(i: int, n: int, out=sys.stderr) -> None:
     width = 30
     done = int(width * i / n)
-    out.write(
-        f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} chunks, {views} views, {views / max(dt, 1e-9):.0f} views/s"
-    )
+    out.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} chunks")
     if i == n:
         out.write("\n")
     out.flush()

@@ -238,7 +238,7 @@ def cmd_turntable(args) -> int:
         fps=args.fps,
         pixel_size=pixel,
         center=center,
-        progress=None if args.quiet else (lambda i, n: _progress(i, n, t0)),
+        progress=None if args.quiet else (lambda i, n, stage: _progress(i, n, t0)),
         **display,
         **kw,
     )
@@ -573,7 +573,7 @@ def cmd_batch(args) -> int:
         size=size,
         pixel_size=pixel,
         center=center,
-        progress=not args.quiet,
+        progress=None if args.quiet else batch.print_progress,
         overwrite=args.overwrite,
         **kw,
     )

@@ -67,7 +67,9 @@ def test_render_many_outputs(spec, R, tmp_path):
     ref = np.stack([fvr.render(spec, v, SIZE, drr=True) for v in views])
     out = np.full((len(R),) + SIZE, np.nan, np.float32)
     seen = []
-    got = fvr.render_many(spec, views, SIZE, threads=2, out=out, drr=True, progress=lambda d, n: seen.append((d, n)))
+    got = fvr.render_many(
+        spec, views, SIZE, threads=2, out=out, drr=True, progress=lambda d, n, stage: seen.append((d, n))
+    )
     assert got is out and np.array_equal(out, ref)
     assert sorted(seen) == [(k, len(R)) for k in range(1, len(R) + 1)]
     mm = np.lib.format.open_memmap(tmp_path / "m.npy", mode="w+", dtype=np.float32, shape=ref.shape)
@@ -156,7 +158,7 @@ def _reference(spec, R, **kw):
 
 def test_dask_batch_equals_render_many(client, spec, spec_path, R, tmp_path):
     out = tmp_path / "v.zarr"
-    res = batch.render(spec_path, R, out, client=client, chunk=8, size=SIZE, drr=True, progress=False)
+    res = batch.render(spec_path, R, out, client=client, chunk=8, size=SIZE, drr=True, progress=None)
     assert (res.chunks_total, res.chunks_rendered, res.chunks_skipped, res.views_rendered) == (6, 6, 0, 45)
     arr, P, done = batch.open_views(out)
     assert arr.shape == (45,) + SIZE and arr.chunks == (8,) + SIZE and arr.dtype == np.float32
@@ -164,12 +166,12 @@ def test_dask_batch_equals_render_many(client, spec, spec_path, R, tmp_path):
     assert {t["pid"] for t in res.tasks} <= set(client.run(os.getpid).values())
     # each worker process memory-mapped the spectrum once
     assert sum(t["loaded_spectrum"] for t in res.tasks) <= 2
-    again = batch.render(spec_path, R, out, client=client, size=SIZE, drr=True, progress=False)
+    again = batch.render(spec_path, R, out, client=client, size=SIZE, drr=True, progress=None)
     assert (again.chunks_rendered, again.chunks_skipped) == (0, 6)
     # lit RGB views, other chunking
     out2 = tmp_path / "lit.zarr"
     kw = dict(ambient=0.3, lights=[fvr.Light((1, 1, 0), (1, 0.5, 0.2))], depth_cue=0.3)
-    batch.render(spec_path, R[:10], out2, client=client, chunk=4, size=SIZE, progress=False, **kw)
+    batch.render(spec_path, R[:10], out2, client=client, chunk=4, size=SIZE, progress=None, **kw)
     assert np.array_equal(zarr.open_array(str(out2), mode="r")[:], _reference(spec, R[:10], **kw))
 
 
@@ -177,7 +179,7 @@ def test_dask_batch_survives_a_killed_worker(client, spec, spec_path, R, tmp_pat
     marker = tmp_path / "killed"
     out = tmp_path / "k.zarr"
     hook = functools.partial(batch_hooks.die_once, str(marker), 2)
-    res = batch.render(spec_path, R, out, client=client, chunk=8, size=SIZE, drr=True, progress=False, _hook=hook)
+    res = batch._render(spec_path, R, out, client=client, chunk=8, size=SIZE, view_options={"drr": True}, hook=hook)
     assert marker.exists()  # the worker did die, after writing chunk 2's data and before its marker
     assert res.chunks_rendered == 6 and batch.done_chunks(out) == set(range(6))
     assert np.array_equal(zarr.open_array(str(out), mode="r")[:], _reference(spec, R, drr=True))
@@ -188,11 +190,11 @@ def test_dask_batch_resumes_only_missing_chunks(client, spec, spec_path, R, tmp_
     out = tmp_path / "r.zarr"
     hook = functools.partial(batch_hooks.fail, {1, 4}, {3})
     with pytest.raises(batch.BatchError, match="3 of 6 chunks failed") as ei:
-        batch.render(spec_path, R, out, client=client, chunk=8, size=SIZE, retries=0, progress=False, _hook=hook)
+        batch._render(spec_path, R, out, client=client, chunk=8, size=SIZE, retries=0, hook=hook)
     assert ei.value.result.chunks_rendered == 3
     # chunk 3's data is there, but without its marker it is not done
     assert batch.done_chunks(out) == {0, 2, 5}
-    res = batch.render(spec_path, R, out, client=client, size=SIZE, progress=False)
+    res = batch.render(spec_path, R, out, client=client, size=SIZE, progress=None)
     assert (res.chunks_rendered, res.chunks_skipped, res.views_rendered) == (3, 3, 24)
     assert sorted(t["chunk"] for t in res.tasks) == [1, 3, 4]
     assert np.array_equal(zarr.open_array(str(out), mode="r")[:], _reference(spec, R))
@@ -211,35 +213,35 @@ def test_dask_batch_bad_input_before_any_work(client, spec_path, R, tmp_path):
         (np.zeros((5, 4)), r"\(N, 3\)"),
     ]:
         with pytest.raises(ValueError, match=msg):
-            batch.render(spec_path, poses_, out, client=client, size=SIZE, progress=False)
+            batch.render(spec_path, poses_, out, client=client, size=SIZE, progress=None)
     with pytest.raises(ValueError, match="depth_cue"):
-        batch.render(spec_path, R, out, client=client, size=SIZE, drr=True, depth_cue=0.5, progress=False)
+        batch.render(spec_path, R, out, client=client, size=SIZE, drr=True, depth_cue=0.5, progress=None)
     with pytest.raises(ValueError, match="no such spectrum"):
         batch.render(tmp_path / "none.fvr", R, out, client=client, size=SIZE)
     assert not out.exists()
     # an unreachable scheduler: refused within the timeout, nothing written
     with pytest.raises(batch.SchedulerUnreachable, match="127.0.0.1:9"):
-        batch.render(spec_path, R, out, client="tcp://127.0.0.1:9", timeout=1.0, size=SIZE, progress=False)
+        batch.render(spec_path, R, out, client="tcp://127.0.0.1:9", timeout=1.0, size=SIZE, progress=None)
     assert not out.exists()
     # an existing output of another shape, chunking or batch is left alone
     other = zarr.create_array(store=str(out), shape=(45, 10, 10), chunks=(8, 10, 10), dtype="float32")
     other[:] = 7.0
     with pytest.raises(ValueError, match=r"exists with shape \(45, 10, 10\)"):
-        batch.render(spec_path, R, out, client=client, size=SIZE, progress=False)
+        batch.render(spec_path, R, out, client=client, size=SIZE, progress=None)
     assert (zarr.open_array(str(out), mode="r")[:] == 7.0).all()
     ok = tmp_path / "ok.zarr"
-    batch.render(spec_path, R[:9], ok, client=client, chunk=8, size=SIZE, progress=False)
+    batch.render(spec_path, R[:9], ok, client=client, chunk=8, size=SIZE, progress=None)
     with pytest.raises(ValueError, match="chunks of 8"):
-        batch.render(spec_path, R[:9], ok, client=client, chunk=4, size=SIZE, progress=False)
+        batch.render(spec_path, R[:9], ok, client=client, chunk=4, size=SIZE, progress=None)
     with pytest.raises(ValueError, match="another spectrum, other poses or other view options"):
-        batch.render(spec_path, R[1:10], ok, client=client, size=SIZE, progress=False)
+        batch.render(spec_path, R[1:10], ok, client=client, size=SIZE, progress=None)
     with pytest.raises(ValueError, match="another spectrum, other poses or other view options"):
-        batch.render(spec_path, R[:9], ok, client=client, size=SIZE, clip=True, progress=False)
-    res = batch.render(spec_path, R[1:10], ok, client=client, chunk=8, size=SIZE, overwrite=True, progress=False)
+        batch.render(spec_path, R[:9], ok, client=client, size=SIZE, clip=True, progress=None)
+    res = batch.render(spec_path, R[1:10], ok, client=client, chunk=8, size=SIZE, overwrite=True, progress=None)
     assert res.chunks_rendered == 2
     (tmp_path / "file.zarr").write_text("not zarr")
     with pytest.raises(ValueError, match="not a zarr array"):
-        batch.render(spec_path, R, tmp_path / "file.zarr", client=client, size=SIZE, progress=False)
+        batch.render(spec_path, R, tmp_path / "file.zarr", client=client, size=SIZE, progress=None)
 
 
 def test_cli_batch(client, ct, tmp_path, capsys):

@@ -1,4 +1,4 @@
-"""Fault hooks for the Dask batch tests (``fvr_numba.batch.render(_hook=...)``): module-level
+"""Fault hooks for the Dask batch tests (``fvr_numba.batch._render(hook=...)``): module-level
 functions, so that worker processes unpickle them by reference.  Shipped with fvr_numba.testing so that workers import them like any package module."""
 
 import os
