@@ -569,8 +569,8 @@ def export_frames(out, *, png_dir=None, gif=None, fps=12.0, display=None, max_gi
     display = dict(display or {})
     step = max(1, int(arr.chunks[0]))
     first = np.asarray(arr[: min(step, n)])
-    if display.get("window", "auto") == "auto":  # a DRR's (mode="drr") is all of I/I0, as for one view
-        display["window"] = imaging.DRR_WINDOW if display.get("mode") == "drr" else imaging.auto_window(first)
+    if display.get("window", "auto") == "auto":  # a DRR's (mode="drr") on the log scale, as for one view
+        display["window"] = imaging.drr_window(first) if display.get("mode") == "drr" else imaging.auto_window(first)
     written = {"png": 0, "gif": 0, "window": display["window"]}
     if gif is not None and n > max_gif_frames:
         raise ValueError(f"a GIF holds at most {max_gif_frames} frames, the batch has {n}")

@@ -29,8 +29,9 @@ def _load(args):
     from . import io as fio
 
     spacing = fio.parse_spacing(args.spacing) if getattr(args, "spacing", None) else None
-    if args.volume == "demo":
-        vol, meta = fio.load_demo()
+    if args.volume == "demo":  # in Hounsfield units for DRRs (fvr_numba.drr.calibrate_hu)
+        hu = getattr(args, "drr", False) or getattr(args, "units", None) == "hu"
+        vol, meta = fio.load_demo(units="hu" if hu else None)
     else:
         p = Path(args.volume)
         if not (p.is_file() or p.is_dir() and fio.sniff_format(p, p.name) == "zarr"):
@@ -416,7 +417,7 @@ def _drr_args(p):
         action="store_true",
         help="render the transmitted fraction I/I0 = exp(-mu_water P/1000) of "
         "a CT in HU (implies --units hu); images show attenuation bright "
-        "(1 - I/I0, --invert: I/I0), .npy holds I/I0",
+        "(the log image over the automatic window of I/I0, --window lo,hi in I/I0 units), .npy holds I/I0",
     )
     g.add_argument(
         "--units",

@@ -164,6 +164,71 @@ def resolve_mu_water(mu_water=None, kev=None, names=None) -> float:
     return check_real(nm["mu_water"], mu_water, lo=0.0, lo_open=True)
 
 
+#: The Hounsfield values :func:`calibrate_hu` gives the two peaks of an uncalibrated CT: air, and
+#: soft tissue (brain, muscle: +20..+50 HU; J. T. Bushberg et al., *The Essential Physics of
+#: Medical Imaging*, 3rd ed., table 10-1).
+AIR_PEAK_HU = -1000.0
+TISSUE_PEAK_HU = 40.0
+
+
+def calibrate_hu(volume, *, bins: int = 512) -> tuple[np.ndarray, dict]:
+    """Hounsfield units for a CT stored in uncalibrated scanner numbers (linear in mu, as every CT
+    is), by a two-point calibration on its own histogram: the air peak is -1000 HU and the main
+    soft-tissue peak +40 HU (:data:`AIR_PEAK_HU`, :data:`TISSUE_PEAK_HU`), the line through them
+    maps every value.  The peaks: Otsu's threshold splits air from the object; air's is the mode
+    below it (the volume's minimum, a padding value outside the scanner's field of view, left
+    out), soft tissue's the mode above it among values below the object's 90th percentile (bone
+    left out).
+
+    Parameters
+    ----------
+    volume : array (z, y, x)
+        Scanner numbers of a CT with air around the object (a head, a body).
+    bins : int
+        Histogram bins over the value range.
+
+    Returns
+    -------
+    hu : numpy.ndarray
+        float32 HU, the volume's shape.
+    info : dict
+        ``slope``, ``intercept`` (HU = slope x value + intercept), ``air_peak``, ``tissue_peak``
+        (in the volume's values).
+
+    Raises
+    ------
+    ValueError
+        No two separate peaks (a volume that is not a CT with air around it).
+    """
+    v = np.asarray(volume, dtype=np.float64)
+    lo, hi = float(v.min()), float(v.max())
+    if not hi > lo:
+        raise ValueError("calibrate_hu: the volume is constant")
+    vals = v[v > lo].ravel()  # the minimum: padding outside the field of view
+    hist, edges = np.histogram(vals, bins=bins, range=(lo, hi))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    # Otsu's threshold between air and the object
+    w = np.cumsum(hist).astype(np.float64)
+    m = np.cumsum(hist * centres)
+    wt, mt = w[-1], m[-1]
+    between = np.where((w > 0) & (w < wt), (mt * w / wt - m) ** 2 / np.maximum(w * (wt - w), 1e-300), 0.0)
+    k = int(np.argmax(between))
+    thr = centres[k]
+    air = float(centres[: k + 1][np.argmax(hist[: k + 1])])
+    obj = vals[vals > thr]
+    if obj.size == 0:
+        raise ValueError("calibrate_hu: no object above the air (not a CT with air around it)")
+    top = np.percentile(obj, 90)
+    sel = (centres > thr) & (centres <= top)
+    if not sel.any():
+        raise ValueError("calibrate_hu: no soft-tissue peak found")
+    tissue = float(centres[sel][np.argmax(hist[sel])])
+    slope = (TISSUE_PEAK_HU - AIR_PEAK_HU) / (tissue - air)
+    intercept = AIR_PEAK_HU - slope * air
+    hu = (v * slope + intercept).astype(np.float32)
+    return hu, {"slope": slope, "intercept": intercept, "air_peak": air, "tissue_peak": tissue}
+
+
 def hu_to_h(volume, bone=None) -> np.ndarray:
     """The stored quantity h = max(HU + 1000, 0) (bone-mapped) as a new float32 array, so that
     mu = mu_water h / 1000.  With ``bone=(t, s)``: h = (t + 1000) + s (HU - t) above HU = t."""

@@ -9,10 +9,12 @@ The renderer returns line integrals P (float32, (My, Mx) or (My, Mx, 3) when lit
    ``mode="xray"``: the radiograph look t = exp(-k (P - lo)), the fraction of an X-ray beam
    that passes; ``k`` defaults to ln(1/0.03) / (hi - lo), so the window's top transmits 3 %;
    ``mode="drr"``: the image is a physical DRR's transmitted fraction I/I0 in (0, 1]
-   (``render(drr=True)``), shown as a radiograph is, attenuation bright (bone white, air
-   black): t = (hi - I) / (hi - lo), clipped; ``"auto"`` is the fixed window [0, 1]
-   (:data:`DRR_WINDOW`, I/I0 is not stretched), so by default t = 1 - I/I0 and ``invert``
-   shows I/I0 itself (air white);
+   (``render(drr=True)``), shown as a digital radiograph is after its log transform,
+   attenuation bright (bone white, air black): t = ln(hi / I) / ln(hi / lo), clipped -- the
+   attenuation -ln(I/I0) linearly between the window's ends, which are in I/I0 units
+   (0 < lo < hi <= 1); ``"auto"`` takes them from the image (:func:`drr_window`: its 0.5 %
+   and 99.8 % percentiles of I/I0, so the most transmitted rays are black and the most
+   attenuated white); ``invert`` shows the beam (air white);
 3. ``gamma``: t ** (1 / gamma) (gamma > 1 brightens mid-tones), then ``invert``: 1 - t;
 4. 8-bit, and an encoder.
 
@@ -53,8 +55,10 @@ AUTO_SAMPLES = 1 << 16
 
 MEDIA_TYPES = {"png": "image/png", "webp": "image/webp", "jpg": "image/jpeg", "jpeg": "image/jpeg", "gif": "image/gif"}
 MODES = ("line", "xray", "drr")
-#: The automatic window of ``mode="drr"``: all of I/I0 in (0, 1], not stretched.
+#: The automatic window of ``mode="drr"`` of an image with no spread (a constant I/I0), and the
+#: smallest lo a DRR window takes (the log scale needs lo > 0).
 DRR_WINDOW = (0.0, 1.0)
+DRR_MIN = float(np.finfo(np.float32).tiny)
 
 
 def auto_window(img: np.ndarray) -> tuple[float, float]:
@@ -85,6 +89,19 @@ def auto_window(img: np.ndarray) -> tuple[float, float]:
     return lo, hi
 
 
+def drr_window(img: np.ndarray) -> tuple[float, float]:
+    """The automatic window of a DRR's I/I0 (``mode="drr"``): (lo, hi) = its 0.5 % and 99.8 %
+    percentiles (:func:`auto_window`), with lo >= :data:`DRR_MIN` and hi <= 1, shown on the log
+    scale (:func:`to_unit`).  A whole head's projection gets hi = 1 (the air around it, black)
+    and lo its most attenuated rays (white); a crop inside the body is stretched alike."""
+    lo, hi = auto_window(img)
+    hi = min(max(hi, DRR_MIN), 1.0)
+    lo = min(max(lo, DRR_MIN), hi)
+    if not hi > lo:
+        lo = max(DRR_MIN, hi * 0.5)
+    return lo, hi
+
+
 def to_unit(
     img, *, window="auto", gamma: float = 1.0, invert: bool = False, mode: str = "line", k: float | None = None
 ):
@@ -100,7 +117,7 @@ def to_unit(
         a = np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0)
     win = parse_window(window)
     if win == "auto" and mode == "drr":
-        lo, hi = DRR_WINDOW
+        lo, hi = drr_window(a)
     elif win == "auto":
         lo, hi = auto_window(a)
         if a.ndim == 3 and hi > 0.0:
@@ -111,8 +128,13 @@ def to_unit(
     if mode == "line":
         t = (a - np.float32(lo)) * np.float32(1.0 / (hi - lo))
         np.clip(t, 0.0, 1.0, out=t)
-    elif mode == "drr":  # attenuation bright: full transmission (air) is black
-        t = (np.float32(hi) - a) * np.float32(1.0 / (hi - lo))
+    elif mode == "drr":  # the log image, attenuation bright: full transmission (air) is black
+        lo_, hi_ = max(float(lo), DRR_MIN), max(float(hi), DRR_MIN)
+        if not hi_ > lo_:
+            raise ValueError(f"a DRR's window is in I/I0 units, 0 < lo < hi <= 1; got {lo:g},{hi:g}")
+        t = np.maximum(a, np.float32(DRR_MIN))
+        np.log(t, out=t)
+        t = (np.float32(math.log(hi_)) - t) * np.float32(1.0 / math.log(hi_ / lo_))
         np.clip(t, 0.0, 1.0, out=t)
     else:
         if k is None:

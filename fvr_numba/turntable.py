@@ -117,12 +117,12 @@ def render_turntable(
 def film_window(frames: np.ndarray, window="auto", mode: str = "line"):
     """One (lo, hi) for every frame: ``"auto"`` takes the robust percentiles of the whole film
     (and, for RGB, lo >= 0 as for single frames, :func:`imaging.to_unit`); with ``mode="drr"``
-    it is :data:`imaging.DRR_WINDOW`, as for single frames."""
+    :func:`imaging.drr_window` of the whole film, as for single frames."""
     win = imaging.parse_window(window)
     if win != "auto":
         return win
     if mode == "drr":
-        return imaging.DRR_WINDOW
+        return imaging.drr_window(frames)
     lo, hi = imaging.auto_window(frames)
     if frames.ndim == 4 and hi > 0.0:
         lo = max(lo, 0.0)

@@ -115,7 +115,8 @@ class ViewParams:
             Literal["line", "xray", "drr"],
             Query(
                 description="line: line integrals; xray: their exp(-kP) look; drr: the physical radiograph I/I0 of a "
-                "volume uploaded with units=hu, shown attenuation bright (1 - I/I0; invert: I/I0), "
+                "volume uploaded with units=hu, shown as a radiograph: the log image, attenuation bright, over the automatic "
+                "window of I/I0 (window=lo,hi in I/I0 units; invert: air white), "
                 "view.npy returns I/I0"
             ),
         ] = "line",

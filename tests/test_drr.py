@@ -135,17 +135,44 @@ def test_drr_bad_input(ct, spec):
 
 
 def test_drr_display_is_a_radiograph():
-    """mode="drr": I/I0 shown attenuation bright over the fixed window [0, 1] (not stretched):
-    8-bit round(255 (1 - I/I0)); invert shows I/I0; a window lo,hi stretches (in I/I0 units)."""
+    """mode="drr": I/I0 shown as a digital radiograph's log image, attenuation bright:
+    t = ln(hi / I) / ln(hi / lo) between the window's ends (I/I0 units); the automatic window is
+    the image's 0.5 / 99.8 % percentiles of I/I0; invert shows the beam."""
     from fvr_numba import imaging
 
     img = np.array([[1.0, 0.75, 0.5], [0.25, 0.3, 1e-30]], np.float32)
     px, info = imaging.to_uint8(img, mode="drr")
-    assert info["window"] == (0.0, 1.0)
-    assert np.abs(px.astype(int) - np.round(255 * (1 - img.astype(np.float64)))).max() <= 1
-    assert list(px[0]) == [0, 64, 128]
+    lo, hi = info["window"]
+    assert (lo, hi) == imaging.drr_window(img) and 1e-30 < lo < 0.25 and 0.99 < hi <= 1.0
+    want = np.clip(np.log(hi / img.astype(np.float64)) / np.log(hi / lo), 0, 1)
+    assert np.abs(px.astype(int) - np.round(255 * want)).max() <= 1
     assert px[0, 0] == 0 and px[1, 2] == 255  # air black, no transmission white
+    assert px[0, 0] < px[0, 1] < px[0, 2] < px[1, 1] < px[1, 0] < px[1, 2]  # darker where more passes
     inv, _ = imaging.to_uint8(img, mode="drr", invert=True)
-    assert np.abs(inv.astype(int) - np.round(255 * img)).max() <= 1
-    st, _ = imaging.to_uint8(img, mode="drr", window=(0.25, 0.75))
-    assert list(st[0]) == [0, 0, 128] and list(st[1][:2]) == [255, 230]
+    assert np.abs(inv.astype(int) + px.astype(int) - 255).max() <= 1
+    st, info = imaging.to_uint8(img, mode="drr", window=(0.25, 0.75))  # a window in I/I0 units
+    assert info["window"] == (0.25, 0.75)
+    assert list(st[0]) == [0, 0, round(255 * np.log(1.5) / np.log(3))] and st[1, 0] == 255
+    with pytest.raises(ValueError, match="I/I0 units"):
+        imaging.to_uint8(img, mode="drr", window=(-1.0, 0.0))  # no I/I0 is <= 0
+
+
+def test_a_default_drr_looks_like_a_radiograph():
+    """The demo CT head in Hounsfield units, rendered as a DRR and shown with the defaults: the
+    head uses the grey range (not nearly all white, as 1 - I/I0 over [0, 1] was), air is black."""
+    from fvr_numba import imaging
+    from fvr_numba.io import load_demo
+
+    hu, meta = load_demo(units="hu")
+    spec = fvr.prepare(hu, units="hu", spacing=meta["spacing"], quality="fast")
+    img = fvr.render(spec, fvr.View(90, 0, 0), drr=True)
+    px, _ = imaging.to_uint8(img, mode="drr")
+    head = img < 0.9  # where the beam crossed the head
+    assert head.mean() > 0.2 and px[~head].mean() < 40
+    assert 60 < px[head].mean() < 200 and px[head].std() > 25
+    # inside the skull (I/I0 < 0.3): the previous default, 1 - I/I0 over [0, 1], packed it into
+    # the top of the range (the quartiles 224..244, 37 % above 240); now it spreads
+    inner = img < 0.3
+    old = np.round(255 * (1 - img[inner]))
+    q_old, q_new = np.percentile(old, [25, 75]), np.percentile(px[inner], [25, 75])
+    assert q_old[1] - q_old[0] < 30 and q_new[1] - q_new[0] > 50 and (px[inner] > 240).mean() < 0.1

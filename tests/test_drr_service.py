@@ -82,15 +82,20 @@ def test_water_cylinder_transmission(client, cyl_id, cylinder):
     want = fvr.render(spec, fvr.View(30, 0, 0), (24, 80), pixel_size=0.5, drr=True, mu_water=mu)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
 
-    # the images: 1 - I/I0 over the fixed window [0, 1] (bone white, air black); invert: I/I0
+    # the images: the log image over the automatic window of I/I0 (bone white, air black); invert: I/I0's
     rp = client.get(f"/api/volumes/{cyl_id}/view.png", params=q)
     png = _png(rp)
-    assert rp.headers["x-fvr-window"] == "0,1" and rp.headers["x-fvr-mu-water"] == r.headers["x-fvr-mu-water"]
+    lo, hi = imaging.drr_window(got)
+    assert (
+        rp.headers["x-fvr-window"] == f"{lo:.6g},{hi:.6g}"
+        and rp.headers["x-fvr-mu-water"] == r.headers["x-fvr-mu-water"]
+    )
     assert np.array_equal(png, imaging.to_uint8(got, mode="drr")[0])
-    assert np.abs(png.astype(int) - np.round(255 * (1 - got.astype(np.float64)))).max() <= 1
-    assert abs(int(png[12, 40]) - 255 * (1 - np.exp(-mu * 2 * R))) < 2 and png[12, 0] == 0  # water, air
+    want = np.clip(np.log(hi / got.astype(np.float64)) / np.log(hi / lo), 0, 1)
+    assert np.abs(png.astype(int) - np.round(255 * want)).max() <= 1
+    assert png[12, 40] > 200 and png[12, 0] == 0  # through the water's diameter, air
     inv = _png(client.get(f"/api/volumes/{cyl_id}/view.png", params={**q, "invert": "true"}))
-    assert np.abs(inv.astype(int) - np.round(255 * got.astype(np.float64))).max() <= 1
+    assert np.abs(inv.astype(int) + png.astype(int) - 255).max() <= 1
     # a window in I/I0 units stretches; JPEG and WebP are the same picture
     st = _png(client.get(f"/api/volumes/{cyl_id}/view.png", params={**q, "window": "0.5,1"}))
     assert np.array_equal(st, imaging.to_uint8(got, mode="drr", window=(0.5, 1.0))[0])
@@ -126,9 +131,10 @@ def test_kev_cache_and_etag(client, cyl_id):
         },
     )
     assert r304.status_code == 304
-    # a turntable of the DRR: the same display
+    # a turntable of the DRR: the same display, one automatic window of I/I0 for the film
     t = client.get(f"/api/volumes/{cyl_id}/turntable.gif", params={"size": 32, "n": 3, "mode": "drr", "kev": 80})
-    assert t.status_code == 200 and t.content[:3] == b"GIF" and t.headers["x-fvr-window"] == "0,1"
+    lo, hi = (float(x) for x in t.headers["x-fvr-window"].split(","))
+    assert t.status_code == 200 and t.content[:3] == b"GIF" and 0 < lo < hi <= 1.0
     assert t.headers["x-fvr-mu-water"] == "0.01837"
 
 

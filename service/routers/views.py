@@ -79,9 +79,10 @@ async def view(
 
     ``mode=drr`` (a volume uploaded with ``units=hu``) renders the physical radiograph: the
     transmitted fraction I/I0 = exp(-mu_water P / 1000) in (0, 1] for ``mu_water`` per mm (or
-    water at ``kev``), which ``view.npy`` returns as it is and the images show as a radiograph,
-    attenuation bright: 1 - I/I0 over the fixed window [0, 1] (``window=lo,hi`` in I/I0 units
-    stretches it, ``invert`` shows I/I0).  Lights, ambient and depth cue are refused with it.
+    water at ``kev``), which ``view.npy`` returns as it is and the images show as a radiograph:
+    the log image -ln(I/I0), attenuation bright, over the automatic window of I/I0 (its 0.5 and
+    99.8 % percentiles: the most transmitted rays black, the most attenuated white;
+    ``window=lo,hi`` in I/I0 units sets it, ``invert`` shows air white).  Lights, ambient and depth cue are refused with it.
 
     Every view's memory is predicted from its plan and admitted against the budget before
     anything is allocated (a 422 over the per-request limit, a 503 with ``Retry-After`` while
