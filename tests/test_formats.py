@@ -49,7 +49,7 @@ def test_rows_are_consistent():
         assert "max_voxels" in params and all(p in params for p in row.params), row.name
         assert set(row.inside) <= {c.name for c in formats.CONTAINERS}, row.name
     for c in formats.CONTAINERS:
-        assert {c.otherwise, c.unreadable, c.by_magic} | ({c.by_name} if c.suffixes else set()) <= names
+        assert {c.otherwise, c.by_magic} | ({c.unreadable} - {None}) | ({c.by_name} if c.suffixes else set()) <= names
     with pytest.raises(ValueError, match="unknown reader parameters"):
         formats.Format("x", fio.read_npy, params=("colour",))
 

@@ -1,6 +1,6 @@
 """Plumbing shared by the readers (private): size and dtype checks before anything is
 allocated, bounded reads and decompression, the final volume checks, orientation onto LPS,
-header spacing checks, and zip opening with its entry limit.
+header spacing checks; zip archives are :mod:`~fvr_numba.io._zip`'s (re-exported here).
 
 Every failure is a :class:`~fvr_numba.errors.VolumeError` naming the file's problem (``what``
 is the reader's label for the file, e.g. ``".nrrd"`` or ``"DICOM .zip"``).
@@ -10,17 +10,16 @@ from __future__ import annotations
 
 import bz2
 import io
+import lzma
 import math
 import os
-import re
-import struct
-import zipfile
 import zlib
 
 import numpy as np
 
 from ..errors import VolumeError, VolumeTooLargeError
 from ..validate import check_volume
+from ._zip import MAX_ZIP_ENTRIES, _zip_entries, name_label, open_zip  # noqa: F401 - re-exported
 
 # ---------------------------------------------------------------------------- limits, sizes, reads
 #: Voxel limit when the caller gives none (the service passes FVR_MAX_VOXELS).
@@ -77,17 +76,25 @@ def _remaining(fh) -> int | None:
 
 
 class _Bounded:
-    """Decompress a stream (gzip/zlib or bzip2, multi-member) but never produce more than the
-    caller asks for: ``read(limit)`` is the bound that defuses decompression bombs."""
+    """Decompress a stream (gzip/zlib, bzip2 or lzma/xz, multi-member) but never produce more
+    than the caller asks for: ``read(limit)`` is the bound that defuses decompression bombs.
+    ``lzma`` takes ``lzma_format`` and ``lzma_filters`` as :class:`lzma.LZMADecompressor` does."""
 
-    def __init__(self, fh, kind: str, what: str):
+    def __init__(self, fh, kind: str, what: str, *, lzma_format=None, lzma_filters=None):
         self.fh, self.kind, self.what = fh, kind, what
+        self.lzma = (lzma.FORMAT_AUTO if lzma_format is None else lzma_format, lzma_filters)
         self.pending = b""
         self.done = False
         self._new()
 
     def _new(self):
-        self.d = zlib.decompressobj(wbits=47) if self.kind == "gzip" else bz2.BZ2Decompressor()
+        if self.kind == "gzip":
+            self.d = zlib.decompressobj(wbits=47)
+        elif self.kind == "lzma":
+            fmt, filters = self.lzma
+            self.d = lzma.LZMADecompressor(format=fmt, filters=filters if fmt == lzma.FORMAT_RAW else None)
+        else:
+            self.d = bz2.BZ2Decompressor()
         self.fed = False
 
     def _input(self) -> bytes:
@@ -125,7 +132,7 @@ class _Bounded:
                             break
                     self._new()
                     self.pending = rest
-        except (zlib.error, OSError, EOFError, ValueError) as exc:
+        except (zlib.error, lzma.LZMAError, OSError, EOFError, ValueError) as exc:
             raise VolumeError(f"{self.what}: corrupt compressed data ({exc})") from None
         return bytes(out)
 
@@ -233,73 +240,3 @@ def _spacing(values, what: str, source: str = "spacing") -> tuple[float, float, 
             f"positive number; override it with spacing=z,y,x if the header is wrong"
         )
     return sp
-
-
-# ---------------------------------------------------------------------------- zip archives
-#: Most entries a zip may list (read from its end record before the central directory is parsed).
-MAX_ZIP_ENTRIES = 20000
-
-
-def _zip_entries(fh, what: str) -> int:
-    """The entry count from a zip's end record, before zipfile parses (and allocates) the
-    whole central directory."""
-    try:
-        end = zipfile._EndRecData(fh)  # handles zip64; private but stable since Python 2
-    except AttributeError:  # pragma: no cover - a future Python without it: zipfile still bounds
-        return 0
-    except (OSError, struct.error, ValueError):
-        end = None
-    if not end:
-        raise VolumeError(f"{what}: not a valid zip archive (no end of central directory)")
-    return int(end[zipfile._ECD_ENTRIES_TOTAL])
-
-
-def open_zip(fh, what: str) -> zipfile.ZipFile:
-    """A zip archive opened for reading, its entry count bounded first (:data:`MAX_ZIP_ENTRIES`);
-    every failure a :class:`VolumeError`.
-
-    Parameters
-    ----------
-    fh : binary file object
-        The archive, seekable.
-    what : str
-        The reader's label for the file, the start of every message.
-
-    Returns
-    -------
-    zipfile.ZipFile
-        The open archive (the caller closes it).
-
-    Raises
-    ------
-    VolumeError
-        No end of central directory, more than :data:`MAX_ZIP_ENTRIES` entries, or an archive
-        zipfile cannot open.
-    """
-    entries = _zip_entries(fh, what)
-    if entries > MAX_ZIP_ENTRIES:
-        raise VolumeError(f"{what}: the archive lists {entries:,} entries, more than {MAX_ZIP_ENTRIES:,}")
-    fh.seek(0)
-    try:
-        return zipfile.ZipFile(fh)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
-        raise VolumeError(f"{what}: not a valid zip archive ({exc})") from None
-
-
-def name_label(name: str) -> str:
-    """An archive member's name made safe to show in a message (it is never used as a path).
-
-    Parameters
-    ----------
-    name : str
-        The member's name as the archive gives it.
-
-    Returns
-    -------
-    str
-        The ``repr`` of its last path component, printable characters only, at most 60 of them
-        (``'?'`` when none are left).
-    """
-    base = re.split(r"[\\/]", name.rstrip("/"))[-1]
-    base = "".join(ch for ch in base if ch.isprintable())[:60]
-    return repr(base or "?")

@@ -18,7 +18,10 @@ How a file's format is found (:func:`sniff_format`):
 4. a container found by its generic suffix or its magic alone is opened (bounded: a zip's entry
    count is read from its end record first, a gzip stream gives at most 512 bytes from its first
    64 KiB) and the rows' ``inside[container]`` predicates are asked, by rank: the first that
-   claims it, else the container's ``otherwise``; ``unreadable`` when it cannot be opened.
+   claims it, else the container's ``otherwise``; ``unreadable`` when it cannot be opened (for
+   a zip: none, the failure is the answer -- a corrupt zip is reported as one, whichever reader
+   it was meant for).  A zip is opened with :func:`~fvr_numba.io.open_zip`, so what the
+   predicates read of its members is inflated with a bound whatever their method.
 
 :func:`detect_format` is steps 2 and 3 (it has no file to open): a container found there gives
 its ``by_name`` or ``by_magic`` format.
@@ -37,11 +40,11 @@ from pathlib import Path
 from ..errors import UnsupportedFormatError, VolumeError
 from ..parsing import parse_spacing
 from . import dicom, mrc, nifti, npy, nrrd, raw, stacks, zarr
-from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _zip_entries
+from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _zip_entries, open_zip
 
 #: The keywords of :func:`read_volume` a row's reader may take (besides ``max_voxels``, which
 #: every reader takes).
-PARAMS = ("shape", "dtype", "byteorder", "array", "max_bytes", "spacing", "level", "lazy")
+PARAMS = ("name", "shape", "dtype", "byteorder", "array", "max_bytes", "spacing", "level", "lazy")
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,7 +58,8 @@ class Format:
     read : callable
         ``read(path, *, max_voxels, **params) -> (volume, meta)``.
     params : tuple of str
-        The :data:`PARAMS` the reader takes, passed on by :func:`read_volume` (``shape``,
+        The :data:`PARAMS` the reader takes, passed on by :func:`read_volume` (``name``, the
+        upload's name for its messages, ``shape``,
         ``dtype`` and ``byteorder`` for raw voxels, ``array`` for an npz member, ``max_bytes``
         for an archive's inflated size, ``spacing`` to replace the header's, ``level`` for a
         multiscale image's level, ``lazy`` to read chunk by chunk).
@@ -119,9 +123,11 @@ class Container:
         (None: too large to look into, the format is then ``otherwise``).
     errors : tuple of exception types
         The failures of ``look`` (and of the predicates) that mean ``unreadable``.
-    otherwise, unreadable : str
-        The format when no row claims the contents, and the one whose reader reports a
-        container that cannot be opened.
+    otherwise : str
+        The format when no row claims the contents.
+    unreadable : str or None
+        The format whose reader reports a container that cannot be opened; None: the failure is
+        raised as a :class:`~fvr_numba.errors.VolumeError` saying so.
     by_magic : str
         What :func:`detect_format` (which opens nothing) answers for the magic bytes.
     suffixes : tuple of str
@@ -135,7 +141,7 @@ class Container:
     look: Callable
     errors: tuple[type[BaseException], ...]
     otherwise: str
-    unreadable: str
+    unreadable: str | None
     by_magic: str
     suffixes: tuple[str, ...] = ()
     by_name: str | None = None
@@ -144,11 +150,10 @@ class Container:
 @contextlib.contextmanager
 def _look_zip(path):
     with open(path, "rb") as fh:
-        if _zip_entries(fh, "zip") > MAX_ZIP_ENTRIES:
+        if _zip_entries(fh, ".zip") > MAX_ZIP_ENTRIES:
             yield None  # its reader refuses it with the reason
             return
-        fh.seek(0)
-        with zipfile.ZipFile(fh) as zf:
+        with open_zip(fh, ".zip") as zf:
             yield zf
 
 
@@ -167,7 +172,7 @@ CONTAINERS: tuple[Container, ...] = (
         look=_look_zip,
         errors=(VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError, RuntimeError, NotImplementedError),
         otherwise="dicom",
-        unreadable="npz",
+        unreadable=None,
         by_magic="npz",
         suffixes=(".zip",),
         by_name="dicom",
@@ -339,7 +344,7 @@ TABLE: tuple[Format, ...] = (
     Format(
         "zarr",
         zarr.read_zarr,
-        params=("array", "spacing", "level", "lazy"),
+        params=("name", "array", "spacing", "level", "lazy"),
         suffixes=(".zarr",),
         store=zarr.is_zarr_dir,
         inside={"zip": zarr.is_zarr_zip},
@@ -453,8 +458,13 @@ def _look_inside(c: Container, path) -> str:
                 if claims is not None and claims(seen):
                     return row.name
             return c.otherwise
-    except c.errors:
-        return c.unreadable
+    except c.errors as exc:
+        if c.unreadable is not None:
+            return c.unreadable
+        if isinstance(exc, VolumeError):
+            raise
+        shown = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise VolumeError(f".{c.name}: not a valid {c.name} archive ({type(exc).__name__}: {shown[:200]})") from None
 
 
 def detect_format(name: str | None, head: bytes = b"") -> str:
@@ -506,6 +516,9 @@ def sniff_format(path, name: str | None) -> str:
     ------
     UnsupportedFormatError
         As :func:`detect_format`.
+    VolumeError
+        A zip (found by its name or its bytes) that cannot be read: not a valid zip, or a
+        member that is corrupt or inflates past its declared size.
     OSError
         The file cannot be opened.
     """
@@ -608,6 +621,7 @@ def read_volume(
         raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {format_names()}")
     max_voxels = int(max_voxels)
     given = {
+        "name": name if name is not None else path.name,
         "shape": shape,
         "dtype": dtype,
         "byteorder": byteorder,

@@ -2,20 +2,21 @@
 
 Pickles are never loaded: an object array is refused from the header alone, before any data is
 read.  An ``.npz`` member's header is checked against the member's declared size before its
-data are inflated (zipfile never yields more than a member declares).
+data are inflated, and it is inflated with a bound (:func:`~fvr_numba.io.open_zip`: never past
+its declared size, whatever its compression method).
 """
 
 from __future__ import annotations
 
 import os
+import re
 import struct
 import zipfile
-import zlib
 
 import numpy as np
 
 from ..errors import VolumeError
-from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _check_shape, _finish, _read_into, _zip_entries
+from ._common import DEFAULT_MAX_VOXELS, _check_shape, _finish, _read_into, name_label, open_zip
 
 
 def npy_magic(head: bytes) -> bool:
@@ -48,6 +49,20 @@ def npz_in_zip(zf: zipfile.ZipFile) -> bool:
     return any(n.endswith(".npy") for n in zf.namelist())
 
 
+def _npz_member(zf, array, what: str):
+    """The ``.npy`` member of an open ``.npz`` to read: the one named ``array``, else the first."""
+    members = [i for i in zf.infolist() if i.filename.endswith(".npy") and not i.is_dir()]
+    if not members:
+        listed = ", ".join(name_label(i.filename) for i in zf.infolist()[:5]) or "nothing"
+        raise VolumeError(f"{what}: the archive holds no .npy array (it holds {listed})")
+    names = [m.filename[:-4] for m in members]
+    if array is None:
+        return members[0]
+    if array not in names:
+        raise VolumeError(f"{what}: no array named {array!r}; the archive holds {names[:20]}")
+    return members[names.index(array)]
+
+
 def _npy_header(fh, what: str):
     try:
         version = np.lib.format.read_magic(fh)
@@ -76,8 +91,16 @@ def _npy_header(fh, what: str):
         ImportError,
         AttributeError,
     ) as exc:
-        raise VolumeError(f"{what}: not a valid .npy header ({exc})") from None
+        raise VolumeError(f"{what}: not a valid .npy header ({_reason(exc)})") from None
     return shape, fortran, np.dtype(dtype)
+
+
+def _reason(exc) -> str:
+    """An exception's text fit for a message: numpy's header parser reports the AST node it
+    refused (``<ast.Call object at 0x7f...>``), shown here as what it is."""
+    text = str(exc)
+    text = re.sub(r"<ast\.(\w+) object at 0x[0-9a-fA-F]+>", r"a Python expression (\1), not a literal", text)
+    return re.sub(r" at 0x[0-9a-fA-F]+", "", text)[:200]
 
 
 def _read_npy_stream(fh, available: int | None, max_voxels: int, what: str) -> np.ndarray:
@@ -156,41 +179,19 @@ def read_npz(path, *, array: str | None = None, max_voxels: int = DEFAULT_MAX_VO
         More voxels than ``max_voxels``.
     """
     what = ".npz"
-    with open(path, "rb") as fh:
-        if _zip_entries(fh, what) > MAX_ZIP_ENTRIES:
-            raise VolumeError(f"{what}: the archive lists more than {MAX_ZIP_ENTRIES:,} entries")
-    try:
-        zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise VolumeError(f"{what}: not a valid zip archive ({exc})") from None
-    with zf:
-        members = [i for i in zf.infolist() if i.filename.endswith(".npy") and not i.is_dir()]
-        if not members:
-            raise VolumeError(f"{what}: the archive holds no .npy array")
-        names = [m.filename[:-4] for m in members]
-        if array is not None:
-            if array not in names:
-                raise VolumeError(f"{what}: no array named {array!r}; the archive holds {names[:20]}")
-            info = members[names.index(array)]
-        else:
-            info = members[0]
-        what = f".npz member {info.filename!r}"
-        if info.flag_bits & 0x1:
-            raise VolumeError(f"{what}: encrypted members are not supported")
-        try:
-            with zf.open(info) as fh:
-                # zipfile never yields more than the member's declared size: check it first
-                shape, fortran, dtype = _npy_header(fh, what)
-                nbytes = _check_shape(shape, dtype, max_voxels, what)
-                header_len = fh.tell()
-                if info.file_size - header_len < nbytes:
-                    raise VolumeError(
-                        f"{what}: truncated: header declares shape {tuple(shape)} {dtype} "
-                        f"({nbytes:,} bytes) but the member holds {max(info.file_size - header_len, 0):,}"
-                    )
-                buf = _read_into(fh, nbytes, what)
-        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError) as exc:
-            raise VolumeError(f"{what}: corrupt archive member ({exc})") from None
+    with open_zip(path, what) as zf:
+        info = _npz_member(zf, array, what)
+        what = f".npz member {name_label(info.filename)}"
+        with zf.open(info) as fh:  # inflated with a bound: never past the member's declared size
+            shape, fortran, dtype = _npy_header(fh, what)
+            nbytes = _check_shape(shape, dtype, max_voxels, what)
+            header_len = fh.tell()
+            if info.file_size - header_len < nbytes:
+                raise VolumeError(
+                    f"{what}: truncated: header declares shape {tuple(shape)} {dtype} "
+                    f"({nbytes:,} bytes) but the member holds {max(info.file_size - header_len, 0):,}"
+                )
+            buf = _read_into(fh, nbytes, what)
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape, order="F" if fortran else "C")
     return _finish(arr, what), {
         "format": "npz",

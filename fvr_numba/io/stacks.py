@@ -28,8 +28,8 @@ anything else is an error naming the member, so a stray file never becomes a sli
 Bounds, as for the other readers (the service feeds uploads here): at most
 :data:`fvr_numba.io.MAX_ZIP_ENTRIES` entries; the members' declared sizes must add up to at
 most ``max_bytes`` (default 8 bytes per allowed voxel plus 32 MiB), checked before each member
-is read (zip and tar never read a member past its declared size, so an archive bomb ends
-there); each image's size is read from its header and the voxels counted before it is decoded.
+is read (a zip member is inflated with a bound, :func:`~fvr_numba.io.open_zip`, and tar never
+reads a member past its declared size, so an archive bomb ends there); each image's size is read from its header and the voxels counted before it is decoded.
 Links and devices in a tar are skipped; member names are only matched, never used as paths.
 """
 
@@ -104,10 +104,7 @@ def _zip_members(fh, budget: int) -> list[tuple[str, bytes]]:
                 raise VolumeTooLargeError(
                     f"{_WHAT}: the members hold more than {budget:,} bytes, more than the voxel limit allows"
                 )
-            try:
-                out.append((info.filename, zf.read(info)))
-            except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError, RuntimeError) as exc:
-                raise VolumeError(f"{_WHAT}: member {_label(info.filename)} is corrupt ({exc})") from None
+            out.append((info.filename, zf.read(info)))  # bounded: never past its declared size
     return out
 
 

@@ -19,22 +19,55 @@ it chunk by chunk; ``read_zarr(..., lazy=False)`` (what :func:`~fvr_numba.io.rea
 for unless told ``lazy=True``) reads it whole and checks it like every other reader.  Bad input raises
 :class:`~fvr_numba.io.VolumeError` before any voxel is read: unreadable or contradictory
 metadata, a declared shape over the limits, OME axes that are not three spatial ones, a chunk
-that fails to decode (when it is read).  Chunks missing from the store are zarr's fill value
-(zarr writes no chunk that is all fill value); ``meta["missing_chunks"]`` counts them.
+that fails to decode (when it is read).
+
+Bounds (the service reads uploads here): a zipped store is opened like every other archive
+(:func:`~fvr_numba.io.open_zip`: at most :data:`~fvr_numba.io.MAX_ZIP_ENTRIES` entries, each
+member inflated with a bound); a metadata member may declare at most
+:data:`MAX_METADATA_BYTES`, a chunk member at most its chunk's (or shard's) own bytes plus a
+sixteenth and 64 KiB; an array may have at most :data:`MAX_CHUNKS` chunks (its declared shape
+over its chunk shape, refused before any is looked up) and an OME image at most
+:data:`MAX_DATASETS` levels; every compressor decodes at most to its chunk's size
+(:mod:`~fvr_numba.io._codecs`; codecs that cannot be bounded are refused by name).
+
+Missing chunks: zarr writes no chunk that is all fill value (zarr-python 3's default), so a
+sparse volume legitimately lacks some -- most, for a small object in fine chunks -- and they read
+as the fill value; ``meta["missing_chunks"]`` (of ``meta["chunks"]``) counts them, so a record
+can say so.  No fraction of them is refused for itself; a store is refused when it is *surely*
+wrong: every chunk is missing (nothing to render), or some are and the array's folder holds
+other files instead (``0/0/0`` where the chunks are named ``0.0.0``: a ``dimension_separator``
+or chunk key encoding that does not match the files, which would otherwise render blank), or
+some are and the array declares no fill value (zarr v2's ``fill_value: null``: their voxels are
+undefined).
+
+Messages name the store by the ``name`` it is given (an upload's file name), never by the
+path it is read from.
 """
 
 from __future__ import annotations
 
+import itertools
+import math
+import os
+import threading
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import UnsupportedFormatError, VolumeError, VolumeTooLargeError
-from ._common import DEFAULT_MAX_VOXELS, _finish, _spacing
+from ._common import DEFAULT_MAX_VOXELS, _finish, _spacing, name_label, open_zip
 
 #: Metadata files that mark a zarr node (v2 and v3).
 ZARR_KEYS = ("zarr.json", ".zgroup", ".zarray")
+#: Every metadata file name (the ones a zipped store's member cap :data:`MAX_METADATA_BYTES` is for).
+METADATA_KEYS = ZARR_KEYS + (".zattrs", ".zmetadata")
+#: Most bytes a metadata member of a zipped store may declare.
+MAX_METADATA_BYTES = 4 << 20
+#: Most chunks an array may have (its declared shape over its chunk shape; sharded: inner chunks).
+MAX_CHUNKS = 1 << 15
+#: Most levels (``datasets``) an OME multiscale image may list.
+MAX_DATASETS = 32
 
 #: OME-NGFF space units (https://ngff.openmicroscopy.org/0.4/#axes-md) in mm.
 _UNIT_MM = {
@@ -159,10 +192,11 @@ class LazyVolume:
             full[a] = k
         try:
             out = np.asarray(self._arr[tuple(full)])
-        except (KeyError, IndexError):
+        except (KeyError, IndexError, VolumeError):
             raise
         except Exception as exc:  # codec errors come in many types
-            raise VolumeError(f"{self._what}: a chunk could not be read ({type(exc).__name__}: {exc})") from None
+            text = str(exc).replace(str(getattr(self._store, "path", "\0")), self._what)[:300]
+            raise VolumeError(f"{self._what}: a chunk could not be read ({type(exc).__name__}: {text})") from None
         # the axes left in `out` are the sliced ones, in the zarr array's order
         kept = [a for a, k in zip(self._order, key) if isinstance(k, slice)]
         perm = [sorted(kept).index(a) for a in kept]
@@ -176,7 +210,66 @@ class LazyVolume:
         return f"LazyVolume(shape={self.shape}, dtype={self.dtype}, of {self._what})"
 
 
-def _open(path, what: str):
+def _label(name) -> str:
+    """How messages name the store: the last part of its name, printable, at most 60 characters."""
+    return name_label(str(name))[1:-1]
+
+
+def _zip_store_class():
+    from zarr.storage import ZipStore
+
+    class GuardedZipStore(ZipStore):
+        """A read-only :class:`zarr.storage.ZipStore` over :func:`~fvr_numba.io.open_zip`, each
+        member's declared size capped before it is read (module doc)."""
+
+        def __init__(self, path, what: str, cap: int):
+            super().__init__(path, mode="r")
+            self.what, self.cap = what, int(cap)
+
+        def _sync_open(self):
+            if self._is_open:
+                raise ValueError("store is already open")
+            self._lock = threading.RLock()
+            self._zf = open_zip(self.path, self.what)
+            self._is_open = True
+
+        def _get(self, key, prototype, byte_range=None):
+            if not self._is_open:
+                self._sync_open()
+            try:
+                info = self._zf.getinfo(key)
+            except KeyError:
+                return None
+            meta = key.rsplit("/", 1)[-1] in METADATA_KEYS
+            cap = MAX_METADATA_BYTES if meta else self.cap
+            if info.file_size > cap:
+                kind = "metadata member" if meta else "member"
+                raise VolumeError(
+                    f"{self.what}: {kind} {name_label(key)} declares {info.file_size:,} bytes, more than the "
+                    f"{cap:,} it may hold"
+                )
+            data = self._zf.read(info)
+            if byte_range is not None:
+                start, stop = _byte_range(byte_range, len(data))
+                data = data[start:stop]
+            return prototype.buffer.from_bytes(data)
+
+    return GuardedZipStore
+
+
+def _byte_range(req, size: int) -> tuple[int, int]:
+    from zarr.abc.store import OffsetByteRequest, RangeByteRequest, SuffixByteRequest
+
+    if isinstance(req, RangeByteRequest):
+        return req.start, req.end
+    if isinstance(req, OffsetByteRequest):
+        return req.offset, size
+    if isinstance(req, SuffixByteRequest):
+        return max(0, size - req.suffix), size
+    raise TypeError(f"unexpected byte range {req!r}")
+
+
+def _open(path, what: str, cap: int):
     zarr = _zarr()
     p = Path(path)
     store, sub = None, ""
@@ -184,22 +277,26 @@ def _open(path, what: str):
         if p.is_dir():
             node = zarr.open(str(p), mode="r")
         else:
-            try:
-                with zipfile.ZipFile(p) as zf:
-                    root = _zip_root(zf.namelist())
-            except (zipfile.BadZipFile, OSError) as exc:
-                raise VolumeError(f"{what}: not a zarr store or a zipped one ({exc})") from None
+            with open_zip(p, what) as zf:
+                root = _zip_root(zf.namelist())
             if root is None:
                 raise VolumeError(f"{what}: the zip holds no zarr store (no zarr.json, .zgroup or .zarray)")
-            from zarr.storage import ZipStore
-
-            store, sub = ZipStore(str(p), mode="r"), root
+            store, sub = _zip_store_class()(str(p), what, cap), root
             node = zarr.open(store, mode="r", path=sub) if sub else zarr.open(store, mode="r")
     except VolumeError:
         raise
     except Exception as exc:
-        raise VolumeError(f"{what}: unreadable zarr metadata ({type(exc).__name__}: {exc})") from None
+        raise VolumeError(f"{what}: unreadable zarr metadata ({type(exc).__name__}: {_scrub(exc, p, what)})") from None
     return node, store
+
+
+def _scrub(exc, path: Path, what: str) -> str:
+    """An exception's text without the path the store is read from (an upload's temp file)."""
+    text = str(exc)
+    for s in sorted({str(path), str(path.resolve()), path.as_posix(), path.name}, key=len, reverse=True):
+        if s:
+            text = text.replace(s, what)
+    return text[:300]
 
 
 def _is_array(node) -> bool:
@@ -271,6 +368,8 @@ def _levels(group, ms, what: str):
     datasets = m.get("datasets")
     if not isinstance(datasets, list) or not datasets:
         raise VolumeError(f"{what}: OME multiscale has no datasets")
+    if len(datasets) > MAX_DATASETS:
+        raise VolumeError(f"{what}: OME multiscale lists {len(datasets):,} datasets (levels), more than {MAX_DATASETS}")
     out = []
     for d in datasets:
         if not isinstance(d, dict) or not isinstance(d.get("path"), str):
@@ -301,9 +400,113 @@ def _check_array(arr, what: str) -> None:
         raise VolumeError(f"{what}: dtype {dt} is not a real number type")
 
 
+def _candidates(node, array, what: str, meta: dict) -> list:
+    """[(name, array, order, fixed, spacing)]: the node's array, the OME levels or the group's 3D array."""
+    if _is_array(node):
+        return [("", node, (0, 1, 2), {}, None)]
+    attrs = dict(node.attrs)
+    ms = _ome_multiscales(attrs)
+    if ms is not None and array is None:
+        meta["ome_version"] = str((attrs.get("ome") or {}).get("version") or ms[0].get("version") or "")
+        return _levels(node, ms, what)
+    try:
+        names = [array] if array is not None else sorted(k for k, v in node.arrays())
+    except Exception as exc:
+        raise VolumeError(f"{what}: unreadable zarr group ({type(exc).__name__})") from None
+    arrays = []
+    for n in names:
+        try:
+            a = node[n]
+        except Exception:
+            raise VolumeError(f"{what}: no array {str(n)[:60]!r} in the store") from None
+        if _is_array(a) and (array is not None or a.ndim == 3):  # a named array's ndim is checked below
+            arrays.append((n, a, (0, 1, 2), {}, None))
+    if len(arrays) != 1:
+        listed = ", ".join(names[:20]) or "none"
+        raise VolumeError(f"{what}: give array=NAME: the group holds {len(arrays)} 3D arrays ({listed})")
+    return arrays
+
+
+def _pick(sizes: list, level, max_voxels: int, what: str) -> int:
+    if level is not None:
+        if not isinstance(level, (int, np.integer)) or not 0 <= level < len(sizes):
+            raise VolumeError(f"{what}: level must be 0..{len(sizes) - 1}, got {level!r}")
+        if sizes[level] > max_voxels:
+            raise VolumeTooLargeError(
+                f"{what}: level {level} has {sizes[level]:,} voxels, more than the limit of {max_voxels:,}"
+            )
+        return int(level)
+    fits = [i for i, n in enumerate(sizes) if n <= max_voxels]
+    if not fits:
+        raise VolumeTooLargeError(
+            f"{what}: {sizes[0]:,} voxels is more than the limit of {max_voxels:,}"
+            + (f" at every one of its {len(sizes)} levels" if len(sizes) > 1 else "")
+        )
+    return fits[0]
+
+
+def _chunk_bytes(arr) -> tuple[int, int]:
+    """(the chunks' count, the most bytes a stored chunk -- or shard -- member may declare)."""
+    shape, inner = tuple(int(n) for n in arr.shape), tuple(int(n) for n in arr.chunks)
+    count = math.prod(-(-n // max(c, 1)) for n, c in zip(shape, inner))
+    outer = tuple(int(n) for n in (arr.shards or inner))
+    raw = math.prod(outer) * np.dtype(arr.dtype).itemsize
+    index = 16 * math.prod(o // max(c, 1) for o, c in zip(outer, inner)) + 4 if arr.shards else 0
+    return count, raw + raw // 16 + index + (64 << 10)
+
+
+def _stored_keys(arr, root: Path, store) -> set[str]:
+    """The files the store holds under the array's own folder, relative to it."""
+    prefix = str(arr.path).strip("/")
+    if store is not None:  # a zipped store: its member names
+        pre = prefix + "/" if prefix else ""
+        return {n[len(pre) :] for n in store._zf.namelist() if n.startswith(pre) and not n.endswith("/")}
+    base = root / prefix if prefix else root
+    out = set()
+    for dirpath, _dirs, files in os.walk(base):
+        rel = Path(dirpath).relative_to(base).as_posix()
+        out.update(f if rel == "." else f"{rel}/{f}" for f in files)
+    return out
+
+
+def _missing(arr, root: Path, store, count: int, what: str) -> int:
+    """The chunks the store lacks (counted in chunks; a sharded array's missing shards count all
+    their chunks), refused as the module doc says."""
+    outer = tuple(int(n) for n in (arr.shards or arr.chunks))
+    grid = [range(-(-int(n) // max(o, 1))) for n, o in zip(arr.shape, outer)]
+    try:
+        expected = {arr.metadata.encode_chunk_key(c) for c in itertools.product(*grid)}
+        stored = _stored_keys(arr, root, store)
+    except OSError as exc:
+        raise VolumeError(
+            f"{what}: the store's chunks cannot be listed ({exc.strerror or type(exc).__name__})"
+        ) from None
+    per = count // max(len(expected), 1)
+    missing = len(expected - stored) * per
+    if not missing:
+        return 0
+    others = sorted(k for k in stored - expected if k.rsplit("/", 1)[-1] not in METADATA_KEYS)
+    if missing == count or others:
+        example = next(iter(sorted(expected)))
+        seen = (
+            f"; it holds {len(others):,} other files, e.g. {name_label(others[0].replace('/', '|'))}" if others else ""
+        )
+        raise VolumeError(
+            f"{what}: {missing:,} of the array's {count:,} chunks are not in the store (the first is named "
+            f"{example[:40]!r}{seen}): a dimension_separator or chunk key encoding that does not match the files?"
+        )
+    if arr.metadata.zarr_format == 2 and arr.metadata.fill_value is None:
+        raise VolumeError(
+            f"{what}: {missing:,} of the array's {count:,} chunks are missing and it declares no fill value, "
+            "so their voxels are undefined"
+        )
+    return missing
+
+
 def read_zarr(
     path,
     *,
+    name: str | None = None,
     array: str | None = None,
     level: int | None = None,
     max_voxels: int = DEFAULT_MAX_VOXELS,
@@ -316,6 +519,8 @@ def read_zarr(
     ----------
     path : str or Path
         A store directory (``x.zarr``) or a zip file holding one.
+    name : str, optional
+        How messages name the store (an upload's file name); default the path's name.
     array : str, optional
         The array's path inside a group (for a group with several 3D arrays).
     level : int, optional
@@ -331,65 +536,42 @@ def read_zarr(
     -------
     volume : LazyVolume or numpy.ndarray
     meta : dict
-        ``format`` ("zarr"), ``spacing``, ``dtype``, ``zarr_format``, and for OME-Zarr
-        ``ome_version``, ``level``, ``levels`` (every level's shape), ``missing_chunks``.
+        ``format`` ("zarr"), ``spacing``, ``dtype``, ``zarr_format``, ``chunks`` (the array's),
+        ``missing_chunks`` (those the store lacks, read as the fill value), and for OME-Zarr
+        ``ome_version``, ``level``, ``levels`` (every level's shape).
 
     Raises
     ------
     VolumeError
-        Unreadable or unusable metadata, no 3D array, bad axes, a chunk that fails to decode.
+        Unreadable or unusable metadata, no 3D array, bad axes, more than :data:`MAX_CHUNKS`
+        chunks or :data:`MAX_DATASETS` levels, a member over its cap, a codec that cannot be
+        bounded, missing chunks beyond the module doc's rule, a chunk that fails to decode or
+        decodes past its size.
     VolumeTooLargeError
         The chosen (or every) level has more voxels than ``max_voxels``.
     """
-    what = Path(path).name
-    node, store = _open(path, what)
+    from ._codecs import bounded_array
+
+    what = _label(name if name is not None else Path(path).name)
+    max_voxels = int(max_voxels)
+    node, store = _open(path, what, 8 * max_voxels + (32 << 20))
     meta = {"format": "zarr"}
-    if _is_array(node):
-        candidates = [("", node, (0, 1, 2), {}, None)]
-    else:
-        attrs = dict(node.attrs)
-        ms = _ome_multiscales(attrs)
-        if ms is not None and array is None:
-            candidates = _levels(node, ms, what)
-            meta["ome_version"] = str((attrs.get("ome") or {}).get("version") or ms[0].get("version") or "")
-        else:
-            try:
-                names = [array] if array is not None else sorted(k for k, v in node.arrays())
-            except Exception as exc:
-                raise VolumeError(f"{what}: unreadable zarr group ({exc})") from None
-            arrays = []
-            for n in names:
-                try:
-                    a = node[n]
-                except Exception:
-                    raise VolumeError(f"{what}: no array {n!r} in the store") from None
-                if _is_array(a) and (array is not None or a.ndim == 3):  # a named array's ndim is checked below
-                    arrays.append((n, a, (0, 1, 2), {}, None))
-            if len(arrays) != 1:
-                listed = ", ".join(names) or "none"
-                raise VolumeError(f"{what}: give array=NAME: the group holds {len(arrays)} 3D arrays ({listed})")
-            candidates = arrays
+    candidates = _candidates(node, array, what, meta)
     if "ome_version" not in meta and candidates[0][1].ndim != 3:
         raise VolumeError(f"{what}: a volume needs 3 axes, the array has {candidates[0][1].ndim}")
     sizes = [int(np.prod([a.shape[o] for o in order])) for _, a, order, _, _ in candidates]
-    if level is not None:
-        if not isinstance(level, (int, np.integer)) or not 0 <= level < len(candidates):
-            raise VolumeError(f"{what}: level must be 0..{len(candidates) - 1}, got {level!r}")
-        pick = int(level)
-        if sizes[pick] > max_voxels:
-            raise VolumeTooLargeError(
-                f"{what}: level {pick} has {sizes[pick]:,} voxels, more than the limit of {max_voxels:,}"
-            )
-    else:
-        fits = [i for i, s in enumerate(sizes) if s <= max_voxels]
-        if not fits:
-            raise VolumeTooLargeError(
-                f"{what}: {sizes[0]:,} voxels is more than the limit of {max_voxels:,}"
-                + (f" at every one of its {len(sizes)} levels" if len(sizes) > 1 else "")
-            )
-        pick = fits[0]
-    name, arr, order, fixed, sp = candidates[pick]
+    pick = _pick(sizes, level, max_voxels, what)
+    name_, arr, order, fixed, sp = candidates[pick]
     _check_array(arr, what)
+    count, cap = _chunk_bytes(arr)
+    if count > MAX_CHUNKS:
+        raise VolumeError(
+            f"{what}: the array is stored in {count:,} chunks, more than {MAX_CHUNKS:,}; "
+            "store it in fewer, larger chunks (e.g. 64 x 64 x 64)"
+        )
+    arr = bounded_array(arr, what)
+    if store is not None:
+        store.cap = cap
     vol = LazyVolume(arr, order, fixed, what=what, store=store)
     if min(vol.shape) < 2:
         raise VolumeError(f"{what}: a volume needs at least 2 voxels per axis, got {vol.shape}")
@@ -399,25 +581,21 @@ def read_zarr(
         sp = _spacing(sp, what, "OME scale")
     else:
         sp = (1.0, 1.0, 1.0)
-    try:
-        expected = int(arr.nchunks)
-        present = int(arr.nchunks_initialized)
-    except Exception:
-        expected = present = 0
     meta.update(
         {
             "spacing": sp,
             "dtype": str(vol.dtype),
             "zarr_format": int(arr.metadata.zarr_format),
-            "missing_chunks": max(expected - present, 0),
+            "chunks": count,
+            "missing_chunks": _missing(arr, Path(path), store, count, what),
         }
     )
     if "ome_version" in meta:
         meta.update(
             {"level": pick, "levels": [list(int(a.shape[o]) for o in order) for _, a, order, _, _ in candidates]}
         )
-    if name:
-        meta["array"] = name
+    if name_:
+        meta["array"] = name_
     if not lazy:
         return _finish(np.asarray(vol), what), meta
     return vol, meta
