@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import io
 import math
-import zipfile
-import zlib
 
 import numpy as np
 
@@ -171,8 +169,10 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     Slices are sorted by ImagePositionPatient projected on the slice normal (the cross product of
     ImageOrientationPatient's row and column directions); the spacing is (the uniform step
     between positions, PixelSpacing's row spacing, its column spacing) in mm; values are
-    ``stored * RescaleSlope + RescaleIntercept`` (Hounsfield units for CT), int16 when that is
-    exact, else float32.  The stacked axes (2 along the rows' direction, 1 along the columns',
+    ``stored * RescaleSlope + RescaleIntercept`` (Hounsfield units for CT), computed in float64
+    and stored in a type that holds them (:func:`_rescale_dtype`): int16 or int32 when they are
+    integers in its range, float32 when it represents them to within a sixteenth of their step
+    (the slope), else float64; values beyond float32's range (the renderer's) are refused.  The stacked axes (2 along the rows' direction, 1 along the columns',
     0 along the normal) are then put onto LPS by nearest axes (an axial series stays as stored;
     ``meta["reoriented"]``).  Directories and members that are not DICOM images (no ``DICM``
     preamble, ``DICOMDIR``, reports without pixels) are ignored; member names are never paths.
@@ -180,8 +180,9 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     The archive is bounded before anything is inflated: at most :data:`~fvr_numba.io.MAX_ZIP_ENTRIES` entries;
     of a member that is not DICOM only its first 132 bytes are ever inflated; the DICOM members'
     declared sizes must add up to at most ``max_bytes`` (default: 4 bytes per allowed voxel plus
-    32 MiB of headers), checked before each is inflated, and zipfile never inflates a member past
-    its declared size, so a zip bomb ends there; the slices' voxels are counted as they come.
+    32 MiB of headers), checked before each is inflated, and no member is inflated past its
+    declared size (:func:`~fvr_numba.io.open_zip`), so a zip bomb ends there; the slices' voxels
+    are counted as they come.
 
     Parameters
     ----------
@@ -197,8 +198,8 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     Returns
     -------
     volume : numpy.ndarray
-        3D (z, y, x), int16 when the rescaled values are integers that fit, else int32 or
-        float32, on LPS (``meta["reoriented"]``).
+        3D (z, y, x), int16 or int32 when the rescaled values are integers that fit, else
+        float32 or float64 (as above), on LPS (``meta["reoriented"]``).
     meta : dict
         ``format`` ("dicom"), ``spacing``, ``dtype``, ``slices``, ``skipped`` (members that were
         not image slices), ``modality`` and ``reoriented``.
@@ -211,82 +212,19 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
         Not a valid zip or too many entries, an encrypted or corrupt member, no or fewer than
         2 image slices, several series, colour or multi-frame slices, missing or inconsistent
         geometry (orientation, spacing, size), uneven slice spacing, a gantry tilt or sheared
-        grid, or pixels that cannot be decoded.
+        grid, pixels that cannot be decoded, or a rescale whose values float32 cannot hold.
     VolumeTooLargeError
         More voxels than ``max_voxels`` or members inflating to more than ``max_bytes``.
     """
     what = "DICOM .zip"
     try:
-        import pydicom
+        import pydicom  # noqa: F401 - the optional extra, checked first
     except ImportError:
         raise UnsupportedFormatError("DICOM needs the optional extra: pip install 'fvr-numba[dicom]'") from None
-    import warnings
-
-    with open(path, "rb") as fh:
-        zf = open_zip(fh, what)
-        with zf:
-            members = []
-            for info in zf.infolist():
-                low = info.filename.replace("\\", "/").lower()
-                base = low.rstrip("/").rsplit("/", 1)[-1]
-                if (
-                    info.is_dir()
-                    or info.file_size == 0
-                    or base.startswith("._")
-                    or base == "dicomdir"
-                    or any(part + "/" in _DICOM_SKIP for part in low.split("/")[:-1])
-                ):
-                    continue
-                members.append(info)
-            if not members:
-                raise VolumeError(f"{what}: the archive holds no files (a DICOM series is a .zip of its slice files)")
-            if max_bytes is None:
-                max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES
-            slices, skipped, kept, voxels = [], 0, 0, 0
-            for info in members:
-                label = _member_label(info)
-                if info.flag_bits & 0x1:
-                    raise VolumeError(f"{what}: member {label} is encrypted")
-                try:
-                    with zf.open(info) as mf:
-                        head = mf.read(132)
-                        preamble = head[128:132] == b"DICM"
-                        if not preamble and head[:2] not in (b"\x08\x00", b"\x02\x00"):
-                            skipped += 1  # not DICOM (a readme, a thumbnail, ...): never inflated further
-                            continue
-                        # what is kept is bounded by the members' declared sizes, checked before
-                        # inflating (zipfile never yields more than a member declares)
-                        kept += int(info.file_size)
-                        if kept > max_bytes:
-                            raise VolumeTooLargeError(
-                                f"{what}: the DICOM members inflate to more than {max_bytes:,} bytes, the limit "
-                                f"for {max_voxels:,} voxels (FVR_MAX_VOXELS; a decompression bomb?)"
-                            )
-                        data = head + mf.read(info.file_size + 1 - len(head))
-                except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, ValueError) as exc:
-                    if isinstance(exc, VolumeError):
-                        raise
-                    raise VolumeError(f"{what}: corrupt archive member {label} ({exc})") from None
-                if len(data) != info.file_size:
-                    raise VolumeError(f"{what}: member {label} holds more or fewer bytes than its header says")
-                try:
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        ds = pydicom.dcmread(io.BytesIO(data), force=not preamble)
-                except Exception as exc:  # pydicom raises many types for bad files (InvalidDicomError, ...)
-                    if not preamble:
-                        skipped += 1
-                        continue
-                    raise VolumeError(f"{what}: member {label} is not a readable DICOM file ({exc})") from None
-                del data
-                if "PixelData" not in ds:
-                    skipped += 1  # DICOMDIR, structured reports, presentation states
-                    continue
-                sl = _dicom_slice(ds, label, what)
-                voxels += sl["size"][0] * sl["size"][1]
-                if voxels > max_voxels:
-                    raise VolumeTooLargeError(f"{what}: the slices hold more than the limit of {max_voxels:,} voxels")
-                slices.append(sl)
+    if max_bytes is None:
+        max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES
+    with open_zip(path, what) as zf:
+        slices, skipped = _dicom_slices(zf, _dicom_members(zf, what), max_voxels, max_bytes, what)
     if not slices:
         raise VolumeError(f"{what}: the archive holds no DICOM image slices ({skipped} other file(s))")
     series = {s["series"] for s in slices}
@@ -298,38 +236,7 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     _check_shape((len(slices), rows, cols), np.dtype("f4"), max_voxels, what)
     order, _, directions = _dicom_geometry(slices, what)
     modality = str(slices[0]["ds"].get("Modality", ""))[:16]
-    # integer rescale of (at most) 16-bit pixels stays integer (int16 when it fits: CT in HU)
-    integral = all(
-        float(s["slope"]).is_integer()
-        and float(s["intercept"]).is_integer()
-        and int(s["ds"].get("BitsAllocated", 16) or 16) <= 16
-        for s in slices
-    )
-    out = np.empty((len(slices), rows, cols), dtype=np.float32 if not integral else np.int32)
-    for k, i in enumerate(order):
-        s = slices[i]
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                px = s["ds"].pixel_array
-        except Exception as exc:
-            ts = getattr(getattr(s["ds"], "file_meta", None), "TransferSyntaxUID", None)
-            hint = (
-                f" (transfer syntax {ts.name}; decompress the series first)"
-                if ts is not None and ts.is_compressed
-                else ""
-            )
-            raise VolumeError(f"{what}: slice {s['label']}: cannot decode the pixels{hint}: {exc}") from None
-        if px.shape != (rows, cols):
-            raise VolumeError(f"{what}: slice {s['label']}: pixel data of shape {px.shape}, expected {(rows, cols)}")
-        if integral:
-            out[k] = px.astype(np.int64) * int(s["slope"]) + int(s["intercept"])
-        else:
-            out[k] = px.astype(np.float64) * s["slope"] + s["intercept"]
-        s["ds"] = None  # free the slice's bytes as we go
-    if integral:
-        lo, hi = (int(out.min()), int(out.max())) if out.size else (0, 0)
-        out = out.astype(np.int16 if -32768 <= lo and hi <= 32767 else np.int32)
+    out = _dicom_pixels([slices[i] for i in order], rows, cols, what)
     # onto LPS by nearest axes: an axial series stays as it is, sagittal and coronal ones are
     # turned so every series of a patient gives the same views
     out, steps, reoriented = _canonical(out, directions, what, "ImageOrientationPatient")
@@ -344,3 +251,163 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     }
     meta["frame"] = "LPS"
     return _finish(out, what), meta
+
+
+def _dicom_members(zf, what: str) -> list:
+    """The members that may be slices (not folders, empty files, DICOMDIR or macOS clutter)."""
+    members = []
+    for info in zf.infolist():
+        low = info.filename.replace("\\", "/").lower()
+        base = low.rstrip("/").rsplit("/", 1)[-1]
+        if (
+            info.is_dir()
+            or info.file_size == 0
+            or base.startswith("._")
+            or base == "dicomdir"
+            or any(part + "/" in _DICOM_SKIP for part in low.split("/")[:-1])
+        ):
+            continue
+        members.append(info)
+    if not members:
+        raise VolumeError(f"{what}: the archive holds no files (a DICOM series is a .zip of its slice files)")
+    return members
+
+
+def _dicom_slices(zf, members: list, max_voxels: int, max_bytes: int, what: str):
+    """([slice dicts], members skipped): each DICOM member inflated (bounded, its declared size
+    counted against ``max_bytes`` first), parsed and checked (:func:`_dicom_slice`)."""
+    import warnings
+
+    import pydicom
+
+    slices, skipped, kept, voxels = [], 0, 0, 0
+    for info in members:
+        label = _member_label(info)
+        with zf.open(info) as mf:  # inflated with a bound: never past the member's declared size
+            head = mf.read(132)
+            preamble = head[128:132] == b"DICM"
+            if not preamble and head[:2] not in (b"\x08\x00", b"\x02\x00"):
+                skipped += 1  # not DICOM (a readme, a thumbnail, ...): never inflated further
+                continue
+            kept += int(info.file_size)
+            if kept > max_bytes:
+                raise VolumeTooLargeError(
+                    f"{what}: the DICOM members inflate to more than {max_bytes:,} bytes, the limit "
+                    f"for {max_voxels:,} voxels (FVR_MAX_VOXELS; a decompression bomb?)"
+                )
+            data = head + mf.read()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ds = pydicom.dcmread(io.BytesIO(data), force=not preamble)
+        except Exception as exc:  # pydicom raises many types for bad files (InvalidDicomError, ...)
+            if not preamble:
+                skipped += 1
+                continue
+            raise VolumeError(f"{what}: member {label} is not a readable DICOM file ({exc})"[:300]) from None
+        del data
+        if "PixelData" not in ds:
+            skipped += 1  # DICOMDIR, structured reports, presentation states
+            continue
+        sl = _dicom_slice(ds, label, what)
+        voxels += sl["size"][0] * sl["size"][1]
+        if voxels > max_voxels:
+            raise VolumeTooLargeError(f"{what}: the slices hold more than the limit of {max_voxels:,} voxels")
+        slices.append(sl)
+    return slices, skipped
+
+
+#: float32's largest value: the renderer computes in float32, so larger rescaled values are refused.
+_FLT_MAX = float(np.finfo(np.float32).max)
+
+
+def _float32_holds(absmax: float, step: float) -> bool:
+    """Whether float32 represents values up to ``absmax`` to within a sixteenth of ``step`` (the
+    rescale slope: the spacing of the values the stored integers give)."""
+    return absmax <= _FLT_MAX and absmax * 2.0**-24 <= abs(step) / 16
+
+
+def _stored_range(ds) -> tuple[float, float] | None:
+    """The range the stored pixels can take (BitsStored, PixelRepresentation); None for float pixels."""
+    if "FloatPixelData" in ds or "DoubleFloatPixelData" in ds:
+        return None
+    try:
+        bits = int(ds.get("BitsStored", ds.get("BitsAllocated", 16)) or 16)
+        signed = int(ds.get("PixelRepresentation", 0) or 0) == 1
+    except (TypeError, ValueError):
+        return None
+    bits = min(max(bits, 1), 64)
+    return (-(2.0 ** (bits - 1)), 2.0 ** (bits - 1) - 1) if signed else (0.0, 2.0**bits - 1)
+
+
+def _rescale_dtype(slices: list) -> np.dtype:
+    """The type the rescaled volume is assembled in, from what its slices can hold (their stored
+    range times the slope plus the intercept): int32 for integers in its range, else float32
+    when it holds them (:func:`_float32_holds`), else float64.  :func:`_narrowed` may narrow it
+    once the actual values are known."""
+    integral = all(float(s["slope"]).is_integer() and float(s["intercept"]).is_integer() for s in slices)
+    lo = hi = 0.0
+    for s in slices:
+        r = _stored_range(s["ds"])
+        if r is None:
+            return np.dtype(np.float64)
+        ends = [r[0] * s["slope"] + s["intercept"], r[1] * s["slope"] + s["intercept"]]
+        lo, hi = min(lo, *ends), max(hi, *ends)
+    if integral and -(2.0**31) <= lo and hi < 2.0**31:
+        return np.dtype(np.int32)
+    if not integral and _float32_holds(max(abs(lo), abs(hi)), min(abs(s["slope"]) for s in slices)):
+        return np.dtype(np.float32)
+    return np.dtype(np.float64)
+
+
+def _narrowed(out: np.ndarray, lo: float, hi: float, step: float, integral: bool) -> np.ndarray:
+    """The assembled volume in the narrowest type that holds its values (``lo``..``hi``)
+    exactly (int16, int32) or, for float64, within a sixteenth of ``step`` (float32)."""
+    if (integral or out.dtype.kind == "i") and -32768 <= lo and hi <= 32767:
+        return out.astype(np.int16)
+    if out.dtype == np.float64:
+        if integral and -(2.0**31) <= lo and hi < 2.0**31:
+            return out.astype(np.int32)
+        if _float32_holds(max(abs(lo), abs(hi)), step):
+            return out.astype(np.float32)
+    return out
+
+
+def _dicom_pixels(slices: list, rows: int, cols: int, what: str) -> np.ndarray:
+    """The slices' pixels, in this order, rescaled in float64 (stored x RescaleSlope +
+    RescaleIntercept) into the type :func:`_rescale_dtype` chooses, range-checked slice by slice
+    (beyond float32's range: refused), then :func:`_narrowed`."""
+    import warnings
+
+    out = np.empty((len(slices), rows, cols), dtype=_rescale_dtype(slices))
+    integral = all(float(s["slope"]).is_integer() and float(s["intercept"]).is_integer() for s in slices)
+    lo, hi = math.inf, -math.inf
+    for k, s in enumerate(slices):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                px = s["ds"].pixel_array
+        except Exception as exc:
+            ts = getattr(getattr(s["ds"], "file_meta", None), "TransferSyntaxUID", None)
+            hint = (
+                f" (transfer syntax {ts.name}; decompress the series first)"
+                if ts is not None and ts.is_compressed
+                else ""
+            )
+            raise VolumeError(f"{what}: slice {s['label']}: cannot decode the pixels{hint}: {exc}"[:300]) from None
+        if px.shape != (rows, cols):
+            raise VolumeError(f"{what}: slice {s['label']}: pixel data of shape {px.shape}, expected {(rows, cols)}")
+        integral = integral and px.dtype.kind in "biu"  # float pixel data are not integers
+        with np.errstate(over="ignore", invalid="ignore"):
+            v = px.astype(np.float64) * s["slope"] + s["intercept"]
+        vlo, vhi = (float(v.min()), float(v.max())) if v.size else (0.0, 0.0)
+        if not (math.isfinite(vlo) and math.isfinite(vhi)) or max(abs(vlo), abs(vhi)) > _FLT_MAX:
+            raise VolumeError(
+                f"{what}: slice {s['label']}: RescaleSlope {s['slope']:g} and RescaleIntercept "
+                f"{s['intercept']:g} give values up to {max(abs(vlo), abs(vhi)):.3g}, beyond what float32 "
+                f"(the renderer's arithmetic, at most {_FLT_MAX:.3g}) holds"
+            )
+        lo, hi = min(lo, vlo), max(hi, vhi)
+        out[k] = v
+        s["ds"] = None  # free the slice's bytes as we go
+    return _narrowed(out, lo, hi, min(abs(s["slope"]) for s in slices), integral)
