@@ -156,7 +156,7 @@ def test_public_functions_have_numpydoc():
             missing += [
                 f"{mod.__name__}.{name}: parameter {p}"
                 for p in params
-                if not re.search(rf"^{re.escape(p)}( :|$)", doc, re.M)
+                if not re.search(rf"^(\*\*?)?{re.escape(p)}( :|$)", doc, re.M)
             ]
     assert not missing, missing
 

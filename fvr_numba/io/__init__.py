@@ -9,8 +9,10 @@ One module per format (:mod:`~fvr_numba.io.npy` for ``.npy``/``.npz``, :mod:`~fv
 :mod:`~fvr_numba.io.zarr`)
 over the shared plumbing of :mod:`~fvr_numba.io._common`; the format table in
 :mod:`~fvr_numba.io.formats` lists them and derives :func:`detect_format`,
-:func:`sniff_format` and :func:`read_volume` from its rows; :func:`read_header` gives a file's
-shape and dtype from its header alone (:mod:`~fvr_numba.io.header`).  The error types live in
+:func:`sniff_format` and :func:`read_volume` from its rows, and each row carries its format's
+header reader, so :func:`read_header` (a file's shape and dtype from its header alone) and
+:func:`predict_read_bytes` (the bytes reading it will hold at its peak) are loops over the table
+(:mod:`~fvr_numba.io.header`).  The error types live in
 :mod:`fvr_numba.errors` and the layout parsers in :mod:`fvr_numba.parsing`; this package
 re-exports both.
 
@@ -34,8 +36,11 @@ The readers are written for untrusted input (the HTTP service feeds them uploads
 * sizes are checked *before* anything is allocated: a header that claims a huge shape over a
   tiny body is reported as truncated, a shape over ``max_voxels`` as too large;
 * pickles are never loaded (``.npy`` object arrays are refused from the header alone);
-* compressed data (``.nrrd`` gzip/bzip2, ``.nii.gz``, ``.npz`` members) is decompressed with a
-  bound: reading stops once the output reaches what the header's shape allows;
+* compressed data (``.nrrd`` gzip/bzip2, ``.nii.gz``) is decompressed with a bound: reading
+  stops once the output reaches what the header's shape allows; every zip member (``.npz``,
+  DICOM series, slice stacks, zipped zarr stores, and what sniffing looks at) is inflated by one
+  bounded reader (:func:`open_zip`: deflate, bzip2 or lzma, never past its declared size, CRC
+  checked), and zarr chunks decode at most to their chunk's size;
 * every problem raises :class:`VolumeError` (a ``ValueError``) with a message naming the file's
   problem; :class:`UnsupportedFormatError` and :class:`VolumeTooLargeError` are subclasses the
   service maps to 415 and 413.
@@ -47,7 +52,7 @@ from __future__ import annotations
 
 from ..errors import UnsupportedFormatError, VolumeError, VolumeTooLargeError
 from ..parsing import parse_dtype, parse_shape, parse_spacing
-from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, SHEAR_TOL, name_label, open_zip
+from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, SHEAR_TOL, Header, name_label, open_zip
 from .demo import DEMO_PATH, load_demo
 from .dicom import DICOM_SPACING_TOL, DICOM_TILT_TOL, read_dicom_zip
 from .formats import (
@@ -59,7 +64,7 @@ from .formats import (
     read_volume,
     sniff_format,
 )
-from .header import HEADER_FORMATS, read_header
+from .header import HEADER_FORMATS, predict_read_bytes, read_header
 from .mrc import read_mrc
 from .nifti import read_nifti
 from .npy import read_npy, read_npz
@@ -88,6 +93,8 @@ __all__ = [
     "sniff_format",
     "read_volume",
     "read_header",
+    "predict_read_bytes",
+    "Header",
     "HEADER_FORMATS",
     "read_npy",
     "read_npz",

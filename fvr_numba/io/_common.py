@@ -14,12 +14,60 @@ import lzma
 import math
 import os
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import VolumeError, VolumeTooLargeError
 from ..validate import check_volume
 from ._zip import MAX_ZIP_ENTRIES, _zip_entries, name_label, open_zip  # noqa: F401 - re-exported
+
+
+# ---------------------------------------------------------------------------- what a header says
+@dataclass(frozen=True)
+class Header:
+    """What a volume file's header says before its data are read (each format module's
+    ``*_header`` function gives one; :func:`~fvr_numba.io.read_header` and
+    :func:`~fvr_numba.io.predict_read_bytes` loop over the format table's rows for it).
+
+    Attributes
+    ----------
+    shape : tuple of int or None
+        The stored (z, y, x) when the header gives it (a reader that reorients the axes onto
+        LPS may permute them; the voxel count is the same); None when only reading tells.
+    dtype : numpy.dtype or None
+        The stored voxel type in native byte order, when the header gives it.
+    read_bytes : int
+        An upper bound of the bytes reading the file holds at its peak: the data as stored or
+        inflated plus every copy the reader makes (byte order, axis order, rescaling, checks).
+    error : VolumeError or None
+        What the reader will refuse about the data, seen from the header and the file's size
+        (a body shorter than the header declares): :func:`~fvr_numba.io.predict_read_bytes`
+        raises it, :func:`~fvr_numba.io.read_header` still answers the header's shape.
+    """
+
+    shape: tuple[int, int, int] | None
+    dtype: np.dtype | None
+    read_bytes: int
+    error: VolumeError | None = None
+
+
+def _problem(problems: list | None, exc: VolumeError) -> None:
+    """Raise ``exc``, or keep it in ``problems`` when the caller collects them (a header reader)."""
+    if problems is None:
+        raise exc
+    problems.append(exc)
+
+
+#: Bytes a reader holds besides its arrays (headers, a zip's directory, read buffers).
+READ_OVERHEAD = 4 << 20
+
+
+def _bound(nbytes: int, voxels: int, copies: int, *, floats: bool = True, extra: int = 0) -> int:
+    """The peak bound of a reader holding ``copies`` arrays of ``nbytes`` at once, plus the
+    finiteness check's boolean arrays (floats), ``extra`` and :data:`READ_OVERHEAD`."""
+    return int(copies * nbytes + (2 * voxels if floats else 0) + extra + READ_OVERHEAD)
+
 
 # ---------------------------------------------------------------------------- limits, sizes, reads
 #: Voxel limit when the caller gives none (the service passes FVR_MAX_VOXELS).
@@ -103,50 +151,73 @@ class _Bounded:
             return data
         return self.fh.read(_CHUNK)
 
-    def read(self, limit: int) -> bytes:
-        """Up to ``limit`` decompressed bytes (fewer only at the end of the stream)."""
-        out = bytearray()
-        try:
-            while len(out) < limit and not self.done:
-                want = limit - len(out)
-                if self.kind == "gzip":
-                    data = self.d.unconsumed_tail or self._input()
-                    if not data:
-                        self.done = True
-                        break
-                    out += self.d.decompress(data, want)
-                    self.fed = True
-                else:
-                    data = self._input() if self.d.needs_input else b""
-                    if self.d.needs_input and not data:
-                        self.done = True
-                        break
-                    out += self.d.decompress(data, max_length=want)
-                    self.fed = True
-                if self.d.eof:
-                    rest = self.d.unused_data
+    def _piece(self, want: int) -> bytes:
+        """At most ``want`` (<= 1 MiB) more bytes; b"" at the end of the stream."""
+        while not self.done:
+            if self.kind == "gzip":
+                data = self.d.unconsumed_tail or self._input()
+                if not data:
+                    self.done = True
+                    break
+                piece = self.d.decompress(data, want)
+            else:
+                data = self._input() if self.d.needs_input else b""
+                if self.d.needs_input and not data:
+                    self.done = True
+                    break
+                piece = self.d.decompress(data, max_length=want)
+            self.fed = True
+            if self.d.eof:
+                rest = self.d.unused_data
+                if not rest.strip(b"\0"):
+                    rest = self.fh.read(_CHUNK)
                     if not rest.strip(b"\0"):
-                        rest = self.fh.read(_CHUNK)
-                        if not rest.strip(b"\0"):
-                            self.done = True  # end of the last member (zero padding allowed)
-                            break
+                        self.done = True  # end of the last member (zero padding allowed)
+                if not self.done:
                     self._new()
                     self.pending = rest
+            if piece:
+                return piece
+        return b""
+
+    def readinto(self, buf) -> int:
+        """Fill ``buf`` (fewer bytes only at the end of the stream); returns how many."""
+        view = memoryview(buf).cast("B")
+        got = 0
+        try:
+            while got < len(view):
+                piece = self._piece(min(len(view) - got, _CHUNK))
+                if not piece:
+                    break
+                view[got : got + len(piece)] = piece
+                got += len(piece)
         except (zlib.error, lzma.LZMAError, OSError, EOFError, ValueError) as exc:
             raise VolumeError(f"{self.what}: corrupt compressed data ({exc})") from None
-        return bytes(out)
+        return got
+
+    def read(self, limit: int) -> bytes:
+        """Up to ``limit`` decompressed bytes (fewer only at the end of the stream)."""
+        buf = bytearray(min(limit, _CHUNK))
+        out = []
+        while limit > 0:
+            n = self.readinto(memoryview(buf)[: min(limit, _CHUNK)])
+            if not n:
+                break
+            out.append(bytes(buf[:n]))
+            limit -= n
+        return b"".join(out)
 
 
 _BOMB = "the compressed data hold more than the header's shape allows (a decompression bomb?)"
 
 
-def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytes:
+def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytearray:
+    """Exactly ``nbytes`` inflated from ``fh`` (into one buffer of that size), and nothing more."""
     stream = _Bounded(fh, kind, what)
-    data = stream.read(nbytes)
-    if len(data) < nbytes:
-        raise VolumeError(
-            f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {len(data):,}"
-        )
+    data = bytearray(nbytes)
+    got = stream.readinto(data)
+    if got < nbytes:
+        raise VolumeError(f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {got:,}")
     if stream.read(1):
         raise VolumeError(f"{what}: {_BOMB}")
     return data

@@ -10,7 +10,17 @@ import math
 import numpy as np
 
 from ..errors import UnsupportedFormatError, VolumeError, VolumeTooLargeError
-from ._common import DEFAULT_MAX_VOXELS, _canonical, _check_shape, _finish, _spacing, name_label, open_zip
+from ._common import (
+    DEFAULT_MAX_VOXELS,
+    Header,
+    _bound,
+    _canonical,
+    _check_shape,
+    _finish,
+    _spacing,
+    name_label,
+    open_zip,
+)
 
 #: The single-file suffixes refused (one file is one slice: a series comes as a .zip).
 SINGLE_FILE_SUFFIXES = (".dcm", ".dicom", ".ima")
@@ -251,6 +261,83 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     }
     meta["frame"] = "LPS"
     return _finish(out, what), meta
+
+
+def _first_size(zf, members: list) -> tuple[int, int] | None:
+    """(Rows, Columns) of the first member that parses as DICOM from its first 64 KiB (inflated
+    with a bound), or None."""
+    import warnings
+
+    import pydicom
+
+    for info in members[:8]:
+        with zf.open(info) as mf:
+            head = mf.read(min(int(info.file_size), 64 << 10))
+        if head[128:132] != b"DICM" and head[:2] not in (b"\x08\x00", b"\x02\x00"):
+            continue
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ds = pydicom.dcmread(io.BytesIO(head), stop_before_pixels=True, force=True)
+            rows, cols = int(ds.Rows), int(ds.Columns)
+        except Exception:
+            continue
+        if rows > 0 and cols > 0:
+            return rows, cols
+    return None
+
+
+def dicom_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int | None = None, spacing=None):
+    """What a DICOM series' archive says before its slices are read: no shape (the slices say
+    it), and the bytes :func:`read_dicom_zip` holds at its peak, from the archive's directory
+    and the first slice's header (its first 64 KiB inflated, with a bound).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The ``.zip``.
+    max_voxels : int
+        The most voxels accepted.
+    max_bytes : int, optional
+        The most bytes the DICOM members may inflate to (default 4 per allowed voxel + 32 MiB).
+    spacing : tuple of float, optional
+        Not read here.
+
+    Returns
+    -------
+    Header
+        ``shape`` and ``dtype`` None; ``read_bytes``: the members kept (at most ``max_bytes``),
+        the largest member twice over while it is parsed, and per voxel (at most the members
+        times the first slice's rows and columns, and ``max_voxels``) the assembly in float64,
+        its narrowed copy, its copy onto LPS and the checks, plus one slice's temporaries.
+
+    Raises
+    ------
+    UnsupportedFormatError
+        pydicom is not installed.
+    VolumeError
+        As :func:`read_dicom_zip` for the archive: not a valid zip, too many entries, no files,
+        an encrypted member.
+    """
+    what = "DICOM .zip"
+    try:
+        import pydicom  # noqa: F401
+    except ImportError:
+        raise UnsupportedFormatError("DICOM needs the optional extra: pip install 'fvr-numba[dicom]'") from None
+    if max_bytes is None:
+        max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES
+    with open_zip(path, what) as zf:
+        members = _dicom_members(zf, what)
+        for info in members:
+            if info.flag_bits & 0x1:
+                raise VolumeError(f"{what}: member {_member_label(info)} is encrypted")
+        size = _first_size(zf, members)
+    kept = min(sum(int(i.file_size) for i in members), int(max_bytes))
+    biggest = max(int(i.file_size) for i in members)
+    per_slice = size[0] * size[1] if size else min(int(max_voxels), 8 * kept)
+    voxels = min(int(max_voxels), len(members) * per_slice if size else per_slice)
+    extra = kept + 2 * biggest + (64 << 10) * len(members) + 26 * per_slice
+    return Header(None, None, _bound(voxels, voxels, 16, extra=extra))
 
 
 def _dicom_members(zf, what: str) -> list:

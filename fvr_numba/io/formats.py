@@ -57,6 +57,15 @@ class Format:
         The name :func:`read_volume` (``fmt=``), the CLI and the service (``format=``) use.
     read : callable
         ``read(path, *, max_voxels, **params) -> (volume, meta)``.
+    header : callable, optional
+        ``header(path, *, max_voxels, **params) -> Header`` (:class:`~fvr_numba.io.Header`):
+        what the file's header says without its data -- the shape and dtype when it gives them,
+        and the bytes reading it holds at its peak -- raising the reader's errors for what the
+        header shows is wrong; :func:`~fvr_numba.io.read_header` and
+        :func:`~fvr_numba.io.predict_read_bytes` loop over the rows for it.
+    header_shape : bool
+        Whether ``header`` gives the shape and dtype (:data:`~fvr_numba.io.HEADER_FORMATS`);
+        False: only the read's bound (the slices say the rest).
     params : tuple of str
         The :data:`PARAMS` the reader takes, passed on by :func:`read_volume` (``name``, the
         upload's name for its messages, ``shape``,
@@ -90,6 +99,8 @@ class Format:
     name: str
     read: Callable[..., tuple]
     params: tuple[str, ...] = ()
+    header: Callable[..., object] | None = None
+    header_shape: bool = True
     suffixes: tuple[str, ...] = ()
     magic: Callable[[bytes], bool] | None = None
     inside: Mapping[str, Callable[[object], bool]] = field(default_factory=dict)
@@ -202,6 +213,7 @@ TABLE: tuple[Format, ...] = (
     Format(
         "npy",
         npy.read_npy,
+        header=npy.npy_header,
         suffixes=(".npy",),
         magic=npy.npy_magic,
         expect=".npy",
@@ -212,6 +224,7 @@ TABLE: tuple[Format, ...] = (
         "npz",
         npy.read_npz,
         params=("array",),
+        header=npy.npz_header,
         suffixes=(".npz",),
         inside={"zip": npy.npz_in_zip},
         expect=".npz",
@@ -222,6 +235,7 @@ TABLE: tuple[Format, ...] = (
         "nrrd",
         nrrd.read_nrrd,
         params=("spacing",),
+        header=nrrd.nrrd_header,
         suffixes=(".nrrd", ".nhdr"),
         magic=nrrd.nrrd_magic,
         expect=".nrrd",
@@ -238,6 +252,7 @@ TABLE: tuple[Format, ...] = (
         "raw",
         raw.read_raw,
         params=("shape", "dtype", "byteorder"),
+        header=raw.raw_header,
         suffixes=(".raw",),
         expect=".raw",
         label="`.raw`",
@@ -247,6 +262,7 @@ TABLE: tuple[Format, ...] = (
         "nii",
         nifti.read_nifti,
         params=("spacing",),
+        header=nifti.nifti_header,
         suffixes=(".nii",),
         magic=nifti.nifti_magic,
         expect=".nii",
@@ -257,6 +273,7 @@ TABLE: tuple[Format, ...] = (
         "nii.gz",
         nifti.read_nifti,
         params=("spacing",),
+        header=nifti.nifti_header,
         suffixes=(".nii.gz",),  # gzip: the container's
         expect=".nii.gz",
         label=_NIFTI_LABEL,
@@ -266,6 +283,7 @@ TABLE: tuple[Format, ...] = (
         "mrc",
         mrc.read_mrc,
         params=("spacing",),
+        header=mrc.mrc_header,
         suffixes=(".mrc", ".map", ".rec"),
         magic=mrc.mrc_magic,
         expect=".mrc",
@@ -279,6 +297,8 @@ TABLE: tuple[Format, ...] = (
         "dicom",
         dicom.read_dicom_zip,
         params=("max_bytes", "spacing"),  # .zip: the container's
+        header=dicom.dicom_header,
+        header_shape=False,
         refuse=(dicom.SINGLE_FILE_SUFFIXES, dicom.SINGLE_FILE),
         expect="a .zip of DICOM slices",
         label="`.zip` (DICOM)",
@@ -295,6 +315,8 @@ TABLE: tuple[Format, ...] = (
         "stack",
         stacks.read_stack,
         params=("shape", "dtype", "byteorder", "max_bytes", "spacing"),
+        header=stacks.stack_header,
+        header_shape=False,
         suffixes=stacks.ARCHIVE_SUFFIXES,
         magic=stacks.stack_magic,
         inside={"zip": stacks.zip_holds_stack, "gzip": stacks.tar_in_gzip},
@@ -318,6 +340,8 @@ TABLE: tuple[Format, ...] = (
         "tiff",
         stacks.read_tiff,
         params=("shape", "spacing"),
+        header=stacks.tiff_header,
+        header_shape=False,
         suffixes=stacks.TIFF_SUFFIXES,
         magic=stacks.tiff_magic,
         expect=".tif",
@@ -331,6 +355,8 @@ TABLE: tuple[Format, ...] = (
         "atlas",
         stacks.read_atlas,
         params=("shape", "spacing"),
+        header=stacks.atlas_header,
+        header_shape=False,
         suffixes=stacks.ATLAS_SUFFIXES,
         magic=stacks.atlas_magic,
         rank=-1,
@@ -345,6 +371,7 @@ TABLE: tuple[Format, ...] = (
         "zarr",
         zarr.read_zarr,
         params=("name", "array", "spacing", "level", "lazy"),
+        header=zarr.zarr_header,
         suffixes=(".zarr",),
         store=zarr.is_zarr_dir,
         inside={"zip": zarr.is_zarr_zip},
@@ -536,6 +563,54 @@ def sniff_format(path, name: str | None) -> str:
     return fmt
 
 
+def resolve_row(path, name: str | None, fmt: str | None) -> Format:
+    """The table's row for a file: ``fmt``'s, else the one :func:`sniff_format` finds.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    name : str or None
+        The name whose suffix picks the row (default the path's).
+    fmt : str or None
+        The format, one of :func:`format_names`, instead of sniffing.
+
+    Returns
+    -------
+    Format
+
+    Raises
+    ------
+    UnsupportedFormatError
+        An unknown ``fmt`` or a file of no known format.
+    VolumeError
+        A zip that cannot be read (:func:`sniff_format`).
+    """
+    if fmt is None:
+        fmt = sniff_format(path, name if name is not None else Path(path).name)
+    row = _row(fmt)
+    if row is None:
+        raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {format_names()}")
+    return row
+
+
+def row_params(row: Format, given: Mapping[str, object]) -> dict:
+    """The keywords of ``given`` (:data:`PARAMS`) the row's reader and header take.
+
+    Parameters
+    ----------
+    row : Format
+        The row.
+    given : mapping
+        Every :data:`PARAMS` name to its value.
+
+    Returns
+    -------
+    dict
+    """
+    return {k: given[k] for k in row.params}
+
+
 def read_volume(
     path,
     *,
@@ -614,12 +689,7 @@ def read_volume(
     path = Path(path)
     if spacing is not None:
         spacing = parse_spacing(spacing)
-    if fmt is None:
-        fmt = sniff_format(path, name if name is not None else path.name)
-    row = _row(fmt)
-    if row is None:
-        raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {format_names()}")
-    max_voxels = int(max_voxels)
+    row = resolve_row(path, name, fmt)
     given = {
         "name": name if name is not None else path.name,
         "shape": shape,
@@ -631,7 +701,7 @@ def read_volume(
         "level": level,
         "lazy": lazy,
     }
-    vol, meta = row.read(path, max_voxels=max_voxels, **{k: given[k] for k in row.params})
+    vol, meta = row.read(path, max_voxels=int(max_voxels), **row_params(row, given))
     if spacing is not None:
         meta["spacing"] = spacing
     meta.setdefault("frame", None)  # npy, npz, raw, slice stacks, TIFF, atlases: no patient frame

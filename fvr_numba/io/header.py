@@ -1,12 +1,14 @@
-"""A volume's shape and dtype from its header alone, without reading the voxels.
+"""What a volume file's header says, without reading its data: a loop over the format table.
 
-:func:`read_header` answers for the formats whose header says it (``.npy``, ``.npz``, ``.raw``
-with its layout, ``.nrrd``, NIfTI, MRC, zarr / OME-Zarr) and returns None for the others (a
-DICOM series, slice stacks, TIFF and atlases: their size is known once their slices are read).
-The service uses it to refuse or queue an upload before reading it, ``fvr info`` to predict
-the preparation's cost before anything is computed.  The readers make the same checks again
-(and more), so a header this function could not parse is simply None here and the reader's
-error later.
+Each row of :data:`~fvr_numba.io.formats.TABLE` carries its format's header reader
+(``Format.header``, in the format's own module), which gives a :class:`~fvr_numba.io.Header`:
+the shape and dtype when the header tells them, and an upper bound of the bytes reading the
+file will hold at its peak.  :func:`read_header` answers the shape and dtype for the formats
+whose header gives them (:data:`HEADER_FORMATS`; None for the others and for files it cannot
+parse -- the reader then says what is wrong), :func:`predict_read_bytes` the peak bound for
+every format, raising the reader's own errors.  The service uses both to refuse, queue or
+reserve memory for an upload before reading it, ``fvr info`` to predict the preparation's cost
+before anything is computed.
 """
 
 from __future__ import annotations
@@ -18,11 +20,91 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import VolumeError
-from ..parsing import parse_dtype, parse_shape
+from ..errors import VolumeError, VolumeTooLargeError
+from ._common import DEFAULT_MAX_VOXELS, READ_OVERHEAD, Header
+from .formats import TABLE, resolve_row, row_params
 
-#: Formats :func:`read_header` answers for.
-HEADER_FORMATS = ("npy", "npz", "raw", "nrrd", "nii", "nii.gz", "mrc", "zarr")
+#: Formats :func:`read_header` answers for (the rows whose header gives the shape and dtype).
+HEADER_FORMATS = tuple(row.name for row in TABLE if row.header is not None and row.header_shape)
+
+#: :func:`predict_read_bytes`'s keywords and defaults (those of :func:`~fvr_numba.io.read_volume`).
+_DEFAULTS = {
+    "fmt": None,
+    "shape": None,
+    "dtype": "uint16",
+    "byteorder": "little",
+    "array": None,
+    "max_voxels": DEFAULT_MAX_VOXELS,
+    "spacing": None,
+    "max_bytes": None,
+    "level": None,
+    "lazy": False,
+}
+
+
+def _header(path, name, kw: dict) -> tuple[str, Header | None]:
+    """(format, its row's Header, or None for a row without a header reader)."""
+    unknown = set(kw) - set(_DEFAULTS)
+    if unknown:
+        raise TypeError(f"unknown reader keywords {sorted(unknown)}; expected some of {sorted(_DEFAULTS)}")
+    given = {**_DEFAULTS, **kw}
+    if given["spacing"] is not None:
+        from ..parsing import parse_spacing
+
+        given["spacing"] = parse_spacing(given["spacing"])
+    given["name"] = name if name is not None else Path(path).name
+    row = resolve_row(path, name, given.pop("fmt"))
+    max_voxels = int(given["max_voxels"] if given["max_voxels"] is not None else DEFAULT_MAX_VOXELS)
+    if row.header is None:
+        return row.name, None
+    return row.name, row.header(path, max_voxels=max_voxels, **row_params(row, given))
+
+
+def predict_read_bytes(path, *, name: str | None = None, **reader_kw) -> int:
+    """An upper bound of the bytes reading a file will hold at its peak (the data as stored or
+    inflated plus the copies the reader makes), from its headers alone: nothing is inflated but
+    a header's first bytes, with a bound.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file (or a zarr store directory).
+    name : str, optional
+        As for :func:`~fvr_numba.io.read_volume`: the name whose suffix picks the reader.
+    **reader_kw
+        :func:`~fvr_numba.io.read_volume`'s keywords (``fmt``, ``shape``, ``dtype``,
+        ``byteorder``, ``array``, ``max_voxels``, ``spacing``, ``max_bytes``, ``level``,
+        ``lazy``), with its defaults.
+
+    Returns
+    -------
+    int
+        Bytes.  Exact formats (npy, raw, NRRD, NIfTI, MRC, zarr) count their arrays' copies;
+        archives (DICOM, slice stacks) their members' declared sizes and the volume their
+        directory and first slice's header imply; a compressed tar, which cannot be listed
+        without inflating it, its byte budget and the largest volume the voxel limit allows.
+
+    Raises
+    ------
+    TypeError
+        A keyword :func:`~fvr_numba.io.read_volume` does not take.
+    UnsupportedFormatError
+        As :func:`~fvr_numba.io.read_volume` (an unknown format, a missing optional library).
+    VolumeError
+        What the header shows is wrong, with the reader's message (truncated, malformed,
+        corrupt, an archive over its entry or byte limits, ...).
+    VolumeTooLargeError
+        The header declares more voxels than ``max_voxels``.
+    OSError
+        The file cannot be opened.
+    """
+    _fmt, h = _header(path, name, dict(reader_kw))
+    if h is None:  # a row without a header reader: the most a volume within the limit may take
+        max_voxels = int(reader_kw.get("max_voxels") or DEFAULT_MAX_VOXELS)
+        return 2 * 8 * max_voxels + READ_OVERHEAD
+    if h.error is not None:
+        raise h.error
+    return int(h.read_bytes)
 
 
 def read_header(
@@ -55,7 +137,9 @@ def read_header(
     array : str, optional
         The ``.npz`` member.
     max_voxels : int, optional
-        For OME-Zarr: the level :func:`~fvr_numba.io.read_volume` would read is the finest within it.
+        For OME-Zarr: the level :func:`~fvr_numba.io.read_volume` would read is the finest within
+        it (default :data:`~fvr_numba.io.DEFAULT_MAX_VOXELS`); a shape over it is still answered
+        (the caller compares ``voxels`` with its limit).
 
     Returns
     -------
@@ -71,16 +155,13 @@ def read_header(
         A file it cannot read gives None: :func:`~fvr_numba.io.read_volume` then says what is
         wrong with it.
     """
-    from .formats import sniff_format
-
+    kw = {"fmt": fmt, "shape": shape, "dtype": dtype, "byteorder": byteorder, "array": array, "lazy": True}
+    kw["max_voxels"] = max_voxels if max_voxels is not None else DEFAULT_MAX_VOXELS
     try:
-        if fmt is None:
-            fmt = sniff_format(path, name if name is not None else Path(path).name)
-        got = (
-            _READERS[fmt](path, shape=shape, dtype=dtype, byteorder=byteorder, array=array, max_voxels=max_voxels)
-            if fmt in _READERS
-            else None
-        )
+        try:
+            fmt, h = _header(path, name, kw)
+        except VolumeTooLargeError:  # the caller compares the voxels with its own limit
+            fmt, h = _header(path, name, {**kw, "max_voxels": 1 << 62})
     except (
         VolumeError,
         OSError,
@@ -94,101 +175,12 @@ def read_header(
         ImportError,
     ):
         return None
-    if got is None:
+    if h is None or h.shape is None or h.dtype is None:
         return None
-    shp, dt = got
-    shp = tuple(int(n) for n in shp)
+    shp = tuple(int(n) for n in h.shape)
     if len(shp) != 3 or min(shp) < 1:
         return None
-    dt = np.dtype(dt)
+    dt = np.dtype(h.dtype)
     if dt.fields is not None or dt.subdtype is not None or dt.kind not in "biuf":
         return None  # the reader says what is wrong with it
     return {"format": fmt, "shape": list(shp), "dtype": str(dt.newbyteorder("=")), "voxels": int(math.prod(shp))}
-
-
-def _npy(path, **_):
-    from .npy import _npy_header
-
-    with open(path, "rb") as fh:
-        shp, _fortran, dt = _npy_header(fh, ".npy")
-    return shp, dt
-
-
-def _npz(path, *, array=None, **_):
-    from .npy import _npy_header
-
-    with zipfile.ZipFile(path) as zf:
-        members = [i for i in zf.infolist() if i.filename.endswith(".npy") and not i.is_dir()]
-        names = [m.filename[:-4] for m in members]
-        if not members or (array is not None and array not in names):
-            return None
-        info = members[names.index(array)] if array is not None else members[0]
-        with zf.open(info) as fh:
-            shp, _fortran, dt = _npy_header(fh, ".npz")
-    return shp, dt
-
-
-def _raw(path, *, shape=None, dtype="uint16", byteorder="little", **_):
-    if shape is None:
-        return None
-    return parse_shape(shape), parse_dtype(dtype, byteorder)
-
-
-def _nrrd(path, **_):
-    from .nrrd import _NRRD_TYPES, _nrrd_header
-
-    with open(path, "rb") as fh:
-        h = _nrrd_header(fh, ".nrrd")
-    if "data file" in h or "datafile" in h:
-        return None
-    code = _NRRD_TYPES[h["type"].lower()]
-    sizes = [int(s) for s in h["sizes"].split()]
-    if int(h["dimension"]) != len(sizes):
-        return None
-    return tuple(reversed(sizes)), np.dtype(code)
-
-
-def _nifti(path, **_):
-    from ._common import _Bounded
-    from .nifti import _nifti_header_info
-
-    with open(path, "rb") as fh:
-        gz = fh.read(2) == b"\x1f\x8b"
-        fh.seek(0)
-        head = _Bounded(fh, "gzip", ".nii.gz").read(540) if gz else fh.read(540)
-    info = _nifti_header_info(head, ".nii")
-    shp, dt = info[3], info[4]
-    return tuple(reversed(shp)), dt  # NIfTI's axes are x, y, z
-
-
-def _mrc(path, **_):
-    with open(path, "rb") as fh:
-        head = fh.read(1024)
-    if len(head) < 1024:
-        return None
-    endian = ">" if head[212] == 0x11 else "<"
-    nx, ny, nz, mode = struct.unpack(endian + "4i", head[:16])
-    modes = {0: "i1", 1: "i2", 2: "f4", 6: "u2", 12: "f2"}
-    if mode not in modes:
-        return None
-    return (nz, ny, nx), np.dtype(modes[mode])
-
-
-def _zarr(path, *, array=None, max_voxels=None, **_):
-    from ._common import DEFAULT_MAX_VOXELS
-    from .zarr import read_zarr
-
-    vol, _meta = read_zarr(path, array=array, max_voxels=max_voxels or DEFAULT_MAX_VOXELS, lazy=True)
-    return vol.shape, vol.dtype
-
-
-_READERS = {
-    "npy": _npy,
-    "npz": _npz,
-    "raw": _raw,
-    "nrrd": _nrrd,
-    "nii": _nifti,
-    "nii.gz": _nifti,
-    "mrc": _mrc,
-    "zarr": _zarr,
-}

@@ -9,7 +9,7 @@ import struct
 import numpy as np
 
 from ..errors import UnsupportedFormatError, VolumeError
-from ._common import DEFAULT_MAX_VOXELS, _canonical, _check_shape, _finish, _spacing
+from ._common import DEFAULT_MAX_VOXELS, Header, _bound, _canonical, _check_shape, _finish, _problem, _spacing
 
 
 def mrc_magic(head: bytes) -> bool:
@@ -28,6 +28,61 @@ def mrc_magic(head: bytes) -> bool:
 
 
 _MRC_MODES = {0: "i1", 1: "i2", 2: "f4", 6: "u2", 12: "f2"}
+
+
+def _layout(fh, max_voxels: int, problems: list | None = None):
+    """((nz, ny, nx), dtype as stored, nbytes) from the 1024-byte header, checked against the
+    limit and the file's size."""
+    what = ".mrc"
+    head = fh.read(1024)
+    if len(head) < 1024:
+        raise VolumeError(f"{what}: truncated header ({len(head)} of 1024 bytes)")
+    stamp = head[212]
+    endian = ">" if stamp == 0x11 else "<"
+    nx, ny, nz, mode = struct.unpack(endian + "4i", head[:16])
+    (nsymbt,) = struct.unpack(endian + "i", head[92:96])
+    if mode not in _MRC_MODES:
+        raise VolumeError(f"{what}: unsupported MRC mode {mode} (supported: 0, 1, 2, 6, 12)")
+    dtype = np.dtype(endian + _MRC_MODES[mode])
+    nbytes = _check_shape((nz, ny, nx), dtype, max_voxels, what)
+    if nsymbt < 0 or nsymbt > 1 << 28:
+        raise VolumeError(f"{what}: invalid extended header size {nsymbt}")
+    size = os.fstat(fh.fileno()).st_size
+    if size < 1024 + nsymbt + nbytes:
+        msg = f"{what}: truncated: header declares {nx}x{ny}x{nz} mode {mode} ({nbytes:,} bytes) but the file has {size:,} bytes"
+        _problem(problems, VolumeError(msg))
+    return (nz, ny, nx), dtype, nbytes
+
+
+def mrc_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) -> Header:
+    """An MRC map's 1024-byte header, checked as :func:`read_mrc` checks it.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    max_voxels : int
+        The most voxels accepted.
+    spacing : tuple of float, optional
+        (dz, dy, dx) replacing the voxel size (not read here).
+
+    Returns
+    -------
+    Header
+        The stored (z, y, x) shape, dtype and the bytes :func:`read_mrc` holds at its peak.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_mrc` for the header and the file's size.
+    """
+    problems = []
+    with open(path, "rb") as fh:
+        shape, dtype, nbytes = _layout(fh, max_voxels, problems)
+    # mrcfile's bytes and array, our copy, its copies onto the axis order and the native byte order
+    copies = 3 + (not dtype.isnative) + 1
+    bound = _bound(nbytes, nbytes // dtype.itemsize, copies)
+    return Header(shape, dtype.newbyteorder("="), bound, problems[0] if problems else None)
 
 
 def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
@@ -67,25 +122,7 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     except ImportError:
         raise UnsupportedFormatError("MRC needs the optional extra: pip install 'fvr-numba[mrc]'") from None
     with open(path, "rb") as fh:
-        head = fh.read(1024)
-        if len(head) < 1024:
-            raise VolumeError(f"{what}: truncated header ({len(head)} of 1024 bytes)")
-        stamp = head[212]
-        endian = ">" if stamp == 0x11 else "<"
-        nx, ny, nz, mode = struct.unpack(endian + "4i", head[:16])
-        (nsymbt,) = struct.unpack(endian + "i", head[92:96])
-        if mode not in _MRC_MODES:
-            raise VolumeError(f"{what}: unsupported MRC mode {mode} (supported: 0, 1, 2, 6, 12)")
-        dtype = np.dtype(endian + _MRC_MODES[mode])
-        nbytes = _check_shape((nz, ny, nx), dtype, max_voxels, what)
-        if nsymbt < 0 or nsymbt > 1 << 28:
-            raise VolumeError(f"{what}: invalid extended header size {nsymbt}")
-        size = os.fstat(fh.fileno()).st_size
-        if size < 1024 + nsymbt + nbytes:
-            raise VolumeError(
-                f"{what}: truncated: header declares {nx}x{ny}x{nz} mode {mode} ({nbytes:,} bytes) "
-                f"but the file has {size:,} bytes"
-            )
+        _shape, dtype, _nbytes = _layout(fh, max_voxels)
         fh.seek(0)
         try:
             mrc = MrcInterpreter(iostream=fh, permissive=True)

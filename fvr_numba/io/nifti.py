@@ -18,10 +18,13 @@ from ._common import (
     _BOMB,
     _TO_LPS,
     DEFAULT_MAX_VOXELS,
+    Header,
+    _bound,
     _Bounded,
     _canonical,
     _check_shape,
     _finish,
+    _problem,
     _read_into,
     _spacing,
 )
@@ -86,6 +89,93 @@ def _nifti_spacing(pixdim, units, what):
     return tuple(v * k for v in sp)
 
 
+def _layout(fh, max_voxels: int, problems: list | None = None) -> dict:
+    """The header read and checked (a gzip stream opened with a bound): what the reader and
+    :func:`nifti_header` need before the data."""
+    what = ".nii"
+    gz = fh.read(2) == b"\x1f\x8b"
+    fh.seek(0)
+    if gz:
+        what = ".nii.gz"
+        stream = _Bounded(fh, "gzip", what)
+        head = stream.read(540)
+    else:
+        stream = None
+        head = fh.read(540)
+    hcls, icls, vox_offset, shape, dtype, pix = _nifti_header_info(head, what)
+    if len(shape) != 3:
+        raise VolumeError(f"{what}: expected a 3D volume, the header declares shape {shape}")
+    nbytes = _check_shape(shape, dtype, max_voxels, what)
+    if vox_offset < len(head) and vox_offset < 348 or vox_offset > 1 << 24:
+        raise VolumeError(f"{what}: invalid vox_offset {vox_offset}")
+    total = vox_offset + nbytes
+    if not gz:
+        size = os.fstat(fh.fileno()).st_size
+        if size < total:
+            msg = (
+                f"{what}: truncated: header declares shape {shape} {dtype} ({nbytes:,} bytes at "
+                f"offset {vox_offset}) but the file has {size:,} bytes"
+            )
+            _problem(problems, VolumeError(msg))
+    scaled = False
+    try:
+        slope, inter = hcls.from_fileobj(io.BytesIO(head[: hcls.sizeof_hdr]), check=False).get_slope_inter()
+        scaled = slope not in (None, 1.0) or inter not in (None, 0.0)  # nibabel then gives float64
+    except Exception:
+        scaled = True
+    return {
+        "what": what,
+        "gz": gz,
+        "stream": stream,
+        "head": head,
+        "icls": icls,
+        "shape": shape,
+        "dtype": dtype,
+        "pix": pix,
+        "nbytes": nbytes,
+        "total": total,
+        "scaled": scaled,
+    }
+
+
+def nifti_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) -> Header:
+    """A NIfTI file's header (a gzipped one's first bytes inflated, with a bound), checked as
+    :func:`read_nifti` checks it.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    max_voxels : int
+        The most voxels accepted.
+    spacing : tuple of float, optional
+        (dz, dy, dx) replacing the header's (not read here).
+
+    Returns
+    -------
+    Header
+        The stored (z, y, x) shape, dtype and the bytes :func:`read_nifti` holds at its peak.
+
+    Raises
+    ------
+    UnsupportedFormatError
+        nibabel is not installed.
+    VolumeError, VolumeTooLargeError
+        As :func:`read_nifti` for the header (and an uncompressed file shorter than it declares).
+    """
+    problems = []
+    with open(path, "rb") as fh:
+        lay = _layout(fh, max_voxels, problems)
+    shape, dtype, nbytes, total = lay["shape"], lay["dtype"], lay["nbytes"], lay["total"]
+    voxels = nbytes // dtype.itemsize
+    # the file's bytes (inflated: pieces, then joined), nibabel's array (float64 when scaled),
+    # its copies onto LPS and into C order, the checks
+    data = total * (3 if lay["gz"] else 2)
+    arr = 8 * voxels if lay["scaled"] else nbytes
+    bound = _bound(arr, voxels, 3, extra=data)
+    return Header(tuple(reversed(shape)), dtype.newbyteorder("="), bound, problems[0] if problems else None)
+
+
 def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     """A NIfTI-1/2 single file, plain or gzipped (told by its first bytes) -> ``(volume, meta)``.
 
@@ -118,38 +208,18 @@ def read_nifti(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     VolumeTooLargeError
         More voxels than ``max_voxels``.
     """
-    what = ".nii"
     given = spacing
     with open(path, "rb") as fh:
-        magic = fh.read(2)
-        fh.seek(0)
-        gz = magic == b"\x1f\x8b"
-        if gz:
-            what = ".nii.gz"
-            stream = _Bounded(fh, "gzip", what)
-            head = stream.read(540)
-        else:
-            stream = None
-            head = fh.read(540)
-        _, icls, vox_offset, shape, dtype, (pixdim, units) = _nifti_header_info(head, what)
-        if len(shape) != 3:
-            raise VolumeError(f"{what}: expected a 3D volume, the header declares shape {shape}")
-        nbytes = _check_shape(shape, dtype, max_voxels, what)
-        if vox_offset < len(head) and vox_offset < 348 or vox_offset > 1 << 24:
-            raise VolumeError(f"{what}: invalid vox_offset {vox_offset}")
-        total = vox_offset + nbytes
+        lay = _layout(fh, max_voxels)
+        what, gz, stream, head, total = lay["what"], lay["gz"], lay["stream"], lay["head"], lay["total"]
+        icls, dtype, (pixdim, units) = lay["icls"], lay["dtype"], lay["pix"]
         if gz:
             rest = stream.read(total - len(head)) if total > len(head) else b""
             data = (head + rest)[:total]
+            del rest
             if len(data) == total and len(head) <= total and stream.read(1):
                 raise VolumeError(f"{what}: {_BOMB}")
         else:
-            size = os.fstat(fh.fileno()).st_size
-            if size < total:
-                raise VolumeError(
-                    f"{what}: truncated: header declares shape {shape} {dtype} ({nbytes:,} bytes at "
-                    f"offset {vox_offset}) but the file has {size:,} bytes"
-                )
             fh.seek(0)
             data = bytes(_read_into(fh, total, what))
         if len(data) < total:

@@ -16,7 +16,17 @@ import zipfile
 import numpy as np
 
 from ..errors import VolumeError
-from ._common import DEFAULT_MAX_VOXELS, _check_shape, _finish, _read_into, name_label, open_zip
+from ._common import (
+    DEFAULT_MAX_VOXELS,
+    Header,
+    _bound,
+    _check_shape,
+    _finish,
+    _problem,
+    _read_into,
+    name_label,
+    open_zip,
+)
 
 
 def npy_magic(head: bytes) -> bool:
@@ -103,19 +113,93 @@ def _reason(exc) -> str:
     return re.sub(r" at 0x[0-9a-fA-F]+", "", text)[:200]
 
 
-def _read_npy_stream(fh, available: int | None, max_voxels: int, what: str) -> np.ndarray:
+def _npy_layout(fh, available: int | None, max_voxels: int, what: str, problems: list | None = None):
+    """(shape, fortran, dtype, nbytes) of the ``.npy`` at ``fh``, checked against the limit and
+    the ``available`` bytes (from where the stream started) before anything is read."""
     shape, fortran, dtype = _npy_header(fh, what)
     nbytes = _check_shape(shape, dtype, max_voxels, what)
     if available is not None:
-        left = available - fh.tell() if hasattr(fh, "tell") else None
-        if left is not None and left < nbytes:
-            raise VolumeError(
+        left = available - fh.tell()
+        if left < nbytes:
+            msg = (
                 f"{what}: truncated: header declares shape {tuple(shape)} {dtype} ({nbytes:,} bytes) "
                 f"but only {max(left, 0):,} bytes follow"
             )
+            _problem(problems, VolumeError(msg))
+    return tuple(shape), fortran, dtype, nbytes
+
+
+def _npy_bound(shape, fortran: bool, dtype: np.dtype, nbytes: int, problems: list) -> Header:
+    # the bytes read, a native-order copy, a C-order copy (each only when needed), the checks
+    copies = 1 + (not dtype.isnative) + bool(fortran)
+    bound = _bound(nbytes, nbytes // dtype.itemsize, copies)
+    return Header(shape, dtype.newbyteorder("="), bound, problems[0] if problems else None)
+
+
+def _read_npy_stream(fh, available: int | None, max_voxels: int, what: str) -> np.ndarray:
+    shape, fortran, dtype, nbytes = _npy_layout(fh, available, max_voxels, what)
     buf = _read_into(fh, nbytes, what)
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape, order="F" if fortran else "C")
     return arr
+
+
+def npy_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS) -> Header:
+    """A ``.npy`` file's header, checked as :func:`read_npy` checks it (nothing else is read).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    max_voxels : int
+        The most voxels accepted.
+
+    Returns
+    -------
+    Header
+        Its shape, dtype and the bytes :func:`read_npy` holds at its peak.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_npy` for the header and the file's size.
+    """
+    problems = []
+    with open(path, "rb") as fh:
+        layout = _npy_layout(fh, os.fstat(fh.fileno()).st_size, max_voxels, ".npy", problems)
+    return _npy_bound(*layout, problems)
+
+
+def npz_header(path, *, array: str | None = None, max_voxels: int = DEFAULT_MAX_VOXELS) -> Header:
+    """An ``.npz`` member's header (its first bytes inflated, with a bound), checked as
+    :func:`read_npz` checks it.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The archive.
+    array : str, optional
+        The member (default the first).
+    max_voxels : int
+        The most voxels accepted.
+
+    Returns
+    -------
+    Header
+        The member's shape, dtype and the bytes :func:`read_npz` holds at its peak.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_npz` for the archive, the member's header and its declared size.
+    """
+    what = ".npz"
+    with open_zip(path, what) as zf:
+        info = _npz_member(zf, array, what)
+        what = f".npz member {name_label(info.filename)}"
+        with zf.open(info) as fh:
+            # the member's declared size (from where its header ends) bounds what follows
+            layout = _npy_layout(fh, info.file_size, max_voxels, what, problems := [])
+    return _npy_bound(*layout, problems)
 
 
 def read_npy(path, *, max_voxels: int = DEFAULT_MAX_VOXELS):
@@ -183,14 +267,7 @@ def read_npz(path, *, array: str | None = None, max_voxels: int = DEFAULT_MAX_VO
         info = _npz_member(zf, array, what)
         what = f".npz member {name_label(info.filename)}"
         with zf.open(info) as fh:  # inflated with a bound: never past the member's declared size
-            shape, fortran, dtype = _npy_header(fh, what)
-            nbytes = _check_shape(shape, dtype, max_voxels, what)
-            header_len = fh.tell()
-            if info.file_size - header_len < nbytes:
-                raise VolumeError(
-                    f"{what}: truncated: header declares shape {tuple(shape)} {dtype} "
-                    f"({nbytes:,} bytes) but the member holds {max(info.file_size - header_len, 0):,}"
-                )
+            shape, fortran, dtype, nbytes = _npy_layout(fh, info.file_size, max_voxels, what)
             buf = _read_into(fh, nbytes, what)
     arr = np.frombuffer(buf, dtype=dtype).reshape(shape, order="F" if fortran else "C")
     return _finish(arr, what), {

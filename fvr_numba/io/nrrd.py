@@ -19,6 +19,8 @@ from ..errors import VolumeError
 from ._common import (
     _TO_LPS,
     DEFAULT_MAX_VOXELS,
+    Header,
+    _bound,
     _canonical,
     _check_perpendicular,
     _check_shape,
@@ -136,6 +138,77 @@ def _nrrd_spacing(h: dict, what: str) -> tuple[float, float, float]:
     return (1.0, 1.0, 1.0)
 
 
+def _nrrd_layout(h: dict, max_voxels: int, what: str):
+    """(shape (z, y, x), dtype as stored, nbytes) from a header's fields, checked."""
+    t = h["type"].lower()
+    if t not in _NRRD_TYPES:
+        raise VolumeError(f"{what}: unsupported type {h['type']!r}")
+    code = _NRRD_TYPES[t]
+    endian = h.get("endian", "little").lower()
+    if endian not in ("little", "big"):
+        raise VolumeError(f"{what}: endian must be little or big, got {endian!r}")
+    dtype = np.dtype(("<" if endian == "little" else ">") + code)
+    try:
+        dim = int(h["dimension"])
+        sizes = [int(s) for s in h["sizes"].split()]
+    except ValueError:
+        raise VolumeError(f"{what}: malformed dimension/sizes") from None
+    if len(sizes) != dim:
+        raise VolumeError(f"{what}: dimension {dim} but {len(sizes)} sizes")
+    shape = tuple(reversed(sizes))  # NRRD lists the fastest axis first
+    return shape, dtype, _check_shape(shape, dtype, max_voxels, what)
+
+
+def _required(h: dict, what: str) -> None:
+    for key in ("type", "dimension", "sizes", "encoding"):
+        if key not in h:
+            raise VolumeError(f"{what}: header lacks the required field {key!r}")
+
+
+def nrrd_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) -> Header:
+    """A ``.nrrd`` file's header, checked as :func:`read_nrrd` checks it (the data are not read).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    max_voxels : int
+        The most voxels accepted.
+    spacing : tuple of float, optional
+        (dz, dy, dx) replacing the header's (whose own spacing is then not checked).
+
+    Returns
+    -------
+    Header
+        The shape (as stored), dtype and the bytes :func:`read_nrrd` holds at its peak.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_nrrd` for the header (and, for raw data, a file shorter than it declares).
+    """
+    what = ".nrrd"
+    with open(path, "rb") as fh:
+        h = _nrrd_header(fh, what)
+        _required(h, what)
+        if "data file" in h or "datafile" in h:
+            raise VolumeError(f"{what}: detached data files are not supported here; send a single .nrrd")
+        shape, dtype, nbytes = _nrrd_layout(h, max_voxels, what)
+        if spacing is None:
+            _nrrd_spacing(h, what)
+        enc = h["encoding"].lower()
+        left = _remaining(fh)
+    error = None
+    if enc == "raw" and left is not None and left < nbytes:
+        sizes = list(reversed(shape))
+        error = VolumeError(f"{what}: truncated: header declares sizes {sizes} {dtype} ({nbytes:,} bytes)")
+    voxels = nbytes // dtype.itemsize
+    # the data, their copy onto LPS, a native-order copy; ascii data are read as text and floats first
+    copies = 1 + ("space directions" in h) + (not dtype.isnative)
+    text = 40 * voxels + nbytes if enc in ("ascii", "text", "txt") else 0
+    return Header(shape, dtype.newbyteorder("="), _bound(nbytes, voxels, copies, extra=text), error)
+
+
 def nrrd_magic(head: bytes) -> bool:
     """Whether a file's first bytes are a NRRD file's (``NRRD000`` and the version).
 
@@ -220,9 +293,7 @@ def read_nrrd_stream(fh, what: str, *, max_voxels: int = DEFAULT_MAX_VOXELS, spa
     """
     given = spacing
     h = _nrrd_header(fh, what, detached=data_files is not None)
-    for key in ("type", "dimension", "sizes", "encoding"):
-        if key not in h:
-            raise VolumeError(f"{what}: header lacks the required field {key!r}")
+    _required(h, what)
     if "data file" in h or "datafile" in h:
         if data_files is None:
             raise VolumeError(
@@ -232,23 +303,8 @@ def read_nrrd_stream(fh, what: str, *, max_voxels: int = DEFAULT_MAX_VOXELS, spa
         fh = data_files(h)
     elif data_files is not None:
         raise VolumeError(f"{what}: a detached header must name its data files (data file: ...)")
-    t = h["type"].lower()
-    if t not in _NRRD_TYPES:
-        raise VolumeError(f"{what}: unsupported type {h['type']!r}")
-    code = _NRRD_TYPES[t]
-    endian = h.get("endian", "little").lower()
-    if endian not in ("little", "big"):
-        raise VolumeError(f"{what}: endian must be little or big, got {endian!r}")
-    dtype = np.dtype(("<" if endian == "little" else ">") + code)
-    try:
-        dim = int(h["dimension"])
-        sizes = [int(s) for s in h["sizes"].split()]
-    except ValueError:
-        raise VolumeError(f"{what}: malformed dimension/sizes") from None
-    if len(sizes) != dim:
-        raise VolumeError(f"{what}: dimension {dim} but {len(sizes)} sizes")
-    shape = tuple(reversed(sizes))  # NRRD lists the fastest axis first
-    nbytes = _check_shape(shape, dtype, max_voxels, what)
+    shape, dtype, nbytes = _nrrd_layout(h, max_voxels, what)
+    sizes = list(reversed(shape))
     spacing = given if given is not None else _nrrd_spacing(h, what)
     enc = h["encoding"].lower()
     try:

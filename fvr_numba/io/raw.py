@@ -9,7 +9,54 @@ import numpy as np
 
 from ..errors import VolumeError
 from ..parsing import parse_dtype, parse_shape
-from ._common import DEFAULT_MAX_VOXELS, _check_shape, _finish, _read_into
+from ._common import DEFAULT_MAX_VOXELS, Header, _bound, _check_shape, _finish, _problem, _read_into
+
+
+def _layout(path, shape, dtype, byteorder, max_voxels: int, what: str, problems: list | None = None):
+    if shape is None:
+        raise VolumeError(f"{what}: a raw file needs shape=z,y,x (and dtype, byteorder)")
+    shape = parse_shape(shape)
+    dt = parse_dtype(dtype, byteorder)
+    nbytes = _check_shape(shape, dt, max_voxels, what)
+    size = os.path.getsize(path)
+    if size != nbytes:
+        msg = f"{what}: file has {size:,} bytes but shape {shape} of {dt.name} ({byteorder}-endian) needs exactly {nbytes:,}"
+        _problem(problems, VolumeError(msg))
+    return shape, dt, nbytes
+
+
+def raw_header(
+    path, *, shape=None, dtype="uint16", byteorder: str = "little", max_voxels: int = DEFAULT_MAX_VOXELS
+) -> Header:
+    """A ``.raw`` file's layout checked against its size, as :func:`read_raw` checks it.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    shape : str or sequence
+        (z, y, x); required.
+    dtype : str
+        The voxels' type.
+    byteorder : {"little", "big"}
+        The voxels' byte order.
+    max_voxels : int
+        The most voxels accepted.
+
+    Returns
+    -------
+    Header
+        The shape, dtype and the bytes :func:`read_raw` holds at its peak.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_raw`.
+    """
+    problems = []
+    shape, dt, nbytes = _layout(path, shape, dtype, byteorder, max_voxels, ".raw", problems)
+    bound = _bound(nbytes, nbytes // dt.itemsize, 1 + (not dt.isnative))
+    return Header(shape, dt.newbyteorder("="), bound, problems[0] if problems else None)
 
 
 def read_raw(path, *, shape, dtype="uint16", byteorder: str = "little", max_voxels: int = DEFAULT_MAX_VOXELS):
@@ -44,17 +91,7 @@ def read_raw(path, *, shape, dtype="uint16", byteorder: str = "little", max_voxe
         More voxels than ``max_voxels``.
     """
     what = ".raw"
-    if shape is None:
-        raise VolumeError(f"{what}: a raw file needs shape=z,y,x (and dtype, byteorder)")
-    shape = parse_shape(shape)
-    dt = parse_dtype(dtype, byteorder)
-    nbytes = _check_shape(shape, dt, max_voxels, what)
-    size = os.path.getsize(path)
-    if size != nbytes:
-        raise VolumeError(
-            f"{what}: file has {size:,} bytes but shape {shape} of {dt.name} ({byteorder}-endian) "
-            f"needs exactly {nbytes:,}"
-        )
+    shape, dt, nbytes = _layout(path, shape, dtype, byteorder, max_voxels, what)
     with open(path, "rb") as fh:
         buf = _read_into(fh, nbytes, what)
     arr = np.frombuffer(buf, dtype=dt).reshape(shape)

@@ -36,10 +36,12 @@ Links and devices in a tar are skipped; member names are only matched, never use
 from __future__ import annotations
 
 import bz2
+import contextlib
 import gzip
 import io as _io
 import lzma
 import math
+import os
 import re
 import tarfile
 import zipfile
@@ -49,7 +51,7 @@ import numpy as np
 
 from ..errors import VolumeError, VolumeTooLargeError
 from ..parsing import parse_dtype, parse_shape
-from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _check_shape, _finish, name_label, open_zip
+from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, Header, _bound, _check_shape, _finish, name_label, open_zip
 from .nrrd import read_nrrd_stream
 
 #: Suffixes read as image slices (Pillow).
@@ -407,8 +409,8 @@ def _open_file_image(path, label: str, what: str):
         return _open_image(fh.read(), label, what)
 
 
-def _atlas(im, shape, max_voxels: int, spacing):
-    """The volume of an opened atlas image (:func:`read_atlas`)."""
+def _atlas_layout(im, shape, max_voxels: int):
+    """(nz, ny, nx) of an atlas image's tiles, checked against its size and the limit."""
     what = "atlas"
     if shape is None:
         raise VolumeError(
@@ -430,6 +432,14 @@ def _atlas(im, shape, max_voxels: int, spacing):
         raise VolumeError(
             f"{what}: the image has several frames (a multi-page TIFF is read page by page without shape)"
         )
+    return nz, ny, nx
+
+
+def _atlas(im, shape, max_voxels: int, spacing):
+    """The volume of an opened atlas image (:func:`read_atlas`)."""
+    what = "atlas"
+    nz, ny, nx = _atlas_layout(im, shape, max_voxels)
+    w, h = im.size
     a = _decode(im, "the image", what)
     cols, rows = w // nx, h // ny
     vol = a.reshape(rows, ny, cols, nx).transpose(0, 2, 1, 3).reshape(rows * cols, ny, nx)[:nz]
@@ -442,6 +452,264 @@ def _atlas(im, shape, max_voxels: int, spacing):
         "tiles": [rows, cols],
         "reoriented": "",
     }
+
+
+# ---------------------------------------------------------------------------- headers (no pixels decoded)
+#: numpy item size of a Pillow image mode as :func:`_pixels` returns it (colour: one channel).
+_MODE_BYTES = {"I": 4, "F": 4, "I;16": 2, "I;16B": 2, "I;16L": 2, "I;16N": 2}
+
+
+def _image_bytes(mode: str) -> int:
+    return _MODE_BYTES.get(mode, 4 if mode.startswith("I;32") else 1)
+
+
+def _slice_temps(h: int, w: int, mode: str) -> int:
+    """What decoding one slice holds besides the volume: Pillow's image and numpy's copy of it
+    (for colour modes an RGB conversion, its copy and its comparisons)."""
+    item = _image_bytes(mode)
+    grey = mode in ("1", "L", "I", "F") or mode.startswith("I;")
+    return (2 * item if grey else 9) * h * w
+
+
+def _lazy_image(path, what: str):
+    from PIL import Image
+
+    try:
+        im = Image.open(path)
+        im.size  # noqa: B018 - the header is parsed
+        return im
+    except Image.DecompressionBombError as exc:
+        raise VolumeTooLargeError(f"{what}: {exc}") from None
+    except Exception as exc:  # Pillow raises many kinds for a corrupt file
+        raise VolumeError(f"{what}: the file is not a readable image ({type(exc).__name__})") from None
+
+
+def tiff_header(path, *, shape=None, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) -> Header:
+    """A multi-page TIFF's pages (their directories only; no page is decoded), checked as
+    :func:`read_tiff` checks them; a one-page TIFF is an atlas (:func:`atlas_header`).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    shape : str or sequence, optional
+        An atlas's (z, y, x) when the TIFF has one page.
+    max_voxels : int
+        The most voxels accepted.
+    spacing : tuple of float, optional
+        Not read here.
+
+    Returns
+    -------
+    Header
+        ``shape`` (pages, rows, columns of the first page) and ``dtype`` None (a page may still
+        differ); ``read_bytes``: the file, the volume and a page's temporaries.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        Not a readable TIFF, more voxels than ``max_voxels``; for one page as :func:`atlas_header`.
+    """
+    what = "TIFF"
+    with _lazy_image(path, what) as im:
+        if im.format != "TIFF":
+            raise VolumeError(f"{what}: not a TIFF file")
+        n = _frames(im, "the file", what)
+        if n == 1:
+            return _atlas_bound(path, im, shape, max_voxels)
+        w, h = im.size
+        if n * h * w > max_voxels:
+            raise VolumeTooLargeError(
+                f"{what}: {n} slices of {h} x {w} = {n * h * w:,} voxels, more than the limit of {max_voxels:,}"
+            )
+        item = _image_bytes(im.mode)
+        temps = _slice_temps(h, w, im.mode)
+    size = os.path.getsize(path)
+    return Header(None, None, _bound(n * h * w * item, n * h * w, 1, extra=size + temps))
+
+
+def _atlas_bound(path, im, shape, max_voxels: int) -> Header:
+    nz, ny, nx = _atlas_layout(im, shape, max_voxels)
+    w, h = im.size
+    item = _image_bytes(im.mode)
+    # the file, the decoded image and its tiles' copy, colour temporaries
+    extra = os.path.getsize(path) + 2 * w * h * item + _slice_temps(h, w, im.mode)
+    return Header((nz, ny, nx), None, _bound(0, nz * ny * nx, 0, extra=extra))
+
+
+def atlas_header(path, *, shape=None, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) -> Header:
+    """An atlas image's header (its size; nothing decoded), checked as :func:`read_atlas` checks it.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The image.
+    shape : str or sequence
+        (z, y, x): z tiles of y x x; required.
+    max_voxels : int
+        The most voxels accepted.
+    spacing : tuple of float, optional
+        Not read here.
+
+    Returns
+    -------
+    Header
+        ``shape`` the tiles' (z, y, x), ``dtype`` None, ``read_bytes`` the file, the decoded
+        image, its tiles' copy and the checks.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_atlas` (no shape, tiles that do not fit, too large, several frames).
+    """
+    with _lazy_image(path, "atlas") as im:
+        return _atlas_bound(path, im, shape, max_voxels)
+
+
+def _zip_listing(path, budget: int):
+    """[(name, declared size)] of a zip's data members, and a reader of one member's first bytes."""
+    with open_zip(path, _WHAT) as zf:
+        infos = list(filter(_zip_data, zf.infolist()))
+        for info in infos:
+            if info.flag_bits & 0x1:
+                raise VolumeError(f"{_WHAT}: member {_label(info.filename)} is encrypted")
+        if sum(int(i.file_size) for i in infos) > budget:
+            raise VolumeTooLargeError(
+                f"{_WHAT}: the members hold more than {budget:,} bytes, more than the voxel limit allows"
+            )
+        listing = [(i.filename, int(i.file_size)) for i in infos]
+        by_name = {i.filename: i for i in infos}
+
+        def first_bytes(name: str, n: int) -> bytes:
+            with zf.open(by_name[name]) as mf:
+                return mf.read(n)
+
+        yield listing, first_bytes
+
+
+def _tar_listing(path, budget: int):
+    """As :func:`_zip_listing` for a plain tar (its headers are read by seeking; a compressed
+    tar cannot be listed without inflating it: None)."""
+    with open(path, "rb") as fh:
+        head = fh.read(6)
+    if head.startswith((b"\x1f\x8b", b"BZh", b"\xfd7zXZ\0")):
+        yield None, None
+        return
+    try:
+        tf = tarfile.open(path, mode="r:")
+    except (tarfile.TarError, OSError, EOFError, ValueError) as exc:
+        raise VolumeError(f"{_WHAT}: not a valid tar archive, or a corrupt one ({exc})"[:300]) from None
+    with tf:
+        listing, by_name = [], {}
+        for seen, ti in enumerate(tf):
+            if seen >= MAX_ZIP_ENTRIES:
+                raise VolumeError(f"{_WHAT}: the archive holds more than {MAX_ZIP_ENTRIES:,} entries")
+            if ti.isfile() and ti.size and not _ignored(ti.name):
+                listing.append((ti.name, int(ti.size)))
+                by_name[ti.name] = ti
+        if sum(n for _, n in listing) > budget:
+            raise VolumeTooLargeError(
+                f"{_WHAT}: the members hold more than {budget:,} bytes, more than the voxel limit allows"
+            )
+
+        def first_bytes(name: str, n: int) -> bytes:
+            return tf.extractfile(by_name[name]).read(n)
+
+        yield listing, first_bytes
+
+
+def _stack_volume(listing, first_bytes, shape, dtype, byteorder, max_voxels: int):
+    """(volume bytes, voxels, one slice's temporaries, extra copies) of a listed archive."""
+    members = sorted((m for m in listing), key=lambda m: _natural_key(m[0]))
+    if not members:
+        raise VolumeError(
+            f"{_WHAT}: the archive holds no slice files (image or raw slices, a .nhdr with its data files)"
+        )
+    headers = [n for n, _ in members if n.lower().endswith(".nhdr")]
+    if len(headers) > 1:
+        raise VolumeError(f"{_WHAT}: the archive holds {len(headers)} .nhdr headers; send one volume at a time")
+    total = sum(n for _, n in members)
+    if headers:  # the data files joined, then read as a NRRD (its copies: nrrd_header's three)
+        return 3 * total, total, 0, total
+    images = [m for m in members if m[0].lower().endswith(IMAGE_SUFFIXES)]
+    if images:
+        name, size = images[0]
+        data = first_bytes(name, size)  # one slice, within the budget
+        im = _open_image(data, f"slice {_label(name)}")
+        w, h = im.size
+        voxels = len(images) * h * w
+        if voxels > max_voxels:
+            raise VolumeTooLargeError(
+                f"{_WHAT}: {len(images)} slices of {h} x {w} = {voxels:,} voxels, more than the limit of {max_voxels:,}"
+            )
+        return voxels * _image_bytes(im.mode), voxels, _slice_temps(h, w, im.mode) + size, 0
+    if shape is None:
+        return 0, 0, 0, 0  # the reader asks for the layout once it has read the members
+    shape = parse_shape(shape)
+    dt = parse_dtype(dtype, byteorder)
+    nbytes = _check_shape(shape, dt, max_voxels, _WHAT)
+    return nbytes * (1 + (not dt.isnative)), nbytes // dt.itemsize, 0, 0
+
+
+def stack_header(
+    path,
+    *,
+    shape=None,
+    dtype="uint16",
+    byteorder: str = "little",
+    max_voxels: int = DEFAULT_MAX_VOXELS,
+    max_bytes: int | None = None,
+    spacing=None,
+) -> Header:
+    """What a slice archive says before its slices are read: no shape (the slices say it), and
+    the bytes :func:`read_stack` holds at its peak, from a zip's directory or a plain tar's
+    headers and the first image slice's header.  A compressed tar cannot be listed without
+    inflating it: its bound is the byte budget plus the largest volume the limit allows.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The archive.
+    shape : str or sequence, optional
+        (z, y, x) of raw slices.
+    dtype : str
+        The raw slices' voxel type.
+    byteorder : {"little", "big"}
+        The raw slices' byte order.
+    max_voxels : int
+        The most voxels accepted.
+    max_bytes : int, optional
+        The most bytes the members may hold (default 8 per allowed voxel + 32 MiB).
+    spacing : tuple of float, optional
+        Not read here.
+
+    Returns
+    -------
+    Header
+        ``shape`` and ``dtype`` None; ``read_bytes``: the members (all held while the slices are
+        stacked), the volume, its native-order copy, one slice's temporaries and the checks.
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_stack` for what the directory tells: a corrupt archive, too many entries,
+        an encrypted member, members over the budget, no slice files, several ``.nhdr``, more
+        voxels than ``max_voxels``, a bad raw layout.
+    """
+    budget = _budget(max_voxels, max_bytes)
+    with open(path, "rb") as fh:
+        is_zip = fh.read(4) == b"PK\x03\x04"
+    lister = contextlib.contextmanager(_zip_listing if is_zip else _tar_listing)
+    with lister(path, budget) as (listing, first_bytes):
+        if listing is None:  # a compressed tar: the budget and the largest volume the limit allows
+            if shape is None:
+                vol = 8 * int(max_voxels)
+            else:
+                vol = 2 * _check_shape(parse_shape(shape), parse_dtype(dtype, byteorder), max_voxels, _WHAT)
+            return Header(None, None, _bound(vol, int(max_voxels), 1, extra=budget))
+        vol, voxels, temps, copies = _stack_volume(listing, first_bytes, shape, dtype, byteorder, max_voxels)
+    members = sum(n for _, n in listing)
+    return Header(None, None, _bound(vol, voxels, 1, extra=members + temps + copies + 64 * len(listing)))
 
 
 # ---------------------------------------------------------------------------- raw slices

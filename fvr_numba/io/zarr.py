@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UnsupportedFormatError, VolumeError, VolumeTooLargeError
-from ._common import DEFAULT_MAX_VOXELS, _finish, _spacing, name_label, open_zip
+from ._common import DEFAULT_MAX_VOXELS, Header, _bound, _finish, _spacing, name_label, open_zip
 
 #: Metadata files that mark a zarr node (v2 and v3).
 ZARR_KEYS = ("zarr.json", ".zgroup", ".zarray")
@@ -599,3 +599,54 @@ def read_zarr(
     if not lazy:
         return _finish(np.asarray(vol), what), meta
     return vol, meta
+
+
+def zarr_header(
+    path,
+    *,
+    name: str | None = None,
+    array: str | None = None,
+    level: int | None = None,
+    max_voxels: int = DEFAULT_MAX_VOXELS,
+    spacing=None,
+    lazy: bool = False,
+):
+    """A zarr store's metadata, checked as :func:`read_zarr` checks it (no chunk is read; the
+    store's listing is, to count missing chunks).
+
+    Parameters
+    ----------
+    path : str or Path
+        A store directory or a zip holding one.
+    name : str, optional
+        How messages name the store.
+    array : str, optional
+        The array inside a group.
+    level : int, optional
+        The OME level; default the finest that fits ``max_voxels``.
+    max_voxels : int
+        The most voxels accepted.
+    spacing : tuple of float, optional
+        Replaces the OME spacing (checked).
+    lazy : bool
+        Whether the volume would be read lazily (then only the chunks in flight are held).
+
+    Returns
+    -------
+    Header
+        The (z, y, x) shape and dtype of the level that would be read; ``read_bytes``: the
+        volume and its C-order copy (none when lazy), the checks, and the chunks zarr decodes
+        at once (16 of them, stored and decoded).
+
+    Raises
+    ------
+    VolumeError, VolumeTooLargeError
+        As :func:`read_zarr`.
+    """
+    vol, _meta = read_zarr(path, name=name, array=array, level=level, max_voxels=max_voxels, spacing=spacing)
+    _count, cap = _chunk_bytes(vol._arr)
+    raw = math.prod(int(n) for n in (vol._arr.shards or vol._arr.chunks)) * vol.dtype.itemsize
+    flight = 16 * (cap + 2 * raw)
+    if lazy:
+        return Header(vol.shape, vol.dtype, int(flight + (4 << 20)))
+    return Header(vol.shape, vol.dtype, _bound(vol.nbytes, vol.size, 2, extra=flight))
