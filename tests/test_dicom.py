@@ -85,6 +85,38 @@ def test_fractional_rescale_gives_float32(tmp_path):
     assert np.allclose(vol[2], stored_pixels(2) * 0.5 - 10.25)
 
 
+def _want(slope, intercept):
+    return np.stack([stored_pixels(k) for k in range(8)]).astype(np.float64) * slope + intercept
+
+
+@pytest.mark.parametrize(
+    "slope, intercept, dtype, exact",
+    [
+        (1.0, -1024.0, np.int16, True),  # CT in HU
+        (1e5, 0.0, np.int32, True),  # integers beyond int16, within int32
+        (1e7, 0.0, np.float32, False),  # 0 .. 7.64e9: beyond int32; float32 holds it to 2^-24
+        (1e-3, 1e6, np.float64, True),  # a step of 1e-3 on 1e6: float32 would lose it
+        (0.25, 3.5, np.float32, True),
+    ],
+)
+def test_rescale_is_stored_in_a_type_that_holds_it(tmp_path, slope, intercept, dtype, exact):
+    """Rescaled values are computed in float64 and stored in a type that holds them: never
+    wrapped through int32 (a slope of 1e7 once served 0..7.6e9 as -2.1e9..2.1e9)."""
+    vol, meta = read(tmp_path, zip_series(series(slope=slope, intercept=intercept, unsigned=True)))
+    want = _want(slope, intercept)
+    assert vol.dtype == dtype and meta["dtype"] == np.dtype(dtype).name
+    err = np.abs(vol.astype(np.float64) - want).max()
+    assert err == 0 if exact else err <= np.abs(want).max() * 2.0**-24
+    assert err < slope / 16  # within a sixteenth of a stored step in any case
+    assert vol.min() >= want.min() - slope and vol.max() <= want.max() + slope
+
+
+def test_rescale_beyond_float32_is_refused(tmp_path):
+    with pytest.raises(fio.VolumeError, match=r"RescaleSlope 1e\+38 .* beyond what float32") as info:
+        read(tmp_path, zip_series(series(slope=1e38, intercept=0.0, unsigned=True)))
+    assert not isinstance(info.value, OverflowError)
+
+
 def test_spacing_override_and_magic_detection(tmp_path):
     data = zip_series(series())
     vol, meta = read(tmp_path, data, name="noext", spacing="3,2,1")

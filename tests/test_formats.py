@@ -47,6 +47,10 @@ def test_rows_are_consistent():
     for row in formats.TABLE:
         params = inspect.signature(row.read).parameters
         assert "max_voxels" in params and all(p in params for p in row.params), row.name
+        # every row carries its header reader, taking what its reader takes
+        params = inspect.signature(row.header).parameters
+        assert "max_voxels" in params and all(p in params for p in row.params), row.name
+        assert row.header.__module__ == row.read.__module__, row.name  # one owner per format
         assert set(row.inside) <= {c.name for c in formats.CONTAINERS}, row.name
     for c in formats.CONTAINERS:
         assert {c.otherwise, c.by_magic} | ({c.unreadable} - {None}) | ({c.by_name} if c.suffixes else set()) <= names
@@ -89,10 +93,15 @@ def test_a_new_format_is_one_row(monkeypatch, tmp_path):
     def in_zip(zf: zipfile.ZipFile) -> bool:
         return any(n.rsplit("/", 1)[-1] == "n5.marker" for n in zf.namelist())
 
+    def header(path, *, max_voxels, spacing=None):
+        calls.append(("header", Path(path).name, max_voxels))
+        return fio.Header((2, 3, 4), np.dtype(np.uint8), 12345)
+
     row = formats.Format(
         "n5",
         read_store,
         params=("spacing",),
+        header=header,
         suffixes=(".n5", ".n5.zip"),
         store=is_store,
         inside={"zip": in_zip},
@@ -117,6 +126,12 @@ def test_a_new_format_is_one_row(monkeypatch, tmp_path):
     assert vol.shape == (2, 3, 4) and meta["spacing"] == (2.0, 1.0, 1.0)
     assert calls == [("volume", 1000, (2.0, 1.0, 1.0))]
 
+    # its header reader is the row's: read_header and predict_read_bytes loop over the table
+    calls.clear()
+    assert fio.read_header(store, name="volume") == {"format": "n5", "shape": [2, 3, 4], "dtype": "uint8", "voxels": 24}
+    assert fio.predict_read_bytes(store, name="volume", max_voxels=99) == 12345
+    assert calls == [("header", "volume", fio.DEFAULT_MAX_VOXELS), ("header", "volume", 99)]
+
     zipped = tmp_path / "upload.zip"  # a zipped store: its metadata claims it before the stack's loose test
     with zipfile.ZipFile(zipped, "w") as zf:
         zf.writestr("volume/n5.marker", "")
@@ -127,6 +142,17 @@ def test_a_new_format_is_one_row(monkeypatch, tmp_path):
     empty.mkdir()
     with pytest.raises(IsADirectoryError):
         fio.sniff_format(empty, "empty")
+
+
+def test_header_is_a_loop_over_the_table():
+    """io/header.py keeps no registry of its own and reaches into no reader: it imports the table
+    (whose rows carry the header readers) and the shared plumbing only."""
+    import ast
+
+    tree = ast.parse(Path(formats.__file__).with_name("header.py").read_text(encoding="utf-8"))
+    sources = {(n.level, n.module) for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level}
+    assert sources <= {(1, "formats"), (1, "_common"), (2, "errors"), (2, "parsing")}, sources
+    assert fio.HEADER_FORMATS == tuple(r.name for r in formats.TABLE if r.header_shape)
 
 
 def test_public_functions_have_numpydoc():

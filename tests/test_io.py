@@ -3,13 +3,13 @@
 import gzip
 import io as _io
 import struct
-import time
 import zipfile
 
 import numpy as np
 import pytest
 
 from fvr_numba import io as fio
+from fvr_numba.io import npy as npy_mod
 
 
 def _vol(dtype=np.int16, shape=(6, 5, 4)):
@@ -272,23 +272,35 @@ def _npy_header(shape, descr="<i2"):
     return bio.getvalue()
 
 
-def test_npy_truncated_and_huge_header_fail_before_allocating(tmp_path):
+def test_npy_truncated_and_huge_header_fail_before_allocating(tmp_path, monkeypatch):
     v = _vol()
     np.save(tmp_path / "a.npy", v)
     (tmp_path / "t.npy").write_bytes((tmp_path / "a.npy").read_bytes()[:150])
     with pytest.raises(fio.VolumeError, match="truncated"):
         fio.read_volume(tmp_path / "t.npy")
-    # header claims 1000^3 int16 (2 GB) over a 10-byte body: refused at once
+    # header claims 1000^3 int16 (2 GB) over a 10-byte body: refused before a byte of data is read
     (tmp_path / "h.npy").write_bytes(_npy_header((1000, 1000, 1000)) + b"0123456789")
-    t0 = time.perf_counter()
+    reads = []
+    monkeypatch.setattr(npy_mod, "_read_into", lambda fh, n, what: reads.append(n))
     with pytest.raises(fio.VolumeError, match="truncated"):
         fio.read_volume(tmp_path / "h.npy", max_voxels=10**10)
     with pytest.raises(fio.VolumeTooLargeError):
         fio.read_volume(tmp_path / "h.npy", max_voxels=10**6)
-    assert time.perf_counter() - t0 < 1.0
+    assert reads == []
     (tmp_path / "g.npy").write_bytes(b"\x93NUMPY\x01\x00garbage")
     with pytest.raises(fio.VolumeError, match="npy"):
         fio.read_volume(tmp_path / "g.npy")
+
+
+def test_npy_header_errors_show_no_memory_address(tmp_path):
+    """numpy's header parser reports the node it refused as ``<ast.Call object at 0x7f...>``."""
+    h = b"{'descr': __import__('os'), 'fortran_order': False, 'shape': (2, 2, 2), }"
+    h = h + b" " * (127 - 10 - len(h)) + b"\n"
+    (tmp_path / "e.npy").write_bytes(b"\x93NUMPY\x01\x00" + len(h).to_bytes(2, "little") + h + bytes(8))
+    with pytest.raises(fio.VolumeError, match="not a valid .npy header") as info:
+        fio.read_volume(tmp_path / "e.npy")
+    assert " at 0x" not in str(info.value) and "object at" not in str(info.value)
+    assert "a Python expression (Call), not a literal" in str(info.value)
 
 
 def test_pickles_are_never_loaded(tmp_path):
@@ -334,8 +346,27 @@ def test_npz_corrupt_and_truncated(tmp_path):
         fio.read_volume(tmp_path / "c.npz")
     with zipfile.ZipFile(tmp_path / "e.npz", "w") as zf:
         zf.writestr("readme.txt", "no arrays")
-    with pytest.raises(fio.VolumeError, match="no .npy"):
+    with pytest.raises(fio.VolumeError, match=r"no \.npy array \(it holds 'readme.txt'\)"):
         fio.read_volume(tmp_path / "e.npz")
+
+
+def test_a_corrupt_zip_is_reported_as_one(tmp_path):
+    """Whatever its name, a zip whose directory is fine but a member is damaged is a corrupt zip,
+    not ".npz: the archive holds no .npy array" (what sniffing fell back to)."""
+    bio = _io.BytesIO()
+    with zipfile.ZipFile(bio, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("slice1.bin", bytes(range(256)) * 64)
+    data = bytearray(bio.getvalue())
+    data[40:60] = b"\xff" * 20  # inside the member's deflate stream
+    for name in ("upload.zip", "upload"):
+        (tmp_path / name).write_bytes(bytes(data))
+        with pytest.raises(fio.VolumeError) as info:
+            fio.read_volume(tmp_path / name, name=name)
+        assert "slice1.bin" in str(info.value) and "corrupt" in str(info.value), str(info.value)
+        assert "no .npy" not in str(info.value)
+    (tmp_path / "cut.zip").write_bytes(bytes(data[:30]))
+    with pytest.raises(fio.VolumeError, match="not a valid zip archive"):
+        fio.read_volume(tmp_path / "cut.zip")
 
 
 def test_npz_member_header_larger_than_member(tmp_path):
@@ -371,18 +402,33 @@ def test_nrrd_hostile(tmp_path):
         fio.read_volume(tmp_path / "d.nrrd")
 
 
-def test_nrrd_gzip_bomb_is_bounded(tmp_path):
-    """64 MiB of zeros behind a header that allows 32^3 bytes: stopped after 32 KiB."""
+def _count_inflated(monkeypatch):
+    """A list that receives the size of every piece the bounded decompressor gives."""
+    from fvr_numba.io import _common
+
+    pieces, real = [], _common._Bounded._piece
+
+    def piece(self, want):
+        out = real(self, want)
+        pieces.append(len(out))
+        return out
+
+    monkeypatch.setattr(_common._Bounded, "_piece", piece)
+    return pieces
+
+
+def test_nrrd_gzip_bomb_is_bounded(tmp_path, monkeypatch):
+    """64 MiB of zeros behind a header that allows 32^3 bytes: stopped after 32 KiB (and a byte)."""
     bomb = gzip.compress(b"\0" * (64 << 20), compresslevel=1)
     v = np.zeros((32, 32, 32), np.uint8)
     _nrrd(tmp_path / "b.nrrd", v, "gzip", data=bomb)
-    t0 = time.perf_counter()
+    inflated = _count_inflated(monkeypatch)
     with pytest.raises(fio.VolumeError, match="bomb"):
         fio.read_volume(tmp_path / "b.nrrd")
-    assert time.perf_counter() - t0 < 0.5
+    assert sum(inflated) == 32**3 + 1
 
 
-def test_nifti_hostile(tmp_path):
+def test_nifti_hostile(tmp_path, monkeypatch):
     nib = pytest.importorskip("nibabel")
     v = _vol(np.float32, (10, 10, 10))
     nib.save(nib.Nifti1Image(v, np.eye(4)), tmp_path / "a.nii")
@@ -396,12 +442,13 @@ def test_nifti_hostile(tmp_path):
     (tmp_path / "h.nii").write_bytes(b"\0" * 100)
     with pytest.raises(fio.VolumeError):
         fio.read_volume(tmp_path / "h.nii")
-    # a bomb: a valid header for 10^3 floats followed by 64 MiB of zeros
+    # a bomb: a valid header for 10^3 floats followed by 64 MiB of zeros: inflated to what the
+    # header allows (and one byte more, which says it is a bomb)
     (tmp_path / "b.nii.gz").write_bytes(gzip.compress(data + b"\0" * (64 << 20), compresslevel=1))
-    t0 = time.perf_counter()
+    inflated = _count_inflated(monkeypatch)
     with pytest.raises(fio.VolumeError, match="bomb"):
         fio.read_volume(tmp_path / "b.nii.gz")
-    assert time.perf_counter() - t0 < 0.5
+    assert sum(inflated) == len(data) + 1
     # a header claiming a huge shape
     hdr = nib.Nifti1Header()
     hdr.set_data_shape((2000, 2000, 2000))
