@@ -81,7 +81,7 @@ def mrc_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) -> H
         shape, dtype, nbytes = _layout(fh, max_voxels, problems)
     # mrcfile's bytes and array, our copy, its copies onto the axis order and the native byte order
     copies = 3 + (not dtype.isnative) + 1
-    bound = _bound(nbytes, nbytes // dtype.itemsize, copies)
+    bound = _bound(nbytes, nbytes // dtype.itemsize, copies, floats=dtype.kind == "f")
     return Header(shape, dtype.newbyteorder("="), bound, problems[0] if problems else None)
 
 

@@ -172,7 +172,7 @@ def nifti_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) ->
     # its copies onto LPS and into C order, the checks
     data = total * (3 if lay["gz"] else 2)
     arr = 8 * voxels if lay["scaled"] else nbytes
-    bound = _bound(arr, voxels, 3, extra=data)
+    bound = _bound(arr, voxels, 3, floats=lay["scaled"] or dtype.kind == "f", extra=data)
     return Header(tuple(reversed(shape)), dtype.newbyteorder("="), bound, problems[0] if problems else None)
 
 

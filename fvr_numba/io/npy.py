@@ -132,7 +132,7 @@ def _npy_layout(fh, available: int | None, max_voxels: int, what: str, problems:
 def _npy_bound(shape, fortran: bool, dtype: np.dtype, nbytes: int, problems: list) -> Header:
     # the bytes read, a native-order copy, a C-order copy (each only when needed), the checks
     copies = 1 + (not dtype.isnative) + bool(fortran)
-    bound = _bound(nbytes, nbytes // dtype.itemsize, copies)
+    bound = _bound(nbytes, nbytes // dtype.itemsize, copies, floats=dtype.kind == "f")
     return Header(shape, dtype.newbyteorder("="), bound, problems[0] if problems else None)
 
 

@@ -206,7 +206,9 @@ def nrrd_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None) -> 
     # the data, their copy onto LPS, a native-order copy; ascii data are read as text and floats first
     copies = 1 + ("space directions" in h) + (not dtype.isnative)
     text = 40 * voxels + nbytes if enc in ("ascii", "text", "txt") else 0
-    return Header(shape, dtype.newbyteorder("="), _bound(nbytes, voxels, copies, extra=text), error)
+    return Header(
+        shape, dtype.newbyteorder("="), _bound(nbytes, voxels, copies, floats=dtype.kind == "f", extra=text), error
+    )
 
 
 def nrrd_magic(head: bytes) -> bool:

@@ -55,7 +55,7 @@ def raw_header(
     """
     problems = []
     shape, dt, nbytes = _layout(path, shape, dtype, byteorder, max_voxels, ".raw", problems)
-    bound = _bound(nbytes, nbytes // dt.itemsize, 1 + (not dt.isnative))
+    bound = _bound(nbytes, nbytes // dt.itemsize, 1 + (not dt.isnative), floats=dt.kind == "f")
     return Header(shape, dt.newbyteorder("="), bound, problems[0] if problems else None)
 
 

@@ -648,7 +648,8 @@ def _stack_volume(listing, first_bytes, shape, dtype, byteorder, max_voxels: int
     shape = parse_shape(shape)
     dt = parse_dtype(dtype, byteorder)
     nbytes = _check_shape(shape, dt, max_voxels, _WHAT)
-    return nbytes * (1 + (not dt.isnative)), nbytes // dt.itemsize, 0, 0
+    # a volume of integers needs no finiteness check (its booleans are counted as voxels)
+    return nbytes * (1 + (not dt.isnative)), nbytes // dt.itemsize if dt.kind == "f" else 0, 0, 0
 
 
 def stack_header(

@@ -649,4 +649,4 @@ def zarr_header(
     flight = 16 * (cap + 2 * raw)
     if lazy:
         return Header(vol.shape, vol.dtype, int(flight + (4 << 20)))
-    return Header(vol.shape, vol.dtype, _bound(vol.nbytes, vol.size, 2, extra=flight))
+    return Header(vol.shape, vol.dtype, _bound(vol.nbytes, vol.size, 2, floats=vol.dtype.kind == "f", extra=flight))
