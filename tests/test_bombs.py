@@ -134,6 +134,19 @@ def test_member_reader_checks_crc_truncation_and_method():
 
 
 # ---------------------------------------------------------------------------- the six zip paths
+def test_one_member_reader_for_every_zip_path():
+    """No reader opens a zip but through open_zip (the bounded member reader); zarr's ZipStore is
+    used only through the guarded subclass that opens it so."""
+    from pathlib import Path
+
+    for p in sorted(Path(fio.__file__).parent.glob("*.py")):
+        text = p.read_text(encoding="utf-8")
+        if p.name != "_zip.py":
+            assert "zipfile.ZipFile(" not in text, p.name
+        if p.name != "zarr.py":
+            assert "ZipStore" not in text, p.name
+
+
 def test_sniffing_reads_a_bounded_prefix(tmp_path, method):
     """Telling a zip's kind reads the first 132 bytes of its members: never more, whatever the method."""
     p = _write(tmp_path, "upload.bin", crafted_zip([("IM1", b"x" * 128 + b"DICM", BOMB[method], 2000)], method))
