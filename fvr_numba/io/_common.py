@@ -1,6 +1,6 @@
 """Plumbing shared by the readers (private): size and dtype checks before anything is
 allocated, bounded reads and decompression, the final volume checks, orientation onto LPS,
-header spacing checks, and zip opening with its entry limit.
+header spacing checks; zip archives are :mod:`~fvr_numba.io._zip`'s (re-exported here).
 
 Every failure is a :class:`~fvr_numba.errors.VolumeError` naming the file's problem (``what``
 is the reader's label for the file, e.g. ``".nrrd"`` or ``"DICOM .zip"``).
@@ -10,17 +10,64 @@ from __future__ import annotations
 
 import bz2
 import io
+import lzma
 import math
 import os
-import re
-import struct
-import zipfile
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import VolumeError, VolumeTooLargeError
 from ..validate import check_volume
+from ._zip import MAX_ZIP_ENTRIES, _zip_entries, name_label, open_zip  # noqa: F401 - re-exported
+
+
+# ---------------------------------------------------------------------------- what a header says
+@dataclass(frozen=True)
+class Header:
+    """What a volume file's header says before its data are read (each format module's
+    ``*_header`` function gives one; :func:`~fvr_numba.io.read_header` and
+    :func:`~fvr_numba.io.predict_read_bytes` loop over the format table's rows for it).
+
+    Attributes
+    ----------
+    shape : tuple of int or None
+        The stored (z, y, x) when the header gives it (a reader that reorients the axes onto
+        LPS may permute them; the voxel count is the same); None when only reading tells.
+    dtype : numpy.dtype or None
+        The stored voxel type in native byte order, when the header gives it.
+    read_bytes : int
+        An upper bound of the bytes reading the file holds at its peak: the data as stored or
+        inflated plus every copy the reader makes (byte order, axis order, rescaling, checks).
+    error : VolumeError or None
+        What the reader will refuse about the data, seen from the header and the file's size
+        (a body shorter than the header declares): :func:`~fvr_numba.io.predict_read_bytes`
+        raises it, :func:`~fvr_numba.io.read_header` still answers the header's shape.
+    """
+
+    shape: tuple[int, int, int] | None
+    dtype: np.dtype | None
+    read_bytes: int
+    error: VolumeError | None = None
+
+
+def _problem(problems: list | None, exc: VolumeError) -> None:
+    """Raise ``exc``, or keep it in ``problems`` when the caller collects them (a header reader)."""
+    if problems is None:
+        raise exc
+    problems.append(exc)
+
+
+#: Bytes a reader holds besides its arrays (headers, a zip's directory, read buffers).
+READ_OVERHEAD = 4 << 20
+
+
+def _bound(nbytes: int, voxels: int, copies: int, *, floats: bool = True, extra: int = 0) -> int:
+    """The peak bound of a reader holding ``copies`` arrays of ``nbytes`` at once, plus the
+    finiteness check's boolean arrays (floats), ``extra`` and :data:`READ_OVERHEAD`."""
+    return int(copies * nbytes + (2 * voxels if floats else 0) + extra + READ_OVERHEAD)
+
 
 # ---------------------------------------------------------------------------- limits, sizes, reads
 #: Voxel limit when the caller gives none (the service passes FVR_MAX_VOXELS).
@@ -77,17 +124,25 @@ def _remaining(fh) -> int | None:
 
 
 class _Bounded:
-    """Decompress a stream (gzip/zlib or bzip2, multi-member) but never produce more than the
-    caller asks for: ``read(limit)`` is the bound that defuses decompression bombs."""
+    """Decompress a stream (gzip/zlib, bzip2 or lzma/xz, multi-member) but never produce more
+    than the caller asks for: ``read(limit)`` is the bound that defuses decompression bombs.
+    ``lzma`` takes ``lzma_format`` and ``lzma_filters`` as :class:`lzma.LZMADecompressor` does."""
 
-    def __init__(self, fh, kind: str, what: str):
+    def __init__(self, fh, kind: str, what: str, *, lzma_format=None, lzma_filters=None):
         self.fh, self.kind, self.what = fh, kind, what
+        self.lzma = (lzma.FORMAT_AUTO if lzma_format is None else lzma_format, lzma_filters)
         self.pending = b""
         self.done = False
         self._new()
 
     def _new(self):
-        self.d = zlib.decompressobj(wbits=47) if self.kind == "gzip" else bz2.BZ2Decompressor()
+        if self.kind == "gzip":
+            self.d = zlib.decompressobj(wbits=47)
+        elif self.kind == "lzma":
+            fmt, filters = self.lzma
+            self.d = lzma.LZMADecompressor(format=fmt, filters=filters if fmt == lzma.FORMAT_RAW else None)
+        else:
+            self.d = bz2.BZ2Decompressor()
         self.fed = False
 
     def _input(self) -> bytes:
@@ -96,50 +151,73 @@ class _Bounded:
             return data
         return self.fh.read(_CHUNK)
 
-    def read(self, limit: int) -> bytes:
-        """Up to ``limit`` decompressed bytes (fewer only at the end of the stream)."""
-        out = bytearray()
-        try:
-            while len(out) < limit and not self.done:
-                want = limit - len(out)
-                if self.kind == "gzip":
-                    data = self.d.unconsumed_tail or self._input()
-                    if not data:
-                        self.done = True
-                        break
-                    out += self.d.decompress(data, want)
-                    self.fed = True
-                else:
-                    data = self._input() if self.d.needs_input else b""
-                    if self.d.needs_input and not data:
-                        self.done = True
-                        break
-                    out += self.d.decompress(data, max_length=want)
-                    self.fed = True
-                if self.d.eof:
-                    rest = self.d.unused_data
+    def _piece(self, want: int) -> bytes:
+        """At most ``want`` (<= 1 MiB) more bytes; b"" at the end of the stream."""
+        while not self.done:
+            if self.kind == "gzip":
+                data = self.d.unconsumed_tail or self._input()
+                if not data:
+                    self.done = True
+                    break
+                piece = self.d.decompress(data, want)
+            else:
+                data = self._input() if self.d.needs_input else b""
+                if self.d.needs_input and not data:
+                    self.done = True
+                    break
+                piece = self.d.decompress(data, max_length=want)
+            self.fed = True
+            if self.d.eof:
+                rest = self.d.unused_data
+                if not rest.strip(b"\0"):
+                    rest = self.fh.read(_CHUNK)
                     if not rest.strip(b"\0"):
-                        rest = self.fh.read(_CHUNK)
-                        if not rest.strip(b"\0"):
-                            self.done = True  # end of the last member (zero padding allowed)
-                            break
+                        self.done = True  # end of the last member (zero padding allowed)
+                if not self.done:
                     self._new()
                     self.pending = rest
-        except (zlib.error, OSError, EOFError, ValueError) as exc:
+            if piece:
+                return piece
+        return b""
+
+    def readinto(self, buf) -> int:
+        """Fill ``buf`` (fewer bytes only at the end of the stream); returns how many."""
+        view = memoryview(buf).cast("B")
+        got = 0
+        try:
+            while got < len(view):
+                piece = self._piece(min(len(view) - got, _CHUNK))
+                if not piece:
+                    break
+                view[got : got + len(piece)] = piece
+                got += len(piece)
+        except (zlib.error, lzma.LZMAError, OSError, EOFError, ValueError) as exc:
             raise VolumeError(f"{self.what}: corrupt compressed data ({exc})") from None
-        return bytes(out)
+        return got
+
+    def read(self, limit: int) -> bytes:
+        """Up to ``limit`` decompressed bytes (fewer only at the end of the stream)."""
+        buf = bytearray(min(limit, _CHUNK))
+        out = []
+        while limit > 0:
+            n = self.readinto(memoryview(buf)[: min(limit, _CHUNK)])
+            if not n:
+                break
+            out.append(bytes(buf[:n]))
+            limit -= n
+        return b"".join(out)
 
 
 _BOMB = "the compressed data hold more than the header's shape allows (a decompression bomb?)"
 
 
-def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytes:
+def _exact_decompressed(fh, kind: str, nbytes: int, what: str) -> bytearray:
+    """Exactly ``nbytes`` inflated from ``fh`` (into one buffer of that size), and nothing more."""
     stream = _Bounded(fh, kind, what)
-    data = stream.read(nbytes)
-    if len(data) < nbytes:
-        raise VolumeError(
-            f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {len(data):,}"
-        )
+    data = bytearray(nbytes)
+    got = stream.readinto(data)
+    if got < nbytes:
+        raise VolumeError(f"{what}: truncated: expected {nbytes:,} bytes of voxels, the compressed data hold {got:,}")
     if stream.read(1):
         raise VolumeError(f"{what}: {_BOMB}")
     return data
@@ -233,73 +311,3 @@ def _spacing(values, what: str, source: str = "spacing") -> tuple[float, float, 
             f"positive number; override it with spacing=z,y,x if the header is wrong"
         )
     return sp
-
-
-# ---------------------------------------------------------------------------- zip archives
-#: Most entries a zip may list (read from its end record before the central directory is parsed).
-MAX_ZIP_ENTRIES = 20000
-
-
-def _zip_entries(fh, what: str) -> int:
-    """The entry count from a zip's end record, before zipfile parses (and allocates) the
-    whole central directory."""
-    try:
-        end = zipfile._EndRecData(fh)  # handles zip64; private but stable since Python 2
-    except AttributeError:  # pragma: no cover - a future Python without it: zipfile still bounds
-        return 0
-    except (OSError, struct.error, ValueError):
-        end = None
-    if not end:
-        raise VolumeError(f"{what}: not a valid zip archive (no end of central directory)")
-    return int(end[zipfile._ECD_ENTRIES_TOTAL])
-
-
-def open_zip(fh, what: str) -> zipfile.ZipFile:
-    """A zip archive opened for reading, its entry count bounded first (:data:`MAX_ZIP_ENTRIES`);
-    every failure a :class:`VolumeError`.
-
-    Parameters
-    ----------
-    fh : binary file object
-        The archive, seekable.
-    what : str
-        The reader's label for the file, the start of every message.
-
-    Returns
-    -------
-    zipfile.ZipFile
-        The open archive (the caller closes it).
-
-    Raises
-    ------
-    VolumeError
-        No end of central directory, more than :data:`MAX_ZIP_ENTRIES` entries, or an archive
-        zipfile cannot open.
-    """
-    entries = _zip_entries(fh, what)
-    if entries > MAX_ZIP_ENTRIES:
-        raise VolumeError(f"{what}: the archive lists {entries:,} entries, more than {MAX_ZIP_ENTRIES:,}")
-    fh.seek(0)
-    try:
-        return zipfile.ZipFile(fh)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as exc:
-        raise VolumeError(f"{what}: not a valid zip archive ({exc})") from None
-
-
-def name_label(name: str) -> str:
-    """An archive member's name made safe to show in a message (it is never used as a path).
-
-    Parameters
-    ----------
-    name : str
-        The member's name as the archive gives it.
-
-    Returns
-    -------
-    str
-        The ``repr`` of its last path component, printable characters only, at most 60 of them
-        (``'?'`` when none are left).
-    """
-    base = re.split(r"[\\/]", name.rstrip("/"))[-1]
-    base = "".join(ch for ch in base if ch.isprintable())[:60]
-    return repr(base or "?")

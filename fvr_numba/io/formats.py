@@ -18,7 +18,10 @@ How a file's format is found (:func:`sniff_format`):
 4. a container found by its generic suffix or its magic alone is opened (bounded: a zip's entry
    count is read from its end record first, a gzip stream gives at most 512 bytes from its first
    64 KiB) and the rows' ``inside[container]`` predicates are asked, by rank: the first that
-   claims it, else the container's ``otherwise``; ``unreadable`` when it cannot be opened.
+   claims it, else the container's ``otherwise``; ``unreadable`` when it cannot be opened (for
+   a zip: none, the failure is the answer -- a corrupt zip is reported as one, whichever reader
+   it was meant for).  A zip is opened with :func:`~fvr_numba.io.open_zip`, so what the
+   predicates read of its members is inflated with a bound whatever their method.
 
 :func:`detect_format` is steps 2 and 3 (it has no file to open): a container found there gives
 its ``by_name`` or ``by_magic`` format.
@@ -37,11 +40,11 @@ from pathlib import Path
 from ..errors import UnsupportedFormatError, VolumeError
 from ..parsing import parse_spacing
 from . import dicom, mrc, nifti, npy, nrrd, raw, stacks, zarr
-from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _zip_entries
+from ._common import DEFAULT_MAX_VOXELS, MAX_ZIP_ENTRIES, _zip_entries, open_zip
 
 #: The keywords of :func:`read_volume` a row's reader may take (besides ``max_voxels``, which
 #: every reader takes).
-PARAMS = ("shape", "dtype", "byteorder", "array", "max_bytes", "spacing", "level", "lazy")
+PARAMS = ("name", "shape", "dtype", "byteorder", "array", "max_bytes", "spacing", "level", "lazy")
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,8 +57,18 @@ class Format:
         The name :func:`read_volume` (``fmt=``), the CLI and the service (``format=``) use.
     read : callable
         ``read(path, *, max_voxels, **params) -> (volume, meta)``.
+    header : callable, optional
+        ``header(path, *, max_voxels, **params) -> Header`` (:class:`~fvr_numba.io.Header`):
+        what the file's header says without its data -- the shape and dtype when it gives them,
+        and the bytes reading it holds at its peak -- raising the reader's errors for what the
+        header shows is wrong; :func:`~fvr_numba.io.read_header` and
+        :func:`~fvr_numba.io.predict_read_bytes` loop over the rows for it.
+    header_shape : bool
+        Whether ``header`` gives the shape and dtype (:data:`~fvr_numba.io.HEADER_FORMATS`);
+        False: only the read's bound (the slices say the rest).
     params : tuple of str
-        The :data:`PARAMS` the reader takes, passed on by :func:`read_volume` (``shape``,
+        The :data:`PARAMS` the reader takes, passed on by :func:`read_volume` (``name``, the
+        upload's name for its messages, ``shape``,
         ``dtype`` and ``byteorder`` for raw voxels, ``array`` for an npz member, ``max_bytes``
         for an archive's inflated size, ``spacing`` to replace the header's, ``level`` for a
         multiscale image's level, ``lazy`` to read chunk by chunk).
@@ -86,6 +99,8 @@ class Format:
     name: str
     read: Callable[..., tuple]
     params: tuple[str, ...] = ()
+    header: Callable[..., object] | None = None
+    header_shape: bool = True
     suffixes: tuple[str, ...] = ()
     magic: Callable[[bytes], bool] | None = None
     inside: Mapping[str, Callable[[object], bool]] = field(default_factory=dict)
@@ -119,9 +134,11 @@ class Container:
         (None: too large to look into, the format is then ``otherwise``).
     errors : tuple of exception types
         The failures of ``look`` (and of the predicates) that mean ``unreadable``.
-    otherwise, unreadable : str
-        The format when no row claims the contents, and the one whose reader reports a
-        container that cannot be opened.
+    otherwise : str
+        The format when no row claims the contents.
+    unreadable : str or None
+        The format whose reader reports a container that cannot be opened; None: the failure is
+        raised as a :class:`~fvr_numba.errors.VolumeError` saying so.
     by_magic : str
         What :func:`detect_format` (which opens nothing) answers for the magic bytes.
     suffixes : tuple of str
@@ -135,7 +152,7 @@ class Container:
     look: Callable
     errors: tuple[type[BaseException], ...]
     otherwise: str
-    unreadable: str
+    unreadable: str | None
     by_magic: str
     suffixes: tuple[str, ...] = ()
     by_name: str | None = None
@@ -144,11 +161,10 @@ class Container:
 @contextlib.contextmanager
 def _look_zip(path):
     with open(path, "rb") as fh:
-        if _zip_entries(fh, "zip") > MAX_ZIP_ENTRIES:
+        if _zip_entries(fh, ".zip") > MAX_ZIP_ENTRIES:
             yield None  # its reader refuses it with the reason
             return
-        fh.seek(0)
-        with zipfile.ZipFile(fh) as zf:
+        with open_zip(fh, ".zip") as zf:
             yield zf
 
 
@@ -167,7 +183,7 @@ CONTAINERS: tuple[Container, ...] = (
         look=_look_zip,
         errors=(VolumeError, zipfile.BadZipFile, OSError, ValueError, EOFError, RuntimeError, NotImplementedError),
         otherwise="dicom",
-        unreadable="npz",
+        unreadable=None,
         by_magic="npz",
         suffixes=(".zip",),
         by_name="dicom",
@@ -197,6 +213,7 @@ TABLE: tuple[Format, ...] = (
     Format(
         "npy",
         npy.read_npy,
+        header=npy.npy_header,
         suffixes=(".npy",),
         magic=npy.npy_magic,
         expect=".npy",
@@ -207,6 +224,7 @@ TABLE: tuple[Format, ...] = (
         "npz",
         npy.read_npz,
         params=("array",),
+        header=npy.npz_header,
         suffixes=(".npz",),
         inside={"zip": npy.npz_in_zip},
         expect=".npz",
@@ -217,6 +235,7 @@ TABLE: tuple[Format, ...] = (
         "nrrd",
         nrrd.read_nrrd,
         params=("spacing",),
+        header=nrrd.nrrd_header,
         suffixes=(".nrrd", ".nhdr"),
         magic=nrrd.nrrd_magic,
         expect=".nrrd",
@@ -233,6 +252,7 @@ TABLE: tuple[Format, ...] = (
         "raw",
         raw.read_raw,
         params=("shape", "dtype", "byteorder"),
+        header=raw.raw_header,
         suffixes=(".raw",),
         expect=".raw",
         label="`.raw`",
@@ -242,6 +262,7 @@ TABLE: tuple[Format, ...] = (
         "nii",
         nifti.read_nifti,
         params=("spacing",),
+        header=nifti.nifti_header,
         suffixes=(".nii",),
         magic=nifti.nifti_magic,
         expect=".nii",
@@ -252,6 +273,7 @@ TABLE: tuple[Format, ...] = (
         "nii.gz",
         nifti.read_nifti,
         params=("spacing",),
+        header=nifti.nifti_header,
         suffixes=(".nii.gz",),  # gzip: the container's
         expect=".nii.gz",
         label=_NIFTI_LABEL,
@@ -261,6 +283,7 @@ TABLE: tuple[Format, ...] = (
         "mrc",
         mrc.read_mrc,
         params=("spacing",),
+        header=mrc.mrc_header,
         suffixes=(".mrc", ".map", ".rec"),
         magic=mrc.mrc_magic,
         expect=".mrc",
@@ -274,6 +297,8 @@ TABLE: tuple[Format, ...] = (
         "dicom",
         dicom.read_dicom_zip,
         params=("max_bytes", "spacing"),  # .zip: the container's
+        header=dicom.dicom_header,
+        header_shape=False,
         refuse=(dicom.SINGLE_FILE_SUFFIXES, dicom.SINGLE_FILE),
         expect="a .zip of DICOM slices",
         label="`.zip` (DICOM)",
@@ -290,6 +315,8 @@ TABLE: tuple[Format, ...] = (
         "stack",
         stacks.read_stack,
         params=("shape", "dtype", "byteorder", "max_bytes", "spacing"),
+        header=stacks.stack_header,
+        header_shape=False,
         suffixes=stacks.ARCHIVE_SUFFIXES,
         magic=stacks.stack_magic,
         inside={"zip": stacks.zip_holds_stack, "gzip": stacks.tar_in_gzip},
@@ -313,6 +340,8 @@ TABLE: tuple[Format, ...] = (
         "tiff",
         stacks.read_tiff,
         params=("shape", "spacing"),
+        header=stacks.tiff_header,
+        header_shape=False,
         suffixes=stacks.TIFF_SUFFIXES,
         magic=stacks.tiff_magic,
         expect=".tif",
@@ -326,6 +355,8 @@ TABLE: tuple[Format, ...] = (
         "atlas",
         stacks.read_atlas,
         params=("shape", "spacing"),
+        header=stacks.atlas_header,
+        header_shape=False,
         suffixes=stacks.ATLAS_SUFFIXES,
         magic=stacks.atlas_magic,
         rank=-1,
@@ -339,7 +370,8 @@ TABLE: tuple[Format, ...] = (
     Format(
         "zarr",
         zarr.read_zarr,
-        params=("array", "spacing", "level", "lazy"),
+        params=("name", "array", "spacing", "level", "lazy"),
+        header=zarr.zarr_header,
         suffixes=(".zarr",),
         store=zarr.is_zarr_dir,
         inside={"zip": zarr.is_zarr_zip},
@@ -453,8 +485,13 @@ def _look_inside(c: Container, path) -> str:
                 if claims is not None and claims(seen):
                     return row.name
             return c.otherwise
-    except c.errors:
-        return c.unreadable
+    except c.errors as exc:
+        if c.unreadable is not None:
+            return c.unreadable
+        if isinstance(exc, VolumeError):
+            raise
+        shown = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise VolumeError(f".{c.name}: not a valid {c.name} archive ({type(exc).__name__}: {shown[:200]})") from None
 
 
 def detect_format(name: str | None, head: bytes = b"") -> str:
@@ -506,6 +543,9 @@ def sniff_format(path, name: str | None) -> str:
     ------
     UnsupportedFormatError
         As :func:`detect_format`.
+    VolumeError
+        A zip (found by its name or its bytes) that cannot be read: not a valid zip, or a
+        member that is corrupt or inflates past its declared size.
     OSError
         The file cannot be opened.
     """
@@ -521,6 +561,54 @@ def sniff_format(path, name: str | None) -> str:
     if container is not None:
         fmt = _look_inside(container, path)
     return fmt
+
+
+def resolve_row(path, name: str | None, fmt: str | None) -> Format:
+    """The table's row for a file: ``fmt``'s, else the one :func:`sniff_format` finds.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    name : str or None
+        The name whose suffix picks the row (default the path's).
+    fmt : str or None
+        The format, one of :func:`format_names`, instead of sniffing.
+
+    Returns
+    -------
+    Format
+
+    Raises
+    ------
+    UnsupportedFormatError
+        An unknown ``fmt`` or a file of no known format.
+    VolumeError
+        A zip that cannot be read (:func:`sniff_format`).
+    """
+    if fmt is None:
+        fmt = sniff_format(path, name if name is not None else Path(path).name)
+    row = _row(fmt)
+    if row is None:
+        raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {format_names()}")
+    return row
+
+
+def row_params(row: Format, given: Mapping[str, object]) -> dict:
+    """The keywords of ``given`` (:data:`PARAMS`) the row's reader and header take.
+
+    Parameters
+    ----------
+    row : Format
+        The row.
+    given : mapping
+        Every :data:`PARAMS` name to its value.
+
+    Returns
+    -------
+    dict
+    """
+    return {k: given[k] for k in row.params}
 
 
 def read_volume(
@@ -601,13 +689,9 @@ def read_volume(
     path = Path(path)
     if spacing is not None:
         spacing = parse_spacing(spacing)
-    if fmt is None:
-        fmt = sniff_format(path, name if name is not None else path.name)
-    row = _row(fmt)
-    if row is None:
-        raise UnsupportedFormatError(f"unknown format {fmt!r}; expected one of {format_names()}")
-    max_voxels = int(max_voxels)
+    row = resolve_row(path, name, fmt)
     given = {
+        "name": name if name is not None else path.name,
         "shape": shape,
         "dtype": dtype,
         "byteorder": byteorder,
@@ -617,7 +701,7 @@ def read_volume(
         "level": level,
         "lazy": lazy,
     }
-    vol, meta = row.read(path, max_voxels=max_voxels, **{k: given[k] for k in row.params})
+    vol, meta = row.read(path, max_voxels=int(max_voxels), **row_params(row, given))
     if spacing is not None:
         meta["spacing"] = spacing
     meta.setdefault("frame", None)  # npy, npz, raw, slice stacks, TIFF, atlases: no patient frame
