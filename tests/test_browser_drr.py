@@ -79,7 +79,9 @@ def test_drr_mode(server, tmp_path):
         _full_frame_after(pg, n, "the DRR at 120 keV")
         wait_for(lambda: "at 120 keV" in pg.locator("#drr-note").inner_text(), 10, "mu water at 120 keV")
         assert pg.locator("#mode-badge").inner_text().lower() == "drr · 120 kev"
-        assert _frame_grey(pg).mean() < d60.mean() - 1  # less attenuation: darker (attenuation is bright)
+        # less attenuation at 120 keV; the automatic window of I/I0 follows it (the log image of one
+        # material scales with mu, and so do its percentiles): the same picture, within rounding
+        assert abs(_frame_grey(pg).mean() - d60.mean()) < 3
 
         with pg.expect_download() as dl:
             pg.locator("#save-npy").click()
