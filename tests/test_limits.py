@@ -131,7 +131,7 @@ def test_preparations_wait_for_the_memory_reads_hold(tmp_path):
         for rec in recs:
             store.submit(rec, _phantom(seed=int(rec.id, 16)))
         time.sleep(0.3)
-        pub = [r.public() for r in recs]
+        pub = [store.public(r) for r in recs]
         assert [(p["status"], p["stage"], p["queue_position"]) for p in pub] == [
             ("preparing", "queued", 1),
             ("preparing", "queued", 2),
@@ -142,8 +142,8 @@ def test_preparations_wait_for_the_memory_reads_hold(tmp_path):
         assert [j["id"] for j in store.status()["queue"]] == [r.id for r in recs]
         store.memory.release(held)
         _until(lambda: all(r.status == "ready" for r in recs))
-        store._pool.submit(lambda: None).result(60)  # the queue has drained
-        assert all(r.public()["queue_position"] is None for r in recs)
+        store.wait_idle(60)  # the queue has drained
+        assert all(store.public(r)["queue_position"] is None for r in recs)
         assert not list(store.tmp_dir.iterdir()) and store.memory.used == 0
         for rec in recs:
             spec = fvr.Spectrum.load(tmp_path / f"{rec.id}.fvr", verify=True)
@@ -153,7 +153,8 @@ def test_preparations_wait_for_the_memory_reads_hold(tmp_path):
 
 
 def test_refused_before_anything_is_stored(tmp_path, monkeypatch):
-    from fvr_numba.service import store as store_mod
+    import shutil
+
     from fvr_numba.service.errors import status_for
     from fvr_numba.service.store import DiskFull, InsufficientMemory, Store
 
@@ -167,7 +168,7 @@ def test_refused_before_anything_is_stored(tmp_path, monkeypatch):
         assert status_for(exc.value) == 507 and need > MEMORY_MB << 20
         assert "100x100x100 uint8" in msg and f"needs {memory.gb(need)}" in msg
         assert "budget is 157.3 MB (FVR_MEMORY_MB)" in msg
-        monkeypatch.setattr(store_mod.shutil, "disk_usage", lambda p: type("U", (), {"free": 1000})())
+        monkeypatch.setattr(shutil, "disk_usage", lambda p: type("U", (), {"free": 1000})())
         with pytest.raises(DiskFull, match="of disk in the data directory") as exc:
             store.submit(_record(2, v[:20]), v[:20])
         assert status_for(exc.value) == 507
@@ -217,7 +218,7 @@ def test_plain_views_first_then_the_gradient_part(tmp_path, monkeypatch):
         spec = fvr.Spectrum.load(tmp_path / f"{vid}.fvr", verify=True)
         assert spec.shading and spec.info["volume_id"] == vid
         assert json.loads((tmp_path / f"{vid}.json").read_text())["parts"] == {"plain": True, "shading": True}
-        store._pool.submit(lambda: None).result(60)  # the job has finished (and removed the parked volume)
+        store.wait_idle(60)  # the job has finished (and removed the parked volume)
         assert not list((tmp_path / "tmp").iterdir())
         # an upload the data directory has no room for: 507 before a byte is stored
         from fvr_numba.service import upload as upload_mod

@@ -1011,7 +1011,7 @@ def test_delete_while_preparing_leaves_no_files(tmp_path):
     assert (tmp_path / f"{rec.id}.json").exists()  # on disk from the start
     time.sleep(0.2)
     store.delete(rec.id)
-    store._pool.submit(lambda: None).result(120)  # the preparation has finished by now
+    store.wait_idle(120)  # the preparation has finished by now
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.name != ".lock") == []
     assert store.get(rec.id) is None
     store.close()

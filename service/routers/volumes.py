@@ -104,7 +104,7 @@ async def upload(
         vid = volume_id(sink.sha.hexdigest(), settings_key)
         existing = store.get(vid)
         if existing is not None and not existing.incomplete:
-            return JSONResponse(existing.public(), status_code=202)
+            return JSONResponse(store.public(existing), status_code=202)
         # before reading: the header against the limits (413, 507), the read's memory reserved
         reading = await run_in_threadpool(
             functools.partial(
@@ -160,19 +160,19 @@ async def upload(
         )
         rec = await run_in_threadpool(store.submit, rec, vol)
         del vol
-    return JSONResponse(rec.public(), status_code=202)
+    return JSONResponse(store.public(rec), status_code=202)
 
 
 @router.get("/api/volumes")
 def list_volumes(store: Annotated[Store, Depends(get_store)]):
     """Every volume, oldest first."""
-    return [r.public() for r in store.list()]
+    return [store.public(r) for r in store.list()]
 
 
 @router.get("/api/volumes/{vid}")
 def get_volume(vid: VolumeId, store: Annotated[Store, Depends(get_store)]):
     """A volume's record: ``status`` (preparing | ready | failed) and ``progress`` 0..1."""
-    return store.require(vid).public()
+    return store.public(store.require(vid))
 
 
 @router.delete("/api/volumes/{vid}", status_code=204, dependencies=MUTATING)

@@ -1,0 +1,295 @@
+"""The :class:`Store`: the one object the routers talk to.
+
+It owns the registry of records and the data directory, and delegates: admission to
+:mod:`.admission`, the queue and its worker to :mod:`.jobs` and :mod:`.work`, the mapped
+spectra to :mod:`.spectra`, the start-up to :mod:`.recovery`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+import fvr_numba as fvr
+
+from ..memory import MemoryLedger, Need, Reservation, volume_need
+from ..settings import Settings
+from . import admission, recovery
+from .exceptions import Busy, DiskFull, Failed, NotFound, NotReady
+from .files import atomic_write, lock_data_dir, remove_volume_files, unlock_data_dir
+from .jobs import Job, Progress, Queue, Rate
+from .records import Record
+from .spectra import LRU, SpectrumCache
+from .work import Worker
+
+log = logging.getLogger("fvr.service")
+
+
+class Store:
+    """Records, background preparation within the memory budget, a bounded LRU of spectra, and
+    their persistence in ``settings.data_dir`` (``<id>.fvr`` spectrum + ``<id>.json`` record).
+
+    Parameters
+    ----------
+    settings : Settings
+        The data directory (created; its lock is taken at once: :class:`DataDirInUse` when
+        another server holds it), the memory budget and the caches' sizes.
+    """
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.dir = Path(settings.data_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._dir_lock = lock_data_dir(self.dir)  # before anything in it is touched
+        (self.dir / "tmp").mkdir(exist_ok=True)
+        self.records: dict[str, Record] = {}
+        self._live: dict[str, Progress] = {}  # what the running server knows of each record
+        self._lock = threading.RLock()
+        self.files_lock = threading.Lock()  # orders record/spectrum file changes (persist vs delete)
+        self.spectra = SpectrumCache(self.dir, int(settings.cache_mb * (1 << 20)))
+        self.frames = LRU(int(settings.frame_cache_mb * (1 << 20)))
+        self.memory = MemoryLedger(settings.memory_bytes)
+        self.rate = Rate()
+        self.queue = Queue(Worker(self).run)
+        self.demo_id: str | None = None
+        self.startup_report: dict = {}
+        self.closed = False
+
+    @property
+    def tmp_dir(self) -> Path:
+        return self.dir / "tmp"
+
+    # ------------------------------------------------------------------ records
+    def load_persisted(self) -> int:
+        """Register the volumes found in the data directory (:func:`.recovery.load_persisted`);
+        returns how many are ready.  What was done is in :attr:`startup_report`."""
+        return recovery.load_persisted(self)
+
+    def register(self, rec: Record) -> Progress:
+        """Add ``rec`` to the registry (as it is) and return its runtime state."""
+        with self._lock:
+            self.records[rec.id] = rec
+            return self._live.setdefault(rec.id, Progress())
+
+    def live(self, rec: Record) -> Progress:
+        """The runtime state of ``rec``; a record no longer registered (deleted, or replaced by
+        a new upload of its volume) gets one that says ``deleted``."""
+        with self._lock:
+            if self.records.get(rec.id) is rec:
+                return self._live.setdefault(rec.id, Progress())
+        return Progress(deleted=True)
+
+    def get(self, vid: str) -> Record | None:
+        with self._lock:
+            return self.records.get(vid)
+
+    def require(self, vid: str) -> Record:
+        rec = self.get(vid)
+        if rec is None:
+            raise NotFound(f"no volume with id {vid}")
+        return rec
+
+    def list(self) -> list[Record]:
+        with self._lock:
+            return sorted(self.records.values(), key=lambda r: r.created)
+
+    def public(self, rec: Record) -> dict:
+        """What a client is shown of ``rec`` (:meth:`Record.public` with the running server's
+        progress and queue position)."""
+        live = self.live(rec)
+        return rec.public(
+            progress=live.fraction() if live.t0 else None,
+            shading_progress=live.shading_fraction(),
+            queue_position=self.queue.position(rec),
+        )
+
+    def delete(self, vid: str) -> None:
+        with self._lock:
+            rec = self.records.pop(vid, None)
+            live = self._live.pop(vid, None)
+        if rec is None:
+            raise NotFound(f"no volume with id {vid}")
+        if live is not None:
+            live.deleted = True
+        self.spectra.pop(vid)
+        self.drop_frames(vid)
+        with self.files_lock:
+            self.remove_files(vid)
+        if vid == self.demo_id:
+            self.demo_id = None
+
+    def persist(self, rec: Record, durable: bool = True) -> None:
+        atomic_write(self.dir / f"{rec.id}.json", json.dumps(rec.to_dict(), indent=1).encode(), durable=durable)
+
+    def remove_files(self, vid: str) -> None:
+        remove_volume_files(self.dir, vid)
+
+    def drop_frames(self, vid: str) -> None:
+        """Forget the cached views and turntables of ``vid`` (their keys hold it first or second)."""
+        self.frames.drop_where(lambda k: vid in k[:2])
+
+    def mark_failed(self, rec: Record, msg: str) -> None:
+        """``rec`` failed: the reason is kept (and persisted, so it is still reported after a
+        restart), its spectrum file is removed and nothing of it is served."""
+        rec.status, rec.stage, rec.error = "failed", "failed", msg
+        rec.parts = {"plain": False, "shading": False}
+        self.spectra.pop(rec.id)
+        self.drop_frames(rec.id)
+        with self.files_lock:
+            if self.live(rec).deleted:
+                return
+            try:
+                self.spectra.path(rec.id).unlink()
+            except FileNotFoundError:
+                pass
+            try:
+                self.persist(rec)
+            except OSError as exc:
+                log.warning("could not record the failure of %s: %s", rec.id, exc)
+
+    # ------------------------------------------------------------------ admission
+    def check_voxels(self, shape, voxels: int) -> None:
+        """VolumeTooLargeError (413) for a header declaring more voxels than the limit."""
+        admission.check_voxels(self.settings, shape, voxels)
+
+    def check_need(self, need: Need) -> None:
+        """InsufficientMemory / DiskFull (507) for a need that cannot fit (:func:`.admission.check_need`)."""
+        admission.check_need(self, need)
+
+    def admit(self, path, **kw) -> Reservation:
+        """The header checked and the read's memory reserved (:func:`.admission.admit`)."""
+        return admission.admit(self, path, **kw)
+
+    # ------------------------------------------------------------------ preparation
+    def submit(self, rec: Record, volume, *, wait: bool = False) -> Record:
+        """Register ``rec`` and prepare ``volume`` in the background (one at a time).
+
+        The need of the volume (:func:`~fvr_numba.service.memory.volume_need`) is checked first
+        (:class:`InsufficientMemory` / :class:`DiskFull`, before the record exists).  Without
+        ``wait`` the volume is parked in ``tmp/`` (the caller may free it on return) and a volume
+        with shading is prepared in two parts (plain first); with ``wait`` (the demo) it is
+        prepared in one, and this returns when it is ready (or failed).  A record already
+        ready (or preparing) is returned as it is, except one whose gradient part is missing:
+        that part is prepared again from ``volume``."""
+        need = volume_need(volume.shape, volume.dtype, quality=rec.quality, shading=rec.shading, split=not wait)
+        with self._lock:
+            old = self.records.get(rec.id)
+            if old is not None and not old.incomplete:
+                return old
+            self.check_need(need)
+            if old is not None and old.status == "ready":  # its gradient part again
+                target, kind, live = old, "shading", self.live(old)
+                old.shading_error, old.shading_progress = None, 0.0
+                live.reset_shading()
+            else:
+                pending = sum(1 for r in self.records.values() if r.status == "preparing")
+                if pending >= self.settings.max_pending:
+                    raise Busy(f"{pending} volumes are already being prepared; try again shortly")
+                target, kind = rec, ("plain" if rec.shading and not wait else "full")
+                rec.estimate = need.public()
+                self._live.pop(rec.id, None)
+                live = self.register(rec)
+        if kind != "shading":
+            try:  # on disk at once: a crash before it is ready leaves a record saying so
+                with self.files_lock:
+                    if not live.deleted:
+                        self.persist(rec, durable=False)
+            except OSError as exc:
+                with self._lock:
+                    self.records.pop(rec.id, None)
+                    self._live.pop(rec.id, None)
+                raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
+        parked = None
+        if not wait:
+            try:
+                parked = self._park(volume, target.id)
+            except OSError as exc:
+                if kind == "shading":
+                    target.shading_error = f"cannot park the volume in the data directory ({exc.strerror or exc})"
+                else:
+                    with self._lock:
+                        self.records.pop(rec.id, None)
+                        self._live.pop(rec.id, None)
+                    with self.files_lock:
+                        self.remove_files(rec.id)
+                raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
+        job = Job(target, kind, parked if parked is not None else volume, need, parked, live)
+        fut = self.queue.enqueue(job)
+        if wait:
+            fut.result()
+        return target
+
+    def _park(self, volume, vid: str) -> Path:
+        """The volume as ``tmp/park-<id>-<random>.npy`` (removed when its last part is prepared,
+        or failed; the whole of ``tmp/`` is cleaned at start)."""
+        path = self.tmp_dir / f"park-{vid}-{uuid.uuid4().hex[:8]}.npy"
+        try:
+            np.save(path, np.ascontiguousarray(np.asarray(volume)))
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
+        return path
+
+    def wait_idle(self, timeout: float | None = None) -> None:
+        """Return once every preparation queued so far has run (for tests and scripts)."""
+        self.queue.wait_idle(timeout)
+
+    # ------------------------------------------------------------------ spectra
+    def spectrum(self, vid: str, *, lit: bool = False) -> tuple[Record, fvr.Spectrum]:
+        """The record and the spectrum to render ``vid`` from.
+
+        ``lit``: the view needs the gradient (lights); a volume with shading whose gradient
+        part is still being prepared answers :class:`NotReady` (409) with its progress (or
+        :class:`Failed`, 409, when that part failed), while its plain views render."""
+        rec = self.require(vid)
+        if rec.status == "preparing":
+            pos = self.queue.position(rec)
+            raise NotReady(
+                f"volume {vid} is still preparing (progress {self.public(rec)['progress']:.2f}"
+                + (f"; number {pos} in the queue" if pos else "")
+                + ")"
+            )
+        if rec.status == "failed":
+            raise Failed(f"volume {vid} failed to prepare: {rec.error}")
+        if lit and rec.shading and not rec.parts.get("shading", True):
+            if rec.shading_error is not None:
+                raise Failed(
+                    f"lit views need the shading spectrum of volume {vid}, which is missing: {rec.shading_error}"
+                )
+            pct = round(100 * self.public(rec)["shading_progress"])
+            raise NotReady(
+                f"the shading spectrum is still being prepared ({pct} %): lit views (lights) of "
+                f"volume {vid} answer once it is ready; views without lights render now"
+            )
+        spec = self.spectra.get(vid)
+        if spec is not None:
+            return rec, spec
+        with self.spectra.lock(vid):
+            spec = self.spectra.get(vid)
+            if spec is None:
+                try:
+                    spec = self.spectra.open(rec)
+                except (fvr.SpectrumFileError, OSError, ValueError, KeyError) as exc:
+                    self.mark_failed(rec, f"the stored spectrum is unreadable ({exc}); upload the volume again")
+                    raise Failed(rec.error) from None
+                self.spectra.put(vid, spec)
+        return rec, spec
+
+    def status(self) -> dict:
+        """The memory budget's holders and the queue, for ``/api/health``."""
+        return {
+            "memory": self.memory.snapshot(),
+            "queue": self.queue.snapshot(),
+            "disk_promised_bytes": self.queue.promised_disk(),
+        }
+
+    def close(self) -> None:
+        self.closed = True  # a job waiting for memory gives up
+        self.queue.close()
+        unlock_data_dir(self._dir_lock)
+        self._dir_lock = None

@@ -1,0 +1,205 @@
+"""The worker's side of the queue: one job after reserving its memory, each part of a
+preparation, and what a failure leaves in the record.
+
+* ``prepare(..., out=tmp/<id>.fvr)`` writes the spectrum file itself (nothing of it in RAM);
+  the file is named for its volume (``info.volume_id`` in its header), renamed to ``<id>.fvr``
+  and read back with every checksum verified before the record says ``ready``
+  (:meth:`~fvr_numba.service.store.spectra.SpectrumCache.install`);
+* a volume with shading is prepared in two parts: the plain spectrum first (the record is
+  ``ready`` with ``parts: {"plain": true, "shading": false}``: plain views render), then the
+  spectrum with the gradient, which replaces the file atomically (``parts.shading`` true; lit
+  views answer 409 until then).  Frames cached from the plain spectrum are dropped at the swap.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+import fvr_numba as fvr
+
+from .files import release_memory
+from .jobs import Job
+from .records import Record
+from .spectra import prepared_choices
+
+log = logging.getLogger("fvr.service")
+
+
+def prepare_record(rec: Record, volume, *, shading: bool, out, progress):
+    """``prepare`` with the record's settings (quality, spacing, units and bone map): one call
+    for the plain part and the part with the gradient, so that they cannot drift apart."""
+    return fvr.prepare(
+        volume,
+        quality=rec.quality,
+        shading=shading,
+        spacing=tuple(rec.spacing),
+        progress=progress,
+        out=out,
+        units=rec.units,
+        bone=rec.bone,
+    )
+
+
+def _fraction(args) -> float:
+    """prepare's progress as a fraction: ``(fraction, stage)`` or ``(done, total, stage)``."""
+    if len(args) >= 3:
+        done, total = args[0], args[1]
+        return float(done) / float(total) if total else 1.0
+    return float(args[0])
+
+
+def failure_message(rec: Record, exc: BaseException) -> str | None:
+    """The message a failed preparation leaves in its record (None: not ours to catch)."""
+    if isinstance(exc, MemoryError):
+        return (
+            f"out of memory while preparing the spectrum ({exc})"
+            if str(exc)
+            else "out of memory while preparing the spectrum"
+        )
+    if isinstance(exc, fvr.SpectrumFileError):
+        return f"the spectrum did not read back intact ({exc})"
+    if isinstance(exc, OSError):
+        return f"cannot write the spectrum to the data directory ({exc.strerror or exc})"
+    if isinstance(exc, (ValueError, TypeError)):
+        return str(exc)
+    if isinstance(exc, Exception):  # never let a worker die silently
+        log.error("preparation of %s failed", rec.id, exc_info=exc)
+        return f"internal error while preparing ({type(exc).__name__})"
+    return None
+
+
+class Worker:
+    """Runs the jobs of one store's queue (in its worker thread)."""
+
+    def __init__(self, store):
+        self.store = store
+
+    def run(self, job: Job) -> None:
+        """One job of the queue: wait for its memory, prepare, hand the parked volume on to the
+        next part or remove it."""
+        store, rec, live = self.store, job.rec, job.live
+        token = None
+        handed_on = False
+        try:
+            if live.deleted or (job.kind == "shading" and rec.status != "ready"):
+                return
+            part = job.need.parts["plain" if job.kind == "plain" else "full"]
+            token = store.memory.reserve(
+                part["peak_bytes"], f"preparing {rec.id} ({job.kind})", cancelled=lambda: live.deleted or store.closed
+            )
+            store.queue.started(job)
+            if token is None or live.deleted or (job.kind == "shading" and rec.status != "ready"):
+                return
+            if job.kind == "shading":
+                self._shading_part(job)
+            else:
+                handed_on = self._first_part(job)
+        finally:
+            store.memory.release(token)
+            store.queue.finished(job)
+            if job.parked is not None and not handed_on:
+                job.parked.unlink(missing_ok=True)
+            release_memory()
+
+    @staticmethod
+    def _source(job: Job):
+        return np.load(job.parked, mmap_mode="r") if job.parked is not None else job.source
+
+    def _first_part(self, job: Job) -> bool:
+        """The first (or only) part; True when a gradient part was queued after it."""
+        store, rec, live = self.store, job.rec, job.live
+        shading = bool(rec.shading) if job.kind == "full" else False
+        stage = store.tmp_dir / f"{rec.id}.fvr"
+        follows = False
+        try:
+            volume = self._source(job)
+            passes = 2 if shading else 1
+            live.start(store.rate.expect(volume.size, passes))
+            rec.stage = "transform"
+            rec.progress = 0.1
+
+            def progress(*args):
+                live.done, rec.stage = _fraction(args), args[-1]
+
+            spec = prepare_record(rec, volume, shading=shading, out=stage, progress=progress)
+            dt = time.monotonic() - live.t0
+            store.rate.learn(dt, volume.size, passes)
+            del spec, volume
+            if live.deleted:
+                return False
+            rec.stage, rec.progress = "saving", 0.9
+
+            def ready(spec):
+                rec.nbytes = int(spec.nbytes)
+                rec.prepared = prepared_choices(spec)
+                rec.prepare_seconds = round(dt, 3)
+                rec.parts = {"plain": True, "shading": shading}
+                if rec.shading:
+                    rec.shading_progress = 1.0 if shading else 0.0
+                    rec.shading_seconds = round(dt, 3) if shading else None
+                rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
+
+            follows = rec.shading and not shading
+            if follows:  # queued before the record says ready, so that it shows its place at once
+                store.queue.enqueue(Job(rec, "shading", job.source, job.need, job.parked, live))
+            if store.spectra.install(store, rec, live, stage, ready):
+                log.info(
+                    "prepared %s %s in %.2f s%s",
+                    rec.id,
+                    rec.shape,
+                    dt,
+                    " (plain; the gradient part follows)" if follows else "",
+                )
+            return follows  # the next part owns the parked volume (and skips a volume gone)
+        except BaseException as exc:
+            msg = failure_message(rec, exc)
+            if msg is None:
+                raise
+            store.mark_failed(rec, msg)
+            return follows
+        finally:
+            stage.unlink(missing_ok=True)
+
+    def _shading_part(self, job: Job) -> None:
+        """The gradient part after the plain one: the full spectrum replaces the plain file."""
+        store, rec, live = self.store, job.rec, job.live
+        stage = store.tmp_dir / f"{rec.id}.fvr"
+        try:
+            volume = self._source(job)
+            live.start_shading(store.rate.expect(volume.size, 2))
+
+            def progress(*args):
+                live.sdone = _fraction(args)
+
+            spec = prepare_record(rec, volume, shading=True, out=stage, progress=progress)
+            dt = time.monotonic() - live.st0
+            store.rate.learn(dt, volume.size, 2)
+            del spec, volume
+            if live.deleted or rec.status != "ready":
+                return
+
+            def swapped(spec):
+                rec.nbytes = int(spec.nbytes)
+                rec.prepared = prepared_choices(spec)
+                rec.parts = {"plain": True, "shading": True}
+                rec.shading_progress, rec.shading_seconds, rec.shading_error = 1.0, round(dt, 3), None
+
+            if store.spectra.install(store, rec, live, stage, swapped):
+                log.info("prepared the gradient part of %s in %.2f s", rec.id, dt)
+        except BaseException as exc:
+            msg = failure_message(rec, exc)
+            if msg is None:
+                raise
+            log.warning("the gradient part of %s failed: %s", rec.id, msg)
+            with store.files_lock:
+                if not live.deleted and rec.status == "ready":
+                    rec.shading_error, rec.shading_progress = msg, None
+                    try:
+                        store.persist(rec)
+                    except OSError:
+                        pass
+        finally:
+            stage.unlink(missing_ok=True)
