@@ -837,7 +837,7 @@ def test_corrupt_files_in_data_dir_are_reported_not_served(tmp_path):
             listing = c.get("/api/volumes")
             assert listing.status_code == 200
             recs = {r["id"]: r for r in listing.json()}
-            assert garbage not in recs and badtype not in recs  # unreadable records are skipped
+            assert garbage not in recs and badtype not in recs  # unreadable records are set aside
             _detail(c.get(f"/api/volumes/{garbage}/view.png"), 404)
             assert recs[trunc]["status"] == "failed" and "truncated" in recs[trunc]["error"]
             assert recs[swapped]["status"] == "failed" and "another volume" in recs[swapped]["error"]
@@ -958,7 +958,7 @@ def test_store_recovery_paths(tmp_path):
         "recovered": 1,
         "removed_tmp": 3,
         "removed_orphans": 1,
-        "skipped": 0,
+        "set_aside": [],
     }
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.name != ".lock") == sorted(
         [f"{done.id}.fvr", f"{done.id}.json", f"{lost['id']}.json", f"{gone['id']}.json"]
@@ -997,7 +997,9 @@ def test_one_server_per_data_directory(server, tmp_path):
         Store(Settings(data_dir=tmp_path, demo=False))
     first.close()
     again = Store(Settings(data_dir=tmp_path, demo=False))
-    assert again.load_persisted() == 0 and sum(again.startup_report.values()) == 0  # .lock is not debris
+    assert again.load_persisted() == 0
+    counts = [v for k, v in again.startup_report.items() if k != "set_aside"]
+    assert sum(counts) == 0 and not again.startup_report["set_aside"]  # .lock is not debris
     again.close()
 
 

@@ -122,6 +122,8 @@ def health(request: Request, store: Annotated[Store, Depends(get_store)]):
             "frames": len(store.frames),
         },
         "preparation": store.status(),
+        # what the start-up found: counts, and the records set aside with their errors
+        "startup": store.startup_report,
     }
 
 

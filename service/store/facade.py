@@ -169,13 +169,15 @@ class Store:
     def submit(self, rec: Record, volume, *, wait: bool = False) -> Record:
         """Register ``rec`` and prepare ``volume`` in the background (one at a time).
 
-        The need of the volume (:func:`~fvr_numba.service.memory.volume_need`) is checked first
+        The record's geometry (:meth:`Record.geometry`: ValueError naming ``spacing``) and the
+        need of the volume (:func:`~fvr_numba.service.memory.volume_need`) are checked first
         (:class:`InsufficientMemory` / :class:`DiskFull`, before the record exists).  Without
         ``wait`` the volume is parked in ``tmp/`` (the caller may free it on return) and a volume
         with shading is prepared in two parts (plain first); with ``wait`` (the demo) it is
         prepared in one, and this returns when it is ready (or failed).  A record already
         ready (or preparing) is returned as it is, except one whose gradient part is missing:
         that part is prepared again from ``volume``."""
+        rec.geometry()  # ValueError (422) naming spacing before anything is stored
         need = volume_need(volume.shape, volume.dtype, quality=rec.quality, shading=rec.shading, split=not wait)
         with self._lock:
             old = self.records.get(rec.id)

@@ -12,6 +12,7 @@ import ctypes.util
 import os
 import re
 import threading
+import time
 from pathlib import Path
 
 from .exceptions import DataDirInUse
@@ -26,6 +27,9 @@ LOCK_NAME = ".lock"
 #: Temporary names of :func:`atomic_write` and :meth:`fvr_numba.Spectrum.save` (``.NAME.tmp-…``);
 #: everything in the data directory's ``tmp/`` is temporary too.
 TMP_RE = re.compile(r"^\.[0-9a-f]{24}\.(json|fvr)\.tmp-[0-9-]+$")
+#: The marker of a record set aside at start because it cannot be loaded (``<id>.json.bad-<time>``,
+#: its spectrum ``<id>.fvr.bad-<time>``): kept for inspection, never loaded again.
+SET_ASIDE = ".bad-"
 
 
 def lock_data_dir(path: Path) -> int | None:
@@ -97,6 +101,35 @@ def atomic_write(path: Path, data: bytes, durable: bool = True) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def set_aside(path: Path, marker: str) -> Path:
+    """Rename ``path`` to ``<name><marker><unix time>`` beside it (never over another file).
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    marker : str
+        E.g. :data:`SET_ASIDE`.
+
+    Returns
+    -------
+    Path
+        Its new name.
+
+    Raises
+    ------
+    OSError
+        The rename failed (the file is where it was).
+    """
+    stamp = int(time.time())
+    for k in range(1000):
+        new = path.with_name(f"{path.name}{marker}{stamp}" + (f"-{k}" if k else ""))
+        if not new.exists():
+            os.replace(path, new)
+            return new
+    raise FileExistsError(f"no free name to set {path.name} aside")
 
 
 def remove_volume_files(folder: Path, vid: str) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 import time
 from copy import deepcopy
@@ -23,6 +24,85 @@ ID_PATTERN = ID_RE.pattern
 
 #: The stages ``fvr.prepare`` reports through its progress callback.
 PREPARE_STAGES = ("transform", "marks", "gradient", "encode", "done")
+#: The largest default view side (pixels) a volume may have: its diagonal at one pixel per
+#: smallest spacing.  The core renders nothing larger (``fvr.render``'s size limit), so a
+#: spacing beyond it is absurd (e.g. 1e-320 mm beside 1 mm), not merely anisotropic.
+MAX_DEFAULT_SIDE = 8192
+#: The voxel spacings (mm) a record may have: a picometre to a thousand kilometres.
+SPACING_RANGE = (1e-9, 1e9)
+
+
+def _spacing_text(spacing) -> str:
+    return ",".join(f"{float(v):.6g}" for v in spacing)
+
+
+def geometry(shape, spacing) -> dict:
+    """A volume's derived geometry, checked: finite, and a default view the core can render.
+
+    Parameters
+    ----------
+    shape : sequence of 3 int
+        (z, y, x), each at least 1.
+    spacing : sequence of 3 float
+        (dz, dy, dx) in mm, each within :data:`SPACING_RANGE`.
+
+    Returns
+    -------
+    dict
+        ``extent`` (mm per axis, z, y, x), ``diagonal`` (mm), ``pixel_size`` (mm: the
+        smallest spacing, the default view's) and ``default_size`` ([rows, columns]: the
+        diagonal at that pixel size, :func:`fvr_numba.default_size`).
+
+    Raises
+    ------
+    TypeError
+        ``shape`` or ``spacing`` is not three numbers.
+    ValueError
+        A spacing out of range, or one that makes the extent overflow or the default view
+        larger than :data:`MAX_DEFAULT_SIDE` (the message names ``spacing``).
+    """
+    if (
+        not isinstance(shape, (list, tuple))
+        or len(shape) != 3
+        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in shape)
+    ):
+        raise TypeError(f"shape must be three positive integers (z, y, x), got {shape!r}")
+    if (
+        not isinstance(spacing, (list, tuple))
+        or len(spacing) != 3
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in spacing)
+    ):
+        raise TypeError(f"spacing must be three numbers (dz, dy, dx), got {spacing!r}")
+    sp = [float(v) for v in spacing]
+    lo, hi = SPACING_RANGE
+    if not all(math.isfinite(v) and lo <= v <= hi for v in sp):
+        raise ValueError(
+            f"spacing: {_spacing_text(sp)} mm is outside {lo:g} .. {hi:g} mm per voxel; give spacing=dz,dy,dx "
+            "in mm (or physical=false for cubic voxels)"
+        )
+    extent = [n * v for n, v in zip(shape, sp)]
+    diagonal = math.hypot(*extent)
+    pixel = min(sp)
+    side = diagonal / pixel
+    if not (math.isfinite(diagonal) and math.isfinite(side)) or side > MAX_DEFAULT_SIDE:
+        raise ValueError(
+            f"spacing: {_spacing_text(sp)} mm on a {'x'.join(map(str, shape))} volume makes its default view "
+            f"{side:.3g} pixels wide (its diagonal at one pixel per smallest spacing; at most {MAX_DEFAULT_SIDE}): "
+            "give spacing=dz,dy,dx in mm (or physical=false for cubic voxels)"
+        )
+    size = fvr.default_size(tuple(shape), pixel, tuple(sp))
+    return {"extent": extent, "diagonal": diagonal, "pixel_size": pixel, "default_size": [int(size[0]), int(size[1])]}
+
+
+def _finite(obj):
+    """``obj`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def volume_id(content_sha256: str, settings: dict) -> str:
@@ -137,8 +217,15 @@ class Record:
             raise ValueError(f"record names id {rec.id!r}")
         if not isinstance(rec.parts, dict):
             raise ValueError("parts is not an object")
-        rec.public()  # types sane enough to be listed
+        if rec.status not in ("preparing", "ready", "failed"):
+            raise ValueError(f"unknown status {rec.status!r}")
+        rec.geometry()
+        json.dumps(rec.public(), allow_nan=False)  # types sane enough to be listed
         return rec
+
+    def geometry(self) -> dict:
+        """The volume's derived geometry (:func:`geometry`; ValueError naming ``spacing``)."""
+        return geometry(self.shape, self.spacing)
 
     @property
     def shading_pending(self) -> bool:
@@ -183,5 +270,8 @@ class Record:
             d["shading_progress"] = 0.0 if shading_progress is None else shading_progress
         waiting = (self.status == "preparing" and self.stage == "queued") or self.shading_pending
         d["queue_position"] = queue_position if waiting else None
-        d["default_size"] = list(fvr.default_size(self.shape, min(self.spacing), self.spacing))
-        return d
+        try:
+            d["default_size"] = self.geometry()["default_size"]
+        except (TypeError, ValueError):  # refused at upload and at start: never listed
+            d["default_size"] = None
+        return _finite(d)

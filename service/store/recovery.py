@@ -19,7 +19,7 @@ import logging
 
 import fvr_numba as fvr
 
-from .files import TMP_RE
+from .files import SET_ASIDE, TMP_RE, set_aside
 from .records import ID_RE, Record
 from .spectra import check_identity
 
@@ -109,27 +109,54 @@ def _reconcile(store, rec: Record, report: dict) -> None:
             store.persist(rec)
 
 
+def _reason(exc: BaseException) -> str:
+    """Why a record could not be loaded, without a server path."""
+    if isinstance(exc, OSError):
+        return f"cannot read it ({exc.strerror or type(exc).__name__})"
+    return f"{type(exc).__name__}: {exc}"[:300]
+
+
+def _set_aside(store, vid: str, exc: BaseException, report: dict) -> None:
+    """A record that cannot be loaded (or listed) is renamed out of the way with its spectrum,
+    so that the server starts and lists the others; the error goes to the report."""
+    entry = {"id": vid, "error": _reason(exc), "renamed": []}
+    for name in (f"{vid}.json", f"{vid}.fvr"):
+        path = store.dir / name
+        if not path.exists():
+            continue
+        try:
+            entry["renamed"].append(set_aside(path, SET_ASIDE).name)
+        except OSError as err:
+            entry["error"] += f"; it could not be renamed ({err.strerror or err}), so it is skipped"
+    log.warning("record %s.json set aside: %s (now %s)", vid, entry["error"], ", ".join(entry["renamed"]) or "-")
+    report["set_aside"].append(entry)
+
+
 def load_persisted(store) -> int:
     """Register the volumes found in ``store``'s data directory; returns how many are ready.
 
     Ready volumes are served again (spectra are mapped lazily, checksums verified then);
     an interrupted preparation, a missing or structurally broken spectrum file becomes a
     ``failed`` record with the reason; leftover temporary files and spectrum files without
-    a record are deleted.  What was done is in ``store.startup_report``."""
-    report = {"ready": 0, "failed": 0, "recovered": 0, "removed_tmp": 0, "removed_orphans": 0, "skipped": 0}
+    a record are deleted; a record that cannot be loaded or listed (not JSON, wrong types, a
+    geometry that overflows) is set aside with its spectrum (``<id>.json.bad-<time>``) and
+    named with its error in ``report["set_aside"]``.  What was done is in
+    ``store.startup_report``."""
+    report = {"ready": 0, "failed": 0, "recovered": 0, "removed_tmp": 0, "removed_orphans": 0, "set_aside": []}
     metas = _clean(store, report)
     for vid in sorted(metas):
         meta = store.dir / f"{vid}.json"
         try:
             rec = Record.from_dict(json.loads(meta.read_text()), vid)
-        except (OSError, ValueError, TypeError, AttributeError, KeyError) as exc:
-            log.warning("skipping unreadable record %s: %s", meta.name, exc)
-            report["skipped"] += 1
+        except (OSError, ValueError, TypeError, AttributeError, KeyError, OverflowError, RecursionError) as exc:
+            _set_aside(store, vid, exc, report)
             continue
         store.register(rec)
         _reconcile(store, rec, report)
         report["ready" if rec.status == "ready" else "failed"] += 1
     store.startup_report = report
-    if report["failed"] or report["removed_tmp"] or report["skipped"] or report["removed_orphans"]:
-        log.warning("data directory %s: %s", store.dir, report)
+    if report["failed"] or report["removed_tmp"] or report["set_aside"] or report["removed_orphans"]:
+        log.warning(
+            "data directory %s: %s", store.dir, {k: v if k != "set_aside" else len(v) for k, v in report.items()}
+        )
     return report["ready"]
