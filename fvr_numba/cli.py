@@ -156,8 +156,7 @@ def _progress(i: int, n: int, t0: float, out=sys.stderr) -> None:
 
 # ---------------------------------------------------------------------------- commands
 def cmd_serve(args) -> int:
-    import uvicorn
-
+    from .service import serving
     from .service.app import create_app
     from .service.settings import Settings
     from .service.store import DataDirInUse, check_data_dir_free
@@ -171,7 +170,9 @@ def cmd_serve(args) -> int:
         return 2
     app = create_app(settings)
     print(f"fvr-numba: http://{args.host}:{args.port}  (API docs at /docs; warming up the kernels first)", flush=True)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
+    # uvicorn with the connection bounds of the settings (keep-alive, head and body timeouts,
+    # the connection limit, the header size) and a shutdown that ends within FVR_SHUTDOWN_SECONDS
+    serving.serve(app, settings, host=args.host, port=args.port, log_level=args.log_level)
     return 0
 
 
@@ -449,12 +450,27 @@ def _drr_args(p):
     )
 
 
+def _serve_environment() -> str:
+    """The environment variables of ``fvr serve``, for its ``--help``."""
+    from .service.settings import ENVIRONMENT
+
+    width = max(len(k) for k in ENVIRONMENT)
+    return "environment:\n" + "\n".join(f"  {k.ljust(width)}  {v}" for k, v in ENVIRONMENT.items())
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="fvr", description="Frequency-domain volume rendering (Totsuka & Levoy 1993).")
     ap.add_argument("--version", action="version", version=f"fvr-numba {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("serve", help="start the HTTP service and the rotate page")
+    p = sub.add_parser(
+        "serve",
+        help="start the HTTP service and the rotate page",
+        description="Start the HTTP service and the rotate page.  Limits and connection bounds come from "
+        "the environment (below); the options override FVR_DATA_DIR and FVR_DEMO.",
+        epilog=_serve_environment(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--data-dir", help="where prepared spectra are kept (FVR_DATA_DIR)")

@@ -28,6 +28,7 @@ import fvr_numba as fvr
 from fvr_numba import imaging
 from fvr_numba import io as fio
 
+from .connections import install_log_limits
 from .errors import ERROR_RESPONSES, install_error_handlers
 from .middleware import SecurityHeaders
 from .routers import page, turntable, views, volumes
@@ -51,13 +52,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     FastAPI
         The application.  Its lifespan opens the store (taking the data directory's lock),
         prepares the demo volume (unless ``settings.demo`` is false) and compiles the kernels
-        before the server accepts requests; it closes the store on shutdown.
+        before the server accepts requests; on shutdown it sets ``app.state.shutting_down``
+        (a ``threading.Event`` that long work checks between its stages; ``fvr serve`` sets it
+        at the signal) and closes the store, which stops the preparation in flight.
     """
     if settings is None:
         settings = Settings.from_env()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
+        install_log_limits()  # repeated accept failures and refused connections: one line per 10 s
+        app.state.shutting_down.clear()
         store = Store(settings)
         app.state.store = store
         app.state.render_slots = threading.BoundedSemaphore(settings.render_threads)
@@ -74,6 +79,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store.dir,
         )
         yield
+        app.state.shutting_down.set()  # (fvr serve sets it at the signal already)
         store.close()
 
     app = FastAPI(
@@ -87,6 +93,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings = settings
+    # set once the server shuts down: long work (renders, preparations) stops between its stages
+    app.state.shutting_down = threading.Event()
     app.add_middleware(SecurityHeaders)
     install_error_handlers(app)
     page.mount_files(app)

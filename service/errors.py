@@ -16,7 +16,7 @@ from pydantic import BaseModel
 import fvr_numba as fvr
 from fvr_numba import io as fio
 
-from .store import Busy, DiskFull, Failed, InsufficientMemory, NotFound, NotReady
+from .store import Busy, DiskFull, Failed, InsufficientMemory, NotFound, NotReady, Unavailable
 
 log = logging.getLogger("fvr.service")
 
@@ -26,6 +26,7 @@ ERROR_STATUS: tuple[tuple[type, int], ...] = (
     (NotReady, 409),
     (Failed, 409),
     (Busy, 503),
+    (Unavailable, 503),
     (DiskFull, 507),
     (InsufficientMemory, 507),
     (fio.UnsupportedFormatError, 415),
@@ -54,7 +55,7 @@ ERROR_RESPONSES = {
         (413, "upload or volume too large"),
         (415, "unsupported format or content type"),
         (422, "invalid parameters"),
-        (503, "too many preparations pending"),
+        (503, "too many preparations pending, or a resource of the server short for a moment (Retry-After)"),
         (507, "the preparation needs more memory than the budget, or more disk than is free"),
     )
 }
@@ -81,8 +82,9 @@ def status_for(exc: BaseException) -> int:
 
 
 def install_error_handlers(app: FastAPI) -> None:
-    """Answer the types of :data:`ERROR_STATUS` with their status, a failed validation with 422
-    (one line naming each bad parameter) and anything unexpected with a logged 500.
+    """Answer the types of :data:`ERROR_STATUS` with their status (and ``Retry-After`` for those
+    that carry ``retry_after``: the 503s), a failed validation with 422 (one line naming each bad
+    parameter) and anything unexpected with a logged 500.
 
     Parameters
     ----------
@@ -93,7 +95,9 @@ def install_error_handlers(app: FastAPI) -> None:
 
         @app.exception_handler(typ)
         async def _mapped(request, exc):
-            return JSONResponse({"detail": str(exc)}, status_code=status_for(exc))
+            retry = getattr(exc, "retry_after", None)
+            headers = {"Retry-After": str(int(retry))} if retry else None
+            return JSONResponse({"detail": str(exc)}, status_code=status_for(exc), headers=headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(request, exc):

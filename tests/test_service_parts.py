@@ -61,9 +61,32 @@ def test_serve_passes_settings_instead_of_writing_the_environment(tmp_path, monk
     monkeypatch.delenv("FVR_DATA_DIR", raising=False)
     monkeypatch.delenv("FVR_DEMO", raising=False)
     monkeypatch.setenv("FVR_MAX_UPLOAD_MB", "7")
+    # the connection bounds reach uvicorn's configuration
+    monkeypatch.setenv("FVR_KEEP_ALIVE_SECONDS", "2")
+    monkeypatch.setenv("FVR_LIMIT_CONCURRENCY", "50")
+    monkeypatch.setenv("FVR_MAX_HEADER_BYTES", "8192")
+    monkeypatch.setenv("FVR_HEADER_SECONDS", "4")
+    monkeypatch.setenv("FVR_SHUTDOWN_SECONDS", "2")
     served = {}
-    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: served.update(app=app, **kw))
+    monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: served.update(server=self))
     assert cli.main(["serve", "--data-dir", str(tmp_path / "d"), "--no-demo", "--port", "8123"]) == 0
-    s = served["app"].state.settings
-    assert s.data_dir == tmp_path / "d" and s.demo is False and s.max_upload_mb == 7.0 and served["port"] == 8123
+    server = served["server"]
+    config = server.config
+    s = config.app.state.settings
+    assert s.data_dir == tmp_path / "d" and s.demo is False and s.max_upload_mb == 7.0 and config.port == 8123
     assert "FVR_DATA_DIR" not in os.environ and "FVR_DEMO" not in os.environ
+    assert (config.timeout_keep_alive, config.limit_concurrency, config.h11_max_incomplete_event_size) == (2, 51, 8192)
+    assert config.timeout_graceful_shutdown == 2 and server.deadline == 2 + 1.5
+    assert config.http.limit == 50 and config.http.header_seconds == 4.0 and config.http.read_seconds == 30.0
+    assert server.shutting_down is config.app.state.shutting_down and not server.shutting_down.is_set()
+
+
+def test_serve_help_documents_the_environment(capsys):
+    from fvr_numba import cli
+    from fvr_numba.service.settings import ENVIRONMENT
+
+    with pytest.raises(SystemExit):
+        cli.main(["serve", "--help"])
+    out = capsys.readouterr().out
+    for name in ("FVR_LIMIT_CONCURRENCY", "FVR_KEEP_ALIVE_SECONDS", "FVR_HEADER_SECONDS", "FVR_CACHE_COUNT"):
+        assert name in out and name in ENVIRONMENT

@@ -3,8 +3,11 @@
 
 from __future__ import annotations
 
+import errno
+import gc
 import io
 import json
+import os
 import zipfile
 
 import numpy as np
@@ -179,3 +182,157 @@ def test_records_that_cannot_load_are_set_aside_and_the_app_starts(tmp_path):
     assert again.load_persisted() == 1 and again.startup_report["set_aside"] == [] and again.get(nan) is not None
     assert _volume_files(data) == names
     again.close()
+
+
+# ---------------------------------------------------------------------------- item 3: resource faults
+def _ready_volume(c, seed, shading="false"):
+    r = upload(c, f"v{seed}.npy", npy_bytes(_phantom(seed=seed) * (seed + 1)), quality="fast", shading=shading)
+    assert r.status_code == 202, r.text
+    return wait_status(c, r.json()["id"])["id"]
+
+
+def _snapshot(data, vid):
+    return (data / f"{vid}.fvr").read_bytes(), (data / f"{vid}.json").read_bytes()
+
+
+def _raise_oserror(code):
+    def fake(*args, **kwargs):
+        raise OSError(code, os.strerror(code), "/srv/secret/data/x.fvr")
+
+    return fake
+
+
+@pytest.mark.parametrize("where", ["header", "memmap", "remap"])
+@pytest.mark.parametrize("code", [errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.EAGAIN, errno.EIO])
+def test_resource_faults_are_503_and_leave_the_volume_alone(api, monkeypatch, code, where):
+    """An OSError opening a spectrum (the header's open, np.memmap's, or the descriptor-free
+    remap) is a 503 with Retry-After naming the volume, never a path; the file and the record
+    stay byte-identical and ready, and the next view renders."""
+    import fvr_numba.spectrum as spectrum_mod
+    from fvr_numba.service.store import mapping
+
+    c, data, app = api
+    store = app.state.store
+    vid = _ready_volume(c, 1)
+    store.spectra.pop(vid)  # not mapped yet: the next view opens the file
+    before = _snapshot(data, vid)
+    target = {"header": (spectrum_mod, "open"), "memmap": (spectrum_mod.np, "memmap"), "remap": (mapping.os, "open")}
+    obj, name = target[where]
+    monkeypatch.setattr(obj, name, _raise_oserror(code), raising=False)
+    r = c.get(f"/api/volumes/{vid}/view.png", params={"size": 32})
+    monkeypatch.undo()
+    assert r.status_code == 503, (r.status_code, r.text)
+    detail = r.json()["detail"]
+    assert r.headers["retry-after"] == "2" and vid in detail and "try again" in detail
+    assert errno.errorcode[code] in detail and "/srv" not in detail and "x.fvr" not in detail, detail
+    assert _snapshot(data, vid) == before and store.get(vid).status == "ready"
+    assert c.get(f"/api/volumes/{vid}").json()["status"] == "ready"
+    assert not [p for p in data.iterdir() if ".corrupt-" in p.name]
+    assert c.get(f"/api/volumes/{vid}/view.png", params={"size": 32}).status_code == 200
+
+
+def test_corrupt_spectrum_is_quarantined_not_deleted(api):
+    c, data, app = api
+    store = app.state.store
+    vid = _ready_volume(c, 2)
+    store.spectra.pop(vid)
+    path = data / f"{vid}.fvr"
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) - 100] ^= 0xFF  # inside the last array: only its checksum can tell
+    path.write_bytes(bytes(raw))
+    r = c.get(f"/api/volumes/{vid}/view.png", params={"size": 32})
+    assert r.status_code == 409, r.text
+    detail = r.json()["detail"]
+    assert "checksum" in detail and "unreadable" in detail and vid in detail and str(data) not in detail
+    assert not path.exists()
+    kept = [p for p in data.iterdir() if p.name.startswith(f"{vid}.fvr.corrupt-")]
+    assert len(kept) == 1 and kept[0].read_bytes() == bytes(raw)  # set aside as it was
+    on_disk = json.loads((data / f"{vid}.json").read_text())
+    assert on_disk["status"] == "failed" and "checksum" in on_disk["error"]
+    assert c.get(f"/api/volumes/{vid}/view.png").status_code == 409  # failed: nothing of it is served
+    assert c.delete(f"/api/volumes/{vid}").status_code == 204
+    assert not [p for p in data.iterdir() if p.name.startswith(vid)]  # deleting removes the quarantined file
+
+
+def test_a_failed_record_write_leaves_the_old_state_on_disk(api, monkeypatch):
+    """Condemning a spectrum writes the record first: when that write fails, nothing is renamed
+    and the record on disk still describes the file beside it (a restart checks both again)."""
+    c, data, app = api
+    store = app.state.store
+    vid = _ready_volume(c, 3)
+    store.spectra.pop(vid)
+    path = data / f"{vid}.fvr"
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) - 100] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    record = (data / f"{vid}.json").read_bytes()
+    monkeypatch.setattr(store, "persist", _raise_oserror(errno.ENOSPC))
+    r = c.get(f"/api/volumes/{vid}/view.png", params={"size": 32})
+    monkeypatch.undo()
+    assert r.status_code == 409 and store.get(vid).status == "failed"  # not served
+    assert (data / f"{vid}.json").read_bytes() == record and path.read_bytes() == bytes(raw)
+    assert not [p for p in data.iterdir() if ".corrupt-" in p.name]
+
+
+def test_the_spectrum_cache_is_bounded_by_count(tmp_path):
+    from fvr_numba.service.store import LRU, Record, Store
+
+    lru = LRU(10**9, max_items=2)
+    for k in range(4):
+        lru.put(k, k, 1)
+    assert len(lru) == 2 and lru.get(0) is None and lru.get(3) == 3
+    store = Store(Settings(data_dir=tmp_path, demo=False, cache_count=2))
+    try:
+        ids = []
+        for k in range(4):
+            rec = Record(**_record_dict(f"{k + 10:024x}", status="preparing"))
+            store.submit(rec, _phantom(seed=k), wait=True)
+            assert rec.status == "ready", rec.error
+            ids.append(rec.id)
+            assert len(store.spectra) == min(k + 1, 2)
+        for vid in ids:
+            store.spectrum(vid)
+            assert len(store.spectra) <= 2
+    finally:
+        store.close()
+
+
+def test_mapped_spectra_hold_no_file_descriptor(tmp_path):
+    """Each spectrum (with shading: two arrays) costs a descriptor per array with np.memmap; once
+    mapped by the store it costs none, and renders the same."""
+    import fvr_numba as fvr
+    from fvr_numba.service.store import Record, Store, mapping
+
+    if mapping.open_descriptors() is None:
+        pytest.skip("no /proc/self/fd")
+    assert not mapping.HOLDS_DESCRIPTORS
+    store = Store(Settings(data_dir=tmp_path, demo=False))
+    try:
+        ids = []
+        for k in range(6):
+            rec = Record(**_record_dict(f"{k + 20:024x}", status="preparing", shading=True))
+            store.submit(rec, _phantom(seed=k), wait=True)
+            assert rec.status == "ready", rec.error
+            ids.append(rec.id)
+        for vid in ids:
+            store.spectra.pop(vid)
+        gc.collect()
+        n0 = mapping.open_descriptors()
+        specs = [store.spectrum(vid)[1] for vid in ids]
+        n1 = mapping.open_descriptors()
+        assert all(s.shading for s in specs)
+        assert n1 - n0 <= 2, (n0, n1)  # np.memmap: 12 more
+        maps = open("/proc/self/maps").read()
+        assert all(f"{vid}.fvr" in maps for vid in ids)  # mapped all the same
+        ref = fvr.render(
+            fvr.Spectrum.load(tmp_path / f"{ids[0]}.fvr"), fvr.View(20, 10, 0), lights=[fvr.Light((1, 1, 1))]
+        )
+        img = fvr.render(specs[0], fvr.View(20, 10, 0), lights=[fvr.Light((1, 1, 1))])
+        np.testing.assert_array_equal(img, ref)
+        del specs, img
+        for vid in ids:
+            store.spectra.pop(vid)
+        gc.collect()
+        assert not any(f"{vid}.fvr" in open("/proc/self/maps").read() for vid in ids)  # unmapped when dropped
+    finally:
+        store.close()

@@ -2,11 +2,15 @@
 
 with LiveServer(data_dir) as srv:
     httpx.get(srv.url + "/api/health")
+
+``LiveServer(..., nofile=256)`` starts it with that soft limit on open file descriptors
+(``RLIMIT_NOFILE``), to see how it copes with running out of them.
 """
 
 from __future__ import annotations
 
 import os
+import resource
 import socket
 import subprocess
 import sys
@@ -22,8 +26,17 @@ def free_port() -> int:
 
 
 class LiveServer:
-    def __init__(self, data_dir, *, env: dict | None = None, demo: bool = True, startup_timeout: float = 300.0):
+    def __init__(
+        self,
+        data_dir,
+        *,
+        env: dict | None = None,
+        demo: bool = True,
+        startup_timeout: float = 300.0,
+        nofile: int | None = None,
+    ):
         self.data_dir = Path(data_dir)
+        self.nofile = nofile
         self.extra_env = dict(env or {})
         self.demo = demo
         self.startup_timeout = startup_timeout
@@ -55,7 +68,9 @@ class LiveServer:
         ]
         self._log = open(self.log_path, "ab")
         root = Path(__file__).resolve().parents[2]  # the repository (or site-packages when installed)
-        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root)
+        self.proc = subprocess.Popen(
+            cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root, preexec_fn=self._limits
+        )
         deadline = time.monotonic() + self.startup_timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -68,6 +83,12 @@ class LiveServer:
                 time.sleep(0.2)
         self.stop()
         raise RuntimeError(f"server did not start within {self.startup_timeout} s:\n{self.log()}")
+
+    def _limits(self) -> None:
+        """In the child, before it runs: the descriptor limit asked for."""
+        if self.nofile is not None:
+            _soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+            resource.setrlimit(resource.RLIMIT_NOFILE, (min(self.nofile, hard), hard))
 
     def log(self) -> str:
         try:

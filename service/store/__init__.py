@@ -39,6 +39,7 @@ from .exceptions import (
     NotFound,
     NotReady,
     StoreError,
+    Unavailable,
 )
 from .facade import Store
 from .files import LOCK_NAME, atomic_write, check_data_dir_free, lock_data_dir, release_memory, unlock_data_dir
@@ -72,6 +73,7 @@ __all__ = [
     "SpectrumCache",
     "Store",
     "StoreError",
+    "Unavailable",
     "atomic_write",
     "check_data_dir_free",
     "check_identity",

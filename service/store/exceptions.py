@@ -24,6 +24,16 @@ class Failed(StoreError):
 class Busy(StoreError):
     """Too many preparations are pending, or the memory they hold leaves no room; try again shortly."""
 
+    #: Seconds a client should wait before trying again (the ``Retry-After`` header).
+    retry_after = 5
+
+
+class Unavailable(StoreError):
+    """A resource of the server ran out for a moment (file descriptors, memory, I/O): nothing is
+    wrong with the volume, and the same request can succeed later (503 with ``Retry-After``)."""
+
+    retry_after = 2
+
 
 class DiskFull(StoreError):
     """The data directory cannot be written to (full, or not writable), or has no room for a

@@ -7,6 +7,7 @@ spectra to :mod:`.spectra`, the start-up to :mod:`.recovery`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -21,10 +22,11 @@ from ..memory import MemoryLedger, Need, Reservation, volume_need
 from ..settings import Settings
 from . import admission, recovery
 from .exceptions import Busy, DiskFull, Failed, NotFound, NotReady
-from .files import atomic_write, lock_data_dir, remove_volume_files, unlock_data_dir
-from .jobs import Job, Progress, Queue, Rate
+from .files import QUARANTINE, atomic_write, lock_data_dir, remove_volume_files, set_aside, unlock_data_dir
+from .jobs import Cancelled, Job, Progress, Queue, Rate
+from .mapping import default_cache_count
 from .records import Record
-from .spectra import LRU, SpectrumCache
+from .spectra import LRU, Condemned, SpectrumCache
 from .work import Worker
 
 log = logging.getLogger("fvr.service")
@@ -51,7 +53,8 @@ class Store:
         self._live: dict[str, Progress] = {}  # what the running server knows of each record
         self._lock = threading.RLock()
         self.files_lock = threading.Lock()  # orders record/spectrum file changes (persist vs delete)
-        self.spectra = SpectrumCache(self.dir, int(settings.cache_mb * (1 << 20)))
+        count = settings.cache_count or default_cache_count()
+        self.spectra = SpectrumCache(self.dir, int(settings.cache_mb * (1 << 20)), count)
         self.frames = LRU(int(settings.frame_cache_mb * (1 << 20)))
         self.memory = MemoryLedger(settings.memory_bytes)
         self.rate = Rate()
@@ -124,7 +127,16 @@ class Store:
             self.demo_id = None
 
     def persist(self, rec: Record, durable: bool = True) -> None:
+        """Write ``rec`` as it is (atomically; OSError when the data directory cannot take it)."""
         atomic_write(self.dir / f"{rec.id}.json", json.dumps(rec.to_dict(), indent=1).encode(), durable=durable)
+
+    def commit(self, rec: Record, **changes) -> None:
+        """Change ``rec``: the record with ``changes`` is written first, then they are applied, so
+        the file never says less than the server shows; when the write fails (OSError, raised)
+        ``rec`` keeps its old state."""
+        self.persist(dataclasses.replace(rec, **changes))
+        for name, value in changes.items():
+            setattr(rec, name, value)
 
     def remove_files(self, vid: str) -> None:
         remove_volume_files(self.dir, vid)
@@ -133,24 +145,38 @@ class Store:
         """Forget the cached views and turntables of ``vid`` (their keys hold it first or second)."""
         self.frames.drop_where(lambda k: vid in k[:2])
 
-    def mark_failed(self, rec: Record, msg: str) -> None:
-        """``rec`` failed: the reason is kept (and persisted, so it is still reported after a
-        restart), its spectrum file is removed and nothing of it is served."""
-        rec.status, rec.stage, rec.error = "failed", "failed", msg
-        rec.parts = {"plain": False, "shading": False}
+    def mark_failed(self, rec: Record, msg: str, *, quarantine: bool = False) -> bool:
+        """``rec`` failed: the reason is written to its record (so that it is still reported after
+        a restart), then shown, and nothing of it is served; its spectrum file is never deleted,
+        but with ``quarantine`` (its content is wrong) renamed ``<id>.fvr.corrupt-<time>``.
+
+        Returns
+        -------
+        bool
+            Whether the failure was recorded.  When the record cannot be written the failure is
+            only shown (nothing of the volume is served) and the file is not quarantined: on disk
+            the record and its file stay as they were, and a restart checks them again.
+        """
+        changes = dict(status="failed", stage="failed", error=msg, parts={"plain": False, "shading": False})
         self.spectra.pop(rec.id)
         self.drop_frames(rec.id)
         with self.files_lock:
             if self.live(rec).deleted:
-                return
+                return False
             try:
-                self.spectra.path(rec.id).unlink()
-            except FileNotFoundError:
-                pass
-            try:
-                self.persist(rec)
+                self.commit(rec, **changes)
             except OSError as exc:
-                log.warning("could not record the failure of %s: %s", rec.id, exc)
+                log.warning("could not record the failure of %s (%s): %s", rec.id, exc.strerror or exc, msg)
+                for name, value in changes.items():
+                    setattr(rec, name, value)
+                return False
+            if quarantine and self.spectra.path(rec.id).exists():
+                try:
+                    moved = set_aside(self.spectra.path(rec.id), QUARANTINE)
+                    log.warning("spectrum of %s quarantined as %s: %s", rec.id, moved.name, msg)
+                except OSError as exc:
+                    log.warning("could not quarantine the spectrum of %s: %s", rec.id, exc.strerror or exc)
+        return True
 
     # ------------------------------------------------------------------ admission
     def check_voxels(self, shape, voxels: int) -> None:
@@ -223,7 +249,10 @@ class Store:
         job = Job(target, kind, parked if parked is not None else volume, need, parked, live)
         fut = self.queue.enqueue(job)
         if wait:
-            fut.result()
+            try:
+                fut.result()
+            except Cancelled:  # the store closed meanwhile
+                pass
         return target
 
     def _park(self, volume, vid: str) -> Path:
@@ -275,10 +304,11 @@ class Store:
             spec = self.spectra.get(vid)
             if spec is None:
                 try:
-                    spec = self.spectra.open(rec)
-                except (fvr.SpectrumFileError, OSError, ValueError, KeyError) as exc:
-                    self.mark_failed(rec, f"the stored spectrum is unreadable ({exc}); upload the volume again")
-                    raise Failed(rec.error) from None
+                    spec = self.spectra.open(rec)  # Unavailable (503) for a resource fault: nothing changes
+                except Condemned as exc:
+                    msg = f"the stored spectrum is unreadable ({exc.reason}); upload the volume again"
+                    self.mark_failed(rec, msg, quarantine=not exc.missing)
+                    raise Failed(f"volume {vid}: {msg}") from None
                 self.spectra.put(vid, spec)
         return rec, spec
 
@@ -291,7 +321,10 @@ class Store:
         }
 
     def close(self) -> None:
-        self.closed = True  # a job waiting for memory gives up
+        """Stop: the queue runs nothing more, the preparation in flight stops at its next stage
+        (its record stays ``preparing`` on disk: a restart reports it interrupted), the data
+        directory's lock is released."""
+        self.closed = True  # a job waiting for memory gives up, a running prepare stops
         self.queue.close()
         unlock_data_dir(self._dir_lock)
         self._dir_lock = None

@@ -2,7 +2,8 @@
 removal of a volume's files.
 
 Only content hashes are ever used as file names (``<id>.json`` the record, ``<id>.fvr`` the
-spectrum).
+spectrum); a spectrum that fails its checks is quarantined as ``<id>.fvr.corrupt-<time>``, a
+record that cannot be loaded set aside as ``<id>.json.bad-<time>``: never deleted.
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ TMP_RE = re.compile(r"^\.[0-9a-f]{24}\.(json|fvr)\.tmp-[0-9-]+$")
 #: The marker of a record set aside at start because it cannot be loaded (``<id>.json.bad-<time>``,
 #: its spectrum ``<id>.fvr.bad-<time>``): kept for inspection, never loaded again.
 SET_ASIDE = ".bad-"
+#: The marker of a spectrum condemned by its checks (``<id>.fvr.corrupt-<time>``): kept for
+#: inspection, never served, removed with its volume.  Spectra are never deleted for a fault.
+QUARANTINE = ".corrupt-"
 
 
 def lock_data_dir(path: Path) -> int | None:
@@ -133,8 +137,10 @@ def set_aside(path: Path, marker: str) -> Path:
 
 
 def remove_volume_files(folder: Path, vid: str) -> None:
-    """Remove the record and the spectrum of volume ``vid``."""
-    for name in (f"{vid}.json", f"{vid}.fvr"):
+    """Remove the record, the spectrum and any quarantined spectrum of volume ``vid`` (its
+    deletion, asked for by a client)."""
+    names = [f"{vid}.json", f"{vid}.fvr"] + [p.name for p in folder.glob(f"{vid}.fvr{QUARANTINE}*")]
+    for name in names:
         try:
             (folder / name).unlink()
         except FileNotFoundError:

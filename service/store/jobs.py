@@ -22,6 +22,12 @@ from ..memory import Need
 from .records import Record
 
 
+class Cancelled(BaseException):
+    """Raised in a preparation's progress callback once its volume was deleted or the store
+    closed: prepare stops between its stages (a BaseException, so that no handler of the
+    preparation's own errors takes it for a failure; the record stays as it is on disk)."""
+
+
 def _smoothed(t0: float, estimate: float, done: float) -> float:
     """Prepare's own fraction ``done``, moved on by the time since ``t0`` against the expected
     ``estimate`` (so that a long stage does not look stuck), below 0.95 until it reports more."""

@@ -94,6 +94,16 @@ def geometry(shape, spacing) -> dict:
     return {"extent": extent, "diagonal": diagonal, "pixel_size": pixel, "default_size": [int(size[0]), int(size[1])]}
 
 
+def scrub(text: str, folder=None) -> str:
+    """``text`` without the server's paths: every path inside ``folder`` (the data directory)
+    becomes its last component, ``folder`` itself "the data directory"."""
+    if folder is None:
+        return text
+    root = str(folder).rstrip("/")
+    text = re.sub(re.escape(root) + r"/(?:[^\s'\"/]+/)*([^\s'\"/]+)", r"\1", text)
+    return text.replace(root, "the data directory")
+
+
 def _finite(obj):
     """``obj`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
     if isinstance(obj, float):

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import json
 import logging
+import struct
 
 import fvr_numba as fvr
 
 from .files import SET_ASIDE, TMP_RE, set_aside
 from .records import ID_RE, Record
-from .spectra import check_identity
+from .spectra import Condemned, check_identity, classify
 
 log = logging.getLogger("fvr.service")
 
@@ -42,20 +43,18 @@ def set_parts(rec: Record, shaded: bool) -> None:
         rec.shading_error, rec.shading_progress = None, 1.0
 
 
-def check_spectrum_file(store, rec: Record, verify: bool) -> tuple[str | None, bool]:
-    """(None, has the gradient) when ``<id>.fvr`` is a complete spectrum of ``rec``, else
-    (the problem, False)."""
+def check_spectrum_file(store, rec: Record, verify: bool) -> tuple[Exception | None, bool]:
+    """(None, has the gradient) when ``<id>.fvr`` is a complete spectrum of ``rec``, else (the
+    problem, False): :class:`~.spectra.Condemned` (missing, or its content is wrong) or
+    :class:`~.exceptions.Unavailable` (a resource fault: nothing is known of the file)."""
     path = store.spectra.path(rec.id)
     if not path.exists():
-        return "the spectrum file is missing", False
+        return Condemned("the spectrum file is missing", missing=True), False
     try:
         spec = fvr.Spectrum.load(path, mmap=True, verify=verify)
-    except (fvr.SpectrumFileError, OSError, ValueError, KeyError, TypeError) as exc:
-        return str(exc), False
-    try:
         check_identity(spec, rec)
-    except fvr.SpectrumFileError as exc:
-        return str(exc), False
+    except (OSError, MemoryError, ValueError, KeyError, TypeError, struct.error) as exc:
+        return classify(exc, rec.id), False
     return None, spec.shading
 
 
@@ -86,22 +85,27 @@ def _clean(store, report: dict) -> set[str]:
 
 
 def _reconcile(store, rec: Record, report: dict) -> None:
-    """Bring a loaded record in line with its spectrum file."""
+    """Bring a loaded record in line with its spectrum file (a file whose content is wrong is
+    quarantined, never deleted; one that cannot be opened for want of a resource is left alone)."""
     if rec.status not in ("ready", "failed"):
         # interrupted: ready after all if its spectrum file was completed and verifies
         problem, shaded = check_spectrum_file(store, rec, verify=True)
         if problem is None:
-            rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
             rec.nbytes = rec.nbytes or _spectrum_nbytes(store, rec.id)
             set_parts(rec, shaded)
+            rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
             store.persist(rec)
             report["recovered"] += 1
         else:
-            store.mark_failed(rec, INTERRUPTED)
+            condemned = isinstance(problem, Condemned) and not problem.missing
+            store.mark_failed(rec, INTERRUPTED, quarantine=condemned)
     elif rec.status == "ready":
         problem, shaded = check_spectrum_file(store, rec, verify=False)
-        if problem is not None:
-            store.mark_failed(rec, f"the stored spectrum is unreadable ({problem}); upload the volume again")
+        if isinstance(problem, Condemned):
+            msg = f"the stored spectrum is unreadable ({problem.reason}); upload the volume again"
+            store.mark_failed(rec, msg, quarantine=not problem.missing)
+        elif problem is not None:  # a resource fault: left as it is, mapped (and checked) on first view
+            log.warning("could not check the spectrum of %s at start: %s", rec.id, problem)
         elif rec.parts != {"plain": True, "shading": shaded} or (
             rec.shading and not shaded and rec.shading_error is None
         ):

@@ -9,6 +9,7 @@ when they come back.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import struct
@@ -20,14 +21,66 @@ from pathlib import Path
 import fvr_numba as fvr
 from fvr_numba.spectrum import MAGIC, fsync_dir
 
+from .exceptions import Unavailable
+from .mapping import detach
 from .records import Record
 
 
-class LRU:
-    """A byte-bounded, thread-safe LRU dict."""
+class Condemned(Exception):
+    """A spectrum file that is not (or no longer) a good spectrum of its volume: missing, or
+    failing a check of its content (structure, size, checksum, identity).  ``reason`` is a
+    sentence without a path; ``missing`` says there is no file to set aside."""
 
-    def __init__(self, max_bytes: int):
+    def __init__(self, reason: str, missing: bool = False):
+        super().__init__(reason)
+        self.reason, self.missing = reason, missing
+
+
+def _chain(exc: BaseException):
+    """``exc`` and the exceptions it was raised from or while handling."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        yield exc
+        exc = exc.__cause__ or exc.__context__
+
+
+def _reason(exc: BaseException) -> str:
+    """A spectrum error's text without the file's name (``<id>.fvr: ...``) or a path."""
+    text = str(exc)
+    head, sep, tail = text.partition(".fvr: ")
+    return tail if sep and len(head) <= 64 and "/" not in head else text
+
+
+def classify(exc: BaseException, vid: str) -> Exception:
+    """What an error opening ``vid``'s spectrum means: :class:`Unavailable` for a resource of the
+    server (any OSError but a missing file -- EMFILE, ENFILE, ENOMEM, EAGAIN, EIO ... -- and
+    MemoryError: nothing is known to be wrong with the file), else :class:`Condemned` (missing,
+    or its content is wrong).  Spectrum errors raised while handling an OSError (a header that
+    could not be read) are the OSError's."""
+    for e in _chain(exc):
+        if isinstance(e, FileNotFoundError):
+            return Condemned("the spectrum file is missing", missing=True)
+        if isinstance(e, (OSError, MemoryError)):
+            if isinstance(e, MemoryError):
+                what = "out of memory"
+            else:
+                what = e.strerror or (os.strerror(e.errno) if e.errno else type(e).__name__)
+                what += f", {errno.errorcode[e.errno]}" if e.errno in errno.errorcode else ""
+            return Unavailable(
+                f"volume {vid} cannot be opened right now ({what}): the server is short of a resource and "
+                "nothing is known to be wrong with the volume; try again in a few seconds"
+            )
+    return Condemned(_reason(exc))
+
+
+class LRU:
+    """A thread-safe LRU dict bounded by bytes and, optionally, by count (the most recent entry
+    always stays, whatever its size)."""
+
+    def __init__(self, max_bytes: int, max_items: int | None = None):
         self.max_bytes = int(max_bytes)
+        self.max_items = None if max_items is None else max(1, int(max_items))
         self._d: OrderedDict = OrderedDict()
         self._sizes: dict = {}
         self.bytes = 0
@@ -48,7 +101,9 @@ class LRU:
             self._d[key] = value
             self._sizes[key] = int(nbytes)
             self.bytes += int(nbytes)
-            while self.bytes > self.max_bytes and len(self._d) > 1:
+            while len(self._d) > 1 and (
+                self.bytes > self.max_bytes or (self.max_items is not None and len(self._d) > self.max_items)
+            ):
                 old, _ = self._d.popitem(last=False)
                 self.bytes -= self._sizes.pop(old)
 
@@ -125,9 +180,9 @@ class SpectrumCache:
     """The LRU of mapped spectra of one data directory, and the per-volume load locks: a volume's
     file is mapped (and verified) by one thread at a time, and not while it is being replaced."""
 
-    def __init__(self, folder: Path, max_bytes: int):
+    def __init__(self, folder: Path, max_bytes: int, max_count: int | None = None):
         self.dir = Path(folder)
-        self.lru = LRU(max_bytes)
+        self.lru = LRU(max_bytes, max_count)
         self._locks: dict[str, threading.Lock] = {}
         self._lock = threading.Lock()
 
@@ -156,17 +211,37 @@ class SpectrumCache:
         return self.dir / f"{vid}.fvr"
 
     def open(self, rec: Record):
-        """``rec``'s spectrum file, mapped with every checksum verified and checked to be its own."""
-        spec = fvr.Spectrum.load(self.path(rec.id), mmap=True, verify=True)
-        check_identity(spec, rec)
+        """``rec``'s spectrum file, mapped with every checksum verified and checked to be its own,
+        holding no file descriptor (:func:`~.mapping.detach`).
+
+        Raises
+        ------
+        Unavailable
+            A resource fault (descriptors, memory, I/O): the file is left as it is.
+        Condemned
+            The file is missing, or its content is not a good spectrum of ``rec``.
+        """
+        try:
+            spec = fvr.Spectrum.load(self.path(rec.id), mmap=True, verify=True)
+            check_identity(spec, rec)
+            spec.data = detach(spec.data)
+            if spec.grad is not None:
+                spec.grad = detach(spec.grad)
+        except (OSError, MemoryError, ValueError, KeyError, TypeError, struct.error) as exc:
+            raise classify(exc, rec.id) from None
         return spec
 
-    def install(self, store, rec: Record, live, stage: Path, update) -> bool:
+    def install(self, store, rec: Record, live, stage: Path, changes: dict) -> bool:
         """Name the staged spectrum file for ``rec``, rename it to ``<id>.fvr`` (atomically
-        replacing a plain part), read it back verified, then ``update(spec)`` the record, persist
-        it and serve the new spectrum (the volume's cached frames are dropped).  False when the
+        replacing a plain part), read it back verified, serve it (the volume's cached frames are
+        dropped) and commit ``changes`` to the record (written, then applied).  False when the
         volume was deleted meanwhile.  Loads of the spectrum wait for this (the volume's load
-        lock), so none can put the replaced file back into the LRU."""
+        lock), so none can put the replaced file back into the LRU.
+
+        A resource fault reading it back (:class:`Unavailable`) leaves it to be mapped (and
+        verified) by the first view; a file that does not read back intact raises
+        :class:`Condemned`; a record that cannot be written raises OSError (the record keeps
+        its old state, the file stays)."""
         name_spectrum_file(stage, rec.id)
         final = self.path(rec.id)
         with self.lock(rec.id):
@@ -177,15 +252,19 @@ class SpectrumCache:
                 fsync_dir(self.dir)
             # serve what is on disk, checked: the same bytes before and after a restart, and
             # page cache rather than anonymous memory
-            spec = self.open(rec)
+            try:
+                spec = self.open(rec)
+            except Unavailable:
+                spec = None  # the first view maps and verifies it
             with store.files_lock:
                 if live.deleted:
                     store.remove_files(rec.id)
                     return False
                 # served before the record says so: a view that sees the new parts finds the
                 # new spectrum (views of the LRU's spectrum take no lock)
-                self.put(rec.id, spec)
+                self.pop(rec.id)
+                if spec is not None:
+                    self.put(rec.id, spec)
                 store.drop_frames(rec.id)
-                update(spec)
-                store.persist(rec)
+                store.commit(rec, **changes)
         return True

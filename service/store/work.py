@@ -13,6 +13,7 @@ preparation, and what a failure leaves in the record.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 
@@ -21,9 +22,9 @@ import numpy as np
 import fvr_numba as fvr
 
 from .files import release_memory
-from .jobs import Job
-from .records import Record
-from .spectra import prepared_choices
+from .jobs import Cancelled, Job
+from .records import Record, scrub
+from .spectra import Condemned, prepared_choices
 
 log = logging.getLogger("fvr.service")
 
@@ -43,6 +44,11 @@ def prepare_record(rec: Record, volume, *, shading: bool, out, progress):
     )
 
 
+def _choices(spec) -> dict:
+    """:func:`prepared_choices` as the record will read them back (through JSON)."""
+    return json.loads(json.dumps(prepared_choices(spec)))
+
+
 def _fraction(args) -> float:
     """prepare's progress as a fraction: ``(fraction, stage)`` or ``(done, total, stage)``."""
     if len(args) >= 3:
@@ -51,20 +57,23 @@ def _fraction(args) -> float:
     return float(args[0])
 
 
-def failure_message(rec: Record, exc: BaseException) -> str | None:
-    """The message a failed preparation leaves in its record (None: not ours to catch)."""
+def failure_message(rec: Record, exc: BaseException, folder=None) -> str | None:
+    """The message a failed preparation leaves in its record (None: not ours to catch); it never
+    names a path of the server (``folder``, the data directory, is cut out of what is shown)."""
     if isinstance(exc, MemoryError):
         return (
             f"out of memory while preparing the spectrum ({exc})"
             if str(exc)
             else "out of memory while preparing the spectrum"
         )
+    if isinstance(exc, Condemned):
+        return f"the spectrum did not read back intact ({exc.reason}); upload the volume again"
     if isinstance(exc, fvr.SpectrumFileError):
-        return f"the spectrum did not read back intact ({exc})"
+        return scrub(f"the spectrum did not read back intact ({exc})", folder)
     if isinstance(exc, OSError):
-        return f"cannot write the spectrum to the data directory ({exc.strerror or exc})"
+        return f"cannot write the spectrum to the data directory ({exc.strerror or type(exc).__name__})"
     if isinstance(exc, (ValueError, TypeError)):
-        return str(exc)
+        return scrub(str(exc), folder)
     if isinstance(exc, Exception):  # never let a worker die silently
         log.error("preparation of %s failed", rec.id, exc_info=exc)
         return f"internal error while preparing ({type(exc).__name__})"
@@ -122,26 +131,31 @@ class Worker:
             rec.progress = 0.1
 
             def progress(*args):
+                if live.deleted or store.closed:
+                    raise Cancelled()
                 live.done, rec.stage = _fraction(args), args[-1]
 
             spec = prepare_record(rec, volume, shading=shading, out=stage, progress=progress)
             dt = time.monotonic() - live.t0
             store.rate.learn(dt, volume.size, passes)
+            ready = dict(
+                nbytes=int(spec.nbytes),
+                prepared=_choices(spec),
+                prepare_seconds=round(dt, 3),
+                parts={"plain": True, "shading": shading},
+                status="ready",
+                stage="ready",
+                progress=1.0,
+                error=None,
+            )
+            if rec.shading:
+                ready.update(
+                    shading_progress=1.0 if shading else 0.0, shading_seconds=round(dt, 3) if shading else None
+                )
             del spec, volume
             if live.deleted:
                 return False
             rec.stage, rec.progress = "saving", 0.9
-
-            def ready(spec):
-                rec.nbytes = int(spec.nbytes)
-                rec.prepared = prepared_choices(spec)
-                rec.prepare_seconds = round(dt, 3)
-                rec.parts = {"plain": True, "shading": shading}
-                if rec.shading:
-                    rec.shading_progress = 1.0 if shading else 0.0
-                    rec.shading_seconds = round(dt, 3) if shading else None
-                rec.status, rec.stage, rec.progress, rec.error = "ready", "ready", 1.0, None
-
             follows = rec.shading and not shading
             if follows:  # queued before the record says ready, so that it shows its place at once
                 store.queue.enqueue(Job(rec, "shading", job.source, job.need, job.parked, live))
@@ -155,10 +169,10 @@ class Worker:
                 )
             return follows  # the next part owns the parked volume (and skips a volume gone)
         except BaseException as exc:
-            msg = failure_message(rec, exc)
+            msg = failure_message(rec, exc, store.dir)
             if msg is None:
                 raise
-            store.mark_failed(rec, msg)
+            store.mark_failed(rec, msg, quarantine=isinstance(exc, Condemned))
             return follows
         finally:
             stage.unlink(missing_ok=True)
@@ -172,34 +186,39 @@ class Worker:
             live.start_shading(store.rate.expect(volume.size, 2))
 
             def progress(*args):
+                if live.deleted or store.closed:
+                    raise Cancelled()
                 live.sdone = _fraction(args)
 
             spec = prepare_record(rec, volume, shading=True, out=stage, progress=progress)
             dt = time.monotonic() - live.st0
             store.rate.learn(dt, volume.size, 2)
+            swapped = dict(
+                nbytes=int(spec.nbytes),
+                prepared=_choices(spec),
+                parts={"plain": True, "shading": True},
+                shading_progress=1.0,
+                shading_seconds=round(dt, 3),
+                shading_error=None,
+            )
             del spec, volume
             if live.deleted or rec.status != "ready":
                 return
-
-            def swapped(spec):
-                rec.nbytes = int(spec.nbytes)
-                rec.prepared = prepared_choices(spec)
-                rec.parts = {"plain": True, "shading": True}
-                rec.shading_progress, rec.shading_seconds, rec.shading_error = 1.0, round(dt, 3), None
-
             if store.spectra.install(store, rec, live, stage, swapped):
                 log.info("prepared the gradient part of %s in %.2f s", rec.id, dt)
         except BaseException as exc:
-            msg = failure_message(rec, exc)
+            msg = failure_message(rec, exc, store.dir)
             if msg is None:
                 raise
+            if isinstance(exc, Condemned):  # the file in place is the bad one: a failure of the volume
+                store.mark_failed(rec, msg, quarantine=True)
+                return
             log.warning("the gradient part of %s failed: %s", rec.id, msg)
             with store.files_lock:
                 if not live.deleted and rec.status == "ready":
-                    rec.shading_error, rec.shading_progress = msg, None
                     try:
-                        store.persist(rec)
-                    except OSError:
-                        pass
+                        store.commit(rec, shading_error=msg, shading_progress=None)
+                    except OSError:  # not recorded: at a restart the plain part is found as it is
+                        rec.shading_error, rec.shading_progress = msg, None
         finally:
             stage.unlink(missing_ok=True)

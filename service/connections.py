@@ -1,0 +1,220 @@
+"""Bounds on connections, so that idle or slow clients cannot hold the server's descriptors.
+
+uvicorn times out a keep-alive connection only between requests, and never one that has not
+sent a request yet: ~20,000 idle connections ran the process out of file descriptors (and each
+refused ``accept`` logged a traceback).  :func:`bounded_protocol` makes uvicorn's h11 protocol
+with
+
+* a **head deadline**: a request's line and headers must arrive within ``header_seconds`` of
+  the connection (or of the first byte of a request after the previous one), or the
+  connection is closed (a slowloris sending a byte at a time is bounded too);
+* a **body idle bound**: a request body that sends nothing for ``read_seconds`` is dropped
+  (not counted while the application itself does not read);
+* a **connection limit**: beyond ``limit`` open connections a new one is answered 503 with
+  ``Retry-After`` and closed at once (uvicorn's own ``limit_concurrency`` stays as a backstop).
+
+:class:`RateLimited` is the logging filter that keeps repeated faults (refused accepts,
+refused connections) to one line per interval with a count.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import h11
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+#: What a connection over the limit is told before it is closed.
+REFUSED = (
+    b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nretry-after: 2\r\n"
+    b"connection: close\r\ncontent-length: 68\r\n\r\n"
+    b'{"detail": "the server has too many connections; try again shortly"}'
+)
+
+log = logging.getLogger("fvr.service")
+
+
+def derived_limit_concurrency(descriptors: int) -> int:
+    """Connections at once by default: half of the descriptors left after 64 for files and
+    threads, between 32 and 4096.
+
+    Parameters
+    ----------
+    descriptors : int
+        The process's descriptor limit (``RLIMIT_NOFILE``'s soft limit).
+
+    Returns
+    -------
+    int
+    """
+    return int(max(32, min(4096, (descriptors - 64) // 2)))
+
+
+class _BoundedH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with the head deadline, the body idle bound and the connection
+    limit (class attributes, set by :func:`bounded_protocol`)."""
+
+    header_seconds: float = 10.0
+    read_seconds: float = 30.0
+    limit: int | None = None
+
+    def connection_made(self, transport) -> None:
+        self._bound = None  # (kind, TimerHandle) of the running bound
+        super().connection_made(transport)
+        if self.limit is not None and len(self.connections) > self.limit:
+            log.warning(
+                "refused a connection: %d open, the limit is %d (FVR_LIMIT_CONCURRENCY)",
+                len(self.connections) - 1,
+                self.limit,
+            )
+            transport.write(REFUSED)
+            transport.close()
+            return
+        self._arm("head", self.header_seconds)
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        if self.transport.is_closing():
+            self._cancel()
+        elif self.conn.their_state is h11.IDLE:  # a head is on its way: its deadline runs from its first byte
+            if self._bound is None or self._bound[0] != "head":
+                self._arm("head", self.header_seconds)
+        elif self.conn.their_state is h11.SEND_BODY:  # every chunk of a body restarts its idle bound
+            self._arm("body", self.read_seconds)
+        else:  # the request is whole: the application has it
+            self._cancel()
+
+    def on_response_complete(self) -> None:
+        self._cancel()  # between requests uvicorn's keep-alive timeout bounds the idle time
+        super().on_response_complete()
+
+    def connection_lost(self, exc) -> None:
+        self._cancel()
+        super().connection_lost(exc)
+
+    def _arm(self, kind: str, seconds: float) -> None:
+        self._cancel()
+        self._bound = (kind, self.loop.call_later(seconds, self._expired, kind))
+
+    def _cancel(self) -> None:
+        if getattr(self, "_bound", None) is not None:
+            self._bound[1].cancel()
+            self._bound = None
+
+    def _expired(self, kind: str) -> None:
+        self._bound = None
+        if self.transport.is_closing():
+            return
+        if kind == "body" and self.flow is not None and self.flow.read_paused:
+            self._arm("body", self.read_seconds)  # the application is not reading: not the client's wait
+            return
+        log.info("closing a connection whose request %s did not arrive in time", "head" if kind == "head" else "body")
+        self.transport.close()
+
+
+def bounded_protocol(*, header_seconds: float, read_seconds: float, limit: int | None) -> type:
+    """uvicorn's h11 protocol class with these bounds (pass it as ``uvicorn.Config(http=...)``).
+
+    Parameters
+    ----------
+    header_seconds : float
+        A request's line and headers must arrive within this.
+    read_seconds : float
+        A request body that sends nothing for this long is dropped.
+    limit : int or None
+        Most connections open at once (None: no limit of its own).
+
+    Returns
+    -------
+    type
+        A subclass of ``uvicorn.protocols.http.h11_impl.H11Protocol``.
+    """
+    attrs = {"header_seconds": float(header_seconds), "read_seconds": float(read_seconds), "limit": limit}
+    return type("BoundedH11Protocol", (_BoundedH11Protocol,), attrs)
+
+
+class RateLimited(logging.Filter):
+    """At most one record per ``interval`` seconds for each message prefix in ``prefixes``; the
+    next one let through says how many were held back, and none carries a traceback (the
+    exception's text is kept on its line).  Other records pass untouched.
+
+    Parameters
+    ----------
+    prefixes : sequence of str
+        Messages starting with one of these are limited (each prefix on its own).
+    interval : float
+        Seconds between two records of one prefix.
+    clock : callable, optional
+        The time source (``time.monotonic``).
+    """
+
+    def __init__(self, prefixes, interval: float = 10.0, clock=time.monotonic):
+        super().__init__()
+        self.prefixes = tuple(prefixes)
+        self.interval = float(interval)
+        self.clock = clock
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        prefix = next((p for p in self.prefixes if msg.startswith(p)), None)
+        if prefix is None:
+            return True
+        now = self.clock()
+        with self._lock:
+            last = self._last.get(prefix)
+            if last is not None and now - last < self.interval:
+                self._held[prefix] = self._held.get(prefix, 0) + 1
+                return False
+            held, self._held[prefix] = self._held.get(prefix, 0), 0
+            self._last[prefix] = now
+        line = msg.splitlines()[0]
+        if record.exc_info and record.exc_info[1] is not None:
+            line += f" ({record.exc_info[1]})"
+        if held:
+            line += f" [{held} more like it in the last {now - last:.0f} s]"
+        record.msg, record.args, record.exc_info, record.exc_text = line, (), None, None
+        return True
+
+
+#: The messages limited by :func:`install_log_limits`: asyncio's refused accept (EMFILE ...),
+#: uvicorn's refused requests and bad requests, and this module's refused connections.
+LIMITED = (
+    "socket.accept() out of system resource",
+    "Exceeded concurrency limit.",
+    "Invalid HTTP request received.",
+    "refused a connection",
+    "closing a connection whose request",
+)
+_FILTER = RateLimited(LIMITED)
+_LOGGERS = ("asyncio", "uvicorn.error", "fvr.service")
+
+
+def install_log_limits(interval: float | None = None) -> RateLimited:
+    """Put the one :class:`RateLimited` filter of :data:`LIMITED` on the asyncio, uvicorn and
+    service loggers (again is a no-op); returns it.
+
+    Parameters
+    ----------
+    interval : float, optional
+        Change its interval (seconds).
+
+    Returns
+    -------
+    RateLimited
+    """
+    if interval is not None:
+        _FILTER.interval = float(interval)
+    for name in _LOGGERS:
+        logging.getLogger(name).addFilter(_FILTER)
+    return _FILTER
+
+
+def remove_log_limits() -> None:
+    """Take the filter of :func:`install_log_limits` off again."""
+    for name in _LOGGERS:
+        logging.getLogger(name).removeFilter(_FILTER)
