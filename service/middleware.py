@@ -1,6 +1,6 @@
 """Security headers on every answer: ``X-Content-Type-Options``, a Content-Security-Policy (the
 page's, or a looser one for the Swagger UI at ``/docs``), ``Referrer-Policy`` and
-``X-Frame-Options``."""
+``X-Frame-Options``; and HEAD answered wherever GET is (:class:`HeadAsGet`)."""
 
 from __future__ import annotations
 
@@ -39,3 +39,25 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, send_wrapper)
+
+
+class HeadAsGet:
+    """Pure ASGI middleware: a HEAD request is handled as the GET of the same URL and answered
+    with its status and headers (``Content-Length`` included) and no body, on every route (FastAPI
+    routes declare GET only, which made HEAD a 405)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope.get("method") != "HEAD":
+            return await self.app(scope, receive, send)
+
+        async def send_head(message):
+            if message["type"] == "http.response.body":
+                if message.get("more_body", False):
+                    return  # the body's chunks are not sent
+                message = {"type": "http.response.body", "body": b"", "more_body": False}
+            await send(message)
+
+        await self.app(dict(scope, method="GET"), receive, send_head)

@@ -1,6 +1,7 @@
 """Uploads streamed to disk: a multipart field ``file`` (or a raw body) goes to a temporary file
 in the data directory, hashed and counted as it arrives, and is refused (413) the moment it
-passes the size limit, so a large upload never sits in memory."""
+passes the size limit, so a large upload never sits in memory.  A multipart body must end with
+its closing boundary: one cut short is a 400, never taken for the whole file."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import tempfile
 from pathlib import Path
 
 from fastapi import HTTPException, Request
-from python_multipart.multipart import MultipartParser, parse_options_header
+from python_multipart.multipart import MultipartParser, MultipartState, parse_options_header
 
 from .settings import Settings
 
@@ -57,6 +58,112 @@ class UploadSink:
             pass
 
 
+class _Form:
+    """The multipart parser's callbacks: the field ``file`` streamed into ``sink``, its headers
+    and file name kept, other fields counted (64 KiB together at most)."""
+
+    def __init__(self, sink: UploadSink):
+        self.sink = sink
+        self.headers: dict = {}
+        self.field = b""
+        self.value = b""
+        self.in_file = False
+        self.found = False
+        self.filename: str | None = None
+        self.other = 0
+
+    def callbacks(self) -> dict:
+        return {
+            "on_part_begin": self.on_part_begin,
+            "on_header_field": self.on_header_field,
+            "on_header_value": self.on_header_value,
+            "on_header_end": self.on_header_end,
+            "on_headers_finished": self.on_headers_finished,
+            "on_part_data": self.on_part_data,
+        }
+
+    def on_part_begin(self):
+        self.headers = {}
+        self.in_file = False
+
+    def on_header_field(self, data, start, end):
+        self.field += data[start:end]
+
+    def on_header_value(self, data, start, end):
+        self.value += data[start:end]
+
+    def on_header_end(self):
+        if len(self.headers) < 16:
+            self.headers[self.field.lower()[:64]] = self.value[:4096]
+        self.field = b""
+        self.value = b""
+
+    def on_headers_finished(self):
+        _disp, opts = parse_options_header(self.headers.get(b"content-disposition", b""))
+        name = opts.get(b"name", b"").decode("latin-1")
+        if name == "file" and not self.found:
+            self.in_file = True
+            self.found = True
+            fn = opts.get(b"filename")
+            self.filename = fn.decode("utf-8", "replace") if fn is not None else None
+
+    def on_part_data(self, data, start, end):
+        if self.in_file:
+            self.sink.write(data[start:end])
+        else:
+            self.other += end - start
+            if self.other > 1 << 16:
+                raise HTTPException(413, "form fields other than 'file' are limited to 64 KiB")
+
+
+async def _receive_multipart(request: Request, sink: UploadSink, params: dict) -> str | None:
+    """Stream a ``multipart/form-data`` body's field ``file`` into ``sink``; its file name.  A
+    body that ends before its closing boundary (cut short) is a 400, not a complete upload."""
+    boundary = params.get(b"boundary")
+    if not boundary or len(boundary) > 200:
+        raise HTTPException(400, "multipart upload without a valid boundary")
+    form = _Form(sink)
+    parser = MultipartParser(boundary, form.callbacks())
+    async for chunk in request.stream():
+        try:
+            parser.write(chunk)
+        except (UploadTooLarge, UploadDiskFull, HTTPException):
+            raise
+        except Exception as exc:
+            raise HTTPException(400, f"malformed multipart body ({exc})") from None
+    if parser.state != MultipartState.END:
+        raise HTTPException(
+            400,
+            "malformed multipart body: it ends before its closing boundary (the upload was cut short); send it again",
+        )
+    try:
+        parser.finalize()
+    except Exception as exc:
+        raise HTTPException(400, f"malformed multipart body ({exc})") from None
+    if not form.found:
+        raise HTTPException(422, "the multipart form needs a field named 'file' holding the volume")
+    return form.filename
+
+
+def _check_declared_length(request: Request, limit: int, tmp_dir: Path, too_large: HTTPException) -> None:
+    """413 / 507 from the Content-Length before a byte is read (400 for one that is not a number)."""
+    clen = request.headers.get("content-length")
+    if clen is None:
+        return
+    try:
+        n = int(clen)
+    except ValueError:
+        raise HTTPException(400, "invalid Content-Length") from None
+    if n > limit + (1 << 16):  # allow for the multipart framing
+        raise too_large
+    try:
+        free = shutil.disk_usage(tmp_dir).free
+    except OSError:
+        free = None
+    if free is not None and n > free:
+        raise HTTPException(507, f"the upload of {n:,} bytes does not fit the data directory's {free:,} free bytes")
+
+
 async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) -> tuple[UploadSink, str | None]:
     """The uploaded file, streamed to disk with the size limit enforced as bytes arrive.
 
@@ -75,114 +182,33 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
     -------
     (UploadSink, str | None)
         The closed sink (its ``path``, ``size`` and ``sha``; the caller discards it) and the
-        client's file name.  HTTPException 400 / 413 / 415 / 422 for a malformed, too large,
+        client's file name.
+
+    Raises
+    ------
+    HTTPException
+        400 / 413 / 415 / 422 for a malformed (a multipart body cut short included), too large,
         wrongly typed or empty upload, 507 for one the data directory cannot take (nothing is
         left on disk then).
     """
     limit = settings.max_upload_bytes
     too_large = HTTPException(413, f"upload exceeds the limit of {settings.max_upload_mb:g} MB (FVR_MAX_UPLOAD_MB)")
-    clen = request.headers.get("content-length")
-    if clen is not None:
-        try:
-            if int(clen) > limit + (1 << 16):  # allow for the multipart framing
-                raise too_large
-        except ValueError:
-            raise HTTPException(400, "invalid Content-Length") from None
-        try:
-            free = shutil.disk_usage(tmp_dir).free
-        except OSError:
-            free = None
-        if free is not None and int(clen) > free:
-            raise HTTPException(
-                507, f"the upload of {int(clen):,} bytes does not fit the data directory's {free:,} free bytes"
-            )
-    ctype = request.headers.get("content-type", "")
-    mime, params = parse_options_header(ctype)
+    _check_declared_length(request, limit, tmp_dir, too_large)
+    mime, params = parse_options_header(request.headers.get("content-type", ""))
+    if mime not in (b"multipart/form-data", b"application/octet-stream", b""):
+        raise HTTPException(
+            415,
+            "send the volume as multipart/form-data (field 'file') or "
+            f"application/octet-stream, not {mime.decode('latin-1')[:60]!r}",
+        )
     sink = UploadSink(tmp_dir, limit)
     try:
         if mime == b"multipart/form-data":
-            boundary = params.get(b"boundary")
-            if not boundary or len(boundary) > 200:
-                raise HTTPException(400, "multipart upload without a valid boundary")
-            state = {
-                "headers": {},
-                "field": b"",
-                "value": b"",
-                "name": None,
-                "filename": None,
-                "in_file": False,
-                "found": False,
-                "other": 0,
-            }
-
-            def on_part_begin():
-                state["headers"] = {}
-                state["in_file"] = False
-
-            def on_header_field(data, start, end):
-                state["field"] += data[start:end]
-
-            def on_header_value(data, start, end):
-                state["value"] += data[start:end]
-
-            def on_header_end():
-                if len(state["headers"]) < 16:
-                    state["headers"][state["field"].lower()[:64]] = state["value"][:4096]
-                state["field"] = b""
-                state["value"] = b""
-
-            def on_headers_finished():
-                disp, opts = parse_options_header(state["headers"].get(b"content-disposition", b""))
-                name = opts.get(b"name", b"").decode("latin-1")
-                if name == "file" and not state["found"]:
-                    state["in_file"] = True
-                    state["found"] = True
-                    fn = opts.get(b"filename")
-                    state["filename"] = fn.decode("utf-8", "replace") if fn is not None else None
-
-            def on_part_data(data, start, end):
-                if state["in_file"]:
-                    sink.write(data[start:end])
-                else:
-                    state["other"] += end - start
-                    if state["other"] > 1 << 16:
-                        raise HTTPException(413, "form fields other than 'file' are limited to 64 KiB")
-
-            parser = MultipartParser(
-                boundary,
-                {
-                    "on_part_begin": on_part_begin,
-                    "on_header_field": on_header_field,
-                    "on_header_value": on_header_value,
-                    "on_header_end": on_header_end,
-                    "on_headers_finished": on_headers_finished,
-                    "on_part_data": on_part_data,
-                },
-            )
-            async for chunk in request.stream():
-                try:
-                    parser.write(chunk)
-                except (UploadTooLarge, UploadDiskFull, HTTPException):
-                    raise
-                except Exception as exc:
-                    raise HTTPException(400, f"malformed multipart body ({exc})") from None
-            try:
-                parser.finalize()
-            except Exception as exc:
-                raise HTTPException(400, f"malformed multipart body ({exc})") from None
-            if not state["found"]:
-                raise HTTPException(422, "the multipart form needs a field named 'file' holding the volume")
-            filename = state["filename"]
-        elif mime in (b"application/octet-stream", b""):
+            filename = await _receive_multipart(request, sink, params)
+        else:
             async for chunk in request.stream():
                 sink.write(chunk)
             filename = request.query_params.get("filename")
-        else:
-            raise HTTPException(
-                415,
-                "send the volume as multipart/form-data (field 'file') or "
-                f"application/octet-stream, not {mime.decode('latin-1')[:60]!r}",
-            )
         sink.close()
         if sink.size == 0:
             raise HTTPException(400, "the uploaded file is empty")

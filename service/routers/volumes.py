@@ -5,7 +5,10 @@ Upload and delete need the bearer token when ``FVR_TOKEN`` is set (:data:`fvr_nu
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
+from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
@@ -16,7 +19,7 @@ from fvr_numba import io as fio
 
 from ..deps import MUTATING, get_store
 from ..params import UNITS_DESCRIPTION, VolumeId, parse_bone, resolve_units
-from ..store import Record, Store, display_name, volume_id
+from ..store import Record, Store, Unavailable, display_name, volume_id
 from ..upload import receive_upload
 
 router = APIRouter(tags=["volumes"])
@@ -91,9 +94,11 @@ async def upload(
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     sink, fname = await receive_upload(request, store.settings, store.tmp_dir)
+    name = fname or filename
     reading = None
     try:
-        fmt = format or fio.sniff_format(sink.path, fname)
+        with upload_errors(sink.path, name):
+            fmt = format or fio.sniff_format(sink.path, fname)
         if fmt == "raw" and raw_shape is None:
             raise HTTPException(422, "a .raw upload needs the query shape=z,y,x (and dtype, byteorder)")
         settings_key = _upload_settings(
@@ -105,48 +110,16 @@ async def upload(
         existing = store.get(vid)
         if existing is not None and not existing.incomplete:
             return JSONResponse(store.public(existing), status_code=202)
-        # before reading: the header against the limits (413, 507), the read's memory reserved
-        reading = await run_in_threadpool(
-            functools.partial(
-                store.admit,
-                sink.path,
-                name=fname or filename,
-                fmt=fmt,
-                shape=raw_shape,
-                dtype=dtype,
-                byteorder=byteorder,
-                array=array,
-                quality=quality,
-                shading=bool(shading),
-                upload_bytes=sink.size,
-            )
+        layout = dict(fmt=fmt, shape=raw_shape, dtype=dtype, byteorder=byteorder, array=array)
+        reading, (vol, meta, sp0) = await _admit_and_read(
+            store, sink, name, layout, spacing=sp, physical=physical, quality=quality, shading=bool(shading)
         )
-        try:
-            vol, meta, sp0 = await run_in_threadpool(
-                _read,
-                sink.path,
-                fname,
-                fmt,
-                raw_shape,
-                dtype,
-                byteorder,
-                array,
-                sp,
-                physical,
-                store.settings.max_voxels,
-            )
-        except fio.VolumeTooLargeError as exc:  # name where the limit comes from
-            raise fio.VolumeTooLargeError(f"{exc} ({store.settings.source('max_voxels')})") from None
-    except BaseException:
-        if reading is not None:
-            reading.release()
-        raise
     finally:
         sink.discard()
     with reading:  # until the volume is parked for its preparation
         rec = Record(
             id=vid,
-            name=display_name(fname or filename),
+            name=display_name(name),
             shape=list(vol.shape),
             dtype=meta["dtype"],
             format=fmt,
@@ -190,7 +163,72 @@ def _upload_settings(fmt, quality, shading, physical, shape, dtype, byteorder, a
     return s
 
 
-def _read(path, filename, fmt, shape, dtype, byteorder, array, spacing, physical, max_voxels):
+@contextlib.contextmanager
+def upload_errors(path: Path, name: str | None):
+    """Errors while an upload is sniffed, admitted or read name the upload (``name``), never the
+    server's temporary file; a resource fault reading it (descriptors, memory, I/O) is a 503."""
+    try:
+        yield
+    except (ValueError, TypeError) as exc:  # the readers' VolumeErrors included
+        shown = display_name(name)
+        text = str(exc)
+        fixed = text.replace(str(path), shown).replace(path.name, shown)
+        if fixed != text:
+            exc.args = (fixed,)
+        raise
+    except OSError as exc:
+        if exc.errno not in RESOURCE_ERRNOS:
+            raise
+        raise Unavailable(
+            f"the upload {display_name(name)} cannot be read right now ({exc.strerror or exc.errno}); "
+            "try again in a few seconds"
+        ) from None
+
+
+#: OSErrors reading an upload that say the server is short of a resource, not that the file is bad.
+RESOURCE_ERRNOS = {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.EAGAIN, errno.EIO, errno.ENOSPC}
+
+
+async def _admit_and_read(store: Store, sink, name, layout: dict, *, spacing, physical, quality, shading):
+    """Before reading: the header against the limits (413, 507), the read's memory reserved; then
+    the volume read.  Returns the reservation (release it once the volume is submitted) and
+    ``(volume, meta, spacing)``."""
+    reading = None
+    try:
+        with upload_errors(sink.path, name):
+            reading = await run_in_threadpool(
+                functools.partial(
+                    store.admit,
+                    sink.path,
+                    name=name,
+                    quality=quality,
+                    shading=shading,
+                    upload_bytes=sink.size,
+                    **layout,
+                )
+            )
+            try:
+                read = await run_in_threadpool(
+                    functools.partial(
+                        _read,
+                        sink.path,
+                        name,
+                        spacing=spacing,
+                        physical=physical,
+                        max_voxels=store.settings.max_voxels,
+                        **layout,
+                    )
+                )
+            except fio.VolumeTooLargeError as exc:  # name where the limit comes from
+                raise fio.VolumeTooLargeError(f"{exc} ({store.settings.source('max_voxels')})") from None
+    except BaseException:
+        if reading is not None:
+            reading.release()
+        raise
+    return reading, read
+
+
+def _read(path, filename, *, fmt, shape, dtype, byteorder, array, spacing, physical, max_voxels):
     """The volume and the spacing to render with: the query's, else the file's (``physical``),
     else cubic voxels.  A given spacing also lets a file whose header spacing is invalid in."""
     override = spacing if spacing is not None else (None if physical else (1.0, 1.0, 1.0))
