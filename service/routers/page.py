@@ -23,7 +23,7 @@ from fvr_numba import parsing
 
 from ..deps import get_store
 from ..params import MAX_SIDE
-from ..store import Store
+from ..store import Store, mapping
 
 #: The package whose data is the page (the repository's static/ folder).
 PAGE_PACKAGE = "fvr_numba.service.static"
@@ -112,6 +112,7 @@ def health(request: Request, store: Annotated[Store, Depends(get_store)]):
             "max_upload_mb": s.max_upload_mb,
             "derived": list(s.derived),
             "cache_mb": s.cache_mb,
+            "cache_count": store.spectra.lru.max_items,
             "max_side": MAX_SIDE,
             "max_lights": parsing.MAX_LIGHTS,
         },
@@ -121,6 +122,8 @@ def health(request: Request, store: Annotated[Store, Depends(get_store)]):
             "spectra_mb": round(store.spectra.bytes / 2**20, 2),
             "frames": len(store.frames),
         },
+        # file descriptors in use and the process's limit (mapped spectra hold none)
+        "descriptors": {"open": mapping.open_descriptors(), "limit": mapping.descriptor_limit()},
         "preparation": store.status(),
         # what the start-up found: counts, and the records set aside with their errors
         "startup": store.startup_report,

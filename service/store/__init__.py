@@ -8,10 +8,15 @@ One module per job:
 * :mod:`.jobs` -- the preparation queue, each volume's runtime :class:`~.jobs.Progress` and the
   progress rate (per store);
 * :mod:`.work` -- the worker: a job's memory, each part of a preparation, failures;
-* :mod:`.spectra` -- the LRU of mapped spectra, their loading and the swap of a new file;
-* :mod:`.recovery` -- what the start-up makes of the data directory after a crash;
+* :mod:`.spectra` -- the LRU of mapped spectra (bounded by bytes and count), their loading
+  (a resource fault is a 503, only a content failure condemns a file, which is quarantined)
+  and the swap of a new file;
+* :mod:`.mapping` -- spectra mapped without holding a file descriptor;
+* :mod:`.recovery` -- what the start-up makes of the data directory after a crash (a record
+  that cannot be loaded is set aside with its error, and the server starts);
 * :mod:`.admission` -- the limits checked before an upload is read, and its read reserved;
-* :mod:`.files` -- the data directory's lock, atomic writes, temporary names;
+* :mod:`.files` -- the data directory's lock, atomic writes, temporary, quarantined and
+  set-aside names;
 * :mod:`.facade` -- :class:`Store`, the one object the routers call
   (``spectrum(vid, lit=)``, ``frames``, ``memory``, ``settings``, ``require/get/list/delete/
   admit/submit``).

@@ -79,6 +79,11 @@ class Store:
             self.records[rec.id] = rec
             return self._live.setdefault(rec.id, Progress())
 
+    def _unregister(self, vid: str) -> None:
+        with self._lock:
+            self.records.pop(vid, None)
+            self._live.pop(vid, None)
+
     def live(self, rec: Record) -> Progress:
         """The runtime state of ``rec``; a record no longer registered (deleted, or replaced by
         a new upload of its volume) gets one that says ``deleted``."""
@@ -88,22 +93,65 @@ class Store:
         return Progress(deleted=True)
 
     def get(self, vid: str) -> Record | None:
+        """The record of ``vid``, or None.
+
+        Parameters
+        ----------
+        vid : str
+            A volume id.
+
+        Returns
+        -------
+        Record | None
+        """
         with self._lock:
             return self.records.get(vid)
 
     def require(self, vid: str) -> Record:
+        """The record of ``vid``.
+
+        Parameters
+        ----------
+        vid : str
+            A volume id.
+
+        Returns
+        -------
+        Record
+
+        Raises
+        ------
+        NotFound
+            No volume has that id (404).
+        """
         rec = self.get(vid)
         if rec is None:
             raise NotFound(f"no volume with id {vid}")
         return rec
 
     def list(self) -> list[Record]:
+        """Every record, oldest first.
+
+        Returns
+        -------
+        list of Record
+        """
         with self._lock:
             return sorted(self.records.values(), key=lambda r: r.created)
 
     def public(self, rec: Record) -> dict:
-        """What a client is shown of ``rec`` (:meth:`Record.public` with the running server's
-        progress and queue position)."""
+        """What a client is shown of ``rec``.
+
+        Parameters
+        ----------
+        rec : Record
+            A registered record.
+
+        Returns
+        -------
+        dict
+            :meth:`Record.public` with the running server's progress and queue position.
+        """
         live = self.live(rec)
         return rec.public(
             progress=live.fraction() if live.t0 else None,
@@ -112,6 +160,18 @@ class Store:
         )
 
     def delete(self, vid: str) -> None:
+        """Forget ``vid`` and remove its files (its preparation stops at its next stage).
+
+        Parameters
+        ----------
+        vid : str
+            A volume id.
+
+        Raises
+        ------
+        NotFound
+            No volume has that id (404).
+        """
         with self._lock:
             rec = self.records.pop(vid, None)
             live = self._live.pop(vid, None)
@@ -131,9 +191,8 @@ class Store:
         atomic_write(self.dir / f"{rec.id}.json", json.dumps(rec.to_dict(), indent=1).encode(), durable=durable)
 
     def commit(self, rec: Record, **changes) -> None:
-        """Change ``rec``: the record with ``changes`` is written first, then they are applied, so
-        the file never says less than the server shows; when the write fails (OSError, raised)
-        ``rec`` keeps its old state."""
+        """Change ``rec``: written first (atomically), then applied; when the write fails
+        (OSError, raised) ``rec`` keeps its old state."""
         self.persist(dataclasses.replace(rec, **changes))
         for name, value in changes.items():
             setattr(rec, name, value)
@@ -146,17 +205,11 @@ class Store:
         self.frames.drop_where(lambda k: vid in k[:2])
 
     def mark_failed(self, rec: Record, msg: str, *, quarantine: bool = False) -> bool:
-        """``rec`` failed: the reason is written to its record (so that it is still reported after
-        a restart), then shown, and nothing of it is served; its spectrum file is never deleted,
-        but with ``quarantine`` (its content is wrong) renamed ``<id>.fvr.corrupt-<time>``.
-
-        Returns
-        -------
-        bool
-            Whether the failure was recorded.  When the record cannot be written the failure is
-            only shown (nothing of the volume is served) and the file is not quarantined: on disk
-            the record and its file stay as they were, and a restart checks them again.
-        """
+        """``rec`` failed: the reason is written to its record (still reported after a restart),
+        then shown, and nothing of it is served.  Its spectrum is never deleted; with
+        ``quarantine`` (its content is wrong) it is renamed ``<id>.fvr.corrupt-<time>``.  Returns
+        whether the failure was recorded: if the record cannot be written the failure is only
+        shown and nothing is renamed (on disk record and file stay as they were)."""
         changes = dict(status="failed", stage="failed", error=msg, parts={"plain": False, "shading": False})
         self.spectra.pop(rec.id)
         self.drop_frames(rec.id)
@@ -179,10 +232,6 @@ class Store:
         return True
 
     # ------------------------------------------------------------------ admission
-    def check_voxels(self, shape, voxels: int) -> None:
-        """VolumeTooLargeError (413) for a header declaring more voxels than the limit."""
-        admission.check_voxels(self.settings, shape, voxels)
-
     def check_need(self, need: Need) -> None:
         """InsufficientMemory / DiskFull (507) for a need that cannot fit (:func:`.admission.check_need`)."""
         admission.check_need(self, need)
@@ -202,7 +251,31 @@ class Store:
         with shading is prepared in two parts (plain first); with ``wait`` (the demo) it is
         prepared in one, and this returns when it is ready (or failed).  A record already
         ready (or preparing) is returned as it is, except one whose gradient part is missing:
-        that part is prepared again from ``volume``."""
+        that part is prepared again from ``volume``.
+
+        Parameters
+        ----------
+        rec : Record
+            The new record (``preparing``).
+        volume : ndarray
+            The volume, (z, y, x).
+        wait : bool
+            Prepare in one part and return when done.
+
+        Returns
+        -------
+        Record
+            The record that is prepared (``rec``, or the one already registered).
+
+        Raises
+        ------
+        ValueError
+            The geometry is absurd (names ``spacing``; 422).
+        InsufficientMemory, DiskFull
+            The preparation cannot fit (507).
+        Busy
+            Too many preparations pending (503).
+        """
         rec.geometry()  # ValueError (422) naming spacing before anything is stored
         need = volume_need(volume.shape, volume.dtype, quality=rec.quality, shading=rec.shading, split=not wait)
         with self._lock:
@@ -228,21 +301,17 @@ class Store:
                     if not live.deleted:
                         self.persist(rec, durable=False)
             except OSError as exc:
-                with self._lock:
-                    self.records.pop(rec.id, None)
-                    self._live.pop(rec.id, None)
+                self._unregister(rec.id)
                 raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
         parked = None
         if not wait:
             try:
-                parked = self._park(volume, target.id)
+                parked = park(volume, self.tmp_dir, target.id)
             except OSError as exc:
                 if kind == "shading":
                     target.shading_error = f"cannot park the volume in the data directory ({exc.strerror or exc})"
                 else:
-                    with self._lock:
-                        self.records.pop(rec.id, None)
-                        self._live.pop(rec.id, None)
+                    self._unregister(rec.id)
                     with self.files_lock:
                         self.remove_files(rec.id)
                 raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
@@ -255,48 +324,38 @@ class Store:
                 pass
         return target
 
-    def _park(self, volume, vid: str) -> Path:
-        """The volume as ``tmp/park-<id>-<random>.npy`` (removed when its last part is prepared,
-        or failed; the whole of ``tmp/`` is cleaned at start)."""
-        path = self.tmp_dir / f"park-{vid}-{uuid.uuid4().hex[:8]}.npy"
-        try:
-            np.save(path, np.ascontiguousarray(np.asarray(volume)))
-        except BaseException:
-            path.unlink(missing_ok=True)
-            raise
-        return path
-
     def wait_idle(self, timeout: float | None = None) -> None:
-        """Return once every preparation queued so far has run (for tests and scripts)."""
+        """Return once every preparation queued so far has run (tests, scripts)."""
         self.queue.wait_idle(timeout)
 
     # ------------------------------------------------------------------ spectra
     def spectrum(self, vid: str, *, lit: bool = False) -> tuple[Record, fvr.Spectrum]:
         """The record and the spectrum to render ``vid`` from.
 
-        ``lit``: the view needs the gradient (lights); a volume with shading whose gradient
-        part is still being prepared answers :class:`NotReady` (409) with its progress (or
-        :class:`Failed`, 409, when that part failed), while its plain views render."""
+        Parameters
+        ----------
+        vid : str
+            A volume id.
+        lit : bool
+            The view needs the gradient (lights); a volume with shading whose gradient part is
+            still being prepared answers :class:`NotReady` (409) with its progress (or
+            :class:`Failed`, 409, when that part failed), while its plain views render.
+
+        Returns
+        -------
+        (Record, Spectrum)
+            The spectrum mapped from the verified file (no file descriptor held).
+
+        Raises
+        ------
+        NotFound, NotReady, Failed
+            404; 409 while preparing; 409 when failed, or when its file fails its checks now
+            (the file is quarantined, the record says failed).
+        Unavailable
+            A resource fault opening the file (503, ``Retry-After``): nothing changes.
+        """
         rec = self.require(vid)
-        if rec.status == "preparing":
-            pos = self.queue.position(rec)
-            raise NotReady(
-                f"volume {vid} is still preparing (progress {self.public(rec)['progress']:.2f}"
-                + (f"; number {pos} in the queue" if pos else "")
-                + ")"
-            )
-        if rec.status == "failed":
-            raise Failed(f"volume {vid} failed to prepare: {rec.error}")
-        if lit and rec.shading and not rec.parts.get("shading", True):
-            if rec.shading_error is not None:
-                raise Failed(
-                    f"lit views need the shading spectrum of volume {vid}, which is missing: {rec.shading_error}"
-                )
-            pct = round(100 * self.public(rec)["shading_progress"])
-            raise NotReady(
-                f"the shading spectrum is still being prepared ({pct} %): lit views (lights) of "
-                f"volume {vid} answer once it is ready; views without lights render now"
-            )
+        refuse_unservable(rec, lit, self.public, self.queue.position)
         spec = self.spectra.get(vid)
         if spec is not None:
             return rec, spec
@@ -321,10 +380,44 @@ class Store:
         }
 
     def close(self) -> None:
-        """Stop: the queue runs nothing more, the preparation in flight stops at its next stage
-        (its record stays ``preparing`` on disk: a restart reports it interrupted), the data
-        directory's lock is released."""
+        """Stop: nothing more is prepared (the running preparation stops at its next stage; a
+        restart reports it interrupted) and the data directory's lock is released."""
         self.closed = True  # a job waiting for memory gives up, a running prepare stops
         self.queue.close()
         unlock_data_dir(self._dir_lock)
         self._dir_lock = None
+
+
+def park(volume, folder: Path, vid: str) -> Path:
+    """The volume as ``<folder>/park-<id>-<random>.npy`` (removed when its last part is prepared,
+    or failed; the whole of ``tmp/`` is cleaned at start)."""
+    path = folder / f"park-{vid}-{uuid.uuid4().hex[:8]}.npy"
+    try:
+        np.save(path, np.ascontiguousarray(np.asarray(volume)))
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def refuse_unservable(rec: Record, lit: bool, public, position) -> None:
+    """NotReady / Failed (409) unless ``rec`` can be rendered (``lit``: with the gradient);
+    ``public(rec)`` and ``position(rec)`` give the progress and queue place to report."""
+    vid = rec.id
+    if rec.status == "preparing":
+        pos = position(rec)
+        raise NotReady(
+            f"volume {vid} is still preparing (progress {public(rec)['progress']:.2f}"
+            + (f"; number {pos} in the queue" if pos else "")
+            + ")"
+        )
+    if rec.status == "failed":
+        raise Failed(f"volume {vid} failed to prepare: {rec.error}")
+    if lit and rec.shading and not rec.parts.get("shading", True):
+        if rec.shading_error is not None:
+            raise Failed(f"lit views need the shading spectrum of volume {vid}, which is missing: {rec.shading_error}")
+        pct = round(100 * public(rec)["shading_progress"])
+        raise NotReady(
+            f"the shading spectrum is still being prepared ({pct} %): lit views (lights) of "
+            f"volume {vid} answer once it is ready; views without lights render now"
+        )
