@@ -116,11 +116,11 @@ def test_sigterm_ends_the_server_within_5_s_with_a_render_in_flight(tmp_path):
         vid = health["demo"]
         got = {}
 
-        def long_render():  # a lit, magnified turntable of 120 frames: many seconds of work
+        def long_render():  # a lit, magnified turntable of 360 frames: many seconds of work
             try:
                 got["r"] = httpx.get(
                     f"{srv.url}/api/volumes/{vid}/turntable.gif",
-                    params={"n": 120, "size": 176, "lights": "top", "ambient": 0.2, "zoom": 6},
+                    params={"n": 360, "size": 176, "lights": "top", "ambient": 0.2, "zoom": 8},
                     timeout=60,
                 )
             except httpx.HTTPError as exc:
