@@ -162,3 +162,29 @@ def test_admission_unit():
     assert e.value.status_code == 503 and e.value.headers["Retry-After"] == "2"
     Store.memory.release(token)
     assert tt.CHUNK >= 1
+
+
+def test_reading_reserves_what_the_reader_will_inflate(app_client, monkeypatch):
+    """An upload's read reserves the reader's own prediction of what it inflates
+    (fvr_numba.io.predict_read_bytes), not a multiple of the upload: a zip of three 1 MiB
+    slices of zeros is a few hundred bytes on the wire."""
+    import io as _io
+    import zipfile
+
+    from PIL import Image
+
+    app, c, _ = app_client
+    store = app.state.store
+    buf = _io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for k in range(3):
+            png = _io.BytesIO()
+            Image.fromarray(np.zeros((512, 1024), np.uint16)).save(png, format="PNG")
+            z.writestr(f"slice_{k:03d}.png", png.getvalue())
+    data = buf.getvalue()
+    seen = []
+    orig = store.memory.reserve
+    monkeypatch.setattr(store.memory, "reserve", lambda n, what, **kw: (seen.append((n, what)), orig(n, what, **kw))[1])
+    r = upload(c, "stack.zip", data, quality="fast", shading="false")
+    reads = [n for n, what in seen if what.startswith("reading")]
+    assert reads and reads[0] >= 3 * 512 * 1024 * 2 > 1000 * len(data), (reads, len(data), r.text)
