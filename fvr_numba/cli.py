@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -396,18 +397,20 @@ def _view_args(p):
     p.add_argument("--pixel-size", type=float, help="mm per pixel (overrides the fit and --zoom)")
     p.add_argument("--center", help="cu,cv: pan the image window, in mm (u right, v down)")
     p.add_argument("--depth-cue", type=float, default=0.0, help="0..1: fade with distance")
-    p.add_argument("--depth-cue-mode", choices=["linear", "sine"], default="linear")
+    p.add_argument("--depth-cue-mode", choices=["linear", "sine"], default="linear", help="the cue's shape")
     p.add_argument("--ambient", type=float, help="ambient term (gives RGB)")
     p.add_argument(
         "--light", action="append", help="direction:colour, e.g. right:red or top-left:33ff33 (repeat, up to 8)"
     )
     p.add_argument("--window", default="auto", help="'auto' or lo,hi")
-    p.add_argument("--gamma", type=float, default=1.0)
-    p.add_argument("--invert", action="store_true")
+    p.add_argument("--gamma", type=float, default=1.0, help="display gamma (> 1 brightens mid-tones)")
+    p.add_argument("--invert", action="store_true", help="invert the display (a DRR: air white)")
     p.add_argument("--clip", action="store_true", help="zero the pixels outside the volume's outline (ringing only)")
     p.add_argument("--mode", choices=["line", "xray"], default="line", help="xray: exp(-k P), the radiograph look")
     p.add_argument("--k", type=float, help="x-ray attenuation (default from the window)")
-    p.add_argument("--quality", choices=["fast", "balanced", "high"], default="balanced")
+    p.add_argument(
+        "--quality", choices=["fast", "balanced", "high"], default="balanced", help="the preparation's accuracy preset"
+    )
     _drr_args(p)
 
 
@@ -441,29 +444,71 @@ def _serve_environment() -> str:
     return "environment:\n" + "\n".join(f"  {k.ljust(width)}  {v}" for k, v in ENVIRONMENT.items())
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="fvr", description="Frequency-domain volume rendering (Totsuka & Levoy 1993).")
-    ap.add_argument("--version", action="version", version=f"fvr-numba {_version()}")
-    sub = ap.add_subparsers(dest="command", required=True)
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Keeps the examples' layout and shows each option's default where it has one."""
 
-    p = sub.add_parser(
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if "%(default)" in text or "default" in text or d is None or d is False or d is argparse.SUPPRESS:
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+        return text
+
+
+#: Each subcommand's examples (its --help's epilog); they run as written from the project folder.
+EXAMPLES = {
+    "serve": "  fvr serve                          # http://127.0.0.1:8000, the demo CT head loaded\n"
+    "  fvr serve --port 8080 --no-demo --data-dir /srv/fvr",
+    "render": "  fvr render demo -o head.png --azimuth 30 --elevation 15\n"
+    "  fvr render demo -o lit.png --light right:red --light top:33ff33 --ambient 0.2\n"
+    "  fvr render demo -o drr.png --drr --kev 80      # a radiograph of the demo head (in HU)\n"
+    "  fvr render scan.nrrd -o view.npy --size 512     # the line integrals as float32",
+    "turntable": "  fvr turntable demo -n 36 -o turn.gif\n  fvr turntable demo -n 24 -o drr-turn.webp --drr",
+    "info": "  fvr info demo\n  fvr info scan.nii.gz --header-only --json",
+    "batch": "  fvr batch demo --orbit 36 -o orbit.zarr --size 128\n"
+    "  fvr batch demo --random 1000 --seed 1 -o random.zarr --drr --png-dir random-png",
+}
+
+
+def _subparser(sub, name: str, **kw):
+    """A subcommand with the house formatter and its examples."""
+    return sub.add_parser(name, formatter_class=_Help, epilog="examples:\n" + EXAMPLES[name], **kw)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="fvr",
+        description="Frequency-domain volume rendering (Totsuka & Levoy 1993).",
+        epilog="examples:\n"
+        + "\n".join(EXAMPLES[k].splitlines()[0] for k in EXAMPLES)
+        + "\n\n'fvr COMMAND --help' shows a command's options, defaults and examples.",
+        formatter_class=_Help,
+    )
+    ap.add_argument("--version", action="version", version=f"fvr-numba {_version()}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = _subparser(
+        sub,
         "serve",
         help="start the HTTP service and the rotate page",
         description="Start the HTTP service and the rotate page.  Limits and connection bounds come from "
         "the environment (below); the options override FVR_DATA_DIR and FVR_DEMO.",
-        epilog=_serve_environment(),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p.epilog = _serve_environment() + "\n\n" + p.epilog
+    p.add_argument("--host", default="127.0.0.1", help="the address to listen on")
+    p.add_argument("--port", type=int, default=8000, help="the port to listen on")
     p.add_argument("--data-dir", help="where prepared spectra are kept (FVR_DATA_DIR)")
     p.add_argument("--no-demo", action="store_true", help="do not load the built-in demo volume")
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument(
+        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"], help="uvicorn's"
+    )
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("render", help="render one view to an image (.png .webp .jpg, or .npy floats)")
+    p = _subparser(sub, "render", help="render one view to an image (.png .webp .jpg, or .npy floats)")
     _volume_args(p)
-    p.add_argument("-o", "--output", required=True)
+    p.add_argument("-o", "--output", required=True, help="the image to write: .png .webp .jpg, or .npy (float32)")
     p.add_argument(
         "--json",
         action="store_true",
@@ -473,22 +518,23 @@ def build_parser() -> argparse.ArgumentParser:
     _view_args(p)
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("turntable", help="an animated GIF or WebP rotating about the screen's vertical axis")
+    p = _subparser(sub, "turntable", help="an animated GIF or WebP rotating about the screen's vertical axis")
     _volume_args(p)
-    p.add_argument("-n", "--frames", type=int, default=36)
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--fps", type=float, default=12.0)
+    p.add_argument("-n", "--frames", type=int, default=36, help="frames, 360/n degrees apart")
+    p.add_argument("-o", "--output", required=True, help="the film to write: .gif or .webp")
+    p.add_argument("--fps", type=float, default=12.0, help="frames per second")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _view_args(p)
     p.set_defaults(func=cmd_turntable)
 
-    p = sub.add_parser(
+    p = _subparser(
+        sub,
         "info",
         help="shape, dtype, spacing and value range of a volume, and the predicted cost "
         "of preparing it (memory, time, spectrum size)",
     )
     _volume_args(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument(
         "--quality", choices=["fast", "balanced", "high"], default="balanced", help="the preset the prediction is for"
     )
@@ -506,7 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
 # ---------------------------------------------------------------------------- fvr batch
 def _add_batch_parser(sub) -> None:
     """``fvr batch``: many views on a Dask cluster (or a local one) into a zarr array."""
-    p = sub.add_parser(
+    p = _subparser(
+        sub,
         "batch",
         help="render many views (a pose file, an orbit, random rotations) into a zarr "
         "array, on a Dask cluster or local worker processes",
@@ -616,12 +663,71 @@ def _version() -> str:
         return "?"
 
 
+#: The core's and the service's spellings of options that the command line spells as flags.
+_FLAGS = {
+    "shape": "--shape",
+    "dtype": "--dtype",
+    "byteorder": "--byteorder",
+    "array": "--array",
+    "spacing": "--spacing",
+    "pixel_size": "--pixel-size",
+    "overwrite": "--overwrite",
+    "units": "--units",
+    "drr": "--drr",
+    "mu_water": "--mu-water",
+    "kev": "--kev",
+    "bone": "--bone",
+    "quality": "--quality",
+    "depth_cue": "--depth-cue",
+    "center": "--center",
+}
+_KEYWORD = re.compile(r"\b(" + "|".join(_FLAGS) + r")=('[^']*'|\"[^\"]*\"|[^\s,;)]+(?:,[^\s,;)]+)*)")
+
+
+def cli_words(message: str) -> str:
+    """A message of the core or the readers in the command line's words: ``shape=113,256,256``
+    becomes ``--shape 113,256,256``, ``overwrite=True`` ``--overwrite``, ``units='hu'``
+    ``--units hu``."""
+
+    def flag(m):
+        name, value = _FLAGS[m.group(1)], m.group(2).strip("'\"")
+        return name if value == "True" else f"{name} {value}"
+
+    return _KEYWORD.sub(flag, message)
+
+
+#: The optional packages each command may need: (import name, what to install).
+EXTRAS = {
+    "batch": [("zarr", "zarr"), ("distributed", "dask[distributed]")],
+}
+
+
+def missing_extras(command: str) -> str | None:
+    """One line naming the optional packages ``command`` needs and how to install them, or None."""
+    import importlib.util
+
+    missing = [pkg for mod, pkg in EXTRAS.get(command, ()) if importlib.util.find_spec(mod) is None]
+    if not missing:
+        return None
+    return (
+        f"fvr {command} needs {' and '.join(missing)}, not installed: run "
+        f"'.venv/bin/pip install -e \".[dask]\"' in the project's folder (or pip install {' '.join(missing)})"
+    )
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    need = missing_extras(args.command)
+    if need:
+        print(f"fvr {args.command}: error: {need}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
-    except (ValueError, TypeError, OSError) as exc:
-        print(f"fvr {args.command}: error: {exc}", file=sys.stderr)
+    except ModuleNotFoundError as exc:  # an optional reader's library
+        print(f"fvr {args.command}: error: {exc.name} is not installed (pip install {exc.name})", file=sys.stderr)
+        return 2
+    except (ValueError, TypeError, OSError, MemoryError) as exc:
+        print(f"fvr {args.command}: error: {cli_words(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

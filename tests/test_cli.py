@@ -196,3 +196,57 @@ def test_render_drr(tmp_path, capsys):
     assert cli.main(["render", str(p), "--units", "hu", "-o", str(tmp_path / "h.npy")]) == 0
     h = np.load(tmp_path / "h.npy")
     assert h.sum() == pytest.approx(drr.hu_to_h(ct).astype(np.float64).sum(), rel=2e-3)
+
+
+def test_help_shows_defaults_examples_and_environment():
+    """Every subcommand's --help describes each option, shows its default and an example;
+    `fvr serve --help` lists the environment variables."""
+    import argparse
+
+    from fvr_numba import cli
+
+    ap = cli.build_parser()
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    for name, p in sub.choices.items():
+        assert all(a.help for a in p._actions), (name, [a.dest for a in p._actions if not a.help])
+        text = p.format_help()
+        assert "examples:\n  fvr " + name in text, name
+    render = sub.choices["render"].format_help()
+    assert "(default: 1.0)" in render and "(default: balanced)" in render and "(default: auto)" in render
+    serve = fvr("serve", "--help").stdout
+    for var in ("FVR_MEMORY_MB", "FVR_RENDER_MB", "FVR_TOKEN", "FVR_KEEP_ALIVE_SECONDS", "FVR_DATA_DIR"):
+        assert var in serve, var
+
+
+def test_errors_speak_the_command_line(tmp_path, monkeypatch, capsys):
+    """The readers' and the core's keyword spellings come out as flags; a missing optional
+    package is one line, before any work."""
+    import importlib.util
+
+    from fvr_numba import cli
+
+    assert cli.cli_words("give shape=113,256,256 dtype=uint16 byteorder=big") == (
+        "give --shape 113,256,256 --dtype uint16 --byteorder big"
+    )
+    assert cli.cli_words("choose another output or pass overwrite=True") == "choose another output or pass --overwrite"
+    assert cli.cli_words("prepare the volume with units='hu'") == "prepare the volume with --units hu"
+    raw = tmp_path / "slices.tar"
+    import tarfile
+
+    with tarfile.open(raw, "w") as t:
+        for k in range(3):
+            data = np.arange(16 * 16, dtype=">u2").tobytes()
+            info = tarfile.TarInfo(f"ct/slice.{k + 1}")
+            info.size = len(data)
+            import io
+
+            t.addfile(info, io.BytesIO(data))
+    r = fvr("info", raw, check=False)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "--shape 3,16,16 --dtype uint16 --byteorder" in r.stderr and "shape=" not in r.stderr, r.stderr
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "zarr" else real(n, *a))
+    assert cli.main(["batch", "demo", "--orbit", "4", "-o", str(tmp_path / "v.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "fvr batch needs zarr" in err and "pip install" in err
+    assert not (tmp_path / "v.fvr").exists()  # nothing was prepared
