@@ -351,13 +351,9 @@ def _render(
 ) -> BatchResult:
     """:func:`render` with checked arguments; ``hook(chunk, stage)`` runs in the tasks (the
     tests' fault injection, :mod:`fvr_numba.testing.batch_hooks`)."""
-    import shutil
-
-    view_options = dict(view_options or {})
-    import zarr
-
     from .rendering import Renderer
 
+    view_options = dict(view_options or {})
     t_start = time.perf_counter()
     sp = Path(spectrum_path)
     if not sp.is_file():
@@ -401,28 +397,14 @@ def _render(
     futures = {}
     try:
         if fresh:
-            if out.exists():
-                shutil.rmtree(out) if out.is_dir() else out.unlink()
-            zarr.create_array(
-                store=str(out),
-                shape=shape,
-                chunks=(chunk,) + shape[1:],
-                dtype="float32",
-                compressors=compressors,
-                fill_value=0.0,
-                zarr_format=3,
-                attributes={
-                    _ATTR: {
-                        "fingerprint": fingerprint,
-                        "spectrum": str(sp),
-                        "views": len(R),
-                        "chunk": chunk,
-                        "options": json.loads(_options_key(dict(view_options, size=size))),
-                    }
-                },
-            )
-            (out / _POSES).parent.mkdir(parents=True, exist_ok=True)
-            np.save(out / _POSES, R)
+            attrs = {
+                "fingerprint": fingerprint,
+                "spectrum": str(sp),
+                "views": len(R),
+                "chunk": chunk,
+                "options": json.loads(_options_key(dict(view_options, size=size))),
+            }
+            _create_output(out, shape, chunk, R, compressors, attrs)
         token = uuid.uuid4().hex[:8]
         for c in todo:
             c0 = c * chunk
@@ -461,6 +443,29 @@ def _render(
             result,
         )
     return result
+
+
+def _create_output(out: Path, shape, chunk: int, R, compressors, attrs: dict) -> None:
+    """A fresh zarr array at ``out`` (replacing what is there) with the batch's fingerprint in
+    its attributes, and the poses beside it."""
+    import shutil
+
+    import zarr
+
+    if out.exists():
+        shutil.rmtree(out) if out.is_dir() else out.unlink()
+    zarr.create_array(
+        store=str(out),
+        shape=shape,
+        chunks=(chunk,) + shape[1:],
+        dtype="float32",
+        compressors=compressors,
+        fill_value=0.0,
+        zarr_format=3,
+        attributes={_ATTR: attrs},
+    )
+    (out / _POSES).parent.mkdir(parents=True, exist_ok=True)
+    np.save(out / _POSES, R)
 
 
 def _gather(futures: dict, result: BatchResult, progress, t0: float) -> None:

@@ -51,6 +51,83 @@ def resolve_units(units: str, fmt: str, bone) -> str | None:
     return resolved
 
 
+#: The view's query parameters as types with their bounds (FastAPI answers 422 outside them).
+Size = Annotated[
+    int | None, Query(ge=8, le=MAX_SIDE, description="square image side in pixels; the volume's diagonal fits it")
+]
+Zoom = Annotated[
+    float,
+    Query(
+        ge=0.05,
+        le=50.0,
+        allow_inf_nan=False,
+        description="magnification on top of the fit (ignored when pixel_size is given)",
+    ),
+]
+PixelSize = Annotated[
+    float | None,
+    Query(
+        gt=0.0,
+        le=1e9,
+        allow_inf_nan=False,
+        description="mm per output pixel (the volume's spacing units); overrides the fit and zoom; "
+        "within 1/100 .. 1000 times the smallest voxel spacing",
+    ),
+]
+Center = Annotated[
+    str | None,
+    Query(
+        max_length=64,
+        description="cu,cv: pan the image window, in mm in the image plane (u right, v down); within 10 volume diagonals",
+    ),
+]
+Unit = Annotated[float, Query(ge=0.0, le=1.0, allow_inf_nan=False)]
+Ambient = Annotated[float | None, Query(ge=0.0, le=100.0, allow_inf_nan=False, description="ambient term; gives RGB")]
+Lights = Annotated[str | None, Query(max_length=512, description="e.g. right:ff3333,top:33ff33 (at most 8)")]
+Window = Annotated[
+    str, Query(max_length=80, description="'auto' or 'lo,hi' in line-integral units (mode=drr: I/I0 units)")
+]
+Gamma = Annotated[float, Query(ge=0.05, le=20.0, allow_inf_nan=False)]
+Clip = Annotated[
+    bool,
+    Query(
+        description="zero the pixels outside the volume's outline (where the band-limited image has only "
+        "ringing from content cut by the volume's faces)"
+    ),
+]
+Mode = Annotated[
+    Literal["line", "xray", "drr"],
+    Query(
+        description="line: line integrals; xray: their exp(-kP) look; drr: the physical radiograph I/I0 of a "
+        "volume uploaded with units=hu, shown as a radiograph: the log image, attenuation bright, over the automatic "
+        "window of I/I0 (window=lo,hi in I/I0 units; invert: air white), view.npy returns I/I0"
+    ),
+]
+XrayK = Annotated[
+    float | None, Query(gt=0.0, le=1e6, allow_inf_nan=False, description="x-ray attenuation; default from the window")
+]
+MuWater = Annotated[
+    float | None,
+    Query(
+        gt=0.0,
+        le=MAX_MU_WATER,
+        allow_inf_nan=False,
+        description="mode=drr: water's attenuation per mm (per unit of the spacing); default 0.02059 (60 keV)",
+    ),
+]
+Kev = Annotated[
+    float | None,
+    Query(
+        ge=min(drr.MU_WATER_PER_MM),
+        le=max(drr.MU_WATER_PER_MM),
+        allow_inf_nan=False,
+        description="mode=drr: mu_water of liquid water at this photon energy (NIST), instead of mu_water",
+    ),
+]
+JpegQuality = Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")]
+OldQuality = Annotated[int | None, Query(ge=1, le=100, deprecated=True, description="the old name of jpeg_quality")]
+
+
 class ViewParams:
     """Query parameters of a view; FastAPI answers 422 for anything out of bounds."""
 
@@ -59,93 +136,27 @@ class ViewParams:
         azimuth: Angle = 0.0,
         elevation: Angle = 0.0,
         roll: Angle = 0.0,
-        size: Annotated[
-            int | None,
-            Query(ge=8, le=MAX_SIDE, description="square image side in pixels; the volume's diagonal fits it"),
-        ] = None,
+        size: Size = None,
         width: Side = None,
         height: Side = None,
-        zoom: Annotated[
-            float,
-            Query(
-                ge=0.05,
-                le=50.0,
-                allow_inf_nan=False,
-                description="magnification on top of the fit (ignored when pixel_size is given)",
-            ),
-        ] = 1.0,
-        pixel_size: Annotated[
-            float | None,
-            Query(
-                gt=0.0,
-                le=1e9,
-                allow_inf_nan=False,
-                description="mm per output pixel (the volume's spacing units); overrides the fit and zoom; "
-                "within 1/100 .. 1000 times the smallest voxel spacing",
-            ),
-        ] = None,
-        center: Annotated[
-            str | None,
-            Query(
-                max_length=64,
-                description="cu,cv: pan the image window, in mm in the image plane (u right, v down); "
-                "within 10 volume diagonals",
-            ),
-        ] = None,
-        depth_cue: Annotated[float, Query(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0,
+        zoom: Zoom = 1.0,
+        pixel_size: PixelSize = None,
+        center: Center = None,
+        depth_cue: Unit = 0.0,
         depth_cue_mode: Literal["linear", "sine"] = "linear",
-        ambient: Annotated[
-            float | None, Query(ge=0.0, le=100.0, allow_inf_nan=False, description="ambient term; gives RGB")
-        ] = None,
-        lights: Annotated[
-            str | None, Query(max_length=512, description="e.g. right:ff3333,top:33ff33 (at most 8)")
-        ] = None,
+        ambient: Ambient = None,
+        lights: Lights = None,
         preview: bool = False,
-        window: Annotated[str, Query(max_length=80, description="'auto' or 'lo,hi' in line-integral units")] = "auto",
-        gamma: Annotated[float, Query(ge=0.05, le=20.0, allow_inf_nan=False)] = 1.0,
+        window: Window = "auto",
+        gamma: Gamma = 1.0,
         invert: bool = False,
-        clip: Annotated[
-            bool,
-            Query(
-                description="zero the pixels outside the volume's outline (where the band-limited image has only "
-                "ringing from content cut by the volume's faces)"
-            ),
-        ] = False,
-        mode: Annotated[
-            Literal["line", "xray", "drr"],
-            Query(
-                description="line: line integrals; xray: their exp(-kP) look; drr: the physical radiograph I/I0 of a "
-                "volume uploaded with units=hu, shown as a radiograph: the log image, attenuation bright, over the automatic "
-                "window of I/I0 (window=lo,hi in I/I0 units; invert: air white), "
-                "view.npy returns I/I0"
-            ),
-        ] = "line",
-        k: Annotated[
-            float | None,
-            Query(gt=0.0, le=1e6, allow_inf_nan=False, description="x-ray attenuation; default from the window"),
-        ] = None,
-        mu_water: Annotated[
-            float | None,
-            Query(
-                gt=0.0,
-                le=MAX_MU_WATER,
-                allow_inf_nan=False,
-                description="mode=drr: water's attenuation per mm (per unit of the spacing); default 0.02059 (60 keV)",
-            ),
-        ] = None,
-        kev: Annotated[
-            float | None,
-            Query(
-                ge=min(drr.MU_WATER_PER_MM),
-                le=max(drr.MU_WATER_PER_MM),
-                allow_inf_nan=False,
-                description="mode=drr: mu_water of liquid water at this photon energy (NIST), instead of mu_water",
-            ),
-        ] = None,
-        jpeg_quality: Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")] = None,
-        quality: Annotated[
-            int | None, Query(ge=1, le=100, deprecated=True, description="the old name of jpeg_quality")
-        ] = None,
+        clip: Clip = False,
+        mode: Mode = "line",
+        k: XrayK = None,
+        mu_water: MuWater = None,
+        kev: Kev = None,
+        jpeg_quality: JpegQuality = None,
+        quality: OldQuality = None,
     ):
         try:
             self.window = parsing.parse_window(window)
