@@ -184,3 +184,19 @@ def test_public_api_has_numpydoc():
             if not p.startswith("_") and not re.search(rf"^\**{re.escape(p)}( :|$|,)", doc, re.M)
         ]
     assert not missing, missing
+
+
+def test_readers_sit_below_the_renderer():
+    """No reader (fvr_numba.io) reaches the renderer, the preparation or a kernel, even through
+    function-level imports: the geometry they need lives in fvr_numba.geometry."""
+    graph = import_graph()
+    above = ("fvr_numba.rendering", "fvr_numba.planning", "fvr_numba.preparation", "fvr_numba.kernels")
+    for mod in sorted(m for m in graph if _inside(m, "fvr_numba.io")):
+        reach, todo = set(), [mod]
+        while todo:
+            for m in graph[todo.pop()] - reach:
+                reach.add(m)
+                todo.append(m)
+        bad = sorted(m for m in reach if any(_inside(m, a) for a in above))
+        assert not bad, (mod, bad)
+    assert "fvr_numba.geometry" in graph["fvr_numba.parsing"]
