@@ -22,10 +22,24 @@ $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
 
 install: $(VENV)/.installed
 
-# The browser test drives Debian's chromium (never `playwright install`).
+# The browser tests drive Debian's chromium (never `playwright install`): FVR_CHROMIUM, else
+# /usr/bin/chromium.  Installing it needs root (or password-less sudo); without it the browser
+# tests are skipped with a message, except under CI (CI=true), where they must run: an error.
+CHROMIUM_BIN = $(or $(FVR_CHROMIUM),/usr/bin/chromium)
 browser:
-	@command -v chromium >/dev/null 2>&1 || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
-	  || echo "warning: could not install chromium; the browser test will be skipped (and fails under CI=true)"
+	@if [ -x "$(CHROMIUM_BIN)" ] || command -v "$(CHROMIUM_BIN)" >/dev/null 2>&1; then exit 0; fi; \
+	if [ "$$(id -u)" = 0 ]; then as_root=; \
+	elif command -v sudo >/dev/null 2>&1 && sudo -n true 2>/dev/null; then as_root="sudo -n"; \
+	else as_root=none; fi; \
+	if [ "$$as_root" = none ]; then \
+	  echo "make browser: $(CHROMIUM_BIN) is missing, and installing Debian's chromium needs root:" >&2; \
+	  echo "  run 'sudo apt-get install chromium' (or 'make browser' as root), or set FVR_CHROMIUM to a Chromium binary" >&2; \
+	elif $$as_root apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$as_root apt-get install -y -qq chromium >/dev/null; then \
+	  exit 0; \
+	else echo "make browser: 'apt-get install chromium' failed (see above)" >&2; fi; \
+	case "$$(printf %s "$$CI" | tr A-Z a-z)" in ""|0|false|no) \
+	  echo "make browser: the browser tests will be skipped" >&2; exit 0;; esac; \
+	echo "make browser: CI=$$CI: the browser tests must run; stopping" >&2; exit 1
 
 # Starts the service with the demo CT head prepared and the kernels compiled before it listens.
 serve: $(VENV)/.installed

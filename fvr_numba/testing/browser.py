@@ -1,7 +1,10 @@
 """Shared set-up of the browser tests: Debian's Chromium driven by Playwright for Python.
 
-Never ``playwright install``: the browser is ``/usr/bin/chromium`` (``make test`` installs the
-Debian package when it is missing); under CI its absence is an error, elsewhere a skip.
+Never ``playwright install``: the browser is ``/usr/bin/chromium`` (or ``FVR_CHROMIUM``).
+``make browser`` (a step of ``make test``) installs the Debian package when it is missing, which
+needs root (or password-less sudo); without it the browser tests are skipped with a message
+saying how to install it.  Under CI (``CI`` set, and not ``false``/``0``) a missing Chromium or
+Playwright is an error: there the browser tests must run.
 """
 
 from __future__ import annotations
@@ -27,13 +30,57 @@ ARGS = [
 ]
 
 
-def require_chromium():
-    """The Playwright API module, or a module-level skip (an error under CI)."""
-    api = pytest.importorskip("playwright.sync_api")
-    if not shutil.which(CHROMIUM) and not Path(CHROMIUM).exists():
-        if os.environ.get("CI"):
-            raise RuntimeError(f"{CHROMIUM} is missing: `make test` installs Debian's chromium")
-        pytest.skip(f"{CHROMIUM} not installed", allow_module_level=True)
+INSTALL_HINT = (
+    "installing it needs root: `sudo apt-get install chromium` (Debian/Ubuntu), or `make browser` as root; "
+    "or set FVR_CHROMIUM to a Chromium binary"
+)
+
+
+def under_ci(value=None) -> bool:
+    """Whether the tests run under CI: ``CI`` set and not ``""``, ``0`` or ``false``."""
+    v = os.environ.get("CI", "") if value is None else value
+    return v.strip().lower() not in ("", "0", "false", "no")
+
+
+def require_chromium(chromium=None, ci=None):
+    """The Playwright API module, or a module-level skip saying why and how to install what is
+    missing (under CI an error instead).
+
+    Parameters
+    ----------
+    chromium : str, optional
+        The browser's path or name (default :data:`CHROMIUM`).
+    ci : bool, optional
+        Whether this is CI (default :func:`under_ci`).
+
+    Returns
+    -------
+    module
+        ``playwright.sync_api``.
+
+    Raises
+    ------
+    RuntimeError
+        Under CI, when Playwright or Chromium is missing.
+    """
+    chromium = CHROMIUM if chromium is None else chromium
+    ci = under_ci() if ci is None else ci
+    try:
+        import playwright.sync_api as api
+    except ImportError:
+        if ci:
+            raise RuntimeError("the browser tests need Playwright for Python: pip install -e '.[test]'") from None
+        pytest.skip(
+            "browser tests skipped: Playwright is not installed (pip install -e '.[test]')", allow_module_level=True
+        )
+    if not shutil.which(chromium) and not Path(chromium).exists():
+        if ci:
+            raise RuntimeError(
+                f"CI=true and Chromium ({chromium}) is missing: the browser tests must run; {INSTALL_HINT}"
+            )
+        pytest.skip(
+            f"browser tests skipped: Chromium ({chromium}) is not installed; {INSTALL_HINT}", allow_module_level=True
+        )
     return api
 
 
@@ -48,11 +95,12 @@ def wait_for(pred, timeout=30.0, what="condition"):
 
 
 @contextlib.contextmanager
-def open_page(api, url=None):
-    """A 1360x820 page that records page errors and console errors in ``page.problems``."""
+def open_page(api, url=None, viewport=(1360, 820)):
+    """A page (``viewport`` = (width, height) CSS pixels, 1360x820 by default) that records page
+    errors and console errors in ``page.problems``."""
     with api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = browser.new_context(viewport={"width": 1360, "height": 820}, device_scale_factor=1)
+        ctx = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]}, device_scale_factor=1)
         pg = ctx.new_page()
         pg.problems = []
         pg.on("pageerror", lambda e: pg.problems.append(f"pageerror: {e}"))
