@@ -14,6 +14,20 @@ function mul(A, B) {
   for (let i = 0; i < 3; i++) for (let j = 0; j < 3; j++) for (let k = 0; k < 3; k++) C[i][j] += A[i][k] * B[k][j];
   return C;
 }
+function rotAbout(n, a) {  // the rotation by a (radians) about the unit axis n (Rodrigues)
+  const c = Math.cos(a), s = Math.sin(a), t = 1 - c, [x, y, z] = n;
+  return [[c + t * x * x, t * x * y - s * z, t * x * z + s * y],
+          [t * x * y + s * z, c + t * y * y, t * y * z - s * x],
+          [t * x * z - s * y, t * y * z + s * x, c + t * z * z]];
+}
+// a trackball (as VTK's): the volume's near side follows the pointer.  In screen coordinates
+// (u right, w down, v away from the viewer) a drag by (dx, dy) turns the volume by k |d| about
+// the screen axis (dy, -dx, 0) / |d|: a point toward the viewer moves along (dx, dy).  The
+// screen coordinates are R^T x, so the new rotation is R Q^T.
+function trackball(R, dx, dy, radPerPx) {
+  const len = Math.hypot(dx, dy);
+  return len ? mul(R, rotAbout([dy / len, -dx / len, 0], -len * radPerPx)) : R;
+}
 function fromAngles(az, el, roll) { return mul(mul(ry(az * DEG), rx(el * DEG)), rz(roll * DEG)); }
 function orthonormalize(R) {  // keep drift away after many small rotations (Gram-Schmidt on columns)
   const col = (j) => [R[0][j], R[1][j], R[2][j]];
@@ -79,6 +93,8 @@ const state = {
   lastMs: null,  // the last full frame's server time (render + encode), for the turntable's estimate
   turnBusy: false,
   drrMu: null,  // {mu, kev} of the last DRR frame: the server's X-FVR-Mu-Water (per mm) at the keV asked for
+  layoutFile: null,  // the file the raw layout fields describe (read again with "Read")
+  layoutEdited: false,  // the user typed in the layout fields since the page filled them
 };
 function presets() { return anatomical() ? PRESETS_LPS : PRESETS; }
 function obliqueFront(table = presets()) { const [a, e, r] = table.side; return mul(fromAngles(a, e, r), ry(35 * DEG)); }
@@ -104,6 +120,22 @@ async function api(path, opts = {}) {
     const err = new Error(detail); err.status = res.status; throw err;
   }
   return body;
+}
+// text whose long words (file names) wrap only after their separators (. _ - / , and between a
+// lower-case letter and a capital), not inside a word nor before an extension (.nii.gz); <wbr>
+// adds nothing to the text itself
+const EXTENSION = /^[A-Za-z0-9]{1,4}(\.[A-Za-z0-9]{1,4})?[^\w]*$/;
+function setWrapping(el, text) {
+  const out = [];
+  for (const part of String(text).split(/(\s+)/)) {
+    if (part.length <= 12 || /^\s+$/.test(part)) { if (part) out.push(part); continue; }
+    const pieces = part.split(/(?<=[._\-/,])|(?<=[a-z])(?=[A-Z])/);
+    pieces.forEach((piece, i) => {
+      if (i && !(pieces[i - 1].endsWith(".") && EXTENSION.test(pieces.slice(i).join("")))) out.push(document.createElement("wbr"));
+      out.push(piece);
+    });
+  }
+  el.replaceChildren(...out);
 }
 function fmtShape(s) { return s ? s.join("×") : "?"; }
 function fmtSpacing(sp) { return sp ? sp.map((v) => +Number(v).toPrecision(3)).join("×") + " mm" : "?"; }
@@ -152,7 +184,7 @@ function viewParams(preview) {
   if (!$("win-auto").checked && state.range) {
     const [lo, hi] = manualWindow();
     q.set("window", `${lo.toPrecision(6)},${hi.toPrecision(6)}`);
-  }
+  } else if (drr) q.set("window", "auto");  // the DRR's automatic window of I/I0 (X-FVR-Window)
   return q;
 }
 // ------------------------------------------------------------------ DRR (volumes of CT numbers)
@@ -181,10 +213,8 @@ function syncDrr() {
 }
 function resetWindow() {  // a new quantity on screen (I/I0 or line integrals): the window starts automatic
   state.autoWindow = null; state.range = null;
-  if (!$("win-auto").checked) {
-    $("win-auto").checked = true; $("level").disabled = true; $("width").disabled = true;
-    $("level-out").textContent = "auto"; $("width-out").textContent = "auto";
-  }
+  if (!$("win-auto").checked) { $("win-auto").checked = true; $("level").disabled = true; $("width").disabled = true; }
+  showWindow();
 }
 function lightSpec() {
   const out = [];
@@ -235,7 +265,6 @@ function requestFrame(preview = false) {
       drawScaleBar();
     }
     state.frameR = sentR;
-    drawOrientation(vol.frame === "LPS" ? serverPO : serverAxes);
     drawRuler();
     if (win && $("win-auto").checked) {
       state.autoWindow = win.split(",").map(Number);
@@ -244,20 +273,40 @@ function requestFrame(preview = false) {
     }
     const ms = performance.now() - t0;
     const srv = parseServerTiming(timing);
-    if (srv && !preview) state.lastMs = srv.render + srv.encode;
-    $("timing").textContent = `${preview ? "preview" : "full"} ${res.headers.get("X-FVR-Size") || ""} · ${ms.toFixed(0)} ms` +
-      (srv ? ` (render ${srv.render} + encode ${srv.encode} ms)` : "");
+    if (srv && !preview && "render" in srv) state.lastMs = srv.render + srv.encode;
+    showTiming(preview, res.headers.get("X-FVR-Size") || "", ms, srv, cachedBy(res.url, srv, ms));
+    drawOrientation(vol.frame === "LPS" ? serverPO : serverAxes);  // last: clear of the overlays as they now are
   }).catch((e) => toast("view: " + e.message)).finally(() => {
     state.inFlight = false;
     if (state.pending) { const p = state.pending; state.pending = null; requestFrame(p.preview); }
   });
   updateReadout();
 }
-function parseServerTiming(h) {
+function parseServerTiming(h) {  // {render, encode} in ms, and "cache" when the server names one
   const m = {}; h.split(",").forEach((part) => {
-    const mm = part.trim().match(/^(\w+);dur=([\d.]+)/); if (mm) m[mm[1]] = Math.round(parseFloat(mm[2]));
+    const name = part.trim().match(/^(\w+)/), dur = part.match(/;\s*dur=([\d.]+)/);
+    if (name) m[name[1]] = dur ? Math.round(parseFloat(dur[1])) : 0;
   });
-  return "render" in m ? m : null;
+  return "render" in m || "cache" in m ? m : null;
+}
+// where a frame came from when it was not rendered for this request: "browser" (the HTTP
+// cache: its resource timing shows nothing transferred) or "server" (its frame cache replays
+// the first render's Server-Timing: a "cache" entry, or more server time than the whole round
+// trip took); "" when it was rendered now
+function cachedBy(url, srv, ms) {
+  const entries = url ? performance.getEntriesByName(url) : [];
+  const e = entries[entries.length - 1];
+  performance.clearResourceTimings();  // the buffer holds 250 entries: keep it from filling
+  if (e && e.transferSize === 0 && e.decodedBodySize > 0) return "browser";
+  if (srv && ("cache" in srv || srv.render + srv.encode > ms + 1)) return "server";
+  return "";
+}
+function showTiming(preview, size, ms, srv, cached) {
+  const t = $("timing");
+  t.textContent = `${preview ? "preview" : "full"} ${size} · ${ms.toFixed(0)} ms`;
+  t.dataset.cached = cached;
+  const first = srv && "render" in srv ? `${srv.render} + ${srv.encode} ms` : "";
+  $("srv-timing").textContent = cached ? `cached${first ? ` · first render ${first}` : ""}` : first ? `render ${srv.render} + encode ${srv.encode} ms` : "";
 }
 // a round length (1, 2 or 5 × 10^k mm) about 110 CSS pixels long, drawn over the frame on screen
 function niceLength(mm) {
@@ -287,9 +336,29 @@ function frameBox() {
   const vp = $("viewport"), r = $("frame").getBoundingClientRect(), v = vp.getBoundingClientRect();
   return { left: r.left - v.left - vp.clientLeft, top: r.top - v.top - vp.clientTop, width: r.width, height: r.height, r };
 }
-function placeEdge(id, text, x, y) {
-  const el = $(id); el.textContent = text; el.style.left = `${x.toFixed(1)}px`; el.style.top = `${y.toFixed(1)}px`;
-  el.classList.remove("hidden");
+// the overlays an edge letter must not cover (nor be covered by)
+const EDGE_CLEAR_OF = ["vol-title", "readout", "hint", "mode-badge", "scalebar", "triad"];
+function overlaps(a, b, gap = 3) {
+  return a.left < b.right + gap && b.left < a.right + gap && a.top < b.bottom + gap && b.top < a.bottom + gap;
+}
+// an edge letter at (x, y), moved inward (along `inward`) past any overlay it would overlap
+function placeEdge(id, text, x, y, inward) {
+  const el = $(id); el.textContent = text; el.classList.remove("hidden");
+  const put = () => { el.style.left = `${x.toFixed(1)}px`; el.style.top = `${y.toFixed(1)}px`; };
+  put();
+  const boxes = EDGE_CLEAR_OF.map((o) => $(o)).filter((o) => o && !o.classList.contains("hidden"))
+    .map((o) => o.getBoundingClientRect()).filter((r) => r.width > 0 && r.height > 0);
+  for (let i = 0; i < boxes.length + 1; i++) {
+    const r = el.getBoundingClientRect(), hit = boxes.find((o) => overlaps(r, o));
+    if (!hit) break;
+    // just past the overlay: its far side along the inward direction, plus a gap
+    const gap = 4;
+    if (inward[1] < 0) y -= r.bottom - (hit.top - gap);
+    else if (inward[1] > 0) y += hit.bottom + gap - r.top;
+    else if (inward[0] > 0) x += hit.right + gap - r.left;
+    else x -= r.right - (hit.left - gap);
+    put();
+  }
 }
 // the letters of the frame on screen at the middle of its edges: the right edge shows the row
 // direction, the left its opposite, the bottom the column direction, the top its opposite;
@@ -300,10 +369,10 @@ function drawOrientation(serverValue) {
   const anat = anatomical();
   const [rows, cols] = orientationOf(state.frameR, anat);
   const b = frameBox(), inset = 16;
-  placeEdge("edge-left", opposite(rows), b.left + inset, b.top + b.height / 2);
-  placeEdge("edge-right", rows, b.left + b.width - inset, b.top + b.height / 2);
-  placeEdge("edge-top", opposite(cols), b.left + b.width / 2, b.top + inset);
-  placeEdge("edge-bottom", cols, b.left + b.width / 2, b.top + b.height - inset);
+  placeEdge("edge-left", opposite(rows), b.left + inset, b.top + b.height / 2, [1, 0]);
+  placeEdge("edge-right", rows, b.left + b.width - inset, b.top + b.height / 2, [-1, 0]);
+  placeEdge("edge-top", opposite(cols), b.left + b.width / 2, b.top + inset, [0, 1]);
+  placeEdge("edge-bottom", cols, b.left + b.width / 2, b.top + b.height - inset, [0, -1]);
   const img = $("frame"), mine = `${rows}\\${cols}`;
   img.dataset.orientation = mine; img.dataset.frame = anat ? "LPS" : "";
   if (serverValue !== undefined) {
@@ -319,7 +388,10 @@ function drawOrientation(serverValue) {
   img.alt = `rendered view; right edge ${say(rows)}, bottom edge ${say(cols)}`;
 }
 // the volume's axes as seen from state.R: world axis k has screen components (R[k][0] right,
-// R[k][1] down) and R[k][2] away from the viewer; drawn far to near, dashed when pointing away
+// R[k][1] down) and R[k][2] away from the viewer; drawn far to near, dashed when pointing away,
+// the labels over every line.  An axis seen nearly end-on is a ring at the origin (a dot in it:
+// toward you; a cross: away) with its label beside it, where the other two axes are not.
+const TRIAD_END_ON = 0.35;  // the screen length (of 1) below which an axis is drawn end-on
 function drawTriad() {
   const svg = $("triad");
   if (!state.vol) { svg.classList.add("hidden"); return; }
@@ -327,20 +399,38 @@ function drawTriad() {
   const colors = ["#ff6b6b", "#63d982", "#5aa8ff"], R = state.R, len = 30;
   const axes = [0, 1, 2].map((k) => ({ k, x: R[k][0], y: R[k][1], z: R[k][2] })).sort((a, b) => b.z - a.z);
   const NS = "http://www.w3.org/2000/svg";
+  const el = (tag, attrs) => { const e = document.createElementNS(NS, tag); for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v); return e; };
   svg.replaceChildren();
+  const labels = [];
   for (const a of axes) {
-    const line = document.createElementNS(NS, "line");
-    line.setAttribute("x1", "0"); line.setAttribute("y1", "0");
-    line.setAttribute("x2", (a.x * len).toFixed(2)); line.setAttribute("y2", (a.y * len).toFixed(2));
-    line.setAttribute("stroke", colors[a.k]);
-    const t = document.createElementNS(NS, "text");
-    t.setAttribute("x", (a.x * (len + 11)).toFixed(2)); t.setAttribute("y", (a.y * (len + 11)).toFixed(2));
-    t.setAttribute("fill", colors[a.k]); t.textContent = names[a.k];
-    if (a.z > 0.05) { line.classList.add("away"); t.classList.add("away"); }
-    line.dataset.axis = names[a.k]; t.dataset.axis = names[a.k];
-    svg.append(line, t);
+    const name = names[a.k], away = a.z > 0.05, endOn = Math.hypot(a.x, a.y) < TRIAD_END_ON;
+    const line = el("line", { x1: 0, y1: 0, x2: (a.x * len).toFixed(2), y2: (a.y * len).toFixed(2), stroke: colors[a.k] });
+    if (away) line.classList.add("away");
+    line.dataset.axis = name;
+    svg.append(line);
+    let lx = a.x * (len + 11), ly = a.y * (len + 11);
+    if (endOn) {
+      const ring = el("circle", { cx: 0, cy: 0, r: 7, stroke: colors[a.k], class: "end-on ring" });
+      ring.dataset.axis = name;
+      svg.append(ring);
+      if (away) svg.append(el("path", { d: "M-4.2,-4.2L4.2,4.2M-4.2,4.2L4.2,-4.2", stroke: colors[a.k], class: "end-on" }));
+      else svg.append(el("circle", { cx: 0, cy: 0, r: 2.2, fill: colors[a.k], class: "end-on dot" }));
+      // beside the ring, opposite to the other two axes (or below right when they cancel)
+      const others = axes.filter((b) => b !== a);
+      let ox = -(others[0].x + others[1].x), oy = -(others[0].y + others[1].y);
+      const n = Math.hypot(ox, oy);
+      if (n < 0.2) { ox = 1; oy = 1; }
+      const d = Math.hypot(ox, oy);
+      lx = (ox / d) * 19; ly = (oy / d) * 19;
+    }
+    const t = el("text", { x: lx.toFixed(2), y: ly.toFixed(2), fill: colors[a.k] });
+    t.textContent = name;
+    if (away) t.classList.add("away");
+    t.dataset.axis = name;
+    labels.push(t);
     svg.dataset["axis" + a.k] = `${a.x.toFixed(4)},${a.y.toFixed(4)},${a.z.toFixed(4)}`;
   }
+  svg.append(...labels);
   const dir = (a) => {
     const parts = [];
     if (Math.abs(a.x) > 0.3) parts.push(a.x > 0 ? "right" : "left");
@@ -394,7 +484,7 @@ function updateReadout() {
   if (state.vol && state.vol.shape) {
     const p = pixelSize();
     g.textContent = `zoom ${state.zoom.toFixed(2)}× · ${p.toPrecision(3)} mm/px` +
-      (state.center[0] || state.center[1] ? ` · pan ${state.center[0].toFixed(1)}, ${state.center[1].toFixed(1)} mm` : "");
+      (state.center[0] || state.center[1] ? `\npan ${state.center[0].toFixed(1)}, ${state.center[1].toFixed(1)} mm` : "");
     g.dataset.zoom = state.zoom; g.dataset.pixelSize = p; g.dataset.cu = state.center[0]; g.dataset.cv = state.center[1];
   } else g.textContent = "";
   $("mode-badge").textContent = drrOn() ? `DRR · ${drrKev()} keV` : $("xray").checked ? "x-ray" : (lightSpec() && state.vol && state.vol.shading ? "lit" : "line integral");
@@ -480,8 +570,8 @@ function setupViewport() {
       state.turned = true;
       const rect = vp.getBoundingClientRect();
       const k = 270 / Math.max(200, Math.min(rect.width, rect.height));  // degrees per pixel
-      if (e.shiftKey) state.R = mul(state.R, rz(-dx * k * DEG));
-      else state.R = mul(mul(state.R, ry(-dx * k * DEG)), rx(dy * k * DEG));
+      if (e.shiftKey) state.R = mul(state.R, rz(-dx * k * DEG));  // roll: the top follows the pointer
+      else state.R = trackball(state.R, dx, dy, k * DEG);
       state.R = orthonormalize(state.R);
     }
     clearTimeout(fullTimer);
@@ -526,10 +616,11 @@ function onKey(e) {
   const step = (e.shiftKey ? 15 : 5) * DEG;
   let R = null;
   switch (e.key) {
-    case "ArrowLeft": R = mul(state.R, ry(step)); break;
-    case "ArrowRight": R = mul(state.R, ry(-step)); break;
-    case "ArrowUp": R = mul(state.R, rx(-step)); break;
-    case "ArrowDown": R = mul(state.R, rx(step)); break;
+    // as a drag that way: the near side moves with the arrow
+    case "ArrowLeft": R = trackball(state.R, -1, 0, step); break;
+    case "ArrowRight": R = trackball(state.R, 1, 0, step); break;
+    case "ArrowUp": R = trackball(state.R, 0, -1, step); break;
+    case "ArrowDown": R = trackball(state.R, 0, 1, step); break;
     case "PageUp": R = mul(state.R, rz(step)); break;
     case "PageDown": R = mul(state.R, rz(-step)); break;
     case "+": case "=": e.preventDefault(); zoomAbout(1.25); return preview(160);
@@ -566,8 +657,7 @@ function setupControls() {
   live("depth", "depth-out", (v) => v.toFixed(2));
   live("ambient", "ambient-out", (v) => (v > 0 ? v.toFixed(2) : "off"));
   live("gamma", "gamma-out", (v) => v.toFixed(2));
-  live("level", "level-out", () => manualWindowText());
-  live("width", "width-out", () => manualWindowText());
+  ["level", "width"].forEach((id) => $(id).addEventListener("input", () => { showWindow(); requestFrame(true); scheduleFull(200); }));
   $("zoom").addEventListener("input", () => { setZoom(parseFloat($("zoom").value)); requestFrame(true); scheduleFull(200); });
   ["xray", "invert", "clip"].forEach((id) => $(id).addEventListener("change", () => { updateReadout(); requestFrame(false); }));
   $("drr").addEventListener("change", () => { resetWindow(); syncDrr(); updateReadout(); requestFrame(false); });
@@ -579,8 +669,8 @@ function setupControls() {
   $("win-auto").addEventListener("change", () => {
     const auto = $("win-auto").checked;
     $("level").disabled = auto; $("width").disabled = auto;
-    if (auto) { $("level-out").textContent = "auto"; $("width-out").textContent = "auto"; }
-    else { syncWindowSliders(true); }
+    if (!auto) syncWindowSliders(true);  // the manual window starts where the automatic one was
+    showWindow();
     requestFrame(false);
   });
   const preset = (name) => () => {  // a new orientation: the pan (in the old image plane) is reset, the zoom kept
@@ -601,26 +691,52 @@ function setupControls() {
   $("token").addEventListener("change", () => { state.token = $("token").value.trim(); sessionStorage.setItem("fvr-token", state.token); });
   window.addEventListener("resize", () => { drawScaleBar(); drawOrientation(); drawRuler(); scheduleFull(250); });
 }
-// window/level sliders work in [0, 1000] steps across the last frame's value range
+// ------------------------------------------------------------------ the display window
+// The sliders work in [0, 1000] steps across the last automatic frame's value range
+// (X-FVR-Range).  Line integrals: linearly.  A DRR is shown as its log image, so its window,
+// in I/I0 units (0 < lo < hi <= 1), is slid on the log scale of I/I0.
+const DRR_WINDOW_FLOOR = 1e-6;  // the darkest I/I0 the DRR sliders reach
+function windowScale() {  // [to slider space, back, its ends] for the quantity on screen
+  if (!drrOn()) return { to: (x) => x, from: (t) => t, ends: state.range };
+  const lo = Math.max(Math.min(state.range[0], state.autoWindow ? state.autoWindow[0] : 1), DRR_WINDOW_FLOOR);
+  const hi = Math.min(Math.max(state.range[1], lo * 1.0001), 1);
+  return { to: (x) => Math.log(Math.max(x, DRR_WINDOW_FLOOR)), from: Math.exp, ends: [Math.log(lo), Math.log(Math.max(hi, lo * 1.0001))] };
+}
 function syncWindowSliders(fromAuto = false) {
   if (!state.range || !state.autoWindow) return;
   if ($("win-auto").checked || fromAuto) {
-    const [lo, hi] = state.autoWindow, [mn, mx] = state.range, span = Math.max(mx - mn, 1e-12);
+    const sc = windowScale(), [mn, mx] = sc.ends, span = Math.max(mx - mn, 1e-12);
+    const lo = sc.to(state.autoWindow[0]), hi = sc.to(state.autoWindow[1]);
     $("level").value = Math.round(((lo + hi) / 2 - mn) / span * 1000);
     $("width").value = Math.max(1, Math.round((hi - lo) / span * 1000));
-    if (!$("win-auto").checked) { $("level-out").textContent = manualWindowText(); $("width-out").textContent = manualWindowText(); }
   }
+  showWindow();
 }
 function manualWindow() {
-  const [mn, mx] = state.range, span = Math.max(mx - mn, 1e-12);
+  const sc = windowScale(), [mn, mx] = sc.ends, span = Math.max(mx - mn, 1e-12);
   const level = mn + parseFloat($("level").value) / 1000 * span;
   const width = Math.max(parseFloat($("width").value) / 1000 * span, span * 1e-4);
-  return [level - width / 2, level + width / 2];
+  let lo = sc.from(level - width / 2), hi = sc.from(level + width / 2);
+  if (drrOn() && hi > 1) { lo = Math.min(lo, 0.9999); hi = 1; }  // I/I0 is at most 1
+  return [lo, hi];
 }
-function manualWindowText() {
-  if (!state.range) return "–";
-  const [lo, hi] = manualWindow();
-  return `${lo.toPrecision(3)} … ${hi.toPrecision(3)}`;
+function fmtWin(x) { return String(+x.toPrecision(3)); }
+// the window of the frame on screen: the server's automatic one (X-FVR-Window), or the sliders'
+function showWindow() {
+  const auto = $("win-auto").checked, drr = drrOn();
+  const win = auto ? state.autoWindow : state.range ? manualWindow() : null;
+  const note = $("win-note");
+  if (!win) { note.textContent = ""; delete note.dataset.lo; delete note.dataset.hi; }
+  else {
+    note.textContent = `window${drr ? " (I/I0)" : ""} ${fmtWin(win[0])} … ${fmtWin(win[1])}` +
+      (auto ? " · automatic" : "") + (drr ? " · log scale" : "");
+    note.dataset.lo = String(win[0]); note.dataset.hi = String(win[1]); note.dataset.auto = auto ? "1" : "0";
+  }
+  if (auto) { $("level-out").textContent = "auto"; $("width-out").textContent = "auto"; return; }
+  if (!win) { $("level-out").textContent = "–"; $("width-out").textContent = "–"; return; }
+  const [lo, hi] = win;  // DRR: the geometric centre and the ratio (the log image's level and width)
+  $("level-out").textContent = drr ? fmtWin(Math.sqrt(lo * hi)) : fmtWin((lo + hi) / 2);
+  $("width-out").textContent = drr ? `×${fmtWin(hi / lo)}` : fmtWin(hi - lo);
 }
 // "png": the view as shown, at 1024 pixels over the same field of view; "npy": its line
 // integrals (float32, value x mm) at the frame's own size, for measurements
@@ -754,7 +870,7 @@ async function refreshVolumes(selectId) {
   if (pick) selectVolume(pick);
 }
 function clearView() {
-  $("frame").classList.add("empty-img"); $("empty").classList.remove("hidden"); $("vol-title").textContent = "no volume";
+  $("frame").classList.add("empty-img"); $("empty").classList.remove("hidden"); $("vol-title").textContent = "no volume"; $("vol-title").title = "";
   state.shown = null; state.frameR = null; state.ruler = null; drawScaleBar(); drawOrientation(); drawRuler(); drawTriad();
 }
 function selectVolume(v) {
@@ -764,13 +880,15 @@ function selectVolume(v) {
     li.classList.toggle("active", li.dataset.id === v.id);
     const b = li.querySelector(".vname"); if (b) { if (li.dataset.id === v.id) b.setAttribute("aria-current", "true"); else b.removeAttribute("aria-current"); }
   });
-  $("vol-title").textContent = `${v.name} · ${fmtShape(v.shape)} ${v.dtype}\nvoxels ${fmtSpacing(v.spacing)}` +
-    (v.reoriented ? `\nreoriented: ${v.reoriented}` : "");
+  setWrapping($("vol-title"), `${v.name} · ${fmtShape(v.shape)} ${v.dtype}\nvoxels ${fmtSpacing(v.spacing)}` +
+    (v.reoriented ? `\nreoriented: ${v.reoriented}` : ""));
+  $("vol-title").title = v.name;
   $("lights").classList.toggle("disabled", !v.shading);
   $("shade-note").textContent = v.shading ? "Hemispherical lights (up to 3 here, 8 in the API)." : "This volume was prepared without shading: lights are off.";
   watchShading(v);
   if (changed) {
-    state.autoWindow = null; state.range = null; state.center = [0, 0]; state.frameR = null;
+    resetWindow();  // new values: the window starts automatic
+    state.center = [0, 0]; state.frameR = null;
     clearRuler();
     if (!state.turned) state.R = obliqueFront();  // the default view in this volume's frame
   }
@@ -779,7 +897,7 @@ function selectVolume(v) {
   if (wasDrr && !drrOn()) resetWindow();
   updateReadout();
   if (v.status === "ready") requestFrame(false);
-  else { clearView(); $("vol-title").textContent = `${v.name} · ${v.status}`; $("empty").textContent = v.status === "failed" ? `Failed: ${v.error}` : "Preparing…"; }
+  else { clearView(); setWrapping($("vol-title"), `${v.name} · ${v.status}`); $("empty").textContent = v.status === "failed" ? `Failed: ${v.error}` : "Preparing…"; }
 }
 
 // ------------------------------------------------------------------ the shading part
@@ -819,10 +937,29 @@ function setProgress(frac, kind, text, err = false) {
   const bar = $("progress-bar");
   bar.style.width = `${Math.round(Math.max(0, Math.min(1, frac)) * 100)}%`;
   bar.className = "bar " + (kind || "");
-  const st = $("up-status"); st.textContent = text; st.classList.toggle("err", !!err);
+  const st = $("up-status"); setWrapping(st, text);
+  st.classList.toggle("err", err === true); st.classList.toggle("ask", err === "ask");  // "ask": a question, not an error
 }
 function askToken() { $("token-row").classList.remove("hidden"); $("token").focus(); }
-function uploadFile(file) {
+// ---- the raw layout (shape z,y,x, dtype, byte order) of headerless data: a .raw file, raw
+// slices in an archive, an atlas image.  The fields belong to one file (state.layoutFile):
+// "Read" sends that file again with them, without choosing it again; a different file gets
+// them only when the user has typed in them since the page last filled them.
+function layoutOf() { return { shape: $("raw-shape").value.trim(), dtype: $("raw-dtype").value, byteorder: $("raw-order").value }; }
+function showLayout(file, note = "") {
+  state.layoutFile = file; state.layoutEdited = false;
+  $("raw-opts").classList.remove("hidden");
+  setWrapping($("raw-note"), note);
+  syncLayoutButton();
+}
+function syncLayoutButton() { $("raw-read").disabled = !(state.layoutFile && $("raw-shape").value.trim()); }
+// the server's answer for raw slices or an atlas without a layout: its guess, when it made one
+// (square slices of equal size; the byte order under which a slice is smooth)
+function layoutGuess(detail) {
+  const g = /shape[= ](\d+,\d+,\d+)\s+(?:--)?dtype[= ](\w+)/.exec(detail), bo = /byteorder[= ](little|big)/.exec(detail);
+  return g ? { shape: g[1], dtype: g[2], byteorder: bo ? bo[1] : null } : null;
+}
+function uploadFile(file, { layout = false } = {}) {
   if (!file) return;
   const q = new URLSearchParams({ quality: $("up-quality").value, shading: $("up-shading").checked });
   if ($("up-hu").checked) q.set("units", "hu");  // CT numbers: the volume can be shown as a DRR
@@ -832,14 +969,20 @@ function uploadFile(file) {
     if (sp.length !== 3 || !sp.every((v) => Number.isFinite(v) && v > 0)) { setProgress(0, "", "spacing must be three positive numbers z,y,x in mm", true); $("up-spacing").focus(); return; }
     q.set("spacing", sp.join(","));
   }
+  const lay = layoutOf(), mine = state.layoutFile === file;
+  if (!mine) setWrapping($("raw-note"), "");
   if (/\.raw$/i.test(file.name)) {
-    const shape = $("raw-shape").value.trim();
-    if (!shape) { $("raw-opts").classList.remove("hidden"); setProgress(0, "", "a .raw file needs its shape z,y,x", true); $("raw-shape").focus(); return; }
-    q.set("shape", shape); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
-  } else if (mayNeedLayout(file.name) && !$("raw-opts").classList.contains("hidden") && $("raw-shape").value.trim()) {
-    // raw slices in an archive, or an atlas image: the layout the server asked for after a first attempt
-    q.set("shape", $("raw-shape").value.trim()); q.set("dtype", $("raw-dtype").value); q.set("byteorder", $("raw-order").value);
+    if (!lay.shape) {
+      showLayout(file);
+      setProgress(0, "", `${file.name} is headerless: enter its shape z,y,x, dtype and byte order, then press Read`, "ask");
+      $("raw-shape").focus(); return;
+    }
+    Object.entries(lay).forEach(([k, v]) => q.set(k, v));
+  } else if (mayNeedLayout(file.name) && lay.shape && (layout || (!$("raw-opts").classList.contains("hidden") && state.layoutEdited))) {
+    Object.entries(lay).forEach(([k, v]) => q.set(k, v));  // raw slices in an archive, or an atlas image
   }
+  const sentLayout = q.has("shape");
+  if (sentLayout) { state.layoutFile = file; state.layoutEdited = false; syncLayoutButton(); }
   const fd = new FormData(); fd.append("file", file, file.name);
   const xhr = new XMLHttpRequest();
   xhr.open("POST", "/api/volumes?" + q);
@@ -851,18 +994,7 @@ function uploadFile(file) {
     if (xhr.status === 401) { askToken(); setProgress(0, "", "a token is needed to upload", true); return; }
     if (xhr.status !== 202) {
       const d = body.detail ? (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)) : xhr.statusText;
-      if (mayNeedLayout(file.name) && /raw slices need shape|atlas needs shape/.test(d)) {
-        $("raw-opts").classList.remove("hidden"); $("raw-shape").focus();
-        // the server's guess for raw slices of equal size (square slices), to check and confirm
-        // (this answer means no shape was sent, so a value in the field is not this file's)
-        const g = /shape=(\d+,\d+,\d+) dtype=(\w+)/.exec(d), bo = /byteorder=(little|big)/.exec(d);
-        if (g) { $("raw-shape").value = g[1]; $("raw-dtype").value = g[2]; }
-        if (bo) $("raw-order").value = bo[1];
-        setProgress(0, "", /atlas/.test(d)
-          ? `${file.name} is one image: to read it as an atlas of tiles, enter shape z,y,x (z tiles of y × x, row by row), then drop it again`
-          : `${file.name} holds raw slices: ${g ? "check the guessed" : "enter their"} shape z,y,x (z = the number of slices), dtype and byte order${bo ? " (guessed too)" : ""}, then drop it again`, true);
-        return;
-      }
+      if (!sentLayout && mayNeedLayout(file.name) && /raw slices need|atlas needs/.test(d)) return askLayout(file, d);
       setProgress(0, "", `${xhr.status}: ${d}`, true); return;
     }
     setProgress(body.progress || 0.1, "prep", `Preparing ${body.name}…`);
@@ -871,6 +1003,24 @@ function uploadFile(file) {
   };
   setProgress(0, "", `Uploading ${file.name}…`);
   xhr.send(fd);
+}
+// raw slices or an atlas sent without a layout: with a whole guess from the server (a byte
+// order too, when it matters), read the file with it at once and say so; else ask for it
+function askLayout(file, detail) {
+  const g = layoutGuess(detail), atlas = /atlas/.test(detail);
+  if (g) { $("raw-shape").value = g.shape; $("raw-dtype").value = g.dtype; }
+  if (g && g.byteorder) $("raw-order").value = g.byteorder;
+  const whole = !atlas && g && (g.byteorder || /^u?int8$/.test(g.dtype));
+  if (whole) {
+    const said = `${g.shape} ${g.dtype}${/^u?int8$/.test(g.dtype) ? "" : `, ${g.byteorder}-endian`}`;
+    showLayout(file, `Read as ${said}: the server's guess for ${file.name} (square slices of equal size). If the volume looks wrong, change the layout and press Read.`);
+    return uploadFile(file, { layout: true });
+  }
+  showLayout(file);
+  $("raw-shape").focus();
+  setProgress(0, "", atlas
+    ? `${file.name} is one image: to read it as an atlas of tiles, enter shape z,y,x (z tiles of y × x, row by row), then press Read`
+    : `${file.name} holds raw slices: ${g ? "check the guessed" : "enter their"} shape z,y,x (z = the number of slices), dtype and byte order, then press Read`, "ask");
 }
 function poll(id, select = false) {
   if (state.polls[id]) { if (select) state.polls[id].select = true; return; }
@@ -896,12 +1046,9 @@ function mayNeedLayout(name) { return /\.(zip|tar|tgz|tbz2?|txz|tar\.(gz|bz2|xz)
 function rawOptsFor(f) { if (f && !mayNeedLayout(f.name)) $("raw-opts").classList.toggle("hidden", !/\.raw$/i.test(f.name)); }
 function setupUpload() {
   const input = $("file"), drop = $("drop");
-  input.addEventListener("change", () => {
-    const f = input.files[0];
-    rawOptsFor(f);
-    if (f && /\.raw$/i.test(f.name) && !$("raw-shape").value.trim()) { setProgress(0, "", "enter the raw shape z,y,x, then choose the file again", true); input.value = ""; return; }
-    uploadFile(f); input.value = "";
-  });
+  input.addEventListener("change", () => { const f = input.files[0]; rawOptsFor(f); uploadFile(f); input.value = ""; });
+  ["raw-shape", "raw-dtype", "raw-order"].forEach((id) => $(id).addEventListener("input", () => { state.layoutEdited = true; syncLayoutButton(); }));
+  $("raw-read").addEventListener("click", () => uploadFile(state.layoutFile, { layout: true }));
   ["dragenter", "dragover"].forEach((t) => drop.addEventListener(t, (e) => { e.preventDefault(); drop.classList.add("over"); }));
   ["dragleave", "drop"].forEach((t) => drop.addEventListener(t, (e) => { e.preventDefault(); drop.classList.remove("over"); }));
   drop.addEventListener("drop", (e) => { const f = e.dataTransfer.files[0]; if (f) { rawOptsFor(f); uploadFile(f); } });

@@ -4,6 +4,7 @@ CT numbers cannot; every new control has a name."""
 
 import io
 import time
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 import pytest
@@ -43,10 +44,57 @@ def _full_frame_after(pg, n, what):
     time.sleep(0.2)
 
 
+def _window_of(url):
+    return parse_qs(urlsplit(url).query).get("window", [None])[0]
+
+
+def _last_view(views):
+    return [u for u, _ in views if "/view.png" in u][-1]
+
+
+def _check_drr_window(pg, views, auto_frame):
+    """The DRR's automatic window: asked for (window=auto), the server's shown on the page; a
+    manual one starts there, is in I/I0 units (0 < lo < hi <= 1) and slides on the log scale."""
+    url = _last_view(views)
+    assert _window_of(url) == "auto", url
+    lo, hi = map(float, [w for u, w in views if u == url][-1].split(","))
+    assert 0 < lo < hi <= 1, (lo, hi)
+    note = pg.locator("#win-note")
+    assert "window (I/I0)" in note.inner_text() and "automatic" in note.inner_text()
+    assert float(note.get_attribute("data-lo")) == pytest.approx(lo) and float(note.get_attribute("data-hi")) == hi
+    assert pg.locator("#level-out").inner_text() == "auto"
+    # a radiograph: air black, the most attenuated rays white, the rest in between
+    assert np.percentile(auto_frame, 2) < 40 and np.percentile(auto_frame, 99.5) > 200, np.percentile(
+        auto_frame, [2, 99.5]
+    )
+
+    n = frames(pg)
+    pg.locator("#win-auto").uncheck()  # the manual window starts at the automatic one
+    _full_frame_after(pg, n, "the manual window's frame")
+    mlo, mhi = map(float, _window_of(_last_view(views)).split(","))
+    assert mlo == pytest.approx(lo, rel=0.03) and mhi == pytest.approx(hi, rel=0.03), (mlo, mhi, lo, hi)
+    assert np.abs(_frame_grey(pg) - auto_frame).mean() < 2
+    assert "automatic" not in note.inner_text() and "window (I/I0)" in note.inner_text()
+    assert pg.locator("#width-out").inner_text().startswith("×")
+    n = frames(pg)
+    pg.locator("#level").fill("250")  # a lower level: darker I/I0, on the log scale
+    _full_frame_after(pg, n, "a lower level")
+    llo, lhi = map(float, _window_of(_last_view(views)).split(","))
+    assert 0 < llo < lhi <= 1 and lhi < mhi and lhi / llo == pytest.approx(mhi / mlo, rel=0.05), (llo, lhi, mlo, mhi)
+    assert float(note.get_attribute("data-lo")) == pytest.approx(llo, rel=1e-5)
+    assert np.abs(_frame_grey(pg) - auto_frame).mean() > 3, "the level did not change the picture"
+    n = frames(pg)
+    pg.locator("#win-auto").check()
+    _full_frame_after(pg, n, "the automatic window again")
+    assert _window_of(_last_view(views)) == "auto"
+
+
 def test_drr_mode(server, tmp_path):
     ct = tmp_path / "head_hu.npy"
     np.save(ct, head_ct())
     with open_page(playwright_api, server.url + "/") as pg:
+        views = []  # (URL, X-FVR-Window) of the view responses, in order
+        pg.on("response", lambda r: views.append((r.url, r.headers.get("x-fvr-window"))) if "/view." in r.url else None)
         assert pg.locator("#drr").is_disabled()  # nothing of CT numbers yet
         pg.locator("#up-hu").check()
         pg.fill("#up-spacing", "1.5,1.5,1.5")  # about 8 cm of tissue: I/I0 ~ 0.2 through the middle
@@ -73,13 +121,19 @@ def test_drr_mode(server, tmp_path):
         d60 = _frame_grey(pg)
         pg.screenshot(path=str(shot_dir(tmp_path) / "screenshot_drr.png"))
         assert not unlabeled_controls(pg)
+        _check_drr_window(pg, views, d60)
 
+        lo60 = float(pg.locator("#win-note").get_attribute("data-lo"))
         n = frames(pg)
         pg.fill("#drr-kev", "120")
         _full_frame_after(pg, n, "the DRR at 120 keV")
         wait_for(lambda: "at 120 keV" in pg.locator("#drr-note").inner_text(), 10, "mu water at 120 keV")
         assert pg.locator("#mode-badge").inner_text().lower() == "drr · 120 kev"
-        assert _frame_grey(pg).mean() < d60.mean() - 1  # less attenuation: darker (attenuation is bright)
+        # less attenuation: the most attenuated rays pass more (the window's lo rises) and the
+        # log image over its automatic window, -mu P scaled by mu, looks the same
+        lo120 = float(pg.locator("#win-note").get_attribute("data-lo"))
+        assert lo120 > lo60 * 1.2, (lo60, lo120)
+        assert np.abs(_frame_grey(pg) - d60).mean() < 3
 
         with pg.expect_download() as dl:
             pg.locator("#save-npy").click()

@@ -200,8 +200,9 @@ def test_triad_turns_with_the_view_without_the_server(page, server):
     page.problems.clear()  # the aborted requests
     turn = fvr.View(*_angles(page)).matrix
     assert np.allclose(t1, turn, atol=2e-3)
-    # three 5-degree turns about the screen's vertical axis: the screen-x components rotate by 15 degrees
-    assert np.allclose(t1, R @ fvr.View(15, 0, 0).matrix, atol=2e-3)
+    # three 5-degree turns about the screen's vertical axis, the near side to the left (a drag to
+    # the left): the screen-x components rotate by -15 degrees
+    assert np.allclose(t1, R @ fvr.View(-15, 0, 0).matrix, atol=2e-3)
     assert np.abs(t1 - t0).max() > 0.1
     # and it turns during a drag, in step with the angles
     n = frames(page)
