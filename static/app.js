@@ -266,10 +266,10 @@ function requestFrame(preview = false) {
     }
     state.frameR = sentR;
     drawRuler();
-    if (win && $("win-auto").checked) {
+    if (win && ($("win-auto").checked || !state.range)) {  // (a manual window starts from the first frame's)
       state.autoWindow = win.split(",").map(Number);
       if (rng) state.range = rng.split(",").map(Number);
-      syncWindowSliders();
+      syncWindowSliders(!$("win-auto").checked);
     }
     const ms = performance.now() - t0;
     const srv = parseServerTiming(timing);

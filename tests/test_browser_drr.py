@@ -145,10 +145,15 @@ def test_drr_mode(server, tmp_path):
         _full_frame_after(pg, n, "the line-integral frame again")
         assert pg.locator("#mode-badge").inner_text().lower() == "line integral" and pg.locator("#xray").is_enabled()
 
-        # a volume without CT numbers arrives while DRR is on: DRR turns off and cannot be chosen
+        # a volume without CT numbers arrives while DRR is on, with a manual window: DRR turns
+        # off and cannot be chosen, the window is automatic again (in line-integral units)
         n = frames(pg)
         pg.locator("#drr").check()
         _full_frame_after(pg, n, "the DRR again")
+        n = frames(pg)
+        pg.locator("#win-auto").uncheck()
+        _full_frame_after(pg, n, "the DRR with a manual window")
+        assert "I/I0" in pg.locator("#win-note").inner_text()
         plain = tmp_path / "plain.npy"
         np.save(plain, (head_ct() + 1000).astype(np.uint16))
         pg.locator("#up-hu").uncheck()
@@ -164,4 +169,8 @@ def test_drr_mode(server, tmp_path):
         assert pg.locator("#drr").is_disabled() and not pg.locator("#drr").is_checked()
         assert "CT numbers" in pg.locator("#drr-note").inner_text()
         assert pg.locator("#mode-badge").inner_text().lower() == "line integral"
+        assert pg.locator("#win-auto").is_checked() and pg.locator("#level").is_disabled()
+        wait_for(lambda: "automatic" in pg.locator("#win-note").inner_text(), 30, "the automatic window")
+        assert "I/I0" not in pg.locator("#win-note").inner_text()
+        assert _window_of(_last_view(views)) is None  # line integrals: the server's default, auto
         assert not pg.problems, pg.problems
