@@ -11,7 +11,15 @@ from __future__ import annotations
 
 
 class VolumeError(ValueError):
-    """The file is not a usable 3D volume (corrupt, truncated, wrong shape or dtype)."""
+    """The file is not a usable 3D volume (corrupt, truncated, wrong shape or dtype).
+
+    ``layout``: where the reader could guess how to read the file (raw slices of equal size),
+    the guess as ``{"shape": [z, y, x], "dtype": ..., "byteorder": ...}`` (byteorder None when
+    it does not matter or could not be told), for front ends to offer; None otherwise."""
+
+    def __init__(self, *args, layout: dict | None = None):
+        super().__init__(*args)
+        self.layout = layout
 
 
 class UnsupportedFormatError(VolumeError):

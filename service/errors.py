@@ -39,9 +39,12 @@ ERROR_STATUS: tuple[tuple[type, int], ...] = (
 
 
 class ErrorBody(BaseModel):
-    """Every error answer: JSON ``{"detail": "..."}`` (a sentence, never a traceback)."""
+    """Every error answer: JSON ``{"detail": "..."}`` (a sentence, never a traceback); a 400 for
+    raw slices whose layout the reader could guess adds ``layout`` (``shape``, ``dtype``,
+    ``byteorder``: :attr:`fvr_numba.io.VolumeError.layout`)."""
 
     detail: str
+    layout: dict | None = None
 
 
 #: Declared on every route, so the OpenAPI description matches what the service answers.
@@ -97,7 +100,10 @@ def install_error_handlers(app: FastAPI) -> None:
         async def _mapped(request, exc):
             retry = getattr(exc, "retry_after", None)
             headers = {"Retry-After": str(int(retry))} if retry else None
-            return JSONResponse({"detail": str(exc)}, status_code=status_for(exc), headers=headers)
+            body = {"detail": str(exc)}
+            if getattr(exc, "layout", None):  # the reader's guess of a raw layout
+                body["layout"] = exc.layout
+            return JSONResponse(body, status_code=status_for(exc), headers=headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(request, exc):

@@ -994,7 +994,7 @@ function uploadFile(file, { layout = false } = {}) {
     if (xhr.status === 401) { askToken(); setProgress(0, "", "a token is needed to upload", true); return; }
     if (xhr.status !== 202) {
       const d = body.detail ? (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)) : xhr.statusText;
-      if (!sentLayout && mayNeedLayout(file.name) && /raw slices need|atlas needs/.test(d)) return askLayout(file, d);
+      if (!sentLayout && mayNeedLayout(file.name) && (body.layout || /raw slices need|atlas needs/.test(d))) return askLayout(file, d, body.layout);
       setProgress(0, "", `${xhr.status}: ${d}`, true); return;
     }
     setProgress(body.progress || 0.1, "prep", `Preparing ${body.name}…`);
@@ -1006,8 +1006,10 @@ function uploadFile(file, { layout = false } = {}) {
 }
 // raw slices or an atlas sent without a layout: with a whole guess from the server (a byte
 // order too, when it matters), read the file with it at once and say so; else ask for it
-function askLayout(file, detail) {
-  const g = layoutGuess(detail), atlas = /atlas/.test(detail);
+function askLayout(file, detail, layout) {
+  // the server's structured guess (the error's "layout"), else the one its message spells out
+  const g = layout ? { shape: layout.shape.join(","), dtype: layout.dtype, byteorder: layout.byteorder || null } : layoutGuess(detail);
+  const atlas = /atlas/.test(detail);
   if (g) { $("raw-shape").value = g.shape; $("raw-dtype").value = g.dtype; }
   if (g && g.byteorder) $("raw-order").value = g.byteorder;
   const whole = !atlas && g && (g.byteorder || /^u?int8$/.test(g.dtype));

@@ -719,7 +719,7 @@ def _roughness(a: np.ndarray) -> float:
     return float(np.abs(np.diff(a, axis=1)).mean() / (np.abs(a - a.mean()).mean() + 1e-30))
 
 
-def _byteorder_guess(data: bytes, dt: str, side: int) -> str:
+def _byteorder_guess(data: bytes, dt: str, side: int) -> str | None:
     """The byte order under which a slice of 16-bit values looks like an image: read in the
     wrong order, neighbouring values are unrelated (high and low bytes swap) — or, for 8-bit
     values stored in 16 bits, every value is a multiple of 256."""
@@ -729,18 +729,19 @@ def _byteorder_guess(data: bytes, dt: str, side: int) -> str:
     }
     for o, other in (("little", "big"), ("big", "little")):
         if vals[other].any() and not np.any(vals[other] & 0xFF):
-            return f" byteorder={o}"
+            return o
     r = {o: _roughness(v) for o, v in vals.items()}
     lo, hi = sorted(r, key=r.get)
-    return f" byteorder={lo}" if r[lo] < 0.5 * r[hi] else ""
+    return lo if r[lo] < 0.5 * r[hi] else None
 
 
-def _guess_layout(members) -> str:
-    """A hint for raw slices of equal size: square slices of 16, 8, 32 or 64-bit values, and the
-    byte order under which the middle slice is smooth."""
+def _guess_layout(members) -> tuple[str, dict | None]:
+    """A hint for raw slices of equal size (text, and the guess as a dict for
+    :attr:`VolumeError.layout`): square slices of 16, 8, 32 or 64-bit values, and the byte order
+    under which the middle slice is smooth."""
     sizes = {len(d) for _, d in members}
     if len(sizes) != 1:
-        return ""
+        return "", None
     size = sizes.pop()
     for dt in ("uint16", "uint8", "float32", "float64"):
         item = np.dtype(dt).itemsize
@@ -751,19 +752,22 @@ def _guess_layout(members) -> str:
                 (members[k][1] for k in range(0, len(members), max(1, len(members) // 9))),
                 key=lambda d: len(d) - d.count(0),
             )
-            order = _byteorder_guess(probe, dt, side) if dt == "uint16" else ""
-            return (
+            order = _byteorder_guess(probe, dt, side) if dt == "uint16" else None
+            text = (
                 f"; {len(members)} files of {size:,} bytes: as square {dt} slices that is, e.g., "
-                f"shape={len(members)},{side},{side} dtype={dt}{order}"
+                f"shape={len(members)},{side},{side} dtype={dt}" + (f" byteorder={order}" if order else "")
             )
-    return f"; {len(members)} files of {size:,} bytes each"
+            return text, {"shape": [len(members), side, side], "dtype": dt, "byteorder": order}
+    return f"; {len(members)} files of {size:,} bytes each", None
 
 
 def _raw_stack(members, shape, dtype, byteorder, max_voxels: int) -> np.ndarray:
     if shape is None:
+        hint, guess = _guess_layout(members)
         raise VolumeError(
             f"{_WHAT}: the archive holds {len(members)} files that are not images (e.g. {_label(members[0][0])}): "
-            "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder" + _guess_layout(members)
+            "raw slices need shape=z,y,x (z = the number of slices), dtype and byteorder" + hint,
+            layout=guess,
         )
     shape = parse_shape(shape)
     dt = parse_dtype(dtype, byteorder)

@@ -26,7 +26,7 @@ from .. import render_jobs
 from ..deps import get_store
 from ..params import ViewParams, VolumeId
 from ..store import Store
-from .views import etag_of, geometry_headers, not_modified, orientation_headers
+from .views import etag_of, frame_response, geometry_headers, not_modified, orientation_headers
 
 router = APIRouter(tags=["views"])
 
@@ -86,6 +86,7 @@ def _film(request, vid, fmt, p: ViewParams, store: Store, n: int, fps: float, in
     if unchanged is not None:
         return unchanged
     cached = store.frames.get(key)
+    hit = cached is not None
     if cached is None:
         views = turntable_views(p.view, n)
         film_bytes, _ = film_cost(renderer, views)
@@ -131,5 +132,4 @@ def _film(request, vid, fmt, p: ViewParams, store: Store, n: int, fps: float, in
             headers["X-FVR-Mu-Water"] = f"{renderer.mu_water:.6g}"
         cached = (data, media, headers)
         store.frames.put(key, cached, len(data) + 512)
-    data, media, headers = cached
-    return Response(content=data, media_type=media, headers=headers)
+    return frame_response(cached, hit)

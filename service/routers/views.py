@@ -101,6 +101,7 @@ def _view(request, vid, fmt, p: ViewParams, store: Store, inm, cancelled):
     if unchanged is not None:
         return unchanged
     cached = store.frames.get(key)
+    hit = cached is not None
     if cached is None:
         renderer = p.renderer(spec)
         cost = renderer.cost(p.view)
@@ -142,7 +143,15 @@ def _view(request, vid, fmt, p: ViewParams, store: Store, inm, cancelled):
             headers["Content-Disposition"] = f'attachment; filename="view-{vid[:8]}.npy"'
         cached = (data, media, headers)
         store.frames.put(key, cached, len(data) + 512)
+    return frame_response(cached, hit)
+
+
+def frame_response(cached, hit: bool) -> Response:
+    """The answer of a rendered frame ``(data, media type, headers)``; one served from the frame
+    cache says so (``Server-Timing: cache;desc="hit"``) instead of its first render's times."""
     data, media, headers = cached
+    if hit:
+        headers = dict(headers, **{"Server-Timing": 'cache;desc="hit"'})
     return Response(content=data, media_type=media, headers=headers)
 
 
