@@ -186,7 +186,7 @@ def cmd_render(args) -> int:
         out.write_bytes(data)
     what = "DRR (I/I0, mu_water {:.5g}/mm)".format(kw["mu_water"]) if args.drr else "RGB" if img.ndim == 3 else "grey"
     print(
-        f"{out}: {img.shape[1]}x{img.shape[0]} {what}, {pixel:.4g} mm/pixel, "
+        f"{out}: {img.shape[0]}x{img.shape[1]} (rows x columns) {what}, {pixel:.4g} mm/pixel, "
         f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms",
         file=sys.stderr,
     )
@@ -196,7 +196,7 @@ def cmd_render(args) -> int:
         anatomical = meta.get("frame") == "LPS"
         info = {
             "output": str(out),
-            "size": [img.shape[1], img.shape[0]],
+            "size": [img.shape[0], img.shape[1]],  # (rows, columns), as everywhere
             "pixel_size": pixel,
             "center": list(center),
             "view": {"azimuth": args.azimuth, "elevation": args.elevation, "roll": args.roll},
@@ -246,9 +246,9 @@ def cmd_turntable(args) -> int:
         **kw,
     )
     out.write_bytes(data)
-    w, h = info["size"]
+    rows, cols = info["size"]
     print(
-        f"{out}: {info['frames']} frames {w}x{h}, prepare {tprep:.2f} s, "
+        f"{out}: {info['frames']} frames of {rows}x{cols} (rows x columns), prepare {tprep:.2f} s, "
         f"{1e3 * (time.perf_counter() - t0) / info['frames']:.1f} ms/frame",
         file=sys.stderr,
     )
@@ -642,7 +642,7 @@ def cmd_batch(args) -> int:
         **kw,
     )
     log(
-        f"{out}: {res.shape[0]} views {res.shape[2]}x{res.shape[1]}, {res.chunks_rendered} chunks rendered, "
+        f"{out}: {res.shape[0]} views of {res.shape[1]}x{res.shape[2]} (rows x columns), {res.chunks_rendered} chunks rendered, "
         f"{res.chunks_skipped} already there, {res.seconds:.1f} s in all"
     )
     if args.png_dir or args.gif:
