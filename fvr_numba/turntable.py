@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import time
 
 import numpy as np
@@ -63,13 +64,20 @@ def turntable_views(view, n: int) -> list[View]:
     return [View.from_matrix(R0 @ _ry(2.0 * math.pi * i / n)) for i in range(n)]
 
 
+def frames_in_flight(n: int) -> int:
+    """How many frames :func:`render_turntable` renders at once: a chunk's views on one thread
+    per core (``Renderer.many``'s default), at most n."""
+    return max(1, min(n, CHUNK, os.cpu_count() or 1))
+
+
 def film_cost(renderer: Renderer, views) -> tuple[int, float]:
     """(peak bytes, seconds) the film's frames are predicted to take, from the renderer's plan of
-    each view (no spectrum is touched): the frames themselves plus the largest view's buffers,
-    and the sum of the views' times."""
+    each view (no spectrum is touched): the frames themselves plus the largest view's buffers
+    for each frame in flight (:func:`frames_in_flight`), and the sum of the views' times."""
     costs = [renderer.cost(v) for v in views]
     frames = len(views) * int(np.prod(renderer.shape)) * 4
-    return frames + max(c.nbytes for c in costs), float(sum(c.seconds for c in costs))
+    busy = frames_in_flight(len(views)) * max(c.nbytes for c in costs)
+    return frames + busy, float(sum(c.seconds for c in costs))
 
 
 def _limit(n, expected, limit):

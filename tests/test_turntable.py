@@ -153,7 +153,8 @@ def test_film_cost_is_the_plans(spec):
     nbytes, seconds = tt.film_cost(r, views)
     costs = [r.cost(v) for v in views]
     assert seconds == pytest.approx(sum(c.seconds for c in costs)) and seconds > 0
-    assert nbytes == 5 * 16 * 18 * 4 + max(c.nbytes for c in costs)
+    assert nbytes == 5 * 16 * 18 * 4 + tt.frames_in_flight(5) * max(c.nbytes for c in costs)
+    assert tt.frames_in_flight(1) == 1 and tt.frames_in_flight(100) <= tt.CHUNK
 
 
 def _cli(*args):

@@ -19,7 +19,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import Response
 
-from fvr_numba.turntable import CHUNK, TurntableTimeout, film_cost, turntable_views
+from fvr_numba.turntable import TurntableTimeout, film_cost, turntable_views
 from fvr_numba.turntable import turntable as make_turntable
 
 from .. import render_jobs
@@ -90,7 +90,7 @@ def _film(request, vid, fmt, p: ViewParams, store: Store, n: int, fps: float, in
     if cached is None:
         views = turntable_views(p.view, n)
         film_bytes, _ = film_cost(renderer, views)
-        need = film_bytes + CHUNK * renderer.cost(views[0]).nbytes + 2 * pixels  # + uint8 frames, the encoded film
+        need = film_bytes + 2 * pixels  # + the uint8 frames and the encoded film
         t0 = time.perf_counter()
         with (
             render_jobs.Admission(store, need, f"a turntable of {n} frames", cancelled),
