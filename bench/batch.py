@@ -39,7 +39,7 @@ import numpy as np
 import fvr_numba as fvr
 from bench import common
 from fvr_numba import batch, filters, layout, poses, rendering
-from fvr_numba.preparation import _padded_len
+from fvr_numba.prep_plan import padded_grid
 
 COMMAND = "python -m bench.batch"
 LIGHTS = [
@@ -310,7 +310,7 @@ def per_core_rate(spec, size, n, kernel_threads=1):
 def spectrum_bytes(n: int, quality: str = "balanced", shading: bool = False) -> int:
     """The stored bytes of an n^3 volume's float16 spectrum (what a node reads once)."""
     flt = filters.make_filter(quality)
-    N = _padded_len(n, flt.sigma)
+    (N,) = padded_grid((n,), flt.sigma)
     b = (N * N * (N + layout.halo_for(flt.width)) + layout.LANES) * 2
     return b * (2 if shading else 1)
 

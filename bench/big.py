@@ -11,7 +11,7 @@ CThead-like phantom of 24 x 26 x 28 and 40 x 36 x 32 (the smoke test).
 
 Per size, alternating in fresh subprocesses (A, B, A, B ...), so the ratio sees the same load:
 
-* A: ``prepare`` of the memory-mapped volume (``balanced``, no shading; with ``out=`` for 1024^3
+* A: ``prepare`` of the memory-mapped volume (``balanced``, no shading; with ``path=`` for 1024^3
   and, as a second row, for 600 x 512 x 512), its seconds and peak RSS (VmHWM of the fresh
   process: the interpreter, numpy/scipy/numba and the cached kernels (~0.2 GB), the input's
   pages while a slab is read (released after each slab), the slab buffers, the in-RAM
@@ -20,7 +20,7 @@ Per size, alternating in fresh subprocesses (A, B, A, B ...), so the ratio sees 
 * B: ``scipy.fft.rfftn`` of the padded float32 grid (the volume embedded, workers=2), its
   seconds (the output's first touch included, as in A).
 
-Then views of a shading spectrum (``shading=True``, ``out=`` for the largest) with fvr.render:
+Then views of a shading spectrum (``shading=True``, ``path=`` for the largest) with fvr.render:
 plain, preview, 3 lights + depth cue, at 800 x 800 with the volume fitted and at one pixel per
 voxel (the default size), ms (median of 3 after a warm-up) and where the time goes
 (``stats``: samples, taps, the inverse FFT's grid).  ``fvr_numba.preparation.estimate`` is
@@ -121,7 +121,7 @@ out = {out!r}
 common.reset_peak_rss()
 rss0 = common.rss_bytes()
 t = time.perf_counter()
-spec = fvr.prepare(vol, quality="balanced", shading={shading}, out=out)
+spec = fvr.prepare(vol, quality="balanced", shading={shading}, path=out)
 dt = time.perf_counter() - t
 peak = common.peak_rss_bytes()
 print(json.dumps(dict(seconds=dt, peak_rss=peak, rss_before=rss0, info=spec.info.get("prepare"),
@@ -200,7 +200,7 @@ def main(argv=None):
         modes = [None] if key in ("256", "q1") else ([None, "file"] if key in ("600", "q2") else ["file"])
         for mode in modes:
             spath = str(out / f"big-{key}.fvr") if mode == "file" else None
-            est = P.estimate(shape, quality="balanced", out=bool(spath), input_dtype=dtype)
+            est = P.estimate(shape, quality="balanced", path=bool(spath), input_dtype=dtype)
             prep, fft = [], []
             # (1024^3: no in-memory rfftn, its 1280^3 grid and transform would take 17 GB)
             with_fft = key != "1024"

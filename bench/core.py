@@ -188,7 +188,7 @@ def main(argv=None):
     print(json.dumps({k: v for k, v in res["render"].items() if k != "ms_all"}), flush=True)
 
     # ---------------------------------------------------------------- storage and accuracy
-    spec32 = fvr.prepare(vol, quality="balanced", dtype="float32")
+    spec32 = fvr.prepare(vol, quality="balanced", storage="float32")
     d16 = [db(fvr.render(spec, v, size), fvr.render(spec32, v, size)) for v in views]
     res["float16_vs_float32_db"] = {"max": float(np.max(d16)), "median": float(np.median(d16))}
     res["bytes_per_voxel_float32"] = spec32.bytes_per_voxel

@@ -19,7 +19,7 @@ import numpy as np
 
 import fvr_numba as fvr
 from bench import common
-from fvr_numba import filters
+from fvr_numba import preparation as P
 from fvr_numba.testing import phantoms
 from fvr_numba.testing.reference import db, reference_projection
 
@@ -103,18 +103,13 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
     vols = real_volumes() if a.real else phantom_volumes(a.quick)
-    upgrade = dict(filters.UPGRADE)
     for name, vol in vols.items():
         row = {"name": name, "shape": list(vol.shape)}
         for q in ("fast",) if a.quick else ("fast", "balanced", "high"):
-            try:
-                filters.UPGRADE.clear()  # the preset's own filter
-                own = fvr.prepare(vol, quality=q, dtype="float32")
-            finally:
-                filters.UPGRADE.update(upgrade)
+            own = P.run(vol, P.configure(quality=q, storage="float32", upgrade=None))  # the preset's own filter
             row[f"{q}_pred"] = own.info["filter_choice"]["predicted_db"]
             row[f"{q}_meas"] = worst(vol, own)
-            if q in upgrade:
+            if P.configure(quality=q).upgrade is not None:
                 auto = fvr.prepare(vol, quality=q)  # the default: filter and storage chosen
                 row[f"{q}_upgraded"] = auto.info["filter_choice"]["upgraded"]
                 row[f"{q}_auto_meas"] = worst(vol, auto)

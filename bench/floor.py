@@ -28,7 +28,6 @@ the FFT (2.5 fft512 - (render - kernel)).  ``--quick`` runs the same code on a 2
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import time
@@ -40,6 +39,7 @@ import scipy.fft as sfft
 import fvr_numba as fvr
 from bench import common
 from fvr_numba import filters, rendering
+from fvr_numba import preparation as P
 
 COMMAND = "python -m bench.floor"
 TARGET = 2.5
@@ -47,14 +47,10 @@ SHRINK = 0.1
 NARROW = (3, 4)  # filter widths compared with balanced's 5 (same padding, 1.25)
 
 
-@contextlib.contextmanager
-def _preset(name, sigma, width):
-    """A temporary quality preset (benchmark only: the library's presets are not changed)."""
-    filters.PRESETS[name] = (sigma, width, 0.0)
-    try:
-        yield name
-    finally:
-        filters.PRESETS.pop(name, None)
+def _narrow(vol, sigma, width):
+    """``vol`` prepared with a custom filter (the library's presets are read-only)."""
+    cfg = P.configure(quality="balanced", filter=filters.kaiser_bessel(sigma, width), tail=0.0, adaptive_db=None)
+    return P.run(vol, cfg)
 
 
 def _plans(spec, views, size):
@@ -77,8 +73,7 @@ def main(argv=None):
     spec = fvr.prepare(vol, quality="balanced")
     narrow = {}
     for w in NARROW:
-        with _preset(f"w{w}", 1.25, w) as q:
-            narrow[w] = fvr.prepare(vol, quality=q, adaptive_db=None)
+        narrow[w] = _narrow(vol, 1.25, w)
     views = common.random_views(nviews, seed=0)
     plans = _plans(spec, views, size)
     rng = np.random.default_rng(0)

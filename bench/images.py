@@ -98,7 +98,7 @@ def collect(quick: bool = False) -> tuple[dict, dict]:
             for dtype in ("float16", "float32"):
                 for shading in (False, True):
                     for background in (None, "edge"):
-                        spec = fvr.prepare(vol, quality=quality, dtype=dtype, shading=shading, background=background)
+                        spec = fvr.prepare(vol, quality=quality, storage=dtype, shading=shading, background=background)
                         key = f"{name}/{quality}/{dtype}/{'shaded' if shading else 'plain'}/{background}"
                         arrays[f"{key}/data"] = np.asarray(spec.data)
                         _render_set(fvr, imaging, key, spec, arrays, 48, full=(dtype == "float16"))

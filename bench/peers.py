@@ -75,7 +75,7 @@ class FvrMethod:
     def __init__(self, vol, quality, dtype="float16"):
         self.name = f"fvr-numba {quality}" + (" (float32)" if dtype == "float32" else "")
         t = time.perf_counter()
-        self.spec = fvr.prepare(vol, quality=quality, dtype=dtype)
+        self.spec = fvr.prepare(vol, quality=quality, storage=dtype)
         self.setup_s = time.perf_counter() - t
         self.held = self.spec.nbytes
         self.held_what = f"spectrum ({dtype}, padded {tuple(self.spec.padded)})"

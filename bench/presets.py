@@ -14,6 +14,7 @@ import numpy as np
 import fvr_numba as fvr
 from bench import common
 from fvr_numba import filters
+from fvr_numba import preparation as P
 from fvr_numba.testing.reference import db, reference_projection
 
 
@@ -38,9 +39,9 @@ def main(argv=None):
     rows = []
     for sigma, w in combos:
         for tail in (0.0, 0.5):
-            filters.PRESETS["_bench"] = (sigma, w, tail)
+            flt = filters.kaiser_bessel(sigma, w)  # a custom filter (the presets are read-only)
             for tol in tols:
-                spec = fvr.prepare(vol, quality="_bench", adaptive_db=tol)
+                spec = P.run(vol, P.configure(quality="balanced", filter=flt, tail=tail, adaptive_db=tol))
                 fvr.render(spec, views[0], size)
                 errs, fr = [], []
                 for v, r in zip(views, refs):
@@ -60,7 +61,6 @@ def main(argv=None):
                 )
                 rows.append(row)
                 print(row, flush=True)
-    del filters.PRESETS["_bench"]
     out = {"machine": common.machine(), "volume": name, "size": size, "rows": rows}
     common.save("presets", out)
     print(common.table(rows, ["sigma", "w", "tail", "tol", "err_db", "large", "ms", "bytes_per_voxel"]))

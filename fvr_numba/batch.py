@@ -39,7 +39,6 @@ import hashlib
 import json
 import os
 import socket
-import struct
 import sys
 import time
 import uuid
@@ -49,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from . import poses as _poses
-from .spectrum import MAGIC, Spectrum, SpectrumFileError
+from .spectrum import MAGIC, Spectrum, SpectrumFileError, header_digest
 from .view import View
 
 DEFAULT_CHUNK = 64
@@ -95,19 +94,8 @@ _SPECTRA: dict = {}  # per worker process: (path, mtime_ns, size) -> Spectrum (m
 
 def spectrum_identity(path) -> str:
     """A digest of a spectrum file's header (shape, parameters and the CRC-32 of every array):
-    equal for equal files, without reading the arrays."""
-    p = Path(path)
-    try:
-        with open(p, "rb") as fh:
-            if fh.read(len(MAGIC)) != MAGIC:
-                raise SpectrumFileError(f"{p.name}: not a fvr-numba spectrum file")
-            (hlen,) = struct.unpack("<Q", fh.read(8))
-            if hlen > 1 << 20:
-                raise SpectrumFileError(f"{p.name}: header too large")
-            head = fh.read(hlen)
-    except (OSError, struct.error) as exc:
-        raise SpectrumFileError(f"{p.name}: unreadable spectrum file ({exc})") from None
-    return hashlib.sha256(head).hexdigest()
+    equal for equal files, without reading the arrays (:func:`fvr_numba.spectrum.header_digest`)."""
+    return header_digest(path)
 
 
 def cached_spectrum(path, identity: str | None = None) -> tuple[Spectrum, bool]:

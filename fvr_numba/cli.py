@@ -55,8 +55,19 @@ def _prepared(args, shading: bool, units=None, bone=None):
     vol, meta = _load(args)
     sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     t0 = time.perf_counter()
-    spec = fvr.prepare(vol, quality=args.quality, shading=shading, spacing=sp, units=units, bone=bone)
+    spec = fvr.prepare(
+        vol, quality=args.quality, shading=shading, spacing=sp, units=units, bone=bone, budgets=_prep_budgets()
+    )
     return spec, time.perf_counter() - t0, meta
+
+
+def _prep_budgets():
+    """prepare's memory budgets from FVR_PREP_SLAB_BYTES / _RAM_TEMP_BYTES / _T1_RAM_BYTES."""
+    import os
+
+    from .preparation import Budgets
+
+    return Budgets.from_env(os.environ)
 
 
 def _drr_options(args):
@@ -273,14 +284,15 @@ def cmd_turntable(args) -> int:
 def _prediction(shape, dtype, quality: str) -> dict:
     """The model's cost of preparing a volume (:func:`fvr_numba.preparation.estimate`), plain and
     with shading: seconds, peak memory with the spectrum in RAM (``fvr render``) and written to
-    a file (``prepare(out=)``, as the service does), the spectrum's size."""
+    a file (``prepare(path=)``, as the service does), the spectrum's size."""
     from .preparation import estimate
 
     dt = np.dtype(dtype)
     out = {"quality": quality}
     for name, shading in (("plain", False), ("shading", True)):
-        ram = estimate(shape, quality=quality, shading=shading, input_dtype=dt)
-        f = estimate(shape, quality=quality, shading=shading, out=True, input_dtype=dt)
+        budgets = _prep_budgets()
+        ram = estimate(shape, quality=quality, shading=shading, input_dtype=dt, budgets=budgets)
+        f = estimate(shape, quality=quality, shading=shading, path=True, input_dtype=dt, budgets=budgets)
         out[name] = {
             "seconds": round(ram["seconds"], 4),
             "peak_bytes": ram["peak_bytes"],

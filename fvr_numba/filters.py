@@ -15,14 +15,20 @@ beta = pi * sqrt((width / sigma)^2 (sigma - 1/2)^2 - 0.8), which balances the al
 (ghosts) against the pass-band roll-off.  The small filter is the 1x1x1 nearest-neighbour pick
 whose response is sinc(x / N).
 
-``PRESETS`` maps the quality names to (sigma, width); ``docs/filters.md`` and
-``bench/RESULTS.md`` record the table of measured error / time / bytes they were chosen from.
+``PRESETS`` maps the quality names to :class:`Preset` (sigma, width, tail); ``docs/filters.md``
+and ``bench/RESULTS.md`` record the table of measured error / time / bytes they were chosen from.
+The tables of this module are read-only (``types.MappingProxyType`` of tuples): a spectrum
+records the filter and the tail it was prepared with, so an image never depends on a table
+that a process could change.  A benchmark or test that wants another filter passes it to the
+internal entry point (``preparation.configure(filter=kaiser_bessel(sigma, width), tail=...)``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from types import MappingProxyType
+from typing import NamedTuple
 
 import numpy as np
 import scipy.special as sps
@@ -44,20 +50,39 @@ class Filter:
         return f"kaiser-bessel w={self.width} sigma={self.sigma:g} beta={self.beta:.3f}"
 
 
-#: quality -> (sigma, width, tail).  ``tail`` widens the 2D inverse FFT beyond the projected
-#: extent by that fraction, so the band-limited tails of content at the volume's faces do not
-#: wrap (they matter only at -60 dB).  Chosen from the measured table in docs/filters.md.
-PRESETS = {
-    "fast": (1.25, 3, 0.0),
-    "balanced": (1.25, 5, 0.0),
-    "high": (1.5, 6, 1.0),
-}
+class Preset(NamedTuple):
+    """A quality preset: zero padding ``sigma``, filter ``width`` (grid cells per axis) and the
+    FFT ``tail`` (a fraction of the projected extent)."""
+
+    sigma: float
+    width: int
+    tail: float
+
+
+class Upgrade(NamedTuple):
+    """The stronger filter a preset may switch to (:data:`UPGRADE`)."""
+
+    sigma: float
+    width: int
+
+
+#: quality -> :class:`Preset` (sigma, width, tail).  ``tail`` widens the 2D inverse FFT beyond
+#: the projected extent by that fraction, so the band-limited tails of content at the volume's
+#: faces do not wrap (they matter only at -60 dB).  Chosen from the measured table in
+#: docs/filters.md.  Read-only; the tail is recorded in each spectrum (``spec.encoding.tail``).
+PRESETS = MappingProxyType(
+    {
+        "fast": Preset(1.25, 3, 0.0),
+        "balanced": Preset(1.25, 5, 0.0),
+        "high": Preset(1.5, 6, 1.0),
+    }
+)
 
 
 #: The accuracy each preset promises against the exact band-limited projection (dB, worst view;
-#: tests/test_core_accuracy.py).  ``prepare(dtype="auto")`` keeps float16 storage only where its
-#: predicted rounding error stays 3 dB below it.
-BOUND_DB = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
+#: tests/test_core_accuracy.py).  ``prepare(storage="auto")`` keeps float16 storage only where its
+#: predicted rounding error stays below it by a margin.  Read-only.
+BOUND_DB = MappingProxyType({"fast": -25.0, "balanced": -40.0, "high": -60.0})
 
 #: The adaptive filter's marks are used by ``render`` only where more than this fraction of the
 #: spectrum is marked: the nearest-voxel test costs about a tenth of a large-filter sample, so
@@ -71,7 +96,8 @@ MIN_MARKED_FRACTION = 0.02
 #: zero padding (so the same padded grid, memory and ``estimate``), one more tap per axis (64
 #: instead of 27 per sample; render time measured the same at 128^3, bench/RESULTS.md).  Content
 #: at the box's corners is what needs it (fast: -23 dB on the corner blobs, -38 dB with width 4).
-UPGRADE = {"fast": (1.25, 4)}
+#: Read-only.
+UPGRADE = MappingProxyType({"fast": Upgrade(1.25, 4)})
 
 
 def rms_response(padded, f: Filter) -> float:
@@ -88,22 +114,90 @@ def beatty_beta(sigma: float, width: int) -> float:
     return float(np.pi * np.sqrt(max((width / sigma) ** 2 * (sigma - 0.5) ** 2 - 0.8, 1e-3)))
 
 
-def make_filter(quality: str) -> Filter:
+def kaiser_bessel(sigma: float, width: int) -> Filter:
+    """The Kaiser-Bessel filter of ``width`` cells on a grid padded by ``sigma``, with Beatty's
+    beta (:func:`beatty_beta`).
+
+    Parameters
+    ----------
+    sigma : float
+        Zero-padding factor (> 1).
+    width : int
+        Kernel support in grid cells per axis (2 .. ``layout.LANES``).
+
+    Returns
+    -------
+    Filter
+
+    Raises
+    ------
+    TypeError
+        ``width`` is not an integer.
+    ValueError
+        ``sigma`` <= 1 or ``width`` out of range.
+    """
+    if isinstance(width, bool) or not isinstance(width, (int, np.integer)):
+        raise TypeError(f"width must be an integer, got {width!r}")
+    if not 2 <= int(width) <= LANES:
+        raise ValueError(f"width must be in 2 .. {LANES}, got {width}")
+    if not float(sigma) > 1.0:
+        raise ValueError(f"sigma must be > 1, got {sigma!r}")
+    return Filter(float(sigma), int(width), beatty_beta(float(sigma), int(width)))
+
+
+def _check_quality(quality) -> Preset:
+    if not isinstance(quality, str):
+        raise TypeError(f"quality must be a string, got {quality!r}")
     if quality not in PRESETS:
         raise ValueError(f"unknown quality {quality!r}; expected one of {sorted(PRESETS)}")
-    sigma, width, _tail = PRESETS[quality]
-    return Filter(sigma, width, beatty_beta(sigma, width))
+    return PRESETS[quality]
+
+
+def make_filter(quality: str) -> Filter:
+    """The large filter of the preset ``quality``.
+
+    Parameters
+    ----------
+    quality : str
+        A key of :data:`PRESETS`.
+
+    Returns
+    -------
+    Filter
+
+    Raises
+    ------
+    TypeError
+        ``quality`` is not a string.
+    ValueError
+        ``quality`` is not a preset.
+    """
+    p = _check_quality(quality)
+    return Filter(p.sigma, p.width, beatty_beta(p.sigma, p.width))
 
 
 def upgrade_filter(quality: str) -> Filter | None:
-    """The stronger filter of :data:`UPGRADE` for ``quality`` (None: none, or the same as the
-    preset's own, e.g. when a test or benchmark has patched :data:`PRESETS`)."""
+    """The stronger filter of :data:`UPGRADE` for ``quality``.
+
+    Parameters
+    ----------
+    quality : str
+        A key of :data:`PRESETS`.
+
+    Returns
+    -------
+    Filter or None
+        None where the preset has no upgrade.
+
+    Raises
+    ------
+    TypeError, ValueError
+        As :func:`make_filter`.
+    """
+    _check_quality(quality)
     if quality not in UPGRADE:
         return None
     sigma, width = UPGRADE[quality]
-    base = make_filter(quality)
-    if (sigma, width) == (base.sigma, base.width):
-        return None
     return Filter(sigma, width, beatty_beta(sigma, width))
 
 
@@ -119,7 +213,9 @@ def replica_weights(n: int, N: int, f: Filter, terms: int = 200) -> np.ndarray:
 
 
 def tail_fraction(quality: str) -> float:
-    return PRESETS[quality][2] if quality in PRESETS else 0.0
+    """The FFT tail of the preset ``quality`` (0 for an unknown name): the default of spectra
+    whose file predates ``Spectrum.encoding`` (render reads ``spec.encoding.tail``)."""
+    return PRESETS[quality].tail if quality in PRESETS else 0.0
 
 
 def _phi_unnormalised(t: np.ndarray, width: int, beta: float) -> np.ndarray:

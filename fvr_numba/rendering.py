@@ -120,7 +120,7 @@ def _plan(spec: Spectrum, R, size, pixel_size, center, depth_cue, depth_cue_mode
     U, W, V = R[:, 0], R[:, 1], R[:, 2]
     ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
     ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
-    tail = filters.tail_fraction(spec.quality)
+    tail = spec.encoding.tail
     cu, cw = center
     Lx, ox = _window(Mx, ext_u, tail, (Mx - 1) / 2.0 - cu / p, odd=False)
     Ly, oy = _window(My, ext_w, tail, (My - 1) / 2.0 - cw / p, odd=True)
@@ -380,12 +380,12 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None,
     # the nearest-voxel test costs about a tenth of a large-filter sample: with fewer marked
     # voxels than _MIN_MARKED it costs more than the small filter can save, so it is skipped
     # (the image is then the large filter's everywhere, which is no less accurate)
-    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
-    thr = float(spec.info.get("threshold_stored", 0.0))
+    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.encoding.marked_fraction > _MIN_MARKED)
+    thr = float(spec.encoding.threshold_stored)
     dims = np.asarray(spec.padded, dtype=np.int64)
-    # prepare's unit (spec.info["exponent"], 0 for ordinary values): the slice is computed in
+    # prepare's unit (spec.encoding.exponent, 0 for ordinary values): the slice is computed in
     # units of 2^k so it cannot overflow or underflow float32, and the image rescaled exactly
-    k_unit = int(spec.info.get("exponent", 0))
+    k_unit = int(spec.encoding.exponent)
     total = None
     c = np.zeros(3, dtype=np.int64)
     for term in plan.terms:
@@ -411,7 +411,7 @@ def _execute(spec: Spectrum, plan: _Plan, size, adaptive: bool, clip_edges=None,
                 flt.width,
                 use_marks,
                 thr,
-                np.float32(spec.info.get("small_weight", 1.0)),
+                np.float32(spec.encoding.small_weight),
                 _UNROLLED,
                 term.c0,
                 term.c1,

@@ -1,28 +1,50 @@
 """The prepared spectrum: arrays plus the parameters that made them, saved as one file.
 
+This module owns the file format; :meth:`Spectrum.save`, :meth:`Spectrum.load`, the streaming
+``prepare`` (through :class:`FileWriter`) and ``batch.spectrum_identity`` (through
+:func:`header_digest`) all go through it.
+
 File layout (little-endian): the magic ``b"FVRSPEC1"``, a uint64 header length, a UTF-8 JSON
-header, zero padding to a 4096-byte boundary, then each array's raw bytes at the offset the
-header names (each 4096-aligned, so :meth:`Spectrum.load` can memory-map them).  The header
-carries a CRC-32 of every array; ``load(verify=True)`` checks them, so a truncated or corrupt
-file is reported, never rendered.
+header (padded with blanks to its length, which JSON allows), zero padding to a 4096-byte
+boundary, then each array's raw bytes at the offset the header names (relative to that
+boundary, each 4096-aligned, so :meth:`Spectrum.load` can memory-map them).  The header carries
+a CRC-32 of every array; ``load(verify=True)`` checks them, so a truncated or corrupt file is
+reported, never rendered.
+
+Versions: 1 kept the numbers the renderer needs (``threshold_stored``, ``exponent``,
+``small_weight``, ``marked_fraction``) in the free-form ``info`` and took the FFT tail from the
+preset table; 2 (written since) adds the typed ``encoding`` object (:class:`Encoding`), checked
+on load.  Both are read; a version-1 file gets its encoding from ``info`` with the old defaults
+(:meth:`Encoding.from_info`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import struct
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
-from .filters import Filter
+from .filters import Filter, tail_fraction
 
 MAGIC = b"FVRSPEC1"
-_ALIGN = 4096
-FORMAT_VERSION = 1
+ALIGN = 4096
+#: The version written; :func:`read_header` accepts every version in ``READABLE_VERSIONS``.
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+#: Largest header :func:`read_header` accepts (bytes).
+MAX_HEADER_BYTES = 1 << 20
+#: Bytes reserved for the header of a file written incrementally (:class:`FileWriter`), before
+#: the first array: magic, length and JSON.
+HEADER_RESERVE = 3 * ALIGN
+_PREFIX = len(MAGIC) + 8
+_ARRAY_DTYPES = (np.dtype("<u2"), np.dtype("<u4"))
 
 
 def fsync_dir(path) -> None:
@@ -42,6 +64,341 @@ class SpectrumFileError(ValueError):
     """A spectrum file is missing, truncated, corrupt or of an unknown version."""
 
 
+def _aligned(n: int) -> int:
+    return -(-int(n) // ALIGN) * ALIGN
+
+
+# ----------------------------------------------------------------------------- the encoding
+@dataclass(frozen=True)
+class Encoding:
+    """The numbers the renderer needs besides the arrays, as ``prepare`` encoded them.
+
+    Attributes
+    ----------
+    exponent : int
+        The slice is computed in units of 2^exponent (0 for ordinary values), so it cannot
+        overflow or underflow float32; the image is rescaled exactly.
+    threshold_stored : float
+        Pair energy (in stored units) at or below which a marked sample takes the small filter.
+    small_weight : float
+        The 1x1x1 filter's weight c (:func:`fvr_numba.filters.small_weight`).
+    marked_fraction : float
+        Fraction of the spectrum marked for the small filter (render skips the test below
+        :data:`fvr_numba.filters.MIN_MARKED_FRACTION`).
+    tail : float
+        The 2D inverse FFT's grid is widened by this fraction of the projected extent.
+    """
+
+    exponent: int = 0
+    threshold_stored: float = 0.0
+    small_weight: float = 1.0
+    marked_fraction: float = 1.0
+    tail: float = 0.0
+
+    @classmethod
+    def from_info(cls, info: dict | None, quality: str) -> Encoding:
+        """The encoding of a spectrum from before this field (file version 1, or a
+        :class:`Spectrum` built without one): from ``info`` and the preset ``quality``'s tail,
+        with the defaults the renderer used for missing entries.
+
+        Parameters
+        ----------
+        info : dict or None
+            The spectrum's ``info``.
+        quality : str
+            The spectrum's preset name.
+
+        Returns
+        -------
+        Encoding
+        """
+        info = info or {}
+        return cls(
+            exponent=int(info.get("exponent", 0)),
+            threshold_stored=float(info.get("threshold_stored", 0.0)),
+            small_weight=float(info.get("small_weight", 1.0)),
+            marked_fraction=float(info.get("marked_fraction", 1.0)),
+            tail=float(tail_fraction(quality)),
+        )
+
+    @classmethod
+    def from_header(cls, obj, name: str = "spectrum") -> Encoding:
+        """The encoding object of a version-2 header, every field present and of its type.
+
+        Parameters
+        ----------
+        obj : dict
+            ``header["encoding"]``.
+        name : str
+            The file's name, for messages.
+
+        Returns
+        -------
+        Encoding
+
+        Raises
+        ------
+        SpectrumFileError
+            A field is missing, of the wrong type, or out of range.
+        """
+        if not isinstance(obj, dict):
+            raise SpectrumFileError(f"{name}: the header's encoding is not an object")
+        vals = {}
+        for f in fields(cls):
+            if f.name not in obj:
+                raise SpectrumFileError(f"{name}: the header's encoding lacks {f.name}")
+            v = obj[f.name]
+            if isinstance(v, bool) or not isinstance(v, int if f.name == "exponent" else (int, float)):
+                raise SpectrumFileError(f"{name}: the header's encoding.{f.name} is not a number of the right type")
+            vals[f.name] = v if f.name == "exponent" else float(v)
+        enc = cls(**vals)
+        try:
+            enc.check()
+        except ValueError as exc:
+            raise SpectrumFileError(f"{name}: {exc}") from None
+        return enc
+
+    def check(self) -> Encoding:
+        """Raise ValueError for out-of-range values; return self."""
+        for k in ("threshold_stored", "small_weight", "tail"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"encoding.{k} must be finite and >= 0, got {v!r}")
+        if not 0.0 <= self.marked_fraction <= 1.0:
+            raise ValueError(f"encoding.marked_fraction must be in [0, 1], got {self.marked_fraction!r}")
+        return self
+
+    def to_header(self) -> dict:
+        """The JSON object written into the file."""
+        return asdict(self)
+
+
+# ----------------------------------------------------------------------------- reading
+def _read_head(fh, name: str) -> tuple[bytes, int]:
+    """The raw JSON header bytes of an open spectrum file and the offset of its first array."""
+    if fh.read(len(MAGIC)) != MAGIC:
+        raise SpectrumFileError(f"{name}: not a fvr-numba spectrum file")
+    (hlen,) = struct.unpack("<Q", fh.read(8))
+    if hlen > MAX_HEADER_BYTES:
+        raise SpectrumFileError(f"{name}: header too large")
+    raw = fh.read(hlen)
+    if len(raw) != hlen:
+        raise SpectrumFileError(f"{name}: truncated header")
+    return raw, _aligned(_PREFIX + hlen)
+
+
+def _open_head(path) -> tuple[bytes, int]:
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            return _read_head(fh, p.name)
+    except (OSError, struct.error) as exc:
+        raise SpectrumFileError(f"{p.name}: unreadable spectrum header ({exc})") from None
+
+
+def _parse(raw: bytes, name: str) -> dict:
+    try:
+        header = json.loads(raw.decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SpectrumFileError(f"{name}: unreadable spectrum header ({exc})") from None
+    if not isinstance(header, dict):
+        raise SpectrumFileError(f"{name}: the spectrum header is not an object")
+    if header.get("version") not in READABLE_VERSIONS:
+        raise SpectrumFileError(f"{name}: unsupported spectrum version {header.get('version')}")
+    return header
+
+
+def read_header(path) -> dict:
+    """The JSON header of the spectrum file ``path`` (magic, length bound and version checked).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    dict
+        The header, with ``"_data_offset"`` added: the file offset the arrays' offsets are
+        relative to.
+
+    Raises
+    ------
+    SpectrumFileError
+        The file is missing, not a spectrum file, its header too large, unreadable or of an
+        unknown version.
+    """
+    raw, start = _open_head(path)
+    header = _parse(raw, Path(path).name)
+    header["_data_offset"] = start
+    return header
+
+
+def header_digest(path) -> str:
+    """SHA-256 (hex) of the spectrum file's header as stored (shape, parameters and the CRC-32
+    of every array): equal for equal files, without reading the arrays.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    SpectrumFileError
+        As :func:`read_header` (magic and length only).
+    """
+    raw, _ = _open_head(path)
+    return hashlib.sha256(raw).hexdigest()
+
+
+# ----------------------------------------------------------------------------- writing
+class FileWriter:
+    """A spectrum file written incrementally: arrays appended in order (their CRC-32 running),
+    the header written last into the room reserved before the first array.
+
+    The file is written as ``.NAME.tmp-PID`` beside ``path``, fsynced and renamed into place by
+    :meth:`finish`; :meth:`abort` removes it.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to create (atomically replaced).
+    arrays : dict
+        name -> (dtype, length) of the flat arrays, in file order (uint16 or uint32).
+    reserve : int
+        Bytes before the first array for magic, length and header (rounded up to 4096).
+    """
+
+    def __init__(self, path, arrays: dict, reserve: int = HEADER_RESERVE):
+        self.path = Path(path)
+        self.meta = {k: (np.dtype(dt), int(n)) for k, (dt, n) in arrays.items()}
+        self.start = _aligned(max(int(reserve), _PREFIX + 2))
+        self.offsets = {}
+        off = 0
+        for k, (dt, n) in self.meta.items():
+            self.offsets[k] = off
+            off += _aligned(n * dt.itemsize)
+        self.total = self.start + off
+        self.crc = {k: 0 for k in self.meta}
+        self.pos = {k: 0 for k in self.meta}
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self.fd = os.open(self.tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            os.ftruncate(self.fd, self.total)
+        except OSError:
+            self.abort()
+            raise
+
+    def write(self, name: str, values: np.ndarray) -> None:
+        """Append ``values`` (flat, the array's dtype) to array ``name``."""
+        v = np.ascontiguousarray(values).reshape(-1)
+        p = self.pos[name]
+        if p + v.size > self.meta[name][1]:
+            raise ValueError(f"spectrum array {name}: more than {self.meta[name][1]} values written")
+        self.crc[name] = zlib.crc32(memoryview(v).cast("B"), self.crc[name])
+        _pwrite_all(self.fd, v, self.start + self.offsets[name] + p * v.dtype.itemsize)
+        self.pos[name] = p + v.size
+
+    def finish(self, header: dict) -> dict:
+        """Write ``header`` (the format's ``version`` and ``arrays`` added), fsync, rename into
+        place; the arrays memory-mapped read-only from the renamed file."""
+        for k, (_, n) in self.meta.items():
+            if self.pos[k] != n:
+                raise RuntimeError(f"spectrum array {k}: {self.pos[k]} of {n} values written")
+        header = dict(header, version=FORMAT_VERSION, arrays={})
+        for k, (dt, n) in self.meta.items():
+            header["arrays"][k] = {
+                "dtype": dt.str,
+                "shape": [n],
+                "offset": self.offsets[k],
+                "nbytes": n * dt.itemsize,
+                "crc32": self.crc[k] & 0xFFFFFFFF,
+            }
+        hbytes = json.dumps(header).encode()
+        room = self.start - _PREFIX
+        if len(hbytes) > room:
+            raise RuntimeError(f"spectrum header of {len(hbytes)} bytes exceeds the reserved {room}")
+        hbytes = hbytes + b" " * (room - len(hbytes))  # JSON allows trailing blanks
+        _pwrite_all(self.fd, np.frombuffer(MAGIC + struct.pack("<Q", len(hbytes)) + hbytes, np.uint8), 0)
+        os.fsync(self.fd)
+        os.close(self.fd)
+        self.fd = None
+        os.replace(self.tmp, self.path)
+        self.tmp = None
+        fsync_dir(self.path.parent)
+        return {
+            k: np.memmap(self.path, dtype=dt, mode="r", offset=self.start + self.offsets[k], shape=(n,))
+            for k, (dt, n) in self.meta.items()
+        }
+
+    def abort(self) -> None:
+        """Close and remove the temporary file (idempotent)."""
+        if self.fd is not None:
+            try:
+                os.close(self.fd)
+            except OSError:  # pragma: no cover
+                pass
+            self.fd = None
+        if self.tmp is not None:
+            try:
+                os.unlink(self.tmp)
+            except OSError:
+                pass
+            self.tmp = None
+
+
+def _pwrite_all(fd: int, arr: np.ndarray, offset: int) -> None:
+    mv = memoryview(np.ascontiguousarray(arr)).cast("B")
+    done = 0
+    while done < len(mv):
+        n = os.pwrite(fd, mv[done:], offset + done)
+        if n <= 0:  # pragma: no cover - disk full raises OSError instead
+            raise OSError("short write")
+        done += n
+
+
+def header_room(header: dict, arrays: dict) -> int:
+    """Bytes to reserve for ``header`` once its ``arrays`` entries are added (every CRC at its
+    widest): what :func:`write` reserves."""
+    widest = {
+        k: {"dtype": np.dtype(dt).str, "shape": [int(n)], "offset": 1 << 62, "nbytes": 1 << 62, "crc32": 0xFFFFFFFF}
+        for k, (dt, n) in arrays.items()
+    }
+    return _PREFIX + len(json.dumps(dict(header, version=FORMAT_VERSION, arrays=widest)).encode())
+
+
+def write(path, header: dict, arrays: dict) -> Path:
+    """Write a spectrum file atomically (a temporary file in the same folder, fsync, rename).
+
+    Parameters
+    ----------
+    path : str or Path
+    header : dict
+        JSON-able header (``version`` and ``arrays`` are added).
+    arrays : dict
+        name -> flat uint16 / uint32 array, in file order.
+
+    Returns
+    -------
+    Path
+    """
+    flat = {k: np.ascontiguousarray(a).reshape(-1) for k, a in arrays.items()}
+    meta = {k: (a.dtype, a.size) for k, a in flat.items()}
+    w = FileWriter(path, meta, header_room(header, meta))
+    try:
+        for k, a in flat.items():
+            w.write(k, a)
+        w.finish(header)
+    except BaseException:
+        w.abort()
+        raise
+    return Path(path)
+
+
+# ----------------------------------------------------------------------------- the spectrum
 @dataclass
 class Spectrum:
     """A volume's prepared frequency-domain representation (see :func:`fvr_numba.prepare`).
@@ -50,7 +407,8 @@ class Spectrum:
     by ``scale`` and stored as float16 (``uint16`` bits) or float32 (``uint32`` bits), flat in
     x-rows with a periodic halo (:mod:`fvr_numba.layout`); the lowest mantissa bit of weak entries is the
     adaptive filter's mark.  ``grad`` is the same for |grad f|
-    (``shading=True``) or ``None``.
+    (``shading=True``) or ``None``.  ``encoding`` holds the other numbers the renderer needs
+    (:class:`Encoding`; derived from ``info`` when not given); ``info`` is provenance.
     """
 
     shape: tuple  # the volume's (nz, ny, nx)
@@ -66,6 +424,11 @@ class Spectrum:
     adaptive_db: float | None = None
     spacing: tuple = (1.0, 1.0, 1.0)
     info: dict = field(default_factory=dict)
+    encoding: Encoding | None = None
+
+    def __post_init__(self):
+        if self.encoding is None:
+            self.encoding = Encoding.from_info(self.info, self.quality)
 
     @property
     def halo(self) -> int:
@@ -120,93 +483,101 @@ class Spectrum:
             "background": self.background,
             "adaptive_db": self.adaptive_db,
             "spacing": list(self.spacing),
+            "encoding": self.encoding.to_header(),
             "info": self.info,
         }
 
+    def _arrays(self) -> dict:
+        return {"data": self.data} if self.grad is None else {"data": self.data, "grad": self.grad}
+
     def save(self, path) -> Path:
-        """Write atomically: a temporary file in the same folder, fsync, then rename."""
-        path = Path(path)
-        arrays = {"data": self.data}
-        if self.grad is not None:
-            arrays["grad"] = self.grad
-        header = self._header()
-        header["arrays"] = {}
-        offset = 0
-        for name, arr in arrays.items():
-            a = np.ascontiguousarray(arr)
-            header["arrays"][name] = {
-                "dtype": a.dtype.str,
-                "shape": list(a.shape),
-                "offset": offset,
-                "nbytes": int(a.nbytes),
-                "crc32": zlib.crc32(memoryview(a).cast("B")) & 0xFFFFFFFF,
-            }
-            offset += -(-a.nbytes // _ALIGN) * _ALIGN
-        hbytes = json.dumps(header).encode()
-        start = -(-(len(MAGIC) + 8 + len(hbytes)) // _ALIGN) * _ALIGN
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        try:
-            with open(tmp, "wb") as fh:
-                fh.write(MAGIC)
-                fh.write(struct.pack("<Q", len(hbytes)))
-                fh.write(hbytes)
-                fh.write(b"\0" * (start - fh.tell()))
-                for name, arr in arrays.items():
-                    meta = header["arrays"][name]
-                    fh.seek(start + meta["offset"])
-                    fh.write(memoryview(np.ascontiguousarray(arr)).cast("B"))
-                fh.truncate(start + offset)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        fsync_dir(path.parent)  # make the rename durable
-        return path
+        """Write atomically: a temporary file in the same folder, fsync, then rename.
+
+        Parameters
+        ----------
+        path : str or Path
+
+        Returns
+        -------
+        Path
+        """
+        return write(path, self._header(), self._arrays())
 
     @classmethod
     def load(cls, path, mmap: bool = True, verify: bool = True) -> Spectrum:
-        """Read a spectrum file; ``mmap=True`` maps the arrays read-only instead of reading them."""
+        """Read a spectrum file.
+
+        Parameters
+        ----------
+        path : str or Path
+        mmap : bool
+            Map the arrays read-only instead of reading them.
+        verify : bool
+            Check every array's CRC-32.
+
+        Returns
+        -------
+        Spectrum
+
+        Raises
+        ------
+        SpectrumFileError
+            Missing, truncated, corrupt, of an unknown version, or a field missing or of the
+            wrong type.
+        """
         path = Path(path)
         try:
             size = path.stat().st_size
-            with open(path, "rb") as fh:
-                magic = fh.read(len(MAGIC))
-                if magic != MAGIC:
-                    raise SpectrumFileError(f"{path.name}: not a fvr-numba spectrum file")
-                (hlen,) = struct.unpack("<Q", fh.read(8))
-                if hlen > 1 << 20:
-                    raise SpectrumFileError(f"{path.name}: header too large")
-                header = json.loads(fh.read(hlen).decode())
-        except (OSError, struct.error, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        except OSError as exc:
             raise SpectrumFileError(f"{path.name}: unreadable spectrum header ({exc})") from None
-        if header.get("version") != FORMAT_VERSION:
-            raise SpectrumFileError(f"{path.name}: unsupported spectrum version {header.get('version')}")
-        start = -(-(len(MAGIC) + 8 + hlen) // _ALIGN) * _ALIGN
-        arrays = {}
-        for name, meta in header["arrays"].items():
+        header = read_header(path)
+        start = header.pop("_data_offset")
+        arrays = _map_arrays(path, header, start, size, mmap, verify)
+        return _from_header(cls, header, arrays, path.name)
+
+
+def _map_arrays(path: Path, header: dict, start: int, size: int, mmap: bool, verify: bool) -> dict:
+    arrays = {}
+    metas = header.get("arrays")
+    if not isinstance(metas, dict) or "data" not in metas:
+        raise SpectrumFileError(f"{path.name}: the header lists no data array")
+    for name, meta in metas.items():
+        try:
             dtype = np.dtype(meta["dtype"])
-            shape = tuple(meta["shape"])
-            if dtype not in (np.dtype("<u2"), np.dtype("<u4")) or len(shape) != 1:
-                raise SpectrumFileError(f"{path.name}: bad array {name}")
-            if start + meta["offset"] + meta["nbytes"] > size or meta["nbytes"] != dtype.itemsize * int(np.prod(shape)):
-                raise SpectrumFileError(f"{path.name}: truncated (array {name})")
-            if mmap:
-                arr = np.memmap(path, dtype=dtype, mode="r", offset=start + meta["offset"], shape=shape)
-            else:
-                arr = np.fromfile(path, dtype=dtype, count=int(np.prod(shape)), offset=start + meta["offset"]).reshape(
-                    shape
-                )
-            if verify and zlib.crc32(memoryview(np.ascontiguousarray(arr)).cast("B")) & 0xFFFFFFFF != meta["crc32"]:
-                raise SpectrumFileError(f"{path.name}: checksum mismatch in {name} (file is corrupt)")
-            arrays[name] = arr
+            shape = tuple(int(n) for n in meta["shape"])
+            offset, nbytes, crc = int(meta["offset"]), int(meta["nbytes"]), meta["crc32"]
+        except (KeyError, TypeError, ValueError):
+            raise SpectrumFileError(f"{path.name}: bad array {name}") from None
+        if dtype not in _ARRAY_DTYPES or len(shape) != 1 or offset < 0:
+            raise SpectrumFileError(f"{path.name}: bad array {name}")
+        if start + offset + nbytes > size or nbytes != dtype.itemsize * int(np.prod(shape)):
+            raise SpectrumFileError(f"{path.name}: truncated (array {name})")
+        if mmap:
+            arr = np.memmap(path, dtype=dtype, mode="r", offset=start + offset, shape=shape)
+        else:
+            arr = np.fromfile(path, dtype=dtype, count=int(np.prod(shape)), offset=start + offset).reshape(shape)
+        if verify and zlib.crc32(memoryview(np.ascontiguousarray(arr)).cast("B")) & 0xFFFFFFFF != crc:
+            raise SpectrumFileError(f"{path.name}: checksum mismatch in {name} (file is corrupt)")
+        arrays[name] = arr
+    return arrays
+
+
+def _from_header(cls, header: dict, arrays: dict, name: str) -> Spectrum:
+    try:
         f = header["filter"]
+        quality = header["quality"]
+        info = header.get("info", {})
+        if header["version"] >= 2:
+            if "encoding" not in header:
+                raise SpectrumFileError(f"{name}: the header lacks its encoding")
+            encoding = Encoding.from_header(header["encoding"], name)
+        else:
+            encoding = Encoding.from_info(info, quality)
         return cls(
             shape=tuple(header["shape"]),
             padded=tuple(header["padded"]),
             filter=Filter(f["sigma"], f["width"], f["beta"]),
-            quality=header["quality"],
+            quality=quality,
             storage=header["storage"],
             data=arrays["data"],
             scale=header["scale"],
@@ -215,5 +586,8 @@ class Spectrum:
             background=header["background"],
             adaptive_db=header["adaptive_db"],
             spacing=tuple(header["spacing"]),
-            info=header.get("info", {}),
+            info=info,
+            encoding=encoding,
         )
+    except (KeyError, TypeError) as exc:
+        raise SpectrumFileError(f"{name}: the header lacks or mistypes a field ({exc})") from None

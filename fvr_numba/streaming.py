@@ -1,24 +1,21 @@
 """The plumbing of the streaming ``prepare``: volume sources read slab by slab, intermediate
 stores (in RAM or in unlinked temporary files, read and written with plain file I/O so their
 pages never count in the process's RSS), and the spectrum sink (an array, or the spectrum file
-written in place with its CRCs and renamed into place at the end).
+written in place by :class:`fvr_numba.spectrum.FileWriter`, which owns the format).
 
 Nothing here knows about spectra or filters; :mod:`fvr_numba.preparation` drives it.
 """
 
 from __future__ import annotations
 
-import json
 import mmap
 import os
-import struct
 import tempfile
-import zlib
 from pathlib import Path
 
 import numpy as np
 
-from .spectrum import _ALIGN, FORMAT_VERSION, MAGIC, fsync_dir
+from . import spectrum
 from .validate import as_array, check_volume_layout
 
 # ----------------------------------------------------------------------------- sources
@@ -272,43 +269,25 @@ class ColumnStore:
 
 
 class SpectrumSink:
-    """Where the encoded spectrum goes: flat arrays in RAM, or the spectrum file ``path``.
+    """Where the encoded spectrum goes: flat arrays in RAM, or the spectrum file ``path``
+    (written by :class:`fvr_numba.spectrum.FileWriter`: the format is the spectrum module's).
 
-    The file is written as :meth:`fvr_numba.spectrum.Spectrum.save` writes it (magic, header
-    length, JSON header padded with spaces to a reserved size, each array 4096-aligned, CRC-32 of
-    each array in the header), into ``.NAME.tmp-PID`` beside it, fsynced and renamed into place by
-    :meth:`finish`; :meth:`abort` removes it.  Arrays must be written in order (the CRCs run).
+    Arrays must be written in order (a file's CRCs run); :meth:`finish` returns them (in RAM, or
+    memory-mapped from the renamed file), :meth:`abort` removes a partial file.
     """
 
-    _HEADER_RESERVE = 3 * _ALIGN
-
-    def __init__(self, arrays: dict, path=None):
+    def __init__(self, arrays: dict, path=None, reserve: int = spectrum.HEADER_RESERVE):
         # arrays: name -> (dtype, length)
         self.meta = {k: (np.dtype(dt), int(n)) for k, (dt, n) in arrays.items()}
         self.path = None if path is None else Path(path)
         self.arrays = {}
-        self.crc = {k: 0 for k in self.meta}
         self.pos = {k: 0 for k in self.meta}
-        self.fd = None
-        self.tmp = None
+        self.writer = None
         if self.path is None:
             for k, (dt, n) in self.meta.items():
                 self.arrays[k] = np.empty(n, dt)
-            return
-        self.start = self._HEADER_RESERVE
-        self.offsets = {}
-        off = 0
-        for k, (dt, n) in self.meta.items():
-            self.offsets[k] = off
-            off += -(-(n * dt.itemsize) // _ALIGN) * _ALIGN
-        self.total = self.start + off
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
-        self.fd = os.open(self.tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            os.ftruncate(self.fd, self.total)
-        except OSError:
-            self.abort()
-            raise
+        else:
+            self.writer = spectrum.FileWriter(self.path, self.meta, reserve)
 
     def slot(self, name: str, n: int):
         """In RAM: the next ``n`` values of array ``name`` as a view to fill in place (counted
@@ -321,60 +300,23 @@ class SpectrumSink:
 
     def write(self, name: str, values: np.ndarray) -> None:
         """Append ``values`` (flat, the array's dtype) to array ``name``."""
+        if self.writer is not None:
+            self.writer.write(name, values)
+            return
         v = np.ascontiguousarray(values).reshape(-1)
-        n = v.size
         p = self.pos[name]
-        if self.path is None:
-            self.arrays[name][p : p + n] = v
-        else:
-            self.crc[name] = zlib.crc32(memoryview(v).cast("B"), self.crc[name])
-            _pwrite_all(self.fd, v, self.start + self.offsets[name] + p * v.dtype.itemsize)
-        self.pos[name] = p + n
+        self.arrays[name][p : p + v.size] = v
+        self.pos[name] = p + v.size
 
     def finish(self, header: dict) -> dict:
         """The arrays (in RAM, or memory-mapped read-only from the renamed file)."""
+        if self.writer is not None:
+            return self.writer.finish(header)
         for k, (_, n) in self.meta.items():
             if self.pos[k] != n:
                 raise RuntimeError(f"spectrum array {k}: {self.pos[k]} of {n} values written")
-        if self.path is None:
-            return self.arrays
-        header = dict(header, version=FORMAT_VERSION, arrays={})
-        for k, (dt, n) in self.meta.items():
-            header["arrays"][k] = {
-                "dtype": dt.str,
-                "shape": [n],
-                "offset": self.offsets[k],
-                "nbytes": n * dt.itemsize,
-                "crc32": self.crc[k] & 0xFFFFFFFF,
-            }
-        hbytes = json.dumps(header).encode()
-        room = self.start - len(MAGIC) - 8
-        if len(hbytes) > room:
-            raise RuntimeError(f"spectrum header of {len(hbytes)} bytes exceeds the reserved {room}")
-        hbytes = hbytes + b" " * (room - len(hbytes))  # JSON allows trailing blanks
-        head = MAGIC + struct.pack("<Q", len(hbytes)) + hbytes
-        _pwrite_all(self.fd, np.frombuffer(head, np.uint8), 0)
-        os.fsync(self.fd)
-        os.close(self.fd)
-        self.fd = None
-        os.replace(self.tmp, self.path)
-        self.tmp = None
-        fsync_dir(self.path.parent)
-        out = {}
-        for k, (dt, n) in self.meta.items():
-            out[k] = np.memmap(self.path, dtype=dt, mode="r", offset=self.start + self.offsets[k], shape=(n,))
-        return out
+        return self.arrays
 
     def abort(self) -> None:
-        if self.fd is not None:
-            try:
-                os.close(self.fd)
-            except OSError:  # pragma: no cover
-                pass
-            self.fd = None
-        if self.tmp is not None:
-            try:
-                os.unlink(self.tmp)
-            except OSError:
-                pass
-            self.tmp = None
+        if self.writer is not None:
+            self.writer.abort()

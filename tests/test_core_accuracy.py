@@ -105,8 +105,8 @@ def test_axis_aligned_equals_sum(axis_view, axis, transform):
 
 def test_float16_close_to_float32():
     vol = phantoms.smooth_blobs((28, 24, 30), seed=4)
-    s16 = fvr.prepare(vol, quality="high", dtype="float16")
-    s32 = fvr.prepare(vol, quality="high", dtype="float32")
+    s16 = fvr.prepare(vol, quality="high", storage="float16")
+    s32 = fvr.prepare(vol, quality="high", storage="float32")
     for v in OBLIQUE:
         assert db(fvr.render(s16, v), fvr.render(s32, v)) <= -60
 
@@ -212,10 +212,12 @@ def test_unrolled_interior_path_equals_generic_loops(monkeypatch, W, cues):
     """The slice kernel's unrolled interior gathers (one body per filter width) give the
     generic loops' result to rounding, for plain, depth-cued and shaded renders."""
     from fvr_numba import filters, rendering
+    from fvr_numba import preparation as P
 
-    monkeypatch.setitem(filters.PRESETS, "_w", (1.25, W, 0.0))
     vol = phantoms.smooth_blobs((22, 20, 24), seed=W)
-    spec = fvr.prepare(vol, quality="_w", shading=bool(cues), adaptive_db=None)
+    cfg = P.configure(filter=filters.kaiser_bessel(1.25, W), tail=0.0, shading=bool(cues), adaptive_db=None)
+    spec = P.run(vol, cfg)
+    assert spec.filter.width == W
     for v in OBLIQUE[:2]:
         fast = fvr.render(spec, v, **cues)
         monkeypatch.setattr(rendering, "_UNROLLED", False)
@@ -245,13 +247,14 @@ def test_small_filter_weight_lowers_the_adaptive_error():
     vol = phantoms.headsq()
     if vol is None:
         vol = phantoms.ct_box((40, 36, 32))
+    import dataclasses
+
     spec = fvr.prepare(vol, quality="fast", adaptive_db=-15.0)
-    c = spec.info["small_weight"]
-    assert 0.0 < c < 1.0
+    c = spec.encoding.small_weight
+    assert 0.0 < c < 1.0 and c == spec.info["small_weight"]
+    unweighted = dataclasses.replace(spec, encoding=dataclasses.replace(spec.encoding, small_weight=1.0))
     for v in OBLIQUE[:2]:
         full = fvr.render(spec, v, adaptive=False)
         weighted = fvr.render(spec, v)
-        spec.info["small_weight"] = 1.0
-        plain = fvr.render(spec, v)
-        spec.info["small_weight"] = c
+        plain = fvr.render(unweighted, v)
         assert db(weighted, full) < db(plain, full) - 1.0

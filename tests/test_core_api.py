@@ -24,7 +24,11 @@ def test_spectrum_attributes(spec, vol):
     assert spec.shape == vol.shape
     assert spec.nbytes == spec.data.nbytes
     assert spec.storage == "float16" and spec.data.dtype == np.uint16
-    assert spec.nbytes / vol.size <= 4.0 + 1e-9 or spec.padded != tuple(int(1.25 * n) for n in vol.shape)
+    # float16 in x-rows with the filter's halo (w - 1) and a vector's tail: on this shape
+    # (padded 28 x 28 x 30 at balanced) 2 * 28 * 28 * 34 bytes, 5.05 per voxel
+    Nz, Ny, Nx = spec.padded
+    assert spec.nbytes == 2 * (Nz * Ny * (Nx + spec.filter.width - 1) + 8)
+    assert spec.bytes_per_voxel < 5.1
 
 
 def test_view_convention_and_from_matrix():
@@ -91,7 +95,7 @@ def test_load_detects_corruption(tmp_path, spec):
 
 
 def test_float32_storage(vol):
-    s = fvr.prepare(vol, dtype="float32")
+    s = fvr.prepare(vol, storage="float32")
     assert s.data.dtype == np.uint32 and s.nbytes == 2 * fvr.prepare(vol).nbytes
 
 
@@ -119,7 +123,11 @@ def test_prepare_bad_volume(bad, exc, msg):
     [
         (dict(quality="ultra"), ValueError),
         (dict(quality=3), TypeError),
-        (dict(dtype="float64"), ValueError),
+        (dict(storage="float64"), ValueError),
+        (dict(storage="float32", dtype="float32"), TypeError),  # the new name and its old spelling
+        (dict(info={"storage": 1}), ValueError),  # one of prepare's own keys
+        (dict(info=[1]), TypeError),
+        (dict(budgets={"slab_bytes": 1}), TypeError),
         (dict(background="air"), ValueError),
         (dict(adaptive_db=float("nan")), ValueError),
         (dict(adaptive_db=10.0), ValueError),
@@ -222,7 +230,7 @@ def test_stored_spectrum_is_the_hartley_transform_of_the_premultiplied_volume():
 
     vol = phantoms.smooth_blobs((10, 12, 14), seed=8)
     for dtype, tol in (("float32", 1e-6), ("float16", 2e-3)):
-        spec = fvr.prepare(vol, dtype=dtype)
+        spec = fvr.prepare(vol, storage=dtype)
         N = spec.padded
         g = np.zeros(N)
         pm = [filters.premultiplier(n, Nn, spec.filter) for n, Nn in zip(vol.shape, N)]
@@ -238,9 +246,15 @@ def test_stored_spectrum_is_the_hartley_transform_of_the_premultiplied_volume():
 
 def test_prepare_reports_progress():
     seen = []
-    fvr.prepare(np.random.default_rng(0).random((12, 12, 12)), shading=True, progress=lambda f, s: seen.append((f, s)))
-    fr = [f for f, _ in seen]
-    assert fr == sorted(fr) and fr[0] == 0.0 and fr[-1] == 1.0 and seen[-1][1] == "done"
-    assert {"transform", "marks", "gradient", "encode"} <= {s for _, s in seen}
+    vol = np.random.default_rng(0).random((12, 12, 12))
+    fvr.prepare(vol, shading=True, progress=lambda done, total, stage: seen.append((done, total, stage)))
+    fr = [d for d, _, _ in seen]
+    assert fr == sorted(fr) and fr[0] == 0.0 and fr[-1] == 1.0 and seen[-1][2] == "done"
+    assert {t for _, t, _ in seen} == {1.0}
+    assert {"transform", "marks", "gradient", "encode"} <= {s for _, _, s in seen}
+    old = []
+    with pytest.warns(DeprecationWarning, match="progress"):  # the old (fraction, stage) callable
+        fvr.prepare(vol, shading=True, progress=lambda f, s: old.append((f, s)))
+    assert old == [(d, s) for d, _, s in seen]
     with pytest.raises(TypeError):
         fvr.prepare(np.ones((4, 4, 4)), progress=3)

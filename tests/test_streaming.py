@@ -1,6 +1,6 @@
 """The streaming ``prepare`` (issue 14): the same spectra as the in-memory path it replaced
 (tests/legacy_prepare.py) with slabs forced down to one plane, every kind of input read slab by
-slab, ``out=`` files, failures that leave nothing behind, refusals before allocating, the cost
+slab, ``path=`` files, failures that leave nothing behind, refusals before allocating, the cost
 model, and every finite input rendered right or refused."""
 
 import os
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
-from fvr_numba import aliasing, filters
+from fvr_numba import aliasing, filters, prep_plan
 from fvr_numba import preparation as P
 from fvr_numba.kernels import prep as K
 from fvr_numba.testing import legacy_prepare as legacy
@@ -21,36 +21,34 @@ BOUND = {"fast": -25.0, "balanced": -40.0, "high": -60.0}
 
 
 def _same(a, b):
-    """Bit-identical spectra, else images within rounding (<= -100 dB)."""
-    if (
-        np.array_equal(a.data, b.data)
-        and (a.grad is None) == (b.grad is None)
-        and (a.grad is None or np.array_equal(a.grad, b.grad))
-    ):
-        assert a.scale == b.scale and a.grad_scale == b.grad_scale
-        return True
-    kw = dict(lights=fvr.Light(), ambient=0.3) if a.grad is not None else {}
-    for v in VIEWS:
-        assert db(fvr.render(b, v, **kw), fvr.render(a, v, **kw)) <= -100
-    return False
+    """Bit-identical spectra: the same arrays, scales and encoding (``a`` the reference)."""
+    assert (a.grad is None) == (b.grad is None)
+    assert np.array_equal(a.data, b.data) and (a.grad is None or np.array_equal(a.grad, b.grad))
+    assert a.scale == b.scale and a.grad_scale == b.grad_scale
+    assert b.encoding.threshold_stored == pytest.approx(a.encoding.threshold_stored, rel=1e-12)
+    assert a.encoding.exponent == b.encoding.exponent
+    return True
 
 
-def _legacy(got, vol, monkeypatch, **kw):
+def _prep(vol, slab=None, marks="auto", **kw):
+    """prepare through its internal entry point, with the tests' knobs: the slab budget and the
+    marks computed even where render would not use them (``marks="always"``)."""
+    budgets = P.Budgets() if slab is None else P.Budgets(slab_bytes=slab)
+    return P.run(vol, P.configure(budgets=budgets, marks=marks, **kw))
+
+
+def _legacy(got, vol, **kw):
     """legacy.prepare with the filter the streaming prepare chose: the preset's own, or the
-    stronger one of filters.UPGRADE (which legacy takes as the preset, patched)."""
-    q = kw.get("quality", "balanced")
-    if not got.info["filter_choice"]["upgraded"]:
-        return legacy.prepare(vol, **kw)
-    with monkeypatch.context() as m:
-        m.setitem(filters.PRESETS, q, (got.filter.sigma, got.filter.width, filters.PRESETS[q][2]))
-        want = legacy.prepare(vol, **kw)
+    stronger one of filters.UPGRADE."""
+    kw["dtype"] = kw.pop("storage", "float16")
+    want = legacy.prepare(vol, filter=got.filter, **kw)
     assert want.filter == got.filter
     return want
 
 
 @pytest.mark.parametrize("shape", [(10, 12, 14), (11, 9, 13), (7, 16, 9)])
 @pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
-def test_tiny_slabs_give_the_in_memory_spectra(shape, quality, monkeypatch):
+def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
     """One-plane slabs and one-column bands: bit-identical to today's in-memory prepare for every
     preset, shading on and off, float16 / float32 storage, background edge / number / None."""
     for shading, dtype, bg in [
@@ -63,17 +61,16 @@ def test_tiny_slabs_give_the_in_memory_spectra(shape, quality, monkeypatch):
         vol = vol.astype(np.float32)  # float64 input with b != 0 is now subtracted before float32
         # one-plane slabs and one-column bands; and the default, which transforms a small grid whole
         for slab in (1, None):
-            got = fvr.prepare(
-                vol, quality=quality, shading=shading, dtype=dtype, background=bg, _slab_bytes=slab, _marks="always"
-            )
-            want = _legacy(got, vol, monkeypatch, quality=quality, shading=shading, dtype=dtype, background=bg)
+            got = _prep(vol, slab, "always", quality=quality, shading=shading, storage=dtype, background=bg)
+            want = _legacy(got, vol, quality=quality, shading=shading, storage=dtype, background=bg)
             assert got.padded == want.padded and got.background == want.background
             assert _same(want, got), (shape, quality, shading, dtype, bg, slab)
             assert got.info["threshold"] == pytest.approx(want.info["threshold"], rel=1e-12)
             assert got.info["small_weight"] == pytest.approx(want.info["small_weight"], rel=1e-6)
             assert got.info["marked_fraction"] == pytest.approx(want.info["marked_fraction"], abs=1e-12)
-        assert P._Plan(shape, quality, shading, dtype, True, P.SLAB_BYTES, None).whole
-        assert not P._Plan(shape, quality, shading, dtype, True, 1, None).whole
+        flt = filters.make_filter(quality)
+        assert prep_plan._Plan(shape, flt, shading, dtype, True, P.Budgets(), False).whole
+        assert not prep_plan._Plan(shape, flt, shading, dtype, True, P.Budgets(slab_bytes=1), False).whole
 
 
 @pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
@@ -89,7 +86,7 @@ def test_marks_render_would_not_use_are_not_computed(quality, shading):
     kw = dict(lights=fvr.Light(), ambient=0.3) if shading else {}
     skipped = 0
     for vol in vols:
-        full = fvr.prepare(vol, quality=quality, shading=shading, _marks="always")
+        full = _prep(vol, marks="always", quality=quality, shading=shading)
         auto = fvr.prepare(vol, quality=quality, shading=shading)
         bound = auto.info["marks"]["at_most"]
         assert full.info["marked_fraction"] <= bound + 1e-12  # a true upper bound
@@ -113,12 +110,12 @@ def test_marks_render_would_not_use_are_not_computed(quality, shading):
 
 
 @pytest.mark.parametrize("adaptive_db", [None, -15.0])
-def test_adaptive_options_and_real_ct(adaptive_db, monkeypatch):
+def test_adaptive_options_and_real_ct(adaptive_db):
     vol = phantoms.headsq()
     if vol is None:
         vol = phantoms.ct_box((40, 36, 32))
-    got = fvr.prepare(vol, quality="fast", adaptive_db=adaptive_db, shading=True, _slab_bytes=200_000, _marks="always")
-    want = _legacy(got, vol, monkeypatch, quality="fast", adaptive_db=adaptive_db, shading=True)
+    got = _prep(vol, 200_000, "always", quality="fast", adaptive_db=adaptive_db, shading=True)
+    want = _legacy(got, vol, quality="fast", adaptive_db=adaptive_db, shading=True)
     assert _same(want, got)
     assert got.info["marked_fraction"] == pytest.approx(want.info["marked_fraction"], abs=1e-9)
 
@@ -127,7 +124,7 @@ def test_constant_volume_marks_as_before():
     vol = np.full((9, 10, 11), 7.0, np.float32)
     for shading in (False, True):
         want = legacy.prepare(vol, shading=shading)
-        got = fvr.prepare(vol, shading=shading, _slab_bytes=1, _marks="always")
+        got = _prep(vol, 1, "always", shading=shading)
         assert _same(want, got)
         assert got.info["marked_fraction"] == want.info["marked_fraction"]
 
@@ -155,12 +152,12 @@ def test_inputs_are_read_slab_by_slab(tmp_path):
     vol = (phantoms.smooth_blobs((20, 18, 16), seed=2) * 1000).astype(np.int16)
     want = fvr.prepare(vol, shading=True)
     lazy = Lazy(vol)
-    got = fvr.prepare(lazy, shading=True, _slab_bytes=20_000)
+    got = fvr.prepare(lazy, shading=True, budgets=P.Budgets(slab_bytes=20_000))
     assert np.array_equal(got.data, want.data) and np.array_equal(got.grad, want.grad)
     assert max(b - a for a, b in lazy.reads) < vol.shape[0]  # never the whole volume
     np.save(tmp_path / "v.npy", vol)
     mm = np.load(tmp_path / "v.npy", mmap_mode="r")
-    got = fvr.prepare(mm, shading=True, _slab_bytes=20_000)
+    got = fvr.prepare(mm, shading=True, budgets=P.Budgets(slab_bytes=20_000))
     assert np.array_equal(got.data, want.data) and np.array_equal(got.grad, want.grad)
     # big-endian, read-only, bool and float16 inputs take the same path
     be = vol.astype(">i2")
@@ -180,7 +177,9 @@ def test_optional_zarr_and_dask(tmp_path):
         import dask.array as da
 
         tried += 1
-        assert np.array_equal(fvr.prepare(da.from_array(vol, chunks=(4, 14, 12)), _slab_bytes=10_000).data, want.data)
+        assert np.array_equal(
+            fvr.prepare(da.from_array(vol, chunks=(4, 14, 12)), budgets=P.Budgets(slab_bytes=10_000)).data, want.data
+        )
     except ImportError:
         pass
     try:
@@ -189,7 +188,7 @@ def test_optional_zarr_and_dask(tmp_path):
         tried += 1
         z = zarr.open_array(str(tmp_path / "v.zarr"), mode="w", shape=vol.shape, chunks=(4, 14, 12), dtype="f4")
         z[:] = vol
-        assert np.array_equal(fvr.prepare(z, _slab_bytes=10_000).data, want.data)
+        assert np.array_equal(fvr.prepare(z, budgets=P.Budgets(slab_bytes=10_000)).data, want.data)
     except ImportError:
         pass
     if not tried:
@@ -200,7 +199,7 @@ def test_out_writes_the_spectrum_file(tmp_path):
     vol = phantoms.corner_content((18, 20, 22)) * 50
     want = fvr.prepare(vol, shading=True)
     p = tmp_path / "scan.fvr"
-    got = fvr.prepare(vol, shading=True, out=p, _slab_bytes=30_000)
+    got = fvr.prepare(vol, shading=True, path=p, budgets=P.Budgets(slab_bytes=30_000))
     assert isinstance(got.data, np.memmap) and isinstance(got.grad, np.memmap)
     assert np.array_equal(got.data, want.data) and np.array_equal(got.grad, want.grad)
     assert sorted(os.listdir(tmp_path)) == ["scan.fvr"]  # no temporary file left
@@ -218,18 +217,18 @@ def test_failures_leave_nothing_behind(tmp_path):
     vol = phantoms.smooth_blobs((16, 14, 12), seed=3).astype(np.float32)
     out = tmp_path / "x.fvr"
     with pytest.raises(OSError, match="went away"):
-        fvr.prepare(Lazy(vol.astype(np.int16), fail_at=5), out=out, _slab_bytes=5_000)
+        fvr.prepare(Lazy(vol.astype(np.int16), fail_at=5), path=out, budgets=P.Budgets(slab_bytes=5_000))
     assert list(tmp_path.iterdir()) == []
     bad = vol.copy()
     bad[-1, 3, 3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        fvr.prepare(bad, out=out, _slab_bytes=5_000)
+        fvr.prepare(bad, path=out, budgets=P.Budgets(slab_bytes=5_000))
     bad[-1, 3, 3] = np.inf
     with pytest.raises(ValueError, match="Inf"):
-        fvr.prepare(Lazy(bad), out=out, _slab_bytes=5_000)
+        fvr.prepare(Lazy(bad), path=out, budgets=P.Budgets(slab_bytes=5_000))
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(ValueError, match="does not exist"):
-        fvr.prepare(vol, out=tmp_path / "no" / "x.fvr")
+        fvr.prepare(vol, path=tmp_path / "no" / "x.fvr")
     # an error in a late pass (encode) removes the partial file too
     orig = K._encode16_rows
 
@@ -239,15 +238,15 @@ def test_failures_leave_nothing_behind(tmp_path):
     K._encode16_rows = boom
     try:
         with pytest.raises(RuntimeError, match="fire"):
-            fvr.prepare(vol, out=out, _slab_bytes=5_000)
+            fvr.prepare(vol, path=out, budgets=P.Budgets(slab_bytes=5_000))
     finally:
         K._encode16_rows = orig
     assert list(tmp_path.iterdir()) == []
 
 
 def test_sizes_that_cannot_fit_raise_before_allocating(monkeypatch, tmp_path):
-    monkeypatch.setattr(P, "_available_bytes", lambda: 1 << 20)
-    with pytest.raises(MemoryError, match="out=PATH"):
+    monkeypatch.setattr(prep_plan, "_available_bytes", lambda: 1 << 20)
+    with pytest.raises(MemoryError, match="path=FILE"):
         fvr.prepare(np.zeros((64, 64, 64), np.uint8))
     # a 1024^3 lazy volume: refused from its shape alone, nothing read
     lazy = Lazy(np.zeros((2, 2, 2), np.uint16))
@@ -255,14 +254,14 @@ def test_sizes_that_cannot_fit_raise_before_allocating(monkeypatch, tmp_path):
     with pytest.raises(MemoryError):
         fvr.prepare(lazy)
     assert lazy.reads == []
-    monkeypatch.setattr(P, "_available_bytes", lambda: 1 << 40)
+    monkeypatch.setattr(prep_plan, "_available_bytes", lambda: 1 << 40)
     import shutil
     from collections import namedtuple
 
     du = namedtuple("du", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda p: du(1 << 30, 1 << 30, 1 << 10))
     with pytest.raises(MemoryError, match="disk"):
-        fvr.prepare(np.zeros((64, 64, 64), np.uint8), out=tmp_path / "a.fvr")
+        fvr.prepare(np.zeros((64, 64, 64), np.uint8), path=tmp_path / "a.fvr")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -283,11 +282,11 @@ def test_estimate_is_consistent():
         assert k in e
     assert e["padded"] == [750, 640, 640]
     assert 3.8 < e["spectrum_bytes_per_voxel"] < 4.0  # float16 at balanced: <= 4 B/voxel
-    ef = P.estimate((600, 512, 512), out=True)
+    ef = P.estimate((600, 512, 512), path=True)
     assert ef["peak_bytes"] < e["peak_bytes"] and ef["file_bytes"] >= ef["spectrum_bytes"]
-    es = P.estimate((600, 512, 512), shading=True, dtype="float32")
+    es = P.estimate((600, 512, 512), shading=True, storage="float32")
     assert es["spectrum_bytes"] == pytest.approx(4 * e["spectrum_bytes"], rel=1e-3)
-    assert P.estimate((1024,) * 3, out=True)["peak_bytes"] < 8e9
+    assert P.estimate((1024,) * 3, path=True)["peak_bytes"] < 8e9
     vol = phantoms.ct_box((30, 28, 26))
     spec = fvr.prepare(vol)
     assert spec.nbytes == P.estimate(vol.shape)["spectrum_bytes"]
@@ -344,7 +343,7 @@ def test_every_magnitude_renders_right_or_is_refused(mag, dtype):
     vol = (base / base.max() * mag).astype(dtype)
     for storage in ("float16", "float32"):
         try:
-            _check_render(vol, "high", dtype=storage, shading=storage == "float16")
+            _check_render(vol, "high", storage=storage, shading=storage == "float16")
         except ValueError as exc:
             assert "beyond float32" in str(exc) and mag >= 3e37
 
@@ -403,7 +402,7 @@ CASES = {
 @pytest.mark.parametrize("case", ["corner blobs", "corner cube", "smooth"])
 def test_auto_storage_keeps_each_presets_bound(quality, case):
     """Content at the box's corners makes float16 rounding the dominant error (the premultiplier
-    1/h is largest there): the default dtype="auto" predicts it and stores float32 where float16
+    1/h is largest there): the default storage="auto" predicts it and stores float32 where float16
     would break the preset's bound; the prediction is recorded and an explicit dtype honoured.
     The filter's own (aliasing) error there is predicted too, and fast upgrades its filter
     (filters.UPGRADE), so every preset keeps its bound on every case."""
@@ -413,12 +412,12 @@ def test_auto_storage_keeps_each_presets_bound(quality, case):
     assert st["requested"] == "auto" and st["stored"] == spec.storage and st["bound_db"] == BOUND[quality]
     assert (spec.storage == "float16") == (st["float16_predicted_db"] <= BOUND[quality] - 3.0)
     assert _worst(vol, spec) <= BOUND[quality]
-    s16 = fvr.prepare(vol, quality=quality, dtype="float16")
+    s16 = fvr.prepare(vol, quality=quality, storage="float16")
     assert s16.storage == "float16" and s16.info["storage"]["requested"] == "float16"
     if case == "smooth":
         assert spec.storage == "float16"
     # the prediction bounds the measured float16-vs-float32 difference (it is an upper estimate)
-    s32 = fvr.prepare(vol, quality=quality, dtype="float32")
+    s32 = fvr.prepare(vol, quality=quality, storage="float32")
     diff = max(db(fvr.render(s16, v), fvr.render(s32, v)) for v in ACC_VIEWS)
     assert diff <= st["float16_predicted_db"] + 1.0
 
@@ -471,28 +470,31 @@ def test_fast_upgrades_its_filter_on_corner_content(shape, tmp_path):
     assert smooth.nbytes <= P.estimate(shape, quality="fast")["spectrum_bytes"]
 
 
-def test_upgraded_filter_matches_legacy_with_that_filter(monkeypatch):
+def test_upgraded_filter_matches_legacy_with_that_filter():
     """Where the upgrade triggers, the streaming prepare (one-plane slabs, shading, edge
     background) is bit-identical to the in-memory one run with the upgraded filter."""
     vol = (phantoms.corner_content((24, 24, 24), seed=2) * 100).astype(np.float32)
     for shading, dtype, bg in [(False, "float16", None), (True, "float32", "edge"), (False, "float32", 0.0)]:
-        got = fvr.prepare(vol, quality="fast", shading=shading, dtype=dtype, background=bg, _slab_bytes=1)
+        got = _prep(vol, 1, quality="fast", shading=shading, storage=dtype, background=bg)
         assert got.info["filter_choice"]["upgraded"]
-        want = _legacy(got, vol, monkeypatch, quality="fast", shading=shading, dtype=dtype, background=bg)
+        want = _legacy(got, vol, quality="fast", shading=shading, storage=dtype, background=bg)
         assert _same(want, got)
 
 
-def test_upgrade_can_be_turned_off(monkeypatch):
-    """Without an entry in filters.UPGRADE the preset's own filter is kept (and the prediction
-    still recorded); a patched preset equal to its upgrade is no upgrade."""
+def test_upgrade_can_be_turned_off():
+    """Without an upgrade (the internal config's upgrade=None) the preset's own filter is kept
+    (and the prediction still recorded); a custom filter equal to the upgrade is no upgrade,
+    and a custom filter gets none by default."""
     vol = phantoms.corner_content((26, 24, 28), seed=1)
-    monkeypatch.delitem(filters.UPGRADE, "fast")
-    spec = fvr.prepare(vol, quality="fast")
+    spec = P.run(vol, P.configure(quality="fast", upgrade=None))
     assert spec.info["filter_choice"]["upgraded"] is False and spec.info["filter_choice"]["predicted_db"] > -25
-    monkeypatch.setitem(filters.UPGRADE, "fast", (1.25, 4))
-    monkeypatch.setitem(filters.PRESETS, "fast", (1.25, 4, 0.0))
-    assert filters.upgrade_filter("fast") is None
-    assert fvr.prepare(vol, quality="fast").info["filter_choice"]["upgraded"] is False
+    assert spec.filter == filters.make_filter("fast")
+    w4 = filters.kaiser_bessel(*filters.UPGRADE["fast"])
+    assert P.configure(quality="fast", filter=w4, upgrade=w4).upgrade is None
+    assert P.configure(quality="fast", filter=w4).upgrade is None
+    assert P.configure(quality="fast").upgrade == w4
+    spec = P.run(vol, P.configure(quality="fast", filter=w4))
+    assert spec.info["filter_choice"]["upgraded"] is False and spec.filter == w4
 
 
 def test_upgrade_keeps_the_padded_grid():

@@ -226,12 +226,15 @@ def test_cli_renders_an_ome_zarr_directory(tmp_path):
 def test_lazy_store_feeds_the_streaming_prepare(tmp_path):
     """A chunked store read lazily prepares, slab by slab, the very spectrum of the array in RAM."""
     import fvr_numba as fvr
+    from fvr_numba.preparation import Budgets
 
     vol = _vol((13, 12, 10)).astype(np.int16)
     p, _ = _pyramid(tmp_path / "s.zarr", vol, "0.4")
     lazy, meta = read_volume(p, lazy=True)
     assert isinstance(lazy, LazyVolume)
-    streamed = fvr.prepare(lazy, spacing=meta["spacing"], _slab_bytes=32 << 10)  # a few planes at a time
+    streamed = fvr.prepare(
+        lazy, spacing=meta["spacing"], budgets=Budgets(slab_bytes=32 << 10)
+    )  # a few planes at a time
     in_ram = fvr.prepare(vol, spacing=meta["spacing"])
     assert np.array_equal(np.asarray(streamed.data), np.asarray(in_ram.data))
     view = fvr.View(30, 20, 0)

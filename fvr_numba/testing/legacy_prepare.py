@@ -392,6 +392,7 @@ def prepare(
     adaptive_db="auto",
     spacing=(1.0, 1.0, 1.0),
     progress=None,
+    filter: filters.Filter | None = None,
 ) -> Spectrum:
     """Transform a volume to the frequency domain once, for rendering any number of views.
 
@@ -420,13 +421,16 @@ def prepare(
     progress : callable(fraction, stage) or None
         Called with a fraction in [0, 1] and a stage name ("transform", "marks", "gradient",
         "encode", "done") as the work proceeds (from the calling thread).
+    filter : Filter or None
+        Another large filter than the preset's (added after the streaming rewrite, for the
+        comparisons where the streaming prepare upgraded its filter).
 
     Returns a :class:`Spectrum`.
     """
     arr = check_volume(volume)
     if not isinstance(quality, str):
         raise TypeError(f"quality must be a string, got {quality!r}")
-    flt = filters.make_filter(quality)
+    flt = filters.make_filter(quality) if filter is None else filter
     if dtype not in _STORAGE:
         raise ValueError(f"dtype must be one of {_STORAGE}, got {dtype!r}")
     if not isinstance(shading, (bool, np.bool_)):
