@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import filters
-from ._compat import _MISSING, renamed, warn_deprecated
+from ._compat import _MISSING, progress_caller, renamed, warn_deprecated
 from .prep_config import ADAPTIVE_DB, RESERVED_INFO, Config, configure
 from .prep_passes import run
 from .prep_plan import Budgets, _Plan, cost, padded_grid, smooth_len
@@ -290,6 +290,7 @@ def prepare(
     """
     storage = renamed("prepare", "dtype", "storage", dtype, storage, default="auto")
     path = renamed("prepare", "out", "path", out, path)
+    progress = progress_caller(progress, "prepare", "fraction_stage")  # (warns here: the caller's line)
     cfg = configure(
         quality=quality,
         shading=shading,
