@@ -68,7 +68,13 @@ _F16_MARGIN_DB = 3.0
 _F16_TARGET = 2.0**14
 _NBINS = 4096
 _WORKERS = max(1, min(4, os.cpu_count() or 1))
-#: Relative energy margin between the stored threshold and rounding (binary16 rounds by < 2^-10).
+#: The guard band of the marks (relative energy): pass 4 marks samples with e <= thr and clears
+#: the mark bit of those with thr < e <= thr * _GUARD^2; render takes the small filter where the
+#: bits are set and the decoded pair energy is <= thr * _GUARD (``encoding.threshold_stored``),
+#: the middle of the band, so float16's rounding (< 2^-9 in energy) cannot move a sample across
+#: it: an unmarked sample just above the band, whose low bits are its value's, is never taken.
+#: (Spectra from before kept thr * _GUARD^2, the band's top: there, unmarked samples within
+#: rounding of it could be taken with the small filter -- 10 dB more error on some views.)
 _GUARD = 1.01
 _FLT_MAX = float(np.finfo(np.float32).max)
 _NOMARKS = np.zeros((1, 1, 1), np.uint8)
@@ -131,10 +137,12 @@ class _State:
     # storage and pass 4
     storage: str = "float16"
     pred_db: float = -math.inf
+    bare_db: float = -math.inf
     has_pred: bool = False
     scales: list = field(default_factory=list)
     thr_s: float = 0.0
     thr_stored: float = 0.0
+    thr_guard: float = 0.0
     marks: bool = False
     mark_bound: int | None = None
     marked: int = 0
@@ -619,12 +627,13 @@ def _choose_storage(st: _State) -> None:
     rounding error stays below the preset's bound by the margin; the plan follows."""
     N3 = st.n3
     rms_h = filters.rms_response(st.plan.padded, st.plan.flt)
-    preds = []
+    bare = []
     for s in st.specs:
         if s.energy > 0 and s.h2 > 0:
-            preds.append(_F16_C * 2.0**-11 * math.sqrt(s.h2 / N3) * rms_h / math.sqrt(s.energy))
-    st.has_pred = bool(preds)
-    st.pred_db = 20.0 * math.log10(max(preds)) if preds else -math.inf
+            bare.append(2.0**-11 * math.sqrt(s.h2 / N3) * rms_h / math.sqrt(s.energy))
+    st.has_pred = bool(bare)
+    st.bare_db = 20.0 * math.log10(max(bare)) if bare else -math.inf
+    st.pred_db = 20.0 * math.log10(_F16_C * max(bare)) if bare else -math.inf
     storage = st.cfg.storage
     if storage == "auto":
         storage = "float16" if st.pred_db <= st.cfg.bound_db - _F16_MARGIN_DB else "float32"
@@ -646,7 +655,8 @@ def _encode_setup(st: _State) -> None:
         else:  # physical units where they are safe (then bit-identical to no normalisation)
             st.scales.append(1.0 / (st.norm * gn) if st.k_exp == 0 else 1.0)
     st.thr_s = st.specs[0].thr * st.scales[0] ** 2
-    st.thr_stored = st.thr_s * _GUARD * _GUARD
+    st.thr_guard = st.thr_s * _GUARD * _GUARD  # the top of the guard band (pass 4 clears marks below it)
+    st.thr_stored = st.thr_s * _GUARD  # its middle: render's test (see _GUARD)
     st.marked = 0
     live = [s for s in st.specs if not s.ones]  # a zero spectrum marks everything (as before)
     # marks that render would not use (at most MIN_MARKED_FRACTION of the samples, by pass 3's
@@ -721,7 +731,7 @@ def _encode_slab(st: _State, z0: int, z1: int, code) -> None:
         with parallel_section(), st.tick("p4 encode"):
             if st.storage == "float16":
                 if si == 0 and st.marks:
-                    K._encode16_rows(Hs, sc, E0, r, mk, True, st.thr_s, st.thr_stored, plan.halo, rows)
+                    K._encode16_rows(Hs, sc, E0, r, mk, True, st.thr_s, st.thr_guard, plan.halo, rows)
                 else:
                     K._encode16_rows(Hs, sc, Hs, 0, _NOMARKS, False, 0.0, 0.0, plan.halo, rows)
             else:
@@ -750,6 +760,7 @@ def _info(st: _State) -> dict:
         "stored": st.storage,
         "bound_db": cfg.bound_db,
         "float16_predicted_db": round(st.pred_db, 2) if st.has_pred else None,
+        "float16_bare_db": round(st.bare_db, 3) if st.has_pred else None,
     }
     info["filter_choice"] = st.filter_choice
     info["prepare"] = {

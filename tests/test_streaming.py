@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
-from fvr_numba import aliasing, filters, prep_plan
+from fvr_numba import aliasing, filters, prep_passes, prep_plan
 from fvr_numba import preparation as P
 from fvr_numba.kernels import prep as K
 from fvr_numba.testing import legacy_prepare as legacy
@@ -25,7 +25,8 @@ def _same(a, b):
     assert (a.grad is None) == (b.grad is None)
     assert np.array_equal(a.data, b.data) and (a.grad is None or np.array_equal(a.grad, b.grad))
     assert a.scale == b.scale and a.grad_scale == b.grad_scale
-    assert b.encoding.threshold_stored == pytest.approx(a.encoding.threshold_stored, rel=1e-12)
+    # the render threshold is the middle of the marks' guard band, the old one was its top
+    assert b.encoding.threshold_stored * prep_passes._GUARD == pytest.approx(a.encoding.threshold_stored, rel=1e-12)
     assert a.encoding.exponent == b.encoding.exponent
     return True
 

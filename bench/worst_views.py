@@ -1,0 +1,136 @@
+"""Issue 23 item 8: every preset's bound on the WORST view.  Calibrates ``prepare``'s float16
+rounding prediction (``prep_passes._F16_C``) and checks the aliasing prediction on worst views
+over many poses (60 Haar-random rotations, the 3 axis, 4 body- and 6 face-diagonal views:
+``fvr_numba.testing.worst_views.poses``) against the exact band-limited reference, on content at
+the box's faces, edges and corners (several shapes, odd / even, non-cubic), the older phantoms,
+and the real volumes of ../shared/data block-averaged to <= 64 voxels per axis.
+
+    python -m bench.worst_views [--quick] [--views N] [--no-real]
+
+Per volume and preset: the aliasing prediction (``info["filter_choice"]``), the bare float16
+expression 2^-11 ||f/h|| rms(h) / ||f|| (dB), the worst-view errors stored float32 / float16 /
+as ``storage="auto"`` chose, the worst float16-vs-float32 difference and the constant C it
+implies (difference / bare), and the margin of the auto spectrum's worst view to the bound.
+Writes bench/out/worst_views.json and prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import fvr_numba as fvr
+from bench import common
+from fvr_numba import filters, prep_passes
+from fvr_numba.testing import phantoms
+from fvr_numba.testing import worst_views as W
+from fvr_numba.testing.reference import db
+
+PRESETS = ("fast", "balanced", "high")
+
+
+def phantom_volumes(quick: bool) -> dict:
+    out = {}
+    shapes = [(40, 48, 44), (31, 30, 29)] if quick else [(40, 48, 44), (31, 30, 29), (17, 26, 21)]
+    for shape in shapes:
+        tag = "x".join(map(str, shape))
+        for where in ("faces", "edges", "corners"):
+            for d, s in ((3.0, 1.5),) if quick else ((2.0, 1.5), (3.0, 2.5)):
+                out[f"{where} d{d:g} s{s:g} {tag}"] = W.content_at(shape, where, d=d, s=s, seed=len(out))
+        out[f"faces+ {tag}"] = W.content_at(shape, "faces+", d=3.0, s=2.0, seed=len(out))
+    out["faces d3 s4 40x48x44"] = W.content_at((40, 48, 44), "faces", d=3.0, s=4.0, seed=1)
+    if not quick:
+        out["blobs near faces 40x48x44"] = phantoms.smooth_blobs((40, 48, 44), k=10, seed=3, margin=0.5)
+        out["corner blobs 40x36x44"] = phantoms.corner_content((40, 36, 44), seed=7)
+        out["corner blobs 30^3"] = phantoms.corner_content((30, 30, 30), seed=3, s=1.5)
+        out["corner cube 24^3"] = phantoms.corner_cube((24, 24, 24))
+        out["ct box 30x28x26"] = phantoms.ct_box((30, 28, 26))
+    return out
+
+
+def real_volumes() -> dict:
+    from bench.filter_choice import down
+    from bench.filter_choice import real_volumes as load
+
+    return {f"{k} (down)": down(v) for k, v in load().items() if v is not None}
+
+
+def measure(name: str, vol: np.ndarray, views: list, bg=None) -> list:
+    rows = []
+    refs = None
+    for q in PRESETS:
+        auto = fvr.prepare(vol, quality=q, background=bg)
+        s16 = fvr.prepare(vol, quality=q, storage="float16", background=bg)
+        s32 = fvr.prepare(vol, quality=q, storage="float32", background=bg)
+        i16 = [fvr.render(s16, v) for v in views]
+        i32 = [fvr.render(s32, v) for v in views]
+        if refs is None:
+            refs = [W.reference(vol, auto, v, img.shape) for v, img in zip(views, i32)]
+        e16 = np.array([db(a, r) for a, r in zip(i16, refs)])
+        e32 = np.array([db(a, r) for a, r in zip(i32, refs)])
+        diff = np.array([db(a, b) for a, b in zip(i16, i32)])
+        ea = e16 if auto.storage == "float16" else e32
+        st = auto.info["storage"]
+        bare = st.get("float16_bare_db")
+        row = {
+            "name": name,
+            "q": q,
+            "w": auto.filter.width,
+            "alias_pred": auto.info["filter_choice"]["predicted_db"],
+            "worst32": round(float(e32.max()), 2),
+            "alias_gap": None,
+            "f16_bare": None if bare is None else round(bare, 2),
+            "diff_worst": round(float(diff.max()), 2),
+            "diff_med": round(float(np.median(diff)), 2),
+            "C_needed": None if bare is None else round(10 ** ((float(diff.max()) - bare) / 20), 3),
+            "worst16": round(float(e16.max()), 2),
+            "auto": auto.storage,
+            "f16_pred": st.get("float16_predicted_db"),
+            "total_pred": st.get("predicted_db"),
+            "worst_auto": round(float(ea.max()), 2),
+            "margin_db": round(filters.BOUND_DB[q] - float(ea.max()), 2),
+        }
+        if row["alias_pred"] is not None:
+            row["alias_gap"] = round(row["worst32"] - row["alias_pred"], 2)
+        rows.append(row)
+        print(row, flush=True)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--views", type=int, default=60, help="random rotations (plus 13 axis and diagonal views)")
+    a = ap.parse_args(argv)
+    views = W.poses(8 if a.quick else a.views)
+    t0 = time.perf_counter()
+    vols = phantom_volumes(a.quick)
+    rows = []
+    for name, vol in vols.items():
+        rows += measure(name, vol, views, "edge" if name.startswith("ct box") else None)
+    if not (a.quick or a.no_real):
+        for name, vol in real_volumes().items():
+            rows += measure(name, vol, views, "edge")
+    cs = [r["C_needed"] for r in rows if r["C_needed"] is not None]
+    summary = {
+        "views": len(views),
+        "volumes": len(rows) // len(PRESETS),
+        "C_max": max(cs) if cs else None,
+        "C_used": prep_passes._F16_C,
+        "margin_db_used": prep_passes._F16_MARGIN_DB,
+        "min_margin_db": min(r["margin_db"] for r in rows),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    print(summary)
+    common.save("worst_views", {"machine": common.machine(), "summary": summary, "rows": rows})
+    cols = ["name", "q", "w", "alias_pred", "worst32", "f16_bare", "diff_worst", "C_needed", "worst16"]
+    cols += ["auto", "total_pred", "worst_auto", "margin_db"]
+    print(common.md_table(rows, cols))
+    return 0 if summary["min_margin_db"] >= 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,99 @@
+"""Worst-view accuracy: fixed, seeded sets of poses and content at the box's faces, edges and
+corners (issue 23, "Fidelity").  Used by ``python -m bench.worst_views`` (the calibration of
+``prepare``'s predictions) and by the tests that hold every preset's bound on the worst view.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..poses import from_directions, random_rotations
+from ..view import View
+from .reference import db, reference_projection
+
+
+def poses(n_random: int = 60, seed: int = 2023) -> list:
+    """``n_random`` Haar-random rotations (seeded), then the three axis views, the four body
+    diagonals and the six face diagonals: (n_random + 13) views."""
+    dirs = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
+    dirs += [(1, sy, sz) for sy in (1, -1) for sz in (1, -1)]
+    dirs += [(1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1)]
+    R = list(random_rotations(n_random, seed)) if n_random else []
+    R += list(from_directions(np.array(dirs, np.float64), roll=17.0))
+    return [View.from_matrix(r) for r in R]
+
+
+def _blob(shape, centre, s):
+    z, y, x = [np.arange(n, dtype=np.float64) for n in shape]
+    return np.exp(
+        -(
+            (z[:, None, None] - centre[0]) ** 2
+            + (y[None, :, None] - centre[1]) ** 2
+            + (x[None, None, :] - centre[2]) ** 2
+        )
+        / (2 * s * s)
+    )
+
+
+def content_at(shape, where: str = "faces", d: float = 3.0, s: float = 1.5, seed: int = 0) -> np.ndarray:
+    """Smooth Gaussian blobs (sigma ``s`` voxels) centred ``d`` voxels inside the box, at
+    ``where``: "faces" (one at the centre of each of the six faces), "edges" (the twelve edge
+    midpoints), "corners" (the eight corners), or "faces+" (the faces' blobs plus a random
+    smooth interior).  Amplitudes in [0.5, 1.5) from ``seed``."""
+    rng = np.random.default_rng(seed)
+    n = np.array(shape, np.float64)
+    lo, mid, hi = np.full(3, d), (n - 1) / 2.0, n - 1 - d
+    centres = []
+    if where in ("faces", "faces+"):
+        for a in range(3):
+            for side in (lo, hi):
+                c = mid.copy()
+                c[a] = side[a]
+                centres.append(c)
+    elif where == "edges":
+        for a in range(3):  # the edges along axis a
+            for u in (lo, hi):
+                for w in (lo, hi):
+                    c = u.copy()
+                    b, e = [k for k in range(3) if k != a]
+                    c[a], c[b], c[e] = mid[a], u[b], w[e]
+                    centres.append(c)
+    elif where == "corners":
+        for cz in (lo[0], hi[0]):
+            for cy in (lo[1], hi[1]):
+                for cx in (lo[2], hi[2]):
+                    centres.append(np.array([cz, cy, cx]))
+    else:
+        raise ValueError(f"where must be 'faces', 'faces+', 'edges' or 'corners', got {where!r}")
+    v = np.zeros(tuple(int(k) for k in shape))
+    for c in centres:
+        v += rng.uniform(0.5, 1.5) * _blob(v.shape, c, s)
+    if where == "faces+":
+        from .phantoms import smooth_blobs
+
+        v += smooth_blobs(v.shape, seed=seed)
+    return v
+
+
+def view_errors(vol, spec, views, refs=None, **render_kw) -> np.ndarray:
+    """dB error of ``fvr.render(spec, view)`` against the exact reference of ``vol - background``
+    for each view (``refs``: the references, when computed already)."""
+    from ..rendering import render
+
+    out = []
+    for k, v in enumerate(views):
+        img = render(spec, v, **render_kw)
+        ref = refs[k] if refs is not None else reference(vol, spec, v, img.shape)
+        out.append(db(img, ref))
+    return np.array(out)
+
+
+def reference(vol, spec, view, size):
+    """The exact band-limited projection of ``vol - spec.background`` for ``view``."""
+    return reference_projection(
+        np.asarray(vol, np.float64) - spec.background,
+        view.matrix,
+        size,
+        pixel_size=min(spec.spacing),
+        spacing=spec.spacing,
+    )
