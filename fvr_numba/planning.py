@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import chirpz, filters
+from . import chirpz
 from .preparation import smooth_len
 from .shading import channel_coefficients, half_diagonal
 
@@ -122,7 +122,7 @@ def plan_view(spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, ligh
     U, W, V = R[:, 0], R[:, 1], R[:, 2]
     ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
     ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
-    tail = filters.tail_fraction(spec.quality)
+    tail = spec.encoding.tail
     cu, cw = center
     Lx, ox = grid_window(Mx, ext_u, tail, (Mx - 1) / 2.0 - cu / p, odd=False)
     Ly, oy = grid_window(My, ext_w, tail, (My - 1) / 2.0 - cw / p, odd=True)

@@ -274,12 +274,12 @@ def _extract(spec: Spectrum, plan: ViewPlan, adaptive: bool, unrolled: bool, can
     # the nearest-voxel test costs about a tenth of a large-filter sample: with fewer marked
     # voxels than _MIN_MARKED it costs more than the small filter can save, so it is skipped
     # (the image is then the large filter's everywhere, which is no less accurate)
-    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.info.get("marked_fraction", 1.0) > _MIN_MARKED)
-    thr = float(spec.info.get("threshold_stored", 0.0))
+    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.encoding.marked_fraction > _MIN_MARKED)
+    thr = float(spec.encoding.threshold_stored)
     dims = np.asarray(spec.padded, dtype=np.int64)
-    # prepare's unit (spec.info["exponent"], 0 for ordinary values): the slice is computed in
+    # prepare's unit (spec.encoding.exponent, 0 for ordinary values): the slice is computed in
     # units of 2^k so it cannot overflow or underflow float32, and the image rescaled exactly
-    k_unit = int(spec.info.get("exponent", 0))
+    k_unit = int(spec.encoding.exponent)
     total = None
     c = np.zeros(3, dtype=np.int64)
     for term in plan.terms:
@@ -308,7 +308,7 @@ def _extract(spec: Spectrum, plan: ViewPlan, adaptive: bool, unrolled: bool, can
                 flt.width,
                 use_marks,
                 thr,
-                np.float32(spec.info.get("small_weight", 1.0)),
+                np.float32(spec.encoding.small_weight),
                 unrolled,
                 term.c0,
                 term.c1,

@@ -8,7 +8,7 @@
   the frame cache and the system.  Spectra are memory-mapped files (page cache, not the
   budget's).
 * A volume's **need** (:func:`volume_need`) comes from the model of
-  :func:`fvr_numba.preparation.estimate` (``prepare(..., out=file)``, as the store runs it):
+  :func:`fvr_numba.preparation.estimate` (``prepare(..., path=file)``, as the store runs it):
   the largest of reading it (:data:`READ_COPIES` times its array) and each part's predicted
   peak (the plain spectrum, then the one with the gradient), plus the disk it takes.
 * The **voxel limit** by default (:func:`derived_max_voxels`) is the largest volume whose need,

@@ -51,7 +51,7 @@ from .files import LOCK_NAME, atomic_write, check_data_dir_free, lock_data_dir, 
 from .jobs import Job, Progress, Queue, Rate
 from .records import ID_PATTERN, ID_RE, PREPARE_STAGES, Record, display_name, volume_id
 from .recovery import INTERRUPTED, INTERRUPTED_SHADING
-from .spectra import LRU, SpectrumCache, check_identity, name_spectrum_file, prepared_choices
+from .spectra import LRU, SpectrumCache, check_identity, prepared_choices
 from .work import prepare_record
 
 __all__ = [
@@ -84,7 +84,6 @@ __all__ = [
     "check_identity",
     "display_name",
     "lock_data_dir",
-    "name_spectrum_file",
     "prepare_record",
     "prepared_choices",
     "release_memory",

@@ -10,7 +10,6 @@ when they come back.
 from __future__ import annotations
 
 import errno
-import json
 import os
 import struct
 import threading
@@ -19,7 +18,7 @@ from copy import deepcopy
 from pathlib import Path
 
 import fvr_numba as fvr
-from fvr_numba.spectrum import MAGIC, fsync_dir
+from fvr_numba.spectrum import fsync_dir
 
 from .exceptions import Unavailable
 from .mapping import detach
@@ -151,31 +150,6 @@ def check_identity(spec, rec) -> None:
         )
 
 
-def name_spectrum_file(path: Path, vid: str) -> None:
-    """Write ``info.volume_id`` into the header of the spectrum file ``path`` (as ``prepare(out=)``
-    wrote it: the JSON header padded with blanks to its reserved room, which the id fits; the
-    arrays and their checksums are untouched), fsynced.  A file without that room is rewritten
-    by :meth:`fvr_numba.Spectrum.save` instead."""
-    with open(path, "r+b") as fh:
-        if fh.read(len(MAGIC)) != MAGIC:
-            raise fvr.SpectrumFileError(f"{path.name}: not a fvr-numba spectrum file")
-        (hlen,) = struct.unpack("<Q", fh.read(8))
-        if hlen > 1 << 20:
-            raise fvr.SpectrumFileError(f"{path.name}: header too large")
-        header = json.loads(fh.read(hlen).decode())
-        header["info"] = dict(header.get("info") or {}, volume_id=vid)
-        text = json.dumps(header).encode()
-        if len(text) <= hlen:
-            fh.seek(len(MAGIC) + 8)
-            fh.write(text + b" " * (hlen - len(text)))  # JSON allows trailing blanks
-            fh.flush()
-            os.fsync(fh.fileno())
-            return
-    spec = fvr.Spectrum.load(path, mmap=True, verify=False)
-    spec.info = dict(spec.info or {}, volume_id=vid)
-    spec.save(path)
-
-
 class SpectrumCache:
     """The LRU of mapped spectra of one data directory, and the per-volume load locks: a volume's
     file is mapped (and verified) by one thread at a time, and not while it is being replaced."""
@@ -232,7 +206,7 @@ class SpectrumCache:
         return spec
 
     def install(self, store, rec: Record, live, stage: Path, changes: dict) -> bool:
-        """Name the staged spectrum file for ``rec``, rename it to ``<id>.fvr`` (atomically
+        """Rename the staged spectrum file of ``rec`` (which names its volume) to ``<id>.fvr`` (atomically
         replacing a plain part), read it back verified, serve it (the volume's cached frames are
         dropped) and commit ``changes`` to the record (written, then applied).  False when the
         volume was deleted meanwhile.  Loads of the spectrum wait for this (the volume's load
@@ -242,7 +216,6 @@ class SpectrumCache:
         verified) by the first view; a file that does not read back intact raises
         :class:`Condemned`; a record that cannot be written raises OSError (the record keeps
         its old state, the file stays)."""
-        name_spectrum_file(stage, rec.id)
         final = self.path(rec.id)
         with self.lock(rec.id):
             with store.files_lock:

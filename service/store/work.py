@@ -1,7 +1,7 @@
 """The worker's side of the queue: one job after reserving its memory, each part of a
 preparation, and what a failure leaves in the record.
 
-* ``prepare(..., out=tmp/<id>.fvr)`` writes the spectrum file itself (nothing of it in RAM);
+* ``prepare(..., path=tmp/<id>.fvr)`` writes the spectrum file itself (nothing of it in RAM);
   the file is named for its volume (``info.volume_id`` in its header), renamed to ``<id>.fvr``
   and read back with every checksum verified before the record says ``ready``
   (:meth:`~fvr_numba.service.store.spectra.SpectrumCache.install`);
@@ -31,16 +31,19 @@ log = logging.getLogger("fvr.service")
 
 def prepare_record(rec: Record, volume, *, shading: bool, out, progress):
     """``prepare`` with the record's settings (quality, spacing, units and bone map): one call
-    for the plain part and the part with the gradient, so that they cannot drift apart."""
+    for the plain part and the part with the gradient, so that they cannot drift apart.  The
+    spectrum file names its volume (``info["volume_id"]``, written with the file, never patched
+    into it afterwards)."""
     return fvr.prepare(
         volume,
         quality=rec.quality,
         shading=shading,
         spacing=tuple(rec.spacing),
         progress=progress,
-        out=out,
+        path=out,
         units=rec.units,
         bone=rec.bone,
+        info={"volume_id": rec.id},
     )
 
 
