@@ -230,7 +230,10 @@ def read_dicom_zip(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int
     try:
         import pydicom  # noqa: F401 - the optional extra, checked first
     except ImportError:
-        raise UnsupportedFormatError("DICOM needs the optional extra: pip install 'fvr-numba[dicom]'") from None
+        raise UnsupportedFormatError(
+            "DICOM needs the pydicom package: pip install pydicom "
+            "(or, in the project's folder, .venv/bin/pip install -e '.[dicom]')"
+        ) from None
     if max_bytes is None:
         max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES
     with open_zip(path, what) as zf:
@@ -323,7 +326,10 @@ def dicom_header(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, max_bytes: int |
     try:
         import pydicom  # noqa: F401
     except ImportError:
-        raise UnsupportedFormatError("DICOM needs the optional extra: pip install 'fvr-numba[dicom]'") from None
+        raise UnsupportedFormatError(
+            "DICOM needs the pydicom package: pip install pydicom "
+            "(or, in the project's folder, .venv/bin/pip install -e '.[dicom]')"
+        ) from None
     if max_bytes is None:
         max_bytes = 4 * int(max_voxels) + _DICOM_HEADER_BYTES
     with open_zip(path, what) as zf:

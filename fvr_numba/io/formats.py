@@ -201,7 +201,7 @@ CONTAINERS: tuple[Container, ...] = (
 
 _NIFTI_LABEL = "`.nii`, `.nii.gz`"
 _NIFTI_NOTES = (
-    "NIfTI-1/2 single files via nibabel (`pip install 'fvr-numba[nifti]'`); a trailing "
+    "NIfTI-1/2 single files via nibabel (`pip install nibabel`); a trailing "
     "time axis of length 1 is dropped; with an sform or qform the voxels are reordered and "
     "flipped to LPS (nearest axes, like nibabel's `as_closest_canonical` but onto DICOM's "
     "frame; an oblique grid keeps its rotation, a sheared one is a 400) and the affine gives "
@@ -289,7 +289,7 @@ TABLE: tuple[Format, ...] = (
         expect=".mrc",
         label="`.mrc`",
         notes=(
-            "modes 0, 1, 2, 6, 12 via mrcfile (`pip install 'fvr-numba[mrc]'`), voxel size as "
+            "modes 0, 1, 2, 6, 12 via mrcfile (`pip install mrcfile`), voxel size as "
             "spacing, MAPC/MAPR/MAPS axis orders applied"
         ),
     ),
@@ -303,7 +303,7 @@ TABLE: tuple[Format, ...] = (
         expect="a .zip of DICOM slices",
         label="`.zip` (DICOM)",
         notes=(
-            "a series of single-frame slices (`pip install 'fvr-numba[dicom]'`): sorted by "
+            "a series of single-frame slices (`pip install pydicom`): sorted by "
             "ImagePositionPatient along the slice normal; spacing is the uniform slice step plus "
             "PixelSpacing; values are stored × RescaleSlope + RescaleIntercept (HU); sagittal and "
             "coronal series are turned onto LPS like an axial one. Non-DICOM members are ignored; "
@@ -378,7 +378,7 @@ TABLE: tuple[Format, ...] = (
         expect="a .zarr store",
         label="`.zarr` (a directory), or a zipped store (`.zip`); OME-Zarr 0.4 / 0.5",
         notes=(
-            "zarr v2 and v3 stores via zarr-python (`pip install 'fvr-numba[zarr]'`): one 3D array, "
+            "zarr v2 and v3 stores via zarr-python (`pip install 'zarr>=3,<3.2'`): one 3D array, "
             "the one named by `array=NAME`, or an **OME-Zarr** image — `multiscales` in `.zattrs` "
             "(0.4) or under `ome` in `zarr.json` (0.5); its `axes` put z, y, x in numpy order "
             "(time and channel axes of length 1 are dropped), each level's `coordinateTransformations` "

@@ -120,7 +120,10 @@ def read_mrc(path, *, max_voxels: int = DEFAULT_MAX_VOXELS, spacing=None):
     try:
         from mrcfile.mrcinterpreter import MrcInterpreter
     except ImportError:
-        raise UnsupportedFormatError("MRC needs the optional extra: pip install 'fvr-numba[mrc]'") from None
+        raise UnsupportedFormatError(
+            "MRC needs the mrcfile package: pip install mrcfile "
+            "(or, in the project's folder, .venv/bin/pip install -e '.[mrc]')"
+        ) from None
     with open(path, "rb") as fh:
         _shape, dtype, _nbytes = _layout(fh, max_voxels)
         fh.seek(0)

@@ -51,7 +51,10 @@ def _nifti_header_info(head: bytes, what: str):
     try:
         import nibabel as nib
     except ImportError:
-        raise UnsupportedFormatError("NIfTI needs the optional extra: pip install 'fvr-numba[nifti]'") from None
+        raise UnsupportedFormatError(
+            "NIfTI needs the nibabel package: pip install nibabel "
+            "(or, in the project's folder, .venv/bin/pip install -e '.[nifti]')"
+        ) from None
     if len(head) >= 348 and head[344:348] in (b"n+1\0",):
         hcls, icls, hsize = nib.Nifti1Header, nib.Nifti1Image, 348
     elif len(head) >= 540 and head[4:12] == b"n+2\0\r\n\x1a\n":

@@ -1,7 +1,7 @@
 """Zarr arrays and OME-Zarr images (zarr v2 and v3 stores, directories or zipped).
 
-Needs the optional ``zarr`` extra (``pip install 'fvr-numba[zarr]'``; zarr-python 3.1 on Python
-3.11).  What is read:
+Needs zarr-python 3.1 (``pip install 'zarr>=3,<3.2'``, or ``.venv/bin/pip install -e '.[zarr]'``
+in the project's folder; zarr 3.2+ needs Python 3.12).  What is read:
 
 * a store holding one 3D array (``x.zarr/.zarray`` or ``x.zarr/zarr.json`` of an array node);
 * a group with arrays: the one named by ``array=``, or the only 3D one;
@@ -106,7 +106,8 @@ def _zarr():
         import zarr
     except ImportError:  # pragma: no cover - depends on the environment
         raise UnsupportedFormatError(
-            "reading zarr needs the optional 'zarr' package: pip install 'fvr-numba[zarr]'"
+            "reading zarr needs the zarr package: pip install 'zarr>=3,<3.2' (or, in the project's folder, "
+            ".venv/bin/pip install -e '.[zarr]')"
         ) from None
     return zarr
 

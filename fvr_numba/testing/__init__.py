@@ -11,5 +11,6 @@ and the benchmarks in ``bench/`` share, so that no test module imports another.
 * :mod:`~fvr_numba.testing.browser` -- Debian's Chromium driven by Playwright.
 
 Nothing is imported here: each module needs only what it uses (FINUFFT, pydicom, Playwright
-and pytest are test dependencies, ``pip install 'fvr-numba[test]'``).
+and pytest are test dependencies, ``.venv/bin/pip install -e '.[test]'`` in the
+project's folder, which ``make test`` runs).
 """
