@@ -1,4 +1,4 @@
-"""The format table (fvr_numba.io.formats): the names, the README's list of formats and the
+"""The format table (fvr_numba.io.formats): the names, the list of formats in docs/formats.md and the
 service's ``format=`` values all come from it, and a new format is one more row."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from fvr_numba import io as fio
 from fvr_numba.io import formats
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[1] / "docs" / "formats.md"
 NAMES = ("npy", "npz", "nrrd", "raw", "nii", "nii.gz", "mrc", "dicom", "stack", "tiff", "atlas", "zarr")
 
 
@@ -31,7 +31,7 @@ def test_readme_formats_table_is_the_generated_one():
     while lines[end].startswith("|"):
         end += 1
     assert "\n".join(lines[start:end]) + "\n" == fio.formats_markdown(), (
-        "README.md's '## Formats' table differs from fvr_numba.io.formats_markdown(): paste its output"
+        "docs/formats.md's '## Formats' table differs from fvr_numba.io.formats_markdown(): paste its output"
     )
 
 
