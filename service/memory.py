@@ -168,8 +168,8 @@ def volume_need(shape, dtype, *, quality: str, shading: bool, split: bool = True
     shape = tuple(int(n) for n in shape)
     parts = {}
     if shading and split:
-        parts["plain"] = estimate(shape, quality=quality, shading=False, out=True, input_dtype=idt)
-    parts["full"] = estimate(shape, quality=quality, shading=bool(shading), out=True, input_dtype=idt)
+        parts["plain"] = estimate(shape, quality=quality, shading=False, path=True, input_dtype=idt)
+    parts["full"] = estimate(shape, quality=quality, shading=bool(shading), path=True, input_dtype=idt)
     read = READ_COPIES * int(math.prod(shape)) * idt.itemsize
     return Need(
         shape=shape,
