@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from bench import common, core, floor, peers, scaling, table1
+from bench import attack, common, core, floor, peers, scaling, table1
 
 
 def _load(out, name):
@@ -131,3 +131,56 @@ def test_scaling_quick(tmp_path):
     assert "phantom" in r["exponents"]
     if r["plot"]:
         assert (tmp_path / "scaling-quick.png").stat().st_size > 1000
+
+
+def test_attack_quick(tmp_path):
+    """A live server attacked (cheap attacks only): every attack answered what it may, its peak
+    RSS within the budget plus the server's own overhead, the canary served, SIGTERM in time,
+    and a restart serves the reference views byte-identical."""
+    attack.main(["--quick", "--out", str(tmp_path)])
+    r = _load(tmp_path, "attack")
+    rows = {row["attack"]: row for row in r["rows"]}
+    assert {"zoom view", "absurd spacings", "bzip2 bomb", "idle connections", "SIGTERM"} <= set(rows)
+    assert r["overhead_bytes"] > 50 << 20 and r["memory_mb"] == 600
+    for name, row in rows.items():
+        assert row["statuses"] and row["peak_rss_bytes"] > 0, name
+        assert row["bound_bytes"] >= (600 << 20) + 50 * (1 << 20), name
+        assert row["held"], (name, row)
+    assert rows["zoom view"]["plan"].startswith("window")  # the magnified view took the window path
+    assert rows["SIGTERM"]["in_flight"] and rows["SIGTERM"]["exit_s"] < 5
+    assert rows["idle connections"]["connections_held_max"] >= 300 and not rows["idle connections"]["files_lost"]
+    assert r["restart"]["references"] > 5 and r["restart"]["byte_identical"] == r["restart"]["references"]
+
+
+def test_attack_verdicts():
+    """An attack is 'held' only with every status expected, the peak within the bound, the server
+    alive (and the canary served): each failure alone breaks it."""
+
+    class Live:
+        def alive(self):
+            return True
+
+    class Fake:
+        live, bound, demo = Live(), 1000, "0" * 24
+
+        def __init__(self, peak):
+            self.peak = peak
+
+        def reset_peak(self):
+            pass
+
+        def status(self, key):
+            return self.peak
+
+    def fn(status, **extra):
+        return lambda srv: {"statuses": [("", status)], "expect": {200, 422}, **extra}
+
+    assert attack.run_attack(Fake(900), "a", "b", fn(422), canary=False)["held"]
+    assert not attack.run_attack(Fake(900), "a", "b", fn(500), canary=False)["held"]
+    assert not attack.run_attack(Fake(1001), "a", "b", fn(200), canary=False)["held"]
+    assert not attack.run_attack(Fake(900), "a", "b", fn(200, ok=False), canary=False)["held"]
+    row = attack.run_attack(Fake(900), "a", "b", lambda srv: 1 / 0, canary=False)
+    assert not row["held"] and "ZeroDivisionError" in row["statuses"][0][1]
+    built = attack.with_payload(lambda: b"x" * 10, lambda srv, data: {"statuses": [("", len(data))], "expect": {10}})
+    row = attack.run_attack(Fake(900), "a", "b", built, canary=False)
+    assert row["held"] and row["payload_bytes"] == 10 and built.payload is None
