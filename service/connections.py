@@ -69,6 +69,10 @@ class _BoundedH11Protocol(H11Protocol):
                 len(self.connections) - 1,
                 self.limit,
             )
+            # not counted from now on: while it waits for its close (a loop iteration later, many
+            # of them in a flood) it would push uvicorn's own limit check over and have the
+            # requests of the connections already held answered 503 too
+            self.connections.discard(self)
             transport.write(REFUSED)
             transport.close()
             return
