@@ -127,6 +127,7 @@ class Server:
         self.live = LiveServer(data_dir, env=env, demo=True, startup_timeout=600)
         self.quick = quick
         self.starts: list[dict] = []
+        self.restarting = threading.Event()  # set while stopped for a restart (the canary waits)
 
     @property
     def port(self) -> int:
@@ -181,8 +182,12 @@ class Server:
         return time.monotonic() - t0
 
     def restart(self) -> dict:
-        took = self.stop()
-        info = self.start()
+        self.restarting.set()
+        try:
+            took = self.stop()
+            info = self.start()
+        finally:
+            self.restarting.clear()
         info["stop_s"] = round(took, 2)
         return info
 
@@ -220,6 +225,8 @@ class Canary:
         self.server = server
         self.rng = np.random.default_rng(7)
         self.samples: list[tuple[object, float]] = []
+        self.timeline: list[tuple[float, object, float]] = []  # (s since the start, status, ms)
+        self.paused = 0  # rounds skipped while the server restarted
         self._stop = threading.Event()
         self._thread = None
         self.conn = None
@@ -236,9 +243,18 @@ class Canary:
             self.conn.close()
 
     def _loop(self):
+        start = time.monotonic()
         while not self._stop.is_set():
             t0 = time.monotonic()
-            self.samples.append(self._one())
+            if self.server.restarting.is_set():  # nobody is there to answer: not a failure
+                self.paused += 1
+                if self.conn is not None:
+                    self.conn.close()
+                self.conn = None
+            else:
+                status, took = self._one()
+                self.samples.append((status, took))
+                self.timeline.append((round(t0 - start, 2), status, round(took * 1e3, 1)))
             self._stop.wait(max(0.0, CANARY_EVERY - (time.monotonic() - t0)))
 
     def _one(self):
@@ -270,6 +286,9 @@ class Canary:
             "all_200": bool(self.samples) and all(s == 200 for s, _ in self.samples),
             "p50_ms": round(float(np.median(ms)), 1) if len(ms) else None,
             "max_ms": round(float(ms.max()), 1) if len(ms) else None,
+            "paused_rounds": self.paused,
+            # the slowest answers: (s since the attack's start, status, ms)
+            "slowest": sorted(self.timeline, key=lambda x: -x[2])[:5],
         }
 
 
@@ -818,16 +837,28 @@ def attack_connections(total: int, seconds: float, vids: list[str], lit: set):
         workers = [mp.Process(target=hold_connections, args=(srv.port, total // 2, seconds, q)) for _ in range(2)]
         for w in workers:
             w.start()
+        series, stop = [], threading.Event()
+
+        def sample():  # the server's descriptors over the flood
+            t0 = time.monotonic()
+            while not stop.wait(0.5):
+                series.append((round(time.monotonic() - t0, 1), srv.fds()))
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
         time.sleep(min(8.0, seconds / 3))  # the flood builds up
-        during, fds = [], [srv.fds()]
+        during, fds, took = [], [srv.fds()], []
         for vid in vids:
             for q_ in ({"size": 32}, {"size": 32, "lights": "top"}) if vid in lit else ({"size": 32},):
                 r = get(srv.port, volume_path(vid), timeout=60, **q_)
                 during.append((f"{vid[:6]}{' lit' if 'lights' in q_ else ''}", r["status"]))
+                took.append(r["seconds"])
                 fds.append(srv.fds())
         stats = [q.get(timeout=seconds + 120) for _ in workers]
         for w in workers:
             w.join(30)
+        stop.set()
+        sampler.join(5)
         t0 = time.monotonic()
         while get(srv.port, "/api/health", timeout=5)["status"] != 200 and time.monotonic() - t0 < 60:
             time.sleep(0.5)
@@ -844,7 +875,9 @@ def attack_connections(total: int, seconds: float, vids: list[str], lit: set):
             "connections_opened": sum(s["opened"] for s in stats),
             "answered_503": sum(s["answered_503"] for s in stats),
             "open_errors": [s["open_errors"] for s in stats],
-            "server_fds_max": max(fds),
+            "server_fds_max": max(fds + [n for _, n in series]),
+            "server_fds_series": series[::4],  # every 2 s
+            "views_during_s": {"median": float(np.median(took)), "max": max(took)},
             "files_lost": lost,
             "spectra_changed": changed,
             "quarantined": quarantined,
