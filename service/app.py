@@ -30,7 +30,7 @@ from fvr_numba import io as fio
 
 from .connections import install_log_limits
 from .errors import ERROR_RESPONSES, install_error_handlers
-from .middleware import HeadAsGet, SecurityHeaders
+from .middleware import HeadAsGet, SecurityHeaders, SendBudget
 from .routers import page, turntable, views, volumes
 from .settings import Settings
 from .store import Record, Store, StoreError, volume_id
@@ -95,6 +95,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     # set once the server shuts down: long work (renders, preparations) stops between its stages
     app.state.shutting_down = threading.Event()
+    app.add_middleware(SendBudget)  # innermost: it sees the bodies HEAD then drops
     app.add_middleware(HeadAsGet)
     app.add_middleware(SecurityHeaders)
     install_error_handlers(app)

@@ -11,7 +11,11 @@ with
 * a **body idle bound**: a request body that sends nothing for ``read_seconds`` is dropped
   (not counted while the application itself does not read);
 * a **connection limit**: beyond ``limit`` open connections a new one is answered 503 with
-  ``Retry-After`` and closed at once (uvicorn's own ``limit_concurrency`` stays as a backstop).
+  ``Retry-After`` and closed at once (uvicorn's own ``limit_concurrency`` stays as a backstop);
+* a **reading bound**: a client that leaves the server's buffer for it full (64 KiB) for
+  ``read_seconds`` -- it reads nothing of its answer, or next to nothing -- is dropped (its
+  buffered bytes freed), so a client that never reads cannot hold an answer for ever (:class:`~fvr_numba.service.middleware.SendBudget`
+  counts large answers in the memory budget while they are sent).
 
 :class:`RateLimited` is the logging filter that keeps repeated faults (refused accepts,
 refused connections) to one line per interval with a count.
@@ -96,7 +100,27 @@ class _BoundedH11Protocol(H11Protocol):
 
     def connection_lost(self, exc) -> None:
         self._cancel()
+        self._cancel_write()
         super().connection_lost(exc)
+
+    def pause_writing(self) -> None:  # the buffer for the client is full: it has to read
+        super().pause_writing()
+        self._cancel_write()
+        self._write_bound = self.loop.call_later(self.read_seconds, self._unread)
+
+    def resume_writing(self) -> None:
+        self._cancel_write()
+        super().resume_writing()
+
+    def _cancel_write(self) -> None:
+        if getattr(self, "_write_bound", None) is not None:
+            self._write_bound.cancel()
+        self._write_bound = None
+
+    def _unread(self) -> None:
+        self._write_bound = None
+        log.info("closing a connection that read nothing of its answer for %g s", self.read_seconds)
+        self.transport.abort()  # not close(): that would wait for the buffer to be read
 
     def _arm(self, kind: str, seconds: float) -> None:
         self._cancel()
@@ -126,7 +150,8 @@ def bounded_protocol(*, header_seconds: float, read_seconds: float, limit: int |
     header_seconds : float
         A request's line and headers must arrive within this.
     read_seconds : float
-        A request body that sends nothing for this long is dropped.
+        A request body that sends nothing for this long is dropped, and so is a client that
+        leaves the server's buffer for its answer full for this long.
     limit : int or None
         Most connections open at once (None: no limit of its own).
 
@@ -193,6 +218,7 @@ LIMITED = (
     "Invalid HTTP request received.",
     "refused a connection",
     "closing a connection whose request",
+    "closing a connection that read nothing",
 )
 _FILTER = RateLimited(LIMITED)
 _LOGGERS = ("asyncio", "uvicorn.error", "fvr.service")

@@ -53,7 +53,8 @@ ENVIRONMENT = {
     "FVR_TURNTABLE_SECONDS": "time limit of one turntable (default 60)",
     "FVR_KEEP_ALIVE_SECONDS": "an idle keep-alive connection is closed after this (default 5)",
     "FVR_HEADER_SECONDS": "a request's line and headers must arrive within this (default 10)",
-    "FVR_READ_SECONDS": "a request body that sends nothing for this long is dropped (default 30)",
+    "FVR_READ_SECONDS": "a request body that sends nothing for this long is dropped, and so is a client that "
+    "reads nothing of its answer for this long (default 30)",
     "FVR_LIMIT_CONCURRENCY": "connections at once; more are answered 503 and closed (default from the "
     "descriptor limit: (RLIMIT_NOFILE - 64) / 2, 32 .. 4096)",
     "FVR_MAX_HEADER_BYTES": "largest request line and headers (default 16384)",
