@@ -345,11 +345,18 @@ def run_attack(server: Server, name: str, what: str, fn, canary: bool = True) ->
 
 
 def _short(statuses) -> str:
-    """'200' or '422 x 45' or 'npy 422, nrrd 422'."""
-    codes = [s for _, s in statuses]
-    if len(codes) > 3 and len(set(map(str, codes))) == 1:
-        return f"{codes[0]} x {len(codes)}"
-    return ", ".join(f"{label} {s}" if label else str(s) for label, s in statuses)
+    """'200', '400 x 45', 'npy 422, list 200' or 'lit unread 422 x 6' (runs of one label, its
+    trailing number dropped, and one status counted)."""
+    import re
+
+    runs: list[list] = []
+    for label, status in statuses:
+        base = re.sub(r" \d+$", "", str(label))
+        if runs and runs[-1][0] == base and runs[-1][1] == status:
+            runs[-1][2] += 1
+        else:
+            runs.append([base, status, 1])
+    return ", ".join(f"{b + ' ' if b else ''}{st}{f' x {n}' if n > 1 else ''}" for b, st, n in runs)
 
 
 # ---------------------------------------------------------------------------- the attacks: renders
@@ -388,6 +395,7 @@ def attack_pixel_size(vid):
 def _peek_status(s: socket.socket) -> object:
     """The status of the answer waiting in ``s`` (read with MSG_PEEK: nothing is consumed), or
     None while nothing has arrived."""
+    s.settimeout(0.0)  # a socket with a timeout would wait for data despite MSG_DONTWAIT
     try:
         head = s.recv(12, socket.MSG_PEEK | socket.MSG_DONTWAIT)
     except BlockingIOError:
@@ -404,9 +412,39 @@ def _queued(s: socket.socket) -> int:
     return struct.unpack("i", buf)[0]
 
 
+def _unread(srv, vid, query: str, label: str, n: int = 6, keep: list | None = None) -> dict:
+    """``n`` clients ask for ``view.npy?QUERY`` (each its own angle) and never read: wait until each
+    answer has begun to arrive (or 180 s), hold them 3 s more, then the statuses (peeked, nothing
+    read), the peak meanwhile and the bytes waiting at the clients."""
+    socks = []
+    for k in range(n):
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=30)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 64 << 10)
+        path = f"{volume_path(vid, 'view.npy')}?{query}&azimuth={7 * k}"
+        s.sendall(f"GET {path} HTTP/1.1\r\nHost: a\r\n\r\n".encode())
+        socks.append(s)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 180 and not all(_peek_status(s) is not None for s in socks):
+        time.sleep(0.25)
+    time.sleep(3.0)  # the answers sit in the server's buffers, unread
+    out = {
+        "statuses": [(f"{label} {k}", _peek_status(s)) for k, s in enumerate(socks)],
+        "peak": srv.status("VmHWM"),
+        "queued": [_queued(s) for s in socks],
+        "wait_s": round(time.monotonic() - t0, 1),
+    }
+    if keep is not None:  # the caller closes them
+        keep.extend(socks)
+        return out
+    for s in socks:
+        s.close()
+    return out
+
+
 def attack_default_size(srv):
-    """A 16^3 upload whose smallest spacing makes its diagonal thousands of pixels; lit view.npy
-    with no size from six clients that never read (each its own angle), then zoom=50 there."""
+    """A 16^3 upload whose smallest spacing makes its diagonal thousands of pixels; view.npy with
+    no size from six clients that never read (lit, then plain: the largest body admitted), then
+    a lit zoom=50 there."""
     v = common.quick_volume(16)
     up = post(srv.port, "thin.npy", npy_bytes(v), spacing="0.00277,1,1", quality="fast")
     statuses = [("upload", up["status"])]
@@ -414,31 +452,51 @@ def attack_default_size(srv):
         return {"statuses": statuses, "expect": {202}, "note": detail(up)}
     rec = wait_ready(srv.port, json.loads(up["body"])["id"])
     vid = rec["id"]
-    socks = []
-    for k in range(6):
-        s = socket.create_connection(("127.0.0.1", srv.port), timeout=30)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 64 << 10)
-        s.sendall(f"GET {volume_path(vid, 'view.npy')}?lights=top&azimuth={7 * k} HTTP/1.1\r\nHost: a\r\n\r\n".encode())
-        socks.append(s)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 180 and not all(_peek_status(s) is not None for s in socks):
-        time.sleep(0.25)
-    time.sleep(3.0)  # the answers sit in the server's buffers, unread
-    peak_unread = srv.status("VmHWM")
-    unread = [(f"unread {k}", _peek_status(s)) for k, s in enumerate(socks)]
-    queued = [_queued(s) for s in socks]
+    THIN["id"] = vid  # for attack_unread
+    lit = _unread(srv, vid, "lights=top", "lit unread")
+    plain = _unread(srv, vid, "elevation=10", "plain unread")
     zoom = get(srv.port, volume_path(vid, "view.npy"), lights="top", zoom=50)
-    for s in socks:
-        s.close()
     return {
-        "statuses": statuses + unread + [("zoom=50", zoom["status"])],
+        "statuses": statuses + lit["statuses"] + plain["statuses"] + [("lit zoom=50", zoom["status"])],
         "expect": {200, 202, 422, 503},
-        "default_size": rec["default_size"],
-        "peak_while_unread_bytes": peak_unread,
-        "bytes_queued_at_clients": queued,
+        "record_default_size": rec["default_size"],
+        "peak_while_unread_bytes": max(lit["peak"], plain["peak"]),
+        "bytes_queued_at_clients": {"lit": lit["queued"], "plain": plain["queued"]},
         "zoom_note": detail(zoom) if zoom["status"] != 200 else zoom["headers"].get("x-fvr-plan"),
-        "unread_wait_s": round(time.monotonic() - t0, 1),
     }
+
+
+#: The 16^3 volume of attack_default_size (its default view is 2048^2: a 16 MB view.npy).
+THIN: dict = {}
+
+
+def attack_unread(n: int):
+    """``n`` clients ask for the largest plain answer (view.npy, no size: 16 MB) and never read
+    it; then, past FVR_READ_SECONDS (30 s), what the server still holds for them."""
+
+    def fn(srv):
+        if "id" not in THIN:
+            return {"statuses": [("", "no volume")], "expect": set(), "ok": False}
+        socks = []
+        out = _unread(srv, THIN["id"], "roll=3", "unread", n=n, keep=socks)
+        ledger = lambda: json.loads(get(srv.port, "/api/health", timeout=30)["body"])["preparation"]["memory"]  # noqa: E731
+        held = ledger()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 45 and ledger()["used_bytes"]:
+            time.sleep(1.0)
+        after = ledger()
+        for s in socks:
+            s.close()
+        return {
+            "statuses": out["statuses"],
+            "expect": {200, 503},
+            "ledger_while_unread_bytes": held["used_bytes"],
+            "answers_held_in_budget": sum(h["what"] == "sending an answer" for h in held["held"]),
+            "ledger_released_after_s": round(time.monotonic() - t0 + out["wait_s"], 1),
+            "ok": after["used_bytes"] == 0,
+        }
+
+    return fn
 
 
 def attack_turntables(srv):
@@ -456,7 +514,7 @@ def attack_turntables(srv):
     for t in threads:
         t.join(600)
     return {
-        "statuses": [(f"t{k}", r["status"]) for k, r in enumerate(out)],
+        "statuses": [(f"turntable {k}", r["status"]) for k, r in enumerate(out)],
         "expect": {200, 422, 503},
         "client_seconds": [r["seconds"] for r in out],
         "note": detail(out[0]) if out[0]["status"] != 200 else "",
@@ -744,7 +802,7 @@ def attack_dicom(srv):
     ids = {}
     for slope in (1.0, 1e7):
         r = post(srv.port, "ct.zip", zip_series(series(slope=slope, intercept=0.0, unsigned=True)), quality="fast")
-        statuses.append((f"slope {slope:g}", r["status"]))
+        statuses.append((f"slope={slope:g}", r["status"]))
         if r["status"] == 202:
             rec = wait_ready(srv.port, json.loads(r["body"])["id"])
             ids[slope] = rec["id"]
@@ -753,14 +811,14 @@ def attack_dicom(srv):
         imgs = {}
         for slope, vid in ids.items():
             r = get(srv.port, volume_path(vid, "view.npy"), size=32, azimuth=30)
-            statuses.append((f"view {slope:g}", r["status"]))
+            statuses.append((f"view slope={slope:g}", r["status"]))
             imgs[slope] = np.load(io.BytesIO(r["body"])).astype(np.float64) if r["status"] == 200 else None
         if imgs[1.0] is not None and imgs[1e7] is not None:
             ref = 1e7 * imgs[1.0]
             out["rel_error_vs_1e7_x_slope1"] = float(np.abs(imgs[1e7] - ref).max() / np.abs(ref).max())
             out["ok"] = out["rel_error_vs_1e7_x_slope1"] < 1e-2  # a wrap through int32 is O(1)
     r = post(srv.port, "ct.zip", zip_series(series(slope=1e38, intercept=0.0, unsigned=True)), quality="fast")
-    statuses.append(("slope 1e38", r["status"]))
+    statuses.append(("slope=1e38", r["status"]))
     out.update(statuses=statuses, expect={202, 200, 400, 422}, note=detail(r))
     out["ok"] = out.get("ok", False) and r["status"] in REFUSED
     return out
@@ -847,11 +905,13 @@ def attack_connections(total: int, seconds: float, vids: list[str], lit: set):
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
         time.sleep(min(8.0, seconds / 3))  # the flood builds up
-        during, fds, took = [], [srv.fds()], []
+        during, fds, took, refusals = [], [srv.fds()], [], set()
         for vid in vids:
             for q_ in ({"size": 32}, {"size": 32, "lights": "top"}) if vid in lit else ({"size": 32},):
                 r = get(srv.port, volume_path(vid), timeout=60, **q_)
                 during.append((f"{vid[:6]}{' lit' if 'lights' in q_ else ''}", r["status"]))
+                if r["status"] != 200:
+                    refusals.add(detail(r)[:100])
                 took.append(r["seconds"])
                 fds.append(srv.fds())
         stats = [q.get(timeout=seconds + 120) for _ in workers]
@@ -878,6 +938,7 @@ def attack_connections(total: int, seconds: float, vids: list[str], lit: set):
             "server_fds_max": max(fds + [n for _, n in series]),
             "server_fds_series": series[::4],  # every 2 s
             "views_during_s": {"median": float(np.median(took)), "max": max(took)},
+            "views_refused_with": sorted(refusals),
             "files_lost": lost,
             "spectra_changed": changed,
             "quarantined": quarantined,
@@ -967,6 +1028,12 @@ def plan(quick: bool, vols: dict) -> list[tuple]:
             "default size",
             "16^3 spacing=0.00277,1,1; lit view.npy, no size, 6 clients never read; zoom=50",
             attack_default_size,
+            True,
+        ),
+        (
+            "answers never read",
+            "48 clients of a 16 MB view.npy that never read it, held past FVR_READ_SECONDS",
+            attack_unread(48),
             True,
         ),
         ("absurd spacings", "spacing=1e-320,1,1 / NRRD 1e160 / OME 1e150 pc, the list, a restart", None, True),
