@@ -303,6 +303,7 @@ def run_attack(server: Server, name: str, what: str, fn, canary: bool = True) ->
         fn.payload = fn.build()
         built = {"payload_bytes": len(fn.payload), "craft_s": round(time.monotonic() - t0, 1)}
     server.reset_peak()
+    rss_start = server.status("VmRSS")  # memory kept from before (the allocator's included)
     t0 = time.monotonic()
     can = Canary(server) if canary else contextlib.nullcontext()
     with can:
@@ -322,6 +323,7 @@ def run_attack(server: Server, name: str, what: str, fn, canary: bool = True) ->
         "statuses": [[label, s] for label, s in statuses],
         "expected": sorted(map(str, expect)),
         "seconds": round(seconds, 1),
+        "rss_at_start_bytes": int(rss_start),
         "peak_rss_bytes": int(peak),
         "bound_bytes": int(server.bound),
         "within_bound": bool(peak <= server.bound),
@@ -346,7 +348,7 @@ def run_attack(server: Server, name: str, what: str, fn, canary: bool = True) ->
 
 def _short(statuses) -> str:
     """'200', '400 x 45', 'npy 422, list 200' or 'lit unread 422 x 6' (runs of one label, its
-    trailing number dropped, and one status counted)."""
+    trailing number dropped, and one status counted); beyond six runs, each status counted."""
     import re
 
     runs: list[list] = []
@@ -356,6 +358,13 @@ def _short(statuses) -> str:
             runs[-1][2] += 1
         else:
             runs.append([base, status, 1])
+    if len(runs) > 6:  # too many to read: each status counted
+        counts: dict = {}
+        for _, st, n in runs:
+            counts[str(st)] = counts.get(str(st), 0) + n
+        bases = {b for b, _, _ in runs}
+        head = f"{bases.pop()}: " if len(bases) == 1 else ""
+        return head + ", ".join(f"{st} x {n}" if n > 1 else st for st, n in counts.items())
     return ", ".join(f"{b + ' ' if b else ''}{st}{f' x {n}' if n > 1 else ''}" for b, st, n in runs)
 
 
@@ -1129,12 +1138,16 @@ def markdown(res: dict, command: str, mach: dict) -> str:
         + ".\nPeak = the server's VmHWM over the attack (reset before it). Canary: a 64-px view of the demo "
         "every 0.5 s (200s / requests, median and worst ms).\n\n"
     )
-    s += "| attack | statuses | s | peak MB | bound MB | within | canary | held |\n|---|---|---|---|---|---|---|---|\n"
+    s += (
+        "| attack | statuses | s | RSS at start MB | peak MB | bound MB | within | canary | held |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
     for r in res["rows"]:
         c = r.get("canary")
         can = "n/a" if not c else f"{c['statuses'].get('200', 0)}/{c['requests']}, {c['p50_ms']} / {c['max_ms']} ms"
         s += (
-            f"| {r['attack']} | {_short(r.get('statuses', []))} | {r.get('seconds', '')} | {_mb(r.get('peak_rss_bytes'))} | "
+            f"| {r['attack']} | {_short(r.get('statuses', []))} | {r.get('seconds', '')} | "
+            f"{_mb(r.get('rss_at_start_bytes'))} | {_mb(r.get('peak_rss_bytes'))} | "
             f"{_mb(r.get('bound_bytes'))} | {'yes' if r.get('within_bound') else 'NO'} | {can} | "
             f"{'held' if r.get('held') else 'BROKEN'} |\n"
         )
@@ -1157,6 +1170,7 @@ _ROW_KEYS = {
     "expected",
     "seconds",
     "peak_rss_bytes",
+    "rss_at_start_bytes",
     "bound_bytes",
     "within_bound",
     "alive",
