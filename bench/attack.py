@@ -2,6 +2,7 @@
 
     python -m bench.attack            # the attacks of issue 23, ~15-25 min on 2 shared cores
     python -m bench.attack --quick    # a few cheap attacks (the smoke test), about a minute
+    python -m bench.attack --server-env MALLOC_MMAP_THRESHOLD_=1048576   # the server's allocator tuned
 
 A :class:`fvr_numba.testing.live.LiveServer` subprocess runs with ``FVR_MEMORY_MB=600`` and
 ``FVR_TOKEN`` set.  First its fixed overhead is measured: its VmHWM after start-up, the demo
@@ -15,7 +16,7 @@ the same data directory must serve them byte-identical.
 
 An attack "held" when every status is one it may answer (``expect``), the peak stayed within the
 bound, the server is alive and the canary got only 200s.  The output is ``bench/out/attack.json``
-and ``attack.md`` (``attack-quick.*`` with --quick).  Not a timing benchmark: seconds are given
+and ``attack.md`` (``attack-quick.*`` with --quick, ``*-env.*`` with --server-env).  Not a timing benchmark: seconds are given
 to show that nothing waits for long, on a machine others share.
 """
 
@@ -120,8 +121,8 @@ def volume_path(vid, kind="view.png") -> str:
 class Server:
     """The ``fvr serve`` subprocess under attack: start, restart, and its memory from /proc."""
 
-    def __init__(self, data_dir: Path, quick: bool):
-        env = {"FVR_MEMORY_MB": str(MEMORY_MB), "FVR_TOKEN": TOKEN}
+    def __init__(self, data_dir: Path, quick: bool, extra_env: dict | None = None):
+        env = {"FVR_MEMORY_MB": str(MEMORY_MB), "FVR_TOKEN": TOKEN, **(extra_env or {})}
         from fvr_numba.testing.live import LiveServer
 
         self.live = LiveServer(data_dir, env=env, demo=True, startup_timeout=600)
@@ -330,6 +331,8 @@ def run_attack(server: Server, name: str, what: str, fn, canary: bool = True) ->
         "alive": bool(alive),
         "canary": can.summary() if canary else None,
     }
+    if rss_start > server.bound:
+        row["note_start"] = "started above the bound: memory the allocator kept from the attack before"
     row.update(out)
     if built:
         row.update(built)
@@ -1079,8 +1082,8 @@ def _bind(name, fn, quick, vols):
     raise KeyError(name)
 
 
-def run(quick: bool, data_dir: Path) -> dict:
-    srv = Server(data_dir / "data", quick)
+def run(quick: bool, data_dir: Path, server_env: dict | None = None) -> dict:
+    srv = Server(data_dir / "data", quick, server_env)
     first = srv.start()
     print(
         f"server up: overhead (VmHWM) {first['overhead_bytes'] / MiB:.0f} MB, idle RSS "
@@ -1189,15 +1192,24 @@ def _brief(v) -> str:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(ap)
+    ap.add_argument(
+        "--server-env",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an environment variable for the server (e.g. MALLOC_MMAP_THRESHOLD_=1048576); repeatable",
+    )
     args = ap.parse_args(argv)
+    server_env = dict(kv.split("=", 1) for kv in args.server_env)
     os.environ.setdefault("NUMBA_CACHE_DIR", str(common.ROOT / ".venv" / "numba-cache"))
     mach = common.machine_now()
-    name = "attack-quick" if args.quick else "attack"
-    command = "python -m bench.attack" + (" --quick" if args.quick else "")
+    name = ("attack-quick" if args.quick else "attack") + ("-env" if server_env else "")
+    command = " ".join(["python -m bench.attack"] + (["--quick"] if args.quick else []))
+    command += "".join(f" --server-env {kv}" for kv in args.server_env)
     with tempfile.TemporaryDirectory(prefix="fvr-attack-", dir=common.out_dir(args.out)) as tmp:
-        res = run(args.quick, Path(tmp))
+        res = run(args.quick, Path(tmp), server_env)
     common.finish(mach)
-    payload = {"machine": mach, "command": command, "memory_mb": MEMORY_MB, **res}
+    payload = {"machine": mach, "command": command, "memory_mb": MEMORY_MB, "server_env": server_env, **res}
     md = markdown(res, command, mach)
     common.save_to(args.out, name, payload, md)
     print(md)
