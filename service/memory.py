@@ -23,6 +23,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 import os
 import threading
@@ -219,16 +221,44 @@ def derived_max_upload_mb(max_voxels: int) -> float:
     return float(max(MIN_UPLOAD_MB, 1024 * math.ceil(mb / 1024)))
 
 
+try:
+    _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    _malloc_trim = _libc.malloc_trim
+    _malloc_trim.argtypes = [ctypes.c_size_t]
+except (OSError, AttributeError):  # not glibc
+    _malloc_trim = None
+
+
+def release_memory() -> None:
+    """Hand freed heap pages back to the OS: glibc keeps freed buffers for reuse (a preparation's,
+    or a burst of renders' across its thread arenas) and the process's RSS stays at its peak."""
+    if _malloc_trim is not None:
+        try:
+            _malloc_trim(0)
+        except Exception:  # pragma: no cover
+            pass
+
+
+#: Bytes released from the ledger between two heap trims (:class:`MemoryLedger`): measured by
+#: bench.attack, 48 clients fetching 16 MB answers left the server's RSS at 1.3 GB while the
+#: ledger held at most 0.25 GB (glibc's retained arenas); a trim costs 0.1-0.6 ms.  Fixing
+#: glibc's mmap threshold at 1 MiB instead measured 20-50 % more CPU per render (page faults).
+TRIM_EVERY_BYTES = 64 << 20
+
+
 class MemoryLedger:
     """Reservations of the budget: who holds how much.  :meth:`reserve` waits until the bytes
-    fit beside the others' (never more than the whole budget: the caller refuses those first)."""
+    fit beside the others' (never more than the whole budget: the caller refuses those first).
+    Every ``trim_every`` bytes released, ``trim`` (:func:`release_memory`) hands the freed heap
+    back to the OS, so that what the budget let go of leaves the RSS too."""
 
-    def __init__(self, total_bytes: int):
+    def __init__(self, total_bytes: int, *, trim_every: int = TRIM_EVERY_BYTES, trim=release_memory):
         self.total = int(total_bytes)
         self.used = 0
         self._held: dict[int, tuple[str, int]] = {}
         self._next = 0
         self._cond = threading.Condition()
+        self._trim_every, self._trim, self._released = int(trim_every), trim, 0
 
     def reserve(self, nbytes: int, what: str, *, timeout: float | None = None, cancelled=None) -> int | None:
         """A reservation's token once ``nbytes`` fit (at once when nothing else is held), or None
@@ -251,11 +281,17 @@ class MemoryLedger:
     def release(self, token: int | None) -> None:
         if token is None:
             return
+        trim = False
         with self._cond:
             held = self._held.pop(token, None)
             if held is not None:
                 self.used -= held[1]
+                self._released += held[1]
+                if self._released >= self._trim_every:
+                    self._released, trim = 0, True
                 self._cond.notify_all()
+        if trim and self._trim is not None:
+            self._trim()
 
     def snapshot(self) -> dict:
         with self._cond:

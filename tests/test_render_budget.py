@@ -188,3 +188,20 @@ def test_reading_reserves_what_the_reader_will_inflate(app_client, monkeypatch):
     r = upload(c, "stack.zip", data, quality="fast", shading="false")
     reads = [n for n, what in seen if what.startswith("reading")]
     assert reads and reads[0] >= 3 * 512 * 1024 * 2 > 1000 * len(data), (reads, len(data), r.text)
+
+
+def test_the_ledger_hands_freed_memory_back():
+    """Every trim_every bytes released the ledger trims the heap (glibc keeps freed arenas: a
+    burst of answers left the RSS at 1.3 GB while the ledger held 0.25 GB, bench.attack)."""
+    trims = []
+    ledger = MemoryLedger(1 << 30, trim_every=100, trim=lambda: trims.append(ledger.used))
+    for _ in range(5):
+        ledger.release(ledger.reserve(60, "a view"))
+    assert len(trims) == 2  # after 120 and 240 bytes released (300 in all: 60 carried over)
+    held = ledger.reserve(500, "a preparation")
+    ledger.release(ledger.reserve(40, "a view"))
+    assert len(trims) == 3 and trims[-1] == 500  # also while others hold the budget
+    ledger.release(held)
+    from fvr_numba.service import memory
+
+    assert memory.MemoryLedger(1).__dict__["_trim"] is memory.release_memory

@@ -34,6 +34,7 @@ Preparation:
 
 from __future__ import annotations
 
+from ..memory import release_memory
 from ..settings import Settings
 from .exceptions import (
     Busy,
@@ -47,7 +48,7 @@ from .exceptions import (
     Unavailable,
 )
 from .facade import Store
-from .files import LOCK_NAME, atomic_write, check_data_dir_free, lock_data_dir, release_memory, unlock_data_dir
+from .files import LOCK_NAME, atomic_write, check_data_dir_free, lock_data_dir, unlock_data_dir
 from .jobs import Job, Progress, Queue, Rate
 from .records import ID_PATTERN, ID_RE, PREPARE_STAGES, Record, display_name, volume_id
 from .recovery import INTERRUPTED, INTERRUPTED_SHADING

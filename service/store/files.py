@@ -8,8 +8,6 @@ record that cannot be loaded set aside as ``<id>.json.bad-<time>``: never delete
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import os
 import re
 import threading
@@ -144,21 +142,4 @@ def remove_volume_files(folder: Path, vid: str) -> None:
         try:
             (folder / name).unlink()
         except FileNotFoundError:
-            pass
-
-
-try:
-    _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-    _malloc_trim = _libc.malloc_trim
-    _malloc_trim.argtypes = [ctypes.c_size_t]
-except (OSError, AttributeError):  # not glibc
-    _malloc_trim = None
-
-
-def release_memory() -> None:
-    """Hand freed heap pages back to the OS (glibc keeps a preparation's freed buffers otherwise)."""
-    if _malloc_trim is not None:
-        try:
-            _malloc_trim(0)
-        except Exception:  # pragma: no cover
             pass

@@ -21,7 +21,7 @@ import numpy as np
 
 import fvr_numba as fvr
 
-from .files import release_memory
+from ..memory import release_memory
 from .jobs import Cancelled, Job
 from .records import Record, scrub
 from .spectra import Condemned, prepared_choices
