@@ -87,6 +87,8 @@ def measure(name: str, vol: np.ndarray, views: list, bg=None) -> list:
             "C_needed": None if bare is None else round(10 ** ((float(diff.max()) - bare) / 20), 3),
             "worst16": round(float(e16.max()), 2),
             "auto": auto.storage,
+            "tail": auto.encoding.tail,
+            "tail_pred": st.get("tail_predicted_db"),
             "f16_pred": st.get("float16_predicted_db"),
             "total_pred": st.get("predicted_db"),
             "worst_auto": round(float(ea.max()), 2),
@@ -99,13 +101,68 @@ def measure(name: str, vol: np.ndarray, views: list, bg=None) -> list:
     return rows
 
 
+def tail_pred(vol, background, tail) -> float:
+    """prepare's prediction of the periodised tails (aliasing.axis_tail_db) for f - b."""
+    from fvr_numba import aliasing
+
+    v = np.asarray(vol, np.float64)
+    faces = [v[0], v[-1], v[:, 0], v[:, -1], v[:, :, 0], v[:, :, -1]]
+    b = float(np.median(np.concatenate([f.ravel() for f in faces]))) if background == "edge" else 0.0
+    return aliasing.axis_tail_db(aliasing.Projections.of(v, b), (1.0, 1.0, 1.0), tail)
+
+
+def measure_tails(name: str, vol, views: list, bg=None, tails=(0.0, 0.25, 0.5, 1.0, 2.0), top: int = 4) -> list:
+    """Float32 spectra with each FFT tail: the worst view against the reference (its default
+    grid, about twice the image) and, on the ``top`` worst views at the smallest tail, against a
+    reference on a 6x grid (the default one's own periodised tails reach -52 dB on real volumes)."""
+    from fvr_numba import preparation as P
+    from fvr_numba.testing.reference import reference_projection
+
+    rows = []
+    for q in PRESETS:
+        specs = {t: P.run(vol, P.configure(quality=q, storage="float32", tail=t, background=bg)) for t in tails}
+        s0 = specs[tails[0]]
+        imgs0 = [fvr.render(s0, v) for v in views]
+        refs = [W.reference(vol, s0, v, im.shape) for v, im in zip(views, imgs0)]
+        e0 = np.array([db(a, r) for a, r in zip(imgs0, refs)])
+        worst = np.argsort(e0)[::-1][:top]
+        big = {}
+        for k in worst:
+            M = imgs0[k].shape
+            big[k] = reference_projection(
+                np.asarray(vol, np.float64) - s0.background, views[k].matrix, M, L=(6 * M[0] + 1, 6 * M[1] + 1)
+            )
+        for t, sp in specs.items():
+            imgs = imgs0 if t == tails[0] else [fvr.render(sp, v) for v in views]
+            e = np.array([db(a, r) for a, r in zip(imgs, refs)])
+            e6 = max(db(imgs[k], big[k]) for k in worst)
+            pred = tail_pred(vol, bg, t)
+            row = {
+                "name": name,
+                "q": q,
+                "tail": t,
+                "alias_pred": sp.info["filter_choice"]["predicted_db"],
+                "tail_pred": round(pred, 2) if np.isfinite(pred) else None,
+                "worst_ref2": round(float(e.max()), 2),
+                "worst_ref6": round(float(e6), 2),
+                "pred_gap": round(e6 - pred, 2) if np.isfinite(pred) else None,
+                "fft": list(fvr.render(sp, views[int(worst[0])], stats=True)[1]["fft_shape"]),
+            }
+            rows.append(row)
+            print(row, flush=True)
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--views", type=int, default=60, help="random rotations (plus 13 axis and diagonal views)")
+    ap.add_argument("--tails", action="store_true", help="the FFT tail's calibration instead")
     a = ap.parse_args(argv)
     views = W.poses(8 if a.quick else a.views)
+    if a.tails:
+        return tails_main(a, views)
     t0 = time.perf_counter()
     vols = phantom_volumes(a.quick)
     rows = []
@@ -120,16 +177,29 @@ def main(argv=None):
         "volumes": len(rows) // len(PRESETS),
         "C_max": max(cs) if cs else None,
         "C_used": prep_passes._F16_C,
-        "margin_db_used": prep_passes._F16_MARGIN_DB,
+        "margin_db_used": prep_passes._MARGIN_DB,
         "min_margin_db": min(r["margin_db"] for r in rows),
         "seconds": round(time.perf_counter() - t0, 1),
     }
     print(summary)
     common.save("worst_views", {"machine": common.machine(), "summary": summary, "rows": rows})
     cols = ["name", "q", "w", "alias_pred", "worst32", "f16_bare", "diff_worst", "C_needed", "worst16"]
-    cols += ["auto", "total_pred", "worst_auto", "margin_db"]
+    cols += ["auto", "tail", "tail_pred", "total_pred", "worst_auto", "margin_db"]
     print(common.md_table(rows, cols))
     return 0 if summary["min_margin_db"] >= 0 else 1
+
+
+def tails_main(a, views) -> int:
+    vols = {k: (v, None) for k, v in phantom_volumes(True).items()}
+    if not (a.quick or a.no_real):
+        vols.update({k: (v, "edge") for k, v in real_volumes().items()})
+    rows = []
+    for name, (vol, bg) in vols.items():
+        rows += measure_tails(name, vol, views, bg)
+    common.save("worst_views_tails", {"machine": common.machine(), "rows": rows})
+    cols = ["name", "q", "tail", "alias_pred", "tail_pred", "worst_ref2", "worst_ref6", "pred_gap", "fft"]
+    print(common.md_table(rows, cols))
+    return 0
 
 
 if __name__ == "__main__":

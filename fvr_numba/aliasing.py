@@ -86,3 +86,116 @@ def predict_db(energies, shape, padded, f: filters.Filter) -> float:
     """The predicted worst-view error of the filter f (dB, ``20 log10``; -inf for a zero volume)."""
     r = C * bare_ratio(energies, shape, padded, f)
     return 20.0 * math.log10(r) if r > 0 else -math.inf
+
+
+# ----------------------------------------------------------------------------- periodised tails
+#: What views near the axes, or rolled, add to the axis views' computed tail error (dB): up to
+#: 2.6 dB measured (worst of 76 and 37 seeded views against the exact reference, content at
+#: faces and corners; tests/test_worst_views.py, python -m bench.worst_views).
+OBLIQUE_DB = 3.0
+#: Pixels the renderer's FFT grid adds beyond the projected extent (rendering._TAIL_MARGIN).
+_MARGIN_PX = 8
+
+
+class Projections:
+    """The three axis projections of a volume (f - shift summed along z, y and x), added slab
+    by slab (:meth:`add`): what :func:`axis_tail_db` reads."""
+
+    def __init__(self, shape, shift: float = 0.0):
+        nz, ny, nx = (int(n) for n in shape)
+        self.shape = (nz, ny, nx)
+        self.shift = float(shift)
+        self.p = [np.zeros((ny, nx)), np.zeros((nz, nx)), np.zeros((nz, ny))]
+
+    def add(self, a: np.ndarray, z0: int, l0: int = 0, planes: int | None = None) -> None:
+        """Planes ``l0 .. l0 + planes`` of the slab ``a`` (global planes ``z0 ..``)."""
+        m = a.shape[0] - l0 if planes is None else planes
+        v = a[l0 : l0 + m]
+        ny, nx = self.shape[1:]
+        self.p[0] += v.sum(axis=0, dtype=np.float64) - m * self.shift
+        self.p[1][z0 : z0 + m] += v.sum(axis=1, dtype=np.float64) - ny * self.shift
+        self.p[2][z0 : z0 + m] += v.sum(axis=2, dtype=np.float64) - nx * self.shift
+
+    @classmethod
+    def of(cls, vol, shift: float = 0.0) -> Projections:
+        """The projections of a whole (z, y, x) array."""
+        out = cls(np.shape(vol), shift)
+        out.add(np.asarray(vol, np.float64), 0)
+        return out
+
+
+def default_pixels(shape, spacing) -> float:
+    """The default image size in pixels (the volume's diagonal over the smallest spacing)."""
+    p = min(spacing)
+    return math.sqrt(sum((n * s / p) ** 2 for n, s in zip(shape, spacing)))
+
+
+def _grid(M: int, ext: float, tail: float, odd: bool) -> tuple[int, int]:
+    """The renderer's inverse-FFT length and first pixel along one image axis (the rule of
+    ``rendering._window`` for a centred view)."""
+    from .prep_plan import smooth_len
+
+    need = math.ceil(ext + tail * max(M, ext)) + _MARGIN_PX
+    L = smooth_len(need, odd=odd)
+    if L >= M:
+        return smooth_len(max(M, need), odd=odd), 0
+    return L, int(round((M - 1) / 2.0 - (L - 1) / 2.0))
+
+
+def _kernels(n: int, sp: float, p: float, M: int, L: int, o: int) -> tuple[np.ndarray, np.ndarray]:
+    """(exact, periodic) band-limited interpolation matrices (M, n) from the n voxel centres of an
+    axis (spacing ``sp``) to the M image pixels (size ``p``): sinc, and the renderer's kernel on
+    an L-pixel grid starting at pixel o (period L p, zero outside the grid)."""
+    x = ((np.arange(M) - (M - 1) / 2.0) * p) / sp  # pixel centres in voxels
+    c = np.arange(n) - (n - 1) / 2.0
+    y = x[:, None] - c[None, :]
+    exact = np.sinc(y)
+    T = L * p / sp  # the grid's period in voxels: frequencies a / T, |a| < T / 2
+    A = int(math.ceil(T / 2.0)) - 1
+    # sum over |a| <= A of cos(2 pi a y / T) / T, the Dirichlet kernel (2A + 1 where y / T is whole)
+    u = np.pi * y / T
+    sn = np.sin(u)
+    whole = np.abs(sn) < 1e-12
+    per = np.where(whole, 2.0 * A + 1.0, np.sin((2 * A + 1) * u) / np.where(whole, 1.0, sn)) / T
+    inside = (np.arange(M) >= o) & (np.arange(M) < o + L)
+    per[~inside] = 0.0
+    return exact, per
+
+
+def axis_tail_db(proj: Projections, spacing, tail: float) -> float:
+    """The error of the periodised band-limited tails on the three axis views at the default
+    size, computed (dB, the worst of the views and of both pixel parities; -inf for a zero
+    volume).
+
+    The renderer's image of an axis view (roll 0 or 90 degrees: the footprint's edges along the
+    band limit's, where they ring most) is, but for its filter, the band-limited interpolation
+    of the axis projection on an FFT grid of L pixels (period L, zero outside the grid); the exact
+    band-limited projection rings beyond the footprint wherever its spectrum does not vanish at
+    the band edge (content cut by the faces, sharp detail), with tails that never end.  Here both
+    are evaluated on the image's pixels from the projections prepare gathers (separable: two
+    small matrix products per view), for the grid ``tail`` gives."""
+    sp = [float(s) for s in spacing]
+    p = min(sp)
+    shape = proj.shape
+    M0 = int(math.ceil(default_pixels(shape, sp)))
+    worst = 0.0
+    # the projections along z, y and x, each with either of its axes along the image's rows
+    # (rolled by 90 degrees; the grid's lengths are odd along rows) and both pixel parities
+    views = []
+    for P, (a0, a1) in zip(proj.p, ((1, 2), (0, 2), (0, 1))):
+        views += [(P, a0, a1), (P.T, a1, a0)]
+    for P, rw, cl in views:
+        if not float(np.sum(P * P)) > 0.0:
+            continue
+        P32 = P.astype(np.float32)
+        for M in (M0, M0 + 1):  # both parities of the image against the volume
+            Ly, oy = _grid(M, shape[rw] * sp[rw] / p, tail, True)
+            Lx, ox = _grid(M, shape[cl] * sp[cl] / p, tail, False)
+            ey, py = (k.astype(np.float32) for k in _kernels(shape[rw], sp[rw], p, M, Ly, oy))
+            ex, px = (k.astype(np.float32) for k in _kernels(shape[cl], sp[cl], p, M, Lx, ox))
+            exact = (ey @ P32 @ ex.T).astype(np.float64)
+            err = (py @ P32 @ px.T).astype(np.float64) - exact
+            den = float(np.sum(exact * exact))
+            if den > 0.0:
+                worst = max(worst, float(np.sum(err * err)) / den)
+    return 10.0 * math.log10(worst) if worst > 0 else -math.inf

@@ -42,6 +42,7 @@ RESERVED_INFO = frozenset(
         "threshold_stored",
         "exponent",
         "encoding",
+        "tail",
     }
 )
 #: Largest caller's ``info`` (bytes of JSON): it goes into the spectrum file's header.
@@ -56,7 +57,8 @@ class Config:
 
     ``filter`` is the large filter (the preset's unless given), ``upgrade`` the stronger one
     prepare may switch to for a volume whose aliasing error is predicted too close to the
-    bound (None: never), ``tail`` the FFT tail written into the spectrum, ``bound_db`` the
+    bound (None: never), ``tail`` the smallest FFT tail (``tail_fixed``: exactly it; else
+    prepare widens it where content at the faces needs it), ``bound_db`` the
     accuracy the preset promises, ``adaptive_db`` the resolved tolerance (None: no adaptive
     filter), ``marks`` "auto" (marks only where render uses them) or "always", ``progress`` a
     ``(done, total, stage)`` callable or None, ``info`` the caller's provenance (JSON text).
@@ -77,6 +79,7 @@ class Config:
     bone: tuple | None
     budgets: Budgets
     marks: str = "auto"
+    tail_fixed: bool = False
     progress: object = None
     info_json: str = "{}"
 
@@ -173,7 +176,7 @@ def configure(
     filter : Filter or None
         Another large filter than the preset's (e.g. :func:`fvr_numba.filters.kaiser_bessel`).
     tail : float or None
-        Another FFT tail than the preset's.
+        This FFT tail exactly (default: the preset's, widened where the volume needs it).
     upgrade : Filter or None
         The stronger filter to switch to where the aliasing prediction asks for it; default the
         preset's (:data:`fvr_numba.filters.UPGRADE`) with the preset's filter, none with a
@@ -213,6 +216,7 @@ def configure(
         raise ValueError("upgrade must be None or a filters.Filter of the same zero padding as the filter")
     if upgrade == flt:
         upgrade = None
+    tail_fixed = tail is not None
     tail = filters.PRESETS[quality].tail if tail is None else check_real("tail", tail, lo=0.0)
     if marks not in ("auto", "always"):
         raise ValueError(f"marks must be 'auto' or 'always', got {marks!r}")
@@ -232,6 +236,7 @@ def configure(
         bone=bone,
         budgets=budgets,
         marks=marks,
+        tail_fixed=tail_fixed,
         progress=prog,
         info_json=_check_info(info),
     )

@@ -33,7 +33,7 @@ pass  work                                                     holds (beyond the
 ====  =======================================================  =====================================
 
 In code: :func:`_scan_pass` (0), :func:`_scaling` (normalisation), :func:`_transform_pass`
-(1), :func:`_band_pass` (2), :func:`_threshold_pass` (3), :func:`_choose_storage`,
+(1), :func:`_band_pass` (2), :func:`_threshold_pass` (3), :func:`_choose_encoding`,
 :func:`_encode_pass` (4) and :func:`_assemble` (``info`` and the :class:`Spectrum`), each over
 one :class:`_State`.  Each step's wall time is summed per call into
 ``spec.info["prepare"]["trace"]``.
@@ -60,10 +60,19 @@ from .spectrum import HEADER_RESERVE, Encoding, Spectrum
 from .streaming import BlockStore, ColumnStore, SpectrumSink, VolumeSource
 
 #: float16 rounding error of an image, relative, predicted as C * 2^-11 * ||f/h|| * rms(h) / ||f||
-#: (f/h the premultiplied volume, h the large filter's response; the worst of 4 views measured
-#: 0.22-0.60 times the bare expression on corner, smooth, CT and real volumes, bench/RESULTS.md)
-_F16_C = 0.6
-_F16_MARGIN_DB = 3.0
+#: (f/h the premultiplied volume, h the large filter's response).  On the worst of 73 views
+#: (testing.worst_views.poses) of 34 volumes (content at faces, edges and corners, odd / even /
+#: non-cubic, CT and the real volumes block-averaged) the rounding measured 0.22-0.60 times the
+#: bare expression at balanced and high, up to 0.75 at fast (python -m bench.worst_views).
+_F16_C = 0.8
+#: prepare keeps every prediction of a spectrum's worst-view error (aliasing, periodised tails,
+#: float16 rounding, summed as energies) this far below the preset's bound.
+_MARGIN_DB = 1.0
+#: Where no choice keeps the bound, float32 is stored only if it lowers the prediction this much.
+_F32_GAIN_DB = 0.1
+#: The FFT tails prepare may choose (fractions of the image, see aliasing.tail_db): the preset's
+#: own, else the smallest of these whose prediction keeps the bound, else the largest.
+_TAILS = (0.25, 0.5, 1.0, 2.0)
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
 _F16_TARGET = 2.0**14
 _NBINS = 4096
@@ -136,6 +145,10 @@ class _State:
     hd: float = 0.0
     # storage and pass 4
     storage: str = "float16"
+    energies: list | None = None  # per axis, the energy of each plane of (f - b) (the profiles)
+    proj: aliasing.Projections | None = None  # the three axis projections of (f - b) norm
+    tail: float = 0.0
+    accuracy: dict = field(default_factory=dict)
     pred_db: float = -math.inf
     bare_db: float = -math.inf
     has_pred: bool = False
@@ -226,7 +239,7 @@ def _run(volume, cfg: Config) -> Spectrum:
         _transform_pass(st)
         _band_pass(st)
         _threshold_pass(st)
-        _choose_storage(st)
+        _choose_encoding(st)
         _encode_pass(st)
         spec = _assemble(st)
     except BaseException:
@@ -303,7 +316,8 @@ def _scan_pass(st: _State) -> None:
         st.lo, st.hi = _dtype_range(src.dtype)
         st.offset = 0.0 if bg is None else bg
     if prof is not None:
-        st.alias_db = aliasing.predict_db(prof.energies(st.offset), st.plan.shape, st.plan.padded, cfg.filter)
+        st.energies = prof.energies(st.offset)
+        st.alias_db = aliasing.predict_db(st.energies, st.plan.shape, st.plan.padded, cfg.filter)
         if up is not None and st.alias_db > cfg.bound_db - aliasing.MARGIN_DB:
             st.plan = st.plan.replace(flt=up)
             check_room(st.plan, cfg.path)
@@ -353,6 +367,7 @@ def _transform_setup(st: _State) -> None:
     nz, ny, nx = plan.shape
     Nz, Ny, Nx = plan.padded
     st.prof = aliasing.AxisProfiles(plan.shape, st.off_n) if st.alias_db is None else None  # else pass 1 adds
+    st.proj = aliasing.Projections(plan.shape, st.off_n)
     st.pm = tuple(filters.premultiplier(n, N, flt) for n, N in zip(plan.shape, plan.padded))
     st.rs = tuple(
         np.sinc((np.arange(n, dtype=np.float64) - n // 2) / N) / filters.phi_hat((np.arange(n) - n // 2) / N, flt)
@@ -391,7 +406,8 @@ def _transform_pass(st: _State) -> None:
     st.lap("pass0_1")
     flt = plan.flt
     if st.prof is not None:
-        st.alias_db = aliasing.predict_db(st.prof.energies(st.off_n), plan.shape, plan.padded, flt)
+        st.energies = st.prof.energies(st.off_n)
+        st.alias_db = aliasing.predict_db(st.energies, plan.shape, plan.padded, flt)
     st.filter_choice.update(
         predicted_db=round(st.alias_db, 2) if math.isfinite(st.alias_db) else None,
         filter=flt.name,
@@ -432,6 +448,8 @@ def _transform_slab(st: _State, z0: int, z1: int) -> None:
     if st.prof is not None:  # the predictor's profiles of (f - b) norm (x - off_n)
         with st.tick("p1 prof"):
             st.prof.add(x, z0, l0, m)
+    with st.tick("p1 projections"):
+        st.proj.add(x, z0, l0, m)
     with parallel_section(), st.tick("p1 stats"):
         K._slab_stats(
             x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), st.gnorm, st.off_n,
@@ -622,25 +640,66 @@ def _threshold(st: _State, s: _Spec1, si: int) -> None:
 
 
 # ----------------------------------------------------------------------------- storage
-def _choose_storage(st: _State) -> None:
-    """float16 or float32: the requested one, or for "auto" float16 where its predicted
-    rounding error stays below the preset's bound by the margin; the plan follows."""
+def _db_sum(*dbs) -> float:
+    """Errors in dB added as energies (-inf: none)."""
+    e = sum(10.0 ** (d / 10.0) for d in dbs if d is not None and math.isfinite(d))
+    return 10.0 * math.log10(e) if e > 0 else -math.inf
+
+
+def _choose_encoding(st: _State) -> None:
+    """The FFT tail and the storage, from the predicted worst-view errors: aliasing of the
+    filter used, the periodised tails of content at the faces (aliasing.tail_db), float16
+    rounding; each choice is the cheapest whose predictions, summed, stay ``_MARGIN_DB`` below
+    the preset's bound (the tail: the preset's, else the smallest of ``_TAILS``; the storage:
+    float16, else float32); the plan follows the storage."""
+    cfg, plan = st.cfg, st.plan
     N3 = st.n3
-    rms_h = filters.rms_response(st.plan.padded, st.plan.flt)
     bare = []
     for s in st.specs:
         if s.energy > 0 and s.h2 > 0:
-            bare.append(2.0**-11 * math.sqrt(s.h2 / N3) * rms_h / math.sqrt(s.energy))
+            bare.append(
+                2.0**-11 * math.sqrt(s.h2 / N3) * filters.rms_response(plan.padded, plan.flt) / math.sqrt(s.energy)
+            )
     st.has_pred = bool(bare)
     st.bare_db = 20.0 * math.log10(max(bare)) if bare else -math.inf
     st.pred_db = 20.0 * math.log10(_F16_C * max(bare)) if bare else -math.inf
-    storage = st.cfg.storage
-    if storage == "auto":
-        storage = "float16" if st.pred_db <= st.cfg.bound_db - _F16_MARGIN_DB else "float32"
+    alias = st.alias_db if st.alias_db is not None else -math.inf
+    if plan.flt != cfg.filter and st.energies is not None:  # the upgraded filter's own prediction
+        alias = aliasing.predict_db(st.energies, plan.shape, plan.padded, plan.flt)
+    target = cfg.bound_db - _MARGIN_DB
+
+    memo = {}
+
+    def tail_pred(t):  # the periodised tails on the axis views, computed from the projections
+        if t not in memo:
+            memo[t] = aliasing.axis_tail_db(st.proj, cfg.spacing, t) + aliasing.OBLIQUE_DB
+        return memo[t]
+
+    st.tail = cfg.tail
+    if not cfg.tail_fixed and _db_sum(alias, tail_pred(st.tail)) > target:
+        ladder = [t for t in _TAILS if t > cfg.tail] or [cfg.tail]
+        st.tail = next((t for t in ladder if _db_sum(alias, tail_pred(t)) <= target), ladder[-1])
+    pred32 = _db_sum(alias, tail_pred(st.tail))
+    pred16 = _db_sum(pred32, st.pred_db)
+    storage = cfg.storage
+    if storage == "auto":  # float16 where it keeps the bound, or where float32 would not help
+        storage = "float16" if pred16 <= target or pred16 - pred32 < _F32_GAIN_DB else "float32"
     st.storage = storage
-    if storage != st.plan.storage:
-        st.plan = st.plan.replace(storage=storage)
-        check_room(st.plan, st.cfg.path)
+    pred = pred16 if storage == "float16" else pred32
+
+    def r(v, n=2):
+        return round(v, n) if v is not None and math.isfinite(v) else None
+
+    st.accuracy = {
+        "aliasing_predicted_db": r(alias),
+        "tail_predicted_db": r(tail_pred(st.tail)),
+        "predicted_db": r(pred),
+        "margin_db": r(cfg.bound_db - pred),
+        "required_margin_db": _MARGIN_DB,
+    }
+    if storage != plan.storage:
+        st.plan = plan.replace(storage=storage)
+        check_room(st.plan, cfg.path)
 
 
 # ----------------------------------------------------------------------------- pass 4
@@ -761,7 +820,9 @@ def _info(st: _State) -> dict:
         "bound_db": cfg.bound_db,
         "float16_predicted_db": round(st.pred_db, 2) if st.has_pred else None,
         "float16_bare_db": round(st.bare_db, 3) if st.has_pred else None,
+        **st.accuracy,
     }
+    info["tail"] = {"preset": filters.PRESETS[cfg.quality].tail, "used": st.tail}
     info["filter_choice"] = st.filter_choice
     info["prepare"] = {
         "seconds": round(time.perf_counter() - st.t_start, 3),
@@ -782,7 +843,7 @@ def _assemble(st: _State) -> Spectrum:
         threshold_stored=float(st.thr_stored),
         small_weight=float(st.c_small),
         marked_fraction=float((st.marked / st.n3) if st.marks else 0.0),
-        tail=float(cfg.tail),
+        tail=float(st.tail),
     ).check()
     spec = Spectrum(
         shape=plan.shape,

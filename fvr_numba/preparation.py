@@ -227,10 +227,16 @@ def prepare(
         Storage of the Hartley spectrum.  float16 (the paper's 16-bit format, 2 bytes per padded
         voxel) is scaled by a power of two so nothing overflows; its rounding error grows with
         content near the box's faces and corners (where the premultiplier 1/h is large).
-        "auto" (default) predicts that error before encoding (C 2^-11 ||f/h|| rms(h) / ||f||)
-        and stores float32 where it would come within 3 dB of the preset's accuracy
-        (:data:`fvr_numba.filters.BOUND_DB`); the choice and the prediction are in
-        ``spec.info["storage"]``.  An explicit "float16" or "float32" is honoured.
+        "auto" (default) predicts that error before encoding (C 2^-11 ||f/h|| rms(h) / ||f||,
+        C calibrated on the worst of 76 views, ``python -m bench.worst_views``) and stores
+        float32 where, summed with the filter's predicted aliasing and the periodised tails
+        (below), it would come within 1 dB of the preset's accuracy on the worst view
+        (:data:`fvr_numba.filters.BOUND_DB`); the choice, the predictions and the margin are in
+        ``spec.info["storage"]``.  An explicit "float16" or "float32" is honoured.  The FFT
+        tail (``spec.encoding.tail``, the preset's by default) is widened likewise where the
+        exact band-limited projection of content cut by the box's faces rings beyond the
+        footprint: the error that leaves on the axis views is computed from the volume's three
+        projections (``info["tail"]``; wider tails cost render time, at most 2).
     background : None | "edge" | number
         Treat the volume as f - b, so a constant background (CT air) projects to zero.
         "edge" takes b as the median of the six faces.  Default None: f as given.

@@ -404,14 +404,20 @@ CASES = {
 def test_auto_storage_keeps_each_presets_bound(quality, case):
     """Content at the box's corners makes float16 rounding the dominant error (the premultiplier
     1/h is largest there): the default storage="auto" predicts it and stores float32 where float16
-    would break the preset's bound; the prediction is recorded and an explicit dtype honoured.
+    would break the preset's bound; the predictions are recorded and an explicit storage honoured.
     The filter's own (aliasing) error there is predicted too, and fast upgrades its filter
     (filters.UPGRADE), so every preset keeps its bound on every case."""
     vol = CASES[case]()
     spec = fvr.prepare(vol, quality=quality)
     st = spec.info["storage"]
     assert st["requested"] == "auto" and st["stored"] == spec.storage and st["bound_db"] == BOUND[quality]
-    assert (spec.storage == "float16") == (st["float16_predicted_db"] <= BOUND[quality] - 3.0)
+    # float16 where the summed predictions (aliasing, periodised tails, rounding) keep the bound
+    # by the margin, or where float32 would not lower them (prep_passes._choose_encoding)
+    pred32 = prep_passes._db_sum(st["aliasing_predicted_db"], st["tail_predicted_db"])
+    pred16 = prep_passes._db_sum(pred32, st["float16_predicted_db"])
+    target = BOUND[quality] - st["required_margin_db"]
+    assert (spec.storage == "float16") == (pred16 <= target or pred16 - pred32 < prep_passes._F32_GAIN_DB)
+    assert st["predicted_db"] == pytest.approx(pred16 if spec.storage == "float16" else pred32, abs=0.02)
     assert _worst(vol, spec) <= BOUND[quality]
     s16 = fvr.prepare(vol, quality=quality, storage="float16")
     assert s16.storage == "float16" and s16.info["storage"]["requested"] == "float16"

@@ -76,7 +76,7 @@ def test_frames_are_render_many_and_gif_webp(spec):
     assert media == "image/webp" and im.format == "WEBP" and im.n_frames == 4 and im.is_animated
     # lit films are RGB
     data, _, _ = tt.turntable(
-        fvr.prepare(np.pad(np.ones((6, 6, 6), np.float32), 3), shading=True),
+        fvr.prepare(np.pad(np.ones((6, 6, 6), np.float32), ((3, 3), (3, 3), (2, 4))), shading=True),  # no symmetry
         fvr.View(0, 0, 0),
         3,
         (24, 24),

@@ -5,6 +5,9 @@ the predictions and the margin are recorded in ``spec.info["storage"]``."""
 
 import dataclasses
 
+import numpy as np
+import pytest
+
 import fvr_numba as fvr
 from fvr_numba import filters, prep_passes
 from fvr_numba.testing import phantoms
@@ -12,15 +15,41 @@ from fvr_numba.testing import worst_views as W
 
 VIEWS = W.poses(24, seed=7)  # 24 random, 3 axis, 4 body- and 6 face-diagonal views
 
-CASES = {  # (the worst-view bound tests come with the calibrated storage choice)
-    "faces 17x20x18": lambda: W.content_at((17, 20, 18), "faces", d=2.0, s=1.5, seed=1),
-    "faces s3 20x22x21": lambda: W.content_at((20, 22, 21), "faces", d=3.0, s=3.0, seed=2),
-    "edges 20x17x19": lambda: W.content_at((20, 17, 19), "edges", d=2.0, s=1.5, seed=3),
-    "corners 18^3": lambda: W.content_at((18, 18, 18), "corners", d=2.0, s=1.5, seed=4),
-    "corners 16x21x19": lambda: W.content_at((16, 21, 19), "corners", d=1.0, s=2.0, seed=5),
-    "faces+ 19x16x21": lambda: W.content_at((19, 16, 21), "faces+", d=2.0, s=2.0, seed=6),
+CASES = {
+    "faces 25x28x26": lambda: W.content_at((25, 28, 26), "faces", d=2.0, s=1.5, seed=1),
+    "faces s3 28x30x29": lambda: W.content_at((28, 30, 29), "faces", d=3.0, s=3.0, seed=2),
+    "edges 28x25x27": lambda: W.content_at((28, 25, 27), "edges", d=2.0, s=1.5, seed=3),
+    "corners 26^3": lambda: W.content_at((26, 26, 26), "corners", d=2.0, s=1.5, seed=4),
+    "corners 24x29x27": lambda: W.content_at((24, 29, 27), "corners", d=1.0, s=2.0, seed=5),
+    "faces+ 27x24x29": lambda: W.content_at((27, 24, 29), "faces+", d=2.0, s=2.0, seed=6),
     "corner blobs 17x26x21": lambda: phantoms.corner_content((17, 26, 21), seed=64),
+    "smooth 24x26x22": lambda: phantoms.smooth_blobs((24, 26, 22), seed=7),
 }
+
+
+@pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_every_preset_keeps_its_bound_on_the_worst_view(case, quality):
+    """fast and balanced keep their bound on every case (prepare widens the FFT tail, stores
+    float32, or upgrades fast's filter where its predictions ask); high keeps it wherever
+    prepare predicts it does, and otherwise records the miss; balanced's predictions are upper
+    estimates of its worst view (content cut by the faces rings beyond the footprint without
+    end: -60 dB would take a grid many times the image, see bench/worst_views.py --tails)."""
+    vol = CASES[case]()
+    spec = fvr.prepare(vol, quality=quality)
+    worst = float(W.view_errors(vol, spec, VIEWS).max())
+    bound = filters.BOUND_DB[quality]
+    st = spec.info["storage"]
+    assert st["stored"] == spec.storage and st["bound_db"] == bound
+    assert st["margin_db"] == pytest.approx(bound - st["predicted_db"], abs=0.011)
+    kept = st["predicted_db"] <= bound - st["required_margin_db"]
+    if quality != "high" or kept:
+        assert worst <= bound, (case, quality, spec.storage, spec.encoding.tail, round(worst, 2), st)
+    if quality == "balanced":  # its predictions are upper estimates (fast's aliasing rings at the
+        # band edge too, up to 4 dB above them; high's worst views, from -42 dB on content cut at
+        # the corners, are beyond what the axis views' computed tails and the reference resolve)
+        assert worst <= st["predicted_db"] + 1.0, (case, quality, round(worst, 2), st)
+    assert spec.info["tail"]["used"] == spec.encoding.tail >= filters.PRESETS[quality].tail
 
 
 def test_float16_marks_never_take_an_unmarked_sample():
@@ -43,3 +72,50 @@ def test_float16_marks_never_take_an_unmarked_sample():
         assert n16 == n32
         wrong += fvr.render(top, v, stats=True)[1]["small_samples"] != n32
     assert wrong  # the old threshold does take unmarked samples on this volume
+
+
+def test_storage_records_its_predictions():
+    smooth = phantoms.smooth_blobs((20, 18, 22), seed=2)
+    corners = phantoms.corner_cube((24, 24, 24))
+    a = fvr.prepare(smooth, quality="balanced").info["storage"]
+    b = fvr.prepare(corners, quality="balanced").info["storage"]
+    assert a["stored"] == "float16" and b["stored"] == "float32"
+    for st in (a, b):
+        assert {"float16_predicted_db", "float16_bare_db", "aliasing_predicted_db", "predicted_db", "margin_db"} <= set(
+            st
+        )
+    assert b["float16_predicted_db"] > a["float16_predicted_db"]
+    # an explicit storage is honoured, with the prediction of what it gives
+    forced = fvr.prepare(corners, quality="balanced", storage="float16").info["storage"]
+    assert forced["stored"] == "float16" and forced["margin_db"] < b["margin_db"]
+    assert np.isfinite(forced["predicted_db"])
+
+
+def test_the_tail_prediction_is_the_axis_views_error():
+    """aliasing.axis_tail_db computes the periodised band-limited tails of the axis views from
+    the projections: on a CT box with air at -1000 (no background: its edges ring), View(0, 0,
+    0) at the default size has that error with the preset's tail and less with a wider one; and
+    prepare widens balanced's tail until the prediction keeps the bound."""
+    from fvr_numba import aliasing
+    from fvr_numba import preparation as P
+    from fvr_numba.testing.reference import db, reference_projection
+
+    vol = phantoms.ct_box((20, 24, 22))
+    proj = aliasing.Projections.of(vol)
+    preds = [aliasing.axis_tail_db(proj, (1.0, 1.0, 1.0), t) for t in (0.0, 0.5, 2.0)]
+    assert preds[0] > preds[1] > preds[2]
+    v = fvr.View(0, 0, 0)
+    for t, pred in zip((0.0, 0.5, 2.0), preds):
+        spec = P.run(vol, P.configure(storage="float32", tail=t))
+        img = fvr.render(spec, v)
+        ref = reference_projection(vol, v.matrix, img.shape, L=(6 * img.shape[0] + 1, 6 * img.shape[1] + 1))
+        # (with the filter's own error, which the wide tail leaves)
+        assert db(img, ref) <= prep_passes._db_sum(pred, spec.info["storage"]["aliasing_predicted_db"]) + 0.5
+        if t == 0.0:
+            assert db(img, ref) >= pred - 1.0  # the worst of the axis views: this one, here
+    auto = fvr.prepare(vol)
+    assert auto.encoding.tail > filters.PRESETS["balanced"].tail
+    assert auto.info["storage"]["tail_predicted_db"] <= filters.BOUND_DB["balanced"] - 1.0
+    assert auto.info["storage"]["tail_predicted_db"] == pytest.approx(
+        aliasing.axis_tail_db(proj, (1.0, 1.0, 1.0), auto.encoding.tail) + aliasing.OBLIQUE_DB, abs=0.01
+    )

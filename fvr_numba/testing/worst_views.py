@@ -14,12 +14,15 @@ from .reference import db, reference_projection
 
 def poses(n_random: int = 60, seed: int = 2023) -> list:
     """``n_random`` Haar-random rotations (seeded), then the three axis views, the four body
-    diagonals and the six face diagonals: (n_random + 13) views."""
-    dirs = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
-    dirs += [(1, sy, sz) for sy in (1, -1) for sz in (1, -1)]
+    diagonals and the six face diagonals (rolled by 17 degrees), and the three axis views at
+    roll 0 (the box's edges along the image's axes, where its band-limited tails ring most):
+    (n_random + 16) views."""
+    axes = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
+    dirs = axes + [(1, sy, sz) for sy in (1, -1) for sz in (1, -1)]
     dirs += [(1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1)]
     R = list(random_rotations(n_random, seed)) if n_random else []
     R += list(from_directions(np.array(dirs, np.float64), roll=17.0))
+    R += list(from_directions(np.array(axes, np.float64), roll=0.0))
     return [View.from_matrix(r) for r in R]
 
 
