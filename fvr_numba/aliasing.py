@@ -22,6 +22,12 @@ the small corner phantoms that measure up to 0.7 dB above their prediction, and 
 real volume at full resolution (the nearest: bonsai, -26.05 dB at fast) from upgrading.  The
 profiles cost one streamed pass over the input (sum v and sum v^2 per index along each axis, so
 the background b may be fixed after it), merged with ``prepare``'s pass 0 where that runs.
+
+The second error predicted here is that of the periodised band-limited tails
+(:func:`axis_tail_db`): the exact band-limited projection of content cut by the box's faces rings
+beyond the footprint without end, and the renderer's FFT grid wraps it; ``prepare`` computes that
+error for the axis views from the volume's three projections and widens the spectrum's FFT tail
+(``spec.encoding.tail``) where it would break the bound.
 """
 
 from __future__ import annotations

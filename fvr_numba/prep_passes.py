@@ -70,7 +70,7 @@ _F16_C = 0.8
 _MARGIN_DB = 1.0
 #: Where no choice keeps the bound, float32 is stored only if it lowers the prediction this much.
 _F32_GAIN_DB = 0.1
-#: The FFT tails prepare may choose (fractions of the image, see aliasing.tail_db): the preset's
+#: The FFT tails prepare may choose (fractions of the image, see aliasing.axis_tail_db): the preset's
 #: own, else the smallest of these whose prediction keeps the bound, else the largest.
 _TAILS = (0.25, 0.5, 1.0, 2.0)
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
@@ -648,7 +648,7 @@ def _db_sum(*dbs) -> float:
 
 def _choose_encoding(st: _State) -> None:
     """The FFT tail and the storage, from the predicted worst-view errors: aliasing of the
-    filter used, the periodised tails of content at the faces (aliasing.tail_db), float16
+    filter used, the periodised band-limited tails (aliasing.axis_tail_db + OBLIQUE_DB), float16
     rounding; each choice is the cheapest whose predictions, summed, stay ``_MARGIN_DB`` below
     the preset's bound (the tail: the preset's, else the smallest of ``_TAILS``; the storage:
     float16, else float32); the plan follows the storage."""
