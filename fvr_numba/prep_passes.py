@@ -68,8 +68,9 @@ _F16_C = 0.8
 #: prepare keeps every prediction of a spectrum's worst-view error (aliasing, periodised tails,
 #: float16 rounding, summed as energies) this far below the preset's bound.
 _MARGIN_DB = 1.0
-#: Where no choice keeps the bound, float32 is stored only if it lowers the prediction this much.
-_F32_GAIN_DB = 0.1
+#: Where float32 does not keep the bound either (tails wider than the cap would be needed), it is
+#: stored only if it lowers the prediction this much (it doubles the spectrum's bytes).
+_F32_GAIN_DB = 1.0
 #: The FFT tails prepare may choose (fractions of the image, see aliasing.axis_tail_db): the preset's
 #: own, else the smallest of these whose prediction keeps the bound, else the largest.
 _TAILS = (0.25, 0.5, 1.0, 2.0)
@@ -683,7 +684,8 @@ def _choose_encoding(st: _State) -> None:
     pred16 = _db_sum(pred32, st.pred_db)
     storage = cfg.storage
     if storage == "auto":  # float16 where it keeps the bound, or where float32 would not help
-        storage = "float16" if pred16 <= target or pred16 - pred32 < _F32_GAIN_DB else "float32"
+        rescues = pred32 <= target or pred16 - pred32 >= _F32_GAIN_DB
+        storage = "float16" if pred16 <= target or not rescues else "float32"
     st.storage = storage
     pred = pred16 if storage == "float16" else pred32
 

@@ -416,7 +416,8 @@ def test_auto_storage_keeps_each_presets_bound(quality, case):
     pred32 = prep_passes._db_sum(st["aliasing_predicted_db"], st["tail_predicted_db"])
     pred16 = prep_passes._db_sum(pred32, st["float16_predicted_db"])
     target = BOUND[quality] - st["required_margin_db"]
-    assert (spec.storage == "float16") == (pred16 <= target or pred16 - pred32 < prep_passes._F32_GAIN_DB)
+    rescues = pred32 <= target or pred16 - pred32 >= prep_passes._F32_GAIN_DB
+    assert (spec.storage == "float16") == (pred16 <= target or not rescues)
     assert st["predicted_db"] == pytest.approx(pred16 if spec.storage == "float16" else pred32, abs=0.02)
     assert _worst(vol, spec) <= BOUND[quality]
     s16 = fvr.prepare(vol, quality=quality, storage="float16")
