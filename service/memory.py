@@ -250,10 +250,22 @@ class MemoryLedger:
     """Reservations of the budget: who holds how much.  :meth:`reserve` waits until the bytes
     fit beside the others' (never more than the whole budget: the caller refuses those first).
     Every ``trim_every`` bytes released, ``trim`` (:func:`release_memory`) hands the freed heap
-    back to the OS, so that what the budget let go of leaves the RSS too."""
+    back to the OS, so that what the budget let go of leaves the RSS too.
 
-    def __init__(self, total_bytes: int, *, trim_every: int = TRIM_EVERY_BYTES, trim=release_memory):
-        self.total = int(total_bytes)
+    ``fixed`` holds part of the budget for good (name → bytes: the frame cache's answers):
+    :attr:`total` is what is left for reservations, :attr:`budget` the whole."""
+
+    def __init__(
+        self,
+        total_bytes: int,
+        *,
+        fixed: dict[str, int] | None = None,
+        trim_every: int = TRIM_EVERY_BYTES,
+        trim=release_memory,
+    ):
+        self.budget = int(total_bytes)
+        self.fixed = {what: int(n) for what, n in (fixed or {}).items()}
+        self.total = max(0, self.budget - sum(self.fixed.values()))
         self.used = 0
         self._held: dict[int, tuple[str, int]] = {}
         self._next = 0
@@ -296,7 +308,9 @@ class MemoryLedger:
     def snapshot(self) -> dict:
         with self._cond:
             return {
-                "budget_bytes": self.total,
+                "budget_bytes": self.budget,
+                "fixed": [{"what": w, "bytes": n} for w, n in self.fixed.items()],
+                "available_bytes": self.total,
                 "used_bytes": self.used,
                 "held": [{"what": w, "bytes": n} for w, n in self._held.values()],
             }

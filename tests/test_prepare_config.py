@@ -55,8 +55,8 @@ def test_the_tail_travels_with_the_spectrum(tmp_path):
     assert plain.encoding.tail == filters.PRESETS["balanced"].tail == 0.0 and wide.encoding.tail == 1.0
     assert np.array_equal(wide.data, plain.data)  # the same spectrum, another FFT grid
     v = fvr.View(20, 30, 40)
-    _, st0 = fvr.render(plain, v, stats=True)
-    _, st1 = fvr.render(wide, v, stats=True)
+    _, st0 = fvr.Renderer(plain).render_with_stats(v)
+    _, st1 = fvr.Renderer(wide).render_with_stats(v)
     assert st1["fft_shape"][0] > st0["fft_shape"][0]
     back = fvr.Spectrum.load(wide.save(tmp_path / "w.fvr"))
     assert back.encoding == wide.encoding

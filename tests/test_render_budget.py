@@ -205,3 +205,21 @@ def test_the_ledger_hands_freed_memory_back():
     from fvr_numba.service import memory
 
     assert memory.MemoryLedger(1).__dict__["_trim"] is memory.release_memory
+
+
+def test_the_frame_cache_is_held_in_the_budget(tmp_path):
+    """The frame cache's encoded answers count against FVR_MEMORY_MB for good (at most a quarter
+    of it): bench.attack's clients that never read pushed the RSS 8 MB past the budget while the
+    cache's 64 MB sat outside it.  What is left is what reservations may hold, and the largest
+    one that fits it is still admitted at once."""
+    from fvr_numba.service.store import Store
+
+    store = Store(Settings(data_dir=tmp_path, memory_mb=100, frame_cache_mb=64))
+    snap = store.memory.snapshot()
+    assert snap["budget_bytes"] == 100 << 20 and store.frames.max_bytes == 25 << 20
+    assert snap["fixed"] == [{"what": "the frame cache (FVR_FRAME_CACHE_MB)", "bytes": 25 << 20}]
+    assert store.memory.total == snap["available_bytes"] == 75 << 20 and snap["used_bytes"] == 0
+    token = store.memory.reserve(store.memory.total, "a view", timeout=0)
+    assert token is not None and store.memory.reserve(1, "another", timeout=0) is None
+    store.memory.release(token)
+    store.close()

@@ -67,10 +67,10 @@ def test_float16_marks_never_take_an_unmarked_sample():
     )
     wrong = 0
     for v in W.poses(30):  # (random views 6 and 27 took wrong samples at the top of the band)
-        n16 = fvr.render(s16, v, stats=True)[1]["small_samples"]
-        n32 = fvr.render(s32, v, stats=True)[1]["small_samples"]
+        n16 = fvr.Renderer(s16).render_with_stats(v)[1]["small_samples"]
+        n32 = fvr.Renderer(s32).render_with_stats(v)[1]["small_samples"]
         assert n16 == n32
-        wrong += fvr.render(top, v, stats=True)[1]["small_samples"] != n32
+        wrong += fvr.Renderer(top).render_with_stats(v)[1]["small_samples"] != n32
     assert wrong  # the old threshold does take unmarked samples on this volume
 
 

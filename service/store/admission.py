@@ -34,8 +34,8 @@ def check_need(store, need: Need) -> None:
         raise InsufficientMemory(
             f"preparing this {need.describe()} volume (z, y, x; quality={need.quality}"
             f"{', with shading' if need.shading else ''}) needs {gb(need.memory_bytes)} of memory (reading it "
-            f"{gb(need.read_bytes)}; {peaks} at the peak); the memory budget is {gb(budget)} "
-            f"({store.settings.source('memory_mb')})"
+            f"{gb(need.read_bytes)}; {peaks} at the peak); the memory budget is {gb(store.memory.budget)} "
+            f"({store.settings.source('memory_mb')}), {gb(budget)} of it besides the frame cache"
         )
     try:
         free = shutil.disk_usage(store.dir).free

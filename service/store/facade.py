@@ -55,8 +55,11 @@ class Store:
         self.files_lock = threading.Lock()  # orders record/spectrum file changes (persist vs delete)
         count = settings.cache_count or default_cache_count()
         self.spectra = SpectrumCache(self.dir, int(settings.cache_mb * (1 << 20)), count)
-        self.frames = LRU(int(settings.frame_cache_mb * (1 << 20)))
-        self.memory = MemoryLedger(settings.memory_bytes)
+        # the frame cache's encoded answers live in the budget too, held for good (at most a
+        # quarter of it): renders, reads and preparations reserve what is left
+        frame_bytes = min(int(settings.frame_cache_mb * (1 << 20)), int(settings.memory_bytes) // 4)
+        self.frames = LRU(frame_bytes)
+        self.memory = MemoryLedger(settings.memory_bytes, fixed={"the frame cache (FVR_FRAME_CACHE_MB)": frame_bytes})
         self.rate = Rate()
         self.queue = Queue(Worker(self).run)
         self.demo_id: str | None = None
