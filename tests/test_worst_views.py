@@ -27,6 +27,19 @@ CASES = {
 }
 
 
+_REFS: dict = {}
+
+
+def _references(case, vol, spec):
+    """The exact references of a case's views, computed once for its three presets (they depend
+    on the volume, its background and the image size only)."""
+    key = (case, spec.background, tuple(spec.spacing))
+    if key not in _REFS:
+        size = fvr.Renderer(spec).size
+        _REFS[key] = [W.reference(vol, spec, v, size) for v in VIEWS]
+    return _REFS[key]
+
+
 @pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_every_preset_keeps_its_bound_on_the_worst_view(case, quality):
@@ -37,7 +50,7 @@ def test_every_preset_keeps_its_bound_on_the_worst_view(case, quality):
     end: -60 dB would take a grid many times the image, see bench/worst_views.py --tails)."""
     vol = CASES[case]()
     spec = fvr.prepare(vol, quality=quality)
-    worst = float(W.view_errors(vol, spec, VIEWS).max())
+    worst = float(W.view_errors(vol, spec, VIEWS, refs=_references(case, vol, spec)).max())
     bound = filters.BOUND_DB[quality]
     st = spec.info["storage"]
     assert st["stored"] == spec.storage and st["bound_db"] == bound

@@ -5,8 +5,9 @@ F(s) = sum_p f[p] exp(-2 pi i s.p), p the centred voxel coordinates (x_c = i - (
 zero outside the Nyquist cube |s_a| < 1/2, sampled on the slice s = sigma_u U + sigma_v W inside
 the image's own Nyquist square |sigma| < 1/(2 pixel) and inverse transformed on a grid fine enough
 that nothing wraps.  No projection here shares code with the renderer: F is evaluated by a direct
-sum (tiny volumes) or by FINUFFT type 2 at 1e-10 (everything else; ``pip install finufft``, in the
-``test`` extra).
+sum (tiny jobs, or when FINUFFT is not installed) or by FINUFFT type 2 at 1e-10 (everything
+else; ``pip install finufft``, in the ``test`` extra).  The two agree to about -210 dB; FINUFFT
+is ~10x faster already on a 28x25x27 volume's 47 x 47 view (0.07 s against 0.72 s of CPU).
 """
 
 from __future__ import annotations
@@ -50,6 +51,14 @@ def dtft_finufft(vol: np.ndarray, s: np.ndarray, eps: float = 1e-10) -> np.ndarr
     # First array axis pairs with the first coordinate argument.
     c = finufft.nufft3d2(two_pi * s[:, 2], two_pi * s[:, 1], two_pi * s[:, 0], vol, isign=-1, eps=eps)
     return c * np.exp(-2j * np.pi * (s @ delta))
+
+
+def _have_finufft() -> bool:
+    try:
+        import finufft  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _odd_len(n: int) -> int:
@@ -103,7 +112,7 @@ def reference_projection(
     inside = np.all(np.abs(s_vox) < 0.5, axis=1)
     F = np.zeros(len(s), dtype=np.complex128)
     if method == "auto":
-        method = "direct" if vol.size * inside.sum() < 3e8 else "finufft"
+        method = "finufft" if vol.size * inside.sum() >= 1e7 and _have_finufft() else "direct"
     fn = dtft_direct if method == "direct" else dtft_finufft
     F[inside] = fn(vol, s_vox[inside]) * float(np.prod(sp_xyz))
     if weights is not None:
