@@ -66,39 +66,30 @@ print(json.dumps(dict(seconds=dt, peak_rss=common.peak_rss_bytes(), rss_before=r
 """
 
 
-def main(argv=None):
+def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(ap)
     ap.add_argument("--views", type=int, default=10)
     ap.add_argument("--rounds", type=int, default=5, help="passes over the views (alternated timing)")
     ap.add_argument("--error-views", type=int, default=2)
-    args = ap.parse_args(argv)
-    quick = args.quick
-    mach = common.start(args.quick)
+    return ap.parse_args(argv)
 
-    vol, name = common.paper_volume(quick)
-    if quick:
+
+def _sizes(args) -> dict:
+    """The run's sizes: output size, views, rounds, error views, spatial views, retries."""
+    if args.quick:
         size, nviews, rounds, nerr, nspatial = (48, 48), 3, 2, 1, 2
     else:
         size, nviews, rounds, nerr, nspatial = (512, 512), args.views, args.rounds, args.error_views, 3
-    fft_shape = (size[0], size[1] // 2 + 1)
-    views = common.random_views(nviews, seed=0)
-    res = {
-        "machine": mach,
-        "command": COMMAND + (" --quick" if quick else ""),
-        "volume": name,
-        "shape": list(vol.shape),
-        "size": list(size),
-        "quality": "balanced",
-        "views": nviews,
-        "rounds": rounds,
-    }
+    return dict(size=size, nviews=nviews, rounds=rounds, nerr=nerr, nspatial=nspatial, tries=1 if args.quick else 3)
 
-    # ---------------------------------------------------------------- prepare: time and memory
+
+def measure_prepare(vol, quick: bool, noise: dict):
+    """``prepare``'s peak memory in a fresh subprocess and its seconds (there and here): the
+    ``balanced`` spectrum and the ``prepare`` entry of the results."""
     print("prepare (fresh subprocess, peak RSS) ...", flush=True)
     child = common.run_fresh(_PREP_CHILD.format(quick=quick))
     prep_times = [child["seconds"]]
-    noise = {}
 
     def prep():
         t = time.perf_counter()
@@ -108,7 +99,7 @@ def main(argv=None):
     for _ in range(1 if quick else 2):
         spec, dt = common.clean(prep, tries=1 if quick else 3, stats=noise)
         prep_times.append(dt)
-    res["prepare"] = {
+    out = {
         "seconds_median": float(np.median(prep_times)),
         "seconds_runs": prep_times,
         "peak_rss_bytes": child["peak_rss"],
@@ -121,12 +112,14 @@ def main(argv=None):
         "hwm_reset": child["reset"],
         "volume_bytes": child["volume_bytes"],
     }
-    res["bytes_per_voxel"] = spec.bytes_per_voxel
-    res["spectrum_bytes"] = spec.nbytes
-    res["padded"] = list(spec.padded)
-    print(json.dumps(res["prepare"]), flush=True)
+    print(json.dumps(out), flush=True)
+    return spec, out
 
-    # ---------------------------------------------------------------- render vs bare FFT
+
+def measure_render(spec, views, size, rounds: int, tries: int, noise: dict) -> dict:
+    """ms per view, alternated with the bare inverse FFT (at ``size`` and on the renderer's own
+    grid) and with ``preview=True``; the adaptive statistics of the first round."""
+    fft_shape = (size[0], size[1] // 2 + 1)
     rng = np.random.default_rng(0)
     X = (rng.standard_normal(fft_shape) + 1j * rng.standard_normal(fft_shape)).astype(np.complex64)
     for v in views[:2]:  # warm up (compile / load the cache)
@@ -140,7 +133,6 @@ def main(argv=None):
     X2 = (rng.standard_normal((own_grid[0], own_grid[1] // 2 + 1)) + 0j).astype(np.complex64)
     t_render, t_fft, t_prev, t_fft2 = [], [], [], []
     stats = []
-    tries = 1 if quick else 3
 
     def round_():
         a, b, c, d, sts = [], [], [], [], []
@@ -169,7 +161,7 @@ def main(argv=None):
         if r == 0:
             stats = sts
     ms, fft_ms, prev_ms = common.med_ms(t_render), common.med_ms(t_fft), common.med_ms(t_prev)
-    res["render"] = {
+    out = {
         "ms_median": ms,
         "ms_p90": float(np.percentile(t_render, 90) * 1e3),
         "ms_all": [t * 1e3 for t in t_render],
@@ -185,13 +177,19 @@ def main(argv=None):
         "large_fraction_min": float(np.min([s["large_fraction"] for s in stats])),
         "taps_mean": float(np.mean([s["taps"] for s in stats])),
     }
-    print(json.dumps({k: v for k, v in res["render"].items() if k != "ms_all"}), flush=True)
+    print(json.dumps({k: v for k, v in out.items() if k != "ms_all"}), flush=True)
+    return out
 
-    # ---------------------------------------------------------------- storage and accuracy
+
+def measure_storage_and_accuracy(vol, spec, views, size, nerr: int):
+    """float16 against float32 storage (dB, bytes per voxel) and the error against the exact
+    reference: the results' entries and the reference images (reused by the adaptive step)."""
     spec32 = fvr.prepare(vol, quality="balanced", storage="float32")
     d16 = [db(fvr.render(spec, v, size), fvr.render(spec32, v, size)) for v in views]
-    res["float16_vs_float32_db"] = {"max": float(np.max(d16)), "median": float(np.median(d16))}
-    res["bytes_per_voxel_float32"] = spec32.bytes_per_voxel
+    out = {
+        "float16_vs_float32_db": {"max": float(np.max(d16)), "median": float(np.median(d16))},
+        "bytes_per_voxel_float32": spec32.bytes_per_voxel,
+    }
     del spec32
     print("references ...", flush=True)
     errs, refs = [], []
@@ -200,11 +198,13 @@ def main(argv=None):
         refs.append(reference_projection(vol, v.matrix, size, method="finufft"))
         errs.append(db(fvr.render(spec, v, size), refs[-1]))
         print(f"  view {v}: {errs[-1]:.1f} dB ({time.perf_counter() - t:.0f} s)", flush=True)
-    res["error_db_vs_reference"] = {"views": nerr, "max": float(np.max(errs)), "all": errs}
+    out["error_db_vs_reference"] = {"views": nerr, "max": float(np.max(errs)), "all": errs}
+    return out, refs
 
-    # ---------------------------------------------------------------- adaptive filtering
-    # the paper's regime: the 3^3 filter (`fast`) at its default tolerance; its cost is the
-    # error against the exact reference with and without the small filter, view by view
+
+def measure_adaptive(vol, views, size, refs) -> dict:
+    """The paper's regime: the 3^3 filter (`fast`) at its default tolerance; its cost is the
+    error against the exact reference with and without the small filter, view by view."""
     spec_f = fvr.prepare(vol, quality="fast")
     ad = {
         "quality": "fast",
@@ -214,7 +214,7 @@ def main(argv=None):
         "large_fraction": [],
         "err_db": [],
     }
-    for v, ref in zip(views[:nerr], refs):
+    for v, ref in zip(views[: len(refs)], refs):
         img, st = fvr.Renderer(spec_f, size).render_with_stats(v)
         full = fvr.render(spec_f, v, size, adaptive=False)
         ad["err_db"].append(db(img, ref))
@@ -222,18 +222,14 @@ def main(argv=None):
         ad["large_fraction"].append(st["large_fraction"])
     # the fraction over all the timed views (the error views' are already in hand)
     ad["large_fraction_all_views"] = ad["large_fraction"] + [
-        fvr.Renderer(spec_f, size).render_with_stats(v)[1]["large_fraction"] for v in views[nerr:]
+        fvr.Renderer(spec_f, size).render_with_stats(v)[1]["large_fraction"] for v in views[len(refs) :]
     ]
-    res["adaptive_fast"] = ad
-    del spec_f
     print(json.dumps(ad), flush=True)
+    return ad
 
-    # ---------------------------------------------------------------- shape cues
-    print("shape cues ...", flush=True)
-    t = time.perf_counter()
-    spec_sh = fvr.prepare(vol, quality="balanced", shading=True)
-    res["prepare_shading_seconds"] = time.perf_counter() - t
-    spec = None  # free it (the closures above are done with it)
+
+def _time_lights(spec_sh, views, size, rounds: int, tries: int, noise: dict):
+    """Seconds per view with three lights and with one, alternated."""
     for v in views[:2]:
         fvr.render(spec_sh, v, size, lights=THREE_LIGHTS, **CUES)
         fvr.render(spec_sh, v, size, lights=ONE_LIGHT, **CUES)
@@ -254,8 +250,12 @@ def main(argv=None):
         a, b = common.clean(cue_round, tries=tries, stats=noise)
         t3 += a
         t1 += b
-    ms3, ms1 = common.med_ms(t3), common.med_ms(t1)
-    # spatial twin of the same image, alternated with the frequency domain render
+    return t3, t1
+
+
+def _time_spatial(vol, spec_sh, views, size, tries: int, noise: dict):
+    """The spatial twin of the same image, alternated with the frequency-domain render:
+    (frequency seconds, spatial seconds, dB between them)."""
     fvr.render_spatial(vol, views[0], (8, 8), lights=THREE_LIGHTS, **CUES)  # compile
     ts_sp, ts_fr, sp_db = [], [], []
 
@@ -269,12 +269,25 @@ def main(argv=None):
         b = fvr.render_spatial(vol, v, size, lights=THREE_LIGHTS, **CUES)
         return fr, time.perf_counter() - t, db(a, b)
 
-    for v in views[:nspatial]:
+    for v in views:
         fr, tsp, d = common.clean(lambda: sp_block(v), tries=tries, stats=noise)
         ts_fr += fr
         ts_sp.append(tsp)
         sp_db.append(d)
-    res["cues"] = {
+    return ts_fr, ts_sp, sp_db
+
+
+def measure_cues(vol, views, size, rounds: int, tries: int, nspatial: int, noise: dict):
+    """Shape cues: the shaded prepare's seconds, depth cue + ambient + 3 lights against 1 light,
+    and ``render_spatial`` of the same image: (prepare seconds, the ``cues`` entry, padded grid)."""
+    print("shape cues ...", flush=True)
+    t = time.perf_counter()
+    spec_sh = fvr.prepare(vol, quality="balanced", shading=True)
+    seconds = time.perf_counter() - t
+    t3, t1 = _time_lights(spec_sh, views, size, rounds, tries, noise)
+    ms3, ms1 = common.med_ms(t3), common.med_ms(t1)
+    ts_fr, ts_sp, sp_db = _time_spatial(vol, spec_sh, views[:nspatial], size, tries, noise)
+    cues = {
         "setup": "linear depth cue 0.5, ambient 0.15, red/green/blue lights perpendicular to the view, 120 deg apart",
         "ms_3_lights": ms3,
         "ms_1_light": ms1,
@@ -287,12 +300,23 @@ def main(argv=None):
         "freq_vs_spatial_db": sp_db,
         "bytes_per_voxel_shading": spec_sh.bytes_per_voxel,
     }
-    print(json.dumps(res["cues"]), flush=True)
+    print(json.dumps(cues), flush=True)
+    return seconds, cues, tuple(spec_sh.padded)
 
-    # ---------------------------------------------------------------- verdicts
-    p, r, c = res["prepare"], res["render"], res["cues"]
+
+def checks(res: dict) -> list[dict]:
+    """The verdicts against the issue's targets."""
+    p, r, c, ad = res["prepare"], res["render"], res["cues"], res["adaptive_fast"]
+    nviews, rounds, nerr, nspatial = (
+        res["views"],
+        res["rounds"],
+        res["error_db_vs_reference"]["views"],
+        c["spatial_views"],
+    )
+    fft_shape, own_grid = tuple(r["fft_shape_input"]), tuple(r["own_grid"])
+    large_fast = float(np.mean(ad["large_fraction_all_views"]))
     GB = 1e9
-    checks = [
+    rows = [
         (
             f"render ms per view (median, {nviews} views x {rounds})",
             r["ms_median"],
@@ -301,7 +325,7 @@ def main(argv=None):
         ),
         (f"bare irfft2 {fft_shape} complex64, workers=1, ms (same loop)", r["fft_ms_median"], "", ""),
         ("render / FFT", r["ratio_to_fft"], "<= 2.5x", common.verdict(r["ratio_to_fft"], 2.5)),
-        (f"  irfft2 on the renderer's own grid {tuple(own_grid)}, ms (same loop)", r["own_grid_fft_ms_median"], "", ""),
+        (f"  irfft2 on the renderer's own grid {own_grid}, ms (same loop)", r["own_grid_fft_ms_median"], "", ""),
         ("  so slice extraction and the rest, ms", r["extraction_and_rest_ms"], "", ""),
         ("  taps per view (adaptive, large + small)", r["taps_mean"], "", ""),
         ("preview=True ms", r["preview_ms_median"], "<= 1.5 ms", common.verdict(r["preview_ms_median"], 1.5)),
@@ -322,16 +346,16 @@ def main(argv=None):
         ("float16 vs float32 storage, dB (worst view)", res["float16_vs_float32_db"]["max"], "", ""),
         ("adaptive large-filter fraction (mean)", r["large_fraction_mean"], "", ""),
         (
-            f"adaptive, `fast` at its default {res['adaptive_fast']['adaptive_db']:g} dB: large-filter fraction (mean of {nviews} views)",
-            float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])),
+            f"adaptive, `fast` at its default {ad['adaptive_db']:g} dB: large-filter fraction (mean of {nviews} views)",
+            large_fast,
             "<= 0.2",
-            common.verdict(float(np.mean(res["adaptive_fast"]["large_fraction_all_views"])), 0.2),
+            common.verdict(large_fast, 0.2),
         ),
         (
             f"  its cost against the exact reference, dB (worst of {nerr})",
-            float(np.max(res["adaptive_fast"]["cost_db"])),
+            float(np.max(ad["cost_db"])),
             "<= 1 dB",
-            common.verdict(float(np.max(res["adaptive_fast"]["cost_db"])), 1.0),
+            common.verdict(float(np.max(ad["cost_db"])), 1.0),
         ),
         (f"error vs exact reference, dB (worst of {nerr})", res["error_db_vs_reference"]["max"], "", ""),
         ("depth cue + ambient + 3 lights, ms", c["ms_3_lights"], "<= 12 ms", common.verdict(c["ms_3_lights"], 12.0)),
@@ -344,17 +368,58 @@ def main(argv=None):
             common.verdict(c["speed_ratio_spatial_over_freq"], 100.0, le=False),
         ),
     ]
-    res["checks"] = [dict(check=a, value=b, target=t, verdict=v) for a, b, t, v in checks]
-    res["noise"] = noise
-    common.finish(mach)
+    return [dict(check=a, value=b, target=t, verdict=v) for a, b, t, v in rows]
+
+
+def report(res: dict, padded) -> str:
+    """The Markdown of ``core.md``."""
+    mach, noise, size = res["machine"], res["noise"], res["size"]
     md = common.header_md("Core performance checks (bench.core)", res["command"], mach)
     md += (
-        f"Volume: {name}, output {size[0]}x{size[1]}, `balanced`; padded grid {tuple(spec_sh.padded)}.  Medians; each "
+        f"Volume: {res['volume']}, output {size[0]}x{size[1]}, `balanced`; padded grid {tuple(padded)}.  Medians; each "
         f"timed round is repeated (up to 3 times) while other processes use > 20 % of the cores "
         f"({noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still "
         f"disturbed).\n\n"
     )
     md += common.md_table(res["checks"], ["check", "value", "target", "verdict"])
+    return md
+
+
+def main(argv=None):
+    args = _parse(argv)
+    quick = args.quick
+    mach = common.start(quick)
+    vol, name = common.paper_volume(quick)
+    z = _sizes(args)
+    size = z["size"]
+    views = common.random_views(z["nviews"], seed=0)
+    res = {
+        "machine": mach,
+        "command": COMMAND + (" --quick" if quick else ""),
+        "volume": name,
+        "shape": list(vol.shape),
+        "size": list(size),
+        "quality": "balanced",
+        "views": z["nviews"],
+        "rounds": z["rounds"],
+    }
+    noise = {}
+    spec, res["prepare"] = measure_prepare(vol, quick, noise)
+    res["bytes_per_voxel"] = spec.bytes_per_voxel
+    res["spectrum_bytes"] = spec.nbytes
+    res["padded"] = list(spec.padded)
+    res["render"] = measure_render(spec, views, size, z["rounds"], z["tries"], noise)
+    acc, refs = measure_storage_and_accuracy(vol, spec, views, size, z["nerr"])
+    res.update(acc)
+    res["adaptive_fast"] = measure_adaptive(vol, views, size, refs)
+    del spec  # free it before the shaded spectrum is made
+    res["prepare_shading_seconds"], res["cues"], padded = measure_cues(
+        vol, views, size, z["rounds"], z["tries"], z["nspatial"], noise
+    )
+    res["checks"] = checks(res)
+    res["noise"] = noise
+    common.finish(mach)
+    md = report(res, padded)
     common.save_to(args.out, "core" + ("-quick" if quick else ""), res, md)
     print(md)
     return res

@@ -280,29 +280,19 @@ def check_torch_convention(quick: bool):
 # --------------------------------------------------------------------------------------------
 
 
-def main(argv=None):
+def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(ap)
     ap.add_argument("--views", type=int, default=10)
     ap.add_argument("--error-views", type=int, default=3)
     ap.add_argument("--no-torch", action="store_true", help="leave torch-fourier-slice out")
-    args = ap.parse_args(argv)
-    quick = args.quick
-    mach = common.start(args.quick)
-    vol, name = common.paper_volume(quick)
-    size, nviews, nerr = ((48, 48), 2, 1) if quick else ((512, 512), args.views, args.error_views)
-    views = common.random_views(nviews, seed=3)
-    res = {
-        "machine": mach,
-        "command": COMMAND + (" --quick" if quick else ""),
-        "volume": name,
-        "shape": list(vol.shape),
-        "size": list(size),
-        "views": nviews,
-        "error_views": nerr,
-        "notes": [],
-    }
+    return ap.parse_args(argv)
 
+
+def make_methods(vol, size, view, res: dict, torch: bool, quick: bool):
+    """Every peer that can be made, each set up and run once on ``view``, with the RSS growth
+    that took: (methods, the torch method or None).  The torch convention check and the notes
+    on what was skipped go into ``res``."""
     makers = [
         ("fvr fast", lambda: FvrMethod(vol, "fast")),
         ("fvr balanced", lambda: FvrMethod(vol, "balanced")),
@@ -315,7 +305,7 @@ def main(argv=None):
         ("finufft single 1e-5", lambda: FinufftMethod(vol, 1e-5, single=True)),
     ]
     torch_m = None
-    if not args.no_torch:
+    if torch:
         try:
             res["torch_convention"] = check_torch_convention(quick)
             makers.append(("torch", lambda: TorchMethod(vol, size)))
@@ -338,33 +328,34 @@ def main(argv=None):
             res["notes"].append(f"{label} skipped: {e}")
             print(res["notes"][-1], flush=True)
             continue
-        m(views[0], size)
+        m(view, size)
         gc.collect()
         m.rss_growth = common.rss_bytes() - r0
         methods.append(m)
         if isinstance(m, TorchMethod):
             torch_m = m
         print(f"  {m.name}: setup {m.setup_s:.2f} s, RSS growth {m.rss_growth / 1e6:.0f} MB", flush=True)
-    base = methods[1]
-    assert base.name == "fvr-numba balanced"
+    return methods, torch_m
 
-    # ---------------------------------------------------------------- errors
-    print(f"references ({nerr} views) ...", flush=True)
+
+def measure_errors(vol, methods, torch_m, views, size) -> dict:
+    """Each method's error in dB against the exact reference (torch's on its own pixel grid),
+    view by view, by method name."""
+    print(f"references ({len(views)} views) ...", flush=True)
     errs = {m.name: [] for m in methods}
-    for v in views[:nerr]:
+    for v in views:
         t = time.perf_counter()
         ref, ref_t = reference_images(vol, v.matrix, size, [(0.0, 0.0), TorchMethod.center(v)])
         print(f"  reference {time.perf_counter() - t:.0f} s", flush=True)
         for m in methods:
             errs[m.name].append(db(m(v, size), ref_t if m is torch_m else ref))
-    # the naive route agrees with the geometry: on the axis view it is volume.sum(axis=0)
-    ax = affine_project(vol, np.eye(3), vol.shape[1:])
-    res["scipy_axis_view_vs_sum_db"] = db(ax, vol.sum(axis=0))
+    return errs
 
-    # ---------------------------------------------------------------- timing, alternated per view
-    print(f"timing ({nviews} views, methods alternated) ...", flush=True)
+
+def time_methods(methods, torch_m, views, size, quick: bool, noise: dict) -> dict:
+    """Seconds per view by method name: all methods alternated, view by view."""
+    print(f"timing ({len(views)} views, methods alternated) ...", flush=True)
     times = {m.name: [] for m in methods}
-    noise = {}
 
     def block(m, v, reps):
         ts = []
@@ -381,17 +372,20 @@ def main(argv=None):
             reps = 3 if m.name.startswith("fvr-numba") or m is torch_m else 1
             times[m.name] += common.clean(lambda: block(m, v, reps), tries=1 if quick else 3, stats=noise)
         gc.collect()
-        print(f"  view {k + 1}/{nviews}", flush=True)
-    res["noise"] = noise
-    if torch_m is not None:
-        big = np.zeros((torch_m.N,) * 3, np.float32)
-        o = vol.shape[0] // 2
-        n = vol.shape[0]
-        big[o : o + n, o : o + n, o : o + n] = vol
-        res["torch_project_3d_to_2d_full_call_ms"] = torch_m.full_call_ms(big, views[0], repeats=1 if quick else 2)
-        del big
+        print(f"  view {k + 1}/{len(views)}", flush=True)
+    return times
 
-    base_ms = common.med_ms(times[base.name])
+
+def _torch_full_call_ms(torch_m, vol, view, quick: bool) -> float:
+    """ms of one plain ``project_3d_to_2d`` call on the 2x padded volume."""
+    big = np.zeros((torch_m.N,) * 3, np.float32)
+    o = vol.shape[0] // 2
+    n = vol.shape[0]
+    big[o : o + n, o : o + n, o : o + n] = vol
+    return torch_m.full_call_ms(big, view, repeats=1 if quick else 2)
+
+
+def _rows(methods, times: dict, errs: dict, base_ms: float) -> list[dict]:
     rows = []
     for m in methods:
         ms = common.med_ms(times[m.name])
@@ -409,64 +403,66 @@ def main(argv=None):
                 setup_s=m.setup_s,
             )
         )
-    res["rows"] = rows
-    by = {r["method"]: r for r in rows}
+    return rows
 
-    # ---------------------------------------------------------------- targets
-    targets = []
+
+def targets(res: dict, base_name: str, torch_name: str | None) -> list[dict]:
+    """The verdicts against the issue's targets (marks torch's error n/a in ``res`` when the
+    conventions did not match)."""
+    by = {r["method"]: r for r in res["rows"]}
+    base_ms = by[base_name]["ms"]
+    out = []
 
     def target(label, other, factor):
         if other not in by:
-            targets.append(dict(target=label, measured="n/a (not run)", verdict="n/a"))
+            out.append(dict(target=label, measured="n/a (not run)", verdict="n/a"))
             return
         f = by[other]["ms"] / base_ms
-        targets.append(dict(target=label, measured=f"{f:.0f}x", verdict="met" if f >= factor else "MISSED"))
+        out.append(dict(target=label, measured=f"{f:.0f}x", verdict="met" if f >= factor else "MISSED"))
 
     target("balanced >= 100x faster than render_spatial", SpatialMethod.name, 100)
     target("balanced >= 100x faster than the scipy route", ScipyMethod.name, 100)
     target("balanced >= 50x faster than per-view FINUFFT (eps 1e-6)", "FINUFFT type 2 per view, eps 1e-06", 50)
-    if torch_m is not None:
-        tr, br = by[torch_m.name], by[base.name]
-        conv_ok = res["torch_convention"]["match"]
-        faster = br["ms"] < tr["ms"]
-        eq_err = br["err_db"] <= tr["err_db"] if conv_ok else None
-        targets.append(
-            dict(
-                target="balanced faster than torch-fourier-slice at equal or better error",
-                measured=f"{tr['ms'] / br['ms']:.1f}x faster; error {br['err_db']:.1f} dB vs "
-                + (f"{tr['err_db']:.1f} dB" if conv_ok else "n/a (conventions)"),
-                verdict=("met" if faster and eq_err else "MISSED")
-                if conv_ok
-                else ("met (time only)" if faster else "MISSED"),
-            )
+    label = "balanced faster than torch-fourier-slice at equal or better error"
+    if torch_name is None:
+        out.append(dict(target=label, measured="n/a (not installed)", verdict="n/a"))
+        return out
+    tr, br = by[torch_name], by[base_name]
+    conv_ok = res["torch_convention"]["match"]
+    faster = br["ms"] < tr["ms"]
+    eq_err = br["err_db"] <= tr["err_db"] if conv_ok else None
+    out.append(
+        dict(
+            target=label,
+            measured=f"{tr['ms'] / br['ms']:.1f}x faster; error {br['err_db']:.1f} dB vs "
+            + (f"{tr['err_db']:.1f} dB" if conv_ok else "n/a (conventions)"),
+            verdict=("met" if faster and eq_err else "MISSED")
+            if conv_ok
+            else ("met (time only)" if faster else "MISSED"),
         )
-        if not conv_ok:
-            tr["err_db"] = None
-            res["notes"].append("torch-fourier-slice: conventions not matched; error reported as n/a")
-    else:
-        targets.append(
-            dict(
-                target="balanced faster than torch-fourier-slice at equal or better error",
-                measured="n/a (not installed)",
-                verdict="n/a",
-            )
-        )
-    res["targets"] = targets
+    )
+    if not conv_ok:
+        tr["err_db"] = None
+        res["notes"].append("torch-fourier-slice: conventions not matched; error reported as n/a")
+    return out
 
-    common.finish(mach)
-    md = common.header_md("Peers on the same work (bench.peers)", res["command"], mach)
+
+def report(res: dict) -> str:
+    """The Markdown of ``peers.md``."""
+    size, noise = res["size"], res["noise"]
+    md = common.header_md("Peers on the same work (bench.peers)", res["command"], res["machine"])
     md += (
-        f"Volume: {name}; output {size[0]}x{size[1]} (pixel = 1 voxel); {nviews} random views (seed 3), all "
+        f"Volume: {res['volume']}; output {size[0]}x{size[1]} (pixel = 1 voxel); {res['views']} random views (seed 3), all "
         f"methods alternated per view (a method's block repeated, up to 3 times, while other processes used > 20 % of "
         f"the cores: {noise.get('retries', 0)} retries in {noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} "
-        f"still disturbed); error = worst of {nerr} views against the exact reference.\n\n"
+        f"still disturbed); error = worst of {res['error_views']} views against the exact reference.\n\n"
     )
     md += common.md_table(
-        rows,
+        res["rows"],
         ["method", "ms", "times_vs_balanced", "err_db", "held_MB", "rss_growth_MB", "held_what"],
         ["method", "ms / view (median)", "x balanced", "error dB", "held MB", "RSS growth MB", "what is held"],
     )
-    md += "\n" + common.md_table(targets, ["target", "measured", "verdict"])
+    md += "\n" + common.md_table(res["targets"], ["target", "measured", "verdict"])
     if "torch_convention" in res:
         tc = res["torch_convention"]
         md += (
@@ -489,6 +485,42 @@ def main(argv=None):
     )
     for n_ in res["notes"]:
         md += f"\nNote: {n_}\n"
+    return md
+
+
+def main(argv=None):
+    args = _parse(argv)
+    quick = args.quick
+    mach = common.start(args.quick)
+    vol, name = common.paper_volume(quick)
+    size, nviews, nerr = ((48, 48), 2, 1) if quick else ((512, 512), args.views, args.error_views)
+    views = common.random_views(nviews, seed=3)
+    res = {
+        "machine": mach,
+        "command": COMMAND + (" --quick" if quick else ""),
+        "volume": name,
+        "shape": list(vol.shape),
+        "size": list(size),
+        "views": nviews,
+        "error_views": nerr,
+        "notes": [],
+    }
+    methods, torch_m = make_methods(vol, size, views[0], res, torch=not args.no_torch, quick=quick)
+    base = methods[1]
+    assert base.name == "fvr-numba balanced"
+    errs = measure_errors(vol, methods, torch_m, views[:nerr], size)
+    # the naive route agrees with the geometry: on the axis view it is volume.sum(axis=0)
+    ax = affine_project(vol, np.eye(3), vol.shape[1:])
+    res["scipy_axis_view_vs_sum_db"] = db(ax, vol.sum(axis=0))
+    noise = {}
+    times = time_methods(methods, torch_m, views, size, quick, noise)
+    res["noise"] = noise
+    if torch_m is not None:
+        res["torch_project_3d_to_2d_full_call_ms"] = _torch_full_call_ms(torch_m, vol, views[0], quick)
+    res["rows"] = _rows(methods, times, errs, common.med_ms(times[base.name]))
+    res["targets"] = targets(res, base.name, None if torch_m is None else torch_m.name)
+    common.finish(mach)
+    md = report(res)
     common.save_to(args.out, "peers" + ("-quick" if quick else ""), res, md)
     print(md)
     return res

@@ -94,12 +94,226 @@ def volumes(quick: bool):
     return out
 
 
-def main(argv=None):
+def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(ap)
     ap.add_argument("--views", type=int, default=3)
     ap.add_argument("--error-views", type=int, default=2)
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def _prepare_all(vol, sp) -> dict:
+    """The spectra, shaded, keyed (label, tolerance): each preset at its default (tolerance
+    None) and each of CONFIGS."""
+    specs = {}
+    for q, ad in [(q, None) for q in QUALITIES] + [(c[0], c[2]) for c in CONFIGS]:
+        t = time.perf_counter()
+        specs[q, ad] = fvr.prepare(
+            vol,
+            quality=q if ad is None else {c[0]: c[1] for c in CONFIGS}[q],
+            shading=True,
+            adaptive_db=ad,
+            spacing=sp,
+        )
+        print(f"  prepare {q} adaptive={ad}: {time.perf_counter() - t:.1f} s", flush=True)
+    return specs
+
+
+def _time_views(vol, sp, specs, views, big, own, tries: int, noise: dict):
+    """All of it per view, alternated: the seconds ``T`` by key, the adaptive and non-adaptive
+    statistics ``st`` and the shaded adaptive-vs-non dB, by configuration."""
+    preset = {c[0]: c[1] for c in CONFIGS}
+    tol = {c[0]: c[2] for c in CONFIGS}
+    T = {
+        k: []
+        for k in ["spatial_big", "spatial_own"] + [f"{q}_{w}" for q in preset for w in ("a_big", "a_own", "na_big")]
+    }
+    st = {q: {"a": [], "na": []} for q in preset}
+    shaded_ad_vs_na = {q: [] for q in preset}
+
+    def block(v):
+        T_ = {k: [] for k in T}
+        out = {}
+        for q in preset:
+            for _ in range(3):
+                t = time.perf_counter()
+                ia, sa = fvr.Renderer(specs[q, tol[q]], big, **CUES).render_with_stats(v)
+                T_[f"{q}_a_big"].append(time.perf_counter() - t)
+                t = time.perf_counter()
+                fvr.render(specs[q, tol[q]], v, own, **CUES)
+                T_[f"{q}_a_own"].append(time.perf_counter() - t)
+                t = time.perf_counter()
+                ina, sna = fvr.Renderer(specs[preset[q], None], big, **CUES).render_with_stats(v)
+                T_[f"{q}_na_big"].append(time.perf_counter() - t)
+            out[q] = (sa, sna, db(ia, ina))
+        t = time.perf_counter()
+        fvr.render_spatial(vol, v, big, spacing=sp, **CUES)
+        T_["spatial_big"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        fvr.render_spatial(vol, v, own, spacing=sp, **CUES)
+        T_["spatial_own"].append(time.perf_counter() - t)
+        return T_, out
+
+    for v in views:
+        T_, out = common.clean(lambda: block(v), tries=tries, stats=noise)
+        for k in T:
+            T[k] += T_[k]
+        for q in preset:
+            sa, sna, d = out[q]
+            st[q]["a"].append(sa)
+            st[q]["na"].append(sna)
+            shaded_ad_vs_na[q].append(d)
+    return T, st, shaded_ad_vs_na
+
+
+def _errors(vol, sp, specs, views, big, quick: bool) -> dict:
+    """The plain projection's errors: adaptive vs non-adaptive and both vs the exact reference."""
+    preset = {c[0]: c[1] for c in CONFIGS}
+    tol = {c[0]: c[2] for c in CONFIGS}
+    err = {q: {"a_vs_na": [], "a_vs_ref": [], "na_vs_ref": []} for q in preset}
+    for v in views:
+        t = time.perf_counter()
+        ref = reference_projection(vol, v.matrix, big, method="direct" if quick else "finufft", spacing=sp)
+        print(f"  reference {time.perf_counter() - t:.0f} s", flush=True)
+        for q in preset:
+            a = fvr.render(specs[q, tol[q]], v, big)
+            na = fvr.render(specs[preset[q], None], v, big)
+            err[q]["a_vs_na"].append(db(a, na))
+            err[q]["a_vs_ref"].append(db(a, ref))
+            err[q]["na_vs_ref"].append(db(na, ref))
+    return err
+
+
+def _row(q, spec, label, version, sp, own, T, st, shaded, err) -> dict:
+    """One row of the table: configuration ``q`` (its adaptive spectrum ``spec``) on one volume."""
+    sa, sna = st["a"], st["na"]
+    taps_a = float(np.mean([s["taps"] for s in sa]))
+    taps_na = float(np.mean([s["taps"] for s in sna]))
+    row = dict(
+        data=label,
+        version=version,
+        spacing="x".join(f"{x:g}" for x in sp[::-1]),
+        quality=q,
+        filter=f"{spec.filter.width}^3",
+        padded="x".join(map(str, spec.padded[::-1])),
+        samples=float(np.mean([s["large_samples"] + s["small_samples"] for s in sna])),
+        large_samples_non_adaptive=float(np.mean([s["large_samples"] for s in sna])),
+        large_samples_adaptive=float(np.mean([s["large_samples"] for s in sa])),
+        large_fraction=float(np.mean([s["large_fraction"] for s in sa])),
+        taps_non_adaptive=taps_na,
+        taps_adaptive=taps_a,
+        taps_ratio=taps_a / taps_na,
+        fft_shape=str(sa[0]["fft_shape"]),
+        ms_freq_512=common.med_ms(T[f"{q}_a_big"]),
+        ms_freq_own=common.med_ms(T[f"{q}_a_own"]),
+        ms_freq_512_non_adaptive=common.med_ms(T[f"{q}_na_big"]),
+        ms_spatial_512=common.med_ms(T["spatial_big"]),
+        ms_spatial_own=common.med_ms(T["spatial_own"]),
+        own_size=f"{own[0]}^2",
+        db_adaptive_vs_non=float(np.max(err["a_vs_na"])),
+        db_adaptive_vs_non_shaded=float(np.max(shaded)),
+        db_adaptive_vs_ref=float(np.max(err["a_vs_ref"])),
+        db_non_adaptive_vs_ref=float(np.max(err["na_vs_ref"])),
+        adaptive_db=spec.adaptive_db,
+    )
+    row["spatial_over_freq_512"] = row["ms_spatial_512"] / row["ms_freq_512"]
+    row["spatial_over_freq_own"] = row["ms_spatial_own"] / row["ms_freq_own"]
+    return row
+
+
+_SHOWN = (
+    "quality",
+    "taps_ratio",
+    "ms_freq_512",
+    "ms_freq_own",
+    "ms_spatial_512",
+    "db_adaptive_vs_non",
+    "db_adaptive_vs_ref",
+)
+
+
+def measure_volume(name, version, vol, sp, views, nerr: int, big, quick: bool, noise: dict) -> list[dict]:
+    """The table's rows for one volume (own size or padded): one per configuration of CONFIGS."""
+    n = max(vol.shape)
+    own = (n, n)
+    label = f"{name} {'x'.join(map(str, vol.shape[::-1]))}"
+    print(f"== {label} ({version}), spacing {sp}", flush=True)
+    if not quick:
+        common.wait_for_quiet(max_wait=120)
+    specs = _prepare_all(vol, sp)
+    # warm up every path once
+    for s in specs.values():
+        fvr.render(s, views[0], big, **CUES)
+        fvr.render(s, views[0], own, **CUES)
+    fvr.render_spatial(vol, views[0], (8, 8), spacing=sp, **CUES)
+    T, st, shaded = _time_views(vol, sp, specs, views, big, own, 1 if quick else 3, noise)
+    err = _errors(vol, sp, specs, views[:nerr], big, quick)
+    rows = []
+    for label_q, _preset, tol in CONFIGS:
+        row = _row(label_q, specs[label_q, tol], label, version, sp, own, T, st[label_q], shaded[label_q], err[label_q])
+        rows.append(row)
+        print({k: row[k] for k in _SHOWN}, flush=True)
+    return rows
+
+
+_WORK_COLS = {
+    "data": "data (x*y*z)",
+    "version": "size",
+    "quality": "preset",
+    "filter": "large filter",
+    "samples": "samples",
+    "large_samples_adaptive": "large-filter samples, adaptive",
+    "taps_non_adaptive": "taps, non-adaptive",
+    "taps_adaptive": "taps, adaptive",
+    "taps_ratio": "ratio",
+}
+_TIME_COLS = {
+    "data": "data",
+    "version": "size",
+    "quality": "preset",
+    "ms_freq_512": "freq 512^2",
+    "ms_freq_512_non_adaptive": "freq 512^2 non-adaptive",
+    "ms_spatial_512": "spatial 512^2",
+    "spatial_over_freq_512": "spatial/freq",
+    "own_size": "own size",
+    "ms_freq_own": "freq own",
+    "ms_spatial_own": "spatial own",
+    "spatial_over_freq_own": "spatial/freq",
+    "db_adaptive_vs_non": "dB adaptive vs non",
+    "db_adaptive_vs_non_shaded": "dB (shaded)",
+    "db_adaptive_vs_ref": "dB adaptive vs exact",
+    "db_non_adaptive_vs_ref": "dB non-adaptive vs exact",
+}
+
+
+def report(res: dict) -> str:
+    """The Markdown of ``table1.md``."""
+    noise, big, nviews, nerr, rows = res["noise"], res["size"], res["views"], res["error_views"], res["rows"]
+    md = common.header_md("Table 1, reproduced (bench.table1)", res["command"], res["machine"])
+    md += (
+        f"{nviews} random views (seed 7); times are medians, frequency and spatial domain alternated view by view (a view's "
+        f"block repeated, up to 3 times, while other processes used > 20 % of the cores: {noise.get('retries', 0)} retries in "
+        f"{noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed); "
+        f"shaded and depth cued ({res['cues']}); samples and taps per view at {big[0]}^2 (shaded, so both spectra are "
+        f"read at each tap); errors: worst of {nerr} views, plain projection unless marked shaded.  "
+        f"Adaptive tolerance: the preset's default (`fast` {ADAPTIVE_DB['fast']:g} dB, the paper's regime with its 3x3x3 "
+        f"filter; `balanced` {ADAPTIVE_DB['balanced']:g} dB), and `balanced` at -25 dB.\n\n"
+    )
+    md += "Filtering work (per view, at 512^2):\n\n"
+    md += common.md_table(rows, list(_WORK_COLS), list(_WORK_COLS.values()))
+    md += "\nRendering time (ms per view, shaded + depth cued) and error:\n\n"
+    md += common.md_table(rows, list(_TIME_COLS), list(_TIME_COLS.values()))
+    md += "\nThe paper (IRIS Crimson, 50 MHz R4000, 3x3x3 filter, adaptive, image at the volume's size):\n\n"
+    md += common.md_table(
+        PAPER,
+        ["data", "size", "ops_non_adaptive", "ops_adaptive", "ratio", "freq_s", "spatial_s"],
+        ["data", "size", "ops non-adaptive", "ops adaptive", "ratio", "freq s", "spatial s"],
+    )
+    return md
+
+
+def main(argv=None):
+    args = _parse(argv)
     quick = args.quick
     mach = common.start(quick)
     big = (48, 48) if quick else (512, 512)
@@ -109,136 +323,7 @@ def main(argv=None):
     rows = []
     noise = {}
     for name, version, vol, sp in volumes(quick):
-        n = max(vol.shape)
-        own = (n, n)
-        label = f"{name} {'x'.join(map(str, vol.shape[::-1]))}"
-        print(f"== {label} ({version}), spacing {sp}", flush=True)
-        if not quick:
-            common.wait_for_quiet(max_wait=120)
-        specs = {}
-        for q, ad in [(q, None) for q in QUALITIES] + [(c[0], c[2]) for c in CONFIGS]:
-            t = time.perf_counter()
-            specs[q, ad] = fvr.prepare(
-                vol,
-                quality=q if ad is None else {c[0]: c[1] for c in CONFIGS}[q],
-                shading=True,
-                adaptive_db=ad,
-                spacing=sp,
-            )
-            print(f"  prepare {q} adaptive={ad}: {time.perf_counter() - t:.1f} s", flush=True)
-        preset = {c[0]: c[1] for c in CONFIGS}
-        tol = {c[0]: c[2] for c in CONFIGS}
-        # warm up every path once
-        for s in specs.values():
-            fvr.render(s, views[0], big, **CUES)
-            fvr.render(s, views[0], own, **CUES)
-        fvr.render_spatial(vol, views[0], (8, 8), spacing=sp, **CUES)
-
-        # ------------------------------------------------ timing: all of it per view, alternated
-        T = {
-            k: []
-            for k in ["spatial_big", "spatial_own"] + [f"{q}_{w}" for q in preset for w in ("a_big", "a_own", "na_big")]
-        }
-        st = {q: {"a": [], "na": []} for q in preset}
-        shaded_ad_vs_na = {q: [] for q in preset}
-
-        def block(v):
-            T_ = {k: [] for k in T}
-            out = {}
-            for q in preset:
-                for _ in range(3):
-                    t = time.perf_counter()
-                    ia, sa = fvr.Renderer(specs[q, tol[q]], big, **CUES).render_with_stats(v)
-                    T_[f"{q}_a_big"].append(time.perf_counter() - t)
-                    t = time.perf_counter()
-                    fvr.render(specs[q, tol[q]], v, own, **CUES)
-                    T_[f"{q}_a_own"].append(time.perf_counter() - t)
-                    t = time.perf_counter()
-                    ina, sna = fvr.Renderer(specs[preset[q], None], big, **CUES).render_with_stats(v)
-                    T_[f"{q}_na_big"].append(time.perf_counter() - t)
-                out[q] = (sa, sna, db(ia, ina))
-            t = time.perf_counter()
-            fvr.render_spatial(vol, v, big, spacing=sp, **CUES)
-            T_["spatial_big"].append(time.perf_counter() - t)
-            t = time.perf_counter()
-            fvr.render_spatial(vol, v, own, spacing=sp, **CUES)
-            T_["spatial_own"].append(time.perf_counter() - t)
-            return T_, out
-
-        for v in views:
-            T_, out = common.clean(lambda: block(v), tries=1 if quick else 3, stats=noise)
-            for k in T:
-                T[k] += T_[k]
-            for q in preset:
-                sa, sna, d = out[q]
-                st[q]["a"].append(sa)
-                st[q]["na"].append(sna)
-                shaded_ad_vs_na[q].append(d)
-
-        # ------------------------------------------------ errors of the plain projection
-        err = {q: {"a_vs_na": [], "a_vs_ref": [], "na_vs_ref": []} for q in preset}
-        for v in views[:nerr]:
-            t = time.perf_counter()
-            ref = reference_projection(vol, v.matrix, big, method="direct" if quick else "finufft", spacing=sp)
-            print(f"  reference {time.perf_counter() - t:.0f} s", flush=True)
-            for q in preset:
-                a = fvr.render(specs[q, tol[q]], v, big)
-                na = fvr.render(specs[preset[q], None], v, big)
-                err[q]["a_vs_na"].append(db(a, na))
-                err[q]["a_vs_ref"].append(db(a, ref))
-                err[q]["na_vs_ref"].append(db(na, ref))
-
-        for q in preset:
-            sa, sna = st[q]["a"], st[q]["na"]
-            taps_a = float(np.mean([s["taps"] for s in sa]))
-            taps_na = float(np.mean([s["taps"] for s in sna]))
-            row = dict(
-                data=label,
-                version=version,
-                spacing="x".join(f"{x:g}" for x in sp[::-1]),
-                quality=q,
-                filter=f"{specs[q, tol[q]].filter.width}^3",
-                padded="x".join(map(str, specs[q, tol[q]].padded[::-1])),
-                samples=float(np.mean([s["large_samples"] + s["small_samples"] for s in sna])),
-                large_samples_non_adaptive=float(np.mean([s["large_samples"] for s in sna])),
-                large_samples_adaptive=float(np.mean([s["large_samples"] for s in sa])),
-                large_fraction=float(np.mean([s["large_fraction"] for s in sa])),
-                taps_non_adaptive=taps_na,
-                taps_adaptive=taps_a,
-                taps_ratio=taps_a / taps_na,
-                fft_shape=str(sa[0]["fft_shape"]),
-                ms_freq_512=common.med_ms(T[f"{q}_a_big"]),
-                ms_freq_own=common.med_ms(T[f"{q}_a_own"]),
-                ms_freq_512_non_adaptive=common.med_ms(T[f"{q}_na_big"]),
-                ms_spatial_512=common.med_ms(T["spatial_big"]),
-                ms_spatial_own=common.med_ms(T["spatial_own"]),
-                own_size=f"{own[0]}^2",
-                db_adaptive_vs_non=float(np.max(err[q]["a_vs_na"])),
-                db_adaptive_vs_non_shaded=float(np.max(shaded_ad_vs_na[q])),
-                db_adaptive_vs_ref=float(np.max(err[q]["a_vs_ref"])),
-                db_non_adaptive_vs_ref=float(np.max(err[q]["na_vs_ref"])),
-                adaptive_db=specs[q, tol[q]].adaptive_db,
-            )
-            row["spatial_over_freq_512"] = row["ms_spatial_512"] / row["ms_freq_512"]
-            row["spatial_over_freq_own"] = row["ms_spatial_own"] / row["ms_freq_own"]
-            rows.append(row)
-            print(
-                {
-                    k: row[k]
-                    for k in (
-                        "quality",
-                        "taps_ratio",
-                        "ms_freq_512",
-                        "ms_freq_own",
-                        "ms_spatial_512",
-                        "db_adaptive_vs_non",
-                        "db_adaptive_vs_ref",
-                    )
-                },
-                flush=True,
-            )
-        specs = None  # free them (the closures above are done with them)
-
+        rows += measure_volume(name, version, vol, sp, views, nerr, big, quick, noise)
     common.finish(mach)
     res = {
         "machine": mach,
@@ -251,86 +336,7 @@ def main(argv=None):
         "rows": rows,
         "paper": PAPER,
     }
-    md = common.header_md("Table 1, reproduced (bench.table1)", res["command"], mach)
-    md += (
-        f"{nviews} random views (seed 7); times are medians, frequency and spatial domain alternated view by view (a view's "
-        f"block repeated, up to 3 times, while other processes used > 20 % of the cores: {noise.get('retries', 0)} retries in "
-        f"{noise.get('blocks', 0)} blocks, {noise.get('still_disturbed', 0)} still disturbed); "
-        f"shaded and depth cued ({res['cues']}); samples and taps per view at {big[0]}^2 (shaded, so both spectra are "
-        f"read at each tap); errors: worst of {nerr} views, plain projection unless marked shaded.  "
-        f"Adaptive tolerance: the preset's default (`fast` {ADAPTIVE_DB['fast']:g} dB, the paper's regime with its 3x3x3 "
-        f"filter; `balanced` {ADAPTIVE_DB['balanced']:g} dB), and `balanced` at -25 dB.\n\n"
-    )
-    md += "Filtering work (per view, at 512^2):\n\n"
-    md += common.md_table(
-        rows,
-        [
-            "data",
-            "version",
-            "quality",
-            "filter",
-            "samples",
-            "large_samples_adaptive",
-            "taps_non_adaptive",
-            "taps_adaptive",
-            "taps_ratio",
-        ],
-        [
-            "data (x*y*z)",
-            "size",
-            "preset",
-            "large filter",
-            "samples",
-            "large-filter samples, adaptive",
-            "taps, non-adaptive",
-            "taps, adaptive",
-            "ratio",
-        ],
-    )
-    md += "\nRendering time (ms per view, shaded + depth cued) and error:\n\n"
-    md += common.md_table(
-        rows,
-        [
-            "data",
-            "version",
-            "quality",
-            "ms_freq_512",
-            "ms_freq_512_non_adaptive",
-            "ms_spatial_512",
-            "spatial_over_freq_512",
-            "own_size",
-            "ms_freq_own",
-            "ms_spatial_own",
-            "spatial_over_freq_own",
-            "db_adaptive_vs_non",
-            "db_adaptive_vs_non_shaded",
-            "db_adaptive_vs_ref",
-            "db_non_adaptive_vs_ref",
-        ],
-        [
-            "data",
-            "size",
-            "preset",
-            "freq 512^2",
-            "freq 512^2 non-adaptive",
-            "spatial 512^2",
-            "spatial/freq",
-            "own size",
-            "freq own",
-            "spatial own",
-            "spatial/freq",
-            "dB adaptive vs non",
-            "dB (shaded)",
-            "dB adaptive vs exact",
-            "dB non-adaptive vs exact",
-        ],
-    )
-    md += "\nThe paper (IRIS Crimson, 50 MHz R4000, 3x3x3 filter, adaptive, image at the volume's size):\n\n"
-    md += common.md_table(
-        PAPER,
-        ["data", "size", "ops_non_adaptive", "ops_adaptive", "ratio", "freq_s", "spatial_s"],
-        ["data", "size", "ops non-adaptive", "ops adaptive", "ratio", "freq s", "spatial s"],
-    )
+    md = report(res)
     common.save_to(args.out, "table1" + ("-quick" if quick else ""), res, md)
     print(md)
     return res
