@@ -148,17 +148,13 @@ def _npz(members: dict, compress=zipfile.ZIP_DEFLATED) -> bytes:
     return bio.getvalue()
 
 
-def _hostile_cases(tmp_path):
-    """(name, bytes, query, expected status, text the detail must contain) beyond test_service's."""
-    v = _phantom()
-    good = _npy(v)
-    cases = []
-    # .npy: headers that lie, hand-written hostile headers (never eval'd, never unpickled)
+def _npy_cases(v, good):
+    """.npy: headers that lie, hand-written hostile headers (never eval'd, never unpickled)."""
     raw_hdr = b"{'descr': '<f4', 'fortran_order': False, 'shape': (-4, 8, 8), }"
     neg = b"\x93NUMPY\x01\x00" + struct.pack("<H", 118) + raw_hdr.ljust(117) + b"\n"
     code = b"{'descr': __import__('os').system('false'), 'fortran_order': False, 'shape': (2,2,2)}"
     evil = b"\x93NUMPY\x01\x00" + struct.pack("<H", 118) + code.ljust(117) + b"\n"
-    cases += [
+    return [
         ("neg.npy", neg + b"\0" * 64, {}, 400, ""),
         ("code.npy", evil + b"\0" * 64, {}, 400, "header"),
         ("huge.npy", _npy_header("<u1", (2**40, 2**40, 2**40)), {}, 413, "voxels"),
@@ -169,11 +165,14 @@ def _hostile_cases(tmp_path):
         ("fortran-trunc.npy", _npy(np.asfortranarray(v))[:-100], {}, 400, "truncated"),
         ("garbage.npy", b"\x93NUMPY\x01\x00" + os.urandom(300), {}, 400, ""),
     ]
-    # .npz: truncated archive, pickled member, lying member header, 2D member, wrong member name
+
+
+def _npz_cases(good):
+    """.npz: truncated archive, pickled member, lying member header, 2D member, wrong member name."""
     npz_good = _npz({"vol.npy": good})
     obj = io.BytesIO()
     np.save(obj, np.empty((2, 2, 2), dtype=object), allow_pickle=True)
-    cases += [
+    return [
         ("trunc.npz", npz_good[: len(npz_good) // 2], {}, 400, "zip"),
         ("pickle.npz", _npz({"vol.npy": obj.getvalue()}), {}, 400, "pickle"),
         ("lie.npz", _npz({"vol.npy": _npy_header("<f4", (100, 100, 100)) + b"\0" * 100}), {}, 400, "truncated"),
@@ -182,8 +181,11 @@ def _hostile_cases(tmp_path):
         ("name.npz", npz_good, {"array": "../../etc/passwd"}, 400, "no array named"),
         ("noarr.npz", _npz({"readme.txt": b"hello"}), {}, 400, "no .npy"),
     ]
-    # .nrrd: truncated body, huge/negative/2D/4D sizes, corrupt gzip, bzip2 bomb, bad ascii
-    cases += [
+
+
+def _nrrd_cases():
+    """.nrrd: truncated body, huge/negative/2D/4D sizes, corrupt gzip, bzip2 bomb, bad ascii."""
+    return [
         ("trunc.nrrd", _nrrd_header() + b"\0" * 100, {}, 400, "truncated"),
         ("huge.nrrd", _nrrd_header("99999 99999 99999") + b"\0" * 100, {}, 413, "voxels"),
         ("neg.nrrd", _nrrd_header("-32 32 32") + b"\0" * 100, {}, 400, "shape"),
@@ -199,18 +201,23 @@ def _hostile_cases(tmp_path):
         ("detached.nrrd", _nrrd_header(extra="data file: /etc/passwd") + b"", {}, 400, "detached"),
         ("skip.nrrd", _nrrd_header(extra="byte skip: 999999999999") + b"\0" * 32768, {}, 400, "skip"),
     ]
-    # .raw: wrong dtype/byte order names, a 2-number shape
-    cases += [
+
+
+def _raw_and_override_cases(good):
+    """.raw: wrong dtype/byte order names, a 2-number shape; then a format override that does
+    not match the bytes."""
+    return [
         ("d.raw", b"\0" * 1000, {"shape": "10,10,10", "dtype": "complex64"}, 422, "dtype"),
         ("o.raw", b"\0" * 1000, {"shape": "10,10,10", "dtype": "uint8", "byteorder": "middle"}, 422, ""),
         ("s.raw", b"\0" * 1000, {"shape": "10,100"}, 422, "shape"),
         ("x.raw", b"\0" * 1000, {"shape": "1e3,1,1"}, 422, "shape"),
-    ]
-    # a format override that does not match the bytes; unknown bytes with no name
-    cases += [
         ("v.npy", good, {"format": "nrrd"}, 400, "NRRD"),
         ("v.npy", good, {"format": "mrc"}, 400, ""),
     ]
+
+
+def _nifti_cases(v, tmp_path):
+    """.nii / .nii.gz: a huge shape, 4D, NaN, corrupt and truncated gzip, a wrong magic."""
     nib = pytest.importorskip("nibabel")
     img = nib.Nifti1Image(v.transpose(2, 1, 0).copy(), np.eye(4))
     nib.save(img, tmp_path / "a.nii")
@@ -221,7 +228,7 @@ def _hostile_cases(tmp_path):
     struct.pack_into("<8h", hdr4, 40, 4, 18, 22, 20, 3, 1, 1, 1)  # 4D with 3 time points
     nan = nib.Nifti1Image(np.full((4, 4, 4), np.nan, np.float32), np.eye(4))
     nib.save(nan, tmp_path / "n.nii")
-    cases += [
+    return [
         ("huge.nii", bytes(hdr) + b"\0" * 1000, {}, 413, "voxels"),
         ("four.nii", bytes(hdr4) + nii[352:], {}, 400, "3D"),
         ("nan.nii", (tmp_path / "n.nii").read_bytes(), {}, 400, "NaN"),
@@ -229,78 +236,88 @@ def _hostile_cases(tmp_path):
         ("trunc.nii.gz", gzip.compress(nii)[:400], {}, 400, ""),
         ("magic.nii", b"\0" * 600, {}, 400, "NIfTI"),
     ]
+
+
+def _mrc_cases(v, tmp_path):
+    """.mrc: truncated data or header, a complex mode."""
     mrcfile = pytest.importorskip("mrcfile")
     with mrcfile.new(tmp_path / "a.mrc") as m:
         m.set_data(v)
     mrc = (tmp_path / "a.mrc").read_bytes()
     mode = bytearray(mrc)
     struct.pack_into("<i", mode, 12, 4)  # complex mode
-    cases += [
+    return [
         ("trunc.mrc", mrc[: len(mrc) // 2], {}, 400, "truncated"),
         ("short.mrc", mrc[:500], {}, 400, "truncated"),
         ("mode.mrc", bytes(mode), {}, 400, "mode"),
     ]
 
-    # slice stacks: a pax-header bomb, an escaping or missing data file, colour, raw slices
-    # without their layout, corrupt and truncated archives, a stray file
-    def tar_gz(members, **kw):
-        bio = io.BytesIO()
-        with tarfile.open(fileobj=bio, mode="w:gz", **kw) as tf:
-            for name, data, pax in members:
-                ti = tarfile.TarInfo(name)
-                ti.size = len(data)
-                if pax:
-                    ti.pax_headers = pax
-                tf.addfile(ti, io.BytesIO(data))
-        return bio.getvalue()
 
-    def zip_(members):
-        bio = io.BytesIO()
-        with zipfile.ZipFile(bio, "w", zipfile.ZIP_DEFLATED) as zf:
-            for name, data in members:
-                zf.writestr(name, data)
-        return bio.getvalue()
+def _tar_gz(members, **kw):
+    """A .tar.gz of (name, bytes, pax headers or None)."""
+    bio = io.BytesIO()
+    with tarfile.open(fileobj=bio, mode="w:gz", **kw) as tf:
+        for name, data, pax in members:
+            ti = tarfile.TarInfo(name)
+            ti.size = len(data)
+            if pax:
+                ti.pax_headers = pax
+            tf.addfile(ti, io.BytesIO(data))
+    return bio.getvalue()
 
-    def png(a):
-        bio = io.BytesIO()
-        Image.fromarray(a).save(bio, format="PNG")
-        return bio.getvalue()
 
+def _zip(members):
+    """A deflated .zip of (name, bytes)."""
+    bio = io.BytesIO()
+    with zipfile.ZipFile(bio, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members:
+            zf.writestr(name, data)
+    return bio.getvalue()
+
+
+def _png(a):
+    bio = io.BytesIO()
+    Image.fromarray(a).save(bio, format="PNG")
+    return bio.getvalue()
+
+
+def _stack_cases():
+    """Slice stacks: a pax-header bomb, an escaping or missing data file, colour, raw slices
+    without their layout, corrupt and truncated archives, a stray file."""
     nhdr = b"NRRD0004\ndimension: 3\nsizes: 4 4 2\ntype: uchar\nencoding: raw\ndata file: "
     slices = [(f"s.{k}", bytes(64), None) for k in range(1, 4)]
-    colour = png(np.stack([np.arange(16, dtype=np.uint8).reshape(4, 4)] * 2 + [np.zeros((4, 4), np.uint8)], axis=2))
-    good_tgz = tar_gz(slices)
-    cases += [
-        (
-            "pax.tar.gz",
-            tar_gz([("s.1", b"ab", {"comment": "x" * (128 << 20)})], format=tarfile.PAX_FORMAT),
-            {},
-            413,
-            "bomb",
-        ),
-        ("esc.zip", zip_([("v.nhdr", nhdr + b"../../etc/passwd\n")]), {}, 400, "inside the archive"),
-        ("abs.tar.gz", tar_gz([("v.nhdr", nhdr + b"/etc/passwd\n", None)]), {}, 400, "inside the archive"),
-        ("miss.zip", zip_([("v.nhdr", nhdr + b"d.raw\n")]), {}, 400, "not in the archive"),
-        ("colour.zip", zip_([("0.png", colour), ("1.png", colour)]), {}, 400, "colour"),
+    colour = _png(np.stack([np.arange(16, dtype=np.uint8).reshape(4, 4)] * 2 + [np.zeros((4, 4), np.uint8)], axis=2))
+    good_tgz = _tar_gz(slices)
+    pax = _tar_gz([("s.1", b"ab", {"comment": "x" * (128 << 20)})], format=tarfile.PAX_FORMAT)
+    blank = _png(np.zeros((4, 4), np.uint8))
+    return [
+        ("pax.tar.gz", pax, {}, 413, "bomb"),
+        ("esc.zip", _zip([("v.nhdr", nhdr + b"../../etc/passwd\n")]), {}, 400, "inside the archive"),
+        ("abs.tar.gz", _tar_gz([("v.nhdr", nhdr + b"/etc/passwd\n", None)]), {}, 400, "inside the archive"),
+        ("miss.zip", _zip([("v.nhdr", nhdr + b"d.raw\n")]), {}, 400, "not in the archive"),
+        ("colour.zip", _zip([("0.png", colour), ("1.png", colour)]), {}, 400, "colour"),
         ("raw.tar.gz", good_tgz, {}, 400, "raw slices need shape"),
         ("rawshape.tar.gz", good_tgz, {"shape": "3,8,9", "dtype": "uint8"}, 400, "needs exactly"),
         ("trunc.tar.gz", good_tgz[: len(good_tgz) // 2], {}, 400, ""),
         ("bad.tgz", b"\x1f\x8b\x08\x00" + os.urandom(800), {}, 400, "tar"),
-        (
-            "stray.zip",
-            zip_(
-                [
-                    ("0.png", png(np.zeros((4, 4), np.uint8))),
-                    ("1.png", png(np.zeros((4, 4), np.uint8))),
-                    ("evil.sh", b"rm -rf /"),
-                ]
-            ),
-            {},
-            400,
-            "mixes",
-        ),
+        ("stray.zip", _zip([("0.png", blank), ("1.png", blank), ("evil.sh", b"rm -rf /")]), {}, 400, "mixes"),
     ]
-    return cases
+
+
+def _hostile_cases(tmp_path):
+    """(name, bytes, query, expected status, text the detail must contain) beyond test_service's,
+    format family by family."""
+    v = _phantom()
+    good = _npy(v)
+    return [
+        *_npy_cases(v, good),
+        *_npz_cases(good),
+        *_nrrd_cases(),
+        *_raw_and_override_cases(good),
+        *_nifti_cases(v, tmp_path),
+        *_mrc_cases(v, tmp_path),
+        *_stack_cases(),
+    ]
 
 
 def test_hostile_files_every_format(client, server, tmp_path):
