@@ -1,6 +1,8 @@
-"""The in-memory ``prepare`` as it was before the streaming rewrite (issue 14), kept verbatim
-as an oracle: the streaming implementation must give the same spectra and images (to rounding).
-Only the imports were adapted; the kernels are private copies (compiled on first use)."""
+"""The in-memory ``prepare`` as it was before the streaming rewrite (issue 14), kept as an
+oracle: the streaming implementation must give the same spectra and images (to rounding).
+Only the imports were adapted and ``prepare`` split into its passes (argument checks, gradient,
+transform and marks, shading, encoding: the same computations in the same order); the kernels
+are private copies (compiled on first use)."""
 
 from __future__ import annotations
 
@@ -382,6 +384,75 @@ def _encode(H: np.ndarray, marks: np.ndarray | None, thr: float, storage: str):
     return bits, 1.0, thr * _GUARD * _GUARD
 
 
+def _check_args(volume, quality, shading, dtype, adaptive_db, spacing, progress, filter):
+    """The argument checks: (volume array, large filter, tolerance in dB or None, spacing)."""
+    arr = check_volume(volume)
+    if not isinstance(quality, str):
+        raise TypeError(f"quality must be a string, got {quality!r}")
+    flt = filters.make_filter(quality) if filter is None else filter
+    if dtype not in _STORAGE:
+        raise ValueError(f"dtype must be one of {_STORAGE}, got {dtype!r}")
+    if not isinstance(shading, (bool, np.bool_)):
+        raise TypeError(f"shading must be True or False, got {shading!r}")
+    if isinstance(adaptive_db, str):
+        if adaptive_db != "auto":
+            raise ValueError(f"adaptive_db must be 'auto', a number of dB (< 0) or None, got {adaptive_db!r}")
+        tol_db = ADAPTIVE_DB[quality]
+    elif adaptive_db is None:
+        tol_db = None
+    else:
+        tol_db = check_real("adaptive_db", adaptive_db, hi=0.0)
+    sp = check_spacing(spacing)
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be callable or None, got {progress!r}")
+    return arr, flt, tol_db, sp
+
+
+def _gradient_pass(vol32, sp, padded, flt, tol_db, shading):
+    """|grad f|: the shading spectrum's volume, and where the weak (high-frequency) part of the
+    spectrum lives in space, which sets the 1x1x1 filter's weight.  Returns (|grad f| or None
+    when not shading, the small filter's weight)."""
+    gm = None
+    c_small = 1.0
+    if shading or tol_db is not None:
+        gm = np.empty_like(vol32)
+        with parallel_section():
+            _grad_magnitude(vol32, *map(float, sp), gm)
+        if tol_db is not None:
+            c_small = filters.small_weight(np.square(gm), padded, flt)
+        if not shading:
+            gm = None
+    return gm, c_small
+
+
+def _shading_pass(gm, padded, flt, tol_db, hd, radius, marks, info, report):
+    """The |grad f| spectrum and its marks; ``marks`` becomes the minimum of both (one decision
+    per sample serves both spectra: a voxel is marked only if weak in both).  Returns Hg."""
+    report(1.0, "gradient")
+    g_energy = float(np.sum(gm.astype(np.float64) ** 2))
+    Hg = _transform(gm, 0.0, padded, flt)
+    del gm
+    report(2.6, "marks")
+    marks_g, thr_g = _marks(Hg, g_energy, tol_db, hd, radius)
+    np.minimum(marks, marks_g, out=marks)
+    info["grad"] = {"threshold": thr_g}
+    return Hg
+
+
+def _encode_pass(H, Hg, marks, thr, dtype, flt, info):
+    """Scale, store and lay out as rows: (bits, scale, gradient bits or None, its scale)."""
+    bits, scale, thr_stored = _encode(H, marks, thr, dtype)
+    halo = layout.halo_for(flt.width)
+    bits = layout.to_rows(bits, halo)
+    info["threshold_stored"] = thr_stored
+    del H
+    grad, grad_scale = (None, 1.0)
+    if Hg is not None:
+        grad, grad_scale, _ = _encode(Hg, None, 0.0, dtype)
+        grad = layout.to_rows(grad, halo)
+    return bits, scale, grad, grad_scale
+
+
 def prepare(
     volume,
     *,
@@ -425,27 +496,12 @@ def prepare(
         Another large filter than the preset's (added after the streaming rewrite, for the
         comparisons where the streaming prepare upgraded its filter).
 
-    Returns a :class:`Spectrum`.
+    Returns
+    -------
+    Spectrum
+        The prepared spectrum.
     """
-    arr = check_volume(volume)
-    if not isinstance(quality, str):
-        raise TypeError(f"quality must be a string, got {quality!r}")
-    flt = filters.make_filter(quality) if filter is None else filter
-    if dtype not in _STORAGE:
-        raise ValueError(f"dtype must be one of {_STORAGE}, got {dtype!r}")
-    if not isinstance(shading, (bool, np.bool_)):
-        raise TypeError(f"shading must be True or False, got {shading!r}")
-    if isinstance(adaptive_db, str):
-        if adaptive_db != "auto":
-            raise ValueError(f"adaptive_db must be 'auto', a number of dB (< 0) or None, got {adaptive_db!r}")
-        tol_db = ADAPTIVE_DB[quality]
-    elif adaptive_db is None:
-        tol_db = None
-    else:
-        tol_db = check_real("adaptive_db", adaptive_db, hi=0.0)
-    sp = check_spacing(spacing)
-    if progress is not None and not callable(progress):
-        raise TypeError(f"progress must be callable or None, got {progress!r}")
+    arr, flt, tol_db, sp = _check_args(volume, quality, shading, dtype, adaptive_db, spacing, progress, filter)
     offset = background_value(arr, background)
     steps = 4.0 if shading else 2.0
 
@@ -457,18 +513,7 @@ def prepare(
     padded = tuple(_padded_len(n, flt.sigma) for n in arr.shape)
     radius = flt.width // 2  # taps of a sample lie within w//2 of its nearest voxel
     f_energy = float(np.sum((vol32.astype(np.float64) - offset) ** 2))
-    gm = None
-    c_small = 1.0
-    if shading or tol_db is not None:
-        # |grad f|: the shading spectrum's volume, and where the weak (high-frequency) part of
-        # the spectrum lives in space, which sets the 1x1x1 filter's weight
-        gm = np.empty_like(vol32)
-        with parallel_section():
-            _grad_magnitude(vol32, *map(float, sp), gm)
-        if tol_db is not None:
-            c_small = filters.small_weight(np.square(gm), padded, flt)
-        if not shading:
-            gm = None
+    gm, c_small = _gradient_pass(vol32, sp, padded, flt, tol_db, shading)
     hd = filters.hd_max_3d(arr.shape, padded, flt, c_small)
     report(0.0, "transform")
     H = _transform(vol32, offset, padded, flt)
@@ -477,27 +522,12 @@ def prepare(
     info = {"hd_max": hd, "threshold": thr, "small_weight": c_small}
     Hg = None
     if shading:
-        report(1.0, "gradient")
-        g_energy = float(np.sum(gm.astype(np.float64) ** 2))
-        Hg = _transform(gm, 0.0, padded, flt)
+        Hg = _shading_pass(gm, padded, flt, tol_db, hd, radius, marks, info, report)
         del gm
-        report(2.6, "marks")
-        marks_g, thr_g = _marks(Hg, g_energy, tol_db, hd, radius)
-        # one decision per sample serves both spectra: a voxel is marked only if weak in both
-        np.minimum(marks, marks_g, out=marks)
-        info["grad"] = {"threshold": thr_g}
-        del marks_g
     info["marked_fraction"] = float(marks.mean())
     report(steps - 0.4, "encode")
-    bits, scale, thr_stored = _encode(H, marks, thr, dtype)
-    halo = layout.halo_for(flt.width)
-    bits = layout.to_rows(bits, halo)
-    info["threshold_stored"] = thr_stored
-    del H
-    grad, grad_scale = (None, 1.0)
-    if Hg is not None:
-        grad, grad_scale, _ = _encode(Hg, None, 0.0, dtype)
-        grad = layout.to_rows(grad, halo)
+    bits, scale, grad, grad_scale = _encode_pass(H, Hg, marks, thr, dtype, flt, info)
+    del H, Hg
     report(steps, "done")
     return Spectrum(
         shape=tuple(int(n) for n in arr.shape),
