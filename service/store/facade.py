@@ -2,7 +2,8 @@
 
 It owns the registry of records and the data directory, and delegates: admission to
 :mod:`.admission`, the queue and its worker to :mod:`.jobs` and :mod:`.work`, the mapped
-spectra to :mod:`.spectra`, the start-up to :mod:`.recovery`.
+spectra to :mod:`.spectra`, the start-up to :mod:`.recovery`, a preparation's submission to
+:mod:`.submission`.
 """
 
 from __future__ import annotations
@@ -11,19 +12,16 @@ import dataclasses
 import json
 import logging
 import threading
-import uuid
 from pathlib import Path
-
-import numpy as np
 
 import fvr_numba as fvr
 
-from ..memory import MemoryLedger, Need, Reservation, volume_need
+from ..memory import MemoryLedger, Need, Reservation
 from ..settings import Settings
-from . import admission, recovery
-from .exceptions import Busy, DiskFull, Failed, NotFound, NotReady
+from . import admission, recovery, submission
+from .exceptions import Failed, NotFound, NotReady
 from .files import QUARANTINE, atomic_write, lock_data_dir, remove_volume_files, set_aside, unlock_data_dir
-from .jobs import Cancelled, Job, Progress, Queue, Rate
+from .jobs import Progress, Queue, Rate
 from .mapping import default_cache_count
 from .records import Record
 from .spectra import LRU, Condemned, SpectrumCache
@@ -279,53 +277,7 @@ class Store:
         Busy
             Too many preparations pending (503).
         """
-        rec.geometry()  # ValueError (422) naming spacing before anything is stored
-        need = volume_need(volume.shape, volume.dtype, quality=rec.quality, shading=rec.shading, split=not wait)
-        with self._lock:
-            old = self.records.get(rec.id)
-            if old is not None and not old.incomplete:
-                return old
-            self.check_need(need)
-            if old is not None and old.status == "ready":  # its gradient part again
-                target, kind, live = old, "shading", self.live(old)
-                old.shading_error, old.shading_progress = None, 0.0
-                live.reset_shading()
-            else:
-                pending = sum(1 for r in self.records.values() if r.status == "preparing")
-                if pending >= self.settings.max_pending:
-                    raise Busy(f"{pending} volumes are already being prepared; try again shortly")
-                target, kind = rec, ("plain" if rec.shading and not wait else "full")
-                rec.estimate = need.public()
-                self._live.pop(rec.id, None)
-                live = self.register(rec)
-        if kind != "shading":
-            try:  # on disk at once: a crash before it is ready leaves a record saying so
-                with self.files_lock:
-                    if not live.deleted:
-                        self.persist(rec, durable=False)
-            except OSError as exc:
-                self._unregister(rec.id)
-                raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
-        parked = None
-        if not wait:
-            try:
-                parked = park(volume, self.tmp_dir, target.id)
-            except OSError as exc:
-                if kind == "shading":
-                    target.shading_error = f"cannot park the volume in the data directory ({exc.strerror or exc})"
-                else:
-                    self._unregister(rec.id)
-                    with self.files_lock:
-                        self.remove_files(rec.id)
-                raise DiskFull(f"cannot write to the data directory ({exc.strerror or exc})") from None
-        job = Job(target, kind, parked if parked is not None else volume, need, parked, live)
-        fut = self.queue.enqueue(job)
-        if wait:
-            try:
-                fut.result()
-            except Cancelled:  # the store closed meanwhile
-                pass
-        return target
+        return submission.submit(self, rec, volume, wait)
 
     def wait_idle(self, timeout: float | None = None) -> None:
         """Return once every preparation queued so far has run (tests, scripts)."""
@@ -389,18 +341,6 @@ class Store:
         self.queue.close()
         unlock_data_dir(self._dir_lock)
         self._dir_lock = None
-
-
-def park(volume, folder: Path, vid: str) -> Path:
-    """The volume as ``<folder>/park-<id>-<random>.npy`` (removed when its last part is prepared,
-    or failed; the whole of ``tmp/`` is cleaned at start)."""
-    path = folder / f"park-{vid}-{uuid.uuid4().hex[:8]}.npy"
-    try:
-        np.save(path, np.ascontiguousarray(np.asarray(volume)))
-    except BaseException:
-        path.unlink(missing_ok=True)
-        raise
-    return path
 
 
 def refuse_unservable(rec: Record, lit: bool, public, position) -> None:
