@@ -1201,7 +1201,7 @@ def main(argv=None) -> dict:
     )
     args = ap.parse_args(argv)
     server_env = dict(kv.split("=", 1) for kv in args.server_env)
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(common.ROOT / ".venv" / "numba-cache"))
+    common.use_repo_numba_cache()
     mach = common.machine_now()
     name = ("attack-quick" if args.quick else "attack") + ("-env" if server_env else "")
     command = " ".join(["python -m bench.attack"] + (["--quick"] if args.quick else []))

@@ -1,4 +1,8 @@
-"""Shared helpers for the benchmarks: data loading, machine description, timing, output."""
+"""Shared helpers for the benchmarks: data loading, machine description, timing, output.
+
+The one module of ``bench/`` that touches environment variables: :func:`use_repo_numba_cache`
+(``NUMBA_CACHE_DIR``'s default) and :func:`run_fresh` (a child's environment, a copy of this
+one with ``PYTHONPATH`` extended)."""
 
 from __future__ import annotations
 
@@ -248,6 +252,13 @@ def reset_peak_rss() -> bool:
         return True
     except OSError:
         return False
+
+
+def use_repo_numba_cache() -> None:
+    """``NUMBA_CACHE_DIR`` defaults to the repository's ``.venv/numba-cache`` (where make's
+    targets put it), for this process and the servers it starts; call it before ``fvr_numba``
+    is imported (``fvr_numba._jit`` otherwise defaults to the user's cache folder)."""
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".venv" / "numba-cache"))
 
 
 def run_fresh(code: str, timeout: float = 1800.0) -> dict:

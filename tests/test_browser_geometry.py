@@ -6,22 +6,20 @@ for the README), else to the test's temporary folder.
 
 import io
 import math
-import os
 import tarfile
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 from PIL import Image
 
+from fvr_numba.testing import config
 from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FVR_SHARED_DATA", ROOT.parent / "shared" / "data"))
+SHARED = config.shared_data()
 CTHEAD = SHARED / "cthead_stanford_256x256x113_uint16be_slices.tar.gz"
 
 playwright_api = require_chromium()

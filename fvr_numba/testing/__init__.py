@@ -8,7 +8,9 @@ and the benchmarks in ``bench/`` share, so that no test module imports another.
 * :mod:`~fvr_numba.testing.dicom` -- CT series made with pydicom and zipped, as uploaded;
 * :mod:`~fvr_numba.testing.live` -- a real ``fvr serve`` in a subprocess on a free port;
 * :mod:`~fvr_numba.testing.http` -- uploads and polling against a live server;
-* :mod:`~fvr_numba.testing.browser` -- Debian's Chromium driven by Playwright.
+* :mod:`~fvr_numba.testing.browser` -- Debian's Chromium driven by Playwright;
+* :mod:`~fvr_numba.testing.config` -- the environment variables the test infrastructure reads
+  (``FVR_CHROMIUM``, ``CI``, ``FVR_SCREENSHOT_DIR``, ``FVR_SHARED_DATA``), read nowhere else.
 
 Nothing is imported here: each module needs only what it uses (FINUFFT, pydicom, Playwright
 and pytest are test dependencies, ``.venv/bin/pip install -e '.[test]'`` in the

@@ -10,14 +10,16 @@ Playwright is an error: there the browser tests must run.
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 import time
 from pathlib import Path
 
 import pytest
 
-CHROMIUM = os.environ.get("FVR_CHROMIUM", "/usr/bin/chromium")
+from . import config
+
+#: The browser driven (``FVR_CHROMIUM``, read at import: :func:`.config.chromium`).
+CHROMIUM = config.chromium()
 ARGS = [
     "--headless",
     "--no-sandbox",
@@ -38,7 +40,7 @@ INSTALL_HINT = (
 
 def under_ci(value=None) -> bool:
     """Whether the tests run under CI: ``CI`` set and not ``""``, ``0`` or ``false``."""
-    v = os.environ.get("CI", "") if value is None else value
+    v = config.ci() if value is None else value
     return v.strip().lower() not in ("", "0", "false", "no")
 
 
@@ -116,8 +118,7 @@ def open_page(api, url=None, viewport=(1360, 820)):
 
 def shot_dir(tmp_path) -> Path:
     """Where screenshots go: ``FVR_SCREENSHOT_DIR`` when set (e.g. docs/), else tmp_path."""
-    d = os.environ.get("FVR_SCREENSHOT_DIR")
-    p = Path(d) if d else tmp_path
+    p = config.screenshot_dir() or Path(tmp_path)
     p.mkdir(parents=True, exist_ok=True)
     return p
 

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import os
 import tarfile
-from pathlib import Path
 
 import numpy as np
 
+from . import config
+
 #: The real volumes of ``../shared/data`` beside the repository (``FVR_SHARED_DATA`` overrides);
 #: tests that use them skip when they are absent.
-SHARED_DATA = Path(os.environ.get("FVR_SHARED_DATA") or Path(__file__).resolve().parents[3] / "shared" / "data")
+SHARED_DATA = config.shared_data()
 
 
 def _grid(shape):
