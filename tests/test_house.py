@@ -50,8 +50,6 @@ ENV_ALLOWED = {
     # asserts that FVR_DATA_DIR/FVR_DEMO are *absent*: the check that settings reach the app
     # without the environment, not configuration read
     "tests/test_service_parts.py",
-    # this file: its self-check below writes a violation and must name the patterns
-    "tests/test_house.py",
 }
 
 
