@@ -15,6 +15,8 @@ One module per job:
 * :mod:`.recovery` -- what the start-up makes of the data directory after a crash (a record
   that cannot be loaded is set aside with its error, and the server starts);
 * :mod:`.admission` -- the limits checked before an upload is read, and its read reserved;
+* :mod:`.submission` -- a submission (:meth:`Store.submit`): the record registered or reused,
+  its need checked, the volume parked in ``tmp/`` and the job queued;
 * :mod:`.files` -- the data directory's lock, atomic writes, temporary, quarantined and
   set-aside names;
 * :mod:`.facade` -- :class:`Store`, the one object the routers call
