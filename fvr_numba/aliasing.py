@@ -168,6 +168,40 @@ def _kernels(n: int, sp: float, p: float, M: int, L: int, o: int) -> tuple[np.nd
     return exact, per
 
 
+#: The largest image side :func:`axis_tail_db` forms as images (float32, a few (M, M) arrays);
+#: beyond it the difference's energy comes from Gram matrices: a 16^3 upload with spacing
+#: 0.00277, 1, 1 (an 8169-pixel default view) took 44 s and 1.9 GB as images, 1.3 s and 0.19 GB so.
+_IMAGE_PIXELS = 2048
+
+#: The largest image side the tail prediction is made for (render's largest ``size``); a
+#: larger default view is predicted at the pixel size that fits it in this many pixels.
+_MAX_PIXELS = 8192
+
+
+def _image_energy(P, ey, py, ex, px) -> tuple[float, float]:
+    """(||py P px^T - ey P ex^T||^2, ||ey P ex^T||^2) from the (M, M) images, in float32."""
+    P32 = np.asarray(P, np.float32)
+    ey, py, ex, px = (k.astype(np.float32) for k in (ey, py, ex, px))
+    exact = (ey @ P32 @ ex.T).astype(np.float64)
+    err = (py @ P32 @ px.T).astype(np.float64) - exact
+    return float(np.sum(err * err)), float(np.sum(exact * exact))
+
+
+def _difference_energy(P, ey, py, ex, px) -> tuple[float, float]:
+    """:func:`_image_energy` without forming the (M, M) images: by the Gram matrices of the
+    (M, n) kernels, O(M n^2 + n^3) time and O(M n + n^2) memory, in float64 (the difference
+    keeps ~1e-15 of the image's energy)."""
+    P = np.asarray(P, np.float64)
+
+    def t(gy, gx):  # tr(P^T gy P gx) = <gy P, P gx^T>
+        return float(np.sum((gy @ P) * (P @ gx.T)))
+
+    pp = t(py.T @ py, px.T @ px)
+    pe = t(py.T @ ey, ex.T @ px)
+    ee = t(ey.T @ ey, ex.T @ ex)
+    return max(0.0, pp - 2.0 * pe + ee), ee
+
+
 def axis_tail_db(proj: Projections, spacing, tail: float) -> float:
     """The error of the periodised band-limited tails on the three axis views at the default
     size, computed (dB, the worst of the views and of both pixel parities; -inf for a zero
@@ -179,11 +213,15 @@ def axis_tail_db(proj: Projections, spacing, tail: float) -> float:
     band-limited projection rings beyond the footprint wherever its spectrum does not vanish at
     the band edge (content cut by the faces, sharp detail), with tails that never end.  Here both
     are evaluated on the image's pixels from the projections prepare gathers (separable: two
-    small matrix products per view), for the grid ``tail`` gives."""
+    small matrix products per view, or beyond ``_IMAGE_PIXELS`` the difference's energy from the
+    kernels' Gram matrices), for the grid ``tail`` gives, at most ``_MAX_PIXELS`` pixels a side."""
     sp = [float(s) for s in spacing]
-    p = min(sp)
     shape = proj.shape
-    M0 = int(math.ceil(default_pixels(shape, sp)))
+    d = default_pixels(shape, sp)
+    # a default view over _MAX_PIXELS is predicted as one that fits it (a larger pixel), as the
+    # service's default views are: the grid stays about the image, whatever the spacing's ratio
+    p = min(sp) * max(1.0, d / _MAX_PIXELS)
+    M0 = int(math.ceil(min(d, _MAX_PIXELS)))
     worst = 0.0
     # the projections along z, y and x, each with either of its axes along the image's rows
     # (rolled by 90 degrees; the grid's lengths are odd along rows) and both pixel parities
@@ -193,15 +231,12 @@ def axis_tail_db(proj: Projections, spacing, tail: float) -> float:
     for P, rw, cl in views:
         if not float(np.sum(P * P)) > 0.0:
             continue
-        P32 = P.astype(np.float32)
         for M in (M0, M0 + 1):  # both parities of the image against the volume
             Ly, oy = _grid(M, shape[rw] * sp[rw] / p, tail, True)
             Lx, ox = _grid(M, shape[cl] * sp[cl] / p, tail, False)
-            ey, py = (k.astype(np.float32) for k in _kernels(shape[rw], sp[rw], p, M, Ly, oy))
-            ex, px = (k.astype(np.float32) for k in _kernels(shape[cl], sp[cl], p, M, Lx, ox))
-            exact = (ey @ P32 @ ex.T).astype(np.float64)
-            err = (py @ P32 @ px.T).astype(np.float64) - exact
-            den = float(np.sum(exact * exact))
+            ky = _kernels(shape[rw], sp[rw], p, M, Ly, oy)
+            kx = _kernels(shape[cl], sp[cl], p, M, Lx, ox)
+            e2, den = (_image_energy if M <= _IMAGE_PIXELS else _difference_energy)(P, *ky, *kx)
             if den > 0.0:
-                worst = max(worst, float(np.sum(err * err)) / den)
+                worst = max(worst, e2 / den)
     return 10.0 * math.log10(worst) if worst > 0 else -math.inf

@@ -132,3 +132,29 @@ def test_the_tail_prediction_is_the_axis_views_error():
     assert auto.info["storage"]["tail_predicted_db"] == pytest.approx(
         aliasing.axis_tail_db(proj, (1.0, 1.0, 1.0), auto.encoding.tail) + aliasing.OBLIQUE_DB, abs=0.01
     )
+
+
+def test_the_tail_prediction_is_bounded_by_the_volume_not_its_default_view(monkeypatch):
+    """A thin spacing makes the default view thousands of pixels (16^3 at 0.00277, 1, 1: 8169);
+    the prediction's cost stays that of the volume's projections: past _IMAGE_PIXELS it comes
+    from the kernels' Gram matrices (the same energies as the images, float64), and the image
+    side is capped at render's largest size (before: 44 s and 1.9 GB for that upload)."""
+    import tracemalloc
+
+    from fvr_numba import aliasing
+
+    vol = W.content_at((17, 20, 19), "faces", d=2.0, s=1.5, seed=2)
+    proj = aliasing.Projections.of(vol)
+    for sp in ((1.0, 1.0, 1.0), (2.0, 0.7, 1.0)):  # both ways agree where both are affordable
+        a = aliasing.axis_tail_db(proj, sp, 0.5)
+        monkeypatch.setattr(aliasing, "_IMAGE_PIXELS", 0)
+        b = aliasing.axis_tail_db(proj, sp, 0.5)
+        monkeypatch.undo()
+        assert b == pytest.approx(a, abs=0.01) and a > -60
+    tracemalloc.start()
+    thin = aliasing.axis_tail_db(proj, (0.00277, 1.0, 1.0), 0.0)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert np.isfinite(thin) and peak < 64 << 20, peak  # the images alone were 8192^2 x 4 B each
+    huge = aliasing.axis_tail_db(proj, (1e-9, 1.0, 1.0), 0.0)  # a side of 2e10 pixels: as 8192
+    assert np.isfinite(huge)
