@@ -1,7 +1,19 @@
 """The one place where Numba is configured.
 
-* ``cache=True`` everywhere, with the cache directory redirected to a writable place when the
-  package itself is installed read-only (``NUMBA_CACHE_DIR`` wins when the user sets it).
+* ``cache=True`` everywhere, in one cache folder shared by every entry point (``make``, ``fvr``,
+  plain Python, the service, the tests' subprocesses), :data:`CACHE_DIR`, chosen by this rule:
+
+  1. ``NUMBA_CACHE_DIR`` when set;
+  2. else, when Python runs in a virtual environment (``sys.prefix != sys.base_prefix``, e.g. the
+     project's ``.venv`` that ``make`` creates), ``<sys.prefix>/numba-cache`` if writable;
+  3. else the user cache, ``$XDG_CACHE_HOME/fvr_numba/numba`` (``~/.cache/fvr_numba/numba``);
+  4. else a folder in the temporary directory.
+
+* Parallelism without Numba's parfors: each parallel kernel is a serial ``@njit`` function over a
+  range of its outer loop, ``kernel(lo, hi, *args)``, and :func:`parallel_for` runs the parts on
+  threads (the kernels release the GIL).  A ``parallel=True`` kernel costs 3 to 4 times as much
+  to compile as the same loop serial (``python -m bench.startup``), for the same machine code in
+  the loop, so the first image no longer waits for parfors.
 * The threading layer: Numba's ``workqueue`` layer aborts the process when two threads enter
   ``parallel=True`` code at once.  We ask for ``omp`` then ``tbb`` (both thread-safe) and, since
   a machine may have neither, every public entry point that runs a parallel kernel holds
@@ -32,12 +44,17 @@ def _writable(path: Path) -> bool:
 
 
 def _choose_cache_dir() -> str:
+    """The cache folder by the rule of the module's docstring."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return os.environ["NUMBA_CACHE_DIR"]
-    for cand in (
-        Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "fvr_numba" / "numba",
+    cands = []
+    if sys.prefix != sys.base_prefix:  # a virtual environment: the project's own cache
+        cands.append(Path(sys.prefix) / "numba-cache")
+    cands += [
+        Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fvr_numba" / "numba",
         Path(tempfile.gettempdir()) / f"fvr_numba-numba-{os.getuid() if hasattr(os, 'getuid') else 0}",
-    ):
+    ]
+    for cand in cands:
         if _writable(cand):
             return str(cand)
     return str(Path(tempfile.mkdtemp(prefix="fvr_numba-numba-")))
@@ -45,6 +62,10 @@ def _choose_cache_dir() -> str:
 
 CACHE_DIR = _choose_cache_dir()
 os.environ.setdefault("NUMBA_CACHE_DIR", CACHE_DIR)
+# numpy's OpenBLAS threads cost 10-20 times the CPU of one thread on the small matrix products
+# here (prepare's aliasing predictor), and spin against the kernels' threads: one thread unless
+# the user says otherwise (effective when fvr_numba is imported before numpy, as by ``fvr``).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # Prefer thread-safe layers; Numba falls back down this list.
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
 
@@ -56,7 +77,8 @@ if "numba" in sys.modules and getattr(_nconfig, "CACHE_DIR", "") in ("", None):
 
 #: Options shared by every serial kernel.
 JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
-#: Options shared by every parallel kernel.
+#: Options of a ``parallel=True`` kernel (no kernel of the package uses them any more: see
+#: :func:`parallel_for`; kept for the test suite's legacy copies).
 PJIT = dict(JIT, parallel=True)
 #: Serial helpers that only sum float64 values whose order does not matter (energies, weight
 #: sums): reassociation lets LLVM vectorise the reduction (4x faster); nothing else is relaxed.
@@ -64,6 +86,67 @@ JIT_SUMS = dict(JIT, fastmath={"reassoc"})
 
 njit = numba.njit
 prange = numba.prange
+
+_POOL = None
+_POOL_LOCK = threading.Lock()
+_LOCAL = threading.local()
+
+
+def _mark_worker():
+    _LOCAL.worker = True
+
+
+def _pool():
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            n = max(1, numba.config.NUMBA_NUM_THREADS - 1)
+            _POOL = ThreadPoolExecutor(n, thread_name_prefix="fvr-kernel", initializer=_mark_worker)
+        return _POOL
+
+
+def parallel_for(kernel, n: int, *args) -> None:
+    """Run ``kernel(lo, hi, *args)`` over ``[0, n)`` in equal parts, one per thread.
+
+    The parts are as many as ``numba.get_num_threads()`` (thread-local: what ``kernel_threads``
+    and ``numba.set_num_threads`` set), at most ``n``; the calling thread runs the first and a
+    shared pool of ``NUMBA_NUM_THREADS - 1`` threads the others.  A kernel called from inside a
+    pool thread runs whole in that thread (no nested waits on the pool).
+
+    Parameters
+    ----------
+    kernel : callable
+        A serial ``@njit(nogil=True)`` function whose first two arguments are the part's range.
+    n : int
+        The length of the range (the kernel's outer loop).
+    *args
+        The kernel's other arguments, the same for every part.
+
+    Raises
+    ------
+    Exception
+        Whatever a part raised (the first one, after every part has finished).
+    """
+    n = int(n)
+    if n <= 0:
+        return
+    k = 1 if getattr(_LOCAL, "worker", False) else min(n, numba.get_num_threads())
+    if k <= 1:
+        kernel(0, n, *args)
+        return
+    bounds = [n * i // k for i in range(k + 1)]
+    pool = _pool()
+    futs = [pool.submit(kernel, bounds[i], bounds[i + 1], *args) for i in range(1, k)]
+    try:
+        kernel(bounds[0], bounds[1], *args)
+    finally:
+        for f in futs:
+            f.exception()  # wait for every part before anything is raised or returned
+    for f in futs:
+        f.result()
+
 
 _SAFE_LAYERS = {"omp", "tbb"}
 #: Held around parallel kernels when the threading layer is not thread-safe (workqueue).

@@ -4,18 +4,24 @@ from __future__ import annotations
 
 import math
 
-from .._jit import PJIT, njit, prange
+from .._jit import JIT, njit, parallel_for
 
 
-@njit(**PJIT)
 def _clip_outside(img, edges, p, cu, cv):
-    """Zero, in place, the pixels of img (My, Mx, nch) whose centre lies outside the convex
+    """Zero, in place, the pixels of img (My, Mx, nch) outside the polygon ``edges`` (rows in
+    parallel: :func:`_clip_rows`)."""
+    parallel_for(_clip_rows, img.shape[0], img, edges, p, cu, cv)
+
+
+@njit(**JIT)
+def _clip_rows(j0, j1, img, edges, p, cu, cv):
+    """Rows j0 .. j1 of :func:`_clip_outside`: zero, in place, the pixels of img (My, Mx, nch) whose centre lies outside the convex
     polygon {x : n . x <= c for every row (n_u, n_v, c) of ``edges``} of the image plane.
 
     Pixel (j, i) lies at u = (i - (Mx-1)/2) p + cu, v = (j - (My-1)/2) p + cv.
     """
     My, Mx, nch = img.shape
-    for j in prange(My):
+    for j in range(j0, j1):
         v = (j - 0.5 * (My - 1)) * p + cv
         lo = -math.inf
         hi = math.inf

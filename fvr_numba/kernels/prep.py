@@ -14,7 +14,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from .._jit import JIT, JIT_SUMS, PJIT, njit, prange
+from .._jit import JIT, JIT_SUMS, njit, parallel_for
 from .bits import _u32_as_f32, f16_to_f32
 
 
@@ -56,34 +56,49 @@ def f32_to_f16_bits(x):
     return np.uint16(h | sign)
 
 
-@njit(**PJIT)
 def _f16_bits_array(x, out):
     """out[i] = f32_to_f16_bits(x[i]) over flat arrays (tests, and the spectrum's tail)."""
-    for i in prange(x.size):
+    parallel_for(_f16_bits_array_part, x.size, x, out)
+
+
+@njit(**JIT)
+def _f16_bits_array_part(lo_, hi_, x, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_f16_bits_array`."""
+    for i in range(lo_, hi_):
         out[i] = f32_to_f16_bits(x[i])
 
 
 # ----------------------------------------------------------------------------- pass 1: slabs
-@njit(**PJIT)
 def _to_f32(src, sub, norm, out):
     """out = float32((float64(src) - sub) * norm) (norm a power of two: exact unless it
     under/overflows)."""
+    parallel_for(_to_f32_part, src.shape[0], src, sub, norm, out)
+
+
+@njit(**JIT)
+def _to_f32_part(lo_, hi_, src, sub, norm, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_to_f32`."""
     m, ny, nx = src.shape
-    for p in prange(m):
+    for p in range(lo_, hi_):
         for j in range(ny):
             for i in range(nx):
                 out[p, j, i] = np.float32((np.float64(src[p, j, i]) - sub) * norm)
 
 
-@njit(**PJIT)
 def _embed_x(x, l0, k0, offset, pz, py, px, out):
     """out[l, j, (i - nx//2) mod Nx] = (x[l0 + l, j, i] - offset) * pz[k0 + l] * py[j] * px[i];
     the other columns of ``out`` are zeroed.  One z-slab of the premultiplied volume, padded along
     x only (the rfft over x follows; y and z are padded in pass 2)."""
+    parallel_for(_embed_x_part, out.shape[0], x, l0, k0, offset, pz, py, px, out)
+
+
+@njit(**JIT)
+def _embed_x_part(lo_, hi_, x, l0, k0, offset, pz, py, px, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_embed_x`."""
     m, ny, Nx = out.shape
     nx = x.shape[2]
     cx = nx // 2
-    for l in prange(m):
+    for l in range(lo_, hi_):
         wz = pz[k0 + l]
         for j in range(ny):
             wzy = wz * py[j]
@@ -96,18 +111,23 @@ def _embed_x(x, l0, k0, offset, pz, py, px, out):
                 out[l, j, ox] = 0.0
 
 
-@njit(**PJIT)
 def _embed_xyz(x, l0, m, k0, offset, pz, py, px, out):
     """The planes k0 .. k0 + m of the premultiplied volume (x[l0 .. l0 + m]), placed
     in the whole padded grid ``out`` (Nz, Ny, Nx) with voxel n//2 at index 0 on every axis:
     out[(k - nz//2) mod Nz, (j - ny//2) mod Ny, (i - nx//2) mod Nx] = (x - offset) pz py px, the
     same values as :func:`_embed_x`, and the padding rows and columns of those planes zeroed (the
     padding planes are the caller's).  ``nz`` is ``len(pz)``."""
+    parallel_for(_embed_xyz_part, m, x, l0, m, k0, offset, pz, py, px, out)
+
+
+@njit(**JIT)
+def _embed_xyz_part(lo_, hi_, x, l0, m, k0, offset, pz, py, px, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_embed_xyz`."""
     Nz, Ny, Nx = out.shape
     nz = pz.shape[0]
     ny, nx = x.shape[1], x.shape[2]
     cz, cy, cx = nz // 2, ny // 2, nx // 2
-    for l in prange(m):
+    for l in range(lo_, hi_):
         k = k0 + l
         oz = k - cz
         if oz < 0:
@@ -157,7 +177,6 @@ def _row_sums(row, g, offset, rzj, rx):
     return fe, ge, s1, s2
 
 
-@njit(**PJIT)
 def _slab_stats(x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, store_g, gm, out):
     """Pass 1 per slab, fused: |grad f| of planes l0 .. l0 + m of ``x`` (global plane k0 + l;
     numpy.gradient's stencil, central inside and one-sided at the volume's faces, per unit of
@@ -165,10 +184,17 @@ def _slab_stats(x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, st
     (m = len(out)) out[q] = (sum (x - offset)^2, sum g^2, sum g^2 r, sum g^2 r^2) with
     r = rz[q] ry[j] rx[i] (float64; the energies and the small filter's weight sums, in any
     order).  ``x`` holds the neighbouring planes (a one-plane halo) where they exist."""
-    m = out.shape[0]
+    parallel_for(
+        _slab_stats_part, out.shape[0], x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, store_g, gm, out
+    )
+
+
+@njit(**JIT)
+def _slab_stats_part(lo_, hi_, x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, store_g, gm, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_slab_stats`."""
     ny, nx = x.shape[1], x.shape[2]
     dx2 = 2.0 * sx
-    for q in prange(m):
+    for q in range(lo_, hi_):
         l = l0 + q
         k = k0 + l
         fe = 0.0
@@ -221,11 +247,16 @@ def _slab_stats(x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, st
         out[q, 3] = s2
 
 
-@njit(**PJIT)
 def _scan_slab(a, out):
     """Per plane: (min, max, all finite) of float64(a)."""
+    parallel_for(_scan_slab_part, a.shape[0], a, out)
+
+
+@njit(**JIT)
+def _scan_slab_part(lo_, hi_, a, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_scan_slab`."""
     m, ny, nx = a.shape
-    for q in prange(m):
+    for q in range(lo_, hi_):
         lo = np.inf
         hi = -np.inf
         ok = 1.0
@@ -245,7 +276,6 @@ def _scan_slab(a, out):
 
 
 # ----------------------------------------------------------------------------- pass 2: bands
-@njit(**PJIT)
 def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
     """Hartley values and pair energies of one band of x-frequencies (kx in [a, a + w)).
 
@@ -260,10 +290,8 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
     H(-k) = Re + Im of G(k)), so e is computed as H is written; the pairs of the columns kx = 0
     and kx = Nx/2 (two entries of G each) are read back from ``pos`` / ``neg``.
     """
-    Nz, Ny, w = G.shape
     wp = pos.shape[2]
     wn = neg.shape[2]
-    cz, cy = Nz // 2, Ny // 2
     # the edge columns: pos column of kx = 0 and neg column of kx = Nx - cx (Nyquist), if here
     c0 = 0 if a == 0 and wp > 0 else -1
     k0 = cx - ixn0 - a
@@ -271,7 +299,21 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
     for c in range(wn):
         if a + k0 - c == Nx - cx:
             cn = c
-    for iz in prange(Nz):
+    Nz = G.shape[0]
+    parallel_for(_hartley_planes, Nz, G, k0, c0, pos, neg, want_e, ext)
+    if not want_e or (c0 < 0 and cn < 0):
+        return
+    parallel_for(_hartley_edges, Nz, G, pos, neg, c0, cn, ext)
+
+
+@njit(**JIT)
+def _hartley_planes(lo_, hi_, G, k0, c0, pos, neg, want_e, ext):
+    """Planes lo_ .. hi_ of :func:`_hartley_band`'s first loop (H, max |H|, max e, sum H^2)."""
+    Nz, Ny, w = G.shape
+    wp = pos.shape[2]
+    wn = neg.shape[2]
+    cz, cy = Nz // 2, Ny // 2
+    for iz in range(lo_, hi_):
         gz = (iz - cz) % Nz
         mz = (cz - iz) % Nz
         hm = 0.0
@@ -308,9 +350,14 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
         ext[iz, 0] = hm
         ext[iz, 1] = em
         ext[iz, 2] = h2
-    if not want_e or (c0 < 0 and cn < 0):
-        return
-    for iz in prange(Nz):
+
+
+@njit(**JIT)
+def _hartley_edges(lo_, hi_, G, pos, neg, c0, cn, ext):
+    """Planes lo_ .. hi_ of :func:`_hartley_band`'s second loop (the pairs of the edge columns)."""
+    Nz, Ny = G.shape[0], G.shape[1]
+    cz, cy = Nz // 2, Ny // 2
+    for iz in range(lo_, hi_):
         pz_ = (2 * cz - iz) % Nz
         em = np.float32(ext[iz, 1])
         for iy in range(Ny):
@@ -329,14 +376,18 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
 
 
 # ----------------------------------------------------------------------------- passes 3, 4: rows
-@njit(**PJIT)
 def _pair_energy_planes(Hs, ia, Ms, im, E):
     """E[q] = (H(k)^2 + H(-k)^2) / 2 (float32) for the fftshifted H plane Hs[ia[q]], whose mirror
     (2 cz - iz) mod Nz is Ms[im[q]]: H(-k) = Ms[im[q], (2cy - iy) % Ny, (2cx - ix) % Nx]."""
-    m = E.shape[0]
+    parallel_for(_pair_energy_planes_part, E.shape[0], Hs, ia, Ms, im, E)
+
+
+@njit(**JIT)
+def _pair_energy_planes_part(lo_, hi_, Hs, ia, Ms, im, E):
+    """The parts lo_ .. hi_ of the loop of :func:`_pair_energy_planes`."""
     Ny, Nx = E.shape[1], E.shape[2]
     cy, cx = Ny // 2, Nx // 2
-    for q in prange(m):
+    for q in range(lo_, hi_):
         for iy in range(Ny):
             a = Hs[ia[q], iy]
             b = Ms[im[q], (2 * cy - iy) % Ny]
@@ -502,7 +553,6 @@ def _cell_count(level, wt, cnt):
                 cnt[c] += wt
 
 
-@njit(**PJIT)
 def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
     """Pass 3, fused: L = max over (2r+1)^3 of e, L2 = min over (2r+1)^3 of L (periodic in y, x),
     and for every output plane o, with chunk ch's rows of ``acc`` (ch, 4, nbins) and ``cnt``
@@ -514,10 +564,17 @@ def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
     output planes keeps two rings of 2r+1 filtered planes, so L and L2 are never stored.  ``tab``
     is :func:`_bin_table` (lo, inv_step, nbins).
     """
+    parallel_for(_opening_hist_part, nchunks, E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks)
+
+
+@njit(**JIT)
+def _opening_hist_part(lo_, hi_, E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
+    """The parts lo_ .. hi_ of the loop of :func:`_opening_hist`."""
     mE, Ny, Nx = E.shape
+    yes, no = np.bool_(True), np.bool_(False)  # one compile of the helpers, not one per literal
     m = mE - 4 * r
     W = 2 * r + 1
-    for ch in prange(nchunks):
+    for ch in range(lo_, hi_):
         o0 = (m * ch) // nchunks
         o1 = (m * (ch + 1)) // nchunks
         if o1 <= o0:
@@ -528,30 +585,37 @@ def _opening_hist(E, r, tab, lo, inv_step, nbins, wts, acc, cnt, nchunks):
         ext = np.empty(Nx + 2 * r, dtype=E.dtype)
         Lp = np.empty((Ny, Nx), dtype=E.dtype)
         for q in range(o0, o0 + 2 * r):
-            _xy_plane(E[q], r, True, tmp, ext, ringA[q % W])
+            _xy_plane(E[q], r, yes, tmp, ext, ringA[q % W])
         for l in range(o0, o1 + 2 * r):
             # L[l] (plane z0 - r + l) = max of xy-max(E[l .. l + 2r])
-            _xy_plane(E[l + 2 * r], r, True, tmp, ext, ringA[(l + 2 * r) % W])
-            _ring_reduce(ringA, True, Lp)
+            _xy_plane(E[l + 2 * r], r, yes, tmp, ext, ringA[(l + 2 * r) % W])
+            _ring_reduce(ringA, yes, Lp)
             if l >= o0 + r and l < o1 + r:  # L of output plane l - r
                 _cell_count(Lp, wts[l - r], cnt[ch])
-            _xy_plane(Lp, r, False, tmp, ext, ringB[l % W])
+            _xy_plane(Lp, r, no, tmp, ext, ringB[l % W])
             if l >= o0 + 2 * r:
                 o = l - 2 * r  # L2[o] = min of xy-min(L[o .. o + 2r]); its e is E[o + 2r]
-                _ring_reduce(ringB, False, Lp)
+                _ring_reduce(ringB, no, Lp)
                 _level_hist(Lp, E[o + 2 * r], np.float64(wts[o]), tab, lo, inv_step, nbins, acc[ch])
 
 
-@njit(**PJIT)
 def _dilate_marks(E, r, thr, E2, thr2, use2, out, nchunks):
     """Pass 4's marks, fused: out[o] = 1 where L = max over (2r+1)^3 of e is <= thr (and the
     same for E2 / thr2 when use2), per output plane o; ``E`` (and E2) carry r planes of halo on
     each side.  Returns the count of marks per chunk."""
+    cnt = np.zeros(nchunks, dtype=np.int64)
+    parallel_for(_dilate_part, nchunks, E, r, thr, E2, thr2, use2, out, nchunks, cnt)
+    return cnt
+
+
+@njit(**JIT)
+def _dilate_part(lo_, hi_, E, r, thr, E2, thr2, use2, out, nchunks, cnt):
+    """Chunks lo_ .. hi_ of :func:`_dilate_marks`, their counts into ``cnt``."""
     mE, Ny, Nx = E.shape
+    yes = np.bool_(True)  # the helpers typed as in _opening_hist_part: one compile
     m = mE - 2 * r
     W = 2 * r + 1
-    cnt = np.zeros(nchunks, dtype=np.int64)
-    for ch in prange(nchunks):
+    for ch in range(lo_, hi_):
         o0 = (m * ch) // nchunks
         o1 = (m * (ch + 1)) // nchunks
         if o1 <= o0:
@@ -563,16 +627,16 @@ def _dilate_marks(E, r, thr, E2, thr2, use2, out, nchunks):
         Lp = np.empty((Ny, Nx), dtype=E.dtype)
         Lq = np.empty((Ny, Nx), dtype=E.dtype)
         for q in range(o0, o0 + 2 * r):
-            _xy_plane(E[q], r, True, tmp, ext, ringA[q % W])
+            _xy_plane(E[q], r, yes, tmp, ext, ringA[q % W])
             if use2:
-                _xy_plane(E2[q], r, True, tmp, ext, ringC[q % W])
+                _xy_plane(E2[q], r, yes, tmp, ext, ringC[q % W])
         c = 0
         for o in range(o0, o1):
-            _xy_plane(E[o + 2 * r], r, True, tmp, ext, ringA[(o + 2 * r) % W])
-            _ring_reduce(ringA, True, Lp)
+            _xy_plane(E[o + 2 * r], r, yes, tmp, ext, ringA[(o + 2 * r) % W])
+            _ring_reduce(ringA, yes, Lp)
             if use2:
-                _xy_plane(E2[o + 2 * r], r, True, tmp, ext, ringC[(o + 2 * r) % W])
-                _ring_reduce(ringC, True, Lq)
+                _xy_plane(E2[o + 2 * r], r, yes, tmp, ext, ringC[(o + 2 * r) % W])
+                _ring_reduce(ringC, yes, Lq)
             for j in range(Ny):
                 for i in range(Nx):
                     k = np.uint8(1) if np.float64(Lp[j, i]) <= thr else np.uint8(0)
@@ -581,10 +645,8 @@ def _dilate_marks(E, r, thr, E2, thr2, use2, out, nchunks):
                     out[o, j, i] = k
                     c += k
         cnt[ch] = c
-    return cnt
 
 
-@njit(**PJIT)
 def _encode16_rows(H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out):
     """float16 encoding of a slab of H (planes, Ny, Nx) into x-rows with a periodic halo.
 
@@ -595,10 +657,16 @@ def _encode16_rows(H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out)
     samples just above (<= thr_guard) get it cleared; the rest keep full precision.
     ``E[e0 + p]`` is the pair energy of plane p (unscaled).
     """
+    parallel_for(_encode16_rows_part, H.shape[0], H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out)
+
+
+@njit(**JIT)
+def _encode16_rows_part(lo_, hi_, H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_encode16_rows`."""
     m, Ny, Nx = H.shape
     s32 = np.float32(scale)
     s2 = scale * scale
-    for p in prange(m):
+    for p in range(lo_, hi_):
         for j in range(Ny):
             for i in range(Nx):
                 t32 = H[p, j, i] * s32
@@ -631,13 +699,18 @@ def _encode16_rows(H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out)
                 out[p, j, Nx + i] = out[p, j, i]
 
 
-@njit(**PJIT)
 def _encode32_rows(H, scale, marks, mode, halo, out):
     """float32 storage of H * scale in x-rows with a periodic halo.  ``mode`` 1: the lowest
     mantissa bit is the mark (relative change < 1.2e-7); 2: it is cleared; 0: bits kept."""
+    parallel_for(_encode32_rows_part, H.shape[0], H, scale, marks, mode, halo, out)
+
+
+@njit(**JIT)
+def _encode32_rows_part(lo_, hi_, H, scale, marks, mode, halo, out):
+    """The parts lo_ .. hi_ of the loop of :func:`_encode32_rows`."""
     m, Ny, Nx = H.shape
     s32 = np.float32(scale)
-    for p in prange(m):
+    for p in range(lo_, hi_):
         for j in range(Ny):
             for i in range(Nx):
                 u = _f32_as_u32(H[p, j, i] * s32)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import JIT_SUMS, PJIT, njit, prange
+from .._jit import JIT, JIT_SUMS, njit, parallel_for
 
 
 @njit(**JIT_SUMS)
@@ -26,17 +26,25 @@ def _row_sums(row, shift, px1, px2):
     return s1, s2
 
 
-@njit(**PJIT)
 def _axis_sums(a, l0, z0, shift, sz, sy, sx):
     """Add the sums of v and v^2 (v = float64(a) - shift) of planes l0 .. l0 + m of ``a`` (global
     planes z0 ..; m = what fits both) per index along each axis: sz[z, :], sy[y, :], sx[x, :]
-    (float64, columns sum v and sum v^2).  Parallel over planes, the y and x sums reduced after."""
+    (float64, columns sum v and sum v^2).  Parallel over planes (:func:`_axis_planes`), the y and
+    x sums reduced after, plane by plane (:func:`_axis_reduce`)."""
     ny, nx = a.shape[1], a.shape[2]
     m = min(a.shape[0] - l0, sz.shape[0] - z0)
     py = np.zeros((m, ny, 2))
     px1 = np.zeros((m, nx))
     px2 = np.zeros((m, nx))
-    for q in prange(m):
+    parallel_for(_axis_planes, m, a, l0, z0, shift, sz, py, px1, px2)
+    _axis_reduce(m, py, px1, px2, sy, sx)
+
+
+@njit(**JIT)
+def _axis_planes(q0, q1, a, l0, z0, shift, sz, py, px1, px2):
+    """Planes q0 .. q1 of :func:`_axis_sums`: the z sums, and per plane the y and x sums."""
+    ny = a.shape[1]
+    for q in range(q0, q1):
         t1 = 0.0
         t2 = 0.0
         for j in range(ny):
@@ -47,6 +55,11 @@ def _axis_sums(a, l0, z0, shift, sz, sy, sx):
             t2 += s2
         sz[z0 + q, 0] += t1
         sz[z0 + q, 1] += t2
+
+
+@njit(**JIT)
+def _axis_reduce(m, py, px1, px2, sy, sx):
+    ny, nx = py.shape[1], px1.shape[1]
     for q in range(m):
         for j in range(ny):
             sy[j, 0] += py[q, j, 0]

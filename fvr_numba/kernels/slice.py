@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .._jit import JIT, PJIT, njit, prange
+from .._jit import JIT, njit, parallel_for
 from .bits import _f16_hw, f32_bits_to_f32
 from .simd import LANES, gather_fast, gather_fast_d, gather_fast_d2, gather_rows, gather_rows_d
 
@@ -136,7 +136,6 @@ def _fast_d2(spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz
     return gather_fast_d2(spec, spec2, 4, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx)
 
 
-@njit(**PJIT)
 def _extract(
     spec,
     spec2,
@@ -188,13 +187,91 @@ def _extract(
 
     Returns counts per band of _TILE_J rows: (large-filter samples, small-filter samples, taps).
     """
+    Ly = out.shape[0]
+    counts = np.zeros(((Ly + _TILE_J - 1) // _TILE_J, 3), dtype=np.int64)
+    parallel_for(
+        _extract_tiles,
+        counts.shape[0],
+        spec,
+        spec2,
+        is16,
+        has2,
+        scale1,
+        scale2,
+        dims,
+        rs,
+        gu,
+        gw,
+        shift,
+        ea,
+        eb,
+        tab,
+        dtab,
+        res,
+        W,
+        adaptive,
+        thr,
+        small_w,
+        unrolled,
+        c0,
+        c1,
+        vgrid,
+        amb,
+        cgrad,
+        lu,
+        lw,
+        l0,
+        vl,
+        out,
+        counts,
+    )
+    return counts
+
+
+@njit(**JIT)
+def _extract_tiles(
+    t0,
+    t1,
+    spec,
+    spec2,
+    is16,
+    has2,
+    scale1,
+    scale2,
+    dims,
+    rs,
+    gu,
+    gw,
+    shift,
+    ea,
+    eb,
+    tab,
+    dtab,
+    res,
+    W,
+    adaptive,
+    thr,
+    small_w,
+    unrolled,
+    c0,
+    c1,
+    vgrid,
+    amb,
+    cgrad,
+    lu,
+    lw,
+    l0,
+    vl,
+    out,
+    counts,
+):
+    """Tiles t0 .. t1 (bands of _TILE_J rows) of :func:`_extract`, their counts into ``counts``."""
     Ly, Lh, nch = out.shape
     Nz, Ny, Nx = dims[0], dims[1], dims[2]
     cz, cy, cx = Nz // 2, Ny // 2, Nx // 2
     hz, hy, hx = 0.5 * Nz, 0.5 * Ny, 0.5 * Nx
     zmul = Ny * rs
     want_d = c1 != 0.0
-    counts = np.zeros(((Ly + _TILE_J - 1) // _TILE_J, 3), dtype=np.int64)
     two_pi = 2.0 * np.pi
     vx32, vy32, vz32 = np.float32(vgrid[0]), np.float32(vgrid[1]), np.float32(vgrid[2])
     fast_w = unrolled and (W == 3 or W == 4 or W == 5 or W == 6)  # FAST_WIDTHS
@@ -203,7 +280,7 @@ def _extract(
     g_amb = amb[0] * 0.5 * scale1
     # traversal in tiles of _TILE_J rows x _TILE_A columns: the samples of a tile share most
     # of their spectrum rows, which then stay in L1/L2 (5 % faster than row by row, measured)
-    for tj in prange((Ly + _TILE_J - 1) // _TILE_J):
+    for tj in range(t0, t1):
         rz = np.empty(W, np.int64)
         rzm = np.empty(W, np.int64)
         ry = np.empty(W, np.int64)
@@ -414,4 +491,3 @@ def _extract(
         counts[tj, 0] = n_large
         counts[tj, 1] = n_small
         counts[tj, 2] = n_taps
-    return counts

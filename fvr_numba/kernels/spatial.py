@@ -18,15 +18,20 @@ import math
 
 import numpy as np
 
-from .._jit import JIT, PJIT, njit, prange
+from .._jit import JIT, njit, parallel_for
 
 #: Columns of ``coef``: f, |grad f|, df/dx, df/dy, df/dz (x = axis 2, z = axis 0).
 N_FIELDS = 5
 
 
-@njit(**PJIT)
 def _shaded_field(vol, offset, coef, need_grad, inv_sp, out):
-    """out[k+1, j+1, i+1, ch] = sum of coef[ch, :] * (f - offset, |grad f|, gx, gy, gz).
+    """:func:`_field_planes` over every plane of ``vol``, in parallel."""
+    parallel_for(_field_planes, vol.shape[0], vol, offset, coef, need_grad, inv_sp, out)
+
+
+@njit(**JIT)
+def _field_planes(k0, k1, vol, offset, coef, need_grad, inv_sp, out):
+    """Planes k0 .. k1 of: out[k+1, j+1, i+1, ch] = sum of coef[ch, :] * (f - offset, |grad f|, gx, gy, gz).
 
     ``out`` is (nz+2, ny+2, nx+2, nch) float32 and pre-zeroed (the padding layer stays zero).
     The gradient uses numpy.gradient's stencil (central differences inside, one-sided at the
@@ -35,7 +40,7 @@ def _shaded_field(vol, offset, coef, need_grad, inv_sp, out):
     """
     nz, ny, nx = vol.shape
     nch = out.shape[3]
-    for k in prange(nz):
+    for k in range(k0, k1):
         for j in range(ny):
             for i in range(nx):
                 f = np.float64(vol[k, j, i]) - offset
@@ -85,9 +90,14 @@ def _slab(o, d, h, tmin, tmax, hit, eps):
     return tmin, tmax, hit
 
 
-@njit(**PJIT)
 def _march(field, p, U, W, V, a, step, c0, c1, out):
-    """Line integrals of the trilinearly interpolated ``field`` along the image's rays.
+    """:func:`_march_rows` over every row of ``out``, in parallel."""
+    parallel_for(_march_rows, out.shape[0], field, p, U, W, V, a, step, c0, c1, out)
+
+
+@njit(**JIT)
+def _march_rows(j0, j1, field, p, U, W, V, a, step, c0, c1, out):
+    """Rows j0 .. j1 of the line integrals of the trilinearly interpolated ``field`` along the image's rays.
 
     ``field``: (nz+2, ny+2, nx+2, nch) float32, zero padded (see :func:`_shaded_field`).
     Pixel (j, i) of ``out`` (My, Mx, nch) is the ray u U + v W + t V (centred coordinates,
@@ -112,7 +122,7 @@ def _march(field, p, U, W, V, a, step, c0, c1, out):
     iy_max = ny2 - 2
     iz_max = nz2 - 2
     eps = 1e-12
-    for j in prange(My):
+    for j in range(j0, j1):
         acc = np.zeros(nch)
         v = (j - 0.5 * (My - 1)) * p
         for i in range(Mx):
