@@ -9,7 +9,8 @@ Endpoints (OpenAPI at ``/docs``): ``POST /api/volumes``, ``GET /api/volumes``,
 :func:`create_app` assembles the rooms: the routers (:mod:`.routers.page`, :mod:`.routers.volumes`,
 :mod:`.routers.views`, :mod:`.routers.turntable`), the error table (:mod:`.errors`), the security headers
 (:mod:`.middleware`) and, in its lifespan, the volume store (:mod:`.store`) with the demo
-prepared and every kernel compiled before the first request.
+prepared and every kernel compiled behind the listening server (``/api/health``'s ``state`` is
+``"warming"`` until then).
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import time
 
 import numpy as np
 from fastapi import FastAPI
-from fastapi.concurrency import run_in_threadpool
 
 import fvr_numba as fvr
 from fvr_numba import imaging
@@ -50,9 +50,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     Returns
     -------
     FastAPI
-        The application.  Its lifespan opens the store (taking the data directory's lock),
-        prepares the demo volume (unless ``settings.demo`` is false) and compiles the kernels
-        before the server accepts requests; on shutdown it sets ``app.state.shutting_down``
+        The application.  Its lifespan opens the store (taking the data directory's lock) and
+        starts the warm-up in a thread: the kernels compiled (two processes filling the disk
+        cache), the demo volume prepared (unless ``settings.demo`` is false), every kernel run
+        once; requests are served meanwhile (``/api/health``: ``"state": "warming"``, then
+        ``"ready"``).  On shutdown it sets ``app.state.shutting_down``
         (a ``threading.Event`` that long work checks between its stages; ``fvr serve`` sets it
         at the signal) and closes the store, which stops the preparation in flight.
     """
@@ -67,17 +69,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.store = store
         app.state.render_slots = threading.BoundedSemaphore(settings.render_threads)
         n = store.load_persisted()
-        if settings.demo:
-            await run_in_threadpool(_ensure_demo, store)
-        timings = await run_in_threadpool(_warm, store)
-        app.state.warm = timings
-        log.warning(
-            "fvr-numba service ready: %d stored volume(s), demo %s, warm-up %.1f s, data in %s",
-            n,
-            store.demo_id,
-            timings["total"],
-            store.dir,
-        )
+        # the server listens at once; the demo and the kernels warm up behind it (/api/health
+        # says "warming" until then): kernel compilation in parallel processes first, then the
+        # demo, then the renders, previews first
+        app.state.warm = {"state": "warming", "stage": "starting", "total": None}
+        threading.Thread(target=_warm_up, args=(app, store, n), name="fvr-warm-up", daemon=True).start()
         yield
         app.state.shutting_down.set()  # (fvr serve sets it at the signal already)
         store.close()
@@ -105,8 +101,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
+def _warm_up(app: FastAPI, store: Store, n: int) -> None:
+    """The background warm-up: the kernels compiled into the disk cache by two processes at once
+    (:func:`fvr_numba.kernels.warm.warm_parallel`), the demo prepared, every kernel exercised;
+    ``app.state.warm`` says where it is (``/api/health``)."""
+    from fvr_numba.kernels.warm import warm_parallel
+
+    warm = app.state.warm
+    t0 = time.perf_counter()
+    try:
+        warm["stage"] = "compiling"
+        warm["parallel"] = warm_parallel()
+        if store.settings.demo and not app.state.shutting_down.is_set():
+            warm["stage"] = "demo"
+            _ensure_demo(store)
+        if not app.state.shutting_down.is_set():
+            warm["stage"] = "renders"
+            warm.update(_warm(store))
+    except Exception as exc:  # a warm-up that fails leaves the kernels to compile on first use
+        log.warning("warm-up stopped: %s", type(exc).__name__)
+        warm["error"] = type(exc).__name__
+    warm["total"] = time.perf_counter() - t0
+    warm["stage"] = "done"
+    warm["state"] = "ready"
+    log.warning(
+        "fvr-numba service ready: %d stored volume(s), demo %s, warm-up %.1f s, data in %s",
+        n,
+        store.demo_id,
+        warm["total"],
+        store.dir,
+    )
+
+
 def _warm(store: Store) -> dict:
-    """Compile and exercise every kernel before the first request (Numba caches to disk)."""
+    """Compile and exercise every kernel (Numba caches to disk), previews first."""
     t0 = time.perf_counter()
     timings = {}
     tiny = np.zeros((12, 10, 8), np.float32)
@@ -122,7 +150,7 @@ def _warm(store: Store) -> dict:
     spec = spec or s
     t1 = time.perf_counter()
     lights = [fvr.Light((1, 1, 1), (1, 0.4, 0.4)), fvr.Light((-1, 0.5, 1), (0.4, 0.4, 1))]
-    for preview in (False, True):
+    for preview in (True, False):
         img = fvr.render(spec, fvr.View(30, 20, 0), preview=preview)
         imaging.render_image(img, "png")
         imaging.render_image(img, "jpg", mode="xray")

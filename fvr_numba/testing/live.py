@@ -9,6 +9,7 @@ with LiveServer(data_dir) as srv:
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import socket
@@ -77,8 +78,10 @@ class LiveServer:
                 raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
             try:
                 with urllib.request.urlopen(self.url + "/api/health", timeout=2) as r:
-                    if r.status == 200:
+                    # the server answers while it warms up: wait for the demo and the kernels
+                    if r.status == 200 and json.loads(r.read()).get("state") != "warming":
                         return self
+                time.sleep(0.2)
             except OSError:
                 time.sleep(0.2)
         self.stop()

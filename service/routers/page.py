@@ -97,13 +97,19 @@ def docs(request: Request):
 def health(request: Request, store: Annotated[Store, Depends(get_store)]):
     """The service's state: its limits (the memory budget, the voxel limit derived from it and
     the upload limit, with ``derived`` naming those not set by the environment), the caches, and
-    the preparation queue with what holds the memory budget."""
+    the preparation queue with what holds the memory budget; ``state`` is ``"warming"`` while the
+    kernels compile and the demo prepares behind the listening server (``warm_stage`` says which),
+    then ``"ready"``."""
     s = store.settings
+    warm = request.app.state.warm
     return {
         "status": "ok",
         "version": fvr.__version__,
         "demo": store.demo_id,
-        "warm_seconds": round(request.app.state.warm["total"], 3),
+        # "warming" while the kernels compile and the demo prepares (the server answers meanwhile)
+        "state": warm["state"],
+        "warm_stage": warm["stage"],
+        "warm_seconds": None if warm["total"] is None else round(warm["total"], 3),
         "threading_layer": fvr._jit.threading_layer(),
         "formats": list(fio.FORMATS),
         "limits": {

@@ -1,0 +1,161 @@
+"""Compiling the kernels ahead of use, in parallel processes that fill the shared disk cache.
+
+:func:`warm_parallel` starts one process per group of :data:`GROUPS` (disjoint sets of kernels;
+``python -m fvr_numba.kernels.warm GROUP``), each compiling its kernels into the cache folder of
+:mod:`fvr_numba._jit`; the caller's own first calls then load them from the disk.  The render
+group compiles the slice kernel for both storages by calling it on an empty range of tiles (no
+spectrum needed), so it runs beside the prepare group instead of after it.  A marker file in the
+cache folder, named by the kernels' sources and Numba's version, skips the processes once a warm
+up has filled the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _prepare_group() -> None:
+    """prepare's kernels: the service's demo settings (balanced, shading, physical spacing) and the
+    tiny warm-up volume's."""
+    import fvr_numba as fvr
+
+    tiny = np.zeros((12, 10, 8), np.float32)
+    tiny[3:9, 2:8, 2:6] = 1.0
+    fvr.prepare(tiny, shading=True)
+    fvr.prepare(tiny.astype(np.int16), shading=True, spacing=(2.0, 1.0, 1.0))
+
+
+def _render_group() -> None:
+    """The slice kernel (uint16 and uint32 storage) and the clip kernel, on empty ranges."""
+    from . import image
+
+    for dt in (np.uint16, np.uint32):
+        compile_extract(dt)
+    image._clip_rows(0, 0, np.zeros((1, 1, 1), np.float32), np.zeros((1, 3)), 1.0, 0.0, 0.0)
+
+
+def compile_extract(dtype) -> None:
+    """Compile :func:`fvr_numba.kernels.slice._extract_tiles` for spectra stored as ``dtype``
+    (uint16 or uint32) with the argument types ``rendering`` passes, by a call on no tile."""
+    from .slice import _extract_tiles
+
+    spec = np.zeros(8, dtype)
+    i64 = np.zeros(3, np.int64)
+    f64 = np.zeros(3)
+    c128 = np.zeros(1, np.complex128)
+    tab = np.zeros((2, 8), np.float32)
+    _extract_tiles(
+        0,
+        0,
+        spec,
+        spec,
+        True,
+        False,
+        1.0,
+        1.0,
+        i64,
+        1,
+        f64,
+        f64,
+        f64,
+        c128,
+        c128,
+        tab,
+        tab,
+        1.0,
+        3,
+        False,
+        0.0,
+        np.float32(1.0),
+        True,
+        1.0,
+        0.0,
+        f64,
+        f64,
+        f64,
+        f64,
+        f64,
+        f64,
+        f64,
+        np.zeros((1, 1, 1), np.complex64),
+        np.zeros((1, 3), np.int64),
+    )
+
+
+#: The groups of kernels, compiled by one process each.
+GROUPS = {"prepare": _prepare_group, "render": _render_group}
+
+
+def _marker() -> Path:
+    import numba
+
+    from .. import _jit
+
+    h = hashlib.sha256(numba.__version__.encode())
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return Path(_jit.CACHE_DIR) / f"fvr-warm-{h.hexdigest()[:16]}.done"
+
+
+def warm_parallel(groups=None, timeout: float = 900.0) -> dict:
+    """Compile the kernels of ``groups`` (default: all of :data:`GROUPS`) in one process each.
+
+    Parameters
+    ----------
+    groups : list of str, optional
+        Names from :data:`GROUPS`.
+    timeout : float
+        Seconds to wait for the processes (they are killed after).
+
+    Returns
+    -------
+    dict
+        ``{"skipped": bool, "failed": [group, ...]}``: skipped when a previous warm-up of these
+        kernels filled the cache; failed lists the groups whose process did not succeed (their
+        kernels then compile on first use, as without a warm-up).
+    """
+    names = list(GROUPS) if groups is None else list(groups)
+    unknown = [g for g in names if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"groups: unknown {unknown}, choose from {list(GROUPS)}")
+    marker = _marker()
+    if marker.exists():
+        return {"skipped": True, "failed": []}
+    procs = {
+        g: subprocess.Popen(
+            [sys.executable, "-m", "fvr_numba.kernels.warm", g], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        for g in names
+    }
+    failed = []
+    for g, p in procs.items():
+        try:
+            if p.wait(timeout=timeout) != 0:
+                failed.append(g)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+            failed.append(g)
+    if not failed and groups is None:
+        try:
+            marker.write_bytes(b"")
+        except OSError:
+            pass
+    return {"skipped": False, "failed": failed}
+
+
+def main(argv=None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    for g in args:
+        GROUPS[g]()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
