@@ -1,7 +1,9 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-export NUMBA_CACHE_DIR ?= $(CURDIR)/.venv/numba-cache
+# The compiled kernels are cached in $(VENV)/numba-cache: fvr_numba._jit's rule (NUMBA_CACHE_DIR,
+# else the virtual environment's numba-cache, else ~/.cache/fvr_numba/numba), the same for make,
+# fvr, plain Python and the service.
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
@@ -12,12 +14,14 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
+# the extras the README uses: every reader (formats: nibabel, mrcfile, pydicom, zarr) and batches (dask)
+EXTRAS ?= formats,dask
 $(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install -q -e .
+	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[$(EXTRAS),test]'
 	touch $@
 
 install: $(VENV)/.installed
@@ -41,7 +45,8 @@ browser:
 	  echo "make browser: the browser tests will be skipped" >&2; exit 0;; esac; \
 	echo "make browser: CI=$$CI: the browser tests must run; stopping" >&2; exit 1
 
-# Starts the service with the demo CT head prepared and the kernels compiled before it listens.
+# Starts the service: it listens at once (/api/health says "state": "warming") while the kernels
+# compile in two processes and the demo CT head prepares behind it.
 serve: $(VENV)/.installed
 	$(BIN)/fvr serve --host $(HOST) --port $(PORT)
 
@@ -50,9 +55,9 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# the lint, then the whole suite
+# the lint, then the whole suite (the 15 slowest tests listed at the end)
 test: lint browser
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 bench: $(VENV)/.installed-test
 	$(BIN)/pip install -q -e '.[bench]'
