@@ -65,7 +65,37 @@ os.environ.setdefault("NUMBA_CACHE_DIR", CACHE_DIR)
 # numpy's OpenBLAS threads cost 10-20 times the CPU of one thread on the small matrix products
 # here (prepare's aliasing predictor), and spin against the kernels' threads: one thread unless
 # the user says otherwise (effective when fvr_numba is imported before numpy, as by ``fvr``).
+_BLAS_DEFAULT = "OPENBLAS_NUM_THREADS" not in os.environ
+_NUMPY_FIRST = "numpy" in sys.modules
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def _one_blas_thread() -> None:
+    """numpy imported before this module has started OpenBLAS with its threads: set them to one
+    through the library's own call (Linux; nothing elsewhere or when it cannot be found)."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = {ln.split()[-1] for ln in fh if "openblas" in ln and ".so" in ln}
+    except OSError:
+        return
+    for path in libs:
+        if "numpy" not in path:
+            continue
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(1))
+                break
+
+
+if _BLAS_DEFAULT and _NUMPY_FIRST:
+    _one_blas_thread()
 # Prefer thread-safe layers; Numba falls back down this list.
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
 

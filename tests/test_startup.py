@@ -240,3 +240,21 @@ def test_health_answers_warming_then_ready(monkeypatch, tmp_path):
                 break
             threading.Event().wait(0.1)
         assert h["state"] == "ready" and h["warm_stage"] == "done" and h["warm_seconds"] >= 0
+
+
+def test_openblas_one_thread_even_when_numpy_came_first():
+    code = (
+        "import ctypes, numpy, fvr_numba\n"
+        "libs = {l.split()[-1] for l in open('/proc/self/maps') if 'openblas' in l and 'numpy' in l}\n"
+        "fn = [getattr(ctypes.CDLL(p), n, None) for p in libs for n in "
+        "('scipy_openblas_get_num_threads64_', 'openblas_get_num_threads64_', 'openblas_get_num_threads')]\n"
+        "fn = [f for f in fn if f is not None]\n"
+        "print(fn[0]() if fn else 'none')\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout.split()[-1]
+    if out == "none":
+        pytest.skip("numpy without a bundled OpenBLAS here")
+    assert out == "1"

@@ -421,15 +421,23 @@ def _vmin(o, a):
 
 
 @njit(**JIT)
+def _copy(o, a):
+    """o = a elementwise (1-D views of one length; a loop rather than a slice assignment, whose
+    shape check compiles Numba's string formatting: a second of compilation for nothing)."""
+    for i in range(o.size):
+        o[i] = a[i]
+
+
+@njit(**JIT)
 def _rank_row(row, ext, r, take_max, out):
     """out = periodic running max (or min) of ``row`` over 2r+1 values; ``ext`` scratch of
     len(row) + 2r."""
     n = row.shape[0]
-    ext[r : r + n] = row
+    _copy(ext[r : r + n], row)
     for d in range(r):
         ext[d] = row[(n - r + d) % n]
         ext[r + n + d] = row[d % n]
-    out[:] = ext[0:n]
+    _copy(out, ext[0:n])
     for d in range(1, 2 * r + 1):
         if take_max:
             _vmax(out, ext[d : d + n])
@@ -445,7 +453,7 @@ def _xy_plane(src, r, take_max, tmp, ext, out):
         _rank_row(src[j], ext, r, take_max, tmp[j])
     for j in range(Ny):
         o = out[j]
-        o[:] = tmp[j]
+        _copy(o, tmp[j])
         for d in range(1, r + 1):
             if take_max:
                 _vmax(o, tmp[(j - d) % Ny])
@@ -459,7 +467,7 @@ def _xy_plane(src, r, take_max, tmp, ext, out):
 def _ring_reduce(ring, take_max, out):
     """out = elementwise max (or min) over the planes of ``ring`` (W, Ny, Nx)."""
     for j in range(ring.shape[1]):
-        out[j] = ring[0, j]
+        _copy(out[j], ring[0, j])
         for d in range(1, ring.shape[0]):
             if take_max:
                 _vmax(out[j], ring[d, j])
