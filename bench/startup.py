@@ -13,6 +13,10 @@ from the disk cache, so the table says which kernel, with how many signatures, c
     python -m bench.startup --json bench/out/startup.json
     python -m bench.startup --child render-demo  # one scenario in this process (what the runs call)
 
+``serve`` starts ``fvr serve`` on a free port with a fresh data directory and reports the wall
+time and the CPU seconds of the server (with the warm-up processes it waited for) until
+``/api/health`` first answers, and until it says ``"state": "ready"``.
+
 Scenarios: ``import`` (``import fvr_numba``), ``render-demo`` (``fvr render demo -o x.png``),
 ``prepare-tiny`` (the service's warm-up volume), ``warm-service`` (the service's kernel warm-up:
 :func:`fvr_numba.service.app._warm` on the demo), ``drr-demo`` (``fvr render demo --drr``).
@@ -139,6 +143,50 @@ def _child(name: str, out_json: str | None) -> int:
 
 
 # ---------------------------------------------------------------------------- in the parent
+def _proc_cpu(pid: int) -> float:
+    """user + sys of a live process and of the children it waited for (seconds)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    tick = os.sysconf("SC_CLK_TCK")
+    return sum(int(fields[i]) for i in (11, 12, 13, 14)) / tick
+
+
+def _serve(cache: Path, home: Path) -> dict:
+    import socket
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ)
+    for k in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR"):
+        env.pop(k, None)
+    env.update(HOME=str(home), NUMBA_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(port), "--data-dir", str(home / "data")]
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, cwd=str(home), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    res = {}
+    try:
+        while time.perf_counter() - t0 < 900 and p.poll() is None:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/health", timeout=5) as r:
+                    h = json.loads(r.read())
+            except OSError:
+                time.sleep(0.1)
+                continue
+            now, cpu = time.perf_counter() - t0, _proc_cpu(p.pid)
+            if "listen_wall" not in res:
+                res.update(listen_wall=now, listen_cpu=cpu, first_state=h.get("state"))
+            if h.get("state") != "warming":
+                res.update(ready_wall=now, ready_cpu=cpu, warm_seconds=h.get("warm_seconds"))
+                break
+            time.sleep(0.2)
+    finally:
+        p.terminate()
+        p.wait(30)
+    res.update(cpu=res.get("ready_cpu", float("nan")), wall=res.get("ready_wall", float("nan")))
+    return res
+
+
 def _spawn(name: str, cache: Path, home: Path, report: Path) -> dict:
     env = dict(os.environ)
     for k in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR"):
@@ -189,10 +237,24 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.child:
         return _child(a.child, a.report)
-    names = a.scenarios or list(SCENARIOS)
+    names = a.scenarios or list(SCENARIOS) + ["serve"]
     results = {"load": os.getloadavg(), "cores": os.cpu_count()}
     print(f"# bench.startup: load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     for name in names:
+        if name == "serve":
+            with tempfile.TemporaryDirectory(prefix="fvr-startup-") as d:
+                d = Path(d)
+                (d / "home").mkdir()
+                runs = [_serve(d / "cache", d / "home") for _ in range(2)]
+            results[name] = {"cold": runs[0], "warm": runs[1]}
+            for tag, r in zip(("cold", "warm"), runs):
+                print(
+                    f"## serve ({tag}): /api/health answered after {r.get('listen_wall', float('nan')):.1f} s "
+                    f"({r.get('listen_cpu', float('nan')):.1f} s CPU, state {r.get('first_state')}), ready after "
+                    f"{r['wall']:.1f} s ({r['cpu']:.1f} s CPU with the warm-up processes)",
+                    flush=True,
+                )
+            continue
         with tempfile.TemporaryDirectory(prefix="fvr-startup-") as d:
             d = Path(d)
             (d / "home").mkdir()

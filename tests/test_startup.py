@@ -258,3 +258,24 @@ def test_openblas_one_thread_even_when_numpy_came_first():
     if out == "none":
         pytest.skip("numpy without a bundled OpenBLAS here")
     assert out == "1"
+
+
+def test_warm_parallel_skips_while_another_process_warms(monkeypatch, tmp_path):
+    from fvr_numba.kernels import warm
+
+    monkeypatch.setattr(warm, "_marker", lambda: tmp_path / "done")
+    held = warm._try_lock(tmp_path / "done.lock")
+    assert held is not None
+    code = (
+        "import sys, json; from pathlib import Path; from fvr_numba.kernels import warm; "
+        f"print(json.dumps(warm._try_lock(Path({str(tmp_path / 'done.lock')!r})) is None))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split()[-1] == "true"
+    held.close()
+    started = []
+    monkeypatch.setattr(warm.subprocess, "Popen", lambda *a, **k: started.append(a) or None)
+    monkeypatch.setattr(warm, "_try_lock", lambda path: None)
+    assert warm.warm_parallel() == {"skipped": True, "failed": []}
+    assert started == []

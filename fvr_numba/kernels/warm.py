@@ -127,6 +127,32 @@ def warm_parallel(groups=None, timeout: float = 900.0) -> dict:
     marker = _marker()
     if marker.exists():
         return {"skipped": True, "failed": []}
+    lock = _try_lock(marker.with_suffix(".lock"))
+    if lock is None:  # another process is warming this cache up: compile on first use meanwhile
+        return {"skipped": True, "failed": []}
+    try:
+        return _run_groups(names, groups is None, marker, timeout)
+    finally:
+        lock.close()
+
+
+def _try_lock(path: Path):
+    """An open file holding an exclusive lock on ``path``, or None when another process holds it."""
+    import fcntl
+
+    try:
+        fh = open(path, "a")
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        return None
+    return fh
+
+
+def _run_groups(names, all_groups: bool, marker: Path, timeout: float) -> dict:
     procs = {
         g: subprocess.Popen(
             [sys.executable, "-m", "fvr_numba.kernels.warm", g], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
@@ -142,7 +168,7 @@ def warm_parallel(groups=None, timeout: float = 900.0) -> dict:
             p.kill()
             p.wait()
             failed.append(g)
-    if not failed and groups is None:
+    if not failed and all_groups:
         try:
             marker.write_bytes(b"")
         except OSError:
