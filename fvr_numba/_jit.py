@@ -178,6 +178,19 @@ def parallel_for(kernel, n: int, *args) -> None:
         f.result()
 
 
+def readonly(a):
+    """A read-only view of the array ``a`` (``a`` itself when it is read-only already, or not an
+    array).  Numba compiles a kernel once per argument type and a read-only array (a memory-mapped
+    spectrum, a volume read from a file) is a type of its own: the wrappers pass their inputs
+    through this so that each kernel is compiled once, whoever calls it."""
+    flags = getattr(a, "flags", None)
+    if flags is None or not flags.writeable:
+        return a
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 _SAFE_LAYERS = {"omp", "tbb"}
 #: Held around parallel kernels when the threading layer is not thread-safe (workqueue).
 KERNEL_LOCK = threading.RLock()

@@ -157,7 +157,8 @@ def test_compile_ahead_matches_what_render_passes():
 
     vol = np.zeros((10, 9, 8), np.float32)
     vol[3:7, 2:6, 2:6] = 1.0
-    specs = [fvr.prepare(vol, shading=True), fvr.prepare(vol, storage="float32")]
+    specs = [fvr.prepare(vol, shading=True), fvr.prepare(vol, storage="float32"), fvr.prepare(vol)]
+    specs[2].data.flags.writeable = False  # as a memory-mapped spectrum: no compile of its own
     assert {s.data.dtype for s in specs} == {np.dtype(np.uint16), np.dtype(np.uint32)}
     for dt in (np.uint16, np.uint32):
         warm.compile_extract(dt)

@@ -14,7 +14,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from .._jit import JIT, JIT_SUMS, njit, parallel_for
+from .._jit import JIT, JIT_SUMS, njit, parallel_for, readonly
 from .bits import _u32_as_f32, f16_to_f32
 
 
@@ -72,7 +72,7 @@ def _f16_bits_array_part(lo_, hi_, x, out):
 def _to_f32(src, sub, norm, out):
     """out = float32((float64(src) - sub) * norm) (norm a power of two: exact unless it
     under/overflows)."""
-    parallel_for(_to_f32_part, src.shape[0], src, sub, norm, out)
+    parallel_for(_to_f32_part, src.shape[0], readonly(src), sub, norm, out)
 
 
 @njit(**JIT)
@@ -89,7 +89,7 @@ def _embed_x(x, l0, k0, offset, pz, py, px, out):
     """out[l, j, (i - nx//2) mod Nx] = (x[l0 + l, j, i] - offset) * pz[k0 + l] * py[j] * px[i];
     the other columns of ``out`` are zeroed.  One z-slab of the premultiplied volume, padded along
     x only (the rfft over x follows; y and z are padded in pass 2)."""
-    parallel_for(_embed_x_part, out.shape[0], x, l0, k0, offset, pz, py, px, out)
+    parallel_for(_embed_x_part, out.shape[0], readonly(x), l0, k0, offset, pz, py, px, out)
 
 
 @njit(**JIT)
@@ -117,7 +117,7 @@ def _embed_xyz(x, l0, m, k0, offset, pz, py, px, out):
     out[(k - nz//2) mod Nz, (j - ny//2) mod Ny, (i - nx//2) mod Nx] = (x - offset) pz py px, the
     same values as :func:`_embed_x`, and the padding rows and columns of those planes zeroed (the
     padding planes are the caller's).  ``nz`` is ``len(pz)``."""
-    parallel_for(_embed_xyz_part, m, x, l0, m, k0, offset, pz, py, px, out)
+    parallel_for(_embed_xyz_part, m, readonly(x), l0, m, k0, offset, pz, py, px, out)
 
 
 @njit(**JIT)
@@ -185,7 +185,24 @@ def _slab_stats(x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, st
     r = rz[q] ry[j] rx[i] (float64; the energies and the small filter's weight sums, in any
     order).  ``x`` holds the neighbouring planes (a one-plane halo) where they exist."""
     parallel_for(
-        _slab_stats_part, out.shape[0], x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry, rx, want_g, store_g, gm, out
+        _slab_stats_part,
+        out.shape[0],
+        readonly(x),
+        l0,
+        k0,
+        nz,
+        sz,
+        sy,
+        sx,
+        gnorm,
+        offset,
+        rz,
+        ry,
+        rx,
+        want_g,
+        store_g,
+        gm,
+        out,
     )
 
 
@@ -249,7 +266,7 @@ def _slab_stats_part(lo_, hi_, x, l0, k0, nz, sz, sy, sx, gnorm, offset, rz, ry,
 
 def _scan_slab(a, out):
     """Per plane: (min, max, all finite) of float64(a)."""
-    parallel_for(_scan_slab_part, a.shape[0], a, out)
+    parallel_for(_scan_slab_part, a.shape[0], readonly(a), out)
 
 
 @njit(**JIT)

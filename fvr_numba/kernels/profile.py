@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import JIT, JIT_SUMS, njit, parallel_for
+from .._jit import JIT, JIT_SUMS, njit, parallel_for, readonly
 
 
 @njit(**JIT_SUMS)
@@ -36,7 +36,7 @@ def _axis_sums(a, l0, z0, shift, sz, sy, sx):
     py = np.zeros((m, ny, 2))
     px1 = np.zeros((m, nx))
     px2 = np.zeros((m, nx))
-    parallel_for(_axis_planes, m, a, l0, z0, shift, sz, py, px1, px2)
+    parallel_for(_axis_planes, m, readonly(a), l0, z0, shift, sz, py, px1, px2)
     _axis_reduce(m, py, px1, px2, sy, sx)
 
 

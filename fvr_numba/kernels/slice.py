@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .._jit import JIT, njit, parallel_for
+from .._jit import JIT, njit, parallel_for, readonly
 from .bits import _f16_hw, f32_bits_to_f32
 from .simd import LANES, gather_fast, gather_fast_d, gather_fast_d2, gather_rows, gather_rows_d
 
@@ -192,8 +192,8 @@ def _extract(
     parallel_for(
         _extract_tiles,
         counts.shape[0],
-        spec,
-        spec2,
+        readonly(spec),
+        readonly(spec2),
         is16,
         has2,
         scale1,

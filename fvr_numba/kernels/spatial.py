@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from .._jit import JIT, njit, parallel_for
+from .._jit import JIT, njit, parallel_for, readonly
 
 #: Columns of ``coef``: f, |grad f|, df/dx, df/dy, df/dz (x = axis 2, z = axis 0).
 N_FIELDS = 5
@@ -26,7 +26,7 @@ N_FIELDS = 5
 
 def _shaded_field(vol, offset, coef, need_grad, inv_sp, out):
     """:func:`_field_planes` over every plane of ``vol``, in parallel."""
-    parallel_for(_field_planes, vol.shape[0], vol, offset, coef, need_grad, inv_sp, out)
+    parallel_for(_field_planes, vol.shape[0], readonly(vol), offset, coef, need_grad, inv_sp, out)
 
 
 @njit(**JIT)

@@ -42,9 +42,10 @@ def _render_group() -> None:
 def compile_extract(dtype) -> None:
     """Compile :func:`fvr_numba.kernels.slice._extract_tiles` for spectra stored as ``dtype``
     (uint16 or uint32) with the argument types ``rendering`` passes, by a call on no tile."""
+    from .._jit import readonly
     from .slice import _extract_tiles
 
-    spec = np.zeros(8, dtype)
+    spec = readonly(np.zeros(8, dtype))  # as _extract passes it
     i64 = np.zeros(3, np.int64)
     f64 = np.zeros(3)
     c128 = np.zeros(1, np.complex128)
