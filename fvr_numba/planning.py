@@ -244,8 +244,10 @@ class RenderCost:
     seconds: float
 
 
-def plan_cost(plan: ViewPlan, spec, adaptive: bool = True) -> RenderCost:
-    """Bytes and seconds of rendering ``plan`` (see :class:`RenderCost`)."""
+def plan_cost(plan: ViewPlan, spec, adaptive: bool = True, arrays: int | None = None) -> RenderCost:
+    """Bytes and seconds of rendering ``plan`` (see :class:`RenderCost`); ``arrays``: the
+    stored arrays a channel view interpolates (:mod:`fvr_numba.channel_render`: two per pass
+    over the slice, the filter weights shared), None for a plain view."""
     My, Mx = plan.size
     nch, nt = plan.nch, len(plan.terms)
     S = plan.rows * plan.cols * nch * 8  # one slice (complex64)
@@ -265,6 +267,12 @@ def plan_cost(plan: ViewPlan, spec, adaptive: bool = True) -> RenderCost:
     taps = W**3 * (2 if spec.grad is not None and np.any(plan.cgrad != 0) else 1)
     total = plan.rows * plan.cols
     ext_s = nt * (inside * (SEC_PER_SAMPLE + SEC_PER_TAP * taps) + (total - inside) * SEC_PER_EMPTY)
+    if arrays is not None:  # a channel view: the arrays two by two, each pass a slice of nch outputs
+        passes = max(1, -(-arrays // 2))
+        taps = W**3 * max(1, arrays)
+        ext_s = nt * (
+            passes * (inside * SEC_PER_SAMPLE + (total - inside) * SEC_PER_EMPTY) + inside * SEC_PER_TAP * taps
+        )
     return RenderCost(
         plan.method,
         (plan.Ly, plan.Lx),

@@ -15,6 +15,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from . import channels as _channels
 from . import drr, filters
 from ._compat import progress_caller
 from .filters import Filter
@@ -43,6 +44,7 @@ RESERVED_INFO = frozenset(
         "exponent",
         "encoding",
         "tail",
+        "channels",
     }
 )
 #: Largest caller's ``info`` (bytes of JSON): it goes into the spectrum file's header.
@@ -79,6 +81,7 @@ class Config:
     bone: tuple | None
     budgets: Budgets
     marks: str = "auto"
+    channels: object = None  # a channels.ChannelSpec, or None
     tail_fixed: bool = False
     progress: object = None
     info_json: str = "{}"
@@ -166,6 +169,11 @@ def configure(
     tail: float | None = None,
     upgrade=_DEFAULT,
     marks: str = "auto",
+    materials=None,
+    labels=None,
+    label_mode: str = "mask",
+    label_values=None,
+    basis=None,
 ) -> Config:
     """Validate ``prepare``'s settings once.
 
@@ -173,6 +181,8 @@ def configure(
     ----------
     quality, shading, storage, background, adaptive_db, spacing, progress, path, units, bone, info, budgets
         As :func:`fvr_numba.preparation.prepare` (``progress`` in any accepted form).
+    materials, labels, label_mode, label_values, basis
+        The channels (:func:`fvr_numba.channels.configure`).
     filter : Filter or None
         Another large filter than the preset's (e.g. :func:`fvr_numba.filters.kaiser_bessel`).
     tail : float or None
@@ -203,6 +213,9 @@ def configure(
     prog = progress_caller(progress, "prepare", "fraction_stage")
     bg = _check_background(background)
     units, bone = _check_drr(units, bone, background)
+    chans = _channels.configure(
+        materials, labels, label_mode, label_values, basis, units=units, bone=bone, background=bg, shading=shading
+    )
     if budgets is None:
         budgets = Budgets()
     elif not isinstance(budgets, Budgets):
@@ -236,6 +249,7 @@ def configure(
         bone=bone,
         budgets=budgets,
         marks=marks,
+        channels=chans,
         tail_fixed=tail_fixed,
         progress=prog,
         info_json=_check_info(info),

@@ -52,6 +52,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from . import aliasing, drr, filters, layout
+from . import channels as _channels
 from ._jit import parallel_section
 from .kernels import prep as K
 from .prep_config import Config
@@ -95,8 +96,9 @@ _CELL_LOWEST = K._cell_lowest()
 class _Spec1:
     """What the passes gather for one spectrum (the volume's, or |grad f|'s)."""
 
-    def __init__(self, name):
+    def __init__(self, name, chan=None):
         self.name = name
+        self.chan = chan  # a stored channel's index (fvr_numba.channels), None for data / grad
         self.t1 = None
         self.padded = None  # the whole padded volume (plan.whole), then H in place
         self.hs = None
@@ -123,6 +125,7 @@ class _State:
     pool: _Pool = field(default_factory=lambda: _Pool())
     specs: list = field(default_factory=list)
     sink: SpectrumSink | None = None
+    chv: _channels.ChannelVolume | None = None  # the channels' view of the volume, or None
     # pass 0
     lo: float = 0.0
     hi: float = 0.0
@@ -217,7 +220,10 @@ def run(volume, cfg: Config) -> Spectrum:
 def _run(volume, cfg: Config) -> Spectrum:
     t_start = time.perf_counter()
     bg = cfg.background
-    if cfg.units is not None or cfg.bone is not None:  # CT numbers -> HU + 1000, read lazily (fvr_numba.drr)
+    chv = None
+    if cfg.channels is not None:  # D and the channels of each slab, from one read (fvr_numba.channels)
+        volume = chv = _channels.bind(cfg.channels, volume, lambda c: _channel_bytes(cfg, volume, c))
+    elif cfg.units is not None or cfg.bone is not None:  # CT numbers -> HU + 1000, read lazily (fvr_numba.drr)
         volume, bg = drr.prepare_volume(volume, cfg.units, cfg.bone, bg)
     src = VolumeSource(volume)
     plan = _Plan(
@@ -229,9 +235,10 @@ def _run(volume, cfg: Config) -> Spectrum:
         cfg.budgets,
         cfg.path is not None,
         src.dtype.itemsize,
+        extra=0 if chv is None else len(chv.stored),
     )
     check_room(plan, cfg.path)
-    st = _State(cfg=cfg, src=src, plan=plan, background=bg, t_start=t_start)
+    st = _State(cfg=cfg, src=src, plan=plan, background=bg, t_start=t_start, chv=chv)
     st.report(0.0, "transform")
     _scan_pass(st)
     _scaling(st)
@@ -254,6 +261,14 @@ def _run(volume, cfg: Config) -> Spectrum:
                     store.close()
     st.report(1.0, "done")
     return spec
+
+
+def _channel_bytes(cfg: Config, volume, c: int) -> int:
+    """The peak bytes of preparing ``c`` channels of ``volume`` (for the refusal of too many)."""
+    shape = tuple(int(n) for n in np.shape(volume)) if not hasattr(volume, "shape") else tuple(volume.shape)
+    store = "float32" if cfg.storage == "float32" else "float16"
+    args = (cfg.filter, cfg.shading, store, cfg.adaptive_db is not None, cfg.budgets, cfg.path is not None, 4)
+    return _Plan(shape, *args, extra=c - 1).peak_bytes
 
 
 # ----------------------------------------------------------------------------- pass 0
@@ -375,6 +390,8 @@ def _transform_setup(st: _State) -> None:
         for n, N in zip(plan.shape, plan.padded)
     )
     st.specs = [_Spec1("data")] + ([_Spec1("grad")] if st.cfg.shading else [])
+    if st.chv is not None:
+        st.specs += [_Spec1(f"ch{c}", chan=c) for c in st.chv.stored]
     t1dir = _tmpdir(st) if plan.t1_on_disk else None
     for s in st.specs:
         if plan.whole:
@@ -435,8 +452,17 @@ def _transform_slab(st: _State, z0: int, z1: int) -> None:
     pz, py, px = st.pm
     rz, ry, rx = st.rs
     r0, r1 = (max(0, z0 - 1), min(nz, z1 + 1)) if need_g else (z0, z1)
+    chans = ()
     with st.tick("p1 read"):
-        a = st.src.read(r0, r1)
+        if st.chv is None:
+            a = st.src.read(r0, r1)
+        else:  # D and the stored channels from one read; the channels normalised as D
+            a, ch = st.chv.read_all(r0, r1)
+            ch *= np.float32(st.norm)
+            chans = [(s, ch[i], 0.0, z0 - r0) for i, s in enumerate(x for x in st.specs if x.chan is not None)]
+            for s, v, _, ll in chans:
+                part = v[ll : ll + (z1 - z0)].ravel()
+                s.energy += float(np.dot(part, part))
     x = pool.get("x", a.shape, np.float32)
     with parallel_section(), st.tick("p1 to_f32"):
         K._to_f32(a, st.b_sub, st.norm, x)
@@ -457,7 +483,9 @@ def _transform_slab(st: _State, z0: int, z1: int) -> None:
             rz[z0:z1], ry, rx, need_g, shading, gm, st.sums[z0:z1],
         )  # fmt: skip
     specs = st.specs
-    for s, vol, off, ll in ((specs[0], x, st.off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()):
+    for s, vol, off, ll in (
+        ((specs[0], x, st.off_n, l0),) + (((specs[1], gm, 0.0, 0),) if shading else ()) + tuple(chans)
+    ):
         if plan.whole:
             with parallel_section(), st.tick("p1 embed"):
                 K._embed_xyz(vol, ll, m, z0, off, pz, py, px, s.padded)
@@ -502,7 +530,7 @@ def _band_pass(st: _State) -> None:
     t2dir = _tmpdir(st) if st.plan.t2_on_disk else None
     n = len(st.specs)
     for si, s in enumerate(st.specs):
-        stage = "transform" if si == 0 else "gradient"
+        stage = "transform" if si == 0 else ("gradient" if s.chan is None else "channels")
         st.report(0.3 + 0.3 * si / n, stage)
         if st.plan.whole:
             _band_whole(st, s, cols, col_list)
@@ -596,7 +624,8 @@ def _threshold_pass(st: _State) -> None:
     if st.adaptive:
         st.report(0.6, "marks")
         for si, s in enumerate(st.specs):
-            _threshold(st, s, si)
+            if s.chan is None:  # the channels carry no marks (render takes the large filter for them)
+                _threshold(st, s, si)
     st.lap("pass3")
     st.pool.bufs.clear()
 
@@ -710,7 +739,7 @@ def _encode_setup(st: _State) -> None:
     cfg = st.cfg
     st.scales = []
     for s in st.specs:
-        gn = st.gnorm if s.name == "grad" else 1.0
+        gn = st.gnorm if s.name == "grad" else 1.0  # (the channels are normalised as D)
         if st.storage == "float16":
             st.scales.append(2.0 ** math.floor(math.log2(_F16_TARGET / s.hmax)) if s.hmax > 0 else 1.0 / (st.norm * gn))
         else:  # physical units where they are safe (then bit-identical to no normalisation)
@@ -719,7 +748,7 @@ def _encode_setup(st: _State) -> None:
     st.thr_guard = st.thr_s * _GUARD * _GUARD  # the top of the guard band (pass 4 clears marks below it)
     st.thr_stored = st.thr_s * _GUARD  # its middle: render's test (see _GUARD)
     st.marked = 0
-    live = [s for s in st.specs if not s.ones]  # a zero spectrum marks everything (as before)
+    live = [s for s in st.specs if not s.ones and s.chan is None]  # a zero spectrum marks everything (as before)
     # marks that render would not use (at most MIN_MARKED_FRACTION of the samples, by pass 3's
     # bound) are not computed: the spectrum is then encoded as without adaptive filtering
     # (with shading a sample is marked where both spectra are weak: the smaller bound holds)
@@ -759,7 +788,7 @@ def _encode_slab(st: _State, z0: int, z1: int, code) -> None:
     r = plan.radius
     m = z1 - z0
     sd = specs[0]
-    live = [s for s in specs if not s.ones]
+    live = [s for s in specs if not s.ones and s.chan is None]
     mk = None
     E0 = None
     if st.marks:
@@ -816,6 +845,8 @@ def _info(st: _State) -> dict:
         info["marks"] = {"computed": bool(st.marks), "at_most": bound_f}
     if cfg.units is not None:
         info.update(drr.spectrum_info(cfg.units, cfg.bone))
+    if st.chv is not None:
+        info["channels"] = {"kind": st.chv.kind, "names": list(st.chv.names)}
     info["storage"] = {
         "requested": cfg.storage,
         "stored": st.storage,
@@ -863,10 +894,15 @@ def _assemble(st: _State) -> Spectrum:
         info=_info(st),
         encoding=encoding,
     )
+    if st.chv is not None:
+        meta = st.chv.meta()
+        meta["scales"] = {s.name: st.scales[i] * st.norm for i, s in enumerate(st.specs) if s.chan is not None}
+        spec.channel_meta = meta
     arrs = st.sink.finish(spec._header())
     st.sink = None
     spec.data = arrs["data"]
     spec.grad = arrs.get("grad")
+    spec.channel_data = {k: v for k, v in arrs.items() if k.startswith("ch")}
     return spec
 
 

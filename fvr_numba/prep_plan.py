@@ -115,7 +115,17 @@ class _Plan:
     """Sizes of one preparation: slabs, bands, stores, bytes per stage."""
 
     def __init__(
-        self, shape, flt: Filter, shading, storage, adaptive, budgets: Budgets, to_file: bool, itemsize=2, slab=None
+        self,
+        shape,
+        flt: Filter,
+        shading,
+        storage,
+        adaptive,
+        budgets: Budgets,
+        to_file: bool,
+        itemsize=2,
+        slab=None,
+        extra: int = 0,
     ):
         self.shape = tuple(int(n) for n in shape)
         self.flt = flt
@@ -127,7 +137,9 @@ class _Plan:
         self.radius = flt.width // 2
         self.halo = layout.halo_for(flt.width)
         self.stride = Nx + self.halo
-        self.nspec = 2 if shading else 1
+        self.shading = bool(shading)
+        self.extra = int(extra)  # channel spectra besides the data's (fvr_numba.channels)
+        self.nspec = (2 if shading else 1) + self.extra
         self.adaptive = adaptive
         self.storage = storage
         self.budgets = budgets
@@ -135,9 +147,10 @@ class _Plan:
         self.itemsize = itemsize
         b = max(1, int(budgets.slab_bytes if slab is None else slab))
         self.slab_bytes = b
-        # pass 1: per input plane: source + float32 x + |grad f| + the x-padded plane + its rfft
-        # (and the band copies) per spectrum
-        p1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * 2)
+        # pass 1: per input plane: source + float32 x + |grad f| (+ per channel spectrum its
+        # values, normalised copy and D's share) + the x-padded plane + its rfft (and the band
+        # copies) per spectrum
+        p1 = ny * nx * (itemsize + 8 + 12 * self.extra) + self.nspec * ny * (Nx * 4 + Nh * 8 * 2)
         self.sz1 = max(1, min(nz, b // p1))
         # pass 2: per x-frequency column: the T1 column, z- and y-padded copies, the FFT, H and e
         p2 = nz * ny * 8 + Nz * ny * 8 + 2 * Nz * Ny * 8 + Nz * Ny * 4 * 2
@@ -185,7 +198,9 @@ class _Plan:
         r = self.radius
         # the buffers actually held per pass (the sizing above is a conservative bound), and the
         # peak: the largest of the passes' buffers plus the stores alive during that pass
-        a1 = ny * nx * (itemsize + 8) + self.nspec * ny * (Nx * 4 + Nh * 8 * (2 if self.t1_on_disk else 1))
+        a1 = ny * nx * (itemsize + 8 + 12 * self.extra) + self.nspec * ny * (
+            Nx * 4 + Nh * 8 * (2 if self.t1_on_disk else 1)
+        )
         a2 = Nz * ny * 8 + Nz * Ny * 8 + (Nz * Ny * 8 if self.t2_on_disk else 0)
         a3 = Ny * Nx * (4 * (2 if self.t2_on_disk else 0) + 4 + 1)
         a4 = a3 + (Ny * self.stride * self.item if self.to_file else 0)
@@ -197,7 +212,7 @@ class _Plan:
         if self.whole:
             # pass 1: x and |grad f| per plane beside the padded volumes (T2's bytes: H is written
             # over them); pass 2: one half transform beside them
-            a1, a2, n2 = ny * nx * (itemsize + 8), Nz * Ny * Nh * 8, 1
+            a1, a2, n2 = ny * nx * (itemsize + 8 + 12 * self.extra), Nz * Ny * Nh * 8, 1
             t1 = 0
         self.stage_peaks = {
             "pass1": (self.sz1 + 2) * a1 + (t2 if self.whole else t1),
@@ -215,13 +230,14 @@ class _Plan:
         return _Plan(
             self.shape,
             self.flt if flt is None else flt,
-            self.nspec == 2,
+            self.shading,
             self.storage if storage is None else storage,
             self.adaptive,
             self.budgets,
             self.to_file,
             self.itemsize,
             self.slab_bytes,
+            self.extra,
         )
 
 

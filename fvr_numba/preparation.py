@@ -21,6 +21,7 @@ import numpy as np
 
 from . import filters
 from ._compat import _MISSING, progress_caller, renamed, warn_deprecated
+from .channels import MAX_CHANNELS
 from .prep_config import ADAPTIVE_DB, RESERVED_INFO, Config, configure
 from .prep_passes import run
 from .prep_plan import Budgets, _Plan, cost, padded_grid, smooth_len
@@ -104,6 +105,7 @@ def estimate(
     path=None,
     input_dtype="int16",
     budgets: Budgets | None = None,
+    channels: int = 1,
     dtype=_MISSING,
     out=_MISSING,
     slab_bytes=_MISSING,
@@ -131,6 +133,9 @@ def estimate(
         The volume's dtype.
     budgets : Budgets or None
         The memory budgets ``prepare`` will be given (default :class:`Budgets`).
+    channels : int
+        C, the channels prepared (:mod:`fvr_numba.channels`: 3 for ``materials="auto"``, K for
+        ``basis=K``, one per label): C spectra (one when C = 1).
     dtype
         Deprecated spelling of ``storage``.
     out
@@ -157,7 +162,8 @@ def estimate(
     Raises
     ------
     TypeError, ValueError
-        A bad ``quality``, ``storage`` or ``budgets``.
+        A bad ``quality``, ``storage``, ``budgets`` or ``channels`` (more than
+        :data:`fvr_numba.channels.MAX_CHANNELS`: the message gives the bytes it would need).
     """
     storage = renamed("estimate", "dtype", "storage", dtype, storage, default="auto")
     path = renamed("estimate", "out", "path", out, path)
@@ -175,16 +181,24 @@ def estimate(
     store = "float32" if storage == "float32" else "float16"
     itemsize = np.dtype(input_dtype).itemsize
     to_file = path is not None and path is not False
+    if isinstance(channels, bool) or not isinstance(channels, (int, np.integer)) or channels < 1:
+        raise ValueError(f"channels must be a positive integer, got {channels!r}")
+    extra = int(channels) - 1
     # with the filter prepare may upgrade to (filters.UPGRADE: the same padded grid, a wider halo)
     # where that costs more: the bytes are then an upper bound whichever filter the volume gets
     plan = max(
         (
-            _Plan(shape, f, shading, store, adaptive, budgets, to_file, itemsize)
+            _Plan(shape, f, shading, store, adaptive, budgets, to_file, itemsize, extra=extra)
             for f in (filters.make_filter(quality), filters.upgrade_filter(quality))
             if f is not None
         ),
         key=lambda p: (p.peak_bytes, p.spec_bytes),
     )
+    if channels > MAX_CHANNELS:
+        raise ValueError(
+            f"channels: {channels}, more than {MAX_CHANNELS} (they would need about "
+            f"{plan.peak_bytes / 2**30:.1f} GiB to prepare)"
+        )
     return cost(plan, adaptive)
 
 
@@ -203,6 +217,11 @@ def prepare(
     bone=None,
     info: dict | None = None,
     budgets: Budgets | None = None,
+    materials=None,
+    labels=None,
+    label_mode: str = "mask",
+    label_values=None,
+    basis=None,
     dtype=_MISSING,
     out=_MISSING,
 ) -> Spectrum:
@@ -215,28 +234,20 @@ def prepare(
         A numpy array, an ``np.memmap`` / ``.npy`` opened with ``mmap_mode="r"``, a zarr or dask
         array, or anything with ``.shape``, ``.dtype`` and slicing: it is read slab by slab.
     quality : "fast" | "balanced" | "high"
-        The (zero padding, filter width, FFT tail) of :data:`fvr_numba.filters.PRESETS`.  The
-        filter's aliasing error is predicted from the volume's per-axis energy profiles before
-        the filter is fixed (:mod:`fvr_numba.aliasing`); where it would come within 1 dB
-        (``aliasing.MARGIN_DB``) of the preset's bound (content at the box's corners), ``fast``
-        takes the stronger filter of :data:`fvr_numba.filters.UPGRADE` (the same padded grid and
-        memory).  The prediction and the filter used are in ``spec.info["filter_choice"]``.
+        The (zero padding, filter width, FFT tail) of :data:`fvr_numba.filters.PRESETS`.  Where
+        the aliasing error predicted from the volume's energy profiles (:mod:`fvr_numba.aliasing`)
+        comes within 1 dB of the preset's bound, ``fast`` takes the stronger filter of
+        :data:`fvr_numba.filters.UPGRADE` (same grid and memory; ``spec.info["filter_choice"]``).
     shading : bool
         Also prepare the |grad f| spectrum needed by ``lights=`` (doubles the memory).
     storage : "auto" | "float16" | "float32"
-        Storage of the Hartley spectrum.  float16 (the paper's 16-bit format, 2 bytes per padded
-        voxel) is scaled by a power of two so nothing overflows; its rounding error grows with
-        content near the box's faces and corners (where the premultiplier 1/h is large).
-        "auto" (default) predicts that error before encoding (C 2^-11 ||f/h|| rms(h) / ||f||,
-        C calibrated on the worst of 76 views, ``python -m bench.worst_views``) and stores
-        float32 where, summed with the filter's predicted aliasing and the periodised tails
-        (below), it would come within 1 dB of the preset's accuracy on the worst view
-        (:data:`fvr_numba.filters.BOUND_DB`); the choice, the predictions and the margin are in
-        ``spec.info["storage"]``.  An explicit "float16" or "float32" is honoured.  The FFT
-        tail (``spec.encoding.tail``, the preset's by default) is widened likewise where the
-        exact band-limited projection of content cut by the box's faces rings beyond the
-        footprint: the error that leaves on the axis views is computed from the volume's three
-        projections (``info["tail"]``; wider tails cost render time, at most 2).
+        Storage of the Hartley spectrum: float16 (the paper's 16-bit format, scaled by a power
+        of two) or float32.  "auto" (default) predicts float16's rounding error before encoding
+        (C 2^-11 ||f/h|| rms(h) / ||f||, ``python -m bench.worst_views``) and stores float32 where,
+        summed with the predicted aliasing and periodised tails, it would come within 1 dB of the
+        preset's bound (:data:`fvr_numba.filters.BOUND_DB`; ``spec.info["storage"]``).  The FFT
+        tail (``spec.encoding.tail``) is widened likewise where content cut by the box's faces
+        rings beyond the footprint (``info["tail"]``, at most 2).
     background : None | "edge" | number
         Treat the volume as f - b, so a constant background (CT air) projects to zero.
         "edge" takes b as the median of the six faces.  Default None: f as given.
@@ -273,6 +284,16 @@ def prepare(
     budgets : Budgets or None
         Memory budgets of this call (default :class:`Budgets`: 768 MiB of slab buffers, 2 GiB
         of in-RAM intermediates).
+    materials : None | "auto"
+        With ``units="hu"``: air / soft / bone partial densities (``spec.channels``, one pass;
+        :mod:`fvr_numba.channels`).
+    labels : None, an integer array of the volume's shape, or a label file
+        One channel per label (those of ``label_values``, else all but 0), of ``label_mode``
+    label_mode : "mask" | "value"
+        the indicator (a thickness) or the volume's values inside the label.
+    label_values : None or sequence of int
+    basis : None, int K or K knots
+        Tent channels for ``render(transfer=...)``.
     dtype
         Deprecated spelling of ``storage`` (a ``DeprecationWarning``).
     out
@@ -297,18 +318,7 @@ def prepare(
     storage = renamed("prepare", "dtype", "storage", dtype, storage, default="auto")
     path = renamed("prepare", "out", "path", out, path)
     progress = progress_caller(progress, "prepare", "fraction_stage")  # (warns here: the caller's line)
-    cfg = configure(
-        quality=quality,
-        shading=shading,
-        storage=storage,
-        background=background,
-        adaptive_db=adaptive_db,
-        spacing=spacing,
-        progress=progress,
-        path=path,
-        units=units,
-        bone=bone,
-        info=info,
-        budgets=budgets,
-    )
-    return run(volume, cfg)
+    kw = dict(quality=quality, shading=shading, storage=storage, background=background, adaptive_db=adaptive_db)
+    kw.update(spacing=spacing, progress=progress, path=path, units=units, bone=bone, info=info, budgets=budgets)
+    kw.update(materials=materials, labels=labels, label_mode=label_mode, label_values=label_values, basis=basis)
+    return run(volume, configure(**kw))

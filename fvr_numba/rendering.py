@@ -22,6 +22,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from . import _compat, chirpz, filters, geometry
+from . import channel_render as _chan
 from . import drr as _drr
 from ._jit import parallel_section
 from .kernels import image as KI
@@ -49,6 +50,7 @@ OPTIONS = {
     "clip": False,
     "drr": False,
     "mu_water": None,
+    **_chan.OPTIONS,
 }
 
 
@@ -132,6 +134,23 @@ class Renderer:
         Return the transmitted fraction I/I0 (a spectrum of CT numbers, see :mod:`fvr_numba.drr`).
     mu_water : float, optional
         With ``drr``: water's attenuation per unit length.
+    kev : float, optional
+        With ``drr``: the photon energy (30 .. 200 keV) of a monoenergetic DRR (instead of
+        ``mu_water``; for a materials spectrum the materials' attenuation at that energy).
+    channels : bool
+        Return the C channel images, float32 (C, rows, columns) (:mod:`fvr_numba.channels`).
+    weights : mapping or sequence, optional
+        The view of sum_c w_c channel_c: channel names (str) or indices (int) to weights
+        (missing channels weigh 0), or C numbers.  Default: the spectrum's default view (the
+        plain sum of the channels; for a basis the volume itself).
+    transfer : sequence of (value, weight), optional
+        A basis spectrum's view of t(value), t piecewise linear through these knots
+        (:func:`fvr_numba.channels.transfer_weights`).
+    kvp, filtration, detector, beam : optional
+        A materials spectrum's polyenergetic DRR (:mod:`fvr_numba.polychromatic`): a tungsten
+        tube at ``kvp`` through ``filtration`` ({"Al": 2.5} mm by default) or a ``beam`` of
+        (keV, fluence) rows, read by an "energy"-integrating (default) or photon-"counting"
+        ``detector``; without them a materials DRR is monoenergetic at ``kev`` (60).
 
     Raises
     ------
@@ -168,9 +187,15 @@ class Renderer:
             if o[name] not in (False, True):
                 raise TypeError(f"{name} must be True or False, got {o[name]!r}")
         self.preview, self.clip, self.adaptive = bool(o["preview"]), bool(o["clip"]), bool(o["adaptive"])
+        #: the channel views' plan (fvr_numba.channel_render), None for a plain view
+        self.chplan = _chan.check(spec, o, self.lights, self.ambient)
+        if o["kev"] is not None and self.chplan is None:
+            o["mu_water"] = _drr.resolve_mu_water(o["mu_water"], o["kev"])
         self.mu_water = _drr.check(
             spec, o["drr"], o["mu_water"], depth_cue=self.depth_cue, ambient=self.ambient, lights=self.lights
         )
+        if self.chplan is not None and self.chplan.beam is not None:
+            self.mu_water = None  # the materials DRR's transmission (fvr_numba.polychromatic)
         if self.preview:  # the returned image: half the pixels per axis, each twice as large
             full = ((full[0] + 1) // 2, (full[1] + 1) // 2)
             p = 2.0 * p
@@ -183,7 +208,9 @@ class Renderer:
 
     @property
     def shape(self) -> tuple:
-        """The returned image's shape: (rows, columns) or (rows, columns, 3)."""
+        """The returned image's shape: (rows, columns), (rows, columns, 3) or (C, rows, columns)."""
+        if self.chplan is not None and self.chplan.images:
+            return (self.chplan.M.shape[0],) + self.size
         return self.size + ((3,) if self.channels == 3 else ())
 
     def __repr__(self) -> str:
@@ -193,7 +220,7 @@ class Renderer:
     def plan(self, view=View(), *, method: str = "auto") -> ViewPlan:
         """The plan of ``view`` (:class:`fvr_numba.planning.ViewPlan`): its slice, grid and
         coefficients, computed in O(L) without touching the spectrum."""
-        return plan_view(
+        plan = plan_view(
             self.spec,
             as_view(view).matrix,
             self.size,
@@ -205,11 +232,17 @@ class Renderer:
             self.lights,
             method,
         )
+        return plan if self.chplan is None else _chan.channel_view_plan(plan, self.chplan.M.shape[0])
 
     def cost(self, view=View()) -> RenderCost:
         """What rendering ``view`` costs (:class:`fvr_numba.planning.RenderCost`: peak bytes,
         seconds, grid), predicted before anything is allocated."""
-        return plan_cost(self.plan(view), self.spec, self.adaptive)
+        return self._cost(self.plan(view))
+
+    def _cost(self, plan) -> RenderCost:
+        if self.chplan is None:
+            return plan_cost(plan, self.spec, self.adaptive)
+        return plan_cost(plan, self.spec, False, arrays=self.chplan.arrays)
 
     # ------------------------------------------------------------------ rendering
     def __call__(self, view=View(), *, cancelled=None) -> np.ndarray:
@@ -223,9 +256,14 @@ class Renderer:
 
     def _render(self, view: View, cancelled=None, *, unrolled: bool = True, method: str = "auto"):
         plan = self.plan(view, method=method)
-        _check_room(plan_cost(plan, self.spec, self.adaptive))
+        _check_room(self._cost(plan))
         edges = _clip_edges(self.spec, view, self.pixel_size) if self.clip else None
-        img, st = _execute(self.spec, plan, self.adaptive, edges, self.pixel_size, self.center, unrolled, cancelled)
+        ext = None if self.chplan is None else _chan.extractor(self.chplan, RenderCancelled)
+        img, st = _execute(
+            self.spec, plan, self.adaptive, edges, self.pixel_size, self.center, unrolled, cancelled, ext
+        )
+        if self.chplan is not None:
+            img = _chan.finish(img, self.chplan)
         if self.mu_water is not None:
             img = _drr.transmission(img, self.mu_water)
         return img, st
@@ -349,8 +387,10 @@ def _invert(total: np.ndarray, plan: ViewPlan) -> np.ndarray:
     return img
 
 
-def _execute(spec: Spectrum, plan: ViewPlan, adaptive: bool, clip_edges, p, center, unrolled=True, cancelled=None):
-    total, c, k_unit = _extract(spec, plan, adaptive, unrolled, cancelled)
+def _execute(
+    spec: Spectrum, plan: ViewPlan, adaptive: bool, clip_edges, p, center, unrolled=True, cancelled=None, extract=None
+):
+    total, c, k_unit = (_extract if extract is None else extract)(spec, plan, adaptive, unrolled, cancelled)
     if cancelled is not None and cancelled():
         raise RenderCancelled("the render was cancelled")
     imgs = _invert(total, plan)

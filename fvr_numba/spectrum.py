@@ -16,6 +16,13 @@ Versions: 1 kept the numbers the renderer needs (``threshold_stored``, ``exponen
 preset table; 2 (written since) adds the typed ``encoding`` object (:class:`Encoding`), checked
 on load.  Both are read; a version-1 file gets its encoding from ``info`` with the old defaults
 (:meth:`Encoding.from_info`).
+
+A spectrum with channels (:mod:`fvr_numba.channels`) adds an optional ``channels`` object to
+the version-2 header -- ``kind``, ``names``, ``default`` weights, the ``derived`` channel, the
+kind's parameters and the ``scales`` of the stored channel arrays -- and one array per stored
+channel (``ch<index>``) after ``data``; files without it are single-channel, as before (a
+reader from before channels renders such a file's default view, the plain sum, which is
+``data``).
 """
 
 from __future__ import annotations
@@ -425,10 +432,24 @@ class Spectrum:
     spacing: tuple = (1.0, 1.0, 1.0)
     info: dict = field(default_factory=dict)
     encoding: Encoding | None = None
+    #: the header's channels object (fvr_numba.channels), None for a single-channel spectrum
+    channel_meta: dict | None = None
+    #: the stored channel arrays by name (``ch<index>``), like ``data``
+    channel_data: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.encoding is None:
             self.encoding = Encoding.from_info(self.info, self.quality)
+
+    @property
+    def channels(self) -> tuple:
+        """The channels' names (``()`` for a single-channel spectrum)."""
+        return () if self.channel_meta is None else tuple(self.channel_meta["names"])
+
+    @property
+    def channel_kind(self) -> str | None:
+        """ "materials", "labels", "basis", or None for a single-channel spectrum."""
+        return None if self.channel_meta is None else self.channel_meta["kind"]
 
     @property
     def halo(self) -> int:
@@ -444,9 +465,12 @@ class Spectrum:
         """The stored spectrum as a float32 (Nz, Ny, Nx) fftshifted Hartley array (unscaled)."""
         from .layout import from_rows
 
-        arr = self.data if which == "data" else self.grad
+        if which in self.channel_data:
+            arr, sc = self.channel_data[which], self.channel_meta["scales"][which]
+        else:
+            arr = self.data if which == "data" else self.grad
+            sc = self.scale if which == "data" else self.grad_scale
         vals = arr.view(np.float16 if self.storage == "float16" else np.float32)
-        sc = self.scale if which == "data" else self.grad_scale
         with np.errstate(over="ignore"):  # a spectrum of values near float32's limits may not fit
             return (from_rows(vals, self.padded, self.halo).astype(np.float64) / sc).astype(np.float32)
 
@@ -457,7 +481,8 @@ class Spectrum:
     @property
     def nbytes(self) -> int:
         """Bytes of all stored spectra (the marks live inside them)."""
-        return int(self.data.nbytes + (self.grad.nbytes if self.grad is not None else 0))
+        extra = sum(int(a.nbytes) for a in self.channel_data.values())
+        return int(self.data.nbytes + (self.grad.nbytes if self.grad is not None else 0)) + extra
 
     @property
     def bytes_per_voxel(self) -> float:
@@ -466,12 +491,14 @@ class Spectrum:
     def __repr__(self) -> str:
         return (
             f"Spectrum(shape={self.shape}, padded={self.padded}, quality={self.quality!r}, "
-            f"storage={self.storage!r}, shading={self.shading}, nbytes={self.nbytes})"
+            f"storage={self.storage!r}, shading={self.shading}, nbytes={self.nbytes}"
+            + (f", channels={self.channels}" if self.channel_meta is not None else "")
+            + ")"
         )
 
     # ------------------------------------------------------------------ persistence
     def _header(self) -> dict:
-        return {
+        h = {
             "version": FORMAT_VERSION,
             "shape": list(self.shape),
             "padded": list(self.padded),
@@ -486,9 +513,13 @@ class Spectrum:
             "encoding": self.encoding.to_header(),
             "info": self.info,
         }
+        if self.channel_meta is not None:
+            h["channels"] = self.channel_meta
+        return h
 
     def _arrays(self) -> dict:
-        return {"data": self.data} if self.grad is None else {"data": self.data, "grad": self.grad}
+        out = {"data": self.data} if self.grad is None else {"data": self.data, "grad": self.grad}
+        return {**out, **self.channel_data}
 
     def save(self, path) -> Path:
         """Write atomically: a temporary file in the same folder, fsync, then rename.
@@ -573,6 +604,9 @@ def _from_header(cls, header: dict, arrays: dict, name: str) -> Spectrum:
             encoding = Encoding.from_header(header["encoding"], name)
         else:
             encoding = Encoding.from_info(info, quality)
+        chmeta = header.get("channels")
+        if chmeta is not None:
+            chmeta = _check_channels(chmeta, arrays, name)
         return cls(
             shape=tuple(header["shape"]),
             padded=tuple(header["padded"]),
@@ -588,6 +622,26 @@ def _from_header(cls, header: dict, arrays: dict, name: str) -> Spectrum:
             spacing=tuple(header["spacing"]),
             info=info,
             encoding=encoding,
+            channel_meta=chmeta,
+            channel_data={k: v for k, v in arrays.items() if chmeta is not None and k in chmeta["scales"]},
         )
     except (KeyError, TypeError) as exc:
         raise SpectrumFileError(f"{name}: the header lacks or mistypes a field ({exc})") from None
+
+
+def _check_channels(meta, arrays: dict, name: str) -> dict:
+    """The header's channels object, checked against the arrays (SpectrumFileError otherwise)."""
+    from .channels import check_meta
+
+    try:
+        check_meta(meta, name)
+        scales = meta["scales"]
+        want = {f"ch{c}" for c in range(len(meta["names"])) if c != int(meta["derived"])}
+        if not isinstance(scales, dict) or set(scales) != want or not want <= set(arrays):
+            raise ValueError(f"{name}: the header's channels do not match its arrays")
+        for v in scales.values():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: bad channel scale in the header")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise SpectrumFileError(str(exc) if isinstance(exc, ValueError) else f"{name}: bad channels object") from None
+    return meta
