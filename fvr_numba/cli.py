@@ -4,6 +4,9 @@
     fvr render VOLUME -o out.png [--azimuth A --elevation E --roll R --size N --depth-cue C
                                   --ambient A --light right:red ...]
     fvr render CT -o drr.png --drr [--kev 80 | --mu-water 0.0184] [--bone 200,1.3]
+    fvr render CT -o poly.png --drr --materials --kvp 120 --filtration al:2.5 [--weights bone:1]
+    fvr render CT -o femur.png --labels seg.nii.gz --weights 3:1,7:1
+    fvr render CT -o tf.png --basis 8 --transfer -1000:0,300:0,1500:1
     fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp)
     fvr info VOLUME [--quality Q] [--header-only] [--json]
     fvr batch VOLUME_OR_SPECTRUM (--poses FILE | --orbit N | --random N) -o views.zarr
@@ -51,15 +54,16 @@ def _load(args):
     return vol, meta
 
 
-def _prepared(args, shading: bool, units=None, bone=None):
+def _prepared(args, shading: bool, units=None, bone=None, channels=None):
     import fvr_numba as fvr
 
     vol, meta = _load(args)
     sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     t0 = time.perf_counter()
     spec = fvr.prepare(
-        vol, quality=args.quality, shading=shading, spacing=sp, units=units, bone=bone, budgets=_prep_budgets()
-    )
+        vol, quality=args.quality, shading=shading, spacing=sp, units=units, bone=bone, budgets=_prep_budgets(),
+        **(channels or {}),
+    )  # fmt: skip
     return spec, time.perf_counter() - t0, meta
 
 
@@ -86,7 +90,7 @@ def _drr_options(args):
         raise ValueError("--mu-water and --kev need --drr")
     if args.drr and args.units == "none":
         raise ValueError("--drr needs CT numbers: --units hu (its default)")
-    units = "hu" if args.drr or args.units == "hu" else None
+    units = "hu" if args.drr or args.units == "hu" or (getattr(args, "materials", False) and not args.units) else None
     if args.bone and units is None:
         raise ValueError("--bone maps CT numbers: it needs --drr or --units hu")
     bone = drr.parse_bone(args.bone, names)
@@ -95,7 +99,70 @@ def _drr_options(args):
         if args.mode != "line" or args.k is not None:
             raise ValueError("--mode and --k are the line-integral display's: --drr shows I/I0 as a radiograph")
         kw = dict(drr=True, mu_water=drr.resolve_mu_water(args.mu_water, args.kev, names))
+        if getattr(args, "materials", False):  # per-material attenuation: kev (or kvp), not mu_water
+            if args.mu_water is not None:
+                raise ValueError("--mu-water: a --materials DRR takes --kev or --kvp (per-material attenuation)")
+            kw = dict(drr=True, kev=args.kev)
     return units, bone, kw
+
+
+def _pairs(text, flag, key=str):
+    out = []
+    for part in str(text).split(","):
+        k, sep, v = part.strip().rpartition(":")
+        try:
+            if not sep:
+                raise ValueError
+            out.append((key(k.strip()), float(v)))
+        except ValueError:
+            raise ValueError(f"{flag} must be key:number pairs separated by commas, got {text!r}") from None
+    return out
+
+
+def _channel_options(args):
+    """(prepare keywords, render keywords) of --materials, --labels, --label-mode, --basis,
+    --weights, --channel, --transfer, --all-channels, --kvp, --filtration and --detector
+    (:mod:`fvr_numba.channels`, :mod:`fvr_numba.polychromatic`)."""
+    prep, kw = {}, {}
+    if args.materials:
+        prep["materials"] = "auto"
+    if args.labels:
+        prep.update(labels=args.labels, label_mode=args.label_mode)
+    elif args.label_mode != "mask":
+        raise ValueError("--label-mode needs --labels")
+    if args.basis:
+        parts = args.basis.split(",")
+        try:
+            prep["basis"] = int(parts[0]) if len(parts) == 1 else [float(v) for v in parts]
+        except ValueError:
+            raise ValueError(f"--basis must be an integer K or knots v0,v1,..., got {args.basis!r}") from None
+    if args.weights and args.channel:
+        raise ValueError("give --weights or --channel, not both")
+    if args.weights:
+        kw["weights"] = dict(_pairs(args.weights, "--weights"))
+    elif args.channel:
+        kw["weights"] = {args.channel: 1.0}
+    if args.transfer:
+        kw["transfer"] = _pairs(args.transfer, "--transfer", float)
+    if args.all_channels:
+        kw["channels"] = True
+    if args.kvp is not None:
+        kw["kvp"] = args.kvp
+    if args.filtration:
+        kw["filtration"] = dict(_pairs(args.filtration, "--filtration"))
+    if args.detector:
+        kw["detector"] = args.detector
+    return prep, kw
+
+
+def _no_channels(args, command: str) -> None:
+    """``command`` (turntable, batch) does not take the channel flags yet: refuse them."""
+    prep, kw = _channel_options(args)
+    flags = {"materials": "--materials", "labels": "--labels", "basis": "--basis", "weights": "--weights/--channel"}
+    flags.update(transfer="--transfer", channels="--all-channels", kvp="--kvp", filtration="--filtration")
+    used = [flags.get(k, "--" + k) for k in list(prep) + list(kw) if k != "label_mode"]
+    if used:
+        raise ValueError(f"fvr {command} does not take {', '.join(used)} (fvr render does)")
 
 
 #: How the command line spells the view's parameters in error messages.
@@ -179,8 +246,12 @@ def cmd_render(args) -> int:
     kw = _render_kw(args)
     units, bone, drr_kw = _drr_options(args)
     kw.update(drr_kw)
+    chan_prep, chan_kw = _channel_options(args)
+    kw.update(chan_kw)
+    if chan_kw.get("channels") and not args.output.lower().endswith(".npy"):
+        raise ValueError("--all-channels writes the (C, H, W) channel images: give -o FILE.npy")
     display = _display_kw(args)
-    spec, tprep, meta = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone)
+    spec, tprep, meta = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone, channels=chan_prep)
     size, pixel, center = _geometry(spec, args)
     view = fvr.View(args.azimuth, args.elevation, args.roll)
     t0 = time.perf_counter()
@@ -195,9 +266,14 @@ def cmd_render(args) -> int:
     else:
         data, _ = imaging.render_image(img, fmt, **display)
         out.write_bytes(data)
-    what = "DRR (I/I0, mu_water {:.5g}/mm)".format(kw["mu_water"]) if args.drr else "RGB" if img.ndim == 3 else "grey"
+    rows, cols = img.shape[-2:] if chan_kw.get("channels") else img.shape[:2]
+    what = "RGB" if img.ndim == 3 else "grey"
+    if args.drr:
+        what = "DRR (I/I0, mu_water {:.5g}/mm)".format(kw["mu_water"]) if "mu_water" in kw else "DRR (I/I0, materials)"
+    if chan_kw.get("channels"):
+        what = f"{img.shape[0]} channel images ({', '.join(spec.channels) or 'data'})"
     print(
-        f"{out}: {img.shape[0]}x{img.shape[1]} (rows x columns) {what}, {pixel:.4g} mm/pixel, "
+        f"{out}: {rows}x{cols} (rows x columns) {what}, {pixel:.4g} mm/pixel, "
         f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms",
         file=sys.stderr,
     )
@@ -207,7 +283,7 @@ def cmd_render(args) -> int:
         anatomical = meta.get("frame") == "LPS"
         info = {
             "output": str(out),
-            "size": [img.shape[0], img.shape[1]],  # (rows, columns), as everywhere
+            "size": [rows, cols],  # (rows, columns), as everywhere
             "pixel_size": pixel,
             "center": list(center),
             "view": {"azimuth": args.azimuth, "elevation": args.elevation, "roll": args.roll},
@@ -217,6 +293,7 @@ def cmd_render(args) -> int:
             "units": units,
             "bone": None if bone is None else list(bone),
             "mu_water": kw.get("mu_water"),
+            "channels": list(spec.channels),
             "range": [float(img.min()), float(img.max())],
             "prepare_seconds": round(tprep, 4),
             "render_ms": round(1e3 * trender, 2),
@@ -236,6 +313,7 @@ def cmd_turntable(args) -> int:
     fmt = out.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise ValueError(f"turntable writes an animated .gif or .webp, got {out.name!r}")
+    _no_channels(args, "turntable")
     kw = _render_kw(args)
     units, bone, drr_kw = _drr_options(args)
     kw.update(drr_kw)
@@ -446,6 +524,18 @@ def _drr_args(p):
         "--bone",
         help="CT numbers: threshold_hu,scale (or a scale above 200 HU): HU above the threshold count scale times",
     )
+    g.add_argument("--kvp", type=float, help="--materials DRR: a tungsten tube at this voltage (spekpy, 10..500 kV)")
+    g.add_argument("--filtration", help="with --kvp: filters in mm, e.g. al:2.5,cu:0.1 (default al:2.5)")
+    g.add_argument("--detector", choices=["energy", "counting"], help="with --kvp: energy-integrating (default)")
+    c = p.add_argument_group("channels (one pass, any weights afterwards)")
+    c.add_argument("--materials", action="store_true", help="a CT in HU as air / soft / bone partial densities")
+    c.add_argument("--labels", help="a label map of the volume's shape (NIfTI, ...): one channel per label")
+    c.add_argument("--label-mode", choices=["mask", "value"], default="mask", help="with --labels")
+    c.add_argument("--basis", help="K tent channels over the value range (or knots v0,v1,...) for --transfer")
+    c.add_argument("--weights", help="the view of sum w_c channel_c: name:w,... (e.g. bone:1,soft:0.2 or 3:1,7:1)")
+    c.add_argument("--channel", help="one channel by name (--weights NAME:1)")
+    c.add_argument("--transfer", help="a --basis volume's transfer function v0:t0,v1:t1,...")
+    c.add_argument("--all-channels", action="store_true", help="write the (C, H, W) channel images (-o FILE.npy)")
 
 
 def _serve_environment() -> str:
@@ -603,6 +693,7 @@ def _add_batch_parser(sub) -> None:
 def cmd_batch(args) -> int:
     from . import batch, poses
 
+    _no_channels(args, "batch")
     units, bone, drr_kw = _drr_options(args)
     if args.poses:
         R = poses.load_poses(args.poses)

@@ -142,7 +142,7 @@ class Need:
         return out
 
 
-def volume_need(shape, dtype, *, quality: str, shading: bool, split: bool = True) -> Need:
+def volume_need(shape, dtype, *, quality: str, shading: bool, split: bool = True, channels: int = 1) -> Need:
     """The need of a volume of ``shape`` (z, y, x) and ``dtype``, prepared as the store does.
 
     Parameters
@@ -158,6 +158,8 @@ def volume_need(shape, dtype, *, quality: str, shading: bool, split: bool = True
         (``parts["plain"]``) and then the full one (``parts["full"]``); without, one prepare.
     split : bool
         See ``shading``.
+    channels : int
+        The channels prepared (:mod:`fvr_numba.channels`; 1: a plain volume).
 
     Returns
     -------
@@ -171,7 +173,9 @@ def volume_need(shape, dtype, *, quality: str, shading: bool, split: bool = True
     parts = {}
     if shading and split:
         parts["plain"] = estimate(shape, quality=quality, shading=False, path=True, input_dtype=idt)
-    parts["full"] = estimate(shape, quality=quality, shading=bool(shading), path=True, input_dtype=idt)
+    parts["full"] = estimate(
+        shape, quality=quality, shading=bool(shading), path=True, input_dtype=idt, channels=int(channels)
+    )
     read = READ_COPIES * int(math.prod(shape)) * idt.itemsize
     return Need(
         shape=shape,

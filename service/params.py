@@ -124,6 +124,34 @@ Kev = Annotated[
         description="mode=drr: mu_water of liquid water at this photon energy (NIST), instead of mu_water",
     ),
 ]
+Weights = Annotated[
+    str | None,
+    Query(
+        max_length=2048,
+        description="channel weights name:w,... (e.g. bone:1,soft:0.2); a channel volume's view of sum w_c c",
+    ),
+]
+Channel = Annotated[str | None, Query(max_length=64, description="one channel of a channel volume (weights=name:1)")]
+Transfer = Annotated[
+    str | None,
+    Query(max_length=2048, description="a basis volume's transfer function v0:t0,v1:t1,... (values increasing)"),
+]
+Kvp = Annotated[
+    float | None,
+    Query(
+        gt=0.0, le=1000.0, allow_inf_nan=False, description="mode=drr of a materials volume: tube voltage (kV, spekpy)"
+    ),
+]
+Filtration = Annotated[
+    str | None, Query(max_length=256, description="with kvp: filters in mm, e.g. al:2.5,cu:0.1 (default al:2.5)")
+]
+Detector = Annotated[
+    Literal["energy", "counting"] | None,
+    Query(description="with kvp: energy-integrating (default) or photon-counting detector"),
+]
+ChannelsAll = Annotated[
+    Literal["all"] | None, Query(description="view.npy only: all the channel images, float32 (C, H, W)")
+]
 JpegQuality = Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")]
 OldQuality = Annotated[int | None, Query(ge=1, le=100, deprecated=True, description="the old name of jpeg_quality")]
 
@@ -157,6 +185,13 @@ class ViewParams:
         kev: Kev = None,
         jpeg_quality: JpegQuality = None,
         quality: OldQuality = None,
+        weights: Weights = None,
+        channel: Channel = None,
+        transfer: Transfer = None,
+        kvp: Kvp = None,
+        filtration: Filtration = None,
+        detector: Detector = None,
+        channels: ChannelsAll = None,
     ):
         try:
             self.window = parsing.parse_window(window)
@@ -178,6 +213,8 @@ class ViewParams:
         self.gamma, self.invert, self.mode, self.k, self.jpeg_quality = gamma, invert, mode, k, quality
         self.clip = bool(clip)
         self.mu_water = self._mu_water(mode, mu_water, kev, k)
+        self.mu_water_given, self.kev = mu_water, kev
+        self.chan = channel_options(weights, channel, transfer, kvp, filtration, detector, channels, mode)
         self.key = (
             float(azimuth),
             float(elevation),
@@ -201,6 +238,8 @@ class ViewParams:
             quality,
             bool(clip),
         ) + ((self.mu_water,) if mode == "drr" else ())
+        if self.chan:  # the channel options are part of the frame's key and ETag
+            self.key += (repr(sorted(self.chan.items())), kev)
 
     @staticmethod
     def _mu_water(mode, mu_water, kev, k):
@@ -216,8 +255,14 @@ class ViewParams:
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from None
 
-    def render_options(self, pixel_size: float, center) -> dict:
-        """The :class:`fvr_numba.Renderer` options of this view (everything but the size)."""
+    def render_options(self, pixel_size: float, center, spec=None) -> dict:
+        """The :class:`fvr_numba.Renderer` options of this view (everything but the size); a
+        materials ``spec``'s DRR takes ``kev`` (per-material attenuation), not mu_water."""
+        if spec is not None and spec.channel_kind == "materials" and self.mode == "drr":
+            extra = dict(self.chan, kev=self.kev)
+            mu = self.mu_water_given
+        else:
+            extra, mu = dict(self.chan), self.mu_water
         return dict(
             pixel_size=pixel_size,
             center=center,
@@ -228,7 +273,8 @@ class ViewParams:
             preview=self.preview,
             clip=self.clip,
             drr=self.mode == "drr",
-            mu_water=self.mu_water,
+            mu_water=mu,
+            **extra,
         )
 
     def renderer(self, spec, default_side: int | None = None) -> fvr.Renderer:
@@ -240,7 +286,7 @@ class ViewParams:
         if self.lights and not spec.shading:
             raise HTTPException(422, "lights need a volume prepared with shading=true")
         try:
-            return fvr.Renderer(spec, size, **self.render_options(pixel, center))
+            return fvr.Renderer(spec, size, **self.render_options(pixel, center, spec))
         except (TypeError, ValueError) as exc:
             raise HTTPException(422, str(exc)) from None
 
@@ -282,3 +328,47 @@ class ViewParams:
                 f"diagonals ({10 * diag:.4g} mm) from the volume's centre",
             )
         return size, pixel, self.center
+
+
+def _pairs(text: str, name: str, value=float) -> list:
+    out = []
+    for part in text.split(","):
+        k, sep, v = part.strip().rpartition(":")
+        if not sep or not k.strip():
+            raise HTTPException(422, f"{name} must be key:value pairs separated by commas, got {text!r}")
+        try:
+            out.append((value(k.strip()), float(v)))
+        except ValueError:
+            raise HTTPException(422, f"{name}: {part.strip()!r} is not key:number") from None
+        if not math.isfinite(out[-1][1]):
+            raise HTTPException(422, f"{name}: {part.strip()!r} is not finite")
+    return out
+
+
+def channel_options(weights, channel, transfer, kvp, filtration, detector, channels, mode) -> dict:
+    """The Renderer's channel options of a view's query (:mod:`fvr_numba.channel_render`):
+    ``weights=bone:1,soft:0.2`` (or ``channel=bone``), ``transfer=v0:t0,...``, ``kvp``,
+    ``filtration=al:2.5``, ``detector``, ``channels=all``; a 422 names a malformed one (the
+    spectrum checks the rest when the Renderer is made)."""
+    out = {}
+    if weights is not None and channel is not None:
+        raise HTTPException(422, "give weights or channel, not both")
+    if weights is not None:
+        out["weights"] = dict(_pairs(weights, "weights", str))
+    elif channel is not None:
+        out["weights"] = {channel: 1.0}
+    if transfer is not None:
+        out["transfer"] = _pairs(transfer, "transfer")
+    if channels == "all":
+        out["channels"] = True
+    if kvp is not None:
+        out["kvp"] = kvp
+    if filtration is not None:
+        if kvp is None:
+            raise HTTPException(422, "filtration applies to a tube spectrum: give kvp too")
+        out["filtration"] = dict(_pairs(filtration, "filtration", str))
+    if detector is not None:
+        out["detector"] = detector
+    if mode != "drr" and any(k in out for k in ("kvp", "detector")):
+        raise HTTPException(422, f"{'kvp' if 'kvp' in out else 'detector'} applies to DRRs only: add mode=drr")
+    return out

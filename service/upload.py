@@ -1,7 +1,9 @@
 """Uploads streamed to disk: a multipart field ``file`` (or a raw body) goes to a temporary file
 in the data directory, hashed and counted as it arrives, and is refused (413) the moment it
 passes the size limit, so a large upload never sits in memory.  A multipart body must end with
-its closing boundary: one cut short is a 400, never taken for the whole file."""
+its closing boundary: one cut short is a 400, never taken for the whole file.  A second field
+``labels`` (a label map for a channel volume, :mod:`fvr_numba.channels`) is streamed the same
+way into its own temporary file (``sink.labels``, both within the size limit together)."""
 
 from __future__ import annotations
 
@@ -32,6 +34,8 @@ class UploadSink:
         self.limit = limit
         self.size = 0
         self.sha = hashlib.sha256()
+        self.labels: UploadSink | None = None  # the multipart field "labels", when sent
+        self.labels_name: str | None = None
         fd, name = tempfile.mkstemp(dir=tmp_dir, prefix="upload-")
         self.path = Path(name)
         self.fh = os.fdopen(fd, "wb")
@@ -52,6 +56,8 @@ class UploadSink:
 
     def discard(self) -> None:
         self.close()
+        if self.labels is not None:
+            self.labels.discard()
         try:
             self.path.unlink()
         except FileNotFoundError:
@@ -85,6 +91,7 @@ class _Form:
     def on_part_begin(self):
         self.headers = {}
         self.in_file = False
+        self.in_labels = False
 
     def on_header_field(self, data, start, end):
         self.field += data[start:end]
@@ -106,10 +113,19 @@ class _Form:
             self.found = True
             fn = opts.get(b"filename")
             self.filename = fn.decode("utf-8", "replace") if fn is not None else None
+        elif name == "labels" and self.sink.labels is None:
+            self.in_labels = True
+            self.sink.labels = UploadSink(self.sink.path.parent, self.sink.limit)
+            fn = opts.get(b"filename")
+            self.sink.labels_name = fn.decode("utf-8", "replace") if fn is not None else None
 
     def on_part_data(self, data, start, end):
         if self.in_file:
             self.sink.write(data[start:end])
+        elif getattr(self, "in_labels", False):
+            if self.sink.size + self.sink.labels.size + end - start > self.sink.limit:
+                raise UploadTooLarge()
+            self.sink.labels.write(data[start:end])
         else:
             self.other += end - start
             if self.other > 1 << 16:
@@ -210,6 +226,8 @@ async def receive_upload(request: Request, settings: Settings, tmp_dir: Path) ->
                 sink.write(chunk)
             filename = request.query_params.get("filename")
         sink.close()
+        if sink.labels is not None:
+            sink.labels.close()
         if sink.size == 0:
             raise HTTPException(400, "the uploaded file is empty")
         return sink, filename

@@ -11,7 +11,7 @@ import time
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import Response
 
 import fvr_numba as fvr
@@ -84,6 +84,12 @@ async def view(
     99.8 % percentiles: the most transmitted rays black, the most attenuated white;
     ``window=lo,hi`` in I/I0 units sets it, ``invert`` shows air white).  Lights, ambient and depth cue are refused with it.
 
+    A channel volume (uploaded with ``materials=auto``, ``labels`` or ``basis``; its names in
+    ``X-FVR-Channels``) takes ``weights=bone:1,soft:0.2`` (or ``channel=bone``), a basis volume
+    ``transfer=v0:t0,v1:t1,...``, and ``view.npy?channels=all`` returns the (C, H, W) channel
+    images; a materials volume's ``mode=drr`` is polyenergetic with ``kvp`` (``filtration=al:2.5``,
+    ``detector=energy|counting``), monoenergetic at ``kev`` otherwise.
+
     Every view's memory is predicted from its plan and admitted against the budget before
     anything is allocated (a 422 over the per-request limit, a 503 with ``Retry-After`` while
     the budget is in use); a magnified view costs no more than its image.  ``X-FVR-Size`` is
@@ -93,6 +99,8 @@ async def view(
 
 
 def _view(request, vid, fmt, p: ViewParams, store: Store, inm, cancelled):
+    if p.chan.get("channels") and fmt != "npy":
+        raise HTTPException(422, "channels=all returns the (C, H, W) channel images: ask for view.npy")
     rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
     key = (vid, fmt, spec.shading) + p.key  # the plain spectrum's frames are not the full one's
     # v2: views carry the orientation headers
@@ -130,13 +138,15 @@ def _view(request, vid, fmt, p: ViewParams, store: Store, inm, cancelled):
             "ETag": etag,
             "Cache-Control": "private, max-age=3600",
             "X-FVR-Range": f"{float(img.min()):.6g},{float(img.max()):.6g}",
-            **geometry_headers(renderer, img.shape),
+            **geometry_headers(renderer, renderer.size),
             "Server-Timing": f"render;dur={1e3 * (t1 - t0):.1f}, encode;dur={1e3 * (t2 - t1):.1f}",
             **plan_headers(cost, need),
             **orientation_headers(p.view, rec.frame),
         }
         if renderer.mu_water is not None:
             headers["X-FVR-Mu-Water"] = f"{renderer.mu_water:.6g}"
+        if spec.channels:  # the channels' names (of channels=all's first axis), comma-separated
+            headers["X-FVR-Channels"] = ",".join(spec.channels)
         if info is not None:
             headers["X-FVR-Window"] = "{:.6g},{:.6g}".format(*info["window"])
         else:

@@ -15,6 +15,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 
+from fvr_numba import channels as fch
 from fvr_numba import io as fio
 
 from ..deps import MUTATING, get_store
@@ -33,7 +34,14 @@ UPLOAD_BODY = {
                 "schema": {
                     "type": "object",
                     "required": ["file"],
-                    "properties": {"file": {"type": "string", "format": "binary"}},
+                    "properties": {
+                        "file": {"type": "string", "format": "binary"},
+                        "labels": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "a label map of the volume's shape (NIfTI, ...): one channel per label",
+                        },
+                    },
                 }
             },
             "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
@@ -79,11 +87,26 @@ async def upload(
             "above the threshold counts scale times (a denser bone for DRRs)",
         ),
     ] = None,
+    materials: Annotated[
+        Literal["none", "auto"],
+        Query(description="auto (needs units=hu): channels air, soft, bone of partial densities (DRRs with kvp)"),
+    ] = "none",
+    label_mode: Annotated[
+        Literal["mask", "value"],
+        Query(description="with the multipart field labels: mask (thickness) or value (the volume inside each label)"),
+    ] = "mask",
+    basis: Annotated[
+        str | None,
+        Query(max_length=1024, description="K (2..32) tent channels over the value range, or knots v0,v1,..."),
+    ] = None,
 ):
     """Upload a volume (multipart field ``file``); answers 202 with its record at once while
     the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``.  A volume
     over the voxel limit is refused from its header (413), one whose preparation needs more
-    memory than the budget, or more disk than is free, before it is read (507)."""
+    memory than the budget, or more disk than is free, before it is read (507).  Channel volumes
+    (:mod:`fvr_numba.channels`, prepared without the gradient spectrum): ``materials=auto``, a
+    second multipart field ``labels`` (with ``label_mode``), or ``basis``; a bad one is a 422
+    naming it, before anything is prepared."""
     # parameters first: a bad query costs no upload
     try:
         raw_shape = fio.parse_shape(shape) if shape is not None else None
@@ -91,9 +114,11 @@ async def upload(
             fio.parse_dtype(dtype, byteorder)
         sp = fio.parse_spacing(spacing) if spacing is not None else None
         bone_map = parse_bone(bone, units)
+        basis_v = _parse_basis(basis)
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     sink, fname = await receive_upload(request, store.settings, store.tmp_dir)
+    chan_q = {"materials": materials, "label_mode": label_mode, "basis": basis_v, "labels": sink.labels is not None}
     name = fname or filename
     reading = None
     try:
@@ -106,14 +131,28 @@ async def upload(
         )
         units_r = resolve_units(units, fmt, bone_map)  # units and bone shape the spectrum: in the id
         settings_key.update({"units": units_r, "bone": bone_map} if units_r else {})
+        cspec = _channel_spec(chan_q, units_r, bone_map)  # 422 before reading
+        if cspec is not None:  # channels (and the label map's bytes) shape the spectrum: in the id
+            settings_key.update(
+                shading=False, channels={**chan_q, "labels": sink.labels and sink.labels.sha.hexdigest()}
+            )
+            shading = False
         vid = volume_id(sink.sha.hexdigest(), settings_key)
         existing = store.get(vid)
         if existing is not None and not existing.incomplete:
             return JSONResponse(store.public(existing), status_code=202)
         layout = dict(fmt=fmt, shape=raw_shape, dtype=dtype, byteorder=byteorder, array=array)
         reading, (vol, meta, sp0) = await _admit_and_read(
-            store, sink, name, layout, spacing=sp, physical=physical, quality=quality, shading=bool(shading)
-        )
+            store, sink, name, layout, spacing=sp, physical=physical, quality=quality, shading=bool(shading),
+            channels=_count(cspec),
+        )  # fmt: skip
+        chan_rec = None
+        if cspec is not None:
+            try:
+                chan_rec = await run_in_threadpool(_bind_channels, store, sink, cspec, vol, vid, sp)
+            except BaseException:
+                reading.release()
+                raise
     finally:
         sink.discard()
     with reading:  # until the volume is parked for its preparation
@@ -130,6 +169,7 @@ async def upload(
             frame=meta.get("frame"),
             units=units_r,
             bone=bone_map,
+            channels=chan_rec,
         )
         rec = await run_in_threadpool(store.submit, rec, vol)
         del vol
@@ -189,7 +229,7 @@ def upload_errors(path: Path, name: str | None):
 RESOURCE_ERRNOS = {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.EAGAIN, errno.EIO, errno.ENOSPC}
 
 
-async def _admit_and_read(store: Store, sink, name, layout: dict, *, spacing, physical, quality, shading):
+async def _admit_and_read(store: Store, sink, name, layout: dict, *, spacing, physical, quality, shading, channels=1):
     """Before reading: the header against the limits (413, 507), the read's memory reserved; then
     the volume read.  Returns the reservation (release it once the volume is submitted) and
     ``(volume, meta, spacing)``."""
@@ -204,6 +244,7 @@ async def _admit_and_read(store: Store, sink, name, layout: dict, *, spacing, ph
                     quality=quality,
                     shading=shading,
                     spacing=spacing,
+                    channels=channels,
                     **layout,
                 )
             )
@@ -244,3 +285,82 @@ def _read(path, filename, *, fmt, shape, dtype, byteorder, array, spacing, physi
         spacing=override,
     )
     return vol, meta, tuple(float(v) for v in meta["spacing"])
+
+
+def _parse_basis(text):
+    """The upload's ``basis``: None, K, or a list of knots (ValueError naming basis)."""
+    if text is None or not text.strip():
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        if len(parts) == 1:
+            return int(parts[0])
+        return [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"basis must be an integer K or knots v0,v1,..., got {text!r}") from None
+
+
+def _channel_spec(q: dict, units, bone):
+    """The checked channel settings of an upload (:func:`fvr_numba.channels.configure`), None
+    for a plain volume; 422 naming what is wrong."""
+    labels = object() if q["labels"] else None  # the map itself is checked once it is read
+    if not q["labels"] and q["label_mode"] != "mask":
+        raise HTTPException(422, "label_mode applies to a label map: send it as the multipart field labels")
+    try:
+        return fch.configure(
+            "auto" if q["materials"] == "auto" else None,
+            labels,
+            q["label_mode"],
+            None,
+            q["basis"],
+            units=units,
+            bone=bone,
+            background=None,
+            shading=False,
+        )
+    except (TypeError, ValueError) as exc:
+        raise HTTPException(422, str(exc)) from None
+
+
+def _bind_channels(store, sink, cspec, vol, vid: str, spacing) -> dict:
+    """The record's ``channels`` of an upload (the label map read, checked against the volume
+    and parked for its preparation); 422 naming what is wrong, nothing prepared."""
+    import dataclasses
+
+    import numpy as np
+
+    from ..store.records import labels_path
+
+    if cspec.kind == "labels":
+        name = display_name(sink.labels_name or "labels")
+        try:
+            with upload_errors(sink.labels.path, sink.labels_name):
+                seg, _ = fio.read_volume(  # its spacing is the volume's: the file's own is not checked
+                    sink.labels.path,
+                    name=sink.labels_name,
+                    spacing=(1.0, 1.0, 1.0),
+                    max_voxels=store.settings.max_voxels,
+                )
+        except (ValueError, TypeError) as exc:
+            raise HTTPException(422, f"labels ({name}): {exc}") from None
+        cspec = dataclasses.replace(cspec, labels=seg)
+    try:
+        cv = fch.bind(cspec, vol)
+    except (TypeError, ValueError) as exc:
+        raise HTTPException(422, str(exc)) from None
+    out = {"kind": cv.kind, "names": list(cv.names)}
+    if cv.kind == "labels":
+        out.update(label_mode=cv.label_mode, values=list(cv.values))
+        np.save(labels_path(store.tmp_dir, vid), np.ascontiguousarray(cspec.labels))
+    elif cv.kind == "basis":
+        out["basis"] = list(cv.knots)
+    return out
+
+
+def _count(cspec) -> int:
+    """The channels an upload's settings make, as far as known before reading (a label map's: 1)."""
+    if cspec is None or cspec.kind == "labels":
+        return 1
+    if cspec.kind == "materials":
+        return len(fch.MATERIALS)
+    return cspec.basis if cspec.basis is not None else len(cspec.knots)

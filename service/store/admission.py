@@ -88,6 +88,7 @@ def admit(
     quality="balanced",
     shading=True,
     spacing=None,
+    channels=1,
 ) -> Reservation:
     """Before an uploaded file is read: its header (:func:`fvr_numba.io.read_header`, for the
     formats whose header tells) against the voxel limit (413) and the model's need against
@@ -95,7 +96,8 @@ def admit(
     a preparation hold the rest, up to ``Settings.memory_wait_seconds``, then 503).  For
     formats read whole to learn their size (DICOM, slice stacks, TIFF, atlases) the need is
     checked by :meth:`Store.submit`; the read is reserved from the reader's own prediction
-    (:func:`read_reservation_bytes`).
+    (:func:`read_reservation_bytes`).  ``channels``: the channels prepared (:mod:`fvr_numba.channels`;
+    a label map's are counted once it is read: :data:`fvr_numba.channels.MAX_CHANNELS` bounds them).
 
     Returns
     -------
@@ -110,7 +112,7 @@ def admit(
     need = None
     if hdr is not None:
         check_voxels(settings, hdr["shape"], hdr["voxels"])
-        need = volume_need(hdr["shape"], hdr["dtype"], quality=quality, shading=shading)
+        need = volume_need(hdr["shape"], hdr["dtype"], quality=quality, shading=shading, channels=channels)
         check_need(store, need)
     # (an override of a header's bad spacing: the prediction reads the headers too)
     nbytes = read_reservation_bytes(path, name, dict(reader_kw, spacing=spacing))

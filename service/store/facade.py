@@ -280,7 +280,7 @@ class Store:
             Too many preparations pending (503).
         """
         rec.geometry()  # ValueError (422) naming spacing before anything is stored
-        need = volume_need(volume.shape, volume.dtype, quality=rec.quality, shading=rec.shading, split=not wait)
+        need = volume_need(volume.shape, volume.dtype, **rec.need_kwargs(split=not wait))
         with self._lock:
             old = self.records.get(rec.id)
             if old is not None and not old.incomplete:

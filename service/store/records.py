@@ -194,6 +194,26 @@ class Record:
     # error, the bound, "upgraded" where the preset's own filter would break it), "filter" and
     # "marks" (computed, and the bound on their number)
     prepared: dict | None = None
+    # the channels of a channel volume (fvr_numba.channels): "kind" (materials | labels | basis),
+    # "names", and the kind's settings ("label_mode", "basis"); None for a plain volume
+    channels: dict | None = None
+
+    def need_kwargs(self, *, split: bool) -> dict:
+        """The :func:`~fvr_numba.service.memory.volume_need` keywords of this record."""
+        n = len(self.channels["names"]) if self.channels else 1
+        return dict(quality=self.quality, shading=self.shading, split=split, channels=n)
+
+    def prepare_kwargs(self, folder) -> dict:
+        """The channel keywords of ``prepare`` for this record (``folder``: where the upload's
+        label map waits, ``labels-<id>.npy``)."""
+        c = self.channels
+        if not c:
+            return {}
+        if c["kind"] == "materials":
+            return {"materials": "auto"}
+        if c["kind"] == "basis":
+            return {"basis": c["basis"]}
+        return {"labels": labels_path(folder, self.id), "label_mode": c["label_mode"], "label_values": c["values"]}
 
     def to_dict(self) -> dict:
         """The persisted fields (copies)."""
@@ -285,3 +305,10 @@ class Record:
         except (TypeError, ValueError):  # refused at upload and at start: never listed
             d["default_size"] = None
         return _finite(d)
+
+
+def labels_path(folder, vid: str):
+    """Where an upload's label map waits for its preparation (removed after it)."""
+    from pathlib import Path
+
+    return Path(folder) / f"labels-{vid}.npy"

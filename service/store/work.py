@@ -23,7 +23,7 @@ import fvr_numba as fvr
 
 from ..memory import release_memory
 from .jobs import Cancelled, Job
-from .records import Record, scrub
+from .records import Record, labels_path, scrub
 from .spectra import Condemned, prepared_choices
 
 log = logging.getLogger("fvr.service")
@@ -33,7 +33,10 @@ def prepare_record(rec: Record, volume, *, shading: bool, out, progress):
     """``prepare`` with the record's settings (quality, spacing, units and bone map): one call
     for the plain part and the part with the gradient, so that they cannot drift apart.  The
     spectrum file names its volume (``info["volume_id"]``, written with the file, never patched
-    into it afterwards)."""
+    into it afterwards).  A channel volume's label map waits beside ``out`` (:func:`labels_path`)."""
+    chan = rec.prepare_kwargs(out.parent)
+    if "labels" in chan:
+        chan["labels"] = np.load(chan["labels"], mmap_mode="r")
     return fvr.prepare(
         volume,
         quality=rec.quality,
@@ -44,6 +47,7 @@ def prepare_record(rec: Record, volume, *, shading: bool, out, progress):
         units=rec.units,
         bone=rec.bone,
         info={"volume_id": rec.id},
+        **chan,
     )
 
 
@@ -179,6 +183,8 @@ class Worker:
             return follows
         finally:
             stage.unlink(missing_ok=True)
+            if not follows:
+                labels_path(store.tmp_dir, rec.id).unlink(missing_ok=True)
 
     def _shading_part(self, job: Job) -> None:
         """The gradient part after the plain one: the full spectrum replaces the plain file."""
