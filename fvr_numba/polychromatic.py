@@ -70,6 +70,8 @@ KVP_RANGE = (10.0, 500.0)
 DETECTORS = ("energy", "counting")
 DEFAULT_FILTRATION = (("Al", 2.5),)
 ANODE_ANGLE = 12.0
+#: Energy bins weighing less than this fraction of the beam are left out (each changes I/I0 by less).
+_NEGLIGIBLE = 1e-7
 _MISSING = (
     "polyenergetic DRRs need the spekpy and xraydb packages: pip install spekpy xraydb "
     "(or, in the project's folder, .venv/bin/pip install -e '.[drr]')"
@@ -188,6 +190,8 @@ def table(materials: tuple, kvp=None, filtration=DEFAULT_FILTRATION, detector="e
     else:
         k, f = tube_spectrum(float(kvp), filtration)
     w = f * (k if detector == "energy" else 1.0)
+    keep = w >= _NEGLIGIBLE * w.sum()  # bins that cannot move I/I0 (the filtered low energies)
+    k, w = k[keep], w[keep]
     w = w / w.sum()
     mu = np.stack([mass_attenuation(m, tuple(k.tolist())) for m in materials])
     return w, mu

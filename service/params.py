@@ -289,6 +289,8 @@ class ViewParams:
             return fvr.Renderer(spec, size, **self.render_options(pixel, center, spec))
         except (TypeError, ValueError) as exc:
             raise HTTPException(422, str(exc)) from None
+        except ImportError as exc:  # a materials DRR without the server's drr extra (spekpy, xraydb)
+            raise HTTPException(501, str(exc)) from None
 
     def geometry(self, shape, spacing=(1.0, 1.0, 1.0), default_side: int | None = None):
         """(size, pixel_size, center) for a volume.

@@ -175,7 +175,13 @@ function viewParams(preview) {
   const lights = shaded && !drr ? lightSpec() : "";
   if (lights) q.set("lights", lights);
   if ((amb > 0 && !drr) || lights) q.set("ambient", amb.toFixed(2));
-  if (drr) { q.set("mode", "drr"); q.set("kev", String(drrKev())); }
+  const kvp = drr && materialsVol() ? Number($("drr-kvp").value) : NaN;
+  if (drr && $("drr-kvp").value.trim() && Number.isFinite(kvp)) {  // polyenergetic: a tube spectrum
+    q.set("mode", "drr"); q.set("kvp", String(kvp));
+    const f = $("drr-filt").value.trim(); if (f) q.set("filtration", f);
+  } else if (drr) { q.set("mode", "drr"); q.set("kev", String(drrKev())); }
+  const w = channelWeights();
+  if (w && !drr) q.set("weights", w);
   else if ($("xray").checked) q.set("mode", "xray");
   if ($("invert").checked) q.set("invert", "true");
   if ($("clip").checked) q.set("clip", "true");
@@ -207,9 +213,46 @@ function syncDrr() {
   ["xray", "depth", "ambient"].forEach((id) => { $(id).disabled = on; });
   $("lights").classList.toggle("disabled", on || !(state.vol && state.vol.shading));
   $("drr-note").textContent = !ok ? "DRR: for volumes uploaded with CT numbers (HU)."
+    : on && materialsVol() ? "DRR of the materials (air, soft tissue, bone): one energy, or a tube's spectrum at a kVp."
     : on ? `DRR: µ water ${state.drrMu ? `${state.drrMu.mu} /mm at ${state.drrMu.kev} keV` : "…"} · bright = attenuating · no shading.`
     : "DRR: the physical radiograph of these CT numbers.";
   $("save-npy").textContent = on ? "Save I/I0 (.npy)" : "Save line integrals (.npy)";
+}
+// ------------------------------------------------------------------ channels (materials, labels, basis)
+// one slider per channel of the record's "channels": the view of sum w_c channel_c (weights=...);
+// all at 1 is the default view (no parameter); previews while dragging, a full frame on release
+function materialsVol() { return !!(state.vol && state.vol.channels && state.vol.channels.kind === "materials"); }
+function channelWeights() {
+  const rows = document.querySelectorAll("#ch-sliders input");
+  if (!rows.length || [...rows].every((r) => Number(r.value) === 1)) return "";
+  return [...rows].map((r) => `${r.dataset.name}:${Number(r.value)}`).join(",");
+}
+function syncChannels(v) {
+  const ch = v && v.channels;
+  $("channels").classList.toggle("hidden", !ch);
+  $("kvp-row").classList.toggle("hidden", !materialsVol());
+  const box = $("ch-sliders");
+  if (box.dataset.vid === (v && v.id)) return;
+  box.dataset.vid = v ? v.id : "";
+  box.textContent = "";
+  if (!ch) return;
+  ch.names.forEach((name, i) => {
+    const div = document.createElement("div"); div.className = "slider";
+    const lab = document.createElement("label"); lab.htmlFor = `ch-${i}`;
+    const out = document.createElement("output"); out.textContent = "1.00";
+    lab.append(`${name} `, out);
+    const inp = document.createElement("input");
+    Object.assign(inp, { id: `ch-${i}`, type: "range", min: "0", max: "2", step: "0.05", value: "1" });
+    inp.dataset.name = name;
+    inp.addEventListener("input", () => { out.textContent = Number(inp.value).toFixed(2); requestFrame(true); });
+    inp.addEventListener("change", () => { resetWindow(); requestFrame(false); });
+    div.append(lab, inp); box.append(div);
+  });
+  ["ch-bone", "ch-soft"].forEach((id) => { $(id).disabled = ch.kind !== "materials"; });
+}
+function setChannelWeights(fn) {
+  document.querySelectorAll("#ch-sliders input").forEach((r) => { r.value = String(fn(r.dataset.name)); r.dispatchEvent(new Event("input")); });
+  resetWindow(); requestFrame(false);
 }
 function resetWindow() {  // a new quantity on screen (I/I0 or line integrals): the window starts automatic
   state.autoWindow = null; state.range = null;
@@ -661,6 +704,10 @@ function setupControls() {
   $("zoom").addEventListener("input", () => { setZoom(parseFloat($("zoom").value)); requestFrame(true); scheduleFull(200); });
   ["xray", "invert", "clip"].forEach((id) => $(id).addEventListener("change", () => { updateReadout(); requestFrame(false); }));
   $("drr").addEventListener("change", () => { resetWindow(); syncDrr(); updateReadout(); requestFrame(false); });
+  ["drr-kvp", "drr-filt"].forEach((id) => $(id).addEventListener("change", () => { resetWindow(); requestFrame(false); }));
+  $("ch-bone").addEventListener("click", () => setChannelWeights((n) => (n === "bone" ? 1 : 0)));
+  $("ch-soft").addEventListener("click", () => setChannelWeights((n) => (n === "soft" ? 1 : 0)));
+  $("ch-all").addEventListener("click", () => setChannelWeights(() => 1));
   $("drr-kev").addEventListener("input", () => {
     const v = Number($("drr-kev").value), ok = Number.isFinite(v) && v >= DRR_KEV[0] && v <= DRR_KEV[1];
     $("drr-kev").setAttribute("aria-invalid", ok ? "false" : "true");
@@ -893,6 +940,7 @@ function selectVolume(v) {
     if (!state.turned) state.R = obliqueFront();  // the default view in this volume's frame
   }
   const wasDrr = $("drr").checked;
+  syncChannels(v);
   syncDrr();  // a volume without CT numbers turns DRR off (and the window back to automatic)
   if (wasDrr && !drrOn()) resetWindow();
   updateReadout();
@@ -963,6 +1011,7 @@ function uploadFile(file, { layout = false } = {}) {
   if (!file) return;
   const q = new URLSearchParams({ quality: $("up-quality").value, shading: $("up-shading").checked });
   if ($("up-hu").checked) q.set("units", "hu");  // CT numbers: the volume can be shown as a DRR
+  if ($("up-hu").checked && $("up-materials").checked) q.set("materials", "auto");  // air / soft / bone channels
   const spacing = $("up-spacing").value.trim();
   if (spacing) {
     const sp = spacing.split(/[,x× ]+/).filter(Boolean).map(Number);

@@ -104,9 +104,8 @@ async def upload(
     the spectrum is prepared in the background.  Poll ``GET /api/volumes/{id}``.  A volume
     over the voxel limit is refused from its header (413), one whose preparation needs more
     memory than the budget, or more disk than is free, before it is read (507).  Channel volumes
-    (:mod:`fvr_numba.channels`, prepared without the gradient spectrum): ``materials=auto``, a
-    second multipart field ``labels`` (with ``label_mode``), or ``basis``; a bad one is a 422
-    naming it, before anything is prepared."""
+    (:mod:`fvr_numba.channels`, no gradient spectrum): ``materials=auto``, a second multipart
+    field ``labels`` (``label_mode``), or ``basis``; a bad one is a 422, nothing prepared."""
     # parameters first: a bad query costs no upload
     try:
         raw_shape = fio.parse_shape(shape) if shape is not None else None
@@ -131,12 +130,8 @@ async def upload(
         )
         units_r = resolve_units(units, fmt, bone_map)  # units and bone shape the spectrum: in the id
         settings_key.update({"units": units_r, "bone": bone_map} if units_r else {})
-        cspec = _channel_spec(chan_q, units_r, bone_map)  # 422 before reading
-        if cspec is not None:  # channels (and the label map's bytes) shape the spectrum: in the id
-            settings_key.update(
-                shading=False, channels={**chan_q, "labels": sink.labels and sink.labels.sha.hexdigest()}
-            )
-            shading = False
+        cspec = _channel_spec(chan_q, units_r, bone_map, sink, settings_key)  # 422 before reading
+        shading = shading and cspec is None
         vid = volume_id(sink.sha.hexdigest(), settings_key)
         existing = store.get(vid)
         if existing is not None and not existing.incomplete:
@@ -146,13 +141,7 @@ async def upload(
             store, sink, name, layout, spacing=sp, physical=physical, quality=quality, shading=bool(shading),
             channels=_count(cspec),
         )  # fmt: skip
-        chan_rec = None
-        if cspec is not None:
-            try:
-                chan_rec = await run_in_threadpool(_bind_channels, store, sink, cspec, vol, vid, sp)
-            except BaseException:
-                reading.release()
-                raise
+        chan_rec = await _channels_of(store, sink, cspec, vol, vid, reading)
     finally:
         sink.discard()
     with reading:  # until the volume is parked for its preparation
@@ -300,14 +289,15 @@ def _parse_basis(text):
         raise ValueError(f"basis must be an integer K or knots v0,v1,..., got {text!r}") from None
 
 
-def _channel_spec(q: dict, units, bone):
+def _channel_spec(q: dict, units, bone, sink, settings_key: dict):
     """The checked channel settings of an upload (:func:`fvr_numba.channels.configure`), None
-    for a plain volume; 422 naming what is wrong."""
+    for a plain volume; 422 naming what is wrong.  Channels (and the label map's bytes) shape
+    the spectrum: they go into ``settings_key`` (the volume id), with shading off."""
     labels = object() if q["labels"] else None  # the map itself is checked once it is read
     if not q["labels"] and q["label_mode"] != "mask":
         raise HTTPException(422, "label_mode applies to a label map: send it as the multipart field labels")
     try:
-        return fch.configure(
+        cs = fch.configure(
             "auto" if q["materials"] == "auto" else None,
             labels,
             q["label_mode"],
@@ -320,9 +310,24 @@ def _channel_spec(q: dict, units, bone):
         )
     except (TypeError, ValueError) as exc:
         raise HTTPException(422, str(exc)) from None
+    if cs is not None:
+        settings_key.update(shading=False, channels={**q, "labels": sink.labels and sink.labels.sha.hexdigest()})
+    return cs
 
 
-def _bind_channels(store, sink, cspec, vol, vid: str, spacing) -> dict:
+async def _channels_of(store, sink, cspec, vol, vid: str, reading):
+    """The record's ``channels`` (:func:`_bind_channels`, None for a plain volume); the read's
+    reservation released when it fails."""
+    if cspec is None:
+        return None
+    try:
+        return await run_in_threadpool(_bind_channels, store, sink, cspec, vol, vid)
+    except BaseException:
+        reading.release()
+        raise
+
+
+def _bind_channels(store, sink, cspec, vol, vid: str) -> dict:
     """The record's ``channels`` of an upload (the label map read, checked against the volume
     and parked for its preparation); 422 naming what is wrong, nothing prepared."""
     import dataclasses
