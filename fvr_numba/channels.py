@@ -397,6 +397,8 @@ class ChannelVolume:
         return d, ch[list(self.stored)]
 
     def __getitem__(self, key):
+        if self.kind == "materials":  # D is the density: the channels are not needed (pass 0)
+            return density(np.asarray(self._volume[key]))
         return self.read_all(key.start or 0, key.stop if key.stop is not None else self.shape[0])[0]
 
     def meta(self) -> dict:
