@@ -41,6 +41,8 @@ __version__ = "0.2.0"
 SUBMODULES = (
     "aliasing",
     "batch",
+    "channel_render",
+    "channels",
     "chirpz",
     "cli",
     "drr",
@@ -54,6 +56,7 @@ SUBMODULES = (
     "orientation",
     "parsing",
     "planning",
+    "polychromatic",
     "poses",
     "preparation",
     "rendering",

@@ -20,6 +20,7 @@ use of ``os.environ`` counts as a read.
 from __future__ import annotations
 
 import ast
+import sys
 import functools
 from pathlib import Path
 
@@ -31,10 +32,7 @@ MAX_FUNCTION = 120
 MAX_CLASS = 350
 
 #: Functions or classes allowed over the limit, each with its reason.  Keep it empty: split instead.
-LONG_ALLOWED = {
-    # being split in the channels branch
-    ("fvr_numba/preparation.py", "prepare"),
-}
+LONG_ALLOWED: set[tuple[str, str]] = set()  # (path, name) pairs; none needed
 
 #: Where configuration enters, so environment variables may be read.
 ENV_READERS = {
@@ -205,8 +203,9 @@ def test_long_definitions_are_found(src, expected):
     assert long_definitions("service/x.py", src) == expected
 
 
-def test_kernels_and_allowances_are_exempt():
+def test_kernels_and_allowances_are_exempt(monkeypatch):
     assert long_definitions("fvr_numba/kernels/slice.py", LONG_FUNCTION) == []
+    monkeypatch.setattr(sys.modules[__name__], "LONG_ALLOWED", {("fvr_numba/preparation.py", "prepare")})
     assert long_definitions("fvr_numba/preparation.py", LONG_FUNCTION.replace("def f", "def prepare")) == []
     assert long_definitions("fvr_numba/preparation.py", LONG_FUNCTION) != []
 

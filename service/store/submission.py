@@ -19,7 +19,7 @@ from .records import Record
 def submit(store, rec: Record, volume, wait: bool) -> Record:
     """:meth:`.facade.Store.submit` (which documents it)."""
     rec.geometry()  # ValueError (422) naming spacing before anything is stored
-    need = volume_need(volume.shape, volume.dtype, quality=rec.quality, shading=rec.shading, split=not wait)
+    need = volume_need(volume.shape, volume.dtype, **rec.need_kwargs(split=not wait))
     with store._lock:
         old = store.records.get(rec.id)
         if old is not None and not old.incomplete:
