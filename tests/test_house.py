@@ -20,8 +20,8 @@ use of ``os.environ`` counts as a read.
 from __future__ import annotations
 
 import ast
-import sys
 import functools
+import sys
 from pathlib import Path
 
 import pytest
