@@ -14,8 +14,9 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
-# the extras the README uses: every reader (formats: nibabel, mrcfile, pydicom, zarr) and batches (dask)
-EXTRAS ?= formats,dask
+# the extras the README uses: every reader (formats: nibabel, mrcfile, pydicom, zarr), batches (dask)
+# and polyenergetic DRRs (drr: spekpy, xraydb)
+EXTRAS ?= formats,dask,drr
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
 	touch $@
