@@ -231,7 +231,11 @@ def cmd_serve(args) -> int:
         print(f"fvr serve: {exc}", file=sys.stderr)
         return 2
     app = create_app(settings)
-    print(f"fvr-numba: http://{args.host}:{args.port}  (API docs at /docs; warming up the kernels first)", flush=True)
+    print(
+        f"fvr-numba: http://{args.host}:{args.port}  (API docs at /docs; kernels compile in the background:"
+        " /api/health says state warming, then ready)",
+        flush=True,
+    )
     # uvicorn with the connection bounds of the settings (keep-alive, head and body timeouts,
     # the connection limit, the header size) and a shutdown that ends within FVR_SHUTDOWN_SECONDS
     serving.serve(app, settings, host=args.host, port=args.port, log_level=args.log_level)
