@@ -107,14 +107,7 @@ def _find_mmap(arr: np.ndarray):
 # ----------------------------------------------------------------------------- stores
 
 
-def _pwrite_all(fd: int, arr: np.ndarray, offset: int) -> None:
-    mv = memoryview(np.ascontiguousarray(arr)).cast("B")
-    done = 0
-    while done < len(mv):
-        n = os.pwrite(fd, mv[done:], offset + done)
-        if n <= 0:  # pragma: no cover - disk full raises OSError instead
-            raise OSError("short write")
-        done += n
+_pwrite_all = spectrum._pwrite_all  # the spectrum module owns the file's writes
 
 
 def _pread_into(fd: int, out: np.ndarray, offset: int) -> None:
