@@ -36,6 +36,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ._jit import parallel_for
 from .validate import check_real
 
 #: Elemental mass fractions (ICRU Report 44; dry air near sea level), via NISTIR 5632 Table 2.
@@ -197,6 +198,14 @@ def table(materials: tuple, kvp=None, filtration=DEFAULT_FILTRATION, detector="e
     return w, mu
 
 
+def _transmit_blocks(lo, hi, flat, A, wf, out, step) -> None:
+    for b in range(lo, hi):
+        i = b * step
+        L = A @ flat[:, i : i + step]
+        np.exp(L, out=L)
+        out[i : i + step] = wf @ L
+
+
 def transmission(R: np.ndarray, w: np.ndarray, mu: np.ndarray, length_to_cm: float = 0.1) -> np.ndarray:
     """I / I0 (float32 (H, W), in (0, 1]) from the material projections R (C, H, W) in
     g/cm^3 x length (clamped at 0), weights w (E,) and mu (C, E) in cm^2/g.
@@ -219,10 +228,9 @@ def transmission(R: np.ndarray, w: np.ndarray, mu: np.ndarray, length_to_cm: flo
     wf = w.astype(np.float32)
     out = np.empty(flat.shape[1], np.float32)
     step = max(1, (8 << 20) // (4 * max(1, len(w))))
-    for i in range(0, flat.shape[1], step):
-        L = A @ flat[:, i : i + step]
-        np.exp(L, out=L)
-        out[i : i + step] = wf @ L
+    # blocks of pixels on the kernel threads (numpy's products and exp release the GIL; each
+    # block is computed alone, so the result does not depend on the number of threads)
+    parallel_for(_transmit_blocks, -(-flat.shape[1] // step), flat, A, wf, out, step)
     np.clip(out, np.finfo(np.float32).tiny, 1.0, out=out)
     return out.reshape(R.shape[1:])
 
