@@ -572,15 +572,6 @@ def attack_sigterm(srv):
 
 
 # ---------------------------------------------------------------------------- the attacks: uploads
-def _nrrd(vol, spacings: str) -> bytes:
-    z, y, x = vol.shape
-    head = (
-        f"NRRD0004\ntype: float\ndimension: 3\nsizes: {x} {y} {z}\nspacings: {spacings}\n"
-        "encoding: raw\nendian: little\n\n"
-    )
-    return head.encode() + vol.astype("<f4").tobytes()
-
-
 def _ome_zip(vol, scale, unit) -> bytes:
     """A zipped OME-Zarr 0.4 store of one level, written by hand (no zarr needed)."""
     from fvr_numba.testing.containers import STORED, crafted_zip, zarr_v2_metadata
@@ -607,9 +598,11 @@ def attack_absurd_spacings(quick):
     """Uploads whose spacing overflows the default size, then the list and (full run) a restart."""
 
     def fn(srv):
+        from fvr_numba.testing.containers import raw_nrrd
+
         v = common.quick_volume(10)
         cases = [("npy 1e-320", "q.npy", npy_bytes(v), {"spacing": "1e-320,1,1"})]
-        cases.append(("nrrd 1e160", "n.nrrd", _nrrd(v, "1e160 1 1"), {}))
+        cases.append(("nrrd 1e160", "n.nrrd", raw_nrrd(v, "1e160 1 1"), {}))
         cases.append(("ome 1e150 pc", "z.zip", _ome_zip(v, (1e150, 1.0, 1.0), "parsec"), {"format": "zarr"}))
         statuses, notes = [], []
         for label, name, body, params in cases:

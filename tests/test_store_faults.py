@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from fvr_numba.service.settings import Settings
+from fvr_numba.testing.containers import raw_nrrd
 from fvr_numba.testing.http import npy_bytes, upload, wait_status
 
 pytestmark = pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
@@ -41,15 +42,6 @@ def api(tmp_path_factory):
     app = create_app(Settings(data_dir=data, demo=False))
     with TestClient(app) as c:
         yield c, data, app
-
-
-def _nrrd(vol, spacings: str) -> bytes:
-    z, y, x = vol.shape
-    head = (
-        f"NRRD0004\ntype: float\ndimension: 3\nsizes: {x} {y} {z}\nspacings: {spacings}\n"
-        "encoding: raw\nendian: little\n\n"
-    )
-    return head.encode() + vol.astype("<f4").tobytes()
 
 
 def _ome_zarr_zip(vol, scale, unit) -> bytes:
@@ -80,7 +72,7 @@ def test_absurd_spacings_are_422_and_store_nothing(api):
     listed = c.get("/api/volumes").json()
     cases = [
         ("q.npy", npy_bytes(v), {"spacing": "1e-320,1,1"}),
-        ("n.nrrd", _nrrd(v, "1e160 1 1"), {}),
+        ("n.nrrd", raw_nrrd(v, "1e160 1 1"), {}),
         ("z.zip", _ome_zarr_zip(v, (1e150, 1.0, 1.0), "parsec"), {"format": "zarr"}),
     ]
     for name, body, params in cases:
@@ -91,7 +83,7 @@ def test_absurd_spacings_are_422_and_store_nothing(api):
         assert _volume_files(data) == before and not list((data / "tmp").iterdir()), name
         assert c.get("/api/volumes").json() == listed
     # the same files with a sane spacing given (or cubic voxels) are accepted
-    ok = upload(c, "n.nrrd", _nrrd(v, "1e160 1 1"), quality="fast", shading="false", physical="false")
+    ok = upload(c, "n.nrrd", raw_nrrd(v, "1e160 1 1"), quality="fast", shading="false", physical="false")
     assert ok.status_code == 202, ok.text
     rec = wait_status(c, ok.json()["id"])
     assert rec["spacing"] == [1.0, 1.0, 1.0] and rec["default_size"] == [16, 16]

@@ -189,6 +189,17 @@ def crafted_zip(members, method: int = DEFLATE) -> bytes:
     return bytes(body + central + end)
 
 
+def raw_nrrd(vol, spacings: str) -> bytes:
+    """A raw little-endian float32 NRRD of ``vol`` (z, y, x) whose ``spacings`` line is given
+    verbatim (absurd values included: the upload checks are what is tested)."""
+    z, y, x = vol.shape
+    head = (
+        f"NRRD0004\ntype: float\ndimension: 3\nsizes: {x} {y} {z}\nspacings: {spacings}\n"
+        "encoding: raw\nendian: little\n\n"
+    )
+    return head.encode() + vol.astype("<f4").tobytes()
+
+
 def npy_member_header(shape, descr: str = "|u1") -> bytes:
     """The bytes of a ``.npy`` header for ``shape`` (no data)."""
     import io
