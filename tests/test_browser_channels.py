@@ -88,3 +88,76 @@ def test_channels_panel(server, tmp_path):
             assert all(s == 200 for _, s in urls), urls
         assert not unlabeled_controls(pg)
         assert not pg.problems, pg.problems
+
+
+# ----------------------------------------------------------------------------- basis volumes
+def basis_vol():
+    """A small float volume with two materials and a bright core over a ramp of values."""
+    shape = (24, 26, 28)
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in shape], indexing="ij")
+    r = np.sqrt(x**2 + y**2 + z**2)
+    v = np.where(r < 0.9, 100.0, 0.0) + np.where(r < 0.45, 300.0, 0.0) + 20 * (x + 1)
+    return v.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    import httpx
+
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def basis_id(client):
+    from fvr_numba.testing.http import npy_bytes, upload, wait_status
+
+    r = upload(client, "tf_vol.npy", npy_bytes(basis_vol()), basis="6")
+    assert r.status_code == 202, r.text
+    assert "histogram" not in r.json()["channels"]  # not in the record's listing: its own route
+    return wait_status(client, r.json()["id"])["id"]
+
+
+def test_histogram_route(client, basis_id):
+    v = basis_vol()
+    r = client.get(f"/api/volumes/{basis_id}/histogram")
+    assert r.status_code == 200, r.text
+    h = r.json()
+    knots = np.linspace(v.min(), v.max(), 6)
+    assert np.allclose(h["knots"], knots, rtol=1e-6)
+    counts, edges = np.histogram(v, bins=h["bins"], range=(h["knots"][0], h["knots"][-1]))
+    assert h["bins"] == 256 and h["counts"] == counts.tolist()
+    assert np.array_equal(np.asarray(h["edges"]), edges)
+    assert h["below"] == h["above"] == 0 and h["total"] == v.size == sum(h["counts"])
+    assert "histogram" not in client.get(f"/api/volumes/{basis_id}").json()["channels"]
+    again = client.get(f"/api/volumes/{basis_id}/histogram", headers={"If-None-Match": r.headers["etag"]})
+    assert again.status_code == 304
+    head = client.head(f"/api/volumes/{basis_id}/histogram")
+    assert head.status_code == 200 and not head.content and head.headers["etag"] == r.headers["etag"]
+
+
+def test_histogram_explicit_knots_count_outside(client):
+    from fvr_numba.testing.http import npy_bytes, upload, wait_status
+
+    v = basis_vol()
+    r = upload(client, "tf_knots.npy", npy_bytes(v), basis="50,150,250")
+    assert r.status_code == 202, r.text
+    vid = wait_status(client, r.json()["id"])["id"]
+    h = client.get(f"/api/volumes/{vid}/histogram").json()
+    assert h["knots"] == [50.0, 150.0, 250.0]
+    assert h["counts"] == np.histogram(v, bins=256, range=(50, 250))[0].tolist()
+    assert h["below"] == int((v < 50).sum()) > 0 and h["above"] == int((v > 250).sum()) > 0
+
+
+def test_histogram_refusals(client, basis_id):
+    from fvr_numba.testing.http import npy_bytes, upload, wait_status
+
+    assert client.get("/api/volumes/" + "0" * 24 + "/histogram").status_code == 404
+    assert client.get("/api/volumes/not-an-id/histogram").status_code == 422
+    r = upload(client, "plain.npy", npy_bytes(basis_vol()), shading="false")
+    plain = wait_status(client, r.json()["id"])["id"]
+    r = client.get(f"/api/volumes/{plain}/histogram")
+    assert r.status_code == 409 and "basis" in r.json()["detail"], r.text
+    # a transfer function the service refuses: 422 naming it
+    bad = client.get(f"/api/volumes/{basis_id}/view.png", params={"size": 32, "transfer": "100:0,50:1"})
+    assert bad.status_code == 422 and "transfer" in bad.json()["detail"], bad.text

@@ -20,7 +20,7 @@ from fvr_numba import io as fio
 
 from ..deps import MUTATING, get_store
 from ..params import UNITS_DESCRIPTION, VolumeId, parse_bone, resolve_units
-from ..store import Record, Store, Unavailable, display_name, volume_id
+from ..store import Failed, Record, Store, Unavailable, display_name, volume_id
 from ..upload import receive_upload
 
 router = APIRouter(tags=["volumes"])
@@ -175,6 +175,43 @@ def list_volumes(store: Annotated[Store, Depends(get_store)]):
 def get_volume(vid: VolumeId, store: Annotated[Store, Depends(get_store)]):
     """A volume's record: ``status`` (preparing | ready | failed) and ``progress`` 0..1."""
     return store.public(store.require(vid))
+
+
+#: What the histogram route answers besides the errors every route declares.
+HISTOGRAM_RESPONSES = {
+    200: {"description": "the value histogram (JSON)"},
+    304: {"description": "not modified (ETag)"},
+    409: {"description": "not a basis volume, or its preparation failed"},
+}
+
+
+@router.get("/api/volumes/{vid}/histogram", responses=HISTOGRAM_RESPONSES)
+def get_histogram(request: Request, vid: VolumeId, store: Annotated[Store, Depends(get_store)]):
+    """The histogram of a basis volume's values (uploaded with ``basis``), over its first to last
+    knot in 256 equal bins: ``counts``, ``edges`` (257), ``below`` / ``above`` (values outside the
+    knots), ``total`` (voxels) and the ``knots``.  Computed once at upload and kept in the record
+    (answered while the spectrum is prepared too); the answer carries an ETag.  409 for a volume
+    that has none (not a basis volume, failed, or uploaded to an older server: delete it and
+    upload it again)."""
+    rec = store.require(vid)
+    if rec.status == "failed":
+        raise Failed(f"volume {vid} failed to prepare: {rec.error}")
+    ch = rec.channels or {}
+    if ch.get("kind") != "basis":
+        raise HTTPException(409, f"volume {vid} has no value histogram: upload it with basis=K for one")
+    if "histogram" not in ch:
+        raise HTTPException(
+            409, f"volume {vid} was uploaded before histograms were recorded: delete it and upload it again"
+        )
+    # the id is a hash of the source and its settings: the histogram of a given binning never changes
+    etag = f'"h{len(ch["histogram"]["counts"])}-{vid}"'
+    headers = {"ETag": etag, "Cache-Control": "private, max-age=3600"}
+    inm = request.headers.get("if-none-match")
+    if inm and etag in [t.strip().removeprefix("W/") for t in inm.split(",")]:
+        return Response(status_code=304, headers=headers)
+    return JSONResponse(
+        {**ch["histogram"], "knots": list(ch["basis"]), "bins": len(ch["histogram"]["counts"])}, headers=headers
+    )
 
 
 @router.delete("/api/volumes/{vid}", status_code=204, dependencies=MUTATING)
@@ -359,7 +396,54 @@ def _bind_channels(store, sink, cspec, vol, vid: str) -> dict:
         np.save(labels_path(store.tmp_dir, vid), np.ascontiguousarray(cspec.labels))
     elif cv.kind == "basis":
         out["basis"] = list(cv.knots)
+        out["histogram"] = value_histogram(vol, cv.knots)
     return out
+
+
+#: Bins of a basis volume's value histogram (over its first to last knot).
+HISTOGRAM_BINS = 256
+
+
+def value_histogram(vol, knots, bins: int = HISTOGRAM_BINS) -> dict:
+    """The histogram of a volume's values over ``[knots[0], knots[-1]]`` (what the page's transfer
+    function editor is drawn over), computed once at upload from the volume already in memory,
+    16 planes at a time (a few MB of temporaries however large the volume).
+
+    Parameters
+    ----------
+    vol : array-like (z, y, x)
+        The volume's values as the basis sees them (not shifted for CT numbers).
+    knots : sequence of float
+        The basis knots, increasing.
+    bins : int
+        Equal bins between the first and the last knot.
+
+    Returns
+    -------
+    dict
+        ``counts`` (``bins`` integers), ``edges`` (``bins + 1`` floats, as :func:`numpy.histogram`
+        gives them), ``below`` and ``above`` (values outside the knots: they count as the end
+        knot), ``total`` (voxels).
+    """
+    import numpy as np
+
+    lo, hi = float(knots[0]), float(knots[-1])
+    counts = np.zeros(bins, np.int64)
+    below = above = 0
+    edges = None
+    for z0 in range(0, vol.shape[0], 16):
+        a = np.asarray(vol[z0 : z0 + 16])
+        c, edges = np.histogram(a, bins=bins, range=(lo, hi))
+        counts += c
+        below += int(np.count_nonzero(a < lo))
+        above += int(np.count_nonzero(a > hi))
+    return {
+        "counts": counts.tolist(),
+        "edges": [float(e) for e in edges],
+        "below": below,
+        "above": above,
+        "total": int(np.prod(vol.shape)),
+    }
 
 
 def _count(cspec) -> int:

@@ -195,7 +195,8 @@ class Record:
     # "marks" (computed, and the bound on their number)
     prepared: dict | None = None
     # the channels of a channel volume (fvr_numba.channels): "kind" (materials | labels | basis),
-    # "names", and the kind's settings ("label_mode", "basis"); None for a plain volume
+    # "names", and the kind's settings ("label_mode", "basis"; a basis volume's value "histogram",
+    # served by GET /api/volumes/{id}/histogram, not listed); None for a plain volume
     channels: dict | None = None
 
     def need_kwargs(self, *, split: bool) -> dict:
@@ -292,6 +293,8 @@ class Record:
             JSON-serialisable.
         """
         d = self.to_dict()
+        if d["channels"] and "histogram" in d["channels"]:  # a basis volume's: its own route (a few kB)
+            d["channels"].pop("histogram")
         if progress is not None and self.status == "preparing" and self.stage in PREPARE_STAGES:
             d["progress"] = progress
         if not d["parts"]:
