@@ -1,4 +1,4 @@
-"""The rotate page (index.html, app.js, style.css, favicon.svg), installed as the package data of
+"""The rotate page (index.html, app.js, transfer.js, style.css, favicon.svg), installed as the package data of
 ``fvr_numba.service.static``.
 
 This file only makes the folder an importable package, so that ``importlib.resources`` finds

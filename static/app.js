@@ -180,8 +180,9 @@ function viewParams(preview) {
     q.set("mode", "drr"); q.set("kvp", String(kvp));
     const f = $("drr-filt").value.trim(); if (f) q.set("filtration", f);
   } else if (drr) { q.set("mode", "drr"); q.set("kev", String(drrKev())); }
-  const w = channelWeights();
+  const w = channelWeights(), tf = basisVol() && !drr && state.tf ? state.tf.value() : "";
   if (w && !drr) q.set("weights", w);
+  else if (tf) q.set("transfer", tf);  // a basis volume: always its transfer function (what the editor shows)
   else if ($("xray").checked) q.set("mode", "xray");
   if ($("invert").checked) q.set("invert", "true");
   if ($("clip").checked) q.set("clip", "true");
@@ -228,13 +229,19 @@ function channelWeights() {
   return [...rows].map((r) => `${r.dataset.name}:${Number(r.value)}`).join(",");
 }
 function syncChannels(v) {
-  const ch = v && v.channels;
+  const ch = v && v.channels, basis = !!ch && ch.kind === "basis";
   $("channels").classList.toggle("hidden", !ch);
   $("kvp-row").classList.toggle("hidden", !materialsVol());
+  $("tf").classList.toggle("hidden", !basis);
+  $("ch-buttons").classList.toggle("hidden", basis);
   const box = $("ch-sliders");
   if (box.dataset.vid === (v && v.id)) return;
   box.dataset.vid = v ? v.id : "";
   box.textContent = "";
+  $("ch-note").textContent = basis
+    ? `t(value) over the values' histogram: drag a knot; double-click adds one, drag off or right-click removes it. ▲: the ${ch.names.length} basis knots (exact there). Nothing is prepared again.`
+    : "One slider per channel: the view of their weighted sum (nothing is prepared again).";
+  if (basis) return syncTransfer(v);
   if (!ch) return;
   ch.names.forEach((name, i) => {
     const div = document.createElement("div"); div.className = "slider";
@@ -249,6 +256,40 @@ function syncChannels(v) {
     div.append(lab, inp); box.append(div);
   });
   ["ch-bone", "ch-soft"].forEach((id) => { $(id).disabled = ch.kind !== "materials"; });
+}
+// a basis volume (channels.kind "basis"): the transfer-function editor (static/transfer.js) over
+// the histogram of its values (GET /api/volumes/{id}/histogram, computed once at upload); the view
+// carries transfer=v0:t0,... from the first frame on (it starts as the ramp over the basis' range)
+function basisVol() { return !!(state.vol && state.vol.channels && state.vol.channels.kind === "basis"); }
+function syncTransfer(v) {
+  const id = v.id;
+  state.tf.setVolume(v.channels.basis, null);
+  $("tf-note").textContent = "histogram: loading…";
+  api(`/api/volumes/${id}/histogram`).then((h) => {
+    if (!state.vol || state.vol.id !== id) return;
+    state.tf.setHistogram(h);
+    const out = h.below + h.above;
+    $("tf-note").textContent = `histogram: ${h.total.toLocaleString("en")} voxels, ${h.bins} bins, log counts` +
+      (out ? ` · ${out.toLocaleString("en")} outside the knots count as the end knots` : "");
+  }).catch((e) => {
+    if (state.vol && state.vol.id === id) $("tf-note").textContent = `no histogram (${e.message})`;
+  });
+}
+function setupTransfer() {
+  const text = $("tf-text");
+  state.tf = createTransferEditor($("tf-canvas"), {
+    onPreview: () => requestFrame(true),
+    onCommit: () => { resetWindow(); requestFrame(false); },
+    onChange: (s) => { text.value = s; text.setAttribute("aria-invalid", "false"); },
+  });
+  text.addEventListener("change", () => {
+    if (!basisVol() || text.value.trim() === state.tf.value()) return;
+    const err = state.tf.setFromString(text.value);
+    text.setAttribute("aria-invalid", err ? "true" : "false");
+    if (err) $("tf-note").textContent = `transfer: ${err}`;
+  });
+  text.addEventListener("keydown", (e) => { if (e.key === "Enter") { e.preventDefault(); text.dispatchEvent(new Event("change")); } });
+  $("tf-reset").addEventListener("click", () => { if (basisVol()) state.tf.reset(); });
 }
 function setChannelWeights(fn) {
   document.querySelectorAll("#ch-sliders input").forEach((r) => { r.value = String(fn(r.dataset.name)); r.dispatchEvent(new Event("input")); });
@@ -708,6 +749,7 @@ function setupControls() {
   $("ch-bone").addEventListener("click", () => setChannelWeights((n) => (n === "bone" ? 1 : 0)));
   $("ch-soft").addEventListener("click", () => setChannelWeights((n) => (n === "soft" ? 1 : 0)));
   $("ch-all").addEventListener("click", () => setChannelWeights(() => 1));
+  setupTransfer();
   $("drr-kev").addEventListener("input", () => {
     const v = Number($("drr-kev").value), ok = Number.isFinite(v) && v >= DRR_KEV[0] && v <= DRR_KEV[1];
     $("drr-kev").setAttribute("aria-invalid", ok ? "false" : "true");
