@@ -161,3 +161,100 @@ def test_histogram_refusals(client, basis_id):
     # a transfer function the service refuses: 422 naming it
     bad = client.get(f"/api/volumes/{basis_id}/view.png", params={"size": 32, "transfer": "100:0,50:1"})
     assert bad.status_code == 422 and "transfer" in bad.json()["detail"], bad.text
+
+
+def _canvas_point(pg, v_frac, t):
+    """Page coordinates of (value as a fraction of the basis range, t) on the editor's canvas
+    (static/transfer.js: TF_PAD 8 left and right, 10 top, 22 bottom)."""
+    b = pg.locator("#tf-canvas").bounding_box()
+    return float(b["x"] + 8 + v_frac * (b["width"] - 16)), float(b["y"] + 10 + (1 - t) * (b["height"] - 32))
+
+
+def _views(urls, ext):
+    return [_q(u) for u, _ in urls if f"/view.{ext}" in u]
+
+
+def test_transfer_editor(server, client, basis_id, tmp_path):
+    knots = np.asarray(client.get(f"/api/volumes/{basis_id}").json()["channels"]["basis"])
+
+    def js(v):  # a number as JavaScript's String() spells it (0, not 0.0)
+        return repr(float(v)).removesuffix(".0")
+
+    ramp = f"{js(knots[0])}:0,{js(knots[-1])}:1"
+    with open_page(playwright_api, server.url + "/") as pg:
+        urls = []
+        pg.on("response", lambda r: urls.append((r.url, r.status)) if "/view." in r.url else None)
+        wait_for(lambda: pg.locator("#volumes .vname", has_text="tf_vol.npy").count(), 30, "the volume list")
+        pg.locator("#volumes .vname", has_text="tf_vol.npy").click()
+        wait_for(lambda: "tf_vol.npy" in pg.locator("#vol-title").inner_text(), 30, "the basis volume shown")
+        wait_for(lambda: frames(pg) and [q for q in _views(urls, "png") if q.get("transfer") == ramp], 60, "its frame")
+        _full_after(pg, 0, "the basis volume's first frame")
+        assert pg.locator("#tf").is_visible() and pg.locator("#ch-sliders input").count() == 0
+        assert pg.locator("#ch-buttons").is_hidden()
+        wait_for(lambda: "histogram: " in pg.locator("#tf-note").inner_text(), 30, "the histogram")
+        assert _views(urls, "png")[-1]["transfer"] == ramp  # the editor's start: the ramp, exact on basis knots
+        assert pg.locator("#tf-text").input_value() == ramp
+        start = _grey(pg)
+        # double-click adds a knot mid-range; dragging it down previews, the release renders in full
+        n = frames(pg)
+        pg.mouse.dblclick(*_canvas_point(pg, 0.5, 0.5))
+        wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "3", 10, "the added knot")
+        _full_after(pg, n, "the frame of the added knot")
+        n, before = frames(pg), len(urls)
+        pg.mouse.move(*_canvas_point(pg, 0.5, 0.5))
+        pg.mouse.down()
+        pg.mouse.move(*_canvas_point(pg, 0.55, 0.2), steps=6)
+        pg.mouse.move(*_canvas_point(pg, 0.6, 0.0), steps=6)
+        pg.mouse.up()
+        _full_after(pg, n, "the frame on release")
+        previews = [q for q in _views(urls[before:], "jpg") if q.get("preview") == "true"]
+        assert previews and all("transfer" in q for q in previews), urls[before:]
+        full = _views(urls[before:], "png")[-1]
+        tf = [tuple(map(float, p.split(":"))) for p in full["transfer"].split(",")]
+        assert len(tf) == 3 and tf[1][1] == 0.0 and tf[0] == (knots[0], 0.0) and tf[2] == (knots[-1], 1.0), tf
+        assert 0.55 < (tf[1][0] - knots[0]) / (knots[-1] - knots[0]) < 0.65, tf
+        assert pg.locator("#tf-text").input_value() == full["transfer"]
+        assert all(s == 200 for _, s in urls), urls
+        dense = _grey(pg)
+        assert np.abs(dense - start).mean() > 3, "the transfer function did not change the view"
+        pg.locator("#tf-canvas").screenshot(path=str(shot_dir(tmp_path) / "tf_canvas.png"))
+        # right-click removes the knot; drag off removes one too; Reset is the ramp again
+        n = frames(pg)
+        pg.mouse.click(*_canvas_point(pg, (tf[1][0] - knots[0]) / (knots[-1] - knots[0]), 0.0), button="right")
+        wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "2", 10, "the knot removed")
+        _full_after(pg, n, "the frame without the knot")
+        assert _views(urls, "png")[-1]["transfer"] == ramp
+        pg.mouse.dblclick(*_canvas_point(pg, 0.3, 0.8))
+        wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "3", 10, "a second added knot")
+        pg.mouse.move(*_canvas_point(pg, 0.3, 0.8))
+        pg.mouse.down()
+        b = pg.locator("#tf-canvas").bounding_box()
+        pg.mouse.move(b["x"] + b["width"] / 2, b["y"] - 80, steps=5)
+        pg.mouse.up()
+        wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "2", 10, "the knot dragged off")
+        # keys: ] chooses the next knot, ArrowDown lowers it (a preview, then the full frame on keyup)
+        pg.locator("#tf-canvas").focus()
+        pg.keyboard.press("End")
+        n = frames(pg)
+        pg.keyboard.press("ArrowDown")
+        _full_after(pg, n, "the frame after a key")
+        assert _views(urls, "png")[-1]["transfer"].endswith(":0.95")
+        # the text field: a typed transfer function applies; a bad one is refused there, not sent
+        n = frames(pg)
+        typed = f"{js(knots[0])}:1,{js(knots[2])}:0,{js(knots[-1])}:0"
+        pg.fill("#tf-text", typed)
+        pg.locator("#tf-text").press("Enter")
+        _full_after(pg, n, "the typed transfer function")
+        assert _views(urls, "png")[-1]["transfer"] == typed
+        sent = len(urls)
+        pg.fill("#tf-text", f"{js(knots[2])}:0,{js(knots[1])}:1")
+        pg.locator("#tf-text").press("Enter")
+        assert pg.locator("#tf-text").get_attribute("aria-invalid") == "true"
+        assert "increasing" in pg.locator("#tf-note").inner_text()
+        n = frames(pg)
+        pg.locator("#tf-reset").click()
+        _full_after(pg, n, "the reset frame")
+        assert _views(urls, "png")[-1]["transfer"] == ramp and len(urls) > sent
+        assert pg.locator("#tf-text").input_value() == ramp
+        assert not unlabeled_controls(pg)
+        assert not pg.problems, pg.problems
