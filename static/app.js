@@ -571,7 +571,7 @@ function updateReadout() {
       (state.center[0] || state.center[1] ? `\npan ${state.center[0].toFixed(1)}, ${state.center[1].toFixed(1)} mm` : "");
     g.dataset.zoom = state.zoom; g.dataset.pixelSize = p; g.dataset.cu = state.center[0]; g.dataset.cv = state.center[1];
   } else g.textContent = "";
-  $("mode-badge").textContent = drrOn() ? `DRR · ${drrKev()} keV` : $("xray").checked ? "x-ray" : (lightSpec() && state.vol && state.vol.shading ? "lit" : "line integral");
+  $("mode-badge").textContent = drrOn() ? `DRR · ${drrKev()} keV` : $("xray").checked ? "x-ray" : basisVol() ? "transfer function" : (lightSpec() && state.vol && state.vol.shading ? "lit" : "line integral");
 }
 
 // ------------------------------------------------------------------ interaction

@@ -76,13 +76,6 @@ function createTransferEditor(canvas, { onPreview, onCommit, onChange }) {
     drawHistogram(g, b, y0, y1);
     drawAxis(g, b, y0, y1);
     drawCurve(g, b);
-    const k = ed.knots[ed.sel];  // the chosen knot's value and t, while it is dragged or focused
-    if (k && (ed.drag || document.activeElement === canvas)) {
-      g.font = "11px ui-monospace, 'DejaVu Sans Mono', monospace"; g.textBaseline = "top"; g.textAlign = "left";
-      const label = ed.drag && ed.drag.off ? "release to remove" : `value ${fmtTick(k.v)} · t ${fmtT(k.t)}`;
-      g.fillStyle = "rgba(7, 10, 16, 0.75)"; g.fillRect(TF_PAD.l + 2, y1 + 2, g.measureText(label).width + 8, 15);
-      g.fillStyle = "#e6edf7"; g.fillText(label, TF_PAD.l + 6, y1 + 4);
-    }
   }
   function drawHistogram(g, b, y0, y1) {
     if (!ed.hist || !ed.hist.counts || !ed.hist.counts.length) return;
@@ -108,7 +101,10 @@ function createTransferEditor(canvas, { onPreview, onCommit, onChange }) {
     g.font = "10.5px ui-monospace, 'DejaVu Sans Mono', monospace"; g.textBaseline = "bottom";
     g.textAlign = "left"; g.fillText(fmtTick(lo()), TF_PAD.l, b.h - 1);
     g.textAlign = "right"; g.fillText(fmtTick(hi()), b.w - TF_PAD.r, b.h - 1);
-    g.textAlign = "center"; g.fillText("value", b.w / 2, b.h - 1);
+    const k = ed.knots[ed.sel], active = k && (ed.drag || document.activeElement === canvas);  // the chosen knot
+    const label = !active ? "value" : ed.drag && ed.drag.off ? "release to remove" : `value ${fmtTick(k.v)} · t ${fmtT(k.t)}`;
+    if (active) g.fillStyle = "#e6edf7";
+    g.textAlign = "center"; g.fillText(label, b.w / 2, b.h - 1);
   }
   const fmtTick = (v) => String(Number(v.toPrecision(4)));
   function drawCurve(g, b) {
