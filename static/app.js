@@ -277,7 +277,7 @@ function syncTransfer(v) {
 }
 function setupTransfer() {
   const text = $("tf-text");
-  state.tf = createTransferEditor($("tf-canvas"), {
+  state.tf = new TransferEditor($("tf-canvas"), {
     onPreview: () => requestFrame(true),
     onCommit: () => { resetWindow(); requestFrame(false); },
     onChange: (s) => { text.value = s; text.setAttribute("aria-invalid", "false"); },
