@@ -15,8 +15,13 @@ How it works:
 * The poses are checked once on the client (finite, (N, 3) degrees or (N, 3, 3) proper
   rotations; :mod:`fvr_numba.poses`) and go out in chunks of ``chunk`` views, one task per
   chunk.  A task renders its views with :func:`fvr_numba.render_many` and writes them straight
-  into its chunk of the zarr array at ``out`` (shape (N, H, W) or (N, H, W, 3), float32, chunks
-  (chunk, H, W)); the client never receives images.
+  into its chunk of the zarr array at ``out`` (shape (N, H, W), (N, H, W, 3) with lights, or
+  (N, C, H, W) with ``channels=True``; float32, chunks of ``chunk`` views); the client never
+  receives images.
+* Channel spectra (:mod:`fvr_numba.channels`): ``weights=``, ``transfer=``, ``channels=True``
+  and a materials DRR's ``drr=True, kvp=, filtration=, detector=`` (or ``kev=``) are view
+  options like the others, checked once on the client; the fingerprint holds what they resolve
+  to (the outputs' coefficients and the beam's tables).
 * Completion is recorded per chunk by a marker file ``out/.fvr/done/<chunk>`` written only
   after the chunk's data.  A re-run with the same spectrum, poses and options renders only the
   chunks without a marker (a worker that died mid-write leaves none, so its chunk is redone);
@@ -186,9 +191,25 @@ def _options_key(options: dict) -> str:
             return v.item()
         if isinstance(v, (str, int, float, bool)) or v is None:
             return v
+        if isinstance(v, dict):  # channel weights, filtration: order-free, keys as text
+            return sorted([[repr(k) if not isinstance(k, str) else k, norm(x)] for k, x in v.items()])
         return repr(v)
 
     return json.dumps({k: norm(options[k]) for k in sorted(options)}, sort_keys=True)
+
+
+def _channel_key(renderer) -> bytes:
+    """What the renderer makes of the channel options (:mod:`fvr_numba.channel_render`): the
+    coefficients of its outputs and the beam's (w, mu) table, so that a batch resumed with other
+    weights, another transfer function or another beam (or the same kVp whose tables changed
+    with spekpy or xraydb) is refused instead of mixing images."""
+    cp = renderer.chplan
+    if cp is None:
+        return b"plain"
+    parts = [b"images" if cp.images else b"view", np.ascontiguousarray(cp.M, np.float64).tobytes()]
+    if cp.beam is not None:
+        parts += [np.ascontiguousarray(a, np.float64).tobytes() for a in cp.beam]
+    return b"\1".join(parts)
 
 
 def _count(name, v, lo=1) -> int:
@@ -221,7 +242,8 @@ def _existing(out: Path, shape, chunk, fingerprint):
     if old != fingerprint:
         raise ValueError(
             f"{out} exists but was written for another spectrum, other poses or other view "
-            f"options: choose another output or pass overwrite=True"
+            f"options (channel weights, transfer function and beam included): choose another output "
+            f"or pass overwrite=True"
         )
     return int(arr.chunks[0])
 
@@ -282,7 +304,9 @@ def render(
     ``poses``: anything :func:`fvr_numba.poses.as_matrices` takes (a pose file, (N, 3) degrees,
     (N, 3, 3) matrices, Views, a scipy Rotation).  ``size`` and ``**view_options`` are those of
     :func:`fvr_numba.render` (``pixel_size``, ``center``, ``depth_cue``, ``ambient``, ``lights``,
-    ``preview``, ``clip``, ``drr``, ``mu_water``, ...).  ``chunk``: views per task and per zarr
+    ``preview``, ``clip``, ``drr``, ``mu_water``, ...), the channel options of a channel
+    spectrum among them (``weights``, ``transfer``, ``channels=True``: (N, C, H, W) images;
+    ``kvp``, ``filtration``, ``detector``, ``kev`` of a materials DRR).  ``chunk``: views per task and per zarr
     chunk (default 64, or the existing output's).  ``threads``: :func:`render_many` threads per
     task; ``kernel_threads``: Numba threads per rendering thread (default 1, right for one
     single-threaded worker process per core; None keeps Numba's default of all cores).
@@ -356,7 +380,8 @@ def _render(
     if kernel_threads is not None:
         kernel_threads = _count("kernel_threads", kernel_threads)
     retries = _count("retries", retries, lo=0)
-    shape = (len(R),) + Renderer(spec, size, **view_options).shape  # every option checked here
+    renderer = Renderer(spec, size, **view_options)  # every option checked here
+    shape = (len(R),) + renderer.shape
     out = Path(out)
     fingerprint = hashlib.sha256(
         b"\0".join(
@@ -365,6 +390,7 @@ def _render(
                 np.ascontiguousarray(R).tobytes(),
                 repr(shape).encode(),
                 _options_key(dict(view_options, size=size)).encode(),
+                _channel_key(renderer),
             ]
         )
     ).hexdigest()
@@ -507,23 +533,60 @@ def is_spectrum_file(path) -> bool:
         return False
 
 
+def _file_key(path) -> dict:
+    st = Path(path).stat()
+    return {"path": str(Path(path).resolve()), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _channels_key(channels: dict) -> dict:
+    """The prepare's channel keywords as the source key holds them (a label file by its path,
+    size and mtime, as the volume)."""
+    out = {}
+    for k, v in sorted(channels.items()):
+        if k == "labels" and isinstance(v, (str, os.PathLike)):
+            v = _file_key(v)
+        elif isinstance(v, np.ndarray):
+            v = hashlib.sha256(np.ascontiguousarray(v).tobytes()).hexdigest() + str(v.shape)
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[k] = v
+    return out
+
+
 def spectrum_for(
-    volume_path, out, load, *, quality="balanced", shading=False, units=None, bone=None, spacing=None, log=None
+    volume_path,
+    out,
+    load,
+    *,
+    quality="balanced",
+    shading=False,
+    units=None,
+    bone=None,
+    spacing=None,
+    channels=None,
+    log=None,
 ) -> Path:
     """The spectrum file a batch of ``volume_path`` renders from: ``volume_path`` itself when it
     is a spectrum, else ``<out without suffix>.fvr`` beside the output, prepared now from
     ``load()`` -> (volume, meta) unless a spectrum of the same file (path, size, mtime) with the
-    same settings is there already (its ``info["source"]`` says so)."""
+    same settings is there already (its ``info["source"]`` says so).  ``channels``: the
+    prepare's channel keywords (``materials``, ``labels``, ``label_mode``, ``basis``;
+    :mod:`fvr_numba.channels`), part of those settings."""
     import fvr_numba as fvr
 
+    channels = dict(channels or {})
     if volume_path != "demo" and is_spectrum_file(volume_path):
+        if channels:
+            raise ValueError(
+                f"{Path(volume_path).name} is a prepared spectrum: {', '.join(sorted(channels))} apply to "
+                "preparing a volume (its channels are the spectrum's)"
+            )
         return Path(volume_path)
     target = Path(out).with_suffix(".fvr")
     if volume_path == "demo":
         src = {"path": "demo"}
     else:
-        st = Path(volume_path).stat()
-        src = {"path": str(Path(volume_path).resolve()), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
+        src = _file_key(volume_path)
     src.update(
         quality=quality,
         shading=bool(shading),
@@ -531,6 +594,8 @@ def spectrum_for(
         bone=None if bone is None else list(bone),
         spacing=None if spacing is None else list(spacing),
     )
+    if channels:
+        src["channels"] = _channels_key(channels)
     if target.is_file() and is_spectrum_file(target):
         try:
             old = Spectrum.load(target, mmap=True, verify=False).info.get("source")
@@ -543,7 +608,7 @@ def spectrum_for(
     vol, meta = load()
     sp = tuple(spacing) if spacing is not None else tuple(meta.get("spacing", (1.0, 1.0, 1.0)))
     t0 = time.perf_counter()
-    spec = fvr.prepare(vol, quality=quality, shading=shading, spacing=sp, units=units, bone=bone)
+    spec = fvr.prepare(vol, quality=quality, shading=shading, spacing=sp, units=units, bone=bone, **channels)
     spec.info["source"] = src
     spec.save(target)
     if log:
@@ -558,6 +623,11 @@ def export_frames(out, *, png_dir=None, gif=None, fps=12.0, display=None, max_gi
     from . import imaging
 
     arr = open_views(out)[0]
+    if ((arr.attrs.get(_ATTR) or {}).get("options") or {}).get("channels"):
+        raise ValueError(
+            "the batch holds (N, C, H, W) channel images (channels=True): PNGs and a GIF show one image "
+            "per view; render the batch with weights= (one channel or a weighted sum) to export it"
+        )
     n = arr.shape[0]
     display = dict(display or {})
     step = max(1, int(arr.chunks[0]))

@@ -155,14 +155,20 @@ def _channel_options(args):
     return prep, kw
 
 
-def _no_channels(args, command: str) -> None:
-    """``command`` (turntable, batch) does not take the channel flags yet: refuse them."""
+def _film_channels(args, command: str):
+    """(prepare keywords, render keywords) of the channel flags for ``command`` (turntable,
+    batch): as ``fvr render`` takes them, but a film or PNGs show one image per view, so
+    --all-channels is refused there (batch writes the (N, C, H, W) images into its zarr)."""
     prep, kw = _channel_options(args)
-    flags = {"materials": "--materials", "labels": "--labels", "basis": "--basis", "weights": "--weights/--channel"}
-    flags.update(transfer="--transfer", channels="--all-channels", kvp="--kvp", filtration="--filtration")
-    used = [flags.get(k, "--" + k) for k in list(prep) + list(kw) if k != "label_mode"]
-    if used:
-        raise ValueError(f"fvr {command} does not take {', '.join(used)} (fvr render does)")
+    if kw.get("channels"):
+        if command == "turntable":
+            raise ValueError("--all-channels: a turntable's frame is one image; give --weights or --channel")
+        if args.png_dir or args.gif:
+            raise ValueError(
+                "--all-channels writes (N, C, H, W) channel images into the zarr array: --png-dir and --gif "
+                "show one image per view; give --weights or --channel for them"
+            )
+    return prep, kw
 
 
 #: How the command line spells the view's parameters in error messages.
@@ -317,12 +323,13 @@ def cmd_turntable(args) -> int:
     fmt = out.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise ValueError(f"turntable writes an animated .gif or .webp, got {out.name!r}")
-    _no_channels(args, "turntable")
+    chan_prep, chan_kw = _film_channels(args, "turntable")
     kw = _render_kw(args)
     units, bone, drr_kw = _drr_options(args)
     kw.update(drr_kw)
+    kw.update(chan_kw)
     display = _display_kw(args)
-    spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone)
+    spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone, channels=chan_prep)
     size, pixel, center = _geometry(spec, args)
     t0 = time.perf_counter()
     data, _, info = turntable(
@@ -697,7 +704,7 @@ def _add_batch_parser(sub) -> None:
 def cmd_batch(args) -> int:
     from . import batch, poses
 
-    _no_channels(args, "batch")
+    chan_prep, chan_kw = _film_channels(args, "batch")
     units, bone, drr_kw = _drr_options(args)
     if args.poses:
         R = poses.load_poses(args.poses)
@@ -709,6 +716,7 @@ def cmd_batch(args) -> int:
         R = poses.fibonacci_sphere(args.fibonacci, roll=args.roll)
     kw = _render_kw(args)
     kw.update(drr_kw)
+    kw.update(chan_kw)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     spacing = None
     if args.voxel_units:
@@ -727,6 +735,7 @@ def cmd_batch(args) -> int:
         units=units,
         bone=bone,
         spacing=spacing,
+        channels=chan_prep,
         log=log,
     )
     import fvr_numba as fvr
@@ -748,8 +757,10 @@ def cmd_batch(args) -> int:
         overwrite=args.overwrite,
         **kw,
     )
+    rows, cols = res.shape[-2:] if chan_kw.get("channels") else res.shape[1:3]
+    what = f" of {res.shape[1]} channels" if chan_kw.get("channels") else ""
     log(
-        f"{out}: {res.shape[0]} views of {res.shape[1]}x{res.shape[2]} (rows x columns), {res.chunks_rendered} chunks rendered, "
+        f"{out}: {res.shape[0]} views{what} of {rows}x{cols} (rows x columns), {res.chunks_rendered} chunks rendered, "
         f"{res.chunks_skipped} already there, {res.seconds:.1f} s in all"
     )
     if args.png_dir or args.gif:
@@ -787,7 +798,21 @@ _FLAGS = {
     "quality": "--quality",
     "depth_cue": "--depth-cue",
     "center": "--center",
+    # the channel options (fvr_numba.channels, fvr_numba.polychromatic)
+    "weights": "--weights",
+    "transfer": "--transfer",
+    "kvp": "--kvp",
+    "filtration": "--filtration",
+    "detector": "--detector",
+    "materials": "--materials",
+    "labels": "--labels",
+    "label_mode": "--label-mode",
+    "basis": "--basis",
+    "channels": "--all-channels",
 }
+#: Channel options that core messages name at their start ("weights: unknown channel ...").
+_LEADING = ("weights", "transfer", "kvp", "filtration", "detector", "label_mode", "labels", "basis")
+_LEAD = re.compile(r"^(" + "|".join(_LEADING) + r")(?=[:\[ ])")
 _KEYWORD = re.compile(r"\b(" + "|".join(_FLAGS) + r")=('[^']*'|\"[^\"]*\"|[^\s,;)]+(?:,[^\s,;)]+)*)")
 
 
@@ -798,9 +823,9 @@ def cli_words(message: str) -> str:
 
     def flag(m):
         name, value = _FLAGS[m.group(1)], m.group(2).strip("'\"")
-        return name if value == "True" else f"{name} {value}"
+        return name if value == "True" or (value == "auto" and name == "--materials") else f"{name} {value}"
 
-    return _KEYWORD.sub(flag, message)
+    return _LEAD.sub(lambda m: _FLAGS[m.group(1)], _KEYWORD.sub(flag, message))
 
 
 #: The optional packages each command may need: (import name, what to install).

@@ -70,6 +70,35 @@ def frames_in_flight(n: int) -> int:
     return max(1, min(n, CHUNK, os.cpu_count() or 1))
 
 
+def film_renderer(spec, size=None, **render_kw) -> Renderer:
+    """The :class:`fvr_numba.Renderer` of a film's frames: ``render_kw`` checked, and a view of
+    several images (``channels=True``) refused, since a frame is one image.
+
+    Parameters
+    ----------
+    spec : Spectrum
+    size : int or (int, int), optional
+    **render_kw
+        :func:`fvr_numba.render`'s keywords; on a channel spectrum (:mod:`fvr_numba.channels`)
+        ``weights``, ``transfer`` and a materials DRR's ``kvp``, ``filtration``, ``detector``.
+
+    Returns
+    -------
+    Renderer
+
+    Raises
+    ------
+    ValueError, TypeError
+        A bad render option, or ``channels=True``.
+    """
+    if render_kw.get("channels") is True:
+        raise ValueError(
+            "channels=True renders C images per view: a turntable's frame is one image; give weights= "
+            "(one channel, e.g. {'bone': 1}, or a weighted sum) instead"
+        )
+    return Renderer(spec, size, **render_kw)
+
+
 def film_cost(renderer: Renderer, views) -> tuple[int, float]:
     """(peak bytes, seconds) the film's frames are predicted to take, from the renderer's plan of
     each view (no spectrum is touched): the frames themselves plus the largest view's buffers
@@ -99,7 +128,7 @@ def render_turntable(
     work is done.  ``cancelled()`` is checked between frames (:class:`fvr_numba.rendering.RenderCancelled`).
     ``render_kw`` are :func:`fvr_numba.render`'s."""
     views = turntable_views(view, n)
-    renderer = Renderer(spec, size, **render_kw)
+    renderer = film_renderer(spec, size, **render_kw)
     progress = _compat.progress_caller(progress, "render_turntable", "done_total")
     t0 = time.monotonic()
     if deadline is not None:
@@ -225,8 +254,10 @@ def turntable(
         Deprecated spelling of ``jpeg_quality``.
     **render_kw
         :func:`fvr_numba.render`'s keywords (``pixel_size``, ``center``, ``depth_cue``,
-        ``lights``, ``ambient``, ``clip``, ``preview``, ``drr``, ``mu_water``, ...); a DRR film
-        (``drr=True``) is shown with ``mode="drr"``.
+        ``lights``, ``ambient``, ``clip``, ``preview``, ``drr``, ``mu_water``, ...), and on a
+        channel spectrum ``weights``, ``transfer`` and a materials DRR's ``kvp``,
+        ``filtration``, ``detector`` or ``kev`` (not ``channels=True``: a frame is one image);
+        a DRR film (``drr=True``) is shown with ``mode="drr"``.
 
     Returns
     -------

@@ -391,3 +391,130 @@ def test_cli_batch_local_workers(ct, tmp_path, capsys):
         spec, P, 16, pixel_size=min(spec.spacing) * fvr.default_size(spec.shape, 1.0, spec.spacing)[0] / 16
     )
     assert np.array_equal(arr[:], ref)
+
+
+# ---------------------------------------------------------------------------- channels (issue 22)
+@pytest.fixture(scope="module")
+def mat(ct):
+    return fvr.prepare(ct, units="hu", materials="auto", quality="fast", spacing=(1.0, 0.9, 0.8))
+
+
+@pytest.fixture(scope="module")
+def mat_path(mat, tmp_path_factory):
+    return mat.save(tmp_path_factory.mktemp("mat") / "mat.fvr")
+
+
+def _has_drr_extra() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("spekpy", "xraydb"))
+
+
+def test_dask_batch_channels_equal_views(client, mat, mat_path, R, tmp_path):
+    R = R[:10]
+    views = fvr.View.from_matrices(R)
+    w = {"bone": 1.0, "soft": 0.2}
+    out = tmp_path / "w.zarr"
+    res = batch.render(mat_path, R, out, client=client, chunk=4, size=SIZE, weights=w, progress=None)
+    got = zarr.open_array(str(out), mode="r")[:]
+    per_view = np.stack([fvr.render(mat, v, SIZE, weights=w) for v in views])
+    assert res.shape == (10,) + SIZE and np.array_equal(got, per_view)
+    assert np.array_equal(got, fvr.render_many(mat, R, SIZE, threads=1, weights=w))  # Dask == in memory
+    # the same weights in another order resume the batch; other weights are refused, nothing mixed
+    again = batch.render(mat_path, R, out, client=client, size=SIZE, weights={"soft": 0.2, "bone": 1.0}, progress=None)
+    assert (again.chunks_rendered, again.chunks_skipped) == (0, 3)
+    for other in ({"bone": 1.0, "soft": 0.3}, {"bone": 1.0}):
+        with pytest.raises(ValueError, match="other view options"):
+            batch.render(mat_path, R, out, client=client, size=SIZE, weights=other, progress=None)
+    with pytest.raises(ValueError, match="other view options"):
+        batch.render(mat_path, R, out, client=client, size=SIZE, progress=None)  # the default view
+    assert np.array_equal(zarr.open_array(str(out), mode="r")[:], per_view)
+    # channels=True: (N, C, H, W)
+    out2 = tmp_path / "c.zarr"
+    batch.render(mat_path, R, out2, client=client, chunk=4, size=SIZE, channels=True, progress=None)
+    arr = zarr.open_array(str(out2), mode="r")
+    assert arr.shape == (10, 3) + SIZE and arr.chunks == (4, 3) + SIZE
+    assert np.array_equal(arr[:], np.stack([fvr.render(mat, v, SIZE, channels=True) for v in views]))
+    with pytest.raises(ValueError, match="channel images"):
+        batch.export_frames(out2, png_dir=tmp_path / "png")
+    # bad channel options: refused on the client, before any work
+    bad = tmp_path / "bad.zarr"
+    for kw, msg in [
+        (dict(weights={"femur": 1}), "unknown channel 'femur'"),
+        (dict(weights={"bone": 1}, transfer=[(0, 0), (1, 1)]), "give one of"),
+        (dict(kvp=120), "kvp applies to DRRs"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            batch.render(mat_path, R, bad, client=client, size=SIZE, progress=None, **kw)
+    assert not bad.exists()
+
+
+@pytest.mark.skipif(not _has_drr_extra(), reason="the drr extra (spekpy, xraydb)")
+def test_dask_batch_polyenergetic(client, mat, mat_path, R, tmp_path):
+    R = R[:6]
+    kw = dict(drr=True, kvp=100, filtration={"Al": 2.5})
+    out = tmp_path / "p.zarr"
+    batch.render(mat_path, R, out, client=client, chunk=4, size=SIZE, progress=None, **kw)
+    ref = np.stack([fvr.render(mat, v, SIZE, **kw) for v in fvr.View.from_matrices(R)])
+    assert np.array_equal(zarr.open_array(str(out), mode="r")[:], ref)
+    for other in (dict(kw, kvp=120), dict(kw, detector="counting"), dict(kw, filtration={"Al": 2.5, "Cu": 0.1})):
+        with pytest.raises(ValueError, match="other view options"):
+            batch.render(mat_path, R, out, client=client, size=SIZE, progress=None, **other)
+
+
+def test_cli_batch_and_turntable_channels(client, ct, tmp_path, capsys):
+    from fvr_numba import cli
+
+    np.save(tmp_path / "ct.npy", ct.astype(np.int16))
+    out = tmp_path / "bone.zarr"
+    base = ["batch", str(tmp_path / "ct.npy"), "--orbit", "6", "--size", "24", "--scheduler", client.scheduler.address]
+    base += ["--chunk", "4", "--quality", "fast", "--materials", "-q"]
+    assert cli.main(base + ["-o", str(out), "--channel", "bone", "--png-dir", str(tmp_path / "png")]) == 0
+    spec = fvr.Spectrum.load(tmp_path / "bone.fvr")
+    assert spec.channels == ("air", "soft", "bone")
+    pixel = min(spec.spacing) * fvr.default_size(spec.shape)[0] / 24
+    ref = fvr.render_many(spec, poses.orbit(6), 24, weights={"bone": 1.0}, pixel_size=pixel)
+    assert np.array_equal(zarr.open_array(str(out), mode="r")[:], ref)
+    assert len(list((tmp_path / "png").glob("view_*.png"))) == 6
+    # the same command with other weights into the same output: refused, the images kept
+    capsys.readouterr()
+    assert cli.main(base + ["-o", str(out), "--weights", "bone:1,soft:0.5"]) == 2
+    assert "other view options" in capsys.readouterr().err
+    # every channel image into (N, C, H, W); a spectrum prepared with labels is another spectrum
+    out3 = tmp_path / "all.zarr"
+    assert cli.main(base + ["-o", str(out3), "--all-channels"]) == 0
+    assert zarr.open_array(str(out3), mode="r").shape == (6, 3, 24, 24)
+    # bad options, in the command line's words
+    for extra, word in [
+        (["--weights", "femur:1"], "--weights: unknown channel 'femur'"),
+        (["--weights", "bone"], "--weights must be key:number pairs"),
+        (["--kvp", "120"], "--kvp applies to DRRs: pass --drr"),
+        (["--drr", "--kvp", "900"], "--kvp must be within spekpy's range"),
+        (["--all-channels", "--gif", str(tmp_path / "x.gif")], "--all-channels writes (N, C, H, W)"),
+    ]:
+        capsys.readouterr()
+        assert cli.main(base + ["-o", str(tmp_path / "bad.zarr")] + extra) == 2
+        err = capsys.readouterr().err
+        assert word in err and "weights=" not in err and "kvp=" not in err, err
+    # the turntable: a channel's film; --all-channels refused
+    gif = tmp_path / "bone.gif"
+    tt = ["turntable", str(tmp_path / "ct.npy"), "-n", "4", "--size", "24", "--quality", "fast", "--materials", "-q"]
+    assert cli.main(tt + ["-o", str(gif), "--channel", "bone"]) == 0 and gif.read_bytes()[:3] == b"GIF"
+    capsys.readouterr()
+    assert cli.main(tt + ["-o", str(gif), "--all-channels"]) == 2
+    assert "a turntable's frame is one image" in capsys.readouterr().err
+
+
+def test_turntable_channels(mat):
+    from fvr_numba import turntable as tt
+
+    v = fvr.View(20, 10)
+    frames = tt.render_turntable(mat, v, 4, SIZE, weights={"bone": 1.0})
+    ref = np.stack([fvr.render(mat, f, SIZE, weights={"bone": 1.0}) for f in tt.turntable_views(v, 4)])
+    assert np.array_equal(frames, ref)
+    data, media, info = tt.turntable(mat, v, 3, SIZE, weights={"soft": 1.0})
+    assert media == "image/gif" and info["frames"] == 3
+    with pytest.raises(ValueError, match="one image"):
+        tt.turntable(mat, v, 3, SIZE, channels=True)
+    with pytest.raises(ValueError, match="unknown channel"):
+        tt.render_turntable(mat, v, 3, SIZE, weights={"femur": 1.0})

@@ -3,6 +3,7 @@ labels field or basis; views with weights / channel / transfer / channels=all / 
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import json
 import subprocess
@@ -169,5 +170,25 @@ def test_cli_channels(tmp_path):
     assert np.load(out2).shape == (32, 32)
     r = _fvr("render", str(ct), "-o", str(out2), "--basis", "4", "--transfer", "0:0,-5:1", "--size", "32")
     assert r.returncode != 0 and "transfer" in r.stderr
-    r = _fvr("turntable", str(ct), "-o", str(tmp_path / "t.gif"), "--materials")
-    assert r.returncode != 0 and "--materials" in r.stderr
+    r = _fvr("turntable", str(ct), "-o", str(tmp_path / "t.gif"), "--materials", "-n", "3", "--size", "32", "-q")
+    assert r.returncode == 0 and (tmp_path / "t.gif").read_bytes()[:3] == b"GIF", r.stderr
+    r = _fvr("turntable", str(ct), "-o", str(tmp_path / "t.gif"), "--materials", "--weights", "femur:1", "-n", "3")
+    assert r.returncode != 0 and "--weights: unknown channel 'femur'" in r.stderr
+
+
+def test_turntable_channels(client, mat_id):
+    q = {**Q, "n": 3}
+    a = client.get(f"/api/volumes/{mat_id}/turntable.gif", params={**q, "channel": "bone"})
+    b = client.get(f"/api/volumes/{mat_id}/turntable.gif", params={**q, "channel": "soft"})
+    assert a.status_code == b.status_code == 200 and a.content[:3] == b"GIF", a.text
+    assert a.headers["etag"] != b.headers["etag"] and a.content != b.content
+    r = client.get(f"/api/volumes/{mat_id}/turntable.gif", params={**q, "channels": "all"})
+    assert r.status_code == 422 and "channels=all" in r.text
+    r = client.get(f"/api/volumes/{mat_id}/turntable.gif", params={**q, "weights": "femur:1"})
+    assert r.status_code == 422 and "unknown channel 'femur'" in r.text
+    # a materials DRR film: kev (one energy) and, with the drr extra, a tube spectrum
+    r = client.get(f"/api/volumes/{mat_id}/turntable.gif", params={**q, "mode": "drr", "kev": 70})
+    assert r.status_code == 200, r.text
+    if importlib.util.find_spec("spekpy") and importlib.util.find_spec("xraydb"):
+        r = client.get(f"/api/volumes/{mat_id}/turntable.webp", params={**q, "mode": "drr", "kvp": 100})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/webp", r.text

@@ -7,7 +7,9 @@ Bounded: 1 <= n <= 360, a side of at most :data:`MAX_TURNTABLE_SIDE`, at most
 :data:`MAX_TURNTABLE_PIXELS` pixels in the whole film, its predicted memory admitted against the
 budget, and ``Settings.turntable_seconds`` of rendering (checked before the first frame against
 the plan's prediction, then after the first frames against the time the rest will take);
-cached and ETagged like the views.
+cached and ETagged like the views.  A channel volume's films take the views' channel parameters
+(``weights``/``channel``, ``transfer``, and with ``mode=drr`` ``kvp``, ``filtration``,
+``detector``); ``channels=all`` (C images per view) is a 422.
 """
 
 from __future__ import annotations
@@ -71,6 +73,10 @@ async def turntable(
 def _film(request, vid, fmt, p: ViewParams, store: Store, n: int, fps: float, inm, cancelled):
     rec, spec = store.spectrum(vid, lit=bool(p.lights))  # 409 while the gradient part is prepared
     size, pixel, center = p.geometry(spec.shape, spec.spacing, DEFAULT_TURNTABLE_SIDE)
+    if p.chan.get("channels"):
+        raise HTTPException(
+            422, "channels=all returns C images per view: a turntable's frame is one image (give weights)"
+        )
     renderer = p.renderer(spec, DEFAULT_TURNTABLE_SIDE)  # mode=drr: a film of I/I0, shown as the views are
     pixels = n * int(np.prod(renderer.shape))
     if pixels > MAX_TURNTABLE_PIXELS:
@@ -112,7 +118,7 @@ def _film(request, vid, fmt, p: ViewParams, store: Store, n: int, fps: float, in
                     jpeg_quality=p.jpeg_quality,
                     deadline=time.monotonic() + store.settings.turntable_seconds,
                     cancelled=cancelled,
-                    **p.render_options(pixel, center),
+                    **p.render_options(pixel, center, spec),  # a materials DRR: kev / kvp, not mu_water
                 )
             except TurntableTimeout as exc:
                 raise HTTPException(422, f"{exc} (FVR_TURNTABLE_SECONDS)") from None
