@@ -25,6 +25,12 @@ plain, preview, 3 lights + depth cue, at 800 x 800 with the volume fitted and at
 voxel (the default size), ms (median of 3 after a warm-up) and where the time goes
 (``stats``: samples, taps, the inverse FFT's grid).  ``fvr_numba.preparation.estimate`` is
 printed beside every measurement.
+
+``--materials`` (issue 22) adds, per size, the 3-channel prepare of the same volume in Hounsfield
+units (``units="hu", materials="auto"``, in RAM and with ``path=``): the CThead calibrated to HU
+first (:func:`fvr_numba.drr.calibrate_hu`, its own air and soft-tissue peaks), then resampled
+the same way to int16 HU (cached as ``cthead_hu_*.npy``; ``--quick``: :func:`ct_box`'s HU);
+its rows say ``channels 3`` and are predicted by ``estimate(..., channels=3)``.
 """
 
 from __future__ import annotations
@@ -86,21 +92,28 @@ def resample_linear(vol: np.ndarray, shape, dtype, path: Path, planes: int = 16)
     return path
 
 
-def volume_path(key: str, quick: bool, out: Path) -> Path:
+def volume_path(key: str, quick: bool, out: Path, hu: bool = False) -> Path:
+    """The cached .npy of size ``key`` (``hu``: in Hounsfield units, int16, for ``--materials``)."""
     shape, dtype = (QUICK if quick else SIZES)[key]
+    if hu:
+        dtype = "int16"
     d = out / "big-data"
-    p = d / f"cthead_{shape[0]}x{shape[1]}x{shape[2]}_{dtype}.npy"
+    p = d / f"cthead{'_hu' if hu else ''}_{shape[0]}x{shape[1]}x{shape[2]}_{dtype}.npy"
     if p.exists():
         return p
     if quick:
         sys.path.insert(0, str(common.ROOT))
         from fvr_numba.testing import phantoms
 
-        src = phantoms.ct_box((20, 22, 18), seed=3) + 1000.0
+        src = phantoms.ct_box((20, 22, 18), seed=3) + (0.0 if hu else 1000.0)
     else:
         src = common.load_cthead()
         if src is None:
             raise SystemExit("CThead not found in ../shared/data")
+        if hu:
+            from fvr_numba import drr
+
+            src = drr.calibrate_hu(src)[0]
     print(f"resampling the CThead to {shape} {dtype} -> {p}", flush=True)
     return resample_linear(src, shape, dtype, p)
 
@@ -121,7 +134,7 @@ out = {out!r}
 common.reset_peak_rss()
 rss0 = common.rss_bytes()
 t = time.perf_counter()
-spec = fvr.prepare(vol, quality="balanced", shading={shading}, path=out)
+spec = fvr.prepare(vol, quality="balanced", shading={shading}, path=out, **{kw!r})
 dt = time.perf_counter() - t
 peak = common.peak_rss_bytes()
 print(json.dumps(dict(seconds=dt, peak_rss=peak, rss_before=rss0, info=spec.info.get("prepare"),
@@ -185,6 +198,11 @@ def main(argv=None):
     ap.add_argument("--sizes", default=None, help="comma-separated keys of " + ",".join(SIZES))
     ap.add_argument("--rounds", type=int, default=2, help="A/B rounds per size (fresh processes)")
     ap.add_argument("--no-views", action="store_true")
+    ap.add_argument(
+        "--materials",
+        action="store_true",
+        help="also the 3-channel prepare (units='hu', materials='auto') of the HU volume",
+    )
     args = ap.parse_args(argv)
     quick = args.quick
     out = common.out_dir(args.out)
@@ -198,14 +216,21 @@ def main(argv=None):
         shape, dtype = (QUICK if quick else SIZES)[key]
         path = volume_path(key, quick, out)
         modes = [None] if key in ("256", "q1") else ([None, "file"] if key in ("600", "q2") else ["file"])
-        for mode in modes:
+        kinds = [False] + ([True] if args.materials and key != "1024" else [])
+        for mode, hu in [(m, h) for h in kinds for m in (modes if not h else [None, "file"])]:
+            vpath = volume_path(key, quick, out, hu=True) if hu else path
+            kw = dict(units="hu", materials="auto") if hu else {}
+            channels = 3 if hu else 1
             spath = str(out / f"big-{key}.fvr") if mode == "file" else None
-            est = P.estimate(shape, quality="balanced", path=bool(spath), input_dtype=dtype)
+            est = P.estimate(
+                shape, quality="balanced", path=bool(spath), input_dtype="int16" if hu else dtype, channels=channels
+            )
             prep, fft = [], []
             # (1024^3: no in-memory rfftn, its 1280^3 grid and transform would take 17 GB)
             with_fft = key != "1024"
             for _ in range(rounds if with_fft else 1):
-                prep.append(common.run_fresh(_PREP.format(path=str(path), out=spath, shading=False), timeout=3600))
+                code = _PREP.format(path=str(vpath), out=spath, shading=False, kw=kw)
+                prep.append(common.run_fresh(code, timeout=3600))
                 if with_fft:
                     fft.append(common.run_fresh(_FFT.format(path=str(path)), timeout=3600))
                 print(key, mode, json.dumps(prep[-1]), json.dumps(fft[-1] if fft else None), flush=True)
@@ -215,7 +240,8 @@ def main(argv=None):
             row = {
                 "key": key,
                 "shape": list(shape),
-                "dtype": dtype,
+                "dtype": "int16 HU" if hu else dtype,
+                "channels": channels,
                 "out": "file" if spath else "RAM",
                 "padded": prep[0]["padded"],
                 "prepare_s": ps,
@@ -271,6 +297,7 @@ def _markdown(res) -> str:
         rows.append(
             {
                 "volume": "x".join(map(str, r["shape"])) + " " + r["dtype"],
+                "channels": r.get("channels", 1),
                 "spectrum": r["out"],
                 "padded": "x".join(map(str, r["padded"])),
                 "prepare s": r["prepare_s"],
