@@ -198,21 +198,20 @@ def table(materials: tuple, kvp=None, filtration=DEFAULT_FILTRATION, detector="e
     return w, mu
 
 
-def _transmit_blocks(lo, hi, flat, A, wf, out, step) -> None:
-    for b in range(lo, hi):
-        i = b * step
-        L = A @ flat[:, i : i + step]
-        np.exp(L, out=L)
-        out[i : i + step] = wf @ L
-
-
 def transmission(R: np.ndarray, w: np.ndarray, mu: np.ndarray, length_to_cm: float = 0.1) -> np.ndarray:
     """I / I0 (float32 (H, W), in (0, 1]) from the material projections R (C, H, W) in
     g/cm^3 x length (clamped at 0), weights w (E,) and mu (C, E) in cm^2/g.
 
+    The exact sum over every energy bin, fused per pixel in float64 (the Numba kernel
+    :func:`fvr_numba.kernels.poly._transmit`, pixel blocks on the kernel threads; each block is
+    computed alone, so the result does not depend on the number of threads).  Its error against
+    the float64 sum with libm's exp: a relative 9.8e-10 (:func:`fvr_numba.kernels.poly.exp_error_bound`)
+    plus float32's rounding of the result, and an absolute 4.2e-18 where an exponent is below -40.
+
     Parameters
     ----------
     R : numpy.ndarray
+        (C, H, W) projections of the partial densities.
     w, mu : numpy.ndarray
         From :func:`table`.
     length_to_cm : float
@@ -221,16 +220,27 @@ def transmission(R: np.ndarray, w: np.ndarray, mu: np.ndarray, length_to_cm: flo
     Returns
     -------
     numpy.ndarray
+        float32 (H, W).
+
+    Raises
+    ------
+    ValueError
+        ``R``'s channels are not ``mu``'s materials, or ``w`` and ``mu`` do not have the same energies.
     """
+    from .kernels import poly as KP
+
+    R = np.asarray(R)
     C = R.shape[0]
-    flat = np.maximum(R.reshape(C, -1), 0.0).astype(np.float32)
-    A = (-length_to_cm * mu.T).astype(np.float32)  # (E, C)
-    wf = w.astype(np.float32)
+    w = np.ascontiguousarray(w, np.float64)
+    mu = np.asarray(mu, np.float64)
+    if mu.ndim != 2 or mu.shape != (C, len(w)):
+        raise ValueError(
+            f"mu must be (C, E) = ({C}, {len(w)}) for R's {C} channels and w's {len(w)} energies, got {mu.shape}"
+        )
+    flat = np.ascontiguousarray(R.reshape(C, -1), np.float32)
+    A = np.ascontiguousarray(-float(length_to_cm) * mu.T)  # (E, C), float64
     out = np.empty(flat.shape[1], np.float32)
-    step = max(1, (8 << 20) // (4 * max(1, len(w))))
-    # blocks of pixels on the kernel threads (numpy's products and exp release the GIL; each
-    # block is computed alone, so the result does not depend on the number of threads)
-    parallel_for(_transmit_blocks, -(-flat.shape[1] // step), flat, A, wf, out, step)
+    parallel_for(KP._transmit, -(-flat.shape[1] // KP.BLOCK), flat, A, w, out)
     np.clip(out, np.finfo(np.float32).tiny, 1.0, out=out)
     return out.reshape(R.shape[1:])
 

@@ -329,3 +329,78 @@ def test_missing_extra_message(mat, monkeypatch):
         fvr.Renderer(mat, 16, drr=True, kvp=95)
     P.tube_spectrum.cache_clear()
     P.table.cache_clear()
+
+
+# ----------------------------------------------------------------------------- the transmission kernel
+def _beam_table(E, seed):
+    """A synthetic beam: E positive weights (normalised) and (3, E) mass attenuations that fall
+    with energy as the tissues' do (air and soft tissue ~0.15-3, bone ~0.17-15 cm^2/g)."""
+    rng = np.random.default_rng(seed)
+    w = rng.random(E) + 1e-3
+    x = np.linspace(0.0, 1.0, E)
+    mu = np.stack([0.15 + 2.8 * np.exp(-8 * x), 0.16 + 2.9 * np.exp(-8 * x), 0.17 + 15.0 * np.exp(-9 * x)])
+    return w / w.sum(), mu * (1 + 0.01 * rng.standard_normal((3, E)))
+
+
+def _exact(R, w, mu):
+    """The float64 sum with numpy's exp (libm accuracy), R clamped at 0, in mm -> cm."""
+    L = -0.1 * np.tensordot(mu.T, np.maximum(R.astype(np.float64), 0.0), axes=1)  # (E, H, W)
+    return np.tensordot(w, np.exp(L), axes=1)
+
+
+@pytest.mark.parametrize("E", [1, 7, 108])
+def test_transmission_is_the_exact_sum(E):
+    """On the range a view can have (soft tissue to 40 g/cm^2, bone to 20, air (lung) to 3;
+    R in g/cm^3 x mm), with negative ringing clamped: within float32's rounding of the float64 sum."""
+    from fvr_numba import polychromatic as P
+
+    rng = np.random.default_rng(E)
+    H, W = 67, 301  # not a multiple of the kernel's pixel block
+    R = np.stack([rng.uniform(-1, 30, (H, W)), rng.uniform(-5, 400, (H, W)), rng.uniform(-5, 200, (H, W))])
+    R[:, :, :3] = 0.0  # rays through nothing: I/I0 = 1
+    R[2, :, 3:6] = 0.0  # no bone
+    R = R.astype(np.float32)
+    w, mu = _beam_table(E, E)
+    got = P.transmission(R, w, mu)
+    ref = _exact(R, w, mu)
+    assert got.dtype == np.float32 and got.shape == (H, W)
+    assert np.all(np.abs(got - ref) <= 1.2e-7 * ref + 1e-17), float(np.max(np.abs(got - ref) / ref))
+    assert np.all(got[:, :3] == 1.0)
+    # thicker than the exponent's floor (e^-40 per bin): still within the stated absolute bound
+    deep = np.full((3, 2, 3), 3000.0, np.float32)
+    assert np.all(np.abs(P.transmission(deep, w, mu) - np.maximum(_exact(deep, w, mu), 1.2e-38)) <= 5e-18)
+
+
+def test_transmission_does_not_depend_on_threads():
+    import numba
+
+    from fvr_numba import polychromatic as P
+
+    R = np.abs(np.random.default_rng(3).normal(50, 40, (3, 130, 90))).astype(np.float32)
+    w, mu = _beam_table(40, 1)
+    old = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = P.transmission(R, w, mu)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        many = P.transmission(R, w, mu)
+    finally:
+        numba.set_num_threads(old)
+    assert np.array_equal(one, many)
+    with pytest.raises(ValueError, match=r"mu must be \(C, E\)"):
+        P.transmission(R, w, mu[:2])
+
+
+def test_materials_drr_is_the_exact_sum_of_its_channels(mat):
+    """The polyenergetic view is the transmission of the same view's channel images, on a real beam."""
+    pytest.importorskip("spekpy")
+    pytest.importorskip("xraydb")
+    from fvr_numba import polychromatic as P
+
+    v = fvr.View(25, 15, 0)
+    R = fvr.render(mat, v, 40, channels=True)
+    for kvp in (80, 120):
+        img = fvr.render(mat, v, 40, drr=True, kvp=kvp)
+        w, mu = P.table(mat.channels, kvp=float(kvp))
+        ref = _exact(R, w, mu)
+        assert np.all(np.abs(img - ref) <= 1.2e-7 * ref + 1e-17) and img.min() < 0.95
