@@ -27,6 +27,16 @@ validated physics):
 
 Lengths: R_m is in g/cm^3 times the spacing's unit, taken as mm (``fvr_numba.io.read_volume``
 reports medical spacings in mm): the exponent uses R_m / 10 in g/cm^2.
+
+Cost: the sum is one exponential per energy and pixel.  A view renders it on fewer energies
+(:func:`nodes_table`, :func:`reduce_nodes`): groups of adjacent 1 keV bins are replaced by two
+nodes each (a two-point Gauss rule along the group's principal direction in (mu_air, mu_soft,
+mu_bone)), as long as a bound proven for every projection R >= 0 (Taylor's remainder, each
+monomial's supremum) keeps the whole within :data:`NODE_TOL` = 1e-5 of the exact I/I0 (at
+120 kVp: 108 bins -> 43 nodes, bound 6.8e-6; the error sampled on 300 000 projections up to
+80 g/cm^2 of soft tissue and 40 of bone: 4.6e-7).  The kernel (:func:`transmission`) sums in
+float64.  The exact sum of every bin: ``transmission(render(spec, view, channels=True),
+*table(spec.channels, kvp=...))``.
 """
 
 from __future__ import annotations
@@ -73,6 +83,8 @@ DEFAULT_FILTRATION = (("Al", 2.5),)
 ANODE_ANGLE = 12.0
 #: Energy bins weighing less than this fraction of the beam are left out (each changes I/I0 by less).
 _NEGLIGIBLE = 1e-7
+#: The bound on |I/I0 - exact| of the fewer energy nodes a view uses (:func:`reduce_nodes`).
+NODE_TOL = 1e-5
 _MISSING = (
     "polyenergetic DRRs need the spekpy and xraydb packages: pip install spekpy xraydb "
     "(or, in the project's folder, .venv/bin/pip install -e '.[drr]')"
@@ -196,6 +208,142 @@ def table(materials: tuple, kvp=None, filtration=DEFAULT_FILTRATION, detector="e
     w = w / w.sum()
     mu = np.stack([mass_attenuation(m, tuple(k.tolist())) for m in materials])
     return w, mu
+
+
+# ----------------------------------------------------------------------------- fewer energy nodes
+def _outer_sum(w: np.ndarray, D: np.ndarray, k: int) -> np.ndarray:
+    """sum_e w[e] D[:, e] (x) ... (x) D[:, e] (k factors): a (C,) * k tensor."""
+    C = D.shape[0]
+    t = w[None, :] * D  # (C, n)
+    for _ in range(k - 1):
+        t = (t[..., None, :] * D.reshape((1,) * (t.ndim - 1) + (C, D.shape[1]))).reshape(t.shape[:-1] + (C, -1))
+    return t.sum(axis=-1)
+
+
+@lru_cache(maxsize=8)
+def _counts(C: int, k: int) -> np.ndarray:
+    """(C,) * k + (C,): how many times each axis occurs in each index tuple of a k-tensor."""
+    idx = np.indices((C,) * k).reshape(k, -1).T
+    return np.stack([(idx == i).sum(axis=1) for i in range(C)], axis=1).reshape((C,) * k + (C,))
+
+
+def _monomial_sups(m: np.ndarray, k: int) -> np.ndarray:
+    """S[i1..ik] = sup_{R >= 0} e^(-m . R) R_i1 ... R_ik = prod_i (a_i / (e m_i))^(a_i), a_i the
+    times axis i occurs (each factor's own supremum: a bound of the product's)."""
+    cnt = _counts(len(m), k)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(cnt > 0, (cnt / (math.e * m)) ** cnt, 1.0)
+    return f.prod(axis=-1)
+
+
+def _group_rule(w: np.ndarray, mu: np.ndarray):
+    """Two nodes for the bins (w (n,), mu (C, n)) of one group and the bound of their error.
+
+    The nodes lie on the group's principal axis u through its mean mu_bar, placed and weighed
+    by the two-point Gauss rule of the bins' coordinates t along u (the weights and the moments
+    of t up to the third matched).  With delta = mu - mu_bar and the Taylor expansion of
+    exp(-delta . R) to the third order (Lagrange's remainder), for every R >= 0
+
+        |sum_e w_e e^(-mu_e . R) - sum_j W_j e^(-nu_j . R)|
+            <= e^(-m . R) [ |D2|[R, R] / 2 + |D3|[R, R, R] / 6 + T4[R, R, R, R] / 24 ],
+
+    D2, D3 the differences of the second and third moment tensors of delta (bins minus nodes;
+    the zeroth and first agree), T4 = sum_e w_e |delta_e|^4 + sum_j W_j |delta_j|^4 (the
+    remainders, bounded one by one), m the componentwise minimum of every mu_e and nu_j (so
+    e^(-m . R) bounds every exponential weighing a remainder).  Each monomial's supremum over
+    R >= 0 (:func:`_monomial_sups`) bounds the whole: the returned bound holds for every
+    projection, however thick.  Returns (nodes (C, J), weights (J,), bound).
+    """
+    W = float(w.sum())
+    mb = mu @ w / W
+    D = mu - mb[:, None]
+    M2 = (w * D) @ D.T
+    lam, vec = np.linalg.eigh(M2)
+    u = vec[:, -1]
+    t = u @ D
+    m2 = float(w @ t**2) / W
+    if not m2 > 0.0:
+        return mb[:, None], np.array([W]), 0.0
+    c1 = -(float(w @ t**3) / W) / m2  # the orthogonal polynomial x^2 + c1 x - m2 (two-point Gauss)
+    disc = math.sqrt(c1 * c1 + 4.0 * m2)
+    t1, t2 = 0.5 * (-c1 - disc), 0.5 * (-c1 + disc)
+    Wj = np.array([t2 / (t2 - t1), -t1 / (t2 - t1)]) * W
+    Dj = np.outer(u, [t1, t2])
+    nodes = mb[:, None] + Dj
+    m = np.minimum(mu.min(axis=1), nodes.min(axis=1))
+    if not (m > 0.0).all():
+        return mu, w, 0.0  # (no bound without attenuation: keep the bins)
+    D2 = np.abs(M2 - (Wj * Dj) @ Dj.T)
+    D3 = np.abs(_outer_sum(w, D, 3) - _outer_sum(Wj, Dj, 3))
+    T4 = _outer_sum(w, np.abs(D), 4) + _outer_sum(Wj, np.abs(Dj), 4)
+    bound = (D2 * _monomial_sups(m, 2)).sum() / 2 + (D3 * _monomial_sups(m, 3)).sum() / 6
+    bound += (T4 * _monomial_sups(m, 4)).sum() / 24
+    return nodes, Wj, float(bound)
+
+
+def reduce_nodes(w: np.ndarray, mu: np.ndarray, tol: float = NODE_TOL) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fewer energy nodes with a proven bound: (w', mu', bound) such that for every projection
+    R >= 0 the transmission of (w', mu') differs from that of (w, mu) by at most ``bound`` <=
+    ``tol`` (absolute, in I/I0).
+
+    Adjacent bins are grouped from the lowest energy up, each group as long as the bound of its
+    two-node rule (:func:`_group_rule`) stays within ``tol`` times the group's weight, so the
+    bounds add up to at most ``tol`` (the weights sum to 1); a bin no group takes is kept.
+    At 120 kVp (2.5 mm Al, 108 bins of 1 keV) and ``tol=1e-5``: 43 nodes.
+
+    Parameters
+    ----------
+    w : numpy.ndarray
+        (E,) normalised weights, energies increasing (:func:`table`).
+    mu : numpy.ndarray
+        (C, E) mass attenuation, cm^2/g.
+    tol : float
+        The bound on |I/I0 - I/I0 exact| to keep.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray, float)
+        The weights (E',), attenuations (C, E') and the bound of this rule.
+
+    Raises
+    ------
+    ValueError
+        ``tol`` not > 0 or the shapes disagree.
+    """
+    tol = check_real("tol", tol, lo=0.0, lo_open=True)
+    w, mu = np.asarray(w, np.float64), np.asarray(mu, np.float64)
+    if mu.ndim != 2 or mu.shape[1] != len(w):
+        raise ValueError(f"mu must be (C, E) for w's {len(w)} energies, got {mu.shape}")
+    E, i = len(w), 0
+    ws, mus, total = [], [], 0.0
+    while i < E:
+        best = None
+        for j in range(i + 3, E + 1):  # groups of 3 bins or more (two nodes replace them)
+            rule = _group_rule(w[i:j], mu[:, i:j])
+            if rule[2] > tol * float(w[i:j].sum()):
+                break
+            best = (j,) + rule
+        if best is None:
+            ws.append(w[i : i + 1])
+            mus.append(mu[:, i : i + 1])
+            i += 1
+            continue
+        i, nodes, wj, b = best
+        ws.append(wj)
+        mus.append(nodes)
+        total += b
+    return np.concatenate(ws), np.concatenate(mus, axis=1), total
+
+
+@lru_cache(maxsize=64)
+def nodes_table(materials: tuple, tol: float = NODE_TOL, **beam) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`table`'s (w, mu) of a beam reduced by :func:`reduce_nodes` (cached; a beam of
+    fewer than 3 bins as it is).  ``beam``: :func:`table`'s keywords."""
+    w, mu = table(materials, **beam)
+    if len(w) < 3:
+        return w, mu
+    w2, mu2, _ = reduce_nodes(w, mu, tol)
+    return w2, mu2
 
 
 def transmission(R: np.ndarray, w: np.ndarray, mu: np.ndarray, length_to_cm: float = 0.1) -> np.ndarray:

@@ -391,8 +391,9 @@ def test_transmission_does_not_depend_on_threads():
         P.transmission(R, w, mu[:2])
 
 
-def test_materials_drr_is_the_exact_sum_of_its_channels(mat):
-    """The polyenergetic view is the transmission of the same view's channel images, on a real beam."""
+def test_materials_drr_is_the_transmission_of_its_channels(mat):
+    """The polyenergetic view is the transmission of the same view's channel images on the
+    beam's fewer nodes, and within NODE_TOL (+ float32 rounding) of the exact sum of every bin."""
     pytest.importorskip("spekpy")
     pytest.importorskip("xraydb")
     from fvr_numba import polychromatic as P
@@ -402,5 +403,61 @@ def test_materials_drr_is_the_exact_sum_of_its_channels(mat):
     for kvp in (80, 120):
         img = fvr.render(mat, v, 40, drr=True, kvp=kvp)
         w, mu = P.table(mat.channels, kvp=float(kvp))
+        w2, mu2 = P.nodes_table(mat.channels, kvp=float(kvp))
+        assert len(w2) < len(w) / 1.5
+        assert np.array_equal(img, P.transmission(R, w2, mu2))
         ref = _exact(R, w, mu)
-        assert np.all(np.abs(img - ref) <= 1.2e-7 * ref + 1e-17) and img.min() < 0.95
+        assert np.all(np.abs(img - ref) <= P.NODE_TOL + 1.2e-7 * ref) and img.min() < 0.95
+
+
+def _smooth_table(E=100):
+    x = np.linspace(0.0, 1.0, E)
+    w = np.exp(-((x - 0.4) ** 2) / 0.05) + 1e-4
+    mu = np.stack([0.15 + 2.8 * np.exp(-8 * x), 0.16 + 2.9 * np.exp(-8 * x), 0.17 + 15.0 * np.exp(-9 * x)])
+    return w / w.sum(), mu
+
+
+def _max_error(w, mu, w2, mu2, seed=0):
+    """The largest |I/I0 difference| over projections from 0 to far beyond a body (g/cm^2)."""
+    rng = np.random.default_rng(seed)
+    R = np.stack([rng.uniform(0, 6, 200_000), rng.uniform(0, 80, 200_000), rng.uniform(0, 40, 200_000)])
+    R[:, :80_000] *= rng.uniform(0, 0.1, (3, 80_000))  # thin paths, where low energies count
+    return float(np.abs(w @ np.exp(-mu.T @ R) - w2 @ np.exp(-mu2.T @ R)).max())
+
+
+@pytest.mark.parametrize("tol", [1e-3, 1e-5, 1e-8])
+def test_fewer_nodes_within_their_bound(tol):
+    from fvr_numba import polychromatic as P
+
+    w, mu = _smooth_table()
+    w2, mu2, bound = P.reduce_nodes(w, mu, tol)
+    assert 0 < bound <= tol and len(w2) < len(w)
+    assert (w2 > 0).all() and w2.sum() == pytest.approx(1.0, abs=1e-12)
+    assert np.allclose(mu2 @ w2, mu @ w, rtol=1e-12)  # the mean attenuation is kept
+    err = _max_error(w, mu, w2, mu2)
+    assert err <= bound
+    if tol >= 1e-5:
+        assert len(w2) < len(w) / 1.5
+    if tol == 1e-3:  # not vacuous: the bound is within a factor 100 of the error it bounds
+        assert err > bound / 100
+    looser = P.reduce_nodes(w, mu, tol * 10)
+    assert len(looser[0]) <= len(w2)
+    with pytest.raises(ValueError, match="tol"):
+        P.reduce_nodes(w, mu, 0.0)
+
+
+def test_fewer_nodes_of_tube_spectra():
+    pytest.importorskip("spekpy")
+    pytest.importorskip("xraydb")
+    from fvr_numba import polychromatic as P
+
+    mats = ("air", "soft", "bone")
+    for kvp, filt, det in (
+        (60.0, (("Al", 2.5),), "energy"),
+        (120.0, (("Al", 2.5),), "energy"),
+        (140.0, (("Al", 2.5), ("Cu", 0.1)), "counting"),
+    ):
+        w, mu = P.table(mats, kvp=kvp, filtration=filt, detector=det)
+        w2, mu2, bound = P.reduce_nodes(w, mu)
+        assert bound <= P.NODE_TOL and len(w2) < (len(w) / 2 if kvp >= 120 else len(w)), (kvp, len(w), len(w2))
+        assert _max_error(w, mu, w2, mu2, seed=int(kvp)) <= bound
