@@ -7,7 +7,8 @@ at 512^2.  Measured alternately (A, B, A, B, ... so both see the same load):
 * a weighted 3-channel view (materials, ``weights={"bone": 1, "soft": 0.2}``) vs a plain view
   (the HU spectrum) -- target <= 2.5x;
 * a polyenergetic 3-material DRR (``kvp=120``, 2.5 mm Al) vs a plain (monoenergetic) DRR --
-  target <= 4x;
+  target <= 4x (the beam's energy bins and the fewer nodes the view sums, with their proven
+  bound, :func:`fvr_numba.polychromatic.reduce_nodes`, are in the output);
 * a transfer-function view of a K = 8 basis vs a plain view -- target <= 3x;
 * preparing the 3 material channels vs preparing the HU volume once -- target <= 2.5x.
 
@@ -88,6 +89,11 @@ def main(argv=None):
         max(1, rounds // 2),
     )
     ms = {k: med_ms(t) for k, t in {**ts, **tp}.items()}
+    from fvr_numba import polychromatic as P
+
+    w_all, mu_all = P.table(mat.channels, kvp=120.0, filtration=(("Al", 2.5),))
+    nodes = {"bins": len(w_all), "nodes": len(r_poly.chplan.beam[0])}
+    nodes["bound"] = P.reduce_nodes(w_all, mu_all)[2] if len(w_all) >= 3 else 0.0
     rows = [
         {"what": "weighted 3-channel view / plain view", "ratio": ms["weighted3"] / ms["plain"], "target": 2.5},
         {"what": "polyenergetic 3-material DRR / plain DRR", "ratio": ms["poly3"] / ms["drr"], "target": 4.0},
@@ -104,10 +110,15 @@ def main(argv=None):
         "ms": ms,
         "rows": rows,
         "spectrum_bytes": {"plain": plain.nbytes, "materials": mat.nbytes, "basis8": basis.nbytes},
+        "poly_energies": nodes,
         "valid": all(math.isfinite(r["ratio"]) for r in rows),
     }
     md = f"# bench.channels ({name}, {size}^2)\n\n" + table(rows, ["what", "ratio", "target", "verdict"])
     md += "\n" + table([{"step": k, "ms": x} for k, x in ms.items()], ["step", "ms"])
+    md += (
+        f"\npoly3: {nodes['nodes']} energy nodes for the beam's {nodes['bins']} bins "
+        f"(|I/I0 - exact| <= {nodes['bound']:.2g} for every projection)\n"
+    )
     p = save_to(args.out, "channels", payload, md)
     print(md)
     print(f"wrote {p}")
