@@ -7,9 +7,10 @@
     fvr render CT -o poly.png --drr --materials --kvp 120 --filtration al:2.5 [--weights bone:1]
     fvr render CT -o femur.png --labels seg.nii.gz --weights 3:1,7:1
     fvr render CT -o tf.png --basis 8 --transfer -1000:0,300:0,1500:1
-    fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp)
+    fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp; the channel flags of render too)
     fvr info VOLUME [--quality Q] [--header-only] [--json]
     fvr batch VOLUME_OR_SPECTRUM (--poses FILE | --orbit N | --random N) -o views.zarr
+                                  [--materials --weights bone:1 | --drr --kvp 120 | --all-channels]
 
 VOLUME is a file in any format the service accepts (``fvr render --help`` lists them, from the
 format table of :mod:`fvr_numba.io.formats`) or ``demo`` for the built-in CT head.  ``--spacing
@@ -34,7 +35,7 @@ def _load(args):
 
     spacing = fio.parse_spacing(args.spacing) if getattr(args, "spacing", None) else None
     if args.volume == "demo":  # in Hounsfield units for DRRs (fvr_numba.drr.calibrate_hu)
-        hu = getattr(args, "drr", False) or getattr(args, "units", None) == "hu"
+        hu = getattr(args, "drr", False) or getattr(args, "units", None) == "hu" or getattr(args, "materials", False)
         vol, meta = fio.load_demo(units="hu" if hu else None)
     else:
         p = Path(args.volume)
@@ -546,7 +547,11 @@ def _drr_args(p):
     c.add_argument("--weights", help="the view of sum w_c channel_c: name:w,... (e.g. bone:1,soft:0.2 or 3:1,7:1)")
     c.add_argument("--channel", help="one channel by name (--weights NAME:1)")
     c.add_argument("--transfer", help="a --basis volume's transfer function v0:t0,v1:t1,...")
-    c.add_argument("--all-channels", action="store_true", help="write the (C, H, W) channel images (-o FILE.npy)")
+    c.add_argument(
+        "--all-channels",
+        action="store_true",
+        help="the (C, H, W) channel images: render -o FILE.npy; batch writes (N, C, H, W) into its zarr",
+    )
 
 
 def _serve_environment() -> str:
@@ -578,10 +583,13 @@ EXAMPLES = {
     "  fvr render demo -o lit.png --light right:red --light top:33ff33 --ambient 0.2\n"
     "  fvr render demo -o drr.png --drr --kev 80      # a radiograph of the demo head (in HU)\n"
     "  fvr render scan.nrrd -o view.npy --size 512     # the line integrals as float32",
-    "turntable": "  fvr turntable demo -n 36 -o turn.gif\n  fvr turntable demo -n 24 -o drr-turn.webp --drr",
+    "turntable": "  fvr turntable demo -n 36 -o turn.gif\n  fvr turntable demo -n 24 -o drr-turn.webp --drr\n"
+    "  fvr turntable demo -n 24 -o bone-turn.gif --materials --channel bone   # one channel's film",
     "info": "  fvr info demo\n  fvr info scan.nii.gz --header-only --json",
     "batch": "  fvr batch demo --orbit 36 -o orbit.zarr --size 128\n"
-    "  fvr batch demo --random 1000 --seed 1 -o random.zarr --drr --png-dir random-png",
+    "  fvr batch demo --random 1000 --seed 1 -o random.zarr --drr --png-dir random-png\n"
+    "  fvr batch demo --orbit 36 -o poly.zarr --size 128 --drr --materials --kvp 120   # polyenergetic\n"
+    "  fvr batch demo --orbit 36 -o mats.zarr --size 128 --materials --all-channels    # (N, 3, H, W)",
 }
 
 

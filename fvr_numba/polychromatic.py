@@ -337,8 +337,28 @@ def reduce_nodes(w: np.ndarray, mu: np.ndarray, tol: float = NODE_TOL) -> tuple[
 
 @lru_cache(maxsize=64)
 def nodes_table(materials: tuple, tol: float = NODE_TOL, **beam) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`table`'s (w, mu) of a beam reduced by :func:`reduce_nodes` (cached; a beam of
-    fewer than 3 bins as it is).  ``beam``: :func:`table`'s keywords."""
+    """:func:`table`'s (w, mu) of a beam on the fewer nodes of :func:`reduce_nodes` (cached; a
+    beam of fewer than 3 bins as it is): what a materials DRR view sums.
+
+    Parameters
+    ----------
+    materials : tuple of str
+        The spectrum's channel names (keys of :data:`COMPOSITION`).
+    tol : float
+        The bound on |I/I0 - exact| (default :data:`NODE_TOL`).
+    **beam
+        :func:`table`'s ``kvp``, ``filtration``, ``detector``, ``beam`` or ``kev``.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        The weights (E',) and the mass attenuation (C, E').
+
+    Raises
+    ------
+    MissingExtraError
+        spekpy or xraydb is not installed.
+    """
     w, mu = table(materials, **beam)
     if len(w) < 3:
         return w, mu

@@ -192,3 +192,13 @@ def test_turntable_channels(client, mat_id):
     if importlib.util.find_spec("spekpy") and importlib.util.find_spec("xraydb"):
         r = client.get(f"/api/volumes/{mat_id}/turntable.webp", params={**q, "mode": "drr", "kvp": 100})
         assert r.status_code == 200 and r.headers["content-type"] == "image/webp", r.text
+
+
+def test_cli_demo_materials_is_in_hu():
+    """``--materials`` on the demo loads it in Hounsfield units (as --drr does), for every command."""
+    from fvr_numba import cli
+
+    for argv in (["render", "demo", "-o", "x.npy"], ["turntable", "demo", "-o", "x.gif"]):
+        args = cli.build_parser().parse_args(argv + ["--materials"])
+        vol, _ = cli._load(args)
+        assert float(vol.min()) <= -900.0, argv  # air in HU, not the scanner's raw numbers
