@@ -7,9 +7,10 @@
     fvr render CT -o poly.png --drr --materials --kvp 120 --filtration al:2.5 [--weights bone:1]
     fvr render CT -o femur.png --labels seg.nii.gz --weights 3:1,7:1
     fvr render CT -o tf.png --basis 8 --transfer -1000:0,300:0,1500:1
-    fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp)
+    fvr turntable VOLUME -n 36 -o turn.gif      (or turn.webp; the channel flags of render too)
     fvr info VOLUME [--quality Q] [--header-only] [--json]
     fvr batch VOLUME_OR_SPECTRUM (--poses FILE | --orbit N | --random N) -o views.zarr
+                                  [--materials --weights bone:1 | --drr --kvp 120 | --all-channels]
 
 VOLUME is a file in any format the service accepts (``fvr render --help`` lists them, from the
 format table of :mod:`fvr_numba.io.formats`) or ``demo`` for the built-in CT head.  ``--spacing
@@ -34,7 +35,7 @@ def _load(args):
 
     spacing = fio.parse_spacing(args.spacing) if getattr(args, "spacing", None) else None
     if args.volume == "demo":  # in Hounsfield units for DRRs (fvr_numba.drr.calibrate_hu)
-        hu = getattr(args, "drr", False) or getattr(args, "units", None) == "hu"
+        hu = getattr(args, "drr", False) or getattr(args, "units", None) == "hu" or getattr(args, "materials", False)
         vol, meta = fio.load_demo(units="hu" if hu else None)
     else:
         p = Path(args.volume)
@@ -155,14 +156,20 @@ def _channel_options(args):
     return prep, kw
 
 
-def _no_channels(args, command: str) -> None:
-    """``command`` (turntable, batch) does not take the channel flags yet: refuse them."""
+def _film_channels(args, command: str):
+    """(prepare keywords, render keywords) of the channel flags for ``command`` (turntable,
+    batch): as ``fvr render`` takes them, but a film or PNGs show one image per view, so
+    --all-channels is refused there (batch writes the (N, C, H, W) images into its zarr)."""
     prep, kw = _channel_options(args)
-    flags = {"materials": "--materials", "labels": "--labels", "basis": "--basis", "weights": "--weights/--channel"}
-    flags.update(transfer="--transfer", channels="--all-channels", kvp="--kvp", filtration="--filtration")
-    used = [flags.get(k, "--" + k) for k in list(prep) + list(kw) if k != "label_mode"]
-    if used:
-        raise ValueError(f"fvr {command} does not take {', '.join(used)} (fvr render does)")
+    if kw.get("channels"):
+        if command == "turntable":
+            raise ValueError("--all-channels: a turntable's frame is one image; give --weights or --channel")
+        if args.png_dir or args.gif:
+            raise ValueError(
+                "--all-channels writes (N, C, H, W) channel images into the zarr array: --png-dir and --gif "
+                "show one image per view; give --weights or --channel for them"
+            )
+    return prep, kw
 
 
 #: How the command line spells the view's parameters in error messages.
@@ -317,12 +324,13 @@ def cmd_turntable(args) -> int:
     fmt = out.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise ValueError(f"turntable writes an animated .gif or .webp, got {out.name!r}")
-    _no_channels(args, "turntable")
+    chan_prep, chan_kw = _film_channels(args, "turntable")
     kw = _render_kw(args)
     units, bone, drr_kw = _drr_options(args)
     kw.update(drr_kw)
+    kw.update(chan_kw)
     display = _display_kw(args)
-    spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone)
+    spec, tprep, _ = _prepared(args, shading=bool(kw["lights"]), units=units, bone=bone, channels=chan_prep)
     size, pixel, center = _geometry(spec, args)
     t0 = time.perf_counter()
     data, _, info = turntable(
@@ -539,7 +547,11 @@ def _drr_args(p):
     c.add_argument("--weights", help="the view of sum w_c channel_c: name:w,... (e.g. bone:1,soft:0.2 or 3:1,7:1)")
     c.add_argument("--channel", help="one channel by name (--weights NAME:1)")
     c.add_argument("--transfer", help="a --basis volume's transfer function v0:t0,v1:t1,...")
-    c.add_argument("--all-channels", action="store_true", help="write the (C, H, W) channel images (-o FILE.npy)")
+    c.add_argument(
+        "--all-channels",
+        action="store_true",
+        help="the (C, H, W) channel images: render -o FILE.npy; batch writes (N, C, H, W) into its zarr",
+    )
 
 
 def _serve_environment() -> str:
@@ -571,10 +583,13 @@ EXAMPLES = {
     "  fvr render demo -o lit.png --light right:red --light top:33ff33 --ambient 0.2\n"
     "  fvr render demo -o drr.png --drr --kev 80      # a radiograph of the demo head (in HU)\n"
     "  fvr render scan.nrrd -o view.npy --size 512     # the line integrals as float32",
-    "turntable": "  fvr turntable demo -n 36 -o turn.gif\n  fvr turntable demo -n 24 -o drr-turn.webp --drr",
+    "turntable": "  fvr turntable demo -n 36 -o turn.gif\n  fvr turntable demo -n 24 -o drr-turn.webp --drr\n"
+    "  fvr turntable demo -n 24 -o bone-turn.gif --materials --channel bone   # one channel's film",
     "info": "  fvr info demo\n  fvr info scan.nii.gz --header-only --json",
     "batch": "  fvr batch demo --orbit 36 -o orbit.zarr --size 128\n"
-    "  fvr batch demo --random 1000 --seed 1 -o random.zarr --drr --png-dir random-png",
+    "  fvr batch demo --random 1000 --seed 1 -o random.zarr --drr --png-dir random-png\n"
+    "  fvr batch demo --orbit 36 -o poly.zarr --size 128 --drr --materials --kvp 120   # polyenergetic\n"
+    "  fvr batch demo --orbit 36 -o mats.zarr --size 128 --materials --all-channels    # (N, 3, H, W)",
 }
 
 
@@ -697,7 +712,7 @@ def _add_batch_parser(sub) -> None:
 def cmd_batch(args) -> int:
     from . import batch, poses
 
-    _no_channels(args, "batch")
+    chan_prep, chan_kw = _film_channels(args, "batch")
     units, bone, drr_kw = _drr_options(args)
     if args.poses:
         R = poses.load_poses(args.poses)
@@ -709,6 +724,7 @@ def cmd_batch(args) -> int:
         R = poses.fibonacci_sphere(args.fibonacci, roll=args.roll)
     kw = _render_kw(args)
     kw.update(drr_kw)
+    kw.update(chan_kw)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     spacing = None
     if args.voxel_units:
@@ -727,6 +743,7 @@ def cmd_batch(args) -> int:
         units=units,
         bone=bone,
         spacing=spacing,
+        channels=chan_prep,
         log=log,
     )
     import fvr_numba as fvr
@@ -748,8 +765,10 @@ def cmd_batch(args) -> int:
         overwrite=args.overwrite,
         **kw,
     )
+    rows, cols = res.shape[-2:] if chan_kw.get("channels") else res.shape[1:3]
+    what = f" of {res.shape[1]} channels" if chan_kw.get("channels") else ""
     log(
-        f"{out}: {res.shape[0]} views of {res.shape[1]}x{res.shape[2]} (rows x columns), {res.chunks_rendered} chunks rendered, "
+        f"{out}: {res.shape[0]} views{what} of {rows}x{cols} (rows x columns), {res.chunks_rendered} chunks rendered, "
         f"{res.chunks_skipped} already there, {res.seconds:.1f} s in all"
     )
     if args.png_dir or args.gif:
@@ -787,7 +806,21 @@ _FLAGS = {
     "quality": "--quality",
     "depth_cue": "--depth-cue",
     "center": "--center",
+    # the channel options (fvr_numba.channels, fvr_numba.polychromatic)
+    "weights": "--weights",
+    "transfer": "--transfer",
+    "kvp": "--kvp",
+    "filtration": "--filtration",
+    "detector": "--detector",
+    "materials": "--materials",
+    "labels": "--labels",
+    "label_mode": "--label-mode",
+    "basis": "--basis",
+    "channels": "--all-channels",
 }
+#: Channel options that core messages name at their start ("weights: unknown channel ...").
+_LEADING = ("weights", "transfer", "kvp", "filtration", "detector", "label_mode", "labels", "basis")
+_LEAD = re.compile(r"^(" + "|".join(_LEADING) + r")(?=[:\[ ])")
 _KEYWORD = re.compile(r"\b(" + "|".join(_FLAGS) + r")=('[^']*'|\"[^\"]*\"|[^\s,;)]+(?:,[^\s,;)]+)*)")
 
 
@@ -798,9 +831,9 @@ def cli_words(message: str) -> str:
 
     def flag(m):
         name, value = _FLAGS[m.group(1)], m.group(2).strip("'\"")
-        return name if value == "True" else f"{name} {value}"
+        return name if value == "True" or (value == "auto" and name == "--materials") else f"{name} {value}"
 
-    return _KEYWORD.sub(flag, message)
+    return _LEAD.sub(lambda m: _FLAGS[m.group(1)], _KEYWORD.sub(flag, message))
 
 
 #: The optional packages each command may need: (import name, what to install).
