@@ -13,7 +13,7 @@ reachable as attributes, imported when first used.
 import importlib as _importlib
 
 from . import _jit  # noqa: F401  (configures Numba before any kernel is imported)
-from .filters import PRESETS
+from .filters import PRESETS, AccuracyWarning
 from .preparation import prepare
 from .rendering import Renderer, default_size, footprint_mask, render, render_many
 from .shading import Light
@@ -31,6 +31,7 @@ __all__ = [
     "Spectrum",
     "SpectrumFileError",
     "PRESETS",
+    "AccuracyWarning",
     "default_size",
     "footprint_mask",
     "render_spatial",

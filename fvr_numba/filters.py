@@ -84,6 +84,15 @@ PRESETS = MappingProxyType(
 #: predicted rounding error stays below it by a margin.  Read-only.
 BOUND_DB = MappingProxyType({"fast": -25.0, "balanced": -40.0, "high": -60.0})
 
+
+class AccuracyWarning(UserWarning):
+    """``prepare`` predicts that a spectrum's worst view misses its preset's :data:`BOUND_DB`
+    (``spec.info["storage"]``: ``bound_kept`` False, the prediction and the margin).  The
+    typical cause: content cut by the volume's faces, whose exact band-limited projection rings
+    beyond the footprint without end -- at ``high`` a grid many times the image would be needed
+    (docs/limits-and-environment.md)."""
+
+
 #: The adaptive filter's marks are used by ``render`` only where more than this fraction of the
 #: spectrum is marked: the nearest-voxel test costs about a tenth of a large-filter sample, so
 #: with fewer marks it costs more than it saves.  ``prepare`` does not compute marks that would

@@ -46,6 +46,7 @@ import math
 import os
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -260,7 +261,23 @@ def _run(volume, cfg: Config) -> Spectrum:
                 if store is not None:
                     store.close()
     st.report(1.0, "done")
+    _warn_accuracy(st)
     return spec
+
+
+def _warn_accuracy(st: _State) -> None:
+    """An :class:`fvr_numba.filters.AccuracyWarning` where the predicted worst view misses the bound."""
+    acc, cfg = st.accuracy, st.cfg
+    if acc.get("bound_kept", True):
+        return
+    warnings.warn(
+        f"quality={cfg.quality!r}: the predicted worst-view error {acc['predicted_db']} dB misses the preset's "
+        f"{cfg.bound_db:g} dB bound (the FFT tail's periodised band-limited ringing "
+        f"{acc['tail_predicted_db']} dB, aliasing {acc['aliasing_predicted_db']} dB: content cut by the volume's "
+        "faces rings beyond its footprint); spec.info['storage'] records it",
+        filters.AccuracyWarning,
+        stacklevel=5,  # prepare's caller (prepare -> run -> _run -> here)
+    )
 
 
 def _channel_bytes(cfg: Config, volume, c: int) -> int:
@@ -727,6 +744,7 @@ def _choose_encoding(st: _State) -> None:
         "predicted_db": r(pred),
         "margin_db": r(cfg.bound_db - pred),
         "required_margin_db": _MARGIN_DB,
+        "bound_kept": bool(pred <= target),
     }
     if storage != plan.storage:
         st.plan = plan.replace(storage=storage)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..poses import from_directions, random_rotations
 from ..view import View
-from .reference import db, reference_projection
+from .reference import _odd_len, db, reference_projection
 
 
 def poses(n_random: int = 60, seed: int = 2023) -> list:
@@ -91,12 +91,24 @@ def view_errors(vol, spec, views, refs=None, **render_kw) -> np.ndarray:
     return np.array(out)
 
 
-def reference(vol, spec, view, size):
-    """The exact band-limited projection of ``vol - spec.background`` for ``view``."""
+#: The reference's grid, in multiples of the image (and of the volume's diagonal): the exact
+#: band-limited projection of content cut by the faces rings without end, and a reference on
+#: the default grid (twice the image) wraps its own tails: at -52 dB on real volumes, above the
+#: error of the spectra it checks at ``high`` (bench.worst_views --tails).
+REFERENCE_GRID = 6
+
+
+def reference(vol, spec, view, size, grid: int = REFERENCE_GRID):
+    """The exact band-limited projection of ``vol - spec.background`` for ``view``, on a grid of
+    ``grid`` times the image (and the volume's diagonal) per axis."""
+    p = min(spec.spacing)
+    diag = float(np.sqrt(sum((n * d) ** 2 for n, d in zip(np.shape(vol), spec.spacing)))) / p
+    L = tuple(_odd_len(grid * max(m, diag) + 8) for m in size)
     return reference_projection(
         np.asarray(vol, np.float64) - spec.background,
         view.matrix,
         size,
-        pixel_size=min(spec.spacing),
+        pixel_size=p,
         spacing=spec.spacing,
+        L=L,
     )
