@@ -98,6 +98,13 @@ if _BLAS_DEFAULT and _NUMPY_FIRST:
     _one_blas_thread()
 # Prefer thread-safe layers; Numba falls back down this list.
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
+# LLVM at -O2 instead of Numba's -O3: 12 % less compile CPU on the first run (bench.startup
+# render-demo, two alternated rounds at load 8-11: 19.2 / 20.3 s of compilation at -O3 against
+# 17.0 / 17.4 s), render and preview times alike within the machine's noise (single-thread CPU
+# time, four alternated rounds: 7.4-7.9 against 7.2-8.2 ms per 512^2 view; -O1 was 10 % slower).
+# Effective when fvr_numba is imported before numba (as by ``fvr`` and the service); a
+# NUMBA_OPT the user sets wins.
+os.environ.setdefault("NUMBA_OPT", "2")
 
 import numba  # noqa: E402  (must come after the environment above)
 from numba import config as _nconfig  # noqa: E402
