@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import time
+import warnings
 
 import numpy as np
 
@@ -93,6 +94,7 @@ def measure(name: str, vol: np.ndarray, views: list, bg=None) -> list:
             "total_pred": st.get("predicted_db"),
             "worst_auto": round(float(ea.max()), 2),
             "margin_db": round(filters.BOUND_DB[q] - float(ea.max()), 2),
+            "kept": st.get("bound_kept"),
         }
         if row["alias_pred"] is not None:
             row["alias_gap"] = round(row["worst32"] - row["alias_pred"], 2)
@@ -160,6 +162,7 @@ def main(argv=None):
     ap.add_argument("--views", type=int, default=60, help="random rotations (plus 13 axis and diagonal views)")
     ap.add_argument("--tails", action="store_true", help="the FFT tail's calibration instead")
     a = ap.parse_args(argv)
+    warnings.simplefilter("ignore", fvr.AccuracyWarning)  # each row records bound_kept
     views = W.poses(8 if a.quick else a.views)
     if a.tails:
         return tails_main(a, views)
@@ -184,7 +187,7 @@ def main(argv=None):
     print(summary)
     common.save("worst_views", {"machine": common.machine(), "summary": summary, "rows": rows})
     cols = ["name", "q", "w", "alias_pred", "worst32", "f16_bare", "diff_worst", "C_needed", "worst16"]
-    cols += ["auto", "tail", "tail_pred", "total_pred", "worst_auto", "margin_db"]
+    cols += ["auto", "tail", "tail_pred", "total_pred", "kept", "worst_auto", "margin_db"]
     print(common.md_table(rows, cols))
     return 0 if summary["min_margin_db"] >= 0 else 1
 

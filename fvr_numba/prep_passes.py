@@ -271,7 +271,7 @@ def _warn_accuracy(st: _State) -> None:
     if acc.get("bound_kept", True):
         return
     warnings.warn(
-        f"quality={cfg.quality!r}: the predicted worst-view error {acc['predicted_db']} dB misses the preset's "
+        f"quality={cfg.quality!r}: the predicted worst-view error (an upper estimate) {acc['predicted_db']} dB misses the preset's "
         f"{cfg.bound_db:g} dB bound (the FFT tail's periodised band-limited ringing "
         f"{acc['tail_predicted_db']} dB, aliasing {acc['aliasing_predicted_db']} dB: content cut by the volume's "
         "faces rings beyond its footprint); spec.info['storage'] records it",
