@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import chirpz
+from . import voxel_model as _vm
 from .preparation import smooth_len
 from .shading import channel_coefficients, half_diagonal
 
@@ -74,6 +75,12 @@ class ViewPlan:
     lw: np.ndarray
     vl: np.ndarray
     terms: list = field(default_factory=list)
+    model: str = "bandlimited"  # the voxel model (fvr_numba.voxel_model)
+    blocks: list = field(default_factory=list)  # a voxel model's translates (voxel_model.Block)
+    alpha: float = 0.0  # the pixel phase per column and per row (ea = gscale exp(2 pi i alpha a))
+    beta: float = 0.0
+    gscale: float = 1.0  # the global scale (voxel volume / pixel area)
+    padded_xyz: tuple = ()  # the padded grid (x, y, z)
 
 
 def grid_window(M: int, ext: float, tail: float, centre: float, odd: bool) -> tuple[int, int]:
@@ -112,8 +119,14 @@ def band_box(gu: np.ndarray, gw: np.ndarray, half: np.ndarray) -> tuple[float, f
     return amax, bmax
 
 
-def plan_view(spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, lights, method="auto") -> ViewPlan:
-    """The plan of one view of ``spec`` (checked arguments; R the rotation, p the pixel size)."""
+def plan_view(
+    spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, lights, method="auto", model="bandlimited"
+) -> ViewPlan:
+    """The plan of one view of ``spec`` (checked arguments; R the rotation, p the pixel size).
+
+    A voxel model other than "bandlimited" (:mod:`fvr_numba.voxel_model`) takes the "fft" path,
+    on a grid that also holds the interpolated object's footprint (one voxel more per side), and
+    lists its translates in ``blocks``."""
     My, Mx = size
     shape = spec.shape  # (nz, ny, nx)
     n_xyz = np.array([shape[2], shape[1], shape[0]], dtype=np.float64)
@@ -123,6 +136,10 @@ def plan_view(spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, ligh
     ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
     ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
     tail = spec.encoding.tail
+    if model != "bandlimited":  # the tent (or box) reaches a voxel (half a voxel) past the samples
+        method = "fft"
+        ext_u += 2.0 * float(np.sum(np.abs(U) * sp)) / p
+        ext_w += 2.0 * float(np.sum(np.abs(W) * sp)) / p
     cu, cw = center
     Lx, ox = grid_window(Mx, ext_u, tail, (Mx - 1) / 2.0 - cu / p, odd=False)
     Ly, oy = grid_window(My, ext_w, tail, (My - 1) / 2.0 - cw / p, odd=True)
@@ -172,6 +189,11 @@ def plan_view(spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, ligh
         bfreq = np.where(np.arange(Ly) < Ly - Ly // 2, np.arange(Ly), np.arange(Ly) - Ly)
     plan.ea = np.exp(2j * np.pi * alpha * np.arange(plan.cols)) * (float(np.prod(sp)) / (p * p))
     plan.eb = np.exp(2j * np.pi * beta * bfreq)
+    plan.alpha, plan.beta, plan.gscale = float(alpha), float(beta), float(np.prod(sp)) / (p * p)
+    plan.padded_xyz = tuple(float(v) for v in N_xyz)
+    if model != "bandlimited":
+        plan.model = model
+        plan.blocks = _vm.model_blocks(model, gu, gw, N_xyz)
     return plan
 
 
@@ -225,6 +247,9 @@ SEC_PER_TAP = 0.35e-9
 SEC_PER_EMPTY = 0.6e-9
 SEC_PER_FFT_POINT_LOG = 0.45e-9
 SEC_PER_VIEW = 2e-4
+#: a voxel model's numpy work per block sample (its weight, phase and fold, the mirror included):
+#: an estimate from the operation count (about 30 float64 operations), not fitted
+SEC_PER_MODEL_SAMPLE = 40e-9
 
 
 @dataclass(frozen=True)
@@ -234,7 +259,7 @@ class RenderCost:
     ``nbytes`` is the peak of the arrays the render allocates (slices, FFT buffers, the image);
     ``seconds`` the predicted wall time on this project's 2-core machine (a model fitted to
     ``python -m bench.render_cost``; other machines scale with their speed); ``grid`` the
-    periodic image grid (rows, columns); ``slice`` the slice samples extracted (rows, columns);
+    periodic image grid (rows, columns); ``slice`` the slice samples extracted (rows, columns; for a voxel model (samples, 1));
     ``method`` "fft" or "window" (:mod:`fvr_numba.planning`)."""
 
     method: str
@@ -248,6 +273,8 @@ def plan_cost(plan: ViewPlan, spec, adaptive: bool = True, arrays: int | None = 
     """Bytes and seconds of rendering ``plan`` (see :class:`RenderCost`); ``arrays``: the
     stored arrays a channel view interpolates (:mod:`fvr_numba.channel_render`: two per pass
     over the slice, the filter weights shared), None for a plain view."""
+    if plan.model != "bandlimited":
+        return _model_cost(plan, spec)
     My, Mx = plan.size
     nch, nt = plan.nch, len(plan.terms)
     S = plan.rows * plan.cols * nch * 8  # one slice (complex64)
@@ -280,6 +307,29 @@ def plan_cost(plan: ViewPlan, spec, adaptive: bool = True, arrays: int | None = 
         int(peak),
         float(SEC_PER_VIEW + ext_s + fft_s),
     )
+
+
+def _model_cost(plan: ViewPlan, spec) -> RenderCost:
+    """A voxel model's view (:mod:`fvr_numba.voxel_model`): every block's samples extracted (all
+    counted as inside the box: an upper bound), weighted and folded into the full complex128
+    spectrum, then one real inverse FFT.  Peak: the folded spectrum, the largest block's kernel
+    output (complex64) with its roll, weight and phased copies (complex128, float64), then the
+    half spectrum, the FFT's grid and the image."""
+    My, Mx = plan.size
+    n = _vm.block_samples(plan.blocks)
+    big = max((b.na * b.nb for b in plan.blocks), default=0)
+    fold = plan.Ly * plan.Lx * 16
+    half = plan.Ly * (plan.Lx // 2 + 1) * 8
+    grid = plan.Ly * plan.Lx * 4
+    peak = fold + max(big * (8 + 16 + 8 + 16 + 16), half) + grid + My * Mx * 4
+    taps = spec.filter.width**3
+    n_fft = plan.Ly * plan.Lx
+    sec = (
+        SEC_PER_VIEW
+        + n * (SEC_PER_SAMPLE + SEC_PER_TAP * taps + SEC_PER_MODEL_SAMPLE)
+        + SEC_PER_FFT_POINT_LOG * n_fft * math.log2(max(2, n_fft))
+    )
+    return RenderCost(plan.method, (plan.Ly, plan.Lx), (n, 1), int(peak), float(sec))
 
 
 def _window_peak(plan: ViewPlan, S: int, slices: int, image: int) -> int:

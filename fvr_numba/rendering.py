@@ -24,6 +24,7 @@ import scipy.fft as sfft
 from . import _compat, chirpz, filters, geometry
 from . import channel_render as _chan
 from . import drr as _drr
+from . import voxel_model as _vm
 from ._jit import parallel_section
 from .kernels import image as KI
 from .kernels import slice as KS
@@ -50,6 +51,7 @@ OPTIONS = {
     "clip": False,
     "drr": False,
     "mu_water": None,
+    "model": "bandlimited",
     **_chan.OPTIONS,
 }
 
@@ -151,6 +153,11 @@ class Renderer:
         tube at ``kvp`` through ``filtration`` ({"Al": 2.5} mm by default) or a ``beam`` of
         (keV, fluence) rows, read by an "energy"-integrating (default) or photon-"counting"
         ``detector``; without them a materials DRR is monoenergetic at ``kev`` (60).
+    model : {"bandlimited", "trilinear", "voxel"}
+        The object whose line integrals the image holds (:mod:`fvr_numba.voxel_model`): the
+        band-limited volume (default), the trilinearly interpolated one, or box voxels (as
+        Siddon's ray sum); the last two for plain views and DRRs of one-channel spectra, at a
+        cost ``cost(view)`` predicts.
 
     Raises
     ------
@@ -205,6 +212,8 @@ class Renderer:
         self.pixel_size = p
         #: 3 (RGB) with lights or ambient, else 1
         self.channels = 3 if (self.lights or self.ambient is not None) else 1
+        #: the voxel model (:mod:`fvr_numba.voxel_model`)
+        self.model = _check_model_options(_vm.check_model(o["model"]), self)
 
     @property
     def shape(self) -> tuple:
@@ -231,6 +240,7 @@ class Renderer:
             self.ambient,
             self.lights,
             method,
+            self.model,
         )
         return plan if self.chplan is None else _chan.channel_view_plan(plan, self.chplan.M.shape[0])
 
@@ -259,6 +269,8 @@ class Renderer:
         _check_room(self._cost(plan))
         edges = _clip_edges(self.spec, view, self.pixel_size) if self.clip else None
         ext = None if self.chplan is None else _chan.extractor(self.chplan, RenderCancelled)
+        if self.model != "bandlimited":
+            ext = _vm.extractor(RenderCancelled)
         img, st = _execute(
             self.spec, plan, self.adaptive, edges, self.pixel_size, self.center, unrolled, cancelled, ext
         )
@@ -272,6 +284,26 @@ class Renderer:
         """Render a batch of views into one (N, rows, columns[, 3]) float32 array, each image bit
         for bit what ``renderer(view)`` returns (see :func:`render_many` for the arguments)."""
         return _many(self, views, out, threads, kernel_threads, progress, cancelled)
+
+
+def _check_model_options(model: str, r: Renderer) -> str:
+    """A voxel model other than "bandlimited" renders plain line integrals (and DRRs) of a
+    one-channel spectrum: ValueError naming ``model`` with lights, ambient, depth cue or channels."""
+    if model == "bandlimited":
+        return model
+    refused = [
+        name
+        for name, on in (
+            ("lights", bool(r.lights)),
+            ("ambient", r.ambient is not None),
+            ("depth_cue", bool(r.depth_cue)),
+            ("channel views", r.chplan is not None),
+        )
+        if on
+    ]
+    if refused:
+        raise ValueError(f"model={model!r} renders plain line integrals: {', '.join(refused)} cannot be used with it")
+    return model
 
 
 def _available_bytes() -> int | None:

@@ -1,0 +1,365 @@
+"""Voxel models: the projection of the *interpolated* object the ray casters integrate.
+
+``render(spec, view, model=...)`` chooses the object whose line integrals the image holds:
+
+* ``"bandlimited"`` (the default): the band-limited volume, the volume's DTFT F inside the
+  Nyquist box and zero outside (the paper's renderer);
+* ``"trilinear"``: f_tri(x) = sum_j f_j L(x - x_j), L the separable tent of one voxel per axis
+  (the object of trilinear ray casters such as DiffDRR's interpolating mode or ``render_spatial``);
+* ``"voxel"``: f_box(x) = sum_j f_j B(x - x_j), B the box of one voxel (nearest-neighbour; the
+  object of Siddon's exact ray sum, plastimatch ``drr -i exact``).
+
+The math (docs/how-it-works.md, "Voxel models"): the transform of f_tri is F(nu) T(nu) with
+F the volume's DTFT -- periodic, period 1 cycle per voxel on each axis -- and
+T(nu) = prod_axis sinc^q(nu_axis) (q = 2 trilinear, q = 1 voxel; nu in cycles per voxel),
+which is not band-limited.  By the central slice theorem the projection's 2D transform is
+F T on the slice plane nu = a fu + b fw, and the image's pixels sample the projection, so the
+image's DFT is that slice folded (aliased) into the image's band: the sum over every
+(a + m Lx, b + n Ly).  The stored spectrum interpolates F at any position (the gridding taps
+wrap periodically), so the plane is covered translate by translate: for each lattice vector k
+whose cube k + [-1/2, 1/2]^3 the plane meets, the block of slice samples inside that cube is
+extracted with the kernel's offset (``shift = -k N``), weighted by T at the unwrapped frequency
+and the pixel-placement phase, and added into the folded spectrum (its Hermitian mirror gives
+-k); one inverse real FFT of the folded spectrum is the image.  Translates whose weight bound
+prod_axis e(k_axis), e(0) = 1, e(k) = (pi (|k| - 1/2))^-q (T's envelope on the cube's nearest
+face), is below :data:`EPS` are left out: that bound is the largest relative weight any left-out
+sample has (see :func:`truncation`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import filters
+from ._jit import parallel_section
+from .kernels import slice as KS
+
+#: the voxel models ``render(model=...)`` takes
+MODELS = ("bandlimited", "trilinear", "voxel")
+#: the power q of sinc per axis in each model's kernel transform
+_POWER = {"trilinear": 2, "voxel": 1}
+#: per model, the smallest weight bound of a translate that is kept (see :func:`truncation`)
+EPS = {"trilinear": 0.03, "voxel": 0.03}
+#: at most this many translates (half of them mirrored) per view, whatever EPS keeps
+MAX_TRANSLATES = 400
+_TOL = 1e-9
+
+
+def check_model(model) -> str:
+    """``model`` checked: one of :data:`MODELS`.
+
+    Parameters
+    ----------
+    model : str
+        "bandlimited", "trilinear" or "voxel".
+
+    Returns
+    -------
+    str
+        The model.
+
+    Raises
+    ------
+    TypeError
+        ``model`` is not a string.
+    ValueError
+        ``model`` is not one of :data:`MODELS`.
+    """
+    if not isinstance(model, str):
+        raise TypeError(f"model must be a string, one of {', '.join(MODELS)}; got {type(model).__name__}")
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
+    return model
+
+
+def envelope(model: str, k) -> np.ndarray:
+    """The bound e(k) of the model's 1D weight sinc^q(nu) over nu in k + [-1/2, 1/2].
+
+    Parameters
+    ----------
+    model : {"trilinear", "voxel"}
+        The model.
+    k : int or array of int
+        Translate index on one axis.
+
+    Returns
+    -------
+    numpy.ndarray
+        1 for k = 0, (pi (|k| - 1/2))^-q otherwise.
+    """
+    q = _POWER[model]
+    k = np.abs(np.asarray(k, dtype=np.float64))
+    with np.errstate(divide="ignore"):
+        e = (1.0 / (math.pi * np.maximum(k - 0.5, 0.5))) ** q
+    return np.where(k == 0, 1.0, e)
+
+
+def truncation(model: str, eps: float | None = None) -> dict:
+    """What leaving out translates of weight bound below ``eps`` costs, for the model.
+
+    Every left-out sample of the plane has relative weight below ``eps`` (the periodic spectrum
+    F there is multiplied by T < eps instead of being kept); along one axis, the weight energy
+    left out beyond the kept range, sum_{|k| > K} e(k)^2, relative to the kept part's, bounds
+    the relative error energy of content at the band's edge (a step between two voxels, the
+    worst case), and much less reaches smooth content since T vanishes at the integers where
+    F's low frequencies repeat.
+
+    Parameters
+    ----------
+    model : {"trilinear", "voxel"}
+        The model.
+    eps : float, optional
+        Default :data:`EPS` of the model.
+
+    Returns
+    -------
+    dict
+        ``eps``; ``K`` the largest axis index kept; ``edge_db``: 10 log10 of the axis tail's
+        weight energy relative to the kept weight energy (the worst-case error at a band-edge step).
+    """
+    eps = EPS[model] if eps is None else float(eps)
+    k = np.arange(1, 100000)
+    e = envelope(model, k)
+    K = int(k[e >= eps].max()) if np.any(e >= eps) else 0
+    kept = 1.0 + 2.0 * float(np.sum(e[:K] ** 2))
+    tail = 2.0 * float(np.sum(e[K:] ** 2))
+    return {"eps": eps, "K": K, "edge_db": 10.0 * math.log10(tail / kept)}
+
+
+@dataclass(frozen=True)
+class Block:
+    """One translate's block of slice samples: k the lattice vector (x, y, z), columns
+    a0 .. a0 + na - 1 and rows b0 .. b0 + nb - 1 of the unwrapped slice index plane."""
+
+    k: tuple
+    a0: int
+    na: int
+    b0: int
+    nb: int
+
+
+def _poly_box(P, Q, lo, hi):
+    """Bounding box (amin, amax, bmin, bmax) of {(a, b): lo_i <= a P_i + b Q_i <= hi_i}, or None."""
+    lines = []
+    for i in range(3):
+        if abs(P[i]) + abs(Q[i]) < 1e-300:
+            if not (lo[i] - _TOL <= 0.0 <= hi[i] + _TOL):
+                return None
+            continue
+        lines += [(P[i], Q[i], lo[i]), (P[i], Q[i], hi[i])]
+    pts = []
+    for i in range(len(lines)):
+        for j in range(i + 1, len(lines)):
+            (p, q, c), (r, s, d) = lines[i], lines[j]
+            det = p * s - q * r
+            if abs(det) < 1e-12 * (abs(p * s) + abs(q * r) + 1e-300):
+                continue
+            a = (c * s - q * d) / det
+            b = (p * d - c * r) / det
+            if all(lo[m] - _TOL <= a * P[m] + b * Q[m] <= hi[m] + _TOL for m in range(3)):
+                pts.append((a, b))
+    if not pts:
+        return None
+    A = [x for x, _ in pts]
+    B = [y for _, y in pts]
+    return min(A), max(A), min(B), max(B)
+
+
+def model_blocks(model: str, gu, gw, N_xyz, eps: float | None = None) -> list[Block]:
+    """The translates a view of ``model`` extracts: half of k = 0 (a >= 0) and one of each pair
+    (k, -k); the other halves are their Hermitian mirrors.
+
+    Parameters
+    ----------
+    model : {"trilinear", "voxel"}
+        The model.
+    gu, gw : (3,) arrays
+        Grid cells (x, y, z) per slice column and row (:class:`fvr_numba.planning.ViewPlan`).
+    N_xyz : (3,) array
+        The padded grid (x, y, z): one period of the spectrum in grid cells.
+    eps : float, optional
+        Smallest weight bound kept (default :data:`EPS`).
+
+    Returns
+    -------
+    list of Block
+        The blocks, heaviest first (at most :data:`MAX_TRANSLATES`).
+    """
+    eps = EPS[model] if eps is None else float(eps)
+    N = np.asarray(N_xyz, dtype=np.float64)
+    fu, fw = np.asarray(gu, np.float64) / N, np.asarray(gw, np.float64) / N  # cycles per voxel
+    K = truncation(model, eps)["K"]
+    r = np.arange(-K, K + 1)
+    kk = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+    first = np.where(kk[:, 0] != 0, kk[:, 0], np.where(kk[:, 1] != 0, kk[:, 1], kk[:, 2]))
+    kk = kk[first >= 0]  # k = 0 and one of each pair (k, -k)
+    bound = np.prod(envelope(model, kk), axis=1)
+    nrm = np.cross(fu, fw)
+    near = np.abs(kk @ nrm) <= 0.5 * np.sum(np.abs(nrm)) * (1 + 1e-9) + 1e-12
+    keep = (bound >= eps) & near
+    kk, bound = kk[keep], bound[keep]
+    order = np.argsort(-bound, kind="stable")[: MAX_TRANSLATES // 2 + 1]
+    out = []
+    for k in kk[order]:
+        box = _poly_box(fu, fw, k - 0.5, k + 0.5)
+        if box is None:
+            continue
+        a0, a1 = math.ceil(box[0] - 1e-7), math.floor(box[1] + 1e-7)
+        if not any(k):  # the origin's block: its half a >= 0, the rest is its mirror
+            a0 = max(a0, 0)
+        b0, b1 = math.ceil(box[2] - 1e-7), math.floor(box[3] + 1e-7)
+        if a1 >= a0 and b1 >= b0:
+            out.append(Block(tuple(int(v) for v in k), a0, a1 - a0 + 1, b0, b1 - b0 + 1))
+    return out
+
+
+def block_samples(blocks) -> int:
+    """Slice samples the blocks extract (each once; the mirrored half costs no extraction)."""
+    return int(sum(b.na * b.nb for b in blocks))
+
+
+def _weights(model: str, blk: Block, fu, fw) -> np.ndarray:
+    """T at the block's unwrapped frequencies, halved on each cube face a sample lies on (a face
+    sample belongs to two translates, a corner's to four: each takes its share)."""
+    q = _POWER[model]
+    a = blk.a0 + np.arange(blk.na, dtype=np.float64)
+    b = blk.b0 + np.arange(blk.nb, dtype=np.float64)
+    W = np.ones((blk.nb, blk.na))
+    if not any(blk.k) and blk.a0 == 0:
+        W[:, 0] = 0.5  # the origin's column a = 0 is also its own mirror's
+    for i in range(3):
+        nu = b[:, None] * fw[i] + a[None, :] * fu[i]
+        s = np.sinc(nu)
+        W *= s if q == 1 else s * s
+        face = np.abs(np.abs(nu - blk.k[i]) - 0.5) < 1e-9
+        if face.any():
+            W[face] *= 0.5
+    return W
+
+
+def _fold_add(F: np.ndarray, E: np.ndarray, b0: int, a0: int) -> None:
+    """F[(b0 + r) mod Ly, (a0 + c) mod Lx] += E[r, c], by contiguous segments."""
+    Ly, Lx = F.shape
+    nb, na = E.shape
+    r = 0
+    while r < nb:
+        ty = (b0 + r) % Ly
+        hr = min(nb - r, Ly - ty)
+        c = 0
+        while c < na:
+            tx = (a0 + c) % Lx
+            hc = min(na - c, Lx - tx)
+            F[ty : ty + hr, tx : tx + hc] += E[r : r + hr, c : c + hc]
+            c += hc
+        r += hr
+
+
+def fold_blocks(F: np.ndarray, model: str, blk: Block, G: np.ndarray, plan) -> None:
+    """Weight one block's samples G (nb, na) of the periodic spectrum by T and the pixel
+    phase, and add it and its Hermitian mirror (the translate -k; for k = 0 the half a < 0) into F.
+
+    Parameters
+    ----------
+    F : complex128 (Ly, Lx)
+        The folded spectrum, updated in place.
+    model : {"trilinear", "voxel"}
+        The model.
+    blk : Block
+        The block G holds, rows b0.., columns a0.. in order.
+    G : complex (nb, na)
+        The interpolated periodic spectrum at the block's samples (no phase, unscaled).
+    plan : ViewPlan
+        The view's plan (gu, gw, alpha, beta, gscale, the padded grid in ``padded_xyz``).
+    """
+    N = np.asarray(plan.padded_xyz, dtype=np.float64)
+    fu, fw = plan.gu / N, plan.gw / N
+    E = G * _weights(model, blk, fu, fw)
+    ea = np.exp(2j * np.pi * plan.alpha * (blk.a0 + np.arange(blk.na))) * plan.gscale
+    eb = np.exp(2j * np.pi * plan.beta * (blk.b0 + np.arange(blk.nb)))
+    E *= eb[:, None]
+    E *= ea[None, :]
+    _fold_add(F, E, blk.b0, blk.a0)
+    _fold_add(F, np.conj(E[::-1, ::-1]), -(blk.b0 + blk.nb - 1), -(blk.a0 + blk.na - 1))
+
+
+def extractor(cancel_error=RuntimeError):
+    """An ``extract(spec, plan, adaptive, unrolled, cancelled)`` for :func:`rendering._execute`:
+    the folded half spectrum (Ly, Lx // 2 + 1, 1) complex64 of a plain view of ``plan.model``,
+    with the kernel's counts and the spectrum's unit.
+
+    Parameters
+    ----------
+    cancel_error : type
+        Raised when ``cancelled()`` turns true (checked between blocks).
+
+    Returns
+    -------
+    callable
+        The extractor.
+    """
+
+    def extract(spec, plan, adaptive, unrolled, cancelled):
+        flt = spec.filter
+        tab, dtab = filters.tables(flt)
+        is16 = spec.storage == "float16"
+        use_marks = bool(
+            adaptive and spec.adaptive_db is not None and spec.encoding.marked_fraction > filters.MIN_MARKED_FRACTION
+        )
+        dims = np.asarray(spec.padded, dtype=np.int64)
+        N = np.asarray(plan.padded_xyz, dtype=np.float64)
+        k_unit = int(spec.encoding.exponent)
+        scale1 = math.ldexp(1.0 / spec.scale, -k_unit)
+        term = plan.terms[0]
+        F = np.zeros((plan.Ly, plan.Lx), np.complex128)
+        c = np.zeros(3, dtype=np.int64)
+        for blk in plan.blocks:
+            if cancelled is not None and cancelled():
+                raise cancel_error("the render was cancelled")
+            # kernel rows j -> b = j or j - nb; b + b0 + nb // 2 runs over b0 .. b0 + nb - 1
+            shift = blk.a0 * plan.gu + (blk.b0 + blk.nb // 2) * plan.gw - np.asarray(blk.k, np.float64) * N
+            out = np.empty((blk.nb, blk.na, 1), dtype=np.complex64)
+            with parallel_section():
+                counts = KS._extract(
+                    spec.data,
+                    spec.data[:1],
+                    is16,
+                    False,
+                    scale1,
+                    scale1,
+                    dims,
+                    spec.row_stride,
+                    plan.gu,
+                    plan.gw,
+                    shift,
+                    np.ones(blk.na, np.complex128),
+                    np.ones(blk.nb, np.complex128),
+                    tab,
+                    dtab,
+                    float(filters.TABLE_RES),
+                    flt.width,
+                    use_marks,
+                    float(spec.encoding.threshold_stored),
+                    np.float32(spec.encoding.small_weight),
+                    unrolled,
+                    1.0,
+                    0.0,
+                    plan.vgrid,
+                    plan.amb,
+                    plan.cgrad,
+                    plan.lu,
+                    plan.lw,
+                    term.l0,
+                    plan.vl,
+                    out,
+                )
+            c += counts.sum(axis=0)
+            G = np.roll(out[:, :, 0], blk.nb // 2, axis=0)
+            del out
+            fold_blocks(F, plan.model, blk, G, plan)
+        half = np.ascontiguousarray(F[:, : plan.Lx // 2 + 1, None], dtype=np.complex64)
+        return half, c, k_unit
+
+    return extract
