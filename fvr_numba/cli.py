@@ -184,7 +184,7 @@ def _render_kw(args):
     from . import parsing
 
     lights = parsing.parse_lights(args.light)
-    return dict(
+    kw = dict(
         depth_cue=args.depth_cue,
         depth_cue_mode=args.depth_cue_mode,
         ambient=args.ambient,
@@ -192,6 +192,10 @@ def _render_kw(args):
         preview=False,
         clip=args.clip,
     )
+    model = getattr(args, "model", "bandlimited")
+    if model != "bandlimited":  # only then: a batch's options fingerprint stays what it was
+        kw["model"] = model
+    return kw
 
 
 def _display_kw(args):
@@ -500,6 +504,12 @@ def _view_args(p):
     p.add_argument("--gamma", type=float, default=1.0, help="display gamma (> 1 brightens mid-tones)")
     p.add_argument("--invert", action="store_true", help="invert the display (a DRR: air white)")
     p.add_argument("--clip", action="store_true", help="zero the pixels outside the volume's outline (ringing only)")
+    p.add_argument(
+        "--model",
+        choices=["bandlimited", "trilinear", "voxel"],
+        default="bandlimited",
+        help="the object projected: the band-limited volume, the trilinear one, or box voxels (as Siddon's ray sum)",
+    )
     p.add_argument("--mode", choices=["line", "xray"], default="line", help="xray: exp(-k P), the radiograph look")
     p.add_argument("--k", type=float, help="x-ray attenuation (default from the window)")
     p.add_argument(

@@ -152,6 +152,14 @@ Detector = Annotated[
 ChannelsAll = Annotated[
     Literal["all"] | None, Query(description="view.npy only: all the channel images, float32 (C, H, W)")
 ]
+Model = Annotated[
+    Literal["bandlimited", "trilinear", "voxel"],
+    Query(
+        description="the object whose line integrals the view holds: the band-limited volume (default), the "
+        "trilinearly interpolated one, or box voxels (as Siddon's ray sum, plastimatch's exact DRR); the last two "
+        "for plain views and DRRs, at a higher cost (X-FVR-Plan)"
+    ),
+]
 JpegQuality = Annotated[int | None, Query(ge=1, le=100, description="JPEG/WebP quality")]
 OldQuality = Annotated[int | None, Query(ge=1, le=100, deprecated=True, description="the old name of jpeg_quality")]
 
@@ -192,6 +200,7 @@ class ViewParams:
         filtration: Filtration = None,
         detector: Detector = None,
         channels: ChannelsAll = None,
+        model: Model = "bandlimited",
     ):
         try:
             self.window = parsing.parse_window(window)
@@ -215,6 +224,7 @@ class ViewParams:
         self.mu_water = self._mu_water(mode, mu_water, kev, k)
         self.mu_water_given, self.kev = mu_water, kev
         self.chan = channel_options(weights, channel, transfer, kvp, filtration, detector, channels, mode)
+        self.model = model
         self.key = (
             float(azimuth),
             float(elevation),
@@ -240,6 +250,8 @@ class ViewParams:
         ) + ((self.mu_water,) if mode == "drr" else ())
         if self.chan:  # the channel options are part of the frame's key and ETag
             self.key += (repr(sorted(self.chan.items())), kev)
+        if model != "bandlimited":  # so is the voxel model (the default's keys are unchanged)
+            self.key += (("model", model),)
 
     @staticmethod
     def _mu_water(mode, mu_water, kev, k):
@@ -274,6 +286,7 @@ class ViewParams:
             clip=self.clip,
             drr=self.mode == "drr",
             mu_water=mu,
+            model=self.model,
             **extra,
         )
 
