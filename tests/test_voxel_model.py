@@ -95,7 +95,7 @@ CENTER = (0.13, -0.07)  # no ray on a voxel face (where the box object is ambigu
 )
 def test_trilinear_and_voxel_match_the_exact_projection(shape, spacing, p):
     """Axis and oblique views, odd/even and non-cubic sizes, anisotropic voxels, a magnified
-    view: the trilinear model within -40 dB of the exact trilinear projection, the voxel model
+    view: the trilinear model within -45 dB of the exact trilinear projection, the voxel model
     within -30 dB of Siddon's, on a smooth phantom and on a rough one (a cut box plus noise);
     the band-limited image is much farther from either (the models change the image)."""
     for rough in (False, True):
@@ -107,7 +107,7 @@ def test_trilinear_and_voxel_match_the_exact_projection(shape, spacing, p):
             tri = exact_projection(vol, R, size, p, spacing, "trilinear", CENTER)
             box = exact_projection(vol, R, size, p, spacing, "voxel", CENTER)
             got = {m: fvr.render(spec, view, size, pixel_size=p, center=CENTER, model=m) for m in vm.MODELS}
-            assert db(got["trilinear"], tri) <= -40.0, (rough, view)
+            assert db(got["trilinear"], tri) <= -45.0, (rough, view)
             assert db(got["voxel"], box) <= -30.0, (rough, view)
             if rough:
                 assert db(got["bandlimited"], tri) > db(got["trilinear"], tri) + 15.0
