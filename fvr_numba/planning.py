@@ -247,9 +247,9 @@ SEC_PER_TAP = 0.35e-9
 SEC_PER_EMPTY = 0.6e-9
 SEC_PER_FFT_POINT_LOG = 0.45e-9
 SEC_PER_VIEW = 2e-4
-#: a voxel model's numpy work per block sample (its weight, phase and fold, the mirror included):
-#: an estimate from the operation count (about 30 float64 operations), not fitted
-SEC_PER_MODEL_SAMPLE = 40e-9
+#: a voxel model's fold per block sample (kernels/fold.py: its weight, phase and the two adds):
+#: an estimate from the operation count (about 40 float64 operations, serial), not fitted
+SEC_PER_MODEL_SAMPLE = 10e-9
 
 
 @dataclass(frozen=True)
@@ -312,16 +312,17 @@ def plan_cost(plan: ViewPlan, spec, adaptive: bool = True, arrays: int | None = 
 def _model_cost(plan: ViewPlan, spec) -> RenderCost:
     """A voxel model's view (:mod:`fvr_numba.voxel_model`): every block's samples extracted (all
     counted as inside the box: an upper bound), weighted and folded into the full complex128
-    spectrum, then one real inverse FFT.  Peak: the folded spectrum, the largest block's kernel
-    output (complex64) with its roll, weight and phased copies (complex128, float64), then the
-    half spectrum, the FFT's grid and the image."""
+    spectrum (:mod:`fvr_numba.kernels.fold`), then one real inverse FFT.  Peak: the folded
+    spectrum with the largest block's kernel output (complex64) or with its half (complex64),
+    then the half with the FFT's grid and the image."""
     My, Mx = plan.size
     n = _vm.block_samples(plan.blocks)
     big = max((b.na * b.nb for b in plan.blocks), default=0)
     fold = plan.Ly * plan.Lx * 16
     half = plan.Ly * (plan.Lx // 2 + 1) * 8
     grid = plan.Ly * plan.Lx * 4
-    peak = fold + max(big * (8 + 16 + 8 + 16 + 16), half) + grid + My * Mx * 4
+    # + the blocks' phases and the kernel's small arrays: 64 KiB
+    peak = max(fold + max(big * 8, half), half + grid + My * Mx * 4) + (64 << 10)
     taps = spec.filter.width**3
     n_fft = plan.Ly * plan.Lx
     sec = (

@@ -20,7 +20,7 @@ wrap periodically), so the plane is covered translate by translate: for each lat
 whose cube k + [-1/2, 1/2]^3 the plane meets, the block of slice samples inside that cube is
 extracted with the kernel's offset (``shift = -k N``), weighted by T at the unwrapped frequency
 and the pixel-placement phase, and added into the folded spectrum (its Hermitian mirror gives
--k); one inverse real FFT of the folded spectrum is the image.  Translates whose weight bound
+-k; :func:`fvr_numba.kernels.fold._fold_block`); one inverse real FFT of the folded spectrum is the image.  Translates whose weight bound
 prod_axis e(k_axis), e(0) = 1, e(k) = (pi (|k| - 1/2))^-q (T's envelope on the cube's nearest
 face), is below :data:`EPS` are left out: that bound is the largest relative weight any left-out
 sample has (see :func:`truncation`).
@@ -35,6 +35,7 @@ import numpy as np
 
 from . import filters
 from ._jit import parallel_section
+from .kernels import fold as KF
 from .kernels import slice as KS
 
 #: the voxel models ``render(model=...)`` takes
@@ -121,11 +122,14 @@ def truncation(model: str, eps: float | None = None) -> dict:
         weight energy relative to the kept weight energy (the worst-case error at a band-edge step).
     """
     eps = EPS[model] if eps is None else float(eps)
-    k = np.arange(1, 100000)
-    e = envelope(model, k)
-    K = int(k[e >= eps].max()) if np.any(e >= eps) else 0
-    kept = 1.0 + 2.0 * float(np.sum(e[:K] ** 2))
-    tail = 2.0 * float(np.sum(e[K:] ** 2))
+    q = _POWER[model]
+    K = max(0, math.floor(1.0 / (math.pi * eps ** (1.0 / q)) + 0.5 + 1e-12))
+    e = envelope(model, np.arange(1, K + 1))
+    # sum_{k >= 1} (k - 1/2)^-2 = pi^2 / 2 and (k - 1/2)^-4 = pi^4 / 6: the tail in closed form
+    total = (math.pi**2 / 2.0) / math.pi**2 if q == 1 else (math.pi**4 / 6.0) / math.pi**4
+    kept_axis = float(np.sum(e**2))
+    kept = 1.0 + 2.0 * kept_axis
+    tail = 2.0 * max(total - kept_axis, 1e-300)
     return {"eps": eps, "K": K, "edge_db": 10.0 * math.log10(tail / kept)}
 
 
@@ -221,70 +225,6 @@ def block_samples(blocks) -> int:
     return int(sum(b.na * b.nb for b in blocks))
 
 
-def _weights(model: str, blk: Block, fu, fw) -> np.ndarray:
-    """T at the block's unwrapped frequencies, halved on each cube face a sample lies on (a face
-    sample belongs to two translates, a corner's to four: each takes its share)."""
-    q = _POWER[model]
-    a = blk.a0 + np.arange(blk.na, dtype=np.float64)
-    b = blk.b0 + np.arange(blk.nb, dtype=np.float64)
-    W = np.ones((blk.nb, blk.na))
-    if not any(blk.k) and blk.a0 == 0:
-        W[:, 0] = 0.5  # the origin's column a = 0 is also its own mirror's
-    for i in range(3):
-        nu = b[:, None] * fw[i] + a[None, :] * fu[i]
-        s = np.sinc(nu)
-        W *= s if q == 1 else s * s
-        face = np.abs(np.abs(nu - blk.k[i]) - 0.5) < 1e-9
-        if face.any():
-            W[face] *= 0.5
-    return W
-
-
-def _fold_add(F: np.ndarray, E: np.ndarray, b0: int, a0: int) -> None:
-    """F[(b0 + r) mod Ly, (a0 + c) mod Lx] += E[r, c], by contiguous segments."""
-    Ly, Lx = F.shape
-    nb, na = E.shape
-    r = 0
-    while r < nb:
-        ty = (b0 + r) % Ly
-        hr = min(nb - r, Ly - ty)
-        c = 0
-        while c < na:
-            tx = (a0 + c) % Lx
-            hc = min(na - c, Lx - tx)
-            F[ty : ty + hr, tx : tx + hc] += E[r : r + hr, c : c + hc]
-            c += hc
-        r += hr
-
-
-def fold_blocks(F: np.ndarray, model: str, blk: Block, G: np.ndarray, plan) -> None:
-    """Weight one block's samples G (nb, na) of the periodic spectrum by T and the pixel
-    phase, and add it and its Hermitian mirror (the translate -k; for k = 0 the half a < 0) into F.
-
-    Parameters
-    ----------
-    F : complex128 (Ly, Lx)
-        The folded spectrum, updated in place.
-    model : {"trilinear", "voxel"}
-        The model.
-    blk : Block
-        The block G holds, rows b0.., columns a0.. in order.
-    G : complex (nb, na)
-        The interpolated periodic spectrum at the block's samples (no phase, unscaled).
-    plan : ViewPlan
-        The view's plan (gu, gw, alpha, beta, gscale, the padded grid in ``padded_xyz``).
-    """
-    N = np.asarray(plan.padded_xyz, dtype=np.float64)
-    fu, fw = plan.gu / N, plan.gw / N
-    E = G * _weights(model, blk, fu, fw)
-    ea = np.exp(2j * np.pi * plan.alpha * (blk.a0 + np.arange(blk.na))) * plan.gscale
-    eb = np.exp(2j * np.pi * plan.beta * (blk.b0 + np.arange(blk.nb)))
-    E *= eb[:, None]
-    E *= ea[None, :]
-    _fold_add(F, E, blk.b0, blk.a0)
-    _fold_add(F, np.conj(E[::-1, ::-1]), -(blk.b0 + blk.nb - 1), -(blk.a0 + blk.na - 1))
-
-
 def extractor(cancel_error=RuntimeError):
     """An ``extract(spec, plan, adaptive, unrolled, cancelled)`` for :func:`rendering._execute`:
     the folded half spectrum (Ly, Lx // 2 + 1, 1) complex64 of a plain view of ``plan.model``,
@@ -310,6 +250,7 @@ def extractor(cancel_error=RuntimeError):
         )
         dims = np.asarray(spec.padded, dtype=np.int64)
         N = np.asarray(plan.padded_xyz, dtype=np.float64)
+        fu, fw = plan.gu / N, plan.gw / N
         k_unit = int(spec.encoding.exponent)
         scale1 = math.ldexp(1.0 / spec.scale, -k_unit)
         term = plan.terms[0]
@@ -356,9 +297,11 @@ def extractor(cancel_error=RuntimeError):
                     out,
                 )
             c += counts.sum(axis=0)
-            G = np.roll(out[:, :, 0], blk.nb // 2, axis=0)
+            ea = np.exp(2j * np.pi * plan.alpha * (blk.a0 + np.arange(blk.na))) * plan.gscale
+            eb = np.exp(2j * np.pi * plan.beta * (blk.b0 + np.arange(blk.nb)))
+            k = np.asarray(blk.k, np.float64)
+            KF._fold_block(F, out, blk.a0, blk.b0, fu, fw, k, _POWER[plan.model], ea, eb, not any(blk.k))
             del out
-            fold_blocks(F, plan.model, blk, G, plan)
         half = np.ascontiguousarray(F[:, : plan.Lx // 2 + 1, None], dtype=np.complex64)
         return half, c, k_unit
 

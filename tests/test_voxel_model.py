@@ -224,3 +224,23 @@ def test_cli_model(tmp_path):
     img = np.load(out)
     assert cli.main(["render", "demo", "--size", "48", "-o", str(tmp_path / "b.npy")]) == 0
     assert img.shape == (48, 48) and not np.array_equal(img, np.load(tmp_path / "b.npy"))
+
+
+def test_predicted_bytes_bound_the_allocations():
+    """Renderer.cost(view).nbytes of a model's view bounds what rendering it allocates (numpy's
+    arrays, traced), the plan included: the service admits it by that number."""
+    import tracemalloc
+
+    spec = fvr.prepare(_phantom((20, 22, 24), rough=True))
+    for model in ("trilinear", "voxel"):
+        for view in (fvr.View(0, 0, 0), fvr.View(30, 20, 10)):
+            r = fvr.Renderer(spec, 64, model=model)
+            r(view)
+            tracemalloc.start()
+            try:
+                r(view)
+                peak = tracemalloc.get_traced_memory()[1]
+            finally:
+                tracemalloc.stop()
+            nbytes = r.cost(view).nbytes
+            assert 0.5 * nbytes < peak <= nbytes, (model, view, peak, nbytes)
