@@ -113,6 +113,18 @@ def test_trilinear_and_voxel_match_the_exact_projection(shape, spacing, p):
                 assert db(got["bandlimited"], tri) > db(got["trilinear"], tri) + 15.0
 
 
+def test_a_window_of_a_large_image_and_a_pan():
+    """An image larger than the footprint (the grid is a window of it: oy, ox > 0) at `fast`."""
+    vol = _phantom((10, 11, 12), rough=True)
+    spec = fvr.prepare(vol, quality="fast")
+    view = fvr.View(33, -21, 14)
+    r = fvr.Renderer(spec, (64, 70), center=(3.1, -2.2), model="trilinear")
+    plan = r.plan(view)
+    assert plan.oy > 0 and plan.ox > 0
+    ref = exact_projection(vol, view.matrix, (64, 70), 1.0, model="trilinear", center=(3.1, -2.2))
+    assert db(r(view), ref) <= -30.0
+
+
 def test_default_is_the_bandlimited_image_bit_for_bit():
     vol = _phantom((10, 11, 12), rough=True)
     spec = fvr.prepare(vol)
