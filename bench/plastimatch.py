@@ -15,8 +15,9 @@ a 320 mm field) and 512^2 (0.625 mm).  For each model: 20 log10(|ours - plastima
 |plastimatch|) of the line integrals P and of the DRR I/I0 = exp(-mu P / 1000) (60 keV water),
 Pearson's r of the DRRs, the same after a Gaussian blur of sigma 2.5 pixels, and the DRR's error
 in the rows within 4 pixels of the projected cut faces (AP and lateral) against the rest.  The
-cost: ms per view of each model (the median of 3 after a warm-up, one run; ratio to
-bandlimited).
+cost: ms per view of each model (after a warm-up, 3 rounds with the models alternated, the
+median; one run, after waiting for a quiet machine), its ratio to bandlimited and
+``Renderer.cost(view).seconds``, the prediction the service admits it by.
 
 Run: ``python -m bench.plastimatch`` (``--quick``: 256^2 only, two views).  Skips cleanly (exit
 0, a message) when plastimatch is not installed.  Writes plastimatch.json / plastimatch.md.
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import add_common_args, load_cthead, machine, save_to, table
+from .common import add_common_args, alternate, finish, header_md, load_cthead, med_ms, save_to, start, table
 
 SAD = 5e5  # mm; 1e6 gives an all-zero image with plastimatch 1.9.4
 MU = 0.02059  # water at 60 keV, per mm
@@ -87,7 +88,7 @@ def read_pfm(path: Path) -> np.ndarray:
 
 def plastimatch_drr(mha: Path, R, M: int, p: float, work: Path, tag: str) -> tuple[np.ndarray, float]:
     """plastimatch's exact parallel-beam line integrals (M, M) in our image layout, and the seconds."""
-    U, W, V = R[:, 0], R[:, 1], R[:, 2]
+    W, V = R[:, 1], R[:, 2]  # the detector's columns run along vup x n = W x V = U
     c = (M - 1) / 2.0
     cmd = ["plastimatch", "drr", "-i", "exact", "-P", "none", "--sad", f"{SAD:g}", "--sid", f"{2 * SAD:g}"]
     cmd += ["-r", f"{M} {M}", "-z", f"{2 * M * p:.9g} {2 * M * p:.9g}", "-c", f"{c:g} {c:g}"]
@@ -97,7 +98,6 @@ def plastimatch_drr(mha: Path, R, M: int, p: float, work: Path, tag: str) -> tup
     subprocess.run(cmd, check=True, capture_output=True)
     sec = time.perf_counter() - t0
     a = read_pfm(work / f"{tag}0000.pfm")
-    assert U is not None  # the columns run along vup x n = W x V = U
     return a[::-1] * 10.0, sec
 
 
@@ -136,6 +136,7 @@ def run(quick: bool, out) -> dict:
     spacing = (2.0, 1.0, 1.0)
     h = drr.hu_to_h(hu)
     spec = fvr.prepare(hu, units="hu", spacing=spacing)
+    mach = start(quick)
     vs = views()
     if quick:
         vs = {k: vs[k] for k in ("AP", "oblique 30, tilt 20")}
@@ -150,16 +151,12 @@ def run(quick: bool, out) -> dict:
                 ref, pm_sec = plastimatch_drr(mha, R, M, p, work, f"v{M}")
                 Iref = np.exp(-MU * np.maximum(ref, 0) / 1000)
                 face = face_rows(R, h.shape, spacing, M, p)
+                rs = {m: fvr.Renderer(spec, M, pixel_size=p, model=m) for m in MODELS}
+                imgs = {m: rs[m](R).astype(np.float64) for m in MODELS}  # also the warm-up
+                ts = alternate({m: (lambda m=m: rs[m](R)) for m in MODELS}, 3)
                 for model in MODELS:
-                    r = fvr.Renderer(spec, M, pixel_size=p, model=model)
-                    P = r(R).astype(np.float64)
-                    ts = []
-                    for _ in range(3):
-                        t0 = time.perf_counter()
-                        r(R)
-                        ts.append(time.perf_counter() - t0)
+                    P = imgs[model]
                     I = np.exp(-MU * np.maximum(P, 0) / 1000)
-                    g = float((P * ref).sum() / (ref * ref).sum())
                     row = {
                         "size": M,
                         "view": name,
@@ -168,8 +165,11 @@ def run(quick: bool, out) -> dict:
                         "DRR dB": db(I, Iref),
                         "DRR r": corr(I, Iref),
                         "blur DRR dB": db(gaussian_filter(I, 2.5), gaussian_filter(Iref, 2.5)),
-                        "gain": g,
-                        "ms": float(np.median(ts) * 1e3),
+                        "gain": float((P * ref).sum() / (ref * ref).sum()),
+                        "ms": med_ms(ts[model]),
+                        "ratio": med_ms(ts[model]) / med_ms(ts["bandlimited"]),
+                        "predicted ms": rs[model].cost(R).seconds * 1e3,
+                        "blocks": len(rs[model].plan(R).blocks),
                         "plastimatch s": pm_sec,
                     }
                     if face is not None:
@@ -178,10 +178,6 @@ def run(quick: bool, out) -> dict:
                         row["other rows dB"] = float(10 * np.log10(d[~face].sum() / (Iref[~face] ** 2).sum()))
                     rows.append(row)
                     print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
-                base = [x for x in rows if x["size"] == M and x["view"] == name]
-                b_ms = base[0]["ms"]
-                for x in base:
-                    x["ratio"] = x["ms"] / b_ms
         for M, _ in sizes:
             for model in MODELS:
                 sel = [x for x in rows if x["size"] == M and x["model"] == model]
@@ -191,13 +187,17 @@ def run(quick: bool, out) -> dict:
                         "model": model,
                         "ms (median over views)": float(np.median([x["ms"] for x in sel])),
                         "ratio (median)": float(np.median([x["ratio"] for x in sel])),
+                        "ratio (max)": max(x["ratio"] for x in sel),
                         "DRR dB (worst view)": max(x["DRR dB"] for x in sel),
                     }
                 )
+    finish(mach)
     cols = ["size", "view", "model", "P dB", "DRR dB", "DRR r", "blur DRR dB", "face rows dB", "other rows dB"]
-    cols += ["gain", "ms", "ratio"]
-    md = table(rows, cols) + "\n" + table(cost_rows, list(cost_rows[0]))
-    payload = {"machine": machine(), "calibration": cal, "sad_mm": SAD, "rows": rows, "summary": cost_rows}
+    cols += ["gain", "blocks", "ms", "ratio", "predicted ms"]
+    cmd = "python -m bench.plastimatch" + (" --quick" if quick else "")
+    md = header_md("bench.plastimatch: agreement with plastimatch's exact DRR (issue 22)", cmd, mach)
+    md += table(rows, cols) + "\n" + table(cost_rows, list(cost_rows[0]))
+    payload = {"machine": mach, "calibration": cal, "sad_mm": SAD, "rows": rows, "summary": cost_rows}
     save_to(out, "plastimatch", payload, md)
     print(md)
     return payload
