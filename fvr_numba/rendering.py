@@ -652,7 +652,8 @@ def render(spec: Spectrum, view=View(), size=None, *, stats=False, **options):
     **options
         The :class:`Renderer`'s options: ``pixel_size``, ``center``, ``depth_cue``,
         ``depth_cue_mode``, ``ambient``, ``lights``, ``preview``, ``adaptive``, ``clip``,
-        ``drr``, ``mu_water``.
+        ``drr``, ``mu_water``, ``model`` (the object projected: "bandlimited", "trilinear" or
+        "voxel", :mod:`fvr_numba.voxel_model`).
 
     Returns
     -------
