@@ -31,12 +31,19 @@ def _prepare_group() -> None:
 
 
 def _render_group() -> None:
-    """The slice kernel (uint16 and uint32 storage) and the clip kernel, on empty ranges."""
-    from . import image
+    """The slice kernel (uint16 and uint32 storage), the clip kernel, the voxel models' fold and
+    the polyenergetic transmission, on empty or one-sample inputs."""
+    from . import fold, image, poly
 
     for dt in (np.uint16, np.uint32):
         compile_extract(dt)
     image._clip_rows(0, 0, np.zeros((1, 1, 1), np.float32), np.zeros((1, 3)), 1.0, 0.0, 0.0)
+    f64, c128 = np.zeros(3), np.ones(1, np.complex128)
+    # the argument types voxel_model and polychromatic pass
+    fold._fold_block(
+        np.zeros((2, 2), np.complex128), np.zeros((1, 1, 1), np.complex64), 0, 0, f64, f64, f64, 2, c128, c128, True
+    )
+    poly._transmit(0, 0, np.zeros((1, 1), np.float32), np.zeros((1, 1)), np.ones(1), np.zeros(1, np.float32))
 
 
 def compile_extract(dtype) -> None:
