@@ -1,10 +1,27 @@
 """Fixtures shared by the whole suite.  Helpers live in :mod:`fvr_numba.testing` (no test module
-imports another); the one live-server fixture factory is here."""
+imports another); the one live-server fixture factory is here.
+
+The kernels are compiled once, before any test runs: :func:`pytest_sessionstart` warms the
+kernel cache (two processes, :func:`fvr_numba.kernels.warm.warm_parallel`; nothing to do once a
+warm-up filled it), in the controller only when the suite runs on several workers
+(``pytest -n 2``, pytest-xdist), so that the workers load the kernels instead of compiling them
+each.
+"""
 
 import httpx
 import pytest
 
+from fvr_numba.testing.forked import Forker
 from fvr_numba.testing.live import LiveServer
+
+
+def pytest_sessionstart(session):
+    """Compile the kernels into the disk cache once, before the tests (and the workers) start."""
+    if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: the controller did it
+        return
+    from fvr_numba.kernels.warm import warm_parallel
+
+    warm_parallel()
 
 
 @pytest.fixture(scope="module")
@@ -25,6 +42,15 @@ def live_server(tmp_path_factory):
     yield start
     for srv in reversed(started):
         srv.stop()
+
+
+@pytest.fixture(scope="module")
+def forked():
+    """The module's :class:`~fvr_numba.testing.forked.Forker`: ``forked.run(["-m", "fvr_numba.cli",
+    ...])`` runs a fresh process forked from a Python that imported fvr_numba already (like
+    :func:`subprocess.run` with ``capture_output=True, text=True``)."""
+    with Forker() as fk:
+        yield fk
 
 
 @pytest.fixture(scope="module")

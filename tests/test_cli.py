@@ -1,8 +1,7 @@
-"""The ``fvr`` command line, run as a user would (a subprocess)."""
+"""The ``fvr`` command line, run as a user would (``python -m fvr_numba.cli``, a process of its
+own, forked from one that imported fvr_numba already: :mod:`fvr_numba.testing.forked`)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,10 +10,19 @@ from PIL import Image
 pytestmark = pytest.mark.timeout(300)
 
 
+_FORKED = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _forker(forked):
+    """The module's forking parent, for :func:`fvr`."""
+    _FORKED.append(forked)
+    yield
+    _FORKED.remove(forked)
+
+
 def fvr(*args, check=True):
-    r = subprocess.run(
-        [sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True, timeout=240
-    )
+    r = _FORKED[-1].run(["-m", "fvr_numba.cli", *map(str, args)], timeout=240)
     if check:
         assert r.returncode == 0, r.stderr
     return r

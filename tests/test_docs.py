@@ -1,8 +1,9 @@
 """The documentation runs: every ```python block of README.md and docs/*.md, verbatim.
 
 Each block is written to a file in a fresh temporary folder and run there by the test's own
-interpreter in a subprocess (a fresh namespace, nothing shared with the other blocks or with
-pytest; the kernel cache of ``NUMBA_CACHE_DIR`` is inherited), with a timeout of
+interpreter in a process of its own (a fresh namespace, nothing shared with the other blocks or
+with pytest; forked from one that imported fvr_numba already, :mod:`fvr_numba.testing.forked`;
+the kernel cache of ``NUMBA_CACHE_DIR`` is inherited), with a timeout of
 :data:`TIMEOUT` seconds.  It passes when the process exits with status 0.  The blocks work on
 small data: the built-in demo (``fvr_numba.io.load_demo()``, ``load_demo(units="hu")`` for DRRs)
 and the phantoms of ``fvr_numba.testing.phantoms``; files a block reads it writes first.
@@ -26,7 +27,6 @@ from __future__ import annotations
 import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -76,7 +76,7 @@ def test_the_pages_have_python_blocks():
 @pytest.mark.parametrize(
     "page, line, code, needs", PYTHON, ids=[f"{p.relative_to(REPO)}:{line}" for p, line, _, _ in PYTHON]
 )
-def test_python_block_runs(page, line, code, needs, tmp_path):
+def test_python_block_runs(page, line, code, needs, tmp_path, forked):
     work = tmp_path / "work"
     work.mkdir()
     if needs is not None:
@@ -88,9 +88,7 @@ def test_python_block_runs(page, line, code, needs, tmp_path):
     (work / "block.py").write_text(code, encoding="utf-8")
     env = dict(os.environ, MPLBACKEND="Agg")
     try:
-        r = subprocess.run(
-            [sys.executable, "block.py"], cwd=work, env=env, capture_output=True, text=True, timeout=TIMEOUT
-        )
+        r = forked.run(["block.py"], cwd=work, env=env, timeout=TIMEOUT)
     except subprocess.TimeoutExpired:
         raise AssertionError(f"{page.name}:{line}: the block ran longer than {TIMEOUT:.0f} s") from None
     assert r.returncode == 0, f"{page.name}:{line}: the block failed:\n{r.stderr[-4000:]}"

@@ -6,8 +6,6 @@ film, animated GIF and WebP, bounds and the time limit; and the command line's
 import io
 import json
 import math
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -157,26 +155,25 @@ def test_film_cost_is_the_plans(spec):
     assert tt.frames_in_flight(1) == 1 and tt.frames_in_flight(100) <= tt.CHUNK
 
 
-def _cli(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True, timeout=240
-    )
+def _cli(forked, *args):
+    return forked.run(["-m", "fvr_numba.cli", *map(str, args)], timeout=240)
 
 
-def test_cli_turntable_webp_and_render_json(tmp_path):
+def test_cli_turntable_webp_and_render_json(tmp_path, forked):
     pytest.importorskip("pydicom")
     from fvr_numba.testing.dicom import series, zip_series
 
     z = tmp_path / "series.zip"
     z.write_bytes(zip_series(series()))
     out = tmp_path / "t.webp"
-    r = _cli("turntable", z, "-n", 4, "-o", out, "--size", 24, "--quality", "fast", "-q")
+    r = _cli(forked, "turntable", z, "-n", 4, "-o", out, "--size", 24, "--quality", "fast", "-q")
     assert r.returncode == 0, r.stderr
     im = Image.open(out)
     assert im.format == "WEBP" and im.n_frames == 4
-    bad = _cli("turntable", z, "-n", 4, "-o", tmp_path / "t.png", "--size", 24)
+    bad = _cli(forked, "turntable", z, "-n", 4, "-o", tmp_path / "t.png", "--size", 24)
     assert bad.returncode == 2 and ".gif or .webp" in bad.stderr
     r = _cli(
+        forked,
         "render",
         z,
         "-o",
@@ -196,6 +193,6 @@ def test_cli_turntable_webp_and_render_json(tmp_path):
     assert info["frame"] == "LPS" and info["patient_orientation"] == "LF\\PH" and info["axes"] == "+x-z\\+y+z"
     assert info["size"] == [24, 24]
     np.save(tmp_path / "v.npy", np.ones((6, 7, 8), np.float32))
-    info = json.loads(_cli("render", tmp_path / "v.npy", "-o", tmp_path / "w.png", "--json").stdout)
+    info = json.loads(_cli(forked, "render", tmp_path / "v.npy", "-o", tmp_path / "w.png", "--json").stdout)
     assert info["frame"] is None and info["patient_orientation"] is None and info["axes"] == "+x\\+y"
-    assert json.loads(_cli("info", z, "--json").stdout)["frame"] == "LPS"
+    assert json.loads(_cli(forked, "info", z, "--json").stdout)["frame"] == "LPS"
