@@ -56,9 +56,12 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# the lint, then the whole suite (the 15 slowest tests listed at the end)
+# the lint, then the whole suite on TEST_JOBS workers (pytest-xdist, one test file per worker at a
+# time, so that a module's live server starts once; the kernels are compiled before the workers
+# start, tests/conftest.py), the 15 slowest tests listed at the end.  TEST_JOBS=0: one process.
+TEST_JOBS ?= 2
 test: lint browser
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=15
 
 bench: $(VENV)/.installed-test
 	$(BIN)/pip install -q -e '.[bench]'
