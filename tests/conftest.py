@@ -3,9 +3,9 @@ imports another); the one live-server fixture factory is here.
 
 The kernels are compiled once, before any test runs: :func:`pytest_sessionstart` warms the
 kernel cache (two processes, :func:`fvr_numba.kernels.warm.warm_parallel`; nothing to do once a
-warm-up filled it), in the controller only when the suite runs on several workers
-(``pytest -n 2``, pytest-xdist), so that the workers load the kernels instead of compiling them
-each.
+warm-up filled it) in the main process -- under pytest-xdist (``make test``: ``pytest -n 2``) the
+controller, before it starts the workers, so that they load the kernels instead of each
+compiling them.
 """
 
 import httpx
@@ -44,11 +44,11 @@ def live_server(tmp_path_factory):
         srv.stop()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def forked():
-    """The module's :class:`~fvr_numba.testing.forked.Forker`: ``forked.run(["-m", "fvr_numba.cli",
-    ...])`` runs a fresh process forked from a Python that imported fvr_numba already (like
-    :func:`subprocess.run` with ``capture_output=True, text=True``)."""
+    """The session's (each worker's) :class:`~fvr_numba.testing.forked.Forker`: ``forked.run(["-m",
+    "fvr_numba.cli", ...])`` runs a fresh process forked from a Python that imported fvr_numba
+    already (like :func:`subprocess.run` with ``capture_output=True, text=True``)."""
     with Forker() as fk:
         yield fk
 

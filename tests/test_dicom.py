@@ -222,21 +222,16 @@ def test_member_names_are_never_paths(tmp_path):
 
 
 # ---------------------------------------------------------------------------- the command line
-def test_cli_reads_a_series_and_takes_geometry_options(tmp_path):
+def test_cli_reads_a_series_and_takes_geometry_options(tmp_path, forked):
     import json
-    import subprocess
-    import sys
 
     import fvr_numba as fvr
 
     z = tmp_path / "series.zip"
     z.write_bytes(zip_series(series()))
 
-    def cli(*args):
-        r = subprocess.run(
-            [sys.executable, "-m", "fvr_numba.cli", *map(str, args)], capture_output=True, text=True, timeout=240
-        )
-        return r
+    def cli(*args):  # python -m fvr_numba.cli ..., in a process of its own (forked)
+        return forked.run(["-m", "fvr_numba.cli", *map(str, args)], timeout=240)
 
     r = cli("info", z, "--json")
     assert r.returncode == 0, r.stderr

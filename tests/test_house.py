@@ -48,6 +48,10 @@ ENV_ALLOWED = {
     # asserts that FVR_DATA_DIR/FVR_DEMO are *absent*: the check that settings reach the app
     # without the environment, not configuration read
     "tests/test_service_parts.py",
+    # a forked child takes the whole environment it is given (as subprocess's env=), reading no
+    # variable; its test asserts that the parent's environment stays untouched
+    "fvr_numba/testing/forked.py",
+    "tests/test_forked.py",
 }
 
 

@@ -202,21 +202,19 @@ def test_missing_chunks_are_counted(tmp_path):
     np.testing.assert_array_equal(np.asarray(v), vol)
 
 
-def test_cli_renders_an_ome_zarr_directory(tmp_path):
-    """`fvr info` and `fvr render` take a store directory (the OME scale is the spacing)."""
-    import subprocess
-    import sys
-
+def test_cli_renders_an_ome_zarr_directory(tmp_path, forked):
+    """`fvr info` and `fvr render` take a store directory (the OME scale is the spacing), run as
+    ``python -m fvr_numba.cli`` in a process of its own (forked)."""
     vol = np.zeros((12, 16, 20), np.int16)
     vol[3:9, 4:12, 5:15] = 100
     p, _ = _pyramid(tmp_path / "box.zarr", vol, "0.5", unit="millimeter", scale0=(2.0, 1.0, 1.0))
-    run = [sys.executable, "-m", "fvr_numba.cli"]
-    r = subprocess.run([*run, "info", p, "--json"], capture_output=True, text=True, timeout=240)
+    run = ["-m", "fvr_numba.cli"]
+    r = forked.run([*run, "info", p, "--json"], timeout=240)
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["format"] == "zarr" and info["shape_zyx"] == [12, 16, 20] and info["spacing_zyx"] == [2.0, 1.0, 1.0]
     out = tmp_path / "box.npy"
-    r = subprocess.run([*run, "render", p, "-o", out, "--size", "40"], capture_output=True, text=True, timeout=240)
+    r = forked.run([*run, "render", p, "-o", out, "--size", "40"], timeout=240)
     assert r.returncode == 0, r.stderr
     img = np.load(out)
     # the line integral through the box's middle is its depth (6 slices x 2 mm) x 100

@@ -158,7 +158,7 @@ class Forker:
         job = {
             "argv": argv,
             "cwd": str(cwd or os.getcwd()),
-            "env": dict(os.environ if env is None else env),
+            "env": dict(os.environ) if env is None else dict(env),
             "stdout": str(out),
             "stderr": str(err),
         }
