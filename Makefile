@@ -56,10 +56,11 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# the lint, then the whole suite on TEST_JOBS workers (pytest-xdist, one test file per worker at a
-# time, so that a module's live server starts once; the kernels are compiled before the workers
-# start, tests/conftest.py), the 15 slowest tests listed at the end.  TEST_JOBS=0: one process.
-TEST_JOBS ?= 2
+# the lint, then the whole suite, the 15 slowest tests listed at the end.  TEST_JOBS=2 runs it on
+# two pytest-xdist workers (one test file per worker at a time, so that a module's live server
+# starts once; the kernels are compiled before the workers start, tests/conftest.py); one process
+# by default: on this shared 2-core machine two workers measured no faster (bench/RESULTS.md).
+TEST_JOBS ?= 0
 test: lint browser
 	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=15
 

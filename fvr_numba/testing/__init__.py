@@ -7,6 +7,8 @@ and the benchmarks in ``bench/`` share, so that no test module imports another.
   from the volume's DTFT (a direct sum, or FINUFFT at 1e-10), shading and depth cue included;
 * :mod:`~fvr_numba.testing.dicom` -- CT series made with pydicom and zipped, as uploaded;
 * :mod:`~fvr_numba.testing.live` -- a real ``fvr serve`` in a subprocess on a free port;
+* :mod:`~fvr_numba.testing.forked` -- fresh processes (``python -m fvr_numba.cli ...``, a doc
+  block) forked from one Python that imported fvr_numba already;
 * :mod:`~fvr_numba.testing.http` -- uploads and polling against a live server;
 * :mod:`~fvr_numba.testing.browser` -- Debian's Chromium driven by Playwright;
 * :mod:`~fvr_numba.testing.config` -- the environment variables the test infrastructure reads

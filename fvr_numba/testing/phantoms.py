@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import tarfile
 
 import numpy as np
@@ -69,7 +70,14 @@ def ct_box(shape, seed=2, air=-1000.0):
 
 
 def headsq():
-    """The 64x64x93 VTK headsq CT (int16) from ../shared/data, or None if absent."""
+    """The 64x64x93 VTK headsq CT (int16) from ../shared/data, or None if absent (a new array
+    each call; the archive is read once)."""
+    vol = _headsq()
+    return None if vol is None else vol.copy()
+
+
+@functools.cache
+def _headsq():
     f = SHARED_DATA / "headsq_quarter_64x64x93_int16le_slices.tar.gz"
     if not f.exists():
         return None
