@@ -59,7 +59,7 @@ lint: $(VENV)/.installed-test
 # the lint, then the whole suite, the 15 slowest tests listed at the end.  TEST_JOBS=2 runs it on
 # two pytest-xdist workers (one test file per worker at a time, so that a module's live server
 # starts once; the kernels are compiled before the workers start, tests/conftest.py); one process
-# by default: on this shared 2-core machine two workers measured no faster (bench/RESULTS.md).
+# by default: on the shared 2-core machine two workers measured no faster (load 1.3-10).
 TEST_JOBS ?= 0
 test: lint browser
 	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=15
