@@ -6,8 +6,6 @@ from __future__ import annotations
 import importlib.util
 import io
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -150,11 +148,10 @@ def test_bad_uploads(client):
     assert len(client.get("/api/volumes").json()) == n  # nothing registered, nothing prepared
 
 
-def _fvr(*args):
-    return subprocess.run([sys.executable, "-m", "fvr_numba.cli", *args], capture_output=True, text=True, timeout=600)
+def test_cli_channels(tmp_path, forked):
+    def _fvr(*args):  # a fresh process forked from one that imported fvr_numba (testing.forked)
+        return forked.run(["-m", "fvr_numba.cli", *args], timeout=600)
 
-
-def test_cli_channels(tmp_path):
     ct = tmp_path / "ct.npy"
     np.save(ct, _hu())
     seg = tmp_path / "seg.npy"
