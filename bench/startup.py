@@ -127,6 +127,8 @@ SCENARIOS = ("import", "render-demo", "drr-demo", "prepare-tiny", "warm-service"
 
 
 def _child(name: str, out_json: str | None) -> int:
+    if name != "import":  # Numba configured by fvr_numba._jit before the recorder imports it, as
+        import fvr_numba._jit  # noqa: F401  (in every entry point: NUMBA_OPT, the cache folder, ...)
     rec = _Recorder()
     rec.install()
     t0 = time.process_time()
