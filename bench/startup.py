@@ -152,6 +152,16 @@ def _proc_cpu(pid: int) -> float:
     return sum(int(fields[i]) for i in (11, 12, 13, 14)) / tick
 
 
+def _child_env(cache: Path, home: Path) -> dict:
+    """A newcomer's environment: this one with a fresh HOME and kernel cache, and Python writing
+    its bytecode (a sandbox may set PYTHONDONTWRITEBYTECODE: every run would compile the sources)."""
+    env = dict(os.environ)
+    for k in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR", "PYTHONDONTWRITEBYTECODE"):
+        env.pop(k, None)
+    env.update(HOME=str(home), NUMBA_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT))
+    return env
+
+
 def _serve(cache: Path, home: Path) -> dict:
     import socket
     import urllib.request
@@ -159,10 +169,7 @@ def _serve(cache: Path, home: Path) -> dict:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ)
-    for k in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR"):
-        env.pop(k, None)
-    env.update(HOME=str(home), NUMBA_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT))
+    env = _child_env(cache, home)
     cmd = [sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(port), "--data-dir", str(home / "data")]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, cwd=str(home), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -190,10 +197,7 @@ def _serve(cache: Path, home: Path) -> dict:
 
 
 def _spawn(name: str, cache: Path, home: Path, report: Path) -> dict:
-    env = dict(os.environ)
-    for k in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR"):
-        env.pop(k, None)
-    env.update(HOME=str(home), NUMBA_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT))
+    env = _child_env(cache, home)
     cmd = [sys.executable, "-m", "bench.startup", "--child", name, "--report", str(report)]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, cwd=str(home), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
