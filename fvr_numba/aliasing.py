@@ -148,14 +148,32 @@ def _grid(M: int, ext: float, tail: float, odd: bool) -> tuple[int, int]:
     return L, int(round((M - 1) / 2.0 - (L - 1) / 2.0))
 
 
-def _kernels(n: int, sp: float, p: float, M: int, L: int, o: int) -> tuple[np.ndarray, np.ndarray]:
-    """(exact, periodic) band-limited interpolation matrices (M, n) from the n voxel centres of an
-    axis (spacing ``sp``) to the M image pixels (size ``p``): sinc, and the renderer's kernel on
-    an L-pixel grid starting at pixel o (period L p, zero outside the grid)."""
+def _offsets_sinc(n: int, sp: float, p: float, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """(pixel - voxel offsets in voxels, their sinc), (M, n)."""
     x = ((np.arange(M) - (M - 1) / 2.0) * p) / sp  # pixel centres in voxels
     c = np.arange(n) - (n - 1) / 2.0
     y = x[:, None] - c[None, :]
-    exact = np.sinc(y)
+    return y, np.sinc(y)
+
+
+#: :func:`axis_tail_db` keeps an axis's offsets and sinc for the next tail asked about (in the
+#: caller's ``memo``) up to this many elements (2 MB per matrix): the small volumes, whose
+#: prepare is short enough for it to matter (the demo's tail prediction: 0.23 s).
+_MEMO_ELEMS = 1 << 18
+
+
+def _kernels(n: int, sp: float, p: float, M: int, L: int, o: int, memo=None) -> tuple[np.ndarray, np.ndarray]:
+    """(exact, periodic) band-limited interpolation matrices (M, n) from the n voxel centres of an
+    axis (spacing ``sp``) to the M image pixels (size ``p``): sinc, and the renderer's kernel on
+    an L-pixel grid starting at pixel o (period L p, zero outside the grid).  ``memo``: a dict
+    keeping the offsets and sinc of small axes between calls."""
+    key = (n, sp, p, M)
+    if memo is not None and key in memo:
+        y, exact = memo[key]
+    else:
+        y, exact = _offsets_sinc(n, sp, p, M)
+        if memo is not None and M * n <= _MEMO_ELEMS:
+            memo[key] = (y, exact)
     T = L * p / sp  # the grid's period in voxels: frequencies a / T, |a| < T / 2
     A = int(math.ceil(T / 2.0)) - 1
     # sum over |a| <= A of cos(2 pi a y / T) / T, the Dirichlet kernel (2A + 1 where y / T is whole)
@@ -202,7 +220,7 @@ def _difference_energy(P, ey, py, ex, px) -> tuple[float, float]:
     return max(0.0, pp - 2.0 * pe + ee), ee
 
 
-def axis_tail_db(proj: Projections, spacing, tail: float) -> float:
+def axis_tail_db(proj: Projections, spacing, tail: float, memo: dict | None = None) -> float:
     """The error of the periodised band-limited tails on the three axis views at the default
     size, computed (dB, the worst of the views and of both pixel parities; -inf for a zero
     volume).
@@ -214,7 +232,9 @@ def axis_tail_db(proj: Projections, spacing, tail: float) -> float:
     the band edge (content cut by the faces, sharp detail), with tails that never end.  Here both
     are evaluated on the image's pixels from the projections prepare gathers (separable: two
     small matrix products per view, or beyond ``_IMAGE_PIXELS`` the difference's energy from the
-    kernels' Gram matrices), for the grid ``tail`` gives, at most ``_MAX_PIXELS`` pixels a side."""
+    kernels' Gram matrices), for the grid ``tail`` gives, at most ``_MAX_PIXELS`` pixels a side.
+    ``memo``: a dict the caller keeps between tails of one volume (small axes' kernels are then
+    computed once; the figures are the same)."""
     sp = [float(s) for s in spacing]
     shape = proj.shape
     d = default_pixels(shape, sp)
@@ -234,8 +254,8 @@ def axis_tail_db(proj: Projections, spacing, tail: float) -> float:
         for M in (M0, M0 + 1):  # both parities of the image against the volume
             Ly, oy = _grid(M, shape[rw] * sp[rw] / p, tail, True)
             Lx, ox = _grid(M, shape[cl] * sp[cl] / p, tail, False)
-            ky = _kernels(shape[rw], sp[rw], p, M, Ly, oy)
-            kx = _kernels(shape[cl], sp[cl], p, M, Lx, ox)
+            ky = _kernels(shape[rw], sp[rw], p, M, Ly, oy, memo)
+            kx = _kernels(shape[cl], sp[cl], p, M, Lx, ox, memo)
             e2, den = (_image_energy if M <= _IMAGE_PIXELS else _difference_energy)(P, *ky, *kx)
             if den > 0.0:
                 worst = max(worst, e2 / den)

@@ -715,11 +715,11 @@ def _choose_encoding(st: _State) -> None:
         alias = aliasing.predict_db(st.energies, plan.shape, plan.padded, plan.flt)
     target = cfg.bound_db - _MARGIN_DB
 
-    memo = {}
+    memo, kernels = {}, {}
 
     def tail_pred(t):  # the periodised tails on the axis views, computed from the projections
         if t not in memo:
-            memo[t] = aliasing.axis_tail_db(st.proj, cfg.spacing, t) + aliasing.OBLIQUE_DB
+            memo[t] = aliasing.axis_tail_db(st.proj, cfg.spacing, t, kernels) + aliasing.OBLIQUE_DB
         return memo[t]
 
     st.tail = cfg.tail

@@ -117,6 +117,9 @@ def test_the_tail_prediction_is_the_axis_views_error():
     proj = aliasing.Projections.of(vol)
     preds = [aliasing.axis_tail_db(proj, (1.0, 1.0, 1.0), t) for t in (0.0, 0.5, 2.0)]
     assert preds[0] > preds[1] > preds[2]
+    memo = {}  # prepare's: the axes' kernels kept between tails, the same figures
+    assert [aliasing.axis_tail_db(proj, (1.0, 1.0, 1.0), t, memo) for t in (0.0, 0.5, 2.0)] == preds
+    assert len(memo) == 6  # three axes x two parities of the image
     v = fvr.View(0, 0, 0)
     for t, pred in zip((0.0, 0.5, 2.0), preds):
         spec = P.run(vol, P.configure(storage="float32", tail=t))
