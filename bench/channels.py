@@ -93,7 +93,8 @@ def main(argv=None):
 
     w_all, mu_all = P.table(mat.channels, kvp=120.0, filtration=(("Al", 2.5),))
     nodes = {"bins": len(w_all), "nodes": len(r_poly.chplan.beam[0])}
-    nodes["bound"] = P.reduce_nodes(w_all, mu_all)[2] if len(w_all) >= 3 else 0.0
+    tol = P.node_tolerance(mat.quality)
+    nodes["bound"] = P.reduce_nodes(w_all, mu_all, tol)[2] if len(w_all) >= 3 else 0.0
     rows = [
         {"what": "weighted 3-channel view / plain view", "ratio": ms["weighted3"] / ms["plain"], "target": 2.5},
         {"what": "polyenergetic 3-material DRR / plain DRR", "ratio": ms["poly3"] / ms["drr"], "target": 4.0},

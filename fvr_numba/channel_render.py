@@ -41,8 +41,8 @@ class ChannelPlan:
     """What a Renderer renders of a spectrum's channels: ``M`` (outputs x stored arrays), the
     coefficients of each output image; ``images`` True for (C, H, W); ``beam`` the (w, mu) of
     a materials DRR (:func:`fvr_numba.polychromatic.nodes_table`: a tube's or a user's
-    spectrum on fewer energy nodes, within :data:`fvr_numba.polychromatic.NODE_TOL` of the
-    exact sum for every projection), or None."""
+    spectrum on fewer energy nodes, within :func:`fvr_numba.polychromatic.node_tolerance` of
+    the exact sum for every projection), or None."""
 
     M: np.ndarray
     images: bool = False
@@ -66,14 +66,15 @@ def _beam(spec, o):
     if det not in poly.DETECTORS:
         raise ValueError(f"detector must be one of {poly.DETECTORS}, got {o['detector']!r}")
     mats = tuple(meta["names"])
-    if o["kvp"] is not None:  # the tube's bins on fewer nodes, within poly.NODE_TOL of the exact sum
+    tol = poly.node_tolerance(spec.quality)  # 40 dB below the spectrum's own bound
+    if o["kvp"] is not None:  # the tube's bins on fewer nodes, within tol of the exact sum
         return poly.nodes_table(
-            mats, kvp=poly.check_kvp(o["kvp"]), filtration=poly.check_filtration(o["filtration"]), detector=det
+            mats, tol, kvp=poly.check_kvp(o["kvp"]), filtration=poly.check_filtration(o["filtration"]), detector=det
         )
     if o["filtration"] is not None:
         raise ValueError("filtration applies to a tube spectrum: give kvp= too")
     if o["beam"] is not None:
-        return poly.nodes_table(mats, detector=det, beam=poly.check_beam(o["beam"]))
+        return poly.nodes_table(mats, tol, detector=det, beam=poly.check_beam(o["beam"]))
     from .drr import DEFAULT_KEV, mu_water_at
 
     kev = DEFAULT_KEV if o["kev"] is None else o["kev"]

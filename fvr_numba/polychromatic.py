@@ -83,8 +83,12 @@ DEFAULT_FILTRATION = (("Al", 2.5),)
 ANODE_ANGLE = 12.0
 #: Energy bins weighing less than this fraction of the beam are left out (each changes I/I0 by less).
 _NEGLIGIBLE = 1e-7
-#: The bound on |I/I0 - exact| of the fewer energy nodes a view uses (:func:`reduce_nodes`).
+#: The bound on |I/I0 - exact| of the fewer energy nodes a view uses (:func:`reduce_nodes`), by
+#: default and for ``high``'s spectra; a preset's is :func:`node_tolerance`.
 NODE_TOL = 1e-5
+#: A view's node bound lies this far below its spectrum's accuracy bound (filters.BOUND_DB): an
+#: absolute error of I/I0 (<= 1) that far below a relative bound on the image cannot move it.
+NODE_MARGIN_DB = 40.0
 _MISSING = (
     "polyenergetic DRRs need the spekpy and xraydb packages: pip install spekpy xraydb "
     "(or, in the project's folder, .venv/bin/pip install -e '.[drr]')"
@@ -336,6 +340,26 @@ def reduce_nodes(w: np.ndarray, mu: np.ndarray, tol: float = NODE_TOL) -> tuple[
 
 
 @lru_cache(maxsize=64)
+def node_tolerance(quality: str) -> float:
+    """The node bound of a ``quality`` spectrum's views: :data:`NODE_MARGIN_DB` below its
+    :data:`fvr_numba.filters.BOUND_DB` (``high`` 1e-5, ``balanced`` 1e-4, ``fast`` 5.6e-4);
+    :data:`NODE_TOL` for another name.
+
+    Parameters
+    ----------
+    quality : str
+
+    Returns
+    -------
+    float
+    """
+    from .filters import BOUND_DB
+
+    if quality not in BOUND_DB:
+        return NODE_TOL
+    return 10.0 ** ((BOUND_DB[quality] - NODE_MARGIN_DB) / 20.0)
+
+
 def nodes_table(materials: tuple, tol: float = NODE_TOL, **beam) -> tuple[np.ndarray, np.ndarray]:
     """:func:`table`'s (w, mu) of a beam on the fewer nodes of :func:`reduce_nodes` (cached; a
     beam of fewer than 3 bins as it is): what a materials DRR view sums.

@@ -7,6 +7,7 @@ import pytest
 
 import fvr_numba as fvr
 from fvr_numba import channels as C
+from fvr_numba import filters
 from fvr_numba.spectrum import Spectrum
 
 SP = (1.0, 0.8, 1.2)
@@ -393,7 +394,8 @@ def test_transmission_does_not_depend_on_threads():
 
 def test_materials_drr_is_the_transmission_of_its_channels(mat):
     """The polyenergetic view is the transmission of the same view's channel images on the
-    beam's fewer nodes, and within NODE_TOL (+ float32 rounding) of the exact sum of every bin."""
+    beam's fewer nodes, and within the spectrum's node bound (node_tolerance: 40 dB below its
+    preset's accuracy bound; + float32 rounding) of the exact sum of every bin."""
     pytest.importorskip("spekpy")
     pytest.importorskip("xraydb")
     from fvr_numba import polychromatic as P
@@ -403,11 +405,14 @@ def test_materials_drr_is_the_transmission_of_its_channels(mat):
     for kvp in (80, 120):
         img = fvr.render(mat, v, 40, drr=True, kvp=kvp)
         w, mu = P.table(mat.channels, kvp=float(kvp))
-        w2, mu2 = P.nodes_table(mat.channels, kvp=float(kvp))
+        tol = P.node_tolerance(mat.quality)
+        assert tol == pytest.approx(10 ** ((filters.BOUND_DB[mat.quality] - 40.0) / 20))
+        assert P.node_tolerance("high") == pytest.approx(P.NODE_TOL) and P.node_tolerance("custom") == P.NODE_TOL
+        w2, mu2 = P.nodes_table(mat.channels, tol, kvp=float(kvp))
         assert len(w2) < len(w) / 1.5
         assert np.array_equal(img, P.transmission(R, w2, mu2))
         ref = _exact(R, w, mu)
-        assert np.all(np.abs(img - ref) <= P.NODE_TOL + 1.2e-7 * ref) and img.min() < 0.95
+        assert np.all(np.abs(img - ref) <= tol + 1.2e-7 * ref) and img.min() < 0.95
 
 
 def _smooth_table(E=100):
