@@ -38,7 +38,7 @@ import numpy as np
 
 import fvr_numba as fvr
 from bench import common
-from fvr_numba import batch, filters, layout, poses, rendering
+from fvr_numba import batch, extraction, filters, layout, poses, rendering
 from fvr_numba.prep_plan import padded_grid
 
 COMMAND = "python -m bench.batch"
@@ -153,7 +153,11 @@ def breakdown(spec, views, size, kw):
     """ms per view of the loop in: the per-view plan (Python/numpy), the slice kernel, the
     inverse FFT, and the rest (checks, accumulation, paste, clip), timed by wrapping them."""
     acc = {"plan": 0.0, "kernel": 0.0, "fft": 0.0}
-    orig_plan, orig_ks, orig_fft = rendering.plan_view, rendering.KS, rendering.sfft
+    orig_plan, orig_ks, orig_fft = (
+        rendering.plan_view,
+        extraction.KS,
+        rendering.sfft,
+    )  # (the slice kernel is called in extraction)
 
     def timed(name, fn):
         def w(*a, **k):
@@ -171,14 +175,14 @@ def breakdown(spec, views, size, kw):
     class _FFT:
         irfft2 = staticmethod(timed("fft", orig_fft.irfft2))
 
-    rendering.plan_view, rendering.KS, rendering.sfft = timed("plan", orig_plan), _KS, _FFT
+    rendering.plan_view, extraction.KS, rendering.sfft = timed("plan", orig_plan), _KS, _FFT
     try:
         t = time.perf_counter()
         for v in views:
             fvr.render(spec, v, size, **kw)
         total = time.perf_counter() - t
     finally:
-        rendering.plan_view, rendering.KS, rendering.sfft = orig_plan, orig_ks, orig_fft
+        rendering.plan_view, extraction.KS, rendering.sfft = orig_plan, orig_ks, orig_fft
     n = len(views)
     out = {f"ms_{k}": 1e3 * acc[k] / n for k in acc}
     out["ms_total"] = 1e3 * total / n

@@ -48,6 +48,7 @@ SUBMODULES = (
     "cli",
     "drr",
     "errors",
+    "extraction",
     "filters",
     "geometry",
     "imaging",

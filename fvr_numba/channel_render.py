@@ -17,10 +17,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from . import channels as ch
-from . import filters
+from . import extraction as ex
 from . import polychromatic as poly
-from ._jit import parallel_section
-from .kernels import slice as KS
 
 #: The Renderer options this module reads (with their defaults).
 OPTIONS = {
@@ -148,12 +146,8 @@ def extractor(cp: ChannelPlan, cancel_error=RuntimeError):
     def extract(spec, plan, adaptive, unrolled, cancelled):
         M = cp.M
         n = M.shape[0]
-        flt = spec.filter
-        tab, dtab = filters.tables(flt)
-        is16 = spec.storage == "float16"
         arrs = stored_arrays(spec)
         cols = [i for i in range(M.shape[1]) if np.any(M[:, i] != 0)]
-        dims = np.asarray(spec.padded, dtype=np.int64)
         k = int(spec.encoding.exponent)
         z = np.zeros(n)
         total = np.zeros((plan.rows, plan.cols, n), np.complex64)
@@ -168,14 +162,13 @@ def extractor(cp: ChannelPlan, cancel_error=RuntimeError):
                 a, sa = arrs[i]
                 b, sb = arrs[j] if j is not None else (a[:1], 1.0)
                 out = np.empty((plan.rows, plan.cols, n), dtype=np.complex64)
-                with parallel_section():
-                    counts = KS._extract(
-                        a, b, is16, j is not None, math.ldexp(1.0 / sa, -k), math.ldexp(1.0 / sb, -k), dims,
-                        spec.row_stride, plan.gu, plan.gw, term.shift, ea, plan.eb, tab, dtab,
-                        float(filters.TABLE_RES), flt.width, False, 0.0, np.float32(spec.encoding.small_weight),
-                        unrolled, term.c0, term.c1, plan.vgrid, np.ascontiguousarray(M[:, i], np.float64),
-                        z if j is None else np.ascontiguousarray(M[:, j], np.float64), z, z, z, z, out,
-                    )  # fmt: skip
+                # the pair's coefficients as the kernel's ambient and |grad| terms (no marks)
+                mi = np.ascontiguousarray(M[:, i], np.float64)
+                mj = z if j is None else np.ascontiguousarray(M[:, j], np.float64)
+                counts = ex.extract(
+                    spec, a, b, j is not None, math.ldexp(1.0 / sa, -k), math.ldexp(1.0 / sb, -k), plan,
+                    term.shift, ea, plan.eb, False, unrolled, term.c0, term.c1, (mi, mj, z, z, z, z), out,
+                )  # fmt: skip
                 c += counts.sum(axis=0)
                 total += out
         return total, c, k

@@ -21,13 +21,13 @@ from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 import numpy as np
 import scipy.fft as sfft
 
-from . import _compat, chirpz, filters, geometry
+from . import _compat, chirpz, geometry
 from . import channel_render as _chan
 from . import drr as _drr
+from . import extraction as _ex
 from . import voxel_model as _vm
 from ._jit import parallel_section
 from .kernels import image as KI
-from .kernels import slice as KS
 from .planning import RenderCost, ViewPlan, plan_cost, plan_view, sine_frequency  # noqa: F401
 from .shading import MAX_LIGHTS, Light, check_ambient, check_lights, half_diagonal  # noqa: F401  (importable here)
 from .spectrum import Spectrum
@@ -36,7 +36,6 @@ from .view import View, as_view
 
 DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
-_MIN_MARKED = filters.MIN_MARKED_FRACTION  # fraction of marked spectrum voxels below which render skips the test
 _FLT_MAX = float(np.finfo(np.float32).max)
 #: The options a Renderer (and render, render_many) takes, with their defaults.
 OPTIONS = {
@@ -336,20 +335,13 @@ def _clip_edges(spec: Spectrum, view: View, p: float) -> np.ndarray:
 
 def _extract(spec: Spectrum, plan: ViewPlan, adaptive: bool, unrolled: bool, cancelled):
     """The slice (rows, cols, nch) complex64 of every term, summed, and the filtering counts."""
-    flt = spec.filter
-    tab, dtab = filters.tables(flt)
-    is16 = spec.storage == "float16"
     has2 = bool(np.any(plan.cgrad != 0)) and spec.grad is not None
     grad = spec.grad if has2 else spec.data[:1]
-    # the nearest-voxel test costs about a tenth of a large-filter sample: with fewer marked
-    # voxels than _MIN_MARKED it costs more than the small filter can save, so it is skipped
-    # (the image is then the large filter's everywhere, which is no less accurate)
-    use_marks = bool(adaptive and spec.adaptive_db is not None and spec.encoding.marked_fraction > _MIN_MARKED)
-    thr = float(spec.encoding.threshold_stored)
-    dims = np.asarray(spec.padded, dtype=np.int64)
+    use_marks = _ex.marks_used(spec, adaptive)
     # prepare's unit (spec.encoding.exponent, 0 for ordinary values): the slice is computed in
     # units of 2^k so it cannot overflow or underflow float32, and the image rescaled exactly
     k_unit = int(spec.encoding.exponent)
+    scales = (math.ldexp(1.0 / spec.scale, -k_unit), math.ldexp(1.0 / spec.grad_scale, -k_unit))
     total = None
     c = np.zeros(3, dtype=np.int64)
     for term in plan.terms:
@@ -357,40 +349,11 @@ def _extract(spec: Spectrum, plan: ViewPlan, adaptive: bool, unrolled: bool, can
             raise RenderCancelled("the render was cancelled")
         ea = plan.ea if term.phase == 1.0 else plan.ea * term.phase
         out = np.empty((plan.rows, plan.cols, plan.nch), dtype=np.complex64)
-        with parallel_section():
-            counts = KS._extract(
-                spec.data,
-                grad,
-                is16,
-                has2,
-                math.ldexp(1.0 / spec.scale, -k_unit),
-                math.ldexp(1.0 / spec.grad_scale, -k_unit),
-                dims,
-                spec.row_stride,
-                plan.gu,
-                plan.gw,
-                term.shift,
-                ea,
-                plan.eb,
-                tab,
-                dtab,
-                float(filters.TABLE_RES),
-                flt.width,
-                use_marks,
-                thr,
-                np.float32(spec.encoding.small_weight),
-                unrolled,
-                term.c0,
-                term.c1,
-                plan.vgrid,
-                plan.amb,
-                plan.cgrad,
-                plan.lu,
-                plan.lw,
-                term.l0,
-                plan.vl,
-                out,
-            )
+        coef = (plan.amb, plan.cgrad, plan.lu, plan.lw, term.l0, plan.vl)
+        counts = _ex.extract(
+            spec, spec.data, grad, has2, *scales, plan, term.shift, ea, plan.eb, use_marks, unrolled,
+            term.c0, term.c1, coef, out,
+        )  # fmt: skip
         c += counts.sum(axis=0)
         total = out if total is None else total + out
     return total, c, k_unit

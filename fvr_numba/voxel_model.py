@@ -33,10 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import filters
-from ._jit import parallel_section
+from . import extraction as ex
 from .kernels import fold as KF
-from .kernels import slice as KS
 
 #: the voxel models ``render(model=...)`` takes
 MODELS = ("bandlimited", "trilinear", "voxel")
@@ -242,18 +240,13 @@ def extractor(cancel_error=RuntimeError):
     """
 
     def extract(spec, plan, adaptive, unrolled, cancelled):
-        flt = spec.filter
-        tab, dtab = filters.tables(flt)
-        is16 = spec.storage == "float16"
-        use_marks = bool(
-            adaptive and spec.adaptive_db is not None and spec.encoding.marked_fraction > filters.MIN_MARKED_FRACTION
-        )
-        dims = np.asarray(spec.padded, dtype=np.int64)
+        use_marks = ex.marks_used(spec, adaptive)
         N = np.asarray(plan.padded_xyz, dtype=np.float64)
         fu, fw = plan.gu / N, plan.gw / N
         k_unit = int(spec.encoding.exponent)
         scale1 = math.ldexp(1.0 / spec.scale, -k_unit)
         term = plan.terms[0]
+        coef = (plan.amb, plan.cgrad, plan.lu, plan.lw, term.l0, plan.vl)
         F = np.zeros((plan.Ly, plan.Lx), np.complex128)
         c = np.zeros(3, dtype=np.int64)
         for blk in plan.blocks:
@@ -262,40 +255,11 @@ def extractor(cancel_error=RuntimeError):
             # kernel rows j -> b = j or j - nb; b + b0 + nb // 2 runs over b0 .. b0 + nb - 1
             shift = blk.a0 * plan.gu + (blk.b0 + blk.nb // 2) * plan.gw - np.asarray(blk.k, np.float64) * N
             out = np.empty((blk.nb, blk.na, 1), dtype=np.complex64)
-            with parallel_section():
-                counts = KS._extract(
-                    spec.data,
-                    spec.data[:1],
-                    is16,
-                    False,
-                    scale1,
-                    scale1,
-                    dims,
-                    spec.row_stride,
-                    plan.gu,
-                    plan.gw,
-                    shift,
-                    np.ones(blk.na, np.complex128),
-                    np.ones(blk.nb, np.complex128),
-                    tab,
-                    dtab,
-                    float(filters.TABLE_RES),
-                    flt.width,
-                    use_marks,
-                    float(spec.encoding.threshold_stored),
-                    np.float32(spec.encoding.small_weight),
-                    unrolled,
-                    1.0,
-                    0.0,
-                    plan.vgrid,
-                    plan.amb,
-                    plan.cgrad,
-                    plan.lu,
-                    plan.lw,
-                    term.l0,
-                    plan.vl,
-                    out,
-                )
+            ones_a, ones_b = np.ones(blk.na, np.complex128), np.ones(blk.nb, np.complex128)
+            counts = ex.extract(
+                spec, spec.data, spec.data[:1], False, scale1, scale1, plan, shift, ones_a, ones_b, use_marks,
+                unrolled, 1.0, 0.0, coef, out,
+            )  # fmt: skip
             c += counts.sum(axis=0)
             ea = np.exp(2j * np.pi * plan.alpha * (blk.a0 + np.arange(blk.na))) * plan.gscale
             eb = np.exp(2j * np.pi * plan.beta * (blk.b0 + np.arange(blk.nb)))
