@@ -2,15 +2,21 @@
 "materials" shows one slider per channel; "Bone only" asks for the bone channel's view, a slider
 previews while dragged; a polyenergetic DRR at a kVp; every new control has a name."""
 
-import io
-import time
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 import pytest
-from PIL import Image
 
-from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, unlabeled_controls, wait_for
+from fvr_numba.testing.browser import (
+    frame_grey,
+    frames,
+    full_frame_after,
+    open_page,
+    require_chromium,
+    shot_dir,
+    unlabeled_controls,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -31,15 +37,6 @@ def head_ct():
     return v.astype(np.int16)
 
 
-def _grey(pg):
-    return np.asarray(Image.open(io.BytesIO(pg.locator("#frame").screenshot())).convert("L"), dtype=float)
-
-
-def _full_after(pg, n, what):
-    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 60, what)
-    time.sleep(0.2)
-
-
 def _q(url):
     return {k: v[0] for k, v in parse_qs(urlsplit(url).query).items()}
 
@@ -56,33 +53,33 @@ def test_channels_panel(server, tmp_path):
         pg.set_input_files("#file", str(ct))
         wait_for(lambda: "Ready" in pg.locator("#up-status").inner_text(), 120, "upload and preparation")
         wait_for(lambda: "head_mat.npy" in pg.locator("#vol-title").inner_text(), 30, "the volume to be shown")
-        _full_after(pg, 0, "a full frame")
+        full_frame_after(pg, 0, "a full frame")
         assert pg.locator("#channels").is_visible()
         assert pg.locator("#ch-sliders input").count() == 3
         assert "weights" not in _q(urls[-1][0])  # all at 1: the default view
-        plain = _grey(pg)
+        plain = frame_grey(pg)
         n = frames(pg)
         pg.locator("#ch-bone").click()
-        _full_after(pg, n, "the bone-only frame")
+        full_frame_after(pg, n, "the bone-only frame")
         q = _q([u for u, s in urls if "/view.png" in u][-1])
         assert q["weights"] == "air:0,soft:0,bone:1", q
         assert all(s == 200 for _, s in urls), urls
-        bone = _grey(pg)
+        bone = frame_grey(pg)
         assert np.abs(bone - plain).mean() > 3, "bone only looks like the plain view"
         pg.screenshot(path=str(shot_dir(tmp_path) / "screenshot_channels.png"))
         n = frames(pg)
         pg.locator("#ch-1").fill("0.5")  # a slider: previews while it moves, a full frame on release
-        _full_after(pg, n, "the slider's frame")
+        full_frame_after(pg, n, "the slider's frame")
         assert "soft:0.5" in _q([u for u, s in urls if "/view.png" in u][-1])["weights"]
         n = frames(pg)
         pg.locator("#drr").check()
-        _full_after(pg, n, "the DRR frame")
+        full_frame_after(pg, n, "the DRR frame")
         assert "kev" in _q(urls[-1][0]) and "weights" not in _q(urls[-1][0])
         if pytest.importorskip("spekpy") and pytest.importorskip("xraydb"):
             n = frames(pg)
             pg.fill("#drr-kvp", "120")
             pg.locator("#drr-kvp").dispatch_event("change")
-            _full_after(pg, n, "the polyenergetic frame")
+            full_frame_after(pg, n, "the polyenergetic frame")
             q = _q([u for u, s in urls if "/view.png" in u][-1])
             assert q["kvp"] == "120" and q["filtration"] == "al:2.5" and "kev" not in q, q
             assert all(s == 200 for _, s in urls), urls
@@ -188,25 +185,25 @@ def test_transfer_editor(server, client, basis_id, tmp_path):
         pg.locator("#volumes .vname", has_text="tf_vol.npy").click()
         wait_for(lambda: "tf_vol.npy" in pg.locator("#vol-title").inner_text(), 30, "the basis volume shown")
         wait_for(lambda: frames(pg) and [q for q in _views(urls, "png") if q.get("transfer") == ramp], 60, "its frame")
-        _full_after(pg, 0, "the basis volume's first frame")
+        full_frame_after(pg, 0, "the basis volume's first frame")
         assert pg.locator("#tf").is_visible() and pg.locator("#ch-sliders input").count() == 0
         assert pg.locator("#ch-buttons").is_hidden()
         wait_for(lambda: "histogram: " in pg.locator("#tf-note").inner_text(), 30, "the histogram")
         assert _views(urls, "png")[-1]["transfer"] == ramp  # the editor's start: the ramp, exact on basis knots
         assert pg.locator("#tf-text").input_value() == ramp
-        start = _grey(pg)
+        start = frame_grey(pg)
         # double-click adds a knot mid-range; dragging it down previews, the release renders in full
         n = frames(pg)
         pg.mouse.dblclick(*_canvas_point(pg, 0.5, 0.5))
         wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "3", 10, "the added knot")
-        _full_after(pg, n, "the frame of the added knot")
+        full_frame_after(pg, n, "the frame of the added knot")
         n, before = frames(pg), len(urls)
         pg.mouse.move(*_canvas_point(pg, 0.5, 0.5))
         pg.mouse.down()
         pg.mouse.move(*_canvas_point(pg, 0.55, 0.2), steps=6)
         pg.mouse.move(*_canvas_point(pg, 0.6, 0.0), steps=6)
         pg.mouse.up()
-        _full_after(pg, n, "the frame on release")
+        full_frame_after(pg, n, "the frame on release")
         previews = [q for q in _views(urls[before:], "jpg") if q.get("preview") == "true"]
         assert previews and all("transfer" in q for q in previews), urls[before:]
         full = _views(urls[before:], "png")[-1]
@@ -215,14 +212,14 @@ def test_transfer_editor(server, client, basis_id, tmp_path):
         assert 0.55 < (tf[1][0] - knots[0]) / (knots[-1] - knots[0]) < 0.65, tf
         assert pg.locator("#tf-text").input_value() == full["transfer"]
         assert all(s == 200 for _, s in urls), urls
-        dense = _grey(pg)
+        dense = frame_grey(pg)
         assert np.abs(dense - start).mean() > 3, "the transfer function did not change the view"
         pg.locator("#tf-canvas").screenshot(path=str(shot_dir(tmp_path) / "tf_canvas.png"))
         # right-click removes the knot; drag off removes one too; Reset is the ramp again
         n = frames(pg)
         pg.mouse.click(*_canvas_point(pg, (tf[1][0] - knots[0]) / (knots[-1] - knots[0]), 0.0), button="right")
         wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "2", 10, "the knot removed")
-        _full_after(pg, n, "the frame without the knot")
+        full_frame_after(pg, n, "the frame without the knot")
         assert _views(urls, "png")[-1]["transfer"] == ramp
         pg.mouse.dblclick(*_canvas_point(pg, 0.3, 0.8))
         wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "3", 10, "a second added knot")
@@ -237,14 +234,14 @@ def test_transfer_editor(server, client, basis_id, tmp_path):
         pg.keyboard.press("End")
         n = frames(pg)
         pg.keyboard.press("ArrowDown")
-        _full_after(pg, n, "the frame after a key")
+        full_frame_after(pg, n, "the frame after a key")
         assert _views(urls, "png")[-1]["transfer"].endswith(":0.95")
         # the text field: a typed transfer function applies; a bad one is refused there, not sent
         n = frames(pg)
         typed = f"{js(knots[0])}:1,{js(knots[2])}:0,{js(knots[-1])}:0"
         pg.fill("#tf-text", typed)
         pg.locator("#tf-text").press("Enter")
-        _full_after(pg, n, "the typed transfer function")
+        full_frame_after(pg, n, "the typed transfer function")
         assert _views(urls, "png")[-1]["transfer"] == typed
         sent = len(urls)
         pg.fill("#tf-text", f"{js(knots[2])}:0,{js(knots[1])}:1")
@@ -253,7 +250,7 @@ def test_transfer_editor(server, client, basis_id, tmp_path):
         assert "increasing" in pg.locator("#tf-note").inner_text()
         n = frames(pg)
         pg.locator("#tf-reset").click()
-        _full_after(pg, n, "the reset frame")
+        full_frame_after(pg, n, "the reset frame")
         assert _views(urls, "png")[-1]["transfer"] == ramp and len(urls) > sent
         assert pg.locator("#tf-text").input_value() == ramp
         assert not unlabeled_controls(pg)
@@ -275,7 +272,7 @@ def test_transfer_editor_touch(server, basis_id):
             wait_for(lambda: pg.locator("#volumes .vname", has_text="tf_vol.npy").count(), 30, "the volume list")
             pg.locator("#volumes .vname", has_text="tf_vol.npy").tap()
             wait_for(lambda: "tf_vol.npy" in pg.locator("#vol-title").inner_text(), 30, "the basis volume shown")
-            _full_after(pg, 0, "its first frame")
+            full_frame_after(pg, 0, "its first frame")
             pg.locator("#tf-canvas").scroll_into_view_if_needed()
             x, y = _canvas_point(pg, 0.5, 0.5)
             pg.touchscreen.tap(x, y)
@@ -289,7 +286,7 @@ def test_transfer_editor_touch(server, basis_id):
                 cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [{"x": x, "y": y + 8 * i}]})
                 pg.wait_for_timeout(30)
             cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
-            _full_after(pg, n, "the frame after the touch drag")
+            full_frame_after(pg, n, "the frame after the touch drag")
             moved = pg.locator("#tf-text").input_value()
             assert moved != added and len(moved.split(",")) == 3, (added, moved)
             assert float(moved.split(",")[1].split(":")[1]) < 0.5, moved  # dragged down: a lower t

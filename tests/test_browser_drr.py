@@ -2,16 +2,22 @@
 (HU)" checked can be shown as a physical radiograph (I/I0 at a beam energy), a volume without
 CT numbers cannot; every new control has a name."""
 
-import io
-import time
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from fvr_numba.testing import phantoms
-from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, unlabeled_controls, wait_for
+from fvr_numba.testing.browser import (
+    frame_grey,
+    frames,
+    full_frame_after,
+    open_page,
+    require_chromium,
+    shot_dir,
+    unlabeled_controls,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -35,13 +41,8 @@ def head_ct():
     return v.astype(np.int16)
 
 
-def _frame_grey(pg):
-    return np.asarray(Image.open(io.BytesIO(pg.locator("#frame").screenshot())).convert("L"), dtype=float)
-
-
 def _full_frame_after(pg, n, what):
-    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
-    time.sleep(0.2)
+    full_frame_after(pg, n, what, 30)
 
 
 def _window_of(url):
@@ -73,7 +74,7 @@ def _check_drr_window(pg, views, auto_frame):
     _full_frame_after(pg, n, "the manual window's frame")
     mlo, mhi = map(float, _window_of(_last_view(views)).split(","))
     assert mlo == pytest.approx(lo, rel=0.03) and mhi == pytest.approx(hi, rel=0.03), (mlo, mhi, lo, hi)
-    assert np.abs(_frame_grey(pg) - auto_frame).mean() < 2
+    assert np.abs(frame_grey(pg) - auto_frame).mean() < 2
     assert "automatic" not in note.inner_text() and "window (I/I0)" in note.inner_text()
     assert pg.locator("#width-out").inner_text().startswith("×")
     n = frames(pg)
@@ -82,7 +83,7 @@ def _check_drr_window(pg, views, auto_frame):
     llo, lhi = map(float, _window_of(_last_view(views)).split(","))
     assert 0 < llo < lhi <= 1 and lhi < mhi and lhi / llo == pytest.approx(mhi / mlo, rel=0.05), (llo, lhi, mlo, mhi)
     assert float(note.get_attribute("data-lo")) == pytest.approx(llo, rel=1e-5)
-    assert np.abs(_frame_grey(pg) - auto_frame).mean() > 3, "the level did not change the picture"
+    assert np.abs(frame_grey(pg) - auto_frame).mean() > 3, "the level did not change the picture"
     n = frames(pg)
     pg.locator("#win-auto").check()
     _full_frame_after(pg, n, "the automatic window again")
@@ -104,7 +105,7 @@ def test_drr_mode(server, tmp_path):
         assert "HU" in pg.locator("#volumes li.active .vmeta").inner_text()
         _full_frame_after(pg, 0, "a full frame")
         assert pg.locator("#drr").is_enabled() and pg.locator("#drr-kev").is_disabled()
-        line = _frame_grey(pg)
+        line = frame_grey(pg)
 
         n = frames(pg)
         pg.locator("#drr").check()
@@ -114,11 +115,11 @@ def test_drr_mode(server, tmp_path):
         assert pg.locator("#drr-kev").is_enabled()
         for off in ("#xray", "#depth", "#ambient"):
             assert pg.locator(off).is_disabled(), off
-        assert np.abs(_frame_grey(pg) - line).mean() > 3, "the DRR looks like the line integral"
+        assert np.abs(frame_grey(pg) - line).mean() > 3, "the DRR looks like the line integral"
         n = frames(pg)
         pg.locator("#v-front").click()
         _full_frame_after(pg, n, "the DRR from the front")
-        d60 = _frame_grey(pg)
+        d60 = frame_grey(pg)
         pg.screenshot(path=str(shot_dir(tmp_path) / "screenshot_drr.png"))
         assert not unlabeled_controls(pg)
         _check_drr_window(pg, views, d60)
@@ -133,7 +134,7 @@ def test_drr_mode(server, tmp_path):
         # log image over its automatic window, -mu P scaled by mu, looks the same
         lo120 = float(pg.locator("#win-note").get_attribute("data-lo"))
         assert lo120 > lo60 * 1.2, (lo60, lo120)
-        assert np.abs(_frame_grey(pg) - d60).mean() < 3
+        assert np.abs(frame_grey(pg) - d60).mean() < 3
 
         with pg.expect_download() as dl:
             pg.locator("#save-npy").click()

@@ -18,6 +18,7 @@ import fvr_numba as fvr
 from fvr_numba.testing.browser import (
     accessibility_nodes,
     frames,
+    full_frame_after,
     open_page,
     require_chromium,
     shot_dir,
@@ -40,11 +41,6 @@ def page(server):
     with open_page(playwright_api, server.url + "/") as pg:
         wait_for(lambda: frames(pg) >= 1, 60, "the first frame")
         yield pg
-
-
-def _full_frame_after(pg, n, what):
-    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 60, what)
-    time.sleep(0.2)
 
 
 def _edges(pg):
@@ -114,7 +110,7 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     # axial, from the feet: the patient's left on the image's right, anterior at the top
     n = frames(page)
     page.locator("#v-axial").click()
-    _full_frame_after(page, n, "the axial view")
+    full_frame_after(page, n, "the axial view")
     assert _edges(page) == {"left": "R", "right": "L", "top": "A", "bottom": "P"}
     img = page.locator("#frame")
     assert img.get_attribute("data-orientation") == "L\\P" == img.get_attribute("data-server-orientation")
@@ -123,7 +119,7 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     # coronal, from the front: head up, the patient's left on the image's right
     n = frames(page)
     page.locator("#v-front").click()
-    _full_frame_after(page, n, "the front view")
+    full_frame_after(page, n, "the front view")
     assert _edges(page) == {"left": "R", "right": "L", "top": "H", "bottom": "F"}
     assert img.get_attribute("data-server-orientation") == "L\\F"
     # the anatomy is where the letters say: the Left block on the right, the Head rod at the top
@@ -159,7 +155,7 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
             )
         )
     page.mouse.up()
-    _full_frame_after(page, frames(page), "the full frame after the drag")
+    full_frame_after(page, frames(page), "the full frame after the drag")
     assert any(s[0] == "1" for s in seen), "no preview frame while dragging"
     for _, mine, theirs in seen:
         assert mine == theirs, seen
@@ -181,7 +177,7 @@ def test_triad_turns_with_the_view_without_the_server(page, server):
     wait_for(lambda: frames(page) >= 1, 60, "the first frame")
     page.locator("#volumes li", has_text="headsq").locator(".vname").click()  # the newest is shown first
     wait_for(lambda: "headsq" in page.locator("#vol-title").inner_text(), 30, "the demo")
-    _full_frame_after(page, 1, "a full frame")
+    full_frame_after(page, 1, "a full frame")
     # the demo has no patient frame: world axes, x y z
     assert sorted(page.locator("#triad text").all_text_contents()) == ["x", "y", "z"]
     assert _edges(page)["right"].startswith(("+", "-"))
@@ -208,7 +204,7 @@ def test_triad_turns_with_the_view_without_the_server(page, server):
     n = frames(page)
     cx, cy = _centre(page)
     _drag(page, cx, cy, 12, -6, 8)
-    _full_frame_after(page, n, "a frame after the drag")
+    full_frame_after(page, n, "a frame after the drag")
     assert np.allclose(_triad(page), fvr.View(*_angles(page)).matrix, atol=2e-3)
     assert not page.problems, page.problems
 
@@ -228,7 +224,7 @@ def test_ruler_measures_a_known_distance(page, server, tmp_path):
     page.fill("#up-spacing", "")
     n = frames(page)
     page.locator("#v-axial").click()  # looks down z: image right = +x, down = +y
-    _full_frame_after(page, n, "the axial view")
+    full_frame_after(page, n, "the axial view")
 
     # find the markers in the frame on screen (its pixels, read back through a canvas)
     box = page.locator("#frame").bounding_box()
@@ -275,7 +271,7 @@ def test_ruler_measures_a_known_distance(page, server, tmp_path):
     page.mouse.wheel(0, -200)
     wait_for(lambda: frames(page) > n, 30, "a frame after the wheel")
     assert float(label.get_attribute("data-mm")) == pytest.approx(mm, rel=1e-9)
-    _full_frame_after(page, n, "a full frame after the wheel")
+    full_frame_after(page, n, "a full frame after the wheel")
     z = float(page.locator("#geom").get_attribute("data-zoom"))
     y1, y2 = (float(line0.get_attribute(k)) for k in ("x1", "x2"))
     assert abs(y2 - y1) == pytest.approx(abs(x2 - x1) * z / 1.15, rel=0.02)

@@ -128,6 +128,23 @@ def frames(pg) -> int:
     return int(pg.locator("#frame").get_attribute("data-frames") or 0)
 
 
+def full_frame_after(pg, n: int, what: str, timeout: float = 60.0) -> None:
+    """Wait until the page has drawn a full (not preview) frame after its ``n``-th, then 0.2 s
+    for it to be on screen."""
+    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", timeout, what)
+    time.sleep(0.2)
+
+
+def frame_grey(pg):
+    """The #frame element's screenshot as a grey float array (rows, columns)."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(pg.locator("#frame").screenshot())).convert("L"), dtype=float)
+
+
 #: The accessibility roles of controls (each must have a name).
 INTERACTIVE = {
     "button",
