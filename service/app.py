@@ -16,6 +16,7 @@ prepared and every kernel compiled behind the listening server (``/api/health``'
 from __future__ import annotations
 
 import contextlib
+import gc
 import hashlib
 import logging
 import threading
@@ -122,6 +123,9 @@ def _warm_up(app: FastAPI, store: Store, n: int) -> None:
         log.warning("warm-up stopped: %s", type(exc).__name__)
         warm["error"] = type(exc).__name__
     warm["total"] = time.perf_counter() - t0
+    if getattr(app.state, "freeze_heap", False):  # fvr serve: what the warm-up made, as at start-up
+        gc.collect()
+        gc.freeze()
     warm["stage"] = "done"
     warm["state"] = "ready"
     log.warning(

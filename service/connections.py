@@ -11,7 +11,12 @@ with
 * a **body idle bound**: a request body that sends nothing for ``read_seconds`` is dropped
   (not counted while the application itself does not read);
 * a **connection limit**: beyond ``limit`` open connections a new one is answered 503 with
-  ``Retry-After`` and closed at once (uvicorn's own ``limit_concurrency`` stays as a backstop);
+  ``Retry-After`` and closed at once (uvicorn's own ``limit_concurrency`` stays as a backstop),
+  and after :attr:`AcceptGate.burst` such refusals the server stops accepting
+  (:class:`AcceptGate`) until it is below its limit again: in a flood of ~20,000 connections
+  the event loop otherwise spent all its time accepting and refusing them, and the requests of
+  clients already connected waited behind them (a 64-px view 11-26 s, measured); new
+  connections wait in the kernel's listen queue meanwhile, as at HAProxy's ``maxconn``;
 * a **reading bound**: a client that leaves the server's buffer for it full (64 KiB) for
   ``read_seconds`` -- it reads nothing of its answer, or next to nothing -- is dropped (its
   buffered bytes freed), so a client that never reads cannot hold an answer for ever (:class:`~fvr_numba.service.middleware.SendBudget`
@@ -24,6 +29,7 @@ refused connections) to one line per interval with a count.
 from __future__ import annotations
 
 import logging
+import random
 import threading
 import time
 
@@ -38,6 +44,11 @@ REFUSED = (
 )
 
 log = logging.getLogger("fvr.service")
+
+#: The kernel's listen queue (uvicorn's ``backlog``), which is also how many connections the event
+#: loop accepts at once when the listening socket is readable: uvicorn's 2048 made one such batch
+#: of a flood's connections take ~0.4 s of the loop.
+BACKLOG = 256
 
 
 def derived_limit_concurrency(descriptors: int) -> int:
@@ -63,26 +74,48 @@ class _BoundedH11Protocol(H11Protocol):
     header_seconds: float = 10.0
     read_seconds: float = 30.0
     limit: int | None = None
+    gate: AcceptGate | None = None
+
+    def __init__(self, *args, server_state, **kwargs):
+        # at the limit already when accepted: refused without uvicorn's h11 state (what a
+        # flood's connections cost is then this and the 503); the others are checked again
+        # when made, since the connections of one accepted batch are all made after it
+        self._refused = self._full(server_state.connections)
+        self._bound = None  # (kind, TimerHandle) of the running bound
+        if self._refused:
+            self.connections = server_state.connections
+            self.transport = None
+            return
+        super().__init__(*args, server_state=server_state, **kwargs)
+
+    def _full(self, connections) -> bool:
+        return self.limit is not None and len(connections) >= self.limit
 
     def connection_made(self, transport) -> None:
-        self._bound = None  # (kind, TimerHandle) of the running bound
-        super().connection_made(transport)
-        if self.limit is not None and len(self.connections) > self.limit:
+        self._refused = self._refused or self._full(self.connections)
+        if self._refused:
             log.warning(
                 "refused a connection: %d open, the limit is %d (FVR_LIMIT_CONCURRENCY)",
-                len(self.connections) - 1,
+                len(self.connections),
                 self.limit,
             )
-            # not counted from now on: while it waits for its close (a loop iteration later, many
-            # of them in a flood) it would push uvicorn's own limit check over and have the
-            # requests of the connections already held answered 503 too
-            self.connections.discard(self)
+            # never counted: while it waits for its close (a loop iteration later, many of them in
+            # a flood) it would push uvicorn's own limit check over and have the requests of the
+            # connections already held answered 503 too
+            self.transport = transport
             transport.write(REFUSED)
             transport.close()
+            if self.gate is not None:
+                self.gate.refused(self.connections, self.limit)
             return
-        self._arm("head", self.header_seconds)
+        super().connection_made(transport)
+        # up to 10 % early, so that a flood's connections, opened together, are not all closed in
+        # one turn of the event loop (4096 at once held the other clients' requests ~1 s)
+        self._arm("head", self.header_seconds * random.uniform(0.9, 1.0))
 
     def data_received(self, data: bytes) -> None:
+        if self._refused:  # a request sent before the answer: not read, the connection is closing
+            return
         super().data_received(data)
         if self.transport.is_closing():
             self._cancel()
@@ -99,18 +132,27 @@ class _BoundedH11Protocol(H11Protocol):
         super().on_response_complete()
 
     def connection_lost(self, exc) -> None:
+        if self._refused:  # never made: nothing of uvicorn's to undo
+            return
         self._cancel()
         self._cancel_write()
         super().connection_lost(exc)
 
+    def eof_received(self) -> None:
+        if not self._refused:
+            super().eof_received()
+
     def pause_writing(self) -> None:  # the buffer for the client is full: it has to read
+        if self._refused:
+            return
         super().pause_writing()
         self._cancel_write()
         self._write_bound = self.loop.call_later(self.read_seconds, self._unread)
 
     def resume_writing(self) -> None:
         self._cancel_write()
-        super().resume_writing()
+        if not self._refused:
+            super().resume_writing()
 
     def _cancel_write(self) -> None:
         if getattr(self, "_write_bound", None) is not None:
@@ -142,7 +184,80 @@ class _BoundedH11Protocol(H11Protocol):
         self.transport.close()
 
 
-def bounded_protocol(*, header_seconds: float, read_seconds: float, limit: int | None) -> type:
+class AcceptGate:
+    """Stops the server accepting connections while it is at its connection limit.
+
+    Each connection over the limit is answered 503 and closed (:class:`_BoundedH11Protocol`);
+    after ``burst`` of them the listening sockets' readers are taken off the event loop and
+    put back once fewer than the limit are open, checked every ``pause_seconds`` (then the
+    count of refusals starts again).  Meanwhile new connections wait in the kernel's listen
+    queue (:data:`BACKLOG`) and are accepted in their turn -- what asyncio itself does for
+    ``EMFILE`` and HAProxy at ``maxconn``.  Works on asyncio's selector loops (the service's,
+    :func:`~fvr_numba.service.serving.uvicorn_options`); on another loop it does nothing.
+
+    Parameters
+    ----------
+    burst : int
+        Refusals before the sockets are paused.
+    pause_seconds : float
+        How often a paused gate checks whether it can accept again.
+    """
+
+    def __init__(self, burst: int = 64, pause_seconds: float = 0.5):
+        self.burst = int(burst)
+        self.pause_seconds = float(pause_seconds)
+        self.pauses = 0  # how many times it closed (for tests and logs)
+        self._loop = None
+        self._sockets: list = []
+        self._readers: dict = {}  # fd -> the loop's accept callback and its arguments, while paused
+        self._refusals = 0
+
+    def attach(self, loop, servers) -> None:
+        """The event loop and the ``asyncio.Server`` objects whose sockets it pauses."""
+        self._loop = loop
+        self._sockets = [sock for server in servers for sock in server.sockets]
+
+    @property
+    def paused(self) -> bool:
+        """Whether the sockets are off the loop now."""
+        return bool(self._readers)
+
+    def refused(self, connections, limit: int) -> None:
+        """A connection was refused (``connections``: the open ones, ``limit``: the limit)."""
+        self._refusals += 1
+        if self._refusals >= self.burst and not self._readers:
+            self._pause(connections, limit)
+
+    def _pause(self, connections, limit: int) -> None:
+        selector = getattr(self._loop, "_selector", None)
+        if selector is None:
+            return
+        for sock in self._sockets:
+            fd = sock.fileno()
+            try:
+                handle = selector.get_key(fd).data[0]
+            except (KeyError, ValueError):
+                continue
+            if handle is not None:  # (remove_reader cancels it, which clears its callback)
+                self._readers[fd] = (handle._callback, handle._args)
+                self._loop.remove_reader(fd)
+        if self._readers:
+            self.pauses += 1
+            log.warning("stopped accepting connections: %d open, the limit is %d", len(connections), limit)
+            self._loop.call_later(self.pause_seconds, self._resume, connections, limit)
+
+    def _resume(self, connections, limit: int) -> None:
+        if len(connections) >= limit:
+            self._loop.call_later(self.pause_seconds, self._resume, connections, limit)
+            return
+        readers, self._readers, self._refusals = self._readers, {}, 0
+        for fd, (callback, args) in readers.items():
+            self._loop.add_reader(fd, callback, *args)
+
+
+def bounded_protocol(
+    *, header_seconds: float, read_seconds: float, limit: int | None, gate: AcceptGate | None = None
+) -> type:
     """uvicorn's h11 protocol class with these bounds (pass it as ``uvicorn.Config(http=...)``).
 
     Parameters
@@ -154,13 +269,15 @@ def bounded_protocol(*, header_seconds: float, read_seconds: float, limit: int |
         leaves the server's buffer for its answer full for this long.
     limit : int or None
         Most connections open at once (None: no limit of its own).
+    gate : AcceptGate, optional
+        Told of every refused connection (it stops the server accepting after a burst).
 
     Returns
     -------
     type
         A subclass of ``uvicorn.protocols.http.h11_impl.H11Protocol``.
     """
-    attrs = {"header_seconds": float(header_seconds), "read_seconds": float(read_seconds), "limit": limit}
+    attrs = {"header_seconds": float(header_seconds), "read_seconds": float(read_seconds), "limit": limit, "gate": gate}
     return type("BoundedH11Protocol", (_BoundedH11Protocol,), attrs)
 
 
@@ -217,6 +334,7 @@ LIMITED = (
     "Exceeded concurrency limit.",
     "Invalid HTTP request received.",
     "refused a connection",
+    "stopped accepting connections",
     "closing a connection whose request",
     "closing a connection that read nothing",
 )

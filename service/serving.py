@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import gc
 import logging
 import os
 import signal
@@ -22,7 +24,7 @@ import threading
 
 import uvicorn
 
-from .connections import bounded_protocol, derived_limit_concurrency
+from .connections import BACKLOG, AcceptGate, bounded_protocol, derived_limit_concurrency
 from .settings import Settings
 
 log = logging.getLogger("fvr.service")
@@ -54,8 +56,14 @@ def uvicorn_options(settings: Settings) -> dict:
     dict
     """
     limit = limit_concurrency(settings)
+    gate = AcceptGate()
     return dict(
-        http=bounded_protocol(header_seconds=settings.header_seconds, read_seconds=settings.read_seconds, limit=limit),
+        http=bounded_protocol(
+            header_seconds=settings.header_seconds, read_seconds=settings.read_seconds, limit=limit, gate=gate
+        ),
+        # the gate pauses the listening sockets of asyncio's selector loop (not uvloop's)
+        loop="asyncio",
+        backlog=BACKLOG,
         timeout_keep_alive=settings.keep_alive_seconds,
         # the protocol refuses connection limit + 1: uvicorn's own check (which counts the
         # connections too, and answers their requests 503) never cuts in below it
@@ -74,6 +82,17 @@ class Server(uvicorn.Server):
         self.shutting_down = shutting_down
         self.deadline = deadline
         self._watchdog: threading.Timer | None = None
+
+    async def startup(self, sockets=None) -> None:
+        await super().startup(sockets)
+        # what the imports made (Numba's, numpy's and FastAPI's ~150,000 objects) out of the
+        # cyclic collector's reach: under a flood of ~20,000 connections its full collections,
+        # walking them all, took 6.2 s of the event loop in 40 s; 1.6 s frozen (bench.attack's flood)
+        gc.collect()
+        gc.freeze()
+        gate = getattr(self.config.http, "gate", None)
+        if gate is not None and getattr(self, "servers", None):
+            gate.attach(asyncio.get_running_loop(), self.servers)
 
     def handle_exit(self, sig, frame) -> None:
         if self.shutting_down is not None:
@@ -113,6 +132,7 @@ def serve(app, settings: Settings, *, host: str, port: int, log_level: str = "in
     log_level : str
         uvicorn's log level.
     """
+    app.state.freeze_heap = True  # again after the warm-up (service.app): this process is the server's
     config = uvicorn.Config(app, host=host, port=port, log_level=log_level, **uvicorn_options(settings))
     server = Server(
         config,
