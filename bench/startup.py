@@ -68,7 +68,9 @@ class _Recorder:
                 d["sigs"].append(", ".join(str(a) for a in ev.data["args"]))
 
         event.register("numba:compile", _Listener())
-        orig = caching.Cache.load_overload
+        # the reading itself, which Numba's load_overload and fvr_numba._jit's (no context
+        # refresh) both call
+        orig = caching.Cache._load_overload
 
         def load_overload(cache, sig, target_context):
             t0 = time.thread_time()
@@ -79,7 +81,7 @@ class _Recorder:
                 d["s"] += time.thread_time() - t0
             return res
 
-        caching.Cache.load_overload = load_overload
+        caching.Cache._load_overload = load_overload
 
     def report(self) -> dict:
         return {"compiles": self.compiles, "loads": self.loads}

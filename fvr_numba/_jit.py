@@ -121,8 +121,73 @@ PJIT = dict(JIT, parallel=True)
 #: sums): reassociation lets LLVM vectorise the reduction (4x faster); nothing else is relaxed.
 JIT_SUMS = dict(JIT, fastmath={"reassoc"})
 
-njit = numba.njit
 prange = numba.prange
+
+
+def _lazy_refresh_cache():
+    """A subclass of Numba's ``FunctionCache`` whose load skips the target context's refresh, or
+    None when this Numba's cache lacks the parts it needs.
+
+    Numba's ``Cache.load_overload`` refreshes the typing and target contexts before reading a
+    kernel from the disk: it imports and installs every registry of its built-in functions (116
+    modules, scipy.linalg among them; 0.25-0.3 s of CPU, the largest part of a cached demo
+    render's own work).  Loading needs none of it but the runtime (NRT) the kernels call, which
+    is initialised here; a compilation refreshes the contexts itself (``CompilerBase``), and a
+    target context refreshes when a lowering misses an implementation, so nothing compiled later
+    sees them unrefreshed."""
+    try:
+        from numba.core.caching import FunctionCache
+        from numba.core.runtime import rtsys
+    except ImportError:  # pragma: no cover - another Numba layout: its own load
+        return None
+    if not all(
+        callable(getattr(FunctionCache, a, None)) for a in ("_load_overload", "_guard_against_spurious_io_errors")
+    ):
+        return None  # pragma: no cover
+
+    class _LazyRefreshCache(FunctionCache):
+        def load_overload(self, sig, target_context):
+            rtsys.initialize(target_context)
+            with self._guard_against_spurious_io_errors():
+                return self._load_overload(sig, target_context)
+            return None  # an I/O error the guard swallowed: compiled instead, as by Numba
+
+    return _LazyRefreshCache
+
+
+_CACHE_CLASS = _lazy_refresh_cache()
+
+
+def _fast_loading(disp):
+    cache = getattr(disp, "_cache", None)
+    if _CACHE_CLASS is not None and type(cache) is _CACHE_CLASS.__mro__[1]:
+        cache.__class__ = _CACHE_CLASS  # no state of its own: the same cache, loaded without the refresh
+    return disp
+
+
+def njit(*args, **kwargs):
+    """:func:`numba.njit`, whose dispatchers (with ``cache=True``) load their cached kernels
+    without Numba's context refresh (:func:`_lazy_refresh_cache`).
+
+    Parameters
+    ----------
+    *args, **kwargs
+        As :func:`numba.njit`: a function, or options and then a function.
+
+    Returns
+    -------
+    Dispatcher or callable
+        The dispatcher, or the decorator that makes it.
+    """
+    made = numba.njit(*args, **kwargs)
+    if isinstance(made, numba.core.dispatcher.Dispatcher):
+        return _fast_loading(made)
+
+    def decorate(func):
+        return _fast_loading(made(func))
+
+    return decorate
+
 
 _POOL = None
 _POOL_LOCK = threading.Lock()

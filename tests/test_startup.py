@@ -80,11 +80,11 @@ class L(event.Listener):
     def on_end(self, ev):
         pass
 event.register("numba:compile", L())
-orig = caching.Cache.load_overload
+orig = caching.Cache._load_overload  # what Numba's load and fvr_numba._jit's both call
 def load(self, *a):
     n["loaded"] += 1
     return orig(self, *a)
-caching.Cache.load_overload = load
+caching.Cache._load_overload = load
 import fvr_numba, fvr_numba.cli, fvr_numba.service.app
 from fvr_numba.kernels import prep, slice, spatial, image, profile, warm
 print(json.dumps(n))
