@@ -46,6 +46,7 @@ SUBMODULES = (
     "channels",
     "chirpz",
     "cli",
+    "demo_cache",
     "drr",
     "errors",
     "extraction",

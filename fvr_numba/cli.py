@@ -61,10 +61,13 @@ def _prepared(args, shading: bool, units=None, bone=None, channels=None):
     vol, meta = _load(args)
     sp = (1.0, 1.0, 1.0) if args.voxel_units else tuple(meta["spacing"])
     t0 = time.perf_counter()
-    spec = fvr.prepare(
-        vol, quality=args.quality, shading=shading, spacing=sp, units=units, bone=bone, budgets=_prep_budgets(),
-        **(channels or {}),
-    )  # fmt: skip
+    kw = dict(quality=args.quality, shading=shading, spacing=sp, units=units, bone=bone, budgets=_prep_budgets())
+    if args.volume == "demo" and not channels:  # the demo's spectrum is kept for the next run
+        from .demo_cache import cached_prepare
+
+        spec, meta["cached"] = cached_prepare(vol, **kw)
+    else:
+        spec = fvr.prepare(vol, **kw, **(channels or {}))
     return spec, time.perf_counter() - t0, meta
 
 
@@ -289,7 +292,8 @@ def cmd_render(args) -> int:
         what = f"{img.shape[0]} channel images ({', '.join(spec.channels) or 'data'})"
     print(
         f"{out}: {rows}x{cols} (rows x columns) {what}, {pixel:.4g} mm/pixel, "
-        f"prepare {tprep:.2f} s, render {1e3 * trender:.1f} ms",
+        f"prepare {tprep:.2f} s{' (kept from an earlier run)' if meta.get('cached') else ''}, "
+        f"render {1e3 * trender:.1f} ms",
         file=sys.stderr,
     )
     if args.json:  # what the HTTP service's headers say about the same view
