@@ -1,7 +1,8 @@
 """Where the first use's time goes: Numba compilation per kernel and per entry point.
 
 Every scenario runs in a fresh subprocess with its own empty ``NUMBA_CACHE_DIR`` and ``HOME``
-(cold), then once more on the cache that run filled (warm).  The figure is CPU seconds,
+(cold), then once more on the cache that run filled (warm); the demo scenarios a third time with
+the kernels cached but the kept demo spectrum (:mod:`fvr_numba.demo_cache`) removed.  The figure is CPU seconds,
 user + sys of the subprocess and of the processes it waited for (``os.wait4``), which the other
 load on the machine barely changes (the wall time is printed too, with the load average).
 Inside the subprocess a ``numba.core.event`` listener times every compilation of every kernel
@@ -28,6 +29,7 @@ import argparse
 import contextlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -126,6 +128,10 @@ def _run_scenario(name: str, work: Path) -> None:
 
 
 SCENARIOS = ("import", "render-demo", "drr-demo", "prepare-tiny", "warm-service")
+#: The scenarios that keep the demo's spectrum (fvr_numba.demo_cache) in this folder of the kernel
+#: cache: their warm run is repeated without it.
+DEMO_SCENARIOS = ("render-demo", "drr-demo")
+DEMO_FOLDER = "fvr-demo"
 
 
 def _child(name: str, out_json: str | None) -> int:
@@ -214,10 +220,15 @@ def _spawn(name: str, cache: Path, home: Path, report: Path) -> dict:
     return res
 
 
-def _table(name: str, cold: dict, warm: dict) -> str:
+def _table(name: str, cold: dict, warm: dict, kernels_only: dict | None = None) -> str:
     lines = [
         f"## {name}: cold {cold['cpu']:.1f} s CPU (wall {cold['wall']:.1f} s), "
         f"warm {warm['cpu']:.2f} s CPU (wall {warm['wall']:.1f} s)"
+        + (
+            f", warm without the kept demo spectrum {kernels_only['cpu']:.2f} s CPU (wall {kernels_only['wall']:.1f} s)"
+            if kernels_only
+            else ""
+        )
     ]
     comp = sorted(cold["compiles"].items(), key=lambda kv: -kv[1]["s"])
     tot = sum(d["s"] for d in cold["compiles"].values())
@@ -268,8 +279,11 @@ def main(argv=None) -> int:
             (d / "home").mkdir()
             cold = _spawn(name, d / "cache", d / "home", d / "cold.json")
             warm = _spawn(name, d / "cache", d / "home", d / "warm.json")
-        results[name] = {"cold": cold, "warm": warm}
-        print(_table(name, cold, warm), flush=True)
+            results[name] = {"cold": cold, "warm": warm}
+            if name in DEMO_SCENARIOS:  # once more with the kernels cached but not the demo's spectrum
+                shutil.rmtree(d / "cache" / DEMO_FOLDER, ignore_errors=True)
+                results[name]["warm_kernels_only"] = _spawn(name, d / "cache", d / "home", d / "warm2.json")
+        print(_table(name, cold, warm, results[name].get("warm_kernels_only")), flush=True)
         if a.sigs:
             for k, dd in sorted(cold["compiles"].items()):
                 for s in dd["sigs"]:

@@ -14,12 +14,15 @@ import importlib as _importlib
 
 from . import _jit  # noqa: F401  (configures Numba before any kernel is imported)
 from .filters import PRESETS, AccuracyWarning
-from .preparation import prepare
 from .rendering import Renderer, default_size, footprint_mask, render, render_many
 from .shading import Light
-from .spatial import render_spatial
 from .spectrum import Spectrum, SpectrumFileError
 from .view import View
+
+#: Names of the package imported when first used (PEP 562): ``prepare`` brings the preparation's
+#: passes and kernels, which rendering a kept spectrum (``fvr render demo``'s second run,
+#: :mod:`fvr_numba.demo_cache`) does not need.
+_LAZY = {"prepare": "preparation", "render_spatial": "spatial"}
 
 __all__ = [
     "prepare",
@@ -75,10 +78,14 @@ SUBMODULES = (
 
 
 def __getattr__(name):
+    if name in _LAZY:
+        value = getattr(_importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
     if name in SUBMODULES:
         return _importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | set(SUBMODULES))
+    return sorted(set(globals()) | set(SUBMODULES) | set(_LAZY))

@@ -75,7 +75,7 @@ def _prep_budgets():
     """prepare's memory budgets from FVR_PREP_SLAB_BYTES / _RAM_TEMP_BYTES / _T1_RAM_BYTES."""
     import os
 
-    from .preparation import Budgets
+    from .prep_plan import Budgets
 
     return Budgets.from_env(os.environ)
 

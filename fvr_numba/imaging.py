@@ -35,7 +35,6 @@ import struct
 import zlib
 
 import numpy as np
-from PIL import Image
 
 # the text parsers live in .parsing (shared by the CLI and the HTTP query); their old names stay here
 from . import _compat
@@ -205,6 +204,8 @@ def encode(
     px = np.ascontiguousarray(pixels, dtype=np.uint8)
     if fmt == "png":
         return _png(px, int(compress_level))
+    from PIL import Image  # the lossy formats only (PNG is written here)
+
     im = Image.fromarray(px, mode="L" if px.ndim == 2 else "RGB")
     bio = io.BytesIO()
     if fmt == "webp":
@@ -252,6 +253,8 @@ def npy_bytes(array) -> bytes:
 
 def gif_bytes(frames, *, duration_ms: int = 80, loop: int = 0) -> bytes:
     """uint8 frames (grey or RGB, same shape) -> an animated GIF."""
+    from PIL import Image
+
     ims = []
     for f in frames:
         f = np.ascontiguousarray(f, dtype=np.uint8)

@@ -26,7 +26,7 @@ import numpy as np
 
 from . import chirpz
 from . import voxel_model as _vm
-from .preparation import smooth_len
+from .prep_plan import smooth_len
 from .shading import channel_coefficients, half_diagonal
 
 _TAIL_MARGIN = 8  # pixels beyond the projected extent, for the band-limited tails

@@ -199,3 +199,9 @@ def test_second_demo_run_loads_only_the_render_kernels(tmp_path):
     assert runs[1]["compiled"] == 0 and 0 < runs[1]["loaded"] <= 3
     assert runs[1]["refreshed_typing"] is False
     assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+
+
+def test_bench_startup_removes_the_kept_spectrum_folder():
+    from bench import startup
+
+    assert startup.DEMO_FOLDER == demo_cache.FOLDER
