@@ -162,11 +162,14 @@ def _offsets_sinc(n: int, sp: float, p: float, M: int) -> tuple[np.ndarray, np.n
 _MEMO_ELEMS = 1 << 18
 
 
-def _kernels(n: int, sp: float, p: float, M: int, L: int, o: int, memo=None) -> tuple[np.ndarray, np.ndarray]:
+def _kernels(
+    n: int, sp: float, p: float, M: int, L: int, o: int, memo=None, grids=None
+) -> tuple[np.ndarray, np.ndarray]:
     """(exact, periodic) band-limited interpolation matrices (M, n) from the n voxel centres of an
     axis (spacing ``sp``) to the M image pixels (size ``p``): sinc, and the renderer's kernel on
     an L-pixel grid starting at pixel o (period L p, zero outside the grid).  ``memo``: a dict
-    keeping the offsets and sinc of small axes between calls."""
+    keeping the offsets and sinc of small axes between calls; ``grids``: a dict keeping the
+    periodic kernels by grid (the callers do not write into the matrices)."""
     key = (n, sp, p, M)
     if memo is not None and key in memo:
         y, exact = memo[key]
@@ -174,7 +177,18 @@ def _kernels(n: int, sp: float, p: float, M: int, L: int, o: int, memo=None) -> 
         y, exact = _offsets_sinc(n, sp, p, M)
         if memo is not None and M * n <= _MEMO_ELEMS:
             memo[key] = (y, exact)
-    T = L * p / sp  # the grid's period in voxels: frequencies a / T, |a| < T / 2
+    gkey = (n, sp, p, M, L, o)
+    if grids is not None and gkey in grids:
+        return exact, grids[gkey]
+    per = _periodic(y, L * p / sp, M, L, o)
+    if grids is not None and M * n <= _MEMO_ELEMS:
+        grids[gkey] = per
+    return exact, per
+
+
+def _periodic(y: np.ndarray, T: float, M: int, L: int, o: int) -> np.ndarray:
+    """The renderer's kernel at the offsets ``y`` (voxels) for a grid of period ``T`` voxels
+    (L pixels starting at pixel o; zero outside it), (M, n)."""
     A = int(math.ceil(T / 2.0)) - 1
     # sum over |a| <= A of cos(2 pi a y / T) / T, the Dirichlet kernel (2A + 1 where y / T is whole)
     u = np.pi * y / T
@@ -183,7 +197,7 @@ def _kernels(n: int, sp: float, p: float, M: int, L: int, o: int, memo=None) -> 
     per = np.where(whole, 2.0 * A + 1.0, np.sin((2 * A + 1) * u) / np.where(whole, 1.0, sn)) / T
     inside = (np.arange(M) >= o) & (np.arange(M) < o + L)
     per[~inside] = 0.0
-    return exact, per
+    return per
 
 
 #: The largest image side :func:`axis_tail_db` forms as images (float32, a few (M, M) arrays);
@@ -246,6 +260,7 @@ def axis_tail_db(proj: Projections, spacing, tail: float, memo: dict | None = No
     # the projections along z, y and x, each with either of its axes along the image's rows
     # (rolled by 90 degrees; the grid's lengths are odd along rows) and both pixel parities
     views = []
+    grids = {}  # an axis is the rows of two of the six views and the columns of two: its grids recur
     for P, (a0, a1) in zip(proj.p, ((1, 2), (0, 2), (0, 1))):
         views += [(P, a0, a1), (P.T, a1, a0)]
     for P, rw, cl in views:
@@ -254,8 +269,8 @@ def axis_tail_db(proj: Projections, spacing, tail: float, memo: dict | None = No
         for M in (M0, M0 + 1):  # both parities of the image against the volume
             Ly, oy = _grid(M, shape[rw] * sp[rw] / p, tail, True)
             Lx, ox = _grid(M, shape[cl] * sp[cl] / p, tail, False)
-            ky = _kernels(shape[rw], sp[rw], p, M, Ly, oy, memo)
-            kx = _kernels(shape[cl], sp[cl], p, M, Lx, ox, memo)
+            ky = _kernels(shape[rw], sp[rw], p, M, Ly, oy, memo, grids)
+            kx = _kernels(shape[cl], sp[cl], p, M, Lx, ox, memo, grids)
             e2, den = (_image_energy if M <= _IMAGE_PIXELS else _difference_energy)(P, *ky, *kx)
             if den > 0.0:
                 worst = max(worst, e2 / den)

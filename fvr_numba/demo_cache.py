@@ -1,6 +1,6 @@
 """The prepared demo spectrum kept for the next run, beside the kernel cache.
 
-``fvr render demo`` (and ``turntable`` / ``info``'s demo) prepares the same built-in CT head on
+``fvr render demo`` and ``fvr turntable demo`` prepare the same built-in CT head on
 every run: on a run whose kernels are cached, that prepare (its kernels loaded from the disk,
 the transform, the worst-view tail prediction) was a third of the command's CPU time.
 :func:`cached_prepare` keeps the spectrum in ``<kernel cache folder>/fvr-demo/`` and reads it
@@ -220,7 +220,7 @@ def cached_prepare(volume, *, folder=None, **kwargs):
 
     The spectrum read back renders exactly what the fresh one does (the same arrays, encoding,
     filter, scale and spacing; its ``info`` is that of the run that computed it, timings
-    included).
+    included, and the warnings that run gave are not given again).
 
     Parameters
     ----------

@@ -205,3 +205,26 @@ def test_bench_startup_removes_the_kept_spectrum_folder():
     from bench import startup
 
     assert startup.DEMO_FOLDER == demo_cache.FOLDER
+
+
+def test_tail_prediction_reuses_each_axis_grid(demo, monkeypatch):
+    """The demo's tail prediction computes each periodic kernel once per grid (an axis is the rows
+    of two views and the columns of two), with the same figures as without keeping them."""
+    from fvr_numba import aliasing
+
+    vol, kw = demo
+    proj = aliasing.Projections.of(vol, float(vol.min()))
+    calls = []
+    real = aliasing._periodic
+    monkeypatch.setattr(aliasing, "_periodic", lambda *a: calls.append((a[0].shape,) + a[1:]) or real(*a))
+    for t in (0.0, 0.5):
+        calls.clear()
+        fig = aliasing.axis_tail_db(proj, kw["spacing"], t)
+        # 6 views x 2 parities x (rows, columns) = 24 kernels, each grid of them computed once
+        assert len(calls) == len(set(calls)) < 24
+        with monkeypatch.context() as m:  # no grids kept: each view's kernels computed, the same figure
+            kernels = aliasing._kernels
+            m.setattr(aliasing, "_kernels", lambda *a: kernels(*a[:7]))
+            calls.clear()
+            assert aliasing.axis_tail_db(proj, kw["spacing"], t) == fig
+            assert len(calls) == 24
