@@ -18,6 +18,9 @@
   ``parallel=True`` code at once.  We ask for ``omp`` then ``tbb`` (both thread-safe) and, since
   a machine may have neither, every public entry point that runs a parallel kernel holds
   :data:`KERNEL_LOCK` when the resolved layer is not known to be thread-safe.
+* :func:`njit` is Numba's, but for the load of a cached kernel: Numba refreshes its typing and
+  target contexts first (every registry of its built-ins imported and installed, ~0.3 s of CPU),
+  which reading compiled code does not need; ours skip it (a compilation still refreshes).
 * ``fastmath`` is off: the kernels are accuracy-checked at -60 dB and we want IEEE behaviour
   (only :data:`JIT_SUMS`, for float64 sums, allows reassociation).
 """
