@@ -2,11 +2,15 @@
 channel images and materials DRRs, checked once per :class:`fvr_numba.rendering.Renderer`.
 
 Every output is a linear combination of the stored arrays' slices (D and the C - 1 stored
-channels, :func:`fvr_numba.channels.matrix`): the slices are interpolated two arrays per pass
-of the slice kernel (:func:`fvr_numba.kernels.slice._extract` with its second spectrum, the
-filter weights shared) with the combination's coefficients, summed in the frequency domain,
-and inverted by one (batched) inverse FFT.  The channel arrays carry no adaptive marks: their
-slices take the large filter everywhere (as ``adaptive=False``).
+channels, :func:`fvr_numba.channels.matrix`): the slices of the arrays with a non-zero
+coefficient are interpolated in one traversal of the slice grid
+(:func:`fvr_numba.kernels.slice_arrays._extract_arrays`: positions, bounds and filter weights
+once per sample, whatever the number of arrays, one compiled signature), combined with the
+coefficients sample by sample, and inverted by one (batched) inverse FFT.  D takes the adaptive
+small filter where its marks say so (as a plain view of it would); the stored channels carry no
+marks (measured not to pay: at ``balanced`` their pass-3 bound allows under 0.001 % of a CT's
+channel samples to be marked, against the 2 % below which render would not use them), so their
+slices take the large filter everywhere.
 """
 
 from __future__ import annotations
@@ -145,32 +149,29 @@ def extractor(cp: ChannelPlan, cancel_error=RuntimeError):
 
     def extract(spec, plan, adaptive, unrolled, cancelled):
         M = cp.M
-        n = M.shape[0]
         arrs = stored_arrays(spec)
         cols = [i for i in range(M.shape[1]) if np.any(M[:, i] != 0)]
         k = int(spec.encoding.exponent)
-        z = np.zeros(n)
-        total = np.zeros((plan.rows, plan.cols, n), np.complex64)
+        # D carries the adaptive marks (where computed); the stored channels carry none
+        marks = ex.marks_used(spec, adaptive)
+        arrays = [arrs[i][0] for i in cols]
+        scales = [math.ldexp(1.0 / arrs[i][1], -k) for i in cols]
+        marked = [marks and i == 0 for i in cols]
+        coef = M[:, cols]
+        total = np.empty((plan.rows, plan.cols, M.shape[0]), np.complex64)
         c = np.zeros(3, dtype=np.int64)
-        for term in plan.terms:
+        if not cols:  # every coefficient zero (weights of 0)
+            total[:] = 0
+            return total, c, k
+        for t, term in enumerate(plan.terms):
+            if cancelled is not None and cancelled():
+                raise cancel_error("the render was cancelled")
             ea = plan.ea if term.phase == 1.0 else plan.ea * term.phase
-            for p in range(0, len(cols), 2):
-                if cancelled is not None and cancelled():
-                    raise cancel_error("the render was cancelled")
-                i = cols[p]
-                j = cols[p + 1] if p + 1 < len(cols) else None
-                a, sa = arrs[i]
-                b, sb = arrs[j] if j is not None else (a[:1], 1.0)
-                out = np.empty((plan.rows, plan.cols, n), dtype=np.complex64)
-                # the pair's coefficients as the kernel's ambient and |grad| terms (no marks)
-                mi = np.ascontiguousarray(M[:, i], np.float64)
-                mj = z if j is None else np.ascontiguousarray(M[:, j], np.float64)
-                counts = ex.extract(
-                    spec, a, b, j is not None, math.ldexp(1.0 / sa, -k), math.ldexp(1.0 / sb, -k), plan,
-                    term.shift, ea, plan.eb, False, unrolled, term.c0, term.c1, (mi, mj, z, z, z, z), out,
-                )  # fmt: skip
-                c += counts.sum(axis=0)
-                total += out
+            counts = ex.extract_arrays(
+                spec, arrays, scales, marked, coef, plan, term.shift, ea, plan.eb, unrolled, term.c0, term.c1,
+                t > 0, total,
+            )  # fmt: skip
+            c += counts.sum(axis=0)
         return total, c, k
 
     return extract

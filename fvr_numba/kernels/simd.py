@@ -70,22 +70,35 @@ def _array_data(context, builder, ty, val):
     return context.make_array(ty)(context, builder, val).data
 
 
-@intrinsic
-def gather_rows(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8):
-    """(A, B) = (sum_rows wz*wy * (H[rz+ry+bx : +8] . wx8), same over the mirrored rows with wxr8)."""
-    if not (isinstance(spec, types.Array) and spec.dtype in (types.uint16, types.uint32)):
-        return None
-    if not all(_is_i64_array(a) for a in (rz, rzm, ry, rym)) or not all(_is_f32_array(a) for a in (wz, wy, wx8, wxr8)):
-        return None
-    is16 = spec.dtype == types.uint16
-    sig = types.UniTuple(types.float32, 2)(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
+def _spec_args(context, builder, signature, args, at):
+    """The arguments as LLVM values, the spectrum's first: its data pointer (from the array, or
+    from ``base`` and ``addr`` when ``at``), then the rest (arrays as data pointers)."""
+    t = signature.args
+    h = 2 if at else 1
+    sp = _at_ptr(context, builder, t[0], args[0], args[1]) if at else _array_data(context, builder, t[0], args[0])
+    rest = [
+        _array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i]
+        for i in range(h, len(args))
+    ]
+    return [sp] + rest
 
+
+def _at_ptr(context, builder, base_ty, base_val, addr):
+    """The data pointer at address ``addr`` typed as ``base``'s elements."""
+    ptr_ty = _array_data(context, builder, base_ty, base_val).type
+    return builder.inttoptr(_i64(builder, addr), ptr_ty)
+
+
+def _spec_ok(spec, addr):
+    """A stored spectrum (uint16 / uint32 array), or with ``addr`` (an integer) its base."""
+    if not (isinstance(spec, types.Array) and spec.dtype in (types.uint16, types.uint32)):
+        return False
+    return addr is None or isinstance(addr, types.Integer)
+
+
+def _codegen_rows(at, is16):
     def codegen(context, builder, signature, args):
-        t = signature.args
-        d = [
-            _array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i]
-            for i in range(len(args))
-        ]
+        d = _spec_args(context, builder, signature, args, at)
         sp, Wv, rz_p, rzm_p, ry_p, rym_p, bx_v, bxm_v, wz_p, wy_p, wx_p, wxr_p = d
         Wc = _i64(builder, Wv)
         acc = cgutils.alloca_once_value(builder, ir.Constant(_V8F, [0.0] * LANES))
@@ -106,32 +119,34 @@ def gather_rows(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8
         B = _dot(builder, builder.load(accm), wxr_p)
         return context.make_tuple(builder, signature.return_type, [A, B])
 
-    return sig, codegen
+    return codegen
+
+
+def _rows_ok(rz, rzm, ry, rym, wz, wy, wx8, wxr8):
+    return all(_is_i64_array(a) for a in (rz, rzm, ry, rym)) and all(_is_f32_array(a) for a in (wz, wy, wx8, wxr8))
 
 
 @intrinsic
-def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8):
-    """As gather_rows, plus the directional derivative sums with weights v . grad phi:
-    returns (A0, B0, A1, B1)."""
-    if not (isinstance(spec, types.Array) and spec.dtype in (types.uint16, types.uint32)):
+def gather_rows(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8):
+    """(A, B) = (sum_rows wz*wy * (H[rz+ry+bx : +8] . wx8), same over the mirrored rows with wxr8)."""
+    if not _spec_ok(spec, None) or not _rows_ok(rz, rzm, ry, rym, wz, wy, wx8, wxr8):
         return None
-    if not all(_is_i64_array(a) for a in (rz, rzm, ry, rym)):
-        return None
-    if not all(_is_f32_array(a) for a in (wz, wy, dz, dy, wx8, wxr8, dx8, dxr8)):
-        return None
-    if not all(v == types.float32 for v in (vz, vy, vx)):
-        return None
-    is16 = spec.dtype == types.uint16
-    sig = types.UniTuple(types.float32, 4)(
-        spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8
-    )
+    sig = types.UniTuple(types.float32, 2)(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
+    return sig, _codegen_rows(False, spec.dtype == types.uint16)
 
+
+@intrinsic
+def gather_rows_at(typingctx, base, addr, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8):
+    """:func:`gather_rows` on the spectrum at address ``addr`` (of ``base``'s dtype)."""
+    if not _spec_ok(base, addr) or not _rows_ok(rz, rzm, ry, rym, wz, wy, wx8, wxr8):
+        return None
+    sig = types.UniTuple(types.float32, 2)(base, addr, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
+    return sig, _codegen_rows(True, base.dtype == types.uint16)
+
+
+def _codegen_rows_d(at, is16):
     def codegen(context, builder, signature, args):
-        t = signature.args
-        d = [
-            _array_data(context, builder, t[i], args[i]) if isinstance(t[i], types.Array) else args[i]
-            for i in range(len(args))
-        ]
+        d = _spec_args(context, builder, signature, args, at)
         (
             sp,
             Wv,
@@ -191,7 +206,40 @@ def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy,
         B1 = builder.fadd(_dot(builder, Qmv, wxr_p), builder.fmul(vx_v, _dot(builder, Pmv, dxr_p)))
         return context.make_tuple(builder, signature.return_type, [A0, B0, A1, B1])
 
-    return sig, codegen
+    return codegen
+
+
+def _rows_d_ok(rz, rzm, ry, rym, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8):
+    if not all(_is_i64_array(a) for a in (rz, rzm, ry, rym)):
+        return False
+    if not all(_is_f32_array(a) for a in (wz, wy, dz, dy, wx8, wxr8, dx8, dxr8)):
+        return False
+    return all(v == types.float32 for v in (vz, vy, vx))
+
+
+@intrinsic
+def gather_rows_d(typingctx, spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8):
+    """As gather_rows, plus the directional derivative sums with weights v . grad phi:
+    returns (A0, B0, A1, B1)."""
+    if not _spec_ok(spec, None) or not _rows_d_ok(rz, rzm, ry, rym, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8):
+        return None
+    sig = types.UniTuple(types.float32, 4)(
+        spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8
+    )
+    return sig, _codegen_rows_d(False, spec.dtype == types.uint16)
+
+
+@intrinsic
+def gather_rows_d_at(
+    typingctx, base, addr, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8
+):
+    """:func:`gather_rows_d` on the spectrum at address ``addr`` (of ``base``'s dtype)."""
+    if not _spec_ok(base, addr) or not _rows_d_ok(rz, rzm, ry, rym, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8):
+        return None
+    sig = types.UniTuple(types.float32, 4)(
+        base, addr, W, rz, rzm, ry, rym, bx, bxm, wz, wy, dz, dy, vz, vy, vx, wx8, wxr8, dx8, dxr8
+    )
+    return sig, _codegen_rows_d(True, base.dtype == types.uint16)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -259,14 +307,19 @@ def _fast_rows(builder, sp, Wn, is16, p0, q0, rs, zm, wy, wz, dy=None, dz=None, 
     return (P, Pm) if dys is None else (P, Pm, Q, Qm)
 
 
-def _fast_args(context, builder, signature, args):
+def _fast_args(context, builder, signature, args, at=False):
+    """The arguments as LLVM values (arrays as data pointers, integers as i64); with ``at`` the
+    first two (``base``, ``addr``) become one, the data pointer at ``addr``."""
     t = signature.args
-    return [
+    vals = [
         _array_data(context, builder, t[i], args[i])
         if isinstance(t[i], types.Array)
         else (_i64(builder, args[i]) if isinstance(t[i], types.Integer) else args[i])
         for i in range(len(args))
     ]
+    if at:
+        return [builder.inttoptr(vals[1], vals[0].type)] + vals[2:]
+    return vals
 
 
 def _fast_typing_ok(W, specs, tabs, floats=()):
@@ -281,18 +334,10 @@ def _fast_typing_ok(W, specs, tabs, floats=()):
     return all(_is_f32_array(t) for t in tabs) and all(v == types.float32 for v in floats)
 
 
-@intrinsic
-def gather_fast(typingctx, spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz):
-    """(A, B): the large-filter Hartley sums around s and -s for an interior sample, W literal.
-    (rx, fx) etc. are the table row and fraction of each axis; p0 / q0 the flat offsets of the
-    first row of taps and of the first mirrored row."""
-    if not _fast_typing_ok(W, (spec,), (tab,)):
-        return None
-    Wn, is16 = int(W.literal_value), spec.dtype == types.uint16
-    sig = types.UniTuple(types.float32, 2)(spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
-
+def _codegen_fast(Wn, is16, at):
     def codegen(context, builder, signature, args):
-        sp, _, p0v, q0v, rsv, zmv, tab_p, rxv, fxv, ryv, fyv, rzv, fzv = _fast_args(context, builder, signature, args)
+        a = _fast_args(context, builder, signature, args, at)
+        sp, _, p0v, q0v, rsv, zmv, tab_p, rxv, fxv, ryv, fyv, rzv, fzv = a
         wx = _lerp_vec(builder, tab_p, rxv, fxv)
         wy = _lerp_vec(builder, tab_p, ryv, fyv)
         wz = _lerp_vec(builder, tab_p, rzv, fzv)
@@ -301,16 +346,36 @@ def gather_fast(typingctx, spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, f
         B = _hsum(builder, builder.fmul(Pm, _reversed(builder, wx, Wn)))
         return context.make_tuple(builder, signature.return_type, [A, B])
 
-    return sig, codegen
+    return codegen
 
 
-def _codegen_d(nspec, Wn, is16):
+@intrinsic
+def gather_fast(typingctx, spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz):
+    """(A, B): the large-filter Hartley sums around s and -s for an interior sample, W literal.
+    (rx, fx) etc. are the table row and fraction of each axis; p0 / q0 the flat offsets of the
+    first row of taps and of the first mirrored row."""
+    if not _fast_typing_ok(W, (spec,), (tab,)):
+        return None
+    sig = types.UniTuple(types.float32, 2)(spec, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
+    return sig, _codegen_fast(int(W.literal_value), spec.dtype == types.uint16, False)
+
+
+@intrinsic
+def gather_fast_at(typingctx, base, addr, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz):
+    """:func:`gather_fast` on the spectrum at address ``addr`` (of ``base``'s dtype)."""
+    if not _spec_ok(base, addr) or not _fast_typing_ok(W, (base,), (tab,)):
+        return None
+    sig = types.UniTuple(types.float32, 2)(base, addr, W, p0, q0, rs, zmul, tab, rx, fx, ry, fy, rz, fz)
+    return sig, _codegen_fast(int(W.literal_value), base.dtype == types.uint16, True)
+
+
+def _codegen_d(nspec, Wn, is16, at=False):
     """Codegen of the depth-cued gathers over ``nspec`` spectra sharing layout and weights:
     per spectrum (A0, B0, A1, B1), the plain sums around s and -s and those with the
-    directional derivative weights v . grad phi."""
+    directional derivative weights v . grad phi (``at``: one spectrum, at an address)."""
 
     def codegen(context, builder, signature, args):
-        a = _fast_args(context, builder, signature, args)
+        a = _fast_args(context, builder, signature, args, at)
         sps = a[:nspec]
         p0v, q0v, rsv, zmv, tab_p, dtab_p, rxv, fxv, ryv, fyv, rzv, fzv, vzv, vyv, vxv = a[nspec + 1 :]
         wx, wy, wz = (_lerp_vec(builder, tab_p, r, f) for r, f in ((rxv, fxv), (ryv, fyv), (rzv, fzv)))
@@ -354,3 +419,65 @@ def gather_fast_d2(typingctx, spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, f
         spec, spec2, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx
     )
     return sig, _codegen_d(2, int(W.literal_value), spec.dtype == types.uint16)
+
+
+@intrinsic
+def gather_fast_d_at(typingctx, base, addr, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx):
+    """:func:`gather_fast_d` on the spectrum at address ``addr`` (of ``base``'s dtype)."""
+    if not _spec_ok(base, addr) or not _fast_typing_ok(W, (base,), (tab, dtab), (vz, vy, vx)):
+        return None
+    sig = types.UniTuple(types.float32, 4)(
+        base, addr, W, p0, q0, rs, zmul, tab, dtab, rx, fx, ry, fy, rz, fz, vz, vy, vx
+    )
+    return sig, _codegen_d(1, int(W.literal_value), base.dtype == types.uint16, True)
+
+
+@intrinsic
+def load_at(typingctx, base, addr, i):
+    """The stored value (its bits, as uint32) at index ``i`` of the spectrum at address ``addr``
+    (of ``base``'s dtype)."""
+    if not _spec_ok(base, addr) or not isinstance(i, types.Integer):
+        return None
+    sig = types.uint32(base, addr, i)
+
+    def codegen(context, builder, signature, args):
+        sp = _at_ptr(context, builder, signature.args[0], args[0], args[1])
+        v = builder.load(builder.gep(sp, [_i64(builder, args[2])]))
+        return builder.zext(v, _I32) if v.type.width < 32 else v
+
+    return sig, codegen
+
+
+@intrinsic
+def prefetch_rows_n(typingctx, base, addrs, n, W, p0, q0, rs, zmul, ly, lz):
+    """Prefetch (into every cache level, for reading) the first value of rows of taps of an
+    interior sample, and of its mirrored rows, in each of the n spectra at ``addrs`` (of
+    ``base``'s dtype and layout; W literal): the rows (tz, ty) with ty == ly or tz == lz (-1:
+    none on that axis), or all W x W rows when ly >= W."""
+    if not _spec_ok(base, None) or not _is_i64_array(addrs) or not isinstance(W, types.IntegerLiteral):
+        return None
+    Wn = int(W.literal_value)
+    sig = types.none(base, addrs, n, W, p0, q0, rs, zmul, ly, lz)
+
+    def codegen(context, builder, signature, args):
+        base_p, addrs_p, nv, _, p0v, q0v, rsv, zmv, lyv, lzv = _fast_args(context, builder, signature, args)
+        i8p = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, _I32, _I32, _I32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        flags = [ir.Constant(_I32, v) for v in (0, 3, 1)]  # read, keep in all levels, data
+        full = builder.icmp_signed(">=", lyv, ir.Constant(_I64, Wn))
+        with cgutils.for_range(builder, nv) as lp:
+            sp = builder.inttoptr(builder.load(builder.gep(addrs_p, [lp.index])), base_p.type)
+            for tz in range(Wn):
+                zoff = builder.mul(zmv, ir.Constant(_I64, tz))
+                pz, qz = builder.add(p0v, zoff), builder.sub(q0v, zoff)
+                on_z = builder.or_(full, builder.icmp_signed("==", lzv, ir.Constant(_I64, tz)))
+                for ty in range(Wn):
+                    on = builder.or_(on_z, builder.icmp_signed("==", lyv, ir.Constant(_I64, ty)))
+                    with builder.if_then(on):
+                        yoff = builder.mul(rsv, ir.Constant(_I64, ty))
+                        for idx in (builder.add(pz, yoff), builder.sub(qz, yoff)):
+                            builder.call(fn, [builder.bitcast(builder.gep(sp, [idx]), i8p)] + flags)
+        return context.get_dummy_value()
+
+    return sig, codegen
