@@ -31,8 +31,9 @@ def _prepare_group() -> None:
 
 
 def _render_group() -> None:
-    """The slice kernel (uint16 and uint32 storage), the clip kernel, the voxel models' fold and
-    the polyenergetic transmission, on empty or one-sample inputs."""
+    """The slice kernel (uint16 and uint32 storage), the clip kernel, the voxel models' fold, the
+    polyenergetic transmission and the channel views' slice kernel, on empty or one-sample
+    inputs."""
     from . import fold, image, poly
 
     for dt in (np.uint16, np.uint32):
@@ -44,6 +45,8 @@ def _render_group() -> None:
         np.zeros((2, 2), np.complex128), np.zeros((1, 1, 1), np.complex64), 0, 0, f64, f64, f64, 2, c128, c128, True
     )
     poly._transmit(0, 0, np.zeros((1, 1), np.float32), np.zeros((1, 1)), np.ones(1), np.zeros(1, np.float32))
+    for dt in (np.uint16, np.uint32):  # the channel views' kernel last: the plain views' come first
+        compile_extract_arrays(dt)
 
 
 def compile_extract(dtype) -> None:
@@ -90,6 +93,49 @@ def compile_extract(dtype) -> None:
         f64,
         f64,
         f64,
+        np.zeros((1, 1, 1), np.complex64),
+        np.zeros((1, 3), np.int64),
+    )
+
+
+def compile_extract_arrays(dtype) -> None:
+    """Compile :func:`fvr_numba.kernels.slice_arrays._arrays_tiles` (channel views) for spectra
+    stored as ``dtype`` (uint16 or uint32) with the argument types ``extraction.extract_arrays``
+    passes, by a call on no tile."""
+    from .._jit import readonly
+    from .slice_arrays import _arrays_tiles
+
+    base = readonly(np.zeros(8, dtype))  # as _extract_arrays passes it
+    i64 = np.zeros(3, np.int64)
+    f64 = np.zeros(3)
+    c128 = np.zeros(1, np.complex128)
+    tab = np.zeros((2, 8), np.float32)
+    _arrays_tiles(
+        0,
+        0,
+        base,
+        np.zeros(1, np.int64),
+        np.zeros(1, np.bool_),
+        np.zeros((1, 1)),
+        True,
+        i64,
+        1,
+        f64,
+        f64,
+        f64,
+        c128,
+        c128,
+        tab,
+        tab,
+        1.0,
+        3,
+        np.zeros(1),
+        np.float32(1.0),
+        True,
+        1.0,
+        0.0,
+        f64,
+        False,
         np.zeros((1, 1, 1), np.complex64),
         np.zeros((1, 3), np.int64),
     )
