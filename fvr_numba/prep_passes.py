@@ -641,7 +641,12 @@ def _threshold_pass(st: _State) -> None:
     if st.adaptive:
         st.report(0.6, "marks")
         for si, s in enumerate(st.specs):
-            if s.chan is None:  # the channels carry no marks (render takes the large filter for them)
+            # the stored channels carry no marks (render takes the large filter for them): on the
+            # CThead in HU (256^3) their own thresholds would allow at most 0.0008 % and 0.0004 %
+            # of the air and bone spectra to be marked at balanced, 7 % and 12 % at fast, against
+            # MIN_MARKED_FRACTION = 2 %, for this pass's cost per channel (about an eighth of a
+            # one-channel prepare)
+            if s.chan is None:
                 _threshold(st, s, si)
     st.lap("pass3")
     st.pool.bufs.clear()
