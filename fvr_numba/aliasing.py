@@ -105,12 +105,16 @@ _MARGIN_PX = 8
 
 class Projections:
     """The three axis projections of a volume (f - shift summed along z, y and x), added slab
-    by slab (:meth:`add`): what :func:`axis_tail_db` reads."""
+    by slab (:meth:`add`): what :func:`axis_tail_db` reads.  ``slab_dtype``: the type a slab's
+    sums are taken in before they are added to the float64 projections (float32 for the
+    stored channels of a channel spectrum: a third of the time, sums of at most a slab's planes
+    or a row; D's stay float64)."""
 
-    def __init__(self, shape, shift: float = 0.0):
+    def __init__(self, shape, shift: float = 0.0, slab_dtype=np.float64):
         nz, ny, nx = (int(n) for n in shape)
         self.shape = (nz, ny, nx)
         self.shift = float(shift)
+        self.slab_dtype = np.dtype(slab_dtype)
         self.p = [np.zeros((ny, nx)), np.zeros((nz, nx)), np.zeros((nz, ny))]
 
     def add(self, a: np.ndarray, z0: int, l0: int = 0, planes: int | None = None) -> None:
@@ -118,9 +122,10 @@ class Projections:
         m = a.shape[0] - l0 if planes is None else planes
         v = a[l0 : l0 + m]
         ny, nx = self.shape[1:]
-        self.p[0] += v.sum(axis=0, dtype=np.float64) - m * self.shift
-        self.p[1][z0 : z0 + m] += v.sum(axis=1, dtype=np.float64) - ny * self.shift
-        self.p[2][z0 : z0 + m] += v.sum(axis=2, dtype=np.float64) - nx * self.shift
+        dt = self.slab_dtype
+        self.p[0] += v.sum(axis=0, dtype=dt) - m * self.shift
+        self.p[1][z0 : z0 + m] += v.sum(axis=1, dtype=dt) - ny * self.shift
+        self.p[2][z0 : z0 + m] += v.sum(axis=2, dtype=dt) - nx * self.shift
 
     @classmethod
     def of(cls, vol, shift: float = 0.0) -> Projections:
@@ -274,4 +279,142 @@ def axis_tail_db(proj: Projections, spacing, tail: float, memo: dict | None = No
             e2, den = (_image_energy if M <= _IMAGE_PIXELS else _difference_energy)(P, *ky, *kx)
             if den > 0.0:
                 worst = max(worst, e2 / den)
+    return 10.0 * math.log10(worst) if worst > 0 else -math.inf
+
+
+# ----------------------------------------------------------------------------- combinations
+#: :func:`tail_grams` forms the images (two float64 stacks of S images a view) up to this many
+#: image elements (S M^2, 32 MB a stack); beyond it the Gram matrices of the kernels.
+_GRAM_IMAGE_ELEMS = 1 << 22
+#: :func:`combination_db` trusts a combination's quadratic forms where its exact image's energy
+#: is at least this fraction of (sum_i |c_i| ||X P_i||)^2 (else the terms cancel to within the
+#: Grams' rounding: None, the caller's safe tail).
+COND_MIN = 1e-3
+
+
+def _view_list(proj: Projections) -> list:
+    """The six axis views of :func:`axis_tail_db`: (projection index, transposed, row axis, column axis)."""
+    out = []
+    for k, (a0, a1) in enumerate(((1, 2), (0, 2), (0, 1))):
+        out += [(k, False, a0, a1), (k, True, a1, a0)]
+    return out
+
+
+def tail_grams(projs, spacing, tails) -> tuple[np.ndarray, np.ndarray]:
+    """The Gram matrices of the axis views' exact images and tail errors over S arrays (the
+    stored arrays of a channel spectrum: D and the stored channels), so that the prediction of
+    :func:`axis_tail_db` for any combination sum_i c_i a_i is a ratio of quadratic forms in c
+    (:func:`combination_db`): the projection is linear, the combination's projections are
+    sum_i c_i P_i, and so are its exact image X and its error E on every view.
+
+    Parameters
+    ----------
+    projs : sequence of Projections
+        The S arrays' axis projections, of one shape.
+    spacing : sequence of 3 floats
+    tails : sequence of floats
+        The FFT tails to compute the errors for.
+
+    Returns
+    -------
+    GX : numpy.ndarray
+        (V, S, S) float64, <X P_i, X P_j> on each of the V = 12 views of :func:`axis_tail_db`
+        (six axis views, both pixel parities, in its order).
+    GE : numpy.ndarray
+        (T, V, S, S) float64, <E_t P_i, E_t P_j> for each tail t.
+    """
+    sp = [float(s) for s in spacing]
+    shape = projs[0].shape
+    S = len(projs)
+    d = default_pixels(shape, sp)
+    p = min(sp) * max(1.0, d / _MAX_PIXELS)
+    M0 = int(math.ceil(min(d, _MAX_PIXELS)))
+    views = [(v, M) for v in _view_list(projs[0]) for M in (M0, M0 + 1)]
+    GX = np.zeros((len(views), S, S))
+    GE = np.zeros((len(tails), len(views), S, S))
+    for vi, ((k, tr, rw, cl), M) in enumerate(views):
+        P = np.stack([(q.p[k].T if tr else q.p[k]) for q in projs])
+        nr, nc = shape[rw], shape[cl]
+        ey = _offsets_sinc(nr, sp[rw], p, M)
+        ex = _offsets_sinc(nc, sp[cl], p, M)
+        per = []
+        for t in tails:
+            Ly, oy = _grid(M, nr * sp[rw] / p, t, True)
+            Lx, ox = _grid(M, nc * sp[cl] / p, t, False)
+            per.append((_periodic(ey[0], Ly * p / sp[rw], M, Ly, oy), _periodic(ex[0], Lx * p / sp[cl], M, Lx, ox)))
+        if M <= _IMAGE_PIXELS and S * M * M <= _GRAM_IMAGE_ELEMS:
+            GX[vi], ge = _grams_images(P, ey[1], ex[1], per)
+        else:
+            GX[vi], ge = _grams_kernels(P, ey[1], ex[1], per)
+        for ti in range(len(tails)):
+            GE[ti, vi] = ge[ti]
+    return GX, GE
+
+
+def _grams_images(P, ey, ex, per) -> tuple[np.ndarray, list]:
+    """:func:`tail_grams` of one view from the (S, M, M) images (float32 products, float64 sums,
+    as :func:`_image_energy`)."""
+    S = P.shape[0]
+    P32 = P.astype(np.float32)
+    ey32, ex32 = ey.astype(np.float32), ex.astype(np.float32)
+    X = np.matmul(np.matmul(ey32, P32), ex32.T).astype(np.float64).reshape(S, -1)
+    gx = X @ X.T
+    out = []
+    for py, px in per:
+        E = np.matmul(np.matmul(py.astype(np.float32), P32), px.astype(np.float32).T).astype(np.float64)
+        E = E.reshape(S, -1)
+        E -= X
+        out.append(E @ E.T)
+        del E
+    return gx, out
+
+
+def _grams_kernels(P, ey, ex, per) -> tuple[np.ndarray, list]:
+    """:func:`tail_grams` of one view from the kernels' Gram matrices (float64, as
+    :func:`_difference_energy`): <A P_i B^T, C P_j D^T> = sum(P_i (A^T C) P_j (D^T B))."""
+    S = P.shape[0]
+    flat = P.reshape(S, -1)
+
+    def form(gy, gx):  # sum_ab P_i[a, b] (gy P_j gx)[a, b] for all i, j
+        Q = np.matmul(np.matmul(gy, P), gx).reshape(S, -1)
+        return flat @ Q.T
+
+    gyy, gxx = ey.T @ ey, ex.T @ ex
+    gx = form(gyy, gxx)
+    out = []
+    for py, px in per:
+        pe_y, ep_x = py.T @ ey, ex.T @ px
+        g = form(py.T @ py, px.T @ px) - form(pe_y, ep_x) - form(pe_y.T, ep_x.T) + gx
+        out.append(0.5 * (g + g.T))
+    return 0.5 * (gx + gx.T), out
+
+
+def combination_db(GE: np.ndarray, GX: np.ndarray, c) -> float | None:
+    """:func:`axis_tail_db` of the combination sum_i c_i a_i from :func:`tail_grams`' matrices of
+    one tail (GE (V, S, S), GX (V, S, S)): 10 log10 of the worst over the views of
+    c^T GE c / c^T GX c (-inf for a zero combination); None where the terms cancel (the
+    combination's exact energy below :data:`COND_MIN` of the terms', where the Grams'
+    rounding could decide it).
+
+    Parameters
+    ----------
+    GE, GX : numpy.ndarray
+    c : array_like
+        (S,) coefficients of the arrays.
+
+    Returns
+    -------
+    float or None
+    """
+    c = np.asarray(c, np.float64)
+    num = np.einsum("vij,i,j->v", GE, c, c)
+    den = np.einsum("vij,i,j->v", GX, c, c)
+    norms = np.sqrt(np.maximum(np.einsum("vii->vi", GX), 0.0))
+    scale = (norms @ np.abs(c)) ** 2
+    live = scale > 0
+    if not np.any(live):
+        return -math.inf
+    if np.any(den[live] < COND_MIN * scale[live]):
+        return None
+    worst = float(np.max(np.maximum(num[live], 0.0) / den[live]))
     return 10.0 * math.log10(worst) if worst > 0 else -math.inf

@@ -6,7 +6,8 @@ channels, :func:`fvr_numba.channels.matrix`): the slices of the arrays with a no
 coefficient are interpolated in one traversal of the slice grid
 (:func:`fvr_numba.kernels.slice_arrays._extract_arrays`: positions, bounds and filter weights
 once per sample, whatever the number of arrays, one compiled signature), combined with the
-coefficients sample by sample, and inverted by one (batched) inverse FFT.  D takes the adaptive
+coefficients sample by sample, and inverted by one (batched) inverse FFT, on a grid whose FFT
+tail is what the outputs show (:func:`view_tail`), not necessarily D's.  D takes the adaptive
 small filter where its marks say so (as a plain view of it would); the stored channels carry no
 marks (measured not to pay: at ``balanced`` their pass-3 bound allows under 0.001 % of a CT's
 channel samples to be marked, against the 2 % below which render would not use them), so their
@@ -49,6 +50,11 @@ class ChannelPlan:
     M: np.ndarray
     images: bool = False
     beam: tuple | None = None
+    tail: float | None = None
+
+    def with_tail(self, spec) -> ChannelPlan:
+        """This plan with its FFT tail: what its outputs need (:func:`view_tail`)."""
+        return replace(self, tail=view_tail(spec, self))
 
     @property
     def arrays(self) -> int:
@@ -109,19 +115,31 @@ def check(spec, o: dict, lights, ambient) -> ChannelPlan | None:
     if o["drr"] and spec.channel_kind == "materials":
         if given:
             raise ValueError(f"{given[0]} cannot be used with a materials DRR (drr=True)")
-        return ChannelPlan(ch.matrix(meta), beam=_beam(spec, o))
+        return ChannelPlan(ch.matrix(meta), beam=_beam(spec, o)).with_tail(spec)
     if poly_given:
         raise ValueError(f"{poly_given[0]} needs a materials spectrum (prepare with units='hu', materials='auto')")
     if not given:
         return None
     if o["channels"]:
-        return ChannelPlan(np.ones((1, 1)) if meta is None else ch.matrix(meta), images=True)
+        return ChannelPlan(np.ones((1, 1)) if meta is None else ch.matrix(meta), images=True).with_tail(spec)
     if meta is None:
         raise ValueError(f"{given[0]} needs a spectrum with channels (prepare with materials=, labels= or basis=)")
     if o["drr"]:
         raise ValueError(f"{given[0]} cannot be used with drr=True")
     w = ch.resolve_weights(meta, o["weights"]) if o["weights"] is not None else ch.transfer_weights(meta, o["transfer"])
-    return ChannelPlan((w @ ch.matrix(meta))[None, :])
+    return ChannelPlan((w @ ch.matrix(meta))[None, :]).with_tail(spec)
+
+
+def view_tail(spec, cp: ChannelPlan) -> float:
+    """The FFT tail of ``cp``'s view (:func:`fvr_numba.channels.view_tail`): its outputs' own,
+    the largest over them -- each of the C images of ``images``; for a materials DRR each
+    energy node's exponent sum_m mu_m(E) R_m, whose line integrals the transmission is taken
+    of; D's tail for a single-channel spectrum or a spectrum without the tails' Grams."""
+    fallback = float(spec.encoding.tail)
+    if spec.channel_meta is None:
+        return fallback
+    rows = cp.M if cp.beam is None else np.asarray(cp.beam[1], np.float64).T @ cp.M
+    return ch.view_tail(spec.channel_meta, rows, fallback)
 
 
 def stored_arrays(spec) -> list:

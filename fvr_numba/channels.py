@@ -38,12 +38,15 @@ rounding).  C channels cost C spectra, the default view costs one slice.
 
 from __future__ import annotations
 
+import base64
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from . import aliasing
 from .validate import check_real
 
 #: Most channels a spectrum may have (prepare refuses more before allocating).
@@ -435,6 +438,11 @@ def check_meta(meta, name="spectrum") -> dict:
         raise ValueError(f"{name}: bad channels object in the header")
     if default[derived] == 0.0:
         raise ValueError(f"{name}: bad channels object in the header")
+    if meta.get("tails") is not None:
+        try:
+            _check_tails(meta["tails"], C)
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{name}: bad channel tails in the header") from None
     return meta
 
 
@@ -541,3 +549,119 @@ def transfer_weights(meta, transfer, name="transfer") -> np.ndarray:
         tx = np.interp(x, v, t)
         w[k] = np.trapezoid(tx * phi, x) / np.trapezoid(phi, x)
     return w
+
+
+# ----------------------------------------------------------------------------- the views' FFT tails
+#: Views of the axis-view tail Grams (aliasing.tail_grams: six axis views, two pixel parities).
+TAIL_VIEWS = 12
+
+
+def pack_tails(GX, GE, ladder, data_tail, target_db, alias_db, oblique_db) -> dict:
+    """The channel metadata's ``tails`` object from :func:`fvr_numba.aliasing.tail_grams` over
+    the S stored arrays (D first) for the tails of ``ladder`` (those below D's, ``data_tail``):
+    the Grams' upper triangles as little-endian float64, base64 (``gram``: GX, then GE per
+    tail), with what :func:`view_tail` compares them to (``target_db``: the preset's bound less
+    prepare's margin, ``alias_db``: D's aliasing prediction, ``oblique_db``)."""
+    out = {"data": float(data_tail), "ladder": [float(t) for t in ladder]}
+    if not out["ladder"]:  # nothing below D's tail: every view takes it
+        return out
+    S = GX.shape[-1]
+    iu = np.triu_indices(S)
+    stack = np.concatenate([GX[None], GE], axis=0)[..., iu[0], iu[1]]
+    out.update(
+        arrays=int(S),
+        target_db=float(target_db),
+        alias_db=None if alias_db is None or not math.isfinite(alias_db) else float(alias_db),
+        oblique_db=float(oblique_db),
+        gram=base64.b64encode(np.ascontiguousarray(stack, "<f8").tobytes()).decode("ascii"),
+    )
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _unpack(gram: str, T: int, S: int) -> tuple[np.ndarray, np.ndarray]:
+    flat = np.frombuffer(base64.b64decode(gram.encode("ascii"), validate=True), "<f8")
+    iu = np.triu_indices(S)
+    n = len(iu[0])
+    if flat.size != (T + 1) * TAIL_VIEWS * n or not np.all(np.isfinite(flat)):
+        raise ValueError("bad tail Grams")
+    full = np.zeros((T + 1, TAIL_VIEWS, S, S))
+    full[..., iu[0], iu[1]] = flat.reshape(T + 1, TAIL_VIEWS, n)
+    full[..., iu[1], iu[0]] = flat.reshape(T + 1, TAIL_VIEWS, n)
+    full.setflags(write=False)
+    return full[0], full[1:]
+
+
+def _check_tails(tails, C: int) -> None:
+    ladder = [float(t) for t in tails["ladder"]]
+    data = float(tails["data"])
+    if not (math.isfinite(data) and data >= 0 and all(math.isfinite(t) and 0 <= t < data for t in ladder)):
+        raise ValueError("bad tails")
+    if ladder != sorted(set(ladder)):
+        raise ValueError("bad tails")
+    if ladder:
+        S = int(tails["arrays"])
+        if S != C:  # D and the C - 1 stored channels
+            raise ValueError("bad tails")
+        float(tails["target_db"]), float(tails["oblique_db"])
+        _unpack(tails["gram"], len(ladder), S)
+
+
+def _db_sum(*dbs) -> float:
+    e = sum(10.0 ** (d / 10.0) for d in dbs if d is not None and math.isfinite(d))
+    return 10.0 * math.log10(e) if e > 0 else -math.inf
+
+
+def view_tail(meta, coefs, fallback: float) -> float:
+    """The FFT tail of a channel view whose outputs are the rows of ``coefs`` (outputs x stored
+    arrays, :func:`matrix` combined with the weights): for each output the smallest tail of the
+    spectrum's ladder whose prediction for that output's own projections (exact by linearity,
+    :func:`fvr_numba.aliasing.combination_db`), with D's aliasing, keeps the bound as prepare
+    keeps D's; the largest over the outputs.  ``fallback`` (D's tail) where the metadata has no
+    tails (older files, a fixed tail, D's tail already the preset's), where no ladder tail keeps
+    an output's bound, or where an output's terms cancel.
+
+    Parameters
+    ----------
+    meta : dict or None
+        The spectrum's channels object.
+    coefs : array_like
+        (outputs, S) coefficients of the stored arrays.
+    fallback : float
+
+    Returns
+    -------
+    float
+    """
+    tails = None if meta is None else meta.get("tails")
+    if not tails or not tails["ladder"]:
+        return float(fallback)
+    ladder = [float(t) for t in tails["ladder"]]
+    S = int(tails["arrays"])
+    GX, GE = _unpack(tails["gram"], len(ladder), S)
+    A = np.atleast_2d(np.asarray(coefs, np.float64))
+    if A.shape[1] != S:
+        return float(fallback)
+    target, alias, obl = float(tails["target_db"]), tails["alias_db"], float(tails["oblique_db"])
+    worst = 0
+    for c in A:
+        if not np.any(c != 0):
+            continue  # a zero output: any tail
+        k = 0
+        while k < len(ladder):
+            db = aliasing.combination_db(GE[k], GX, c)
+            if db is not None and _db_sum(alias, db + obl) <= target:
+                break
+            if db is None:
+                return float(fallback)
+            k += 1
+        if k == len(ladder):
+            return float(fallback)
+        worst = max(worst, k)
+    return ladder[worst]
+
+
+def channel_tails(meta, fallback: float) -> dict:
+    """Each channel's own view tail (:func:`view_tail` of its row of :func:`matrix`), by name."""
+    A = matrix(meta)
+    return {n: view_tail(meta, A[c][None], fallback) for c, n in enumerate(meta["names"])}

@@ -120,9 +120,22 @@ def band_box(gu: np.ndarray, gw: np.ndarray, half: np.ndarray) -> tuple[float, f
 
 
 def plan_view(
-    spec, R, size, p, center, depth_cue, depth_cue_mode, ambient, lights, method="auto", model="bandlimited"
+    spec,
+    R,
+    size,
+    p,
+    center,
+    depth_cue,
+    depth_cue_mode,
+    ambient,
+    lights,
+    method="auto",
+    model="bandlimited",
+    tail: float | None = None,
 ) -> ViewPlan:
-    """The plan of one view of ``spec`` (checked arguments; R the rotation, p the pixel size).
+    """The plan of one view of ``spec`` (checked arguments; R the rotation, p the pixel size;
+    ``tail`` the FFT tail, None: the spectrum's, ``spec.encoding.tail``; a channel view's is its
+    outputs', :func:`fvr_numba.channel_render.view_tail`).
 
     A voxel model other than "bandlimited" (:mod:`fvr_numba.voxel_model`) takes the "fft" path,
     on a grid that also holds the interpolated object's footprint (one voxel more per side), and
@@ -135,7 +148,7 @@ def plan_view(
     U, W, V = R[:, 0], R[:, 1], R[:, 2]
     ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
     ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
-    tail = spec.encoding.tail
+    tail = spec.encoding.tail if tail is None else float(tail)
     if model != "bandlimited":  # the tent (or box) reaches a voxel (half a voxel) past the samples
         method = "fft"
         ext_u += 2.0 * float(np.sum(np.abs(U) * sp)) / p
@@ -271,8 +284,9 @@ class RenderCost:
 
 def plan_cost(plan: ViewPlan, spec, adaptive: bool = True, arrays: int | None = None) -> RenderCost:
     """Bytes and seconds of rendering ``plan`` (see :class:`RenderCost`); ``arrays``: the
-    stored arrays a channel view interpolates (:mod:`fvr_numba.channel_render`: two per pass
-    over the slice, the filter weights shared), None for a plain view."""
+    stored arrays a channel view interpolates (those with a non-zero coefficient,
+    :mod:`fvr_numba.channel_render`: one pass over the slice, positions and filter weights once
+    per sample, each array's taps), None for a plain view."""
     if plan.model != "bandlimited":
         return _model_cost(plan, spec)
     My, Mx = plan.size
@@ -294,12 +308,9 @@ def plan_cost(plan: ViewPlan, spec, adaptive: bool = True, arrays: int | None = 
     taps = W**3 * (2 if spec.grad is not None and np.any(plan.cgrad != 0) else 1)
     total = plan.rows * plan.cols
     ext_s = nt * (inside * (SEC_PER_SAMPLE + SEC_PER_TAP * taps) + (total - inside) * SEC_PER_EMPTY)
-    if arrays is not None:  # a channel view: the arrays two by two, each pass a slice of nch outputs
-        passes = max(1, -(-arrays // 2))
+    if arrays is not None:  # a channel view: one pass, each sample's taps in every array used
         taps = W**3 * max(1, arrays)
-        ext_s = nt * (
-            passes * (inside * SEC_PER_SAMPLE + (total - inside) * SEC_PER_EMPTY) + inside * SEC_PER_TAP * taps
-        )
+        ext_s = nt * (inside * (SEC_PER_SAMPLE + SEC_PER_TAP * taps) + (total - inside) * SEC_PER_EMPTY)
     return RenderCost(
         plan.method,
         (plan.Ly, plan.Lx),

@@ -42,6 +42,7 @@ one :class:`_State`.  Each step's wall time is summed per call into
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import threading
@@ -110,6 +111,7 @@ class _Spec1:
         self.thr = 0.0
         self.ones = False  # a zero spectrum: every sample marked (as before)
         self.mark_bound = None  # pass 3: at most this many samples can be marked
+        self.proj = None  # a stored channel's axis projections (pass 1: its views' FFT tails)
 
 
 @dataclass(eq=False)
@@ -153,6 +155,7 @@ class _State:
     energies: list | None = None  # per axis, the energy of each plane of (f - b) (the profiles)
     proj: aliasing.Projections | None = None  # the three axis projections of (f - b) norm
     tail: float = 0.0
+    chan_tails: dict | None = None  # the channel views' tails (channels.pack_tails), channel spectra only
     accuracy: dict = field(default_factory=dict)
     pred_db: float = -math.inf
     bare_db: float = -math.inf
@@ -409,6 +412,9 @@ def _transform_setup(st: _State) -> None:
     st.specs = [_Spec1("data")] + ([_Spec1("grad")] if st.cfg.shading else [])
     if st.chv is not None:
         st.specs += [_Spec1(f"ch{c}", chan=c) for c in st.chv.stored]
+        for s in st.specs:
+            if s.chan is not None:
+                s.proj = aliasing.Projections(plan.shape, 0.0, np.float32)
     t1dir = _tmpdir(st) if plan.t1_on_disk else None
     for s in st.specs:
         if plan.whole:
@@ -494,6 +500,8 @@ def _transform_slab(st: _State, z0: int, z1: int) -> None:
             st.prof.add(x, z0, l0, m)
     with st.tick("p1 projections"):
         st.proj.add(x, z0, l0, m)
+        for s, v, _, ll in chans:  # the stored channels' own (their views' tails, _channel_tails)
+            s.proj.add(v, z0, ll, m)
     with parallel_section(), st.tick("p1 stats"):
         K._slab_stats(
             x, l0, r0, nz, float(sp[0]), float(sp[1]), float(sp[2]), st.gnorm, st.off_n,
@@ -731,6 +739,8 @@ def _choose_encoding(st: _State) -> None:
     if not cfg.tail_fixed and _db_sum(alias, tail_pred(st.tail)) > target:
         ladder = [t for t in _TAILS if t > cfg.tail] or [cfg.tail]
         st.tail = next((t for t in ladder if _db_sum(alias, tail_pred(t)) <= target), ladder[-1])
+    if st.chv is not None:
+        st.chan_tails = _channel_tails(st, alias, target)
     pred32 = _db_sum(alias, tail_pred(st.tail))
     pred16 = _db_sum(pred32, st.pred_db)
     storage = cfg.storage
@@ -754,6 +764,23 @@ def _choose_encoding(st: _State) -> None:
     if storage != plan.storage:
         st.plan = plan.replace(storage=storage)
         check_room(st.plan, cfg.path)
+
+
+def _channel_tails(st: _State, alias: float, target: float) -> dict:
+    """The channel views' tails (:func:`fvr_numba.channels.pack_tails`): the Gram matrices of the
+    axis views' exact images and tail errors over the stored arrays (D and the stored channels,
+    from their pass-1 projections) for each tail of D's ladder below D's own, so that a view
+    predicts its outputs' tails as D's is (:func:`fvr_numba.channels.view_tail`).  None are
+    computed where D's tail is fixed or is the ladder's first (no view can take less)."""
+    cfg = st.cfg
+    ladder = [cfg.tail] + [t for t in _TAILS if t > cfg.tail]
+    below = [] if cfg.tail_fixed else [t for t in ladder if t < st.tail]
+    GX = GE = None
+    if below:
+        with st.tick("channel tails"):
+            projs = [st.proj] + [s.proj for s in st.specs if s.chan is not None]
+            GX, GE = aliasing.tail_grams(projs, cfg.spacing, below)
+    return _channels.pack_tails(GX, GE, below, st.tail, target, alias, aliasing.OBLIQUE_DB)
 
 
 # ----------------------------------------------------------------------------- pass 4
@@ -791,6 +818,7 @@ def _encode_pass(st: _State) -> None:
     code = np.uint16 if st.storage == "float16" else np.uint32
     arrays = {s.name: (code, plan.spec_len) for s in st.specs}
     extra = 0 if st.cfg.info_json == "{}" else len(st.cfg.info_json)  # room for the caller's provenance
+    extra += 0 if st.chan_tails is None else len(json.dumps(st.chan_tails)) + 1024  # the channel views' tails
     reserve = HEADER_RESERVE + -(-extra // 4096) * 4096
     st.sink = SpectrumSink(arrays, st.cfg.path, reserve)
     for z0 in range(0, Nz, plan.sz3):
@@ -879,6 +907,10 @@ def _info(st: _State) -> dict:
         **st.accuracy,
     }
     info["tail"] = {"preset": filters.PRESETS[cfg.quality].tail, "used": st.tail}
+    if st.chan_tails is not None:  # each channel's own view's tail (a combination's: at render)
+        meta = dict(st.chv.meta(), tails=st.chan_tails)
+        info["tail"]["channels"] = _channels.channel_tails(meta, st.tail)
+        info["tail"]["views_below"] = st.chan_tails["ladder"]
     info["filter_choice"] = st.filter_choice
     info["prepare"] = {
         "seconds": round(time.perf_counter() - st.t_start, 3),
@@ -920,6 +952,7 @@ def _assemble(st: _State) -> Spectrum:
     if st.chv is not None:
         meta = st.chv.meta()
         meta["scales"] = {s.name: st.scales[i] * st.norm for i, s in enumerate(st.specs) if s.chan is not None}
+        meta["tails"] = st.chan_tails
         spec.channel_meta = meta
     arrs = st.sink.finish(spec._header())
     st.sink = None

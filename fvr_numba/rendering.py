@@ -240,6 +240,7 @@ class Renderer:
             self.lights,
             method,
             self.model,
+            None if self.chplan is None else self.chplan.tail,  # a channel view's: what its outputs show
         )
         return plan if self.chplan is None else _chan.channel_view_plan(plan, self.chplan.M.shape[0])
 

@@ -91,8 +91,14 @@ def test_weights_are_the_weighted_sum(mat):
         vec = C.resolve_weights(mat.channel_meta, w)
         ref = np.tensordot(vec, imgs.astype(np.float64), axes=1)
         assert _db(fvr.render(mat, v, 36, weights=w), ref) < -100
-    r = fvr.Renderer(mat, 36, weights={"bone": 1})
-    assert r.shape == (36, 36) and r.cost(v).seconds > fvr.Renderer(mat, 36).cost(v).seconds
+    # the cost counts the arrays with a non-zero coefficient (one pass, each array's taps): bone is
+    # stored (one array, priced as a plain view on the same grid), soft the derived one (all three)
+    one, three = (fvr.Renderer(mat, 36, weights=w) for w in ({"bone": 1}, {"bone": 1, "soft": 0.2}))
+    assert (one.chplan.arrays, three.chplan.arrays) == (1, 3) and one.shape == (36, 36)
+    plain = fvr.Renderer(mat, 36).cost(v)
+    assert one.plan(v).Ly == fvr.Renderer(mat, 36).plan(v).Ly  # (this spectrum's tail is the preset's)
+    assert one.cost(v).seconds == pytest.approx(plain.seconds, rel=1e-12)
+    assert three.cost(v).seconds > plain.seconds
     # the default view is the plain sum (the density)
     assert _db(fvr.render(mat, v, 36), imgs.sum(0)) < -60
 
