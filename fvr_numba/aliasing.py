@@ -286,10 +286,6 @@ def axis_tail_db(proj: Projections, spacing, tail: float, memo: dict | None = No
 #: :func:`tail_grams` forms the images (two float64 stacks of S images a view) up to this many
 #: image elements (S M^2, 32 MB a stack); beyond it the Gram matrices of the kernels.
 _GRAM_IMAGE_ELEMS = 1 << 22
-#: :func:`combination_db` trusts a combination's quadratic forms where its exact image's energy
-#: is at least this fraction of (sum_i |c_i| ||X P_i||)^2 (else the terms cancel to within the
-#: Grams' rounding: None, the caller's safe tail).
-COND_MIN = 1e-3
 
 
 def _view_list(proj: Projections) -> list:
@@ -304,8 +300,8 @@ def tail_grams(projs, spacing, tails) -> tuple[np.ndarray, np.ndarray]:
     """The Gram matrices of the axis views' exact images and tail errors over S arrays (the
     stored arrays of a channel spectrum: D and the stored channels), so that the prediction of
     :func:`axis_tail_db` for any combination sum_i c_i a_i is a ratio of quadratic forms in c
-    (:func:`combination_db`): the projection is linear, the combination's projections are
-    sum_i c_i P_i, and so are its exact image X and its error E on every view.
+    (:func:`fvr_numba.channels.combination_db`): the projection is linear, the combination's
+    projections are sum_i c_i P_i, and so are its exact image X and its error E on every view.
 
     Parameters
     ----------
@@ -387,34 +383,3 @@ def _grams_kernels(P, ey, ex, per) -> tuple[np.ndarray, list]:
         g = form(py.T @ py, px.T @ px) - form(pe_y, ep_x) - form(pe_y.T, ep_x.T) + gx
         out.append(0.5 * (g + g.T))
     return 0.5 * (gx + gx.T), out
-
-
-def combination_db(GE: np.ndarray, GX: np.ndarray, c) -> float | None:
-    """:func:`axis_tail_db` of the combination sum_i c_i a_i from :func:`tail_grams`' matrices of
-    one tail (GE (V, S, S), GX (V, S, S)): 10 log10 of the worst over the views of
-    c^T GE c / c^T GX c (-inf for a zero combination); None where the terms cancel (the
-    combination's exact energy below :data:`COND_MIN` of the terms', where the Grams'
-    rounding could decide it).
-
-    Parameters
-    ----------
-    GE, GX : numpy.ndarray
-    c : array_like
-        (S,) coefficients of the arrays.
-
-    Returns
-    -------
-    float or None
-    """
-    c = np.asarray(c, np.float64)
-    num = np.einsum("vij,i,j->v", GE, c, c)
-    den = np.einsum("vij,i,j->v", GX, c, c)
-    norms = np.sqrt(np.maximum(np.einsum("vii->vi", GX), 0.0))
-    scale = (norms @ np.abs(c)) ** 2
-    live = scale > 0
-    if not np.any(live):
-        return -math.inf
-    if np.any(den[live] < COND_MIN * scale[live]):
-        return None
-    worst = float(np.max(np.maximum(num[live], 0.0) / den[live]))
-    return 10.0 * math.log10(worst) if worst > 0 else -math.inf

@@ -46,7 +46,6 @@ from pathlib import Path
 
 import numpy as np
 
-from . import aliasing
 from .validate import check_real
 
 #: Most channels a spectrum may have (prepare refuses more before allocating).
@@ -607,6 +606,43 @@ def _check_tails(tails, C: int) -> None:
         _unpack(tails["gram"], len(ladder), S)
 
 
+#: :func:`combination_db` trusts a combination's quadratic forms where its exact image's energy
+#: is at least this fraction of (sum_i |c_i| ||X P_i||)^2 (else the terms cancel to within the
+#: Grams' rounding: None, the caller's safe tail).
+COND_MIN = 1e-3
+
+
+def combination_db(GE: np.ndarray, GX: np.ndarray, c) -> float | None:
+    """:func:`fvr_numba.aliasing.axis_tail_db` of the combination sum_i c_i a_i from the matrices
+    of :func:`fvr_numba.aliasing.tail_grams` for one tail (GE (V, S, S), GX (V, S, S)): 10 log10
+    of the worst over the views of c^T GE c / c^T GX c (-inf for a zero combination); None
+    where the terms cancel (the combination's exact energy below :data:`COND_MIN` of the
+    terms', where the Grams' rounding could decide it).
+
+    Parameters
+    ----------
+    GE, GX : numpy.ndarray
+    c : array_like
+        (S,) coefficients of the arrays.
+
+    Returns
+    -------
+    float or None
+    """
+    c = np.asarray(c, np.float64)
+    num = np.einsum("vij,i,j->v", GE, c, c)
+    den = np.einsum("vij,i,j->v", GX, c, c)
+    norms = np.sqrt(np.maximum(np.einsum("vii->vi", GX), 0.0))
+    scale = (norms @ np.abs(c)) ** 2
+    live = scale > 0
+    if not np.any(live):
+        return -math.inf
+    if np.any(den[live] < COND_MIN * scale[live]):
+        return None
+    worst = float(np.max(np.maximum(num[live], 0.0) / den[live]))
+    return 10.0 * math.log10(worst) if worst > 0 else -math.inf
+
+
 def _db_sum(*dbs) -> float:
     e = sum(10.0 ** (d / 10.0) for d in dbs if d is not None and math.isfinite(d))
     return 10.0 * math.log10(e) if e > 0 else -math.inf
@@ -616,7 +652,7 @@ def view_tail(meta, coefs, fallback: float) -> float:
     """The FFT tail of a channel view whose outputs are the rows of ``coefs`` (outputs x stored
     arrays, :func:`matrix` combined with the weights): for each output the smallest tail of the
     spectrum's ladder whose prediction for that output's own projections (exact by linearity,
-    :func:`fvr_numba.aliasing.combination_db`), with D's aliasing, keeps the bound as prepare
+    :func:`combination_db`), with D's aliasing, keeps the bound as prepare
     keeps D's; the largest over the outputs.  ``fallback`` (D's tail) where the metadata has no
     tails (older files, a fixed tail, D's tail already the preset's), where no ladder tail keeps
     an output's bound, or where an output's terms cancel.
@@ -649,7 +685,7 @@ def view_tail(meta, coefs, fallback: float) -> float:
             continue  # a zero output: any tail
         k = 0
         while k < len(ladder):
-            db = aliasing.combination_db(GE[k], GX, c)
+            db = combination_db(GE[k], GX, c)
             if db is not None and _db_sum(alias, db + obl) <= target:
                 break
             if db is None:

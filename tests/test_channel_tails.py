@@ -78,14 +78,12 @@ def test_the_grams_give_the_combinations_own_prediction(monkeypatch):
         comb = np.tensordot(c, np.stack(stored), axes=1)
         for k, t in enumerate(tails):
             want = aliasing.axis_tail_db(aliasing.Projections.of(comb), sp, t)
-            assert aliasing.combination_db(GE[k], GX, c) == pytest.approx(want, abs=0.01)
-    assert aliasing.combination_db(GE[0], GX, np.zeros(4)) == -np.inf
+            assert C.combination_db(GE[k], GX, c) == pytest.approx(want, abs=0.01)
+    assert C.combination_db(GE[0], GX, np.zeros(4)) == -np.inf
     # a combination whose terms cancel is not decided by the Grams (None: the caller's safe tail)
     gx, ge = aliasing.tail_grams([projs[1], projs[1]], sp, (0.0,))
-    assert aliasing.combination_db(ge[0], gx, [1.0, -1.0 + 1e-3]) is None
-    assert aliasing.combination_db(ge[0], gx, [1.0, -0.9]) == pytest.approx(
-        aliasing.combination_db(ge[0], gx, [1.0, 0.0])
-    )
+    assert C.combination_db(ge[0], gx, [1.0, -1.0 + 1e-3]) is None
+    assert C.combination_db(ge[0], gx, [1.0, -0.9]) == pytest.approx(C.combination_db(ge[0], gx, [1.0, 0.0]))
 
 
 @pytest.mark.filterwarnings("ignore::fvr_numba.AccuracyWarning")  # D's own (air at every face), not the views'
