@@ -103,6 +103,41 @@ def material_fractions(hu) -> np.ndarray:
     return np.stack([air, np.float32(1.0) - air - bone, bone])
 
 
+def material_constants() -> np.ndarray:
+    """The float32 constants of :func:`density` and :func:`material_fractions`, as
+    :func:`fvr_numba.kernels.pointwise.materials` takes them (its order)."""
+    half = np.float32(TRANSITION_HU / 2)
+    return np.array(
+        [
+            DENSITY_LOW[0], DENSITY_LOW[1], DENSITY_HIGH[0], DENSITY_HIGH[1],
+            np.float32(AIR_SOFT_HU) + half, SOFT_BONE_HU, half, np.float32(1.0 / TRANSITION_HU), 1.0, 0.0,
+        ],
+        dtype=np.float32,
+    )  # fmt: skip
+
+
+def materials_slab(hu) -> tuple[np.ndarray, np.ndarray]:
+    """(the density, the partial densities of air and bone (2, ...)) of CT numbers, float32,
+    in one fused pass (:mod:`fvr_numba.kernels.pointwise`): the values of :func:`density` and
+    :func:`partial_densities`'s first and last, bit for bit.
+
+    Parameters
+    ----------
+    hu : array_like
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+    """
+    from .kernels import pointwise
+
+    h = np.ascontiguousarray(hu, dtype=np.float32)
+    rho = np.empty(h.shape, np.float32)
+    ab = np.empty((2,) + h.shape, np.float32)
+    pointwise.materials(h.reshape(-1), material_constants(), rho.reshape(-1), ab[0].reshape(-1), ab[1].reshape(-1))
+    return rho, ab
+
+
 def partial_densities(hu) -> np.ndarray:
     """(3, ...) float32 partial densities rho_air, rho_soft, rho_bone (g/cm^3); their sum is
     :func:`density` (rho_soft = rho - rho_air - rho_bone).
@@ -391,9 +426,11 @@ class ChannelVolume:
 
     def read_all(self, z0: int, z1: int) -> tuple[np.ndarray, np.ndarray]:
         """(D, the stored channels (C - 1, ...)) of planes [z0, z1), float32, one read."""
+        if self.kind == "materials" and self.stored == (0, 2):  # D = rho = the sum (rho_soft = rho - others)
+            return materials_slab(self._volume[z0:z1])
         ch = self._channels(slice(z0, z1))
         if self.kind == "materials":
-            d = density(np.asarray(self._volume[z0:z1]))  # = sum of the three (rho_soft = rho - others)
+            d = density(np.asarray(self._volume[z0:z1]))
         else:
             d = np.tensordot(np.asarray(self.default, np.float32), ch, axes=1).astype(np.float32)
         return d, ch[list(self.stored)]
