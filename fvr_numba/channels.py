@@ -156,6 +156,61 @@ def partial_densities(hu) -> np.ndarray:
     return np.stack([air, rho - air - bone, bone])
 
 
+#: Bins of a basis volume's value histogram (:func:`value_histogram`).
+HISTOGRAM_BINS = 256
+
+
+def value_histogram(volume, knots, bins: int = HISTOGRAM_BINS) -> dict:
+    """The histogram of a volume's values over ``[knots[0], knots[-1]]``: what a transfer
+    function over a basis (``prepare(..., basis=K)``; its knots are ``spec.channel_meta["knots"]``)
+    is drawn over -- the page's editor and ``GET /api/volumes/{id}/histogram`` use it. 16 planes
+    at a time (a few MB of temporaries however large the volume; a memmap is read once).
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        The values as the basis saw them.
+    knots : sequence of float
+        The basis knots, increasing.
+    bins : int
+        Equal bins between the first and the last knot.
+
+    Returns
+    -------
+    dict
+        ``counts`` (``bins`` integers), ``edges`` (``bins + 1`` floats, as :func:`numpy.histogram`
+        gives them), ``below`` and ``above`` (values outside the knots: they count as the end
+        knot), ``total`` (voxels).
+
+    Raises
+    ------
+    ValueError
+        Fewer than two knots, knots not increasing, or ``bins`` below 1.
+    """
+    k = [float(v) for v in knots]
+    if len(k) < 2 or not all(math.isfinite(v) for v in k) or any(b <= a for a, b in zip(k, k[1:])):
+        raise ValueError(f"knots must be at least two finite increasing values, got {list(knots)!r}")
+    if int(bins) != bins or bins < 1:
+        raise ValueError(f"bins must be a positive integer, got {bins!r}")
+    lo, hi = k[0], k[-1]
+    counts = np.zeros(int(bins), np.int64)
+    below = above = 0
+    edges = np.linspace(lo, hi, int(bins) + 1)
+    for z0 in range(0, volume.shape[0], 16):
+        a = np.asarray(volume[z0 : z0 + 16])
+        c, edges = np.histogram(a, bins=int(bins), range=(lo, hi))
+        counts += c
+        below += int(np.count_nonzero(a < lo))
+        above += int(np.count_nonzero(a > hi))
+    return {
+        "counts": counts.tolist(),
+        "edges": [float(e) for e in edges],
+        "below": below,
+        "above": above,
+        "total": int(np.prod(volume.shape)),
+    }
+
+
 def tents(values, knots) -> np.ndarray:
     """(K, ...) float32 tent functions of ``values`` at ``knots`` (a partition of unity; values
     outside the knots count as the nearest end knot).

@@ -35,3 +35,18 @@ def test_a_materials_volume_reads_its_channels_through_the_fused_map():
     pd = ch.partial_densities(hu[2:7])
     assert np.array_equal(d, ch.density(hu[2:7])) and np.array_equal(stored, pd[[0, 2]])
     assert np.allclose(d, pd.sum(axis=0), atol=1e-6)
+
+
+def test_value_histogram_counts_every_voxel_once_and_checks_its_knots():
+    v = np.random.default_rng(3).normal(100, 400, (37, 5, 6)).astype(np.float32)  # > 16 planes: read in pieces
+    knots = [-500.0, 0.0, 250.0, 900.0]
+    h = ch.value_histogram(v, knots, bins=10)
+    ref, edges = np.histogram(v, bins=10, range=(-500.0, 900.0))
+    assert h["counts"] == ref.tolist() and np.allclose(h["edges"], edges)
+    assert h["below"] == int((v < -500).sum()) > 0 and h["above"] == int((v > 900).sum()) > 0
+    assert sum(h["counts"]) + h["below"] + h["above"] == h["total"] == v.size
+    for bad in ([1.0], [0.0, 0.0], [0.0, float("nan")], [3.0, 1.0]):
+        with pytest.raises(ValueError, match="knots"):
+            ch.value_histogram(v, bad)
+    with pytest.raises(ValueError, match="bins"):
+        ch.value_histogram(v, knots, bins=0)

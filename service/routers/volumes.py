@@ -396,54 +396,8 @@ def _bind_channels(store, sink, cspec, vol, vid: str) -> dict:
         np.save(labels_path(store.tmp_dir, vid), np.ascontiguousarray(cspec.labels))
     elif cv.kind == "basis":
         out["basis"] = list(cv.knots)
-        out["histogram"] = value_histogram(vol, cv.knots)
+        out["histogram"] = fch.value_histogram(vol, cv.knots)
     return out
-
-
-#: Bins of a basis volume's value histogram (over its first to last knot).
-HISTOGRAM_BINS = 256
-
-
-def value_histogram(vol, knots, bins: int = HISTOGRAM_BINS) -> dict:
-    """The histogram of a volume's values over ``[knots[0], knots[-1]]`` (what the page's transfer
-    function editor is drawn over), computed once at upload from the volume already in memory,
-    16 planes at a time (a few MB of temporaries however large the volume).
-
-    Parameters
-    ----------
-    vol : array-like (z, y, x)
-        The volume's values as the basis sees them (not shifted for CT numbers).
-    knots : sequence of float
-        The basis knots, increasing.
-    bins : int
-        Equal bins between the first and the last knot.
-
-    Returns
-    -------
-    dict
-        ``counts`` (``bins`` integers), ``edges`` (``bins + 1`` floats, as :func:`numpy.histogram`
-        gives them), ``below`` and ``above`` (values outside the knots: they count as the end
-        knot), ``total`` (voxels).
-    """
-    import numpy as np
-
-    lo, hi = float(knots[0]), float(knots[-1])
-    counts = np.zeros(bins, np.int64)
-    below = above = 0
-    edges = None
-    for z0 in range(0, vol.shape[0], 16):
-        a = np.asarray(vol[z0 : z0 + 16])
-        c, edges = np.histogram(a, bins=bins, range=(lo, hi))
-        counts += c
-        below += int(np.count_nonzero(a < lo))
-        above += int(np.count_nonzero(a > hi))
-    return {
-        "counts": counts.tolist(),
-        "edges": [float(e) for e in edges],
-        "below": below,
-        "above": above,
-        "total": int(np.prod(vol.shape)),
-    }
 
 
 def _count(cspec) -> int:
