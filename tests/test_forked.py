@@ -58,3 +58,47 @@ def test_timeout_kills_the_child_and_the_forker_goes_on(fk, tmp_path):
         fk.run([s], cwd=tmp_path, timeout=0.5)
     s = _script(tmp_path, "g.py", "print('again')\n")
     assert fk.run([s], cwd=tmp_path).stdout == "again\n"
+
+
+def test_spawn_runs_children_side_by_side_like_popen(fk, tmp_path):
+    """spawn answers at once; two children run together; poll, wait, terminate and kill behave
+    as subprocess.Popen's (negative signal numbers); stdout and stderr to one appended file."""
+    import signal
+
+    s = _script(tmp_path, "h.py", "import sys, time\nprint('started', flush=True)\ntime.sleep(60)\n")
+    log = tmp_path / "both.log"
+    log.write_text("before\n")
+    a = fk.spawn([s], cwd=tmp_path, stdout=log, stderr=log, append=True)
+    b = fk.spawn([s], cwd=tmp_path)
+    assert a.pid != b.pid and a.poll() is None and b.poll() is None
+    with pytest.raises(subprocess.TimeoutExpired):
+        a.wait(0.2)
+    q = _script(tmp_path, "i.py", "import sys\nprint('quick')\nprint('err', file=sys.stderr)\nraise SystemExit(7)\n")
+    assert fk.run([q], cwd=tmp_path).returncode == 7  # while both sleep
+    a.terminate()
+    b.kill()
+    assert (a.wait(30), b.wait(30)) == (-signal.SIGTERM, -signal.SIGKILL)
+    assert a.poll() == -signal.SIGTERM and a.returncode == -signal.SIGTERM
+    a.kill()  # an ended child: nothing happens
+    c = fk.spawn([q], cwd=tmp_path, stdout=log, stderr=log, append=True)
+    assert c.wait(30) == 7
+    assert log.read_text() == "before\nstarted\nquick\nerr\n"
+
+
+def test_spawn_limits_descriptors_and_close_kills_what_runs(tmp_path):
+    s = _script(tmp_path, "j.py", "import resource\nprint(resource.getrlimit(resource.RLIMIT_NOFILE)[0])\n")
+    out = tmp_path / "out"
+    with Forker(preload=("numpy",)) as f:
+        assert f.spawn([s], cwd=tmp_path, stdout=out, nofile=64).wait(30) == 0
+        assert out.read_text() == "64\n"
+        sleeper = f.spawn([_script(tmp_path, "k.py", "import time\ntime.sleep(60)\n")], cwd=tmp_path)
+        assert sleeper.poll() is None
+    with pytest.raises(ProcessLookupError):  # killed and reaped when the Forker closed
+        os.kill(sleeper.pid, 0)
+
+
+def test_imports_alike_compares_the_variables_read_at_import(fk):
+    env = dict(os.environ)
+    assert fk.imports_alike(env)
+    assert fk.imports_alike(dict(env, FVR_MAX_UPLOAD_MB="4"))  # read when the app starts
+    assert not fk.imports_alike(dict(env, NUMBA_THREADING_LAYER="workqueue" + env.get("NUMBA_THREADING_LAYER", "")))

@@ -5,19 +5,64 @@ with LiveServer(data_dir) as srv:
 
 ``LiveServer(..., nofile=256)`` starts it with that soft limit on open file descriptors
 (``RLIMIT_NOFILE``), to see how it copes with running out of them.
+
+The server is ``python -m fvr_numba.cli serve``, forked (:mod:`.forked`) from one Python per
+process that has imported the service already (:data:`SERVER_PRELOAD`: 1.7 of the 2 s of CPU a
+fresh server takes to answer), unless ``fork=False`` or its environment changes a variable
+read at import (``NUMBA_*``...): then a fresh interpreter.  Either way ``srv.proc`` is the
+server's own process (``pid``, ``poll``, ``wait``, ``terminate``, ``kill``).
 """
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import resource
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
+
+from .forked import PRELOAD, Forker
+
+#: What the servers' forking parent imports: the service, uvicorn's parts ``fvr serve`` loads,
+#: and :func:`preload_server`.
+SERVER_PRELOAD = (
+    *PRELOAD,
+    "fvr_numba.service.app",
+    "uvicorn",
+    "uvicorn.loops.asyncio",
+    "uvicorn.protocols.http.h11_impl",
+    "uvicorn.lifespan.on",
+    "fvr_numba.testing.live:preload_server",
+)
+_FORKER: Forker | None = None
+_FORKER_LOCK = threading.Lock()
+
+
+def preload_server() -> None:
+    """What a server does on its first requests that starts no thread: Pillow's image plugins,
+    Numba's typing and lowering registries (read on the first kernel loaded from the cache)."""
+    from numba.core.registry import cpu_target
+    from PIL import Image
+
+    Image.init()
+    cpu_target.target_context.refresh()
+    cpu_target.typing_context.refresh()
+
+
+def server_forker() -> Forker:
+    """This process's forking parent of servers, started on first use (closed at exit)."""
+    global _FORKER
+    with _FORKER_LOCK:
+        if _FORKER is None or _FORKER.proc.poll() is not None:
+            _FORKER = Forker(SERVER_PRELOAD)
+            atexit.register(_FORKER.close)
+        return _FORKER
 
 
 def free_port() -> int:
@@ -35,13 +80,15 @@ class LiveServer:
         demo: bool = True,
         startup_timeout: float = 300.0,
         nofile: int | None = None,
+        fork: bool = True,
     ):
         self.data_dir = Path(data_dir)
         self.nofile = nofile
+        self.fork = fork
         self.extra_env = dict(env or {})
         self.demo = demo
         self.startup_timeout = startup_timeout
-        self.proc: subprocess.Popen | None = None
+        self.proc = None  # subprocess.Popen or forked.ForkedProcess
         self.port = None
         self.log_path = self.data_dir.parent / f"{self.data_dir.name}-server.log"
 
@@ -67,11 +114,18 @@ class LiveServer:
             "--log-level",
             "warning",
         ]
-        self._log = open(self.log_path, "ab")
         root = Path(__file__).resolve().parents[2]  # the repository (or site-packages when installed)
-        self.proc = subprocess.Popen(
-            cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root, preexec_fn=self._limits
-        )
+        forker = server_forker() if self.fork else None
+        if forker is not None and forker.imports_alike(env):
+            log = self.log_path
+            self.proc = forker.spawn(
+                cmd[1:], cwd=root, env=env, stdout=log, stderr=log, append=True, nofile=self.nofile
+            )
+        else:
+            self._log = open(self.log_path, "ab")
+            self.proc = subprocess.Popen(
+                cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root, preexec_fn=self._limits
+            )
         deadline = time.monotonic() + self.startup_timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -112,6 +166,7 @@ class LiveServer:
                 self.proc.wait(timeout=10)
         if getattr(self, "_log", None):
             self._log.close()
+            self._log = None
 
     def __enter__(self):
         return self.start()
