@@ -97,13 +97,33 @@ class LiveServer:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self) -> LiveServer:
-        self.port = free_port()
+        """Start the server on a free port and wait until it is ready (not ``warming``); another
+        free port when the one picked was taken meanwhile (by another process on the machine).
+
+        Returns
+        -------
+        LiveServer
+            ``self``.
+
+        Raises
+        ------
+        RuntimeError
+            When the server exits or is not ready within ``startup_timeout`` seconds.
+        """
+        for attempt in range(4):
+            self.port = free_port()
+            offset = self.log_path.stat().st_size if self.log_path.exists() else 0
+            self._launch()
+            if self._ready(offset, last=attempt == 3):
+                return self
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _launch(self) -> None:
         env = dict(os.environ)
         env.update(self.extra_env)
         env["FVR_DATA_DIR"] = str(self.data_dir)
         env["FVR_DEMO"] = "1" if self.demo else "0"
-        cmd = [
-            sys.executable,
+        argv = [
             "-m",
             "fvr_numba.cli",
             "serve",
@@ -118,26 +138,39 @@ class LiveServer:
         forker = server_forker() if self.fork else None
         if forker is not None and forker.imports_alike(env):
             log = self.log_path
-            self.proc = forker.spawn(
-                cmd[1:], cwd=root, env=env, stdout=log, stderr=log, append=True, nofile=self.nofile
-            )
+            self.proc = forker.spawn(argv, cwd=root, env=env, stdout=log, stderr=log, append=True, nofile=self.nofile)
         else:
             self._log = open(self.log_path, "ab")
             self.proc = subprocess.Popen(
-                cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=root, preexec_fn=self._limits
+                [sys.executable, *argv],
+                env=env,
+                stdout=self._log,
+                stderr=subprocess.STDOUT,
+                cwd=root,
+                preexec_fn=self._limits,
             )
+
+    def _ready(self, offset: int, last: bool) -> bool:
+        """Wait for the launched server: True once ready, False when its port was taken (unless
+        ``last``); a RuntimeError when it exits otherwise or does not get ready in time."""
         deadline = time.monotonic() + self.startup_timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+                self.stop()
+                with open(self.log_path, "rb") as fh:
+                    fh.seek(offset)
+                    said = fh.read().decode(errors="replace")
+                if "address already in use" in said and not last:
+                    return False
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{said[-4000:]}")
             try:
                 with urllib.request.urlopen(self.url + "/api/health", timeout=2) as r:
                     # the server answers while it warms up: wait for the demo and the kernels
                     if r.status == 200 and json.loads(r.read()).get("state") != "warming":
-                        return self
-                time.sleep(0.2)
+                        return True
             except OSError:
-                time.sleep(0.2)
+                pass
+            time.sleep(0.05)
         self.stop()
         raise RuntimeError(f"server did not start within {self.startup_timeout} s:\n{self.log()}")
 
