@@ -58,3 +58,10 @@ def client(server):
     """An HTTP client of the module's live ``server`` fixture."""
     with httpx.Client(base_url=server.url, timeout=60) as c:
         yield c
+
+
+def pytest_sessionfinish(session):
+    """The shared Chromium of the browser tests (fvr_numba.testing.browser), if one was started."""
+    from fvr_numba.testing import browser
+
+    browser.close_shared()

@@ -259,38 +259,30 @@ def test_transfer_editor(server, client, basis_id, tmp_path):
 
 def test_transfer_editor_touch(server, basis_id):
     """Touch: a double tap adds a knot, a one-finger drag moves it (previews, then a full frame)."""
-    from fvr_numba.testing.browser import ARGS, CHROMIUM
-
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        try:
-            ctx = browser.new_context(viewport={"width": 820, "height": 1000}, has_touch=True, is_mobile=True)
-            pg = ctx.new_page()
-            urls = []
-            pg.on("response", lambda r: urls.append(r.url) if "/view." in r.url else None)
-            pg.goto(server.url + "/")
-            wait_for(lambda: pg.locator("#volumes .vname", has_text="tf_vol.npy").count(), 30, "the volume list")
-            pg.locator("#volumes .vname", has_text="tf_vol.npy").tap()
-            wait_for(lambda: "tf_vol.npy" in pg.locator("#vol-title").inner_text(), 30, "the basis volume shown")
-            full_frame_after(pg, 0, "its first frame")
-            pg.locator("#tf-canvas").scroll_into_view_if_needed()
-            x, y = _canvas_point(pg, 0.5, 0.5)
-            pg.touchscreen.tap(x, y)
-            pg.wait_for_timeout(100)
-            pg.touchscreen.tap(x, y)
-            wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "3", 10, "the tapped knot")
-            cdp = ctx.new_cdp_session(pg)
-            n, before, added = frames(pg), len(urls), pg.locator("#tf-text").input_value()
-            cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [{"x": x, "y": y}]})
-            for i in range(1, 7):
-                cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [{"x": x, "y": y + 8 * i}]})
-                pg.wait_for_timeout(30)
-            cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
-            full_frame_after(pg, n, "the frame after the touch drag")
-            moved = pg.locator("#tf-text").input_value()
-            assert moved != added and len(moved.split(",")) == 3, (added, moved)
-            assert float(moved.split(",")[1].split(":")[1]) < 0.5, moved  # dragged down: a lower t
-            assert any("preview=true" in u and "transfer=" in u for u in urls[before:]), urls[before:]
-            assert _q([u for u in urls if "/view.png" in u][-1])["transfer"] == moved
-        finally:
-            browser.close()
+    with open_page(playwright_api, viewport=(820, 1000), has_touch=True, is_mobile=True) as pg:
+        urls = []
+        pg.on("response", lambda r: urls.append(r.url) if "/view." in r.url else None)
+        pg.goto(server.url + "/")
+        wait_for(lambda: pg.locator("#volumes .vname", has_text="tf_vol.npy").count(), 30, "the volume list")
+        pg.locator("#volumes .vname", has_text="tf_vol.npy").tap()
+        wait_for(lambda: "tf_vol.npy" in pg.locator("#vol-title").inner_text(), 30, "the basis volume shown")
+        full_frame_after(pg, 0, "its first frame")
+        pg.locator("#tf-canvas").scroll_into_view_if_needed()
+        x, y = _canvas_point(pg, 0.5, 0.5)
+        pg.touchscreen.tap(x, y)
+        pg.wait_for_timeout(100)
+        pg.touchscreen.tap(x, y)
+        wait_for(lambda: pg.locator("#tf-canvas").get_attribute("data-knots") == "3", 10, "the tapped knot")
+        cdp = pg.context.new_cdp_session(pg)
+        n, before, added = frames(pg), len(urls), pg.locator("#tf-text").input_value()
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [{"x": x, "y": y}]})
+        for i in range(1, 7):
+            cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [{"x": x, "y": y + 8 * i}]})
+            pg.wait_for_timeout(30)
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+        full_frame_after(pg, n, "the frame after the touch drag")
+        moved = pg.locator("#tf-text").input_value()
+        assert moved != added and len(moved.split(",")) == 3, (added, moved)
+        assert float(moved.split(",")[1].split(":")[1]) < 0.5, moved  # dragged down: a lower t
+        assert any("preview=true" in u and "transfer=" in u for u in urls[before:]), urls[before:]
+        assert _q([u for u in urls if "/view.png" in u][-1])["transfer"] == moved

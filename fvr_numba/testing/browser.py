@@ -96,24 +96,49 @@ def wait_for(pred, timeout=30.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+_SHARED: dict = {}
+
+
+def shared_browser(api):
+    """This process's one Chromium (launched on first use, 1.3 s of CPU each time it is saved):
+    each :func:`open_page` takes a context of its own in it.  :func:`close_shared` ends it."""
+    b = _SHARED.get("browser")
+    if b is None or not b.is_connected():
+        close_shared()
+        _SHARED["playwright"] = api.sync_playwright().start()
+        _SHARED["browser"] = _SHARED["playwright"].chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+    return _SHARED["browser"]
+
+
+def close_shared() -> None:
+    """Close the shared browser and its Playwright (nothing when none was started)."""
+    b, pw = _SHARED.pop("browser", None), _SHARED.pop("playwright", None)
+    try:
+        if b is not None and b.is_connected():
+            b.close()
+    finally:
+        if pw is not None:
+            pw.stop()
+
+
 @contextlib.contextmanager
-def open_page(api, url=None, viewport=(1360, 820)):
-    """A page (``viewport`` = (width, height) CSS pixels, 1360x820 by default) that records page
-    errors and console errors in ``page.problems``."""
-    with api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]}, device_scale_factor=1)
+def open_page(api, url=None, viewport=(1360, 820), **context):
+    """A page (``viewport`` = (width, height) CSS pixels, 1360x820 by default) in a fresh browser
+    context of the shared browser (:func:`shared_browser`: no cookies, storage or cache of
+    another page; ``context``: more of Playwright's ``new_context`` options, e.g.
+    ``has_touch=True``), recording page errors and console errors in ``page.problems``."""
+    options = {"device_scale_factor": 1, **context}
+    ctx = shared_browser(api).new_context(viewport={"width": viewport[0], "height": viewport[1]}, **options)
+    try:
         pg = ctx.new_page()
         pg.problems = []
         pg.on("pageerror", lambda e: pg.problems.append(f"pageerror: {e}"))
         pg.on("console", lambda m: pg.problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
         if url:
             pg.goto(url)
-        try:
-            yield pg
-        finally:
-            ctx.close()
-            browser.close()
+        yield pg
+    finally:
+        ctx.close()
 
 
 def shot_dir(tmp_path) -> Path:
