@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 from fvr_numba.testing import config
-from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import frames, full_frame_after, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -49,8 +49,7 @@ def _ctrl_drag(pg, x, y, dx, dy, steps):
 
 
 def _full_frame_after(pg, n, what):
-    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 30, what)
-    time.sleep(0.25)
+    full_frame_after(pg, n, what, 30)
 
 
 def _geom(pg):

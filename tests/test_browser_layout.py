@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import frames, full_frame_after, open_page, require_chromium, shot_dir, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -38,8 +38,7 @@ def long_named(tmp_path_factory):
 
 
 def _full_frame_after(pg, n, what):
-    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", 60, what)
-    time.sleep(0.2)
+    full_frame_after(pg, n, what, 60)
 
 
 def _boxes(pg, ids):

@@ -153,11 +153,18 @@ def frames(pg) -> int:
     return int(pg.locator("#frame").get_attribute("data-frames") or 0)
 
 
+def painted(pg) -> None:
+    """Wait until the page has painted what it has drawn so far: two animation frames (the
+    first runs before the next paint, the second after it)."""
+    pg.evaluate("() => new Promise((ok) => requestAnimationFrame(() => requestAnimationFrame(ok)))")
+
+
 def full_frame_after(pg, n: int, what: str, timeout: float = 60.0) -> None:
-    """Wait until the page has drawn a full (not preview) frame after its ``n``-th, then 0.2 s
-    for it to be on screen."""
+    """Wait until the page has drawn a full (not preview) frame after its ``n``-th, and painted it
+    (:func:`painted`; the page sets the frame's count and readouts in one task, when the image
+    has loaded)."""
     wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", timeout, what)
-    time.sleep(0.2)
+    painted(pg)
 
 
 def frame_grey(pg):
