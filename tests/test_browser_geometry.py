@@ -1,6 +1,6 @@
 """Zoom, pan and the scale bar on the page, in a real headless Chromium (Debian's) via Playwright;
-and the CThead (../shared/data, 1 x 1 x 2 mm voxels) uploaded as a .nrrd, shown from the front
-with its physical proportions.  Screenshots go to ``FVR_SCREENSHOT_DIR`` when set (``docs/``
+and the CThead (../shared/data, 1 x 1 x 2 mm voxels; averaged to 2 x 2 x 4 mm unless screenshots
+are saved for the docs) uploaded as a .nrrd, shown from the front with its physical proportions.  Screenshots go to ``FVR_SCREENSHOT_DIR`` when set (``docs/``
 for the README), else to the test's temporary folder.
 """
 
@@ -177,20 +177,28 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     with tarfile.open(CTHEAD) as t:
         body = b"".join(t.extractfile(f"CThead/CThead.{i}").read() for i in range(1, 114))
     assert len(body) == 113 * 256 * 256 * 2
+    # 2 x 2 x 2 voxels averaged (2 x 2 x 4 mm; an eighth of the preparation), except for the
+    # docs' screenshot (FVR_SCREENSHOT_DIR set): the proportions are the same
+    k = 1 if config.screenshot_dir() else 2
+    vol = np.frombuffer(body, ">u2").reshape(113, 256, 256)
+    if k == 2:
+        vol = vol[:112].reshape(56, 2, 128, 2, 128, 2).mean(axis=(1, 3, 5)).round().astype(">u2")
+    nz, ny, nx = vol.shape
     nrrd = tmp_path / "cthead.nrrd"
     nrrd.write_bytes(
-        b"NRRD0004\ntype: ushort\ndimension: 3\nsizes: 256 256 113\nendian: big\nencoding: raw\n"
-        b"spacings: 1 1 2\n\n" + body
+        f"NRRD0004\ntype: ushort\ndimension: 3\nsizes: {nx} {ny} {nz}\nendian: big\nencoding: raw\n"
+        f"spacings: {k} {k} {2 * k}\n\n".encode()
+        + vol.tobytes()
     )
 
     page.locator("#up-shading").uncheck()  # shading doubles the preparation: not needed here
     page.set_input_files("#file", str(nrrd))
     wait_for(lambda: "Ready: cthead.nrrd" in page.locator("#up-status").inner_text(), 240, "upload and preparation")
     wait_for(lambda: "cthead.nrrd" in page.locator("#vol-title").inner_text(), 30, "the CThead to be shown")
-    assert "2×1×1 mm" in page.locator("#vol-title").inner_text()
+    assert f"{2 * k}×{k}×{k} mm" in page.locator("#vol-title").inner_text()
     vid = page.locator("#volumes li.active").get_attribute("data-id")
     rec = httpx.get(server.url + f"/api/volumes/{vid}").json()
-    assert rec["spacing"] == [2.0, 1.0, 1.0] and rec["shape"] == [113, 256, 256]
+    assert rec["spacing"] == [2.0 * k, k, k] and rec["shape"] == [nz, ny, nx]
     diag = _diag(rec)
 
     n = frames(page)
@@ -200,7 +208,7 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     az, el, roll = (float(angles.get_attribute(f"data-{k}")) for k in ("azimuth", "elevation", "roll"))
     _check_scalebar(page, diag)
 
-    # proportions: the head is about 226 mm tall (113 slices x 2 mm) and ~150 mm wide from the front
+    # proportions: the head is about 226 mm tall (113 slices x 2 mm; 56 x 4 averaged) and ~150 mm wide from the front
     r = httpx.get(
         server.url + f"/api/volumes/{vid}/view.png",
         params={"azimuth": az, "elevation": el, "roll": roll, "size": 320, "pixel_size": 1.0},
