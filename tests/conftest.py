@@ -16,7 +16,11 @@ from fvr_numba.testing.live import LiveServer
 
 
 def pytest_sessionstart(session):
-    """Compile the kernels into the disk cache once, before the tests (and the workers) start."""
+    """Compile the kernels into the disk cache once, before the tests (and the workers) start;
+    the live servers forked from one pre-imported Python (fvr_numba.testing.live.FORK)."""
+    from fvr_numba.testing import live
+
+    live.FORK = True
     if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: the controller did it
         return
     from fvr_numba.kernels.warm import warm_parallel

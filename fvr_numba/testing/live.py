@@ -6,11 +6,12 @@ with LiveServer(data_dir) as srv:
 ``LiveServer(..., nofile=256)`` starts it with that soft limit on open file descriptors
 (``RLIMIT_NOFILE``), to see how it copes with running out of them.
 
-The server is ``python -m fvr_numba.cli serve``, forked (:mod:`.forked`) from one Python per
-process that has imported the service already (:data:`SERVER_PRELOAD`: 1.7 of the 2 s of CPU a
-fresh server takes to answer), unless ``fork=False`` or its environment changes a variable
-read at import (``NUMBA_*``...): then a fresh interpreter.  Either way ``srv.proc`` is the
-server's own process (``pid``, ``poll``, ``wait``, ``terminate``, ``kill``).
+The server is ``python -m fvr_numba.cli serve`` in a fresh interpreter, or with ``fork=True``
+(the test suite's default: tests/conftest.py sets :data:`FORK`) forked (:mod:`.forked`) from
+one Python per process that has imported the service already (:data:`SERVER_PRELOAD`: 1.7 of
+the 2 s of CPU a fresh server takes to answer) -- unless its environment changes a variable
+read at import (``NUMBA_*``...).  Either way ``srv.proc`` is the server's own process
+(``pid``, ``poll``, ``wait``, ``terminate``, ``kill``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ SERVER_PRELOAD = (
     "uvicorn.lifespan.on",
     "fvr_numba.testing.live:preload_server",
 )
+#: Whether servers are forked when ``LiveServer(fork=None)`` (the default): False here (the
+#: benchmarks' servers are fresh interpreters), True in the test suite.
+FORK = False
 _FORKER: Forker | None = None
 _FORKER_LOCK = threading.Lock()
 
@@ -80,11 +84,11 @@ class LiveServer:
         demo: bool = True,
         startup_timeout: float = 300.0,
         nofile: int | None = None,
-        fork: bool = True,
+        fork: bool | None = None,
     ):
         self.data_dir = Path(data_dir)
         self.nofile = nofile
-        self.fork = fork
+        self.fork = FORK if fork is None else fork
         self.extra_env = dict(env or {})
         self.demo = demo
         self.startup_timeout = startup_timeout
