@@ -16,8 +16,6 @@ import re
 import select
 import socket
 import struct
-import subprocess
-import sys
 import tarfile
 import threading
 import time
@@ -34,7 +32,7 @@ from fvr_numba.testing.http import npy_bytes as _npy
 from fvr_numba.testing.http import upload as _upload
 from fvr_numba.testing.http import wait_status as _wait
 from fvr_numba.testing.layers import available_layers
-from fvr_numba.testing.live import LiveServer, free_port
+from fvr_numba.testing.live import LiveServer, free_port, server_forker
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -485,14 +483,10 @@ def test_listens_on_loopback_by_default(tmp_path):
     assert build_parser().parse_args(["serve", "--host", "0.0.0.0"]).host == "0.0.0.0"  # only when asked
     port = free_port()
     env = dict(os.environ, FVR_DATA_DIR=str(tmp_path / "d"), FVR_DEMO="0")
-    log = open(tmp_path / "log", "wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(port), "--log-level", "warning"],
-        cwd=ROOT,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    log = tmp_path / "log"
+    # `fvr serve` in a process of its own, forked from one that imported the service (testing.live)
+    argv = ["-m", "fvr_numba.cli", "serve", "--port", str(port), "--log-level", "warning"]
+    proc = server_forker().spawn(argv, cwd=ROOT, env=env, stdout=log, stderr=log)
     try:
         t0 = time.monotonic()
         while not _listening(port):
@@ -504,7 +498,6 @@ def test_listens_on_loopback_by_default(tmp_path):
     finally:
         proc.terminate()
         proc.wait(20)
-        log.close()
 
 
 def test_security_headers_and_no_client_paths(client, server):
@@ -994,13 +987,9 @@ def test_one_server_per_data_directory(server, tmp_path):
 
     before = sorted(p.name for p in server.data_dir.iterdir())
     env = dict(os.environ, FVR_DATA_DIR=str(server.data_dir), FVR_DEMO="0")
-    r = subprocess.run(
-        [sys.executable, "-m", "fvr_numba.cli", "serve", "--port", str(free_port())],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=Path(__file__).resolve().parents[1],
+    # `fvr serve` in a process of its own, forked from one that imported the service (testing.live)
+    r = server_forker().run(
+        ["-m", "fvr_numba.cli", "serve", "--port", str(free_port())], env=env, timeout=120, cwd=ROOT
     )
     assert r.returncode == 2, r.stderr
     assert f"in use by another fvr-numba server (pid {server.proc.pid})" in r.stderr
