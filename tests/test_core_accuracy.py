@@ -256,3 +256,17 @@ def test_small_filter_weight_lowers_the_adaptive_error():
         weighted = fvr.render(spec, v)
         plain = fvr.render(unweighted, v)
         assert db(weighted, full) < db(plain, full) - 1.0
+
+
+@pytest.mark.parametrize("spacing", [(1.0, 1.0, 1.0), (2.0, 0.7, 1.1)])
+def test_the_references_three_ways_agree(spacing):
+    """The oracle's three evaluations of the slice (a direct sum, FINUFFT type 2 at the slice's
+    points in 3D, FINUFFT type 1 on its 2D grid): the same images, odd and even sizes, panned,
+    anisotropic voxels, a non-square grid."""
+    pytest.importorskip("finufft")
+    vol = np.random.default_rng(3).random((9, 12, 10)) + phantoms.smooth_blobs((9, 12, 10), seed=1)
+    R = fvr.View(37, -21, 64).matrix
+    kw = dict(pixel_size=0.8, spacing=spacing, L=(61, 91), center=(1.5, -0.5))
+    direct = reference_projection(vol, R, (21, 30), method="direct", **kw)
+    assert db(reference_projection(vol, R, (21, 30), method="finufft", **kw), direct) < -180
+    assert db(reference_projection(vol, R, (21, 30), method="slice", **kw), direct) < -220

@@ -5,9 +5,12 @@ F(s) = sum_p f[p] exp(-2 pi i s.p), p the centred voxel coordinates (x_c = i - (
 zero outside the Nyquist cube |s_a| < 1/2, sampled on the slice s = sigma_u U + sigma_v W inside
 the image's own Nyquist square |sigma| < 1/(2 pixel) and inverse transformed on a grid fine enough
 that nothing wraps.  No projection here shares code with the renderer: F is evaluated by a direct
-sum (tiny jobs, or when FINUFFT is not installed) or by FINUFFT type 2 at 1e-10 (everything
-else; ``pip install finufft``, in the ``test`` extra).  The two agree to about -210 dB; FINUFFT
-is ~10x faster already on a 28x25x27 volume's 47 x 47 view (0.07 s against 0.72 s of CPU).
+sum (tiny jobs, or when FINUFFT is not installed) or with FINUFFT (``pip install finufft``, in
+the ``test`` extra; one thread) -- on the slice's own 2D grid (type 1 at 1e-12: each voxel a
+point source at its projected position (U.p, W.p), :func:`dtft_slice`; everything else), or
+at the slice's points in 3D (type 2 at 1e-10, :func:`dtft_finufft`).  Against the direct sum
+the 2D way agrees to about -260 dB and the 3D one to about -210 dB; on a 26^3 volume's 46 x 46
+view (a 285^2 reference grid) FINUFFT takes 7 ms of CPU in 2D, 0.1 s in 3D.
 """
 
 from __future__ import annotations
@@ -49,8 +52,34 @@ def dtft_finufft(vol: np.ndarray, s: np.ndarray, eps: float = 1e-10) -> np.ndarr
     delta = np.array([nx // 2 - (nx - 1) / 2, ny // 2 - (ny - 1) / 2, nz // 2 - (nz - 1) / 2])
     two_pi = 2 * np.pi
     # First array axis pairs with the first coordinate argument.
-    c = finufft.nufft3d2(two_pi * s[:, 2], two_pi * s[:, 1], two_pi * s[:, 0], vol, isign=-1, eps=eps)
+    c = finufft.nufft3d2(two_pi * s[:, 2], two_pi * s[:, 1], two_pi * s[:, 0], vol, isign=-1, eps=eps, nthreads=1)
     return c * np.exp(-2j * np.pi * (s @ delta))
+
+
+def dtft_slice(vol: np.ndarray, R, fu: np.ndarray, fv: np.ndarray, spacing=(1.0, 1.0, 1.0), eps: float = 1e-12):
+    """F at s = fv[j] W + fu[i] U (R's columns U, W; fu, fv uniform in FFT order, as
+    :func:`slice_grid` gives them) as an (Ly, Lx) array, by FINUFFT type 1 in 2D: the voxel at
+    physical position q = spacing * p is a point source at (U.q, W.q) of strength f[p], so that
+    F = sum_p f[p] exp(-2 pi i (fu U.q + fv W.q)) -- the DTFT at the voxel frequencies
+    spacing * s, without the voxel volume and without the Nyquist cube's cut."""
+    import finufft
+
+    vol = np.asarray(vol)
+    nz, ny, nx = vol.shape
+    dz, dy, dx = spacing
+    qx = (centred_coords(nx) * dx)[None, None, :]
+    qy = (centred_coords(ny) * dy)[None, :, None]
+    qz = (centred_coords(nz) * dz)[:, None, None]
+    U, W = np.asarray(R, np.float64)[:, 0], np.asarray(R, np.float64)[:, 1]
+    a = (U[0] * qx + U[1] * qy + U[2] * qz).ravel()
+    b = (W[0] * qx + W[1] * qy + W[2] * qz).ravel()
+    c = np.ascontiguousarray(vol, dtype=np.complex128).ravel()
+    du = fu[1] - fu[0] if len(fu) > 1 else 0.0
+    dv = fv[1] - fv[0] if len(fv) > 1 else 0.0
+    # one thread: FINUFFT's OpenMP threads took 8 times the CPU of one on these small jobs
+    return finufft.nufft2d1(
+        2 * np.pi * dv * b, 2 * np.pi * du * a, c, (len(fv), len(fu)), isign=-1, eps=eps, modeord=1, nthreads=1
+    )
 
 
 def _have_finufft() -> bool:
@@ -100,7 +129,9 @@ def reference_projection(
     With ``spacing`` (dz, dy, dx) the samples sit at physical positions spacing * x_c: the
     physical transform at sigma is the DTFT at spacing * sigma times the voxel volume, zero
     outside the Nyquist box |sigma_a| < 1 / (2 spacing_a); pixel_size is physical too.
-    ``weights``: optional callable (s (K,3) physical frequencies, F (K,)) -> spectrum values, to
+    ``method``: "direct", "finufft" (3D type 2), "slice" (2D type 1, :func:`dtft_slice`) or
+    "auto" (the direct sum for jobs under 1e5 voxel-frequency pairs or without FINUFFT, else
+    "slice").  ``weights``: optional callable (s (K,3) physical frequencies, F (K,)) -> spectrum values, to
     build references for shading moments; defaults to F itself.  ``center`` = (cu, cv) pans
     the image as in fvr.render: pixel (j, i) at u = (i - (Mx-1)/2) * pixel_size + cu.
     """
@@ -112,9 +143,12 @@ def reference_projection(
     inside = np.all(np.abs(s_vox) < 0.5, axis=1)
     F = np.zeros(len(s), dtype=np.complex128)
     if method == "auto":
-        method = "finufft" if vol.size * inside.sum() >= 1e7 and _have_finufft() else "direct"
-    fn = dtft_direct if method == "direct" else dtft_finufft
-    F[inside] = fn(vol, s_vox[inside]) * float(np.prod(sp_xyz))
+        method = "slice" if vol.size * inside.sum() >= 1e5 and _have_finufft() else "direct"
+    if method == "slice":
+        F[inside] = dtft_slice(vol, R, fu, fv, spacing).ravel()[inside] * float(np.prod(sp_xyz))
+    else:
+        fn = dtft_direct if method == "direct" else dtft_finufft
+        F[inside] = fn(vol, s_vox[inside]) * float(np.prod(sp_xyz))
     if weights is not None:
         F = weights(s, F) * inside
     S = F.reshape(Ly, Lx)
