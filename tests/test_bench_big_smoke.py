@@ -1,15 +1,30 @@
-"""Smoke test of ``python -m bench.big --quick`` (tiny CThead-like volumes, fresh processes):
-it runs end to end, writes its JSON and Markdown, and its numbers are real."""
+"""Smoke test of ``python -m bench.big --quick`` (tiny CThead-like volumes): it runs end to end,
+writes its JSON and Markdown, and its numbers are real.  Its measuring processes
+(``common.run_fresh``: a fresh interpreter each) are forked here from the session's
+pre-imported Python (fvr_numba.testing.forked): the same code, without eight interpreter
+starts."""
 
 import json
 
 import numpy as np
 
-from bench import big
+from bench import big, common
 
 
-def test_big_quick(tmp_path):
+def test_big_quick(tmp_path, forked, monkeypatch):
+    runs = []
+
+    def run_forked(code, timeout=1800.0):
+        script = tmp_path / f"run{len(runs)}.py"
+        script.write_text(f"import sys\nsys.path.insert(0, {str(common.ROOT)!r})\n" + code)
+        r = forked.run([script], cwd=common.ROOT, timeout=timeout)
+        runs.append(r.returncode)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    monkeypatch.setattr(common, "run_fresh", run_forked)
     big.main(["--quick", "--out", str(tmp_path)])
+    assert len(runs) == 8  # q1: a prepare, an rfftn, the views; q2: in RAM and to a file, and the views
     r = json.loads((tmp_path / "big-quick.json").read_text())
     assert (tmp_path / "big-quick.md").read_text().startswith("## ")
     assert r["command"].endswith("--quick") and r["machine"]["commit"]
