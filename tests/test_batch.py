@@ -358,7 +358,8 @@ def test_cli_batch(client, ct, tmp_path, capsys):
 
 
 def test_cli_batch_local_workers(ct, tmp_path, capsys):
-    """Without --scheduler: a LocalCluster of --workers processes, started and closed by the call."""
+    """Without --scheduler: a LocalCluster of --workers processes, started and closed by the call
+    (one worker: the module's cluster has the two-process cases)."""
     from fvr_numba import cli
 
     np.save(tmp_path / "ct.npy", ct.astype(np.float32))
@@ -374,7 +375,7 @@ def test_cli_batch_local_workers(ct, tmp_path, capsys):
                 "--size",
                 "16",
                 "--workers",
-                "2",
+                "1",
                 "--chunk",
                 "2",
                 "--quality",
