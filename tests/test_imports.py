@@ -4,13 +4,13 @@ The graph is read from the sources (module-level and function-level imports alik
 Python's rules: importing ``a.b.c`` first runs the packages ``a`` and ``a.b`` (except those the
 importer is itself inside: they are already running), ``from P import name`` needs ``P`` to be
 initialised unless every name is a submodule of ``P``.  A second test imports every module
-first thing after forgetting all of fvr_numba, so an order that only works from one entry
-point fails here too.
+as the first of fvr_numba, so an order that only works from one entry point fails here too.
 """
 
 from __future__ import annotations
 
 import ast
+import functools
 import subprocess
 import sys
 from pathlib import Path
@@ -34,8 +34,10 @@ def _inside(module: str, package: str) -> bool:
     return module == package or module.startswith(package + ".")
 
 
+@functools.cache
 def import_graph() -> dict[str, set[str]]:
-    """Module -> the fvr_numba modules importing it runs (see the module doc)."""
+    """Module -> the fvr_numba modules importing it runs (see the module doc); read once (the
+    tests only read it)."""
     mods = _modules()
     graph = {}
     for name, path in mods.items():
@@ -128,19 +130,38 @@ def test_error_types_and_parsers_import_no_reader():
 
 
 def test_every_module_imports_first():
-    """Each module imported as the first of fvr_numba (in one interpreter, forgetting fvr_numba
-    between them: numpy, numba and the like stay loaded)."""
+    """Each module imported as the first of fvr_numba (numpy, numba and the like loaded already).
+    Importing a module runs ``import fvr_numba`` first (the package before its modules), so
+    that import comes first, once; each module it does not load is then imported in a child
+    forked from that state -- the state a fresh interpreter has when it imports that module."""
     names = sorted(_modules())
     code = (
-        "import importlib, sys\n"
+        "import importlib, os, sys, traceback\n"
+        "importlib.import_module('fvr_numba')\n"
+        "by_package = {m for m in sys.modules if m == 'fvr_numba' or m.startswith('fvr_numba.')}\n"
+        "tried, failed = 0, []\n"
         f"for name in {names!r}:\n"
-        "    for m in [m for m in sys.modules if m == 'fvr_numba' or m.startswith('fvr_numba.')]:\n"
-        "        del sys.modules[m]\n"
-        "    importlib.import_module(name)\n"
-        "print('ok', len(sys.modules))\n"
+        "    if name in by_package:\n"
+        "        continue\n"
+        "    pid = os.fork()\n"
+        "    if pid == 0:\n"
+        "        try:\n"
+        "            importlib.import_module(name)\n"
+        "            code = 0\n"
+        "        except BaseException:\n"
+        "            traceback.print_exc()\n"
+        "            code = 1\n"
+        "        sys.stderr.flush()\n"
+        "        os._exit(code)\n"
+        "    tried += 1\n"
+        "    if os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) != 0:\n"
+        "        failed.append(name)\n"
+        "print('ok' if not failed else 'failed', len(by_package), tried, *failed)\n"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=PKG.parent)
-    assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr[-3000:]
+    assert r.returncode == 0 and r.stdout.startswith("ok"), r.stdout + r.stderr[-3000:]
+    _, by_package, tried = r.stdout.split()
+    assert int(by_package) + int(tried) == len(names) and int(tried) > 0  # every module, once
 
 
 def test_no_test_module_imports_another_and_bench_imports_no_test():
