@@ -2,7 +2,9 @@
 oracle: the streaming implementation must give the same spectra and images (to rounding).
 Only the imports were adapted and ``prepare`` split into its passes (argument checks, gradient,
 transform and marks, shading, encoding: the same computations in the same order); the kernels
-are private copies (compiled on first use)."""
+are private copies (compiled on first use), serial: their ``prange`` loops ran independent
+iterations (no reduction across them), so one thread computes the same bits, and compiles in
+half the time of ``parallel=True`` (5.4 against 10.9 s of CPU on a fresh cache)."""
 
 from __future__ import annotations
 
@@ -13,13 +15,13 @@ import numpy as np
 import scipy.fft as sfft
 
 from fvr_numba import filters, layout
-from fvr_numba._jit import PJIT, njit, parallel_section, prange
+from fvr_numba._jit import JIT, njit, parallel_section, prange
 from fvr_numba.kernels.bits import f16_to_f32
 from fvr_numba.spectrum import Spectrum
 from fvr_numba.validate import check_real, check_spacing, check_volume
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _embed_premultiplied(vol, offset, pz, py, px, out):
     """out[(k - n//2) mod N] = (vol[k] - offset) * pz[kz] * py[ky] * px[kx]  (out pre-zeroed).
 
@@ -46,7 +48,7 @@ def _embed_premultiplied(vol, offset, pz, py, px, out):
                 out[oz, oy, ox] = (np.float64(vol[k, j, i]) - offset) * wzy * px[i]
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _hartley_from_rfft(G, Nx, out):
     """Full fftshifted Hartley spectrum H(k) = Re G(k) - Im G(k) from a half (rfftn) spectrum.
 
@@ -73,7 +75,7 @@ def _hartley_from_rfft(G, Nx, out):
                     out[iz, iy, ix] = g.real + g.imag
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _pair_energy(H):
     """e(k) = |G(k)|^2 = (H(k)^2 + H(-k)^2) / 2 for the fftshifted Hartley array (float32).
 
@@ -94,7 +96,7 @@ def _pair_energy(H):
     return out
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _rank_filter_axis(m, r, axis, take_max):
     """Periodic running max (take_max) or min over a window of 2r+1 along ``axis``."""
     Nz, Ny, Nx = m.shape
@@ -119,7 +121,7 @@ def _rank_filter_axis(m, r, axis, take_max):
     return out
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _energy_by_level(level, e, lo, inv_step, nbins):
     """Sum of e per histogram bin of log2(level) (bins of width 1/inv_step from lo)."""
     Nz, Ny, Nx = e.shape
@@ -140,7 +142,7 @@ def _energy_by_level(level, e, lo, inv_step, nbins):
     return acc.sum(axis=0)
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _below(level, thr):
     """uint8 mask: 1 where level <= thr."""
     Nz, Ny, Nx = level.shape
@@ -152,7 +154,7 @@ def _below(level, thr):
     return out
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _set_mark_bits16(h16, target, marks, thr, thr_guard):
     """Carry the adaptive marks in the lowest mantissa bit of *weak* binary16 values.
 
@@ -206,7 +208,7 @@ def _set_mark_bits16(h16, target, marks, thr, thr_guard):
                 h16[iz, iy, ix] = np.uint16(sign | cand)
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _set_mark_bits32(u32, marks):
     """float32 storage: the lowest mantissa bit carries the mark (relative change < 1.2e-7)."""
     Nz, Ny, Nx = u32.shape
@@ -217,7 +219,7 @@ def _set_mark_bits32(u32, marks):
                 u32[iz, iy, ix] = (u & np.uint32(0xFFFFFFFE)) | np.uint32(marks[iz, iy, ix])
 
 
-@njit(**PJIT)
+@njit(**JIT)
 def _grad_magnitude(vol, sz, sy, sx, out):
     """|grad f| with numpy.gradient's stencil (central inside, one-sided at the edges), per unit
     of physical length (``s*`` are the voxel spacings)."""
