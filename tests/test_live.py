@@ -30,7 +30,8 @@ def test_a_taken_port_is_replaced_and_the_server_forked(tmp_path, monkeypatch):
 
 
 def test_an_import_time_variable_gets_a_fresh_interpreter(tmp_path):
-    env = {"OMP_DISPLAY_ENV": "FALSE" if os.environ.get("OMP_DISPLAY_ENV") != "FALSE" else "false"}  # (the default)
+    imported_with = live.server_forker().environ  # (a copy of this process's environment)
+    env = {"OMP_DISPLAY_ENV": "FALSE" if imported_with.get("OMP_DISPLAY_ENV") != "FALSE" else "false"}  # the default
     with live.LiveServer(tmp_path / "data", demo=False, env=env) as srv:
         assert isinstance(srv.proc, subprocess.Popen)
         assert httpx.get(srv.url + "/api/health", timeout=30).status_code == 200
