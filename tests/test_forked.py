@@ -2,6 +2,7 @@
 
 import os
 import subprocess
+import time
 
 import pytest
 
@@ -75,6 +76,10 @@ def test_spawn_runs_children_side_by_side_like_popen(fk, tmp_path):
         a.wait(0.2)
     q = _script(tmp_path, "i.py", "import sys\nprint('quick')\nprint('err', file=sys.stderr)\nraise SystemExit(7)\n")
     assert fk.run([q], cwd=tmp_path).returncode == 7  # while both sleep
+    t0 = time.monotonic()
+    while "started" not in log.read_text():  # a has started (before the signal ends it)
+        assert time.monotonic() - t0 < 30
+        time.sleep(0.01)
     a.terminate()
     b.kill()
     assert (a.wait(30), b.wait(30)) == (-signal.SIGTERM, -signal.SIGKILL)
