@@ -73,3 +73,13 @@ def pytest_sessionfinish(session):
     from fvr_numba.testing import browser
 
     browser.close_shared()
+
+
+def pytest_runtest_setup(item):
+    """The shared Chromium closes before the first test that is not a browser test (the browser
+    tests' files come one after another): Playwright's sync API keeps an event loop running in
+    this thread, where asyncio.run and Starlette's TestClient cannot start one."""
+    if item.get_closest_marker("browser") is None:
+        from fvr_numba.testing import browser
+
+        browser.close_shared()

@@ -77,3 +77,12 @@ def test_require_chromium_skips_with_the_way_to_install_it(tmp_path):
 )
 def test_under_ci(value, expected):
     assert browser.under_ci(value) is expected
+
+
+def test_no_shared_browser_outside_the_browser_tests():
+    """tests/conftest.py closes the browser tests' shared Chromium before any other test (this
+    file runs right after theirs): no Playwright event loop is left running in this thread."""
+    import asyncio
+
+    assert not browser._SHARED
+    asyncio.run(asyncio.sleep(0))

@@ -101,7 +101,9 @@ _SHARED: dict = {}
 
 def shared_browser(api):
     """This process's one Chromium (launched on first use, 1.3 s of CPU each time it is saved):
-    each :func:`open_page` takes a context of its own in it.  :func:`close_shared` ends it."""
+    each :func:`open_page` takes a context of its own in it.  :func:`close_shared` ends it --
+    before any code that runs an asyncio event loop in this thread (Playwright's sync API keeps
+    its own running here; tests/conftest.py closes it before the first test not marked browser)."""
     b = _SHARED.get("browser")
     if b is None or not b.is_connected():
         close_shared()
