@@ -11,7 +11,9 @@ thread): its own ``__main__`` namespace, working directory, environment, stdin f
 ``/dev/null`` and stdout/stderr captured; it ends as a Python program does (non-daemon threads
 joined, ``atexit`` handlers run, ``SystemExit``'s code or 1 after an uncaught exception with
 its traceback on stderr).  What it does not redo is importing the modules the parent imported
-(:data:`PRELOAD`); the kernels load from the disk cache in each child as in a fresh process.
+(:data:`PRELOAD`) and loading the kernel variants the disk cache held when the parent started
+(:func:`load_cached_kernels`); others load from the cache (or compile) in the child as in a
+fresh process.
 :meth:`Forker.run` answers a :class:`subprocess.CompletedProcess` and raises
 :class:`subprocess.TimeoutExpired` (the child killed) like :func:`subprocess.run`;
 :meth:`Forker.spawn` starts a child and answers at once a :class:`ForkedProcess`, which waits,
@@ -38,7 +40,15 @@ from pathlib import Path
 #: when the module is imported already.)  The environment variables that modules read at import
 #: (:data:`IMPORT_TIME_ENV`: ``NUMBA_*``, ``OPENBLAS_*``...) are the parent's: pass a changed one to
 #: a real subprocess (:meth:`Forker.imports_alike` tells).
-PRELOAD = ("numpy", "scipy.fft", "scipy.special", "numba", "fvr_numba", "fvr_numba.testing.forked")
+PRELOAD = (
+    "numpy",
+    "scipy.fft",
+    "scipy.special",
+    "numba",
+    "fvr_numba",
+    "fvr_numba.testing.forked",
+    "fvr_numba.testing.forked:load_cached_kernels",
+)
 
 #: The prefixes of the environment variables that take effect when a module is imported (Numba's
 #: configuration, the BLAS and OpenMP thread counts, Python's own): a child forked from a parent
@@ -104,6 +114,44 @@ for pid in kids:  # the input closed: no child outlives the Forker
 for pid in kids:
     os.waitpid(pid, 0)
 """
+
+
+def load_cached_kernels() -> int:
+    """Load every kernel variant the disk cache holds (:mod:`fvr_numba.kernels`'s and the
+    testing oracle's) into this process without running any: each child forked after it starts
+    with them (0.4 s of CPU saved on a ``fvr render demo``; 0.8 s here, once).  A variant that
+    does not load is left to load on first use, as in a fresh process.
+
+    Returns
+    -------
+    int
+        How many variants were loaded.
+    """
+    import importlib
+    import pkgutil
+
+    from numba.core.registry import CPUDispatcher
+
+    from .. import kernels
+
+    names = [f"fvr_numba.kernels.{m.name}" for m in pkgutil.iter_modules(kernels.__path__)]
+    names.append("fvr_numba.testing.legacy_prepare")
+    n = 0
+    for name in names:
+        for obj in list(vars(importlib.import_module(name)).values()):
+            if not isinstance(obj, CPUDispatcher) or obj._cache is None:
+                continue
+            try:
+                sigs = [key[0] for key in obj._cache._cache_file._load_index()]  # (Numba's own index)
+            except Exception:  # noqa: BLE001 - another Numba's layout: load on first use instead
+                continue
+            for sig in sigs:
+                try:
+                    obj.compile(sig)
+                    n += 1
+                except Exception:  # noqa: BLE001
+                    pass
+    return n
 
 
 def _redirect(job: dict) -> None:
