@@ -14,10 +14,8 @@ from bench import big, common
 def test_big_quick(tmp_path, forked, monkeypatch):
     runs = []
 
-    def run_forked(code, timeout=1800.0):
-        script = tmp_path / f"run{len(runs)}.py"
-        script.write_text(f"import sys\nsys.path.insert(0, {str(common.ROOT)!r})\n" + code)
-        r = forked.run([script], cwd=common.ROOT, timeout=timeout)
+    def run_forked(code, timeout=1800.0):  # common.run_fresh's contract, forked
+        r = forked.run_code(code, cwd=common.ROOT, timeout=timeout)
         runs.append(r.returncode)
         assert r.returncode == 0, r.stderr[-3000:]
         return json.loads(r.stdout.strip().splitlines()[-1])

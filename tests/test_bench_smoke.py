@@ -1,12 +1,31 @@
 """Smoke tests of the benchmark suite: each benchmark's ``--quick`` mode (tiny synthetic
 volumes) runs end to end and writes its JSON and Markdown with the expected keys and sane
-values.  The full benchmarks never run here (``python -m bench.<name>``, see bench/README.md)."""
+values.  The full benchmarks never run here (``python -m bench.<name>``, see bench/README.md).
+The measuring processes of bench.core and bench.scaling (``common.run_fresh``: a fresh
+interpreter each) are forked from the session's pre-imported Python (fvr_numba.testing.forked):
+the same code, without the interpreter starts."""
 
 import json
 
 import numpy as np
+import pytest
 
 from bench import attack, common, core, floor, peers, scaling, table1
+
+
+@pytest.fixture
+def forked_fresh(forked, monkeypatch):
+    """common.run_fresh in forked children; the list of their exit codes."""
+    runs = []
+
+    def run(code, timeout=1800.0):
+        r = forked.run_code(code, cwd=common.ROOT, timeout=timeout)
+        runs.append(r.returncode)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    monkeypatch.setattr(common, "run_fresh", run)
+    return runs
 
 
 def _load(out, name):
@@ -31,8 +50,9 @@ def test_common_helpers():
     assert common.peak_rss_bytes() > 0 and common.rss_bytes() > 0
 
 
-def test_core_quick(tmp_path):
+def test_core_quick(tmp_path, forked_fresh):
     core.main(["--quick", "--out", str(tmp_path)])
+    assert forked_fresh == [0]
     r = _load(tmp_path, "core")
     for k in (
         "machine",
@@ -121,8 +141,9 @@ def test_table1_quick(tmp_path):
     assert r["paper"][0]["data"] == "Head"
 
 
-def test_scaling_quick(tmp_path):
+def test_scaling_quick(tmp_path, forked_fresh):
     scaling.main(["--quick", "--out", str(tmp_path)])
+    assert forked_fresh and set(forked_fresh) == {0}
     r = _load(tmp_path, "scaling")
     assert [row["n"] for row in r["rows"]] == r["sizes"]
     for row in r["rows"]:

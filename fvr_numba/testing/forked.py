@@ -426,6 +426,17 @@ class Forker:
             out.unlink(missing_ok=True)
             err.unlink(missing_ok=True)
 
+    def run_code(self, code: str, *, cwd, env=None, timeout: float = 600.0) -> subprocess.CompletedProcess:
+        """Run ``python -c CODE`` in ``cwd`` in a forked child (``cwd`` first on ``sys.path``, as
+        ``-c`` has it); the arguments and the answer as :meth:`run`'s."""
+        k = next(self._count)
+        script = Path(self._tmp.name) / f"code{k}.py"
+        script.write_text(f"import sys\nsys.path.insert(0, {str(cwd)!r})\n" + code)
+        try:
+            return self.run([script], cwd=cwd, env=env, timeout=timeout)
+        finally:
+            script.unlink(missing_ok=True)
+
     def close(self) -> None:
         """Stop the parent (which kills any child still running)."""
         if self.proc.stdin and not self.proc.stdin.closed:
