@@ -56,13 +56,14 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# the lint, then the whole suite, the 15 slowest tests listed at the end.  TEST_JOBS=2 runs it on
+# the lint, then the whole suite, the 20 slowest tests listed at the end.  TEST_JOBS=2 runs it on
 # two pytest-xdist workers (one test file per worker at a time, so that a module's live server
 # starts once; the kernels are compiled before the workers start, tests/conftest.py); one process
-# by default: on the shared 2-core machine two workers measured no faster (load 1.3-10).
+# by default: on the shared 2-core machine two workers measured no faster (load 1.3-10; again
+# at load 2-3 on seven of the slowest files: 156 s against 151 s).
 TEST_JOBS ?= 0
 test: lint browser
-	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=15
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=20
 
 bench: $(VENV)/.installed-test
 	$(BIN)/pip install -q -e '.[bench]'
