@@ -74,10 +74,18 @@ def _busy_cpu() -> float:
     return common._ticks()[0] / os.sysconf("SC_CLK_TCK")
 
 
+#: Set by ``--quick`` (a smoke test of the code, not a measurement): each measurement runs once,
+#: however disturbed, instead of again while other processes load the machine.
+_ONE_TRY = False
+
+
 def timed(fn, tries: int = 3, max_other: float = 0.2):
     """(seconds, share of the cores other processes used meanwhile, fn's result): ``fn`` is run
-    again (up to ``tries`` times) while that share exceeds ``max_other``; the least disturbed
-    run is kept.  "Other" excludes this process and its children (the Dask workers)."""
+    again (up to ``tries`` times; once under ``--quick``) while that share exceeds ``max_other``;
+    the least disturbed run is kept.  "Other" excludes this process and its children (the Dask
+    workers)."""
+    if _ONE_TRY:
+        tries = 1
     best = None
     ncpu = os.cpu_count() or 1
     for _ in range(tries):
@@ -499,6 +507,8 @@ def main(argv=None):
     ap.add_argument("--max-wait", type=float, default=120.0, help="seconds to wait for a quiet machine first")
     args = ap.parse_args(argv)
     quick = args.quick
+    global _ONE_TRY
+    _ONE_TRY = quick
     mach = common.machine_now()
     mach["quiet_wait"] = None if quick else common.wait_for_quiet(max_wait=args.max_wait)
     if quick:
