@@ -11,7 +11,7 @@ from fvr_numba.testing.forked import Forker
 
 @pytest.fixture(scope="module")
 def fk():
-    with Forker(preload=("numpy",)) as f:
+    with Forker(preload=("numpy", "fvr_numba.testing.forked")) as f:
         yield f
 
 
@@ -93,7 +93,7 @@ def test_spawn_runs_children_side_by_side_like_popen(fk, tmp_path):
 def test_spawn_limits_descriptors_and_close_kills_what_runs(tmp_path):
     s = _script(tmp_path, "j.py", "import resource\nprint(resource.getrlimit(resource.RLIMIT_NOFILE)[0])\n")
     out = tmp_path / "out"
-    with Forker(preload=("numpy",)) as f:
+    with Forker(preload=("numpy", "fvr_numba.testing.forked")) as f:
         assert f.spawn([s], cwd=tmp_path, stdout=out, nofile=64).wait(30) == 0
         assert out.read_text() == "64\n"
         sleeper = f.spawn([_script(tmp_path, "k.py", "import time\ntime.sleep(60)\n")], cwd=tmp_path)
