@@ -161,12 +161,29 @@ def painted(pg) -> None:
     pg.evaluate("() => new Promise((ok) => requestAnimationFrame(() => requestAnimationFrame(ok)))")
 
 
+#: Whether the page has a frame in flight or one waiting to be asked for (app.js's ``state``: the
+#: page asks for one frame at a time, so a click while one is in flight is answered after it);
+#: null where the page has no such state.
+_BUSY = "() => typeof state === 'undefined' ? null : !!(state.inFlight || state.pending)"
+
+
 def full_frame_after(pg, n: int, what: str, timeout: float = 60.0) -> None:
-    """Wait until the page has drawn a full (not preview) frame after its ``n``-th, and painted it
-    (:func:`painted`; the page sets the frame's count and readouts in one task, when the image
-    has loaded)."""
-    wait_for(lambda: frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0", timeout, what)
+    """Wait until the page has drawn a full (not preview) frame after its ``n``-th with no other
+    frame in flight or waiting (the frame of what was done last, not one asked for before it),
+    and painted it (:func:`painted`; the page sets the frame's count and readouts in one task,
+    when the image has loaded).  A page without the frame state: 0.2 s more instead."""
+    busy = []
+
+    def done():
+        if not (frames(pg) > n and pg.locator("#frame").get_attribute("data-preview") == "0"):
+            return False
+        busy.append(pg.evaluate(_BUSY))
+        return busy[-1] is not True
+
+    wait_for(done, timeout, what)
     painted(pg)
+    if busy[-1] is None:
+        time.sleep(0.2)
 
 
 def frame_grey(pg):
