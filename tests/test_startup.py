@@ -162,13 +162,15 @@ def test_compile_ahead_matches_what_render_passes():
     assert {s.data.dtype for s in specs} == {np.dtype(np.uint16), np.dtype(np.uint32)}
     for dt in (np.uint16, np.uint32):
         warm.compile_extract(dt)
-    before = len(KS._extract_tiles.signatures)
+        warm.compile_extract(dt, depth_cued=True)
+    kernels = (KS._extract_tiles, KS._extract_tiles_d)
+    before = [len(k.signatures) for k in kernels]
     lights = [fvr.Light((1, 1, 1), (1, 0.5, 0.5))]
     for s in specs:
         fvr.render(s, fvr.View(20, 10, 0), preview=True)
         fvr.render(s, fvr.View(20, 10, 0), clip=True)
     fvr.render(specs[0], fvr.View(20, 10, 0), lights=lights, ambient=0.2, depth_cue=0.3)
-    assert len(KS._extract_tiles.signatures) == before
+    assert [len(k.signatures) for k in kernels] == before
 
 
 def test_warm_parallel_rejects_an_unknown_group():

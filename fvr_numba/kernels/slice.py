@@ -190,7 +190,7 @@ def _extract(
     Ly = out.shape[0]
     counts = np.zeros(((Ly + _TILE_J - 1) // _TILE_J, 3), dtype=np.int64)
     parallel_for(
-        _extract_tiles,
+        _extract_tiles_d if c1 != 0.0 else _extract_tiles,
         counts.shape[0],
         readonly(spec),
         readonly(spec2),
@@ -228,211 +228,214 @@ def _extract(
     return counts
 
 
-@njit(**JIT)
-def _extract_tiles(
-    t0,
-    t1,
-    spec,
-    spec2,
-    is16,
-    has2,
-    scale1,
-    scale2,
-    dims,
-    rs,
-    gu,
-    gw,
-    shift,
-    ea,
-    eb,
-    tab,
-    dtab,
-    res,
-    W,
-    adaptive,
-    thr,
-    small_w,
-    unrolled,
-    c0,
-    c1,
-    vgrid,
-    amb,
-    cgrad,
-    lu,
-    lw,
-    l0,
-    vl,
-    out,
-    counts,
-):
-    """Tiles t0 .. t1 (bands of _TILE_J rows) of :func:`_extract`, their counts into ``counts``."""
-    Ly, Lh, nch = out.shape
-    Nz, Ny, Nx = dims[0], dims[1], dims[2]
-    cz, cy, cx = Nz // 2, Ny // 2, Nx // 2
-    hz, hy, hx = 0.5 * Nz, 0.5 * Ny, 0.5 * Nx
-    zmul = Ny * rs
-    want_d = c1 != 0.0
-    two_pi = 2.0 * np.pi
-    vx32, vy32, vz32 = np.float32(vgrid[0]), np.float32(vgrid[1]), np.float32(vgrid[2])
-    fast_w = unrolled and (W == 3 or W == 4 or W == 5 or W == 6)  # FAST_WIDTHS
-    # a plain projection: one channel, no cue, no moment, no |grad f| term
-    grey = nch == 1 and not has2 and c1 == 0.0 and lu[0] == 0.0 and lw[0] == 0.0 and l0[0] == 0.0
-    g_amb = amb[0] * 0.5 * scale1
-    # traversal in tiles of _TILE_J rows x _TILE_A columns: the samples of a tile share most
-    # of their spectrum rows, which then stay in L1/L2 (5 % faster than row by row, measured)
-    for tj in range(t0, t1):
-        rz = np.empty(W, np.int64)
-        rzm = np.empty(W, np.int64)
-        ry = np.empty(W, np.int64)
-        rym = np.empty(W, np.int64)
-        wz = np.zeros(LANES, np.float32)
-        wy = np.zeros(LANES, np.float32)
-        dz = np.zeros(LANES, np.float32)
-        dy = np.zeros(LANES, np.float32)
-        wx8 = np.zeros(LANES, np.float32)
-        wxr8 = np.zeros(LANES, np.float32)
-        dx8 = np.zeros(LANES, np.float32)
-        dxr8 = np.zeros(LANES, np.float32)
-        n_large = 0
-        n_small = 0
-        n_taps = 0
-        for a0_ in range(0, Lh, _TILE_A):
-            for j in range(tj * _TILE_J, min(Ly, (tj + 1) * _TILE_J)):
-                b = j if j < Ly - Ly // 2 else j - Ly
-                ebj = eb[j]
-                for a in range(a0_, min(Lh, a0_ + _TILE_A)):
-                    gx = a * gu[0] + b * gw[0] + shift[0]
-                    gy = a * gu[1] + b * gw[1] + shift[1]
-                    gz = a * gu[2] + b * gw[2] + shift[2]
-                    if abs(gx) > hx or abs(gy) > hy or abs(gz) > hz:
-                        for ch in range(nch):
-                            out[j, a, ch] = 0.0
-                        continue
-                    small = False
-                    a0 = np.float32(0.0)
-                    b0 = np.float32(0.0)
-                    a1 = np.float32(0.0)
-                    b1 = np.float32(0.0)
-                    e0 = np.float32(0.0)
-                    f0 = np.float32(0.0)
-                    e1 = np.float32(0.0)
-                    f1 = np.float32(0.0)
-                    kx = _first_tap(gx, W)
-                    ky = _first_tap(gy, W)
-                    kz = _first_tap(gz, W)
-                    interior = fast_w and _inside(ky, W, cy, Ny) and _inside(kz, W, cz, Nz)
-                    p0 = 0
-                    q0 = 0
-                    if interior:
-                        # flat offsets of the first row of taps and of the first mirrored row; x runs
-                        # never wrap (halo), y and z do not near the origin
-                        p0 = (kz + cz) * zmul + (ky + cy) * rs + _wrap(kx + cx, Nx)
-                        q0 = (cz - kz) * zmul + (cy - ky) * rs + _wrap(cx - kx - W + 1, Nx)
-                    if adaptive:
-                        # the nearest voxel's pair H(k), H(-k): marked iff both low bits are set and
-                        # its energy is below the threshold (the marking is conservative, section 4)
-                        nx_ = int(math.floor(gx + 0.5))
-                        ny_ = int(math.floor(gy + 0.5))
-                        nz_ = int(math.floor(gz + 0.5))
+def _make_tiles(with_d: bool):
+    """The tile kernel of :func:`_extract`, with the depth cue's derivative sums (``with_d``:
+    for c1 != 0) or without them (plain, shaded and lit views).  ``with_d`` is a constant of the
+    closure, so Numba prunes the other branches before typing: the plain kernel does not contain
+    (nor compile) the derivative gathers, the depth-cued one not the plain gathers.  Numba's
+    cache keys a closure by its cell values too, so each variant is cached apart."""
+
+    def tiles(
+        t0,
+        t1,
+        spec,
+        spec2,
+        is16,
+        has2,
+        scale1,
+        scale2,
+        dims,
+        rs,
+        gu,
+        gw,
+        shift,
+        ea,
+        eb,
+        tab,
+        dtab,
+        res,
+        W,
+        adaptive,
+        thr,
+        small_w,
+        unrolled,
+        c0,
+        c1,
+        vgrid,
+        amb,
+        cgrad,
+        lu,
+        lw,
+        l0,
+        vl,
+        out,
+        counts,
+    ):
+        """Tiles t0 .. t1 (bands of _TILE_J rows) of :func:`_extract`, their counts into ``counts``."""
+        Ly, Lh, nch = out.shape
+        Nz, Ny, Nx = dims[0], dims[1], dims[2]
+        cz, cy, cx = Nz // 2, Ny // 2, Nx // 2
+        hz, hy, hx = 0.5 * Nz, 0.5 * Ny, 0.5 * Nx
+        zmul = Ny * rs
+        two_pi = 2.0 * np.pi
+        vx32, vy32, vz32 = np.float32(vgrid[0]), np.float32(vgrid[1]), np.float32(vgrid[2])
+        fast_w = unrolled and (W == 3 or W == 4 or W == 5 or W == 6)  # FAST_WIDTHS
+        # a plain projection: one channel, no cue, no moment, no |grad f| term
+        grey = nch == 1 and not has2 and c1 == 0.0 and lu[0] == 0.0 and lw[0] == 0.0 and l0[0] == 0.0
+        g_amb = amb[0] * 0.5 * scale1
+        # traversal in tiles of _TILE_J rows x _TILE_A columns: the samples of a tile share most
+        # of their spectrum rows, which then stay in L1/L2 (5 % faster than row by row, measured)
+        for tj in range(t0, t1):
+            rz = np.empty(W, np.int64)
+            rzm = np.empty(W, np.int64)
+            ry = np.empty(W, np.int64)
+            rym = np.empty(W, np.int64)
+            wz = np.zeros(LANES, np.float32)
+            wy = np.zeros(LANES, np.float32)
+            dz = np.zeros(LANES, np.float32)
+            dy = np.zeros(LANES, np.float32)
+            wx8 = np.zeros(LANES, np.float32)
+            wxr8 = np.zeros(LANES, np.float32)
+            dx8 = np.zeros(LANES, np.float32)
+            dxr8 = np.zeros(LANES, np.float32)
+            n_large = 0
+            n_small = 0
+            n_taps = 0
+            for a0_ in range(0, Lh, _TILE_A):
+                for j in range(tj * _TILE_J, min(Ly, (tj + 1) * _TILE_J)):
+                    b = j if j < Ly - Ly // 2 else j - Ly
+                    ebj = eb[j]
+                    for a in range(a0_, min(Lh, a0_ + _TILE_A)):
+                        gx = a * gu[0] + b * gw[0] + shift[0]
+                        gy = a * gu[1] + b * gw[1] + shift[1]
+                        gz = a * gu[2] + b * gw[2] + shift[2]
+                        if abs(gx) > hx or abs(gy) > hy or abs(gz) > hz:
+                            for ch in range(nch):
+                                out[j, a, ch] = 0.0
+                            continue
+                        small = False
+                        a0 = np.float32(0.0)
+                        b0 = np.float32(0.0)
+                        a1 = np.float32(0.0)
+                        b1 = np.float32(0.0)
+                        e0 = np.float32(0.0)
+                        f0 = np.float32(0.0)
+                        e1 = np.float32(0.0)
+                        f1 = np.float32(0.0)
+                        kx = _first_tap(gx, W)
+                        ky = _first_tap(gy, W)
+                        kz = _first_tap(gz, W)
+                        interior = fast_w and _inside(ky, W, cy, Ny) and _inside(kz, W, cz, Nz)
+                        p0 = 0
+                        q0 = 0
                         if interior:
-                            ox = nx_ - kx
-                            oy = ny_ - ky
-                            oz = nz_ - kz
-                            p = p0 + oz * zmul + oy * rs + ox
-                            pm = q0 - oz * zmul - oy * rs + (W - 1 - ox)
-                        else:
-                            nxi = _wrap(nx_ + cx, Nx)
-                            nyi = _wrap(ny_ + cy, Ny)
-                            nzi = _wrap(nz_ + cz, Nz)
-                            p = nzi * zmul + nyi * rs + nxi
-                            pm = _wrap(2 * cz - nzi, Nz) * zmul + _wrap(2 * cy - nyi, Ny) * rs + _wrap(2 * cx - nxi, Nx)
-                        hb = np.uint32(spec[p])
-                        hbm = np.uint32(spec[pm])
-                        if (hb & hbm & np.uint32(1)) == np.uint32(1):
-                            va = _decode(hb, is16)
-                            vb = _decode(hbm, is16)
-                            if 0.5 * (np.float64(va) * va + np.float64(vb) * vb) <= thr:
-                                small = True
-                                a0 = va * small_w
-                                b0 = vb * small_w
-                                if has2:
-                                    e0 = _decode(spec2[p], is16) * small_w
-                                    f0 = _decode(spec2[pm], is16) * small_w
-                                n_small += 1
-                                n_taps += 2 if has2 else 1
-                    if not small:
-                        if interior:
-                            rx_, fx_ = _tabpos(gx, kx, W, res)
-                            ry_, fy_ = _tabpos(gy, ky, W, res)
-                            rz_, fz_ = _tabpos(gz, kz, W, res)
-                            if want_d and has2:
-                                a0, b0, a1, b1, e0, f0, e1, f1 = _fast_d2(
-                                    spec,
-                                    spec2,
-                                    W,
-                                    p0,
-                                    q0,
-                                    rs,
-                                    zmul,
-                                    tab,
-                                    dtab,
-                                    rx_,
-                                    fx_,
-                                    ry_,
-                                    fy_,
-                                    rz_,
-                                    fz_,
-                                    vz32,
-                                    vy32,
-                                    vx32,
-                                )
-                            elif want_d:
-                                a0, b0, a1, b1 = _fast_d(
-                                    spec, W, p0, q0, rs, zmul, tab, dtab, rx_, fx_, ry_, fy_, rz_, fz_, vz32, vy32, vx32
-                                )
+                            # flat offsets of the first row of taps and of the first mirrored row; x runs
+                            # never wrap (halo), y and z do not near the origin
+                            p0 = (kz + cz) * zmul + (ky + cy) * rs + _wrap(kx + cx, Nx)
+                            q0 = (cz - kz) * zmul + (cy - ky) * rs + _wrap(cx - kx - W + 1, Nx)
+                        if adaptive:
+                            # the nearest voxel's pair H(k), H(-k): marked iff both low bits are set and
+                            # its energy is below the threshold (the marking is conservative, section 4)
+                            nx_ = int(math.floor(gx + 0.5))
+                            ny_ = int(math.floor(gy + 0.5))
+                            nz_ = int(math.floor(gz + 0.5))
+                            if interior:
+                                ox = nx_ - kx
+                                oy = ny_ - ky
+                                oz = nz_ - kz
+                                p = p0 + oz * zmul + oy * rs + ox
+                                pm = q0 - oz * zmul - oy * rs + (W - 1 - ox)
                             else:
-                                a0, b0 = _fast(spec, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
-                                if has2:
-                                    e0, f0 = _fast(spec2, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
-                        else:
-                            rx_, fx_ = _weights(gx, kx, W, LANES, res, tab, wx8)
-                            ry_, fy_ = _weights(gy, ky, W, W, res, tab, wy)
-                            rz_, fz_ = _weights(gz, kz, W, W, res, tab, wz)
-                            _row_offsets(ky, W, Ny, cy, rs, ry, rym)
-                            _row_offsets(kz, W, Nz, cz, zmul, rz, rzm)
-                            bx = _wrap(kx + cx, Nx)
-                            bxm = _wrap(cx - kx - W + 1, Nx)
-                            _reverse(wx8, W, wxr8)
-                            if want_d:
-                                _lerp_row(dtab, rx_, fx_, LANES, dx8)
-                                _lerp_row(dtab, ry_, fy_, W, dy)
-                                _lerp_row(dtab, rz_, fz_, W, dz)
-                                _reverse(dx8, W, dxr8)
-                            if want_d:
-                                a0, b0, a1, b1 = gather_rows_d(
-                                    spec,
-                                    W,
-                                    rz,
-                                    rzm,
-                                    ry,
-                                    rym,
-                                    bx,
-                                    bxm,
-                                    wz,
-                                    wy,
-                                    dz,
-                                    dy,
-                                    vz32,
-                                    vy32,
-                                    vx32,
-                                    wx8,
-                                    wxr8,
-                                    dx8,
-                                    dxr8,
+                                nxi = _wrap(nx_ + cx, Nx)
+                                nyi = _wrap(ny_ + cy, Ny)
+                                nzi = _wrap(nz_ + cz, Nz)
+                                p = nzi * zmul + nyi * rs + nxi
+                                pm = (
+                                    _wrap(2 * cz - nzi, Nz) * zmul
+                                    + _wrap(2 * cy - nyi, Ny) * rs
+                                    + _wrap(2 * cx - nxi, Nx)
                                 )
-                                if has2:
-                                    e0, f0, e1, f1 = gather_rows_d(
+                            hb = np.uint32(spec[p])
+                            hbm = np.uint32(spec[pm])
+                            if (hb & hbm & np.uint32(1)) == np.uint32(1):
+                                va = _decode(hb, is16)
+                                vb = _decode(hbm, is16)
+                                if 0.5 * (np.float64(va) * va + np.float64(vb) * vb) <= thr:
+                                    small = True
+                                    a0 = va * small_w
+                                    b0 = vb * small_w
+                                    if has2:
+                                        e0 = _decode(np.uint32(spec2[p]), is16) * small_w
+                                        f0 = _decode(np.uint32(spec2[pm]), is16) * small_w
+                                    n_small += 1
+                                    n_taps += 2 if has2 else 1
+                        if not small:
+                            if interior:
+                                rx_, fx_ = _tabpos(gx, kx, W, res)
+                                ry_, fy_ = _tabpos(gy, ky, W, res)
+                                rz_, fz_ = _tabpos(gz, kz, W, res)
+                                if with_d and has2:
+                                    a0, b0, a1, b1, e0, f0, e1, f1 = _fast_d2(
+                                        spec,
                                         spec2,
+                                        W,
+                                        p0,
+                                        q0,
+                                        rs,
+                                        zmul,
+                                        tab,
+                                        dtab,
+                                        rx_,
+                                        fx_,
+                                        ry_,
+                                        fy_,
+                                        rz_,
+                                        fz_,
+                                        vz32,
+                                        vy32,
+                                        vx32,
+                                    )
+                                elif with_d:
+                                    a0, b0, a1, b1 = _fast_d(
+                                        spec,
+                                        W,
+                                        p0,
+                                        q0,
+                                        rs,
+                                        zmul,
+                                        tab,
+                                        dtab,
+                                        rx_,
+                                        fx_,
+                                        ry_,
+                                        fy_,
+                                        rz_,
+                                        fz_,
+                                        vz32,
+                                        vy32,
+                                        vx32,
+                                    )
+                                else:
+                                    a0, b0 = _fast(spec, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
+                                    if has2:
+                                        e0, f0 = _fast(spec2, W, p0, q0, rs, zmul, tab, rx_, fx_, ry_, fy_, rz_, fz_)
+                            else:
+                                rx_, fx_ = _weights(gx, kx, W, wx8.shape[0], res, tab, wx8)
+                                ry_, fy_ = _weights(gy, ky, W, W, res, tab, wy)
+                                rz_, fz_ = _weights(gz, kz, W, W, res, tab, wz)
+                                _row_offsets(ky, W, Ny, cy, rs, ry, rym)
+                                _row_offsets(kz, W, Nz, cz, zmul, rz, rzm)
+                                bx = _wrap(kx + cx, Nx)
+                                bxm = _wrap(cx - kx - W + 1, Nx)
+                                _reverse(wx8, W, wxr8)
+                                if with_d:
+                                    _lerp_row(dtab, rx_, fx_, dx8.shape[0], dx8)
+                                    _lerp_row(dtab, ry_, fy_, W, dy)
+                                    _lerp_row(dtab, rz_, fz_, W, dz)
+                                    _reverse(dx8, W, dxr8)
+                                if with_d:
+                                    a0, b0, a1, b1 = gather_rows_d(
+                                        spec,
                                         W,
                                         rz,
                                         rzm,
@@ -452,42 +455,73 @@ def _extract_tiles(
                                         dx8,
                                         dxr8,
                                     )
-                            else:
-                                a0, b0 = gather_rows(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
-                                if has2:
-                                    e0, f0 = gather_rows(spec2, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
-                        n_large += 1
-                        n_taps += W * W * W * (2 if has2 else 1)
-                    # Hartley pair -> Fourier: G = (A + B)/2 - i (A - B)/2
-                    if grey:
-                        out[j, a, 0] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (
-                            ea[a] * ebj
-                        )
-                        continue
-                    fr = 0.5 * (np.float64(a0) + b0) * scale1
-                    fi = -0.5 * (np.float64(a0) - b0) * scale1
-                    dr = 0.5 * (np.float64(a1) + b1) * scale1
-                    di = -0.5 * (np.float64(a1) - b1) * scale1
-                    k = c1 / two_pi
-                    fdr = c0 * fr - k * di
-                    fdi = c0 * fi + k * dr
-                    gdr = 0.0
-                    gdi = 0.0
-                    if has2:
-                        gr = 0.5 * (np.float64(e0) + f0) * scale2
-                        gi = -0.5 * (np.float64(e0) - f0) * scale2
-                        g2r = 0.5 * (np.float64(e1) + f1) * scale2
-                        g2i = -0.5 * (np.float64(e1) - f1) * scale2
-                        gdr = c0 * gr - k * g2i
-                        gdi = c0 * gi + k * g2r
-                    ph = ea[a] * ebj
-                    for ch in range(nch):
-                        sl = a * lu[ch] + b * lw[ch] + l0[ch]
-                        mr = -two_pi * sl * fdi
-                        mi = two_pi * sl * fdr
-                        vr = amb[ch] * fdr + cgrad[ch] * gdr - 0.5 * (mr - c1 * vl[ch] * fr)
-                        vi = amb[ch] * fdi + cgrad[ch] * gdi - 0.5 * (mi - c1 * vl[ch] * fi)
-                        out[j, a, ch] = complex(vr, vi) * ph
-        counts[tj, 0] = n_large
-        counts[tj, 1] = n_small
-        counts[tj, 2] = n_taps
+                                    if has2:
+                                        e0, f0, e1, f1 = gather_rows_d(
+                                            spec2,
+                                            W,
+                                            rz,
+                                            rzm,
+                                            ry,
+                                            rym,
+                                            bx,
+                                            bxm,
+                                            wz,
+                                            wy,
+                                            dz,
+                                            dy,
+                                            vz32,
+                                            vy32,
+                                            vx32,
+                                            wx8,
+                                            wxr8,
+                                            dx8,
+                                            dxr8,
+                                        )
+                                else:
+                                    a0, b0 = gather_rows(spec, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
+                                    if has2:
+                                        e0, f0 = gather_rows(spec2, W, rz, rzm, ry, rym, bx, bxm, wz, wy, wx8, wxr8)
+                            n_large += 1
+                            n_taps += W * W * W * (2 if has2 else 1)
+                        # Hartley pair -> Fourier: G = (A + B)/2 - i (A - B)/2
+                        if grey:
+                            out[j, a, 0] = complex(g_amb * (np.float64(a0) + b0), g_amb * (np.float64(b0) - a0)) * (
+                                ea[a] * ebj
+                            )
+                            continue
+                        fr = 0.5 * (np.float64(a0) + b0) * scale1
+                        fi = -0.5 * (np.float64(a0) - b0) * scale1
+                        dr = 0.5 * (np.float64(a1) + b1) * scale1
+                        di = -0.5 * (np.float64(a1) - b1) * scale1
+                        k = c1 / two_pi
+                        fdr = c0 * fr - k * di
+                        fdi = c0 * fi + k * dr
+                        gdr = 0.0
+                        gdi = 0.0
+                        if has2:
+                            gr = 0.5 * (np.float64(e0) + f0) * scale2
+                            gi = -0.5 * (np.float64(e0) - f0) * scale2
+                            g2r = 0.5 * (np.float64(e1) + f1) * scale2
+                            g2i = -0.5 * (np.float64(e1) - f1) * scale2
+                            gdr = c0 * gr - k * g2i
+                            gdi = c0 * gi + k * g2r
+                        ph = ea[a] * ebj
+                        for ch in range(nch):
+                            sl = a * lu[ch] + b * lw[ch] + l0[ch]
+                            mr = -two_pi * sl * fdi
+                            mi = two_pi * sl * fdr
+                            vr = amb[ch] * fdr + cgrad[ch] * gdr - 0.5 * (mr - c1 * vl[ch] * fr)
+                            vi = amb[ch] * fdi + cgrad[ch] * gdi - 0.5 * (mi - c1 * vl[ch] * fi)
+                            out[j, a, ch] = complex(vr, vi) * ph
+            counts[tj, 0] = n_large
+            counts[tj, 1] = n_small
+            counts[tj, 2] = n_taps
+
+    tiles.__name__ = tiles.__qualname__ = "_extract_tiles_d" if with_d else "_extract_tiles"
+    return njit(**JIT)(tiles)
+
+
+#: The plain, shaded and lit views' tile kernel (c1 == 0: no derivative sums).
+_extract_tiles = _make_tiles(False)
+#: The depth-cued views' tile kernel (c1 != 0), compiled when such a view first needs it.
+_extract_tiles_d = _make_tiles(True)

@@ -314,14 +314,14 @@ def _arrays_tiles(
                                     ry_, fy_ = _tabpos(gy, ky, W, res)
                                     rz_, fz_ = _tabpos(gz, kz, W, res)
                                 else:
-                                    rx_, fx_ = _weights(gx, kx, W, LANES, res, tab, wx8)
+                                    rx_, fx_ = _weights(gx, kx, W, wx8.shape[0], res, tab, wx8)
                                     ry_, fy_ = _weights(gy, ky, W, W, res, tab, wy)
                                     rz_, fz_ = _weights(gz, kz, W, W, res, tab, wz)
                                     _row_offsets(ky, W, Ny, cy, rs, ry, rym)
                                     _row_offsets(kz, W, Nz, cz, zmul, rz, rzm)
                                     _reverse(wx8, W, wxr8)
                                     if want_d:
-                                        _lerp_row(dtab, rx_, fx_, LANES, dx8)
+                                        _lerp_row(dtab, rx_, fx_, dx8.shape[0], dx8)
                                         _lerp_row(dtab, ry_, fy_, W, dy)
                                         _lerp_row(dtab, rz_, fz_, W, dz)
                                         _reverse(dx8, W, dxr8)

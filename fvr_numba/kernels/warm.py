@@ -31,13 +31,15 @@ def _prepare_group() -> None:
 
 
 def _render_group() -> None:
-    """The slice kernel (uint16 and uint32 storage), the clip kernel, the voxel models' fold, the
-    polyenergetic transmission and the channel views' slice kernel, on empty or one-sample
-    inputs."""
+    """The slice kernels (the plain views' then the depth-cued views', uint16 and uint32 storage),
+    the clip kernel, the voxel models' fold, the polyenergetic transmission and the channel views'
+    slice kernel, on empty or one-sample inputs."""
     from . import fold, image, poly
 
-    for dt in (np.uint16, np.uint32):
+    for dt in (np.uint16, np.uint32):  # the plain, shaded and lit views' kernel first (previews)
         compile_extract(dt)
+    for dt in (np.uint16, np.uint32):  # then the depth-cued views'
+        compile_extract(dt, depth_cued=True)
     image._clip_rows(0, 0, np.zeros((1, 1, 1), np.float32), np.zeros((1, 3)), 1.0, 0.0, 0.0)
     f64, c128 = np.zeros(3), np.ones(1, np.complex128)
     # the argument types voxel_model and polychromatic pass
@@ -49,18 +51,29 @@ def _render_group() -> None:
         compile_extract_arrays(dt)
 
 
-def compile_extract(dtype) -> None:
-    """Compile :func:`fvr_numba.kernels.slice._extract_tiles` for spectra stored as ``dtype``
-    (uint16 or uint32) with the argument types ``rendering`` passes, by a call on no tile."""
+def compile_extract(dtype, depth_cued: bool = False) -> None:
+    """Compile the slice kernel (:func:`fvr_numba.kernels.slice._extract_tiles`, or with
+    ``depth_cued`` its depth-cued variant ``_extract_tiles_d``) for spectra stored as ``dtype``
+    (uint16 or uint32) with the argument types ``rendering`` passes, by a call on no tile.
+
+    Parameters
+    ----------
+    dtype : numpy dtype
+        ``numpy.uint16`` (float16 storage) or ``numpy.uint32`` (float32 storage).
+    depth_cued : bool
+        Compile the variant that depth-cued views (``c1 != 0``) run.
+    """
     from .._jit import readonly
-    from .slice import _extract_tiles
+    from .slice import _extract_tiles, _extract_tiles_d
+
+    kernel = _extract_tiles_d if depth_cued else _extract_tiles
 
     spec = readonly(np.zeros(8, dtype))  # as _extract passes it
     i64 = np.zeros(3, np.int64)
     f64 = np.zeros(3)
     c128 = np.zeros(1, np.complex128)
     tab = np.zeros((2, 8), np.float32)
-    _extract_tiles(
+    kernel(
         0,
         0,
         spec,
