@@ -25,7 +25,9 @@ pass  work                                                     holds (beyond the
       even): e from H and its mirror planes, running max then  count by level (4096 bins each)
       min over (2r+1)^3 (fused, periodic), energy per level   (adaptive only)
       of the opening -> threshold; count per level of the
-      dilation -> a bound on the number of marks
+      dilation -> a bound on the number of marks (not run
+      where a small grid's window sums already bound the
+      marks below filters.MIN_MARKED_FRACTION)
 4     per output z-slab (+r halo): marks (only where the bound the spectrum: 2 (4) bytes per padded
       exceeds filters.MIN_MARKED_FRACTION: render ignores      voxel and row (x2 shading), in RAM or
       fewer), float16 (or float32) encoding with the mark      written to the spectrum file
@@ -640,7 +642,9 @@ def _threshold_pass(st: _State) -> None:
     """Pass 3 (adaptive only): each spectrum's threshold of eq. 16 and a bound on its marks."""
     if st.adaptive:
         st.report(0.6, "marks")
-        for si, s in enumerate(st.specs):
+        # pass 4 computes no marks whatever the rest of this pass would find: not run
+        specs = [] if _marks_ruled_out(st) else st.specs
+        for si, s in enumerate(specs):
             # the stored channels carry no marks (render takes the large filter for them): on the
             # CThead in HU (256^3) their own thresholds would allow at most 0.0008 % and 0.0004 %
             # of the air and bone spectra to be marked at balanced, 7 % and 12 % at fast, against
@@ -652,12 +656,82 @@ def _threshold_pass(st: _State) -> None:
     st.pool.bufs.clear()
 
 
+def _budget(st: _State, s: _Spec1) -> float:
+    """The small filter's error budget of eq. 16 (energy, in the units of the pair energies)."""
+    return (10.0 ** (st.cfg.adaptive_db / 20.0)) ** 2 * s.energy * st.n3 / max(st.hd, 1e-12) ** 2
+
+
+#: Grids of at most this many samples (kept in RAM) are first checked by :func:`_window_bound`
+#: (numpy, ~60 bytes per sample at its peak), whose bound may rule the marks out before pass 3's
+#: kernels are compiled or run (the demo: 1.7 % at most at ``balanced``).
+_WINDOW_CHECK_MAX = 1 << 21
+
+
+def _marks_ruled_out(st: _State) -> bool:
+    """True when pass 4 would compute no marks whatever pass 3 found: some spectrum's
+    :func:`_window_bound` is at most ``filters.MIN_MARKED_FRACTION`` of the grid (pass 3's own
+    bound, never larger, would then be too, and ``_encode_setup`` takes the smallest).  The
+    spectra then keep threshold 0 (unused: no marks, render takes the large filter everywhere)
+    and that bound as ``mark_bound`` (the others the trivial one, every sample)."""
+    if st.cfg.marks == "always" or st.n3 > _WINDOW_CHECK_MAX:
+        return False
+    live = [s for s in st.specs if s.chan is None and s.emax > 0.0]
+    for s in live:
+        bound = _window_bound(st, s)
+        if bound is not None and bound <= filters.MIN_MARKED_FRACTION * st.n3:
+            for t in st.specs:
+                if t.chan is None:
+                    t.thr, t.ones = 0.0, t.emax <= 0.0
+                    t.mark_bound = bound if t is s else int(st.n3)
+            return True
+    return False
+
+
+def _box_sums(e: np.ndarray, r: int) -> np.ndarray:
+    """Periodic sums of ``e`` over the (2r+1)^3 windows centred on every sample (float64)."""
+    for ax in range(3):
+        n = e.shape[ax]
+        ext = np.concatenate([np.take(e, range(n - r, n), axis=ax), e, np.take(e, range(r), axis=ax)], axis=ax)
+        c = np.cumsum(ext, axis=ax)
+        lo = np.take(c, range(n), axis=ax)
+        e = np.take(c, range(2 * r, 2 * r + n), axis=ax) - lo + np.take(ext, range(n), axis=ax)
+    return e
+
+
+def _window_bound(st: _State, s: _Spec1) -> int | None:
+    """An upper bound on pass 3's ``mark_bound`` of ``s`` from the pair energies alone (None for
+    a spectrum not in RAM, or windows wider than the grid).
+
+    Pass 3 bounds the marks by the samples whose dilation L (max of e over the (2r+1)^3 window)
+    has its float32 cell's lowest value <= thr, where the energy of the samples whose closing
+    L2 <= thr (thr's histogram bin: wider than a cell) is within the budget.  Each such sample k
+    has L2 <= L(k) on its whole window (which holds k), so the window's energy, and the samples'
+    own energies together, are within the budget: the bound is the largest number of samples
+    whose window sums are within it and whose energies, the smallest first, sum within it.
+    Margins (relative 1e-6, absolute 1e-12 of the total and 2^-100 per sample) cover float32
+    rounding of e, the sums' order and a zero threshold (levels in float32's lowest cell)."""
+    r = st.plan.radius
+    H = s.hs.arr
+    if H is None or min(H.shape) < 2 * r + 1:
+        return None
+    with st.tick("p3 window bound"):
+        idx = [np.asarray(-np.arange(n) + 2 * (n // 2)) % n for n in H.shape]
+        h = H.astype(np.float64)
+        e = h * h
+        e += np.square(h[np.ix_(*idx)])
+        e *= 0.5
+        del h
+        budget = _budget(st, s)
+        lim = budget * (1.0 + 1e-6) + 1e-12 * float(e.sum()) + st.n3 * 2.0**-100
+        small = np.sort(e[_box_sums(e, r) <= lim])
+        return int(np.searchsorted(np.cumsum(small), lim, side="right"))
+
+
 def _threshold(st: _State, s: _Spec1, si: int) -> None:
     plan, pool = st.plan, st.pool
     Nz = plan.padded[0]
     r = plan.radius
-    N3 = st.n3
-    budget = (10.0 ** (st.cfg.adaptive_db / 20.0)) ** 2 * s.energy * N3 / max(st.hd, 1e-12) ** 2
+    budget = _budget(st, s)
     if s.emax <= 0.0:
         s.thr, s.ones = 0.0, True
         return

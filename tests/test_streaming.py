@@ -91,7 +91,7 @@ def test_marks_render_would_not_use_are_not_computed(quality, shading):
         auto = fvr.prepare(vol, quality=quality, shading=shading)
         bound = auto.info["marks"]["at_most"]
         assert full.info["marked_fraction"] <= bound + 1e-12  # a true upper bound
-        assert full.info["marks"]["at_most"] == bound
+        assert full.info["marks"]["at_most"] <= bound  # auto's may be the window bound (pass 3 not run)
         if bound > fvr.filters.MIN_MARKED_FRACTION:
             assert auto.info["marks"]["computed"]
             assert np.array_equal(auto.data, full.data)
