@@ -145,3 +145,34 @@ def test_each_helper_is_compiled_for_one_type(dtype):
     many = {name: sigs for name, sigs in calls.items() if len(sigs) != 1}
     assert not many
     assert calls["_decode"] == {(types.uint32, types.boolean)}
+
+
+_AFTER_WARM = """
+import json
+import fvr_numba._jit
+from fvr_numba import io as fio, preparation
+from fvr_numba.kernels import prep as K, warm
+
+warm._prepare_group()
+kernels = [getattr(K, n) for n in dir(K) if hasattr(getattr(K, n), "signatures")]
+before = {k.py_func.__name__: len(k.signatures) for k in kernels}
+demo, _ = fio.load_demo()
+spec = preparation.prepare(demo, quality="fast", shading=True)  # marks computed: pass 3 and the marks' kernels
+after = {k.py_func.__name__: len(k.signatures) for k in kernels}
+print(json.dumps({"marks": spec.info["marks"]["computed"], "new": sorted(n for n in after if after[n] != before[n]),
+                  "opening": before["_opening_hist_part"], "encode": before["_encode16_rows_marks"]}))
+"""
+
+
+def test_prepare_warm_up_covers_the_marks_kernels():
+    """The service's prepare warm-up leaves nothing of pass 3 and the marks to compile (or load)
+    for an upload whose marks are computed, though its own tiny volumes rule them out."""
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _AFTER_WARM], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(r.stdout.splitlines()[-1])
+    assert got["marks"] and got["new"] == []
+    assert got["opening"] == 1 and got["encode"] == 1

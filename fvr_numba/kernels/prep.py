@@ -682,46 +682,60 @@ def _encode16_rows(H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out)
     samples just above (<= thr_guard) get it cleared; the rest keep full precision.
     ``E[e0 + p]`` is the pair energy of plane p (unscaled).
     """
-    parallel_for(_encode16_rows_part, H.shape[0], H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out)
+    part = _encode16_rows_marks if use_marks else _encode16_rows_part
+    parallel_for(part, H.shape[0], H, scale, E, e0, marks, thr, thr_guard, halo, out)
 
 
-@njit(**JIT)
-def _encode16_rows_part(lo_, hi_, H, scale, E, e0, marks, use_marks, thr, thr_guard, halo, out):
-    """The parts lo_ .. hi_ of the loop of :func:`_encode16_rows`."""
-    m, Ny, Nx = H.shape
-    s32 = np.float32(scale)
-    s2 = scale * scale
-    for p in range(lo_, hi_):
-        for j in range(Ny):
-            for i in range(Nx):
-                t32 = H[p, j, i] * s32
-                h = np.uint32(f32_to_f16_bits(t32))
-                if use_marks:
-                    e = np.float64(E[e0 + p, j, i]) * s2
-                    want = np.uint32(2)
-                    if e <= thr:
-                        want = np.uint32(marks[p, j, i])
-                    elif e <= thr_guard:
-                        want = np.uint32(0)
-                    if want != np.uint32(2) and (h & np.uint32(1)) != want:
-                        sign = h & np.uint32(0x8000)
-                        mag = h & np.uint32(0x7FFF)
-                        t = abs(np.float64(t32))
-                        if mag == 0:
-                            cand = np.uint32(1)
-                        elif mag >= np.uint32(0x7BFF):
-                            cand = mag - np.uint32(1)
-                        else:
-                            up = mag + np.uint32(1)
-                            dn = mag - np.uint32(1)
-                            if abs(np.float64(f16_to_f32(up)) - t) < abs(np.float64(f16_to_f32(dn)) - t):
-                                cand = up
+def _make_encode16(with_marks: bool):
+    """The parts of :func:`_encode16_rows`' loop, with the marks (``with_marks``) or without:
+    a constant of the closure, so the spectra encoded without marks (most: see
+    ``prep_passes._encode_setup``) compile no mark code (Numba prunes the branch before typing,
+    and caches each variant apart)."""
+
+    def part(lo_, hi_, H, scale, E, e0, marks, thr, thr_guard, halo, out):
+        """The parts lo_ .. hi_ of the loop of :func:`_encode16_rows`."""
+        m, Ny, Nx = H.shape
+        s32 = np.float32(scale)
+        s2 = scale * scale
+        for p in range(lo_, hi_):
+            for j in range(Ny):
+                for i in range(Nx):
+                    t32 = H[p, j, i] * s32
+                    h = np.uint32(f32_to_f16_bits(t32))
+                    if with_marks:
+                        e = np.float64(E[e0 + p, j, i]) * s2
+                        want = np.uint32(2)
+                        if e <= thr:
+                            want = np.uint32(marks[p, j, i])
+                        elif e <= thr_guard:
+                            want = np.uint32(0)
+                        if want != np.uint32(2) and (h & np.uint32(1)) != want:
+                            sign = h & np.uint32(0x8000)
+                            mag = h & np.uint32(0x7FFF)
+                            t = abs(np.float64(t32))
+                            if mag == 0:
+                                cand = np.uint32(1)
+                            elif mag >= np.uint32(0x7BFF):
+                                cand = mag - np.uint32(1)
                             else:
-                                cand = dn
-                        h = sign | cand
-                out[p, j, i] = np.uint16(h)
-            for i in range(halo):
-                out[p, j, Nx + i] = out[p, j, i]
+                                up = mag + np.uint32(1)
+                                dn = mag - np.uint32(1)
+                                if abs(np.float64(f16_to_f32(up)) - t) < abs(np.float64(f16_to_f32(dn)) - t):
+                                    cand = up
+                                else:
+                                    cand = dn
+                            h = sign | cand
+                    out[p, j, i] = np.uint16(h)
+                for i in range(halo):
+                    out[p, j, Nx + i] = out[p, j, i]
+
+    part.__name__ = part.__qualname__ = "_encode16_rows_marks" if with_marks else "_encode16_rows_part"
+    return njit(**JIT)(part)
+
+
+#: The float16 encoding without marks, and with them.
+_encode16_rows_part = _make_encode16(False)
+_encode16_rows_marks = _make_encode16(True)
 
 
 def _encode32_rows(H, scale, marks, mode, halo, out):

@@ -30,14 +30,19 @@ def _axis_sums(a, l0, z0, shift, sz, sy, sx):
     """Add the sums of v and v^2 (v = float64(a) - shift) of planes l0 .. l0 + m of ``a`` (global
     planes z0 ..; m = what fits both) per index along each axis: sz[z, :], sy[y, :], sx[x, :]
     (float64, columns sum v and sum v^2).  Parallel over planes (:func:`_axis_planes`), the y and
-    x sums reduced after, plane by plane (:func:`_axis_reduce`)."""
+    x sums reduced after, plane by plane."""
     ny, nx = a.shape[1], a.shape[2]
     m = min(a.shape[0] - l0, sz.shape[0] - z0)
     py = np.zeros((m, ny, 2))
     px1 = np.zeros((m, nx))
     px2 = np.zeros((m, nx))
     parallel_for(_axis_planes, m, readonly(a), l0, z0, shift, sz, py, px1, px2)
-    _axis_reduce(m, py, px1, px2, sy, sx)
+    # plane by plane in numpy: the same float64 additions in the same order as a loop, and
+    # nothing to compile (a jitted loop cost 0.27 s of the first prepare's compilation)
+    for q in range(m):
+        sy += py[q]
+        sx[:, 0] += px1[q]
+        sx[:, 1] += px2[q]
 
 
 @njit(**JIT)
@@ -55,15 +60,3 @@ def _axis_planes(q0, q1, a, l0, z0, shift, sz, py, px1, px2):
             t2 += s2
         sz[z0 + q, 0] += t1
         sz[z0 + q, 1] += t2
-
-
-@njit(**JIT)
-def _axis_reduce(m, py, px1, px2, sy, sx):
-    ny, nx = py.shape[1], px1.shape[1]
-    for q in range(m):
-        for j in range(ny):
-            sy[j, 0] += py[q, j, 0]
-            sy[j, 1] += py[q, j, 1]
-        for i in range(nx):
-            sx[i, 0] += px1[q, i]
-            sx[i, 1] += px2[q, i]

@@ -21,13 +21,18 @@ import numpy as np
 
 def _prepare_group() -> None:
     """prepare's kernels: the service's demo settings (balanced, shading, physical spacing) and the
-    tiny warm-up volume's."""
+    tiny warm-up volume's; and those of the adaptive marks (pass 3, the marks and their encoding),
+    which a small grid's prepare may rule out before running them (prep_passes._marks_ruled_out)
+    but an upload's may need, and the scan pass that ``fast`` runs on integer input."""
     import fvr_numba as fvr
+    from fvr_numba import preparation
 
     tiny = np.zeros((12, 10, 8), np.float32)
     tiny[3:9, 2:8, 2:6] = 1.0
     fvr.prepare(tiny, shading=True)
     fvr.prepare(tiny.astype(np.int16), shading=True, spacing=(2.0, 1.0, 1.0))
+    for dt in (np.float32, np.int16):  # fast: also the scan pass (pass 0) of integer input
+        preparation.run(tiny.astype(dt), preparation.configure(quality="fast", shading=True, marks="always"))
 
 
 def _render_group() -> None:
