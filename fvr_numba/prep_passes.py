@@ -688,13 +688,14 @@ def _marks_ruled_out(st: _State) -> bool:
 
 
 def _box_sums(e: np.ndarray, r: int) -> np.ndarray:
-    """Periodic sums of ``e`` over the (2r+1)^3 windows centred on every sample (float64)."""
+    """Periodic sums of ``e`` over the (2r+1)^3 windows centred on every sample (float64; shifted
+    copies added, axis by axis: no cancellation)."""
     for ax in range(3):
-        n = e.shape[ax]
-        ext = np.concatenate([np.take(e, range(n - r, n), axis=ax), e, np.take(e, range(r), axis=ax)], axis=ax)
-        c = np.cumsum(ext, axis=ax)
-        lo = np.take(c, range(n), axis=ax)
-        e = np.take(c, range(2 * r, 2 * r + n), axis=ax) - lo + np.take(ext, range(n), axis=ax)
+        out = e.copy()
+        for d in range(1, r + 1):
+            out += np.roll(e, d, axis=ax)
+            out += np.roll(e, -d, axis=ax)
+        e = out
     return e
 
 
@@ -707,7 +708,9 @@ def _window_bound(st: _State, s: _Spec1) -> int | None:
     L2 <= thr (thr's histogram bin: wider than a cell) is within the budget.  Each such sample k
     has L2 <= L(k) on its whole window (which holds k), so the window's energy, and the samples'
     own energies together, are within the budget: the bound is the largest number of samples
-    whose window sums are within it and whose energies, the smallest first, sum within it.
+    whose window sums are within it and whose energies, the smallest first, sum within it (where
+    that is at most ``filters.MIN_MARKED_FRACTION`` of the grid; else the number of samples
+    whose window sums are within it).
     Margins (relative 1e-6, absolute 1e-12 of the total and 2^-100 per sample) cover float32
     rounding of e, the sums' order and a zero threshold (levels in float32's lowest cell)."""
     r = st.plan.radius
@@ -723,8 +726,13 @@ def _window_bound(st: _State, s: _Spec1) -> int | None:
         del h
         budget = _budget(st, s)
         lim = budget * (1.0 + 1e-6) + 1e-12 * float(e.sum()) + st.n3 * 2.0**-100
-        small = np.sort(e[_box_sums(e, r) <= lim])
-        return int(np.searchsorted(np.cumsum(small), lim, side="right"))
+        small = e[_box_sums(e, r) <= lim]
+        k = int(filters.MIN_MARKED_FRACTION * st.n3)
+        if small.size <= k:
+            return int(small.size)
+        least = np.sort(np.partition(small, k)[: k + 1])  # the k + 1 smallest energies
+        n = int(np.searchsorted(np.cumsum(least), lim, side="right"))
+        return n if n <= k else int(small.size)
 
 
 def _threshold(st: _State, s: _Spec1, si: int) -> None:

@@ -69,9 +69,18 @@ def _f16_bits_array_part(lo_, hi_, x, out):
 
 
 # ----------------------------------------------------------------------------- pass 1: slabs
+#: Slabs of at most this many values are converted, premultiplied and placed by numpy (the same
+#: float64 operations in the same order, so the same bits) rather than by the kernels below,
+#: which a small volume's prepare then never compiles (:func:`_to_f32`, :func:`_embed_xyz`).
+NUMPY_MAX = 1 << 21
+
+
 def _to_f32(src, sub, norm, out):
     """out = float32((float64(src) - sub) * norm) (norm a power of two: exact unless it
     under/overflows)."""
+    if src.size <= NUMPY_MAX:
+        np.multiply(np.subtract(src, np.float64(sub), dtype=np.float64), np.float64(norm), out=out, casting="unsafe")
+        return
     parallel_for(_to_f32_part, src.shape[0], readonly(src), sub, norm, out)
 
 
@@ -117,7 +126,31 @@ def _embed_xyz(x, l0, m, k0, offset, pz, py, px, out):
     out[(k - nz//2) mod Nz, (j - ny//2) mod Ny, (i - nx//2) mod Nx] = (x - offset) pz py px, the
     same values as :func:`_embed_x`, and the padding rows and columns of those planes zeroed (the
     padding planes are the caller's).  ``nz`` is ``len(pz)``."""
+    if m * x.shape[1] * x.shape[2] <= NUMPY_MAX:
+        _embed_xyz_numpy(x, l0, m, k0, offset, pz, py, px, out)
+        return
     parallel_for(_embed_xyz_part, m, readonly(x), l0, m, k0, offset, pz, py, px, out)
+
+
+def _embed_xyz_numpy(x, l0, m, k0, offset, pz, py, px, out):
+    """:func:`_embed_xyz` in numpy: (float64(x) - offset) * (pz[k] * py[j]) * px[i], in that
+    order, as :func:`_embed_xyz_part`."""
+    if m <= 0:
+        return
+    Nz, Ny, Nx = out.shape
+    nz, ny, nx = pz.shape[0], x.shape[1], x.shape[2]
+    cz, cy, cx = nz // 2, ny // 2, nx // 2
+    ks = np.arange(k0, k0 + m)
+    oz = (ks - cz) % Nz
+    oy = (np.arange(ny) - cy) % Ny
+    ox = (np.arange(nx) - cx) % Nx
+    wzy = pz[ks][:, None] * py[None, :]
+    v = np.subtract(x[l0 : l0 + m], np.float64(offset), dtype=np.float64)
+    v *= wzy[:, :, None]
+    v *= px[None, None, :]
+    out[oz[:, None, None], oy[None, :, None], ox[None, None, :]] = v
+    out[oz, ny - cy : Ny - cy, :] = 0.0
+    out[oz[:, None, None], oy[None, :, None], np.arange(nx - cx, Nx - cx)[None, None, :]] = 0.0
 
 
 @njit(**JIT)
@@ -320,7 +353,7 @@ def _hartley_band(G, a, Nx, cx, pos, ixn0, neg, want_e, ext):
     parallel_for(_hartley_planes, Nz, G, k0, c0, pos, neg, want_e, ext)
     if not want_e or (c0 < 0 and cn < 0):
         return
-    parallel_for(_hartley_edges, Nz, G, pos, neg, c0, cn, ext)
+    _hartley_edges(pos, neg, c0, cn, ext)
 
 
 @njit(**JIT)
@@ -369,27 +402,21 @@ def _hartley_planes(lo_, hi_, G, k0, c0, pos, neg, want_e, ext):
         ext[iz, 2] = h2
 
 
-@njit(**JIT)
-def _hartley_edges(lo_, hi_, G, pos, neg, c0, cn, ext):
-    """Planes lo_ .. hi_ of :func:`_hartley_band`'s second loop (the pairs of the edge columns)."""
-    Nz, Ny = G.shape[0], G.shape[1]
-    cz, cy = Nz // 2, Ny // 2
-    for iz in range(lo_, hi_):
-        pz_ = (2 * cz - iz) % Nz
-        em = np.float32(ext[iz, 1])
-        for iy in range(Ny):
-            py_ = (2 * cy - iy) % Ny
-            if c0 >= 0:  # kx = 0: the partner is at ix = cx of the mirrored plane and row
-                v = np.float64(pos[iz, iy, c0])
-                b = np.float64(pos[pz_, py_, c0])
-                e = np.float32(0.5 * (v * v + b * b))
-                em = e if e > em else em
-            if cn >= 0:  # kx = Nx/2 (ix = 0): the partner is at ix = 0 of the mirrored plane and row
-                v = np.float64(neg[iz, iy, cn])
-                b = np.float64(neg[pz_, py_, cn])
-                e = np.float32(0.5 * (v * v + b * b))
-                em = e if e > em else em
-        ext[iz, 1] = em
+def _hartley_edges(pos, neg, c0, cn, ext):
+    """:func:`_hartley_band`'s second loop, in numpy (one column of each plane: nothing to
+    compile): ext[iz, 1] = max(float32(ext[iz, 1]), e of the pairs of the edge columns)."""
+    Nz, Ny = pos.shape[0], pos.shape[1]
+    mz = (2 * (Nz // 2) - np.arange(Nz)) % Nz
+    my = (2 * (Ny // 2) - np.arange(Ny)) % Ny
+    em = ext[:, 1].astype(np.float32)
+    # kx = 0: the partner is at ix = cx of the mirrored plane and row; kx = Nx/2 (ix = 0): at ix = 0
+    for c, arr in ((c0, pos), (cn, neg)):
+        if c >= 0:
+            v = arr[:, :, c].astype(np.float64)
+            b = v[mz][:, my]
+            e = (0.5 * (v * v + b * b)).astype(np.float32)
+            em = np.fmax(em, e.max(axis=1))
+    ext[:, 1] = em
 
 
 # ----------------------------------------------------------------------------- passes 3, 4: rows
