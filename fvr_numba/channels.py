@@ -38,6 +38,8 @@ rounding).  C channels cost C spectra, the default view costs one slice.
 
 from __future__ import annotations
 
+import base64
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +103,41 @@ def material_fractions(hu) -> np.ndarray:
     return np.stack([air, np.float32(1.0) - air - bone, bone])
 
 
+def material_constants() -> np.ndarray:
+    """The float32 constants of :func:`density` and :func:`material_fractions`, as
+    :func:`fvr_numba.kernels.pointwise.materials` takes them (its order)."""
+    half = np.float32(TRANSITION_HU / 2)
+    return np.array(
+        [
+            DENSITY_LOW[0], DENSITY_LOW[1], DENSITY_HIGH[0], DENSITY_HIGH[1],
+            np.float32(AIR_SOFT_HU) + half, SOFT_BONE_HU, half, np.float32(1.0 / TRANSITION_HU), 1.0, 0.0,
+        ],
+        dtype=np.float32,
+    )  # fmt: skip
+
+
+def materials_slab(hu) -> tuple[np.ndarray, np.ndarray]:
+    """(the density, the partial densities of air and bone (2, ...)) of CT numbers, float32,
+    in one fused pass (:mod:`fvr_numba.kernels.pointwise`): the values of :func:`density` and
+    :func:`partial_densities`'s first and last, bit for bit.
+
+    Parameters
+    ----------
+    hu : array_like
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+    """
+    from .kernels import pointwise
+
+    h = np.ascontiguousarray(hu, dtype=np.float32)
+    rho = np.empty(h.shape, np.float32)
+    ab = np.empty((2,) + h.shape, np.float32)
+    pointwise.materials(h.reshape(-1), material_constants(), rho.reshape(-1), ab[0].reshape(-1), ab[1].reshape(-1))
+    return rho, ab
+
+
 def partial_densities(hu) -> np.ndarray:
     """(3, ...) float32 partial densities rho_air, rho_soft, rho_bone (g/cm^3); their sum is
     :func:`density` (rho_soft = rho - rho_air - rho_bone).
@@ -117,6 +154,61 @@ def partial_densities(hu) -> np.ndarray:
     f = material_fractions(hu)
     air, bone = rho * f[0], rho * f[2]
     return np.stack([air, rho - air - bone, bone])
+
+
+#: Bins of a basis volume's value histogram (:func:`value_histogram`).
+HISTOGRAM_BINS = 256
+
+
+def value_histogram(volume, knots, bins: int = HISTOGRAM_BINS) -> dict:
+    """The histogram of a volume's values over ``[knots[0], knots[-1]]``: what a transfer
+    function over a basis (``prepare(..., basis=K)``; its knots are ``spec.channel_meta["knots"]``)
+    is drawn over -- the page's editor and ``GET /api/volumes/{id}/histogram`` use it. 16 planes
+    at a time (a few MB of temporaries however large the volume; a memmap is read once).
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        The values as the basis saw them.
+    knots : sequence of float
+        The basis knots, increasing.
+    bins : int
+        Equal bins between the first and the last knot.
+
+    Returns
+    -------
+    dict
+        ``counts`` (``bins`` integers), ``edges`` (``bins + 1`` floats, as :func:`numpy.histogram`
+        gives them), ``below`` and ``above`` (values outside the knots: they count as the end
+        knot), ``total`` (voxels).
+
+    Raises
+    ------
+    ValueError
+        Fewer than two knots, knots not increasing, or ``bins`` below 1.
+    """
+    k = [float(v) for v in knots]
+    if len(k) < 2 or not all(math.isfinite(v) for v in k) or any(b <= a for a, b in zip(k, k[1:])):
+        raise ValueError(f"knots must be at least two finite increasing values, got {list(knots)!r}")
+    if int(bins) != bins or bins < 1:
+        raise ValueError(f"bins must be a positive integer, got {bins!r}")
+    lo, hi = k[0], k[-1]
+    counts = np.zeros(int(bins), np.int64)
+    below = above = 0
+    edges = np.linspace(lo, hi, int(bins) + 1)
+    for z0 in range(0, volume.shape[0], 16):
+        a = np.asarray(volume[z0 : z0 + 16])
+        c, edges = np.histogram(a, bins=int(bins), range=(lo, hi))
+        counts += c
+        below += int(np.count_nonzero(a < lo))
+        above += int(np.count_nonzero(a > hi))
+    return {
+        "counts": counts.tolist(),
+        "edges": [float(e) for e in edges],
+        "below": below,
+        "above": above,
+        "total": int(np.prod(volume.shape)),
+    }
 
 
 def tents(values, knots) -> np.ndarray:
@@ -389,9 +481,11 @@ class ChannelVolume:
 
     def read_all(self, z0: int, z1: int) -> tuple[np.ndarray, np.ndarray]:
         """(D, the stored channels (C - 1, ...)) of planes [z0, z1), float32, one read."""
+        if self.kind == "materials" and self.stored == (0, 2):  # D = rho = the sum (rho_soft = rho - others)
+            return materials_slab(self._volume[z0:z1])
         ch = self._channels(slice(z0, z1))
         if self.kind == "materials":
-            d = density(np.asarray(self._volume[z0:z1]))  # = sum of the three (rho_soft = rho - others)
+            d = density(np.asarray(self._volume[z0:z1]))
         else:
             d = np.tensordot(np.asarray(self.default, np.float32), ch, axes=1).astype(np.float32)
         return d, ch[list(self.stored)]
@@ -435,6 +529,11 @@ def check_meta(meta, name="spectrum") -> dict:
         raise ValueError(f"{name}: bad channels object in the header")
     if default[derived] == 0.0:
         raise ValueError(f"{name}: bad channels object in the header")
+    if meta.get("tails") is not None:
+        try:
+            _check_tails(meta["tails"], C)
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{name}: bad channel tails in the header") from None
     return meta
 
 
@@ -541,3 +640,156 @@ def transfer_weights(meta, transfer, name="transfer") -> np.ndarray:
         tx = np.interp(x, v, t)
         w[k] = np.trapezoid(tx * phi, x) / np.trapezoid(phi, x)
     return w
+
+
+# ----------------------------------------------------------------------------- the views' FFT tails
+#: Views of the axis-view tail Grams (aliasing.tail_grams: six axis views, two pixel parities).
+TAIL_VIEWS = 12
+
+
+def pack_tails(GX, GE, ladder, data_tail, target_db, alias_db, oblique_db) -> dict:
+    """The channel metadata's ``tails`` object from :func:`fvr_numba.aliasing.tail_grams` over
+    the S stored arrays (D first) for the tails of ``ladder`` (those below D's, ``data_tail``):
+    the Grams' upper triangles as little-endian float64, base64 (``gram``: GX, then GE per
+    tail), with what :func:`view_tail` compares them to (``target_db``: the preset's bound less
+    prepare's margin, ``alias_db``: D's aliasing prediction, ``oblique_db``)."""
+    out = {"data": float(data_tail), "ladder": [float(t) for t in ladder]}
+    if not out["ladder"]:  # nothing below D's tail: every view takes it
+        return out
+    S = GX.shape[-1]
+    iu = np.triu_indices(S)
+    stack = np.concatenate([GX[None], GE], axis=0)[..., iu[0], iu[1]]
+    out.update(
+        arrays=int(S),
+        target_db=float(target_db),
+        alias_db=None if alias_db is None or not math.isfinite(alias_db) else float(alias_db),
+        oblique_db=float(oblique_db),
+        gram=base64.b64encode(np.ascontiguousarray(stack, "<f8").tobytes()).decode("ascii"),
+    )
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _unpack(gram: str, T: int, S: int) -> tuple[np.ndarray, np.ndarray]:
+    flat = np.frombuffer(base64.b64decode(gram.encode("ascii"), validate=True), "<f8")
+    iu = np.triu_indices(S)
+    n = len(iu[0])
+    if flat.size != (T + 1) * TAIL_VIEWS * n or not np.all(np.isfinite(flat)):
+        raise ValueError("bad tail Grams")
+    full = np.zeros((T + 1, TAIL_VIEWS, S, S))
+    full[..., iu[0], iu[1]] = flat.reshape(T + 1, TAIL_VIEWS, n)
+    full[..., iu[1], iu[0]] = flat.reshape(T + 1, TAIL_VIEWS, n)
+    full.setflags(write=False)
+    return full[0], full[1:]
+
+
+def _check_tails(tails, C: int) -> None:
+    ladder = [float(t) for t in tails["ladder"]]
+    data = float(tails["data"])
+    if not (math.isfinite(data) and data >= 0 and all(math.isfinite(t) and 0 <= t < data for t in ladder)):
+        raise ValueError("bad tails")
+    if ladder != sorted(set(ladder)):
+        raise ValueError("bad tails")
+    if ladder:
+        S = int(tails["arrays"])
+        if S != C:  # D and the C - 1 stored channels
+            raise ValueError("bad tails")
+        float(tails["target_db"]), float(tails["oblique_db"])
+        _unpack(tails["gram"], len(ladder), S)
+
+
+#: :func:`combination_db` trusts a combination's quadratic forms where its exact image's energy
+#: is at least this fraction of (sum_i |c_i| ||X P_i||)^2 (else the terms cancel to within the
+#: Grams' rounding: None, the caller's safe tail).
+COND_MIN = 1e-3
+
+
+def combination_db(GE: np.ndarray, GX: np.ndarray, c) -> float | None:
+    """:func:`fvr_numba.aliasing.axis_tail_db` of the combination sum_i c_i a_i from the matrices
+    of :func:`fvr_numba.aliasing.tail_grams` for one tail (GE (V, S, S), GX (V, S, S)): 10 log10
+    of the worst over the views of c^T GE c / c^T GX c (-inf for a zero combination); None
+    where the terms cancel (the combination's exact energy below :data:`COND_MIN` of the
+    terms', where the Grams' rounding could decide it).
+
+    Parameters
+    ----------
+    GE, GX : numpy.ndarray
+    c : array_like
+        (S,) coefficients of the arrays.
+
+    Returns
+    -------
+    float or None
+    """
+    c = np.asarray(c, np.float64)
+    num = np.einsum("vij,i,j->v", GE, c, c)
+    den = np.einsum("vij,i,j->v", GX, c, c)
+    norms = np.sqrt(np.maximum(np.einsum("vii->vi", GX), 0.0))
+    scale = (norms @ np.abs(c)) ** 2
+    live = scale > 0
+    if not np.any(live):
+        return -math.inf
+    if np.any(den[live] < COND_MIN * scale[live]):
+        return None
+    worst = float(np.max(np.maximum(num[live], 0.0) / den[live]))
+    return 10.0 * math.log10(worst) if worst > 0 else -math.inf
+
+
+def _db_sum(*dbs) -> float:
+    e = sum(10.0 ** (d / 10.0) for d in dbs if d is not None and math.isfinite(d))
+    return 10.0 * math.log10(e) if e > 0 else -math.inf
+
+
+def view_tail(meta, coefs, fallback: float) -> float:
+    """The FFT tail of a channel view whose outputs are the rows of ``coefs`` (outputs x stored
+    arrays, :func:`matrix` combined with the weights): for each output the smallest tail of the
+    spectrum's ladder whose prediction for that output's own projections (exact by linearity,
+    :func:`combination_db`), with D's aliasing, keeps the bound as prepare
+    keeps D's; the largest over the outputs.  ``fallback`` (D's tail) where the metadata has no
+    tails (older files, a fixed tail, D's tail already the preset's), where no ladder tail keeps
+    an output's bound, or where an output's terms cancel.
+
+    Parameters
+    ----------
+    meta : dict or None
+        The spectrum's channels object.
+    coefs : array_like
+        (outputs, S) coefficients of the stored arrays.
+    fallback : float
+
+    Returns
+    -------
+    float
+    """
+    tails = None if meta is None else meta.get("tails")
+    if not tails or not tails["ladder"]:
+        return float(fallback)
+    ladder = [float(t) for t in tails["ladder"]]
+    S = int(tails["arrays"])
+    GX, GE = _unpack(tails["gram"], len(ladder), S)
+    A = np.atleast_2d(np.asarray(coefs, np.float64))
+    if A.shape[1] != S:
+        return float(fallback)
+    target, alias, obl = float(tails["target_db"]), tails["alias_db"], float(tails["oblique_db"])
+    worst = 0
+    for c in A:
+        if not np.any(c != 0):
+            continue  # a zero output: any tail
+        k = 0
+        while k < len(ladder):
+            db = combination_db(GE[k], GX, c)
+            if db is not None and _db_sum(alias, db + obl) <= target:
+                break
+            if db is None:
+                return float(fallback)
+            k += 1
+        if k == len(ladder):
+            return float(fallback)
+        worst = max(worst, k)
+    return ladder[worst]
+
+
+def channel_tails(meta, fallback: float) -> dict:
+    """Each channel's own view tail (:func:`view_tail` of its row of :func:`matrix`), by name."""
+    A = matrix(meta)
+    return {n: view_tail(meta, A[c][None], fallback) for c, n in enumerate(meta["names"])}
