@@ -209,7 +209,7 @@ class AcceptGate:
         self.pauses = 0  # how many times it closed (for tests and logs)
         self._loop = None
         self._sockets: list = []
-        self._readers: dict = {}  # fd -> the loop's accept callback and its arguments, while paused
+        self._readers: dict = {}  # fd -> (socket, the loop's accept callback, its arguments), while paused
         self._refusals = 0
 
     def attach(self, loop, servers) -> None:
@@ -239,7 +239,7 @@ class AcceptGate:
             except (KeyError, ValueError):
                 continue
             if handle is not None:  # (remove_reader cancels it, which clears its callback)
-                self._readers[fd] = (handle._callback, handle._args)
+                self._readers[fd] = (sock, handle._callback, handle._args)
                 self._loop.remove_reader(fd)
         if self._readers:
             self.pauses += 1
@@ -251,8 +251,9 @@ class AcceptGate:
             self._loop.call_later(self.pause_seconds, self._resume, connections, limit)
             return
         readers, self._readers, self._refusals = self._readers, {}, 0
-        for fd, (callback, args) in readers.items():
-            self._loop.add_reader(fd, callback, *args)
+        for fd, (sock, callback, args) in readers.items():
+            if sock.fileno() == fd:  # not closed meanwhile (a shutdown): its number may be another file's now
+                self._loop.add_reader(fd, callback, *args)
 
 
 def bounded_protocol(

@@ -81,3 +81,38 @@ def test_fvr_serve_runs_the_gate_on_asyncio_with_a_short_listen_queue():
     assert opts["loop"] == "asyncio" and opts["backlog"] <= 512
     assert isinstance(opts["http"].gate, AcceptGate) and opts["http"].limit == 10
     assert opts["limit_concurrency"] == 11
+
+
+def test_a_gate_paused_at_shutdown_does_not_reopen_the_closed_socket():
+    async def app(scope, receive, send):  # pragma: no cover - never reached
+        raise AssertionError
+
+    config = uvicorn.Config(app, lifespan="off", limit_concurrency=2)
+    config.load()
+    gate = AcceptGate(burst=1, pause_seconds=0.02)
+    protocol = bounded_protocol(header_seconds=30, read_seconds=30, limit=1, gate=gate)
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        errors = []
+        loop.set_exception_handler(lambda _loop, ctx: errors.append(ctx))
+        state = ServerState()
+        server = await loop.create_server(
+            lambda: protocol(config=config, server_state=state, app_state={}, _loop=loop), "127.0.0.1", 0
+        )
+        gate.attach(loop, [server])
+        port = server.sockets[0].getsockname()[1]
+        held = await asyncio.open_connection("127.0.0.1", port)
+        await _until(lambda: len(state.connections) == 1)
+        r, w = await asyncio.open_connection("127.0.0.1", port)
+        assert await asyncio.wait_for(r.read(), 5) == REFUSED
+        await _until(lambda: gate.paused)
+        server.close()  # the shutdown closes the listening socket while the gate holds it
+        held[1].close()
+        await _until(lambda: not state.connections)
+        await _until(lambda: not gate.paused)  # the gate's check ran: nothing to reopen
+        await asyncio.sleep(0.05)
+        assert not errors, errors
+        w.close()
+
+    asyncio.run(main())
