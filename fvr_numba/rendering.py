@@ -383,6 +383,13 @@ def _invert(total: np.ndarray, plan: ViewPlan) -> np.ndarray:
     return img
 
 
+class RenderFault(RuntimeError):
+    """A render whose image came out non-finite: an internal fault (a stored spectrum and every
+    view plan are finite), raised rather than an image returned.  bench.images caught three whole
+    images NaN twice in ~12 runs (a face-aligned view of two phantoms at ``high``) and the cause is
+    not found yet."""
+
+
 def _execute(
     spec: Spectrum, plan: ViewPlan, adaptive: bool, clip_edges, p, center, unrolled=True, cancelled=None, extract=None
 ):
@@ -391,6 +398,11 @@ def _execute(
         raise RenderCancelled("the render was cancelled")
     imgs = _invert(total, plan)
     del total
+    if not np.isfinite(imgs).all():  # ~0.1 ms at 512^2: a fault is an error, never a wrong image
+        raise RenderFault(
+            "the view came out non-finite: an internal fault, not the input (spectra are finite); "
+            "please report it with the spectrum's file and the view"
+        )
     if k_unit:
         peak = float(np.max(np.abs(imgs))) if imgs.size else 0.0
         if math.ldexp(peak, k_unit) > _FLT_MAX:
