@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import threading
+import warnings
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
 import numpy as np
@@ -384,24 +385,33 @@ def _invert(total: np.ndarray, plan: ViewPlan) -> np.ndarray:
 
 
 class RenderFault(RuntimeError):
-    """A render whose image came out non-finite: an internal fault (a stored spectrum and every
-    view plan are finite), raised rather than an image returned.  bench.images caught three whole
-    images NaN twice in ~12 runs (a face-aligned view of two phantoms at ``high``) and the cause is
-    not found yet."""
+    """A render whose image came out non-finite twice: an internal fault (a stored spectrum and
+    every view plan are finite), raised rather than an image returned.  The first time it is
+    rendered again with a RuntimeWarning: bench.images caught three whole images NaN in two of
+    ~12 runs (a face-aligned view of two phantoms at ``high``) and the README's depth-cued
+    ``Renderer.many`` once in a forked CI run; the cause is not found yet."""
 
 
 def _execute(
     spec: Spectrum, plan: ViewPlan, adaptive: bool, clip_edges, p, center, unrolled=True, cancelled=None, extract=None
 ):
-    total, c, k_unit = (_extract if extract is None else extract)(spec, plan, adaptive, unrolled, cancelled)
-    if cancelled is not None and cancelled():
-        raise RenderCancelled("the render was cancelled")
-    imgs = _invert(total, plan)
-    del total
-    if not np.isfinite(imgs).all():  # ~0.1 ms at 512^2: a fault is an error, never a wrong image
-        raise RenderFault(
-            "the view came out non-finite: an internal fault, not the input (spectra are finite); "
-            "please report it with the spectrum's file and the view"
+    for attempt in range(2):
+        total, c, k_unit = (_extract if extract is None else extract)(spec, plan, adaptive, unrolled, cancelled)
+        if cancelled is not None and cancelled():
+            raise RenderCancelled("the render was cancelled")
+        imgs = _invert(total, plan)
+        del total
+        if np.isfinite(imgs).all():  # ~0.1 ms at 512^2: a fault is never returned as an image
+            break
+        if attempt:
+            raise RenderFault(
+                "the view came out non-finite twice: an internal fault, not the input (spectra are "
+                "finite); please report it with the spectrum's file and the view"
+            )
+        warnings.warn(
+            "a view came out non-finite (an internal fault, RenderFault's docstring): rendered again",
+            RuntimeWarning,
+            stacklevel=3,
         )
     if k_unit:
         peak = float(np.max(np.abs(imgs))) if imgs.size else 0.0
