@@ -467,9 +467,8 @@ class ChannelVolume:
         self.stored = tuple(c for c in range(len(self.names)) if c != self.derived)
 
     def _channels(self, key) -> np.ndarray:
+        """The channels of a basis or label volume (materials: :func:`materials_slab`)."""
         f = np.asarray(self._volume[key])
-        if self.kind == "materials":
-            return partial_densities(f)
         if self.kind == "basis":
             return tents(f, self.knots)
         seg = np.asarray(self._labels[key])
@@ -481,13 +480,10 @@ class ChannelVolume:
 
     def read_all(self, z0: int, z1: int) -> tuple[np.ndarray, np.ndarray]:
         """(D, the stored channels (C - 1, ...)) of planes [z0, z1), float32, one read."""
-        if self.kind == "materials" and self.stored == (0, 2):  # D = rho = the sum (rho_soft = rho - others)
+        if self.kind == "materials":  # D = rho = the sum; soft tissue is the derived channel (bind)
             return materials_slab(self._volume[z0:z1])
         ch = self._channels(slice(z0, z1))
-        if self.kind == "materials":
-            d = density(np.asarray(self._volume[z0:z1]))
-        else:
-            d = np.tensordot(np.asarray(self.default, np.float32), ch, axes=1).astype(np.float32)
+        d = np.tensordot(np.asarray(self.default, np.float32), ch, axes=1).astype(np.float32)
         return d, ch[list(self.stored)]
 
     def __getitem__(self, key):
