@@ -16,7 +16,6 @@ prepared and every kernel compiled behind the listening server (``/api/health``'
 from __future__ import annotations
 
 import contextlib
-import gc
 import hashlib
 import logging
 import threading
@@ -124,8 +123,9 @@ def _warm_up(app: FastAPI, store: Store, n: int) -> None:
         warm["error"] = type(exc).__name__
     warm["total"] = time.perf_counter() - t0
     if getattr(app.state, "freeze_heap", False):  # fvr serve: what the warm-up made, as at start-up
-        gc.collect()
-        gc.freeze()
+        from .serving import freeze_heap
+
+        freeze_heap()
     warm["stage"] = "done"
     warm["state"] = "ready"
     log.warning(

@@ -73,6 +73,15 @@ def uvicorn_options(settings: Settings) -> dict:
     )
 
 
+def freeze_heap() -> None:
+    """Move what the process has made so far (Numba's, numpy's and FastAPI's ~150,000 objects at
+    start-up) out of the cyclic collector's reach (``gc.freeze``): under a flood of ~20,000
+    connections its full collections, walking them all, took 6.2 s of the event loop in 40 s, and
+    1.6 s frozen (bench.attack's flood).  ``fvr serve`` calls it at start-up and after the warm-up."""
+    gc.collect()
+    gc.freeze()
+
+
 class Server(uvicorn.Server):
     """uvicorn's server that flags the application's ``shutting_down`` event on the signal and
     arms the watchdog."""
@@ -85,11 +94,7 @@ class Server(uvicorn.Server):
 
     async def startup(self, sockets=None) -> None:
         await super().startup(sockets)
-        # what the imports made (Numba's, numpy's and FastAPI's ~150,000 objects) out of the
-        # cyclic collector's reach: under a flood of ~20,000 connections its full collections,
-        # walking them all, took 6.2 s of the event loop in 40 s; 1.6 s frozen (bench.attack's flood)
-        gc.collect()
-        gc.freeze()
+        freeze_heap()  # what the imports made
         gate = getattr(self.config.http, "gate", None)
         if gate is not None and getattr(self, "servers", None):
             gate.attach(asyncio.get_running_loop(), self.servers)
