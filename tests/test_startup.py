@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from fvr_numba import _jit
+from fvr_numba.testing.kernel_counts import PRELUDE
 
 # ----------------------------------------------------------------------------- the cache folder
 
@@ -70,25 +71,14 @@ def test_every_entry_point_shares_the_venvs_cache(tmp_path):
 
 
 # ----------------------------------------------------------------------------- nothing at import
-_COUNT = """
-import json
-from numba.core import caching, event
-n = {"compiled": 0, "loaded": 0}
-class L(event.Listener):
-    def on_start(self, ev):
-        n["compiled"] += 1
-    def on_end(self, ev):
-        pass
-event.register("numba:compile", L())
-orig = caching.Cache._load_overload  # what Numba's load and fvr_numba._jit's both call
-def load(self, *a):
-    n["loaded"] += 1
-    return orig(self, *a)
-caching.Cache._load_overload = load
+_COUNT = (
+    PRELUDE
+    + """
 import fvr_numba, fvr_numba.cli, fvr_numba.service.app
 from fvr_numba.kernels import prep, slice, spatial, image, profile, warm
 print(json.dumps(n))
 """
+)
 
 
 def test_nothing_compiled_or_loaded_at_import():

@@ -11,6 +11,7 @@ import pytest
 import fvr_numba as fvr
 from fvr_numba import cli, demo_cache
 from fvr_numba.io import load_demo
+from fvr_numba.testing.kernel_counts import PRELUDE
 
 
 @pytest.fixture(scope="module")
@@ -163,26 +164,15 @@ def test_cli_demo_keeps_its_spectrum(tmp_path, monkeypatch, capsys):
     assert len(_files(tmp_path / "kept")) == 1
 
 
-_SECOND_RUN = """
-import json, sys
-from numba.core import caching, event
-n = {"compiled": 0, "loaded": 0}
-class L(event.Listener):
-    def on_start(self, ev):
-        n["compiled"] += 1
-    def on_end(self, ev):
-        pass
-event.register("numba:compile", L())
-orig = caching.Cache._load_overload
-def load(self, *a):
-    n["loaded"] += 1
-    return orig(self, *a)
-caching.Cache._load_overload = load
+_SECOND_RUN = (
+    PRELUDE
+    + """
 from fvr_numba import cli
 assert cli.main(["render", "demo", "--size", "48", "-o", sys.argv[1]]) == 0
 n["refreshed_typing"] = "numba.np.linalg" in sys.modules
 print(json.dumps(n))
 """
+)
 
 
 def test_second_demo_run_loads_only_the_render_kernels(tmp_path):

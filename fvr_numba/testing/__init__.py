@@ -13,6 +13,8 @@ and the benchmarks in ``bench/`` share, so that no test module imports another.
   block, a server) forked from one Python that imported fvr_numba and loaded its cached kernels;
 * :mod:`~fvr_numba.testing.warm_suite` -- the kernel variants only the tests use, compiled at
   the session's start beside the service's warm-up;
+* :mod:`~fvr_numba.testing.kernel_counts` -- a child script's count of Numba's compilations and
+  cache loads;
 * :mod:`~fvr_numba.testing.http` -- uploads and polling against a live server;
 * :mod:`~fvr_numba.testing.browser` -- Debian's Chromium driven by Playwright (one per process);
 * :mod:`~fvr_numba.testing.config` -- the environment variables the test infrastructure reads
