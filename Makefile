@@ -9,20 +9,29 @@ PORT ?= 8000
 
 .PHONY: serve test install browser bench clean lint
 
+# Packages go in with uv when it installs (`pip install uv`: the same versions pip resolves, and the
+# test install from an empty cache in 11 s against pip's 54 s, 2026-12-21); UV=0, or a uv that does
+# not install or cannot reach the index, falls back to pip.
+UV ?= 1
 $(BIN)/python:
 	$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11+ is needed (PY=python3.11 make ...)"'
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
+	@if [ "$(UV)" = 1 ] && $(BIN)/pip install -q uv 2>/dev/null; then :; \
+	else echo "installing with pip (UV=$(UV); no uv)"; $(BIN)/pip install -q --upgrade pip; fi
+
+# pip-install ARGS: uv when it is in the venv (and UV=1), else (or when uv fails) pip
+pip-install = { [ "$(UV)" = 1 ] && [ -x $(BIN)/uv ] && $(BIN)/uv pip install -q --python $(BIN)/python $(1); } \
+	|| $(BIN)/pip install -q $(1)
 
 # the extras the README uses: every reader (formats: nibabel, mrcfile, pydicom, zarr), batches (dask)
 # and polyenergetic DRRs (drr: spekpy, xraydb)
 EXTRAS ?= formats,dask,drr
 $(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
+	$(call pip-install,-e '.[$(EXTRAS)]')
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
-	$(BIN)/pip install -q -e '.[$(EXTRAS),test]'
+	$(call pip-install,-e '.[$(EXTRAS),test]')
 	touch $@
 
 install: $(VENV)/.installed
@@ -56,17 +65,18 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# the lint, then the whole suite, the 20 slowest tests listed at the end.  TEST_JOBS=2 runs it on
-# two pytest-xdist workers (one test file per worker at a time, so that a module's live server
-# starts once; the kernels are compiled before the workers start, tests/conftest.py); one process
-# by default: on the shared 2-core machine two workers measured no faster (load 1.3-10; again
-# at load 2-3 on seven of the slowest files: 156 s against 151 s).
-TEST_JOBS ?= 0
+# the lint, then the whole suite, the 20 slowest tests listed at the end, on TEST_JOBS pytest-xdist
+# workers (one test file per worker at a time, so that a module's live server starts once; the
+# kernels are compiled before the workers start, tests/conftest.py; TEST_JOBS=0: one process).
+# Two by default: on this 2-core machine, kernel cache filled, load ~1 (2026-12-21), the suite took
+# 216 s of pytest on two workers against 322 s in one process (both workers busy to the end);
+# earlier, at load 1.3-10, two measured no faster.
+TEST_JOBS ?= 2
 test: lint browser
 	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=20
 
 bench: $(VENV)/.installed-test
-	$(BIN)/pip install -q -e '.[bench]'
+	$(call pip-install,-e '.[bench]')
 	$(BIN)/python -m bench.core
 
 clean:

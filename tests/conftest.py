@@ -2,9 +2,9 @@
 imports another); the one live-server fixture factory is here.
 
 The kernels are compiled once, before any test runs: :func:`pytest_sessionstart` warms the
-kernel cache (two processes, :func:`fvr_numba.kernels.warm.warm_parallel`, and a third for the
-variants only the tests use, :mod:`fvr_numba.testing.warm_suite`; nothing to do once a warm-up
-filled it) in the main process -- under pytest-xdist (``make test``: ``pytest -n 2``) the
+kernel cache (two processes, :func:`fvr_numba.testing.warm_suite.warm`: the service's render
+group in one, its prepare group then the variants only the tests use in the other; nothing to
+do once a warm-up filled it) in the main process -- under pytest-xdist (``make test``: ``pytest -n 2``) the
 controller, before it starts the workers, so that they load the kernels instead of each
 compiling them.
 """
@@ -24,12 +24,9 @@ def pytest_sessionstart(session):
     live.FORK = True
     if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: the controller did it
         return
-    from fvr_numba.kernels.warm import warm_parallel
     from fvr_numba.testing import warm_suite
 
-    extra = warm_suite.start()  # the variants only the tests use, beside the service's two groups
-    warm_parallel()
-    warm_suite.finish(extra)
+    warm_suite.warm()  # the service's two groups and the variants only the tests use
 
 
 @pytest.fixture(scope="module")

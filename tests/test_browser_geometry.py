@@ -194,7 +194,9 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     page.locator("#up-shading").uncheck()  # shading doubles the preparation: not needed here
     page.set_input_files("#file", str(nrrd))
     wait_for(lambda: "Ready: cthead.nrrd" in page.locator("#up-status").inner_text(), 240, "upload and preparation")
-    wait_for(lambda: "cthead.nrrd" in page.locator("#vol-title").inner_text(), 30, "the CThead to be shown")
+    # the title says "cthead.nrrd · preparing" until the page has the ready record, then its voxel size
+    wait_for(lambda: " mm" in page.locator("#vol-title").inner_text(), 30, "the CThead's voxel size in the title")
+    assert "cthead.nrrd" in page.locator("#vol-title").inner_text()
     assert f"{2 * k}×{k}×{k} mm" in page.locator("#vol-title").inner_text()
     vid = page.locator("#volumes li.active").get_attribute("data-id")
     rec = httpx.get(server.url + f"/api/volumes/{vid}").json()

@@ -198,7 +198,12 @@ def _marker() -> Path:
     return Path(_jit.CACHE_DIR) / f"fvr-warm-{h.hexdigest()[:16]}.done"
 
 
-def warm_parallel(groups=None, timeout: float = 900.0) -> dict:
+def is_warm() -> bool:
+    """Whether a warm-up of every group filled this cache folder (its marker is there)."""
+    return _marker().exists()
+
+
+def warm_parallel(groups=None, timeout: float = 900.0, then: dict | None = None) -> dict:
     """Compile the kernels of ``groups`` (default: all of :data:`GROUPS`) in one process each.
 
     Parameters
@@ -207,6 +212,11 @@ def warm_parallel(groups=None, timeout: float = 900.0) -> dict:
         Names from :data:`GROUPS`.
     timeout : float
         Seconds to wait for the processes (they are killed after).
+    then : dict, optional
+        ``{group: module}``: after its group's kernels, that group's process imports ``module``
+        and calls its ``compile_variants()`` -- more kernels compiled by the same process instead
+        of one more process competing for the cores (the test suite's variants, after the
+        shorter prepare group: :func:`fvr_numba.testing.warm_suite.warm`).
 
     Returns
     -------
@@ -216,7 +226,7 @@ def warm_parallel(groups=None, timeout: float = 900.0) -> dict:
         kernels then compile on first use, as without a warm-up).
     """
     names = list(GROUPS) if groups is None else list(groups)
-    unknown = [g for g in names if g not in GROUPS]
+    unknown = [g for g in [*names, *(then or {})] if g not in GROUPS]
     if unknown:
         raise ValueError(f"groups: unknown {unknown}, choose from {list(GROUPS)}")
     marker = _marker()
@@ -226,7 +236,7 @@ def warm_parallel(groups=None, timeout: float = 900.0) -> dict:
     if lock is None:  # another process is warming this cache up: compile on first use meanwhile
         return {"skipped": True, "failed": []}
     try:
-        return _run_groups(names, groups is None, marker, timeout)
+        return _run_groups(names, groups is None, marker, timeout, then or {})
     finally:
         lock.close()
 
@@ -247,10 +257,12 @@ def _try_lock(path: Path):
     return fh
 
 
-def _run_groups(names, all_groups: bool, marker: Path, timeout: float) -> dict:
+def _run_groups(names, all_groups: bool, marker: Path, timeout: float, then: dict) -> dict:
     procs = {
         g: subprocess.Popen(
-            [sys.executable, "-m", "fvr_numba.kernels.warm", g], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            [sys.executable, "-m", "fvr_numba.kernels.warm", g, *(["--then", then[g]] if g in then else [])],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
         )
         for g in names
     }
@@ -272,9 +284,20 @@ def _run_groups(names, all_groups: bool, marker: Path, timeout: float) -> dict:
 
 
 def main(argv=None) -> int:
-    args = sys.argv[1:] if argv is None else argv
+    """``python -m fvr_numba.kernels.warm GROUP... [--then MODULE]``: the groups' kernels, then
+    ``MODULE.compile_variants()``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    then = None
+    if "--then" in args:
+        i = args.index("--then")
+        then = args[i + 1]
+        del args[i : i + 2]
     for g in args:
         GROUPS[g]()
+    if then is not None:
+        import importlib
+
+        importlib.import_module(then).compile_variants()
     return 0
 
 

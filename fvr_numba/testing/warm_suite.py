@@ -1,11 +1,14 @@
 """The kernel variants the test suite uses beyond the service's warm-up
-(:mod:`fvr_numba.kernels.warm`), compiled into the disk cache by one more process while
-``warm_parallel``'s two run (tests/conftest.py) -- instead of one at a time inside the tests on
-a fresh clone: prepare's input kernels for every dtype the tests feed it, whole and in
-one-plane slabs, float32 storage with shading, a spectrum written to its file, the spatial
-renderer, and the legacy oracle's kernels.
+(:mod:`fvr_numba.kernels.warm`), compiled into the disk cache before the tests (tests/conftest.py)
+instead of one at a time inside them on a fresh clone: prepare's input kernels for every dtype
+the tests feed it, whole and in one-plane slabs, float32 storage with shading, a spectrum
+written to its file, the spatial renderer, and the legacy oracle's kernels.
 
-``python -m fvr_numba.testing.warm_suite`` compiles them; :func:`start` starts that process
+:func:`warm` compiles them with the service's groups in two processes (on a fresh cache, after
+the prepare group's kernels in its process, beside the longer render group: two processes for
+the machine's two cores; from an empty cache 35.5 / 33.8 s against 37.7 / 41.7 s with a third
+process, two alternated rounds).  ``python -m
+fvr_numba.testing.warm_suite`` compiles the variants alone; :func:`start` starts that process
 unless a marker in the cache folder (named by the sources of the kernels, of this module and of
 the oracle, and Numba's version) says it is done, and :func:`finish` waits for it and writes the
 marker.  A variant it misses compiles on first use, as without it.
@@ -78,6 +81,37 @@ def start() -> subprocess.Popen | None:
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+def warm() -> bool:
+    """Compile the service's kernels and the suite's variants into the cache, in two processes
+    (two cores): on a fresh cache the variants in the prepare group's process, after its kernels,
+    beside the longer render group (:func:`fvr_numba.kernels.warm.warm_parallel`'s ``then``);
+    when one of the two is in the cache already, what is left.
+
+    Returns
+    -------
+    bool
+        Whether the variants are in the cache (compiled now or before).
+    """
+    from ..kernels import warm as kernel_warm
+
+    if marker().exists() or kernel_warm.is_warm():
+        extra = start()
+        kernel_warm.warm_parallel()
+        return finish(extra)
+    res = kernel_warm.warm_parallel(then={"prepare": __name__})
+    ok = not res["failed"] and not res["skipped"]
+    if ok:
+        _mark()
+    return ok or marker().exists()
+
+
+def _mark() -> None:
+    try:
+        marker().write_bytes(b"")
+    except OSError:
+        pass
+
+
 def finish(proc: subprocess.Popen | None, timeout: float = 900.0) -> bool:
     """Wait for :func:`start`'s process; the marker written when it succeeded.
 
@@ -102,10 +136,7 @@ def finish(proc: subprocess.Popen | None, timeout: float = 900.0) -> bool:
         proc.wait()
         ok = False
     if ok:
-        try:
-            marker().write_bytes(b"")
-        except OSError:
-            pass
+        _mark()
     return ok
 
 
