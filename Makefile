@@ -26,12 +26,13 @@ pip-install = { [ "$(UV)" = 1 ] && [ -x $(BIN)/uv ] && $(BIN)/uv pip install -q 
 # the extras the README uses: every reader (formats: nibabel, mrcfile, pydicom, zarr), batches (dask)
 # and polyenergetic DRRs (drr: spekpy, xraydb)
 EXTRAS ?= formats,dask,drr
+TEST_EXTRAS = $(EXTRAS),test
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(call pip-install,-e '.[$(EXTRAS)]')
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
-	$(call pip-install,-e '.[$(EXTRAS),test]')
+	$(call pip-install,-e '.[$(TEST_EXTRAS)]')
 	touch $@
 
 install: $(VENV)/.installed
