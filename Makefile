@@ -10,8 +10,10 @@ PORT ?= 8000
 .PHONY: serve test install browser bench clean lint
 
 # Packages go in with uv when it installs (`pip install uv`: the same versions pip resolves, and the
-# test install from an empty cache in 11 s against pip's 54 s, 2026-12-21); UV=0, or a uv that does
-# not install or cannot reach the index, falls back to pip.
+# test install from an empty cache in 31 s against pip's 54 s, 2026-12-21); UV=0, or a uv that does
+# not install or cannot reach the index, falls back to pip.  Both write the packages' bytecode (uv's
+# --compile-bytecode; without it, 13 s, every Python process the suite starts compiled numba, scipy,
+# dask... from source again where PYTHONDONTWRITEBYTECODE is set, as on this machine).
 UV ?= 1
 $(BIN)/python:
 	$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11+ is needed (PY=python3.11 make ...)"'
@@ -20,7 +22,7 @@ $(BIN)/python:
 	else echo "installing with pip (UV=$(UV); no uv)"; $(BIN)/pip install -q --upgrade pip; fi
 
 # pip-install ARGS: uv when it is in the venv (and UV=1), else (or when uv fails) pip
-pip-install = { [ "$(UV)" = 1 ] && [ -x $(BIN)/uv ] && $(BIN)/uv pip install -q --python $(BIN)/python $(1); } \
+pip-install = { [ "$(UV)" = 1 ] && [ -x $(BIN)/uv ] && $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python $(1); } \
 	|| $(BIN)/pip install -q $(1)
 
 # the extras the README uses: every reader (formats: nibabel, mrcfile, pydicom, zarr), batches (dask)
