@@ -8,6 +8,7 @@ token, a clean restart) is not repeated here.  Every request goes to 127.0.0.1."
 from __future__ import annotations
 
 import bz2
+import functools
 import gzip
 import io
 import json
@@ -126,10 +127,23 @@ def _nrrd_header(sizes="32 32 32", typ="uchar", encoding="raw", dim=None, extra=
 
 
 def _gzip_zeros(nbytes: int) -> bytes:
-    c = zlib.compressobj(9, zlib.DEFLATED, 31)
-    chunk = b"\0" * (1 << 20)
-    out = [c.compress(chunk) for _ in range(nbytes >> 20)]
-    return b"".join(out) + c.flush()
+    """A gzip member of ``nbytes`` zeros (whole MiB): one MiB deflated and fully flushed (its
+    output refers to nothing before it), repeated, then an empty final block, the CRC and the
+    length; the same stream deflate would write, without deflating 256 MiB here."""
+    n, chunk = nbytes >> 20, b"\0" * (1 << 20)
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    block = c.compress(chunk) + c.flush(zlib.Z_FULL_FLUSH)
+    crc = 0
+    for _ in range(n):
+        crc = zlib.crc32(chunk, crc)
+    end = zlib.compressobj(9, zlib.DEFLATED, -15).flush()
+    return b"\x1f\x8b\x08\0\0\0\0\0\x02\xff" + block * n + end + struct.pack("<II", crc, (n << 20) & 0xFFFFFFFF)
+
+
+@functools.lru_cache(maxsize=1)
+def _bz2_zeros_64mib() -> bytes:
+    """bzip2 of 64 MiB of zeros (~50 bytes), built once for the module (two tests send it)."""
+    return bz2.compress(b"\0" * (64 << 20))
 
 
 def _npy_header(descr, shape, fortran=False) -> bytes:
@@ -192,7 +206,7 @@ def _nrrd_cases():
         ("dimlie.nrrd", _nrrd_header("4 4 4", dim=2) + b"\0" * 64, {}, 400, "dimension"),
         ("badgz.nrrd", _nrrd_header(encoding="gzip") + b"\x1f\x8b\x08\x00" + os.urandom(500), {}, 400, "corrupt"),
         ("shortgz.nrrd", _nrrd_header(encoding="gzip") + gzip.compress(b"\0" * 1000), {}, 400, "truncated"),
-        ("bomb.bz2.nrrd", _nrrd_header(encoding="bzip2") + bz2.compress(b"\0" * (64 << 20)), {}, 400, "bomb"),
+        ("bomb.bz2.nrrd", _nrrd_header(encoding="bzip2") + _bz2_zeros_64mib(), {}, 400, "bomb"),
         ("ascii.nrrd", _nrrd_header("2 2 2", encoding="ascii") + b"1 2 3 x 5 6 7 8", {}, 400, "non-numbers"),
         ("nan.nrrd", _nrrd_header("2 2 2", typ="float", encoding="ascii") + b"1 2 3 nan 5 6 7 8", {}, 400, "NaN"),
         ("enc.nrrd", _nrrd_header(encoding="zstd") + b"\0" * 100, {}, 400, "encoding"),
@@ -440,9 +454,7 @@ def test_memory_flat_for_oversized_uploads_and_bombs(client, server):
             sock.close()
         d1 = _detail(_upload(client, "bomb.nrrd", _nrrd_header(encoding="gzip") + bomb), 400)
         d2 = _detail(_upload(client, "bomb.nii.gz", nii_bomb), 400)
-        d3 = _detail(
-            _upload(client, "bomb.nrrd", _nrrd_header(encoding="bzip2") + bz2.compress(b"\0" * (64 << 20))), 400
-        )
+        d3 = _detail(_upload(client, "bomb.nrrd", _nrrd_header(encoding="bzip2") + _bz2_zeros_64mib()), 400)
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert sent < limit + (8 << 20), sent  # the server stopped reading soon after the limit
     for d in (d1, d2, d3):
@@ -892,7 +904,7 @@ def test_views_keep_latency_during_an_upload(tmp_path):
                 assert r.status_code == 200
             return np.percentile(np.array(lat) * 1e3, 95), len(lat)
 
-        before, _ = burst(2.0)
+        before, _ = burst(1.0)
         out = {}
 
         def upload():
@@ -904,7 +916,7 @@ def test_views_keep_latency_during_an_upload(tmp_path):
         t = threading.Thread(target=upload)
         t.start()
         time.sleep(0.2)
-        during, n = burst(2.0)
+        during, n = burst(1.0)
         t.join(120)
         assert out["rec"]["status"] == "ready"
     print(f"view p95 before {before:.1f} ms, during upload+prepare {during:.1f} ms ({n} views)")
