@@ -455,7 +455,7 @@ def test_dask_batch_polyenergetic(client, mat, mat_path, R, tmp_path):
     R = R[:6]
     kw = dict(drr=True, kvp=100, filtration={"Al": 2.5})
     out = tmp_path / "p.zarr"
-    batch.render(mat_path, R, out, client=client, chunk=4, size=SIZE, progress=None, **kw)
+    batch.render(mat_path, R, out, client=client, chunk=6, size=SIZE, progress=None, **kw)
     ref = np.stack([fvr.render(mat, v, SIZE, **kw) for v in fvr.View.from_matrices(R)])
     assert np.array_equal(zarr.open_array(str(out), mode="r")[:], ref)
     for other in (dict(kw, kvp=120), dict(kw, detector="counting"), dict(kw, filtration={"Al": 2.5, "Cu": 0.1})):
