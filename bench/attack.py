@@ -548,7 +548,7 @@ def attack_sigterm(srv):
 
     t = threading.Thread(target=long_render, daemon=True)
     t.start()
-    time.sleep(1.5)
+    time.sleep(0.5 if srv.quick else 1.5)  # (--quick: the 360 frames take seconds anyway, 0.5 s keeps it in flight)
     in_flight = "r" not in got
     peak = srv.status("VmHWM")
     t0 = time.monotonic()
