@@ -34,7 +34,10 @@ from fvr_numba.testing.containers import (
 )
 
 METHODS = {"deflate": DEFLATE, "bzip2": BZIP2, "lzma": LZMA}
-BOMB = {DEFLATE: 64 << 20, BZIP2: 64 << 20, LZMA: 16 << 20}  # zeros held (lzma compresses slowly)
+#: zeros held: at least twice the most a bounded read may hold (2 MiB, 4 for a DICOM series), which
+#: a reader inflating the whole member would hold; bzip2 and lzma compress zeros slowly (0.7 s for
+#: 64 MiB of bzip2, 0.35 s for 16 MiB of lzma), deflate's are copies of one piece (free)
+BOMB = {DEFLATE: 64 << 20, BZIP2: 16 << 20, LZMA: 8 << 20}
 MiB = 1 << 20
 
 
@@ -255,14 +258,14 @@ def _codec_store(tmp_path, name, compressor, chunk: bytes, shape=(8, 8, 8)):
 
 
 def test_codecs_decode_at_most_their_chunk(tmp_path):
-    """A 1 KiB chunk (8^3 uint16) whose codec would inflate 64 MiB, or whose header declares
-    256 MiB: refused, holding about the chunk's own bytes."""
+    """A 1 KiB chunk (8^3 uint16) whose codec would inflate 16 MiB (four times the bound), or
+    whose header declares 256 MiB: refused, holding about the chunk's own bytes."""
     numcodecs = pytest.importorskip("numcodecs")
     c = zlib.compressobj(9)
-    bomb = c.compress(bytes(64 << 20)) + c.flush()
+    bomb = c.compress(bytes(16 << 20)) + c.flush()
     cases = {
         "zlib": ({"id": "zlib", "level": 9}, bomb),
-        "gzip": ({"id": "gzip", "level": 9}, numcodecs.GZip(9).encode(bytes(64 << 20))),
+        "gzip": ({"id": "gzip", "level": 9}, numcodecs.GZip(9).encode(bytes(16 << 20))),
         "zstd": ({"id": "zstd", "level": 1}, numcodecs.Zstd(1).encode(bytes(256 << 20))),
     }
     # headers that lie: a small honest chunk declaring 256 MiB
@@ -298,7 +301,7 @@ def test_v3_codec_bomb_and_unbounded_codecs_refused(tmp_path):
     chunk = tmp_path / "g.zarr" / "c" / "0" / "0" / "0"
     import gzip
 
-    chunk.write_bytes(gzip.compress(bytes(64 << 20), 9))
+    chunk.write_bytes(gzip.compress(bytes(16 << 20), 9))  # 16 MiB: four times the bound
     got, held = peak(lambda: fio.read_volume(tmp_path / "g.zarr"))
     assert isinstance(got, fio.VolumeError) and "bomb" in str(got) and held < 4 * MiB
     # a v2 filter whose output cannot be bounded is refused by name before any chunk is read
