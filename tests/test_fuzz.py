@@ -183,14 +183,14 @@ FMT = st.sampled_from(
 
 @settings(max_examples=60 * SCALE, **SETTINGS)
 @given(query=QUERY, fmt=FMT, which=st.sampled_from(["shaded", "flat"]))
-def _check_view(query, fmt, which, srv, ids):
+def _check_view(query, fmt, which, srv, ids, client):
     params = {k: v[1] for k, v in query.items() if v is not None}
     classes = {v[0] for v in query.values() if v is not None} | {fmt[0]}
     lit = "lights" in params
     if lit and which == "flat" and query["lights"][0] == VALID:
         classes.add(INVALID)  # lights need a volume prepared with shading
     url = f"{srv.url}/api/volumes/{ids[which]}/view.{fmt[1]}"
-    r = httpx.get(url, params=params, timeout=60)
+    r = client.get(url, params=params)
     assert r.status_code < 500, (url, params, r.status_code, r.text[:300])
     if INVALID in classes:
         # a request with any invalid part is refused, whatever else it has
@@ -229,8 +229,9 @@ def _check_view(query, fmt, which, srv, ids):
 
 def test_view_query_space_property(live):
     srv, ids = live
-    _check_view(srv=srv, ids=ids)
-    assert srv.alive() and httpx.get(srv.url + "/api/health", timeout=30).status_code == 200
+    with httpx.Client(timeout=60) as client:  # one client (a new one builds an SSL context: 40 ms)
+        _check_view(srv=srv, ids=ids, client=client)
+        assert srv.alive() and client.get(srv.url + "/api/health", timeout=30).status_code == 200
 
 
 # ---------------------------------------------------------------------------- schemathesis
@@ -275,7 +276,7 @@ def test_openapi_fuzz_finds_no_server_error(live):
             if op.label == "DELETE /api/volumes/{vid}":
                 run(op, mode, n=10)  # generated ids only: the fixture's volumes stay
             elif "{vid}" in op.path:
-                run(op, mode, n=15)
+                run(op, mode, n=8)  # generated ids: the id's validation and the 404 (one path each)
                 run(op, mode, path_parameters={"vid": ids["shaded"]}, n=30)
             elif op.method.upper() == "POST":
                 run(op, mode, n=30)
