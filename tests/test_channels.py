@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -227,14 +229,16 @@ def _slab(t_mm, hu_block=0, n=12):
     return hu, (t_mm / n, 1.0, 1.0)
 
 
-def _direct_mu_eff(t_mm, kvp, filtration, rho_block, comp, air_mm):
-    """-ln(I/I0) / t through the block and the air beside it, from spekpy and xraydb directly."""
+@functools.cache
+def _direct_beam(kvp, filtration, materials):
+    """spekpy's tube spectrum (energy weights w of its bins k) and xraydb's mass attenuations
+    of ``materials`` at those bins: computed once per beam (spekpy takes 0.6 s for one)."""
     spekpy = pytest.importorskip("spekpy")
     xraydb = pytest.importorskip("xraydb")
     from fvr_numba.polychromatic import COMPOSITION
 
     s = spekpy.Spek(kvp=kvp, th=12, dk=1.0)
-    for el, mm in filtration.items():
+    for el, mm in filtration:
         s.filter(el, mm)
     k, f = s.get_spectrum()
     keep = f > 0
@@ -244,8 +248,14 @@ def _direct_mu_eff(t_mm, kvp, filtration, rho_block, comp, air_mm):
     def mu(name):
         return sum(x * xraydb.mu_elam(el, k * 1000.0) for el, x in COMPOSITION[name].items())
 
+    return w, {name: mu(name) for name in materials}
+
+
+def _direct_mu_eff(t_mm, kvp, filtration, rho_block, comp, air_mm):
+    """-ln(I/I0) / t through the block and the air beside it, from spekpy and xraydb directly."""
+    w, mu = _direct_beam(kvp, tuple(filtration.items()), (comp, "air"))
     rho_air = float(C.density(np.float32(-1000)))
-    L = mu(comp) * rho_block * t_mm / 10 + mu("air") * rho_air * air_mm / 10
+    L = mu[comp] * rho_block * t_mm / 10 + mu["air"] * rho_air * air_mm / 10
     return -np.log(float(w @ np.exp(-L))) / (t_mm / 10)
 
 
