@@ -65,26 +65,31 @@ def test_health_page_docs_and_headers(client):
         assert path in spec["paths"], path
 
 
-def test_demo_view_matches_the_core(client):
+@pytest.fixture(scope="module")
+def demo_spec():
+    """The core's spectrum of the demo volume, as the service prepares it (prepared once)."""
+    vol, meta = fio.load_demo()
+    return fvr.prepare(vol, quality="balanced", shading=True, spacing=meta["spacing"])
+
+
+def test_demo_view_matches_the_core(client, demo_spec):
     demo = client.get("/api/health").json()["demo"]
     rec = client.get(f"/api/volumes/{demo}").json()
     assert rec["status"] == "ready" and rec["source"] == "demo" and rec["shape"] == [93, 64, 64]
     got = _png(client.get(f"/api/volumes/{demo}/view.png", params={"azimuth": 0, "elevation": 0, "roll": 0}))
-    vol, meta = fio.load_demo()
     assert rec["spacing"] == [1.5, 3.2, 3.2]
-    spec = fvr.prepare(vol, quality="balanced", shading=True, spacing=meta["spacing"])
+    spec = demo_spec
     img = fvr.render(spec, fvr.View(0, 0, 0))
     want, _ = imaging.to_uint8(img)
     assert got.shape == want.shape == tuple(rec["default_size"])
     assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
 
 
-def test_view_npy_returns_the_line_integrals(client):
+def test_view_npy_returns_the_line_integrals(client, demo_spec):
     """view.npy: the float32 line integrals the PNG is made from (value x mm), equal to the core's
     render of the same volume; display parameters do not touch them; previews and lit views too."""
     demo = client.get("/api/health").json()["demo"]
-    vol, meta = fio.load_demo()
-    spec = fvr.prepare(vol, quality="balanced", shading=True, spacing=meta["spacing"])
+    spec = demo_spec
     r = client.get(f"/api/volumes/{demo}/view.npy", params={"azimuth": 30, "elevation": 10})
     assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
     assert r.headers["content-disposition"].startswith("attachment;") and "x-fvr-window" not in r.headers
@@ -600,7 +605,9 @@ def test_upload_limit_enforced_while_streaming(client, server):
         while sent < 4 * limit:
             chunk(b"\0" * (256 << 10))
             sent += 256 << 10
-            if select.select([sock], [], [], 0)[0]:
+            # past the limit, a moment for the answer after each piece (on a loaded machine the
+            # server read the limit while we had handed the kernel 5 MiB more: a flake)
+            if select.select([sock], [], [], 0.05 if sent > limit else 0)[0]:
                 answer = sock.recv(65536)
                 break
         if not answer:
