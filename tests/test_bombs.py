@@ -212,7 +212,7 @@ def test_absurd_chunk_count_is_refused_from_the_metadata(tmp_path):
 def test_ome_level_list_is_capped(tmp_path):
     from fvr_numba.io.zarr import MAX_DATASETS
 
-    p = _write(tmp_path, "ome.zip", ome_store(40_000))
+    p = _write(tmp_path, "ome.zip", ome_store(4_000))  # 125 times the cap
     calls = []
     real = zarr.Group.__getitem__
     try:
@@ -220,7 +220,7 @@ def test_ome_level_list_is_capped(tmp_path):
         got, _ = peak(lambda: fio.read_volume(p, fmt="zarr"))
     finally:
         zarr.Group.__getitem__ = real
-    assert isinstance(got, fio.VolumeError) and f"40,000 datasets (levels), more than {MAX_DATASETS}" in str(got)
+    assert isinstance(got, fio.VolumeError) and f"4,000 datasets (levels), more than {MAX_DATASETS}" in str(got)
     assert calls == []  # refused before any level is looked up
     _write(tmp_path, "few.zip", ome_store(3))  # within the cap: level 0 is read (its chunk is missing)
     with pytest.raises(fio.VolumeError, match="missing from the store"):
