@@ -278,29 +278,30 @@ def test_bad_stacks_are_refused_with_the_reason(tmp_path):
 
 def test_archive_bombs_stop_at_the_budget(tmp_path):
     """Members whose declared sizes exceed the budget are refused before they are read: a tar
-    of 64 MiB of zeros (a 64 KiB gzip) against a 1 MiB budget; so is a zip."""
+    of 16 MiB of zeros (a 16 KiB gzip; four members of 4 MiB) against a 1 MiB budget; so is a
+    zip."""
     p = tmp_path / "bomb.tar.gz"
     with tarfile.open(p, "w:gz") as tf:
         for k in range(4):
             ti = tarfile.TarInfo(f"s{k}")
-            ti.size = 16 << 20
-            tf.addfile(ti, io.BytesIO(bytes(16 << 20)))
+            ti.size = 4 << 20
+            tf.addfile(ti, io.BytesIO(bytes(4 << 20)))
     assert p.stat().st_size < 1 << 20
     with pytest.raises(fio.VolumeTooLargeError, match="bytes"):
-        stacks.read_stack(p, shape="4,2048,4096", dtype="uint16", max_bytes=1 << 20)
+        stacks.read_stack(p, shape="4,1024,2048", dtype="uint16", max_bytes=1 << 20)
     # tarfile reads a pax header whole whatever size it claims: 64 MiB of it from a small gzip
     p = tmp_path / "pax.tar.gz"
     with tarfile.open(p, "w:gz", format=tarfile.PAX_FORMAT) as tf:
         ti = tarfile.TarInfo("s0")
         ti.size = 4
-        ti.pax_headers = {"comment": "x" * (64 << 20)}
+        ti.pax_headers = {"comment": "x" * (64 << 20)}  # beyond the room left for pax records
         tf.addfile(ti, io.BytesIO(b"abcd"))
     assert p.stat().st_size < 1 << 20
     with pytest.raises(fio.VolumeTooLargeError, match="bomb"):
         stacks.read_stack(p, shape="1,1,2", dtype="uint16", max_bytes=1 << 20)
-    z = _zip(tmp_path / "bomb.zip", [(f"s{k}", bytes(16 << 20)) for k in range(4)])
+    z = _zip(tmp_path / "bomb.zip", [(f"s{k}", bytes(4 << 20)) for k in range(4)])
     with pytest.raises(fio.VolumeTooLargeError, match="bytes"):
-        fio.read_volume(z, shape="4,2048,4096", dtype="uint16", max_bytes=1 << 20)
+        fio.read_volume(z, shape="4,1024,2048", dtype="uint16", max_bytes=1 << 20)
 
 
 def test_zip_kinds_are_told_apart(tmp_path):
