@@ -94,7 +94,8 @@ def test_materials_drr_kvp(client, mat_id):
     mono = _npy(client.get(f"/api/volumes/{mat_id}/view.npy", params={**q, "kev": 70}))
     assert a.shape == b.shape == mono.shape == (32, 32) and 0 < a.min() < 1 and a.max() <= 1
     assert b.min() > a.min()  # a harder beam passes more
-    r = client.get(f"/api/volumes/{mat_id}/view.png", params={**q, "kvp": 120, "detector": "counting"})
+    # (80 kV: the server has its tube spectrum and nodes already; a new beam costs it 1 s of spekpy)
+    r = client.get(f"/api/volumes/{mat_id}/view.png", params={**q, "kvp": 80, "detector": "counting"})
     assert r.status_code == 200
 
 
@@ -187,7 +188,7 @@ def test_turntable_channels(client, mat_id):
     r = client.get(f"/api/volumes/{mat_id}/turntable.gif", params={**q, "mode": "drr", "kev": 70})
     assert r.status_code == 200, r.text
     if importlib.util.find_spec("spekpy") and importlib.util.find_spec("xraydb"):
-        r = client.get(f"/api/volumes/{mat_id}/turntable.webp", params={**q, "mode": "drr", "kvp": 100})
+        r = client.get(f"/api/volumes/{mat_id}/turntable.webp", params={**q, "mode": "drr", "kvp": 80})
         assert r.status_code == 200 and r.headers["content-type"] == "image/webp", r.text
 
 
