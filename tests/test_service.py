@@ -415,20 +415,24 @@ def test_etag_round_trip(client, vid):
 
 def test_concurrent_views_are_safe(client, vid, server):
     results, errors = {}, []
+    start = threading.Barrier(12)
 
     def worker(i):
         try:
-            with httpx.Client(base_url=server.url, timeout=60) as c:
-                r = c.get(f"/api/volumes/{vid}/view.png", params={"size": 80, "azimuth": 7 * (i % 4), "elevation": 3.3})
-                results[i] = (r.status_code, r.content)
+            start.wait(30)  # the twelve requests leave together, each on its own connection of the pool
+            r = pool.get(f"/api/volumes/{vid}/view.png", params={"size": 80, "azimuth": 7 * (i % 4), "elevation": 3.3})
+            results[i] = (r.status_code, r.content)
         except Exception as exc:  # pragma: no cover
             errors.append(exc)
 
+    # one client shared by the threads (a client per thread built twelve SSL contexts: 0.5 s of CPU)
+    pool = httpx.Client(base_url=server.url, timeout=60, limits=httpx.Limits(max_connections=12))
     threads = [threading.Thread(target=worker, args=(i,)) for i in range(12)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(60)
+    pool.close()
     assert not errors and len(results) == 12
     assert all(code == 200 for code, _ in results.values())
     for i in range(4, 12):
