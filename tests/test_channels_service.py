@@ -86,8 +86,9 @@ def test_materials_views(client, mat_id):
 
 
 def test_materials_drr_kvp(client, mat_id):
-    pytest.importorskip("spekpy")
-    pytest.importorskip("xraydb")
+    for extra in ("spekpy", "xraydb"):  # the server imports them: here only whether they are installed
+        if importlib.util.find_spec(extra) is None:  # (importing spekpy here took 1.4 s of CPU)
+            pytest.skip(f"{extra} is not installed")
     q = {**Q, "mode": "drr"}
     a = _npy(client.get(f"/api/volumes/{mat_id}/view.npy", params={**q, "kvp": 80}))
     b = _npy(client.get(f"/api/volumes/{mat_id}/view.npy", params={**q, "kvp": 140, "filtration": "al:2.5,cu:0.1"}))
