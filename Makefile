@@ -75,8 +75,13 @@ lint: $(VENV)/.installed-test
 # 216 s of pytest on two workers against 322 s in one process (both workers busy to the end);
 # earlier, at load 1.3-10, two measured no faster.
 TEST_JOBS ?= 2
+# The suite runs with PYTHONDONTWRITEBYTECODE unset, as a user's Python does (this machine sets it):
+# with it, every process the suite starts compiled the project's sources again and re-did pytest's
+# assertion rewriting of its plugins' packages (schemathesis, hypothesis, zarr: 361 modules; a
+# pytest process's start 5.05 CPU-s against 2.6 with them cached).  The bytecode goes in .venv and
+# the __pycache__ folders of the tree.
 test: lint browser
-	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=20
+	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=20
 
 bench: $(VENV)/.installed-test
 	$(call pip-install,-e '.[bench]')
