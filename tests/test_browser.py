@@ -1,8 +1,8 @@
 """The rotate page in a real headless Chromium (Debian's), driven by Playwright for Python.
 
 It loads the page, uploads a volume through the file picker, drags, and checks that the image
-changed and the angles moved; it saves screenshots (to ``FVR_SCREENSHOT_DIR`` when set, e.g.
-``docs/``, else to the test's temporary folder).
+changed and the angles moved; it saves screenshots to ``FVR_SCREENSHOT_DIR`` when that is set (e.g.
+``docs/``; none otherwise).
 """
 
 import io
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fvr_numba.testing.browser import frames, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import frames, open_page, require_chromium, save_shot, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -42,7 +42,7 @@ def test_page_loads_demo(page, server, tmp_path):
     assert "ready" in page.locator("#health").inner_text()
     wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
     time.sleep(0.3)
-    page.screenshot(path=str(shot_dir(tmp_path) / "screenshot.png"))
+    save_shot(page, tmp_path, "screenshot.png")
     assert not page.problems, page.problems
 
 
@@ -118,7 +118,7 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     assert dl.value.suggested_filename.endswith(".npy")
     arr = np.load(dl.value.path(), allow_pickle=False)
     assert arr.dtype == np.float32 and arr.ndim == 3 and arr.shape[2] == 3 and np.isfinite(arr).all()
-    page.screenshot(path=str(shot_dir(tmp_path) / "screenshot-phantom.png"))
+    save_shot(page, tmp_path, "screenshot-phantom.png")
     assert not page.problems, page.problems
 
 
@@ -232,7 +232,7 @@ def test_upload_raw_slice_archive_in_one_drop(page, server, tmp_path):
     assert page.input_value("#raw-order") == "big"
     note = page.locator("#raw-note").inner_text()
     assert "20,24,24 uint16, big-endian" in note and "guess" in note, note
-    page.locator("aside").first.screenshot(path=str(shot_dir(tmp_path) / "screenshot_raw_slices.png"))
+    save_shot(page.locator("aside").first, tmp_path, "screenshot_raw_slices.png")
     # "Read" sends the same file again with an edited layout: a wrong one is an error, named
     page.fill("#raw-shape", "19,24,24")
     page.locator("#raw-read").click()

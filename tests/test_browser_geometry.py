@@ -1,7 +1,7 @@
 """Zoom, pan and the scale bar on the page, in a real headless Chromium (Debian's) via Playwright;
 and the CThead (../shared/data, 1 x 1 x 2 mm voxels; averaged to 2 x 2 x 4 mm unless screenshots
 are saved for the docs) uploaded as a .nrrd, shown from the front with its physical proportions.  Screenshots go to ``FVR_SCREENSHOT_DIR`` when set (``docs/``
-for the README), else to the test's temporary folder.
+for the README); none are taken otherwise.
 """
 
 import io
@@ -15,7 +15,14 @@ import pytest
 from PIL import Image
 
 from fvr_numba.testing import config
-from fvr_numba.testing.browser import frames, full_frame_after, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import (
+    frames,
+    full_frame_after,
+    open_page,
+    require_chromium,
+    save_shot,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -243,5 +250,5 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     assert g["cu"] < 0 and g["cv"] < 0
     assert np.abs(_viewport_png(page) - shot0).mean() > 1.0, "zoom and pan did not change the image"
     _check_scalebar(page, diag)
-    page.screenshot(path=str(shot_dir(tmp_path) / "screenshot_cthead.png"))
+    save_shot(page, tmp_path, "screenshot_cthead.png")
     assert not page.problems, page.problems

@@ -4,14 +4,21 @@ overlay (the hint, the title, the readout, the scale bar, the triad, the mode ba
 readout line on one line and whole, a long file name wrapped only after its separators, the
 triad's end-on axis label beside its ring, not behind the origin, a cached frame said to be
 cached (not its first render's server time replayed) and the top bar on one line.  Screenshots
-(``FVR_SCREENSHOT_DIR`` when set, else the test's folder) show each size."""
+(taken only when ``FVR_SCREENSHOT_DIR`` is set) show each size."""
 
 import time
 
 import numpy as np
 import pytest
 
-from fvr_numba.testing.browser import frames, full_frame_after, open_page, require_chromium, shot_dir, wait_for
+from fvr_numba.testing.browser import (
+    frames,
+    full_frame_after,
+    open_page,
+    require_chromium,
+    save_shot,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -154,7 +161,7 @@ def test_layout(server, long_named, size, tmp_path):
             breaks = _line_breaks(pg, sel)
             assert all(b[0] in "._-, ·" or (b[0].islower() and b[2].isupper()) for b in breaks), (sel, breaks)
         assert _line_breaks(pg, "#vol-title") or w > 1000, "the title was expected to wrap at 1280 px"
-        pg.screenshot(path=str(shot_dir(tmp_path) / f"screenshot_layout_{w}x{h}.png"), full_page=True)
+        save_shot(pg, tmp_path, f"screenshot_layout_{w}x{h}.png", full_page=True)
 
         # each view twice: the letters clear of the overlays, the readout on its lines; the
         # second time the frame comes from a cache and says so
@@ -195,14 +202,14 @@ def test_layout(server, long_named, size, tmp_path):
         pg.locator("#v-axial").click()
         _full_frame_after(pg, n, "the axial view")
         _check_triad_end_on(pg, "z", f"{w}x{h} axial")
-        pg.locator("#triad").screenshot(path=str(shot_dir(tmp_path) / f"triad_away_{w}x{h}.png"))
+        save_shot(pg.locator("#triad"), tmp_path, f"triad_away_{w}x{h}.png")
         pg.locator("#viewport").focus()
         for _ in range(12):
             pg.keyboard.press("Shift+ArrowLeft")
         time.sleep(0.2)
         assert float(pg.locator("#triad").get_attribute("data-axis2").split(",")[2]) < -0.99
         _check_triad_end_on(pg, "z", f"{w}x{h} axial from behind")
-        pg.locator("#triad").screenshot(path=str(shot_dir(tmp_path) / f"triad_toward_{w}x{h}.png"))
+        save_shot(pg.locator("#triad"), tmp_path, f"triad_toward_{w}x{h}.png")
         _full_frame_after(pg, 0, "the last frame")
-        pg.screenshot(path=str(shot_dir(tmp_path) / f"screenshot_layout_{w}x{h}_axial.png"), full_page=True)
+        save_shot(pg, tmp_path, f"screenshot_layout_{w}x{h}_axial.png", full_page=True)
         assert not pg.problems, pg.problems

@@ -150,6 +150,24 @@ def shot_dir(tmp_path) -> Path:
     return p
 
 
+def save_shot(target, tmp_path, name: str, **options) -> Path | None:
+    """Save ``target``'s screenshot (a page or a locator; ``options``: Playwright's, e.g.
+    ``full_page=True``) as ``name`` in ``FVR_SCREENSHOT_DIR`` -- only when that is set (e.g. to
+    ``docs/``): no assertion reads these pictures, and each costs the browser a capture and a PNG
+    encoding, so a plain test run does not take them.
+
+    Returns
+    -------
+    pathlib.Path or None
+        The file written, or None when no screenshot directory is set.
+    """
+    if config.screenshot_dir() is None:
+        return None
+    path = shot_dir(tmp_path) / name
+    target.screenshot(path=str(path), **options)
+    return path
+
+
 def frames(pg) -> int:
     """How many frames the page has drawn (the #frame element's data-frames)."""
     return int(pg.locator("#frame").get_attribute("data-frames") or 0)
