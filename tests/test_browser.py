@@ -145,6 +145,7 @@ def test_drag_is_a_trackball(page, server, tmp_path):
     np.save(vol, _two_blobs())
     page.goto(server.url + "/")
     wait_for(lambda: frames(page) >= 1, 60, "the first frame")
+    page.locator("#up-shading").uncheck()  # no lights here (the depth cue needs no shading part)
     page.set_input_files("#file", str(vol))
     wait_for(lambda: "Ready" in page.locator("#up-status").inner_text(), 120, "upload and preparation")
     wait_for(lambda: "blobs.npy" in page.locator("#vol-title").inner_text(), 30, "the blobs to be shown")

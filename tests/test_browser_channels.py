@@ -50,6 +50,7 @@ def test_channels_panel(server, tmp_path):
         assert pg.locator("#channels").is_hidden()
         pg.locator("#up-hu").check()
         pg.locator("#up-materials").check()
+        pg.locator("#up-shading").uncheck()  # no lights here: the preparation without its shading part
         pg.set_input_files("#file", str(ct))
         wait_for(lambda: "Ready" in pg.locator("#up-status").inner_text(), 120, "upload and preparation")
         wait_for(lambda: "head_mat.npy" in pg.locator("#vol-title").inner_text(), 30, "the volume to be shown")

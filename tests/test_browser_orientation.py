@@ -221,6 +221,7 @@ def test_ruler_measures_a_known_distance(page, server, tmp_path):
     path = tmp_path / "markers.npy"
     np.save(path, v)
     page.fill("#up-spacing", "2,1.5,0.8")
+    page.locator("#up-shading").uncheck()  # no lights here: the preparation without its shading part
     _upload(page, path, "markers.npy")
     page.fill("#up-spacing", "")
     n = frames(page)
