@@ -7,11 +7,11 @@ written to its file, the spatial renderer, and the legacy oracle's kernels.
 :func:`warm` compiles them with the service's groups in two processes (on a fresh cache, after
 the prepare group's kernels in its process, beside the longer render group: two processes for
 the machine's two cores; from an empty cache 35.5 / 33.8 s against 37.7 / 41.7 s with a third
-process, two alternated rounds).  ``python -m
-fvr_numba.testing.warm_suite`` compiles the variants alone; :func:`start` starts that process
-unless a marker in the cache folder (named by the sources of the kernels, of this module and of
-the oracle, and Numba's version) says it is done, and :func:`finish` waits for it and writes the
-marker.  A variant it misses compiles on first use, as without it.
+process, two alternated rounds).  ``python -m fvr_numba.testing.warm_suite`` compiles the
+variants alone; :func:`start` starts that process unless a marker in the cache folder (named by
+the sources of the kernels, of this module and of the oracle, and Numba's version) says it is
+done, and :func:`finish` waits for it and writes the marker.  A variant it misses compiles on
+first use, as without it.
 """
 
 from __future__ import annotations
