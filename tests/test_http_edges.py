@@ -111,6 +111,13 @@ def test_upload_errors_name_the_upload_not_the_temporary_file(api, monkeypatch):
     assert not [p for p in (data / "tmp").iterdir() if p.name.startswith("upload-")]
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def test_sigterm_ends_the_server_within_5_s_with_a_render_in_flight(tmp_path):
     with LiveServer(tmp_path / "data", demo=True) as srv:
         health = httpx.get(srv.url + "/api/health", timeout=30).json()
@@ -127,9 +134,14 @@ def test_sigterm_ends_the_server_within_5_s_with_a_render_in_flight(tmp_path):
             except httpx.HTTPError as exc:
                 got["error"] = exc
 
+        before = _cpu_seconds(srv.proc.pid)
         t = threading.Thread(target=long_render, daemon=True)
         t.start()
-        time.sleep(1.5)  # the render is running
+        # the render is running: the server has spent 0.3 s of CPU on it (instead of a fixed sleep)
+        deadline = time.monotonic() + 60
+        while _cpu_seconds(srv.proc.pid) - before < 0.3 and "r" not in got and "error" not in got:
+            assert time.monotonic() < deadline, "the render did not start"
+            time.sleep(0.02)
         assert "r" not in got and "error" not in got
         t0 = time.monotonic()
         os.kill(srv.proc.pid, signal.SIGTERM)
