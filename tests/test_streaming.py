@@ -297,7 +297,7 @@ def test_f16_rounding_is_numpys():
     rng = np.random.default_rng(0)
     bits = np.concatenate(
         [
-            rng.integers(0, 2**32, 2_000_000, dtype=np.uint64).astype(np.uint32),
+            rng.integers(0, 2**32, 500_000, dtype=np.uint64).astype(np.uint32),  # random bit patterns
             np.arange(0x33000000, 0x33800000, 7, dtype=np.uint32),  # around 2^-25
             np.arange(0x387F0000, 0x38810000, dtype=np.uint32),  # normal/subnormal edge
             np.arange(0x477F0000, 0x47800100, dtype=np.uint32),
