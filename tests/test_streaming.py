@@ -61,9 +61,12 @@ def test_tiny_slabs_give_the_in_memory_spectra(shape, quality):
         vol = phantoms.ct_box(shape) if bg == "edge" else phantoms.corner_content(shape) * 100
         vol = vol.astype(np.float32)  # float64 input with b != 0 is now subtracted before float32
         # one-plane slabs and one-column bands; and the default, which transforms a small grid whole
+        wants = {}  # the in-memory spectrum by filter: computed once for both slab budgets
         for slab in (1, None):
             got = _prep(vol, slab, "always", quality=quality, shading=shading, storage=dtype, background=bg)
-            want = _legacy(got, vol, quality=quality, shading=shading, storage=dtype, background=bg)
+            if got.filter not in wants:
+                wants[got.filter] = _legacy(got, vol, quality=quality, shading=shading, storage=dtype, background=bg)
+            want = wants[got.filter]
             assert got.padded == want.padded and got.background == want.background
             assert _same(want, got), (shape, quality, shading, dtype, bg, slab)
             assert got.info["threshold"] == pytest.approx(want.info["threshold"], rel=1e-12)
@@ -102,10 +105,11 @@ def test_marks_render_would_not_use_are_not_computed(quality, shading):
         # the same spectrum but for the mark bits of weak samples (lowest float16 bit)
         assert np.abs(auto.data.view(np.int16).astype(int) - full.data.view(np.int16)).max() <= 1
         for v in VIEWS:
-            ref = reference_projection(vol - auto.background, v.matrix, fvr.render(auto, v).shape)
-            if not shading:
-                assert db(fvr.render(auto, v), ref) <= db(fvr.render(full, v), ref) + 0.05
-            assert db(fvr.render(auto, v, **kw), fvr.render(full, v, **kw)) <= -70  # (-inf: the same)
+            a, f = fvr.render(auto, v, **kw), fvr.render(full, v, **kw)  # each rendered once
+            if not shading:  # (kw is empty: the plain images)
+                ref = reference_projection(vol - auto.background, v.matrix, a.shape)
+                assert db(a, ref) <= db(f, ref) + 0.05
+            assert db(a, f) <= -70  # (-inf: the same)
     if quality != "fast":
         assert skipped  # balanced and high mark few samples on these volumes
 
