@@ -53,38 +53,42 @@ def _child_env(**extra):
     return env
 
 
-def test_every_entry_point_shares_the_venvs_cache(tmp_path):
-    """Plain Python, the CLI module and the service's module, without NUMBA_CACHE_DIR, in this
-    interpreter's venv: the same folder, and the one the children of the warm-up inherit."""
-    if sys.prefix == sys.base_prefix:
-        pytest.skip("the suite does not run in a virtual environment")
-    code = (
-        "import os, json, fvr_numba, fvr_numba.cli, fvr_numba.service.app; from fvr_numba import _jit; "
-        "print(json.dumps([_jit.CACHE_DIR, os.environ['NUMBA_CACHE_DIR']]))"
-    )
-    r = subprocess.run(
-        [sys.executable, "-c", code], env=_child_env(HOME=str(tmp_path)), capture_output=True, text=True, timeout=300
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
-    want = str(Path(sys.prefix) / "numba-cache")
-    assert json.loads(r.stdout.splitlines()[-1]) == [want, want]
-
-
-# ----------------------------------------------------------------------------- nothing at import
-_COUNT = (
+_FRESH = (
     PRELUDE
     + """
-import fvr_numba, fvr_numba.cli, fvr_numba.service.app
+import os, fvr_numba, fvr_numba.cli, fvr_numba.service.app
+from fvr_numba import _jit
 from fvr_numba.kernels import prep, slice, spatial, image, profile, warm
-print(json.dumps(n))
+print(json.dumps({"counts": n, "cache": [_jit.CACHE_DIR, os.environ['NUMBA_CACHE_DIR']]}))
 """
 )
 
 
-def test_nothing_compiled_or_loaded_at_import():
-    r = subprocess.run([sys.executable, "-c", _COUNT], capture_output=True, text=True, timeout=300)
+@pytest.fixture(scope="module")
+def fresh_imports(tmp_path_factory):
+    """One fresh Python, without NUMBA_CACHE_DIR, that imports plain fvr_numba, the CLI module, the
+    service's module and the kernels' modules: what it compiled and loaded meanwhile, and the cache
+    folder it chose (read by the two tests below, one child for both)."""
+    home = tmp_path_factory.mktemp("home")
+    r = subprocess.run(
+        [sys.executable, "-c", _FRESH], env=_child_env(HOME=str(home)), capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stderr[-2000:]
-    assert json.loads(r.stdout.splitlines()[-1]) == {"compiled": 0, "loaded": 0}
+    return json.loads(r.stdout.splitlines()[-1])
+
+
+def test_every_entry_point_shares_the_venvs_cache(fresh_imports):
+    """Plain Python, the CLI module and the service's module, without NUMBA_CACHE_DIR, in this
+    interpreter's venv: the same folder, and the one the children of the warm-up inherit."""
+    if sys.prefix == sys.base_prefix:
+        pytest.skip("the suite does not run in a virtual environment")
+    want = str(Path(sys.prefix) / "numba-cache")
+    assert fresh_imports["cache"] == [want, want]
+
+
+# ----------------------------------------------------------------------------- nothing at import
+def test_nothing_compiled_or_loaded_at_import(fresh_imports):
+    assert fresh_imports["counts"] == {"compiled": 0, "loaded": 0}
 
 
 # ----------------------------------------------------------------------------- parallel_for
@@ -253,7 +257,7 @@ def test_openblas_one_thread_even_when_numpy_came_first():
     assert out == "1"
 
 
-def test_warm_parallel_skips_while_another_process_warms(monkeypatch, tmp_path):
+def test_warm_parallel_skips_while_another_process_warms(monkeypatch, tmp_path, forked):
     from fvr_numba.kernels import warm
 
     monkeypatch.setattr(warm, "_marker", lambda: tmp_path / "done")
@@ -263,7 +267,7 @@ def test_warm_parallel_skips_while_another_process_warms(monkeypatch, tmp_path):
         "import sys, json; from pathlib import Path; from fvr_numba.kernels import warm; "
         f"print(json.dumps(warm._try_lock(Path({str(tmp_path / 'done.lock')!r})) is None))"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    r = forked.run_code(code, cwd=tmp_path, timeout=300)  # another process (forked, its imports made)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split()[-1] == "true"
     held.close()
