@@ -30,6 +30,21 @@ def _modules() -> dict[str, Path]:
     return out
 
 
+def _import_nodes(tree: ast.Module):
+    """The ``import`` / ``from ... import`` statements of ``tree`` at any depth (in functions,
+    classes, ``if``/``try``/``with``/``match`` blocks): the same ones ``ast.walk`` finds, but only
+    statements are visited (an expression holds no statement)."""
+    todo = list(tree.body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+            continue
+        for value in node.__dict__.values():
+            if isinstance(value, list):
+                todo.extend(v for v in value if isinstance(v, (ast.stmt, ast.excepthandler, ast.match_case)))
+
+
 def _inside(module: str, package: str) -> bool:
     return module == package or module.startswith(package + ".")
 
@@ -43,7 +58,7 @@ def import_graph() -> dict[str, set[str]]:
     for name, path in mods.items():
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
         named = set()
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        for node in _import_nodes(ast.parse(path.read_text(encoding="utf-8"), str(path))):
             if isinstance(node, ast.Import):
                 named.update(a.name for a in node.names)
             elif isinstance(node, ast.ImportFrom):
@@ -172,7 +187,7 @@ def test_no_test_module_imports_another_and_bench_imports_no_test():
     for folder in ("tests", "bench", "docs"):
         for path in sorted((root / folder).glob("*.py")):
             tree = ast.parse(path.read_text(encoding="utf-8"))
-            for node in ast.walk(tree):
+            for node in _import_nodes(tree):
                 names = []
                 if isinstance(node, ast.Import):
                     names = [a.name for a in node.names]
