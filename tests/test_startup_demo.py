@@ -2,6 +2,7 @@
 and made from the same inputs, and then rendering exactly what a fresh prepare renders."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -22,6 +23,24 @@ def demo():
 
 def _files(folder):
     return sorted(p for p in folder.iterdir() if p.suffix == ".fvr")
+
+
+@pytest.fixture(scope="module")
+def kept(demo, tmp_path_factory):
+    """The demo's spectrum (``demo``'s keywords) prepared once, and the file cached_prepare kept
+    of it: tests that need a kept file start from a copy instead of preparing again."""
+    vol, kw = demo
+    folder = tmp_path_factory.mktemp("kept")
+    spec, cached = demo_cache.cached_prepare(vol, folder=folder, **kw)
+    assert not cached
+    (path,) = _files(folder)
+    return spec, path
+
+
+def _seed(folder, kept):
+    """``folder`` holding a copy of the kept file (as after a first cached_prepare there)."""
+    shutil.copy2(kept[1], folder / kept[1].name)
+    return kept[0]
 
 
 def _same_spectrum(a, b):
@@ -62,9 +81,9 @@ def test_hu_demo_is_kept_apart_and_renders_the_same_drr(tmp_path):
 
 
 @pytest.mark.parametrize("where", ["data", "header", "truncated"])
-def test_a_corrupt_file_is_recomputed_and_replaced(tmp_path, demo, where):
+def test_a_corrupt_file_is_recomputed_and_replaced(tmp_path, demo, kept, where):
     vol, kw = demo
-    fresh, _ = demo_cache.cached_prepare(vol, folder=tmp_path, **kw)
+    fresh = _seed(tmp_path, kept)
     (path,) = _files(tmp_path)
     raw = bytearray(path.read_bytes())
     if where == "data":
@@ -84,9 +103,9 @@ def test_a_corrupt_file_is_recomputed_and_replaced(tmp_path, demo, where):
     _same_spectrum(again, fresh)
 
 
-def test_other_inputs_or_sources_are_another_key(tmp_path, demo, monkeypatch):
+def test_other_inputs_or_sources_are_another_key(tmp_path, demo, kept, monkeypatch):
     vol, kw = demo
-    demo_cache.cached_prepare(vol, folder=tmp_path, **kw)
+    _seed(tmp_path, kept)
     assert demo_cache.cached_prepare(vol, folder=tmp_path, **kw)[1]
     assert not demo_cache.cached_prepare(vol, folder=tmp_path, **dict(kw, quality="fast"))[1]
     other = vol.copy()
