@@ -194,6 +194,28 @@ _POOL_LOCK = threading.Lock()
 _LOCAL = threading.local()
 
 
+class EnvironKept:
+    """``os.environ`` as it is now, put back by :meth:`close`.
+
+    Dask's nannies (a ``LocalCluster`` of worker processes) write ``OMP_NUM_THREADS``,
+    ``MKL_NUM_THREADS``, ``OPENBLAS_NUM_THREADS``, ``MALLOC_TRIM_THRESHOLD_`` and
+    ``PYTHONHASHSEED`` into the environment of the process that starts them, at every worker's
+    start (distributed's ``pre-spawn-environ``), and leave them there for everything it starts
+    afterwards: :func:`fvr_numba.batch.render` keeps its caller's environment with this.
+    """
+
+    def __init__(self):
+        self._saved = dict(os.environ)
+
+    def close(self) -> None:
+        """Remove the variables added since, and set back those changed or removed."""
+        for k in [k for k in os.environ if k not in self._saved]:
+            del os.environ[k]
+        for k, v in self._saved.items():
+            if os.environ.get(k) != v:
+                os.environ[k] = v
+
+
 def _mark_worker():
     _LOCAL.worker = True
 

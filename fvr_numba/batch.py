@@ -255,12 +255,15 @@ def _connect(client, workers, timeout):
     if client is None:
         import logging
 
+        from ._jit import EnvironKept
+
         n = _count("workers", workers) if workers is not None else (os.cpu_count() or 1)
+        kept = EnvironKept()  # the nannies write OMP_NUM_THREADS etc. into this process's environment
         cluster = LocalCluster(
             n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR
         )
         c = Client(cluster)
-        return c, [c, cluster]
+        return c, [c, cluster, kept]
     if isinstance(client, str):
         try:
             c = Client(client, timeout=timeout)

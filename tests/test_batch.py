@@ -143,6 +143,9 @@ def test_render_many_threads_on_workqueue_layer():
 def client():
     import logging
 
+    from fvr_numba._jit import EnvironKept
+
+    kept = EnvironKept()  # the nannies' OMP_NUM_THREADS etc. must not reach the later tests' servers
     cluster = distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.CRITICAL
     )
@@ -150,6 +153,7 @@ def client():
     yield c
     c.close()
     cluster.close()
+    kept.close()
 
 
 def _reference(spec, R, **kw):
@@ -359,9 +363,13 @@ def test_cli_batch(client, ct, tmp_path, capsys):
 
 def test_cli_batch_local_workers(ct, tmp_path, capsys):
     """Without --scheduler: a LocalCluster of --workers processes, started and closed by the call
-    (one worker: the module's cluster has the two-process cases)."""
+    (one worker: the module's cluster has the two-process cases), which leaves its caller's
+    environment as it was (Dask's nannies write OMP_NUM_THREADS and others into it)."""
+    import os
+
     from fvr_numba import cli
 
+    environ = dict(os.environ)
     np.save(tmp_path / "ct.npy", ct.astype(np.float32))
     assert (
         cli.main(
@@ -385,6 +393,7 @@ def test_cli_batch_local_workers(ct, tmp_path, capsys):
         == 0
     )
     assert "3 chunks rendered" in capsys.readouterr().err
+    assert dict(os.environ) == environ
     arr, P, done = batch.open_views(tmp_path / "v.zarr")
     spec = fvr.Spectrum.load(tmp_path / "v.fvr")
     assert done == {0, 1, 2} and np.array_equal(P, poses.random_rotations(6, seed=0))
@@ -519,3 +528,22 @@ def test_turntable_channels(mat):
         tt.turntable(mat, v, 3, SIZE, channels=True)
     with pytest.raises(ValueError, match="unknown channel"):
         tt.render_turntable(mat, v, 3, SIZE, weights={"femur": 1.0})
+
+
+def test_environ_kept_puts_back_what_a_cluster_writes(monkeypatch):
+    """_jit.EnvironKept: the variables added since are removed, those changed or removed set back."""
+    import os
+
+    from fvr_numba._jit import EnvironKept
+
+    monkeypatch.setenv("FVR_TEST_KEEP", "a")
+    monkeypatch.setenv("FVR_TEST_GONE", "x")
+    monkeypatch.delenv("FVR_TEST_NEW", raising=False)
+    before = dict(os.environ)
+    kept = EnvironKept()
+    monkeypatch.setenv("FVR_TEST_NEW", "1")  # as a nanny's OMP_NUM_THREADS
+    monkeypatch.setenv("FVR_TEST_KEEP", "b")
+    monkeypatch.delenv("FVR_TEST_GONE")
+    assert dict(os.environ) != before
+    kept.close()
+    assert dict(os.environ) == before
