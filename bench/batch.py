@@ -206,6 +206,8 @@ def _noop(i):
 def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
     from distributed import Client, LocalCluster
 
+    from fvr_numba._jit import EnvironKept
+
     R = poses.random_rotations(n, seed=1)
     pix = fit_pixel(spec, size)
     rows = []
@@ -229,6 +231,7 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
         rows.append({"config": label, "workers": 0, "views_per_s": n / dt, "wall_s": dt, "other_load": other})
         print(f"  {label}: {n / dt:.0f} views/s", flush=True)
     for k, numba_threads in configs:
+        kept = EnvironKept()  # the nannies write OMP_NUM_THREADS etc. into this process's environment
         cluster = LocalCluster(
             n_workers=k, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR
         )
@@ -267,6 +270,7 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
         finally:
             client.close()
             cluster.close()
+            kept.close()
         tasks = res.tasks
         busy = sum(t["total_s"] for t in tasks)
         nc = len(tasks)

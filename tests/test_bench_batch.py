@@ -12,9 +12,13 @@ pytest.importorskip("zarr")
 
 
 def test_batch_quick(tmp_path):
+    import os
+
     from bench import batch as bb
 
+    environ = dict(os.environ)
     bb.main(["--quick", "--out", str(tmp_path)])
+    assert dict(os.environ) == environ  # its LocalClusters' nannies leave nothing behind (EnvironKept)
     r = json.loads((tmp_path / "batch-quick.json").read_text())
     assert (tmp_path / "batch-quick.md").read_text().startswith("## Batches of views")
     assert r["command"].endswith("--quick") and r["machine"]["commit"]
