@@ -42,7 +42,7 @@ def test_page_loads_demo(page, server, tmp_path):
     assert "ready" in page.locator("#health").inner_text()
     wait_for(lambda: page.locator("#frame").get_attribute("data-preview") == "0", 30, "a full frame")
     time.sleep(0.3)
-    save_shot(page, tmp_path, "screenshot.png")
+    save_shot(page, "screenshot.png")
     assert not page.problems, page.problems
 
 
@@ -118,7 +118,7 @@ def test_upload_drag_and_controls(page, server, tmp_path):
     assert dl.value.suggested_filename.endswith(".npy")
     arr = np.load(dl.value.path(), allow_pickle=False)
     assert arr.dtype == np.float32 and arr.ndim == 3 and arr.shape[2] == 3 and np.isfinite(arr).all()
-    save_shot(page, tmp_path, "screenshot-phantom.png")
+    save_shot(page, "screenshot-phantom.png")
     assert not page.problems, page.problems
 
 
@@ -233,7 +233,7 @@ def test_upload_raw_slice_archive_in_one_drop(page, server, tmp_path):
     assert page.input_value("#raw-order") == "big"
     note = page.locator("#raw-note").inner_text()
     assert "20,24,24 uint16, big-endian" in note and "guess" in note, note
-    save_shot(page.locator("aside").first, tmp_path, "screenshot_raw_slices.png")
+    save_shot(page.locator("aside").first, "screenshot_raw_slices.png")
     # "Read" sends the same file again with an edited layout: a wrong one is an error, named
     page.fill("#raw-shape", "19,24,24")
     page.locator("#raw-read").click()

@@ -67,7 +67,7 @@ def test_channels_panel(server, tmp_path):
         assert all(s == 200 for _, s in urls), urls
         bone = frame_grey(pg)
         assert np.abs(bone - plain).mean() > 3, "bone only looks like the plain view"
-        save_shot(pg, tmp_path, "screenshot_channels.png")
+        save_shot(pg, "screenshot_channels.png")
         n = frames(pg)
         pg.locator("#ch-1").fill("0.5")  # a slider: previews while it moves, a full frame on release
         full_frame_after(pg, n, "the slider's frame")
@@ -231,7 +231,7 @@ def test_transfer_editor(server, client, basis_id, tmp_path):
         assert all(s == 200 for _, s in urls), urls
         dense = frame_grey(pg)
         assert np.abs(dense - start).mean() > 3, "the transfer function did not change the view"
-        save_shot(pg.locator("#tf-canvas"), tmp_path, "tf_canvas.png")
+        save_shot(pg.locator("#tf-canvas"), "tf_canvas.png")
         # right-click removes the knot; drag off removes one too; Reset is the ramp again
         n = frames(pg)
         pg.mouse.click(*_canvas_point(pg, (tf[1][0] - knots[0]) / (knots[-1] - knots[0]), 0.0), button="right")

@@ -122,7 +122,7 @@ def test_drr_mode(server, tmp_path):
         pg.locator("#v-front").click()
         _full_frame_after(pg, n, "the DRR from the front")
         d60 = frame_grey(pg)
-        save_shot(pg, tmp_path, "screenshot_drr.png")
+        save_shot(pg, "screenshot_drr.png")
         assert not unlabeled_controls(pg)
         _check_drr_window(pg, views, d60)
 
@@ -252,7 +252,7 @@ def test_voxel_model_control(server, tmp_path):
         assert previews and all(p.get("preview") == "true" and "model" not in p for p in previews), views[before:]
         assert full and full[-1]["model"] == "voxel" and "preview" not in full[-1], views[before:]
         assert pg.locator("#frame").get_attribute("data-model") == "voxel"
-        save_shot(pg, tmp_path, "screenshot_model.png")
+        save_shot(pg, "screenshot_model.png")
 
         # the line integral with the voxel model
         n = frames(pg)

@@ -250,5 +250,5 @@ def test_cthead_with_its_spacing_looks_like_a_head(page, server, tmp_path):
     assert g["cu"] < 0 and g["cv"] < 0
     assert np.abs(_viewport_png(page) - shot0).mean() > 1.0, "zoom and pan did not change the image"
     _check_scalebar(page, diag)
-    save_shot(page, tmp_path, "screenshot_cthead.png")
+    save_shot(page, "screenshot_cthead.png")
     assert not page.problems, page.problems

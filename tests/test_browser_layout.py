@@ -161,7 +161,7 @@ def test_layout(server, long_named, size, tmp_path):
             breaks = _line_breaks(pg, sel)
             assert all(b[0] in "._-, ·" or (b[0].islower() and b[2].isupper()) for b in breaks), (sel, breaks)
         assert _line_breaks(pg, "#vol-title") or w > 1000, "the title was expected to wrap at 1280 px"
-        save_shot(pg, tmp_path, f"screenshot_layout_{w}x{h}.png", full_page=True)
+        save_shot(pg, f"screenshot_layout_{w}x{h}.png", full_page=True)
 
         # each view twice: the letters clear of the overlays, the readout on its lines; the
         # second time the frame comes from a cache and says so
@@ -202,14 +202,14 @@ def test_layout(server, long_named, size, tmp_path):
         pg.locator("#v-axial").click()
         _full_frame_after(pg, n, "the axial view")
         _check_triad_end_on(pg, "z", f"{w}x{h} axial")
-        save_shot(pg.locator("#triad"), tmp_path, f"triad_away_{w}x{h}.png")
+        save_shot(pg.locator("#triad"), f"triad_away_{w}x{h}.png")
         pg.locator("#viewport").focus()
         for _ in range(12):
             pg.keyboard.press("Shift+ArrowLeft")
         time.sleep(0.2)
         assert float(pg.locator("#triad").get_attribute("data-axis2").split(",")[2]) < -0.99
         _check_triad_end_on(pg, "z", f"{w}x{h} axial from behind")
-        save_shot(pg.locator("#triad"), tmp_path, f"triad_toward_{w}x{h}.png")
+        save_shot(pg.locator("#triad"), f"triad_toward_{w}x{h}.png")
         _full_frame_after(pg, 0, "the last frame")
-        save_shot(pg, tmp_path, f"screenshot_layout_{w}x{h}_axial.png", full_page=True)
+        save_shot(pg, f"screenshot_layout_{w}x{h}_axial.png", full_page=True)
         assert not pg.problems, pg.problems

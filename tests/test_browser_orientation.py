@@ -115,7 +115,7 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     assert _edges(page) == {"left": "R", "right": "L", "top": "A", "bottom": "P"}
     img = page.locator("#frame")
     assert img.get_attribute("data-orientation") == "L\\P" == img.get_attribute("data-server-orientation")
-    save_shot(page, tmp_path, "screenshot_orientation_axial.png")
+    save_shot(page, "screenshot_orientation_axial.png")
 
     # coronal, from the front: head up, the patient's left on the image's right
     n = frames(page)
@@ -136,7 +136,7 @@ def test_letters_on_a_dicom_series(page, server, tmp_path):
     b = page.locator("#frame").bounding_box()
     _drag(page, b["x"] + 0.42 * b["width"], b["y"] + 0.25 * b["height"], 0, 0.05 * b["height"], 10, pause=0.01)
     assert page.locator("#ruler-label").is_visible()
-    save_shot(page, tmp_path, "screenshot_orientation.png")
+    save_shot(page, "screenshot_orientation.png")
     page.keyboard.press("Escape")  # clears it and ends measuring
     assert page.locator("#ruler-btn").get_attribute("aria-pressed") == "false"
 
@@ -262,7 +262,7 @@ def test_ruler_measures_a_known_distance(page, server, tmp_path):
     assert abs(mm - 40.0) <= frame_pixel, (mm, frame_pixel)  # within one pixel
     assert label.inner_text() == f"{float(f'{mm:.3g}'):g} mm"
     assert frames(page) == n, "measuring must not turn the view"
-    save_shot(page, tmp_path, "screenshot_ruler.png")
+    save_shot(page, "screenshot_ruler.png")
 
     # zooming keeps the measurement on the same points (through the preview frames too)
     n = frames(page)
@@ -340,7 +340,7 @@ def test_help_overlay_and_every_control_labelled(page, server, tmp_path):
     ):
         assert needle in text, needle
     assert page.evaluate("document.activeElement.id") == "help-close"
-    save_shot(page, tmp_path, "screenshot_help.png")
+    save_shot(page, "screenshot_help.png")
     page.keyboard.press("Escape")
     assert not help_.is_visible() and page.evaluate("document.activeElement.id") == "viewport"
     page.locator("#help-btn").click()

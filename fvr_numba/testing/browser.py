@@ -150,7 +150,7 @@ def shot_dir(tmp_path) -> Path:
     return p
 
 
-def save_shot(target, tmp_path, name: str, **options) -> Path | None:
+def save_shot(target, name: str, **options) -> Path | None:
     """Save ``target``'s screenshot (a page or a locator; ``options``: Playwright's, e.g.
     ``full_page=True``) as ``name`` in ``FVR_SCREENSHOT_DIR`` -- only when that is set (e.g. to
     ``docs/``): no assertion reads these pictures, and each costs the browser a capture and a PNG
@@ -161,9 +161,11 @@ def save_shot(target, tmp_path, name: str, **options) -> Path | None:
     pathlib.Path or None
         The file written, or None when no screenshot directory is set.
     """
-    if config.screenshot_dir() is None:
+    folder = config.screenshot_dir()
+    if folder is None:
         return None
-    path = shot_dir(tmp_path) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
     target.screenshot(path=str(path), **options)
     return path
 
