@@ -40,9 +40,9 @@ def _import_nodes(tree: ast.Module):
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             yield node
             continue
-        for value in node.__dict__.values():
-            if isinstance(value, list):
-                todo.extend(v for v in value if isinstance(v, (ast.stmt, ast.excepthandler, ast.match_case)))
+        todo.extend(
+            c for c in ast.iter_child_nodes(node) if isinstance(c, (ast.stmt, ast.excepthandler, ast.match_case))
+        )
 
 
 def _inside(module: str, package: str) -> bool:
