@@ -10,31 +10,39 @@ PORT ?= 8000
 .PHONY: serve test install browser bench clean lint
 
 # Packages go in with uv when it installs (`pip install uv`: the same versions pip resolves, and the
-# test install from an empty cache in 31 s against pip's 54 s, 2026-12-21); UV=0, or a uv that does
-# not install or cannot reach the index, falls back to pip.  Both write the packages' bytecode (uv's
-# --compile-bytecode; without it, 13 s, every Python process the suite starts compiled numba, scipy,
-# dask... from source again where PYTHONDONTWRITEBYTECODE is set, as on this machine).
+# test install from an empty cache in 5 s against pip's 54 s, 2026-12-21); UV=0, or a uv that does
+# not install or cannot reach the index, falls back to pip.  The venv is made without pip and uv put
+# in it by the Python that makes it (`pip --python`; 4.5 s against 10.5 s through the venv's own
+# pip); then uv adds pip, which the docs' `.venv/bin/pip install ...` lines use.
 UV ?= 1
 $(BIN)/python:
 	$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11+ is needed (PY=python3.11 make ...)"'
-	$(PY) -m venv $(VENV)
-	@if [ "$(UV)" = 1 ] && $(BIN)/pip install -q uv 2>/dev/null; then :; \
-	else echo "installing with pip (UV=$(UV); no uv)"; $(BIN)/pip install -q --upgrade pip; fi
+	$(PY) -m venv --without-pip $(VENV)
+	@if [ "$(UV)" = 1 ] && $(PY) -m pip --python $(BIN)/python install -q uv 2>/dev/null \
+	  && $(BIN)/uv pip install -q --python $(BIN)/python pip 2>/dev/null; then :; \
+	else echo "installing with pip (UV=$(UV); no uv)"; $(BIN)/python -m ensurepip -q && $(BIN)/pip install -q --upgrade pip; fi
 
-# pip-install ARGS: uv when it is in the venv (and UV=1), else (or when uv fails) pip
-pip-install = { [ "$(UV)" = 1 ] && [ -x $(BIN)/uv ] && $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python $(1); } \
-	|| $(BIN)/pip install -q $(1)
+# pip-install OPTIONS,ARGS: uv when it is in the venv (and UV=1), else (or when uv fails) pip (which
+# writes every package's bytecode whatever OPTIONS say)
+pip-install = { [ "$(UV)" = 1 ] && [ -x $(BIN)/uv ] && $(BIN)/uv pip install -q $(1) --python $(BIN)/python $(2); } \
+	|| $(BIN)/pip install -q $(2)
 
 # the extras the README uses: every reader (formats: nibabel, mrcfile, pydicom, zarr), batches (dask)
-# and polyenergetic DRRs (drr: spekpy, xraydb)
+# and polyenergetic DRRs (drr: spekpy, xraydb).  `make serve`'s install writes the bytecode of every
+# package (uv's --compile-bytecode, as pip does): where PYTHONDONTWRITEBYTECODE is set, as on this
+# machine, a Python would otherwise compile numba, scipy... from source at every start.  The test
+# install does not (5 s against 20 s of the 7,535 files, a fifth of them the packages' own tests):
+# the suite runs with PYTHONDONTWRITEBYTECODE unset, and its first Python to import a module writes
+# that module's bytecode (tests/conftest.py imports the test modules in a process of its own beside
+# the kernels' warm-up, fvr_numba.testing.warm_suite.start_imports).
 EXTRAS ?= formats,dask,drr
 TEST_EXTRAS = $(EXTRAS),test
 $(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(call pip-install,-e '.[$(EXTRAS)]')
+	$(call pip-install,--compile-bytecode,-e '.[$(EXTRAS)]')
 	touch $@
 
-$(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
-	$(call pip-install,-e '.[$(TEST_EXTRAS)]')
+$(VENV)/.installed-test: $(BIN)/python pyproject.toml
+	$(call pip-install,,-e '.[$(TEST_EXTRAS)]')
 	touch $@
 
 install: $(VENV)/.installed

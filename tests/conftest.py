@@ -9,6 +9,8 @@ controller, before it starts the workers, so that they load the kernels instead 
 compiling them.
 """
 
+from pathlib import Path
+
 import httpx
 import pytest
 
@@ -26,7 +28,9 @@ def pytest_sessionstart(session):
         return
     from fvr_numba.testing import warm_suite
 
-    warm_suite.warm()  # the service's two groups and the variants only the tests use
+    # the service's two groups and the variants only the tests use; where the packages were installed
+    # without bytecode (make test), the test modules imported meanwhile in a third process
+    warm_suite.warm(tests=Path(__file__).parent)
 
 
 @pytest.fixture(scope="module")

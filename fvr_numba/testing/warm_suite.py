@@ -12,6 +12,11 @@ variants alone; :func:`start` starts that process unless a marker in the cache f
 the sources of the kernels, of this module and of the oracle, and Numba's version) says it is
 done, and :func:`finish` waits for it and writes the marker.  A variant it misses compiles on
 first use, as without it.
+
+Beside them, :func:`start_imports` imports the test modules in a process of its own where the
+installed packages have no bytecode yet (``make test`` installs without it): what the suite
+imports is compiled to bytecode once, there, instead of by both pytest-xdist workers at once
+(``python -m fvr_numba.testing.warm_suite --imports TESTS``).
 """
 
 from __future__ import annotations
@@ -81,17 +86,31 @@ def start() -> subprocess.Popen | None:
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def warm() -> bool:
+def warm(tests: Path | None = None) -> bool:
     """Compile the service's kernels and the suite's variants into the cache, in two processes
     (two cores): on a fresh cache the variants in the prepare group's process, after its kernels,
     beside the longer render group (:func:`fvr_numba.kernels.warm.warm_parallel`'s ``then``);
     when one of the two is in the cache already, what is left.
+
+    Parameters
+    ----------
+    tests : Path, optional
+        The test folder: its modules imported meanwhile in a third process when the packages'
+        bytecode is missing (:func:`start_imports`), waited for before returning.
 
     Returns
     -------
     bool
         Whether the variants are in the cache (compiled now or before).
     """
+    imports = start_imports(tests) if tests is not None else None
+    try:
+        return _warm_kernels()
+    finally:
+        finish(imports, mark=False)
+
+
+def _warm_kernels() -> bool:
     from ..kernels import warm as kernel_warm
 
     if marker().exists() or kernel_warm.is_warm():
@@ -112,15 +131,17 @@ def _mark() -> None:
         pass
 
 
-def finish(proc: subprocess.Popen | None, timeout: float = 900.0) -> bool:
+def finish(proc: subprocess.Popen | None, timeout: float = 900.0, mark: bool = True) -> bool:
     """Wait for :func:`start`'s process; the marker written when it succeeded.
 
     Parameters
     ----------
     proc : subprocess.Popen or None
-        What :func:`start` returned.
+        What :func:`start` (or :func:`start_imports`) returned.
     timeout : float
         Seconds to wait before it is killed.
+    mark : bool
+        Write the variants' marker when it succeeded (not for :func:`start_imports`'s).
 
     Returns
     -------
@@ -135,10 +156,76 @@ def finish(proc: subprocess.Popen | None, timeout: float = 900.0) -> bool:
         proc.kill()
         proc.wait()
         ok = False
-    if ok:
+    if ok and mark:
         _mark()
     return ok
 
 
+#: Packages the suite imports whose bytecode, when missing, says the packages were installed without
+#: it (``make test``'s uv install): then :func:`start_imports` has work to do.
+BYTECODE_SENTINELS = ("numba", "scipy", "hypothesis", "schemathesis", "distributed", "zarr", "playwright")
+
+
+def bytecode_missing() -> bool:
+    """Whether this Python writes bytecode and an installed package of the suite has none yet."""
+    import importlib.util
+
+    if sys.flags.dont_write_bytecode:
+        return False
+    for name in BYTECODE_SENTINELS:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError):
+            continue
+        if spec is not None and spec.origin and spec.origin.endswith(".py"):
+            if not Path(importlib.util.cache_from_source(spec.origin)).exists():
+                return True
+    return False
+
+
+def start_imports(tests: Path) -> subprocess.Popen | None:
+    """Import the test modules of the folder ``tests`` in a process of its own when the packages
+    have no bytecode yet (:func:`bytecode_missing`): each module the suite imports is compiled
+    once, there (None when there is nothing to do).
+
+    Parameters
+    ----------
+    tests : Path
+        The folder of the ``test_*.py`` modules (and ``conftest.py``).
+
+    Returns
+    -------
+    subprocess.Popen or None
+        The process, for :func:`finish` (``mark=False``).
+    """
+    if not bytecode_missing():
+        return None
+    cmd = [sys.executable, "-m", "fvr_numba.testing.warm_suite", "--imports", str(tests)]
+    return subprocess.Popen(cmd, cwd=Path(tests).parent, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def import_tests(tests: Path) -> int:
+    """Import every ``test_*.py`` module of ``tests`` and its ``conftest.py`` as pytest's collection
+    would (a module that skips or fails to import is passed over); the number imported."""
+    import importlib.util
+
+    tests = Path(tests).resolve()
+    for folder in (tests.parent, tests):
+        if str(folder) not in sys.path:
+            sys.path.insert(0, str(folder))
+    done = 0
+    for path in [tests / "conftest.py", *sorted(tests.glob("test_*.py"))]:
+        spec = importlib.util.spec_from_file_location(f"_fvr_import_{path.stem}", path)
+        try:
+            spec.loader.exec_module(importlib.util.module_from_spec(spec))
+            done += 1
+        except BaseException:  # noqa: BLE001 (pytest.importorskip's Skipped is a BaseException)
+            continue
+    return done
+
+
 if __name__ == "__main__":
-    compile_variants()
+    if sys.argv[1:2] == ["--imports"]:
+        import_tests(Path(sys.argv[2]))
+    else:
+        compile_variants()
