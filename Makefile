@@ -20,7 +20,7 @@ $(BIN)/python:
 	$(PY) -m venv --without-pip $(VENV)
 	@if [ "$(UV)" = 1 ] && $(PY) -m pip --python $(BIN)/python install -q uv 2>/dev/null \
 	  && $(BIN)/uv pip install -q --python $(BIN)/python pip 2>/dev/null; then :; \
-	else echo "installing with pip (UV=$(UV); no uv)"; $(BIN)/python -m ensurepip -q && $(BIN)/pip install -q --upgrade pip; fi
+	else echo "installing with pip (UV=$(UV); no uv)"; $(BIN)/python -m ensurepip --default-pip >/dev/null && $(BIN)/pip install -q --upgrade pip; fi
 
 # pip-install OPTIONS,ARGS: uv when it is in the venv (and UV=1), else (or when uv fails) pip (which
 # writes every package's bytecode whatever OPTIONS say)

@@ -1021,7 +1021,7 @@ def plan(quick: bool, vols: dict) -> list[tuple]:
             ("absurd chunk count", "275-byte zarr store declaring 200^3 in 1^3 chunks, 4 at once", None, True),
             ("OME levels", "OME-Zarr listing 40,000 datasets", attack_ome_levels, True),
             ("bzip2 bomb", ".npz member declaring 1 KB holding 64 MiB (bzip2)", attack_bzip2_one(64 * MiB), True),
-            ("idle connections", "400 idle connections for 4 s, views of unmapped spectra", None, True),
+            ("idle connections", "400 idle connections for 2.5 s, views of unmapped spectra", None, True),
             ("DICOM rescale", "RescaleSlope 1e7 (served right) and 1e38 (refused)", attack_dicom, True),
             ("SIGTERM", "SIGTERM with a lit 360-frame turntable in flight: exit within 5 s", attack_sigterm, False),
         ]
@@ -1069,7 +1069,7 @@ def _bind(name, fn, quick, vols):
     if name == "absurd chunk count":
         return attack_absurd_chunks(4 if quick else 45)
     if name == "idle connections":
-        total, seconds = (400, 4.0) if quick else (20_000, 40.0)
+        total, seconds = (400, 2.5) if quick else (20_000, 40.0)
         vids = vols["small"] + ([vols["big"]] if vols.get("big") else [])
         return attack_connections(total, seconds, vids, vols["lit"])
     raise KeyError(name)

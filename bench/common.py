@@ -6,7 +6,9 @@ one with ``PYTHONPATH`` extended)."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import gc
 import json
 import os
 import platform
@@ -322,6 +324,21 @@ def machine_now() -> dict:
     m = machine()
     m["load_start"] = os.getloadavg()[0]
     return m
+
+
+@contextlib.contextmanager
+def frozen_heap():
+    """Within it, ``gc.collect()`` scans only the objects made inside: whatever was alive before (the
+    imports; in a test session, every earlier test's objects) is collected once and then kept out of
+    the collector's reach (``gc.freeze``) until the end.  A benchmark that collects between its
+    methods to read their memory then costs the same alone or in a long-lived process (bench.peers'
+    20 collections took ~0.5 s alone and ~5 s inside the suite's worker, 2026-12-21)."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def start(quick: bool) -> dict:

@@ -489,7 +489,11 @@ def report(res: dict) -> str:
 
 
 def main(argv=None):
-    args = _parse(argv)
+    with common.frozen_heap():  # its collections between methods scan only what it makes
+        return _main(_parse(argv))
+
+
+def _main(args):
     quick = args.quick
     mach = common.start(args.quick)
     vol, name = common.paper_volume(quick)

@@ -5,6 +5,7 @@ volume's prepare need not compile those kernels."""
 import numpy as np
 import pytest
 
+from fvr_numba._jit import readonly
 from fvr_numba.kernels import prep as K
 
 
@@ -19,7 +20,7 @@ def test_to_f32_numpy_gives_the_kernels_bits(dtype):
     src = np.ascontiguousarray(src.astype(dtype))
     for sub, norm in ((0.0, 1.0), (-1024.5, 2.0**-11), (17.25, 2.0**3)):
         want = np.empty(src.shape, np.float32)
-        K._to_f32_part(0, src.shape[0], src, sub, norm, want)
+        K._to_f32_part(0, src.shape[0], readonly(src), sub, norm, want)  # as _to_f32 passes it
         got = np.full(src.shape, np.nan, np.float32)
         K._to_f32(src, sub, norm, got)
         assert np.array_equal(_bits(got), _bits(want)), (dtype, sub, norm)
@@ -34,7 +35,7 @@ def test_embed_xyz_numpy_gives_the_kernels_bits(shape, padded, dtype):
     pz, py, px = (rng.uniform(0.5, 2.0, n) for n in shape)
     for l0, m, k0 in ((1, nz, 0), (1, 2, 1), (0, 1, nz - 1)):
         want = np.full(padded, 7.0, np.float32)
-        K._embed_xyz_part(0, m, x, l0, m, k0, 0.375, pz, py, px, want)
+        K._embed_xyz_part(0, m, readonly(x), l0, m, k0, 0.375, pz, py, px, want)  # as _embed_xyz passes it
         got = np.full(padded, 7.0, np.float32)
         K._embed_xyz_numpy(x, l0, m, k0, 0.375, pz, py, px, got)
         assert np.array_equal(_bits(got), _bits(want)), (l0, m, k0)
