@@ -35,6 +35,10 @@ GOALS = {
     "views_per_s_4_clients": 40.0,
     "status_p95_ms_16_clients": 20.0,
 }
+#: views while another volume is uploaded and prepared: their p95 at most this many times the p95
+#: before, or UPLOAD_P95_FLOOR_MS (a bound the suite asserted until 2026-12-21: a timing, so here)
+UPLOAD_P95_RATIO = 6.0
+UPLOAD_P95_FLOOR_MS = 250.0
 KINDS = {
     "png512": ("png", {"size": 512}),  # a full frame, as on release of the mouse
     "preview256": ("jpg", {"size": 512, "preview": "true"}),  # a 256² JPEG, as while dragging
@@ -436,6 +440,16 @@ def _verdicts(results) -> dict:
         errors = sum(r["errors"] + r["status"]["errors"] for r in results["runs"] if r["volume"] == v)
         d["errors"] = [errors, "met" if errors == 0 else "MISSED"]
         out[v] = d
+    u = results.get("upload_while_serving")
+    if u:
+        bound = max(UPLOAD_P95_RATIO * u["before"]["p95_ms"], UPLOAD_P95_FLOOR_MS)
+        out["upload while serving"] = {
+            f"view p95 ms during (<= max({UPLOAD_P95_RATIO:g} x before, {UPLOAD_P95_FLOOR_MS:g}))": [
+                u["during"]["p95_ms"],
+                common.verdict(u["during"]["p95_ms"], bound),
+            ],
+            "errors": [u["during"]["errors"], "met" if u["during"]["errors"] == 0 else "MISSED"],
+        }
     return out
 
 

@@ -888,23 +888,13 @@ def test_corrupt_files_in_data_dir_are_reported_not_served(tmp_path):
 
 
 # ---------------------------------------------------------------------------- load
-def test_views_keep_latency_during_an_upload(tmp_path):
-    """Views of a ready volume while another is uploaded and prepared: no errors, p95 bounded."""
+def test_views_are_served_during_an_upload(tmp_path):
+    """Views of a ready volume while another is uploaded and prepared: every one answered 200, and
+    the upload ready.  How fast they stay is a timing: bench.load's "upload while serving" (its
+    verdict: p95 during <= max(6 x before, 250 ms))."""
     with LiveServer(tmp_path / "data", demo=False) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         vid = _ready(c, "a.npy", _phantom((48, 48, 48), seed=4))
         rng = np.random.default_rng(0)
-
-        def burst(seconds):
-            lat, t_end = [], time.monotonic() + seconds
-            while time.monotonic() < t_end:
-                p = {"size": 128, "azimuth": float(rng.uniform(-180, 180)), "elevation": float(rng.uniform(-90, 90))}
-                t = time.perf_counter()
-                r = c.get(f"/api/volumes/{vid}/view.png", params=p)
-                lat.append(time.perf_counter() - t)
-                assert r.status_code == 200
-            return np.percentile(np.array(lat) * 1e3, 95), len(lat)
-
-        before, _ = burst(1.0)
         out = {}
 
         def upload():
@@ -915,12 +905,14 @@ def test_views_keep_latency_during_an_upload(tmp_path):
 
         t = threading.Thread(target=upload)
         t.start()
-        time.sleep(0.2)
-        during, n = burst(1.0)
+        statuses, t_end = [], time.monotonic() + 1.0  # a second of views while it uploads and prepares
+        while (t.is_alive() and time.monotonic() < t_end) or len(statuses) < 5:
+            p = {"size": 128, "azimuth": float(rng.uniform(-180, 180)), "elevation": float(rng.uniform(-90, 90))}
+            statuses.append(c.get(f"/api/volumes/{vid}/view.png", params=p).status_code)
         t.join(120)
         assert out["rec"]["status"] == "ready"
-    print(f"view p95 before {before:.1f} ms, during upload+prepare {during:.1f} ms ({n} views)")
-    assert during <= max(6 * before, 250), (before, during)
+        assert set(statuses) == {200}, statuses
+        assert c.get(f"/api/volumes/{out['id']}/view.png", params={"size": 64}).status_code == 200
 
 
 # ---------------------------------------------------------------------------- store units (no server)
