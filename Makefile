@@ -92,7 +92,7 @@ test: lint browser
 	env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=20
 
 bench: $(VENV)/.installed-test
-	$(call pip-install,-e '.[bench]')
+	$(call pip-install,,-e '.[bench]')
 	$(BIN)/python -m bench.core
 
 clean:
