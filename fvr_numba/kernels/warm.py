@@ -45,14 +45,15 @@ def _prepare_group() -> None:
     compile_prepare_inputs()
 
 
-def compile_prepare_inputs() -> None:
+def compile_prepare_inputs(dtypes=(np.float32, np.int16)) -> None:
     """The input kernels that only volumes above ``prep.NUMPY_MAX`` voxels use (the float32
-    conversion of float32 and int16 slabs, the placement of a whole grid), on empty ranges."""
+    conversion of slabs of ``dtypes``, by default the service's float32 and int16; the placement of
+    a whole grid), on empty ranges."""
     from .._jit import readonly
     from . import prep
 
     out = np.zeros((1, 1, 1), np.float32)
-    for dt in (np.float32, np.int16):
+    for dt in dtypes:
         prep._to_f32_part(0, 0, readonly(np.zeros((1, 1, 1), dt)), 0.0, 1.0, out)
     f64 = np.ones(1)
     prep._embed_xyz_part(0, 0, readonly(out), 0, 1, 0, 0.0, f64, f64, f64, out)

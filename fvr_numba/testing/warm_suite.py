@@ -54,12 +54,9 @@ def compile_variants() -> None:
         fvr.prepare(f32, shading=True, path=Path(tmp) / "t.fvr")
     for vol in (f32, tiny):
         fvr.render_spatial(vol, fvr.View(30, 20, 10), (16, 16))
-    from .._jit import readonly
-    from ..kernels import prep
+    from ..kernels import warm as kernel_warm
 
-    out = np.zeros((1, 1, 1), np.float32)
-    for dt in ("uint8", "uint16", "float64"):  # the large volumes' conversion kernel (float32, int16: the service's)
-        prep._to_f32_part(0, 0, readonly(np.zeros((1, 1, 1), dt)), 0.0, 1.0, out)
+    kernel_warm.compile_prepare_inputs(("uint8", "uint16", "float64"))  # the large volumes' other conversions
     for storage in ("float16", "float32"):
         legacy_prepare.prepare(f32, shading=True, dtype=storage)
 
