@@ -83,6 +83,11 @@ def measure(name: str, vol: np.ndarray, views: list, bg=None) -> list:
         e32 = np.array([db(a, r) for a, r in zip(i32, refs)])
         diff = np.array([db(a, b) for a, b in zip(i16, i32)])
         ea = e16 if auto.storage == "float16" else e32
+        worst = ea6 = float(ea.max())
+        long = None
+        if filters.BOUND_DB[q] <= LONG_BOUND_DB:  # the 6x reference's own error is near the bound
+            long = W.long_worst(vol, auto, views, i16 if auto.storage == "float16" else i32, ea, gap=True)
+            worst = long["worst"]  # (the views left out: more than W.LONG_WITHIN_DB below)
         st = auto.info["storage"]
         bare = st.get("float16_bare_db")
         row = {
@@ -102,15 +107,23 @@ def measure(name: str, vol: np.ndarray, views: list, bg=None) -> list:
             "tail_pred": st.get("tail_predicted_db"),
             "f16_pred": st.get("float16_predicted_db"),
             "total_pred": st.get("predicted_db"),
-            "worst_auto": round(float(ea.max()), 2),
-            "margin_db": round(filters.BOUND_DB[q] - float(ea.max()), 2),
+            "worst_auto": round(worst, 2),
+            "margin_db": round(filters.BOUND_DB[q] - worst, 2),
             "kept": st.get("bound_kept"),
+            "worst_auto_6x": round(ea6, 2),
+            "long_views": None if long is None else long["views"],
+            "long_ref_gap": None if long is None else long["ref_gap"],
         }
         if row["alias_pred"] is not None:
             row["alias_gap"] = round(row["worst32"] - row["alias_pred"], 2)
         rows.append(row)
         print(row, flush=True)
     return rows
+
+
+#: Presets whose bound is at or below this (dB) have their worst views measured again against the
+#: reference on ``testing.worst_views.LONG_REFERENCE_GRID`` (``testing.worst_views.long_worst``).
+LONG_BOUND_DB = -55.0
 
 
 def tail_pred(vol, background, tail) -> float:
@@ -284,7 +297,7 @@ def main(argv=None):
     print(summary)
     common.save("worst_views", {"machine": common.machine(), "summary": summary, "rows": rows})
     cols = ["name", "q", "w", "alias_pred", "worst32", "f16_bare", "diff_worst", "C_needed", "worst16"]
-    cols += ["auto", "tail", "tail_pred", "total_pred", "kept", "worst_auto", "margin_db"]
+    cols += ["auto", "tail", "tail_pred", "total_pred", "kept", "worst_auto_6x", "worst_auto", "margin_db"]
     print(common.md_table(rows, cols))
     return 0 if summary["min_margin_db"] >= 0 else 1
 

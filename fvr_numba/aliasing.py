@@ -395,6 +395,52 @@ def _grams_kernels(P, ey, ex, per) -> tuple[np.ndarray, list]:
     return 0.5 * (gx + gx.T), out
 
 
+# ----------------------------------------------------------------------------- the worst view
+#: What the worst of many views adds to the period's phase envelope at the default pixel
+#: (:func:`tail_db`), by the FFT tail: (largest tail, dB), the first entry at or above the tail.
+#: Measured, the worst of 76 views (60 random) against a 24x reference over 27 volumes with
+#: content 2-3 voxels inside the faces, edges and corners and the real volumes block-averaged,
+#: float32, tails 0.5-8, where the axis views' own figure + OBLIQUE_DB did not cover it: up to
+#: 1.6 dB above the envelope at tails <= 1, 2.8 at 2, 8.6 at 4 and 8 (all on the 17x26x21
+#: box: its shortest axis rings the longest against the image; the others 4.1 at most);
+#: bench/RESULTS.md "the worst view against the period's phase envelope".
+ENVELOPE_DB = ((1.0, 2.5), (2.0, 4.0), (math.inf, 9.5))
+
+
+def envelope_margin_db(tail: float) -> float:
+    """:data:`ENVELOPE_DB`'s margin for an FFT tail."""
+    return next(m for t, m in ENVELOPE_DB if tail <= t)
+
+
+def tail_db(proj: Projections, spacing, tail: float, memo: dict | None = None) -> float:
+    """The predicted worst-view error of the periodised band-limited tails at the default pixel
+    (dB; prepare's ``tail_predicted_db``): the larger of the axis views' computed error
+    (:func:`axis_tail_db`) plus :data:`OBLIQUE_DB`, and the period's phase envelope
+    (:func:`zoomed_tail_db` at zoom 1) plus :func:`envelope_margin_db`.
+
+    An axis view's grid is a whole number of voxels (odd along the rows), the phase at which its
+    wrapped tails nearly cancel (to O(y / T^2) in the period T); an oblique view's projected
+    voxels sit at every phase of the period, so its error falls only as the envelope's ~1 / T:
+    the axis views alone predicted -67.5 dB for a view measured at -59.9 (content at the corners
+    of a 17x26x21 box, tail 4).  ``memo``: a dict the caller keeps between tails of one volume.
+
+    Returns
+    -------
+    float
+        dB; -inf for a zero volume.
+    """
+    memo = {} if memo is None else memo
+    axis = axis_tail_db(proj, spacing, tail, memo.setdefault("axis", {})) + OBLIQUE_DB
+    return max(axis, envelope_db(proj, spacing, tail, memo))
+
+
+def envelope_db(proj: Projections, spacing, tail: float, memo: dict | None = None) -> float:
+    """:func:`tail_db`'s envelope term: :func:`zoomed_tail_db` at zoom 1 plus its margin (dB)."""
+    memo = {} if memo is None else memo
+    env = zoomed_tail_db(proj, spacing, tail, 1.0, memo.setdefault("envelope", {}))
+    return env + envelope_margin_db(tail)
+
+
 # ----------------------------------------------------------------------------- zoomed views
 #: The zooms (a view's pixel over the smallest spacing) of the table of zoomed views' tails
 #: (:func:`zoom_table`), largest first: a view between two takes the entry at the next smaller
@@ -472,7 +518,9 @@ def zoomed_tail_db(
     tail : float
         The FFT tail (a fraction of the image, as ``spec.encoding.tail``).
     zoom : float
-        The view's pixel over the smallest spacing, in (0, 1).
+        The view's pixel over the smallest spacing, in (0, 1]; 1: the default pixel, where the
+        axis views' periods are whole numbers of voxels but oblique views see the period at any
+        phase (:func:`tail_db`).
     memo : dict, optional
         Kept by the caller between tails of one zoom (the exact kernels' Gram matrices).
     limit : bool
@@ -488,13 +536,31 @@ def zoomed_tail_db(
     Raises
     ------
     ValueError
-        ``zoom`` is not in (0, 1).
+        ``zoom`` is not in (0, 1].
     """
+    S, G = _envelope_axes(proj.shape, spacing, tail, zoom, memo, limit)
+    worst = 0.0
+    for P, r, c in zip(proj.p, (1, 0, 0), (2, 2, 1)):  # (ny, nx), (nz, nx), (nz, ny)
+        if not float(np.sum(P * P)) > 0.0:
+            continue
+        wc = P @ S[c] @ P.T  # <A P B^T, C P D^T> = sum((A^T C) * (P (B^T D) P^T))
+        wr = P.T @ S[r] @ P
+        den = float(np.sum(S[r] * wc))
+        if not den > 0.0:
+            continue
+        rows = max(float(np.sum(gr * wc)) for gr in G[r])
+        cols = max(float(np.sum(gc * wr)) for gc in G[c])
+        worst = max(worst, max(rows, 0.0) / den + max(cols, 0.0) / den)
+    return 10.0 * math.log10(worst) if worst > 0 else -math.inf
+
+
+def _envelope_axes(shape, spacing, tail: float, zoom: float, memo=None, limit: bool = False) -> tuple[list, list]:
+    """:func:`zoomed_tail_db`'s per-axis Gram matrices: the exact kernel's (n, n) and the error
+    kernel's at the two periods beside the even number of voxels, for each of the three axes."""
     z = float(zoom)
-    if not 0.0 < z < 1.0:
-        raise ValueError(f"zoom must be in (0, 1), got {zoom!r}")
+    if not 0.0 < z <= 1.0:
+        raise ValueError(f"zoom must be in (0, 1], got {zoom!r}")
     sp = [float(s) for s in spacing]
-    shape = proj.shape
     d0 = default_pixels(shape, sp)
     p = min(sp) * max(z, d0 / _MAX_PIXELS)
     M = int(math.ceil(min(d0 / z, _MAX_PIXELS)))
@@ -516,19 +582,47 @@ def zoomed_tail_db(
             D = _periodic(y, T, M, L, o).astype(np.float32) - ex32
             g.append((D.T @ D).astype(np.float64))
         G.append(g)
-    worst = 0.0
-    for P, r, c in zip(proj.p, (1, 0, 0), (2, 2, 1)):  # (ny, nx), (nz, nx), (nz, ny)
-        if not float(np.sum(P * P)) > 0.0:
-            continue
-        wc = P @ S[c] @ P.T  # <A P B^T, C P D^T> = sum((A^T C) * (P (B^T D) P^T))
-        wr = P.T @ S[r] @ P
-        den = float(np.sum(S[r] * wc))
-        if not den > 0.0:
-            continue
-        rows = max(float(np.sum(gr * wc)) for gr in G[r])
-        cols = max(float(np.sum(gc * wr)) for gc in G[c])
-        worst = max(worst, max(rows, 0.0) / den + max(cols, 0.0) / den)
-    return 10.0 * math.log10(worst) if worst > 0 else -math.inf
+    return S, G
+
+
+def envelope_grams(projs, spacing, tails) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`envelope_db` as :func:`tail_grams` gives :func:`axis_tail_db`: Gram matrices over
+    S arrays such that the envelope of a combination sum_i c_i a_i is the worst over 12 views of
+    c^T GE c / c^T GX c, its margin (:func:`envelope_margin_db` less :data:`OBLIQUE_DB`, which the
+    caller adds to every view) folded into GE.  The views: for each projection, the four pairs of
+    the rows' and the columns' period (its (rows + columns) error over its exact energy, the
+    quadratic forms <S_r P_i S_c, P_j>, <G_r P_i S_c, P_j> and <S_r P_i G_c, P_j>).
+
+    Returns
+    -------
+    GX : numpy.ndarray
+        (12, S, S) float64.
+    GE : numpy.ndarray
+        (T, 12, S, S) float64.
+    """
+    shape = projs[0].shape
+    nS = len(projs)
+    GX = np.zeros((12, nS, nS))
+    GE = np.zeros((len(tails), 12, nS, nS))
+    memo: dict = {}
+    for ti, t in enumerate(tails):
+        Sx, G = _envelope_axes(shape, spacing, t, 1.0, memo)
+        scale = 10.0 ** ((envelope_margin_db(t) - OBLIQUE_DB) / 10.0)
+        for k, (r, c) in enumerate(((1, 2), (0, 2), (0, 1))):
+            P = np.stack([q.p[k] for q in projs])  # (S, n_r, n_c)
+            flat = P.reshape(nS, -1)
+
+            def form(A, B):  # <A P_i B, P_j> for all i, j (A, B symmetric)
+                Q = np.matmul(np.matmul(A, P), B).reshape(nS, -1)
+                return 0.5 * (Q @ flat.T + flat @ Q.T)
+
+            den = form(Sx[r], Sx[c])
+            rows = [form(g, Sx[c]) for g in G[r]]
+            cols = [form(Sx[r], g) for g in G[c]]
+            for v, (a, b) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+                GX[4 * k + v] = den
+                GE[ti, 4 * k + v] = scale * (rows[a] + cols[b])
+    return GX, GE
 
 
 def zoom_table(proj: Projections, spacing, tail: float, other_db: float, target_db: float) -> tuple[tuple, list]:

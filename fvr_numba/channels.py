@@ -639,8 +639,11 @@ def transfer_weights(meta, transfer, name="transfer") -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- the views' FFT tails
-#: Views of the axis-view tail Grams (aliasing.tail_grams: six axis views, two pixel parities).
-TAIL_VIEWS = 12
+#: Views of the tail Grams: the axis views' (aliasing.tail_grams: six axis views, two pixel
+#: parities), then the oblique views' phase envelope's (aliasing.envelope_grams: three projections,
+#: four pairs of periods).  Files from before the envelope hold the first 12 only (read as such).
+TAIL_VIEWS = 24
+_AXIS_TAIL_VIEWS = 12
 
 
 def pack_tails(GX, GE, ladder, data_tail, target_db, alias_db, oblique_db) -> dict:
@@ -670,11 +673,12 @@ def _unpack(gram: str, T: int, S: int) -> tuple[np.ndarray, np.ndarray]:
     flat = np.frombuffer(base64.b64decode(gram.encode("ascii"), validate=True), "<f8")
     iu = np.triu_indices(S)
     n = len(iu[0])
-    if flat.size != (T + 1) * TAIL_VIEWS * n or not np.all(np.isfinite(flat)):
+    V = next((v for v in (TAIL_VIEWS, _AXIS_TAIL_VIEWS) if flat.size == (T + 1) * v * n), None)
+    if V is None or not np.all(np.isfinite(flat)):
         raise ValueError("bad tail Grams")
-    full = np.zeros((T + 1, TAIL_VIEWS, S, S))
-    full[..., iu[0], iu[1]] = flat.reshape(T + 1, TAIL_VIEWS, n)
-    full[..., iu[1], iu[0]] = flat.reshape(T + 1, TAIL_VIEWS, n)
+    full = np.zeros((T + 1, V, S, S))
+    full[..., iu[0], iu[1]] = flat.reshape(T + 1, V, n)
+    full[..., iu[1], iu[0]] = flat.reshape(T + 1, V, n)
     full.setflags(write=False)
     return full[0], full[1:]
 

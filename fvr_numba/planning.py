@@ -370,8 +370,11 @@ def _model_cost(plan: ViewPlan, spec, arrays: int | None = None) -> RenderCost:
     grid = plan.Ly * plan.Lx * 4 * nout
     image = My * Mx * 4 * nout
     finish = 0 if arrays is None else 2 * image + My * Mx * 4
-    # + the blocks' phases and the kernel's small arrays: 64 KiB
-    peak = max(fold + max(big * 8 * nout, half), half + grid + image, finish) + (64 << 10)
+    # + the kernel's small arrays (64 KiB) and the largest block's phases and ones (complex128, with
+    # their temporaries) and the grid's frequencies: a 375^2 grid's took 66 KiB
+    side = max((b.na + b.nb for b in plan.blocks), default=0)
+    small = (64 << 10) + 64 * side + 16 * (plan.Ly + plan.Lx)
+    peak = max(fold + max(big * 8 * nout, half), half + grid + image, finish) + small
     taps = spec.filter.width**3 * (1 if arrays is None else max(1, arrays))
     n_fft = plan.Ly * plan.Lx
     sec = (

@@ -78,9 +78,12 @@ _MARGIN_DB = 1.0
 #: Where float32 does not keep the bound either (tails wider than the cap would be needed), it is
 #: stored only if it lowers the prediction this much (it doubles the spectrum's bytes).
 _F32_GAIN_DB = 1.0
-#: The FFT tails prepare may choose (fractions of the image, see aliasing.axis_tail_db): the preset's
-#: own, else the smallest of these whose prediction keeps the bound, else the largest.
-_TAILS = (0.25, 0.5, 1.0, 2.0)
+#: The FFT tails prepare may choose (fractions of the image, see aliasing.tail_db): the preset's
+#: own, else the smallest of these whose prediction keeps the bound, else the largest.  4 and 8
+#: for content cut by the faces at ``high``: its worst views at tail 2 measured -58 to -61 dB on
+#: the small boxes of bench.worst_views, at 4 -59.9 to -68, at 8 -65 to -75 (a grid of about 5 and
+#: 9 times the image per axis; bench/RESULTS.md "the worst view against the period's phase envelope").
+_TAILS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 #: Largest magnitude stored in float16 after scaling (binary16 max is 65504).
 _F16_TARGET = 2.0**14
 _NBINS = 4096
@@ -867,7 +870,7 @@ def _db_sum(*dbs) -> float:
 
 def _choose_encoding(st: _State) -> None:
     """The FFT tail and the storage, from the predicted worst-view errors: aliasing of the
-    filter used, the periodised band-limited tails (aliasing.axis_tail_db + OBLIQUE_DB), float16
+    filter used, the periodised band-limited tails (aliasing.tail_db), float16
     rounding; each choice is the cheapest whose predictions, summed, stay ``_MARGIN_DB`` below
     the preset's bound (the tail: the preset's, else the smallest of ``_TAILS``; the storage:
     float16, else float32); the plan follows the storage."""
@@ -891,7 +894,7 @@ def _choose_encoding(st: _State) -> None:
 
     def tail_pred(t):  # the periodised tails on the axis views, computed from the projections
         if t not in memo:
-            memo[t] = aliasing.axis_tail_db(st.proj, cfg.spacing, t, kernels) + aliasing.OBLIQUE_DB
+            memo[t] = aliasing.tail_db(st.proj, cfg.spacing, t, kernels)
         return memo[t]
 
     st.tail = cfg.tail
@@ -935,7 +938,9 @@ def _channel_tails(st: _State, alias: float, target: float) -> dict:
     axis views' exact images and tail errors over the stored arrays (D and the stored channels,
     from their pass-1 projections) for each tail of D's ladder below D's own, so that a view
     predicts its outputs' tails as D's is (:func:`fvr_numba.channels.view_tail`).  None are
-    computed where D's tail is fixed or is the ladder's first (no view can take less)."""
+    computed where D's tail is fixed or is the ladder's first (no view can take less).  Both
+    terms of :func:`fvr_numba.aliasing.tail_db`: the axis views' (``tail_grams``) and the oblique
+    views' phase envelope (``envelope_grams``), as further views."""
     cfg = st.cfg
     ladder = [cfg.tail] + [t for t in _TAILS if t > cfg.tail]
     below = [] if cfg.tail_fixed else [t for t in ladder if t < st.tail]
@@ -944,6 +949,8 @@ def _channel_tails(st: _State, alias: float, target: float) -> dict:
         with st.tick("channel tails"):
             projs = [st.proj] + [s.proj for s in st.specs if s.chan is not None]
             GX, GE = aliasing.tail_grams(projs, cfg.spacing, below)
+            EX, EE = aliasing.envelope_grams(projs, cfg.spacing, below)
+            GX, GE = np.concatenate([GX, EX]), np.concatenate([GE, EE], axis=1)
     return _channels.pack_tails(GX, GE, below, st.tail, target, alias, aliasing.OBLIQUE_DB)
 
 

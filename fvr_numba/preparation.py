@@ -247,7 +247,7 @@ def prepare(
         summed with the predicted aliasing and periodised tails, it would come within 1 dB of the
         preset's bound (:data:`fvr_numba.filters.BOUND_DB`; ``spec.info["storage"]``).  The FFT
         tail (``spec.encoding.tail``) is widened likewise where content cut by the box's faces
-        rings beyond the footprint (``info["tail"]``, at most 2; zoomed views: ``encoding.zoom_tails``).
+        rings beyond the footprint (``info["tail"]``, at most 8; zoomed views: ``encoding.zoom_tails``).
     background : None | "edge" | number
         Treat the volume as f - b, so a constant background (CT air) projects to zero.
         "edge" takes b as the median of the six faces.  Default None: f as given.

@@ -80,6 +80,13 @@ def test_the_grams_give_the_combinations_own_prediction(monkeypatch):
             want = aliasing.axis_tail_db(aliasing.Projections.of(comb), sp, t)
             assert C.combination_db(GE[k], GX, c) == pytest.approx(want, abs=0.01)
     assert C.combination_db(GE[0], GX, np.zeros(4)) == -np.inf
+    # the oblique views' envelope likewise (its margin over OBLIQUE_DB folded in)
+    EX, EE = aliasing.envelope_grams(projs, sp, (0.5, 4.0))
+    for c in [np.eye(4)[0], rng.normal(size=4)]:
+        comb = aliasing.Projections.of(np.tensordot(c, np.stack(stored), axes=1))
+        for k, t in enumerate((0.5, 4.0)):
+            want = aliasing.envelope_db(comb, sp, t) - aliasing.OBLIQUE_DB
+            assert C.combination_db(EE[k], EX, c) == pytest.approx(want, abs=0.01)
     # a combination whose terms cancel is not decided by the Grams (None: the caller's safe tail)
     gx, ge = aliasing.tail_grams([projs[1], projs[1]], sp, (0.0,))
     assert C.combination_db(ge[0], gx, [1.0, -1.0 + 1e-3]) is None
@@ -88,7 +95,7 @@ def test_the_grams_give_the_combinations_own_prediction(monkeypatch):
 
 @pytest.mark.filterwarnings("ignore::fvr_numba.AccuracyWarning")  # D's own (air at every face), not the views'
 @pytest.mark.parametrize(
-    "shape, quality", [((21, 24, 22), "balanced"), ((20, 22, 18), "balanced"), ((19, 22, 21), "fast")]
+    "shape, quality", [((22, 24, 23), "balanced"), ((20, 22, 18), "balanced"), ((19, 22, 21), "fast")]
 )
 def test_transfer_views_keep_the_bound_on_their_worst_view(shape, quality):
     """Transfer functions zero and non-zero on air, and with negative weights, on a volume whose
@@ -117,7 +124,7 @@ def test_transfer_views_keep_the_bound_on_their_worst_view(shape, quality):
 @pytest.mark.filterwarnings("ignore::fvr_numba.AccuracyWarning")
 def test_transfer_on_knots_equals_preparing_t_of_the_volume():
     """At the tail the transfer view takes (below D's), its image is preparing t(volume) directly."""
-    vol, spec = _case((21, 24, 22), 1, "balanced")
+    vol, spec = _case((22, 24, 23), 1, "balanced")
     tf = _tf(TFS["zero on air"])
     direct = fvr.prepare(np.interp(vol, KNOTS, TFS["zero on air"]).astype(np.float32))
     r = fvr.Renderer(spec, 40, transfer=tf)
@@ -128,7 +135,7 @@ def test_transfer_on_knots_equals_preparing_t_of_the_volume():
 
 @pytest.mark.filterwarnings("ignore::fvr_numba.AccuracyWarning")
 def test_tails_in_the_metadata_files_and_costs(tmp_path):
-    vol, spec = _case((21, 24, 22), 1, "balanced")
+    vol, spec = _case((22, 24, 23), 1, "balanced")
     v = fvr.View(30, 20, 0)
     per = spec.info["tail"]["channels"]
     assert set(per) == set(spec.channels) and all(t <= spec.encoding.tail for t in per.values())

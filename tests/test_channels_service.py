@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 import fvr_numba as fvr
+from fvr_numba import filters
 from fvr_numba.testing.http import npy_bytes, upload, wait_status
+from fvr_numba.testing.reference import db
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -75,9 +77,15 @@ def test_materials_views(client, mat_id):
     ref = fvr.render(core, fvr.View(), 32, pixel_size=float(r.headers["x-fvr-pixel-size"]), channels=True)
     assert np.allclose(imgs, ref, atol=1e-4 * np.abs(ref).max())
     w = _npy(client.get(f"/api/volumes/{mat_id}/view.npy", params={**Q, "weights": "bone:1,soft:0.2"}))
-    assert np.allclose(w, imgs[2] + 0.2 * imgs[1], atol=1e-5 * np.abs(w).max())
+    px = float(r.headers["x-fvr-pixel-size"])
+    want = fvr.render(core, fvr.View(), 32, pixel_size=px, weights={"bone": 1, "soft": 0.2})
+    assert np.allclose(w, want, atol=1e-5 * np.abs(w).max())
+    # (the combination takes its own FFT tail, the channel images the widest of the channels')
+    assert db(w, imgs[2] + 0.2 * imgs[1]) <= filters.BOUND_DB["balanced"]
     one = _npy(client.get(f"/api/volumes/{mat_id}/view.npy", params={**Q, "channel": "bone"}))
-    assert np.allclose(one, imgs[2], atol=1e-5 * np.abs(one).max())
+    want = fvr.render(core, fvr.View(), 32, pixel_size=px, weights={"bone": 1})
+    assert np.allclose(one, want, atol=1e-5 * np.abs(one).max())
+    assert db(one, imgs[2]) <= filters.BOUND_DB["balanced"]
     r1 = client.get(f"/api/volumes/{mat_id}/view.png", params={**Q, "weights": "bone:1"})
     r2 = client.get(f"/api/volumes/{mat_id}/view.png", params={**Q, "weights": "bone:2"})
     assert r1.status_code == r2.status_code == 200 and r1.headers["etag"] != r2.headers["etag"]

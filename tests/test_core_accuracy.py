@@ -185,7 +185,7 @@ def test_large_image_computes_a_window(quality):
     match the exact reference, also panned so that the window is cut by the image's border."""
     vol = phantoms.corner_content((20, 22, 18))
     spec = fvr.prepare(vol, quality=quality)
-    size = (97, 90)
+    size = (131, 122)
     for v, center in [(OBLIQUE[0], None), (OBLIQUE[1], (17.5, -21.0)), (fvr.View(0, 0, 0), (-40.0, 33.0))]:
         img, st = fvr.Renderer(spec, size, center=center).render_with_stats(v)
         assert img.shape == size

@@ -50,8 +50,13 @@ def test_every_preset_keeps_its_bound_on_the_worst_view(case, quality):
     end: -60 dB would take a grid many times the image, see bench/worst_views.py --tails)."""
     vol = CASES[case]()
     spec = fvr.prepare(vol, quality=quality)
-    worst = float(W.view_errors(vol, spec, VIEWS, refs=_references(case, vol, spec)).max())
+    errors = W.view_errors(vol, spec, VIEWS, refs=_references(case, vol, spec))
+    worst = float(errors.max())
     bound = filters.BOUND_DB[quality]
+    if quality == "high":  # the 6x reference's own error (-67 to -75 dB) moves -60 by 2-3 dB: the
+        # worst views again against a 12x one (within 1 dB of bench.worst_views' 24x here)
+        imgs = [fvr.render(spec, v) for v in VIEWS]
+        worst = W.long_worst(vol, spec, VIEWS, imgs, errors, grid=12)["worst"]
     st = spec.info["storage"]
     assert st["stored"] == spec.storage and st["bound_db"] == bound
     assert st["margin_db"] == pytest.approx(bound - st["predicted_db"], abs=0.011)
@@ -132,8 +137,32 @@ def test_the_tail_prediction_is_the_axis_views_error():
     auto = fvr.prepare(vol)
     assert auto.encoding.tail > filters.PRESETS["balanced"].tail
     assert auto.info["storage"]["tail_predicted_db"] <= filters.BOUND_DB["balanced"] - 1.0
-    assert auto.info["storage"]["tail_predicted_db"] == pytest.approx(
-        aliasing.axis_tail_db(proj, (1.0, 1.0, 1.0), auto.encoding.tail) + aliasing.OBLIQUE_DB, abs=0.01
+    want = aliasing.tail_db(proj, (1.0, 1.0, 1.0), auto.encoding.tail)
+    assert auto.info["storage"]["tail_predicted_db"] == pytest.approx(want, abs=0.01)
+    assert want >= aliasing.axis_tail_db(proj, (1.0, 1.0, 1.0), auto.encoding.tail) + aliasing.OBLIQUE_DB
+
+
+def test_oblique_views_are_predicted_by_the_periods_phase_envelope():
+    """At tail 4 the axis views of content at the corners of a 17x26x21 box sit at the period's
+    lucky phase (their prediction -67.5 dB with OBLIQUE_DB) while an oblique view measures -59.9
+    (against a 24x reference): aliasing.tail_db takes the phase envelope, which bounds it; and
+    ``high`` lengthens the tail (to 8) and says where even that is not predicted to keep -60 dB."""
+    from fvr_numba import aliasing
+    from fvr_numba import preparation as P
+
+    vol = W.content_at((17, 26, 21), "corners", d=3.0, s=2.5, seed=19)
+    proj = aliasing.Projections.of(vol)
+    spec = P.run(vol, P.configure(quality="high", storage="float32", tail=4.0))
+    views = W.poses(60)
+    imgs = [fvr.render(spec, v) for v in views]
+    errors = W.view_errors(vol, spec, views)
+    worst = W.long_worst(vol, spec, views, imgs, errors, grid=12)["worst"]
+    axis = aliasing.axis_tail_db(proj, (1, 1, 1), 4.0) + aliasing.OBLIQUE_DB
+    assert worst > axis + 5.0  # what the axis views alone predicted
+    assert worst <= aliasing.tail_db(proj, (1, 1, 1), 4.0) + 0.5
+    auto = fvr.prepare(vol, quality="high")
+    assert auto.encoding.tail == 8.0 and auto.info["storage"]["tail_predicted_db"] == pytest.approx(
+        aliasing.tail_db(proj, (1, 1, 1), 8.0), abs=0.01
     )
 
 

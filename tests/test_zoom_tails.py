@@ -20,7 +20,7 @@ from fvr_numba.testing.reference import _odd_len, db, reference_projection
 
 #: content 4 voxels inside the faces: at high its default views keep -60 dB with tail 2, and
 #: its zoomed ones need more
-VOL = W.content_at((24, 26, 25), "faces", d=4.0, s=2.5, seed=1)
+VOL = W.content_at((24, 26, 25), "faces", d=5.0, s=3.0, seed=1)
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +145,8 @@ def test_the_envelope_bounds_every_zoom_of_the_axis_views():
         z0 = [aliasing.axis_tail_db(proj, sp, 0.0, zoom=z) for z in (0.5, 0.2)]
         assert z0[1] > z0[0] + 2.0
     with pytest.raises(ValueError, match="zoom"):
-        aliasing.zoomed_tail_db(proj, sp, 1.0, 1.0)
+        aliasing.zoomed_tail_db(proj, sp, 1.0, 1.5)
+    assert np.isfinite(aliasing.zoomed_tail_db(proj, sp, 1.0, 1.0))  # zoom 1: the default pixel's envelope
     # the table (the last case, a target between its zooms' tail-0 figures): tail 0 at the zooms
     # whose own figure keeps it, largest first, then the limit's tail (the smallest positive one)
     own = [aliasing.zoomed_tail_db(proj, sp, 0.0, z) + aliasing.OBLIQUE_DB for z in aliasing.ZOOMS]
@@ -166,7 +167,7 @@ def test_where_even_the_cap_misses_info_says_so_and_the_warning_names_zoomed_vie
     st = spec.info["storage"]
     assert st["zoomed_bound_kept"] is False
     for row in st["zoomed"]:
-        assert row["tail"] == aliasing.ZOOM_TAILS[-1] and row["kept"] is False
+        assert row["tail"] == max(aliasing.ZOOM_TAILS[-1], spec.encoding.tail) and row["kept"] is False
         assert row["predicted_db"] > filters.BOUND_DB["high"] - st["required_margin_db"]
     assert spec.encoding.zoom_tails == tuple((r["zoom"], r["tail"]) for r in st["zoomed"])
 

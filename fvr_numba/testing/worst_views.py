@@ -104,6 +104,15 @@ REFERENCE_GRID = 6
 #: ~6 dB per doubling).  16x: 12x against 24x measured -75 dB or below on content at the faces
 #: (tests/test_zoom_tails.py).
 ZOOM_REFERENCE_GRID = 16
+#: The reference's grid for the worst views of a preset whose bound lies near the 6x grid's own
+#: error (``high``'s -60 dB; the 6x reference's wrapped tails measured -67 to -75 dB from a 40x
+#: one on content cut by the faces, enough to move a -60 dB error by 2-3 dB either way).
+LONG_REFERENCE_GRID = 24
+#: :func:`long_worst` measures again the views within this of the worst against the 6x reference
+#: (an error of the 6x reference 7 dB below the view's own moves it by at most ~4 dB) ...
+LONG_WITHIN_DB = 6.0
+#: ... at most this many, worst first.
+LONG_VIEWS = 16
 
 
 def reference(vol, spec, view, size, grid: int | None = None, pixel_size: float | None = None):
@@ -124,3 +133,24 @@ def reference(vol, spec, view, size, grid: int | None = None, pixel_size: float 
         spacing=spec.spacing,
         L=L,
     )
+
+
+def long_worst(vol, spec, views, imgs, errors, grid: int = LONG_REFERENCE_GRID, gap: bool = False) -> dict:
+    """The worst view's error against the reference on ``grid`` (default
+    :data:`LONG_REFERENCE_GRID`), measured again on the views within :data:`LONG_WITHIN_DB` of
+    the worst of ``errors`` (their errors against the 6x reference; at most :data:`LONG_VIEWS`,
+    worst first) from their rendered ``imgs``: ``worst`` (dB), ``view`` (its index), ``views``
+    (how many were measured) and with ``gap``, ``ref_gap``: on that view, the reference on half
+    the grid against it (dB; the longer one's own error is smaller still)."""
+    e = np.asarray(errors, np.float64)
+    order = [int(k) for k in np.argsort(e)[::-1][:LONG_VIEWS] if e[k] >= e.max() - LONG_WITHIN_DB]
+    errs, refs = [], {}
+    for k in order:
+        refs[k] = reference(vol, spec, views[k], imgs[k].shape, grid=grid)
+        errs.append(db(imgs[k], refs[k]))
+    w = order[int(np.argmax(errs))]
+    out = {"worst": float(max(errs)), "view": w, "views": len(order)}
+    if gap:
+        half = reference(vol, spec, views[w], imgs[w].shape, grid=grid // 2)
+        out["ref_gap"] = round(db(half, refs[w]), 2)
+    return out
