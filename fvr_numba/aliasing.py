@@ -398,12 +398,12 @@ def _grams_kernels(P, ey, ex, per) -> tuple[np.ndarray, list]:
 # ----------------------------------------------------------------------------- the worst view
 #: What the worst of many views adds to the period's phase envelope at the default pixel
 #: (:func:`tail_db`), by the FFT tail: (largest tail, dB), the first entry at or above the tail.
-#: Measured, the worst of 76 views (60 random) against a 24x reference over 27 volumes with
-#: content 2-3 voxels inside the faces, edges and corners and the real volumes block-averaged,
-#: float32, tails 0.5-8, where the axis views' own figure + OBLIQUE_DB did not cover it: up to
-#: 1.6 dB above the envelope at tails <= 1, 2.8 at 2, 8.6 at 4 and 8 (all on the 17x26x21
-#: box: its shortest axis rings the longest against the image; the others 4.1 at most);
-#: bench/RESULTS.md "the worst view against the period's phase envelope".
+#: Measured, the worst of 76 views (60 random) against a 24x reference on 34 volumes (27 with
+#: content 1.5-4 voxels inside the faces, edges and corners, odd / even / non-cubic; the 7 real ones
+#: block-averaged), float32, tails 0.5 to 8: the worst view above the envelope by at most 2.5 dB at
+#: tails <= 1, 2.8 at 2, 9.9 at 4 and 8 (8.6 where the axis views' term did not cover it: the
+#: 17x26x21 box); a block in the corner, whose envelope vanishes, is the axis views' (OBLIQUE_DB).
+#: bench/RESULTS.md "The worst view against the period's phase envelope".
 ENVELOPE_DB = ((1.0, 2.5), (2.0, 4.0), (math.inf, 9.5))
 
 
