@@ -892,7 +892,7 @@ def _choose_encoding(st: _State) -> None:
 
     memo, kernels = {}, {}
 
-    def tail_pred(t):  # the periodised tails on the axis views, computed from the projections
+    def tail_pred(t):  # the periodised tails (axis views, oblique views' envelope), from the projections
         if t not in memo:
             memo[t] = aliasing.tail_db(st.proj, cfg.spacing, t, kernels)
         return memo[t]

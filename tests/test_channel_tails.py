@@ -155,6 +155,16 @@ def test_tails_in_the_metadata_files_and_costs(tmp_path):
     back = Spectrum.load(tmp_path / "b.fvr")
     assert back.channel_meta["tails"] == spec.channel_meta["tails"]
     assert fvr.Renderer(back, transfer=_tf(TFS["zero on air"])).chplan.tail == r.chplan.tail
+    # Grams from before the oblique views' envelope (the 12 axis views only) are read as such
+    tails = spec.channel_meta["tails"]
+    T, S = len(tails["ladder"]), tails["arrays"]
+    GX, GE = C._unpack(tails["gram"], T, S)
+    assert GX.shape == (C.TAIL_VIEWS, S, S) and GE.shape == (T, C.TAIL_VIEWS, S, S)
+    old = C.pack_tails(GX[:12], GE[:, :12], tails["ladder"], tails["data"], tails["target_db"], tails["alias_db"], 3.0)
+    gx, ge = C._unpack(old["gram"], T, S)
+    assert gx.shape == (12, S, S) and np.array_equal(ge, GE[:, :12])
+    c = fvr.Renderer(spec, transfer=_tf(TFS["zero on air"])).chplan.M
+    assert C.view_tail({"tails": old}, c, spec.encoding.tail) <= C.view_tail(spec.channel_meta, c, spec.encoding.tail)
     old = Spectrum.load(tmp_path / "b.fvr")
     old.channel_meta = {k: x for k, x in old.channel_meta.items() if k != "tails"}
     old.save(tmp_path / "old.fvr")

@@ -55,8 +55,7 @@ def test_every_preset_keeps_its_bound_on_the_worst_view(case, quality):
     bound = filters.BOUND_DB[quality]
     if quality == "high":  # the 6x reference's own error (-67 to -75 dB) moves -60 by 2-3 dB: the
         # worst views again against a 12x one (within 1 dB of bench.worst_views' 24x here)
-        imgs = [fvr.render(spec, v) for v in VIEWS]
-        worst = W.long_worst(vol, spec, VIEWS, imgs, errors, grid=12)["worst"]
+        worst = W.long_worst(vol, spec, VIEWS, None, errors, grid=12)["worst"]
     st = spec.info["storage"]
     assert st["stored"] == spec.storage and st["bound_db"] == bound
     assert st["margin_db"] == pytest.approx(bound - st["predicted_db"], abs=0.011)
@@ -154,9 +153,8 @@ def test_oblique_views_are_predicted_by_the_periods_phase_envelope():
     proj = aliasing.Projections.of(vol)
     spec = P.run(vol, P.configure(quality="high", storage="float32", tail=4.0))
     views = W.poses(60)
-    imgs = [fvr.render(spec, v) for v in views]
     errors = W.view_errors(vol, spec, views)
-    worst = W.long_worst(vol, spec, views, imgs, errors, grid=12)["worst"]
+    worst = W.long_worst(vol, spec, views, None, errors, grid=12)["worst"]
     axis = aliasing.axis_tail_db(proj, (1, 1, 1), 4.0) + aliasing.OBLIQUE_DB
     assert worst > axis + 5.0  # what the axis views alone predicted
     assert worst <= aliasing.tail_db(proj, (1, 1, 1), 4.0) + 0.5

@@ -139,11 +139,15 @@ def long_worst(vol, spec, views, imgs, errors, grid: int = LONG_REFERENCE_GRID, 
     """The worst view's error against the reference on ``grid`` (default
     :data:`LONG_REFERENCE_GRID`), measured again on the views within :data:`LONG_WITHIN_DB` of
     the worst of ``errors`` (their errors against the 6x reference; at most :data:`LONG_VIEWS`,
-    worst first) from their rendered ``imgs``: ``worst`` (dB), ``view`` (its index), ``views``
-    (how many were measured) and with ``gap``, ``ref_gap``: on that view, the reference on half
-    the grid against it (dB; the longer one's own error is smaller still)."""
+    worst first) from their rendered ``imgs`` (None: rendered here, the default view of each):
+    ``worst`` (dB), ``view`` (its index), ``views`` (how many were measured) and with ``gap``,
+    ``ref_gap``: on that view, the reference on half the grid against it (dB; the longer one's
+    own error is smaller still)."""
+    from ..rendering import render
+
     e = np.asarray(errors, np.float64)
     order = [int(k) for k in np.argsort(e)[::-1][:LONG_VIEWS] if e[k] >= e.max() - LONG_WITHIN_DB]
+    imgs = {k: render(spec, views[k]) for k in order} if imgs is None else imgs
     errs, refs = [], {}
     for k in order:
         refs[k] = reference(vol, spec, views[k], imgs[k].shape, grid=grid)
