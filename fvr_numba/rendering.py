@@ -38,6 +38,11 @@ from .view import View, as_view
 DEPTH_CUE_MODES = ("linear", "sine")
 _WORKERS = 1  # a 512^2 inverse FFT does not profit from a second thread here (measured)
 _FLT_MAX = float(np.finfo(np.float32).max)
+#: The largest FFT tail of a preview (a view at twice the pixel, half the frequencies): a spectrum's
+#: wider tails hold its full views to the preset's bound, and change a preview by -74 to -88 dB
+#: (the full CThead at high: tail 8 against 1 on three views) while they cost it 10x (114 ms
+#: against 11 ms; bench/RESULTS.md "bench.worst_views").
+PREVIEW_TAIL = 1.0
 #: The options a Renderer (and render, render_many) takes, with their defaults.
 OPTIONS = {
     "pixel_size": None,
@@ -231,6 +236,9 @@ class Renderer:
     def plan(self, view=View(), *, method: str = "auto") -> ViewPlan:
         """The plan of ``view`` (:class:`fvr_numba.planning.ViewPlan`): its slice, grid and
         coefficients, computed in O(L) without touching the spectrum."""
+        tail = None if self.chplan is None else self.chplan.tail  # a channel view's: what its outputs show
+        if self.preview:
+            tail = min(PREVIEW_TAIL, self.spec.encoding.tail if tail is None else tail)
         plan = plan_view(
             self.spec,
             as_view(view).matrix,
@@ -243,7 +251,7 @@ class Renderer:
             self.lights,
             method,
             self.model,
-            None if self.chplan is None else self.chplan.tail,  # a channel view's: what its outputs show
+            tail,
         )
         return plan if self.chplan is None else _chan.channel_view_plan(plan, self.chplan.M.shape[0])
 
