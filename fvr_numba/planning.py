@@ -147,6 +147,13 @@ def band_box(gu: np.ndarray, gw: np.ndarray, half: np.ndarray) -> tuple[float, f
     return amax, bmax
 
 
+#: The largest FFT tail of a voxel model's view (:mod:`fvr_numba.voxel_model`): its projection is
+#: compact (the footprint and a voxel), so the band-limited model's long tails only cost it: the
+#: full CThead at ``high`` (tail 8), voxel and trilinear views at tail 0.25 within -92.6 dB of
+#: tail 8's, 0.12-0.71 s against 7-50 s (bench/RESULTS.md "bench.worst_views").
+MODEL_TAIL = 0.25
+
+
 def plan_view(
     spec,
     R,
@@ -178,6 +185,8 @@ def plan_view(
     ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
     ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
     tail = spec.encoding.tail if tail is None else float(tail)
+    if model != "bandlimited":  # the interpolated object's projection ends a voxel past the samples
+        tail = min(tail, MODEL_TAIL)
     if model == "bandlimited" and p < min(spec.spacing):  # (a channel view's own tail stands at 1 and above)
         tail = max(tail, zoom_tail(spec.encoding, p / min(spec.spacing)))
     if model != "bandlimited":  # the tent (or box) reaches a voxel (half a voxel) past the samples

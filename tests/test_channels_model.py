@@ -201,8 +201,9 @@ def test_cost_counts_the_translates_arrays_and_outputs(mat):
         assert c["images"].slice[0] == vm.block_samples(plan.blocks) == c["plain"].slice[0]
         assert c["one"].seconds == pytest.approx(c["plain"].seconds, rel=1e-12)
         assert c["three"].seconds > 1.5 * c["one"].seconds and c["three"].nbytes == c["one"].nbytes
-        assert c["images"].seconds > c["three"].seconds and c["images"].nbytes > 2.5 * c["one"].nbytes
-        bl = fvr.Renderer(spec, 40, channels=True).cost(v)
+        fold = plan.Ly * plan.Lx * 16  # one output's folded spectrum (complex128): two more
+        assert c["images"].seconds > c["three"].seconds and c["images"].nbytes >= c["one"].nbytes + 2 * fold
+        bl = fvr.Renderer(_model_tail(spec), 40, channels=True).cost(v)  # band-limited, the same grid
         assert c["images"].seconds > bl.seconds
         for r in (three, images, fvr.Renderer(spec, 40, drr=True, kev=60, model=model)):
             r(v)
@@ -214,6 +215,17 @@ def test_cost_counts_the_translates_arrays_and_outputs(mat):
                 tracemalloc.stop()
             nbytes = r.cost(v).nbytes
             assert 0.5 * nbytes < peak <= nbytes, (model, peak, nbytes)
+
+
+def _model_tail(spec):
+    """``spec`` with the FFT tail a model view takes (planning.MODEL_TAIL at most) for every view."""
+    import dataclasses
+
+    from fvr_numba.planning import MODEL_TAIL
+
+    enc = dataclasses.replace(spec.encoding, tail=min(spec.encoding.tail, MODEL_TAIL), zoom_tails=())
+    meta = spec.channel_meta and {k: v for k, v in spec.channel_meta.items() if k != "tails"}
+    return dataclasses.replace(spec, encoding=enc, channel_meta=meta)
 
 
 def test_refused_with_a_model():

@@ -113,10 +113,16 @@ def test_more_translates_lower_error():
 
 def test_cost_includes_the_extra_samples():
     """plan_cost counts every block's samples: the predicted samples are those the kernel
-    visits (the render's counts never exceed them), and bytes and seconds grow with the model."""
+    visits (the render's counts never exceed them), and bytes and seconds grow with the model
+    (against the band-limited view on the same grid: a model's tail is at most MODEL_TAIL)."""
+    import dataclasses
+
+    from fvr_numba.planning import MODEL_TAIL
+
     spec = fvr.prepare(_phantom((12, 13, 14), rough=True))
     view = fvr.View(25, 15, 5)
-    base = fvr.Renderer(spec, 32).cost(view)
+    enc = dataclasses.replace(spec.encoding, tail=min(spec.encoding.tail, MODEL_TAIL), zoom_tails=())
+    base = fvr.Renderer(dataclasses.replace(spec, encoding=enc), 32).cost(view)
     for model in ("trilinear", "voxel"):
         r = fvr.Renderer(spec, 32, model=model)
         plan = r.plan(view)
@@ -129,6 +135,31 @@ def test_cost_includes_the_extra_samples():
     assert len(fvr.Renderer(spec, 32, model="voxel").plan(view).blocks) > len(
         fvr.Renderer(spec, 32, model="trilinear").plan(view).blocks
     )
+
+
+def test_a_model_view_takes_at_most_the_model_tail():
+    """A model's projection ends a voxel past the samples: its view takes at most
+    planning.MODEL_TAIL, whatever the band-limited views of the spectrum take (here 8): the same
+    plan and image as the spectrum with that tail."""
+    import dataclasses
+
+    from fvr_numba.planning import MODEL_TAIL
+
+    spec = fvr.prepare(_phantom((12, 13, 14), rough=True))
+    assert spec.encoding.tail > MODEL_TAIL
+    low = dataclasses.replace(spec, encoding=dataclasses.replace(spec.encoding, tail=MODEL_TAIL, zoom_tails=()))
+    view = fvr.View(25, 15, 5)
+    for model in ("trilinear", "voxel"):
+        r, q = fvr.Renderer(spec, 32, model=model), fvr.Renderer(low, 32, model=model)
+        assert (
+            (r.plan(view).Ly, r.plan(view).Lx)
+            == (q.plan(view).Ly, q.plan(view).Lx)
+            < (
+                fvr.Renderer(spec, 32).plan(view).Ly,
+                fvr.Renderer(spec, 32).plan(view).Lx,
+            )
+        )
+        assert r.cost(view) == q.cost(view) and np.array_equal(r(view), q(view))
 
 
 def test_bad_model_and_refused_options():
