@@ -19,10 +19,10 @@ from fvr_numba.kernels import slice as KS
 from fvr_numba.testing.bounds import guarded_spectrum, guarded_tables
 
 
-def _blob(shape=(23, 30, 27)):
+def _blob(shape=(23, 30, 27), w=30.0):
     z, y, x = np.mgrid[: shape[0], : shape[1], : shape[2]].astype(np.float32)
     c = [(n - 1) / 2 for n in shape]
-    return np.exp(-((z - c[0]) ** 2 + (y - c[1]) ** 2 / 2 + (x - c[2]) ** 2) / 30.0) * 100
+    return np.exp(-((z - c[0]) ** 2 + (y - c[1]) ** 2 / 2 + (x - c[2]) ** 2) / w) * 100
 
 
 def _rounds_to_one(plan, W) -> int:
@@ -84,7 +84,7 @@ _VIEWS = [fvr.View(90, 0, 90), fvr.View(0, 90, 0), fvr.View(45, 0, 90), fvr.View
 
 @pytest.mark.parametrize("quality", ["fast", "high"])
 def test_every_mode_reads_inside_its_arrays(monkeypatch, quality):
-    vol = _blob((15, 18, 13))
+    vol = _blob((15, 18, 13), w=10.0)  # (wider, high takes tail 8: the same reads, 9x the samples)
     specs = {st: fvr.prepare(vol, quality=quality, storage=st, shading=True) for st in ("float16", "float32")}
     want = {
         (st, i, k): fvr.render(s, v, 17 + (i % 2) * 15, **o)
