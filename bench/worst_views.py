@@ -127,7 +127,9 @@ LONG_BOUND_DB = -55.0
 
 
 def tail_pred(vol, background, tail) -> float:
-    """prepare's prediction of the periodised tails (aliasing.axis_tail_db) for f - b."""
+    """The axis views' term of prepare's prediction of the periodised tails for f - b
+    (aliasing.axis_tail_db, without OBLIQUE_DB; prepare takes aliasing.tail_db, the larger of it
+    and the oblique views' envelope)."""
     from fvr_numba import aliasing
 
     v = np.asarray(vol, np.float64)
