@@ -401,10 +401,11 @@ def _grams_kernels(P, ey, ex, per) -> tuple[np.ndarray, list]:
 #: Measured, the worst of 76 views (60 random) against a 24x reference on 34 volumes (27 with
 #: content 1.5-4 voxels inside the faces, edges and corners, odd / even / non-cubic; the 7 real ones
 #: block-averaged), float32, tails 0.5 to 8: the worst view above the envelope by at most 2.5 dB at
-#: tails <= 1, 2.8 at 2, 9.9 at 4 and 8 (8.6 where the axis views' term did not cover it: the
-#: 17x26x21 box); a block in the corner, whose envelope vanishes, is the axis views' (OBLIQUE_DB).
+#: tails <= 1, 2.8 at 2, 8.1 at 4 and 9.9 at 8 (8.6 where the axis views' term did not cover it);
+#: each rounded up to 0.5 dB, prepare's own margin (1 dB) on top, as for the float16 constant.  A
+#: block in the corner, whose envelope vanishes, is the axis views' (OBLIQUE_DB).
 #: bench/RESULTS.md "The worst view against the period's phase envelope".
-ENVELOPE_DB = ((1.0, 2.5), (2.0, 4.0), (math.inf, 9.5))
+ENVELOPE_DB = ((1.0, 2.5), (2.0, 3.0), (4.0, 8.5), (math.inf, 10.0))
 
 
 def envelope_margin_db(tail: float) -> float:
