@@ -54,7 +54,7 @@ def test_every_preset_keeps_its_bound_on_the_worst_view(case, quality):
     worst = float(errors.max())
     bound = filters.BOUND_DB[quality]
     if quality == "high":  # the 6x reference's own error (-67 to -75 dB) moves -60 by 2-3 dB: the
-        # worst views again against a 12x one (within 1 dB of bench.worst_views' 24x here)
+        # worst views again against a 12x one (-74.6 dB or less from a 24x one: bench.worst_views)
         worst = W.long_worst(vol, spec, VIEWS, None, errors, grid=12)["worst"]
     st = spec.info["storage"]
     assert st["stored"] == spec.storage and st["bound_db"] == bound
@@ -158,10 +158,11 @@ def test_oblique_views_are_predicted_by_the_periods_phase_envelope():
     axis = aliasing.axis_tail_db(proj, (1, 1, 1), 4.0) + aliasing.OBLIQUE_DB
     assert worst > axis + 5.0  # what the axis views alone predicted
     assert worst <= aliasing.tail_db(proj, (1, 1, 1), 4.0) + 0.5
-    auto = fvr.prepare(vol, quality="high")
-    assert auto.encoding.tail == 8.0 and auto.info["storage"]["tail_predicted_db"] == pytest.approx(
-        aliasing.tail_db(proj, (1, 1, 1), 8.0), abs=0.01
-    )
+    with pytest.warns(fvr.AccuracyWarning, match="high"):
+        auto = fvr.prepare(vol, quality="high")
+    st = auto.info["storage"]
+    assert auto.encoding.tail == 8.0 and st["bound_kept"] is False
+    assert st["tail_predicted_db"] == pytest.approx(aliasing.tail_db(proj, (1, 1, 1), 8.0), abs=0.01)
 
 
 def test_the_tail_prediction_is_bounded_by_the_volume_not_its_default_view(monkeypatch):
