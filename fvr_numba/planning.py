@@ -185,11 +185,10 @@ def plan_view(
     ext_u = float(np.sum(np.abs(U) * n_xyz * sp)) / p
     ext_w = float(np.sum(np.abs(W) * n_xyz * sp)) / p
     tail = spec.encoding.tail if tail is None else float(tail)
-    if model != "bandlimited":  # the interpolated object's projection ends a voxel past the samples
-        tail = min(tail, MODEL_TAIL)
     if model == "bandlimited" and p < min(spec.spacing):  # (a channel view's own tail stands at 1 and above)
         tail = max(tail, zoom_tail(spec.encoding, p / min(spec.spacing)))
     if model != "bandlimited":  # the tent (or box) reaches a voxel (half a voxel) past the samples
+        tail = min(tail, MODEL_TAIL)  # (so its projection needs no long tail)
         method = "fft"
         ext_u += 2.0 * float(np.sum(np.abs(U) * sp)) / p
         ext_w += 2.0 * float(np.sum(np.abs(W) * sp)) / p
