@@ -586,13 +586,14 @@ def _envelope_axes(shape, spacing, tail: float, zoom: float, memo=None, limit: b
     return S, G
 
 
-def envelope_grams(projs, spacing, tails) -> tuple[np.ndarray, np.ndarray]:
+def envelope_grams(projs, spacing, tails, memo: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`envelope_db` as :func:`tail_grams` gives :func:`axis_tail_db`: Gram matrices over
     S arrays such that the envelope of a combination sum_i c_i a_i is the worst over 12 views of
     c^T GE c / c^T GX c, its margin (:func:`envelope_margin_db` less :data:`OBLIQUE_DB`, which the
     caller adds to every view) folded into GE.  The views: for each projection, the four pairs of
     the rows' and the columns' period (its (rows + columns) error over its exact energy, the
-    quadratic forms <S_r P_i S_c, P_j>, <G_r P_i S_c, P_j> and <S_r P_i G_c, P_j>).
+    quadratic forms <S_r P_i S_c, P_j>, <G_r P_i S_c, P_j> and <S_r P_i G_c, P_j>).  ``memo``: the
+    dict :func:`tail_db` was given for the same volume (its exact kernels are reused).
 
     Returns
     -------
@@ -605,9 +606,9 @@ def envelope_grams(projs, spacing, tails) -> tuple[np.ndarray, np.ndarray]:
     nS = len(projs)
     GX = np.zeros((12, nS, nS))
     GE = np.zeros((len(tails), 12, nS, nS))
-    memo: dict = {}
+    memo = {} if memo is None else memo
     for ti, t in enumerate(tails):
-        Sx, G = _envelope_axes(shape, spacing, t, 1.0, memo)
+        Sx, G = _envelope_axes(shape, spacing, t, 1.0, memo.setdefault("envelope", {}))
         scale = 10.0 ** ((envelope_margin_db(t) - OBLIQUE_DB) / 10.0)
         for k, (r, c) in enumerate(((1, 2), (0, 2), (0, 1))):
             P = np.stack([q.p[k] for q in projs])  # (S, n_r, n_c)

@@ -902,7 +902,7 @@ def _choose_encoding(st: _State) -> None:
         ladder = [t for t in _TAILS if t > cfg.tail] or [cfg.tail]
         st.tail = next((t for t in ladder if _db_sum(alias, tail_pred(t)) <= target), ladder[-1])
     if st.chv is not None:
-        st.chan_tails = _channel_tails(st, alias, target)
+        st.chan_tails = _channel_tails(st, alias, target, kernels)
     pred32 = _db_sum(alias, tail_pred(st.tail))
     pred16 = _db_sum(pred32, st.pred_db)
     storage = cfg.storage
@@ -933,14 +933,15 @@ def _choose_encoding(st: _State) -> None:
         check_room(st.plan, cfg.path)
 
 
-def _channel_tails(st: _State, alias: float, target: float) -> dict:
+def _channel_tails(st: _State, alias: float, target: float, memo: dict) -> dict:
     """The channel views' tails (:func:`fvr_numba.channels.pack_tails`): the Gram matrices of the
     axis views' exact images and tail errors over the stored arrays (D and the stored channels,
     from their pass-1 projections) for each tail of D's ladder below D's own, so that a view
     predicts its outputs' tails as D's is (:func:`fvr_numba.channels.view_tail`).  None are
     computed where D's tail is fixed or is the ladder's first (no view can take less).  Both
     terms of :func:`fvr_numba.aliasing.tail_db`: the axis views' (``tail_grams``) and the oblique
-    views' phase envelope (``envelope_grams``), as further views."""
+    views' phase envelope (``envelope_grams``, reusing D's prediction's kernels in ``memo``), as
+    further views."""
     cfg = st.cfg
     ladder = [cfg.tail] + [t for t in _TAILS if t > cfg.tail]
     below = [] if cfg.tail_fixed else [t for t in ladder if t < st.tail]
@@ -949,7 +950,7 @@ def _channel_tails(st: _State, alias: float, target: float) -> dict:
         with st.tick("channel tails"):
             projs = [st.proj] + [s.proj for s in st.specs if s.chan is not None]
             GX, GE = aliasing.tail_grams(projs, cfg.spacing, below)
-            EX, EE = aliasing.envelope_grams(projs, cfg.spacing, below)
+            EX, EE = aliasing.envelope_grams(projs, cfg.spacing, below, memo)
             GX, GE = np.concatenate([GX, EX]), np.concatenate([GE, EE], axis=1)
     return _channels.pack_tails(GX, GE, below, st.tail, target, alias, aliasing.OBLIQUE_DB)
 
