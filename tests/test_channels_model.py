@@ -16,7 +16,9 @@ import pytest
 import fvr_numba as fvr
 from fvr_numba import channels as C
 from fvr_numba import voxel_model as vm
+from fvr_numba.planning import MODEL_TAIL
 from fvr_numba.testing.voxel_reference import exact_projection
+from fvr_numba.testing.worst_views import one_tail
 
 pytestmark = pytest.mark.filterwarnings("ignore::fvr_numba.AccuracyWarning")  # tiny volumes cut by every face
 MODELS = ("trilinear", "voxel")
@@ -203,7 +205,9 @@ def test_cost_counts_the_translates_arrays_and_outputs(mat):
         assert c["three"].seconds > 1.5 * c["one"].seconds and c["three"].nbytes == c["one"].nbytes
         fold = plan.Ly * plan.Lx * 16  # one output's folded spectrum (complex128): two more
         assert c["images"].seconds > c["three"].seconds and c["images"].nbytes >= c["one"].nbytes + 2 * fold
-        bl = fvr.Renderer(_model_tail(spec), 40, channels=True).cost(v)  # band-limited, the same grid
+        bl = fvr.Renderer(one_tail(spec, min(spec.encoding.tail, MODEL_TAIL)), 40, channels=True).cost(
+            v
+        )  # the same grid
         assert c["images"].seconds > bl.seconds
         for r in (three, images, fvr.Renderer(spec, 40, drr=True, kev=60, model=model)):
             r(v)
@@ -215,17 +219,6 @@ def test_cost_counts_the_translates_arrays_and_outputs(mat):
                 tracemalloc.stop()
             nbytes = r.cost(v).nbytes
             assert 0.5 * nbytes < peak <= nbytes, (model, peak, nbytes)
-
-
-def _model_tail(spec):
-    """``spec`` with the FFT tail a model view takes (planning.MODEL_TAIL at most) for every view."""
-    import dataclasses
-
-    from fvr_numba.planning import MODEL_TAIL
-
-    enc = dataclasses.replace(spec.encoding, tail=min(spec.encoding.tail, MODEL_TAIL), zoom_tails=())
-    meta = spec.channel_meta and {k: v for k, v in spec.channel_meta.items() if k != "tails"}
-    return dataclasses.replace(spec, encoding=enc, channel_meta=meta)
 
 
 def test_refused_with_a_model():

@@ -44,17 +44,13 @@ def test_a_preview_takes_at_most_the_preview_tail():
     previews on a grid of at most rendering.PREVIEW_TAIL: the same plan and image as the spectrum
     with that tail, under a tenth of the full view's grid pixels, and within -40 dB of the exact
     projection at the preview's pixel."""
-    import dataclasses
-
     from fvr_numba.testing import worst_views as W
 
     vol = W.content_at((17, 26, 21), "corners", d=3.0, s=2.5, seed=19)
     with pytest.warns(fvr.AccuracyWarning):
         spec = fvr.prepare(vol, quality="high")
     assert spec.encoding.tail > rendering.PREVIEW_TAIL
-    one = dataclasses.replace(
-        spec, encoding=dataclasses.replace(spec.encoding, tail=rendering.PREVIEW_TAIL, zoom_tails=())
-    )
+    one = W.one_tail(spec, rendering.PREVIEW_TAIL)
     v = fvr.View(30, 15, 10)
     p, q = fvr.Renderer(spec, preview=True), fvr.Renderer(one, preview=True)
     assert p.cost(v) == q.cost(v) and np.array_equal(p(v), q(v))

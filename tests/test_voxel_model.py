@@ -115,14 +115,12 @@ def test_cost_includes_the_extra_samples():
     """plan_cost counts every block's samples: the predicted samples are those the kernel
     visits (the render's counts never exceed them), and bytes and seconds grow with the model
     (against the band-limited view on the same grid: a model's tail is at most MODEL_TAIL)."""
-    import dataclasses
-
     from fvr_numba.planning import MODEL_TAIL
+    from fvr_numba.testing.worst_views import one_tail
 
     spec = fvr.prepare(_phantom((12, 13, 14), rough=True))
     view = fvr.View(25, 15, 5)
-    enc = dataclasses.replace(spec.encoding, tail=min(spec.encoding.tail, MODEL_TAIL), zoom_tails=())
-    base = fvr.Renderer(dataclasses.replace(spec, encoding=enc), 32).cost(view)
+    base = fvr.Renderer(one_tail(spec, min(spec.encoding.tail, MODEL_TAIL)), 32).cost(view)
     for model in ("trilinear", "voxel"):
         r = fvr.Renderer(spec, 32, model=model)
         plan = r.plan(view)
@@ -141,13 +139,12 @@ def test_a_model_view_takes_at_most_the_model_tail():
     """A model's projection ends a voxel past the samples: its view takes at most
     planning.MODEL_TAIL, whatever the band-limited views of the spectrum take (here 8): the same
     plan and image as the spectrum with that tail."""
-    import dataclasses
-
     from fvr_numba.planning import MODEL_TAIL
+    from fvr_numba.testing.worst_views import one_tail
 
     spec = fvr.prepare(_phantom((12, 13, 14), rough=True))
     assert spec.encoding.tail > MODEL_TAIL
-    low = dataclasses.replace(spec, encoding=dataclasses.replace(spec.encoding, tail=MODEL_TAIL, zoom_tails=()))
+    low = one_tail(spec, MODEL_TAIL)
     view = fvr.View(25, 15, 5)
     for model in ("trilinear", "voxel"):
         r, q = fvr.Renderer(spec, 32, model=model), fvr.Renderer(low, 32, model=model)

@@ -70,7 +70,7 @@ def test_the_plans_tail_grows_with_zoom(high):
     assert tails == sorted(tails) and tails[0] > enc.tail
 
     def plain(tail):  # the spectrum with one tail for every view
-        return dataclasses.replace(high, encoding=dataclasses.replace(enc, tail=tail, zoom_tails=()))
+        return W.one_tail(high, tail)
 
     v = fvr.View(0, 0, 0)
     grids = {}
@@ -180,7 +180,7 @@ def test_fast_zoomed_views_do_not_wrap_the_ghosts_onto_the_footprint():
     vol = W.content_at((40, 48, 44), "faces", d=3.0, s=4.0, seed=1)
     spec = fvr.prepare(vol, quality="fast")
     assert spec.encoding.tail < aliasing.ZOOM_GHOST_TAIL <= planning.zoom_tail(spec.encoding, 0.73)
-    own = dataclasses.replace(spec, encoding=dataclasses.replace(spec.encoding, zoom_tails=()))
+    own = W.one_tail(spec)
     v = W.poses(0)[-3]  # an axis view at roll 0
     ref = W.reference(vol, spec, v, fvr.Renderer(spec, pixel_size=0.73).size, pixel_size=0.73)
     assert db(fvr.render(own, v, pixel_size=0.73), ref) > filters.BOUND_DB["fast"]
@@ -208,7 +208,7 @@ def test_the_service_admits_a_zoomed_view_by_its_widened_plan(tmp_path, monkeypa
         wait_status(c, vid)
         _, spec = app.state.store.spectrum(vid)
         assert spec.encoding.zoom_tails
-        own = dataclasses.replace(spec, encoding=dataclasses.replace(spec.encoding, zoom_tails=()))
+        own = W.one_tail(spec)
         q = {"size": 512, "zoom": 2.0, "azimuth": 0, "elevation": 0}
         r = c.get(f"/api/volumes/{vid}/view.npy", params=q)
         assert r.status_code == 200, r.text

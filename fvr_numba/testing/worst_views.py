@@ -135,6 +135,16 @@ def reference(vol, spec, view, size, grid: int | None = None, pixel_size: float 
     )
 
 
+def one_tail(spec, tail: float | None = None):
+    """``spec`` rendering every view with one FFT tail, ``tail`` (default its own): without the
+    zoomed views' table and the channel views' own tails (as files from before them)."""
+    import dataclasses
+
+    enc = dataclasses.replace(spec.encoding, tail=spec.encoding.tail if tail is None else float(tail), zoom_tails=())
+    meta = spec.channel_meta and {k: v for k, v in spec.channel_meta.items() if k != "tails"}
+    return dataclasses.replace(spec, encoding=enc, channel_meta=meta)
+
+
 def long_worst(vol, spec, views, imgs, errors, grid: int = LONG_REFERENCE_GRID, gap: bool = False) -> dict:
     """The worst view's error against the reference on ``grid`` (default
     :data:`LONG_REFERENCE_GRID`), measured again on the views within :data:`LONG_WITHIN_DB` of
