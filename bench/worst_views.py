@@ -17,8 +17,11 @@ Writes bench/out/worst_views.json and prints a markdown table.
 ``--zoomed``: views whose pixel is below the smallest spacing (``ZOOMS``: 0.73 and 0.5 of it, the
 default size for that pixel), where the periodised tails ring on every pixel; the poses are the
 three axis views at roll 0 and at roll 17 degrees and N random ones (default 4), the reference
-on ``testing.worst_views.ZOOM_REFERENCE_GRID`` (16x; its convergence is checked on the worst
-view of each volume against a 32x grid).  Per volume and preset: the spectrum's tails (its own
+the oracle without a period (``testing.reference.exact_projection``: the band's integral by
+quadrature, where a DFT reference on a 16x grid carries its own wrapped tails, measured -66 to
+-75 dB on the block-averaged real volumes; per volume, on the worst view, ``ref_conv`` is the
+oracle on 1.5x its nodes against it, ``dft16_gap`` the 16x DFT reference's distance from it).
+Per volume and preset: the spectrum's tails (its own
 and its zoomed table), the predictions (the default pixel's and the zoomed table's worst), the
 worst view per zoom and whether a spectrum whose prediction keeps the bound missed it.  Writes
 bench/out/worst_views_zoomed.json.
@@ -189,6 +192,14 @@ def zoomed_poses(n_random: int) -> list:
     return W.poses(0)[-3:] + W.poses(0)[:3] + W.poses(n_random)[:n_random]
 
 
+def _exact(vol, spec, view, size, pixel, nodes: float = 1.0):
+    """The period-free oracle's image of ``vol - spec.background`` (reference.exact_projection)."""
+    from fvr_numba.testing.reference import exact_projection
+
+    x = np.asarray(vol, np.float64) - spec.background
+    return exact_projection(x, view.matrix, size, pixel_size=pixel, spacing=spec.spacing, nodes=nodes)
+
+
 def measure_zoomed(name: str, vol, views: list, bg=None) -> list:
     """Each preset's spectrum (storage "auto") on the zoomed views against converged references."""
     rows, refs = [], {}
@@ -217,7 +228,7 @@ def measure_zoomed(name: str, vol, views: list, bg=None) -> list:
             for k, v in enumerate(views):
                 img = fvr.render(spec, v, pixel_size=ps)
                 if (z, k) not in refs:
-                    refs[(z, k)] = W.reference(vol, spec, v, img.shape, pixel_size=ps)
+                    refs[(z, k)] = _exact(vol, spec, v, img.shape, ps)
                 errs.append(db(img, refs[(z, k)]))
             k = int(np.argmax(errs))
             row[f"worst@{z:g}"] = round(float(errs[k]), 2)
@@ -225,10 +236,12 @@ def measure_zoomed(name: str, vol, views: list, bg=None) -> list:
             if errs[k] > worst_all:
                 worst_all, worst_at = errs[k], (z, k)
         z, k = worst_at
-        if q == PRESETS[-1]:  # the reference's convergence on the worst view: 16x against 32x
+        if q == PRESETS[-1]:  # on the worst view: the oracle on 1.5x its nodes, the 16x DFT reference
             img = fvr.render(spec, views[k], pixel_size=z * p)
-            big = W.reference(vol, spec, views[k], img.shape, grid=2 * W.ZOOM_REFERENCE_GRID, pixel_size=z * p)
-            row["ref_conv"] = round(db(refs[(z, k)], big), 1)
+            finer = _exact(vol, spec, views[k], img.shape, z * p, nodes=1.5)
+            row["ref_conv"] = round(db(refs[(z, k)], finer), 1)
+            dft = W.reference(vol, spec, views[k], img.shape, pixel_size=z * p)
+            row["dft16_gap"] = round(db(dft, refs[(z, k)]), 1)
         bound = filters.BOUND_DB[q]
         row["margin_db"] = round(bound - worst_all, 2)
         row["missed_kept"] = bool(worst_all > bound and row["kept"] and row["zoomed_kept"])
@@ -252,14 +265,14 @@ def zoomed_main(a) -> int:
         "views": len(views),
         "zooms": list(ZOOMS),
         "volumes": len(rows) // len(PRESETS),
-        "reference_grid": W.ZOOM_REFERENCE_GRID,
+        "reference": "exact_projection (no period)",
         "missed_while_kept": sum(r["missed_kept"] for r in rows),
         "seconds": round(time.perf_counter() - t0, 1),
     }
     print(summary)
     common.save("worst_views_zoomed", {"machine": common.machine(), "summary": summary, "rows": rows})
     cols = ["name", "q", "stored", "tail", "zoom_tails", "pred", "kept", "zoomed_pred", "zoomed_kept"]
-    cols += [f"worst@{z:g}" for z in ZOOMS] + ["margin_db", "zoomed_gap", "missed_kept", "ref_conv"]
+    cols += [f"worst@{z:g}" for z in ZOOMS] + ["margin_db", "zoomed_gap", "missed_kept", "ref_conv", "dft16_gap"]
     print(common.md_table(rows, cols))
     return 0 if summary["missed_while_kept"] == 0 else 1
 

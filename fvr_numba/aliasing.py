@@ -450,9 +450,20 @@ def envelope_db(proj: Projections, spacing, tail: float, memo: dict | None = Non
 #: Nyquist rate, so their energy is the field's integral whatever the zoom); with tail 0 it
 #: grows as the pixel shrinks.  Views at 1 or more take the spectrum's own tail.
 ZOOMS = (0.85, 0.7, 0.5)
-#: The FFT tails a zoomed view may take above the spectrum's own (the last is the cap: a grid
-#: about (1 + tail) times the image per axis).
-ZOOM_TAILS = (0.5, 1.0, 2.0, 4.0)
+#: The FFT tails a zoomed view may take above the spectrum's own: a grid about (1 + tail) times
+#: the image per axis; those above :data:`ZOOM_FREE_TAIL` only within :data:`ZOOM_MAX_PERIOD`
+#: (:func:`zoom_tail_cap`).  Below the voxel the error falls ~6 dB per doubling of the tail,
+#: measured against the period-free oracle (fvr_numba.testing.reference.exact_projection): the
+#: block-averaged 64^3 real volumes' worst zoomed views at high, -52.4 to -58.4 dB at tail 4, -60 to
+#: -64 at 8, -62 to -72 at 16 (bench/RESULTS.md, "Zoomed views at high").
+ZOOM_TAILS = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+#: The tail every volume's zoomed views may take whatever its size.
+ZOOM_FREE_TAIL = 4.0
+#: The longest period (in units of the smallest spacing; the volume's diagonal times 1 + tail)
+#: of a zoomed view's grid with a tail above :data:`ZOOM_FREE_TAIL`: tails 16 for a 64^3 volume
+#: (a zoomed default view at pixel 0.5: a 3969 x 3780 grid, 180 MB, ~0.4 s; 15 MB at tail 4), 8 for 128^3, 4 for
+#: 256^3, whose tail 16 would be a ~2.9 GB view.
+ZOOM_MAX_PERIOD = 2048.0
 #: What views zoomed below the voxel add to the other predicted errors (the filter's aliasing,
 #: float16 rounding) where their tail is below :data:`ZOOM_GHOST_TAIL` (dB): the aliasing ghosts
 #: (the volume's replicas, N voxels from its centre) that a grid about the image alone wraps
@@ -627,6 +638,16 @@ def envelope_grams(projs, spacing, tails, memo: dict | None = None) -> tuple[np.
     return GX, GE
 
 
+def zoom_tail_cap(shape, spacing, tail: float = 0.0) -> float:
+    """The largest tail :func:`zoom_table` may give a volume's zoomed views: the largest of
+    :data:`ZOOM_TAILS` up to :data:`ZOOM_FREE_TAIL`, or above it while (1 + tail) times the
+    volume's diagonal (:func:`default_pixels`) is at most :data:`ZOOM_MAX_PERIOD`; never less than
+    the spectrum's own ``tail``."""
+    d0 = default_pixels(shape, [float(s) for s in spacing])
+    ok = [t for t in ZOOM_TAILS if t <= ZOOM_FREE_TAIL or (1.0 + t) * d0 <= ZOOM_MAX_PERIOD]
+    return max(float(tail), max(ok))
+
+
 def zoom_table(proj: Projections, spacing, tail: float, other_db: float, target_db: float) -> tuple[tuple, list]:
     """The FFT tails of zoomed views (a spectrum's ``encoding.zoom_tails``) and their predictions.
 
@@ -640,7 +661,7 @@ def zoom_table(proj: Projections, spacing, tail: float, other_db: float, target_
     the spectrum's own ``tail`` and the larger :data:`ZOOM_TAILS` whose predicted error -- that
     limit plus :data:`OBLIQUE_DB`, summed as energies with ``other_db`` (the filter's aliasing,
     float16 rounding; plus :data:`ZOOM_GHOST_DB` for a tail below :data:`ZOOM_GHOST_TAIL`) --
-    stays at or below ``target_db``, else the cap (the last).  Tail 0 (a grid
+    stays at or below ``target_db``, else the cap (:func:`zoom_tail_cap`).  Tail 0 (a grid
     of the image alone, its error growing as the pixel shrinks) is kept only at the zooms where
     its own prediction there keeps the bound, largest first; the entry below the last zoom
     (zoom 0 in the table) never takes it.  A view at zoom z takes the first entry whose zoom is
@@ -678,7 +699,8 @@ def zoom_table(proj: Projections, spacing, tail: float, other_db: float, target_
             "kept": bool(pred <= target_db),
         }
 
-    ladder = [t for t in [float(tail)] + [t for t in ZOOM_TAILS if t > tail] if t > 0.0]
+    cap = zoom_tail_cap(proj.shape, spacing, tail)
+    ladder = [t for t in [float(tail)] + [t for t in ZOOM_TAILS if tail < t <= cap] if t > 0.0]
     memo: dict = {}
     for t in ladder:
         lim = row(0.0, t, zoomed_tail_db(proj, spacing, t, ZOOMS[0], memo, limit=True) + OBLIQUE_DB)

@@ -160,16 +160,50 @@ def test_the_envelope_bounds_every_zoom_of_the_axis_views():
     )
 
 
-def test_where_even_the_cap_misses_info_says_so_and_the_warning_names_zoomed_views():
+def test_where_even_the_cap_misses_info_says_so_and_the_warning_names_zoomed_views(monkeypatch):
+    """With the tails above ZOOM_FREE_TAIL ruled out (as for a volume whose diagonal times 1 + 8
+    exceeds ZOOM_MAX_PERIOD), content 2 voxels inside the faces misses at every zoom."""
+    monkeypatch.setattr(aliasing, "ZOOM_MAX_PERIOD", 0.0)
     vol = W.content_at((25, 28, 26), "faces", d=2.0, s=1.5, seed=1)
     with pytest.warns(filters.AccuracyWarning, match="zoomed below the voxel"):
         spec = fvr.prepare(vol, quality="high")
     st = spec.info["storage"]
     assert st["zoomed_bound_kept"] is False
+    cap = aliasing.zoom_tail_cap(vol.shape, spec.spacing, spec.encoding.tail)
+    assert cap == max(aliasing.ZOOM_FREE_TAIL, spec.encoding.tail)
     for row in st["zoomed"]:
-        assert row["tail"] == max(aliasing.ZOOM_TAILS[-1], spec.encoding.tail) and row["kept"] is False
+        assert row["tail"] == cap and row["kept"] is False
         assert row["predicted_db"] > filters.BOUND_DB["high"] - st["required_margin_db"]
     assert spec.encoding.zoom_tails == tuple((r["zoom"], r["tail"]) for r in st["zoomed"])
+
+
+def test_the_cap_by_the_period_and_the_worst_zoomed_view_against_the_exact_oracle():
+    """Tails above 4 go to volumes whose period (diagonal x (1 + tail)) stays within
+    ZOOM_MAX_PERIOD: 32 at a 45-voxel diagonal, 16 at 64^3, 8 at 128^3, 4 at 256^3 (whose tail 16
+    would be a ~2.9 GB view).  The same content as above now takes tail 16 and keeps -60 dB on its
+    worst zoomed view, measured against the oracle without a period (reference.exact_projection:
+    -68.5 dB over the 4 views here at zooms 0.73 and 0.5, and over 12); against a DFT reference on a 16x grid the
+    measure would carry that grid's own wrapped tails."""
+    pytest.importorskip("finufft")
+    from fvr_numba.testing.reference import exact_projection
+
+    caps = [aliasing.zoom_tail_cap((n, n, n), (1, 1, 1)) for n in (26, 64, 128, 256)]
+    assert caps == [32.0, 16.0, 8.0, 4.0]
+    assert aliasing.zoom_tail_cap((256,) * 3, (1, 1, 1), tail=8.0) == 8.0  # never below its own
+    assert aliasing.zoom_tail_cap((64, 64, 64), (2.0, 2.0, 2.0)) == 16.0  # in units of the smallest spacing
+    assert aliasing.zoom_tail_cap((64, 64, 64), (0.5, 1.0, 1.0)) == 8.0  # a diagonal of 192 of them
+    vol = W.content_at((25, 28, 26), "faces", d=2.0, s=1.5, seed=1)
+    with pytest.warns(filters.AccuracyWarning) as rec:  # its default pixel's tail, capped at 8, misses
+        spec = fvr.prepare(vol, quality="high")
+    assert not any("zoomed" in str(w.message) for w in rec)
+    st = spec.info["storage"]
+    assert st["zoomed_bound_kept"] and max(t for _, t in spec.encoding.zoom_tails) > aliasing.ZOOM_FREE_TAIL
+    worst = -np.inf
+    for z in (0.73, 0.5):
+        for v in W.poses(0)[-3:] + W.poses(1)[:1]:
+            img = fvr.render(spec, v, pixel_size=z)
+            worst = max(worst, db(img, exact_projection(vol - spec.background, v.matrix, img.shape, pixel_size=z)))
+    assert worst <= filters.BOUND_DB["high"], worst
 
 
 def test_fast_zoomed_views_do_not_wrap_the_ghosts_onto_the_footprint():

@@ -161,6 +161,114 @@ def reference_projection(
     return img.real[:My, :Mx].copy()
 
 
+# ---------------------------------------------------------------------------- without a period
+def slice_polygon(R, pixel_size=1.0, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
+    """The band of a view's slice: the (K, 2) vertices, counter-clockwise, of the convex polygon of
+    frequencies (sigma_u, sigma_v) (cycles per unit length along U and W, R's first two columns)
+    inside the Nyquist box |sigma_a| <= 1 / (2 spacing_a) and the image's Nyquist square
+    |sigma| <= 1 / (2 pixel_size): the square clipped by the box's six half-planes."""
+    R = np.asarray(R, np.float64)
+    U, W = R[:, 0], R[:, 1]
+    sp_xyz = (float(spacing[2]), float(spacing[1]), float(spacing[0]))
+    h = 0.5 / float(pixel_size)
+    poly = [np.array(v, np.float64) for v in ((-h, -h), (h, -h), (h, h), (-h, h))]
+    for a in range(3):
+        n = np.array([U[a], W[a]])
+        if not np.hypot(*n) > 1e-15:  # the view's axis: no bound in the plane
+            continue
+        c = 0.5 / sp_xyz[a]
+        for sgn in (1.0, -1.0):  # sgn * n . sigma <= c
+            m = sgn * n
+            out = []
+            for k in range(len(poly)):
+                P, Q = poly[k], poly[(k + 1) % len(poly)]
+                dp, dq = m @ P - c, m @ Q - c
+                if dp <= 0.0:
+                    out.append(P)
+                if dp * dq < 0.0:
+                    out.append(P + (Q - P) * (dp / (dp - dq)))
+            poly = out
+    return np.array(poly)
+
+
+def _gauss01(n: int):
+    t, w = np.polynomial.legendre.leggauss(int(n))
+    return 0.5 * (t + 1.0), 0.5 * w
+
+
+def exact_projection(
+    vol, R, size, pixel_size=1.0, spacing=(1.0, 1.0, 1.0), center=None, nodes: float = 1.0, eps: float = 1e-12
+) -> np.ndarray:
+    """The band-limited projection image (My, Mx) without a period: the same image as
+    :func:`reference_projection` defines (the DTFT on the slice, zero outside the Nyquist box and
+    the image's Nyquist square) but the inverse transform is the integral over that band itself,
+    by Gauss-Legendre quadrature on the triangles of its polygon (:func:`slice_polygon`), instead
+    of a DFT on a grid -- which is the image periodised on the grid's period, and where content
+    is cut by the volume's faces its band-limited tails ring without end and wrap, falling only
+    as 1 / period (~6 dB per doubling of the grid).  Here nothing wraps: the error is the
+    quadrature's (nodes per triangle edge set by the largest phase 2 pi sigma . (x - q) across it,
+    pixel x against voxel q; ``nodes`` scales them) and FINUFFT's (``eps``): F at the nodes in 3D
+    (type 2), the image from the nodes (type 1), both in one thread.
+
+    Parameters
+    ----------
+    vol : array (nz, ny, nx)
+    R : (3, 3) rotation
+        The view's matrix (columns U, W, V).
+    size : (int, int)
+        (My, Mx).
+    pixel_size, spacing, center :
+        As for :func:`reference_projection` (pixel (j, i) at u = (i - (Mx-1)/2) * pixel + cu).
+    nodes : float
+        A factor on the quadrature's nodes per axis (1.5: a convergence check).
+    eps : float
+        FINUFFT's tolerance.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 (My, Mx).
+    """
+    import finufft
+
+    vol = np.asarray(vol, dtype=np.float64)
+    R = np.asarray(R, np.float64)
+    My, Mx = (int(size), int(size)) if np.isscalar(size) else (int(size[0]), int(size[1]))
+    p = float(pixel_size)
+    cu, cv = (0.0, 0.0) if center is None else (float(center[0]), float(center[1]))
+    sp_xyz = np.array([spacing[2], spacing[1], spacing[0]], dtype=np.float64)
+    poly = slice_polygon(R, p, spacing)
+    if len(poly) < 3:
+        return np.zeros((My, Mx))
+    # the largest |x - q|: a pixel against a voxel centre
+    box = 0.5 * float(np.linalg.norm((np.array(vol.shape[::-1]) - 1) * sp_xyz))
+    dmax = float(np.hypot(0.5 * (Mx - 1) * p + abs(cu), 0.5 * (My - 1) * p + abs(cv))) + box
+    sig, wts = [], []
+    A = poly[0]
+    for B, C in zip(poly[1:-1], poly[2:]):  # a fan of triangles (the polygon is convex)
+        edge = max(np.linalg.norm(B - A), np.linalg.norm(C - A), np.linalg.norm(C - B))
+        omega = np.pi * edge * dmax  # the phase's half-range along an edge, radians
+        n = int(np.ceil(nodes * (0.5 * omega + 8.0 * omega ** (1.0 / 3.0) + 20.0)))
+        xi, wx = _gauss01(n)
+        X, E = np.meshgrid(xi, xi, indexing="ij")  # xi along A -> BC, eta along B -> C
+        WX, WE = np.meshgrid(wx, wx, indexing="ij")
+        pts = A + X[..., None] * (B - A) + (X * E)[..., None] * (C - B)
+        det = abs((B - A)[0] * (C - B)[1] - (B - A)[1] * (C - B)[0])
+        sig.append(pts.reshape(-1, 2))
+        wts.append((WX * WE * X * det).ravel())
+    sig, wts = np.concatenate(sig), np.concatenate(wts)
+    s = sig[:, :1] * R[:, 0][None, :] + sig[:, 1:] * R[:, 1][None, :]  # (K, 3) x, y, z, per unit length
+    F = dtft_finufft(vol, s * sp_xyz[None, :], eps=eps) * float(np.prod(sp_xyz))
+    # pixel (j, i) at (k + o) * p, k = i - Mx // 2 FINUFFT's mode: the offset o as a phase
+    ou = (Mx // 2 - (Mx - 1) / 2.0) * p + cu
+    ov = (My // 2 - (My - 1) / 2.0) * p + cv
+    c = wts * F * np.exp(2j * np.pi * (sig[:, 0] * ou + sig[:, 1] * ov))
+    img = finufft.nufft2d1(
+        2 * np.pi * p * sig[:, 1], 2 * np.pi * p * sig[:, 0], c, (My, Mx), isign=1, eps=eps, modeord=0, nthreads=1
+    )
+    return img.real.copy()
+
+
 def db(img, ref) -> float:
     """20 log10(||img - ref|| / ||ref||); -inf where the two are the same."""
     img = np.asarray(img, dtype=np.float64)
