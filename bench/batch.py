@@ -230,74 +230,89 @@ def dask_runs(spec_path, spec, n, size, chunk, configs, tmp: Path):
         label = f"in process, render_many threads={th}" + (f", kernel_threads={kt}" if kt else "") + " -> zarr"
         rows.append({"config": label, "workers": 0, "views_per_s": n / dt, "wall_s": dt, "other_load": other})
         print(f"  {label}: {n / dt:.0f} views/s", flush=True)
-    for k, numba_threads in configs:
-        kept = EnvironKept()  # the nannies write OMP_NUM_THREADS etc. into this process's environment
-        cluster = LocalCluster(
-            n_workers=k, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR
-        )
-        client = Client(cluster)
-        try:
-            # warm: every worker loads the kernels and maps the spectrum before the timed batch
-            batch.render(
-                spec_path,
-                R[: 2 * k * chunk],
-                tmp / f"warm{k}{numba_threads}.zarr",
-                client=client,
-                chunk=chunk,
-                size=size,
-                pixel_size=pix,
-                progress=None,
-                kernel_threads=numba_threads,
-            )
-            t = time.perf_counter()
-            m = 200
-            client.gather(client.map(_noop, range(m), pure=False))
-            noop_ms = 1e3 * (time.perf_counter() - t) / m
-            runs = iter(range(10))
-            _, other, res = timed(
-                lambda: batch.render(
-                    spec_path,
-                    R,
-                    tmp / f"dask{k}{numba_threads}-{next(runs)}.zarr",
-                    client=client,
-                    chunk=chunk,
-                    size=size,
-                    pixel_size=pix,
-                    progress=None,
-                    kernel_threads=numba_threads,
-                )
-            )
-        finally:
-            client.close()
-            cluster.close()
-            kept.close()
-        tasks = res.tasks
-        busy = sum(t["total_s"] for t in tasks)
-        nc = len(tasks)
-        row = {
-            "config": f"Dask, {k} worker{'s' if k > 1 else ''} x 1 thread, Numba threads "
-            f"{numba_threads or 'default (' + str(os.cpu_count()) + ')'}",
-            "workers": k,
-            "numba_threads": numba_threads or os.cpu_count(),
-            "views_per_s": res.views_per_second,
-            "wall_s": res.seconds,
-            "chunks": nc,
-            "task_views_per_s": sum(t["views"] for t in tasks) / busy * 1.0,
-            "render_s_per_chunk": float(np.mean([t["render_s"] for t in tasks])),
-            "write_s_per_chunk": float(np.mean([t["write_s"] for t in tasks])),
-            "load_s_per_chunk": float(np.mean([t["load_s"] for t in tasks])),
-            "overhead_s_per_chunk": max(0.0, (res.seconds * k - busy) / nc),
-            "noop_task_ms": noop_ms,
-            "spectrum_loads": int(sum(t["loaded_spectrum"] for t in tasks)),
-            "other_load": other,
-        }
-        rows.append(row)
-        print(
-            f"  {row['config']}: {row['views_per_s']:.0f} views/s, overhead {1e3 * row['overhead_s_per_chunk']:.0f} "
-            f"ms/chunk, no-op task {noop_ms:.1f} ms",
-            flush=True,
-        )
+    # one cluster for every configuration, grown to each one's worker count (configs in increasing
+    # order): a worker process costs ~3 CPU-s to start and load the kernels, and the timed batches
+    # are the same on a fresh worker as on one that rendered the warm batch before
+    kept = EnvironKept()  # the nannies write OMP_NUM_THREADS etc. into this process's environment
+    cluster = LocalCluster(
+        n_workers=configs[0][0],
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=":0",
+        silence_logs=logging.ERROR,
+    )
+    client = Client(cluster)
+    try:
+        for k, numba_threads in configs:
+            rows.append(_dask_config(client, cluster, k, numba_threads, spec_path, R, tmp, chunk, size, pix))
+    finally:
+        client.close()
+        cluster.close()
+        kept.close()
     return rows
+
+
+def _dask_config(client, cluster, k, numba_threads, spec_path, R, tmp, chunk, size, pix) -> dict:
+    """One Dask row: the cluster grown to ``k`` workers, a warm batch, then the timed one."""
+    if len(client.scheduler_info()["workers"]) < k:
+        cluster.scale(k)
+        client.wait_for_workers(k, timeout=120)
+    # warm: every worker loads the kernels and maps the spectrum before the timed batch
+    batch.render(
+        spec_path,
+        R[: 2 * k * chunk],
+        tmp / f"warm{k}{numba_threads}.zarr",
+        client=client,
+        chunk=chunk,
+        size=size,
+        pixel_size=pix,
+        progress=None,
+        kernel_threads=numba_threads,
+    )
+    t = time.perf_counter()
+    m = 200
+    client.gather(client.map(_noop, range(m), pure=False))
+    noop_ms = 1e3 * (time.perf_counter() - t) / m
+    runs = iter(range(10))
+    _, other, res = timed(
+        lambda: batch.render(
+            spec_path,
+            R,
+            tmp / f"dask{k}{numba_threads}-{next(runs)}.zarr",
+            client=client,
+            chunk=chunk,
+            size=size,
+            pixel_size=pix,
+            progress=None,
+            kernel_threads=numba_threads,
+        )
+    )
+    tasks = res.tasks
+    busy = sum(t["total_s"] for t in tasks)
+    nc = len(tasks)
+    row = {
+        "config": f"Dask, {k} worker{'s' if k > 1 else ''} x 1 thread, Numba threads "
+        f"{numba_threads or 'default (' + str(os.cpu_count()) + ')'}",
+        "workers": k,
+        "numba_threads": numba_threads or os.cpu_count(),
+        "views_per_s": res.views_per_second,
+        "wall_s": res.seconds,
+        "chunks": nc,
+        "task_views_per_s": sum(t["views"] for t in tasks) / busy * 1.0,
+        "render_s_per_chunk": float(np.mean([t["render_s"] for t in tasks])),
+        "write_s_per_chunk": float(np.mean([t["write_s"] for t in tasks])),
+        "load_s_per_chunk": float(np.mean([t["load_s"] for t in tasks])),
+        "overhead_s_per_chunk": max(0.0, (res.seconds * k - busy) / nc),
+        "noop_task_ms": noop_ms,
+        "spectrum_loads": int(sum(t["loaded_spectrum"] for t in tasks)),
+        "other_load": other,
+    }
+    print(
+        f"  {row['config']}: {row['views_per_s']:.0f} views/s, overhead {1e3 * row['overhead_s_per_chunk']:.0f} "
+        f"ms/chunk, no-op task {noop_ms:.1f} ms",
+        flush=True,
+    )
+    return row
 
 
 # ---------------------------------------------------------------------------- 3. model
