@@ -5,8 +5,9 @@ The kernels are compiled once, before any test runs: :func:`pytest_sessionstart`
 kernel cache (two processes, :func:`fvr_numba.testing.warm_suite.warm`: the service's render
 group in one, its prepare group then the variants only the tests use in the other; nothing to
 do once a warm-up filled it) in the main process -- under pytest-xdist (``make test``: ``pytest -n 2``) the
-controller, before it starts the workers, so that they load the kernels instead of each
-compiling them.
+controller, in the background while the workers start and collect
+(:func:`~fvr_numba.testing.warm_suite.warm_in_background`); each worker waits for it before its
+first test, so that they load the kernels instead of each compiling them.
 """
 
 from pathlib import Path
@@ -29,8 +30,21 @@ def pytest_sessionstart(session):
     from fvr_numba.testing import warm_suite
 
     # the service's two groups and the variants only the tests use; where the packages were installed
-    # without bytecode (make test), the test modules imported meanwhile in a third process
-    warm_suite.warm(tests=Path(__file__).parent)
+    # without bytecode (make test), the test modules imported meanwhile in a third process.  Under
+    # pytest-xdist the workers start and collect once that third process is done, while the kernels
+    # still compile; each waits for them before its first test (pytest_collection_finish)
+    if session.config.getoption("numprocesses", None):
+        warm_suite.warm_in_background(tests=Path(__file__).parent)
+    else:
+        warm_suite.warm(tests=Path(__file__).parent)
+
+
+def pytest_collection_finish(session):
+    """A pytest-xdist worker: wait for the controller's kernel warm-up before the first test."""
+    if hasattr(session.config, "workerinput"):
+        from fvr_numba.testing import warm_suite
+
+        warm_suite.wait_done()
 
 
 @pytest.fixture(scope="module")

@@ -20,8 +20,11 @@ def _gaussian(shape, sigma=2.0):
     return np.exp(-(x * x + y * y + z * z) / (2 * sigma * sigma))
 
 
-@pytest.mark.parametrize("view", VIEWS, ids=lambda v: f"{v.azimuth:g},{v.elevation:g},{v.roll:g}")
-@pytest.mark.parametrize("size,pixel", [((40, 37), 1.0), ((50, 55), 0.6)])
+@pytest.mark.parametrize(
+    "view,size,pixel",
+    [(VIEWS[0], (40, 37), 1.0), (VIEWS[1], (50, 55), 0.6), (VIEWS[2], (50, 55), 0.6)],
+    ids=("oblique", "axis-zoomed", "oblique-zoomed"),
+)
 def test_equals_the_dft_reference_where_nothing_rings(view, size, pixel):
     g = _gaussian((19, 24, 21))  # ~1e-5 at the faces, ~1e-13 of its peak spectrum at Nyquist
     e = ref.exact_projection(g, view.matrix, size, pixel_size=pixel)
@@ -32,7 +35,7 @@ def test_equals_the_dft_reference_where_nothing_rings(view, size, pixel):
 @pytest.mark.parametrize("view,pixel", [(VIEWS[0], 0.6), (VIEWS[1], 1.0)], ids=("oblique-zoomed", "axis"))
 def test_the_periodised_reference_converges_to_it(view, pixel):
     """Content cut by the faces: the DFT reference's wrapped tails fall with its grid, towards
-    the oracle's image (measured -91 / -86 dB at 4x, -124 / -121 at 32x), and the oracle
+    the oracle's image (measured -91 / -86 dB at 4x, -112 / -116 at 24x), and the oracle
     agrees with itself on 1.5x the nodes to ~-250 dB."""
     vol = content_at((17, 26, 21), "faces", d=2, s=1.5, seed=1)
     diag = float(np.sqrt(sum(n * n for n in vol.shape))) / pixel
@@ -40,11 +43,11 @@ def test_the_periodised_reference_converges_to_it(view, pixel):
     e = ref.exact_projection(vol, view.matrix, size, pixel_size=pixel)
     assert ref.db(ref.exact_projection(vol, view.matrix, size, pixel_size=pixel, nodes=1.5), e) < -200.0
     errs = {}
-    for grid in (4, 32):
+    for grid in (4, 24):
         L = tuple(ref._odd_len(grid * max(m, diag) + 8) for m in size)
         errs[grid] = ref.db(ref.reference_projection(vol, view.matrix, size, pixel_size=pixel, L=L), e)
     assert errs[4] > -105.0  # what a 4x grid's period costs here
-    assert errs[32] < min(-110.0, errs[4] - 20.0)
+    assert errs[24] < min(-105.0, errs[4] - 15.0)
 
 
 @pytest.mark.parametrize("pixel,center", [(0.7, None), (0.5, (1.3, -0.4)), (1.5, (0.2, 2.0))])

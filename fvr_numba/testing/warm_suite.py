@@ -113,6 +113,57 @@ def warm(tests: Path | None = None) -> bool:
         finish(imports, mark=False)
 
 
+#: The environment variable that names :func:`warm_in_background`'s done file (the workers wait for it).
+DONE_ENV = "FVR_TEST_WARM_DONE"
+
+
+def warm_in_background(tests: Path | None = None, timeout: float = 900.0) -> Path:
+    """:func:`warm` with the kernels compiling in a thread of this process (their processes
+    beside it) while this returns as soon as the test modules' imports process is done (its
+    bytecode then in place): pytest-xdist's workers start and collect meanwhile, and
+    :func:`wait_done` holds each before its first test until the kernels are in the cache.
+
+    Returns
+    -------
+    Path
+        The file written when the warm-up ends (whether it succeeded or not), also put in
+        ``os.environ[DONE_ENV]`` for the workers.
+    """
+    import os
+    import threading
+
+    done = Path(tempfile.mkdtemp(prefix="fvr-warm-")) / "done"
+    os.environ[DONE_ENV] = str(done)
+    imports = start_imports(tests) if tests is not None else None
+
+    def run():
+        try:
+            _warm_kernels()
+        finally:
+            done.write_text("done")
+
+    threading.Thread(target=run, name="fvr-warm", daemon=True).start()
+    finish(imports, timeout=timeout, mark=False)
+    return done
+
+
+def wait_done(timeout: float = 900.0) -> bool:
+    """Wait (at most ``timeout`` seconds) for the done file :func:`warm_in_background` named in
+    the environment; True at once where there is none (no warm-up in the background)."""
+    import os
+    import time
+
+    name = os.environ.get(DONE_ENV)
+    if not name:
+        return True
+    path, end = Path(name), time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.1)
+    return True
+
+
 def _warm_kernels() -> bool:
     from ..kernels import warm as kernel_warm
 
