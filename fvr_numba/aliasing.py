@@ -454,8 +454,9 @@ ZOOMS = (0.85, 0.7, 0.5)
 #: the image per axis; those above :data:`ZOOM_FREE_TAIL` only within :data:`ZOOM_MAX_PERIOD`
 #: (:func:`zoom_tail_cap`).  Below the voxel the error falls ~6 dB per doubling of the tail,
 #: measured against the period-free oracle (fvr_numba.testing.reference.exact_projection): the
-#: block-averaged 64^3 real volumes' worst zoomed views at high, -52.4 to -58.4 dB at tail 4, -60 to
-#: -64 at 8, -62 to -72 at 16 (bench/RESULTS.md, "Zoomed views at high").
+#: block-averaged 64^3 real volumes' worst zoomed views at high, -51.0 to -58.4 dB at tail 4, -56.6
+#: to -63.7 at 8, -66.0 to -72.1 at 16 (bench/RESULTS.md, "Zoomed views at high against the oracle
+#: without a period").
 ZOOM_TAILS = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 #: The tail every volume's zoomed views may take whatever its size.
 ZOOM_FREE_TAIL = 4.0

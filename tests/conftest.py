@@ -84,10 +84,13 @@ def client(server):
 
 
 def pytest_sessionfinish(session):
-    """The shared Chromium of the browser tests (fvr_numba.testing.browser), if one was started."""
-    from fvr_numba.testing import browser
+    """The shared Chromium of the browser tests (fvr_numba.testing.browser), if one was started;
+    the controller's warm-up done file."""
+    from fvr_numba.testing import browser, warm_suite
 
     browser.close_shared()
+    if not hasattr(session.config, "workerinput"):
+        warm_suite.remove_done()
 
 
 def pytest_runtest_setup(item):

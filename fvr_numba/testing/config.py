@@ -12,6 +12,9 @@
 ``FVR_SHARED_DATA``
     The folder of real volumes (default ``../shared/data`` beside the repository); tests that
     use them skip when they are absent.
+``FVR_TEST_WARM_DONE``
+    Set by the suite's controller process for its pytest-xdist workers: the file written when the
+    kernels' warm-up it runs in the background ends (:mod:`fvr_numba.testing.warm_suite`).
 
 Each function reads its variable when called.  A child process's environment built as a copy
 (``dict(os.environ, ...)``, as :mod:`~fvr_numba.testing.live` does for the server) is not
@@ -72,3 +75,28 @@ def shared_data() -> Path:
         The folder of real volumes (it may not exist).
     """
     return Path(os.environ.get("FVR_SHARED_DATA") or DEFAULT_SHARED_DATA)
+
+
+#: The variable that names the background warm-up's done file (set by the controller, read by the workers).
+WARM_DONE_ENV = "FVR_TEST_WARM_DONE"
+
+
+def warm_done() -> Path | None:
+    """``FVR_TEST_WARM_DONE`` as a path, or None when unset (no warm-up in the background).
+
+    Returns
+    -------
+    Path or None
+        The done file.
+    """
+    name = os.environ.get(WARM_DONE_ENV)
+    return Path(name) if name else None
+
+
+def set_warm_done(path: Path | None) -> None:
+    """Set ``FVR_TEST_WARM_DONE`` (None: remove it) in this process's environment, which the
+    workers it starts inherit."""
+    if path is None:
+        os.environ.pop(WARM_DONE_ENV, None)
+    else:
+        os.environ[WARM_DONE_ENV] = str(path)

@@ -113,10 +113,6 @@ def warm(tests: Path | None = None) -> bool:
         finish(imports, mark=False)
 
 
-#: The environment variable that names :func:`warm_in_background`'s done file (the workers wait for it).
-DONE_ENV = "FVR_TEST_WARM_DONE"
-
-
 def warm_in_background(tests: Path | None = None, timeout: float = 900.0) -> Path:
     """:func:`warm` with the kernels compiling in a thread of this process (their processes
     beside it) while this returns as soon as the test modules' imports process is done (its
@@ -126,14 +122,15 @@ def warm_in_background(tests: Path | None = None, timeout: float = 900.0) -> Pat
     Returns
     -------
     Path
-        The file written when the warm-up ends (whether it succeeded or not), also put in
-        ``os.environ[DONE_ENV]`` for the workers.
+        The file written when the warm-up ends (whether it succeeded or not), also named in
+        this process's environment for the workers (:func:`fvr_numba.testing.config.warm_done`).
     """
-    import os
     import threading
 
+    from . import config
+
     done = Path(tempfile.mkdtemp(prefix="fvr-warm-")) / "done"
-    os.environ[DONE_ENV] = str(done)
+    config.set_warm_done(done)
     imports = start_imports(tests) if tests is not None else None
 
     def run():
@@ -147,16 +144,29 @@ def warm_in_background(tests: Path | None = None, timeout: float = 900.0) -> Pat
     return done
 
 
+def remove_done() -> None:
+    """Remove :func:`warm_in_background`'s done file and its folder (the controller, at the end)."""
+    import shutil
+
+    from . import config
+
+    path = config.warm_done()
+    config.set_warm_done(None)
+    if path is not None:
+        shutil.rmtree(path.parent, ignore_errors=True)
+
+
 def wait_done(timeout: float = 900.0) -> bool:
     """Wait (at most ``timeout`` seconds) for the done file :func:`warm_in_background` named in
     the environment; True at once where there is none (no warm-up in the background)."""
-    import os
     import time
 
-    name = os.environ.get(DONE_ENV)
-    if not name:
+    from . import config
+
+    path = config.warm_done()
+    if path is None:
         return True
-    path, end = Path(name), time.monotonic() + timeout
+    end = time.monotonic() + timeout
     while not path.exists():
         if time.monotonic() > end:
             return False
