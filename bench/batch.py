@@ -257,28 +257,12 @@ def _dask_config(client, cluster, k, numba_threads, spec_path, R, tmp, chunk, si
     if len(client.scheduler_info()["workers"]) < k:
         cluster.scale(k)
         client.wait_for_workers(k, timeout=120)
-    # warm: every worker loads the kernels and maps the spectrum before the timed batch
-    batch.render(
-        spec_path,
-        R[: 2 * k * chunk],
-        tmp / f"warm{k}{numba_threads}.zarr",
-        client=client,
-        chunk=chunk,
-        size=size,
-        pixel_size=pix,
-        progress=None,
-        kernel_threads=numba_threads,
-    )
-    t = time.perf_counter()
-    m = 200
-    client.gather(client.map(_noop, range(m), pure=False))
-    noop_ms = 1e3 * (time.perf_counter() - t) / m
-    runs = iter(range(10))
-    _, other, res = timed(
-        lambda: batch.render(
+
+    def run(views, out):
+        return batch.render(
             spec_path,
-            R,
-            tmp / f"dask{k}{numba_threads}-{next(runs)}.zarr",
+            views,
+            out,
             client=client,
             chunk=chunk,
             size=size,
@@ -286,7 +270,14 @@ def _dask_config(client, cluster, k, numba_threads, spec_path, R, tmp, chunk, si
             progress=None,
             kernel_threads=numba_threads,
         )
-    )
+
+    run(R[: 2 * k * chunk], tmp / f"warm{k}{numba_threads}.zarr")  # every worker loads the kernels, maps the spectrum
+    t = time.perf_counter()
+    m = 200
+    client.gather(client.map(_noop, range(m), pure=False))
+    noop_ms = 1e3 * (time.perf_counter() - t) / m
+    runs = iter(range(10))
+    _, other, res = timed(lambda: run(R, tmp / f"dask{k}{numba_threads}-{next(runs)}.zarr"))
     tasks = res.tasks
     busy = sum(t["total_s"] for t in tasks)
     nc = len(tasks)

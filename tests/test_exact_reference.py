@@ -53,9 +53,8 @@ def test_the_periodised_reference_converges_to_it(view, pixel):
 @pytest.mark.parametrize("pixel,center", [(0.7, None), (0.5, (1.3, -0.4)), (1.5, (0.2, 2.0))])
 def test_spacing_pan_and_a_pixel_above_the_voxel(pixel, center):
     """Anisotropic spacing, a panned window, and a pixel larger than the smallest spacing (the
-        image's Nyquist square cuts the band, and the DFT reference's period costs ~-100 dB there, the
-    Gaussian's tails cut by it),
-        even and odd sizes: the same image as the DFT reference."""
+    image's Nyquist square cuts the band, the Gaussian's tails with it, and the DFT reference's
+    period costs ~-100 dB there), even and odd sizes: the same image as the DFT reference."""
     sp, R = (2.0, 0.7, 1.1), View(30, 20, 10).matrix
     g = _gaussian((11, 24, 14))
     e = ref.exact_projection(g, R, (24, 31), pixel_size=pixel, spacing=sp, center=center)

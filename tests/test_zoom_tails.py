@@ -182,8 +182,8 @@ def test_the_cap_by_the_period_and_the_worst_zoomed_view_against_the_exact_oracl
     ZOOM_MAX_PERIOD: 32 at a 45-voxel diagonal, 16 at 64^3, 8 at 128^3, 4 at 256^3 (whose tail 16
     would be a ~2.9 GB view).  The same content as above now takes tail 16 and keeps -60 dB on its
     worst zoomed view, measured against the oracle without a period (reference.exact_projection:
-    -68.5 dB over the 4 views here at zooms 0.73 and 0.5, and over 12); against a DFT reference on a 16x grid the
-    measure would carry that grid's own wrapped tails."""
+    -68.5 dB over the 4 views here at zooms 0.73 and 0.5, and over 12); against a DFT reference on
+    a 16x grid the measure would carry that grid's own wrapped tails."""
     pytest.importorskip("finufft")
     from fvr_numba.testing.reference import exact_projection
 
