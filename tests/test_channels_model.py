@@ -205,9 +205,8 @@ def test_cost_counts_the_translates_arrays_and_outputs(mat):
         assert c["three"].seconds > 1.5 * c["one"].seconds and c["three"].nbytes == c["one"].nbytes
         fold = plan.Ly * plan.Lx * 16  # one output's folded spectrum (complex128): two more
         assert c["images"].seconds > c["three"].seconds and c["images"].nbytes >= c["one"].nbytes + 2 * fold
-        bl = fvr.Renderer(one_tail(spec, min(spec.encoding.tail, MODEL_TAIL)), 40, channels=True).cost(
-            v
-        )  # the same grid
+        same_grid = one_tail(spec, min(spec.encoding.tail, MODEL_TAIL))  # the band-limited view on the model's grid
+        bl = fvr.Renderer(same_grid, 40, channels=True).cost(v)
         assert c["images"].seconds > bl.seconds
         for r in (three, images, fvr.Renderer(spec, 40, drr=True, kev=60, model=model)):
             r(v)

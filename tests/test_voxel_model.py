@@ -146,16 +146,15 @@ def test_a_model_view_takes_at_most_the_model_tail():
     assert spec.encoding.tail > MODEL_TAIL
     low = one_tail(spec, MODEL_TAIL)
     view = fvr.View(25, 15, 5)
+
+    def grid(renderer):
+        plan = renderer.plan(view)
+        return plan.Ly, plan.Lx
+
+    full = grid(fvr.Renderer(spec, 32))
     for model in ("trilinear", "voxel"):
         r, q = fvr.Renderer(spec, 32, model=model), fvr.Renderer(low, 32, model=model)
-        assert (
-            (r.plan(view).Ly, r.plan(view).Lx)
-            == (q.plan(view).Ly, q.plan(view).Lx)
-            < (
-                fvr.Renderer(spec, 32).plan(view).Ly,
-                fvr.Renderer(spec, 32).plan(view).Lx,
-            )
-        )
+        assert grid(r) == grid(q) < full
         assert r.cost(view) == q.cost(view) and np.array_equal(r(view), q(view))
 
 
